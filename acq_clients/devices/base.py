@@ -1,0 +1,216 @@
+"""The Device interface every driver implements.
+
+A driver subclasses :class:`Device` and implements the underscore methods
+(like python-can's ``BusABC._recv_internal``). The public methods add what all
+drivers share: state tracking, timestamping with latency correction, drop
+counting from sequence numbers, and reconnecting after the device went away.
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from formats.catalog import DEFAULT_STREAMS, check_device
+from formats.frames import Frame
+
+from .errors import DeviceDisconnected, DeviceError, DeviceOpenError
+
+
+class DeviceState(str, enum.Enum):
+    CLOSED = "closed"
+    OPEN = "open"
+    STREAMING = "streaming"
+    LOST = "lost"  # went away; the driver keeps trying to reopen it
+
+
+@dataclass
+class DeviceStats:
+    """Counters a client reports and writes to the footer."""
+
+    frames: dict[str, int] = field(default_factory=dict)
+    parse_errors: int = 0
+    dropped: int = 0
+    reconnects: int = 0
+    last_error: str = ""
+
+
+class Device(ABC):
+    """Base of every driver.
+
+    ``port`` is a pyserial URL for serial devices (a real port, a pty path,
+    ``loop://``, ``socket://host:port`` ...); CAN and SDK drivers take their
+    own options. ``latency_ns`` is subtracted from the read-time clock to
+    correct for the device's known transport latency. ``clock`` returns Unix
+    nanoseconds (the NTP-disciplined system clock by default).
+    """
+
+    device: ClassVar[str]
+    retry_interval_s: ClassVar[float] = 1.0
+
+    def __init__(
+        self,
+        *,
+        rate_hz: float | None = None,
+        latency_ns: int = 0,
+        clock: Callable[[], int] = time.time_ns,
+        **options: Any,
+    ) -> None:
+        check_device(self.device)
+        self.rate_hz = rate_hz
+        self.latency_ns = int(latency_ns)
+        self.clock = clock
+        self.options = options
+        self.state = DeviceState.CLOSED
+        self.stats = DeviceStats()
+        self.streams: list[str] = list(DEFAULT_STREAMS[self.device])
+        self.info: dict[str, str] = {}
+        self._last_seq: dict[str, int] = {}
+        self._next_retry = 0.0
+        self._was_streaming = False
+
+    # -- lifecycle ------------------------------------------------------------
+    def open(self) -> None:
+        """Open the link and learn the device's identity (``info``, ``streams``)."""
+        try:
+            self._open()
+        except DeviceError:
+            raise
+        except OSError as exc:
+            raise DeviceOpenError(f"{self.device}: cannot open: {exc}") from exc
+        self.state = DeviceState.OPEN
+
+    def start(self) -> None:
+        """Start streaming samples."""
+        self._start()
+        self._last_seq.clear()
+        self.state = DeviceState.STREAMING
+        self._was_streaming = True
+
+    def stop(self) -> None:
+        """Stop streaming (the link stays open)."""
+        if self.state == DeviceState.STREAMING:
+            self._stop()
+            self.state = DeviceState.OPEN
+        self._was_streaming = False
+
+    def close(self) -> None:
+        """Stop and release the link. Idempotent."""
+        if self.state == DeviceState.CLOSED:
+            return
+        try:
+            if self.state == DeviceState.STREAMING:
+                self._stop()
+        except DeviceError:
+            pass
+        finally:
+            self._close()
+            self.state = DeviceState.CLOSED
+
+    def read(self, timeout: float = 0.1) -> list[Frame]:
+        """Frames that arrived within ``timeout`` seconds (maybe none).
+
+        Never raises for bad bytes (they are counted as parse errors). When the
+        device disappears the state becomes LOST and later calls try to reopen
+        and restart it every ``retry_interval_s``.
+        """
+        if self.state == DeviceState.LOST:
+            self._try_reconnect()
+            if self.state == DeviceState.LOST:
+                time.sleep(min(timeout, 0.05))
+                return []
+        try:
+            frames = self._read_internal(timeout)
+        except DeviceDisconnected as exc:
+            self._lose(str(exc))
+            return []
+        for f in frames:
+            self.stats.frames[f.stream] = self.stats.frames.get(f.stream, 0) + 1
+        return frames
+
+    def describe(self) -> dict[str, Any]:
+        """Driver configuration for the recording header."""
+        return {"rate_hz": self.rate_hz, "latency_ns": self.latency_ns, **self.options}
+
+    def __enter__(self) -> "Device":
+        if self.state == DeviceState.CLOSED:
+            self.open()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # -- helpers for drivers ------------------------------------------------
+    def stamp(self) -> int:
+        """Read-time timestamp, corrected for the device's latency."""
+        return self.clock() - self.latency_ns
+
+    def count_seq(self, stream: str, seq: int) -> None:
+        """Count missing sequence numbers as drops (``seq`` must be unwrapped)."""
+        last = self._last_seq.get(stream)
+        if last is not None and seq > last + 1:
+            self.stats.dropped += seq - last - 1
+        self._last_seq[stream] = seq
+
+    def frame(self, stream: str, t_ns: int, seq: int, values: np.ndarray) -> Frame:
+        self.count_seq(stream, seq)
+        return Frame(stream, t_ns, seq, values)
+
+    def _lose(self, reason: str) -> None:
+        self.stats.last_error = reason
+        self.state = DeviceState.LOST
+        self._next_retry = time.monotonic() + self.retry_interval_s
+        try:
+            self._close()
+        except (DeviceError, OSError):
+            pass
+
+    def _try_reconnect(self) -> None:
+        if time.monotonic() < self._next_retry:
+            return
+        self._next_retry = time.monotonic() + self.retry_interval_s
+        try:
+            self._open()
+            if self._was_streaming:
+                self._start()
+        except (DeviceError, OSError) as exc:
+            self.stats.last_error = str(exc)
+            return
+        self.stats.reconnects += 1
+        self.state = DeviceState.STREAMING if self._was_streaming else DeviceState.OPEN
+
+    # -- what a driver implements ------------------------------------------
+    @abstractmethod
+    def _open(self) -> None:
+        """Open the link, query the device, fill ``self.info`` and ``self.streams``."""
+
+    @abstractmethod
+    def _start(self) -> None: ...
+
+    @abstractmethod
+    def _stop(self) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+    @abstractmethod
+    def _read_internal(self, timeout: float) -> list[Frame]:
+        """Decode what arrives within ``timeout``; raise DeviceDisconnected if the link is gone."""
+
+
+def open_serial(url: str, *, baudrate: int = 115200, timeout: float = 0.05, device: str = "device"):
+    """Open a serial port by pyserial URL, with a clear error if it cannot be opened."""
+    import serial
+
+    if not url:
+        raise DeviceOpenError(f"{device}: no port given (use --port URL, e.g. /dev/ttyUSB0 or socket://host:port)")
+    try:
+        return serial.serial_for_url(url, baudrate=baudrate, timeout=timeout, write_timeout=1.0)
+    except (serial.SerialException, OSError, ValueError) as exc:
+        raise DeviceOpenError(f"{device}: cannot open port {url}: {exc}") from exc

@@ -1,0 +1,84 @@
+"""In-memory recordings: what every reader produces and every importer returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .catalog import StreamSpec, stream
+from .frames import FrameBlock
+from .meta import ClockRecord, Footer, Header
+
+
+@dataclass
+class StreamData:
+    """All samples of one stream: ``t_ns`` (n,), ``seq`` (n,), ``values`` (n, *shape)."""
+
+    name: str
+    t_ns: np.ndarray
+    seq: np.ndarray
+    values: np.ndarray
+
+    @property
+    def spec(self) -> StreamSpec:
+        return stream(self.name)
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return self.spec.channels
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    @classmethod
+    def concat(cls, name: str, blocks: list[FrameBlock]) -> "StreamData":
+        spec = stream(name)
+        if not blocks:
+            return cls(name, np.empty(0, np.int64), np.empty(0, np.int64), spec.empty(0))
+        return cls(
+            name,
+            np.concatenate([b.t_ns for b in blocks]),
+            np.concatenate([b.seq for b in blocks]),
+            np.concatenate([b.values for b in blocks]),
+        )
+
+    def to_pandas(self):
+        import pandas as pd
+
+        flat = self.values.reshape(len(self), -1)
+        df = pd.DataFrame(flat, columns=list(self.channels))
+        df.insert(0, "seq", self.seq)
+        df.insert(0, "t_ns", self.t_ns)
+        return df
+
+
+@dataclass
+class Recording:
+    """One client's recording of one run.
+
+    ``meta`` holds ``header`` (:class:`Header`), ``clock`` (list of
+    :class:`ClockRecord`) and ``footer`` (:class:`Footer`, or ``None`` when the
+    file was cut before it). ``problems`` lists what a non-strict read skipped.
+    """
+
+    path: str
+    format: str
+    header: Header
+    clock: list[ClockRecord] = field(default_factory=list)
+    footer: Footer | None = None
+    streams: dict[str, StreamData] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def device(self) -> str:
+        return self.header.device
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        return {"header": self.header, "clock": self.clock, "footer": self.footer}
+
+    def to_pandas(self) -> dict[str, Any]:
+        """One DataFrame per stream, keyed by stream name."""
+        return {name: s.to_pandas() for name, s in self.streams.items()}

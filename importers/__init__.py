@@ -1,0 +1,1 @@
+"""Load recordings and sessions into numpy arrays and DataFrames."""

@@ -1,0 +1,1 @@
+"""Grasp-primitive and softness models on imported recordings."""

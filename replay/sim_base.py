@@ -1,0 +1,160 @@
+"""What every serial-device simulator shares: a link (pseudo-terminal or a pyserial
+URL), a command reader, and a streaming clock that sends records at the
+configured rate on an absolute schedule (no drift from per-tick overhead).
+
+A simulator subclass implements ``on_bytes`` (answer commands) and
+``next_record`` (one streamed record); the base runs both in one thread.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import threading
+import time
+from abc import ABC, abstractmethod
+
+from .pty import PtyLink
+
+
+class SerialLink:
+    """A simulator's end of a link: a pty master, or a pyserial port by URL."""
+
+    def __init__(self, *, pty: PtyLink | None = None, url: str | None = None, baudrate: int = 115200) -> None:
+        if (pty is None) == (url is None):
+            raise ValueError("give exactly one of pty or url")
+        self.pty = pty
+        self._port = None
+        if url is not None:
+            import serial
+
+            self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=0)
+
+    @property
+    def where(self) -> str:
+        """What a driver connects to."""
+        return self.pty.slave_path if self.pty else self._port.portstr
+
+    def wait_readable(self, timeout: float) -> bool:
+        if self.pty:
+            r, _, _ = select.select([self.pty.master_fd], [], [], max(timeout, 0))
+            return bool(r)
+        deadline = time.monotonic() + max(timeout, 0)
+        while not self._port.in_waiting:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.001)
+        return True
+
+    def read(self) -> bytes:
+        if self.pty:
+            try:
+                return os.read(self.pty.master_fd, 4096)
+            except OSError:
+                return b""
+        return self._port.read(self._port.in_waiting or 1)
+
+    def write(self, data: bytes) -> None:
+        if self.pty:
+            view = memoryview(data)
+            while view:
+                n = os.write(self.pty.master_fd, view)
+                view = view[n:]
+        else:
+            self._port.write(data)
+
+    def close(self) -> None:
+        if self.pty:
+            self.pty.close()
+        if self._port is not None:
+            self._port.close()
+
+
+class SerialSimulator(ABC):
+    """Base of the serial simulators (CyberGlove, Liberty, sensing can, Tekscan bridge).
+
+    ``rate_hz`` is the streaming rate. ``sent_ns`` (when ``keep_send_times``)
+    records the wall-clock time each record was written, for jitter benchmarks.
+    """
+
+    device: str = ""
+
+    def __init__(self, link: SerialLink, *, rate_hz: float, keep_send_times: bool = False) -> None:
+        self.link = link
+        self.rate_hz = float(rate_hz)
+        self.streaming = False
+        self.records_sent = 0
+        self.keep_send_times = keep_send_times
+        self.sent_ns: list[int] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._next_t = 0.0
+        self._t0 = time.monotonic()
+
+    # -- for subclasses -----------------------------------------------------
+    @abstractmethod
+    def on_bytes(self, data: bytes) -> None:
+        """Handle bytes the driver sent (commands); reply with ``self.send``."""
+
+    @abstractmethod
+    def next_record(self, t_s: float) -> bytes:
+        """The next streamed record, for simulated time ``t_s`` since start."""
+
+    def send(self, data: bytes) -> None:
+        self.link.write(data)
+
+    def start_streaming(self) -> None:
+        self.streaming = True
+        self._next_t = time.monotonic()
+
+    def stop_streaming(self) -> None:
+        self.streaming = False
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self._t0
+
+    # -- running ------------------------------------------------------------
+    def start(self) -> "SerialSimulator":
+        """Run in a background thread until :meth:`stop`."""
+        self._thread = threading.Thread(target=self.run, name=f"sim-{self.device}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        self.link.close()
+
+    def run(self) -> None:
+        """Serve commands and stream records until stopped."""
+        period = 1.0 / self.rate_hz
+        while not self._stop.is_set():
+            now = time.monotonic()
+            wait = (self._next_t - now) if self.streaming else 0.05
+            if self.link.wait_readable(max(0.0, min(wait, 0.05))):
+                data = self.link.read()
+                if data:
+                    self.on_bytes(data)
+                continue
+            if self.streaming and time.monotonic() >= self._next_t:
+                self._emit()
+                self._next_t += period
+                if time.monotonic() - self._next_t > 1.0:  # fell far behind (paused): resync, don't burst
+                    self._next_t = time.monotonic()
+
+    def _emit(self) -> None:
+        record = self.next_record(self.elapsed())
+        if self.keep_send_times:
+            self.sent_ns.append(time.time_ns())
+        try:
+            self.send(record)
+        except OSError:
+            return
+        self.records_sent += 1
+
+    def __enter__(self) -> "SerialSimulator":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
