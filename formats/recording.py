@@ -70,6 +70,7 @@ class Recording:
     footer: Footer | None = None
     streams: dict[str, StreamData] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
+    clock_fit: Any = None  # importers.align.ClockFit once aligned to the coordinator timebase
 
     @property
     def device(self) -> str:
