@@ -13,6 +13,7 @@ import select
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 
 from .pty import PtyLink
 
@@ -73,22 +74,35 @@ class SerialLink:
 class SerialSimulator(ABC):
     """Base of the serial simulators (CyberGlove, Liberty, sensing can, Tekscan bridge).
 
-    ``rate_hz`` is the streaming rate. ``sent_ns`` (when ``keep_send_times``)
-    records the wall-clock time each record was written, for jitter benchmarks.
+    ``rate_hz`` is the streaming rate. ``schedule`` (optional) gives the send
+    time of record ``k`` in seconds after streaming started, or ``None`` when
+    there is nothing more to send; the default is ``k / rate_hz``. Replay uses
+    it to reproduce recorded timing. ``next_record`` receives that scheduled
+    time. ``sent_ns`` (when ``keep_send_times``) records the wall-clock time
+    each record was written, for jitter benchmarks.
     """
 
     device: str = ""
 
-    def __init__(self, link: SerialLink, *, rate_hz: float, keep_send_times: bool = False) -> None:
+    def __init__(
+        self,
+        link: SerialLink,
+        *,
+        rate_hz: float,
+        keep_send_times: bool = False,
+        schedule: Callable[[int], float | None] | None = None,
+    ) -> None:
         self.link = link
         self.rate_hz = float(rate_hz)
+        self.schedule = schedule or self._fixed_rate
         self.streaming = False
         self.records_sent = 0
         self.keep_send_times = keep_send_times
         self.sent_ns: list[int] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._next_t = 0.0
+        self._stream_t0 = 0.0
+        self._k = 0  # records sent since streaming started
         self._t0 = time.monotonic()
 
     # -- for subclasses -----------------------------------------------------
@@ -98,14 +112,18 @@ class SerialSimulator(ABC):
 
     @abstractmethod
     def next_record(self, t_s: float) -> bytes:
-        """The next streamed record, for simulated time ``t_s`` since start."""
+        """The next streamed record, for its scheduled time ``t_s`` (seconds since streaming started)."""
 
     def send(self, data: bytes) -> None:
         self.link.write(data)
 
     def start_streaming(self) -> None:
         self.streaming = True
-        self._next_t = time.monotonic()
+        self._stream_t0 = time.monotonic()
+        self._k = 0
+
+    def _fixed_rate(self, k: int) -> float:
+        return k / self.rate_hz
 
     def stop_streaming(self) -> None:
         self.streaming = False
@@ -128,23 +146,32 @@ class SerialSimulator(ABC):
 
     def run(self) -> None:
         """Serve commands and stream records until stopped."""
-        period = 1.0 / self.rate_hz
         while not self._stop.is_set():
-            now = time.monotonic()
-            wait = (self._next_t - now) if self.streaming else 0.05
+            due = self._due() if self.streaming else None
+            wait = 0.05 if due is None else due - time.monotonic()
             if self.link.wait_readable(max(0.0, min(wait, 0.05))):
                 data = self.link.read()
                 if data:
                     self.on_bytes(data)
                 continue
-            if self.streaming and time.monotonic() >= self._next_t:
-                self._emit()
-                self._next_t += period
-                if time.monotonic() - self._next_t > 1.0:  # fell far behind (paused): resync, don't burst
-                    self._next_t = time.monotonic()
+            if due is not None and time.monotonic() >= due:
+                self._emit(due - self._stream_t0)
 
-    def _emit(self) -> None:
-        record = self.next_record(self.elapsed())
+    def _due(self) -> float | None:
+        """Monotonic time at which the next record is due (None: schedule finished)."""
+        t_s = self.schedule(self._k)
+        if t_s is None:
+            self.streaming = False
+            return None
+        due = self._stream_t0 + t_s
+        if time.monotonic() - due > 1.0:  # fell far behind (process paused): skip ahead, don't burst
+            self._stream_t0 += time.monotonic() - due
+            due = self._stream_t0 + t_s
+        return due
+
+    def _emit(self, t_s: float) -> None:
+        record = self.next_record(t_s)
+        self._k += 1
         if self.keep_send_times:
             self.sent_ns.append(time.time_ns())
         try:
