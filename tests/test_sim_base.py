@@ -1,0 +1,64 @@
+"""The simulator base over a real pseudo-terminal: commands, fixed-rate and scheduled streaming."""
+
+import time
+
+import pytest
+import serial
+
+from replay.pty import PtyLink
+from replay.sim_base import SerialLink, SerialSimulator
+
+
+class Counter(SerialSimulator):
+    """Answers 'ping' with 'pong'; 'go' starts streaming numbered lines."""
+
+    device = "test"
+
+    def on_bytes(self, data: bytes) -> None:
+        if b"ping" in data:
+            self.send(b"pong\n")
+        if b"go" in data:
+            self.start_streaming()
+
+    def next_record(self, t_s: float) -> bytes:
+        return f"{self.records_sent} {t_s:.6f}\n".encode()
+
+
+def _port(sim):
+    return serial.serial_for_url(sim.link.where, timeout=2)
+
+
+def test_commands_and_fixed_rate_stream():
+    with Counter(SerialLink(pty=PtyLink()), rate_hz=200, keep_send_times=True) as sim, _port(sim) as port:
+        port.write(b"ping")
+        assert port.readline() == b"pong\n"
+        port.write(b"go")
+        lines = [port.readline().split() for _ in range(100)]
+    assert [int(n) for n, _ in lines] == list(range(100))
+    times = [float(t) for _, t in lines]
+    assert times[:3] == [0.0, 0.005, 0.01]
+    span = (sim.sent_ns[99] - sim.sent_ns[0]) / 1e9
+    assert 0.99 * 99 / 200 <= span < 99 / 200 + 0.25  # the absolute schedule keeps the rate
+
+
+def test_explicit_schedule_is_followed_then_streaming_ends():
+    times = [0.0, 0.01, 0.05, 0.06]
+    sched = lambda k: times[k] if k < len(times) else None  # noqa: E731
+    with Counter(SerialLink(pty=PtyLink()), rate_hz=1, schedule=sched, keep_send_times=True) as sim, _port(sim) as port:
+        port.write(b"go")
+        got = [float(port.readline().split()[1]) for _ in times]
+        deadline = time.monotonic() + 2
+        while sim.streaming and time.monotonic() < deadline:
+            port.read(1)  # wait on the port: nothing more may come
+    assert got == times
+    assert not sim.streaming and sim.records_sent == len(times)
+    gaps = [(b - a) / 1e9 for a, b in zip(sim.sent_ns, sim.sent_ns[1:])]
+    assert gaps[1] >= 0.039  # the 40 ms pause in the schedule is real
+
+
+def test_closing_the_pty_makes_the_port_vanish():
+    link = PtyLink()
+    with serial.serial_for_url(link.slave_path, timeout=0.2) as port:
+        link.close()
+        with pytest.raises(serial.SerialException, match="disconnected"):
+            port.read(1)
