@@ -78,7 +78,10 @@ class SerialSimulator(ABC):
     time of record ``k`` in seconds after streaming started, or ``None`` when
     there is nothing more to send; the default is ``k / rate_hz``. Replay uses
     it to reproduce recorded timing. ``next_record`` receives that scheduled
-    time. ``sent_ns`` (when ``keep_send_times``) records the wall-clock time
+    time. ``anchor`` (a ``time.monotonic()`` value), when set, is the instant
+    schedule times count from instead of the start of streaming: several
+    simulators given one anchor keep their recorded relative timing.
+    ``sent_ns`` (when ``keep_send_times``) records the wall-clock time
     each record was written, for jitter benchmarks.
     """
 
@@ -101,6 +104,7 @@ class SerialSimulator(ABC):
         self.sent_ns: list[int] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.anchor: float | None = None
         self._stream_t0 = 0.0
         self._k = 0  # records sent since streaming started
         self._t0 = time.monotonic()
@@ -119,7 +123,7 @@ class SerialSimulator(ABC):
 
     def start_streaming(self) -> None:
         self.streaming = True
-        self._stream_t0 = time.monotonic()
+        self._stream_t0 = self.anchor if self.anchor is not None else time.monotonic()
         self._k = 0
 
     def _fixed_rate(self, k: int) -> float:

@@ -1,0 +1,80 @@
+"""A recorded file as a signal source: simulators replay its frames, at its timing.
+
+:class:`RecordedSource` has the signal-source interface (``block(stream,
+t_s)``) plus ``schedule(k)``, the send time of the device's k-th record in
+seconds from the first recorded sample (divided by ``speed``). A simulator
+driven by both sends exactly the recorded values at the recorded relative
+times. Streams a device sends together (e.g. ``rubik/taxels`` and
+``rubik/accel``) are read in step by a cursor per stream, so samples that
+share a timestamp are never confused.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from formats.catalog import DEFAULT_STREAMS
+from formats.errors import HandleError
+from formats.recording import Recording
+
+
+class ReplayError(HandleError):
+    """A recording that cannot be replayed as asked."""
+
+
+class RecordedSource:
+    """Values and timing of one recording, for a simulator of its device."""
+
+    def __init__(self, recording: Recording, *, speed: float = 1.0) -> None:
+        if speed <= 0:
+            raise ReplayError(f"speed must be positive, not {speed}")
+        self.recording = recording
+        self.device = recording.device
+        self.speed = float(speed)
+        self.primary = self._primary_stream()
+        firsts = [int(s.t_ns[0]) for s in recording.streams.values() if len(s)]
+        self.t0_ns = min(firsts)
+        self._rel = {
+            name: (s.t_ns - self.t0_ns).astype(np.float64) / 1e9 / self.speed for name, s in recording.streams.items()
+        }
+        self._cursor = dict.fromkeys(recording.streams, 0)
+
+    def _primary_stream(self) -> str:
+        streams = self.recording.streams
+        candidates = [n for n in streams if len(streams[n])]
+        if not candidates:
+            raise ReplayError(f"{self.recording.path}: no samples to replay")
+        for name in DEFAULT_STREAMS[self.device]:
+            if name in candidates:
+                return name
+        return candidates[0]
+
+    def __len__(self) -> int:
+        return len(self.recording.streams[self.primary])
+
+    @property
+    def duration_s(self) -> float:
+        return float(self._rel[self.primary][-1])
+
+    def schedule(self, k: int) -> float | None:
+        rel = self._rel[self.primary]
+        return float(rel[k]) if k < len(rel) else None
+
+    def rate_hz(self) -> float:
+        """Mean recorded rate of the primary stream (for simulators that need a nominal rate)."""
+        n = len(self)
+        return (n - 1) / self.duration_s if n > 1 and self.duration_s > 0 else 1.0
+
+    def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
+        """The next ``len(t_s)`` recorded samples of ``name`` at or after ``t_s[0]``."""
+        data = self.recording.streams.get(name)
+        if data is None:
+            raise ReplayError(f"{self.recording.path}: no stream {name} to replay")
+        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+        rel = self._rel[name]
+        start = max(self._cursor[name], int(np.searchsorted(rel, t[0] - 1e-9)))
+        stop = start + len(t)
+        if stop > len(rel):
+            raise ReplayError(f"{self.recording.path}: {name} has no sample left at t={t[-1]:.6f} s")
+        self._cursor[name] = stop
+        return data.values[start:stop]
