@@ -1,0 +1,168 @@
+"""Convert a recording, block by block: XML <-> MCAP, or to CSV / Parquet tables.
+
+Nothing is loaded whole: the reader's ``blocks()`` feed the writer directly.
+Output goes to ``OUT.part`` first and is renamed when complete, so a failed
+conversion never leaves a file that looks finished.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import formats
+from formats.errors import FormatError
+from formats.export import META_NAME, TABLE_FORMATS, open_exporter
+from formats.frames import FrameBlock
+from formats.meta import Footer
+
+PROGRESS_MIN_BYTES = 16 << 20  # files smaller than this convert too fast for a bar to help
+CUT_REASON = "source recording ended without a footer (cut short); converted what was intact"
+
+
+@dataclass
+class ConvertResult:
+    """What a conversion wrote: samples per stream, and what the reader had to skip."""
+
+    output: str
+    format: str
+    counts: dict[str, int] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+    footer: Footer | None = None
+
+    @property
+    def samples(self) -> int:
+        return sum(self.counts.values())
+
+
+@contextmanager
+def progress_bar(path: str, enabled: bool | None, *, unit: str = "B", total: int | None = None):
+    """A tqdm bar on stderr, or ``None``. ``enabled=None``: only for long files on a terminal."""
+    size = os.path.getsize(path) if os.path.exists(path) else 0
+    if enabled is None:
+        enabled = size >= PROGRESS_MIN_BYTES and sys.stderr.isatty()
+    if not enabled:
+        yield None
+        return
+    from tqdm import tqdm
+
+    with tqdm(total=total if total is not None else (size if unit == "B" else None), unit=unit,
+              unit_scale=True, file=sys.stderr, desc=os.path.basename(path), leave=False) as bar:
+        yield bar
+
+
+def tracked_blocks(reader, bar) -> Iterator[FrameBlock]:
+    """The reader's blocks, advancing ``bar`` by bytes read when the reader can tell, else by samples."""
+    tell = getattr(reader, "tell", None)
+    last = 0
+    for block in reader.blocks():
+        if bar is not None:
+            if callable(tell):
+                pos = int(tell())
+                bar.update(max(0, pos - last))
+                last = max(last, pos)
+            else:
+                bar.update(len(block))
+        yield block
+    if bar is not None and callable(tell) and bar.total:
+        bar.update(max(0, bar.total - last))
+
+
+def _prepare_output(output: str, fmt: str, force: bool) -> str:
+    if os.path.exists(output):
+        if not force:
+            raise FormatError(f"{output}: already exists (use --force to replace it)")
+        if os.path.isdir(output) and not os.path.exists(os.path.join(output, META_NAME)):
+            raise FormatError(f"{output}: is a folder that is not a table export; not replacing it")
+    part = output.rstrip("/" + os.sep) + ".part"
+    _remove(part)
+    return part
+
+
+def _remove(path: str) -> None:
+    if os.path.isdir(path):
+        shutil.rmtree(path)
+    elif os.path.exists(path):
+        os.remove(path)
+
+
+def _finish_output(part: str, output: str) -> None:
+    _remove(output)
+    os.replace(part, output)
+
+
+def convert(src: str | os.PathLike, output: str | os.PathLike, fmt: str, *, strict: bool = True,
+            force: bool = False, progress: bool | None = None) -> ConvertResult:
+    """Convert ``src`` (XML or MCAP, by content) to ``output`` in ``fmt``
+    (``xml``, ``mcap``, ``csv`` or ``parquet``; the tables are folders).
+
+    Header, clock records and footer are carried over; a source cut before its
+    footer (non-strict) gets ``closed="aborted"`` and a reason saying so.
+    """
+    src, output = os.fspath(src), os.fspath(output)
+    if fmt not in formats.FORMATS and fmt not in TABLE_FORMATS:
+        raise FormatError(f"unknown output format {fmt!r}")
+    if os.path.abspath(src) == os.path.abspath(output):
+        raise FormatError(f"{output}: input and output are the same file")
+    with formats.open_reader(src, strict=strict) as reader:
+        part = _prepare_output(output, fmt, force)
+        try:
+            result = _pump(reader, part, fmt, progress)
+        except BaseException:
+            _remove(part)
+            raise
+    _finish_output(part, output)
+    result.output = output
+    return result
+
+
+def _pump(reader, part: str, fmt: str, progress: bool | None) -> ConvertResult:
+    header = reader.header
+    table = fmt in TABLE_FORMATS
+    sink = open_exporter(part, header, fmt) if table else formats.open_writer(part, header, fmt=fmt)
+    result = ConvertResult(part, fmt)
+    clocks_done = 0
+    try:
+        with progress_bar(reader.path, progress) as bar:
+            for block in tracked_blocks(reader, bar):
+                clocks_done = _copy_clock(reader, sink, clocks_done)
+                sink.write_block(block)
+                result.counts[block.stream] = result.counts.get(block.stream, 0) + len(block)
+        _copy_clock(reader, sink, clocks_done)
+    except BaseException as exc:
+        if not table:
+            sink.close(closed="error", reason=f"conversion failed: {exc}")
+        raise
+    result.problems = list(reader.problems)
+    result.footer = reader.footer
+    if table:
+        sink.close(reader.footer, result.problems, source=reader.path)
+    else:
+        _close_writer(sink, reader.footer, result.problems)
+    return result
+
+
+def _copy_clock(reader, sink, done: int) -> int:
+    for record in reader.clock[done:]:
+        sink.add_clock(record)
+    return len(reader.clock)
+
+
+def _close_writer(writer, footer: Footer | None, problems: list[str]) -> None:
+    if footer is None:
+        writer.close(closed="aborted", reason=_with_problems(CUT_REASON, problems))
+        return
+    writer.footer.closed_ns = footer.closed_ns
+    reason = _with_problems(footer.reason, problems) if problems else footer.reason
+    writer.close(dropped=footer.dropped, parse_errors=footer.parse_errors, closed=footer.closed, reason=reason)
+
+
+def _with_problems(reason: str, problems: list[str]) -> str:
+    if not problems:
+        return reason
+    note = f"{len(problems)} damaged part(s) of the source skipped on conversion"
+    return f"{reason}; {note}" if reason else note

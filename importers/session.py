@@ -1,0 +1,165 @@
+"""Load a whole session folder: every run, every client's recording.
+
+Layout (what the coordinator's collection produces)::
+
+    DIR/<session>/run-<NNN>/<client>.xml
+    DIR/<session>/run-<NNN>/<client>.mcap
+
+Clients record both formats of the same frames. When both files of a client
+exist, the MCAP one is loaded (``prefer="mcap"``): it is indexed and its chunks
+carry CRCs, so it imports faster and damage is detected exactly; the other
+file is listed in ``Run.alternates``. Other files and folders are ignored.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+from formats import FORMATS
+from formats.errors import FormatError
+from formats.recording import Recording
+
+from .loading import load
+
+RUN_DIR = re.compile(r"^run-(\d+)$")
+_SUFFIXES = {sfx: name for name, (_, _, _, sfx) in FORMATS.items()}
+
+
+@dataclass
+class Run:
+    """One numbered run: ``clients`` maps client id -> :class:`Recording`."""
+
+    number: int
+    path: str
+    clients: dict[str, Recording] = field(default_factory=dict)
+    alternates: dict[str, str] = field(default_factory=dict)  # client -> path of the file not loaded
+
+    @property
+    def name(self) -> str:
+        return os.path.basename(self.path)
+
+    def __repr__(self) -> str:
+        return f"Run({self.number}, clients={sorted(self.clients)})"
+
+    def __getitem__(self, client: str) -> Recording:
+        try:
+            return self.clients[client]
+        except KeyError:
+            raise KeyError(f"{self.name} has no client {client!r}; clients: {', '.join(self.clients) or 'none'}") from None
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.clients)
+
+    def __len__(self) -> int:
+        return len(self.clients)
+
+
+@dataclass
+class Session:
+    """All recordings of one session: ``runs`` maps run number -> :class:`Run`."""
+
+    name: str
+    path: str
+    runs: dict[int, Run] = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        return f"Session({self.name!r}, runs={sorted(self.runs)}, clients={self.clients})"
+
+    def __getitem__(self, number: int) -> Run:
+        try:
+            return self.runs[number]
+        except KeyError:
+            raise KeyError(f"session {self.name} has no run {number}; runs: {sorted(self.runs)}") from None
+
+    def __iter__(self) -> Iterator[Run]:
+        return iter(self.runs[n] for n in sorted(self.runs))
+
+    def __len__(self) -> int:
+        return len(self.runs)
+
+    @property
+    def clients(self) -> list[str]:
+        """Every client id seen in any run, sorted."""
+        return sorted({c for run in self.runs.values() for c in run.clients})
+
+    def recordings(self) -> Iterator[tuple[int, str, Recording]]:
+        """``(run number, client id, recording)`` for every recording, in run order."""
+        for run in self:
+            for client in sorted(run.clients):
+                yield run.number, client, run.clients[client]
+
+    @property
+    def problems(self) -> list[str]:
+        """What non-strict loading skipped, each line prefixed ``run-NNN/client:``."""
+        return [f"{os.path.basename(os.path.dirname(rec.path))}/{client}: {p}"
+                for _, client, rec in self.recordings() for p in rec.problems]
+
+    def summary(self):
+        """A DataFrame with one row per (run, client, stream): samples, time span, effective rate."""
+        import pandas as pd
+
+        rows = []
+        for number, client, rec in self.recordings():
+            for name, s in rec.streams.items():
+                span = (int(s.t_ns[-1]) - int(s.t_ns[0])) / 1e9 if len(s) > 1 else 0.0
+                rows.append({"run": number, "client": client, "device": rec.device, "stream": name,
+                             "format": rec.format, "samples": len(s), "duration_s": span,
+                             "rate_hz": (len(s) - 1) / span if span > 0 else float("nan"),
+                             "problems": len(rec.problems)})
+        return pd.DataFrame(rows, columns=["run", "client", "device", "stream", "format", "samples",
+                                           "duration_s", "rate_hz", "problems"])
+
+
+def find_runs(folder: str) -> dict[int, str]:
+    """Run number -> run folder, for every ``run-<NNN>`` folder in ``folder``."""
+    runs = {}
+    for entry in sorted(os.listdir(folder)):
+        m = RUN_DIR.match(entry)
+        if m and os.path.isdir(os.path.join(folder, entry)):
+            runs[int(m.group(1))] = os.path.join(folder, entry)
+    return runs
+
+
+def pick_files(run_dir: str, prefer: str = "mcap") -> tuple[dict[str, str], dict[str, str]]:
+    """Client id -> file to load, and client id -> the other-format file left out."""
+    by_client: dict[str, dict[str, str]] = {}
+    for entry in sorted(os.listdir(run_dir)):
+        stem, suffix = os.path.splitext(entry)
+        path = os.path.join(run_dir, entry)
+        if suffix.lower() in _SUFFIXES and os.path.isfile(path):
+            by_client.setdefault(stem, {})[_SUFFIXES[suffix.lower()]] = path
+    chosen, alternates = {}, {}
+    for client, files in by_client.items():
+        fmt = prefer if prefer in files else next(iter(files))
+        chosen[client] = files[fmt]
+        alternates.update({client: p for f, p in files.items() if f != fmt})
+    return chosen, alternates
+
+
+def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str = "mcap") -> Session:
+    """Load every recording of a session folder into a :class:`Session`.
+
+    ``prefer`` picks the format when a client has both files (``"mcap"`` or
+    ``"xml"``). ``strict`` is passed to :func:`importers.load` for every file:
+    strict loading stops at the first damaged file with its error; non-strict
+    loading keeps what is intact and lists the rest in ``Session.problems``.
+    """
+    folder = os.fspath(folder)
+    if prefer not in FORMATS:
+        raise ValueError(f"prefer must be one of {', '.join(FORMATS)}, not {prefer!r}")
+    if not os.path.isdir(folder):
+        raise FormatError(f"{folder}: not a session folder (no such folder)")
+    runs = find_runs(folder)
+    if not runs:
+        raise FormatError(f"{folder}: no run-<NNN> folders in this session folder")
+    session = Session(name=os.path.basename(os.path.normpath(folder)), path=folder)
+    for number, run_dir in runs.items():
+        chosen, alternates = pick_files(run_dir, prefer)
+        run = Run(number=number, path=run_dir, alternates=alternates)
+        for client, path in chosen.items():
+            run.clients[client] = load(path, strict=strict)
+        session.runs[number] = run
+    return session
