@@ -1,0 +1,328 @@
+"""The Tekscan bridge: the vendor SDK on one side, the project's frame stream on the other.
+
+The Grip's VersaTek module is reachable only through the vendor's TekAPI SDK.
+A *bridge* runs next to the SDK and turns it into a documented byte stream
+(``docs/framings.md``): it implements :class:`TekscanBackend` with SDK calls
+and runs :class:`BridgeServer` on a serial port, pseudo-terminal or pyserial
+URL. The driver (:mod:`acq_clients.devices.tekscan`) only ever sees that
+stream, so the acquisition side never links against the SDK.
+
+Wire format: :data:`TEKSCAN_FORMAT` (sync ``A5 54``, header with element count,
+CRC-16/CCITT-FALSE). Commands are ASCII lines; see :data:`COMMANDS`.
+
+Run a bridge with a backend class of your own::
+
+    python -m acq_clients.devices.tekscan_bridge --port /dev/ttyGS0 \\
+        --backend mylab.tekapi:TekApiBackend --map grip.mp --period-us 2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from formats.catalog import TEKSCAN_ELEMENTS
+from replay.sim_base import SerialLink, SerialSimulator
+
+from .errors import DeviceError
+from .framing import CommandReader, FrameFormat, format_fields, split_command
+
+TEKSCAN_FORMAT = FrameFormat("tekscan", sync=b"\xa5\x54", has_count=True)
+MIN_PERIOD_US = 1176  # 850 Hz, the VersaTek's fastest rate
+MAX_PERIOD_US = 1_000_000
+SENSITIVITY_RANGE = (1, 40)
+DEFAULT_PERIOD_US = 2000  # 500 Hz
+DEFAULT_SENSITIVITY = 20
+
+COMMANDS: dict[str, str] = {
+    "ID": "identity: sensor, serial, model, map, elements, period_us, rate_hz, sensitivity, equilibration, calibration",
+    "SENSORS": "ids of the sensors the SDK enumerated",
+    "START": "start streaming data frames (sequence numbers restart at 0)",
+    "STOP": "stop streaming",
+    "PERIOD <us>": f"frame period in microseconds, {MIN_PERIOD_US}..{MAX_PERIOD_US}",
+    "RATE <hz>": "frame rate; the bridge sets the period to round(1e6 / hz) us",
+    "SENS <n>": f"sensitivity {SENSITIVITY_RANGE[0]}..{SENSITIVITY_RANGE[1]}",
+    "EQU <file>": "load an equilibration file (.equ)",
+    "CAL <file>": "load a calibration file (.cal)",
+}
+
+
+class BridgeError(DeviceError):
+    """The SDK side of the bridge refused or failed an operation."""
+
+
+@dataclass(frozen=True)
+class SensorInfo:
+    """One sensor the SDK enumerated."""
+
+    sensor_id: str
+    serial: str
+    model: str = "Grip"
+    elements: int = TEKSCAN_ELEMENTS
+
+
+class TekscanBackend(ABC):
+    """What an SDK-side process implements, one method per TekAPI step.
+
+    A lab's implementation calls the vendor SDK: initialise the hardware,
+    enumerate handles, claim a sensor with its map file, set the frame period
+    and sensitivity, and capture frames as byte arrays (sensor columns
+    concatenated, one byte per element). Raise :class:`BridgeError` on failure;
+    the bridge turns it into an ``E`` reply.
+    """
+
+    @abstractmethod
+    def initialize(self) -> None:
+        """Initialise the SDK and hardware."""
+
+    @abstractmethod
+    def sensors(self) -> list[SensorInfo]:
+        """Sensors currently connected."""
+
+    @abstractmethod
+    def claim(self, sensor_id: str, map_file: str) -> int:
+        """Claim a sensor with a map file; return its number of elements."""
+
+    @abstractmethod
+    def set_period_us(self, period_us: int) -> None:
+        """Frame period in microseconds."""
+
+    @abstractmethod
+    def set_sensitivity(self, level: int) -> None:
+        """Sensitivity 1..40."""
+
+    @abstractmethod
+    def capture(self, t_s: float) -> bytes:
+        """The next frame's element bytes.
+
+        ``t_s`` is the bridge's schedule time of this frame (seconds since
+        streaming started); hardware backends return the newest frame and may
+        ignore it.
+        """
+
+    def start_capture(self) -> None:
+        """Called on ``START`` (e.g. to start the SDK's acquisition)."""
+
+    def stop_capture(self) -> None:
+        """Called on ``STOP``."""
+
+    def load_equilibration(self, path: str) -> None:
+        raise BridgeError("equilibration files are not supported by this backend")
+
+    def load_calibration(self, path: str) -> None:
+        raise BridgeError("calibration files are not supported by this backend")
+
+    def release(self) -> None:
+        """Release the sensor and the SDK."""
+
+
+class BridgeServer(SerialSimulator):
+    """Serves a :class:`TekscanBackend` as the documented frame stream on a link.
+
+    Runs like a simulator (``start()``/``stop()``, or ``run()`` in the
+    foreground): commands are answered as they arrive; while streaming, one
+    data frame per period is captured from the backend and sent.
+    """
+
+    device = "tekscan"
+
+    def __init__(
+        self,
+        link: SerialLink,
+        backend: TekscanBackend,
+        *,
+        sensor_id: str | None = None,
+        map_file: str = "",
+        period_us: int = DEFAULT_PERIOD_US,
+        sensitivity: int = DEFAULT_SENSITIVITY,
+        equilibration: str = "",
+        calibration: str = "",
+        keep_send_times: bool = False,
+        schedule: Callable[[int], float | None] | None = None,
+    ) -> None:
+        _check_period(period_us)
+        super().__init__(link, rate_hz=1e6 / period_us, keep_send_times=keep_send_times, schedule=schedule)
+        self.backend = backend
+        self.fmt = TEKSCAN_FORMAT
+        self.seq = 0
+        self.period_us = period_us
+        self.sensitivity = sensitivity
+        self.map_file = map_file
+        self.equilibration = ""
+        self.calibration = ""
+        self.commands: list[str] = []
+        self._reader = CommandReader()
+        backend.initialize()
+        found = backend.sensors()
+        if not found:
+            raise BridgeError("tekscan bridge: the SDK found no sensor")
+        self.sensor = next((s for s in found if s.sensor_id == sensor_id), None) if sensor_id else found[0]
+        if self.sensor is None:
+            raise BridgeError(f"tekscan bridge: no sensor {sensor_id!r}; found {[s.sensor_id for s in found]}")
+        self.elements = backend.claim(self.sensor.sensor_id, map_file)
+        backend.set_period_us(period_us)
+        backend.set_sensitivity(sensitivity)
+        if equilibration:
+            self._cmd_equ([equilibration])
+        if calibration:
+            self._cmd_cal([calibration])
+
+    @property
+    def identity(self) -> dict[str, Any]:
+        return {
+            "sensor": self.sensor.sensor_id,
+            "serial": self.sensor.serial,
+            "model": self.sensor.model,
+            "map": self.map_file,
+            "elements": self.elements,
+            "period_us": self.period_us,
+            "rate_hz": f"{1e6 / self.period_us:.6g}",
+            "sensitivity": self.sensitivity,
+            "equilibration": self.equilibration,
+            "calibration": self.calibration,
+        }
+
+    # -- commands -----------------------------------------------------------
+    def on_bytes(self, data: bytes) -> None:
+        for line in self._reader.feed(data):
+            self.send(self.answer(line))
+
+    def answer(self, line: str | None) -> bytes:
+        """The reply frame to one command line (``None``: a line that was too long)."""
+        if line is None:
+            return self.fmt.encode_error("?", "line too long")
+        self.commands.append(line)
+        verb, args = split_command(line)
+        handler = getattr(self, "_cmd_" + verb.lower(), None) if verb.isalpha() else None
+        if handler is None:
+            return self.fmt.encode_error(verb, "unknown command")
+        try:
+            return self.fmt.encode_reply(verb, handler(args) or "")
+        except (ValueError, IndexError) as exc:
+            return self.fmt.encode_error(verb, f"bad value: {exc}")
+        except BridgeError as exc:
+            return self.fmt.encode_error(verb, str(exc))
+
+    def _cmd_id(self, args: list[str]) -> str:
+        return format_fields(self.identity)
+
+    def _cmd_sensors(self, args: list[str]) -> str:
+        return format_fields({"ids": ",".join(s.sensor_id for s in self.backend.sensors())})
+
+    def _cmd_start(self, args: list[str]) -> str:
+        self.seq = 0
+        self.backend.start_capture()
+        self.start_streaming()
+        return ""
+
+    def _cmd_stop(self, args: list[str]) -> str:
+        self.stop_streaming()
+        self.backend.stop_capture()
+        return ""
+
+    def _cmd_period(self, args: list[str]) -> str:
+        self._set_period(_check_period(int(args[0])))
+        return str(self.period_us)
+
+    def _cmd_rate(self, args: list[str]) -> str:
+        hz = float(args[0])
+        if not hz > 0:
+            raise ValueError(f"rate must be positive, not {args[0]}")
+        self._set_period(_check_period(round(1e6 / hz)))
+        return format_fields({"period_us": self.period_us, "rate_hz": f"{1e6 / self.period_us:.6g}"})
+
+    def _cmd_sens(self, args: list[str]) -> str:
+        level = int(args[0])
+        lo, hi = SENSITIVITY_RANGE
+        if not lo <= level <= hi:
+            raise ValueError(f"sensitivity must be {lo}..{hi}, not {level}")
+        self.backend.set_sensitivity(level)
+        self.sensitivity = level
+        return str(level)
+
+    def _cmd_equ(self, args: list[str]) -> str:
+        self.backend.load_equilibration(args[0])
+        self.equilibration = args[0]
+        return args[0]
+
+    def _cmd_cal(self, args: list[str]) -> str:
+        self.backend.load_calibration(args[0])
+        self.calibration = args[0]
+        return args[0]
+
+    def _set_period(self, period_us: int) -> None:
+        self.backend.set_period_us(period_us)
+        self.period_us = period_us
+        self.rate_hz = 1e6 / period_us
+        if self.streaming:  # restart the schedule at the new rate
+            self.start_streaming()
+            self.backend.start_capture()
+
+    # -- streaming ------------------------------------------------------------
+    def next_record(self, t_s: float) -> bytes:
+        payload = self.backend.capture(t_s)
+        frame = self.fmt.encode_data(self.seq, payload)
+        self.seq += 1
+        return frame
+
+    def stop(self) -> None:
+        super().stop()
+        self.backend.release()
+
+
+def _check_period(period_us: int) -> int:
+    if not MIN_PERIOD_US <= period_us <= MAX_PERIOD_US:
+        raise ValueError(f"period must be {MIN_PERIOD_US}..{MAX_PERIOD_US} us, not {period_us}")
+    return period_us
+
+
+def load_backend(spec: str, **options: Any) -> TekscanBackend:
+    """Instantiate ``"package.module:Class"`` with ``options``."""
+    module, _, name = spec.partition(":")
+    if not name:
+        raise BridgeError(f"backend {spec!r}: expected 'package.module:Class'")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise BridgeError(f"backend {spec!r}: {exc}") from exc
+    return cls(**options)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run a bridge in the foreground until interrupted."""
+    ap = argparse.ArgumentParser(prog="python -m acq_clients.devices.tekscan_bridge", description=__doc__.split("\n")[0])
+    ap.add_argument("--port", required=True, help="pyserial URL the driver is reached through (serial port, socket://...)")
+    ap.add_argument("--baudrate", type=int, default=3_000_000)
+    ap.add_argument("--backend", required=True, help="TekscanBackend implementation as package.module:Class")
+    ap.add_argument("--sensor", default=None, help="sensor id (default: the first one found)")
+    ap.add_argument("--map", default="", help="sensor map file")
+    ap.add_argument("--period-us", type=int, default=DEFAULT_PERIOD_US)
+    ap.add_argument("--sensitivity", type=int, default=DEFAULT_SENSITIVITY)
+    ap.add_argument("--equilibration", default="")
+    ap.add_argument("--calibration", default="")
+    args = ap.parse_args(argv)
+    server = BridgeServer(
+        SerialLink(url=args.port, baudrate=args.baudrate),
+        load_backend(args.backend),
+        sensor_id=args.sensor,
+        map_file=args.map,
+        period_us=args.period_us,
+        sensitivity=args.sensitivity,
+        equilibration=args.equilibration,
+        calibration=args.calibration,
+    )
+    try:
+        server.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.link.close()
+        server.backend.release()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

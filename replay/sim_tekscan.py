@@ -1,0 +1,195 @@
+"""The Tekscan Grip simulator: the real bridge server with a synthetic SDK backend.
+
+The vendor's TekAPI SDK and the VersaTek hardware cannot exist in tests or CI,
+so :class:`SyntheticBackend` stands in for them. It is the **only mocked part
+of the system**: everything after it (the bridge's command handling, framing,
+the serial link, the driver) is the code a lab runs with the real SDK.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from acq_clients.devices.tekscan_bridge import (
+    DEFAULT_PERIOD_US,
+    MIN_PERIOD_US,
+    BridgeError,
+    BridgeServer,
+    SensorInfo,
+    TekscanBackend,
+)
+from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
+
+from .pty import PtyLink
+from .sim_base import SerialLink
+from .signals import SignalSource, sample_times
+
+BLOCK = 32  # samples computed per source call on a fixed-rate schedule
+WRITE_PATIENCE_S = 0.5
+
+
+def patient_write(link: SerialLink, data: bytes, patience_s: float = WRITE_PATIENCE_S) -> None:
+    """Write all of ``data``, waiting while a non-blocking pty is full (a slow reader).
+
+    A real port would block the same way; giving up after ``patience_s``
+    (nobody reading) keeps the simulator answering commands. Raises
+    BlockingIOError then, with part of ``data`` maybe written.
+    """
+    if link.pty is None:
+        link.write(data)
+        return
+    fd, view = link.pty.master_fd, memoryview(data)
+    while view:
+        try:
+            view = view[os.write(fd, view) :]
+        except BlockingIOError:
+            if not select.select([], [fd], [], patience_s)[1]:
+                raise
+
+
+class BlockReader:
+    """Values of one stream for record ``k`` at time ``t_s``, fetched from the source a block at a time.
+
+    On the fixed-rate grid (``t_s == k / rate_hz``) values come from blocks of
+    ``BLOCK`` samples starting at multiples of ``BLOCK``; any other time (a
+    replay schedule) is asked for on its own.
+    """
+
+    def __init__(self, source: Any, name: str, rate_hz: float) -> None:
+        self.source = source
+        self.name = name
+        self.rate_hz = rate_hz
+        self._start = -1
+        self._block: np.ndarray | None = None
+
+    def values(self, k: int, t_s: float) -> np.ndarray:
+        if abs(t_s - k / self.rate_hz) > 1e-9:
+            return self.source.block(self.name, np.array([t_s]))[0]
+        start = k - k % BLOCK
+        if start != self._start or self._block is None:
+            self._block = self.source.block(self.name, sample_times(self.rate_hz, start, BLOCK))
+            self._start = start
+        return self._block[k - start]
+
+
+class SyntheticBackend(TekscanBackend):
+    """Stand-in for the TekAPI SDK: one simulated Grip sensor fed by a signal source.
+
+    Frame ``k`` after ``START`` carries the source's ``tekscan/pressure``
+    values at ``t_s`` (``k * period`` on the default schedule). It remembers
+    every setting it is given so tests can check the bridge forwarded them.
+    """
+
+    def __init__(self, source: Any = None, *, serial: str = "SIM-GRIP-0001", sensors: int = 1) -> None:
+        self.source = source if source is not None else SignalSource("tekscan")
+        self.sensor_list = [SensorInfo(f"grip{i}", f"{serial}-{i}" if i else serial) for i in range(sensors)]
+        self.initialized = False
+        self.claimed: tuple[str, str] | None = None
+        self.period_us = DEFAULT_PERIOD_US
+        self.sensitivity = 0
+        self.files: dict[str, str] = {}
+        self._k = 0
+        self._reader = BlockReader(self.source, TEKSCAN_PRESSURE.name, 1e6 / self.period_us)
+
+    def initialize(self) -> None:
+        self.initialized = True
+
+    def sensors(self) -> list[SensorInfo]:
+        return list(self.sensor_list)
+
+    def claim(self, sensor_id: str, map_file: str) -> int:
+        self.claimed = (sensor_id, map_file)
+        return TEKSCAN_ELEMENTS
+
+    def set_period_us(self, period_us: int) -> None:
+        if period_us < MIN_PERIOD_US:
+            raise BridgeError(f"period {period_us} us is faster than the hardware")
+        self.period_us = period_us
+        self._reader = BlockReader(self.source, TEKSCAN_PRESSURE.name, 1e6 / period_us)
+
+    def set_sensitivity(self, level: int) -> None:
+        self.sensitivity = level
+
+    def load_equilibration(self, path: str) -> None:
+        self._load("equilibration", path, ".equ")
+
+    def load_calibration(self, path: str) -> None:
+        self._load("calibration", path, ".cal")
+
+    def _load(self, what: str, path: str, suffix: str) -> None:
+        if not path.lower().endswith(suffix):
+            raise BridgeError(f"{path}: not a {suffix} {what} file")
+        self.files[what] = path
+
+    def start_capture(self) -> None:
+        self._k = 0
+
+    def capture(self, t_s: float) -> bytes:
+        values = self._reader.values(self._k, t_s)
+        self._k += 1
+        return np.asarray(values, dtype=np.uint8).tobytes()
+
+
+class TekscanBridgeSimulator(BridgeServer):
+    """The bridge server with the synthetic backend, on a new pseudo-terminal by default.
+
+    ``skip_seqs``: frame numbers (counted from ``START``) the bridge skips, as
+    if those frames were lost. :meth:`inject` queues raw bytes (garbage) to go
+    out before the next frame.
+    """
+
+    @classmethod
+    def open(
+        cls,
+        *,
+        rate_hz: float | None = None,
+        source: Any = None,
+        url: str | None = None,
+        keep_send_times: bool = False,
+        schedule: Callable[[int], float | None] | None = None,
+        skip_seqs: tuple[int, ...] = (),
+        **options: Any,
+    ) -> "TekscanBridgeSimulator":
+        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
+        if url is None:
+            pty = PtyLink()
+            os.set_blocking(pty.master_fd, False)
+            link = SerialLink(pty=pty)
+        else:
+            link = SerialLink(url=url, baudrate=3_000_000)
+        period_us = max(MIN_PERIOD_US, round(1e6 / rate_hz)) if rate_hz else DEFAULT_PERIOD_US
+        sim = cls(
+            link,
+            SyntheticBackend(source),
+            period_us=period_us,
+            keep_send_times=keep_send_times,
+            schedule=schedule,
+            **options,
+        )
+        sim.skip_seqs = frozenset(skip_seqs)
+        return sim
+
+    skip_seqs: frozenset[int] = frozenset()
+    _injected: bytes = b""
+
+    @property
+    def driver_config(self) -> dict[str, Any]:
+        return {"port": self.link.where}
+
+    def send(self, data: bytes) -> None:
+        patient_write(self.link, data)
+
+    def inject(self, data: bytes) -> None:
+        """Send ``data`` raw, before the next frame (for corruption tests)."""
+        self._injected += data
+
+    def next_record(self, t_s: float) -> bytes:
+        while self.seq in self.skip_seqs:
+            self.seq += 1
+        junk, self._injected = self._injected, b""
+        return junk + super().next_record(t_s)
