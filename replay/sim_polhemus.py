@@ -1,0 +1,288 @@
+"""A Polhemus Liberty on a serial link: ASCII and binary output, single and continuous modes.
+
+Understands ``P``, ``C``, ``F0/F1``, ``U0/U1``, ``O*,items``, ``H*,x,y,z``,
+``Q0``, Ctrl-U (query ``^U0``, set ``^Us,state``), Ctrl-V and Ctrl-Y; anything
+else gets an error reply. Poses come from the source's ``polhemus/pose``
+stream (cm, quaternion w first), flipped into the configured hemisphere and
+converted to inches under ``U0`` (the tracker's default, as on the device).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+from acq_clients.devices.polhemus import (
+    CTRL_U,
+    CTRL_V,
+    CTRL_Y,
+    HEADER,
+    INCH_CM,
+    ITEMS,
+    NO_ERROR,
+    SYNC,
+    quat_to_euler,
+    record_dtype,
+)
+from formats.catalog import POLHEMUS_MAX_STATIONS
+
+from .pty import PtyLink
+from .sim_base import SerialLink, SerialSimulator
+from .signals import SignalSource
+
+IDENTITY = "Polhemus Liberty 240/8 (simulated), handle-acq firmware 1.0"
+DEFAULT_LIST = (2, 4, 1)
+ERROR_CHAR = ord("E")
+
+
+class LibertySimulator(SerialSimulator):
+    """The tracker's behaviour over a :class:`SerialLink`.
+
+    ``stations`` are the sensors plugged in (active); ``reset_s`` is how long
+    Ctrl-Y takes. ``sent_t`` holds the simulated time of each frame sent
+    (with ``keep_send_times``).
+    """
+
+    device = "polhemus"
+
+    def __init__(
+        self,
+        link: SerialLink,
+        *,
+        rate_hz: float = 240.0,
+        source: Any = None,
+        stations: Sequence[int] = tuple(range(1, POLHEMUS_MAX_STATIONS + 1)),
+        keep_send_times: bool = False,
+        reset_s: float = 10.0,
+    ) -> None:
+        super().__init__(link, rate_hz=rate_hz, keep_send_times=keep_send_times)
+        self.source = source if source is not None else SignalSource("polhemus")
+        self.plugged = tuple(sorted(int(s) for s in stations))
+        self.reset_s = reset_s
+        self.sent_t: list[float] = []
+        self.commands: list[bytes] = []
+        self._buf = b""
+        self._defaults()
+
+    def _defaults(self) -> None:
+        self.binary = False
+        self.cm = False
+        self.items: tuple[int, ...] = DEFAULT_LIST
+        self.hemisphere = np.tile([1.0, 0.0, 0.0], (POLHEMUS_MAX_STATIONS, 1))
+        self.active = set(self.plugged)
+        self.frame_count = 0
+        self._ts0 = time.monotonic()
+        self._single_t0 = time.monotonic()
+
+    @classmethod
+    def open(
+        cls,
+        *,
+        rate_hz: float | None = None,
+        source: Any = None,
+        url: str | None = None,
+        keep_send_times: bool = False,
+        **options: Any,
+    ) -> "LibertySimulator":
+        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
+        if url is None:
+            pty = PtyLink()
+            os.set_blocking(pty.master_fd, False)  # nobody reading must not stall the tracker
+            link = SerialLink(pty=pty)
+        else:
+            link = SerialLink(url=url, baudrate=115200)
+        return cls(link, rate_hz=rate_hz or 240.0, source=source, keep_send_times=keep_send_times, **options)
+
+    @property
+    def driver_config(self) -> dict[str, Any]:
+        return {"port": self.link.where}
+
+    # -- records ----------------------------------------------------------------
+    def frame_bytes(self, t_s: float, command: int) -> bytes:
+        """One device frame (a record per active station) for simulated time ``t_s``."""
+        stations = sorted(self.active)
+        if self.keep_send_times:
+            self.sent_t.append(t_s)
+        pose = self.source.block("polhemus/pose", np.array([t_s])).reshape(POLHEMUS_MAX_STATIONS, 7)
+        idx = np.array(stations, dtype=int) - 1
+        pos = pose[idx, :3].astype(np.float64)
+        flip = np.einsum("ij,ij->i", pos, self.hemisphere[idx]) < 0
+        pos[flip] *= -1.0
+        if not self.cm:
+            pos /= INCH_CM
+        quat = pose[idx, 3:].astype(np.float64)
+        values = {
+            2: pos, 3: pos, 4: quat_to_euler(quat), 5: quat_to_euler(quat), 7: quat,
+            8: np.full(len(idx), int((time.monotonic() - self._ts0) * 1000) & 0xFFFFFFFF),
+            9: np.full(len(idx), self.frame_count & 0xFFFFFFFF),
+            10: np.zeros(len(idx)), 11: np.zeros(len(idx)),
+        }
+        self.frame_count += 1
+        if self.binary:
+            return self._binary(stations, values, command)
+        return self._ascii(stations, values)
+
+    def _binary(self, stations: list[int], values: dict[int, np.ndarray], command: int) -> bytes:
+        arr = np.zeros(len(stations), dtype=record_dtype(self.items))
+        for i in self.items:
+            if i == 0:
+                arr["i0"] = b" "
+            elif i == 1:
+                arr["i1"] = b"\r\n"
+            else:
+                arr[f"i{i}"] = values[i]
+        size = arr.dtype.itemsize
+        raw = arr.tobytes()
+        return b"".join(
+            HEADER.pack(SYNC, st, command, NO_ERROR, 0, size) + raw[k * size : (k + 1) * size]
+            for k, st in enumerate(stations)
+        )
+
+    def _ascii(self, stations: list[int], values: dict[int, np.ndarray]) -> bytes:
+        lines = []
+        for k, st in enumerate(stations):
+            parts = [f"{st:02d} "]
+            for i in self.items:
+                if i == 0:
+                    parts.append(" ")
+                elif i == 1:
+                    parts.append("\r\n")
+                else:
+                    fmt = ITEMS[i][2]
+                    parts.append("".join(" " + fmt % v for v in np.atleast_1d(values[i][k])))
+            lines.append("".join(parts))
+        return "".join(lines).encode("ascii")
+
+    def next_record(self, t_s: float) -> bytes:
+        return self.frame_bytes(t_s, ord("C"))
+
+    # -- replies -------------------------------------------------------------------
+    def _reply(self, command: int, text: str, error: int = NO_ERROR) -> None:
+        body = text.encode("ascii", "replace")
+        if self.binary:
+            data = HEADER.pack(SYNC, 0, command, error, 0, len(body)) + body
+        else:
+            data = b"00" + bytes([command, error]) + b" " + body + b"\r\n"
+        try:
+            self.send(data)
+        except OSError:
+            pass
+
+    def _error(self, cmd: bytes, message: str) -> None:
+        self._reply(cmd[0] if cmd else ord("?"), f"*ERROR* {message}", ERROR_CHAR)
+
+    # -- commands ------------------------------------------------------------------
+    def on_bytes(self, data: bytes) -> None:
+        self._buf += data
+        while self._buf:
+            if self._buf[:1] == b"P":
+                self.commands.append(b"P")
+                self._buf = self._buf[1:]
+                self._single()
+                continue
+            end = self._buf.find(b"\r")
+            if end < 0:
+                if len(self._buf) > 256:
+                    self._error(self._buf, "command too long")
+                    self._buf = b""
+                return
+            cmd, self._buf = self._buf[:end], self._buf[end + 1 :]
+            self.commands.append(cmd)
+            if cmd:
+                self._command(cmd)
+
+    def _single(self) -> None:
+        if self.streaming:
+            self.stop_streaming()  # P ends continuous output
+            return
+        try:
+            self.send(self.frame_bytes(time.monotonic() - self._single_t0, ord("P")))
+        except OSError:
+            return
+        self.records_sent += 1
+        if self.keep_send_times:
+            self.sent_ns.append(time.time_ns())
+
+    def _command(self, cmd: bytes) -> None:
+        c, arg = cmd[:1], cmd[1:].decode("ascii", "replace").strip()
+        handler = {
+            b"C": self._continuous, b"F": self._format, b"U": self._units, b"O": self._output,
+            b"H": self._hemi, b"Q": self._q, CTRL_U: self._stations, CTRL_V: self._who, CTRL_Y: self._reset,
+        }.get(c)
+        if handler is None:
+            self._error(cmd, f"invalid command {cmd[:8]!r}")
+            return
+        try:
+            handler(arg)
+        except (ValueError, IndexError):
+            self._error(cmd, f"invalid parameter in {cmd[:32]!r}")
+
+    def _continuous(self, arg: str) -> None:
+        if arg:
+            raise ValueError(arg)
+        if not self.streaming:
+            self.start_streaming()
+
+    def _format(self, arg: str) -> None:
+        if arg not in ("0", "1"):
+            raise ValueError(arg)
+        self.binary = arg == "1"
+
+    def _units(self, arg: str) -> None:
+        if arg not in ("0", "1"):
+            raise ValueError(arg)
+        self.cm = arg == "1"
+
+    def _targets(self, which: str) -> list[int]:
+        if which == "*":
+            return list(range(POLHEMUS_MAX_STATIONS))
+        st = int(which)
+        if not 1 <= st <= POLHEMUS_MAX_STATIONS:
+            raise ValueError(which)
+        return [st - 1]
+
+    def _output(self, arg: str) -> None:
+        which, *items = arg.split(",")
+        self._targets(which)
+        parsed = tuple(int(i) for i in items)
+        if not parsed or any(i not in ITEMS for i in parsed) or len(set(parsed)) != len(parsed):
+            raise ValueError(arg)
+        self.items = parsed  # one list for all stations
+
+    def _hemi(self, arg: str) -> None:
+        which, *vec = arg.split(",")
+        v = np.array([float(x) for x in vec])
+        if v.shape != (3,) or not np.any(v):
+            raise ValueError(arg)
+        self.hemisphere[self._targets(which)] = v
+
+    def _q(self, arg: str) -> None:
+        if arg != "0":
+            raise ValueError(arg)
+        self._ts0 = time.monotonic()
+
+    def _stations(self, arg: str) -> None:
+        if arg in ("", "0", "*"):
+            mask = sum(1 << (s - 1) for s in self.active)
+            self._reply(CTRL_U[0], f"{mask:08X}")
+            return
+        st, state = (int(x) for x in arg.split(","))
+        if not 1 <= st <= POLHEMUS_MAX_STATIONS or state not in (0, 1):
+            raise ValueError(arg)
+        if state and st not in self.plugged:
+            self._error(CTRL_U, f"no sensor on station {st}")
+            return
+        (self.active.add if state else self.active.discard)(st)
+
+    def _who(self, arg: str) -> None:
+        self._reply(CTRL_V[0], IDENTITY)
+
+    def _reset(self, arg: str) -> None:
+        self.stop_streaming()
+        time.sleep(self.reset_s)  # the tracker answers nothing while it restarts
+        self._defaults()
+
+
