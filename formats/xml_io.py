@@ -1,0 +1,472 @@
+"""The XML recording format: writer, streaming reader and schema validation.
+
+The structure is described in docs/format-xml.md and formats/recording.xsd.
+After the header, the file has exactly one element per line (a sample
+``<s>``, a ``<clock>`` record, then the footer), so it is written
+incrementally, read line by line with numpy decoding a block of samples at a
+time, and after a crash or damage every intact line still imports.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from collections.abc import Iterator
+from importlib import resources
+
+import numpy as np
+from lxml import etree
+
+from . import xml_codec, xml_meta
+from .base import RecordingReader, RecordingWriter
+from .catalog import StreamSpec, stream
+from .errors import CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
+from .frames import FrameBlock
+from .meta import ClockRecord, Footer, Header
+
+BLOCK_SAMPLES = 4096
+_BUFFER_BYTES = 1 << 20
+_MAX_HEADER_BYTES = 16 << 20
+_SNIPPET = 60
+
+
+class XmlWriter(RecordingWriter):
+    """Write a recording as XML, incrementally.
+
+    Samples are buffered in memory and handed to the OS when the buffer
+    reaches 1 MiB and whenever its oldest part is ``flush_interval_s / 2``
+    old (checked on every write and by :meth:`flush_if_due`), so with writes
+    or ticks coming at least every half interval, nothing is held longer than
+    ``flush_interval_s``: a writer killed even by SIGKILL leaves every older
+    sample in the file. :meth:`flush` pushes everything out at once.
+    """
+
+    suffix = ".xml"
+
+    def __init__(self, path: str | os.PathLike, header: Header, *, flush_interval_s: float = 1.0) -> None:
+        super().__init__(path, header)
+        self.flush_interval_s = float(flush_interval_s)
+        self._ids = {name: f'<s k="{i}" t="'.encode() for i, name in enumerate(header.streams)}
+        self._chunks: list[bytes] = []
+        self._size = 0
+        self._oldest = 0.0
+        try:
+            self._file = open(self.path, "wb", buffering=0)
+        except OSError as exc:
+            raise FormatError(f"{self.path}: cannot create: {exc.strerror}") from exc
+        self._put((xml_meta.root_open(header.format_version) + xml_meta.header_text(header)).encode("utf-8"))
+        self.flush()
+
+    def _write_block(self, block: FrameBlock) -> None:
+        head = self._ids[block.stream]
+        payloads = xml_codec.encode_payloads(block.values)
+        lines = [
+            b"%s%d\" q=\"%d\">%s</s>\n" % (head, t, q, p)
+            for t, q, p in zip(block.t_ns.tolist(), block.seq.tolist(), payloads)
+        ]
+        self._put(b"".join(lines))
+
+    def _write_clock(self, record: ClockRecord) -> None:
+        self._put(xml_meta.clock_text(record).encode("utf-8"))
+
+    def _finish(self, footer: Footer) -> None:
+        try:
+            self._put(xml_meta.footer_text(footer).encode("utf-8"), check=False)
+            self._drain()
+            os.fsync(self._file.fileno())
+        except OSError as exc:
+            raise FormatError(f"{self.path}: cannot write the footer: {exc.strerror}") from exc
+        finally:
+            self._file.close()
+
+    def _put(self, data: bytes, *, check: bool = True) -> None:
+        if not self._chunks:
+            self._oldest = time.monotonic()
+        self._chunks.append(data)
+        self._size += len(data)
+        if check and (self._size >= _BUFFER_BYTES or self._due()):
+            self.flush()
+
+    def _due(self) -> bool:
+        return bool(self._chunks) and time.monotonic() - self._oldest >= self.flush_interval_s / 2
+
+    def flush_if_due(self) -> None:
+        """Flush if the oldest buffered data has waited half the flush interval."""
+        if self._due() and not self._file.closed:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand every buffered byte to the OS now."""
+        if self._file.closed:
+            return
+        try:
+            self._drain()
+        except OSError as exc:
+            raise FormatError(f"{self.path}: write failed: {exc.strerror}") from exc
+
+    def _drain(self) -> None:
+        if not self._chunks:
+            return
+        view = memoryview(b"".join(self._chunks))
+        self._chunks.clear()
+        self._size = 0
+        while view:
+            n = self._file.write(view)
+            view = view[n:]
+
+
+class _Pending:
+    """Sample lines of one stream waiting to be decoded as a block."""
+
+    __slots__ = ("spec", "t", "q", "p", "lines", "fixed_len")
+
+    def __init__(self, spec: StreamSpec) -> None:
+        self.spec = spec
+        w = xml_codec.field_width(spec.dtype)
+        self.fixed_len = None if w is None else spec.width * (w + 1)
+        self.t: list[bytes] = []
+        self.q: list[bytes] = []
+        self.p: list[bytes] = []
+        self.lines: list[int] = []
+
+    def take(self) -> tuple[list[bytes], list[bytes], list[bytes], list[int]]:
+        out = (self.t, self.q, self.p, self.lines)
+        self.t, self.q, self.p, self.lines = [], [], [], []
+        return out
+
+
+_ATTR = re.compile(rb"""([A-Za-z_][\w.-]*)\s*=\s*(?:"([^"]*)"|'([^']*)')""")
+_SAMPLE = re.compile(rb"^\s*<s((?:\s+[A-Za-z_][\w.-]*\s*=\s*(?:\"[^\"]*\"|'[^']*'))*)\s*>([^<]*)</s>\s*$")
+
+
+class XmlReader(RecordingReader):
+    """Stream an XML recording out as frame blocks.
+
+    The header is parsed at construction; ``blocks()`` reads the body line by
+    line and decodes up to ``BLOCK_SAMPLES`` samples of a stream at once.
+    Within a stream, samples come in file order. With ``strict=False``,
+    damaged lines are skipped (and listed in ``problems``), and a cut file
+    gives every complete sample.
+    """
+
+    format = "xml"
+
+    def __init__(self, path: str | os.PathLike, *, strict: bool = True) -> None:
+        super().__init__(path, strict=strict)
+        try:
+            self._file = open(self.path, "rb")
+        except OSError as exc:
+            raise FormatError(f"{self.path}: cannot open: {exc.strerror}") from exc
+        try:
+            self._lineno = 0
+            self._header, self._streams = self._read_header()
+        except BaseException:
+            self._file.close()
+            raise
+        self._skipped: tuple[int, int, str] | None = None
+        self._read = False
+        self._cut = False
+
+    @property
+    def header(self) -> Header:
+        return self._header
+
+    def close(self) -> None:
+        self._file.close()
+
+    # -- header -----------------------------------------------------------------
+    def _read_header(self) -> tuple[Header, dict[bytes, _Pending]]:
+        lines: list[bytes] = []
+        size = 0
+        while True:
+            line = self._file.readline()
+            if not line:
+                raise TruncatedRecordingError(
+                    "file ends inside the header" if lines else "file is empty",
+                    path=self.path, position=self._lineno, where="line",
+                )
+            self._lineno += 1
+            lines.append(line)
+            size += len(line)
+            if b"</header>" in line:
+                break
+            if size > _MAX_HEADER_BYTES or (self._lineno <= 2 and not _looks_like_start(line)):
+                raise CorruptRecordingError(
+                    "not an XML recording (no <recording> root with a <header>)",
+                    path=self.path, position=self._lineno, where="line",
+                )
+        try:
+            root = etree.fromstring(b"".join(lines) + b"</recording>\n")
+        except etree.XMLSyntaxError as exc:
+            raise CorruptRecordingError(f"damaged header: {exc.msg}", path=self.path,
+                                        position=exc.lineno, where="line") from exc
+        self._check_root(root)
+        try:
+            header, declared = xml_meta.parse_header(root)
+        except (ValueError, UnknownStreamError) as exc:
+            raise CorruptRecordingError(f"invalid header: {exc}", path=self.path, position=1, where="line") from exc
+        return header, self._stream_table(declared)
+
+    def _check_root(self, root: etree._Element) -> None:
+        if root.tag != "{%s}recording" % xml_meta.NAMESPACE:
+            raise CorruptRecordingError(
+                f"root element is {root.tag!r}, expected recording in namespace {xml_meta.NAMESPACE}",
+                path=self.path, position=1, where="line",
+            )
+        version = root.get("version", "")
+        if version.split(".")[0] != str(xml_meta.MAJOR_VERSION):
+            raise FormatError(f"{self.path}: XML format version {version!r} is not supported "
+                              f"(this reader reads {xml_meta.MAJOR_VERSION}.x)")
+
+    def _stream_table(self, declared) -> dict[bytes, _Pending]:
+        table = {}
+        for sid, name, dtype, shape in declared:
+            spec = stream(name)
+            if dtype != spec.dtype.name or shape != spec.shape:
+                raise FormatError(f"{self.path}: stream {name} declared as {dtype} {shape}, "
+                                  f"but the catalog says {spec.dtype.name} {spec.shape}")
+            table[sid.encode()] = _Pending(spec)
+        return table
+
+    # -- body -------------------------------------------------------------------
+    def blocks(self) -> Iterator[FrameBlock]:
+        if self._read:
+            raise FormatError(f"{self.path}: blocks() can be iterated only once per reader")
+        self._read = True
+        try:
+            yield from self._body()
+        finally:
+            self._file.close()
+
+    def _body(self) -> Iterator[FrameBlock]:
+        streams = self._streams
+        lineno = self._lineno
+        footer_lines: list[bytes] | None = None
+        ended = False
+        fast = True  # samples allowed: before the footer
+        for line in self._file:
+            lineno += 1
+            if fast and line.startswith(b'<s k="'):
+                parts = line.split(b'"', 6)
+                if (len(parts) == 7 and parts[2] == b" t=" and parts[4] == b" q="
+                        and parts[6].startswith(b">") and parts[6].endswith(b"</s>\n")):
+                    pend = streams.get(parts[1])
+                    if pend is not None:
+                        pend.t.append(parts[3])
+                        pend.q.append(parts[5])
+                        pend.p.append(parts[6][1:-5])
+                        pend.lines.append(lineno)
+                        if len(pend.t) >= BLOCK_SAMPLES:
+                            yield from self._decode(pend)
+                        continue
+            if ended:
+                if line.strip():
+                    self._bad(lineno, "text after </recording>", line)
+            elif footer_lines is not None:
+                footer_lines.append(line)
+                if b"</footer>" in line:
+                    self._footer(footer_lines, lineno)
+                    footer_lines = None
+            elif line.lstrip().startswith(b"<footer"):
+                fast = False
+                footer_lines = [line]
+                if b"</footer>" in line or line.rstrip().endswith(b"/>"):
+                    self._footer(footer_lines, lineno)
+                    footer_lines = None
+            elif line.strip() == b"</recording>":
+                ended, fast = True, False
+            elif not fast:
+                self._bad(lineno, "text after the footer", line)
+            else:
+                yield from self._other(line, lineno)
+        self._lineno = lineno
+        for pend in sorted(streams.values(), key=lambda p: p.lines[0] if p.lines else 0):
+            if pend.t:
+                yield from self._decode(pend)
+        self._flush_skipped()
+        if not ended or footer_lines is not None:
+            self._truncated(lineno, footer_lines is not None)
+
+    def _other(self, line: bytes, lineno: int) -> Iterator[FrameBlock]:
+        """A line off the fast path: a sample in another layout, clock, comment, or damage."""
+        stripped = line.strip()
+        if not stripped or (stripped.startswith(b"<!--") and stripped.endswith(b"-->")):
+            return
+        if stripped.startswith(b"<clock"):
+            try:
+                self.clock.append(xml_meta.parse_clock(etree.fromstring(stripped)))
+            except (etree.XMLSyntaxError, ValueError) as exc:
+                self._bad(lineno, f"damaged clock record ({exc})", line)
+            return
+        m = _SAMPLE.match(line)
+        if m is None:
+            if not line.endswith(b"\n"):
+                self._cut = True  # the cut last line of a truncated file; reported at the end
+                return
+            self._bad(lineno, "not a sample, clock record or footer", line)
+            return
+        attrs = {k: (v1 if v1 or not v2 else v2) for k, v1, v2 in _ATTR.findall(m.group(1))}
+        pend = self._streams.get(attrs.get(b"k", b"").strip())
+        if pend is None or b"t" not in attrs or b"q" not in attrs:
+            self._bad(lineno, "sample with an unknown stream id or missing t/q", line)
+            return
+        pend.t.append(attrs[b"t"])
+        pend.q.append(attrs[b"q"])
+        pend.p.append(m.group(2))
+        pend.lines.append(lineno)
+        if len(pend.t) >= BLOCK_SAMPLES:
+            yield from self._decode(pend)
+
+    def _footer(self, lines: list[bytes], lineno: int) -> None:
+        try:
+            self.footer = xml_meta.parse_footer(etree.fromstring(b"".join(lines).strip()))
+        except (etree.XMLSyntaxError, ValueError) as exc:
+            self._bad(lineno, f"damaged footer ({exc})", lines[-1])
+
+    # -- block decoding ---------------------------------------------------------
+    def _decode(self, pend: _Pending) -> Iterator[FrameBlock]:
+        t_raw, q_raw, payloads, lines = pend.take()
+        spec = pend.spec
+        n = len(lines)
+        values = spec.empty(n).reshape(n, spec.width)
+        ok = np.ones(n, dtype=bool)
+        fixed = self._decode_fixed(pend, payloads, values, ok)
+        self._decode_free(spec, payloads, values, ok, ~fixed)
+        t, t_ok = _ints(t_raw)
+        q, q_ok = _ints(q_raw)
+        ok &= t_ok & q_ok
+        if not ok.all():
+            for i in np.flatnonzero(~ok).tolist():
+                self._bad(lines[i], f"damaged {spec.name} sample", b"")
+            values, t, q = values[ok], t[ok], q[ok]
+        if len(t):
+            yield FrameBlock(spec.name, t, q, values.reshape(len(t), *spec.shape))
+
+    def _decode_fixed(self, pend: _Pending, payloads: list[bytes], values: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Decode the fixed-width payloads in place; return which lines were."""
+        n = len(payloads)
+        size = pend.fixed_len
+        if size is None:
+            return np.zeros(n, dtype=bool)
+        fixed = np.fromiter((len(p) == size for p in payloads), dtype=bool, count=n)
+        idx = np.flatnonzero(fixed)
+        if len(idx) == n:
+            joined = b"".join(payloads)
+        else:
+            joined = b"".join([payloads[i] for i in idx.tolist()])
+        if len(idx):
+            vals, bad = xml_codec.decode_fixed(joined, len(idx), pend.spec.width, pend.spec.dtype)
+            values[idx] = vals
+            # a line that is not clean fixed-width text gets a second chance as free-form text
+            fixed[idx[bad]] = False
+        return fixed
+
+    def _decode_free(self, spec: StreamSpec, payloads: list[bytes], values: np.ndarray,
+                     ok: np.ndarray, which: np.ndarray) -> None:
+        idx = np.flatnonzero(which).tolist()
+        if not idx:
+            return
+        tokens = [p.split() for p in (payloads[i] for i in idx)]
+        counted = [i for i, tk in zip(idx, tokens) if len(tk) == spec.width]
+        flat = [t for tk in tokens if len(tk) == spec.width for t in tk]
+        block = xml_codec.decode_token_block(flat, len(counted), spec.width, spec.dtype) if counted else None
+        if block is not None:
+            values[counted] = block
+        else:
+            for i in counted:
+                one = xml_codec.decode_tokens(payloads[i], spec.width, spec.dtype)
+                if one is None:
+                    ok[i] = False
+                else:
+                    values[i] = one[0]
+        bad = set(idx) - set(counted)
+        for i in bad:
+            ok[i] = False
+
+    # -- problems ---------------------------------------------------------------
+    def _bad(self, lineno: int, reason: str, line: bytes) -> None:
+        if self.strict:
+            snippet = f": {line[:_SNIPPET]!r}" if line else ""
+            raise CorruptRecordingError(f"{reason}{snippet}", path=self.path, position=lineno, where="line")
+        prev = self._skipped
+        if prev is not None and prev[2] == reason and lineno == prev[1] + 1:
+            self._skipped = (prev[0], lineno, reason)
+            return
+        self._flush_skipped()
+        self._skipped = (lineno, lineno, reason)
+
+    def _flush_skipped(self) -> None:
+        if self._skipped is None:
+            return
+        first, last, reason = self._skipped
+        where = f"line {first}" if first == last else f"lines {first}-{last}"
+        self.problems.append(f"{self.path}: {where}: skipped ({reason})")
+        self._skipped = None
+
+    def _truncated(self, lineno: int, in_footer: bool) -> None:
+        cut = self._cut
+        what = "inside the footer" if in_footer else ("without a footer" if self.footer is None else "before </recording>")
+        detail = f"file ends {what}" + (f"; line {lineno} is cut off and was dropped" if cut else "")
+        if self.strict:
+            raise TruncatedRecordingError(f"truncated recording: {detail}", path=self.path,
+                                          position=lineno, where="line")
+        self.problems.append(f"{self.path}: line {lineno}: truncated recording: {detail}")
+
+
+def _looks_like_start(line: bytes) -> bool:
+    s = line.lstrip(b"\xef\xbb\xbf \t\r\n")
+    return s.startswith(b"<?xml") or s.startswith(b"<recording") or not s
+
+
+def _ints(raw: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """int64 of each decimal bytes string, and which were valid."""
+    try:
+        return np.array(raw, dtype=np.bytes_).astype(np.int64), np.ones(len(raw), dtype=bool)
+    except (ValueError, OverflowError):
+        pass
+    out = np.zeros(len(raw), dtype=np.int64)
+    ok = np.ones(len(raw), dtype=bool)
+    for i, r in enumerate(raw):
+        try:
+            v = int(r)
+            if not -(1 << 63) <= v < (1 << 63):
+                raise OverflowError
+            out[i] = v
+        except (ValueError, OverflowError):
+            ok[i] = False
+    return out, ok
+
+
+# -- schema validation ------------------------------------------------------------
+def schema_path() -> str:
+    """Path of formats/recording.xsd (package data)."""
+    return str(resources.files("formats").joinpath("recording.xsd"))
+
+
+_SCHEMA: etree.XMLSchema | None = None
+
+
+def _schema() -> etree.XMLSchema:
+    global _SCHEMA
+    if _SCHEMA is None:
+        _SCHEMA = etree.XMLSchema(etree.parse(schema_path()))
+    return _SCHEMA
+
+
+def validate(path: str | os.PathLike) -> list[str]:
+    """Check a file against formats/recording.xsd; an empty list means valid.
+
+    Each problem names the file and line, like ``xmllint --schema`` does.
+    """
+    path = os.fspath(path)
+    schema = _schema()
+    try:
+        doc = etree.parse(path, etree.XMLParser(huge_tree=True, remove_blank_text=False))
+    except etree.XMLSyntaxError as exc:
+        return [f"{path}:{exc.lineno}: not well-formed XML: {exc.msg}"]
+    except OSError as exc:
+        return [f"{path}: cannot read: {exc}"]
+    if schema.validate(doc):
+        return []
+    return [f"{path}:{e.line}: {e.message}" for e in schema.error_log]
