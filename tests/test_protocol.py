@@ -1,0 +1,184 @@
+"""The wire protocol: names, paths, messages, and request/reply over a real router."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from acq_server import protocol as P
+from tests.support.zenoh_router import router_endpoint, zclient, zrouter  # noqa: F401  (fixtures)
+
+
+# -- names and paths -------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["glove", "run-1", "a.b_c-9", "X" * 64, "0"])
+def test_safe_names_pass(name):
+    assert P.check_name(name) == name
+
+
+@pytest.mark.parametrize(
+    "name, why",
+    [
+        ("", "empty"),
+        ("../etc", "path separator"),
+        ("..", "'..'"),
+        ("a..b", "'..'"),
+        ("a/b", "path separator"),
+        ("a\\b", "path separator"),
+        ("/abs", "path separator"),
+        (".hidden", "unsafe characters"),
+        ("-rf", "unsafe characters"),
+        ("a b", "unsafe characters"),
+        ("a*", "unsafe characters"),
+        ("a$", "unsafe characters"),
+        ("é", "unsafe characters"),
+        ("x" * 65, "65 characters"),
+        (5, "must be a string"),
+        (None, "must be a string"),
+    ],
+)
+def test_unsafe_names_rejected_with_reason(name, why):
+    with pytest.raises(P.ProtocolError, match="client id") as exc:
+        P.check_name(name, "client id")
+    assert why in str(exc.value)
+
+
+@given(st.text(max_size=80))
+def test_any_accepted_name_is_a_plain_file_name(text):
+    try:
+        P.check_name(text)
+    except P.ProtocolError:
+        return
+    assert "/" not in text and "\\" not in text and ".." not in text
+    assert text not in (".", "") and len(text) <= P.MAX_NAME_LEN
+    assert text[0].isascii() and text[0].isalnum()
+
+
+@pytest.mark.parametrize("path", ["run-001/glove.xml", "run-123456/g.mcap"])
+def test_relpaths_pass(path):
+    assert P.check_relpath(path) == path
+
+
+@pytest.mark.parametrize(
+    "path",
+    ["/etc/passwd", "run-001/../x.xml", "../run-001/a.xml", "run-001/a/b.xml", "run-1/a.xml",
+     "run-001/a.txt", "run-001/.xml", "C:/x.xml", "run-001\\a.xml", "run-001/a..xml", 7],
+)
+def test_bad_relpaths_rejected(path):
+    with pytest.raises(P.ProtocolError):
+        P.check_relpath(path)
+
+
+def test_keys_and_client_id_extraction():
+    k = P.Keys("lab1")
+    assert k.client_cmd("glove") == "lab1/clients/glove/cmd"
+    assert k.live("glove", "cyberglove/joints") == "lab1/clients/glove/live/cyberglove/joints"
+    assert k.client_id_of("lab1/clients/glove/status") == "glove"
+    with pytest.raises(P.ProtocolError):
+        k.client_id_of("lab1/clients/../status")
+    with pytest.raises(P.ProtocolError):
+        k.client_id_of("other/clients/glove")
+    with pytest.raises(P.ProtocolError):
+        P.Keys("bad prefix")
+    with pytest.raises(P.ProtocolError):
+        k.client("a/b")
+
+
+# -- messages ---------------------------------------------------------------------------
+def test_encode_decode_roundtrip():
+    msg = P.decode(P.request("prepare", session="s1", run=3), ops=P.CLIENT_OPS)
+    assert msg == {"v": P.PROTOCOL_VERSION, "op": "prepare", "session": "s1", "run": 3}
+
+
+@pytest.mark.parametrize(
+    "payload, match",
+    [
+        (b"", "empty message"),
+        (b"{not json", "malformed JSON"),
+        (b"\xff\xfe", "malformed JSON"),
+        (b"[1, 2]", "must be a JSON object"),
+        (b'{"op": "ping"}', "protocol version None"),
+        (b'{"v": 99, "op": "ping"}', "protocol version 99"),
+        (b'{"v": 1, "op": "format_disk"}', "unknown op 'format_disk'"),
+        (b'{"v": 1}', "unknown op None"),
+        (b" " * (P.MAX_MESSAGE_BYTES + 1), "exceeds"),
+    ],
+)
+def test_bad_messages_rejected(payload, match):
+    with pytest.raises(P.ProtocolError, match=match):
+        P.decode(payload, ops=P.CLIENT_OPS)
+
+
+def test_oversized_message_not_encoded():
+    with pytest.raises(P.ProtocolError, match="exceeds"):
+        P.encode({"text": "x" * P.MAX_MESSAGE_BYTES})
+
+
+def test_check_text_and_int():
+    assert P.check_text("a\tnote\n", "note") == "a\tnote\n"
+    with pytest.raises(P.ProtocolError, match="control characters"):
+        P.check_text("bell\x07", "note")
+    with pytest.raises(P.ProtocolError, match="at most"):
+        P.check_text("x" * (P.MAX_NOTE_LEN + 1), "note")
+    with pytest.raises(P.ProtocolError, match="integer"):
+        P.check_int(True, "run")
+    with pytest.raises(P.ProtocolError, match="out of range"):
+        P.check_int(0, "run", lo=1)
+
+
+# -- request/reply over a real router ---------------------------------------------------
+class _Service:
+    """A queryable that records what it was asked and changes state only on valid input."""
+
+    def __init__(self, session, key):
+        self.applied: list[dict] = []
+        self.lock = threading.Lock()
+        self.q = session.declare_queryable(key, self.on_query)
+
+    def on_query(self, query):
+        P.serve(query, self.handle, ("ping", "set", "boom"))
+
+    def handle(self, msg):
+        if msg["op"] == "boom":
+            raise RuntimeError("kaboom")
+        if msg["op"] == "set":
+            name = P.check_name(msg.get("name"), "name")
+            with self.lock:
+                self.applied.append({"name": name})
+        return P.ok(echo=msg["op"])
+
+
+def test_call_reply_and_errors(zrouter, zclient):
+    svc = _Service(zrouter, "handle/test/cmd")
+    try:
+        assert P.call(zclient, "handle/test/cmd", "ping")["echo"] == "ping"
+        assert P.call(zclient, "handle/test/cmd", "set", name="ok")["ok"] is True
+        with pytest.raises(P.RemoteError, match="contains a path separator"):
+            P.call(zclient, "handle/test/cmd", "set", name="../../etc")
+        with pytest.raises(P.RemoteError, match="unknown op 'rm'"):
+            P.call(zclient, "handle/test/cmd", "rm")
+        with pytest.raises(P.RemoteError, match="internal error: RuntimeError: kaboom"):
+            P.call(zclient, "handle/test/cmd", "boom")
+        assert svc.applied == [{"name": "ok"}]  # the bad requests changed nothing
+    finally:
+        svc.q.undeclare()
+
+
+def test_malformed_payload_gets_error_reply(zrouter, zclient):
+    svc = _Service(zrouter, "handle/test/cmd")
+    try:
+        replies = list(zclient.get("handle/test/cmd", payload=b"{garbage", timeout=3.0))
+        assert len(replies) == 1 and replies[0].err is not None
+        msg = json.loads(replies[0].err.payload.to_bytes())
+        assert msg["ok"] is False and "malformed JSON" in msg["error"]
+        assert svc.applied == []
+    finally:
+        svc.q.undeclare()
+
+
+def test_no_reply_is_a_clear_error(zclient):
+    with pytest.raises(P.NoReplyError, match="no reply within 0.3 s"):
+        P.call(zclient, "handle/clients/nobody/cmd", "ping", timeout=0.3)
