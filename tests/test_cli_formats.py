@@ -1,0 +1,256 @@
+"""The formats commands (convert, inspect, validate, synth) through
+``acq_server.cli.main``, and once through the installed ``handle`` script."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+import importers
+from acq_server.cli import main
+from formats.catalog import DEVICES, stream
+from tests.test_importers import garble_middle, reference, synth_file
+
+FORMATS = ("xml", "mcap")
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def usage_error(capsys, *argv: str) -> str:
+    with pytest.raises(SystemExit) as info:
+        main([str(a) for a in argv])
+    assert info.value.code == 2
+    return capsys.readouterr().err
+
+
+# -- synth ------------------------------------------------------------------------
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("device", DEVICES)
+def test_synth_every_device(tmp_path, capsys, device, fmt):
+    out = tmp_path / f"{device}.{fmt}"
+    rc, stdout, _ = run(capsys, "synth", device, "--seconds", "1.5", "--out", out, "--seed", "4")
+    assert rc == 0
+    rec = importers.load(out)
+    assert rec.device == device and rec.footer.closed == "clean"
+    total = 0
+    for name, s in rec.streams.items():
+        assert len(s) == round(1.5 * stream(name).rate_hz)
+        steps = np.diff(s.t_ns)
+        assert np.all(np.abs(steps - 1e9 / stream(name).rate_hz) <= 1)
+        lo, hi = stream(name).value_range
+        assert np.nanmin(s.values) >= lo and np.nanmax(s.values) <= hi
+        total += len(s)
+    assert f"{total} samples" in stdout
+
+
+def test_synth_rate_and_seed(tmp_path, capsys):
+    a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
+    assert run(capsys, "synth", "tekscan", "--seconds", "0.5", "--out", a, "--rate", "50", "--seed", "1")[0] == 0
+    assert run(capsys, "synth", "tekscan", "--seconds", "0.5", "--out", b, "--rate", "50", "--seed", "1")[0] == 0
+    assert run(capsys, "synth", "tekscan", "--seconds", "0.5", "--out", c, "--rate", "50", "--seed", "2")[0] == 0
+    va, vb, vc = (importers.load(p).streams["tekscan/pressure"].values for p in (a, b, c))
+    assert len(va) == 25
+    np.testing.assert_array_equal(va, vb)
+    assert not np.array_equal(va, vc)
+    assert importers.load(a).header.config["rate_hz"] == 50
+
+
+def test_synth_usage_errors(tmp_path, capsys):
+    assert "invalid choice" in usage_error(capsys, "synth", "toaster", "--seconds", "1", "--out", tmp_path / "x.xml")
+    assert "must be > 0" in usage_error(capsys, "synth", "rubik", "--seconds", "0", "--out", tmp_path / "x.xml")
+    assert "suffix" in usage_error(capsys, "synth", "rubik", "--seconds", "1", "--out", tmp_path / "x.txt")
+    assert "--seconds" in usage_error(capsys, "synth", "rubik", "--out", tmp_path / "x.xml")
+    out = tmp_path / "x.xml"
+    out.write_text("precious")
+    rc, _, err = run(capsys, "synth", "rubik", "--seconds", "1", "--out", out)
+    assert rc == 1 and "already exists" in err and out.read_text() == "precious"
+
+
+# -- convert ----------------------------------------------------------------------
+@pytest.mark.parametrize("src_fmt,dst_fmt", [("xml", "mcap"), ("mcap", "xml")])
+def test_convert_between_formats(tmp_path, capsys, src_fmt, dst_fmt):
+    src = synth_file(tmp_path / f"a.{src_fmt}", "sensing_can", seconds=2.0)
+    dst = tmp_path / f"b.{dst_fmt}"
+    rc, out, _ = run(capsys, "convert", src, dst)
+    assert rc == 0 and "400 samples" in out
+    a, b = importers.load(src), importers.load(dst)
+    assert b.format == dst_fmt
+    for name in a.streams:
+        np.testing.assert_array_equal(a.streams[name].values, b.streams[name].values)
+        np.testing.assert_array_equal(a.streams[name].t_ns, b.streams[name].t_ns)
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_convert_to_csv_folder(tmp_path, capsys):
+    src = synth_file(tmp_path / "a.mcap", "polhemus", seconds=1.0)
+    out = tmp_path / "tables"
+    assert run(capsys, "convert", src, out, "--to", "csv")[0] == 0
+    assert sorted(p.name for p in out.iterdir()) == ["meta.json", "polhemus_counters.csv", "polhemus_pose.csv"]
+    want = reference("polhemus", 1.0)
+    df = pd.read_csv(out / "polhemus_pose.csv")
+    assert list(df.columns[:4]) == ["t_ns", "seq", "s1.x", "s1.y"]
+    np.testing.assert_array_equal(df["t_ns"].to_numpy(), want["polhemus/pose"].t_ns)
+    got = df[list(stream("polhemus/pose").channels)].to_numpy(np.float32).reshape(-1, 8, 7)
+    np.testing.assert_array_equal(got, want["polhemus/pose"].values)  # %.9g round-trips float32
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["header"]["device"] == "polhemus" and meta["footer"]["closed"] == "clean"
+    assert meta["counts"] == {"polhemus/pose": 240, "polhemus/counters": 240}
+    assert meta["clock"] and meta["problems"] == []
+
+
+def test_convert_to_parquet_by_suffix(tmp_path, capsys):
+    src = synth_file(tmp_path / "a.xml", "tekscan", seconds=1.0)
+    out = tmp_path / "grip.parquet"
+    assert run(capsys, "convert", src, out)[0] == 0
+    table = pq.read_table(out / "tekscan_pressure.parquet")
+    want = reference("tekscan", 1.0)["tekscan/pressure"]
+    assert table.num_rows == 500
+    assert table.schema.field("e000").type == "uint8"
+    np.testing.assert_array_equal(table.column("t_ns").to_numpy(), want.t_ns)
+    values = np.stack([table.column(c).to_numpy() for c in stream("tekscan/pressure").channels], axis=1)
+    np.testing.assert_array_equal(values, want.values)
+    assert table.schema.metadata[b"handle.stream"] == b"tekscan/pressure"
+
+
+def test_convert_errors(tmp_path, capsys):
+    src = synth_file(tmp_path / "a.xml", "rubik", seconds=0.2)
+    assert "cannot tell the output format" in usage_error(capsys, "convert", src, tmp_path / "out.bin")
+    assert "invalid choice" in usage_error(capsys, "convert", src, tmp_path / "o", "--to", "hdf5")
+    rc, _, err = run(capsys, "convert", tmp_path / "missing.xml", tmp_path / "o.mcap")
+    assert rc == 1 and "missing.xml: cannot open" in err
+    (tmp_path / "o.mcap").write_bytes(b"keep me")
+    rc, _, err = run(capsys, "convert", src, tmp_path / "o.mcap")
+    assert rc == 1 and "already exists" in err
+    assert (tmp_path / "o.mcap").read_bytes() == b"keep me"
+    assert run(capsys, "convert", src, tmp_path / "o.mcap", "--force")[0] == 0
+    assert importers.load(tmp_path / "o.mcap").format == "mcap"
+    rc, _, err = run(capsys, "convert", src, src)
+    assert rc == 1 and "same file" in err
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_convert_damaged_file(tmp_path, capsys, fmt):
+    src = synth_file(tmp_path / f"a.{fmt}", "tekscan", seconds=4.0)
+    garble_middle(src, fmt)
+    dst = tmp_path / "b.mcap" if fmt == "xml" else tmp_path / "b.xml"
+    rc, _, err = run(capsys, "convert", src, dst)
+    assert rc == 1
+    assert str(src) in err and re.search(r" at \w+ \d+", err), err
+    assert "--no-strict" in err
+    assert not dst.exists() and not list(tmp_path.glob("*.part"))
+    rc, _, err = run(capsys, "convert", src, dst, "--no-strict")
+    assert rc == 0 and "warning" in err and "damaged part" in err
+    got = importers.load(dst)  # the converted file is itself intact
+    assert got.problems == []
+    n = len(got.streams["tekscan/pressure"])
+    assert 1000 < n < 2000
+    assert "skipped on conversion" in got.footer.reason
+
+
+def test_convert_shows_progress_when_asked(tmp_path, capsys):
+    src = synth_file(tmp_path / "a.mcap", "tekscan", seconds=2.0)
+    rc, _, err = run(capsys, "convert", src, tmp_path / "b.xml", "--progress")
+    assert rc == 0 and re.search(r"\d+(\.\d+)?[kM]?(B|it|sample)/s|100%", err), err
+
+
+# -- inspect ----------------------------------------------------------------------
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_inspect_text_and_json(tmp_path, capsys, fmt):
+    src = synth_file(tmp_path / f"a.{fmt}", "polhemus", seconds=2.0)
+    rc, out, _ = run(capsys, "inspect", src)
+    assert rc == 0
+    assert "device     polhemus" in out and "polhemus/pose" in out and "480 samples" in out
+    assert "240.00 Hz" in out and "closed     clean" in out and "problems   none" in out
+    rc, out, _ = run(capsys, "inspect", src, "--json")
+    r = json.loads(out)
+    pose = r["streams"]["polhemus/pose"]
+    assert r["format"] == fmt and r["device"] == "polhemus" and r["closed"] == "clean"
+    assert pose["samples"] == 480 and abs(pose["rate_hz"] - 240) < 1e-6 and pose["seq_gaps"] == 0
+    assert abs(pose["duration_s"] - 479 / 240) < 1e-6
+    assert [c["phase"] for c in r["clock"]] == ["prepare", "prepare", "stop", "stop"]
+
+
+def test_inspect_counts_sequence_gaps(tmp_path, capsys):
+    import formats
+    from formats.frames import FrameBlock
+    from formats.synth import synth_header
+
+    header = synth_header("cyberglove")
+    path = tmp_path / "gaps.mcap"
+    seq = np.array([0, 1, 2, 5, 6, 10])
+    with formats.open_writer(path, header) as w:
+        w.write_block(FrameBlock("cyberglove/joints", 1000 + seq * 10_000_000, seq, np.ones((6, 22), np.uint8)))
+    r = json.loads(run(capsys, "inspect", path, "--json")[1])
+    s = r["streams"]["cyberglove/joints"]
+    assert (s["samples"], s["seq_gaps"], s["missing_samples"]) == (6, 2, 5)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_inspect_damaged_file(tmp_path, capsys, fmt):
+    src = synth_file(tmp_path / f"a.{fmt}", "tekscan", seconds=4.0)
+    garble_middle(src, fmt)
+    rc, out, err = run(capsys, "inspect", src)
+    assert rc == 1 and out == ""
+    assert str(src) in err and re.search(r" at \w+ \d+", err) and "--no-strict" in err
+    rc, out, _ = run(capsys, "inspect", src, "--no-strict")
+    assert rc == 0 and "damaged part(s) skipped" in out
+    r = json.loads(run(capsys, "inspect", src, "--no-strict", "--json")[1])
+    assert r["problems"] and 1000 < r["streams"]["tekscan/pressure"]["samples"] < 2000
+
+
+def test_inspect_cut_file_says_so(tmp_path, capsys):
+    src = synth_file(tmp_path / "a.xml", "rubik", seconds=2.0)
+    data = src.read_bytes()
+    src.write_bytes(data[: len(data) * 2 // 3])
+    rc, out, _ = run(capsys, "inspect", src, "--no-strict")
+    assert rc == 0 and "NO FOOTER" in out
+
+
+# -- validate ---------------------------------------------------------------------
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_validate(tmp_path, capsys, fmt):
+    src = synth_file(tmp_path / f"a.{fmt}", "cyberglove", seconds=2.0)
+    rc, out, _ = run(capsys, "validate", src)
+    assert rc == 0 and f"valid {fmt} recording" in out
+    garble_middle(src, fmt)
+    rc, out, err = run(capsys, "validate", src)
+    assert rc == 1 and "NOT valid" in err
+    assert len([line for line in err.splitlines() if line.startswith(str(src))]) >= 2
+
+
+def test_validate_not_a_recording(tmp_path, capsys):
+    junk = tmp_path / "x.mcap"
+    junk.write_bytes(b"\x00\x01garbage")
+    rc, _, err = run(capsys, "validate", junk)
+    assert rc == 1 and "not an XML or MCAP recording" in err
+
+
+# -- the real console script ------------------------------------------------------
+def test_handle_console_script(tmp_path):
+    handle = shutil.which("handle") or str(Path(sys.executable).with_name("handle"))
+    assert Path(handle).exists(), "the handle script is installed with the package"
+    out = tmp_path / "cube.mcap"
+    done = subprocess.run([handle, "synth", "rubik", "--seconds", "1", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    done = subprocess.run([handle, "inspect", str(out), "--json"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["streams"]["rubik/accel"]["samples"] == 100
+    done = subprocess.run([handle, "convert", str(out), str(tmp_path / "x.weird")], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 2 and "cannot tell the output format" in done.stderr
+    done = subprocess.run([handle, "convert", "--help"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "--no-strict" in done.stdout and "examples:" in done.stdout
