@@ -274,18 +274,19 @@ class FramedPort:
         verb = split_command(line)[0]
         self._write((line + "\n").encode("ascii"))
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        reply: Packet | None = None
+        while reply is None and time.monotonic() < deadline:
             for p in self._receive(deadline - time.monotonic()):
                 if p.kind == KIND_DATA:
                     if keep_data:
                         self._pending.append(p)
-                    continue
-                got, _, rest = p.text.partition(" ")
-                if got != verb:
-                    continue  # a late reply to an earlier command
-                if p.kind == KIND_ERROR:
-                    raise DeviceReplyError(f"{self.device}: command {line!r} refused: {rest}")
-                return rest
+                elif reply is None and p.text.partition(" ")[0] == verb:
+                    reply = p  # (a reply with another verb is late, for an earlier command)
+        if reply is not None:
+            rest = reply.text.partition(" ")[2]
+            if reply.kind == KIND_ERROR:
+                raise DeviceReplyError(f"{self.device}: command {line!r} refused: {rest}")
+            return rest
         raise DeviceTimeout(f"{self.device}: no reply to {line!r} within {timeout:g} s")
 
     def read(self, timeout: float) -> list[Packet]:

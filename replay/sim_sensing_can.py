@@ -1,0 +1,152 @@
+"""The sensing can's firmware behaviour on a serial link (a new pseudo-terminal by default).
+
+Answers ``ID``, ``START``, ``STOP``, ``RATE <hz>`` with ``R`` frames and bad
+commands with ``E`` frames, and streams one data frame per sample at the
+configured rate. Sample ``k`` after ``START`` carries the source's
+``sensing_can/taxels`` and ``sensing_can/accel`` values at its schedule time
+(``k / rate_hz`` by default).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+from acq_clients.devices.framing import CommandReader, format_fields, split_command
+from acq_clients.devices.sensing_can import MAX_RATE_HZ, MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
+from formats.catalog import CAN_ELEMENTS_PER_PANEL, CAN_PANELS, SENSING_CAN_ACCEL, SENSING_CAN_TAXELS
+
+from .pty import PtyLink
+from .sim_base import SerialLink, SerialSimulator
+from .signals import SignalSource
+from .sim_tekscan import BlockReader, patient_write
+
+
+class SensingCanSimulator(SerialSimulator):
+    """A simulated sensing can.
+
+    ``skip_seqs``: sample numbers (from ``START``) the can skips, as if lost
+    over Bluetooth; :meth:`inject` queues raw bytes to go out before the next
+    sample; ``commands`` lists every command line received.
+    """
+
+    device = "sensing_can"
+
+    def __init__(
+        self,
+        link: SerialLink,
+        *,
+        rate_hz: float = 100.0,
+        source: Any = None,
+        serial: str = "SIM-CAN-0001",
+        keep_send_times: bool = False,
+        schedule: Callable[[int], float | None] | None = None,
+        skip_seqs: tuple[int, ...] = (),
+    ) -> None:
+        super().__init__(link, rate_hz=rate_hz, keep_send_times=keep_send_times, schedule=schedule)
+        self.source = source if source is not None else SignalSource("sensing_can")
+        self.fmt = SENSING_CAN_FORMAT
+        self.serial = serial
+        self.skip_seqs = frozenset(skip_seqs)
+        self.seq = 0
+        self.commands: list[str] = []
+        self._reader = CommandReader()
+        self._injected = b""
+        self._readers = self._make_readers()
+
+    @classmethod
+    def open(
+        cls,
+        *,
+        rate_hz: float | None = None,
+        source: Any = None,
+        url: str | None = None,
+        keep_send_times: bool = False,
+        **options: Any,
+    ) -> "SensingCanSimulator":
+        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
+        if url is None:
+            pty = PtyLink()
+            os.set_blocking(pty.master_fd, False)
+            link = SerialLink(pty=pty)
+        else:
+            link = SerialLink(url=url, baudrate=115200)
+        return cls(link, rate_hz=rate_hz or SENSING_CAN_TAXELS.rate_hz, source=source,
+                   keep_send_times=keep_send_times, **options)
+
+    @property
+    def driver_config(self) -> dict[str, Any]:
+        return {"port": self.link.where}
+
+    @property
+    def identity(self) -> dict[str, Any]:
+        return {
+            "device": "sensing_can",
+            "model": "HANDLE sensing can (simulated)",
+            "serial": self.serial,
+            "firmware": "1.0",
+            "panels": CAN_PANELS,
+            "elements": CAN_ELEMENTS_PER_PANEL,
+            "rate_hz": f"{self.rate_hz:g}",
+            "battery_mv": 3900,
+        }
+
+    def _make_readers(self) -> tuple[BlockReader, BlockReader]:
+        return (BlockReader(self.source, SENSING_CAN_TAXELS.name, self.rate_hz),
+                BlockReader(self.source, SENSING_CAN_ACCEL.name, self.rate_hz))
+
+    # -- commands -----------------------------------------------------------
+    def on_bytes(self, data: bytes) -> None:
+        for line in self._reader.feed(data):
+            self.send(self.answer(line))
+
+    def answer(self, line: str | None) -> bytes:
+        """The reply frame to one command line (``None``: a line that was too long)."""
+        if line is None:
+            return self.fmt.encode_error("?", "line too long")
+        self.commands.append(line)
+        verb, args = split_command(line)
+        if verb == "ID" and not args:
+            return self.fmt.encode_reply(verb, format_fields(self.identity))
+        if verb == "START" and not args:
+            self.seq = 0
+            self.start_streaming()
+            return self.fmt.encode_reply(verb)
+        if verb == "STOP" and not args:
+            self.stop_streaming()
+            return self.fmt.encode_reply(verb)
+        if verb == "RATE":
+            return self._rate(args)
+        return self.fmt.encode_error(verb, "unknown command" if verb not in ("ID", "START", "STOP") else "no arguments expected")
+
+    def _rate(self, args: list[str]) -> bytes:
+        try:
+            hz = float(args[0]) if len(args) == 1 else float("nan")
+        except ValueError:
+            hz = float("nan")
+        if not MIN_RATE_HZ <= hz <= MAX_RATE_HZ:
+            return self.fmt.encode_error("RATE", f"bad value: rate must be {MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz, got {' '.join(args)!r}")
+        self.rate_hz = hz
+        self._readers = self._make_readers()
+        if self.streaming:
+            self.start_streaming()
+        return self.fmt.encode_reply("RATE", f"{hz:g}")
+
+    # -- streaming ------------------------------------------------------------
+    def next_record(self, t_s: float) -> bytes:
+        while self.seq in self.skip_seqs:
+            self.seq += 1
+        k = self._k
+        taxels, accel = (r.values(k, t_s) for r in self._readers)
+        junk, self._injected = self._injected, b""
+        frame = self.fmt.encode_data(self.seq, pack_sample(taxels, accel))
+        self.seq += 1
+        return junk + frame
+
+    def send(self, data: bytes) -> None:
+        patient_write(self.link, data)
+
+    def inject(self, data: bytes) -> None:
+        """Send ``data`` raw, before the next sample (for corruption tests)."""
+        self._injected += data
