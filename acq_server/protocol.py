@@ -240,7 +240,7 @@ def request(op: str, **fields: Any) -> bytes:
 
 
 # -- request/reply over Zenoh ---------------------------------------------------
-def call(session, key: str, op: str, *, timeout: float = 5.0, raw: bool = False, **fields: Any):
+def call(zsession, key: str, op: str, /, *, timeout: float = 5.0, raw: bool = False, **fields: Any):
     """Send one request and return the decoded reply (or, with ``raw``, ``(bytes, info)``).
 
     Commands use congestion control BLOCK, so they are never dropped under
@@ -249,7 +249,7 @@ def call(session, key: str, op: str, *, timeout: float = 5.0, raw: bool = False,
     """
     import zenoh
 
-    replies = session.get(
+    replies = zsession.get(
         key,
         payload=request(op, **fields),
         timeout=timeout,

@@ -1,0 +1,557 @@
+"""The acquisition client runtime: one device, one Zenoh session, local recordings.
+
+Threads, and why:
+
+- *acquisition* owns the device: it reads frames and hands them to a queue
+  that never blocks (a stalled disk must not stall the device);
+- *writer* owns the run's files: it drains the queue, cuts the scheduled
+  window and writes both files, and closes them when the stop time passed;
+- *clock* probes the coordinator's time service (4-timestamp bursts) and
+  writes offset and NTP records into the files;
+- *status* publishes the status (~1 Hz and on every change) and decimated
+  live samples.
+
+Commands arrive on the client's command queryable (see
+:mod:`acq_server.protocol`); every one is answered. The client is the source
+of truth for its files: losing the coordinator never stops a recording, and
+the status it publishes lets a restarted coordinator learn where it stands.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from acq_server import protocol as P
+from acq_server.zenoh_config import ZenohSettings
+from formats.frames import Frame, FrameBlock
+from formats.meta import ClockRecord, Header
+
+from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
+from .devices.base import Device, DeviceState
+from .devices.errors import DeviceError
+from .recorder import RecorderError, RunRecorder, RunSummary, run_paths
+
+log = logging.getLogger("handle.client")
+
+
+@dataclass
+class ClientOptions:
+    """How a client runs (everything but the device)."""
+
+    client_id: str
+    data_dir: str
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    ntp_server: str | None = None
+    ntp_port: int = 123
+    status_period_s: float = 1.0
+    live_hz: float = 10.0
+    probe_period_s: float = 5.0
+    probe_count: int = 8
+    stop_grace_s: float = 0.3  # samples stamped before the stop may still be in flight
+    max_backlog: int = 2_000_000  # frames queued for the writer before acquisition starts dropping
+    clock: Callable[[], int] = time.time_ns
+
+    def __post_init__(self) -> None:
+        P.check_name(self.client_id, "client id")
+
+
+class AcqClient:
+    """A device client. ``serve(stop_event)`` runs it until the event is set."""
+
+    def __init__(self, device: Device, options: ClientOptions) -> None:
+        self.dev = device
+        self.opt = options
+        self.id = options.client_id
+        self.keys = P.Keys(options.zenoh.prefix)
+        self.clock = options.clock
+        self._lock = threading.RLock()  # guards the recorder and run state
+        self._queue: queue.SimpleQueue[list[Frame]] = queue.SimpleQueue()
+        self._produced = 0  # frames queued (acquisition thread only)
+        self._consumed = 0  # frames taken (writer thread only)
+        self._backlog_dropped = 0
+        self._want_streaming = threading.Event()
+        self._dev_ready = threading.Event()
+        self._stop = threading.Event()
+        self._status_now = threading.Event()
+        self._probe_now = threading.Event()
+        self._probe_phase = "run"
+        self.recorder: RunRecorder | None = None
+        self.last_run: RunSummary | None = None
+        self.error = ""
+        self.estimate: OffsetEstimate | None = None
+        self.received: dict[str, int] = {}
+        self._rates: dict[str, float] = {}
+        self._latest: dict[str, Frame] = {}
+        self._run_base = (0, 0)  # device dropped/parse_errors at prepare
+        self._sha_cache: dict[str, tuple[int, int, str]] = {}
+        self.session = None
+        self.connected = threading.Event()
+
+    # -- main ------------------------------------------------------------------
+    def serve(self, stop: threading.Event | None = None) -> None:
+        """Run until ``stop`` is set; a recording in progress is closed as aborted."""
+        stop = stop or threading.Event()
+        threads = [threading.Thread(target=f, name=f"{self.id}-{n}", daemon=True)
+                   for n, f in (("acq", self._acquire), ("writer", self._write_loop))]
+        for t in threads:
+            t.start()
+        try:
+            self.session = self._connect(stop)
+            if self.session is None:
+                return
+            with self.session:
+                self._declare_and_run(stop)
+        finally:
+            self._shutdown(threads)
+
+    def _connect(self, stop: threading.Event):
+        import zenoh
+
+        conf = self.opt.zenoh.client_config(wait=False)
+        P_ = self.opt.zenoh
+        conf.insert_json5("connect/timeout_ms", "3000")
+        warned = 0.0
+        while not stop.is_set():
+            try:
+                return zenoh.open(conf)
+            except zenoh.ZError as exc:
+                if time.monotonic() - warned > 10:
+                    log.warning("%s: cannot reach the coordinator at %s (retrying): %s",
+                                self.id, ", ".join(P_.connect or [P.DEFAULT_CONNECT]), exc)
+                    warned = time.monotonic()
+                stop.wait(0.5)
+        return None
+
+    def _declare_and_run(self, stop: threading.Event) -> None:
+        import zenoh
+
+        s = self.session
+        token = s.liveliness().declare_token(self.keys.client(self.id))
+        cmd_q = s.declare_queryable(self.keys.client_cmd(self.id), self._on_command)
+        files_q = s.declare_queryable(self.keys.client_files(self.id), self._on_files)
+        self._status_pub = s.declare_publisher(
+            self.keys.client_status(self.id), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._live_pubs: dict[str, Any] = {}
+        self.connected.set()
+        workers = [threading.Thread(target=f, name=f"{self.id}-{n}", daemon=True)
+                   for n, f in (("clock", self._clock_loop), ("status", self._status_loop))]
+        for t in workers:
+            t.start()
+        log.info("%s: connected, device %s", self.id, self.dev.device)
+        try:
+            stop.wait()
+        finally:
+            self._stop.set()
+            self._probe_now.set()
+            for t in workers:
+                t.join(timeout=5)
+            for ent in (cmd_q, files_q, token, self._status_pub, *self._live_pubs.values()):
+                try:
+                    ent.undeclare()
+                except Exception:
+                    pass
+
+    def _shutdown(self, threads: list[threading.Thread]) -> None:
+        self._stop.set()
+        with self._lock:
+            if self.recorder is not None:
+                self._finish_run("aborted", "client shut down during the run")
+        for t in threads:
+            t.join(timeout=5)
+        self.dev.close()
+
+    # -- acquisition thread --------------------------------------------------
+    def _acquire(self) -> None:
+        next_open = 0.0
+        while not self._stop.is_set():
+            dev = self.dev
+            if dev.state == DeviceState.CLOSED:
+                if time.monotonic() < next_open:
+                    self._stop.wait(0.05)
+                    continue
+                try:
+                    dev.open()
+                    self.error = "" if self.error.startswith("device") else self.error
+                    self._dev_ready.set()
+                    self._status_now.set()
+                except DeviceError as exc:
+                    self._set_error(f"device: {exc}")
+                    next_open = time.monotonic() + 1.0
+                    continue
+            want = self._want_streaming.is_set()
+            try:
+                if want and dev.state == DeviceState.OPEN:
+                    dev.start()
+                elif not want and dev.state in (DeviceState.STREAMING, DeviceState.LOST):
+                    dev.stop()
+            except DeviceError as exc:
+                self._set_error(f"device: {exc}")
+                self._stop.wait(0.5)
+                continue
+            if dev.state not in (DeviceState.STREAMING, DeviceState.LOST):
+                self._want_streaming.wait(0.05) if not want else self._stop.wait(0.05)
+                continue
+            frames = dev.read(0.05)
+            if frames:
+                if self._produced - self._consumed > self.opt.max_backlog:
+                    self._backlog_dropped += len(frames)
+                    continue
+                self._produced += len(frames)
+                self._queue.put(frames)
+
+    # -- writer thread ---------------------------------------------------------
+    def _write_loop(self) -> None:
+        grace = int(self.opt.stop_grace_s * 1e9)
+        last_flush = time.monotonic()
+        while not self._stop.is_set():
+            batch = self._drain(0.05)
+            blocks = _group(batch)
+            for b in blocks:
+                self.received[b.stream] = self.received.get(b.stream, 0) + len(b)
+            if batch:
+                self._latest.update({f.stream: f for f in batch[-64:]})
+            with self._lock:
+                rec = self.recorder
+                if rec is None:
+                    continue
+                rec.write_blocks(blocks)
+                if not rec.open:  # a write error closed it
+                    self._finish_run(rec.summary.closed, rec.error)
+                elif rec.due(grace):
+                    self._finish_run("clean", "")
+                elif time.monotonic() - last_flush > 1.0:
+                    rec.flush()
+                    last_flush = time.monotonic()
+
+    def _drain(self, timeout: float) -> list[Frame]:
+        out: list[Frame] = []
+        try:
+            out.extend(self._queue.get(timeout=timeout))
+            while len(out) < 100_000:
+                out.extend(self._queue.get_nowait())
+        except queue.Empty:
+            pass
+        self._consumed += len(out)
+        return out
+
+    # -- run lifecycle (under self._lock) ----------------------------------------
+    def _prepare(self, session: str, run: int, name: str) -> dict[str, Any]:
+        rec = self.recorder
+        if rec is not None:
+            s = rec.summary
+            if (s.session, s.run) == (session, run):
+                return {"already": True, "files": s.files}
+            raise P.ProtocolError(f"busy with {s.session} run {s.run}; stop it first")
+        if not self._dev_ready.wait(3.0) or self.dev.state == DeviceState.CLOSED:
+            raise RecorderError(f"device {self.dev.device} is not open: {self.dev.stats.last_error or self.error}")
+        header = Header(
+            device=self.dev.device, streams=list(self.dev.streams), client_id=self.id,
+            session_id=session, run_id=P.run_dir(run), device_info=dict(self.dev.info),
+            config=_jsonable({**self.dev.describe(), "run_name": name}),
+        )
+        self.recorder = RunRecorder(self.opt.data_dir, header, run=run, name=name, clock=self.clock)
+        self._run_base = (self.dev.stats.dropped + self._backlog_dropped, self.dev.stats.parse_errors)
+        self.error = ""
+        self._want_streaming.set()
+        self._request_probe("prepare")
+        log.info("%s: prepared %s run %d", self.id, session, run)
+        return {"files": self.recorder.summary.files}
+
+    def _schedule(self, which: str, session: str, run: int, at_ns: int) -> dict[str, Any]:
+        rec = self.recorder
+        last = self.last_run
+        if rec is None or (rec.summary.session, rec.summary.run) != (session, run):
+            if which == "stop" and last and (last.session, last.run) == (session, run):
+                return {"already": True, "run": last.to_dict()}
+            raise P.ProtocolError(f"{session} run {run} is not prepared on {self.id}")
+        client_ns = self._to_client(at_ns)
+        if which == "start":
+            rec.schedule_start(client_ns, at_ns)
+        else:
+            if rec.start_client_ns is None:
+                rec.schedule_start(client_ns, at_ns)  # stop before start: an empty run
+            rec.schedule_stop(client_ns, at_ns)
+            self._request_probe("stop")
+        log.info("%s: %s at %d (client clock %d)", self.id, which, at_ns, client_ns)
+        return {"client_ns": client_ns, "offset_ns": self.estimate.offset_ns if self.estimate else None}
+
+    def _finish_run(self, closed: str, reason: str) -> None:
+        rec = self.recorder
+        if rec is None:
+            return
+        if rec.open and self.estimate is not None:
+            rec.add_clock(self._offset_record(self.estimate, "stop"))
+        dropped = self.dev.stats.dropped + self._backlog_dropped - self._run_base[0]
+        errors = self.dev.stats.parse_errors - self._run_base[1]
+        summary = rec.close(closed=closed, reason=reason, dropped=dropped, parse_errors=errors)
+        self.last_run = summary
+        self.recorder = None
+        self._want_streaming.clear()
+        if summary.closed != "clean" and summary.closed != "aborted":
+            self._set_error(summary.reason or summary.closed)
+        log.info("%s: run %d closed (%s) %s", self.id, summary.run, summary.closed, summary.reason)
+        self._status_now.set()
+
+    def _reschedule(self) -> None:
+        """A fresher offset estimate moves instants that have not passed yet."""
+        rec = self.recorder
+        if rec is None:
+            return
+        now = self.clock()
+        if rec.summary.start_ns is not None and not rec.started(now):
+            rec.start_client_ns = self._to_client(rec.summary.start_ns)
+        if rec.summary.stop_ns is not None and rec.stop_client_ns is not None and now < rec.stop_client_ns:
+            rec.stop_client_ns = self._to_client(rec.summary.stop_ns)
+
+    def _to_client(self, coord_ns: int) -> int:
+        return self.estimate.to_client(coord_ns) if self.estimate else coord_ns
+
+    # -- clock thread ------------------------------------------------------------
+    def _request_probe(self, phase: str) -> None:
+        self._probe_phase = phase
+        self._probe_now.set()
+
+    def _clock_loop(self) -> None:
+        next_probe = 0.0
+        while not self._stop.is_set():
+            self._probe_now.wait(max(0.0, next_probe - time.monotonic()))
+            if self._stop.is_set():
+                return
+            phase = self._probe_phase if self._probe_now.is_set() else "run"
+            self._probe_now.clear()
+            self._probe_phase = "run"
+            next_probe = time.monotonic() + self.opt.probe_period_s
+            est = self._probe()
+            ntp = self._ntp() if phase in ("prepare", "stop") else None
+            with self._lock:
+                if est is not None:
+                    self.estimate = est
+                    self._reschedule()
+                rec = self.recorder
+                if rec is None:
+                    continue
+                if est is not None:
+                    rec.add_clock(self._offset_record(est, phase))
+                if ntp is not None:
+                    rec.add_clock(ClockRecord(kind="ntp", t_ns=self.clock(), phase=phase, fields=ntp,
+                                              offset_ns=_ntp_offset(ntp)))
+
+    def _probe(self) -> OffsetEstimate | None:
+        def exchange():
+            try:
+                r = P.call(self.session, self.keys.time, "time", timeout=1.0)
+                return int(r["t2"]), int(r["t3"])
+            except (P.NoReplyError, P.RemoteError, P.ProtocolError, KeyError, TypeError, ValueError):
+                return None
+        try:
+            return probe_burst(exchange, self.clock, count=self.opt.probe_count)
+        except ClockSyncError:
+            return None
+
+    def _ntp(self) -> dict[str, Any]:
+        try:
+            from .ntpstatus import ntp_status
+
+            return _jsonable(ntp_status(self.opt.ntp_server, port=self.opt.ntp_port, timeout=1.0))
+        except Exception as exc:  # status is informative; a failed query is recorded, not fatal
+            return {"ok": False, "reason": f"{type(exc).__name__}: {exc}"}
+
+    def _offset_record(self, est: OffsetEstimate, phase: str) -> ClockRecord:
+        return ClockRecord(kind="offset", t_ns=est.t_ns, phase=phase, offset_ns=est.offset_ns,
+                           delay_ns=est.delay_ns, error_ns=est.error_ns, fields={"n": est.n})
+
+    # -- status thread -------------------------------------------------------------
+    def _status_loop(self) -> None:
+        period = 1.0 / self.opt.live_hz if self.opt.live_hz > 0 else self.opt.status_period_s
+        next_status = 0.0
+        last_counts: dict[str, int] = {}
+        last_t = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self._status_now.is_set() or now >= next_status:
+                self._status_now.clear()
+                if now - last_t >= 0.5:
+                    counts = dict(self.received)
+                    self._rates = {k: (v - last_counts.get(k, 0)) / (now - last_t) for k, v in counts.items()}
+                    last_counts, last_t = counts, now
+                self._publish_status()
+                next_status = now + self.opt.status_period_s
+            if self.opt.live_hz > 0:
+                self._publish_live()
+            self._status_now.wait(period)
+
+    def _publish_status(self) -> None:
+        try:
+            self._status_pub.put(P.encode(self.status()))
+        except Exception as exc:  # the session may be closing
+            log.debug("status not published: %s", exc)
+
+    def _publish_live(self) -> None:
+        import zenoh
+
+        latest, self._latest = self._latest, {}
+        for name, f in latest.items():
+            pub = self._live_pubs.get(name)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    self.keys.live(self.id, name), congestion_control=zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.DATA_LOW)
+                self._live_pubs[name] = pub
+            msg = {"t_ns": f.t_ns, "seq": f.seq, "values": f.values.tolist()}
+            try:
+                pub.put(json.dumps(msg, separators=(",", ":")))
+            except Exception as exc:
+                log.debug("live sample not published: %s", exc)
+
+    def state(self) -> str:
+        rec = self.recorder
+        if rec is None:
+            return P.ERROR if self.error else P.IDLE
+        if rec.stop_client_ns is not None:
+            return P.STOPPING
+        return P.RECORDING if rec.started() else P.PREPARED
+
+    def status(self) -> dict[str, Any]:
+        """Everything the coordinator needs to know about this client, JSON-able."""
+        with self._lock:
+            rec = self.recorder
+            st = self.dev.stats
+            est = self.estimate
+            return {
+                "id": self.id, "device": self.dev.device, "state": self.state(), "t_ns": self.clock(),
+                "device_state": self.dev.state.value, "device_info": dict(self.dev.info),
+                "streams": list(self.dev.streams), "received": dict(self.received),
+                "rates": {k: round(v, 2) for k, v in self._rates.items()},
+                "dropped": st.dropped + self._backlog_dropped, "parse_errors": st.parse_errors,
+                "backlog": self._produced - self._consumed, "error": self.error,
+                "clock": None if est is None else {
+                    "offset_ns": est.offset_ns, "delay_ns": est.delay_ns, "error_ns": est.error_ns,
+                    "t_ns": est.t_ns},
+                "run": None if rec is None else {**rec.summary.to_dict(), "state": self.state()},
+                "last_run": None if self.last_run is None else self.last_run.to_dict(),
+            }
+
+    # -- command queryable -------------------------------------------------------
+    def _on_command(self, query) -> None:
+        P.serve(query, self._command, P.CLIENT_OPS, log)
+
+    def _command(self, msg: dict[str, Any]) -> bytes:
+        op = msg["op"]
+        if op == "ping":
+            return P.ok(id=self.id, t_ns=self.clock())
+        if op == "state":
+            return P.ok(status=self.status())
+        with self._lock:
+            if op == "abort":
+                had = self.recorder is not None
+                self._finish_run("aborted", P.check_text(msg.get("reason", "aborted by the operator"), "reason", 200))
+                return P.ok(aborted=had)
+            session = P.check_name(msg.get("session"), "session")
+            run = P.check_int(msg.get("run"), "run", lo=1, hi=999_999)
+            if op == "prepare":
+                name = msg.get("name") or ""
+                if name:
+                    P.check_name(name, "run name")
+                out = self._prepare(session, run, name)
+            else:
+                at_ns = P.check_int(msg.get("at_ns"), "at_ns", lo=0)
+                out = self._schedule(op, session, run, at_ns)
+        self._status_now.set()
+        return P.ok(id=self.id, state=self.state(), **out)
+
+    # -- file queryable ----------------------------------------------------------
+    def _on_files(self, query) -> None:
+        P.serve(query, self._files, P.FILE_OPS, log)
+
+    def _files(self, msg: dict[str, Any]):
+        session = P.check_name(msg.get("session"), "session")
+        folder = os.path.join(os.path.realpath(self.opt.data_dir), session)
+        if msg["op"] == "list":
+            return P.ok(files=self._list_files(session, folder))
+        rel = P.check_relpath(msg.get("path"))
+        if not os.path.basename(rel).startswith(self.id + "."):
+            raise P.ProtocolError(f"{rel} is not a file of client {self.id}")
+        offset = P.check_int(msg.get("offset", 0), "offset", lo=0)
+        size = P.check_int(msg.get("size", P.CHUNK_BYTES), "size", lo=1, hi=P.MAX_CHUNK_BYTES)
+        path = os.path.join(folder, rel)
+        try:
+            with open(path, "rb") as f:
+                total = os.fstat(f.fileno()).st_size
+                f.seek(offset)
+                data = f.read(size)
+        except FileNotFoundError:
+            raise P.ProtocolError(f"{session}/{rel}: no such file on {self.id}") from None
+        except OSError as exc:
+            raise RecorderError(f"{session}/{rel}: cannot read: {exc.strerror}") from exc
+        return data, P.encode({"offset": offset, "n": len(data), "size": total})
+
+    def _list_files(self, session: str, folder: str) -> list[dict[str, Any]]:
+        with self._lock:
+            rec = self.recorder
+            busy = set(rec.summary.files) if rec is not None and rec.summary.session == session else set()
+        out = []
+        try:
+            runs = sorted(d for d in os.listdir(folder) if P._RUN_DIR_RE.fullmatch(d))
+        except FileNotFoundError:
+            return out
+        for d in runs:
+            for sfx in (".xml", ".mcap"):
+                rel = f"{d}/{self.id}{sfx}"
+                path = os.path.join(folder, rel)
+                if not os.path.isfile(path):
+                    continue
+                entry = {"path": rel, "size": os.path.getsize(path), "complete": rel not in busy}
+                if entry["complete"]:
+                    entry["sha256"] = self._sha256(path)
+                out.append(entry)
+        return out
+
+    def _sha256(self, path: str) -> str:
+        st = os.stat(path)
+        cached = self._sha_cache.get(path)
+        if cached and cached[:2] == (st.st_size, st.st_mtime_ns):
+            return cached[2]
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+        self._sha_cache[path] = (st.st_size, st.st_mtime_ns, h.hexdigest())
+        return h.hexdigest()
+
+    def _set_error(self, text: str) -> None:
+        if text != self.error:
+            log.error("%s: %s", self.id, text)
+        self.error = text
+        self._status_now.set()
+
+
+def _group(frames: list[Frame]) -> list[FrameBlock]:
+    """Frames (maybe of several streams) as one block per stream, in arrival order."""
+    if not frames:
+        return []
+    by: dict[str, list[Frame]] = {}
+    for f in frames:
+        by.setdefault(f.stream, []).append(f)
+    return [FrameBlock.from_frames(name, fs) for name, fs in by.items()]
+
+
+def _jsonable(d: Any) -> Any:
+    return json.loads(json.dumps(d, default=str))
+
+
+def _ntp_offset(ntp: dict[str, Any]) -> int | None:
+    server = ntp.get("server") or {}
+    off = server.get("offset_ns")
+    return int(off) if isinstance(off, (int, float)) else None
+
+
+__all__ = ["AcqClient", "ClientOptions", "run_paths"]

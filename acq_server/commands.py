@@ -1,0 +1,210 @@
+"""Coordinator and operator commands: ``handle server``, ``status``, ``run``, ``collect``.
+
+``handle server`` runs the coordinator (a Zenoh router). The operator
+commands open a short client session to it and call its command queryable;
+they print one line per client and exit non-zero when something failed.
+
+lab.toml::
+
+    [server]
+    data = "/srv/handle/data"
+    session = "2025-06-01-pilot"     # optional; default: a new timestamped session
+    [zenoh]
+    listen = ["tls/0.0.0.0:7447"]
+    [zenoh.tls]
+    certificate = "certs/server.pem"
+    private_key = "certs/server.key"
+    [zenoh.auth]
+    dictionary_file = "users.txt"
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+import time
+from typing import Any
+
+
+def register(subparsers) -> None:
+    from .zenoh_config import add_zenoh_args
+
+    p = subparsers.add_parser("server", help="run the coordinator (Zenoh router, registry, runs, collection)")
+    p.add_argument("--data", help="folder for session manifests and collected files (default ./data)")
+    p.add_argument("--config", help="lab.toml with [server] and [zenoh] tables")
+    p.add_argument("--session", help="session name (default: resume none, start YYYYmmdd-HHMMSS)")
+    add_zenoh_args(p, server=True)
+    p.set_defaults(func=run_server)
+
+    p = subparsers.add_parser("status", help="show the session, the current run and every client")
+    _operator_args(p)
+    p.add_argument("--json", action="store_true", help="print the raw status as JSON")
+    p.set_defaults(func=cmd_status)
+
+    run = subparsers.add_parser("run", help="start, stop or annotate a run")
+    rsub = run.add_subparsers(dest="run_command", metavar="ACTION", required=True)
+    p = rsub.add_parser("start", help="prepare every client and start them together")
+    _operator_args(p)
+    p.add_argument("--name", default="", help="run name (letters, digits, _ . -)")
+    p.add_argument("--at", default="+0.5s", help="start this far ahead of now, e.g. +0.5s, +2s, +500ms")
+    p.add_argument("--client", action="append", dest="clients", help="only these clients (repeatable)")
+    p.set_defaults(func=cmd_run_start)
+    p = rsub.add_parser("stop", help="stop the current run on every client together")
+    _operator_args(p)
+    p.add_argument("--at", default="+0.5s", help="stop this far ahead of now")
+    p.set_defaults(func=cmd_run_stop)
+    p = rsub.add_parser("note", help="annotate the current run")
+    _operator_args(p)
+    p.add_argument("text", help="note text")
+    p.set_defaults(func=cmd_run_note)
+
+    p = subparsers.add_parser("collect", help="pull every client's files of the session, verified by SHA-256")
+    _operator_args(p)
+    p.set_defaults(func=cmd_collect)
+
+
+def _operator_args(p: argparse.ArgumentParser) -> None:
+    from .zenoh_config import add_zenoh_args
+
+    p.add_argument("--config", help="lab.toml or client.toml with a [zenoh] table")
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the coordinator's answer")
+    add_zenoh_args(p)
+
+
+# -- server ---------------------------------------------------------------------------
+def run_server(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    from .coordinator import Coordinator
+    from .zenoh_config import load_toml, settings_from
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    conf = load_toml(args.config) if args.config else {}
+    base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
+    table = conf.get("server", {})
+    data = args.data or table.get("data") or "data"
+    if args.config and not args.data and not os.path.isabs(data):
+        data = os.path.join(base, data)
+    settings = settings_from(args, conf, base)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with Coordinator(data, settings, session=args.session or table.get("session")) as coord:
+        print(f"coordinator ready: session {coord.session.name}, data {data}, "
+              f"listening on {', '.join(settings.listen or ['tcp/0.0.0.0:7447'])}", flush=True)
+        stop.wait()
+    return 0
+
+
+# -- operator commands ----------------------------------------------------------------
+def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
+    from . import protocol as P
+    from .zenoh_config import ConfigError, load_toml, open_session, settings_from
+
+    conf = load_toml(args.config) if args.config else {}
+    base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
+    settings = settings_from(args, conf, base)
+    where = ", ".join(settings.connect or [P.DEFAULT_CONNECT])
+    with open_session(settings.client_config(wait=False), f"cannot reach the coordinator at {where}") as z:
+        try:
+            return P.call(z, P.Keys(settings.prefix).coord_cmd, op, timeout=args.timeout, **fields)
+        except P.NoReplyError as exc:
+            raise ConfigError(f"the coordinator at {where} did not answer: is 'handle server' running there? ({exc})") from exc
+
+
+def parse_at(text: str) -> float:
+    """``+0.5s``, ``2``, ``+500ms`` -> seconds from now."""
+    from .zenoh_config import ConfigError
+
+    m = re.fullmatch(r"\+?\s*(\d+(?:\.\d*)?|\.\d+)\s*(ms|s)?", text.strip())
+    if not m:
+        raise ConfigError(f"--at {text!r}: give a delay such as +0.5s or +500ms")
+    value = float(m.group(1))
+    return value / 1000 if m.group(2) == "ms" else value
+
+
+def _fmt_ns(t_ns: int | None) -> str:
+    if not t_ns:
+        return "-"
+    return time.strftime("%H:%M:%S", time.localtime(t_ns / 1e9)) + f".{(t_ns // 1_000_000) % 1000:03d}"
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    st = _call(args, "status")
+    if args.json:
+        import json
+
+        print(json.dumps(st, indent=1))
+        return 0
+    run = st.get("run")
+    print(f"session {st['session']}  runs {st['runs']}  "
+          + (f"current run {run['number']} {run['name']!r} {run['state']}" if run else "no run in progress"))
+    for cid, c in st["clients"].items():
+        s = c.get("status") or {}
+        clock = s.get("clock") or {}
+        rates = ", ".join(f"{k.split('/', 1)[-1]} {v:g} Hz" for k, v in (s.get("rates") or {}).items())
+        off = f"offset {clock['offset_ns'] / 1e6:+.3f} ms ±{clock['error_ns'] / 1e6:.3f}" if clock else "offset ?"
+        err = f"  ERROR {s['error']}" if s.get("error") else ""
+        print(f"  {cid:<16} {c['state']:<10} {c.get('device') or '?':<12} {rates or '-'}  drops {s.get('dropped', 0)}"
+              f"  parse errors {s.get('parse_errors', 0)}  {off}{err}")
+    if not st["clients"]:
+        print("  no clients have connected")
+    return 0
+
+
+def cmd_run_start(args: argparse.Namespace) -> int:
+    res = _call(args, "run_start", name=args.name, at_s=parse_at(args.at), clients=args.clients)
+    print(f"run {res['run']} {res['name']!r} of session {res['session']}: start at {_fmt_ns(res['at_ns'])} -> {res['state']}")
+    return _per_client(res["clients"], lambda r: f"start at client clock {r.get('client_ns')}")
+
+
+def cmd_run_stop(args: argparse.Namespace) -> int:
+    res = _call(args, "run_stop", at_s=parse_at(args.at))
+    print(f"run {res['run']} of session {res['session']}: stop at {_fmt_ns(res['at_ns'])}")
+
+    def line(r):
+        counts = ", ".join(f"{k}: {v['count']}" for k, v in (r.get("counts") or {}).items())
+        return f"closed {r.get('closed')}{' (' + r['reason'] + ')' if r.get('reason') else ''}; {counts or 'no samples'}"
+    return _per_client(res["clients"], line, ok=lambda r: r.get("closed") == "clean" and not r.get("error"))
+
+
+def cmd_run_note(args: argparse.Namespace) -> int:
+    res = _call(args, "note", text=args.text)
+    where = f"run {res['run']}" if res.get("run") else "the session"
+    print(f"note added to {where} of session {res['session']}")
+    return 0
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    res = _call(args, "collect")
+    print(f"collect session {res['session']}:")
+    failed = 0
+    for cid, r in res["clients"].items():
+        if r.get("error"):
+            print(f"  {cid:<16} FAILED {r['error']}")
+            failed += 1
+            continue
+        for f in r["files"]:
+            mark = "" if f["status"] in ("copied", "present") else "  <-- " + f.get("error", "")
+            print(f"  {cid:<16} {f['path']:<28} {f['status']:<8} {f.get('size', 0):>10} B{mark}")
+            failed += f["status"] not in ("copied", "present", "skipped")
+        if not r["files"]:
+            print(f"  {cid:<16} no files")
+    return 1 if failed else 0
+
+
+def _per_client(clients: dict, describe, ok=lambda r: r.get("ok")) -> int:
+    bad = 0
+    for cid, r in clients.items():
+        if r.get("error") or not ok(r):
+            print(f"  {cid:<16} FAILED {r.get('error') or describe(r)}")
+            bad += 1
+        else:
+            print(f"  {cid:<16} ok  {describe(r)}")
+    if bad:
+        print(f"{bad} client(s) failed", file=sys.stderr)
+    return 1 if bad else 0

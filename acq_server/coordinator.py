@@ -1,0 +1,360 @@
+"""The coordinator: Zenoh router, client registry, sessions and runs, time reference, collection.
+
+:class:`Coordinator` is the Python API behind ``handle server`` and the
+operator commands::
+
+    with Coordinator("data", ZenohSettings(listen=["tcp/127.0.0.1:7447"])) as coord:
+        coord.wait_for_clients(["glove", "tracker"], timeout=10)
+        coord.run_start(name="pour", at_s=0.5)
+        ...
+        coord.run_stop(at_s=0.5)
+        coord.collect()
+
+Run start and stop are scheduled on the coordinator clock a little ahead
+(``at_s``); each client converts the instant with its measured offset, so all
+files of a run begin and end together whatever the network latency.
+
+A restarted coordinator learns from the clients' status which session and run
+they are recording and adopts it, so that run can still be stopped.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+from formats.errors import HandleError
+
+from . import protocol as P
+from .collect import collect_client
+from .registry import Registry
+from .session import Session
+from .zenoh_config import ZenohSettings, open_session
+
+log = logging.getLogger("handle.coordinator")
+ACTIVE = (P.PREPARED, P.RECORDING, P.STOPPING)
+
+
+class CoordinatorError(HandleError):
+    """An operator request that cannot be carried out (no clients, no run, ...)."""
+
+
+class Coordinator:
+    """The lab's coordinator; also a router that clients and operator tools connect to."""
+
+    def __init__(self, data_dir: str, settings: ZenohSettings | None = None, *, session: str | None = None,
+                 command_timeout: float = 5.0, clock: Callable[[], int] = time.time_ns) -> None:
+        self.data_dir = data_dir
+        self.settings = settings or ZenohSettings()
+        self.keys = P.Keys(self.settings.prefix)
+        self.clock = clock
+        self.timeout = command_timeout
+        self.session = Session.open(data_dir, session)
+        self.registry = Registry(self.keys, on_status=self._on_status, clock=clock)
+        self.z = None
+        self._op_lock = threading.RLock()  # one operator action at a time
+        self._doc_lock = threading.RLock()  # the manifest
+        self._requests: queue.SimpleQueue = queue.SimpleQueue()
+        self._entities: list[Any] = []
+        self._worker: threading.Thread | None = None
+        self._pool = ThreadPoolExecutor(max_workers=32, thread_name_prefix="coord-call")
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def open(self) -> "Coordinator":
+        z = self.z = open_session(self.settings.router_config(), "coordinator")
+        self._entities = [
+            z.declare_queryable(self.keys.time, self._on_time),
+            z.declare_queryable(self.keys.coord_cmd, self._requests.put),
+            z.declare_subscriber(self.keys.status_any, self.registry.on_status),
+            z.liveliness().declare_subscriber(self.keys.clients_any, self.registry.on_liveliness, history=True),
+        ]
+        self._worker = threading.Thread(target=self._serve_requests, name="coord-cmd", daemon=True)
+        self._worker.start()
+        log.info("coordinator up: session %s, listening on %s", self.session.name,
+                 ", ".join(self.settings.listen or [P.DEFAULT_LISTEN]))
+        return self
+
+    def close(self) -> None:
+        if self.z is None:
+            return
+        self._requests.put(None)
+        if self._worker is not None:
+            self._worker.join(timeout=10)
+        for e in self._entities:
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self.z.close()
+        self.z = None
+
+    def __enter__(self) -> "Coordinator":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- time service and operator command queue ---------------------------------------
+    def _on_time(self, query) -> None:
+        t2 = self.clock()
+        try:
+            P.decode(query.payload.to_bytes() if query.payload is not None else b"", ops=("time",))
+        except P.ProtocolError as exc:
+            query.reply_err(P.error(str(exc)))
+            return
+        query.reply(query.key_expr, P.encode({"ok": True, "t2": t2, "t3": self.clock()}))
+
+    def _serve_requests(self) -> None:
+        # Operator commands call clients and wait; they run here, not in Zenoh's callback threads.
+        while True:
+            q = self._requests.get()
+            if q is None:
+                return
+            with q:
+                P.serve(q, self._operator, P.COORD_OPS, log)
+
+    def _operator(self, msg: dict[str, Any]) -> bytes:
+        op = msg["op"]
+        if op == "status":
+            return P.ok(**self.status())
+        if op == "run_start":
+            name = msg.get("name") or ""
+            at_s = _seconds(msg.get("at_s", 0.5))
+            clients = msg.get("clients")
+            if clients is not None:
+                if not isinstance(clients, list) or len(clients) > 1000:
+                    raise P.ProtocolError("clients must be a list of client ids")
+                clients = [P.check_name(c, "client id") for c in clients]
+            return P.ok(**self.run_start(name=name, at_s=at_s, clients=clients))
+        if op == "run_stop":
+            return P.ok(**self.run_stop(at_s=_seconds(msg.get("at_s", 0.5))))
+        if op == "note":
+            return P.ok(**self.note(P.check_text(msg.get("text"), "note")))
+        return P.ok(**self.collect())
+
+    # -- registry events ------------------------------------------------------------------
+    def _on_status(self, cid: str, status: dict[str, Any]) -> None:
+        with self._doc_lock:
+            changed = self.session.see_client(cid, status)
+            run = status.get("run")
+            if run is not None and status.get("state") in ACTIVE:
+                changed |= self._adopt(cid, run)
+            if changed:
+                self._save()
+
+    def _adopt(self, cid: str, run: dict[str, Any]) -> bool:
+        """A client records a run this coordinator did not start (it was restarted): take it over."""
+        sess, number = run["session"], run["run"]
+        if sess != self.session.name:
+            if self.session.runs or self._busy():
+                return False
+            log.warning("adopting session %s from client %s", sess, cid)
+            self.session = Session.open(self.data_dir, sess)
+        if not self.session.has_run(number):
+            if self.session.current_run() is not None:
+                return False
+            log.warning("adopting run %d of session %s from client %s", number, sess, cid)
+            r = self.session.new_run(number, run.get("name", ""))
+            r["state"] = "running"
+            r["adopted"] = True
+            r["scheduled_start_ns"] = run.get("start_ns")
+        r = self.session.run(number)
+        if r["state"] not in ("prepared", "running"):
+            return False
+        if cid in r["clients"]:
+            return False
+        r["clients"][cid] = {"prepared": True, "adopted": True}
+        return True
+
+    def _busy(self) -> bool:
+        return self.session.current_run() is not None
+
+    def _save(self) -> None:
+        try:
+            self.session.save()
+        except HandleError as exc:
+            log.error("%s", exc)
+
+    # -- operator API ---------------------------------------------------------------------
+    def wait_for_clients(self, ids: list[str], timeout: float = 10.0, *, with_status: bool = True) -> bool:
+        """Block until every client in ``ids`` is connected (and has sent a status)."""
+        def ready(clients):
+            return all(c in clients and clients[c].alive and (clients[c].status or not with_status) for c in ids)
+        return self.registry.wait(ready, timeout)
+
+    def status(self) -> dict[str, Any]:
+        """Session, current run and every client's state."""
+        with self._doc_lock:
+            run = self.session.current_run()
+            return {"session": self.session.name, "data_dir": self.data_dir, "t_ns": self.clock(),
+                    "run": run, "runs": len(self.session.runs), "clients": self.registry.snapshot()}
+
+    def run_start(self, name: str = "", at_s: float = 0.5, clients: list[str] | None = None) -> dict[str, Any]:
+        """Prepare every (or the given) connected client, then start them all at now + ``at_s``."""
+        if name:
+            P.check_name(name, "run name")
+        with self._op_lock:
+            with self._doc_lock:
+                cur = self.session.current_run()
+                if cur is not None:
+                    raise CoordinatorError(f"run {cur['number']} is still {cur['state']}; stop it first")
+                ids = self._targets(clients)
+                number = self.session.next_number()
+                run = self.session.new_run(number, name)
+                self._save()
+            prep = self._fan_out(ids, "prepare", session=self.session.name, run=number, name=name)
+            ready = [c for c in ids if prep[c]["ok"]]
+            at_ns = self.clock() + int(at_s * 1e9)
+            started = self._fan_out(ready, "start", session=self.session.name, run=number, at_ns=at_ns) if ready else {}
+            with self._doc_lock:
+                for c in ids:
+                    res = started.get(c, prep[c])
+                    run["clients"][c] = {"prepared": prep[c]["ok"], "started": c in started and started[c]["ok"],
+                                         "error": res.get("error", "")}
+                ok_ids = [c for c in ready if started[c]["ok"]]
+                run["state"] = "running" if ok_ids else "failed"
+                run["scheduled_start_ns"] = at_ns if ok_ids else None
+                self._save()
+            if not ok_ids:
+                self._fan_out(ready, "abort", reason="run failed to start")
+            log.info("run %d %s: start at %d on %s", number, name, at_ns, ", ".join(ok_ids) or "no client")
+            return {"session": self.session.name, "run": number, "name": name, "state": run["state"],
+                    "at_ns": at_ns, "clients": {c: started.get(c, prep[c]) for c in ids}}
+
+    def run_stop(self, at_s: float = 0.5, timeout: float | None = None) -> dict[str, Any]:
+        """Stop the current run at now + ``at_s`` on every client; wait for their files to close."""
+        with self._op_lock:
+            with self._doc_lock:
+                run = self.session.current_run()
+                if run is None:
+                    raise CoordinatorError(f"no run is in progress in session {self.session.name}")
+                number, sess = run["number"], self.session.name
+                ids = sorted(set(run["clients"]) | set(self._recording(sess, number)))
+            at_ns = self.clock() + int(at_s * 1e9)
+            res = self._fan_out(ids, "stop", session=sess, run=number, at_ns=at_ns)
+            wait = at_s + 5.0 if timeout is None else timeout
+            closed = self._wait_closed([c for c in ids if res[c]["ok"]], sess, number, wait)
+            with self._doc_lock:
+                run["scheduled_stop_ns"] = at_ns
+                for c in ids:
+                    entry = run["clients"].setdefault(c, {})
+                    entry.update(self._client_result(c, res[c], closed.get(c)))
+                self._actual_times(run)
+                run["state"] = "stopped"
+                self._save()
+            log.info("run %d stopped at %d", number, at_ns)
+            return {"session": sess, "run": number, "at_ns": at_ns, "clients": {c: run["clients"][c] for c in ids}}
+
+    def note(self, text: str) -> dict[str, Any]:
+        """Annotate the current run (or the session when no run is in progress)."""
+        P.check_text(text, "note")
+        with self._doc_lock:
+            run = self.session.current_run() or (self.session.runs[-1] if self.session.runs else None)
+            entry = self.session.note(text, run)
+            self._save()
+        return {"session": self.session.name, "run": run["number"] if run else None, **entry}
+
+    def collect(self, clients: list[str] | None = None, timeout: float | None = None) -> dict[str, Any]:
+        """Pull every finished file of the session from each connected client (SHA-256 verified)."""
+        with self._op_lock:
+            ids = clients or self.registry.alive()
+            out = {}
+            for c in ids:
+                try:
+                    out[c] = collect_client(self.z, self.keys, c, self.session.name, self.data_dir,
+                                            timeout=timeout or self.timeout)
+                except HandleError as exc:
+                    out[c] = {"ok": False, "error": str(exc), "files": []}
+            with self._doc_lock:
+                self.session.doc.setdefault("collected", {}).update(
+                    {c: {"t_ns": self.clock(), "ok": r["ok"], "files": [f["path"] for f in r["files"]
+                                                                           if f["status"] in ("copied", "present")]}
+                     for c, r in out.items()})
+                self._save()
+            return {"session": self.session.name, "clients": out}
+
+    def call(self, cid: str, op: str, **fields: Any) -> dict[str, Any]:
+        """Send one command to a client and return its reply (raises on error)."""
+        return P.call(self.z, self.keys.client_cmd(cid), op, timeout=self.timeout, **fields)
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _targets(self, clients: list[str] | None) -> list[str]:
+        alive = self.registry.alive()
+        if clients:
+            missing = [c for c in clients if c not in alive]
+            if missing:
+                raise CoordinatorError(f"not connected: {', '.join(missing)}")
+            return list(clients)
+        if not alive:
+            raise CoordinatorError("no clients are connected")
+        return alive
+
+    def _fan_out(self, ids: list[str], op: str, **fields: Any) -> dict[str, dict[str, Any]]:
+        def one(c):
+            try:
+                return {"ok": True, **self.call(c, op, **fields)}
+            except HandleError as exc:
+                return {"ok": False, "error": str(exc)}
+        return dict(zip(ids, self._pool.map(one, ids)))
+
+    def _recording(self, sess: str, number: int) -> list[str]:
+        out = []
+        for c, e in self.registry.snapshot().items():
+            run = (e["status"] or {}).get("run")
+            if e["alive"] and run and run.get("session") == sess and run.get("run") == number:
+                out.append(c)
+        return out
+
+    def _wait_closed(self, ids: list[str], sess: str, number: int, timeout: float) -> dict[str, dict]:
+        def done(clients):
+            return all(_closed_run(clients.get(c), sess, number) is not None or not clients[c].alive for c in ids)
+        self.registry.wait(done, timeout)
+        return {c: _closed_run(self.registry.get(c), sess, number) for c in ids}
+
+    def _client_result(self, cid: str, reply: dict, last: dict | None) -> dict[str, Any]:
+        e = self.registry.get(cid)
+        st = (e.status if e else None) or {}
+        out: dict[str, Any] = {"alive": bool(e and e.alive)}
+        if not reply["ok"]:
+            out["error"] = reply.get("error", "")
+        if last is None:
+            out.setdefault("error", "files not reported closed (client lost or still closing)")
+            return out
+        out.update({"closed": last["closed"], "reason": last["reason"], "counts": last["counts"],
+                    "files": last["files"], "dropped": last["dropped"], "parse_errors": last["parse_errors"],
+                    "clock": st.get("clock")})
+        return out
+
+    @staticmethod
+    def _actual_times(run: dict[str, Any]) -> None:
+        """First and last sample of the run on the coordinator clock (client times + offsets)."""
+        firsts, lasts = [], []
+        for entry in run["clients"].values():
+            off = (entry.get("clock") or {}).get("offset_ns") or 0
+            for c in (entry.get("counts") or {}).values():
+                if c.get("first_t_ns") is not None:
+                    firsts.append(c["first_t_ns"] + off)
+                    lasts.append(c["last_t_ns"] + off)
+        run["actual_start_ns"] = min(firsts) if firsts else None
+        run["actual_stop_ns"] = max(lasts) if lasts else None
+
+
+def _closed_run(entry, sess: str, number: int) -> dict | None:
+    st = (entry.status if entry is not None else None) or {}
+    last = st.get("last_run")
+    if last and last.get("session") == sess and last.get("run") == number and not (
+            st.get("run") and st["run"].get("run") == number and st["run"].get("session") == sess):
+        return last
+    return None
+
+
+def _seconds(value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 3600:
+        raise P.ProtocolError(f"at_s must be a number of seconds in [0, 3600], not {value!r}")
+    return float(value)
