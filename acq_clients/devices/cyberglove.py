@@ -108,11 +108,13 @@ class GloveParser:
         for piece in pieces:
             if len(piece) == n and piece[0] in HEADERS:
                 good.append(piece)
-            elif self._is_error(piece):
+            elif len(piece) == 3 and self._is_error(piece):
                 glove_errors.append(piece[-1:])
-            elif len(piece) > n and piece[-n] in HEADERS:
+            elif len(piece) > n and piece[-n] in HEADERS:  # a cut record ran into this one
                 good.append(piece[-n:])
                 self.errors += 1
+            elif self._is_error(piece):
+                glove_errors.append(piece[-1:])
             else:
                 self.errors += 1
         return self._records(good, glove_errors)
@@ -154,8 +156,9 @@ class CyberGlove(Device):
     period with ``T`` (streaming) or the poll rate; ``sensors`` sets the
     sensor count (18 or 22; default: what the glove reports); ``status``
     enables the status byte (stream ``cyberglove/status``); ``timestamp``
-    enables the glove's 5-byte timestamps (``D1``), then used as ``seq``
-    base; ``reply_timeout`` bounds every command.
+    enables the glove's 5-byte timestamps (``D1``; ``last_glove_time``
+    holds the latest); ``reply_timeout`` bounds every command. ``seq`` is
+    the driver's record counter (the glove numbers nothing).
     """
 
     device = "cyberglove"
@@ -181,6 +184,7 @@ class CyberGlove(Device):
         self.want_timestamp = timestamp
         self.reply_timeout = reply_timeout
         self.glove_errors = 0
+        self.last_glove_time = 0
         self._ser = None
         self.parser = GloveParser(22)
         self._count = 0
@@ -354,6 +358,8 @@ class CyberGlove(Device):
         if rec.errors:
             self.glove_errors += len(rec.errors)
             self.stats.last_error = "cyberglove: " + error_message(rec.errors[-1])
+        if self.want_timestamp and len(rec):
+            self.last_glove_time = int(rec.timestamps[-1])
         frames: list[Frame] = []
         joints, status = self.streams[0], self.want_status
         for i in range(len(rec)):

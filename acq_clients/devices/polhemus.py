@@ -283,11 +283,22 @@ class AsciiParser:
             row = self._data_line(line)
             if row is None:
                 self.errors += 1
-                continue
+                line, row = self._recover(line)
+                if row is None:
+                    continue
             station.append(int(line[:2]))
             error.append(line[2])
             rows.append(row)
         return self._decode(rows, station, error, replies)
+
+    def _recover(self, line: bytes) -> tuple[bytes, np.ndarray | None]:
+        """A whole data line at the end of a broken one (a cut line ran into the next)."""
+        for j in range(1, len(line) - 3):
+            if line[j : j + 2].isdigit():
+                row = self._data_line(line[j:])
+                if row is not None:
+                    return line[j:], row
+        return line, None
 
     def _data_line(self, line: bytes) -> np.ndarray | None:
         if len(line) < 4 or not line[:2].strip().isdigit() or not 1 <= int(line[:2]) <= MAX_STATIONS_WIRE:

@@ -1,0 +1,357 @@
+"""CyberGlove II: the real driver against the glove simulator over real pseudo-terminals,
+and property tests of the record parser."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+import serial
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from acq_clients.devices import DeviceReplyError, DeviceState, DeviceTimeout
+from acq_clients.devices.cyberglove import (
+    CyberGlove,
+    GloveParser,
+    counters_rate,
+    decode_timestamps,
+    encode_timestamp,
+    rate_counters,
+)
+from replay.pty import PtyLink
+from replay.sim_cyberglove import CyberGloveSimulator
+
+
+@pytest.fixture
+def sims():
+    started: list[CyberGloveSimulator] = []
+
+    def make(**options) -> CyberGloveSimulator:
+        sim = CyberGloveSimulator.open(keep_send_times=True, **options)
+        started.append(sim)
+        return sim.start()
+
+    yield make
+    for sim in started:
+        sim.stop()
+
+
+@pytest.fixture
+def devices():
+    opened: list[CyberGlove] = []
+
+    def make(**options) -> CyberGlove:
+        dev = CyberGlove(**options)
+        opened.append(dev)
+        return dev
+
+    yield make
+    for dev in opened:
+        dev.close()
+
+
+def collect(dev: CyberGlove, stream: str, n: int, timeout: float = 10.0) -> list:
+    frames = []
+    deadline = time.monotonic() + timeout
+    while sum(f.stream == stream for f in frames) < n and time.monotonic() < deadline:
+        frames += dev.read(0.1)
+    got = [f for f in frames if f.stream == stream]
+    assert len(got) >= n, f"only {len(got)} {stream} frames within {timeout} s"
+    return got
+
+
+def expected(sim: CyberGloveSimulator, stream: str, n: int) -> np.ndarray:
+    """What the simulator's source gave for the first ``n`` records it sent."""
+    return np.concatenate([sim.source.block(stream, np.array([t])) for t in sim.sent_t[:n]])
+
+
+def measured_rate(frames) -> float:
+    t = np.array([f.t_ns for f in frames], dtype=np.float64)
+    return (len(t) - 1) / ((t[-1] - t[0]) * 1e-9)
+
+
+# -- driver against the simulator -------------------------------------------------
+def test_streaming_22_sensors_values_and_rate(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"], rate_hz=150)
+    dev.open()
+    assert sim.rate_hz == pytest.approx(150.0)
+    assert dev.streams == ["cyberglove/joints"]
+    dev.start()
+    frames = collect(dev, "cyberglove/joints", 150)
+    dev.stop()
+    values = np.stack([f.values for f in frames])
+    assert values.shape == (len(frames), 22) and values.dtype == np.uint8
+    np.testing.assert_array_equal(values, expected(sim, "cyberglove/joints", len(frames)))
+    assert [f.seq for f in frames] == list(range(len(frames)))
+    assert dev.stats.dropped == 0 and dev.stats.parse_errors == 0
+    assert measured_rate(frames) == pytest.approx(150.0, rel=0.15)
+
+
+def test_open_queries_go_into_info(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"])
+    dev.open()
+    assert dev.info["sensors"] == "22" and dev.info["max_sensors"] == "22"
+    assert dev.info["connection_status"] == "0x03"
+    assert "CyberGlove II" in dev.info["identity"]
+    queried = {c[:2] for c in sim.commands}
+    assert {b"?S", b"?N", b"?G", b"?i"} <= queried
+
+
+def test_18_sensor_glove_records_joints18(sims, devices):
+    sim = sims(sensors=18)
+    dev = devices(port=sim.driver_config["port"])
+    dev.open()
+    assert dev.streams == ["cyberglove/joints18"]
+    dev.start()
+    frames = collect(dev, "cyberglove/joints18", 20)
+    np.testing.assert_array_equal(np.stack([f.values for f in frames]), expected(sim, "cyberglove/joints18", 20))
+
+
+def test_sensor_count_is_set_from_the_driver(sims, devices):
+    sim = sims(sensors=22)
+    dev = devices(port=sim.driver_config["port"], sensors=18)
+    dev.open()
+    assert sim.n_sensors == 18 and dev.streams == ["cyberglove/joints18"]
+
+
+def test_status_byte_and_glove_timestamps(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"], status=True, timestamp=True)
+    dev.open()
+    assert dev.streams == ["cyberglove/joints", "cyberglove/status"]
+    dev.start()
+    joints = collect(dev, "cyberglove/joints", 30)
+    statuses = [f for f in dev.read(0.5) if f.stream == "cyberglove/status"]  # keep reading: status follows joints
+    np.testing.assert_array_equal(np.stack([f.values for f in joints]), expected(sim, "cyberglove/joints", 30))
+    assert sim.flags[b"U"] == 1 and sim.flags[b"D"] == 1
+    assert dev.stats.frames["cyberglove/status"] >= 30
+    assert all(int(f.values[0]) & 0x04 for f in statuses)  # light on (bit 2)
+    assert dev.last_glove_time == pytest.approx(sim.sent_t[dev.stats.frames["cyberglove/joints"] - 1] * 1000, abs=2)
+
+
+def test_poll_mode(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"], mode="poll", rate_hz=50)
+    dev.open()
+    dev.start()
+    frames = collect(dev, "cyberglove/joints", 40)
+    assert not sim.streaming
+    np.testing.assert_array_equal(np.stack([f.values for f in frames]), expected(sim, "cyberglove/joints", 40))
+    assert measured_rate(frames) == pytest.approx(50.0, rel=0.15)
+
+
+def test_stop_then_start_again(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"])
+    dev.open()
+    dev.start()
+    collect(dev, "cyberglove/joints", 10)
+    dev.stop()
+    assert not sim.streaming
+    dev.start()
+    frames = collect(dev, "cyberglove/joints", 10)
+    assert frames[0].seq == 0 and dev.stats.parse_errors == 0
+
+
+# -- error replies ---------------------------------------------------------------
+def test_glove_not_plugged_in_at_open(sims, devices):
+    sim = sims()
+    sim.glove_connected = False
+    dev = devices(port=sim.driver_config["port"])
+    with pytest.raises(DeviceReplyError, match="glove not plugged in"):
+        dev.open()
+
+
+def test_bad_sensor_count_is_refused(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"], sensors=20)
+    with pytest.raises(DeviceReplyError, match=r"number out of range \(en\)"):
+        dev.open()
+
+
+def test_too_fast_rate_is_refused(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"], rate_hz=400)
+    with pytest.raises(DeviceReplyError, match=r"sampling too fast.*\(es\)"):
+        dev.open()
+
+
+def test_unknown_command(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"])
+    dev.open()
+    with pytest.raises(DeviceReplyError, match=r"unknown command \(e\?\)"):
+        dev.command(b"Z", 0)
+    assert dev.command(b"?N", 1) == bytes([22])  # still in step afterwards
+
+
+def test_glove_unplugged_while_streaming(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"])
+    dev.open()
+    dev.start()
+    collect(dev, "cyberglove/joints", 5)
+    sim.glove_connected = False
+    deadline = time.monotonic() + 5
+    while dev.glove_errors == 0 and time.monotonic() < deadline:
+        dev.read(0.1)
+    assert dev.glove_errors > 0
+    assert "glove not plugged in" in dev.stats.last_error
+    assert dev.stats.parse_errors == 0
+
+
+def test_silent_port_times_out():
+    with PtyLink() as link:
+        dev = CyberGlove(port=link.slave_path, reply_timeout=0.3)
+        with pytest.raises(DeviceTimeout, match="no reply"):
+            dev.open()
+
+
+def test_ascii_rate_command(sims):
+    sim = sims()
+    with serial.serial_for_url(sim.driver_config["port"], baudrate=115200, timeout=1) as port:
+        port.write(b"t 2560 1\r")
+        assert port.read_until(b"\x00") == b"t 2560 1\r\x00"
+    assert sim.rate_hz == pytest.approx(45.0)
+
+
+def test_rate_counter_mapping():
+    assert rate_counters(100) == (1152, 1)
+    assert rate_counters(45) == (2560, 1)
+    c1, c2 = rate_counters(1.0)
+    assert c2 > 1 and c1 <= 0xFFFF and counters_rate(c1, c2) == pytest.approx(1.0, rel=1e-3)
+    with pytest.raises(ValueError):
+        rate_counters(0)
+
+
+# -- a port that disappears -----------------------------------------------------
+def test_lost_port_then_reconnect(sims, devices, tmp_path):
+    link = tmp_path / "ttyGLOVE"  # like a udev by-id symlink
+    sim = sims()
+    os.symlink(sim.driver_config["port"], link)
+    dev = devices(port=str(link))
+    dev.retry_interval_s = 0.1
+    dev.open()
+    dev.start()
+    collect(dev, "cyberglove/joints", 10)
+    sim.stop()  # the port vanishes mid-stream
+    deadline = time.monotonic() + 5
+    while dev.state != DeviceState.LOST and time.monotonic() < deadline:
+        dev.read(0.1)
+    assert dev.state == DeviceState.LOST
+    assert "went away" in dev.stats.last_error
+    assert dev.read(0.05) == []  # nothing to reopen yet: stays LOST
+    assert dev.state == DeviceState.LOST
+    sim2 = sims()
+    tmp = tmp_path / "new"
+    os.symlink(sim2.driver_config["port"], tmp)
+    os.replace(tmp, link)
+    frames = collect(dev, "cyberglove/joints", 10)
+    assert dev.state == DeviceState.STREAMING and dev.stats.reconnects == 1
+    np.testing.assert_array_equal(frames[-1].values, expected(sim2, "cyberglove/joints", 10)[-1])
+
+
+# -- parser properties -------------------------------------------------------------
+def record(values: bytes, header: bytes = b"S", status: int | None = None) -> bytes:
+    return header + values + (bytes([status]) if status is not None else b"") + b"\x00"
+
+
+sensor_rows = st.lists(st.binary(min_size=22, max_size=22).map(lambda b: bytes(max(1, min(254, x)) for x in b)),
+                       min_size=1, max_size=12)
+
+
+def decode_all(parser: GloveParser, data: bytes, chunks: list[int] | None = None) -> list[bytes]:
+    out: list[bytes] = []
+    pieces = [data]
+    if chunks:
+        pieces, pos = [], 0
+        for c in chunks:
+            pieces.append(data[pos : pos + c])
+            pos += c
+        pieces.append(data[pos:])
+    for p in pieces:
+        out += [r.tobytes() for r in parser.feed(p).sensors]
+    return out
+
+
+def is_subsequence(small: list, big: list) -> bool:
+    it = iter(big)
+    return all(any(x == y for y in it) for x in small)
+
+
+@given(st.binary(max_size=2000))
+def test_parser_survives_random_bytes(data):
+    parser = GloveParser(22, status=True)
+    rec = parser.feed(data)
+    assert rec.sensors.shape[1] == 22 and len(rec.status) == len(rec)
+    assert (rec.sensors != 0).all()
+
+
+@given(sensor_rows, st.lists(st.binary(max_size=60), min_size=1, max_size=12))
+def test_valid_records_around_garbage_are_decoded(rows, garbage):
+    stream = b"".join(g + record(r) for r, g in zip(rows, garbage * len(rows)))
+    parser = GloveParser(22)
+    got = decode_all(parser, stream)
+    assert is_subsequence(rows, got)
+
+
+@given(sensor_rows, st.lists(st.integers(1, 50), max_size=20))
+def test_chunking_does_not_matter(rows, chunks):
+    stream = b"".join(record(r) for r in rows)
+    assert decode_all(GloveParser(22), stream, chunks) == rows
+
+
+@given(sensor_rows, st.integers(0, 11), st.integers(1, 22))
+def test_truncated_record_is_counted_and_neighbours_survive(rows, which, cut):
+    which %= len(rows)
+    recs = [record(r) for r in rows]
+    recs[which] = recs[which][: len(recs[which]) - cut]  # loses its NUL and maybe sensor bytes
+    parser = GloveParser(22)
+    got = decode_all(parser, b"".join(recs))
+    assert got == rows[:which] + rows[which + 1 :]
+    assert parser.errors == (1 if which < len(rows) - 1 else 0)  # the last one is still waiting
+
+
+@given(sensor_rows, st.integers(0, 11), st.integers(1, 22))
+def test_zero_inside_a_record_breaks_only_that_record(rows, which, pos):
+    which %= len(rows)
+    recs = [record(r) for r in rows]
+    broken = bytearray(recs[which])
+    broken[pos] = 0
+    recs[which] = bytes(broken)
+    parser = GloveParser(22)
+    got = decode_all(parser, b"".join(recs))
+    assert got == rows[:which] + rows[which + 1 :]
+    assert parser.errors >= 1
+
+
+def test_error_records_and_counts():
+    parser = GloveParser(22)
+    good = bytes(range(1, 23))
+    rec = parser.feed(b"junk\x00" + record(good) + b"Seg\x00" + b"S" + good + b"ey\x00")
+    assert [r.tobytes() for r in rec.sensors] == [good]
+    assert rec.errors == [b"g", b"y"] and parser.errors == 1
+
+
+def test_status_and_timestamp_layout():
+    parser = GloveParser(18, status=True, timestamp=True)
+    vals = bytes(range(10, 28))
+    data = b"G" + vals + encode_timestamp(123456789) + bytes([0x05]) + b"\x00"
+    rec = parser.feed(data)
+    assert rec.sensors[0].tobytes() == vals and rec.status.tolist() == [5]
+    assert rec.timestamps.tolist() == [123456789]
+    assert 0 not in encode_timestamp(0)
+    assert decode_timestamps(np.frombuffer(encode_timestamp(2**34), np.uint8)[None]).tolist() == [2**34]
+
+
+@settings(max_examples=50)
+@given(st.binary(min_size=1, max_size=300))
+def test_runaway_garbage_without_nul_is_dropped(data):
+    parser = GloveParser(22)
+    parser.feed(data.replace(b"\x00", b"\x01") * 2)
+    assert len(parser._buf) <= 4 * parser.record_len
