@@ -1,0 +1,229 @@
+"""The Grip driver against the bridge server (synthetic SDK backend) through a real pseudo-terminal."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from acq_clients.devices import DeviceOpenError, DeviceReplyError, DeviceState, driver_class
+from acq_clients.devices.framing import FrameDecoder
+from acq_clients.devices.tekscan import TekscanGrip
+from acq_clients.devices.tekscan_bridge import TEKSCAN_FORMAT, BridgeError, BridgeServer
+from replay.sim_base import SerialLink
+from replay.pty import PtyLink
+from replay.signals import SignalSource, sample_times
+from replay.sim_tekscan import BLOCK, SyntheticBackend, TekscanBridgeSimulator
+from replay.simulators import open_simulator
+
+STREAM = "tekscan/pressure"
+
+
+@pytest.fixture
+def sims():
+    started: list[TekscanBridgeSimulator] = []
+
+    def make(**options) -> TekscanBridgeSimulator:
+        sim = TekscanBridgeSimulator.open(**options).start()
+        started.append(sim)
+        return sim
+
+    yield make
+    for sim in started:
+        sim.stop()
+
+
+@pytest.fixture
+def devices():
+    opened: list[TekscanGrip] = []
+
+    def make(**config) -> TekscanGrip:
+        dev = TekscanGrip(**config)
+        opened.append(dev)
+        dev.open()
+        return dev
+
+    yield make
+    for dev in opened:
+        dev.close()
+
+
+def read_until(dev, done, timeout: float = 10.0) -> list:
+    """Read frames until ``done(frames)`` or the timeout."""
+    frames: list = []
+    deadline = time.monotonic() + timeout
+    while not done(frames) and time.monotonic() < deadline:
+        frames += dev.read(0.1)
+    return frames
+
+
+def expected_values(source: SignalSource, rate_hz: float, seqs: list[int]) -> np.ndarray:
+    """What the source gives for sample ``seq`` of the bridge's fixed-rate schedule."""
+    blocks: dict[int, np.ndarray] = {}
+    out = []
+    for s in seqs:
+        start = s - s % BLOCK
+        if start not in blocks:
+            blocks[start] = source.block(STREAM, sample_times(rate_hz, start, BLOCK))
+        out.append(blocks[start][s - start])
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("rate_hz", [500.0, 850.0])
+def test_values_equal_the_source_at_rate_without_drops(sims, devices, rate_hz):
+    sim = sims(rate_hz=rate_hz, source=SignalSource("tekscan", seed=3))
+    dev = devices(rate_hz=rate_hz, **sim.driver_config)
+    dev.start()
+    n = int(rate_hz * 1.5)
+    t0 = time.monotonic()
+    frames = read_until(dev, lambda f: len(f) >= n)
+    wall = time.monotonic() - t0
+    dev.stop()
+    assert len(frames) >= n
+    seqs = [f.seq for f in frames]
+    assert seqs == list(range(len(frames)))
+    assert dev.stats.dropped == 0 and dev.stats.parse_errors == 0
+    actual_rate = 1e6 / round(1e6 / rate_hz)
+    got = np.stack([f.values for f in frames])
+    assert got.dtype == np.uint8 and got.shape == (len(frames), 361)
+    np.testing.assert_array_equal(got, expected_values(SignalSource("tekscan", seed=3), actual_rate, seqs))
+    assert got.max() > 100  # the grasp cycle really presses
+    # end to end rate: frames over the time they took to arrive (loose: a shared machine)
+    assert len(frames) / wall == pytest.approx(actual_rate, rel=0.15)
+    t = np.array([f.t_ns for f in frames])
+    assert np.all(np.diff(t) > 0)
+
+
+def test_identity_and_settings_reach_the_sdk_backend(sims, devices):
+    sim = sims(rate_hz=200)
+    dev = devices(rate_hz=100, sensitivity=7, equilibration="grip.equ", calibration="grip.cal", **sim.driver_config)
+    assert dev.info["sensor"] == "grip0" and dev.info["serial"] == "SIM-GRIP-0001"
+    assert dev.info["elements"] == "361" and dev.info["period_us"] == "10000"
+    assert dev.info["sensitivity"] == "7"
+    assert dev.info["equilibration"] == "grip.equ" and dev.info["calibration"] == "grip.cal"
+    assert sim.backend.period_us == 10000 and sim.backend.sensitivity == 7
+    assert sim.backend.files == {"equilibration": "grip.equ", "calibration": "grip.cal"}
+    assert sim.backend.initialized and sim.backend.claimed == ("grip0", "")
+    assert dev.describe()["sensitivity"] == 7
+
+
+def test_commands_and_bad_commands(sims, devices):
+    sim = sims()
+    dev = devices(**sim.driver_config)
+    assert dev.command("SENSORS") == "ids=grip0"
+    assert dev.command("RATE 850") == "period_us=1176 rate_hz=850.34"
+    assert dev.command("PERIOD 2000") == "2000"
+    for line, message in [
+        ("FROB", "unknown command"),
+        ("SENS 41", "bad value: sensitivity must be 1..40, not 41"),
+        ("SENS", "bad value"),
+        ("PERIOD 100", "bad value: period must be 1176..1000000 us, not 100"),
+        ("RATE fast", "bad value"),
+        ("RATE -3", "bad value: rate must be positive"),
+        ("EQU grip.txt", "grip.txt: not a .equ equilibration file"),
+    ]:
+        with pytest.raises(DeviceReplyError, match=message):
+            dev.command(line)
+    assert sim.period_us == 2000  # refused commands changed nothing
+    decoded = FrameDecoder(TEKSCAN_FORMAT).feed(sim.answer(None))
+    assert decoded[0].text == "? line too long"
+
+
+def test_a_skipped_sequence_number_counts_as_dropped(sims, devices):
+    sim = sims(rate_hz=500, skip_seqs=(5, 6, 40))
+    dev = devices(rate_hz=500, **sim.driver_config)
+    dev.start()
+    frames = read_until(dev, lambda f: f and f[-1].seq >= 60)
+    seqs = [f.seq for f in frames]
+    assert 5 not in seqs and 6 not in seqs and 40 not in seqs
+    assert seqs[:6] == [0, 1, 2, 3, 4, 7]
+    assert dev.stats.dropped == 3
+
+
+def test_sequence_numbers_unwrap_past_16_bits(sims, devices):
+    sim = sims(rate_hz=850)
+    dev = devices(rate_hz=850, **sim.driver_config)
+    dev.start()
+    first = read_until(dev, lambda f: len(f) >= 5)
+    sim.seq += 65536 - 20 - first[-1].seq  # the bridge's counter is about to wrap
+    frames = read_until(dev, lambda f: f and f[-1].seq >= 65536 + 10)
+    seqs = [f.seq for f in first + frames]
+    assert seqs == sorted(seqs) and seqs[-1] >= 65536 + 10
+    assert 65535 in seqs and 65536 in seqs
+
+
+def test_garbage_on_the_link_is_counted_and_frames_around_it_survive(sims, devices):
+    sim = sims(rate_hz=500)
+    dev = devices(rate_hz=500, **sim.driver_config)
+    dev.start()
+    read_until(dev, lambda f: len(f) >= 10)
+    for _ in range(3):
+        sim.inject(b"\x00\xff\x13" * 50)
+        read_until(dev, lambda f: len(f) >= 5)
+    frames = read_until(dev, lambda f: len(f) >= 10)
+    assert dev.stats.parse_errors == 3
+    assert dev.stats.dropped == 0
+    assert "lost sync" in dev.stats.last_error
+    assert [f.seq for f in frames] == list(range(frames[0].seq, frames[0].seq + len(frames)))
+
+
+def test_disappearing_port_goes_lost_then_reconnects(sims, devices, tmp_path):
+    link = tmp_path / "ttyGRIP"  # like a /dev/serial/by-id symlink
+    first = sims(rate_hz=500)
+    os.symlink(first.link.where, link)
+    dev = devices(rate_hz=500, port=str(link))
+    dev.retry_interval_s = 0.05
+    dev.start()
+    before = read_until(dev, lambda f: len(f) >= 20)
+    first.stop()  # the pty vanishes
+    read_until(dev, lambda f: dev.state == DeviceState.LOST, timeout=5)
+    assert dev.state == DeviceState.LOST
+    assert "port gone" in dev.stats.last_error
+    second = sims(rate_hz=500)
+    os.replace(_symlink(tmp_path, second.link.where), link)
+    after = read_until(dev, lambda f: len(f) >= 20, timeout=10)
+    assert dev.state == DeviceState.STREAMING and dev.stats.reconnects == 1
+    seqs = [f.seq for f in before + after]
+    assert seqs == sorted(set(seqs))  # numbering continues across the reconnect
+    assert second.streaming
+
+
+def _symlink(folder, target: str) -> str:
+    tmp = folder / "next-link"
+    os.symlink(target, tmp)
+    return str(tmp)
+
+
+def test_port_that_does_not_speak_the_bridge_protocol():
+    dev = TekscanGrip(port="loop://", reply_timeout=0.3)
+    with pytest.raises(DeviceOpenError, match="loop:// does not answer like a tekscan"):
+        dev.open()
+    with pytest.raises(DeviceOpenError, match="no port given"):
+        TekscanGrip().open()
+
+
+def test_rate_outside_the_hardware_range():
+    with pytest.raises(DeviceOpenError, match="rate 900"):
+        TekscanGrip(port="loop://", rate_hz=900)
+
+
+def test_bridge_reports_sdk_problems():
+    with PtyLink() as pty:
+        with pytest.raises(BridgeError, match="found no sensor"):
+            BridgeServer(SerialLink(pty=pty), SyntheticBackend(sensors=0))
+        with pytest.raises(BridgeError, match="no sensor 'left'"):
+            BridgeServer(SerialLink(pty=pty), SyntheticBackend(sensors=2), sensor_id="left")
+        server = BridgeServer(SerialLink(pty=pty), SyntheticBackend(sensors=2), sensor_id="grip1", map_file="grip.mp")
+        assert server.identity["serial"] == "SIM-GRIP-0001-1" and server.identity["map"] == "grip.mp"
+
+
+def test_simulator_table_and_driver_table_find_these_classes():
+    sim = open_simulator("tekscan", rate_hz=850, keep_send_times=True)
+    try:
+        assert isinstance(sim, TekscanBridgeSimulator) and sim.period_us == 1176
+        assert set(sim.driver_config) == {"port"}
+    finally:
+        sim.stop()
+    assert driver_class("tekscan") is TekscanGrip
