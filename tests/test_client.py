@@ -1,0 +1,223 @@
+"""The acquisition client runtime against a real coordinator (router on loopback),
+with a real driver reading a simulated CyberGlove on a pseudo-terminal."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from acq_clients.client import AcqClient, ClientOptions
+from acq_clients.clocksync import skewed_clock
+from acq_clients.devices import driver_class
+from acq_server import protocol as P
+from acq_server.coordinator import Coordinator
+from acq_server.zenoh_config import ZenohSettings
+from importers import load
+from replay.simulators import open_simulator
+from tests.support.zenoh_router import router_endpoint, wait_until  # noqa: F401  (fixture)
+
+RATE = 100.0
+PERIOD_NS = int(1e9 / RATE)
+STREAM = "cyberglove/joints"
+
+
+@pytest.fixture
+def coord(tmp_path, router_endpoint):
+    with Coordinator(str(tmp_path / "server"), ZenohSettings(listen=[router_endpoint]), session="s1") as c:
+        yield c
+
+
+@pytest.fixture
+def start_client(tmp_path, router_endpoint):
+    """Start in-process clients (glove simulator on a pty each); all stopped at teardown."""
+    running = []
+
+    def start(cid="glove", clock=None, **opts):
+        sim = open_simulator("cyberglove", rate_hz=RATE).start()
+        kw = {"clock": clock} if clock else {}
+        dev = driver_class("cyberglove")(**sim.driver_config, **kw)
+        options = ClientOptions(cid, str(tmp_path / cid), ZenohSettings(connect=[router_endpoint]),
+                                probe_period_s=1.0, **({"clock": clock} if clock else {}), **opts)
+        client = AcqClient(dev, options)
+        stop = threading.Event()
+        t = threading.Thread(target=client.serve, args=(stop,), name=f"serve-{cid}")
+        t.start()
+        running.append((stop, t, sim))
+        return client
+
+    yield start
+    for stop, t, sim in running:
+        stop.set()
+        t.join(timeout=15)
+        sim.stop()
+        assert not t.is_alive(), "client did not shut down"
+
+
+def _wait_run_closed(coord, cid, run, timeout=10.0):
+    def closed(clients):
+        st = clients[cid].status or {}
+        return (st.get("last_run") or {}).get("run") == run and st.get("run") is None
+    assert coord.registry.wait(closed, timeout), f"{cid} did not close run {run}"
+    return coord.registry.get(cid).status["last_run"]
+
+
+def test_client_registers_and_answers_commands(coord, start_client):
+    start_client("glove")
+    assert coord.wait_for_clients(["glove"], 10)
+    assert coord.registry.wait(lambda c: c["glove"].status.get("device_state") == "open", 10)
+    st = coord.registry.get("glove").status
+    assert st["device"] == "cyberglove" and st["state"] == P.IDLE and STREAM in st["streams"]
+    reply = coord.call("glove", "ping")
+    assert reply["id"] == "glove" and abs(reply["t_ns"] - coord.clock()) < 1e9
+    assert coord.call("glove", "state")["status"]["id"] == "glove"
+
+
+def test_scheduled_cut_both_files_and_clock_records(coord, start_client, tmp_path):
+    client = start_client("glove")
+    assert coord.wait_for_clients(["glove"], 10)
+    res = coord.call("glove", "prepare", session="s1", run=1, name="cut")
+    assert res["files"] == ["run-001/glove.xml", "run-001/glove.mcap"]
+    wait_until(lambda: client.received.get(STREAM, 0) > 20, 10, "samples before the start")
+    start = coord.clock() + int(0.4e9)
+    coord.call("glove", "start", session="s1", run=1, at_ns=start)
+    wait_until(lambda: client.state() == P.RECORDING, 5, "recording state")
+    stop = coord.clock() + int(0.8e9)
+    coord.call("glove", "stop", session="s1", run=1, at_ns=stop)
+    last = _wait_run_closed(coord, "glove", 1)
+    assert last["closed"] == "clean" and last["start_ns"] == start and last["stop_ns"] == stop
+    folder = tmp_path / "glove" / "s1" / "run-001"
+    recs = [load(folder / "glove.xml"), load(folder / "glove.mcap")]
+    for rec in recs:
+        t = rec.streams[STREAM].t_ns
+        assert rec.footer.closed == "clean"
+        assert start <= t[0] < start + PERIOD_NS + 5_000_000, "first sample not at the scheduled start"
+        assert stop - PERIOD_NS - 5_000_000 < t[-1] < stop, "last sample not at the scheduled stop"
+        assert np.all(np.diff(t) > 0)
+        phases = {(c.kind, c.phase) for c in rec.clock}
+        assert {("offset", "prepare"), ("ntp", "prepare"), ("offset", "stop")} <= phases
+        assert rec.header.session_id == "s1" and rec.header.run_id == "run-001" and rec.header.client_id == "glove"
+    np.testing.assert_array_equal(recs[0].streams[STREAM].t_ns, recs[1].streams[STREAM].t_ns)
+    np.testing.assert_array_equal(recs[0].streams[STREAM].values, recs[1].streams[STREAM].values)
+    assert last["counts"][STREAM]["count"] == len(recs[0].streams[STREAM].t_ns)
+
+
+def test_skewed_client_clock_cuts_on_coordinator_time(coord, start_client, tmp_path):
+    offset = 250_000_000  # this client's clock runs 250 ms ahead of the coordinator
+    client = start_client("fast", clock=skewed_clock(offset))
+    assert coord.wait_for_clients(["fast"], 10)
+    assert coord.registry.wait(lambda c: (c["fast"].status or {}).get("clock") is not None, 10)
+    est = coord.registry.get("fast").status["clock"]
+    assert abs(est["offset_ns"] + offset) < 5_000_000  # coordinator minus client
+    coord.call("fast", "prepare", session="s1", run=1)
+    start = coord.clock() + int(0.4e9)
+    stop = start + int(0.6e9)
+    coord.call("fast", "start", session="s1", run=1, at_ns=start)
+    coord.call("fast", "stop", session="s1", run=1, at_ns=stop)
+    _wait_run_closed(coord, "fast", 1)
+    t = load(tmp_path / "fast" / "s1" / "run-001" / "fast.mcap").streams[STREAM].t_ns
+    first_coord, last_coord = t[0] - offset, t[-1] - offset  # back on the coordinator clock
+    assert start - 5_000_000 <= first_coord < start + PERIOD_NS + 5_000_000
+    assert stop - PERIOD_NS - 5_000_000 < last_coord < stop + 5_000_000
+    assert client.estimate is not None and abs(client.estimate.offset_ns + offset) < 5_000_000
+
+
+def test_live_data_and_status_publications(coord, start_client):
+    import zenoh
+
+    client = start_client("glove")
+    assert coord.wait_for_clients(["glove"], 10)
+    got = []
+    ev = threading.Event()
+
+    def on_live(sample):
+        got.append((str(sample.key_expr), sample.payload.to_bytes()))
+        ev.set()
+
+    sub = coord.z.declare_subscriber(coord.keys.live_any("glove"), on_live)
+    try:
+        coord.call("glove", "prepare", session="s1", run=1)
+        assert ev.wait(5), "no live data"
+        key, payload = got[0]
+        assert key == f"handle/clients/glove/live/{STREAM}"
+        msg = __import__("json").loads(payload)
+        assert len(msg["values"]) == 22 and msg["t_ns"] > 0
+        assert coord.registry.wait(lambda c: c["glove"].status["state"] == P.PREPARED, 5)
+        assert coord.registry.wait(lambda c: c["glove"].status["rates"].get(STREAM, 0) > RATE / 2, 5)
+        coord.call("glove", "abort")
+        assert coord.registry.wait(lambda c: c["glove"].status["last_run"]["closed"] == "aborted", 5)
+    finally:
+        sub.undeclare()
+    assert client.state() == P.IDLE
+
+
+@pytest.mark.parametrize(
+    "fields, match",
+    [
+        ({"session": "../../etc", "run": 1}, "path separator"),
+        ({"session": "/abs", "run": 1}, "path separator"),
+        ({"session": "..", "run": 1}, "'..'"),
+        ({"session": "s1", "run": -1}, "out of range"),
+        ({"session": "s1", "run": "1; rm"}, "must be an integer"),
+        ({"session": "s1", "run": 1, "name": "a/b"}, "path separator"),
+        ({"session": "x" * 200, "run": 1}, "at most 64"),
+    ],
+)
+def test_unsafe_prepare_rejected_and_nothing_created(coord, start_client, tmp_path, fields, match):
+    start_client("glove")
+    assert coord.wait_for_clients(["glove"], 10)
+    before = sorted(p for p in (tmp_path).rglob("*") if "server" not in p.parts)
+    with pytest.raises(P.RemoteError, match=match):
+        coord.call("glove", "prepare", **fields)
+    after = sorted(p for p in (tmp_path).rglob("*") if "server" not in p.parts)
+    assert before == after
+    assert coord.call("glove", "state")["status"]["state"] == P.IDLE
+
+
+def test_busy_idempotent_and_never_overwrites(coord, start_client):
+    start_client("glove")
+    assert coord.wait_for_clients(["glove"], 10)
+    coord.call("glove", "prepare", session="s1", run=1)
+    assert coord.call("glove", "prepare", session="s1", run=1)["already"] is True
+    with pytest.raises(P.RemoteError, match="busy with s1 run 1"):
+        coord.call("glove", "prepare", session="s1", run=2)
+    with pytest.raises(P.RemoteError, match="run 7 is not prepared"):
+        coord.call("glove", "start", session="s1", run=7, at_ns=1)
+    now = coord.clock()
+    coord.call("glove", "start", session="s1", run=1, at_ns=now)
+    coord.call("glove", "stop", session="s1", run=1, at_ns=now + int(0.2e9))
+    _wait_run_closed(coord, "glove", 1)
+    assert coord.call("glove", "stop", session="s1", run=1, at_ns=now)["already"] is True
+    with pytest.raises(P.RemoteError, match="already exist.*never overwritten"):
+        coord.call("glove", "prepare", session="s1", run=1)
+
+
+def test_file_service_lists_reads_and_refuses_traversal(coord, start_client, tmp_path):
+    start_client("glove")
+    assert coord.wait_for_clients(["glove"], 10)
+    now = coord.clock()
+    coord.call("glove", "prepare", session="s1", run=1)
+    key = coord.keys.client_files("glove")
+    listing = P.call(coord.z, key, "list", session="s1")["files"]
+    assert [f["complete"] for f in listing] == [False, False]  # still recording: not offered as finished
+    coord.call("glove", "start", session="s1", run=1, at_ns=now)
+    coord.call("glove", "stop", session="s1", run=1, at_ns=now + int(0.3e9))
+    _wait_run_closed(coord, "glove", 1)
+    listing = {f["path"]: f for f in P.call(coord.z, key, "list", session="s1")["files"]}
+    path = tmp_path / "glove" / "s1" / "run-001" / "glove.mcap"
+    data = path.read_bytes()
+    assert listing["run-001/glove.mcap"]["sha256"] == hashlib.sha256(data).hexdigest()
+    chunk, info = P.call(coord.z, key, "read", raw=True, session="s1", path="run-001/glove.mcap", offset=10, size=100)
+    assert chunk == data[10:110] and info["size"] == len(data)
+    (tmp_path / "glove" / "s1" / "run-001" / "other.xml").write_text("not yours")
+    for bad, match in [("../../../etc/passwd", "not of the form"), ("/etc/passwd", "absolute"),
+                       ("run-001/../../x.xml", "not of the form"), ("run-001/other.xml", "not a file of client glove")]:
+        with pytest.raises(P.RemoteError, match=match):
+            P.call(coord.z, key, "read", raw=True, session="s1", path=bad)
+    with pytest.raises(P.RemoteError, match="path separator"):
+        P.call(coord.z, key, "list", session="../glove")
+    with pytest.raises(P.RemoteError, match="out of range"):
+        P.call(coord.z, key, "read", raw=True, session="s1", path="run-001/glove.xml", size=P.MAX_CHUNK_BYTES + 1)
