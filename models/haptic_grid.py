@@ -104,12 +104,19 @@ class HapticGrid:
         return entropy_bits(self.posterior)
 
     def map_index(self) -> np.ndarray:
-        """MAP material index per cell (ny, nx)."""
-        return np.argmax(self.log_post, axis=-1)
+        """MAP material index per cell (ny, nx); -1 where the cell is still uniform."""
+        return map_index(self.posterior)
 
     def extrapolated(self, *, h_floor: float = H_FLOOR) -> np.ndarray:
         """Posterior (ny, nx, M) with every unexplored cell replaced by the entropy-weighted mean of its 8 neighbours."""
         return extrapolate(self.posterior, self.explored, h_floor=h_floor)
+
+
+def map_index(posterior: np.ndarray, *, unknown: int = -1) -> np.ndarray:
+    """argmax over materials per cell, ``unknown`` where all materials are equally likely."""
+    p = np.asarray(posterior, dtype=np.float64)
+    out = np.argmax(p, axis=-1)
+    return np.where(np.ptp(p, axis=-1) <= 1e-12, unknown, out)
 
 
 def extrapolate(posterior: np.ndarray, explored: np.ndarray, *, h_floor: float = H_FLOOR) -> np.ndarray:
