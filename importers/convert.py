@@ -40,8 +40,10 @@ class ConvertResult:
 
 
 @contextmanager
-def progress_bar(path: str, enabled: bool | None, *, unit: str = "B", total: int | None = None):
-    """A tqdm bar on stderr, or ``None``. ``enabled=None``: only for long files on a terminal."""
+def progress_bar(reader, enabled: bool | None):
+    """A tqdm bar on stderr for ``reader``, or ``None``. ``enabled=None``: only for long
+    files on a terminal. Counts bytes when the reader can tell its position, else samples."""
+    path = reader.path
     size = os.path.getsize(path) if os.path.exists(path) else 0
     if enabled is None:
         enabled = size >= PROGRESS_MIN_BYTES and sys.stderr.isatty()
@@ -50,8 +52,9 @@ def progress_bar(path: str, enabled: bool | None, *, unit: str = "B", total: int
         return
     from tqdm import tqdm
 
-    with tqdm(total=total if total is not None else (size if unit == "B" else None), unit=unit,
-              unit_scale=True, file=sys.stderr, desc=os.path.basename(path), leave=False) as bar:
+    by_bytes = callable(getattr(reader, "tell", None))
+    with tqdm(total=size if by_bytes else None, unit="B" if by_bytes else "sample", unit_scale=True,
+              file=sys.stderr, desc=os.path.basename(path), leave=False) as bar:
         yield bar
 
 
@@ -68,8 +71,6 @@ def tracked_blocks(reader, bar) -> Iterator[FrameBlock]:
             else:
                 bar.update(len(block))
         yield block
-    if bar is not None and callable(tell) and bar.total:
-        bar.update(max(0, bar.total - last))
 
 
 def _prepare_output(output: str, fmt: str, force: bool) -> str:
@@ -127,7 +128,7 @@ def _pump(reader, part: str, fmt: str, progress: bool | None) -> ConvertResult:
     result = ConvertResult(part, fmt)
     clocks_done = 0
     try:
-        with progress_bar(reader.path, progress) as bar:
+        with progress_bar(reader, progress) as bar:
             for block in tracked_blocks(reader, bar):
                 clocks_done = _copy_clock(reader, sink, clocks_done)
                 sink.write_block(block)

@@ -75,7 +75,7 @@ def inspect_file(path: str | os.PathLike, *, strict: bool = True, progress: bool
     with formats.open_reader(path, strict=strict) as reader:
         header = reader.header
         stats = {n: StreamSummary(n) for n in header.streams}
-        with progress_bar(path, progress) as bar:
+        with progress_bar(reader, progress) as bar:
             for block in tracked_blocks(reader, bar):
                 stats.setdefault(block.stream, StreamSummary(block.stream)).add(block.t_ns, block.seq)
         footer, clock, problems = reader.footer, list(reader.clock), list(reader.problems)

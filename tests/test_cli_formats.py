@@ -18,7 +18,7 @@ import pytest
 import importers
 from acq_server.cli import main
 from formats.catalog import DEVICES, stream
-from tests.test_importers import garble_middle, reference, synth_file
+from tests.test_importers import DAMAGE_SECONDS, garble_middle, reference, synth_file
 
 FORMATS = ("xml", "mcap")
 
@@ -143,7 +143,8 @@ def test_convert_errors(tmp_path, capsys):
 
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_convert_damaged_file(tmp_path, capsys, fmt):
-    src = synth_file(tmp_path / f"a.{fmt}", "tekscan", seconds=4.0)
+    src = synth_file(tmp_path / f"a.{fmt}", "tekscan", seconds=DAMAGE_SECONDS[fmt])
+    total = int(DAMAGE_SECONDS[fmt] * 500)
     garble_middle(src, fmt)
     dst = tmp_path / "b.mcap" if fmt == "xml" else tmp_path / "b.xml"
     rc, _, err = run(capsys, "convert", src, dst)
@@ -156,14 +157,14 @@ def test_convert_damaged_file(tmp_path, capsys, fmt):
     got = importers.load(dst)  # the converted file is itself intact
     assert got.problems == []
     n = len(got.streams["tekscan/pressure"])
-    assert 1000 < n < 2000
+    assert total // 2 < n < total
     assert "skipped on conversion" in got.footer.reason
 
 
 def test_convert_shows_progress_when_asked(tmp_path, capsys):
     src = synth_file(tmp_path / "a.mcap", "tekscan", seconds=2.0)
     rc, _, err = run(capsys, "convert", src, tmp_path / "b.xml", "--progress")
-    assert rc == 0 and re.search(r"\d+(\.\d+)?[kM]?(B|it|sample)/s|100%", err), err
+    assert rc == 0 and "a.mcap:" in err and re.search(r"sample(s|/s)", err), err
 
 
 # -- inspect ----------------------------------------------------------------------
@@ -200,7 +201,8 @@ def test_inspect_counts_sequence_gaps(tmp_path, capsys):
 
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_inspect_damaged_file(tmp_path, capsys, fmt):
-    src = synth_file(tmp_path / f"a.{fmt}", "tekscan", seconds=4.0)
+    src = synth_file(tmp_path / f"a.{fmt}", "tekscan", seconds=DAMAGE_SECONDS[fmt])
+    total = int(DAMAGE_SECONDS[fmt] * 500)
     garble_middle(src, fmt)
     rc, out, err = run(capsys, "inspect", src)
     assert rc == 1 and out == ""
@@ -208,7 +210,7 @@ def test_inspect_damaged_file(tmp_path, capsys, fmt):
     rc, out, _ = run(capsys, "inspect", src, "--no-strict")
     assert rc == 0 and "damaged part(s) skipped" in out
     r = json.loads(run(capsys, "inspect", src, "--no-strict", "--json")[1])
-    assert r["problems"] and 1000 < r["streams"]["tekscan/pressure"]["samples"] < 2000
+    assert r["problems"] and total // 2 < r["streams"]["tekscan/pressure"]["samples"] < total
 
 
 def test_inspect_cut_file_says_so(tmp_path, capsys):

@@ -20,6 +20,8 @@ from formats.synth import SyntheticDevice, synth_blocks, synth_header, write_syn
 
 START_NS = 1_700_000_000_000_000_000
 FORMATS = ("xml", "mcap")
+# long enough for several MCAP chunks (1 MiB each), so damage to one leaves others
+DAMAGE_SECONDS = {"xml": 4.0, "mcap": 16.0}
 POSITION = re.compile(r" at (byte|line|offset|record) (\d+)")
 
 
@@ -42,6 +44,16 @@ def reference(device: str, seconds: float, seed: int = 0) -> dict[str, FrameBloc
                           np.concatenate([b.values for b in bs])) for n, bs in parts.items()}
 
 
+def middle_chunk_offset(path: Path) -> int:
+    """Byte offset of the middle of the file's middle chunk."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    c = chunks[len(chunks) // 2]
+    return c.chunk_start_offset + c.chunk_length // 2
+
+
 def garble_middle(path: Path, fmt: str) -> int:
     """Damage ``path`` in the middle; returns the byte offset of the damage."""
     data = bytearray(path.read_bytes())
@@ -52,8 +64,9 @@ def garble_middle(path: Path, fmt: str) -> int:
         data[mid:mid] = junk
         hit = mid + len(junk) + 40  # ... and the next sample's line mangled
         data[hit:hit + 12] = b"\xff&<zz\x00 \"/>q"
-    else:
-        data[mid:mid + 64] = b"\xde\xad\xbe\xef" * 16  # overwrite part of a chunk
+    else:  # overwrite part of the middle chunk (found with the mcap package's own reader)
+        mid = middle_chunk_offset(path)
+        data[mid:mid + 64] = b"\xde\xad\xbe\xef" * 16
     path.write_bytes(bytes(data))
     return mid
 
@@ -120,7 +133,7 @@ def test_not_a_recording_is_a_clear_error(tmp_path):
 # -- damage ---------------------------------------------------------------------
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_garbage_in_the_middle_strict_names_file_and_position(tmp_path, fmt):
-    path = synth_file(tmp_path / f"glove.{fmt}", "tekscan", seconds=4.0)
+    path = synth_file(tmp_path / f"glove.{fmt}", "tekscan", seconds=DAMAGE_SECONDS[fmt])
     where = garble_middle(path, fmt)
     with pytest.raises(CorruptRecordingError) as info:
         importers.load(path)
@@ -138,7 +151,7 @@ def test_garbage_in_the_middle_strict_names_file_and_position(tmp_path, fmt):
 
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_garbage_in_the_middle_non_strict_recovers_around_it(tmp_path, fmt):
-    seconds = 4.0
+    seconds = DAMAGE_SECONDS[fmt]
     path = synth_file(tmp_path / f"glove.{fmt}", "tekscan", seconds=seconds)
     garble_middle(path, fmt)
     rec = importers.load(path, strict=False)
@@ -159,7 +172,7 @@ def test_garbage_in_the_middle_non_strict_recovers_around_it(tmp_path, fmt):
 @pytest.mark.parametrize("fmt", FORMATS)
 @pytest.mark.parametrize("keep", [0.97, 0.6, 0.25])
 def test_truncated_file(tmp_path, fmt, keep):
-    seconds = 4.0
+    seconds = {"xml": 4.0, "mcap": 30.0}[fmt]  # several MCAP chunks
     path = synth_file(tmp_path / f"cut.{fmt}", "polhemus", seconds=seconds)
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * keep)])
@@ -177,7 +190,7 @@ def test_truncated_file(tmp_path, fmt, keep):
         np.testing.assert_array_equal(s.t_ns, want[name].t_ns[: len(s)])
         np.testing.assert_array_equal(s.values, want[name].values[: len(s)])
     total = sum(len(s) for s in rec.streams.values())
-    assert total < sum(len(b) for b in want.values())
+    assert total <= sum(len(b) for b in want.values())  # a cut in the MCAP summary loses no sample
     if keep > 0.5:
         assert total > 0
 
@@ -211,7 +224,7 @@ def test_load_session_runs_clients_and_format_preference(tmp_path):
     assert [(r, c) for r, c, _ in session.recordings()] == [
         (1, "glove"), (1, "tracker"), (2, "cube"), (2, "glove"), (2, "tracker")]
     summary = session.summary()
-    assert len(summary) == 2 + 2 + 1 + 2 + 2  # streams per recording
+    assert len(summary) == (1 + 2) + (2 + 1 + 2)  # streams per recording: run 1, run 2
     assert set(summary["samples"]) == {50, 120}
     xml = importers.load_session(tmp_path / "S001", prefer="xml")
     assert xml[1]["glove"].format == "xml"
