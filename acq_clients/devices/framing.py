@@ -28,11 +28,8 @@ import binascii
 import struct
 import time
 from dataclasses import dataclass, field
-from urllib.parse import quote, unquote
-
 from typing import Any, ClassVar
-
-import numpy as np
+from urllib.parse import quote, unquote
 
 from formats.catalog import DEFAULT_STREAMS, stream
 from formats.frames import Frame
