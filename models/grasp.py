@@ -65,11 +65,11 @@ def window_means(
     """
     t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
     vals = np.asarray(values)
-    vals = vals.reshape(len(vals), -1)
     if window_ms <= 0:
         raise ModelError(f"window length must be positive, not {window_ms} ms")
-    if len(t) == 0:
+    if len(t) == 0 or len(vals) == 0:
         raise NotEnoughDataError("the tactile stream has no samples")
+    vals = vals.reshape(len(vals), -1)
     if len(vals) != len(t):
         raise ModelError(f"{len(t)} timestamps but {len(vals)} samples")
     if np.any(np.diff(t) < 0):
