@@ -129,3 +129,77 @@ def procs() -> Iterator[Callable[..., Proc]]:
             p.close()
         except AssertionError:
             pass
+
+
+class Lab:
+    """A coordinator process and client processes (CyberGlove simulators on ptys in this process)."""
+
+    def __init__(self, tmp_path, start: Callable[..., Proc], *, rate_hz: float = 100.0) -> None:
+        self.tmp = tmp_path
+        self.start = start
+        self.rate_hz = rate_hz
+        self.endpoint = endpoint()
+        self.server_dir = str(tmp_path / "server")
+        self.server: Proc | None = None
+        self.clients: dict[str, Proc] = {}
+        self.sims: dict[str, object] = {}
+        self._n = 0
+
+    def start_server(self, *extra: str, session: str | None = "s1") -> Proc:
+        self._n += 1
+        args = ["server", "--listen", self.endpoint, "--data", self.server_dir, *extra]
+        if session:
+            args += ["--session", session]
+        self.server = self.start(args, str(self.tmp / f"server-{self._n}.log"))
+        self.server.wait_log("coordinator ready")
+        return self.server
+
+    def start_client(self, cid: str, *extra: str, env: dict[str, str] | None = None, wait: bool = True,
+                     connect: str | None = None) -> Proc:
+        from replay.simulators import open_simulator
+
+        if cid not in self.sims:
+            self.sims[cid] = open_simulator("cyberglove", rate_hz=self.rate_hz).start()
+        port = self.sims[cid].driver_config["port"]
+        self._n += 1
+        args = ["client", "cyberglove", "--id", cid, "--connect", connect or self.endpoint,
+                "--data", self.client_dir(cid), "--port", port, "--probe-period", "1", *extra]
+        p = self.clients[cid] = self.start(args, str(self.tmp / f"{cid}-{self._n}.log"), env)
+        if wait:
+            p.wait_log("connected, device")
+        return p
+
+    def client_dir(self, cid: str) -> str:
+        return str(self.tmp / f"client-{cid}")
+
+    def close(self) -> None:
+        for p in [*self.clients.values(), self.server]:
+            if p is not None:
+                try:
+                    p.close()
+                except AssertionError:
+                    pass
+        for sim in self.sims.values():
+            sim.stop()
+
+
+@pytest.fixture
+def lab(tmp_path, procs) -> Iterator[Lab]:
+    lab = Lab(tmp_path, procs)
+    try:
+        yield lab
+    finally:
+        lab.close()
+
+
+def handle(*args: str) -> tuple[int, str, str]:
+    """Run a ``handle`` command in this process; return (exit code, stdout, stderr)."""
+    import contextlib
+    import io
+
+    from acq_server.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(list(args))
+    return code, out.getvalue(), err.getvalue()

@@ -1,0 +1,158 @@
+"""The coordinator and operator commands with real processes: a ``handle server``
+router on loopback, ``handle client`` processes reading simulated gloves on ptys,
+and the operator commands (``handle status``, ``run``, ``collect``)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+
+import pytest
+
+from importers import load
+from tests.support.zenoh_router import handle, lab, procs, wait_until  # noqa: F401  (fixtures)
+
+PERIOD_NS = 10_000_000  # 100 Hz
+STREAM = "cyberglove/joints"
+SLACK_NS = 5_000_000  # scheduling/transport jitter allowed on top of one sample period
+
+
+def _status(lab) -> dict:
+    code, out, err = handle("status", "--connect", lab.endpoint, "--json")
+    assert code == 0, err
+    return json.loads(out)
+
+
+def _wait_state(lab, cid, state, timeout=15.0):
+    wait_until(lambda: (_status(lab)["clients"].get(cid) or {}).get("state") == state, timeout, f"{cid} {state}")
+
+
+def _manifest(lab, session="s1") -> dict:
+    with open(os.path.join(lab.server_dir, session, "session.json")) as f:
+        return json.load(f)
+
+
+def _sha(path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def test_registry_and_status_command(lab):
+    lab.start_server()
+    lab.start_client("left")
+    lab.start_client("right")
+    _wait_state(lab, "left", "idle")
+    _wait_state(lab, "right", "idle")
+    code, out, _ = handle("status", "--connect", lab.endpoint)
+    assert code == 0
+    assert "session s1" in out and "no run in progress" in out
+    assert "left" in out and "right" in out and "cyberglove" in out
+    m = _manifest(lab)
+    assert set(m["clients"]) == {"left", "right"} and m["clients"]["left"]["device"] == "cyberglove"
+
+
+def test_two_runs_scheduled_cut_notes_and_manifest(lab):
+    lab.start_server()
+    for cid in ("left", "right"):
+        lab.start_client(cid)
+        _wait_state(lab, cid, "idle")
+    runs = []
+    for name in ("pour", "shake"):
+        code, out, err = handle("run", "start", "--connect", lab.endpoint, "--name", name, "--at", "+0.5s")
+        assert code == 0, out + err
+        assert f"'{name}'" in out and "left" in out and "right" in out
+        _wait_state(lab, "left", "recording")
+        code, out, _ = handle("run", "note", "--connect", lab.endpoint, f"note for {name}")
+        assert code == 0 and "note added to run" in out
+        code, out, err = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.3s")
+        assert code == 0, out + err
+        assert "closed clean" in out
+        runs.append(_manifest(lab)["runs"][-1])
+    m = _manifest(lab)
+    assert [r["number"] for r in m["runs"]] == [1, 2] and [r["name"] for r in m["runs"]] == ["pour", "shake"]
+    for r in m["runs"]:
+        assert r["state"] == "stopped" and r["notes"][0]["text"] == f"note for {r['name']}"
+        start, stop = r["scheduled_start_ns"], r["scheduled_stop_ns"]
+        assert start < r["actual_start_ns"] < start + PERIOD_NS + SLACK_NS
+        assert stop - PERIOD_NS - SLACK_NS < r["actual_stop_ns"] < stop
+        for cid in ("left", "right"):
+            c = r["clients"][cid]
+            assert c["closed"] == "clean" and c["counts"][STREAM]["count"] > 50
+            assert c["clock"]["error_ns"] < 5_000_000
+            for sfx in ("xml", "mcap"):
+                t = load(os.path.join(lab.client_dir(cid), "s1", r["dir"], f"{cid}.{sfx}")).streams[STREAM].t_ns
+                assert start <= t[0] < start + PERIOD_NS + SLACK_NS, f"{cid}.{sfx} starts late"
+                assert stop - PERIOD_NS - SLACK_NS < t[-1] < stop, f"{cid}.{sfx} stops early"
+    code, out, _ = handle("run", "stop", "--connect", lab.endpoint)
+    assert code == 1  # nothing to stop
+    code, _, err = handle("run", "stop", "--connect", lab.endpoint)
+    assert "no run is in progress" in err
+
+
+def test_collect_verifies_resumes_and_never_overwrites(lab):
+    lab.start_server()
+    lab.start_client("left")
+    _wait_state(lab, "left", "idle")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.2s")[0] == 0
+    assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.8s")[0] == 0
+    src = os.path.join(lab.client_dir("left"), "s1", "run-001")
+    dst = os.path.join(lab.server_dir, "s1", "run-001")
+    # an earlier, interrupted transfer of the MCAP file: resumed, not restarted
+    os.makedirs(dst, exist_ok=True)
+    with open(os.path.join(src, "left.mcap"), "rb") as f:
+        head = f.read(1000)
+    with open(os.path.join(dst, "left.mcap.part"), "wb") as f:
+        f.write(head)
+    code, out, err = handle("collect", "--connect", lab.endpoint)
+    assert code == 0, out + err
+    assert out.count("copied") == 2
+    for sfx in ("xml", "mcap"):
+        assert _sha(os.path.join(dst, f"left.{sfx}")) == _sha(os.path.join(src, f"left.{sfx}"))
+    assert not os.path.exists(os.path.join(dst, "left.mcap.part"))
+    assert load(os.path.join(dst, "left.xml")).footer.closed == "clean"
+    # again: already there
+    code, out, _ = handle("collect", "--connect", lab.endpoint)
+    assert code == 0 and out.count("present") == 2
+    # a different file in the way is never overwritten
+    with open(os.path.join(dst, "left.xml"), "ab") as f:
+        f.write(b"<!-- edited -->")
+    edited = _sha(os.path.join(dst, "left.xml"))
+    code, out, _ = handle("collect", "--connect", lab.endpoint)
+    assert code == 1 and "different content; not overwritten" in out
+    assert _sha(os.path.join(dst, "left.xml")) == edited
+    assert _manifest(lab)["collected"]["left"]["ok"] is False
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--name", "../../etc"], "path separator"),
+        (["--name", ".."], "'..'"),
+        (["--name", "a b"], "unsafe characters"),
+        (["--name", "x" * 100], "at most 64"),
+        (["--client", "../x"], "path separator"),
+        (["--client", "ghost"], "not connected: ghost"),
+        (["--at", "soon"], "give a delay"),
+    ],
+)
+def test_unsafe_run_requests_rejected_nothing_changed(lab, args, match):
+    lab.start_server()
+    lab.start_client("left")
+    _wait_state(lab, "left", "idle")
+    before = _manifest(lab)
+    code, out, err = handle("run", "start", "--connect", lab.endpoint, *args)
+    assert code == 1 and match in err
+    assert _manifest(lab)["runs"] == before["runs"]
+    assert not os.path.exists(os.path.join(lab.client_dir("left"), "s1"))
+    assert _status(lab)["clients"]["left"]["state"] == "idle"
+
+
+def test_bad_note_and_no_coordinator_errors(lab, tmp_path):
+    lab.start_server()
+    code, _, err = handle("run", "note", "--connect", lab.endpoint, "bell\x07")
+    assert code == 1 and "control characters" in err
+    code, _, err = handle("run", "start", "--connect", lab.endpoint)
+    assert code == 1 and "no clients are connected" in err
+    code, _, err = handle("status", "--connect", "tcp/127.0.0.1:9", "--timeout", "1")
+    assert code == 1 and "cannot reach the coordinator at tcp/127.0.0.1:9" in err
