@@ -301,9 +301,6 @@ class XmlReader(RecordingReader):
             return
         m = _SAMPLE.match(line)
         if m is None:
-            if not line.endswith(b"\n"):
-                self._cut = True  # the cut last line of a truncated file; reported at the end
-                return
             self._bad(lineno, "not a sample, clock record or footer", line)
             return
         attrs = {k: (v1 if v1 or not v2 else v2) for k, v1, v2 in _ATTR.findall(m.group(1))}
@@ -386,6 +383,9 @@ class XmlReader(RecordingReader):
 
     # -- problems ---------------------------------------------------------------
     def _bad(self, lineno: int, reason: str, line: bytes) -> None:
+        if line and not line.endswith(b"\n"):
+            self._cut = True  # the cut last line of a truncated file: reported as truncation
+            return
         if self.strict:
             snippet = f": {line[:_SNIPPET]!r}" if line else ""
             raise CorruptRecordingError(f"{reason}{snippet}", path=self.path, position=lineno, where="line")
