@@ -100,9 +100,13 @@ def stream_blocks(draw):
     spec = stream(name)
     sizes = draw(st.lists(st.integers(1, 6), min_size=1, max_size=4))
     blocks = []
+    next_seq = draw(st.integers(0, 2**32 - 1))
     for n in sizes:
         t = draw(hnp.arrays(np.int64, n, elements=st.integers(0, 2**62)))
-        seq = draw(hnp.arrays(np.int64, n, elements=st.integers(0, 2**40)))
+        # counters count up, with gaps for drops (past 2**32: test_large_sequence_numbers_are_not_wrapped)
+        steps = draw(hnp.arrays(np.int64, n, elements=st.integers(0, 1000)))
+        seq = next_seq + np.cumsum(steps)
+        next_seq = int(seq[-1])
         values = draw(hnp.arrays(spec.dtype, (n, *spec.shape), elements=_elements(spec.dtype)))
         blocks.append(FrameBlock(name, t, seq, values))
     return name, blocks
@@ -131,6 +135,21 @@ def test_round_trip_of_generated_frames(case):
         assert s.values.dtype == spec.dtype
         assert rec.clock[0].offset_ns == -5
     assert_same_recording(recs[0], recs[2])
+
+
+@pytest.mark.parametrize("fmt", ["xml", "mcap"])
+def test_large_sequence_numbers_are_not_wrapped(tmp_path, fmt):
+    """``seq`` is int64: a counter past 2**32 counting past 2**32 must come back as written, or be refused loudly."""
+    header = Header(device="cyberglove", streams=["cyberglove/joints"], created_ns=START_NS)
+    seq = np.array([2**32 - 2, 2**32 - 1, 2**32, 2**32 + 5])  # a long run past the 32-bit wrap
+    path = tmp_path / f"big.{fmt}"
+    try:
+        with formats.open_writer(path, header) as w:
+            w.write_block(FrameBlock("cyberglove/joints", START_NS + seq, seq, np.ones((4, 22), np.uint8)))
+    except formats.FormatError as exc:
+        assert "seq" in str(exc) or "sequence" in str(exc)
+        return
+    np.testing.assert_array_equal(importers.load(path).streams["cyberglove/joints"].seq, seq)
 
 
 # -- independent tools --------------------------------------------------------------
