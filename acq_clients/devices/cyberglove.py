@@ -367,7 +367,7 @@ class CyberGlove(Device):
             self._count += 1
             frames.append(self.frame(joints, t_ns, seq, rec.sensors[i].copy()))
             if status:
-                frames.append(self.frame("cyberglove/status", t_ns, seq, rec.status[i : i + 1].copy()))
+                frames.append(Frame("cyberglove/status", t_ns, seq, rec.status[i : i + 1].copy()))
         return frames
 
 

@@ -210,10 +210,14 @@ class BinaryParser:
             if end > len(buf):
                 pos = i
                 break
-            if len(buf) >= end + 2 and buf[end : end + 2] != SYNC:
-                j = self._inner_header(buf, i + 2, end)
-                if j is not None:
-                    self.errors += 1  # cut short: the next record starts inside it
+            after = buf[end : end + 2]
+            if after != SYNC:
+                j = self._inner_header(buf, i + 2, end + 1)
+                if j is not None:  # a header inside: cut short, or a coincidence in the payload
+                    if len(after) < 2:
+                        pos = i  # decide when the next bytes show whether a record follows
+                        break
+                    self.errors += 1
                     pos = j
                     continue
             body = buf[i + HEADER.size : end]
@@ -301,8 +305,10 @@ class AsciiParser:
         return line, None
 
     def _data_line(self, line: bytes) -> np.ndarray | None:
-        if len(line) < 4 or not line[:2].strip().isdigit() or not 1 <= int(line[:2]) <= MAX_STATIONS_WIRE:
+        if len(line) < 4 or not line[:2].isdigit() or not 1 <= int(line[:2]) <= MAX_STATIONS_WIRE:
             return None
+        if not (line[2:3].isspace() or line[2:3].isalpha()) or line[3:4] != b" ":
+            return None  # the error character is a letter or space, then the fields
         fields = line[3:].split()
         if len(fields) != self.width:
             return None
@@ -373,6 +379,7 @@ class Liberty(Device):
         self.active: tuple[int, ...] = ()
         self.device_errors = 0
         self._ser = None
+        self._wire_binary = False
         self.parser: BinaryParser | AsciiParser = self._make_parser()
         self._pending: dict[int, tuple[np.ndarray, np.ndarray, int, int]] = {}
         self._pending_fc = -1
@@ -403,8 +410,8 @@ class Liberty(Device):
                 last = time.monotonic()
 
     def _await_reply(self, command: bytes) -> list[Reply]:
-        """Read ASCII replies until the one to ``command``; raise for any error reply on the way."""
-        parser = AsciiParser(self.items)
+        """Read replies until the one to ``command``; raise for any error reply on the way."""
+        parser = BinaryParser(self.items) if self._wire_binary else AsciiParser(self.items)
         deadline = time.monotonic() + self.reply_timeout
         got: list[Reply] = []
         while time.monotonic() < deadline:
@@ -439,6 +446,7 @@ class Liberty(Device):
                 cmds.append(CTRL_U + f"{s},{int(s in self.want_stations)}\r".encode())
         for c in cmds:
             self._write(c)
+        self._wire_binary = False
         self._write(CTRL_U + b"0\r")
         self._write(CTRL_V + b"\r")
         replies = self._await_reply(CTRL_V)
@@ -452,6 +460,7 @@ class Liberty(Device):
         who = next(r for r in replies if r.command == CTRL_V[0]).text
         if self.binary:
             self._write(b"F1\r")
+            self._wire_binary = True
         self.parser = self._make_parser()
         self.info = {
             "model": who.splitlines()[0] if who else "Polhemus Liberty",
@@ -557,4 +566,5 @@ class Liberty(Device):
         else:
             seq = self._count
         self._count += 1
-        return [self.frame("polhemus/pose", t_ns, seq, pose), self.frame("polhemus/counters", t_ns, seq, counters)]
+        # one device frame, two streams: count a lost frame once (on pose)
+        return [self.frame("polhemus/pose", t_ns, seq, pose), Frame("polhemus/counters", t_ns, seq, counters)]
