@@ -50,6 +50,7 @@ class SensingCanSimulator(SerialSimulator):
         self.serial = serial
         self.skip_seqs = frozenset(skip_seqs)
         self.seq = 0
+        self._n = 0
         self.commands: list[str] = []
         self._reader = CommandReader()
         self._injected = b""
@@ -72,8 +73,8 @@ class SensingCanSimulator(SerialSimulator):
             link = SerialLink(pty=pty)
         else:
             link = SerialLink(url=url, baudrate=115200)
-        return cls(link, rate_hz=rate_hz or SENSING_CAN_TAXELS.rate_hz, source=source,
-                   keep_send_times=keep_send_times, **options)
+        rate = rate_hz or SENSING_CAN_TAXELS.rate_hz
+        return cls(link, rate_hz=rate, source=source, keep_send_times=keep_send_times, **options)
 
     @property
     def driver_config(self) -> dict[str, Any]:
@@ -93,8 +94,15 @@ class SensingCanSimulator(SerialSimulator):
         }
 
     def _make_readers(self) -> tuple[BlockReader, BlockReader]:
-        return (BlockReader(self.source, SENSING_CAN_TAXELS.name, self.rate_hz),
-                BlockReader(self.source, SENSING_CAN_ACCEL.name, self.rate_hz))
+        blocks = self.schedule == self._fixed_rate  # a replay schedule: one time at a time
+        return (
+            BlockReader(self.source, SENSING_CAN_TAXELS.name, self.rate_hz, blocks=blocks),
+            BlockReader(self.source, SENSING_CAN_ACCEL.name, self.rate_hz, blocks=blocks),
+        )
+
+    def start_streaming(self) -> None:
+        super().start_streaming()
+        self._n = 0  # samples since streaming (re)started: the index into the schedule
 
     # -- commands -----------------------------------------------------------
     def on_bytes(self, data: bytes) -> None:
@@ -137,8 +145,8 @@ class SensingCanSimulator(SerialSimulator):
     def next_record(self, t_s: float) -> bytes:
         while self.seq in self.skip_seqs:
             self.seq += 1
-        k = self._k
-        taxels, accel = (r.values(k, t_s) for r in self._readers)
+        taxels, accel = (r.values(self._n, t_s) for r in self._readers)
+        self._n += 1
         junk, self._injected = self._injected, b""
         frame = self.fmt.encode_data(self.seq, pack_sample(taxels, accel))
         self.seq += 1

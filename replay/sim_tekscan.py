@@ -53,22 +53,23 @@ def patient_write(link: SerialLink, data: bytes, patience_s: float = WRITE_PATIE
 
 
 class BlockReader:
-    """Values of one stream for record ``k`` at time ``t_s``, fetched from the source a block at a time.
+    """Values of one stream for record ``k`` at time ``t_s``, fetched from the source.
 
-    On the fixed-rate grid (``t_s == k / rate_hz``) values come from blocks of
-    ``BLOCK`` samples starting at multiples of ``BLOCK``; any other time (a
-    replay schedule) is asked for on its own.
+    With ``blocks`` (a fixed-rate schedule, ``t_s == k / rate_hz``) values
+    come from blocks of ``BLOCK`` samples starting at multiples of ``BLOCK``;
+    otherwise (a replay schedule) each time is asked for on its own, in order.
     """
 
-    def __init__(self, source: Any, name: str, rate_hz: float) -> None:
+    def __init__(self, source: Any, name: str, rate_hz: float, *, blocks: bool = True) -> None:
         self.source = source
         self.name = name
         self.rate_hz = rate_hz
+        self.blocks = blocks
         self._start = -1
         self._block: np.ndarray | None = None
 
     def values(self, k: int, t_s: float) -> np.ndarray:
-        if abs(t_s - k / self.rate_hz) > 1e-9:
+        if not self.blocks:
             return self.source.block(self.name, np.array([t_s]))[0]
         start = k - k % BLOCK
         if start != self._start or self._block is None:
@@ -83,9 +84,12 @@ class SyntheticBackend(TekscanBackend):
     Frame ``k`` after ``START`` carries the source's ``tekscan/pressure``
     values at ``t_s`` (``k * period`` on the default schedule). It remembers
     every setting it is given so tests can check the bridge forwarded them.
+    ``blocks`` false (a replay schedule) asks the source for each frame's time.
     """
 
-    def __init__(self, source: Any = None, *, serial: str = "SIM-GRIP-0001", sensors: int = 1) -> None:
+    def __init__(
+        self, source: Any = None, *, serial: str = "SIM-GRIP-0001", sensors: int = 1, blocks: bool = True
+    ) -> None:
         self.source = source if source is not None else SignalSource("tekscan")
         self.sensor_list = [SensorInfo(f"grip{i}", f"{serial}-{i}" if i else serial) for i in range(sensors)]
         self.initialized = False
@@ -93,8 +97,9 @@ class SyntheticBackend(TekscanBackend):
         self.period_us = DEFAULT_PERIOD_US
         self.sensitivity = 0
         self.files: dict[str, str] = {}
+        self.blocks = blocks
         self._k = 0
-        self._reader = BlockReader(self.source, TEKSCAN_PRESSURE.name, 1e6 / self.period_us)
+        self._reader = BlockReader(self.source, TEKSCAN_PRESSURE.name, 1e6 / self.period_us, blocks=blocks)
 
     def initialize(self) -> None:
         self.initialized = True
@@ -110,7 +115,7 @@ class SyntheticBackend(TekscanBackend):
         if period_us < MIN_PERIOD_US:
             raise BridgeError(f"period {period_us} us is faster than the hardware")
         self.period_us = period_us
-        self._reader = BlockReader(self.source, TEKSCAN_PRESSURE.name, 1e6 / period_us)
+        self._reader = BlockReader(self.source, TEKSCAN_PRESSURE.name, 1e6 / period_us, blocks=self.blocks)
 
     def set_sensitivity(self, level: int) -> None:
         self.sensitivity = level
@@ -165,7 +170,7 @@ class TekscanBridgeSimulator(BridgeServer):
         period_us = max(MIN_PERIOD_US, round(1e6 / rate_hz)) if rate_hz else DEFAULT_PERIOD_US
         sim = cls(
             link,
-            SyntheticBackend(source),
+            SyntheticBackend(source, blocks=schedule is None),
             period_us=period_us,
             keep_send_times=keep_send_times,
             schedule=schedule,

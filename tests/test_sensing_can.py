@@ -203,3 +203,24 @@ def test_tables_find_these_classes():
     finally:
         sim.stop()
     assert driver_class("sensing_can") is SensingCan
+
+
+def test_replays_a_recording_at_its_own_timing(sims, devices):
+    from formats.meta import Header
+    from formats.recording import Recording, StreamData
+    from replay.recorded import RecordedSource
+
+    n = 60
+    t_s = np.cumsum(np.random.default_rng(1).uniform(0.005, 0.015, n))  # jittery, about 100 Hz
+    t_ns = 1_700_000_000_000_000_000 + np.rint(t_s * 1e9).astype(np.int64)
+    synth = SignalSource("sensing_can", seed=9)
+    streams = {name: StreamData(name, t_ns, np.arange(n), synth.block(name, t_s)) for name in (TAXELS, ACCEL)}
+    rec = Recording("can.mcap", "mcap", Header(device="sensing_can", streams=list(streams)), streams=streams)
+    source = RecordedSource(rec)
+    sim = sims(source=source, schedule=source.schedule)
+    dev = devices(**sim.driver_config)
+    dev.start()
+    frames = read_until(dev, lambda f: len(f) >= 2 * n)
+    np.testing.assert_array_equal(np.stack([f.values for f in of(frames, TAXELS)]), streams[TAXELS].values)
+    np.testing.assert_array_equal(np.stack([f.values for f in of(frames, ACCEL)]), streams[ACCEL].values)
+    assert read_until(dev, lambda f: not sim.streaming, timeout=2) == []  # the schedule ran out, nothing more

@@ -227,3 +227,22 @@ def test_simulator_table_and_driver_table_find_these_classes():
     finally:
         sim.stop()
     assert driver_class("tekscan") is TekscanGrip
+
+
+def test_replays_a_recording_at_its_own_timing(sims, devices):
+    from formats.meta import Header
+    from formats.recording import Recording, StreamData
+    from replay.recorded import RecordedSource
+
+    n = 120
+    t_s = np.cumsum(np.random.default_rng(2).uniform(0.001, 0.003, n))  # jittery, about 500 Hz
+    t_ns = 1_700_000_000_000_000_000 + np.rint(t_s * 1e9).astype(np.int64)
+    values = SignalSource("tekscan", seed=4).block(STREAM, t_s)
+    streams = {STREAM: StreamData(STREAM, t_ns, np.arange(n), values)}
+    source = RecordedSource(Recording("grip.xml", "xml", Header(device="tekscan", streams=[STREAM]), streams=streams))
+    sim = sims(source=source, schedule=source.schedule)
+    dev = devices(**sim.driver_config)
+    dev.start()
+    frames = read_until(dev, lambda f: len(f) >= n)
+    np.testing.assert_array_equal(np.stack([f.values for f in frames]), values)
+    assert read_until(dev, lambda f: not sim.streaming, timeout=2) == []  # the schedule ran out, nothing more
