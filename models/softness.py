@@ -315,11 +315,21 @@ def ml_gaussian(x: np.ndarray, *, ridge: float = DEFAULT_RIDGE, what: str = "") 
     if np.any(var <= 0):
         raise SingularCovarianceError(f"{what}: a parameter has zero variance over the presses (identical values)")
     cov = cov + ridge * np.diag(var)
-    try:
-        np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError as exc:
-        raise SingularCovarianceError(f"{what}: covariance is singular even with ridge {ridge}") from exc
+    if not positive_definite(cov):
+        raise SingularCovarianceError(f"{what}: covariance is singular even with ridge {ridge}")
     return mu, cov
+
+
+MAX_CONDITION = 1e12
+
+
+def positive_definite(cov: np.ndarray) -> bool:
+    """Symmetric with eigenvalues > 0 and a condition number below :data:`MAX_CONDITION`."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T):
+        return False
+    ev = np.linalg.eigvalsh(cov)
+    return bool(ev[0] > 0 and ev[-1] / ev[0] < MAX_CONDITION)
 
 
 @dataclass
@@ -415,10 +425,8 @@ class SoftnessModel:
             raise ModelFileError(f"{where}: malformed softness model ({exc})") from exc
         for k in range(len(model.materials)):
             for s in (model.sigma_N[k], model.sigma_A[k]):
-                try:
-                    np.linalg.cholesky(s)
-                except np.linalg.LinAlgError as exc:
-                    raise SingularCovarianceError(f"{where}: covariance of {model.materials[k]!r} is not positive definite") from exc
+                if not positive_definite(s):
+                    raise SingularCovarianceError(f"{where}: covariance of {model.materials[k]!r} is not positive definite")
         return model
 
     def save(self, path: str | os.PathLike) -> None:
