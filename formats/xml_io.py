@@ -9,8 +9,10 @@ time, and after a crash or damage every intact line still imports.
 
 from __future__ import annotations
 
+import functools
 import os
 import re
+import threading
 import time
 from collections.abc import Iterator
 from importlib import resources
@@ -28,6 +30,7 @@ from .meta import ClockRecord, Footer, Header
 BLOCK_SAMPLES = 4096
 _BUFFER_BYTES = 1 << 20
 _MAX_HEADER_BYTES = 16 << 20
+_MAX_LINE = 4 << 20  # far above any sample line (a Tekscan sample is about 1.5 kB)
 _SNIPPET = 60
 
 
@@ -51,6 +54,7 @@ class XmlWriter(RecordingWriter):
         self._chunks: list[bytes] = []
         self._size = 0
         self._oldest = 0.0
+        self._lock = threading.Lock()  # flush() may come from a client's tick thread
         try:
             self._file = open(self.path, "wb", buffering=0)
         except OSError as exc:
@@ -81,10 +85,11 @@ class XmlWriter(RecordingWriter):
             self._file.close()
 
     def _put(self, data: bytes, *, check: bool = True) -> None:
-        if not self._chunks:
-            self._oldest = time.monotonic()
-        self._chunks.append(data)
-        self._size += len(data)
+        with self._lock:
+            if not self._chunks:
+                self._oldest = time.monotonic()
+            self._chunks.append(data)
+            self._size += len(data)
         if check and (self._size >= _BUFFER_BYTES or self._due()):
             self.flush()
 
@@ -106,14 +111,15 @@ class XmlWriter(RecordingWriter):
             raise FormatError(f"{self.path}: write failed: {exc.strerror}") from exc
 
     def _drain(self) -> None:
-        if not self._chunks:
-            return
-        view = memoryview(b"".join(self._chunks))
-        self._chunks.clear()
-        self._size = 0
-        while view:
-            n = self._file.write(view)
-            view = view[n:]
+        with self._lock:
+            if not self._chunks:
+                return
+            view = memoryview(b"".join(self._chunks))
+            self._chunks.clear()
+            self._size = 0
+            while view:
+                n = self._file.write(view)
+                view = view[n:]
 
 
 class _Pending:
@@ -222,7 +228,10 @@ class XmlReader(RecordingReader):
     def _stream_table(self, declared) -> dict[bytes, _Pending]:
         table = {}
         for sid, name, dtype, shape in declared:
-            spec = stream(name)
+            try:
+                spec = stream(name)
+            except UnknownStreamError as exc:
+                raise FormatError(f"{self.path}: {exc}") from exc
             if dtype != spec.dtype.name or shape != spec.shape:
                 raise FormatError(f"{self.path}: stream {name} declared as {dtype} {shape}, "
                                   f"but the catalog says {spec.dtype.name} {spec.shape}")
@@ -245,7 +254,7 @@ class XmlReader(RecordingReader):
         footer_lines: list[bytes] | None = None
         ended = False
         fast = True  # samples allowed: before the footer
-        for line in self._file:
+        for line in iter(functools.partial(self._file.readline, _MAX_LINE), b""):
             lineno += 1
             if fast and line.startswith(b'<s k="'):
                 parts = line.split(b'"', 6)
@@ -260,7 +269,9 @@ class XmlReader(RecordingReader):
                         if len(pend.t) >= BLOCK_SAMPLES:
                             yield from self._decode(pend)
                         continue
-            if ended:
+            if len(line) == _MAX_LINE and not line.endswith(b"\n"):
+                self._skip_long_line(lineno, line)
+            elif ended:
                 if line.strip():
                     self._bad(lineno, "text after </recording>", line)
             elif footer_lines is not None:
@@ -314,6 +325,13 @@ class XmlReader(RecordingReader):
         pend.lines.append(lineno)
         if len(pend.t) >= BLOCK_SAMPLES:
             yield from self._decode(pend)
+
+    def _skip_long_line(self, lineno: int, head: bytes) -> None:
+        """Pass over a line too long to be ours without holding it in memory."""
+        line = head
+        while len(line) == _MAX_LINE and not line.endswith(b"\n"):
+            line = self._file.readline(_MAX_LINE)
+        self._bad(lineno, f"line longer than {_MAX_LINE} bytes", head[:_SNIPPET] + (line[-1:] or b"."))
 
     def _footer(self, lines: list[bytes], lineno: int) -> None:
         try:

@@ -447,6 +447,20 @@ def test_any_garbage_between_lines_keeps_every_sample(tmp_path, rubik_file, wher
     assert bool(r.problems) == bool(garbage.strip())
 
 
+def test_overlong_garbage_line_is_skipped(tmp_path, rubik_file):
+    _, data, full = rubik_file
+    lines = sample_lines(data)
+    lineno, start, _ = lines[100]
+    path = tmp_path / "long.xml"
+    open(path, "wb").write(data[:start] + b"z" * (9 << 20) + b"\n" + data[start:])
+    with pytest.raises(CorruptRecordingError, match=rf"at line {lineno}: line longer than"):
+        list(XmlReader(path).blocks())
+    r, got = read_all(path, strict=False)
+    for name, want in full.items():
+        assert_same(got[name], want)
+    assert len(r.problems) == 1 and f"line {lineno}: skipped (line longer than" in r.problems[0]
+
+
 def test_garbage_in_header_is_an_error_in_both_modes(tmp_path, rubik_file):
     _, data, _ = rubik_file
     at = data.index(b"<streams>")
