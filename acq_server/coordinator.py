@@ -237,7 +237,9 @@ class Coordinator:
                 number, sess = run["number"], self.session.name
                 ids = sorted(set(run["clients"]) | set(self._recording(sess, number)))
             at_ns = self.clock() + int(at_s * 1e9)
-            res = self._fan_out(ids, "stop", session=sess, run=number, at_ns=at_ns)
+            alive = set(self.registry.alive())
+            res = self._fan_out([c for c in ids if c in alive], "stop", session=sess, run=number, at_ns=at_ns)
+            res.update({c: {"ok": False, "error": _lost_text(self.registry.get(c))} for c in ids if c not in alive})
             wait = at_s + 5.0 if timeout is None else timeout
             closed = self._wait_closed([c for c in ids if res[c]["ok"]], sess, number, wait)
             with self._doc_lock:
@@ -352,6 +354,11 @@ def _closed_run(entry, sess: str, number: int) -> dict | None:
             st.get("run") and st["run"].get("run") == number and st["run"].get("session") == sess):
         return last
     return None
+
+
+def _lost_text(entry) -> str:
+    when = time.strftime("%H:%M:%S", time.localtime(entry.lost_ns / 1e9)) if entry and entry.lost_ns else "?"
+    return f"client lost (disconnected at {when}); its files stay on the client, collect them when it is back"
 
 
 def _seconds(value: Any) -> float:

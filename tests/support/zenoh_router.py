@@ -70,13 +70,15 @@ def zclient(router_endpoint, zrouter) -> Iterator:
 class Proc:
     """A ``handle`` subprocess with its log, ended by pid."""
 
-    def __init__(self, args: list[str], log_path: str, env: dict[str, str] | None = None) -> None:
+    def __init__(self, args: list[str], log_path: str, env: dict[str, str] | None = None,
+                 preexec_fn: Callable[[], None] | None = None) -> None:
         self.args = args
         self.log_path = log_path
         self._log = open(log_path, "wb")
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.p = subprocess.Popen([sys.executable, "-m", "acq_server.cli", *args], cwd=REPO,
-                                  stdout=self._log, stderr=subprocess.STDOUT, env=full_env)
+                                  stdout=self._log, stderr=subprocess.STDOUT, env=full_env,
+                                  preexec_fn=preexec_fn)
 
     @property
     def pid(self) -> int:
@@ -118,8 +120,8 @@ def procs() -> Iterator[Callable[..., Proc]]:
     """Start ``handle`` processes; all are ended at teardown."""
     started: list[Proc] = []
 
-    def start(args: list[str], log_path: str, env: dict[str, str] | None = None) -> Proc:
-        p = Proc(args, log_path, env)
+    def start(args: list[str], log_path: str, env: dict[str, str] | None = None, preexec_fn=None) -> Proc:
+        p = Proc(args, log_path, env, preexec_fn)
         started.append(p)
         return p
 
@@ -155,7 +157,7 @@ class Lab:
         return self.server
 
     def start_client(self, cid: str, *extra: str, env: dict[str, str] | None = None, wait: bool = True,
-                     connect: str | None = None) -> Proc:
+                     connect: str | None = None, preexec_fn: Callable[[], None] | None = None) -> Proc:
         from replay.simulators import open_simulator
 
         if cid not in self.sims:
@@ -164,7 +166,7 @@ class Lab:
         self._n += 1
         args = ["client", "cyberglove", "--id", cid, "--connect", connect or self.endpoint,
                 "--data", self.client_dir(cid), "--port", port, "--probe-period", "1", *extra]
-        p = self.clients[cid] = self.start(args, str(self.tmp / f"{cid}-{self._n}.log"), env)
+        p = self.clients[cid] = self.start(args, str(self.tmp / f"{cid}-{self._n}.log"), env, preexec_fn)
         if wait:
             p.wait_log("connected, device")
         return p

@@ -1,0 +1,193 @@
+"""Faults with real processes: a client killed mid-run, the coordinator killed and
+restarted mid-run, a client whose disk fills up, and TLS / user-password security."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import resource
+
+import pytest
+
+from importers import load
+from tests.support.zenoh_router import endpoint, handle, lab, procs, wait_until  # noqa: F401  (fixtures)
+
+STREAM = "cyberglove/joints"
+
+
+def _status(lab, *extra) -> dict:
+    code, out, err = handle("status", "--connect", lab.endpoint, "--json", "--timeout", "5", *extra)
+    assert code == 0, err
+    return json.loads(out)
+
+
+def _client(lab, cid) -> dict:
+    return _status(lab)["clients"].get(cid) or {}
+
+
+def _wait_state(lab, cid, state, timeout=15.0):
+    wait_until(lambda: _client(lab, cid).get("state") == state, timeout, f"{cid} {state}")
+
+
+def _received(lab, cid) -> int:
+    return (_client(lab, cid).get("status") or {}).get("received", {}).get(STREAM, 0)
+
+
+def _run_file(lab, cid, sfx, run="run-001"):
+    return os.path.join(lab.client_dir(cid), "s1", run, f"{cid}.{sfx}")
+
+
+def test_client_killed_mid_run_is_lost_files_import_and_it_rejoins(lab):
+    lab.start_server()
+    lab.start_client("left")
+    lab.start_client("right")
+    _wait_state(lab, "left", "idle")
+    _wait_state(lab, "right", "idle")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.2s")[0] == 0
+    _wait_state(lab, "left", "recording")
+    # let it record for more than a second, so the writers have flushed
+    start_count = _received(lab, "left")
+    wait_until(lambda: _received(lab, "left") > start_count + 150, 10, "1.5 s of samples")
+    lab.clients["left"].kill()
+    _wait_state(lab, "left", "lost", timeout=5)  # liveliness token gone with the process
+    code, out, _ = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.2s")
+    assert code == 1 and "left" in out and "FAILED" in out  # the operator sees it
+    assert "right" in out and "closed clean" in out
+    run = json.load(open(os.path.join(lab.server_dir, "s1", "session.json")))["runs"][0]
+    assert run["clients"]["left"]["alive"] is False and "client lost" in run["clients"]["left"]["error"]
+    for sfx in ("xml", "mcap"):
+        rec = load(_run_file(lab, "left", sfx), strict=False)
+        t = rec.streams[STREAM].t_ns
+        assert len(t) > 50, f"{sfx}: too few samples survived the crash"
+        assert rec.footer is None or rec.footer.closed != "clean"
+    # the restarted client rejoins; its old files are left as they were
+    lab.start_client("left")
+    _wait_state(lab, "left", "idle")
+    assert _client(lab, "left")["joins"] == 2
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.2s")[0] == 0
+    assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.5s")[0] == 0
+    assert load(_run_file(lab, "left", "mcap", "run-002")).footer.closed == "clean"
+
+
+def test_coordinator_killed_and_restarted_mid_run(lab):
+    lab.start_server()
+    lab.start_client("left")
+    lab.start_client("right")
+    _wait_state(lab, "left", "idle")
+    _wait_state(lab, "right", "idle")
+    assert handle("run", "start", "--connect", lab.endpoint, "--name", "long", "--at", "+0.2s")[0] == 0
+    _wait_state(lab, "left", "recording")
+    lab.server.kill()
+    size = os.path.getsize(_run_file(lab, "left", "mcap"))
+    # the clients keep recording without a coordinator
+    wait_until(lambda: os.path.getsize(_run_file(lab, "left", "mcap")) > size + 2000, 10, "recording to go on")
+    lab.start_server(session=None)  # a new coordinator that does not know the session
+    _wait_state(lab, "left", "recording", timeout=20)
+    _wait_state(lab, "right", "recording", timeout=20)
+    st = _status(lab)
+    assert st["session"] == "s1" and st["run"]["number"] == 1 and st["run"]["name"] == "long"
+    code, out, err = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.2s")
+    assert code == 0, out + err
+    for cid in ("left", "right"):
+        for sfx in ("xml", "mcap"):
+            rec = load(_run_file(lab, cid, sfx))
+            assert rec.footer.closed == "clean"
+            t = rec.streams[STREAM].t_ns
+            gaps = (t[1:] - t[:-1]).max()
+            assert gaps < 100_000_000, f"{cid}.{sfx}: a {gaps / 1e6:.0f} ms hole while the coordinator was down"
+    runs = json.load(open(os.path.join(lab.server_dir, "s1", "session.json")))["runs"]
+    assert [r["state"] for r in runs] == ["stopped"]
+
+
+def _limit_file_size(limit: int):
+    def apply():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return apply
+
+
+def test_disk_full_closes_files_with_a_clear_error(lab):
+    # No tmpfs can be mounted here without privileges, so a full disk is produced
+    # at the OS level: RLIMIT_FSIZE makes every write past the limit fail (EFBIG).
+    lab.start_server()
+    lab.start_client("left", preexec_fn=_limit_file_size(60_000))
+    _wait_state(lab, "left", "idle")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
+    wait_until(lambda: _client(lab, "left").get("state") == "error", 30, "the write error")
+    st = _client(lab, "left")["status"]
+    assert "file size limit reached" in st["error"]
+    assert st["last_run"]["closed"] == "disk_full"
+    code, out, _ = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.1s")
+    assert "disk_full" in out
+    for sfx in ("xml", "mcap"):
+        rec = load(_run_file(lab, "left", sfx), strict=False)
+        assert len(rec.streams[STREAM].t_ns) > 10
+    assert lab.clients["left"].p.poll() is None  # the client survives and can be told to record elsewhere
+
+
+# -- security ------------------------------------------------------------------------------
+def _certs(tmp_path):
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+    import ipaddress
+
+    now = datetime.datetime.now(datetime.timezone.utc)
+
+    def name(cn):
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (x509.CertificateBuilder().subject_name(name("test lab CA")).issuer_name(name("test lab CA"))
+          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+          .not_valid_before(now - datetime.timedelta(hours=1)).not_valid_after(now + datetime.timedelta(days=1))
+          .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (x509.CertificateBuilder().subject_name(name("localhost")).issuer_name(ca.subject)
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(hours=1)).not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName(
+                [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    paths = {k: str(tmp_path / f"{k}.pem") for k in ("ca", "cert", "key", "other_ca")}
+    open(paths["ca"], "wb").write(ca.public_bytes(serialization.Encoding.PEM))
+    open(paths["cert"], "wb").write(cert.public_bytes(serialization.Encoding.PEM))
+    open(paths["key"], "wb").write(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                     serialization.NoEncryption()))
+    other_key = ec.generate_private_key(ec.SECP256R1())
+    other = (x509.CertificateBuilder().subject_name(name("other CA")).issuer_name(name("other CA"))
+             .public_key(other_key.public_key()).serial_number(x509.random_serial_number())
+             .not_valid_before(now - datetime.timedelta(hours=1)).not_valid_after(now + datetime.timedelta(days=1))
+             .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+             .sign(other_key, hashes.SHA256()))
+    open(paths["other_ca"], "wb").write(other.public_bytes(serialization.Encoding.PEM))
+    return paths
+
+
+def test_tls_and_password_right_credentials_connect_wrong_refused(lab, tmp_path):
+    pytest.importorskip("cryptography")
+    certs = _certs(tmp_path)
+    (tmp_path / "users.txt").write_text("glove:right-horse\noperator:battery-staple\n")
+    (tmp_path / "op.pw").write_text("battery-staple\n")
+    (tmp_path / "bad.pw").write_text("wrong\n")
+    (tmp_path / "glove.pw").write_text("right-horse\n")
+    lab.endpoint = endpoint(proto="tls")
+    lab.start_server("--tls-cert", certs["cert"], "--tls-key", certs["key"],
+                     "--dictionary", str(tmp_path / "users.txt"))
+    good = ["--tls-ca", certs["ca"], "--user", "operator", "--password-file", str(tmp_path / "op.pw")]
+    lab.start_client("left", "--tls-ca", certs["ca"], "--user", "glove", "--password-file", str(tmp_path / "glove.pw"))
+    wait_until(lambda: "left" in _status(lab, *good)["clients"], 15, "the TLS client to register")
+    code, out, _ = handle("status", "--connect", lab.endpoint, *good)
+    assert code == 0 and "left" in out
+    refused = [
+        ["--tls-ca", certs["ca"], "--user", "operator", "--password-file", str(tmp_path / "bad.pw")],  # wrong password
+        ["--tls-ca", certs["ca"]],  # no credentials
+        ["--tls-ca", certs["other_ca"], "--user", "operator", "--password-file", str(tmp_path / "op.pw")],  # wrong CA
+    ]
+    for args in refused:
+        code, _, err = handle("status", "--connect", lab.endpoint, "--timeout", "3", *args)
+        assert code == 1 and "cannot reach the coordinator" in err and "credentials" in err, err
+    code, _, err = handle("status", "--connect", lab.endpoint.replace("tls/", "tcp/"), "--timeout", "3", *good)
+    assert code == 1  # plain TCP to a TLS listener
