@@ -97,7 +97,7 @@ def _cmd_convert(args) -> int:
     if result is None:
         return 1
     _report_problems(args.input, result.problems)
-    print(f"{args.input} -> {args.output} ({fmt}): {result.samples} samples in {len(result.counts)} streams")
+    print(f"{args.input} -> {args.output} ({fmt}): {result.samples} samples in {len(result.counts)} stream(s)")
     return 0
 
 
