@@ -149,7 +149,7 @@ def _cmd_validate(args) -> int:
         print(f"{args.file}: valid {fmt} recording")
         return 0
     for line in problems:
-        print(f"{args.file}: {line}", file=sys.stderr)
+        print(line if line.startswith(args.file) else f"{args.file}: {line}", file=sys.stderr)
     print(f"{args.file}: NOT valid ({len(problems)} problem{'s' if len(problems) != 1 else ''})", file=sys.stderr)
     return 1
 
