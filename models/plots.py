@@ -70,12 +70,11 @@ def plot_haptic_maps(grid, extrapolated: np.ndarray, path: str | os.PathLike) ->
     ]
     fig = _figure(10, 8)
     axes = fig.subplots(2, 2)
-    cmap = ListedColormap([f"C{k}" for k in range(m)])
+    cmap = ListedColormap([f"C{k}" for k in range(m)]).with_extremes(bad="lightgrey")
     xc, yc = grid.cell_centres()
     ex_y, ex_x = np.nonzero(grid.explored)
     for ax, (title, data, kind) in zip(axes.ravel(), panels):
         if kind == "map":
-            cmap.set_bad("lightgrey")
             data = np.ma.masked_less(data, 0)  # still uniform: no MAP
             im = ax.imshow(data, origin="lower", extent=extent, cmap=cmap, vmin=-0.5, vmax=m - 0.5, interpolation="nearest")
             bar = fig.colorbar(im, ax=ax, ticks=range(m))
