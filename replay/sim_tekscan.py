@@ -21,7 +21,9 @@ from acq_clients.devices.tekscan_bridge import (
     BridgeError,
     BridgeServer,
     SensorInfo,
+    TcpServerLink,
     TekscanBackend,
+    parse_listen,
 )
 from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
 
@@ -158,10 +160,14 @@ class TekscanBridgeSimulator(BridgeServer):
         keep_send_times: bool = False,
         schedule: Callable[[int], float | None] | None = None,
         skip_seqs: tuple[int, ...] = (),
+        listen: str | None = None,
         **options: Any,
     ) -> "TekscanBridgeSimulator":
-        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
-        if url is None:
+        """A simulator on a new pseudo-terminal (or on ``url``, or listening on TCP
+        ``listen="127.0.0.1:0"`` as a bridge on another machine would), not yet running."""
+        if listen is not None:
+            link = TcpServerLink(*parse_listen(listen))
+        elif url is None:
             pty = PtyLink()
             os.set_blocking(pty.master_fd, False)
             link = SerialLink(pty=pty)

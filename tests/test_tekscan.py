@@ -246,3 +246,24 @@ def test_replays_a_recording_at_its_own_timing(sims, devices):
     frames = read_until(dev, lambda f: len(f) >= n)
     np.testing.assert_array_equal(np.stack([f.values for f in frames]), values)
     assert read_until(dev, lambda f: not sim.streaming, timeout=2) == []  # the schedule ran out, nothing more
+
+
+def test_bridge_over_tcp_on_loopback(sims, devices):
+    sim = sims(rate_hz=850, listen="127.0.0.1:0", source=SignalSource("tekscan", seed=6))
+    assert sim.driver_config["port"].startswith("socket://127.0.0.1:")
+    dev = devices(rate_hz=850, **sim.driver_config)
+    dev.start()
+    frames = read_until(dev, lambda f: len(f) >= 400)
+    seqs = [f.seq for f in frames]
+    assert seqs == list(range(len(frames))) and dev.stats.dropped == 0
+    np.testing.assert_array_equal(
+        np.stack([f.values for f in frames]), expected_values(SignalSource("tekscan", seed=6), 1e6 / 1176, seqs)
+    )
+    dev.close()  # the bridge drops this driver and accepts the next one
+    again = devices(rate_hz=850, **sim.driver_config)
+    assert again.info["serial"] == "SIM-GRIP-0001"
+    again.start()
+    assert len(read_until(again, lambda f: len(f) >= 50)) >= 50
+    sim.stop()  # the bridge machine goes away
+    read_until(again, lambda f: again.state == DeviceState.LOST, timeout=5)
+    assert again.state == DeviceState.LOST

@@ -25,6 +25,7 @@ driver side of a link, :class:`CommandReader` the device side.
 from __future__ import annotations
 
 import binascii
+import select
 import struct
 import time
 from dataclasses import dataclass, field
@@ -43,7 +44,7 @@ KIND_ERROR = 0x45  # "E"
 KINDS = frozenset((KIND_DATA, KIND_REPLY, KIND_ERROR))
 CRC_INIT = 0xFFFF
 MAX_LINE = 128
-POLL_S = 0.02  # read timeout of a framed port: the polling step while waiting
+READ_CHUNK = 65536
 
 
 def crc16(data: bytes | bytearray | memoryview) -> int:
@@ -252,8 +253,9 @@ def parse_fields(text: str) -> dict[str, str]:
 class FramedPort:
     """Driver side of a framed link: send commands, collect replies and data.
 
-    ``port`` is an open pyserial port with a short read timeout (it is the
-    polling step, e.g. 20 ms, see :data:`POLL_S`). Data packets that arrive while waiting
+    ``port`` is an open pyserial port with read timeout 0; waiting is done
+    with ``select`` on its descriptor, so a read returns as soon as bytes
+    arrive and takes all of them (also for ``socket://``). Data packets that arrive while waiting
     for a reply are kept and handed out by the next :meth:`read`.
     """
 
@@ -262,6 +264,10 @@ class FramedPort:
         self.device = device
         self.decoder = decoder or FrameDecoder(fmt)
         self._pending: list[Packet] = []
+        try:
+            self._fd: int | None = port.fileno()
+        except (AttributeError, OSError, ValueError):
+            self._fd = None
 
     def command(self, line: str, *, timeout: float = 1.0, keep_data: bool = True) -> str:
         """Send one command; return the reply text after the verb.
@@ -307,20 +313,26 @@ class FramedPort:
         self.decoder.reset()
 
     def _receive(self, timeout: float) -> list[Packet]:
-        """Bytes of one wait (up to ``timeout``, at least one poll) through the decoder."""
+        """What arrives within ``timeout`` (at least one poll), through the decoder."""
         import serial
 
         try:
-            n = self.port.in_waiting
-            if not n and timeout > 0:
-                data = self.port.read(1)  # waits up to the port's (short) timeout
-                n = self.port.in_waiting
-                data += self.port.read(n) if n else b""
-            else:
-                data = self.port.read(n) if n else b""
+            if not self._wait(timeout):
+                return []
+            data = self.port.read(READ_CHUNK)  # the port's timeout is 0: whatever is there
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"{self.device}: port gone: {exc}") from exc
         return self.decoder.feed(data) if data else []
+
+    def _wait(self, timeout: float) -> bool:
+        if self._fd is not None:
+            return bool(select.select([self._fd], [], [], max(timeout, 0.0))[0])
+        deadline = time.monotonic() + timeout  # URL handlers without a descriptor (loop://): poll
+        while not self.port.in_waiting:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.001)
+        return True
 
     def _write(self, data: bytes) -> None:
         import serial
@@ -395,7 +407,7 @@ class FramedSerialDevice(Device):
         return self._link.command(line, timeout=self.reply_timeout, keep_data=keep_data)
 
     def _open(self) -> None:
-        port = open_serial(self.port, baudrate=self.baudrate, timeout=POLL_S, device=self.device)
+        port = open_serial(self.port, baudrate=self.baudrate, timeout=0, device=self.device)
         self._link = FramedPort(port, self.fmt, self.device, decoder=self.decoder)
         self.decoder.reset()
         try:

@@ -10,16 +10,20 @@ stream, so the acquisition side never links against the SDK.
 Wire format: :data:`TEKSCAN_FORMAT` (sync ``A5 54``, header with element count,
 CRC-16/CCITT-FALSE). Commands are ASCII lines; see :data:`COMMANDS`.
 
-Run a bridge with a backend class of your own::
+Run a bridge with a backend class of your own, on a serial port or listening
+on TCP (the driver then uses ``port="socket://sdk-host:7450"``)::
 
     python -m acq_clients.devices.tekscan_bridge --port /dev/ttyGS0 \\
         --backend mylab.tekapi:TekApiBackend --map grip.mp --period-us 2000
+    python -m acq_clients.devices.tekscan_bridge --listen 0.0.0.0:7450 --backend ...
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import select
+import socket
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -119,6 +123,82 @@ class TekscanBackend(ABC):
         """Release the sensor and the SDK."""
 
 
+class TcpServerLink:
+    """A bridge's end of a TCP link: listens on ``host:port`` and serves one driver at a time.
+
+    Has the :class:`~replay.sim_base.SerialLink` interface. While no driver is
+    connected, frames go nowhere (like an unplugged cable); a driver that goes
+    away is dropped and the next one accepted.
+    """
+
+    pty = None
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, send_timeout: float = 0.5) -> None:
+        self._srv = socket.create_server((host, port))
+        self.host, self.port = self._srv.getsockname()[:2]
+        self.send_timeout = send_timeout
+        self._conn: socket.socket | None = None
+
+    @property
+    def where(self) -> str:
+        return f"socket://{self.host}:{self.port}"
+
+    @property
+    def connected(self) -> bool:
+        return self._conn is not None
+
+    def wait_readable(self, timeout: float) -> bool:
+        sock = self._conn or self._srv
+        try:
+            ready = select.select([sock], [], [], max(timeout, 0))[0]
+        except (OSError, ValueError):
+            return False
+        if ready and self._conn is None:
+            conn, _ = self._srv.accept()
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.settimeout(self.send_timeout)
+            self._conn = conn
+            return False
+        return bool(ready)
+
+    def read(self) -> bytes:
+        if self._conn is None:
+            return b""
+        try:
+            data = self._conn.recv(4096)
+        except OSError:
+            data = b""
+        if not data:
+            self._drop()
+        return data
+
+    def write(self, data: bytes) -> None:
+        if self._conn is None:
+            return
+        try:
+            self._conn.sendall(data)
+        except OSError:
+            self._drop()
+
+    def _drop(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def close(self) -> None:
+        self._drop()
+        self._srv.close()
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """``"host:port"`` -> ``(host, port)``."""
+    host, _, port = text.rpartition(":")
+    try:
+        return host or "127.0.0.1", int(port)
+    except ValueError:
+        raise BridgeError(f"--listen {text!r}: expected host:port") from None
+
+
 class BridgeServer(SerialSimulator):
     """Serves a :class:`TekscanBackend` as the documented frame stream on a link.
 
@@ -131,7 +211,7 @@ class BridgeServer(SerialSimulator):
 
     def __init__(
         self,
-        link: SerialLink,
+        link: SerialLink | TcpServerLink,
         backend: TekscanBackend,
         *,
         sensor_id: str | None = None,
@@ -294,7 +374,9 @@ def load_backend(spec: str, **options: Any) -> TekscanBackend:
 def main(argv: list[str] | None = None) -> int:
     """Run a bridge in the foreground until interrupted."""
     ap = argparse.ArgumentParser(prog="python -m acq_clients.devices.tekscan_bridge", description=__doc__.split("\n")[0])
-    ap.add_argument("--port", required=True, help="pyserial URL the driver is reached through (serial port, socket://...)")
+    where = ap.add_mutually_exclusive_group(required=True)
+    where.add_argument("--port", help="pyserial URL of the serial link to the driver's host")
+    where.add_argument("--listen", help="host:port to accept the driver's TCP connection on")
     ap.add_argument("--baudrate", type=int, default=3_000_000)
     ap.add_argument("--backend", required=True, help="TekscanBackend implementation as package.module:Class")
     ap.add_argument("--sensor", default=None, help="sensor id (default: the first one found)")
@@ -304,8 +386,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--equilibration", default="")
     ap.add_argument("--calibration", default="")
     args = ap.parse_args(argv)
+    link = TcpServerLink(*parse_listen(args.listen)) if args.listen else SerialLink(url=args.port, baudrate=args.baudrate)
     server = BridgeServer(
-        SerialLink(url=args.port, baudrate=args.baudrate),
+        link,
         load_backend(args.backend),
         sensor_id=args.sensor,
         map_file=args.map,
