@@ -10,8 +10,10 @@ while ``glove_connected`` is false. Sensor values come from the source
 from __future__ import annotations
 
 import os
+import select
 import struct
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -26,6 +28,25 @@ IDENTITY = "CyberGlove II (simulated)\rFirmware 2.0 handle-acq\rSerial SIM-0001\
 # command byte -> number of value bytes that follow it
 _ARG_LEN = {b"N": 1, b"U": 1, b"D": 1, b"F": 1, b"L": 1, b"W": 1, b"M": 3, b"T": 4}
 _FLAGS = (b"U", b"D", b"F", b"L", b"W")
+WRITE_PATIENCE_S = 0.5
+
+
+def write_patiently(link: SerialLink, data: bytes, patience_s: float = WRITE_PATIENCE_S) -> None:
+    """Write all of ``data``, waiting while a non-blocking pty is full (a slow reader).
+
+    Gives up with BlockingIOError after ``patience_s`` (nobody reading), so
+    the simulator keeps answering commands.
+    """
+    if link.pty is None:
+        link.write(data)
+        return
+    fd, view = link.pty.master_fd, memoryview(data)
+    while view:
+        try:
+            view = view[os.write(fd, view) :]
+        except BlockingIOError:
+            if not select.select([], [fd], [], patience_s)[1]:
+                raise
 
 
 class CyberGloveSimulator(SerialSimulator):
@@ -45,9 +66,10 @@ class CyberGloveSimulator(SerialSimulator):
         source: Any = None,
         sensors: int = 22,
         keep_send_times: bool = False,
+        schedule: Callable[[int], float | None] | None = None,
         restart_s: float = 1.75,
     ) -> None:
-        super().__init__(link, rate_hz=rate_hz, keep_send_times=keep_send_times)
+        super().__init__(link, rate_hz=rate_hz, keep_send_times=keep_send_times, schedule=schedule)
         if sensors not in (18, 22):
             raise ValueError(f"cyberglove simulator: sensors must be 18 or 22, not {sensors}")
         self.max_sensors = sensors
@@ -86,6 +108,9 @@ class CyberGloveSimulator(SerialSimulator):
     @property
     def driver_config(self) -> dict[str, Any]:
         return {"port": self.link.where}
+
+    def send(self, data: bytes) -> None:
+        write_patiently(self.link, data)
 
     @property
     def stream_name(self) -> str:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from typing import Any, Sequence
 
 import numpy as np
@@ -31,6 +32,7 @@ from formats.catalog import POLHEMUS_MAX_STATIONS
 
 from .pty import PtyLink
 from .sim_base import SerialLink, SerialSimulator
+from .sim_cyberglove import write_patiently
 from .signals import SignalSource
 
 IDENTITY = "Polhemus Liberty 240/8 (simulated), handle-acq firmware 1.0"
@@ -56,9 +58,10 @@ class LibertySimulator(SerialSimulator):
         source: Any = None,
         stations: Sequence[int] = tuple(range(1, POLHEMUS_MAX_STATIONS + 1)),
         keep_send_times: bool = False,
+        schedule: Callable[[int], float | None] | None = None,
         reset_s: float = 10.0,
     ) -> None:
-        super().__init__(link, rate_hz=rate_hz, keep_send_times=keep_send_times)
+        super().__init__(link, rate_hz=rate_hz, keep_send_times=keep_send_times, schedule=schedule)
         self.source = source if source is not None else SignalSource("polhemus")
         self.plugged = tuple(sorted(int(s) for s in stations))
         self.reset_s = reset_s
@@ -99,6 +102,9 @@ class LibertySimulator(SerialSimulator):
     @property
     def driver_config(self) -> dict[str, Any]:
         return {"port": self.link.where}
+
+    def send(self, data: bytes) -> None:
+        write_patiently(self.link, data)
 
     # -- records ----------------------------------------------------------------
     def frame_bytes(self, t_s: float, command: int) -> bytes:
