@@ -16,6 +16,9 @@ Two ways to produce one:
 from __future__ import annotations
 
 import math
+import os
+import signal
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -196,10 +199,6 @@ def synthesize(device: str, out: str, *, seconds: float, rate_hz: float | None =
     printing one status line a second to ``status_out`` (default stdout).
     Ctrl-C or SIGTERM stops it and closes the file ``closed="aborted"``.
     """
-    import os
-    import signal
-    import sys
-
     from . import open_writer
     from .errors import FormatError
 
@@ -236,8 +235,6 @@ def _raise_interrupt(signum, frame) -> None:
 
 
 def _write_with_bar(writer, dev: SyntheticDevice, seconds: float, out: str, progress: bool | None) -> int:
-    import sys
-
     total = sum(dev.totals(seconds).values())
     if progress is None:
         progress = total >= 200_000 and sys.stderr.isatty()
@@ -245,5 +242,5 @@ def _write_with_bar(writer, dev: SyntheticDevice, seconds: float, out: str, prog
         return write_synthetic(writer, dev, seconds)
     from tqdm import tqdm
 
-    with tqdm(total=total, unit="sample", unit_scale=True, file=sys.stderr, desc=out, leave=False) as bar:
+    with tqdm(total=total, unit="sample", unit_scale=True, file=sys.stderr, desc=os.path.basename(out), leave=False) as bar:
         return write_synthetic(writer, dev, seconds, progress=bar.update)

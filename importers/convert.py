@@ -53,7 +53,9 @@ def progress_bar(reader, enabled: bool | None):
     from tqdm import tqdm
 
     by_bytes = callable(getattr(reader, "tell", None))
-    with tqdm(total=size if by_bytes else None, unit="B" if by_bytes else "sample", unit_scale=True,
+    footer = reader.footer  # some readers know the counts before the samples (MCAP summary)
+    samples = sum(s.count for s in footer.streams.values()) if footer is not None else None
+    with tqdm(total=size if by_bytes else samples, unit="B" if by_bytes else "sample", unit_scale=True,
               file=sys.stderr, desc=os.path.basename(path), leave=False) as bar:
         yield bar
 
