@@ -183,3 +183,7 @@ def test_seq_unwrapper_counts_through_wraps_and_restarts():
     assert [u(s) for s in (65535, 0, 1, 5)] == [65535, 65536, 65537, 65541]
     u.restart()
     assert u(0) == 65542
+
+
+def test_command_reader_flags_a_long_line_that_arrives_in_one_piece():
+    assert CommandReader(max_line=16).feed(b"Y" * 40 + b"\nID\n") == [None, "ID"]

@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from acq_clients.devices import DeviceOpenError, DeviceReplyError, DeviceState, driver_class
+from acq_clients.devices import DeviceError, DeviceOpenError, DeviceReplyError, DeviceState, driver_class
 from acq_clients.devices.framing import FrameDecoder
 from acq_clients.devices.sensing_can import SENSING_CAN_FORMAT, SensingCan, pack_sample, unpack_samples
 from replay.signals import SignalSource, sample_times
@@ -135,6 +135,8 @@ def test_commands_and_bad_commands(sims, devices):
     ]:
         with pytest.raises(DeviceReplyError, match=message):
             dev.command(line)
+    with pytest.raises(DeviceError, match="one line of ASCII"):
+        dev.command("RATE 5\nSTART")
     assert sim.rate_hz == 50 and not sim.streaming
     assert FrameDecoder(SENSING_CAN_FORMAT).feed(sim.answer(None))[0].text == "? line too long"
 

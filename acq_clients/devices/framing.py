@@ -151,6 +151,7 @@ class FrameDecoder:
         self._synced = True
 
     def feed(self, data: bytes) -> list[Packet]:
+        """Add received bytes; return the frames they complete, in order."""
         buf = self._buf
         buf += data
         out: list[Packet] = []
@@ -179,7 +180,7 @@ class FrameDecoder:
             stop = i + hsize + length
             if end - stop < 2:
                 break
-            if crc16(memoryview(buf)[i + 2 : stop]) != int.from_bytes(buf[stop : stop + 2], "big"):
+            if crc16(buf[i + 2 : stop]) != int.from_bytes(buf[stop : stop + 2], "big"):
                 self._skip(1, "checksum mismatch")
                 pos = i + 1
                 continue
@@ -218,7 +219,7 @@ class CommandReader:
         while (i := buf.find(b"\n")) >= 0:
             line, self._buf = bytes(buf[:i]), buf[i + 1 :]
             buf = self._buf
-            if self._overflow:
+            if self._overflow or len(line) > self.max_line:
                 self._overflow = False
                 out.append(None)
             elif line.strip():
@@ -255,8 +256,9 @@ class FramedPort:
 
     ``port`` is an open pyserial port with read timeout 0; waiting is done
     with ``select`` on its descriptor, so a read returns as soon as bytes
-    arrive and takes all of them (also for ``socket://``). Data packets that arrive while waiting
-    for a reply are kept and handed out by the next :meth:`read`.
+    arrive and takes all of them (also for ``socket://``). Data packets that
+    arrive while waiting for a reply are kept and handed out by the next
+    :meth:`read`.
     """
 
     def __init__(self, port, fmt: FrameFormat, device: str, *, decoder: FrameDecoder | None = None) -> None:
@@ -274,6 +276,8 @@ class FramedPort:
 
         Raises DeviceReplyError for an ``E`` reply, DeviceTimeout if none comes.
         """
+        if not line.isascii() or "\n" in line or "\r" in line:
+            raise DeviceError(f"{self.device}: a command is one line of ASCII, not {line!r}")
         verb = split_command(line)[0]
         self._write((line + "\n").encode("ascii"))
         deadline = time.monotonic() + timeout
