@@ -220,3 +220,48 @@ def test_grasp_model_on_a_recording_without_tactile_data(grasp_model, tmp_path, 
     rc, _, err = run(capsys, "grasp", "train", "--table", tmp_path / "missing.csv", "--out", tmp_path / "g.json")
     assert rc == 1 and "cannot read" in err
     assert GraspModel.load(model).classes == PRIMITIVES
+
+
+def test_grasp_scenario_through_the_tekscan_simulator_and_driver(grasp_model, tmp_path):
+    """The scenario is a signal source: the bridge simulator serves it over a pty to the
+    real driver; the frames are written like a client's file and recognised."""
+    import time
+
+    import formats
+    import importers
+    from acq_clients.devices.tekscan import TekscanGrip
+    from formats.frames import FrameBlock
+    from formats.meta import Header
+    from replay.sim_tekscan import TekscanBridgeSimulator
+
+    _, model = grasp_model
+    scenario = GraspScenario([("Primitive_3", 2.0), ("Primitive_7", 2.0)], seed=77)
+    sim = TekscanBridgeSimulator.open(rate_hz=500.0, source=scenario).start()
+    dev = TekscanGrip(rate_hz=500.0, **sim.driver_config)
+    frames = []
+    try:
+        dev.open()
+        dev.start()
+        deadline = time.monotonic() + 20.0
+        while len(frames) < 2000 and time.monotonic() < deadline:
+            frames += dev.read(0.1)
+        dev.stop()
+    finally:
+        dev.close()
+        sim.stop()
+    assert len(frames) >= 2000
+    frames = frames[:2000]
+    path = tmp_path / "tekscan.mcap"
+    with formats.open_writer(path, Header(device="tekscan", streams=["tekscan/pressure"])) as writer:
+        writer.write_block(FrameBlock.from_frames("tekscan/pressure", frames))
+    rec = importers.load(path)
+    assert [f.seq for f in frames] == rec.streams["tekscan/pressure"].seq.tolist()
+    from models.grasp import windows_from_recording
+
+    table = windows_from_recording(rec)
+    _, pred = GraspModel.load(model).infer(table)
+    # frame k is the scenario at k / 500 s; windows start at the first frame's wall-clock time
+    t0 = rec.streams["tekscan/pressure"].t_ns[0]
+    truth = scenario.labels_at((table.t_ns - t0) / 1e9 + 0.25)
+    agree = np.mean(np.array(pred) == np.array(truth))
+    assert agree >= 0.75, list(zip(truth, pred))
