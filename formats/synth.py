@@ -25,7 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import open_writer
 from .catalog import DEFAULT_STREAMS, check_device, stream
+from .errors import FormatError
 from .frames import FrameBlock
 from .meta import ClockRecord, Header
 
@@ -74,7 +76,7 @@ class SyntheticDevice:
 
     def __init__(self, header: Header, *, rate_hz: float | None = None, seed: int = 0,
                  start_ns: int | None = None) -> None:
-        from replay.signals import SignalSource  # heavy-ish; only when synthesising
+        from replay.signals import SignalSource  # formats must import without replay; only needed here
 
         self.header = header
         self.source = SignalSource(header.device, seed=seed)
@@ -199,9 +201,6 @@ def synthesize(device: str, out: str, *, seconds: float, rate_hz: float | None =
     printing one status line a second to ``status_out`` (default stdout).
     Ctrl-C or SIGTERM stops it and closes the file ``closed="aborted"``.
     """
-    from . import open_writer
-    from .errors import FormatError
-
     if os.path.exists(out) and not force:
         raise FormatError(f"{out}: already exists (use --force to replace it)")
     header = synth_header(device, rate_hz=rate_hz, seed=seed, client_id=client_id)
