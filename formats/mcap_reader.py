@@ -18,7 +18,7 @@ import zlib
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,12 +29,11 @@ from .errors import CorruptRecordingError, FormatError, TruncatedRecordingError
 from .frames import FrameBlock
 from .mcap_scan import ChunkEntry, Damage, Scan, scan
 from .mcap_writer import META_CLOCK, META_FOOTER, META_HEADER, record_dtype
+from .mcap_seq import SeqState
 from .meta import ClockRecord, Footer, Header
 from .recording import Recording, StreamData
 from .ros2_layouts import CdrLayout, layout
 
-_WRAP = 1 << 32
-_HALF = 1 << 31
 _WORKERS = 2
 _local = threading.local()
 _AHEAD = 4  # chunks decompressed ahead of the one being decoded
@@ -49,20 +48,7 @@ class _Stream:
     name: str
     layout: CdrLayout
     dtype: np.dtype
-    epoch: int = 0
-    last: int | None = None
-
-    def unwrap(self, seq32: np.ndarray) -> np.ndarray:
-        """64-bit sequence numbers from the 32-bit MCAP ones (a drop of more than 2**31 is a wrap)."""
-        s = seq32.astype(np.int64)
-        if self.last is not None and int(s[0]) - self.last < -_HALF:
-            self.epoch += 1
-        out = s + (self.epoch << 32) if self.epoch else s
-        for k in (np.flatnonzero(np.diff(s) < -_HALF) + 1).tolist():
-            out[k:] += _WRAP
-            self.epoch += 1
-        self.last = int(s[-1])
-        return out
+    seq: SeqState = field(default_factory=SeqState)
 
 
 class McapReader(RecordingReader):
@@ -97,6 +83,10 @@ class McapReader(RecordingReader):
         self._scan = sc = scan(self._mm, size)
         if sc.footer is None and sc.truncated is None and (not sc.damage or sc.damage[-1].end is not None):
             sc.damage.append(Damage(size, "file ends after a complete record but has no summary or footer", True))
+        if sc.damage and not sc.channels and not sc.metadata:  # nothing readable at all
+            d = sc.damage[0]
+            error = TruncatedRecordingError if d.truncated else CorruptRecordingError
+            raise error(f"{d.message}; nothing to import", path=self.path, position=d.offset)
         for d in sc.damage:
             self._damage(d)
         self._streams = self._channel_streams()
@@ -172,6 +162,11 @@ class McapReader(RecordingReader):
                         self._problem(entry.offset, f"{META_HEADER} is not a valid header: {exc}")
                 break
         names = [s.name for s in self._streams.values()]
+        cut = self._scan.truncated
+        if cut is not None and not names:
+            raise TruncatedRecordingError(
+                f"file ends before its {META_HEADER} metadata record; nothing to import", path=self.path, position=cut.offset
+            )
         if self.strict or not names:
             raise CorruptRecordingError(f"no usable {META_HEADER} metadata record", path=self.path, position=8)
         self.problems.append(f"{self.path}: no usable {META_HEADER} metadata record; header rebuilt from the channels")
@@ -205,7 +200,7 @@ class McapReader(RecordingReader):
     # -- samples ------------------------------------------------------------
     def blocks(self) -> Iterator[FrameBlock]:
         for st, rec in self._records():
-            yield FrameBlock(st.name, rec["log_time"].astype(np.int64), st.unwrap(rec["sequence"]), st.layout.extract(rec))
+            yield FrameBlock(st.name, rec["log_time"].astype(np.int64), st.seq.unwrap(rec["sequence"]), st.layout.extract(rec))
 
     def load(self) -> Recording:
         """Read the whole file; with summary statistics the arrays are filled in place (no concatenation)."""
@@ -222,9 +217,13 @@ class McapReader(RecordingReader):
             if i + n > len(data):
                 raise CorruptRecordingError(f"{st.name}: more messages than the summary statistics say", path=self.path)
             data.t_ns[i : i + n] = rec["log_time"]
-            data.seq[i : i + n] = st.unwrap(rec["sequence"])
+            data.seq[i : i + n] = st.seq.unwrap(rec["sequence"])
             st.layout.extract(rec, out=data.values[i : i + n])
             filled[st.name] = i + n
+        for name, n in filled.items():
+            data = out[name]
+            if n != len(data):  # chunks were skipped (non-strict)
+                out[name] = StreamData(name, data.t_ns[:n], data.seq[:n], data.values[:n])
         for name in self.header.streams:
             if name not in out:
                 out[name] = StreamData.concat(name, [])
@@ -235,7 +234,7 @@ class McapReader(RecordingReader):
         counts: dict[int, int] = {}
         skipped = 0
         for st in self._streams.values():
-            st.epoch, st.last = 0, None
+            st.seq = SeqState()
         self._map()
         for entry, result in self._prefetch(self._scan.chunks):
             try:
@@ -250,12 +249,21 @@ class McapReader(RecordingReader):
                 st = self._streams.get(cid)
                 if st is None or len(rec) == 0:
                     continue
+                if entry.seq_base is not None:
+                    self._rebase(st, entry)
                 counts[cid] = counts.get(cid, 0) + len(rec)
                 yield st, rec
         if self._scan.loose_messages:
             self._problem(8, f"{self._scan.loose_messages} message record(s) outside chunks were not read")
         self._check_counts(counts, skipped)
         self.close()
+
+    def _rebase(self, st: _Stream, entry: ChunkEntry) -> None:
+        obj = self._meta_json(entry.seq_base)
+        if obj is None or not isinstance(obj.get("seq"), int):
+            self._problem(entry.seq_base.offset, "handle.seq_base record without an integer seq")
+            return
+        st.seq.rebase(obj["seq"])
 
     def _prefetch(self, chunks: list[ChunkEntry]) -> Iterator[tuple[ChunkEntry, bytes | ChunkError]]:
         """Decompress and CRC-check chunks ahead in worker threads (the codecs release the GIL)."""

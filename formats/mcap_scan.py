@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import mcap_records as R
+from .mcap_seq import META_SEQ_BASE
 
 _RESYNC_OPS = np.array(
     [R.OP_SCHEMA, R.OP_CHANNEL, R.OP_CHUNK, R.OP_MESSAGE_INDEX, R.OP_METADATA, R.OP_DATA_END], dtype=np.uint8
@@ -38,6 +39,7 @@ class ChunkEntry:
     length: int  # whole record, prefix included
     head: R.ChunkHead
     index: dict[int, np.ndarray] = field(default_factory=dict)  # channel -> message index entries
+    seq_base: "MetadataEntry | None" = None  # a handle.seq_base record right before the chunk
 
 
 @dataclass
@@ -45,6 +47,7 @@ class MetadataEntry:
     offset: int
     name: str
     data: dict[str, str]
+    end: int = 0
 
     def json(self) -> dict:
         """The JSON object of a handle.* record (``ValueError`` when it is not one)."""
@@ -91,8 +94,12 @@ def complete_tail(buf, size: int) -> bool:
 def scan(buf, size: int) -> Scan:
     """Scan ``buf`` (bytes-like of ``size`` bytes, e.g. an mmap) from the leading magic on."""
     sc = Scan(size)
-    if size < len(R.MAGIC) or bytes(buf[:8]) != R.MAGIC:
-        sc.damage.append(Damage(0, "does not start with the MCAP magic"))
+    head = bytes(buf[: min(size, 8)])
+    if size < len(R.MAGIC) and R.MAGIC.startswith(head):
+        sc.damage.append(Damage(size, f"file ends {size} bytes into the MCAP magic", truncated=True))
+        return sc
+    if head != R.MAGIC:
+        sc.damage.append(Damage(0, f"does not start with the MCAP magic (starts with {head!r})"))
         return sc
     complete = complete_tail(buf, size)
     limit = size - 8 if complete else size
@@ -123,6 +130,8 @@ def scan(buf, size: int) -> Scan:
             continue
         pos = end
         if op == R.OP_FOOTER:
+            if not complete:
+                sc.damage.append(Damage(pos, "file ends without the closing MCAP magic", truncated=True))
             break
     return sc
 
@@ -136,6 +145,8 @@ def _take(sc: Scan, buf, pos: int, op: int, end: int, last_chunk: ChunkEntry | N
         if head.compression not in R.COMPRESSIONS:
             raise R.RecordError(f"unknown chunk compression {head.compression!r}")
         entry = ChunkEntry(pos, end - pos, head)
+        if sc.metadata and sc.metadata[-1].end == pos and sc.metadata[-1].name == META_SEQ_BASE:
+            entry.seq_base = sc.metadata[-1]
         sc.chunks.append(entry)
         return entry
     if op == R.OP_MESSAGE_INDEX:
@@ -154,7 +165,7 @@ def _take(sc: Scan, buf, pos: int, op: int, end: int, last_chunk: ChunkEntry | N
         sc.channels.setdefault(c.id, c)
     elif op == R.OP_METADATA:
         name, data = R.parse_metadata(body)
-        sc.metadata.append(MetadataEntry(pos, name, data))
+        sc.metadata.append(MetadataEntry(pos, name, data, end))
     elif op == R.OP_MESSAGE:
         sc.loose_messages += 1
     elif op == R.OP_DATA_END:

@@ -34,6 +34,7 @@ from .base import RecordingWriter
 from .errors import FormatError
 from .frames import FrameBlock
 from .meta import ClockRecord, Footer, Header
+from .mcap_seq import META_SEQ_BASE, SeqState
 from .ros2_layouts import CdrLayout, layout
 
 PROFILE = "ros2"
@@ -89,6 +90,8 @@ class _Channel:
     nbytes: int = 0
     opened: float = 0.0
     count: int = 0  # messages written in closed chunks
+    seq: SeqState = field(default_factory=SeqState)
+    base: int | None = None  # exact seq of the open chunk's first message, when the rule cannot give it
 
     def encode(self, block: FrameBlock) -> np.ndarray:
         n = len(block)
@@ -206,16 +209,24 @@ class McapWriter(RecordingWriter):
 
     # -- RecordingWriter ----------------------------------------------------
     def _write_block(self, block: FrameBlock) -> None:
-        if block.t_ns[0] < 0 or block.t_ns.min() < 0:
+        if block.t_ns.min() < 0:
             raise FormatError(f"{self.path}: {block.stream}: negative t_ns cannot be an MCAP log time")
-        if block.seq.min() < 0:
-            raise FormatError(f"{self.path}: {block.stream}: negative seq cannot be an MCAP message sequence")
         ch = self._channels[block.stream]
         rec = ch.encode(block)
         per_chunk = max(1, self.chunk_size // ch.dtype.itemsize)
         with self._lock:
-            for i in range(0, len(rec), per_chunk):
-                self._append(ch, rec[i : i + per_chunk], block.t_ns[i : i + per_chunk])
+            i, n = 0, len(rec)
+            while i < n:
+                k = ch.seq.accept(block.seq[i:])
+                if k == 0:  # the 32-bit sequence cannot carry this value: new chunk with a seq base
+                    self._close_chunk(ch)
+                    ch.base = int(block.seq[i])
+                    ch.seq.rebase(ch.base)
+                    k = ch.seq.accept(block.seq[i:])
+                for j in range(i, i + k, per_chunk):
+                    stop = min(j + per_chunk, i + k)
+                    self._append(ch, rec[j:stop], block.t_ns[j:stop])
+                i += k
             self._close_old(time.monotonic())
 
     def _append(self, ch: _Channel, rec: np.ndarray, t: np.ndarray) -> None:
@@ -272,6 +283,9 @@ class McapWriter(RecordingWriter):
         idx["log_time"] = times
         idx["offset"] = np.arange(n, dtype=np.uint64) * np.uint64(ch.dtype.itemsize)
         mindex = R.message_index_record(ch.id, idx)
+        if ch.base is not None:
+            self._emit_metadata(META_SEQ_BASE, {"stream": ch.stream, "channel": ch.id, "seq": ch.base})
+            ch.base = None
         off = self._emit(chunk + mindex)
         self._chunk_indexes.append(
             R.ChunkIndex(

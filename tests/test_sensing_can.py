@@ -163,6 +163,7 @@ def test_garbage_and_bad_samples_are_counted_and_others_survive(sims, devices):
     sim.inject(SENSING_CAN_FORMAT.encode_data(9999, bytes(reserved)))
     frames = read_until(dev, lambda f: len(f) >= 10)
     assert dev.stats.parse_errors == 2
+    assert "reserved accelerometer bits" in dev.stats.last_error
     assert dev.stats.dropped == 0
     seqs = [f.seq for f in of(frames, TAXELS)]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))

@@ -166,6 +166,10 @@ def test_garbage_on_the_link_is_counted_and_frames_around_it_survive(sims, devic
     assert dev.stats.parse_errors == 3
     assert dev.stats.dropped == 0
     assert "lost sync" in dev.stats.last_error
+    sim.inject(TEKSCAN_FORMAT.encode_data(7, bytes(16)))  # a 4 x 4 pad's frame: well framed, wrong size
+    frames += read_until(dev, lambda f: len(f) >= 10)
+    assert dev.stats.parse_errors == 4 and "without 361 elements" in dev.stats.last_error
+    assert dev.stats.dropped == 0
     assert [f.seq for f in frames] == list(range(frames[0].seq, frames[0].seq + len(frames)))
 
 

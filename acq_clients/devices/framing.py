@@ -446,12 +446,19 @@ class FramedSerialDevice(Device):
     def _read_internal(self, timeout: float) -> list[Frame]:
         if self._link is None:
             raise DeviceDisconnected(f"{self.device}: not connected")
+        seen = self.decoder.errors
         packets = self._link.read(timeout)
         frames = self._decode(packets, self.stamp()) if packets else []
-        self.stats.parse_errors = self.decoder.errors + self.bad_frames
-        if self.decoder.last_error:
+        if self.decoder.errors != seen:
             self.stats.last_error = self.decoder.last_error
+        self.stats.parse_errors = self.decoder.errors + self.bad_frames
         return frames
+
+    def bad_samples(self, n: int, why: str) -> None:
+        """Count ``n`` well-framed packets that are not usable samples."""
+        if n:
+            self.bad_frames += n
+            self.stats.last_error = f"{self.device}: {why}"
 
     def stamps(self, n: int, now: int) -> list[int]:
         """Times of ``n`` packets that arrived together: the last at ``now``, earlier ones

@@ -78,7 +78,7 @@ class SensingCan(FramedSerialDevice):
 
     def _decode(self, packets: list[Packet], now: int) -> list[Frame]:
         taxels, accel, ok = unpack_samples(b"".join([p.payload for p in packets]))
-        self.bad_frames += int(np.count_nonzero(~ok))
+        self.bad_samples(int(np.count_nonzero(~ok)), "sample with reserved accelerometer bits set")
         frames: list[Frame] = []
         for p, t, tx, ac, good in zip(packets, self.stamps(len(packets), now), taxels, accel, ok.tolist()):
             if good:

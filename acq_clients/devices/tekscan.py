@@ -72,7 +72,7 @@ class TekscanGrip(FramedSerialDevice):
 
     def _decode(self, packets: list[Packet], now: int) -> list[Frame]:
         good = [p for p in packets if p.count == WIDTH]
-        self.bad_frames += len(packets) - len(good)
+        self.bad_samples(len(packets) - len(good), f"data frame without {WIDTH} elements")
         if not good:
             return []
         values = np.frombuffer(b"".join([p.payload for p in good]), dtype=np.uint8).reshape(len(good), WIDTH)
