@@ -1,0 +1,221 @@
+"""Coordinator benchmarks on loopback: command round trip, scheduled-start spread, 32 clients.
+
+    python -m bench.bench_coordinator [--pings 2000] [--spread-clients 8] [--load-clients 32]
+
+1. Command round trip: ``ping`` from the coordinator to a client process, p50/p99.
+2. Scheduled start over N client processes (simulated gloves at 150 Hz on ptys):
+   first sample of each file minus the scheduled start (coordinator clock), and
+   how much the clients' start instants differ once mapped to the coordinator clock.
+3. A coordinator process with M clients (in a few worker processes): its CPU and
+   memory while idle and during a run, and the run start/stop command times.
+
+Prints numbers; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+from tests.support.zenoh_router import Proc, endpoint  # noqa: E402
+
+
+def _settings(**kw):
+    from acq_server.zenoh_config import ZenohSettings
+
+    return ZenohSettings(**kw)
+
+
+def _client_proc(tmp, ep, cid, port, rate) -> Proc:
+    p = Proc(["client", "cyberglove", "--id", cid, "--connect", ep, "--data", os.path.join(tmp, cid),
+              "--port", port, "--rate", str(rate), "--probe-period", "1"], os.path.join(tmp, f"{cid}.log"))
+    return p
+
+
+def bench_round_trip(tmp: str, pings: int) -> None:
+    from acq_server.coordinator import Coordinator
+    from replay.simulators import open_simulator
+
+    ep = endpoint()
+    sim = open_simulator("cyberglove", rate_hz=100).start()
+    with Coordinator(os.path.join(tmp, "rt-server"), _settings(listen=[ep]), session="rt") as coord:
+        p = _client_proc(tmp, ep, "rt", sim.driver_config["port"], 100)
+        try:
+            coord.wait_for_clients(["rt"], 30)
+            for _ in range(50):
+                coord.call("rt", "ping")
+            lat = []
+            for _ in range(pings):
+                t = time.perf_counter_ns()
+                coord.call("rt", "ping")
+                lat.append(time.perf_counter_ns() - t)
+            lat_us = np.array(lat) / 1e3
+            print(f"command round trip (ping, {pings} calls): p50 {np.percentile(lat_us, 50):.0f} us, "
+                  f"p99 {np.percentile(lat_us, 99):.0f} us, max {lat_us.max():.0f} us")
+        finally:
+            p.close()
+            sim.stop()
+
+
+def bench_spread(tmp: str, n: int, runs: int) -> None:
+    from acq_server.coordinator import Coordinator
+    from importers import load
+    from replay.simulators import open_simulator
+
+    rate = 150.0
+    ep = endpoint()
+    sims = [open_simulator("cyberglove", rate_hz=rate).start() for _ in range(n)]
+    procs = []
+    with Coordinator(os.path.join(tmp, "sp-server"), _settings(listen=[ep]), session="sp") as coord:
+        try:
+            ids = [f"g{i}" for i in range(n)]
+            procs = [_client_proc(tmp, ep, cid, s.driver_config["port"], rate) for cid, s in zip(ids, sims)]
+            coord.wait_for_clients(ids, 60)
+            coord.registry.wait(lambda c: all((c[i].status or {}).get("clock") for i in ids), 30)
+            first_lag, errors = [], []
+            for _ in range(runs):
+                res = coord.run_start(at_s=0.5)
+                at = res["at_ns"]
+                time.sleep(1.0)
+                stop = coord.run_stop(at_s=0.3)
+                for cid in ids:
+                    path = os.path.join(tmp, cid, "sp", f"run-{res['run']:03d}", f"{cid}.mcap")
+                    t0 = int(load(path).streams["cyberglove/joints"].t_ns[0])
+                    clock = stop["clients"][cid].get("clock") or {}
+                    first_lag.append((t0 + (clock.get("offset_ns") or 0) - at) / 1e6)
+                    errors.append((clock.get("error_ns") or 0) / 1e3)
+            lag = np.array(first_lag)
+            print(f"scheduled start, {n} clients at {rate:g} Hz, {runs} runs: first sample - scheduled start "
+                  f"min {lag.min():.2f} ms, median {np.median(lag):.2f} ms, max {lag.max():.2f} ms "
+                  f"(one sample period = {1e3 / rate:.2f} ms; never before the start: {bool((lag >= 0).all())})")
+            print(f"  clock offset error bound (delay/2) of the clients: median {np.median(errors):.0f} us, "
+                  f"max {max(errors):.0f} us")
+        finally:
+            for p in procs:
+                p.close()
+            for s in sims:
+                s.stop()
+
+
+def worker(ep: str, data: str, ids: list[str], ready_file: str) -> None:
+    """Run several clients (each with its glove simulator) in this process until stdin closes."""
+    from acq_clients.client import AcqClient, ClientOptions
+    from acq_clients.devices import driver_class
+    from replay.simulators import open_simulator
+
+    stop = threading.Event()
+    threads, sims = [], []
+    for cid in ids:
+        sim = open_simulator("cyberglove", rate_hz=50).start()
+        sims.append(sim)
+        dev = driver_class("cyberglove")(**sim.driver_config, rate_hz=50)
+        c = AcqClient(dev, ClientOptions(cid, os.path.join(data, cid), _settings(connect=[ep]), live_hz=2))
+        t = threading.Thread(target=c.serve, args=(stop,))
+        t.start()
+        threads.append(t)
+    open(ready_file, "w").close()
+    sys.stdin.read()
+    stop.set()
+    for t in threads:
+        t.join(15)
+    for s in sims:
+        s.stop()
+
+
+def bench_load(tmp: str, n: int, per_worker: int = 8) -> None:
+    import psutil
+
+    from acq_server import protocol as P
+
+    ep = endpoint()
+    server = Proc(["server", "--listen", ep, "--data", os.path.join(tmp, "load-server"), "--session", "load"],
+                  os.path.join(tmp, "load-server.log"))
+    workers = []
+    try:
+        server.wait_log("coordinator ready", 30)
+        ids = [f"c{i:02d}" for i in range(n)]
+        for k in range(0, n, per_worker):
+            ready = os.path.join(tmp, f"ready-{k}")
+            w = subprocess.Popen([sys.executable, "-m", "bench.bench_coordinator", "--worker", ep,
+                                  os.path.join(tmp, "load-clients"), ready, *ids[k:k + per_worker]],
+                                 cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            workers.append((w, ready))
+        import zenoh
+
+        with zenoh.open(_settings(connect=[ep]).client_config(wait=False)) as z:
+            key = P.Keys().coord_cmd
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                st = P.call(z, key, "status", timeout=10)
+                if sum(1 for c in st["clients"].values() if c["state"] == "idle") == n:
+                    break
+                time.sleep(0.5)
+            else:
+                print(f"only {len(st['clients'])} of {n} clients registered")
+                return
+            ps = psutil.Process(server.pid)
+
+            def sample(seconds: float) -> tuple[float, float]:
+                ps.cpu_percent(None)
+                time.sleep(seconds)
+                return ps.cpu_percent(None), ps.memory_info().rss / 2**20
+
+            cpu_idle, rss_idle = sample(3.0)
+            t = time.perf_counter()
+            res = P.call(z, key, "run_start", timeout=60, at_s=0.5)
+            t_start = time.perf_counter() - t
+            ok = sum(1 for r in res["clients"].values() if r.get("ok"))
+            cpu_run, rss_run = sample(3.0)
+            t = time.perf_counter()
+            res = P.call(z, key, "run_stop", timeout=60, at_s=0.5)
+            t_stop = time.perf_counter() - t
+            clean = sum(1 for r in res["clients"].values() if r.get("closed") == "clean")
+            print(f"coordinator with {n} clients: idle CPU {cpu_idle:.1f} %, RSS {rss_idle:.0f} MiB; "
+                  f"during a run CPU {cpu_run:.1f} %, RSS {rss_run:.0f} MiB")
+            print(f"  run start (prepare + start {ok}/{n} clients) {t_start * 1e3:.0f} ms; "
+                  f"run stop (0.5 s ahead, until {clean}/{n} closed clean) {t_stop * 1e3:.0f} ms")
+    finally:
+        for w, _ in workers:
+            try:
+                w.stdin.close()
+                w.wait(30)
+            except subprocess.TimeoutExpired:
+                w.kill()
+                w.wait()
+        server.close()
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pings", type=int, default=2000)
+    ap.add_argument("--spread-clients", type=int, default=8)
+    ap.add_argument("--spread-runs", type=int, default=3)
+    ap.add_argument("--load-clients", type=int, default=32)
+    ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        ep, data, ready, *ids = args.worker
+        worker(ep, data, ids, ready)
+        return
+    with tempfile.TemporaryDirectory(prefix="bench-coord-") as tmp:
+        if args.pings:
+            bench_round_trip(tmp, args.pings)
+        if args.spread_clients:
+            bench_spread(tmp, args.spread_clients, args.spread_runs)
+        if args.load_clients:
+            bench_load(tmp, args.load_clients)
+
+
+if __name__ == "__main__":
+    main()
