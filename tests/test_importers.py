@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import formats
 import importers
@@ -17,6 +19,7 @@ from formats.catalog import DEVICES, stream
 from formats.errors import CorruptRecordingError, FormatError, HandleError, TruncatedRecordingError, UnknownFormatError
 from formats.frames import FrameBlock
 from formats.synth import SyntheticDevice, synth_blocks, synth_header, write_synthetic
+from importers.summary import StreamSummary
 
 START_NS = 1_700_000_000_000_000_000
 FORMATS = ("xml", "mcap")
@@ -258,3 +261,23 @@ def test_load_session_errors(tmp_path):
     with pytest.raises(ValueError, match="prefer"):
         importers.load_session(tmp_path / "empty", prefer="csv")
     assert issubclass(FormatError, HandleError)
+
+
+# -- inspect statistics -----------------------------------------------------------
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(-3, 40), min_size=1, max_size=60), st.lists(st.integers(1, 60), max_size=8),
+       st.lists(st.integers(-5, 5), min_size=60, max_size=60))
+def test_stream_summary_does_not_depend_on_block_boundaries(steps, cuts, jitter):
+    seq = np.cumsum(steps)
+    t = seq * 10 + np.array(jitter[: len(seq)])
+    one = StreamSummary("cyberglove/joints")
+    one.add(t, seq)
+    parts = StreamSummary("cyberglove/joints")
+    edges = sorted({0, len(seq), *(c for c in cuts if c < len(seq))})
+    for a, b in zip(edges, edges[1:]):
+        parts.add(t[a:b], seq[a:b])
+    d = np.diff(seq)
+    want = (len(seq), int((d > 1).sum()), int((d[d > 1] - 1).sum()), int((np.diff(t) < 0).sum()))
+    for s in (one, parts):
+        assert (s.samples, s.seq_gaps, s.missing, s.backwards) == want
+        assert (s.first_t_ns, s.last_t_ns) == (int(t[0]), int(t[-1]))
