@@ -204,10 +204,14 @@ def _presses_of(args, material: str = ""):
     from .softness import fit_presses, pair_recordings
 
     pad = FingertipPad.load(args.pad)
-    out = []
+    out: list = []
     for tac, trk in softness_inputs(args.inputs, clock=args.clock):
         series = pair_recordings(tac, trk, pad=pad, station=args.station, element_threshold=args.element_threshold)
-        out += fit_presses(series, material=material, z_sign=args.z_sign, off_threshold=args.off, on_threshold=args.on, min_samples=args.min_samples)
+        skipped: list[str] = []
+        out += fit_presses(series, material=material, z_sign=args.z_sign, off_threshold=args.off, on_threshold=args.on,
+                           min_samples=args.min_samples, skipped=skipped)
+        for note in skipped:
+            print(f"{tac.path}: skipped {note}", file=sys.stderr)
     return out
 
 

@@ -297,6 +297,7 @@ class GraspScenario:
         width = stream(TACTILE_STREAM).width
         self._gain = np.clip(rng.normal(1.0, 0.06, size=width), 0.85, 1.15)
         self._gain[self.regions.region_of < 0] = 0.0
+        self._fallback = _Fallback(seed)
 
     @classmethod
     def demonstration(cls, primitive: str, seconds: float = 3.0, **kw) -> "GraspScenario":
@@ -328,7 +329,7 @@ class GraspScenario:
             return _to_dtype(name, np.where(elem > 1.0, elem + noise, 0.0))
         if name == GLOVE_STREAM:
             return _to_dtype(name, self._glove(t))
-        return _Fallback(self.seed).block(name, t)
+        return self._fallback.block(name, t)
 
     def _glove(self, t: np.ndarray) -> np.ndarray:
         """Joint bytes: each finger flexes with the mean activation of its regions (0..255 -> rest..full)."""

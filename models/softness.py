@@ -232,20 +232,34 @@ def fit_presses(
     off_threshold: float = OFF_THRESHOLD,
     on_threshold: float = ON_THRESHOLD,
     min_samples: int = MIN_PRESS_SAMPLES,
+    skipped: list[str] | None = None,
 ) -> list[PressFit]:
-    """Every press of a paired series, fitted. Presses with a degenerate fit are skipped."""
+    """Every press of a paired series, fitted.
+
+    Cycles whose press phase is shorter than ``min_samples`` or whose fit is
+    degenerate are left out; why is appended to ``skipped`` when given.
+    """
+    if not off_threshold < on_threshold:
+        raise ModelError(f"off threshold ({off_threshold}) must be below on threshold ({on_threshold})")
     if len(series) == 0 or not np.any(series.c_P > off_threshold):
         raise NoContactError("the fingertip pad shows no contact (c_P never above the off threshold)")
-    segs = detect_presses(series.c_P, off_threshold=off_threshold, on_threshold=on_threshold, min_samples=min_samples)
-    fits = []
-    for seg in segs:
+    fits, notes = [], []
+    for s, e in contact_cycles(series.c_P, off_threshold=off_threshold, on_threshold=on_threshold):
+        seg = PressSegment(s, s + int(np.argmax(series.c_P[s:e])), e)
+        when = f"press at t_ns {int(series.t_ns[s])}"
+        if seg.n_press < min_samples:
+            notes.append(f"{when}: {seg.n_press} press samples (< {min_samples})")
+            continue
         try:
             fits.append(fit_press(series, seg, material=material, z_sign=z_sign))
-        except FitError:
-            continue
+        except FitError as exc:
+            notes.append(f"{when}: {exc}")
+    if skipped is not None:
+        skipped.extend(notes)
     if not fits:
         raise NotEnoughDataError(
-            f"contact found but no press with at least {min_samples} press samples reaching c_P {on_threshold} and a usable fit"
+            f"contact found but no press reaching c_P {on_threshold} with at least {min_samples} press samples and a usable fit"
+            + (f" ({'; '.join(notes[:3])})" if notes else "")
         )
     return fits
 

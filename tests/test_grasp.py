@@ -286,3 +286,26 @@ def test_task_model_errors(tmp_path):
     (tmp_path / "g.json").write_text('{"kind": "handle.grasp_model"}')
     with pytest.raises(ModelFileError, match="not a task model"):
         TaskModel.load(tmp_path / "g.json")
+
+
+# --- the simulated scenario -------------------------------------------------------------------
+def test_grasp_scenario_regions_and_glove_follow_the_primitives():
+    from models.grasp import PRIMITIVES, discretise
+    from models.scenarios import PRIMITIVE_PATTERNS, GraspScenario
+
+    scenario = GraspScenario([(p, 1.0) for p in PRIMITIVES], seed=3, flip=0.0, ramp_s=0.0)
+    t = np.arange(0, scenario.duration_s, 0.002)
+    tac = scenario.block("tekscan/pressure", t)
+    glove = scenario.block("cyberglove/joints", t)
+    assert tac.dtype == np.uint8 and tac.shape == (len(t), 361)
+    assert glove.dtype == np.uint8 and glove.shape == (len(t), 22) and glove.min() >= 1 and glove.max() <= 254
+    table = windows_from_stream((t * 1e9).astype(np.int64), tac, window_ms=1000)
+    np.testing.assert_array_equal(table.levels(), [PRIMITIVE_PATTERNS[p] for p in PRIMITIVES])
+    assert scenario.labels_at([0.5, 6.5]) == ["Primitive_1", "Primitive_7"]
+    # fingers in contact are flexed: index MCP flexes in the power grasp, not with no contact
+    index_mcp = 4
+    power, none = glove[(t > 2.1) & (t < 2.9), index_mcp].mean(), glove[t > 6.1, index_mcp].mean()
+    assert power > none + 50
+    assert discretise(table.means).shape == (7, 15)
+    with pytest.raises(ValueError):
+        GraspScenario([("Primitive_9", 1.0)])

@@ -262,3 +262,33 @@ def test_presses_table_round_trip_and_garbage(tmp_path):
     (tmp_path / "bad.csv").write_text("material,n1,n2,a1,a2\n")
     with pytest.raises(NotEnoughDataError, match="no rows"):
         read_presses(tmp_path / "bad.csv")
+
+
+# --- the simulated scenario is physically consistent ------------------------------------------
+def test_scenario_pad_and_tracker_agree():
+    from models.scenarios import REFERENCE_MATERIALS, SoftnessScenario
+
+    scenario = SoftnessScenario.calibration(REFERENCE_MATERIALS[1], 3, seed=2, tracker_noise_cm=0.0, element_noise=0.0)
+    t = np.arange(0, scenario.duration_s, 0.01)
+    pad = FingertipPad.load()
+    tac = scenario.block("tekscan/pressure", t)
+    pose = scenario.block("polhemus/pose", t)
+    assert tac.dtype == np.uint8 and tac.shape == (len(t), 361)
+    assert pose.dtype == np.float32 and pose.shape == (len(t), 8, 7)
+    assert np.all(np.isnan(pose[:, 1:]))  # only station 1 is active
+    others = np.setdiff1d(np.arange(361), pad.elements.ravel())
+    assert not tac[:, others].any()  # only the fingertip pad is touched
+    c_p, c_a = contact_features(pad.take(tac), pad.element_area_cm2)
+    depth = pose[:, 0, 2] - scenario.surface_z  # +Z down: pressing in increases z
+    assert np.all(c_p[depth <= 0] == 0)
+    deep = depth > 0.05
+    assert np.all(c_p[deep] > 0)
+    # Hertz-like: c_P = k d^1.5, within quantisation of the uint8 elements
+    press = scenario.presses[0]
+    i = (t > press.t_start) & (t < press.t_start + press.duration_s) & deep
+    np.testing.assert_allclose(c_p[i], press.stiffness * depth[i] ** 1.5, atol=0.5 * 16 + 1, rtol=0.01)
+    # the contact area grows with depth
+    order = np.argsort(depth[i])
+    assert np.all(np.diff(c_a[i][order]) >= -1e-12)
+    with pytest.raises(ValueError):
+        SoftnessScenario([], [])
