@@ -39,15 +39,15 @@ def _positive_float(text: str) -> float:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, not {text}")
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, not {text}")
     return value
 
 
 def _strict_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-strict", dest="strict", action="store_false",
                    help="skip damaged or cut-off parts instead of stopping at the first one; "
-                        "what was lost is listed on stderr")
+                        "what was lost is reported")
 
 
 def _progress_flag(p: argparse.ArgumentParser) -> None:

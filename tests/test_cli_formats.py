@@ -70,7 +70,9 @@ def test_synth_rate_and_seed(tmp_path, capsys):
 
 def test_synth_usage_errors(tmp_path, capsys):
     assert "invalid choice" in usage_error(capsys, "synth", "toaster", "--seconds", "1", "--out", tmp_path / "x.xml")
-    assert "must be > 0" in usage_error(capsys, "synth", "rubik", "--seconds", "0", "--out", tmp_path / "x.xml")
+    assert "must be a finite number > 0" in usage_error(capsys, "synth", "rubik", "--seconds", "0", "--out", tmp_path / "x.xml")
+    assert "finite" in usage_error(capsys, "synth", "rubik", "--seconds", "inf", "--out", tmp_path / "x.xml")
+    assert "not a number" in usage_error(capsys, "synth", "rubik", "--seconds", "1", "--rate", "fast", "--out", tmp_path / "x.xml")
     assert "suffix" in usage_error(capsys, "synth", "rubik", "--seconds", "1", "--out", tmp_path / "x.txt")
     assert "--seconds" in usage_error(capsys, "synth", "rubik", "--out", tmp_path / "x.xml")
     out = tmp_path / "x.xml"
