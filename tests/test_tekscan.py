@@ -271,3 +271,46 @@ def test_bridge_over_tcp_on_loopback(sims, devices):
     sim.stop()  # the bridge machine goes away
     read_until(again, lambda f: again.state == DeviceState.LOST, timeout=5)
     assert again.state == DeviceState.LOST
+
+
+def test_bridge_program_serves_a_backend_named_on_the_command_line():
+    import signal
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "acq_clients.devices.tekscan_bridge", "--listen", "127.0.0.1:0",
+           "--backend", "replay.sim_tekscan:SyntheticBackend", "--map", "grip.mp", "--sensitivity", "9"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    dev = None
+    try:
+        line = proc.stdout.readline()  # printed once it listens
+        assert line.startswith("tekscan bridge: serving socket://127.0.0.1:"), proc.stderr.read()
+        dev = TekscanGrip(port=line.split()[-1], rate_hz=500)
+        dev.open()
+        assert dev.info["map"] == "grip.mp" and dev.info["sensitivity"] == "9"
+        dev.start()
+        assert len(read_until(dev, lambda f: len(f) >= 100)) >= 100
+        dev.close()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if dev is not None:
+            dev.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+def test_backend_specs_and_listen_addresses():
+    from acq_clients.devices.tekscan_bridge import load_backend, parse_listen
+
+    assert isinstance(load_backend("replay.sim_tekscan:SyntheticBackend", sensors=2), SyntheticBackend)
+    with pytest.raises(BridgeError, match="expected 'package.module:Class'"):
+        load_backend("replay.sim_tekscan")
+    with pytest.raises(BridgeError, match="No module named"):
+        load_backend("nowhere.at_all:Backend")
+    assert parse_listen("127.0.0.1:7450") == ("127.0.0.1", 7450)
+    with pytest.raises(BridgeError, match="expected host:port"):
+        parse_listen("localhost")

@@ -397,6 +397,7 @@ def main(argv: list[str] | None = None) -> int:
         equilibration=args.equilibration,
         calibration=args.calibration,
     )
+    print(f"tekscan bridge: serving {link.where}", flush=True)  # (with --listen HOST:0 this tells the port)
     try:
         server.run()
     except KeyboardInterrupt:
