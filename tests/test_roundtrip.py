@@ -209,3 +209,50 @@ def test_every_synthetic_mcap_opens_in_the_mcap_reader(tmp_path, device):
     assert sum(per_stream[n] for n in header.streams) == samples
     assert profile is not None
     assert metadata, "header/clock metadata records"
+
+
+def _decoded_values(name: str, msg) -> np.ndarray:
+    """One sample's values from a message decoded by mcap_ros2 (no project code)."""
+    spec = stream(name)
+    if hasattr(msg, "encoding") and hasattr(msg, "data"):  # sensor_msgs/Image taxel map
+        assert msg.height * msg.width == spec.width and msg.is_bigendian == 0
+        return np.frombuffer(bytes(msg.data), dtype=spec.dtype.newbyteorder("<")).reshape(spec.shape)
+    if hasattr(msg, "poses"):  # geometry_msgs/PoseArray, metres
+        rows = [[p.position.x * 100, p.position.y * 100, p.position.z * 100,
+                 p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z] for p in msg.poses]
+        return np.array(rows)
+    if hasattr(msg, "raw"):
+        return np.frombuffer(bytes(msg.raw), dtype=spec.dtype).reshape(spec.shape)
+    if hasattr(msg, "x"):  # per-face / per-panel accelerometer axes
+        return np.stack([msg.x, msg.y, msg.z], axis=1)
+    if hasattr(msg, "timestamp_ms"):
+        return np.stack([msg.timestamp_ms, msg.frame], axis=1)
+    raise AssertionError(f"{name}: no known payload in {type(msg).__name__}")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_mcap_messages_decode_with_mcap_ros2(tmp_path, device):
+    """The payloads are well-formed ROS 2 messages: mcap_ros2 decodes each one to the imported sample."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    path = tmp_path / f"{device}.mcap"
+    header = synth_header(device, seed=2)
+    with formats.open_writer(path, header) as w:
+        write_synthetic(w, SyntheticDevice(header, seed=2, start_ns=START_NS), 0.5)
+    rec = importers.load(path)
+    got: dict[str, list] = {n: [] for n in header.streams}
+    stamps: dict[str, list] = {n: [] for n in header.streams}
+    with open(path, "rb") as f:
+        for _, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            name = channel.topic.lstrip("/")
+            got[name].append(_decoded_values(name, msg))
+            stamps[name].append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+    for name, s in rec.streams.items():
+        assert len(got[name]) == len(s) > 0
+        np.testing.assert_array_equal(np.array(stamps[name], dtype=np.int64), s.t_ns)
+        decoded = np.stack(got[name]).reshape(s.values.shape)
+        if s.values.dtype.kind == "f":
+            np.testing.assert_allclose(decoded, s.values, rtol=1e-6, atol=1e-6, equal_nan=True)
+        else:
+            np.testing.assert_array_equal(decoded, s.values)
