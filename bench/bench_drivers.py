@@ -1,0 +1,252 @@
+"""Driver throughput, drops, CPU and timestamp jitter against each device's simulator.
+
+    python -m bench.bench_drivers [--seconds 60] [--device NAME]
+
+For every device in ``replay.simulators.SIMULATORS`` (devices whose modules do
+not exist yet are skipped) the simulator streams at the device's maximum rate
+(the catalog's ``max_rate_hz``) and the real driver reads it for N seconds.
+Serial simulators run in a child process, so the driver's process holds only
+the driver; CAN simulators on python-can's in-process ``virtual`` bus share
+the process (in their own thread). Printed per device:
+
+- sustained rate of the primary stream (frames / s of reading);
+- drops: records the simulator sent that never arrived, and the driver's own
+  sequence-gap count (both must be zero);
+- driver CPU: CPU time of the reading thread (and of the whole process for
+  child-process simulators) per second of wall time;
+- jitter: ``t_ns`` minus the simulator's send time per record, p50 / p99 /
+  max (drivers that back-date packets read together, or use bus arrival
+  stamps, can show small negative values).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import multiprocessing as mp
+import resource
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from acq_clients.devices import driver_class
+from formats.catalog import device_streams
+from replay.simulators import SIMULATORS, open_simulator
+
+IN_PROCESS = ("rubik",)  # python-can 'virtual' buses are reachable only in-process
+
+
+def max_rate(device: str) -> float:
+    return max(s.max_rate_hz for s in device_streams(device))
+
+
+# -- simulator hosts -------------------------------------------------------------
+def _child(device: str, rate: float, conn) -> None:
+    sim = open_simulator(device, rate_hz=rate, keep_send_times=True)
+    conn.send(sim.driver_config)
+    sim.start()
+    base = 0
+    while True:
+        msg = conn.recv()
+        if msg == "mark":
+            base = len(sim.sent_ns)
+            conn.send(base)
+        elif msg == "halt":
+            _halt(sim)
+            time.sleep(0.1)  # a record already due when streaming stopped still goes out
+            conn.send(sim.sent_ns[base:])
+        else:
+            sim.stop()
+            conn.send("bye")
+            return
+
+
+def _halt(sim) -> None:
+    if hasattr(sim, "stop_streaming"):
+        sim.stop_streaming()
+    else:
+        sim.stop()
+
+
+class ChildSim:
+    """A simulator in a child process, driven over a pipe."""
+
+    def __init__(self, device: str, rate: float) -> None:
+        ctx = mp.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_child, args=(device, rate, child), daemon=True)
+        self.proc.start()
+        if not self.conn.poll(30):
+            raise RuntimeError(f"{device} simulator did not start")
+        self.driver_config = self.conn.recv()
+
+    def mark(self) -> None:
+        self.conn.send("mark")
+        self.conn.recv()
+
+    def halt(self) -> list[int]:
+        self.conn.send("halt")
+        return self.conn.recv()
+
+    def close(self) -> None:
+        try:
+            self.conn.send("quit")
+            self.conn.poll(10) and self.conn.recv()
+        finally:
+            self.proc.join(10)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join()
+
+
+class LocalSim:
+    """A simulator in this process (its own thread)."""
+
+    def __init__(self, device: str, rate: float) -> None:
+        self.sim = open_simulator(device, rate_hz=rate, keep_send_times=True)
+        self.driver_config = self.sim.driver_config
+        self.sim.start()
+        self.base = 0
+
+    def mark(self) -> None:
+        self.base = len(self.sim.sent_ns)
+
+    def halt(self) -> list[int]:
+        _halt(self.sim)
+        time.sleep(0.1)  # a record already due when streaming stopped still goes out
+        return list(self.sim.sent_ns[self.base :])
+
+    def close(self) -> None:
+        self.sim.stop()
+
+
+# -- measuring ----------------------------------------------------------------------
+@dataclass
+class Result:
+    device: str
+    target_hz: float
+    rate_hz: float
+    frames: int
+    sent: int
+    missing: int
+    seq_drops: int
+    parse_errors: int
+    cpu_thread: float
+    cpu_process: float | None
+    jitter_ms: tuple[float, float, float]
+    offset: int
+
+    def line(self) -> str:
+        p50, p99, mx = self.jitter_ms
+        proc = f"{100 * self.cpu_process:5.1f}%" if self.cpu_process is not None else "   n/a"
+        return (f"{self.device:12s} {self.target_hz:7.0f} {self.rate_hz:9.2f} {self.frames:8d} {self.sent:8d} "
+                f"{self.missing:5d} {self.seq_drops:5d} {self.parse_errors:5d} {100 * self.cpu_thread:6.1f}% {proc} "
+                f"{p50:8.3f} {p99:8.3f} {mx:8.3f} {self.offset:+d}")
+
+
+HEADER = (f"{'device':12s} {'max Hz':>7s} {'got Hz':>9s} {'frames':>8s} {'sent':>8s} {'miss':>5s} {'gaps':>5s} "
+          f"{'perr':>5s} {'cpu thr':>7s} {'cpu prc':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} off")
+
+
+def align(t_ns: np.ndarray, sent: np.ndarray, search: bool) -> tuple[np.ndarray, int]:
+    """Latencies of received frames against sent records, and the alignment offset used.
+
+    Frame i is record i after the mark (taken just before the driver's start
+    command, when streaming starts on that command: exact). Simulators that
+    stream from their own start (CAN) are marked only approximately, so the
+    offset in -3..3 with the smallest median latency magnitude is used.
+    """
+    best: tuple[np.ndarray, int] = (np.full(len(t_ns), np.nan), 0)
+    score = np.inf
+    for off in range(-3, 4) if search else (0,):
+        lo, hi = max(0, -off), min(len(t_ns), len(sent) - off)
+        if hi - lo < max(1, len(t_ns) // 2):
+            continue
+        d = t_ns[lo:hi] - sent[lo + off : hi + off]
+        if abs(np.median(d)) < score:
+            best, score = (d, off), abs(np.median(d))
+    return best
+
+
+def bench_device(device: str, seconds: float) -> Result:
+    rate = max_rate(device)
+    host = LocalSim(device, rate) if device in IN_PROCESS else ChildSim(device, rate)
+    dev = driver_class(device)(**host.driver_config, rate_hz=rate)
+    try:
+        dev.open()
+        primary = dev.streams[0]
+        host.mark()
+        times: list[int] = []
+        dev.start()
+        cpu0, ru0, t0 = time.thread_time(), resource.getrusage(resource.RUSAGE_SELF), time.monotonic()
+        end = t0 + seconds
+        while time.monotonic() < end:
+            times += [f.t_ns for f in dev.read(0.1) if f.stream == primary]
+        wall = time.monotonic() - t0
+        cpu, ru1 = time.thread_time() - cpu0, resource.getrusage(resource.RUSAGE_SELF)
+        n_window = len(times)
+        sent = np.array(host.halt(), dtype=np.int64)
+        drain_end = time.monotonic() + 1.0
+        while time.monotonic() < drain_end:
+            times += [f.t_ns for f in dev.read(0.1) if f.stream == primary]
+        dev.stop()
+    finally:
+        dev.close()
+        host.close()
+    t = np.array(times, dtype=np.int64)
+    d, off = align(t, sent, search=device in IN_PROCESS)
+    d = d[: max(0, n_window - 3)]  # frames read after the halt waited for it: not the driver's latency
+    q = np.nanpercentile(d, [50, 99, 100]) / 1e6 if len(d) and not np.isnan(d).all() else (np.nan,) * 3
+    proc_cpu = None
+    if device not in IN_PROCESS:
+        proc_cpu = ((ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)) / wall
+    return Result(
+        device=device, target_hz=rate, rate_hz=n_window / wall, frames=len(t), sent=len(sent),
+        missing=max(0, len(sent) - len(t)), seq_drops=dev.stats.dropped, parse_errors=dev.stats.parse_errors,
+        cpu_thread=cpu / wall, cpu_process=proc_cpu, jitter_ms=tuple(q), offset=off,
+    )
+
+
+def available(device: str) -> bool:
+    module = SIMULATORS[device][0]
+    try:
+        importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name == module:
+            return False
+        raise
+    return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=60.0, help="reading time per device (default 60)")
+    parser.add_argument("--device", choices=sorted(SIMULATORS), action="append",
+                        help="only this device (repeatable; default: all in the simulator table)")
+    args = parser.parse_args(argv)
+    devices = args.device or list(SIMULATORS)
+    print(f"driver benchmark, {args.seconds:g} s per device, simulator at the catalog's max rate")
+    print(HEADER)
+    failed = False
+    for device in devices:
+        if not available(device):
+            print(f"{device:12s} skipped: simulator module {SIMULATORS[device][0]} does not exist yet")
+            continue
+        try:
+            r = bench_device(device, args.seconds)
+        except Exception as exc:  # one broken driver must not hide the others' numbers
+            print(f"{device:12s} failed: {type(exc).__name__}: {exc}", flush=True)
+            failed = True
+            continue
+        print(r.line(), flush=True)
+        failed |= bool(r.missing or r.seq_drops)
+    print("columns: miss = sent but never received; gaps = driver's sequence-gap drops; perr = parse errors; "
+          "cpu thr = reading thread, cpu prc = whole driver process (n/a: simulator in-process); "
+          "jitter = t_ns - send time; off = record alignment offset")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
