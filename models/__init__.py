@@ -1,1 +1,11 @@
-"""Grasp-primitive and softness models on imported recordings."""
+"""Grasp-primitive and softness models on imported recordings.
+
+- :mod:`models.grasp` (windows, region means, levels, histogram model) and
+  :mod:`models.tasks` (primitive transition model per task);
+- :mod:`models.softness` (contact features, press fits, per-material
+  Gaussians) and :mod:`models.haptic_grid` (probabilistic haptic map);
+- :mod:`models.scenarios`: simulated experiments as signal sources;
+- ``handle grasp ...`` / ``handle softness ...`` in :mod:`models.cli`.
+
+See docs/models.md.
+"""
