@@ -281,6 +281,20 @@ class Coordinator:
                 self._save()
             return {"session": self.session.name, "clients": out}
 
+    def subscribe_live(self, cid: str = "*", size: int = 256):
+        """A subscriber to the clients' decimated live samples, on a ring buffer.
+
+        ``sub.recv()`` / ``sub.try_recv()`` give samples (key
+        ``<prefix>/clients/<id>/live/<stream>``, JSON ``{t_ns, seq, values}``);
+        when the reader falls behind the oldest are dropped, never the session
+        stalled. Undeclare it when done.
+        """
+        import zenoh
+
+        if cid != "*":
+            P.check_name(cid, "client id")
+        return self.z.declare_subscriber(self.keys.live_any(cid), zenoh.handlers.RingChannel(size))
+
     def call(self, cid: str, op: str, **fields: Any) -> dict[str, Any]:
         """Send one command to a client and return its reply (raises on error)."""
         return P.call(self.z, self.keys.client_cmd(cid), op, timeout=self.timeout, **fields)

@@ -9,7 +9,6 @@ Everything lives under one key prefix (default ``handle``)::
     <prefix>/clients/<id>/live/<dev>/<signal>   decimated live samples (JSON, may drop)
     <prefix>/coord/time               queryable: coordinator clock for 4-timestamp probes
     <prefix>/coord/cmd                queryable: operator commands (JSON)
-    <prefix>/coord/status             publication: registry and run summary (JSON)
 
 Every message is a JSON object with ``"v": PROTOCOL_VERSION``. A request
 carries ``"op"``; a successful reply is ``{"v":.., "ok": true, ...}``, a
@@ -116,10 +115,6 @@ class Keys:
     @property
     def coord_cmd(self) -> str:
         return f"{self.prefix}/coord/cmd"
-
-    @property
-    def coord_status(self) -> str:
-        return f"{self.prefix}/coord/status"
 
     def client_id_of(self, key: str) -> str:
         """The client id in ``<prefix>/clients/<id>[/...]`` (validated)."""

@@ -9,8 +9,8 @@ or ``client.toml`` and from command-line options (options win)::
     connect = ["tls/lab-server:7447"]   # clients and operator tools
     prefix = "handle"
     [zenoh.tls]
-    certificate = "certs/server.pem"    # router: its certificate chain
-    private_key = "certs/server.key"    # router: its key
+    certificate = "certs/server.pem"    # router: its certificate chain (clients: theirs, for mTLS)
+    private_key = "certs/server.key"    # router: its key (clients: theirs, for mTLS)
     root_ca = "certs/ca.pem"            # clients: the CA that signed the router
     [zenoh.auth]
     user = "lab"                        # clients
@@ -82,8 +82,9 @@ class ZenohSettings:
         _put(conf, "scouting/multicast/enabled", False)
         _put(conf, "scouting/gossip/enabled", mode != "client")
         if self.tls_certificate or self.tls_private_key:
-            _put(conf, "transport/link/tls/listen_certificate", _existing(self.tls_certificate, "TLS certificate"))
-            _put(conf, "transport/link/tls/listen_private_key", _existing(self.tls_private_key, "TLS private key"))
+            side = "listen" if mode == "router" else "connect"  # a client's own certificate is for mTLS
+            _put(conf, f"transport/link/tls/{side}_certificate", _existing(self.tls_certificate, "TLS certificate"))
+            _put(conf, f"transport/link/tls/{side}_private_key", _existing(self.tls_private_key, "TLS private key"))
         if self.tls_root_ca:
             _put(conf, "transport/link/tls/root_ca_certificate", _existing(self.tls_root_ca, "TLS root CA"))
         if self.tls_mtls:

@@ -4,6 +4,7 @@ with a real driver reading a simulated CyberGlove on a pseudo-terminal."""
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import threading
 
@@ -126,29 +127,22 @@ def test_skewed_client_clock_cuts_on_coordinator_time(coord, start_client, tmp_p
 
 
 def test_live_data_and_status_publications(coord, start_client):
-    import zenoh
-
     client = start_client("glove")
     assert coord.wait_for_clients(["glove"], 10)
-    got = []
-    ev = threading.Event()
-
-    def on_live(sample):
-        got.append((str(sample.key_expr), sample.payload.to_bytes()))
-        ev.set()
-
-    sub = coord.z.declare_subscriber(coord.keys.live_any("glove"), on_live)
+    sub = coord.subscribe_live("glove", size=4)
     try:
         coord.call("glove", "prepare", session="s1", run=1)
-        assert ev.wait(5), "no live data"
-        key, payload = got[0]
-        assert key == f"handle/clients/glove/live/{STREAM}"
-        msg = __import__("json").loads(payload)
+        sample = sub.recv()  # blocks until the first live sample
+        assert str(sample.key_expr) == f"handle/clients/glove/live/{STREAM}"
+        msg = json.loads(sample.payload.to_bytes())
         assert len(msg["values"]) == 22 and msg["t_ns"] > 0
         assert coord.registry.wait(lambda c: c["glove"].status["state"] == P.PREPARED, 5)
         assert coord.registry.wait(lambda c: c["glove"].status["rates"].get(STREAM, 0) > RATE / 2, 5)
+        # live data is decimated: about 10 samples a second out of 100
+        seqs = [json.loads(sub.recv().payload.to_bytes())["seq"] for _ in range(5)]
+        assert all(b - a >= 5 for a, b in zip(seqs, seqs[1:])), seqs
         coord.call("glove", "abort")
-        assert coord.registry.wait(lambda c: c["glove"].status["last_run"]["closed"] == "aborted", 5)
+        assert coord.registry.wait(lambda c: (c["glove"].status.get("last_run") or {}).get("closed") == "aborted", 5)
     finally:
         sub.undeclare()
     assert client.state() == P.IDLE
