@@ -42,13 +42,18 @@ def _emit(text: str, out: str | None) -> None:
 def _window_options(args) -> dict:
     from .regions import RegionTable
 
-    return {"regions": RegionTable.load(args.regions), "window_ms": args.window_ms, "min_fill": args.min_fill}
+    return {"regions": RegionTable.load(args.regions), "window_ms": args.window_ms, "min_fill": args.min_fill, "strict": not args.lenient}
 
 
 def _add_window_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window-ms", type=float, default=500.0, help="window length in ms (default 500)")
     p.add_argument("--regions", help="element -> region table (JSON; default: the shipped 15-region table)")
     p.add_argument("--min-fill", type=float, default=0.5, help="drop windows with fewer samples than this x the median (default 0.5)")
+    _add_lenient(p)
+
+
+def _add_lenient(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--lenient", action="store_true", help="use the intact samples of a damaged or cut recording (problems go to stderr)")
 
 
 # --- grasp -----------------------------------------------------------------------
@@ -91,7 +96,7 @@ def _infer_table(args):
         raise ModelError("give either --table TABLE.csv or a RECORDING")
     if args.table:
         return model, windows_of(args.table)
-    return model, windows_of(args.recording, regions=RegionTable.load(args.regions), window_ms=model.window_ms)
+    return model, windows_of(args.recording, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=not args.lenient)
 
 
 def _grasp_infer(args) -> int:
@@ -137,7 +142,7 @@ def _demo_sequence(model, path: str, args) -> list[str]:
     from .inputs import windows_of
     from .regions import RegionTable
 
-    table = windows_of(path, regions=RegionTable.load(args.regions), window_ms=model.window_ms)
+    table = windows_of(path, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=not args.lenient)
     if args.use_labels:
         from .errors import ModelError
 
@@ -196,6 +201,7 @@ def _add_pairing_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--off", type=float, default=4.0, help="c_P above this is contact (default 4)")
     p.add_argument("--on", type=float, default=40.0, help="a contact counts as a press when c_P reaches this (default 40)")
     p.add_argument("--min-samples", type=int, default=4, help="fewest samples in a press phase (default 4)")
+    _add_lenient(p)
 
 
 def _presses_of(args, material: str = ""):
@@ -205,7 +211,7 @@ def _presses_of(args, material: str = ""):
 
     pad = FingertipPad.load(args.pad)
     out: list = []
-    for tac, trk in softness_inputs(args.inputs, clock=args.clock):
+    for tac, trk in softness_inputs(args.inputs, clock=args.clock, strict=not args.lenient):
         series = pair_recordings(tac, trk, pad=pad, station=args.station, element_threshold=args.element_threshold)
         skipped: list[str] = []
         out += fit_presses(series, material=material, z_sign=args.z_sign, off_threshold=args.off, on_threshold=args.on,
@@ -329,6 +335,7 @@ def _register_grasp(sub) -> None:
         p.add_argument("recording", nargs="?", metavar="RECORDING")
         p.add_argument("--regions", help="region table for a RECORDING (default: shipped)")
         p.add_argument("--json", action="store_true", help="JSON instead of CSV/text")
+        _add_lenient(p)
         if name == "infer":
             p.add_argument("--out", help="write the result here instead of stdout")
             p.add_argument("--plot", metavar="PNG", help="plot the primitive sequence over time")
@@ -343,6 +350,7 @@ def _register_grasp(sub) -> None:
     p.add_argument("--collapse", action="store_true", help="merge repeated primitives (order, not durations)")
     p.add_argument("--use-labels", action="store_true", help="take the primitive sequence from the table's labels, not the grasp model")
     p.add_argument("--regions")
+    _add_lenient(p)
     p.add_argument("--out", required=True, metavar="tasks.json")
     p.set_defaults(func=_tasks_train)
     p = ts.add_parser("classify", help="which task a demonstration comes from")
@@ -352,6 +360,7 @@ def _register_grasp(sub) -> None:
     p.add_argument("--use-labels", action="store_true")
     p.add_argument("--regions")
     p.add_argument("--json", action="store_true")
+    _add_lenient(p)
     p.set_defaults(func=_tasks_classify)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Sequence
 
 from .errors import ModelError, NotEnoughDataError
@@ -13,17 +14,22 @@ from .softness import TRACKER_STREAM
 CLOCKS = ("client", "coordinator")
 
 
-def _load(path: str):
+def load_recording(path: str, *, strict: bool = True):
+    """``importers.load``; non-strict loading keeps every intact sample and
+    prints what was skipped to stderr."""
     import importers
 
-    return importers.load(path)
+    rec = importers.load(path, strict=strict)
+    for problem in rec.problems:
+        print(f"{rec.path}: {problem}", file=sys.stderr)
+    return rec
 
 
-def windows_of(path: str, **options) -> WindowTable:
+def windows_of(path: str, *, strict: bool = True, **options) -> WindowTable:
     """A ``.csv`` window table as it is, or the windows of a recording file."""
     if os.fspath(path).lower().endswith(".csv"):
         return WindowTable.from_csv(path)
-    return windows_from_recording(_load(path), **options)
+    return windows_from_recording(load_recording(path, strict=strict), **options)
 
 
 def _on_clock(recording, clock: str):
@@ -45,10 +51,10 @@ def _run_files(run_dir: str) -> list[str]:
     return list(chosen.values())
 
 
-def _pair(files: Sequence[str], where: str, clock: str):
+def _pair(files: Sequence[str], where: str, clock: str, strict: bool):
     tactile, tracker = [], []
     for path in files:
-        rec = _load(path)
+        rec = load_recording(path, strict=strict)
         if TACTILE_STREAM in rec.streams and len(rec.streams[TACTILE_STREAM]):
             tactile.append(rec)
         elif TRACKER_STREAM in rec.streams and len(rec.streams[TRACKER_STREAM]):
@@ -60,21 +66,22 @@ def _pair(files: Sequence[str], where: str, clock: str):
     return _on_clock(tactile[0], clock), _on_clock(tracker[0], clock)
 
 
-def softness_inputs(paths: Sequence[str], *, clock: str = "client") -> list[tuple]:
+def softness_inputs(paths: Sequence[str], *, clock: str = "client", strict: bool = True) -> list[tuple]:
     """(tactile recording, tracker recording) pairs.
 
     Every folder in ``paths`` is a run folder (``<client>.xml|mcap``, MCAP
     preferred when a client has both); the files given directly form one
     more run together. ``clock="coordinator"`` maps both onto the
-    coordinator timebase with their clock records first.
+    coordinator timebase with their clock records first. ``strict=False``
+    keeps the intact samples of damaged files (see :func:`load_recording`).
     """
     runs = []
     files = [p for p in paths if not os.path.isdir(p)]
     for p in paths:
         if os.path.isdir(p):
-            runs.append(_pair(_run_files(p), p, clock))
+            runs.append(_pair(_run_files(p), p, clock, strict))
     if files:
-        runs.append(_pair(files, " + ".join(files), clock))
+        runs.append(_pair(files, " + ".join(files), clock, strict))
     if not runs:
         raise NotEnoughDataError("no run folder or recording files given")
     return runs

@@ -265,3 +265,24 @@ def test_grasp_scenario_through_the_tekscan_simulator_and_driver(grasp_model, tm
     truth = scenario.labels_at((table.t_ns - t0) / 1e9 + 0.25)
     agree = np.mean(np.array(pred) == np.array(truth))
     assert agree >= 0.75, list(zip(truth, pred))
+
+
+def test_a_recording_cut_by_a_crash(grasp_model, tmp_path, capsys):
+    """Strict loading refuses a cut file with the file's name; --lenient models every intact sample."""
+    _, model = grasp_model
+    path = tmp_path / "long.mcap"
+    record_grasp(path, GraspScenario.demonstration("Primitive_3", 15.0, seed=8))
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    rc, _, err = run(capsys, "grasp", "windows", cut, "--out", tmp_path / "w.csv")
+    assert rc == 1 and "cut.mcap" in err
+    rc, _, err = run(capsys, "grasp", "windows", cut, "--lenient", "--out", tmp_path / "w.csv")
+    assert rc == 0, err
+    assert "cut.mcap" in err  # the problem is reported
+    from models.grasp import WindowTable
+
+    table = WindowTable.from_csv(tmp_path / "w.csv")
+    assert 0 < len(table) < 30
+    rc, text, err = run(capsys, "grasp", "infer", "--model", model, "--table", tmp_path / "w.csv", "--json")
+    assert {w["map"] for w in json.loads(text)["windows"]} == {"Primitive_3"}
