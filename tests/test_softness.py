@@ -292,3 +292,17 @@ def test_scenario_pad_and_tracker_agree():
     assert np.all(np.diff(c_a[i][order]) >= -1e-12)
     with pytest.raises(ValueError):
         SoftnessScenario([], [])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(4, 20), st.integers(1, 20), st.floats(41, 4000), st.integers(1, 10)), min_size=1, max_size=8))
+def test_press_detection_finds_every_constructed_press(cycles):
+    off, on = 4.0, 40.0
+    c, expected = [0.0], []
+    for rise, fall, peak, gap in cycles:
+        start = len(c)
+        c += list(off + 0.5 + (peak - off - 0.5) * np.arange(1, rise + 1) / rise)  # strictly rising, all > off
+        c += list(off + 0.5 + (peak - off - 0.5) * (1 - np.arange(1, fall + 1) / (fall + 1)))  # falling, > off
+        expected.append(PressSegment(start, start + rise - 1, start + rise + fall))
+        c += [0.0] * gap
+    assert detect_presses(np.array(c), off_threshold=off, on_threshold=on, min_samples=4) == expected
