@@ -7,11 +7,13 @@ import datetime
 import json
 import os
 import resource
+import subprocess
+import sys
 
 import pytest
 
 from importers import load
-from tests.support.zenoh_router import endpoint, handle, lab, procs, wait_until  # noqa: F401  (fixtures)
+from tests.support.zenoh_router import REPO, endpoint, handle, lab, procs, wait_until  # noqa: F401  (fixtures)
 
 STREAM = "cyberglove/joints"
 
@@ -191,3 +193,50 @@ def test_tls_and_password_right_credentials_connect_wrong_refused(lab, tmp_path)
         assert code == 1 and "cannot reach the coordinator" in err and "credentials" in err, err
     code, _, err = handle("status", "--connect", lab.endpoint.replace("tls/", "tcp/"), "--timeout", "3", *good)
     assert code == 1  # plain TCP to a TLS listener
+
+
+# -- network cut (hosts in network namespaces) -------------------------------------------------
+@pytest.mark.netns
+def test_network_cut_recording_goes_on_and_state_resyncs(tmp_path, procs):
+    from replay.simulators import open_simulator
+    from tests.support.netns import LabNetwork, netns_missing_reason
+
+    reason = netns_missing_reason()
+    if reason:
+        pytest.skip(reason)
+    conf = tmp_path / "lab.toml"
+    conf.write_text("[zenoh]\nlease_ms = 2000\n")  # a silent link is declared lost after 2 s
+    with LabNetwork(["coord", "c1"], subnet="10.231.9") as net, \
+            open_simulator("cyberglove", rate_hz=100).start() as sim:
+        ep = f"tcp/{net.addr['coord']}:7447"
+        server = procs(["server", "--listen", ep, "--data", str(tmp_path / "server"), "--session", "s1",
+                        "--config", str(conf)], str(tmp_path / "server.log"), wrap=net.cmd("coord", []))
+        server.wait_log("coordinator ready")
+        client = procs(["client", "cyberglove", "--id", "c1", "--connect", ep, "--data", str(tmp_path / "c1"),
+                        "--port", sim.driver_config["port"], "--config", str(conf)],
+                       str(tmp_path / "c1.log"), wrap=net.cmd("c1", []))
+        client.wait_log("connected, device")
+
+        def operator(*args: str) -> subprocess.CompletedProcess:
+            return net.run("coord", [sys.executable, "-m", "acq_server.cli", *args, "--connect", ep,
+                                     "--config", str(conf)], capture_output=True, text=True, cwd=REPO, timeout=60)
+
+        def state() -> str:
+            out = operator("status", "--json", "--timeout", "5")
+            return (json.loads(out.stdout)["clients"].get("c1") or {}).get("state", "") if out.returncode == 0 else ""
+
+        wait_until(lambda: state() == "idle", 20, "c1 registered", poll=0.2)
+        assert operator("run", "start", "--at", "+0.2s").returncode == 0
+        wait_until(lambda: state() == "recording", 10, "recording", poll=0.2)
+        mcap = tmp_path / "c1" / "s1" / "run-001" / "c1.mcap"
+        net.cut("c1")
+        wait_until(lambda: state() == "lost", 15, "the cut to be noticed (lease expiry)", poll=0.2)
+        size = mcap.stat().st_size
+        wait_until(lambda: mcap.stat().st_size > size + 2000, 10, "recording to go on during the cut")
+        net.mend("c1")
+        wait_until(lambda: state() == "recording", 30, "c1 back, still recording", poll=0.2)
+        out = operator("run", "stop", "--at", "+0.2s")
+        assert out.returncode == 0, out.stdout + out.stderr
+        rec = load(mcap)
+        t = rec.streams[STREAM].t_ns
+        assert rec.footer.closed == "clean" and (t[1:] - t[:-1]).max() < 100_000_000

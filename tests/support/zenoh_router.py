@@ -71,12 +71,13 @@ class Proc:
     """A ``handle`` subprocess with its log, ended by pid."""
 
     def __init__(self, args: list[str], log_path: str, env: dict[str, str] | None = None,
-                 preexec_fn: Callable[[], None] | None = None) -> None:
+                 preexec_fn: Callable[[], None] | None = None, wrap: list[str] | None = None) -> None:
         self.args = args
         self.log_path = log_path
         self._log = open(log_path, "wb")
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
-        self.p = subprocess.Popen([sys.executable, "-m", "acq_server.cli", *args], cwd=REPO,
+        # ``wrap`` runs it through another command that execs it (``ip netns exec NS``): same pid
+        self.p = subprocess.Popen([*(wrap or []), sys.executable, "-m", "acq_server.cli", *args], cwd=REPO,
                                   stdout=self._log, stderr=subprocess.STDOUT, env=full_env,
                                   preexec_fn=preexec_fn)
 
@@ -120,8 +121,9 @@ def procs() -> Iterator[Callable[..., Proc]]:
     """Start ``handle`` processes; all are ended at teardown."""
     started: list[Proc] = []
 
-    def start(args: list[str], log_path: str, env: dict[str, str] | None = None, preexec_fn=None) -> Proc:
-        p = Proc(args, log_path, env, preexec_fn)
+    def start(args: list[str], log_path: str, env: dict[str, str] | None = None, preexec_fn=None,
+              wrap: list[str] | None = None) -> Proc:
+        p = Proc(args, log_path, env, preexec_fn, wrap)
         started.append(p)
         return p
 
