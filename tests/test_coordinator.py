@@ -156,3 +156,23 @@ def test_bad_note_and_no_coordinator_errors(lab, tmp_path):
     assert code == 1 and "no clients are connected" in err
     code, _, err = handle("status", "--connect", "tcp/127.0.0.1:9", "--timeout", "1")
     assert code == 1 and "cannot reach the coordinator at tcp/127.0.0.1:9" in err
+
+
+def test_client_started_before_coordinator_with_config_file(lab, tmp_path):
+    from replay.simulators import open_simulator
+
+    sim = lab.sims["cfg"] = open_simulator("cyberglove", rate_hz=100).start()
+    (tmp_path / "client.toml").write_text(
+        '[client]\nid = "cfg"\ndevice = "cyberglove"\ndata = "cfgdata"\nprobe_period = 1\n'
+        f'[device]\nport = "{sim.driver_config["port"]}"\nrate_hz = 50\n'
+        f'[zenoh]\nconnect = ["{lab.endpoint}"]\n')
+    client = lab.start(["client", "--config", str(tmp_path / "client.toml")], str(tmp_path / "cfg.log"))
+    client.wait_log("starting")
+    lab.start_server()  # the client keeps retrying until the coordinator is up
+    client.wait_log("connected, device", timeout=20)
+    _wait_state(lab, "cfg", "idle")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.2s")[0] == 0
+    assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+1s")[0] == 0
+    rec = load(tmp_path / "cfgdata" / "s1" / "run-001" / "cfg.xml")
+    assert rec.header.config["rate_hz"] == 50
+    assert 30 < len(rec.streams[STREAM].t_ns) < 70  # 50 Hz for about a second
