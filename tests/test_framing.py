@@ -187,3 +187,15 @@ def test_seq_unwrapper_counts_through_wraps_and_restarts():
 
 def test_command_reader_flags_a_long_line_that_arrives_in_one_piece():
     assert CommandReader(max_line=16).feed(b"Y" * 40 + b"\nID\n") == [None, "ID"]
+
+
+@pytest.mark.parametrize("name", FORMATS)
+def test_abandon_frees_a_reply_stuck_behind_a_truncated_frame(name):
+    fmt = FORMATS[name]
+    dec = FrameDecoder(fmt)
+    stuck = _sample_frame(fmt, 1, 1)[:20] + fmt.encode_reply("STOP")  # then the link goes quiet
+    assert dec.feed(stuck) == [] and dec.pending == len(stuck)
+    got = dec.abandon()
+    assert [p.text for p in got] == ["STOP"] and dec.pending == 0
+    assert dec.errors == 1 and "frame never completed" in dec.last_error
+    assert dec.abandon() == []

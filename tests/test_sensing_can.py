@@ -227,3 +227,23 @@ def test_replays_a_recording_at_its_own_timing(sims, devices):
     np.testing.assert_array_equal(np.stack([f.values for f in of(frames, TAXELS)]), streams[TAXELS].values)
     np.testing.assert_array_equal(np.stack([f.values for f in of(frames, ACCEL)]), streams[ACCEL].values)
     assert read_until(dev, lambda f: not sim.streaming, timeout=2) == []  # the schedule ran out, nothing more
+
+
+def test_a_stream_left_running_by_a_crashed_client_is_stopped_on_open(sims, devices):
+    sim = sims()
+    crashed = devices(**sim.driver_config)
+    crashed.start()
+    read_until(crashed, lambda f: len(f) >= 4)
+    crashed._close()  # gone without STOP: the can keeps streaming into the port
+    assert sim.streaming
+    answer = sim.answer
+    cut = SENSING_CAN_FORMAT.encode_data(1, bytes(80))[:30]  # the new client opens mid-frame
+    pending = [cut]
+    sim.answer = lambda line: (pending.pop() if line == "STOP" and pending else b"") + answer(line)
+    dev = devices(**sim.driver_config)
+    assert not sim.streaming and dev.info["serial"] == "SIM-CAN-0001"
+    assert dev.decoder.skipped_bytes >= 30  # the cut frame was there, but is not this session's error
+    dev.start()
+    frames = of(read_until(dev, lambda f: len(f) >= 20), TAXELS)
+    assert [f.seq for f in frames] == list(range(len(frames)))
+    assert dev.stats.parse_errors == 0 and dev.stats.dropped == 0

@@ -45,6 +45,7 @@ KINDS = frozenset((KIND_DATA, KIND_REPLY, KIND_ERROR))
 CRC_INIT = 0xFFFF
 MAX_LINE = 128
 READ_CHUNK = 65536
+QUIET_S = 0.1  # a link quiet this long while a frame is incomplete: that frame is dead
 
 
 def crc16(data: bytes | bytearray | memoryview) -> int:
@@ -191,6 +192,23 @@ class FrameDecoder:
         self.frames += len(out)
         return out
 
+    @property
+    def pending(self) -> int:
+        """Bytes held back, waiting for the rest of a frame."""
+        return len(self._buf)
+
+    def abandon(self) -> list[Packet]:
+        """Give up on a frame that never completed (the link went quiet).
+
+        Its first byte is skipped and what follows decoded: a reply that
+        arrived behind a truncated frame is not held hostage by it.
+        """
+        if not self._buf:
+            return []
+        self._skip(1, "frame never completed")
+        del self._buf[:1]
+        return self.feed(b"")
+
     def _skip(self, n: int, why: str) -> None:
         if n <= 0:
             return
@@ -266,6 +284,7 @@ class FramedPort:
         self.device = device
         self.decoder = decoder or FrameDecoder(fmt)
         self._pending: list[Packet] = []
+        self._got_bytes = False
         try:
             self._fd: int | None = port.fileno()
         except (AttributeError, OSError, ValueError):
@@ -282,8 +301,15 @@ class FramedPort:
         self._write((line + "\n").encode("ascii"))
         deadline = time.monotonic() + timeout
         reply: Packet | None = None
+        quiet_since = time.monotonic()
         while reply is None and time.monotonic() < deadline:
-            for p in self._receive(deadline - time.monotonic()):
+            packets = self._receive(min(deadline - time.monotonic(), QUIET_S))
+            if self._got_bytes:
+                quiet_since = time.monotonic()
+            elif self.decoder.pending and time.monotonic() - quiet_since >= QUIET_S:
+                packets = self.decoder.abandon()  # a truncated frame must not hide the reply behind it
+                quiet_since = time.monotonic()
+            for p in packets:
                 if p.kind == KIND_DATA:
                     if keep_data:
                         self._pending.append(p)
@@ -320,12 +346,14 @@ class FramedPort:
         """What arrives within ``timeout`` (at least one poll), through the decoder."""
         import serial
 
+        self._got_bytes = False
         try:
             if not self._wait(timeout):
                 return []
             data = self.port.read(READ_CHUNK)  # the port's timeout is 0: whatever is there
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"{self.device}: port gone: {exc}") from exc
+        self._got_bytes = bool(data)
         return self.decoder.feed(data) if data else []
 
     def _wait(self, timeout: float) -> bool:
@@ -414,9 +442,13 @@ class FramedSerialDevice(Device):
         port = open_serial(self.port, baudrate=self.baudrate, timeout=0, device=self.device)
         self._link = FramedPort(port, self.fmt, self.device, decoder=self.decoder)
         self.decoder.reset()
+        errors = self.decoder.errors
         try:
             self.command("STOP", keep_data=False)
             self._link.discard()
+            # Bytes before the STOP reply belong to a stream someone else left running
+            # (maybe cut mid-frame): not errors of this session.
+            self.decoder.errors = errors
             self.info = {"port": self.port, **parse_fields(self.command("ID"))}
             self._configure()
         except DeviceTimeout as exc:
