@@ -36,6 +36,7 @@ from .ros2_layouts import CdrLayout, layout
 
 _WORKERS = 2
 _local = threading.local()
+_PREAD = os.environ.get("HANDLE_MCAP_MMAP") != "1"
 _AHEAD = 4  # chunks decompressed ahead of the one being decoded
 
 
@@ -316,7 +317,9 @@ class McapReader(RecordingReader):
                 )
 
     def _decompress(self, head: R.ChunkHead) -> bytes:
-        raw = memoryview(self._mm)[head.records[0] : head.records[1]]
+        start, end = head.records
+        # pread copies from the page cache faster than faulting the mapping in, and is thread-safe
+        raw = os.pread(self._file.fileno(), end - start, start) if _PREAD else memoryview(self._mm)[start:end]
         try:
             if head.compression == "zstd":
                 dec = getattr(_local, "zstd", None)
@@ -334,7 +337,8 @@ class McapReader(RecordingReader):
         except Exception as exc:  # zstd/lz4 raise their own error types for bad frames
             raise ChunkError(f"cannot decompress ({head.compression}): {exc}") from exc
         finally:
-            raw.release()
+            if isinstance(raw, memoryview):
+                raw.release()
         if len(data) != head.uncompressed_size:
             raise ChunkError(f"decompressed to {len(data)} bytes, the chunk says {head.uncompressed_size}")
         if head.uncompressed_crc and zlib.crc32(data) != head.uncompressed_crc:

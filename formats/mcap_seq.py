@@ -48,6 +48,20 @@ class SeqState:
             self.epoch += 1
         return s
 
+    def accept_one(self, seq: int) -> bool:
+        """Advance over one value if the rule reproduces it (the per-frame fast path)."""
+        low = seq & 0xFFFFFFFF
+        epoch = self.epoch
+        if self.last is not None and low - self.last < -_HALF:
+            epoch += 1
+        full = low + ((epoch & 0xFFFFFFFF) << 32)
+        if full >= 1 << 63:  # as int64
+            full -= 1 << 64
+        if full != seq:
+            return False
+        self.epoch, self.last = epoch, low
+        return True
+
     def accept(self, seq: np.ndarray) -> int:
         """Advance over the leading values of ``seq`` that the rule reproduces; returns how many."""
         trial = SeqState(self.epoch, self.last)

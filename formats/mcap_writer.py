@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import threading
 import time
 import zlib
@@ -32,8 +33,8 @@ import numpy as np
 from . import mcap_records as R
 from .base import RecordingWriter
 from .errors import FormatError
-from .frames import FrameBlock
-from .meta import ClockRecord, Footer, Header
+from .frames import Frame, FrameBlock
+from .meta import ClockRecord, Footer, Header, StreamStats
 from .mcap_seq import META_SEQ_BASE, SeqState
 from .ros2_layouts import CdrLayout, layout
 
@@ -47,6 +48,8 @@ META_FOOTER = "handle.footer"
 # Flush a chunk a little before its deadline so that scheduling delays on a
 # loaded machine do not push the oldest sample past ``flush_interval_s``.
 _FLUSH_MARGIN = 0.8
+_PACK_MSG = struct.Struct("<IQQ").pack_into
+_PACK_STAMP = struct.Struct("<II").pack_into
 
 
 def record_dtype(lay: CdrLayout) -> np.dtype:
@@ -90,6 +93,9 @@ class _Channel:
     nbytes: int = 0
     opened: float = 0.0
     count: int = 0  # messages written in closed chunks
+    raw_template: bytes = b""
+    stamp_at: int = 0
+    copy_at: int | None = None  # where the values go when they are the record's tail in catalog order
     seq: SeqState = field(default_factory=SeqState)
     base: int | None = None  # exact seq of the open chunk's first message, when the rule cannot give it
 
@@ -106,6 +112,20 @@ class _Channel:
         rec["nanosec"] = nsec
         self.layout.fill(rec, block.values)
         return rec
+
+    def encode_one(self, t: int, seq: int, values: np.ndarray) -> bytearray:
+        """One message record as bytes, without numpy block machinery for the common layouts."""
+        buf = bytearray(self.raw_template)
+        sec, nsec = divmod(t, 1_000_000_000)
+        _PACK_MSG(buf, 11, seq & 0xFFFFFFFF, t, t)
+        _PACK_STAMP(buf, self.stamp_at, sec & 0xFFFFFFFF, nsec)
+        if self.copy_at is not None:
+            buf[self.copy_at : self.copy_at + len(self.template) - self.copy_at] = values.astype(
+                self.layout.stream.dtype.newbyteorder("<"), copy=False
+            ).tobytes()
+        else:
+            self.layout.fill(np.frombuffer(buf, dtype=self.dtype), values.reshape(1, -1))
+        return buf
 
 
 class McapWriter(RecordingWriter):
@@ -182,7 +202,13 @@ class McapWriter(RecordingWriter):
             template["opcode"] = R.OP_MESSAGE
             template["length"] = dt.itemsize - R.RECORD_PREFIX
             template["channel_id"] = cid
-            channels[name] = _Channel(cid, name, lay, dt, raw.copy())
+            ch = channels[name] = _Channel(cid, name, lay, dt, raw.copy())
+            ch.raw_template = raw.tobytes()
+            base = R.RECORD_PREFIX + R.MESSAGE_FIXED
+            ch.stamp_at = base + lay.stamp_offset
+            only = lay.fields[0] if len(lay.fields) == 1 else None
+            if only is not None and only.identity and base + only.offset + lay.stream.sample_nbytes == dt.itemsize:
+                ch.copy_at = base + only.offset
         return channels
 
     def _start(self) -> None:
@@ -229,15 +255,36 @@ class McapWriter(RecordingWriter):
                 i += k
             self._close_old(time.monotonic())
 
-    def _append(self, ch: _Channel, rec: np.ndarray, t: np.ndarray) -> None:
-        if ch.nbytes and ch.nbytes + rec.nbytes > self.chunk_size:
+    def write(self, frame: Frame) -> None:
+        """Write one frame (a fast path for live acquisition: no block is built)."""
+        self._check_open()
+        ch = self._channels.get(frame.stream)
+        values = np.asarray(frame.values)
+        t, seq = int(frame.t_ns), int(frame.seq)
+        if ch is None or t < 0 or values.size != ch.layout.stream.width:
+            return super().write(frame)  # raises the same errors as write_block
+        raw = ch.encode_one(t, seq, values)
+        with self._lock:
+            if not ch.seq.accept_one(seq):
+                return super().write(frame)  # needs a seq base: the block path handles it
+            self._append(ch, raw, t)
+            self._close_old(time.monotonic())
+        stats = self.footer.streams.get(frame.stream)
+        if stats is None:
+            stats = self.footer.streams[frame.stream] = StreamStats()
+        stats.add(t, t, 1)
+
+    def _append(self, ch: _Channel, raw: np.ndarray | bytes, t: np.ndarray | int) -> None:
+        """Add encoded records (array or one record's bytes) with their log times to the open chunk."""
+        size = len(raw) if isinstance(raw, (bytes, bytearray)) else raw.nbytes
+        if ch.nbytes and ch.nbytes + size > self.chunk_size:
             self._close_chunk(ch)
         if not ch.parts:
             ch.opened = time.monotonic()
             self._wake.notify()
-        ch.parts.append(rec.tobytes())
+        ch.parts.append(raw if isinstance(raw, (bytes, bytearray)) else raw.tobytes())
         ch.times.append(t)
-        ch.nbytes += rec.nbytes
+        ch.nbytes += size
         if ch.nbytes >= self.chunk_size:
             self._close_chunk(ch)
 
@@ -274,7 +321,7 @@ class McapWriter(RecordingWriter):
         if not ch.parts:
             return
         data = b"".join(ch.parts)
-        times = np.concatenate(ch.times) if len(ch.times) > 1 else ch.times[0]
+        times = np.concatenate([np.atleast_1d(np.asarray(t, dtype=np.int64)) for t in ch.times])
         n = len(times)
         t0, t1 = int(times.min()), int(times.max())
         packed = self._compress(data)

@@ -175,6 +175,25 @@ def test_sequence_wraps_and_jumps(tmp_path):
     assert names.count("handle.seq_base") == 2  # at 2**40 and at -5 (-4 -> 0 is a plain wrap)
 
 
+@pytest.mark.parametrize("name", list(STREAMS))
+def test_frame_by_frame_writes_match_blocks(tmp_path, name):
+    """write(frame) has its own fast path; mixed with write_block it must give the same samples."""
+    block = synth(name, 120)
+    block.seq[60:] += 2**40  # a jump that needs a seq base record, taken in the per-frame path
+    path = tmp_path / "f.mcap"
+    with McapWriter(path, header_for([name]), chunk_size=3000) as w:
+        for k, frame in enumerate(block.frames()):
+            if 30 <= k < 50:
+                continue
+            w.write(frame)
+            if k == 29:
+                w.write_block(FrameBlock(name, block.t_ns[30:50], block.seq[30:50], block.values[30:50]))
+    assert validate(path) == []
+    rec = McapReader(path).load()
+    assert_same(rec.streams[name], block)
+    assert rec.footer.streams[name].count == 120
+
+
 def test_bad_input_to_writer(tmp_path):
     spec = STREAMS["cyberglove/joints"]
     values = np.ones((1, *spec.shape), spec.dtype)
