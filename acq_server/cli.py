@@ -17,6 +17,7 @@ from formats.errors import HandleError
 COMMAND_MODULES: tuple[str, ...] = (
     "formats.cli",
     "replay.cli",
+    "replay.demo",
     "acq_clients.cli",
     "acq_server.commands",
     "models.cli",

@@ -1,0 +1,210 @@
+"""``handle demo``: the whole system on one machine, nothing to configure.
+
+Starts a coordinator (embedded router on loopback), the five device
+simulators and five clients (see :mod:`replay.lab`), records ``runs`` runs of
+``seconds`` each with scheduled starts, collects them into the session
+folder, imports and aligns them, and prints a summary per client. Ctrl-C
+stops the current run cleanly and keeps everything recorded so far.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+from formats.catalog import DEVICES
+
+DEFAULT_OUT = "demo-out"
+
+
+@dataclass
+class ClientSummary:
+    """One client's share of a session, after import and alignment."""
+
+    run: int
+    client: str
+    device: str
+    samples: int
+    rate_hz: float
+    nominal_hz: float
+    dropped: int
+    parse_errors: int
+    offset_ms: float | None
+    error_ms: float | None
+    closed: str
+
+
+@dataclass
+class DemoResult:
+    session_dir: str
+    rubik_bus: str
+    rows: list[ClientSummary] = field(default_factory=list)
+    interrupted: bool = False
+    problems: list[str] = field(default_factory=list)
+    plots: list[str] = field(default_factory=list)
+
+
+def summarize(session_dir: str) -> tuple[list[ClientSummary], list[str]]:
+    """Import every collected file of the session, align it, and summarise per run and client."""
+    from formats.catalog import DEFAULT_STREAMS, stream
+    from importers import load_session
+    from importers.align import align_recording
+
+    session = load_session(session_dir, strict=False)
+    rows, problems = [], list(session.problems)
+    for number, cid, rec in session.recordings():
+        aligned = align_recording(rec, missing="keep")
+        main = DEFAULT_STREAMS[rec.device][0]
+        data = aligned.streams.get(main)
+        n = len(data) if data is not None else 0
+        span = (data.t_ns[-1] - data.t_ns[0]) / 1e9 if n > 1 else 0.0
+        offsets = [c for c in rec.clock if c.kind == "offset" and c.offset_ns is not None]
+        last = offsets[-1] if offsets else None
+        foot = rec.footer
+        rows.append(ClientSummary(
+            run=number, client=cid, device=rec.device, samples=n,
+            rate_hz=(n - 1) / span if span > 0 else 0.0, nominal_hz=stream(main).rate_hz,
+            dropped=foot.dropped if foot else 0, parse_errors=foot.parse_errors if foot else 0,
+            offset_ms=last.offset_ns / 1e6 if last else None,
+            error_ms=last.error_ns / 1e6 if last and last.error_ns is not None else None,
+            closed=foot.closed if foot else "cut (no footer)",
+        ))
+    return rows, problems
+
+
+def format_table(rows: list[ClientSummary]) -> str:
+    head = f"{'run':>3}  {'client':<12} {'samples':>8} {'rate Hz':>9} {'nominal':>8} {'drops':>6} {'errors':>6} " \
+           f"{'offset ms':>10} {'± ms':>7}  closed"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        off = f"{r.offset_ms:10.3f}" if r.offset_ms is not None else f"{'-':>10}"
+        err = f"{r.error_ms:7.3f}" if r.error_ms is not None else f"{'-':>7}"
+        lines.append(f"{r.run:>3}  {r.client:<12} {r.samples:>8} {r.rate_hz:>9.1f} {r.nominal_hz:>8.0f} "
+                     f"{r.dropped:>6} {r.parse_errors:>6} {off} {err}  {r.closed}")
+    return "\n".join(lines)
+
+
+def _progress(out: TextIO):
+    """Live progress: one line rewritten in place on a terminal, a line every 5 s elsewhere."""
+    from formats.catalog import DEFAULT_STREAMS
+
+    tty = out.isatty()
+    last = [-5.0]
+
+    def tick(run: int, elapsed: float, total: float, status: dict[str, Any]) -> None:
+        if not tty and elapsed - last[0] < 5.0:
+            return
+        last[0] = elapsed
+        parts = []
+        for cid, entry in status["clients"].items():
+            st = entry.get("status") or {}
+            counts = (st.get("run") or {}).get("counts") or {}
+            main = DEFAULT_STREAMS.get(st.get("device") or "", ("",))[0]
+            n = counts.get(main, {}).get("count", 0)
+            parts.append(f"{cid} {n}" + ("" if entry["alive"] else " LOST"))
+        line = f"  run {run}: {min(elapsed, total):5.1f}/{total:g} s  samples: " + "  ".join(parts)
+        out.write(("\r" + line + "   ") if tty else line + "\n")
+        out.flush()
+
+    return tick
+
+
+def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2, devices: tuple[str, ...] = DEVICES,
+             rubik: str = "auto", models: bool = True, out: TextIO = sys.stdout,
+             stop: threading.Event | None = None) -> DemoResult:
+    """Record ``runs`` runs from simulated devices, collect, import and summarise them."""
+    from .lab import LocalLab
+
+    stop = stop or threading.Event()
+    interrupted = False
+    out.write(f"handle demo: {len(devices)} simulated devices, {runs} run(s) of {seconds:g} s, output in {out_dir}\n")
+    with LocalLab(out_dir, devices=tuple(devices), rubik=rubik) as lab:
+        if "rubik" in devices:
+            where = ("a real SocketCAN vcan0 (client in its own process)" if lab.rubik_bus == "vcan" else
+                     "python-can's in-process virtual bus (no vcan0 here; its client runs in this process)")
+            out.write(f"  Rubik cube on {where}\n")
+        out.write(f"  coordinator on {lab.endpoint}; clients connected: {', '.join(lab.clients)}\n")
+        for k in range(runs):
+            try:
+                lab.record(seconds, name=f"demo-{k + 1}", on_tick=_progress(out), stop=stop)
+            except KeyboardInterrupt:
+                interrupted = True
+                out.write("\n  interrupted: stopping the run and keeping what was recorded\n")
+                _stop_quietly(lab)
+                break
+            if out.isatty():
+                out.write("\n")
+            if stop.is_set():
+                interrupted = True
+                break
+        out.write("  collecting files ...\n")
+        lab.collect()
+        session_dir = lab.session_dir
+        bus = lab.rubik_bus
+    rows, problems = summarize(session_dir)
+    result = DemoResult(session_dir, bus, rows, interrupted, problems)
+    if models:
+        result.plots = _run_models(session_dir, out)
+    out.write("\n" + format_table(rows) + "\n")
+    for p in problems:
+        out.write(f"  problem: {p}\n")
+    out.write(f"\nsession folder: {session_dir}\n")
+    return result
+
+
+def _stop_quietly(lab) -> None:
+    try:
+        lab.coordinator.run_stop(at_s=0.0)
+    except Exception as exc:  # already stopped or no run: nothing more to keep
+        print(f"  (stop: {exc})", file=sys.stderr)
+
+
+def _run_models(session_dir: str, out: TextIO) -> list[str]:
+    """Run the models on the demo data when the models package offers a demo hook."""
+    try:
+        from models.demo import run_on_session
+    except ImportError:
+        return []
+    plots = run_on_session(session_dir)
+    for p in plots:
+        out.write(f"  plot: {os.path.relpath(p)}\n")
+    return plots
+
+
+# -- command line ----------------------------------------------------------------------
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo", help="record a session from five simulated devices, all on this machine",
+        description="Start a coordinator, the five device simulators and their acquisition clients locally, "
+                    "record runs with scheduled starts, collect, import and align them, and print a summary. "
+                    "Ctrl-C stops cleanly and keeps what was recorded.",
+    )
+    p.add_argument("--seconds", type=float, default=5.0, help="length of each run (default 5)")
+    p.add_argument("--runs", type=int, default=2, help="number of runs (default 2)")
+    p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
+    p.add_argument("--devices", default=",".join(DEVICES), help="comma-separated devices (default: all five)")
+    p.add_argument("--rubik", choices=("auto", "vcan", "virtual"), default="auto",
+                   help="CAN bus for the cube: vcan0 if the kernel has one (auto), or python-can's virtual bus")
+    p.add_argument("--no-models", action="store_true", help="do not run the models on the recorded data")
+    p.set_defaults(func=_cmd_demo)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import logging
+
+    from formats.catalog import check_device
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    devices = tuple(check_device(d.strip()) for d in args.devices.split(",") if d.strip())
+    if args.seconds <= 0 or args.runs < 1:
+        raise SystemExit("handle demo: --seconds must be > 0 and --runs >= 1")
+    t0 = time.monotonic()
+    result = run_demo(args.out, seconds=args.seconds, runs=args.runs, devices=devices, rubik=args.rubik,
+                      models=not args.no_models)
+    print(f"done in {time.monotonic() - t0:.1f} s" + (" (interrupted)" if result.interrupted else ""))
+    return 130 if result.interrupted else 0

@@ -1,0 +1,250 @@
+"""A whole lab on one machine: a coordinator with its embedded router on loopback,
+device simulators, and one acquisition client per device.
+
+Serial devices are simulated on pseudo-terminals and their clients run as
+separate processes (``handle client ...``), exactly as on separate lab
+computers. The Rubik cube runs on a real SocketCAN ``vcan0`` when this kernel
+has one (client in its own process); otherwise on python-can's in-process
+``virtual`` bus, which only exists inside one process, so its client then runs
+in this process. :attr:`LocalLab.rubik_bus` says which.
+
+``handle demo`` and ``handle replay`` are built on this.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from acq_server.coordinator import Coordinator
+from acq_server.zenoh_config import ZenohSettings
+from formats.catalog import DEVICES
+from formats.errors import HandleError
+from replay.simulators import open_simulator
+
+log = logging.getLogger("handle.lab")
+
+
+class LabError(HandleError):
+    """The local lab could not be brought up or run as asked."""
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def has_vcan(name: str = "vcan0") -> bool:
+    return os.path.exists(f"/sys/class/net/{name}")
+
+
+@dataclass
+class LabClient:
+    """One client of the lab: its simulator and the process (or thread) recording it."""
+
+    id: str
+    device: str
+    simulator: Any
+    process: subprocess.Popen | None = None
+    thread: threading.Thread | None = None
+    stop: threading.Event | None = None
+    log_path: str = ""
+
+
+@dataclass
+class LocalLab:
+    """Bring up with ``with LocalLab(folder) as lab:``; everything is torn down on exit.
+
+    ``sources`` maps a client id to a signal source for its simulator (default:
+    the built-in synthetic signals); ``schedules`` to a send schedule (replay).
+    ``anchor_delay_s`` delays every simulator's first record by the same
+    amount from one common instant, so replayed devices keep their recorded
+    relative timing.
+    """
+
+    folder: str
+    devices: tuple[str, ...] = DEVICES
+    ids: dict[str, str] = field(default_factory=dict)  # client id -> device (default: id = device name)
+    sources: dict[str, Any] = field(default_factory=dict)
+    rates: dict[str, float] = field(default_factory=dict)
+    schedules: dict[str, Any] = field(default_factory=dict)
+    rubik: str = "auto"  # auto | vcan | virtual
+    connect_timeout_s: float = 60.0
+    anchor_delay_s: float | None = None
+    coordinator: Coordinator | None = None
+    clients: dict[str, LabClient] = field(default_factory=dict)
+    rubik_bus: str = ""
+    endpoint: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.ids:
+            self.ids = {d: d for d in self.devices}
+        self.folder = os.path.abspath(self.folder)
+
+    # -- bring up / tear down ----------------------------------------------------------
+    def __enter__(self) -> "LocalLab":
+        try:
+            self.up()
+        except BaseException:
+            self.down()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.down()
+
+    def up(self) -> None:
+        os.makedirs(self.logs_dir, exist_ok=True)
+        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        settings = ZenohSettings(listen=[self.endpoint])
+        self.coordinator = Coordinator(os.path.join(self.folder, "coordinator"), settings).open()
+        anchor = time.monotonic() + self.anchor_delay_s if self.anchor_delay_s is not None else None
+        for cid, device in self.ids.items():
+            self.clients[cid] = self._start_client(cid, device, anchor)
+        if not self.coordinator.wait_for_clients(list(self.clients), timeout=self.connect_timeout_s):
+            missing = [c for c in self.clients if c not in self.coordinator.registry.alive()]
+            raise LabError(f"clients did not connect within {self.connect_timeout_s:.0f} s: {', '.join(missing)} "
+                           f"(see their logs in {self.logs_dir}){self._exit_notes()}")
+
+    def down(self) -> None:
+        # The coordinator goes first, so that clients ending is not reported as clients lost.
+        if self.coordinator is not None:
+            self.coordinator.close()
+            self.coordinator = None
+        for c in self.clients.values():
+            if c.process is not None and c.process.poll() is None:
+                c.process.terminate()
+        for c in self.clients.values():
+            if c.process is not None:
+                try:
+                    c.process.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    c.process.kill()
+                    c.process.wait()
+            if c.stop is not None:
+                c.stop.set()
+                c.thread.join(timeout=15)
+            try:
+                c.simulator.stop()
+            except Exception as exc:  # a simulator that failed must not keep the rest up
+                log.warning("%s simulator: %s", c.id, exc)
+        self.clients.clear()
+
+    @property
+    def logs_dir(self) -> str:
+        return os.path.join(self.folder, "logs")
+
+    def client_data(self, cid: str) -> str:
+        return os.path.join(self.folder, "clients", cid)
+
+    # -- clients -----------------------------------------------------------------------
+    def _start_client(self, cid: str, device: str, anchor: float | None) -> LabClient:
+        options: dict[str, Any] = {}
+        if cid in self.sources:
+            options["source"] = self.sources[cid]
+        if cid in self.rates:
+            options["rate_hz"] = self.rates[cid]
+        if cid in self.schedules:
+            options["schedule"] = self.schedules[cid]
+        in_process = False
+        if device == "rubik":
+            bus = self._rubik_bus()
+            self.rubik_bus = bus
+            if bus == "vcan":
+                options.update(interface="socketcan", channel="vcan0")
+            in_process = bus == "virtual"
+        sim = open_simulator(device, **options)
+        if anchor is not None and hasattr(sim, "anchor"):
+            sim.anchor = anchor
+        sim.start()
+        entry = LabClient(cid, device, sim, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
+        if in_process:
+            self._client_thread(entry)
+        else:
+            self._client_process(entry)
+        return entry
+
+    def _rubik_bus(self) -> str:
+        if self.rubik == "auto":
+            return "vcan" if has_vcan() else "virtual"
+        if self.rubik == "vcan" and not has_vcan():
+            raise LabError("--rubik vcan asked, but this kernel has no vcan0 interface")
+        return self.rubik
+
+    def _client_argv(self, entry: LabClient) -> list[str]:
+        argv = [sys.executable, "-m", "acq_server.cli", "client", entry.device, "--id", entry.id,
+                "--connect", self.endpoint, "--data", self.client_data(entry.id)]
+        for key, value in entry.simulator.driver_config.items():
+            flag = {"port": "--port", "interface": "--can-interface", "channel": "--can-channel"}.get(key)
+            argv += [flag, str(value)] if flag else ["--option", f"{key}={value}"]
+        return argv
+
+    def _client_process(self, entry: LabClient) -> None:
+        env = {**os.environ, "PYTHONPATH": _repo_path()}
+        with open(entry.log_path, "wb") as logf:
+            entry.process = subprocess.Popen(self._client_argv(entry), stdout=logf, stderr=subprocess.STDOUT,
+                                             stdin=subprocess.DEVNULL, env=env)
+
+    def _client_thread(self, entry: LabClient) -> None:
+        from acq_clients.client import AcqClient, ClientOptions
+        from acq_clients.devices import driver_class
+
+        dev = driver_class(entry.device)(**entry.simulator.driver_config)
+        opts = ClientOptions(client_id=entry.id, data_dir=self.client_data(entry.id),
+                             zenoh=ZenohSettings(connect=[self.endpoint]))
+        entry.stop = threading.Event()
+        client = AcqClient(dev, opts)
+        entry.thread = threading.Thread(target=client.serve, args=(entry.stop,), name=f"client-{entry.id}", daemon=True)
+        entry.thread.start()
+
+    def _exit_notes(self) -> str:
+        notes = []
+        for c in self.clients.values():
+            if c.process is not None and c.process.poll() is not None:
+                tail = Path(c.log_path).read_text(errors="replace").strip().splitlines()[-3:]
+                notes.append(f"\n  {c.id} exited with {c.process.returncode}: " + " | ".join(tail))
+        return "".join(notes)
+
+    # -- running -----------------------------------------------------------------------
+    def record(self, seconds: float, *, name: str = "", start_in_s: float = 1.0, on_tick=None,
+               stop: threading.Event | None = None) -> dict[str, Any]:
+        """Record one run of ``seconds`` with a scheduled start; ``stop`` ends it early."""
+        coord = self.coordinator
+        started = coord.run_start(name=name, at_s=start_in_s)
+        failed = {c: r.get("error", "") for c, r in started["clients"].items() if not r.get("ok")}
+        if failed:
+            log.warning("run %s: clients that did not start: %s", started["run"], failed)
+        end_ns = started["at_ns"] + int(seconds * 1e9)
+        stop = stop or threading.Event()
+        while not stop.is_set():
+            left = (end_ns - coord.clock()) / 1e9
+            if left <= 0.3:  # close enough: schedule the stop at the exact end
+                break
+            stop.wait(min(1.0, left - 0.3))
+            if on_tick is not None:
+                on_tick(started["run"], max(0.0, (coord.clock() - started["at_ns"]) / 1e9), seconds, coord.status())
+        at_s = max(0.0, (end_ns - coord.clock()) / 1e9) if not stop.is_set() else 0.0
+        stopped = coord.run_stop(at_s=at_s)
+        return {"start": started, "stop": stopped}
+
+    def collect(self) -> dict[str, Any]:
+        return self.coordinator.collect()
+
+    @property
+    def session_dir(self) -> str:
+        return os.path.join(self.coordinator.data_dir, self.coordinator.session.name)
+
+
+def _repo_path() -> str:
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    extra = os.environ.get("PYTHONPATH", "")
+    return here + (os.pathsep + extra if extra else "")

@@ -1,0 +1,57 @@
+"""The one-command demo: five simulated devices, real clients and coordinator, files checked."""
+
+import io
+import os
+
+import pytest
+
+from formats.catalog import DEFAULT_STREAMS, DEVICES, stream
+from importers import load
+from replay.demo import run_demo
+
+pytestmark = pytest.mark.slow
+
+SECONDS = 3.0
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = io.StringIO()
+    result = run_demo(str(tmp_path_factory.mktemp("demo")), seconds=SECONDS, runs=2, models=False, out=out)
+    return result, out.getvalue()
+
+
+def test_every_device_recorded_both_runs_in_both_formats(demo):
+    result, _ = demo
+    for run in (1, 2):
+        folder = os.path.join(result.session_dir, f"run-{run:03d}")
+        assert sorted(os.listdir(folder)) == sorted(f"{d}.{ext}" for d in DEVICES for ext in ("xml", "mcap"))
+        for device in DEVICES:
+            xml = load(os.path.join(folder, f"{device}.xml"))
+            mcap = load(os.path.join(folder, f"{device}.mcap"))
+            assert xml.footer.closed == "clean" and mcap.footer.closed == "clean"
+            for name in xml.header.streams:
+                assert (xml.streams[name].t_ns == mcap.streams[name].t_ns).all()
+                assert (xml.streams[name].values == mcap.streams[name].values).all()
+
+
+def test_counts_and_rates_match_the_devices(demo):
+    result, _ = demo
+    assert {(r.run, r.client) for r in result.rows} == {(k, d) for k in (1, 2) for d in DEVICES}
+    for row in result.rows:
+        nominal = stream(DEFAULT_STREAMS[row.device][0]).rate_hz
+        assert row.samples >= 0.97 * nominal * SECONDS, row
+        assert row.samples <= nominal * SECONDS + 2, row
+        assert abs(row.rate_hz - nominal) / nominal < 0.02, row
+        assert row.parse_errors == 0, row
+        assert row.offset_ms is not None and abs(row.offset_ms) < 50, row  # one machine, one clock
+        assert row.closed == "clean"
+
+
+def test_summary_printed_with_bus_choice(demo):
+    result, text = demo
+    assert "Rubik cube on" in text and ("vcan0" in text)
+    for device in DEVICES:
+        assert f"  {device}" in text
+    assert "session folder:" in text
+    assert not result.problems
