@@ -35,17 +35,26 @@ def calibration_runs(tmp_path_factory):
     return root, runs
 
 
-def test_three_materials_fit_train_leave_one_out(calibration_runs, capsys):
+@pytest.fixture(scope="module")
+def calibration_tables(calibration_runs):
+    """``handle softness fit`` of every calibration run: material -> presses table."""
     root, runs = calibration_runs
-    tables = []
+    tables = {}
     for name, run_dir in runs.items():
         out = root / f"{name}.csv"
-        rc, text, err = run(capsys, "softness", "fit", run_dir, "--material", name, "--out", out)
-        assert rc == 0, err
+        assert main(["softness", "fit", str(run_dir), "--material", name, "--out", str(out)]) == 0
+        tables[name] = out
+    return tables
+
+
+def test_three_materials_fit_train_leave_one_out(calibration_runs, calibration_tables, capsys):
+    root, _ = calibration_runs
+    for name, out in calibration_tables.items():
         presses = read_presses(out)
-        assert 8 <= len(presses) <= 10, text  # ten presses recorded; an edge case may be too short to fit
+        assert 8 <= len(presses) <= 10  # ten presses recorded; an edge case may be too short to fit
         assert {p.material for p in presses} == {name}
-        tables.append(out)
+        assert all(p.phi_N >= 0 and p.phi_A >= 0 and p.n_samples >= 4 for p in presses)
+    tables = list(calibration_tables.values())
     rc, _, err = run(capsys, "softness", "train", "--params", *tables, "--out", root / "softness.json")
     assert rc == 0, err
     model = SoftnessModel.load(root / "softness.json")
@@ -75,15 +84,12 @@ def _object_truth(x, y):
     return int(x >= 4.0)  # left part soft, right part hard
 
 
-def test_two_material_object_map(calibration_runs, tmp_path, capsys):
-    root, _ = calibration_runs
-    tables = [root / f"{m}.csv" for m in ("soft", "hard")]
+def test_two_material_object_map(calibration_tables, tmp_path, capsys):
+    tables = [calibration_tables[m] for m in ("soft", "hard")]
     rng = np.random.default_rng(3)
     positions = [(x + 0.5 + rng.uniform(-0.2, 0.2), y + 0.5 + rng.uniform(-0.2, 0.2)) for x in range(8) for y in range(5) if (x + 2 * y) % 3 == 0]
     scenario = SoftnessScenario.two_material_object((REFERENCE_MATERIALS[0], REFERENCE_MATERIALS[2]), positions, _object_truth, seed=11)
     record_softness_run(tmp_path / "object" / "run-001", scenario, fmt="mcap", start_ns=START_NS)
-    if not (root / "soft.csv").exists():
-        pytest.skip("needs the fitted calibration tables")
     rc, _, err = run(capsys, "softness", "train", "--params", *tables, "--out", tmp_path / "m.json")
     assert rc == 0, err
     out = tmp_path / "map"
