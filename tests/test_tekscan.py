@@ -314,3 +314,38 @@ def test_backend_specs_and_listen_addresses():
     assert parse_listen("127.0.0.1:7450") == ("127.0.0.1", 7450)
     with pytest.raises(BridgeError, match="expected host:port"):
         parse_listen("localhost")
+
+
+class FlakySDK(SyntheticBackend):
+    """A backend whose capture fails now and then, and which cannot load calibrations."""
+
+    def __init__(self, fail_every: int) -> None:
+        super().__init__()
+        self.fail_every = fail_every
+        self.calls = 0
+
+    def capture(self, t_s: float) -> bytes:
+        self.calls += 1
+        if self.calls % self.fail_every == 0:
+            raise OSError("USB transfer failed")
+        return super().capture(t_s)
+
+    def load_calibration(self, path: str) -> None:
+        raise RuntimeError("SDK error 17")
+
+
+def test_sdk_failures_become_drops_and_error_replies(devices):
+    pty = PtyLink()
+    os.set_blocking(pty.master_fd, False)
+    server = BridgeServer(SerialLink(pty=pty), FlakySDK(fail_every=10), period_us=2000).start()
+    try:
+        dev = devices(rate_hz=500, port=server.link.where)
+        with pytest.raises(DeviceReplyError, match="backend failed: RuntimeError: SDK error 17"):
+            dev.command("CAL grip.cal")
+        dev.start()
+        frames = read_until(dev, lambda f: f and f[-1].seq >= 49)
+        assert [f.seq for f in frames if f.seq < 50] == [s for s in range(50) if (s + 1) % 10]
+        assert dev.stats.dropped >= 5 and server.capture_errors >= 5
+        assert "USB transfer failed" in server.last_capture_error
+    finally:
+        server.stop()

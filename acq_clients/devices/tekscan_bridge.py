@@ -234,6 +234,8 @@ class BridgeServer(SerialSimulator):
         self.equilibration = ""
         self.calibration = ""
         self.commands: list[str] = []
+        self.capture_errors = 0
+        self.last_capture_error = ""
         self._reader = CommandReader()
         backend.initialize()
         found = backend.sensors()
@@ -285,6 +287,8 @@ class BridgeServer(SerialSimulator):
             return self.fmt.encode_error(verb, f"bad value: {exc}")
         except BridgeError as exc:
             return self.fmt.encode_error(verb, str(exc))
+        except Exception as exc:  # an SDK failure must not take the bridge down: report it
+            return self.fmt.encode_error(verb, f"backend failed: {type(exc).__name__}: {exc}")
 
     def _cmd_id(self, args: list[str]) -> str:
         return format_fields(self.identity)
@@ -343,7 +347,13 @@ class BridgeServer(SerialSimulator):
 
     # -- streaming ------------------------------------------------------------
     def next_record(self, t_s: float) -> bytes:
-        payload = self.backend.capture(t_s)
+        try:
+            payload = self.backend.capture(t_s)
+        except Exception as exc:  # a failed capture is a lost frame (the driver sees the gap), not a dead bridge
+            self.capture_errors += 1
+            self.last_capture_error = f"{type(exc).__name__}: {exc}"
+            self.seq += 1
+            return b""
         frame = self.fmt.encode_data(self.seq, payload)
         self.seq += 1
         return frame
