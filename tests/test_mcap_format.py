@@ -148,7 +148,7 @@ def test_round_trip_generated_frames(tmp_path, case):
     data = rec.streams[block.stream]
     np.testing.assert_array_equal(data.t_ns, block.t_ns)
     np.testing.assert_array_equal(data.seq, block.seq)
-    # compare bit patterns: NaN payloads and -0.0 must survive too (pose goes through float64 metres)
+    # NaN where NaN was, equal values elsewhere (poses go through float64 metres and back)
     got, want = data.values, block.values
     if want.dtype.kind == "f":
         assert np.array_equal(np.isnan(got), np.isnan(want))
