@@ -395,14 +395,17 @@ def write_recording(
     start_ns: int = 1_767_225_600_000_000_000,
     client_id: str = "",
     seed: int = 0,
+    clock_skew_ns: int = 0,
     **ids: str,
 ) -> int:
     """Record ``seconds`` of ``source`` for ``device`` into ``path`` (format by suffix).
 
     ``streams`` maps stream name -> rate (Hz); each stream is a separate
     SyntheticDevice clock with its own rate. Clock records (NTP status and
-    coordinator offset probes) are written like a live client's. Returns the
-    number of samples written.
+    coordinator offset probes) are written like a live client's. A client
+    clock ``clock_skew_ns`` ahead of the coordinator stamps every sample that
+    much late and its offset probes measure ``-clock_skew_ns`` (the value to
+    add to a client time, docs/time.md). Returns the number of samples written.
     """
     import formats
     from formats.synth import SyntheticDevice, synth_header, write_synthetic
@@ -411,9 +414,20 @@ def write_recording(
     header = synth_header(device, streams=list(streams), client_id=client_id or device, seed=seed, **ids)
     header.device_info = {"model": "simulated scenario", "source": type(source).__name__}
     header.config = {"simulated": True, "seed": seed, "rates_hz": dict(streams)}
-    dev = SyntheticDevice(header, seed=seed, start_ns=start_ns)
+    dev = SyntheticDevice(header, seed=seed, start_ns=start_ns + clock_skew_ns)
     dev.source = source
     dev.rates = {name: float(rate) for name, rate in streams.items()}
+    if clock_skew_ns:
+        probes = dev.clock_records
+
+        def skewed(t_ns: int, phase: str):
+            recs = probes(t_ns, phase)
+            for r in recs:
+                if r.kind == "offset":
+                    r.offset_ns = int(r.offset_ns) - clock_skew_ns
+            return recs
+
+        dev.clock_records = skewed
     with formats.open_writer(path, header) as writer:
         written = write_synthetic(writer, dev, seconds, block_s=1.0)
     return written
@@ -428,15 +442,20 @@ def record_softness_run(
     tracker_hz: float = 30.0,
     start_ns: int = 1_767_225_600_000_000_000,
     tracker_start_delay_ns: int = 13_000_000,
+    tracker_clock_skew_ns: int = 0,
 ) -> tuple[str, str]:
-    """Two clients' files of one run: ``tekscan.<fmt>`` (pad at 50 Hz) and ``polhemus.<fmt>`` (30 Hz)."""
+    """Two clients' files of one run: ``tekscan.<fmt>`` (pad at 50 Hz) and ``polhemus.<fmt>`` (30 Hz).
+
+    The tracker client starts ``tracker_start_delay_ns`` later; its clock can
+    be ``tracker_clock_skew_ns`` ahead of the coordinator (and the tactile client's).
+    """
     os.makedirs(run_dir, exist_ok=True)
     tac = os.path.join(run_dir, f"tekscan.{fmt}")
     trk = os.path.join(run_dir, f"polhemus.{fmt}")
     write_recording(tac, scenario, "tekscan", {TACTILE_STREAM: tactile_hz}, scenario.duration_s, start_ns=start_ns, client_id="tekscan")
     write_recording(
         trk, Shifted(scenario, tracker_start_delay_ns / 1e9), "polhemus", {TRACKER_STREAM: tracker_hz}, scenario.duration_s - tracker_start_delay_ns / 1e9,
-        start_ns=start_ns + tracker_start_delay_ns, client_id="polhemus",
+        start_ns=start_ns + tracker_start_delay_ns, client_id="polhemus", clock_skew_ns=tracker_clock_skew_ns,
     )
     return tac, trk
 

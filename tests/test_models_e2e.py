@@ -292,3 +292,23 @@ def test_a_recording_cut_by_a_crash(grasp_model, tmp_path, capsys):
     assert 0 < len(table) < 30
     rc, text, err = run(capsys, "grasp", "infer", "--model", model, "--table", tmp_path / "w.csv", "--json")
     assert {w["map"] for w in json.loads(text)["windows"]} == {"Primitive_3"}
+
+
+def test_a_skewed_tracker_clock_needs_the_coordinator_timebase(calibration_runs, tmp_path, capsys):
+    """The tracker client's clock runs 300 ms ahead; its offset probes say so.
+    Pairing on the raw client clocks mismatches depth and pressure; on the
+    coordinator timebase the fits equal those of an unskewed recording."""
+    material = REFERENCE_MATERIALS[1]
+    fits = {}
+    for name, skew in (("ok", 0), ("skewed", 300_000_000)):
+        run_dir = tmp_path / name / "run-001"
+        record_softness_run(run_dir, SoftnessScenario.calibration(material, 6, seed=21), fmt="mcap", tracker_clock_skew_ns=skew)
+        for clock in ("client", "coordinator"):
+            out = tmp_path / f"{name}-{clock}.csv"
+            rc, _, err = run(capsys, "softness", "fit", run_dir, "--material", "m", "--clock", clock, "--out", out)
+            assert rc == 0, err
+            fits[name, clock] = np.array([p.n1 for p in read_presses(out)])
+    reference = fits["ok", "coordinator"]
+    np.testing.assert_allclose(fits["skewed", "coordinator"], reference, rtol=0.02)
+    skewed = fits["skewed", "client"]
+    assert len(skewed) != len(reference) or np.max(np.abs(skewed / reference - 1)) > 0.2
