@@ -24,9 +24,11 @@ import argparse
 import importlib
 import select
 import socket
+import sys
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from formats.catalog import TEKSCAN_ELEMENTS
 from replay.sim_base import SerialLink, SerialSimulator
@@ -224,6 +226,7 @@ class BridgeServer(SerialSimulator):
         schedule: Callable[[int], float | None] | None = None,
     ) -> None:
         _check_period(period_us)
+        _check_sensitivity(sensitivity)
         super().__init__(link, rate_hz=1e6 / period_us, keep_send_times=keep_send_times, schedule=schedule)
         self.backend = backend
         self.fmt = TEKSCAN_FORMAT
@@ -319,10 +322,7 @@ class BridgeServer(SerialSimulator):
         return format_fields({"period_us": self.period_us, "rate_hz": f"{1e6 / self.period_us:.6g}"})
 
     def _cmd_sens(self, args: list[str]) -> str:
-        level = int(args[0])
-        lo, hi = SENSITIVITY_RANGE
-        if not lo <= level <= hi:
-            raise ValueError(f"sensitivity must be {lo}..{hi}, not {level}")
+        level = _check_sensitivity(int(args[0]))
         self.backend.set_sensitivity(level)
         self.sensitivity = level
         return str(level)
@@ -363,6 +363,13 @@ class BridgeServer(SerialSimulator):
         self.backend.release()
 
 
+def _check_sensitivity(level: int) -> int:
+    lo, hi = SENSITIVITY_RANGE
+    if not lo <= level <= hi:
+        raise ValueError(f"sensitivity must be {lo}..{hi}, not {level}")
+    return level
+
+
 def _check_period(period_us: int) -> int:
     if not MIN_PERIOD_US <= period_us <= MAX_PERIOD_US:
         raise ValueError(f"period must be {MIN_PERIOD_US}..{MAX_PERIOD_US} us, not {period_us}")
@@ -381,6 +388,24 @@ def load_backend(spec: str, **options: Any) -> TekscanBackend:
     return cls(**options)
 
 
+def _server(args: argparse.Namespace) -> BridgeServer:
+    link = TcpServerLink(*parse_listen(args.listen)) if args.listen else SerialLink(url=args.port, baudrate=args.baudrate)
+    try:
+        return BridgeServer(
+            link,
+            load_backend(args.backend),
+            sensor_id=args.sensor,
+            map_file=args.map,
+            period_us=args.period_us,
+            sensitivity=args.sensitivity,
+            equilibration=args.equilibration,
+            calibration=args.calibration,
+        )
+    except BaseException:
+        link.close()
+        raise
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run a bridge in the foreground until interrupted."""
     ap = argparse.ArgumentParser(prog="python -m acq_clients.devices.tekscan_bridge", description=__doc__.split("\n")[0])
@@ -396,17 +421,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--equilibration", default="")
     ap.add_argument("--calibration", default="")
     args = ap.parse_args(argv)
-    link = TcpServerLink(*parse_listen(args.listen)) if args.listen else SerialLink(url=args.port, baudrate=args.baudrate)
-    server = BridgeServer(
-        link,
-        load_backend(args.backend),
-        sensor_id=args.sensor,
-        map_file=args.map,
-        period_us=args.period_us,
-        sensitivity=args.sensitivity,
-        equilibration=args.equilibration,
-        calibration=args.calibration,
-    )
+    try:
+        server = _server(args)
+    except (DeviceError, ValueError, OSError) as exc:  # serial.SerialException is an OSError
+        print(f"tekscan bridge: {exc}", file=sys.stderr)
+        return 1
+    link = server.link
     print(f"tekscan bridge: serving {link.where}", flush=True)  # (with --listen HOST:0 this tells the port)
     try:
         server.run()
