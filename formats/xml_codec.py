@@ -82,23 +82,27 @@ def _digit_table() -> np.ndarray:
     return t
 
 
-def decode_fixed(joined: bytes, n_lines: int, width: int, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
-    """Decode ``n_lines`` fixed-width payloads concatenated in ``joined``.
+def decode_fixed(text: np.ndarray, width: int, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+    """Decode fixed-width payloads: ``text`` is a C-contiguous (n_lines, bytes) uint8 array.
 
     Returns ``(values (n_lines, width), bad)`` where ``bad`` flags the lines
     whose text is not valid fixed-width decimal or out of the dtype's range.
     """
     dtype = np.dtype(dtype)
     w = INT_FIELD[dtype]
-    if (w + 1) % 2 == 0:
-        acc, bad = _decode_pairs(joined, w)
+    n_lines = len(text)
+    flat = text.reshape(-1)
+    if w == 3:
+        acc, bad = _decode_u8(flat)
     else:
-        acc, bad = _decode_digits(joined, w)
-    bad |= acc > np.iinfo(dtype).max
-    if bad.any():
-        bad_lines = bad.reshape(n_lines, width).any(axis=1)
-    else:
+        acc, bad = _decode_pairs(flat, w) if (w + 1) % 2 == 0 else _decode_digits(flat, w)
+        bad |= acc > np.iinfo(dtype).max
+        if not bad.any():
+            bad = None
+    if bad is None:
         bad_lines = np.zeros(n_lines, dtype=bool)
+    else:
+        bad_lines = bad.reshape(n_lines, width).any(axis=1)
     return acc.astype(dtype, copy=False).reshape(n_lines, width), bad_lines
 
 
@@ -136,18 +140,11 @@ def _pair_tables(w: int) -> tuple[np.ndarray, ...]:
     return tuple(tables)
 
 
-def _decode_pairs(joined: bytes, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """Decode with one table lookup per byte pair (fields of odd width: 3 and 5 digits)."""
+def _decode_pairs(flat: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decode with one table lookup per byte pair (fields of odd width)."""
     n_pairs = (w + 1) // 2
-    pairs = np.frombuffer(joined, dtype="<u2").reshape(-1, n_pairs)
+    pairs = flat.view("<u2").reshape(-1, n_pairs)
     tables = _pair_tables(w)
-    if n_pairs == 2:  # uint8: the common, hot case
-        a = tables[0][pairs[:, 0]]
-        b = tables[1][pairs[:, 1]]
-        flags = (a | b) & _INVALID
-        # a digit followed by a space: first pair ends with a digit, second leads with a space
-        flags |= (a >> np.uint32(_ENDS_DIGIT)) & (b >> np.uint32(_LEADS_SPACE)) & np.uint32(1)
-        return (a + b) & _VALUE_MASK, flags != 0
     acc = np.zeros(len(pairs), dtype=np.uint32)
     bad = np.zeros(len(pairs), dtype=bool)
     prev = None
@@ -161,9 +158,46 @@ def _decode_pairs(joined: bytes, w: int) -> tuple[np.ndarray, np.ndarray]:
     return acc, bad
 
 
-def _decode_digits(joined: bytes, w: int) -> tuple[np.ndarray, np.ndarray]:
+@lru_cache(maxsize=None)
+def _u8_table() -> np.ndarray:
+    """value + 1 of every valid 3-digit uint8 field, indexed by its 3 bytes (0: invalid).
+
+    The table spans 2**24 entries (32 MiB of address space), but it is
+    allocated zeroed and only the ~1,100 valid entries are written, so it
+    costs a few MiB of memory.
+    """
+    table = np.zeros(1 << 24, dtype=np.uint16)
+    chars = [_SPACE] + list(range(_ZERO, _ZERO + 10))
+    for a in chars:
+        for b in chars:
+            if a != _SPACE and b == _SPACE:
+                continue  # a space right of a digit
+            for c in range(_ZERO, _ZERO + 10):
+                value = int(bytes([a, b, c]))
+                if value <= 255:
+                    table[a | b << 8 | c << 16] = value + 1
+    return table
+
+
+def _decode_u8(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Values of ' ' + 3-digit fields, and which are invalid (None: all valid).
+
+    Each 4-byte field is one little-endian uint32: the separator in the low
+    byte, the three digits above it, which index a lookup table.
+    """
+    x = flat.view("<u4")
+    val = np.take(_u8_table(), x >> np.uint32(8))
+    if (val == 0).any() or ((x & np.uint32(0xFF)) != _SPACE).any():
+        bad = (val == 0) | ((x & np.uint32(0xFF)) != _SPACE)
+    else:
+        bad = None
+    val -= np.uint16(1)
+    return val, bad
+
+
+def _decode_digits(flat: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
     """Decode with one table lookup per digit (any field width)."""
-    g = np.frombuffer(joined, dtype=np.uint8).reshape(-1, w + 1)
+    g = flat.reshape(-1, w + 1)
     digits = g[:, 1:]
     space = digits == _SPACE
     bad = g[:, 0] != _SPACE

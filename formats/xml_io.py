@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import functools
 import os
-import re
 import threading
 import time
 from collections.abc import Iterator
@@ -20,7 +19,7 @@ from importlib import resources
 import numpy as np
 from lxml import etree
 
-from . import xml_codec, xml_meta
+from . import xml_block, xml_codec, xml_meta
 from .base import RecordingReader, RecordingWriter
 from .catalog import StreamSpec, stream
 from .errors import CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
@@ -125,25 +124,17 @@ class XmlWriter(RecordingWriter):
 class _Pending:
     """Sample lines of one stream waiting to be decoded as a block."""
 
-    __slots__ = ("spec", "t", "q", "p", "lines", "fixed_len")
+    __slots__ = ("spec", "raw", "lines")
 
     def __init__(self, spec: StreamSpec) -> None:
         self.spec = spec
-        w = xml_codec.field_width(spec.dtype)
-        self.fixed_len = None if w is None else spec.width * (w + 1)
-        self.t: list[bytes] = []
-        self.q: list[bytes] = []
-        self.p: list[bytes] = []
+        self.raw: list[bytes] = []
         self.lines: list[int] = []
 
-    def take(self) -> tuple[list[bytes], list[bytes], list[bytes], list[int]]:
-        out = (self.t, self.q, self.p, self.lines)
-        self.t, self.q, self.p, self.lines = [], [], [], []
+    def take(self) -> tuple[list[bytes], list[int]]:
+        out = (self.raw, self.lines)
+        self.raw, self.lines = [], []
         return out
-
-
-_ATTR = re.compile(rb"""([A-Za-z_][\w.-]*)\s*=\s*(?:"([^"]*)"|'([^']*)')""")
-_SAMPLE = re.compile(rb"^\s*<s((?:\s+[A-Za-z_][\w.-]*\s*=\s*(?:\"[^\"]*\"|'[^']*'))*)\s*>([^<]*)</s>\s*$")
 
 
 class XmlReader(RecordingReader):
@@ -250,6 +241,7 @@ class XmlReader(RecordingReader):
 
     def _body(self) -> Iterator[FrameBlock]:
         streams = self._streams
+        by_prefix = {k + b'"': p for k, p in streams.items() if len(k) == 1}
         lineno = self._lineno
         footer_lines: list[bytes] | None = None
         ended = False
@@ -257,18 +249,13 @@ class XmlReader(RecordingReader):
         for line in iter(functools.partial(self._file.readline, _MAX_LINE), b""):
             lineno += 1
             if fast and line.startswith(b'<s k="'):
-                parts = line.split(b'"', 6)
-                if (len(parts) == 7 and parts[2] == b" t=" and parts[4] == b" q="
-                        and parts[6].startswith(b">") and parts[6].endswith(b"</s>\n")):
-                    pend = streams.get(parts[1])
-                    if pend is not None:
-                        pend.t.append(parts[3])
-                        pend.q.append(parts[5])
-                        pend.p.append(parts[6][1:-5])
-                        pend.lines.append(lineno)
-                        if len(pend.t) >= BLOCK_SAMPLES:
-                            yield from self._decode(pend)
-                        continue
+                pend = by_prefix.get(line[6:8])  # single-digit stream id and its closing quote
+                if pend is not None:
+                    pend.raw.append(line)
+                    pend.lines.append(lineno)
+                    if len(pend.raw) >= BLOCK_SAMPLES:
+                        yield from self._decode(pend)
+                    continue
             if len(line) == _MAX_LINE and not line.endswith(b"\n"):
                 self._skip_long_line(lineno, line)
             elif ended:
@@ -293,7 +280,7 @@ class XmlReader(RecordingReader):
                 yield from self._other(line, lineno)
         self._lineno = lineno
         for pend in sorted(streams.values(), key=lambda p: p.lines[0] if p.lines else 0):
-            if pend.t:
+            if pend.raw:
                 yield from self._decode(pend)
         self._flush_skipped()
         if not ended or footer_lines is not None:
@@ -310,20 +297,17 @@ class XmlReader(RecordingReader):
             except (etree.XMLSyntaxError, ValueError) as exc:
                 self._bad(lineno, f"damaged clock record ({exc})", line)
             return
-        m = _SAMPLE.match(line)
-        if m is None:
+        parsed = xml_block.parse_sample_line(line)
+        if parsed is None:
             self._bad(lineno, "not a sample, clock record or footer", line)
             return
-        attrs = {k: (v1 if v1 or not v2 else v2) for k, v1, v2 in _ATTR.findall(m.group(1))}
-        pend = self._streams.get(attrs.get(b"k", b"").strip())
-        if pend is None or b"t" not in attrs or b"q" not in attrs:
-            self._bad(lineno, "sample with an unknown stream id or missing t/q", line)
+        pend = self._streams.get(parsed[0])
+        if pend is None:
+            self._bad(lineno, f"sample of unknown stream id {parsed[0][:20]!r}", line)
             return
-        pend.t.append(attrs[b"t"])
-        pend.q.append(attrs[b"q"])
-        pend.p.append(m.group(2))
+        pend.raw.append(line)
         pend.lines.append(lineno)
-        if len(pend.t) >= BLOCK_SAMPLES:
+        if len(pend.raw) >= BLOCK_SAMPLES:
             yield from self._decode(pend)
 
     def _skip_long_line(self, lineno: int, head: bytes) -> None:
@@ -341,63 +325,15 @@ class XmlReader(RecordingReader):
 
     # -- block decoding ---------------------------------------------------------
     def _decode(self, pend: _Pending) -> Iterator[FrameBlock]:
-        t_raw, q_raw, payloads, lines = pend.take()
+        raw, lines = pend.take()
         spec = pend.spec
-        n = len(lines)
-        values = spec.empty(n).reshape(n, spec.width)
-        ok = np.ones(n, dtype=bool)
-        fixed = self._decode_fixed(pend, payloads, values, ok)
-        self._decode_free(spec, payloads, values, ok, ~fixed)
-        t, t_ok = _ints(t_raw)
-        q, q_ok = _ints(q_raw)
-        ok &= t_ok & q_ok
+        t, q, values, ok = xml_block.decode_lines(spec, raw)
         if not ok.all():
             for i in np.flatnonzero(~ok).tolist():
-                self._bad(lines[i], f"damaged {spec.name} sample", b"")
-            values, t, q = values[ok], t[ok], q[ok]
+                self._bad(lines[i], f"damaged {spec.name} sample", raw[i])
+            t, q, values = t[ok], q[ok], values[ok]
         if len(t):
             yield FrameBlock(spec.name, t, q, values.reshape(len(t), *spec.shape))
-
-    def _decode_fixed(self, pend: _Pending, payloads: list[bytes], values: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """Decode the fixed-width payloads in place; return which lines were."""
-        n = len(payloads)
-        size = pend.fixed_len
-        if size is None:
-            return np.zeros(n, dtype=bool)
-        fixed = np.fromiter((len(p) == size for p in payloads), dtype=bool, count=n)
-        idx = np.flatnonzero(fixed)
-        if len(idx) == n:
-            joined = b"".join(payloads)
-        else:
-            joined = b"".join([payloads[i] for i in idx.tolist()])
-        if len(idx):
-            vals, bad = xml_codec.decode_fixed(joined, len(idx), pend.spec.width, pend.spec.dtype)
-            values[idx] = vals
-            # a line that is not clean fixed-width text gets a second chance as free-form text
-            fixed[idx[bad]] = False
-        return fixed
-
-    def _decode_free(self, spec: StreamSpec, payloads: list[bytes], values: np.ndarray,
-                     ok: np.ndarray, which: np.ndarray) -> None:
-        idx = np.flatnonzero(which).tolist()
-        if not idx:
-            return
-        tokens = [p.split() for p in (payloads[i] for i in idx)]
-        counted = [i for i, tk in zip(idx, tokens) if len(tk) == spec.width]
-        flat = [t for tk in tokens if len(tk) == spec.width for t in tk]
-        block = xml_codec.decode_token_block(flat, len(counted), spec.width, spec.dtype) if counted else None
-        if block is not None:
-            values[counted] = block
-        else:
-            for i in counted:
-                one = xml_codec.decode_tokens(payloads[i], spec.width, spec.dtype)
-                if one is None:
-                    ok[i] = False
-                else:
-                    values[i] = one[0]
-        bad = set(idx) - set(counted)
-        for i in bad:
-            ok[i] = False
 
     # -- problems ---------------------------------------------------------------
     def _bad(self, lineno: int, reason: str, line: bytes) -> None:
@@ -435,25 +371,6 @@ class XmlReader(RecordingReader):
 def _looks_like_start(line: bytes) -> bool:
     s = line.lstrip(b"\xef\xbb\xbf \t\r\n")
     return s.startswith(b"<?xml") or s.startswith(b"<recording") or not s
-
-
-def _ints(raw: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
-    """int64 of each decimal bytes string, and which were valid."""
-    try:
-        return np.array(raw, dtype=np.bytes_).astype(np.int64), np.ones(len(raw), dtype=bool)
-    except (ValueError, OverflowError):
-        pass
-    out = np.zeros(len(raw), dtype=np.int64)
-    ok = np.ones(len(raw), dtype=bool)
-    for i, r in enumerate(raw):
-        try:
-            v = int(r)
-            if not -(1 << 63) <= v < (1 << 63):
-                raise OverflowError
-            out[i] = v
-        except (ValueError, OverflowError):
-            ok[i] = False
-    return out, ok
 
 
 # -- schema validation ------------------------------------------------------------

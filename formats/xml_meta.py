@@ -33,9 +33,15 @@ def esc(value: Any) -> str:
     )
 
 
+def esc_text(value: Any) -> str:
+    """Text escaped for element content (quotes stay readable; line breaks become references)."""
+    s = _INVALID_XML.sub("\ufffd", str(value))
+    return s.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace("\n", "&#10;").replace("\r", "&#13;")
+
+
 def _json(value: Any) -> str:
     # ensure_ascii keeps every character XML-safe (controls become \u escapes)
-    return esc(json.dumps(value, ensure_ascii=True, sort_keys=True, default=str))
+    return esc_text(json.dumps(value, ensure_ascii=True, sort_keys=True, default=str))
 
 
 def _attrs(pairs: list[tuple[str, Any]]) -> str:
@@ -57,7 +63,7 @@ def stream_element(index: int, spec: StreamSpec) -> str:
         ("shape", " ".join(str(d) for d in spec.shape)), ("units", spec.units),
         ("rate_hz", _num(spec.rate_hz)), ("max_rate_hz", _num(spec.max_rate_hz)),
     ])
-    return f"    <stream{attrs}>\n      <channels>{esc(' '.join(spec.channels))}</channels>\n    </stream>\n"
+    return f"    <stream{attrs}>\n      <channels>{esc_text(' '.join(spec.channels))}</channels>\n    </stream>\n"
 
 
 def header_text(h: Header) -> str:
@@ -65,7 +71,7 @@ def header_text(h: Header) -> str:
         ("device", h.device), ("client_id", h.client_id), ("session_id", h.session_id),
         ("run_id", h.run_id), ("host", h.host), ("created_ns", int(h.created_ns)),
     ])
-    items = "".join(f'    <item key="{esc(k)}">{esc(v)}</item>\n' for k, v in h.device_info.items())
+    items = "".join(f'    <item key="{esc(k)}">{esc_text(v)}</item>\n' for k, v in h.device_info.items())
     streams = "".join(stream_element(i, stream(n)) for i, n in enumerate(h.streams))
     return (
         f"<header{attrs}>\n  <device_info>\n{items}  </device_info>\n"
