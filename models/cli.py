@@ -131,6 +131,10 @@ def _grasp_eval(args) -> int:
     _, pred = model.infer(table)
     labels = list(model.classes) + sorted(set(table.labels) - set(model.classes))
     conf = confusion(table.labels, pred, labels)
+    if args.plot:
+        from .plots import plot_confusion
+
+        plot_confusion(conf, [c.replace("Primitive_", "P") for c in labels], args.plot, title="grasp primitives")
     if args.json:
         print(json.dumps({"labels": labels, "rows": "true", "confusion": conf.tolist(), "accuracy": float(conf.trace() / max(conf.sum(), 1))}))
     else:
@@ -339,6 +343,8 @@ def _register_grasp(sub) -> None:
         if name == "infer":
             p.add_argument("--out", help="write the result here instead of stdout")
             p.add_argument("--plot", metavar="PNG", help="plot the primitive sequence over time")
+        else:
+            p.add_argument("--plot", metavar="PNG", help="plot the confusion table")
         p.set_defaults(func=fn)
 
     t = gs.add_parser("tasks", help="task models over primitive sequences")

@@ -191,9 +191,10 @@ def test_held_out_sequence_recognition(grasp_model, capsys):
     labelled = WindowTable.from_csv(table)
     labelled.labels = _window_truth(scenario, labelled.t_ns, START_NS)
     labelled.to_csv(table)
-    rc, text, err = run(capsys, "grasp", "eval", "--model", model, "--table", table, "--json")
+    rc, text, err = run(capsys, "grasp", "eval", "--model", model, "--table", table, "--json", "--plot", root / "confusion.png")
     assert rc == 0, err
     assert json.loads(text)["confusion"] == conf.tolist()
+    assert (root / "confusion.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_two_tasks_told_apart(grasp_model, capsys):
