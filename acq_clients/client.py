@@ -84,6 +84,7 @@ class AcqClient:
         self._status_now = threading.Event()
         self._probe_now = threading.Event()
         self._probe_phase = "run"
+        self._stop_clock_written = False
         self.recorder: RunRecorder | None = None
         self.last_run: RunSummary | None = None
         self.error = ""
@@ -259,6 +260,7 @@ class AcqClient:
             config=_jsonable({**self.dev.describe(), "run_name": name}),
         )
         self.recorder = RunRecorder(self.opt.data_dir, header, run=run, name=name, clock=self.clock)
+        self._stop_clock_written = False
         self._run_base = (self.dev.stats.dropped + self._backlog_dropped, self.dev.stats.parse_errors)
         self.error = ""
         self._want_streaming.set()
@@ -288,7 +290,7 @@ class AcqClient:
         rec = self.recorder
         if rec is None:
             return
-        if rec.open and self.estimate is not None:
+        if rec.open and self.estimate is not None and not self._stop_clock_written:
             rec.add_clock(self._offset_record(self.estimate, "stop"))
         dropped = self.dev.stats.dropped + self._backlog_dropped - self._run_base[0]
         errors = self.dev.stats.parse_errors - self._run_base[1]
@@ -341,6 +343,7 @@ class AcqClient:
                     continue
                 if est is not None:
                     rec.add_clock(self._offset_record(est, phase))
+                    self._stop_clock_written |= phase == "stop"
                 if ntp is not None:
                     rec.add_clock(ClockRecord(kind="ntp", t_ns=self.clock(), phase=phase, fields=ntp,
                                               offset_ns=_ntp_offset(ntp)))

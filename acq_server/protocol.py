@@ -37,7 +37,8 @@ DEFAULT_PORT = 7447
 DEFAULT_CONNECT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 DEFAULT_LISTEN = f"tcp/0.0.0.0:{DEFAULT_PORT}"
 
-MAX_MESSAGE_BYTES = 64 * 1024  # JSON messages; file chunks are separate
+MAX_MESSAGE_BYTES = 64 * 1024  # requests and status publications; file chunks are separate
+MAX_REPLY_BYTES = 4 * 1024 * 1024  # replies (a coordinator status with many clients)
 MAX_NAME_LEN = 64
 MAX_NOTE_LEN = 4096
 CHUNK_BYTES = 512 * 1024
@@ -193,20 +194,21 @@ def check_text(value: Any, what: str, limit: int = MAX_NOTE_LEN) -> str:
 
 
 # -- encoding ------------------------------------------------------------------
-def encode(msg: dict[str, Any]) -> bytes:
+def encode(msg: dict[str, Any], *, limit: int = MAX_MESSAGE_BYTES) -> bytes:
     """A message as JSON bytes, with the protocol version."""
     out = json.dumps({"v": PROTOCOL_VERSION, **msg}, separators=(",", ":")).encode()
-    if len(out) > MAX_MESSAGE_BYTES:
-        raise ProtocolError(f"message of {len(out)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    if len(out) > limit:
+        raise ProtocolError(f"message of {len(out)} bytes exceeds {limit}")
     return out
 
 
-def decode(payload: bytes | bytearray | memoryview | None, *, ops: tuple[str, ...] | None = None) -> dict[str, Any]:
+def decode(payload: bytes | bytearray | memoryview | None, *, ops: tuple[str, ...] | None = None,
+           limit: int = MAX_MESSAGE_BYTES) -> dict[str, Any]:
     """Parse and check one message; ``ops`` restricts the accepted ``op`` values (requests)."""
     if payload is None or len(payload) == 0:
         raise ProtocolError("empty message")
-    if len(payload) > MAX_MESSAGE_BYTES:
-        raise ProtocolError(f"message of {len(payload)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    if len(payload) > limit:
+        raise ProtocolError(f"message of {len(payload)} bytes exceeds {limit}")
     try:
         msg = json.loads(bytes(payload))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -223,7 +225,7 @@ def decode(payload: bytes | bytearray | memoryview | None, *, ops: tuple[str, ..
 
 
 def ok(**fields: Any) -> bytes:
-    return encode({"ok": True, **fields})
+    return encode({"ok": True, **fields}, limit=MAX_REPLY_BYTES)
 
 
 def error(message: str, **fields: Any) -> bytes:
@@ -257,7 +259,7 @@ def call(zsession, key: str, op: str, /, *, timeout: float = 5.0, raw: bool = Fa
             if raw:
                 att = reply.ok.attachment
                 return data, decode(att.to_bytes()) if att is not None else {}
-            return decode(data)
+            return decode(data, limit=MAX_REPLY_BYTES)
         err = reply.err.payload.to_bytes()
         try:
             msg = decode(err)

@@ -215,3 +215,32 @@ def test_file_service_lists_reads_and_refuses_traversal(coord, start_client, tmp
         P.call(coord.z, key, "list", session="../glove")
     with pytest.raises(P.RemoteError, match="out of range"):
         P.call(coord.z, key, "read", raw=True, session="s1", path="run-001/glove.xml", size=P.MAX_CHUNK_BYTES + 1)
+
+
+def test_bad_status_publications_ignored_and_counted(coord, router_endpoint):
+    import zenoh
+
+    good = {"v": 1, "id": "evil", "state": "recording", "device": "cyberglove",
+            "run": {"session": "s1", "run": 1}}
+    bad = [
+        ("handle/clients/evil/status", b"{not json"),
+        ("handle/clients/evil/status", json.dumps({**good, "id": "other"}).encode()),
+        ("handle/clients/evil/status", json.dumps({**good, "state": "exploded"}).encode()),
+        ("handle/clients/evil/status", json.dumps({**good, "run": {"session": "../../etc", "run": 1}}).encode()),
+        ("handle/clients/evil/status", json.dumps({**good, "run": {"session": "s1", "run": "1"}}).encode()),
+        ("handle/clients/evil/status", json.dumps({**good, "v": 2}).encode()),
+        ("handle/clients/evil/status", b" " * (P.MAX_MESSAGE_BYTES + 10)),
+        ("handle/clients/a b/status", json.dumps({**good, "id": "a b"}).encode()),
+    ]
+    manifest = (coord.session.path, open(coord.session.path).read())
+    with zenoh.open(ZenohSettings(connect=[router_endpoint]).client_config(wait=False)) as z:
+        for key, payload in bad:
+            z.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+        z.put("handle/clients/probe/status", json.dumps({**good, "id": "probe", "state": "idle", "run": None}).encode(),
+              congestion_control=zenoh.CongestionControl.BLOCK)
+        # publications from one session arrive in order: once the good one is in, all bad ones were seen
+        assert coord.registry.wait(lambda c: "probe" in c, 5)
+    assert coord.registry.rejected == len(bad)
+    assert coord.registry.get("evil") is None or coord.registry.get("evil").status is None
+    assert open(manifest[0]).read().count("evil") == 0
+    assert not coord.session.has_run(1)
