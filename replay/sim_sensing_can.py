@@ -44,6 +44,8 @@ class SensingCanSimulator(SerialSimulator):
         schedule: Callable[[int], float | None] | None = None,
         skip_seqs: tuple[int, ...] = (),
     ) -> None:
+        if not MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ:
+            raise ValueError(f"sensing can simulator: rate must be {MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz, not {rate_hz}")
         super().__init__(link, rate_hz=rate_hz, keep_send_times=keep_send_times, schedule=schedule)
         self.source = source if source is not None else SignalSource("sensing_can")
         self.fmt = SENSING_CAN_FORMAT
@@ -74,7 +76,11 @@ class SensingCanSimulator(SerialSimulator):
         else:
             link = SerialLink(url=url, baudrate=115200)
         rate = rate_hz or SENSING_CAN_TAXELS.rate_hz
-        return cls(link, rate_hz=rate, source=source, keep_send_times=keep_send_times, **options)
+        try:
+            return cls(link, rate_hz=rate, source=source, keep_send_times=keep_send_times, **options)
+        except BaseException:
+            link.close()
+            raise
 
     @property
     def driver_config(self) -> dict[str, Any]:

@@ -173,15 +173,19 @@ class TekscanBridgeSimulator(BridgeServer):
             link = SerialLink(pty=pty)
         else:
             link = SerialLink(url=url, baudrate=3_000_000)
-        period_us = max(MIN_PERIOD_US, round(1e6 / rate_hz)) if rate_hz else DEFAULT_PERIOD_US
-        sim = cls(
-            link,
-            SyntheticBackend(source, blocks=schedule is None),
-            period_us=period_us,
-            keep_send_times=keep_send_times,
-            schedule=schedule,
-            **options,
-        )
+        period_us = round(1e6 / rate_hz) if rate_hz else DEFAULT_PERIOD_US
+        try:
+            sim = cls(
+                link,
+                SyntheticBackend(source, blocks=schedule is None),
+                period_us=period_us,
+                keep_send_times=keep_send_times,
+                schedule=schedule,
+                **options,
+            )
+        except BaseException:
+            link.close()
+            raise
         sim.skip_seqs = frozenset(skip_seqs)
         return sim
 

@@ -247,3 +247,8 @@ def test_a_stream_left_running_by_a_crashed_client_is_stopped_on_open(sims, devi
     frames = of(read_until(dev, lambda f: len(f) >= 20), TAXELS)
     assert [f.seq for f in frames] == list(range(len(frames)))
     assert dev.stats.parse_errors == 0 and dev.stats.dropped == 0
+
+
+def test_simulator_refuses_rates_the_can_cannot_do():
+    with pytest.raises(ValueError, match="rate must be 1..100 Hz, not 500"):
+        SensingCanSimulator.open(rate_hz=500)

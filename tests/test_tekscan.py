@@ -349,3 +349,8 @@ def test_sdk_failures_become_drops_and_error_replies(devices):
         assert "USB transfer failed" in server.last_capture_error
     finally:
         server.stop()
+
+
+def test_simulator_refuses_rates_the_hardware_cannot_do():
+    with pytest.raises(ValueError, match="period must be 1176..1000000 us, not 1000"):
+        TekscanBridgeSimulator.open(rate_hz=1000)
