@@ -36,7 +36,6 @@ from .ros2_layouts import CdrLayout, layout
 
 _WORKERS = 2
 _local = threading.local()
-_PREAD = os.environ.get("HANDLE_MCAP_MMAP") != "1"
 _AHEAD = 4  # chunks decompressed ahead of the one being decoded
 
 
@@ -122,8 +121,10 @@ class McapReader(RecordingReader):
     def _problem(self, offset: int, message: str, *, lost: str = "") -> None:
         """Raise (strict) or note a problem; ``lost`` says what a non-strict read skipped."""
         if self.strict:
-            raise CorruptRecordingError(message + lost.replace("; skipped", "; holds"), path=self.path, position=offset)
-        self.problems.append(f"{self.path}: at byte {offset}: {message}{lost}")
+            held = f"; the chunk held{lost}" if lost else ""
+            raise CorruptRecordingError(message + held, path=self.path, position=offset)
+        skipped = f"; skipped{lost}" if lost else ""
+        self.problems.append(f"{self.path}: at byte {offset}: {message}{skipped}")
 
     # -- metadata -----------------------------------------------------------
     def _channel_streams(self) -> dict[int, _Stream]:
@@ -251,7 +252,7 @@ class McapReader(RecordingReader):
                 if st is None or len(rec) == 0:
                     continue
                 if entry.seq_base is not None:
-                    self._rebase(st, entry)
+                    self._rebase(cid, st, entry)
                 counts[cid] = counts.get(cid, 0) + len(rec)
                 yield st, rec
         if self._scan.loose_messages:
@@ -259,12 +260,14 @@ class McapReader(RecordingReader):
         self._check_counts(counts, skipped)
         self.close()
 
-    def _rebase(self, st: _Stream, entry: ChunkEntry) -> None:
+    def _rebase(self, cid: int, st: _Stream, entry: ChunkEntry) -> None:
+        """Apply the handle.seq_base record written right before this chunk."""
         obj = self._meta_json(entry.seq_base)
         if obj is None or not isinstance(obj.get("seq"), int):
             self._problem(entry.seq_base.offset, "handle.seq_base record without an integer seq")
             return
-        st.seq.rebase(obj["seq"])
+        if obj.get("channel", cid) == cid:
+            st.seq.rebase(obj["seq"])
 
     def _prefetch(self, chunks: list[ChunkEntry]) -> Iterator[tuple[ChunkEntry, bytes | ChunkError]]:
         """Decompress and CRC-check chunks ahead in worker threads (the codecs release the GIL)."""
@@ -304,7 +307,7 @@ class McapReader(RecordingReader):
         h = entry.head
         n = sum(len(v) for v in entry.index.values())
         count = f"{n} messages, " if entry.index else ""
-        return f"; skipped ({count}t_ns {h.message_start_time}..{h.message_end_time})"
+        return f" ({count}t_ns {h.message_start_time}..{h.message_end_time})"
 
     def _check_counts(self, counts: dict[int, int], skipped: int) -> None:
         st = self._scan.statistics
@@ -319,7 +322,7 @@ class McapReader(RecordingReader):
     def _decompress(self, head: R.ChunkHead) -> bytes:
         start, end = head.records
         # pread copies from the page cache faster than faulting the mapping in, and is thread-safe
-        raw = os.pread(self._file.fileno(), end - start, start) if _PREAD else memoryview(self._mm)[start:end]
+        raw = os.pread(self._file.fileno(), end - start, start)
         try:
             if head.compression == "zstd":
                 dec = getattr(_local, "zstd", None)
@@ -336,9 +339,6 @@ class McapReader(RecordingReader):
                 data = bytes(raw)
         except Exception as exc:  # zstd/lz4 raise their own error types for bad frames
             raise ChunkError(f"cannot decompress ({head.compression}): {exc}") from exc
-        finally:
-            if isinstance(raw, memoryview):
-                raw.release()
         if len(data) != head.uncompressed_size:
             raise ChunkError(f"decompressed to {len(data)} bytes, the chunk says {head.uncompressed_size}")
         if head.uncompressed_crc and zlib.crc32(data) != head.uncompressed_crc:
