@@ -42,6 +42,27 @@ def bench_grasp(seconds: float) -> None:
     print(f"grasp windowing (500 ms windows, region means, 361 elements): {rate:,.0f} frames/s = {rate / 500:,.0f}x real time at 500 Hz")
 
 
+def bench_grasp_file(seconds: float) -> None:
+    """Recording file -> windows -> posterior, as ``handle grasp infer RECORDING`` does."""
+    import os
+    import tempfile
+
+    from models.grasp import PRIMITIVES, GraspModel
+    from models.inputs import windows_of
+    from models.scenarios import GraspScenario, record_grasp
+
+    rng = np.random.default_rng(1)
+    model = GraspModel.train(rng.integers(0, 3, size=(700, 15)), [PRIMITIVES[i % 7] for i in range(700)])
+    scenario = GraspScenario([(p, 2.0) for p in PRIMITIVES] * 4, seed=2)  # 56 s at 500 Hz
+    with tempfile.TemporaryDirectory() as tmp:
+        for suffix in ("mcap", "xml"):
+            path = os.path.join(tmp, f"grasp.{suffix}")
+            record_grasp(path, scenario)
+            frames = int(scenario.duration_s * 500)
+            rate = _rate(lambda: model.infer(windows_of(path)), frames, seconds)
+            print(f"grasp from a {suffix.upper()} file (load + windows + posterior): {rate:,.0f} frames/s = {rate / 500:,.0f}x real time at 500 Hz")
+
+
 def bench_softness(seconds: float) -> None:
     from models.haptic_grid import HapticGrid
     from models.softness import PressFit, SoftnessModel
@@ -82,6 +103,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=1.0, help="time per measurement (default 1 s)")
     args = parser.parse_args()
     bench_grasp(args.seconds)
+    bench_grasp_file(args.seconds)
     bench_softness(args.seconds)
 
 
