@@ -106,3 +106,17 @@ def test_grid_around_points():
     assert grid.shape == (3, 6)
     with pytest.raises(ModelError):
         HapticGrid.around(("a", "b"), np.array([]), np.array([]))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 6), st.integers(1, 6), st.integers(2, 4))
+def test_extrapolation_properties(seed, ny, nx, m):
+    rng = np.random.default_rng(seed)
+    p = rng.dirichlet(np.ones(m) * 0.3, size=(ny, nx))
+    explored = rng.random((ny, nx)) < 0.4
+    p[~explored] = 1.0 / m  # unexplored cells are uniform
+    out = extrapolate(p, explored)
+    np.testing.assert_allclose(out.sum(axis=-1), 1.0)
+    np.testing.assert_array_equal(out[explored], p[explored])
+    h_in, h_out = entropy_bits(p), entropy_bits(out)
+    assert np.all(h_out[~explored] <= h_in[~explored] + 1e-9)  # uniform cells can only become more certain
