@@ -136,38 +136,37 @@ class Result:
     cpu_thread: float
     cpu_process: float | None
     jitter_ms: tuple[float, float, float]
-    offset: int
+    matched: str
 
     def line(self) -> str:
         p50, p99, mx = self.jitter_ms
         proc = f"{100 * self.cpu_process:5.1f}%" if self.cpu_process is not None else "   n/a"
         return (f"{self.device:12s} {self.target_hz:7.0f} {self.rate_hz:9.2f} {self.frames:8d} {self.sent:8d} "
                 f"{self.missing:5d} {self.seq_drops:5d} {self.parse_errors:5d} {100 * self.cpu_thread:6.1f}% {proc} "
-                f"{p50:8.3f} {p99:8.3f} {mx:8.3f} {self.offset:+d}")
+                f"{p50:8.3f} {p99:8.3f} {mx:8.3f} {self.matched}")
 
 
 HEADER = (f"{'device':12s} {'max Hz':>7s} {'got Hz':>9s} {'frames':>8s} {'sent':>8s} {'miss':>5s} {'gaps':>5s} "
-          f"{'perr':>5s} {'cpu thr':>7s} {'cpu prc':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} off")
+          f"{'perr':>5s} {'cpu thr':>7s} {'cpu prc':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} match")
 
 
-def align(t_ns: np.ndarray, sent: np.ndarray, search: bool) -> tuple[np.ndarray, int]:
-    """Latencies of received frames against sent records, and the alignment offset used.
+def align(t_ns: np.ndarray, sent: np.ndarray, by_index: bool) -> np.ndarray:
+    """Latency of each received frame: ``t_ns`` minus the send time of its record.
 
-    Frame i is record i after the mark (taken just before the driver's start
-    command, when streaming starts on that command: exact). Simulators that
-    stream from their own start (CAN) are marked only approximately, so the
-    offset in -3..3 with the smallest median latency magnitude is used.
+    ``by_index``: frame i is record i after the mark (taken just before the
+    driver's start command, when streaming starts on that command and nothing
+    was lost: exact). Otherwise each frame is matched to the latest record
+    sent nearest to it (right while latency stays under half a period).
     """
-    best: tuple[np.ndarray, int] = (np.full(len(t_ns), np.nan), 0)
-    score = np.inf
-    for off in range(-3, 4) if search else (0,):
-        lo, hi = max(0, -off), min(len(t_ns), len(sent) - off)
-        if hi - lo < max(1, len(t_ns) // 2):
-            continue
-        d = t_ns[lo:hi] - sent[lo + off : hi + off]
-        if abs(np.median(d)) < score:
-            best, score = (d, off), abs(np.median(d))
-    return best
+    if by_index:
+        n = min(len(t_ns), len(sent))
+        return (t_ns[:n] - sent[:n]).astype(np.float64)
+    if not len(sent):
+        return np.array([])
+    right = np.clip(np.searchsorted(sent, t_ns), 0, len(sent) - 1)
+    left = np.clip(right - 1, 0, len(sent) - 1)
+    d_left, d_right = t_ns - sent[left], t_ns - sent[right]
+    return np.where(np.abs(d_left) <= np.abs(d_right), d_left, d_right).astype(np.float64)
 
 
 def bench_device(device: str, seconds: float) -> Result:
@@ -196,16 +195,17 @@ def bench_device(device: str, seconds: float) -> Result:
         dev.close()
         host.close()
     t = np.array(times, dtype=np.int64)
-    d, off = align(t, sent, search=device in IN_PROCESS)
-    d = d[: max(0, n_window - 3)]  # frames read after the halt waited for it: not the driver's latency
-    q = np.nanpercentile(d, [50, 99, 100]) / 1e6 if len(d) and not np.isnan(d).all() else (np.nan,) * 3
+    missing = max(0, len(sent) - len(t))
+    by_index = device not in IN_PROCESS and not missing and not dev.stats.dropped
+    d = align(t[: max(0, n_window - 3)], sent, by_index)  # frames read after the halt waited for it
+    q = np.percentile(d, [50, 99, 100]) / 1e6 if len(d) else (np.nan,) * 3
     proc_cpu = None
     if device not in IN_PROCESS:
         proc_cpu = ((ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)) / wall
     return Result(
         device=device, target_hz=rate, rate_hz=n_window / wall, frames=len(t), sent=len(sent),
-        missing=max(0, len(sent) - len(t)), seq_drops=dev.stats.dropped, parse_errors=dev.stats.parse_errors,
-        cpu_thread=cpu / wall, cpu_process=proc_cpu, jitter_ms=tuple(q), offset=off,
+        missing=missing, seq_drops=dev.stats.dropped, parse_errors=dev.stats.parse_errors,
+        cpu_thread=cpu / wall, cpu_process=proc_cpu, jitter_ms=tuple(q), matched="index" if by_index else "nearest",
     )
 
 
@@ -244,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
         failed |= bool(r.missing or r.seq_drops)
     print("columns: miss = sent but never received; gaps = driver's sequence-gap drops; perr = parse errors; "
           "cpu thr = reading thread, cpu prc = whole driver process (n/a: simulator in-process); "
-          "jitter = t_ns - send time; off = record alignment offset")
+          "jitter = t_ns - send time of the frame's record; match = how frames were paired with sent records "
+          "(index: k-th after start; nearest: record sent nearest in time)")
     return 1 if failed else 0
 
 

@@ -238,7 +238,7 @@ def test_lost_port_then_reconnect(sims, devices, tmp_path):
     dev.retry_interval_s = 0.1
     dev.open()
     dev.start()
-    collect(dev, "cyberglove/joints", 10)
+    before = collect(dev, "cyberglove/joints", 10)
     sim.stop()  # the port vanishes mid-stream
     deadline = time.monotonic() + 5
     while dev.state != DeviceState.LOST and time.monotonic() < deadline:
@@ -253,6 +253,7 @@ def test_lost_port_then_reconnect(sims, devices, tmp_path):
     os.replace(tmp, link)
     frames = collect(dev, "cyberglove/joints", 10)
     assert dev.state == DeviceState.STREAMING and dev.stats.reconnects == 1
+    assert frames[0].seq > before[-1].seq  # the record counter goes on across the outage
     np.testing.assert_array_equal(frames[-1].values, expected(sim2, "cyberglove/joints", 10)[-1])
 
 

@@ -111,6 +111,20 @@ def test_binary_continuous_values_rate_and_inactive_stations(sims, devices):
     assert measured_rate(counters) == pytest.approx(240.0, rel=0.15)
 
 
+def test_binary_euler_output_gives_quaternions(sims, devices):
+    sim = sims(stations=(1, 8))
+    dev = devices(port=sim.driver_config["port"], output=(2, 4, 9))
+    dev.open()
+    dev.start()
+    poses, counters = collect(dev, 30)
+    idx = np.array([0, 7])
+    got = np.stack([f.values for f in poses])[:, idx].astype(np.float64)
+    want = source_poses(sim, counters, idx)[:, idx].astype(np.float64)
+    np.testing.assert_allclose(got[..., :3], want[..., :3], rtol=1e-6)
+    same_rotation(got[..., 3:], want[..., 3:], atol=1e-5)  # float32 Euler angles on the wire
+    assert dev.stats.parse_errors == 0
+
+
 def test_ascii_euler_output_gives_quaternions(sims, devices):
     sim = sims(stations=(2, 5))
     dev = devices(port=sim.driver_config["port"], binary=False, output=(2, 4, 8, 9))

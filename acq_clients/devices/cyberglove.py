@@ -22,7 +22,7 @@ import numpy as np
 
 from formats.frames import Frame
 
-from .base import Device, open_serial
+from .base import Device, DeviceState, open_serial
 from .errors import DeviceDisconnected, DeviceOpenError, DeviceReplyError, DeviceTimeout
 
 BAUDRATE = 115200
@@ -296,7 +296,8 @@ class CyberGlove(Device):
 
     def _start(self) -> None:
         self.parser.reset()
-        self._count = 0
+        if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
+            self._count = 0
         if self.mode == "stream":
             self._write(b"S")
         else:

@@ -21,7 +21,7 @@ import numpy as np
 from formats.catalog import POLHEMUS_MAX_STATIONS
 from formats.frames import Frame
 
-from .base import Device, open_serial
+from .base import Device, DeviceState, open_serial
 from .errors import DeviceDisconnected, DeviceOpenError, DeviceReplyError, DeviceTimeout
 
 BAUDRATE = 115200
@@ -475,7 +475,8 @@ class Liberty(Device):
         self.parser.reset()
         self._pending.clear()
         self._pending_fc = -1
-        self._count = 0
+        if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
+            self._count = 0
         if self.mode == "continuous":
             self._write(b"C\r")
         else:
