@@ -24,7 +24,7 @@ from .base import RecordingReader, RecordingWriter
 from .catalog import StreamSpec, stream
 from .errors import CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
 from .frames import FrameBlock
-from .meta import ClockRecord, Footer, Header
+from .meta import FORMAT_VERSION, ClockRecord, Footer, Header
 
 BLOCK_SAMPLES = 4096
 _BUFFER_BYTES = 1 << 20
@@ -177,7 +177,7 @@ class XmlReader(RecordingReader):
         lines: list[bytes] = []
         size = 0
         while True:
-            line = self._file.readline()
+            line = self._file.readline(_MAX_LINE)
             if not line:
                 raise TruncatedRecordingError(
                     "file ends inside the header" if lines else "file is empty",
@@ -212,9 +212,11 @@ class XmlReader(RecordingReader):
                 path=self.path, position=1, where="line",
             )
         version = root.get("version", "")
-        if version.split(".")[0] != str(xml_meta.MAJOR_VERSION):
+        major, _, minor = version.partition(".")
+        if major != str(xml_meta.MAJOR_VERSION) or not minor.isdigit():
             raise FormatError(f"{self.path}: XML format version {version!r} is not supported "
                               f"(this reader reads {xml_meta.MAJOR_VERSION}.x)")
+        self._newer_minor = int(minor) > int(FORMAT_VERSION.partition(".")[2])
 
     def _stream_table(self, declared) -> dict[bytes, _Pending]:
         table = {}
@@ -250,7 +252,7 @@ class XmlReader(RecordingReader):
             lineno += 1
             if fast and line.startswith(b'<s k="'):
                 pend = by_prefix.get(line[6:8])  # single-digit stream id and its closing quote
-                if pend is not None:
+                if pend is not None and (len(line) < _MAX_LINE or line.endswith(b"\n")):
                     pend.raw.append(line)
                     pend.lines.append(lineno)
                     if len(pend.raw) >= BLOCK_SAMPLES:
@@ -299,7 +301,8 @@ class XmlReader(RecordingReader):
             return
         parsed = xml_block.parse_sample_line(line)
         if parsed is None:
-            self._bad(lineno, "not a sample, clock record or footer", line)
+            if not (self._newer_minor and _is_element(stripped)):  # newer minor versions may add elements
+                self._bad(lineno, "not a sample, clock record or footer", line)
             return
         pend = self._streams.get(parsed[0])
         if pend is None:
@@ -366,6 +369,14 @@ class XmlReader(RecordingReader):
             raise TruncatedRecordingError(f"truncated recording: {detail}", path=self.path,
                                           position=lineno, where="line")
         self.problems.append(f"{self.path}: line {lineno}: truncated recording: {detail}")
+
+
+def _is_element(text: bytes) -> bool:
+    try:
+        etree.fromstring(text)
+    except etree.XMLSyntaxError:
+        return False
+    return True
 
 
 def _looks_like_start(line: bytes) -> bool:

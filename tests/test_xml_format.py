@@ -461,6 +461,14 @@ def test_overlong_garbage_line_is_skipped(tmp_path, rubik_file):
     assert len(r.problems) == 1 and f"line {lineno}: skipped (line longer than" in r.problems[0]
 
 
+@pytest.mark.parametrize("content", [b"\x89MCAP0\r\n" + bytes(range(256)) * 40, b"plain text\nfile\n", b"\x00" * (5 << 20)])
+def test_not_a_recording_is_a_clear_error(tmp_path, content):
+    path = tmp_path / "other.xml"
+    open(path, "wb").write(content)
+    with pytest.raises(CorruptRecordingError, match=rf"{re.escape(str(path))} at line \d+: not an XML recording"):
+        XmlReader(path, strict=False)
+
+
 def test_garbage_in_header_is_an_error_in_both_modes(tmp_path, rubik_file):
     _, data, _ = rubik_file
     at = data.index(b"<streams>")
@@ -469,6 +477,21 @@ def test_garbage_in_header_is_an_error_in_both_modes(tmp_path, rubik_file):
     for strict in (True, False):
         with pytest.raises(CorruptRecordingError, match=rf"{re.escape(str(path))} at line \d+: damaged header"):
             XmlReader(path, strict=strict)
+
+
+def test_newer_minor_version_elements_are_ignored(tmp_path, rubik_file):
+    _, data, full = rubik_file
+    start = sample_lines(data)[50][1]
+    extra = b'<marker t_ns="1" label="cue"/>\n'
+    path = tmp_path / "minor.xml"
+    open(path, "wb").write(data[:start] + extra + data[start:])
+    with pytest.raises(CorruptRecordingError, match="not a sample, clock record or footer"):
+        list(XmlReader(path).blocks())  # unknown in 1.0 itself
+    open(path, "wb").write((data[:start] + extra + data[start:]).replace(b'version="1.0">', b'version="1.7">', 1))
+    r, got = read_all(path)
+    assert r.problems == [] and r.header.format_version == "1.7"
+    for name, want in full.items():
+        assert_same(got[name], want)
 
 
 def test_wrong_version_and_layout_mismatch_are_clear_errors(tmp_path, rubik_file):
