@@ -132,7 +132,8 @@ class SensingCanSimulator(SerialSimulator):
             return self.fmt.encode_reply(verb)
         if verb == "RATE":
             return self._rate(args)
-        return self.fmt.encode_error(verb, "unknown command" if verb not in ("ID", "START", "STOP") else "no arguments expected")
+        known = verb in ("ID", "START", "STOP")
+        return self.fmt.encode_error(verb, "no arguments expected" if known else "unknown command")
 
     def _rate(self, args: list[str]) -> bytes:
         try:
@@ -140,7 +141,8 @@ class SensingCanSimulator(SerialSimulator):
         except ValueError:
             hz = float("nan")
         if not MIN_RATE_HZ <= hz <= MAX_RATE_HZ:
-            return self.fmt.encode_error("RATE", f"bad value: rate must be {MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz, got {' '.join(args)!r}")
+            limits = f"{MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz"
+            return self.fmt.encode_error("RATE", f"bad value: rate must be {limits}, got {' '.join(args)!r}")
         self.rate_hz = hz
         self._readers = self._make_readers()
         if self.streaming:

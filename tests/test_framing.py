@@ -65,7 +65,11 @@ def _packets(fmt, frames: list[bytes]) -> list[Packet]:
 @pytest.mark.parametrize("name", FORMATS)
 def test_round_trip_of_data_reply_and_error(name):
     fmt = FORMATS[name]
-    frames = [_sample_frame(fmt, 65535, 7), fmt.encode_reply("ID", "serial=X"), fmt.encode_error("FOO", "unknown command")]
+    frames = [
+        _sample_frame(fmt, 65535, 7),
+        fmt.encode_reply("ID", "serial=X"),
+        fmt.encode_error("FOO", "unknown command"),
+    ]
     got = _packets(fmt, frames)
     assert [p.kind for p in got] == [KIND_DATA, KIND_REPLY, KIND_ERROR]
     assert got[0].seq == 65535 and got[0].payload == bytes([7]) * len(got[0].payload)

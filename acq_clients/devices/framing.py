@@ -418,7 +418,9 @@ class FramedSerialDevice(Device):
     fmt: ClassVar[FrameFormat]
     default_baudrate: ClassVar[int] = 115200
 
-    def __init__(self, *, port: str = "", baudrate: int | None = None, reply_timeout: float = 1.0, **options: Any) -> None:
+    def __init__(
+        self, *, port: str = "", baudrate: int | None = None, reply_timeout: float = 1.0, **options: Any
+    ) -> None:
         super().__init__(port=port, baudrate=baudrate or self.default_baudrate, **options)
         if self.rate_hz is None:
             self.rate_hz = stream(DEFAULT_STREAMS[self.device][0]).rate_hz

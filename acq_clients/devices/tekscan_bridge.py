@@ -389,7 +389,10 @@ def load_backend(spec: str, **options: Any) -> TekscanBackend:
 
 
 def _server(args: argparse.Namespace) -> BridgeServer:
-    link = TcpServerLink(*parse_listen(args.listen)) if args.listen else SerialLink(url=args.port, baudrate=args.baudrate)
+    if args.listen:
+        link: SerialLink | TcpServerLink = TcpServerLink(*parse_listen(args.listen))
+    else:
+        link = SerialLink(url=args.port, baudrate=args.baudrate)
     try:
         return BridgeServer(
             link,
@@ -408,7 +411,9 @@ def _server(args: argparse.Namespace) -> BridgeServer:
 
 def main(argv: list[str] | None = None) -> int:
     """Run a bridge in the foreground until interrupted."""
-    ap = argparse.ArgumentParser(prog="python -m acq_clients.devices.tekscan_bridge", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m acq_clients.devices.tekscan_bridge", description=__doc__.split("\n")[0]
+    )
     where = ap.add_mutually_exclusive_group(required=True)
     where.add_argument("--port", help="pyserial URL of the serial link to the driver's host")
     where.add_argument("--listen", help="host:port to accept the driver's TCP connection on")
