@@ -38,7 +38,7 @@ from formats.meta import ClockRecord, Header
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .devices.base import Device, DeviceState
 from .devices.errors import DeviceError
-from .recorder import RecorderError, RunRecorder, RunSummary, run_paths
+from .recorder import RecorderError, RunRecorder, RunSummary
 
 log = logging.getLogger("handle.client")
 
@@ -117,9 +117,9 @@ class AcqClient:
     def _connect(self, stop: threading.Event):
         import zenoh
 
-        conf = self.opt.zenoh.client_config(wait=False)
-        P_ = self.opt.zenoh
-        conf.insert_json5("connect/timeout_ms", "3000")
+        settings = self.opt.zenoh
+        conf = settings.client_config(wait=False)
+        conf.insert_json5("connect/timeout_ms", "3000")  # retried here, so that a stop request is honoured
         warned = 0.0
         while not stop.is_set():
             try:
@@ -127,7 +127,7 @@ class AcqClient:
             except zenoh.ZError as exc:
                 if time.monotonic() - warned > 10:
                     log.warning("%s: cannot reach the coordinator at %s (retrying): %s",
-                                self.id, ", ".join(P_.connect or [P.DEFAULT_CONNECT]), exc)
+                                self.id, ", ".join(settings.connect or [P.DEFAULT_CONNECT]), exc)
                     warned = time.monotonic()
                 stop.wait(0.5)
         return None
@@ -557,4 +557,4 @@ def _ntp_offset(ntp: dict[str, Any]) -> int | None:
     return int(off) if isinstance(off, (int, float)) else None
 
 
-__all__ = ["AcqClient", "ClientOptions", "run_paths"]
+__all__ = ["AcqClient", "ClientOptions"]
