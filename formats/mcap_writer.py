@@ -96,6 +96,7 @@ class _Channel:
     raw_template: bytes = b""
     stamp_at: int = 0
     copy_at: int | None = None  # where the values go when they are the record's tail in catalog order
+    pieces: list = field(default_factory=list)  # (record offset, DataField) for the other layouts
     seq: SeqState = field(default_factory=SeqState)
     base: int | None = None  # exact seq of the open chunk's first message, when the rule cannot give it
 
@@ -124,7 +125,10 @@ class _Channel:
                 self.layout.stream.dtype.newbyteorder("<"), copy=False
             ).tobytes()
         else:
-            self.layout.fill(np.frombuffer(buf, dtype=self.dtype), values.reshape(1, -1))
+            flat = values.reshape(-1)
+            for off, f in self.pieces:
+                v = flat[f.src] if f.scale is None else flat[f.src] * f.scale
+                buf[off : off + v.size * f.dtype.itemsize] = v.astype(f.dtype.newbyteorder("<")).tobytes()
         return buf
 
 
@@ -209,6 +213,7 @@ class McapWriter(RecordingWriter):
             only = lay.fields[0] if len(lay.fields) == 1 else None
             if only is not None and only.identity and base + only.offset + lay.stream.sample_nbytes == dt.itemsize:
                 ch.copy_at = base + only.offset
+            ch.pieces = [(base + f.offset, f) for f in lay.fields]
         return channels
 
     def _start(self) -> None:

@@ -284,7 +284,7 @@ def test_mcap_package_reads_and_decodes_everything(tmp_path, device):
     path = tmp_path / "i.mcap"
     write_file(path, list(blocks.values()), chunk_size=10_000)
     with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        reader = make_reader(f, decoder_factories=[DecoderFactory()], validate_crcs=True)
         summary = reader.get_summary()
         stats = summary.statistics
         assert stats.message_count == 400 * len(blocks)
@@ -296,9 +296,11 @@ def test_mcap_package_reads_and_decodes_everything(tmp_path, device):
         decoded: dict[str, list] = {}
         for schema, channel, message, msg in reader.iter_decoded_messages(log_time_order=False):
             decoded.setdefault(channel.topic[1:], []).append((message, msg))
-    # the file in order without the summary, as a streaming reader does
+    # the file front to back without the summary, as a streaming reader does, checking every CRC
+    from mcap.reader import NonSeekingReader
+
     with open(path, "rb") as f:
-        streamed = sum(1 for _ in make_reader(f).iter_messages(log_time_order=False))
+        streamed = sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages())
     assert streamed == stats.message_count
     for name, block in blocks.items():
         got = decoded[name]
