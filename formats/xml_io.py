@@ -121,6 +121,10 @@ class XmlWriter(RecordingWriter):
                 view = view[n:]
 
 
+# where the body loop is: samples allowed, inside the footer, after it, after </recording>
+_BODY, _FOOTER, _AFTER_FOOTER, _ENDED = "body", "footer", "after footer", "ended"
+
+
 class _Pending:
     """Sample lines of one stream waiting to be decoded as a block."""
 
@@ -164,6 +168,8 @@ class XmlReader(RecordingReader):
         self._skipped: tuple[int, int, str] | None = None
         self._read = False
         self._cut = False
+        self._state = _BODY
+        self._footer_lines: list[bytes] = []
 
     @property
     def header(self) -> Header:
@@ -242,15 +248,12 @@ class XmlReader(RecordingReader):
             self._file.close()
 
     def _body(self) -> Iterator[FrameBlock]:
-        streams = self._streams
-        by_prefix = {k + b'"': p for k, p in streams.items() if len(k) == 1}
+        """The line loop: sample lines of the writer's layout take the short path."""
+        by_prefix = {k + b'"': p for k, p in self._streams.items() if len(k) == 1}
         lineno = self._lineno
-        footer_lines: list[bytes] | None = None
-        ended = False
-        fast = True  # samples allowed: before the footer
         for line in iter(functools.partial(self._file.readline, _MAX_LINE), b""):
             lineno += 1
-            if fast and line.startswith(b'<s k="'):
+            if line.startswith(b'<s k="') and self._state is _BODY:
                 pend = by_prefix.get(line[6:8])  # single-digit stream id and its closing quote
                 if pend is not None and (len(line) < _MAX_LINE or line.endswith(b"\n")):
                     pend.raw.append(line)
@@ -258,35 +261,39 @@ class XmlReader(RecordingReader):
                     if len(pend.raw) >= BLOCK_SAMPLES:
                         yield from self._decode(pend)
                     continue
-            if len(line) == _MAX_LINE and not line.endswith(b"\n"):
-                self._skip_long_line(lineno, line)
-            elif ended:
-                if line.strip():
-                    self._bad(lineno, "text after </recording>", line)
-            elif footer_lines is not None:
-                footer_lines.append(line)
-                if b"</footer>" in line:
-                    self._footer(footer_lines, lineno)
-                    footer_lines = None
-            elif line.lstrip().startswith(b"<footer"):
-                fast = False
-                footer_lines = [line]
-                if b"</footer>" in line or line.rstrip().endswith(b"/>"):
-                    self._footer(footer_lines, lineno)
-                    footer_lines = None
-            elif line.strip() == b"</recording>":
-                ended, fast = True, False
-            elif not fast:
-                self._bad(lineno, "text after the footer", line)
-            else:
-                yield from self._other(line, lineno)
+            yield from self._control(line, lineno)
         self._lineno = lineno
-        for pend in sorted(streams.values(), key=lambda p: p.lines[0] if p.lines else 0):
+        for pend in sorted(self._streams.values(), key=lambda p: p.lines[0] if p.lines else 0):
             if pend.raw:
                 yield from self._decode(pend)
         self._flush_skipped()
-        if not ended or footer_lines is not None:
-            self._truncated(lineno, footer_lines is not None)
+        if self._state is not _ENDED or self.footer is None:
+            self._truncated(lineno)
+
+    def _control(self, line: bytes, lineno: int) -> Iterator[FrameBlock]:
+        """Every other line: footer, end, clock records, other layouts, damage."""
+        state = self._state
+        if len(line) == _MAX_LINE and not line.endswith(b"\n"):
+            self._skip_long_line(lineno, line)
+        elif state is _FOOTER:
+            self._footer_lines.append(line)
+            if b"</footer>" in line:
+                self._footer(lineno)
+        elif state is _ENDED:
+            if line.strip():
+                self._bad(lineno, "text after </recording>", line)
+        elif line.strip() == b"</recording>":
+            self._state = _ENDED
+        elif state is _AFTER_FOOTER:
+            if line.strip():
+                self._bad(lineno, "text after the footer", line)
+        elif line.lstrip().startswith(b"<footer"):
+            self._state = _FOOTER
+            self._footer_lines = [line]
+            if b"</footer>" in line or line.rstrip().endswith(b"/>"):
+                self._footer(lineno)
+        else:
+            yield from self._other(line, lineno)
 
     def _other(self, line: bytes, lineno: int) -> Iterator[FrameBlock]:
         """A line off the fast path: a sample in another layout, clock, comment, or damage."""
@@ -320,7 +327,9 @@ class XmlReader(RecordingReader):
             line = self._file.readline(_MAX_LINE)
         self._bad(lineno, f"line longer than {_MAX_LINE} bytes", head[:_SNIPPET] + (line[-1:] or b"."))
 
-    def _footer(self, lines: list[bytes], lineno: int) -> None:
+    def _footer(self, lineno: int) -> None:
+        lines, self._footer_lines = self._footer_lines, []
+        self._state = _AFTER_FOOTER
         try:
             self.footer = xml_meta.parse_footer(etree.fromstring(b"".join(lines).strip()))
         except (etree.XMLSyntaxError, ValueError) as exc:
@@ -361,10 +370,14 @@ class XmlReader(RecordingReader):
         self.problems.append(f"{self.path}: {where}: skipped ({reason})")
         self._skipped = None
 
-    def _truncated(self, lineno: int, in_footer: bool) -> None:
-        cut = self._cut
-        what = "inside the footer" if in_footer else ("without a footer" if self.footer is None else "before </recording>")
-        detail = f"file ends {what}" + (f"; line {lineno} is cut off and was dropped" if cut else "")
+    def _truncated(self, lineno: int) -> None:
+        if self._state is _FOOTER:
+            what = "inside the footer"
+        elif self.footer is None:
+            what = "without a footer"
+        else:
+            what = "before </recording>"
+        detail = f"file ends {what}" + (f"; line {lineno} is cut off and was dropped" if self._cut else "")
         if self.strict:
             raise TruncatedRecordingError(f"truncated recording: {detail}", path=self.path,
                                           position=lineno, where="line")

@@ -366,6 +366,18 @@ def test_truncation_at_many_cut_points(tmp_path, rubik_file):
         assert r.footer is None or cut > data.index(b"</footer>")
 
 
+def test_missing_footer_before_end_tag(tmp_path, rubik_file):
+    _, data, full = rubik_file
+    path = tmp_path / "nofooter.xml"
+    open(path, "wb").write(data[: data.index(b"<footer")] + b"</recording>\n")
+    with pytest.raises(TruncatedRecordingError, match="file ends without a footer"):
+        list(XmlReader(path).blocks())
+    r, got = read_all(path, strict=False)
+    assert r.footer is None and len(r.problems) == 1
+    for name, want in full.items():
+        assert_same(got[name], want)
+
+
 def test_truncation_inside_header(tmp_path, rubik_file):
     _, data, _ = rubik_file
     path = tmp_path / "cut.xml"
