@@ -243,3 +243,29 @@ def test_bad_status_publications_ignored_and_counted(coord, router_endpoint):
     assert coord.registry.get("evil") is None or coord.registry.get("evil").status is None
     assert open(manifest[0]).read().count("evil") == 0
     assert not coord.session.has_run(1)
+
+
+def test_can_device_client_cuts_every_stream(coord, tmp_path, router_endpoint):
+    """The runtime is device-agnostic: the Rubik cube on a python-can virtual bus, two streams."""
+    with open_simulator("rubik", rate_hz=100) as sim:
+        dev = driver_class("rubik")(**sim.driver_config)
+        client = AcqClient(dev, ClientOptions("cube", str(tmp_path / "cube"), ZenohSettings(connect=[router_endpoint])))
+        stop_ev = threading.Event()
+        t = threading.Thread(target=client.serve, args=(stop_ev,))
+        t.start()
+        try:
+            assert coord.wait_for_clients(["cube"], 10)
+            res = coord.run_start(at_s=0.3)
+            assert res["clients"]["cube"]["ok"], res
+            stop = coord.run_stop(at_s=0.8)
+            entry = stop["clients"]["cube"]
+            assert entry["closed"] == "clean"
+        finally:
+            stop_ev.set()
+            t.join(15)
+    rec = load(tmp_path / "cube" / "s1" / "run-001" / "cube.xml")
+    start_ns, stop_ns = res["at_ns"], stop["at_ns"]
+    for name in ("rubik/taxels", "rubik/accel"):
+        tt = rec.streams[name].t_ns
+        assert len(tt) > 30 and start_ns <= tt[0] < start_ns + PERIOD_NS + 5_000_000 and stop_ns - PERIOD_NS - 5_000_000 < tt[-1] < stop_ns
+        assert entry["counts"][name]["count"] == len(tt)
