@@ -4,7 +4,8 @@ Like the cube, it streams as soon as it runs (there are no commands): every
 period it sends the frames of one cube sample (18 with the packaged DBC),
 encoded from the same DBC the driver decodes with, on an absolute schedule
 (sample ``k`` is due ``k / rate_hz`` seconds after start, so per-tick overhead
-never accumulates into drift). Values come from ``source`` a block at a time;
+never accumulates into drift); a sample the thread is too late for is skipped,
+never sent back to back with the next one. Values come from ``source`` a block at a time;
 sample ``k`` has source time ``k / rate_hz``.
 
 Use ``interface="virtual"`` (default, a fresh channel name) in tests, or
@@ -27,16 +28,20 @@ import numpy as np
 from acq_clients.devices.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
 
 BLOCK_S = 0.1  # source values are computed for this much time at once
-MAX_LAG_S = 1.0  # further behind than this (thread paused): skip ahead, do not burst
+# A sample more than this many periods late is skipped: sending it would put two
+# samples back to back, which the cube never does (its samples are periodic bursts).
+LATE_PERIODS = 0.25
 
 
 class RubikSimulator:
     """Sends cube samples on a python-can bus from its own thread.
 
     ``records_sent`` counts cube samples, ``frames_sent`` CAN frames,
-    ``send_errors`` frames the bus refused (e.g. a full transmit queue).
-    With ``keep_send_times``, ``sent_ns[i]`` is the wall-clock time just
-    before the last frame of sample ``i`` was sent.
+    ``send_errors`` frames the bus refused (e.g. a full transmit queue),
+    ``samples_skipped`` samples not sent because the thread was too late for
+    them (a starved machine). With ``keep_send_times``, ``sent_ns[i]`` is the
+    wall-clock time just before the last frame of the ``i``-th sent sample
+    was sent, and ``sent_index[i]`` that sample's number ``k``.
     """
 
     device = "rubik"
@@ -61,6 +66,8 @@ class RubikSimulator:
         self.frames_sent = 0
         self.send_errors = 0
         self.sent_ns: list[int] = []
+        self.sent_index: list[int] = []
+        self.samples_skipped = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._block_n = max(1, math.ceil(self.rate_hz * BLOCK_S))
@@ -126,18 +133,21 @@ class RubikSimulator:
         k = 0
         block_start, block = 0, self._frames(0)
         while not self._stop.is_set():
-            due = t0 + k / self.rate_hz
-            lag = time.monotonic() - due
+            lag = time.monotonic() - (t0 + k / self.rate_hz)
             if lag < 0:
                 if self._stop.wait(-lag):
                     break
                 continue
-            if lag > MAX_LAG_S:
-                k = int((time.monotonic() - t0) * self.rate_hz)
             if not block_start <= k < block_start + self._block_n:
                 block_start = k - k % self._block_n
                 block = self._frames(block_start)
-            self._send(block[k - block_start])
+                continue  # computing took time: look at the clock again
+            if lag > LATE_PERIODS / self.rate_hz:  # like the cube: a sample missed now is never sent
+                skip_to = math.ceil((time.monotonic() - t0) * self.rate_hz)
+                self.samples_skipped += skip_to - k
+                k = skip_to
+                continue
+            self._send(k, block[k - block_start])
             k += 1
 
     def _frames(self, start: int) -> list[list[Any]]:
@@ -153,12 +163,13 @@ class RubikSimulator:
             for sample in samples
         ]
 
-    def _send(self, messages: list[Any]) -> None:
+    def _send(self, k: int, messages: list[Any]) -> None:
         import can
 
         for i, msg in enumerate(messages):
             if self.keep_send_times and i == len(messages) - 1:
                 self.sent_ns.append(time.time_ns())
+                self.sent_index.append(k)
             try:
                 self.bus.send(msg, timeout=0.1)
             except can.CanError:

@@ -4,6 +4,7 @@ The same end-to-end checks run on a real SocketCAN vcan0 in tests/test_rubik_vca
 
 from __future__ import annotations
 
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -72,24 +73,27 @@ def check_end_to_end(sim: RubikSimulator, cube: RubikCube, source: SpySource, fr
     assert [(f.seq, f.t_ns) for f in taxels] == [(f.seq, f.t_ns) for f in accel]
     t_s, sent_tax = source.sent("rubik/taxels")
     _, sent_acc = source.sent("rubik/accel")
-    np.testing.assert_allclose(t_s, np.arange(len(t_s)) / sim.rate_hz)  # sample k is due at k / rate
-    index = {v.tobytes(): k for k, v in enumerate(sent_tax)}
-    ks = [index[f.values.tobytes()] for f in taxels]  # KeyError: a value that was never sent
-    assert ks == sorted(set(ks))
+    k_of = np.rint(t_s * sim.rate_hz).astype(int)
+    np.testing.assert_allclose(t_s, k_of / sim.rate_hz)  # sample k is due at k / rate
+    index = {v.tobytes(): k for k, v in zip(k_of.tolist(), sent_tax)}
+    acc_of = dict(zip(k_of.tolist(), sent_acc))
+    ks = [index[f.values.tobytes()] for f in taxels]  # KeyError: a value that was never sent (or mixed)
+    assert ks == sorted(set(ks)) and set(ks) <= set(sim.sent_index)
     for k, f in zip(ks, accel):
-        np.testing.assert_array_equal(f.values, sent_acc[k])
+        np.testing.assert_array_equal(f.values, acc_of[k])
         assert f.values.shape == (len(RUBIK_FACES), 3) and f.values.dtype == np.uint16
     assert cube.stats.parse_errors == 0
-    # every sample between the first and last received one arrived or was counted as lost
-    assert len(ks) + cube.incomplete >= ks[-1] - ks[0] + 1
+    # every sample sent between the first and last received one arrived or was counted as lost
+    sent_between = [k for k in sim.sent_index if ks[0] <= k <= ks[-1]]
+    assert len(ks) + cube.incomplete >= len(sent_between)
     if cube.incomplete == 0:
-        assert [f.seq for f in taxels] == [k - ks[0] for k in ks]
+        assert [f.seq - taxels[0].seq for f in taxels] == [sent_between.index(k) for k in ks]
     t_ns = np.array([f.t_ns for f in taxels])
     assert np.all(np.diff(t_ns) > 0)
     rate = (ks[-1] - ks[0]) / ((t_ns[-1] - t_ns[0]) / 1e9)
     assert rate == pytest.approx(sim.rate_hz, rel=0.1)
-    sent = np.array(sim.sent_ns[ks[0]: ks[-1] + 1])
-    assert (len(sent) - 1) / ((sent[-1] - sent[0]) / 1e9) == pytest.approx(sim.rate_hz, rel=0.1)
+    idx, sent = np.array(sim.sent_index), np.array(sim.sent_ns)
+    assert (idx[-1] - idx[0]) / ((sent[-1] - sent[0]) / 1e9) == pytest.approx(sim.rate_hz, rel=0.1)
 
 
 def channel() -> str:
@@ -443,3 +447,40 @@ def test_unknown_interface_or_missing_bus_is_a_clear_open_error():
     with pytest.raises(DeviceOpenError, match="cannot open CAN bus socketcan:nosuchcan9"):
         cube.open()
     assert cube.state == DeviceState.CLOSED
+
+
+class StallingSource(SpySource):
+    """Stalls the simulator thread once, as a starved machine would."""
+
+    def __init__(self, stall_at_s: float, stall_s: float) -> None:
+        super().__init__()
+        self.stall_at_s, self.stall_s = stall_at_s, stall_s
+        self.stalled = threading.Event()
+
+    def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
+        if t_s[0] >= self.stall_at_s and not self.stalled.is_set():
+            self.stalled.set()
+            threading.Event().wait(self.stall_s)  # the injected stall itself, not a wait for a result
+        return super().block(name, t_s)
+
+
+def test_simulator_skips_samples_it_is_too_late_for():
+    source = StallingSource(stall_at_s=0.1, stall_s=0.3)
+    sim = RubikSimulator.open(rate_hz=100, source=source, channel=channel(), keep_send_times=True)
+    cube = RubikCube(**sim.driver_config)
+    try:
+        cube.open()
+        cube.start()
+        sim.start()
+        frames = read_until(cube, 60, timeout_s=30)
+    finally:
+        sim.stop()
+        cube.close()
+    assert source.stalled.is_set() and sim.samples_skipped >= 10
+    sent = sim.sent_index
+    assert sent == sorted(set(sent)) and sim.records_sent == len(sent)
+    assert sim.records_sent + sim.samples_skipped == sent[-1] + 1  # every k sent or skipped
+    assert sent[10] >= 10 + 10  # the samples due during the stall were never sent late
+    # the skipped samples left no trace on the bus: no incomplete cycle, no mixed sample
+    assert cube.incomplete == 0
+    check_end_to_end(sim, cube, source, frames)

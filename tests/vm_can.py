@@ -1,0 +1,171 @@
+"""Run the SocketCAN tests in one virtual machine that has a vcan0 bus.
+
+    python -m tests.vm_can --pytest-args "-m vcan tests"
+
+boots the host's stock kernel with virtme-ng (``vng``, qemu without KVM), loads
+``vcan``, creates and raises ``vcan0``, runs pytest in the guest with this
+virtualenv's python on the repository (which the guest sees read-only), and
+exits with the guest's pytest exit code ("no tests collected" is a failure).
+Results (pytest log, junit XML, exit code) go to ``--out`` (a new temporary
+directory by default), the only directory the guest can write. The guest has
+no network. Needs: qemu-system-x86_64, a /boot/vmlinuz-*-amd64 kernel with its
+modules, busybox (static) and the ``virtme-ng`` package (scripts/setup installs
+them all).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+GUEST_UP = "vm_can: guest up"
+NO_TESTS = 5  # pytest's exit code when nothing was collected
+
+
+def log(msg: str) -> None:
+    print(f"vm_can: {msg}", flush=True)
+
+
+def find_kernel(explicit: str | None) -> Path | None:
+    if explicit:
+        return Path(explicit)
+    def version(path: str) -> list[tuple[int, int | str]]:
+        return [(0, int(x)) if x.isdigit() else (1, x) for x in path.replace("-", ".").split(".")]
+
+    kernels = sorted(glob.glob("/boot/vmlinuz-*"), key=version)
+    return Path(kernels[-1]) if kernels else None
+
+
+def missing_requirements(kernel: Path | None) -> list[str]:
+    """Why the VM cannot start here (empty when it can)."""
+    missing = []
+    if not (VENV_BIN / "vng").exists() and not shutil.which("vng"):
+        missing.append("virtme-ng is not installed (pip install virtme-ng; it is in the test extras)")
+    if not shutil.which("qemu-system-x86_64"):
+        missing.append("qemu-system-x86_64 not found (apt-get install qemu-system-x86)")
+    if not (Path("/bin/busybox").exists() or shutil.which("busybox")):
+        missing.append("busybox not found (apt-get install busybox-static)")
+    if kernel is None or not kernel.exists():
+        missing.append(f"no kernel {'at ' + str(kernel) if kernel else 'in /boot'} (apt-get install linux-image-amd64)")
+    elif not os.access(kernel, os.R_OK):
+        missing.append(f"kernel {kernel} is not readable (run as root or chmod it)")
+    else:
+        release = kernel.name.removeprefix("vmlinuz-")
+        if not glob.glob(f"/lib/modules/{release}/kernel/drivers/net/can/vcan.ko*"):
+            missing.append(f"no vcan module for kernel {release} in /lib/modules/{release}")
+    return missing
+
+
+def guest_script(out: Path, pytest_args: list[str]) -> str:
+    """What the guest runs: create vcan0, then pytest writing only under ``out``."""
+    py = shlex.quote(sys.executable)
+    o = shlex.quote(str(out))
+    args = " ".join(shlex.quote(a) for a in pytest_args)
+    return f"""set -u
+echo "{GUEST_UP}: kernel $(uname -r)"
+modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0 || {{ echo "vm_can: cannot create vcan0"; echo 3 > {o}/rc; exit 3; }}
+ip -brief link show vcan0
+mkdir -p {o}/tmp
+export PATH={shlex.quote(str(VENV_BIN))}:$PATH TMPDIR={o}/tmp HOME={o} PYTHONDONTWRITEBYTECODE=1 \\
+    HYPOTHESIS_STORAGE_DIRECTORY={o}/hypothesis PYTHONUNBUFFERED=1
+cd {shlex.quote(str(REPO))}
+echo "vm_can: running pytest {args}"
+{py} -m pytest -p no:cacheprovider --junitxml={o}/junit.xml -v {args} 2>&1 | tee {o}/pytest.log
+rc=${{PIPESTATUS[0]}}
+echo $rc > {o}/rc
+echo "vm_can: guest pytest exit code $rc"
+exit $rc
+"""
+
+
+def run_vm(kernel: Path, out: Path, pytest_args: list[str], *, timeout_s: float, cpus: int, memory: str) -> int:
+    script = out / "guest.sh"
+    script.write_text(guest_script(out, pytest_args))
+    vng = str(VENV_BIN / "vng") if (VENV_BIN / "vng").exists() else shutil.which("vng")
+    cmd = [vng, "-r", str(kernel), "--disable-kvm", "--cpus", str(cpus), "--memory", memory,
+           "--user", "root", f"--rwdir={out}", "--cwd", str(REPO), "--", f"bash {shlex.quote(str(script))}"]
+    env = {**os.environ, "PATH": f"{VENV_BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
+    log(f"booting {kernel.name} with qemu (no KVM, {cpus} cpus, {memory}); results in {out}")
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env=env, text=True, errors="replace", start_new_session=True)
+    try:
+        return _follow(proc, t0, timeout_s)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)  # the vng/qemu group we started
+            proc.wait()
+
+
+def _follow(proc: subprocess.Popen, t0: float, timeout_s: float) -> int:
+    """Echo the console, note when the guest is up, wait at most ``timeout_s``."""
+    booted = threading.Event()
+
+    def echo() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if not booted.is_set() and GUEST_UP in line:
+                booted.set()
+                log(f"guest booted in {time.monotonic() - t0:.1f} s")
+            print(f"  | {line.rstrip()}", flush=True)
+
+    reader = threading.Thread(target=echo, daemon=True)
+    reader.start()
+    try:
+        rc = proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        log(f"timed out after {timeout_s:.0f} s: killing the VM")
+        return 124
+    reader.join(timeout=10)
+    log(f"VM finished in {time.monotonic() - t0:.1f} s (vng exit code {rc})")
+    if not booted.is_set():
+        log("the guest never started the test script: see the console output above")
+    return rc
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tests.vm_can", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--pytest-args", default="-m vcan tests", help='arguments for pytest in the guest (default: "-m vcan tests")')
+    ap.add_argument("--kernel", help="kernel image to boot (default: the newest /boot/vmlinuz-*)")
+    ap.add_argument("--out", help="results directory, writable by the guest (default: a new temporary directory)")
+    ap.add_argument("--timeout", type=float, default=2400.0, help="seconds before the VM is killed (default 2400)")
+    ap.add_argument("--cpus", type=int, default=2)
+    ap.add_argument("--memory", default="1G")
+    args = ap.parse_args(argv)
+
+    kernel = find_kernel(args.kernel)
+    missing = missing_requirements(kernel)
+    if missing:
+        for reason in missing:
+            log(f"cannot start the VM: {reason}")
+        return 2
+    out = Path(args.out or tempfile.mkdtemp(prefix="handle-vm-can-")).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "rc").unlink(missing_ok=True)
+    vm_rc = run_vm(kernel, out, shlex.split(args.pytest_args), timeout_s=args.timeout, cpus=args.cpus, memory=args.memory)
+    rc_file = out / "rc"
+    if not rc_file.exists():
+        log(f"no result from the guest (vng exit code {vm_rc}): the VM did not run pytest")
+        return vm_rc or 1
+    rc = int(rc_file.read_text().strip() or 1)
+    if rc == NO_TESTS:
+        log("pytest in the guest collected no tests: failure")
+        return 1
+    log(f"guest pytest exit code {rc}; log {out / 'pytest.log'}, junit {out / 'junit.xml'}")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())
