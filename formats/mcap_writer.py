@@ -97,6 +97,8 @@ class _Channel:
     stamp_at: int = 0
     copy_at: int | None = None  # where the values go when they are the record's tail in catalog order
     pieces: list = field(default_factory=list)  # (record offset, DataField) for the other layouts
+    width: int = 0
+    single_times: bool = True  # the open chunk's times are all ints (per-frame writes)
     seq: SeqState = field(default_factory=SeqState)
     base: int | None = None  # exact seq of the open chunk's first message, when the rule cannot give it
 
@@ -214,6 +216,7 @@ class McapWriter(RecordingWriter):
             if only is not None and only.identity and base + only.offset + lay.stream.sample_nbytes == dt.itemsize:
                 ch.copy_at = base + only.offset
             ch.pieces = [(base + f.offset, f) for f in lay.fields]
+            ch.width = lay.stream.width
         return channels
 
     def _start(self) -> None:
@@ -266,7 +269,7 @@ class McapWriter(RecordingWriter):
         ch = self._channels.get(frame.stream)
         values = np.asarray(frame.values)
         t, seq = int(frame.t_ns), int(frame.seq)
-        if ch is None or t < 0 or values.size != ch.layout.stream.width:
+        if ch is None or t < 0 or values.size != ch.width:
             return super().write(frame)  # raises the same errors as write_block
         raw = ch.encode_one(t, seq, values)
         with self._lock:
@@ -279,16 +282,18 @@ class McapWriter(RecordingWriter):
             stats = self.footer.streams[frame.stream] = StreamStats()
         stats.add(t, t, 1)
 
-    def _append(self, ch: _Channel, raw: np.ndarray | bytes, t: np.ndarray | int) -> None:
-        """Add encoded records (array or one record's bytes) with their log times to the open chunk."""
-        size = len(raw) if isinstance(raw, (bytes, bytearray)) else raw.nbytes
+    def _append(self, ch: _Channel, raw: np.ndarray | bytearray, t: np.ndarray | int) -> None:
+        """Add encoded records (an array, or one record's bytes and int time) to the open chunk."""
+        one = isinstance(raw, bytearray)
+        size = len(raw) if one else raw.nbytes
         if ch.nbytes and ch.nbytes + size > self.chunk_size:
             self._close_chunk(ch)
         if not ch.parts:
             ch.opened = time.monotonic()
             self._wake.notify()
-        ch.parts.append(raw if isinstance(raw, (bytes, bytearray)) else raw.tobytes())
+        ch.parts.append(raw if one else raw.tobytes())
         ch.times.append(t)
+        ch.single_times = ch.single_times and one
         ch.nbytes += size
         if ch.nbytes >= self.chunk_size:
             self._close_chunk(ch)
@@ -326,7 +331,10 @@ class McapWriter(RecordingWriter):
         if not ch.parts:
             return
         data = b"".join(ch.parts)
-        times = np.concatenate([np.atleast_1d(np.asarray(t, dtype=np.int64)) for t in ch.times])
+        if ch.single_times:  # only single frames: a list of ints
+            times = np.array(ch.times, dtype=np.int64)
+        else:
+            times = np.concatenate([np.atleast_1d(np.asarray(t, dtype=np.int64)) for t in ch.times])
         n = len(times)
         t0, t1 = int(times.min()), int(times.max())
         packed = self._compress(data)
@@ -350,6 +358,7 @@ class McapWriter(RecordingWriter):
         ch.count += n
         ch.parts.clear()
         ch.times.clear()
+        ch.single_times = True
         ch.nbytes = 0
 
     def _close_old(self, now: float) -> None:
