@@ -356,3 +356,38 @@ def test_runaway_garbage_without_nul_is_dropped(data):
     parser = GloveParser(22)
     parser.feed(data.replace(b"\x00", b"\x01") * 2)
     assert len(parser._buf) <= 4 * parser.record_len
+
+
+def wait_until(cond, timeout: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.002)  # polling a counter of another thread
+
+
+def test_records_read_together_are_back_dated_one_period_apart(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"], rate_hz=100)
+    dev.open()
+    assert dev.info["glove_rate_hz"] == "100"
+    dev.start()
+    collect(dev, "cyberglove/joints", 3)
+    n0 = sim.records_sent
+    wait_until(lambda: sim.records_sent >= n0 + 10)  # records wait in the port meanwhile
+    before = time.time_ns()
+    batch = dev.read(0.5)
+    t = np.array([f.t_ns for f in batch])
+    assert len(t) >= 8
+    assert (np.diff(t) == 10_000_000).all()
+    assert before <= t[-1] <= time.time_ns()
+
+
+@given(sensor_rows, st.integers(0, 11), st.sampled_from([b"X", b"\x01", b"s"]))
+def test_corrupted_header_loses_only_that_record(rows, which, header):
+    which %= len(rows)
+    recs = [record(r) for r in rows]
+    recs[which] = header + recs[which][1:]
+    parser = GloveParser(22)
+    got = decode_all(parser, b"".join(recs))
+    assert got == rows[:which] + rows[which + 1 :]
+    assert parser.errors == 1

@@ -214,6 +214,23 @@ def test_frame_drops_are_counted_from_the_frame_count(sims, devices):
     assert dev.stats.dropped == 7
 
 
+def test_frames_read_together_are_back_dated_one_period_apart(sims, devices):
+    sim = sims(stations=(1, 2))
+    dev = devices(port=sim.driver_config["port"])
+    dev.open()
+    dev.start()
+    collect(dev, 3)
+    n0 = sim.records_sent
+    deadline = time.monotonic() + 5
+    while sim.records_sent < n0 + 10:  # frames wait in the port meanwhile
+        assert time.monotonic() < deadline
+        time.sleep(0.002)  # polling a counter of another thread
+    batch = [f for f in dev.read(0.5) if f.stream == "polhemus/pose"]
+    t = np.array([f.t_ns for f in batch])
+    assert len(t) >= 8
+    assert (np.diff(t) == int(1e9 / 240)).all()
+
+
 # -- error replies -----------------------------------------------------------------
 def test_unplugged_station_is_refused(sims, devices):
     sim = sims(stations=(1,))
@@ -397,3 +414,29 @@ def test_replies_are_separated_from_data():
     assert [r.command for r in rec.replies] == [0x15, ord("Z")]
     assert rec.replies[0].text == "000000FF" and not rec.replies[0].is_error
     assert rec.replies[1].is_error and "invalid command" in rec.replies[1].text
+
+
+@given(st.lists(station_rec, min_size=2, max_size=10), st.integers(0, 9), st.sampled_from([0, 1, 6, 7]), st.integers(1, 255))
+def test_binary_corrupted_header_loses_only_that_record(recs, which, byte, xor):
+    which %= len(recs)
+    parts = [bytearray(binary_record(*r)) for r in recs]
+    parts[which][byte] ^= xor  # sync word or payload size
+    parser = BinaryParser(ITEMS)
+    rec = parser.feed(b"".join(bytes(p) for p in parts))
+    assert keys(rec) == [(s, c) for k, (s, _, c) in enumerate(recs) if k != which]
+    assert parser.errors >= 1
+
+
+@given(st.lists(station_rec, min_size=2, max_size=10), st.integers(0, 9), st.data())
+def test_ascii_corrupted_field_loses_only_that_line(recs, which, data):
+    which %= len(recs)
+    lines = [ascii_record(*r) for r in recs]
+    digits = [i for i, b in enumerate(lines[which]) if i >= 4 and chr(b).isdigit()]
+    pos = data.draw(st.sampled_from(digits))
+    broken = bytearray(lines[which])
+    broken[pos] = ord("#")
+    lines[which] = bytes(broken)
+    parser = AsciiParser(ITEMS)
+    rec = parser.feed(b"".join(lines))
+    assert keys(rec) == [(s, c) for k, (s, _, c) in enumerate(recs) if k != which]
+    assert parser.errors == 1

@@ -189,6 +189,8 @@ class CyberGlove(Device):
         self.parser = GloveParser(22)
         self._count = 0
         self._next_poll = 0.0
+        self._period_ns = 0  # the glove's sampling period, from ?T
+        self._last_stamp = 0
 
     # -- commands -----------------------------------------------------------
     def command(self, cmd: bytes, value_len: int) -> bytes:
@@ -279,6 +281,9 @@ class CyberGlove(Device):
         if self.rate_hz and self.mode == "stream":
             c1, c2 = rate_counters(self.rate_hz)
             self.command(b"T" + struct.pack(">HH", c1, c2), 0)
+        c1, c2 = struct.unpack(">HH", self.command(b"?T", 4))
+        glove_rate = counters_rate(c1, c2) if c1 and c2 else 0.0
+        self._period_ns = int(1e9 / glove_rate) if glove_rate and self.mode == "stream" else 0
         info = self.query_text(b"?i")
         self.parser = GloveParser(n, status=self.want_status, timestamp=self.want_timestamp)
         self.streams = ["cyberglove/joints" if n == 22 else "cyberglove/joints18"]
@@ -291,6 +296,8 @@ class CyberGlove(Device):
             "connection_status": f"0x{conn:02x}",
             "identity": info,
         }
+        if glove_rate:
+            self.info["glove_rate_hz"] = f"{glove_rate:.6g}"
         if self.rate_hz:
             self.info["rate_hz"] = f"{self.rate_hz:g}"
 
@@ -363,13 +370,23 @@ class CyberGlove(Device):
             self.last_glove_time = int(rec.timestamps[-1])
         frames: list[Frame] = []
         joints, status = self.streams[0], self.want_status
-        for i in range(len(rec)):
+        for i, t in enumerate(self._spread(len(rec), t_ns)):
             seq = self._count
             self._count += 1
-            frames.append(self.frame(joints, t_ns, seq, rec.sensors[i].copy()))
+            frames.append(self.frame(joints, t, seq, rec.sensors[i].copy()))
             if status:
-                frames.append(Frame("cyberglove/status", t_ns, seq, rec.status[i : i + 1].copy()))
+                frames.append(Frame("cyberglove/status", t, seq, rec.status[i : i + 1].copy()))
         return frames
+
+    def _spread(self, n: int, now: int) -> list[int]:
+        """Stamps of ``n`` records read together: the last at ``now``, earlier ones one
+        sampling period apart (they waited in the port), never at or before the previous."""
+        out, last = [], self._last_stamp
+        for k in range(n):
+            last = max(now - (n - 1 - k) * self._period_ns, last + 1)
+            out.append(last)
+        self._last_stamp = last
+        return out
 
 
 def reply_error(buf: bytes, echo: bytes) -> bytes | None:

@@ -31,6 +31,7 @@ CTRL_U, CTRL_V, CTRL_Y = b"\x15", b"\x16", b"\x19"
 INCH_CM = 2.54
 MAX_STATIONS_WIRE = 16  # the 240/16 model; the catalog keeps 8
 NO_ERROR = 0x20
+TRACKER_RATE_HZ = 240.0  # update rate of the Liberty 240/8; give rate_hz for other models
 
 # output item -> (binary field dtype, number of values, ASCII printf format of one value)
 ITEMS: dict[int, tuple[str, int, str]] = {
@@ -340,7 +341,9 @@ class Liberty(Device):
     output list (default position, quaternion, timestamp, frame count);
     ``units`` ``"cm"`` (``U1``, default) or ``"in"`` (converted to cm);
     ``hemisphere`` (x, y, z) sent as ``H*,x,y,z``; ``stations`` the stations
-    to activate (default: leave as the tracker has them).
+    to activate (default: leave as the tracker has them). In continuous
+    mode ``rate_hz`` is the tracker's update rate (default 240 Hz), used to
+    back-date frames that were read together.
     """
 
     device = "polhemus"
@@ -385,6 +388,7 @@ class Liberty(Device):
         self._pending_fc = -1
         self._count = 0
         self._next_poll = 0.0
+        self._last_stamp = 0
 
     def _make_parser(self) -> BinaryParser | AsciiParser:
         return BinaryParser(self.items) if self.binary else AsciiParser(self.items)
@@ -549,7 +553,20 @@ class Liberty(Device):
                 self._pending_fc = fc
             if st >= last:
                 frames += self._flush(t_ns)
+        for k, t in enumerate(self._spread(len(frames) // 2, t_ns)):
+            frames[2 * k].t_ns = frames[2 * k + 1].t_ns = t
         return frames
+
+    def _spread(self, n: int, now: int) -> list[int]:
+        """Stamps of ``n`` device frames read together: the last at ``now``, earlier ones one
+        update period apart (they waited in the port), never at or before the previous."""
+        period = int(1e9 / (self.rate_hz or TRACKER_RATE_HZ)) if self.mode == "continuous" else 0
+        out, last = [], self._last_stamp
+        for k in range(n):
+            last = max(now - (n - 1 - k) * period, last + 1)
+            out.append(last)
+        self._last_stamp = last
+        return out
 
     def _flush(self, t_ns: int) -> list[Frame]:
         if not self._pending:
