@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import threading
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from acq_clients.client import AcqClient, ClientOptions
 from acq_clients.clocksync import skewed_clock
@@ -269,3 +272,36 @@ def test_can_device_client_cuts_every_stream(coord, tmp_path, router_endpoint):
         tt = rec.streams[name].t_ns
         assert len(tt) > 30 and start_ns <= tt[0] < start_ns + PERIOD_NS + 5_000_000 and stop_ns - PERIOD_NS - 5_000_000 < tt[-1] < stop_ns
         assert entry["counts"][name]["count"] == len(tt)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    gaps=st.lists(st.integers(1, 30_000_000), min_size=1, max_size=60),
+    split=st.integers(1, 20),
+    start_at=st.integers(-50_000_000, 600_000_000),
+    length=st.integers(0, 600_000_000),
+)
+def test_recorder_writes_exactly_the_window(tmp_path_factory, gaps, split, start_at, length):
+    from acq_clients.recorder import RunRecorder
+    from formats.frames import FrameBlock
+    from formats.meta import Header
+
+    t0 = 1_700_000_000_000_000_000
+    t = t0 + np.cumsum(gaps)
+    seq = np.arange(len(t))
+    values = np.random.default_rng(len(t)).integers(1, 255, size=(len(t), 22)).astype(np.uint8)
+    data = str(tmp_path_factory.mktemp("rec"))
+    rec = RunRecorder(data, Header("cyberglove", [STREAM], client_id="g", session_id="s", run_id="run-001"), run=1)
+    rec.schedule_start(t0 + start_at, 0)
+    rec.schedule_stop(t0 + start_at + length, 0)
+    for i in range(0, len(t), split):  # blocks as the writer thread sees them
+        rec.write_blocks([FrameBlock(STREAM, t[i:i + split], seq[i:i + split], values[i:i + split])])
+    summary = rec.close()
+    want = (t >= t0 + start_at) & (t < t0 + start_at + length)
+    for sfx in ("xml", "mcap"):
+        got = load(os.path.join(data, "s", "run-001", f"g.{sfx}")).streams[STREAM]
+        np.testing.assert_array_equal(got.t_ns, t[want])
+        np.testing.assert_array_equal(got.seq, seq[want])
+        np.testing.assert_array_equal(got.values, values[want])
+    written = summary.counts[STREAM].count if STREAM in summary.counts else 0
+    assert written == want.sum()
