@@ -253,6 +253,27 @@ def test_free_form_layout_is_read(tmp_path):
     assert_same(got[spec.name], want)
 
 
+def test_block_decoder_checks_every_line_of_equal_length():
+    """Lines of one length are decoded together; a line whose fields sit elsewhere must not be misread."""
+    from formats import xml_block
+
+    spec = catalog.stream("cyberglove/joints")
+    vals = np.arange(1, 23, dtype=np.uint8)
+    body = b"".join(b" %3d" % v for v in vals.tolist())
+    lines = [
+        b'<s k="0" t="1765664808000000000" q="1">' + body + b"</s>\n",
+        b'<s k="0" t="176566480800000000" q="12">' + body + b"</s>\n",  # same length, split moved
+        b'<s k="0" t="1765664808000000002" q="3">' + body[:-4] + b"  x9</s>\n",  # bad value
+        b'<s k="0" t="-1765664808000000" q="4">' + body + b"</s>\n",  # negative: the one-by-one path
+        b'<s k="0" t="9999999999999999999" q="5">' + body + b"</s>\n",  # beyond int64
+    ]
+    t, q, values, ok = xml_block.decode_lines(spec, lines)
+    assert ok.tolist() == [True, True, False, True, False]
+    assert t[ok].tolist() == [1765664808000000000, 176566480800000000, -1765664808000000]
+    assert q[ok].tolist() == [1, 12, 4]
+    assert (values[ok] == vals).all()
+
+
 # -- schema ---------------------------------------------------------------------------------
 def device_file(tmp_path, device) -> str:
     path = str(tmp_path / f"{device}.xml")
