@@ -18,6 +18,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "formats.cli",
     "replay.cli",
     "replay.demo",
+    "replay.session_replay",
     "acq_clients.cli",
     "acq_server.commands",
     "models.cli",

@@ -80,6 +80,7 @@ class LocalLab:
     rubik: str = "auto"  # auto | vcan | virtual
     connect_timeout_s: float = 60.0
     anchor_delay_s: float | None = None
+    session: str | None = None  # coordinator session name (default: a new one named by the time)
     coordinator: Coordinator | None = None
     clients: dict[str, LabClient] = field(default_factory=dict)
     rubik_bus: str = ""
@@ -106,7 +107,7 @@ class LocalLab:
         os.makedirs(self.logs_dir, exist_ok=True)
         self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
         settings = ZenohSettings(listen=[self.endpoint])
-        self.coordinator = Coordinator(os.path.join(self.folder, "coordinator"), settings).open()
+        self.coordinator = Coordinator(os.path.join(self.folder, "coordinator"), settings, session=self.session).open()
         anchor = time.monotonic() + self.anchor_delay_s if self.anchor_delay_s is not None else None
         for cid, device in self.ids.items():
             self.clients[cid] = self._start_client(cid, device, anchor)

@@ -66,13 +66,22 @@ class RecordedSource:
         return (n - 1) / self.duration_s if n > 1 and self.duration_s > 0 else 1.0
 
     def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
-        """The next ``len(t_s)`` recorded samples of ``name`` at or after ``t_s[0]``."""
+        """The next ``len(t_s)`` recorded samples of ``name`` when ``t_s[0]`` is its next scheduled time.
+
+        A query at any other time (a device answering a single-record poll
+        while not streaming, for example) gets the next sample without
+        consuming it, so polls never shift the replayed sequence.
+        """
         data = self.recording.streams.get(name)
         if data is None:
             raise ReplayError(f"{self.recording.path}: no stream {name} to replay")
         t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
         rel = self._rel[name]
-        start = max(self._cursor[name], int(np.searchsorted(rel, t[0] - 1e-9)))
+        start = self._cursor[name]
+        if start >= len(rel):
+            raise ReplayError(f"{self.recording.path}: {name} has no sample left at t={t[-1]:.6f} s")
+        if abs(rel[start] - t[0]) > 1e-9:
+            return np.repeat(data.values[start : start + 1], len(t), axis=0)
         stop = start + len(t)
         if stop > len(rel):
             raise ReplayError(f"{self.recording.path}: {name} has no sample left at t={t[-1]:.6f} s")

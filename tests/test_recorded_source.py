@@ -39,12 +39,22 @@ def test_replays_every_value_in_order_at_recorded_times(speed):
     assert src.duration_s == pytest.approx(expected[-1])
 
 
+def test_off_schedule_polls_do_not_consume_samples():
+    rec = _cube(10)
+    src = RecordedSource(rec)
+    taxels = rec.streams["rubik/taxels"].values
+    assert np.array_equal(src.block("rubik/taxels", np.array([123.4]))[0], taxels[0])  # a poll
+    assert np.array_equal(src.block("rubik/taxels", np.array([src.schedule(0)]))[0], taxels[0])
+    assert np.array_equal(src.block("rubik/taxels", np.array([99.0]))[0], taxels[1])  # a poll: peeks the next
+    assert np.array_equal(src.block("rubik/taxels", np.array([src.schedule(1)]))[0], taxels[1])
+
+
 def test_errors_name_the_file():
     rec = _cube(5)
     src = RecordedSource(rec)
     with pytest.raises(ReplayError, match="cube.mcap: no stream rubik/nothing"):
         src.block("rubik/nothing", np.array([0.0]))
-    src.block("rubik/taxels", np.zeros(5))
+    src.block("rubik/taxels", np.array([src.schedule(k) for k in range(5)]))
     with pytest.raises(ReplayError, match="cube.mcap: rubik/taxels has no sample left"):
         src.block("rubik/taxels", np.array([1.0]))
     with pytest.raises(ReplayError, match="speed must be positive"):

@@ -1,0 +1,220 @@
+"""``handle replay``: re-run a recorded session without the hardware.
+
+For every client file of a run, a simulator of its device plays the recorded
+frames back through the real wire protocol at the recorded timing (scaled by
+``speed``); real clients record them again under a coordinator, and the result
+is a new session. ``check`` compares the new recordings with the originals:
+values identical sample for sample, relative timing within a tolerance
+(2 ms at speed 1), and lists every difference.
+
+All simulators of a run count their schedules from one common instant, set
+after the run's scheduled start, so no replayed sample falls before the cut
+and the devices keep their recorded timing relative to each other.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import TextIO
+
+import numpy as np
+
+from formats.errors import FormatError
+from formats.recording import Recording
+from importers.session import find_runs, pick_files
+
+from .recorded import RecordedSource, ReplayError
+
+log = logging.getLogger("handle.replay")
+
+LEAD_S = 2.5  # from the run's prepare to the first replayed record: the start must be scheduled in between
+START_IN_S = 1.0
+TIMING_TOLERANCE_MS = 2.0
+
+
+@dataclass
+class StreamCheck:
+    run: int
+    client: str
+    stream: str
+    original: int
+    replayed: int
+    values_equal: bool
+    timing_max_ms: float | None
+    timing_p99_ms: float | None
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+@dataclass
+class ReplayResult:
+    session_dir: str
+    runs: list[int] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    checks: list[StreamCheck] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+
+def source_runs(path: str) -> dict[int, str]:
+    """Run folders to replay: the folder itself if it is a run, else every run of the session."""
+    path = os.path.abspath(path)
+    if not os.path.isdir(path):
+        raise ReplayError(f"{path}: not a session or run folder")
+    base = os.path.basename(path.rstrip(os.sep))
+    if base.startswith("run-") and base[4:].isdigit():
+        return {int(base[4:]): path}
+    runs = find_runs(path)
+    if not runs:
+        raise ReplayError(f"{path}: no run-NNN folders with recordings")
+    return runs
+
+
+def load_run(run_dir: str, *, skip_bad: bool, skipped: list[str]) -> dict[str, Recording]:
+    """Every client recording of a run, strictly read: damage stops the replay (or is skipped)."""
+    from importers import load
+
+    chosen, _ = pick_files(run_dir)
+    out = {}
+    for cid, path in sorted(chosen.items()):
+        try:
+            rec = load(path, strict=True)
+            RecordedSource(rec)  # fails early for a file with nothing to replay
+        except (FormatError, ReplayError) as exc:
+            if not skip_bad:
+                raise ReplayError(f"cannot replay {path}: {exc}") from exc
+            log.warning("skipping %s: %s", path, exc)
+            skipped.append(f"{path}: {exc}")
+            continue
+        out[cid] = rec
+    if not out:
+        raise ReplayError(f"{run_dir}: nothing left to replay")
+    return out
+
+
+def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool = False, skip_bad: bool = False,
+                   out: TextIO = sys.stdout) -> ReplayResult:
+    """Replay every run under ``path`` into a new session under ``out_dir``."""
+    from .lab import LocalLab
+
+    runs = source_runs(path)
+    session_name = "replay-" + time.strftime("%Y%m%d-%H%M%S")
+    result = ReplayResult(session_dir="")
+    for number, run_dir in sorted(runs.items()):
+        originals = load_run(run_dir, skip_bad=skip_bad, skipped=result.skipped)
+        sources = {cid: RecordedSource(rec, speed=speed) for cid, rec in originals.items()}
+        duration = max(s.duration_s for s in sources.values())
+        out.write(f"replaying run {number} ({', '.join(sources)}; {duration:.1f} s at speed {speed:g})\n")
+        lab = LocalLab(out_dir, ids={cid: rec.device for cid, rec in originals.items()},
+                       sources=sources, schedules={c: s.schedule for c, s in sources.items()},
+                       session=session_name)
+        with lab:
+            anchor = time.monotonic() + LEAD_S
+            for c in lab.clients.values():
+                c.simulator.anchor = anchor
+            lab.record(LEAD_S - START_IN_S + duration + 0.5, name=f"replay-{number}", start_in_s=START_IN_S)
+            lab.collect()
+            result.session_dir = lab.session_dir
+            new_number = lab.coordinator.session.runs[-1]["number"]
+        result.runs.append(new_number)
+        if check:
+            new_dir = os.path.join(result.session_dir, f"run-{new_number:03d}")
+            result.checks += compare_run(originals, new_dir, number, speed=speed)
+    return result
+
+
+def compare_run(originals: dict[str, Recording], new_dir: str, run: int, *, speed: float) -> list[StreamCheck]:
+    """Compare a replayed run with its originals, stream by stream."""
+    from importers import load
+
+    chosen, _ = pick_files(new_dir)
+    checks = []
+    for cid, orig in originals.items():
+        if cid not in chosen:
+            checks.append(StreamCheck(run, cid, "*", 0, 0, False, None, None, [f"{cid}: no replayed recording"]))
+            continue
+        new = load(chosen[cid], strict=True)
+        for name, a in orig.streams.items():
+            checks.append(_compare_stream(run, cid, name, a, new.streams.get(name), speed))
+    return checks
+
+
+def _compare_stream(run, cid, name, a, b, speed) -> StreamCheck:
+    if b is None:
+        return StreamCheck(run, cid, name, len(a), 0, False, None, None, [f"{cid} {name}: stream missing in replay"])
+    problems = []
+    n = min(len(a), len(b))
+    if len(a) != len(b):
+        problems.append(f"{cid} {name}: {len(a)} samples recorded, {len(b)} replayed")
+    equal = n > 0 and np.array_equal(a.values[:n], b.values[:n], equal_nan=a.values.dtype.kind == "f")
+    if n and not equal:
+        bad = np.flatnonzero([not np.array_equal(x, y, equal_nan=True) for x, y in zip(a.values[:n], b.values[:n])])
+        problems.append(f"{cid} {name}: values differ in {len(bad)} samples (first at sample {bad[0]})")
+    tmax = tp99 = None
+    if n > 1:
+        rel_a = (a.t_ns[:n] - a.t_ns[0]) / speed
+        rel_b = (b.t_ns[:n] - b.t_ns[0]).astype(np.float64)
+        err = np.abs(rel_b - rel_a) / 1e6
+        tmax, tp99 = float(err.max()), float(np.percentile(err, 99))
+        limit = TIMING_TOLERANCE_MS
+        if tmax > limit:
+            problems.append(f"{cid} {name}: relative timing off by up to {tmax:.2f} ms (limit {limit:g} ms)")
+    return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems)
+
+
+def format_checks(checks: list[StreamCheck]) -> str:
+    head = f"{'run':>3}  {'client':<12} {'stream':<22} {'orig':>7} {'replay':>7} {'values':>7} {'dt max ms':>9} {'p99 ms':>7}"
+    lines = [head, "-" * len(head)]
+    for c in checks:
+        tm = f"{c.timing_max_ms:9.3f}" if c.timing_max_ms is not None else f"{'-':>9}"
+        tp = f"{c.timing_p99_ms:7.3f}" if c.timing_p99_ms is not None else f"{'-':>7}"
+        lines.append(f"{c.run:>3}  {c.client:<12} {c.stream:<22} {c.original:>7} {c.replayed:>7} "
+                     f"{'same' if c.values_equal else 'DIFF':>7} {tm} {tp}")
+    return "\n".join(lines)
+
+
+# -- command line ----------------------------------------------------------------------
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "replay", help="re-run a recorded session through simulated devices and real clients",
+        description="Play every client file of a session (or of one run folder) back through a simulator of its "
+                    "device, at the recorded timing, record it again with real clients under a coordinator, and "
+                    "write a new session. --check compares the new recordings with the originals.",
+    )
+    p.add_argument("source", metavar="SESSION_OR_RUN", help="a session folder or one run-NNN folder")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (default 1)")
+    p.add_argument("--out", default="replay-out", help="output folder (default ./replay-out)")
+    p.add_argument("--check", action="store_true",
+                   help=f"compare with the originals: identical values, relative timing within "
+                        f"{TIMING_TOLERANCE_MS:g} ms; exit 1 on any difference")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip damaged source files with a warning instead of stopping")
+    p.set_defaults(func=_cmd_replay)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.speed <= 0:
+        raise ReplayError(f"--speed must be positive, not {args.speed}")
+    result = replay_session(args.source, args.out, speed=args.speed, check=args.check, skip_bad=args.skip_bad)
+    for s in result.skipped:
+        print(f"skipped: {s}")
+    print(f"new session: {result.session_dir}")
+    if args.check:
+        print(format_checks(result.checks))
+        for c in result.checks:
+            for p in c.problems:
+                print(f"DIFFERENCE: {p}")
+        print("check: " + ("passed" if result.ok else "FAILED"))
+        return 0 if result.ok else 1
+    return 0
