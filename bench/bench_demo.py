@@ -1,0 +1,120 @@
+"""Demo and replay benchmark: CPU and memory of the whole local lab while it records,
+then a replay of that session at --speed 10 with the check.
+
+    python -m bench.bench_demo [--seconds 30] [--speed 10] [--out DIR]
+
+Prints numbers; asserts nothing about time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import tempfile
+import threading
+import time
+
+import psutil
+
+
+class TreeSampler:
+    """Samples CPU (percent of one core) and RSS of this process and all its children."""
+
+    def __init__(self, period_s: float = 0.5) -> None:
+        self.period_s = period_s
+        self.samples: list[tuple[float, float, dict[str, float]]] = []  # (cpu %, rss MB, per-name cpu)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._procs: dict[int, psutil.Process] = {}
+
+    def _tree(self) -> list[psutil.Process]:
+        me = psutil.Process()
+        found = [me, *me.children(recursive=True)]
+        for p in found:
+            self._procs.setdefault(p.pid, p)
+        return [self._procs[p.pid] for p in found]
+
+    def _run(self) -> None:
+        for p in self._tree():
+            p.cpu_percent(None)
+        while not self._stop.wait(self.period_s):
+            cpu, rss, per = 0.0, 0.0, {}
+            for p in self._tree():
+                try:
+                    c = p.cpu_percent(None)
+                    cpu += c
+                    rss += p.memory_info().rss / 2**20
+                    per[_label(p)] = per.get(_label(p), 0.0) + c
+                except psutil.NoSuchProcess:
+                    continue
+            self.samples.append((cpu, rss, per))
+
+    def __enter__(self) -> "TreeSampler":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def _label(p: psutil.Process) -> str:
+    try:
+        cmd = p.cmdline()
+    except psutil.Error:
+        return "?"
+    if "client" in cmd:
+        return "client " + cmd[cmd.index("client") + 1]
+    return "lab process (coordinator, simulators, in-process clients)"
+
+
+def bench_recording(out_dir: str, seconds: float) -> str:
+    from replay.lab import LocalLab
+
+    with LocalLab(out_dir) as lab:
+        with TreeSampler() as sampler:
+            lab.record(seconds, name="bench")
+        lab.collect()
+        session = lab.session_dir
+        bus = lab.rubik_bus
+    steady = sampler.samples[2:] or sampler.samples
+    cpu = [s[0] for s in steady]
+    rss = [s[1] for s in steady]
+    print(f"\nlocal lab recording {seconds:g} s (Rubik on {bus}), {len(steady)} samples of the process tree:")
+    print(f"  total CPU: mean {sum(cpu) / len(cpu):.1f} % of one core, max {max(cpu):.1f} %  (machine: {psutil.cpu_count()} cores)")
+    print(f"  total RSS: mean {sum(rss) / len(rss):.0f} MB, max {max(rss):.0f} MB")
+    names = sorted({n for s in steady for n in s[2]})
+    for n in names:
+        vals = [s[2].get(n, 0.0) for s in steady]
+        print(f"    {n:<55} CPU {sum(vals) / len(vals):5.1f} %")
+    return session
+
+
+def bench_replay(session: str, out_dir: str, speed: float) -> None:
+    from replay.session_replay import format_checks, replay_session
+
+    t0 = time.monotonic()
+    result = replay_session(session, out_dir, speed=speed, check=True, out=io.StringIO())
+    took = time.monotonic() - t0
+    print(f"\nreplay at speed {speed:g}: {took:.1f} s wall, check {'passed' if result.ok else 'FAILED'}")
+    print(format_checks(result.checks))
+    for c in result.checks:
+        for p in c.problems:
+            print(f"  difference: {p}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=30.0, help="length of the recorded run (default 30)")
+    ap.add_argument("--speed", type=float, default=10.0, help="replay speed (default 10)")
+    ap.add_argument("--out", help="folder for the sessions (default: a temporary folder)")
+    args = ap.parse_args(argv)
+    base = args.out or tempfile.mkdtemp(prefix="handle-bench-demo-")
+    session = bench_recording(os.path.join(base, "record"), args.seconds)
+    bench_replay(session, os.path.join(base, "replay"), args.speed)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
