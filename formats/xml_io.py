@@ -13,6 +13,7 @@ import functools
 import os
 import threading
 import time
+import weakref
 from collections.abc import Iterator
 from importlib import resources
 
@@ -38,8 +39,8 @@ class XmlWriter(RecordingWriter):
 
     Samples are buffered in memory and handed to the OS when the buffer
     reaches 1 MiB and whenever its oldest part is ``flush_interval_s / 2``
-    old (checked on every write and by :meth:`flush_if_due`), so with writes
-    or ticks coming at least every half interval, nothing is held longer than
+    old, checked on every write and by a background thread every quarter
+    interval (so also when samples stop coming). Nothing is held longer than
     ``flush_interval_s``: a writer killed even by SIGKILL leaves every older
     sample in the file. :meth:`flush` pushes everything out at once.
     """
@@ -58,8 +59,13 @@ class XmlWriter(RecordingWriter):
             self._file = open(self.path, "wb", buffering=0)
         except OSError as exc:
             raise FormatError(f"{self.path}: cannot create: {exc.strerror}") from exc
+        self._error: FormatError | None = None
         self._put((xml_meta.root_open(header.format_version) + xml_meta.header_text(header)).encode("utf-8"))
         self.flush()
+        self._stop = threading.Event()
+        self._flusher = threading.Thread(target=_flush_loop, args=(weakref.ref(self), self._stop),
+                                         name="xml-writer-flush", daemon=True)
+        self._flusher.start()
 
     def _write_block(self, block: FrameBlock) -> None:
         head = self._ids[block.stream]
@@ -74,6 +80,8 @@ class XmlWriter(RecordingWriter):
         self._put(xml_meta.clock_text(record).encode("utf-8"))
 
     def _finish(self, footer: Footer) -> None:
+        self._stop.set()
+        self._flusher.join()
         try:
             self._put(xml_meta.footer_text(footer).encode("utf-8"), check=False)
             self._drain()
@@ -84,6 +92,8 @@ class XmlWriter(RecordingWriter):
             self._file.close()
 
     def _put(self, data: bytes, *, check: bool = True) -> None:
+        if self._error is not None:
+            raise self._error
         with self._lock:
             if not self._chunks:
                 self._oldest = time.monotonic()
@@ -96,7 +106,7 @@ class XmlWriter(RecordingWriter):
         return bool(self._chunks) and time.monotonic() - self._oldest >= self.flush_interval_s / 2
 
     def flush_if_due(self) -> None:
-        """Flush if the oldest buffered data has waited half the flush interval."""
+        """Flush if the oldest buffered data has waited half the flush interval (the background check)."""
         if self._due() and not self._file.closed:
             self.flush()
 
@@ -119,6 +129,25 @@ class XmlWriter(RecordingWriter):
             while view:
                 n = self._file.write(view)
                 view = view[n:]
+
+
+def _flush_loop(ref: "weakref.ref[XmlWriter]", stop: threading.Event) -> None:
+    """Background flushing; holds the writer only weakly so a forgotten writer can be collected."""
+    writer = ref()
+    if writer is None:
+        return
+    period = writer.flush_interval_s / 4
+    del writer
+    while not stop.wait(period):
+        writer = ref()
+        if writer is None:
+            return
+        try:
+            writer.flush_if_due()
+        except FormatError as exc:
+            writer._error = exc  # raised by the next write from the owner's thread
+            return
+        del writer
 
 
 # where the body loop is: samples allowed, inside the footer, after it, after </recording>

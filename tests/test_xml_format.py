@@ -224,6 +224,19 @@ def test_flush_makes_samples_readable_while_writing(tmp_path):
         w.close()
 
 
+def test_background_flush_when_samples_stop(tmp_path):
+    path = tmp_path / "idle.xml"
+    block = synth_blocks("cyberglove", 5)[0]
+    with XmlWriter(path, Header("cyberglove", ["cyberglove/joints"]), flush_interval_s=0.2) as w:
+        w.write_block(block)  # then nothing more is written
+        deadline = time.monotonic() + 10
+        got: dict[str, FrameBlock] = {}
+        while "cyberglove/joints" not in got and time.monotonic() < deadline:
+            # poll the file like a live viewer; bounded by the deadline, not a fixed sleep
+            _, got = read_all(path, strict=False)
+        assert_same(got["cyberglove/joints"], block)
+
+
 def test_content_detection_and_open_reader(tmp_path):
     path = tmp_path / "noext"
     write_file(path, "rubik", synth_blocks("rubik", 10))
