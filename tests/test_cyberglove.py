@@ -98,8 +98,8 @@ def test_open_queries_go_into_info(sims, devices):
     assert dev.info["sensors"] == "22" and dev.info["max_sensors"] == "22"
     assert dev.info["connection_status"] == "0x03"
     assert "CyberGlove II" in dev.info["identity"]
-    queried = {c[:2] for c in sim.commands}
-    assert {b"?S", b"?N", b"?G", b"?i"} <= queried
+    wanted = {b"?S", b"?N", b"?G", b"?i"}
+    wait_until(lambda: wanted <= {c[:2] for c in sim.commands})  # logged just after each reply
 
 
 def test_18_sensor_glove_records_joints18(sims, devices):
