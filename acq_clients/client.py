@@ -349,11 +349,19 @@ class AcqClient:
                                               offset_ns=_ntp_offset(ntp)))
 
     def _probe(self) -> OffsetEstimate | None:
+        unreachable = False
+
         def exchange():
+            nonlocal unreachable
+            if unreachable:  # one timeout in a burst: the coordinator is away, don't wait for each probe
+                return None
             try:
                 r = P.call(self.session, self.keys.time, "time", timeout=1.0)
                 return int(r["t2"]), int(r["t3"])
-            except (P.NoReplyError, P.RemoteError, P.ProtocolError, KeyError, TypeError, ValueError):
+            except P.NoReplyError:
+                unreachable = True
+                return None
+            except (P.RemoteError, P.ProtocolError, KeyError, TypeError, ValueError):
                 return None
         try:
             return probe_burst(exchange, self.clock, count=self.opt.probe_count)

@@ -233,7 +233,7 @@ class Coordinator:
             with self._doc_lock:
                 run = self.session.current_run()
                 if run is None:
-                    raise CoordinatorError(f"no run is in progress in session {self.session.name}")
+                    raise CoordinatorError(f"no run is in progress in session {self.session.name}{self._foreign_runs()}")
                 number, sess = run["number"], self.session.name
                 ids = sorted(set(run["clients"]) | set(self._recording(sess, number)))
             at_ns = self.clock() + int(at_s * 1e9)
@@ -318,6 +318,16 @@ class Coordinator:
             except HandleError as exc:
                 return {"ok": False, "error": str(exc)}
         return dict(zip(ids, self._pool.map(one, ids)))
+
+    def _foreign_runs(self) -> str:
+        """Clients recording a run of another session (this coordinator was started with another --session)."""
+        seen = {}
+        for c, e in self.registry.snapshot().items():
+            run = (e["status"] or {}).get("run")
+            if e["alive"] and run:
+                seen.setdefault((run["session"], run["run"]), []).append(c)
+        return "".join(f"; {', '.join(ids)} record session {s} run {n}: restart the coordinator with --session {s} to stop it"
+                       for (s, n), ids in seen.items())
 
     def _recording(self, sess: str, number: int) -> list[str]:
         out = []

@@ -240,3 +240,25 @@ def test_network_cut_recording_goes_on_and_state_resyncs(tmp_path, procs):
         rec = load(mcap)
         t = rec.streams[STREAM].t_ns
         assert rec.footer.closed == "clean" and (t[1:] - t[:-1]).max() < 100_000_000
+
+
+def test_restarted_with_another_session_says_how_to_stop_the_run(lab):
+    lab.start_server()
+    lab.start_client("left")
+    _wait_state(lab, "left", "idle")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
+    lab.server.kill()
+    from acq_server.session import Session
+
+    other = Session.open(lab.server_dir, "s2")  # a session that already has runs: not taken over
+    other.new_run(1, "earlier")["state"] = "stopped"
+    other.save()
+    lab.start_server(session="s2")
+    wait_until(lambda: _client(lab, "left").get("state") == "recording", 20, "left seen recording")
+    code, _, err = handle("run", "stop", "--connect", lab.endpoint)
+    assert code == 1 and "left record session s1 run 1: restart the coordinator with --session s1" in err
+    lab.server.terminate()
+    lab.start_server(session="s1")
+    wait_until(lambda: _client(lab, "left").get("state") == "recording", 20, "left seen recording")
+    assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
+    assert load(_run_file(lab, "left", "xml")).footer.closed == "clean"
