@@ -305,3 +305,24 @@ def test_recorder_writes_exactly_the_window(tmp_path_factory, gaps, split, start
         np.testing.assert_array_equal(got.values, values[want])
     written = summary.counts[STREAM].count if STREAM in summary.counts else 0
     assert written == want.sum()
+
+
+def test_ntp_status_from_a_real_chronyd_in_both_files(coord, start_client, tmp_path):
+    from tests.support.chrony import ChronyServer, chronyd_missing_reason
+
+    reason = chronyd_missing_reason()
+    if reason:
+        pytest.skip(reason)
+    with ChronyServer(tmp_path / "chrony") as ntp:
+        start_client("glove", ntp_server="127.0.0.1", ntp_port=ntp.port)
+        assert coord.wait_for_clients(["glove"], 10)
+        coord.run_start(at_s=0.2)
+        coord.run_stop(at_s=0.5)
+    for sfx in ("xml", "mcap"):
+        rec = load(tmp_path / "glove" / "s1" / "run-001" / f"glove.{sfx}")
+        ntp_records = [c for c in rec.clock if c.kind == "ntp"]
+        assert [c.phase for c in ntp_records] == ["prepare", "stop"]
+        for c in ntp_records:
+            assert c.fields["server"]["ok"] and c.fields["server"]["stratum"] == 8
+            assert abs(c.offset_ns) < 50_000_000  # one kernel clock on both sides
+            assert "synchronised" in c.fields["kernel"]
