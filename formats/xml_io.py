@@ -42,14 +42,20 @@ class XmlWriter(RecordingWriter):
     old, checked on every write and by a background thread every quarter
     interval (so also when samples stop coming). Nothing is held longer than
     ``flush_interval_s``: a writer killed even by SIGKILL leaves every older
-    sample in the file. :meth:`flush` pushes everything out at once.
+    sample in the file. :meth:`flush` pushes everything out at once. With
+    ``fsync`` every flush also asks the OS to write the data to the disk
+    (power-loss safety, at the cost of disk syncs).
     """
 
     suffix = ".xml"
 
-    def __init__(self, path: str | os.PathLike, header: Header, *, flush_interval_s: float = 1.0) -> None:
+    def __init__(self, path: str | os.PathLike, header: Header, *, flush_interval_s: float = 1.0,
+                 fsync: bool = False) -> None:
         super().__init__(path, header)
+        if flush_interval_s <= 0:
+            raise ValueError("flush_interval_s must be positive")
         self.flush_interval_s = float(flush_interval_s)
+        self._fsync = fsync
         self._ids = {name: f'<s k="{i}" t="'.encode() for i, name in enumerate(header.streams)}
         self._chunks: list[bytes] = []
         self._size = 0
@@ -60,8 +66,12 @@ class XmlWriter(RecordingWriter):
         except OSError as exc:
             raise FormatError(f"{self.path}: cannot create: {exc.strerror}") from exc
         self._error: FormatError | None = None
-        self._put((xml_meta.root_open(header.format_version) + xml_meta.header_text(header)).encode("utf-8"))
-        self.flush()
+        try:
+            self._put((xml_meta.root_open(header.format_version) + xml_meta.header_text(header)).encode("utf-8"))
+            self.flush()
+        except BaseException:
+            self._file.close()
+            raise
         self._stop = threading.Event()
         self._flusher = threading.Thread(target=_flush_loop, args=(weakref.ref(self), self._stop),
                                          name="xml-writer-flush", daemon=True)
@@ -85,7 +95,6 @@ class XmlWriter(RecordingWriter):
         try:
             self._put(xml_meta.footer_text(footer).encode("utf-8"), check=False)
             self._drain()
-            os.fsync(self._file.fileno())
         except OSError as exc:
             raise FormatError(f"{self.path}: cannot write the footer: {exc.strerror}") from exc
         finally:
@@ -129,6 +138,8 @@ class XmlWriter(RecordingWriter):
             while view:
                 n = self._file.write(view)
                 view = view[n:]
+            if self._fsync:
+                os.fsync(self._file.fileno())
 
 
 def _flush_loop(ref: "weakref.ref[XmlWriter]", stop: threading.Event) -> None:

@@ -237,6 +237,12 @@ def test_background_flush_when_samples_stop(tmp_path):
         assert_same(got["cyberglove/joints"], block)
 
 
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (a device that is always full)")
+def test_full_disk_is_a_clear_error():
+    with pytest.raises(FormatError, match=r"/dev/full: write failed: No space left on device"):
+        XmlWriter("/dev/full", Header("rubik", ["rubik/accel"]))
+
+
 def test_content_detection_and_open_reader(tmp_path):
     path = tmp_path / "noext"
     write_file(path, "rubik", synth_blocks("rubik", 10))
