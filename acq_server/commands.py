@@ -149,6 +149,9 @@ def cmd_status(args: argparse.Namespace) -> int:
         rates = ", ".join(f"{k.split('/', 1)[-1]} {v:g} Hz" for k, v in (s.get("rates") or {}).items())
         off = f"offset {clock['offset_ns'] / 1e6:+.3f} ms ±{clock['error_ns'] / 1e6:.3f}" if clock else "offset ?"
         err = f"  ERROR {s['error']}" if s.get("error") else ""
+        if s.get("run"):
+            n = sum(v["count"] for v in s["run"]["counts"].values())
+            err = f"  run {s['run']['run']}: {n} samples written" + err
         print(f"  {cid:<16} {c['state']:<10} {c.get('device') or '?':<12} {rates or '-'}  drops {s.get('dropped', 0)}"
               f"  parse errors {s.get('parse_errors', 0)}  {off}{err}")
     if not st["clients"]:
