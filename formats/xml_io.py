@@ -365,7 +365,10 @@ class XmlReader(RecordingReader):
         line = head
         while len(line) == _MAX_LINE and not line.endswith(b"\n"):
             line = self._file.readline(_MAX_LINE)
-        self._bad(lineno, f"line longer than {_MAX_LINE} bytes", head[:_SNIPPET] + (line[-1:] or b"."))
+        if line.endswith(b"\n"):
+            self._bad(lineno, f"line longer than {_MAX_LINE} bytes", head[:_SNIPPET] + b"\n")
+        else:
+            self._cut = True  # it runs to the end of the file
 
     def _footer(self, lineno: int) -> None:
         lines, self._footer_lines = self._footer_lines, []
