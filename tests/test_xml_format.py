@@ -174,9 +174,10 @@ def test_round_trip_generated_frames(tmp_path, name, data):
     want = by_stream(blocks)[name]
     if len(want):
         assert_same(got[name], want)
+        stats = r.footer.streams[name]
+        assert (stats.count, stats.first_t_ns, stats.last_t_ns) == (len(want), want.t_ns[0], want.t_ns[-1])
     else:
-        assert name not in got
-    assert r.footer.streams.get(name, None) is None or r.footer.streams[name].count == len(want)
+        assert name not in got and name not in r.footer.streams
 
 
 xml_text = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00\ufffe\uffff",
