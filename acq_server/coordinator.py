@@ -69,7 +69,7 @@ class Coordinator:
         z = self.z = open_session(self.settings.router_config(), "coordinator")
         self._entities = [
             z.declare_queryable(self.keys.time, self._on_time),
-            z.declare_queryable(self.keys.coord_cmd, self._requests.put),
+            z.declare_queryable(self.keys.coord_cmd, self._on_command),
             z.declare_subscriber(self.keys.status_any, self.registry.on_status),
             z.liveliness().declare_subscriber(self.keys.clients_any, self.registry.on_liveliness, history=True),
         ]
@@ -109,6 +109,17 @@ class Coordinator:
             query.reply_err(P.error(str(exc)))
             return
         query.reply(query.key_expr, P.encode({"ok": True, "t2": t2, "t3": self.clock()}))
+
+    def _on_command(self, query) -> None:
+        # status and notes answer at once (even during a long collect); the rest waits its turn
+        try:
+            op = P.decode(query.payload.to_bytes() if query.payload is not None else b"").get("op")
+        except P.ProtocolError:
+            op = None
+        if op in ("status", "note"):
+            P.serve(query, self._operator, P.COORD_OPS, log)
+        else:
+            self._requests.put(query)
 
     def _serve_requests(self) -> None:
         # Operator commands call clients and wait; they run here, not in Zenoh's callback threads.
