@@ -3,12 +3,18 @@
 - :func:`load` reads one XML or MCAP file (recognised by content) into a
   :class:`formats.Recording`;
 - :func:`load_session` reads a session folder
-  (``<session>/run-<NNN>/<client>.{xml,mcap}``) into a :class:`Session`.
+  (``<session>/run-<NNN>/<client>.{xml,mcap}``) into a :class:`Session`;
+- :func:`align_recording` maps a recording onto the coordinator timebase
+  (robust offset + drift fit of its clock records, see ``importers.align``).
 """
 
 from __future__ import annotations
 
+from .align import AlignmentError, ClockFit, align_all, align_recording, fit_clock
 from .loading import load
 from .session import Run, Session, load_session
 
-__all__ = ["load", "load_session", "Session", "Run"]
+__all__ = [
+    "load", "load_session", "Session", "Run",
+    "align_recording", "align_all", "fit_clock", "ClockFit", "AlignmentError",
+]
