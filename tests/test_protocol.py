@@ -182,3 +182,59 @@ def test_malformed_payload_gets_error_reply(zrouter, zclient):
 def test_no_reply_is_a_clear_error(zclient):
     with pytest.raises(P.NoReplyError, match="no reply within 0.3 s"):
         P.call(zclient, "handle/clients/nobody/cmd", "ping", timeout=0.3)
+
+
+# -- configuration ----------------------------------------------------------------------
+def test_zenoh_table_paths_relative_to_the_file(tmp_path):
+    from acq_server.zenoh_config import ZenohSettings
+
+    s = ZenohSettings.from_table(
+        {"connect": "tls/lab:7447", "prefix": "lab2", "tls": {"root_ca": "certs/ca.pem"},
+         "auth": {"user": "glove", "password": "pw"}, "lease_ms": 2000}, str(tmp_path))
+    assert s.connect == ["tls/lab:7447"] and s.prefix == "lab2" and s.lease_ms == 2000
+    assert s.tls_root_ca == str(tmp_path / "certs" / "ca.pem")
+
+
+@pytest.mark.parametrize(
+    "table, match",
+    [
+        ({"listen": 7447}, "list of endpoint strings"),
+        ({"lissten": ["tcp/0.0.0.0:7447"]}, "unknown keys in \\[zenoh\\]: lissten"),
+    ],
+)
+def test_bad_zenoh_tables(table, match):
+    from acq_server.zenoh_config import ConfigError, ZenohSettings
+
+    with pytest.raises(ConfigError, match=match):
+        ZenohSettings.from_table(table)
+
+
+def test_bad_security_settings_are_clear(tmp_path):
+    from acq_server.zenoh_config import ConfigError, ZenohSettings
+
+    with pytest.raises(ConfigError, match="needs both a user and a password"):
+        ZenohSettings(user="glove").client_config()
+    with pytest.raises(ConfigError, match="TLS root CA file .*missing.pem.* does not exist"):
+        ZenohSettings(tls_root_ca=str(tmp_path / "missing.pem")).client_config()
+    with pytest.raises(ConfigError, match="TLS private key file None does not exist"):
+        ZenohSettings(tls_certificate=__file__).router_config()
+
+
+def test_bad_toml_file(tmp_path):
+    from acq_server.zenoh_config import ConfigError, load_toml
+
+    (tmp_path / "lab.toml").write_text("[zenoh\nlisten = 1")
+    with pytest.raises(ConfigError, match="is not valid TOML"):
+        load_toml(tmp_path / "lab.toml")
+    with pytest.raises(ConfigError, match="cannot read config"):
+        load_toml(tmp_path / "nope.toml")
+
+
+def test_at_delays():
+    from acq_server.commands import parse_at
+    from acq_server.zenoh_config import ConfigError
+
+    assert parse_at("+0.5s") == 0.5 and parse_at("2") == 2.0 and parse_at("+500ms") == 0.5
+    for bad in ("soon", "-1s", "+1h", ""):
+        with pytest.raises(ConfigError, match="give a delay"):
+            parse_at(bad)
