@@ -500,6 +500,32 @@ def test_any_garbage_between_lines_keeps_every_sample(tmp_path, rubik_file, wher
     assert bool(r.problems) == bool(garbage.strip())
 
 
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(flips=st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(0, 255)), min_size=1, max_size=6))
+def test_random_byte_damage_keeps_every_untouched_sample(tmp_path, rubik_file, flips):
+    _, data, full = rubik_file
+    body = data.index(b"</header>\n") + len(b"</header>\n")
+    damaged = bytearray(data)
+    for where, value in flips:
+        damaged[body + int(where * (len(data) - body))] = value
+    touched = {i for i, (a, b) in enumerate(zip(data, damaged)) if a != b}
+    path = tmp_path / "flip.xml"
+    open(path, "wb").write(bytes(damaged))
+    r, got = read_all(path, strict=False)  # never raises: the header is intact
+    have = {(name, int(t), int(q), b.values[i].tobytes())
+            for name, b in got.items() for i, (t, q) in enumerate(zip(b.t_ns, b.seq))}
+    names = {b'"0"': "rubik/taxels", b'"1"': "rubik/accel"}
+    counts = {k: 0 for k in full}
+    for _, start, end in sample_lines(data):
+        name = names[data[start + 5: start + 8]]
+        j = counts[name]
+        counts[name] += 1
+        if not any(start <= p <= end for p in touched):  # the line and its newline are intact
+            want = full[name]
+            assert (name, int(want.t_ns[j]), int(want.seq[j]), want.values[j].tobytes()) in have
+    assert sum(len(b) for b in got.values()) <= sum(counts.values())
+
+
 def test_overlong_garbage_line_is_skipped(tmp_path, rubik_file):
     _, data, full = rubik_file
     lines = sample_lines(data)
