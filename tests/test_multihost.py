@@ -1,0 +1,282 @@
+"""A lab of four hosts in network namespaces: the coordinator and a real chronyd on
+one, three acquisition clients of different devices on the others, each on its own
+(software-skewed) clock. Two runs are recorded with the operator commands given on
+the coordinator host, collected, imported, checked file by file and aligned.
+
+The device simulators run in this process on pseudo-terminals (ptys are not
+network objects, so a client in another namespace opens them like a local
+serial port); every Zenoh and NTP packet stays inside the namespaces.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from importers import load, load_session
+from importers.align import align_recording
+from tests.support.chrony import ChronyServer, chronyd_missing_reason
+from tests.support.netns import LabNetwork, netns_missing_reason
+from tests.support.zenoh_router import REPO, Proc, wait_until
+
+pytestmark = [pytest.mark.netns, pytest.mark.slow]
+
+ZENOH_PORT = 7447
+NTP_PORT = 123
+RATE_HZ = 100.0
+PERIOD_NS = int(1e9 / RATE_HZ)
+SLACK_NS = 5_000_000  # scheduling and transport jitter on top of one sample period
+SESSION = "s1"
+
+# client id -> (host, device, simulated clock offset in ms)
+CLIENTS = {
+    "glove": ("h1", "cyberglove", 250.0),
+    "can": ("h2", "sensing_can", -120.0),
+    "grip": ("h3", "tekscan", 0.0),
+}
+
+
+class NetLab:
+    """Coordinator, chronyd and clients spread over namespaced hosts; torn down in order.
+
+    Processes go first (by pid), then chronyd, then the simulators, then the
+    namespaces and the host's blackhole route.
+    """
+
+    def __init__(self, tmp: Path, hosts: list[str], subnet: str) -> None:
+        self.tmp = tmp
+        self.net = LabNetwork(hosts, subnet=subnet)
+        self.endpoint = ""
+        self.server: Proc | None = None
+        self.chrony: ChronyServer | None = None
+        self.clients: dict[str, Proc] = {}
+        self.sims: dict[str, object] = {}
+        self._procs: list[Proc] = []
+
+    def __enter__(self) -> "NetLab":
+        self.net.__enter__()
+        self.endpoint = f"tcp/{self.net.addr['coord']}:{ZENOH_PORT}"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def server_dir(self) -> Path:
+        return self.tmp / "server"
+
+    def client_dir(self, cid: str) -> Path:
+        return self.tmp / f"client-{cid}"
+
+    def _start(self, host: str, args: list[str], log_name: str) -> Proc:
+        p = Proc(args, str(self.tmp / log_name), wrap=self.net.cmd(host, []))
+        self._procs.append(p)
+        return p
+
+    def start_server(self, *extra: str) -> Proc:
+        self.server = self._start("coord", ["server", "--listen", self.endpoint, "--data", str(self.server_dir),
+                                            "--session", SESSION, *extra], "server.log")
+        self.server.wait_log("coordinator ready", timeout=30)
+        return self.server
+
+    def start_chrony(self) -> ChronyServer:
+        self.chrony = ChronyServer(self.tmp / "chrony", address=self.net.addr["coord"], port=NTP_PORT,
+                                   netns=self.net.ns["coord"], allow=f"{self.net.subnet}.0/24").start()
+        return self.chrony
+
+    def start_client(self, cid: str, host: str, device: str, *extra: str, rate_hz: float = RATE_HZ) -> Proc:
+        from replay.simulators import open_simulator
+
+        sim = self.sims[cid] = open_simulator(device, rate_hz=rate_hz).start()
+        args = ["client", device, "--id", cid, "--connect", self.endpoint, "--data", str(self.client_dir(cid)),
+                "--port", sim.driver_config["port"], "--rate", f"{rate_hz:g}", *extra]
+        p = self.clients[cid] = self._start(host, args, f"{cid}.log")
+        return p
+
+    def operator(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+        """A ``handle`` operator command run on the coordinator host."""
+        return self.net.run("coord", [sys.executable, "-m", "acq_server.cli", *args, "--connect", self.endpoint],
+                            capture_output=True, text=True, cwd=REPO, timeout=timeout)
+
+    def status(self) -> dict:
+        out = self.operator("status", "--json", "--timeout", "5")
+        return json.loads(out.stdout) if out.returncode == 0 else {}
+
+    def client_state(self, cid: str) -> str:
+        return (self.status().get("clients", {}).get(cid) or {}).get("state", "")
+
+    def wait_states(self, cids, state: str, timeout: float = 30.0) -> None:
+        def ok() -> bool:
+            clients = self.status().get("clients", {})
+            return all((clients.get(c) or {}).get("state") == state for c in cids)
+        wait_until(ok, timeout, f"{', '.join(cids)} {state}{self._exits()}", poll=0.2)
+
+    def _exits(self) -> str:
+        dead = [f"\n{p.args[:2]} exited {p.p.returncode}:\n{p.log()[-1500:]}" for p in self._procs if p.p.poll() is not None]
+        return "".join(dead)
+
+    def manifest(self) -> dict:
+        return json.loads((self.server_dir / SESSION / "session.json").read_text())
+
+    def close(self) -> None:
+        try:
+            for p in reversed(self._procs):
+                try:
+                    p.close()
+                except AssertionError:
+                    pass
+            if self.chrony is not None:
+                self.chrony.stop()
+            for sim in self.sims.values():
+                sim.stop()
+        finally:
+            self.net.close()
+
+
+def require_netns() -> None:
+    reason = netns_missing_reason()
+    if reason:
+        pytest.skip(reason)
+
+
+@pytest.fixture
+def netlab(tmp_path):
+    require_netns()
+    reason = chronyd_missing_reason()
+    if reason:
+        pytest.skip(reason)
+    with NetLab(tmp_path, ["coord", "h1", "h2", "h3"], subnet="10.231.20") as lab:
+        yield lab
+
+
+def _record_run(lab: NetLab, name: str, min_samples: int = 200) -> None:
+    out = lab.operator("run", "start", "--name", name, "--at", "+1s")
+    assert out.returncode == 0, out.stdout + out.stderr
+    lab.wait_states(CLIENTS, "recording", timeout=20)
+
+    def enough() -> bool:
+        clients = lab.status().get("clients", {})
+        return all(min(run_counts(clients.get(c), _streams(c))) >= min_samples for c in CLIENTS)
+    wait_until(enough, 30, f"{min_samples} samples from every client in run {name}", poll=0.3)
+    out = lab.operator("run", "note", f"{name} recorded across three hosts")
+    assert out.returncode == 0, out.stdout + out.stderr
+    out = lab.operator("run", "stop", "--at", "+0.5s")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert out.stdout.count("closed clean") == len(CLIENTS), out.stdout
+
+
+def run_counts(client: dict | None, streams) -> list[int]:
+    """Samples written so far in the open run, per stream, from a client's status."""
+    run = ((client or {}).get("status") or {}).get("run") or {}
+    return [(run.get("counts") or {}).get(s, {}).get("count", 0) for s in streams]
+
+
+def _streams(cid: str) -> tuple[str, ...]:
+    from formats.catalog import DEFAULT_STREAMS
+
+    return DEFAULT_STREAMS[CLIENTS[cid][1]]
+
+
+def test_three_hosts_two_runs_collect_import_align(netlab):
+    lab = netlab
+    lab.start_chrony()
+    lab.start_server()
+    ntp = f"{lab.net.addr['coord']}:{NTP_PORT}"
+    for cid, (host, device, offset_ms) in CLIENTS.items():
+        lab.start_client(cid, host, device, "--ntp-server", ntp, "--probe-period", "1",
+                         "--simulate-clock-offset-ms", f"{offset_ms:g}")
+    lab.wait_states(CLIENTS, "idle", timeout=60)
+    st = lab.status()
+    for cid, (_, device, _) in CLIENTS.items():
+        assert st["clients"][cid]["device"] == device
+
+    for name in ("pour", "shake"):
+        _record_run(lab, name)
+
+    out = lab.operator("collect")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert out.stdout.count("copied") == 2 * 2 * len(CLIENTS), out.stdout
+
+    manifest = lab.manifest()
+    assert [r["name"] for r in manifest["runs"]] == ["pour", "shake"]
+    assert all(r["state"] == "stopped" for r in manifest["runs"])
+    session = load_session(lab.server_dir / SESSION)
+    assert sorted(session.runs) == [1, 2] and session.clients == sorted(CLIENTS)
+    assert not session.problems
+    for run_meta in manifest["runs"]:
+        run = session[run_meta["number"]]
+        assert sorted(run.alternates) == sorted(CLIENTS)  # the XML twin of every MCAP file was collected
+        for cid in CLIENTS:
+            _check_recording(run[cid], cid, run_meta, ntp)
+            _check_twin(run[cid], load(run.alternates[cid]))
+            _check_same_as_client(lab, cid, run.name)
+        _check_alignment(run, run_meta)
+
+
+def _check_recording(rec, cid: str, run_meta: dict, ntp_server: str) -> None:
+    _, device, offset_ms = CLIENTS[cid]
+    assert rec.device == device and rec.header.client_id == cid and rec.header.session_id == SESSION
+    assert rec.footer is not None and rec.footer.closed == "clean", f"{cid}: {rec.footer}"
+    assert rec.footer.dropped == 0 and rec.footer.parse_errors == 0
+    for name in _streams(cid):
+        s = rec.streams[name]
+        assert len(s) > 150 and rec.footer.streams[name].count == len(s)
+        assert np.all(np.diff(s.seq) == 1), f"{cid} {name}: gap in seq"
+        assert np.all(np.diff(s.t_ns) > 0), f"{cid} {name}: times not increasing"
+        assert run_meta["clients"][cid]["counts"][name]["count"] == len(s)
+    ntp = [r for r in rec.clock if r.kind == "ntp"]
+    assert {r.phase for r in ntp} == {"prepare", "stop"}, ntp
+    for r in ntp:
+        server = r.fields["server"]
+        assert server["ok"], f"{cid}: NTP query failed: {server}"
+        assert server["server"] == ntp_server
+        assert server["stratum"] == 8  # chronyd's "local stratum 8"
+        assert abs(server["offset_ns"]) < 50_000_000  # ntplib asks with the unskewed system clock
+        assert r.fields["kernel"]["available"]
+    offsets = [r for r in rec.clock if r.kind == "offset"]
+    assert {"prepare", "run", "stop"} <= {r.phase for r in offsets}
+    for r in offsets:
+        # the estimate undoes the simulated skew (offset = coordinator minus client clock)
+        assert abs(r.offset_ns + offset_ms * 1e6) <= r.error_ns + 1_000_000, r
+        assert 0 <= r.error_ns < 10_000_000, r
+
+
+def _check_twin(mcap_rec, xml_rec) -> None:
+    assert xml_rec.footer.closed == "clean"
+    for name, s in mcap_rec.streams.items():
+        x = xml_rec.streams[name]
+        assert np.array_equal(s.t_ns, x.t_ns) and np.array_equal(s.seq, x.seq)
+        assert np.array_equal(s.values, x.values), f"{name}: XML and MCAP values differ"
+
+
+def _check_same_as_client(lab: NetLab, cid: str, run_dir: str) -> None:
+    for sfx in ("xml", "mcap"):
+        collected = lab.server_dir / SESSION / run_dir / f"{cid}.{sfx}"
+        original = lab.client_dir(cid) / SESSION / run_dir / f"{cid}.{sfx}"
+        assert collected.read_bytes() == original.read_bytes(), f"{collected} differs from the client's file"
+
+
+def _check_alignment(run, run_meta: dict) -> None:
+    start, stop = run_meta["scheduled_start_ns"], run_meta["scheduled_stop_ns"]
+    firsts, lasts = {}, {}
+    for cid in CLIENTS:
+        rec = run[cid]
+        aligned = align_recording(rec)
+        offset_ms = CLIENTS[cid][2]
+        assert abs(aligned.clock_fit.offset_ns + offset_ms * 1e6) < 2_000_000, aligned.clock_fit
+        for name, s in aligned.streams.items():
+            raw0 = int(rec.streams[name].t_ns[0])
+            firsts[f"{cid} {name}"] = t0 = int(s.t_ns[0])
+            lasts[f"{cid} {name}"] = int(s.t_ns[-1])
+            assert abs((raw0 - t0) - offset_ms * 1e6) < 2_000_000  # the raw file is on the skewed clock
+    spread = max(firsts.values()) - min(firsts.values())
+    assert spread <= PERIOD_NS + SLACK_NS, f"aligned first samples {spread / 1e6:.1f} ms apart: {firsts}"
+    for what, t0 in firsts.items():
+        assert start - SLACK_NS <= t0 < start + PERIOD_NS + SLACK_NS, f"{what} starts {(t0 - start) / 1e6:+.1f} ms off"
+    for what, t1 in lasts.items():
+        assert stop - PERIOD_NS - SLACK_NS < t1 < stop + SLACK_NS, f"{what} ends {(t1 - stop) / 1e6:+.1f} ms off"
