@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import serial
 
 from formats.frames import Frame
 
@@ -225,7 +226,7 @@ class CyberGlove(Device):
     def _write(self, data: bytes) -> None:
         try:
             self._ser.write(data)
-        except Exception as exc:  # serial.SerialException, OSError
+        except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"cyberglove: write failed: {exc}") from exc
 
     def _read_until(self, done, cmd: bytes) -> bytes:
@@ -241,7 +242,7 @@ class CyberGlove(Device):
         try:
             waiting = self._ser.in_waiting
             return self._ser.read(waiting or 1)
-        except Exception as exc:  # serial.SerialException, OSError, TypeError on a closed fd
+        except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"cyberglove: port {self.port_url} went away: {exc}") from exc
 
     def _drain(self, quiet_s: float = 0.05) -> None:
@@ -321,7 +322,7 @@ class CyberGlove(Device):
         if ser is not None:
             try:
                 ser.close()
-            except Exception:
+            except (serial.SerialException, OSError):
                 pass
 
     def _read_internal(self, timeout: float) -> list[Frame]:

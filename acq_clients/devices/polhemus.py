@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
+import serial
 
 from formats.catalog import POLHEMUS_MAX_STATIONS
 from formats.frames import Frame
@@ -397,13 +398,13 @@ class Liberty(Device):
     def _write(self, data: bytes) -> None:
         try:
             self._ser.write(data)
-        except Exception as exc:  # serial.SerialException, OSError
+        except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"polhemus: write failed: {exc}") from exc
 
     def _read_some(self) -> bytes:
         try:
             return self._ser.read(self._ser.in_waiting or 1)
-        except Exception as exc:  # serial.SerialException, OSError, TypeError on a closed fd
+        except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"polhemus: port {self.port_url} went away: {exc}") from exc
 
     def _drain(self, quiet_s: float = 0.05) -> None:
@@ -497,7 +498,7 @@ class Liberty(Device):
         if ser is not None:
             try:
                 ser.close()
-            except Exception:
+            except (serial.SerialException, OSError):
                 pass
 
     def _read_internal(self, timeout: float) -> list[Frame]:
