@@ -206,6 +206,7 @@ class XmlReader(RecordingReader):
             self._file.close()
             raise
         self._skipped: tuple[int, int, str] | None = None
+        self._skips: list[tuple[int, str]] = []
         self._read = False
         self._cut = False
         self._state = _BODY
@@ -307,6 +308,7 @@ class XmlReader(RecordingReader):
             if pend.raw:
                 yield from self._decode(pend)
         self._flush_skipped()
+        self.problems.extend(text for _, text in sorted(self._skips))  # blocks are decoded out of line order
         if self._state is not _ENDED or self.footer is None:
             self._truncated(lineno)
 
@@ -410,7 +412,7 @@ class XmlReader(RecordingReader):
             return
         first, last, reason = self._skipped
         where = f"line {first}" if first == last else f"lines {first}-{last}"
-        self.problems.append(f"{self.path}: {where}: skipped ({reason})")
+        self._skips.append((first, f"{self.path}: {where}: skipped ({reason})"))
         self._skipped = None
 
     def _truncated(self, lineno: int) -> None:
