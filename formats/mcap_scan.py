@@ -111,7 +111,7 @@ def scan(buf, size: int) -> Scan:
             break
         op, n = R.read_prefix(buf, pos)
         end = pos + R.RECORD_PREFIX + n
-        if op in R.KNOWN_OPCODES and end > limit and not complete:
+        if end > limit and not complete and _plausible_partial(buf, pos, op, n, limit):
             what = _describe_partial(buf, pos, op, limit)
             sc.damage.append(Damage(pos, f"file ends inside {what}", truncated=True))
             break
@@ -120,6 +120,9 @@ def scan(buf, size: int) -> Scan:
                 raise R.RecordError(f"unknown opcode 0x{op:02x}")
             if end > limit:
                 raise R.RecordError(f"record length {n} runs past the end of the data")
+            if not _next_prefix_ok(buf, end, limit, complete) and not _exact(buf, pos, op, n, end):
+                # a garbage length; a record that checks out exactly is kept and the damage starts after it
+                raise R.RecordError(f"record length {n} does not lead to another record")
             last_chunk = _take(sc, buf, pos, op, end, last_chunk)
         except R.RecordError as exc:
             nxt = _resync(sc, buf, pos + 1, limit)
@@ -183,6 +186,36 @@ def _take(sc: Scan, buf, pos: int, op: int, end: int, last_chunk: ChunkEntry | N
     return None
 
 
+_MAX_SMALL_RECORD = 16 << 20  # only chunks (and attachments) get bigger
+
+
+def _next_prefix_ok(buf, end: int, limit: int, complete: bool) -> bool:
+    """Does a record (or the end of the data) follow at ``end``? Catches garbage lengths."""
+    if end == limit:
+        return True
+    if limit - end < R.RECORD_PREFIX:
+        return not complete
+    op, n = R.read_prefix(buf, end)
+    if op not in R.KNOWN_OPCODES:
+        return False
+    return end + R.RECORD_PREFIX + n <= limit or (not complete and _plausible_partial(buf, end, op, n, limit))
+
+
+def _plausible_partial(buf, pos: int, op: int, n: int, limit: int) -> bool:
+    """Could a record cut by the end of the file start at ``pos`` (rather than garbage)?"""
+    if op not in R.KNOWN_OPCODES:
+        return False
+    if op != R.OP_CHUNK:
+        return n <= _MAX_SMALL_RECORD
+    head_end = pos + R.RECORD_PREFIX + 28
+    if limit < head_end + 4:
+        return True  # too little left to tell
+    clen = int.from_bytes(bytes(buf[head_end : head_end + 4]), "little")
+    if limit < head_end + 4 + clen:
+        return clen <= 16
+    return bytes(buf[head_end + 4 : head_end + 4 + clen]).decode(errors="replace") in R.COMPRESSIONS
+
+
 def _describe_partial(buf, pos: int, op: int, limit: int) -> str:
     have = limit - pos
     if op == R.OP_CHUNK and have >= R.RECORD_PREFIX + 24:
@@ -199,9 +232,7 @@ def _plausible(buf, pos: int, limit: int) -> bool:
     end = pos + R.RECORD_PREFIX + n
     if op not in R.KNOWN_OPCODES or end > limit:
         return False
-    try:
-        _take(Scan(0), buf, pos, op, end, None)
-    except (R.RecordError, ValueError):
+    if not _exact(buf, pos, op, n, end):
         return False
     if end == limit:
         return True
@@ -209,6 +240,38 @@ def _plausible(buf, pos: int, limit: int) -> bool:
         return False
     op2, n2 = R.read_prefix(buf, end)
     return op2 in R.KNOWN_OPCODES and end + R.RECORD_PREFIX + n2 <= limit
+
+
+def _exact(buf, pos: int, op: int, n: int, end: int) -> bool:
+    """Strict check of a resync candidate: it parses and its fields fill the body exactly.
+
+    (Normal parsing tolerates trailing bytes, which the MCAP spec reserves for new fields;
+    a candidate found in garbage must fit exactly to be believed.)
+    """
+    start = pos + R.RECORD_PREFIX
+    try:
+        if op == R.OP_CHUNK:
+            head = R.parse_chunk_head(buf, start, end)
+            return head.compression in R.COMPRESSIONS and head.message_start_time <= head.message_end_time
+        if op == R.OP_DATA_END:
+            return n == 4
+        body = memoryview(buf)[start:end]
+        c = R.Cursor(body)
+        if op == R.OP_MESSAGE_INDEX:
+            c.u16()
+            c.bytes32()
+        elif op == R.OP_METADATA:
+            c.string()
+            c.str_map()
+        elif op == R.OP_SCHEMA:
+            c.u16(), c.string(), c.string(), c.bytes32()
+        elif op == R.OP_CHANNEL:
+            c.u16(), c.u16(), c.string(), c.string(), c.str_map()
+        else:
+            return False
+        return c.pos == n
+    except R.RecordError:
+        return False
 
 
 def _resync(sc: Scan, buf, start: int, limit: int) -> int | None:

@@ -517,6 +517,49 @@ def test_garbage_inserted_between_records(tmp_path, multi_chunk_file):
     assert any(f"damaged bytes {start}..{start + len(junk)}" in p for p in rec.problems), rec.problems
 
 
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_random_damage_keeps_every_intact_chunk(tmp_path, multi_chunk_file, data):
+    """Garbage written over or into any place: no crash, no wrong sample, every untouched chunk read."""
+    full, blocks = multi_chunk_file
+    raw = full.read_bytes()
+    chunks = _chunk_layout(full)
+    at = data.draw(st.integers(8, len(raw) - 1), label="offset")
+    junk = data.draw(st.binary(min_size=1, max_size=64), label="garbage")
+    insert = data.draw(st.booleans(), label="insert")
+    damaged = raw[:at] + junk + raw[at if insert else at + len(junk):]
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(damaged)
+    in_head = at < chunks[0][0]  # schemas, channels, header metadata
+    try:
+        rec = McapReader(path, strict=False).load()
+    except CorruptRecordingError:
+        assert in_head
+        return
+    if damaged != raw:  # the reader may not need the damaged bytes (an index), the validator notices
+        assert validate(path)
+    hit_end = at + (0 if insert else len(junk))
+    for b in blocks:
+        got = rec.streams.get(b.stream)
+        if got is None:
+            assert in_head
+            continue
+        # every sample returned is a true one
+        assert np.all((got.seq >= 0) & (got.seq < len(b)))
+        np.testing.assert_array_equal(got.values, b.values[got.seq])
+        np.testing.assert_array_equal(got.t_ns, b.t_ns[got.seq])
+        if in_head:
+            continue
+        pos = 0
+        for start, end, topic, n in chunks:
+            if topic != b.stream:
+                continue
+            untouched = end <= at or start >= hit_end if not insert else end <= at or start >= at
+            if untouched:
+                assert np.isin(np.arange(pos, pos + n), got.seq).all(), (start, end, at, insert)
+            pos += n
+
+
 def test_validate_reports_crc_and_statistics(tmp_path, multi_chunk_file):
     full, _ = multi_chunk_file
     assert validate(full) == []
