@@ -172,6 +172,15 @@ class AcqClient:
 
     # -- acquisition thread --------------------------------------------------
     def _acquire(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._acquire_loop()
+            except Exception as exc:  # a driver bug must not silently end acquisition
+                log.exception("%s: acquisition failed", self.id)
+                self._set_error(f"acquisition: {type(exc).__name__}: {exc}")
+                self._stop.wait(1.0)
+
+    def _acquire_loop(self) -> None:
         next_open = 0.0
         while not self._stop.is_set():
             dev = self.dev
@@ -211,6 +220,15 @@ class AcqClient:
 
     # -- writer thread ---------------------------------------------------------
     def _write_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._write_batches()
+            except Exception as exc:  # e.g. a frame that does not fit its stream: close the run, keep serving
+                log.exception("%s: writer failed", self.id)
+                with self._lock:
+                    self._finish_run("error", f"writer: {type(exc).__name__}: {exc}")
+
+    def _write_batches(self) -> None:
         grace = int(self.opt.stop_grace_s * 1e9)
         last_flush = time.monotonic()
         while not self._stop.is_set():

@@ -326,3 +326,39 @@ def test_ntp_status_from_a_real_chronyd_in_both_files(coord, start_client, tmp_p
             assert c.fields["server"]["ok"] and c.fields["server"]["stratum"] == 8
             assert abs(c.offset_ns) < 50_000_000  # one kernel clock on both sides
             assert "synchronised" in c.fields["kernel"]
+
+
+def test_driver_bug_closes_the_run_with_an_error_and_client_keeps_serving(coord, tmp_path, router_endpoint):
+    """A driver that emits a malformed frame (fault injected into the real CyberGlove driver)."""
+    from formats.frames import Frame
+
+    base = driver_class("cyberglove")
+
+    class BuggyGlove(base):
+        emitted = 0
+
+        def _read_internal(self, timeout):
+            frames = super()._read_internal(timeout)
+            BuggyGlove.emitted += len(frames)
+            if frames and BuggyGlove.emitted > 60:
+                frames[0] = Frame(frames[0].stream, frames[0].t_ns, frames[0].seq, frames[0].values[:5])
+            return frames
+
+    with open_simulator("cyberglove", rate_hz=RATE) as sim:
+        client = AcqClient(BuggyGlove(**sim.driver_config),
+                           ClientOptions("bug", str(tmp_path / "bug"), ZenohSettings(connect=[router_endpoint])))
+        stop_ev = threading.Event()
+        t = threading.Thread(target=client.serve, args=(stop_ev,))
+        t.start()
+        try:
+            assert coord.wait_for_clients(["bug"], 10)
+            coord.run_start(at_s=0.1)
+            assert coord.registry.wait(lambda c: c["bug"].status["state"] == P.ERROR, 10)
+            st = coord.registry.get("bug").status
+            assert st["last_run"]["closed"] == "error" and "writer: ValueError" in st["error"]
+            assert coord.call("bug", "ping")["id"] == "bug"
+        finally:
+            stop_ev.set()
+            t.join(15)
+    rec = load(tmp_path / "bug" / "s1" / "run-001" / "bug.mcap")
+    assert rec.footer.closed == "error" and "writer: ValueError" in rec.footer.reason
