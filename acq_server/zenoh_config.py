@@ -146,6 +146,8 @@ class ZenohSettings:
             value = getattr(args, opt, None)
             if value is not None:
                 setattr(self, attr, value)
+        if getattr(args, "mtls", None):
+            self.tls_mtls = True
         pw_file = getattr(args, "password_file", None)
         if pw_file:
             try:
@@ -189,7 +191,12 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, server: bool = False) -> 
         g.add_argument("--tls-cert", metavar="PEM", help="TLS certificate chain of the coordinator")
         g.add_argument("--tls-key", metavar="PEM", help="TLS private key of the coordinator")
         g.add_argument("--dictionary", metavar="FILE", help="user:password lines accepted by the coordinator")
-    g.add_argument("--tls-ca", metavar="PEM", help="CA certificate that signed the coordinator's TLS certificate")
+        g.add_argument("--tls-ca", metavar="PEM", help="CA that signed the clients' certificates (with --mtls)")
+    else:
+        g.add_argument("--tls-ca", metavar="PEM", help="CA certificate that signed the coordinator's TLS certificate")
+        g.add_argument("--tls-cert", metavar="PEM", help="this side's TLS certificate (with --mtls)")
+        g.add_argument("--tls-key", metavar="PEM", help="this side's TLS private key (with --mtls)")
+    g.add_argument("--mtls", action="store_true", default=None, help="mutual TLS: both sides show a certificate")
     g.add_argument("--user", help="user name for user/password authentication")
     g.add_argument("--password-file", metavar="FILE",
                    help="file holding the password (or set HANDLE_PASSWORD)")

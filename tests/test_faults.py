@@ -158,6 +158,15 @@ def _certs(tmp_path):
     open(paths["cert"], "wb").write(cert.public_bytes(serialization.Encoding.PEM))
     open(paths["key"], "wb").write(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                                                      serialization.NoEncryption()))
+    ckey = ec.generate_private_key(ec.SECP256R1())
+    ccert = (x509.CertificateBuilder().subject_name(name("operator")).issuer_name(ca.subject)
+             .public_key(ckey.public_key()).serial_number(x509.random_serial_number())
+             .not_valid_before(now - datetime.timedelta(hours=1)).not_valid_after(now + datetime.timedelta(days=1))
+             .sign(ca_key, hashes.SHA256()))
+    paths["client_cert"], paths["client_key"] = str(tmp_path / "client_cert.pem"), str(tmp_path / "client_key.pem")
+    open(paths["client_cert"], "wb").write(ccert.public_bytes(serialization.Encoding.PEM))
+    open(paths["client_key"], "wb").write(ckey.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                             serialization.NoEncryption()))
     other_key = ec.generate_private_key(ec.SECP256R1())
     other = (x509.CertificateBuilder().subject_name(name("other CA")).issuer_name(name("other CA"))
              .public_key(other_key.public_key()).serial_number(x509.random_serial_number())
@@ -262,3 +271,14 @@ def test_restarted_with_another_session_says_how_to_stop_the_run(lab):
     wait_until(lambda: _client(lab, "left").get("state") == "recording", 20, "left seen recording")
     assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
     assert load(_run_file(lab, "left", "xml")).footer.closed == "clean"
+
+
+def test_mutual_tls_needs_a_client_certificate(lab, tmp_path):
+    certs = _certs(tmp_path)
+    lab.endpoint = endpoint(proto="tls")
+    lab.start_server("--tls-cert", certs["cert"], "--tls-key", certs["key"], "--tls-ca", certs["ca"], "--mtls")
+    mine = ["--tls-ca", certs["ca"], "--tls-cert", certs["client_cert"], "--tls-key", certs["client_key"], "--mtls"]
+    code, out, err = handle("status", "--connect", lab.endpoint, "--timeout", "5", *mine)
+    assert code == 0, err
+    code, _, err = handle("status", "--connect", lab.endpoint, "--timeout", "3", "--tls-ca", certs["ca"])
+    assert code == 1 and "cannot reach the coordinator" in err
