@@ -55,7 +55,7 @@ class Coordinator:
         self.clock = clock
         self.timeout = command_timeout
         self.session = Session.open(data_dir, session)
-        self.registry = Registry(self.keys, on_status=self._on_status, clock=clock)
+        self.registry = Registry(self.keys, on_status=self._on_status, on_presence=self._on_presence, clock=clock)
         self.z = None
         self._op_lock = threading.RLock()  # one operator action at a time
         self._doc_lock = threading.RLock()  # the manifest
@@ -158,6 +158,16 @@ class Coordinator:
                 changed |= self._adopt(cid, run)
             if changed:
                 self._save()
+
+    def _on_presence(self, cid: str, alive: bool) -> None:
+        """Connections and losses of a run's clients go into the run's record."""
+        with self._doc_lock:
+            run = self.session.current_run()
+            if run is None or cid not in run["clients"]:
+                return
+            run["clients"][cid].setdefault("events", []).append(
+                {"t_ns": self.clock(), "event": "connected" if alive else "lost"})
+            self._save()
 
     def _adopt(self, cid: str, run: dict[str, Any]) -> bool:
         """A client records a run this coordinator did not start (it was restarted): take it over."""

@@ -47,6 +47,7 @@ class Registry:
     """Thread-safe table of clients; ``wait(pred)`` blocks until a condition on it holds."""
 
     def __init__(self, keys: P.Keys, *, on_status: Callable[[str, dict], None] | None = None,
+                 on_presence: Callable[[str, bool], None] | None = None,
                  clock: Callable[[], int] = time.time_ns) -> None:
         self.keys = keys
         self.clock = clock
@@ -54,6 +55,7 @@ class Registry:
         self.rejected = 0
         self._cond = threading.Condition()
         self._on_status = on_status
+        self._on_presence = on_presence
 
     # -- zenoh callbacks -----------------------------------------------------------
     def on_liveliness(self, sample) -> None:
@@ -79,6 +81,8 @@ class Registry:
                 e.alive, e.lost_ns = False, self.clock()
                 log.warning("client %s lost", cid)
             self._cond.notify_all()
+        if self._on_presence is not None:
+            self._on_presence(cid, sample.kind == zenoh.SampleKind.PUT)
 
     def on_status(self, sample) -> None:
         key = str(sample.key_expr)

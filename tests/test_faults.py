@@ -58,6 +58,8 @@ def test_client_killed_mid_run_is_lost_files_import_and_it_rejoins(lab):
     assert "right" in out and "closed clean" in out
     run = json.load(open(os.path.join(lab.server_dir, "s1", "session.json")))["runs"][0]
     assert run["clients"]["left"]["alive"] is False and "client lost" in run["clients"]["left"]["error"]
+    assert [e["event"] for e in run["clients"]["left"]["events"]] == ["lost"]
+    assert "events" not in run["clients"]["right"]
     for sfx in ("xml", "mcap"):
         rec = load(_run_file(lab, "left", sfx), strict=False)
         t = rec.streams[STREAM].t_ns
