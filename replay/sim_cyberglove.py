@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import select
 import struct
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -84,6 +85,8 @@ class CyberGloveSimulator(SerialSimulator):
         self.sent_t: list[float] = []  # simulated time of each record (with keep_send_times)
         self.commands: list[bytes] = []  # every command received, for inspection
         self._buf = b""
+        self._injected = b""
+        self._inject_lock = threading.Lock()
         self._poll_t0 = time.monotonic()
 
     @classmethod
@@ -112,6 +115,11 @@ class CyberGloveSimulator(SerialSimulator):
     def send(self, data: bytes) -> None:
         write_patiently(self.link, data)
 
+    def inject(self, data: bytes) -> None:
+        """Send ``data`` raw just before the next streamed record (line noise, for tests)."""
+        with self._inject_lock:
+            self._injected += data
+
     @property
     def stream_name(self) -> str:
         return "cyberglove/joints" if self.n_sensors == 22 else "cyberglove/joints18"
@@ -133,7 +141,9 @@ class CyberGloveSimulator(SerialSimulator):
         return out + b"\x00"
 
     def next_record(self, t_s: float) -> bytes:
-        return self.record(b"S", t_s)
+        with self._inject_lock:
+            junk, self._injected = self._injected, b""
+        return junk + self.record(b"S", t_s)
 
     # -- commands ---------------------------------------------------------------
     def on_bytes(self, data: bytes) -> None:

@@ -10,6 +10,7 @@ converted to inches under ``U0`` (the tracker's default, as on the device).
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable
 from typing import Any, Sequence
@@ -68,6 +69,8 @@ class LibertySimulator(SerialSimulator):
         self.sent_t: list[float] = []
         self.commands: list[bytes] = []
         self._buf = b""
+        self._injected = b""
+        self._inject_lock = threading.Lock()
         self._defaults()
 
     def _defaults(self) -> None:
@@ -105,6 +108,11 @@ class LibertySimulator(SerialSimulator):
 
     def send(self, data: bytes) -> None:
         write_patiently(self.link, data)
+
+    def inject(self, data: bytes) -> None:
+        """Send ``data`` raw just before the next streamed record (line noise, for tests)."""
+        with self._inject_lock:
+            self._injected += data
 
     # -- records ----------------------------------------------------------------
     def frame_bytes(self, t_s: float, command: int) -> bytes:
@@ -163,7 +171,9 @@ class LibertySimulator(SerialSimulator):
         return "".join(lines).encode("ascii")
 
     def next_record(self, t_s: float) -> bytes:
-        return self.frame_bytes(t_s, ord("C"))
+        with self._inject_lock:
+            junk, self._injected = self._injected, b""
+        return junk + self.frame_bytes(t_s, ord("C"))
 
     # -- replies -------------------------------------------------------------------
     def _reply(self, command: int, text: str, error: int = NO_ERROR) -> None:

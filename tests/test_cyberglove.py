@@ -391,3 +391,22 @@ def test_corrupted_header_loses_only_that_record(rows, which, header):
     got = decode_all(parser, b"".join(recs))
     assert got == rows[:which] + rows[which + 1 :]
     assert parser.errors == 1
+
+
+@pytest.mark.parametrize("junk", [b"\x00noise\x00", b"noise without nul", b"S\x05\x06\x00", b"\xff" * 200 + b"\x00"])
+def test_line_noise_mid_stream_is_counted_and_nothing_valid_is_lost(sims, devices, junk):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"])
+    dev.open()
+    dev.start()
+    collect(dev, "cyberglove/joints", 5)
+    sim.inject(junk)
+    deadline = time.monotonic() + 5
+    frames = []
+    while dev.stats.parse_errors == 0 and time.monotonic() < deadline:
+        frames += dev.read(0.1)
+    frames += collect(dev, "cyberglove/joints", 10)
+    assert dev.stats.parse_errors >= 1 and dev.state == DeviceState.STREAMING
+    # the glove numbers nothing: a lost record would shift the driver's count against the values
+    last = [f for f in frames if f.stream == "cyberglove/joints"][-1]
+    np.testing.assert_array_equal(last.values, expected(sim, "cyberglove/joints", last.seq + 1)[-1])

@@ -231,6 +231,26 @@ def test_frames_read_together_are_back_dated_one_period_apart(sims, devices):
     assert (np.diff(t) == int(1e9 / 240)).all()
 
 
+@pytest.mark.parametrize("binary,junk", [(True, b"\x00\x01noise"), (True, b"LY\x01C \x00\xff\xff"),
+                                         (False, b"garbage line\r\n"), (False, b"01  1.0 2.0")])
+def test_line_noise_mid_stream_is_counted_and_nothing_valid_is_lost(sims, devices, binary, junk):
+    sim = sims(stations=(1, 2))
+    dev = devices(port=sim.driver_config["port"], binary=binary)
+    dev.open()
+    dev.start()
+    collect(dev, 5)
+    sim.inject(junk)
+    deadline = time.monotonic() + 5
+    while dev.stats.parse_errors == 0 and time.monotonic() < deadline:
+        dev.read(0.1)
+    poses, counters = collect(dev, 10)
+    assert dev.stats.parse_errors >= 1 and dev.state == DeviceState.STREAMING
+    assert dev.stats.dropped == 0  # the frame count shows no frame was lost
+    got = np.stack([f.values for f in poses])[:, :2]
+    want = source_poses(sim, counters, np.array([0, 1]))[:, :2]
+    np.testing.assert_allclose(got, want, atol=0 if binary else 1e-3)
+
+
 # -- error replies -----------------------------------------------------------------
 def test_unplugged_station_is_refused(sims, devices):
     sim = sims(stations=(1,))
