@@ -194,6 +194,33 @@ def test_frame_by_frame_writes_match_blocks(tmp_path, name):
     assert rec.footer.streams[name].count == 120
 
 
+def test_empty_recording(tmp_path):
+    path = tmp_path / "empty.mcap"
+    with McapWriter(path, header_for(["rubik/taxels", "rubik/accel"])):
+        pass
+    assert validate(path) == []
+    rec = McapReader(path).load()
+    assert {k: v.values.shape for k, v in rec.streams.items()} == {"rubik/taxels": (0, 6, 9), "rubik/accel": (0, 6, 3)}
+    assert rec.footer.closed == "clean" and rec.problems == []
+    assert mcap_summary(path).statistics.message_count == 0
+
+
+def test_flush_makes_samples_readable_while_open(tmp_path):
+    path = tmp_path / "open.mcap"
+    block = synth("sensing_can/accel", 250)
+    w = McapWriter(path, header_for(["sensing_can/accel"]), flush_interval_s=60.0)
+    try:
+        w.write_block(block)
+        w.flush()
+        rec = McapReader(path, strict=False).load()  # a file still being written reads like a cut one
+        assert_same(rec.streams["sensing_can/accel"], block)
+        assert rec.footer is None and any("truncated" in p for p in rec.problems)
+    finally:
+        w.close()
+    assert not w._flusher.is_alive()
+    assert validate(path) == []
+
+
 def test_bad_input_to_writer(tmp_path):
     spec = STREAMS["cyberglove/joints"]
     values = np.ones((1, *spec.shape), spec.dtype)
