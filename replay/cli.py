@@ -10,6 +10,7 @@ the bus of the CAN devices.
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import sys
 from typing import Any
@@ -39,6 +40,9 @@ def register(subparsers) -> None:
     where.add_argument("--port", metavar="URL", help="serve on this serial port or pyserial URL instead")
     p.add_argument("--can-interface", help="python-can interface for CAN devices (virtual, socketcan, ...)")
     p.add_argument("--can-channel", help="python-can channel for CAN devices (vcan0, can0, ...)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="simulator option, e.g. sensors=18 (cyberglove) or stations=[1,2] (polhemus); "
+                        "VALUE parsed as JSON when it can be")
     p.add_argument("--seconds", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
     p.set_defaults(func=run_simulate)
 
@@ -59,6 +63,14 @@ def simulator_options(args: argparse.Namespace) -> dict[str, Any]:
         opts["channel"] = args.can_channel
     if args.rate is not None and not args.rate > 0:
         raise SimulateError(f"--rate must be positive, not {args.rate}")
+    for item in args.option:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SimulateError(f"--option needs KEY=VALUE, got {item!r}")
+        try:
+            opts[key] = json.loads(value)
+        except json.JSONDecodeError:
+            opts[key] = value
     return opts
 
 
@@ -86,7 +98,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     opts = simulator_options(args)
     try:
         sim = open_simulator(args.device, **opts)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, TypeError) as exc:  # TypeError: an option the simulator does not take
         raise SimulateError(f"cannot start the {args.device} simulator: {exc}") from exc
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}

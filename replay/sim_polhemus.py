@@ -100,7 +100,11 @@ class LibertySimulator(SerialSimulator):
             link = SerialLink(pty=pty)
         else:
             link = SerialLink(url=url, baudrate=115200)
-        return cls(link, rate_hz=rate_hz or 240.0, source=source, keep_send_times=keep_send_times, **options)
+        try:
+            return cls(link, rate_hz=rate_hz or 240.0, source=source, keep_send_times=keep_send_times, **options)
+        except Exception:
+            link.close()
+            raise
 
     @property
     def driver_config(self) -> dict[str, Any]:

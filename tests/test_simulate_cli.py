@@ -93,6 +93,14 @@ def test_simulate_serves_a_pty_until_ctrl_c(simulate, device, driver, rate):
     assert "simulator stopped after" in sim.proc.stdout.read()
 
 
+def test_simulator_options_pass_through(simulate):
+    sim = simulate("polhemus", "--option", "stations=[2,5]")
+    port = sim.wait_for(r"--port (\S+)").group(1)
+    with Liberty(port=port) as dev:
+        assert dev.active == (2, 5)
+    assert sim.interrupt() == 0
+
+
 def test_simulate_on_a_url(simulate):
     with socket.create_server(("127.0.0.1", 0)) as server:
         server.settimeout(20)
@@ -123,6 +131,10 @@ def test_wrong_link_options_are_clear_errors(capsys):
     assert "polhemus is a serial device" in capsys.readouterr().err
     assert main(["simulate", "polhemus", "--rate", "-3"]) == 1
     assert "--rate must be positive" in capsys.readouterr().err
+    assert main(["simulate", "cyberglove", "--option", "wings=2", "--seconds", "0"]) == 1
+    assert "cannot start the cyberglove simulator" in capsys.readouterr().err
+    assert main(["simulate", "cyberglove", "--option", "novalue"]) == 1
+    assert "KEY=VALUE" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["simulate", "nosuchdevice"])
 
