@@ -82,7 +82,7 @@ class McapReader(RecordingReader):
         self._mm = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
         self._scan = sc = scan(self._mm, size)
         if sc.footer is None and sc.truncated is None and (not sc.damage or sc.damage[-1].end is not None):
-            sc.damage.append(Damage(size, "file ends after a complete record but has no summary or footer", True))
+            sc.damage.append(Damage(size, "file ends after a complete record", True))
         if sc.damage and not sc.channels and not sc.metadata:  # nothing readable at all
             d = sc.damage[0]
             error = TruncatedRecordingError if d.truncated else CorruptRecordingError

@@ -20,11 +20,13 @@ a killed process leaves every older sample in complete chunks.
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import struct
 import threading
 import time
+import weakref
 import zlib
 from dataclasses import dataclass, field
 
@@ -186,6 +188,7 @@ class McapWriter(RecordingWriter):
         self._start()
         self._flusher = threading.Thread(target=self._flush_loop, name=f"mcap-flush {self.path}", daemon=True)
         self._flusher.start()
+        _OPEN.add(self)
 
     # -- setup --------------------------------------------------------------
     def _register(self, header: Header) -> dict[str, _Channel]:
@@ -314,6 +317,7 @@ class McapWriter(RecordingWriter):
             self._sync()
 
     def _finish(self, footer: Footer) -> None:
+        _OPEN.discard(self)
         with self._lock:
             self._wake.notify()
         self._flusher.join()
@@ -426,6 +430,19 @@ class McapWriter(RecordingWriter):
             message_end_time=self._t_max or 0,
             channel_message_counts=counts,
         )
+
+
+_OPEN: "weakref.WeakSet[McapWriter]" = weakref.WeakSet()
+
+
+@atexit.register
+def _flush_open_writers() -> None:
+    """A writer left open at interpreter exit: its buffered chunks still reach the file."""
+    for w in list(_OPEN):
+        try:
+            w.flush()
+        except FormatError:
+            pass
 
 
 def _channel_metadata(lay: CdrLayout) -> dict[str, str]:

@@ -662,6 +662,23 @@ def _kill(proc) -> None:
         pipe.close()
 
 
+def test_writer_left_open_at_exit_still_writes_its_samples(tmp_path):
+    path = tmp_path / "left-open.mcap"
+    code = textwrap.dedent(
+        """
+        import sys
+        from tests.test_mcap_format import synth, header_for
+        from formats.mcap_io import McapWriter
+        w = McapWriter(sys.argv[1], header_for(["rubik/accel"]), flush_interval_s=60)
+        w.write_block(synth("rubik/accel", 77))
+        """
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    subprocess.run([sys.executable, "-c", code, str(path)], check=True, env=env, cwd=REPO, timeout=60)
+    rec = McapReader(path, strict=False).load()
+    assert_same(rec.streams["rubik/accel"], synth("rubik/accel", 77))
+
+
 def test_sigkill_while_writing_keeps_samples_older_than_a_second(tmp_path):
     path = tmp_path / "killed.mcap"
     proc = _start_writer(path, 60.0)
