@@ -3,10 +3,14 @@
 Like the cube, it streams as soon as it runs (there are no commands): every
 period it sends the frames of one cube sample (18 with the packaged DBC),
 encoded from the same DBC the driver decodes with, on an absolute schedule
-(sample ``k`` is due ``k / rate_hz`` seconds after start, so per-tick overhead
-never accumulates into drift); a sample the thread is too late for is skipped,
-never sent back to back with the next one. Values come from ``source`` a block at a time;
-sample ``k`` has source time ``k / rate_hz``.
+(sample ``k`` is due ``schedule(k)`` seconds after start, ``k / rate_hz`` by
+default, so per-tick overhead never accumulates into drift). A sample the
+thread is too late for is skipped, so that, as on the cube, the bursts of two
+samples are always separated by more than half a period of silence. Values
+come from ``source`` a block at a time, for the samples' scheduled times. ``schedule(k)`` returns ``None`` when there is
+nothing more to send (a replayed recording); ``anchor`` (a
+``time.monotonic()`` value set before :meth:`start`) is the instant schedule
+times count from, so several simulators keep their relative timing.
 
 Use ``interface="virtual"`` (default, a fresh channel name) in tests, or
 ``interface="socketcan", channel="vcan0"`` on a vcan bus::
@@ -21,6 +25,7 @@ import math
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -31,6 +36,10 @@ BLOCK_S = 0.1  # source values are computed for this much time at once
 # A sample more than this many periods late is skipped: sending it would put two
 # samples back to back, which the cube never does (its samples are periodic bursts).
 LATE_PERIODS = 0.25
+# Nor does a burst start sooner than this many periods (or scheduled spacings,
+# if shorter) after the previous one ended (a starved thread can stretch a
+# burst): receivers may rely on the silence between samples.
+MIN_IDLE_PERIODS = 0.6
 
 
 class RubikSimulator:
@@ -55,6 +64,7 @@ class RubikSimulator:
         source: Any,
         layout: CubeLayout,
         keep_send_times: bool = False,
+        schedule: Callable[[int], float | None] | None = None,
     ) -> None:
         self.bus = bus
         self.driver_config = driver_config
@@ -68,6 +78,8 @@ class RubikSimulator:
         self.sent_ns: list[int] = []
         self.sent_index: list[int] = []
         self.samples_skipped = 0
+        self.schedule = schedule or self._fixed_rate
+        self.anchor: float | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._block_n = max(1, math.ceil(self.rate_hz * BLOCK_S))
@@ -81,6 +93,7 @@ class RubikSimulator:
         interface: str = "virtual",
         channel: Any = None,
         keep_send_times: bool = False,
+        schedule: Callable[[int], float | None] | None = None,
         bitrate: int = DEFAULT_BITRATE,
         dbc: str | None = None,
         **bus_kwargs: Any,
@@ -105,6 +118,7 @@ class RubikSimulator:
             source=source if source is not None else SignalSource("rubik"),
             layout=layout,
             keep_send_times=keep_send_times,
+            schedule=schedule,
         )
 
     # -- running ------------------------------------------------------------
@@ -128,40 +142,56 @@ class RubikSimulator:
         self.stop()
 
     def run(self) -> None:
-        """Send samples at ``rate_hz`` until stopped."""
-        t0 = time.monotonic()
-        k = 0
-        block_start, block = 0, self._frames(0)
+        """Send samples on schedule until stopped or the schedule ends."""
+        t0 = self.anchor if self.anchor is not None else time.monotonic()
+        period = 1.0 / self.rate_hz
+        k, last_end, last_t = 0, -math.inf, -math.inf
+        block_start, times, block = 0, [], []
         while not self._stop.is_set():
-            lag = time.monotonic() - (t0 + k / self.rate_hz)
+            if k >= block_start + len(block):
+                # blocks are contiguous: every sample is taken from the source, sent or not
+                block_start += len(block)
+                times, block = self._frames(block_start)
+                if not block:
+                    break  # the schedule is finished
+                continue  # computing took time: look at the clock again
+            t_k = times[k - block_start]
+            lag = time.monotonic() - (t0 + t_k)
             if lag < 0:
-                if self._stop.wait(-lag):
+                if self._stop.wait(min(-lag, 0.5)):
                     break
                 continue
-            if not block_start <= k < block_start + self._block_n:
-                block_start = k - k % self._block_n
-                block = self._frames(block_start)
-                continue  # computing took time: look at the clock again
-            if lag > LATE_PERIODS / self.rate_hz:  # like the cube: a sample missed now is never sent
-                skip_to = math.ceil((time.monotonic() - t0) * self.rate_hz)
-                self.samples_skipped += skip_to - k
-                k = skip_to
-                continue
-            self._send(k, block[k - block_start])
+            idle = time.monotonic() - last_end
+            if lag > LATE_PERIODS * period or idle < MIN_IDLE_PERIODS * min(t_k - last_t, period):
+                self.samples_skipped += 1  # like the cube: a sample missed now is never sent
+            else:
+                self._send(k, block[k - block_start])
+                last_end, last_t = time.monotonic(), t_k
             k += 1
 
-    def _frames(self, start: int) -> list[list[Any]]:
-        """CAN messages of samples ``start .. start + block`` (source called once per stream)."""
+    def _frames(self, start: int) -> tuple[list[float], list[list[Any]]]:
+        """Times and CAN messages of the samples of the block at ``start`` (the source is called once per stream)."""
         import can
 
-        t_s = np.arange(start, start + self._block_n, dtype=np.float64) / self.rate_hz
+        times = []
+        for k in range(start, start + self._block_n):
+            t = self.schedule(k)
+            if t is None:
+                break
+            times.append(float(t))
+        if not times:
+            return [], []
+        t_s = np.array(times)
         values = {spec.name: self.source.block(spec.name, t_s) for spec in self.layout.specs}
-        samples = self.layout.join(values)
-        return [
+        frames = [
             [can.Message(arbitration_id=m.frame_id, is_extended_id=m.is_extended, data=data)
              for m, data in self.layout.encode(sample)]
-            for sample in samples
+            for sample in self.layout.join(values)
         ]
+        return times, frames
+
+    def _fixed_rate(self, k: int) -> float:
+        return k / self.rate_hz
 
     def _send(self, k: int, messages: list[Any]) -> None:
         import can

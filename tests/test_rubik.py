@@ -77,7 +77,9 @@ def check_end_to_end(sim: RubikSimulator, cube: RubikCube, source: SpySource, fr
     np.testing.assert_allclose(t_s, k_of / sim.rate_hz)  # sample k is due at k / rate
     index = {v.tobytes(): k for k, v in zip(k_of.tolist(), sent_tax)}
     acc_of = dict(zip(k_of.tolist(), sent_acc))
-    ks = [index[f.values.tobytes()] for f in taxels]  # KeyError: a value that was never sent (or mixed)
+    for f in taxels:
+        assert f.values.tobytes() in index, _explain_unsent(f, k_of, sent_tax)
+    ks = [index[f.values.tobytes()] for f in taxels]
     assert ks == sorted(set(ks)) and set(ks) <= set(sim.sent_index)
     for k, f in zip(ks, accel):
         np.testing.assert_array_equal(f.values, acc_of[k])
@@ -94,6 +96,18 @@ def check_end_to_end(sim: RubikSimulator, cube: RubikCube, source: SpySource, fr
     assert rate == pytest.approx(sim.rate_hz, rel=0.1)
     idx, sent = np.array(sim.sent_index), np.array(sim.sent_ns)
     assert (idx[-1] - idx[0]) / ((sent[-1] - sent[0]) / 1e9) == pytest.approx(sim.rate_hz, rel=0.1)
+
+
+def _explain_unsent(frame, k_of: np.ndarray, sent_tax: np.ndarray) -> str:
+    """Which sent samples the taxel frames of a never-sent (mixed) sample came from."""
+    flat = sent_tax.reshape(len(sent_tax), -1)
+    parts = []
+    for msg in LAYOUT.messages:
+        pos = msg.positions[msg.positions < flat.shape[1]]
+        if len(pos):
+            hits = np.flatnonzero((flat[:, pos] == frame.values.reshape(-1)[pos]).all(axis=1))
+            parts.append(f"{msg.name}: k={k_of[hits].tolist()[:3]}")
+    return f"received sample seq={frame.seq} was never sent; its frames match " + ", ".join(parts)
 
 
 def channel() -> str:
@@ -484,3 +498,29 @@ def test_simulator_skips_samples_it_is_too_late_for():
     # the skipped samples left no trace on the bus: no incomplete cycle, no mixed sample
     assert cube.incomplete == 0
     check_end_to_end(sim, cube, source, frames)
+
+
+def test_simulator_follows_a_schedule_and_stops_at_its_end():
+    times = [0.0, 0.02, 0.03, 0.07, 0.08]  # irregular, as in a recording
+    source = SpySource()
+    # nominal 10 Hz: a sample may be sent up to 25 ms late before it is skipped
+    sim = RubikSimulator.open(rate_hz=10, source=source, channel=channel(), keep_send_times=True,
+                              schedule=lambda k: times[k] if k < len(times) else None)
+    cube = RubikCube(**sim.driver_config, cycle_gap_s=0.005)
+    try:
+        cube.open()
+        cube.start()
+        sim.anchor = time.monotonic() + 0.05
+        sim.start()
+        frames = read_until(cube, len(times), timeout_s=30)
+        sim._thread.join(timeout=30)
+        assert not sim._thread.is_alive()  # finished with the schedule
+    finally:
+        sim.stop()
+        cube.close()
+    t_s, _ = source.sent("rubik/taxels")
+    assert t_s.tolist() == times and sim.records_sent == len(times) and sim.sent_index == list(range(len(times)))
+    taxels = [f for f in frames if f.stream == "rubik/taxels"]
+    assert [f.seq for f in taxels] == list(range(len(times)))
+    sent = (np.array(sim.sent_ns) - sim.sent_ns[0]) / 1e9
+    np.testing.assert_allclose(sent, times, atol=0.03)  # at the scheduled instants, not at 10 Hz
