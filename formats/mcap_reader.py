@@ -39,6 +39,28 @@ _local = threading.local()
 _AHEAD = 4  # chunks decompressed ahead of the one being decoded
 
 
+def _empty(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """``np.empty`` without transparent huge pages.
+
+    numpy asks the kernel for huge pages for big arrays; where the kernel has to
+    compact memory to find them (THP ``defrag=madvise``), the first such array
+    of a process costs more than all the page faults it saves (measured: 0.2 s
+    for 100 MB, against 0.04 s with normal pages).
+    """
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # numpy < 2
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            return np.empty(shape, dtype)
+    previous = _set_madvise_hugepage(False)
+    try:
+        return np.empty(shape, dtype)
+    finally:
+        _set_madvise_hugepage(previous)
+
+
 class ChunkError(ValueError):
     """A chunk whose content cannot be decoded."""
 
@@ -212,7 +234,10 @@ class McapReader(RecordingReader):
         out = {}
         for cid, st in self._streams.items():
             n = stats.channel_message_counts.get(cid, 0)
-            out[st.name] = StreamData(st.name, np.empty(n, np.int64), np.empty(n, np.int64), st.layout.stream.empty(n))
+            spec = st.layout.stream
+            out[st.name] = StreamData(
+                st.name, _empty((n,), np.int64), _empty((n,), np.int64), _empty((n, *spec.shape), spec.dtype)
+            )
         filled = dict.fromkeys(out, 0)
         for st, rec in self._records():
             data, i, n = out[st.name], filled[st.name], len(rec)
