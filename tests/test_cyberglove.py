@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from acq_clients.devices import DeviceReplyError, DeviceState, DeviceTimeout
 from acq_clients.devices.cyberglove import (
     CyberGlove,
+    GloveConfigError,
     GloveParser,
     counters_rate,
     decode_timestamps,
@@ -218,6 +219,13 @@ def test_ascii_rate_command(sims):
         port.write(b"t 2560 1\r")
         assert port.read_until(b"\x00") == b"t 2560 1\r\x00"
     assert sim.rate_hz == pytest.approx(45.0)
+
+
+def test_bad_options_are_refused_before_opening():
+    with pytest.raises(GloveConfigError, match="mode"):
+        CyberGlove(port="loop://", mode="burst")
+    with pytest.raises(GloveConfigError, match="rate must be positive"):
+        CyberGlove(port="loop://", rate_hz=0)
 
 
 def test_rate_counter_mapping():

@@ -20,11 +20,13 @@ from acq_clients.devices.polhemus import (
     AsciiParser,
     BinaryParser,
     Liberty,
+    LibertyConfigError,
     euler_to_quat,
     normalise_output,
     quat_to_euler,
     record_dtype,
 )
+from formats.errors import HandleError
 from replay.pty import PtyLink
 from replay.sim_polhemus import LibertySimulator
 
@@ -291,8 +293,11 @@ def test_bad_options_are_refused_before_opening():
         Liberty(port="loop://", output=(2, 6))
     with pytest.raises(ValueError, match="position item"):
         Liberty(port="loop://", output=(7, 9))
-    with pytest.raises(ValueError, match="units"):
+    with pytest.raises(LibertyConfigError, match="units"):
         Liberty(port="loop://", units="mm")
+    with pytest.raises(LibertyConfigError, match="stations"):
+        Liberty(port="loop://", stations=(0, 9))
+    assert issubclass(LibertyConfigError, HandleError)
 
 
 def test_silent_port_times_out():

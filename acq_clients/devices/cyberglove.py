@@ -24,7 +24,7 @@ import serial
 from formats.frames import Frame
 
 from .base import Device, DeviceState, open_serial
-from .errors import DeviceDisconnected, DeviceOpenError, DeviceReplyError, DeviceTimeout
+from .errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceReplyError, DeviceTimeout
 
 BAUDRATE = 115200
 CTRL_C = b"\x03"
@@ -40,6 +40,10 @@ ERRORS: dict[bytes, str] = {
     b"g": "glove not plugged in (eg)",
     b"s": "sampling too fast for the sensor count (es)",
 }
+
+
+class GloveConfigError(DeviceError, ValueError):
+    """Driver options the glove cannot be set to."""
 
 
 def error_message(code: bytes) -> str:
@@ -176,7 +180,9 @@ class CyberGlove(Device):
         **kwargs: Any,
     ) -> None:
         if mode not in ("stream", "poll"):
-            raise ValueError(f"cyberglove: mode must be 'stream' or 'poll', not {mode!r}")
+            raise GloveConfigError(f"cyberglove: mode must be 'stream' or 'poll', not {mode!r}")
+        if kwargs.get("rate_hz") is not None and not kwargs["rate_hz"] > 0:
+            raise GloveConfigError(f"cyberglove: rate must be positive, not {kwargs['rate_hz']}")
         super().__init__(port=port, mode=mode, sensors=sensors, status=status, timestamp=timestamp, **kwargs)
         self.port_url = port
         self.mode = mode

@@ -23,7 +23,7 @@ from formats.catalog import POLHEMUS_MAX_STATIONS
 from formats.frames import Frame
 
 from .base import Device, DeviceState, open_serial
-from .errors import DeviceDisconnected, DeviceOpenError, DeviceReplyError, DeviceTimeout
+from .errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceReplyError, DeviceTimeout
 
 BAUDRATE = 115200
 SYNC = b"LY"
@@ -51,17 +51,21 @@ ITEMS: dict[int, tuple[str, int, str]] = {
 DEFAULT_OUTPUT = (2, 7, 8, 9, 1)
 
 
+class LibertyConfigError(DeviceError, ValueError):
+    """Driver options the tracker cannot be set to."""
+
+
 def normalise_output(items: Sequence[int]) -> tuple[int, ...]:
     """The output list the driver sends: unique items in order, spaces and CR/LF moved to one final CR/LF."""
     out: list[int] = []
     for i in items:
         i = int(i)
         if i not in ITEMS:
-            raise ValueError(f"polhemus: output item {i} is not supported (known: {sorted(ITEMS)})")
+            raise LibertyConfigError(f"polhemus: output item {i} is not supported (known: {sorted(ITEMS)})")
         if i not in (0, 1) and i not in out:
             out.append(i)
     if not any(i in out for i in (2, 3)):
-        raise ValueError("polhemus: the output list needs a position item (2 or 3)")
+        raise LibertyConfigError("polhemus: the output list needs a position item (2 or 3)")
     return (*out, 1)
 
 
@@ -363,9 +367,13 @@ class Liberty(Device):
         **kwargs: Any,
     ) -> None:
         if mode not in ("continuous", "single"):
-            raise ValueError(f"polhemus: mode must be 'continuous' or 'single', not {mode!r}")
+            raise LibertyConfigError(f"polhemus: mode must be 'continuous' or 'single', not {mode!r}")
         if units not in ("cm", "in"):
-            raise ValueError(f"polhemus: units must be 'cm' or 'in', not {units!r}")
+            raise LibertyConfigError(f"polhemus: units must be 'cm' or 'in', not {units!r}")
+        if hemisphere is not None and len(hemisphere) != 3:
+            raise LibertyConfigError(f"polhemus: hemisphere must be (x, y, z), not {hemisphere!r}")
+        if stations is not None and not set(stations) <= set(range(1, POLHEMUS_MAX_STATIONS + 1)):
+            raise LibertyConfigError(f"polhemus: stations must be among 1..{POLHEMUS_MAX_STATIONS}, not {stations!r}")
         items = normalise_output(output)
         super().__init__(
             port=port, binary=binary, mode=mode, output=list(items), units=units,
