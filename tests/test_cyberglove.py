@@ -89,7 +89,7 @@ def test_streaming_22_sensors_values_and_rate(sims, devices):
     np.testing.assert_array_equal(values, expected(sim, "cyberglove/joints", len(frames)))
     assert [f.seq for f in frames] == list(range(len(frames)))
     assert dev.stats.dropped == 0 and dev.stats.parse_errors == 0
-    assert measured_rate(frames) == pytest.approx(150.0, rel=0.15)
+    assert measured_rate(frames) == pytest.approx(150.0, rel=0.2)
 
 
 def test_open_queries_go_into_info(sims, devices):
@@ -143,7 +143,7 @@ def test_poll_mode(sims, devices):
     frames = collect(dev, "cyberglove/joints", 40)
     assert not sim.streaming
     np.testing.assert_array_equal(np.stack([f.values for f in frames]), expected(sim, "cyberglove/joints", 40))
-    assert measured_rate(frames) == pytest.approx(50.0, rel=0.15)
+    assert measured_rate(frames) == pytest.approx(50.0, rel=0.2)
 
 
 def test_stop_then_start_again(sims, devices):

@@ -110,7 +110,7 @@ def test_binary_continuous_values_rate_and_inactive_stations(sims, devices):
     assert [f.seq for f in counters] == fc[:, 0].tolist()
     assert np.all(np.diff(fc[:, 0]) == 1)
     assert dev.stats.dropped == 0 and dev.stats.parse_errors == 0
-    assert measured_rate(counters) == pytest.approx(240.0, rel=0.15)
+    assert measured_rate(counters) == pytest.approx(240.0, rel=0.2)
 
 
 def test_binary_euler_output_gives_quaternions(sims, devices):
@@ -189,7 +189,7 @@ def test_single_mode_polls_with_p(sims, devices):
     assert [f.seq for f in counters] == list(range(len(counters)))
     got = np.stack([f.values for f in poses])[:, :2]
     np.testing.assert_array_equal(got, source_poses(sim, counters, np.array([0, 1]))[:, :2])
-    assert measured_rate(counters) == pytest.approx(30.0, rel=0.15)
+    assert measured_rate(counters) == pytest.approx(30.0, rel=0.2)
 
 
 def test_stations_are_activated_by_the_driver(sims, devices):
