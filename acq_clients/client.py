@@ -163,11 +163,12 @@ class AcqClient:
 
     def _shutdown(self, threads: list[threading.Thread]) -> None:
         self._stop.set()
-        with self._lock:
-            if self.recorder is not None:
-                self._finish_run("aborted", "client shut down during the run")
         for t in threads:
             t.join(timeout=5)
+        with self._lock:
+            if self.recorder is not None:
+                self.recorder.write_blocks(_group(self._drain(0)))  # what was still queued
+                self._finish_run("aborted", "client shut down during the run")
         self.dev.close()
 
     # -- acquisition thread --------------------------------------------------

@@ -284,3 +284,16 @@ def test_mutual_tls_needs_a_client_certificate(lab, tmp_path):
     assert code == 0, err
     code, _, err = handle("status", "--connect", lab.endpoint, "--timeout", "3", "--tls-ca", certs["ca"])
     assert code == 1 and "cannot reach the coordinator" in err
+
+
+def test_client_stopped_mid_run_closes_files_as_aborted(lab):
+    lab.start_server()
+    lab.start_client("left")
+    _wait_state(lab, "left", "idle")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
+    _wait_state(lab, "left", "recording")
+    assert lab.clients["left"].terminate() == 0  # SIGTERM: an orderly shutdown
+    for sfx in ("xml", "mcap"):
+        rec = load(_run_file(lab, "left", sfx))  # strict: complete, with its footer
+        assert rec.footer.closed == "aborted" and "shut down during the run" in rec.footer.reason
+        assert rec.footer.streams[STREAM].count == len(rec.streams[STREAM].t_ns) > 0
