@@ -457,6 +457,8 @@ def test_udp_multicast_is_refused(monkeypatch):
 def test_unknown_interface_or_missing_bus_is_a_clear_open_error():
     with pytest.raises(DeviceOpenError, match="bad CAN bus configuration"):
         RubikCube(interface="no_such_interface", channel="x")
+    with pytest.raises(DeviceOpenError, match="not a serial port"):
+        RubikCube(port="/dev/ttyUSB0")
     cube = RubikCube(interface="socketcan", channel="nosuchcan9")
     with pytest.raises(DeviceOpenError, match="cannot open CAN bus socketcan:nosuchcan9"):
         cube.open()
@@ -524,3 +526,11 @@ def test_simulator_follows_a_schedule_and_stops_at_its_end():
     assert [f.seq for f in taxels] == list(range(len(times)))
     sent = (np.array(sim.sent_ns) - sim.sent_ns[0]) / 1e9
     np.testing.assert_allclose(sent, times, atol=0.03)  # at the scheduled instants, not at 10 Hz
+
+
+def test_worked_example_of_docs():
+    # docs/can.md: white face, third frame
+    msg = LAYOUT.lookup(0x7A8)
+    assert msg.name == "WHITE_V8" and msg.decode(bytes.fromhex("D2000C08FF071006")) == (210, 2060, 2047, 1552)
+    assert [LAYOUT.specs[0].channels[p] if p < 54 else LAYOUT.specs[1].channels[p - 54] for p in msg.positions] == [
+        "white.t8", "white.x", "white.y", "white.z"]

@@ -357,6 +357,9 @@ class RubikCube(Device):
         clock: Callable[[], int] = time.time_ns,
         **bus_kwargs: Any,
     ) -> None:
+        if "port" in bus_kwargs:
+            raise DeviceOpenError("rubik: the cube is on a CAN bus: give interface= and channel= "
+                                  "(--can-interface/--can-channel), not a serial port")
         super().__init__(rate_hz=rate_hz, latency_ns=latency_ns, clock=clock, interface=interface,
                          channel=channel, bitrate=bitrate, dbc=str(dbc) if dbc else None, **bus_kwargs)
         self.bus_config = resolve_bus_config(interface, channel, bitrate=bitrate, **bus_kwargs)
