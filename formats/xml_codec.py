@@ -32,8 +32,8 @@ def field_width(dtype: np.dtype) -> int | None:
 # -- encoding -------------------------------------------------------------------
 @lru_cache(maxsize=None)
 def _int_table(w: int, n: int) -> np.ndarray:
-    """(n, w + 1) bytes: ' ' + right-aligned decimal of every value < n."""
-    return _format_ints(np.arange(n, dtype=np.uint64), w)
+    """' ' + right-aligned decimal of every value < n, one (w + 1)-byte item each."""
+    return np.frombuffer(_format_ints(np.arange(n, dtype=np.uint64), w).tobytes(), dtype=f"V{w + 1}")
 
 
 def _format_ints(v: np.ndarray, w: int) -> np.ndarray:
@@ -53,7 +53,7 @@ def encode_payloads(values: np.ndarray) -> list[bytes]:
     w = field_width(values.dtype)
     if w is not None:
         if values.dtype.itemsize <= 2:
-            text = _int_table(w, 1 << (8 * values.dtype.itemsize))[flat]
+            text = _int_table(w, 1 << (8 * values.dtype.itemsize)).take(flat)
         else:
             text = _format_ints(flat.reshape(-1).astype(np.uint64), w).reshape(n, -1, w + 1)
         big = text.tobytes()
