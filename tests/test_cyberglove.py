@@ -418,3 +418,19 @@ def test_line_noise_mid_stream_is_counted_and_nothing_valid_is_lost(sims, device
     # the glove numbers nothing: a lost record would shift the driver's count against the values
     last = [f for f in frames if f.stream == "cyberglove/joints"][-1]
     np.testing.assert_array_equal(last.values, expected(sim, "cyberglove/joints", last.seq + 1)[-1])
+
+
+def test_silent_glove_is_lost_then_found_again(sims, devices):
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"], silence_timeout=0.3)
+    dev.retry_interval_s = 0.1
+    dev.open()
+    dev.start()
+    collect(dev, "cyberglove/joints", 5)
+    sim.stop_streaming()  # the port stays open, but nothing comes any more (glove off, out of range)
+    deadline = time.monotonic() + 5
+    while dev.state != DeviceState.LOST and time.monotonic() < deadline:
+        dev.read(0.1)
+    assert dev.state == DeviceState.LOST and "no data for" in dev.stats.last_error
+    collect(dev, "cyberglove/joints", 5)  # it answers again: reopened and streaming
+    assert dev.stats.reconnects == 1 and sim.streaming

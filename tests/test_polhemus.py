@@ -331,6 +331,22 @@ def test_lost_port_then_reconnect(sims, devices, tmp_path):
     np.testing.assert_array_equal(poses[-1].values[:2], source_poses(sim2, counters[-1:], np.array([0]))[0, :2])
 
 
+def test_silent_tracker_is_lost_then_found_again(sims, devices):
+    sim = sims(stations=(1,))
+    dev = devices(port=sim.driver_config["port"], silence_timeout=0.3)
+    dev.retry_interval_s = 0.1
+    dev.open()
+    dev.start()
+    collect(dev, 5)
+    sim.stop_streaming()  # nothing comes any more, the port stays
+    deadline = time.monotonic() + 5
+    while dev.state != DeviceState.LOST and time.monotonic() < deadline:
+        dev.read(0.1)
+    assert dev.state == DeviceState.LOST and "no data for" in dev.stats.last_error
+    collect(dev, 5)
+    assert dev.stats.reconnects == 1 and sim.streaming
+
+
 # -- conversions ----------------------------------------------------------------------
 @given(st.lists(st.floats(-179, 179), min_size=3, max_size=3).filter(lambda e: abs(e[1]) < 89))
 def test_euler_quaternion_round_trip(euler):

@@ -162,7 +162,9 @@ class CyberGlove(Device):
     sensor count (18 or 22; default: what the glove reports); ``status``
     enables the status byte (stream ``cyberglove/status``); ``timestamp``
     enables the glove's 5-byte timestamps (``D1``; ``last_glove_time``
-    holds the latest); ``reply_timeout`` bounds every command. ``seq`` is
+    holds the latest); ``reply_timeout`` bounds every command;
+    ``silence_timeout``: no bytes for that long while streaming means the
+    glove is gone (switched off, out of radio range). ``seq`` is
     the driver's record counter (the glove numbers nothing).
     """
 
@@ -177,6 +179,7 @@ class CyberGlove(Device):
         status: bool = False,
         timestamp: bool = False,
         reply_timeout: float = 1.0,
+        silence_timeout: float = 2.0,
         **kwargs: Any,
     ) -> None:
         if mode not in ("stream", "poll"):
@@ -190,6 +193,8 @@ class CyberGlove(Device):
         self.want_status = status
         self.want_timestamp = timestamp
         self.reply_timeout = reply_timeout
+        self.silence_timeout = silence_timeout
+        self._last_rx = 0.0
         self.glove_errors = 0
         self.last_glove_time = 0
         self._ser = None
@@ -246,10 +251,12 @@ class CyberGlove(Device):
 
     def _read_some(self) -> bytes:
         try:
-            waiting = self._ser.in_waiting
-            return self._ser.read(waiting or 1)
+            data = self._ser.read(self._ser.in_waiting or 1)
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"cyberglove: port {self.port_url} went away: {exc}") from exc
+        if data:
+            self._last_rx = time.monotonic()
+        return data
 
     def _drain(self, quiet_s: float = 0.05) -> None:
         """Discard input until the line has been quiet for ``quiet_s``."""
@@ -312,6 +319,7 @@ class CyberGlove(Device):
         self.parser.reset()
         if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
             self._count = 0
+        self._last_rx = time.monotonic()
         if self.mode == "stream":
             self._write(b"S")
         else:
@@ -332,6 +340,14 @@ class CyberGlove(Device):
                 pass
 
     def _read_internal(self, timeout: float) -> list[Frame]:
+        frames = self._read_frames(timeout)
+        if not frames and self.state == DeviceState.STREAMING:
+            quiet = time.monotonic() - self._last_rx
+            if quiet > max(self.silence_timeout, 5.0 / (self.rate_hz or 100.0)):
+                raise DeviceDisconnected(f"cyberglove: no data for {quiet:.1f} s (device off or out of range?)")
+        return frames
+
+    def _read_frames(self, timeout: float) -> list[Frame]:
         if self._ser is None:
             raise DeviceDisconnected("cyberglove: port is closed")
         if self.mode == "poll":

@@ -348,7 +348,8 @@ class Liberty(Device):
     ``hemisphere`` (x, y, z) sent as ``H*,x,y,z``; ``stations`` the stations
     to activate (default: leave as the tracker has them). In continuous
     mode ``rate_hz`` is the tracker's update rate (default 240 Hz), used to
-    back-date frames that were read together.
+    back-date frames that were read together. ``silence_timeout``: no bytes
+    for that long while streaming means the tracker is gone.
     """
 
     device = "polhemus"
@@ -364,6 +365,7 @@ class Liberty(Device):
         hemisphere: Sequence[float] | None = None,
         stations: Sequence[int] | None = None,
         reply_timeout: float = 1.0,
+        silence_timeout: float = 2.0,
         **kwargs: Any,
     ) -> None:
         if mode not in ("continuous", "single"):
@@ -388,6 +390,8 @@ class Liberty(Device):
         self.hemisphere = hemisphere
         self.want_stations = stations
         self.reply_timeout = reply_timeout
+        self.silence_timeout = silence_timeout
+        self._last_rx = 0.0
         self.active: tuple[int, ...] = ()
         self.device_errors = 0
         self._ser = None
@@ -411,9 +415,12 @@ class Liberty(Device):
 
     def _read_some(self) -> bytes:
         try:
-            return self._ser.read(self._ser.in_waiting or 1)
+            data = self._ser.read(self._ser.in_waiting or 1)
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"polhemus: port {self.port_url} went away: {exc}") from exc
+        if data:
+            self._last_rx = time.monotonic()
+        return data
 
     def _drain(self, quiet_s: float = 0.05) -> None:
         end = time.monotonic() + 2.0
@@ -490,6 +497,7 @@ class Liberty(Device):
         self._pending_fc = -1
         if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
             self._count = 0
+        self._last_rx = time.monotonic()
         if self.mode == "continuous":
             self._write(b"C\r")
         else:
@@ -510,6 +518,14 @@ class Liberty(Device):
                 pass
 
     def _read_internal(self, timeout: float) -> list[Frame]:
+        frames = self._read_frames(timeout)
+        if not frames and self.state == DeviceState.STREAMING:
+            quiet = time.monotonic() - self._last_rx
+            if quiet > max(self.silence_timeout, 5.0 / (self.rate_hz or 100.0)):
+                raise DeviceDisconnected(f"polhemus: no data for {quiet:.1f} s (device off or out of range?)")
+        return frames
+
+    def _read_frames(self, timeout: float) -> list[Frame]:
         if self._ser is None:
             raise DeviceDisconnected("polhemus: port is closed")
         deadline = time.monotonic() + timeout
