@@ -244,6 +244,34 @@ def test_full_disk_is_a_clear_error():
         XmlWriter("/dev/full", Header("rubik", ["rubik/accel"]))
 
 
+MEASURE_RSS = textwrap.dedent("""
+    import resource, sys
+    from formats.xml_io import XmlReader
+    reader = XmlReader(sys.argv[1])
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    frames = sum(len(b) for b in reader.blocks())
+    print(frames, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base)
+""")
+
+
+def test_reading_streams_with_bounded_memory(tmp_path):
+    """Memory grows with the block size, not the file: 4x the file costs (almost) nothing more."""
+    block = synth_blocks("tekscan", 2000, chunk=2000)[0]
+    growth = []
+    for repeats in (5, 20):
+        path = tmp_path / f"big{repeats}.xml"
+        with XmlWriter(path, Header("tekscan", ["tekscan/pressure"])) as w:
+            for r in range(repeats):
+                w.write_block(FrameBlock(block.stream, block.t_ns + r * 10**10, block.seq + r * 2000, block.values))
+        out = subprocess.run([sys.executable, "-c", MEASURE_RSS, str(path)], capture_output=True, text=True,
+                             timeout=120, check=True).stdout.split()
+        assert int(out[0]) == repeats * 2000
+        growth.append(int(out[1]) * 1024)
+        size = os.path.getsize(path)
+    assert size > 40e6
+    assert growth[1] - growth[0] < size / 8, (growth, size)
+
+
 def test_content_detection_and_open_reader(tmp_path):
     path = tmp_path / "noext"
     write_file(path, "rubik", synth_blocks("rubik", 10))
