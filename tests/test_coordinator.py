@@ -176,3 +176,16 @@ def test_client_started_before_coordinator_with_config_file(lab, tmp_path):
     rec = load(tmp_path / "cfgdata" / "s1" / "run-001" / "cfg.xml")
     assert rec.header.config["rate_hz"] == 50
     assert 30 < len(rec.streams[STREAM].t_ns) < 70  # 50 Hz for about a second
+
+
+def test_collect_during_a_run_skips_the_open_files(lab):
+    lab.start_server()
+    lab.start_client("left")
+    _wait_state(lab, "left", "idle")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
+    code, out, _ = handle("collect", "--connect", lab.endpoint)
+    assert code == 0 and out.count("skipped") == 2 and "copied" not in out
+    assert not os.path.exists(os.path.join(lab.server_dir, "s1", "run-001", "left.xml"))
+    assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
+    code, out, _ = handle("collect", "--connect", lab.endpoint)
+    assert code == 0 and out.count("copied") == 2
