@@ -184,8 +184,12 @@ class McapWriter(RecordingWriter):
             self._f = open(self.path, "wb", buffering=0)
         except OSError as exc:
             raise FormatError(f"{self.path}: cannot create: {exc.strerror}") from exc
-        self._channels = self._register(header)
-        self._start()
+        try:
+            self._channels = self._register(header)
+            self._start()
+        except BaseException:
+            self._f.close()
+            raise
         self._flusher = threading.Thread(target=self._flush_loop, name=f"mcap-flush {self.path}", daemon=True)
         self._flusher.start()
         _OPEN.add(self)
