@@ -242,8 +242,9 @@ class Coordinator:
                 run["state"] = "running" if ok_ids else "failed"
                 run["scheduled_start_ns"] = at_ns if ok_ids else None
                 self._save()
-            if not ok_ids:
-                self._fan_out(ready, "abort", reason="run failed to start")
+            unstarted = [c for c in ready if c not in ok_ids]
+            if unstarted:  # prepared but not started: don't leave their files open
+                self._fan_out(unstarted, "abort", reason="run failed to start on this client")
             log.info("run %d %s: start at %d on %s", number, name, at_ns, ", ".join(ok_ids) or "no client")
             return {"session": self.session.name, "run": number, "name": name, "state": run["state"],
                     "at_ns": at_ns, "clients": {c: started.get(c, prep[c]) for c in ids}}
