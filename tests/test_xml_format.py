@@ -548,7 +548,7 @@ def test_random_byte_damage_keeps_every_untouched_sample(tmp_path, rubik_file, f
         name = names[data[start + 5: start + 8]]
         j = counts[name]
         counts[name] += 1
-        if not any(start <= p <= end for p in touched):  # the line and its newline are intact
+        if not any(start - 1 <= p <= end for p in touched):  # the line and the newlines around it are intact
             want = full[name]
             assert (name, int(want.t_ns[j]), int(want.seq[j]), want.values[j].tobytes()) in have
     assert sum(len(b) for b in got.values()) <= sum(counts.values())
