@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import multiprocessing as mp
+import os
 import resource
 import sys
 import time
@@ -227,7 +228,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="only this device (repeatable; default: all in the simulator table)")
     args = parser.parse_args(argv)
     devices = args.device or list(SIMULATORS)
-    print(f"driver benchmark, {args.seconds:g} s per device, simulator at the catalog's max rate")
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"driver benchmark, {args.seconds:g} s per device, simulator at the catalog's max rate; "
+          f"{os.cpu_count()} CPUs, load average {load}")
     print(HEADER)
     failed = False
     for device in devices:
