@@ -189,3 +189,23 @@ def test_collect_during_a_run_skips_the_open_files(lab):
     assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
     code, out, _ = handle("collect", "--connect", lab.endpoint)
     assert code == 0 and out.count("copied") == 2
+
+
+def test_clients_with_different_clocks_cut_the_same_instant(lab):
+    lab.start_server()
+    lab.start_client("left")
+    lab.start_client("ahead", "--simulate-clock-offset-ms", "300")  # its clock is 300 ms ahead
+    _wait_state(lab, "left", "idle")
+    _wait_state(lab, "ahead", "idle")
+    wait_until(lambda: ((_status(lab)["clients"]["ahead"]["status"] or {}).get("clock") or {}).get("offset_ns"),
+               10, "an offset estimate")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.3s")[0] == 0
+    assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+1s")[0] == 0
+    run = _manifest(lab)["runs"][0]
+    start, stop = run["scheduled_start_ns"], run["scheduled_stop_ns"]
+    for cid in ("left", "ahead"):
+        off = run["clients"][cid]["clock"]["offset_ns"]  # coordinator minus client
+        assert abs(off - (-300_000_000 if cid == "ahead" else 0)) < 5_000_000
+        t = load(os.path.join(lab.client_dir(cid), "s1", "run-001", f"{cid}.mcap")).streams[STREAM].t_ns + off
+        assert start - 2_000_000 <= t[0] < start + PERIOD_NS + SLACK_NS, cid
+        assert stop - PERIOD_NS - SLACK_NS < t[-1] < stop + 2_000_000, cid
