@@ -61,15 +61,16 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_run_note)
 
     p = subparsers.add_parser("collect", help="pull every client's files of the session, verified by SHA-256")
-    _operator_args(p)
+    _operator_args(p, timeout=3600.0)
     p.set_defaults(func=cmd_collect)
 
 
-def _operator_args(p: argparse.ArgumentParser) -> None:
+def _operator_args(p: argparse.ArgumentParser, timeout: float = 30.0) -> None:
     from .zenoh_config import add_zenoh_args
 
     p.add_argument("--config", help="lab.toml or client.toml with a [zenoh] table")
-    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the coordinator's answer")
+    p.add_argument("--timeout", type=float, default=timeout,
+                   help=f"seconds to wait for the coordinator's answer (default {timeout:g})")
     add_zenoh_args(p)
 
 
