@@ -42,7 +42,9 @@ from formats.catalog import stream
 
 from .grasp import PRIMITIVES, GraspModel, WindowTable, windows_from_stream
 from .regions import TACTILE_STREAM, RegionTable
-from .scenarios import GLOVE_STREAM, REFERENCE_MATERIALS, TRACKER_STREAM, GraspScenario, Material, Press, SoftnessScenario
+from .scenarios import (
+    GLOVE_STREAM, REFERENCE_MATERIALS, TRACKER_STREAM, GraspScenario, Material, Press, SoftnessScenario,
+)
 
 SCENARIOS = ("grasp", "softness")
 SCENARIO_DEVICES = {"grasp": ("tekscan", "cyberglove"), "softness": ("tekscan", "polhemus")}
@@ -193,7 +195,8 @@ class SoftnessWorld(CyclicWorld):
 
     def _position(self, rng, side: int) -> tuple[float, float]:
         lo, hi = (self.obj.x_cm[0], self.obj.split_x) if side == 0 else (self.obj.split_x, self.obj.x_cm[1])
-        return float(rng.uniform(lo + 0.3, hi - 0.3)), float(rng.uniform(self.obj.y_cm[0] + 0.3, self.obj.y_cm[1] - 0.3))
+        y0, y1 = self.obj.y_cm
+        return float(rng.uniform(lo + 0.3, hi - 0.3)), float(rng.uniform(y0 + 0.3, y1 - 0.3))
 
     def build(self, c: int) -> SoftnessScenario:
         rng = np.random.default_rng([self.seed, 2, c & 0xFFFFFFFF])
@@ -372,7 +375,8 @@ def demonstration_model(*, seconds: float = 2.0, repeats: int = 3, rate_hz: floa
     for i, prim in enumerate(PRIMITIVES):
         for k in range(repeats):
             sc = GraspScenario.demonstration(prim, seconds, seed=seed * 1000 + 10 * i + k, regions=regions)
-            table = windows_from_stream(t_ns, sc.block(TACTILE_STREAM, t), regions=regions, window_ms=window_ms, label=prim)
+            table = windows_from_stream(t_ns, sc.block(TACTILE_STREAM, t), regions=regions, window_ms=window_ms,
+                                        label=prim)
             levels.append(table.levels())
             labels += table.labels
     return GraspModel.train(np.concatenate(levels), labels, window_ms=window_ms, classes=PRIMITIVES,
@@ -562,10 +566,11 @@ def _fit_runs(world: SoftnessWorld, pairs, report: _Report) -> dict[int, list]:
             presses = fit_presses(series, skipped=skipped)
         except (NoContactError, NotEnoughDataError) as exc:
             report.say(f"softness, run {n}: no press fitted ({exc})")
-            presses = []
+            fits[n] = []
+            continue
         # A press already in contact when the run starts has no contact onset
         # (its indentation has no zero), one cut before its peak no full press phase.
-        cut = [p for p in presses if p.t_start_ns <= series.t_ns[0] or p.t_peak_ns >= series.t_ns[-1]] if presses else []
+        cut = [p for p in presses if p.t_start_ns <= series.t_ns[0] or p.t_peak_ns >= series.t_ns[-1]]
         presses = [p for p in presses if p not in cut]
         skipped += [f"press at t_ns {p.t_start_ns} cut by the run's start or end" for p in cut]
         fits[n] = [replace(p, material=world.obj.name_at(p.x_cm, p.y_cm)) for p in presses]
@@ -582,7 +587,7 @@ def _per_material(presses) -> dict[str, int]:
 
 
 def _softness_scenario(session, report: _Report, *, seed: int = 0, **params) -> dict:
-    from .softness import leave_one_out, write_presses
+    from .softness import write_presses
 
     pairs = _pairs(session)
     if not pairs:
@@ -635,7 +640,8 @@ def _haptic_map(world: SoftnessWorld, fits: dict[int, list], report: _Report) ->
     model = SoftnessModel.train(mapped)
     model.save(report.path("softness-model.json"))
     if min(_per_material(mapped).values()) >= 3:
-        loglik = np.vstack([SoftnessModel.train(mapped[:i] + mapped[i + 1:]).press_log_likelihood([p]) for i, p in enumerate(mapped)])
+        loglik = np.vstack([SoftnessModel.train(mapped[:i] + mapped[i + 1:]).press_log_likelihood([p])
+                            for i, p in enumerate(mapped)])
         how = "each press judged by a model of all the other presses"
     else:
         loglik = model.press_log_likelihood(mapped)

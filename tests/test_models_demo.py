@@ -170,7 +170,8 @@ def test_softness_scenario_on_written_runs(tmp_path):
 
 
 def test_softness_on_too_little_data_says_what_is_missing(tmp_path):
-    session = write_session(tmp_path, "softness", {"tekscan": "tekscan/pressure", "polhemus": "polhemus/pose"}, 2.5, runs=1)
+    devices = {"tekscan": "tekscan/pressure", "polhemus": "polhemus/pose"}
+    session = write_session(tmp_path, "softness", devices, 2.5, runs=1)
     text = io.StringIO()
     plots = run_on_session(session, "softness", out=text)
     skipped = {s["part"]: s["why"] for s in summary(session)["skipped"]}
