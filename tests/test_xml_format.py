@@ -200,13 +200,16 @@ def test_header_metadata_round_trip(tmp_path, info, text, ids):
     assert (r.footer.closed, r.footer.reason, r.footer.dropped, r.footer.parse_errors) == ("aborted", ids[0], 3, 2)
 
 
-def test_blocks_group_interleaved_streams(tmp_path):
-    blocks = synth_blocks("polhemus", 5000, chunk=1)  # pose and counters alternate line by line
+def test_blocks_group_interleaved_streams(tmp_path, monkeypatch):
+    assert BLOCK_SAMPLES == 4096
+    monkeypatch.setattr("formats.xml_io.BLOCK_SAMPLES", 100)  # the same logic on a smaller file
+    blocks = synth_blocks("polhemus", 250, chunk=1)  # pose and counters alternate line by line
     path = tmp_path / "p.xml"
     write_file(path, "polhemus", blocks)
-    r = XmlReader(path)
-    sizes = [len(b) for b in r.blocks()]
-    assert max(sizes) == BLOCK_SAMPLES and sum(sizes) == 10000 and len(sizes) == 4
+    r, got = read_all(path)
+    assert [len(b) for b in XmlReader(path).blocks()] == [100, 100, 100, 100, 50, 50]
+    for name, want in by_stream(blocks).items():
+        assert_same(got[name], want)
 
 
 def test_flush_makes_samples_readable_while_writing(tmp_path):
