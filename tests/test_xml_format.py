@@ -367,6 +367,20 @@ def test_schema_rejects_invalid_files(tmp_path, damage, needle):
     assert all(re.match(rf"{re.escape(path)}:\d+: ", p) for p in problems)
 
 
+@pytest.mark.skipif(XMLLINT is None, reason="xmllint (libxml2-utils) is not installed")
+def test_file_reformatted_by_xmllint_reads_the_same(tmp_path):
+    path = device_file(tmp_path, "polhemus")
+    pretty = tmp_path / "pretty.xml"
+    with open(pretty, "wb") as out:
+        subprocess.run([XMLLINT, "--format", path], stdout=out, check=True, timeout=60)
+    assert open(pretty, "rb").read() != open(path, "rb").read()
+    a, b = XmlReader(path).load(), XmlReader(pretty).load()
+    assert b.problems == [] and b.header == a.header and b.clock == a.clock and b.footer == a.footer
+    for name, s in a.streams.items():
+        assert_same(FrameBlock(name, b.streams[name].t_ns, b.streams[name].seq, b.streams[name].values),
+                    FrameBlock(name, s.t_ns, s.seq, s.values))
+
+
 def test_validate_reports_not_well_formed(tmp_path):
     path = device_file(tmp_path, "cyberglove")
     data = open(path, "rb").read()
