@@ -292,9 +292,10 @@ class XmlReader(RecordingReader):
         """The line loop: sample lines of the writer's layout take the short path."""
         by_prefix = {k + b'"': p for k, p in self._streams.items() if len(k) == 1}
         lineno = self._lineno
+        in_body = True  # mirrors self._state is _BODY, which only _control changes
         for line in iter(functools.partial(self._file.readline, _MAX_LINE), b""):
             lineno += 1
-            if line.startswith(b'<s k="') and self._state is _BODY:
+            if in_body and line.startswith(b'<s k="'):
                 pend = by_prefix.get(line[6:8])  # single-digit stream id and its closing quote
                 if pend is not None and (len(line) < _MAX_LINE or line.endswith(b"\n")):
                     pend.raw.append(line)
@@ -303,6 +304,7 @@ class XmlReader(RecordingReader):
                         yield from self._decode(pend)
                     continue
             yield from self._control(line, lineno)
+            in_body = self._state is _BODY
         self._lineno = lineno
         for pend in sorted(self._streams.values(), key=lambda p: p.lines[0] if p.lines else 0):
             if pend.raw:
