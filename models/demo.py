@@ -48,9 +48,9 @@ from .scenarios import (
 
 SCENARIOS = ("grasp", "softness")
 SCENARIO_DEVICES = {"grasp": ("tekscan", "cyberglove"), "softness": ("tekscan", "polhemus")}
-# Shortest runs (s) that show everything: every grasp held for a full second
-# in each run; for softness, 2 runs give 3 presses of each material.
-MIN_RUN_S = {"grasp": 8.0, "softness": 5.0}
+# Run length (s) for a convincing demo: every grasp held for a full second in
+# each run; for softness, 2 runs give about 8 presses of each material.
+RECOMMENDED_RUN_S = {"grasp": 8.0, "softness": 8.0}
 OUT_DIR = "models"
 GRASP_SEGMENT_S = 1.0
 GRASP_WINDOW_MS = 250.0
@@ -66,24 +66,31 @@ DEFAULT_GRASP_MODEL_WINDOW_MS = 500.0
 class WorldClock:
     """Maps one simulator's device time ``t_s`` to world time (host wall clock, seconds).
 
-    The mapping is fixed at the first block of a streaming period and kept
-    while the device's time runs on with the wall clock; it is fixed again
-    when the two disagree by more than ``tolerance_s`` (the device restarted
-    streaming for a new run, or skipped ahead after a stall).
+    A simulator asks for a block when its first sample is due, or later when
+    the host is busy, never earlier. So the offset world - device is the
+    smallest ``now - t_s[0]`` seen since streaming started (it settles within
+    the first blocks and no lateness moves it later). It is fixed anew when
+    the device time goes back (streaming restarted for a new run) or when a
+    block comes more than ``skip_s`` late (the simulator skipped ahead after
+    a stall; the world went on meanwhile).
     """
 
-    def __init__(self, tolerance_s: float = 0.25, now=time.time) -> None:
-        self.tolerance_s = tolerance_s
+    def __init__(self, skip_s: float = 1.0, now=time.time) -> None:
+        self.skip_s = skip_s
         self._now = now
         self._offset: float | None = None
+        self._last = float("-inf")
 
     def world(self, t_s: np.ndarray) -> np.ndarray:
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
         if not len(t):
             return t
-        now = self._now()
-        if self._offset is None or abs(now - (self._offset + t[0])) > self.tolerance_s:
-            self._offset = now - t[0]
+        late = self._now() - t[0]
+        if self._offset is None or t[0] < self._last or late - self._offset > self.skip_s:
+            self._offset = late
+        else:
+            self._offset = min(self._offset, late)
+        self._last = t[0]
         return self._offset + t
 
 
@@ -364,6 +371,35 @@ def _runs_with(session, stream_name: str) -> list[tuple[int, Any]]:
     return found
 
 
+def counter_times(data, rate_hz: float) -> tuple[np.ndarray, float]:
+    """Sample times from the sample counter at the device's rate, and the host stamps' largest lag (ms).
+
+    The devices send at a fixed rate, but on a loaded host the clients'
+    stamps lag by up to a few hundred ms and then catch up in a burst. The
+    counter (``seq``) at ``rate_hz`` anchored at the least-delayed sample
+    gives each sample's send time back. Streams whose counter does not
+    increase keep their stamps (lag reported as NaN).
+    """
+    seq = np.asarray(data.seq, dtype=np.int64)
+    t = np.asarray(data.t_ns, dtype=np.int64)
+    if len(t) < 2 or not rate_hz > 0 or np.any(np.diff(seq) <= 0):
+        return t, float("nan")
+    ideal = np.rint((seq - seq[0]) * (1e9 / rate_hz)).astype(np.int64)
+    offset = int(np.min(t - ideal))
+    return offset + ideal, float(np.max(t - ideal - offset) / 1e6)
+
+
+def _timed(rec, name: str, report: "_Report", run: int):
+    """``rec.streams[name]`` with :func:`counter_times`; the lag goes into the summary."""
+    from dataclasses import replace
+
+    data = rec.streams[name]
+    rate = (rec.header.config or {}).get("rate_hz") or stream(name).rate_hz
+    t, lag = counter_times(data, float(rate))
+    report.summary.setdefault("host_stamp_lag_ms", {})[f"run-{run:03d}/{name}"] = None if np.isnan(lag) else round(lag, 1)
+    return replace(data, t_ns=t)
+
+
 # -- grasp ---------------------------------------------------------------------------------
 def demonstration_model(*, seconds: float = 2.0, repeats: int = 3, rate_hz: float = 500.0,
                         window_ms: float = DEFAULT_GRASP_MODEL_WINDOW_MS, seed: int = 0) -> GraspModel:
@@ -384,7 +420,6 @@ def demonstration_model(*, seconds: float = 2.0, repeats: int = 3, rate_hz: floa
 
 
 def _grasp_default(session, report: _Report, *, seed: int = 0) -> dict:
-    from .grasp import windows_from_recording
     from .plots import plot_primitive_sequence
 
     found = _runs_with(session, TACTILE_STREAM)
@@ -395,7 +430,8 @@ def _grasp_default(session, report: _Report, *, seed: int = 0) -> dict:
     model.save(report.path("grasp-model.json"))
     runs = {}
     for number, rec in found:
-        table = windows_from_recording(rec, window_ms=model.window_ms)
+        data = _timed(rec, TACTILE_STREAM, report, number)
+        table = windows_from_stream(data.t_ns, data.values, window_ms=model.window_ms)
         post, pred = model.infer(table)
         stem = f"grasp-run-{number:03d}"
         _write_posterior_csv(report.path(stem + ".csv"), table, post, pred, model.classes)
@@ -421,11 +457,9 @@ def _write_posterior_csv(path: str, table: WindowTable, post: np.ndarray, pred: 
         f.write("\n".join(lines) + "\n")
 
 
-def _labelled_windows(world: GraspWorld, rec, window_ms: float) -> tuple[WindowTable, np.ndarray]:
-    """Windows of a recording labelled by the world (at the window centre); mask of one-primitive windows."""
-    from .grasp import windows_from_recording
-
-    table = windows_from_recording(rec, window_ms=window_ms)
+def _labelled_windows(world: GraspWorld, data, window_ms: float) -> tuple[WindowTable, np.ndarray]:
+    """Windows of a tactile stream labelled by the world (at the window centre); mask of one-primitive windows."""
+    table = windows_from_stream(data.t_ns, data.values, window_ms=window_ms)
     start = table.t_ns / 1e9
     table.labels = world.labels_at(start + window_ms / 2e3)
     return table, world.one_primitive(start, start + window_ms / 1e3)
@@ -440,7 +474,7 @@ def _grasp_scenario(session, report: _Report, *, seed: int = 0, window_ms: float
         report.skip("grasp", f"no recording with {TACTILE_STREAM} samples in this session")
         return {}
     world = GraspWorld(seed=seed, **params)
-    tables = [(n, *_labelled_windows(world, rec, window_ms)) for n, rec in found]
+    tables = [(n, *_labelled_windows(world, _timed(rec, TACTILE_STREAM, report, n), window_ms)) for n, rec in found]
     if len(tables) > 1:
         train = tables[:-1]
         test_n, test, test_pure = tables[-1]
@@ -494,7 +528,7 @@ def _glove_check(session, run_number: int, table: WindowTable, report: _Report) 
     rec = next((r for r in run.clients.values() if len(r.streams.get(GLOVE_STREAM, ()))), None) if run else None
     if rec is None:
         return None
-    data = rec.streams[GLOVE_STREAM]
+    data = _timed(rec, GLOVE_STREAM, report, run_number)
     width_ns = int(round((table.t_ns[1] - table.t_ns[0]) if len(table) > 1 else 250e6))
     idx = np.searchsorted(table.t_ns, data.t_ns, side="right") - 1
     ok = (idx >= 0) & (data.t_ns < table.t_ns[np.maximum(idx, 0)] + width_ns)
@@ -556,13 +590,14 @@ def _softness_default(session, report: _Report, **_) -> dict:
 def _fit_runs(world: SoftnessWorld, pairs, report: _Report) -> dict[int, list]:
     from dataclasses import replace
 
-    from .softness import NoContactError, NotEnoughDataError, fit_presses, pair_recordings
+    from .softness import NoContactError, NotEnoughDataError, fit_presses, pair_streams
 
     fits = {}
     for n, tac, trk in pairs:
         skipped: list[str] = []
         try:
-            series = pair_recordings(tac, trk)
+            t_tac, t_trk = _timed(tac, TACTILE_STREAM, report, n), _timed(trk, TRACKER_STREAM, report, n)
+            series = pair_streams(t_tac.t_ns, t_tac.values, t_trk.t_ns, t_trk.values)
             presses = fit_presses(series, skipped=skipped)
         except (NoContactError, NotEnoughDataError) as exc:
             report.say(f"softness, run {n}: no press fitted ({exc})")

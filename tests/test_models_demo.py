@@ -11,7 +11,7 @@ import pytest
 
 from formats.catalog import stream
 from models.demo import (
-    MIN_RUN_S, DeviceView, GraspWorld, SoftnessWorld, WorldClock, make_world, run_on_session, scenario_sources,
+    RECOMMENDED_RUN_S, GraspWorld, SoftnessWorld, WorldClock, make_world, run_on_session, scenario_sources,
 )
 from models.grasp import PRIMITIVES, discretise
 from models.regions import RegionTable
@@ -32,14 +32,18 @@ def assert_pngs(paths, names):
 
 
 # --- the worlds ------------------------------------------------------------------------
-def test_world_clock_keeps_its_mapping_and_fixes_it_again_on_a_restart():
-    now = [1000.0]
-    clock = WorldClock(tolerance_s=0.25, now=lambda: now[0])
-    np.testing.assert_allclose(clock.world(np.array([0.0, 0.002])), [1000.0, 1000.002])
-    now[0] = 1000.9  # the simulator is 0.1 s late with this block: the mapping stays
-    np.testing.assert_allclose(clock.world(np.array([1.0])), [1001.0])
+def test_world_clock_settles_on_the_least_late_block_and_restarts_with_the_device():
+    now = [1000.05]
+    clock = WorldClock(skip_s=1.0, now=lambda: now[0])
+    np.testing.assert_allclose(clock.world(np.array([0.0, 0.002])), [1000.05, 1000.052])  # first block 50 ms late
+    now[0] = 1000.064  # the next block on time: the offset settles 50 ms earlier
+    np.testing.assert_allclose(clock.world(np.array([0.064])), [1000.064])
+    now[0] = 1000.9  # a block 0.8 s late on a busy host: still the same world time
+    np.testing.assert_allclose(clock.world(np.array([0.128])), [1000.128])
     now[0] = 1010.0  # streaming restarted for a new run: device time starts at 0 again
     np.testing.assert_allclose(clock.world(np.array([0.0, 0.5])), [1010.0, 1010.5])
+    now[0] = 1013.0  # the simulator skipped ahead after a 2.5-s stall: device time went on by 0.5 s only
+    np.testing.assert_allclose(clock.world(np.array([0.5])), [1013.0])
     assert len(clock.world(np.array([]))) == 0
 
 
@@ -121,7 +125,7 @@ def write_session(root, scenario, devices, seconds, runs=2, gap_s=2.3, seed=0, p
 @pytest.mark.parametrize("phase_s", [0.0, 3.37])
 def test_grasp_scenario_on_written_runs(tmp_path, phase_s):
     session = write_session(tmp_path, "grasp", {"tekscan": "tekscan/pressure", "cyberglove": "cyberglove/joints"},
-                            MIN_RUN_S["grasp"], phase_s=phase_s)
+                            RECOMMENDED_RUN_S["grasp"], phase_s=phase_s)
     text = io.StringIO()
     plots = run_on_session(session, "grasp", out=text)
     assert_pngs(plots, ["grasp-sequence.png", "grasp-confusion.png", "grasp-glove.png"])
@@ -149,12 +153,12 @@ def test_grasp_scenario_on_one_run_splits_it(tmp_path):
 
 def test_softness_scenario_on_written_runs(tmp_path):
     session = write_session(tmp_path, "softness", {"tekscan": "tekscan/pressure", "polhemus": "polhemus/pose"},
-                            MIN_RUN_S["softness"])
+                            RECOMMENDED_RUN_S["softness"])
     plots = run_on_session(session, "softness", out=io.StringIO())
     assert_pngs(plots, ["softness-presses.png", "softness-loo.png", "haptic-map.png"])
     s = summary(session)["softness"]
-    assert set(s["per_material"]) == {"soft", "hard"} and min(s["per_material"].values()) >= 3
-    assert s["leave_one_out"]["accuracy"] >= 0.75
+    assert set(s["per_material"]) == {"soft", "hard"} and min(s["per_material"].values()) >= 5
+    assert s["leave_one_out"]["accuracy"] >= 0.85
     m = s["map"]
     assert m["explored"] >= 6 and m["explored_correct"] >= 0.75 * m["explored"]
     assert m["decided_correct_after_extrapolation"] >= 0.75 * m["decided_after_extrapolation"]
@@ -235,7 +239,7 @@ def record_lab(folder, scenario, seconds, runs=2):
 
 @pytest.mark.slow
 def test_grasp_scenario_through_the_lab(tmp_path, capsys):
-    session = record_lab(tmp_path, "grasp", MIN_RUN_S["grasp"])
+    session = record_lab(tmp_path, "grasp", RECOMMENDED_RUN_S["grasp"])
     plots = run_on_session(session, "grasp", out=io.StringIO())
     assert_pngs(plots, ["grasp-sequence.png", "grasp-confusion.png", "grasp-glove.png"])
     g = summary(session)["grasp"]
@@ -249,15 +253,15 @@ def test_grasp_scenario_through_the_lab(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_softness_scenario_through_the_lab(tmp_path, capsys):
-    session = record_lab(tmp_path, "softness", MIN_RUN_S["softness"])
+    session = record_lab(tmp_path, "softness", RECOMMENDED_RUN_S["softness"])
     plots = run_on_session(session, "softness", out=io.StringIO())
     assert_pngs(plots, ["softness-presses.png", "softness-loo.png", "haptic-map.png"])
     s = summary(session)["softness"]
     with capsys.disabled():
         print(f"\nsoftness scenario through the lab: {s['per_material']}\n{s['leave_one_out']['confusion_text']}\n"
               f"map: {s['map']['explored_correct']}/{s['map']['explored']} explored cells right")
-    assert set(s["per_material"]) == {"soft", "hard"} and min(s["per_material"].values()) >= 3
-    assert s["leave_one_out"]["accuracy"] >= 0.75
+    assert set(s["per_material"]) == {"soft", "hard"} and min(s["per_material"].values()) >= 5
+    assert s["leave_one_out"]["accuracy"] >= 0.8
     assert s["map"]["explored_correct"] >= 0.75 * s["map"]["explored"]
 
 
