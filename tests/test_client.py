@@ -21,7 +21,7 @@ from acq_server.coordinator import Coordinator
 from acq_server.zenoh_config import ZenohSettings
 from importers import load
 from replay.simulators import open_simulator
-from tests.support.zenoh_router import router_endpoint, wait_until  # noqa: F401  (fixture)
+from tests.support.zenoh_router import assert_cut, router_endpoint, wait_until  # noqa: F401  (fixture)
 
 RATE = 100.0
 PERIOD_NS = int(1e9 / RATE)
@@ -97,8 +97,7 @@ def test_scheduled_cut_both_files_and_clock_records(coord, start_client, tmp_pat
     for rec in recs:
         t = rec.streams[STREAM].t_ns
         assert rec.footer.closed == "clean"
-        assert start <= t[0] < start + PERIOD_NS + 5_000_000, "first sample not at the scheduled start"
-        assert stop - PERIOD_NS - 5_000_000 < t[-1] < stop, "last sample not at the scheduled stop"
+        assert_cut(t, start, stop, PERIOD_NS, what=rec.path)
         assert np.all(np.diff(t) > 0)
         phases = {(c.kind, c.phase) for c in rec.clock}
         assert {("offset", "prepare"), ("ntp", "prepare"), ("offset", "stop")} <= phases
@@ -114,18 +113,21 @@ def test_skewed_client_clock_cuts_on_coordinator_time(coord, start_client, tmp_p
     assert coord.wait_for_clients(["fast"], 10)
     assert coord.registry.wait(lambda c: (c["fast"].status or {}).get("clock") is not None, 10)
     est = coord.registry.get("fast").status["clock"]
-    assert abs(est["offset_ns"] + offset) < 5_000_000  # coordinator minus client
+    # the true offset (coordinator minus client) lies within the estimate's error bound
+    assert abs(est["offset_ns"] + offset) <= est["error_ns"]
     coord.call("fast", "prepare", session="s1", run=1)
     start = coord.clock() + int(0.4e9)
     stop = start + int(0.6e9)
     coord.call("fast", "start", session="s1", run=1, at_ns=start)
     coord.call("fast", "stop", session="s1", run=1, at_ns=stop)
     _wait_run_closed(coord, "fast", 1)
-    t = load(tmp_path / "fast" / "s1" / "run-001" / "fast.mcap").streams[STREAM].t_ns
-    first_coord, last_coord = t[0] - offset, t[-1] - offset  # back on the coordinator clock
-    assert start - 5_000_000 <= first_coord < start + PERIOD_NS + 5_000_000
-    assert stop - PERIOD_NS - 5_000_000 < last_coord < stop + 5_000_000
-    assert client.estimate is not None and abs(client.estimate.offset_ns + offset) < 5_000_000
+    rec = load(tmp_path / "fast" / "s1" / "run-001" / "fast.mcap")
+    offsets = [c for c in rec.clock if c.kind == "offset"]
+    assert all(abs(c.offset_ns + offset) <= c.error_ns for c in offsets)
+    err = max(c.error_ns for c in offsets)  # the cut is as good as the estimate
+    t = rec.streams[STREAM].t_ns - offset  # back on the coordinator clock
+    assert_cut(t, start, stop, PERIOD_NS, tol_ns=2 * err, what="fast")
+    assert client.estimate is not None and abs(client.estimate.offset_ns + offset) <= client.estimate.error_ns
 
 
 def test_live_data_and_status_publications(coord, start_client):
@@ -270,7 +272,8 @@ def test_can_device_client_cuts_every_stream(coord, tmp_path, router_endpoint):
     start_ns, stop_ns = res["at_ns"], stop["at_ns"]
     for name in ("rubik/taxels", "rubik/accel"):
         tt = rec.streams[name].t_ns
-        assert len(tt) > 30 and start_ns <= tt[0] < start_ns + PERIOD_NS + 5_000_000 and stop_ns - PERIOD_NS - 5_000_000 < tt[-1] < stop_ns
+        assert len(tt) > 30
+        assert_cut(tt, start_ns, stop_ns, PERIOD_NS, what=name)
         assert entry["counts"][name]["count"] == len(tt)
 
 

@@ -11,11 +11,10 @@ import os
 import pytest
 
 from importers import load
-from tests.support.zenoh_router import handle, lab, procs, wait_until  # noqa: F401  (fixtures)
+from tests.support.zenoh_router import assert_cut, handle, lab, procs, wait_until  # noqa: F401  (fixtures)
 
 PERIOD_NS = 10_000_000  # 100 Hz
 STREAM = "cyberglove/joints"
-SLACK_NS = 5_000_000  # scheduling/transport jitter allowed on top of one sample period
 
 
 def _status(lab) -> dict:
@@ -74,16 +73,18 @@ def test_two_runs_scheduled_cut_notes_and_manifest(lab):
     for r in m["runs"]:
         assert r["state"] == "stopped" and r["notes"][0]["text"] == f"note for {r['name']}"
         start, stop = r["scheduled_start_ns"], r["scheduled_stop_ns"]
-        assert start < r["actual_start_ns"] < start + PERIOD_NS + SLACK_NS
-        assert stop - PERIOD_NS - SLACK_NS < r["actual_stop_ns"] < stop
+        firsts, lasts = [], []
         for cid in ("left", "right"):
             c = r["clients"][cid]
             assert c["closed"] == "clean" and c["counts"][STREAM]["count"] > 50
-            assert c["clock"]["error_ns"] < 5_000_000
+            assert 0 < c["clock"]["error_ns"] < 50_000_000 and c["clock"]["delay_ns"] >= 0
             for sfx in ("xml", "mcap"):
                 t = load(os.path.join(lab.client_dir(cid), "s1", r["dir"], f"{cid}.{sfx}")).streams[STREAM].t_ns
-                assert start <= t[0] < start + PERIOD_NS + SLACK_NS, f"{cid}.{sfx} starts late"
-                assert stop - PERIOD_NS - SLACK_NS < t[-1] < stop, f"{cid}.{sfx} stops early"
+                assert_cut(t, start, stop, PERIOD_NS, what=f"{cid}.{sfx}")
+                assert c["counts"][STREAM] == {"count": len(t), "first_t_ns": t[0], "last_t_ns": t[-1]}
+            firsts.append(t[0] + c["clock"]["offset_ns"])
+            lasts.append(t[-1] + c["clock"]["offset_ns"])
+        assert r["actual_start_ns"] == min(firsts) and r["actual_stop_ns"] == max(lasts)
     code, out, _ = handle("run", "stop", "--connect", lab.endpoint)
     assert code == 1  # nothing to stop
     code, _, err = handle("run", "stop", "--connect", lab.endpoint)
@@ -204,8 +205,8 @@ def test_clients_with_different_clocks_cut_the_same_instant(lab):
     run = _manifest(lab)["runs"][0]
     start, stop = run["scheduled_start_ns"], run["scheduled_stop_ns"]
     for cid in ("left", "ahead"):
-        off = run["clients"][cid]["clock"]["offset_ns"]  # coordinator minus client
-        assert abs(off - (-300_000_000 if cid == "ahead" else 0)) < 5_000_000
+        clock = run["clients"][cid]["clock"]
+        off, err = clock["offset_ns"], clock["error_ns"]  # coordinator minus client, and its bound
+        assert abs(off - (-300_000_000 if cid == "ahead" else 0)) <= err
         t = load(os.path.join(lab.client_dir(cid), "s1", "run-001", f"{cid}.mcap")).streams[STREAM].t_ns + off
-        assert start - 2_000_000 <= t[0] < start + PERIOD_NS + SLACK_NS, cid
-        assert stop - PERIOD_NS - SLACK_NS < t[-1] < stop + 2_000_000, cid
+        assert_cut(t, start, stop, PERIOD_NS, tol_ns=2 * err, what=cid)

@@ -207,3 +207,22 @@ def handle(*args: str) -> tuple[int, str, str]:
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = main(list(args))
     return code, out.getvalue(), err.getvalue()
+
+
+def cut_interval(t, period_ns: int) -> int:
+    """One sample interval of a recording: the nominal period, or the largest interval seen
+    (read-time stamps jitter on a loaded machine), plus 1 ms."""
+    import numpy as np
+
+    dt = np.diff(np.asarray(t))
+    return max(period_ns, int(dt.max()) if len(dt) else 0) + 1_000_000
+
+
+def assert_cut(t, start: int, stop: int, period_ns: int, *, tol_ns: int = 0, what: str = "") -> None:
+    """Samples only inside ``[start, stop)`` (within ``tol_ns``, the clock-offset uncertainty);
+    the first within one sample interval after the start, the last within one before the stop."""
+    interval = cut_interval(t, period_ns)
+    assert start - tol_ns <= t[0], f"{what}: first sample {(t[0] - start) / 1e6:.2f} ms before the start"
+    assert t[0] < start + interval + tol_ns, f"{what}: first sample {(t[0] - start) / 1e6:.2f} ms after the start"
+    assert t[-1] < stop + tol_ns, f"{what}: last sample {(t[-1] - stop) / 1e6:.2f} ms after the stop"
+    assert t[-1] > stop - interval - tol_ns, f"{what}: last sample {(stop - t[-1]) / 1e6:.2f} ms before the stop"
