@@ -6,6 +6,9 @@ boots the host's stock kernel with virtme-ng (``vng``, qemu without KVM), loads
 ``vcan``, creates and raises ``vcan0``, runs pytest in the guest with this
 virtualenv's python on the repository (which the guest sees read-only), and
 exits with the guest's pytest exit code ("no tests collected" is a failure).
+Imports are very slow in the guest, so pytest first collects on the host and
+the guest imports only the test modules that hold selected tests
+(``--all-files`` turns that off).
 Results (pytest log, junit XML, exit code) go to ``--out`` (a new temporary
 directory by default), the only directory the guest can write. The guest has
 no network. Needs: qemu-system-x86_64, a /boot/vmlinuz-*-amd64 kernel with its
@@ -32,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 GUEST_UP = "vm_can: guest up"
 NO_TESTS = 5  # pytest's exit code when nothing was collected
+FILES_ENV = "HANDLE_VM_CAN_FILES"
 
 
 def log(msg: str) -> None:
@@ -68,11 +72,39 @@ def missing_requirements(kernel: Path | None) -> list[str]:
     return missing
 
 
-def guest_script(out: Path, pytest_args: list[str]) -> str:
+def pytest_ignore_collect(collection_path: Path, config) -> bool | None:
+    """pytest hook (``-p tests.vm_can`` in the guest): skip importing test modules
+    that the host found to hold no selected test; imports are what is slow there."""
+    allowed = os.environ.get(FILES_ENV)
+    if not allowed or collection_path.suffix != ".py" or collection_path.name == "conftest.py":
+        return None
+    return True if str(collection_path.resolve()) not in allowed.split(os.pathsep) else None
+
+
+def selected_test_files(pytest_args: list[str]) -> list[str] | None:
+    """Test files holding the tests ``pytest_args`` select, collected on the (fast) host;
+    None when that does not work (the guest then collects everything itself)."""
+    cmd = [sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider", *pytest_args]
+    try:
+        done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        log(f"host collection failed ({exc}); the guest collects all tests")
+        return None
+    files = sorted({str((REPO / line.split("::", 1)[0]).resolve()) for line in done.stdout.splitlines() if "::" in line})
+    if done.returncode != 0 or not files:
+        log(f"host collection gave exit code {done.returncode}; the guest collects all tests")
+        return None
+    log(f"selected tests are in {len(files)} file(s): {', '.join(Path(f).name for f in files)}")
+    return files
+
+
+def guest_script(out: Path, pytest_args: list[str], files: list[str] | None = None) -> str:
     """What the guest runs: create vcan0, then pytest writing only under ``out``."""
     py = shlex.quote(sys.executable)
     o = shlex.quote(str(out))
     args = " ".join(shlex.quote(a) for a in pytest_args)
+    narrow = "-p tests.vm_can" if files else ""
+    files_env = f"{FILES_ENV}={shlex.quote(os.pathsep.join(files))} " if files else ""
     return f"""set -u
 echo "{GUEST_UP}: kernel $(uname -r)"
 modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0 || {{ echo "vm_can: cannot create vcan0"; echo 3 > {o}/rc; exit 3; }}
@@ -82,7 +114,7 @@ export PATH={shlex.quote(str(VENV_BIN))}:$PATH TMPDIR={o}/tmp HOME={o} PYTHONDON
     HYPOTHESIS_STORAGE_DIRECTORY={o}/hypothesis PYTHONUNBUFFERED=1
 cd {shlex.quote(str(REPO))}
 echo "vm_can: running pytest {args}"
-{py} -m pytest -p no:cacheprovider --junitxml={o}/junit.xml -v {args} 2>&1 | tee {o}/pytest.log
+{files_env}{py} -m pytest -p no:cacheprovider {narrow} --junitxml={o}/junit.xml -v {args} 2>&1 | tee {o}/pytest.log
 rc=${{PIPESTATUS[0]}}
 echo $rc > {o}/rc
 echo "vm_can: guest pytest exit code $rc"
@@ -90,9 +122,10 @@ exit $rc
 """
 
 
-def run_vm(kernel: Path, out: Path, pytest_args: list[str], *, timeout_s: float, cpus: int, memory: str) -> int:
+def run_vm(kernel: Path, out: Path, pytest_args: list[str], *, files: list[str] | None, timeout_s: float,
+           cpus: int, memory: str) -> int:
     script = out / "guest.sh"
-    script.write_text(guest_script(out, pytest_args))
+    script.write_text(guest_script(out, pytest_args, files))
     vng = str(VENV_BIN / "vng") if (VENV_BIN / "vng").exists() else shutil.which("vng")
     cmd = [vng, "-r", str(kernel), "--disable-kvm", "--cpus", str(cpus), "--memory", memory,
            "--user", "root", f"--rwdir={out}", "--cwd", str(REPO), "--", f"bash {shlex.quote(str(script))}"]
@@ -141,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kernel", help="kernel image to boot (default: the newest /boot/vmlinuz-*)")
     ap.add_argument("--out", help="results directory, writable by the guest (default: a new temporary directory)")
     ap.add_argument("--timeout", type=float, default=2400.0, help="seconds before the VM is killed (default 2400)")
+    ap.add_argument("--all-files", action="store_true",
+                    help="let the guest import every test module (default: only those the host found selected tests in)")
     ap.add_argument("--cpus", type=int, default=2)
     ap.add_argument("--memory", default="1G")
     args = ap.parse_args(argv)
@@ -154,7 +189,9 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out or tempfile.mkdtemp(prefix="handle-vm-can-")).resolve()
     out.mkdir(parents=True, exist_ok=True)
     (out / "rc").unlink(missing_ok=True)
-    vm_rc = run_vm(kernel, out, shlex.split(args.pytest_args), timeout_s=args.timeout, cpus=args.cpus, memory=args.memory)
+    pytest_args = shlex.split(args.pytest_args)
+    files = None if args.all_files else selected_test_files(pytest_args)
+    vm_rc = run_vm(kernel, out, pytest_args, files=files, timeout_s=args.timeout, cpus=args.cpus, memory=args.memory)
     rc_file = out / "rc"
     if not rc_file.exists():
         log(f"no result from the guest (vng exit code {vm_rc}): the VM did not run pytest")

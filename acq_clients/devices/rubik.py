@@ -41,7 +41,7 @@ import numpy as np
 from formats.catalog import DEFAULT_STREAMS, StreamSpec, stream
 from formats.frames import Frame
 
-from .base import Device
+from .base import Device, DeviceState
 from .errors import DeviceDisconnected, DeviceError, DeviceOpenError
 
 DBC_PATH = Path(__file__).with_name("rubik.dbc")
@@ -244,10 +244,11 @@ class CubeAssembler:
         self._buf = np.zeros(layout.width, dtype=np.uint16)
         self.reset()
 
-    def reset(self) -> None:
-        """Forget the current cycle and restart the sequence at 0."""
+    def reset(self, *, keep_seq: bool = False) -> None:
+        """Forget the current cycle; restart the sequence at 0 unless ``keep_seq``."""
         self._mask = 0
-        self._cycle = 0
+        if not keep_seq:
+            self._cycle = 0
         self._last_t = 0.0
         self._joined = False  # false until a first cycle ended (listening may start mid-cycle)
 
@@ -397,7 +398,8 @@ class RubikCube(Device):
 
     def _start(self) -> None:
         self._flush()
-        self.assembler.reset()
+        # after a reconnection seq goes on (never backwards within a recording)
+        self.assembler.reset(keep_seq=self.state == DeviceState.LOST)
 
     def _stop(self) -> None:
         pass  # the cube streams continuously; frames queued while stopped are flushed at start
