@@ -27,6 +27,7 @@ from .base import Device, DeviceState, open_serial
 from .errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceReplyError, DeviceTimeout
 
 BAUDRATE = 115200
+READ_MAX = 1 << 20  # bytes taken from the port per read at most
 CTRL_C = b"\x03"
 CLOCK_HZ = 115200  # the T command's counters count this clock
 MAX_RATE_HZ = 150.0
@@ -252,6 +253,8 @@ class CyberGlove(Device):
     def _read_some(self) -> bytes:
         try:
             data = self._ser.read(self._ser.in_waiting or 1)
+            while len(data) < READ_MAX and (more := self._ser.in_waiting):  # the whole backlog, so
+                data += self._ser.read(more)  # records that waited together are stamped together
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"cyberglove: port {self.port_url} went away: {exc}") from exc
         if data:

@@ -26,6 +26,7 @@ from .base import Device, DeviceState, open_serial
 from .errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceReplyError, DeviceTimeout
 
 BAUDRATE = 115200
+READ_MAX = 1 << 20  # bytes taken from the port per read at most
 SYNC = b"LY"
 HEADER = struct.Struct("<2sBBBBH")  # sync, station, command, error, reserved, payload size
 CTRL_U, CTRL_V, CTRL_Y = b"\x15", b"\x16", b"\x19"
@@ -416,6 +417,8 @@ class Liberty(Device):
     def _read_some(self) -> bytes:
         try:
             data = self._ser.read(self._ser.in_waiting or 1)
+            while len(data) < READ_MAX and (more := self._ser.in_waiting):  # the whole backlog, so
+                data += self._ser.read(more)  # records that waited together are stamped together
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"polhemus: port {self.port_url} went away: {exc}") from exc
         if data:
