@@ -60,7 +60,7 @@ def test_link_cut_for_15_s_mid_run(netlab):
     mcap = lab.client_dir("c1") / SESSION / "run-001" / "c1.mcap"
     size_at_cut = mcap.stat().st_size
     lab.net.cut(CUT[1])
-    cut_at = time.monotonic()
+    cut_at, cut_ns = time.monotonic(), time.time_ns()
     try:
         # default lease (10 s): the coordinator notices within the cut
         wait_until(lambda: _client(lab, "c1").get("state") == "lost", CUT_S - 1, "c1 declared lost", poll=0.5)
@@ -73,7 +73,7 @@ def test_link_cut_for_15_s_mid_run(netlab):
         threading.Event().wait(max(0.0, CUT_S - (time.monotonic() - cut_at)))
     finally:
         lab.net.mend(CUT[1])
-    mended_at = time.monotonic()
+    mended_at, mend_ns = time.monotonic(), time.time_ns()
     size_at_mend = mcap.stat().st_size
 
     def back() -> bool:
@@ -97,7 +97,7 @@ def test_link_cut_for_15_s_mid_run(netlab):
     for cid, _, device in (CUT, STEADY):
         for sfx in ("xml", "mcap"):
             rec = load(lab.client_dir(cid) / SESSION / "run-001" / f"{cid}.{sfx}")
-            _check_complete(rec, f"{cid}.{sfx}", duration_ns, run["clients"][cid])
+            _check_complete(rec, f"{cid}.{sfx}", duration_ns, run["clients"][cid], (cut_ns, mend_ns))
     rec = align_recording(load(mcap))
     assert abs(rec.clock_fit.offset_ns) < 2_000_000, rec.clock_fit  # same kernel clock: offset ~0
     probes = [r for r in rec.clock if r.kind == "offset"]
@@ -106,7 +106,13 @@ def test_link_cut_for_15_s_mid_run(netlab):
     assert gaps.max() > (CUT_S - 2) * 1e9, "no probe should succeed while the link is cut"
 
 
-def _check_complete(rec, what: str, duration_ns: int, manifest_entry: dict) -> None:
+def _check_complete(rec, what: str, duration_ns: int, manifest_entry: dict, cut: tuple[int, int]) -> None:
+    """Every sample there: count, seq, footer and manifest agree; the cut window is full.
+
+    Sample times are read-time stamps, so a loaded machine bunches some of them
+    (a few hundred ms late, then back-dated); seq continuity is what proves no
+    sample was lost, the count inside the cut window that recording went on.
+    """
     assert rec.footer is not None and rec.footer.closed == "clean", f"{what}: {rec.footer}"
     assert rec.footer.dropped == 0 and rec.footer.parse_errors == 0, f"{what}: {rec.footer}"
     assert manifest_entry["closed"] == "clean" and manifest_entry["dropped"] == 0, manifest_entry
@@ -118,4 +124,7 @@ def _check_complete(rec, what: str, duration_ns: int, manifest_entry: dict) -> N
         assert manifest_entry["counts"][name]["count"] == n
         assert np.all(np.diff(s.seq) == 1), f"{what} {name}: gap in seq"
         dt = np.diff(s.t_ns)
-        assert dt.min() > 0 and dt.max() < 5 * PERIOD_NS, f"{what} {name}: a {dt.max() / 1e6:.0f} ms hole"
+        assert dt.min() > 0 and dt.max() < 1_000_000_000, f"{what} {name}: a {dt.max() / 1e6:.0f} ms pause"
+        in_cut = int(np.sum((s.t_ns >= cut[0]) & (s.t_ns < cut[1])))
+        want = RATE_HZ * (cut[1] - cut[0]) / 1e9
+        assert abs(in_cut - want) <= 5 + 0.02 * want, f"{what} {name}: {in_cut} samples in the cut, expected ~{want:.0f}"

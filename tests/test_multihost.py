@@ -11,6 +11,7 @@ serial port); every Zenoh and NTP packet stays inside the namespaces.
 from __future__ import annotations
 
 import json
+import select
 import subprocess
 import sys
 from pathlib import Path
@@ -30,7 +31,9 @@ ZENOH_PORT = 7447
 NTP_PORT = 123
 RATE_HZ = 100.0
 PERIOD_NS = int(1e9 / RATE_HZ)
-SLACK_NS = 5_000_000  # scheduling and transport jitter on top of one sample period
+SLACK_NS = 5_000_000  # clock-sync and start-cut error allowed on top of one sample period
+LOAD_SLACK_NS = 25_000_000  # read latency in a stamp: four hosts' processes on a loaded 2-core machine
+FIT_NS = 1_000_000  # error of the aligned timebase (the benchmark measures ~0.01 ms)
 SESSION = "s1"
 
 # client id -> (host, device, simulated clock offset in ms)
@@ -39,6 +42,27 @@ CLIENTS = {
     "can": ("h2", "sensing_can", -120.0),
     "grip": ("h3", "tekscan", 0.0),
 }
+
+
+# A status reader on the coordinator host: one Zenoh session for the whole test, one
+# "status" call per input line, one JSON line out (a ``handle status`` process per poll
+# would spend a core on interpreter start-up and disturb the recordings).
+STATUS_READER = """
+import json, sys
+import zenoh
+from acq_server import protocol as P
+from acq_server.zenoh_config import ZenohSettings
+
+settings = ZenohSettings(connect=[sys.argv[1]])
+with zenoh.open(settings.client_config(wait=False)) as z:
+    print("ready", flush=True)
+    for _ in sys.stdin:
+        try:
+            reply = P.call(z, P.Keys(settings.prefix).coord_cmd, "status", timeout=5)
+        except Exception as exc:
+            reply = {"error": f"{type(exc).__name__}: {exc}"}
+        print(json.dumps(reply), flush=True)
+"""
 
 
 class NetLab:
@@ -57,6 +81,7 @@ class NetLab:
         self.clients: dict[str, Proc] = {}
         self.sims: dict[str, object] = {}
         self._procs: list[Proc] = []
+        self._reader: subprocess.Popen | None = None
 
     def __enter__(self) -> "NetLab":
         self.net.__enter__()
@@ -104,8 +129,20 @@ class NetLab:
                             capture_output=True, text=True, cwd=REPO, timeout=timeout)
 
     def status(self) -> dict:
-        out = self.operator("status", "--json", "--timeout", "5")
-        return json.loads(out.stdout) if out.returncode == 0 else {}
+        """The coordinator's status (``{}`` when it did not answer)."""
+        if self._reader is None:
+            self._reader = self.net.popen("coord", [sys.executable, "-c", STATUS_READER, self.endpoint], cwd=REPO,
+                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+            assert self._readline(30) == b"ready\n", "the status reader did not start"
+        self._reader.stdin.write(b"\n")
+        reply = json.loads(self._readline(10) or b"{}")
+        return {} if "error" in reply else reply
+
+    def _readline(self, timeout: float) -> bytes:
+        ready, _, _ = select.select([self._reader.stdout], [], [], timeout)
+        if not ready:
+            raise AssertionError(f"the status reader gave no answer within {timeout:g} s")
+        return self._reader.stdout.readline()
 
     def client_state(self, cid: str) -> str:
         return (self.status().get("clients", {}).get(cid) or {}).get("state", "")
@@ -114,7 +151,10 @@ class NetLab:
         def ok() -> bool:
             clients = self.status().get("clients", {})
             return all((clients.get(c) or {}).get("state") == state for c in cids)
-        wait_until(ok, timeout, f"{', '.join(cids)} {state}{self._exits()}", poll=0.2)
+        try:
+            wait_until(ok, timeout, f"{', '.join(cids)} {state}", poll=0.2)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}{self._exits()}") from None
 
     def _exits(self) -> str:
         dead = [f"\n{p.args[:2]} exited {p.p.returncode}:\n{p.log()[-1500:]}" for p in self._procs if p.p.poll() is not None]
@@ -125,6 +165,9 @@ class NetLab:
 
     def close(self) -> None:
         try:
+            if self._reader is not None:
+                self._reader.kill()
+                self._reader.wait()
             for p in reversed(self._procs):
                 try:
                     p.close()
@@ -261,9 +304,22 @@ def _check_same_as_client(lab: NetLab, cid: str, run_dir: str) -> None:
         assert collected.read_bytes() == original.read_bytes(), f"{collected} differs from the client's file"
 
 
+def grid_start(t_ns: np.ndarray, seq: np.ndarray, n: int = 200) -> int:
+    """When the first sample was taken, without its read latency.
+
+    Samples are stamped when read, so a stamp is the sample instant plus a
+    latency that is never negative and on a loaded machine sometimes tens of
+    ms. The device samples on a fixed grid (seq k at first + k periods), so the
+    least-delayed of the first ``n`` samples, moved back along the grid, is
+    the best estimate of the first sample's instant.
+    """
+    k = (seq[:n] - seq[0]).astype(np.int64)
+    return int(np.min(t_ns[:n] - k * PERIOD_NS))
+
+
 def _check_alignment(run, run_meta: dict) -> None:
     start, stop = run_meta["scheduled_start_ns"], run_meta["scheduled_stop_ns"]
-    firsts, lasts = {}, {}
+    firsts, grid, lasts = {}, {}, {}
     for cid in CLIENTS:
         rec = run[cid]
         aligned = align_recording(rec)
@@ -271,12 +327,23 @@ def _check_alignment(run, run_meta: dict) -> None:
         assert abs(aligned.clock_fit.offset_ns + offset_ms * 1e6) < 2_000_000, aligned.clock_fit
         for name, s in aligned.streams.items():
             raw0 = int(rec.streams[name].t_ns[0])
-            firsts[f"{cid} {name}"] = t0 = int(s.t_ns[0])
-            lasts[f"{cid} {name}"] = int(s.t_ns[-1])
+            what = f"{cid} {name}"
+            firsts[what] = t0 = int(s.t_ns[0])
+            grid[what] = grid_start(s.t_ns, s.seq)
+            lasts[what] = int(s.t_ns[-1])
             assert abs((raw0 - t0) - offset_ms * 1e6) < 2_000_000  # the raw file is on the skewed clock
+
+    def ms(d: dict) -> str:
+        return ", ".join(f"{k} {(v - start) / 1e6:+.1f}" for k, v in d.items())
+    # the instants the devices took their first samples: one period + a few ms apart, right after the start
+    spread = max(grid.values()) - min(grid.values())
+    assert spread <= PERIOD_NS + SLACK_NS, f"first samples {spread / 1e6:.1f} ms apart (ms after start: {ms(grid)})"
+    for what, t0 in grid.items():
+        assert start - FIT_NS <= t0 < start + PERIOD_NS + SLACK_NS, f"{what} starts {(t0 - start) / 1e6:+.1f} ms off"
+    # the stamps themselves, read latency included
     spread = max(firsts.values()) - min(firsts.values())
-    assert spread <= PERIOD_NS + SLACK_NS, f"aligned first samples {spread / 1e6:.1f} ms apart: {firsts}"
+    assert spread <= PERIOD_NS + LOAD_SLACK_NS, f"first stamps {spread / 1e6:.1f} ms apart (ms after start: {ms(firsts)})"
     for what, t0 in firsts.items():
-        assert start - SLACK_NS <= t0 < start + PERIOD_NS + SLACK_NS, f"{what} starts {(t0 - start) / 1e6:+.1f} ms off"
+        assert start - FIT_NS <= t0 < start + PERIOD_NS + LOAD_SLACK_NS, f"{what} starts {(t0 - start) / 1e6:+.1f} ms off"
     for what, t1 in lasts.items():
-        assert stop - PERIOD_NS - SLACK_NS < t1 < stop + SLACK_NS, f"{what} ends {(t1 - stop) / 1e6:+.1f} ms off"
+        assert stop - PERIOD_NS - LOAD_SLACK_NS < t1 < stop + FIT_NS, f"{what} ends {(t1 - stop) / 1e6:+.1f} ms off"
