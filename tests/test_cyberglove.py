@@ -18,6 +18,8 @@ from acq_clients.devices.cyberglove import (
     GloveConfigError,
     GloveParser,
     counters_rate,
+    error_message,
+    reply_error,
     decode_timestamps,
     encode_timestamp,
     rate_counters,
@@ -434,3 +436,13 @@ def test_silent_glove_is_lost_then_found_again(sims, devices):
     assert dev.state == DeviceState.LOST and "no data for" in dev.stats.last_error
     collect(dev, "cyberglove/joints", 5)  # it answers again: reopened and streaming
     assert dev.stats.reconnects == 1 and sim.streaming
+
+
+@pytest.mark.parametrize("code,text", [(b"?", "unknown command"), (b"n", "number out of range"),
+                                       (b"y", "sync too fast"), (b"g", "glove not plugged in"),
+                                       (b"s", "sampling too fast")])
+def test_every_error_code_has_a_clear_message(code, text):
+    assert reply_error(b"e" + code + b"\x00", b"N\x05") == code
+    assert reply_error(b"N\x05e" + code + b"\x00", b"N\x05") == code  # after the echo
+    assert text in error_message(code) and f"(e{code.decode()})" in error_message(code)
+    assert reply_error(b"N\x05\x00", b"N\x05") is None
