@@ -8,10 +8,13 @@ import os
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from formats.catalog import stream
 from models.demo import (
-    RECOMMENDED_RUN_S, GraspWorld, SoftnessWorld, WorldClock, make_world, run_on_session, scenario_sources,
+    RECOMMENDED_RUN_S, GraspWorld, SoftnessWorld, WorldClock, counter_times, make_world, run_on_session,
+    scenario_sources,
 )
 from models.grasp import PRIMITIVES, discretise
 from models.regions import RegionTable
@@ -107,6 +110,26 @@ def test_sources_give_catalog_values_at_the_nominal_rates():
                 assert np.all(np.isfinite(values))  # every plugged-in tracker station has a pose
     with pytest.raises(ValueError, match="unknown scenario"):
         scenario_sources("juggling")
+
+
+@settings(max_examples=60, deadline=None)
+@given(lags=st.lists(st.integers(0, 400_000_000), min_size=2, max_size=200), gaps=st.data(),
+       rate=st.sampled_from([100.0, 240.0, 500.0]))
+def test_counter_times_undo_any_host_lag(lags, gaps, rate):
+    """Stamps lagging their send times by any amount >= 0 (one sample on time) come back exactly."""
+    from formats.recording import StreamData
+
+    lags[gaps.draw(st.integers(0, len(lags) - 1))] = 0
+    seq = np.cumsum([0] + gaps.draw(st.lists(st.integers(1, 3), min_size=len(lags) - 1, max_size=len(lags) - 1)))
+    sent = 1_800_000_000_000_000_000 + np.rint(seq * 1e9 / rate).astype(np.int64)
+    data = StreamData("tekscan/pressure", sent + np.array(lags, dtype=np.int64), seq, np.zeros((len(seq), 361), np.uint8))
+    t, lag_ms = counter_times(data, rate)
+    np.testing.assert_array_equal(t, sent)
+    assert lag_ms == pytest.approx(max(lags) / 1e6)
+    data.seq = data.seq[::-1].copy()  # a counter that does not increase: stamps kept
+    t, lag_ms = counter_times(data, rate)
+    np.testing.assert_array_equal(t, data.t_ns)
+    assert np.isnan(lag_ms)
 
 
 # --- sessions written from the worlds (the lab's layout, files only) ----------------------
