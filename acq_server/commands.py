@@ -34,7 +34,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("server", help="run the coordinator (Zenoh router, registry, runs, collection)")
     p.add_argument("--data", help="folder for session manifests and collected files (default ./data)")
     p.add_argument("--config", help="lab.toml with [server] and [zenoh] tables")
-    p.add_argument("--session", help="session name (default: resume none, start YYYYmmdd-HHMMSS)")
+    p.add_argument("--session", help="session name, resumed if DATA/NAME/session.json exists (default: a new YYYYmmdd-HHMMSS)")
     add_zenoh_args(p, server=True)
     p.set_defaults(func=run_server)
 
