@@ -297,3 +297,23 @@ def test_client_stopped_mid_run_closes_files_as_aborted(lab):
         rec = load(_run_file(lab, "left", sfx))  # strict: complete, with its footer
         assert rec.footer.closed == "aborted" and "shut down during the run" in rec.footer.reason
         assert rec.footer.streams[STREAM].count == len(rec.streams[STREAM].t_ns) > 0
+
+
+def test_tls_and_password_from_config_files(lab, tmp_path):
+    certs = _certs(tmp_path)
+    (tmp_path / "users.txt").write_text("operator:battery-staple\n")
+    ep = endpoint(proto="tls")
+    (tmp_path / "lab.toml").write_text(
+        f'[server]\ndata = "labdata"\nsession = "cfg1"\n[zenoh]\nlisten = ["{ep}"]\n'
+        f'[zenoh.tls]\ncertificate = "cert.pem"\nprivate_key = "key.pem"\n[zenoh.auth]\ndictionary_file = "users.txt"\n')
+    (tmp_path / "op.toml").write_text(
+        f'[zenoh]\nconnect = ["{ep}"]\n[zenoh.tls]\nroot_ca = "ca.pem"\n'
+        '[zenoh.auth]\nuser = "operator"\npassword = "battery-staple"\n')
+    server = lab.start(["server", "--config", str(tmp_path / "lab.toml")], str(tmp_path / "cfg-server.log"))
+    server.wait_log("coordinator ready")
+    code, out, err = handle("status", "--config", str(tmp_path / "op.toml"), "--timeout", "5")
+    assert code == 0 and "session cfg1" in out, err
+    assert os.path.exists(tmp_path / "labdata" / "cfg1" / "session.json")  # relative to lab.toml
+    (tmp_path / "bad.toml").write_text((tmp_path / "op.toml").read_text().replace("battery-staple", "wrong"))
+    code, _, err = handle("status", "--config", str(tmp_path / "bad.toml"), "--timeout", "3")
+    assert code == 1 and "cannot reach the coordinator" in err
