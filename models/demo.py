@@ -258,6 +258,20 @@ def make_world(scenario: str, *, seed: int = 0, **params) -> CyclicWorld:
     raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
 
 
+DESCRIPTIONS = {
+    "grasp": "the hand holds seven grasp primitives for 1 s each, in a 7-s cycle (tekscan pad, cyberglove flexion)",
+    "softness": "the fingertip presses a soft|hard object once a second, alternating sides (tekscan pad, polhemus "
+                "station 1)",
+}
+
+
+def describe_scenario(scenario: str) -> str:
+    """One line saying what ``scenario`` simulates and on which devices."""
+    if scenario not in DESCRIPTIONS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
+    return DESCRIPTIONS[scenario]
+
+
 def scenario_sources(scenario: str, *, seed: int = 0, **params) -> dict[str, DeviceView]:
     """Signal sources for the simulators of ``scenario``, keyed by device name.
 
