@@ -1,6 +1,7 @@
 """Clock-offset estimation and alignment error against a known skew, on loopback.
 
     python -m bench.bench_timesync [--seconds 60] [--offset-ms 250] [--drift-ppm 50] [--probe-period 5]
+                                   [--raw-probes 500]
 
 A real coordinator (``handle server`` process) and a real acquisition client (in
 this process, a CyberGlove simulator on a pty) whose clock runs ``--offset-ms``
@@ -17,7 +18,9 @@ One run of ``--seconds`` is recorded; then
   and the fitted offset at every sample time is compared with the truth:
   p50/p99/max of the alignment error (target < 0.5 ms);
 - the fitted drift is compared with the true one, and the aligned first and
-  last samples with the scheduled start and stop.
+  last samples with the scheduled start and stop;
+- ``--raw-probes`` single probes (no min-delay filter) from this process with
+  the client's clock are compared with the truth and their delay/2 bounds.
 
 Prints numbers; asserts nothing.
 """
@@ -86,8 +89,26 @@ def _wait(pred, timeout: float, what: str) -> None:
         time.sleep(0.1)
 
 
-def record(tmp: str, skew: TrueSkew, seconds: float, probe_period: float) -> tuple[str, dict, dict]:
-    """One run with a skewed client; returns (MCAP path, run_start reply, run_stop reply)."""
+def raw_probes(z, settings, clock, n: int) -> list:
+    """``n`` single 4-timestamp probes of the coordinator's time service, stamped with ``clock``."""
+    from acq_clients.clocksync import Probe
+    from acq_server import protocol as P
+
+    key = P.Keys(settings.prefix).time
+    out = []
+    for _ in range(n):
+        t1 = clock()
+        r = P.call(z, key, "time", timeout=1.0)
+        t4 = clock()
+        out.append(Probe(t1, int(r["t2"]), int(r["t3"]), t4))
+    return out
+
+
+def record(tmp: str, skew: TrueSkew, seconds: float, probe_period: float, n_raw: int):
+    """One run with a skewed client, then ``n_raw`` raw probes with the same clock.
+
+    Returns (MCAP path, run_start reply, run_stop reply, raw probes).
+    """
     import zenoh
 
     from acq_clients.client import AcqClient, ClientOptions
@@ -120,17 +141,31 @@ def record(tmp: str, skew: TrueSkew, seconds: float, probe_period: float) -> tup
             while time.monotonic() < end - 0.5:
                 time.sleep(min(1.0, end - 0.5 - time.monotonic()))
             stopped = _call(z, settings, "run_stop", at_s=0.5)
+            probes = raw_probes(z, settings, skew.clock, n_raw)
     finally:
         stop.set()
         if thread is not None:
             thread.join(timeout=15)
         sim.stop()
         server.close()
-    return os.path.join(tmp, CID, "ts", "run-001", f"{CID}.mcap"), started, stopped
+    return os.path.join(tmp, CID, "ts", "run-001", f"{CID}.mcap"), started, stopped, probes
 
 
 def _ms(x) -> str:
     return f"{x / 1e6:.3f}"
+
+
+def report_raw(probes: list, skew: TrueSkew) -> None:
+    """Every single probe (no min-delay filter) against the truth at its midpoint."""
+    if not probes:
+        return
+    mid = np.array([(p.t1 + p.t4) // 2 for p in probes], dtype=np.int64)
+    err = np.abs(np.array([p.offset_ns for p in probes]) - skew.offset_at(mid))
+    bound = np.array([p.delay_ns for p in probes], dtype=float) / 2
+    print(f"\n{len(probes)} single probes from this process (the client's clock, no filter): "
+          f"error p50 {np.percentile(err, 50) / 1e6:.3f} ms, p99 {np.percentile(err, 99) / 1e6:.3f} ms, "
+          f"max {err.max() / 1e6:.3f} ms; bound (delay/2) p50 {np.percentile(bound, 50) / 1e6:.3f} ms, "
+          f"max {bound.max() / 1e6:.3f} ms; within bound {np.sum(err <= bound)}/{len(err)}")
 
 
 def report(path: str, skew: TrueSkew, started: dict, stopped: dict) -> None:
@@ -178,11 +213,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--offset-ms", type=float, default=250.0, help="client clock ahead of the system clock")
     ap.add_argument("--drift-ppm", type=float, default=50.0, help="client clock running fast by this much")
     ap.add_argument("--probe-period", type=float, default=5.0, help="seconds between the client's probe bursts")
+    ap.add_argument("--raw-probes", type=int, default=500, help="single probes after the run (0 = none)")
     args = ap.parse_args(argv)
     skew = TrueSkew(int(args.offset_ms * 1e6), args.drift_ppm)
     with tempfile.TemporaryDirectory(prefix="bench-timesync-") as tmp:
-        path, started, stopped = record(tmp, skew, args.seconds, args.probe_period)
+        path, started, stopped, probes = record(tmp, skew, args.seconds, args.probe_period, args.raw_probes)
         report(path, skew, started, stopped)
+        report_raw(probes, skew)
 
 
 if __name__ == "__main__":
