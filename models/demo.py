@@ -40,6 +40,7 @@ import numpy as np
 
 from formats.catalog import stream
 
+from .errors import ModelError
 from .grasp import PRIMITIVES, GraspModel, WindowTable, windows_from_stream
 from .regions import TACTILE_STREAM, RegionTable
 from .scenarios import (
@@ -445,7 +446,11 @@ def _grasp_default(session, report: _Report, *, seed: int = 0) -> dict:
     runs = {}
     for number, rec in found:
         data = _timed(rec, TACTILE_STREAM, report, number)
-        table = windows_from_stream(data.t_ns, data.values, window_ms=model.window_ms)
+        try:
+            table = windows_from_stream(data.t_ns, data.values, window_ms=model.window_ms)
+        except ModelError as exc:
+            report.skip(f"grasp, run {number}", str(exc))
+            continue
         post, pred = model.infer(table)
         stem = f"grasp-run-{number:03d}"
         _write_posterior_csv(report.path(stem + ".csv"), table, post, pred, model.classes)
