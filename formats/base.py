@@ -9,6 +9,7 @@ large file never has to fit in memory; ``load()`` gathers them.
 from __future__ import annotations
 
 import os
+import time
 from abc import ABC, abstractmethod
 from collections import defaultdict
 from collections.abc import Iterator
@@ -68,6 +69,7 @@ class RecordingWriter(ABC):
         self.footer.parse_errors = parse_errors
         self.footer.closed = closed
         self.footer.reason = reason
+        self.footer.closed_ns = time.time_ns()
         self._closed = True
         self._finish(self.footer)
         return self.footer

@@ -42,3 +42,15 @@ def test_unknown_names_raise_clear_errors_under_the_root():
         catalog.stream("tekscan/nope")
     with pytest.raises(HandleError, match="unknown device 'kinect'"):
         catalog.device_streams("kinect")
+
+
+def test_footer_close_time_is_taken_at_close(tmp_path):
+    import time
+
+    from formats import Header, open_writer
+
+    w = open_writer(tmp_path / "a.xml", Header(device="cyberglove", streams=["cyberglove/joints"]))
+    created = w.footer.closed_ns
+    before = time.time_ns()
+    footer = w.close()
+    assert footer.closed_ns >= before > created - 1
