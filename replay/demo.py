@@ -116,14 +116,20 @@ def _progress(out: TextIO):
 
 def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2, devices: tuple[str, ...] = DEVICES,
              rubik: str = "auto", models: bool = True, out: TextIO = sys.stdout,
-             stop: threading.Event | None = None) -> DemoResult:
-    """Record ``runs`` runs from simulated devices, collect, import and summarise them."""
+             stop: threading.Event | None = None, scenario: str | None = None, seed: int = 0) -> DemoResult:
+    """Record ``runs`` runs from simulated devices, collect, import and summarise them.
+
+    ``scenario`` ("grasp" or "softness") drives its devices with a simulated
+    physical scenario (``models.demo.scenario_sources``) instead of the
+    built-in signals, and the models are scored against its ground truth.
+    """
     from .lab import LocalLab
 
     stop = stop or threading.Event()
     interrupted = False
     out.write(f"handle demo: {len(devices)} simulated devices, {runs} run(s) of {seconds:g} s, output in {out_dir}\n")
-    with LocalLab(out_dir, devices=tuple(devices), rubik=rubik) as lab:
+    sources = _scenario_sources(scenario, seed, devices, out) if scenario else {}
+    with LocalLab(out_dir, devices=tuple(devices), rubik=rubik, sources=sources) as lab:
         if "rubik" in devices:
             where = ("a real SocketCAN vcan0 (client in its own process)" if lab.rubik_bus == "vcan" else
                      "python-can's in-process virtual bus (no vcan0 here; its client runs in this process)")
@@ -149,7 +155,7 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
     rows, problems = summarize(session_dir)
     result = DemoResult(session_dir, bus, rows, interrupted, problems)
     if models:
-        result.plots = _run_models(session_dir, out)
+        result.plots = _run_models(session_dir, out, scenario, seed)
     out.write("\n" + format_table(rows) + "\n")
     for p in problems:
         out.write(f"  problem: {p}\n")
@@ -164,13 +170,27 @@ def _stop_quietly(lab) -> None:
         print(f"  (stop: {exc})", file=sys.stderr)
 
 
-def _run_models(session_dir: str, out: TextIO) -> list[str]:
+def _scenario_sources(scenario: str, seed: int, devices: tuple[str, ...], out: TextIO) -> dict:
+    """The scenario's sources for the devices recorded (client id = device name)."""
+    from models.demo import SCENARIO_DEVICES, describe_scenario, scenario_sources
+
+    from .lab import LabError
+
+    sources = {d: s for d, s in scenario_sources(scenario, seed=seed).items() if d in devices}
+    if not sources:
+        raise LabError(f"scenario {scenario} drives {' and '.join(SCENARIO_DEVICES[scenario])}; "
+                       f"none of them is among the devices")
+    out.write(f"  scenario {scenario}: {describe_scenario(scenario)}\n")
+    return sources
+
+
+def _run_models(session_dir: str, out: TextIO, scenario: str | None = None, seed: int = 0) -> list[str]:
     """Run the models on the demo data when the models package offers a demo hook."""
     try:
         from models.demo import run_on_session
     except ImportError:
         return []
-    plots = run_on_session(session_dir)
+    plots = run_on_session(session_dir, scenario, out=out, seed=seed)
     for p in plots:
         out.write(f"  plot: {os.path.relpath(p)}\n")
     return plots
@@ -184,13 +204,19 @@ def register(subparsers) -> None:
                     "record runs with scheduled starts, collect, import and align them, and print a summary. "
                     "Ctrl-C stops cleanly and keeps what was recorded.",
     )
-    p.add_argument("--seconds", type=float, default=5.0, help="length of each run (default 5)")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="length of each run (default 5; 8 with --scenario)")
     p.add_argument("--runs", type=int, default=2, help="number of runs (default 2)")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     p.add_argument("--devices", default=",".join(DEVICES), help="comma-separated devices (default: all five)")
     p.add_argument("--rubik", choices=("auto", "vcan", "virtual"), default="auto",
                    help="CAN bus for the cube: vcan0 if the kernel has one (auto), or python-can's virtual bus")
     p.add_argument("--no-models", action="store_true", help="do not run the models on the recorded data")
+    p.add_argument("--scenario", choices=("grasp", "softness"),
+                   help="drive the devices with a simulated physical scenario and score the models on it: "
+                        "grasp (tekscan, cyberglove: seven grasp primitives) or softness (tekscan, polhemus: "
+                        "presses on a soft|hard object)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenario (default 0)")
     p.set_defaults(func=_cmd_demo)
 
 
@@ -201,10 +227,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     devices = tuple(check_device(d.strip()) for d in args.devices.split(",") if d.strip())
+    if args.seconds is None:
+        from models.demo import RECOMMENDED_RUN_S
+
+        args.seconds = RECOMMENDED_RUN_S[args.scenario] if args.scenario else 5.0
     if args.seconds <= 0 or args.runs < 1:
         raise SystemExit("handle demo: --seconds must be > 0 and --runs >= 1")
     t0 = time.monotonic()
     result = run_demo(args.out, seconds=args.seconds, runs=args.runs, devices=devices, rubik=args.rubik,
-                      models=not args.no_models)
+                      models=not args.no_models, scenario=args.scenario, seed=args.seed)
     print(f"done in {time.monotonic() - t0:.1f} s" + (" (interrupted)" if result.interrupted else ""))
     return 130 if result.interrupted else 0
