@@ -157,8 +157,8 @@ class NetLab:
             raise AssertionError(f"{exc}{self._exits()}") from None
 
     def _exits(self) -> str:
-        dead = [f"\n{p.args[:2]} exited {p.p.returncode}:\n{p.log()[-1500:]}" for p in self._procs if p.p.poll() is not None]
-        return "".join(dead)
+        return "".join(f"\n{p.args[:2]} exited {p.p.returncode}:\n{p.log()[-1500:]}"
+                       for p in self._procs if p.p.poll() is not None)
 
     def manifest(self) -> dict:
         return json.loads((self.server_dir / SESSION / "session.json").read_text())
@@ -235,8 +235,11 @@ def test_three_hosts_two_runs_collect_import_align(netlab):
                          "--simulate-clock-offset-ms", f"{offset_ms:g}")
     lab.wait_states(CLIENTS, "idle", timeout=60)
     st = lab.status()
+    out = lab.operator("status")
+    assert out.returncode == 0 and "session s1" in out.stdout, out.stdout + out.stderr
     for cid, (_, device, _) in CLIENTS.items():
         assert st["clients"][cid]["device"] == device
+        assert any(line.split()[:3] == [cid, "idle", device] for line in out.stdout.splitlines()), out.stdout
 
     for name in ("pour", "shake"):
         _record_run(lab, name)
@@ -247,7 +250,8 @@ def test_three_hosts_two_runs_collect_import_align(netlab):
 
     manifest = lab.manifest()
     assert [r["name"] for r in manifest["runs"]] == ["pour", "shake"]
-    assert all(r["state"] == "stopped" for r in manifest["runs"])
+    for r in manifest["runs"]:
+        assert r["state"] == "stopped" and r["notes"][0]["text"] == f"{r['name']} recorded across three hosts"
     session = load_session(lab.server_dir / SESSION)
     assert sorted(session.runs) == [1, 2] and session.clients == sorted(CLIENTS)
     assert not session.problems
