@@ -159,7 +159,7 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
     out.write("\n" + format_table(rows) + "\n")
     for p in problems:
         out.write(f"  problem: {p}\n")
-    out.write(f"\nsession folder: {session_dir}\n")
+    out.write(f"\nsession folder: {session_dir}" + (" (plots are below it)" if result.plots else "") + "\n")
     return result
 
 
@@ -192,7 +192,7 @@ def _run_models(session_dir: str, out: TextIO, scenario: str | None = None, seed
         return []
     plots = run_on_session(session_dir, scenario, out=out, seed=seed)
     for p in plots:
-        out.write(f"  plot: {os.path.relpath(p)}\n")
+        out.write(f"  plot: {os.path.relpath(p, session_dir)}\n")
     return plots
 
 
