@@ -537,3 +537,33 @@ def test_worked_example_of_docs():
     assert msg.name == "WHITE_V8" and msg.decode(bytes.fromhex("D2000C08FF071006")) == (210, 2060, 2047, 1552)
     assert [LAYOUT.specs[0].channels[p] if p < 54 else LAYOUT.specs[1].channels[p - 54] for p in msg.positions] == [
         "white.t8", "white.x", "white.y", "white.z"]
+
+
+def test_a_recording_replays_through_the_bus_exactly():
+    from formats.meta import Header
+    from formats.recording import Recording, StreamData
+    from replay.recorded import RecordedSource
+
+    n = 40
+    t_s = np.arange(n) * 0.02 + np.random.default_rng(5).uniform(0, 0.004, n)  # 50 Hz with jitter
+    t_ns = 1_700_000_000_000_000_000 + np.rint(t_s * 1e9).astype(np.int64)
+    values = {name: SignalSource("rubik", seed=9).block(name, t_s) for name in ("rubik/taxels", "rubik/accel")}
+    streams = {name: StreamData(name, t_ns, np.arange(n), v) for name, v in values.items()}
+    rec = Recording("cube.mcap", "mcap", Header(device="rubik", streams=list(streams)), streams=streams)
+    src = RecordedSource(rec)
+    sim = RubikSimulator.open(rate_hz=src.rate_hz(), source=src, schedule=src.schedule, channel=channel(),
+                              keep_send_times=True)
+    cube = RubikCube(**sim.driver_config, rate_hz=50)
+    try:
+        cube.open()
+        cube.start()
+        sim.start()
+        sim._thread.join(timeout=30)
+        frames = read_until(cube, sim.records_sent, timeout_s=30)
+    finally:
+        sim.stop()
+        cube.close()
+    assert sim.records_sent + sim.samples_skipped == n and sim.records_sent >= n // 2
+    got = {name: np.stack([f.values for f in frames if f.stream == name]) for name in values}
+    for name, v in values.items():
+        np.testing.assert_array_equal(got[name], v[sim.sent_index])  # the recorded values, in order
