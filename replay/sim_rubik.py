@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from acq_clients.devices.errors import DeviceOpenError
 from acq_clients.devices.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
 
 BLOCK_S = 0.1  # source values are computed for this much time at once
@@ -107,7 +108,14 @@ class RubikSimulator:
             channel = f"rubik-sim-{uuid.uuid4().hex[:8]}" if interface == "virtual" else "vcan0"
         config = resolve_bus_config(interface, channel, bitrate=bitrate, **bus_kwargs)
         layout = load_layout(dbc)
-        bus = can.Bus(**config)
+        try:
+            bus = can.Bus(**config)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            hint = " (create it: modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0)" \
+                if config["interface"] == "socketcan" else ""
+            raise DeviceOpenError(
+                f"rubik simulator: cannot open CAN bus {config['interface']}:{config['channel']}: {exc}{hint}"
+            ) from exc
         driver_config: dict[str, Any] = {"interface": config["interface"], "channel": config["channel"]}
         if dbc:
             driver_config["dbc"] = dbc

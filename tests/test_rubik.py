@@ -461,6 +461,8 @@ def test_unknown_interface_or_missing_bus_is_a_clear_open_error():
         RubikCube(interface="no_such_interface", channel="x")
     with pytest.raises(DeviceOpenError, match="not a serial port"):
         RubikCube(port="/dev/ttyUSB0")
+    with pytest.raises(DeviceOpenError, match="rubik simulator: cannot open CAN bus socketcan:nosuchcan9"):
+        RubikSimulator.open(interface="socketcan", channel="nosuchcan9")
     cube = RubikCube(interface="socketcan", channel="nosuchcan9")
     with pytest.raises(DeviceOpenError, match="cannot open CAN bus socketcan:nosuchcan9"):
         cube.open()
