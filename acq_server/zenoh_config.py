@@ -69,9 +69,11 @@ class ZenohSettings:
         conf = self._base("client")
         _put(conf, "connect/endpoints", self.connect or [DEFAULT_CONNECT])
         _put(conf, "listen/endpoints", [])
+        # The retry policy also governs reconnecting after a lost link: cap it at 1 s so a
+        # client is back within about a second of the network returning.
+        _put(conf, "connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
         if wait:
             _put(conf, "connect/timeout_ms", -1)
-            _put(conf, "connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
         return conf
 
     def _base(self, mode: str):

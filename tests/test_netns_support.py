@@ -65,10 +65,10 @@ def test_everything_is_removed_on_close():
     reason = netns_missing_reason()
     if reason:
         pytest.skip(reason)
-    net = LabNetwork(["a"], subnet="10.231.9")
+    net = LabNetwork(["a"], subnet="10.231.22")
     with net:
         names = set(net.ns.values()) | {net.switch}
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert not any(n in listed for n in names)
     routes = subprocess.run(["ip", "route", "show", "type", "blackhole"], capture_output=True, text=True).stdout
-    assert "10.231.9.0/24" not in routes
+    assert "10.231.22.0/24" not in routes
