@@ -69,10 +69,15 @@ def open_reader(path: str | os.PathLike, *, strict: bool = True):
     return _load(detect_format(path), 1)(path, strict=strict)
 
 
+def validate(path: str | os.PathLike) -> list[str]:
+    """Every problem found in a recording file (XSD for XML; CRCs, indexes, summary for MCAP); [] when valid."""
+    return importlib.import_module(FORMATS[detect_format(path)][0]).validate(os.fspath(path))
+
+
 __all__ = [
     "DEVICES", "STREAMS", "StreamSpec", "device_streams", "stream",
     "HandleError", "FormatError", "UnknownFormatError", "UnknownStreamError",
     "CorruptRecordingError", "TruncatedRecordingError",
     "Frame", "FrameBlock", "ClockRecord", "Footer", "Header", "Recording", "StreamData",
-    "FORMATS", "format_for_suffix", "detect_format", "open_writer", "open_reader",
+    "FORMATS", "format_for_suffix", "detect_format", "open_writer", "open_reader", "validate",
 ]

@@ -139,12 +139,10 @@ def _add_validate(sub) -> None:
 
 
 def _cmd_validate(args) -> int:
-    import importlib
-
-    from . import FORMATS, detect_format
+    from . import detect_format, validate
 
     fmt = detect_format(args.file)
-    problems = importlib.import_module(FORMATS[fmt][0]).validate(args.file)
+    problems = validate(args.file)
     if not problems:
         print(f"{args.file}: valid {fmt} recording")
         return 0

@@ -132,7 +132,7 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
     with LocalLab(out_dir, devices=tuple(devices), rubik=rubik, sources=sources) as lab:
         if "rubik" in devices:
             where = ("a real SocketCAN vcan0 (client in its own process)" if lab.rubik_bus == "vcan" else
-                     "python-can's in-process virtual bus (no vcan0 here; its client runs in this process)")
+                     "python-can's virtual bus (no vcan0 here; simulator and client share a process of their own)")
             out.write(f"  Rubik cube on {where}\n")
         out.write(f"  coordinator on {lab.endpoint}; clients connected: {', '.join(lab.clients)}\n")
         for k in range(runs):

@@ -4,9 +4,10 @@ device simulators, and one acquisition client per device.
 Serial devices are simulated on pseudo-terminals and their clients run as
 separate processes (``handle client ...``), exactly as on separate lab
 computers. The Rubik cube runs on a real SocketCAN ``vcan0`` when this kernel
-has one (client in its own process); otherwise on python-can's in-process
-``virtual`` bus, which only exists inside one process, so its client then runs
-in this process. :attr:`LocalLab.rubik_bus` says which.
+has one (client in its own process); otherwise on python-can's ``virtual``
+bus, which exists only inside one process, so its simulator and client then
+share a process of their own (:mod:`replay.cube_host`).
+:attr:`LocalLab.rubik_bus` says which.
 
 ``handle demo`` and ``handle replay`` are built on this.
 """
@@ -49,15 +50,21 @@ def has_vcan(name: str = "vcan0") -> bool:
 
 @dataclass
 class LabClient:
-    """One client of the lab: its simulator and the process (or thread) recording it."""
+    """One client of the lab: its simulator (``None`` when it lives in the client's process) and the process."""
 
     id: str
     device: str
     simulator: Any
     process: subprocess.Popen | None = None
-    thread: threading.Thread | None = None
-    stop: threading.Event | None = None
     log_path: str = ""
+
+    def set_anchor(self, anchor: float) -> None:
+        """Make the simulator count its schedule from ``anchor`` (a ``time.monotonic()`` value)."""
+        if self.simulator is not None:
+            self.simulator.anchor = anchor
+        else:
+            self.process.stdin.write(f"anchor {anchor!r}\n")
+            self.process.stdin.flush()
 
 
 @dataclass
@@ -131,13 +138,13 @@ class LocalLab:
                 except subprocess.TimeoutExpired:
                     c.process.kill()
                     c.process.wait()
-            if c.stop is not None:
-                c.stop.set()
-                c.thread.join(timeout=15)
-            try:
-                c.simulator.stop()
-            except Exception as exc:  # a simulator that failed must not keep the rest up
-                log.warning("%s simulator: %s", c.id, exc)
+                if c.process.stdin is not None:
+                    c.process.stdin.close()
+            if c.simulator is not None:
+                try:
+                    c.simulator.stop()
+                except Exception as exc:  # a simulator that failed must not keep the rest up
+                    log.warning("%s simulator: %s", c.id, exc)
         self.clients.clear()
 
     @property
@@ -156,22 +163,17 @@ class LocalLab:
             options["rate_hz"] = self.rates[cid]
         if cid in self.schedules:
             options["schedule"] = self.schedules[cid]
-        in_process = False
         if device == "rubik":
-            bus = self._rubik_bus()
-            self.rubik_bus = bus
-            if bus == "vcan":
-                options.update(interface="socketcan", channel="vcan0")
-            in_process = bus == "virtual"
+            self.rubik_bus = self._rubik_bus()
+            if self.rubik_bus == "virtual":
+                return self._cube_process(cid, options, anchor)
+            options.update(interface="socketcan", channel="vcan0")
         sim = open_simulator(device, **options)
-        if anchor is not None and hasattr(sim, "anchor"):
+        if anchor is not None:
             sim.anchor = anchor
         sim.start()
         entry = LabClient(cid, device, sim, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
-        if in_process:
-            self._client_thread(entry)
-        else:
-            self._client_process(entry)
+        self._client_process(entry)
         return entry
 
     def _rubik_bus(self) -> str:
@@ -195,17 +197,27 @@ class LocalLab:
             entry.process = subprocess.Popen(self._client_argv(entry), stdout=logf, stderr=subprocess.STDOUT,
                                              stdin=subprocess.DEVNULL, env=env)
 
-    def _client_thread(self, entry: LabClient) -> None:
-        from acq_clients.client import AcqClient, ClientOptions
-        from acq_clients.devices import driver_class
+    def _cube_process(self, cid: str, options: dict[str, Any], anchor: float | None) -> LabClient:
+        """The cube's simulator and client together in one process (the virtual bus is per process)."""
+        from .recorded import RecordedSource
 
-        dev = driver_class(entry.device)(**entry.simulator.driver_config)
-        opts = ClientOptions(client_id=entry.id, data_dir=self.client_data(entry.id),
-                             zenoh=ZenohSettings(connect=[self.endpoint]))
-        entry.stop = threading.Event()
-        client = AcqClient(dev, opts)
-        entry.thread = threading.Thread(target=client.serve, args=(entry.stop,), name=f"client-{entry.id}", daemon=True)
-        entry.thread.start()
+        argv = [sys.executable, "-m", "replay.cube_host", "--connect", self.endpoint, "--id", cid,
+                "--data", self.client_data(cid)]
+        source = options.get("source")
+        if isinstance(source, RecordedSource):
+            argv += ["--replay", source.recording.path, "--speed", repr(source.speed)]
+        elif source is not None:
+            raise LabError("on the virtual bus the cube can be driven only by the built-in signals or a recording")
+        if "rate_hz" in options:
+            argv += ["--rate", repr(options["rate_hz"])]
+        entry = LabClient(cid, "rubik", None, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
+        env = {**os.environ, "PYTHONPATH": _repo_path()}
+        with open(entry.log_path, "wb") as logf:
+            entry.process = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.PIPE,
+                                             env=env, text=True)
+        if anchor is not None:
+            entry.set_anchor(anchor)
+        return entry
 
     def _exit_notes(self) -> str:
         notes = []

@@ -49,6 +49,11 @@ class RecordedSource:
                 return name
         return candidates[0]
 
+    @property
+    def replayed_streams(self) -> tuple[str, ...]:
+        """Streams this source replays as recorded (device-generated counters included)."""
+        return tuple(self.recording.streams)
+
     def __len__(self) -> int:
         return len(self.recording.streams[self.primary])
 
@@ -66,24 +71,35 @@ class RecordedSource:
         return (n - 1) / self.duration_s if n > 1 and self.duration_s > 0 else 1.0
 
     def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
-        """The next ``len(t_s)`` recorded samples of ``name`` when ``t_s[0]`` is its next scheduled time.
+        """The recorded samples of ``name`` scheduled at ``t_s`` (consecutive, from ``t_s[0]``).
 
-        A query at any other time (a device answering a single-record poll
-        while not streaming, for example) gets the next sample without
-        consuming it, so polls never shift the replayed sequence.
+        ``t_s[0]`` is looked up among the scheduled times, so a simulator that
+        restarts its schedule replays from the start again. A query at any
+        other time (a device answering a single-record poll while not
+        streaming, for example) gets the next sample without consuming it, so
+        polls never shift the replayed sequence.
         """
         data = self.recording.streams.get(name)
         if data is None:
             raise ReplayError(f"{self.recording.path}: no stream {name} to replay")
         t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
         rel = self._rel[name]
-        start = self._cursor[name]
-        if start >= len(rel):
-            raise ReplayError(f"{self.recording.path}: {name} has no sample left at t={t[-1]:.6f} s")
-        if abs(rel[start] - t[0]) > 1e-9:
-            return np.repeat(data.values[start : start + 1], len(t), axis=0)
+        start = self._scheduled_index(name, float(t[0]))
+        if start is None:  # a poll: peek, never consume
+            peek = min(self._cursor[name], len(rel) - 1)
+            return np.repeat(data.values[peek : peek + 1], len(t), axis=0)
         stop = start + len(t)
         if stop > len(rel):
             raise ReplayError(f"{self.recording.path}: {name} has no sample left at t={t[-1]:.6f} s")
         self._cursor[name] = stop
         return data.values[start:stop]
+
+    def _scheduled_index(self, name: str, t: float) -> int | None:
+        """Index of the sample scheduled at ``t``; among equal times, the next one not yet sent."""
+        rel = self._rel[name]
+        lo = int(np.searchsorted(rel, t - 1e-9, "left"))
+        hi = int(np.searchsorted(rel, t + 1e-9, "right"))
+        if lo >= hi:
+            return None
+        cursor = self._cursor[name]
+        return cursor if lo <= cursor < hi else lo

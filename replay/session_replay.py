@@ -4,8 +4,13 @@ For every client file of a run, a simulator of its device plays the recorded
 frames back through the real wire protocol at the recorded timing (scaled by
 ``speed``); real clients record them again under a coordinator, and the result
 is a new session. ``check`` compares the new recordings with the originals:
-values identical sample for sample, relative timing within a tolerance
-(2 ms at speed 1), and lists every difference.
+values identical sample for sample (device counters included: simulators
+replay them as recorded), and relative timing — each sample's time since the
+stream's first sample, original (divided by the speed) against replayed, up
+to one constant shift (the median difference) — within 2 ms for 99 % of
+samples. The maximum is reported too; it holds the
+read-time jitter of both recordings, which a busy host can push past 2 ms for
+a single sample.
 
 All simulators of a run count their schedules from one common instant, set
 after the run's scheduled start, so no replayed sample falls before the cut
@@ -32,8 +37,10 @@ from .recorded import RecordedSource, ReplayError
 
 log = logging.getLogger("handle.replay")
 
-LEAD_S = 2.5  # from the run's prepare to the first replayed record: the start must be scheduled in between
-START_IN_S = 1.0
+# From the run's prepare to the first replayed record; the run's start is scheduled in between. Shorter
+# than the drivers' silence timeout (2 s), which would otherwise take the quiet device for gone.
+LEAD_S = 1.5
+START_IN_S = 0.8
 TIMING_TOLERANCE_MS = 2.0
 
 
@@ -81,13 +88,19 @@ def source_runs(path: str) -> dict[int, str]:
 
 
 def load_run(run_dir: str, *, skip_bad: bool, skipped: list[str]) -> dict[str, Recording]:
-    """Every client recording of a run, strictly read: damage stops the replay (or is skipped)."""
+    """Every client recording of a run, validated and strictly read: any damage (also in parts
+    a read does not need, such as indexes) stops the replay, or with ``skip_bad`` skips the file."""
     from importers import load
+
+    from formats import validate
 
     chosen, _ = pick_files(run_dir)
     out = {}
     for cid, path in sorted(chosen.items()):
         try:
+            problems = validate(path)
+            if problems:
+                raise ReplayError(f"{len(problems)} problem(s), first: {problems[0]}")
             rec = load(path, strict=True)
             RecordedSource(rec)  # fails early for a file with nothing to replay
         except (FormatError, ReplayError) as exc:
@@ -121,7 +134,7 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
         with lab:
             anchor = time.monotonic() + LEAD_S
             for c in lab.clients.values():
-                c.simulator.anchor = anchor
+                c.set_anchor(anchor)
             lab.record(LEAD_S - START_IN_S + duration + 0.5, name=f"replay-{number}", start_in_s=START_IN_S)
             lab.collect()
             result.session_dir = lab.session_dir
@@ -162,13 +175,13 @@ def _compare_stream(run, cid, name, a, b, speed) -> StreamCheck:
         problems.append(f"{cid} {name}: values differ in {len(bad)} samples (first at sample {bad[0]})")
     tmax = tp99 = None
     if n > 1:
-        rel_a = (a.t_ns[:n] - a.t_ns[0]) / speed
-        rel_b = (b.t_ns[:n] - b.t_ns[0]).astype(np.float64)
-        err = np.abs(rel_b - rel_a) / 1e6
+        # Up to a constant shift: one late-read first sample must not offset every other one.
+        diff = (b.t_ns[:n] - b.t_ns[0]).astype(np.float64) - (a.t_ns[:n] - a.t_ns[0]) / speed
+        err = np.abs(diff - np.median(diff)) / 1e6
         tmax, tp99 = float(err.max()), float(np.percentile(err, 99))
-        limit = TIMING_TOLERANCE_MS
-        if tmax > limit:
-            problems.append(f"{cid} {name}: relative timing off by up to {tmax:.2f} ms (limit {limit:g} ms)")
+        if tp99 > TIMING_TOLERANCE_MS:
+            problems.append(f"{cid} {name}: relative timing off by {tp99:.2f} ms for 1 % of samples "
+                            f"(max {tmax:.2f} ms; limit {TIMING_TOLERANCE_MS:g} ms)")
     return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems)
 
 
@@ -196,7 +209,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="replay-out", help="output folder (default ./replay-out)")
     p.add_argument("--check", action="store_true",
                    help=f"compare with the originals: identical values, relative timing within "
-                        f"{TIMING_TOLERANCE_MS:g} ms; exit 1 on any difference")
+                        f"{TIMING_TOLERANCE_MS:g} ms (99th percentile; the maximum is shown); exit 1 on any difference")
     p.add_argument("--skip-bad", action="store_true",
                    help="skip damaged source files with a warning instead of stopping")
     p.set_defaults(func=_cmd_replay)

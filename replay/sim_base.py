@@ -123,7 +123,8 @@ class SerialSimulator(ABC):
 
     def start_streaming(self) -> None:
         self.streaming = True
-        self._stream_t0 = self.anchor if self.anchor is not None else time.monotonic()
+        # A schedule never counts from an instant already past: a restart replays from now, no burst.
+        self._stream_t0 = max(self.anchor, time.monotonic()) if self.anchor is not None else time.monotonic()
         self._k = 0
 
     def _fixed_rate(self, k: int) -> float:

@@ -132,16 +132,23 @@ class LibertySimulator(SerialSimulator):
         if not self.cm:
             pos /= INCH_CM
         quat = pose[idx, 3:].astype(np.float64)
+        stamp_ms, frame = self._counters(t_s, idx)
         values = {
             2: pos, 3: pos, 4: quat_to_euler(quat), 5: quat_to_euler(quat), 7: quat,
-            8: np.full(len(idx), int((time.monotonic() - self._ts0) * 1000) & 0xFFFFFFFF),
-            9: np.full(len(idx), self.frame_count & 0xFFFFFFFF),
-            10: np.zeros(len(idx)), 11: np.zeros(len(idx)),
+            8: stamp_ms, 9: frame, 10: np.zeros(len(idx)), 11: np.zeros(len(idx)),
         }
         self.frame_count += 1
         if self.binary:
             return self._binary(stations, values, command)
         return self._ascii(stations, values)
+
+    def _counters(self, t_s: float, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Device timestamp (ms) and frame count: the tracker's own, or the recorded ones on replay."""
+        if "polhemus/counters" in getattr(self.source, "replayed_streams", ()):
+            rec = self.source.block("polhemus/counters", np.array([t_s])).reshape(POLHEMUS_MAX_STATIONS, 2)
+            return rec[idx, 0], rec[idx, 1]
+        return (np.full(len(idx), int((time.monotonic() - self._ts0) * 1000) & 0xFFFFFFFF),
+                np.full(len(idx), self.frame_count & 0xFFFFFFFF))
 
     def _binary(self, stations: list[int], values: dict[int, np.ndarray], command: int) -> bytes:
         arr = np.zeros(len(stations), dtype=record_dtype(self.items))

@@ -9,7 +9,7 @@ thread is too late for is skipped, so that, as on the cube, the bursts of two
 samples are always separated by more than half a period of silence. Values
 come from ``source`` a block at a time, for the samples' scheduled times. ``schedule(k)`` returns ``None`` when there is
 nothing more to send (a replayed recording); ``anchor`` (a
-``time.monotonic()`` value set before :meth:`start`) is the instant schedule
+``time.monotonic()`` value; a replaying simulator waits for it) is the instant schedule
 times count from, so several simulators keep their relative timing.
 
 Use ``interface="virtual"`` (default, a fresh channel name) in tests, or
@@ -79,8 +79,10 @@ class RubikSimulator:
         self.sent_ns: list[int] = []
         self.sent_index: list[int] = []
         self.samples_skipped = 0
+        self.replaying = schedule is not None
         self.schedule = schedule or self._fixed_rate
-        self.anchor: float | None = None
+        self._anchor: float | None = None
+        self._anchored = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._block_n = max(1, math.ceil(self.rate_hz * BLOCK_S))
@@ -149,8 +151,27 @@ class RubikSimulator:
     def __exit__(self, *exc: Any) -> None:
         self.stop()
 
+    @property
+    def anchor(self) -> float | None:
+        return self._anchor
+
+    @anchor.setter
+    def anchor(self, value: float | None) -> None:
+        self._anchor = value
+        if value is not None:
+            self._anchored.set()
+
     def run(self) -> None:
-        """Send samples on schedule until stopped or the schedule ends."""
+        """Send samples on schedule until stopped or the schedule ends.
+
+        A cube has no start command: it sends from power-on. A replaying one
+        (given a schedule) waits until it is given its anchor, so that a
+        recording is not played out before the run it is replayed into.
+        """
+        if self.replaying:
+            while not self._anchored.wait(0.1):
+                if self._stop.is_set():
+                    return
         t0 = self.anchor if self.anchor is not None else time.monotonic()
         period = 1.0 / self.rate_hz
         k, last_end, last_t = 0, -math.inf, -math.inf

@@ -49,14 +49,26 @@ def test_off_schedule_polls_do_not_consume_samples():
     assert np.array_equal(src.block("rubik/taxels", np.array([src.schedule(1)]))[0], taxels[1])
 
 
+def test_a_restarted_schedule_replays_from_the_start():
+    rec = _cube(10)
+    src = RecordedSource(rec)
+    taxels = rec.streams["rubik/taxels"].values
+    for k in range(6):
+        src.block("rubik/taxels", np.array([src.schedule(k)]))
+    for k in range(10):  # streaming restarted: k counts from 0 again
+        assert np.array_equal(src.block("rubik/taxels", np.array([src.schedule(k)]))[0], taxels[k])
+
+
 def test_errors_name_the_file():
     rec = _cube(5)
     src = RecordedSource(rec)
     with pytest.raises(ReplayError, match="cube.mcap: no stream rubik/nothing"):
         src.block("rubik/nothing", np.array([0.0]))
-    src.block("rubik/taxels", np.array([src.schedule(k) for k in range(5)]))
     with pytest.raises(ReplayError, match="cube.mcap: rubik/taxels has no sample left"):
-        src.block("rubik/taxels", np.array([1.0]))
+        src.block("rubik/taxels", np.array([src.schedule(k) for k in range(5)] + [9.0]))
+    src.block("rubik/taxels", np.array([src.schedule(k) for k in range(5)]))
+    last = rec.streams["rubik/taxels"].values[-1]
+    assert np.array_equal(src.block("rubik/taxels", np.array([9.0]))[0], last)  # a poll after the end
     with pytest.raises(ReplayError, match="speed must be positive"):
         RecordedSource(rec, speed=0)
     empty = Recording("e.xml", "xml", rec.header, streams={n: StreamData.concat(n, []) for n in rec.streams})

@@ -560,6 +560,7 @@ def test_a_recording_replays_through_the_bus_exactly():
         cube.open()
         cube.start()
         sim.start()
+        sim.anchor = time.monotonic() + 0.05  # a replaying cube waits for its anchor
         sim._thread.join(timeout=30)
         frames = read_until(cube, sim.records_sent, timeout_s=30)
     finally:

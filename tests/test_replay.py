@@ -1,0 +1,70 @@
+"""Replay round trip: demo session -> replay -> check; damaged sources stop it (or are skipped)."""
+
+import io
+import os
+import shutil
+
+import pytest
+
+from acq_server.cli import main as handle
+from formats.catalog import DEVICES
+from replay.demo import run_demo
+from replay.recorded import ReplayError
+from replay.session_replay import format_checks, replay_session
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    result = run_demo(str(tmp_path_factory.mktemp("src")), seconds=2.0, runs=1, models=False, out=io.StringIO())
+    return result.session_dir
+
+
+def test_replay_reproduces_every_value_and_the_timing(session, tmp_path):
+    result = replay_session(session, str(tmp_path / "out"), speed=1.0, check=True, out=io.StringIO())
+    table = format_checks(result.checks)
+    assert {c.client for c in result.checks} == set(DEVICES), table
+    for c in result.checks:
+        assert c.original == c.replayed and c.original > 0, table
+        assert c.values_equal, table
+    assert result.ok, "\n".join(p for c in result.checks for p in c.problems) + "\n" + table
+    assert os.path.isdir(os.path.join(result.session_dir, "run-001"))
+
+
+def _damaged_copy(session, tmp_path, how):
+    src = os.path.join(session, "run-001")
+    run = tmp_path / "damaged" / "run-001"
+    shutil.copytree(src, run)
+    target = run / "cyberglove.mcap"
+    data = target.read_bytes()
+    if how == "truncate":
+        target.write_bytes(data[: len(data) * 2 // 3])
+    else:
+        mid = len(data) // 2
+        target.write_bytes(data[:mid] + b"\xde\xad\xbe\xef" * 64 + data[mid + 256:])
+    return run, target
+
+
+@pytest.mark.parametrize("how", ["truncate", "corrupt"])
+def test_damaged_source_stops_replay_naming_the_file(session, tmp_path, how):
+    run, target = _damaged_copy(session, tmp_path, how)
+    with pytest.raises(ReplayError, match=f"cannot replay {target}"):
+        replay_session(str(run), str(tmp_path / "out"), out=io.StringIO())
+    assert not (tmp_path / "out").exists()  # nothing half-made
+
+
+def test_damaged_source_is_skipped_with_a_warning_when_asked(session, tmp_path, capsys):
+    run, target = _damaged_copy(session, tmp_path, "corrupt")
+    code = handle(["replay", str(run), "--out", str(tmp_path / "out"), "--skip-bad", "--check"])
+    out = capsys.readouterr().out
+    assert f"skipped: {target}" in out
+    assert "cyberglove" not in out.split("skipped:")[-1].split("check:")[0].split("\n", 1)[1]
+    assert code == 0, out
+
+
+def test_cli_errors(tmp_path, capsys):
+    assert handle(["replay", str(tmp_path / "nothing")]) == 1
+    assert "not a session or run folder" in capsys.readouterr().err
+    assert handle(["replay", str(tmp_path), "--speed", "0"]) == 1
+    assert "--speed must be positive" in capsys.readouterr().err
