@@ -19,15 +19,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import serial
 
 from formats.frames import Frame
 
-from .base import Device, DeviceState, open_serial
+from .base import DeviceState, open_serial
 from .errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceReplyError, DeviceTimeout
+from .serial_device import SerialDevice
 
 BAUDRATE = 115200
-READ_MAX = 1 << 20  # bytes taken from the port per read at most
 CTRL_C = b"\x03"
 CLOCK_HZ = 115200  # the T command's counters count this clock
 MAX_RATE_HZ = 150.0
@@ -154,7 +153,7 @@ def decode_timestamps(raw: np.ndarray) -> np.ndarray:
     return ((raw.astype(np.int64) & 0x7F) * weights).sum(axis=1)
 
 
-class CyberGlove(Device):
+class CyberGlove(SerialDevice):
     """CyberGlove II over a serial port (``port`` is a pyserial URL).
 
     Options: ``mode`` ``"stream"`` (default; ``S`` ... Ctrl-C) or ``"poll"``
@@ -187,23 +186,19 @@ class CyberGlove(Device):
             raise GloveConfigError(f"cyberglove: mode must be 'stream' or 'poll', not {mode!r}")
         if kwargs.get("rate_hz") is not None and not kwargs["rate_hz"] > 0:
             raise GloveConfigError(f"cyberglove: rate must be positive, not {kwargs['rate_hz']}")
-        super().__init__(port=port, mode=mode, sensors=sensors, status=status, timestamp=timestamp, **kwargs)
-        self.port_url = port
+        super().__init__(port=port, mode=mode, sensors=sensors, status=status, timestamp=timestamp,
+                         silence_timeout=silence_timeout, **kwargs)
         self.mode = mode
         self.want_sensors = sensors
         self.want_status = status
         self.want_timestamp = timestamp
         self.reply_timeout = reply_timeout
-        self.silence_timeout = silence_timeout
-        self._last_rx = 0.0
         self.glove_errors = 0
         self.last_glove_time = 0
-        self._ser = None
         self.parser = GloveParser(22)
         self._count = 0
         self._next_poll = 0.0
         self._period_ns = 0  # the glove's sampling period, from ?T
-        self._last_stamp = 0
 
     # -- commands -----------------------------------------------------------
     def command(self, cmd: bytes, value_len: int) -> bytes:
@@ -235,12 +230,6 @@ class CyberGlove(Device):
             body = body[len(cmd) :]
         return body.decode("ascii", "replace").replace("\r", "\n").strip()
 
-    def _write(self, data: bytes) -> None:
-        try:
-            self._ser.write(data)
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceDisconnected(f"cyberglove: write failed: {exc}") from exc
-
     def _read_until(self, done, cmd: bytes) -> bytes:
         deadline = time.monotonic() + self.reply_timeout
         buf = b""
@@ -249,25 +238,6 @@ class CyberGlove(Device):
                 raise DeviceTimeout(f"cyberglove: no reply to {cmd!r} within {self.reply_timeout} s (got {buf!r})")
             buf += self._read_some()
         return buf
-
-    def _read_some(self) -> bytes:
-        try:
-            data = self._ser.read(self._ser.in_waiting or 1)
-            while len(data) < READ_MAX and (more := self._ser.in_waiting):  # the whole backlog, so
-                data += self._ser.read(more)  # records that waited together are stamped together
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceDisconnected(f"cyberglove: port {self.port_url} went away: {exc}") from exc
-        if data:
-            self._last_rx = time.monotonic()
-        return data
-
-    def _drain(self, quiet_s: float = 0.05) -> None:
-        """Discard input until the line has been quiet for ``quiet_s``."""
-        end = time.monotonic() + 2.0
-        last = time.monotonic()
-        while time.monotonic() - last < quiet_s and time.monotonic() < end:
-            if self._read_some():
-                last = time.monotonic()
 
     # -- Device -------------------------------------------------------------
     def _open(self) -> None:
@@ -334,22 +304,6 @@ class CyberGlove(Device):
             self._drain()
         self.parser.reset()
 
-    def _close(self) -> None:
-        ser, self._ser = self._ser, None
-        if ser is not None:
-            try:
-                ser.close()
-            except (serial.SerialException, OSError):
-                pass
-
-    def _read_internal(self, timeout: float) -> list[Frame]:
-        frames = self._read_frames(timeout)
-        if not frames and self.state == DeviceState.STREAMING:
-            quiet = time.monotonic() - self._last_rx
-            if quiet > max(self.silence_timeout, 5.0 / (self.rate_hz or 100.0)):
-                raise DeviceDisconnected(f"cyberglove: no data for {quiet:.1f} s (device off or out of range?)")
-        return frames
-
     def _read_frames(self, timeout: float) -> list[Frame]:
         if self._ser is None:
             raise DeviceDisconnected("cyberglove: port is closed")
@@ -396,23 +350,13 @@ class CyberGlove(Device):
             self.last_glove_time = int(rec.timestamps[-1])
         frames: list[Frame] = []
         joints, status = self.streams[0], self.want_status
-        for i, t in enumerate(self._spread(len(rec), t_ns)):
+        for i, t in enumerate(self._spread(len(rec), t_ns, self._period_ns)):
             seq = self._count
             self._count += 1
             frames.append(self.frame(joints, t, seq, rec.sensors[i].copy()))
             if status:
                 frames.append(Frame("cyberglove/status", t, seq, rec.status[i : i + 1].copy()))
         return frames
-
-    def _spread(self, n: int, now: int) -> list[int]:
-        """Stamps of ``n`` records read together: the last at ``now``, earlier ones one
-        sampling period apart (they waited in the port), never at or before the previous."""
-        out, last = [], self._last_stamp
-        for k in range(n):
-            last = max(now - (n - 1 - k) * self._period_ns, last + 1)
-            out.append(last)
-        self._last_stamp = last
-        return out
 
 
 def reply_error(buf: bytes, echo: bytes) -> bytes | None:

@@ -17,16 +17,15 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
-import serial
 
 from formats.catalog import POLHEMUS_MAX_STATIONS
 from formats.frames import Frame
 
-from .base import Device, DeviceState, open_serial
+from .base import DeviceState, open_serial
 from .errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceReplyError, DeviceTimeout
+from .serial_device import SerialDevice
 
 BAUDRATE = 115200
-READ_MAX = 1 << 20  # bytes taken from the port per read at most
 SYNC = b"LY"
 HEADER = struct.Struct("<2sBBBBH")  # sync, station, command, error, reserved, payload size
 CTRL_U, CTRL_V, CTRL_Y = b"\x15", b"\x16", b"\x19"
@@ -339,7 +338,7 @@ class AsciiParser:
         return _records(self.items, station, error, cols, replies)
 
 
-class Liberty(Device):
+class Liberty(SerialDevice):
     """Polhemus Liberty over a serial port (``port`` is a pyserial URL).
 
     Options: ``binary`` (``F1``, default) or ASCII; ``mode`` ``"continuous"``
@@ -381,9 +380,8 @@ class Liberty(Device):
         super().__init__(
             port=port, binary=binary, mode=mode, output=list(items), units=units,
             hemisphere=list(hemisphere) if hemisphere is not None else None,
-            stations=list(stations) if stations is not None else None, **kwargs,
+            stations=list(stations) if stations is not None else None, silence_timeout=silence_timeout, **kwargs,
         )
-        self.port_url = port
         self.binary = binary
         self.mode = mode
         self.items = items
@@ -391,47 +389,19 @@ class Liberty(Device):
         self.hemisphere = hemisphere
         self.want_stations = stations
         self.reply_timeout = reply_timeout
-        self.silence_timeout = silence_timeout
-        self._last_rx = 0.0
         self.active: tuple[int, ...] = ()
         self.device_errors = 0
-        self._ser = None
         self._wire_binary = False
         self.parser: BinaryParser | AsciiParser = self._make_parser()
         self._pending: dict[int, tuple[np.ndarray, np.ndarray, int, int]] = {}
         self._pending_fc = -1
         self._count = 0
         self._next_poll = 0.0
-        self._last_stamp = 0
 
     def _make_parser(self) -> BinaryParser | AsciiParser:
         return BinaryParser(self.items) if self.binary else AsciiParser(self.items)
 
     # -- link -----------------------------------------------------------------
-    def _write(self, data: bytes) -> None:
-        try:
-            self._ser.write(data)
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceDisconnected(f"polhemus: write failed: {exc}") from exc
-
-    def _read_some(self) -> bytes:
-        try:
-            data = self._ser.read(self._ser.in_waiting or 1)
-            while len(data) < READ_MAX and (more := self._ser.in_waiting):  # the whole backlog, so
-                data += self._ser.read(more)  # records that waited together are stamped together
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceDisconnected(f"polhemus: port {self.port_url} went away: {exc}") from exc
-        if data:
-            self._last_rx = time.monotonic()
-        return data
-
-    def _drain(self, quiet_s: float = 0.05) -> None:
-        end = time.monotonic() + 2.0
-        last = time.monotonic()
-        while time.monotonic() - last < quiet_s and time.monotonic() < end:
-            if self._read_some():
-                last = time.monotonic()
-
     def _await_reply(self, command: bytes) -> list[Reply]:
         """Read replies until the one to ``command``; raise for any error reply on the way."""
         parser = BinaryParser(self.items) if self._wire_binary else AsciiParser(self.items)
@@ -512,22 +482,6 @@ class Liberty(Device):
             self._drain()
         self.parser.reset()
 
-    def _close(self) -> None:
-        ser, self._ser = self._ser, None
-        if ser is not None:
-            try:
-                ser.close()
-            except (serial.SerialException, OSError):
-                pass
-
-    def _read_internal(self, timeout: float) -> list[Frame]:
-        frames = self._read_frames(timeout)
-        if not frames and self.state == DeviceState.STREAMING:
-            quiet = time.monotonic() - self._last_rx
-            if quiet > max(self.silence_timeout, 5.0 / (self.rate_hz or 100.0)):
-                raise DeviceDisconnected(f"polhemus: no data for {quiet:.1f} s (device off or out of range?)")
-        return frames
-
     def _read_frames(self, timeout: float) -> list[Frame]:
         if self._ser is None:
             raise DeviceDisconnected("polhemus: port is closed")
@@ -581,20 +535,13 @@ class Liberty(Device):
                 self._pending_fc = fc
             if st >= last:
                 frames += self._flush(t_ns)
-        for k, t in enumerate(self._spread(len(frames) // 2, t_ns)):
+        for k, t in enumerate(self._spread(len(frames) // 2, t_ns, self._period_ns())):
             frames[2 * k].t_ns = frames[2 * k + 1].t_ns = t
         return frames
 
-    def _spread(self, n: int, now: int) -> list[int]:
-        """Stamps of ``n`` device frames read together: the last at ``now``, earlier ones one
-        update period apart (they waited in the port), never at or before the previous."""
-        period = int(1e9 / (self.rate_hz or TRACKER_RATE_HZ)) if self.mode == "continuous" else 0
-        out, last = [], self._last_stamp
-        for k in range(n):
-            last = max(now - (n - 1 - k) * period, last + 1)
-            out.append(last)
-        self._last_stamp = last
-        return out
+    def _period_ns(self) -> int:
+        """The tracker's update period while streaming (records read together are spread by it)."""
+        return int(1e9 / (self.rate_hz or TRACKER_RATE_HZ)) if self.mode == "continuous" else 0
 
     def _flush(self, t_ns: int) -> list[Frame]:
         if not self._pending:

@@ -1,0 +1,90 @@
+"""What drivers of command/response serial devices share (CyberGlove, Liberty).
+
+The link is opened by pyserial URL; reads take the port's whole backlog at
+once, so records that waited together are stamped together and then spread
+back one device period apart; a streaming device that says nothing for
+``silence_timeout`` is taken for gone (a Bluetooth port may stay open while
+the glove is off), so the base class reconnects it.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import serial
+
+from formats.frames import Frame
+
+from .base import Device, DeviceState
+from .errors import DeviceDisconnected
+
+READ_MAX = 1 << 20  # bytes taken from the port per read at most
+
+
+class SerialDevice(Device):
+    """A :class:`Device` on a serial link; subclasses implement ``_read_frames`` instead of ``_read_internal``."""
+
+    def __init__(self, *, port: str = "", silence_timeout: float = 2.0, **kwargs: Any) -> None:
+        super().__init__(port=port, **kwargs)
+        self.port_url = port
+        self.silence_timeout = silence_timeout
+        self._ser = None
+        self._last_rx = 0.0
+        self._last_stamp = 0
+
+    # -- link -----------------------------------------------------------------
+    def _write(self, data: bytes) -> None:
+        try:
+            self._ser.write(data)
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceDisconnected(f"{self.device}: write failed: {exc}") from exc
+
+    def _read_some(self) -> bytes:
+        try:
+            data = self._ser.read(self._ser.in_waiting or 1)
+            while len(data) < READ_MAX and (more := self._ser.in_waiting):  # the whole backlog, so
+                data += self._ser.read(more)  # records that waited together are stamped together
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceDisconnected(f"{self.device}: port {self.port_url} went away: {exc}") from exc
+        if data:
+            self._last_rx = time.monotonic()
+        return data
+
+    def _drain(self, quiet_s: float = 0.05) -> None:
+        """Discard input until the line has been quiet for ``quiet_s`` (2 s at most)."""
+        end = time.monotonic() + 2.0
+        last = time.monotonic()
+        while time.monotonic() - last < quiet_s and time.monotonic() < end:
+            if self._read_some():
+                last = time.monotonic()
+
+    def _close(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            try:
+                ser.close()
+            except (serial.SerialException, OSError):
+                pass
+
+    # -- reading --------------------------------------------------------------
+    def _read_internal(self, timeout: float) -> list[Frame]:
+        frames = self._read_frames(timeout)
+        if not frames and self.state == DeviceState.STREAMING:
+            quiet = time.monotonic() - self._last_rx
+            if quiet > max(self.silence_timeout, 5.0 / (self.rate_hz or 100.0)):
+                raise DeviceDisconnected(f"{self.device}: no data for {quiet:.1f} s (device off or out of range?)")
+        return frames
+
+    def _read_frames(self, timeout: float) -> list[Frame]:
+        raise NotImplementedError
+
+    def _spread(self, n: int, now: int, period_ns: int) -> list[int]:
+        """Stamps of ``n`` records read together: the last at ``now``, earlier ones one
+        device period apart (they waited in the port), never at or before the previous."""
+        out, last = [], self._last_stamp
+        for k in range(n):
+            last = max(now - (n - 1 - k) * period_ns, last + 1)
+            out.append(last)
+        self._last_stamp = last
+        return out
