@@ -59,8 +59,13 @@ class RecordingWriter(ABC):
         self._check_open()
         self._write_clock(record)
 
-    def close(self, *, dropped: int = 0, parse_errors: int = 0, closed: str = "clean", reason: str = "") -> Footer:
-        """Write the footer and close the file. Idempotent."""
+    def close(self, *, dropped: int = 0, parse_errors: int = 0, closed: str = "clean", reason: str = "",
+              closed_ns: int | None = None) -> Footer:
+        """Write the footer and close the file. Idempotent.
+
+        ``closed_ns`` is the close time to record (default: now); a converter
+        passes the source file's, so a converted file says when it was recorded.
+        """
         if self._closed:
             return self.footer
         if closed not in CLOSE_STATES:
@@ -69,7 +74,7 @@ class RecordingWriter(ABC):
         self.footer.parse_errors = parse_errors
         self.footer.closed = closed
         self.footer.reason = reason
-        self.footer.closed_ns = time.time_ns()
+        self.footer.closed_ns = time.time_ns() if closed_ns is None else int(closed_ns)
         self._closed = True
         self._finish(self.footer)
         return self.footer

@@ -159,9 +159,9 @@ def _close_writer(writer, footer: Footer | None, problems: list[str]) -> None:
     if footer is None:
         writer.close(closed="aborted", reason=_with_problems(CUT_REASON, problems))
         return
-    writer.footer.closed_ns = footer.closed_ns
     reason = _with_problems(footer.reason, problems) if problems else footer.reason
-    writer.close(dropped=footer.dropped, parse_errors=footer.parse_errors, closed=footer.closed, reason=reason)
+    writer.close(dropped=footer.dropped, parse_errors=footer.parse_errors, closed=footer.closed, reason=reason,
+                 closed_ns=footer.closed_ns)
 
 
 def _with_problems(reason: str, problems: list[str]) -> str:
