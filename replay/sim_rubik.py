@@ -49,7 +49,8 @@ class RubikSimulator:
     ``records_sent`` counts cube samples, ``frames_sent`` CAN frames,
     ``send_errors`` frames the bus refused (e.g. a full transmit queue),
     ``samples_skipped`` samples not sent because the thread was too late for
-    them (a starved machine). With ``keep_send_times``, ``sent_ns[i]`` is the
+    them on a starved machine (only with ``skip_late``, the default except on
+    python-can's lossless ``virtual`` bus). With ``keep_send_times``, ``sent_ns[i]`` is the
     wall-clock time just before the last frame of the ``i``-th sent sample
     was sent, and ``sent_index[i]`` that sample's number ``k``.
     """
@@ -66,8 +67,10 @@ class RubikSimulator:
         layout: CubeLayout,
         keep_send_times: bool = False,
         schedule: Callable[[int], float | None] | None = None,
+        skip_late: bool = True,
     ) -> None:
         self.bus = bus
+        self.skip_late = skip_late
         self.driver_config = driver_config
         self.rate_hz = float(rate_hz)
         self.source = source
@@ -99,6 +102,7 @@ class RubikSimulator:
         schedule: Callable[[int], float | None] | None = None,
         bitrate: int = DEFAULT_BITRATE,
         dbc: str | None = None,
+        skip_late: bool | None = None,
         **bus_kwargs: Any,
     ) -> "RubikSimulator":
         """Open the bus (a new ``virtual`` channel by default); not yet sending."""
@@ -129,6 +133,9 @@ class RubikSimulator:
             layout=layout,
             keep_send_times=keep_send_times,
             schedule=schedule,
+            # python-can's virtual bus loses no frame, so a late sample is sent late rather than
+            # lost; on a kernel bus a burst can overflow the receive buffer and mix samples.
+            skip_late=config["interface"] != "virtual" if skip_late is None else skip_late,
         )
 
     # -- running ------------------------------------------------------------
@@ -191,7 +198,7 @@ class RubikSimulator:
                     break
                 continue
             idle = time.monotonic() - last_end
-            if lag > LATE_PERIODS * period or idle < MIN_IDLE_PERIODS * min(t_k - last_t, period):
+            if self.skip_late and (lag > LATE_PERIODS * period or idle < MIN_IDLE_PERIODS * min(t_k - last_t, period)):
                 self.samples_skipped += 1  # like the cube: a sample missed now is never sent
             else:
                 self._send(k, block[k - block_start])

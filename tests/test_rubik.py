@@ -484,9 +484,27 @@ class StallingSource(SpySource):
         return super().block(name, t_s)
 
 
+def test_on_the_lossless_virtual_bus_late_samples_are_sent_late_not_lost():
+    source = StallingSource(stall_at_s=0.1, stall_s=0.3)
+    sim = RubikSimulator.open(rate_hz=100, source=source, channel=channel())
+    cube = RubikCube(**sim.driver_config)
+    try:
+        cube.open()
+        cube.start()
+        sim.start()
+        frames = read_until(cube, 60, timeout_s=30)
+    finally:
+        sim.stop()
+        cube.close()
+    assert source.stalled.is_set() and sim.samples_skipped == 0
+    seqs = [f.seq for f in frames if f.stream == "rubik/taxels"]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # the stall left no gap
+    assert cube.stats.dropped == 0 and cube.stats.parse_errors == 0
+
+
 def test_simulator_skips_samples_it_is_too_late_for():
     source = StallingSource(stall_at_s=0.1, stall_s=0.3)
-    sim = RubikSimulator.open(rate_hz=100, source=source, channel=channel(), keep_send_times=True)
+    sim = RubikSimulator.open(rate_hz=100, source=source, channel=channel(), keep_send_times=True, skip_late=True)
     cube = RubikCube(**sim.driver_config)
     try:
         cube.open()
