@@ -17,7 +17,8 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    result = run_demo(str(tmp_path_factory.mktemp("src")), seconds=2.0, runs=1, models=False, out=io.StringIO())
+    # 4 s: enough samples of every device for a meaningful 99th percentile of the timing error
+    result = run_demo(str(tmp_path_factory.mktemp("src")), seconds=4.0, runs=1, models=False, out=io.StringIO())
     return result.session_dir
 
 
@@ -59,7 +60,8 @@ def test_damaged_source_is_skipped_with_a_warning_when_asked(session, tmp_path, 
     code = handle(["replay", str(run), "--out", str(tmp_path / "out"), "--skip-bad", "--check"])
     out = capsys.readouterr().out
     assert f"skipped: {target}" in out
-    assert "cyberglove" not in out.split("skipped:")[-1].split("check:")[0].split("\n", 1)[1]
+    rows = [line.split() for line in out.splitlines() if line.startswith("  1  ")]
+    assert {r[1] for r in rows} == set(DEVICES) - {"cyberglove"}, out
     assert code == 0, out
 
 
