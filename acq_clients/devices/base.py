@@ -23,6 +23,10 @@ from formats.frames import Frame
 from .errors import DeviceDisconnected, DeviceError, DeviceOpenError
 
 
+ARRIVAL_WINDOW = 200  # records over which the mean arrival interval is averaged
+FASTER = 0.8  # records arriving this much faster than configured are spread at their own pace
+
+
 class DeviceState(str, enum.Enum):
     CLOSED = "closed"
     OPEN = "open"
@@ -74,6 +78,10 @@ class Device(ABC):
         self._last_seq: dict[str, int] = {}
         self._next_retry = 0.0
         self._was_streaming = False
+        self._last_stamp = 0
+        self._last_read_ns = 0
+        self._mean_arrival_ns: float | None = None
+        self._arrivals = 0  # records behind the mean arrival interval
 
     # -- lifecycle ------------------------------------------------------------
     def open(self) -> None:
@@ -90,6 +98,7 @@ class Device(ABC):
         """Start streaming samples."""
         self._start()
         self._last_seq.clear()
+        self._last_read_ns, self._mean_arrival_ns, self._arrivals = 0, None, 0
         self.state = DeviceState.STREAMING
         self._was_streaming = True
 
@@ -150,6 +159,39 @@ class Device(ABC):
     def stamp(self) -> int:
         """Read-time timestamp, corrected for the device's latency."""
         return self.clock() - self.latency_ns
+
+    def spread_stamps(self, n: int, now: int, period_ns: int) -> list[int]:
+        """Stamps of ``n`` records read together at ``now``.
+
+        The last gets ``now``; earlier ones are spread back one device period
+        apart (they waited in the port), never at or before the previous stamp
+        (times only increase). The period is the device's configured one
+        (``period_ns``; 0: no spreading), or the records' own mean arrival
+        interval once that is known and clearly shorter (below ``FASTER`` times
+        the period) — so a device running faster than configured (a replay at
+        speed 10, say) is stamped at its real pace.
+        """
+        period = self._arrival_period(n, now, period_ns)
+        out, last = [], self._last_stamp
+        for k in range(n):
+            last = max(now - (n - 1 - k) * period, last + 1)
+            out.append(last)
+        self._last_stamp = last
+        return out
+
+    def _arrival_period(self, n: int, now: int, period_ns: int) -> int:
+        if n <= 0 or period_ns <= 0:
+            return period_ns
+        if self._last_read_ns:
+            per = (now - self._last_read_ns) / n
+            weight = min(1.0, n / ARRIVAL_WINDOW)
+            mean = self._mean_arrival_ns
+            self._mean_arrival_ns = per if mean is None else mean + weight * (per - mean)
+            self._arrivals += n
+        self._last_read_ns = now
+        if self._arrivals < ARRIVAL_WINDOW // 4 or self._mean_arrival_ns > FASTER * period_ns:
+            return period_ns  # the usual case: the device keeps its configured pace
+        return int(self._mean_arrival_ns)
 
     def count_seq(self, stream: str, seq: int) -> None:
         """Count missing sequence numbers as drops (``seq`` must be unwrapped)."""

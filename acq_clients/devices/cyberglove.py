@@ -350,7 +350,7 @@ class CyberGlove(SerialDevice):
             self.last_glove_time = int(rec.timestamps[-1])
         frames: list[Frame] = []
         joints, status = self.streams[0], self.want_status
-        for i, t in enumerate(self._spread(len(rec), t_ns, self._period_ns)):
+        for i, t in enumerate(self.spread_stamps(len(rec), t_ns, self._period_ns)):
             seq = self._count
             self._count += 1
             frames.append(self.frame(joints, t, seq, rec.sensors[i].copy()))

@@ -432,7 +432,6 @@ class FramedSerialDevice(Device):
         self.period_ns = int(1e9 / self.rate_hz)
         self._link: FramedPort | None = None
         self._seq = SeqUnwrapper()
-        self._last_stamp = 0
 
     def command(self, line: str, *, keep_data: bool = True) -> str:
         """Send one command and return the reply text (see the device's command list)."""
@@ -493,17 +492,6 @@ class FramedSerialDevice(Device):
         if n:
             self.bad_frames += n
             self.stats.last_error = f"{self.device}: {why}"
-
-    def stamps(self, n: int, now: int) -> list[int]:
-        """Times of ``n`` packets that arrived together: the last at ``now``, earlier ones
-        one period apart, but never at or before the previous packet (times only increase)."""
-        out = []
-        last = self._last_stamp
-        for k in range(n):
-            last = max(now - (n - 1 - k) * self.period_ns, last + 1)
-            out.append(last)
-        self._last_stamp = last
-        return out
 
     def _decode(self, packets: list[Packet], now: int) -> list[Frame]:
         raise NotImplementedError

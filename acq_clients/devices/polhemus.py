@@ -535,7 +535,7 @@ class Liberty(SerialDevice):
                 self._pending_fc = fc
             if st >= last:
                 frames += self._flush(t_ns)
-        for k, t in enumerate(self._spread(len(frames) // 2, t_ns, self._period_ns())):
+        for k, t in enumerate(self.spread_stamps(len(frames) // 2, t_ns, self._period_ns())):
             frames[2 * k].t_ns = frames[2 * k + 1].t_ns = t
         return frames
 

@@ -80,7 +80,7 @@ class SensingCan(FramedSerialDevice):
         taxels, accel, ok = unpack_samples(b"".join([p.payload for p in packets]))
         self.bad_samples(int(np.count_nonzero(~ok)), "sample with reserved accelerometer bits set")
         frames: list[Frame] = []
-        for p, t, tx, ac, good in zip(packets, self.stamps(len(packets), now), taxels, accel, ok.tolist()):
+        for p, t, tx, ac, good in zip(packets, self.spread_stamps(len(packets), now, self.period_ns), taxels, accel, ok.tolist()):
             if good:
                 seq = self._seq(p.seq)
                 frames.append(self.frame(SENSING_CAN_TAXELS.name, t, seq, tx))

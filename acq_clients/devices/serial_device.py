@@ -31,7 +31,6 @@ class SerialDevice(Device):
         self.silence_timeout = silence_timeout
         self._ser = None
         self._last_rx = 0.0
-        self._last_stamp = 0
 
     # -- link -----------------------------------------------------------------
     def _write(self, data: bytes) -> None:
@@ -78,13 +77,3 @@ class SerialDevice(Device):
 
     def _read_frames(self, timeout: float) -> list[Frame]:
         raise NotImplementedError
-
-    def _spread(self, n: int, now: int, period_ns: int) -> list[int]:
-        """Stamps of ``n`` records read together: the last at ``now``, earlier ones one
-        device period apart (they waited in the port), never at or before the previous."""
-        out, last = [], self._last_stamp
-        for k in range(n):
-            last = max(now - (n - 1 - k) * period_ns, last + 1)
-            out.append(last)
-        self._last_stamp = last
-        return out

@@ -76,5 +76,5 @@ class TekscanGrip(FramedSerialDevice):
         if not good:
             return []
         values = np.frombuffer(b"".join([p.payload for p in good]), dtype=np.uint8).reshape(len(good), WIDTH)
-        stamps = self.stamps(len(good), now)
+        stamps = self.spread_stamps(len(good), now, self.period_ns)
         return [self.frame(STREAM, t, self._seq(p.seq), v) for p, t, v in zip(good, stamps, values)]

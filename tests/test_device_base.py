@@ -1,0 +1,52 @@
+"""The Device base's shared stamping of records read together."""
+
+import numpy as np
+
+from acq_clients.devices.base import ARRIVAL_WINDOW, Device
+
+
+class Bare(Device):
+    """The smallest concrete driver: only the stamping of the base is under test."""
+
+    device = "sensing_can"
+
+    def _open(self): ...
+    def _start(self): ...
+    def _stop(self): ...
+    def _close(self): ...
+    def _read_internal(self, timeout):
+        return []
+
+
+def _reads(dev, period_ns, per_read, reads, start=10**18):
+    """Stamps of ``reads`` reads of ``per_read`` records arriving every ``period_ns``."""
+    out = []
+    for k in range(1, reads + 1):
+        out += dev.spread_stamps(per_read, start + k * per_read * period_ns, 10_000_000)
+    return np.array(out)
+
+
+def test_records_read_together_are_spread_by_the_configured_period():
+    dev = Bare()
+    dev.start()
+    t = _reads(dev, 10_000_000, 4, 50)
+    assert (np.diff(t) == 10_000_000).all()
+
+
+def test_times_only_increase_even_when_reads_come_quicker_than_the_period():
+    dev = Bare()
+    dev.start()
+    a = dev.spread_stamps(3, 1_000_000_000, 10_000_000)
+    b = dev.spread_stamps(3, 1_005_000_000, 10_000_000)  # 5 ms later, 3 more records
+    assert a == [980_000_000, 990_000_000, 1_000_000_000]
+    assert b[0] == a[-1] + 1 and (np.diff(b) > 0).all() and b[-1] == 1_005_000_000
+
+
+def test_a_device_ten_times_faster_than_configured_is_stamped_at_its_pace():
+    dev = Bare()
+    dev.start()
+    t = _reads(dev, 1_000_000, 8, 4 * ARRIVAL_WINDOW // 8)  # configured 10 ms, arriving every 1 ms
+    tail = np.diff(t[-200:])
+    assert abs(np.median(tail) - 1_000_000) < 50_000
+    dev.start()  # a new start forgets the pace learnt before
+    assert dev.spread_stamps(2, 2 * 10**18, 10_000_000) == [2 * 10**18 - 10_000_000, 2 * 10**18]
