@@ -229,8 +229,12 @@ class LocalLab:
 
     # -- running -----------------------------------------------------------------------
     def record(self, seconds: float, *, name: str = "", start_in_s: float = 1.0, on_tick=None,
-               stop: threading.Event | None = None) -> dict[str, Any]:
-        """Record one run of ``seconds`` with a scheduled start; ``stop`` ends it early."""
+               stop: threading.Event | None = None, until=None) -> dict[str, Any]:
+        """Record one run of ``seconds`` with a scheduled start; ``stop`` ends it early.
+
+        With ``until`` (a callable), the run ends as soon as ``until()`` is true,
+        and ``seconds`` is only the longest it may last.
+        """
         coord = self.coordinator
         started = coord.run_start(name=name, at_s=start_in_s)
         failed = {c: r.get("error", "") for c, r in started["clients"].items() if not r.get("ok")}
@@ -242,7 +246,10 @@ class LocalLab:
             left = (end_ns - coord.clock()) / 1e9
             if left <= 0.3:  # close enough: schedule the stop at the exact end
                 break
-            stop.wait(min(1.0, left - 0.3))
+            if until is not None and until():
+                end_ns = coord.clock() + int(0.3e9)
+                break
+            stop.wait(min(0.1 if until is not None else 1.0, left - 0.3))
             if on_tick is not None:
                 on_tick(started["run"], max(0.0, (coord.clock() - started["at_ns"]) / 1e9), seconds, coord.status())
         at_s = max(0.0, (end_ns - coord.clock()) / 1e9) if not stop.is_set() else 0.0

@@ -135,7 +135,10 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
             anchor = time.monotonic() + LEAD_S
             for c in lab.clients.values():
                 c.set_anchor(anchor)
-            lab.record(LEAD_S - START_IN_S + duration + 0.5, name=f"replay-{number}", start_in_s=START_IN_S)
+            # Stop once every simulator in this process has sent its whole schedule (a busy host can
+            # make them run late); the longest allowed is twice the recording.
+            lab.record(LEAD_S - START_IN_S + 2 * duration + 2.0, name=f"replay-{number}", start_in_s=START_IN_S,
+                       until=lambda: _all_sent(lab, sources))
             lab.collect()
             result.session_dir = lab.session_dir
             new_number = lab.coordinator.session.runs[-1]["number"]
@@ -144,6 +147,12 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
             new_dir = os.path.join(result.session_dir, f"run-{new_number:03d}")
             result.checks += compare_run(originals, new_dir, number, speed=speed)
     return result
+
+
+def _all_sent(lab, sources: dict[str, RecordedSource]) -> bool:
+    """Every in-process simulator has sent all its records (the cube's own process is timed by the others)."""
+    sims = [(c.simulator, len(sources[c.id])) for c in lab.clients.values() if c.simulator is not None]
+    return all(sim.records_sent >= n for sim, n in sims)
 
 
 def compare_run(originals: dict[str, Recording], new_dir: str, run: int, *, speed: float) -> list[StreamCheck]:
