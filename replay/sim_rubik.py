@@ -41,6 +41,8 @@ LATE_PERIODS = 0.25
 # if shorter) after the previous one ended (a starved thread can stretch a
 # burst): receivers may rely on the silence between samples.
 MIN_IDLE_PERIODS = 0.6
+# One CAN frame with 8 data bytes at 1 Mbit/s, stuff bits included (about 130 bits).
+FRAME_TIME_S = 130e-6
 
 
 class RubikSimulator:
@@ -114,6 +116,9 @@ class RubikSimulator:
             channel = f"rubik-sim-{uuid.uuid4().hex[:8]}" if interface == "virtual" else "vcan0"
         config = resolve_bus_config(interface, channel, bitrate=bitrate, **bus_kwargs)
         layout = load_layout(dbc)
+        if config["interface"] == "virtual":
+            # Frames carry the times they would have on the wire (see _send), not when Python got round to them.
+            config = {**config, "preserve_timestamps": True}
         try:
             bus = can.Bus(**config)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
@@ -232,9 +237,12 @@ class RubikSimulator:
     def _send(self, k: int, messages: list[Any]) -> None:
         import can
 
+        t0 = time.time()
         for i, msg in enumerate(messages):
+            # a real cube sends a sample's frames back to back: one frame time apart on the wire
+            msg.timestamp = t0 + i * FRAME_TIME_S
             if self.keep_send_times and i == len(messages) - 1:
-                self.sent_ns.append(time.time_ns())
+                self.sent_ns.append(int(msg.timestamp * 1e9))
                 self.sent_index.append(k)
             try:
                 self.bus.send(msg, timeout=0.1)
