@@ -239,8 +239,9 @@ class RubikSimulator:
 
         t0 = time.time()
         for i, msg in enumerate(messages):
-            # a real cube sends a sample's frames back to back: one frame time apart on the wire
-            msg.timestamp = t0 + i * FRAME_TIME_S
+            # a real cube sends a sample's frames back to back, one frame time apart on the wire
+            # (never later than now: Python may be quicker than the wire)
+            msg.timestamp = min(t0 + i * FRAME_TIME_S, time.time())
             if self.keep_send_times and i == len(messages) - 1:
                 self.sent_ns.append(int(msg.timestamp * 1e9))
                 self.sent_index.append(k)
