@@ -1,5 +1,7 @@
 """Demo and replay benchmark: CPU and memory of the whole local lab while it records,
-then a replay of that session at --speed 10 with the check.
+then a replay of that session at --speed 10 with the check: the whole session at
+once, and each device on its own (the whole session at 10x needs about ten
+times the recording's CPU, more than a 2-core machine has).
 
     python -m bench.bench_demo [--seconds 30] [--speed 10] [--out DIR]
 
@@ -104,6 +106,28 @@ def bench_replay(session: str, out_dir: str, speed: float) -> None:
             print(f"  difference: {p}")
 
 
+def bench_replay_per_device(session: str, out_dir: str, speed: float) -> None:
+    """Each client's file replayed on its own: what one device sustains at ``speed``."""
+    import glob
+    import shutil
+
+    from replay.session_replay import replay_session
+
+    print(f"\nreplay at speed {speed:g}, one device at a time:")
+    for path in sorted(glob.glob(os.path.join(session, "run-001", "*.mcap"))):
+        client = os.path.splitext(os.path.basename(path))[0]
+        src = os.path.join(out_dir, client, "src", "run-001")
+        os.makedirs(src)
+        shutil.copy(path, src)
+        result = replay_session(src, os.path.join(out_dir, client, "out"), speed=speed, check=True,
+                                out=io.StringIO())
+        worst = max(result.checks, key=lambda c: c.timing_p99_ms or 0.0)
+        timing = (f"timing p99 {worst.timing_p99_ms:.3f} ms, max {worst.timing_max_ms:.3f} ms"
+                  if worst.timing_p99_ms is not None else "no timing (too few samples)")
+        print(f"  {client:<12} {'passed' if result.ok else 'FAILED'}  samples {worst.replayed}/{worst.original}  "
+              f"values {'same' if all(c.values_equal for c in result.checks) else 'DIFF'}  {timing}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=30.0, help="length of the recorded run (default 30)")
@@ -113,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     base = args.out or tempfile.mkdtemp(prefix="handle-bench-demo-")
     session = bench_recording(os.path.join(base, "record"), args.seconds)
     bench_replay(session, os.path.join(base, "replay"), args.speed)
+    bench_replay_per_device(session, os.path.join(base, "replay-each"), args.speed)
     return 0
 
 

@@ -138,7 +138,7 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
             # Stop once every simulator in this process has sent its whole schedule (a busy host can
             # make them run late); the longest allowed is twice the recording.
             lab.record(LEAD_S - START_IN_S + 2 * duration + 2.0, name=f"replay-{number}", start_in_s=START_IN_S,
-                       until=lambda: _all_sent(lab, sources))
+                       until=lambda: _all_sent(lab, sources, anchor + duration))
             lab.collect()
             result.session_dir = lab.session_dir
             new_number = lab.coordinator.session.runs[-1]["number"]
@@ -149,8 +149,11 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
     return result
 
 
-def _all_sent(lab, sources: dict[str, RecordedSource]) -> bool:
-    """Every in-process simulator has sent all its records (the cube's own process is timed by the others)."""
+def _all_sent(lab, sources: dict[str, RecordedSource], schedule_end: float) -> bool:
+    """The schedules' end (a ``time.monotonic()`` value) has passed and every simulator in this
+    process has sent all its records (one in its own process, the cube's, is judged by the time)."""
+    if time.monotonic() < schedule_end:
+        return False
     sims = [(c.simulator, len(sources[c.id])) for c in lab.clients.values() if c.simulator is not None]
     return all(sim.records_sent >= n for sim, n in sims)
 

@@ -33,6 +33,15 @@ def test_replay_reproduces_every_value_and_the_timing(session, tmp_path):
     assert os.path.isdir(os.path.join(result.session_dir, "run-001"))
 
 
+def test_a_run_of_only_the_cube_replays_whole(session, tmp_path):
+    # the cube's simulator lives in its own process: the run must still last its whole schedule
+    run = tmp_path / "cube" / "run-001"
+    run.mkdir(parents=True)
+    shutil.copy(os.path.join(session, "run-001", "rubik.mcap"), run)
+    result = replay_session(str(run), str(tmp_path / "out"), check=True, out=io.StringIO())
+    assert result.ok and all(c.original == c.replayed for c in result.checks), format_checks(result.checks)
+
+
 def _damaged_copy(session, tmp_path, how):
     src = os.path.join(session, "run-001")
     run = tmp_path / "damaged" / "run-001"
