@@ -18,6 +18,9 @@ from collections.abc import Callable
 from .pty import PtyLink
 
 
+WRITE_PATIENCE_S = 0.5  # how long a write waits for a slow reader before giving up
+
+
 class SerialLink:
     """A simulator's end of a link: a pty master, or a pyserial port by URL."""
 
@@ -26,10 +29,17 @@ class SerialLink:
             raise ValueError("give exactly one of pty or url")
         self.pty = pty
         self._port = None
+        if pty is not None:
+            os.set_blocking(pty.master_fd, False)  # nobody reading must not stall the device
         if url is not None:
             import serial
 
             self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=0)
+
+    @classmethod
+    def open(cls, url: str | None = None, *, baudrate: int = 115200) -> "SerialLink":
+        """A link on a new pseudo-terminal, or on the pyserial ``url``."""
+        return cls(pty=PtyLink()) if url is None else cls(url=url, baudrate=baudrate)
 
     @property
     def where(self) -> str:
@@ -55,14 +65,23 @@ class SerialLink:
                 return b""
         return self._port.read(self._port.in_waiting or 1)
 
-    def write(self, data: bytes) -> None:
-        if self.pty:
-            view = memoryview(data)
-            while view:
-                n = os.write(self.pty.master_fd, view)
-                view = view[n:]
-        else:
+    def write(self, data: bytes, patience_s: float = WRITE_PATIENCE_S) -> None:
+        """Write all of ``data``, waiting while the pty is full (a slow reader), as a real port would.
+
+        Gives up with BlockingIOError after ``patience_s`` without progress
+        (nobody reading), part of ``data`` maybe written, so the simulator
+        keeps answering commands.
+        """
+        if not self.pty:
             self._port.write(data)
+            return
+        fd, view = self.pty.master_fd, memoryview(data)
+        while view:
+            try:
+                view = view[os.write(fd, view):]
+            except BlockingIOError:
+                if not select.select([], [fd], [], patience_s)[1]:
+                    raise
 
     def close(self) -> None:
         if self.pty:
@@ -108,6 +127,26 @@ class SerialSimulator(ABC):
         self._stream_t0 = 0.0
         self._k = 0  # records sent since streaming started
         self._t0 = time.monotonic()
+
+    default_rate_hz: float = 100.0
+    baudrate: int = 115200
+
+    @classmethod
+    def open(cls, *, rate_hz: float | None = None, source=None, url: str | None = None,
+             keep_send_times: bool = False, **options) -> "SerialSimulator":
+        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
+        link = SerialLink.open(url, baudrate=cls.baudrate)
+        try:
+            return cls(link, rate_hz=rate_hz or cls.default_rate_hz, source=source, keep_send_times=keep_send_times,
+                       **options)
+        except BaseException:
+            link.close()
+            raise
+
+    @property
+    def driver_config(self) -> dict:
+        """How the device's driver connects to this simulator."""
+        return {"port": self.link.where}
 
     # -- for subclasses -----------------------------------------------------
     @abstractmethod

@@ -9,8 +9,6 @@ while ``glove_connected`` is false. Sensor values come from the source
 
 from __future__ import annotations
 
-import os
-import select
 import struct
 import threading
 import time
@@ -21,7 +19,6 @@ import numpy as np
 
 from acq_clients.devices.cyberglove import CLOCK_HZ, CTRL_C, MAX_RATE_HZ, counters_rate, encode_timestamp
 
-from .pty import PtyLink
 from .sim_base import SerialLink, SerialSimulator
 from .signals import SignalSource
 
@@ -29,25 +26,6 @@ IDENTITY = "CyberGlove II (simulated)\rFirmware 2.0 handle-acq\rSerial SIM-0001\
 # command byte -> number of value bytes that follow it
 _ARG_LEN = {b"N": 1, b"U": 1, b"D": 1, b"F": 1, b"L": 1, b"W": 1, b"M": 3, b"T": 4}
 _FLAGS = (b"U", b"D", b"F", b"L", b"W")
-WRITE_PATIENCE_S = 0.5
-
-
-def write_patiently(link: SerialLink, data: bytes, patience_s: float = WRITE_PATIENCE_S) -> None:
-    """Write all of ``data``, waiting while a non-blocking pty is full (a slow reader).
-
-    Gives up with BlockingIOError after ``patience_s`` (nobody reading), so
-    the simulator keeps answering commands.
-    """
-    if link.pty is None:
-        link.write(data)
-        return
-    fd, view = link.pty.master_fd, memoryview(data)
-    while view:
-        try:
-            view = view[os.write(fd, view) :]
-        except BlockingIOError:
-            if not select.select([], [fd], [], patience_s)[1]:
-                raise
 
 
 class CyberGloveSimulator(SerialSimulator):
@@ -58,6 +36,7 @@ class CyberGloveSimulator(SerialSimulator):
     """
 
     device = "cyberglove"
+    default_rate_hz = 100.0
 
     def __init__(
         self,
@@ -88,36 +67,6 @@ class CyberGloveSimulator(SerialSimulator):
         self._injected = b""
         self._inject_lock = threading.Lock()
         self._poll_t0 = time.monotonic()
-
-    @classmethod
-    def open(
-        cls,
-        *,
-        rate_hz: float | None = None,
-        source: Any = None,
-        url: str | None = None,
-        keep_send_times: bool = False,
-        **options: Any,
-    ) -> "CyberGloveSimulator":
-        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
-        if url is None:
-            pty = PtyLink()
-            os.set_blocking(pty.master_fd, False)  # nobody reading must not stall the glove
-            link = SerialLink(pty=pty)
-        else:
-            link = SerialLink(url=url, baudrate=115200)
-        try:
-            return cls(link, rate_hz=rate_hz or 100.0, source=source, keep_send_times=keep_send_times, **options)
-        except Exception:
-            link.close()
-            raise
-
-    @property
-    def driver_config(self) -> dict[str, Any]:
-        return {"port": self.link.where}
-
-    def send(self, data: bytes) -> None:
-        write_patiently(self.link, data)
 
     def inject(self, data: bytes) -> None:
         """Send ``data`` raw just before the next streamed record (line noise, for tests)."""

@@ -9,7 +9,6 @@ converted to inches under ``U0`` (the tracker's default, as on the device).
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -31,9 +30,7 @@ from acq_clients.devices.polhemus import (
 )
 from formats.catalog import POLHEMUS_MAX_STATIONS
 
-from .pty import PtyLink
 from .sim_base import SerialLink, SerialSimulator
-from .sim_cyberglove import write_patiently
 from .signals import SignalSource
 
 IDENTITY = "Polhemus Liberty 240/8 (simulated), handle-acq firmware 1.0"
@@ -50,6 +47,7 @@ class LibertySimulator(SerialSimulator):
     """
 
     device = "polhemus"
+    default_rate_hz = 240.0
 
     def __init__(
         self,
@@ -82,36 +80,6 @@ class LibertySimulator(SerialSimulator):
         self.frame_count = 0
         self._ts0 = time.monotonic()
         self._single_t0 = time.monotonic()
-
-    @classmethod
-    def open(
-        cls,
-        *,
-        rate_hz: float | None = None,
-        source: Any = None,
-        url: str | None = None,
-        keep_send_times: bool = False,
-        **options: Any,
-    ) -> "LibertySimulator":
-        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
-        if url is None:
-            pty = PtyLink()
-            os.set_blocking(pty.master_fd, False)  # nobody reading must not stall the tracker
-            link = SerialLink(pty=pty)
-        else:
-            link = SerialLink(url=url, baudrate=115200)
-        try:
-            return cls(link, rate_hz=rate_hz or 240.0, source=source, keep_send_times=keep_send_times, **options)
-        except Exception:
-            link.close()
-            raise
-
-    @property
-    def driver_config(self) -> dict[str, Any]:
-        return {"port": self.link.where}
-
-    def send(self, data: bytes) -> None:
-        write_patiently(self.link, data)
 
     def inject(self, data: bytes) -> None:
         """Send ``data`` raw just before the next streamed record (line noise, for tests)."""

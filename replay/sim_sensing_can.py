@@ -9,7 +9,6 @@ configured rate. Sample ``k`` after ``START`` carries the source's
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from typing import Any
 
@@ -17,10 +16,9 @@ from acq_clients.devices.framing import CommandReader, format_fields, split_comm
 from acq_clients.devices.sensing_can import MAX_RATE_HZ, MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
 from formats.catalog import CAN_ELEMENTS_PER_PANEL, CAN_PANELS, SENSING_CAN_ACCEL, SENSING_CAN_TAXELS
 
-from .pty import PtyLink
 from .sim_base import SerialLink, SerialSimulator
 from .signals import SignalSource
-from .sim_tekscan import BlockReader, patient_write
+from .sim_tekscan import BlockReader
 
 
 class SensingCanSimulator(SerialSimulator):
@@ -32,6 +30,7 @@ class SensingCanSimulator(SerialSimulator):
     """
 
     device = "sensing_can"
+    default_rate_hz = SENSING_CAN_TAXELS.rate_hz
 
     def __init__(
         self,
@@ -57,34 +56,6 @@ class SensingCanSimulator(SerialSimulator):
         self._reader = CommandReader()
         self._injected = b""
         self._readers = self._make_readers()
-
-    @classmethod
-    def open(
-        cls,
-        *,
-        rate_hz: float | None = None,
-        source: Any = None,
-        url: str | None = None,
-        keep_send_times: bool = False,
-        **options: Any,
-    ) -> "SensingCanSimulator":
-        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
-        if url is None:
-            pty = PtyLink()
-            os.set_blocking(pty.master_fd, False)
-            link = SerialLink(pty=pty)
-        else:
-            link = SerialLink(url=url, baudrate=115200)
-        rate = rate_hz or SENSING_CAN_TAXELS.rate_hz
-        try:
-            return cls(link, rate_hz=rate, source=source, keep_send_times=keep_send_times, **options)
-        except BaseException:
-            link.close()
-            raise
-
-    @property
-    def driver_config(self) -> dict[str, Any]:
-        return {"port": self.link.where}
 
     @property
     def identity(self) -> dict[str, Any]:
@@ -159,9 +130,6 @@ class SensingCanSimulator(SerialSimulator):
         frame = self.fmt.encode_data(self.seq, pack_sample(taxels, accel))
         self.seq += 1
         return junk + frame
-
-    def send(self, data: bytes) -> None:
-        patient_write(self.link, data)
 
     def inject(self, data: bytes) -> None:
         """Send ``data`` raw, before the next sample (for corruption tests)."""

@@ -8,8 +8,6 @@ the serial link, the driver) is the code a lab runs with the real SDK.
 
 from __future__ import annotations
 
-import os
-import select
 from collections.abc import Callable
 from typing import Any
 
@@ -27,31 +25,10 @@ from acq_clients.devices.tekscan_bridge import (
 )
 from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
 
-from .pty import PtyLink
 from .sim_base import SerialLink
 from .signals import SignalSource, sample_times
 
 BLOCK = 32  # samples computed per source call on a fixed-rate schedule
-WRITE_PATIENCE_S = 0.5
-
-
-def patient_write(link: SerialLink, data: bytes, patience_s: float = WRITE_PATIENCE_S) -> None:
-    """Write all of ``data``, waiting while a non-blocking pty is full (a slow reader).
-
-    A real port would block the same way; giving up after ``patience_s``
-    (nobody reading) keeps the simulator answering commands. Raises
-    BlockingIOError then, with part of ``data`` maybe written.
-    """
-    if link.pty is None:
-        link.write(data)
-        return
-    fd, view = link.pty.master_fd, memoryview(data)
-    while view:
-        try:
-            view = view[os.write(fd, view) :]
-        except BlockingIOError:
-            if not select.select([], [fd], [], patience_s)[1]:
-                raise
 
 
 class BlockReader:
@@ -167,12 +144,8 @@ class TekscanBridgeSimulator(BridgeServer):
         ``listen="127.0.0.1:0"`` as a bridge on another machine would), not yet running."""
         if listen is not None:
             link = TcpServerLink(*parse_listen(listen))
-        elif url is None:
-            pty = PtyLink()
-            os.set_blocking(pty.master_fd, False)
-            link = SerialLink(pty=pty)
         else:
-            link = SerialLink(url=url, baudrate=3_000_000)
+            link = SerialLink.open(url, baudrate=3_000_000)
         period_us = round(1e6 / rate_hz) if rate_hz else DEFAULT_PERIOD_US
         try:
             sim = cls(
@@ -191,13 +164,6 @@ class TekscanBridgeSimulator(BridgeServer):
 
     skip_seqs: frozenset[int] = frozenset()
     _injected: bytes = b""
-
-    @property
-    def driver_config(self) -> dict[str, Any]:
-        return {"port": self.link.where}
-
-    def send(self, data: bytes) -> None:
-        patient_write(self.link, data)
 
     def inject(self, data: bytes) -> None:
         """Send ``data`` raw, before the next frame (for corruption tests)."""
