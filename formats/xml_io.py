@@ -135,11 +135,25 @@ class XmlWriter(RecordingWriter):
             view = memoryview(b"".join(self._chunks))
             self._chunks.clear()
             self._size = 0
-            while view:
-                n = self._file.write(view)
-                view = view[n:]
-            if self._fsync:
-                os.fsync(self._file.fileno())
+            start = self._file.tell()
+            try:
+                while view:
+                    n = self._file.write(view)
+                    view = view[n:]
+                if self._fsync:
+                    os.fsync(self._file.fileno())
+            except OSError:
+                # A full disk (or file-size limit) stops a write part way: roll back to the last
+                # whole line, so the file never holds a cut line and the footer may fit in the space.
+                self._roll_back(start)
+                raise
+
+    def _roll_back(self, offset: int) -> None:
+        try:
+            os.ftruncate(self._file.fileno(), offset)
+            self._file.seek(offset)
+        except OSError:
+            pass  # not a regular file (e.g. /dev/full): nothing to roll back; the write error is what counts
 
 
 def _flush_loop(ref: "weakref.ref[XmlWriter]", stop: threading.Event) -> None:

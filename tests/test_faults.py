@@ -124,8 +124,14 @@ def test_disk_full_closes_files_with_a_clear_error(lab):
     code, out, _ = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.1s")
     assert "disk_full" in out
     for sfx in ("xml", "mcap"):
-        rec = load(_run_file(lab, "left", sfx), strict=False)
+        path = _run_file(lab, "left", sfx)
+        rec = load(path, strict=False)
         assert len(rec.streams[STREAM].t_ns) > 10
+        if rec.footer is not None:  # closed cleanly: the footer says why, and the file reads strictly
+            assert rec.footer.closed == "disk_full"
+            assert len(load(path).streams[STREAM].t_ns) == len(rec.streams[STREAM].t_ns)
+    with open(_run_file(lab, "left", "xml"), "rb") as f:
+        assert f.read().endswith(b"\n")  # rolled back to the last whole line, never a cut one
     assert lab.clients["left"].p.poll() is None  # the client survives and can be told to record elsewhere
 
 

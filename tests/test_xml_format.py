@@ -693,3 +693,47 @@ def test_sigkill_leaves_every_sample_older_than_the_flush_interval(tmp_path, nam
     want = (np.arange(n)[:, None] * 7 + np.arange(spec.width)[None, :]) % 254 + 1
     np.testing.assert_array_equal(block.values, want)
     assert r.footer is None and any("truncated recording" in p for p in r.problems)
+
+
+def test_a_full_disk_leaves_whole_lines_and_room_for_the_footer(tmp_path):
+    """A write that fails part way is rolled back to the last whole line; the footer then fits."""
+    import resource
+
+    from formats import Header
+    from formats.errors import FormatError
+    from formats.xml_io import XmlReader, XmlWriter
+
+    path = tmp_path / "full.xml"
+    header = Header(device="tekscan", streams=["tekscan/pressure"])
+    script = f"""
+import resource, signal, numpy as np
+from formats import Header, FrameBlock
+from formats.errors import FormatError
+from formats.xml_io import XmlWriter
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+w = XmlWriter({str(path)!r}, Header(device="tekscan", streams=["tekscan/pressure"]))
+w.flush()
+import os
+resource.setrlimit(resource.RLIMIT_FSIZE, (os.path.getsize({str(path)!r}) + 200_000, resource.RLIM_INFINITY))
+n = 0
+try:
+    for k in range(1000):
+        w.write_block(FrameBlock("tekscan/pressure", np.arange(n, n + 64) * 2_000_000, np.arange(n, n + 64),
+                                 np.full((64, 361), k % 256, np.uint8)))
+        n += 64
+        w.flush()
+except FormatError as exc:
+    print("ERROR", exc)
+w.close(closed="disk_full", reason="no space")
+print("CLOSED")
+"""
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert "ERROR" in res.stdout and "CLOSED" in res.stdout, res.stdout + res.stderr
+    assert "File too large" in res.stdout or "No space" in res.stdout
+    rec = XmlReader(path).load()  # strict: whole lines and a footer
+    assert rec.footer.closed == "disk_full"
+    seq = rec.streams["tekscan/pressure"].seq
+    assert len(seq) > 0 and (seq == np.arange(len(seq))).all()
