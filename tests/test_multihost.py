@@ -33,7 +33,8 @@ RATE_HZ = 100.0
 PERIOD_NS = int(1e9 / RATE_HZ)
 SLACK_NS = 5_000_000  # clock-sync and start-cut error allowed on top of one sample period
 LOAD_SLACK_NS = 25_000_000  # read latency in a stamp: four hosts' processes on a loaded 2-core machine
-FIT_NS = 1_000_000  # error of the aligned timebase (the benchmark measures ~0.01 ms)
+FIT_NS = 1_000_000  # error of the aligned timebase (the benchmark measures ~0.01 ms), on top of each
+# client's own offset error bound, which limits where it can cut
 SESSION = "s1"
 
 # client id -> (host, device, simulated clock offset in ms)
@@ -323,10 +324,12 @@ def grid_start(t_ns: np.ndarray, seq: np.ndarray, n: int = 200) -> int:
 
 def _check_alignment(run, run_meta: dict) -> None:
     start, stop = run_meta["scheduled_start_ns"], run_meta["scheduled_stop_ns"]
-    firsts, grid, lasts = {}, {}, {}
+    firsts, grid, lasts, bound = {}, {}, {}, {}
     for cid in CLIENTS:
         rec = run[cid]
         aligned = align_recording(rec)
+        # a client cuts at the start with its own offset estimate: only as exact as that estimate's bound
+        cut_err = max((r.error_ns or 0) for r in rec.clock if r.kind == "offset")
         offset_ms = CLIENTS[cid][2]
         assert abs(aligned.clock_fit.offset_ns + offset_ms * 1e6) < 2_000_000, aligned.clock_fit
         for name, s in aligned.streams.items():
@@ -335,6 +338,7 @@ def _check_alignment(run, run_meta: dict) -> None:
             firsts[what] = t0 = int(s.t_ns[0])
             grid[what] = grid_start(s.t_ns, s.seq)
             lasts[what] = int(s.t_ns[-1])
+            bound[what] = FIT_NS + cut_err
             assert abs((raw0 - t0) - offset_ms * 1e6) < 2_000_000  # the raw file is on the skewed clock
 
     def ms(d: dict) -> str:
@@ -343,11 +347,12 @@ def _check_alignment(run, run_meta: dict) -> None:
     spread = max(grid.values()) - min(grid.values())
     assert spread <= PERIOD_NS + SLACK_NS, f"first samples {spread / 1e6:.1f} ms apart (ms after start: {ms(grid)})"
     for what, t0 in grid.items():
-        assert start - FIT_NS <= t0 < start + PERIOD_NS + SLACK_NS, f"{what} starts {(t0 - start) / 1e6:+.1f} ms off"
+        assert start - bound[what] <= t0 < start + PERIOD_NS + SLACK_NS, \
+            f"{what} starts {(t0 - start) / 1e6:+.1f} ms off (allowed -{bound[what] / 1e6:.2f} ms)"
     # the stamps themselves, read latency included
     spread = max(firsts.values()) - min(firsts.values())
     assert spread <= PERIOD_NS + LOAD_SLACK_NS, f"first stamps {spread / 1e6:.1f} ms apart (ms after start: {ms(firsts)})"
     for what, t0 in firsts.items():
-        assert start - FIT_NS <= t0 < start + PERIOD_NS + LOAD_SLACK_NS, f"{what} starts {(t0 - start) / 1e6:+.1f} ms off"
+        assert start - bound[what] <= t0 < start + PERIOD_NS + LOAD_SLACK_NS, f"{what} starts {(t0 - start) / 1e6:+.1f} ms off"
     for what, t1 in lasts.items():
-        assert stop - PERIOD_NS - LOAD_SLACK_NS < t1 < stop + FIT_NS, f"{what} ends {(t1 - stop) / 1e6:+.1f} ms off"
+        assert stop - PERIOD_NS - LOAD_SLACK_NS < t1 < stop + bound[what], f"{what} ends {(t1 - stop) / 1e6:+.1f} ms off"
