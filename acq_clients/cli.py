@@ -24,7 +24,6 @@ line (``--port``, ``--can-interface``/``--can-channel``, ``--rate``,
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 
@@ -115,16 +114,9 @@ def _device_args(args: argparse.Namespace) -> dict:
         out["channel"] = args.can_channel
     if args.rate:
         out["rate_hz"] = args.rate
-    for item in args.option:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            from acq_server.zenoh_config import ConfigError
+    from .devices.options import parse_options
 
-            raise ConfigError(f"--option needs KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
+    out.update(parse_options(args.option))
     return out
 
 

@@ -10,7 +10,6 @@ the bus of the CAN devices.
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import sys
 from typing import Any
@@ -63,14 +62,9 @@ def simulator_options(args: argparse.Namespace) -> dict[str, Any]:
         opts["channel"] = args.can_channel
     if args.rate is not None and not args.rate > 0:
         raise SimulateError(f"--rate must be positive, not {args.rate}")
-    for item in args.option:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise SimulateError(f"--option needs KEY=VALUE, got {item!r}")
-        try:
-            opts[key] = json.loads(value)
-        except json.JSONDecodeError:
-            opts[key] = value
+    from acq_clients.devices.options import parse_options
+
+    opts.update(parse_options(args.option))
     return opts
 
 

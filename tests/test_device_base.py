@@ -50,3 +50,20 @@ def test_a_device_ten_times_faster_than_configured_is_stamped_at_its_pace():
     assert abs(np.median(tail) - 1_000_000) < 50_000
     dev.start()  # a new start forgets the pace learnt before
     assert dev.spread_stamps(2, 2 * 10**18, 10_000_000) == [2 * 10**18 - 10_000_000, 2 * 10**18]
+
+
+def test_command_line_options_are_json_when_they_can_be(capsys):
+    import pytest
+
+    from acq_clients.devices.options import DeviceOptionError, parse_options
+    from acq_server.cli import main as handle
+
+    assert parse_options(["rate_hz=240", "binary=false", "output=[2,7]", "mode=poll", "note=a=b"]) == {
+        "rate_hz": 240, "binary": False, "output": [2, 7], "mode": "poll", "note": "a=b"}
+    with pytest.raises(DeviceOptionError, match="--option needs KEY=VALUE, got 'rate'"):
+        parse_options(["rate"])
+    # both commands that take device options report it the same way
+    assert handle(["simulate", "cyberglove", "--option", "=1"]) == 1
+    assert "--option needs KEY=VALUE, got '=1'" in capsys.readouterr().err
+    assert handle(["client", "cyberglove", "--port", "loop://", "--option", "rate"]) == 1
+    assert "--option needs KEY=VALUE, got 'rate'" in capsys.readouterr().err
