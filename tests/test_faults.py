@@ -10,6 +10,7 @@ import resource
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from importers import load
@@ -97,9 +98,12 @@ def test_coordinator_killed_and_restarted_mid_run(lab):
         for sfx in ("xml", "mcap"):
             rec = load(_run_file(lab, cid, sfx))
             assert rec.footer.closed == "clean"
-            t = rec.streams[STREAM].t_ns
+            # no sample lost while the coordinator was down (seconds): an unbroken sequence, no drops,
+            # and no stamp gap near the outage (read-time stamps alone may lag ~0.1 s on a busy host)
+            seq, t = rec.streams[STREAM].seq, rec.streams[STREAM].t_ns
+            assert (np.diff(seq) == 1).all() and rec.footer.dropped == 0, f"{cid}.{sfx}: samples lost"
             gaps = (t[1:] - t[:-1]).max()
-            assert gaps < 100_000_000, f"{cid}.{sfx}: a {gaps / 1e6:.0f} ms hole while the coordinator was down"
+            assert gaps < 500_000_000, f"{cid}.{sfx}: a {gaps / 1e6:.0f} ms hole while the coordinator was down"
     runs = json.load(open(os.path.join(lab.server_dir, "s1", "session.json")))["runs"]
     assert [r["state"] for r in runs] == ["stopped"]
 

@@ -4,10 +4,12 @@ import io
 import os
 import shutil
 
+import numpy as np
 import pytest
 
 from acq_server.cli import main as handle
 from formats.catalog import DEVICES
+from importers import load
 from replay.demo import run_demo
 from replay.recorded import ReplayError
 from replay.session_replay import format_checks, replay_session
@@ -66,12 +68,19 @@ def test_damaged_source_stops_replay_naming_the_file(session, tmp_path, how):
 
 def test_damaged_source_is_skipped_with_a_warning_when_asked(session, tmp_path, capsys):
     run, target = _damaged_copy(session, tmp_path, "corrupt")
-    code = handle(["replay", str(run), "--out", str(tmp_path / "out"), "--skip-bad", "--check"])
+    code = handle(["replay", str(run), "--out", str(tmp_path / "out"), "--skip-bad"])
     out = capsys.readouterr().out
-    assert f"skipped: {target}" in out
-    rows = [line.split() for line in out.splitlines() if line.startswith("  1  ")]
-    assert {r[1] for r in rows} == set(DEVICES) - {"cyberglove"}, out
     assert code == 0, out
+    assert f"skipped: {target}" in out
+    # the others were replayed whole (timing is the round-trip test's subject, not this one's)
+    new = os.path.join(out.split("new session: ")[1].split()[0], "run-001")
+    replayed = sorted(os.listdir(new))
+    assert replayed == sorted(f"{d}.{ext}" for d in DEVICES if d != "cyberglove" for ext in ("xml", "mcap"))
+    for device in set(DEVICES) - {"cyberglove"}:
+        original = load(os.path.join(run, f"{device}.mcap"))
+        again = load(os.path.join(new, f"{device}.mcap"))
+        for name, data in original.streams.items():
+            assert np.array_equal(again.streams[name].values, data.values, equal_nan=True), (device, name)
 
 
 def test_cli_errors(tmp_path, capsys):
