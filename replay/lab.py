@@ -1,9 +1,10 @@
 """A whole lab on one machine: a coordinator with its embedded router on loopback,
 device simulators, and one acquisition client per device.
 
-Serial devices are simulated on pseudo-terminals and their clients run as
-separate processes (``handle client ...``), exactly as on separate lab
-computers. The Rubik cube runs on a real SocketCAN ``vcan0`` when this kernel
+Serial devices are simulated on pseudo-terminals, each simulator in a process
+of its own (:mod:`replay.sim_host`: devices do not wait for each other), and
+their clients run as separate processes (``handle client ...``), exactly as on
+separate lab computers. The Rubik cube runs on a real SocketCAN ``vcan0`` when this kernel
 has one (client in its own process); otherwise on python-can's ``virtual``
 bus, which exists only inside one process, so its simulator and client then
 share a process of their own (:mod:`replay.cube_host`).
@@ -29,7 +30,7 @@ from acq_server.coordinator import Coordinator
 from acq_server.zenoh_config import ZenohSettings
 from formats.catalog import DEVICES
 from formats.errors import HandleError
-from replay.simulators import open_simulator
+from replay.sim_host import SimProcess
 
 log = logging.getLogger("handle.lab")
 
@@ -50,7 +51,8 @@ def has_vcan(name: str = "vcan0") -> bool:
 
 @dataclass
 class LabClient:
-    """One client of the lab: its simulator (``None`` when it lives in the client's process) and the process."""
+    """One client of the lab: its simulator's process (``None`` when the simulator lives in the client's
+    process) and the client's process."""
 
     id: str
     device: str
@@ -168,10 +170,10 @@ class LocalLab:
             if self.rubik_bus == "virtual":
                 return self._cube_process(cid, options, anchor)
             options.update(interface="socketcan", channel="vcan0")
-        sim = open_simulator(device, **options)
+        sim = SimProcess(device, options, log_path=os.path.join(self.logs_dir, f"{cid}-simulator.log"),
+                         env={**os.environ, "PYTHONPATH": _repo_path()})
         if anchor is not None:
             sim.anchor = anchor
-        sim.start()
         entry = LabClient(cid, device, sim, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
         self._client_process(entry)
         return entry

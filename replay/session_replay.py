@@ -135,8 +135,8 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
             anchor = time.monotonic() + LEAD_S
             for c in lab.clients.values():
                 c.set_anchor(anchor)
-            # Stop once every simulator in this process has sent its whole schedule (a busy host can
-            # make them run late); the longest allowed is twice the recording.
+            # Stop once every simulator has sent its whole schedule (a busy host can make them
+            # run late); the longest allowed is twice the recording.
             lab.record(LEAD_S - START_IN_S + 2 * duration + 2.0, name=f"replay-{number}", start_in_s=START_IN_S,
                        until=lambda: _all_sent(lab, sources, anchor + duration))
             lab.collect()
@@ -150,8 +150,8 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
 
 
 def _all_sent(lab, sources: dict[str, RecordedSource], schedule_end: float) -> bool:
-    """The schedules' end (a ``time.monotonic()`` value) has passed and every simulator in this
-    process has sent all its records (one in its own process, the cube's, is judged by the time)."""
+    """The schedules' end (a ``time.monotonic()`` value) has passed and every simulator has sent
+    all its records (the cube's on the virtual bus, inside its client's process, is judged by the time)."""
     if time.monotonic() < schedule_end:
         return False
     sims = [(c.simulator, len(sources[c.id])) for c in lab.clients.values() if c.simulator is not None]
