@@ -58,6 +58,7 @@ class ClientOptions:
     probe_count: int = 8
     stop_grace_s: float = 0.3  # samples stamped before the stop may still be in flight
     max_backlog: int = 2_000_000  # frames queued for the writer before acquisition starts dropping
+    write_interval_s: float = 0.05  # the writer gathers frames this long: one block per stream and file
     clock: Callable[[], int] = time.time_ns
 
     def __post_init__(self) -> None:
@@ -233,6 +234,9 @@ class AcqClient:
         grace = int(self.opt.stop_grace_s * 1e9)
         last_flush = time.monotonic()
         while not self._stop.is_set():
+            # A write costs about the same whatever the block's length, so frames gather
+            # for a while first; without this a fast device makes one write per read.
+            self._stop.wait(self.opt.write_interval_s)
             batch = self._drain(0.05)
             blocks = _group(batch)
             for b in blocks:
