@@ -101,10 +101,9 @@ class LibertySimulator(SerialSimulator):
             pos /= INCH_CM
         quat = pose[idx, 3:].astype(np.float64)
         stamp_ms, frame = self._counters(t_s, idx)
-        values = {
-            2: pos, 3: pos, 4: quat_to_euler(quat), 5: quat_to_euler(quat), 7: quat,
-            8: stamp_ms, 9: frame, 10: np.zeros(len(idx)), 11: np.zeros(len(idx)),
-        }
+        values = {2: pos, 3: pos, 7: quat, 8: stamp_ms, 9: frame, 10: np.zeros(len(idx)), 11: np.zeros(len(idx))}
+        if 4 in self.items or 5 in self.items:  # Euler angles only when asked for (they cost the most)
+            values[4] = values[5] = quat_to_euler(quat)
         self.frame_count += 1
         if self.binary:
             return self._binary(stations, values, command)
