@@ -19,6 +19,11 @@ from .pty import PtyLink
 
 
 WRITE_PATIENCE_S = 0.5  # how long a write waits for a slow reader before giving up
+# Records due within one USB full-speed frame of each other are written together, as a USB
+# serial adapter hands the host what arrived during a frame: real drivers never see records
+# closer than that one by one. It matters only above ~1 kHz (replays at --speed > 1), and
+# saves a write and a read wake-up per record there.
+USB_FRAME_S = 0.001
 
 
 class SerialLink:
@@ -214,15 +219,20 @@ class SerialSimulator(ABC):
         return due
 
     def _emit(self, t_s: float) -> None:
-        record = self.next_record(t_s)
+        """Send the record due at ``t_s``, and with it those due within one USB frame from now."""
+        records = [self.next_record(t_s)]
         self._k += 1
+        horizon = time.monotonic() + USB_FRAME_S
+        while self.streaming and (due := self._due()) is not None and due <= horizon:
+            records.append(self.next_record(due - self._stream_t0))
+            self._k += 1
         if self.keep_send_times:
-            self.sent_ns.append(time.time_ns())
+            self.sent_ns += [time.time_ns()] * len(records)
         try:
-            self.send(record)
+            self.send(records[0] if len(records) == 1 else b"".join(records))
         except OSError:
             return
-        self.records_sent += 1
+        self.records_sent += len(records)
 
     def __enter__(self) -> "SerialSimulator":
         return self.start()
