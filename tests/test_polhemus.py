@@ -411,6 +411,33 @@ def test_binary_records_around_garbage_are_decoded(recs, garbage):
     assert parser.errors == sum(bool(no_sync(g)) for g, _ in zip(garbage * len(recs), recs))
 
 
+class RecordByRecord(BinaryParser):
+    """The parser without its block path: the reference the block path must agree with."""
+
+    def _whole_records(self, buf, pos, payloads, heads):
+        return 0
+
+
+@given(st.lists(st.tuples(station_rec, st.binary(max_size=12), st.integers(0, 60)), min_size=1, max_size=12),
+       st.lists(st.integers(1, 400), max_size=8))
+def test_binary_block_decoding_agrees_with_record_by_record(parts, chunks):
+    # runs of good records, garbage between, some records cut short; fed in chunks
+    data = b"".join(g + binary_record(*r)[: len(binary_record(*r)) - cut % 4 * cut] for r, g, cut in parts)
+    block, single = BinaryParser(ITEMS), RecordByRecord(ITEMS)
+    got: list = [[], []]
+    pos = 0
+    for c in chunks + [len(data)]:
+        for out, parser in zip(got, (block, single)):
+            out.append(parser.feed(data[pos : pos + c]))
+        pos += c
+    a, b = got
+    assert [k for r in a for k in keys(r)] == [k for r in b for k in keys(r)]
+    for field in ("position", "quaternion", "timestamp", "error"):
+        np.testing.assert_array_equal(np.concatenate([getattr(r, field) for r in a]),
+                                      np.concatenate([getattr(r, field) for r in b]))
+    assert block.errors == single.errors
+
+
 @given(st.lists(station_rec, min_size=2, max_size=10), st.integers(0, 9), st.integers(1, 45), st.lists(st.integers(1, 80), max_size=20))
 def test_binary_truncated_record_is_dropped_and_counted(recs, which, cut, chunks):
     which %= len(recs) - 1  # not the last: a cut last record just waits for more bytes

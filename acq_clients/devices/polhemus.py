@@ -195,6 +195,7 @@ class BinaryParser:
         replies: list[Reply] = []
         pos = 0
         while True:
+            pos += self._whole_records(buf, pos, payloads, heads)
             i = buf.find(SYNC, pos)
             if i < 0:
                 keep = 1 if buf[pos:].endswith(SYNC[:1]) else 0  # maybe the start of a sync word
@@ -238,6 +239,29 @@ class BinaryParser:
             self.errors += 1
             self._buf = b""
         return self._decode(payloads, heads, replies)
+
+    def _whole_records(self, buf: bytes, pos: int, payloads: list[bytes], heads: list[tuple[int, int]]) -> int:
+        """Bytes of the station records at ``pos`` decoded at once, without a loop per record.
+
+        Takes the records that are well formed and followed by another such
+        record (so neither cut short nor followed by garbage); everything else
+        is left to the record-by-record decoding.
+        """
+        size = HEADER.size + self.dtype.itemsize
+        n = (len(buf) - pos) // size
+        if n < 2:
+            return 0
+        rows = np.frombuffer(buf, dtype=np.uint8, count=n * size, offset=pos).reshape(n, size)
+        station = rows[:, 2]
+        ok = ((rows[:, 0] == SYNC[0]) & (rows[:, 1] == SYNC[1]) & (station >= 1) & (station <= MAX_STATIONS_WIRE)
+              & ((rows[:, 6].astype(np.int64) | rows[:, 7].astype(np.int64) << 8) == self.dtype.itemsize))
+        good = n if ok.all() else int(np.argmin(ok))
+        take = good - 1  # the last good one is judged by what follows it
+        if take < 1:
+            return 0
+        payloads.append(rows[:take, HEADER.size:].tobytes())
+        heads.extend(zip(station[:take].tolist(), rows[:take, 4].tolist()))
+        return take * size
 
     def _inner_header(self, buf: bytes, start: int, end: int) -> int | None:
         j = buf.find(SYNC, start, end)
@@ -393,8 +417,7 @@ class Liberty(SerialDevice):
         self.device_errors = 0
         self._wire_binary = False
         self.parser: BinaryParser | AsciiParser = self._make_parser()
-        self._pending: dict[int, tuple[np.ndarray, np.ndarray, int, int]] = {}
-        self._pending_fc = -1
+        self._pending: StationRecords | None = None  # records of a frame not yet complete
         self._count = 0
         self._next_poll = 0.0
 
@@ -466,8 +489,7 @@ class Liberty(SerialDevice):
 
     def _start(self) -> None:
         self.parser.reset()
-        self._pending.clear()
-        self._pending_fc = -1
+        self._pending = None
         if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
             self._count = 0
         self._last_rx = time.monotonic()
@@ -515,49 +537,79 @@ class Liberty(SerialDevice):
     # -- frames -------------------------------------------------------------------
     def _decode(self, data: bytes, t_ns: int) -> list[Frame]:
         before = self.parser.errors
-        rec = self.parser.feed(data)
+        new = self.parser.feed(data)
         self.stats.parse_errors += self.parser.errors - before
-        for r in rec.replies:
+        for r in new.replies:
             if r.is_error:
                 self.device_errors += 1
                 self.stats.last_error = f"polhemus: {r.text}"
-        pos = rec.position * INCH_CM if self.units == "in" else rec.position
-        frames: list[Frame] = []
-        last = self.active[-1] if self.active else POLHEMUS_MAX_STATIONS
-        for k in range(len(rec)):
-            st, fc = int(rec.station[k]), int(rec.frame[k])
-            if st in self._pending or (fc >= 0 and self._pending and fc != self._pending_fc):
-                frames += self._flush(t_ns)
-            if rec.error[k] != NO_ERROR:
-                self.device_errors += 1
-            if st <= POLHEMUS_MAX_STATIONS:
-                self._pending[st] = (pos[k], rec.quaternion[k], int(rec.timestamp[k]), fc)
-                self._pending_fc = fc
-            if st >= last:
-                frames += self._flush(t_ns)
+        self.device_errors += int(np.count_nonzero(new.error != NO_ERROR))
+        if self.units == "in":
+            new.position = new.position * INCH_CM
+        rec = _concat(self._pending, new) if self._pending is not None else new
+        groups, rest = self._group(rec.station.tolist(), rec.frame.tolist())
+        self._pending = _take(rec, rest) if rest else None
+        frames = self._frames(rec, groups, t_ns) if groups else []
         for k, t in enumerate(self.spread_stamps(len(frames) // 2, t_ns, self._period_ns())):
             frames[2 * k].t_ns = frames[2 * k + 1].t_ns = t
         return frames
+
+    def _group(self, station: list[int], frame: list[int]) -> tuple[list[list[int]], list[int]]:
+        """Station records (indexes) of each complete device frame, and those of an incomplete last one.
+
+        A frame ends after the last active station, and before a station it
+        already has or a record with another frame count (a frame cut short).
+        """
+        last = self.active[-1] if self.active else POLHEMUS_MAX_STATIONS
+        groups: list[list[int]] = []
+        cur: list[int] = []
+        seen: set[int] = set()
+        cur_fc = -1
+        for k, (st, fc) in enumerate(zip(station, frame)):
+            if cur and (st in seen or (fc >= 0 and fc != cur_fc)):
+                groups.append(cur)
+                cur, seen = [], set()
+            if st <= POLHEMUS_MAX_STATIONS:
+                cur.append(k)
+                seen.add(st)
+                cur_fc = fc
+            if st >= last and cur:
+                groups.append(cur)
+                cur, seen = [], set()
+        return groups, cur
+
+    def _frames(self, rec: StationRecords, groups: list[list[int]], t_ns: int) -> list[Frame]:
+        """Pose and counter frames (stations not in a frame: NaN pose, zero counters), a block at a time."""
+        n = len(groups)
+        rows = np.fromiter((k for g in groups for k in g), dtype=np.intp)
+        which = np.repeat(np.arange(n), [len(g) for g in groups])
+        slot = rec.station[rows] - 1
+        pose = np.full((n, POLHEMUS_MAX_STATIONS, 7), np.nan, dtype=np.float32)
+        pose[which, slot, :3] = rec.position[rows]
+        pose[which, slot, 3:] = rec.quaternion[rows]
+        counters = np.zeros((n, POLHEMUS_MAX_STATIONS, 2), dtype=np.uint32)
+        counters[which, slot, 0] = rec.timestamp[rows]
+        counters[which, slot, 1] = np.maximum(rec.frame[rows], 0)
+        frame_fc = rec.frame[[g[-1] for g in groups]].tolist()
+        out: list[Frame] = []
+        for i, fc in enumerate(frame_fc):
+            seq = fc if fc >= 0 and self.mode == "continuous" else self._count
+            self._count += 1
+            # one device frame, two streams: count a lost frame once (on pose)
+            out += [self.frame("polhemus/pose", t_ns, seq, pose[i]), Frame("polhemus/counters", t_ns, seq, counters[i])]
+        return out
 
     def _period_ns(self) -> int:
         """The tracker's update period while streaming (records read together are spread by it)."""
         return int(1e9 / (self.rate_hz or TRACKER_RATE_HZ)) if self.mode == "continuous" else 0
 
-    def _flush(self, t_ns: int) -> list[Frame]:
-        if not self._pending:
-            return []
-        pose = np.full((POLHEMUS_MAX_STATIONS, 7), np.nan, dtype=np.float32)
-        counters = np.zeros((POLHEMUS_MAX_STATIONS, 2), dtype=np.uint32)
-        for st, (p, q, ts, fc) in self._pending.items():
-            pose[st - 1, :3] = p
-            pose[st - 1, 3:] = q
-            counters[st - 1] = (ts, max(fc, 0))
-        fc = self._pending_fc
-        self._pending = {}
-        if fc >= 0 and self.mode == "continuous":
-            seq = fc
-        else:
-            seq = self._count
-        self._count += 1
-        # one device frame, two streams: count a lost frame once (on pose)
-        return [self.frame("polhemus/pose", t_ns, seq, pose), Frame("polhemus/counters", t_ns, seq, counters)]
+
+def _take(rec: StationRecords, rows: list[int]) -> StationRecords:
+    idx = np.asarray(rows, dtype=np.intp)
+    return StationRecords(rec.station[idx], rec.error[idx], rec.position[idx], rec.quaternion[idx],
+                          rec.timestamp[idx], rec.frame[idx])
+
+
+def _concat(a: StationRecords, b: StationRecords) -> StationRecords:
+    return StationRecords(*(np.concatenate([getattr(a, f), getattr(b, f)])
+                            for f in ("station", "error", "position", "quaternion", "timestamp", "frame")))
