@@ -97,6 +97,9 @@ class RecordedSource:
     def _scheduled_index(self, name: str, t: float) -> int | None:
         """Index of the sample scheduled at ``t``; among equal times, the next one not yet sent."""
         rel = self._rel[name]
+        cursor = self._cursor[name]
+        if cursor < len(rel) and abs(rel[cursor] - t) <= 1e-9:  # the usual case: the next sample
+            return cursor
         lo = int(np.searchsorted(rel, t - 1e-9, "left"))
         hi = int(np.searchsorted(rel, t + 1e-9, "right"))
         if lo >= hi:

@@ -69,6 +69,7 @@ class LibertySimulator(SerialSimulator):
         self._buf = b""
         self._injected = b""
         self._inject_lock = threading.Lock()
+        self._frame_layout: _FrameLayout | None = None
         self._defaults()
 
     def _defaults(self) -> None:
@@ -89,25 +90,32 @@ class LibertySimulator(SerialSimulator):
     # -- records ----------------------------------------------------------------
     def frame_bytes(self, t_s: float, command: int) -> bytes:
         """One device frame (a record per active station) for simulated time ``t_s``."""
-        stations = sorted(self.active)
         if self.keep_send_times:
             self.sent_t.append(t_s)
-        pose = self.source.block("polhemus/pose", np.array([t_s])).reshape(POLHEMUS_MAX_STATIONS, 7)
-        idx = np.array(stations, dtype=int) - 1
-        pos = pose[idx, :3].astype(np.float64)
-        flip = np.einsum("ij,ij->i", pos, self.hemisphere[idx]) < 0
-        pos[flip] *= -1.0
-        if not self.cm:
-            pos /= INCH_CM
-        quat = pose[idx, 3:].astype(np.float64)
-        stamp_ms, frame = self._counters(t_s, idx)
-        values = {2: pos, 3: pos, 7: quat, 8: stamp_ms, 9: frame, 10: np.zeros(len(idx)), 11: np.zeros(len(idx))}
-        if 4 in self.items or 5 in self.items:  # Euler angles only when asked for (they cost the most)
+        lay = self._layout(command)
+        pose = self.source.block("polhemus/pose", np.array([t_s]))[0].reshape(POLHEMUS_MAX_STATIONS, 7)[lay.idx]
+        pos = pose[:, :3].astype(np.float64)
+        pos[(pos * lay.hemisphere).sum(axis=1) < 0] *= -1.0
+        pos *= lay.scale
+        quat = pose[:, 3:]
+        stamp_ms, frame = self._counters(t_s, lay.idx)
+        values = {2: pos, 3: pos, 7: quat, 8: stamp_ms, 9: frame, 10: lay.zeros, 11: lay.zeros}
+        if lay.euler:  # only when asked for: they cost the most
             values[4] = values[5] = quat_to_euler(quat)
         self.frame_count += 1
-        if self.binary:
-            return self._binary(stations, values, command)
-        return self._ascii(stations, values)
+        if not self.binary:
+            return self._ascii(lay.stations, values)
+        out = lay.template.copy()
+        for i in lay.filled:
+            out[f"i{i}"] = values[i]
+        return out.tobytes()
+
+    def _layout(self, command: int) -> "_FrameLayout":
+        """What every frame of the current configuration shares (rebuilt when a setting changes)."""
+        key = (command, self.binary, self.cm, self.items, tuple(sorted(self.active)), self.hemisphere.tobytes())
+        if self._frame_layout is None or self._frame_layout.key != key:
+            self._frame_layout = _FrameLayout(key, self.items, sorted(self.active), self.hemisphere, self.cm, command)
+        return self._frame_layout
 
     def _counters(self, t_s: float, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Device timestamp (ms) and frame count: the tracker's own, or the recorded ones on replay."""
@@ -116,22 +124,6 @@ class LibertySimulator(SerialSimulator):
             return rec[idx, 0], rec[idx, 1]
         return (np.full(len(idx), int((time.monotonic() - self._ts0) * 1000) & 0xFFFFFFFF),
                 np.full(len(idx), self.frame_count & 0xFFFFFFFF))
-
-    def _binary(self, stations: list[int], values: dict[int, np.ndarray], command: int) -> bytes:
-        arr = np.zeros(len(stations), dtype=record_dtype(self.items))
-        for i in self.items:
-            if i == 0:
-                arr["i0"] = b" "
-            elif i == 1:
-                arr["i1"] = b"\r\n"
-            else:
-                arr[f"i{i}"] = values[i]
-        size = arr.dtype.itemsize
-        raw = arr.tobytes()
-        return b"".join(
-            HEADER.pack(SYNC, st, command, NO_ERROR, 0, size) + raw[k * size : (k + 1) * size]
-            for k, st in enumerate(stations)
-        )
 
     def _ascii(self, stations: list[int], values: dict[int, np.ndarray]) -> bytes:
         lines = []
@@ -280,3 +272,24 @@ class LibertySimulator(SerialSimulator):
         self._defaults()
 
 
+class _FrameLayout:
+    """The active stations, unit scale and hemispheres of one configuration, and for binary
+    output a template frame: every station's header and the constant items already in place."""
+
+    def __init__(self, key: tuple, items: tuple[int, ...], stations: list[int], hemisphere: np.ndarray, cm: bool,
+                 command: int) -> None:
+        self.key = key
+        self.stations = stations
+        self.idx = np.array(stations, dtype=int) - 1
+        self.hemisphere = hemisphere[self.idx].copy()
+        self.scale = 1.0 if cm else 1.0 / INCH_CM
+        self.euler = 4 in items or 5 in items
+        self.zeros = np.zeros(len(stations))
+        record = record_dtype(items)
+        self.template = np.zeros(len(stations), dtype=[("header", f"V{HEADER.size}"), *record.descr])
+        self.template["header"] = [HEADER.pack(SYNC, st, command, NO_ERROR, 0, record.itemsize) for st in stations]
+        self.filled = [i for i in items if i not in (0, 1, 10, 11)]  # 10, 11 stay zero
+        if 0 in items:
+            self.template["i0"] = b" "
+        if 1 in items:
+            self.template["i1"] = b"\r\n"
