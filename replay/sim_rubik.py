@@ -21,6 +21,7 @@ Use ``interface="virtual"`` (default, a fresh channel name) in tests, or
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -212,8 +213,6 @@ class RubikSimulator:
 
     def _frames(self, start: int) -> tuple[list[float], list[list[Any]]]:
         """Times and CAN messages of the samples of the block at ``start`` (the source is called once per stream)."""
-        import can
-
         times = []
         for k in range(start, start + self._block_n):
             t = self.schedule(k)
@@ -223,9 +222,10 @@ class RubikSimulator:
         if not times:
             return [], []
         t_s = np.array(times)
+        sent_message = _sent_message_class()
         values = {spec.name: self.source.block(spec.name, t_s) for spec in self.layout.specs}
         frames = [
-            [can.Message(arbitration_id=m.frame_id, is_extended_id=m.is_extended, data=data)
+            [sent_message(arbitration_id=m.frame_id, is_extended_id=m.is_extended, data=data)
              for m, data in self.layout.encode(sample)]
             for sample in self.layout.join(values)
         ]
@@ -252,3 +252,23 @@ class RubikSimulator:
                 continue
             self.frames_sent += 1
         self.records_sent += 1
+
+
+@functools.lru_cache(maxsize=None)
+def _sent_message_class() -> type:
+    import can
+
+    class SentMessage(can.Message):
+        """A frame the simulator never changes once sent: a bus's copy of it needs only its own
+        data (python-can's virtual bus deep-copies every frame, a third of the simulator's time)."""
+
+        __slots__ = ()
+
+        def __deepcopy__(self, memo: Any) -> "can.Message":
+            return can.Message(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
+                               is_extended_id=self.is_extended_id, is_remote_frame=self.is_remote_frame,
+                               is_error_frame=self.is_error_frame, channel=self.channel, dlc=self.dlc,
+                               data=bytearray(self.data), is_fd=self.is_fd, is_rx=self.is_rx,
+                               bitrate_switch=self.bitrate_switch, error_state_indicator=self.error_state_indicator)
+
+    return SentMessage
