@@ -33,13 +33,21 @@ def test_records_read_together_are_spread_by_the_configured_period():
     assert (np.diff(t) == 10_000_000).all()
 
 
-def test_times_only_increase_even_when_reads_come_quicker_than_the_period():
+def test_records_read_together_stay_inside_the_time_since_the_previous_read():
     dev = Bare()
     dev.start()
     a = dev.spread_stamps(3, 1_000_000_000, 10_000_000)
-    b = dev.spread_stamps(3, 1_005_000_000, 10_000_000)  # 5 ms later, 3 more records
+    b = dev.spread_stamps(3, 1_006_000_000, 10_000_000)  # 6 ms later, 3 more records
     assert a == [980_000_000, 990_000_000, 1_000_000_000]
-    assert b[0] == a[-1] + 1 and (np.diff(b) > 0).all() and b[-1] == 1_005_000_000
+    assert b == [1_002_000_000, 1_004_000_000, 1_006_000_000]  # 2 ms apart, not 10: they came after a
+
+
+def test_times_only_increase():
+    dev = Bare()
+    dev.start()
+    a = dev.spread_stamps(2, 1_000_000_000, 10_000_000)
+    b = dev.spread_stamps(1, 1_000_000_000, 10_000_000)  # a read at the same instant (a coarse clock)
+    assert b[0] == a[-1] + 1
 
 
 def test_a_device_ten_times_faster_than_configured_is_stamped_at_its_pace():
