@@ -9,6 +9,7 @@ counting from sequence numbers, and reconnecting after the device went away.
 from __future__ import annotations
 
 import enum
+import os
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -249,6 +250,41 @@ class Device(ABC):
     @abstractmethod
     def _read_internal(self, timeout: float) -> list[Frame]:
         """Decode what arrives within ``timeout``; raise DeviceDisconnected if the link is gone."""
+
+
+TTY_CHUNK = 4096  # what one read of a tty returns at most (the line discipline's buffer)
+
+
+def plain_fd(port: Any) -> int | None:
+    """The descriptor of a plain serial port (a tty or pty) that can be read directly, else None.
+
+    A plain port's waiting bytes are read with one ``os.read`` (pyserial's read
+    adds a select and a loop per call). URL handlers (``loop://``,
+    ``socket://``, ``spy://``, ``rfc2217://`` ...) keep pyserial's read, since
+    they may log or transform what passes.
+    """
+    import serial
+
+    return port.fileno() if type(port) is serial.Serial and port.is_open else None
+
+
+def read_waiting(fd: int, limit: int) -> bytes:
+    """Bytes waiting on ``fd`` (non-blocking; the caller knows it is readable), up to ``limit``.
+
+    Raises OSError when the port is gone (end of file on a readable port).
+    """
+    data = os.read(fd, limit)
+    if not data:
+        raise OSError("the port reports data but gives none (unplugged?)")
+    while len(data) < limit and len(data) % TTY_CHUNK == 0:  # a full buffer: maybe more behind it
+        try:
+            more = os.read(fd, limit - len(data))
+        except BlockingIOError:
+            break
+        if not more:
+            break
+        data += more
+    return data
 
 
 def open_serial(url: str, *, baudrate: int = 115200, timeout: float = 0.05, device: str = "device"):

@@ -35,7 +35,7 @@ from urllib.parse import quote, unquote
 from formats.catalog import DEFAULT_STREAMS, stream
 from formats.frames import Frame
 
-from .base import Device, open_serial
+from .base import Device, open_serial, plain_fd, read_waiting
 from .errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceReplyError, DeviceTimeout
 
 KIND_DATA = 0x44  # "D"
@@ -350,7 +350,9 @@ class FramedPort:
         try:
             if not self._wait(timeout):
                 return []
-            data = self.port.read(READ_CHUNK)  # the port's timeout is 0: whatever is there
+            fd = plain_fd(self.port)
+            # whatever is there (the port's timeout is 0)
+            data = read_waiting(fd, READ_CHUNK) if fd is not None else self.port.read(READ_CHUNK)
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"{self.device}: port gone: {exc}") from exc
         self._got_bytes = bool(data)

@@ -9,6 +9,7 @@ the glove is off), so the base class reconnects it.
 
 from __future__ import annotations
 
+import select
 import time
 from typing import Any
 
@@ -16,7 +17,7 @@ import serial
 
 from formats.frames import Frame
 
-from .base import Device, DeviceState
+from .base import Device, DeviceState, plain_fd, read_waiting
 from .errors import DeviceDisconnected
 
 READ_MAX = 1 << 20  # bytes taken from the port per read at most
@@ -40,10 +41,17 @@ class SerialDevice(Device):
             raise DeviceDisconnected(f"{self.device}: write failed: {exc}") from exc
 
     def _read_some(self) -> bytes:
+        """The port's whole backlog (so records that waited together are stamped together),
+        waiting up to the port's timeout for the first byte."""
         try:
-            data = self._ser.read(self._ser.in_waiting or 1)
-            while len(data) < READ_MAX and (more := self._ser.in_waiting):  # the whole backlog, so
-                data += self._ser.read(more)  # records that waited together are stamped together
+            fd = plain_fd(self._ser)
+            if fd is not None:
+                ready = select.select([fd], [], [], self._ser.timeout or 0.0)[0]
+                data = read_waiting(fd, READ_MAX) if ready else b""
+            else:
+                data = self._ser.read(self._ser.in_waiting or 1)
+                while len(data) < READ_MAX and (more := self._ser.in_waiting):
+                    data += self._ser.read(more)
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"{self.device}: port {self.port_url} went away: {exc}") from exc
         if data:
