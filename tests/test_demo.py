@@ -2,7 +2,11 @@
 
 import io
 import os
+import signal
+import subprocess
+import sys
 
+import psutil
 import pytest
 
 from formats.catalog import DEFAULT_STREAMS, DEVICES, stream
@@ -12,6 +16,7 @@ from replay.demo import run_demo
 pytestmark = pytest.mark.slow
 
 SECONDS = 3.0
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")
@@ -55,3 +60,42 @@ def test_summary_printed_with_bus_choice(demo):
         assert f"  {device}" in text
     assert "session folder:" in text
     assert not result.problems
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_stopped_demo_keeps_its_recording_and_leaves_no_process(tmp_path, sig):
+    out = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "acq_server.cli", "demo", "--seconds", "60", "--runs", "1",
+                             "--no-models", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, env={**os.environ, "PYTHONPATH": REPO})
+    lines, children = [], []
+    try:
+        for line in proc.stdout:  # the second progress line: some seconds are recorded
+            lines.append(line)
+            if sum("run 1:" in x for x in lines) == 2:
+                break
+        children = psutil.Process(proc.pid).children(recursive=True)
+        assert len(children) >= 5, "".join(lines)
+        proc.send_signal(sig)
+        rest, _ = proc.communicate(timeout=90)
+        gone, alive = psutil.wait_procs(children, timeout=20)
+        left = [" ".join(p.cmdline()[2:5]) for p in alive]
+    finally:
+        if proc.poll() is None:  # whatever the outcome, nothing stays behind
+            proc.kill()
+        proc.wait()
+        for p in children:
+            try:
+                p.kill()
+            except psutil.NoSuchProcess:
+                pass
+    text = "".join(lines) + rest
+    assert "interrupted" in text, text
+    assert not left, f"left running: {left}"
+    runs = [os.path.join(r, d) for r, ds, _ in os.walk(out / "coordinator") for d in ds if d == "run-001"]
+    assert runs, text
+    files = {f for f in os.listdir(runs[0]) if f.endswith(".mcap")}
+    assert files == {f"{d}.mcap" for d in DEVICES}, text
+    for f in files:
+        rec = load(os.path.join(runs[0], f), strict=True)
+        assert len(rec.streams[DEFAULT_STREAMS[rec.device][0]]) > 0, f
