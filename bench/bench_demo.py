@@ -1,7 +1,6 @@
 """Demo and replay benchmark: CPU and memory of the whole local lab while it records,
-then a replay of that session at --speed 10 with the check: the whole session at
-once, and each device on its own (the whole session at 10x needs about ten
-times the recording's CPU, more than a 2-core machine has).
+then a replay of that session at --speed 10 with the check (the whole session at
+once, with the CPU of every process while it plays), and each device on its own.
 
     python -m bench.bench_demo [--seconds 30] [--speed 10] [--out DIR]
 
@@ -68,7 +67,23 @@ def _label(p: psutil.Process) -> str:
         return "?"
     if "client" in cmd:
         return "client " + cmd[cmd.index("client") + 1]
-    return "lab process (coordinator, simulators, in-process clients)"
+    if "replay.sim_host" in cmd:
+        return "simulator " + cmd[cmd.index("replay.sim_host") + 1]
+    if "replay.cube_host" in cmd:
+        return "cube simulator + client (virtual bus)"
+    return "lab process (coordinator)"
+
+
+def print_usage(title: str, sampler: "TreeSampler") -> None:
+    steady = sampler.samples[2:] or sampler.samples
+    cpu = [s[0] for s in steady]
+    rss = [s[1] for s in steady]
+    print(f"\n{title}, {len(steady)} samples of the process tree:")
+    print(f"  total CPU: mean {sum(cpu) / len(cpu):.1f} % of one core, max {max(cpu):.1f} %  (machine: {psutil.cpu_count()} cores)")
+    print(f"  total RSS: mean {sum(rss) / len(rss):.0f} MB, max {max(rss):.0f} MB")
+    for n in sorted({n for s in steady for n in s[2]}):
+        vals = [s[2].get(n, 0.0) for s in steady]
+        print(f"    {n:<55} CPU {sum(vals) / len(vals):5.1f} %")
 
 
 def bench_recording(out_dir: str, seconds: float) -> str:
@@ -80,16 +95,7 @@ def bench_recording(out_dir: str, seconds: float) -> str:
         lab.collect()
         session = lab.session_dir
         bus = lab.rubik_bus
-    steady = sampler.samples[2:] or sampler.samples
-    cpu = [s[0] for s in steady]
-    rss = [s[1] for s in steady]
-    print(f"\nlocal lab recording {seconds:g} s (Rubik on {bus}), {len(steady)} samples of the process tree:")
-    print(f"  total CPU: mean {sum(cpu) / len(cpu):.1f} % of one core, max {max(cpu):.1f} %  (machine: {psutil.cpu_count()} cores)")
-    print(f"  total RSS: mean {sum(rss) / len(rss):.0f} MB, max {max(rss):.0f} MB")
-    names = sorted({n for s in steady for n in s[2]})
-    for n in names:
-        vals = [s[2].get(n, 0.0) for s in steady]
-        print(f"    {n:<55} CPU {sum(vals) / len(vals):5.1f} %")
+    print_usage(f"local lab recording {seconds:g} s (Rubik on {bus})", sampler)
     return session
 
 
@@ -97,8 +103,10 @@ def bench_replay(session: str, out_dir: str, speed: float) -> None:
     from replay.session_replay import format_checks, replay_session
 
     t0 = time.monotonic()
-    result = replay_session(session, out_dir, speed=speed, check=True, out=io.StringIO())
+    with TreeSampler(period_s=0.25) as sampler:
+        result = replay_session(session, out_dir, speed=speed, check=True, out=io.StringIO())
     took = time.monotonic() - t0
+    print_usage(f"replay at speed {speed:g} (loading and checking included)", sampler)
     print(f"\nreplay at speed {speed:g}: {took:.1f} s wall, check {'passed' if result.ok else 'FAILED'}")
     print(format_checks(result.checks))
     for c in result.checks:
