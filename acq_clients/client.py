@@ -58,7 +58,10 @@ class ClientOptions:
     probe_count: int = 8
     stop_grace_s: float = 0.3  # samples stamped before the stop may still be in flight
     max_backlog: int = 2_000_000  # frames queued for the writer before acquisition starts dropping
-    write_interval_s: float = 0.05  # the writer gathers frames this long: one block per stream and file
+    # The writer gathers frames this long, then writes one block per stream and file. Longer
+    # saves little CPU but holds the interpreter lock longer per write, delaying the reads
+    # (20 ms: replay timing p99 1.2-1.6 ms at speed 10; 50 ms: 1.8-2.8 ms).
+    write_interval_s: float = 0.02
     clock: Callable[[], int] = time.time_ns
 
     def __post_init__(self) -> None:
