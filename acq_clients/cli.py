@@ -51,6 +51,9 @@ def register(subparsers) -> None:
     p.add_argument("--probe-period", type=float, help="seconds between clock-offset probes (default 5)")
     p.add_argument("--simulate-clock-offset-ms", type=float, default=0.0,
                    help="testing aid: run this client on a clock shifted by this much")
+    p.add_argument("--exit-with-stdin", action="store_true",
+                   help="stop (closing the recording cleanly) when standard input closes: for a client "
+                        "started by another program, which may end without stopping it (the local lab does this)")
     add_zenoh_args(p)
     p.set_defaults(func=run_client)
 
@@ -99,9 +102,19 @@ def run_client(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if args.exit_with_stdin:
+        threading.Thread(target=_stop_at_end_of_input, args=(stop,), name="stdin-watch", daemon=True).start()
     logging.getLogger("handle.client").info("client %s (%s) starting, data in %s", cid, device, data)
     AcqClient(dev, opts).serve(stop)
     return 0
+
+
+def _stop_at_end_of_input(stop) -> None:
+    import sys
+
+    while sys.stdin.buffer.read(4096):  # whatever arrives is ignored; only the end counts
+        pass
+    stop.set()
 
 
 def _device_args(args: argparse.Namespace) -> dict:

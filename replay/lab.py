@@ -187,7 +187,7 @@ class LocalLab:
 
     def _client_argv(self, entry: LabClient) -> list[str]:
         argv = [sys.executable, "-m", "acq_server.cli", "client", entry.device, "--id", entry.id,
-                "--connect", self.endpoint, "--data", self.client_data(entry.id)]
+                "--connect", self.endpoint, "--data", self.client_data(entry.id), "--exit-with-stdin"]
         for key, value in entry.simulator.driver_config.items():
             flag = {"port": "--port", "interface": "--can-interface", "channel": "--can-channel"}.get(key)
             argv += [flag, str(value)] if flag else ["--option", f"{key}={value}"]
@@ -196,8 +196,10 @@ class LocalLab:
     def _client_process(self, entry: LabClient) -> None:
         env = {**os.environ, "PYTHONPATH": _repo_path()}
         with open(entry.log_path, "wb") as logf:
+            # Its standard input is a pipe only this process holds: if the lab ends in any way
+            # (even killed), the client sees it close and stops.
             entry.process = subprocess.Popen(self._client_argv(entry), stdout=logf, stderr=subprocess.STDOUT,
-                                             stdin=subprocess.DEVNULL, env=env)
+                                             stdin=subprocess.PIPE, env=env)
 
     def _cube_process(self, cid: str, options: dict[str, Any], anchor: float | None) -> LabClient:
         """The cube's simulator and client together in one process (the virtual bus is per process)."""
