@@ -52,7 +52,11 @@ class SimProcess:
             self.process = subprocess.Popen([sys.executable, "-m", "replay.sim_host", device], stdin=subprocess.PIPE,
                                             stdout=subprocess.PIPE, stderr=logf, env=env)
         try:
-            blob = pickle.dumps({"device": device, "options": options}, protocol=pickle.HIGHEST_PROTOCOL)
+            try:
+                blob = pickle.dumps({"device": device, "options": options}, protocol=pickle.HIGHEST_PROTOCOL)
+            except (pickle.PicklingError, TypeError, AttributeError) as exc:
+                raise SimHostError(f"{device} simulator: its options (source, schedule) cannot be sent to "
+                                   f"its process: {exc}") from exc
             self.process.stdin.write(len(blob).to_bytes(8, "little") + blob)
             self.process.stdin.flush()
             self.driver_config: dict[str, Any] = self._reply("driver_config", START_TIMEOUT_S)

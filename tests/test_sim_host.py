@@ -75,6 +75,15 @@ def test_bad_options_fail_with_the_simulators_own_message(hosts):
         hosts("cyberglove", no_such_option=1)
 
 
+def test_a_source_that_cannot_travel_is_a_clear_error(hosts):
+    class Local:  # defined in a function: pickle cannot name it
+        def block(self, name, t_s):
+            return np.zeros((len(t_s), 22))
+
+    with pytest.raises(SimHostError, match=r"cyberglove simulator: its options .* cannot be sent"):
+        hosts("cyberglove", source=Local())
+
+
 def test_a_simulator_process_that_dies_is_reported_with_its_log(hosts):
     sim = hosts("cyberglove")
     sim.process.kill()

@@ -253,6 +253,7 @@ class Device(ABC):
 
 
 TTY_CHUNK = 4096  # what one read of a tty returns at most (the line discipline's buffer)
+READ_STEP = 65536  # bytes asked of one os.read
 
 
 def plain_fd(port: Any) -> int | None:
@@ -273,17 +274,18 @@ def read_waiting(fd: int, limit: int) -> bytes:
 
     Raises OSError when the port is gone (end of file on a readable port).
     """
-    data = os.read(fd, limit)
-    if not data:
+    chunk = os.read(fd, min(limit, READ_STEP))  # (os.read allocates its whole size first)
+    if not chunk:
         raise OSError("the port reports data but gives none (unplugged?)")
-    while len(data) < limit and len(data) % TTY_CHUNK == 0:  # a full buffer: maybe more behind it
+    data = chunk
+    while len(data) < limit and len(chunk) >= TTY_CHUNK:  # a full buffer: maybe more behind it
         try:
-            more = os.read(fd, limit - len(data))
+            chunk = os.read(fd, min(limit - len(data), READ_STEP))
         except BlockingIOError:
             break
-        if not more:
+        if not chunk:
             break
-        data += more
+        data += chunk
     return data
 
 
