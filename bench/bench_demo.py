@@ -28,6 +28,7 @@ class TreeSampler:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._procs: dict[int, psutil.Process] = {}
+        self._labels: dict[int, str] = {}  # read once per process: the sampler must stay light
 
     def _tree(self) -> list[psutil.Process]:
         me = psutil.Process()
@@ -46,7 +47,8 @@ class TreeSampler:
                     c = p.cpu_percent(None)
                     cpu += c
                     rss += p.memory_info().rss / 2**20
-                    per[_label(p)] = per.get(_label(p), 0.0) + c
+                    name = self._labels.setdefault(p.pid, _label(p))
+                    per[name] = per.get(name, 0.0) + c
                 except psutil.NoSuchProcess:
                     continue
             self.samples.append((cpu, rss, per))
@@ -103,7 +105,7 @@ def bench_replay(session: str, out_dir: str, speed: float) -> None:
     from replay.session_replay import format_checks, replay_session
 
     t0 = time.monotonic()
-    with TreeSampler(period_s=0.25) as sampler:
+    with TreeSampler() as sampler:
         result = replay_session(session, out_dir, speed=speed, check=True, out=io.StringIO())
     took = time.monotonic() - t0
     print_usage(f"replay at speed {speed:g} (loading and checking included)", sampler)
