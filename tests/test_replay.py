@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from acq_server.cli import main as handle
-from formats.catalog import DEVICES
+from formats.catalog import DEFAULT_STREAMS, DEVICES
 from importers import load
 from replay.demo import run_demo
 from replay.recorded import ReplayError
@@ -33,6 +33,23 @@ def test_replay_reproduces_every_value_and_the_timing(session, tmp_path):
         assert c.values_equal, table
     assert result.ok, "\n".join(p for c in result.checks for p in c.problems) + "\n" + table
     assert os.path.isdir(os.path.join(result.session_dir, "run-001"))
+
+
+def test_replay_at_speed_10_gives_every_value_in_a_tenth_of_the_time(session, tmp_path):
+    # timing within 2 ms at this speed is the benchmark's to show (bench/bench_demo.py); here:
+    # every sample, every value, and the recorded intervals really divided by ten
+    result = replay_session(session, str(tmp_path / "out"), speed=10.0, check=True, out=io.StringIO())
+    table = format_checks(result.checks)
+    assert {c.client for c in result.checks} == set(DEVICES), table
+    for c in result.checks:
+        assert c.original == c.replayed and c.original > 0 and c.values_equal, table
+    run = os.path.join(result.session_dir, "run-001")
+    for device in DEVICES:
+        name = DEFAULT_STREAMS[device][0]
+        orig = load(os.path.join(session, "run-001", f"{device}.mcap")).streams[name].t_ns
+        new = load(os.path.join(run, f"{device}.mcap")).streams[name].t_ns
+        want = (orig[-1] - orig[0]) / 10
+        assert abs((new[-1] - new[0]) - want) < 0.1 * want + 20e6, (device, new[-1] - new[0], want)
 
 
 def test_a_run_of_only_the_cube_replays_whole(session, tmp_path):
