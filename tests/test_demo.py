@@ -12,6 +12,7 @@ import pytest
 from formats.catalog import DEFAULT_STREAMS, DEVICES, stream
 from importers import load
 from replay.demo import run_demo
+from tests.support.processes import end_all, still_running
 
 pytestmark = pytest.mark.slow
 
@@ -78,17 +79,9 @@ def test_a_stopped_demo_keeps_its_recording_and_leaves_no_process(tmp_path, sig)
         assert len(children) >= 5, "".join(lines)
         proc.send_signal(sig)
         rest, _ = proc.communicate(timeout=90)
-        gone, alive = psutil.wait_procs(children, timeout=20)
-        left = [" ".join(p.cmdline()[2:5]) for p in alive]
+        left = still_running(children, timeout=20)
     finally:
-        if proc.poll() is None:  # whatever the outcome, nothing stays behind
-            proc.kill()
-        proc.wait()
-        for p in children:
-            try:
-                p.kill()
-            except psutil.NoSuchProcess:
-                pass
+        end_all(proc, children)
     text = "".join(lines) + rest
     assert "interrupted" in text, text
     assert not left, f"left running: {left}"

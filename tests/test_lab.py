@@ -13,6 +13,7 @@ import pytest
 
 from formats.catalog import DEFAULT_STREAMS
 from importers import load
+from tests.support.processes import end_all, still_running
 
 pytestmark = pytest.mark.slow
 
@@ -52,17 +53,9 @@ def test_a_killed_lab_leaves_no_process_and_its_run_is_closed(tmp_path):
         assert len(children) >= 9, [c.cmdline() for c in children]  # 4-5 simulator processes, 5 clients
         proc.kill()
         proc.wait()
-        gone, alive = psutil.wait_procs(children, timeout=30)
-        left = [" ".join(p.cmdline()[2:5]) for p in alive]
+        left = still_running(children, timeout=30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for p in children:
-            try:
-                p.kill()
-            except psutil.NoSuchProcess:
-                pass
+        end_all(proc, children)
     assert not left, f"left running after the lab was killed: {left}"
     files = glob.glob(str(tmp_path / "clients" / "*" / "*" / "run-001" / "*.mcap"))
     assert len(files) == 5, files
