@@ -29,41 +29,21 @@ from acq_clients.devices.polhemus import (
 from formats.errors import HandleError
 from replay.pty import PtyLink
 from replay.sim_polhemus import LibertySimulator
+from tests.support.devices import drivers, read_until, simulators
 
 
 @pytest.fixture
 def sims():
-    started: list[LibertySimulator] = []
-
-    def make(**options) -> LibertySimulator:
-        sim = LibertySimulator.open(keep_send_times=True, **options)
-        started.append(sim)
-        return sim.start()
-
-    yield make
-    for sim in started:
-        sim.stop()
+    yield from simulators(LibertySimulator, keep_send_times=True)
 
 
 @pytest.fixture
 def devices():
-    opened: list[Liberty] = []
-
-    def make(**options) -> Liberty:
-        dev = Liberty(**options)
-        opened.append(dev)
-        return dev
-
-    yield make
-    for dev in opened:
-        dev.close()
+    yield from drivers(Liberty)
 
 
 def collect(dev: Liberty, n: int, timeout: float = 10.0) -> tuple[list, list]:
-    frames = []
-    deadline = time.monotonic() + timeout
-    while sum(f.stream == "polhemus/counters" for f in frames) < n and time.monotonic() < deadline:
-        frames += dev.read(0.1)
+    frames = read_until(dev, lambda fs: sum(f.stream == "polhemus/counters" for f in fs) >= n, timeout)
     poses = [f for f in frames if f.stream == "polhemus/pose"]
     counters = [f for f in frames if f.stream == "polhemus/counters"]
     assert len(counters) >= n, f"only {len(counters)} frames within {timeout} s"

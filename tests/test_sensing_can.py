@@ -18,45 +18,21 @@ from replay.signals import SignalSource, sample_times
 from replay.sim_sensing_can import SensingCanSimulator
 from replay.sim_tekscan import BLOCK
 from replay.simulators import open_simulator
+from tests.support.devices import drivers, read_until, simulators
 
 TAXELS, ACCEL = "sensing_can/taxels", "sensing_can/accel"
 
 
 @pytest.fixture
 def sims():
-    started: list[SensingCanSimulator] = []
-
-    def make(**options) -> SensingCanSimulator:
-        sim = SensingCanSimulator.open(**options).start()
-        started.append(sim)
-        return sim
-
-    yield make
-    for sim in started:
-        sim.stop()
+    yield from simulators(SensingCanSimulator)
 
 
 @pytest.fixture
 def devices():
-    opened: list[SensingCan] = []
-
-    def make(**config) -> SensingCan:
-        dev = SensingCan(**config)
-        opened.append(dev)
-        dev.open()
-        return dev
-
-    yield make
-    for dev in opened:
-        dev.close()
+    yield from drivers(SensingCan, opened=True)
 
 
-def read_until(dev, done, timeout: float = 10.0) -> list:
-    frames: list = []
-    deadline = time.monotonic() + timeout
-    while not done(frames) and time.monotonic() < deadline:
-        frames += dev.read(0.1)
-    return frames
 
 
 def of(frames, name):

@@ -4,7 +4,6 @@ a recorded source travels to it whole, and failures are clear errors."""
 from __future__ import annotations
 
 import os
-import time
 
 import numpy as np
 import pytest
@@ -15,6 +14,7 @@ from formats.recording import Recording, StreamData
 from replay.recorded import RecordedSource
 from replay.sim_host import SimHostError, SimProcess
 from replay.signals import SignalSource
+from tests.support.devices import read_until
 
 
 @pytest.fixture
@@ -31,11 +31,9 @@ def hosts(tmp_path):
         sim.stop()
 
 
-def read_joints(dev: CyberGlove, n: int, timeout: float = 10.0) -> list:
-    frames, deadline = [], time.monotonic() + timeout
-    while len(frames) < n and time.monotonic() < deadline:
-        frames += [f for f in dev.read(0.1) if f.stream == "cyberglove/joints"]
-    return frames
+def read_joints(dev: CyberGlove, n: int) -> list:
+    frames = read_until(dev, lambda fs: sum(f.stream == "cyberglove/joints" for f in fs) >= n)
+    return [f for f in frames if f.stream == "cyberglove/joints"]
 
 
 def test_the_driver_reads_a_simulator_in_another_process(hosts):

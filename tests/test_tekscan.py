@@ -17,46 +17,21 @@ from replay.pty import PtyLink
 from replay.signals import SignalSource, sample_times
 from replay.sim_tekscan import BLOCK, SyntheticBackend, TekscanBridgeSimulator
 from replay.simulators import open_simulator
+from tests.support.devices import drivers, read_until, simulators
 
 STREAM = "tekscan/pressure"
 
 
 @pytest.fixture
 def sims():
-    started: list[TekscanBridgeSimulator] = []
-
-    def make(**options) -> TekscanBridgeSimulator:
-        sim = TekscanBridgeSimulator.open(**options).start()
-        started.append(sim)
-        return sim
-
-    yield make
-    for sim in started:
-        sim.stop()
+    yield from simulators(TekscanBridgeSimulator)
 
 
 @pytest.fixture
 def devices():
-    opened: list[TekscanGrip] = []
-
-    def make(**config) -> TekscanGrip:
-        dev = TekscanGrip(**config)
-        opened.append(dev)
-        dev.open()
-        return dev
-
-    yield make
-    for dev in opened:
-        dev.close()
+    yield from drivers(TekscanGrip, opened=True)
 
 
-def read_until(dev, done, timeout: float = 10.0) -> list:
-    """Read frames until ``done(frames)`` or the timeout."""
-    frames: list = []
-    deadline = time.monotonic() + timeout
-    while not done(frames) and time.monotonic() < deadline:
-        frames += dev.read(0.1)
-    return frames
 
 
 def expected_values(source: SignalSource, rate_hz: float, seqs: list[int]) -> np.ndarray:
