@@ -26,41 +26,21 @@ from acq_clients.devices.cyberglove import (
 )
 from replay.pty import PtyLink
 from replay.sim_cyberglove import CyberGloveSimulator
+from tests.support.devices import drivers, read_until, simulators
 
 
 @pytest.fixture
 def sims():
-    started: list[CyberGloveSimulator] = []
-
-    def make(**options) -> CyberGloveSimulator:
-        sim = CyberGloveSimulator.open(keep_send_times=True, **options)
-        started.append(sim)
-        return sim.start()
-
-    yield make
-    for sim in started:
-        sim.stop()
+    yield from simulators(CyberGloveSimulator, keep_send_times=True)
 
 
 @pytest.fixture
 def devices():
-    opened: list[CyberGlove] = []
-
-    def make(**options) -> CyberGlove:
-        dev = CyberGlove(**options)
-        opened.append(dev)
-        return dev
-
-    yield make
-    for dev in opened:
-        dev.close()
+    yield from drivers(CyberGlove)
 
 
 def collect(dev: CyberGlove, stream: str, n: int, timeout: float = 10.0) -> list:
-    frames = []
-    deadline = time.monotonic() + timeout
-    while sum(f.stream == stream for f in frames) < n and time.monotonic() < deadline:
-        frames += dev.read(0.1)
+    frames = read_until(dev, lambda fs: sum(f.stream == stream for f in fs) >= n, timeout)
     got = [f for f in frames if f.stream == stream]
     assert len(got) >= n, f"only {len(got)} {stream} frames within {timeout} s"
     return got
@@ -365,7 +345,7 @@ def test_status_and_timestamp_layout():
 def test_runaway_garbage_without_nul_is_dropped(data):
     parser = GloveParser(22)
     parser.feed(data.replace(b"\x00", b"\x01") * 2)
-    assert len(parser._buf) <= 4 * parser.record_len
+    assert len(parser._pieces.tail) <= 4 * parser.record_len
 
 
 def wait_until(cond, timeout: float = 5.0) -> None:

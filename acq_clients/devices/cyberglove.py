@@ -24,7 +24,7 @@ from formats.frames import Frame
 
 from .base import DeviceState, open_serial
 from .errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceReplyError, DeviceTimeout
-from .serial_device import SerialDevice
+from .serial_device import Delimited, SerialDevice
 
 BAUDRATE = 115200
 CTRL_C = b"\x03"
@@ -95,18 +95,14 @@ class GloveParser:
         self.timestamp = timestamp
         self.record_len = 1 + n_sensors + (TIMESTAMP_BYTES if timestamp else 0) + (1 if status else 0)
         self.errors = 0
-        self._buf = b""
+        self._pieces = Delimited(b"\x00", 4 * self.record_len)  # no NUL for far longer: garbage
 
     def reset(self) -> None:
-        self._buf = b""
+        self._pieces.reset()
 
     def feed(self, data: bytes) -> GloveRecords:
-        buf = self._buf + data
-        pieces = buf.split(b"\x00")
-        self._buf = pieces.pop()
-        if len(self._buf) > 4 * self.record_len:  # no NUL for far too long: garbage
-            self.errors += 1
-            self._buf = b""
+        pieces, overflow = self._pieces.feed(data)
+        self.errors += overflow
         good: list[bytes] = []
         glove_errors: list[bytes] = []
         n = self.record_len

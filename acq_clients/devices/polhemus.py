@@ -23,7 +23,7 @@ from formats.frames import Frame
 
 from .base import DeviceState, open_serial
 from .errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceReplyError, DeviceTimeout
-from .serial_device import SerialDevice
+from .serial_device import Delimited, SerialDevice
 
 BAUDRATE = 115200
 SYNC = b"LY"
@@ -291,18 +291,14 @@ class AsciiParser:
         self.items = tuple(items)
         self.width = ascii_width(self.items)
         self.errors = 0
-        self._buf = b""
+        self._lines = Delimited(b"\n", 4096)
 
     def reset(self) -> None:
-        self._buf = b""
+        self._lines.reset()
 
     def feed(self, data: bytes) -> StationRecords:
-        buf = self._buf + data
-        lines = buf.split(b"\n")
-        self._buf = lines.pop()
-        if len(self._buf) > 4096:
-            self.errors += 1
-            self._buf = b""
+        lines, overflow = self._lines.feed(data)
+        self.errors += overflow
         rows: list[np.ndarray] = []
         station: list[int] = []
         error: list[int] = []
