@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from acq_clients.devices.framing import CommandReader, format_fields, split_command
+from acq_clients.devices.framing import CommandReader, CommandServer, format_fields
 from acq_clients.devices.sensing_can import MAX_RATE_HZ, MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
 from formats.catalog import CAN_ELEMENTS_PER_PANEL, CAN_PANELS, SENSING_CAN_ACCEL, SENSING_CAN_TAXELS
 
@@ -21,7 +21,7 @@ from .signals import SignalSource
 from .sim_tekscan import BlockReader
 
 
-class SensingCanSimulator(SerialSimulator):
+class SensingCanSimulator(CommandServer, SerialSimulator):
     """A simulated sensing can.
 
     ``skip_seqs``: sample numbers (from ``START``) the can skips, as if lost
@@ -81,44 +81,31 @@ class SensingCanSimulator(SerialSimulator):
         super().start_streaming()
         self._n = 0  # samples since streaming (re)started: the index into the schedule
 
-    # -- commands -----------------------------------------------------------
-    def on_bytes(self, data: bytes) -> None:
-        for line in self._reader.feed(data):
-            self.send(self.answer(line))
+    # -- commands (CommandServer) --------------------------------------------
+    def _cmd_id(self, args: list[str]) -> str:
+        _no_arguments(args)
+        return format_fields(self.identity)
 
-    def answer(self, line: str | None) -> bytes:
-        """The reply frame to one command line (``None``: a line that was too long)."""
-        if line is None:
-            return self.fmt.encode_error("?", "line too long")
-        self.commands.append(line)
-        verb, args = split_command(line)
-        if verb == "ID" and not args:
-            return self.fmt.encode_reply(verb, format_fields(self.identity))
-        if verb == "START" and not args:
-            self.seq = 0
-            self.start_streaming()
-            return self.fmt.encode_reply(verb)
-        if verb == "STOP" and not args:
-            self.stop_streaming()
-            return self.fmt.encode_reply(verb)
-        if verb == "RATE":
-            return self._rate(args)
-        known = verb in ("ID", "START", "STOP")
-        return self.fmt.encode_error(verb, "no arguments expected" if known else "unknown command")
+    def _cmd_start(self, args: list[str]) -> str:
+        _no_arguments(args)
+        self.seq = 0
+        self.start_streaming()
+        return ""
 
-    def _rate(self, args: list[str]) -> bytes:
-        try:
-            hz = float(args[0]) if len(args) == 1 else float("nan")
-        except ValueError:
-            hz = float("nan")
+    def _cmd_stop(self, args: list[str]) -> str:
+        _no_arguments(args)
+        self.stop_streaming()
+        return ""
+
+    def _cmd_rate(self, args: list[str]) -> str:
+        hz = float(args[0]) if len(args) == 1 else float("nan")
         if not MIN_RATE_HZ <= hz <= MAX_RATE_HZ:
-            limits = f"{MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz"
-            return self.fmt.encode_error("RATE", f"bad value: rate must be {limits}, got {' '.join(args)!r}")
+            raise ValueError(f"rate must be {MIN_RATE_HZ:g}..{MAX_RATE_HZ:g} Hz, got {' '.join(args)!r}")
         self.rate_hz = hz
         self._readers = self._make_readers()
         if self.streaming:
             self.start_streaming()
-        return self.fmt.encode_reply("RATE", f"{hz:g}")
+        return f"{hz:g}"
 
     # -- streaming ------------------------------------------------------------
     def next_record(self, t_s: float) -> bytes:
@@ -134,3 +121,8 @@ class SensingCanSimulator(SerialSimulator):
     def inject(self, data: bytes) -> None:
         """Send ``data`` raw, before the next sample (for corruption tests)."""
         self._injected += data
+
+
+def _no_arguments(args: list[str]) -> None:
+    if args:
+        raise ValueError("no arguments expected")

@@ -248,6 +248,36 @@ class CommandReader:
         return out
 
 
+class CommandServer:
+    """Device side of the commands: every line gets one ``R`` or ``E`` frame.
+
+    For a simulator or bridge with ``fmt``, ``send``, ``commands`` (the lines
+    received) and ``_reader`` (a :class:`CommandReader`). Verb ``X`` is
+    answered by a method ``_cmd_x(args) -> reply text``; a ``ValueError`` or
+    ``IndexError`` it raises is answered ``bad value: ...``.
+    """
+
+    fmt: FrameFormat
+
+    def on_bytes(self, data: bytes) -> None:
+        for line in self._reader.feed(data):
+            self.send(self.answer(line))
+
+    def answer(self, line: str | None) -> bytes:
+        """The reply frame to one command line (``None``: a line that was too long)."""
+        if line is None:
+            return self.fmt.encode_error("?", "line too long")
+        self.commands.append(line)
+        verb, args = split_command(line)
+        handler = getattr(self, "_cmd_" + verb.lower(), None) if verb.isalpha() else None
+        if handler is None:
+            return self.fmt.encode_error(verb, "unknown command")
+        try:
+            return self.fmt.encode_reply(verb, handler(args) or "")
+        except (ValueError, IndexError) as exc:
+            return self.fmt.encode_error(verb, f"bad value: {exc}")
+
+
 def split_command(line: str) -> tuple[str, list[str]]:
     """``"RATE 500"`` -> ``("RATE", ["500"])``; the verb is upper-cased."""
     parts = line.split()

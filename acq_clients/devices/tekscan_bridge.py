@@ -34,7 +34,7 @@ from formats.catalog import TEKSCAN_ELEMENTS
 from replay.sim_base import SerialLink, SerialSimulator
 
 from .errors import DeviceError
-from .framing import CommandReader, FrameFormat, format_fields, split_command
+from .framing import CommandReader, CommandServer, FrameFormat, format_fields, split_command
 
 TEKSCAN_FORMAT = FrameFormat("tekscan", sync=b"\xa5\x54", has_count=True)
 MIN_PERIOD_US = 1176  # 850 Hz, the VersaTek's fastest rate
@@ -201,7 +201,7 @@ def parse_listen(text: str) -> tuple[str, int]:
         raise BridgeError(f"--listen {text!r}: expected host:port") from None
 
 
-class BridgeServer(SerialSimulator):
+class BridgeServer(CommandServer, SerialSimulator):
     """Serves a :class:`TekscanBackend` as the documented frame stream on a link.
 
     Runs like a simulator (``start()``/``stop()``, or ``run()`` in the
@@ -270,28 +270,14 @@ class BridgeServer(SerialSimulator):
             "calibration": self.calibration,
         }
 
-    # -- commands -----------------------------------------------------------
-    def on_bytes(self, data: bytes) -> None:
-        for line in self._reader.feed(data):
-            self.send(self.answer(line))
-
+    # -- commands (CommandServer) --------------------------------------------
     def answer(self, line: str | None) -> bytes:
-        """The reply frame to one command line (``None``: a line that was too long)."""
-        if line is None:
-            return self.fmt.encode_error("?", "line too long")
-        self.commands.append(line)
-        verb, args = split_command(line)
-        handler = getattr(self, "_cmd_" + verb.lower(), None) if verb.isalpha() else None
-        if handler is None:
-            return self.fmt.encode_error(verb, "unknown command")
         try:
-            return self.fmt.encode_reply(verb, handler(args) or "")
-        except (ValueError, IndexError) as exc:
-            return self.fmt.encode_error(verb, f"bad value: {exc}")
+            return super().answer(line)
         except BridgeError as exc:
-            return self.fmt.encode_error(verb, str(exc))
+            return self.fmt.encode_error(split_command(line)[0], str(exc))
         except Exception as exc:  # an SDK failure must not take the bridge down: report it
-            return self.fmt.encode_error(verb, f"backend failed: {type(exc).__name__}: {exc}")
+            return self.fmt.encode_error(split_command(line)[0], f"backend failed: {type(exc).__name__}: {exc}")
 
     def _cmd_id(self, args: list[str]) -> str:
         return format_fields(self.identity)
