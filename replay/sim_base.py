@@ -95,7 +95,47 @@ class SerialLink:
             self._port.close()
 
 
-class SerialSimulator(ABC):
+class SimulatorThread(ABC):
+    """A simulator running in a background thread: ``start()``, ``stop()``, or ``with sim:``.
+
+    Subclasses implement ``run`` (until ``self._stop`` is set) and ``_release``
+    (close the link or bus), and call ``_init_thread()`` from their constructor.
+    """
+
+    device: str = ""
+
+    def _init_thread(self) -> None:
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @abstractmethod
+    def run(self) -> None:
+        """Simulate until stopped."""
+
+    @abstractmethod
+    def _release(self) -> None:
+        """Close what the simulator talks on (after its thread ended)."""
+
+    def start(self):
+        """Run in a background thread until :meth:`stop`."""
+        self._thread = threading.Thread(target=self.run, name=f"sim-{self.device}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        self._release()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+class SerialSimulator(SimulatorThread):
     """Base of the serial simulators (CyberGlove, Liberty, sensing can, Tekscan bridge).
 
     ``rate_hz`` is the streaming rate. ``schedule`` (optional) gives the send
@@ -108,8 +148,6 @@ class SerialSimulator(ABC):
     ``sent_ns`` (when ``keep_send_times``) records the wall-clock time
     each record was written, for jitter benchmarks.
     """
-
-    device: str = ""
 
     def __init__(
         self,
@@ -126,8 +164,7 @@ class SerialSimulator(ABC):
         self.records_sent = 0
         self.keep_send_times = keep_send_times
         self.sent_ns: list[int] = []
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._init_thread()
         self.anchor: float | None = None
         self._stream_t0 = 0.0
         self._k = 0  # records sent since streaming started
@@ -181,16 +218,7 @@ class SerialSimulator(ABC):
         return time.monotonic() - self._t0
 
     # -- running ------------------------------------------------------------
-    def start(self) -> "SerialSimulator":
-        """Run in a background thread until :meth:`stop`."""
-        self._thread = threading.Thread(target=self.run, name=f"sim-{self.device}", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+    def _release(self) -> None:
         self.link.close()
 
     def run(self) -> None:
@@ -233,9 +261,3 @@ class SerialSimulator(ABC):
         except OSError:
             return
         self.records_sent += len(records)
-
-    def __enter__(self) -> "SerialSimulator":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()

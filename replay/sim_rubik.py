@@ -34,6 +34,8 @@ import numpy as np
 from acq_clients.devices.errors import DeviceOpenError
 from acq_clients.devices.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
 
+from .sim_base import SimulatorThread
+
 BLOCK_S = 0.1  # source values are computed for this much time at once
 # A sample more than this many periods late is skipped: sending it would put two
 # samples back to back, which the cube never does (its samples are periodic bursts).
@@ -46,7 +48,7 @@ MIN_IDLE_PERIODS = 0.6
 FRAME_TIME_S = 130e-6
 
 
-class RubikSimulator:
+class RubikSimulator(SimulatorThread):
     """Sends cube samples on a python-can bus from its own thread.
 
     ``records_sent`` counts cube samples, ``frames_sent`` CAN frames,
@@ -89,8 +91,7 @@ class RubikSimulator:
         self.schedule = schedule or self._fixed_rate
         self._anchor: float | None = None
         self._anchored = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._init_thread()
         self._block_n = max(1, math.ceil(self.rate_hz * BLOCK_S))
 
     @classmethod
@@ -145,24 +146,8 @@ class RubikSimulator:
         )
 
     # -- running ------------------------------------------------------------
-    def start(self) -> "RubikSimulator":
-        """Start sending in a background thread until :meth:`stop`."""
-        self._thread = threading.Thread(target=self.run, name="sim-rubik", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        """Stop sending and close the bus."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+    def _release(self) -> None:
         self.bus.shutdown()
-
-    def __enter__(self) -> "RubikSimulator":
-        return self.start()
-
-    def __exit__(self, *exc: Any) -> None:
-        self.stop()
 
     @property
     def anchor(self) -> float | None:
