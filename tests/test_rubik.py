@@ -484,9 +484,10 @@ class StallingSource(SpySource):
         return super().block(name, t_s)
 
 
-def test_on_the_lossless_virtual_bus_late_samples_are_sent_late_not_lost():
+def stream_through_a_stall(**sim_options):
+    """60 samples read from a simulator whose source stalls for 0.3 s after 0.1 s."""
     source = StallingSource(stall_at_s=0.1, stall_s=0.3)
-    sim = RubikSimulator.open(rate_hz=100, source=source, channel=channel())
+    sim = RubikSimulator.open(rate_hz=100, source=source, channel=channel(), **sim_options)
     cube = RubikCube(**sim.driver_config)
     try:
         cube.open()
@@ -496,6 +497,11 @@ def test_on_the_lossless_virtual_bus_late_samples_are_sent_late_not_lost():
     finally:
         sim.stop()
         cube.close()
+    return source, sim, cube, frames
+
+
+def test_on_the_lossless_virtual_bus_late_samples_are_sent_late_not_lost():
+    source, sim, cube, frames = stream_through_a_stall()
     assert source.stalled.is_set() and sim.samples_skipped == 0
     seqs = [f.seq for f in frames if f.stream == "rubik/taxels"]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # the stall left no gap
@@ -503,17 +509,7 @@ def test_on_the_lossless_virtual_bus_late_samples_are_sent_late_not_lost():
 
 
 def test_simulator_skips_samples_it_is_too_late_for():
-    source = StallingSource(stall_at_s=0.1, stall_s=0.3)
-    sim = RubikSimulator.open(rate_hz=100, source=source, channel=channel(), keep_send_times=True, skip_late=True)
-    cube = RubikCube(**sim.driver_config)
-    try:
-        cube.open()
-        cube.start()
-        sim.start()
-        frames = read_until(cube, 60, timeout_s=30)
-    finally:
-        sim.stop()
-        cube.close()
+    source, sim, cube, frames = stream_through_a_stall(keep_send_times=True, skip_late=True)
     assert source.stalled.is_set() and sim.samples_skipped >= 10
     sent = sim.sent_index
     assert sent == sorted(set(sent)) and sim.records_sent == len(sent)
