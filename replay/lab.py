@@ -56,14 +56,14 @@ class LabClient:
 
     id: str
     device: str
-    simulator: Any
+    simulator: SimProcess | None
     process: subprocess.Popen | None = None
     log_path: str = ""
 
     def set_anchor(self, anchor: float) -> None:
         """Make the simulator count its schedule from ``anchor`` (a ``time.monotonic()`` value)."""
         if self.simulator is not None:
-            self.simulator.anchor = anchor
+            self.simulator.set_anchor(anchor)
         else:
             self.process.stdin.write(f"anchor {anchor!r}\n")
             self.process.stdin.flush()
@@ -173,7 +173,7 @@ class LocalLab:
         sim = SimProcess(device, options, log_path=os.path.join(self.logs_dir, f"{cid}-simulator.log"),
                          env={**os.environ, "PYTHONPATH": _repo_path()})
         if anchor is not None:
-            sim.anchor = anchor
+            sim.set_anchor(anchor)
         entry = LabClient(cid, device, sim, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
         self._client_process(entry)
         return entry

@@ -42,7 +42,7 @@ class SimHostError(HandleError):
 
 class SimProcess:
     """A simulator in a child process, with the part of the simulator interface the lab uses:
-    ``driver_config``, ``anchor`` (write-only), ``records_sent`` and ``stop()``."""
+    ``driver_config``, ``set_anchor()``, ``records_sent`` and ``stop()``."""
 
     def __init__(self, device: str, options: dict[str, Any], *, log_path: str, env: dict[str, str] | None = None) -> None:
         self.device = device
@@ -64,13 +64,9 @@ class SimProcess:
             self.stop()
             raise
 
-    @property
-    def anchor(self) -> None:
-        return None
-
-    @anchor.setter
-    def anchor(self, value: float) -> None:
-        self._send(f"anchor {value!r}")
+    def set_anchor(self, anchor: float) -> None:
+        """Make the simulator count its schedule from ``anchor`` (a ``time.monotonic()`` value)."""
+        self._send(f"anchor {anchor!r}")
 
     @property
     def records_sent(self) -> int:
