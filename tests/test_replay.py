@@ -19,8 +19,9 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    # 4 s: enough samples of every device for a meaningful 99th percentile of the timing error
-    result = run_demo(str(tmp_path_factory.mktemp("src")), seconds=4.0, runs=1, models=False, out=io.StringIO())
+    # 10 s: 1,000 samples of the 100 Hz devices, so that the 99th percentile of the timing error
+    # is the replay's, not one host hiccup's (at 4 s, 40 ms of a stalled host failed it: 1 run in ~25)
+    result = run_demo(str(tmp_path_factory.mktemp("src")), seconds=10.0, runs=1, models=False, out=io.StringIO())
     return result.session_dir
 
 
