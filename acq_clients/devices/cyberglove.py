@@ -193,7 +193,6 @@ class CyberGlove(SerialDevice):
         self.last_glove_time = 0
         self.parser = GloveParser(22)
         self._count = 0
-        self._next_poll = 0.0
         self._period_ns = 0  # the glove's sampling period, from ?T
 
     # -- commands -----------------------------------------------------------
@@ -316,17 +315,8 @@ class CyberGlove(SerialDevice):
         return frames
 
     def _poll(self, timeout: float) -> list[Frame]:
-        wait = self._next_poll - time.monotonic()
-        if wait > timeout:
-            time.sleep(timeout)
+        if not self._poll_due(timeout, b"G", 100.0):
             return []
-        if wait > 0:
-            time.sleep(wait)
-        period = 1.0 / (self.rate_hz or 100.0)
-        self._next_poll += period
-        if time.monotonic() - self._next_poll > 1.0:
-            self._next_poll = time.monotonic()
-        self._write(b"G")
         deadline = time.monotonic() + max(timeout, self.reply_timeout)
         frames: list[Frame] = []
         while not frames and time.monotonic() < deadline:

@@ -415,7 +415,6 @@ class Liberty(SerialDevice):
         self.parser: BinaryParser | AsciiParser = self._make_parser()
         self._pending: StationRecords | None = None  # records of a frame not yet complete
         self._count = 0
-        self._next_poll = 0.0
 
     def _make_parser(self) -> BinaryParser | AsciiParser:
         return BinaryParser(self.items) if self.binary else AsciiParser(self.items)
@@ -505,7 +504,7 @@ class Liberty(SerialDevice):
             raise DeviceDisconnected("polhemus: port is closed")
         deadline = time.monotonic() + timeout
         if self.mode == "single":
-            if not self._poll_due(timeout):
+            if not self._poll_due(timeout, b"P", 60.0):
                 return []
             deadline = time.monotonic() + max(timeout, self.reply_timeout)
         frames: list[Frame] = []
@@ -516,19 +515,6 @@ class Liberty(SerialDevice):
             if time.monotonic() >= deadline:
                 break
         return frames
-
-    def _poll_due(self, timeout: float) -> bool:
-        wait = self._next_poll - time.monotonic()
-        if wait > timeout:
-            time.sleep(timeout)
-            return False
-        if wait > 0:
-            time.sleep(wait)
-        self._next_poll += 1.0 / (self.rate_hz or 60.0)
-        if time.monotonic() - self._next_poll > 1.0:
-            self._next_poll = time.monotonic()
-        self._write(b"P")
-        return True
 
     # -- frames -------------------------------------------------------------------
     def _decode(self, data: bytes, t_ns: int) -> list[Frame]:

@@ -57,6 +57,7 @@ class SerialDevice(Device):
         self.silence_timeout = silence_timeout
         self._ser = None
         self._last_rx = 0.0
+        self._next_poll = 0.0  # poll mode: when the next request is due (time.monotonic())
 
     # -- link -----------------------------------------------------------------
     def _write(self, data: bytes) -> None:
@@ -82,6 +83,24 @@ class SerialDevice(Device):
         if data:
             self._last_rx = time.monotonic()
         return data
+
+    def _poll_due(self, timeout: float, request: bytes, default_hz: float) -> bool:
+        """Poll mode: wait (``timeout`` at most) until the next poll is due, then send ``request``.
+
+        Polls keep an absolute schedule at ``rate_hz`` (``default_hz`` if unset);
+        after a stall of over a second it starts again from now, without a burst.
+        """
+        wait = self._next_poll - time.monotonic()
+        if wait > timeout:
+            time.sleep(timeout)
+            return False
+        if wait > 0:
+            time.sleep(wait)
+        self._next_poll += 1.0 / (self.rate_hz or default_hz)
+        if time.monotonic() - self._next_poll > 1.0:
+            self._next_poll = time.monotonic()
+        self._write(request)
+        return True
 
     def _drain(self, quiet_s: float = 0.05) -> None:
         """Discard input until the line has been quiet for ``quiet_s`` (2 s at most)."""
