@@ -17,15 +17,27 @@ from replay.session_replay import format_checks, replay_session
 pytestmark = pytest.mark.slow
 
 
+def _demo_session(tmp_path_factory, seconds: float) -> str:
+    out = str(tmp_path_factory.mktemp("src"))
+    return run_demo(out, seconds=seconds, runs=1, models=False, out=io.StringIO()).session_dir
+
+
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    # 10 s: 1,000 samples of the 100 Hz devices, so that the 99th percentile of the timing error
-    # is the replay's, not one host hiccup's (at 4 s, 40 ms of a stalled host failed it: 1 run in ~25)
-    result = run_demo(str(tmp_path_factory.mktemp("src")), seconds=10.0, runs=1, models=False, out=io.StringIO())
-    return result.session_dir
+    return _demo_session(tmp_path_factory, 10.0)
 
 
-def test_replay_reproduces_every_value_and_the_timing(session, tmp_path):
+@pytest.fixture(scope="module")
+def long_session(tmp_path_factory):
+    # The timing check is judged at the 99th percentile, so a host stall of length S disturbs
+    # its verdict once S, plus the time the backlog takes to drain, passes 1 % of the run.
+    # Stalls of ~75 ms across every process (the whole 2-core host) have been seen here in
+    # full test runs: 30 s keeps one of them at about 0.4 % of each stream (10 s: 1-2 %).
+    return _demo_session(tmp_path_factory, 30.0)
+
+
+def test_replay_reproduces_every_value_and_the_timing(long_session, tmp_path):
+    session = long_session
     result = replay_session(session, str(tmp_path / "out"), speed=1.0, check=True, out=io.StringIO())
     table = format_checks(result.checks)
     assert {c.client for c in result.checks} == set(DEVICES), table
