@@ -346,9 +346,11 @@ def _check_alignment(run, run_meta: dict) -> None:
     # the instants the devices took their first samples: one period + a few ms apart, right after the start
     spread = max(grid.values()) - min(grid.values())
     assert spread <= PERIOD_NS + SLACK_NS, f"first samples {spread / 1e6:.1f} ms apart (ms after start: {ms(grid)})"
+    # No device starts late. Its first instant may precede the start, though: a client cuts by
+    # its stamps (read times), so a sample taken just before the start and read after it is
+    # kept (4 ms early seen on a loaded run). That side is bounded on the stamps, below.
     for what, t0 in grid.items():
-        assert start - bound[what] <= t0 < start + PERIOD_NS + SLACK_NS, \
-            f"{what} starts {(t0 - start) / 1e6:+.1f} ms off (allowed -{bound[what] / 1e6:.2f} ms)"
+        assert t0 < start + PERIOD_NS + SLACK_NS, f"{what} starts {(t0 - start) / 1e6:+.1f} ms late"
     # the stamps themselves, read latency included
     spread = max(firsts.values()) - min(firsts.values())
     assert spread <= PERIOD_NS + LOAD_SLACK_NS, f"first stamps {spread / 1e6:.1f} ms apart (ms after start: {ms(firsts)})"
