@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 import serial
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from acq_clients.devices import DeviceOpenError, DeviceReplyError, DeviceState, DeviceTimeout
@@ -419,6 +419,9 @@ def test_binary_block_decoding_agrees_with_record_by_record(parts, chunks):
 
 
 @given(st.lists(station_rec, min_size=2, max_size=10), st.integers(0, 9), st.integers(1, 45), st.lists(st.integers(1, 80), max_size=20))
+# a read that ends one byte into the next record, its sync word half there: that record was once
+# taken for the end of the cut one
+@example([(1, [0.0] * 7, 0), (1, [0.0] * 7, 0), (1, [0.0] * 7, 1), (1, [0.0] * 7, 0)], 1, 1, [12, 80])
 def test_binary_truncated_record_is_dropped_and_counted(recs, which, cut, chunks):
     which %= len(recs) - 1  # not the last: a cut last record just waits for more bytes
     parts = [binary_record(*r) for r in recs]

@@ -220,6 +220,8 @@ class BinaryParser:
             after = buf[end : end + 2]
             if after != SYNC:
                 j = self._inner_header(buf, i + 2, end + 1)
+                if j is None and not after and buf[end - 1] == SYNC[0]:
+                    j = end - 1  # the first half of a sync word, the rest not yet here: maybe cut short
                 if j is not None:  # a header inside: cut short, or a coincidence in the payload
                     if len(after) < 2:
                         pos = i  # decide when the next bytes show whether a record follows
