@@ -18,6 +18,7 @@ from replay.signals import SignalSource, sample_times
 from replay.sim_tekscan import BLOCK, SyntheticBackend, TekscanBridgeSimulator
 from replay.simulators import open_simulator
 from tests.support.devices import drivers, read_until, simulators
+from tests.support.zenoh_router import wait_until
 
 STREAM = "tekscan/pressure"
 
@@ -246,6 +247,22 @@ def test_bridge_over_tcp_on_loopback(sims, devices):
     sim.stop()  # the bridge machine goes away
     read_until(again, lambda f: again.state == DeviceState.LOST, timeout=5)
     assert again.state == DeviceState.LOST
+
+
+def test_a_backlog_larger_than_one_tty_read_comes_back_whole_at_the_device_pace(sims, devices):
+    # A reader that stalled (its process paused) finds frames waiting: 40 at 500 Hz are 15 KB,
+    # handed over by the tty 4 KB at a time. Read in pieces, the later pieces would be stamped
+    # microseconds apart; read whole, they are spread back one period apart as they were sent.
+    sim = sims(rate_hz=500.0)
+    dev = devices(rate_hz=500.0, **sim.driver_config)
+    dev.start()
+    read_until(dev, lambda f: len(f) >= 5)
+    n0 = sim.records_sent
+    wait_until(lambda: sim.records_sent >= n0 + 40, 5, "40 frames waiting", poll=0.002)
+    batch = dev.read(0.5)
+    assert len(batch) >= 40
+    assert (np.diff([f.t_ns for f in batch]) == 2_000_000).all()
+    assert (np.diff([f.seq for f in batch]) == 1).all()
 
 
 def test_bridge_program_serves_a_backend_named_on_the_command_line():

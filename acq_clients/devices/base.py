@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import enum
 import os
+import select
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -254,8 +255,12 @@ class Device(ABC):
         """Decode what arrives within ``timeout``; raise DeviceDisconnected if the link is gone."""
 
 
-TTY_CHUNK = 4096  # what one read of a tty returns at most (the line discipline's buffer)
+TTY_CHUNK = 4095  # what one read of a tty returns at most: its line discipline's 4 KB buffer, less one byte
 READ_STEP = 65536  # bytes asked of one os.read
+# A tty hands its backlog to the line discipline 4 KB at a time, from a kernel worker, so
+# right after a full read the rest may be a moment away: waiting this long for it lets a
+# backlog (the reader was stalled) be read, and stamped, as one.
+TTY_HANDOVER_S = 0.002
 
 
 def plain_fd(port: Any) -> int | None:
@@ -274,13 +279,19 @@ def plain_fd(port: Any) -> int | None:
 def read_waiting(fd: int, limit: int) -> bytes:
     """Bytes waiting on ``fd`` (non-blocking; the caller knows it is readable), up to ``limit``.
 
-    Raises OSError when the port is gone (end of file on a readable port).
+    A full line-discipline buffer means more may be behind it: that much is
+    waited for (``TTY_HANDOVER_S``), so that records which waited together
+    (say through a stall of the reader) come back in one read, to be spread back
+    at the device's period rather than stamped 4 KB at a time as they are handed
+    over. Raises OSError when the port is gone (end of file on a readable port).
     """
     chunk = os.read(fd, min(limit, READ_STEP))  # (os.read allocates its whole size first)
     if not chunk:
         raise OSError("the port reports data but gives none (unplugged?)")
     data = chunk
-    while len(data) < limit and len(chunk) >= TTY_CHUNK:  # a full buffer: maybe more behind it
+    while len(data) < limit and len(chunk) >= TTY_CHUNK:
+        if not select.select([fd], [], [], TTY_HANDOVER_S)[0]:
+            break
         try:
             chunk = os.read(fd, min(limit - len(data), READ_STEP))
         except BlockingIOError:
