@@ -10,3 +10,14 @@ def pytest_configure(config):
     # handler, unlike "ignore", is reset to the default in a child, as a terminal's shell does.
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _register_hypothesis_profiles() -> None:
+    from hypothesis import settings
+
+    # `pytest --hypothesis-profile=stress tests/test_polhemus.py`: twenty times the examples, to
+    # look for rare inputs a parser mishandles before CI's random draw does
+    settings.register_profile("stress", max_examples=2000, deadline=None)
+
+
+_register_hypothesis_profiles()
