@@ -30,6 +30,7 @@ from formats.errors import HandleError
 from replay.pty import PtyLink
 from replay.sim_polhemus import LibertySimulator
 from tests.support.devices import drivers, read_until, simulators
+from tests.support.zenoh_router import wait_until
 
 
 @pytest.fixture
@@ -196,21 +197,22 @@ def test_frame_drops_are_counted_from_the_frame_count(sims, devices):
     assert dev.stats.dropped == 7
 
 
-def test_frames_read_together_are_back_dated_one_period_apart(sims, devices):
-    sim = sims(stations=(1, 2))
+@pytest.mark.parametrize("stations,waiting", [((1, 2), 10), (tuple(range(1, 9)), 40)], ids=["few", "backlog"])
+def test_frames_read_together_are_back_dated_one_period_apart(sims, devices, stations, waiting):
+    # "backlog": 40 frames of 8 stations are 15 KB, more than a tty hands over in one read
+    # (4 KB): as after a stall of the client, they must still come back, and be spread, as one
+    sim = sims(stations=stations)
     dev = devices(port=sim.driver_config["port"])
     dev.open()
     dev.start()
     collect(dev, 3)
     n0 = sim.records_sent
-    deadline = time.monotonic() + 5
-    while sim.records_sent < n0 + 10:  # frames wait in the port meanwhile
-        assert time.monotonic() < deadline
-        time.sleep(0.002)  # polling a counter of another thread
-    batch = [f for f in dev.read(0.5) if f.stream == "polhemus/pose"]
+    wait_until(lambda: sim.records_sent >= n0 + waiting, 5, f"{waiting} frames waiting", poll=0.002)
+    batch = [f for f in dev.read(0.5) if f.stream == "polhemus/counters"]
     t = np.array([f.t_ns for f in batch])
-    assert len(t) >= 8
+    assert len(t) >= waiting - 2
     assert (np.diff(t) == int(1e9 / 240)).all()
+    assert (np.diff([f.seq for f in batch]) == 1).all()
 
 
 @pytest.mark.parametrize("binary,junk", [(True, b"\x00\x01noise"), (True, b"LY\x01C \x00\xff\xff"),
