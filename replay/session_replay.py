@@ -30,7 +30,7 @@ from typing import TextIO
 import numpy as np
 
 from formats.errors import FormatError
-from formats.recording import Recording
+from formats.recording import Recording, StreamData
 from importers.session import find_runs, pick_files
 
 from .recorded import RecordedSource, ReplayError
@@ -170,11 +170,18 @@ def compare_run(originals: dict[str, Recording], new_dir: str, run: int, *, spee
             continue
         new = load(chosen[cid], strict=True)
         for name, a in orig.streams.items():
-            checks.append(_compare_stream(run, cid, name, a, new.streams.get(name), speed))
+            checks.append(compare_stream(run, cid, name, a, new.streams.get(name), speed))
     return checks
 
 
-def _compare_stream(run, cid, name, a, b, speed) -> StreamCheck:
+def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData | None, speed: float) -> StreamCheck:
+    """Check replayed stream ``b`` against its original ``a``: counts, values, relative timing.
+
+    Timing: each sample's time since the stream's first, the original's divided by
+    ``speed``, up to one constant shift (the median difference); judged at the 99th
+    percentile against ``TIMING_TOLERANCE_MS``. A problem names the instant of the
+    worst sample, so that one stall of the host shows as the same instant in every stream.
+    """
     if b is None:
         return StreamCheck(run, cid, name, len(a), 0, False, None, None, [f"{cid} {name}: stream missing in replay"])
     problems = []
@@ -192,8 +199,12 @@ def _compare_stream(run, cid, name, a, b, speed) -> StreamCheck:
         err = np.abs(diff - np.median(diff)) / 1e6
         tmax, tp99 = float(err.max()), float(np.percentile(err, 99))
         if tp99 > TIMING_TOLERANCE_MS:
+            worst = int(np.argmax(err))
+            at_s = (b.t_ns[worst] - b.t_ns[0]) / 1e9
             problems.append(f"{cid} {name}: relative timing off by {tp99:.2f} ms for 1 % of samples "
-                            f"(max {tmax:.2f} ms; limit {TIMING_TOLERANCE_MS:g} ms)")
+                            f"(max {tmax:.2f} ms at {at_s:.2f} s into the replayed stream, "
+                            f"{int(np.count_nonzero(err > TIMING_TOLERANCE_MS))} samples over; "
+                            f"limit {TIMING_TOLERANCE_MS:g} ms)")
     return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems)
 
 
