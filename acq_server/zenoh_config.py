@@ -83,6 +83,10 @@ class ZenohSettings:
         _put(conf, "mode", mode)
         _put(conf, "scouting/multicast/enabled", False)
         _put(conf, "scouting/gossip/enabled", mode != "client")
+        # Shared memory only ever joins processes on one machine, and every process would keep
+        # a 16 MB pool for it; worse, a process keeps the pools of local peers mapped after they
+        # have gone (the lab process of a replay grew by ~90 MB a replay). `extra` can turn it on.
+        _put(conf, "transport/shared_memory/enabled", False)
         if self.tls_certificate or self.tls_private_key:
             side = "listen" if mode == "router" else "connect"  # a client's own certificate is for mTLS
             _put(conf, f"transport/link/tls/{side}_certificate", _existing(self.tls_certificate, "TLS certificate"))

@@ -5,6 +5,7 @@ import os
 import shutil
 
 import numpy as np
+import psutil
 import pytest
 
 from acq_server.cli import main as handle
@@ -63,6 +64,10 @@ def test_replay_at_speed_10_gives_every_value_in_a_tenth_of_the_time(session, tm
         new = load(os.path.join(run, f"{device}.mcap")).streams[name].t_ns
         want = (orig[-1] - orig[0]) / 10
         assert abs((new[-1] - new[0]) - want) < 0.1 * want + 20e6, (device, new[-1] - new[0], want)
+    # Zenoh's shared memory stays off: with it, this process kept every client's 16 MB pool
+    # mapped after the client had gone, and grew by ~90 MB a replay
+    shm = [m.path for m in psutil.Process().memory_maps() if m.path.endswith(".zenoh")]
+    assert not shm, shm
 
 
 def test_a_run_of_only_the_cube_replays_whole(session, tmp_path):
