@@ -75,7 +75,11 @@ def _operator_args(p: argparse.ArgumentParser, timeout: float = 30.0) -> None:
 
 
 # -- server ---------------------------------------------------------------------------
+SHUTDOWN_GRACE_S = 20.0  # a stopped coordinator waits up to 10 s for a running command, then closes
+
+
 def run_server(args: argparse.Namespace) -> int:
+    import faulthandler
     import logging
     import signal
     import threading
@@ -98,6 +102,11 @@ def run_server(args: argparse.Namespace) -> int:
         print(f"coordinator ready: session {coord.session.name}, data {data}, "
               f"listening on {', '.join(settings.listen or ['tcp/0.0.0.0:7447'])}", flush=True)
         stop.wait()
+        # Closing was once seen to take over 15 s (one test run in hundreds; cause unknown).
+        # A stop must end the server, and the session document is saved at every change, so
+        # nothing is lost: past the grace time every thread's stack goes to stderr, then it exits.
+        faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
+    faulthandler.cancel_dump_traceback_later()
     return 0
 
 

@@ -99,7 +99,7 @@ class Proc:
             os.kill(self.p.pid, signal.SIGKILL)
         self.p.wait(timeout=10)
 
-    def terminate(self, timeout: float = 15.0) -> int:
+    def terminate(self, timeout: float = 30.0) -> int:  # past the server's 20 s shutdown grace
         if self.p.poll() is None:
             os.kill(self.p.pid, signal.SIGTERM)
         try:
