@@ -97,7 +97,7 @@ def test_scheduled_cut_both_files_and_clock_records(coord, start_client, tmp_pat
     for rec in recs:
         t = rec.streams[STREAM].t_ns
         assert rec.footer.closed == "clean"
-        assert_cut(t, start, stop, PERIOD_NS, what=rec.path)
+        assert_cut(t, start, stop, PERIOD_NS, seq=rec.streams[STREAM].seq, what=rec.path)
         assert np.all(np.diff(t) > 0)
         phases = {(c.kind, c.phase) for c in rec.clock}
         assert {("offset", "prepare"), ("ntp", "prepare"), ("offset", "stop")} <= phases
@@ -126,7 +126,7 @@ def test_skewed_client_clock_cuts_on_coordinator_time(coord, start_client, tmp_p
     assert all(abs(c.offset_ns + offset) <= c.error_ns for c in offsets)
     err = max(c.error_ns for c in offsets)  # the cut is as good as the estimate
     t = rec.streams[STREAM].t_ns - offset  # back on the coordinator clock
-    assert_cut(t, start, stop, PERIOD_NS, tol_ns=2 * err, what="fast")
+    assert_cut(t, start, stop, PERIOD_NS, seq=rec.streams[STREAM].seq, tol_ns=2 * err, what="fast")
     assert client.estimate is not None and abs(client.estimate.offset_ns + offset) <= client.estimate.error_ns
 
 
@@ -273,7 +273,7 @@ def test_can_device_client_cuts_every_stream(coord, tmp_path, router_endpoint):
     for name in ("rubik/taxels", "rubik/accel"):
         tt = rec.streams[name].t_ns
         assert len(tt) > 30
-        assert_cut(tt, start_ns, stop_ns, PERIOD_NS, what=name)
+        assert_cut(tt, start_ns, stop_ns, PERIOD_NS, seq=rec.streams[name].seq, what=name)
         assert entry["counts"][name]["count"] == len(tt)
 
 

@@ -79,8 +79,9 @@ def test_two_runs_scheduled_cut_notes_and_manifest(lab):
             assert c["closed"] == "clean" and c["counts"][STREAM]["count"] > 50
             assert 0 < c["clock"]["error_ns"] < 50_000_000 and c["clock"]["delay_ns"] >= 0
             for sfx in ("xml", "mcap"):
-                t = load(os.path.join(lab.client_dir(cid), "s1", r["dir"], f"{cid}.{sfx}")).streams[STREAM].t_ns
-                assert_cut(t, start, stop, PERIOD_NS, what=f"{cid}.{sfx}")
+                s = load(os.path.join(lab.client_dir(cid), "s1", r["dir"], f"{cid}.{sfx}")).streams[STREAM]
+                t = s.t_ns
+                assert_cut(t, start, stop, PERIOD_NS, seq=s.seq, what=f"{cid}.{sfx}")
                 assert c["counts"][STREAM] == {"count": len(t), "first_t_ns": t[0], "last_t_ns": t[-1]}
             firsts.append(t[0] + c["clock"]["offset_ns"])
             lasts.append(t[-1] + c["clock"]["offset_ns"])
@@ -208,5 +209,5 @@ def test_clients_with_different_clocks_cut_the_same_instant(lab):
         clock = run["clients"][cid]["clock"]
         off, err = clock["offset_ns"], clock["error_ns"]  # coordinator minus client, and its bound
         assert abs(off - (-300_000_000 if cid == "ahead" else 0)) <= err
-        t = load(os.path.join(lab.client_dir(cid), "s1", "run-001", f"{cid}.mcap")).streams[STREAM].t_ns + off
-        assert_cut(t, start, stop, PERIOD_NS, tol_ns=2 * err, what=cid)
+        s = load(os.path.join(lab.client_dir(cid), "s1", "run-001", f"{cid}.mcap")).streams[STREAM]
+        assert_cut(s.t_ns + off, start, stop, PERIOD_NS, seq=s.seq, tol_ns=2 * err, what=cid)

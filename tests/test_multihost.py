@@ -23,7 +23,7 @@ from importers import load, load_session
 from importers.align import align_recording
 from tests.support.chrony import ChronyServer, chronyd_missing_reason
 from tests.support.netns import LabNetwork, netns_missing_reason
-from tests.support.zenoh_router import REPO, Proc, wait_until
+from tests.support.zenoh_router import REPO, Proc, first_instant, wait_until
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
@@ -309,19 +309,6 @@ def _check_same_as_client(lab: NetLab, cid: str, run_dir: str) -> None:
         assert collected.read_bytes() == original.read_bytes(), f"{collected} differs from the client's file"
 
 
-def grid_start(t_ns: np.ndarray, seq: np.ndarray, n: int = 200) -> int:
-    """When the first sample was taken, without its read latency.
-
-    Samples are stamped when read, so a stamp is the sample instant plus a
-    latency that is never negative and on a loaded machine sometimes tens of
-    ms. The device samples on a fixed grid (seq k at first + k periods), so the
-    least-delayed of the first ``n`` samples, moved back along the grid, is
-    the best estimate of the first sample's instant.
-    """
-    k = (seq[:n] - seq[0]).astype(np.int64)
-    return int(np.min(t_ns[:n] - k * PERIOD_NS))
-
-
 def _check_alignment(run, run_meta: dict) -> None:
     start, stop = run_meta["scheduled_start_ns"], run_meta["scheduled_stop_ns"]
     firsts, grid, lasts, bound = {}, {}, {}, {}
@@ -336,7 +323,7 @@ def _check_alignment(run, run_meta: dict) -> None:
             raw0 = int(rec.streams[name].t_ns[0])
             what = f"{cid} {name}"
             firsts[what] = t0 = int(s.t_ns[0])
-            grid[what] = grid_start(s.t_ns, s.seq)
+            grid[what] = first_instant(s.t_ns, s.seq, PERIOD_NS)
             lasts[what] = int(s.t_ns[-1])
             bound[what] = FIT_NS + cut_err
             assert abs((raw0 - t0) - offset_ms * 1e6) < 2_000_000  # the raw file is on the skewed clock

@@ -218,11 +218,26 @@ def cut_interval(t, period_ns: int) -> int:
     return max(period_ns, int(dt.max()) if len(dt) else 0) + 1_000_000
 
 
-def assert_cut(t, start: int, stop: int, period_ns: int, *, tol_ns: int = 0, what: str = "") -> None:
+def first_instant(t, seq, period_ns: int, n: int = 200) -> int:
+    """When the first sample was taken, without its read latency: the least-delayed of the
+    first ``n`` stamps moved back along the device's sample grid (seq k at first + k periods)."""
+    import numpy as np
+
+    k = (np.asarray(seq[:n]) - seq[0]).astype(np.int64)
+    return int(np.min(np.asarray(t[:n]) - k * period_ns))
+
+
+def assert_cut(t, start: int, stop: int, period_ns: int, *, seq=None, tol_ns: int = 0, what: str = "") -> None:
     """Samples only inside ``[start, stop)`` (within ``tol_ns``, the clock-offset uncertainty);
-    the first within one sample interval after the start, the last within one before the stop."""
+    the first within one sample interval after the start, the last within one before the stop.
+
+    With ``seq`` the first sample is judged by when it was taken (``first_instant``), not when
+    it was read: on a loaded machine one late read stamps it well after the start although the
+    device sampled it in time, and nothing else in the recording shows that delay.
+    """
     interval = cut_interval(t, period_ns)
     assert start - tol_ns <= t[0], f"{what}: first sample {(t[0] - start) / 1e6:.2f} ms before the start"
-    assert t[0] < start + interval + tol_ns, f"{what}: first sample {(t[0] - start) / 1e6:.2f} ms after the start"
+    t0 = first_instant(t, seq, period_ns) if seq is not None else t[0]
+    assert t0 < start + interval + tol_ns, f"{what}: first sample {(t0 - start) / 1e6:.2f} ms after the start"
     assert t[-1] < stop + tol_ns, f"{what}: last sample {(t[-1] - stop) / 1e6:.2f} ms after the stop"
     assert t[-1] > stop - interval - tol_ns, f"{what}: last sample {(stop - t[-1]) / 1e6:.2f} ms before the stop"
