@@ -42,16 +42,6 @@ def test_records_read_together_stay_inside_the_time_since_the_previous_read():
     assert b == [1_002_000_000, 1_004_000_000, 1_006_000_000]  # 2 ms apart, not 10: they came after a
 
 
-def test_a_read_a_little_early_keeps_the_configured_period():
-    dev = Bare()
-    dev.start()
-    dev.spread_stamps(1, 1_000_000_000, 10_000_000)
-    # 10 records in 99.9 ms: the previous read's wake-up was late by 0.1 ms. Spread by
-    # 10 ms the first lands 9.9 ms after the previous read, so nothing needs shrinking.
-    t = dev.spread_stamps(10, 1_099_900_000, 10_000_000)
-    assert (np.diff(t) == 10_000_000).all() and t[0] > 1_000_000_000
-
-
 def test_times_only_increase():
     dev = Bare()
     dev.start()

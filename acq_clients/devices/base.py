@@ -173,14 +173,12 @@ class Device(ABC):
         the period) — so a device running faster than configured (a replay at
         speed 10, say) is stamped at its real pace. Either way the records are
         kept inside the interval since the previous read: they completed after
-        it, or it would have returned them. Only if the period would reach back
-        past that read are they spread evenly over the time since it instead
-        (a read that merely comes a little early keeps the period).
+        it, or it would have returned them.
         """
         since = now - self._last_read_ns if self._last_read_ns else None
         period = self._arrival_period(n, now, period_ns)
-        if since is not None and n > 1 and (n - 1) * period >= since:
-            period = since // n  # they would reach back past the previous read
+        if since is not None and n > 0 and period > 0:
+            period = min(period, since // n)
         out, last = [], self._last_stamp
         for k in range(n):
             last = max(now - (n - 1 - k) * period, last + 1)
