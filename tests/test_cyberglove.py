@@ -26,7 +26,7 @@ from acq_clients.devices.cyberglove import (
 )
 from replay.pty import PtyLink
 from replay.sim_cyberglove import CyberGloveSimulator
-from tests.support.devices import drivers, read_until, simulators
+from tests.support.devices import assert_spread_back, drivers, read_until, simulators
 
 
 @pytest.fixture
@@ -362,13 +362,14 @@ def test_records_read_together_are_back_dated_one_period_apart(sims, devices):
     assert dev.info["glove_rate_hz"] == "100"
     dev.start()
     collect(dev, "cyberglove/joints", 3)
+    previous_read_before = time.time_ns()
     n0 = sim.records_sent
     wait_until(lambda: sim.records_sent >= n0 + 10)  # records wait in the port meanwhile
     before = time.time_ns()
     batch = dev.read(0.5)
     t = np.array([f.t_ns for f in batch])
     assert len(t) >= 8
-    assert (np.diff(t) == 10_000_000).all()
+    assert_spread_back(t, 10_000_000, before - previous_read_before)
     assert before <= t[-1] <= time.time_ns()
 
 

@@ -29,7 +29,7 @@ from acq_clients.devices.polhemus import (
 from formats.errors import HandleError
 from replay.pty import PtyLink
 from replay.sim_polhemus import LibertySimulator
-from tests.support.devices import drivers, read_until, simulators
+from tests.support.devices import assert_spread_back, drivers, read_until, simulators
 from tests.support.zenoh_router import wait_until
 
 
@@ -206,12 +206,14 @@ def test_frames_read_together_are_back_dated_one_period_apart(sims, devices, sta
     dev.open()
     dev.start()
     collect(dev, 3)
+    previous_read_before = time.time_ns()
     n0 = sim.records_sent
     wait_until(lambda: sim.records_sent >= n0 + waiting, 5, f"{waiting} frames waiting", poll=0.002)
+    before = time.time_ns()
     batch = [f for f in dev.read(0.5) if f.stream == "polhemus/counters"]
     t = np.array([f.t_ns for f in batch])
     assert len(t) >= waiting - 2
-    assert (np.diff(t) == int(1e9 / 240)).all()
+    assert_spread_back(t, int(1e9 / 240), before - previous_read_before)
     assert (np.diff([f.seq for f in batch]) == 1).all()
 
 

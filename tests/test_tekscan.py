@@ -17,7 +17,7 @@ from replay.pty import PtyLink
 from replay.signals import SignalSource, sample_times
 from replay.sim_tekscan import BLOCK, SyntheticBackend, TekscanBridgeSimulator
 from replay.simulators import open_simulator
-from tests.support.devices import drivers, read_until, simulators
+from tests.support.devices import assert_spread_back, drivers, read_until, simulators
 from tests.support.zenoh_router import wait_until
 
 STREAM = "tekscan/pressure"
@@ -257,11 +257,13 @@ def test_a_backlog_larger_than_one_tty_read_comes_back_whole_at_the_device_pace(
     dev = devices(rate_hz=500.0, **sim.driver_config)
     dev.start()
     read_until(dev, lambda f: len(f) >= 5)
+    previous_read_before = time.time_ns()
     n0 = sim.records_sent
     wait_until(lambda: sim.records_sent >= n0 + 40, 5, "40 frames waiting", poll=0.002)
+    before = time.time_ns()
     batch = dev.read(0.5)
     assert len(batch) >= 40
-    assert (np.diff([f.t_ns for f in batch]) == 2_000_000).all()
+    assert_spread_back([f.t_ns for f in batch], 2_000_000, before - previous_read_before)
     assert (np.diff([f.seq for f in batch]) == 1).all()
 
 

@@ -51,3 +51,15 @@ def read_until(dev: Any, done: Callable[[list], bool], timeout: float = 10.0) ->
     while not done(frames) and time.monotonic() < deadline:
         frames += dev.read(0.1)
     return frames
+
+
+def assert_spread_back(t_ns, period_ns: int, since_at_least_ns: int) -> None:
+    """Stamps of records read together: evenly spread, at most one device period apart, and no
+    closer than the time known to have passed since the previous read allows (they are kept
+    inside it: ``min(period, since / n)`` apart, ``Device.spread_stamps``)."""
+    import numpy as np
+
+    d = np.diff(np.asarray(t_ns, dtype=np.int64))
+    assert len(d) and (d == d[0]).all(), f"not evenly spread: {d.tolist()}"
+    low = min(period_ns, since_at_least_ns // (len(d) + 1))
+    assert low <= d[0] <= period_ns, f"{d[0] / 1e6:.3f} ms apart, outside [{low / 1e6:.3f}, {period_ns / 1e6:.3f}] ms"
