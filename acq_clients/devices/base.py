@@ -286,18 +286,19 @@ def read_waiting(fd: int, limit: int) -> bytes:
     chunk = os.read(fd, min(limit, READ_STEP))  # (os.read allocates its whole size first)
     if not chunk:
         raise OSError("the port reports data but gives none (unplugged?)")
-    data = chunk
-    while len(data) < limit and len(chunk) >= TTY_CHUNK:
+    chunks, size = [chunk], len(chunk)  # joined once: a backlog comes 4 KB a read
+    while size < limit and len(chunk) >= TTY_CHUNK:
         if not select.select([fd], [], [], TTY_HANDOVER_S)[0]:
             break
         try:
-            chunk = os.read(fd, min(limit - len(data), READ_STEP))
+            chunk = os.read(fd, min(limit - size, READ_STEP))
         except BlockingIOError:
             break
         if not chunk:
             break
-        data += chunk
-    return data
+        chunks.append(chunk)
+        size += len(chunk)
+    return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
 def open_serial(url: str, *, baudrate: int = 115200, timeout: float = 0.05, device: str = "device"):
