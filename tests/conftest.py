@@ -2,6 +2,8 @@
 
 import signal
 
+from hypothesis import settings
+
 
 def pytest_configure(config):
     # A shell that starts the tests in the background (`scripts/test &`, or a CI runner that
@@ -12,12 +14,6 @@ def pytest_configure(config):
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
-def _register_hypothesis_profiles() -> None:
-    from hypothesis import settings
-
-    # `pytest --hypothesis-profile=stress tests/test_polhemus.py`: twenty times the examples, to
-    # look for rare inputs a parser mishandles before CI's random draw does
-    settings.register_profile("stress", max_examples=2000, deadline=None)
-
-
-_register_hypothesis_profiles()
+# `pytest --hypothesis-profile=stress tests/test_polhemus.py`: twenty times the examples, to
+# look for rare inputs a parser mishandles before CI's random draw does
+settings.register_profile("stress", max_examples=2000, deadline=None)

@@ -27,6 +27,7 @@ from acq_clients.devices.cyberglove import (
 from replay.pty import PtyLink
 from replay.sim_cyberglove import CyberGloveSimulator
 from tests.support.devices import assert_spread_back, drivers, read_until, simulators
+from tests.support.zenoh_router import wait_until
 
 
 @pytest.fixture
@@ -82,7 +83,8 @@ def test_open_queries_go_into_info(sims, devices):
     assert dev.info["connection_status"] == "0x03"
     assert "CyberGlove II" in dev.info["identity"]
     wanted = {b"?S", b"?N", b"?G", b"?i"}
-    wait_until(lambda: wanted <= {c[:2] for c in sim.commands})  # logged just after each reply
+    # each is logged just after its reply
+    wait_until(lambda: wanted <= {c[:2] for c in sim.commands}, 5, "the commands logged", poll=0.002)
 
 
 def test_18_sensor_glove_records_joints18(sims, devices):
@@ -348,13 +350,6 @@ def test_runaway_garbage_without_nul_is_dropped(data):
     assert len(parser._pieces.tail) <= 4 * parser.record_len
 
 
-def wait_until(cond, timeout: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        assert time.monotonic() < deadline, "condition not met in time"
-        time.sleep(0.002)  # polling a counter of another thread
-
-
 def test_records_read_together_are_back_dated_one_period_apart(sims, devices):
     sim = sims()
     dev = devices(port=sim.driver_config["port"], rate_hz=100)
@@ -364,7 +359,7 @@ def test_records_read_together_are_back_dated_one_period_apart(sims, devices):
     collect(dev, "cyberglove/joints", 3)
     previous_read_before = time.time_ns()
     n0 = sim.records_sent
-    wait_until(lambda: sim.records_sent >= n0 + 10)  # records wait in the port meanwhile
+    wait_until(lambda: sim.records_sent >= n0 + 10, 5, "10 records waiting", poll=0.002)  # they wait in the port
     before = time.time_ns()
     batch = dev.read(0.5)
     t = np.array([f.t_ns for f in batch])

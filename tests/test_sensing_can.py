@@ -33,8 +33,6 @@ def devices():
     yield from drivers(SensingCan, opened=True)
 
 
-
-
 def of(frames, name):
     return [f for f in frames if f.stream == name]
 

@@ -33,8 +33,6 @@ def devices():
     yield from drivers(TekscanGrip, opened=True)
 
 
-
-
 def expected_values(source: SignalSource, rate_hz: float, seqs: list[int]) -> np.ndarray:
     """What the source gives for sample ``seq`` of the bridge's fixed-rate schedule."""
     blocks: dict[int, np.ndarray] = {}
