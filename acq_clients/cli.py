@@ -28,7 +28,7 @@ import os
 
 
 def register(subparsers) -> None:
-    from acq_server.zenoh_config import add_zenoh_args
+    from acq_common.zenoh_config import add_zenoh_args
 
     p = subparsers.add_parser(
         "client", help="run an acquisition client for one device",
@@ -63,7 +63,8 @@ def run_client(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from acq_server.zenoh_config import ConfigError, load_toml, settings_from
+    from acq_common.errors import ConfigError
+    from acq_common.zenoh_config import load_toml, settings_from
 
     from .client import AcqClient, ClientOptions
     from .clocksync import skewed_clock

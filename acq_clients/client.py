@@ -12,7 +12,7 @@ Threads, and why:
   live samples.
 
 Commands arrive on the client's command queryable (see
-:mod:`acq_server.protocol`); every one is answered. The client is the source
+:mod:`acq_common.protocol`); every one is answered. The client is the source
 of truth for its files: losing the coordinator never stops a recording, and
 the status it publishes lets a restarted coordinator learn where it stands.
 """
@@ -30,15 +30,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from acq_server import protocol as P
-from acq_server.zenoh_config import ZenohSettings
+from acq_common import protocol as P
+from acq_common.zenoh_config import ZenohSettings
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Header
 
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .devices.base import Device, DeviceState
-from .devices.errors import DeviceError
+from acq_common.errors import DeviceError
 from .recorder import RecorderError, RunRecorder, RunSummary
+from acq_common.layout import run_dir, run_number
 
 log = logging.getLogger("handle.client")
 
@@ -282,7 +283,7 @@ class AcqClient:
             raise RecorderError(f"device {self.dev.device} is not open: {self.dev.stats.last_error or self.error}")
         header = Header(
             device=self.dev.device, streams=list(self.dev.streams), client_id=self.id,
-            session_id=session, run_id=P.run_dir(run), device_info=dict(self.dev.info),
+            session_id=session, run_id=run_dir(run), device_info=dict(self.dev.info),
             config=_jsonable({**self.dev.describe(), "run_name": name}),
         )
         self.recorder = RunRecorder(self.opt.data_dir, header, run=run, name=name, clock=self.clock)
@@ -537,7 +538,7 @@ class AcqClient:
             busy = set(rec.summary.files) if rec is not None and rec.summary.session == session else set()
         out = []
         try:
-            runs = sorted(d for d in os.listdir(folder) if P._RUN_DIR_RE.fullmatch(d))
+            runs = sorted(d for d in os.listdir(folder) if run_number(d) is not None)
         except FileNotFoundError:
             return out
         for d in runs:

@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-from formats.errors import HandleError
+from acq_common.errors import ClockSyncError
 
 
 @dataclass(frozen=True)
@@ -55,10 +55,6 @@ class OffsetEstimate:
 
     def to_client(self, coordinator_t_ns: int) -> int:
         return coordinator_t_ns - self.offset_ns
-
-
-class ClockSyncError(HandleError):
-    """No usable probe in a burst."""
 
 
 def estimate(probes: Iterable[Probe]) -> OffsetEstimate:

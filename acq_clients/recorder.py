@@ -21,18 +21,16 @@ from typing import Any, Callable
 
 import numpy as np
 
-from acq_server.protocol import ProtocolError, check_name, run_dir
+from acq_common.errors import ProtocolError
+from acq_common.layout import run_dir
+from acq_common.protocol import check_name
 from formats import open_writer
-from formats.errors import FormatError, HandleError
+from acq_common.errors import FormatError, RecorderError
 from formats.frames import FrameBlock
 from formats.meta import ClockRecord, Header
 
 SUFFIXES = (".xml", ".mcap")
 _DISK_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
-
-
-class RecorderError(HandleError):
-    """A run's files cannot be created or written."""
 
 
 @dataclass

@@ -15,7 +15,7 @@ import logging
 import os
 from typing import Any
 
-from . import protocol as P
+from acq_common import protocol as P
 
 log = logging.getLogger("handle.collect")
 

@@ -29,7 +29,7 @@ from typing import Any
 
 
 def register(subparsers) -> None:
-    from .zenoh_config import add_zenoh_args
+    from acq_common.zenoh_config import add_zenoh_args
 
     p = subparsers.add_parser("server", help="run the coordinator (Zenoh router, registry, runs, collection)")
     p.add_argument("--data", help="folder for session manifests and collected files (default ./data)")
@@ -66,7 +66,7 @@ def register(subparsers) -> None:
 
 
 def _operator_args(p: argparse.ArgumentParser, timeout: float = 30.0) -> None:
-    from .zenoh_config import add_zenoh_args
+    from acq_common.zenoh_config import add_zenoh_args
 
     p.add_argument("--config", help="lab.toml or client.toml with a [zenoh] table")
     p.add_argument("--timeout", type=float, default=timeout,
@@ -85,7 +85,7 @@ def run_server(args: argparse.Namespace) -> int:
     import threading
 
     from .coordinator import Coordinator
-    from .zenoh_config import load_toml, settings_from
+    from acq_common.zenoh_config import load_toml, settings_from
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     conf = load_toml(args.config) if args.config else {}
@@ -112,8 +112,9 @@ def run_server(args: argparse.Namespace) -> int:
 
 # -- operator commands ----------------------------------------------------------------
 def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
-    from . import protocol as P
-    from .zenoh_config import ConfigError, load_toml, open_session, settings_from
+    from acq_common import protocol as P
+    from acq_common.errors import ConfigError
+    from acq_common.zenoh_config import load_toml, open_session, settings_from
 
     conf = load_toml(args.config) if args.config else {}
     base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
@@ -128,7 +129,7 @@ def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
 
 def parse_at(text: str) -> float:
     """``+0.5s``, ``2``, ``+500ms`` -> seconds from now."""
-    from .zenoh_config import ConfigError
+    from acq_common.errors import ConfigError
 
     m = re.fullmatch(r"\+?\s*(\d+(?:\.\d*)?|\.\d+)\s*(ms|s)?", text.strip())
     if not m:

@@ -28,20 +28,16 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-from formats.errors import HandleError
+from acq_common.errors import CoordinatorError, HandleError
 
-from . import protocol as P
+from acq_common import protocol as P
 from .collect import collect_client
 from .registry import Registry
 from .session import Session
-from .zenoh_config import ZenohSettings, open_session
+from acq_common.zenoh_config import ZenohSettings, open_session
 
 log = logging.getLogger("handle.coordinator")
 ACTIVE = (P.PREPARED, P.RECORDING, P.STOPPING)
-
-
-class CoordinatorError(HandleError):
-    """An operator request that cannot be carried out (no clients, no run, ...)."""
 
 
 class Coordinator:

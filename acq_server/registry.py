@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from . import protocol as P
+from acq_common import protocol as P
 
 log = logging.getLogger("handle.registry")
 

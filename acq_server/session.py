@@ -23,17 +23,12 @@ import os
 import time
 from typing import Any
 
-from formats.errors import HandleError
+from acq_common import protocol as P
+from acq_common.errors import SessionError
+from acq_common.layout import MANIFEST, find_runs, run_dir
 
-from . import protocol as P
-
-MANIFEST = "session.json"
 MANIFEST_VERSION = 1
 RUN_STATES = ("prepared", "running", "stopped", "failed")
-
-
-class SessionError(HandleError):
-    """The session manifest cannot be read, written or changed as asked."""
 
 
 def default_session_name(t_ns: int | None = None) -> str:
@@ -105,13 +100,13 @@ class Session:
 
     def next_number(self) -> int:
         used = [r["number"] for r in self.runs]
-        folders = [int(d[4:]) for d in _listdir(self.folder) if P._RUN_DIR_RE.fullmatch(d)]
+        folders = list(find_runs(self.folder))
         return max(used + folders + [0]) + 1
 
     def new_run(self, number: int, name: str = "") -> dict[str, Any]:
         if self.has_run(number):
             raise SessionError(f"run {number} already exists in session {self.name}")
-        run = {"number": number, "dir": P.run_dir(number), "name": name, "state": "prepared",
+        run = {"number": number, "dir": run_dir(number), "name": name, "state": "prepared",
                "created_ns": time.time_ns(), "scheduled_start_ns": None, "scheduled_stop_ns": None,
                "actual_start_ns": None, "actual_stop_ns": None, "clients": {}, "notes": []}
         self.runs.append(run)

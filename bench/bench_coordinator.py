@@ -27,11 +27,11 @@ import numpy as np
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from tests.support.zenoh_router import Proc, endpoint  # noqa: E402
+from replay.processes import Proc, endpoint  # noqa: E402
 
 
 def _settings(**kw):
-    from acq_server.zenoh_config import ZenohSettings
+    from acq_common.zenoh_config import ZenohSettings
 
     return ZenohSettings(**kw)
 
@@ -135,7 +135,7 @@ def worker(ep: str, data: str, ids: list[str], ready_file: str) -> None:
 def bench_load(tmp: str, n: int, per_worker: int = 8) -> None:
     import psutil
 
-    from acq_server import protocol as P
+    from acq_common import protocol as P
 
     ep = endpoint()
     server = Proc(["server", "--listen", ep, "--data", os.path.join(tmp, "load-server"), "--session", "load"],

@@ -21,7 +21,7 @@ import formats
 import importers
 from formats.catalog import DEVICES
 from formats.frames import FrameBlock
-from formats.synth import SyntheticDevice, synth_blocks, synth_header
+from synthetic.recordings import SyntheticDevice, synth_blocks, synth_header
 
 IMPORT_TARGET = {"xml": 75_000, "mcap": 800_000}
 WRITE_TARGET_X = 20.0

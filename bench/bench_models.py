@@ -24,9 +24,10 @@ def _rate(fn, count: int, seconds: float) -> float:
 
 
 def bench_grasp(seconds: float) -> None:
-    from models.grasp import PRIMITIVES, GraspModel, windows_from_stream
-    from models.regions import RegionTable
-    from models.scenarios import GraspScenario
+    from formats.regions import PRIMITIVES
+    from models.grasp import GraspModel, windows_from_stream
+    from formats.regions import RegionTable
+    from synthetic.scenarios import GraspScenario
 
     regions = RegionTable.load()
     rng = np.random.default_rng(0)
@@ -47,9 +48,10 @@ def bench_grasp_file(seconds: float) -> None:
     import os
     import tempfile
 
-    from models.grasp import PRIMITIVES, GraspModel
+    from formats.regions import PRIMITIVES
+    from models.grasp import GraspModel
     from models.inputs import windows_of
-    from models.scenarios import GraspScenario, record_grasp
+    from synthetic.scenarios import GraspScenario, record_grasp
 
     rng = np.random.default_rng(1)
     model = GraspModel.train(rng.integers(0, 3, size=(700, 15)), [PRIMITIVES[i % 7] for i in range(700)])

@@ -39,7 +39,7 @@ import numpy as np
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
 
-from tests.support.zenoh_router import Proc, endpoint  # noqa: E402
+from replay.processes import Proc, endpoint  # noqa: E402
 
 CID = "skewed"
 STREAM = "cyberglove/joints"
@@ -76,7 +76,7 @@ class TrueSkew:
 
 
 def _call(z, settings, op: str, **fields):
-    from acq_server import protocol as P
+    from acq_common import protocol as P
 
     return P.call(z, P.Keys(settings.prefix).coord_cmd, op, timeout=30, **fields)
 
@@ -92,7 +92,7 @@ def _wait(pred, timeout: float, what: str) -> None:
 def raw_probes(z, settings, clock, n: int) -> list:
     """``n`` single 4-timestamp probes of the coordinator's time service, stamped with ``clock``."""
     from acq_clients.clocksync import Probe
-    from acq_server import protocol as P
+    from acq_common import protocol as P
 
     key = P.Keys(settings.prefix).time
     out = []
@@ -113,7 +113,7 @@ def record(tmp: str, skew: TrueSkew, seconds: float, probe_period: float, n_raw:
 
     from acq_clients.client import AcqClient, ClientOptions
     from acq_clients.devices import driver_class
-    from acq_server.zenoh_config import ZenohSettings
+    from acq_common.zenoh_config import ZenohSettings
     from replay.simulators import open_simulator
 
     ep = endpoint()

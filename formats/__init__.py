@@ -10,7 +10,7 @@ import importlib
 import os
 
 from .catalog import DEVICES, STREAMS, StreamSpec, device_streams, stream
-from .errors import (
+from acq_common.errors import (
     CorruptRecordingError,
     FormatError,
     HandleError,
@@ -24,8 +24,8 @@ from .recording import Recording, StreamData
 
 # format name -> (module, writer class, reader class, file suffix)
 FORMATS: dict[str, tuple[str, str, str, str]] = {
-    "xml": ("formats.xml_io", "XmlWriter", "XmlReader", ".xml"),
-    "mcap": ("formats.mcap_io", "McapWriter", "McapReader", ".mcap"),
+    "xml": ("formats.xml.io", "XmlWriter", "XmlReader", ".xml"),
+    "mcap": ("formats.mcap.io", "McapWriter", "McapReader", ".mcap"),
 }
 _MAGIC = {b"\x89MCAP": "mcap", b"<?xml": "xml", b"<recording": "xml"}
 

@@ -15,7 +15,7 @@ from collections import defaultdict
 from collections.abc import Iterator
 from typing import Any
 
-from .errors import FormatError
+from acq_common.errors import FormatError
 from .frames import Frame, FrameBlock
 from .meta import CLOSE_STATES, ClockRecord, Footer, Header, StreamStats
 from .recording import Recording, StreamData

@@ -16,7 +16,7 @@ from math import prod
 
 import numpy as np
 
-from .errors import UnknownStreamError
+from acq_common.errors import UnknownStreamError
 
 DEVICES: tuple[str, ...] = ("tekscan", "cyberglove", "polhemus", "rubik", "sensing_can")
 

@@ -14,7 +14,7 @@ import os
 from typing import Any
 
 from .catalog import stream
-from .errors import FormatError
+from acq_common.errors import FormatError
 from .frames import FrameBlock
 from .meta import ClockRecord, Footer, Header
 

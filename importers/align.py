@@ -20,16 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from formats.errors import HandleError
+from acq_common.errors import AlignmentError
 from formats.meta import ClockRecord
 from formats.recording import Recording, StreamData
 
 HUBER_K = 1.5
 MIN_ERROR_NS = 50_000  # floor on a probe's error bound: loopback bounds can be ~0, which would dominate the fit
-
-
-class AlignmentError(HandleError):
-    """A recording that cannot be mapped onto the coordinator timebase."""
 
 
 @dataclass(frozen=True)

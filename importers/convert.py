@@ -15,7 +15,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import formats
-from formats.errors import FormatError
+from acq_common.errors import FormatError
 from formats.export import META_NAME, TABLE_FORMATS, open_exporter
 from formats.frames import FrameBlock
 from formats.meta import Footer

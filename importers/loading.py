@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 
 import formats
-from formats.errors import FormatError
+from acq_common.errors import FormatError
 from formats.recording import Recording
 
 

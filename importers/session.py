@@ -14,17 +14,16 @@ file is listed in ``Run.alternates``. Other files and folders are ignored.
 from __future__ import annotations
 
 import os
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from formats import FORMATS
-from formats.errors import FormatError
+from acq_common.errors import FormatError
 from formats.recording import Recording
 
 from .loading import load
+from acq_common.layout import find_runs
 
-RUN_DIR = re.compile(r"^run-(\d+)$")
 _SUFFIXES = {sfx: name for name, (_, _, _, sfx) in FORMATS.items()}
 
 
@@ -112,15 +111,6 @@ class Session:
         return pd.DataFrame(rows, columns=["run", "client", "device", "stream", "format", "samples",
                                            "duration_s", "rate_hz", "problems"])
 
-
-def find_runs(folder: str) -> dict[int, str]:
-    """Run number -> run folder, for every ``run-<NNN>`` folder in ``folder``."""
-    runs = {}
-    for entry in sorted(os.listdir(folder)):
-        m = RUN_DIR.match(entry)
-        if m and os.path.isdir(os.path.join(folder, entry)):
-            runs[int(m.group(1))] = os.path.join(folder, entry)
-    return runs
 
 
 def pick_files(run_dir: str, prefer: str = "mcap") -> tuple[dict[str, str], dict[str, str]]:

@@ -4,7 +4,7 @@
   :mod:`models.tasks` (primitive transition model per task);
 - :mod:`models.softness` (contact features, press fits, per-material
   Gaussians) and :mod:`models.haptic_grid` (probabilistic haptic map);
-- :mod:`models.scenarios`: simulated experiments as signal sources;
+- :mod:`synthetic.scenarios`: simulated experiments as signal sources;
 - ``handle grasp ...`` / ``handle softness ...`` in :mod:`models.cli`.
 
 See docs/models.md.

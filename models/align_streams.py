@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import AlignmentError
+from acq_common.errors import AlignmentError
 
 METHODS = ("linear", "nearest")
 

@@ -17,7 +17,7 @@ def _weights(text: str | None) -> dict[str, float] | None:
     """``"P1=2,Primitive_7=0.5"`` -> {name: weight}."""
     if not text:
         return None
-    from .errors import ModelError
+    from acq_common.errors import ModelError
 
     out = {}
     for part in text.split(","):
@@ -40,7 +40,7 @@ def _emit(text: str, out: str | None) -> None:
 
 
 def _window_options(args) -> dict:
-    from .regions import RegionTable
+    from formats.regions import RegionTable
 
     return {"regions": RegionTable.load(args.regions), "window_ms": args.window_ms, "min_fill": args.min_fill, "strict": not args.lenient}
 
@@ -71,7 +71,7 @@ def _grasp_windows(args) -> int:
 
 
 def _grasp_train(args) -> int:
-    from .errors import ModelError
+    from acq_common.errors import ModelError
     from .grasp import GraspModel, WindowTable
 
     table = WindowTable.concat([WindowTable.from_csv(p) for p in args.table])
@@ -86,10 +86,10 @@ def _grasp_train(args) -> int:
 
 
 def _infer_table(args):
-    from .errors import ModelError
+    from acq_common.errors import ModelError
     from .grasp import GraspModel
     from .inputs import windows_of
-    from .regions import RegionTable
+    from formats.regions import RegionTable
 
     model = GraspModel.load(args.model)
     if bool(args.table) == bool(args.recording):
@@ -122,7 +122,7 @@ def _grasp_infer(args) -> int:
 
 
 def _grasp_eval(args) -> int:
-    from .errors import ModelError
+    from acq_common.errors import ModelError
     from .stats import confusion, format_confusion
 
     model, table = _infer_table(args)
@@ -144,11 +144,11 @@ def _grasp_eval(args) -> int:
 
 def _demo_sequence(model, path: str, args) -> list[str]:
     from .inputs import windows_of
-    from .regions import RegionTable
+    from formats.regions import RegionTable
 
     table = windows_of(path, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=not args.lenient)
     if args.use_labels:
-        from .errors import ModelError
+        from acq_common.errors import ModelError
 
         if table.labels is None:
             raise ModelError(f"{path}: --use-labels needs a labelled table")
@@ -157,7 +157,7 @@ def _demo_sequence(model, path: str, args) -> list[str]:
 
 
 def _tasks_train(args) -> int:
-    from .errors import ModelError
+    from acq_common.errors import ModelError
     from .grasp import GraspModel
     from .tasks import TaskModel
 
@@ -210,7 +210,7 @@ def _add_pairing_args(p: argparse.ArgumentParser) -> None:
 
 def _presses_of(args, material: str = ""):
     from .inputs import softness_inputs
-    from .regions import FingertipPad
+    from formats.regions import FingertipPad
     from .softness import fit_presses, pair_recordings
 
     pad = FingertipPad.load(args.pad)

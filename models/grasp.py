@@ -4,7 +4,7 @@ Steps (docs/models.md has the details):
 
 1. cut the stream into windows of ``window_ms`` by timestamp and average each
    element over the window;
-2. average the elements of each hand region (:class:`~models.regions.RegionTable`);
+2. average the elements of each hand region (:class:`~formats.regions.RegionTable`);
 3. discretise each region mean into NotActive / LowActive / HighActive;
 4. per primitive and region, a 3-bin histogram of levels learned from labelled
    windows, Laplace-smoothed (``alpha`` pseudo-counts per bin);
@@ -23,12 +23,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ModelError, ModelFileError, NotEnoughDataError
-from .regions import TACTILE_STREAM, RegionTable
+from acq_common.errors import ModelError, ModelFileError, NotEnoughDataError
+from formats.regions import TACTILE_STREAM, RegionTable
 from .stats import log_normalise
 
-PRIMITIVES: tuple[str, ...] = tuple(f"Primitive_{i}" for i in range(1, 8))
-NO_CONTACT = "Primitive_7"
 LEVELS: tuple[str, ...] = ("NotActive", "LowActive", "HighActive")
 # Upper bounds of NotActive and LowActive: [0,10], (10,190], (190,255].
 THRESHOLDS: tuple[float, float] = (10.0, 190.0)
@@ -351,10 +349,10 @@ class GraspModel:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "GraspModel":
-        return cls.from_dict(_read_json(path, "grasp model"), os.fspath(path))
+        return cls.from_dict(read_model_json(path, "grasp model"), os.fspath(path))
 
 
-def _read_json(path: str | os.PathLike, what: str) -> dict:
+def read_model_json(path: str | os.PathLike, what: str) -> dict:
     try:
         with open(path, encoding="utf-8") as f:
             return json.load(f)

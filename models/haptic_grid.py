@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ModelError
+from acq_common.errors import ModelError
 from .stats import entropy_bits, log_normalise
 
 H_FLOOR = 1e-3  # bits; guards the 1/H weight of fully certain cells

@@ -6,9 +6,9 @@ import os
 import sys
 from collections.abc import Sequence
 
-from .errors import ModelError, NotEnoughDataError
+from acq_common.errors import ModelError, NotEnoughDataError
 from .grasp import WindowTable, windows_from_recording
-from .regions import TACTILE_STREAM
+from formats.regions import TACTILE_STREAM
 from .softness import TRACKER_STREAM
 
 CLOCKS = ("client", "coordinator")

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 
-def _figure(w: float, h: float):
+def new_figure(w: float, h: float):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -29,7 +29,7 @@ def plot_primitive_sequence(
     """MAP primitive per window over time (top) and the posterior of every primitive (bottom)."""
     t = (np.asarray(t_ns, dtype=np.int64) - int(t_ns[0])) / 1e9 if len(t_ns) else np.zeros(0)
     post = np.asarray(posterior)
-    fig = _figure(10, 5.5)
+    fig = new_figure(10, 5.5)
     top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=[1, 1.3])
     ymap = np.argmax(post, axis=1) if len(post) else np.zeros(0, int)
     width = float(np.median(np.diff(t))) if len(t) > 1 else 0.5
@@ -68,7 +68,7 @@ def plot_haptic_maps(grid, extrapolated: np.ndarray, path: str | os.PathLike) ->
         ("entropy (bits)", grid.entropy(), "h"),
         ("entropy, extrapolated (bits)", entropy_bits(extrapolated), "h"),
     ]
-    fig = _figure(10, 8)
+    fig = new_figure(10, 8)
     axes = fig.subplots(2, 2)
     cmap = ListedColormap([f"C{k}" for k in range(m)]).with_extremes(bad="lightgrey")
     xc, yc = grid.cell_centres()
@@ -91,7 +91,7 @@ def plot_haptic_maps(grid, extrapolated: np.ndarray, path: str | os.PathLike) ->
 
 def plot_confusion(table: np.ndarray, labels: Sequence[str], path: str | os.PathLike, *, title: str = "confusion") -> None:
     """Confusion counts, rows = true, columns = predicted."""
-    fig = _figure(1.2 + 0.7 * len(labels), 1.0 + 0.6 * len(labels))
+    fig = new_figure(1.2 + 0.7 * len(labels), 1.0 + 0.6 * len(labels))
     ax = fig.subplots()
     ax.imshow(table, cmap="Blues")
     for i in range(table.shape[0]):

@@ -28,9 +28,9 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from .align_streams import overlap, resample
-from .errors import FitError, ModelError, ModelFileError, NoContactError, NotEnoughDataError, SingularCovarianceError
-from .grasp import _read_json
-from .regions import TACTILE_STREAM, FingertipPad
+from acq_common.errors import FitError, ModelError, ModelFileError, NoContactError, NotEnoughDataError, SingularCovarianceError
+from .grasp import read_model_json
+from formats.regions import TACTILE_STREAM, FingertipPad
 from .stats import confusion, gaussian_logpdf, log_normalise
 
 TRACKER_STREAM = "polhemus/pose"
@@ -449,7 +449,7 @@ class SoftnessModel:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "SoftnessModel":
-        return cls.from_dict(_read_json(path, "softness model"), os.fspath(path))
+        return cls.from_dict(read_model_json(path, "softness model"), os.fspath(path))
 
 
 def leave_one_out(presses: Sequence[PressFit], *, ridge: float = DEFAULT_RIDGE) -> tuple[tuple[str, ...], list[str], list[str], np.ndarray]:

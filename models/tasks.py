@@ -20,8 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ModelError, ModelFileError, NotEnoughDataError
-from .grasp import PRIMITIVES, _read_json, normalise_label
+from acq_common.errors import ModelError, ModelFileError, NotEnoughDataError
+from formats.regions import PRIMITIVES
+
+from .grasp import normalise_label, read_model_json
 from .stats import log_normalise
 
 MODEL_KIND = "handle.task_model"
@@ -151,4 +153,4 @@ class TaskModel:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TaskModel":
-        return cls.from_dict(_read_json(path, "task model"), os.fspath(path))
+        return cls.from_dict(read_model_json(path, "task model"), os.fspath(path))

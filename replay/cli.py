@@ -14,15 +14,11 @@ import shlex
 import sys
 from typing import Any
 
-from formats.errors import HandleError
+from acq_common.errors import SimulateError
 
 from .simulators import SIMULATORS
 
 CAN_DEVICES = ("rubik",)
-
-
-class SimulateError(HandleError):
-    """Options that do not fit the chosen simulator."""
 
 
 def register(subparsers) -> None:

@@ -8,7 +8,7 @@ its file writing from delaying the other simulators.
     python -m replay.cube_host --connect EP --id ID --data DIR [--replay FILE --speed X]
 
 Runs until SIGTERM/SIGINT. A line ``anchor <monotonic seconds>`` on standard
-input sets the simulator's schedule anchor (see :mod:`replay.sim_base`).
+input sets the simulator's schedule anchor (see :mod:`protocols.serving`).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def main(connect: str, client_id: str, data_dir: str, *, replay: str | None = No
          rate_hz: float | None = None) -> int:
     from acq_clients.client import AcqClient, ClientOptions
     from acq_clients.devices import driver_class
-    from acq_server.zenoh_config import ZenohSettings
+    from acq_common.zenoh_config import ZenohSettings
     from importers import load
 
     from .recorded import RecordedSource

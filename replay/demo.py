@@ -172,7 +172,7 @@ def _stop_quietly(lab) -> None:
 
 def _scenario_sources(scenario: str, seed: int, devices: tuple[str, ...], out: TextIO) -> dict:
     """The scenario's sources for the devices recorded (client id = device name)."""
-    from models.demo import SCENARIO_DEVICES, describe_scenario, scenario_sources
+    from synthetic.worlds import SCENARIO_DEVICES, describe_scenario, scenario_sources
 
     from .lab import LabError
 
@@ -228,7 +228,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     devices = tuple(check_device(d.strip()) for d in args.devices.split(",") if d.strip())
     if args.seconds is None:
-        from models.demo import RECOMMENDED_RUN_S
+        from synthetic.worlds import RECOMMENDED_RUN_S
 
         args.seconds = RECOMMENDED_RUN_S[args.scenario] if args.scenario else 5.0
     if args.seconds <= 0 or args.runs < 1:

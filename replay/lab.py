@@ -27,16 +27,12 @@ from pathlib import Path
 from typing import Any
 
 from acq_server.coordinator import Coordinator
-from acq_server.zenoh_config import ZenohSettings
+from acq_common.zenoh_config import ZenohSettings
 from formats.catalog import DEVICES
-from formats.errors import HandleError
+from acq_common.errors import LabError
 from replay.sim_host import SimProcess
 
 log = logging.getLogger("handle.lab")
-
-
-class LabError(HandleError):
-    """The local lab could not be brought up or run as asked."""
 
 
 def free_tcp_port() -> int:
@@ -186,7 +182,7 @@ class LocalLab:
         return self.rubik
 
     def _client_argv(self, entry: LabClient) -> list[str]:
-        argv = [sys.executable, "-m", "acq_server.cli", "client", entry.device, "--id", entry.id,
+        argv = [sys.executable, "-m", "acq_console.main", "client", entry.device, "--id", entry.id,
                 "--connect", self.endpoint, "--data", self.client_data(entry.id), "--exit-with-stdin"]
         for key, value in entry.simulator.driver_config.items():
             flag = {"port": "--port", "interface": "--can-interface", "channel": "--can-channel"}.get(key)

@@ -14,12 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from formats.catalog import DEFAULT_STREAMS
-from formats.errors import HandleError
+from acq_common.errors import ReplayError
 from formats.recording import Recording
-
-
-class ReplayError(HandleError):
-    """A recording that cannot be replayed as asked."""
 
 
 class RecordedSource:

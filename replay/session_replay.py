@@ -29,9 +29,10 @@ from typing import TextIO
 
 import numpy as np
 
-from formats.errors import FormatError
+from acq_common.errors import FormatError
 from formats.recording import Recording, StreamData
-from importers.session import find_runs, pick_files
+from acq_common.layout import find_runs, run_dir, run_number
+from importers.session import pick_files
 
 from .recorded import RecordedSource, ReplayError
 
@@ -78,9 +79,9 @@ def source_runs(path: str) -> dict[int, str]:
     path = os.path.abspath(path)
     if not os.path.isdir(path):
         raise ReplayError(f"{path}: not a session or run folder")
-    base = os.path.basename(path.rstrip(os.sep))
-    if base.startswith("run-") and base[4:].isdigit():
-        return {int(base[4:]): path}
+    number = run_number(os.path.basename(path.rstrip(os.sep)))
+    if number is not None:
+        return {number: path}
     runs = find_runs(path)
     if not runs:
         raise ReplayError(f"{path}: no run-NNN folders with recordings")
@@ -123,8 +124,8 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
     runs = source_runs(path)
     session_name = "replay-" + time.strftime("%Y%m%d-%H%M%S")
     result = ReplayResult(session_dir="")
-    for number, run_dir in sorted(runs.items()):
-        originals = load_run(run_dir, skip_bad=skip_bad, skipped=result.skipped)
+    for number, source_dir in sorted(runs.items()):
+        originals = load_run(source_dir, skip_bad=skip_bad, skipped=result.skipped)
         sources = {cid: RecordedSource(rec, speed=speed) for cid, rec in originals.items()}
         duration = max(s.duration_s for s in sources.values())
         out.write(f"replaying run {number} ({', '.join(sources)}; {duration:.1f} s at speed {speed:g})\n")
@@ -144,7 +145,7 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
             new_number = lab.coordinator.session.runs[-1]["number"]
         result.runs.append(new_number)
         if check:
-            new_dir = os.path.join(result.session_dir, f"run-{new_number:03d}")
+            new_dir = os.path.join(result.session_dir, run_dir(new_number))
             result.checks += compare_run(originals, new_dir, number, speed=speed)
     return result
 

@@ -17,10 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from acq_clients.devices.cyberglove import CLOCK_HZ, CTRL_C, MAX_RATE_HZ, counters_rate, encode_timestamp
-
-from .sim_base import SerialLink, SerialSimulator
-from .signals import SignalSource
+from protocols.cyberglove import (
+    CLOCK_HZ,
+    CTRL_C,
+    MAX_RATE_HZ,
+    counters_rate,
+    encode_timestamp,
+)
+from protocols.serving import SerialLink, SerialSimulator
+from synthetic.signals import SignalSource
 
 IDENTITY = "CyberGlove II (simulated)\rFirmware 2.0 handle-acq\rSerial SIM-0001\r"
 # command byte -> number of value bytes that follow it

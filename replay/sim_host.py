@@ -12,7 +12,7 @@ schedule included), opens and starts the simulator, and answers on standard
 output with one JSON line ``{"driver_config": {...}}`` (or ``{"error": ...}``).
 Then it takes text lines:
 
-- ``anchor <monotonic seconds>``: the schedule anchor (see :mod:`replay.sim_base`);
+- ``anchor <monotonic seconds>``: the schedule anchor (see :mod:`protocols.serving`);
 - ``sent``: answered with ``{"sent": <records sent>}``.
 
 It stops on end of input (the lab closed the pipe, or is gone), SIGTERM or SIGINT.
@@ -30,14 +30,10 @@ import sys
 import time
 from typing import Any, BinaryIO
 
-from formats.errors import HandleError
+from acq_common.errors import SimHostError
 
 START_TIMEOUT_S = 60.0  # imports, a pty, maybe a large recording to unpickle
 REPLY_TIMEOUT_S = 10.0
-
-
-class SimHostError(HandleError):
-    """A simulator process did not start or stopped answering."""
 
 
 class SimProcess:

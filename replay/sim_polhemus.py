@@ -16,7 +16,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from acq_clients.devices.polhemus import (
+from formats.catalog import POLHEMUS_MAX_STATIONS
+from protocols.polhemus import (
     CTRL_U,
     CTRL_V,
     CTRL_Y,
@@ -28,10 +29,8 @@ from acq_clients.devices.polhemus import (
     quat_to_euler,
     record_dtype,
 )
-from formats.catalog import POLHEMUS_MAX_STATIONS
-
-from .sim_base import SerialLink, SerialSimulator
-from .signals import SignalSource
+from protocols.serving import SerialLink, SerialSimulator
+from synthetic.signals import SignalSource
 
 IDENTITY = "Polhemus Liberty 240/8 (simulated), handle-acq firmware 1.0"
 DEFAULT_LIST = (2, 4, 1)

@@ -31,10 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from acq_clients.devices.errors import DeviceOpenError
-from acq_clients.devices.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
-
-from .sim_base import SimulatorThread
+from acq_common.errors import DeviceOpenError
+from protocols.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
+from protocols.serving import SimulatorThread
 
 BLOCK_S = 0.1  # source values are computed for this much time at once
 # A sample more than this many periods late is skipped: sending it would put two
@@ -112,7 +111,7 @@ class RubikSimulator(SimulatorThread):
         """Open the bus (a new ``virtual`` channel by default); not yet sending."""
         import can
 
-        from .signals import SignalSource
+        from synthetic.signals import SignalSource
 
         if channel is None:
             channel = f"rubik-sim-{uuid.uuid4().hex[:8]}" if interface == "virtual" else "vcan0"

@@ -12,12 +12,18 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from acq_clients.devices.framing import CommandReader, CommandServer, format_fields
-from acq_clients.devices.sensing_can import MAX_RATE_HZ, MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
-from formats.catalog import CAN_ELEMENTS_PER_PANEL, CAN_PANELS, SENSING_CAN_ACCEL, SENSING_CAN_TAXELS
+from formats.catalog import (
+    CAN_ELEMENTS_PER_PANEL,
+    CAN_PANELS,
+    SENSING_CAN_ACCEL,
+    SENSING_CAN_TAXELS,
+)
+from protocols.cyberglove import MAX_RATE_HZ
+from protocols.framing import format_fields
+from protocols.sensing_can import MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
+from protocols.serving import CommandReader, CommandServer, SerialLink, SerialSimulator
+from synthetic.signals import SignalSource
 
-from .sim_base import SerialLink, SerialSimulator
-from .signals import SignalSource
 from .sim_tekscan import BlockReader
 
 

@@ -13,20 +13,18 @@ from typing import Any
 
 import numpy as np
 
-from acq_clients.devices.tekscan_bridge import (
-    DEFAULT_PERIOD_US,
-    MIN_PERIOD_US,
-    BridgeError,
+from acq_common.errors import BridgeError
+from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
+from protocols.serving import SerialLink
+from protocols.tekscan import DEFAULT_PERIOD_US, MIN_PERIOD_US
+from protocols.tekscan_bridge import (
     BridgeServer,
     SensorInfo,
     TcpServerLink,
     TekscanBackend,
     parse_listen,
 )
-from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
-
-from .sim_base import SerialLink
-from .signals import SignalSource, sample_times
+from synthetic.signals import SignalSource, sample_times
 
 BLOCK = 32  # samples computed per source call on a fixed-rate schedule
 

@@ -12,7 +12,7 @@ Every simulator class provides
   (wall-clock send time per record when ``keep_send_times`` is set).
 
 ``source`` is anything with ``block(stream_name, t_s) -> values`` (default:
-:class:`replay.signals.SignalSource`), so a recorded file can drive it too.
+:class:`synthetic.signals.SignalSource`), so a recorded file can drive it too.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from acq_clients.devices.errors import UnknownDeviceError
+from acq_common.errors import UnknownDeviceError
 
 # catalog device name -> (module, class)
 SIMULATORS: dict[str, tuple[str, str]] = {

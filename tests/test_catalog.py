@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from formats import catalog
-from formats.errors import HandleError, UnknownStreamError
+from acq_common.errors import HandleError, UnknownStreamError
 
 
 def test_every_device_has_default_streams_in_catalog():

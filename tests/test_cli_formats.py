@@ -1,5 +1,5 @@
 """The formats commands (convert, inspect, validate, synth) through
-``acq_server.cli.main``, and once through the installed ``handle`` script."""
+``acq_console.main.main``, and once through the installed ``handle`` script."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import importers
-from acq_server.cli import main
+from acq_console.main import main
 from formats.catalog import DEVICES, stream
 from tests.test_importers import DAMAGE_SECONDS, garble_middle, reference, synth_file
 
@@ -189,7 +189,7 @@ def test_inspect_text_and_json(tmp_path, capsys, fmt):
 def test_inspect_counts_sequence_gaps(tmp_path, capsys):
     import formats
     from formats.frames import FrameBlock
-    from formats.synth import synth_header
+    from synthetic.recordings import synth_header
 
     header = synth_header("cyberglove")
     path = tmp_path / "gaps.mcap"

@@ -16,9 +16,9 @@ from hypothesis import strategies as st
 from acq_clients.client import AcqClient, ClientOptions
 from acq_clients.clocksync import skewed_clock
 from acq_clients.devices import driver_class
-from acq_server import protocol as P
+from acq_common import protocol as P
 from acq_server.coordinator import Coordinator
-from acq_server.zenoh_config import ZenohSettings
+from acq_common.zenoh_config import ZenohSettings
 from importers import load
 from replay.simulators import open_simulator
 from tests.support.zenoh_router import assert_cut, router_endpoint, wait_until  # noqa: F401  (fixture)

@@ -5,11 +5,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acq_clients.clocksync import ClockSyncError, Probe, estimate, probe_burst, skewed_clock
+from acq_common.errors import ClockSyncError
+from acq_clients.clocksync import Probe, estimate, probe_burst, skewed_clock
 from formats.meta import ClockRecord
 from formats.recording import Recording, StreamData
 from formats.meta import Header
-from importers.align import AlignmentError, align_recording, fit_clock
+from acq_common.errors import AlignmentError
+from importers.align import align_recording, fit_clock
 
 
 def test_probe_math_by_hand():

@@ -23,7 +23,7 @@ import pytest
 
 import importers
 from formats.catalog import stream
-from formats.errors import CorruptRecordingError
+from acq_common.errors import CorruptRecordingError
 
 FLUSH_GUARANTEE_S = 1.0
 SCHED_LAG_S = 0.05
@@ -35,7 +35,7 @@ class Recorder:
 
     def __init__(self, device: str, out: Path, seconds: float = 120.0) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "acq_server.cli", "synth", device, "--seconds", str(seconds),
+            [sys.executable, "-m", "acq_console.main", "synth", device, "--seconds", str(seconds),
              "--out", str(out), "--realtime"],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: queue.Queue[str | None] = queue.Queue()

@@ -66,7 +66,7 @@ def test_summary_printed_with_bus_choice(demo):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 def test_a_stopped_demo_keeps_its_recording_and_leaves_no_process(tmp_path, sig):
     out = tmp_path / "demo"
-    proc = subprocess.Popen([sys.executable, "-m", "acq_server.cli", "demo", "--seconds", "60", "--runs", "1",
+    proc = subprocess.Popen([sys.executable, "-m", "acq_console.main", "demo", "--seconds", "60", "--runs", "1",
                              "--no-models", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, env={**os.environ, "PYTHONPATH": REPO})
     lines, children = [], []

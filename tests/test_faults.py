@@ -239,7 +239,7 @@ def test_network_cut_recording_goes_on_and_state_resyncs(tmp_path, procs):
         client.wait_log("connected, device")
 
         def operator(*args: str) -> subprocess.CompletedProcess:
-            return net.run("coord", [sys.executable, "-m", "acq_server.cli", *args, "--connect", ep,
+            return net.run("coord", [sys.executable, "-m", "acq_console.main", *args, "--connect", ep,
                                      "--config", str(conf)], capture_output=True, text=True, cwd=REPO, timeout=60)
 
         def state() -> str:

@@ -6,20 +6,10 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from acq_clients.devices.framing import (
-    KIND_DATA,
-    KIND_ERROR,
-    KIND_REPLY,
-    CommandReader,
-    FrameDecoder,
-    Packet,
-    SeqUnwrapper,
-    crc16,
-    format_fields,
-    parse_fields,
-)
-from acq_clients.devices.sensing_can import SENSING_CAN_FORMAT
-from acq_clients.devices.tekscan_bridge import TEKSCAN_FORMAT
+from protocols.framing import KIND_DATA, KIND_ERROR, KIND_REPLY, FrameDecoder, Packet, SeqUnwrapper, crc16, format_fields, parse_fields
+from protocols.serving import CommandReader
+from protocols.sensing_can import SENSING_CAN_FORMAT
+from protocols.tekscan import TEKSCAN_FORMAT
 
 FORMATS = {"tekscan": TEKSCAN_FORMAT, "sensing_can": SENSING_CAN_FORMAT}
 

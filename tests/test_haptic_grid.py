@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.errors import ModelError
+from acq_common.errors import ModelError
 from models.haptic_grid import H_FLOOR, HapticGrid, extrapolate, map_index
 from models.stats import entropy_bits
 

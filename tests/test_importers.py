@@ -16,9 +16,9 @@ from hypothesis import strategies as st
 import formats
 import importers
 from formats.catalog import DEVICES, stream
-from formats.errors import CorruptRecordingError, FormatError, HandleError, TruncatedRecordingError, UnknownFormatError
+from acq_common.errors import CorruptRecordingError, FormatError, HandleError, TruncatedRecordingError, UnknownFormatError
 from formats.frames import FrameBlock
-from formats.synth import SyntheticDevice, synth_blocks, synth_header, write_synthetic
+from synthetic.recordings import SyntheticDevice, synth_blocks, synth_header, write_synthetic
 from importers.summary import StreamSummary
 
 START_NS = 1_700_000_000_000_000_000

@@ -19,12 +19,14 @@ from hypothesis.extra import numpy as hnp
 
 from formats import open_reader
 from formats.catalog import DEVICES, STREAMS, device_streams
-from formats.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
+from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
 from formats.frames import FrameBlock
-from formats.mcap_io import META_CLOCK, META_FOOTER, META_HEADER, McapReader, McapWriter, validate
+from formats.mcap.writer import META_CLOCK, META_FOOTER, META_HEADER, McapWriter
+from formats.mcap.reader import McapReader
+from formats.mcap.validate import validate
 from formats.meta import ClockRecord, Header
-from formats.ros2_layouts import LAYOUTS
-from replay.signals import SignalSource, sample_times
+from formats.mcap.ros2_layouts import LAYOUTS
+from synthetic.signals import SignalSource, sample_times
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_765_000_000_000_000_000  # a Unix time in ns (Dec 2025)
@@ -621,9 +623,9 @@ WRITER_CHILD = textwrap.dedent(
     import sys, time
     import numpy as np
     from formats.frames import FrameBlock
-    from formats.mcap_io import McapWriter
+    from formats.mcap.io import McapWriter
     from formats.meta import Header
-    from replay.signals import SignalSource
+    from synthetic.signals import SignalSource
 
     path, run_s = sys.argv[1], float(sys.argv[2])
     name, rate, per = "tekscan/pressure", 500.0, 5
@@ -668,7 +670,7 @@ def test_writer_left_open_at_exit_still_writes_its_samples(tmp_path):
         """
         import sys
         from tests.test_mcap_format import synth, header_for
-        from formats.mcap_io import McapWriter
+        from formats.mcap.io import McapWriter
         w = McapWriter(sys.argv[1], header_for(["rubik/accel"]), flush_interval_s=60)
         w.write_block(synth("rubik/accel", 77))
         """

@@ -12,13 +12,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from formats.catalog import stream
-from models.demo import (
-    RECOMMENDED_RUN_S, GraspWorld, SoftnessWorld, WorldClock, counter_times, make_world, run_on_session,
-    scenario_sources,
-)
-from models.grasp import PRIMITIVES, discretise
-from models.regions import RegionTable
-from models.scenarios import PRIMITIVE_PATTERNS, Shifted, write_recording
+from synthetic.worlds import RECOMMENDED_RUN_S, GraspWorld, SoftnessWorld, WorldClock, make_world, scenario_sources
+from models.demo import counter_times, run_on_session
+from formats.regions import PRIMITIVES
+from models.grasp import discretise
+from formats.regions import RegionTable
+from synthetic.scenarios import PRIMITIVE_PATTERNS, Shifted, write_recording
 
 PNG = b"\x89PNG\r\n\x1a\n"
 WORLD_T0 = 1_800_000_000.0  # a wall-clock instant (s) for sessions written from files
@@ -208,7 +207,7 @@ def test_softness_on_too_little_data_says_what_is_missing(tmp_path):
 
 
 def test_the_default_path_on_written_runs(tmp_path):
-    from replay.signals import SignalSource
+    from synthetic.signals import SignalSource
 
     for k in (1, 2):
         os.makedirs(tmp_path / f"run-{k:03d}")

@@ -6,9 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from acq_server.cli import main
-from models.grasp import PRIMITIVES, GraspModel
-from models.scenarios import REFERENCE_MATERIALS, GraspScenario, SoftnessScenario, record_grasp, record_softness_run, task_segments
+from acq_console.main import main
+from formats.regions import PRIMITIVES
+from models.grasp import GraspModel
+from synthetic.scenarios import REFERENCE_MATERIALS, GraspScenario, SoftnessScenario, record_grasp, record_softness_run, task_segments
 from models.softness import SoftnessModel, read_presses
 
 START_NS = 1_767_225_600_000_000_000

@@ -51,8 +51,8 @@ CLIENTS = {
 STATUS_READER = """
 import json, sys
 import zenoh
-from acq_server import protocol as P
-from acq_server.zenoh_config import ZenohSettings
+from acq_common import protocol as P
+from acq_common.zenoh_config import ZenohSettings
 
 settings = ZenohSettings(connect=[sys.argv[1]])
 with zenoh.open(settings.client_config(wait=False)) as z:
@@ -126,7 +126,7 @@ class NetLab:
 
     def operator(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         """A ``handle`` operator command run on the coordinator host."""
-        return self.net.run("coord", [sys.executable, "-m", "acq_server.cli", *args, "--connect", self.endpoint],
+        return self.net.run("coord", [sys.executable, "-m", "acq_console.main", *args, "--connect", self.endpoint],
                             capture_output=True, text=True, cwd=REPO, timeout=timeout)
 
     def status(self) -> dict:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from acq_server import protocol as P
+from acq_common import protocol as P
 from tests.support.zenoh_router import router_endpoint, zclient, zrouter  # noqa: F401  (fixtures)
 
 
@@ -186,7 +186,7 @@ def test_no_reply_is_a_clear_error(zclient):
 
 # -- configuration ----------------------------------------------------------------------
 def test_zenoh_table_paths_relative_to_the_file(tmp_path):
-    from acq_server.zenoh_config import ZenohSettings
+    from acq_common.zenoh_config import ZenohSettings
 
     s = ZenohSettings.from_table(
         {"connect": "tls/lab:7447", "prefix": "lab2", "tls": {"root_ca": "certs/ca.pem"},
@@ -203,14 +203,16 @@ def test_zenoh_table_paths_relative_to_the_file(tmp_path):
     ],
 )
 def test_bad_zenoh_tables(table, match):
-    from acq_server.zenoh_config import ConfigError, ZenohSettings
+    from acq_common.errors import ConfigError
+    from acq_common.zenoh_config import ZenohSettings
 
     with pytest.raises(ConfigError, match=match):
         ZenohSettings.from_table(table)
 
 
 def test_bad_security_settings_are_clear(tmp_path):
-    from acq_server.zenoh_config import ConfigError, ZenohSettings
+    from acq_common.errors import ConfigError
+    from acq_common.zenoh_config import ZenohSettings
 
     with pytest.raises(ConfigError, match="needs both a user and a password"):
         ZenohSettings(user="glove").client_config()
@@ -221,7 +223,8 @@ def test_bad_security_settings_are_clear(tmp_path):
 
 
 def test_bad_toml_file(tmp_path):
-    from acq_server.zenoh_config import ConfigError, load_toml
+    from acq_common.errors import ConfigError
+    from acq_common.zenoh_config import load_toml
 
     (tmp_path / "lab.toml").write_text("[zenoh\nlisten = 1")
     with pytest.raises(ConfigError, match="is not valid TOML"):
@@ -232,7 +235,7 @@ def test_bad_toml_file(tmp_path):
 
 def test_at_delays():
     from acq_server.commands import parse_at
-    from acq_server.zenoh_config import ConfigError
+    from acq_common.errors import ConfigError
 
     assert parse_at("+0.5s") == 0.5 and parse_at("2") == 2.0 and parse_at("+500ms") == 0.5
     for bad in ("soon", "-1s", "+1h", ""):

@@ -5,8 +5,9 @@ import pytest
 
 from formats.meta import Header
 from formats.recording import Recording, StreamData
-from replay.recorded import RecordedSource, ReplayError
-from replay.signals import SignalSource
+from replay.recorded import RecordedSource
+from acq_common.errors import ReplayError
+from synthetic.signals import SignalSource
 
 
 def _cube(n=50, seed=3):

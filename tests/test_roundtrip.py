@@ -2,7 +2,7 @@
 
 XML -> MCAP -> XML -> import must give back exactly the samples that were
 written (every device, and hypothesis-generated frames); every synthetic XML
-validates with the real ``xmllint --schema formats/recording.xsd``; every
+validates with the real ``xmllint --schema formats/xml/recording.xsd``; every
 synthetic MCAP opens in the ``mcap`` package's own reader with all messages
 and a valid summary.
 """
@@ -25,10 +25,10 @@ import importers
 from formats.catalog import DEVICES, STREAMS, stream
 from formats.frames import FrameBlock
 from formats.meta import ClockRecord, Header
-from formats.synth import SyntheticDevice, synth_header, write_synthetic
+from synthetic.recordings import SyntheticDevice, synth_header, write_synthetic
 from importers.convert import convert
 
-XSD = Path(__file__).resolve().parent.parent / "formats" / "recording.xsd"
+XSD = Path(__file__).resolve().parent.parent / "formats" / "xml" / "recording.xsd"
 START_NS = 1_700_000_000_123_456_789
 
 

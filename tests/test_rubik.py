@@ -16,18 +16,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from acq_clients.devices import DeviceState, driver_class
-from acq_clients.devices.errors import DeviceOpenError
-from acq_clients.devices.rubik import (
-    DBC_PATH,
-    CubeAssembler,
-    CubeLayout,
-    CubeLayoutError,
-    RubikCube,
-    UnsafeInterfaceError,
-    load_layout,
-)
+from acq_common.errors import DeviceOpenError
+from protocols.rubik import DBC_PATH, CubeAssembler, CubeLayout, load_layout
+from acq_common.errors import CubeLayoutError, UnsafeInterfaceError
+from acq_clients.devices.rubik import RubikCube
 from formats.catalog import RUBIK_FACES
-from replay.signals import SignalSource
+from synthetic.signals import SignalSource
 from replay.sim_rubik import RubikSimulator
 from replay.simulators import open_simulator
 

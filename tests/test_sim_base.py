@@ -5,8 +5,8 @@ import time
 import pytest
 import serial
 
-from replay.pty import PtyLink
-from replay.sim_base import SerialLink, SerialSimulator
+from protocols.pty import PtyLink
+from protocols.serving import SerialLink, SerialSimulator
 
 
 class Counter(SerialSimulator):

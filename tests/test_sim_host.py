@@ -12,8 +12,9 @@ from acq_clients.devices.cyberglove import CyberGlove
 from formats.meta import Header
 from formats.recording import Recording, StreamData
 from replay.recorded import RecordedSource
-from replay.sim_host import SimHostError, SimProcess
-from replay.signals import SignalSource
+from acq_common.errors import SimHostError
+from replay.sim_host import SimProcess
+from synthetic.signals import SignalSource
 from tests.support.devices import read_until
 
 

@@ -15,7 +15,7 @@ import pytest
 
 from acq_clients.devices.cyberglove import CyberGlove
 from acq_clients.devices.polhemus import Liberty
-from acq_server.cli import main
+from acq_console.main import main
 from replay.cli import client_command
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -26,7 +26,7 @@ class SimProcess:
 
     def __init__(self, *args: str) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "acq_server.cli", "simulate", *args],
+            [sys.executable, "-m", "acq_console.main", "simulate", *args],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         self.lines: list[str] = []

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from models.align_streams import overlap, resample
-from models.errors import (
+from acq_common.errors import (
     AlignmentError,
     FitError,
     ModelError,
@@ -15,7 +15,7 @@ from models.errors import (
     NotEnoughDataError,
     SingularCovarianceError,
 )
-from models.regions import FingertipPad
+from formats.regions import FingertipPad
 from models.softness import (
     ContactSeries,
     PressFit,
@@ -266,7 +266,7 @@ def test_presses_table_round_trip_and_garbage(tmp_path):
 
 # --- the simulated scenario is physically consistent ------------------------------------------
 def test_scenario_pad_and_tracker_agree():
-    from models.scenarios import REFERENCE_MATERIALS, SoftnessScenario
+    from synthetic.scenarios import REFERENCE_MATERIALS, SoftnessScenario
 
     scenario = SoftnessScenario.calibration(REFERENCE_MATERIALS[1], 3, seed=2, tracker_noise_cm=0.0, element_noise=0.0)
     t = np.arange(0, scenario.duration_s, 0.01)

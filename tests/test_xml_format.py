@@ -20,11 +20,11 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from formats import catalog, detect_format, open_reader
-from formats.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
+from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Header
-from formats.xml_io import BLOCK_SAMPLES, XmlReader, XmlWriter, schema_path, validate
-from replay.signals import SignalSource, sample_times
+from formats.xml.io import BLOCK_SAMPLES, XmlReader, XmlWriter, schema_path, validate
+from synthetic.signals import SignalSource, sample_times
 
 T0 = 1_765_664_808_000_000_000
 XMLLINT = shutil.which("xmllint")
@@ -202,7 +202,7 @@ def test_header_metadata_round_trip(tmp_path, info, text, ids):
 
 def test_blocks_group_interleaved_streams(tmp_path, monkeypatch):
     assert BLOCK_SAMPLES == 4096
-    monkeypatch.setattr("formats.xml_io.BLOCK_SAMPLES", 100)  # the same logic on a smaller file
+    monkeypatch.setattr("formats.xml.io.BLOCK_SAMPLES", 100)  # the same logic on a smaller file
     blocks = synth_blocks("polhemus", 250, chunk=1)  # pose and counters alternate line by line
     path = tmp_path / "p.xml"
     write_file(path, "polhemus", blocks)
@@ -249,7 +249,7 @@ def test_full_disk_is_a_clear_error():
 
 MEASURE_RSS = textwrap.dedent("""
     import resource, sys
-    from formats.xml_io import XmlReader
+    from formats.xml.io import XmlReader
     reader = XmlReader(sys.argv[1])
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     frames = sum(len(b) for b in reader.blocks())
@@ -306,7 +306,7 @@ def test_free_form_layout_is_read(tmp_path):
 
 def test_block_decoder_checks_every_line_of_equal_length():
     """Lines of one length are decoded together; a line whose fields sit elsewhere must not be misread."""
-    from formats import xml_block
+    from formats.xml import block as xml_block
 
     spec = catalog.stream("cyberglove/joints")
     vals = np.arange(1, 23, dtype=np.uint8)
@@ -635,7 +635,7 @@ WRITER = textwrap.dedent("""
     import numpy as np
     from formats.frames import FrameBlock
     from formats.meta import Header
-    from formats.xml_io import XmlWriter
+    from formats.xml.io import XmlWriter
 
     from formats.catalog import stream
 
@@ -700,16 +700,16 @@ def test_a_full_disk_leaves_whole_lines_and_room_for_the_footer(tmp_path):
     import resource
 
     from formats import Header
-    from formats.errors import FormatError
-    from formats.xml_io import XmlReader, XmlWriter
+    from acq_common.errors import FormatError
+    from formats.xml.io import XmlReader, XmlWriter
 
     path = tmp_path / "full.xml"
     header = Header(device="tekscan", streams=["tekscan/pressure"])
     script = f"""
 import resource, signal, numpy as np
 from formats import Header, FrameBlock
-from formats.errors import FormatError
-from formats.xml_io import XmlWriter
+from acq_common.errors import FormatError
+from formats.xml.io import XmlWriter
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 w = XmlWriter({str(path)!r}, Header(device="tekscan", streams=["tekscan/pressure"]))
 w.flush()

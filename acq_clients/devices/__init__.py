@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import importlib
 
-from .base import Device, DeviceState, DeviceStats
-from .errors import (
+from acq_common.errors import (
     DeviceDisconnected,
     DeviceError,
     DeviceOpenError,
@@ -14,6 +13,8 @@ from .errors import (
     DeviceTimeout,
     UnknownDeviceError,
 )
+
+from .base import Device, DeviceState, DeviceStats
 
 # catalog device name -> (module, class)
 DRIVERS: dict[str, tuple[str, str]] = {

@@ -19,11 +19,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from acq_common.errors import DeviceDisconnected, DeviceError, DeviceOpenError
 from formats.catalog import DEFAULT_STREAMS, check_device
 from formats.frames import Frame
-
-from .errors import DeviceDisconnected, DeviceError, DeviceOpenError
-
 
 ARRIVAL_WINDOW = 200  # records over which the mean arrival interval is averaged
 FASTER = 0.8  # records arriving this much faster than configured are spread at their own pace

@@ -5,11 +5,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from .errors import DeviceError
-
-
-class DeviceOptionError(DeviceError):
-    """An ``--option`` that is not ``KEY=VALUE``."""
+from acq_common.errors import DeviceOptionError
 
 
 def parse_options(items: list[str]) -> dict[str, Any]:

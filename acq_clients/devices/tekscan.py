@@ -13,12 +13,13 @@ from typing import Any
 
 import numpy as np
 
+from acq_common.errors import DeviceOpenError
 from formats.catalog import TEKSCAN_PRESSURE
 from formats.frames import Frame
+from protocols.framing import Packet, parse_fields
+from protocols.tekscan import MIN_PERIOD_US, TEKSCAN_FORMAT
 
-from .errors import DeviceOpenError
-from .framing import FramedSerialDevice, Packet, parse_fields
-from .tekscan_bridge import MIN_PERIOD_US, TEKSCAN_FORMAT
+from .framed import FramedSerialDevice
 
 STREAM = TEKSCAN_PRESSURE.name
 WIDTH = TEKSCAN_PRESSURE.width

@@ -1,0 +1,238 @@
+"""Zenoh session configuration for the coordinator (router), clients and operator tools.
+
+One :class:`ZenohSettings` holds what a lab sets: endpoints, key prefix, TLS
+files and user/password. It comes from the ``[zenoh]`` table of ``lab.toml``
+or ``client.toml`` and from command-line options (options win)::
+
+    [zenoh]
+    listen = ["tls/0.0.0.0:7447"]       # coordinator
+    connect = ["tls/lab-server:7447"]   # clients and operator tools
+    prefix = "handle"
+    [zenoh.tls]
+    certificate = "certs/server.pem"    # router: its certificate chain (clients: theirs, for mTLS)
+    private_key = "certs/server.key"    # router: its key (clients: theirs, for mTLS)
+    root_ca = "certs/ca.pem"            # clients: the CA that signed the router
+    [zenoh.auth]
+    user = "lab"                        # clients
+    password = "secret"
+    dictionary_file = "users.txt"       # router: lines of user:password
+
+Relative paths are taken relative to the TOML file. Multicast scouting is
+always off: labs give explicit endpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any
+
+from acq_common.errors import ConfigError
+
+from .protocol import DEFAULT_CONNECT, DEFAULT_LISTEN, DEFAULT_PREFIX
+
+
+@dataclass
+class ZenohSettings:
+    """Endpoints, prefix and security settings of one Zenoh session."""
+
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    prefix: str = DEFAULT_PREFIX
+    tls_certificate: str | None = None
+    tls_private_key: str | None = None
+    tls_root_ca: str | None = None
+    tls_mtls: bool = False
+    user: str | None = None
+    password: str | None = None
+    dictionary_file: str | None = None
+    lease_ms: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)  # raw zenoh config keys -> values
+
+    # -- building zenoh configs ----------------------------------------------
+    def router_config(self):
+        """A router-mode config listening on ``listen`` (default tcp/0.0.0.0:7447)."""
+        conf = self._base("router")
+        _put(conf, "listen/endpoints", self.listen or [DEFAULT_LISTEN])
+        _put(conf, "connect/endpoints", self.connect)
+        return conf
+
+    def client_config(self, *, wait: bool = True):
+        """A client-mode config; with ``wait`` it retries until the router is up."""
+        conf = self._base("client")
+        _put(conf, "connect/endpoints", self.connect or [DEFAULT_CONNECT])
+        _put(conf, "listen/endpoints", [])
+        # The retry policy also governs reconnecting after a lost link: cap it at 1 s so a
+        # client is back within about a second of the network returning.
+        _put(conf, "connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
+        if wait:
+            _put(conf, "connect/timeout_ms", -1)
+        return conf
+
+    def _base(self, mode: str):
+        import zenoh
+
+        conf = zenoh.Config()
+        _put(conf, "mode", mode)
+        _put(conf, "scouting/multicast/enabled", False)
+        _put(conf, "scouting/gossip/enabled", mode != "client")
+        # Shared memory only ever joins processes on one machine, and every process would keep
+        # a 16 MB pool for it; worse, a process keeps the pools of local peers mapped after they
+        # have gone (the lab process of a replay grew by ~90 MB a replay). `extra` can turn it on.
+        _put(conf, "transport/shared_memory/enabled", False)
+        if self.tls_certificate or self.tls_private_key:
+            side = "listen" if mode == "router" else "connect"  # a client's own certificate is for mTLS
+            _put(conf, f"transport/link/tls/{side}_certificate", _existing(self.tls_certificate, "TLS certificate"))
+            _put(conf, f"transport/link/tls/{side}_private_key", _existing(self.tls_private_key, "TLS private key"))
+        if self.tls_root_ca:
+            _put(conf, "transport/link/tls/root_ca_certificate", _existing(self.tls_root_ca, "TLS root CA"))
+        if self.tls_mtls:
+            _put(conf, "transport/link/tls/enable_mtls", True)
+        if self.user or self.password:
+            if not (self.user and self.password):
+                raise ConfigError("user/password authentication needs both a user and a password")
+            _put(conf, "transport/auth/usrpwd/user", self.user)
+            _put(conf, "transport/auth/usrpwd/password", self.password)
+        if self.dictionary_file:
+            _put(conf, "transport/auth/usrpwd/dictionary_file", _existing(self.dictionary_file, "user dictionary"))
+        if self.lease_ms:
+            _put(conf, "transport/link/tx/lease", int(self.lease_ms))
+        for key, value in self.extra.items():
+            _put(conf, key, value)
+        return conf
+
+    # -- sources -------------------------------------------------------------
+    @classmethod
+    def from_table(cls, table: dict[str, Any], base_dir: str = ".") -> "ZenohSettings":
+        """Settings from a ``[zenoh]`` TOML table (paths relative to ``base_dir``)."""
+        tls = table.get("tls", {})
+        auth = table.get("auth", {})
+        known = {"listen", "connect", "prefix", "tls", "auth", "lease_ms", "extra"}
+        unknown = set(table) - known
+        if unknown:
+            raise ConfigError(f"unknown keys in [zenoh]: {', '.join(sorted(unknown))}")
+
+        def path(v):
+            return None if v is None else os.path.normpath(os.path.join(base_dir, os.path.expanduser(str(v))))
+
+        return cls(
+            listen=_str_list(table.get("listen", []), "zenoh.listen"),
+            connect=_str_list(table.get("connect", []), "zenoh.connect"),
+            prefix=str(table.get("prefix", DEFAULT_PREFIX)),
+            tls_certificate=path(tls.get("certificate")),
+            tls_private_key=path(tls.get("private_key")),
+            tls_root_ca=path(tls.get("root_ca")),
+            tls_mtls=bool(tls.get("mtls", False)),
+            user=auth.get("user"),
+            password=auth.get("password"),
+            dictionary_file=path(auth.get("dictionary_file")),
+            lease_ms=table.get("lease_ms"),
+            extra=dict(table.get("extra", {})),
+        )
+
+    def apply_args(self, args: argparse.Namespace) -> "ZenohSettings":
+        """Override with command-line options that were given."""
+        for opt, attr in (
+            ("listen", "listen"), ("connect", "connect"),
+        ):
+            value = getattr(args, opt, None)
+            if value:
+                setattr(self, attr, list(value))
+        for opt, attr in (
+            ("prefix", "prefix"), ("tls_cert", "tls_certificate"), ("tls_key", "tls_private_key"),
+            ("tls_ca", "tls_root_ca"), ("user", "user"), ("dictionary", "dictionary_file"),
+        ):
+            value = getattr(args, opt, None)
+            if value is not None:
+                setattr(self, attr, value)
+        if getattr(args, "mtls", None):
+            self.tls_mtls = True
+        pw_file = getattr(args, "password_file", None)
+        if pw_file:
+            try:
+                with open(pw_file, encoding="utf-8") as f:
+                    self.password = f.read().strip()
+            except OSError as exc:
+                raise ConfigError(f"cannot read password file {pw_file}: {exc.strerror}") from exc
+        elif os.environ.get("HANDLE_PASSWORD") and self.user:
+            self.password = os.environ["HANDLE_PASSWORD"]
+        return self
+
+
+def load_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a TOML configuration file with a clear error."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {os.fspath(path)}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config {os.fspath(path)} is not valid TOML: {exc}") from exc
+
+
+def settings_from(args: argparse.Namespace, config: dict[str, Any] | None = None, base_dir: str = ".") -> ZenohSettings:
+    """Settings from a loaded config's ``[zenoh]`` table overridden by CLI options."""
+    table = (config or {}).get("zenoh", {})
+    return ZenohSettings.from_table(table, base_dir).apply_args(args)
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, *, server: bool = False) -> None:
+    """The endpoint, TLS and authentication options shared by every networked command."""
+    g = parser.add_argument_group("network")
+    if server:
+        g.add_argument("--listen", action="append", metavar="ENDPOINT",
+                       help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_LISTEN})")
+    else:
+        g.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help=f"coordinator endpoint (repeatable; default {DEFAULT_CONNECT})")
+    g.add_argument("--prefix", help=f"key prefix (default {DEFAULT_PREFIX})")
+    if server:
+        g.add_argument("--tls-cert", metavar="PEM", help="TLS certificate chain of the coordinator")
+        g.add_argument("--tls-key", metavar="PEM", help="TLS private key of the coordinator")
+        g.add_argument("--dictionary", metavar="FILE", help="user:password lines accepted by the coordinator")
+        g.add_argument("--tls-ca", metavar="PEM", help="CA that signed the clients' certificates (with --mtls)")
+    else:
+        g.add_argument("--tls-ca", metavar="PEM", help="CA certificate that signed the coordinator's TLS certificate")
+        g.add_argument("--tls-cert", metavar="PEM", help="this side's TLS certificate (with --mtls)")
+        g.add_argument("--tls-key", metavar="PEM", help="this side's TLS private key (with --mtls)")
+    g.add_argument("--mtls", action="store_true", default=None, help="mutual TLS: both sides show a certificate")
+    g.add_argument("--user", help="user name for user/password authentication")
+    g.add_argument("--password-file", metavar="FILE",
+                   help="file holding the password (or set HANDLE_PASSWORD)")
+
+
+def open_session(conf, what: str):
+    """``zenoh.open`` with a clear error message."""
+    import zenoh
+
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ConfigError(
+            f"{what}: cannot open the Zenoh session: {exc} (check the endpoint, TLS files and credentials; "
+            "RUST_LOG=zenoh=debug shows why)"
+        ) from exc
+
+
+def _put(conf, key: str, value: Any) -> None:
+    try:
+        conf.insert_json5(key, json.dumps(value))
+    except Exception as exc:  # zenoh raises its own error type with the reason
+        raise ConfigError(f"zenoh config {key} = {value!r}: {exc}") from exc
+
+
+def _existing(path: str | None, what: str) -> str:
+    if not path or not os.path.isfile(path):
+        raise ConfigError(f"{what} file {path!r} does not exist")
+    return path
+
+
+def _str_list(value: Any, what: str) -> list[str]:
+    if isinstance(value, str):
+        return [value]
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"{what} must be a list of endpoint strings")
+    return list(value)

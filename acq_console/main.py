@@ -1,0 +1,81 @@
+"""The ``handle`` console script.
+
+Subcommands live beside the code they drive: each package has a ``cli``
+module with ``register(subparsers)``. This module only collects them, so the
+table below is the one place that lists where commands come from. Handlers
+import heavy dependencies inside themselves, keeping ``handle --help`` fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import signal
+import sys
+import threading
+
+from acq_common.errors import HandleError
+
+COMMAND_MODULES: tuple[str, ...] = (
+    "importers.cli",
+    "synthetic.cli",
+    "replay.cli",
+    "replay.demo",
+    "replay.session_replay",
+    "acq_clients.cli",
+    "acq_server.commands",
+    "models.cli",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="handle",
+        description="Record hand-manipulation experiments from many devices, and turn the recordings into models.",
+        epilog="Start with 'handle demo' (everything local, simulated devices). 'handle COMMAND --help' explains each command.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    # SIGTERM (a kill, a closing terminal session, a service manager) stops a command as
+    # Ctrl-C does: it cleans up, its child processes included, and keeps what was recorded.
+    # Commands that run until stopped (handle client, simulate) install their own handler.
+    previous = signal.signal(signal.SIGTERM, _interrupt) if _main_thread() else None
+    try:
+        return int(args.func(args) or 0)
+    except HandleError as exc:
+        print(f"handle {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"handle {args.command}: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

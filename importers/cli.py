@@ -1,0 +1,148 @@
+"""``handle convert | inspect | validate``: the recording-file commands.
+
+Exit codes: 0 ok, 1 error (bad or damaged file, failed validation), 2 usage.
+Heavy imports happen inside the handlers so ``handle --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from acq_common.cli import ExamplesFormatter, progress_flag
+
+TARGETS = ("xml", "mcap", "csv", "parquet")
+STRICT_HINT = "(--no-strict imports what is intact and reports what was lost)"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the formats commands to the ``handle`` dispatcher."""
+    _add_convert(subparsers)
+    _add_inspect(subparsers)
+    _add_validate(subparsers)
+
+
+def _strict_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-strict", dest="strict", action="store_false",
+                   help="skip damaged or cut-off parts instead of stopping at the first one; "
+                        "what was lost is reported")
+
+
+# -- convert --------------------------------------------------------------------
+def _add_convert(sub) -> None:
+    p = sub.add_parser(
+        "convert", help="convert a recording: XML <-> MCAP, or to CSV / Parquet tables",
+        description="Convert a recording between XML and MCAP, or export it to tables. The input format is "
+                    "recognised by content; the output format by --to or the output suffix (.xml, .mcap, "
+                    ".csv, .parquet). CSV and Parquet outputs are folders with one table per stream "
+                    "(columns t_ns, seq and the stream's channels) plus meta.json (header, clock records, "
+                    "footer). The file is streamed block by block, so its size does not matter.",
+        epilog="examples:\n  handle convert run-001/glove.xml glove.mcap\n"
+               "  handle convert glove.mcap tables/ --to csv\n"
+               "  handle convert cut.xml fixed.mcap --no-strict",
+        formatter_class=ExamplesFormatter)
+    p.add_argument("input", metavar="IN", help="recording to read (.xml or .mcap, detected by content)")
+    p.add_argument("output", metavar="OUT", help="file or folder to write")
+    p.add_argument("--to", choices=TARGETS, help="output format (default: from the suffix of OUT)")
+    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    _strict_flag(p)
+    progress_flag(p)
+    p.set_defaults(func=_cmd_convert, parser=p)
+
+
+def target_format(output: str, to: str | None) -> str:
+    """Output format from ``--to`` or the suffix of ``output``; ``None`` if it cannot tell."""
+    if to:
+        return to
+    suffix = os.path.splitext(os.path.normpath(output))[1].lower().lstrip(".")
+    return suffix if suffix in TARGETS else ""
+
+
+def _cmd_convert(args) -> int:
+    from importers.convert import convert
+
+    fmt = target_format(args.output, args.to)
+    if not fmt:
+        args.parser.error(f"cannot tell the output format from {args.output!r}: use --to {{{','.join(TARGETS)}}} "
+                          "or a .xml/.mcap/.csv/.parquet suffix")
+    result = _run_strict(args, lambda: convert(args.input, args.output, fmt, strict=args.strict,
+                                               force=args.force, progress=args.progress))
+    if result is None:
+        return 1
+    _report_problems(args.input, result.problems)
+    print(f"{args.input} -> {args.output} ({fmt}): {result.samples} samples in {len(result.counts)} stream(s)")
+    return 0
+
+
+# -- inspect --------------------------------------------------------------------
+def _add_inspect(sub) -> None:
+    p = sub.add_parser(
+        "inspect", formatter_class=ExamplesFormatter, help="summarise a recording: streams, counts, rates, drops, clock records, problems",
+        description="Read a recording (XML or MCAP, by content) and print its device and ids, every stream's "
+                    "sample count, time span, effective rate and sequence gaps (drops), the driver's "
+                    "drop and parse-error counts, the clock records, how the file was closed, and any damage.")
+    p.add_argument("file", metavar="FILE", help="recording to inspect")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    _strict_flag(p)
+    progress_flag(p)
+    p.set_defaults(func=_cmd_inspect, parser=p)
+
+
+def _cmd_inspect(args) -> int:
+    import json
+
+    from importers.summary import format_report, inspect_file
+
+    report = _run_strict(args, lambda: inspect_file(args.file, strict=args.strict, progress=args.progress))
+    if report is None:
+        return 1
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    return 0
+
+
+# -- validate -------------------------------------------------------------------
+def _add_validate(sub) -> None:
+    p = sub.add_parser(
+        "validate", formatter_class=ExamplesFormatter, help="check a recording file's structure (XSD for XML, CRCs and structure for MCAP)",
+        description="Check a recording without importing it: XML against formats/xml/recording.xsd, MCAP "
+                    "records, CRCs, indexes and summary. Prints 'valid' and exits 0, or lists every "
+                    "problem and exits 1.")
+    p.add_argument("file", metavar="FILE", help="recording to check (.xml or .mcap, detected by content)")
+    p.set_defaults(func=_cmd_validate, parser=p)
+
+
+def _cmd_validate(args) -> int:
+    from formats import detect_format, validate
+
+    fmt = detect_format(args.file)
+    problems = validate(args.file)
+    if not problems:
+        print(f"{args.file}: valid {fmt} recording")
+        return 0
+    for line in problems:
+        print(line if line.startswith(args.file) else f"{args.file}: {line}", file=sys.stderr)
+    print(f"{args.file}: NOT valid ({len(problems)} problem{'s' if len(problems) != 1 else ''})", file=sys.stderr)
+    return 1
+
+
+# -- shared ---------------------------------------------------------------------
+def _run_strict(args, action):
+    """Run ``action``; on damage print the reader's message unchanged, then (strict mode)
+    the --no-strict hint, and return ``None``."""
+    from acq_common.errors import CorruptRecordingError
+
+    try:
+        return action()
+    except CorruptRecordingError as exc:
+        print(f"handle {args.command}: error: {exc}", file=sys.stderr)
+        if args.strict:
+            print(f"handle {args.command}: {STRICT_HINT}", file=sys.stderr)
+        return None
+
+
+def _report_problems(path: str, problems: list[str]) -> None:
+    for line in problems:
+        print(f"{path}: warning: {line}", file=sys.stderr)
+    if problems:
+        print(f"{path}: {len(problems)} damaged part(s) skipped", file=sys.stderr)

@@ -1,0 +1,323 @@
+"""What every serial-device simulator shares: a link (pseudo-terminal or a pyserial
+URL), a command reader, and a streaming clock that sends records at the
+configured rate on an absolute schedule (no drift from per-tick overhead).
+
+A simulator subclass implements ``on_bytes`` (answer commands) and
+``next_record`` (one streamed record); the base runs both in one thread.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+
+from protocols.framing import MAX_LINE, FrameFormat, split_command
+
+from .pty import PtyLink
+
+WRITE_PATIENCE_S = 0.5  # how long a write waits for a slow reader before giving up
+# Records due within one USB full-speed frame of each other are written together, as a USB
+# serial adapter hands the host what arrived during a frame: real drivers never see records
+# closer than that one by one. It matters only above ~1 kHz (replays at --speed > 1), and
+# saves a write and a read wake-up per record there.
+USB_FRAME_S = 0.001
+
+
+class SerialLink:
+    """A simulator's end of a link: a pty master, or a pyserial port by URL."""
+
+    def __init__(self, *, pty: PtyLink | None = None, url: str | None = None, baudrate: int = 115200) -> None:
+        if (pty is None) == (url is None):
+            raise ValueError("give exactly one of pty or url")
+        self.pty = pty
+        self._port = None
+        if pty is not None:
+            os.set_blocking(pty.master_fd, False)  # nobody reading must not stall the device
+        if url is not None:
+            import serial
+
+            self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=0)
+
+    @classmethod
+    def open(cls, url: str | None = None, *, baudrate: int = 115200) -> "SerialLink":
+        """A link on a new pseudo-terminal, or on the pyserial ``url``."""
+        return cls(pty=PtyLink()) if url is None else cls(url=url, baudrate=baudrate)
+
+    @property
+    def where(self) -> str:
+        """What a driver connects to."""
+        return self.pty.slave_path if self.pty else self._port.portstr
+
+    def wait_readable(self, timeout: float) -> bool:
+        if self.pty:
+            r, _, _ = select.select([self.pty.master_fd], [], [], max(timeout, 0))
+            return bool(r)
+        deadline = time.monotonic() + max(timeout, 0)
+        while not self._port.in_waiting:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.001)
+        return True
+
+    def read(self) -> bytes:
+        if self.pty:
+            try:
+                return os.read(self.pty.master_fd, 4096)
+            except OSError:
+                return b""
+        return self._port.read(self._port.in_waiting or 1)
+
+    def write(self, data: bytes, patience_s: float = WRITE_PATIENCE_S) -> None:
+        """Write all of ``data``, waiting while the pty is full (a slow reader), as a real port would.
+
+        Gives up with BlockingIOError after ``patience_s`` without progress
+        (nobody reading), part of ``data`` maybe written, so the simulator
+        keeps answering commands.
+        """
+        if not self.pty:
+            self._port.write(data)
+            return
+        fd, view = self.pty.master_fd, memoryview(data)
+        while view:
+            try:
+                view = view[os.write(fd, view):]
+            except BlockingIOError:
+                if not select.select([], [fd], [], patience_s)[1]:
+                    raise
+
+    def close(self) -> None:
+        if self.pty:
+            self.pty.close()
+        if self._port is not None:
+            self._port.close()
+
+
+class SimulatorThread(ABC):
+    """A simulator running in a background thread: ``start()``, ``stop()``, or ``with sim:``.
+
+    Subclasses implement ``run`` (until ``self._stop`` is set) and ``_release``
+    (close the link or bus), and call ``_init_thread()`` from their constructor.
+    """
+
+    device: str = ""
+
+    def _init_thread(self) -> None:
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @abstractmethod
+    def run(self) -> None:
+        """Simulate until stopped."""
+
+    @abstractmethod
+    def _release(self) -> None:
+        """Close what the simulator talks on (after its thread ended)."""
+
+    def start(self):
+        """Run in a background thread until :meth:`stop`."""
+        self._thread = threading.Thread(target=self.run, name=f"sim-{self.device}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        self._release()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+class SerialSimulator(SimulatorThread):
+    """Base of the serial simulators (CyberGlove, Liberty, sensing can, Tekscan bridge).
+
+    ``rate_hz`` is the streaming rate. ``schedule`` (optional) gives the send
+    time of record ``k`` in seconds after streaming started, or ``None`` when
+    there is nothing more to send; the default is ``k / rate_hz``. Replay uses
+    it to reproduce recorded timing. ``next_record`` receives that scheduled
+    time. ``anchor`` (a ``time.monotonic()`` value), when set, is the instant
+    schedule times count from instead of the start of streaming: several
+    simulators given one anchor keep their recorded relative timing.
+    ``sent_ns`` (when ``keep_send_times``) records the wall-clock time
+    each record was written, for jitter benchmarks.
+    """
+
+    def __init__(
+        self,
+        link: SerialLink,
+        *,
+        rate_hz: float,
+        keep_send_times: bool = False,
+        schedule: Callable[[int], float | None] | None = None,
+    ) -> None:
+        self.link = link
+        self.rate_hz = float(rate_hz)
+        self.schedule = schedule or self._fixed_rate
+        self.streaming = False
+        self.records_sent = 0
+        self.keep_send_times = keep_send_times
+        self.sent_ns: list[int] = []
+        self._init_thread()
+        self.anchor: float | None = None
+        self._stream_t0 = 0.0
+        self._k = 0  # records sent since streaming started
+        self._t0 = time.monotonic()
+
+    default_rate_hz: float = 100.0
+    baudrate: int = 115200
+
+    @classmethod
+    def open(cls, *, rate_hz: float | None = None, source=None, url: str | None = None,
+             keep_send_times: bool = False, **options) -> "SerialSimulator":
+        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
+        link = SerialLink.open(url, baudrate=cls.baudrate)
+        try:
+            return cls(link, rate_hz=rate_hz or cls.default_rate_hz, source=source, keep_send_times=keep_send_times,
+                       **options)
+        except BaseException:
+            link.close()
+            raise
+
+    @property
+    def driver_config(self) -> dict:
+        """How the device's driver connects to this simulator."""
+        return {"port": self.link.where}
+
+    # -- for subclasses -----------------------------------------------------
+    @abstractmethod
+    def on_bytes(self, data: bytes) -> None:
+        """Handle bytes the driver sent (commands); reply with ``self.send``."""
+
+    @abstractmethod
+    def next_record(self, t_s: float) -> bytes:
+        """The next streamed record, for its scheduled time ``t_s`` (seconds since streaming started)."""
+
+    def send(self, data: bytes) -> None:
+        self.link.write(data)
+
+    def start_streaming(self) -> None:
+        self.streaming = True
+        # A schedule never counts from an instant already past: a restart replays from now, no burst.
+        self._stream_t0 = max(self.anchor, time.monotonic()) if self.anchor is not None else time.monotonic()
+        self._k = 0
+
+    def _fixed_rate(self, k: int) -> float:
+        return k / self.rate_hz
+
+    def stop_streaming(self) -> None:
+        self.streaming = False
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self._t0
+
+    # -- running ------------------------------------------------------------
+    def _release(self) -> None:
+        self.link.close()
+
+    def run(self) -> None:
+        """Serve commands and stream records until stopped."""
+        while not self._stop.is_set():
+            due = self._due() if self.streaming else None
+            wait = 0.05 if due is None else due - time.monotonic()
+            if self.link.wait_readable(max(0.0, min(wait, 0.05))):
+                data = self.link.read()
+                if data:
+                    self.on_bytes(data)
+                continue
+            if due is not None and time.monotonic() >= due:
+                self._emit(due - self._stream_t0)
+
+    def _due(self) -> float | None:
+        """Monotonic time at which the next record is due (None: schedule finished)."""
+        t_s = self.schedule(self._k)
+        if t_s is None:
+            self.streaming = False
+            return None
+        due = self._stream_t0 + t_s
+        if time.monotonic() - due > 1.0:  # fell far behind (process paused): skip ahead, don't burst
+            self._stream_t0 += time.monotonic() - due
+            due = self._stream_t0 + t_s
+        return due
+
+    def _emit(self, t_s: float) -> None:
+        """Send the record due at ``t_s``, and with it those due within one USB frame from now."""
+        records = [self.next_record(t_s)]
+        self._k += 1
+        horizon = time.monotonic() + USB_FRAME_S
+        while self.streaming and (due := self._due()) is not None and due <= horizon:
+            records.append(self.next_record(due - self._stream_t0))
+            self._k += 1
+        if self.keep_send_times:
+            self.sent_ns += [time.time_ns()] * len(records)
+        try:
+            self.send(records[0] if len(records) == 1 else b"".join(records))
+        except OSError:
+            return
+        self.records_sent += len(records)
+
+
+class CommandReader:
+    """Device side: split incoming bytes into command lines (LF or CR ends a line).
+
+    An over-long line comes out as ``None`` so the device can answer an error.
+    """
+
+    def __init__(self, max_line: int = MAX_LINE) -> None:
+        self.max_line = max_line
+        self._buf = bytearray()
+        self._overflow = False
+
+    def feed(self, data: bytes) -> list[str | None]:
+        out: list[str | None] = []
+        buf = self._buf
+        buf += data.replace(b"\r", b"\n")
+        while (i := buf.find(b"\n")) >= 0:
+            line, self._buf = bytes(buf[:i]), buf[i + 1 :]
+            buf = self._buf
+            if self._overflow or len(line) > self.max_line:
+                self._overflow = False
+                out.append(None)
+            elif line.strip():
+                out.append(line.decode("ascii", "replace").strip())
+        if len(buf) > self.max_line:
+            buf.clear()
+            self._overflow = True
+        return out
+
+
+class CommandServer:
+    """Device side of the commands: every line gets one ``R`` or ``E`` frame.
+
+    For a simulator or bridge with ``fmt``, ``send``, ``commands`` (the lines
+    received) and ``_reader`` (a :class:`CommandReader`). Verb ``X`` is
+    answered by a method ``_cmd_x(args) -> reply text``; a ``ValueError`` or
+    ``IndexError`` it raises is answered ``bad value: ...``.
+    """
+
+    fmt: FrameFormat
+
+    def on_bytes(self, data: bytes) -> None:
+        for line in self._reader.feed(data):
+            self.send(self.answer(line))
+
+    def answer(self, line: str | None) -> bytes:
+        """The reply frame to one command line (``None``: a line that was too long)."""
+        if line is None:
+            return self.fmt.encode_error("?", "line too long")
+        self.commands.append(line)
+        verb, args = split_command(line)
+        handler = getattr(self, "_cmd_" + verb.lower(), None) if verb.isalpha() else None
+        if handler is None:
+            return self.fmt.encode_error(verb, "unknown command")
+        try:
+            return self.fmt.encode_reply(verb, handler(args) or "")
+        except (ValueError, IndexError) as exc:
+            return self.fmt.encode_error(verb, f"bad value: {exc}")
