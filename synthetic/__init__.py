@@ -1,0 +1,1 @@
+"""Synthetic signals, synthetic recordings and simulated worlds, below the models and the replay."""
