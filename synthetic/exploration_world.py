@@ -190,7 +190,10 @@ def layout_from_dict(doc: dict, where: str = "layout") -> Layout:
     if not isinstance(doc, dict) or doc.get("kind") != LAYOUT_KIND:
         raise WorldError(f"{where}: not an exploration layout (kind must be {LAYOUT_KIND!r})")
     materials = tuple(_need(doc, "materials", list, where))
-    feature_table(materials)
+    try:
+        feature_table(materials)
+    except WorldError as exc:
+        raise WorldError(f"{where}: {exc}") from exc
     cell = float(_need(doc, "cell_cm", (int, float), where))
     size = _need(doc, "size_cm", list, where)
     if cell <= 0 or len(size) != 2 or min(size) <= 0:

@@ -33,6 +33,8 @@ def saliency(omega: np.ndarray, explored: np.ndarray, *, mode: str = "masked") -
     """S in [0, 1] per cell from the map ``omega`` (ny, nx) and the explored mask."""
     if mode not in MODES:
         raise ModelError(f"saliency mode must be one of {', '.join(MODES)}, not {mode!r}")
+    if np.shape(omega) != np.shape(explored) or np.ndim(omega) != 2:
+        raise ModelError(f"saliency needs a 2-D map and an explored mask of one shape, not {np.shape(omega)} and {np.shape(explored)}")
     w = _windows(np.asarray(omega, dtype=np.float64))
     if mode == "masked":
         m = _windows(np.asarray(explored, dtype=np.float64))
