@@ -9,6 +9,7 @@ Everything lives under one key prefix (default ``handle``)::
     <prefix>/clients/<id>/live/<dev>/<signal>   decimated live samples (JSON, may drop)
     <prefix>/coord/time               queryable: coordinator clock for 4-timestamp probes
     <prefix>/coord/cmd                queryable: operator commands (JSON)
+    <prefix>/explore/<what>           active exploration: next target, grid, attention map (JSON)
 
 Every message is a JSON object with ``"v": PROTOCOL_VERSION``. A request
 carries ``"op"``; a successful reply is ``{"v":.., "ok": true, ...}``, a
@@ -108,6 +109,14 @@ class Keys:
 
     def live_any(self, cid: str = "*") -> str:
         return f"{self.prefix}/clients/{cid}/live/**"
+
+    def live_stream(self, stream: str, cid: str = "*") -> str:
+        """One stream's live samples of client ``cid`` (``*``: of every client)."""
+        return f"{self.prefix}/clients/{cid if cid == '*' else check_name(cid, 'client id')}/live/{stream}"
+
+    def explore(self, what: str) -> str:
+        """Outputs of ``handle explore live``: ``target``, ``grid``, ``attention``."""
+        return f"{self.prefix}/explore/{check_name(what, 'exploration output')}"
 
     @property
     def time(self) -> str:
