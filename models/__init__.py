@@ -5,7 +5,9 @@
 - :mod:`models.softness` (contact features, press fits, per-material
   Gaussians) and :mod:`models.haptic_grid` (probabilistic haptic map);
 - :mod:`models.scenarios`: simulated experiments as signal sources;
-- ``handle grasp ...`` / ``handle softness ...`` in :mod:`models.cli`.
+- :mod:`models.exploration`: active haptic exploration with touch attention (docs/exploration.md);
+- ``handle grasp ...`` / ``handle softness ...`` in :mod:`models.cli`, ``handle explore ...`` in
+  :mod:`models.exploration.cli`.
 
 See docs/models.md.
 """
