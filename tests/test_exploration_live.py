@@ -134,3 +134,12 @@ def test_live_loop_over_zenoh_publishes_a_target_within_100_ms(router_endpoint, 
         sub.undeclare()
         tac.undeclare()
         pos.undeclare()
+
+
+def test_cli_live_refuses_a_material_the_model_does_not_know(tmp_path, capsys):
+    from acq_server.cli import main as handle
+
+    path = tmp_path / "softness.json"
+    model_for_soft().save(path)
+    assert handle(["explore", "live", "--model", str(path), "--material", "velvet", "--extent", "0", "10", "0", "10"]) == 1
+    assert "task material 'velvet' is not one of the softness model's (hard, soft)" in capsys.readouterr().err
