@@ -18,9 +18,8 @@ from formats.catalog import (
     SENSING_CAN_ACCEL,
     SENSING_CAN_TAXELS,
 )
-from protocols.cyberglove import MAX_RATE_HZ
 from protocols.framing import format_fields
-from protocols.sensing_can import MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
+from protocols.sensing_can import MAX_RATE_HZ, MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
 from protocols.serving import CommandReader, CommandServer, SerialLink, SerialSimulator
 from synthetic.signals import SignalSource
 
