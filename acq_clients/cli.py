@@ -47,7 +47,7 @@ def register(subparsers) -> None:
                    help="extra driver option (VALUE parsed as JSON when it can be)")
     p.add_argument("--ntp-server", help="NTP server whose view of this clock is recorded (HOST or HOST:PORT)")
     p.add_argument("--status-period", type=float, help="seconds between status publications (default 1)")
-    p.add_argument("--live-hz", type=float, help="decimated live data rate per stream (default 10, 0 = off)")
+    p.add_argument("--live-hz", type=float, help="decimated live data rate per stream (default 30, 0 = off)")
     p.add_argument("--probe-period", type=float, help="seconds between clock-offset probes (default 5)")
     p.add_argument("--simulate-clock-offset-ms", type=float, default=0.0,
                    help="testing aid: run this client on a clock shifted by this much")

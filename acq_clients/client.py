@@ -24,6 +24,7 @@ import json
 import logging
 import os
 import queue
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -53,7 +54,8 @@ class ClientOptions:
     ntp_server: str | None = None
     ntp_port: int = 123
     status_period_s: float = 1.0
-    live_hz: float = 10.0
+    # 30 Hz per stream looks live in a viewer; the samples go out DROP, low priority
+    live_hz: float = 30.0
     probe_period_s: float = 5.0
     probe_count: int = 8
     stop_grace_s: float = 0.3  # samples stamped before the stop may still be in flight
@@ -470,6 +472,7 @@ class AcqClient:
                 "rates": {k: round(v, 2) for k, v in self._rates.items()},
                 "dropped": st.dropped + self._backlog_dropped, "parse_errors": st.parse_errors,
                 "backlog": self._produced - self._consumed, "error": self.error,
+                "disk_free": _disk_free(self.opt.data_dir),
                 "clock": None if est is None else {
                     "offset_ns": est.offset_ns, "delay_ns": est.delay_ns, "error_ns": est.error_ns,
                     "t_ns": est.t_ns},
@@ -569,6 +572,17 @@ class AcqClient:
             log.error("%s: %s", self.id, text)
         self.error = text
         self._status_now.set()
+
+
+def _disk_free(folder: str) -> int | None:
+    """Bytes free on the disk holding ``folder`` (or its nearest existing parent)."""
+    path = os.path.abspath(folder)
+    while not os.path.isdir(path) and os.path.dirname(path) != path:
+        path = os.path.dirname(path)
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return None
 
 
 def _group(frames: list[Frame]) -> list[FrameBlock]:

@@ -142,9 +142,9 @@ def test_live_data_and_status_publications(coord, start_client):
         assert len(msg["values"]) == 22 and msg["t_ns"] > 0
         assert coord.registry.wait(lambda c: c["glove"].status["state"] == P.PREPARED, 5)
         assert coord.registry.wait(lambda c: c["glove"].status["rates"].get(STREAM, 0) > RATE / 2, 5)
-        # live data is decimated: about 10 samples a second out of 100
-        seqs = [json.loads(sub.recv().payload.to_bytes())["seq"] for _ in range(5)]
-        assert all(b - a >= 5 for a, b in zip(seqs, seqs[1:])), seqs
+        # live data is decimated: about 30 samples a second out of 100
+        seqs = [json.loads(sub.recv().payload.to_bytes())["seq"] for _ in range(10)]
+        assert all(b - a >= 2 for a, b in zip(seqs, seqs[1:])), seqs
         coord.call("glove", "abort")
         assert coord.registry.wait(lambda c: (c["glove"].status.get("last_run") or {}).get("closed") == "aborted", 5)
     finally:
