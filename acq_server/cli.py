@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "acq_clients.cli",
     "acq_server.commands",
     "models.cli",
+    "acq_console.cli",
 )
 
 

@@ -38,6 +38,7 @@ from .zenoh_config import ZenohSettings, open_session
 
 log = logging.getLogger("handle.coordinator")
 ACTIVE = (P.PREPARED, P.RECORDING, P.STOPPING)
+RECENT_RUNS = 20  # runs of the session in a status reply (the console lists them with their verdicts)
 
 
 class CoordinatorError(HandleError):
@@ -214,7 +215,9 @@ class Coordinator:
         with self._doc_lock:
             run = self.session.current_run()
             return {"session": self.session.name, "data_dir": self.data_dir, "t_ns": self.clock(),
-                    "run": run, "runs": len(self.session.runs), "clients": self.registry.snapshot()}
+                    "run": run, "runs": len(self.session.runs),
+                    "recent_runs": [r for r in self.session.runs[-RECENT_RUNS:] if r is not run],
+                    "clients": self.registry.snapshot()}
 
     def run_start(self, name: str = "", at_s: float = 0.5, clients: list[str] | None = None) -> dict[str, Any]:
         """Prepare every (or the given) connected client, then start them all at now + ``at_s``."""
