@@ -160,7 +160,8 @@ function drawImage(canvas, img) {
   ctx.clearRect(0, 0, cw, ch);
   for (let y = 0; y < img.h; y++) for (let x = 0; x < img.w; x++) {
     const v = img.d[y * img.w + x];
-    ctx.fillStyle = `rgb(${v},${Math.round(v * 0.55)},${255 - v})`;
+    // white (no pressure) to dark red (the top of the raw range)
+    ctx.fillStyle = `rgb(${255 - Math.round(v * 0.4)},${255 - Math.round(v * 0.92)},${255 - Math.round(v * 0.88)})`;
     ctx.fillRect(ox + x * scale, oy + y * scale, Math.ceil(scale), Math.ceil(scale));
   }
 }
