@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "acq_server.commands",
     "models.cli",
     "models.exploration.cli",
+    "acq_console.cli",
 )
 
 

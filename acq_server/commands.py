@@ -39,33 +39,33 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_server)
 
     p = subparsers.add_parser("status", help="show the session, the current run and every client")
-    _operator_args(p)
+    operator_args(p)
     p.add_argument("--json", action="store_true", help="print the raw status as JSON")
     p.set_defaults(func=cmd_status)
 
     run = subparsers.add_parser("run", help="start, stop or annotate a run")
     rsub = run.add_subparsers(dest="run_command", metavar="ACTION", required=True)
     p = rsub.add_parser("start", help="prepare every client and start them together")
-    _operator_args(p)
+    operator_args(p)
     p.add_argument("--name", default="", help="run name (letters, digits, _ . -)")
     p.add_argument("--at", default="+0.5s", help="start this far ahead of now, e.g. +0.5s, +2s, +500ms")
     p.add_argument("--client", action="append", dest="clients", help="only these clients (repeatable)")
     p.set_defaults(func=cmd_run_start)
     p = rsub.add_parser("stop", help="stop the current run on every client together")
-    _operator_args(p)
+    operator_args(p)
     p.add_argument("--at", default="+0.5s", help="stop this far ahead of now")
     p.set_defaults(func=cmd_run_stop)
     p = rsub.add_parser("note", help="annotate the current run")
-    _operator_args(p)
+    operator_args(p)
     p.add_argument("text", help="note text")
     p.set_defaults(func=cmd_run_note)
 
     p = subparsers.add_parser("collect", help="pull every client's files of the session, verified by SHA-256")
-    _operator_args(p, timeout=3600.0)
+    operator_args(p, timeout=3600.0)
     p.set_defaults(func=cmd_collect)
 
 
-def _operator_args(p: argparse.ArgumentParser, timeout: float = 30.0) -> None:
+def operator_args(p: argparse.ArgumentParser, timeout: float = 30.0) -> None:
     from acq_common.zenoh_config import add_zenoh_args
 
     p.add_argument("--config", help="lab.toml or client.toml with a [zenoh] table")
