@@ -17,14 +17,14 @@ from typing import Any
 
 from acq_common.errors import FormatError
 from .frames import Frame, FrameBlock
-from .meta import CLOSE_STATES, ClockRecord, Footer, Header, StreamStats
+from .meta import CLOSE_STATES, OUTAGE_KINDS, ClockRecord, Event, Footer, Header, StreamStats
 from .recording import Recording, StreamData
 
 
 class RecordingWriter(ABC):
     """Base of the XML and MCAP writers.
 
-    Subclasses implement ``_write_block``, ``_write_clock`` and ``_finish``;
+    Subclasses implement ``_write_block``, ``_write_clock``, ``_write_event`` and ``_finish``;
     the base tracks counts and time spans for the footer and guards against
     use after close. Use as a context manager: leaving it by an exception
     closes the file with ``closed="error"`` and the exception text.
@@ -100,11 +100,22 @@ class RecordingWriter(ABC):
         if self._closed:
             raise FormatError(f"{self.path}: writer is closed")
 
+    def add_event(self, event: Event) -> None:
+        """Write an event record (an outage, a note, a marker); counted in the footer."""
+        self._check_open()
+        self._write_event(event)
+        self.footer.events += 1
+        if event.kind in OUTAGE_KINDS:
+            self.footer.outage_ns += event.duration_ns
+
     @abstractmethod
     def _write_block(self, block: FrameBlock) -> None: ...
 
     @abstractmethod
     def _write_clock(self, record: ClockRecord) -> None: ...
+
+    @abstractmethod
+    def _write_event(self, event: Event) -> None: ...
 
     @abstractmethod
     def _finish(self, footer: Footer) -> None: ...
@@ -113,9 +124,9 @@ class RecordingWriter(ABC):
 class RecordingReader(ABC):
     """Base of the XML and MCAP readers.
 
-    ``header`` is available after construction. ``clock`` and ``footer`` are
-    complete once ``blocks()`` has been exhausted (XML interleaves clock
-    records with samples). With ``strict=False`` damaged parts are skipped and
+    ``header`` is available after construction. ``clock``, ``events`` and
+    ``footer`` are complete once ``blocks()`` has been exhausted (XML
+    interleaves them with samples). With ``strict=False`` damaged parts are skipped and
     described in ``problems`` instead of raising.
     """
 
@@ -125,6 +136,7 @@ class RecordingReader(ABC):
         self.path = os.fspath(path)
         self.strict = strict
         self.clock: list[ClockRecord] = []
+        self.events: list[Event] = []
         self.footer: Footer | None = None
         self.problems: list[str] = []
 
@@ -152,6 +164,7 @@ class RecordingReader(ABC):
             format=self.format,
             header=self.header,
             clock=self.clock,
+            events=self.events,
             footer=self.footer,
             streams=streams,
             problems=list(self.problems),

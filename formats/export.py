@@ -16,7 +16,7 @@ from typing import Any
 from .catalog import stream
 from acq_common.errors import FormatError
 from .frames import FrameBlock
-from .meta import ClockRecord, Footer, Header
+from .meta import ClockRecord, Event, Footer, Header
 
 TABLE_FORMATS = ("csv", "parquet")
 META_NAME = "meta.json"
@@ -37,6 +37,7 @@ class TableExporter:
         self.folder = os.fspath(folder)
         self.header = header
         self.clock: list[ClockRecord] = []
+        self.events: list[Event] = []
         self.counts: dict[str, int] = {}
         if os.path.exists(self.folder) and not os.path.isdir(self.folder):
             raise FormatError(f"{self.folder}: exists and is not a folder ({self.format} output is a folder)")
@@ -57,6 +58,9 @@ class TableExporter:
     def add_clock(self, record: ClockRecord) -> None:
         self.clock.append(record)
 
+    def add_event(self, event: Event) -> None:
+        self.events.append(event)
+
     def close(self, footer: Footer | None = None, problems: list[str] | None = None, source: str = "") -> None:
         """Close every table (empty streams get a header-only table) and write meta.json."""
         for name in self.header.streams:
@@ -68,6 +72,7 @@ class TableExporter:
             "source": source,
             "header": self.header.to_dict(),
             "clock": [c.to_dict() for c in self.clock],
+            "events": [e.to_dict() for e in self.events],
             "footer": footer.to_dict() if footer else None,
             "problems": list(problems or []),
             "tables": {n: table_name(n, self.suffix) for n in self.counts},

@@ -1,6 +1,6 @@
-"""File-level metadata shared by both file formats: header, clock records, footer.
+"""File-level metadata shared by both file formats: header, clock records, events, footer.
 
-All three serialise to plain JSON-able dicts (``to_dict``/``from_dict``), which
+All of them serialise to plain JSON-able dicts (``to_dict``/``from_dict``), which
 is how the MCAP metadata records and the XML elements carry them.
 """
 
@@ -13,7 +13,7 @@ from typing import Any
 
 from .catalog import check_device, stream
 
-FORMAT_VERSION = "1.0"
+FORMAT_VERSION = "1.1"  # 1.1: event records; XML block checksums
 CLOSE_STATES = ("clean", "error", "disk_full", "aborted")
 
 
@@ -74,6 +74,56 @@ class ClockRecord:
         return cls(**known)
 
 
+# Event kinds the system writes (others may appear in files from newer versions).
+DEVICE_LOST = "device_lost"  # t_ns: last good sample; end_ns: first sample after it (None: never back)
+DEVICE_RECONNECTED = "device_reconnected"
+DEVICE_REFUSED = "device_refused"  # another device answered on reconnect; detail: expected, found
+DISK_ERROR = "disk_error"
+SEQ_RESET = "seq_reset"
+TIME_JUMP = "time_jump"
+NOTE = "note"
+MARKER = "marker"
+EVENT_KINDS = (DEVICE_LOST, DEVICE_RECONNECTED, DEVICE_REFUSED, DISK_ERROR, SEQ_RESET, TIME_JUMP, NOTE, MARKER)
+OUTAGE_KINDS = (DEVICE_LOST, DEVICE_REFUSED, DISK_ERROR)
+
+
+@dataclass
+class Event:
+    """Something that happened during a recording, at a time of the client's clock.
+
+    ``end_ns`` closes an interval (the end of an outage; ``None`` for an instant,
+    or an outage that never ended); ``stream`` names the stream it concerns
+    (empty: the whole device); ``text`` is for people; ``detail`` holds
+    JSON-able facts (the identities of a refused device, an offset jump).
+    """
+
+    t_ns: int
+    kind: str
+    end_ns: int | None = None
+    stream: str = ""
+    text: str = ""
+    detail: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.kind or not self.kind.replace("_", "").isalnum():
+            raise ValueError(f"event kind must be a word of letters, digits and _, not {self.kind!r}")
+        if self.end_ns is not None and self.end_ns < self.t_ns:
+            raise ValueError(f"event {self.kind} ends ({self.end_ns}) before it starts ({self.t_ns})")
+
+    @property
+    def duration_ns(self) -> int:
+        """How long it lasted (0 for an instant or an interval still open)."""
+        return 0 if self.end_ns is None else self.end_ns - self.t_ns
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Event":
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
+        return cls(**known)
+
+
 @dataclass
 class StreamStats:
     count: int = 0
@@ -99,6 +149,8 @@ class Footer:
     closed: str = "clean"
     reason: str = ""
     closed_ns: int = field(default_factory=time.time_ns)
+    events: int = 0  # event records written
+    outage_ns: int = 0  # total time of the outages among them (closed intervals)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -9,7 +9,7 @@ import numpy as np
 
 from .catalog import StreamSpec, stream
 from .frames import FrameBlock
-from .meta import ClockRecord, Footer, Header
+from .meta import OUTAGE_KINDS, ClockRecord, Event, Footer, Header
 
 
 @dataclass
@@ -59,8 +59,10 @@ class Recording:
     """One client's recording of one run.
 
     ``meta`` holds ``header`` (:class:`Header`), ``clock`` (list of
-    :class:`ClockRecord`) and ``footer`` (:class:`Footer`, or ``None`` when the
-    file was cut before it). ``problems`` lists what a non-strict read skipped.
+    :class:`ClockRecord`), ``events`` (list of :class:`Event`: outages, notes,
+    markers) and ``footer`` (:class:`Footer`, or ``None`` when the file was cut
+    before it). ``problems`` lists what a non-strict read skipped or found
+    damaged.
     """
 
     path: str
@@ -70,6 +72,7 @@ class Recording:
     footer: Footer | None = None
     streams: dict[str, StreamData] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)
     clock_fit: Any = None  # importers.align.ClockFit once aligned to the coordinator timebase
 
     @property
@@ -78,7 +81,12 @@ class Recording:
 
     @property
     def meta(self) -> dict[str, Any]:
-        return {"header": self.header, "clock": self.clock, "footer": self.footer}
+        return {"header": self.header, "clock": self.clock, "events": self.events, "footer": self.footer}
+
+    @property
+    def outages(self) -> list[Event]:
+        """The events that mean samples are missing: device lost or refused, disk errors."""
+        return [e for e in self.events if e.kind in OUTAGE_KINDS]
 
     def to_pandas(self) -> dict[str, Any]:
         """One DataFrame per stream, keyed by stream name."""

@@ -128,14 +128,14 @@ def _pump(reader, part: str, fmt: str, progress: bool | None) -> ConvertResult:
     table = fmt in TABLE_FORMATS
     sink = open_exporter(part, header, fmt) if table else formats.open_writer(part, header, fmt=fmt)
     result = ConvertResult(part, fmt)
-    clocks_done = 0
+    copied = (0, 0)  # clock records and events carried over so far
     try:
         with progress_bar(reader, progress) as bar:
             for block in tracked_blocks(reader, bar):
-                clocks_done = _copy_clock(reader, sink, clocks_done)
+                copied = _copy_records(reader, sink, copied)
                 sink.write_block(block)
                 result.counts[block.stream] = result.counts.get(block.stream, 0) + len(block)
-        _copy_clock(reader, sink, clocks_done)
+        _copy_records(reader, sink, copied)
     except BaseException as exc:
         if not table:
             sink.close(closed="error", reason=f"conversion failed: {exc}")
@@ -149,10 +149,13 @@ def _pump(reader, part: str, fmt: str, progress: bool | None) -> ConvertResult:
     return result
 
 
-def _copy_clock(reader, sink, done: int) -> int:
-    for record in reader.clock[done:]:
+def _copy_records(reader, sink, done: tuple[int, int]) -> tuple[int, int]:
+    """Carry the clock records and events the reader has met since ``done`` over to the sink."""
+    for record in reader.clock[done[0]:]:
         sink.add_clock(record)
-    return len(reader.clock)
+    for event in reader.events[done[1]:]:
+        sink.add_event(event)
+    return len(reader.clock), len(reader.events)
 
 
 def _close_writer(writer, footer: Footer | None, problems: list[str]) -> None:

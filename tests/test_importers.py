@@ -81,7 +81,7 @@ def test_load_gives_catalog_arrays(tmp_path, fmt, device):
     path = synth_file(tmp_path / f"r.{fmt}", device, seconds=1.0)
     rec = importers.load(path)
     assert rec.device == device and rec.format == fmt
-    assert set(rec.meta) == {"header", "clock", "footer"}
+    assert set(rec.meta) == {"header", "clock", "events", "footer"}
     assert rec.meta["footer"].closed == "clean"
     assert [c.phase for c in rec.meta["clock"]][0] == "prepare"
     want = reference(device, 1.0)

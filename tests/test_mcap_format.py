@@ -288,12 +288,16 @@ def test_metadata_records_and_channels(tmp_path):
     assert json.loads(meta[1].metadata["json"])["offset_ns"] == 1000
     footer = json.loads(meta[-1].metadata["json"])
     assert footer["streams"]["sensing_can/taxels"]["count"] == 300 and footer["closed"] == "clean"
-    topics = {c.topic: (summary.schemas[c.schema_id].name, c.message_encoding, c.metadata["stream"]) for c in summary.channels.values()}
+    topics = {c.topic: (summary.schemas[c.schema_id].name, c.message_encoding, c.metadata.get("stream"))
+              for c in summary.channels.values()}
     assert topics == {
         "/sensing_can/taxels": ("sensor_msgs/msg/Image", "cdr", "sensing_can/taxels"),
         "/sensing_can/accel": ("handle_msgs/msg/SensingCanAccel", "cdr", "sensing_can/accel"),
+        "/events": ("foxglove.Log", "json", None),  # outages, notes and markers, for viewers
     }
-    assert all(s.encoding == "ros2msg" for s in summary.schemas.values())
+    encodings = {s.name: s.encoding for s in summary.schemas.values()}
+    assert encodings.pop("foxglove.Log") == "jsonschema"
+    assert set(encodings.values()) == {"ros2msg"}
 
 
 def test_every_stream_message_has_its_layout_size():

@@ -285,7 +285,8 @@ def test_content_detection_and_open_reader(tmp_path):
 
 
 def test_free_form_layout_is_read(tmp_path):
-    """Indented lines, attributes in another order, single quotes, unpadded numbers."""
+    """Indented lines, attributes in another order, single quotes, unpadded numbers
+    (as another program would write them: without this writer's checksum lines)."""
     spec = catalog.stream("sensing_can/accel")
     blocks = synth_blocks("sensing_can", 3, streams=[spec.name])
     path = tmp_path / "free.xml"
@@ -293,6 +294,8 @@ def test_free_form_layout_is_read(tmp_path):
     want = by_stream(blocks)[spec.name]
     out, j = [], 0
     for line in open(path, "rb").read().split(b"\n"):
+        if line.startswith(b"<sum "):
+            continue
         if line.startswith(b"<s "):
             vals = b"  ".join(b"%d" % v for v in want.values[j].ravel().tolist())
             line = b"   <s q='%d' k = '0'  t=\"%d\">%s </s>  " % (want.seq[j], want.t_ns[j], vals)
@@ -610,8 +613,9 @@ def test_newer_minor_version_elements_are_ignored(tmp_path, rubik_file):
     path = tmp_path / "minor.xml"
     open(path, "wb").write(data[:start] + extra + data[start:])
     with pytest.raises(CorruptRecordingError, match="not a sample, clock record or footer"):
-        list(XmlReader(path).blocks())  # unknown in 1.0 itself
-    open(path, "wb").write((data[:start] + extra + data[start:]).replace(b'version="1.0">', b'version="1.7">', 1))
+        list(XmlReader(path).blocks())  # unknown in 1.1 itself
+    newer = re.sub(rb'<sum n="\d+" crc="[0-9a-f]{8}"/>\n', b"", data[:start] + extra + data[start:])  # unsealed
+    open(path, "wb").write(newer.replace(b'version="1.1">', b'version="1.7">', 1))
     r, got = read_all(path)
     assert r.problems == [] and r.header.format_version == "1.7"
     for name, want in full.items():
@@ -621,7 +625,7 @@ def test_newer_minor_version_elements_are_ignored(tmp_path, rubik_file):
 def test_wrong_version_and_layout_mismatch_are_clear_errors(tmp_path, rubik_file):
     _, data, _ = rubik_file
     path = tmp_path / "v.xml"
-    open(path, "wb").write(data.replace(b'version="1.0">', b'version="2.0">', 1))
+    open(path, "wb").write(data.replace(b'version="1.1">', b'version="2.0">', 1))
     with pytest.raises(FormatError, match=r"version '2.0' is not supported"):
         XmlReader(path)
     open(path, "wb").write(data.replace(b'dtype="uint16" shape="6 9"', b'dtype="uint8" shape="6 9"', 1))

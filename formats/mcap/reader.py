@@ -27,10 +27,10 @@ from formats.base import RecordingReader
 from formats.catalog import STREAMS
 from acq_common.errors import ChunkError, CorruptRecordingError, FormatError, TruncatedRecordingError
 from formats.frames import FrameBlock
-from .scan import ChunkEntry, Damage, Scan, scan
-from .writer import META_CLOCK, META_FOOTER, META_HEADER, record_dtype
+from .scan import ChunkEntry, Damage, Scan, crc_problems, scan
+from .writer import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER, record_dtype
 from .seq import SeqState
-from formats.meta import ClockRecord, Footer, Header
+from formats.meta import ClockRecord, Event, Footer, Header
 from formats.recording import Recording, StreamData
 from .ros2_layouts import CdrLayout, layout
 
@@ -150,6 +150,8 @@ class McapReader(RecordingReader):
         for ch in self._scan.channels.values():
             name = ch.metadata.get("stream", ch.topic.lstrip("/"))
             schema = self._scan.schemas.get(ch.schema_id)
+            if ch.topic == EVENTS_TOPIC and schema is not None and schema.name == EVENTS_SCHEMA:
+                continue  # the viewers' copy of the events; the handle.event records are read instead
             if name not in STREAMS:
                 self._problem(0, f"channel {ch.id} ({ch.topic}) is not a catalog stream; its messages are skipped")
                 continue
@@ -198,6 +200,13 @@ class McapReader(RecordingReader):
                 obj = self._meta_json(entry)
                 if obj is not None:
                     self.clock.append(ClockRecord.from_dict(obj))
+            elif entry.name == META_EVENT:
+                obj = self._meta_json(entry)
+                if obj is not None:
+                    try:
+                        self.events.append(Event.from_dict(obj))
+                    except (TypeError, ValueError) as exc:
+                        self._problem(entry.offset, f"{META_EVENT} is not a valid event: {exc}")
             elif entry.name == META_FOOTER:
                 obj = self._meta_json(entry)
                 if obj is not None:
@@ -250,15 +259,35 @@ class McapReader(RecordingReader):
         for name in self.header.streams:
             if name not in out:
                 out[name] = StreamData.concat(name, [])
-        return Recording(self.path, self.format, self.header, self.clock, self.footer, out, list(self.problems))
+        return Recording(self.path, self.format, self.header, self.clock, self.footer, out, list(self.problems),
+                         events=self.events)
 
     def _records(self) -> Iterator[tuple[_Stream, np.ndarray]]:
         """(stream, message records) of every intact chunk, in file order."""
         counts: dict[int, int] = {}
-        skipped = 0
         for st in self._streams.values():
             st.seq = SeqState()
         self._map()
+        # The file-level CRCs (data section, summary) cover what chunk CRCs do not: schemas,
+        # channels, metadata (header, clock records, events, footer). zlib releases the GIL.
+        crc_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-crc")
+        crcs = crc_pool.submit(crc_problems, self._mm, self._scan)
+        try:
+            yield from self._chunk_records(counts)
+        finally:
+            problems = crcs.result()
+            crc_pool.shutdown()
+        skipped = self._skipped_chunks
+        if not skipped and not self._scan.damage:  # damage found already explains a mismatch
+            for problem in problems:
+                self._problem(0, problem + ": the file changed after it was written")
+        if self._scan.loose_messages:
+            self._problem(8, f"{self._scan.loose_messages} message record(s) outside chunks were not read")
+        self._check_counts(counts, skipped)
+        self.close()
+
+    def _chunk_records(self, counts: dict[int, int]) -> Iterator[tuple[_Stream, np.ndarray]]:
+        self._skipped_chunks = skipped = 0
         for entry, result in self._prefetch(self._scan.chunks):
             try:
                 if isinstance(result, ChunkError):
@@ -276,10 +305,7 @@ class McapReader(RecordingReader):
                     self._rebase(cid, st, entry)
                 counts[cid] = counts.get(cid, 0) + len(rec)
                 yield st, rec
-        if self._scan.loose_messages:
-            self._problem(8, f"{self._scan.loose_messages} message record(s) outside chunks were not read")
-        self._check_counts(counts, skipped)
-        self.close()
+        self._skipped_chunks = skipped
 
     def _rebase(self, cid: int, st: _Stream, entry: ChunkEntry) -> None:
         """Apply the handle.seq_base record written right before this chunk."""

@@ -75,6 +75,11 @@ def channel_record(channel_id: int, schema_id: int, topic: str, encoding: str, m
     return record(OP_CHANNEL, body)
 
 
+def message_record(channel_id: int, sequence: int, log_time: int, publish_time: int, data: bytes) -> bytes:
+    body = _U16.pack(channel_id) + _U32.pack(sequence & 0xFFFFFFFF) + _U64.pack(log_time) + _U64.pack(publish_time)
+    return record(OP_MESSAGE, body + data)
+
+
 def metadata_record(name: str, metadata: dict[str, str]) -> bytes:
     return record(OP_METADATA, string(name) + str_map(metadata))
 

@@ -287,6 +287,24 @@ def _resync(sc: Scan, buf, start: int, limit: int) -> int | None:
     return None
 
 
+def crc_problems(buf, sc: "Scan") -> list[str]:
+    """Mismatches of the data section CRC (Data End) and the summary CRC (Footer), where written."""
+    out = []
+    if sc.data_end is not None and sc.data_crc:
+        crc = data_crc(buf, sc.data_end)
+        if crc != sc.data_crc:
+            out.append(f"data section CRC mismatch (stored {sc.data_crc:08x}, computed {crc:08x})")
+    if sc.footer is not None and sc.footer_offset is not None:
+        summary_start, _, crc = sc.footer
+        if summary_start and crc:
+            if summary_start > sc.footer_offset:
+                return out + [f"footer summary_start {summary_start} is past the footer"]
+            got = zlib.crc32(memoryview(buf)[summary_start : sc.footer_offset + R.RECORD_PREFIX + 16])
+            if got != crc:
+                out.append(f"summary CRC mismatch (stored {crc:08x}, computed {got:08x})")
+    return out
+
+
 def data_crc(buf, end: int) -> int:
     """CRC32 of the file from the start up to ``end`` (the Data End record)."""
     crc = 0

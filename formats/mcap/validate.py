@@ -10,9 +10,9 @@ import numpy as np
 
 from . import records as R
 from formats.catalog import STREAMS
-from .scan import MetadataEntry, Scan, data_crc, scan
-from .writer import META_CLOCK, META_FOOTER, META_HEADER
-from formats.meta import ClockRecord, Footer, Header
+from .scan import MetadataEntry, Scan, crc_problems, scan
+from .writer import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
+from formats.meta import ClockRecord, Event, Footer, Header
 from .ros2_layouts import layout
 
 
@@ -60,6 +60,11 @@ class _Validator:
             if schema is None:
                 self.out.append(f"channel {ch.id} ({ch.topic}) refers to missing schema {ch.schema_id}")
                 continue
+            if ch.topic == EVENTS_TOPIC:
+                if (schema.name, schema.encoding, ch.message_encoding) != (EVENTS_SCHEMA, "jsonschema", "json"):
+                    self.out.append(f"channel {ch.topic}: {schema.name} in {schema.encoding}/{ch.message_encoding}, "
+                                    f"expected {EVENTS_SCHEMA} in jsonschema/json")
+                continue
             if schema.encoding != "ros2msg" or ch.message_encoding != "cdr":
                 self.out.append(f"channel {ch.topic}: encodings {schema.encoding}/{ch.message_encoding}, expected ros2msg/cdr")
             if name not in STREAMS:
@@ -75,19 +80,9 @@ class _Validator:
 
     def _crcs(self) -> None:
         sc = self.sc
-        if sc.data_end is not None and sc.data_crc:
-            crc = data_crc(self.buf, sc.data_end)
-            if crc != sc.data_crc:
-                self.out.append(f"data section CRC mismatch (stored {sc.data_crc:08x}, computed {crc:08x})")
+        self.out.extend(crc_problems(self.buf, sc))
         if sc.footer is not None and sc.footer_offset is not None:
-            summary_start, offset_start, crc = sc.footer
-            if summary_start and crc:
-                if summary_start > sc.footer_offset:
-                    self.out.append(f"footer summary_start {summary_start} is past the footer")
-                    return
-                got = zlib.crc32(memoryview(self.buf)[summary_start : sc.footer_offset + R.RECORD_PREFIX + 16])
-                if got != crc:
-                    self.out.append(f"summary CRC mismatch (stored {crc:08x}, computed {got:08x})")
+            _, offset_start, _ = sc.footer
             if offset_start and not sc.summary_offsets:
                 self.out.append("footer points to summary offsets, none found")
 
@@ -151,7 +146,7 @@ class _Validator:
         for required in (META_HEADER, META_FOOTER):
             if names.count(required) != 1:
                 self.out.append(f"{names.count(required)} {required} metadata records, expected 1")
-        kinds = {META_HEADER: Header, META_FOOTER: Footer, META_CLOCK: ClockRecord}
+        kinds = {META_HEADER: Header, META_FOOTER: Footer, META_CLOCK: ClockRecord, META_EVENT: Event}
         for m in self.sc.metadata:
             if m.name in kinds:
                 _check_meta(m, kinds[m.name], self.out)

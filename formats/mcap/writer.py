@@ -36,7 +36,7 @@ from . import records as R
 from formats.base import RecordingWriter
 from acq_common.errors import FormatError
 from formats.frames import Frame, FrameBlock
-from formats.meta import ClockRecord, Footer, Header, StreamStats
+from formats.meta import ClockRecord, Event, Footer, Header, StreamStats
 from .seq import META_SEQ_BASE, SeqState
 from .ros2_layouts import CdrLayout, layout
 
@@ -47,6 +47,23 @@ MESSAGE_ENCODING = "cdr"
 META_HEADER = "handle.header"
 META_CLOCK = "handle.clock"
 META_FOOTER = "handle.footer"
+META_EVENT = "handle.event"
+# Events are also messages of one JSON channel with Foxglove's Log schema, so a
+# viewer shows outages and notes on the timeline; the metadata records are what
+# the reader takes (they are written at once and survive a cut file alike).
+EVENTS_TOPIC = "/events"
+EVENTS_SCHEMA = "foxglove.Log"
+_EVENTS_JSON_SCHEMA = json.dumps({
+    "title": "foxglove.Log", "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+        "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal"},
+        "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
+        "line": {"type": "integer"}, "kind": {"type": "string"}, "end_ns": {"type": ["integer", "null"]},
+        "stream": {"type": "string"}, "detail": {"type": "object"},
+    },
+}).encode()
+_WARNING_KINDS = frozenset({"device_lost", "device_refused", "disk_error", "seq_reset", "time_jump"})
 # Flush a chunk a little before its deadline so that scheduling delays on a
 # loaded machine do not push the oldest sample past ``flush_interval_s``.
 _FLUSH_MARGIN = 0.8
@@ -180,6 +197,8 @@ class McapWriter(RecordingWriter):
         self._metadata_index: list[tuple[int, int, str]] = []
         self._t_min: int | None = None
         self._t_max: int | None = None
+        self._events_channel = 0
+        self._event_count = 0
         try:
             self._f = open(self.path, "wb", buffering=0)
         except OSError as exc:
@@ -226,6 +245,10 @@ class McapWriter(RecordingWriter):
                 ch.copy_at = base + only.offset
             ch.pieces = [(base + f.offset, f) for f in lay.fields]
             ch.width = lay.stream.width
+        schema_id = len(schema_ids) + 1
+        self._schemas.append(R.schema_record(schema_id, EVENTS_SCHEMA, "jsonschema", _EVENTS_JSON_SCHEMA))
+        self._events_channel = len(channels) + 1
+        self._channel_recs.append(R.channel_record(self._events_channel, schema_id, EVENTS_TOPIC, "json", {}))
         return channels
 
     def _start(self) -> None:
@@ -310,6 +333,37 @@ class McapWriter(RecordingWriter):
     def _write_clock(self, record: ClockRecord) -> None:
         with self._lock:
             self._emit_metadata(META_CLOCK, record.to_dict())
+
+    def _write_event(self, event: Event) -> None:
+        """The event as a metadata record and as a Log message in a chunk of its own, on disk at once."""
+        with self._lock:
+            self._emit_metadata(META_EVENT, event.to_dict())
+            if event.t_ns >= 0:
+                self._emit_event_message(event)
+            self._sync()
+
+    def _emit_event_message(self, event: Event) -> None:
+        t = int(event.t_ns)
+        log = {
+            "timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000},
+            "level": 3 if event.kind in _WARNING_KINDS else 2,
+            "message": f"{event.kind}: {event.text}" if event.text else event.kind,
+            "name": self.header.client_id, "file": "", "line": 0,
+            "kind": event.kind, "end_ns": event.end_ns, "stream": event.stream, "detail": event.detail,
+        }
+        data = R.message_record(self._events_channel, self._event_count, t, t, json.dumps(log).encode())
+        chunk = R.chunk_record(t, t, len(data), zlib.crc32(data), "", data)
+        idx = np.zeros(1, dtype=R.MESSAGE_INDEX_ENTRY)
+        idx["log_time"] = t
+        mindex = R.message_index_record(self._events_channel, idx)
+        off = self._emit(chunk + mindex)
+        self._chunk_indexes.append(
+            R.ChunkIndex(t, t, off, len(chunk), {self._events_channel: off + len(chunk)}, len(mindex), "",
+                         len(data), len(data))
+        )
+        self._t_min = t if self._t_min is None else min(self._t_min, t)
+        self._t_max = t if self._t_max is None else max(self._t_max, t)
+        self._event_count += 1
 
     def flush(self) -> None:
         """Close every open chunk and hand it to the OS."""
@@ -424,10 +478,12 @@ class McapWriter(RecordingWriter):
 
     def _statistics(self) -> R.Statistics:
         counts = {ch.id: ch.count for ch in self._channels.values() if ch.count}
+        if self._event_count:
+            counts[self._events_channel] = self._event_count
         return R.Statistics(
             message_count=sum(counts.values()),
             schema_count=len(self._schemas),
-            channel_count=len(self._channels),
+            channel_count=len(self._channel_recs),
             metadata_count=len(self._metadata_index),
             chunk_count=len(self._chunk_indexes),
             message_start_time=self._t_min or 0,

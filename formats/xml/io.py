@@ -2,18 +2,26 @@
 
 The structure is described in docs/format-xml.md and formats/xml/recording.xsd.
 After the header, the file has exactly one element per line (a sample
-``<s>``, a ``<clock>`` record, then the footer), so it is written
-incrementally, read line by line with numpy decoding a block of samples at a
-time, and after a crash or damage every intact line still imports.
+``<s>``, a ``<clock>`` or ``<event>`` record, a ``<sum>`` checksum, then the
+footer), so it is written incrementally, read line by line with numpy
+decoding a block of samples at a time, and after a crash or damage every
+intact line still imports.
+
+Every batch of lines the writer hands to the OS is sealed by a ``<sum>`` line:
+the number of lines since the previous seal and the CRC-32 of their bytes.
+A reader recomputes both, so a changed digit that still parses is found too
+(format 1.1; files of 1.0 have no seals and read as before).
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import re
 import threading
 import time
 import weakref
+import zlib
 from collections.abc import Iterator
 from importlib import resources
 
@@ -25,7 +33,7 @@ from formats.base import RecordingReader, RecordingWriter
 from formats.catalog import StreamSpec, stream
 from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
 from formats.frames import FrameBlock
-from formats.meta import FORMAT_VERSION, ClockRecord, Footer, Header
+from formats.meta import FORMAT_VERSION, ClockRecord, Event, Footer, Header
 
 BLOCK_SAMPLES = 4096
 _BUFFER_BYTES = 1 << 20
@@ -89,12 +97,17 @@ class XmlWriter(RecordingWriter):
     def _write_clock(self, record: ClockRecord) -> None:
         self._put(xml_meta.clock_text(record).encode("utf-8"))
 
+    def _write_event(self, event: Event) -> None:
+        self._put(xml_meta.event_text(event).encode("utf-8"))
+        self.flush()  # an outage or a note is on disk at once, not a second later
+
     def _finish(self, footer: Footer) -> None:
         self._stop.set()
         self._flusher.join()
         try:
             self._put(xml_meta.footer_text(footer).encode("utf-8"), check=False)
             self._drain()
+            self._file.write(xml_meta.ROOT_CLOSE)
         except OSError as exc:
             raise FormatError(f"{self.path}: cannot write the footer: {exc.strerror}") from exc
         finally:
@@ -132,7 +145,8 @@ class XmlWriter(RecordingWriter):
         with self._lock:
             if not self._chunks:
                 return
-            view = memoryview(b"".join(self._chunks))
+            data = b"".join(self._chunks)
+            view = memoryview(data + xml_meta.seal(data))
             self._chunks.clear()
             self._size = 0
             start = self._file.tell()
@@ -225,6 +239,8 @@ class XmlReader(RecordingReader):
         self._cut = False
         self._state = _BODY
         self._footer_lines: list[bytes] = []
+        self.sealed_lines = 0  # lines whose checksum was verified
+        self.damaged_blocks: list[tuple[int, int]] = []  # (first, last) line of each block failing its checksum
 
     @property
     def header(self) -> Header:
@@ -254,6 +270,9 @@ class XmlReader(RecordingReader):
                     "not an XML recording (no <recording> root with a <header>)",
                     path=self.path, position=self._lineno, where="line",
                 )
+        self._seal_crc, self._seal_lines = xml_meta.canonical_crc(lines)
+        self._seal_from = 1
+        self._bad_count = 0
         try:
             root = etree.fromstring(b"".join(lines) + b"</recording>\n")
         except etree.XMLSyntaxError as exc:
@@ -307,16 +326,28 @@ class XmlReader(RecordingReader):
         by_prefix = {k + b'"': p for k, p in self._streams.items() if len(k) == 1}
         lineno = self._lineno
         in_body = True  # mirrors self._state is _BODY, which only _control changes
+        crc32 = zlib.crc32
+        crc, since = self._seal_crc, self._seal_lines  # the running checksum (locals: the hot loop)
         for line in iter(functools.partial(self._file.readline, _MAX_LINE), b""):
             lineno += 1
             if in_body and line.startswith(b'<s k="'):
                 pend = by_prefix.get(line[6:8])  # single-digit stream id and its closing quote
                 if pend is not None and (len(line) < _MAX_LINE or line.endswith(b"\n")):
+                    crc = crc32(line if line.endswith(b">\n") else line.strip() + b"\n", crc)
+                    since += 1
                     pend.raw.append(line)
                     pend.lines.append(lineno)
                     if len(pend.raw) >= BLOCK_SAMPLES:
                         yield from self._decode(pend)
                     continue
+            content = line.strip()
+            if content.startswith(b"<sum "):
+                yield from self._seal(content, lineno, crc, since)
+                crc, since = 0, 0
+                continue
+            if content:  # the checksum covers each line as written, whatever its indentation
+                crc = crc32(content + b"\n", crc)
+                since += 1
             yield from self._control(line, lineno)
             in_body = self._state is _BODY
         self._lineno = lineno
@@ -364,6 +395,12 @@ class XmlReader(RecordingReader):
             except (etree.XMLSyntaxError, ValueError) as exc:
                 self._bad(lineno, f"damaged clock record ({exc})", line)
             return
+        if stripped.startswith(b"<event"):
+            try:
+                self.events.append(xml_meta.parse_event(etree.fromstring(stripped)))
+            except (etree.XMLSyntaxError, ValueError) as exc:
+                self._bad(lineno, f"damaged event record ({exc})", line)
+            return
         parsed = xml_block.parse_sample_line(line)
         if parsed is None:
             if not (self._newer_minor and _is_element(stripped)):  # newer minor versions may add elements
@@ -396,6 +433,36 @@ class XmlReader(RecordingReader):
         except (etree.XMLSyntaxError, ValueError) as exc:
             self._bad(lineno, f"damaged footer ({exc})", lines[-1])
 
+    # -- checksums --------------------------------------------------------------
+    def _seal(self, line: bytes, lineno: int, crc: int, since: int) -> Iterator[FrameBlock]:
+        """Check the lines since the previous seal against this ``<sum>`` line.
+
+        On a mismatch the samples waiting to be decoded are decoded first: a damaged
+        line found there is the precise report (and explains the mismatch).
+        """
+        first = self._seal_from
+        self._seal_from = lineno + 1
+        seal = xml_meta.parse_sum(line)
+        if seal is not None and seal == (since, crc):
+            self.sealed_lines += since
+            self._bad_count = 0
+            return
+        for pend in sorted(self._streams.values(), key=lambda p: p.lines[0] if p.lines else 0):
+            if pend.raw:
+                yield from self._decode(pend)
+        explained, self._bad_count = self._bad_count > 0, 0
+        if explained:
+            return
+        self.damaged_blocks.append((first, lineno))
+        why = ("its checksum line is damaged" if seal is None else
+               f"{since} lines where {seal[0]} were written" if seal[0] != since else
+               "their bytes changed after they were written (CRC mismatch)")
+        message = f"lines {first}-{lineno - 1} fail their checksum: {why}"
+        if self.strict:
+            raise CorruptRecordingError(message, path=self.path, position=first, where="line")
+        self.problems.append(f"{self.path}: lines {first}-{lineno - 1}: fail their checksum ({why}); "
+                             "the samples in them are kept but may be wrong")
+
     # -- block decoding ---------------------------------------------------------
     def _decode(self, pend: _Pending) -> Iterator[FrameBlock]:
         raw, lines = pend.take()
@@ -413,6 +480,7 @@ class XmlReader(RecordingReader):
         if line and not line.endswith(b"\n"):
             self._cut = True  # the cut last line of a truncated file: reported as truncation
             return
+        self._bad_count += 1
         if self.strict:
             snippet = f": {line[:_SNIPPET]!r}" if line else ""
             raise CorruptRecordingError(f"{reason}{snippet}", path=self.path, position=lineno, where="line")
@@ -475,18 +543,48 @@ def _schema() -> etree.XMLSchema:
 
 
 def validate(path: str | os.PathLike) -> list[str]:
-    """Check a file against formats/xml/recording.xsd; an empty list means valid.
+    """Every problem of a file; an empty list means valid.
 
-    Each problem names the file and line, like ``xmllint --schema`` does.
+    Two checks: the schema (formats/xml/recording.xsd; each problem names the
+    file and line, like ``xmllint --schema`` does, which stops at the first
+    well-formedness error), then a full read that lists every damaged line and
+    every block failing its checksum.
     """
     path = os.fspath(path)
-    schema = _schema()
+    if not os.access(path, os.R_OK):
+        return [f"{path}: cannot read: {'no such file' if not os.path.exists(path) else 'permission denied'}"]
+    problems = _schema_problems(path)
+    try:
+        reader = XmlReader(path, strict=False)
+    except FormatError as exc:
+        return problems + [_PROBLEM_AT.sub(_at_line, str(exc), count=1)]
+    with reader:
+        for _ in reader.blocks():
+            pass
+    malformed = any("not well-formed XML" in p for p in problems)
+    for text in reader.problems:
+        if malformed and "truncated recording" in text:
+            continue  # the parser's error already says where the file stops making sense
+        problems.append(_PROBLEM_AT.sub(_at_line, text, count=1))
+    return problems
+
+
+# a reader's "PATH: line N: ...", "PATH: lines N-M: ..." or "PATH at line N: ..." as
+# "PATH:N: ...", the form xmllint and editors jump to
+_PROBLEM_AT = re.compile(r"^(.*?)(?:: lines? | at line )(\d+)(?:-\d+)?: (?=.)")
+
+
+def _at_line(m: re.Match) -> str:
+    return f"{m.group(1)}:{m.group(2)}: "
+
+
+def _schema_problems(path: str) -> list[str]:
     try:
         doc = etree.parse(path, etree.XMLParser(huge_tree=True, remove_blank_text=False))
     except etree.XMLSyntaxError as exc:
         return [f"{path}:{exc.lineno}: not well-formed XML: {exc.msg}"]
     except OSError as exc:
         return [f"{path}: cannot read: {exc}"]
-    if schema.validate(doc):
+    if _schema().validate(doc):
         return []
-    return [f"{path}:{e.line}: {e.message}" for e in schema.error_log]
+    return [f"{path}:{e.line}: {e.message}" for e in _schema().error_log]

@@ -1,4 +1,4 @@
-"""Header, clock and footer elements of the XML format: text out, objects in.
+"""Header, clock, event, checksum and footer elements of the XML format: text out, objects in.
 
 The writer emits these as text (so the layout is exactly one element per line
 in the body); the reader parses them with lxml. Free-form dictionaries
@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import json
 import re
+import zlib
 from typing import Any
 
 from lxml import etree
 
 from formats.catalog import StreamSpec, stream
-from formats.meta import ClockRecord, Footer, Header, StreamStats
+from formats.meta import ClockRecord, Event, Footer, Header, StreamStats
 
 NAMESPACE = "urn:handle-acq:recording:1"
 MAJOR_VERSION = 1
@@ -93,6 +94,7 @@ def footer_text(f: Footer) -> str:
     attrs = _attrs([
         ("closed", f.closed), ("reason", f.reason), ("dropped", int(f.dropped)),
         ("parse_errors", int(f.parse_errors)), ("closed_ns", int(f.closed_ns)),
+        ("events", int(f.events)), ("outage_ns", int(f.outage_ns)),
     ])
     rows = "".join(
         "  <stream"
@@ -100,7 +102,42 @@ def footer_text(f: Footer) -> str:
         + "/>\n"
         for name, s in f.streams.items()
     )
-    return f"<footer{attrs}>\n{rows}</footer>\n</recording>\n"
+    return f"<footer{attrs}>\n{rows}</footer>\n"
+
+
+ROOT_CLOSE = b"</recording>\n"
+
+
+def event_text(e: Event) -> str:
+    attrs = _attrs([
+        ("t_ns", int(e.t_ns)), ("kind", e.kind), ("end_ns", None if e.end_ns is None else int(e.end_ns)),
+        ("stream", e.stream or None), ("detail", json.dumps(e.detail, sort_keys=True) if e.detail else None),
+    ])
+    return f"<event{attrs}>{esc_text(e.text)}</event>\n"
+
+
+# What a checksum covers: every non-blank line without the white space around it, plus a
+# newline. So a file re-indented by an XML tool (xmllint --format) still checks; any other
+# change of a line's bytes does not.
+_INDENT = re.compile(rb"^[ \t]+", re.M)
+
+
+def canonical_crc(lines: list[bytes]) -> tuple[int, int]:
+    """CRC-32 and count of ``lines`` in the checksummed form (the reader's side)."""
+    crc, n = 0, 0
+    for line in lines:
+        content = line.strip()
+        if content:
+            crc = zlib.crc32(content + b"\n", crc)
+            n += 1
+    return crc, n
+
+
+def seal(data: bytes) -> bytes:
+    """The ``<sum>`` line that seals ``data``, whole lines as this writer writes them
+    (no trailing white space, no blank lines; only the header is indented)."""
+    canon = _INDENT.sub(b"", data)
+    return b'<sum n="%d" crc="%08x"/>\n' % (canon.count(b"\n"), zlib.crc32(canon))
 
 
 # -- reading ----------------------------------------------------------------------
@@ -172,4 +209,27 @@ def parse_footer(el: etree._Element) -> Footer:
         closed=el.get("closed", ""),
         reason=el.get("reason", ""),
         closed_ns=int(el.get("closed_ns", "0")),
+        events=int(el.get("events", "0")),
+        outage_ns=int(el.get("outage_ns", "0")),
     )
+
+
+def parse_event(el: etree._Element) -> Event:
+    detail = el.get("detail")
+    return Event(
+        t_ns=int(el.get("t_ns", "")),
+        kind=el.get("kind", ""),
+        end_ns=_opt_int(el, "end_ns"),
+        stream=el.get("stream", ""),
+        text=el.text or "",
+        detail=json.loads(detail) if detail else {},
+    )
+
+
+_SUM = re.compile(rb'<sum n="(\d+)" crc="([0-9a-f]{8})"/>\s*$')
+
+
+def parse_sum(line: bytes) -> tuple[int, int] | None:
+    """``(lines, crc)`` of a checksum line, or None if it is not one (or damaged)."""
+    m = _SUM.match(line.strip())
+    return (int(m.group(1)), int(m.group(2), 16)) if m else None
