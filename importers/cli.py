@@ -35,15 +35,18 @@ def _add_convert(sub) -> None:
         "convert", help="convert a recording: XML <-> MCAP, or to CSV / Parquet tables",
         description="Convert a recording between XML and MCAP, or export it to tables. The input format is "
                     "recognised by content; the output format by --to or the output suffix (.xml, .mcap, "
-                    ".csv, .parquet). CSV and Parquet outputs are folders with one table per stream "
-                    "(columns t_ns, seq and the stream's channels) plus meta.json (header, clock records, "
-                    "footer). The file is streamed block by block, so its size does not matter.",
+                    ".csv, .parquet). A CSV or Parquet output is one table that pandas reads directly "
+                    "(columns stream, t_ns, seq and the channels); the header, clock records and footer "
+                    "are the Parquet file's own metadata, or FILE.csv.meta.json beside a CSV, and "
+                    "importers.load reads either back. The file is streamed block by block, so its size "
+                    "does not matter.",
         epilog="examples:\n  handle convert run-001/glove.xml glove.mcap\n"
-               "  handle convert glove.mcap tables/ --to csv\n"
+               "  handle convert glove.mcap glove.parquet\n"
+               "  handle convert glove.mcap glove.csv\n"
                "  handle convert cut.xml fixed.mcap --no-strict",
         formatter_class=ExamplesFormatter)
     p.add_argument("input", metavar="IN", help="recording to read (.xml or .mcap, detected by content)")
-    p.add_argument("output", metavar="OUT", help="file or folder to write")
+    p.add_argument("output", metavar="OUT", help="file to write")
     p.add_argument("--to", choices=TARGETS, help="output format (default: from the suffix of OUT)")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
     _strict_flag(p)
@@ -60,6 +63,7 @@ def target_format(output: str, to: str | None) -> str:
 
 
 def _cmd_convert(args) -> int:
+    from formats.export import csv_meta_path
     from importers.convert import convert
 
     fmt = target_format(args.output, args.to)
@@ -71,7 +75,9 @@ def _cmd_convert(args) -> int:
     if result is None:
         return 1
     _report_problems(args.input, result.problems)
-    print(f"{args.input} -> {args.output} ({fmt}): {result.samples} samples in {len(result.counts)} stream(s)")
+    extra = f" (metadata in {csv_meta_path(args.output)})" if fmt == "csv" else ""
+    print(f"wrote {args.output} ({fmt}): {result.samples} samples in {len(result.counts)} stream(s) "
+          f"from {args.input}{extra}")
     return 0
 
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import formats
 from acq_common.errors import FormatError
-from formats.export import META_NAME, TABLE_FORMATS, open_exporter
+from formats.export import TABLE_FORMATS, csv_meta_path, open_exporter
 from formats.frames import FrameBlock
 from formats.meta import Footer
 
@@ -76,14 +76,22 @@ def tracked_blocks(reader, bar) -> Iterator[FrameBlock]:
 
 
 def _prepare_output(output: str, fmt: str, force: bool) -> str:
-    if os.path.exists(output):
-        if not force:
-            raise FormatError(f"{output}: already exists (use --force to replace it)")
-        if os.path.isdir(output) and not os.path.exists(os.path.join(output, META_NAME)):
-            raise FormatError(f"{output}: is a folder that is not a table export; not replacing it")
-    part = output.rstrip("/" + os.sep) + ".part"
-    _remove(part)
+    folder = os.path.dirname(os.path.abspath(output))
+    if not os.path.isdir(folder):
+        raise FormatError(f"{output}: the folder {folder} does not exist")
+    if os.path.isdir(output):
+        raise FormatError(f"{output}: is a folder; give a file name for the {fmt} output")
+    if os.path.exists(output) and not force:
+        raise FormatError(f"{output}: already exists (use --force to replace it)")
+    part = output + ".part"
+    _remove_output(part, fmt)
     return part
+
+
+def _remove_output(path: str, fmt: str) -> None:
+    _remove(path)
+    if fmt == "csv":
+        _remove(csv_meta_path(path))
 
 
 def _remove(path: str) -> None:
@@ -93,15 +101,17 @@ def _remove(path: str) -> None:
         os.remove(path)
 
 
-def _finish_output(part: str, output: str) -> None:
-    _remove(output)
+def _finish_output(part: str, output: str, fmt: str) -> None:
+    _remove_output(output, fmt)
+    if fmt == "csv":
+        os.replace(csv_meta_path(part), csv_meta_path(output))
     os.replace(part, output)
 
 
 def convert(src: str | os.PathLike, output: str | os.PathLike, fmt: str, *, strict: bool = True,
             force: bool = False, progress: bool | None = None) -> ConvertResult:
     """Convert ``src`` (XML or MCAP, by content) to ``output`` in ``fmt``
-    (``xml``, ``mcap``, ``csv`` or ``parquet``; the tables are folders).
+    (``xml``, ``mcap``, ``csv`` or ``parquet``: one table file, see ``formats.export``).
 
     Header, clock records and footer are carried over; a source cut before its
     footer (non-strict) gets ``closed="aborted"`` and a reason saying so.
@@ -115,10 +125,15 @@ def convert(src: str | os.PathLike, output: str | os.PathLike, fmt: str, *, stri
         part = _prepare_output(output, fmt, force)
         try:
             result = _pump(reader, part, fmt, progress)
-        except BaseException:
-            _remove(part)
+        except FormatError as exc:
+            _remove_output(part, fmt)
+            if part in str(exc) and type(exc) is FormatError:  # name the output given, not its temporary name
+                raise FormatError(str(exc).replace(part, output)) from exc
             raise
-    _finish_output(part, output)
+        except BaseException:
+            _remove_output(part, fmt)
+            raise
+    _finish_output(part, output, fmt)
     result.output = output
     return result
 

@@ -6,11 +6,13 @@ import os
 
 import formats
 from acq_common.errors import FormatError
+from formats.export import read_table, table_format
 from formats.recording import Recording
 
 
 def load(path: str | os.PathLike, *, strict: bool = True) -> Recording:
-    """Read an XML or MCAP recording (recognised by content, not suffix).
+    """Read an XML or MCAP recording, or a CSV/Parquet export of one (recognised by
+    content, not suffix).
 
     Returns a :class:`formats.Recording`: ``.device``, ``.meta`` (header,
     clock records, footer), ``.streams[name]`` with ``t_ns`` (int64),
@@ -27,5 +29,7 @@ def load(path: str | os.PathLike, *, strict: bool = True) -> Recording:
     path = os.fspath(path)
     if os.path.isdir(path):
         raise FormatError(f"{path}: is a folder, not a recording (use importers.load_session for a session folder)")
+    if table_format(path) is not None:
+        return read_table(path)  # a table export is complete by construction: nothing to be strict about
     with formats.open_reader(path, strict=strict) as reader:
         return reader.load()

@@ -16,6 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import importers
+from acq_common.errors import FormatError
 from acq_console.main import main
 from formats.catalog import DEVICES, stream
 from tests.test_importers import DAMAGE_SECONDS, garble_middle, reference, synth_file
@@ -96,35 +97,78 @@ def test_convert_between_formats(tmp_path, capsys, src_fmt, dst_fmt):
     assert not list(tmp_path.glob("*.part"))
 
 
-def test_convert_to_csv_folder(tmp_path, capsys):
+def test_convert_to_csv_one_file_pandas_reads(tmp_path, capsys):
     src = synth_file(tmp_path / "a.mcap", "polhemus", seconds=1.0)
-    out = tmp_path / "tables"
-    assert run(capsys, "convert", src, out, "--to", "csv")[0] == 0
-    assert sorted(p.name for p in out.iterdir()) == ["meta.json", "polhemus_counters.csv", "polhemus_pose.csv"]
+    out = tmp_path / "tracker.csv"
+    rc, stdout, _ = run(capsys, "convert", src, out)
+    assert rc == 0
+    assert stdout.strip() == (f"wrote {out} (csv): 480 samples in 2 stream(s) from {src} "
+                              f"(metadata in {out}.meta.json)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.mcap", "tracker.csv", "tracker.csv.meta.json"]
     want = reference("polhemus", 1.0)
-    df = pd.read_csv(out / "polhemus_pose.csv")
-    assert list(df.columns[:4]) == ["t_ns", "seq", "s1.x", "s1.y"]
-    np.testing.assert_array_equal(df["t_ns"].to_numpy(), want["polhemus/pose"].t_ns)
-    got = df[list(stream("polhemus/pose").channels)].to_numpy(np.float32).reshape(-1, 8, 7)
-    np.testing.assert_array_equal(got, want["polhemus/pose"].values)  # %.9g round-trips float32
-    meta = json.loads((out / "meta.json").read_text())
+    df = pd.read_csv(out)
+    assert list(df.columns[:5]) == ["stream", "t_ns", "seq", "s1.x", "s1.y"]
+    pose = df[df["stream"] == "polhemus/pose"]
+    np.testing.assert_array_equal(pose["t_ns"].to_numpy(), want["polhemus/pose"].t_ns)
+    got = pose[list(stream("polhemus/pose").channels)].to_numpy(np.float32).reshape(-1, 8, 7)
+    np.testing.assert_array_equal(got, want["polhemus/pose"].values)  # float32 written round-trippable
+    meta = json.loads((tmp_path / "tracker.csv.meta.json").read_text())
     assert meta["header"]["device"] == "polhemus" and meta["footer"]["closed"] == "clean"
     assert meta["counts"] == {"polhemus/pose": 240, "polhemus/counters": 240}
     assert meta["clock"] and meta["problems"] == []
 
 
-def test_convert_to_parquet_by_suffix(tmp_path, capsys):
+def test_convert_to_parquet_one_file_pandas_reads(tmp_path, capsys):
     src = synth_file(tmp_path / "a.xml", "tekscan", seconds=1.0)
     out = tmp_path / "grip.parquet"
-    assert run(capsys, "convert", src, out)[0] == 0
-    table = pq.read_table(out / "tekscan_pressure.parquet")
+    rc, stdout, _ = run(capsys, "convert", src, out)
+    assert rc == 0 and stdout.startswith(f"wrote {out} (parquet): 500 samples in 1 stream(s)")
+    assert out.is_file()
+    df = pd.read_parquet(out)
     want = reference("tekscan", 1.0)["tekscan/pressure"]
-    assert table.num_rows == 500
-    assert table.schema.field("e000").type == "uint8"
-    np.testing.assert_array_equal(table.column("t_ns").to_numpy(), want.t_ns)
-    values = np.stack([table.column(c).to_numpy() for c in stream("tekscan/pressure").channels], axis=1)
-    np.testing.assert_array_equal(values, want.values)
-    assert table.schema.metadata[b"handle.stream"] == b"tekscan/pressure"
+    assert len(df) == 500 and set(df["stream"]) == {"tekscan/pressure"}
+    assert df["e000"].dtype == np.uint8
+    np.testing.assert_array_equal(df["t_ns"].to_numpy(), want.t_ns)
+    np.testing.assert_array_equal(df[list(stream("tekscan/pressure").channels)].to_numpy(), want.values)
+    meta = json.loads(pq.read_metadata(out).metadata[b"handle.meta"])
+    assert meta["header"]["device"] == "tekscan" and meta["counts"] == {"tekscan/pressure": 500}
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+@pytest.mark.parametrize("device", DEVICES)
+def test_table_export_round_trip_through_importers_load(tmp_path, capsys, device, fmt):
+    """Every device through CSV and Parquet and back: the same streams, dtypes, values,
+    header, clock records and footer as the recording."""
+    src = synth_file(tmp_path / "a.mcap", device, seconds=1.0)
+    out = tmp_path / f"out.{fmt}"
+    assert run(capsys, "convert", src, out)[0] == 0
+    a, b = importers.load(src), importers.load(out)
+    assert b.format == fmt and list(b.streams) == list(a.streams)
+    for name, s in a.streams.items():
+        t = b.streams[name]
+        assert t.values.dtype == s.values.dtype and t.values.shape == s.values.shape
+        np.testing.assert_array_equal(t.values, s.values)
+        np.testing.assert_array_equal(t.t_ns, s.t_ns)
+        np.testing.assert_array_equal(t.seq, s.seq)
+    assert (b.header, b.clock, b.footer) == (a.header, a.clock, a.footer)
+    frames = b.to_pandas()
+    assert set(frames) == set(a.streams)
+
+
+def test_table_import_errors(tmp_path, capsys):
+    src = synth_file(tmp_path / "a.mcap", "cyberglove", seconds=0.5)
+    out = tmp_path / "g.csv"
+    assert run(capsys, "convert", src, out)[0] == 0
+    (tmp_path / "g.csv.meta.json").unlink()
+    with pytest.raises(FormatError,
+                       match=r"g\.csv: its metadata file g\.csv\.meta\.json cannot be read"):
+        importers.load(out)
+    plain = tmp_path / "plain.parquet"
+    pd.DataFrame({"stream": ["x"], "t_ns": [1], "seq": [0], "a": [1]}).to_parquet(plain)
+    with pytest.raises(Exception, match="without handle-acq metadata"):
+        importers.load(plain)
+    rc, _, err = run(capsys, "convert", src, tmp_path / "missing" / "g.parquet")
+    assert rc == 1 and "the folder" in err and "does not exist" in err and ".part" not in err
 
 
 def test_convert_errors(tmp_path, capsys):
