@@ -33,12 +33,14 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "client", help="run an acquisition client for one device",
         description="Connect to the coordinator, record the device to XML and MCAP on every run, "
-                    "report status and live data, serve the files for collection.",
+                    "report status and live data, serve the files for collection. The coordinator is found at "
+                    "--connect, else $HANDLE_CONNECT, else the [zenoh] connect of the config, else "
+                    "tcp/127.0.0.1:7447; the client retries until it answers.",
     )
     p.add_argument("device", nargs="?", help="device name (tekscan, cyberglove, polhemus, rubik, sensing_can)")
     p.add_argument("--id", dest="client_id", help="client id (default: the device name)")
     p.add_argument("--data", help="folder for the recordings (default ./data)")
-    p.add_argument("--config", help="client.toml with [client], [device] and [zenoh] tables")
+    p.add_argument("--config", help="client.toml with [client], [device] and [zenoh] tables (default: $HANDLE_CONFIG)")
     p.add_argument("--port", help="serial port as a pyserial URL (/dev/ttyUSB0, socket://host:port, ...)")
     p.add_argument("--can-interface", help="python-can interface (socketcan, virtual, ...)")
     p.add_argument("--can-channel", help="python-can channel (vcan0, can0, ...)")
@@ -55,7 +57,7 @@ def register(subparsers) -> None:
                    help="stop (closing the recording cleanly) when standard input closes: for a client "
                         "started by another program, which may end without stopping it (the local lab does this)")
     add_zenoh_args(p)
-    p.set_defaults(func=run_client)
+    p.set_defaults(func=run_client, parser=p)
 
 
 def run_client(args: argparse.Namespace) -> int:
@@ -63,28 +65,31 @@ def run_client(args: argparse.Namespace) -> int:
     import signal
     import threading
 
+    from acq_common.cli import setup_logging
     from acq_common.errors import ConfigError
-    from acq_common.zenoh_config import load_toml, settings_from
+    from acq_common.zenoh_config import load_config, settings_from
 
     from .client import AcqClient, ClientOptions
     from .clocksync import skewed_clock
     from .devices import driver_class
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    conf = load_toml(args.config) if args.config else {}
-    base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
+    setup_logging(logging.INFO)
+    conf, base = load_config(args)
     table = conf.get("client", {})
     device = args.device or table.get("device")
     if not device:
-        raise ConfigError("give the device name (handle client DEVICE) or [client] device in the config")
+        args.parser.error("give the device name (handle client DEVICE) or [client] device in the config")
     cid = args.client_id or table.get("id") or device
     data = args.data or table.get("data") or "data"
-    if not os.path.isabs(data) and args.config and not args.data:
+    if not os.path.isabs(data) and base != "." and not args.data:
         data = os.path.join(base, data)
     clock = skewed_clock(int(args.simulate_clock_offset_ms * 1e6)) if args.simulate_clock_offset_ms else None
     dev_conf = {**conf.get("device", {}), **_device_args(args)}
     if clock is not None:
         dev_conf["clock"] = clock
+    if _reads_a_port(driver_class(device)) and not dev_conf.get("port"):
+        args.parser.error(f"the {device} client reads a serial port: give --port (e.g. /dev/ttyUSB0, "
+                          "/dev/rfcomm0 or socket://host:port) or port in the [device] table of the config")
     ntp_host, ntp_port = _host_port(args.ntp_server or table.get("ntp_server"))
     opts = ClientOptions(client_id=cid, data_dir=data, zenoh=settings_from(args, conf, base),
                          ntp_server=ntp_host, ntp_port=ntp_port)
@@ -110,11 +115,22 @@ def run_client(args: argparse.Namespace) -> int:
     return 0
 
 
-def _stop_at_end_of_input(stop) -> None:
-    import sys
+def _reads_a_port(cls) -> bool:
+    import inspect
 
-    while sys.stdin.buffer.read(4096):  # whatever arrives is ignored; only the end counts
-        pass
+    return any("port" in inspect.signature(c.__init__).parameters for c in cls.__mro__ if "__init__" in vars(c))
+
+
+def _stop_at_end_of_input(stop) -> None:
+    # os.read on the descriptor, not sys.stdin.buffer.read: this daemon thread is still blocked
+    # in the read when the interpreter exits, and holding the buffered reader's lock then ends
+    # the process with "Fatal Python error: _enter_buffered_busy". A raw read holds no lock.
+    while True:
+        try:
+            if not os.read(0, 4096):  # whatever arrives is ignored; only the end counts
+                break
+        except OSError:  # stdin closed or unreadable: the same as its end
+            break
     stop.set()
 
 

@@ -32,7 +32,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from acq_common import protocol as P
-from acq_common.zenoh_config import ZenohSettings
+from acq_common.cli import clock_time
+from acq_common.zenoh_config import ZenohSettings, zenoh_reason
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Header
 
@@ -133,8 +134,8 @@ class AcqClient:
                 return zenoh.open(conf)
             except zenoh.ZError as exc:
                 if time.monotonic() - warned > 10:
-                    log.warning("%s: cannot reach the coordinator at %s (retrying): %s",
-                                self.id, ", ".join(settings.connect or [P.DEFAULT_CONNECT]), exc)
+                    log.warning("%s: cannot reach the coordinator at %s (retrying): %s", self.id, settings.where(),
+                                zenoh_reason(exc))
                     warned = time.monotonic()
                 stop.wait(0.5)
         return None
@@ -312,7 +313,8 @@ class AcqClient:
                 rec.schedule_start(client_ns, at_ns)  # stop before start: an empty run
             rec.schedule_stop(client_ns, at_ns)
             self._request_probe("stop")
-        log.info("%s: %s at %d (client clock %d)", self.id, which, at_ns, client_ns)
+        log.info("%s: %s at %s coordinator time, %s on this clock", self.id, which, clock_time(at_ns),
+                 clock_time(client_ns))
         return {"client_ns": client_ns, "offset_ns": self.estimate.offset_ns if self.estimate else None}
 
     def _finish_run(self, closed: str, reason: str) -> None:

@@ -29,3 +29,31 @@ def positive_float(text: str) -> float:
 def progress_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress bar on stderr (default: on long files when stderr is a terminal)")
+
+
+# -- logs and times for people ----------------------------------------------------------
+LOG_FORMAT = "%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s"
+LOG_DATEFMT = "%Y-%m-%d %H:%M:%S"
+
+
+def setup_logging(level: int) -> None:
+    """Log lines of the long-running commands: local date and time to the millisecond, level, logger."""
+    import logging
+
+    logging.basicConfig(level=level, format=LOG_FORMAT, datefmt=LOG_DATEFMT)
+
+
+def clock_time(t_ns: int | None) -> str:
+    """Unix-epoch nanoseconds as local ``HH:MM:SS.mmm`` (``-`` for none), for messages and logs."""
+    import time
+
+    if not t_ns:
+        return "-"
+    return time.strftime("%H:%M:%S", time.localtime(t_ns / 1e9)) + f".{(t_ns // 1_000_000) % 1000:03d}"
+
+
+def strict_flag(p: argparse.ArgumentParser) -> None:
+    """``--no-strict``: the one spelling, everywhere, for using what is intact in a damaged file."""
+    p.add_argument("--no-strict", dest="strict", action="store_false",
+                   help="skip damaged or cut-off parts of a recording instead of stopping at the first one; "
+                        "what was lost is reported")

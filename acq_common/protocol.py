@@ -232,8 +232,10 @@ def call(zsession, key: str, op: str, /, *, timeout: float = 5.0, raw: bool = Fa
     """Send one request and return the decoded reply (or, with ``raw``, ``(bytes, info)``).
 
     Commands use congestion control BLOCK, so they are never dropped under
-    back-pressure. Raises :class:`RemoteError` for an error reply and
-    :class:`NoReplyError` when nobody answered within ``timeout`` seconds.
+    back-pressure. Raises :class:`RemoteError` for an error reply (its message is the
+    other side's own) and :class:`NoReplyError` when nobody answered within ``timeout``
+    seconds; both carry ``key`` and ``op``, and their messages speak of the command, not
+    of key names, since they reach the operator.
     """
     import zenoh
 
@@ -257,8 +259,13 @@ def call(zsession, key: str, op: str, /, *, timeout: float = 5.0, raw: bool = Fa
             text = str(msg.get("error", "unknown error"))
         except ProtocolError:
             text = err.decode("utf-8", "replace")[:500]
-        raise RemoteError(f"{key} {op}: {text}")
-    raise NoReplyError(f"{key} {op}: no reply within {timeout:g} s (is it running and connected?)")
+        raise _tagged(RemoteError(text), key, op)
+    raise _tagged(NoReplyError(f"no reply to {op!r} within {timeout:g} s"), key, op)
+
+
+def _tagged(exc: HandleError, key: str, op: str) -> HandleError:
+    exc.key, exc.op = key, op
+    return exc
 
 
 def serve(query, handle, ops: tuple[str, ...], log=None) -> None:

@@ -19,6 +19,12 @@ or ``client.toml`` and from command-line options (options win)::
 
 Relative paths are taken relative to the TOML file. Multicast scouting is
 always off: labs give explicit endpoints.
+
+Where the coordinator is, for operator commands and clients, in order:
+``--connect``, then the environment variable ``HANDLE_CONNECT`` (endpoints
+separated by commas), then ``connect`` of the ``[zenoh]`` table of
+``--config`` (or of the file ``HANDLE_CONFIG`` names), then
+``tcp/127.0.0.1:7447``. :attr:`ZenohSettings.connect_source` says which.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,6 +40,11 @@ from typing import Any
 from acq_common.errors import ConfigError
 
 from .protocol import DEFAULT_CONNECT, DEFAULT_LISTEN, DEFAULT_PREFIX
+
+CONNECT_ENV = "HANDLE_CONNECT"
+CONFIG_ENV = "HANDLE_CONFIG"
+ENDPOINT_RE = re.compile(r"[a-z][a-z0-9-]*/\S+")  # PROTOCOL/ADDRESS; Zenoh checks the rest
+_RUST_SOURCE = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
 
 
 @dataclass
@@ -51,6 +63,12 @@ class ZenohSettings:
     dictionary_file: str | None = None
     lease_ms: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)  # raw zenoh config keys -> values
+    connect_source: str = ""  # where ``connect`` came from, for messages ("" = the default)
+
+    def where(self) -> str:
+        """The coordinator's endpoints and where they were set, for messages."""
+        ends = ", ".join(self.connect or [DEFAULT_CONNECT])
+        return f"{ends} ({self.connect_source or 'the default; set HANDLE_CONNECT or --connect'})"
 
     # -- building zenoh configs ----------------------------------------------
     def router_config(self):
@@ -118,9 +136,11 @@ class ZenohSettings:
         def path(v):
             return None if v is None else os.path.normpath(os.path.join(base_dir, os.path.expanduser(str(v))))
 
+        connect = _str_list(table.get("connect", []), "zenoh.connect")
         return cls(
+            connect_source="[zenoh] connect of the config" if connect else "",
             listen=_str_list(table.get("listen", []), "zenoh.listen"),
-            connect=_str_list(table.get("connect", []), "zenoh.connect"),
+            connect=connect,
             prefix=str(table.get("prefix", DEFAULT_PREFIX)),
             tls_certificate=path(tls.get("certificate")),
             tls_private_key=path(tls.get("private_key")),
@@ -134,13 +154,18 @@ class ZenohSettings:
         )
 
     def apply_args(self, args: argparse.Namespace) -> "ZenohSettings":
-        """Override with command-line options that were given."""
-        for opt, attr in (
-            ("listen", "listen"), ("connect", "connect"),
-        ):
-            value = getattr(args, opt, None)
-            if value:
-                setattr(self, attr, list(value))
+        """Override with command-line options that were given (and ``HANDLE_CONNECT``
+        for a command that has ``--connect``)."""
+        if getattr(args, "listen", None):
+            self.listen = list(args.listen)
+        if getattr(args, "connect", None):
+            self.connect, self.connect_source = list(args.connect), "--connect"
+        elif hasattr(args, "connect") and os.environ.get(CONNECT_ENV, "").strip():
+            self.connect = [e.strip() for e in os.environ[CONNECT_ENV].split(",") if e.strip()]
+            self.connect_source = CONNECT_ENV
+        for ends, what in ((self.listen, "listen"), (self.connect, self.connect_source or "connect")):
+            for e in ends:
+                check_endpoint(e, what)
         for opt, attr in (
             ("prefix", "prefix"), ("tls_cert", "tls_certificate"), ("tls_key", "tls_private_key"),
             ("tls_ca", "tls_root_ca"), ("user", "user"), ("dictionary", "dictionary_file"),
@@ -160,6 +185,36 @@ class ZenohSettings:
         elif os.environ.get("HANDLE_PASSWORD") and self.user:
             self.password = os.environ["HANDLE_PASSWORD"]
         return self
+
+
+def check_endpoint(endpoint: str, source: str) -> str:
+    """``endpoint`` if it reads PROTOCOL/HOST:PORT, else a :class:`ConfigError` saying how to write it."""
+    if not ENDPOINT_RE.fullmatch(endpoint):
+        raise ConfigError(f"endpoint {endpoint!r} (from {source}) is not an endpoint: write PROTOCOL/HOST:PORT, "
+                          "e.g. tcp/lab-server:7447 or tls/lab-server:7447")
+    return endpoint
+
+
+def config_path(args: argparse.Namespace) -> str | None:
+    """The TOML file of a command: ``--config``, else the file ``HANDLE_CONFIG`` names, else none."""
+    return getattr(args, "config", None) or os.environ.get(CONFIG_ENV) or None
+
+
+def load_config(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
+    """The command's TOML config (see :func:`config_path`; ``{}`` without one) and the folder
+    its relative paths are taken from."""
+    path = config_path(args)
+    if not path:
+        return {}, "."
+    return load_toml(path), os.path.dirname(os.path.abspath(path))
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """A Zenoh error's text in the project's words, without the Rust source locations it carries."""
+    text = _RUST_SOURCE.sub("", str(exc)).strip()
+    if text.startswith("Unable to connect to any of"):
+        return "nothing accepted the connection" + (" (timed out)" if "Timeout" in text else "")
+    return text
 
 
 def load_toml(path: str | os.PathLike) -> dict[str, Any]:
@@ -187,7 +242,8 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, server: bool = False) -> 
                        help=f"Zenoh endpoint to listen on (repeatable; default {DEFAULT_LISTEN})")
     else:
         g.add_argument("--connect", action="append", metavar="ENDPOINT",
-                       help=f"coordinator endpoint (repeatable; default {DEFAULT_CONNECT})")
+                       help=f"coordinator endpoint, e.g. tcp/lab-server:7447 (repeatable; default: "
+                            f"${CONNECT_ENV}, else [zenoh] connect of the config, else {DEFAULT_CONNECT})")
     g.add_argument("--prefix", help=f"key prefix (default {DEFAULT_PREFIX})")
     if server:
         g.add_argument("--tls-cert", metavar="PEM", help="TLS certificate chain of the coordinator")
@@ -211,9 +267,16 @@ def open_session(conf, what: str):
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
+        reason = zenoh_reason(exc)
+        if reason.startswith("nothing accepted the connection"):
+            raise ConfigError(
+                f"{what}: nothing accepted the connection. Check that 'handle server' runs on that machine and "
+                "listens on that port, that this machine reaches it (address, firewall), and that the protocol "
+                "(tcp/tls) and the TLS files and credentials are the lab's; RUST_LOG=zenoh=debug shows more"
+            ) from exc
         raise ConfigError(
-            f"{what}: cannot open the Zenoh session: {exc} (check the endpoint, TLS files and credentials; "
-            "RUST_LOG=zenoh=debug shows why)"
+            f"{what}: cannot open the Zenoh session: {reason} (check the endpoint, TLS files and "
+            "credentials; RUST_LOG=zenoh=debug shows why)"
         ) from exc
 
 
@@ -221,7 +284,7 @@ def _put(conf, key: str, value: Any) -> None:
     try:
         conf.insert_json5(key, json.dumps(value))
     except Exception as exc:  # zenoh raises its own error type with the reason
-        raise ConfigError(f"zenoh config {key} = {value!r}: {exc}") from exc
+        raise ConfigError(f"zenoh config {key} = {value!r}: {zenoh_reason(exc)}") from exc
 
 
 def _existing(path: str | None, what: str) -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import signal
 import sys
 import threading
@@ -36,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Record hand-manipulation experiments from many devices, and turn the recordings into models.",
         epilog="Start with 'handle demo' (everything local, simulated devices). 'handle COMMAND --help' explains each command.",
     )
+    parser.add_argument("--version", action="version", version=f"handle {version()}",
+                        help="print the version of handle-acq and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
@@ -48,7 +51,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def version() -> str:
+    """The installed version of handle-acq (``unknown`` when run from a checkout that is not installed)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("handle-acq")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        # The reader went away (``handle ... | head``): stop quietly, as other command-line tools do.
+        # Python would report the failed flush of stdout at exit, so stdout goes to /dev/null first.
+        _silence_stdout()
+        return 1
+
+
+def _silence_stdout() -> None:
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # stdout is not a real file (tests redirect it)
+        pass
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -24,51 +24,76 @@ import argparse
 import os
 import re
 import sys
-import time
 from typing import Any
 
 
 def register(subparsers) -> None:
     from acq_common.zenoh_config import add_zenoh_args
 
-    p = subparsers.add_parser("server", help="run the coordinator (Zenoh router, registry, runs, collection)")
+    p = subparsers.add_parser(
+        "server", help="run the coordinator (Zenoh router, registry, runs, collection)",
+        description="Run the lab's coordinator: a Zenoh router the clients and operator commands connect to. "
+                    "It keeps the session (runs, notes, clients) in DATA/SESSION/session.json and collects "
+                    "the clients' files into DATA/SESSION/run-NNN/. Runs until Ctrl-C or SIGTERM.")
     p.add_argument("--data", help="folder for session manifests and collected files (default ./data)")
     p.add_argument("--config", help="lab.toml with [server] and [zenoh] tables")
     p.add_argument("--session", help="session name, resumed if DATA/NAME/session.json exists (default: a new YYYYmmdd-HHMMSS)")
     add_zenoh_args(p, server=True)
     p.set_defaults(func=run_server)
 
-    p = subparsers.add_parser("status", help="show the session, the current run and every client")
+    p = subparsers.add_parser(
+        "status", help="show the session, the current run and every client",
+        description="Ask the coordinator for the session, the current run and, per client, its state, "
+                    "device, stream rates, drops, clock offset and samples written per stream. "
+                    + OPERATOR_NOTE)
     operator_args(p)
     p.add_argument("--json", action="store_true", help="print the raw status as JSON")
     p.set_defaults(func=cmd_status)
 
-    run = subparsers.add_parser("run", help="start, stop or annotate a run")
+    run = subparsers.add_parser(
+        "run", help="start, stop or annotate a run",
+        description="Numbered runs of the session: 'start' prepares every client and starts them at one "
+                    "coordinator instant, 'stop' stops them together, 'note' annotates the current run.")
     rsub = run.add_subparsers(dest="run_command", metavar="ACTION", required=True)
-    p = rsub.add_parser("start", help="prepare every client and start them together")
+    p = rsub.add_parser("start", help="prepare every client and start them together",
+                        description="Prepare every connected client (or the --client ones: files opened, device "
+                                    "streaming), then start them all at one coordinator instant. " + OPERATOR_NOTE)
     operator_args(p)
     p.add_argument("--name", default="", help="run name (letters, digits, _ . -)")
     p.add_argument("--at", default="+0.5s", help="start this far ahead of now, e.g. +0.5s, +2s, +500ms")
     p.add_argument("--client", action="append", dest="clients", help="only these clients (repeatable)")
     p.set_defaults(func=cmd_run_start)
-    p = rsub.add_parser("stop", help="stop the current run on every client together")
+    p = rsub.add_parser("stop", help="stop the current run on every client together",
+                        description="Stop the current run on every client at one coordinator instant; prints "
+                                    "how each file closed and its samples per stream. " + OPERATOR_NOTE)
     operator_args(p)
     p.add_argument("--at", default="+0.5s", help="stop this far ahead of now")
     p.set_defaults(func=cmd_run_stop)
-    p = rsub.add_parser("note", help="annotate the current run")
+    p = rsub.add_parser("note", help="annotate the current run",
+                        description="Add a timestamped note to the current run (in session.json). With no run "
+                                    "in progress it is an error. " + OPERATOR_NOTE)
     operator_args(p)
     p.add_argument("text", help="note text")
     p.set_defaults(func=cmd_run_note)
 
-    p = subparsers.add_parser("collect", help="pull every client's files of the session, verified by SHA-256")
+    p = subparsers.add_parser(
+        "collect", help="pull every client's files of the session, verified by SHA-256",
+        description="Make the coordinator pull every finished file of the session from each connected client "
+                    "into its own data folder, DATA/SESSION/run-NNN/CLIENT.xml|.mcap (DATA is the --data of "
+                    "'handle server', on its machine), each checked by SHA-256; interrupted transfers resume "
+                    "when run again. Prints every file and the folder. " + OPERATOR_NOTE)
     operator_args(p, timeout=3600.0)
     p.set_defaults(func=cmd_collect)
+
+
+OPERATOR_NOTE = ("The coordinator is found at --connect, else $HANDLE_CONNECT (e.g. tcp/lab-server:7447), "
+                 "else the [zenoh] connect of --config or $HANDLE_CONFIG, else tcp/127.0.0.1:7447.")
 
 
 def operator_args(p: argparse.ArgumentParser, timeout: float = 30.0) -> None:
     from acq_common.zenoh_config import add_zenoh_args
 
-    p.add_argument("--config", help="lab.toml or client.toml with a [zenoh] table")
+    p.add_argument("--config", help="lab.toml or client.toml with a [zenoh] table (default: $HANDLE_CONFIG)")
     p.add_argument("--timeout", type=float, default=timeout,
                    help=f"seconds to wait for the coordinator's answer (default {timeout:g})")
     add_zenoh_args(p)
@@ -85,9 +110,10 @@ def run_server(args: argparse.Namespace) -> int:
     import threading
 
     from .coordinator import Coordinator
+    from acq_common.cli import setup_logging
     from acq_common.zenoh_config import load_toml, settings_from
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    setup_logging(logging.INFO)
     conf = load_toml(args.config) if args.config else {}
     base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
     table = conf.get("server", {})
@@ -113,18 +139,22 @@ def run_server(args: argparse.Namespace) -> int:
 # -- operator commands ----------------------------------------------------------------
 def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
     from acq_common import protocol as P
-    from acq_common.errors import ConfigError
-    from acq_common.zenoh_config import load_toml, open_session, settings_from
+    from acq_common.errors import ConfigError, CoordinatorError
+    from acq_common.zenoh_config import load_config, open_session, settings_from
 
-    conf = load_toml(args.config) if args.config else {}
-    base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
+    conf, base = load_config(args)
     settings = settings_from(args, conf, base)
-    where = ", ".join(settings.connect or [P.DEFAULT_CONNECT])
+    where = settings.where()
     with open_session(settings.client_config(wait=False), f"cannot reach the coordinator at {where}") as z:
         try:
             return P.call(z, P.Keys(settings.prefix).coord_cmd, op, timeout=args.timeout, **fields)
         except P.NoReplyError as exc:
-            raise ConfigError(f"the coordinator at {where} did not answer: is 'handle server' running there? ({exc})") from exc
+            raise ConfigError(
+                f"no coordinator answered at {where} within {args.timeout:g} s: something accepted the "
+                "connection, but it is not a 'handle server' of this lab (check the address and port, and "
+                "--prefix if the lab sets one), or it is busy (a longer --timeout waits more)") from exc
+        except P.RemoteError as exc:
+            raise CoordinatorError(f"the coordinator refused: {exc}") from exc
 
 
 def parse_at(text: str) -> float:
@@ -139,9 +169,9 @@ def parse_at(text: str) -> float:
 
 
 def _fmt_ns(t_ns: int | None) -> str:
-    if not t_ns:
-        return "-"
-    return time.strftime("%H:%M:%S", time.localtime(t_ns / 1e9)) + f".{(t_ns // 1_000_000) % 1000:03d}"
+    from acq_common.cli import clock_time
+
+    return clock_time(t_ns)
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -161,13 +191,18 @@ def cmd_status(args: argparse.Namespace) -> int:
         off = f"offset {clock['offset_ns'] / 1e6:+.3f} ms ±{clock['error_ns'] / 1e6:.3f}" if clock else "offset ?"
         err = f"  ERROR {s['error']}" if s.get("error") else ""
         if s.get("run"):
-            n = sum(v["count"] for v in s["run"]["counts"].values())
-            err = f"  run {s['run']['run']}: {n} samples written" + err
+            err = f"  run {s['run']['run']}: {_stream_counts(s['run'].get('counts'))} written" + err
         print(f"  {cid:<16} {c['state']:<10} {c.get('device') or '?':<12} {rates or '-'}  drops {s.get('dropped', 0)}"
               f"  parse errors {s.get('parse_errors', 0)}  {off}{err}")
     if not st["clients"]:
         print("  no clients have connected")
     return 0
+
+
+def _stream_counts(counts: dict | None) -> str:
+    """``joints 2180, status 22 samples``: samples per stream (streams differ in rate, so never summed)."""
+    parts = [f"{name.split('/', 1)[-1]} {c['count'] if isinstance(c, dict) else c}" for name, c in (counts or {}).items()]
+    return (", ".join(parts) + " samples") if parts else "no samples"
 
 
 def cmd_run_start(args: argparse.Namespace) -> int:
@@ -188,15 +223,16 @@ def cmd_run_stop(args: argparse.Namespace) -> int:
 
 def cmd_run_note(args: argparse.Namespace) -> int:
     res = _call(args, "note", text=args.text)
-    where = f"run {res['run']}" if res.get("run") else "the session"
-    print(f"note added to {where} of session {res['session']}")
+    print(f"note added to run {res['run']} of session {res['session']}")
     return 0
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     res = _call(args, "collect")
-    print(f"collect session {res['session']}:")
+    folder = res.get("folder") or f"DATA/{res['session']}"
+    print(f"collect session {res['session']} into {folder} (on the coordinator's machine):")
     failed = 0
+    tally: dict[str, int] = {}
     for cid, r in res["clients"].items():
         if r.get("error"):
             print(f"  {cid:<16} FAILED {r['error']}")
@@ -206,8 +242,13 @@ def cmd_collect(args: argparse.Namespace) -> int:
             mark = "" if f["status"] in ("copied", "present") else "  <-- " + f.get("error", "")
             print(f"  {cid:<16} {f['path']:<28} {f['status']:<8} {f.get('size', 0):>10} B{mark}")
             failed += f["status"] not in ("copied", "present", "skipped")
+            tally[f["status"]] = tally.get(f["status"], 0) + 1
         if not r["files"]:
             print(f"  {cid:<16} no files")
+    counts = ", ".join(f"{n} {status}" for status, n in sorted(tally.items())) or "no files"
+    print(f"{counts}; the session's files are in {folder}")
+    if failed:
+        print(f"{failed} file(s) or client(s) failed: run 'handle collect' again to resume", file=sys.stderr)
     return 1 if failed else 0
 
 

@@ -21,6 +21,7 @@ they are recording and adopts it, so that run can still be stopped.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -28,6 +29,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+from acq_common.cli import clock_time
 from acq_common.errors import CoordinatorError, HandleError
 
 from acq_common import protocol as P
@@ -244,7 +246,7 @@ class Coordinator:
             unstarted = [c for c in ready if c not in ok_ids]
             if unstarted:  # prepared but not started: don't leave their files open
                 self._fan_out(unstarted, "abort", reason="run failed to start on this client")
-            log.info("run %d %s: start at %d on %s", number, name, at_ns, ", ".join(ok_ids) or "no client")
+            log.info("run %d %s: start at %s on %s", number, name, clock_time(at_ns), ", ".join(ok_ids) or "no client")
             return {"session": self.session.name, "run": number, "name": name, "state": run["state"],
                     "at_ns": at_ns, "clients": {c: started.get(c, prep[c]) for c in ids}}
 
@@ -271,14 +273,19 @@ class Coordinator:
                 self._actual_times(run)
                 run["state"] = "stopped"
                 self._save()
-            log.info("run %d stopped at %d", number, at_ns)
+            log.info("run %d stopped at %s", number, clock_time(at_ns))
             return {"session": sess, "run": number, "at_ns": at_ns, "clients": {c: run["clients"][c] for c in ids}}
 
     def note(self, text: str) -> dict[str, Any]:
-        """Annotate the current run (or the session when no run is in progress)."""
+        """Annotate the current run; with no run in progress it is refused (a note meant for
+        a run must not land silently on the previous one)."""
         P.check_text(text, "note")
         with self._doc_lock:
-            run = self.session.current_run() or (self.session.runs[-1] if self.session.runs else None)
+            run = self.session.current_run()
+            if run is None:
+                last = f" (the last was run {self.session.runs[-1]['number']}, stopped)" if self.session.runs else ""
+                raise CoordinatorError(f"no run in progress{last}: a note annotates the current run; "
+                                       "start one with 'handle run start'")
             entry = self.session.note(text, run)
             self._save()
         return {"session": self.session.name, "run": run["number"] if run else None, **entry}
@@ -300,7 +307,8 @@ class Coordinator:
                                                                            if f["status"] in ("copied", "present")]}
                      for c, r in out.items()})
                 self._save()
-            return {"session": self.session.name, "clients": out}
+            return {"session": self.session.name, "clients": out,
+                    "folder": os.path.abspath(os.path.join(self.data_dir, self.session.name))}
 
     def subscribe_live(self, cid: str = "*", size: int = 256):
         """A subscriber to the clients' decimated live samples, on a ring buffer.

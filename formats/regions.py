@@ -153,3 +153,25 @@ class FingertipPad:
 
 PRIMITIVES: tuple[str, ...] = tuple(f"Primitive_{i}" for i in range(1, 8))
 NO_CONTACT = "Primitive_7"
+# What each primitive is, in the words a lab uses (the simulated patterns of
+# synthetic.scenarios follow these): for messages and plots, never for files.
+PRIMITIVE_NAMES: dict[str, str] = {
+    "Primitive_1": "pinch", "Primitive_2": "tripod", "Primitive_3": "power", "Primitive_4": "lateral",
+    "Primitive_5": "cylindrical", "Primitive_6": "hook", NO_CONTACT: "no contact",
+}
+
+
+def primitive_name(label: str) -> str:
+    """``Primitive_1`` -> ``pinch``; a label of another vocabulary is returned as it is."""
+    return PRIMITIVE_NAMES.get(label, label)
+
+
+def time_shares(labels, order=PRIMITIVES) -> str:
+    """``pinch 14 %, no contact 30 %``: how much of the time each label holds (windows are of
+    equal length), in ``order`` and then any other labels, largest first among those."""
+    labels = list(labels)
+    if not labels:
+        return "nothing"
+    counts = {lab: labels.count(lab) for lab in dict.fromkeys(labels)}
+    ranked = [lab for lab in order if lab in counts] + sorted(set(counts) - set(order), key=lambda k: -counts[k])
+    return ", ".join(f"{primitive_name(lab)} {100 * counts[lab] / len(labels):.0f} %" for lab in ranked)

@@ -10,7 +10,7 @@ import argparse
 import os
 import sys
 
-from acq_common.cli import ExamplesFormatter, progress_flag
+from acq_common.cli import ExamplesFormatter, progress_flag, strict_flag
 
 TARGETS = ("xml", "mcap", "csv", "parquet")
 STRICT_HINT = "(--no-strict imports what is intact and reports what was lost)"
@@ -21,12 +21,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_convert(subparsers)
     _add_inspect(subparsers)
     _add_validate(subparsers)
-
-
-def _strict_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--no-strict", dest="strict", action="store_false",
-                   help="skip damaged or cut-off parts instead of stopping at the first one; "
-                        "what was lost is reported")
 
 
 # -- convert --------------------------------------------------------------------
@@ -49,7 +43,7 @@ def _add_convert(sub) -> None:
     p.add_argument("output", metavar="OUT", help="file to write")
     p.add_argument("--to", choices=TARGETS, help="output format (default: from the suffix of OUT)")
     p.add_argument("--force", action="store_true", help="replace OUT if it exists")
-    _strict_flag(p)
+    strict_flag(p)
     progress_flag(p)
     p.set_defaults(func=_cmd_convert, parser=p)
 
@@ -90,7 +84,7 @@ def _add_inspect(sub) -> None:
                     "drop and parse-error counts, the clock records, how the file was closed, and any damage.")
     p.add_argument("file", metavar="FILE", help="recording to inspect")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
-    _strict_flag(p)
+    strict_flag(p)
     progress_flag(p)
     p.set_defaults(func=_cmd_inspect, parser=p)
 

@@ -11,6 +11,8 @@ import json
 import os
 import sys
 
+from acq_common.cli import strict_flag
+
 
 # --- shared ----------------------------------------------------------------------
 def _weights(text: str | None) -> dict[str, float] | None:
@@ -42,18 +44,19 @@ def _emit(text: str, out: str | None) -> None:
 def _window_options(args) -> dict:
     from formats.regions import RegionTable
 
-    return {"regions": RegionTable.load(args.regions), "window_ms": args.window_ms, "min_fill": args.min_fill, "strict": not args.lenient}
+    return {"regions": RegionTable.load(args.regions), "window_ms": args.window_ms, "min_fill": args.min_fill, "strict": args.strict}
 
 
 def _add_window_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window-ms", type=float, default=500.0, help="window length in ms (default 500)")
     p.add_argument("--regions", help="element -> region table (JSON; default: the shipped 15-region table)")
     p.add_argument("--min-fill", type=float, default=0.5, help="drop windows with fewer samples than this x the median (default 0.5)")
-    _add_lenient(p)
+    strict_flag(p)
 
 
-def _add_lenient(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--lenient", action="store_true", help="use the intact samples of a damaged or cut recording (problems go to stderr)")
+def _wrote(text: str, data_on_stdout: bool) -> None:
+    """A success line; on stderr when stdout carries the command's data (a table, JSON)."""
+    print(text, file=sys.stderr if data_on_stdout else sys.stdout)
 
 
 # --- grasp -----------------------------------------------------------------------
@@ -96,7 +99,7 @@ def _infer_table(args):
         raise ModelError("give either --table TABLE.csv or a RECORDING")
     if args.table:
         return model, windows_of(args.table)
-    return model, windows_of(args.recording, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=not args.lenient)
+    return model, windows_of(args.recording, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=args.strict)
 
 
 def _grasp_infer(args) -> int:
@@ -108,16 +111,20 @@ def _grasp_infer(args) -> int:
         from .plots import plot_primitive_sequence
 
         plot_primitive_sequence(table.t_ns, post, model.classes, args.plot, truth=table.labels)
+        _wrote(f"wrote {args.plot}: primitive sequence of {len(table)} windows", not args.out)
     if args.json:
         rows = [
             {"t_ns": int(t), "map": p, "posterior": dict(zip(model.classes, np.round(q, 6).tolist()))}
             for t, p, q in zip(table.t_ns, pred, post)
         ]
         _emit(json.dumps({"classes": list(model.classes), "windows": rows}, indent=1) + "\n", args.out)
-        return 0
-    lines = [",".join(["t_ns", "map", *(f"p_{c}" for c in model.classes)])]
-    lines += [",".join([str(int(t)), p, *(f"{v:.6f}" for v in q)]) for t, p, q in zip(table.t_ns, pred, post)]
-    _emit("\n".join(lines) + "\n", args.out)
+    else:
+        lines = [",".join(["t_ns", "map", *(f"p_{c}" for c in model.classes)])]
+        lines += [",".join([str(int(t)), p, *(f"{v:.6f}" for v in q)]) for t, p, q in zip(table.t_ns, pred, post)]
+        _emit("\n".join(lines) + "\n", args.out)
+    if args.out:
+        _wrote(f"wrote {args.out}: posterior and MAP primitive of {len(table)} windows "
+               f"({'JSON' if args.json else 'CSV'})", False)
     return 0
 
 
@@ -135,6 +142,7 @@ def _grasp_eval(args) -> int:
         from .plots import plot_confusion
 
         plot_confusion(conf, [c.replace("Primitive_", "P") for c in labels], args.plot, title="grasp primitives")
+        _wrote(f"wrote {args.plot}: confusion table of {int(conf.sum())} windows", True)
     if args.json:
         print(json.dumps({"labels": labels, "rows": "true", "confusion": conf.tolist(), "accuracy": float(conf.trace() / max(conf.sum(), 1))}))
     else:
@@ -146,7 +154,7 @@ def _demo_sequence(model, path: str, args) -> list[str]:
     from .inputs import windows_of
     from formats.regions import RegionTable
 
-    table = windows_of(path, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=not args.lenient)
+    table = windows_of(path, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=args.strict)
     if args.use_labels:
         from acq_common.errors import ModelError
 
@@ -205,7 +213,7 @@ def _add_pairing_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--off", type=float, default=4.0, help="c_P above this is contact (default 4)")
     p.add_argument("--on", type=float, default=40.0, help="a contact counts as a press when c_P reaches this (default 40)")
     p.add_argument("--min-samples", type=int, default=4, help="fewest samples in a press phase (default 4)")
-    _add_lenient(p)
+    strict_flag(p)
 
 
 def _presses_of(args, material: str = ""):
@@ -215,7 +223,7 @@ def _presses_of(args, material: str = ""):
 
     pad = FingertipPad.load(args.pad)
     out: list = []
-    for tac, trk in softness_inputs(args.inputs, clock=args.clock, strict=not args.lenient):
+    for tac, trk in softness_inputs(args.inputs, clock=args.clock, strict=args.strict):
         series = pair_recordings(tac, trk, pad=pad, station=args.station, element_threshold=args.element_threshold)
         skipped: list[str] = []
         out += fit_presses(series, material=material, z_sign=args.z_sign, off_threshold=args.off, on_threshold=args.on,
@@ -259,6 +267,7 @@ def _softness_loo(args) -> int:
         from .plots import plot_confusion
 
         plot_confusion(conf, materials, args.plot, title="softness, leave-one-out")
+        _wrote(f"wrote {args.plot}: leave-one-out confusion table of {int(conf.sum())} presses", True)
     if args.json:
         acc = float(conf.trace() / conf.sum())
         print(json.dumps({"materials": list(materials), "rows": "true", "confusion": conf.tolist(), "accuracy": acc, "true": true, "predicted": pred}))
@@ -317,29 +326,35 @@ def _register_grasp(sub) -> None:
                        description="Grasp primitives from Tekscan windows (histogram Bayes model), and task models over primitive sequences.")
     gs = g.add_subparsers(dest="grasp_command", metavar="STEP", required=True)
 
-    p = gs.add_parser("windows", help="window a recording into a table of region means")
-    p.add_argument("recording", metavar="RECORDING")
+    p = gs.add_parser("windows", help="window a recording into a table of region means",
+                      description="Cut a Tekscan recording into fixed windows and write, per window, the mean "
+                                  "pressure level of each hand region (a CSV table the other steps read).")
+    p.add_argument("recording", metavar="RECORDING", help="Tekscan recording (.xml or .mcap) or a run folder")
     p.add_argument("--label", help="primitive label of every window (training runs)")
-    p.add_argument("--out", required=True, metavar="TABLE.csv")
+    p.add_argument("--out", required=True, metavar="TABLE.csv", help="window table to write")
     _add_window_args(p)
     p.set_defaults(func=_grasp_windows)
 
-    p = gs.add_parser("train", help="learn per-primitive level histograms from labelled tables")
-    p.add_argument("--table", nargs="+", action="extend", required=True, metavar="TABLE.csv")
+    p = gs.add_parser("train", help="learn per-primitive level histograms from labelled tables",
+                      description="Learn, per grasp primitive, a histogram of each region's pressure level "
+                                  "from labelled window tables (handle grasp windows --label).")
+    p.add_argument("--table", nargs="+", action="extend", required=True, metavar="TABLE.csv",
+                   help="labelled window tables (repeatable)")
     p.add_argument("--alpha", type=float, default=1.0, help="Laplace pseudo-count per level (default 1)")
     p.add_argument("--prior", help="relative prior weights, e.g. P7=2,P1=1 (unnamed classes weigh 1; default uniform)")
     p.add_argument("--window-ms", type=float, default=500.0, help="window length the tables were made with (stored in the model)")
-    p.add_argument("--out", required=True, metavar="grasp.json")
+    p.add_argument("--out", required=True, metavar="grasp.json", help="grasp model to write")
     p.set_defaults(func=_grasp_train)
 
     for name, fn, text in (("infer", _grasp_infer, "posterior and MAP primitive per window"), ("eval", _grasp_eval, "confusion table on a labelled table or recording")):
-        p = gs.add_parser(name, help=text)
-        p.add_argument("--model", required=True, metavar="grasp.json")
-        p.add_argument("--table", metavar="TABLE.csv")
-        p.add_argument("recording", nargs="?", metavar="RECORDING")
+        p = gs.add_parser(name, help=text, description=f"The grasp model's {text}: give a window table "
+                          "(--table) or a Tekscan RECORDING, which is windowed as the model was trained.")
+        p.add_argument("--model", required=True, metavar="grasp.json", help="grasp model (handle grasp train)")
+        p.add_argument("--table", metavar="TABLE.csv", help="window table to use (instead of a RECORDING)")
+        p.add_argument("recording", nargs="?", metavar="RECORDING", help="Tekscan recording or run folder (instead of --table)")
         p.add_argument("--regions", help="region table for a RECORDING (default: shipped)")
         p.add_argument("--json", action="store_true", help="JSON instead of CSV/text")
-        _add_lenient(p)
+        strict_flag(p)
         if name == "infer":
             p.add_argument("--out", help="write the result here instead of stdout")
             p.add_argument("--plot", metavar="PNG", help="plot the primitive sequence over time")
@@ -347,26 +362,31 @@ def _register_grasp(sub) -> None:
             p.add_argument("--plot", metavar="PNG", help="plot the confusion table")
         p.set_defaults(func=fn)
 
-    t = gs.add_parser("tasks", help="task models over primitive sequences")
+    t = gs.add_parser("tasks", help="task models over primitive sequences",
+                      description="Task models: a primitive-to-primitive transition matrix per task, learnt "
+                                  "from demonstrations, and the task a new demonstration most likely shows.")
     ts = t.add_subparsers(dest="tasks_command", metavar="STEP", required=True)
-    p = ts.add_parser("train", help="learn a transition matrix per task")
-    p.add_argument("--model", required=True, metavar="grasp.json")
+    p = ts.add_parser("train", help="learn a transition matrix per task",
+                      description="Learn a transition matrix per task from demonstrations, each turned into a "
+                                  "primitive sequence by the grasp model (or by its labels with --use-labels).")
+    p.add_argument("--model", required=True, metavar="grasp.json", help="grasp model (handle grasp train)")
     p.add_argument("--demo", action="append", required=True, metavar="TASK=PATH", help="a demonstration (recording or window table) of TASK; repeat")
     p.add_argument("--alpha", type=float, default=1.0, help="pseudo-count per transition (default 1)")
     p.add_argument("--collapse", action="store_true", help="merge repeated primitives (order, not durations)")
     p.add_argument("--use-labels", action="store_true", help="take the primitive sequence from the table's labels, not the grasp model")
-    p.add_argument("--regions")
-    _add_lenient(p)
-    p.add_argument("--out", required=True, metavar="tasks.json")
+    p.add_argument("--regions", help="region table for recordings (default: shipped)")
+    strict_flag(p)
+    p.add_argument("--out", required=True, metavar="tasks.json", help="task model to write")
     p.set_defaults(func=_tasks_train)
-    p = ts.add_parser("classify", help="which task a demonstration comes from")
-    p.add_argument("--model", required=True, metavar="grasp.json")
-    p.add_argument("--tasks", required=True, metavar="tasks.json")
-    p.add_argument("demos", nargs="+", metavar="PATH")
-    p.add_argument("--use-labels", action="store_true")
-    p.add_argument("--regions")
-    p.add_argument("--json", action="store_true")
-    _add_lenient(p)
+    p = ts.add_parser("classify", help="which task a demonstration comes from",
+                      description="The posterior over the trained tasks of each demonstration, and the most likely task.")
+    p.add_argument("--model", required=True, metavar="grasp.json", help="grasp model (handle grasp train)")
+    p.add_argument("--tasks", required=True, metavar="tasks.json", help="task model (handle grasp tasks train)")
+    p.add_argument("demos", nargs="+", metavar="PATH", help="demonstrations: recordings, run folders or window tables")
+    p.add_argument("--use-labels", action="store_true", help="take the primitive sequence from the table's labels, not the grasp model")
+    p.add_argument("--regions", help="region table for recordings (default: shipped)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    strict_flag(p)
     p.set_defaults(func=_tasks_classify)
 
 
@@ -375,32 +395,37 @@ def _register_softness(sub) -> None:
                        description="Per-press Hertz-like fits, per-material Gaussians, leave-one-out evaluation, probabilistic haptic maps.")
     ss = s.add_subparsers(dest="softness_command", metavar="STEP", required=True)
 
-    p = ss.add_parser("fit", help="fit every press of reference-material runs")
+    p = ss.add_parser("fit", help="fit every press of reference-material runs",
+                      description="Pair fingertip pad and tracker recordings of a reference material, find "
+                                  "every press and fit its force/indentation curve; one row per press.")
     _add_pairing_args(p)
-    p.add_argument("--material", required=True)
-    p.add_argument("--out", required=True, metavar="PRESSES.csv")
+    p.add_argument("--material", required=True, help="name of the reference material pressed (e.g. soft, hard)")
+    p.add_argument("--out", required=True, metavar="PRESSES.csv", help="press table to write")
     p.set_defaults(func=_softness_fit)
 
     for name, fn, text in (("train", _softness_train, "per-material Gaussians from press tables"), ("loo", _softness_loo, "leave-one-out confusion over the presses")):
-        p = ss.add_parser(name, help=text)
-        p.add_argument("--params", nargs="+", action="extend", required=True, metavar="PRESSES.csv")
+        p = ss.add_parser(name, help=text, description=f"Softness model: {text} (tables of handle softness fit).")
+        p.add_argument("--params", nargs="+", action="extend", required=True, metavar="PRESSES.csv",
+                       help="press tables (repeatable)")
         p.add_argument("--ridge", type=float, default=1e-6, help="relative covariance regularisation (default 1e-6)")
         if name == "train":
             p.add_argument("--prior", help="relative prior weights, e.g. soft=1,hard=2 (default uniform)")
-            p.add_argument("--out", required=True, metavar="softness.json")
+            p.add_argument("--out", required=True, metavar="softness.json", help="softness model to write")
         else:
-            p.add_argument("--json", action="store_true")
-            p.add_argument("--plot", metavar="PNG")
+            p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+            p.add_argument("--plot", metavar="PNG", help="plot the confusion table")
         p.set_defaults(func=fn)
 
-    p = ss.add_parser("map", help="probabilistic haptic map of an explored object")
-    p.add_argument("--model", required=True, metavar="softness.json")
+    p = ss.add_parser("map", help="probabilistic haptic map of an explored object",
+                      description="Classify every press of an exploration and build a grid of material "
+                                  "probabilities over the object (arrays, presses.csv, grid.json, maps.png in DIR).")
+    p.add_argument("--model", required=True, metavar="softness.json", help="softness model (handle softness train)")
     _add_pairing_args(p)
     p.add_argument("--cell-cm", type=float, default=1.0, help="cell size in cm (default 1)")
     p.add_argument("--extent", type=float, nargs=4, metavar=("X0", "X1", "Y0", "Y1"), help="grid extent in cm (default: around the presses)")
     p.add_argument("--margin", type=int, default=1, help="cells added around the presses (default 1)")
     p.add_argument("--h-floor", type=float, default=1e-3, help="entropy guard for the 1/H weights, bits (default 1e-3)")
-    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder to write the map into (created)")
     p.set_defaults(func=_softness_map)
 
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from acq_common.errors import ModelError
 from formats.catalog import stream
-from formats.regions import PRIMITIVES, TACTILE_STREAM, RegionTable
+from formats.regions import PRIMITIVES, TACTILE_STREAM, RegionTable, time_shares
 from synthetic.scenarios import (
     GLOVE_STREAM,
     TRACKER_STREAM,
@@ -207,10 +207,10 @@ def _grasp_default(session, report: _Report, *, seed: int = 0) -> dict:
                     title=f"run {number}: recognised grasp primitives (built-in signals, no ground truth)")
         share = {c: round(pred.count(c) / len(pred), 3) for c in model.classes if c in pred}
         runs[number] = {"windows": len(table), "map_share": share}
-        report.say(f"grasp, run {number}: {len(table)} windows; MAP " +
-                   ", ".join(f"{c.replace('Primitive_', 'P')} {v:.0%}" for c, v in share.items()))
-    report.say("grasp model trained on simulated demonstrations; the built-in signals are not grasps, so there is no "
-               "accuracy to report (use a grasp scenario for that)")
+        report.say(f"grasp, run {number}: recognised {time_shares(pred)} of the time "
+                   f"({len(table)} windows of {model.window_ms:g} ms)")
+    report.say("grasp: the model learnt from simulated demonstrations; these built-in signals are not grasps, so "
+               "there is nothing true to compare with (the default demo, --scenario grasp, has)")
     return {"model": "simulated demonstrations", "window_ms": model.window_ms, "runs": runs}
 
 
@@ -274,9 +274,11 @@ def _grasp_scenario(session, report: _Report, *, seed: int = 0, window_ms: float
     report.plot("grasp-confusion.png", plot_confusion, conf, [c.replace("Primitive_", "P") for c in PRIMITIVES],
                 title=f"grasp primitives, run {test_n} (rows true)")
     missing = [p for p in PRIMITIVES if p not in seen]
-    report.say(f"grasp: {how}; {len(labels)} training windows of {window_ms:g} ms; accuracy {accuracy:.1%} over "
-               f"{len(test)} windows" + (f", {pure_acc:.1%} on the {int(test_pure.sum())} holding one primitive"
-                                          if pure_acc is not None else ""))
+    report.say(f"grasp, run {test_n}: the hand held {time_shares(test.labels)} of the time")
+    report.say(f"grasp, run {test_n}: the model recognised {time_shares(pred)} of the time")
+    report.say(f"grasp: right grasp in {accuracy:.0%} of the {len(test)} windows of {window_ms:g} ms"
+               + (f" ({pure_acc:.0%} of the {int(test_pure.sum())} that hold one grasp throughout)"
+                  if pure_acc is not None else "") + f"; {how}, {len(labels)} training windows")
     if missing:
         report.say(f"grasp: never held in the training windows: {', '.join(missing)} (runs shorter than the "
                    f"{world.period_s:g}-s cycle); those windows cannot be recognised")

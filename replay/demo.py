@@ -89,16 +89,20 @@ def format_table(rows: list[ClientSummary]) -> str:
     return "\n".join(lines)
 
 
+PROGRESS_EVERY_S = 2.0  # when the output is not a terminal: a progress line this often
+
+
 def _progress(out: TextIO):
-    """Live progress: one line rewritten in place on a terminal, a line every 5 s elsewhere."""
+    """Live progress: elapsed run time and samples so far per client; one line rewritten in
+    place on a terminal, a new line every PROGRESS_EVERY_S elsewhere (a log, a pipe, CI)."""
     from formats.catalog import DEFAULT_STREAMS
 
     tty = out.isatty()
-    last = [-5.0]
+    last = [0.0]
 
     def tick(run: int, elapsed: float, total: float, status: dict[str, Any]) -> None:
-        if not tty and elapsed - last[0] < 5.0:
-            return
+        if not tty and (elapsed <= 0.0 or elapsed - last[0] < PROGRESS_EVERY_S):
+            return  # before the scheduled start nothing has been recorded yet
         last[0] = elapsed
         parts = []
         for cid, entry in status["clients"].items():
@@ -107,11 +111,27 @@ def _progress(out: TextIO):
             main = DEFAULT_STREAMS.get(st.get("device") or "", ("",))[0]
             n = counts.get(main, {}).get("count", 0)
             parts.append(f"{cid} {n}" + ("" if entry["alive"] else " LOST"))
-        line = f"  run {run}: {min(elapsed, total):5.1f}/{total:g} s  samples: " + "  ".join(parts)
+        line = f"  run {run}: {min(elapsed, total):4.1f} s of {total:g} s  samples so far: " + ", ".join(parts)
         out.write(("\r" + line + "   ") if tty else line + "\n")
         out.flush()
 
     return tick
+
+
+def run_line(result: dict[str, Any]) -> str:
+    """The line that closes a run: its number, and per client the samples of its main stream
+    and how its file closed."""
+    from formats.catalog import DEFAULT_STREAMS
+
+    stop = result.get("stop") or {}
+    parts = []
+    for cid, r in (stop.get("clients") or {}).items():
+        counts = r.get("counts") or {}
+        main = next((s for s in counts if s in {d[0] for d in DEFAULT_STREAMS.values()}), None)
+        n = counts[main]["count"] if main else 0
+        closed = r.get("closed") or "?"
+        parts.append(f"{cid} {n}" + ("" if closed == "clean" else f" ({closed})"))
+    return f"  run {stop.get('run', '?')} recorded: " + (", ".join(parts) or "no client") + " samples"
 
 
 def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2, devices: tuple[str, ...] = DEVICES,
@@ -137,14 +157,13 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
         out.write(f"  coordinator on {lab.endpoint}; clients connected: {', '.join(lab.clients)}\n")
         for k in range(runs):
             try:
-                lab.record(seconds, name=f"demo-{k + 1}", on_tick=_progress(out), stop=stop)
+                recorded = lab.record(seconds, name=f"demo-{k + 1}", on_tick=_progress(out), stop=stop)
             except KeyboardInterrupt:
                 interrupted = True
                 out.write("\n  interrupted: stopping the run and keeping what was recorded\n")
                 _stop_quietly(lab)
                 break
-            if out.isatty():
-                out.write("\n")
+            out.write(("\n" if out.isatty() else "") + run_line(recorded) + "\n")
             if stop.is_set():
                 interrupted = True
                 break
@@ -201,32 +220,52 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "demo", help="record a session from five simulated devices, all on this machine",
         description="Start a coordinator, the five device simulators and their acquisition clients locally, "
-                    "record runs with scheduled starts, collect, import and align them, and print a summary. "
-                    "Ctrl-C stops cleanly and keeps what was recorded.",
+                    "record runs with scheduled starts, collect, import and align them, run the models and "
+                    "print a summary. By default the Tekscan glove and the CyberGlove see a simulated hand "
+                    "holding seven grasps in turn (--scenario grasp), so the grasp model's answer can be "
+                    "checked against what the hand did. Ctrl-C stops cleanly and keeps what was recorded.",
     )
     p.add_argument("--seconds", type=float, default=None,
-                   help="length of each run (default 5; 8 with --scenario)")
+                   help="length of each run (default 8 with a scenario, 5 with --scenario none)")
     p.add_argument("--runs", type=int, default=2, help="number of runs (default 2)")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     p.add_argument("--devices", default=",".join(DEVICES), help="comma-separated devices (default: all five)")
     p.add_argument("--rubik", choices=("auto", "vcan", "virtual"), default="auto",
                    help="CAN bus for the cube: vcan0 if the kernel has one (auto), or python-can's virtual bus")
     p.add_argument("--no-models", action="store_true", help="do not run the models on the recorded data")
-    p.add_argument("--scenario", choices=("grasp", "softness"),
-                   help="drive the devices with a simulated physical scenario and score the models on it: "
-                        "grasp (tekscan, cyberglove: seven grasp primitives) or softness (tekscan, polhemus: "
-                        "presses on a soft|hard object)")
+    p.add_argument("--scenario", choices=(*SCENARIO_CHOICES, "none"),
+                   help="the simulated world the devices record, and the models are scored on: grasp "
+                        "(tekscan, cyberglove: seven grasp primitives; the default when either is recorded), "
+                        "softness (tekscan, polhemus: presses on a soft|hard object), or none (the built-in "
+                        "test signals, no ground truth)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenario (default 0)")
     p.set_defaults(func=_cmd_demo)
+
+
+SCENARIO_CHOICES = ("grasp", "softness")
+DEFAULT_SCENARIO = "grasp"
+
+
+def _scenario_of(choice: str | None, devices: tuple[str, ...]) -> str | None:
+    """The scenario asked for; without one the grasp world when it has a device to drive."""
+    if choice == "none":
+        return None
+    if choice is None:
+        from synthetic.worlds import SCENARIO_DEVICES
+
+        return DEFAULT_SCENARIO if set(SCENARIO_DEVICES[DEFAULT_SCENARIO]) & set(devices) else None
+    return choice
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     import logging
 
+    from acq_common.cli import setup_logging
     from formats.catalog import check_device
 
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    setup_logging(logging.WARNING)
     devices = tuple(check_device(d.strip()) for d in args.devices.split(",") if d.strip())
+    args.scenario = _scenario_of(args.scenario, devices)
     if args.seconds is None:
         from synthetic.worlds import RECOMMENDED_RUN_S
 

@@ -32,6 +32,11 @@ def _manifest(lab, session="s1") -> dict:
         return json.load(f)
 
 
+def _files(out: str, status: str) -> int:
+    """How many per-file lines of 'handle collect' have this status."""
+    return sum(1 for line in out.splitlines() if line.split()[2:3] == [status])
+
+
 def _sha(path) -> str:
     with open(path, "rb") as f:
         return hashlib.sha256(f.read()).hexdigest()
@@ -108,14 +113,14 @@ def test_collect_verifies_resumes_and_never_overwrites(lab):
         f.write(head)
     code, out, err = handle("collect", "--connect", lab.endpoint)
     assert code == 0, out + err
-    assert out.count("copied") == 2
+    assert _files(out, "copied") == 2 and out.rstrip().endswith(f"2 copied; the session's files are in {lab.server_dir}/s1")
     for sfx in ("xml", "mcap"):
         assert _sha(os.path.join(dst, f"left.{sfx}")) == _sha(os.path.join(src, f"left.{sfx}"))
     assert not os.path.exists(os.path.join(dst, "left.mcap.part"))
     assert load(os.path.join(dst, "left.xml")).footer.closed == "clean"
     # again: already there
     code, out, _ = handle("collect", "--connect", lab.endpoint)
-    assert code == 0 and out.count("present") == 2
+    assert code == 0 and _files(out, "present") == 2
     # a different file in the way is never overwritten
     with open(os.path.join(dst, "left.xml"), "ab") as f:
         f.write(b"<!-- edited -->")
@@ -186,11 +191,11 @@ def test_collect_during_a_run_skips_the_open_files(lab):
     _wait_state(lab, "left", "idle")
     assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
     code, out, _ = handle("collect", "--connect", lab.endpoint)
-    assert code == 0 and out.count("skipped") == 2 and "copied" not in out
+    assert code == 0 and _files(out, "skipped") == 2 and "copied" not in out
     assert not os.path.exists(os.path.join(lab.server_dir, "s1", "run-001", "left.xml"))
     assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
     code, out, _ = handle("collect", "--connect", lab.endpoint)
-    assert code == 0 and out.count("copied") == 2
+    assert code == 0 and _files(out, "copied") == 2
 
 
 def test_clients_with_different_clocks_cut_the_same_instant(lab):

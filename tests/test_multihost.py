@@ -247,7 +247,7 @@ def test_three_hosts_two_runs_collect_import_align(netlab):
 
     out = lab.operator("collect")
     assert out.returncode == 0, out.stdout + out.stderr
-    assert out.stdout.count("copied") == 2 * 2 * len(CLIENTS), out.stdout
+    assert sum(line.split()[2:3] == ["copied"] for line in out.stdout.splitlines()) == 2 * 2 * len(CLIENTS), out.stdout
 
     manifest = lab.manifest()
     assert [r["name"] for r in manifest["runs"]] == ["pour", "shake"]
