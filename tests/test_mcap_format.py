@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from formats import open_reader
-from formats.catalog import DEVICES, STREAMS, device_streams
+from formats.catalog import DEVICES, STREAMS, device_streams, stream
 from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
 from formats.frames import FrameBlock
 from formats.mcap.writer import META_CLOCK, META_FOOTER, META_HEADER, McapWriter
@@ -326,6 +326,11 @@ def test_mcap_package_reads_and_decodes_everything(tmp_path, device):
         by_topic = {c.topic: cid for cid, c in summary.channels.items()}
         for name in blocks:
             assert stats.channel_message_counts[by_topic["/" + name]] == 400
+            # the channel's units are those of its messages' values (what Foxglove shows)
+            meta = summary.channels[by_topic["/" + name]].metadata
+            assert meta["catalog_units"] == stream(name).units
+            want = "m; unit quaternion (x, y, z, w: w last)" if name == "polhemus/pose" else stream(name).units
+            assert meta["units"] == want
         decoded: dict[str, list] = {}
         for schema, channel, message, msg in reader.iter_decoded_messages(log_time_order=False):
             decoded.setdefault(channel.topic[1:], []).append((message, msg))

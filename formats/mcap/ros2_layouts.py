@@ -92,6 +92,12 @@ class CdrLayout:
     dtype: np.dtype
     stamp_offset: int
     fields: list[DataField] = field(default_factory=list)
+    units: str = ""  # the units of the message's values, where they differ from the catalog's
+
+    @property
+    def message_units(self) -> str:
+        """Units of the values as the ROS 2 message carries them (what Foxglove shows)."""
+        return self.units or self.stream.units
 
     @property
     def size(self) -> int:
@@ -175,12 +181,12 @@ class _Builder:
         scale_arr = None if scale is None else np.asarray(scale, dtype=np.float64)
         self.fields.append(DataField(name, dtype, shape, off, np.asarray(src, dtype=np.intp), scale_arr))
 
-    def layout(self, spec: StreamSpec, schema_name: str, schema_text: str) -> CdrLayout:
+    def layout(self, spec: StreamSpec, schema_name: str, schema_text: str, units: str = "") -> CdrLayout:
         names = ["sec", "nanosec"] + [f.name for f in self.fields]
         formats = [np.dtype("<i4"), np.dtype("<u4")] + [np.dtype((f.dtype.newbyteorder("<"), f.shape)) for f in self.fields]
         offsets = [self.stamp_offset, self.stamp_offset + 4] + [f.offset for f in self.fields]
         dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": len(self.buf)})
-        return CdrLayout(spec, schema_name, schema_text, bytes(self.buf), dtype, self.stamp_offset, self.fields)
+        return CdrLayout(spec, schema_name, schema_text, bytes(self.buf), dtype, self.stamp_offset, self.fields, units)
 
 
 def _schema(main: str, deps: dict[str, str]) -> str:
@@ -231,6 +237,7 @@ POSE_ARRAY_MAIN = (
 # ROS pose element order (px, py, pz, qx, qy, qz, qw) -> catalog field index
 _POSE_PERM = np.array([0, 1, 2, 4, 5, 6, 3])
 _POSE_SCALE = np.array([0.01, 0.01, 0.01, 1.0, 1.0, 1.0, 1.0])  # cm -> m
+POSE_MESSAGE_UNITS = "m; unit quaternion (x, y, z, w: w last)"
 
 
 def pose_array_layout(spec: StreamSpec) -> CdrLayout:
@@ -247,7 +254,7 @@ def pose_array_layout(spec: StreamSpec) -> CdrLayout:
         "geometry_msgs/Quaternion": POSE_DEFS["geometry_msgs/Quaternion"],
         **_header_deps(),
     }
-    return b.layout(spec, "geometry_msgs/msg/PoseArray", _schema(POSE_ARRAY_MAIN, deps))
+    return b.layout(spec, "geometry_msgs/msg/PoseArray", _schema(POSE_ARRAY_MAIN, deps), units=POSE_MESSAGE_UNITS)
 
 
 def array_layout(spec: StreamSpec, type_name: str, groups: list[tuple[str, np.ndarray]], comment: str) -> CdrLayout:

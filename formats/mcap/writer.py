@@ -511,7 +511,8 @@ def _channel_metadata(lay: CdrLayout) -> dict[str, str]:
         "stream": spec.name,
         "dtype": spec.dtype.str,
         "shape": ",".join(map(str, spec.shape)),
-        "units": spec.units,
+        "units": lay.message_units,  # of the values in the messages (metres, w last for poses)
+        "catalog_units": spec.units,  # of the values importers return (the catalog's)
         "rate_hz": repr(spec.rate_hz),
     }
 
