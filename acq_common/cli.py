@@ -11,7 +11,9 @@ class ExamplesFormatter(argparse.HelpFormatter):
     """Wraps each line of a description or epilog on its own, so examples keep their lines."""
 
     def _fill_text(self, text: str, width: int, indent: str) -> str:
-        return "\n".join(textwrap.fill(line, width, initial_indent=indent, subsequent_indent=indent)
+        # never break inside a word: paths such as run-NNN/CLIENT.xml stay whole
+        return "\n".join(textwrap.fill(line, width, initial_indent=indent, subsequent_indent=indent,
+                                        break_on_hyphens=False, break_long_words=False)
                          if line.strip() else "" for line in text.splitlines())
 
 

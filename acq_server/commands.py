@@ -28,10 +28,11 @@ from typing import Any
 
 
 def register(subparsers) -> None:
+    from acq_common.cli import ExamplesFormatter
     from acq_common.zenoh_config import add_zenoh_args
 
     p = subparsers.add_parser(
-        "server", help="run the coordinator (Zenoh router, registry, runs, collection)",
+        "server", formatter_class=ExamplesFormatter, help="run the coordinator (Zenoh router, registry, runs, collection)",
         description="Run the lab's coordinator: a Zenoh router the clients and operator commands connect to. "
                     "It keeps the session (runs, notes, clients) in DATA/SESSION/session.json and collects "
                     "the clients' files into DATA/SESSION/run-NNN/. Runs until Ctrl-C or SIGTERM.")
@@ -42,7 +43,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_server)
 
     p = subparsers.add_parser(
-        "status", help="show the session, the current run and every client",
+        "status", formatter_class=ExamplesFormatter, help="show the session, the current run and every client",
         description="Ask the coordinator for the session, the current run and, per client, its state, "
                     "device, stream rates, drops, clock offset and samples written per stream. "
                     + OPERATOR_NOTE)
@@ -51,11 +52,11 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_status)
 
     run = subparsers.add_parser(
-        "run", help="start, stop or annotate a run",
+        "run", formatter_class=ExamplesFormatter, help="start, stop or annotate a run",
         description="Numbered runs of the session: 'start' prepares every client and starts them at one "
                     "coordinator instant, 'stop' stops them together, 'note' annotates the current run.")
     rsub = run.add_subparsers(dest="run_command", metavar="ACTION", required=True)
-    p = rsub.add_parser("start", help="prepare every client and start them together",
+    p = rsub.add_parser("start", formatter_class=ExamplesFormatter, help="prepare every client and start them together",
                         description="Prepare every connected client (or the --client ones: files opened, device "
                                     "streaming), then start them all at one coordinator instant. " + OPERATOR_NOTE)
     operator_args(p)
@@ -63,13 +64,13 @@ def register(subparsers) -> None:
     p.add_argument("--at", default="+0.5s", help="start this far ahead of now, e.g. +0.5s, +2s, +500ms")
     p.add_argument("--client", action="append", dest="clients", help="only these clients (repeatable)")
     p.set_defaults(func=cmd_run_start)
-    p = rsub.add_parser("stop", help="stop the current run on every client together",
+    p = rsub.add_parser("stop", formatter_class=ExamplesFormatter, help="stop the current run on every client together",
                         description="Stop the current run on every client at one coordinator instant; prints "
                                     "how each file closed and its samples per stream. " + OPERATOR_NOTE)
     operator_args(p)
     p.add_argument("--at", default="+0.5s", help="stop this far ahead of now")
     p.set_defaults(func=cmd_run_stop)
-    p = rsub.add_parser("note", help="annotate the current run",
+    p = rsub.add_parser("note", formatter_class=ExamplesFormatter, help="annotate the current run",
                         description="Add a timestamped note to the current run (in session.json). With no run "
                                     "in progress it is an error. " + OPERATOR_NOTE)
     operator_args(p)
@@ -77,7 +78,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_run_note)
 
     p = subparsers.add_parser(
-        "collect", help="pull every client's files of the session, verified by SHA-256",
+        "collect", formatter_class=ExamplesFormatter, help="pull every client's files of the session, verified by SHA-256",
         description="Make the coordinator pull every finished file of the session from each connected client "
                     "into its own data folder, DATA/SESSION/run-NNN/CLIENT.xml|.mcap (DATA is the --data of "
                     "'handle server', on its machine), each checked by SHA-256; interrupted transfers resume "

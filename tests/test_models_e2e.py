@@ -63,7 +63,9 @@ def test_three_materials_fit_train_leave_one_out(calibration_runs, calibration_t
     assert n1["soft"] < n1["medium"] < n1["hard"]  # kinesthetic stiffness follows hardness
     rc, text, err = run(capsys, "softness", "loo", "--params", *tables, "--json", "--plot", root / "loo.png")
     assert rc == 0, err
-    result = json.loads(text)
+    result = json.loads(text)  # stdout is the JSON alone; the success line goes to stderr
+    n = sum(len(read_presses(t)) for t in tables)
+    assert err == f"wrote {root / 'loo.png'}: leave-one-out confusion table of {n} presses\n"
     conf = np.array(result["confusion"])
     with capsys.disabled():
         print(f"\nsoftness leave-one-out accuracy {result['accuracy']:.3f} (rows true {result['materials']})\n{conf}")
@@ -169,6 +171,13 @@ def test_held_out_sequence_recognition(grasp_model, capsys):
     result = json.loads(text)
     windows = result["windows"]
     assert len(windows) == int(scenario.duration_s / 0.5)
+    assert err == f"wrote {root / 'sequence.png'}: primitive sequence of {len(windows)} windows\n"
+    rc, text, err = run(capsys, "grasp", "infer", "--model", model, path, "--out", root / "post.csv",
+                        "--plot", root / "sequence2.png")
+    assert rc == 0 and err == ""
+    assert text == (f"wrote {root / 'sequence2.png'}: primitive sequence of {len(windows)} windows\n"
+                    f"wrote {root / 'post.csv'}: posterior and MAP primitive of {len(windows)} windows (CSV)\n")
+    assert (root / "post.csv").read_text().startswith("t_ns,map,p_Primitive_1")
     truth = _window_truth(scenario, [w["t_ns"] for w in windows], START_NS)
     pred = [w["map"] for w in windows]
     for w in windows:
@@ -195,6 +204,7 @@ def test_held_out_sequence_recognition(grasp_model, capsys):
     rc, text, err = run(capsys, "grasp", "eval", "--model", model, "--table", table, "--json", "--plot", root / "confusion.png")
     assert rc == 0, err
     assert json.loads(text)["confusion"] == conf.tolist()
+    assert err == f"wrote {root / 'confusion.png'}: confusion table of {int(conf.sum())} windows\n"
     assert (root / "confusion.png").read_bytes()[:4] == b"\x89PNG"
 
 
