@@ -276,8 +276,8 @@ def _grasp_scenario(session, report: _Report, *, seed: int = 0, window_ms: float
     missing = [p for p in PRIMITIVES if p not in seen]
     report.say(f"grasp, run {test_n}: the hand held {time_shares(test.labels)} of the time")
     report.say(f"grasp, run {test_n}: the model recognised {time_shares(pred)} of the time")
-    report.say(f"grasp: right grasp in {accuracy:.0%} of the {len(test)} windows of {window_ms:g} ms"
-               + (f" ({pure_acc:.0%} of the {int(test_pure.sum())} that hold one grasp throughout)"
+    report.say(f"grasp: right grasp in {100 * accuracy:.0f} % of the {len(test)} windows of {window_ms:g} ms"
+               + (f" ({100 * pure_acc:.0f} % of the {int(test_pure.sum())} that hold one grasp throughout)"
                   if pure_acc is not None else "") + f"; {how}, {len(labels)} training windows")
     if missing:
         report.say(f"grasp: never held in the training windows: {', '.join(missing)} (runs shorter than the "

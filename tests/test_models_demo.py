@@ -5,6 +5,7 @@ coordinator, simulators and clients of replay.lab (slow)."""
 import io
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -158,7 +159,11 @@ def test_grasp_scenario_on_written_runs(tmp_path, phase_s):
     conf = np.array(g["confusion"])
     assert conf.sum() == 32 and np.all(conf.sum(axis=1) > 0)
     assert g["glove"]["correlation"] > 0.9
-    assert "accuracy" in text.getvalue()
+    said = text.getvalue()
+    assert re.search(r"models: grasp, run 2: the hand held pinch \d+ %, tripod \d+ %, .*no contact \d+ % of the time", said)
+    assert re.search(r"models: grasp, run 2: the model recognised .* of the time", said)
+    assert f"right grasp in {100 * g['accuracy']:.0f} % of the 32 windows of 250 ms" in said
+    assert "Primitive_" not in said and "MAP" not in said
     rows = open(os.path.join(session, "models", "grasp-infer-run-002.csv")).read().splitlines()
     assert rows[0].startswith("t_ns,truth,map,p_") and len(rows) == 33
 
@@ -221,6 +226,7 @@ def test_the_default_path_on_written_runs(tmp_path):
     assert sum(s["grasp"]["runs"]["1"]["map_share"].values()) == pytest.approx(1.0, abs=0.01)
     assert [x["part"] for x in s["skipped"]] == ["softness"]
     assert "no run with both" in text.getvalue()
+    assert re.search(r"grasp, run 1: recognised [a-z ]+ \d+ %.* of the time \(6 windows of 500 ms\)", text.getvalue())
 
 
 def test_nothing_raises_out_of_the_models(tmp_path):
