@@ -209,7 +209,7 @@ def _stream_counts(counts: dict | None) -> str:
 def cmd_run_start(args: argparse.Namespace) -> int:
     res = _call(args, "run_start", name=args.name, at_s=parse_at(args.at), clients=args.clients)
     print(f"run {res['run']} {res['name']!r} of session {res['session']}: start at {_fmt_ns(res['at_ns'])} -> {res['state']}")
-    return _per_client(res["clients"], lambda r: f"start at client clock {r.get('client_ns')}")
+    return _per_client(res["clients"], lambda r: f"starts at {_fmt_ns(r.get('client_ns'))} on its own clock")
 
 
 def cmd_run_stop(args: argparse.Namespace) -> int:

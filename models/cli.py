@@ -69,7 +69,7 @@ def _grasp_windows(args) -> int:
 
         table.labels = [normalise_label(args.label)] * len(table)
     table.to_csv(args.out)
-    print(f"{len(table)} windows of {args.window_ms:g} ms -> {args.out}")
+    print(f"wrote {args.out}: {len(table)} windows of {args.window_ms:g} ms")
     return 0
 
 

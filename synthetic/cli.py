@@ -49,5 +49,5 @@ def _cmd_synth(args) -> int:
         args.parser.error(str(exc))
     n = synthesize(args.device, args.out, seconds=args.seconds, rate_hz=args.rate, seed=args.seed,
                    realtime=args.realtime, client_id=args.client_id, force=args.force, progress=args.progress)
-    print(f"{args.out}: {n} samples of {args.device}", flush=True)
+    print(f"wrote {args.out}: {n} samples of {args.device}", flush=True)
     return 0

@@ -54,6 +54,7 @@ def test_operator_flow_from_a_second_shell_with_only_handle_connect(lab, tmp_pat
     start = second_shell("run", "start", "--name", "pour", "--at", "+0.3s", cwd=shell, connect=lab.endpoint)
     assert start.returncode == 0, start.stderr
     assert re.search(r"run 1 'pour' of session s1: start at " + CLOCK_TIME.pattern, start.stdout)
+    assert re.search(r"glove\s+ok  starts at " + CLOCK_TIME.pattern + " on its own clock", start.stdout)
     # while recording, samples are counted per stream, never summed over streams
     wait_until(lambda: re.search(r"run 1: joints \d+ samples written",
                                  second_shell("status", cwd=shell, connect=lab.endpoint).stdout), 15, "run counts")
@@ -79,6 +80,7 @@ def test_operator_flow_from_a_second_shell_with_only_handle_connect(lab, tmp_pat
     assert lines[-1] == f"2 copied; the session's files are in {folder}"
     assert sorted(os.listdir(os.path.join(folder, "run-001"))) == ["glove.mcap", "glove.xml"]
     assert not RUST_OR_KEYS.search(st.stdout + start.stdout + stop.stdout + got.stdout + late.stderr)
+    assert not re.search(r"\b1[6-9]\d{17}\b", st.stdout + start.stdout + stop.stdout), "raw nanoseconds"
 
     # human times in the logs: clock times, no raw nanoseconds
     client_log = lab.clients["glove"].log()
