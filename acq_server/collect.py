@@ -64,7 +64,9 @@ def _collect_one(zsession, key, cid, session, data_dir, entry, timeout, chunk) -
                 "error": f"{final} exists with different content; not overwritten"}
     try:
         resumed = _fetch(zsession, key, session, rel, final + ".part", size, timeout, chunk)
-    except (P.RemoteError, P.NoReplyError, P.ProtocolError, OSError) as exc:
+    except OSError as exc:  # its own message would name the temporary <file>.part
+        return {**out, "status": "error", "error": f"cannot write {final}: {exc.strerror} (run collect again to resume)"}
+    except (P.RemoteError, P.NoReplyError, P.ProtocolError) as exc:
         return {**out, "status": "error", "error": f"transfer interrupted (run collect again to resume): {exc}"}
     got = sha256_file(final + ".part")
     if got != digest:

@@ -327,3 +327,19 @@ def test_the_default_demo_is_the_grasp_world_in_words_with_progress_in_a_log(tmp
     assert {"tekscan.log", "cyberglove.log", "polhemus.log"} <= set(logs)
     for name, log in logs.items():
         assert "Fatal Python error" not in log and "Traceback" not in log, f"{name}:\n{log}"
+
+
+def test_a_file_collect_cannot_write_is_named_not_its_temporary_part(lab):
+    lab.start_server()
+    lab.start_client("left")
+    wait_until(lambda: "left" in handle("status", "--connect", lab.endpoint)[1], 15, "left listed")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
+    assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.5s")[0] == 0
+    blocker = Path(lab.server_dir) / "s1" / "run-001"
+    blocker.parent.mkdir(parents=True, exist_ok=True)
+    blocker.write_text("not a folder")  # the run's folder cannot be made
+    code, out, err = handle("collect", "--connect", lab.endpoint)
+    assert code == 1
+    assert re.search(rf"left\s+run-001/left\.xml\s+error\s+\d+ B  <-- cannot write {re.escape(str(blocker))}/left\.xml: "
+                     r"File exists \(run collect again to resume\)", out), out
+    assert ".part" not in out and "2 file(s) or client(s) failed" in err

@@ -286,7 +286,7 @@ def test_grasp_scenario_through_the_tekscan_simulator_and_driver(grasp_model, tm
 
 
 def test_a_recording_cut_by_a_crash(grasp_model, tmp_path, capsys):
-    """Strict loading refuses a cut file with the file's name; --lenient models every intact sample."""
+    """Strict loading refuses a cut file with the file's name; --no-strict models every intact sample."""
     _, model = grasp_model
     path = tmp_path / "long.mcap"
     record_grasp(path, GraspScenario.demonstration("Primitive_3", 15.0, seed=8))
@@ -295,7 +295,7 @@ def test_a_recording_cut_by_a_crash(grasp_model, tmp_path, capsys):
     cut.write_bytes(data[: int(len(data) * 0.6)])
     rc, _, err = run(capsys, "grasp", "windows", cut, "--out", tmp_path / "w.csv")
     assert rc == 1 and "cut.mcap" in err
-    rc, _, err = run(capsys, "grasp", "windows", cut, "--lenient", "--out", tmp_path / "w.csv")
+    rc, _, err = run(capsys, "grasp", "windows", cut, "--no-strict", "--out", tmp_path / "w.csv")
     assert rc == 0, err
     assert "cut.mcap" in err  # the problem is reported
     from models.grasp import WindowTable
