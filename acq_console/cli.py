@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import threading
 
@@ -13,7 +12,11 @@ from .feed import DEFAULT_RATE_HZ
 def register(subparsers) -> None:
     from acq_server.commands import operator_args
 
-    p = subparsers.add_parser("live", help="serve the lab's live samples to Foxglove (WebSocket protocol)")
+    p = subparsers.add_parser("live", help="serve the lab's live samples to Foxglove (WebSocket protocol)",
+                              description="Subscribe to every client's decimated live samples and serve them to "
+                                          "Foxglove over its WebSocket protocol, one topic per stream. The coordinator "
+                                          "is found at --connect, else $HANDLE_CONNECT, else the [zenoh] connect of "
+                                          "--config or $HANDLE_CONFIG, else tcp/127.0.0.1:7447.")
     operator_args(p)
     p.add_argument("--foxglove", metavar="HOST:PORT", default="127.0.0.1:8765",
                    help="where Foxglove connects (default 127.0.0.1:8765; 0.0.0.0:PORT for other computers)")
@@ -24,7 +27,11 @@ def register(subparsers) -> None:
                    "(default: each device's name, as in 'handle demo')")
     p.set_defaults(func=cmd_live)
 
-    p = subparsers.add_parser("console", help="serve the operator console (clients, runs, live plots) to a browser")
+    p = subparsers.add_parser("console", help="serve the operator console (clients, runs, live plots) to a browser",
+                              description="Serve the operator console to a browser: the clients and their health, "
+                                          "run start/stop/note, and live plots of every stream. The coordinator is "
+                                          "found at --connect, else $HANDLE_CONNECT, else the [zenoh] connect of "
+                                          "--config or $HANDLE_CONFIG, else tcp/127.0.0.1:7447.")
     operator_args(p)
     p.add_argument("--http", metavar="HOST:PORT", default="127.0.0.1:8080",
                    help="where the browser connects (default 127.0.0.1:8080)")
@@ -50,12 +57,11 @@ def host_port(text: str, what: str) -> tuple[str, int]:
 
 def _session(args: argparse.Namespace):
     from acq_common import protocol as P
-    from acq_common.zenoh_config import load_toml, open_session, settings_from
+    from acq_common.zenoh_config import load_config, open_session, settings_from
 
-    conf = load_toml(args.config) if args.config else {}
-    base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
+    conf, base = load_config(args)
     settings = settings_from(args, conf, base)
-    where = ", ".join(settings.connect or [P.DEFAULT_CONNECT])
+    where = settings.where()
     z = open_session(settings.client_config(wait=False), f"cannot reach the coordinator at {where}")
     return z, P.Keys(settings.prefix), where
 

@@ -15,6 +15,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
+import formats
 import importers
 from acq_common.errors import FormatError
 from acq_console.main import main
@@ -150,9 +151,27 @@ def test_table_export_round_trip_through_importers_load(tmp_path, capsys, device
         np.testing.assert_array_equal(t.values, s.values)
         np.testing.assert_array_equal(t.t_ns, s.t_ns)
         np.testing.assert_array_equal(t.seq, s.seq)
-    assert (b.header, b.clock, b.footer) == (a.header, a.clock, a.footer)
+    assert (b.header, b.clock, b.events, b.footer) == (a.header, a.clock, a.events, a.footer)
     frames = b.to_pandas()
     assert set(frames) == set(a.streams)
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_table_export_keeps_the_events(tmp_path, capsys, fmt):
+    from formats.meta import DEVICE_LOST, Event
+    from synthetic.recordings import SyntheticDevice, synth_header, write_synthetic
+    from tests.test_importers import START_NS
+
+    header = synth_header("cyberglove")
+    src = tmp_path / "a.mcap"
+    lost = Event(START_NS + 200_000_000, DEVICE_LOST, end_ns=START_NS + 300_000_000, text="glove link lost",
+                 detail={"reason": "timeout"})
+    with formats.open_writer(src, header) as writer:
+        write_synthetic(writer, SyntheticDevice(header, start_ns=START_NS), 0.5)
+        writer.add_event(lost)
+    assert run(capsys, "convert", src, tmp_path / f"out.{fmt}")[0] == 0
+    back = importers.load(tmp_path / f"out.{fmt}")
+    assert back.events == importers.load(src).events == [lost]
 
 
 def test_table_import_errors(tmp_path, capsys):

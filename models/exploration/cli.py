@@ -206,17 +206,25 @@ def register(subparsers) -> None:
                               description="Where to touch next: material perception, shape matching, inhibition of return, uncertainty and saliency fused into a posterior over cells.")
     es = e.add_subparsers(dest="explore_command", metavar="STEP", required=True)
 
-    p = es.add_parser("simulate", help="exploration runs in the simulated world: Gamma per iteration, border share, perception")
+    p = es.add_parser("simulate", help="exploration runs in the simulated world: Gamma per iteration, border share, perception",
+                      description="Explore a simulated object many times with the attention model (or an ablation, "
+                                  "--without) and print how fast it finds the material borders: Gamma per iteration, "
+                                  "the share of touches on a border, the perception accuracy.")
     _sim_args(p)
     p.add_argument("--without", nargs="+", action="extend", default=[], metavar="TERM",
                    help="switch terms off for an ablation: R (shape), S (saliency), I (inhibition), U (uncertainty)")
     p.set_defaults(func=_simulate)
 
-    p = es.add_parser("compare", help="the full model and each single-term ablation on the same paired runs (Fig 7.16)")
+    p = es.add_parser("compare", help="the full model and each single-term ablation on the same paired runs (Fig 7.16)",
+                      description="Run the full attention model and each model with one term switched off on the "
+                                  "same paired runs, and print Gamma at the end, its SEM, the border share and the "
+                                  "distinct cells touched per configuration.")
     _sim_args(p)
     p.set_defaults(func=_compare)
 
-    p = es.add_parser("perception", help="the perception test: confusion of noisy texture/compliance probes (Tables 7.3, 7.4)")
+    p = es.add_parser("perception", help="the perception test: confusion of noisy texture/compliance probes (Tables 7.3, 7.4)",
+                      description="Probe each material with noisy texture and compliance readings and print the "
+                                  "confusion table of what was perceived (rows true, columns perceived).")
     p.add_argument("--samples", type=int, default=1, help="probes fused per trial (the thesis: 1 and 5; default 1)")
     p.add_argument("--runs", type=int, default=400, help="trials per material (default 400)")
     _common(p)
