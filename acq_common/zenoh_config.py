@@ -23,8 +23,9 @@ always off: labs give explicit endpoints.
 Where the coordinator is, for operator commands and clients, in order:
 ``--connect``, then the environment variable ``HANDLE_CONNECT`` (endpoints
 separated by commas), then ``connect`` of the ``[zenoh]`` table of
-``--config`` (or of the file ``HANDLE_CONFIG`` names), then
-``tcp/127.0.0.1:7447``. :attr:`ZenohSettings.connect_source` says which.
+``--config`` (or of the file ``HANDLE_CONFIG`` names; the coordinator's own
+``lab.toml`` also does: its ``listen`` endpoints, a wildcard address read as
+loopback), then ``tcp/127.0.0.1:7447``. :attr:`ZenohSettings.connect_source` says which.
 """
 
 from __future__ import annotations
@@ -163,6 +164,11 @@ class ZenohSettings:
         elif hasattr(args, "connect") and os.environ.get(CONNECT_ENV, "").strip():
             self.connect = [e.strip() for e in os.environ[CONNECT_ENV].split(",") if e.strip()]
             self.connect_source = CONNECT_ENV
+        elif hasattr(args, "connect") and not self.connect and self.listen:
+            # the coordinator's own lab.toml: reach it where it listens, from this machine
+            self.connect = [_reachable(e) for e in self.listen]
+            self.connect_source = "[zenoh] listen of the config"
+            self.listen = []
         for ends, what in ((self.listen, "listen"), (self.connect, self.connect_source or "connect")):
             for e in ends:
                 check_endpoint(e, what)
@@ -185,6 +191,17 @@ class ZenohSettings:
         elif os.environ.get("HANDLE_PASSWORD") and self.user:
             self.password = os.environ["HANDLE_PASSWORD"]
         return self
+
+
+def _reachable(listen: str) -> str:
+    """A listen endpoint as this machine connects to it: a wildcard address becomes loopback."""
+    proto, _, rest = listen.partition("/")
+    host, sep, port = rest.rpartition(":")
+    if host in ("0.0.0.0", ""):
+        host = "127.0.0.1"
+    elif host in ("[::]", "::"):
+        host = "[::1]"
+    return f"{proto}/{host}{sep}{port}"
 
 
 def check_endpoint(endpoint: str, source: str) -> str:

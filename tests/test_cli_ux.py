@@ -112,6 +112,10 @@ def test_connect_comes_from_option_then_environment_then_config(tmp_path, monkey
     monkeypatch.setenv("HANDLE_CONNECT", "tcp/lab-a:7447, tls/lab-b:7447")
     assert settings().where() == "tcp/lab-a:7447, tls/lab-b:7447 (HANDLE_CONNECT)"
     assert settings(connect=["tcp/given:1"]).where() == "tcp/given:1 (--connect)"
+    monkeypatch.delenv("HANDLE_CONNECT")
+    (tmp_path / "server.toml").write_text('[server]\ndata = "d"\n[zenoh]\nlisten = ["tcp/0.0.0.0:7450", "tcp/10.1.2.3:7451"]\n')
+    monkeypatch.setenv("HANDLE_CONFIG", str(tmp_path / "server.toml"))  # the coordinator's own file
+    assert settings().where() == "tcp/127.0.0.1:7450, tcp/10.1.2.3:7451 ([zenoh] listen of the config)"
 
 
 def test_nothing_at_the_endpoint_says_what_to_check(tmp_path):
