@@ -15,16 +15,29 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
 
 
 def _read_anchor_lines(sim, stop: threading.Event) -> None:
-    for line in sys.stdin:
-        word, _, value = line.strip().partition(" ")
-        if word == "anchor":
-            sim.anchor = float(value)
+    # os.read on the descriptor, not sys.stdin: this daemon thread may still be blocked in the
+    # read when the interpreter exits, and a buffered reader's lock held then ends the process
+    # with "Fatal Python error: _enter_buffered_busy" (as handle client --exit-with-stdin did).
+    pending = b""
+    while True:
+        try:
+            chunk = os.read(0, 4096)
+        except OSError:
+            break
+        if not chunk:
+            break
+        *lines, pending = (pending + chunk).split(b"\n")
+        for line in lines:
+            word, _, value = line.decode("ascii", "replace").strip().partition(" ")
+            if word == "anchor":
+                sim.anchor = float(value)
     stop.set()  # the lab closed our standard input: it is gone, so are we
 
 

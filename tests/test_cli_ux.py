@@ -309,7 +309,7 @@ def _counts(text: str) -> dict[str, int]:
 @pytest.mark.slow
 def test_the_default_demo_is_the_grasp_world_in_words_with_progress_in_a_log(tmp_path):
     out = tmp_path / "demo"
-    done = second_shell("demo", "--devices", "tekscan,cyberglove,polhemus", "--out", str(out), cwd=tmp_path,
+    done = second_shell("demo", "--devices", "tekscan,cyberglove,rubik", "--out", str(out), cwd=tmp_path,
                         timeout=600)
     assert done.returncode == 0, done.stdout + done.stderr
     text = done.stdout  # a pipe, not a terminal
@@ -318,17 +318,17 @@ def test_the_default_demo_is_the_grasp_world_in_words_with_progress_in_a_log(tmp
         ticks = [(float(m.group(1)), _counts(m.group(2))) for m in
                  re.finditer(rf"^  run {run}:\s+(\d+\.\d) s of 8 s  samples so far: (.*)$", text, re.M)]
         assert len(ticks) >= 2, text  # every 2 s of an 8-s run, whatever the load
-        assert all(set(c) == {"tekscan", "cyberglove", "polhemus"} for _, c in ticks), text
+        assert all(set(c) == {"tekscan", "cyberglove", "rubik"} for _, c in ticks), text
         assert ticks[-1][0] > ticks[0][0] and ticks[-1][1]["tekscan"] > ticks[0][1]["tekscan"] > 0
         recorded = re.search(rf"^  run {run} recorded: (.*) samples$", text, re.M)
-        assert recorded and set(_counts(recorded.group(1))) == {"tekscan", "cyberglove", "polhemus"}, text
+        assert recorded and set(_counts(recorded.group(1))) == {"tekscan", "cyberglove", "rubik"}, text
         assert _counts(recorded.group(1))["tekscan"] >= ticks[-1][1]["tekscan"]
     assert re.search(r"models: grasp, run 2: the hand held pinch \d+ %, .* of the time", text)
     assert re.search(r"models: grasp, run 2: the model recognised [a-z]+ \d+ %", text)
     assert re.search(r"models: grasp: right grasp in \d+ % of the \d+ windows of 250 ms", text)
     assert "Primitive_" not in text and "skipped" not in text
     logs = {p.name: p.read_text() for p in (out / "logs").iterdir()}
-    assert {"tekscan.log", "cyberglove.log", "polhemus.log"} <= set(logs)
+    assert {"tekscan.log", "cyberglove.log", "rubik.log"} <= set(logs)  # the cube: a client and its simulator in one host
     for name, log in logs.items():
         assert "Fatal Python error" not in log and "Traceback" not in log, f"{name}:\n{log}"
 
