@@ -20,7 +20,7 @@ import numpy as np
 
 from acq_common.errors import ModelError
 from formats.catalog import stream
-from formats.regions import PRIMITIVES, TACTILE_STREAM, RegionTable, time_shares
+from formats.regions import PRIMITIVES, TACTILE_STREAM, RegionTable, primitive_name, time_shares
 from synthetic.scenarios import (
     GLOVE_STREAM,
     TRACKER_STREAM,
@@ -280,7 +280,7 @@ def _grasp_scenario(session, report: _Report, *, seed: int = 0, window_ms: float
                + (f" ({100 * pure_acc:.0f} % of the {int(test_pure.sum())} that hold one grasp throughout)"
                   if pure_acc is not None else "") + f"; {how}, {len(labels)} training windows")
     if missing:
-        report.say(f"grasp: never held in the training windows: {', '.join(missing)} (runs shorter than the "
+        report.say(f"grasp: never held in the training windows: {', '.join(map(primitive_name, missing))} (runs shorter than the "
                    f"{world.period_s:g}-s cycle); those windows cannot be recognised")
     result = {"how": how, "window_ms": window_ms, "training_windows": len(labels), "classes": list(seen),
               "missing_from_training": missing, "test_run": test_n, "test_windows": len(test),
