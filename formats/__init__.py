@@ -18,6 +18,7 @@ from acq_common.errors import (
     UnknownFormatError,
     UnknownStreamError,
 )
+from .export import table_format
 from .frames import Frame, FrameBlock
 from .meta import ClockRecord, Footer, Header
 from .recording import Recording, StreamData
@@ -50,6 +51,10 @@ def detect_format(path: str | os.PathLike) -> str:
             return name
     if not head:
         raise UnknownFormatError(f"{os.fspath(path)}: file is empty")
+    table = table_format(path)
+    if table:
+        raise UnknownFormatError(f"{os.fspath(path)}: a {table} table exported from a recording, not a recording "
+                                 f"(pandas reads it; importers.load loads it back)")
     raise UnknownFormatError(f"{os.fspath(path)}: not an XML or MCAP recording (starts with {head[:8]!r})")
 
 

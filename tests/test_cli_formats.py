@@ -321,3 +321,11 @@ def test_handle_console_script(tmp_path):
     assert done.returncode == 2 and "cannot tell the output format" in done.stderr
     done = subprocess.run([handle, "convert", "--help"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and "--no-strict" in done.stdout and "examples:" in done.stdout
+
+
+def test_a_table_export_is_not_taken_for_a_recording(tmp_path, capsys):
+    src = synth_file(tmp_path / "a.mcap", "cyberglove", seconds=0.5)
+    assert run(capsys, "convert", src, tmp_path / "g.parquet")[0] == 0
+    rc, _, err = run(capsys, "inspect", tmp_path / "g.parquet")
+    assert rc == 1 and err.strip() == (f"handle inspect: error: {tmp_path / 'g.parquet'}: a parquet table exported "
+                                       "from a recording, not a recording (pandas reads it; importers.load loads it back)")
