@@ -64,7 +64,9 @@ def version() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        return _main(argv)
+        code = _main(argv)
+        sys.stdout.flush()  # here, where a reader gone is caught, not at interpreter exit
+        return code
     except BrokenPipeError:
         # The reader went away (``handle ... | head``): stop quietly, as other command-line tools do.
         # Python would report the failed flush of stdout at exit, so stdout goes to /dev/null first.
