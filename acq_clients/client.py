@@ -33,6 +33,7 @@ from typing import Any
 
 from acq_common import protocol as P
 from acq_common.cli import clock_time
+from acq_common.experiment import check_run_meta
 from acq_common.zenoh_config import ZenohSettings, zenoh_reason
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Header
@@ -275,7 +276,7 @@ class AcqClient:
         return out
 
     # -- run lifecycle (under self._lock) ----------------------------------------
-    def _prepare(self, session: str, run: int, name: str) -> dict[str, Any]:
+    def _prepare(self, session: str, run: int, name: str, meta: dict[str, Any] | None = None) -> dict[str, Any]:
         rec = self.recorder
         if rec is not None:
             s = rec.summary
@@ -287,7 +288,7 @@ class AcqClient:
         header = Header(
             device=self.dev.device, streams=list(self.dev.streams), client_id=self.id,
             session_id=session, run_id=run_dir(run), device_info=dict(self.dev.info),
-            config=_jsonable({**self.dev.describe(), "run_name": name}),
+            config=_jsonable({**self.dev.describe(), "run_name": name, **({"experiment": meta} if meta else {})}),
         )
         self.recorder = RunRecorder(self.opt.data_dir, header, run=run, name=name, clock=self.clock)
         self._stop_clock_written = False
@@ -504,7 +505,7 @@ class AcqClient:
                 name = msg.get("name") or ""
                 if name:
                     P.check_name(name, "run name")
-                out = self._prepare(session, run, name)
+                out = self._prepare(session, run, name, check_run_meta(msg.get("meta")))
             else:
                 at_ns = P.check_int(msg.get("at_ns"), "at_ns", lo=0)
                 out = self._schedule(op, session, run, at_ns)

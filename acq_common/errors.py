@@ -186,3 +186,11 @@ class ReplayError(HandleError):
 
 class SimHostError(HandleError):
     """A simulator process did not start or stopped answering."""
+
+
+class ExperimentError(ConfigError):
+    """An experiment protocol that cannot be used, or a plan that cannot be followed."""
+
+
+class LabelError(HandleError, ValueError):
+    """A labels file that cannot be read, or a label change that is refused."""

@@ -58,7 +58,7 @@ CLIENT_STATES = (IDLE, PREPARED, RECORDING, STOPPING, ERROR)
 
 CLIENT_OPS = ("ping", "state", "prepare", "start", "stop", "abort")
 FILE_OPS = ("list", "read")
-COORD_OPS = ("status", "run_start", "run_stop", "note", "collect")
+COORD_OPS = ("status", "run_start", "run_stop", "note", "collect", "experiment")
 
 
 # -- keys ----------------------------------------------------------------------

@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "replay.session_replay",
     "acq_clients.cli",
     "acq_server.commands",
+    "acq_server.session_cli",
     "models.cli",
     "models.exploration.cli",
     "acq_console.cli",

@@ -76,6 +76,10 @@ def register(subparsers) -> None:
     operator_args(p)
     p.add_argument("text", help="note text")
     p.set_defaults(func=cmd_run_note)
+    p = rsub.add_parser("mark", help="put a marker (a short label, e.g. from the protocol's markers) on the current run")
+    operator_args(p)
+    p.add_argument("label", help="marker label (letters, digits, _ . -)")
+    p.set_defaults(func=cmd_run_mark)
 
     p = subparsers.add_parser(
         "collect", formatter_class=ExamplesFormatter, help="pull every client's files of the session, verified by SHA-256",
@@ -225,6 +229,13 @@ def cmd_run_stop(args: argparse.Namespace) -> int:
 def cmd_run_note(args: argparse.Namespace) -> int:
     res = _call(args, "note", text=args.text)
     print(f"note added to run {res['run']} of session {res['session']}")
+    return 0
+
+
+def cmd_run_mark(args: argparse.Namespace) -> int:
+    res = _call(args, "note", text=args.label, kind="marker")
+    where = f"run {res['run']}" if res.get("run") else "the session"
+    print(f"marker {args.label!r} added to {where} of session {res['session']} at {_fmt_ns(res['t_ns'])}")
     return 0
 
 

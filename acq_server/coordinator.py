@@ -33,6 +33,8 @@ from acq_common.cli import clock_time
 from acq_common.errors import CoordinatorError, HandleError
 
 from acq_common import protocol as P
+from acq_common.experiment import check_note_kind, check_run_meta
+from . import experiment_record
 from .collect import collect_client
 from .registry import Registry
 from .session import Session
@@ -141,11 +143,13 @@ class Coordinator:
                 if not isinstance(clients, list) or len(clients) > 1000:
                     raise P.ProtocolError("clients must be a list of client ids")
                 clients = [P.check_name(c, "client id") for c in clients]
-            return P.ok(**self.run_start(name=name, at_s=at_s, clients=clients))
+            return P.ok(**self.run_start(name=name, at_s=at_s, clients=clients, meta=check_run_meta(msg.get("meta"))))
         if op == "run_stop":
             return P.ok(**self.run_stop(at_s=_seconds(msg.get("at_s", 0.5))))
         if op == "note":
-            return P.ok(**self.note(P.check_text(msg.get("text"), "note")))
+            return P.ok(**self.note(P.check_text(msg.get("text"), "note"), kind=check_note_kind(msg.get("kind"))))
+        if op == "experiment":
+            return P.ok(**self.experiment(msg))
         return P.ok(**self.collect())
 
     # -- registry events ------------------------------------------------------------------
@@ -217,10 +221,17 @@ class Coordinator:
                     "recent_runs": [r for r in self.session.runs[-RECENT_RUNS:] if r is not run],
                     "clients": self.registry.snapshot()}
 
-    def run_start(self, name: str = "", at_s: float = 0.5, clients: list[str] | None = None) -> dict[str, Any]:
-        """Prepare every (or the given) connected client, then start them all at now + ``at_s``."""
+    def run_start(self, name: str = "", at_s: float = 0.5, clients: list[str] | None = None,
+                  meta: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Prepare every (or the given) connected client, then start them all at now + ``at_s``.
+
+        ``meta`` is the run's experiment metadata (task, condition, participant,
+        repetition, protocol: :func:`acq_common.experiment.check_run_meta`): it goes
+        into the run's record and into every client's files.
+        """
         if name:
             P.check_name(name, "run name")
+        meta = check_run_meta(meta)
         with self._op_lock:
             with self._doc_lock:
                 cur = self.session.current_run()
@@ -229,8 +240,11 @@ class Coordinator:
                 ids = self._targets(clients)
                 number = self.session.next_number()
                 run = self.session.new_run(number, name)
+                if meta:
+                    run["experiment"] = meta
                 self._save()
-            prep = self._fan_out(ids, "prepare", session=self.session.name, run=number, name=name)
+            extra = {"meta": meta} if meta else {}
+            prep = self._fan_out(ids, "prepare", session=self.session.name, run=number, name=name, **extra)
             ready = [c for c in ids if prep[c]["ok"]]
             at_ns = self.clock() + int(at_s * 1e9)
             started = self._fan_out(ready, "start", session=self.session.name, run=number, at_ns=at_ns) if ready else {}
@@ -276,10 +290,16 @@ class Coordinator:
             log.info("run %d stopped at %s", number, clock_time(at_ns))
             return {"session": sess, "run": number, "at_ns": at_ns, "clients": {c: run["clients"][c] for c in ids}}
 
-    def note(self, text: str) -> dict[str, Any]:
-        """Annotate the current run; with no run in progress it is refused (a note meant for
-        a run must not land silently on the previous one)."""
+    def note(self, text: str, kind: str = "note") -> dict[str, Any]:
+        """Annotate the current run, stamped now on this clock; with no run in progress it is
+        refused (a note meant for a run must not land silently on the previous one).
+
+        ``kind`` is ``"note"`` (free text) or ``"marker"`` (a label, e.g. from the
+        protocol's marker dictionary).
+        """
         P.check_text(text, "note")
+        kind = check_note_kind(kind)
+        t_ns = self.clock()
         with self._doc_lock:
             run = self.session.current_run()
             if run is None:
@@ -287,8 +307,20 @@ class Coordinator:
                 raise CoordinatorError(f"no run in progress{last}: a note annotates the current run; "
                                        "start one with 'handle run start'")
             entry = self.session.note(text, run)
+            entry.update(t_ns=t_ns, kind=kind)
             self._save()
         return {"session": self.session.name, "run": run["number"] if run else None, **entry}
+
+    def marker(self, label: str) -> dict[str, Any]:
+        """A marker (a short label) on the current run, stamped now."""
+        return self.note(P.check_name(label, "marker"), kind="marker")
+
+    def experiment(self, msg: dict[str, Any]) -> dict[str, Any]:
+        """Record the session's protocol, a run's outcome or a skipped planned run (``experiment_record``)."""
+        with self._doc_lock:
+            entry = experiment_record.apply(self.session, msg, self.clock())
+            self._save()
+        return {"session": self.session.name, **entry}
 
     def collect(self, clients: list[str] | None = None, timeout: float | None = None) -> dict[str, Any]:
         """Pull every finished file of the session from each connected client (SHA-256 verified)."""

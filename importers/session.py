@@ -21,27 +21,93 @@ from formats import FORMATS
 from acq_common.errors import FormatError
 from formats.recording import Recording
 
+from .experiment import Note, RunInfo, run_infos, select, table
+from .labels import Label
 from .loading import load
-from acq_common.layout import find_runs
+from acq_common.layout import find_runs, run_dir as _run_dir
 
 _SUFFIXES = {sfx: name for name, (_, _, _, sfx) in FORMATS.items()}
 
 
 @dataclass
 class Run:
-    """One numbered run: ``clients`` maps client id -> :class:`Recording`."""
+    """One numbered run: ``clients`` maps client id -> :class:`Recording`.
+
+    ``name`` is the name the run was started with (``run start --name``; the
+    folder name ``run-NNN`` when it had none); the experiment's side of the run
+    (task, condition, participant, repetition, notes, markers, labels, the
+    coordinator's verdict, the operator's outcome) comes from ``info``.
+    """
 
     number: int
     path: str
     clients: dict[str, Recording] = field(default_factory=dict)
     alternates: dict[str, str] = field(default_factory=dict)  # client -> path of the file not loaded
+    info: RunInfo | None = None
+
+    def __post_init__(self) -> None:
+        if self.info is None:
+            self.info = RunInfo(number=self.number, dir=_run_dir(self.number), name=_run_dir(self.number))
 
     @property
     def name(self) -> str:
+        return self.info.name
+
+    @property
+    def dir(self) -> str:
+        """The run's folder name, ``run-NNN``."""
         return os.path.basename(self.path)
 
+    @property
+    def meta(self) -> dict:
+        return self.info.meta
+
+    @property
+    def task(self) -> str | None:
+        return self.info.task
+
+    @property
+    def condition(self) -> str | None:
+        return self.info.condition
+
+    @property
+    def participant(self) -> str | None:
+        return self.info.participant
+
+    @property
+    def repetition(self) -> int | None:
+        return self.info.repetition
+
+    @property
+    def notes(self) -> list[Note]:
+        """Notes (``t_ns`` on the coordinator clock, ``text``)."""
+        return self.info.notes
+
+    @property
+    def markers(self) -> list[Note]:
+        return self.info.markers
+
+    @property
+    def labels(self) -> list[Label]:
+        """Post-hoc labelled intervals (``handle label``), coordinator timebase."""
+        return self.info.labels
+
+    @property
+    def verdict(self):
+        """The coordinator's coverage verdict of the run (None when the manifest has none)."""
+        return self.info.verdict
+
+    @property
+    def outcome(self) -> str | None:
+        """The operator's verdict when stepping through a protocol: kept, redo, discarded (None: not asked)."""
+        return self.info.outcome
+
+    @property
+    def kept(self) -> bool:
+        return self.info.kept
+
     def __repr__(self) -> str:
-        return f"Run({self.number}, clients={sorted(self.clients)})"
+        return f"Run({self.number}, {self.name!r}, clients={sorted(self.clients)})"
 
     def __getitem__(self, client: str) -> Recording:
         try:
@@ -89,6 +155,16 @@ class Session:
         for run in self:
             for client in sorted(run.clients):
                 yield run.number, client, run.clients[client]
+
+    def select(self, *, condition=None, task=None, participant=None, kept_only: bool = True) -> list[Run]:
+        """The runs of a condition (task, participant): one value or a list each; ``kept_only`` leaves out
+        runs the operator had redone or discarded."""
+        return select(list(self), condition=condition, task=task, participant=participant, kept_only=kept_only)
+
+    def table(self):
+        """One row per run: name, task, condition, participant, repetition, outcome, verdict, counts of notes,
+        markers and labels, folder (a pandas DataFrame)."""
+        return table([r.info for r in self], self.path)
 
     @property
     def problems(self) -> list[str]:
@@ -146,10 +222,26 @@ def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str 
     if not runs:
         raise FormatError(f"{folder}: no run-<NNN> folders in this session folder")
     session = Session(name=os.path.basename(os.path.normpath(folder)), path=folder)
+    infos = run_infos(folder)
     for number, run_dir in runs.items():
         chosen, alternates = pick_files(run_dir, prefer)
-        run = Run(number=number, path=run_dir, alternates=alternates)
+        run = Run(number=number, path=run_dir, alternates=alternates, info=infos.get(number))
         for client, path in chosen.items():
             run.clients[client] = load(path, strict=strict)
+        _meta_from_headers(run)
         session.runs[number] = run
     return session
+
+
+def _meta_from_headers(run: Run) -> None:
+    """Without a manifest, the run's experiment metadata is taken from its files' headers."""
+    if run.info.meta:
+        return
+    for rec in run.clients.values():
+        meta = (rec.header.config or {}).get("experiment")
+        if isinstance(meta, dict) and meta:
+            run.info.meta = dict(meta)
+            name = (rec.header.config or {}).get("run_name")
+            if name and run.info.name == run.dir:
+                run.info.name = name
+            return

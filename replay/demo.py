@@ -239,6 +239,8 @@ def register(subparsers) -> None:
                         "softness (tekscan, polhemus: presses on a soft|hard object), or none (the built-in "
                         "test signals, no ground truth)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenario (default 0)")
+    p.add_argument("--protocol", help="record the runs of this experiment protocol (file or shipped name) from a "
+                                      "simulated world that follows it: a labelled dataset (--seconds shortens each run)")
     p.set_defaults(func=_cmd_demo)
 
 
@@ -257,6 +259,22 @@ def _scenario_of(choice: str | None, devices: tuple[str, ...]) -> str | None:
     return choice
 
 
+def _cmd_protocol_demo(args: argparse.Namespace, devices: tuple[str, ...]) -> int:
+    from .protocol_demo import run_protocol_demo
+
+    if args.scenario not in (None, "none"):
+        raise SystemExit("handle demo: --protocol and --scenario do not go together (the protocol says what happens)")
+    if args.seconds is not None and args.seconds <= 0:
+        raise SystemExit("handle demo: --seconds must be > 0")
+    t0 = time.monotonic()
+    explicit = args.devices != ",".join(DEVICES)
+    _, interrupted = run_protocol_demo(args.out, args.protocol, seconds=args.seconds,
+                                       devices=devices if explicit else None, rubik=args.rubik,
+                                       out=sys.stdout, seed=args.seed)
+    print(f"done in {time.monotonic() - t0:.1f} s" + (" (interrupted)" if interrupted else ""))
+    return 130 if interrupted else 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     import logging
 
@@ -265,6 +283,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     setup_logging(logging.WARNING)
     devices = tuple(check_device(d.strip()) for d in args.devices.split(",") if d.strip())
+    if args.protocol:
+        return _cmd_protocol_demo(args, devices)
     args.scenario = _scenario_of(args.scenario, devices)
     if args.seconds is None:
         from synthetic.worlds import RECOMMENDED_RUN_S

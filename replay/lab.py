@@ -259,6 +259,14 @@ class LocalLab:
     def collect(self) -> dict[str, Any]:
         return self.coordinator.collect()
 
+    def control(self, msg: dict[str, Any], clients: list[str] | None = None) -> None:
+        """Send ``msg`` to the signal source of every (or the given) client's simulator (``source.control``)."""
+        for cid in clients or list(self.clients):
+            sim = self.clients[cid].simulator
+            if sim is None:
+                raise LabError(f"{cid}: its simulator shares the client's process and takes no control messages")
+            sim.control(msg)
+
     @property
     def session_dir(self) -> str:
         return os.path.join(self.coordinator.data_dir, self.coordinator.session.name)

@@ -13,7 +13,10 @@ output with one JSON line ``{"driver_config": {...}}`` (or ``{"error": ...}``).
 Then it takes text lines:
 
 - ``anchor <monotonic seconds>``: the schedule anchor (see :mod:`protocols.serving`);
-- ``sent``: answered with ``{"sent": <records sent>}``.
+- ``sent``: answered with ``{"sent": <records sent>}``;
+- ``control <JSON>``: passed to the signal source's ``control(msg)`` (a world that
+  follows an experiment protocol switches to the next run's condition), answered
+  with ``{"control": true}`` or ``{"error": ...}``.
 
 It stops on end of input (the lab closed the pipe, or is gone), SIGTERM or SIGINT.
 """
@@ -63,6 +66,11 @@ class SimProcess:
     def set_anchor(self, anchor: float) -> None:
         """Make the simulator count its schedule from ``anchor`` (a ``time.monotonic()`` value)."""
         self._send(f"anchor {anchor!r}")
+
+    def control(self, msg: dict[str, Any]) -> None:
+        """Pass ``msg`` to the simulator's signal source (``source.control(msg)``); waits for the answer."""
+        self._send("control " + json.dumps(msg))
+        self._reply("control", REPLY_TIMEOUT_S)
 
     @property
     def records_sent(self) -> int:
@@ -138,6 +146,16 @@ def _answer(stdout: BinaryIO, msg: dict[str, Any]) -> None:
     stdout.flush()
 
 
+def _control(source: Any, text: str) -> dict[str, Any]:
+    if not hasattr(source, "control"):
+        return {"error": "this simulator's signal source takes no control messages"}
+    try:
+        source.control(json.loads(text))
+    except Exception as exc:  # the lab gets the reason; the simulator goes on
+        return {"error": f"control: {type(exc).__name__}: {exc}"}
+    return {"control": True}
+
+
 def main() -> int:
     from .simulators import open_simulator
 
@@ -160,6 +178,8 @@ def main() -> int:
                 sim.anchor = float(value)
             elif word == "sent":
                 _answer(stdout, {"sent": sim.records_sent})
+            elif word == "control":
+                _answer(stdout, _control(spec["options"].get("source"), value))
     except BrokenPipeError:
         pass  # the lab is gone
     finally:

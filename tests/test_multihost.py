@@ -262,7 +262,7 @@ def test_three_hosts_two_runs_collect_import_align(netlab):
         for cid in CLIENTS:
             _check_recording(run[cid], cid, run_meta, ntp)
             _check_twin(run[cid], load(run.alternates[cid]))
-            _check_same_as_client(lab, cid, run.name)
+            _check_same_as_client(lab, cid, run.dir)
         _check_alignment(run, run_meta)
 
 
