@@ -19,6 +19,7 @@ from acq_common.errors import HandleError
 
 COMMAND_MODULES: tuple[str, ...] = (
     "importers.cli",
+    "importers.labels_cli",
     "synthetic.cli",
     "replay.cli",
     "replay.demo",

@@ -86,6 +86,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         line = sys.stdin.readline()
         if not line:
             return "q"  # end of input: end the session (an unconfirmed run is never started)
+        if not sys.stdin.isatty():
+            sys.stdout.write(line if line.strip() else "(Enter)\n")  # answers read from a file show in the log
         return line.rstrip("\n")
 
     res = step_through(protocol, RemoteOperator(args), ask=ask, out=sys.stdout, auto=args.yes,
@@ -108,5 +110,6 @@ def cmd_table(args: argparse.Namespace) -> int:
     import pandas as pd
 
     with pd.option_context("display.max_rows", None, "display.width", 200, "display.max_colwidth", 40):
-        print(table.drop(columns=["path"]).to_string(index=False) if len(table) else "no runs match")
+        shown = table.drop(columns=["path", "start_ns", "stop_ns"])
+        print(shown.to_string(index=False) if len(table) else "no runs match")
     return 0
