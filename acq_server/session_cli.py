@@ -1,4 +1,4 @@
-"""``handle session plan | run | table``: sessions that follow an experiment protocol.
+"""``handle session plan | run | table | export``: sessions that follow an experiment protocol.
 
 ``plan`` prints the runs a protocol file makes; ``run`` steps through them
 with the operator against a running coordinator (:mod:`acq_server.stepper`);
@@ -40,6 +40,13 @@ def register(subparsers) -> None:
     p.add_argument("--paths", action="store_true", help="print only the run folders, one per line")
     p.add_argument("--csv", help="write the table to this CSV file")
     p.set_defaults(func=cmd_table)
+
+    p = ssub.add_parser("export", help="export a collected session with its experiment (runs as trials, notes, "
+                                       "markers, labels) to NWB")
+    p.add_argument("folder", help="session folder")
+    p.add_argument("--nwb", required=True, help="the NWB file to write (never overwritten)")
+    p.add_argument("--lenient", action="store_true", help="export the intact samples of damaged or cut files")
+    p.set_defaults(func=cmd_export)
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -112,4 +119,13 @@ def cmd_table(args: argparse.Namespace) -> int:
     with pd.option_context("display.max_rows", None, "display.width", 200, "display.max_colwidth", 40):
         shown = table.drop(columns=["path", "start_ns", "stop_ns"])
         print(shown.to_string(index=False) if len(table) else "no runs match")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from importers.export_nwb import export_nwb
+
+    print(f"exporting {args.folder} ...", flush=True)
+    path = export_nwb(args.folder, args.nwb, strict=not args.lenient)
+    print(f"wrote {path}")
     return 0
