@@ -203,3 +203,33 @@ def test_handle_label_and_session_table_commands(session_dir):
     out = _handle("session", "table", session_dir, "--all")
     assert "p01-press-soft-1" in out.stdout and "redo" in out.stdout
     assert _digests(session_dir) == before
+
+
+def test_an_exported_nwb_session_is_valid_and_carries_the_experiment(session_dir, tmp_path):
+    from pynwb import NWBHDF5IO, validate
+
+    add_label(session_dir, 3, "P5", T0 + 3 * 10**10 + 10**9, T0 + 3 * 10**10 + 2 * 10**9, by="erin")
+    out = _handle("session", "export", session_dir, "--nwb", str(tmp_path / "s1.nwb"))
+    assert out.returncode == 0 and f"wrote {tmp_path / 's1.nwb'}" in out.stdout, out.stderr
+    errors = validate(path=str(tmp_path / "s1.nwb"))
+    assert list(errors) == []
+    with NWBHDF5IO(str(tmp_path / "s1.nwb"), "r") as io:
+        nwb = io.read()
+        trials = nwb.trials.to_dataframe()
+        assert list(trials["condition"]) == ["soft", "hard", "soft"] and list(trials["task"]) == ["press"] * 3
+        assert list(trials["run_name"]) == ["p01-press-soft-1", "p01-press-hard-2", "p01-press-soft-3"]
+        assert list(trials["outcome"]) == ["redo", "", ""] and list(trials["verdict"]) == ["", "complete", ""]
+        assert list(trials["start_time"]) == [0.0, 10.0, 20.0] and list(trials["stop_time"]) == [5.0, 15.0, 25.0]
+        assert nwb.subject.subject_id == "p01" and nwb.session_id == "s1"
+        notes = nwb.acquisition["notes"]
+        assert list(notes.data[:]) == ["run 1: fine", "run 2: fine", "run 3: fine"]
+        assert list(notes.timestamps[:]) == [1.0, 11.0, 21.0]
+        assert list(nwb.acquisition["markers"].data[:]) == ["run 1: slip", "run 2: slip", "run 3: slip"]
+        labels = nwb.intervals["labels"].to_dataframe()
+        assert list(labels["label"]) == ["P5"] and list(labels["by"]) == ["erin"]
+        assert list(labels["start_time"]) == [21.0] and list(labels["stop_time"]) == [22.0]
+        glove = nwb.acquisition["run002_glove_joints"]
+        rec = load_session(session_dir).runs[2]["glove"].streams["cyberglove/joints"]
+        assert glove.data.shape == rec.values.shape and (glove.data[:] == rec.values).all()
+    again = _handle("session", "export", session_dir, "--nwb", str(tmp_path / "s1.nwb"))
+    assert again.returncode == 1 and "already exists" in again.stderr
