@@ -79,6 +79,9 @@ class RemoteOperator:
     def experiment(self, msg: dict[str, Any]) -> dict[str, Any]:
         return self._call("experiment", **msg)
 
+    def note(self, text: str, kind: str = "note") -> dict[str, Any]:
+        return self._call("note", text=text, kind=kind)
+
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .commands import parse_at

@@ -31,6 +31,7 @@ class Operator(Interface):
                   meta: dict[str, Any] | None = None) -> dict[str, Any]: ...
     def run_stop(self, at_s: float = 0.5) -> dict[str, Any]: ...
     def experiment(self, msg: dict[str, Any]) -> dict[str, Any]: ...
+    def note(self, text: str, kind: str = "note") -> dict[str, Any]: ...
 
 
 @dataclass
@@ -126,7 +127,7 @@ def _record(item: PlanItem, attempt: int, protocol: Protocol, op: Operator, ask,
             stop.wait(min(0.5, t_end - time.monotonic()))
         stop_in = 0.0 if stop.is_set() else max(0.0, t_end + 0.3 - time.monotonic())
     else:
-        ask("  recording; Enter: stop > ")
+        _while_recording(protocol, op, ask, out)
         stop_in = at_s
     stopped = op.run_stop(at_s=stop_in)
     errors = {c: r.get("error") or r.get("reason") for c, r in stopped["clients"].items()
@@ -134,6 +135,24 @@ def _record(item: PlanItem, attempt: int, protocol: Protocol, op: Operator, ask,
     counts = sum(sum(v.get("count", 0) for v in (r.get("counts") or {}).values()) for r in stopped["clients"].values())
     out.write(f"  run {number} stopped: {counts} samples" + (f"; problems: {errors}" if errors else "") + "\n")
     return number, not bad and not errors
+
+
+def _while_recording(protocol: Protocol, op: Operator, ask, out: TextIO) -> None:
+    """Until the operator presses Enter: a marker key of the protocol's dictionary marks, ``n TEXT`` notes."""
+    keys = ", ".join(f"{k}: {v}" for k, v in protocol.markers.items())
+    prompt = "  recording; Enter: stop, n TEXT: note" + (f", markers {keys}" if keys else "") + " > "
+    while True:
+        line = ask(prompt).strip()
+        if not line or line == "q":
+            return
+        if line in protocol.markers:
+            res = op.note(protocol.markers[line], kind="marker")
+            out.write(f"  marker {protocol.markers[line]} at {res['t_ns']}\n")
+        elif line.startswith("n "):
+            res = op.note(line[2:].strip())
+            out.write(f"  note at {res['t_ns']}\n")
+        else:
+            out.write(f"  {line!r} is no marker key of this protocol ({keys or 'it has none'}); Enter stops the run\n")
 
 
 def _reason(ask: Callable[[str], str], prompt: str) -> str:
