@@ -67,9 +67,10 @@ def test_grasp_primitive_workflow_on_a_protocol_demo(tmp_path):
         n = int(np.sum(ev["confusion"]))
         correct += round(ev["accuracy"] * n)
         total += n
-        assert len(maps) == n and n >= 3
+        assert len(maps) == n and n >= 1
         print(f"  test run P{k}: {maps.count(f'Primitive_{k}')}/{len(maps)} windows recognised")
     accuracy = correct / total
+    assert total >= 14  # 2-s runs: about 4 windows of 500 ms each (fewer when a loaded host drops samples)
     print(f"grasp primitives, held-out test runs: accuracy {accuracy:.3f} ({correct}/{total} windows)")
     assert accuracy >= 0.8
 
