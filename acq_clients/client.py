@@ -33,10 +33,10 @@ from typing import Any
 
 from acq_common import protocol as P
 from acq_common.cli import clock_time
-from acq_common.experiment import check_run_meta
+from acq_common.experiment import check_note_kind, check_run_meta
 from acq_common.zenoh_config import ZenohSettings, zenoh_reason
 from formats.frames import Frame, FrameBlock
-from formats.meta import ClockRecord, Header
+from formats.meta import ClockRecord, Event, Header
 
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .devices.base import Device, DeviceState
@@ -318,6 +318,27 @@ class AcqClient:
                  clock_time(client_ns))
         return {"client_ns": client_ns, "offset_ns": self.estimate.offset_ns if self.estimate else None}
 
+    def _note(self, session: str, run: int, msg: dict[str, Any]) -> dict[str, Any]:
+        """A note or marker of the coordinator, at its instant ``t_ns`` on the coordinator clock, into both files.
+
+        The instant is converted to this client's clock with the latest offset
+        estimate, as the start and stop are; the event's detail keeps the
+        coordinator's instant and the estimate used.
+        """
+        t_coord = P.check_int(msg.get("t_ns"), "t_ns", lo=0)
+        kind = check_note_kind(msg.get("kind"))
+        text = P.check_text(msg.get("text"), "note")
+        rec = self.recorder
+        if rec is None or (rec.summary.session, rec.summary.run) != (session, run):
+            raise P.ProtocolError(f"{session} run {run} is not being recorded on {self.id}")
+        est = self.estimate
+        detail = {"coordinator_ns": t_coord, "offset_ns": est.offset_ns if est else None,
+                  "error_ns": est.error_ns if est else None}
+        event = Event(t_ns=self._to_client(t_coord), kind=kind, text=text, detail=detail)
+        if not rec.add_event(event):
+            raise RecorderError(f"{session} run {run}: the files are closed ({rec.summary.reason or rec.summary.closed})")
+        return {"t_ns": event.t_ns}
+
     def _finish_run(self, closed: str, reason: str) -> None:
         rec = self.recorder
         if rec is None:
@@ -501,6 +522,8 @@ class AcqClient:
                 return P.ok(aborted=had)
             session = P.check_name(msg.get("session"), "session")
             run = P.check_int(msg.get("run"), "run", lo=1, hi=999_999)
+            if op == "note":
+                return P.ok(id=self.id, **self._note(session, run, msg))
             if op == "prepare":
                 name = msg.get("name") or ""
                 if name:

@@ -27,7 +27,7 @@ from acq_common.protocol import check_name
 from formats import open_writer
 from acq_common.errors import FormatError, RecorderError
 from formats.frames import FrameBlock
-from formats.meta import ClockRecord, Header
+from formats.meta import ClockRecord, Event, Header
 
 SUFFIXES = (".xml", ".mcap")
 _DISK_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
@@ -168,6 +168,18 @@ class RunRecorder:
                 w.add_clock(record)
         except (OSError, FormatError) as exc:
             self._fail(exc)
+
+    def add_event(self, event: Event) -> bool:
+        """Write an event record (a note, a marker, an outage) into both files; False if they are closed."""
+        if not self.open:
+            return False
+        try:
+            for w in self.writers:
+                w.add_event(event)
+        except (OSError, FormatError) as exc:
+            self._fail(exc)
+            return False
+        return True
 
     def flush(self) -> None:
         if not self.open:

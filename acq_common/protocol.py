@@ -56,7 +56,7 @@ STOPPING = "stopping"  # stop scheduled (samples still written until the stop ti
 ERROR = "error"  # last run ended with an error (files are closed)
 CLIENT_STATES = (IDLE, PREPARED, RECORDING, STOPPING, ERROR)
 
-CLIENT_OPS = ("ping", "state", "prepare", "start", "stop", "abort")
+CLIENT_OPS = ("ping", "state", "prepare", "start", "stop", "abort", "note")
 FILE_OPS = ("list", "read")
 COORD_OPS = ("status", "run_start", "run_stop", "note", "collect", "experiment")
 

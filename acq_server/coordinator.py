@@ -64,6 +64,9 @@ class Coordinator:
         self._entities: list[Any] = []
         self._worker: threading.Thread | None = None
         self._pool = ThreadPoolExecutor(max_workers=32, thread_name_prefix="coord-call")
+        # notes reach the clients from here, so that a note command is answered at once
+        self._note_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coord-note")
+        self._notes_pending: list[Any] = []
 
     # -- lifecycle ---------------------------------------------------------------------
     def open(self) -> "Coordinator":
@@ -91,6 +94,7 @@ class Coordinator:
                 e.undeclare()
             except Exception:
                 pass
+        self._note_pool.shutdown(wait=True, cancel_futures=True)
         self._pool.shutdown(wait=True, cancel_futures=True)
         self.z.close()
         self.z = None
@@ -147,7 +151,8 @@ class Coordinator:
         if op == "run_stop":
             return P.ok(**self.run_stop(at_s=_seconds(msg.get("at_s", 0.5))))
         if op == "note":
-            return P.ok(**self.note(P.check_text(msg.get("text"), "note"), kind=check_note_kind(msg.get("kind"))))
+            return P.ok(**self.note(P.check_text(msg.get("text"), "note"), kind=check_note_kind(msg.get("kind")),
+                                    wait=False))
         if op == "experiment":
             return P.ok(**self.experiment(msg))
         return P.ok(**self.collect())
@@ -267,6 +272,7 @@ class Coordinator:
     def run_stop(self, at_s: float = 0.5, timeout: float | None = None) -> dict[str, Any]:
         """Stop the current run at now + ``at_s`` on every client; wait for their files to close."""
         with self._op_lock:
+            self._flush_notes()
             with self._doc_lock:
                 run = self.session.current_run()
                 if run is None:
@@ -290,18 +296,22 @@ class Coordinator:
             log.info("run %d stopped at %s", number, clock_time(at_ns))
             return {"session": sess, "run": number, "at_ns": at_ns, "clients": {c: run["clients"][c] for c in ids}}
 
-    def note(self, text: str, kind: str = "note") -> dict[str, Any]:
+    def note(self, text: str, kind: str = "note", *, wait: bool = True) -> dict[str, Any]:
         """Annotate the current run, stamped now on this clock; with no run in progress it is
         refused (a note meant for a run must not land silently on the previous one).
 
         ``kind`` is ``"note"`` (free text) or ``"marker"`` (a label, e.g. from the
-        protocol's marker dictionary).
+        protocol's marker dictionary). During a run the note also goes to every
+        client of the run, which writes it into both its files at this instant
+        converted to its own clock; the manifest's note then says, per client,
+        ``delivered: "ok"`` or why not. ``wait=False`` returns before the clients
+        have it (the operator command does; a run stop waits for it).
         """
         P.check_text(text, "note")
         kind = check_note_kind(kind)
         t_ns = self.clock()
         with self._doc_lock:
-            run = self.session.current_run()
+            run = current = self.session.current_run()
             if run is None:
                 last = f" (the last was run {self.session.runs[-1]['number']}, stopped)" if self.session.runs else ""
                 raise CoordinatorError(f"no run in progress{last}: a note annotates the current run; "
@@ -309,7 +319,31 @@ class Coordinator:
             entry = self.session.note(text, run)
             entry.update(t_ns=t_ns, kind=kind)
             self._save()
+        if current is not None:
+            ids = [c for c, e in current["clients"].items() if e.get("prepared")]
+            job = self._note_pool.submit(self._deliver_note, current, entry, ids)
+            self._notes_pending = [f for f in self._notes_pending if not f.done()] + [job]
+            if wait:
+                job.result()
         return {"session": self.session.name, "run": run["number"] if run else None, **entry}
+
+    def _deliver_note(self, run: dict[str, Any], entry: dict[str, Any], ids: list[str]) -> None:
+        alive = set(self.registry.alive())
+        res = self._fan_out([c for c in ids if c in alive], "note", session=self.session.name, run=run["number"],
+                            t_ns=entry["t_ns"], kind=entry["kind"], text=entry["text"])
+        with self._doc_lock:
+            entry["delivered"] = {c: "ok" if c in res and res[c]["ok"] else
+                                  (res[c].get("error", "") if c in res else "client not connected") for c in sorted(ids)}
+            self._save()
+
+    def _flush_notes(self, timeout: float = 10.0) -> None:
+        """Wait until the notes sent so far have reached the clients (before their files close)."""
+        for job in list(self._notes_pending):
+            try:
+                job.result(timeout=timeout)
+            except Exception as exc:  # a note that could not be delivered is in the manifest already
+                log.warning("note not delivered: %s", exc)
+        self._notes_pending = []
 
     def marker(self, label: str) -> dict[str, Any]:
         """A marker (a short label) on the current run, stamped now."""

@@ -20,6 +20,7 @@ from typing import Any
 from acq_common.errors import FormatError
 from acq_common.layout import MANIFEST, find_runs, run_dir
 
+from .align import AlignmentError, fit_clock
 from .labels import Label, read_labels
 
 
@@ -112,6 +113,35 @@ def _info(folder: str, number: int, rec: dict[str, Any] | None) -> RunInfo:
 
 def _note(d: dict[str, Any]) -> Note:
     return Note(t_ns=int(d.get("t_ns", 0)), text=str(d.get("text", "")), kind=d.get("kind", "note"))
+
+
+def file_notes(recordings: dict) -> list[Note]:
+    """The note and marker events of a run's files (client id -> Recording), on the coordinator timebase.
+
+    Each client wrote the same note at its own clock's instant; each is mapped
+    back with the recording's clock fit (:func:`importers.align.fit_clock`), and
+    the copies of one note are merged (the median of their mapped instants).
+    """
+    groups: dict[tuple, list[tuple[float, str]]] = {}
+    for cid in sorted(recordings):
+        rec = recordings[cid]
+        events = [e for e in getattr(rec, "events", []) if e.kind in ("note", "marker")]
+        if not events:
+            continue
+        try:
+            fit = fit_clock(rec.clock)
+        except AlignmentError:
+            fit = None
+        for e in events:
+            t = e.t_ns if fit is None else e.t_ns + fit.offset_ns + fit.drift * (e.t_ns - fit.t_ref_ns)
+            key = (e.kind, e.text, (e.detail or {}).get("coordinator_ns"))
+            groups.setdefault(key, []).append((t, cid))
+    out = []
+    for (kind, text, _), hits in groups.items():
+        times = sorted(t for t, _ in hits)
+        out.append(Note(t_ns=int(round(times[len(times) // 2])), text=text, kind=kind,
+                        source="file " + ",".join(c for _, c in hits)))
+    return sorted(out, key=lambda n: n.t_ns)
 
 
 def select(infos, *, condition=None, task=None, participant=None, kept_only: bool = True) -> list:

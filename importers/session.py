@@ -21,7 +21,7 @@ from formats import FORMATS
 from acq_common.errors import FormatError
 from formats.recording import Recording
 
-from .experiment import Note, RunInfo, run_infos, select, table
+from .experiment import Note, RunInfo, file_notes, run_infos, select, table
 from .labels import Label
 from .loading import load
 from acq_common.layout import find_runs, run_dir as _run_dir
@@ -229,19 +229,26 @@ def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str 
         for client, path in chosen.items():
             run.clients[client] = load(path, strict=strict)
         _meta_from_headers(run)
+        _notes_from_files(run)
         session.runs[number] = run
     return session
 
 
+def _notes_from_files(run: Run) -> None:
+    """Without a manifest record of the run, its notes and markers are the files' note events."""
+    if run.info.state or run.info.notes or run.info.markers:
+        return
+    notes = file_notes(run.clients)
+    run.info.notes = [n for n in notes if n.kind == "note"]
+    run.info.markers = [n for n in notes if n.kind == "marker"]
+
+
 def _meta_from_headers(run: Run) -> None:
     """Without a manifest, the run's experiment metadata is taken from its files' headers."""
-    if run.info.meta:
-        return
     for rec in run.clients.values():
-        meta = (rec.header.config or {}).get("experiment")
-        if isinstance(meta, dict) and meta:
+        config = rec.header.config or {}
+        if run.info.name == run.dir and config.get("run_name"):
+            run.info.name = config["run_name"]
+        meta = config.get("experiment")
+        if not run.info.meta and isinstance(meta, dict) and meta:
             run.info.meta = dict(meta)
-            name = (rec.header.config or {}).get("run_name")
-            if name and run.info.name == run.dir:
-                run.info.name = name
-            return
