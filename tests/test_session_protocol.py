@@ -139,10 +139,16 @@ def _count(lab) -> int:
 
 def _wait_recording(lab, run: int, more_than: int = 0) -> None:
     """Until the client reports samples of ``run`` written (more than ``more_than``)."""
+    last: list = []
+
     def recording() -> bool:
         st = lab.coordinator.status()["clients"]["polhemus"].get("status") or {}
+        last[:] = [st.get("state"), st.get("run"), st.get("error")]
         return (st.get("run") or {}).get("run") == run and _count(lab) > more_than + 10
-    wait_until(recording, 30.0, f"samples of run {run}", poll=0.05)
+    try:
+        wait_until(recording, 30.0, f"samples of run {run}", poll=0.05)
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}; the client's last status: {last}") from None
 
 
 def test_session_plan_prints_every_run(tmp_path):
