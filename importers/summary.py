@@ -79,6 +79,7 @@ def inspect_file(path: str | os.PathLike, *, strict: bool = True, progress: bool
             for block in tracked_blocks(reader, bar):
                 stats.setdefault(block.stream, StreamSummary(block.stream)).add(block.t_ns, block.seq)
         footer, clock, problems = reader.footer, list(reader.clock), list(reader.problems)
+        events = list(getattr(reader, "events", []))
     return {
         "file": path,
         "format": fmt,
@@ -87,6 +88,7 @@ def inspect_file(path: str | os.PathLike, *, strict: bool = True, progress: bool
         "header": header.to_dict(),
         "streams": {n: s.to_dict() for n, s in stats.items()},
         "clock": [c.to_dict() for c in clock],
+        "events": [e.to_dict() for e in events],
         "footer": footer.to_dict() if footer else None,
         "closed": footer.closed if footer else "cut (no footer)",
         "problems": problems,
@@ -123,6 +125,12 @@ def format_report(r: dict[str, Any]) -> str:
         extra = "" if c.get("offset_ns") is None else f" offset {c['offset_ns'] / 1e6:+.3f} ms"
         extra += "" if c.get("error_ns") is None else f" ± {c['error_ns'] / 1e6:.3f} ms"
         lines.append(f"    {c['kind']:<7} {c['phase']:<8} {_ns(c['t_ns'])}{extra}")
+    events = r.get("events") or []
+    lines.append(f"  events     {len(events)}" + ("" if events else " (no notes, markers or outages)"))
+    for e in events:
+        end = f" .. {_ns(e['end_ns'])}" if e.get("end_ns") is not None else ""
+        lines.append(f"    {e['kind']:<18} {_ns(e['t_ns'])}{end}  {e.get('stream') or ''}{' ' if e.get('stream') else ''}"
+                     f"{e.get('text') or ''}")
     f = r["footer"]
     if f is None:
         lines.append("  closed     NO FOOTER: the file was cut short (crash or still being written)")

@@ -54,6 +54,8 @@ def test_notes_and_markers_are_in_every_clients_files_on_the_coordinator_timebas
             rec = load(os.path.join(lab.client_dir(cid), "s1", "run-001", f"{cid}.{sfx}"))
             events = {e.text: e for e in rec.events if e.kind in ("note", "marker")}
             assert set(events) == set(notes), (cid, sfx, rec.events)
+            code, out, _ = handle("inspect", rec.path)
+            assert code == 0 and "events     2" in out and "spilled at the rim" in out and "marker" in out
             fit = fit_clock(rec.clock)
             for text, n in notes.items():
                 e = events[text]
