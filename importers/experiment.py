@@ -45,7 +45,8 @@ class RunInfo:
     notes: list[Note] = field(default_factory=list)
     markers: list[Note] = field(default_factory=list)
     labels: list[Label] = field(default_factory=list)
-    verdict: Any = None
+    verdict: Any = None  # the coordinator's coverage verdict: "complete" | "incomplete" (None: none recorded)
+    verdict_reasons: list[str] = field(default_factory=list)
     outcome: str | None = None
     outcome_reason: str = ""
     start_ns: int | None = None
@@ -106,7 +107,7 @@ def _info(folder: str, number: int, rec: dict[str, Any] | None) -> RunInfo:
         meta=dict(rec.get("experiment") or {}), notes=[n for n in notes if n.kind == "note"],
         markers=[n for n in notes if n.kind == "marker"],
         labels=read_labels(folder, number) if os.path.isdir(os.path.join(folder, run_dir(number))) else [],
-        verdict=rec.get("verdict"), outcome=outcome.get("outcome"), outcome_reason=outcome.get("reason", ""),
+        verdict=rec.get("verdict"), verdict_reasons=list(rec.get("reasons") or []), outcome=outcome.get("outcome"), outcome_reason=outcome.get("reason", ""),
         start_ns=rec.get("scheduled_start_ns"), stop_ns=rec.get("scheduled_stop_ns"), state=rec.get("state", ""))
     return info
 

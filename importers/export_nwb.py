@@ -8,8 +8,8 @@ One NWB file per session (``pynwb``):
 - ``subject``: the participant, when the session has one (pseudonymous id);
   ``experiment_description``: the protocol's name and title;
 - ``trials``: one row per run, with ``run``, ``run_name``, ``task``, ``condition``,
-  ``participant``, ``repetition``, ``outcome`` (the operator's) and ``verdict``
-  (the coordinator's coverage verdict, as text);
+  ``participant``, ``repetition``, ``outcome`` (the operator's), ``verdict``
+  (the coordinator's coverage verdict) and ``verdict_reasons``;
 - ``acquisition``: one ``TimeSeries`` per run, client and stream
   (``run001_tekscan_pressure``), samples as recorded, units and channel names
   from the stream catalog;
@@ -72,7 +72,8 @@ def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict
     for col, desc in (("run", "run number"), ("run_name", "run name"), ("task", "task"), ("condition", "condition"),
                       ("participant", "participant id"), ("repetition", "repetition"),
                       ("outcome", "operator's verdict (kept, redo, discarded)"),
-                      ("verdict", "coordinator's coverage verdict")):
+                      ("verdict", "coordinator's coverage verdict"),
+                      ("verdict_reasons", "why the run is incomplete (coordinator)")):
         nwb.add_trial_column(name=col, description=desc)
     for r in runs:
         t_start = r.info.start_ns or _first_sample(r) or t0
@@ -80,7 +81,7 @@ def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict
         nwb.add_trial(start_time=(t_start - t0) / 1e9, stop_time=(max(t_start, t_stop) - t0) / 1e9,
                       run=r.number, run_name=r.name, task=r.task or "", condition=r.condition or "",
                       participant=r.participant or "", repetition=r.repetition or 0, outcome=r.outcome or "",
-                      verdict=_verdict_text(r.verdict))
+                      verdict=_verdict_text(r.verdict), verdict_reasons="; ".join(r.verdict_reasons))
         for cid, rec in sorted(r.clients.items()):
             aligned = align_recording(rec, missing="keep")
             for name, s in aligned.streams.items():

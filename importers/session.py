@@ -94,8 +94,13 @@ class Run:
 
     @property
     def verdict(self):
-        """The coordinator's coverage verdict of the run (None when the manifest has none)."""
+        """The coordinator's coverage verdict of the run, ``complete`` or ``incomplete`` (None when the
+        manifest has none); its reasons are ``verdict_reasons``."""
         return self.info.verdict
+
+    @property
+    def verdict_reasons(self) -> list[str]:
+        return self.info.verdict_reasons
 
     @property
     def outcome(self) -> str | None:

@@ -124,7 +124,7 @@ def session_dir(tmp_path):
                      "notes": [{"t_ns": T0 + n * 10**10 + 10**9, "text": "fine", "kind": "note"},
                                {"t_ns": T0 + n * 10**10 + 2 * 10**9, "text": "slip", "kind": "marker"}],
                      **({"outcome": {"outcome": "redo", "reason": "moved"}} if n == 1 else {}),
-                     **({"verdict": {"verdict": "complete"}} if n == 2 else {})})
+                     **({"verdict": "incomplete", "reasons": ["glove: 3 samples missing"]} if n == 2 else {})})
     (folder / "session.json").write_text(json.dumps({"format": "handle-session", "version": 1, "session": "s1",
                                                      "runs": runs, "notes": []}))
     return str(folder)
@@ -147,7 +147,8 @@ def test_load_session_knows_each_runs_experiment(session_dir):
     assert (r.task, r.condition, r.participant, r.repetition) == ("press", "hard", "p01", 1)
     assert [(n.t_ns - T0, n.text) for n in r.notes] == [(2 * 10**10 + 10**9, "fine")]
     assert [m.text for m in r.markers] == ["slip"]
-    assert r.verdict == {"verdict": "complete"} and s.runs[1].verdict is None
+    assert r.verdict == "incomplete" and r.verdict_reasons == ["glove: 3 samples missing"]
+    assert s.runs[1].verdict is None
     assert s.runs[1].outcome == "redo" and not s.runs[1].kept
     assert [x.number for x in s.select(condition="soft")] == [3]
     assert [x.number for x in s.select(condition=["soft", "hard"], kept_only=False)] == [1, 2, 3]
@@ -218,7 +219,8 @@ def test_an_exported_nwb_session_is_valid_and_carries_the_experiment(session_dir
         trials = nwb.trials.to_dataframe()
         assert list(trials["condition"]) == ["soft", "hard", "soft"] and list(trials["task"]) == ["press"] * 3
         assert list(trials["run_name"]) == ["p01-press-soft-1", "p01-press-hard-2", "p01-press-soft-3"]
-        assert list(trials["outcome"]) == ["redo", "", ""] and list(trials["verdict"]) == ["", "complete", ""]
+        assert list(trials["outcome"]) == ["redo", "", ""] and list(trials["verdict"]) == ["", "incomplete", ""]
+        assert trials["verdict_reasons"][1] == "glove: 3 samples missing"
         assert list(trials["start_time"]) == [0.0, 10.0, 20.0] and list(trials["stop_time"]) == [5.0, 15.0, 25.0]
         assert nwb.subject.subject_id == "p01" and nwb.session_id == "s1"
         notes = nwb.acquisition["notes"]
