@@ -41,10 +41,11 @@ def register(subparsers) -> None:
     p.add_argument("--csv", help="write the table to this CSV file")
     p.set_defaults(func=cmd_table)
 
-    p = ssub.add_parser("export", help="export a collected session with its experiment (runs as trials, notes, "
-                                       "markers, labels) to NWB")
+    p = ssub.add_parser("export", help="export a collected session with its experiment (runs, conditions, notes, "
+                                       "markers, labels) to NWB and/or BIDS motion")
     p.add_argument("folder", help="session folder")
-    p.add_argument("--nwb", required=True, help="the NWB file to write (never overwritten)")
+    p.add_argument("--nwb", help="the NWB file to write (never overwritten)")
+    p.add_argument("--bids", help="a BIDS dataset folder to write the tracker and glove data to (new or empty)")
     p.add_argument("--lenient", action="store_true", help="export the intact samples of damaged or cut files")
     p.set_defaults(func=cmd_export)
 
@@ -126,9 +127,19 @@ def cmd_table(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from importers.export_nwb import export_nwb
+    from acq_common.errors import ConfigError
 
-    print(f"exporting {args.folder} ...", flush=True)
-    path = export_nwb(args.folder, args.nwb, strict=not args.lenient)
-    print(f"wrote {path}")
+    if not args.nwb and not args.bids:
+        raise ConfigError("say where to export: --nwb FILE and/or --bids FOLDER")
+    if args.nwb:
+        from importers.export_nwb import export_nwb
+
+        print(f"exporting {args.folder} to NWB ...", flush=True)
+        print(f"wrote {export_nwb(args.folder, args.nwb, strict=not args.lenient)}")
+    if args.bids:
+        from importers.export_bids import export_bids
+
+        print(f"exporting {args.folder} to BIDS motion ...", flush=True)
+        files = export_bids(args.folder, args.bids, strict=not args.lenient)
+        print(f"wrote {len(files)} files under {args.bids}")
     return 0

@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from acq_common.errors import ExperimentError, LabelError, ProtocolError
@@ -235,3 +236,35 @@ def test_an_exported_nwb_session_is_valid_and_carries_the_experiment(session_dir
         assert glove.data.shape == rec.values.shape and (glove.data[:] == rec.values).all()
     again = _handle("session", "export", session_dir, "--nwb", str(tmp_path / "s1.nwb"))
     assert again.returncode == 1 and "already exists" in again.stderr
+
+
+def test_a_bids_motion_export_passes_the_bids_validator_and_pybids_reads_it(session_dir, tmp_path):
+    from bids import BIDSLayout
+    from bids_validator import BIDSValidator
+
+    add_label(session_dir, 3, "P5", T0 + 3 * 10**10 + 10**9, T0 + 3 * 10**10 + 2 * 10**9, by="erin")
+    root = tmp_path / "bids"
+    out = _handle("session", "export", session_dir, "--bids", str(root))
+    assert out.returncode == 0 and "files under" in out.stdout, out.stderr
+    validator = BIDSValidator()
+    files = [os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs]
+    assert files and all(validator.is_bids("/" + os.path.relpath(f, root)) for f in files), files
+    layout = BIDSLayout(str(root))
+    motion = layout.get(suffix="motion", extension=".tsv")
+    # the redone run 1 is not exported; runs 2 and 3 with their conditions as acq- entities
+    assert sorted((f.entities["run"], f.entities["acquisition"], f.entities["task"], f.entities["tracksys"])
+                  for f in motion) == [(2, "hard", "press", "cyberglove"), (3, "soft", "press", "cyberglove")]
+    assert layout.get_subjects() == ["p01"]
+    f3 = [f for f in motion if f.entities["run"] == 3][0]
+    meta = layout.get_metadata(f3.path)
+    assert meta["TaskName"] == "press" and meta["SamplingFrequency"] == 100.0 and meta["JNTANGChannelCount"] == 22
+    rows = np.loadtxt(f3.path, delimiter="\t")
+    from importers import align_recording
+
+    rec = align_recording(load_session(session_dir).runs[3]["glove"]).streams["cyberglove/joints"]
+    assert rows.shape == (len(rec), 23) and (rows[:, 1:] == rec.values).all()
+    # latency: seconds from the run's start, on the coordinator timebase
+    assert np.allclose(rows[:, 0], (rec.t_ns - (T0 + 3 * 10**10)) / 1e9, rtol=0, atol=1e-6)
+    events = layout.get(suffix="events", extension=".tsv", run=3)[0].get_df()
+    assert list(events["trial_type"]) == ["run", "note", "label", "marker"]
+    assert list(events["value"]) == ["soft", "fine", "P5", "slip"] and list(events["onset"]) == [0.0, 1.0, 1.0, 2.0]
