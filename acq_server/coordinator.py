@@ -322,7 +322,8 @@ class Coordinator:
         if current is not None:
             ids = [c for c, e in current["clients"].items() if e.get("prepared")]
             job = self._note_pool.submit(self._deliver_note, current, entry, ids)
-            self._notes_pending = [f for f in self._notes_pending if not f.done()] + [job]
+            with self._doc_lock:
+                self._notes_pending = [f for f in self._notes_pending if not f.done()] + [job]
             if wait:
                 job.result()
         return {"session": self.session.name, "run": run["number"] if run else None, **entry}
@@ -338,12 +339,13 @@ class Coordinator:
 
     def _flush_notes(self, timeout: float = 10.0) -> None:
         """Wait until the notes sent so far have reached the clients (before their files close)."""
-        for job in list(self._notes_pending):
+        with self._doc_lock:
+            jobs, self._notes_pending = self._notes_pending, []
+        for job in jobs:
             try:
                 job.result(timeout=timeout)
             except Exception as exc:  # a note that could not be delivered is in the manifest already
                 log.warning("note not delivered: %s", exc)
-        self._notes_pending = []
 
     def marker(self, label: str) -> dict[str, Any]:
         """A marker (a short label) on the current run, stamped now."""

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import os
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from acq_common.errors import ExperimentError, ProtocolError
@@ -261,7 +261,5 @@ def format_plan(protocol: Protocol) -> str:
 
 def with_duration(protocol: Protocol, seconds: float) -> Protocol:
     """The same protocol with every run lasting ``seconds`` (a shorter simulated session)."""
-    from dataclasses import replace
-
     return replace(protocol, duration_s=float(seconds),
                    tasks=tuple(replace(t, duration_s=float(seconds)) for t in protocol.tasks))

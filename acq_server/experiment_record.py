@@ -49,15 +49,37 @@ def apply(session: Session, msg: dict[str, Any], now_ns: int) -> dict[str, Any]:
     raise ProtocolError(f"experiment action must be one of {', '.join(ACTIONS)}, not {action!r}")
 
 
+_PROTOCOL_FIELDS = ("name", "title", "file", "devices", "participants", "markers", "tasks")
+
+
 def _protocol(session: Session, desc: Any, now_ns: int) -> dict[str, Any]:
     if not isinstance(desc, dict):
         raise ProtocolError("protocol must be an object (the protocol's description)")
-    entry = {**desc, "name": check_name(desc.get("name"), "protocol name"), "started_ns": now_ns}
+    unknown = sorted(set(desc) - set(_PROTOCOL_FIELDS))
+    if unknown:
+        raise ProtocolError(f"unknown protocol field(s) {', '.join(map(str, unknown))}")
+    entry = {k: _plain(desc[k], k) for k in _PROTOCOL_FIELDS if k in desc}
+    entry.update(name=check_name(desc.get("name"), "protocol name"), started_ns=now_ns)
     old = session.doc.get("protocol")
     if old and old.get("name") != entry["name"]:
         session.doc.setdefault("protocols_before", []).append(old)
     session.doc["protocol"] = entry
     return entry
+
+
+def _plain(value: Any, what: str, depth: int = 0) -> Any:
+    """JSON of strings (checked as texts), numbers, lists and objects, at most 4 levels deep."""
+    if depth > 4:
+        raise ProtocolError(f"protocol {what} is nested too deeply")
+    if isinstance(value, str):
+        return check_text(value, f"protocol {what}", MAX_REASON)
+    if isinstance(value, (bool, int, float)) or value is None:
+        return value
+    if isinstance(value, list):
+        return [_plain(v, what, depth + 1) for v in value]
+    if isinstance(value, dict):
+        return {check_text(str(k), f"protocol {what} key", 200): _plain(v, what, depth + 1) for k, v in value.items()}
+    raise ProtocolError(f"protocol {what} must be plain JSON")
 
 
 def _reason(msg: dict[str, Any], required: bool = True) -> str:

@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-from acq_common.errors import ExperimentError, LabelError, ProtocolError
+from acq_common.errors import ExperimentError, HandleError, LabelError, ProtocolError
 from acq_common.experiment import check_note_kind, check_run_meta
 from acq_server.experiment import format_plan, load_protocol, shipped, with_duration
 from importers import load_session
@@ -268,3 +268,24 @@ def test_a_bids_motion_export_passes_the_bids_validator_and_pybids_reads_it(sess
     events = layout.get(suffix="events", extension=".tsv", run=3)[0].get_df()
     assert list(events["trial_type"]) == ["run", "note", "label", "marker"]
     assert list(events["value"]) == ["soft", "fine", "P5", "slip"] and list(events["onset"]) == [0.0, 1.0, 1.0, 2.0]
+
+
+def test_the_experiment_command_checks_what_it_records(tmp_path):
+    from acq_server.experiment_record import apply
+    from acq_server.session import Session
+
+    s = Session.open(str(tmp_path), "s1")
+    s.new_run(1, "p01-a-x-1")
+    assert apply(s, {"action": "protocol", "protocol": load_protocol("softness-reference").describe()}, 5)["name"] \
+        == "softness-reference"
+    assert apply(s, {"action": "outcome", "run": 1, "outcome": "kept"}, 6)["outcome"] == "kept"
+    for bad, words in (({"action": "dance"}, "action"), ({"action": "outcome", "run": 1, "outcome": "maybe"}, "outcome"),
+                       ({"action": "outcome", "run": 1, "outcome": "redo", "reason": "  "}, "reason is required"),
+                       ({"action": "outcome", "run": 9, "outcome": "kept"}, "no run 9"),
+                       ({"action": "skip", "item": 1, "name": "a/b", "reason": "x"}, "run name"),
+                       ({"action": "skip", "item": 1, "name": "a", "meta": {"colour": 1}, "reason": "x"}, "colour"),
+                       ({"action": "protocol", "protocol": {"name": "p", "secret": 1}}, "unknown protocol field"),
+                       ({"action": "protocol", "protocol": {"name": "p", "title": "a\x07b"}}, "control")):
+        with pytest.raises(HandleError, match=words):
+            apply(s, bad, 7)
+    assert s.run(1)["outcome"]["outcome"] == "kept" and "skipped" not in s.doc  # nothing changed by a refusal
