@@ -289,3 +289,24 @@ def test_the_experiment_command_checks_what_it_records(tmp_path):
         with pytest.raises(HandleError, match=words):
             apply(s, bad, 7)
     assert s.run(1)["outcome"]["outcome"] == "kept" and "skipped" not in s.doc  # nothing changed by a refusal
+
+
+def test_the_protocol_worlds_follow_the_runs_condition():
+    from formats.regions import RegionTable
+    from synthetic.protocol_worlds import ProtocolView, make_condition_world, primitive_name
+
+    assert primitive_name("P3") == primitive_name("3") == primitive_name("Primitive_3") == "Primitive_3"
+    view = ProtocolView(seed=1)
+    t = np.arange(0, 0.2, 0.002)
+    rest = view.block("tekscan/pressure", t)
+    view.control({"simulation": {"world": "hold"}, "condition": "P3", "seed": 2})
+    held = view.block("tekscan/pressure", t + 10)
+    regions = RegionTable.load()
+    assert regions.region_means(rest.mean(axis=0, keepdims=True)).max() <= 10  # P7: no contact anywhere
+    assert regions.region_means(held.mean(axis=0, keepdims=True)).max() > 10  # a grasp touches
+    view.control({"simulation": {"world": "press"}, "condition": "hard"})
+    assert {m.name for m in view.world.obj.materials} == {"hard"}
+    for sim, cond, words in (({"world": "hold"}, "P9", "no grasp primitive"), ({"world": "press"}, "wood", "material"),
+                             ({"world": "object", "materials": {}}, "a-b", "two materials"), ({}, "x", "world")):
+        with pytest.raises(ValueError, match=words):
+            make_condition_world(sim, cond)
