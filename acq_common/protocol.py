@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import re
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -247,25 +248,97 @@ def call(zsession, key: str, op: str, /, *, timeout: float = 5.0, raw: bool = Fa
         target=zenoh.QueryTarget.BEST_MATCHING,
     )
     for reply in replies:
-        if reply.ok is not None:
-            data = reply.ok.payload.to_bytes()
-            if raw:
-                att = reply.ok.attachment
-                return data, decode(att.to_bytes()) if att is not None else {}
-            return decode(data, limit=MAX_REPLY_BYTES)
-        err = reply.err.payload.to_bytes()
-        try:
-            msg = decode(err)
-            text = str(msg.get("error", "unknown error"))
-        except ProtocolError:
-            text = err.decode("utf-8", "replace")[:500]
-        raise _tagged(RemoteError(text), key, op)
+        return _reply_result(reply, key, op, raw)
     raise _tagged(NoReplyError(f"no reply to {op!r} within {timeout:g} s"), key, op)
 
 
 def _tagged(exc: HandleError, key: str, op: str) -> HandleError:
     exc.key, exc.op = key, op
     return exc
+
+
+def _reply_result(reply, key: str, op: str, raw: bool = False):
+    """The decoded success reply; raises :class:`RemoteError` (or :class:`NoReplyError` for
+    Zenoh's own timeout reply) for an error reply."""
+    if reply.ok is not None:
+        data = reply.ok.payload.to_bytes()
+        if raw:
+            att = reply.ok.attachment
+            return data, decode(att.to_bytes()) if att is not None else {}
+        return decode(data, limit=MAX_REPLY_BYTES)
+    err = reply.err.payload.to_bytes()
+    if err == b"Timeout":  # Zenoh's own error reply when the query's time is up
+        raise _tagged(NoReplyError(f"no reply to {op!r} in time"), key, op)
+    try:
+        msg = decode(err)
+        text = str(msg.get("error", "unknown error"))
+    except ProtocolError:
+        text = err.decode("utf-8", "replace")[:500]
+    raise _tagged(RemoteError(text), key, op)
+
+
+def call_many(zsession, keys: dict[str, str], op: str, /, *, timeout: float = 5.0,
+              on_result=None, **fields: Any) -> dict[str, dict[str, Any] | HandleError]:
+    """Send one request to many keys at once and wait for all of them, with one deadline.
+
+    Every query is issued before any reply is awaited, so N clients cost one
+    round trip plus the slowest client's work, not N round trips. Returns
+    ``{name: decoded reply | HandleError}`` (a :class:`RemoteError` for an error
+    reply, a :class:`NoReplyError` for silence until the deadline, both with
+    ``key`` and ``op`` as :func:`call` gives them); nothing is raised for one
+    client's failure. ``on_result(name, result)``, when given, is called as each
+    result arrives, in Zenoh's network thread (so it must be quick and never
+    wait), so callers can report them one by one.
+    """
+    import zenoh
+
+    payload = request(op, **fields)
+    out: dict[str, dict[str, Any] | HandleError] = {}
+    lock = threading.Lock()
+    all_done = threading.Event()
+    pending = set(keys)
+
+    def finish(name: str, result) -> None:
+        with lock:
+            if name not in pending:
+                return  # a second reply, or the end of a query already answered
+            pending.discard(name)
+            out[name] = result
+            if not pending:
+                all_done.set()
+        if on_result is not None:
+            on_result(name, result)
+
+    def silence(key: str) -> NoReplyError:
+        return _tagged(NoReplyError(f"no reply to {op!r} within {timeout:g} s"), key, op)
+
+    def handlers(name: str, key: str):
+        def on_reply(reply) -> None:
+            try:
+                finish(name, _reply_result(reply, key, op))
+            except HandleError as exc:
+                finish(name, exc)
+
+        def on_end() -> None:
+            finish(name, silence(key))
+        # Run in Zenoh's own thread (they only decode and store): handing each reply to a
+        # Python thread first made 256 replies take three times as long.
+        return zenoh.handlers.Callback(on_reply, on_end, indirect=False)
+
+    if not keys:
+        return out
+    for name, key in keys.items():
+        zsession.get(key, handlers(name, key), payload=payload, timeout=timeout,
+                     congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.BEST_MATCHING)
+    all_done.wait(timeout + 1.0)
+    with lock:  # a query Zenoh never finished (should not happen): silence, like a timeout
+        late = {name: silence(keys[name]) for name in pending}
+        out.update(late)
+        pending.clear()
+    if on_result is not None:
+        for name, result in late.items():
+            on_result(name, result)
+    return out
 
 
 def serve(query, handle, ops: tuple[str, ...], log=None) -> None:

@@ -25,8 +25,8 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
 from typing import Any
 
 from acq_common.cli import clock_time
@@ -63,7 +63,6 @@ class Coordinator:
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._entities: list[Any] = []
         self._worker: threading.Thread | None = None
-        self._pool = ThreadPoolExecutor(max_workers=32, thread_name_prefix="coord-call")
         # notes reach the clients from here, so that a note command is answered at once
         self._note_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coord-note")
         self._notes_pending: list[Any] = []
@@ -95,7 +94,6 @@ class Coordinator:
             except Exception:
                 pass
         self._note_pool.shutdown(wait=True, cancel_futures=True)
-        self._pool.shutdown(wait=True, cancel_futures=True)
         self.z.close()
         self.z = None
 
@@ -409,12 +407,17 @@ class Coordinator:
         return alive
 
     def _fan_out(self, ids: list[str], op: str, **fields: Any) -> dict[str, dict[str, Any]]:
-        def one(c):
-            try:
-                return {"ok": True, **self.call(c, op, **fields)}
-            except HandleError as exc:
-                return {"ok": False, "error": str(exc)}
-        return dict(zip(ids, self._pool.map(one, ids)))
+        """``op`` to every client at once, one deadline for all; ``{id: {"ok": ..., ...}}`` in ``ids`` order."""
+        arrived: dict[str, int] = {}
+
+        def each(cid: str, result) -> None:
+            arrived[cid] = self.clock()
+            if isinstance(result, HandleError):
+                log.warning("%s %s: %s", cid, op, result)
+        res = P.call_many(self.z, {c: self.keys.client_cmd(c) for c in ids}, op, timeout=self.timeout,
+                          on_result=each, **fields)
+        return {c: ({"ok": False, "error": str(res[c])} if isinstance(res[c], HandleError) else {"ok": True, **res[c]})
+                | {"reply_ns": arrived.get(c)} for c in ids}
 
     def _foreign_runs(self) -> str:
         """Clients recording a run of another session (this coordinator was started with another --session)."""
