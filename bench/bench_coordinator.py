@@ -1,13 +1,15 @@
 """Coordinator benchmarks on loopback: command round trip, scheduled-start spread, 32 clients.
 
-    python -m bench.bench_coordinator [--pings 2000] [--spread-clients 8] [--load-clients 32]
+    python -m bench.bench_coordinator [--pings 2000] [--spread-clients 8] [--load-clients 32 128 256]
 
 1. Command round trip: ``ping`` from the coordinator to a client process, p50/p99.
 2. Scheduled start over N client processes (simulated gloves at 150 Hz on ptys):
    first sample of each file minus the scheduled start (coordinator clock), and
    how much the clients' start instants differ once mapped to the coordinator clock.
-3. A coordinator process with M clients (in a few worker processes): its CPU and
-   memory while idle and during a run, and the run start/stop command times.
+3. A coordinator process with M clients (in a few worker processes; 32, 128, 256 by
+   default): its CPU and memory while idle and during a run, the run start/stop command
+   times, when the start commands' replies arrived against the scheduled instant, and
+   the first sample of every file against it (client stamp + its measured offset).
 
 Prints numbers; asserts nothing.
 """
@@ -132,36 +134,31 @@ def worker(ep: str, data: str, ids: list[str], ready_file: str) -> None:
         s.stop()
 
 
-def bench_load(tmp: str, n: int, per_worker: int = 8) -> None:
+def bench_load(tmp: str, n: int, per_worker: int = 16) -> None:
+    """A coordinator process with ``n`` clients in worker processes: CPU, memory, run start/stop."""
     import psutil
 
     from acq_common import protocol as P
 
     ep = endpoint()
-    server = Proc(["server", "--listen", ep, "--data", os.path.join(tmp, "load-server"), "--session", "load"],
-                  os.path.join(tmp, "load-server.log"))
+    server = Proc(["server", "--listen", ep, "--data", os.path.join(tmp, f"load-server-{n}"), "--session", "load"],
+                  os.path.join(tmp, f"load-server-{n}.log"))
     workers = []
+    data = os.path.join(tmp, f"load-clients-{n}")
     try:
         server.wait_log("coordinator ready", 30)
-        ids = [f"c{i:02d}" for i in range(n)]
+        ids = [f"c{i:03d}" for i in range(n)]
         for k in range(0, n, per_worker):
-            ready = os.path.join(tmp, f"ready-{k}")
+            ready = os.path.join(tmp, f"ready-{n}-{k}")
             w = subprocess.Popen([sys.executable, "-m", "bench.bench_coordinator", "--worker", ep,
-                                  os.path.join(tmp, "load-clients"), ready, *ids[k:k + per_worker]],
+                                  data, ready, *ids[k:k + per_worker]],
                                  cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             workers.append((w, ready))
         import zenoh
 
         with zenoh.open(_settings(connect=[ep]).client_config(wait=False)) as z:
             key = P.Keys().coord_cmd
-            deadline = time.monotonic() + 120
-            while time.monotonic() < deadline:
-                st = P.call(z, key, "status", timeout=10)
-                if sum(1 for c in st["clients"].values() if c["state"] == "idle") == n:
-                    break
-                time.sleep(0.5)
-            else:
-                print(f"only {len(st['clients'])} of {n} clients registered")
+            if not _wait_idle(z, key, n):
                 return
             ps = psutil.Process(server.pid)
 
@@ -172,27 +169,67 @@ def bench_load(tmp: str, n: int, per_worker: int = 8) -> None:
 
             cpu_idle, rss_idle = sample(3.0)
             t = time.perf_counter()
-            res = P.call(z, key, "run_start", timeout=60, at_s=0.5)
+            start = P.call(z, key, "run_start", timeout=120, at_s=0.5)
             t_start = time.perf_counter() - t
-            ok = sum(1 for r in res["clients"].values() if r.get("ok"))
+            ok = sum(1 for r in start["clients"].values() if r.get("ok"))
             cpu_run, rss_run = sample(3.0)
             t = time.perf_counter()
-            res = P.call(z, key, "run_stop", timeout=60, at_s=0.5)
+            stop = P.call(z, key, "run_stop", timeout=120, at_s=0.5)
             t_stop = time.perf_counter() - t
-            clean = sum(1 for r in res["clients"].values() if r.get("closed") == "clean")
+            clean = sum(1 for r in stop["clients"].values() if r.get("closed") == "clean")
             print(f"coordinator with {n} clients: idle CPU {cpu_idle:.1f} %, RSS {rss_idle:.0f} MiB; "
                   f"during a run CPU {cpu_run:.1f} %, RSS {rss_run:.0f} MiB")
-            print(f"  run start (prepare + start {ok}/{n} clients) {t_start * 1e3:.0f} ms; "
+            print(f"  run start (prepare + start {ok}/{n} clients, --at +0.5s) {t_start * 1e3:.0f} ms; "
                   f"run stop (0.5 s ahead, until {clean}/{n} closed clean) {t_stop * 1e3:.0f} ms")
+            _report_start(data, start, stop, ids)
     finally:
         for w, _ in workers:
             try:
                 w.stdin.close()
-                w.wait(30)
+                w.wait(60)
             except subprocess.TimeoutExpired:
                 w.kill()
                 w.wait()
         server.close()
+
+
+def _wait_idle(z, key: str, n: int, timeout: float = 300.0) -> bool:
+    from acq_common import protocol as P
+
+    deadline = time.monotonic() + timeout
+    st: dict = {"clients": {}}
+    while time.monotonic() < deadline:
+        st = P.call(z, key, "status", timeout=30)
+        if sum(1 for c in st["clients"].values() if c["state"] == "idle" and (c.get("status") or {}).get("clock")) == n:
+            return True
+        time.sleep(0.5)
+    print(f"only {len(st['clients'])} of {n} clients registered")
+    return False
+
+
+def _report_start(data: str, start: dict, stop: dict, ids: list[str]) -> None:
+    """When the start commands arrived, and the first sample of every file, against the scheduled start."""
+    from importers import load
+
+    at = start["at_ns"]
+    replies = np.array([(r["reply_ns"] - at) / 1e6 for r in start["clients"].values() if r.get("reply_ns")])
+    late = int((replies > 0).sum())
+    print(f"  start replies (coordinator clock) - scheduled start: min {replies.min():+.0f} ms, "
+          f"max {replies.max():+.0f} ms; {late} of {len(replies)} arrived after the start instant")
+    lag = []
+    for cid in ids:
+        path = os.path.join(data, cid, "load", f"run-{start['run']:03d}", f"{cid}.mcap")
+        try:
+            t0 = int(load(path).streams["cyberglove/joints"].t_ns[0])
+        except (OSError, IndexError, KeyError) as exc:
+            print(f"  {cid}: no first sample ({type(exc).__name__}: {exc})")
+            continue
+        clock = stop["clients"][cid].get("clock") or {}
+        lag.append((t0 + (clock.get("offset_ns") or 0) - at) / 1e6)
+    lag = np.array(lag)
+    print(f"  first sample (client stamp + offset) - scheduled start over {len(lag)} files: min {lag.min():+.2f} ms, "
+          f"median {np.median(lag):+.2f} ms, p99 {np.percentile(lag, 99):+.2f} ms, max {lag.max():+.2f} ms; "
+          f"spread {lag.max() - lag.min():.2f} ms (one period at 50 Hz = 20 ms)")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -200,7 +237,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--pings", type=int, default=2000)
     ap.add_argument("--spread-clients", type=int, default=8)
     ap.add_argument("--spread-runs", type=int, default=3)
-    ap.add_argument("--load-clients", type=int, default=32)
+    ap.add_argument("--load-clients", type=int, nargs="*", default=[32, 128, 256],
+                    help="client counts of the load benchmark (default 32 128 256)")
+    ap.add_argument("--per-worker", type=int, default=16, help="clients per worker process (default 16)")
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
@@ -212,8 +251,8 @@ def main(argv: list[str] | None = None) -> None:
             bench_round_trip(tmp, args.pings)
         if args.spread_clients:
             bench_spread(tmp, args.spread_clients, args.spread_runs)
-        if args.load_clients:
-            bench_load(tmp, args.load_clients)
+        for n in args.load_clients:
+            bench_load(tmp, n, args.per_worker)
 
 
 if __name__ == "__main__":

@@ -37,12 +37,21 @@ def _add_convert(sub) -> None:
         epilog="examples:\n  handle convert run-001/glove.xml glove.mcap\n"
                "  handle convert glove.mcap glove.parquet\n"
                "  handle convert glove.mcap glove.csv\n"
-               "  handle convert cut.xml fixed.mcap --no-strict",
+               "  handle convert cut.xml fixed.mcap --no-strict\n"
+               "  handle convert study/ tables/ --to parquet            (every session, every core)\n"
+               "  handle convert s1/ s2/ out/ --to xml --scheduler tcp://cluster:8786",
         formatter_class=ExamplesFormatter)
-    p.add_argument("input", metavar="IN", help="recording to read (.xml or .mcap, detected by content)")
-    p.add_argument("output", metavar="OUT", help="file to write")
-    p.add_argument("--to", choices=TARGETS, help="output format (default: from the suffix of OUT)")
-    p.add_argument("--force", action="store_true", help="replace OUT if it exists")
+    p.add_argument("input", metavar="IN", nargs="+",
+                   help="recording to read (.xml or .mcap, detected by content); several recordings, session "
+                        "folders or folders of sessions convert a whole dataset into the folder OUT")
+    p.add_argument("output", metavar="OUT", help="file to write (a dataset: the folder to write into)")
+    p.add_argument("--to", choices=TARGETS, help="output format (default: from the suffix of OUT; "
+                                                 "required for a dataset)")
+    p.add_argument("--force", action="store_true", help="replace OUT (a dataset: each output) if it exists")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="processes for a dataset (default: one per core; 1 converts one file at a time)")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="run a dataset's conversions on the Dask cluster of this scheduler (tcp://HOST:8786)")
     strict_flag(p)
     progress_flag(p)
     p.set_defaults(func=_cmd_convert, parser=p)
@@ -60,6 +69,9 @@ def _cmd_convert(args) -> int:
     from formats.export import csv_meta_path
     from importers.convert import convert
 
+    if len(args.input) > 1 or os.path.isdir(args.input[0]):
+        return _cmd_convert_dataset(args)
+    args.input = args.input[0]
     fmt = target_format(args.output, args.to)
     if not fmt:
         args.parser.error(f"cannot tell the output format from {args.output!r}: use --to {{{','.join(TARGETS)}}} "
@@ -73,6 +85,42 @@ def _cmd_convert(args) -> int:
     print(f"wrote {args.output} ({fmt}): {result.samples} samples in {len(result.counts)} stream(s) "
           f"from {args.input}{extra}")
     return 0
+
+
+def _cmd_convert_dataset(args) -> int:
+    import time
+
+    from acq_common.errors import FormatError
+    from importers.batch import convert_many, default_workers, find_recordings
+
+    if not args.to:
+        args.parser.error("converting several recordings or a folder needs --to {" + ",".join(TARGETS) + "}")
+    if args.workers is not None and args.workers < 1:
+        args.parser.error(f"--workers must be at least 1, not {args.workers}")
+    try:
+        jobs = find_recordings(args.input)
+        t0 = time.monotonic()
+        outcomes = convert_many(jobs, args.output, args.to, strict=args.strict, force=args.force,
+                                workers=args.workers, scheduler=args.scheduler, progress=args.progress)
+    except FormatError as exc:
+        print(f"handle convert: error: {exc}", file=sys.stderr)
+        return 1
+    failed = 0
+    for o in outcomes:
+        if o.ok:
+            _report_problems(o.job.src, o.problems)
+            print(f"{o.job.src} -> {o.output}: {o.samples} samples")
+        else:
+            failed += 1
+            print(f"handle convert: error: {o.error}", file=sys.stderr)
+    where = f"on the Dask cluster at {args.scheduler}" if args.scheduler else \
+        f"with {min(args.workers or default_workers(), len(jobs))} process(es)"
+    done = len(outcomes) - failed
+    print(f"converted {done} of {len(outcomes)} recordings to {args.to} in {args.output} "
+          f"{where} in {time.monotonic() - t0:.1f} s" + (f"; {failed} FAILED" if failed else ""))
+    if failed and args.strict and any("damaged" in o.error or "cut" in o.error for o in outcomes if not o.ok):
+        print(f"handle convert: {STRICT_HINT}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 # -- inspect --------------------------------------------------------------------

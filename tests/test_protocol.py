@@ -243,3 +243,40 @@ def test_at_delays():
     for bad in ("soon", "-1s", "+1h", ""):
         with pytest.raises(ConfigError, match="give a delay"):
             parse_at(bad)
+
+
+def test_call_many_sends_every_request_before_any_reply(zrouter, zclient):
+    """Each service holds its query until all N have arrived: only a fan-out that sends
+    every request before awaiting replies can complete; a silent and a failing key get
+    their own error, one by one, without holding up the others."""
+    n = 24
+    arrived: list = []
+    all_in = threading.Event()
+    lock = threading.Lock()
+
+    def hold(query):
+        with lock:
+            arrived.append(query)
+            if len(arrived) == n:
+                all_in.set()
+        threading.Thread(target=answer, args=(query,), daemon=True).start()
+
+    def answer(query):
+        if all_in.wait(10):
+            with query:
+                P.serve(query, lambda msg: P.ok(echo=msg["op"]), ("boom",))
+
+    qs = [zrouter.declare_queryable(f"handle/fan/{i}", hold) for i in range(n)]
+    bad = _Service(zrouter, "handle/fan/bad")
+    keys = {f"s{i}": f"handle/fan/{i}" for i in range(n)} | {"silent": "handle/fan/nobody", "bad": "handle/fan/bad"}
+    seen = []
+    try:
+        out = P.call_many(zclient, keys, "boom", timeout=5.0, on_result=lambda name, r: seen.append(name))
+        assert all(out[f"s{i}"] == {"v": 1, "ok": True, "echo": "boom"} for i in range(n)), out
+        assert isinstance(out["silent"], P.NoReplyError) and "handle/fan/nobody boom" in str(out["silent"])
+        assert isinstance(out["bad"], P.RemoteError) and "kaboom" in str(out["bad"])
+        assert sorted(seen) == sorted(keys)  # each result reported once
+    finally:
+        for q in qs:
+            q.undeclare()
+        bad.q.undeclare()
