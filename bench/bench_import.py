@@ -1,0 +1,223 @@
+"""Import side by side: the same Tekscan frames as MCAP, XML and XDF, imported in one run by
+our importers and by pyxdf, with where the time goes and how far from memory bandwidth.
+
+    python -m bench.bench_import                 # ~100 MB of frames (about 250,000 frames)
+    python -m bench.bench_import --frames 50000  # a quick look
+
+XDF is written here by a small writer of the format pyxdf reads (magic ``XDF:``, chunks
+of [length-bytes, length, tag]: FileHeader, StreamHeader, Samples with an 8-byte
+timestamp per sample, StreamFooter). XDF has no unsigned 8-bit channel format, so the
+bytes are stored as ``int8`` (the same bytes; pyxdf's array is viewed as uint8 to
+compare). Every import is checked against the frames written before it is timed.
+
+Targets (issue 18): MCAP >= 5x pyxdf, XML >= 1x pyxdf, frames per second.
+Where the time goes: each import is profiled once (cProfile, by function), and the
+time is put in buckets: decompression, copies/concatenation, parsing, file reading.
+Memory bandwidth: a large ``np.copyto`` on this machine, against the bytes of frames
+each importer delivers per second. Prints numbers; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import pstats
+import struct
+import tempfile
+import time
+from xml.sax.saxutils import escape
+
+import numpy as np
+
+import importers
+from bench.bench_formats import tekscan_pattern, write_tekscan
+from formats.catalog import TEKSCAN_ELEMENTS
+
+STREAM = "tekscan/pressure"
+TARGET_X = {"mcap": 5.0, "xml": 1.0}
+
+
+# -- a minimal XDF writer (the container format pyxdf reads) ---------------------------
+def _chunk(tag: int, content: bytes) -> bytes:
+    n = len(content) + 2
+    if n < 256:
+        head = struct.pack("<BB", 1, n)
+    elif n < 2**32:
+        head = struct.pack("<BI", 4, n)
+    else:
+        head = struct.pack("<BQ", 8, n)
+    return head + struct.pack("<H", tag) + content
+
+
+def _varlen(n: int) -> bytes:
+    if n < 256:
+        return struct.pack("<BB", 1, n)
+    if n < 2**32:
+        return struct.pack("<BI", 4, n)
+    return struct.pack("<BQ", 8, n)
+
+
+def write_xdf(path: str, t_ns: np.ndarray, values: np.ndarray, rate_hz: float, chunk: int = 500) -> None:
+    """One int8 stream of ``values`` (n, channels) with per-sample timestamps (seconds)."""
+    n, width = values.shape
+    sid = struct.pack("<I", 1)
+    info = ("<?xml version=\"1.0\"?><info><name>tekscan</name><type>Pressure</type>"
+            f"<channel_count>{width}</channel_count><nominal_srate>{rate_hz:g}</nominal_srate>"
+            "<channel_format>int8</channel_format><source_id>grip</source_id></info>")
+    ts = t_ns.astype(np.float64) / 1e9
+    # a sample: [1 byte: 8][float64 timestamp][width int8 values]
+    rec = np.dtype([("nb", "u1"), ("ts", "<f8"), ("v", "i1", (width,))])
+    with open(path, "wb") as f:
+        f.write(b"XDF:")
+        f.write(_chunk(1, b"<?xml version=\"1.0\"?><info><version>1.0</version></info>"))
+        f.write(_chunk(2, sid + info.encode()))
+        for i in range(0, n, chunk):
+            j = min(n, i + chunk)
+            arr = np.empty(j - i, dtype=rec)
+            arr["nb"] = 8
+            arr["ts"] = ts[i:j]
+            arr["v"] = values[i:j].view(np.int8)
+            f.write(_chunk(3, sid + _varlen(j - i) + arr.tobytes()))
+        footer = (f"<?xml version=\"1.0\"?><info><first_timestamp>{ts[0]!r}</first_timestamp>"
+                  f"<last_timestamp>{ts[-1]!r}</last_timestamp><sample_count>{n}</sample_count>"
+                  f"<clock_offsets>{escape('')}</clock_offsets></info>")
+        f.write(_chunk(6, sid + footer.encode()))
+
+
+# -- the imports ------------------------------------------------------------------------
+def load_ours(path: str):
+    rec = importers.load(path)
+    s = rec.streams[STREAM]
+    return s.t_ns, s.values
+
+
+def load_pyxdf(path: str, fast: bool):
+    import logging
+
+    import pyxdf
+
+    logging.getLogger("pyxdf").setLevel(logging.ERROR)  # "segments and clock-segments differ": no clock offsets here
+    streams, _ = pyxdf.load_xdf(path, synchronize_clocks=not fast, dejitter_timestamps=not fast)
+    s = streams[0]
+    return s["time_stamps"], s["time_series"]
+
+
+def check(fmt: str, got, t_ns: np.ndarray, values: np.ndarray) -> None:
+    t, v = got
+    if fmt == "xdf":
+        v = np.asarray(v).view(np.uint8)
+        ok = v.shape == values.shape and np.array_equal(v, values) and np.allclose(t, t_ns / 1e9, atol=1e-6, rtol=0)
+    else:
+        ok = np.array_equal(t, t_ns) and np.array_equal(v, values)
+    if not ok:
+        raise RuntimeError(f"{fmt}: the import does not give back the frames written")
+
+
+def best_of(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+        del out
+    return min(times)
+
+
+BUCKETS = (
+    ("decompression", ("zstd", "lz4", "decompress", "zlib")),
+    ("waiting for decompression threads", ("acquire", "'wait'", ".wait", "result")),
+    ("copies/concatenate", ("concatenate", "copyto", "tobytes", "join", "copy", "_empty", "empty", "frombuffer",
+                            "ascontiguousarray", "astype", "reshape")),
+    ("file reading", ("'read'", "readinto", "mmap", "io.open", "fromfile")),
+)
+
+
+def where_time_goes(fn) -> tuple[dict[str, float], list[tuple[str, float]]]:
+    """cProfile self time of ``fn`` (this thread) by bucket, the rest being parsing/decoding; and the top functions."""
+    prof = cProfile.Profile()
+    prof.enable()
+    fn()
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    out = {b: 0.0 for b, _ in BUCKETS} | {"parsing/decoding": 0.0}
+    top = []
+    for (file, line, name), (_, _, tottime, _, _) in stats.items():
+        key = f"{os.path.basename(file)}:{name}".lower()
+        top.append((f"{os.path.basename(file)}:{line}:{name}" if file != "~" else name, tottime))
+        for bucket, words in BUCKETS:
+            if any(w in key for w in words):
+                out[bucket] += tottime
+                break
+        else:
+            out["parsing/decoding"] += tottime
+    return out, sorted(top, key=lambda kv: -kv[1])[:4]
+
+
+def memory_bandwidth(nbytes: int) -> float:
+    """Bytes/s of one large copy (read + write of ``nbytes``) on this machine."""
+    src = np.ones(nbytes, dtype=np.uint8)
+    dst = np.empty_like(src)
+    np.copyto(dst, src)
+    best = min(_timed_copy(dst, src) for _ in range(5))
+    return nbytes / best
+
+
+def _timed_copy(dst, src) -> float:
+    t0 = time.perf_counter()
+    np.copyto(dst, src)
+    return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.bench_import", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=int, default=250_000, help="Tekscan frames in each file (default 250000)")
+    p.add_argument("--repeats", type=int, default=3, help="timed imports of each file; the best counts (default 3)")
+    p.add_argument("--dir", default=None, help="scratch folder (default: a temporary folder)")
+    args = p.parse_args(argv)
+    pattern = tekscan_pattern(20.0)
+    per = sum(len(b) for b in pattern)
+    repeats = max(1, -(-args.frames // per))
+    with tempfile.TemporaryDirectory(dir=args.dir, prefix="bench-import-") as folder:
+        paths = {fmt: os.path.join(folder, f"tekscan.{fmt}") for fmt in ("mcap", "xml")}
+        for fmt, path in paths.items():
+            frames = write_tekscan(path, pattern, repeats)
+        t_ns, values = load_ours(paths["mcap"])
+        paths["xdf"] = os.path.join(folder, "tekscan.xdf")
+        write_xdf(paths["xdf"], t_ns, values, rate_hz=500.0)
+        runs = {
+            "mcap (handle importer)": ("mcap", lambda: load_ours(paths["mcap"])),
+            "xml (handle importer)": ("xml", lambda: load_ours(paths["xml"])),
+            "xdf (pyxdf, defaults)": ("xdf", lambda: load_pyxdf(paths["xdf"], fast=False)),
+            "xdf (pyxdf, no clock sync/dejitter)": ("xdf", lambda: load_pyxdf(paths["xdf"], fast=True)),
+        }
+        for name, (fmt, fn) in runs.items():
+            check(fmt, fn(), t_ns, values)  # also warms the page cache
+        secs = {name: best_of(fn, args.repeats) for name, (_, fn) in runs.items()}
+        split = {name: where_time_goes(fn) for name, (_, fn) in runs.items()}
+        sizes = {name: os.path.getsize(paths[fmt]) for name, (fmt, _) in runs.items()}
+    out_bytes = frames * (TEKSCAN_ELEMENTS + 16)  # values + t_ns and seq (int64 each)
+    bw = memory_bandwidth(min(out_bytes, 512 << 20))
+    ref = secs["xdf (pyxdf, no clock sync/dejitter)"]
+    ref_default = secs["xdf (pyxdf, defaults)"]
+    print(f"{frames:,} Tekscan frames ({TEKSCAN_ELEMENTS} bytes each), one run; best of {args.repeats}; "
+          f"memory bandwidth (one large copy) {bw / 1e9:.1f} GB/s")
+    print(f"{'import':38} {'file MB':>8} {'s':>7} {'frames/s':>12} {'x pyxdf':>8} {'x pyxdf dflt':>12} "
+          f"{'out GB/s':>9} {'% of copy bw':>12}  target")
+    for name, dt in secs.items():
+        fmt = runs[name][0]
+        rate = out_bytes / dt
+        target = f">= {TARGET_X[fmt]:g}x: {'ok' if ref / dt >= TARGET_X[fmt] else 'BELOW'}" if fmt in TARGET_X else ""
+        print(f"{name:38} {sizes[name] / 1e6:8.1f} {dt:7.3f} {frames / dt:12,.0f} {ref / dt:8.2f} "
+              f"{ref_default / dt:12.2f} {rate / 1e9:9.2f} {100 * rate / bw:11.1f}%  {target}")
+    print("where the time goes (cProfile self time, one import each; profiling adds overhead):")
+    for name, (parts, top) in split.items():
+        total = sum(parts.values()) or 1.0
+        print(f"  {name}: " + ", ".join(f"{k} {v:.3f} s ({100 * v / total:.0f} %)" for k, v in parts.items() if v))
+        print("    top: " + "; ".join(f"{f} {v:.3f} s" for f, v in top))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
