@@ -31,6 +31,7 @@ from formats.meta import ClockRecord, Event, Header
 
 SUFFIXES = (".xml", ".mcap")
 _DISK_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+HOLD_NS = 10_000_000_000  # samples kept from before the start is scheduled (a late start command still cuts on time)
 
 
 @dataclass
@@ -116,6 +117,10 @@ class RunRecorder:
         self.start_client_ns: int | None = None  # the cut window, client clock
         self.stop_client_ns: int | None = None
         self.error = ""
+        # Samples that came before the start was scheduled, kept for HOLD_NS: a start
+        # command that reaches this client after its instant (a busy lab network or
+        # machine) still cuts at the instant, not at the command's arrival.
+        self._held: list[FrameBlock] = []
 
     # -- schedule ------------------------------------------------------------
     def schedule_start(self, client_ns: int, coord_ns: int) -> None:
@@ -141,9 +146,18 @@ class RunRecorder:
 
     # -- data ----------------------------------------------------------------
     def write_blocks(self, blocks: list[FrameBlock]) -> None:
-        """Write the part of each block inside the window; a write error closes the run."""
-        if not self.open or self.start_client_ns is None:
+        """Write the part of each block inside the window; a write error closes the run.
+
+        Before the start is scheduled, the blocks of the last :data:`HOLD_NS` are held
+        and written (cut at the start) once it is.
+        """
+        if not self.open:
             return
+        if self.start_client_ns is None:
+            self._hold(blocks)
+            return
+        if self._held:
+            blocks, self._held = self._held + list(blocks), []
         for block in blocks:
             cut = self._cut(block)
             if cut is None:
@@ -189,6 +203,12 @@ class RunRecorder:
                 w.flush()
         except (OSError, FormatError) as exc:
             self._fail(exc)
+
+    def _hold(self, blocks: list[FrameBlock]) -> None:
+        self._held.extend(b for b in blocks if len(b))
+        if self._held:
+            newest = max(int(b.t_ns[-1]) for b in self._held)
+            self._held = [b for b in self._held if int(b.t_ns[-1]) >= newest - HOLD_NS]
 
     def _cut(self, block: FrameBlock) -> FrameBlock | None:
         t = block.t_ns

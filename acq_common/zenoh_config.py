@@ -77,6 +77,8 @@ class ZenohSettings:
         conf = self._base("router")
         _put(conf, "listen/endpoints", self.listen or [DEFAULT_LISTEN])
         _put(conf, "connect/endpoints", self.connect)
+        if self.connect:  # a room router peering with others: keep trying until they are up, and after a cut
+            _put(conf, "connect/retry", {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
         return conf
 
     def client_config(self, *, wait: bool = True):

@@ -43,6 +43,20 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_server)
 
     p = subparsers.add_parser(
+        "router", formatter_class=ExamplesFormatter,
+        help="run a room's Zenoh router: its clients connect here, it peers with the coordinator's",
+        description="A plain Zenoh router for one room or subnet of the lab. Clients of the room connect to it "
+                    "(--connect of handle client), it connects to the coordinator's router and to other rooms' "
+                    "routers, and everything the lab sends is routed through it. See docs/topology.md.",
+        epilog="examples:\n  handle router --listen tcp/0.0.0.0:7447 --connect tcp/lab-server:7447\n"
+               "  handle router --config room-a.toml")
+    p.add_argument("--config", help="a TOML file with a [zenoh] table (listen, connect, tls, auth)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="router to peer with: the coordinator's, or another room's (repeatable; at least one)")
+    add_zenoh_args(p, server=True)
+    p.set_defaults(func=run_router)
+
+    p = subparsers.add_parser(
         "status", formatter_class=ExamplesFormatter, help="show the session, the current run and every client",
         description="Ask the coordinator for the session, the current run and, per client, its state, "
                     "device, stream rates, drops, clock offset and samples written per stream. "
@@ -138,6 +152,30 @@ def run_server(args: argparse.Namespace) -> int:
         # nothing is lost: past the grace time every thread's stack goes to stderr, then it exits.
         faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
     faulthandler.cancel_dump_traceback_later()
+    return 0
+
+
+def run_router(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    from acq_common.zenoh_config import load_toml, settings_from
+
+    from .router import serve_router
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    conf = load_toml(args.config) if args.config else {}
+    base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
+    settings = settings_from(args, conf, base)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+    def ready(_session) -> None:
+        print(f"router ready: listening on {', '.join(settings.listen or ['tcp/0.0.0.0:7447'])}, "
+              f"peering with {', '.join(settings.connect)}", flush=True)
+    serve_router(settings, stop, on_ready=ready)
     return 0
 
 

@@ -283,8 +283,11 @@ def test_can_device_client_cuts_every_stream(coord, tmp_path, router_endpoint):
     split=st.integers(1, 20),
     start_at=st.integers(-50_000_000, 600_000_000),
     length=st.integers(0, 600_000_000),
+    late=st.integers(0, 30),
 )
-def test_recorder_writes_exactly_the_window(tmp_path_factory, gaps, split, start_at, length):
+def test_recorder_writes_exactly_the_window(tmp_path_factory, gaps, split, start_at, length, late):
+    """The same window whether the start and stop were scheduled before the first block or
+    only after ``late`` blocks had come (a start command that reached the client late)."""
     from acq_clients.recorder import RunRecorder
     from formats.frames import FrameBlock
     from formats.meta import Header
@@ -295,10 +298,16 @@ def test_recorder_writes_exactly_the_window(tmp_path_factory, gaps, split, start
     values = np.random.default_rng(len(t)).integers(1, 255, size=(len(t), 22)).astype(np.uint8)
     data = str(tmp_path_factory.mktemp("rec"))
     rec = RunRecorder(data, Header("cyberglove", [STREAM], client_id="g", session_id="s", run_id="run-001"), run=1)
-    rec.schedule_start(t0 + start_at, 0)
-    rec.schedule_stop(t0 + start_at + length, 0)
-    for i in range(0, len(t), split):  # blocks as the writer thread sees them
+    def schedule():
+        rec.schedule_start(t0 + start_at, 0)
+        rec.schedule_stop(t0 + start_at + length, 0)
+    for k, i in enumerate(range(0, len(t), split)):  # blocks as the writer thread sees them
+        if k == late:
+            schedule()
         rec.write_blocks([FrameBlock(STREAM, t[i:i + split], seq[i:i + split], values[i:i + split])])
+    if rec.start_client_ns is None:
+        schedule()
+        rec.write_blocks([])
     summary = rec.close()
     want = (t >= t0 + start_at) & (t < t0 + start_at + length)
     for sfx in ("xml", "mcap"):
@@ -308,6 +317,25 @@ def test_recorder_writes_exactly_the_window(tmp_path_factory, gaps, split, start
         np.testing.assert_array_equal(got.values, values[want])
     written = summary.counts[STREAM].count if STREAM in summary.counts else 0
     assert written == want.sum()
+
+
+def test_recorder_holds_only_the_last_seconds_before_the_start(tmp_path):
+    from acq_clients.recorder import HOLD_NS, RunRecorder
+    from formats.frames import FrameBlock
+    from formats.meta import Header
+
+    rec = RunRecorder(str(tmp_path), Header("cyberglove", [STREAM], client_id="g", session_id="s", run_id="run-001"),
+                      run=1)
+    period = 100_000_000
+    t = 1_700_000_000_000_000_000 + period * np.arange(2 * HOLD_NS // period)
+    values = np.ones((len(t), 22), dtype=np.uint8)
+    for i in range(len(t)):
+        rec.write_blocks([FrameBlock(STREAM, t[i:i + 1], np.arange(i, i + 1), values[i:i + 1])])
+    rec.schedule_start(int(t[0]), 0)  # asks for everything: only the held last HOLD_NS can be there
+    rec.write_blocks([])
+    rec.close()
+    got = load(tmp_path / "s" / "run-001" / "g.mcap").streams[STREAM].t_ns
+    assert got[0] == t[-1] - HOLD_NS and got[-1] == t[-1]
 
 
 def test_ntp_status_from_a_real_chronyd_in_both_files(coord, start_client, tmp_path):
