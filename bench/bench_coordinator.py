@@ -10,6 +10,9 @@
    default): its CPU and memory while idle and during a run, the run start/stop command
    times, when the start commands' replies arrived against the scheduled instant, and
    the first sample of every file against it (client stamp + its measured offset).
+4. The fan-out alone: ``start`` to N device-less responders (each its own Zenoh
+   session, a few per process), all sent at once with one deadline (what the
+   coordinator does) against one blocking call per thread on 32 threads (what it did).
 
 Prints numbers; asserts nothing.
 """
@@ -134,6 +137,77 @@ def worker(ep: str, data: str, ids: list[str], ready_file: str) -> None:
         s.stop()
 
 
+def stub_worker(ep: str, ready_file: str, ids: list[str]) -> None:
+    """Answer ``start`` for each id at once, each on its own Zenoh session (a client without a device)."""
+    import zenoh
+
+    from acq_common import protocol as P
+
+    keys = P.Keys()
+    sessions, qs = [], []
+    for cid in ids:
+        z = zenoh.open(_settings(connect=[ep]).client_config())
+        sessions.append(z)
+        qs.append(z.declare_queryable(keys.client_cmd(cid), lambda q, cid=cid: P.serve(
+            q, lambda msg: P.ok(id=cid, client_ns=time.time_ns()), ("start",))))
+    open(ready_file, "w").close()
+    sys.stdin.read()
+    for q in qs:
+        q.undeclare()
+    for z in sessions:
+        z.close()
+
+
+def bench_fanout(tmp: str, n: int, per_worker: int = 64, rounds: int = 5) -> None:
+    """The coordinator's fan-out alone: ``start`` to ``n`` device-less responders, all at once vs 32 threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import zenoh
+
+    from acq_common import protocol as P
+
+    ep = endpoint()
+    ids = [f"f{i:03d}" for i in range(n)]
+    keys = P.Keys()
+    workers = []
+    with zenoh.open(_settings(listen=[ep]).router_config()) as z:
+        try:
+            for k in range(0, n, per_worker):
+                ready = os.path.join(tmp, f"fan-{n}-{k}")
+                workers.append((subprocess.Popen(
+                    [sys.executable, "-m", "bench.bench_coordinator", "--stub-worker", ep, ready, *ids[k:k + per_worker]],
+                    cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), ready))
+            deadline = time.monotonic() + 120
+            while not all(os.path.exists(r) for _, r in workers) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            cmd = {c: keys.client_cmd(c) for c in ids}
+            P.call_many(z, cmd, "start", timeout=10)  # routes and sessions warm
+            at_once, threaded, arrive = [], [], []
+            for _ in range(rounds):
+                t0 = time.time_ns()
+                got = {}
+                res = P.call_many(z, cmd, "start", timeout=10, on_result=lambda c, r: got.setdefault(c, time.time_ns()))
+                at_once.append((time.time_ns() - t0) / 1e6)
+                arrive.append((max(got.values()) - min(got.values())) / 1e6)
+                assert all(not isinstance(r, Exception) for r in res.values()), "a responder failed"
+                with ThreadPoolExecutor(32) as pool:
+                    t0 = time.time_ns()
+                    list(pool.map(lambda c: P.call(z, cmd[c], "start", timeout=10), ids))
+                    threaded.append((time.time_ns() - t0) / 1e6)
+            print(f"fan-out of 'start' to {n} device-less responders ({len(workers)} processes), {rounds} rounds: "
+                  f"all at once (call_many) median {np.median(at_once):.0f} ms, max {max(at_once):.0f} ms "
+                  f"(replies spread over {np.median(arrive):.0f} ms); one blocking call per thread, 32 threads: "
+                  f"median {np.median(threaded):.0f} ms, max {max(threaded):.0f} ms")
+        finally:
+            for w, _ in workers:
+                w.stdin.close()
+                try:
+                    w.wait(30)
+                except subprocess.TimeoutExpired:
+                    w.kill()
+                    w.wait()
+
+
 def bench_load(tmp: str, n: int, per_worker: int = 16) -> None:
     """A coordinator process with ``n`` clients in worker processes: CPU, memory, run start/stop."""
     import psutil
@@ -240,17 +314,26 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--load-clients", type=int, nargs="*", default=[32, 128, 256],
                     help="client counts of the load benchmark (default 32 128 256)")
     ap.add_argument("--per-worker", type=int, default=16, help="clients per worker process (default 16)")
+    ap.add_argument("--fanout", type=int, nargs="*", default=[32, 128, 256],
+                    help="responder counts of the fan-out benchmark (default 32 128 256)")
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
+    ap.add_argument("--stub-worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         ep, data, ready, *ids = args.worker
         worker(ep, data, ids, ready)
+        return
+    if args.stub_worker:
+        ep, ready, *ids = args.stub_worker
+        stub_worker(ep, ready, ids)
         return
     with tempfile.TemporaryDirectory(prefix="bench-coord-") as tmp:
         if args.pings:
             bench_round_trip(tmp, args.pings)
         if args.spread_clients:
             bench_spread(tmp, args.spread_clients, args.spread_runs)
+        for n in args.fanout:
+            bench_fanout(tmp, n)
         for n in args.load_clients:
             bench_load(tmp, n, args.per_worker)
 
