@@ -236,9 +236,14 @@ def bench_load(tmp: str, n: int, per_worker: int = 16) -> None:
                 return
             ps = psutil.Process(server.pid)
 
+            wps = [psutil.Process(w.pid) for w, _ in workers]
+            clients_cpu: list[float] = []
+
             def sample(seconds: float) -> tuple[float, float]:
                 ps.cpu_percent(None)
+                before = sum(sum(p.cpu_times()[:2]) for p in wps)
                 time.sleep(seconds)
+                clients_cpu.append((sum(sum(p.cpu_times()[:2]) for p in wps) - before) / seconds * 100)
                 return ps.cpu_percent(None), ps.memory_info().rss / 2**20
 
             cpu_idle, rss_idle = sample(3.0)
@@ -253,6 +258,8 @@ def bench_load(tmp: str, n: int, per_worker: int = 16) -> None:
             clean = sum(1 for r in stop["clients"].values() if r.get("closed") == "clean")
             print(f"coordinator with {n} clients: idle CPU {cpu_idle:.1f} %, RSS {rss_idle:.0f} MiB; "
                   f"during a run CPU {cpu_run:.1f} %, RSS {rss_run:.0f} MiB")
+            print(f"  the {len(wps)} client worker processes: {clients_cpu[0]:.0f} % of one core idle, "
+                  f"{clients_cpu[1]:.0f} % during the run ({os.cpu_count()} cores on this machine, shared)")
             print(f"  run start (prepare + start {ok}/{n} clients, --at +0.5s) {t_start * 1e3:.0f} ms; "
                   f"run stop (0.5 s ahead, until {clean}/{n} closed clean) {t_stop * 1e3:.0f} ms")
             _report_start(data, start, stop, ids)
@@ -283,6 +290,7 @@ def _wait_idle(z, key: str, n: int, timeout: float = 300.0) -> bool:
 
 def _report_start(data: str, start: dict, stop: dict, ids: list[str]) -> None:
     """When the start commands arrived, and the first sample of every file, against the scheduled start."""
+    from acq_common.errors import HandleError
     from importers import load
 
     at = start["at_ns"]
@@ -293,14 +301,16 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str]) -> None:
     lag = []
     for cid in ids:
         path = os.path.join(data, cid, "load", f"run-{start['run']:03d}", f"{cid}.mcap")
-        try:
-            t0 = int(load(path).streams["cyberglove/joints"].t_ns[0])
-        except (OSError, IndexError, KeyError) as exc:
+        try:  # non-strict: a client still closing (or aborted) has no footer yet
+            t0 = int(load(path, strict=False).streams["cyberglove/joints"].t_ns[0])
+        except (OSError, IndexError, KeyError, HandleError) as exc:
             print(f"  {cid}: no first sample ({type(exc).__name__}: {exc})")
             continue
         clock = stop["clients"][cid].get("clock") or {}
         lag.append((t0 + (clock.get("offset_ns") or 0) - at) / 1e6)
     lag = np.array(lag)
+    if not len(lag):
+        return
     print(f"  first sample (client stamp + offset) - scheduled start over {len(lag)} files: min {lag.min():+.2f} ms, "
           f"median {np.median(lag):+.2f} ms, p99 {np.percentile(lag, 99):+.2f} ms, max {lag.max():+.2f} ms; "
           f"spread {lag.max() - lag.min():.2f} ms (one period at 50 Hz = 20 ms)")
