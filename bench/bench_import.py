@@ -11,8 +11,10 @@ bytes are stored as ``int8`` (the same bytes; pyxdf's array is viewed as uint8 t
 compare). Every import is checked against the frames written before it is timed.
 
 Targets (issue 18): MCAP >= 5x pyxdf, XML >= 1x pyxdf, frames per second.
-Where the time goes: each import is profiled once (cProfile, by function), and the
-time is put in buckets: decompression, copies/concatenation, parsing, file reading.
+Where the time goes: each import is profiled once (cProfile, by function, this thread
+only: the MCAP reader decompresses and checks CRCs in worker threads, seen here as
+waiting), and the time is put in buckets: checksums, decompression, copies, file
+reading, parsing. A separate line times the CRC-32 and zstd passes the MCAP file needs.
 Memory bandwidth: a large ``np.copyto`` on this machine, against the bytes of frames
 each importer delivers per second. Prints numbers; asserts nothing.
 """
@@ -114,18 +116,21 @@ def check(fmt: str, got, t_ns: np.ndarray, values: np.ndarray) -> None:
         raise RuntimeError(f"{fmt}: the import does not give back the frames written")
 
 
-def best_of(fn, repeats: int) -> float:
-    times = []
+def best_interleaved(fns: dict, repeats: int) -> dict[str, float]:
+    """Best time of each import, the imports taking turns (a shared machine's load hits all alike)."""
+    best = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-        del out
-    return min(times)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            out = fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
+            del out
+    return best
 
 
 BUCKETS = (
-    ("decompression", ("zstd", "lz4", "decompress", "zlib")),
+    ("checksums", ("crc32",)),
+    ("decompression", ("zstd", "lz4", "decompress")),
     ("waiting for decompression threads", ("acquire", "'wait'", ".wait", "result")),
     ("copies/concatenate", ("concatenate", "copyto", "tobytes", "join", "copy", "_empty", "empty", "frombuffer",
                             "ascontiguousarray", "astype", "reshape")),
@@ -154,6 +159,25 @@ def where_time_goes(fn) -> tuple[dict[str, float], list[tuple[str, float]]]:
     return out, sorted(top, key=lambda kv: -kv[1])[:4]
 
 
+def crc_passes(path: str, repeats: int) -> dict[str, float]:
+    """Seconds of one CRC-32 pass over the file's bytes: zlib's, and the one the readers use."""
+    import zlib
+
+    from formats.crc import crc32
+
+    with open(path, "rb") as f:
+        data = f.read()
+    out = {}
+    for name, fn in (("zlib.crc32", zlib.crc32), (f"{crc32.__module__}.crc32", crc32)):
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn(data)
+            best = min(best, time.perf_counter() - t0)
+        out[name] = best
+    return out
+
+
 def memory_bandwidth(nbytes: int) -> float:
     """Bytes/s of one large copy (read + write of ``nbytes``) on this machine."""
     src = np.ones(nbytes, dtype=np.uint8)
@@ -173,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.bench_import", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--frames", type=int, default=250_000, help="Tekscan frames in each file (default 250000)")
-    p.add_argument("--repeats", type=int, default=3, help="timed imports of each file; the best counts (default 3)")
+    p.add_argument("--repeats", type=int, default=5,
+                   help="timed imports of each file, taking turns; the best counts (default 5)")
     p.add_argument("--dir", default=None, help="scratch folder (default: a temporary folder)")
     args = p.parse_args(argv)
     pattern = tekscan_pattern(20.0)
@@ -194,13 +219,14 @@ def main(argv: list[str] | None = None) -> int:
         }
         for name, (fmt, fn) in runs.items():
             check(fmt, fn(), t_ns, values)  # also warms the page cache
-        secs = {name: best_of(fn, args.repeats) for name, (_, fn) in runs.items()}
+        secs = best_interleaved({name: fn for name, (_, fn) in runs.items()}, args.repeats)
         split = {name: where_time_goes(fn) for name, (_, fn) in runs.items()}
         sizes = {name: os.path.getsize(paths[fmt]) for name, (fmt, _) in runs.items()}
+        passes = crc_passes(paths["mcap"], args.repeats)
     out_bytes = frames * (TEKSCAN_ELEMENTS + 16)  # values + t_ns and seq (int64 each)
     bw = memory_bandwidth(min(out_bytes, 512 << 20))
-    ref = secs["xdf (pyxdf, no clock sync/dejitter)"]
     ref_default = secs["xdf (pyxdf, defaults)"]
+    ref = min(ref_default, secs["xdf (pyxdf, no clock sync/dejitter)"])  # the faster pyxdf call is the bar
     print(f"{frames:,} Tekscan frames ({TEKSCAN_ELEMENTS} bytes each), one run; best of {args.repeats}; "
           f"memory bandwidth (one large copy) {bw / 1e9:.1f} GB/s")
     print(f"{'import':38} {'file MB':>8} {'s':>7} {'frames/s':>12} {'x pyxdf':>8} {'x pyxdf dflt':>12} "
@@ -211,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
         target = f">= {TARGET_X[fmt]:g}x: {'ok' if ref / dt >= TARGET_X[fmt] else 'BELOW'}" if fmt in TARGET_X else ""
         print(f"{name:38} {sizes[name] / 1e6:8.1f} {dt:7.3f} {frames / dt:12,.0f} {ref / dt:8.2f} "
               f"{ref_default / dt:12.2f} {rate / 1e9:9.2f} {100 * rate / bw:11.1f}%  {target}")
+    print("one CRC-32 pass over the MCAP file (a strict MCAP read makes two: chunk contents and data section): "
+          + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in passes.items()))
     print("where the time goes (cProfile self time, one import each; profiling adds overhead):")
     for name, (parts, top) in split.items():
         total = sum(parts.values()) or 1.0

@@ -14,13 +14,14 @@ import mmap
 import os
 import struct
 import threading
-import zlib
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from formats.crc import crc32
 
 from . import records as R
 from formats.base import RecordingReader
@@ -388,7 +389,7 @@ class McapReader(RecordingReader):
             raise ChunkError(f"cannot decompress ({head.compression}): {exc}") from exc
         if len(data) != head.uncompressed_size:
             raise ChunkError(f"decompressed to {len(data)} bytes, the chunk says {head.uncompressed_size}")
-        if head.uncompressed_crc and zlib.crc32(data) != head.uncompressed_crc:
+        if head.uncompressed_crc and crc32(data) != head.uncompressed_crc:
             raise ChunkError("CRC mismatch of the uncompressed records")
         return data
 

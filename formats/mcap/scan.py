@@ -11,10 +11,11 @@ can verify; a file that stops inside a record (a crash) ends the scan with a
 from __future__ import annotations
 
 import json
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from formats.crc import crc32
 
 from . import records as R
 from .seq import META_SEQ_BASE
@@ -299,7 +300,7 @@ def crc_problems(buf, sc: "Scan") -> list[str]:
         if summary_start and crc:
             if summary_start > sc.footer_offset:
                 return out + [f"footer summary_start {summary_start} is past the footer"]
-            got = zlib.crc32(memoryview(buf)[summary_start : sc.footer_offset + R.RECORD_PREFIX + 16])
+            got = crc32(memoryview(buf)[summary_start : sc.footer_offset + R.RECORD_PREFIX + 16])
             if got != crc:
                 out.append(f"summary CRC mismatch (stored {crc:08x}, computed {got:08x})")
     return out
@@ -310,5 +311,5 @@ def data_crc(buf, end: int) -> int:
     crc = 0
     step = 1 << 24
     for off in range(0, end, step):
-        crc = zlib.crc32(memoryview(buf)[off : min(end, off + step)], crc)
+        crc = crc32(memoryview(buf)[off : min(end, off + step)], crc)
     return crc

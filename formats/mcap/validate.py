@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import mmap
 import os
-import zlib
 
 import numpy as np
+
+from formats.crc import crc32
 
 from . import records as R
 from formats.catalog import STREAMS
@@ -178,7 +179,7 @@ def _check_chunk(buf, entry) -> dict[int, np.ndarray]:
         raise R.RecordError(f"cannot decompress: {exc}") from exc
     if len(data) != head.uncompressed_size:
         raise R.RecordError(f"uncompressed size {len(data)}, chunk says {head.uncompressed_size}")
-    if head.uncompressed_crc and zlib.crc32(data) != head.uncompressed_crc:
+    if head.uncompressed_crc and crc32(data) != head.uncompressed_crc:
         raise R.RecordError("CRC mismatch of the uncompressed records")
     fast = _uniform_messages(data)
     if fast is not None:
