@@ -298,16 +298,19 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str]) -> None:
     late = int((replies > 0).sum())
     print(f"  start replies (coordinator clock) - scheduled start: min {replies.min():+.0f} ms, "
           f"max {replies.max():+.0f} ms; {late} of {len(replies)} arrived after the start instant")
-    lag = []
+    lag, missing = [], []
     for cid in ids:
         path = os.path.join(data, cid, "load", f"run-{start['run']:03d}", f"{cid}.mcap")
         try:  # non-strict: a client still closing (or aborted) has no footer yet
             t0 = int(load(path, strict=False).streams["cyberglove/joints"].t_ns[0])
         except (OSError, IndexError, KeyError, HandleError) as exc:
-            print(f"  {cid}: no first sample ({type(exc).__name__}: {exc})")
+            missing.append(f"{cid} ({type(exc).__name__})")
             continue
         clock = stop["clients"][cid].get("clock") or {}
         lag.append((t0 + (clock.get("offset_ns") or 0) - at) / 1e6)
+    if missing:
+        print(f"  {len(missing)} client(s) wrote no sample (not started, or aborted): {', '.join(missing[:6])}"
+              + (" ..." if len(missing) > 6 else ""))
     lag = np.array(lag)
     if not len(lag):
         return
