@@ -171,6 +171,7 @@ def _dispatch(fn, args, workers, scheduler) -> Iterator[tuple[int, Any]]:
         return
     # forkserver: a clean process to fork workers from, whatever threads this one runs
     ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([fn.__module__])  # imported once in the server, not in every worker
     with ProcessPoolExecutor(max_workers=min(workers, len(args)), mp_context=ctx) as pool:
         futures = {pool.submit(fn, *a): i for i, a in enumerate(args)}
         try:
