@@ -25,7 +25,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from typing import Any
 
-from acq_common.errors import FormatError, HandleError
+from acq_common.errors import CorruptRecordingError, FormatError, HandleError
 from acq_common.layout import find_runs
 from formats import FORMATS
 from formats.export import TABLE_FORMATS
@@ -53,6 +53,7 @@ class Outcome:
     samples: int = 0
     problems: list[str] = field(default_factory=list)
     error: str = ""
+    damaged: bool = False  # the error is damage in the source (--no-strict would keep what is intact)
 
     @property
     def ok(self) -> bool:
@@ -122,6 +123,8 @@ def convert_task(job: RecordingJob, output: str, fmt: str, strict: bool, force: 
     try:
         os.makedirs(os.path.dirname(output) or ".", exist_ok=True)
         res = convert(job.src, output, fmt, strict=strict, force=force, progress=False)
+    except CorruptRecordingError as exc:
+        return Outcome(job, output, error=str(exc), damaged=True)
     except (HandleError, OSError) as exc:
         return Outcome(job, output, error=str(exc))
     return Outcome(job, output, samples=res.samples, problems=list(res.problems))

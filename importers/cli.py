@@ -118,7 +118,7 @@ def _cmd_convert_dataset(args) -> int:
     done = len(outcomes) - failed
     print(f"converted {done} of {len(outcomes)} recordings to {args.to} in {args.output} "
           f"{where} in {time.monotonic() - t0:.1f} s" + (f"; {failed} FAILED" if failed else ""))
-    if failed and args.strict and any("damaged" in o.error or "cut" in o.error for o in outcomes if not o.ok):
+    if args.strict and any(o.damaged for o in outcomes):
         print(f"handle convert: {STRICT_HINT}", file=sys.stderr)
     return 1 if failed else 0
 

@@ -21,6 +21,10 @@ from formats.frames import FrameBlock
 from formats.meta import Footer
 
 PROGRESS_MIN_BYTES = 16 << 20  # files smaller than this convert too fast for a bar to help
+# A recorder flushes by time so a crash loses little; a conversion flushes by size only
+# (its output is renamed into place when complete), so the bytes written do not depend on
+# how fast the machine was: a parallel or loaded conversion equals the serial one.
+CONVERT_FLUSH_S = 1e6
 CUT_REASON = "source recording ended without a footer (cut short); converted what was intact"
 
 
@@ -141,7 +145,8 @@ def convert(src: str | os.PathLike, output: str | os.PathLike, fmt: str, *, stri
 def _pump(reader, part: str, fmt: str, progress: bool | None) -> ConvertResult:
     header = reader.header
     table = fmt in TABLE_FORMATS
-    sink = open_exporter(part, header, fmt) if table else formats.open_writer(part, header, fmt=fmt)
+    sink = open_exporter(part, header, fmt) if table else formats.open_writer(part, header, fmt=fmt,
+                                                                               flush_interval_s=CONVERT_FLUSH_S)
     result = ConvertResult(part, fmt)
     copied = (0, 0)  # clock records and events carried over so far
     try:
