@@ -160,13 +160,18 @@ def run_router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from acq_common.zenoh_config import load_toml, settings_from
+    from acq_common.errors import ConfigError
+    from acq_common.zenoh_config import CONNECT_ENV, load_toml, settings_from
 
     from .router import serve_router
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     conf = load_toml(args.config) if args.config else {}
     base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
+    # asked first: with no endpoint to peer with, the settings would read --listen as where to connect
+    if not (args.connect or conf.get("zenoh", {}).get("connect") or os.environ.get(CONNECT_ENV, "").strip()):
+        raise ConfigError("a room router needs --connect (or [zenoh] connect, or $HANDLE_CONNECT): "
+                          "the coordinator's router, or another room's")
     settings = settings_from(args, conf, base)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

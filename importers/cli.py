@@ -109,7 +109,7 @@ def _cmd_convert_dataset(args) -> int:
     for o in outcomes:
         if o.ok:
             _report_problems(o.job.src, o.problems)
-            print(f"{o.job.src} -> {o.output}: {o.samples} samples")
+            print(f"wrote {o.output} ({args.to}): {o.samples} samples from {o.job.src}")
         else:
             failed += 1
             print(f"handle convert: error: {o.error}", file=sys.stderr)

@@ -216,3 +216,11 @@ def test_clients_with_different_clocks_cut_the_same_instant(lab):
         assert abs(off - (-300_000_000 if cid == "ahead" else 0)) <= err
         s = load(os.path.join(lab.client_dir(cid), "s1", "run-001", f"{cid}.mcap")).streams[STREAM]
         assert_cut(s.t_ns + off, start, stop, PERIOD_NS, seq=s.seq, tol_ns=2 * err, what=cid)
+
+
+def test_room_router_refuses_to_start_without_a_router_to_peer_with(capsys, monkeypatch):
+    from acq_console.main import main
+
+    monkeypatch.delenv("HANDLE_CONNECT", raising=False)
+    assert main(["router", "--listen", "tcp/127.0.0.1:0"]) == 1
+    assert "a room router needs --connect" in capsys.readouterr().err

@@ -273,8 +273,10 @@ def test_call_many_sends_every_request_before_any_reply(zrouter, zclient):
     try:
         out = P.call_many(zclient, keys, "boom", timeout=5.0, on_result=lambda name, r: seen.append(name))
         assert all(out[f"s{i}"] == {"v": 1, "ok": True, "echo": "boom"} for i in range(n)), out
-        assert isinstance(out["silent"], P.NoReplyError) and "handle/fan/nobody boom" in str(out["silent"])
+        assert isinstance(out["silent"], P.NoReplyError) and "no reply to 'boom'" in str(out["silent"])
+        assert (out["silent"].key, out["silent"].op) == ("handle/fan/nobody", "boom")
         assert isinstance(out["bad"], P.RemoteError) and "kaboom" in str(out["bad"])
+        assert out["bad"].key == "handle/fan/bad"
         assert sorted(seen) == sorted(keys)  # each result reported once
     finally:
         for q in qs:
