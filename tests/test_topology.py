@@ -80,7 +80,7 @@ def test_run_across_peered_room_routers(roomlab):
     out = lab.operator("run", "stop", "--at", "+0.5s")
     assert out.returncode == 0 and out.stdout.count("closed clean") == len(CLIENTS), out.stdout + out.stderr
     out = lab.operator("collect")
-    assert out.returncode == 0 and out.stdout.count("copied") == 2 * len(CLIENTS), out.stdout + out.stderr
+    assert out.returncode == 0 and f"{2 * len(CLIENTS)} copied;" in out.stdout, out.stdout + out.stderr
 
     run_meta = lab.manifest()["runs"][0]
     start, stop = run_meta["scheduled_start_ns"], run_meta["scheduled_stop_ns"]
