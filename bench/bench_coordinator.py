@@ -24,7 +24,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np
@@ -114,27 +113,9 @@ def bench_spread(tmp: str, n: int, runs: int) -> None:
 
 def worker(ep: str, data: str, ids: list[str], ready_file: str) -> None:
     """Run several clients (each with its glove simulator) in this process until stdin closes."""
-    from acq_clients.client import AcqClient, ClientOptions
-    from acq_clients.devices import driver_class
-    from replay.simulators import open_simulator
+    from replay.workers import serve_glove_clients
 
-    stop = threading.Event()
-    threads, sims = [], []
-    for cid in ids:
-        sim = open_simulator("cyberglove", rate_hz=50).start()
-        sims.append(sim)
-        dev = driver_class("cyberglove")(**sim.driver_config, rate_hz=50)
-        c = AcqClient(dev, ClientOptions(cid, os.path.join(data, cid), _settings(connect=[ep]), live_hz=2))
-        t = threading.Thread(target=c.serve, args=(stop,))
-        t.start()
-        threads.append(t)
-    open(ready_file, "w").close()
-    sys.stdin.read()
-    stop.set()
-    for t in threads:
-        t.join(15)
-    for s in sims:
-        s.stop()
+    serve_glove_clients(ep, data, ids, ready_file, rate_hz=50, live_hz=2)
 
 
 def stub_worker(ep: str, ready_file: str, ids: list[str]) -> None:

@@ -185,28 +185,9 @@ def bench_lab(tmp: str, seconds: float) -> None:
 
 def worker(ep: str, data: str, ready_file: str, ids: list[str]) -> None:
     """Run several glove clients (each with its simulator) in this process until stdin closes."""
-    from acq_clients.client import AcqClient, ClientOptions
-    from acq_clients.devices import driver_class
-    from acq_common.zenoh_config import ZenohSettings
-    from replay.simulators import open_simulator
+    from replay.workers import serve_glove_clients
 
-    stop = threading.Event()
-    threads, sims = [], []
-    for cid in ids:
-        sim = open_simulator("cyberglove", rate_hz=100).start()
-        sims.append(sim)
-        dev = driver_class("cyberglove")(**sim.driver_config, rate_hz=100)
-        c = AcqClient(dev, ClientOptions(cid, os.path.join(data, cid), ZenohSettings(connect=[ep])))
-        t = threading.Thread(target=c.serve, args=(stop,))
-        t.start()
-        threads.append(t)
-    open(ready_file, "w").close()
-    sys.stdin.read()
-    stop.set()
-    for t in threads:
-        t.join(15)
-    for s in sims:
-        s.stop()
+    serve_glove_clients(ep, data, ids, ready_file, rate_hz=100)
 
 
 def bench_many(tmp: str, n: int, seconds: float, per_worker: int = 8) -> None:
