@@ -100,7 +100,8 @@ def run_on_session(session_dir: str, scenario: str | None = None, *, out: TextIO
                           problems=session.problems)
     parts = {None: (("grasp", _grasp_default), ("softness", _softness_default)),
              "grasp": (("grasp", _grasp_scenario),),
-             "softness": (("softness", _softness_scenario),)}[scenario]
+             "softness": (("softness", _softness_scenario),),
+             "explore": ()}[scenario]  # the explore demo reports its exploration itself (replay.explore_lab)
     for name, part in parts:
         try:
             report.summary[name] = part(session, report, seed=seed, **params)

@@ -47,6 +47,7 @@ class DemoResult:
     interrupted: bool = False
     problems: list[str] = field(default_factory=list)
     plots: list[str] = field(default_factory=list)
+    exploration: dict[int, dict] = field(default_factory=dict)  # run -> report (scenario explore)
 
 
 def summarize(session_dir: str) -> tuple[list[ClientSummary], list[str]]:
@@ -142,9 +143,13 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
     ``scenario`` ("grasp" or "softness") drives its devices with a simulated
     physical scenario (``models.demo.scenario_sources``) instead of the
     built-in signals, and the models are scored against its ground truth.
+    A scenario of :data:`SCENARIO_DEMOS` ("explore") runs a lab of its own.
     """
     from .lab import LocalLab
 
+    if scenario in SCENARIO_DEMOS:
+        return SCENARIO_DEMOS[scenario](out_dir, seconds=seconds, runs=runs, devices=devices, out=out,
+                                        stop=stop or threading.Event(), seed=seed)
     stop = stop or threading.Event()
     interrupted = False
     out.write(f"handle demo: {len(devices)} simulated devices, {runs} run(s) of {seconds:g} s, output in {out_dir}\n")
@@ -215,6 +220,34 @@ def _run_models(session_dir: str, out: TextIO, scenario: str | None = None, seed
     return plots
 
 
+# -- scenarios with a lab of their own ------------------------------------------------------
+def _explore_demo(out_dir: str, *, seconds: float, runs: int, devices: tuple[str, ...], out: TextIO,
+                  stop: threading.Event, seed: int) -> DemoResult:
+    """The live exploration loop end to end (:mod:`replay.explore_lab`), then the usual summary."""
+    from models.exploration.demo import format_report
+
+    from .explore_lab import explore_in_lab
+
+    out.write(f"handle demo: the live exploration loop on simulated tekscan + polhemus, {runs} run(s) of "
+              f"{seconds:g} s, output in {out_dir}\n")
+    found = explore_in_lab(out_dir, seconds=seconds, runs=runs, seed=seed, devices=devices, out=out, stop=stop,
+                           on_tick=_progress(out))
+    rows, problems = summarize(found.session_dir)
+    result = DemoResult(found.session_dir, "", rows, found.interrupted, problems + found.problems,
+                        exploration=found.reports)
+    out.write("\n" + format_table(rows) + "\n")
+    for p in result.problems:
+        out.write(f"  problem: {p}\n")
+    for run, report in found.reports.items():
+        out.write("\n" + "\n".join(format_report(run, report)) + "\n")
+    out.write(f"\nsession folder: {found.session_dir} (exploration.json holds every press and target)\n")
+    return result
+
+
+# Scenarios that run a lab of their own instead of recording and modelling afterwards.
+SCENARIO_DEMOS = {"explore": _explore_demo}
+
+
 # -- command line ----------------------------------------------------------------------
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -226,7 +259,8 @@ def register(subparsers) -> None:
                     "checked against what the hand did. Ctrl-C stops cleanly and keeps what was recorded.",
     )
     p.add_argument("--seconds", type=float, default=None,
-                   help="length of each run (default 8 with a scenario, 5 with --scenario none)")
+                   help="length of each run (default 8 with --scenario grasp|softness, 30 with explore, "
+                        "5 with --scenario none)")
     p.add_argument("--runs", type=int, default=2, help="number of runs (default 2)")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     p.add_argument("--devices", default=",".join(DEVICES), help="comma-separated devices (default: all five)")
@@ -236,15 +270,16 @@ def register(subparsers) -> None:
     p.add_argument("--scenario", choices=(*SCENARIO_CHOICES, "none"),
                    help="the simulated world the devices record, and the models are scored on: grasp "
                         "(tekscan, cyberglove: seven grasp primitives; the default when either is recorded), "
-                        "softness (tekscan, polhemus: presses on a soft|hard object), or none (the built-in "
-                        "test signals, no ground truth)")
+                        "softness (tekscan, polhemus: presses on a soft|hard object), explore (tekscan, "
+                        "polhemus: the live exploration loop chooses where each next press goes), or none "
+                        "(the built-in test signals, no ground truth)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenario (default 0)")
     p.add_argument("--protocol", help="record the runs of this experiment protocol (file or shipped name) from a "
                                       "simulated world that follows it: a labelled dataset (--seconds shortens each run)")
     p.set_defaults(func=_cmd_demo)
 
 
-SCENARIO_CHOICES = ("grasp", "softness")
+SCENARIO_CHOICES = ("grasp", "softness", "explore")
 DEFAULT_SCENARIO = "grasp"
 
 

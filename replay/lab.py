@@ -89,7 +89,7 @@ class LocalLab:
     coordinator: Coordinator | None = None
     clients: dict[str, LabClient] = field(default_factory=dict)
     rubik_bus: str = ""
-    endpoint: str = ""
+    endpoint: str = ""  # the coordinator's (default: a free loopback port); give one when a source must know it
 
     def __post_init__(self) -> None:
         if not self.ids:
@@ -110,7 +110,7 @@ class LocalLab:
 
     def up(self) -> None:
         os.makedirs(self.logs_dir, exist_ok=True)
-        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.endpoint = self.endpoint or f"tcp/127.0.0.1:{free_tcp_port()}"
         settings = ZenohSettings(listen=[self.endpoint])
         self.coordinator = Coordinator(os.path.join(self.folder, "coordinator"), settings, session=self.session).open()
         anchor = time.monotonic() + self.anchor_delay_s if self.anchor_delay_s is not None else None
@@ -167,7 +167,7 @@ class LocalLab:
                 return self._cube_process(cid, options, anchor)
             options.update(interface="socketcan", channel="vcan0")
         sim = SimProcess(device, options, log_path=os.path.join(self.logs_dir, f"{cid}-simulator.log"),
-                         env={**os.environ, "PYTHONPATH": _repo_path()})
+                         env={**os.environ, "PYTHONPATH": repo_pythonpath()})
         if anchor is not None:
             sim.set_anchor(anchor)
         entry = LabClient(cid, device, sim, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
@@ -190,7 +190,7 @@ class LocalLab:
         return argv
 
     def _client_process(self, entry: LabClient) -> None:
-        env = {**os.environ, "PYTHONPATH": _repo_path()}
+        env = {**os.environ, "PYTHONPATH": repo_pythonpath()}
         with open(entry.log_path, "wb") as logf:
             # Its standard input is a pipe only this process holds: if the lab ends in any way
             # (even killed), the client sees it close and stops.
@@ -211,7 +211,7 @@ class LocalLab:
         if "rate_hz" in options:
             argv += ["--rate", repr(options["rate_hz"])]
         entry = LabClient(cid, "rubik", None, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
-        env = {**os.environ, "PYTHONPATH": _repo_path()}
+        env = {**os.environ, "PYTHONPATH": repo_pythonpath()}
         with open(entry.log_path, "wb") as logf:
             entry.process = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.PIPE,
                                              env=env, text=True)
@@ -272,7 +272,7 @@ class LocalLab:
         return os.path.join(self.coordinator.data_dir, self.coordinator.session.name)
 
 
-def _repo_path() -> str:
+def repo_pythonpath() -> str:
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     extra = os.environ.get("PYTHONPATH", "")
     return here + (os.pathsep + extra if extra else "")

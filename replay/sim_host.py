@@ -18,6 +18,9 @@ Then it takes text lines:
   follows an experiment protocol switches to the next run's condition), answered
   with ``{"control": true}`` or ``{"error": ...}``.
 
+A source with ``open()`` / ``close()`` (a simulated world steered over the
+network) is opened before the simulator starts and closed after it stops.
+
 It stops on end of input (the lab closed the pipe, or is gone), SIGTERM or SIGINT.
 """
 
@@ -163,11 +166,16 @@ def main() -> int:
     sys.stdout = sys.stderr  # standard output carries the answers only
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     signal.signal(signal.SIGINT, lambda *_: sys.exit(0))
+    source = None
     try:
         spec = _read_spec(stdin)
+        source = spec["options"].get("source")
+        if hasattr(source, "open"):
+            source.open()
         sim = open_simulator(spec["device"], **spec["options"])
     except Exception as exc:
         _answer(stdout, {"error": f"{type(exc).__name__}: {exc}"})
+        _close(source)
         return 1
     sim.start()
     try:
@@ -184,7 +192,13 @@ def main() -> int:
         pass  # the lab is gone
     finally:
         sim.stop()
+        _close(source)
     return 0
+
+
+def _close(source: Any) -> None:
+    if hasattr(source, "close"):
+        source.close()
 
 
 if __name__ == "__main__":

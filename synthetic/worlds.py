@@ -19,6 +19,10 @@ cycles, each built deterministically from ``(seed, cycle number)``:
   (:class:`synthetic.scenarios.SoftnessScenario` Hertz contact); it drives the
   pad of ``tekscan/pressure`` and station 1 of ``polhemus/pose``. Each press
   is labelled by where it was made, as on a reference object of known layout.
+- ``explore``: the fingertip presses the cells of a board (wood with a
+  silicone patch) where a live exploration's latest target says
+  (:class:`synthetic.touch_world.TouchWorld`; pass ``targets=``); it drives
+  the pad and station 1, like ``softness``.
 
 The models' side of the demo (:mod:`models.demo`) labels recordings from
 a world's parameters.
@@ -42,14 +46,17 @@ from synthetic.scenarios import (
     Press,
     SoftnessScenario,
 )
+from synthetic.touch_world import TouchWorld
 
-SCENARIOS = ("grasp", "softness")
-SCENARIO_DEVICES = {"grasp": ("tekscan", "cyberglove"), "softness": ("tekscan", "polhemus")}
+SCENARIOS = ("grasp", "softness", "explore")
+SCENARIO_DEVICES = {"grasp": ("tekscan", "cyberglove"), "softness": ("tekscan", "polhemus"),
+                    "explore": ("tekscan", "polhemus")}
 
 
 # Run length (s) for a convincing demo: every grasp held for a full second in
-# each run; for softness, 2 runs give about 8 presses of each material.
-RECOMMENDED_RUN_S = {"grasp": 8.0, "softness": 8.0}
+# each run; for softness, 2 runs give about 8 presses of each material; for explore,
+# a run of 30 s makes 16 presses.
+RECOMMENDED_RUN_S = {"grasp": 8.0, "softness": 8.0, "explore": 30.0}
 GRASP_SEGMENT_S = 1.0
 PRESS_SLOT_S = 1.0
 PRESSES_PER_CYCLE = 8
@@ -228,6 +235,15 @@ class DeviceView:
         self.world = world
         self.clock = clock or WorldClock()
 
+    def open(self) -> None:
+        """Open what the world needs in the simulator's process (a world steered over the network)."""
+        if hasattr(self.world, "open"):
+            self.world.open()
+
+    def close(self) -> None:
+        if hasattr(self.world, "close"):
+            self.world.close()
+
     def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
         values = self.world.block(name, self.clock.world(t_s))
         if name == TRACKER_STREAM:
@@ -245,12 +261,14 @@ def _fill_stations(pose: np.ndarray) -> np.ndarray:
     return pose
 
 
-def make_world(scenario: str, *, seed: int = 0, **params) -> CyclicWorld:
-    """The world of ``scenario`` ("grasp" or "softness"); ``params`` go to its constructor."""
+def make_world(scenario: str, *, seed: int = 0, **params) -> CyclicWorld | TouchWorld:
+    """The world of ``scenario`` ("grasp", "softness" or "explore"); ``params`` go to its constructor."""
     if scenario == "grasp":
         return GraspWorld(seed=seed, **params)
     if scenario == "softness":
         return SoftnessWorld(seed=seed, **params)
+    if scenario == "explore":
+        return TouchWorld(seed=seed, **params)
     raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
 
 
@@ -258,6 +276,8 @@ DESCRIPTIONS = {
     "grasp": "the hand holds seven grasp primitives for 1 s each, in a 7-s cycle (tekscan pad, cyberglove flexion)",
     "softness": "the fingertip presses a soft|hard object once a second, alternating sides (tekscan pad, polhemus "
                 "station 1)",
+    "explore": "the fingertip presses a wood board with a silicone patch where the live exploration's next target "
+               "says, once every 1.8 s (tekscan pad, polhemus station 1)",
 }
 
 
@@ -271,8 +291,8 @@ def describe_scenario(scenario: str) -> str:
 def scenario_sources(scenario: str, *, seed: int = 0, **params) -> dict[str, DeviceView]:
     """Signal sources for the simulators of ``scenario``, keyed by device name.
 
-    ``grasp``: ``tekscan`` and ``cyberglove``; ``softness``: ``tekscan`` and
-    ``polhemus``. Each device gets its own view (and its own copy of the
+    ``grasp``: ``tekscan`` and ``cyberglove``; ``softness`` and ``explore``:
+    ``tekscan`` and ``polhemus``. Each device gets its own view (and its own copy of the
     world, so simulator threads share nothing). Pass them as
     ``LocalLab(sources=...)``; the simulators' nominal rates are fine.
     """

@@ -197,6 +197,9 @@ def _live_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-samples", type=int, default=4, help="fewest samples in a press phase (default 4)")
     p.add_argument("--without", nargs="+", action="extend", default=[], metavar="TERM", help="terms switched off: R, S, I, U")
     p.add_argument("--presses", type=int, default=0, help="stop after this many presses (default: run until Ctrl-C)")
+    p.add_argument("--exit-with-stdin", action="store_true",
+                   help="stop when standard input closes: for an exploration started by another program "
+                        "(handle demo --scenario explore does this)")
     add_zenoh_args(p)
 
 

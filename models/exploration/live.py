@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import queue
+import signal
 import sys
 import threading
 from collections import deque
@@ -240,14 +241,37 @@ def run_live_cli(args) -> int:
         print(f"press {r.number} at ({t['press_x_cm']:.1f}, {t['press_y_cm']:.1f}) cm: {t['material']}; "
               f"next target ({t['next_x_cm']:.1f}, {t['next_y_cm']:.1f}) cm -> {keys.explore('target')}", flush=True)
 
-    print(f"exploring for the borders of {args.material}: listening on {keys.live_stream(TACTILE, args.client)} and "
-          f"{keys.live_stream(POSE, args.client)} (Ctrl-C stops)", flush=True)
+    stop = threading.Event()
+    if args.exit_with_stdin:
+        threading.Thread(target=_stop_at_end_of_input, args=(stop,), name="stdin-watch", daemon=True).start()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    listening = _Announce(f"exploring for the borders of {args.material}: listening on {keys.live_stream(TACTILE, args.client)} "
+                          f"and {keys.live_stream(POSE, args.client)} (Ctrl-C stops)")
     try:
-        main(settings.client_config(), keys, explorer, client=args.client, max_presses=args.presses, report=report)
+        main(settings.client_config(), keys, explorer, client=args.client, max_presses=args.presses, stop=stop,
+             ready=listening, report=report)
     except KeyboardInterrupt:
         pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     for note in explorer.skipped:
         print(f"skipped {note}", file=sys.stderr)
     print(f"{explorer.presses} presses explored, {len(explorer.skipped)} skipped; "
-          f"{explorer.received[TACTILE]} tactile and {explorer.received[POSE]} pose samples received")
+          f"{explorer.received[TACTILE]} tactile and {explorer.received[POSE]} pose samples received", flush=True)
     return 0
+
+
+class _Announce:
+    """A ``ready`` for :func:`main` that prints its line once the subscriptions stand."""
+
+    def __init__(self, line: str) -> None:
+        self.line = line
+
+    def set(self) -> None:
+        print(self.line, flush=True)
+
+
+def _stop_at_end_of_input(stop: threading.Event) -> None:
+    while sys.stdin.buffer.read(4096):  # whatever arrives is ignored; only the end counts
+        pass
+    stop.set()

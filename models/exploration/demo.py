@@ -1,0 +1,152 @@
+"""The models' side of ``handle demo --scenario explore``.
+
+:func:`touch_model` trains the softness model the live loop uses, from
+presses of the touch world (:mod:`synthetic.touch_world`) on each material,
+sampled at the clients' live rate as the live loop sees them.
+:func:`exploration_report` turns what a live exploration published (its
+targets and last grid), the presses found again in the recording, and the
+layout's ground truth into the demo's result: cells explored, materials
+perceived against the truth, Γ after every press, whether each press went
+where the target before it said, and the time from each press's release
+sample to its target.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from acq_common.errors import ModelError
+from formats.regions import TACTILE_STREAM, FingertipPad
+from synthetic.exploration_world import Layout
+from synthetic.scenarios import TRACKER_STREAM
+from synthetic.touch_world import PressPlan, TouchWorld
+
+from ..softness import ContactSeries, PressFit, SoftnessModel, contact_features, fit_presses, station_positions
+from .loop import BORDER_BAND_CM, GammaTracker
+
+LIVE_RATE_HZ = 30.0  # the clients' default live rate
+TRAINING_PRESSES = 12
+
+
+def touch_model(layout: Layout, *, rate_hz: float = LIVE_RATE_HZ, presses: int = TRAINING_PRESSES, seed: int = 0,
+                plan: PressPlan | None = None, pad: FingertipPad | None = None) -> SoftnessModel:
+    """A softness model of the layout's materials from ``presses`` simulated presses on each, seen at ``rate_hz``."""
+    pad = pad or FingertipPad.load()
+    fits: list[PressFit] = []
+    centres = layout.centres()
+    for m, name in enumerate(layout.materials):
+        cells = np.flatnonzero(layout.truth.ravel() == m)
+        if not len(cells):
+            raise ModelError(f"material {name} covers no cell of the layout: nothing to train it on")
+        x, y = centres[cells[len(cells) // 2]]
+        world = TouchWorld(seed=seed * 1000 + m + 1, layout=layout, start=(float(x), float(y)), plan=plan)
+        t0 = 1_000_000.0 * world.period_s  # any slot: the world keeps pressing its start cell
+        t = t0 + np.arange(0.0, presses * world.period_s, 1.0 / rate_hz)
+        c_p, c_a = contact_features(pad.take(world.block(TACTILE_STREAM, t).astype(np.float64)), pad.element_area_cm2)
+        xyz = station_positions(world.block(TRACKER_STREAM, t))
+        fits += fit_presses(ContactSeries(np.rint(t * 1e9).astype(np.int64), c_p, c_a, xyz), material=name)
+    return SoftnessModel.train(fits)
+
+
+def _flat(cell: Sequence[int], nx: int) -> int:
+    return int(cell[0]) * nx + int(cell[1])
+
+
+def exploration_report(layout: Layout, task_material: str, targets: Sequence[dict], grid: dict | None,
+                       recorded: Sequence[PressFit] = (), arrivals_ns: Sequence[int] = ()) -> dict[str, Any]:
+    """The result of one live exploration against the layout's truth (JSON-able).
+
+    ``targets`` are the messages of ``<prefix>/explore/target`` in order,
+    ``grid`` the last ``<prefix>/explore/grid``, ``recorded`` the presses
+    fitted from the run's recording, ``arrivals_ns`` when each target
+    arrived (host clock, the clock of the samples' timestamps).
+    """
+    ny, nx = layout.shape
+    task = layout.material_index(task_material)
+    border = layout.border_cells(task)
+    gamma = GammaTracker(layout.centres(), border)
+    path = [_flat(t["press_cell"], nx) for t in targets]
+    curve = [round(gamma.visit(c), 2) for c in path]
+    report: dict[str, Any] = {
+        "task_material": task_material, "cells": ny * nx, "border_cells": int(border.sum()),
+        "presses": len(targets), "distinct_cells": len(set(path)), "path": [list(t["press_cell"]) for t in targets],
+        "gamma": curve, "on_border": sum(gamma.to_border(c) <= BORDER_BAND_CM for c in path),
+        "next": [list(t["next_cell"]) for t in targets],
+    }
+    report["perception"] = _perception(layout, grid)
+    report["recording"] = _recording_check(layout, targets, recorded)
+    lat = [a - int(t["press_end_ns"]) for t, a in zip(targets, arrivals_ns)]
+    report["latency_ms"] = [round(v / 1e6, 1) for v in lat]
+    return report
+
+
+def _perception(layout: Layout, grid: dict | None) -> dict[str, Any]:
+    """Per explored cell: the grid's MAP material against the layout's."""
+    if grid is None:
+        return {"explored": 0, "correct": 0, "per_material": {}, "cells": []}
+    mp = np.asarray(grid["map"])
+    presses = np.asarray(grid["presses"])
+    if mp.shape != layout.shape:
+        raise ModelError(f"the live grid {mp.shape} does not match the layout {layout.shape}")
+    names = grid["materials"]
+    cells, per = [], {m: [0, 0] for m in layout.materials}
+    for iy, ix in zip(*np.nonzero(presses > 0)):
+        truth = layout.materials[int(layout.truth[iy, ix])]
+        seen = names[int(mp[iy, ix])] if mp[iy, ix] >= 0 else "undecided"
+        per[truth][0] += seen == truth
+        per[truth][1] += 1
+        cells.append({"cell": [int(iy), int(ix)], "truth": truth, "perceived": seen})
+    return {"explored": len(cells), "correct": sum(c["truth"] == c["perceived"] for c in cells),
+            "per_material": {m: {"correct": c, "explored": n} for m, (c, n) in per.items() if n}, "cells": cells}
+
+
+def _recording_check(layout: Layout, targets: Sequence[dict], recorded: Sequence[PressFit]) -> dict[str, Any]:
+    """Did each recorded press get a target, and did it go where the target before it said?"""
+    ends = np.array([int(t["press_end_ns"]) for t in targets], dtype=np.int64)
+    c = layout.cell_cm
+    ny, nx = layout.shape
+    rows, answered, steered, at_target = [], 0, 0, 0
+    starts = [p.t_start_ns for p in recorded] + [np.iinfo(np.int64).max]
+    for k, p in enumerate(recorded):
+        cell = [int(np.floor(p.y_cm / c)), int(np.floor(p.x_cm / c))]
+        mine = np.flatnonzero((ends >= p.t_peak_ns) & (ends < starts[k + 1]))
+        before = np.flatnonzero(ends < p.t_start_ns)
+        row = {"cell": cell, "x_cm": round(p.x_cm, 2), "y_cm": round(p.y_cm, 2), "target": bool(len(mine))}
+        answered += bool(len(mine))
+        if len(before):
+            want = list(targets[int(before[-1])]["next_cell"])
+            row["asked"] = want
+            steered += 1
+            at_target += want == cell
+        rows.append(row)
+    inside = [0 <= r["cell"][0] < ny and 0 <= r["cell"][1] < nx for r in rows]
+    return {"presses": len(recorded), "with_target": answered, "after_a_target": steered, "at_the_target": at_target,
+            "on_the_board": sum(inside), "presses_found": rows}
+
+
+def format_report(run: int, r: dict[str, Any]) -> list[str]:
+    """The report in words a lab user reads."""
+    p, rec = r["perception"], r["recording"]
+    lines = [f"exploration, run {run}: following the border of {r['task_material']} "
+             f"({r['border_cells']} border cells on a board of {r['cells']})",
+             f"  {r['presses']} presses explored, {r['distinct_cells']} distinct cells, {r['on_border']} of them on or "
+             f"within {BORDER_BAND_CM:g} cm of the border"]
+    for k, (cell, nxt) in enumerate(zip(r["path"], r["next"]), start=1):
+        truth = next((c for c in p["cells"] if c["cell"] == cell), None)
+        seen = f"perceived {truth['perceived']}, truly {truth['truth']}" if truth else "not in the last grid"
+        lines.append(f"    press {k:>2} at cell {tuple(cell)}: {seen}; next target {tuple(nxt)}; Γ {r['gamma'][k - 1]:.1f} cm")
+    per = ", ".join(f"{m} {v['correct']}/{v['explored']}" for m, v in p["per_material"].items())
+    lines.append(f"  materials perceived vs truth: {p['correct']} of {p['explored']} explored cells right ({per or 'none'})")
+    if r["gamma"]:
+        lines.append(f"  Γ (sum over the border cells of the distance to the nearest touched cell; 0 = every border cell "
+                     f"touched): {r['gamma'][0]:.1f} cm after the first press, {r['gamma'][-1]:.1f} cm after the last")
+    lines.append(f"  recording: {rec['presses']} presses found in the Tekscan + Liberty files, {rec['with_target']} answered "
+                 f"by a target; {rec['at_the_target']} of the {rec['after_a_target']} made after a target went to it")
+    if r["latency_ms"]:
+        lat = np.array(r["latency_ms"])
+        lines.append(f"  release sample -> target: median {np.median(lat):.0f} ms, max {lat.max():.0f} ms "
+                     f"(sample timestamps to arrival, one host clock)")
+    return lines
