@@ -26,8 +26,8 @@ from acq_common.errors import LabError
 from acq_common.protocol import DEFAULT_PREFIX, Keys
 from acq_common.zenoh_config import ZenohSettings
 from importers import load_session
-from models.exploration.demo import exploration_report, touch_model
-from models.softness import fit_presses, pair_recordings
+from models.exploration.demo import complete_presses, exploration_report, touch_model
+from models.softness import pair_recordings
 from synthetic.exploration_world import Layout
 from synthetic.touch_world import touch_layout
 from synthetic.worlds import describe_scenario, scenario_sources
@@ -260,7 +260,7 @@ def _one_run(lab: LocalLab, watch: TargetWatch, k: int, seconds: float, argv: li
 
 
 def recorded_presses(session_dir: str, problems: list[str]) -> dict[int, list]:
-    """Per run number: the presses found in its Tekscan + Liberty recordings (what cannot be read goes to ``problems``)."""
+    """Per run number: the presses wholly inside its Tekscan + Liberty recordings (what cannot be read goes to ``problems``)."""
     session = load_session(session_dir, strict=False)
     problems.extend(session.problems)
     found: dict[int, list] = {}
@@ -268,7 +268,7 @@ def recorded_presses(session_dir: str, problems: list[str]) -> dict[int, list]:
         recs = {rec.device: rec for rec in run.clients.values()}
         try:
             series = pair_recordings(recs["tekscan"], recs["polhemus"])
-            found[run.number] = fit_presses(series)
+            found[run.number] = complete_presses(series)
         except Exception as exc:  # a run without usable presses is reported, the others still are
             problems.append(f"run {run.number}: no presses found in the recording: {exc}")
             found[run.number] = []

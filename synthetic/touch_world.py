@@ -5,18 +5,20 @@ A board of cells (an exploration layout file, default
 the tracked index fingertip. The world presses in fixed slots of the host's
 wall clock (slot j starts at j * ``period_s``): a press of ``press_s``
 (Hertz contact as :class:`synthetic.scenarios.SoftnessScenario` makes it,
-with the stiffness of the cell's material), then a pause of ``gap_s`` in
-which the finger glides to the next position.
+with the stiffness of the cell's material), then a pause of ``gap_s``: the
+finger stays lifted in place for ``hold_s``, then glides to the next position.
 
 Where the next press goes comes from ``targets``: anything with
 ``received() -> [(press_end_ns, x_cm, y_cm), ...]`` (the targets a live
 exploration published so far). Press j goes to the latest target whose
-press ended before slot j - 1's pause began, else where press j - 1 went
-(the first press of all: ``start``). The rule depends only on the targets'
+press ended before slot j - 1's glide began (``decide_s`` into the slot),
+else where press j - 1 went (the first press of all: ``start``, by default
+a cell of the task's material). The rule depends only on the targets'
 contents, not on when a simulator asked, so the Tekscan and the Liberty
 simulators (each with its own copy of the world, in its own process) agree
-as long as a target arrives within the pause's start, ``press_s`` / 3 or so
-after the release that produced it. A position, once decided, is kept.
+as long as a target arrives before the glide starts: about 0.5 s after the
+release that produced it (the contact ends before the press's lift does).
+A position, once decided, is kept.
 
 The stiffnesses (:data:`STIFFNESS`) are stand-ins: a soft and a hard
 material as the softness scenario's reference materials, named after the
@@ -28,7 +30,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 
 import numpy as np
@@ -41,8 +43,9 @@ TOUCH_LAYOUT = "touch_layout.json"
 # Stand-in stiffness k (c_P = k d^1.5, raw counts per cm^1.5) per material of a touch layout.
 STIFFNESS: dict[str, float] = {"silicone": 1000.0, "plush_toy": 600.0, "soft_foam": 400.0, "wood": 8000.0,
                                "brick": 9000.0, "acrylic": 7000.0, "copper": 9500.0}
-PRESS_S = 1.2
+PRESS_S = 1.4
 GAP_S = 0.6
+HOLD_S = 0.3
 HOVER_CM = 0.2
 
 
@@ -71,15 +74,26 @@ class NoTargets:
 
 @dataclass
 class PressPlan:
-    """Shape of every press: ``press_s`` down and up, ``gap_s`` to glide, ``hover_cm`` lifted."""
+    """Shape of every press: ``press_s`` down and up, then a pause of ``gap_s``: ``hold_s`` lifted in place
+    (the live loop's answer may still be on its way), the rest gliding to the next position."""
 
     press_s: float = PRESS_S
     gap_s: float = GAP_S
+    hold_s: float = HOLD_S
     hover_cm: float = HOVER_CM
+
+    def __post_init__(self) -> None:
+        if min(self.press_s, self.gap_s) <= 0 or not 0 <= self.hold_s < self.gap_s or self.hover_cm < 0:
+            raise ValueError("a press plan needs press_s, gap_s > 0, 0 <= hold_s < gap_s and hover_cm >= 0")
 
     @property
     def period_s(self) -> float:
         return self.press_s + self.gap_s
+
+    @property
+    def decide_s(self) -> float:
+        """When, in its slot, the next press's position is decided: the glide's start."""
+        return self.press_s + self.hold_s
 
 
 class TouchWorld:
@@ -98,9 +112,10 @@ class TouchWorld:
         self._scenarios: dict[tuple[int, bool], SoftnessScenario] = {}
 
     def start_position(self, seed: int) -> tuple[float, float]:
-        """The centre of the start cell drawn from ``seed``."""
-        cell = int(self.layout.start_cells(1, seed)[0])
-        x, y = self.layout.centres()[cell]
+        """The centre of a cell of the first task's material, drawn from ``seed``: the finger starts on the object."""
+        material = self.layout.material_index(next(iter(self.layout.tasks.values())))
+        cells = np.flatnonzero(self.layout.truth.ravel() == material)
+        x, y = self.layout.centres()[cells[np.random.default_rng([seed, 5]).integers(len(cells))]]
         return float(x), float(y)
 
     # -- the resources of a simulator's process ------------------------------------------
@@ -126,7 +141,7 @@ class TouchWorld:
         if j not in self._positions:
             if len(self._positions) > 64:
                 self._positions = {k: v for k, v in self._positions.items() if k >= j - 8}
-            cut_ns = int(round(((j - 1) * self.period_s + self.plan.press_s) * 1e9))
+            cut_ns = int(round(((j - 1) * self.period_s + self.plan.decide_s) * 1e9))
             eligible = [(x, y) for end_ns, x, y in self.targets.received() if end_ns < cut_ns]
             self._positions[j] = eligible[-1] if eligible else self._positions.get(j - 1, self.start)
         return self._positions[j]
@@ -140,12 +155,17 @@ class TouchWorld:
                      self.materials[m].stiffness * float(rng.normal(1.0, 0.04)), float(rng.uniform(500.0, 900.0)),
                      float(rng.normal(1.5, 0.05)), (float(rng.uniform(-0.12, 0.12)), float(rng.uniform(-0.12, 0.12))))
 
+    def _glide_from(self, j: int) -> Press:
+        """Press j shifted by ``hold_s``, so that the scenario's glide to press j + 1 starts after the hold."""
+        p = self.press(j)
+        return replace(p, t_start=p.t_start + self.plan.hold_s, pause_s=p.pause_s - self.plan.hold_s)
+
     def _scenario(self, j: int, gliding: bool) -> SoftnessScenario:
         key = (j, gliding)
         if key not in self._scenarios:
             if len(self._scenarios) > 16:
                 self._scenarios.clear()
-            presses = [self.press(j), self.press(j + 1)] if gliding else [self.press(j)]
+            presses = [self._glide_from(j), self.press(j + 1)] if gliding else [self.press(j)]
             self._scenarios[key] = SoftnessScenario(presses, self.materials, hover_cm=self.plan.hover_cm,
                                                     seed=int(np.random.default_rng([self.seed, 4, j & 0xFFFFFFFF]).integers(2**31)))
         return self._scenarios[key]
@@ -158,7 +178,7 @@ class TouchWorld:
         slot = np.floor(t / self.period_s).astype(np.int64)
         # Only the tracker glides; the pad is off the board during the pause, so the
         # Tekscan's blocks (computed ahead) never decide the next position early.
-        gliding = (t - slot * self.period_s > self.plan.press_s) & (name == TRACKER_STREAM)
+        gliding = (t - slot * self.period_s > self.plan.decide_s) & (name == TRACKER_STREAM)
         for j in np.unique(slot):
             for g in (False, True):
                 sel = (slot == j) & (gliding == g)

@@ -55,7 +55,7 @@ SCENARIO_DEVICES = {"grasp": ("tekscan", "cyberglove"), "softness": ("tekscan", 
 
 # Run length (s) for a convincing demo: every grasp held for a full second in
 # each run; for softness, 2 runs give about 8 presses of each material; for explore,
-# a run of 30 s makes 16 presses.
+# a run of 30 s makes 15 presses.
 RECOMMENDED_RUN_S = {"grasp": 8.0, "softness": 8.0, "explore": 30.0}
 GRASP_SEGMENT_S = 1.0
 PRESS_SLOT_S = 1.0
@@ -277,7 +277,7 @@ DESCRIPTIONS = {
     "softness": "the fingertip presses a soft|hard object once a second, alternating sides (tekscan pad, polhemus "
                 "station 1)",
     "explore": "the fingertip presses a wood board with a silicone patch where the live exploration's next target "
-               "says, once every 1.8 s (tekscan pad, polhemus station 1)",
+               "says, once every 2 s (tekscan pad, polhemus station 1)",
 }
 
 

@@ -24,11 +24,23 @@ from synthetic.exploration_world import Layout
 from synthetic.scenarios import TRACKER_STREAM
 from synthetic.touch_world import PressPlan, TouchWorld
 
-from ..softness import ContactSeries, PressFit, SoftnessModel, contact_features, fit_presses, station_positions
+from ..softness import (
+    MIN_PRESS_SAMPLES,
+    ContactSeries,
+    PressFit,
+    PressSegment,
+    SoftnessModel,
+    contact_cycles,
+    contact_features,
+    fit_press,
+    fit_presses,
+    station_positions,
+)
 from .loop import BORDER_BAND_CM, GammaTracker
 
 LIVE_RATE_HZ = 30.0  # the clients' default live rate
 TRAINING_PRESSES = 12
+END_MARGIN_S = 0.2  # a press released this close to the recording's end may not have reached the live loop
 
 
 def touch_model(layout: Layout, *, rate_hz: float = LIVE_RATE_HZ, presses: int = TRAINING_PRESSES, seed: int = 0,
@@ -49,6 +61,26 @@ def touch_model(layout: Layout, *, rate_hz: float = LIVE_RATE_HZ, presses: int =
         xyz = station_positions(world.block(TRACKER_STREAM, t))
         fits += fit_presses(ContactSeries(np.rint(t * 1e9).astype(np.int64), c_p, c_a, xyz), material=name)
     return SoftnessModel.train(fits)
+
+
+def complete_presses(series: ContactSeries, *, margin_s: float = END_MARGIN_S) -> list[PressFit]:
+    """The presses of a recorded series that lie wholly inside it: begun after its first sample, released at
+    least ``margin_s`` before its last (a run cuts presses at its start and stop). Degenerate fits are left out."""
+    out = []
+    if not len(series):
+        return out
+    last_ns = int(series.t_ns[-1]) - int(margin_s * 1e9)
+    for s, e in contact_cycles(series.c_P):
+        if s == 0 or e >= len(series) or int(series.t_ns[e]) > last_ns:
+            continue
+        seg = PressSegment(s, s + int(np.argmax(series.c_P[s:e])), e)
+        if seg.n_press < MIN_PRESS_SAMPLES:
+            continue
+        try:
+            out.append(fit_press(series, seg))
+        except ModelError:
+            continue
+    return out
 
 
 def _flat(cell: Sequence[int], nx: int) -> int:
@@ -80,6 +112,8 @@ def exploration_report(layout: Layout, task_material: str, targets: Sequence[dic
     report["recording"] = _recording_check(layout, targets, recorded)
     lat = [a - int(t["press_end_ns"]) for t, a in zip(targets, arrivals_ns)]
     report["latency_ms"] = [round(v / 1e6, 1) for v in lat]
+    # of which: release sample -> the explorer publishing (client, router, explorer), as the explorer stamped it
+    report["to_publish_ms"] = [round((int(t["published_ns"]) - int(t["press_end_ns"])) / 1e6, 1) for t in targets if "published_ns" in t]
     return report
 
 

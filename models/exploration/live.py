@@ -19,6 +19,7 @@ import queue
 import signal
 import sys
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -94,6 +95,9 @@ class LiveExplorer:
     z_sign: float = 1.0
     templates: dict = field(default_factory=dict)
     detector: PressDetector = field(default_factory=lambda: PressDetector(4.0, 40.0, 4))
+    # How long (tactile time after the release) a press waits for tracker poses up to its peak: the two
+    # streams come from different clients, and on a busy host one may lag the other.
+    pose_wait_ns: int = 1_000_000_000
 
     def __post_init__(self) -> None:
         if self.target_material not in self.model.materials:
@@ -101,6 +105,7 @@ class LiveExplorer:
         if tuple(self.grid.materials) != tuple(self.model.materials):
             raise ModelError("the grid's materials must be the softness model's")
         self._poses: deque[tuple[int, np.ndarray]] = deque(maxlen=4096)
+        self._waiting: deque[tuple[list, int]] = deque()
         self.path: list[int] = []
         self.presses = 0
         self.skipped: list[str] = []
@@ -110,18 +115,34 @@ class LiveExplorer:
         ny, nx = self.grid.shape
         self._d_max = float(np.hypot(nx * self.grid.cell_cm, ny * self.grid.cell_cm))
 
-    def add_pose(self, t_ns: int, values) -> None:
+    def add_pose(self, t_ns: int, values) -> LivePress | None:
+        """Feed one tracker sample; the published result when it lets a waiting press be handled."""
         xyz = station_positions(np.asarray(values, dtype=np.float64)[None], self.station)[0]
         self.received[POSE] += 1
         if np.all(np.isfinite(xyz)):
             self._poses.append((int(t_ns), xyz))
+        return self._next_ready(None)
 
     def add_tactile(self, t_ns: int, values) -> LivePress | None:
-        """Feed one tactile sample; the published result when it completes a press."""
+        """Feed one tactile sample; the published result when it completes a press (or a waiting one's wait)."""
         self.received[TACTILE] += 1
         c_p, c_a = contact_features(self.pad.take(np.asarray(values, dtype=np.float64)[None]), self.pad.element_area_cm2)
         cycle = self.detector.add(int(t_ns), float(c_p[0]), float(c_a[0]))
-        return None if cycle is None else self._press(cycle, int(t_ns))
+        if cycle is not None:
+            self._waiting.append((cycle, int(t_ns)))
+        return self._next_ready(int(t_ns))
+
+    def _next_ready(self, tactile_ns: int | None) -> LivePress | None:
+        """Handle the oldest completed press once the poses reach its peak (or it waited ``pose_wait_ns``)."""
+        if not self._waiting:
+            return None
+        cycle, end_ns = self._waiting[0]
+        peak_ns = max(cycle, key=lambda c: c[1])[0]
+        covered = not self._poses or self._poses[-1][0] >= peak_ns
+        if covered or (tactile_ns is not None and tactile_ns - end_ns > self.pose_wait_ns):
+            self._waiting.popleft()
+            return self._press(cycle, end_ns)
+        return None
 
     def _positions(self, t: np.ndarray) -> np.ndarray:
         pt = np.array([p[0] for p in self._poses], dtype=np.float64)
@@ -204,14 +225,12 @@ def main(conf, keys: Keys, explorer: LiveExplorer, *, client: str = "*", max_pre
                     continue
                 try:
                     t_ns, values = _sample(payload)
-                    if stream == POSE:
-                        explorer.add_pose(t_ns, values)
-                        continue
-                    result = explorer.add_tactile(t_ns, values)
+                    result = (explorer.add_pose if stream == POSE else explorer.add_tactile)(t_ns, values)
                 except (ValueError, KeyError, TypeError, IndexError, ModelError):
                     bad[0] += 1
                     continue
                 if result is not None:
+                    result.target["published_ns"] = time.time_ns()  # host clock, as the samples' stamps
                     for what, msg in (("target", result.target), ("grid", result.grid), ("attention", result.attention)):
                         pubs[what].put(json.dumps(msg, separators=(",", ":")))
                     if report:
@@ -256,7 +275,9 @@ def run_live_cli(args) -> int:
         signal.signal(signal.SIGTERM, previous)
     for note in explorer.skipped:
         print(f"skipped {note}", file=sys.stderr)
-    print(f"{explorer.presses} presses explored, {len(explorer.skipped)} skipped; "
+    short = explorer.detector.short
+    print(f"{explorer.presses} presses explored, {len(explorer.skipped)} skipped, {short} contact(s) with fewer than "
+          f"{explorer.detector.min_samples} press samples; "
           f"{explorer.received[TACTILE]} tactile and {explorer.received[POSE]} pose samples received", flush=True)
     return 0
 

@@ -1,0 +1,164 @@
+"""handle demo --scenario explore: the touch world steered by targets, the model and report behind the
+demo, and the live exploration loop end to end through the simulated lab (simulators, clients, a real
+router, a real ``handle explore live`` process), with the machine loaded."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from formats.regions import TACTILE_STREAM, FingertipPad
+from models.exploration.demo import exploration_report, touch_model
+from models.softness import ContactSeries, PressFit, contact_features, fit_presses, station_positions
+from synthetic.scenarios import TRACKER_STREAM
+from synthetic.touch_world import PressPlan, TouchWorld, touch_layout
+
+LAYOUT = touch_layout()
+PAD = FingertipPad.load()
+SLOT0 = 1_000_000  # a slot number far from 0: wall-clock times as the lab's
+
+
+class Targets:
+    """Targets as a list the test fills: ``received()`` as the world asks for them."""
+
+    def __init__(self) -> None:
+        self.got: list[tuple[int, float, float]] = []
+
+    def received(self):
+        return list(self.got)
+
+
+def slot_start(world: TouchWorld, j: int) -> float:
+    return (SLOT0 + j) * world.period_s
+
+
+def test_touch_world_presses_where_the_latest_target_says():
+    targets = Targets()
+    world = TouchWorld(seed=1, targets=targets, start=(8.5, 6.5))
+    plan = world.plan
+    assert world.position(SLOT0) == (8.5, 6.5)  # nothing received yet: the start
+    # a target answering press SLOT0, its press ended before the pause of slot SLOT0 began
+    targets.got.append((int((slot_start(world, 0) + 0.9) * 1e9), 4.5, 3.5))
+    # one whose press ended after slot SLOT0 + 1's glide began: too late for press SLOT0 + 2
+    targets.got.append((int((slot_start(world, 1) + plan.decide_s + 0.01) * 1e9), 0.5, 0.5))
+    assert world.position(SLOT0 + 1) == (4.5, 3.5)
+    assert world.position(SLOT0 + 2) == (4.5, 3.5)
+    assert world.position(SLOT0 + 3) == (0.5, 0.5)
+    targets.got.clear()
+    assert world.position(SLOT0 + 1) == (4.5, 3.5)  # decided once, kept
+    assert world.position(SLOT0 + 4) == (0.5, 0.5)  # no newer target: press where the last one went
+    # the tracker: over the press at its position, held there, then gliding to the next
+    t = slot_start(world, 2) + np.array([0.1, plan.press_s / 2, plan.press_s + plan.hold_s * 0.9, plan.period_s * 0.999])
+    xyz = station_positions(world.block(TRACKER_STREAM, t))
+    np.testing.assert_allclose(xyz[:3, :2], [[4.5, 3.5]] * 3, atol=0.02)
+    np.testing.assert_allclose(xyz[3, :2], [0.5, 0.5], atol=0.02)
+    assert xyz[1, 2] > xyz[0, 2]  # pressed in: +Z down
+    assert world.material_at(4.5, 3.5) == LAYOUT.material_index("silicone") != world.material_at(0.5, 0.5)
+
+
+def live_presses(world: TouchWorld, slots: int, rate_hz: float = 30.0, phase_s: float = 0.011) -> list[PressFit]:
+    t = slot_start(world, 0) + phase_s + np.arange(0.0, slots * world.period_s, 1.0 / rate_hz)
+    c_p, c_a = contact_features(PAD.take(world.block(TACTILE_STREAM, t).astype(float)), PAD.element_area_cm2)
+    xyz = station_positions(world.block(TRACKER_STREAM, t))
+    return fit_presses(ContactSeries(np.rint(t * 1e9).astype(np.int64), c_p, c_a, xyz))
+
+
+def test_the_demo_model_tells_the_board_materials_apart_at_the_live_rate():
+    model = touch_model(LAYOUT, seed=3)
+    assert set(model.materials) == set(LAYOUT.materials)
+    for name, at in (("silicone", (5.5, 3.5)), ("wood", (1.5, 6.5))):
+        fits = live_presses(TouchWorld(seed=11, start=at), 6)
+        assert len(fits) >= 5
+        assert all(n >= 6 for n in (f.n_samples for f in fits))  # press phases well above the live loop's 4 samples
+        assert model.classify(fits)[0] == [name] * len(fits)
+
+
+def test_the_report_by_hand():
+    # path (1, 2) -> (2, 3) -> (2, 4); the silicone patch's border ring is iy 2..5, ix 3..7 without 3..4 x 4..6
+    targets = [{"press_cell": c, "next_cell": n, "press_end_ns": e} for c, n, e in
+               (([1, 2], [2, 3], 1_000), ([2, 3], [2, 4], 3_000), ([2, 4], [2, 5], 5_000))]
+    grid = {"materials": ["silicone", "wood"], "map": np.full(LAYOUT.shape, -1).tolist(), "presses": np.zeros(LAYOUT.shape, int).tolist()}
+    for (iy, ix), m in (((1, 2), 1), ((2, 3), 0), ((2, 4), 1)):  # the last one misread
+        grid["map"][iy][ix], grid["presses"][iy][ix] = m, 1
+
+    def fit(x, y, t0):
+        return PressFit("", 0, 0, 0, 0, 0, 0, 8, t0, t0 + 200, x, y, 0.5, 100.0)
+
+    recorded = [fit(2.5, 1.5, 0), fit(3.5, 2.5, 2_000), fit(9.5, 7.5, 4_000)]  # the third missed its target
+    r = exploration_report(LAYOUT, "silicone", targets, grid, recorded, [1_000 + 12_000_000, 3_000 + 30_000_000, 5_000 + 5_000_000])
+    border = np.argwhere(LAYOUT.border_cells(LAYOUT.material_index("silicone")))
+    assert r["border_cells"] == len(border) == 14 and r["distinct_cells"] == 3
+
+    def gamma(visited):
+        return sum(min(np.hypot(b[0] - v[0], b[1] - v[1]) for v in visited) for b in border)
+
+    assert r["gamma"] == pytest.approx([gamma([(1, 2)]), gamma([(1, 2), (2, 3)]), gamma([(1, 2), (2, 3), (2, 4)])], abs=0.01)
+    assert r["perception"]["explored"] == 3 and r["perception"]["correct"] == 2
+    assert r["perception"]["per_material"] == {"silicone": {"correct": 1, "explored": 2}, "wood": {"correct": 1, "explored": 1}}
+    rec = r["recording"]
+    assert (rec["presses"], rec["with_target"], rec["after_a_target"], rec["at_the_target"]) == (3, 3, 2, 1)
+    assert r["latency_ms"] == [12.0, 30.0, 5.0]
+
+
+# --- through the simulated lab --------------------------------------------------------------------
+def busy_processes(n: int = os.cpu_count() or 2) -> list[subprocess.Popen]:
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def end(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        p.kill()
+    for p in procs:
+        p.wait()
+
+
+@pytest.mark.slow
+def test_the_live_loop_answers_every_press_within_100_ms_on_a_loaded_machine(tmp_path, capsys):
+    """A real ``handle explore live`` on the clients' live topics: a target for each recorded press, judged
+    from the release sample's own timestamp to the target's arrival, with a busy process per core."""
+    from replay.explore_lab import explore_in_lab
+
+    load = busy_processes()
+    try:
+        found = explore_in_lab(str(tmp_path), seconds=12.0, runs=1, seed=5, out=io.StringIO())
+    finally:
+        end(load)
+    (report,) = found.reports.values()
+    rec = report["recording"]
+    with capsys.disabled():
+        print(f"\nrelease sample -> target (ms), loaded: {report['latency_ms']}; recorded presses {rec['presses']}, "
+              f"answered {rec['with_target']}")
+    assert rec["presses"] >= 5 and rec["with_target"] == rec["presses"]
+    assert max(report["latency_ms"]) < 100.0
+
+
+@pytest.mark.slow
+def test_demo_explore_visits_the_targets_and_says_what_it_found(tmp_path):
+    from replay.demo import run_demo
+
+    text = io.StringIO()
+    result = run_demo(str(tmp_path), seconds=8.0, runs=1, scenario="explore", seed=2, out=text)
+    out = text.getvalue()
+    (run, report), = result.exploration.items()
+    rec = report["recording"]
+    # closing the loop: every recorded press made after a target went where that target said
+    assert rec["after_a_target"] >= 2 and rec["at_the_target"] == rec["after_a_target"]
+    assert all(r["asked"] == r["cell"] for r in rec["presses_found"] if "asked" in r)
+    assert {tuple(r["cell"]) for r in rec["presses_found"]} <= {tuple(c) for c in report["path"]}
+    perception = report["perception"]
+    assert perception["explored"] == report["distinct_cells"] and perception["correct"] == perception["explored"]
+    assert f"exploration, run {run}: following the border of silicone (14 border cells on a board of 80)" in out
+    assert f"{report['presses']} presses explored, {report['distinct_cells']} distinct cells" in out
+    assert f"materials perceived vs truth: {perception['correct']} of {perception['explored']} explored cells right" in out
+    assert f"{report['gamma'][-1]:.1f} cm after the last" in out
+    assert f"{rec['at_the_target']} of the {rec['after_a_target']} made after a target went to it" in out
+    assert {(r.client, r.closed) for r in result.rows} == {("tekscan", "clean"), ("polhemus", "clean")}
+    saved = json.loads(open(os.path.join(result.session_dir, "exploration.json")).read())
+    assert saved[str(run)]["path"] == report["path"]
+    assert not result.problems
