@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -38,6 +39,8 @@ EXPLORE_DEVICES = ("tekscan", "polhemus")
 LISTENING = "exploring for the borders of"
 EXPLORER_START_S = 60.0
 MAX_TARGET_BYTES = 64 * 1024
+# the last line of handle explore live
+TALLY = re.compile(r"^(?P<presses>\d+) presses explored, (?P<skipped>\d+) skipped, (?P<short>\d+) contact")
 
 
 class ZenohTargets:
@@ -142,6 +145,7 @@ class ExplorerProcess:
     def __init__(self, argv: list[str], log_path: str, env: dict[str, str]) -> None:
         self.log_path = log_path
         self.listening = threading.Event()
+        self.tally: dict[str, int] = {}
         self._log = open(log_path, "w", encoding="utf-8")
         self.process = subprocess.Popen([sys.executable, "-m", "acq_console.main", *argv], stdin=subprocess.PIPE,
                                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
@@ -154,6 +158,9 @@ class ExplorerProcess:
             self._log.flush()
             if line.startswith(LISTENING):
                 self.listening.set()
+            found = TALLY.search(line)
+            if found:
+                self.tally = {k: int(v) for k, v in found.groupdict().items()}
 
     def wait_listening(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
@@ -212,15 +219,15 @@ def explore_in_lab(out_dir: str, *, seconds: float, runs: int = 1, seed: int = 0
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     sources = scenario_sources("explore", seed=seed, layout=layout, targets=ZenohTargets(endpoint))
     outcome = ExploreOutcome("")
-    seen: dict[int, tuple[list[dict], list[int], dict | None]] = {}
+    seen: dict[int, tuple[list[dict], list[int], dict | None, dict[str, int]]] = {}
     with LocalLab(out_dir, devices=EXPLORE_DEVICES, sources=sources, endpoint=endpoint) as lab:
         out.write(f"  coordinator on {lab.endpoint}; clients connected: {', '.join(lab.clients)}\n")
         env = {**os.environ, "PYTHONPATH": repo_pythonpath(), "PYTHONUNBUFFERED": "1"}
         with TargetWatch(endpoint) as watch:
             for k in range(runs):
-                number, interrupted = _one_run(lab, watch, k + 1, seconds, explorer_argv(endpoint, model_path, layout, task),
-                                               env, out, stop, on_tick)
-                seen[number] = watch.take()
+                number, interrupted, tally = _one_run(lab, watch, k + 1, seconds,
+                                                      explorer_argv(endpoint, model_path, layout, task), env, out, stop, on_tick)
+                seen[number] = (*watch.take(), tally)
                 if interrupted or stop.is_set():
                     outcome.interrupted = True
                     break
@@ -228,8 +235,9 @@ def explore_in_lab(out_dir: str, *, seconds: float, runs: int = 1, seed: int = 0
         lab.collect()
         outcome.session_dir = lab.session_dir
     recorded = recorded_presses(outcome.session_dir, outcome.problems)
-    for number, (targets, arrivals, grid) in seen.items():
+    for number, (targets, arrivals, grid, tally) in seen.items():
         outcome.reports[number] = exploration_report(layout, task, targets, grid, recorded.get(number, []), arrivals)
+        outcome.reports[number]["explorer"] = tally
     with open(os.path.join(outcome.session_dir, "exploration.json"), "w", encoding="utf-8") as f:
         json.dump({str(k): v for k, v in outcome.reports.items()}, f, indent=1)
         f.write("\n")
@@ -237,8 +245,8 @@ def explore_in_lab(out_dir: str, *, seconds: float, runs: int = 1, seed: int = 0
 
 
 def _one_run(lab: LocalLab, watch: TargetWatch, k: int, seconds: float, argv: list[str], env: dict[str, str],
-             out: TextIO, stop: threading.Event, on_tick) -> tuple[int, bool]:
-    """One exploration: a fresh ``handle explore live``, one recorded run; (run number, interrupted)."""
+             out: TextIO, stop: threading.Event, on_tick) -> tuple[int, bool, dict[str, int]]:
+    """One exploration: a fresh ``handle explore live``, one recorded run; (run number, interrupted, its tally)."""
     explorer = ExplorerProcess(argv, os.path.join(lab.logs_dir, f"explore-{k}.log"), env)
     interrupted, number = False, k
     try:
@@ -256,7 +264,7 @@ def _one_run(lab: LocalLab, watch: TargetWatch, k: int, seconds: float, argv: li
         code = explorer.stop()
     if code != 0:
         out.write(f"  handle explore live ended with exit code {code} (log {explorer.log_path})\n")
-    return number, interrupted
+    return number, interrupted, explorer.tally
 
 
 def recorded_presses(session_dir: str, problems: list[str]) -> dict[int, list]:

@@ -179,6 +179,10 @@ def format_report(run: int, r: dict[str, Any]) -> list[str]:
                      f"touched): {r['gamma'][0]:.1f} cm after the first press, {r['gamma'][-1]:.1f} cm after the last")
     lines.append(f"  recording: {rec['presses']} presses found in the Tekscan + Liberty files, {rec['with_target']} answered "
                  f"by a target; {rec['at_the_target']} of the {rec['after_a_target']} made after a target went to it")
+    tally = r.get("explorer") or {}
+    if tally.get("skipped") or tally.get("short"):
+        lines.append(f"  the explorer could not use {tally.get('skipped', 0)} press(es) and {tally.get('short', 0)} contact(s) "
+                     f"too short to fit (its log says why); the finger pressed the same cell again")
     if r["latency_ms"]:
         lat = np.array(r["latency_ms"])
         lines.append(f"  release sample -> target: median {np.median(lat):.0f} ms, max {lat.max():.0f} ms "
