@@ -90,6 +90,35 @@ def test_live_explorer_in_process():
     assert np.array(out.grid["presses"]).sum() == 1
 
 
+def test_a_press_waits_for_the_tracker_poses_up_to_its_peak():
+    """Tactile samples ahead of the tracker's (another client, lagging): the press is handled when the poses
+    reach its peak, and fitted on real positions, not on the last pose held."""
+    ex = explorer(model_for_soft())
+    frames, poses = press_samples(7.5, 3.5, 10**18)
+    ex.add_pose(*poses[0])
+    assert all(ex.add_tactile(t, f) is None for t, f in frames)  # complete, but no pose beyond the onset yet
+    assert ex.presses == 0 and not ex.skipped
+    results = [ex.add_pose(t, p) for t, p in poses[1:]]
+    done = [k for k, r in enumerate(results, start=1) if r is not None]
+    assert done == [11]  # the pose at the peak (sample 11 of the rise) releases it
+    out = results[11 - 1]
+    assert out.target["press_cell"] == [3, 7] and out.target["material"] == "soft"
+    assert ex.presses == 1 and not ex.skipped
+
+
+def test_a_press_whose_poses_never_come_is_fitted_after_the_wait_and_reported():
+    ex = explorer(model_for_soft())
+    frames, poses = press_samples(7.5, 3.5, 10**18)
+    ex.add_pose(*poses[0])
+    release = next(t for k, (t, f) in enumerate(frames) if k and f.sum() == 0)
+    for t, f in frames:
+        ex.add_tactile(t, f)
+    rest = np.zeros(361)
+    assert ex.add_tactile(release + ex.pose_wait_ns, rest) is None and not ex.skipped  # still waiting
+    assert ex.add_tactile(release + ex.pose_wait_ns + PERIOD_NS, rest) is None  # waited: fitted on the held pose
+    assert ex.presses == 0 and len(ex.skipped) == 1 and "same regressor value" in ex.skipped[0]
+
+
 def test_press_with_no_tracker_position_is_reported():
     ex = explorer(model_for_soft())
     frames, _ = press_samples(7.5, 3.5, 0)
