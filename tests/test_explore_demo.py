@@ -166,3 +166,11 @@ def test_demo_explore_visits_the_targets_and_says_what_it_found(tmp_path):
     saved = json.loads(open(os.path.join(result.session_dir, "exploration.json")).read())
     assert saved[str(run)]["path"] == report["path"]
     assert not result.problems
+
+
+def test_demo_explore_refuses_devices_without_the_pad_or_the_tracker(tmp_path, capsys):
+    from acq_console.main import main as handle
+
+    assert handle(["demo", "--scenario", "explore", "--devices", "tekscan,cyberglove", "--out", str(tmp_path)]) == 1
+    assert "scenario explore needs tekscan and polhemus; polhemus not among the devices" in capsys.readouterr().err
+    assert not os.listdir(tmp_path)  # refused before anything was started or written

@@ -160,7 +160,10 @@ class LiveExplorer:
             fit = fit_press(series, PressSegment(0, int(np.argmax(cp)), len(cp)), z_sign=self.z_sign)
             iy, ix = self.grid.cell_of(np.array([fit.x_cm]), np.array([fit.y_cm]))
         except (FitError, ModelError) as exc:
-            self.skipped.append(f"press at t_ns {t[0]}: {exc}")
+            peak = int(np.argmax(cp)) + 1
+            self.skipped.append(f"press at t_ns {t[0]}: {exc} ({peak} samples to the peak over {(t[peak - 1] - t[0]) / 1e6:.0f} ms; "
+                                f"indentation range {np.ptp(series.xyz[:peak, 2]):.3f} cm, "
+                                f"area range {np.ptp(series.c_A[:peak]):.2f} cm2)")
             return None
         ll = self.model.press_log_likelihood([fit])
         if not np.all(np.isfinite(ll)):
