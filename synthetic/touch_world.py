@@ -40,9 +40,11 @@ from .exploration_world import Layout, layout_from_dict, load_layout
 from .scenarios import TRACKER_STREAM, Material, Press, SoftnessScenario
 
 TOUCH_LAYOUT = "touch_layout.json"
-# Stand-in stiffness k (c_P = k d^1.5, raw counts per cm^1.5) per material of a touch layout.
-STIFFNESS: dict[str, float] = {"silicone": 1000.0, "plush_toy": 600.0, "soft_foam": 400.0, "wood": 8000.0,
-                               "brick": 9000.0, "acrylic": 7000.0, "copper": 9500.0}
+# Stand-in stiffness k (c_P = k d^1.5, raw counts per cm^1.5) per material of a touch layout. Hard
+# materials stay at or below 4000: at 8000 the shallow contact disc of 2-3 % of presses covers the same
+# four pad elements from first contact to the peak, and the area fit has nothing to fit.
+STIFFNESS: dict[str, float] = {"silicone": 1000.0, "plush_toy": 600.0, "soft_foam": 400.0, "wood": 4000.0,
+                               "brick": 4000.0, "acrylic": 3500.0, "copper": 4000.0}
 PRESS_S = 1.4
 GAP_S = 0.6
 HOLD_S = 0.3

@@ -177,7 +177,7 @@ def format_report(run: int, r: dict[str, Any]) -> list[str]:
     if r["gamma"]:
         lines.append(f"  Γ (sum over the border cells of the distance to the nearest touched cell; 0 = every border cell "
                      f"touched): {r['gamma'][0]:.1f} cm after the first press, {r['gamma'][-1]:.1f} cm after the last")
-    lines.append(f"  recording: {rec['presses']} presses found in the Tekscan + Liberty files, {rec['with_target']} answered "
+    lines.append(f"  recording: {rec['presses']} whole presses in the Tekscan + Liberty files, {rec['with_target']} answered "
                  f"by a target; {rec['at_the_target']} of the {rec['after_a_target']} made after a target went to it")
     tally = r.get("explorer") or {}
     if tally.get("skipped") or tally.get("short"):
