@@ -121,15 +121,17 @@ class TargetWatch:
 
     def _on_target(self, sample) -> None:
         now = time.time_ns()  # the clock the clients stamp their samples with (one host)
-        msg = json.loads(bytes(sample.payload.to_bytes()))
-        with self._lock:
-            self.targets.append(msg)
-            self.arrivals_ns.append(now)
+        msg = _message(sample, ("press_cell", "next_cell", "press_end_ns"))
+        if msg is not None:
+            with self._lock:
+                self.targets.append(msg)
+                self.arrivals_ns.append(now)
 
     def _on_grid(self, sample) -> None:
-        msg = json.loads(bytes(sample.payload.to_bytes()))
-        with self._lock:
-            self.grid = msg
+        msg = _message(sample, ("materials", "map", "presses"))
+        if msg is not None:
+            with self._lock:
+                self.grid = msg
 
     def take(self) -> tuple[list[dict], list[int], dict | None]:
         """What arrived since the last take."""
@@ -137,6 +139,19 @@ class TargetWatch:
             out = (self.targets, self.arrivals_ns, self.grid)
             self.targets, self.arrivals_ns, self.grid = [], [], None
         return out
+
+
+def _message(sample, keys: tuple[str, ...]) -> dict | None:
+    """A JSON object with ``keys`` from a sample, or None (said on stderr): nothing malformed gets into a report."""
+    payload = bytes(sample.payload.to_bytes())
+    try:
+        msg = json.loads(payload) if len(payload) <= MAX_TARGET_BYTES * 16 else None
+    except ValueError:
+        msg = None
+    if not isinstance(msg, dict) or any(k not in msg for k in keys):
+        print(f"{sample.key_expr}: message not usable ({len(payload)} bytes)", file=sys.stderr)
+        return None
+    return msg
 
 
 class ExplorerProcess:
