@@ -80,30 +80,33 @@ def test_the_demo_model_tells_the_board_materials_apart_at_the_live_rate():
 
 
 def test_the_report_by_hand():
-    # path (1, 2) -> (2, 3) -> (2, 4); the silicone patch's border ring is iy 2..5, ix 3..7 without 3..4 x 4..6
-    targets = [{"press_cell": c, "next_cell": n, "press_end_ns": e} for c, n, e in
-               (([1, 2], [2, 3], 1_000), ([2, 3], [2, 4], 3_000), ([2, 4], [2, 5], 5_000))]
+    plan = PressPlan()
+    slot_ns = lambda k, at_s: int(((SLOT0 + k) * plan.period_s + at_s) * 1e9)  # noqa: E731
+    # presses at (1, 2), (2, 3), (7, 9), (7, 9); the third missed the target before it, the fourth's came too late
+    cells = ([1, 2], [2, 3], [7, 9], [7, 9])
+    nexts = ([2, 3], [2, 4], [2, 5], [3, 5])
+    targets = [{"press_cell": c, "next_cell": n, "press_end_ns": slot_ns(k, 1.1)} for k, (c, n) in enumerate(zip(cells, nexts))]
+    arrivals = [t["press_end_ns"] + d for t, d in zip(targets, (12_000_000, 30_000_000, 700_000_000, 5_000_000))]
     grid = {"materials": ["silicone", "wood"], "map": np.full(LAYOUT.shape, -1).tolist(), "presses": np.zeros(LAYOUT.shape, int).tolist()}
-    for (iy, ix), m in (((1, 2), 1), ((2, 3), 0), ((2, 4), 1)):  # the last one misread
+    for (iy, ix), m in (((1, 2), 1), ((2, 3), 1), ((7, 9), 1)):  # (2, 3) misread: it is silicone
         grid["map"][iy][ix], grid["presses"][iy][ix] = m, 1
-
-    def fit(x, y, t0):
-        return PressFit("", 0, 0, 0, 0, 0, 0, 8, t0, t0 + 200, x, y, 0.5, 100.0)
-
-    recorded = [fit(2.5, 1.5, 0), fit(3.5, 2.5, 2_000), fit(9.5, 7.5, 4_000)]  # the third missed its target
-    r = exploration_report(LAYOUT, "silicone", targets, grid, recorded, [1_000 + 12_000_000, 3_000 + 30_000_000, 5_000 + 5_000_000])
+    recorded = [PressFit("", 0, 0, 0, 0, 0, 0, 8, slot_ns(k, 0.2), slot_ns(k, 0.5), c[1] + 0.5, c[0] + 0.5, 0.5, 100.0)
+                for k, c in enumerate(cells)]
+    r = exploration_report(LAYOUT, "silicone", targets, grid, recorded, arrivals, plan)
     border = np.argwhere(LAYOUT.border_cells(LAYOUT.material_index("silicone")))
     assert r["border_cells"] == len(border) == 14 and r["distinct_cells"] == 3
 
     def gamma(visited):
         return sum(min(np.hypot(b[0] - v[0], b[1] - v[1]) for v in visited) for b in border)
 
-    assert r["gamma"] == pytest.approx([gamma([(1, 2)]), gamma([(1, 2), (2, 3)]), gamma([(1, 2), (2, 3), (2, 4)])], abs=0.01)
+    assert r["gamma"] == pytest.approx([gamma(cells[:1]), gamma(cells[:2]), gamma(cells[:3]), gamma(cells[:3])], abs=0.01)
     assert r["perception"]["explored"] == 3 and r["perception"]["correct"] == 2
-    assert r["perception"]["per_material"] == {"silicone": {"correct": 1, "explored": 2}, "wood": {"correct": 1, "explored": 1}}
+    assert r["perception"]["per_material"] == {"silicone": {"correct": 0, "explored": 1}, "wood": {"correct": 2, "explored": 2}}
     rec = r["recording"]
-    assert (rec["presses"], rec["with_target"], rec["after_a_target"], rec["at_the_target"]) == (3, 3, 2, 1)
-    assert r["latency_ms"] == [12.0, 30.0, 5.0]
+    # press 1 answered target 0's (2, 3); press 2 not target 1's (2, 4); target 2 came 0.7 s after its release
+    assert (rec["presses"], rec["with_target"], rec["after_a_target"], rec["at_the_target"], rec["late"]) == (4, 4, 2, 1, 1)
+    assert [row.get("late", False) for row in rec["presses_found"]] == [False, False, False, True]
+    assert r["latency_ms"] == [12.0, 30.0, 700.0, 5.0]
 
 
 # --- through the simulated lab --------------------------------------------------------------------
@@ -122,7 +125,7 @@ def end(procs: list[subprocess.Popen]) -> None:
 def test_the_live_loop_answers_the_presses_of_the_lab_on_a_loaded_machine(tmp_path, capsys):
     """A real ``handle explore live`` on the clients' live topics, a busy process per core alongside: each
     recorded press gets a target (its ``press_end_ns`` within the press) or is one the explorer reported it
-    could not use; each press made after a target went to it. Release sample -> target times (the samples'
+    could not use; each press made after a target that came in time went to it. Release sample -> target times (the samples'
     own timestamps against arrival, one host clock) are printed, not asserted: see docs/exploration.md."""
     from replay.explore_lab import explore_in_lab
 
@@ -138,7 +141,8 @@ def test_the_live_loop_answers_the_presses_of_the_lab_on_a_loaded_machine(tmp_pa
               f"with a target {rec['with_target']}; explorer {tally}")
     assert rec["presses"] >= 4 and tally["presses"] == report["presses"] >= rec["with_target"]
     assert rec["presses"] - rec["with_target"] <= tally["skipped"] + tally["short"]
-    assert rec["at_the_target"] == rec["after_a_target"] >= rec["presses"] - 1
+    # every press after the first went where the target before it said, unless that target came too late
+    assert rec["at_the_target"] == rec["after_a_target"] == rec["presses"] - 1 - rec["late"]
     assert all(lat > 0 for lat in report["latency_ms"])  # a target comes after the sample that completes its press
 
 

@@ -88,13 +88,15 @@ def _flat(cell: Sequence[int], nx: int) -> int:
 
 
 def exploration_report(layout: Layout, task_material: str, targets: Sequence[dict], grid: dict | None,
-                       recorded: Sequence[PressFit] = (), arrivals_ns: Sequence[int] = ()) -> dict[str, Any]:
+                       recorded: Sequence[PressFit] = (), arrivals_ns: Sequence[int] = (),
+                       plan: PressPlan | None = None) -> dict[str, Any]:
     """The result of one live exploration against the layout's truth (JSON-able).
 
     ``targets`` are the messages of ``<prefix>/explore/target`` in order,
     ``grid`` the last ``<prefix>/explore/grid``, ``recorded`` the presses
     fitted from the run's recording, ``arrivals_ns`` when each target
-    arrived (host clock, the clock of the samples' timestamps).
+    arrived (host clock, the clock of the samples' timestamps), ``plan`` the
+    touch world's press timing (when it decides where the next press goes).
     """
     ny, nx = layout.shape
     task = layout.material_index(task_material)
@@ -109,7 +111,7 @@ def exploration_report(layout: Layout, task_material: str, targets: Sequence[dic
         "next": [list(t["next_cell"]) for t in targets],
     }
     report["perception"] = _perception(layout, grid)
-    report["recording"] = _recording_check(layout, targets, recorded)
+    report["recording"] = _recording_check(layout, targets, recorded, arrivals_ns, plan or PressPlan())
     lat = [a - int(t["press_end_ns"]) for t, a in zip(targets, arrivals_ns)]
     report["latency_ms"] = [round(v / 1e6, 1) for v in lat]
     # of which: release sample -> the explorer publishing (client, router, explorer), as the explorer stamped it
@@ -137,12 +139,18 @@ def _perception(layout: Layout, grid: dict | None) -> dict[str, Any]:
             "per_material": {m: {"correct": c, "explored": n} for m, (c, n) in per.items() if n}, "cells": cells}
 
 
-def _recording_check(layout: Layout, targets: Sequence[dict], recorded: Sequence[PressFit]) -> dict[str, Any]:
-    """Did each recorded press get a target, and did it go where the target before it said?"""
+def _recording_check(layout: Layout, targets: Sequence[dict], recorded: Sequence[PressFit], arrivals_ns: Sequence[int],
+                     plan: PressPlan) -> dict[str, Any]:
+    """Did each recorded press get a target, and did it go where the target before it said?
+
+    The world decides press j's position when slot j - 1's glide begins; a
+    target that arrived after that (``late``) could not steer it, and is not
+    held against it.
+    """
     ends = np.array([int(t["press_end_ns"]) for t in targets], dtype=np.int64)
+    arrived = list(arrivals_ns) + [None] * (len(targets) - len(arrivals_ns))
     c = layout.cell_cm
-    ny, nx = layout.shape
-    rows, answered, steered, at_target = [], 0, 0, 0
+    rows, answered, steered, at_target, late = [], 0, 0, 0, 0
     starts = [p.t_start_ns for p in recorded] + [np.iinfo(np.int64).max]
     for k, p in enumerate(recorded):
         cell = [int(np.floor(p.y_cm / c)), int(np.floor(p.x_cm / c))]
@@ -151,14 +159,21 @@ def _recording_check(layout: Layout, targets: Sequence[dict], recorded: Sequence
         row = {"cell": cell, "x_cm": round(p.x_cm, 2), "y_cm": round(p.y_cm, 2), "target": bool(len(mine))}
         answered += bool(len(mine))
         if len(before):
-            want = list(targets[int(before[-1])]["next_cell"])
-            row["asked"] = want
-            steered += 1
-            at_target += want == cell
+            b = int(before[-1])
+            slot = int(np.floor(p.t_start_ns / 1e9 / plan.period_s))
+            decided_ns = ((slot - 1) * plan.period_s + plan.decide_s) * 1e9
+            if arrived[b] is not None and arrived[b] > decided_ns:
+                row["late"] = True
+                late += 1
+            else:
+                row["asked"] = list(targets[b]["next_cell"])
+                steered += 1
+                at_target += row["asked"] == cell
         rows.append(row)
+    ny, nx = layout.shape
     inside = [0 <= r["cell"][0] < ny and 0 <= r["cell"][1] < nx for r in rows]
     return {"presses": len(recorded), "with_target": answered, "after_a_target": steered, "at_the_target": at_target,
-            "on_the_board": sum(inside), "presses_found": rows}
+            "late": late, "on_the_board": sum(inside), "presses_found": rows}
 
 
 def format_report(run: int, r: dict[str, Any]) -> list[str]:
@@ -178,7 +193,8 @@ def format_report(run: int, r: dict[str, Any]) -> list[str]:
         lines.append(f"  Γ (sum over the border cells of the distance to the nearest touched cell; 0 = every border cell "
                      f"touched): {r['gamma'][0]:.1f} cm after the first press, {r['gamma'][-1]:.1f} cm after the last")
     lines.append(f"  recording: {rec['presses']} whole presses in the Tekscan + Liberty files, {rec['with_target']} answered "
-                 f"by a target; {rec['at_the_target']} of the {rec['after_a_target']} made after a target went to it")
+                 f"by a target; {rec['at_the_target']} of the {rec['after_a_target']} made after a target went to it"
+                 + (f"; {rec['late']} followed a target that came too late to steer it" if rec["late"] else ""))
     tally = r.get("explorer") or {}
     if tally.get("skipped") or tally.get("short"):
         lines.append(f"  the explorer could not use {tally.get('skipped', 0)} press(es) and {tally.get('short', 0)} contact(s) "
