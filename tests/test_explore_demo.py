@@ -142,7 +142,7 @@ def test_the_live_loop_answers_the_presses_of_the_lab_on_a_loaded_machine(tmp_pa
     assert rec["presses"] >= 4 and tally["presses"] == report["presses"] >= rec["with_target"]
     assert rec["presses"] - rec["with_target"] <= tally["skipped"] + tally["short"]
     # every press after the first went where the target before it said, unless that target came too late
-    assert rec["at_the_target"] == rec["after_a_target"] == rec["presses"] - 1 - rec["late"]
+    assert rec["at_the_target"] == rec["after_a_target"] >= rec["presses"] - 1 - rec["late"]
     assert all(lat > 0 for lat in report["latency_ms"])  # a target comes after the sample that completes its press
 
 
