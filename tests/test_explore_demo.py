@@ -151,12 +151,13 @@ def test_demo_explore_visits_the_targets_and_says_what_it_found(tmp_path):
     from replay.demo import run_demo
 
     text = io.StringIO()
-    result = run_demo(str(tmp_path), seconds=8.0, runs=1, scenario="explore", seed=2, out=text)
+    result = run_demo(str(tmp_path), seconds=10.0, runs=1, scenario="explore", seed=2, out=text)
     out = text.getvalue()
     (run, report), = result.exploration.items()
     rec = report["recording"]
-    # closing the loop: every recorded press made after a target went where that target said
-    assert rec["after_a_target"] >= 2 and rec["at_the_target"] == rec["after_a_target"]
+    # closing the loop: every recorded press made after a target (in time) went where that target said
+    assert rec["presses"] >= 3 and rec["after_a_target"] >= rec["presses"] - 1 - rec["late"], (rec, out)
+    assert rec["at_the_target"] == rec["after_a_target"], (rec, out)
     assert all(r["asked"] == r["cell"] for r in rec["presses_found"] if "asked" in r)
     assert {tuple(r["cell"]) for r in rec["presses_found"]} <= {tuple(c) for c in report["path"]}
     perception = report["perception"]
