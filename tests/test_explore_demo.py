@@ -85,7 +85,8 @@ def test_the_report_by_hand():
     # presses at (1, 2), (2, 3), (7, 9), (7, 9); the third missed the target before it, the fourth's came too late
     cells = ([1, 2], [2, 3], [7, 9], [7, 9])
     nexts = ([2, 3], [2, 4], [2, 5], [3, 5])
-    targets = [{"press_cell": c, "next_cell": n, "press_end_ns": slot_ns(k, 1.1)} for k, (c, n) in enumerate(zip(cells, nexts))]
+    targets = [{"press": k + 1, "press_cell": c, "next_cell": n, "press_end_ns": slot_ns(k, 1.1)}
+               for k, (c, n) in enumerate(zip(cells, nexts))]
     arrivals = [t["press_end_ns"] + d for t, d in zip(targets, (12_000_000, 30_000_000, 700_000_000, 5_000_000))]
     grid = {"materials": ["silicone", "wood"], "map": np.full(LAYOUT.shape, -1).tolist(), "presses": np.zeros(LAYOUT.shape, int).tolist()}
     for (iy, ix), m in (((1, 2), 1), ((2, 3), 1), ((7, 9), 1)):  # (2, 3) misread: it is silicone
@@ -107,6 +108,8 @@ def test_the_report_by_hand():
     assert (rec["presses"], rec["with_target"], rec["after_a_target"], rec["at_the_target"], rec["late"]) == (4, 4, 2, 1, 1)
     assert [row.get("late", False) for row in rec["presses_found"]] == [False, False, False, True]
     assert r["latency_ms"] == [12.0, 30.0, 700.0, 5.0]
+    assert r["targets_missed"] == 0
+    assert exploration_report(LAYOUT, "silicone", targets[:1] + targets[2:], grid, recorded, plan=plan)["targets_missed"] == 1
 
 
 # --- through the simulated lab --------------------------------------------------------------------
@@ -139,10 +142,11 @@ def test_the_live_loop_answers_the_presses_of_the_lab_on_a_loaded_machine(tmp_pa
     with capsys.disabled():
         print(f"\nrelease sample -> target (ms), loaded: {report['latency_ms']}; recorded presses {rec['presses']}, "
               f"with a target {rec['with_target']}; explorer {tally}")
-    assert rec["presses"] >= 4 and tally["presses"] == report["presses"] >= rec["with_target"]
-    assert rec["presses"] - rec["with_target"] <= tally["skipped"] + tally["short"]
+    assert rec["presses"] >= 4 and tally["presses"] == report["presses"] >= rec["with_target"], (rec, tally)
+    assert rec["presses"] - rec["with_target"] <= tally["skipped"] + tally["short"], (rec, tally)
     # every press after the first went where the target before it said, unless that target came too late
-    assert rec["at_the_target"] == rec["after_a_target"] >= rec["presses"] - 1 - rec["late"]
+    assert report["targets_missed"] == 0
+    assert rec["at_the_target"] == rec["after_a_target"] >= rec["presses"] - 1 - rec["late"], (rec, report["path"])
     assert all(lat > 0 for lat in report["latency_ms"])  # a target comes after the sample that completes its press
 
 

@@ -110,6 +110,8 @@ def exploration_report(layout: Layout, task_material: str, targets: Sequence[dic
         "gamma": curve, "on_border": sum(gamma.to_border(c) <= BORDER_BAND_CM for c in path),
         "next": [list(t["next_cell"]) for t in targets],
     }
+    numbers = [int(t["press"]) for t in targets if "press" in t]
+    report["targets_missed"] = (numbers[-1] - numbers[0] + 1 - len(numbers)) if numbers else 0  # by the subscriber
     report["perception"] = _perception(layout, grid)
     report["recording"] = _recording_check(layout, targets, recorded, arrivals_ns, plan or PressPlan())
     lat = [a - int(t["press_end_ns"]) for t, a in zip(targets, arrivals_ns)]
@@ -195,6 +197,8 @@ def format_report(run: int, r: dict[str, Any]) -> list[str]:
     lines.append(f"  recording: {rec['presses']} whole presses in the Tekscan + Liberty files, {rec['with_target']} answered "
                  f"by a target; {rec['at_the_target']} of the {rec['after_a_target']} made after a target went to it"
                  + (f"; {rec['late']} followed a target that came too late to steer it" if rec["late"] else ""))
+    if r.get("targets_missed"):
+        lines.append(f"  {r['targets_missed']} target(s) published but not received here: the checks above miss them")
     tally = r.get("explorer") or {}
     if tally.get("skipped") or tally.get("short"):
         lines.append(f"  the explorer could not use {tally.get('skipped', 0)} press(es) and {tally.get('short', 0)} contact(s) "

@@ -210,7 +210,9 @@ def main(conf, keys: Keys, explorer: LiveExplorer, *, client: str = "*", max_pre
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     bad = [0]
     with zenoh.open(conf) as session:
-        pubs = {w: session.declare_publisher(keys.explore(w), congestion_control=zenoh.CongestionControl.DROP) for w in ("target", "grid", "attention")}
+        # The target is a command to whatever moves the finger: never dropped. Grid and attention are views.
+        pubs = {w: session.declare_publisher(keys.explore(w), congestion_control=zenoh.CongestionControl.BLOCK if w == "target"
+                                             else zenoh.CongestionControl.DROP) for w in ("target", "grid", "attention")}
 
         def on(stream):
             def handle(sample) -> None:
