@@ -273,6 +273,7 @@ class LocalLab:
 
 
 def repo_pythonpath() -> str:
+    """PYTHONPATH for this checkout's programs started as child processes."""
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     extra = os.environ.get("PYTHONPATH", "")
     return here + (os.pathsep + extra if extra else "")
