@@ -65,7 +65,7 @@ def run_client(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from acq_common.cli import setup_logging
+    from acq_common.cli import setup_logging, stop_at_end_of_input
     from acq_common.errors import ConfigError
     from acq_common.zenoh_config import load_config, settings_from
 
@@ -109,7 +109,7 @@ def run_client(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     if args.exit_with_stdin:
-        threading.Thread(target=_stop_at_end_of_input, args=(stop,), name="stdin-watch", daemon=True).start()
+        threading.Thread(target=stop_at_end_of_input, args=(stop,), name="stdin-watch", daemon=True).start()
     logging.getLogger("handle.client").info("client %s (%s) starting, data in %s", cid, device, data)
     AcqClient(dev, opts).serve(stop)
     return 0
@@ -119,19 +119,6 @@ def _reads_a_port(cls) -> bool:
     import inspect
 
     return any("port" in inspect.signature(c.__init__).parameters for c in cls.__mro__ if "__init__" in vars(c))
-
-
-def _stop_at_end_of_input(stop) -> None:
-    # os.read on the descriptor, not sys.stdin.buffer.read: this daemon thread is still blocked
-    # in the read when the interpreter exits, and holding the buffered reader's lock then ends
-    # the process with "Fatal Python error: _enter_buffered_busy". A raw read holds no lock.
-    while True:
-        try:
-            if not os.read(0, 4096):  # whatever arrives is ignored; only the end counts
-                break
-        except OSError:  # stdin closed or unreadable: the same as its end
-            break
-    stop.set()
 
 
 def _device_args(args: argparse.Namespace) -> dict:

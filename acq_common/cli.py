@@ -4,7 +4,9 @@ formatter, argument types and common flags."""
 from __future__ import annotations
 
 import argparse
+import os
 import textwrap
+import threading
 
 
 class ExamplesFormatter(argparse.HelpFormatter):
@@ -59,3 +61,17 @@ def strict_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-strict", dest="strict", action="store_false",
                    help="skip damaged or cut-off parts of a recording instead of stopping at the first one; "
                         "what was lost is reported")
+
+
+def stop_at_end_of_input(stop: threading.Event) -> None:
+    """Set ``stop`` when standard input ends (run it in a daemon thread): for ``--exit-with-stdin``."""
+    # os.read on the descriptor, not sys.stdin.buffer.read: this daemon thread is still blocked
+    # in the read when the interpreter exits, and holding the buffered reader's lock then ends
+    # the process with "Fatal Python error: _enter_buffered_busy". A raw read holds no lock.
+    while True:
+        try:
+            if not os.read(0, 4096):  # whatever arrives is ignored; only the end counts
+                break
+        except OSError:  # stdin closed or unreadable: the same as its end
+            break
+    stop.set()

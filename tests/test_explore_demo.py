@@ -177,9 +177,9 @@ def test_demo_explore_visits_the_targets_and_says_what_it_found(tmp_path):
     assert not result.problems
 
 
-def test_demo_explore_refuses_devices_without_the_pad_or_the_tracker(tmp_path, capsys):
-    from acq_console.main import main as handle
-
-    assert handle(["demo", "--scenario", "explore", "--devices", "tekscan,cyberglove", "--out", str(tmp_path)]) == 1
-    assert "scenario explore needs tekscan and polhemus; polhemus not among the devices" in capsys.readouterr().err
-    assert not os.listdir(tmp_path)  # refused before anything was started or written
+def test_demo_explore_refuses_devices_without_the_pad_or_the_tracker(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "acq_console.main", "demo", "--scenario", "explore", "--devices",
+                           "tekscan,cyberglove", "--out", str(tmp_path / "out")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "scenario explore needs tekscan and polhemus; polhemus not among the devices" in proc.stderr
+    assert not (tmp_path / "out").exists()  # refused before anything was started or written

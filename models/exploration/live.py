@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from acq_common.cli import stop_at_end_of_input
 from acq_common.errors import FitError, ModelError
 from acq_common.protocol import PROTOCOL_VERSION, Keys
 from formats.regions import FingertipPad
@@ -267,7 +268,7 @@ def run_live_cli(args) -> int:
 
     stop = threading.Event()
     if args.exit_with_stdin:
-        threading.Thread(target=_stop_at_end_of_input, args=(stop,), name="stdin-watch", daemon=True).start()
+        threading.Thread(target=stop_at_end_of_input, args=(stop,), name="stdin-watch", daemon=True).start()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     listening = _Announce(f"exploring for the borders of {args.material}: listening on {keys.live_stream(TACTILE, args.client)} "
                           f"and {keys.live_stream(POSE, args.client)} (Ctrl-C stops)")
@@ -295,9 +296,3 @@ class _Announce:
 
     def set(self) -> None:
         print(self.line, flush=True)
-
-
-def _stop_at_end_of_input(stop: threading.Event) -> None:
-    while sys.stdin.buffer.read(4096):  # whatever arrives is ignored; only the end counts
-        pass
-    stop.set()
