@@ -130,12 +130,32 @@ class NoReplyError(HandleError, TimeoutError):
     """Nobody answered within the timeout (the peer is gone or not started)."""
 
 
+class RefusedError(NoReplyError):
+    """No answer at once: the lab's access control dropped the request, or nobody serves that key.
+
+    Zenoh's access control refuses silently: a refused query ends at once,
+    with no reply, instead of waiting for its timeout.
+    """
+
+
 class ConfigError(HandleError, ValueError):
     """A configuration file or option that cannot be used."""
 
 
+class AccessError(ConfigError):
+    """A roles file that cannot be read or used."""
+
+
+class CredentialError(ConfigError):
+    """A credential (CA, certificate, password file) that cannot be made, read or used."""
+
+
 class CoordinatorError(HandleError):
     """An operator request that cannot be carried out (no clients, no run, ...)."""
+
+
+class TransferRefused(ProtocolError):
+    """A client sent something other than what its own file list promised."""
 
 
 class SessionError(HandleError):

@@ -31,14 +31,14 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
-from acq_common.errors import HandleError, NoReplyError, ProtocolError, RemoteError
+from acq_common.errors import HandleError, NoReplyError, ProtocolError, RefusedError, RemoteError
 from acq_common.layout import run_number
 
 PROTOCOL_VERSION = 1
 DEFAULT_PREFIX = "handle"
 DEFAULT_PORT = 7447
 DEFAULT_CONNECT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
-DEFAULT_LISTEN = f"tcp/0.0.0.0:{DEFAULT_PORT}"
+DEFAULT_LISTEN = f"tcp/127.0.0.1:{DEFAULT_PORT}"  # beyond loopback only with credentials
 
 MAX_MESSAGE_BYTES = 64 * 1024  # requests and status publications; file chunks are separate
 MAX_REPLY_BYTES = 4 * 1024 * 1024  # replies (a coordinator status with many clients)
@@ -60,6 +60,9 @@ CLIENT_STATES = (IDLE, PREPARED, RECORDING, STOPPING, ERROR)
 CLIENT_OPS = ("ping", "state", "prepare", "start", "stop", "abort", "note")
 FILE_OPS = ("list", "read")
 COORD_OPS = ("status", "run_start", "run_stop", "note", "collect", "experiment")
+
+
+REFUSED_WITHIN_S = 0.5  # a query that ends with no reply this fast was not waiting for anyone
 
 
 # -- keys ----------------------------------------------------------------------
@@ -114,6 +117,10 @@ class Keys:
     @property
     def coord_cmd(self) -> str:
         return f"{self.prefix}/coord/cmd"
+
+    @property
+    def coord_status(self) -> str:
+        return f"{self.prefix}/coord/status"
 
     def client_id_of(self, key: str) -> str:
         """The client id in ``<prefix>/clients/<id>[/...]`` (validated)."""
@@ -238,8 +245,11 @@ def call(zsession, key: str, op: str, /, *, timeout: float = 5.0, raw: bool = Fa
     seconds; both carry ``key`` and ``op``, and their messages speak of the command, not
     of key names, since they reach the operator.
     """
+    import time
+
     import zenoh
 
+    t0 = time.monotonic()
     replies = zsession.get(
         key,
         payload=request(op, **fields),
@@ -249,6 +259,10 @@ def call(zsession, key: str, op: str, /, *, timeout: float = 5.0, raw: bool = Fa
     )
     for reply in replies:
         return _reply_result(reply, key, op, raw)
+    if time.monotonic() - t0 < min(REFUSED_WITHIN_S, timeout / 2):
+        raise _tagged(RefusedError(f"no reply to {op!r} at once: refused by the lab's access control (this "
+                                   "credential's role does not allow it; see docs/security.md), or nobody serves it"),
+                      key, op)
     raise _tagged(NoReplyError(f"no reply to {op!r} within {timeout:g} s"), key, op)
 
 

@@ -16,9 +16,11 @@ or ``client.toml`` and from command-line options (options win)::
     user = "lab"                        # clients
     password = "secret"
     dictionary_file = "users.txt"       # router: lines of user:password
+    roles = "roles.toml"                # router: who may do what (access control)
 
 Relative paths are taken relative to the TOML file. Multicast scouting is
-always off: labs give explicit endpoints.
+always off: labs give explicit endpoints. Without credentials the default
+listen endpoint is loopback only (see :func:`exposure`).
 
 Where the coordinator is, for operator commands and clients, in order:
 ``--connect``, then the environment variable ``HANDLE_CONNECT`` (endpoints
@@ -31,9 +33,11 @@ loopback), then ``tcp/127.0.0.1:7447``. :attr:`ZenohSettings.connect_source` say
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import os
 import re
+import socket
 import tomllib
 from dataclasses import dataclass, field
 from typing import Any
@@ -62,6 +66,7 @@ class ZenohSettings:
     user: str | None = None
     password: str | None = None
     dictionary_file: str | None = None
+    roles_file: str | None = None  # router: the lab's roles.toml (access control)
     lease_ms: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)  # raw zenoh config keys -> values
     connect_source: str = ""  # where ``connect`` came from, for messages ("" = the default)
@@ -72,8 +77,13 @@ class ZenohSettings:
         return f"{ends} ({self.connect_source or 'the default; set HANDLE_CONNECT or --connect'})"
 
     # -- building zenoh configs ----------------------------------------------
+    @property
+    def authenticated(self) -> bool:
+        """Whether the router checks who connects (password logins or client certificates)."""
+        return bool(self.dictionary_file or self.tls_mtls)
+
     def router_config(self):
-        """A router-mode config listening on ``listen`` (default tcp/0.0.0.0:7447)."""
+        """A router-mode config listening on ``listen`` (default loopback only, tcp/127.0.0.1:7447)."""
         conf = self._base("router")
         _put(conf, "listen/endpoints", self.listen or [DEFAULT_LISTEN])
         _put(conf, "connect/endpoints", self.connect)
@@ -152,6 +162,7 @@ class ZenohSettings:
             user=auth.get("user"),
             password=auth.get("password"),
             dictionary_file=path(auth.get("dictionary_file")),
+            roles_file=path(auth.get("roles")),
             lease_ms=table.get("lease_ms"),
             extra=dict(table.get("extra", {})),
         )
@@ -177,6 +188,7 @@ class ZenohSettings:
         for opt, attr in (
             ("prefix", "prefix"), ("tls_cert", "tls_certificate"), ("tls_key", "tls_private_key"),
             ("tls_ca", "tls_root_ca"), ("user", "user"), ("dictionary", "dictionary_file"),
+            ("roles", "roles_file"),
         ):
             value = getattr(args, opt, None)
             if value is not None:
@@ -269,6 +281,11 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, server: bool = False) -> 
         g.add_argument("--tls-key", metavar="PEM", help="TLS private key of the coordinator")
         g.add_argument("--dictionary", metavar="FILE", help="user:password lines accepted by the coordinator")
         g.add_argument("--tls-ca", metavar="PEM", help="CA that signed the clients' certificates (with --mtls)")
+        g.add_argument("--roles", metavar="TOML", help="roles.toml: who may do what (turns on access control; "
+                       "needs --dictionary and/or --mtls)")
+        g.add_argument("--insecure-open-network", action="store_true",
+                       help="DANGEROUS: listen beyond loopback although anyone who reaches the port may start, "
+                            "stop and read every run (no credentials or no roles)")
     else:
         g.add_argument("--tls-ca", metavar="PEM", help="CA certificate that signed the coordinator's TLS certificate")
         g.add_argument("--tls-cert", metavar="PEM", help="this side's TLS certificate (with --mtls)")
@@ -279,24 +296,103 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, server: bool = False) -> 
                    help="file holding the password (or set HANDLE_PASSWORD)")
 
 
-def open_session(conf, what: str):
-    """``zenoh.open`` with a clear error message."""
+def open_session(conf, what: str, endpoints: list[str] | None = None):
+    """``zenoh.open`` with a clear error message (saying whether credentials were the problem)."""
     import zenoh
 
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
-        reason = zenoh_reason(exc)
-        if reason.startswith("nothing accepted the connection"):
-            raise ConfigError(
-                f"{what}: nothing accepted the connection. Check that 'handle server' runs on that machine and "
+        raise ConfigError(f"{what}: {explain_refusal(endpoints or [], exc)}") from exc
+
+
+def explain_refusal(endpoints: list[str], exc: Exception) -> str:
+    """Why a session did not open, in the lab's words.
+
+    Zenoh only says "Unable to connect". If the endpoint's port accepts a TCP
+    connection, something listens there and refused the Zenoh handshake: the
+    credentials (password, certificate) or the TLS settings were the problem.
+    """
+    reason = zenoh_reason(exc)
+    reachable = [ep for ep in endpoints if tcp_reachable(ep)]
+    if reachable:
+        return (f"{', '.join(reachable)} is up but refused this session: the credentials were not accepted "
+                "(wrong or missing user/password, or no certificate of the lab CA for mutual TLS), or the TLS "
+                f"settings do not match (CA file, tls/ vs tcp/). Zenoh said: {reason}")
+    if reason.startswith("nothing accepted the connection"):
+        return ("nothing accepted the connection. Check that 'handle server' runs on that machine and "
                 "listens on that port, that this machine reaches it (address, firewall), and that the protocol "
-                "(tcp/tls) and the TLS files and credentials are the lab's; RUST_LOG=zenoh=debug shows more"
-            ) from exc
-        raise ConfigError(
-            f"{what}: cannot open the Zenoh session: {reason} (check the endpoint, TLS files and "
-            "credentials; RUST_LOG=zenoh=debug shows why)"
-        ) from exc
+                "(tcp/tls) and the TLS files and credentials are the lab's; RUST_LOG=zenoh=debug shows more")
+    return (f"cannot open the Zenoh session: {reason} (check the endpoint, TLS files and credentials; "
+            "RUST_LOG=zenoh=debug shows why)")
+
+
+def endpoint_host_port(ep: str) -> tuple[str, str, int] | None:
+    """``tcp/host:port[?..][#..]`` -> (protocol, host, port), or None for another form."""
+    proto, sep, rest = ep.partition("/")
+    if not sep:
+        return None
+    addr = rest.split("?", 1)[0].split("#", 1)[0]
+    host, sep, port = addr.rpartition(":")
+    if not sep or not port.isdigit():
+        return None
+    return proto, host.strip("[]"), int(port)
+
+
+def tcp_reachable(ep: str, timeout: float = 1.0) -> bool:
+    """Whether a TCP connection to a tcp/ or tls/ endpoint is accepted."""
+    hp = endpoint_host_port(ep)
+    if hp is None or hp[0] not in ("tcp", "tls"):
+        return False
+    try:
+        with socket.create_connection((hp[1], hp[2]), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def is_loopback(ep: str) -> bool:
+    """Whether an endpoint listens on a loopback address only."""
+    hp = endpoint_host_port(ep)
+    if hp is None:
+        return False
+    if hp[1] == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(hp[1]).is_loopback
+    except ValueError:
+        return False
+
+
+def exposure(settings: ZenohSettings, *, insecure_open_network: bool = False) -> str | None:
+    """Refuse an unprotected router beyond loopback; return the warning when it is explicitly allowed.
+
+    Beyond loopback a router needs authentication (password logins or mutual
+    TLS) and a roles file; otherwise anyone who reaches the port could start,
+    stop and read every run and forge the time reference.
+    """
+    if settings.roles_file and not settings.authenticated:
+        raise ConfigError("a roles file needs authentication to tell the roles apart: give --dictionary "
+                          "(password logins) and/or --mtls with --tls-ca (client certificates)")
+    listen = settings.listen or [DEFAULT_LISTEN]
+    open_eps = [ep for ep in listen if not is_loopback(ep)]
+    if not open_eps or (settings.authenticated and settings.roles_file):
+        return None
+    missing = "authentication" if not settings.authenticated else "a roles file (--roles)"
+    text = (f"listening on {', '.join(open_eps)} without {missing}: anyone who reaches this port can start, stop "
+            "and abort runs, read every recording and forge the time reference")
+    if not insecure_open_network:
+        raise ConfigError(f"refusing to listen on {', '.join(open_eps)} without {missing}. Set up the lab's "
+                          "credentials (handle certs ...; README, 'Running a real lab'), listen on loopback only, "
+                          "or pass --insecure-open-network to accept that " + text.split(": ", 1)[1])
+    return "INSECURE: " + text
 
 
 def _put(conf, key: str, value: Any) -> None:

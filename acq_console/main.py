@@ -27,6 +27,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "acq_clients.cli",
     "acq_server.commands",
     "acq_server.session_cli",
+    "acq_server.certs_cli",
     "models.cli",
     "models.exploration.cli",
     "acq_console.cli",

@@ -128,6 +128,7 @@ def run_server(args: argparse.Namespace) -> int:
     import signal
     import threading
 
+    from acq_common import protocol as P
     from .coordinator import Coordinator
     from acq_common.cli import setup_logging
     from acq_common.zenoh_config import load_toml, settings_from
@@ -143,9 +144,14 @@ def run_server(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    with Coordinator(data, settings, session=args.session or table.get("session")) as coord:
+    insecure = bool(args.insecure_open_network or table.get("insecure_open_network", False))
+    with Coordinator(data, settings, session=args.session or table.get("session"),
+                     insecure_open_network=insecure) as coord:
+        if coord.warning:
+            print(f"WARNING: {coord.warning}. Anyone on the network is trusted.", file=sys.stderr, flush=True)
+        access = "access control from " + settings.roles_file if settings.roles_file else "no access control"
         print(f"coordinator ready: session {coord.session.name}, data {data}, "
-              f"listening on {', '.join(settings.listen or ['tcp/0.0.0.0:7447'])}", flush=True)
+              f"listening on {', '.join(settings.listen or [P.DEFAULT_LISTEN])} ({access})", flush=True)
         stop.wait()
         # Closing was once seen to take over 15 s (one test run in hundreds; cause unknown).
         # A stop must end the server, and the session document is saved at every change, so
@@ -193,9 +199,16 @@ def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
     conf, base = load_config(args)
     settings = settings_from(args, conf, base)
     where = settings.where()
-    with open_session(settings.client_config(wait=False), f"cannot reach the coordinator at {where}") as z:
+    endpoints = settings.connect or [P.DEFAULT_CONNECT]
+    keys = P.Keys(settings.prefix)
+    key = keys.coord_status if op == "status" else keys.coord_cmd  # viewers may ask the status only
+    with open_session(settings.client_config(wait=False), f"cannot reach the coordinator at {where}", endpoints) as z:
         try:
-            return P.call(z, P.Keys(settings.prefix).coord_cmd, op, timeout=args.timeout, **fields)
+            res = P.call(z, key, op, timeout=args.timeout, **fields)
+        except P.RefusedError as exc:
+            raise ConfigError(f"the coordinator at {where} refused '{op}': {_who(settings)} is not allowed to do that "
+                              "(the lab's access control: the role given to this name in roles.toml, see "
+                              "docs/security.md), or no coordinator of this lab (--prefix) serves there") from exc
         except P.NoReplyError as exc:
             raise ConfigError(
                 f"no coordinator answered at {where} within {args.timeout:g} s: something accepted the "
@@ -203,6 +216,52 @@ def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
                 "--prefix if the lab sets one), or it is busy (a longer --timeout waits more)") from exc
         except P.RemoteError as exc:
             raise CoordinatorError(f"the coordinator refused: {exc}") from exc
+    if not isinstance(res, dict) or res.get("ok") is not True:
+        raise P.ProtocolError(f"the reply of the coordinator at {where} to '{op}' is not a success reply")
+    return res
+
+
+def _who(settings) -> str:
+    if settings.user:
+        return f"the login {settings.user!r}"
+    if settings.tls_mtls and settings.tls_certificate:
+        from acq_common.errors import CredentialError
+
+        from .credentials import common_name
+
+        try:
+            return f"the certificate {common_name(settings.tls_certificate)!r}"
+        except CredentialError:
+            return "this certificate"
+    return "a session without credentials"
+
+
+def _reply_checked(what: str):
+    """Formatting a reply never ends in a traceback: a reply of the wrong shape is a clear error."""
+    import functools
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def run(args):
+            from acq_common import protocol as P
+
+            try:
+                return fn(args)
+            except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+                raise P.ProtocolError(f"the coordinator's reply to '{what}' is malformed ({type(exc).__name__}: "
+                                      f"{exc}); nothing was changed here. Is a genuine coordinator answering? "
+                                      "(docs/security.md)") from exc
+        return run
+    return wrap
+
+
+def _expect(res: dict[str, Any], what: str, **types: Any) -> None:
+    """Check the top-level fields of a reply."""
+    from acq_common import protocol as P
+
+    for name, kind in types.items():
+        if not isinstance(res.get(name), kind) or (kind is int and isinstance(res.get(name), bool)):
+            raise P.ProtocolError(f"the coordinator's reply to '{what}' has a bad {name!r}: {str(res.get(name))[:80]!r}")
 
 
 def parse_at(text: str) -> float:
@@ -222,15 +281,17 @@ def _fmt_ns(t_ns: int | None) -> str:
     return clock_time(t_ns)
 
 
+@_reply_checked("status")
 def cmd_status(args: argparse.Namespace) -> int:
     st = _call(args, "status")
+    _expect(st, "status", session=str, runs=int, clients=dict, run=(dict, type(None)))
     if args.json:
         import json
 
         print(json.dumps(st, indent=1))
         return 0
     run = st.get("run")
-    print(f"session {st['session']}  runs {st['runs']}  "
+    _out(f"session {st['session']}  runs {st['runs']}  "
           + (f"current run {run['number']} {run['name']!r} {run['state']}" if run else "no run in progress"))
     for cid, c in st["clients"].items():
         s = c.get("status") or {}
@@ -240,7 +301,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         err = f"  ERROR {s['error']}" if s.get("error") else ""
         if s.get("run"):
             err = f"  run {s['run']['run']}: {_stream_counts(s['run'].get('counts'))} written" + err
-        print(f"  {cid:<16} {c['state']:<10} {c.get('device') or '?':<12} {rates or '-'}  drops {s.get('dropped', 0)}"
+        _out(f"  {cid:<16} {c['state']:<10} {c.get('device') or '?':<12} {rates or '-'}  drops {s.get('dropped', 0)}"
               f"  parse errors {s.get('parse_errors', 0)}  {off}{err}")
     if not st["clients"]:
         print("  no clients have connected")
@@ -253,15 +314,19 @@ def _stream_counts(counts: dict | None) -> str:
     return (", ".join(parts) + " samples") if parts else "no samples"
 
 
+@_reply_checked("run start")
 def cmd_run_start(args: argparse.Namespace) -> int:
     res = _call(args, "run_start", name=args.name, at_s=parse_at(args.at), clients=args.clients)
-    print(f"run {res['run']} {res['name']!r} of session {res['session']}: start at {_fmt_ns(res['at_ns'])} -> {res['state']}")
+    _expect(res, "run start", run=int, name=str, session=str, at_ns=int, state=str, clients=dict)
+    _out(f"run {res['run']} {res['name']!r} of session {res['session']}: start at {_fmt_ns(res['at_ns'])} -> {res['state']}")
     return _per_client(res["clients"], lambda r: f"starts at {_fmt_ns(r.get('client_ns'))} on its own clock")
 
 
+@_reply_checked("run stop")
 def cmd_run_stop(args: argparse.Namespace) -> int:
     res = _call(args, "run_stop", at_s=parse_at(args.at))
-    print(f"run {res['run']} of session {res['session']}: stop at {_fmt_ns(res['at_ns'])}")
+    _expect(res, "run stop", run=int, session=str, at_ns=int, clients=dict)
+    _out(f"run {res['run']} of session {res['session']}: stop at {_fmt_ns(res['at_ns'])}")
 
     def line(r):
         counts = ", ".join(f"{k}: {v['count']}" for k, v in (r.get("counts") or {}).items())
@@ -269,39 +334,45 @@ def cmd_run_stop(args: argparse.Namespace) -> int:
     return _per_client(res["clients"], line, ok=lambda r: r.get("closed") == "clean" and not r.get("error"))
 
 
+@_reply_checked("run note")
 def cmd_run_note(args: argparse.Namespace) -> int:
     res = _call(args, "note", text=args.text)
-    print(f"note added to run {res['run']} of session {res['session']}")
+    _expect(res, "run note", session=str)
+    _out(f"note added to run {res['run']} of session {res['session']}")
     return 0
 
 
+@_reply_checked("run mark")
 def cmd_run_mark(args: argparse.Namespace) -> int:
     res = _call(args, "note", text=args.label, kind="marker")
+    _expect(res, "run mark", session=str)
     where = f"run {res['run']}" if res.get("run") else "the session"
-    print(f"marker {args.label!r} added to {where} of session {res['session']} at {_fmt_ns(res['t_ns'])}")
+    _out(f"marker {args.label!r} added to {where} of session {res['session']} at {_fmt_ns(res['t_ns'])}")
     return 0
 
 
+@_reply_checked("collect")
 def cmd_collect(args: argparse.Namespace) -> int:
     res = _call(args, "collect")
-    folder = res.get("folder") or f"DATA/{res['session']}"
-    print(f"collect session {res['session']} into {folder} (on the coordinator's machine):")
+    _expect(res, "collect", session=str, clients=dict)
+    folder = f"DATA/{res['session']}"  # the coordinator's data folder: its path is not sent over the network
+    _out(f"collect session {res['session']} into {folder} (on the coordinator's machine):")
     failed = 0
     tally: dict[str, int] = {}
     for cid, r in res["clients"].items():
         if r.get("error"):
-            print(f"  {cid:<16} FAILED {r['error']}")
+            _out(f"  {cid:<16} FAILED {r['error']}")
             failed += 1
             continue
         for f in r["files"]:
             mark = "" if f["status"] in ("copied", "present") else "  <-- " + f.get("error", "")
-            print(f"  {cid:<16} {f['path']:<28} {f['status']:<8} {f.get('size', 0):>10} B{mark}")
+            _out(f"  {cid:<16} {f['path']:<28} {f['status']:<8} {f.get('size', 0):>10} B{mark}")
             failed += f["status"] not in ("copied", "present", "skipped")
             tally[f["status"]] = tally.get(f["status"], 0) + 1
         if not r["files"]:
-            print(f"  {cid:<16} no files")
+            _out(f"  {cid:<16} no files")
     counts = ", ".join(f"{n} {status}" for status, n in sorted(tally.items())) or "no files"
-    print(f"{counts}; the session's files are in {folder}")
+    _out(f"{counts}; the session's files are in {folder}")
     if failed:
         print(f"{failed} file(s) or client(s) failed: run 'handle collect' again to resume", file=sys.stderr)
     return 1 if failed else 0
@@ -311,10 +382,15 @@ def _per_client(clients: dict, describe, ok=lambda r: r.get("ok")) -> int:
     bad = 0
     for cid, r in clients.items():
         if r.get("error") or not ok(r):
-            print(f"  {cid:<16} FAILED {r.get('error') or describe(r)}")
+            _out(f"  {cid:<16} FAILED {r.get('error') or describe(r)}")
             bad += 1
         else:
-            print(f"  {cid:<16} ok  {describe(r)}")
+            _out(f"  {cid:<16} ok  {describe(r)}")
     if bad:
-        print(f"{bad} client(s) failed", file=sys.stderr)
+        _out(f"{bad} client(s) failed", file=sys.stderr)
     return 1 if bad else 0
+
+
+def _out(text: str, file=None) -> None:
+    """Print text that came from the network without its control characters (no terminal escapes)."""
+    print("".join(c if c.isprintable() or c == "\n" else "?" for c in text), file=file or sys.stdout)

@@ -20,9 +20,13 @@ they are recording and adopts it, so that run can still be stopped.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import queue
+import secrets
+import shutil
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -30,15 +34,17 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 from acq_common.cli import clock_time
-from acq_common.errors import CoordinatorError, HandleError
-
 from acq_common import protocol as P
+from acq_common.errors import ConfigError, CoordinatorError, HandleError
 from acq_common.experiment import check_note_kind, check_run_meta
+from acq_common.zenoh_config import ZenohSettings, exposure, loopback_port, open_session
+
 from . import experiment_record
+from .access import INTERNAL_USER, Roles, acl_config
 from .collect import collect_client
+from .credentials import common_name, read_users
 from .registry import Registry
 from .session import Session
-from acq_common.zenoh_config import ZenohSettings, open_session
 
 log = logging.getLogger("handle.coordinator")
 ACTIVE = (P.PREPARED, P.RECORDING, P.STOPPING)
@@ -46,11 +52,29 @@ RECENT_RUNS = 20  # runs of the session in a status reply (the console lists the
 
 
 class Coordinator:
-    """The lab's coordinator; also a router that clients and operator tools connect to."""
+    """The lab's coordinator, and the router that clients and operator tools connect to.
+
+    The router and the coordinator are two Zenoh sessions in one process: the
+    router listens and enforces the access control built from the roles
+    file; the coordinator is a client session of it that logs in with its own
+    credential (a generated password login, or the server's certificate with
+    mutual TLS) on a loopback endpoint of its own. Zenoh's access control
+    applies to remote sessions only, so this is what lets the router make sure
+    that the coordinator, and nobody else, answers ``coord/time`` and
+    ``coord/cmd`` and calls the clients.
+
+    Listening beyond loopback without authentication and roles is refused
+    unless ``insecure_open_network`` (see :func:`zenoh_config.exposure`).
+    """
 
     def __init__(self, data_dir: str, settings: ZenohSettings | None = None, *, session: str | None = None,
-                 command_timeout: float = 5.0, clock: Callable[[], int] = time.time_ns) -> None:
+                 command_timeout: float = 5.0, clock: Callable[[], int] = time.time_ns,
+                 insecure_open_network: bool = False) -> None:
         self.data_dir = data_dir
+        self.insecure_open_network = insecure_open_network
+        self.warning: str | None = None
+        self.router = None
+        self._private: str | None = None
         self.settings = settings or ZenohSettings()
         self.keys = P.Keys(self.settings.prefix)
         self.clock = clock
@@ -69,21 +93,75 @@ class Coordinator:
 
     # -- lifecycle ---------------------------------------------------------------------
     def open(self) -> "Coordinator":
-        z = self.z = open_session(self.settings.router_config(), "coordinator")
+        self.warning = exposure(self.settings, insecure_open_network=self.insecure_open_network)
+        if self.warning:
+            log.warning("%s", self.warning)
+        self._private = tempfile.mkdtemp(prefix="handle-coordinator-")  # mode 0700: the generated login
+        try:
+            router_conf, own_conf, own_ep = self._configs()
+            self.router = open_session(router_conf, "coordinator: cannot start the router")
+            z = self.z = open_session(own_conf, "coordinator: cannot log in to its own router", [own_ep])
+        except BaseException:
+            self._close_sessions()
+            raise
         self._entities = [
             z.declare_queryable(self.keys.time, self._on_time),
             z.declare_queryable(self.keys.coord_cmd, self._on_command),
+            z.declare_queryable(self.keys.coord_status, self._on_status_query),
             z.declare_subscriber(self.keys.status_any, self.registry.on_status),
             z.liveliness().declare_subscriber(self.keys.clients_any, self.registry.on_liveliness, history=True),
         ]
         self._worker = threading.Thread(target=self._serve_requests, name="coord-cmd", daemon=True)
         self._worker.start()
-        log.info("coordinator up: session %s, listening on %s", self.session.name,
-                 ", ".join(self.settings.listen or [P.DEFAULT_LISTEN]))
+        log.info("coordinator up: session %s, listening on %s%s", self.session.name,
+                 ", ".join(self.settings.listen or [P.DEFAULT_LISTEN]),
+                 ", access control on" if self.settings.roles_file else "")
         return self
+
+    def _configs(self):
+        """The router's config (with access control), the coordinator session's, and its endpoint."""
+        s = self.settings
+        own_ep = f"{'tls' if s.tls_mtls else 'tcp'}/127.0.0.1:{loopback_port()}"
+        own = ZenohSettings(connect=[own_ep], prefix=s.prefix, lease_ms=s.lease_ms)
+        router = s.router_config()
+        router.insert_json5("listen/endpoints", json.dumps([*(s.listen or [P.DEFAULT_LISTEN]), own_ep]))
+        users, cns = [], []
+        if s.tls_mtls:
+            if not (s.tls_certificate and s.tls_private_key and s.tls_root_ca):
+                raise ConfigError("mutual TLS needs the coordinator's certificate and key and the lab CA (--tls-ca)")
+            own.tls_certificate, own.tls_private_key, own.tls_root_ca = s.tls_certificate, s.tls_private_key, s.tls_root_ca
+            own.tls_mtls = True
+            # its own loopback endpoint need not be a name in the certificate; the CA is still checked
+            own.extra["transport/link/tls/verify_name_on_connect"] = False
+            cns.append(common_name(s.tls_certificate))
+        if s.dictionary_file:
+            lines = read_users(s.dictionary_file)
+            if INTERNAL_USER in lines:
+                raise ConfigError(f"{s.dictionary_file}: the user {INTERNAL_USER} is reserved for the coordinator")
+            own.user, own.password = INTERNAL_USER, secrets.token_urlsafe(24)
+            path = os.path.join(self._private, "users.txt")
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write("".join(f"{u}:{p}\n" for u, p in {**lines, INTERNAL_USER: own.password}.items()))
+            router.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(path))
+            users.append(INTERNAL_USER)
+        if s.roles_file:
+            acl = acl_config(Roles.load(s.roles_file), s.prefix, coordinator_users=users, coordinator_cns=cns)
+            router.insert_json5("access_control", json.dumps(acl))
+        return router, own.client_config(wait=False), own_ep
+
+    def _close_sessions(self) -> None:
+        for s in (self.z, self.router):
+            if s is not None:
+                s.close()
+        self.z = self.router = None
+        if self._private:
+            shutil.rmtree(self._private, ignore_errors=True)
+            self._private = None
 
     def close(self) -> None:
         if self.z is None:
+            self._close_sessions()
             return
         self._requests.put(None)
         if self._worker is not None:
@@ -94,8 +172,7 @@ class Coordinator:
             except Exception:
                 pass
         self._note_pool.shutdown(wait=True, cancel_futures=True)
-        self.z.close()
-        self.z = None
+        self._close_sessions()
 
     def __enter__(self) -> "Coordinator":
         return self.open()
@@ -107,11 +184,17 @@ class Coordinator:
     def _on_time(self, query) -> None:
         t2 = self.clock()
         try:
-            P.decode(query.payload.to_bytes() if query.payload is not None else b"", ops=("time",))
+            msg = P.decode(query.payload.to_bytes() if query.payload is not None else b"", ops=("time",))
+            cid = msg.get("id")
+            extra = {} if cid is None else {"known": P.check_name(cid, "client id") in self.registry.alive()}
         except P.ProtocolError as exc:
             query.reply_err(P.error(str(exc)))
             return
-        query.reply(query.key_expr, P.encode({"ok": True, "t2": t2, "t3": self.clock()}))
+        query.reply(query.key_expr, P.encode({"ok": True, "t2": t2, **extra, "t3": self.clock()}))
+
+    def _on_status_query(self, query) -> None:
+        # read-only: the viewer role may ask this, not coord/cmd
+        P.serve(query, lambda msg: P.ok(**self.status()), ("status",), log)
 
     def _on_command(self, query) -> None:
         # status and notes answer at once (even during a long collect); the rest waits its turn
@@ -219,7 +302,8 @@ class Coordinator:
         """Session, current run and every client's state."""
         with self._doc_lock:
             run = self.session.current_run()
-            return {"session": self.session.name, "data_dir": self.data_dir, "t_ns": self.clock(),
+            # no server paths: the status goes to every operator and viewer
+            return {"session": self.session.name, "t_ns": self.clock(),
                     "run": run, "runs": len(self.session.runs),
                     "recent_runs": [r for r in self.session.runs[-RECENT_RUNS:] if r is not run],
                     "clients": self.registry.snapshot()}

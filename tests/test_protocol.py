@@ -180,7 +180,8 @@ def test_malformed_payload_gets_error_reply(zrouter, zclient):
 
 
 def test_no_reply_is_a_clear_error(zclient):
-    with pytest.raises(P.NoReplyError, match="no reply to 'ping' within 0.3 s") as info:
+    # nobody serves it: the query ends at once, not after the timeout
+    with pytest.raises(P.NoReplyError, match="no reply to 'ping'") as info:
         P.call(zclient, "handle/clients/nobody/cmd", "ping", timeout=0.3)
     assert "handle/" not in str(info.value)  # key names stay out of what users read...
     assert (info.value.key, info.value.op) == ("handle/clients/nobody/cmd", "ping")  # ...but travel with it
