@@ -34,7 +34,7 @@ from typing import Any
 from acq_common import protocol as P
 from acq_common.cli import clock_time
 from acq_common.experiment import check_note_kind, check_run_meta
-from acq_common.zenoh_config import ZenohSettings, zenoh_reason
+from acq_common.zenoh_config import ZenohSettings, explain_refusal
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Event, Header
 
@@ -67,6 +67,10 @@ class ClientOptions:
     # saves little CPU but holds the interpreter lock longer per write, delaying the reads
     # (20 ms: replay timing p99 1.2-1.6 ms at speed 10; 50 ms: 1.8-2.8 ms).
     write_interval_s: float = 0.02
+    # During a run, an offset estimate further than this from the previous one is not applied:
+    # it is written to the files flagged as a jump and reported (a forged or broken time reference
+    # must not move the run's cut instants). NTP-disciplined clocks move by far less.
+    max_offset_jump_ns: int = 50_000_000
     clock: Callable[[], int] = time.time_ns
 
     def __post_init__(self) -> None:
@@ -98,6 +102,9 @@ class AcqClient:
         self.last_run: RunSummary | None = None
         self.error = ""
         self.estimate: OffsetEstimate | None = None
+        self.clock_jumps = 0  # estimates refused during the current or last run
+        self.clock_warning = ""
+        self._known_warned = False
         self.received: dict[str, int] = {}
         self._rates: dict[str, float] = {}
         self._latest: dict[str, Frame] = {}
@@ -105,6 +112,7 @@ class AcqClient:
         self._sha_cache: dict[str, tuple[int, int, str]] = {}
         self.session = None
         self.connected = threading.Event()
+        self._since = time.monotonic()  # when the session opened
 
     # -- main ------------------------------------------------------------------
     def serve(self, stop: threading.Event | None = None) -> None:
@@ -136,7 +144,7 @@ class AcqClient:
             except zenoh.ZError as exc:
                 if time.monotonic() - warned > 10:
                     log.warning("%s: cannot reach the coordinator at %s (retrying): %s", self.id, settings.where(),
-                                zenoh_reason(exc))
+                                explain_refusal(settings.connect or [P.DEFAULT_CONNECT], exc))
                     warned = time.monotonic()
                 stop.wait(0.5)
         return None
@@ -151,6 +159,7 @@ class AcqClient:
         self._status_pub = s.declare_publisher(
             self.keys.client_status(self.id), congestion_control=zenoh.CongestionControl.BLOCK)
         self._live_pubs: dict[str, Any] = {}
+        self._since = time.monotonic()
         self.connected.set()
         workers = [threading.Thread(target=f, name=f"{self.id}-{n}", daemon=True)
                    for n, f in (("clock", self._clock_loop), ("status", self._status_loop))]
@@ -294,6 +303,7 @@ class AcqClient:
         self._stop_clock_written = False
         self._run_base = (self.dev.stats.dropped + self._backlog_dropped, self.dev.stats.parse_errors)
         self.error = ""
+        self.clock_jumps, self.clock_warning = 0, ""
         self._want_streaming.set()
         self._request_probe("prepare")
         log.info("%s: prepared %s run %d", self.id, session, run)
@@ -388,34 +398,74 @@ class AcqClient:
             est = self._probe()
             ntp = self._ntp() if phase in ("prepare", "stop") else None
             with self._lock:
-                if est is not None:
+                rec = self.recorder
+                jump = self._jump(est) if rec is not None else None
+                if est is not None and jump is None:
                     self.estimate = est
                     self._reschedule()
-                rec = self.recorder
                 if rec is None:
                     continue
                 if est is not None:
-                    rec.add_clock(self._offset_record(est, phase))
-                    self._stop_clock_written |= phase == "stop"
+                    rec.add_clock(self._offset_record(est, phase, jump))
+                    self._stop_clock_written |= phase == "stop" and jump is None
                 if ntp is not None:
                     rec.add_clock(ClockRecord(kind="ntp", t_ns=self.clock(), phase=phase, fields=ntp,
                                               offset_ns=_ntp_offset(ntp)))
 
+    def _jump(self, est: OffsetEstimate | None) -> int | None:
+        """During a run: how far ``est`` jumps from the offset in use, when that is beyond the bound."""
+        prev = self.estimate
+        if est is None or prev is None:
+            return None
+        jump = est.offset_ns - prev.offset_ns
+        if abs(jump) <= self.opt.max_offset_jump_ns + est.error_ns + prev.error_ns:
+            return None
+        self.clock_jumps += 1
+        self.clock_warning = (f"clock offset to the coordinator jumped by {jump / 1e6:+.1f} ms during the run "
+                              f"(bound {self.opt.max_offset_jump_ns / 1e6:g} ms): not applied, recorded in the files")
+        log.error("%s: %s", self.id, self.clock_warning)
+        self._status_now.set()
+        return jump
+
     def _probe(self) -> OffsetEstimate | None:
         unreachable = False
+        known = []
 
         def exchange():
             nonlocal unreachable
             if unreachable:  # one timeout in a burst: the coordinator is away, don't wait for each probe
                 return None
             try:
-                r = P.call(self.session, self.keys.time, "time", timeout=1.0)
-                return int(r["t2"]), int(r["t3"])
+                r = P.call(self.session, self.keys.time, "time", timeout=1.0, id=self.id)
+                t2, t3 = P.check_int(r.get("t2"), "t2", lo=0), P.check_int(r.get("t3"), "t3", lo=0)
+                if not 0 <= t3 - t2 <= 1_000_000_000:
+                    raise P.ProtocolError(f"time reply with t3 - t2 = {t3 - t2} ns")
+                known.append(r.get("known"))
+                return t2, t3
+            except P.RefusedError as exc:
+                unreachable = True
+                self._warn_once(f"the coordinator's time service refused this client ({exc}); is {self.id!r} a "
+                                "client in the lab's roles.toml, with this client's credential?")
+                return None
             except P.NoReplyError:
                 unreachable = True
                 return None
-            except (P.RemoteError, P.ProtocolError, KeyError, TypeError, ValueError):
+            except (P.RemoteError, P.ProtocolError) as exc:
+                log.warning("%s: time reply ignored: %s", self.id, exc)
                 return None
+        try:
+            est = probe_burst(exchange, self.clock, count=self.opt.probe_count)
+        except ClockSyncError:
+            return None
+        if known and known[-1] is False and self.connected.is_set() and time.monotonic() - self._since > 5:
+            self._warn_once(f"the coordinator does not see client {self.id!r}: its declarations are refused. Is "
+                            f"{self.id!r} the name of this client's credential, with role client in roles.toml?")
+        return est
+
+    def _warn_once(self, text: str) -> None:
+        if not self._known_warned:
+            self._known_warned = True
+            log.error("%s: %s", self.id, text)
         try:
             return probe_burst(exchange, self.clock, count=self.opt.probe_count)
         except ClockSyncError:
@@ -429,9 +479,13 @@ class AcqClient:
         except Exception as exc:  # status is informative; a failed query is recorded, not fatal
             return {"ok": False, "reason": f"{type(exc).__name__}: {exc}"}
 
-    def _offset_record(self, est: OffsetEstimate, phase: str) -> ClockRecord:
+    def _offset_record(self, est: OffsetEstimate, phase: str, jump: int | None = None) -> ClockRecord:
+        fields: dict[str, Any] = {"n": est.n}
+        if jump is not None:  # flagged: an importer's fit should leave it out
+            fields.update(jump_ns=jump, applied=False, flag="offset_jump",
+                          bound_ns=self.opt.max_offset_jump_ns)
         return ClockRecord(kind="offset", t_ns=est.t_ns, phase=phase, offset_ns=est.offset_ns,
-                           delay_ns=est.delay_ns, error_ns=est.error_ns, fields={"n": est.n})
+                           delay_ns=est.delay_ns, error_ns=est.error_ns, fields=fields)
 
     # -- status thread -------------------------------------------------------------
     def _status_loop(self) -> None:
@@ -500,7 +554,7 @@ class AcqClient:
                 "disk_free": _disk_free(self.opt.data_dir),
                 "clock": None if est is None else {
                     "offset_ns": est.offset_ns, "delay_ns": est.delay_ns, "error_ns": est.error_ns,
-                    "t_ns": est.t_ns},
+                    "t_ns": est.t_ns, "jumps": self.clock_jumps, "warning": self.clock_warning},
                 "run": None if rec is None else {**rec.summary.to_dict(), "state": self.state()},
                 "last_run": None if self.last_run is None else self.last_run.to_dict(),
             }

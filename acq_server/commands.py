@@ -299,6 +299,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         rates = ", ".join(f"{k.split('/', 1)[-1]} {v:g} Hz" for k, v in (s.get("rates") or {}).items())
         off = f"offset {clock['offset_ns'] / 1e6:+.3f} ms ±{clock['error_ns'] / 1e6:.3f}" if clock else "offset ?"
         err = f"  ERROR {s['error']}" if s.get("error") else ""
+        if clock.get("warning"):
+            err += f"  CLOCK {clock['warning']}"
         if s.get("run"):
             err = f"  run {s['run']['run']}: {_stream_counts(s['run'].get('counts'))} written" + err
         _out(f"  {cid:<16} {c['state']:<10} {c.get('device') or '?':<12} {rates or '-'}  drops {s.get('dropped', 0)}"
@@ -330,7 +332,9 @@ def cmd_run_stop(args: argparse.Namespace) -> int:
 
     def line(r):
         counts = ", ".join(f"{k}: {v['count']}" for k, v in (r.get("counts") or {}).items())
-        return f"closed {r.get('closed')}{' (' + r['reason'] + ')' if r.get('reason') else ''}; {counts or 'no samples'}"
+        jumps = (r.get("clock") or {}).get("jumps")
+        flag = f"; {jumps} clock offset jump(s) refused and flagged in the files" if jumps else ""
+        return f"closed {r.get('closed')}{' (' + r['reason'] + ')' if r.get('reason') else ''}; {counts or 'no samples'}{flag}"
     return _per_client(res["clients"], line, ok=lambda r: r.get("closed") == "clean" and not r.get("error"))
 
 
