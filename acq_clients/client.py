@@ -466,10 +466,6 @@ class AcqClient:
         if not self._known_warned:
             self._known_warned = True
             log.error("%s: %s", self.id, text)
-        try:
-            return probe_burst(exchange, self.clock, count=self.opt.probe_count)
-        except ClockSyncError:
-            return None
 
     def _ntp(self) -> dict[str, Any]:
         try:

@@ -108,7 +108,7 @@ def _fetch(zsession, key, session, rel, part, size, timeout, chunk) -> tuple[int
         raise TransferRefused(f"{size - have} bytes to fetch but only {free} free on the coordinator's disk")
     h = hashlib.sha256()
     resumed = have
-    with open(part, "r+b" if have else "wb") as f:
+    with open(part, "r+b" if have else "w+b") as f:
         f.truncate(have)
         for block in iter(lambda: f.read(1 << 20), b""):  # what an earlier attempt fetched
             h.update(block)

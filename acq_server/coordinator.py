@@ -72,7 +72,8 @@ class Coordinator:
                  insecure_open_network: bool = False) -> None:
         self.data_dir = data_dir
         self.insecure_open_network = insecure_open_network
-        self.warning: str | None = None
+        # refused before anything is created: an unprotected router beyond loopback
+        self.warning = exposure(settings or ZenohSettings(), insecure_open_network=insecure_open_network)
         self.router = None
         self._private: str | None = None
         self.settings = settings or ZenohSettings()
@@ -93,7 +94,6 @@ class Coordinator:
 
     # -- lifecycle ---------------------------------------------------------------------
     def open(self) -> "Coordinator":
-        self.warning = exposure(self.settings, insecure_open_network=self.insecure_open_network)
         if self.warning:
             log.warning("%s", self.warning)
         self._private = tempfile.mkdtemp(prefix="handle-coordinator-")  # mode 0700: the generated login
