@@ -491,7 +491,9 @@ class Coordinator:
         return alive
 
     def _fan_out(self, ids: list[str], op: str, **fields: Any) -> dict[str, dict[str, Any]]:
-        """``op`` to every client at once, one deadline for all; ``{id: {"ok": ..., ...}}`` in ``ids`` order."""
+        """``op`` to every client at once, one deadline for all; ``{id: {"ok": ..., ...}}`` in ``ids`` order.
+
+        Every reply is checked (:func:`_client_reply`) before it goes into the manifest."""
         arrived: dict[str, int] = {}
 
         def each(cid: str, result) -> None:
@@ -500,8 +502,15 @@ class Coordinator:
                 log.warning("%s %s: %s", cid, op, result)
         res = P.call_many(self.z, {c: self.keys.client_cmd(c) for c in ids}, op, timeout=self.timeout,
                           on_result=each, **fields)
-        return {c: ({"ok": False, "error": str(res[c])} if isinstance(res[c], HandleError) else {"ok": True, **res[c]})
-                | {"reply_ns": arrived.get(c)} for c in ids}
+
+        def checked(c: str) -> dict[str, Any]:
+            try:
+                if isinstance(res[c], HandleError):
+                    raise res[c]
+                return {**_client_reply(c, op, res[c]), "ok": True}
+            except HandleError as exc:
+                return {"ok": False, "error": str(exc)}
+        return {c: checked(c) | {"reply_ns": arrived.get(c)} for c in ids}
 
     def _foreign_runs(self) -> str:
         """Clients recording a run of another session (this coordinator was started with another --session)."""
@@ -567,6 +576,23 @@ def _closed_run(entry, sess: str, number: int) -> dict | None:
 def _lost_text(entry) -> str:
     when = time.strftime("%H:%M:%S", time.localtime(entry.lost_ns / 1e9)) if entry and entry.lost_ns else "?"
     return f"client lost (disconnected at {when}); its files stay on the client, collect them when it is back"
+
+
+def _client_reply(cid: str, op: str, reply: dict[str, Any]) -> dict[str, Any]:
+    """Check a client's answer before it goes into the manifest and to the operator."""
+    if op in ("prepare", "start", "stop") and reply.get("id") != cid:
+        raise P.ProtocolError(f"{cid} {op}: the reply names client {str(reply.get('id'))[:64]!r}")
+    if op == "start":
+        P.check_int(reply.get("client_ns"), f"{cid} start: client_ns", lo=0)
+        if reply.get("offset_ns") is not None:
+            P.check_int(reply.get("offset_ns"), f"{cid} start: offset_ns")
+    if op == "prepare" and not reply.get("already"):
+        files = reply.get("files")
+        if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+            raise P.ProtocolError(f"{cid} prepare: the reply has no list of files")
+        for f in files:
+            P.check_relpath(f)
+    return reply
 
 
 def _seconds(value: Any) -> float:

@@ -117,6 +117,16 @@ class Registry:
                     raise P.ProtocolError(f"status of {cid}: {k} must be an object")
                 P.check_name(run.get("session"), "session")
                 P.check_int(run.get("run"), "run", lo=1, hi=999_999)
+                _check_counts(cid, k, run.get("counts", {}))
+                for f in ("closed", "reason"):
+                    if run.get(f) is not None and not isinstance(run.get(f), str):
+                        raise P.ProtocolError(f"status of {cid}: {k}.{f} must be text")
+        clock = msg.get("clock")
+        if clock is not None:
+            if not isinstance(clock, dict):
+                raise P.ProtocolError(f"status of {cid}: clock must be an object")
+            for f in ("offset_ns", "error_ns", "delay_ns"):
+                P.check_int(clock.get(f), f"status of {cid}: clock.{f}")
 
     def _reject(self, key: str, exc: Exception) -> None:
         self.rejected += 1
@@ -145,3 +155,16 @@ class Registry:
                     return False
                 self._cond.wait(left)
             return True
+
+
+def _check_counts(cid: str, where: str, counts: Any) -> None:
+    """Per-stream counts of a status: the coordinator adds and compares these numbers."""
+    if not isinstance(counts, dict):
+        raise P.ProtocolError(f"status of {cid}: {where}.counts must be an object")
+    for stream, c in counts.items():
+        if not isinstance(c, dict):
+            raise P.ProtocolError(f"status of {cid}: {where}.counts[{stream!r}] must be an object")
+        P.check_int(c.get("count"), f"status of {cid}: {where} count", lo=0)
+        for f in ("first_t_ns", "last_t_ns"):
+            if c.get(f) is not None:
+                P.check_int(c.get(f), f"status of {cid}: {where} {f}")

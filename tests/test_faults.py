@@ -231,7 +231,8 @@ def test_network_cut_recording_goes_on_and_state_resyncs(tmp_path, procs):
             open_simulator("cyberglove", rate_hz=100).start() as sim:
         ep = f"tcp/{net.addr['coord']}:7447"
         server = procs(["server", "--listen", ep, "--data", str(tmp_path / "server"), "--session", "s1",
-                        "--config", str(conf)], str(tmp_path / "server.log"), wrap=net.cmd("coord", []))
+                        "--config", str(conf), "--insecure-open-network"],  # the namespaces' private network
+                       str(tmp_path / "server.log"), wrap=net.cmd("coord", []))
         server.wait_log("coordinator ready")
         client = procs(["client", "cyberglove", "--id", "c1", "--connect", ep, "--data", str(tmp_path / "c1"),
                         "--port", sim.driver_config["port"], "--config", str(conf)],

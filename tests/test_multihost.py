@@ -105,8 +105,9 @@ class NetLab:
         return p
 
     def start_server(self, *extra: str) -> Proc:
+        # a private network inside namespaces, without credentials (tests/test_security.py has those)
         self.server = self._start("coord", ["server", "--listen", self.endpoint, "--data", str(self.server_dir),
-                                            "--session", SESSION, *extra], "server.log")
+                                            "--session", SESSION, "--insecure-open-network", *extra], "server.log")
         self.server.wait_log("coordinator ready", timeout=30)
         return self.server
 
