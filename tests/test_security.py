@@ -451,3 +451,46 @@ def test_server_refuses_an_open_address_without_the_option(tmp_path):
     out = subprocess.run([sys.executable, "-m", "acq_server.cli", "server", "--listen", ep, "--dictionary", str(users),
                           "--data", str(tmp_path / "d")], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert out.returncode == 1 and "without a roles file (--roles)" in out.stderr, out.stderr
+
+
+def test_client_with_a_wrong_password_says_the_credentials_were_refused(lab, caplog):
+    bad = ZenohSettings(connect=[lab.ep], user="glove", password="not-its-password")
+    c = _Client("glove2", str(lab.dir / "badpw"), bad)
+    try:
+        wait_until(lambda: "credentials were not accepted" in caplog.text, 15, "the client to explain")
+        assert "glove2" not in lab.coord.registry.alive()
+    finally:
+        c.close()
+
+
+# -- handle certs ------------------------------------------------------------------------------
+def test_certs_commands_make_the_lab_credentials(tmp_path):
+    d = str(tmp_path / "lab")
+    code, out, err = handle("certs", "init", d)
+    assert code == 0 and "lab CA made" in out, err
+    code, out, err = handle("certs", "server", d, "--host", "lab-server", "--host", "10.0.0.5")
+    assert code == 0 and "coordinator certificate issued for lab-server, 10.0.0.5" in out, err
+    code, out, err = handle("certs", "issue", d, "glove", "--role", "client")
+    assert code == 0 and "client certificate for glove" in out, err
+    code, out, err = handle("certs", "user", d, "wall", "--role", "viewer")
+    assert code == 0 and "viewer login wall" in out, err
+    code, out, err = handle("certs", "list", d)
+    assert code == 0 and "coordinator  coordinator" in out and "client       glove" in out and "viewer       wall" in out
+    for secret in ("ca.key", "coordinator.key", "glove.key", "users.txt", "wall.pw"):
+        assert os.stat(os.path.join(d, secret)).st_mode & 0o077 == 0, secret  # private to its owner
+    code, _, err = handle("certs", "issue", d, "glove", "--role", "operator")
+    assert code == 1 and "'glove' is already a client; a name has one role" in err
+    code, _, err = handle("certs", "user", d, "glove", "--role", "client")  # same name and role: a password too
+    assert code == 0, err
+    code, _, err = handle("certs", "issue", d, "glove", "--role", "client")
+    assert code == 1 and "already exist" in err and "not overwritten" in err
+
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    cert = x509.load_pem_x509_certificate(open(os.path.join(d, "coordinator.pem"), "rb").read())
+    assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == "coordinator"
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert {"lab-server", "localhost"} <= set(san.get_values_for_type(x509.DNSName))
+    eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    assert ExtendedKeyUsageOID.CLIENT_AUTH in eku and ExtendedKeyUsageOID.SERVER_AUTH in eku
