@@ -54,14 +54,16 @@ RECENT_RUNS = 20  # runs of the session in a status reply (the console lists the
 class Coordinator:
     """The lab's coordinator, and the router that clients and operator tools connect to.
 
-    The router and the coordinator are two Zenoh sessions in one process: the
-    router listens and enforces the access control built from the roles
-    file; the coordinator is a client session of it that logs in with its own
-    credential (a generated password login, or the server's certificate with
-    mutual TLS) on a loopback endpoint of its own. Zenoh's access control
-    applies to remote sessions only, so this is what lets the router make sure
-    that the coordinator, and nobody else, answers ``coord/time`` and
-    ``coord/cmd`` and calls the clients.
+    With a roles file the router and the coordinator are two Zenoh sessions in
+    one process: the router listens and enforces the access control built
+    from the roles file; the coordinator is a client session of it that logs
+    in with its own credential (a generated password login, or the server's
+    certificate with mutual TLS) on a loopback endpoint of its own. Zenoh's
+    access control applies to remote sessions only, so this is what lets the
+    router make sure that the coordinator, and nobody else, answers
+    ``coord/time`` and ``coord/cmd`` and calls the clients. Without access
+    control the coordinator serves from the router's own session (nothing to
+    enforce, and one network hop less for every command and time probe).
 
     Listening beyond loopback without authentication and roles is refused
     unless ``insecure_open_network`` (see :func:`zenoh_config.exposure`).
@@ -96,11 +98,14 @@ class Coordinator:
     def open(self) -> "Coordinator":
         if self.warning:
             log.warning("%s", self.warning)
-        self._private = tempfile.mkdtemp(prefix="handle-coordinator-")  # mode 0700: the generated login
         try:
-            router_conf, own_conf, own_ep = self._configs()
-            self.router = open_session(router_conf, "coordinator: cannot start the router")
-            z = self.z = open_session(own_conf, "coordinator: cannot log in to its own router", [own_ep])
+            if self.settings.roles_file:
+                self._private = tempfile.mkdtemp(prefix="handle-coordinator-")  # mode 0700: the generated login
+                router_conf, own_conf, own_ep = self._configs()
+                self.router = open_session(router_conf, "coordinator: cannot start the router")
+                z = self.z = open_session(own_conf, "coordinator: cannot log in to its own router", [own_ep])
+            else:  # no access control: the router's own session serves, one hop less (bench_coordinator --secure)
+                z = self.z = self.router = open_session(self.settings.router_config(), "coordinator")
         except BaseException:
             self._close_sessions()
             raise
@@ -151,9 +156,8 @@ class Coordinator:
         return router, own.client_config(wait=False), own_ep
 
     def _close_sessions(self) -> None:
-        for s in (self.z, self.router):
-            if s is not None:
-                s.close()
+        for s in {id(x): x for x in (self.z, self.router) if x is not None}.values():
+            s.close()
         self.z = self.router = None
         if self._private:
             shutil.rmtree(self._private, ignore_errors=True)

@@ -40,20 +40,31 @@ def _settings(**kw):
     return ZenohSettings(**kw)
 
 
-def _client_proc(tmp, ep, cid, port, rate) -> Proc:
+def _client_proc(tmp, ep, cid, port, rate, extra: list[str] = ()) -> Proc:
     p = Proc(["client", "cyberglove", "--id", cid, "--connect", ep, "--data", os.path.join(tmp, cid),
-              "--port", port, "--rate", str(rate), "--probe-period", "1"], os.path.join(tmp, f"{cid}.log"))
+              "--port", port, "--rate", str(rate), "--probe-period", "1", *extra], os.path.join(tmp, f"{cid}.log"))
     return p
 
 
-def bench_round_trip(tmp: str, pings: int) -> None:
+def _secured(tmp: str, ep: str, cid: str):
+    """Password logins and roles (access control on): the server settings and the client's options."""
+    from acq_server.credentials import add_user
+
+    creds = os.path.join(tmp, "creds")
+    out = add_user(creds, cid, "client")
+    settings = _settings(listen=[ep], dictionary_file=out["users"], roles_file=out["roles"])
+    return settings, ["--user", cid, "--password-file", out["password_file"]]
+
+
+def bench_round_trip(tmp: str, pings: int, secure: bool = False) -> None:
     from acq_server.coordinator import Coordinator
     from replay.simulators import open_simulator
 
     ep = endpoint()
     sim = open_simulator("cyberglove", rate_hz=100).start()
-    with Coordinator(os.path.join(tmp, "rt-server"), _settings(listen=[ep]), session="rt") as coord:
-        p = _client_proc(tmp, ep, "rt", sim.driver_config["port"], 100)
+    settings, extra = _secured(tmp, ep, "rt") if secure else (_settings(listen=[ep]), [])
+    with Coordinator(os.path.join(tmp, "rt-server"), settings, session="rt") as coord:
+        p = _client_proc(tmp, ep, "rt", sim.driver_config["port"], 100, extra)
         try:
             coord.wait_for_clients(["rt"], 30)
             for _ in range(50):
@@ -64,7 +75,7 @@ def bench_round_trip(tmp: str, pings: int) -> None:
                 coord.call("rt", "ping")
                 lat.append(time.perf_counter_ns() - t)
             lat_us = np.array(lat) / 1e3
-            print(f"command round trip (ping, {pings} calls): p50 {np.percentile(lat_us, 50):.0f} us, "
+            print(f"command round trip (ping, {pings} calls{', access control on' if secure else ''}): p50 {np.percentile(lat_us, 50):.0f} us, "
                   f"p99 {np.percentile(lat_us, 99):.0f} us, max {lat_us.max():.0f} us")
         finally:
             p.close()
@@ -310,6 +321,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--per-worker", type=int, default=16, help="clients per worker process (default 16)")
     ap.add_argument("--fanout", type=int, nargs="*", default=[32, 128, 256],
                     help="responder counts of the fan-out benchmark (default 32 128 256)")
+    ap.add_argument("--secure", action="store_true",
+                    help="round trip with password logins and roles (the coordinator as its own session)")
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--stub-worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -323,7 +336,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     with tempfile.TemporaryDirectory(prefix="bench-coord-") as tmp:
         if args.pings:
-            bench_round_trip(tmp, args.pings)
+            bench_round_trip(tmp, args.pings, args.secure)
         if args.spread_clients:
             bench_spread(tmp, args.spread_clients, args.spread_runs)
         for n in args.fanout:

@@ -494,3 +494,15 @@ def test_certs_commands_make_the_lab_credentials(tmp_path):
     assert {"lab-server", "localhost"} <= set(san.get_values_for_type(x509.DNSName))
     eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
     assert ExtendedKeyUsageOID.CLIENT_AUTH in eku and ExtendedKeyUsageOID.SERVER_AUTH in eku
+
+
+def test_roles_file_from_the_config_is_relative_to_it(tmp_path):
+    from acq_server.zenoh_config import exposure
+
+    s = ZenohSettings.from_table({"listen": ["tls/0.0.0.0:7447"], "tls": {"mtls": True},
+                                  "auth": {"roles": "certs/roles.toml"}}, str(tmp_path))
+    assert s.roles_file == str(tmp_path / "certs" / "roles.toml")
+    assert exposure(s) is None  # authenticated, with roles: no warning, no refusal
+    with pytest.raises(ConfigError, match="a roles file needs authentication"):
+        exposure(ZenohSettings(roles_file=s.roles_file))
+    assert exposure(ZenohSettings(listen=["tcp/[::1]:7447", "tcp/localhost:7448"])) is None  # loopback
