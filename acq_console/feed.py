@@ -11,8 +11,8 @@ and the browser console:
   most ``rate_hz`` per stream (a token bucket holding two, so a stream arriving
   at that rate with jitter passes unthinned) and counts what it overwrote;
 - client statuses and presence (liveliness) are handed on as they arrive;
-- the coordinator's ``status`` is asked every ``coord_period_s`` through the same
-  command queryable, with the same ops, as ``handle status``; :meth:`command`
+- the coordinator's ``status`` is asked every ``coord_period_s`` on the same
+  read-only queryable (``coord/status``) as ``handle status``; :meth:`command`
   sends ``run_start``, ``run_stop`` and ``note`` the way ``handle run`` does.
 """
 
@@ -239,7 +239,8 @@ class LabFeed:
         while not self._stop.is_set():
             self._coord_now.clear()
             try:
-                st = P.call(self.z, self.keys.coord_cmd, "status", timeout=min(self.timeout, 5.0))
+                # coord/status: answered for viewers too (coord/cmd is the operators')
+                st = P.call(self.z, self.keys.coord_status, "status", timeout=min(self.timeout, 5.0))
                 self._safe(self.on_coord, st, "")
             except HandleError as exc:
                 self._safe(self.on_coord, None, str(exc))

@@ -21,11 +21,12 @@ holder of a credential runs:
   queryables, ``status`` and ``live`` publications) and ask the time; the
   queries it receives (commands, file reads) come from the coordinator alone,
   so file contents go to nobody else;
-- an operator may query ``coord/cmd`` and ``coord/status`` and watch status
-  and live data; a viewer only ``coord/status`` and watching.
+- an operator may query ``coord/cmd`` and ``coord/status``, watch status and
+  live data and publish under ``explore/``; a viewer only ``coord/status`` and
+  watching.
 
 A refused message is dropped silently by Zenoh (no error reaches the
-sender); :mod:`acq_server.protocol` turns the resulting "no reply at once"
+sender); :mod:`acq_common.protocol` turns the resulting "no reply at once"
 into an error that names access control.
 """
 
@@ -118,17 +119,22 @@ def _rule(rid: str, messages: list[str] | tuple[str, ...], keys: list[str], flow
 def role_rules(role: str, prefix: str, name: str = "") -> list[dict[str, Any]]:
     """The allow rules of one role (``name`` is the client id for ``client``)."""
     k = P.Keys(prefix)
-    watch = [k.status_any, k.live_any()]
+    explore = f"{prefix}/explore/**"  # outputs of `handle explore live`
+    watch = [k.status_any, k.live_any(), explore]
     if role == "coordinator":
         return [_rule("coordinator", ALL_MESSAGES, [f"{prefix}/**"])]
     if role in ("operator", "viewer"):
         asks = [k.coord_status] + ([k.coord_cmd] if role == "operator" else [])
-        return [
+        rules = [
             _rule(f"{role}-ask", ["query"], asks, ["ingress"]),
             _rule(f"{role}-answers", ["reply"], asks, ["egress"]),
             _rule(f"{role}-watch", ["declare_subscriber"], watch, ["ingress"]),
             _rule(f"{role}-watched", ["put"], watch, ["egress"]),
         ]
+        if role == "operator":  # an operator's program may publish exploration results
+            rules += [_rule("operator-explore", ["put"], [explore], ["ingress"]),
+                      _rule("operator-explore-readers", ["declare_subscriber"], [explore], ["egress"])]
+        return rules
     if role == "client":
         own = [k.client_cmd(name), k.client_files(name)]
         return [

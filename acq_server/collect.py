@@ -22,14 +22,11 @@ import shutil
 from typing import Any
 
 from acq_common import protocol as P
+from acq_common.errors import TransferRefused
 
 log = logging.getLogger("handle.collect")
 MAX_FILE_BYTES = 64 * 1024**3  # one run's file of one device: far below this
 FREE_MARGIN_BYTES = 256 * 1024**2  # left free on the coordinator's disk
-
-
-class TransferRefused(P.ProtocolError):
-    """A client sent something other than what its own file list promised."""
 
 
 def sha256_file(path: str) -> str:

@@ -20,10 +20,11 @@ import pytest
 
 from acq_clients.client import AcqClient, ClientOptions
 from acq_clients.devices import driver_class
-from acq_server import protocol as P
+from acq_common import protocol as P
+from acq_common.errors import ConfigError
 from acq_server.coordinator import Coordinator
 from acq_server.credentials import add_user, init_lab, issue
-from acq_server.zenoh_config import ConfigError, ZenohSettings, open_session
+from acq_common.zenoh_config import ZenohSettings, open_session
 from importers import load
 from replay.simulators import open_simulator
 from tests.support.zenoh_router import REPO, assert_cut, endpoint, handle, procs, wait_until  # noqa: F401 (fixture)
@@ -120,7 +121,7 @@ def _recording(lab) -> None:
 # What each role may do. "cmd": run commands through the coordinator; "status": the coordinator's
 # status; "live": receive the clients' live data. Nobody but the coordinator may reach a client.
 ALLOWED = {
-    "alice": {"status", "cmd", "live"},   # operator
+    "alice": {"status", "cmd", "live", "explore"},   # operator
     "screen": {"status", "live"},         # viewer
     "cube": set(),                        # another device client: only its own keys
     "stranger": set(),                    # a valid login without a role
@@ -184,6 +185,18 @@ def test_role_allows_and_refuses(lab, user):
             time.sleep(SILENCE_S)
             assert sub.try_recv() is None, f"{user} received live data"
         sub.undeclare()
+        # publishing exploration results (handle explore live), seen by a viewer
+        with lab.open("screen") as viewer:
+            got = viewer.declare_subscriber(f"{keys.prefix}/explore/**", __import__("zenoh").handlers.RingChannel(8))
+            pub = z.declare_publisher(keys.explore("target"))
+            if "explore" in allowed:
+                wait_until(lambda: (pub.put(b"{}"), got.try_recv())[1] is not None, 5, "the viewer to receive it")
+            else:
+                pub.put(b"{}")
+                time.sleep(SILENCE_S)
+                assert got.try_recv() is None, f"{user} published exploration results"
+            pub.undeclare()
+            got.undeclare()
         for e in [*ents, forged]:
             e.undeclare()
         _recording(lab)  # the run went on untouched, on the coordinator's time
@@ -410,11 +423,11 @@ def test_server_without_credentials_is_not_reachable_from_the_network(tmp_path, 
         remote = f"tcp/{net.addr['coord']}:{P.DEFAULT_PORT}"
 
         def status_from_op():
-            return net.run("op", [sys.executable, "-m", "acq_server.cli", "status", "--connect", remote,
+            return net.run("op", [sys.executable, "-m", "acq_console.main", "status", "--connect", remote,
                                   "--timeout", "3"], capture_output=True, text=True, cwd=REPO, timeout=60)
 
         def local_status():
-            return net.run("coord", [sys.executable, "-m", "acq_server.cli", "status", "--timeout", "3"],
+            return net.run("coord", [sys.executable, "-m", "acq_console.main", "status", "--timeout", "3"],
                            capture_output=True, text=True, cwd=REPO, timeout=60)
         server = procs(["server", "--data", str(tmp_path / "d1"), "--session", "n1"], str(tmp_path / "s1.log"),
                        wrap=net.cmd("coord", []))
@@ -425,7 +438,7 @@ def test_server_without_credentials_is_not_reachable_from_the_network(tmp_path, 
         assert out.returncode == 1 and "nothing answers at" in out.stderr, out.stderr
         server.terminate()
 
-        refused = net.run("coord", [sys.executable, "-m", "acq_server.cli", "server", "--listen",
+        refused = net.run("coord", [sys.executable, "-m", "acq_console.main", "server", "--listen",
                                     f"tcp/0.0.0.0:{P.DEFAULT_PORT}", "--data", str(tmp_path / "d2")],
                           capture_output=True, text=True, cwd=REPO, timeout=60)
         assert refused.returncode == 1 and "refusing to listen on tcp/0.0.0.0:7447 without authentication" in refused.stderr
@@ -443,12 +456,12 @@ def test_server_without_credentials_is_not_reachable_from_the_network(tmp_path, 
 
 def test_server_refuses_an_open_address_without_the_option(tmp_path):
     ep = endpoint().replace("127.0.0.1", "0.0.0.0")
-    out = subprocess.run([sys.executable, "-m", "acq_server.cli", "server", "--listen", ep,
+    out = subprocess.run([sys.executable, "-m", "acq_console.main", "server", "--listen", ep,
                           "--data", str(tmp_path / "d")], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert out.returncode == 1 and "refusing to listen on" in out.stderr and "--insecure-open-network" in out.stderr
     users = tmp_path / "users.txt"
     users.write_text("alice:pw\n")
-    out = subprocess.run([sys.executable, "-m", "acq_server.cli", "server", "--listen", ep, "--dictionary", str(users),
+    out = subprocess.run([sys.executable, "-m", "acq_console.main", "server", "--listen", ep, "--dictionary", str(users),
                           "--data", str(tmp_path / "d")], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert out.returncode == 1 and "without a roles file (--roles)" in out.stderr, out.stderr
 
@@ -497,7 +510,7 @@ def test_certs_commands_make_the_lab_credentials(tmp_path):
 
 
 def test_roles_file_from_the_config_is_relative_to_it(tmp_path):
-    from acq_server.zenoh_config import exposure
+    from acq_common.zenoh_config import exposure
 
     s = ZenohSettings.from_table({"listen": ["tls/0.0.0.0:7447"], "tls": {"mtls": True},
                                   "auth": {"roles": "certs/roles.toml"}}, str(tmp_path))
