@@ -8,7 +8,9 @@ drift) is fitted to those estimates robustly — iteratively reweighted least
 squares with Huber weights on residuals scaled by their error bounds — and
 then applied to every sample: ``t_coord = t + offset(t)``.
 
-One estimate gives a constant offset; none raises :class:`AlignmentError`
+Estimates the client refused during a run (``fields.applied`` false: an offset
+jump, see docs/security.md) are left out. One estimate gives a constant offset;
+none raises :class:`AlignmentError`
 (or, with ``missing="keep"``, leaves times unchanged and says so).
 """
 
@@ -54,7 +56,9 @@ class ClockFit:
 
 
 def offset_records(records: Sequence[ClockRecord]) -> list[ClockRecord]:
-    return [r for r in records if r.kind == "offset" and r.offset_ns is not None]
+    """The offset estimates to fit: not those the client flagged as a jump and did not apply."""
+    return [r for r in records if r.kind == "offset" and r.offset_ns is not None
+            and (r.fields or {}).get("applied", True) is not False]
 
 
 def fit_clock(records: Sequence[ClockRecord], *, iterations: int = 10) -> ClockFit:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -26,6 +27,7 @@ from acq_server.coordinator import Coordinator
 from acq_server.credentials import add_user, init_lab, issue
 from acq_common.zenoh_config import ZenohSettings, open_session
 from importers import load
+from importers.align import fit_clock
 from replay.simulators import open_simulator
 from tests.support.zenoh_router import REPO, assert_cut, endpoint, handle, procs, wait_until  # noqa: F401 (fixture)
 
@@ -311,7 +313,9 @@ def test_forged_time_reference_mid_run_is_flagged_not_applied(tmp_path):
             fake = coord.z.declare_queryable(coord.keys.time, forged)
             wait_until(lambda: glove.client.clock_jumps >= 2, 10, "the jump to be noticed")
             status = coord.call("glove", "state")["status"]
-            assert "jumped by +5000" in status["clock"]["warning"] and "not applied" in status["clock"]["warning"]
+            jumped = re.search(r"jumped by \+(\d+\.\d) ms during the run \(bound 50 ms\): not applied",
+                               status["clock"]["warning"])
+            assert jumped and abs(float(jumped.group(1)) - 5000) < 100, status["clock"]["warning"]
             assert abs(glove.client.estimate.offset_ns) < 50_000_000  # still the genuine offset
             stop = coord.run_stop(at_s=0.3)
             fake.undeclare()
@@ -326,6 +330,7 @@ def test_forged_time_reference_mid_run_is_flagged_not_applied(tmp_path):
         flagged = [c for c in rec.clock if c.kind == "offset" and c.fields.get("flag") == "offset_jump"]
         assert len(flagged) >= 2 and all(c.fields["applied"] is False for c in flagged), sfx
         assert all(abs(c.fields["jump_ns"] - 5 * 10**9) < 100_000_000 for c in flagged)
+        assert abs(fit_clock(rec.clock).offset_ns) < 50_000_000  # the importers' fit leaves them out
 
 
 # -- a hostile coordinator reply ---------------------------------------------------------------
