@@ -130,6 +130,10 @@ def role_rules(role: str, prefix: str, name: str = "") -> list[dict[str, Any]]:
             _rule(f"{role}-answers", ["reply"], asks, ["egress"]),
             _rule(f"{role}-watch", ["declare_subscriber"], watch, ["ingress"]),
             _rule(f"{role}-watched", ["put"], watch, ["egress"]),
+            # who is connected (the console shows presence): the clients' liveliness tokens
+            _rule(f"{role}-presence", ["declare_liveliness_subscriber", "liveliness_query"], [k.clients_any],
+                  ["ingress"]),
+            _rule(f"{role}-present", ["liveliness_token", "reply"], [k.clients_any], ["egress"]),
         ]
         if role == "operator":  # an operator's program may publish exploration results
             rules += [_rule("operator-explore", ["put"], [explore], ["ingress"]),

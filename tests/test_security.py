@@ -123,8 +123,8 @@ def _recording(lab) -> None:
 # What each role may do. "cmd": run commands through the coordinator; "status": the coordinator's
 # status; "live": receive the clients' live data. Nobody but the coordinator may reach a client.
 ALLOWED = {
-    "alice": {"status", "cmd", "live", "explore"},   # operator
-    "screen": {"status", "live"},         # viewer
+    "alice": {"status", "cmd", "live", "explore", "presence"},   # operator
+    "screen": {"status", "live", "presence"},                    # viewer
     "cube": set(),                        # another device client: only its own keys
     "stranger": set(),                    # a valid login without a role
 }
@@ -187,6 +187,17 @@ def test_role_allows_and_refuses(lab, user):
             time.sleep(SILENCE_S)
             assert sub.try_recv() is None, f"{user} received live data"
         sub.undeclare()
+        # who is connected: the clients' liveliness tokens (the console shows them)
+        seen: list[str] = []  # (its own "ghost" token it sees locally, as every session does)
+        tokens = z.liveliness().declare_subscriber(
+            keys.clients_any, lambda s: seen.append(str(s.key_expr)) if "ghost" not in str(s.key_expr) else None,
+            history=True)
+        if "presence" in allowed:
+            wait_until(lambda: keys.client("glove") in seen, 5, f"{user} to see glove's token")
+        else:
+            time.sleep(SILENCE_S)
+            assert seen == [], f"{user} saw {seen}"
+        tokens.undeclare()
         # publishing exploration results (handle explore live), seen by a viewer
         with lab.open("screen") as viewer:
             got = viewer.declare_subscriber(f"{keys.prefix}/explore/**", __import__("zenoh").handlers.RingChannel(8))
