@@ -240,7 +240,9 @@ class Coordinator:
                                     wait=False))
         if op == "experiment":
             return P.ok(**self.experiment(msg))
-        return P.ok(**self.collect())
+        res = self.collect()
+        res.pop("folder", None)  # the server's absolute paths stay off the network (docs/security.md)
+        return P.ok(**res)
 
     # -- registry events ------------------------------------------------------------------
     def _on_status(self, cid: str, status: dict[str, Any]) -> None:

@@ -75,9 +75,9 @@ def test_operator_flow_from_a_second_shell_with_only_handle_connect(lab, tmp_pat
     got = second_shell("collect", cwd=shell, connect=lab.endpoint)
     assert got.returncode == 0, got.stdout + got.stderr
     folder = os.path.abspath(os.path.join(lab.server_dir, "s1"))
-    lines = got.stdout.splitlines()
-    assert lines[0] == f"collect session s1 into {folder} (on the coordinator's machine):"
-    assert lines[-1] == f"2 copied; the session's files are in {folder}"
+    lines = got.stdout.splitlines()  # DATA: the server's --data (its absolute paths stay off the network)
+    assert lines[0] == "collect session s1 into DATA/s1 (on the coordinator's machine):"
+    assert lines[-1] == "2 copied; the session's files are in DATA/s1"
     assert sorted(os.listdir(os.path.join(folder, "run-001"))) == ["glove.mcap", "glove.xml"]
     assert not RUST_OR_KEYS.search(st.stdout + start.stdout + stop.stdout + got.stdout + late.stderr)
     assert not re.search(r"\b1[6-9]\d{17}\b", st.stdout + start.stdout + stop.stdout), "raw nanoseconds"
@@ -344,6 +344,6 @@ def test_a_file_collect_cannot_write_is_named_not_its_temporary_part(lab):
     blocker.write_text("not a folder")  # the run's folder cannot be made
     code, out, err = handle("collect", "--connect", lab.endpoint)
     assert code == 1
-    assert re.search(rf"left\s+run-001/left\.xml\s+error\s+\d+ B  <-- cannot write {re.escape(str(blocker))}/left\.xml: "
+    assert re.search(r"left\s+run-001/left\.xml\s+error\s+\d+ B  <-- cannot write DATA/s1/run-001/left\.xml: "
                      r"File exists \(run collect again to resume\)", out), out
     assert ".part" not in out and "2 file(s) or client(s) failed" in err

@@ -113,7 +113,7 @@ def test_collect_verifies_resumes_and_never_overwrites(lab):
         f.write(head)
     code, out, err = handle("collect", "--connect", lab.endpoint)
     assert code == 0, out + err
-    assert _files(out, "copied") == 2 and out.rstrip().endswith(f"2 copied; the session's files are in {lab.server_dir}/s1")
+    assert _files(out, "copied") == 2 and out.rstrip().endswith("2 copied; the session's files are in DATA/s1")
     for sfx in ("xml", "mcap"):
         assert _sha(os.path.join(dst, f"left.{sfx}")) == _sha(os.path.join(src, f"left.{sfx}"))
     assert not os.path.exists(os.path.join(dst, "left.mcap.part"))

@@ -451,7 +451,7 @@ def test_server_without_credentials_is_not_reachable_from_the_network(tmp_path, 
         assert f"listening on {P.DEFAULT_LISTEN}" in server.log()
         assert local_status().returncode == 0  # the operator on the server's own computer reaches it
         out = status_from_op()
-        assert out.returncode == 1 and "nothing answers at" in out.stderr, out.stderr
+        assert out.returncode == 1 and "nothing accepted the connection" in out.stderr, out.stderr
         server.terminate()
 
         refused = net.run("coord", [sys.executable, "-m", "acq_console.main", "server", "--listen",
