@@ -25,12 +25,16 @@ def register(subparsers) -> None:
                               description="Credentials for a lab: mutual-TLS certificates (the name in the common "
                                           "name) and/or password logins, each with one role (docs/security.md).")
     sub = p.add_subparsers(dest="certs_command", metavar="ACTION", required=True)
-    q = sub.add_parser("init", help="make the lab CA (ca.pem, ca.key) and an empty roles.toml")
+    q = sub.add_parser("init", help="make the lab CA (ca.pem, ca.key) and an empty roles.toml",
+                       description="Make the lab's certificate authority and an empty roles.toml in DIR. Keep "
+                                   "ca.key on this computer only; ca.pem goes to every computer of the lab.")
     q.add_argument("dir", help="the lab's credentials folder")
     q.add_argument("--name", default="handle lab CA", help="the CA's common name")
     q.add_argument("--days", type=int, default=3650, help="validity in days (default 3650)")
     q.set_defaults(func=cmd_init)
-    q = sub.add_parser("server", help="issue the coordinator's certificate (TLS server, and its own login)")
+    q = sub.add_parser("server", help="issue the coordinator's certificate (TLS server, and its own login)",
+                       description="Issue the coordinator's certificate, naming the hosts clients connect to; "
+                                   "it is also the login of the server's own session (role coordinator).")
     q.add_argument("dir", help="the lab's credentials folder (with the CA)")
     q.add_argument("--host", action="append", default=[], required=True,
                    help="a host name or address clients connect to (repeatable); localhost is always added")
@@ -38,18 +42,23 @@ def register(subparsers) -> None:
     q.add_argument("--days", type=int, default=825, help="validity in days (default 825)")
     q.set_defaults(func=cmd_server)
     roles_help = "; ".join(f"{r}: {ROLE_HELP[r]}" for r in ROLES if r != "coordinator")
-    q = sub.add_parser("issue", help="issue a certificate for a client, operator or viewer")
+    q = sub.add_parser("issue", help="issue a certificate for a client, operator or viewer",
+                       description="Issue NAME.pem and NAME.key signed by the lab CA, the name in the common "
+                                   "name, and give NAME its role in roles.toml (for mutual TLS).")
     q.add_argument("dir", help="the lab's credentials folder (with the CA)")
     q.add_argument("name", help="the name (a device client's id)")
     q.add_argument("--role", required=True, choices=[r for r in ROLES if r != "coordinator"], help=roles_help)
     q.add_argument("--days", type=int, default=825, help="validity in days (default 825)")
     q.set_defaults(func=cmd_issue)
-    q = sub.add_parser("user", help="add a password login with a role (users.txt, NAME.pw)")
+    q = sub.add_parser("user", help="add a password login with a role (users.txt, NAME.pw)",
+                       description="Add NAME with a random password to users.txt (the server's --dictionary), "
+                                   "write NAME.pw for that user, and give NAME its role in roles.toml.")
     q.add_argument("dir", help="the lab's credentials folder")
     q.add_argument("name", help="the user name (a device client's id)")
     q.add_argument("--role", required=True, choices=[r for r in ROLES if r != "coordinator"], help=roles_help)
     q.set_defaults(func=cmd_user)
-    q = sub.add_parser("list", help="show who has which role")
+    q = sub.add_parser("list", help="show who has which role",
+                       description="Print every role of roles.toml with the names that have it.")
     q.add_argument("dir", help="the lab's credentials folder")
     q.set_defaults(func=cmd_list)
 

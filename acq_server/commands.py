@@ -206,19 +206,27 @@ def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
         try:
             res = P.call(z, key, op, timeout=args.timeout, **fields)
         except P.RefusedError as exc:
+            if not (settings.user or settings.tls_mtls):  # no credentials, so no roles: not a coordinator
+                raise _not_a_coordinator(where, args.timeout) from exc
             raise ConfigError(f"the coordinator at {where} refused '{op}': {_who(settings)} is not allowed to do that "
                               "(the lab's access control: the role given to this name in roles.toml, see "
                               "docs/security.md), or no coordinator of this lab (--prefix) serves there") from exc
         except P.NoReplyError as exc:
-            raise ConfigError(
-                f"no coordinator answered at {where} within {args.timeout:g} s: something accepted the "
-                "connection, but it is not a 'handle server' of this lab (check the address and port, and "
-                "--prefix if the lab sets one), or it is busy (a longer --timeout waits more)") from exc
+            raise _not_a_coordinator(where, args.timeout) from exc
         except P.RemoteError as exc:
             raise CoordinatorError(f"the coordinator refused: {exc}") from exc
     if not isinstance(res, dict) or res.get("ok") is not True:
         raise P.ProtocolError(f"the reply of the coordinator at {where} to '{op}' is not a success reply")
     return res
+
+
+def _not_a_coordinator(where: str, timeout: float):
+    from acq_common.errors import ConfigError
+
+    return ConfigError(
+        f"no coordinator answered at {where} within {timeout:g} s: something accepted the "
+        "connection, but it is not a 'handle server' of this lab (check the address and port, and "
+        "--prefix if the lab sets one), or it is busy (a longer --timeout waits more)")
 
 
 def _who(settings) -> str:
@@ -245,8 +253,12 @@ def _reply_checked(what: str):
         def run(args):
             from acq_common import protocol as P
 
+            from acq_common.errors import HandleError
+
             try:
                 return fn(args)
+            except HandleError:
+                raise
             except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
                 raise P.ProtocolError(f"the coordinator's reply to '{what}' is malformed ({type(exc).__name__}: "
                                       f"{exc}); nothing was changed here. Is a genuine coordinator answering? "
