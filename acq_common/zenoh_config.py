@@ -371,19 +371,20 @@ def is_loopback(ep: str) -> bool:
         return False
 
 
-def exposure(settings: ZenohSettings, *, insecure_open_network: bool = False) -> str | None:
+def exposure(settings: ZenohSettings, *, insecure_open_network: bool = False, need_roles: bool = True) -> str | None:
     """Refuse an unprotected router beyond loopback; return the warning when it is explicitly allowed.
 
     Beyond loopback a router needs authentication (password logins or mutual
     TLS) and a roles file; otherwise anyone who reaches the port could start,
-    stop and read every run and forge the time reference.
+    stop and read every run and forge the time reference. A room router
+    (``need_roles=False``) cannot enforce roles; it needs authentication only.
     """
     if settings.roles_file and not settings.authenticated:
         raise ConfigError("a roles file needs authentication to tell the roles apart: give --dictionary "
                           "(password logins) and/or --mtls with --tls-ca (client certificates)")
     listen = settings.listen or [DEFAULT_LISTEN]
     open_eps = [ep for ep in listen if not is_loopback(ep)]
-    if not open_eps or (settings.authenticated and settings.roles_file):
+    if not open_eps or (settings.authenticated and (settings.roles_file or not need_roles)):
         return None
     missing = "authentication" if not settings.authenticated else "a roles file (--roles)"
     text = (f"listening on {', '.join(open_eps)} without {missing}: anyone who reaches this port can start, stop "

@@ -48,7 +48,7 @@ def register(subparsers) -> None:
         description="A plain Zenoh router for one room or subnet of the lab. Clients of the room connect to it "
                     "(--connect of handle client), it connects to the coordinator's router and to other rooms' "
                     "routers, and everything the lab sends is routed through it. See docs/topology.md.",
-        epilog="examples:\n  handle router --listen tcp/0.0.0.0:7447 --connect tcp/lab-server:7447\n"
+        epilog="examples:\n  handle router --listen tcp/0.0.0.0:7447 --connect tcp/lab-server:7447 --insecure-open-network\n"
                "  handle router --config room-a.toml")
     p.add_argument("--config", help="a TOML file with a [zenoh] table (listen, connect, tls, auth)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
@@ -167,7 +167,7 @@ def run_router(args: argparse.Namespace) -> int:
     import threading
 
     from acq_common.errors import ConfigError
-    from acq_common.zenoh_config import CONNECT_ENV, load_toml, settings_from
+    from acq_common.zenoh_config import CONNECT_ENV, exposure, load_toml, settings_from
 
     from .router import serve_router
 
@@ -179,6 +179,13 @@ def run_router(args: argparse.Namespace) -> int:
         raise ConfigError("a room router needs --connect (or [zenoh] connect, or $HANDLE_CONNECT): "
                           "the coordinator's router, or another room's")
     settings = settings_from(args, conf, base)
+    if settings.roles_file:
+        raise ConfigError("--roles: a room router does not enforce the lab's access control (its clients would "
+                          "all act with the router's own login); see docs/security.md")
+    # the same rule as the coordinator's: beyond loopback only with credentials, or said loudly
+    warning = exposure(settings, insecure_open_network=args.insecure_open_network, need_roles=False)
+    if warning:
+        print(f"WARNING: {warning}. Anyone on the network is trusted.", file=sys.stderr, flush=True)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

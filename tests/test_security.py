@@ -535,3 +535,16 @@ def test_roles_file_from_the_config_is_relative_to_it(tmp_path):
     with pytest.raises(ConfigError, match="a roles file needs authentication"):
         exposure(ZenohSettings(roles_file=s.roles_file))
     assert exposure(ZenohSettings(listen=["tcp/[::1]:7447", "tcp/localhost:7448"])) is None  # loopback
+
+
+def test_room_router_refuses_an_open_address_and_roles(tmp_path):
+    ep = endpoint().replace("127.0.0.1", "0.0.0.0")
+    base = [sys.executable, "-m", "acq_console.main", "router", "--listen", ep, "--connect", endpoint()]
+    out = subprocess.run(base, capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert out.returncode == 1 and "refusing to listen on" in out.stderr and "--insecure-open-network" in out.stderr
+    users = tmp_path / "users.txt"
+    users.write_text("alice:pw\n")
+    (tmp_path / "roles.toml").write_text('[roles]\noperator = ["alice"]\n')
+    out = subprocess.run([*base, "--dictionary", str(users), "--roles", str(tmp_path / "roles.toml")],
+                         capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert out.returncode == 1 and "a room router does not enforce the lab's access control" in out.stderr

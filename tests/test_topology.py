@@ -34,7 +34,9 @@ class RoomLab(NetLab):
 
     def start_router(self, room: str, *peers: str):
         connect = [a for p in peers for a in ("--connect", self.addr(p))]
-        p = self._start(room, ["router", "--listen", self.addr(room), *connect], f"{room}.log")
+        # the namespaces' private network, without credentials (tests/test_security.py has those)
+        p = self._start(room, ["router", "--listen", self.addr(room), "--insecure-open-network", *connect],
+                        f"{room}.log")
         p.wait_log("router ready", timeout=30)
         return p
 
