@@ -46,7 +46,7 @@ def register(subparsers) -> None:
     p.add_argument("folder", help="session folder")
     p.add_argument("--nwb", help="the NWB file to write (never overwritten)")
     p.add_argument("--bids", help="a BIDS dataset folder to write the tracker and glove data to (new or empty)")
-    p.add_argument("--lenient", action="store_true", help="export the intact samples of damaged or cut files")
+    p.add_argument("--no-strict", dest="strict", action="store_false", help="export the intact samples of damaged or cut files (default: refuse them)")
     p.set_defaults(func=cmd_export)
 
 
@@ -135,11 +135,11 @@ def cmd_export(args: argparse.Namespace) -> int:
         from importers.export_nwb import export_nwb
 
         print(f"exporting {args.folder} to NWB ...", flush=True)
-        print(f"wrote {export_nwb(args.folder, args.nwb, strict=not args.lenient)}")
+        print(f"wrote {export_nwb(args.folder, args.nwb, strict=args.strict)}")
     if args.bids:
         from importers.export_bids import export_bids
 
         print(f"exporting {args.folder} to BIDS motion ...", flush=True)
-        files = export_bids(args.folder, args.bids, strict=not args.lenient)
+        files = export_bids(args.folder, args.bids, strict=args.strict)
         print(f"wrote {len(files)} files under {args.bids}")
     return 0
