@@ -47,6 +47,10 @@ def register(subparsers) -> None:
     p.add_argument("--rate", type=float, help="sampling rate in Hz (device default if omitted)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra driver option (VALUE parsed as JSON when it can be)")
+    p.add_argument("--accept-other-device", action="store_true",
+                   help="after a reconnect, record whatever unit answers on the port even if it says it is another "
+                        "one (another serial number, firmware or station map); by default it is refused and the "
+                        "time it is away is recorded as an outage")
     p.add_argument("--ntp-server", help="NTP server whose view of this clock is recorded (HOST or HOST:PORT)")
     p.add_argument("--status-period", type=float, help="seconds between status publications (default 1)")
     p.add_argument("--live-hz", type=float, help="decimated live data rate per stream (default 30, 0 = off)")
@@ -131,6 +135,8 @@ def _device_args(args: argparse.Namespace) -> dict:
         out["channel"] = args.can_channel
     if args.rate:
         out["rate_hz"] = args.rate
+    if args.accept_other_device:
+        out["accept_other_device"] = True
     from .devices.options import parse_options
 
     out.update(parse_options(args.option))

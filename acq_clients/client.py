@@ -88,6 +88,7 @@ class AcqClient:
         self.clock = options.clock
         self._lock = threading.RLock()  # guards the recorder and run state
         self._queue: queue.SimpleQueue[list[Frame]] = queue.SimpleQueue()
+        self._events: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()  # device outages, for the writer
         self._produced = 0  # frames queued (acquisition thread only)
         self._consumed = 0  # frames taken (writer thread only)
         self._backlog_dropped = 0
@@ -200,8 +201,9 @@ class AcqClient:
                 self._stop.wait(1.0)
 
     def _acquire_loop(self) -> None:
-        next_open = 0.0
+        next_open = next_check = 0.0
         while not self._stop.is_set():
+            self._take_device_events()
             dev = self.dev
             if dev.state == DeviceState.CLOSED:
                 if time.monotonic() < next_open:
@@ -223,9 +225,14 @@ class AcqClient:
                 elif not want and dev.state in (DeviceState.STREAMING, DeviceState.LOST):
                     dev.stop()
             except DeviceError as exc:
+                # A command the device did not take (no reply, write error): the link is closed
+                # and reopened, as after an unplug, rather than kept and retried as it is.
                 self._set_error(f"device: {exc}")
-                self._stop.wait(0.5)
+                dev.fail(str(exc))
                 continue
+            if dev.state == DeviceState.OPEN and time.monotonic() >= next_check:
+                next_check = time.monotonic() + dev.idle_check_s
+                dev.check()  # an unplug while idle is seen now, not at the next run
             if dev.state not in (DeviceState.STREAMING, DeviceState.LOST):
                 self._want_streaming.wait(0.05) if not want else self._stop.wait(0.05)
                 continue
@@ -236,6 +243,21 @@ class AcqClient:
                     continue
                 self._produced += len(frames)
                 self._queue.put(frames)
+
+    def _take_device_events(self) -> None:
+        for ev in self.dev.pop_events():
+            kind = ev["kind"]
+            when = time.strftime("%H:%M:%S", time.localtime(ev["t_ns"] / 1e9))
+            if kind == "device_lost":
+                log.warning("%s: device %s lost (last sample at %s): %s", self.id, self.dev.device, when, ev["text"])
+            elif kind == "device_reconnected":
+                lost = (ev["t_ns"] - ev["lost_at_ns"]) / 1e9
+                log.warning("%s: device %s back at %s: %.3f s lost", self.id, self.dev.device, when, lost)
+                self.error = "" if self.error.startswith("device") else self.error
+            else:
+                log.warning("%s: %s", self.id, ev["text"])
+            self._events.put(ev)
+            self._status_now.set()
 
     # -- writer thread ---------------------------------------------------------
     def _write_loop(self) -> None:
@@ -260,10 +282,15 @@ class AcqClient:
                 self.received[b.stream] = self.received.get(b.stream, 0) + len(b)
             if batch:
                 self._latest.update({f.stream: f for f in batch[-64:]})
+            events = []
+            while not self._events.empty():
+                events.append(self._events.get_nowait())
             with self._lock:
                 rec = self.recorder
                 if rec is None:
                     continue
+                for ev in events:
+                    rec.add_outage(ev)
                 rec.write_blocks(blocks)
                 if not rec.open:  # a write error closed it
                     self._finish_run(rec.summary.closed, rec.error)
@@ -292,14 +319,15 @@ class AcqClient:
             if (s.session, s.run) == (session, run):
                 return {"already": True, "files": s.files}
             raise P.ProtocolError(f"busy with {s.session} run {s.run}; stop it first")
-        if not self._dev_ready.wait(3.0) or self.dev.state == DeviceState.CLOSED:
-            raise RecorderError(f"device {self.dev.device} is not open: {self.dev.stats.last_error or self.error}")
+        if not self._dev_ready.wait(3.0) or not self._device_back(2.0 * self.dev.retry_interval_s):
+            raise RecorderError(f"device {self.dev.device} is not connected: {self.dev.stats.last_error or self.error}")
         header = Header(
             device=self.dev.device, streams=list(self.dev.streams), client_id=self.id,
             session_id=session, run_id=run_dir(run), device_info=dict(self.dev.info),
             config=_jsonable({**self.dev.describe(), "run_name": name, **({"experiment": meta} if meta else {})}),
         )
-        self.recorder = RunRecorder(self.opt.data_dir, header, run=run, name=name, clock=self.clock)
+        self.recorder = RunRecorder(self.opt.data_dir, header, run=run, name=name, clock=self.clock,
+                                    rates=self.dev.nominal_rates())
         self._stop_clock_written = False
         self._run_base = (self.dev.stats.dropped + self._backlog_dropped, self.dev.stats.parse_errors)
         self.error = ""
@@ -308,6 +336,19 @@ class AcqClient:
         self._request_probe("prepare")
         log.info("%s: prepared %s run %d", self.id, session, run)
         return {"files": self.recorder.summary.files}
+
+    def _device_back(self, timeout: float) -> bool:
+        """The device is open (a device just plugged back in gets ``timeout`` to be reopened)."""
+        deadline = time.monotonic() + timeout
+        while self.dev.state in (DeviceState.CLOSED, DeviceState.LOST):
+            if time.monotonic() >= deadline:
+                return False
+            self._lock.release()  # the acquisition thread reopens it meanwhile; commands wait
+            try:
+                time.sleep(0.05)
+            finally:
+                self._lock.acquire()
+        return True
 
     def _schedule(self, which: str, session: str, run: int, at_ns: int) -> dict[str, Any]:
         rec = self.recorder
@@ -543,6 +584,7 @@ class AcqClient:
             return {
                 "id": self.id, "device": self.dev.device, "state": self.state(), "t_ns": self.clock(),
                 "device_state": self.dev.state.value, "device_info": dict(self.dev.info),
+                "device_outage": self.dev.outage, "device_error": st.last_error,
                 "streams": list(self.dev.streams), "received": dict(self.received),
                 "rates": {k: round(v, 2) for k, v in self._rates.items()},
                 "dropped": st.dropped + self._backlog_dropped, "parse_errors": st.parse_errors,
@@ -551,7 +593,9 @@ class AcqClient:
                 "clock": None if est is None else {
                     "offset_ns": est.offset_ns, "delay_ns": est.delay_ns, "error_ns": est.error_ns,
                     "t_ns": est.t_ns, "jumps": self.clock_jumps, "warning": self.clock_warning},
-                "run": None if rec is None else {**rec.summary.to_dict(), "state": self.state()},
+                "run": None if rec is None else {
+                    **rec.summary.to_dict(), "state": self.state(),
+                    "dropped": st.dropped + self._backlog_dropped - self._run_base[0]},
                 "last_run": None if self.last_run is None else self.last_run.to_dict(),
             }
 

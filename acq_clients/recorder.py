@@ -26,6 +26,8 @@ from acq_common.layout import run_dir
 from acq_common.protocol import check_name
 from formats import open_writer
 from acq_common.errors import FormatError, RecorderError
+from formats.catalog import stream
+from formats.coverage import GapTracker
 from formats.frames import FrameBlock
 from formats.meta import ClockRecord, Event, Header
 
@@ -39,6 +41,15 @@ class StreamCount:
     count: int = 0
     first_t_ns: int | None = None
     last_t_ns: int | None = None
+    rate_hz: float | None = None  # nominal
+    gaps: GapTracker = field(default_factory=GapTracker)
+
+    def to_dict(self, *, gap_list: bool = False) -> dict[str, Any]:
+        gaps = self.gaps.to_dict()
+        if not gap_list:
+            gaps.pop("gap_list")
+        return {"count": self.count, "first_t_ns": self.first_t_ns, "last_t_ns": self.last_t_ns,
+                "rate_hz": self.rate_hz, "gaps": gaps}
 
 
 @dataclass
@@ -56,14 +67,15 @@ class RunSummary:
     reason: str = ""
     dropped: int = 0
     parse_errors: int = 0
+    outages: list[dict[str, Any]] = field(default_factory=list)  # device lost/refused during the run
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "session": self.session, "run": self.run, "name": self.name, "files": list(self.files),
-            "counts": {k: {"count": v.count, "first_t_ns": v.first_t_ns, "last_t_ns": v.last_t_ns}
-                       for k, v in self.counts.items()},
+            "counts": {k: v.to_dict() for k, v in self.counts.items()},
             "start_ns": self.start_ns, "stop_ns": self.stop_ns, "closed": self.closed, "reason": self.reason,
             "dropped": self.dropped, "parse_errors": self.parse_errors,
+            "outages": [dict(o) for o in self.outages[-50:]], "n_outages": len(self.outages),
         }
 
 
@@ -89,6 +101,7 @@ class RunRecorder:
         run: int,
         name: str = "",
         clock: Callable[[], int] = time.time_ns,
+        rates: dict[str, float | None] | None = None,
     ) -> None:
         self.clock = clock
         self.paths = run_paths(data_dir, header.session_id, run, header.client_id)
@@ -107,6 +120,9 @@ class RunRecorder:
             session=header.session_id, run=run, name=name,
             files=[f"{run_dir(run)}/{os.path.basename(p)}" for p in self.paths.values()],
         )
+        for name in header.streams:  # every stream is reported, also one that never gave a sample
+            rate = (rates or {}).get(name) or stream(name).rate_hz
+            self.summary.counts[name] = StreamCount(rate_hz=rate, gaps=GapTracker(int(1e9 / rate) if rate else 0))
         self.writers = []
         try:
             for path in self.paths.values():
@@ -168,11 +184,38 @@ class RunRecorder:
             except (OSError, FormatError) as exc:
                 self._fail(exc)
                 return
-            c = self.summary.counts.setdefault(cut.stream, StreamCount())
+            c = self.summary.counts.get(cut.stream)
+            if c is None:
+                rate = stream(cut.stream).rate_hz
+                c = self.summary.counts[cut.stream] = StreamCount(rate_hz=rate, gaps=GapTracker(int(1e9 / rate)))
+            c.gaps.add(cut.t_ns, cut.seq)
             if c.first_t_ns is None:
                 c.first_t_ns = int(cut.t_ns[0])
             c.last_t_ns = int(cut.t_ns[-1])
             c.count += len(cut)
+
+    def add_outage(self, event: dict[str, Any]) -> None:
+        """A device event of this run: ``device_lost`` opens an outage, ``device_reconnected`` ends it,
+        ``device_refused`` (another unit answered) is kept with the open outage's record."""
+        if not self.open:
+            return
+        kind = event.get("kind")
+        if kind == "device_reconnected":
+            for o in reversed(self.summary.outages):
+                if o["kind"] == "device_lost" and o.get("end_ns") is None:
+                    o["end_ns"] = int(event["t_ns"])
+                    o["lost_ns"] = self._lost(o["t_ns"], o["end_ns"])
+                    break
+            return
+        self.summary.outages.append({k: v for k, v in event.items() if k != "streaming"})
+
+    def _lost(self, t0: int, t1: int | None) -> int:
+        """The part of ``t0..t1`` inside the run's window (``t1`` None: until the stop)."""
+        lo = max(t0, self.start_client_ns or t0)
+        hi = t1 if t1 is not None else (self.stop_client_ns or self.clock())
+        if self.stop_client_ns is not None:
+            hi = min(hi, self.stop_client_ns)
+        return max(0, hi - lo)
 
     def add_clock(self, record: ClockRecord) -> None:
         if not self.open:
@@ -228,6 +271,7 @@ class RunRecorder:
         if not self.open:
             return self.summary
         self.summary.dropped, self.summary.parse_errors = dropped, parse_errors
+        self._settle_outages()
         problems = []
         for w in self.writers:
             try:
@@ -239,6 +283,18 @@ class RunRecorder:
         if problems and closed == "clean":
             self.summary.closed = "error"
         return self.summary
+
+    def _settle_outages(self) -> None:
+        """Outages still open at the close last until the stop; refusals count the time the device was away."""
+        kept = []
+        for o in self.summary.outages:
+            if o["kind"] == "device_lost" and o.get("end_ns") is None:
+                o["lost_ns"] = self._lost(o["t_ns"], None)
+            if o["kind"] == "device_lost" and not o.get("lost_ns") and o.get("end_ns") is not None \
+                    and self.start_client_ns is not None and o["end_ns"] <= self.start_client_ns:
+                continue  # over before the run started
+            kept.append(o)
+        self.summary.outages = kept
 
     def _fail(self, exc: Exception) -> None:
         err = getattr(exc, "errno", None) or getattr(exc.__cause__, "errno", None)
@@ -254,8 +310,18 @@ class RunRecorder:
         self.summary.reason = self.error
 
     def _abandon(self, reason: str) -> None:
+        """A prepare that failed leaves no file behind (not even an empty one)."""
         for w in self.writers:
             try:
                 w.close(closed="error", reason=reason)
             except Exception:
                 pass
+        for p in self.paths.values():
+            try:
+                os.remove(p)
+            except OSError:
+                pass
+        try:
+            os.rmdir(os.path.dirname(self.paths[".xml"]))  # only if empty
+        except OSError:
+            pass

@@ -74,6 +74,10 @@ class DeviceDisconnected(DeviceError, ConnectionError):
     """The device went away (pty closed, port unplugged, bus down)."""
 
 
+class DeviceRefused(DeviceOpenError):
+    """A different unit answered where the client's device was (another serial number, firmware ...)."""
+
+
 class DeviceTimeout(DeviceError, TimeoutError):
     """The device did not answer a command in time."""
 

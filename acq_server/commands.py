@@ -322,7 +322,17 @@ def cmd_status(args: argparse.Namespace) -> int:
             err += f"  CLOCK {clock['warning']}"
         if s.get("run"):
             err = f"  run {s['run']['run']}: {_stream_counts(s['run'].get('counts'))} written" + err
-        _out(f"  {cid:<16} {c['state']:<10} {c.get('device') or '?':<12} {rates or '-'}  drops {s.get('dropped', 0)}"
+        if c.get("coverage"):
+            from formats.coverage import summary_line
+
+            err += f"  [{summary_line(c['coverage'])}]"
+        state = c["state"]
+        if s.get("device_state") == "lost" and c.get("alive", True):
+            out = s.get("device_outage") or {}
+            since = f" since {_fmt_ns(out['t_ns'])}" if out.get("t_ns") else ""
+            state = f"{state}, device lost{since} (reconnecting: {s.get('device_error') or out.get('text', '?')})"
+            rates = "-"
+        _out(f"  {cid:<16} {state:<10} {c.get('device') or '?':<12} {rates or '-'}  drops {s.get('dropped', 0)}"
               f"  parse errors {s.get('parse_errors', 0)}  {off}{err}")
     if not st["clients"]:
         print("  no clients have connected")
@@ -343,18 +353,38 @@ def cmd_run_start(args: argparse.Namespace) -> int:
     return _per_client(res["clients"], lambda r: f"starts at {_fmt_ns(r.get('client_ns'))} on its own clock")
 
 
+EXIT_INCOMPLETE = 3  # `run stop`: the run ended, but some client's recording is incomplete
+
+
 @_reply_checked("run stop")
 def cmd_run_stop(args: argparse.Namespace) -> int:
+    """Stop the run; one line per client: ``complete`` or ``incomplete`` and why.
+
+    Exit code 0: every client complete; :data:`EXIT_INCOMPLETE` (3): at least one
+    client incomplete (lost, failed, or its recording has holes); 1: the stop itself
+    failed (no run, no coordinator).
+    """
+    from formats.coverage import COMPLETE, summary_line
+
     res = _call(args, "run_stop", at_s=parse_at(args.at))
     _expect(res, "run stop", run=int, session=str, at_ns=int, clients=dict)
     _out(f"run {res['run']} of session {res['session']}: stop at {_fmt_ns(res['at_ns'])}")
-
-    def line(r):
-        counts = ", ".join(f"{k}: {v['count']}" for k, v in (r.get("counts") or {}).items())
+    bad = 0
+    for cid, r in res["clients"].items():
+        cov = r.get("coverage") or {"verdict": "incomplete", "reasons": ["no verdict"]}
+        counts = ", ".join(f"{k}: {v['count']}" for k, v in (r.get("counts") or {}).items()) or "no samples"
+        closed = f"closed {r.get('closed')}" if r.get("closed") else "FAILED " + (r.get("error") or "not closed")
         jumps = (r.get("clock") or {}).get("jumps")
         flag = f"; {jumps} clock offset jump(s) refused and flagged in the files" if jumps else ""
-        return f"closed {r.get('closed')}{' (' + r['reason'] + ')' if r.get('reason') else ''}; {counts or 'no samples'}{flag}"
-    return _per_client(res["clients"], line, ok=lambda r: r.get("closed") == "clean" and not r.get("error"))
+        if cov["verdict"] == COMPLETE:
+            _out(f"  {cid:<16} complete  {closed}; {counts}{flag}")
+        else:
+            bad += 1
+            _out(f"  {cid:<16} {summary_line(cov)}\n  {'':<16} {closed}; {counts}{flag}")
+    if bad:
+        print(f"run {res['run']} is incomplete: {bad} client(s) incomplete", file=sys.stderr)
+        return EXIT_INCOMPLETE
+    return 0
 
 
 @_reply_checked("run note")

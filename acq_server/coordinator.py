@@ -38,6 +38,7 @@ from acq_common import protocol as P
 from acq_common.errors import ConfigError, CoordinatorError, HandleError
 from acq_common.experiment import check_note_kind, check_run_meta
 from acq_common.zenoh_config import ZenohSettings, exposure, loopback_port, open_session
+from formats.coverage import COMPLETE, INCOMPLETE, judge_client
 
 from . import experiment_record
 from .access import INTERNAL_USER, Roles, acl_config
@@ -305,14 +306,49 @@ class Coordinator:
         return self.registry.wait(ready, timeout)
 
     def status(self) -> dict[str, Any]:
-        """Session, current run and every client's state."""
+        """Session, current run and every client's state (with the run's coverage so far)."""
         with self._doc_lock:
             run = self.session.current_run()
+            clients = self.registry.snapshot()
+            if run is not None and run.get("scheduled_start_ns"):
+                for cid, e in clients.items():
+                    if cid in run["clients"]:
+                        e["coverage"] = self._live_coverage(run, e)
             # no server paths: the status goes to every operator and viewer
             return {"session": self.session.name, "t_ns": self.clock(),
                     "run": run, "runs": len(self.session.runs),
                     "recent_runs": [r for r in self.session.runs[-RECENT_RUNS:] if r is not run],
-                    "clients": self.registry.snapshot()}
+                    "clients": clients}
+
+    def _coverage(self, run: dict[str, Any], entry: dict[str, Any], last: dict | None) -> dict[str, Any]:
+        """A client's verdict on a stopped run (see formats.coverage)."""
+        start, stop = run.get("scheduled_start_ns"), run.get("scheduled_stop_ns")
+        if last is None:
+            return {"verdict": INCOMPLETE, "reasons": [entry.get("error") or "files not reported closed"], "streams": {}}
+        off = (entry.get("clock") or {}).get("offset_ns") or 0
+        return judge_client(start_ns=start, stop_ns=stop, offset_ns=off, streams=last.get("counts") or {},
+                            dropped=last.get("dropped", 0), closed=last.get("closed", ""), reason=last.get("reason", ""),
+                            outages=last.get("outages"), error=entry.get("error", ""))
+
+    def _live_coverage(self, run: dict[str, Any], e: dict[str, Any]) -> dict[str, Any]:
+        """The verdict so far of a client recording the current run: up to its latest status."""
+        st = e.get("status") or {}
+        rec = st.get("run")
+        if not e.get("alive"):
+            return {"verdict": INCOMPLETE, "reasons": ["client lost"], "streams": {}}
+        if not rec or rec.get("run") != run["number"]:
+            return {"verdict": INCOMPLETE, "reasons": ["not recording this run"], "streams": {}}
+        off = (st.get("clock") or {}).get("offset_ns") or 0
+        start = run["scheduled_start_ns"]
+        upto = st.get("t_ns", 0) + off - LIVE_LAG_NS  # samples younger than this may still be on their way
+        if upto <= start:
+            return {"verdict": COMPLETE, "reasons": [], "streams": {}}
+        cov = judge_client(start_ns=start, stop_ns=upto, offset_ns=off, streams=rec.get("counts") or {},
+                           dropped=rec.get("dropped", 0), closed="clean", outages=rec.get("outages"), error="")
+        if st.get("device_state") == "lost":
+            cov["verdict"] = INCOMPLETE
+            cov["reasons"].append("device lost (reconnecting)")
+        return cov
 
     def run_start(self, name: str = "", at_s: float = 0.5, clients: list[str] | None = None,
                   meta: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -378,11 +414,19 @@ class Coordinator:
                 for c in ids:
                     entry = run["clients"].setdefault(c, {})
                     entry.update(self._client_result(c, res[c], closed.get(c)))
+                    entry["coverage"] = self._coverage(run, entry, closed.get(c))
                 self._actual_times(run)
                 run["state"] = "stopped"
+                run["coverage"] = INCOMPLETE if any(run["clients"][c]["coverage"]["verdict"] != COMPLETE
+                                                    for c in ids) or not ids else COMPLETE
                 self._save()
-            log.info("run %d stopped at %s", number, clock_time(at_ns))
-            return {"session": sess, "run": number, "at_ns": at_ns, "clients": {c: run["clients"][c] for c in ids}}
+            for c in ids:
+                cov = run["clients"][c]["coverage"]
+                if cov["verdict"] != COMPLETE:
+                    log.warning("run %d: %s incomplete: %s", number, c, _reasons(cov))
+            log.info("run %d stopped at %s (%s)", number, clock_time(at_ns), run["coverage"])
+            return {"session": sess, "run": number, "at_ns": at_ns, "coverage": run["coverage"],
+                    "clients": {c: run["clients"][c] for c in ids}}
 
     def note(self, text: str, kind: str = "note", *, wait: bool = True) -> dict[str, Any]:
         """Annotate the current run, stamped now on this clock; with no run in progress it is
@@ -568,6 +612,15 @@ class Coordinator:
                     lasts.append(c["last_t_ns"] + off)
         run["actual_start_ns"] = min(firsts) if firsts else None
         run["actual_stop_ns"] = max(lasts) if lasts else None
+
+
+LIVE_LAG_NS = 1_000_000_000
+
+
+def _reasons(cov: dict[str, Any]) -> str:
+    parts = list(cov.get("reasons", []))
+    parts += [f"{n}: {', '.join(v['reasons'])}" for n, v in (cov.get("streams") or {}).items() if v["reasons"]]
+    return "; ".join(parts)
 
 
 def _closed_run(entry, sess: str, number: int) -> dict | None:

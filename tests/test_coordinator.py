@@ -71,7 +71,7 @@ def test_two_runs_scheduled_cut_notes_and_manifest(lab):
         assert code == 0 and "note added to run" in out
         code, out, err = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.3s")
         assert code == 0, out + err
-        assert "closed clean" in out
+        assert "closed clean" in out and out.count(" complete ") == 2
         runs.append(_manifest(lab)["runs"][-1])
     m = _manifest(lab)
     assert [r["number"] for r in m["runs"]] == [1, 2] and [r["name"] for r in m["runs"]] == ["pour", "shake"]
@@ -87,7 +87,10 @@ def test_two_runs_scheduled_cut_notes_and_manifest(lab):
                 s = load(os.path.join(lab.client_dir(cid), "s1", r["dir"], f"{cid}.{sfx}")).streams[STREAM]
                 t = s.t_ns
                 assert_cut(t, start, stop, PERIOD_NS, seq=s.seq, what=f"{cid}.{sfx}")
-                assert c["counts"][STREAM] == {"count": len(t), "first_t_ns": t[0], "last_t_ns": t[-1]}
+                counts = c["counts"][STREAM]
+                assert {k: counts[k] for k in ("count", "first_t_ns", "last_t_ns")} == \
+                    {"count": len(t), "first_t_ns": t[0], "last_t_ns": t[-1]}
+            assert c["coverage"]["verdict"] == "complete", c["coverage"]
             firsts.append(t[0] + c["clock"]["offset_ns"])
             lasts.append(t[-1] + c["clock"]["offset_ns"])
         assert r["actual_start_ns"] == min(firsts) and r["actual_stop_ns"] == max(lasts)

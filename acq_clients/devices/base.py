@@ -19,8 +19,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from acq_common.errors import DeviceDisconnected, DeviceError, DeviceOpenError
-from formats.catalog import DEFAULT_STREAMS, check_device
+from acq_common.errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceRefused
+from formats.catalog import DEFAULT_STREAMS, check_device, stream
 from formats.frames import Frame
 
 ARRIVAL_WINDOW = 200  # records over which the mean arrival interval is averaged
@@ -57,6 +57,10 @@ class Device(ABC):
 
     device: ClassVar[str]
     retry_interval_s: ClassVar[float] = 1.0
+    # The ``info`` fields that tell one unit from another of the same kind (serial number,
+    # firmware, station map ...): after a reconnect a device that differs in them is refused.
+    identity_keys: ClassVar[tuple[str, ...]] = ()
+    idle_check_s: ClassVar[float] = 0.5  # how often an open, idle link is checked for an unplug
 
     def __init__(
         self,
@@ -64,9 +68,11 @@ class Device(ABC):
         rate_hz: float | None = None,
         latency_ns: int = 0,
         clock: Callable[[], int] = time.time_ns,
+        accept_other_device: bool = False,
         **options: Any,
     ) -> None:
         check_device(self.device)
+        self.accept_other_device = bool(accept_other_device)
         self.rate_hz = rate_hz
         self.latency_ns = int(latency_ns)
         self.clock = clock
@@ -82,6 +88,11 @@ class Device(ABC):
         self._last_read_ns = 0
         self._mean_arrival_ns: float | None = None
         self._arrivals = 0  # records behind the mean arrival interval
+        self.events: list[dict[str, Any]] = []  # outages and refusals, taken by the client (pop_events)
+        self._identity: dict[str, str] | None = None  # of the first device opened
+        self._outage: dict[str, Any] | None = None  # open while the device is away
+        self._refused: dict[str, str] | None = None  # the last other device refused
+        self._last_frame_ns = 0
 
     # -- lifecycle ------------------------------------------------------------
     def open(self) -> None:
@@ -92,10 +103,16 @@ class Device(ABC):
             raise
         except OSError as exc:
             raise DeviceOpenError(f"{self.device}: cannot open: {exc}") from exc
+        try:
+            self._check_identity()
+        except DeviceRefused:
+            self._close_quietly()
+            raise
         self.state = DeviceState.OPEN
 
     def start(self) -> None:
         """Start streaming samples."""
+        self._was_streaming = True
         self._start()
         self._last_seq.clear()
         self._last_read_ns, self._mean_arrival_ns, self._arrivals = 0, None, 0
@@ -139,13 +156,57 @@ class Device(ABC):
         except DeviceDisconnected as exc:
             self._lose(str(exc))
             return []
+        if frames:
+            if self._outage is not None:
+                self._back(frames[0].t_ns)
+            self._last_frame_ns = frames[-1].t_ns
         for f in frames:
             self.stats.frames[f.stream] = self.stats.frames.get(f.stream, 0) + 1
         return frames
 
+    def check(self) -> None:
+        """An idle link's health check (called every ``idle_check_s`` while open, not streaming).
+
+        A link found gone is closed and the device goes LOST, so it is reopened
+        when it is back (idle or not) instead of keeping a dead handle.
+        """
+        if self.state != DeviceState.OPEN:
+            return
+        try:
+            alive = self._link_alive()
+        except (DeviceError, OSError) as exc:
+            alive, why = False, str(exc)
+        else:
+            why = f"{self.device}: the link went away"
+        if not alive:
+            self._lose(why)
+
+    def fail(self, reason: str) -> None:
+        """A command on the link failed (no reply, write error): close it and reopen it later."""
+        self._lose(reason)
+
+    def pop_events(self) -> list[dict[str, Any]]:
+        """Outage events since the last call (``device_lost``, ``device_reconnected``, ``device_refused``)."""
+        out, self.events = self.events, []
+        return out
+
+    def identity(self) -> dict[str, str]:
+        """What this unit says of itself (``info`` restricted to ``identity_keys``)."""
+        return {k: str(self.info[k]) for k in self.identity_keys if k in self.info}
+
     def describe(self) -> dict[str, Any]:
         """Driver configuration for the recording header."""
-        return {"rate_hz": self.rate_hz, "latency_ns": self.latency_ns, **self.options}
+        return {"rate_hz": self.rate_hz, "latency_ns": self.latency_ns,
+                "accept_other_device": self.accept_other_device, **self.options}
+
+    def nominal_rates(self) -> dict[str, float]:
+        """Each stream's nominal rate: the configured one, else the catalog's."""
+        return {s: float(self.rate_hz or stream(s).rate_hz) for s in self.streams}
+
+    @property
+    def outage(self) -> dict[str, Any] | None:
+        """The open outage (the device is away), or None."""
+        return None if self._outage is None else dict(self._outage)
 
     def __enter__(self) -> "Device":
         if self.state == DeviceState.CLOSED:
@@ -211,6 +272,10 @@ class Device(ABC):
 
     def _lose(self, reason: str) -> None:
         self.stats.last_error = reason
+        if self._outage is None:
+            self._outage = {"kind": "device_lost", "t_ns": self._last_frame_ns or self.clock(), "end_ns": None,
+                            "text": reason, "streaming": self.state in (DeviceState.STREAMING, DeviceState.LOST)}
+            self.events.append(dict(self._outage))
         self.state = DeviceState.LOST
         self._next_retry = time.monotonic() + self.retry_interval_s
         try:
@@ -224,13 +289,57 @@ class Device(ABC):
         self._next_retry = time.monotonic() + self.retry_interval_s
         try:
             self._open()
+            self._check_identity()
             if self._was_streaming:
                 self._start()
         except (DeviceError, OSError) as exc:
             self.stats.last_error = str(exc)
+            self._close_quietly()
             return
         self.stats.reconnects += 1
+        self._refused = None
         self.state = DeviceState.STREAMING if self._was_streaming else DeviceState.OPEN
+        if self.state == DeviceState.OPEN:
+            self._back(self.clock())  # idle: no sample will mark the end
+
+    def _back(self, t_ns: int) -> None:
+        """The device is back: the outage ends at ``t_ns`` (its first sample, or now when idle)."""
+        out, self._outage = self._outage, None
+        if out is None:
+            return
+        self.events.append({"kind": "device_reconnected", "t_ns": int(t_ns), "end_ns": None,
+                            "text": f"{self.device} back after {(t_ns - out['t_ns']) / 1e9:.3f} s",
+                            "lost_at_ns": out["t_ns"]})
+
+    def _close_quietly(self) -> None:
+        try:
+            self._close()
+        except (DeviceError, OSError):
+            pass
+
+    def _check_identity(self) -> None:
+        """The first unit opened is the one this client records; another one is refused unless accepted."""
+        found = self.identity()
+        if self._identity is None or not self.identity_keys:
+            self._identity = found
+            return
+        if found == self._identity:
+            return
+        if self.accept_other_device:
+            self.events.append({"kind": "device_replaced", "t_ns": self.clock(), "end_ns": None,
+                                "text": f"{self.device}: another unit answered and was accepted",
+                                "detail": {"expected": self._identity, "found": found}})
+            self._identity = found
+            return
+        if found != self._refused:
+            self._refused = found
+            self.events.append({"kind": "device_refused", "t_ns": self.clock(), "end_ns": None,
+                                "text": f"{self.device}: a different unit answered on {self.options.get('port', '')}"
+                                        f" and was refused",
+                                "detail": {"expected": self._identity, "found": found}})
+        raise DeviceRefused(f"{self.device}: a different unit answered ({_ident_text(found)}; expected "
+                            f"{_ident_text(self._identity)}); refused (start the client with "
+                            f"--accept-other-device to record it)")
 
     # -- what a driver implements ------------------------------------------
     @abstractmethod
@@ -249,6 +358,29 @@ class Device(ABC):
     @abstractmethod
     def _read_internal(self, timeout: float) -> list[Frame]:
         """Decode what arrives within ``timeout``; raise DeviceDisconnected if the link is gone."""
+
+    def _link_alive(self) -> bool:
+        """False (or an OSError) when the open link has gone (default: cannot tell, True)."""
+        return True
+
+
+def _ident_text(ident: dict[str, str] | None) -> str:
+    return ", ".join(f"{k}={v}" for k, v in (ident or {}).items()) or "no identity"
+
+
+def fd_alive(fd: int | None) -> bool:
+    """An idle tty/pty descriptor is alive unless it reports a hang-up or an error.
+
+    Nothing is read: bytes waiting on an idle link stay for the driver.
+    """
+    if fd is None:
+        return True
+    p = select.poll()
+    p.register(fd, select.POLLIN | select.POLLHUP | select.POLLERR)
+    for _, ev in p.poll(0):
+        if ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL):
+            return False
+    return True
 
 
 TTY_CHUNK = 4095  # what one read of a tty returns at most: its line discipline's 4 KB buffer, less one byte

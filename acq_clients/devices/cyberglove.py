@@ -55,6 +55,7 @@ class CyberGlove(SerialDevice):
     """
 
     device = "cyberglove"
+    identity_keys = ("identity", "sensors")  # ?i: model, firmware and serial number
 
     def __init__(
         self,

@@ -10,7 +10,7 @@ import select
 import time
 from typing import Any, ClassVar
 
-from acq_clients.devices.base import Device, open_serial, plain_fd, read_waiting
+from acq_clients.devices.base import Device, fd_alive, open_serial, plain_fd, read_waiting
 from acq_common.errors import (
     DeviceDisconnected,
     DeviceError,
@@ -202,6 +202,9 @@ class FramedSerialDevice(Device):
 
     def _configure(self) -> None:
         """Apply the driver's settings after ``ID`` (default: nothing)."""
+
+    def _link_alive(self) -> bool:
+        return self._link is not None and fd_alive(plain_fd(self._link.port))
 
     def _start(self) -> None:
         self.command("START")

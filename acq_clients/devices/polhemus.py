@@ -61,6 +61,7 @@ class Liberty(SerialDevice):
     """
 
     device = "polhemus"
+    identity_keys = ("identity", "active_stations")  # ^V: model, firmware, serial; the station map
 
     def __init__(
         self,

@@ -18,7 +18,7 @@ import serial
 from acq_common.errors import DeviceDisconnected
 from formats.frames import Frame
 
-from .base import Device, DeviceState, plain_fd, read_waiting
+from .base import Device, DeviceState, fd_alive, plain_fd, read_waiting
 
 READ_MAX = 1 << 20  # bytes taken from the port per read at most
 
@@ -35,6 +35,9 @@ class SerialDevice(Device):
         self._next_poll = 0.0  # poll mode: when the next request is due (time.monotonic())
 
     # -- link -----------------------------------------------------------------
+    def _link_alive(self) -> bool:
+        return self._ser is not None and fd_alive(plain_fd(self._ser))
+
     def _write(self, data: bytes) -> None:
         try:
             self._ser.write(data)

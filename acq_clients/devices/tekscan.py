@@ -35,6 +35,7 @@ class TekscanGrip(FramedSerialDevice):
     """
 
     device = "tekscan"
+    identity_keys = ("sensor", "serial", "model", "map", "elements")
     fmt = TEKSCAN_FORMAT
     default_baudrate = 3_000_000  # 850 Hz needs ~318 kB/s; ignored by ptys, USB-CDC and sockets
 
