@@ -327,6 +327,8 @@ def cmd_status(args: argparse.Namespace) -> int:
 
             err += f"  [{summary_line(c['coverage'])}]"
         state = c["state"]
+        if s.get("device_state") == "closed" and s.get("device_error") and c.get("alive", True):
+            state = f"{state}, device not connected (retrying: {s['device_error']})"
         if s.get("device_state") == "lost" and c.get("alive", True):
             out = s.get("device_outage") or {}
             since = f" since {_fmt_ns(out['t_ns'])}" if out.get("t_ns") else ""

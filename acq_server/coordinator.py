@@ -597,7 +597,7 @@ class Coordinator:
             return out
         out.update({"closed": last["closed"], "reason": last["reason"], "counts": last["counts"],
                     "files": last["files"], "dropped": last["dropped"], "parse_errors": last["parse_errors"],
-                    "clock": st.get("clock")})
+                    "outages": last.get("outages", []), "clock": st.get("clock")})
         return out
 
     @staticmethod

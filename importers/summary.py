@@ -16,8 +16,10 @@ import numpy as np
 
 import formats
 from formats.catalog import stream
+from formats.coverage import GapTracker
 
 from .convert import progress_bar, tracked_blocks
+from .coverage import OUTAGE_KINDS, footer_issues, gap_issues
 
 
 @dataclass
@@ -33,10 +35,15 @@ class StreamSummary:
     missing: int = 0
     backwards: int = 0
 
+    def __post_init__(self) -> None:
+        rate = stream(self.name).rate_hz
+        self.tracker = GapTracker(int(1e9 / rate) if rate else 0)
+
     def add(self, t_ns: np.ndarray, seq: np.ndarray) -> None:
         n = len(t_ns)
         if n == 0:
             return
+        self.tracker.add(t_ns, seq)
         if self.last_t_ns is None:
             self.first_t_ns = int(t_ns[0])
         else:  # compare across the block boundary too
@@ -63,6 +70,10 @@ class StreamSummary:
             "seq_gaps": self.seq_gaps,
             "missing_samples": self.missing,
             "time_steps_backwards": self.backwards,
+            "seq_resets": self.tracker.seq_resets,
+            "time_gaps": self.tracker.time_gaps,
+            "lost_s": self.tracker.lost_ns / 1e9,
+            "gap_list": [g.to_dict() for g in self.tracker.gaps],
             "dtype": spec.dtype.name,
             "shape": list(spec.shape),
         }
@@ -80,6 +91,8 @@ def inspect_file(path: str | os.PathLike, *, strict: bool = True, progress: bool
                 stats.setdefault(block.stream, StreamSummary(block.stream)).add(block.t_ns, block.seq)
         footer, clock, problems = reader.footer, list(reader.clock), list(reader.problems)
         events = list(getattr(reader, "events", []))
+    found = [i for n, s in stats.items() for i in gap_issues(n, s.tracker, s.samples)] + footer_issues(footer)
+    found += [f"{e.kind} at {e.t_ns}: {e.text}" for e in events if e.kind in OUTAGE_KINDS]
     return {
         "file": path,
         "format": fmt,
@@ -92,6 +105,7 @@ def inspect_file(path: str | os.PathLike, *, strict: bool = True, progress: bool
         "footer": footer.to_dict() if footer else None,
         "closed": footer.closed if footer else "cut (no footer)",
         "problems": problems,
+        "issues": found,
     }
 
 
@@ -118,7 +132,12 @@ def format_report(r: dict[str, Any]) -> str:
         rate = f"{s['rate_hz']:.2f} Hz" if s["rate_hz"] else "-"
         lines.append(f"    {name:<22} {s['samples']:>10,} samples  {s['duration_s']:10.3f} s  {rate:>12}"
                      f" (nominal {s['nominal_rate_hz']:g})  gaps {s['seq_gaps']} ({s['missing_samples']} missing)"
-                     + (f"  {s['time_steps_backwards']} backwards steps" if s["time_steps_backwards"] else ""))
+                     + (f"  {s['time_steps_backwards']} backwards steps" if s["time_steps_backwards"] else "")
+                     + (f"  {s['seq_resets']} seq resets" if s["seq_resets"] else "")
+                     + (f"  {s['lost_s']:.3f} s lost" if s["lost_s"] else ""))
+        for g in s["gap_list"][:20]:
+            lines.append(f"    {'':<22} gap {_ns(g['start_ns'])} .. {_ns(g['end_ns'])}  {g['reason']}"
+                         + (f" ({g['missing']} missing)" if g["missing"] else ""))
         lines.append(f"    {'':<22} {_ns(s['first_t_ns'])} .. {_ns(s['last_t_ns'])}")
     lines.append(f"  clock      {len(r['clock'])} record(s)")
     for c in r["clock"]:
@@ -137,6 +156,7 @@ def format_report(r: dict[str, Any]) -> str:
     else:
         lines.append(f"  closed     {f['closed']}" + (f" ({f['reason']})" if f.get("reason") else "")
                      + f" at {_ns(f.get('closed_ns'))}; driver dropped {f['dropped']}, parse errors {f['parse_errors']}")
+    lines.append(f"  coverage   {'no problem found' if not r['issues'] else 'INCOMPLETE: ' + '; '.join(r['issues'])}")
     if r["problems"]:
         lines.append(f"  problems   {len(r['problems'])} damaged part(s) skipped:")
         lines.extend(f"    {p}" for p in r["problems"])

@@ -136,3 +136,12 @@ def reply_error(buf: bytes, echo: bytes) -> bytes | None:
         if len(buf) >= start + 3 and buf[start] == 0x65 and buf[start + 2] == 0:
             return buf[start + 1 : start + 2]
     return None
+
+
+def identity_text(serial: str = "SIM-0001", firmware: str = "2.0", model: str = "CyberGlove II (simulated)") -> str:
+    """The glove's answer to ``?i`` (model, firmware, serial number; CR-separated lines).
+
+    The driver records it whole as the unit's identity: another serial number
+    after a reconnect is another glove.
+    """
+    return f"{model}\rFirmware {firmware} handle-acq\rSerial {serial}\r"

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from protocols.cyberglove import (
+    identity_text,
     CLOCK_HZ,
     CTRL_C,
     MAX_RATE_HZ,
@@ -27,7 +28,7 @@ from protocols.cyberglove import (
 from protocols.serving import SerialLink, SerialSimulator
 from synthetic.signals import SignalSource
 
-IDENTITY = "CyberGlove II (simulated)\rFirmware 2.0 handle-acq\rSerial SIM-0001\r"
+IDENTITY = identity_text()
 # command byte -> number of value bytes that follow it
 _ARG_LEN = {b"N": 1, b"U": 1, b"D": 1, b"F": 1, b"L": 1, b"W": 1, b"M": 3, b"T": 4}
 _FLAGS = (b"U", b"D", b"F", b"L", b"W")
@@ -53,6 +54,7 @@ class CyberGloveSimulator(SerialSimulator):
         keep_send_times: bool = False,
         schedule: Callable[[int], float | None] | None = None,
         restart_s: float = 1.75,
+        serial: str = "SIM-0001",
     ) -> None:
         super().__init__(link, rate_hz=rate_hz, keep_send_times=keep_send_times, schedule=schedule)
         if sensors not in (18, 22):
@@ -62,6 +64,7 @@ class CyberGloveSimulator(SerialSimulator):
         self.source = source if source is not None else SignalSource("cyberglove")
         self.glove_connected = True
         self.restart_s = restart_s
+        self.identity = identity_text(serial)
         self.flags = {k: 0 for k in _FLAGS}
         self.flags[b"L"] = 1
         self.mask = (1 << 24) - 1
@@ -181,7 +184,7 @@ class CyberGloveSimulator(SerialSimulator):
             b"W": bytes([self.flags[b"W"]]),
             b"T": struct.pack(">HH", *self.counters),
             b"M": self.mask.to_bytes(3, "big"),
-            b"i": IDENTITY.encode("ascii"),
+            b"i": self.identity.encode("ascii"),
         }
         if q not in values:
             return self._error(b"?", 2)

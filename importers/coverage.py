@@ -1,0 +1,69 @@
+"""What a loaded recording holds against what it should: its gaps and its problems.
+
+``gaps(rec)`` lists every stream's holes (missing samples on the seq grid,
+seq resets, time gaps; :class:`formats.coverage.Gap`), ``issues(rec)`` the
+file's problems in words (gaps, drops the driver counted, a close that was
+not clean, damage a lenient read skipped, device outages recorded as events).
+``handle inspect`` reports the same from a streaming read.
+"""
+
+from __future__ import annotations
+
+from formats.catalog import stream
+from formats.coverage import Gap, GapTracker
+from formats.recording import Recording
+
+OUTAGE_KINDS = ("device_lost", "device_refused", "disk_error", "seq_reset", "time_jump")
+
+
+def stream_gaps(name: str, t_ns, seq) -> GapTracker:
+    rate = stream(name).rate_hz
+    tracker = GapTracker(int(1e9 / rate) if rate else 0)
+    tracker.add(t_ns, seq)
+    return tracker
+
+
+def gaps(rec: Recording) -> dict[str, list[Gap]]:
+    """Every stream's gaps (the first :data:`formats.coverage.MAX_LISTED` of each)."""
+    return {name: stream_gaps(name, s.t_ns, s.seq).gaps for name, s in rec.streams.items()}
+
+
+def issues(rec: Recording) -> list[str]:
+    """The file's problems, in words; empty when it shows none."""
+    out: list[str] = []
+    for name, s in rec.streams.items():
+        g = stream_gaps(name, s.t_ns, s.seq)
+        out.extend(gap_issues(name, g, len(s)))
+    out.extend(footer_issues(rec.footer))
+    for ev in getattr(rec, "events", None) or []:
+        if ev.kind in OUTAGE_KINDS:
+            end = "never came back" if ev.end_ns is None else f"{(ev.end_ns - ev.t_ns) / 1e9:.3f} s"
+            out.append(f"{ev.kind} at {ev.t_ns} ({end}): {ev.text}")
+    out.extend(f"damaged: {p}" for p in rec.problems)
+    return out
+
+
+def gap_issues(name: str, g: GapTracker, samples: int) -> list[str]:
+    if samples == 0:
+        return [f"{name}: no samples"]
+    out = []
+    if g.missing:
+        out.append(f"{name}: {g.missing} samples missing")
+    if g.seq_resets:
+        out.append(f"{name}: {g.seq_resets} seq reset(s)")
+    if g.time_gaps:
+        out.append(f"{name}: {g.time_gaps} time gap(s)")
+    if g.lost_ns:
+        out.append(f"{name}: {g.lost_ns / 1e9:.3f} s lost in {g.n_gaps} gap(s)")
+    return out
+
+
+def footer_issues(footer) -> list[str]:
+    if footer is None:
+        return ["no footer: the file did not close (crash, kill, or still being written)"]
+    out = []
+    if footer.closed != "clean":
+        out.append(f"closed {footer.closed}" + (f": {footer.reason}" if footer.reason else ""))
+    if footer.dropped:
+        out.append(f"the driver dropped {footer.dropped} sample(s)")
+    return out
