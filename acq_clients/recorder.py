@@ -24,12 +24,12 @@ import numpy as np
 from acq_common.errors import ProtocolError
 from acq_common.layout import run_dir
 from acq_common.protocol import check_name
-from formats import open_writer
+from formats import open_reader, open_writer
 from acq_common.errors import FormatError, RecorderError
 from formats.catalog import stream
 from formats.coverage import GapTracker
 from formats.frames import FrameBlock
-from formats.meta import ClockRecord, Event, Header
+from formats.meta import ClockRecord, Event, Header, StreamStats
 
 SUFFIXES = (".xml", ".mcap")
 _DISK_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
@@ -68,6 +68,9 @@ class RunSummary:
     dropped: int = 0
     parse_errors: int = 0
     outages: list[dict[str, Any]] = field(default_factory=list)  # device lost/refused during the run
+    # After a write error the files may hold different samples: what each one holds, counted
+    # back from the file (``counts`` then gives what both hold).
+    file_counts: dict[str, dict[str, int]] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -76,6 +79,7 @@ class RunSummary:
             "start_ns": self.start_ns, "stop_ns": self.stop_ns, "closed": self.closed, "reason": self.reason,
             "dropped": self.dropped, "parse_errors": self.parse_errors,
             "outages": [dict(o) for o in self.outages[-50:]], "n_outages": len(self.outages),
+            **({"file_counts": self.file_counts} if self.file_counts is not None else {}),
         }
 
 
@@ -88,6 +92,18 @@ def run_paths(data_dir: str, session: str, run: int, client_id: str) -> dict[str
     if os.path.commonpath([root, os.path.realpath(folder)]) != root:
         raise ProtocolError(f"session {session!r} resolves outside the data folder")
     return {sfx: os.path.join(folder, client_id + sfx) for sfx in SUFFIXES}
+
+
+def count_samples(path: str) -> dict[str, StreamStats]:
+    """Per stream, the samples a (maybe cut) recording file holds, read leniently."""
+    out: dict[str, StreamStats] = {}
+    try:
+        with open_reader(path, strict=False) as reader:
+            for b in reader.blocks():
+                out.setdefault(b.stream, StreamStats()).add(int(b.t_ns[0]), int(b.t_ns[-1]), len(b))
+    except (OSError, FormatError):
+        pass  # not even a header: nothing in it
+    return out
 
 
 class RunRecorder:
@@ -178,12 +194,12 @@ class RunRecorder:
             cut = self._cut(block)
             if cut is None:
                 continue
-            try:
-                for w in self.writers:
+            for w in self.writers:
+                try:
                     w.write_block(cut)
-            except (OSError, FormatError) as exc:
-                self._fail(exc)
-                return
+                except (OSError, FormatError) as exc:
+                    self._fail(exc, w)
+                    return
             c = self.summary.counts.get(cut.stream)
             if c is None:
                 rate = stream(cut.stream).rate_hz
@@ -220,32 +236,34 @@ class RunRecorder:
     def add_clock(self, record: ClockRecord) -> None:
         if not self.open:
             return
-        try:
-            for w in self.writers:
+        for w in self.writers:
+            try:
                 w.add_clock(record)
-        except (OSError, FormatError) as exc:
-            self._fail(exc)
+            except (OSError, FormatError) as exc:
+                self._fail(exc, w)
+                return
 
     def add_event(self, event: Event) -> bool:
         """Write an event record (a note, a marker, an outage) into both files; False if they are closed."""
         if not self.open:
             return False
-        try:
-            for w in self.writers:
+        for w in self.writers:
+            try:
                 w.add_event(event)
-        except (OSError, FormatError) as exc:
-            self._fail(exc)
-            return False
+            except (OSError, FormatError) as exc:
+                self._fail(exc, w)
+                return False
         return True
 
     def flush(self) -> None:
         if not self.open:
             return
-        try:
-            for w in self.writers:
+        for w in self.writers:
+            try:
                 w.flush()
-        except (OSError, FormatError) as exc:
-            self._fail(exc)
+            except (OSError, FormatError) as exc:
+                self._fail(exc, w)
+                return
 
     def _hold(self, blocks: list[FrameBlock]) -> None:
         self._held.extend(b for b in blocks if len(b))
@@ -282,6 +300,8 @@ class RunRecorder:
         self.summary.reason = "; ".join([reason] + problems if reason else problems)
         if problems and closed == "clean":
             self.summary.closed = "error"
+        if problems:
+            self._recount()
         return self.summary
 
     def _settle_outages(self) -> None:
@@ -296,18 +316,38 @@ class RunRecorder:
             kept.append(o)
         self.summary.outages = kept
 
-    def _fail(self, exc: Exception) -> None:
+    def _fail(self, exc: Exception, failed=None) -> None:
+        """A write failed: close both files saying why, and count what each really holds.
+
+        The failed writer lost what it had buffered (the XML writer rolls back to its last
+        whole line), so its footer is given the counts read back from the file; the other
+        writer still writes what it buffered. Then both files are counted again: those
+        counts, not the samples handed to the writers, are what the run reports.
+        """
         err = getattr(exc, "errno", None) or getattr(exc.__cause__, "errno", None)
         state = "disk_full" if err in _DISK_ERRNOS else "error"
         what = {errno.ENOSPC: "disk full", errno.EFBIG: "file size limit reached", errno.EDQUOT: "disk quota exceeded"}
         self.error = f"write failed ({what.get(err, 'I/O error')}): {exc}"
         for w in self.writers:
             try:
+                if w is failed:
+                    w.footer.streams = count_samples(w.path)
                 w.close(closed=state, reason=self.error)
             except Exception:  # the disk that failed the write may fail the footer too
                 pass
         self.summary.closed = state
         self.summary.reason = self.error
+        self._recount()
+
+    def _recount(self) -> None:
+        """Counts from the files themselves (after a write error, when they may differ)."""
+        per_file = {}
+        for sfx, path in self.paths.items():
+            per_file[f"{run_dir(self.summary.run)}/{os.path.basename(path)}"] = count_samples(path)
+        self.summary.file_counts = {f: {n: s.count for n, s in c.items()} for f, c in per_file.items()}
+        for name, c in self.summary.counts.items():
+            least = min((fc.get(name, StreamStats()) for fc in per_file.values()), key=lambda s: s.count)
+            c.count, c.first_t_ns, c.last_t_ns = least.count, least.first_t_ns, least.last_t_ns
 
     def _abandon(self, reason: str) -> None:
         """A prepare that failed leaves no file behind (not even an empty one)."""

@@ -378,6 +378,9 @@ def cmd_run_stop(args: argparse.Namespace) -> int:
         closed = f"closed {r.get('closed')}" if r.get("closed") else "FAILED " + (r.get("error") or "not closed")
         jumps = (r.get("clock") or {}).get("jumps")
         flag = f"; {jumps} clock offset jump(s) refused and flagged in the files" if jumps else ""
+        if r.get("file_counts"):  # after a write error: what each file holds, counted from it
+            closed += "; files hold " + ", ".join(f"{os.path.basename(f)} {sum(c.values())}"
+                                                  for f, c in r["file_counts"].items())
         if cov["verdict"] == COMPLETE:
             _out(f"  {cid:<16} complete  {closed}; {counts}{flag}")
         else:

@@ -598,6 +598,8 @@ class Coordinator:
         out.update({"closed": last["closed"], "reason": last["reason"], "counts": last["counts"],
                     "files": last["files"], "dropped": last["dropped"], "parse_errors": last["parse_errors"],
                     "outages": last.get("outages", []), "clock": st.get("clock")})
+        if last.get("file_counts") is not None:
+            out["file_counts"] = last["file_counts"]
         return out
 
     @staticmethod

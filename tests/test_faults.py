@@ -55,7 +55,7 @@ def test_client_killed_mid_run_is_lost_files_import_and_it_rejoins(lab):
     lab.clients["left"].kill()
     _wait_state(lab, "left", "lost", timeout=5)  # liveliness token gone with the process
     code, out, _ = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.2s")
-    assert code == 1 and "left" in out and "FAILED" in out  # the operator sees it
+    assert code == 3 and "left" in out and "incomplete" in out and "FAILED" in out  # the operator sees it
     assert "right" in out and "closed clean" in out
     run = json.load(open(os.path.join(lab.server_dir, "s1", "session.json")))["runs"][0]
     assert run["clients"]["left"]["alive"] is False and "client lost" in run["clients"]["left"]["error"]
@@ -115,25 +115,60 @@ def _limit_file_size(limit: int):
 
 
 def test_disk_full_closes_files_with_a_clear_error(lab):
-    # No tmpfs can be mounted here without privileges, so a full disk is produced
-    # at the OS level: RLIMIT_FSIZE makes every write past the limit fail (EFBIG).
+    # A file-size limit (RLIMIT_FSIZE in the client process) fails every write past it with EFBIG.
     lab.start_server()
     lab.start_client("left", preexec_fn=_limit_file_size(60_000))
+    _check_write_error_bookkeeping(lab, "file size limit reached")
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 192 KiB tmpfs as the client's data folder (a real ENOSPC); unmounted at the end."""
+    where = tmp_path / "client-left"
+    where.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=192k", "tmpfs", str(where)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def test_a_really_full_disk_closes_files_and_every_count_is_what_they_hold(tiny_disk, lab):
+    lab.start_server()
+    lab.start_client("left")
+    _check_write_error_bookkeeping(lab, "disk full")
+
+
+def _check_write_error_bookkeeping(lab, why: str) -> None:
+    """After a write error: footers, manifest, run stop output and the files' contents agree."""
     _wait_state(lab, "left", "idle")
     assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
-    wait_until(lambda: _client(lab, "left").get("state") == "error", 30, "the write error")
+    wait_until(lambda: _client(lab, "left").get("state") == "error", 60, "the write error")
     st = _client(lab, "left")["status"]
-    assert "file size limit reached" in st["error"]
+    assert why in st["error"]
     assert st["last_run"]["closed"] == "disk_full"
     code, out, _ = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.1s")
-    assert "disk_full" in out
+    assert "disk_full" in out and code == 3 and "incomplete" in out
+    entry = json.load(open(os.path.join(lab.server_dir, "s1", "session.json")))["runs"][0]["clients"]["left"]
+    both = entry["counts"][STREAM]["count"]
+    assert f"{STREAM}: {both}" in out  # what run stop printed is what the manifest holds
+    held_by = {}
     for sfx in ("xml", "mcap"):
         path = _run_file(lab, "left", sfx)
         rec = load(path, strict=False)
-        assert len(rec.streams[STREAM].t_ns) > 10
+        held = held_by[sfx] = len(rec.streams[STREAM].t_ns)
+        assert held > 10
+        reported = entry["file_counts"][f"run-001/left.{sfx}"][STREAM]
+        assert held == reported, f"{sfx}: the file holds {held} samples, the manifest says {reported}"
+        assert f"left.{sfx} {held}" in out, out
         if rec.footer is not None:  # closed cleanly: the footer says why, and the file reads strictly
             assert rec.footer.closed == "disk_full"
-            assert len(load(path).streams[STREAM].t_ns) == len(rec.streams[STREAM].t_ns)
+            assert rec.footer.streams[STREAM].count == held, f"{sfx}: footer {rec.footer.streams[STREAM].count}"
+            assert len(load(path).streams[STREAM].t_ns) == held
+    assert both == min(held_by.values())  # the counts say what both files hold
     with open(_run_file(lab, "left", "xml"), "rb") as f:
         assert f.read().endswith(b"\n")  # rolled back to the last whole line, never a cut one
     assert lab.clients["left"].p.poll() is None  # the client survives and can be told to record elsewhere
