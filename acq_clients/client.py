@@ -40,7 +40,8 @@ from formats.meta import ClockRecord, Event, Header
 
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .devices.base import Device, DeviceState
-from acq_common.errors import DeviceError
+from acq_common.errors import DeviceError, HandleError
+from formats import open_reader
 from .recorder import RecorderError, RunRecorder, RunSummary
 from acq_common.layout import run_dir, run_number
 
@@ -111,6 +112,7 @@ class AcqClient:
         self._latest: dict[str, Frame] = {}
         self._run_base = (0, 0)  # device dropped/parse_errors at prepare
         self._sha_cache: dict[str, tuple[int, int, str]] = {}
+        self._closed_cache: dict[str, tuple[int, int, str]] = {}
         self.session = None
         self.connected = threading.Event()
         self._since = time.monotonic()  # when the session opened
@@ -673,8 +675,26 @@ class AcqClient:
                 entry = {"path": rel, "size": os.path.getsize(path), "complete": rel not in busy}
                 if entry["complete"]:
                     entry["sha256"] = self._sha256(path)
+                    entry["closed"] = self._closed_state(path)
                 out.append(entry)
         return out
+
+    def _closed_state(self, path: str) -> str:
+        """How a finished file closed, from its footer: clean, error, disk_full, aborted, or ``cut``
+        (no footer: the client was killed or the machine went down while it was recording)."""
+        st = os.stat(path)
+        cached = self._closed_cache.get(path)
+        if cached and cached[:2] == (st.st_size, st.st_mtime_ns):
+            return cached[2]
+        try:
+            with open_reader(path, strict=False) as reader:
+                for _ in reader.blocks():
+                    pass
+                state = reader.footer.closed if reader.footer is not None else "cut"
+        except (OSError, HandleError):
+            state = "cut"
+        self._closed_cache[path] = (st.st_size, st.st_mtime_ns, state)
+        return state
 
     def _sha256(self, path: str) -> str:
         st = os.stat(path)

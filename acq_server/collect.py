@@ -25,6 +25,7 @@ from acq_common import protocol as P
 from acq_common.errors import TransferRefused
 
 log = logging.getLogger("handle.collect")
+CLOSED_STATES = ("clean", "error", "disk_full", "aborted", "cut")  # footers' close states, and "cut" (none)
 MAX_FILE_BYTES = 64 * 1024**3  # one run's file of one device: far below this
 FREE_MARGIN_BYTES = 256 * 1024**2  # left free on the coordinator's disk
 
@@ -49,7 +50,8 @@ def collect_client(zsession, keys: P.Keys, cid: str, session: str, data_dir: str
     results = []
     for entry in files:
         results.append(_collect_one(zsession, key, cid, session, data_dir, entry, timeout, chunk, max_file_bytes))
-    return {"files": results, "ok": all(r["status"] in ("copied", "present") for r in results)}
+    return {"files": results, "ok": all(r["status"] in ("copied", "present") for r in results),
+            "unclean": [r["path"] for r in results if r["status"] in ("copied", "present") and r.get("closed") != "clean"]}
 
 
 def _collect_one(zsession, key, cid, session, data_dir, entry, timeout, chunk, max_file_bytes) -> dict[str, Any]:
@@ -60,7 +62,8 @@ def _collect_one(zsession, key, cid, session, data_dir, entry, timeout, chunk, m
         size = P.check_int(entry.get("size"), "size", lo=0)
     except (P.ProtocolError, AttributeError) as exc:
         return {"path": str(entry)[:100], "status": "error", "error": f"rejected: {exc}"}
-    out = {"path": rel, "size": size}
+    closed = entry.get("closed")  # how the client says the file closed; anything else is "unknown"
+    out = {"path": rel, "size": size, "closed": closed if closed in CLOSED_STATES else "unknown"}
     if not entry.get("complete", False):
         return {**out, "status": "skipped", "error": "still being recorded"}
     digest = entry.get("sha256")

@@ -409,13 +409,18 @@ def cmd_run_mark(args: argparse.Namespace) -> int:
     return 0
 
 
+EXIT_UNCLEAN = 3  # `collect`: every file came, but some did not close cleanly
+
+
 @_reply_checked("collect")
 def cmd_collect(args: argparse.Namespace) -> int:
+    """Collect the session; exit 1 when a file could not be fetched, :data:`EXIT_UNCLEAN` (3)
+    when all came but some did not close cleanly (cut by a crash, disk full, error, aborted)."""
     res = _call(args, "collect")
     _expect(res, "collect", session=str, clients=dict)
     folder = f"DATA/{res['session']}"  # the coordinator's data folder: its path is not sent over the network
     _out(f"collect session {res['session']} into {folder} (on the coordinator's machine):")
-    failed = 0
+    failed = unclean = 0
     tally: dict[str, int] = {}
     for cid, r in res["clients"].items():
         if r.get("error"):
@@ -424,6 +429,9 @@ def cmd_collect(args: argparse.Namespace) -> int:
             continue
         for f in r["files"]:
             mark = "" if f["status"] in ("copied", "present") else "  <-- " + f.get("error", "")
+            if f["status"] in ("copied", "present") and f.get("closed") != "clean":
+                mark += f"  <-- NOT CLOSED CLEANLY ({_closed_text(f.get('closed'))})"
+                unclean += 1
             _out(f"  {cid:<16} {f['path']:<28} {f['status']:<8} {f.get('size', 0):>10} B{mark}")
             failed += f["status"] not in ("copied", "present", "skipped")
             tally[f["status"]] = tally.get(f["status"], 0) + 1
@@ -433,7 +441,15 @@ def cmd_collect(args: argparse.Namespace) -> int:
     _out(f"{counts}; the session's files are in {folder}")
     if failed:
         print(f"{failed} file(s) or client(s) failed: run 'handle collect' again to resume", file=sys.stderr)
-    return 1 if failed else 0
+    if unclean:
+        print(f"{unclean} file(s) did not close cleanly: they import with importers.load(path, strict=False)",
+              file=sys.stderr)
+    return 1 if failed else EXIT_UNCLEAN if unclean else 0
+
+
+def _closed_text(state: str | None) -> str:
+    return {"cut": "cut: no footer, the client was killed or its machine went down while recording",
+            None: "unknown"}.get(state, state or "unknown")
 
 
 def _per_client(clients: dict, describe, ok=lambda r: r.get("ok")) -> int:

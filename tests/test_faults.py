@@ -73,6 +73,14 @@ def test_client_killed_mid_run_is_lost_files_import_and_it_rejoins(lab):
     assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.2s")[0] == 0
     assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.5s")[0] == 0
     assert load(_run_file(lab, "left", "mcap", "run-002")).footer.closed == "clean"
+    # collect flags the files the kill cut, in its output and its exit code
+    code, out, err = handle("collect", "--connect", lab.endpoint)
+    assert code == 3, out + err
+    rows = {ln.split()[1]: ln for ln in out.splitlines() if ln.startswith("  ") and len(ln.split()) > 2}
+    for sfx in ("xml", "mcap"):
+        assert "NOT CLOSED CLEANLY (cut" in rows[f"run-001/left.{sfx}"], out
+        assert "NOT CLOSED" not in rows[f"run-002/left.{sfx}"] + rows[f"run-001/right.{sfx}"], out
+    assert "did not close cleanly" in err
 
 
 def test_coordinator_killed_and_restarted_mid_run(lab):
