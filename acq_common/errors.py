@@ -176,6 +176,10 @@ class ModelError(HandleError):
     """A model cannot be trained, loaded or applied as asked."""
 
 
+class IncompleteRunError(ModelError):
+    """A recording that does not hold its whole run was given to a model (see --allow-incomplete)."""
+
+
 class ModelFileError(ModelError):
     """A model, table or parameter file that is missing, malformed or of the wrong kind."""
 

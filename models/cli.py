@@ -44,7 +44,8 @@ def _emit(text: str, out: str | None) -> None:
 def _window_options(args) -> dict:
     from formats.regions import RegionTable
 
-    return {"regions": RegionTable.load(args.regions), "window_ms": args.window_ms, "min_fill": args.min_fill, "strict": args.strict}
+    return {"regions": RegionTable.load(args.regions), "window_ms": args.window_ms, "min_fill": args.min_fill, "strict": args.strict,
+            "allow_incomplete": args.allow_incomplete}
 
 
 def _add_window_args(p: argparse.ArgumentParser) -> None:
@@ -52,11 +53,18 @@ def _add_window_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--regions", help="element -> region table (JSON; default: the shipped 15-region table)")
     p.add_argument("--min-fill", type=float, default=0.5, help="drop windows with fewer samples than this x the median (default 0.5)")
     strict_flag(p)
+    _add_allow_incomplete(p)
 
 
 def _wrote(text: str, data_on_stdout: bool) -> None:
     """A success line; on stderr when stdout carries the command's data (a table, JSON)."""
     print(text, file=sys.stderr if data_on_stdout else sys.stdout)
+
+
+def _add_allow_incomplete(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="use a recording that does not hold its whole run (gaps, drops, device outages, not closed "
+                        "cleanly, or judged incomplete by the coordinator); by default it is refused")
 
 
 # --- grasp -----------------------------------------------------------------------
@@ -99,7 +107,8 @@ def _infer_table(args):
         raise ModelError("give either --table TABLE.csv or a RECORDING")
     if args.table:
         return model, windows_of(args.table)
-    return model, windows_of(args.recording, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=args.strict)
+    return model, windows_of(args.recording, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=args.strict,
+                             allow_incomplete=args.allow_incomplete)
 
 
 def _grasp_infer(args) -> int:
@@ -154,7 +163,8 @@ def _demo_sequence(model, path: str, args) -> list[str]:
     from .inputs import windows_of
     from formats.regions import RegionTable
 
-    table = windows_of(path, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=args.strict)
+    table = windows_of(path, regions=RegionTable.load(args.regions), window_ms=model.window_ms, strict=args.strict,
+                             allow_incomplete=args.allow_incomplete)
     if args.use_labels:
         from acq_common.errors import ModelError
 
@@ -214,6 +224,7 @@ def _add_pairing_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--on", type=float, default=40.0, help="a contact counts as a press when c_P reaches this (default 40)")
     p.add_argument("--min-samples", type=int, default=4, help="fewest samples in a press phase (default 4)")
     strict_flag(p)
+    _add_allow_incomplete(p)
 
 
 def _presses_of(args, material: str = ""):
@@ -223,7 +234,8 @@ def _presses_of(args, material: str = ""):
 
     pad = FingertipPad.load(args.pad)
     out: list = []
-    for tac, trk in softness_inputs(args.inputs, clock=args.clock, strict=args.strict):
+    for tac, trk in softness_inputs(args.inputs, clock=args.clock, strict=args.strict,
+                                    allow_incomplete=args.allow_incomplete):
         series = pair_recordings(tac, trk, pad=pad, station=args.station, element_threshold=args.element_threshold)
         skipped: list[str] = []
         out += fit_presses(series, material=material, z_sign=args.z_sign, off_threshold=args.off, on_threshold=args.on,
@@ -355,6 +367,7 @@ def _register_grasp(sub) -> None:
         p.add_argument("--regions", help="region table for a RECORDING (default: shipped)")
         p.add_argument("--json", action="store_true", help="JSON instead of CSV/text")
         strict_flag(p)
+        _add_allow_incomplete(p)
         if name == "infer":
             p.add_argument("--out", help="write the result here instead of stdout")
             p.add_argument("--plot", metavar="PNG", help="plot the primitive sequence over time")
@@ -376,6 +389,7 @@ def _register_grasp(sub) -> None:
     p.add_argument("--use-labels", action="store_true", help="take the primitive sequence from the table's labels, not the grasp model")
     p.add_argument("--regions", help="region table for recordings (default: shipped)")
     strict_flag(p)
+    _add_allow_incomplete(p)
     p.add_argument("--out", required=True, metavar="tasks.json", help="task model to write")
     p.set_defaults(func=_tasks_train)
     p = ts.add_parser("classify", help="which task a demonstration comes from",
@@ -387,6 +401,7 @@ def _register_grasp(sub) -> None:
     p.add_argument("--regions", help="region table for recordings (default: shipped)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     strict_flag(p)
+    _add_allow_incomplete(p)
     p.set_defaults(func=_tasks_classify)
 
 

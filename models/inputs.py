@@ -6,7 +6,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from acq_common.errors import ModelError, NotEnoughDataError
+from acq_common.errors import IncompleteRunError, ModelError, NotEnoughDataError
 from .grasp import WindowTable, windows_from_recording
 from formats.regions import TACTILE_STREAM
 from .softness import TRACKER_STREAM
@@ -14,22 +14,63 @@ from .softness import TRACKER_STREAM
 CLOCKS = ("client", "coordinator")
 
 
-def load_recording(path: str, *, strict: bool = True):
+def load_recording(path: str, *, strict: bool = True, allow_incomplete: bool = False):
     """``importers.load``; non-strict loading keeps every intact sample and
-    prints what was skipped to stderr."""
+    prints what was skipped to stderr.
+
+    A recording that does not hold its whole run (gaps, drops, outages, a close
+    that was not clean, or the coordinator's verdict ``incomplete`` in the
+    session's manifest) is refused with :class:`IncompleteRunError`, unless
+    ``allow_incomplete``: then its problems go to stderr and it is used. A
+    non-strict read accepts a cut file's missing footer (that is what it is for).
+    """
     import importers
 
     rec = importers.load(path, strict=strict)
     for problem in rec.problems:
         print(f"{rec.path}: {problem}", file=sys.stderr)
+    found = importers.issues(rec) + _manifest_verdict(rec.path)
+    found = [i for i in found if not i.startswith("damaged: ")]  # (listed above; strict decides about them)
+    # a non-strict read was asked for a cut file: its missing footer is known and accepted
+    refuse = [i for i in found if strict or not i.startswith("no footer")]
+    if refuse and not allow_incomplete:
+        raise IncompleteRunError(f"{rec.path} is incomplete: {'; '.join(refuse)} "
+                                 "(use --allow-incomplete to use it anyway)")
+    for issue in found:
+        print(f"{rec.path}: incomplete: {issue}", file=sys.stderr)
     return rec
 
 
-def windows_of(path: str, *, strict: bool = True, **options) -> WindowTable:
+def _manifest_verdict(path: str) -> list[str]:
+    """The coordinator's reasons when ``<session>/session.json`` says this client's run is incomplete."""
+    import json
+
+    from acq_common.layout import MANIFEST, run_number
+
+    run_dir = os.path.dirname(os.path.abspath(path))
+    number = run_number(os.path.basename(run_dir))
+    manifest = os.path.join(os.path.dirname(run_dir), MANIFEST)
+    if number is None or not os.path.isfile(manifest):
+        return []
+    try:
+        with open(manifest, encoding="utf-8") as f:
+            runs = json.load(f).get("runs", [])
+    except (OSError, ValueError):
+        return []
+    client = os.path.splitext(os.path.basename(path))[0]
+    for run in runs:
+        cov = (run.get("clients", {}).get(client) or {}).get("coverage") if run.get("number") == number else None
+        if cov and cov.get("verdict") == "incomplete":
+            streams = [f"{n}: {', '.join(v['reasons'])}" for n, v in (cov.get("streams") or {}).items() if v.get("reasons")]
+            return [f"the coordinator judged it incomplete ({'; '.join(cov.get('reasons', []) + streams)})"]
+    return []
+
+
+def windows_of(path: str, *, strict: bool = True, allow_incomplete: bool = False, **options) -> WindowTable:
     """A ``.csv`` window table as it is, or the windows of a recording file."""
     if os.fspath(path).lower().endswith(".csv"):
         return WindowTable.from_csv(path)
-    return windows_from_recording(load_recording(path, strict=strict), **options)
+    return windows_from_recording(load_recording(path, strict=strict, allow_incomplete=allow_incomplete), **options)
 
 
 def _on_clock(recording, clock: str):
@@ -51,10 +92,10 @@ def _run_files(run_dir: str) -> list[str]:
     return list(chosen.values())
 
 
-def _pair(files: Sequence[str], where: str, clock: str, strict: bool):
+def _pair(files: Sequence[str], where: str, clock: str, strict: bool, allow_incomplete: bool):
     tactile, tracker = [], []
     for path in files:
-        rec = load_recording(path, strict=strict)
+        rec = load_recording(path, strict=strict, allow_incomplete=allow_incomplete)
         if TACTILE_STREAM in rec.streams and len(rec.streams[TACTILE_STREAM]):
             tactile.append(rec)
         elif TRACKER_STREAM in rec.streams and len(rec.streams[TRACKER_STREAM]):
@@ -66,7 +107,8 @@ def _pair(files: Sequence[str], where: str, clock: str, strict: bool):
     return _on_clock(tactile[0], clock), _on_clock(tracker[0], clock)
 
 
-def softness_inputs(paths: Sequence[str], *, clock: str = "client", strict: bool = True) -> list[tuple]:
+def softness_inputs(paths: Sequence[str], *, clock: str = "client", strict: bool = True,
+                    allow_incomplete: bool = False) -> list[tuple]:
     """(tactile recording, tracker recording) pairs.
 
     Every folder in ``paths`` is a run folder (``<client>.xml|mcap``, MCAP
@@ -79,9 +121,9 @@ def softness_inputs(paths: Sequence[str], *, clock: str = "client", strict: bool
     files = [p for p in paths if not os.path.isdir(p)]
     for p in paths:
         if os.path.isdir(p):
-            runs.append(_pair(_run_files(p), p, clock, strict))
+            runs.append(_pair(_run_files(p), p, clock, strict, allow_incomplete))
     if files:
-        runs.append(_pair(files, " + ".join(files), clock, strict))
+        runs.append(_pair(files, " + ".join(files), clock, strict, allow_incomplete))
     if not runs:
         raise NotEnoughDataError("no run folder or recording files given")
     return runs
