@@ -37,6 +37,7 @@ class ClientSummary:
     offset_ms: float | None
     error_ms: float | None
     closed: str
+    verdict: str = ""  # the coordinator's coverage verdict: complete, or incomplete: reasons
 
 
 @dataclass
@@ -57,6 +58,7 @@ def summarize(session_dir: str) -> tuple[list[ClientSummary], list[str]]:
     from importers.align import align_recording
 
     session = load_session(session_dir, strict=False)
+    verdicts = _verdicts(session_dir)
     rows, problems = [], list(session.problems)
     for number, cid, rec in session.recordings():
         aligned = align_recording(rec, missing="keep")
@@ -74,19 +76,36 @@ def summarize(session_dir: str) -> tuple[list[ClientSummary], list[str]]:
             offset_ms=last.offset_ns / 1e6 if last else None,
             error_ms=last.error_ns / 1e6 if last and last.error_ns is not None else None,
             closed=foot.closed if foot else "cut (no footer)",
+            verdict=verdicts.get((number, cid), "no verdict (not in the manifest)"),
         ))
     return rows, problems
 
 
+def _verdicts(session_dir: str) -> dict[tuple[int, str], str]:
+    """(run, client) -> the coordinator's coverage verdict from ``session.json``."""
+    import json
+
+    from acq_common.layout import MANIFEST
+    from formats.coverage import summary_line
+
+    try:
+        with open(os.path.join(session_dir, MANIFEST), encoding="utf-8") as f:
+            runs = json.load(f).get("runs", [])
+    except (OSError, ValueError):
+        return {}
+    return {(r["number"], cid): summary_line(c["coverage"])
+            for r in runs for cid, c in r.get("clients", {}).items() if c.get("coverage")}
+
+
 def format_table(rows: list[ClientSummary]) -> str:
     head = f"{'run':>3}  {'client':<12} {'samples':>8} {'rate Hz':>9} {'nominal':>8} {'drops':>6} {'errors':>6} " \
-           f"{'offset ms':>10} {'± ms':>7}  closed"
+           f"{'offset ms':>10} {'± ms':>7}  {'closed':<8} coverage"
     lines = [head, "-" * len(head)]
     for r in rows:
         off = f"{r.offset_ms:10.3f}" if r.offset_ms is not None else f"{'-':>10}"
         err = f"{r.error_ms:7.3f}" if r.error_ms is not None else f"{'-':>7}"
         lines.append(f"{r.run:>3}  {r.client:<12} {r.samples:>8} {r.rate_hz:>9.1f} {r.nominal_hz:>8.0f} "
-                     f"{r.dropped:>6} {r.parse_errors:>6} {off} {err}  {r.closed}")
+                     f"{r.dropped:>6} {r.parse_errors:>6} {off} {err}  {r.closed:<8} {r.verdict}")
     return "\n".join(lines)
 
 
@@ -178,9 +197,15 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
         bus = lab.rubik_bus
     rows, problems = summarize(session_dir)
     result = DemoResult(session_dir, bus, rows, interrupted, problems)
+    bad = [r for r in rows if not r.verdict.startswith("complete")]
+    if models and bad:
+        out.write("  the models below are given incomplete recordings: "
+                  + ", ".join(f"run {r.run} {r.client}" for r in bad) + "\n")
     if models:
         result.plots = _run_models(session_dir, out, scenario, seed)
     out.write("\n" + format_table(rows) + "\n")
+    if bad:
+        out.write(f"  INCOMPLETE: {len(bad)} recording(s) do not hold their whole run (see the coverage column)\n")
     for p in problems:
         out.write(f"  problem: {p}\n")
     out.write(f"\nsession folder: {session_dir}" + (" (plots are below it)" if result.plots else "") + "\n")
@@ -331,4 +356,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     result = run_demo(args.out, seconds=args.seconds, runs=args.runs, devices=devices, rubik=args.rubik,
                       models=not args.no_models, scenario=args.scenario, seed=args.seed)
     print(f"done in {time.monotonic() - t0:.1f} s" + (" (interrupted)" if result.interrupted else ""))
-    return 130 if result.interrupted else 0
+    if result.interrupted:
+        return 130
+    return 3 if any(not r.verdict.startswith("complete") for r in result.rows) else 0

@@ -85,3 +85,31 @@ class Proc:
                 self.terminate()
         finally:
             self._log.close()
+
+
+class BusyProcesses:
+    """``n`` processes that each keep one core busy (``python3 -c 'while True: pass'``), for
+    timing claims that must hold on a loaded machine. ``with BusyProcesses(2):``; each is
+    ended by its pid when the block ends, whatever happened inside it."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.procs: list[subprocess.Popen] = []
+
+    def __enter__(self) -> "BusyProcesses":
+        try:
+            for _ in range(self.n):
+                self.procs.append(subprocess.Popen([sys.executable, "-c", "while True: pass"],
+                                                   stdin=subprocess.DEVNULL))
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+        for p in self.procs:
+            p.wait()
+        self.procs.clear()

@@ -92,3 +92,15 @@ def test_a_stopped_demo_keeps_its_recording_and_leaves_no_process(tmp_path, sig)
     for f in files:
         rec = load(os.path.join(runs[0], f), strict=True)
         assert len(rec.streams[DEFAULT_STREAMS[rec.device][0]]) > 0, f
+
+
+def test_the_five_device_lab_under_two_busy_processes_records_every_run_complete(tmp_path):
+    """The demo's softness scenario (Tekscan pad + tracker at 500/240 Hz, with the other three devices)
+    with one busy process per core alongside: every client of every run complete, nothing dropped."""
+    from replay.processes import BusyProcesses
+
+    with BusyProcesses(2):
+        result = run_demo(str(tmp_path), seconds=8.0, runs=2, models=False, scenario="softness", out=io.StringIO())
+    assert {(r.run, r.client) for r in result.rows} == {(k, d) for k in (1, 2) for d in DEVICES}
+    bad = [(r.run, r.client, r.dropped, r.verdict) for r in result.rows if r.verdict != "complete" or r.dropped]
+    assert not bad, f"load average {os.getloadavg()}: {bad}"
