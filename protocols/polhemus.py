@@ -359,3 +359,12 @@ def take_records(rec: StationRecords, rows: list[int]) -> StationRecords:
 def concat_records(a: StationRecords, b: StationRecords) -> StationRecords:
     return StationRecords(*(np.concatenate([getattr(a, f), getattr(b, f)])
                             for f in ("station", "error", "position", "quaternion", "timestamp", "frame")))
+
+
+def identity_text(serial: str = "SIM-0001", firmware: str = "1.0") -> str:
+    """The tracker's answer to Ctrl-V (model, firmware, serial number; one line).
+
+    The driver records it as the unit's identity, with the active stations:
+    another serial number after a reconnect is another tracker.
+    """
+    return f"Polhemus Liberty 240/8 (simulated), handle-acq firmware {firmware}, serial {serial}"

@@ -28,7 +28,6 @@ from protocols.cyberglove import (
 from protocols.serving import SerialLink, SerialSimulator
 from synthetic.signals import SignalSource
 
-IDENTITY = identity_text()
 # command byte -> number of value bytes that follow it
 _ARG_LEN = {b"N": 1, b"U": 1, b"D": 1, b"F": 1, b"L": 1, b"W": 1, b"M": 3, b"T": 4}
 _FLAGS = (b"U", b"D", b"F", b"L", b"W")

@@ -18,6 +18,7 @@ import numpy as np
 
 from formats.catalog import POLHEMUS_MAX_STATIONS
 from protocols.polhemus import (
+    identity_text,
     CTRL_U,
     CTRL_V,
     CTRL_Y,
@@ -32,7 +33,6 @@ from protocols.polhemus import (
 from protocols.serving import SerialLink, SerialSimulator
 from synthetic.signals import SignalSource
 
-IDENTITY = "Polhemus Liberty 240/8 (simulated), handle-acq firmware 1.0"
 DEFAULT_LIST = (2, 4, 1)
 ERROR_CHAR = ord("E")
 
@@ -58,8 +58,10 @@ class LibertySimulator(SerialSimulator):
         keep_send_times: bool = False,
         schedule: Callable[[int], float | None] | None = None,
         reset_s: float = 10.0,
+        serial: str = "SIM-0001",
     ) -> None:
         super().__init__(link, rate_hz=rate_hz, keep_send_times=keep_send_times, schedule=schedule)
+        self.identity = identity_text(serial)
         self.source = source if source is not None else SignalSource("polhemus")
         self.plugged = tuple(sorted(int(s) for s in stations))
         self.reset_s = reset_s
@@ -263,7 +265,7 @@ class LibertySimulator(SerialSimulator):
         (self.active.add if state else self.active.discard)(st)
 
     def _who(self, arg: str) -> None:
-        self._reply(CTRL_V[0], IDENTITY)
+        self._reply(CTRL_V[0], self.identity)
 
     def _reset(self, arg: str) -> None:
         self.stop_streaming()
