@@ -29,7 +29,16 @@ from acq_common.errors import FormatError, RecorderError
 from formats.catalog import stream
 from formats.coverage import GapTracker
 from formats.frames import FrameBlock
-from formats.meta import ClockRecord, Event, Header, StreamStats
+from formats.meta import (
+    DEVICE_LOST,
+    DEVICE_RECONNECTED,
+    DISK_ERROR,
+    OUTAGE_KINDS,
+    ClockRecord,
+    Event,
+    Header,
+    StreamStats,
+)
 
 SUFFIXES = (".xml", ".mcap")
 _DISK_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
@@ -94,16 +103,34 @@ def run_paths(data_dir: str, session: str, run: int, client_id: str) -> dict[str
     return {sfx: os.path.join(folder, client_id + sfx) for sfx in SUFFIXES}
 
 
-def count_samples(path: str) -> dict[str, StreamStats]:
-    """Per stream, the samples a (maybe cut) recording file holds, read leniently."""
-    out: dict[str, StreamStats] = {}
+@dataclass
+class Held:
+    """What a recording file holds, counted from it."""
+
+    streams: dict[str, StreamStats] = field(default_factory=dict)
+    events: int = 0
+    outage_ns: int = 0
+
+
+def count_samples(path: str) -> Held:
+    """The samples (per stream) and events a (maybe cut) recording file holds, read leniently."""
+    out = Held()
     try:
         with open_reader(path, strict=False) as reader:
             for b in reader.blocks():
-                out.setdefault(b.stream, StreamStats()).add(int(b.t_ns[0]), int(b.t_ns[-1]), len(b))
+                out.streams.setdefault(b.stream, StreamStats()).add(int(b.t_ns[0]), int(b.t_ns[-1]), len(b))
+            out.events = len(reader.events)
+            out.outage_ns = sum(e.duration_ns for e in reader.events if e.kind in OUTAGE_KINDS)
     except (OSError, FormatError):
         pass  # not even a header: nothing in it
     return out
+
+
+def _event(d: dict[str, Any]) -> Event:
+    """A client event (dict) as a file's event record."""
+    detail = {k: v for k, v in d.items() if k not in ("kind", "t_ns", "end_ns", "text", "detail", "streaming")}
+    detail.update(d.get("detail") or {})
+    return Event(int(d["t_ns"]), d["kind"], end_ns=d.get("end_ns"), text=d.get("text", ""), detail=detail)
 
 
 class RunRecorder:
@@ -216,14 +243,18 @@ class RunRecorder:
         if not self.open:
             return
         kind = event.get("kind")
-        if kind == "device_reconnected":
+        if kind == DEVICE_RECONNECTED:
             for o in reversed(self.summary.outages):
-                if o["kind"] == "device_lost" and o.get("end_ns") is None:
+                if o["kind"] == DEVICE_LOST and o.get("end_ns") is None:
                     o["end_ns"] = int(event["t_ns"])
                     o["lost_ns"] = self._lost(o["t_ns"], o["end_ns"])
+                    self.add_event(_event(o))  # the outage, with its missing interval, once it is known
                     break
+            self.add_event(_event(event))
             return
         self.summary.outages.append({k: v for k, v in event.items() if k != "streaming"})
+        if kind != DEVICE_LOST:  # a refusal or a replacement is an instant: written now
+            self.add_event(_event(event))
 
     def _lost(self, t0: int, t1: int | None) -> int:
         """The part of ``t0..t1`` inside the run's window (``t1`` None: until the stop)."""
@@ -290,6 +321,8 @@ class RunRecorder:
             return self.summary
         self.summary.dropped, self.summary.parse_errors = dropped, parse_errors
         self._settle_outages()
+        if not self.open:  # writing the outages failed the disk: closed as that
+            return self.summary
         problems = []
         for w in self.writers:
             try:
@@ -305,12 +338,13 @@ class RunRecorder:
         return self.summary
 
     def _settle_outages(self) -> None:
-        """Outages still open at the close last until the stop; refusals count the time the device was away."""
+        """Outages still open at the close last until the stop (written so: the device never came back)."""
         kept = []
         for o in self.summary.outages:
-            if o["kind"] == "device_lost" and o.get("end_ns") is None:
+            if o["kind"] == DEVICE_LOST and o.get("end_ns") is None:
                 o["lost_ns"] = self._lost(o["t_ns"], None)
-            if o["kind"] == "device_lost" and not o.get("lost_ns") and o.get("end_ns") is not None \
+                self.add_event(_event(o))
+            if o["kind"] == DEVICE_LOST and not o.get("lost_ns") and o.get("end_ns") is not None \
                     and self.start_client_ns is not None and o["end_ns"] <= self.start_client_ns:
                 continue  # over before the run started
             kept.append(o)
@@ -330,8 +364,15 @@ class RunRecorder:
         self.error = f"write failed ({what.get(err, 'I/O error')}): {exc}"
         for w in self.writers:
             try:
+                if w is not failed:  # the other file says why it ends here
+                    w.add_event(Event(self.clock(), DISK_ERROR, text=self.error))
+            except (OSError, FormatError):
+                pass
+        for w in self.writers:
+            try:
                 if w is failed:
-                    w.footer.streams = count_samples(w.path)
+                    held = count_samples(w.path)
+                    w.footer.streams, w.footer.events, w.footer.outage_ns = held.streams, held.events, held.outage_ns
                 w.close(closed=state, reason=self.error)
             except Exception:  # the disk that failed the write may fail the footer too
                 pass
@@ -343,7 +384,7 @@ class RunRecorder:
         """Counts from the files themselves (after a write error, when they may differ)."""
         per_file = {}
         for sfx, path in self.paths.items():
-            per_file[f"{run_dir(self.summary.run)}/{os.path.basename(path)}"] = count_samples(path)
+            per_file[f"{run_dir(self.summary.run)}/{os.path.basename(path)}"] = count_samples(path).streams
         self.summary.file_counts = {f: {n: s.count for n, s in c.items()} for f, c in per_file.items()}
         for name, c in self.summary.counts.items():
             least = min((fc.get(name, StreamStats()) for fc in per_file.values()), key=lambda s: s.count)

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 from formats.catalog import stream
 from formats.coverage import Gap, GapTracker
+from formats.meta import OUTAGE_KINDS as _OUTAGES, SEQ_RESET, TIME_JUMP
 from formats.recording import Recording
 
-OUTAGE_KINDS = ("device_lost", "device_refused", "disk_error", "seq_reset", "time_jump")
+OUTAGE_KINDS = (*_OUTAGES, SEQ_RESET, TIME_JUMP)  # the events that mean a file does not hold its whole run
 
 
 def stream_gaps(name: str, t_ns, seq) -> GapTracker:
@@ -35,7 +36,7 @@ def issues(rec: Recording) -> list[str]:
         g = stream_gaps(name, s.t_ns, s.seq)
         out.extend(gap_issues(name, g, len(s)))
     out.extend(footer_issues(rec.footer))
-    for ev in getattr(rec, "events", None) or []:
+    for ev in rec.events:
         if ev.kind in OUTAGE_KINDS:
             end = "never came back" if ev.end_ns is None else f"{(ev.end_ns - ev.t_ns) / 1e9:.3f} s"
             out.append(f"{ev.kind} at {ev.t_ns} ({end}): {ev.text}")

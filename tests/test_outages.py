@@ -121,11 +121,20 @@ def test_unplug_mid_run_is_an_outage_the_run_is_incomplete(lab, tmp_path):
         t = rec.streams[STREAM].t_ns
         hole = int(np.diff(t).max())
         assert hole >= AWAY_S * 1e9, f"{path}: the outage is not in the samples"
-        # the file's own gaps are found by inspect
+        # the outage is an event of the file: from the last sample before to the first after
+        [ev] = rec.outages
+        assert ev.kind == "device_lost" and ev.end_ns is not None and "went away" in ev.text, ev
+        assert ev.t_ns in t and ev.end_ns in t and ev.end_ns - ev.t_ns == hole
+        assert [e.kind for e in rec.events] == ["device_lost", "device_reconnected"]
+        assert rec.footer.events == 2 and rec.footer.outage_ns == ev.end_ns - ev.t_ns
+        # the file's own gaps and events are found by inspect
         code, out, err = handle("inspect", path, "--json")
         assert code == 0, err
-        gaps = json.loads(out)["streams"][STREAM]["gap_list"]
+        report = json.loads(out)
+        gaps = report["streams"][STREAM]["gap_list"]
         assert any(g["end_ns"] - g["start_ns"] >= AWAY_S * 1e9 for g in gaps), gaps
+        assert [e["kind"] for e in report["events"]] == ["device_lost", "device_reconnected"]
+        assert any(i.startswith("device_lost") for i in report["issues"]), report["issues"]
 
 
 def test_unplug_while_idle_then_replug_next_run_records(lab, tmp_path):
@@ -168,7 +177,13 @@ def test_another_unit_on_replug_is_refused_and_recorded(lab, tmp_path):
     assert "SIM-0001" in refused["detail"]["expected"]["identity"]
     assert _received(lab) == n  # nothing of the other glove was taken
     for path in _files(lab):
-        assert "SIM-0001" in load(path).header.device_info["identity"]
+        rec = load(path)
+        assert "SIM-0001" in rec.header.device_info["identity"]
+        kinds = [e.kind for e in rec.events]
+        assert kinds == ["device_refused", "device_lost"], kinds  # the outage never ended: written at the close
+        refused, lost = rec.events
+        assert "SIM-0002" in refused.detail["found"]["identity"] and lost.end_ns is None
+        assert rec.streams[STREAM].t_ns[-1] == lost.t_ns  # nothing after the last sample of the right glove
 
 
 def test_another_unit_is_recorded_when_the_client_accepts_it(lab, tmp_path):
