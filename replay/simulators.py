@@ -20,7 +20,10 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+import numpy as np
+
 from acq_common.errors import UnknownDeviceError
+from formats.catalog import DEFAULT_STREAMS
 
 # catalog device name -> (module, class)
 SIMULATORS: dict[str, tuple[str, str]] = {
@@ -42,4 +45,24 @@ def simulator_class(device: str) -> type:
 
 def open_simulator(device: str, **options: Any):
     """Create (not start) the simulator of ``device``; see the module doc for options."""
-    return simulator_class(device).open(**options)
+    sim = simulator_class(device).open(**options)
+    warm_up(sim, device)
+    return sim
+
+
+def warm_up(sim: Any, device: str) -> None:
+    """Compute the source's first values now, not when the first record is due.
+
+    A simulated world's first call pays its imports and its first cycle (measured
+    120 ms with the machine at load 17, against 0.5 ms for later calls); paid inside
+    the streaming loop, it held back the first records of the first run, and a stall
+    of the loop of over a second is skipped, not sent in a burst, so the run began
+    late. Only sources that are pure functions of time are called (a recording's
+    replay keeps its own order).
+    """
+    from synthetic.signals import SignalSource
+    from synthetic.worlds import DeviceView
+
+    source = getattr(sim, "source", None) or getattr(getattr(sim, "backend", None), "source", None)
+    if isinstance(source, (SignalSource, DeviceView)):
+        source.block(DEFAULT_STREAMS[device][0], np.zeros(1))
