@@ -210,7 +210,8 @@ def test_clients_with_different_clocks_cut_the_same_instant(lab):
     wait_until(lambda: ((_status(lab)["clients"]["ahead"]["status"] or {}).get("clock") or {}).get("offset_ns"),
                10, "an offset estimate")
     assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.3s")[0] == 0
-    assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+1s")[0] == 0
+    code, out, err = handle("run", "stop", "--connect", lab.endpoint, "--at", "+1s")
+    assert code == 0, out + err
     run = _manifest(lab)["runs"][0]
     start, stop = run["scheduled_start_ns"], run["scheduled_stop_ns"]
     for cid in ("left", "ahead"):

@@ -71,7 +71,8 @@ def test_client_killed_mid_run_is_lost_files_import_and_it_rejoins(lab):
     _wait_state(lab, "left", "idle")
     assert _client(lab, "left")["joins"] == 2
     assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.2s")[0] == 0
-    assert handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.5s")[0] == 0
+    code, out, err = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.5s")
+    assert code == 0, out + err
     assert load(_run_file(lab, "left", "mcap", "run-002")).footer.closed == "clean"
     # collect flags the files the kill cut, in its output and its exit code
     code, out, err = handle("collect", "--connect", lab.endpoint)
