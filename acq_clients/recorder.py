@@ -27,7 +27,7 @@ from acq_common.protocol import check_name
 from formats import open_reader, open_writer
 from acq_common.errors import FormatError, RecorderError
 from formats.catalog import stream
-from formats.coverage import GapTracker
+from formats.coverage import GapTracker, tracker_for
 from formats.frames import FrameBlock
 from formats.meta import (
     DEVICE_LOST,
@@ -146,6 +146,7 @@ class RunRecorder:
         clock: Callable[[], int] = time.time_ns,
         rates: dict[str, float | None] | None = None,
     ) -> None:
+        seq_source = str(header.config.get("seq_source", "driver"))
         self.clock = clock
         self.paths = run_paths(data_dir, header.session_id, run, header.client_id)
         existing = [p for p in self.paths.values() if os.path.exists(p)]
@@ -165,7 +166,7 @@ class RunRecorder:
         )
         for name in header.streams:  # every stream is reported, also one that never gave a sample
             rate = (rates or {}).get(name) or stream(name).rate_hz
-            self.summary.counts[name] = StreamCount(rate_hz=rate, gaps=GapTracker(int(1e9 / rate) if rate else 0))
+            self.summary.counts[name] = StreamCount(rate_hz=rate, gaps=tracker_for(rate, seq_source))
         self.writers = []
         try:
             for path in self.paths.values():

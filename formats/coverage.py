@@ -10,7 +10,8 @@ gaps):
   *seq resets* (``seq`` going backwards or standing still: the device or its
   counter restarted, the time between the samples is lost), and *time gaps*
   (consecutive samples further apart than :data:`TIME_GAP_PERIODS` periods and
-  :data:`TIME_GAP_MIN_S`, with an unbroken ``seq``).
+  :data:`TIME_GAP_MIN_S`, with an unbroken ``seq``) where ``seq`` is the
+  driver's count of what arrived rather than the device's own counter.
 - :func:`judge_stream` turns one stream's numbers and the run's scheduled
   start/stop into a verdict, ``complete`` or ``incomplete`` with reasons.
 
@@ -61,6 +62,9 @@ class GapTracker:
     """Gaps of one stream, found a block at a time (``add``)."""
 
     period_ns: int = 0  # nominal sample period (0: unknown, no time gaps judged)
+    # False when ``seq`` is the device's own counter: an unbroken one means nothing is missing,
+    # whatever the stamps say (read-time stamps of a loaded host), so time gaps are not judged.
+    judge_time: bool = True
     gaps: list[Gap] = field(default_factory=list)
     n_gaps: int = 0
     missing: int = 0
@@ -85,7 +89,7 @@ class GapTracker:
         jump = dseq > 1
         reset = dseq < 1
         slow = np.zeros_like(jump)
-        if self.period_ns > 0:
+        if self.period_ns > 0 and self.judge_time:
             slow = (dseq == 1) & (dt > max(TIME_GAP_PERIODS * self.period_ns, int(TIME_GAP_MIN_S * 1e9)))
         for i in np.flatnonzero(jump | reset | slow):
             self._gap(int(t[i]), int(t[i + 1]), int(dseq[i]))
@@ -115,6 +119,11 @@ class GapTracker:
         return {"gaps": self.n_gaps, "missing": self.missing, "seq_resets": self.seq_resets,
                 "time_gaps": self.time_gaps, "lost_ns": self.lost_ns,
                 "gap_list": [g.to_dict() for g in self.gaps]}
+
+
+def tracker_for(rate_hz: float | None, seq_source: str = "driver") -> GapTracker:
+    """A tracker for a stream of ``rate_hz`` whose ``seq`` is the ``"device"``'s counter or the ``"driver"``'s."""
+    return GapTracker(int(1e9 / rate_hz) if rate_hz else 0, judge_time=seq_source != "device")
 
 
 def edge_tolerance_ns(rate_hz: float | None) -> int:

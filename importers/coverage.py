@@ -10,30 +10,41 @@ not clean, damage a lenient read skipped, device outages recorded as events).
 from __future__ import annotations
 
 from formats.catalog import stream
-from formats.coverage import Gap, GapTracker
+from formats.coverage import Gap, GapTracker, tracker_for
 from formats.meta import OUTAGE_KINDS as _OUTAGES, SEQ_RESET, TIME_JUMP
 from formats.recording import Recording
 
 OUTAGE_KINDS = (*_OUTAGES, SEQ_RESET, TIME_JUMP)  # the events that mean a file does not hold its whole run
 
 
-def stream_gaps(name: str, t_ns, seq) -> GapTracker:
-    rate = stream(name).rate_hz
-    tracker = GapTracker(int(1e9 / rate) if rate else 0)
+def stream_gaps(name: str, t_ns, seq, header=None) -> GapTracker:
+    """The gaps of one stream; ``header`` says its rate and who numbers its samples (``config.seq_source``)."""
+    tracker = tracker_for(*_timing(name, header))
     tracker.add(t_ns, seq)
     return tracker
 
 
+def _timing(name: str, header) -> tuple[float, str]:
+    config = getattr(header, "config", None) or {}
+    rate = config.get("rate_hz") if isinstance(config.get("rate_hz"), (int, float)) else None
+    return float(rate or stream(name).rate_hz), str(config.get("seq_source", "driver"))
+
+
+def tracker_of(name: str, header) -> GapTracker:
+    """An empty tracker for stream ``name`` of a file with ``header`` (fed a block at a time)."""
+    return tracker_for(*_timing(name, header))
+
+
 def gaps(rec: Recording) -> dict[str, list[Gap]]:
     """Every stream's gaps (the first :data:`formats.coverage.MAX_LISTED` of each)."""
-    return {name: stream_gaps(name, s.t_ns, s.seq).gaps for name, s in rec.streams.items()}
+    return {name: stream_gaps(name, s.t_ns, s.seq, rec.header).gaps for name, s in rec.streams.items()}
 
 
 def issues(rec: Recording) -> list[str]:
     """The file's problems, in words; empty when it shows none."""
     out: list[str] = []
     for name, s in rec.streams.items():
-        g = stream_gaps(name, s.t_ns, s.seq)
+        g = stream_gaps(name, s.t_ns, s.seq, rec.header)
         out.extend(gap_issues(name, g, len(s)))
     out.extend(footer_issues(rec.footer))
     for ev in rec.events:

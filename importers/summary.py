@@ -16,10 +16,9 @@ import numpy as np
 
 import formats
 from formats.catalog import stream
-from formats.coverage import GapTracker
 
 from .convert import progress_bar, tracked_blocks
-from .coverage import OUTAGE_KINDS, footer_issues, gap_issues
+from .coverage import OUTAGE_KINDS, footer_issues, gap_issues, tracker_of
 
 
 @dataclass
@@ -35,9 +34,10 @@ class StreamSummary:
     missing: int = 0
     backwards: int = 0
 
+    header: Any = None  # the file's header: its rate and who numbers the samples
+
     def __post_init__(self) -> None:
-        rate = stream(self.name).rate_hz
-        self.tracker = GapTracker(int(1e9 / rate) if rate else 0)
+        self.tracker = tracker_of(self.name, self.header)
 
     def add(self, t_ns: np.ndarray, seq: np.ndarray) -> None:
         n = len(t_ns)
@@ -85,10 +85,10 @@ def inspect_file(path: str | os.PathLike, *, strict: bool = True, progress: bool
     fmt = formats.detect_format(path)
     with formats.open_reader(path, strict=strict) as reader:
         header = reader.header
-        stats = {n: StreamSummary(n) for n in header.streams}
+        stats = {n: StreamSummary(n, header=header) for n in header.streams}
         with progress_bar(reader, progress) as bar:
             for block in tracked_blocks(reader, bar):
-                stats.setdefault(block.stream, StreamSummary(block.stream)).add(block.t_ns, block.seq)
+                stats.setdefault(block.stream, StreamSummary(block.stream, header=header)).add(block.t_ns, block.seq)
         footer, clock, problems = reader.footer, list(reader.clock), list(reader.problems)
         events = list(getattr(reader, "events", []))
     found = [i for n, s in stats.items() for i in gap_issues(n, s.tracker, s.samples)] + footer_issues(footer)

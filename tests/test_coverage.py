@@ -115,3 +115,16 @@ def test_models_refuse_an_incomplete_recording_unless_allowed(tmp_path, capsys):
     assert "incomplete" in err and "100 samples missing" in err and "--allow-incomplete" in err
     assert main(["grasp", "windows", str(holed), "--allow-incomplete", "--out", str(tmp_path / "b.csv")]) == 0
     assert "incomplete" in capsys.readouterr().err  # used, and said so
+
+
+def test_a_device_counter_that_runs_on_means_nothing_is_missing_whatever_the_stamps():
+    # Read-time stamps of a loaded host may bunch up and leave a hole; when seq is the device's own
+    # counter an unbroken one says every sample is there. A driver's count of what arrived does not.
+    t, s = _grid(100)
+    t = t.copy()
+    t[50:] += 400_000_000  # 0.4 s hole in the stamps, seq unbroken
+    device, driver = GapTracker(P, judge_time=False), GapTracker(P)
+    device.add(t, s)
+    driver.add(t, s)
+    assert device.n_gaps == 0
+    assert driver.time_gaps == 1 and driver.gaps[0].reason == "time gap"

@@ -61,6 +61,9 @@ class Device(ABC):
     # firmware, station map ...): after a reconnect a device that differs in them is refused.
     identity_keys: ClassVar[tuple[str, ...]] = ()
     idle_check_s: ClassVar[float] = 0.5  # how often an open, idle link is checked for an unplug
+    # "device": samples are numbered by the device's own counter (a missing one is a jump);
+    # "driver": by the driver as they arrive (a missing one leaves no trace in seq)
+    seq_source: ClassVar[str] = "driver"
 
     def __init__(
         self,
@@ -197,7 +200,7 @@ class Device(ABC):
     def describe(self) -> dict[str, Any]:
         """Driver configuration for the recording header."""
         return {"rate_hz": self.rate_hz, "latency_ns": self.latency_ns,
-                "accept_other_device": self.accept_other_device, **self.options}
+                "accept_other_device": self.accept_other_device, "seq_source": self.seq_source, **self.options}
 
     def nominal_rates(self) -> dict[str, float]:
         """Each stream's nominal rate: the configured one, else the catalog's."""

@@ -41,6 +41,7 @@ class SensingCan(FramedSerialDevice):
     """
 
     device = "sensing_can"
+    seq_source = "device"  # the frame counter of the framing
     identity_keys = ("device", "model", "serial", "firmware", "panels", "elements")
     fmt = SENSING_CAN_FORMAT
     default_baudrate = 115200

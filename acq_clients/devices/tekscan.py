@@ -35,6 +35,7 @@ class TekscanGrip(FramedSerialDevice):
     """
 
     device = "tekscan"
+    seq_source = "device"  # the frame counter of the framing
     identity_keys = ("sensor", "serial", "model", "map", "elements")
     fmt = TEKSCAN_FORMAT
     default_baudrate = 3_000_000  # 850 Hz needs ~318 kB/s; ignored by ptys, USB-CDC and sockets
