@@ -276,8 +276,11 @@ class Device(ABC):
     def _lose(self, reason: str) -> None:
         self.stats.last_error = reason
         if self._outage is None:
-            self._outage = {"kind": "device_lost", "t_ns": self._last_frame_ns or self.clock(), "end_ns": None,
-                            "text": reason, "streaming": self.state in (DeviceState.STREAMING, DeviceState.LOST)}
+            streaming = self.state == DeviceState.STREAMING
+            # streaming, the outage starts at the last sample that came; idle, now
+            since = self._last_frame_ns if streaming and self._last_frame_ns else self.clock()
+            self._outage = {"kind": "device_lost", "t_ns": since, "end_ns": None, "text": reason,
+                            "streaming": streaming}
             self.events.append(dict(self._outage))
         self.state = DeviceState.LOST
         self._next_retry = time.monotonic() + self.retry_interval_s
