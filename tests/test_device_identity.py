@@ -4,6 +4,7 @@ reconnect another unit is refused (an event with both identities) unless the dri
 from __future__ import annotations
 
 import os
+import time
 
 import pytest
 
@@ -97,3 +98,33 @@ def test_another_unit_is_taken_when_accepted(port):
         assert [e["kind"] for e in dev.pop_events()] == ["device_lost", "device_replaced", "device_reconnected"]
     finally:
         dev.close()
+
+
+def test_a_driver_reopening_a_recycled_port_does_not_take_another_drivers_frames(port):
+    """A pty's number (like a USB adapter's name) may be given to another device once the first went
+    away; a driver still reopening it every second must not share it with the driver now reading it."""
+    path, plug, unplug = port
+    plug("tekscan")
+    stale = driver_class("tekscan")(port=path)
+    stale.open()
+    stale.start()
+    assert read_until(stale, lambda fr: len(fr) > 20)
+    unplug()
+    read_until(stale, lambda fr: stale.state == DeviceState.LOST, 10)
+    other = open_simulator("tekscan").start()
+    try:
+        owner = driver_class("tekscan")(port=other.driver_config["port"])
+        owner.open()
+        owner.start()
+        os.symlink(other.driver_config["port"], path)  # the old name now leads to the other device
+        frames = []
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            stale.read(0.02)  # keeps trying to reopen its port, as a lost client does
+            frames += owner.read(0.02)
+        assert stale.state == DeviceState.LOST and "lock" in stale.stats.last_error, stale.stats.last_error
+        assert owner.stats.dropped == 0 and len(frames) >= 0.9 * 3.0 * 500, (len(frames), owner.stats.dropped)
+        owner.close()
+    finally:
+        stale.close()
+        other.stop()
