@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -92,6 +93,7 @@ class LocalLab:
     endpoint: str = ""  # the coordinator's (default: a free loopback port); give one when a source must know it
 
     def __post_init__(self) -> None:
+        self._lab_token = uuid.uuid4().hex[:8]
         if not self.ids:
             self.ids = {d: d for d in self.devices}
         self.folder = os.path.abspath(self.folder)
@@ -161,6 +163,10 @@ class LocalLab:
             options["rate_hz"] = self.rates[cid]
         if cid in self.schedules:
             options["schedule"] = self.schedules[cid]
+        if device != "rubik":
+            # every simulated unit has a serial number of its own, as real ones do: a driver of
+            # another lab on this machine that reopens a recycled pty refuses this unit
+            options.setdefault("serial", f"SIM-{self._lab_token}-{cid}")
         if device == "rubik":
             self.rubik_bus = self._rubik_bus()
             if self.rubik_bus == "virtual":

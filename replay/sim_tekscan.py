@@ -136,6 +136,7 @@ class TekscanBridgeSimulator(BridgeServer):
         schedule: Callable[[int], float | None] | None = None,
         skip_seqs: tuple[int, ...] = (),
         listen: str | None = None,
+        serial: str = "SIM-GRIP-0001",
         **options: Any,
     ) -> "TekscanBridgeSimulator":
         """A simulator on a new pseudo-terminal (or on ``url``, or listening on TCP
@@ -148,7 +149,7 @@ class TekscanBridgeSimulator(BridgeServer):
         try:
             sim = cls(
                 link,
-                SyntheticBackend(source, blocks=schedule is None),
+                SyntheticBackend(source, serial=serial, blocks=schedule is None),
                 period_us=period_us,
                 keep_send_times=keep_send_times,
                 schedule=schedule,
