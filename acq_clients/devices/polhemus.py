@@ -94,6 +94,8 @@ class Liberty(SerialDevice):
         self.binary = binary
         self.mode = mode
         self.items = items
+        # with the frame count (item 9) streaming, seq is the tracker's own counter
+        self.seq_source = "device" if 9 in items and mode == "continuous" else "driver"
         self.units = units
         self.hemisphere = hemisphere
         self.want_stations = stations
