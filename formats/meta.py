@@ -13,7 +13,7 @@ from typing import Any
 
 from .catalog import check_device, stream
 
-FORMAT_VERSION = "1.1"  # 1.1: event records; XML block checksums
+FORMAT_VERSION = "1.2"  # 1.1: event records, XML block checksums; 1.2: per-sample read times, device clock records
 CLOSE_STATES = ("clean", "error", "disk_full", "aborted")
 
 

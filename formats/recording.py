@@ -14,12 +14,22 @@ from .meta import OUTAGE_KINDS, ClockRecord, Event, Footer, Header
 
 @dataclass
 class StreamData:
-    """All samples of one stream: ``t_ns`` (n,), ``seq`` (n,), ``values`` (n, *shape)."""
+    """All samples of one stream: ``t_ns`` (n,), ``seq`` (n,), ``values`` (n, *shape).
+
+    ``t_ns`` is each sample's instant (the device clock mapped to host time);
+    ``t_read_ns`` the instant the client read it (files written before read
+    times were recorded give ``t_ns`` there).
+    """
 
     name: str
     t_ns: np.ndarray
     seq: np.ndarray
     values: np.ndarray
+    t_read_ns: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.t_read_ns is None:
+            self.t_read_ns = self.t_ns
 
     @property
     def spec(self) -> StreamSpec:
@@ -42,6 +52,7 @@ class StreamData:
             np.concatenate([b.t_ns for b in blocks]),
             np.concatenate([b.seq for b in blocks]),
             np.concatenate([b.values for b in blocks]),
+            np.concatenate([b.t_read_ns for b in blocks]),
         )
 
     def to_pandas(self):

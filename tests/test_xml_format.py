@@ -321,7 +321,7 @@ def test_block_decoder_checks_every_line_of_equal_length():
         b'<s k="0" t="-1765664808000000" q="4">' + body + b"</s>\n",  # negative: the one-by-one path
         b'<s k="0" t="9999999999999999999" q="5">' + body + b"</s>\n",  # beyond int64
     ]
-    t, q, values, ok = xml_block.decode_lines(spec, lines)
+    t, q, values, ok, _ = xml_block.decode_lines(spec, lines)
     assert ok.tolist() == [True, True, False, True, False]
     assert t[ok].tolist() == [1765664808000000000, 176566480800000000, -1765664808000000]
     assert q[ok].tolist() == [1, 12, 4]
@@ -613,9 +613,9 @@ def test_newer_minor_version_elements_are_ignored(tmp_path, rubik_file):
     path = tmp_path / "minor.xml"
     open(path, "wb").write(data[:start] + extra + data[start:])
     with pytest.raises(CorruptRecordingError, match="not a sample, clock record or footer"):
-        list(XmlReader(path).blocks())  # unknown in 1.1 itself
+        list(XmlReader(path).blocks())  # unknown in 1.2 itself
     newer = re.sub(rb'<sum n="\d+" crc="[0-9a-f]{8}"/>\n', b"", data[:start] + extra + data[start:])  # unsealed
-    open(path, "wb").write(newer.replace(b'version="1.1">', b'version="1.7">', 1))
+    open(path, "wb").write(newer.replace(b'version="1.2">', b'version="1.7">', 1))
     r, got = read_all(path)
     assert r.problems == [] and r.header.format_version == "1.7"
     for name, want in full.items():
@@ -625,7 +625,7 @@ def test_newer_minor_version_elements_are_ignored(tmp_path, rubik_file):
 def test_wrong_version_and_layout_mismatch_are_clear_errors(tmp_path, rubik_file):
     _, data, _ = rubik_file
     path = tmp_path / "v.xml"
-    open(path, "wb").write(data.replace(b'version="1.1">', b'version="2.0">', 1))
+    open(path, "wb").write(data.replace(b'version="1.2">', b'version="2.0">', 1))
     with pytest.raises(FormatError, match=r"version '2.0' is not supported"):
         XmlReader(path)
     open(path, "wb").write(data.replace(b'dtype="uint16" shape="6 9"', b'dtype="uint8" shape="6 9"', 1))

@@ -230,7 +230,8 @@ class McapReader(RecordingReader):
     # -- samples ------------------------------------------------------------
     def blocks(self) -> Iterator[FrameBlock]:
         for st, rec in self._records():
-            yield FrameBlock(st.name, rec["log_time"].astype(np.int64), st.seq.unwrap(rec["sequence"]), st.layout.extract(rec))
+            yield FrameBlock(st.name, rec["log_time"].astype(np.int64), st.seq.unwrap(rec["sequence"]), st.layout.extract(rec),
+                             rec["publish_time"].astype(np.int64))
 
     def load(self) -> Recording:
         """Read the whole file; with summary statistics the arrays are filled in place (no concatenation)."""
@@ -242,7 +243,8 @@ class McapReader(RecordingReader):
             n = stats.channel_message_counts.get(cid, 0)
             spec = st.layout.stream
             out[st.name] = StreamData(
-                st.name, _empty((n,), np.int64), _empty((n,), np.int64), _empty((n, *spec.shape), spec.dtype)
+                st.name, _empty((n,), np.int64), _empty((n,), np.int64), _empty((n, *spec.shape), spec.dtype),
+                _empty((n,), np.int64),
             )
         filled = dict.fromkeys(out, 0)
         for st, rec in self._records():
@@ -250,13 +252,14 @@ class McapReader(RecordingReader):
             if i + n > len(data):
                 raise CorruptRecordingError(f"{st.name}: more messages than the summary statistics say", path=self.path)
             data.t_ns[i : i + n] = rec["log_time"]
+            data.t_read_ns[i : i + n] = rec["publish_time"]  # the read time (older files: the same as log_time)
             data.seq[i : i + n] = st.seq.unwrap(rec["sequence"])
             st.layout.extract(rec, out=data.values[i : i + n])
             filled[st.name] = i + n
         for name, n in filled.items():
             data = out[name]
             if n != len(data):  # chunks were skipped (non-strict)
-                out[name] = StreamData(name, data.t_ns[:n], data.seq[:n], data.values[:n])
+                out[name] = StreamData(name, data.t_ns[:n], data.seq[:n], data.values[:n], data.t_read_ns[:n])
         for name in self.header.streams:
             if name not in out:
                 out[name] = StreamData.concat(name, [])

@@ -129,18 +129,18 @@ class _Channel:
         t = block.t_ns
         rec["sequence"] = block.seq & 0xFFFFFFFF
         rec["log_time"] = t
-        rec["publish_time"] = t
+        rec["publish_time"] = block.t_read_ns  # the read time (docs/time.md); log_time is the sample's instant
         sec, nsec = np.divmod(t, 1_000_000_000)
         rec["sec"] = sec  # int32 as in builtin_interfaces/Time: wraps after 2038, log_time does not
         rec["nanosec"] = nsec
         self.layout.fill(rec, block.values)
         return rec
 
-    def encode_one(self, t: int, seq: int, values: np.ndarray) -> bytearray:
+    def encode_one(self, t: int, seq: int, values: np.ndarray, t_read: int) -> bytearray:
         """One message record as bytes, without numpy block machinery for the common layouts."""
         buf = bytearray(self.raw_template)
         sec, nsec = divmod(t, 1_000_000_000)
-        _PACK_MSG(buf, 11, seq & 0xFFFFFFFF, t, t)
+        _PACK_MSG(buf, 11, seq & 0xFFFFFFFF, t, t_read)
         _PACK_STAMP(buf, self.stamp_at, sec & 0xFFFFFFFF, nsec)
         if self.copy_at is not None:
             buf[self.copy_at : self.copy_at + len(self.template) - self.copy_at] = values.astype(
@@ -275,7 +275,7 @@ class McapWriter(RecordingWriter):
 
     # -- RecordingWriter ----------------------------------------------------
     def _write_block(self, block: FrameBlock) -> None:
-        if block.t_ns.min() < 0:
+        if block.t_ns.min() < 0 or block.t_read_ns.min() < 0:
             raise FormatError(f"{self.path}: {block.stream}: negative t_ns cannot be an MCAP log time")
         ch = self._channels[block.stream]
         rec = ch.encode(block)
@@ -300,10 +300,10 @@ class McapWriter(RecordingWriter):
         self._check_open()
         ch = self._channels.get(frame.stream)
         values = np.asarray(frame.values)
-        t, seq = int(frame.t_ns), int(frame.seq)
-        if ch is None or t < 0 or values.size != ch.width:
+        t, seq, t_read = int(frame.t_ns), int(frame.seq), int(frame.read_ns)
+        if ch is None or t < 0 or t_read < 0 or values.size != ch.width:
             return super().write(frame)  # raises the same errors as write_block
-        raw = ch.encode_one(t, seq, values)
+        raw = ch.encode_one(t, seq, values, t_read)
         with self._lock:
             if not ch.seq.accept_one(seq):
                 return super().write(frame)  # needs a seq base: the block path handles it

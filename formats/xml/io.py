@@ -89,8 +89,8 @@ class XmlWriter(RecordingWriter):
         head = self._ids[block.stream]
         payloads = xml_codec.encode_payloads(block.values)
         lines = [
-            b"%s%d\" q=\"%d\">%s</s>\n" % (head, t, q, p)
-            for t, q, p in zip(block.t_ns.tolist(), block.seq.tolist(), payloads)
+            b"%s%d\" q=\"%d\" r=\"%d\">%s</s>\n" % (head, t, q, r, p)
+            for t, q, r, p in zip(block.t_ns.tolist(), block.seq.tolist(), block.t_read_ns.tolist(), payloads)
         ]
         self._put(b"".join(lines))
 
@@ -467,13 +467,13 @@ class XmlReader(RecordingReader):
     def _decode(self, pend: _Pending) -> Iterator[FrameBlock]:
         raw, lines = pend.take()
         spec = pend.spec
-        t, q, values, ok = xml_block.decode_lines(spec, raw)
+        t, q, values, ok, r = xml_block.decode_lines(spec, raw)
         if not ok.all():
             for i in np.flatnonzero(~ok).tolist():
                 self._bad(lines[i], f"damaged {spec.name} sample", raw[i])
-            t, q, values = t[ok], q[ok], values[ok]
+            t, q, values, r = t[ok], q[ok], values[ok], r[ok]
         if len(t):
-            yield FrameBlock(spec.name, t, q, values.reshape(len(t), *spec.shape))
+            yield FrameBlock(spec.name, t, q, values.reshape(len(t), *spec.shape), r)
 
     # -- problems ---------------------------------------------------------------
     def _bad(self, lineno: int, reason: str, line: bytes) -> None:
