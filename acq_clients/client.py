@@ -262,8 +262,11 @@ class AcqClient:
                 self._latest.update({f.stream: f for f in batch[-64:]})
             with self._lock:
                 rec = self.recorder
+                fits = self.dev.take_clock_records()
                 if rec is None:
                     continue
+                for r in fits:
+                    rec.add_clock(r)
                 rec.write_blocks(blocks)
                 if not rec.open:  # a write error closed it
                     self._finish_run(rec.summary.closed, rec.error)

@@ -220,7 +220,7 @@ class RunRecorder:
         if not mask.any():
             return None
         idx = np.flatnonzero(mask)
-        return FrameBlock(block.stream, t[idx], block.seq[idx], block.values[idx])
+        return FrameBlock(block.stream, t[idx], block.seq[idx], block.values[idx], block.t_read_ns[idx])
 
     # -- closing -------------------------------------------------------------
     def close(self, *, closed: str = "clean", reason: str = "", dropped: int = 0, parse_errors: int = 0) -> RunSummary:

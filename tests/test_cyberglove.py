@@ -357,7 +357,8 @@ def test_records_read_together_are_back_dated_one_period_apart(sims, devices):
     t = np.array([f.t_ns for f in batch])
     assert len(t) >= 8
     assert_spread_back(t, 10_000_000, before - previous_read_before)
-    assert before <= t[-1] <= time.time_ns()
+    assert t[-1] <= min(f.t_read_ns for f in batch)  # taken before it was read
+    assert all(before <= f.t_read_ns <= time.time_ns() for f in batch)
 
 
 @given(sensor_rows, st.integers(0, 11), st.sampled_from([b"X", b"\x01", b"s"]))

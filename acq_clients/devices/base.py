@@ -22,7 +22,11 @@ import numpy as np
 from acq_common.errors import DeviceDisconnected, DeviceError, DeviceOpenError
 from formats.catalog import DEFAULT_STREAMS, check_device
 from formats.frames import Frame
+from formats.meta import ClockRecord
 
+from .devclock import ClockFit, DeviceClock
+
+FIT_RECORD_NS = 1_000_000_000  # a device-clock record goes to the files this often (host time) while streaming
 ARRIVAL_WINDOW = 200  # records over which the mean arrival interval is averaged
 FASTER = 0.8  # records arriving this much faster than configured are spread at their own pace
 
@@ -82,6 +86,9 @@ class Device(ABC):
         self._last_read_ns = 0
         self._mean_arrival_ns: float | None = None
         self._arrivals = 0  # records behind the mean arrival interval
+        self.devclock = DeviceClock()
+        self._clock_records: list[ClockRecord] = []
+        self._fit_written: tuple[int, int] = (-1, 0)  # (restarts, host time) of the last record
 
     # -- lifecycle ------------------------------------------------------------
     def open(self) -> None:
@@ -99,6 +106,7 @@ class Device(ABC):
         self._start()
         self._last_seq.clear()
         self._last_read_ns, self._mean_arrival_ns, self._arrivals = 0, None, 0
+        self.devclock.restart("streaming started")
         self.state = DeviceState.STREAMING
         self._was_streaming = True
 
@@ -160,6 +168,37 @@ class Device(ABC):
         """Read-time timestamp, corrected for the device's latency."""
         return self.clock() - self.latency_ns
 
+    def device_stamps(self, counters, read_ns: int, period_ns: int) -> list[int]:
+        """Instants of samples with device counters ``counters`` (unwrapped, increasing), read together.
+
+        ``read_ns`` is the client clock at the read (``self.clock()``, no latency
+        correction), ``period_ns`` the device's sample period: device time is
+        counter times period, mapped to the host clock by the device clock's
+        envelope fit (docs/time.md), then corrected for the device's latency.
+        Without a period (a device polled, not streaming) the samples are
+        stamped at the read, spread back as :meth:`spread_stamps` does.
+        """
+        n = len(counters)
+        if period_ns <= 0 or n == 0:
+            return self.spread_stamps(n, read_ns - self.latency_ns, period_ns)
+        d = np.asarray(counters, dtype=np.int64) * np.int64(period_ns)
+        t = self.devclock.map(d, read_ns) - self.latency_ns
+        self._note_fit(read_ns)
+        return t.tolist()
+
+    def _note_fit(self, now: int) -> None:
+        fit = self.devclock.fit
+        restarts, last = self._fit_written
+        if fit is None or (fit.restarts == restarts and now - last < FIT_RECORD_NS):
+            return
+        self._fit_written = (fit.restarts, now)
+        self._clock_records.append(device_clock_record(self.device, fit, now))
+
+    def take_clock_records(self) -> list[ClockRecord]:
+        """Device-clock fit records since the last call (for the recording's files)."""
+        out, self._clock_records = self._clock_records, []
+        return out
+
     def spread_stamps(self, n: int, now: int, period_ns: int) -> list[int]:
         """Stamps of ``n`` records read together at ``now``.
 
@@ -205,9 +244,9 @@ class Device(ABC):
             self.stats.dropped += seq - last - 1
         self._last_seq[stream] = seq
 
-    def frame(self, stream: str, t_ns: int, seq: int, values: np.ndarray) -> Frame:
+    def frame(self, stream: str, t_ns: int, seq: int, values: np.ndarray, t_read_ns: int | None = None) -> Frame:
         self.count_seq(stream, seq)
-        return Frame(stream, t_ns, seq, values)
+        return Frame(stream, t_ns, seq, values, t_read_ns)
 
     def _lose(self, reason: str) -> None:
         self.stats.last_error = reason
@@ -229,6 +268,7 @@ class Device(ABC):
         except (DeviceError, OSError) as exc:
             self.stats.last_error = str(exc)
             return
+        self.devclock.restart("reconnected")
         self.stats.reconnects += 1
         self.state = DeviceState.STREAMING if self._was_streaming else DeviceState.OPEN
 
@@ -249,6 +289,13 @@ class Device(ABC):
     @abstractmethod
     def _read_internal(self, timeout: float) -> list[Frame]:
         """Decode what arrives within ``timeout``; raise DeviceDisconnected if the link is gone."""
+
+
+def device_clock_record(device: str, fit: ClockFit, t_ns: int) -> ClockRecord:
+    """A file's record of the device-clock fit in force at client time ``t_ns``."""
+    return ClockRecord(kind="device", t_ns=int(t_ns), offset_ns=fit.offset_ns, error_ns=fit.bound_ns,
+                       fields={"device": device, "d_ref_ns": fit.d_ref_ns, "drift_ppm": round(fit.drift_ppm, 4),
+                               "points": fit.points, "restarts": fit.restarts, "reason": fit.reason})
 
 
 TTY_CHUNK = 4095  # what one read of a tty returns at most: its line discipline's 4 KB buffer, less one byte

@@ -199,7 +199,7 @@ class CyberGlove(SerialDevice):
         while not frames:
             data = self._read_some()
             if data:
-                frames = self._decode(data, self.stamp())
+                frames = self._decode(data, self.clock())
             if time.monotonic() >= deadline:
                 break
         return frames
@@ -212,10 +212,10 @@ class CyberGlove(SerialDevice):
         while not frames and time.monotonic() < deadline:
             data = self._read_some()
             if data:
-                frames = self._decode(data, self.stamp())
+                frames = self._decode(data, self.clock())
         return frames
 
-    def _decode(self, data: bytes, t_ns: int) -> list[Frame]:
+    def _decode(self, data: bytes, read_ns: int) -> list[Frame]:
         before = self.parser.errors
         rec = self.parser.feed(data)
         self.stats.parse_errors += self.parser.errors - before
@@ -226,12 +226,15 @@ class CyberGlove(SerialDevice):
             self.last_glove_time = int(rec.timestamps[-1])
         frames: list[Frame] = []
         joints, status = self.streams[0], self.want_status
-        for i, t in enumerate(self.spread_stamps(len(rec), t_ns, self._period_ns)):
+        # The glove's clock is its sample sequence at its period (its optional timestamps count
+        # whole milliseconds: too coarse to time a sample).
+        counters = range(self._count, self._count + len(rec))
+        for i, t in enumerate(self.device_stamps(counters, read_ns, self._period_ns)):
             seq = self._count
             self._count += 1
-            frames.append(self.frame(joints, t, seq, rec.sensors[i].copy()))
+            frames.append(self.frame(joints, t, seq, rec.sensors[i].copy(), read_ns))
             if status:
-                frames.append(Frame("cyberglove/status", t, seq, rec.status[i : i + 1].copy()))
+                frames.append(Frame("cyberglove/status", t, seq, rec.status[i : i + 1].copy(), read_ns))
         return frames
 
 

@@ -222,7 +222,7 @@ class FramedSerialDevice(Device):
             raise DeviceDisconnected(f"{self.device}: not connected")
         seen = self.decoder.errors
         packets = self._link.read(timeout)
-        frames = self._decode(packets, self.stamp()) if packets else []
+        frames = self._decode(packets, self.clock()) if packets else []
         if self.decoder.errors != seen:
             self.stats.last_error = self.decoder.last_error
         self.stats.parse_errors = self.decoder.errors + self.bad_frames
@@ -235,4 +235,11 @@ class FramedSerialDevice(Device):
             self.stats.last_error = f"{self.device}: {why}"
 
     def _decode(self, packets: list[Packet], now: int) -> list[Frame]:
+        """Frames of ``packets`` read at client time ``now`` (stamp them with :meth:`packet_stamps`)."""
         raise NotImplementedError
+
+    def packet_stamps(self, packets: list[Packet], now: int) -> tuple[list[int], list[int]]:
+        """Unwrapped sequence numbers of ``packets`` and their instants: the frame counter is the
+        device's clock, one count per period."""
+        seqs = [self._seq(p.seq) for p in packets]
+        return seqs, self.device_stamps(seqs, now, self.period_ns)

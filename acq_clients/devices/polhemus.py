@@ -199,13 +199,13 @@ class Liberty(SerialDevice):
         while not frames:
             data = self._read_some()
             if data:
-                frames = self._decode(data, self.stamp())
+                frames = self._decode(data, self.clock())
             if time.monotonic() >= deadline:
                 break
         return frames
 
     # -- frames -------------------------------------------------------------------
-    def _decode(self, data: bytes, t_ns: int) -> list[Frame]:
+    def _decode(self, data: bytes, read_ns: int) -> list[Frame]:
         before = self.parser.errors
         new = self.parser.feed(data)
         self.stats.parse_errors += self.parser.errors - before
@@ -219,8 +219,9 @@ class Liberty(SerialDevice):
         rec = concat_records(self._pending, new) if self._pending is not None else new
         groups, rest = self._group(rec.station.tolist(), rec.frame.tolist())
         self._pending = take_records(rec, rest) if rest else None
-        frames = self._frames(rec, groups, t_ns) if groups else []
-        for k, t in enumerate(self.spread_stamps(len(frames) // 2, t_ns, self._period_ns())):
+        frames = self._frames(rec, groups, read_ns) if groups else []
+        counters = [f.seq for f in frames[::2]]  # the frame count: the tracker's own clock
+        for k, t in enumerate(self.device_stamps(counters, read_ns, self._period_ns())):
             frames[2 * k].t_ns = frames[2 * k + 1].t_ns = t
         return frames
 
@@ -266,11 +267,12 @@ class Liberty(SerialDevice):
             seq = fc if fc >= 0 and self.mode == "continuous" else self._count
             self._count += 1
             # one device frame, two streams: count a lost frame once (on pose)
-            out += [self.frame("polhemus/pose", t_ns, seq, pose[i]), Frame("polhemus/counters", t_ns, seq, counters[i])]
+            out += [self.frame("polhemus/pose", t_ns, seq, pose[i], t_ns),
+                    Frame("polhemus/counters", t_ns, seq, counters[i], t_ns)]
         return out
 
     def _period_ns(self) -> int:
-        """The tracker's update period while streaming (records read together are spread by it)."""
+        """The tracker's update period while streaming (one frame count; 0 when polled: no clock to map)."""
         return int(1e9 / (self.rate_hz or TRACKER_RATE_HZ)) if self.mode == "continuous" else 0
 
 

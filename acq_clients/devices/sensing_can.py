@@ -58,9 +58,9 @@ class SensingCan(FramedSerialDevice):
         taxels, accel, ok = unpack_samples(b"".join([p.payload for p in packets]))
         self.bad_samples(int(np.count_nonzero(~ok)), "sample with reserved accelerometer bits set")
         frames: list[Frame] = []
-        for p, t, tx, ac, good in zip(packets, self.spread_stamps(len(packets), now, self.period_ns), taxels, accel, ok.tolist()):
-            if good:
-                seq = self._seq(p.seq)
-                frames.append(self.frame(SENSING_CAN_TAXELS.name, t, seq, tx))
-                frames.append(Frame(SENSING_CAN_ACCEL.name, t, seq, ac))  # a lost sample is one drop, not two
+        good = np.flatnonzero(ok).tolist()
+        seqs, stamps = self.packet_stamps([packets[i] for i in good], now)
+        for i, seq, t in zip(good, seqs, stamps):
+            frames.append(self.frame(SENSING_CAN_TAXELS.name, t, seq, taxels[i], now))
+            frames.append(Frame(SENSING_CAN_ACCEL.name, t, seq, accel[i], now))  # a lost sample is one drop, not two
         return frames

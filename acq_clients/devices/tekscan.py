@@ -77,5 +77,5 @@ class TekscanGrip(FramedSerialDevice):
         if not good:
             return []
         values = np.frombuffer(b"".join([p.payload for p in good]), dtype=np.uint8).reshape(len(good), WIDTH)
-        stamps = self.spread_stamps(len(good), now, self.period_ns)
-        return [self.frame(STREAM, t, self._seq(p.seq), v) for p, t, v in zip(good, stamps, values)]
+        seqs, stamps = self.packet_stamps(good, now)
+        return [self.frame(STREAM, t, q, v, now) for q, t, v in zip(seqs, stamps, values)]

@@ -54,12 +54,17 @@ def read_until(dev: Any, done: Callable[[list], bool], timeout: float = 10.0) ->
 
 
 def assert_spread_back(t_ns, period_ns: int, since_at_least_ns: int) -> None:
-    """Stamps of records read together: evenly spread, at most one device period apart, and no
-    closer than the time known to have passed since the previous read allows (they are kept
-    inside it: ``min(period, since / n)`` apart, ``Device.spread_stamps``)."""
+    """Stamps of records read together: their device times mapped to the host, so one device
+    period apart (times the fitted drift, at most ``MAX_DRIFT``) whatever the read's delay —
+    ``since_at_least_ns`` (time known to have passed since the previous read) only says the
+    backlog was real: the span covers no more than it."""
     import numpy as np
 
     d = np.diff(np.asarray(t_ns, dtype=np.int64))
-    assert len(d) and (d == d[0]).all(), f"not evenly spread: {d.tolist()}"
-    low = min(period_ns, since_at_least_ns // (len(d) + 1))
-    assert low <= d[0] <= period_ns, f"{d[0] / 1e6:.3f} ms apart, outside [{low / 1e6:.3f}, {period_ns / 1e6:.3f}] ms"
+    assert len(d), "one record: nothing spread"
+    off = np.abs(d - period_ns)
+    assert (off <= period_ns * MAX_DRIFT + 1).all(), f"not one period apart: {d.tolist()}"
+    assert (np.abs(d - d[0]) <= 2).all(), f"not evenly spread: {d.tolist()}"
+
+
+MAX_DRIFT = 1e-3  # a device crystal is off by tens of ppm; the fit's drift after a second's data is near that

@@ -1,0 +1,164 @@
+"""Device time to host time: an online fit of the lower envelope of read delays.
+
+A device with a clock of its own (a sample counter at its crystal's pace, a
+frame count) says *when* each sample was taken, in its time ``d``; the host
+only knows when it *read* the sample, ``r``. ``r - d`` is the device clock's
+offset to the host clock plus the transport delay, and the delay is never
+negative: its smallest values (reads that came promptly) trace a straight line
+``offset(d) = a + b (d - d_ref)`` — offset and drift — while scheduling stalls
+of the host only ever lift points above it. :class:`DeviceClock` fits that
+lower envelope online and maps each sample to ``d + offset(d)``.
+
+The estimator (docs/time.md): points are binned by device time (``BIN_NS``);
+each bin keeps its lowest ``r - d``. Over the last ``WINDOW_NS`` of bins the
+drift ``b`` is a least-squares line through the bin minima, refitted after
+dropping minima that lie well above it (a bin whose every read was late); the
+line is then lowered until it touches the lowest bin minimum (``a``), so it
+never passes above a read that happened. The model restarts at a counter reset
+or replacement (device time going backwards, or a sample that would have been
+read before it was taken) and after a step of the delay that lasts
+``LATE_RESTART_NS`` (a new link or a device that restarted its counter); the
+drift is kept across restarts (it belongs to the crystal). The error bound
+is the median height of the bin minima above the line (how tight the envelope
+is) plus the drift's standard error carried over the window.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+BIN_NS = 100_000_000  # one envelope point per 0.1 s of device time
+WINDOW_NS = 10_000_000_000  # the fit's window of device time
+MIN_SPAN_NS = 500_000_000  # below this span of bins the drift is not fitted (the last one is kept)
+AHEAD_RESTART_NS = 2_000_000  # a sample this much before the envelope: the counter jumped (reset, new device)
+LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
+LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good
+
+
+@dataclass(frozen=True)
+class ClockFit:
+    """The mapping in force: ``t = d + offset_ns + drift * (d - d_ref_ns)``, within ``bound_ns``."""
+
+    d_ref_ns: int
+    offset_ns: int
+    drift_ppm: float
+    bound_ns: int
+    points: int  # envelope points (bins) behind it
+    restarts: int  # model restarts so far (0: the first model)
+    reason: str  # why the model last (re)started
+
+    def map(self, d_ns: np.ndarray) -> np.ndarray:
+        d = np.asarray(d_ns, dtype=np.int64)
+        rel = (d - self.d_ref_ns).astype(np.float64)
+        return d + self.offset_ns + np.rint(rel * self.drift_ppm * 1e-6).astype(np.int64)
+
+
+class DeviceClock:
+    """Online mapping of one device's time to the host clock (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self.drift = 0.0  # host seconds per device second, minus one
+        self.restarts = -1
+        self.fit: ClockFit | None = None
+        self.restart("start")
+
+    def restart(self, reason: str) -> None:
+        """Forget the envelope (an outage, a counter reset); the drift is kept."""
+        self._bins: OrderedDict[int, tuple[int, int]] = OrderedDict()  # bin -> (d, y) of its lowest y
+        self._ref = 0
+        self._a = 0.0
+        self._last_d: int | None = None
+        self._last_t: int | None = None
+        self._late_since: int | None = None
+        self._bound = 0
+        self.restarts += 1
+        self._reason = reason
+        self.fit = None
+
+    def map(self, d_ns: np.ndarray, read_ns: int) -> np.ndarray:
+        """Host times of samples with device times ``d_ns`` (int64, increasing), read together at ``read_ns``."""
+        d = np.asarray(d_ns, dtype=np.int64)
+        if not len(d):
+            return d
+        y = read_ns - d
+        j = int(np.argmin(y))
+        self._check_restart(int(d[0]), int(d[j]), int(y[j]), read_ns)
+        self._add(d, y)
+        t = self._apply(d)
+        t = np.minimum(t, read_ns)  # a sample is never taken after it was read
+        if self._last_t is not None and t[0] <= self._last_t:  # times only increase
+            t = np.maximum(t, self._last_t + 1 + np.arange(len(t)))
+        self._last_t, self._last_d = int(t[-1]), int(d[-1])
+        return t
+
+    # -- the model ------------------------------------------------------------------
+    def _offset(self, d: int) -> float:
+        return self._a + self.drift * (d - self._ref)
+
+    def _apply(self, d: np.ndarray) -> np.ndarray:
+        rel = (d - self._ref).astype(np.float64)
+        return d + np.rint(self._a + self.drift * rel).astype(np.int64)
+
+    def _check_restart(self, d_first: int, d_low: int, y_low: int, read_ns: int) -> None:
+        if not self._bins:
+            return
+        if self._last_d is not None and d_first <= self._last_d:
+            return self.restart("device time went back (counter reset)")
+        excess = y_low - self._offset(d_low)
+        if excess < -AHEAD_RESTART_NS:
+            return self.restart("device time jumped ahead (counter reset or another device)")
+        if excess <= LATE_RESTART_NS:
+            self._late_since = None
+        elif self._late_since is None:
+            self._late_since = read_ns
+        elif read_ns - self._late_since > LATE_PERSIST_NS:
+            self.restart("read delay stepped up for good (new link)")
+
+    def _add(self, d: np.ndarray, y: np.ndarray) -> None:
+        if not self._bins:
+            self._ref = int(d[0])
+            self._a = float(y.min())
+        new_bin = False
+        bins = d // BIN_NS
+        for b in np.unique(bins).tolist():
+            sel = bins == b
+            k = int(np.argmin(np.where(sel, y, np.iinfo(np.int64).max)))
+            old = self._bins.get(b)
+            if old is None:
+                new_bin = True
+                self._bins[b] = (int(d[k]), int(y[k]))
+            elif y[k] < old[1]:
+                self._bins[b] = (int(d[k]), int(y[k]))
+        if new_bin:
+            self._refit(int(bins[-1]))
+        self._a = min(self._a, float(np.min(y - self.drift * (d - self._ref))))  # never above a read
+        self.fit = ClockFit(self._ref, int(round(self._a)), self.drift * 1e6, self._bound, len(self._bins),
+                            self.restarts, self._reason)
+
+    def _refit(self, newest: int) -> None:
+        while self._bins and next(iter(self._bins)) <= newest - WINDOW_NS // BIN_NS:
+            self._bins.popitem(last=False)
+        pts = np.array(list(self._bins.values()), dtype=np.float64)
+        x, y = pts[:, 0] - self._ref, pts[:, 1]
+        stderr = 0.0
+        if x[-1] - x[0] >= MIN_SPAN_NS and len(x) >= 4:
+            keep = np.ones(len(x), dtype=bool)
+            for _ in range(3):  # drop minima far above the line: bins whose every read was late
+                b, c = np.polyfit(x[keep], y[keep], 1)
+                res = y - (b * x + c)
+                spread = np.median(np.abs(res[keep] - np.median(res[keep]))) + 1.0
+                keep = res <= np.median(res[keep]) + 3 * spread
+                if keep.sum() < 4:
+                    break
+            if keep.sum() >= 4:
+                b, c = np.polyfit(x[keep], y[keep], 1)
+                self.drift = float(b)
+                res = y[keep] - (b * x[keep] + c)
+                sxx = float(np.sum((x[keep] - x[keep].mean()) ** 2))
+                stderr = float(np.sqrt(np.sum(res**2) / max(1, keep.sum() - 2) / sxx)) if sxx > 0 else 0.0
+        self._a = float(np.min(y - self.drift * x))
+        height = y - (self.drift * x + self._a)
+        self._bound = int(np.median(height) + stderr * (x[-1] - x[0]))
