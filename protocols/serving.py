@@ -148,6 +148,13 @@ class SerialSimulator(SimulatorThread):
     simulators given one anchor keep their recorded relative timing.
     ``sent_ns`` (when ``keep_send_times``) records the wall-clock time
     each record was written, for jitter benchmarks.
+
+    ``drift_ppm`` makes the device's clock run fast (positive) or slow against
+    the host's, as a real device's crystal does: schedule times are device
+    time, so record ``k`` is due ``schedule(k) / (1 + drift_ppm * 1e-6)``
+    seconds after the start. ``truth`` (when ``keep_truth``) holds each
+    record's true instant, ``(seq, t_ns)``: the device counter it carries and
+    the wall-clock time it was due (taken), before any delay of writing it.
     """
 
     def __init__(
@@ -157,8 +164,12 @@ class SerialSimulator(SimulatorThread):
         rate_hz: float,
         keep_send_times: bool = False,
         schedule: Callable[[int], float | None] | None = None,
+        drift_ppm: float = 0.0,
+        keep_truth: bool = False,
     ) -> None:
         self.link = link
+        self.drift_ppm = float(drift_ppm)
+        self.truth: list[tuple[int, int]] | None = [] if keep_truth else None
         self.rate_hz = float(rate_hz)
         self.schedule = schedule or self._fixed_rate
         self.streaming = False
@@ -176,12 +187,16 @@ class SerialSimulator(SimulatorThread):
 
     @classmethod
     def open(cls, *, rate_hz: float | None = None, source=None, url: str | None = None,
-             keep_send_times: bool = False, **options) -> "SerialSimulator":
+             keep_send_times: bool = False, drift_ppm: float = 0.0, keep_truth: bool = False,
+             **options) -> "SerialSimulator":
         """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
         link = SerialLink.open(url, baudrate=cls.baudrate)
         try:
-            return cls(link, rate_hz=rate_hz or cls.default_rate_hz, source=source, keep_send_times=keep_send_times,
-                       **options)
+            sim = cls(link, rate_hz=rate_hz or cls.default_rate_hz, source=source, keep_send_times=keep_send_times,
+                      **options)
+            sim.drift_ppm = float(drift_ppm)
+            sim.truth = [] if keep_truth else None
+            return sim
         except BaseException:
             link.close()
             raise
@@ -203,6 +218,10 @@ class SerialSimulator(SimulatorThread):
     def send(self, data: bytes) -> None:
         self.link.write(data)
 
+    def record_seq(self, k: int) -> int:
+        """The device counter of the record just built for slot ``k`` (default: ``k``)."""
+        return k
+
     def start_streaming(self) -> None:
         self.streaming = True
         # A schedule never counts from an instant already past: a restart replays from now, no burst.
@@ -217,6 +236,15 @@ class SerialSimulator(SimulatorThread):
 
     def elapsed(self) -> float:
         return time.monotonic() - self._t0
+
+    def _build(self, due: float) -> bytes:
+        """The record of the current slot (due at monotonic ``due``), its truth noted."""
+        record = self.next_record(self.schedule(self._k))
+        if self.truth is not None:
+            wall = time.time_ns() - time.monotonic_ns() + int(due * 1e9)
+            self.truth.append((self.record_seq(self._k), wall))
+        self._k += 1
+        return record
 
     # -- running ------------------------------------------------------------
     def _release(self) -> None:
@@ -233,7 +261,7 @@ class SerialSimulator(SimulatorThread):
                     self.on_bytes(data)
                 continue
             if due is not None and time.monotonic() >= due:
-                self._emit(due - self._stream_t0)
+                self._emit(due)
 
     def _due(self) -> float | None:
         """Monotonic time at which the next record is due (None: schedule finished)."""
@@ -241,20 +269,19 @@ class SerialSimulator(SimulatorThread):
         if t_s is None:
             self.streaming = False
             return None
-        due = self._stream_t0 + t_s
+        host_s = t_s / (1.0 + self.drift_ppm * 1e-6)  # the device's clock runs at its own pace
+        due = self._stream_t0 + host_s
         if time.monotonic() - due > 1.0:  # fell far behind (process paused): skip ahead, don't burst
             self._stream_t0 += time.monotonic() - due
-            due = self._stream_t0 + t_s
+            due = self._stream_t0 + host_s
         return due
 
-    def _emit(self, t_s: float) -> None:
-        """Send the record due at ``t_s``, and with it those due within one USB frame from now."""
-        records = [self.next_record(t_s)]
-        self._k += 1
+    def _emit(self, due: float) -> None:
+        """Send the record due at ``due`` (monotonic), and with it those due within one USB frame from now."""
+        records = [self._build(due)]
         horizon = time.monotonic() + USB_FRAME_S
         while self.streaming and (due := self._due()) is not None and due <= horizon:
-            records.append(self.next_record(due - self._stream_t0))
-            self._k += 1
+            records.append(self._build(due))
         if self.keep_send_times:
             self.sent_ns += [time.time_ns()] * len(records)
         try:

@@ -317,6 +317,10 @@ class BridgeServer(CommandServer, SerialSimulator):
             self.backend.start_capture()
 
     # -- streaming ------------------------------------------------------------
+    def record_seq(self, k: int) -> int:
+        """The counter the last record carried (its true instant is noted under it)."""
+        return self.seq - 1
+
     def next_record(self, t_s: float) -> bytes:
         try:
             payload = self.backend.capture(t_s)

@@ -39,12 +39,18 @@ def register(subparsers) -> None:
                    help="simulator option, e.g. sensors=18 (cyberglove) or stations=[1,2] (polhemus); "
                         "VALUE parsed as JSON when it can be")
     p.add_argument("--seconds", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
+    p.add_argument("--drift-ppm", type=float, default=0.0, metavar="PPM",
+                   help="the simulated device clock's drift against the host clock in ppm (positive: runs fast; "
+                        "default 0)")
+    p.add_argument("--truth", metavar="FILE",
+                   help="write each sample's true instant to FILE as CSV lines 'seq,t_ns' (the device counter "
+                        "it carries, Unix ns when it was taken), to measure timestamp errors against")
     p.set_defaults(func=run_simulate)
 
 
 def simulator_options(args: argparse.Namespace) -> dict[str, Any]:
     """The ``open()`` keyword arguments for the chosen device and link options."""
-    opts: dict[str, Any] = {"rate_hz": args.rate}
+    opts: dict[str, Any] = {"rate_hz": args.rate, "drift_ppm": args.drift_ppm, "keep_truth": bool(args.truth)}
     is_can = args.device in CAN_DEVICES
     if is_can and (args.pty or args.port):
         raise SimulateError(f"{args.device} is a CAN device: use --can-interface/--can-channel, not --pty/--port")
@@ -101,7 +107,20 @@ def run_simulate(args: argparse.Namespace) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
     print(f"{args.device} simulator stopped after {sim.records_sent} records", flush=True)
+    if args.truth:
+        write_truth(args.truth, sim.truth or [])
+        print(f"wrote {len(sim.truth or [])} true sample instants to {args.truth}", flush=True)
     return 0
+
+
+def write_truth(path: str, truth: list[tuple[int, int]]) -> None:
+    """Each sample's true instant as CSV ``seq,t_ns`` (with a header line)."""
+    try:
+        with open(path, "w", encoding="ascii") as f:
+            f.write("seq,t_ns\n")
+            f.writelines(f"{q},{t}\n" for q, t in truth)
+    except OSError as exc:
+        raise SimulateError(f"cannot write the truth file {path}: {exc.strerror}") from exc
 
 
 def _announce(device: str, sim: Any, seconds: float | None) -> None:

@@ -139,6 +139,10 @@ class LibertySimulator(SerialSimulator):
             lines.append("".join(parts))
         return "".join(lines).encode("ascii")
 
+    def record_seq(self, k: int) -> int:
+        """The counter the last record carried (its true instant is noted under it)."""
+        return self.frame_count - 1
+
     def next_record(self, t_s: float) -> bytes:
         with self._inject_lock:
             junk, self._injected = self._injected, b""

@@ -72,8 +72,12 @@ class RubikSimulator(SimulatorThread):
         keep_send_times: bool = False,
         schedule: Callable[[int], float | None] | None = None,
         skip_late: bool = True,
+        drift_ppm: float = 0.0,
+        keep_truth: bool = False,
     ) -> None:
         self.bus = bus
+        self.drift_ppm = float(drift_ppm)  # the cube's clock against the host's (see SerialSimulator)
+        self.truth: list[tuple[int, int]] | None = [] if keep_truth else None
         self.skip_late = skip_late
         self.driver_config = driver_config
         self.rate_hz = float(rate_hz)
@@ -106,6 +110,8 @@ class RubikSimulator(SimulatorThread):
         bitrate: int = DEFAULT_BITRATE,
         dbc: str | None = None,
         skip_late: bool | None = None,
+        drift_ppm: float = 0.0,
+        keep_truth: bool = False,
         **bus_kwargs: Any,
     ) -> "RubikSimulator":
         """Open the bus (a new ``virtual`` channel by default); not yet sending."""
@@ -142,6 +148,8 @@ class RubikSimulator(SimulatorThread):
             # python-can's virtual bus loses no frame, so a late sample is sent late rather than
             # lost; on a kernel bus a burst can overflow the receive buffer and mix samples.
             skip_late=config["interface"] != "virtual" if skip_late is None else skip_late,
+            drift_ppm=drift_ppm,
+            keep_truth=keep_truth,
         )
 
     # -- running ------------------------------------------------------------
@@ -171,6 +179,8 @@ class RubikSimulator(SimulatorThread):
                     return
         t0 = self.anchor if self.anchor is not None else time.monotonic()
         period = 1.0 / self.rate_hz
+        pace = 1.0 / (1.0 + self.drift_ppm * 1e-6)  # host seconds per second of the cube's clock
+        wall0 = time.time_ns() - time.monotonic_ns()
         k, last_end, last_t = 0, -math.inf, -math.inf
         block_start, times, block = 0, [], []
         while not self._stop.is_set():
@@ -182,7 +192,7 @@ class RubikSimulator(SimulatorThread):
                     break  # the schedule is finished
                 continue  # computing took time: look at the clock again
             t_k = times[k - block_start]
-            lag = time.monotonic() - (t0 + t_k)
+            lag = time.monotonic() - (t0 + t_k * pace)
             if lag < 0:
                 if self._stop.wait(min(-lag, 0.5)):
                     break
@@ -191,7 +201,10 @@ class RubikSimulator(SimulatorThread):
             if self.skip_late and (lag > LATE_PERIODS * period or idle < MIN_IDLE_PERIODS * min(t_k - last_t, period)):
                 self.samples_skipped += 1  # like the cube: a sample missed now is never sent
             else:
-                self._send(k, block[k - block_start])
+                due_ns = wall0 + int((t0 + t_k * pace) * 1e9)
+                if self.truth is not None:
+                    self.truth.append((k, due_ns))
+                self._send(k, block[k - block_start], due_ns / 1e9)
                 last_end, last_t = time.monotonic(), t_k
             k += 1
 
@@ -218,10 +231,12 @@ class RubikSimulator(SimulatorThread):
     def _fixed_rate(self, k: int) -> float:
         return k / self.rate_hz
 
-    def _send(self, k: int, messages: list[Any]) -> None:
+    def _send(self, k: int, messages: list[Any], due_s: float) -> None:
         import can
 
-        t0 = time.time()
+        # On the wire a cube's sample starts when it is due, whenever Python gets round to it
+        # (a kernel bus stamps frames itself, on arrival: there lateness shows, as for a late cube).
+        t0 = min(due_s, time.time())
         for i, msg in enumerate(messages):
             # a real cube sends a sample's frames back to back, one frame time apart on the wire
             # (never later than now: Python may be quicker than the wire)

@@ -113,9 +113,14 @@ class SensingCanSimulator(CommandServer, SerialSimulator):
         return f"{hz:g}"
 
     # -- streaming ------------------------------------------------------------
+    def record_seq(self, k: int) -> int:
+        """The counter the last record carried (its true instant is noted under it)."""
+        return self.seq - 1
+
     def next_record(self, t_s: float) -> bytes:
-        while self.seq in self.skip_seqs:
+        if self.seq in self.skip_seqs:  # a lost sample keeps its time slot: the can's clock goes on
             self.seq += 1
+            return b""
         taxels, accel = (r.values(self._n, t_s) for r in self._readers)
         self._n += 1
         junk, self._injected = self._injected, b""

@@ -136,6 +136,8 @@ class TekscanBridgeSimulator(BridgeServer):
         schedule: Callable[[int], float | None] | None = None,
         skip_seqs: tuple[int, ...] = (),
         listen: str | None = None,
+        drift_ppm: float = 0.0,
+        keep_truth: bool = False,
         **options: Any,
     ) -> "TekscanBridgeSimulator":
         """A simulator on a new pseudo-terminal (or on ``url``, or listening on TCP
@@ -158,6 +160,8 @@ class TekscanBridgeSimulator(BridgeServer):
             link.close()
             raise
         sim.skip_seqs = frozenset(skip_seqs)
+        sim.drift_ppm = float(drift_ppm)
+        sim.truth = [] if keep_truth else None
         return sim
 
     skip_seqs: frozenset[int] = frozenset()
@@ -168,7 +172,8 @@ class TekscanBridgeSimulator(BridgeServer):
         self._injected += data
 
     def next_record(self, t_s: float) -> bytes:
-        while self.seq in self.skip_seqs:
+        if self.seq in self.skip_seqs:  # a lost frame keeps its time slot: the device's clock goes on
             self.seq += 1
+            return b""
         junk, self._injected = self._injected, b""
         return junk + super().next_record(t_s)

@@ -86,7 +86,6 @@ class RubikCube(Device):
         self.bus_config = resolve_bus_config(interface, channel, bitrate=bitrate, **bus_kwargs)
         self.layout = load_layout(str(dbc) if dbc else None)
         nominal = rate_hz or self.layout.specs[0].rate_hz
-        self.period_ns = int(1e9 / nominal)
         self.assembler = CubeAssembler(
             self.layout,
             cycle_gap_s=0.5 / nominal if cycle_gap_s is None else (cycle_gap_s or None),
@@ -168,15 +167,14 @@ class RubikCube(Device):
                 return
 
     def _frames(self, arrived_s: float, seq: int, sample: np.ndarray) -> list[Frame]:
-        read_ns = self._arrival_ns(arrived_s)
-        (t_ns,) = self.device_stamps([seq], read_ns, self.period_ns)
+        read_ns = self.clock()
+        t_ns = self._arrival_ns(arrived_s, read_ns) - self.latency_ns
         self.count_seq(self.streams[0], seq)  # once per cube sample: a lost sample is one drop
         return [Frame(name, t_ns, seq, values, read_ns) for name, values in self.layout.split(sample).items()]
 
-    def _arrival_ns(self, arrived_s: float) -> int:
-        """Arrival time on ``self.clock``: read time minus the frame's age when
+    def _arrival_ns(self, arrived_s: float, now: int) -> int:
+        """Arrival time on ``self.clock``: read time ``now`` minus the frame's age when
         the bus timestamp is on the system clock (SocketCAN, virtual)."""
-        now = self.clock()
         age = time.time_ns() - int(arrived_s * 1e9)
         if not -1_000_000 <= age <= 10_000_000_000:  # interface stamps on another clock
             age = 0
