@@ -177,7 +177,7 @@ class SerialSimulator(SimulatorThread):
         self.keep_send_times = keep_send_times
         self.sent_ns: list[int] = []
         self._init_thread()
-        self.anchor: float | None = None
+        self._anchor: float | None = None
         self._stream_t0 = 0.0
         self._k = 0  # records sent since streaming started
         self._t0 = time.monotonic()
@@ -217,6 +217,18 @@ class SerialSimulator(SimulatorThread):
 
     def send(self, data: bytes) -> None:
         self.link.write(data)
+
+    @property
+    def anchor(self) -> float | None:
+        return self._anchor
+
+    @anchor.setter
+    def anchor(self, value: float | None) -> None:
+        """A new anchor also moves a schedule that has started but sent nothing yet (a run
+        whose start came later than first thought)."""
+        self._anchor = value
+        if value is not None and self.streaming and self._k == 0:
+            self._stream_t0 = max(value, time.monotonic())
 
     def record_seq(self, k: int) -> int:
         """The device counter of the record just built for slot ``k`` (default: ``k``)."""

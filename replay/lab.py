@@ -229,14 +229,17 @@ class LocalLab:
 
     # -- running -----------------------------------------------------------------------
     def record(self, seconds: float, *, name: str = "", start_in_s: float = 1.0, on_tick=None,
-               stop: threading.Event | None = None, until=None) -> dict[str, Any]:
+               stop: threading.Event | None = None, until=None, on_started=None) -> dict[str, Any]:
         """Record one run of ``seconds`` with a scheduled start; ``stop`` ends it early.
 
         With ``until`` (a callable), the run ends as soon as ``until()`` is true,
-        and ``seconds`` is only the longest it may last.
+        and ``seconds`` is only the longest it may last. ``on_started(at_ns)`` is
+        called once the start instant (coordinator clock) is scheduled.
         """
         coord = self.coordinator
         started = coord.run_start(name=name, at_s=start_in_s)
+        if on_started is not None:
+            on_started(started["at_ns"])
         failed = {c: r.get("error", "") for c, r in started["clients"].items() if not r.get("ok")}
         if failed:
             log.warning("run %s: clients that did not start: %s", started["run"], failed)

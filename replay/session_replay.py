@@ -5,12 +5,13 @@ frames back through the real wire protocol at the recorded timing (scaled by
 ``speed``); real clients record them again under a coordinator, and the result
 is a new session. ``check`` compares the new recordings with the originals:
 values identical sample for sample (device counters included: simulators
-replay them as recorded), and relative timing — each sample's time since the
-stream's first sample, original (divided by the speed) against replayed, up
-to one constant shift (the median difference) — within 2 ms for 99 % of
-samples. The maximum is reported too; it holds the
-read-time jitter of both recordings, which a busy host can push past 2 ms for
-a single sample.
+replay them as recorded, so the replayed devices' clocks run as the recorded
+ones did), and relative timing — each sample's time since the stream's first
+sample, original (divided by the speed) against replayed, up to one constant
+shift (the median difference) — within 2 ms for 99 % of samples. Timing is
+judged on ``t_ns``, the devices' clocks mapped to host time (docs/time.md),
+which a busy host does not disturb; the same comparison of the read times
+(``t_read_ns``, which carry the host's scheduling) is printed beside it.
 
 All simulators of a run count their schedules from one common instant, set
 after the run's scheduled start, so no replayed sample falls before the cut
@@ -43,6 +44,7 @@ log = logging.getLogger("handle.replay")
 LEAD_S = 1.5
 START_IN_S = 0.8
 TIMING_TOLERANCE_MS = 2.0
+PROVISIONAL_LEAD_S = 30.0
 
 
 @dataclass
@@ -56,6 +58,8 @@ class StreamCheck:
     timing_max_ms: float | None
     timing_p99_ms: float | None
     problems: list[str] = field(default_factory=list)
+    read_max_ms: float | None = None  # the same comparison of the read times (informative)
+    read_p99_ms: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -133,13 +137,21 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
                        sources=sources, schedules={c: s.schedule for c, s in sources.items()},
                        session=session_name)
         with lab:
-            anchor = time.monotonic() + LEAD_S
+            # A provisional anchor far enough out that nothing is sent before the run's start is
+            # known (a busy host can take a second to prepare); the real one follows the start.
+            anchor = [time.monotonic() + PROVISIONAL_LEAD_S]
             for c in lab.clients.values():
-                c.set_anchor(anchor)
+                c.set_anchor(anchor[0])
+
+            def started(at_ns: int) -> None:
+                anchor[0] = time.monotonic() + (at_ns - time.time_ns()) / 1e9 + (LEAD_S - START_IN_S)
+                for c in lab.clients.values():
+                    c.set_anchor(anchor[0])
+
             # Stop once every simulator has sent its whole schedule (a busy host can make them
             # run late); the longest allowed is twice the recording.
             lab.record(LEAD_S - START_IN_S + 2 * duration + 2.0, name=f"replay-{number}", start_in_s=START_IN_S,
-                       until=lambda: _all_sent(lab, sources, anchor + duration))
+                       until=lambda: _all_sent(lab, sources, anchor[0] + duration), on_started=started)
             lab.collect()
             result.session_dir = lab.session_dir
             new_number = lab.coordinator.session.runs[-1]["number"]
@@ -193,12 +205,12 @@ def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData |
     if n and not equal:
         bad = np.flatnonzero([not np.array_equal(x, y, equal_nan=True) for x, y in zip(a.values[:n], b.values[:n])])
         problems.append(f"{cid} {name}: values differ in {len(bad)} samples (first at sample {bad[0]})")
-    tmax = tp99 = None
+    tmax = tp99 = rmax = rp99 = None
     if n > 1:
-        # Up to a constant shift: one late-read first sample must not offset every other one.
-        diff = (b.t_ns[:n] - b.t_ns[0]).astype(np.float64) - (a.t_ns[:n] - a.t_ns[0]) / speed
-        err = np.abs(diff - np.median(diff)) / 1e6
+        err = relative_timing_error_ms(a.t_ns[:n], b.t_ns[:n], speed)
         tmax, tp99 = float(err.max()), float(np.percentile(err, 99))
+        read = relative_timing_error_ms(a.t_read_ns[:n], b.t_read_ns[:n], speed)
+        rmax, rp99 = float(read.max()), float(np.percentile(read, 99))
         if tp99 > TIMING_TOLERANCE_MS:
             worst = int(np.argmax(err))
             at_s = (b.t_ns[worst] - b.t_ns[0]) / 1e9
@@ -206,17 +218,27 @@ def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData |
                             f"(max {tmax:.2f} ms at {at_s:.2f} s into the replayed stream, "
                             f"{int(np.count_nonzero(err > TIMING_TOLERANCE_MS))} samples over; "
                             f"limit {TIMING_TOLERANCE_MS:g} ms)")
-    return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems)
+    return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems, rmax, rp99)
+
+
+def relative_timing_error_ms(orig: np.ndarray, new: np.ndarray, speed: float) -> np.ndarray:
+    """|replayed - original / speed| of each sample's time since the first, in ms, up to one
+    constant shift (the median difference: one late first sample must not offset the rest)."""
+    diff = (new - new[0]).astype(np.float64) - (orig - orig[0]) / speed
+    return np.abs(diff - np.median(diff)) / 1e6
 
 
 def format_checks(checks: list[StreamCheck]) -> str:
-    head = f"{'run':>3}  {'client':<12} {'stream':<22} {'orig':>7} {'replay':>7} {'values':>7} {'dt max ms':>9} {'p99 ms':>7}"
+    head = (f"{'run':>3}  {'client':<12} {'stream':<22} {'orig':>7} {'replay':>7} {'values':>7} {'dt max ms':>9} "
+            f"{'p99 ms':>7} {'read max':>9} {'read p99':>8}")
     lines = [head, "-" * len(head)]
     for c in checks:
         tm = f"{c.timing_max_ms:9.3f}" if c.timing_max_ms is not None else f"{'-':>9}"
         tp = f"{c.timing_p99_ms:7.3f}" if c.timing_p99_ms is not None else f"{'-':>7}"
+        rm = f"{c.read_max_ms:9.3f}" if c.read_max_ms is not None else f"{'-':>9}"
+        rp = f"{c.read_p99_ms:8.3f}" if c.read_p99_ms is not None else f"{'-':>8}"
         lines.append(f"{c.run:>3}  {c.client:<12} {c.stream:<22} {c.original:>7} {c.replayed:>7} "
-                     f"{'same' if c.values_equal else 'DIFF':>7} {tm} {tp}")
+                     f"{'same' if c.values_equal else 'DIFF':>7} {tm} {tp} {rm} {rp}")
     return "\n".join(lines)
 
 
@@ -232,8 +254,9 @@ def register(subparsers) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (default 1)")
     p.add_argument("--out", default="replay-out", help="output folder (default ./replay-out)")
     p.add_argument("--check", action="store_true",
-                   help=f"compare with the originals: identical values, relative timing within "
-                        f"{TIMING_TOLERANCE_MS:g} ms (99th percentile; the maximum is shown); exit 1 on any difference")
+                   help=f"compare with the originals: identical values, relative timing of the device-clock "
+                        f"times within {TIMING_TOLERANCE_MS:g} ms (99th percentile; the maximum is shown, and the "
+                        f"read times' differences beside them); exit 1 on any difference")
     p.add_argument("--skip-bad", action="store_true",
                    help="skip damaged source files with a warning instead of stopping")
     p.set_defaults(func=_cmd_replay)

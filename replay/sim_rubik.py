@@ -192,6 +192,8 @@ class RubikSimulator(SimulatorThread):
                     break  # the schedule is finished
                 continue  # computing took time: look at the clock again
             t_k = times[k - block_start]
+            if k == 0 and self.anchor is not None:
+                t0 = self.anchor  # an anchor moved before the first sample (see SerialSimulator.anchor)
             lag = time.monotonic() - (t0 + t_k * pace)
             if lag < 0:
                 if self._stop.wait(min(-lag, 0.5)):

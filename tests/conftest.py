@@ -1,8 +1,37 @@
 """Suite-wide setup."""
 
+import os
 import signal
 
+import pytest
 from hypothesis import settings
+
+from tests.support.load import busy_processes
+
+TIMING_LOAD = 2  # busy processes a timing test brings along (one per core of a 2-core CI machine)
+
+
+def pytest_addoption(parser):
+    parser.addoption("--load", type=int, default=int(os.environ.get("HANDLE_TEST_LOAD", "0") or 0), metavar="N",
+                     help="keep N busy processes running for the whole test run, to check that every "
+                          "timing claim holds on a loaded machine (default: $HANDLE_TEST_LOAD or 0)")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def machine_load(request):
+    """The ``--load N`` busy processes, started before the first test and killed after the last."""
+    n = request.config.getoption("--load")
+    if n < 0:
+        raise pytest.UsageError(f"--load must be 0 or more, not {n}")
+    with busy_processes(n) as procs:
+        yield procs
+
+
+@pytest.fixture
+def busy():
+    """Two busy processes for one test: a timing claim that must hold on a loaded machine."""
+    with busy_processes(TIMING_LOAD) as procs:
+        yield procs
 
 
 def pytest_configure(config):

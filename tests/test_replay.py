@@ -123,3 +123,22 @@ def test_cli_errors(tmp_path, capsys):
     assert "not a session or run folder" in capsys.readouterr().err
     assert handle(["replay", str(tmp_path), "--speed", "0"]) == 1
     assert "--speed must be positive" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def loaded_session(tmp_path_factory):
+    from tests.support.load import busy_processes
+
+    with busy_processes(2):  # recorded on a busy machine too
+        return _demo_session(tmp_path_factory, 10.0)
+
+
+@pytest.mark.parametrize("speed", [1, 10])
+def test_replay_check_passes_on_a_busy_machine(loaded_session, tmp_path, capsys, busy, speed):
+    # two processes spinning on a 2-core machine: read times scatter by milliseconds, the
+    # devices' clocks do not, and the check judges those
+    rc = handle(["replay", loaded_session, "--check", "--speed", str(speed), "--out", str(tmp_path / "out")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "check: passed" in out, out
+    rows = [line.split() for line in out.splitlines() if line.split()[:1] == ["1"]]
+    assert {r[1] for r in rows} == set(DEVICES), out

@@ -32,7 +32,7 @@ import numpy as np
 
 BIN_NS = 100_000_000  # one envelope point per 0.1 s of device time
 WINDOW_NS = 10_000_000_000  # the fit's window of device time
-MIN_SPAN_NS = 500_000_000  # below this span of bins the drift is not fitted (the last one is kept)
+MIN_SPAN_NS = 2_000_000_000  # below this span of bins the drift is not fitted (the last one is kept)
 AHEAD_RESTART_NS = 2_000_000  # a sample this much before the envelope: the counter jumped (reset, new device)
 LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
 LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good
