@@ -41,6 +41,7 @@ from formats.meta import ClockRecord, Event, Header
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .devices.base import Device, DeviceState
 from acq_common.errors import DeviceError
+from .priority import raise_priority
 from .recorder import RecorderError, RunRecorder, RunSummary
 from acq_common.layout import run_dir, run_number
 
@@ -71,6 +72,7 @@ class ClientOptions:
     # it is written to the files flagged as a jump and reported (a forged or broken time reference
     # must not move the run's cut instants). NTP-disciplined clocks move by far less.
     max_offset_jump_ns: int = 50_000_000
+    read_priority: bool = True  # the reading thread asks for a higher priority (acq_clients/priority.py)
     clock: Callable[[], int] = time.time_ns
 
     def __post_init__(self) -> None:
@@ -191,6 +193,8 @@ class AcqClient:
 
     # -- acquisition thread --------------------------------------------------
     def _acquire(self) -> None:
+        if self.opt.read_priority:
+            raise_priority(self.id)
         while not self._stop.is_set():
             try:
                 self._acquire_loop()

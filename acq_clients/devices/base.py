@@ -26,6 +26,11 @@ from formats.meta import ClockRecord
 
 from .devclock import ClockFit, DeviceClock
 
+# After a (re)start the fit has seen only the first reads, which a host waking a quiet reader
+# delays most: samples are held until the envelope spans this much device time (or for at most
+# WARMUP_HOLD_NS of host time), then stamped with the fit of what followed them.
+WARMUP_NS = 300_000_000
+WARMUP_HOLD_NS = 1_000_000_000
 FIT_RECORD_NS = 1_000_000_000  # a device-clock record goes to the files this often (host time) while streaming
 ARRIVAL_WINDOW = 200  # records over which the mean arrival interval is averaged
 FASTER = 0.8  # records arriving this much faster than configured are spread at their own pace
@@ -87,6 +92,9 @@ class Device(ABC):
         self._mean_arrival_ns: float | None = None
         self._arrivals = 0  # records behind the mean arrival interval
         self.devclock = DeviceClock()
+        self._held: list[Frame] = []  # frames held while the fit warms up
+        self._held_d: dict[int, int] = {}  # their provisional t_ns -> device time
+        self._held_since: int | None = None
         self._clock_records: list[ClockRecord] = []
         self._fit_written: tuple[int, int] = (-1, 0)  # (restarts, host time) of the last record
 
@@ -106,7 +114,7 @@ class Device(ABC):
         self._start()
         self._last_seq.clear()
         self._last_read_ns, self._mean_arrival_ns, self._arrivals = 0, None, 0
-        self.devclock.restart("streaming started")
+        self._restart_clock("streaming started")
         self.state = DeviceState.STREAMING
         self._was_streaming = True
 
@@ -147,9 +155,34 @@ class Device(ABC):
         except DeviceDisconnected as exc:
             self._lose(str(exc))
             return []
+        frames = self._warm_up(frames)
         for f in frames:
             self.stats.frames[f.stream] = self.stats.frames.get(f.stream, 0) + 1
         return frames
+
+    def _restart_clock(self, reason: str) -> None:
+        self.devclock.restart(reason)
+        self._held_since = None
+        self._held_d.clear()
+
+    def _warm_up(self, frames: list[Frame]) -> list[Frame]:
+        """Hold frames stamped by a fit still warming up; release them re-stamped once it has."""
+        if not self._held_d and not self._held:
+            return frames
+        self._held += frames
+        now = self.clock()
+        if self.devclock.span_ns < WARMUP_NS and now - (self._held_since or now) < WARMUP_HOLD_NS:
+            return []
+        out, self._held = self._held, []
+        d = np.array([self._held_d.get(f.t_ns + self.latency_ns, -1) for f in out], dtype=np.int64)
+        known = d >= 0
+        if known.any():
+            t = self.devclock.remap(d[known]) - self.latency_ns
+            for f, ti in zip([f for f, k in zip(out, known.tolist()) if k], t.tolist()):
+                f.t_ns = ti
+        self._held_d.clear()
+        self._held_since = None if self.devclock.span_ns >= WARMUP_NS else -1  # -1: timed out, hold no more
+        return out
 
     def describe(self) -> dict[str, Any]:
         """Driver configuration for the recording header."""
@@ -182,9 +215,14 @@ class Device(ABC):
         if period_ns <= 0 or n == 0:
             return self.spread_stamps(n, read_ns - self.latency_ns, period_ns)
         d = np.asarray(counters, dtype=np.int64) * np.int64(period_ns)
-        t = self.devclock.map(d, read_ns) - self.latency_ns
+        warming = self.devclock.span_ns < WARMUP_NS and self._held_since != -1
+        t = self.devclock.map(d, read_ns)
+        if warming:
+            if self._held_since is None:
+                self._held_since = read_ns
+            self._held_d.update(zip(t.tolist(), d.tolist()))
         self._note_fit(read_ns)
-        return t.tolist()
+        return (t - self.latency_ns).tolist()
 
     def _note_fit(self, now: int) -> None:
         fit = self.devclock.fit
@@ -268,7 +306,7 @@ class Device(ABC):
         except (DeviceError, OSError) as exc:
             self.stats.last_error = str(exc)
             return
-        self.devclock.restart("reconnected")
+        self._restart_clock("reconnected")
         self.stats.reconnects += 1
         self.state = DeviceState.STREAMING if self._was_streaming else DeviceState.OPEN
 

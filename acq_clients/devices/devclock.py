@@ -78,6 +78,22 @@ class DeviceClock:
         self._reason = reason
         self.fit = None
 
+    @property
+    def span_ns(self) -> int:
+        """Device time the envelope spans since the model (re)started."""
+        if not self._bins:
+            return 0
+        first, last = next(iter(self._bins.values())), next(reversed(self._bins.values()))
+        return last[0] - first[0]
+
+    def remap(self, d_ns: np.ndarray) -> np.ndarray:
+        """Host times of device times ``d_ns`` under the model as it is now (no new points):
+        samples held back at a (re)start get the fit of what followed them."""
+        t = self._apply(np.asarray(d_ns, dtype=np.int64))
+        if len(t):
+            self._last_t = max(self._last_t or 0, int(t.max()))
+        return t
+
     def map(self, d_ns: np.ndarray, read_ns: int) -> np.ndarray:
         """Host times of samples with device times ``d_ns`` (int64, increasing), read together at ``read_ns``."""
         d = np.asarray(d_ns, dtype=np.int64)

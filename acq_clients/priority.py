@@ -1,0 +1,32 @@
+"""Reading at priority: the thread that reads a device asks the scheduler to run it first.
+
+A read delayed by the host's other work is a sample stamped late (its read
+time) and a backlog to drain; the device clock's fit (docs/time.md) removes
+the delay from ``t_ns``, and priority keeps the delays short in the first
+place. Linux lets a thread lower its nice value below 0 only with
+CAP_SYS_NICE or a ``RLIMIT_NICE`` allowance; without them the thread runs at
+normal priority and the log says so.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+
+log = logging.getLogger("handle.client")
+
+READ_NICE = -10  # the reading thread's nice value (normal threads: 0)
+
+
+def raise_priority(what: str, nice: int = READ_NICE) -> bool:
+    """Give the calling thread nice value ``nice``; log and return False when not allowed."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (PermissionError, OSError) as exc:
+        log.warning("%s: could not raise the reading thread's priority to nice %d (%s); it reads at normal "
+                    "priority (grant CAP_SYS_NICE or a nice limit, e.g. 'ulimit -e 30', to allow it)",
+                    what, nice, exc.strerror or exc)
+        return False
+    log.info("%s: reading thread at nice %d", what, nice)
+    return True
