@@ -19,8 +19,9 @@ or replacement (device time going backwards, or a sample that would have been
 read before it was taken) and after a step of the delay that lasts
 ``LATE_RESTART_NS`` (a new link or a device that restarted its counter); the
 drift is kept across restarts (it belongs to the crystal). The error bound
-is the median height of the bin minima above the line (how tight the envelope
-is) plus the drift's standard error carried over the window.
+is the median height of the bin minima above the line: how far a typical
+bin's promptest read lies above the envelope, so how much a sample's instant
+would move if the envelope's lowest point were that late.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import numpy as np
 
 BIN_NS = 100_000_000  # one envelope point per 0.1 s of device time
 WINDOW_NS = 10_000_000_000  # the fit's window of device time
-MIN_SPAN_NS = 2_000_000_000  # below this span of bins the drift is not fitted (the last one is kept)
+MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (the last one is kept)
 AHEAD_RESTART_NS = 2_000_000  # a sample this much before the envelope: the counter jumped (reset, new device)
 LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
 LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good
@@ -158,23 +159,33 @@ class DeviceClock:
         while self._bins and next(iter(self._bins)) <= newest - WINDOW_NS // BIN_NS:
             self._bins.popitem(last=False)
         pts = np.array(list(self._bins.values()), dtype=np.float64)
-        x, y = pts[:, 0] - self._ref, pts[:, 1]
-        stderr = 0.0
+        x, y = pts[:, 0] - self._ref, pts[:, 1] - pts[0, 1]  # relative: float64 keeps ns
         if x[-1] - x[0] >= MIN_SPAN_NS and len(x) >= 4:
-            keep = np.ones(len(x), dtype=bool)
-            for _ in range(3):  # drop minima far above the line: bins whose every read was late
-                b, c = np.polyfit(x[keep], y[keep], 1)
-                res = y - (b * x + c)
-                spread = np.median(np.abs(res[keep] - np.median(res[keep]))) + 1.0
-                keep = res <= np.median(res[keep]) + 3 * spread
-                if keep.sum() < 4:
-                    break
-            if keep.sum() >= 4:
-                b, c = np.polyfit(x[keep], y[keep], 1)
-                self.drift = float(b)
-                res = y[keep] - (b * x[keep] + c)
-                sxx = float(np.sum((x[keep] - x[keep].mean()) ** 2))
-                stderr = float(np.sqrt(np.sum(res**2) / max(1, keep.sum() - 2) / sxx)) if sxx > 0 else 0.0
-        self._a = float(np.min(y - self.drift * x))
-        height = y - (self.drift * x + self._a)
-        self._bound = int(np.median(height) + stderr * (x[-1] - x[0]))
+            self.drift = support_slope(x, y)
+        a_rel = float(np.min(y - self.drift * x))
+        self._a = a_rel + pts[0, 1]
+        height = y - (self.drift * x + a_rel)
+        self._bound = int(np.median(height))
+
+
+def support_slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Slope of the line below every point ``(x, y)`` that lies closest to them on the whole:
+    the edge of their lower convex hull above the mean ``x`` (the linear programme of Moon,
+    Skelly and Towsley's clock-skew estimator). Points lifted by late reads never move it."""
+    hull: list[int] = []
+    for i in range(len(x)):
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            if (y[b] - y[a]) * (x[i] - x[a]) >= (y[i] - y[a]) * (x[b] - x[a]):
+                hull.pop()  # b lies on or above the segment a-i
+            else:
+                break
+        hull.append(i)
+    if len(hull) < 2:
+        return 0.0
+    xm = float(np.mean(x))
+    for a, b in zip(hull, hull[1:]):
+        if x[b] >= xm:
+            return float((y[b] - y[a]) / (x[b] - x[a]))
+    a, b = hull[-2], hull[-1]
+    return float((y[b] - y[a]) / (x[b] - x[a]))

@@ -1,0 +1,159 @@
+"""Timestamp error against the true sample instants, per device at its maximum rate.
+
+    python -m bench.bench_timestamps [--seconds 20] [--device NAME] [--drift-ppm 80] [--load 0,2]
+
+Each device's simulator streams at the device's maximum rate (the catalog's
+``max_rate_hz``) with its clock drifting ``--drift-ppm`` against the host's,
+and notes every sample's true instant (when it was due, before any delay of
+writing it); the real driver reads it in a thread that asks for reading
+priority (as the client's does). Serial simulators run in a child process;
+the cube's on python-can's in-process ``virtual`` bus. For every load in
+``--load`` (busy processes spinning alongside: 2 loads both cores of a 2-core
+machine) it prints, per device, the error of ``t_ns`` (the device clock mapped
+to host time) and of ``t_read_ns`` (the read time) against the true instants:
+p50, p99 and max of the error minus its median (the constant part is the
+link's minimum latency, which ``latency_ns`` in the driver configuration
+corrects), plus the median itself. The first second of each run (the fit's
+warm-up) is included.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+import threading
+import time
+
+import numpy as np
+
+from acq_clients.devices import driver_class
+from acq_clients.priority import raise_priority
+from bench.bench_drivers import max_rate
+from replay.simulators import SIMULATORS, open_simulator
+
+IN_PROCESS = ("rubik",)
+SPIN = "while True: pass"
+
+
+def _child(device: str, rate: float, drift: float, conn) -> None:
+    sim = open_simulator(device, rate_hz=rate, drift_ppm=drift, keep_truth=True)
+    conn.send(sim.driver_config)
+    sim.start()
+    conn.recv()  # "halt"
+    sim.stop_streaming()
+    time.sleep(0.1)
+    conn.send(list(sim.truth))
+    conn.recv()
+    sim.stop()
+
+
+def _busy(n: int) -> list:
+    import subprocess
+
+    return [subprocess.Popen([sys.executable, "-c", SPIN]) for _ in range(n)]
+
+
+def run_device(device: str, seconds: float, drift: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(true t, t_ns, t_read_ns) of every sample matched by its counter."""
+    rate = max_rate(device)
+    child = conn = sim = None
+    if device in IN_PROCESS:
+        sim = open_simulator(device, rate_hz=rate, drift_ppm=drift, keep_truth=True)
+        config = sim.driver_config
+        sim.start()
+    else:
+        ctx = mp.get_context("spawn")
+        conn, theirs = ctx.Pipe()
+        child = ctx.Process(target=_child, args=(device, rate, drift, theirs), daemon=True)
+        child.start()
+        config = conn.recv()
+    dev = driver_class(device)(rate_hz=rate, **config)
+    frames: list = []
+    stop = threading.Event()
+
+    def read() -> None:
+        raise_priority(f"bench {device}")
+        while not stop.is_set():
+            frames.extend(dev.read(0.05))
+
+    try:
+        dev.open()
+        dev.start()
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        time.sleep(seconds)
+        if conn is not None:
+            conn.send("halt")
+            truth = conn.recv()
+        else:
+            sim.stop()
+            truth = list(sim.truth)
+        time.sleep(0.3)
+        stop.set()
+        reader.join()
+    finally:
+        dev.close()
+        if conn is not None:
+            conn.send("bye")
+            child.join(5)
+        elif sim is not None:
+            sim.stop()
+    return _match(device, truth, frames)
+
+
+def _match(device: str, truth: list, frames: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    primary = [f for f in frames if f.stream == frames[0].stream] if frames else []
+    t = np.array([f.t_ns for f in primary], dtype=np.int64)
+    r = np.array([f.read_ns for f in primary], dtype=np.int64)
+    tq = np.array([q for q, _ in truth], dtype=np.int64)
+    tt = np.array([x for _, x in truth], dtype=np.int64)
+    if device in IN_PROCESS:  # the cube numbers nothing: match each sample to the nearest true instant
+        idx = np.clip(np.searchsorted(tt, t), 1, len(tt) - 1)
+        idx -= (t - tt[idx - 1]) < (tt[idx] - t)
+        return tt[idx], t, r
+    seq = np.array([f.seq for f in primary], dtype=np.int64)
+    pos = {int(q): i for i, q in enumerate(tq.tolist())}
+    keep = np.array([int(q) in pos for q in seq.tolist()], dtype=bool)
+    idx = np.array([pos[int(q)] for q in seq[keep].tolist()], dtype=np.int64)
+    return tt[idx], t[keep], r[keep]
+
+
+def _stats(err_ns: np.ndarray) -> str:
+    med = float(np.median(err_ns))
+    dev = np.abs(err_ns - med) / 1e3
+    return (f"{np.percentile(dev, 50):7.1f} {np.percentile(dev, 99):8.1f} {dev.max():9.1f} {med / 1e3:8.1f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="seconds per device and load (default 20)")
+    ap.add_argument("--device", action="append", choices=sorted(SIMULATORS), help="only this device (repeatable)")
+    ap.add_argument("--drift-ppm", type=float, default=80.0, help="simulated device clock drift (default +80 ppm)")
+    ap.add_argument("--load", default="0,2", help="busy-process counts to run under, comma separated (default 0,2)")
+    args = ap.parse_args(argv)
+    loads = [int(x) for x in args.load.split(",")]
+    devices = args.device or sorted(SIMULATORS)
+    print(f"timestamp error vs true instants, us (|error - median|: p50 p99 max; median), "
+          f"{args.seconds:g} s per run, drift {args.drift_ppm:+g} ppm")
+    print(f"{'device':<12} {'rate':>6} {'load':>4} | {'t_ns p50':>8} {'p99':>8} {'max':>9} {'median':>8} | "
+          f"{'read p50':>8} {'p99':>8} {'max':>9} {'median':>8} | {'n':>6}")
+    for load in loads:
+        procs = _busy(load)
+        try:
+            for device in devices:
+                true, t, r = run_device(device, args.seconds, args.drift_ppm)
+                if not len(t):
+                    print(f"{device:<12} no samples matched")
+                    continue
+                print(f"{device:<12} {max_rate(device):6g} {load:4d} | {_stats(t - true)} | {_stats(r - true)} | "
+                      f"{len(t):6d}", flush=True)
+        finally:
+            for p in procs:
+                p.kill()
+                p.wait()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
