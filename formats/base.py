@@ -41,7 +41,7 @@ class RecordingWriter(ABC):
     # -- public API ---------------------------------------------------------
     def write(self, frame: Frame) -> None:
         """Write one frame."""
-        self.write_block(FrameBlock(frame.stream, [frame.t_ns], [frame.seq], frame.values[None, ...]))
+        self.write_block(FrameBlock(frame.stream, [frame.t_ns], [frame.seq], frame.values[None, ...], [frame.read_ns]))
 
     def write_block(self, block: FrameBlock) -> None:
         """Write many frames of one stream at once."""

@@ -152,6 +152,41 @@ def test_large_sequence_numbers_are_not_wrapped(tmp_path, fmt):
     np.testing.assert_array_equal(importers.load(path).streams["cyberglove/joints"].seq, seq)
 
 
+@pytest.mark.parametrize("fmt", ["xml", "mcap"])
+def test_read_times_travel_beside_the_instants_and_through_conversion(tmp_path, fmt):
+    header = Header(device="cyberglove", streams=["cyberglove/joints"], created_ns=START_NS)
+    t = START_NS + np.arange(6) * 10_000_000
+    read = t + np.array([90_000, 2_500_000, 110_000, 31_000_000, 95_000, 100_000])  # late reads
+    path = tmp_path / f"r.{fmt}"
+    with formats.open_writer(path, header) as w:
+        w.write_block(FrameBlock("cyberglove/joints", t[:4], np.arange(4), np.ones((4, 22), np.uint8), read[:4]))
+        for k in (4, 5):  # the per-frame path too
+            w.write(FrameBlock("cyberglove/joints", t[k:k + 1], [k], np.ones((1, 22), np.uint8), read[k:k + 1])
+                    .frames().__next__())
+    other = tmp_path / ("r.mcap" if fmt == "xml" else "r.xml")
+    convert(str(path), str(other), "mcap" if fmt == "xml" else "xml")
+    for p in (path, other):
+        s = importers.load(p).streams["cyberglove/joints"]
+        np.testing.assert_array_equal(s.t_ns, t)
+        np.testing.assert_array_equal(s.t_read_ns, read)
+
+
+def test_files_without_read_times_read_them_as_the_instants(tmp_path):
+    """A version 1.0 XML file (no ``r`` attribute) still reads, its read time being ``t``."""
+    header = Header(device="cyberglove", streams=["cyberglove/joints"], created_ns=START_NS)
+    path = tmp_path / "old.xml"
+    t = START_NS + np.arange(3) * 10_000_000
+    with formats.open_writer(path, header) as w:
+        w.write_block(FrameBlock("cyberglove/joints", t, np.arange(3), np.ones((3, 22), np.uint8), t + 5))
+    data = path.read_bytes().replace(b'version="1.1"', b'version="1.0"')
+    import re
+
+    path.write_bytes(re.sub(rb' r="\d+"', b"", data))
+    rec = importers.load(path, strict=True)
+    np.testing.assert_array_equal(rec.streams["cyberglove/joints"].t_read_ns, t)
+    assert not rec.problems
+
+
 # -- independent tools --------------------------------------------------------------
 XMLLINT = shutil.which("xmllint")
 
