@@ -64,13 +64,14 @@ class DeviceClock:
         self.drift = 0.0  # host seconds per device second, minus one
         self.restarts = -1
         self.fit: ClockFit | None = None
+        self._y0 = 0  # integer base of the offsets (floats near 1e18 would lose nanoseconds)
         self.restart("start")
 
     def restart(self, reason: str) -> None:
         """Forget the envelope (an outage, a counter reset); the drift is kept."""
         self._bins: OrderedDict[int, tuple[int, int]] = OrderedDict()  # bin -> (d, y) of its lowest y
         self._ref = 0
-        self._a = 0.0
+        self._a = 0.0  # offset at d_ref, relative to _y0
         self._last_d: int | None = None
         self._last_t: int | None = None
         self._late_since: int | None = None
@@ -101,6 +102,9 @@ class DeviceClock:
         if not len(d):
             return d
         y = read_ns - d
+        if not self._bins:
+            self._y0 = int(y.min())
+        y = y - self._y0
         j = int(np.argmin(y))
         self._check_restart(int(d[0]), int(d[j]), int(y[j]), read_ns)
         self._add(d, y)
@@ -117,7 +121,7 @@ class DeviceClock:
 
     def _apply(self, d: np.ndarray) -> np.ndarray:
         rel = (d - self._ref).astype(np.float64)
-        return d + np.rint(self._a + self.drift * rel).astype(np.int64)
+        return d + self._y0 + np.rint(self._a + self.drift * rel).astype(np.int64)
 
     def _check_restart(self, d_first: int, d_low: int, y_low: int, read_ns: int) -> None:
         if not self._bins:
@@ -152,19 +156,18 @@ class DeviceClock:
         if new_bin:
             self._refit(int(bins[-1]))
         self._a = min(self._a, float(np.min(y - self.drift * (d - self._ref))))  # never above a read
-        self.fit = ClockFit(self._ref, int(round(self._a)), self.drift * 1e6, self._bound, len(self._bins),
+        self.fit = ClockFit(self._ref, self._y0 + int(round(self._a)), self.drift * 1e6, self._bound, len(self._bins),
                             self.restarts, self._reason)
 
     def _refit(self, newest: int) -> None:
         while self._bins and next(iter(self._bins)) <= newest - WINDOW_NS // BIN_NS:
             self._bins.popitem(last=False)
         pts = np.array(list(self._bins.values()), dtype=np.float64)
-        x, y = pts[:, 0] - self._ref, pts[:, 1] - pts[0, 1]  # relative: float64 keeps ns
+        x, y = pts[:, 0] - self._ref, pts[:, 1]
         if x[-1] - x[0] >= MIN_SPAN_NS and len(x) >= 4:
             self.drift = support_slope(x, y)
-        a_rel = float(np.min(y - self.drift * x))
-        self._a = a_rel + pts[0, 1]
-        height = y - (self.drift * x + a_rel)
+        self._a = float(np.min(y - self.drift * x))
+        height = y - (self.drift * x + self._a)
         self._bound = int(np.median(height))
 
 

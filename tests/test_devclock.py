@@ -1,0 +1,106 @@
+"""The device-clock fit: lower envelope of read delays, drift, restarts, bound (docs/time.md)."""
+
+import numpy as np
+import pytest
+
+from acq_clients.devices.devclock import DeviceClock, support_slope
+
+T0 = 1_800_000_000_000_000_000
+PERIOD = 1_000_000_000 // 240
+
+
+def stream(n: int, drift_ppm: float, delays: np.ndarray):
+    """True instants, device times and read batches of a device whose clock runs ``drift_ppm`` fast;
+    a read returns everything that has arrived (a record waits for the ones before it)."""
+    d = np.arange(n, dtype=np.int64) * PERIOD
+    true = T0 + np.rint(d / (1 + drift_ppm * 1e-6)).astype(np.int64)
+    arrived = np.maximum.accumulate(true + delays)
+    batches, i = [], 0
+    while i < n:
+        j = int(np.searchsorted(arrived, arrived[i] + 1_000_000, "right"))  # a read every ms or so
+        batches.append((i, j, int(arrived[j - 1])))
+        i = j
+    return true, d, batches
+
+
+def mapped(clock: DeviceClock, d, batches) -> np.ndarray:
+    return np.concatenate([clock.map(d[i:j], r) for i, j, r in batches])
+
+
+def late_reads(n: int, rng, stall_every: int = 100) -> np.ndarray:
+    """A minimum link latency, exponential scheduling delays, and stalls of up to 40 ms."""
+    delays = 80_000 + rng.exponential(400_000, n).astype(np.int64)
+    stalls = rng.random(n) < 1 / stall_every
+    delays[stalls] += rng.integers(2_000_000, 40_000_000, int(stalls.sum()))
+    return delays
+
+
+@pytest.mark.parametrize("drift_ppm", [-80.0, 0.0, 80.0])
+def test_late_reads_leave_the_instants_within_a_tenth_of_a_millisecond(drift_ppm):
+    rng = np.random.default_rng(7)
+    n = 240 * 30
+    true, d, batches = stream(n, drift_ppm, late_reads(n, rng))
+    clock = DeviceClock()
+    err = mapped(clock, d, batches) - true
+    read_err = np.concatenate([np.full(j - i, r) for i, j, r in batches]) - true
+    settled = err[240 * 2:]  # after the drift is fitted
+    spread = np.abs(settled - np.median(settled))
+    assert np.percentile(spread, 99) < 100_000 and np.percentile(np.abs(read_err - np.median(read_err)), 99) > 2_000_000
+    assert clock.fit.drift_ppm == pytest.approx(-drift_ppm, abs=5)  # host time per device time
+    assert (settled >= 0).all()  # never before the true instant once the drift is known: delays are never negative
+    assert np.all(np.diff(mapped(DeviceClock(), d, batches)) > 0)
+
+
+def test_a_sample_is_never_stamped_after_it_was_read():
+    rng = np.random.default_rng(3)
+    true, d, batches = stream(2000, 50.0, late_reads(2000, rng, stall_every=20))
+    clock = DeviceClock()
+    for i, j, r in batches:
+        assert (clock.map(d[i:j], r) <= r).all()
+
+
+def test_a_counter_reset_restarts_the_model():
+    clock = DeviceClock()
+    d = np.arange(500, dtype=np.int64) * PERIOD
+    for k in range(500):
+        clock.map(d[k:k + 1], T0 + int(d[k]) + 100_000)
+    assert clock.restarts == 0
+    t = clock.map(np.array([0], dtype=np.int64), T0 + int(d[-1]) + PERIOD + 100_000)  # counter back to 0
+    assert clock.restarts == 1 and "back" in clock.fit.reason
+    assert t[0] == T0 + int(d[-1]) + PERIOD + 100_000  # a new model, from this read
+    clock.map(np.array([10 * 10**9], dtype=np.int64), T0 + int(d[-1]) + 2 * PERIOD)  # 10 s ahead of the host
+    assert clock.restarts == 2 and "ahead" in clock.fit.reason
+
+
+def test_a_stall_does_not_restart_the_model_but_a_lasting_step_does():
+    clock = DeviceClock()
+    for k in range(240 * 3):
+        clock.map(np.array([k * PERIOD]), T0 + k * PERIOD + 100_000)
+    base = 240 * 3
+    backlog = np.arange(base, base + 120, dtype=np.int64) * PERIOD  # 0.5 s stall, read at once
+    clock.map(backlog, T0 + int(backlog[-1]) + 100_000)
+    assert clock.restarts == 0
+    k = base + 120
+    while clock.restarts == 0 and k < base + 240 * 10:  # now every read 1.5 s late: a new link
+        clock.map(np.array([k * PERIOD]), T0 + k * PERIOD + 1_500_000_000)
+        k += 1
+    assert clock.restarts == 1 and "stepped" in clock.fit.reason
+    assert (k - base - 120) * PERIOD >= 2_000_000_000  # only after it lasted
+
+
+def test_the_bound_says_how_tight_the_envelope_is():
+    rng = np.random.default_rng(5)
+    tight, loose = DeviceClock(), DeviceClock()
+    n = 240 * 10
+    for clock, scale in ((tight, 20_000), (loose, 2_000_000)):
+        delays = 80_000 + rng.exponential(scale, n).astype(np.int64)
+        _, d, batches = stream(n, 0.0, delays)
+        mapped(clock, d, batches)
+    assert 0 <= tight.fit.bound_ns < 50_000 < loose.fit.bound_ns
+
+
+def test_support_slope_ignores_points_above_the_envelope():
+    x = np.arange(50, dtype=np.float64) * 1e8
+    y = 3e-5 * x
+    y[::3] += 5e6  # a third of the points lifted by late reads
+    assert support_slope(x, y) == pytest.approx(3e-5, rel=1e-9)
