@@ -20,11 +20,16 @@ from protocols.framing import MAX_LINE, FrameFormat, split_command
 from .pty import PtyLink
 
 WRITE_PATIENCE_S = 0.5  # how long a write waits for a slow reader before giving up
-# Records due within one USB full-speed frame of each other are written together, as a USB
-# serial adapter hands the host what arrived during a frame: real drivers never see records
-# closer than that one by one. It matters only above ~1 kHz (replays at --speed > 1), and
-# saves a write and a read wake-up per record there.
+# Records taken within one USB full-speed frame are written together at the frame's end, as
+# a USB serial adapter hands the host what arrived during a frame: never before a record was
+# taken, and never closer than that one by one. It matters only above ~1 kHz (replays at
+# --speed > 1), and saves a write and a read wake-up per record there.
 USB_FRAME_S = 0.001
+
+
+def usb_frame_end(t: float) -> float:
+    """The end of the USB frame (1 ms slots of the monotonic clock) in which instant ``t`` falls."""
+    return (int(t / USB_FRAME_S) + 1) * USB_FRAME_S
 
 
 class SerialLink:
@@ -266,14 +271,15 @@ class SerialSimulator(SimulatorThread):
         """Serve commands and stream records until stopped."""
         while not self._stop.is_set():
             due = self._due() if self.streaming else None
-            wait = 0.05 if due is None else due - time.monotonic()
+            send_at = None if due is None else usb_frame_end(due)
+            wait = 0.05 if send_at is None else send_at - time.monotonic()
             if self.link.wait_readable(max(0.0, min(wait, 0.05))):
                 data = self.link.read()
                 if data:
                     self.on_bytes(data)
                 continue
-            if due is not None and time.monotonic() >= due:
-                self._emit(due)
+            if send_at is not None and time.monotonic() >= send_at:
+                self._emit(due, send_at)
 
     def _due(self) -> float | None:
         """Monotonic time at which the next record is due (None: schedule finished)."""
@@ -288,10 +294,11 @@ class SerialSimulator(SimulatorThread):
             due = self._stream_t0 + host_s
         return due
 
-    def _emit(self, due: float) -> None:
-        """Send the record due at ``due`` (monotonic), and with it those due within one USB frame from now."""
+    def _emit(self, due: float, frame_end: float) -> None:
+        """Send the record due at ``due`` (monotonic) and every other one taken by the end of its
+        USB frame (``frame_end``) or since (a late simulator catches up in one write)."""
         records = [self._build(due)]
-        horizon = time.monotonic() + USB_FRAME_S
+        horizon = max(frame_end, time.monotonic())
         while self.streaming and (due := self._due()) is not None and due <= horizon:
             records.append(self._build(due))
         if self.keep_send_times:

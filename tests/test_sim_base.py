@@ -20,8 +20,11 @@ class Counter(SerialSimulator):
         if b"go" in data:
             self.start_streaming()
 
+    n = 0  # records built (records_sent counts them once written, several at a time when late)
+
     def next_record(self, t_s: float) -> bytes:
-        return f"{self.records_sent} {t_s:.6f}\n".encode()
+        self.n += 1
+        return f"{self.n - 1} {t_s:.6f}\n".encode()
 
 
 def _port(sim):
