@@ -144,7 +144,7 @@ def test_xml_format_1_0_without_checksums_still_reads(tmp_path):
     path = tmp_path / "glove.xml"
     write(path)
     text = open(path, "rb").read()
-    old = re.sub(rb'<sum n="\d+" crc="[0-9a-f]{8}"/>\n', b"", text).replace(b'version="1.1"', b'version="1.0"')
+    old = re.sub(rb'<sum n="\d+" crc="[0-9a-f]{8}"/>\n', b"", text).replace(b'version="1.2"', b'version="1.0"')
     assert b"<sum" not in old
     open(path, "wb").write(old)
     rec = load(path)

@@ -172,15 +172,16 @@ def test_read_times_travel_beside_the_instants_and_through_conversion(tmp_path, 
 
 
 def test_files_without_read_times_read_them_as_the_instants(tmp_path):
-    """A version 1.0 XML file (no ``r`` attribute) still reads, its read time being ``t``."""
+    """An XML file of an older version (no ``r`` attribute) still reads, its read time being ``t``."""
     header = Header(device="cyberglove", streams=["cyberglove/joints"], created_ns=START_NS)
     path = tmp_path / "old.xml"
     t = START_NS + np.arange(3) * 10_000_000
     with formats.open_writer(path, header) as w:
         w.write_block(FrameBlock("cyberglove/joints", t, np.arange(3), np.ones((3, 22), np.uint8), t + 5))
-    data = path.read_bytes().replace(b'version="1.1"', b'version="1.0"')
+    data = path.read_bytes().replace(b'version="1.2"', b'version="1.0"')
     import re
 
+    data = re.sub(rb'<sum n="\d+" crc="[0-9a-f]{8}"/>\n', b"", data)  # 1.0 had no block checksums
     path.write_bytes(re.sub(rb' r="\d+"', b"", data))
     rec = importers.load(path, strict=True)
     np.testing.assert_array_equal(rec.streams["cyberglove/joints"].t_read_ns, t)
