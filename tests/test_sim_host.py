@@ -34,7 +34,7 @@ def hosts(tmp_path):
 
 def read_joints(dev: CyberGlove, n: int) -> list:
     frames = read_until(dev, lambda fs: sum(f.stream == "cyberglove/joints" for f in fs) >= n)
-    return [f for f in frames if f.stream == "cyberglove/joints"]
+    return [f for f in frames if f.stream == "cyberglove/joints"][:n]  # a read may bring more
 
 
 def test_the_driver_reads_a_simulator_in_another_process(hosts):
