@@ -194,7 +194,10 @@ class RubikSimulator(SimulatorThread):
             t_k = times[k - block_start]
             if k == 0 and self.anchor is not None:
                 t0 = self.anchor  # an anchor moved before the first sample (see SerialSimulator.anchor)
-            lag = time.monotonic() - (t0 + t_k * pace)
+            # a sample goes out once its last frame's wire time has passed, so every frame carries
+            # its wire time (none capped at "now" by a Python quicker than the wire)
+            span = (len(block[k - block_start]) - 1) * FRAME_TIME_S
+            lag = time.monotonic() - (t0 + t_k * pace) - span
             if lag < 0:
                 if self._stop.wait(min(-lag, 0.5)):
                     break
