@@ -68,7 +68,7 @@ def test_a_counter_reset_restarts_the_model():
     t = clock.map(np.array([0], dtype=np.int64), T0 + int(d[-1]) + PERIOD + 100_000)  # counter back to 0
     assert clock.restarts == 1 and "back" in clock.fit.reason
     assert t[0] == T0 + int(d[-1]) + PERIOD + 100_000  # a new model, from this read
-    clock.map(np.array([10 * 10**9], dtype=np.int64), T0 + int(d[-1]) + 2 * PERIOD)  # 10 s ahead of the host
+    clock.map(np.array([10 * 10**9], dtype=np.int64), T0 + int(d[-1]) + 2 * PERIOD)  # 8 s ahead of the host
     assert clock.restarts == 2 and "ahead" in clock.fit.reason
 
 
@@ -104,3 +104,17 @@ def test_support_slope_ignores_points_above_the_envelope():
     y = 3e-5 * x
     y[::3] += 5e6  # a third of the points lifted by late reads
     assert support_slope(x, y) == pytest.approx(3e-5, rel=1e-9)
+
+
+def test_a_device_faster_than_its_configured_period_is_followed_within_a_fifth_of_a_second():
+    # a replay at speed 10 of a device whose rate setting cannot follow: counts come ten times
+    # as fast as the driver's period says; that is no drift, and must not wait for 1 s of data
+    rng = np.random.default_rng(11)
+    n = 240 * 10  # 10 s of counts, one second of host time
+    true, d, batches = stream(n, 0.0, late_reads(n, rng))
+    clock = DeviceClock()
+    fast = [(i, j, T0 + (r - T0) // 10) for i, j, r in batches]
+    err = mapped(clock, d, fast) - (T0 + (true - T0) // 10)
+    later = err[int(0.3 * 240 * 10):]  # after 0.3 s of host time
+    assert clock.fit.drift_ppm == pytest.approx(-900_000, rel=0.01)
+    assert np.percentile(np.abs(later - np.median(later)), 99) < 200_000

@@ -15,8 +15,8 @@ drift ``b`` is a least-squares line through the bin minima, refitted after
 dropping minima that lie well above it (a bin whose every read was late); the
 line is then lowered until it touches the lowest bin minimum (``a``), so it
 never passes above a read that happened. The model restarts at a counter reset
-or replacement (device time going backwards, or a sample that would have been
-read before it was taken) and after a step of the delay that lasts
+or replacement (device time going backwards, or jumping a second or more ahead
+of the host's) and after a step of the delay that lasts
 ``LATE_RESTART_NS`` (a new link or a device that restarted its counter); the
 drift is kept across restarts (it belongs to the crystal). The error bound
 is the median height of the bin minima above the line: how far a typical
@@ -33,8 +33,10 @@ import numpy as np
 
 BIN_NS = 100_000_000  # one envelope point per 0.1 s of device time
 WINDOW_NS = 10_000_000_000  # the fit's window of device time
-MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (the last one is kept)
-AHEAD_RESTART_NS = 2_000_000  # a sample this much before the envelope: the counter jumped (reset, new device)
+MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (the last one is kept) ...
+QUICK_SPAN_NS = 200_000_000  # ... unless over this span it is clearly no crystal's drift but another
+QUICK_SLOPE = 0.02  # period: a device running at another rate than configured (a replay at speed 10)
+AHEAD_RESTART_NS = 1_000_000_000  # a sample this much before the envelope: the counter jumped (reset, new device)
 LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
 LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good
 
@@ -164,8 +166,11 @@ class DeviceClock:
             self._bins.popitem(last=False)
         pts = np.array(list(self._bins.values()), dtype=np.float64)
         x, y = pts[:, 0] - self._ref, pts[:, 1]
-        if x[-1] - x[0] >= MIN_SPAN_NS and len(x) >= 4:
-            self.drift = support_slope(x, y)
+        span = x[-1] - x[0]
+        if span >= QUICK_SPAN_NS and len(x) >= 3:
+            slope = support_slope(x, y)
+            if span >= MIN_SPAN_NS or abs(slope - self.drift) > QUICK_SLOPE:
+                self.drift = slope
         self._a = float(np.min(y - self.drift * x))
         height = y - (self.drift * x + self._a)
         self._bound = int(np.median(height))
