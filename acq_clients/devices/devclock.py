@@ -9,8 +9,9 @@ negative: its smallest values (reads that came promptly) trace a straight line
 of the host only ever lift points above it. :class:`DeviceClock` fits that
 lower envelope online and maps each sample to ``d + offset(d)``.
 
-The estimator (docs/time.md): points are binned by device time (``BIN_NS``);
-each bin keeps its lowest ``r - d``. Over the last ``WINDOW_NS`` of bins the
+The estimator (docs/time.md): each read gives one point, its newest sample (the
+others waited behind it); points are binned by read time (``BIN_NS``) and each
+bin keeps its lowest ``r - d``. Over the last ``WINDOW_NS`` of bins the
 drift ``b`` is a least-squares line through the bin minima, refitted after
 dropping minima that lie well above it (a bin whose every read was late); the
 line is then lowered until it touches the lowest bin minimum (``a``), so it
@@ -31,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-BIN_NS = 100_000_000  # one envelope point per 0.1 s of device time
-WINDOW_NS = 10_000_000_000  # the fit's window of device time
+BIN_NS = 100_000_000  # one envelope point per 0.1 s of host time (the promptest read in it)
+WINDOW_NS = 10_000_000_000  # the fit's window of host time
 MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (the last one is kept) ...
 QUICK_SPAN_NS = 200_000_000  # ... unless over this span it is clearly no crystal's drift but another
 QUICK_SLOPE = 0.02  # period: a device running at another rate than configured (a replay at speed 10)
@@ -84,11 +85,11 @@ class DeviceClock:
 
     @property
     def span_ns(self) -> int:
-        """Device time the envelope spans since the model (re)started."""
+        """Host time the envelope spans since the model (re)started."""
         if not self._bins:
             return 0
         first, last = next(iter(self._bins.values())), next(reversed(self._bins.values()))
-        return last[0] - first[0]
+        return (last[0] + last[1]) - (first[0] + first[1])
 
     def remap(self, d_ns: np.ndarray) -> np.ndarray:
         """Host times of device times ``d_ns`` under the model as it is now (no new points):
@@ -109,7 +110,7 @@ class DeviceClock:
         y = y - self._y0
         j = int(np.argmin(y))
         self._check_restart(int(d[0]), int(d[j]), int(y[j]), read_ns)
-        self._add(d, y)
+        self._add(int(d[j]), int(y[j]), read_ns)
         t = self._apply(d)
         t = np.minimum(t, read_ns)  # a sample is never taken after it was read
         if self._last_t is not None and t[0] <= self._last_t:  # times only increase
@@ -140,24 +141,19 @@ class DeviceClock:
         elif read_ns - self._late_since > LATE_PERSIST_NS:
             self.restart("read delay stepped up for good (new link)")
 
-    def _add(self, d: np.ndarray, y: np.ndarray) -> None:
+    def _add(self, d: int, y: int, read_ns: int) -> None:
+        """One envelope point per read: its newest sample (those before it waited behind it)."""
         if not self._bins:
-            self._ref = int(d[0])
-            self._a = float(y.min())
-        new_bin = False
-        bins = d // BIN_NS
-        for b in np.unique(bins).tolist():
-            sel = bins == b
-            k = int(np.argmin(np.where(sel, y, np.iinfo(np.int64).max)))
-            old = self._bins.get(b)
-            if old is None:
-                new_bin = True
-                self._bins[b] = (int(d[k]), int(y[k]))
-            elif y[k] < old[1]:
-                self._bins[b] = (int(d[k]), int(y[k]))
-        if new_bin:
-            self._refit(int(bins[-1]))
-        self._a = min(self._a, float(np.min(y - self.drift * (d - self._ref))))  # never above a read
+            self._ref = d
+            self._a = float(y)
+        b = read_ns // BIN_NS
+        old = self._bins.get(b)
+        if old is None:
+            self._bins[b] = (d, y)
+            self._refit(b)
+        elif y < old[1]:
+            self._bins[b] = (d, y)
+        self._a = min(self._a, y - self.drift * (d - self._ref))  # never above a read
         self.fit = ClockFit(self._ref, self._y0 + int(round(self._a)), self.drift * 1e6, self._bound, len(self._bins),
                             self.restarts, self._reason)
 
@@ -166,7 +162,7 @@ class DeviceClock:
             self._bins.popitem(last=False)
         pts = np.array(list(self._bins.values()), dtype=np.float64)
         x, y = pts[:, 0] - self._ref, pts[:, 1]
-        span = x[-1] - x[0]
+        span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
         if span >= QUICK_SPAN_NS and len(x) >= 3:
             slope = support_slope(x, y)
             if span >= MIN_SPAN_NS or abs(slope - self.drift) > QUICK_SLOPE:
