@@ -20,11 +20,14 @@ from protocols.framing import MAX_LINE, FrameFormat, split_command
 from .pty import PtyLink
 
 WRITE_PATIENCE_S = 0.5  # how long a write waits for a slow reader before giving up
-# Records taken within one USB full-speed frame are written together at the frame's end, as
-# a USB serial adapter hands the host what arrived during a frame: never before a record was
-# taken, and never closer than that one by one. It matters only above ~1 kHz (replays at
-# --speed > 1), and saves a write and a read wake-up per record there.
+# At rates from 1 kHz up (replays at --speed > 1), records taken within one USB full-speed
+# frame are written together at the frame's end, as a USB serial adapter hands the host what
+# arrived during a frame: never before a record was taken. It saves a write and a read
+# wake-up per record there. Below, each record is written when it is taken (the links of
+# the Bluetooth devices have no such frames, and a USB frame's 1 ms phase, drifting slowly
+# against a slower device's period, would only blur the measure of the timestamps).
 USB_FRAME_S = 0.001
+USB_BATCH_HZ = 1000.0  # below this rate each record is written when it is taken
 
 
 def usb_frame_end(t: float) -> float:
@@ -271,7 +274,7 @@ class SerialSimulator(SimulatorThread):
         """Serve commands and stream records until stopped."""
         while not self._stop.is_set():
             due = self._due() if self.streaming else None
-            send_at = None if due is None else usb_frame_end(due)
+            send_at = None if due is None else usb_frame_end(due) if self.rate_hz >= USB_BATCH_HZ else due
             wait = 0.05 if send_at is None else send_at - time.monotonic()
             if self.link.wait_readable(max(0.0, min(wait, 0.05))):
                 data = self.link.read()

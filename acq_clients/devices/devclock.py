@@ -164,7 +164,7 @@ class DeviceClock:
         x, y = pts[:, 0] - self._ref, pts[:, 1]
         span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
         if span >= QUICK_SPAN_NS and len(x) >= 3:
-            slope = support_slope(x, y)
+            slope = envelope_slope(x, y, self.drift)
             if span >= MIN_SPAN_NS or abs(slope - self.drift) > QUICK_SLOPE:
                 self.drift = slope
         self._a = float(np.min(y - self.drift * x))
@@ -172,10 +172,9 @@ class DeviceClock:
         self._bound = int(np.median(height))
 
 
-def support_slope(x: np.ndarray, y: np.ndarray) -> float:
-    """Slope of the line below every point ``(x, y)`` that lies closest to them on the whole:
-    the edge of their lower convex hull above the mean ``x`` (the linear programme of Moon,
-    Skelly and Towsley's clock-skew estimator). Points lifted by late reads never move it."""
+def hull_slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Slope of the edge of the points' lower convex hull above their mean ``x``: the line below
+    every point closest to them on the whole (Moon, Skelly and Towsley's clock-skew estimator)."""
     hull: list[int] = []
     for i in range(len(x)):
         while len(hull) >= 2:
@@ -191,5 +190,33 @@ def support_slope(x: np.ndarray, y: np.ndarray) -> float:
     for a, b in zip(hull, hull[1:]):
         if x[b] >= xm:
             return float((y[b] - y[a]) / (x[b] - x[a]))
-    a, b = hull[-2], hull[-1]
-    return float((y[b] - y[a]) / (x[b] - x[a]))
+    return float((y[hull[-1]] - y[hull[-2]]) / (x[hull[-1]] - x[hull[-2]]))
+
+
+def envelope_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
+    """The drift: the thirds' slope (:func:`support_slope`, precise), unless it disagrees with
+    the hull's (:func:`hull_slope`, which a step of the delay in the window's last third
+    cannot tilt) by more than ``QUICK_SLOPE``: then the hull's."""
+    hull = hull_slope(x, y)
+    thirds = support_slope(x, y, hull)
+    return thirds if abs(thirds - hull) <= QUICK_SLOPE else hull
+
+
+def support_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
+    """Slope of the lower envelope of the points ``(x, y)``: the line through the lowest point
+    of the window's first third and that of its last third (lowest once the slope found so far
+    is taken out; three rounds). Points lifted by late reads never move it, and its two points
+    lie a third of the window or more apart, so the noise of the promptest reads hardly tilts
+    it (the hull edge above the mean, the linear-programming answer, can be a single bin long).
+    """
+    n = len(x)
+    if n < 6:
+        return float((y[-1] - y[0]) / (x[-1] - x[0])) if n >= 2 and x[-1] > x[0] else guess
+    third = n // 3
+    b = guess
+    for _ in range(3):
+        r = y - b * x
+        i = int(np.argmin(r[:third]))
+        j = n - third + int(np.argmin(r[n - third:]))
+        b = float((y[j] - y[i]) / (x[j] - x[i]))
+    return b
