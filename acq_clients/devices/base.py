@@ -29,8 +29,8 @@ from .devclock import ClockFit, DeviceClock
 # After a (re)start the fit has seen only the first reads, which a host waking a quiet reader
 # delays most: samples are held until the envelope spans this much device time (or for at most
 # WARMUP_HOLD_NS of host time), then stamped with the fit of what followed them.
-WARMUP_NS = 300_000_000
-WARMUP_HOLD_NS = 1_000_000_000
+WARMUP_NS = 1_000_000_000  # the span at which the drift is first fitted (devclock.MIN_SPAN_NS)
+WARMUP_HOLD_NS = 2_000_000_000
 FIT_RECORD_NS = 1_000_000_000  # a device-clock record goes to the files this often (host time) while streaming
 ARRIVAL_WINDOW = 200  # records over which the mean arrival interval is averaged
 FASTER = 0.8  # records arriving this much faster than configured are spread at their own pace

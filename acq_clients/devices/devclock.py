@@ -36,7 +36,8 @@ BIN_NS = 100_000_000  # one envelope point per 0.1 s of host time (the promptest
 WINDOW_NS = 10_000_000_000  # the fit's window of host time
 MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (the last one is kept) ...
 QUICK_SPAN_NS = 200_000_000  # ... unless over this span it is clearly no crystal's drift but another
-QUICK_SLOPE = 0.02  # period: a device running at another rate than configured (a replay at speed 10)
+QUICK_SLOPE = 0.25  # period: a device running at another rate than configured (a replay at speed 10)
+STEP_SLOPE = 0.02  # the thirds' and the hull's slopes differing this much: the delay stepped
 AHEAD_RESTART_NS = 1_000_000_000  # a sample this much before the envelope: the counter jumped (reset, new device)
 LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
 LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good
@@ -196,10 +197,10 @@ def hull_slope(x: np.ndarray, y: np.ndarray) -> float:
 def envelope_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
     """The drift: the thirds' slope (:func:`support_slope`, precise), unless it disagrees with
     the hull's (:func:`hull_slope`, which a step of the delay in the window's last third
-    cannot tilt) by more than ``QUICK_SLOPE``: then the hull's."""
+    cannot tilt) by more than ``STEP_SLOPE``: then the hull's."""
     hull = hull_slope(x, y)
     thirds = support_slope(x, y, hull)
-    return thirds if abs(thirds - hull) <= QUICK_SLOPE else hull
+    return thirds if abs(thirds - hull) <= STEP_SLOPE else hull
 
 
 def support_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
