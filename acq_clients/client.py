@@ -41,7 +41,7 @@ from formats.meta import ClockRecord, Event, Header
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .devices.base import Device, DeviceState
 from acq_common.errors import DeviceError
-from .priority import raise_priority
+from acq_common.priority import raise_priority
 from .recorder import RecorderError, RunRecorder, RunSummary
 from acq_common.layout import run_dir, run_number
 

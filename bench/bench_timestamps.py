@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 from acq_clients.devices import driver_class
-from acq_clients.priority import raise_priority
+from acq_common.priority import raise_priority
 from bench.bench_drivers import max_rate
 from replay.simulators import SIMULATORS, open_simulator
 

@@ -15,6 +15,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 
+from acq_common.priority import raise_priority
 from protocols.framing import MAX_LINE, FrameFormat, split_command
 
 from .pty import PtyLink
@@ -272,6 +273,7 @@ class SerialSimulator(SimulatorThread):
 
     def run(self) -> None:
         """Serve commands and stream records until stopped."""
+        raise_priority(f"{type(self).__name__}", quiet=True)  # it plays hardware: keep its timing
         while not self._stop.is_set():
             due = self._due() if self.streaming else None
             send_at = None if due is None else usb_frame_end(due) if self.rate_hz >= USB_BATCH_HZ else due

@@ -1,5 +1,8 @@
 """Reading at priority: the thread that reads a device asks the scheduler to run it first.
 
+Simulators ask the same for their streaming threads: they stand for hardware, whose timing
+no host load disturbs.
+
 A read delayed by the host's other work is a sample stamped late (its read
 time) and a backlog to drain; the device clock's fit (docs/time.md) removes
 the delay from ``t_ns``, and priority keeps the delays short in the first
@@ -14,16 +17,18 @@ import logging
 import os
 import threading
 
-log = logging.getLogger("handle.client")
+log = logging.getLogger("handle.priority")
 
 READ_NICE = -10  # the reading thread's nice value (normal threads: 0)
 
 
-def raise_priority(what: str, nice: int = READ_NICE) -> bool:
-    """Give the calling thread nice value ``nice``; log and return False when not allowed."""
+def raise_priority(what: str, nice: int = READ_NICE, *, quiet: bool = False) -> bool:
+    """Give the calling thread nice value ``nice``; log (unless ``quiet``) and return False when not allowed."""
     try:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
     except (PermissionError, OSError) as exc:
+        if quiet:
+            return False
         log.warning("%s: could not raise the reading thread's priority to nice %d (%s); it reads at normal "
                     "priority (grant CAP_SYS_NICE or a nice limit, e.g. 'ulimit -e 30', to allow it)",
                     what, nice, exc.strerror or exc)
