@@ -27,8 +27,9 @@ from formats.meta import ClockRecord
 from .devclock import ClockFit, DeviceClock
 
 # After a (re)start the fit has seen only the first reads, which a host waking a quiet reader
-# delays most: samples are held until the envelope spans this much device time (or for at most
-# WARMUP_HOLD_NS of host time), then stamped with the fit of what followed them.
+# delays most: samples are held until the envelope spans this much host time (or for at most
+# WARMUP_HOLD_NS, or until a read finds nothing new), then stamped with the fit of what
+# followed them.
 WARMUP_NS = 1_000_000_000  # the span at which the drift is first fitted (devclock.MIN_SPAN_NS)
 WARMUP_HOLD_NS = 2_000_000_000
 FIT_RECORD_NS = 1_000_000_000  # a device-clock record goes to the files this often (host time) while streaming
@@ -171,7 +172,8 @@ class Device(ABC):
             return frames
         self._held += frames
         now = self.clock()
-        if self.devclock.span_ns < WARMUP_NS and now - (self._held_since or now) < WARMUP_HOLD_NS:
+        quiet = not frames  # the device paused (or its stream ended): stamp what is held now
+        if not quiet and self.devclock.span_ns < WARMUP_NS and now - (self._held_since or now) < WARMUP_HOLD_NS:
             return []
         out, self._held = self._held, []
         d = np.array([self._held_d.get(f.t_ns + self.latency_ns, -1) for f in out], dtype=np.int64)
