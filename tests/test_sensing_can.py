@@ -132,7 +132,7 @@ def test_garbage_and_bad_samples_are_counted_and_others_survive(sims, devices):
     dev.start()
     read_until(dev, lambda f: len(f) >= 4)
     sim.inject(b"\xa5\x43\x44garbage")  # a sync word and a plausible start, then nonsense
-    read_until(dev, lambda f: len(f) >= 4)
+    read_until(dev, lambda f: dev.stats.parse_errors >= 1 and len(f) >= 4)  # seen, apart from what follows
     reserved = bytearray(pack_sample(np.zeros((10, 4)), np.zeros((10, 3))))
     reserved[-1] = 0x80  # reserved accelerometer bits set: framed correctly, but not a valid sample
     sim.inject(SENSING_CAN_FORMAT.encode_data(9999, bytes(reserved)))
