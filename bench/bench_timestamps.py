@@ -6,7 +6,7 @@ Each device's simulator streams at the device's maximum rate (the catalog's
 ``max_rate_hz``) with its clock drifting ``--drift-ppm`` against the host's,
 and notes every sample's true instant (when it was due, before any delay of
 writing it); the real driver reads it in a thread that asks for reading
-priority (as the client's does). Serial simulators run in a child process;
+priority (as the client's does; ``--no-priority``: not). Serial simulators run in a child process;
 the cube's on python-can's in-process ``virtual`` bus. For every load in
 ``--load`` (busy processes spinning alongside: 2 loads both cores of a 2-core
 machine) it prints, per device, the error of ``t_ns`` (the device clock mapped
@@ -54,7 +54,7 @@ def _busy(n: int) -> list:
     return [subprocess.Popen([sys.executable, "-c", SPIN]) for _ in range(n)]
 
 
-def run_device(device: str, seconds: float, drift: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def run_device(device: str, seconds: float, drift: float, priority: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(true t, t_ns, t_read_ns) of every sample matched by its counter."""
     rate = max_rate(device)
     child = conn = sim = None
@@ -73,7 +73,8 @@ def run_device(device: str, seconds: float, drift: float) -> tuple[np.ndarray, n
     stop = threading.Event()
 
     def read() -> None:
-        raise_priority(f"bench {device}")
+        if priority:
+            raise_priority(f"bench {device}")
         while not stop.is_set():
             frames.extend(dev.read(0.05))
 
@@ -131,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", action="append", choices=sorted(SIMULATORS), help="only this device (repeatable)")
     ap.add_argument("--drift-ppm", type=float, default=80.0, help="simulated device clock drift (default +80 ppm)")
     ap.add_argument("--load", default="0,2", help="busy-process counts to run under, comma separated (default 0,2)")
+    ap.add_argument("--no-priority", action="store_true",
+                    help="read at normal priority (default: the reading thread asks for nice -10, as clients do)")
     args = ap.parse_args(argv)
     loads = [int(x) for x in args.load.split(",")]
     devices = args.device or sorted(SIMULATORS)
@@ -142,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         procs = _busy(load)
         try:
             for device in devices:
-                true, t, r = run_device(device, args.seconds, args.drift_ppm)
+                true, t, r = run_device(device, args.seconds, args.drift_ppm, not args.no_priority)
                 if not len(t):
                     print(f"{device:<12} no samples matched")
                     continue
