@@ -12,10 +12,11 @@ lower envelope online and maps each sample to ``d + offset(d)``.
 The estimator (docs/time.md): each read gives one point, its newest sample (the
 others waited behind it); points are binned by read time (``BIN_NS``) and each
 bin keeps its lowest ``r - d``. Over the last ``WINDOW_NS`` of bins the
-drift ``b`` is a least-squares line through the bin minima, refitted after
-dropping minima that lie well above it (a bin whose every read was late); the
-line is then lowered until it touches the lowest bin minimum (``a``), so it
-never passes above a read that happened. The model restarts at a counter reset
+drift ``b`` is the slope through the lowest minima of the window's first and
+last thirds (:func:`envelope_slope`; the lower hull's edge where a step of the
+delay makes them disagree), which late reads never move; the line is then
+lowered until it touches the lowest bin minimum (``a``), so it never passes
+above a read that happened. The model restarts at a counter reset
 or replacement (device time going backwards, or jumping a second or more ahead
 of the host's) and after a step of the delay that lasts
 ``LATE_RESTART_NS`` (a new link or a device that restarted its counter); the
