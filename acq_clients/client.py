@@ -72,7 +72,7 @@ class ClientOptions:
     # it is written to the files flagged as a jump and reported (a forged or broken time reference
     # must not move the run's cut instants). NTP-disciplined clocks move by far less.
     max_offset_jump_ns: int = 50_000_000
-    read_priority: bool = True  # the reading thread asks for a higher priority (acq_clients/priority.py)
+    read_priority: bool = True  # the reading thread asks for a higher priority (acq_common/priority.py)
     clock: Callable[[], int] = time.time_ns
 
     def __post_init__(self) -> None:
