@@ -41,6 +41,7 @@ from formats.meta import ClockRecord, Event, Header
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .devices.base import Device, DeviceState
 from acq_common.errors import DeviceError, HandleError
+from acq_common.priority import raise_priority
 from formats import open_reader
 from .recorder import RecorderError, RunRecorder, RunSummary
 from acq_common.layout import run_dir, run_number
@@ -72,6 +73,7 @@ class ClientOptions:
     # it is written to the files flagged as a jump and reported (a forged or broken time reference
     # must not move the run's cut instants). NTP-disciplined clocks move by far less.
     max_offset_jump_ns: int = 50_000_000
+    read_priority: bool = True  # the reading thread asks for a higher priority (acq_common/priority.py)
     clock: Callable[[], int] = time.time_ns
 
     def __post_init__(self) -> None:
@@ -194,6 +196,8 @@ class AcqClient:
 
     # -- acquisition thread --------------------------------------------------
     def _acquire(self) -> None:
+        if self.opt.read_priority:
+            raise_priority(self.id)
         while not self._stop.is_set():
             try:
                 self._acquire_loop()
@@ -289,10 +293,13 @@ class AcqClient:
                 events.append(self._events.get_nowait())
             with self._lock:
                 rec = self.recorder
+                fits = self.dev.take_clock_records()
                 if rec is None:
                     continue
                 for ev in events:
                     rec.add_outage(ev)
+                for r in fits:
+                    rec.add_clock(r)
                 rec.write_blocks(blocks)
                 if not rec.open:  # a write error closed it
                     self._finish_run(rec.summary.closed, rec.error)

@@ -15,16 +15,25 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 
+from acq_common.priority import raise_priority
 from protocols.framing import MAX_LINE, FrameFormat, split_command
 
 from .pty import PtyLink
 
 WRITE_PATIENCE_S = 0.5  # how long a write waits for a slow reader before giving up
-# Records due within one USB full-speed frame of each other are written together, as a USB
-# serial adapter hands the host what arrived during a frame: real drivers never see records
-# closer than that one by one. It matters only above ~1 kHz (replays at --speed > 1), and
-# saves a write and a read wake-up per record there.
+# At rates from 1 kHz up (replays at --speed > 1), records taken within one USB full-speed
+# frame are written together at the frame's end, as a USB serial adapter hands the host what
+# arrived during a frame: never before a record was taken. It saves a write and a read
+# wake-up per record there. Below, each record is written when it is taken (the links of
+# the Bluetooth devices have no such frames, and a USB frame's 1 ms phase, drifting slowly
+# against a slower device's period, would only blur the measure of the timestamps).
 USB_FRAME_S = 0.001
+USB_BATCH_HZ = 1000.0  # below this rate each record is written when it is taken
+
+
+def usb_frame_end(t: float) -> float:
+    """The end of the USB frame (1 ms slots of the monotonic clock) in which instant ``t`` falls."""
+    return (int(t / USB_FRAME_S) + 1) * USB_FRAME_S
 
 
 class SerialLink:
@@ -148,6 +157,13 @@ class SerialSimulator(SimulatorThread):
     simulators given one anchor keep their recorded relative timing.
     ``sent_ns`` (when ``keep_send_times``) records the wall-clock time
     each record was written, for jitter benchmarks.
+
+    ``drift_ppm`` makes the device's clock run fast (positive) or slow against
+    the host's, as a real device's crystal does: schedule times are device
+    time, so record ``k`` is due ``schedule(k) / (1 + drift_ppm * 1e-6)``
+    seconds after the start. ``truth`` (when ``keep_truth``) holds each
+    record's true instant, ``(seq, t_ns)``: the device counter it carries and
+    the wall-clock time it was due (taken), before any delay of writing it.
     """
 
     def __init__(
@@ -157,8 +173,12 @@ class SerialSimulator(SimulatorThread):
         rate_hz: float,
         keep_send_times: bool = False,
         schedule: Callable[[int], float | None] | None = None,
+        drift_ppm: float = 0.0,
+        keep_truth: bool = False,
     ) -> None:
         self.link = link
+        self.drift_ppm = float(drift_ppm)
+        self.truth: list[tuple[int, int]] | None = [] if keep_truth else None
         self.rate_hz = float(rate_hz)
         self.schedule = schedule or self._fixed_rate
         self.streaming = False
@@ -166,7 +186,7 @@ class SerialSimulator(SimulatorThread):
         self.keep_send_times = keep_send_times
         self.sent_ns: list[int] = []
         self._init_thread()
-        self.anchor: float | None = None
+        self._anchor: float | None = None
         self._stream_t0 = 0.0
         self._k = 0  # records sent since streaming started
         self._t0 = time.monotonic()
@@ -176,12 +196,16 @@ class SerialSimulator(SimulatorThread):
 
     @classmethod
     def open(cls, *, rate_hz: float | None = None, source=None, url: str | None = None,
-             keep_send_times: bool = False, **options) -> "SerialSimulator":
+             keep_send_times: bool = False, drift_ppm: float = 0.0, keep_truth: bool = False,
+             **options) -> "SerialSimulator":
         """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
         link = SerialLink.open(url, baudrate=cls.baudrate)
         try:
-            return cls(link, rate_hz=rate_hz or cls.default_rate_hz, source=source, keep_send_times=keep_send_times,
-                       **options)
+            sim = cls(link, rate_hz=rate_hz or cls.default_rate_hz, source=source, keep_send_times=keep_send_times,
+                      **options)
+            sim.drift_ppm = float(drift_ppm)
+            sim.truth = [] if keep_truth else None
+            return sim
         except BaseException:
             link.close()
             raise
@@ -203,6 +227,22 @@ class SerialSimulator(SimulatorThread):
     def send(self, data: bytes) -> None:
         self.link.write(data)
 
+    @property
+    def anchor(self) -> float | None:
+        return self._anchor
+
+    @anchor.setter
+    def anchor(self, value: float | None) -> None:
+        """A new anchor also moves a schedule that has started but sent nothing yet (a run
+        whose start came later than first thought)."""
+        self._anchor = value
+        if value is not None and self.streaming and self._k == 0:
+            self._stream_t0 = max(value, time.monotonic())
+
+    def record_seq(self, k: int) -> int:
+        """The device counter of the record just built for slot ``k`` (default: ``k``)."""
+        return k
+
     def start_streaming(self) -> None:
         self.streaming = True
         # A schedule never counts from an instant already past: a restart replays from now, no burst.
@@ -218,22 +258,33 @@ class SerialSimulator(SimulatorThread):
     def elapsed(self) -> float:
         return time.monotonic() - self._t0
 
+    def _build(self, due: float) -> bytes:
+        """The record of the current slot (due at monotonic ``due``), its truth noted."""
+        record = self.next_record(self.schedule(self._k))
+        if self.truth is not None:
+            wall = time.time_ns() - time.monotonic_ns() + int(due * 1e9)
+            self.truth.append((self.record_seq(self._k), wall))
+        self._k += 1
+        return record
+
     # -- running ------------------------------------------------------------
     def _release(self) -> None:
         self.link.close()
 
     def run(self) -> None:
         """Serve commands and stream records until stopped."""
+        raise_priority(f"{type(self).__name__}", quiet=True)  # it plays hardware: keep its timing
         while not self._stop.is_set():
             due = self._due() if self.streaming else None
-            wait = 0.05 if due is None else due - time.monotonic()
+            send_at = None if due is None else usb_frame_end(due) if self.rate_hz >= USB_BATCH_HZ else due
+            wait = 0.05 if send_at is None else send_at - time.monotonic()
             if self.link.wait_readable(max(0.0, min(wait, 0.05))):
                 data = self.link.read()
                 if data:
                     self.on_bytes(data)
                 continue
-            if due is not None and time.monotonic() >= due:
-                self._emit(due - self._stream_t0)
+            if send_at is not None and time.monotonic() >= send_at:
+                self._emit(due, send_at)
 
     def _due(self) -> float | None:
         """Monotonic time at which the next record is due (None: schedule finished)."""
@@ -241,20 +292,20 @@ class SerialSimulator(SimulatorThread):
         if t_s is None:
             self.streaming = False
             return None
-        due = self._stream_t0 + t_s
+        host_s = t_s / (1.0 + self.drift_ppm * 1e-6)  # the device's clock runs at its own pace
+        due = self._stream_t0 + host_s
         if time.monotonic() - due > 1.0:  # fell far behind (process paused): skip ahead, don't burst
             self._stream_t0 += time.monotonic() - due
-            due = self._stream_t0 + t_s
+            due = self._stream_t0 + host_s
         return due
 
-    def _emit(self, t_s: float) -> None:
-        """Send the record due at ``t_s``, and with it those due within one USB frame from now."""
-        records = [self.next_record(t_s)]
-        self._k += 1
-        horizon = time.monotonic() + USB_FRAME_S
+    def _emit(self, due: float, frame_end: float) -> None:
+        """Send the record due at ``due`` (monotonic) and every other one taken by the end of its
+        USB frame (``frame_end``) or since (a late simulator catches up in one write)."""
+        records = [self._build(due)]
+        horizon = max(frame_end, time.monotonic())
         while self.streaming and (due := self._due()) is not None and due <= horizon:
-            records.append(self.next_record(due - self._stream_t0))
-            self._k += 1
+            records.append(self._build(due))
         if self.keep_send_times:
             self.sent_ns += [time.time_ns()] * len(records)
         try:

@@ -13,7 +13,6 @@ the runs of one label, for the model commands.
 
 from __future__ import annotations
 
-import os
 import threading
 from typing import TextIO
 

@@ -22,7 +22,17 @@ import numpy as np
 from acq_common.errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceRefused
 from formats.catalog import DEFAULT_STREAMS, check_device, stream
 from formats.frames import Frame
+from formats.meta import ClockRecord
 
+from .devclock import ClockFit, DeviceClock
+
+# After a (re)start the fit has seen only the first reads, which a host waking a quiet reader
+# delays most: samples are held until the envelope spans this much host time (or for at most
+# WARMUP_HOLD_NS, or until a read finds nothing new), then stamped with the fit of what
+# followed them.
+WARMUP_NS = 1_000_000_000  # the span at which the drift is first fitted (devclock.MIN_SPAN_NS)
+WARMUP_HOLD_NS = 2_000_000_000
+FIT_RECORD_NS = 1_000_000_000  # a device-clock record goes to the files this often (host time) while streaming
 ARRIVAL_WINDOW = 200  # records over which the mean arrival interval is averaged
 FASTER = 0.8  # records arriving this much faster than configured are spread at their own pace
 
@@ -96,6 +106,12 @@ class Device(ABC):
         self._outage: dict[str, Any] | None = None  # open while the device is away
         self._refused: dict[str, str] | None = None  # the last other device refused
         self._last_frame_ns = 0
+        self.devclock = DeviceClock()
+        self._held: list[Frame] = []  # frames held while the fit warms up
+        self._held_d: dict[int, int] = {}  # their provisional t_ns -> device time
+        self._held_since: int | None = None
+        self._clock_records: list[ClockRecord] = []
+        self._fit_written: tuple[int, int] = (-1, 0)  # (restarts, host time) of the last record
 
     # -- lifecycle ------------------------------------------------------------
     def open(self) -> None:
@@ -119,6 +135,7 @@ class Device(ABC):
         self._start()
         self._last_seq.clear()
         self._last_read_ns, self._mean_arrival_ns, self._arrivals = 0, None, 0
+        self._restart_clock("streaming started")
         self.state = DeviceState.STREAMING
         self._was_streaming = True
 
@@ -159,6 +176,7 @@ class Device(ABC):
         except DeviceDisconnected as exc:
             self._lose(str(exc))
             return []
+        frames = self._warm_up(frames)
         if frames:
             if self._outage is not None:
                 self._back(frames[0].t_ns)
@@ -197,6 +215,31 @@ class Device(ABC):
         """What this unit says of itself (``info`` restricted to ``identity_keys``)."""
         return {k: str(self.info[k]) for k in self.identity_keys if k in self.info}
 
+    def _restart_clock(self, reason: str) -> None:
+        self.devclock.restart(reason)
+        self._held_since = None
+        self._held_d.clear()
+
+    def _warm_up(self, frames: list[Frame]) -> list[Frame]:
+        """Hold frames stamped by a fit still warming up; release them re-stamped once it has."""
+        if not self._held_d and not self._held:
+            return frames
+        self._held += frames
+        now = self.clock()
+        quiet = not frames  # the device paused (or its stream ended): stamp what is held now
+        if not quiet and self.devclock.span_ns < WARMUP_NS and now - (self._held_since or now) < WARMUP_HOLD_NS:
+            return []
+        out, self._held = self._held, []
+        d = np.array([self._held_d.get(f.t_ns + self.latency_ns, -1) for f in out], dtype=np.int64)
+        known = d >= 0
+        if known.any():
+            t = self.devclock.remap(d[known]) - self.latency_ns
+            for f, ti in zip([f for f, k in zip(out, known.tolist()) if k], t.tolist()):
+                f.t_ns = ti
+        self._held_d.clear()
+        self._held_since = None if self.devclock.span_ns >= WARMUP_NS else -1  # -1: timed out, hold no more
+        return out
+
     def describe(self) -> dict[str, Any]:
         """Driver configuration for the recording header."""
         return {"rate_hz": self.rate_hz, "latency_ns": self.latency_ns,
@@ -223,6 +266,42 @@ class Device(ABC):
     def stamp(self) -> int:
         """Read-time timestamp, corrected for the device's latency."""
         return self.clock() - self.latency_ns
+
+    def device_stamps(self, counters, read_ns: int, period_ns: int) -> list[int]:
+        """Instants of samples with device counters ``counters`` (unwrapped, increasing), read together.
+
+        ``read_ns`` is the client clock at the read (``self.clock()``, no latency
+        correction), ``period_ns`` the device's sample period: device time is
+        counter times period, mapped to the host clock by the device clock's
+        envelope fit (docs/time.md), then corrected for the device's latency.
+        Without a period (a device polled, not streaming) the samples are
+        stamped at the read, spread back as :meth:`spread_stamps` does.
+        """
+        n = len(counters)
+        if period_ns <= 0 or n == 0:
+            return self.spread_stamps(n, read_ns - self.latency_ns, period_ns)
+        d = np.asarray(counters, dtype=np.int64) * np.int64(period_ns)
+        warming = self.devclock.span_ns < WARMUP_NS and self._held_since != -1
+        t = self.devclock.map(d, read_ns)
+        if warming:
+            if self._held_since is None:
+                self._held_since = read_ns
+            self._held_d.update(zip(t.tolist(), d.tolist()))
+        self._note_fit(read_ns)
+        return (t - self.latency_ns).tolist()
+
+    def _note_fit(self, now: int) -> None:
+        fit = self.devclock.fit
+        restarts, last = self._fit_written
+        if fit is None or (fit.restarts == restarts and now - last < FIT_RECORD_NS):
+            return
+        self._fit_written = (fit.restarts, now)
+        self._clock_records.append(device_clock_record(self.device, fit, now))
+
+    def take_clock_records(self) -> list[ClockRecord]:
+        """Device-clock fit records since the last call (for the recording's files)."""
+        out, self._clock_records = self._clock_records, []
+        return out
 
     def spread_stamps(self, n: int, now: int, period_ns: int) -> list[int]:
         """Stamps of ``n`` records read together at ``now``.
@@ -269,9 +348,9 @@ class Device(ABC):
             self.stats.dropped += seq - last - 1
         self._last_seq[stream] = seq
 
-    def frame(self, stream: str, t_ns: int, seq: int, values: np.ndarray) -> Frame:
+    def frame(self, stream: str, t_ns: int, seq: int, values: np.ndarray, t_read_ns: int | None = None) -> Frame:
         self.count_seq(stream, seq)
-        return Frame(stream, t_ns, seq, values)
+        return Frame(stream, t_ns, seq, values, t_read_ns)
 
     def _lose(self, reason: str) -> None:
         self.stats.last_error = reason
@@ -302,6 +381,7 @@ class Device(ABC):
             self.stats.last_error = str(exc)
             self._close_quietly()
             return
+        self._restart_clock("reconnected")
         self.stats.reconnects += 1
         self._refused = None
         self.state = DeviceState.STREAMING if self._was_streaming else DeviceState.OPEN
@@ -387,6 +467,13 @@ def fd_alive(fd: int | None) -> bool:
         if ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL):
             return False
     return True
+
+
+def device_clock_record(device: str, fit: ClockFit, t_ns: int) -> ClockRecord:
+    """A file's record of the device-clock fit in force at client time ``t_ns``."""
+    return ClockRecord(kind="device", t_ns=int(t_ns), offset_ns=fit.offset_ns, error_ns=fit.bound_ns,
+                       fields={"device": device, "d_ref_ns": fit.d_ref_ns, "drift_ppm": round(fit.drift_ppm, 4),
+                               "points": fit.points, "restarts": fit.restarts, "reason": fit.reason})
 
 
 TTY_CHUNK = 4095  # what one read of a tty returns at most: its line discipline's 4 KB buffer, less one byte

@@ -167,18 +167,18 @@ class RubikCube(Device):
                 return
 
     def _frames(self, arrived_s: float, seq: int, sample: np.ndarray) -> list[Frame]:
-        t_ns = self._arrival_ns(arrived_s)
+        read_ns = self.clock()
+        t_ns = self._arrival_ns(arrived_s, read_ns) - self.latency_ns
         self.count_seq(self.streams[0], seq)  # once per cube sample: a lost sample is one drop
-        return [Frame(name, t_ns, seq, values) for name, values in self.layout.split(sample).items()]
+        return [Frame(name, t_ns, seq, values, read_ns) for name, values in self.layout.split(sample).items()]
 
-    def _arrival_ns(self, arrived_s: float) -> int:
-        """Arrival time on ``self.clock``: read time minus the frame's age when
+    def _arrival_ns(self, arrived_s: float, now: int) -> int:
+        """Arrival time on ``self.clock``: read time ``now`` minus the frame's age when
         the bus timestamp is on the system clock (SocketCAN, virtual)."""
-        now = self.clock()
         age = time.time_ns() - int(arrived_s * 1e9)
         if not -1_000_000 <= age <= 10_000_000_000:  # interface stamps on another clock
             age = 0
-        return now - max(age, 0) - self.latency_ns
+        return now - max(age, 0)
 
     def _on_parse_error(self, reason: str) -> None:
         self.stats.parse_errors += 1

@@ -1,0 +1,224 @@
+"""Device time to host time: an online fit of the lower envelope of read delays.
+
+A device with a clock of its own (a sample counter at its crystal's pace, a
+frame count) says *when* each sample was taken, in its time ``d``; the host
+only knows when it *read* the sample, ``r``. ``r - d`` is the device clock's
+offset to the host clock plus the transport delay, and the delay is never
+negative: its smallest values (reads that came promptly) trace a straight line
+``offset(d) = a + b (d - d_ref)`` — offset and drift — while scheduling stalls
+of the host only ever lift points above it. :class:`DeviceClock` fits that
+lower envelope online and maps each sample to ``d + offset(d)``.
+
+The estimator (docs/time.md): each read gives one point, its newest sample (the
+others waited behind it); points are binned by read time (``BIN_NS``) and each
+bin keeps its lowest ``r - d``. Over the last ``WINDOW_NS`` of bins the
+drift ``b`` is the slope through the lowest minima of the window's first and
+last thirds (:func:`envelope_slope`; the lower hull's edge where a step of the
+delay makes them disagree), which late reads never move; the line is then
+lowered until it touches the lowest bin minimum (``a``), so it never passes
+above a read that happened. The model restarts at a counter reset
+or replacement (device time going backwards, or jumping a second or more ahead
+of the host's) and after a step of the delay that lasts
+``LATE_RESTART_NS`` (a new link or a device that restarted its counter); the
+drift is kept across restarts (it belongs to the crystal). The error bound
+is the median height of the bin minima above the line: how far a typical
+bin's promptest read lies above the envelope, so how much a sample's instant
+would move if the envelope's lowest point were that late.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+BIN_NS = 100_000_000  # one envelope point per 0.1 s of host time (the promptest read in it)
+WINDOW_NS = 10_000_000_000  # the fit's window of host time
+MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (the last one is kept) ...
+QUICK_SPAN_NS = 200_000_000  # ... unless over this span it is clearly no crystal's drift but another
+QUICK_SLOPE = 0.25  # period: a device running at another rate than configured (a replay at speed 10)
+STEP_SLOPE = 0.02  # the thirds' and the hull's slopes differing this much: the delay stepped
+AHEAD_RESTART_NS = 1_000_000_000  # a sample this much before the envelope: the counter jumped (reset, new device)
+LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
+LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good
+
+
+@dataclass(frozen=True)
+class ClockFit:
+    """The mapping in force: ``t = d + offset_ns + drift * (d - d_ref_ns)``, within ``bound_ns``."""
+
+    d_ref_ns: int
+    offset_ns: int
+    drift_ppm: float
+    bound_ns: int
+    points: int  # envelope points (bins) behind it
+    restarts: int  # model restarts so far (0: the first model)
+    reason: str  # why the model last (re)started
+
+    def map(self, d_ns: np.ndarray) -> np.ndarray:
+        d = np.asarray(d_ns, dtype=np.int64)
+        rel = (d - self.d_ref_ns).astype(np.float64)
+        return d + self.offset_ns + np.rint(rel * self.drift_ppm * 1e-6).astype(np.int64)
+
+
+class DeviceClock:
+    """Online mapping of one device's time to the host clock (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self.drift = 0.0  # host seconds per device second, minus one
+        self.restarts = -1
+        self.fit: ClockFit | None = None
+        self._y0 = 0  # integer base of the offsets (floats near 1e18 would lose nanoseconds)
+        self.restart("start")
+
+    def restart(self, reason: str) -> None:
+        """Forget the envelope (an outage, a counter reset); the drift is kept."""
+        self._bins: OrderedDict[int, tuple[int, int]] = OrderedDict()  # bin -> (d, y) of its lowest y
+        self._ref = 0
+        self._a = 0.0  # offset at d_ref, relative to _y0
+        self._last_d: int | None = None
+        self._last_t: int | None = None
+        self._late_since: int | None = None
+        self._bound = 0
+        self.restarts += 1
+        self._reason = reason
+        self.fit = None
+
+    @property
+    def span_ns(self) -> int:
+        """Host time the envelope spans since the model (re)started."""
+        if not self._bins:
+            return 0
+        first, last = next(iter(self._bins.values())), next(reversed(self._bins.values()))
+        return (last[0] + last[1]) - (first[0] + first[1])
+
+    def remap(self, d_ns: np.ndarray) -> np.ndarray:
+        """Host times of device times ``d_ns`` under the model as it is now (no new points):
+        samples held back at a (re)start get the fit of what followed them."""
+        t = self._apply(np.asarray(d_ns, dtype=np.int64))
+        if len(t):
+            self._last_t = max(self._last_t or 0, int(t.max()))
+        return t
+
+    def map(self, d_ns: np.ndarray, read_ns: int) -> np.ndarray:
+        """Host times of samples with device times ``d_ns`` (int64, increasing), read together at ``read_ns``."""
+        d = np.asarray(d_ns, dtype=np.int64)
+        if not len(d):
+            return d
+        y = read_ns - d
+        if not self._bins:
+            self._y0 = int(y.min())
+        y = y - self._y0
+        j = int(np.argmin(y))
+        self._check_restart(int(d[0]), int(d[j]), int(y[j]), read_ns)
+        self._add(int(d[j]), int(y[j]), read_ns)
+        t = self._apply(d)
+        t = np.minimum(t, read_ns)  # a sample is never taken after it was read
+        if self._last_t is not None and t[0] <= self._last_t:  # times only increase
+            t = np.maximum(t, self._last_t + 1 + np.arange(len(t)))
+        self._last_t, self._last_d = int(t[-1]), int(d[-1])
+        return t
+
+    # -- the model ------------------------------------------------------------------
+    def _offset(self, d: int) -> float:
+        return self._a + self.drift * (d - self._ref)
+
+    def _apply(self, d: np.ndarray) -> np.ndarray:
+        rel = (d - self._ref).astype(np.float64)
+        return d + self._y0 + np.rint(self._a + self.drift * rel).astype(np.int64)
+
+    def _check_restart(self, d_first: int, d_low: int, y_low: int, read_ns: int) -> None:
+        if not self._bins:
+            return
+        if self._last_d is not None and d_first <= self._last_d:
+            return self.restart("device time went back (counter reset)")
+        excess = y_low - self._offset(d_low)
+        if excess < -AHEAD_RESTART_NS:
+            return self.restart("device time jumped ahead (counter reset or another device)")
+        if excess <= LATE_RESTART_NS:
+            self._late_since = None
+        elif self._late_since is None:
+            self._late_since = read_ns
+        elif read_ns - self._late_since > LATE_PERSIST_NS:
+            self.restart("read delay stepped up for good (new link)")
+
+    def _add(self, d: int, y: int, read_ns: int) -> None:
+        """One envelope point per read: its newest sample (those before it waited behind it)."""
+        if not self._bins:
+            self._ref = d
+            self._a = float(y)
+        b = read_ns // BIN_NS
+        old = self._bins.get(b)
+        if old is None:
+            self._bins[b] = (d, y)
+            self._refit(b)
+        elif y < old[1]:
+            self._bins[b] = (d, y)
+        self._a = min(self._a, y - self.drift * (d - self._ref))  # never above a read
+        self.fit = ClockFit(self._ref, self._y0 + int(round(self._a)), self.drift * 1e6, self._bound, len(self._bins),
+                            self.restarts, self._reason)
+
+    def _refit(self, newest: int) -> None:
+        while self._bins and next(iter(self._bins)) <= newest - WINDOW_NS // BIN_NS:
+            self._bins.popitem(last=False)
+        pts = np.array(list(self._bins.values()), dtype=np.float64)
+        x, y = pts[:, 0] - self._ref, pts[:, 1]
+        span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
+        if span >= QUICK_SPAN_NS and len(x) >= 3:
+            slope = envelope_slope(x, y, self.drift)
+            if span >= MIN_SPAN_NS or abs(slope - self.drift) > QUICK_SLOPE:
+                self.drift = slope
+        self._a = float(np.min(y - self.drift * x))
+        height = y - (self.drift * x + self._a)
+        self._bound = int(np.median(height))
+
+
+def hull_slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Slope of the edge of the points' lower convex hull above their mean ``x``: the line below
+    every point closest to them on the whole (Moon, Skelly and Towsley's clock-skew estimator)."""
+    hull: list[int] = []
+    for i in range(len(x)):
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            if (y[b] - y[a]) * (x[i] - x[a]) >= (y[i] - y[a]) * (x[b] - x[a]):
+                hull.pop()  # b lies on or above the segment a-i
+            else:
+                break
+        hull.append(i)
+    if len(hull) < 2:
+        return 0.0
+    xm = float(np.mean(x))
+    for a, b in zip(hull, hull[1:]):
+        if x[b] >= xm:
+            return float((y[b] - y[a]) / (x[b] - x[a]))
+    return float((y[hull[-1]] - y[hull[-2]]) / (x[hull[-1]] - x[hull[-2]]))
+
+
+def envelope_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
+    """The drift: the thirds' slope (:func:`support_slope`, precise), unless it disagrees with
+    the hull's (:func:`hull_slope`, which a step of the delay in the window's last third
+    cannot tilt) by more than ``STEP_SLOPE``: then the hull's."""
+    hull = hull_slope(x, y)
+    thirds = support_slope(x, y, hull)
+    return thirds if abs(thirds - hull) <= STEP_SLOPE else hull
+
+
+def support_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
+    """Slope of the lower envelope of the points ``(x, y)``: the line through the lowest point
+    of the window's first third and that of its last third (lowest once the slope found so far
+    is taken out; three rounds). Points lifted by late reads never move it, and its two points
+    lie a third of the window or more apart, so the noise of the promptest reads hardly tilts
+    it (the hull edge above the mean, the linear-programming answer, can be a single bin long).
+    """
+    n = len(x)
+    if n < 6:
+        return float((y[-1] - y[0]) / (x[-1] - x[0])) if n >= 2 and x[-1] > x[0] else guess
+    third = n // 3
+    b = guess
+    for _ in range(3):
+        r = y - b * x
+        i = int(np.argmin(r[:third]))
+        j = n - third + int(np.argmin(r[n - third:]))
+        b = float((y[j] - y[i]) / (x[j] - x[i]))
+    return b
