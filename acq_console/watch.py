@@ -6,7 +6,7 @@ show: the Foxglove bridge turns its events into Log messages, the console shows
 them in its page.
 
 A run's verdict is the coordinator's own when its run record has one
-(``verdict``: ``complete`` / ``incomplete`` with ``reasons``). Otherwise it is
+(``coverage``: ``complete`` / ``incomplete``, with each client's reasons). Otherwise it is
 judged here from what the run record and the clients report: a client that
 failed, was lost, did not close cleanly, dropped samples, had parse errors, or
 wrote no sample of a stream makes the run ``incomplete`` with that reason. While
@@ -22,8 +22,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-COMPLETE = "complete"
-INCOMPLETE = "incomplete"
+from formats.coverage import COMPLETE, INCOMPLETE, run_record_verdict
+
 RECORDING = "recording"  # the verdict of a run still in progress with no warning so far
 MAX_EVENTS = 200
 
@@ -43,8 +43,9 @@ class Event:
 def run_verdict(run: dict[str, Any], statuses: dict[str, dict[str, Any]] | None = None,
                 alive: set[str] | None = None) -> dict[str, Any]:
     """``{"verdict": complete|incomplete|recording, "reasons": [...]}`` of one run record."""
-    if isinstance(run.get("verdict"), str):
-        return {"verdict": run["verdict"], "reasons": list(run.get("reasons") or []), "by": "coordinator"}
+    verdict, reasons = run_record_verdict(run)
+    if verdict is not None:
+        return {"verdict": verdict, "reasons": reasons, "by": "coordinator"}
     if run.get("state") == "failed":
         reasons = [f"{c}: {e.get('error') or 'did not start'}" for c, e in sorted(run.get("clients", {}).items())
                    if not e.get("started")]

@@ -38,7 +38,7 @@ from acq_common import protocol as P
 from acq_common.errors import ConfigError, CoordinatorError, HandleError
 from acq_common.experiment import check_note_kind, check_run_meta
 from acq_common.zenoh_config import ZenohSettings, exposure, loopback_port, open_session
-from formats.coverage import COMPLETE, INCOMPLETE, judge_client
+from formats.coverage import COMPLETE, INCOMPLETE, client_reasons, judge_client
 
 from . import experiment_record
 from .access import INTERNAL_USER, Roles, acl_config
@@ -423,7 +423,7 @@ class Coordinator:
             for c in ids:
                 cov = run["clients"][c]["coverage"]
                 if cov["verdict"] != COMPLETE:
-                    log.warning("run %d: %s incomplete: %s", number, c, _reasons(cov))
+                    log.warning("run %d: %s incomplete: %s", number, c, client_reasons(cov))
             log.info("run %d stopped at %s (%s)", number, clock_time(at_ns), run["coverage"])
             return {"session": sess, "run": number, "at_ns": at_ns, "coverage": run["coverage"],
                     "clients": {c: run["clients"][c] for c in ids}}
@@ -617,12 +617,6 @@ class Coordinator:
 
 
 LIVE_LAG_NS = 1_000_000_000
-
-
-def _reasons(cov: dict[str, Any]) -> str:
-    parts = list(cov.get("reasons", []))
-    parts += [f"{n}: {', '.join(v['reasons'])}" for n, v in (cov.get("streams") or {}).items() if v["reasons"]]
-    return "; ".join(parts)
 
 
 def _closed_run(entry, sess: str, number: int) -> dict | None:

@@ -240,3 +240,24 @@ def summary_line(cov: dict[str, Any]) -> str:
         if v["verdict"] != COMPLETE:
             parts.append(f"{name}: {', '.join(v['reasons'])}")
     return f"{INCOMPLETE}: " + "; ".join(parts)
+
+
+def client_reasons(cov: dict[str, Any]) -> str:
+    """One line of a client's coverage reasons (its own, then each stream's)."""
+    parts = list(cov.get("reasons", []))
+    parts += [f"{n}: {', '.join(v['reasons'])}" for n, v in (cov.get("streams") or {}).items() if v.get("reasons")]
+    return "; ".join(parts)
+
+
+def run_record_verdict(run: dict[str, Any]) -> tuple[str | None, list[str]]:
+    """The coordinator's verdict on a run record of session.json (``complete`` /
+    ``incomplete``, None while it has none) and the reasons, one line per client."""
+    verdict = run.get("coverage")
+    if verdict not in (COMPLETE, INCOMPLETE):
+        return None, []
+    reasons = []
+    for cid, entry in sorted((run.get("clients") or {}).items()):
+        cov = entry.get("coverage") if isinstance(entry, dict) else None
+        if isinstance(cov, dict) and cov.get("verdict") != COMPLETE:
+            reasons.append(f"{cid}: {client_reasons(cov) or cov.get('verdict', INCOMPLETE)}")
+    return verdict, reasons

@@ -19,6 +19,7 @@ from typing import Any
 
 from acq_common.errors import FormatError
 from acq_common.layout import MANIFEST, find_runs, run_dir
+from formats.coverage import run_record_verdict
 
 from .align import AlignmentError, fit_clock
 from .labels import Label, read_labels
@@ -100,6 +101,7 @@ def run_infos(folder: str) -> dict[int, RunInfo]:
 
 def _info(folder: str, number: int, rec: dict[str, Any] | None) -> RunInfo:
     rec = rec or {}
+    verdict, reasons = run_record_verdict(rec)
     notes = [_note(n) for n in rec.get("notes", []) if isinstance(n, dict)]
     outcome = rec.get("outcome") or {}
     info = RunInfo(
@@ -107,7 +109,7 @@ def _info(folder: str, number: int, rec: dict[str, Any] | None) -> RunInfo:
         meta=dict(rec.get("experiment") or {}), notes=[n for n in notes if n.kind == "note"],
         markers=[n for n in notes if n.kind == "marker"],
         labels=read_labels(folder, number) if os.path.isdir(os.path.join(folder, run_dir(number))) else [],
-        verdict=rec.get("verdict"), verdict_reasons=list(rec.get("reasons") or []), outcome=outcome.get("outcome"), outcome_reason=outcome.get("reason", ""),
+        verdict=verdict, verdict_reasons=reasons, outcome=outcome.get("outcome"), outcome_reason=outcome.get("reason", ""),
         start_ns=rec.get("scheduled_start_ns"), stop_ns=rec.get("scheduled_stop_ns"), state=rec.get("state", ""))
     return info
 

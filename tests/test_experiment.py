@@ -120,12 +120,13 @@ def session_dir(tmp_path):
             synthesize("cyberglove", str(folder / f"run-{n:03d}" / f"glove.{sfx}"), seconds=0.2, seed=n)
         runs.append({"number": n, "dir": f"run-{n:03d}", "name": f"p01-press-{cond}-{n}", "state": "stopped",
                      "scheduled_start_ns": T0 + n * 10**10, "scheduled_stop_ns": T0 + n * 10**10 + 5 * 10**9,
-                     "clients": {}, "experiment": {"task": "press", "condition": cond, "participant": "p01",
+                     "clients": {"glove": {"coverage": {"verdict": "incomplete", "reasons": ["3 samples missing"]}}}
+                     if n == 2 else {}, "experiment": {"task": "press", "condition": cond, "participant": "p01",
                                                     "repetition": 1, "attempt": 1},
                      "notes": [{"t_ns": T0 + n * 10**10 + 10**9, "text": "fine", "kind": "note"},
                                {"t_ns": T0 + n * 10**10 + 2 * 10**9, "text": "slip", "kind": "marker"}],
                      **({"outcome": {"outcome": "redo", "reason": "moved"}} if n == 1 else {}),
-                     **({"verdict": "incomplete", "reasons": ["glove: 3 samples missing"]} if n == 2 else {})})
+                     **({"coverage": "incomplete"} if n == 2 else {})})  # as the coordinator writes it
     (folder / "session.json").write_text(json.dumps({"format": "handle-session", "version": 1, "session": "s1",
                                                      "runs": runs, "notes": []}))
     return str(folder)

@@ -61,8 +61,12 @@ def test_a_stopped_run_is_incomplete_with_each_reason(client, reason):
 
 def test_a_clean_run_is_complete_and_the_coordinators_verdict_wins():
     assert run_verdict(_stopped())["verdict"] == COMPLETE
-    theirs = {**_stopped(dropped=5), "verdict": "complete", "reasons": []}
+    theirs = {**_stopped(dropped=5), "coverage": "complete"}  # the coordinator's verdict wins
     assert run_verdict(theirs) == {"verdict": "complete", "reasons": [], "by": "coordinator"}
+    judged = {**_stopped(), "coverage": "incomplete"}
+    judged["clients"]["a"]["coverage"] = {"verdict": "incomplete", "reasons": ["first sample 0.4 s late"],
+                                          "streams": {"x/y": {"reasons": ["gap 1.2 s"]}}}
+    assert run_verdict(judged)["reasons"] == ["a: first sample 0.4 s late; x/y: gap 1.2 s"]
 
 
 def test_live_warnings_count_from_the_start_of_the_run():
