@@ -62,7 +62,7 @@ def test_operator_flow_from_a_second_shell_with_only_handle_connect(lab, tmp_pat
     assert note.returncode == 0 and note.stdout.strip() == "note added to run 1 of session s1"
     stop = second_shell("run", "stop", "--at", "+0.3s", cwd=shell, connect=lab.endpoint)
     assert stop.returncode == 0, stop.stdout + stop.stderr
-    assert re.search(r"glove\s+ok\s+closed clean; cyberglove/joints: \d+", stop.stdout)
+    assert re.search(r"glove\s+complete\s+closed clean; cyberglove/joints: \d+", stop.stdout)
 
     late = second_shell("run", "note", "forgot this", cwd=shell, connect=lab.endpoint)
     assert late.returncode == 1 and late.stdout == ""
