@@ -57,12 +57,14 @@ def warm_up(sim: Any, device: str) -> None:
     120 ms with the machine at load 17, against 0.5 ms for later calls); paid inside
     the streaming loop, it held back the first records of the first run, and a stall
     of the loop of over a second is skipped, not sent in a burst, so the run began
-    late. Only sources that are pure functions of time are called (a recording's
-    replay keeps its own order).
+    late. Only sources that are pure functions of time are called: a recording's
+    replay keeps its own order, and a simulated world (synthetic.worlds) anchors its
+    clock at its first call, so calling it here, long before streaming, would shift
+    the world against every recorded sample (the grasp demo's labels were then
+    wrong for most windows).
     """
     from synthetic.signals import SignalSource
-    from synthetic.worlds import DeviceView
 
     source = getattr(sim, "source", None) or getattr(getattr(sim, "backend", None), "source", None)
-    if isinstance(source, (SignalSource, DeviceView)):
+    if isinstance(source, SignalSource):
         source.block(DEFAULT_STREAMS[device][0], np.zeros(1))
