@@ -190,7 +190,8 @@ class AcqClient:
             t.join(timeout=5)
         with self._lock:
             if self.recorder is not None:
-                self.recorder.write_blocks(_group(self._drain(0)))  # what was still queued
+                # what was still queued, and what the device held for its clock's warm-up
+                self.recorder.write_blocks(_group(self._drain(0) + self.dev.release_held()))
                 self._finish_run("aborted", "client shut down during the run")
         self.dev.close()
 
@@ -303,11 +304,18 @@ class AcqClient:
                 rec.write_blocks(blocks)
                 if not rec.open:  # a write error closed it
                     self._finish_run(rec.summary.closed, rec.error)
-                elif rec.due(grace):
+                elif rec.due(grace) and not self._in_flight():
                     self._finish_run("clean", "")
                 elif time.monotonic() - last_flush > 1.0:
                     rec.flush()
                     last_flush = time.monotonic()
+
+    def _in_flight(self) -> bool:
+        """Frames read but not yet written: held by the device's clock warm-up, or queued.
+
+        A run shorter than the warm-up (about a second after the stream starts) would
+        otherwise close before its samples are released, and hold none of them."""
+        return self.dev.holding() or self._produced != self._consumed
 
     def _drain(self, timeout: float) -> list[Frame]:
         out: list[Frame] = []

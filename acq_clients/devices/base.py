@@ -215,6 +215,10 @@ class Device(ABC):
         """What this unit says of itself (``info`` restricted to ``identity_keys``)."""
         return {k: str(self.info[k]) for k in self.identity_keys if k in self.info}
 
+    def holding(self) -> bool:
+        """Whether frames read are held back while the clock fit warms up (at most WARMUP_HOLD_NS)."""
+        return bool(self._held)
+
     def _restart_clock(self, reason: str) -> None:
         self.devclock.restart(reason)
         self._held_since = None
@@ -229,6 +233,11 @@ class Device(ABC):
         quiet = not frames  # the device paused (or its stream ended): stamp what is held now
         if not quiet and self.devclock.span_ns < WARMUP_NS and now - (self._held_since or now) < WARMUP_HOLD_NS:
             return []
+        return self.release_held()
+
+    def release_held(self) -> list[Frame]:
+        """The frames held for the warm-up, stamped with the fit as it is now (also when
+        the client shuts down before the warm-up ended: nothing read is dropped)."""
         out, self._held = self._held, []
         d = np.array([self._held_d.get(f.t_ns + self.latency_ns, -1) for f in out], dtype=np.int64)
         known = d >= 0
