@@ -21,6 +21,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from acq_clients.reserve import DiskReserve
 from acq_common.errors import ProtocolError
 from acq_common.layout import run_dir
 from acq_common.protocol import check_name
@@ -167,6 +168,7 @@ class RunRecorder:
         for name in header.streams:  # every stream is reported, also one that never gave a sample
             rate = (rates or {}).get(name) or stream(name).rate_hz
             self.summary.counts[name] = StreamCount(rate_hz=rate, gaps=tracker_for(rate, seq_source))
+        self.reserve = DiskReserve(data_dir, header.client_id)
         self.writers = []
         try:
             for path in self.paths.values():
@@ -330,6 +332,7 @@ class RunRecorder:
                 w.close(dropped=dropped, parse_errors=parse_errors, closed=closed, reason=reason)
             except (OSError, FormatError) as exc:
                 problems.append(f"{os.path.basename(w.path)}: {exc}")
+        self.reserve.release()
         self.summary.closed = closed
         self.summary.reason = "; ".join([reason] + problems if reason else problems)
         if problems and closed == "clean":
@@ -363,6 +366,9 @@ class RunRecorder:
         state = "disk_full" if err in _DISK_ERRNOS else "error"
         what = {errno.ENOSPC: "disk full", errno.EFBIG: "file size limit reached", errno.EDQUOT: "disk quota exceeded"}
         self.error = f"write failed ({what.get(err, 'I/O error')}): {exc}"
+        self.reserve.release()  # the room for both files' closing records
+        if failed is not None:
+            failed.drop_buffered()  # lost with the failed write: its footer counts what the file holds
         for w in self.writers:
             try:
                 if w is not failed:  # the other file says why it ends here
@@ -393,6 +399,7 @@ class RunRecorder:
 
     def _abandon(self, reason: str) -> None:
         """A prepare that failed leaves no file behind (not even an empty one)."""
+        self.reserve.release()
         for w in self.writers:
             try:
                 w.close(closed="error", reason=reason)

@@ -82,6 +82,10 @@ class RecordingWriter(ABC):
     def flush(self) -> None:
         """Push buffered samples to the OS (writers also flush on their own at least every second)."""
 
+    def drop_buffered(self) -> None:
+        """Forget samples not yet handed to the OS (after a failed write: the file then holds
+        exactly what was written, so a footer counted from it is true)."""
+
     @property
     def closed(self) -> bool:
         return self._closed

@@ -148,11 +148,16 @@ def tiny_disk(tmp_path):
 def test_a_really_full_disk_closes_files_and_every_count_is_what_they_hold(tiny_disk, lab):
     lab.start_server()
     lab.start_client("left")
-    _check_write_error_bookkeeping(lab, "disk full")
+    _check_write_error_bookkeeping(lab, "disk full", whole=True)
+    assert not [p for p in os.listdir(tiny_disk) if p.endswith(".reserve")]  # the reserve was given up
 
 
-def _check_write_error_bookkeeping(lab, why: str) -> None:
-    """After a write error: footers, manifest, run stop output and the files' contents agree."""
+def _check_write_error_bookkeeping(lab, why: str, *, whole: bool = False) -> None:
+    """After a write error: footers, manifest, run stop output and the files' contents agree.
+
+    ``whole``: both files must also close with their footer (a full disk frees the client's
+    reserve for the closing records; a per-file size limit cannot be helped so).
+    """
     _wait_state(lab, "left", "idle")
     assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
     wait_until(lambda: _client(lab, "left").get("state") == "error", 60, "the write error")
@@ -173,6 +178,7 @@ def _check_write_error_bookkeeping(lab, why: str) -> None:
         reported = entry["file_counts"][f"run-001/left.{sfx}"][STREAM]
         assert held == reported, f"{sfx}: the file holds {held} samples, the manifest says {reported}"
         assert f"left.{sfx} {held}" in out, out
+        assert rec.footer is not None or not whole, f"{sfx}: no footer: {rec.problems}"
         if rec.footer is not None:  # closed cleanly: the footer says why, and the file reads strictly
             assert rec.footer.closed == "disk_full"
             assert rec.footer.streams[STREAM].count == held, f"{sfx}: footer {rec.footer.streams[STREAM].count}"

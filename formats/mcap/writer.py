@@ -263,10 +263,20 @@ class McapWriter(RecordingWriter):
         try:
             self._f.write(data)
         except OSError as exc:
+            self._roll_back(off)
             raise FormatError(f"{self.path}: cannot write at byte {off}: {exc.strerror}") from exc
         self._crc = zlib.crc32(data, self._crc)
         self._pos += len(data)
         return off
+
+    def _roll_back(self, offset: int) -> None:
+        """Cut a part-written record off (a full disk stops a write part way): the file then
+        always ends on a whole record, and a reader finds every record before it."""
+        try:
+            os.ftruncate(self._f.fileno(), offset)
+            self._f.seek(offset)
+        except OSError:
+            pass  # not a regular file (e.g. /dev/full): the write error is what counts
 
     def _emit_metadata(self, name: str, obj: dict) -> None:
         rec = R.metadata_record(name, metadata_json(obj))
@@ -383,12 +393,25 @@ class McapWriter(RecordingWriter):
             try:
                 for ch in self._channels.values():
                     self._close_chunk(ch)
-                self._emit_metadata(META_FOOTER, footer.to_dict())
-                self._emit(R.data_end_record(self._crc))
-                self._write_summary()
+                ending = self._pos
+                try:
+                    self._emit_metadata(META_FOOTER, footer.to_dict())
+                    self._emit(R.data_end_record(self._crc))
+                    self._write_summary()
+                except FormatError:
+                    self._roll_back(ending)  # a footer without its summary would claim a whole file
+                    raise
                 self._sync()
             finally:
                 self._f.close()
+
+    def drop_buffered(self) -> None:
+        with self._lock:
+            for ch in self._channels.values():
+                ch.parts.clear()
+                ch.times.clear()
+                ch.single_times = True
+                ch.nbytes = 0
 
     # -- chunks -------------------------------------------------------------
     def _close_chunk(self, ch: _Channel) -> None:

@@ -124,6 +124,11 @@ class XmlWriter(RecordingWriter):
         if check and (self._size >= _BUFFER_BYTES or self._due()):
             self.flush()
 
+    def drop_buffered(self) -> None:
+        with self._lock:
+            self._chunks.clear()
+            self._size = 0
+
     def _due(self) -> bool:
         return bool(self._chunks) and time.monotonic() - self._oldest >= self.flush_interval_s / 2
 
