@@ -82,11 +82,15 @@ def test_two_runs_scheduled_cut_notes_and_manifest(lab):
         for cid in ("left", "right"):
             c = r["clients"][cid]
             assert c["closed"] == "clean" and c["counts"][STREAM]["count"] > 50
-            assert 0 < c["clock"]["error_ns"] < 50_000_000 and c["clock"]["delay_ns"] >= 0
+            err = c["clock"]["error_ns"]
+            assert 0 < err < 50_000_000 and c["clock"]["delay_ns"] >= 0
+            assert abs(c["clock"]["offset_ns"]) <= err  # one host, one clock: the true offset is 0
             for sfx in ("xml", "mcap"):
                 s = load(os.path.join(lab.client_dir(cid), "s1", r["dir"], f"{cid}.{sfx}")).streams[STREAM]
                 t = s.t_ns
-                assert_cut(t, start, stop, PERIOD_NS, seq=s.seq, what=f"{cid}.{sfx}")
+                # the client cuts where its estimate of the coordinator's clock says (as in the test
+                # of a client 300 ms ahead): within the estimates' bound of the true instant
+                assert_cut(t, start, stop, PERIOD_NS, seq=s.seq, tol_ns=2 * err, what=f"{cid}.{sfx}")
                 counts = c["counts"][STREAM]
                 assert {k: counts[k] for k in ("count", "first_t_ns", "last_t_ns")} == \
                     {"count": len(t), "first_t_ns": t[0], "last_t_ns": t[-1]}
