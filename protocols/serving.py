@@ -183,6 +183,7 @@ class SerialSimulator(SimulatorThread):
         self.schedule = schedule or self._fixed_rate
         self.streaming = False
         self.records_sent = 0
+        self.records_missed = 0  # slots that fell due while a resumed schedule was stopped
         self.keep_send_times = keep_send_times
         self.sent_ns: list[int] = []
         self._init_thread()
@@ -244,10 +245,38 @@ class SerialSimulator(SimulatorThread):
         return k
 
     def start_streaming(self) -> None:
+        if self.anchor is not None and self._k > 0:
+            self._resume()
+        else:
+            # A schedule never counts from an instant already past: a restart replays from now, no burst.
+            self._stream_t0 = max(self.anchor, time.monotonic()) if self.anchor is not None else time.monotonic()
+            self._k = 0
         self.streaming = True
-        # A schedule never counts from an instant already past: a restart replays from now, no burst.
-        self._stream_t0 = max(self.anchor, time.monotonic()) if self.anchor is not None else time.monotonic()
-        self._k = 0
+
+    @property
+    def slots_done(self) -> int:
+        """Slots of the schedule behind it: records sent, and those that fell due while stopped."""
+        return self.records_sent + self.records_missed
+
+    def _resume(self) -> None:
+        """An anchored (recorded) schedule restarted part way goes on at the slot due now.
+
+        A driver that lost the device for a while and starts it again must not get the recording
+        from its beginning a second time: what fell due while the stream was stopped is missed,
+        as from a device that was off (``records_missed``), and nothing is sent twice.
+        """
+        self._stream_t0 = self.anchor
+        now_s = (time.monotonic() - self._stream_t0) * (1.0 + self.drift_ppm * 1e-6)
+        k, step = self._k, 1
+        while (t := self.schedule(k + step - 1)) is not None and t < now_s:  # gallop past the due slots
+            k, step = k + step, step * 2
+        while step > 1:  # then narrow down: slot k is the first not yet due, or the end
+            step //= 2
+            t = self.schedule(k + step - 1)
+            if t is not None and t < now_s:
+                k += step
+        self.records_missed += k - self._k
+        self._k = k
 
     def _fixed_rate(self, k: int) -> float:
         return k / self.rate_hz

@@ -163,12 +163,13 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
 
 
 def _all_sent(lab, sources: dict[str, RecordedSource], schedule_end: float) -> bool:
-    """The schedules' end (a ``time.monotonic()`` value) has passed and every simulator has sent
-    all its records (the cube's on the virtual bus, inside its client's process, is judged by the time)."""
+    """The schedules' end (a ``time.monotonic()`` value) has passed and every simulator has gone
+    through its whole schedule (sent every record, or missed some while its driver had stopped it;
+    the cube's, on the virtual bus inside its client's process, is judged by the time)."""
     if time.monotonic() < schedule_end:
         return False
     sims = [(c.simulator, len(sources[c.id])) for c in lab.clients.values() if c.simulator is not None]
-    return all(sim.records_sent >= n for sim, n in sims)
+    return all(sim.slots_done >= n for sim, n in sims)
 
 
 def compare_run(originals: dict[str, Recording], new_dir: str, run: int, *, speed: float) -> list[StreamCheck]:

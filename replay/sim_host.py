@@ -44,7 +44,7 @@ REPLY_TIMEOUT_S = 10.0
 
 class SimProcess:
     """A simulator in a child process, with the part of the simulator interface the lab uses:
-    ``driver_config``, ``set_anchor()``, ``records_sent`` and ``stop()``."""
+    ``driver_config``, ``set_anchor()``, ``records_sent``, ``slots_done`` and ``stop()``."""
 
     def __init__(self, device: str, options: dict[str, Any], *, log_path: str, env: dict[str, str] | None = None) -> None:
         self.device = device
@@ -79,6 +79,12 @@ class SimProcess:
     def records_sent(self) -> int:
         self._send("sent")
         return int(self._reply("sent", REPLY_TIMEOUT_S))
+
+    @property
+    def slots_done(self) -> int:
+        """Slots of its schedule behind it (sent, or missed while its stream was stopped)."""
+        self._send("done")
+        return int(self._reply("done", REPLY_TIMEOUT_S))
 
     def _send(self, line: str) -> None:
         try:
@@ -186,6 +192,8 @@ def main() -> int:
                 sim.anchor = float(value)
             elif word == "sent":
                 _answer(stdout, {"sent": sim.records_sent})
+            elif word == "done":
+                _answer(stdout, {"done": sim.slots_done})
             elif word == "control":
                 _answer(stdout, _control(spec["options"].get("source"), value))
     except BrokenPipeError:

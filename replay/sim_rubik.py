@@ -159,6 +159,11 @@ class RubikSimulator(SimulatorThread):
         self.bus.shutdown()
 
     @property
+    def slots_done(self) -> int:
+        """Slots of its schedule behind it: samples sent and samples missed."""
+        return self.records_sent + self.samples_skipped
+
+    @property
     def anchor(self) -> float | None:
         return self._anchor
 

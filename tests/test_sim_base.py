@@ -17,6 +17,8 @@ class Counter(SerialSimulator):
     def on_bytes(self, data: bytes) -> None:
         if b"ping" in data:
             self.send(b"pong\n")
+        if b"halt" in data:
+            self.stop_streaming()
         if b"go" in data:
             self.start_streaming()
 
@@ -57,6 +59,32 @@ def test_explicit_schedule_is_followed_then_streaming_ends():
     assert not sim.streaming and sim.records_sent == len(times)
     gaps = [(b - a) / 1e9 for a, b in zip(sim.sent_ns, sim.sent_ns[1:])]
     assert gaps[1] >= 0.039  # the 40 ms pause in the schedule is real
+
+
+def test_a_recorded_schedule_restarted_part_way_goes_on_and_never_repeats():
+    # A driver that lost its device stops and restarts the stream: a replay then goes on with the
+    # slot due now (what fell due meanwhile is missed, as from a device that was off), never from
+    # the recording's beginning again (which duplicated samples and kept a replayed run going).
+    n = 200
+    sched = lambda k: k * 0.01 if k < n else None  # noqa: E731
+    with Counter(SerialLink(pty=PtyLink()), rate_hz=100, schedule=sched) as sim, _port(sim) as port:
+        sim.anchor = time.monotonic()
+        port.write(b"go")
+        first = [float(port.readline().split()[1]) for _ in range(20)]
+        port.write(b"halt")
+        port.timeout = 0.3
+        port.read(100_000)  # what was on its way, then 0.3 s of silence
+        restarted_at = time.monotonic() - sim.anchor
+        port.timeout = 2
+        port.write(b"go")
+        rest = [float(port.readline().split()[1]) for _ in range(5)]
+        deadline = time.monotonic() + 5
+        while sim.streaming and time.monotonic() < deadline:
+            port.read(1000)
+    assert first == [k * 0.01 for k in range(20)]
+    assert rest[0] >= restarted_at - 0.011 and rest[0] > 0.2  # the slot due at the restart, not slot 0
+    assert all(b - a == pytest.approx(0.01) for a, b in zip(rest, rest[1:]))
+    assert sim.records_missed > 20 and sim.slots_done == sim.records_sent + sim.records_missed == n
 
 
 def test_closing_the_pty_makes_the_port_vanish():
