@@ -159,39 +159,45 @@ def _decode_pairs(flat: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @lru_cache(maxsize=None)
-def _u8_table() -> np.ndarray:
-    """value + 1 of every valid 3-digit uint8 field, indexed by its 3 bytes (0: invalid).
+def _u8_fields() -> np.ndarray:
+    """The writer's field of every uint8 value, ' ' + 3 right-aligned characters, as one little-endian uint32."""
+    return np.frombuffer(_int_table(3, 256).tobytes(), dtype="<u4")
 
-    The table spans 2**24 entries (32 MiB of address space), but it is
-    allocated zeroed and only the ~1,100 valid entries are written, so it
-    costs a few MiB of memory.
-    """
-    table = np.zeros(1 << 24, dtype=np.uint16)
-    chars = [_SPACE] + list(range(_ZERO, _ZERO + 10))
-    for a in chars:
-        for b in chars:
-            if a != _SPACE and b == _SPACE:
-                continue  # a space right of a digit
-            for c in range(_ZERO, _ZERO + 10):
-                value = int(bytes([a, b, c]))
-                if value <= 255:
-                    table[a | b << 8 | c << 16] = value + 1
-    return table
+
+_NIBBLES = np.uint32(0x0F0F0F00)
+# (d1 << 8 | d2 << 16 | d3 << 24) * _WEIGHTS has 100*d1 + 10*d2 + d3 (mod 256) in its top byte;
+# the other partial products stay below bit 24 or overflow out of 32 bits
+_WEIGHTS = np.uint32(100 << 16 | 10 << 8 | 1)
+_U8_STEP = 1 << 17  # fields per pass: the temporaries stay in the CPU cache
 
 
 def _decode_u8(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """Values of ' ' + 3-digit fields, and which are invalid (None: all valid).
 
-    Each 4-byte field is one little-endian uint32: the separator in the low
-    byte, the three digits above it, which index a lookup table.
+    Each 4-byte field is one little-endian uint32. Its value is digit arithmetic on
+    the low nibbles (a space's is 0, like a leading zero's), and the field is valid
+    exactly when it equals the writer's text of that value, which rules out
+    anything but a space and three right-aligned digits of a value up to 255.
     """
     x = flat.view("<u4")
-    val = np.take(_u8_table(), x >> np.uint32(8))
-    if (val == 0).any() or ((x & np.uint32(0xFF)) != _SPACE).any():
-        bad = (val == 0) | ((x & np.uint32(0xFF)) != _SPACE)
-    else:
-        bad = None
-    val -= np.uint16(1)
+    n = len(x)
+    val = np.empty(n, dtype=np.uint8)
+    bad = None
+    fields = _u8_fields()
+    tmp = np.empty(min(n, _U8_STEP), dtype=np.uint32)
+    enc = np.empty_like(tmp)
+    for i in range(0, n, _U8_STEP):
+        xs = x[i : i + _U8_STEP]
+        t, e = tmp[: len(xs)], enc[: len(xs)]
+        np.bitwise_and(xs, _NIBBLES, out=t)
+        np.multiply(t, _WEIGHTS, out=t)
+        np.right_shift(t, 24, out=t)
+        np.copyto(val[i : i + len(xs)], t, casting="unsafe")
+        np.take(fields, t, out=e)
+        if not np.array_equal(e, xs):
+            if bad is None:
+                bad = np.zeros(n, dtype=bool)
+            np.not_equal(e, xs, out=bad[i : i + len(xs)])
     return val, bad
 
 
