@@ -11,6 +11,7 @@ reported as damaged only if that fails too.
 
 from __future__ import annotations
 
+import functools
 import re
 
 import numpy as np
@@ -69,27 +70,30 @@ def decode_lines(spec: StreamSpec, raw: list[bytes]) -> tuple[np.ndarray, np.nda
     return t, q, values, ok, r
 
 
+def decode_run(rows: np.ndarray, spec: StreamSpec) -> tuple[int, tuple[np.ndarray, ...]]:
+    """Decode the leading lines of ``rows`` that are in the writer's layout.
+
+    ``rows`` is (n, length) uint8, one whole line (newline included) per row; rows may be
+    strided views into a larger buffer. Returns how many leading lines decoded and their
+    ``(t_ns, seq, values (n, width), t_read_ns)``; the line after them (if any) did not.
+    """
+    w = xml_codec.field_width(spec.dtype)
+    got = _group(rows, spec.width * (w + 1), spec) if w is not None and len(rows) else None
+    if got is None:
+        return 0, ()
+    good, arrays = got
+    n = len(good) if good.all() else int(np.argmin(good))
+    return n, tuple(a[:n] for a in arrays)
+
+
 def _decode_group(arr: np.ndarray, size: int, spec: StreamSpec, idx: np.ndarray,
                   times: tuple[np.ndarray, np.ndarray, np.ndarray], values: np.ndarray) -> np.ndarray:
     """Decode equal-length lines with ``size`` bytes of fixed-width values; return which were."""
-    n, length = arr.shape
-    start = length - len(_TAIL) - size
-    none = np.zeros(n, dtype=bool)
-    m = _HEAD.fullmatch(arr[0, : max(start, 0)].tobytes())
-    if m is None:
-        return none
+    got = _group(arr, size, spec)
+    if got is None:
+        return np.zeros(len(arr), dtype=bool)
+    good, (tv, qv, vals, rv) = got
     t, q, r = times
-    (t0, t1), (q0, q1) = m.span(1), m.span(2)
-    r0, r1 = m.span(3) if m.group(3) is not None else (q1, q1)
-    cols = np.r_[0:t0, t1:q0, q1:r0, r1:start]
-    good = (arr[:, cols] == arr[0, cols]).all(axis=1)
-    good &= (arr[:, length - len(_TAIL):] == _TAIL).all(axis=1)
-    tv, t_ok = _digits(arr[:, t0:t1])
-    qv, q_ok = _digits(arr[:, q0:q1])
-    rv, r_ok = _digits(arr[:, r0:r1]) if r1 > r0 else (tv, t_ok)
-    good &= t_ok & q_ok & r_ok
-    vals, bad = xml_codec.decode_fixed(np.ascontiguousarray(arr[:, start : start + size]), spec.width, spec.dtype)
-    good &= ~bad
     if good.all():
         t[idx], q[idx], r[idx], values[idx] = tv, qv, rv, vals
     else:
@@ -98,16 +102,55 @@ def _decode_group(arr: np.ndarray, size: int, spec: StreamSpec, idx: np.ndarray,
     return good
 
 
-def _digits(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """int64 of rows of ASCII digits (at most 19), and which rows were valid."""
-    dig = d - np.uint8(48)  # non-digits wrap around to values above 9
+def _group(arr: np.ndarray, size: int, spec: StreamSpec) -> tuple[np.ndarray, tuple[np.ndarray, ...]] | None:
+    """Which of the equal-length lines ``arr`` are in the first one's layout, and all of their
+    ``(t, q, values, r)`` (garbage in the rows that are not); None if the first line is not."""
+    n, length = arr.shape
+    start = length - len(_TAIL) - size
+    m = _HEAD.fullmatch(arr[0, : max(start, 0)].tobytes())
+    if m is None:
+        return None
+    (t0, t1), (q0, q1) = m.span(1), m.span(2)
+    r0, r1 = m.span(3) if m.group(3) is not None else (q1, q1)
+    cols = np.r_[0:t0, t1:q0, q1:r0, r1:start, length - len(_TAIL) : length]
+    good = (arr[:, cols] == arr[0, cols]).all(axis=1)
+    good &= (arr[0, length - len(_TAIL):] == _TAIL).all()
+    spans = [(t0, t1), (q0, q1)] + ([(r0, r1)] if r1 > r0 else [])
+    nums, nums_ok = _numbers(arr, spans)
+    good &= nums_ok
+    tv, qv = nums[:, 0], nums[:, 1]
+    rv = nums[:, 2] if r1 > r0 else tv
+    vals, bad = xml_codec.decode_fixed(np.ascontiguousarray(arr[:, start : start + size]), spec.width, spec.dtype)
+    good &= ~bad
+    return good, (tv, qv, vals, rv)
+
+
+@functools.lru_cache(maxsize=256)
+def _number_weights(spans: tuple[tuple[int, int], ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The columns of the digits in ``spans`` and the weights that sum them per number: a
+    number = its leading digits * 10**9 + its last 9 digits, both sums exact in float64."""
+    cols = np.concatenate([np.arange(a, b) for a, b in spans])
+    weights = np.zeros((len(cols), 2 * len(spans)))
+    pos = 0
+    for k, (a, b) in enumerate(spans):
+        for j in range(b - a):
+            power = b - a - 1 - j
+            weights[pos + j, 2 * k + (power < 9)] = 10.0 ** (power - 9 if power >= 9 else power)
+        pos += b - a
+    return cols, weights
+
+
+def _numbers(arr: np.ndarray, spans: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """int64 of the decimal digits in columns ``spans`` of every row (one result column per
+    span, at most 19 digits each), and which rows hold only digits, in range."""
+    cols, weights = _number_weights(tuple(spans))
+    dig = arr[:, cols] - np.uint8(48)  # non-digits wrap around to values above 9
     good = (dig <= 9).all(axis=1)
-    acc = np.zeros(len(d), dtype=np.uint64)
-    for j in range(d.shape[1]):
-        acc *= np.uint64(10)
-        acc += dig[:, j]
-    if d.shape[1] == 19:
-        good &= acc <= _INT64_MAX
+    parts = (dig @ weights).astype(np.uint64)
+    acc = parts[:, 0::2] * np.uint64(10**9) + parts[:, 1::2]
+    for k, (a, b) in enumerate(spans):
+        if b - a == 19:
+            good &= acc[:, k] <= _INT64_MAX
     return acc.astype(np.int64), good
 
 

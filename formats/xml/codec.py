@@ -186,14 +186,16 @@ def _decode_u8(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     fields = _u8_fields()
     tmp = np.empty(min(n, _U8_STEP), dtype=np.uint32)
     enc = np.empty_like(tmp)
+    index = np.empty(len(tmp), dtype=np.intp)  # np.take is fastest with native indices (and mode="clip")
     for i in range(0, n, _U8_STEP):
         xs = x[i : i + _U8_STEP]
-        t, e = tmp[: len(xs)], enc[: len(xs)]
+        t, e, k = tmp[: len(xs)], enc[: len(xs)], index[: len(xs)]
         np.bitwise_and(xs, _NIBBLES, out=t)
         np.multiply(t, _WEIGHTS, out=t)
         np.right_shift(t, 24, out=t)
         np.copyto(val[i : i + len(xs)], t, casting="unsafe")
-        np.take(fields, t, out=e)
+        np.copyto(k, t, casting="unsafe")
+        np.take(fields, k, out=e, mode="clip")  # every index is below 256
         if not np.array_equal(e, xs):
             if bad is None:
                 bad = np.zeros(n, dtype=bool)

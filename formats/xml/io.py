@@ -29,6 +29,8 @@ import numpy as np
 from lxml import etree
 
 from . import block as xml_block, codec as xml_codec, meta as xml_meta
+from .lines import LineBuffer
+from formats.crc import crc32 as fast_crc32
 from formats.base import RecordingReader, RecordingWriter
 from formats.catalog import StreamSpec, stream
 from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
@@ -201,10 +203,11 @@ _BODY, _FOOTER, _AFTER_FOOTER, _ENDED = "body", "footer", "after footer", "ended
 class _Pending:
     """Sample lines of one stream waiting to be decoded as a block."""
 
-    __slots__ = ("spec", "raw", "lines")
+    __slots__ = ("spec", "raw", "lines", "runs")
 
     def __init__(self, spec: StreamSpec) -> None:
         self.spec = spec
+        self.runs = xml_codec.field_width(spec.dtype) is not None  # fixed-width values: runs decode as arrays
         self.raw: list[bytes] = []
         self.lines: list[int] = []
 
@@ -225,6 +228,7 @@ class XmlReader(RecordingReader):
     """
 
     format = "xml"
+    _runs = True  # decode runs of equal sample lines as arrays (False: only the line loop, the reference)
 
     def __init__(self, path: str | os.PathLike, *, strict: bool = True) -> None:
         super().__init__(path, strict=strict)
@@ -327,13 +331,31 @@ class XmlReader(RecordingReader):
             self._file.close()
 
     def _body(self) -> Iterator[FrameBlock]:
-        """The line loop: sample lines of the writer's layout take the short path."""
+        """The line loop: runs of sample lines in the writer's layout are decoded as one array,
+        other sample lines of that layout take a short path, everything else the long one."""
         by_prefix = {k + b'"': p for k, p in self._streams.items() if len(k) == 1}
+        self._lines = src = LineBuffer(self._file, _MAX_LINE)
         lineno = self._lineno
         in_body = True  # mirrors self._state is _BODY, which only _control changes
         crc32 = zlib.crc32
         crc, since = self._seal_crc, self._seal_lines  # the running checksum (locals: the hot loop)
-        for line in iter(functools.partial(self._file.readline, _MAX_LINE), b""):
+        self._run_pause = self._run_fails = 0
+        while True:
+            if in_body and self._runs and src.startswith(b'<s k="'):
+                run = self._run(src, by_prefix)
+                if run is not None:
+                    pend, nbytes, block = run
+                    if pend.raw:  # keep the stream's samples in file order
+                        yield from self._decode(pend)
+                    crc = fast_crc32(src.view(nbytes), crc)  # whole writer lines: their bytes as checksummed
+                    src.skip(nbytes)
+                    since += len(block)
+                    lineno += len(block)
+                    yield block
+                    continue
+            line = src.readline()
+            if not line:
+                break
             lineno += 1
             if in_body and line.startswith(b'<s k="'):
                 pend = by_prefix.get(line[6:8])  # single-digit stream id and its closing quote
@@ -363,6 +385,33 @@ class XmlReader(RecordingReader):
         self.problems.extend(text for _, text in sorted(self._skips))  # blocks are decoded out of line order
         if self._state is not _ENDED or self.footer is None:
             self._truncated(lineno)
+
+    def _run(self, src: LineBuffer, by_prefix: dict[bytes, _Pending]) -> tuple[_Pending, int, FrameBlock] | None:
+        """Decode the sample lines ahead that are all of one stream, of one length and in the
+        writer's layout (None when fewer than two are: they take the line loop).
+
+        A run stops before the first line that does not decode; that line goes through the
+        line loop, which reports it if it is damaged. After runs that found no line, the
+        next attempts wait for more and more lines (a file in another layout costs little).
+        """
+        if self._run_pause:
+            self._run_pause -= 1
+            return None
+        first = src.peek(0, 8)
+        pend = by_prefix.get(first[6:])
+        length = src.line_length() if pend is not None and pend.runs else None
+        if length is None or length >= _MAX_LINE or src.peek(length, length + 8) != first:
+            return None
+        rows = src.run(length, first, BLOCK_SAMPLES)
+        n, arrays = xml_block.decode_run(rows, pend.spec)
+        if n < 2:
+            self._run_fails = min(2 * self._run_fails + 1, BLOCK_SAMPLES)
+            self._run_pause = self._run_fails
+            return None
+        self._run_fails = 0
+        self._run_pause = int(n < len(rows))  # the line after the run did not decode: not again
+        t, q, values, r = arrays
+        return pend, n * length, FrameBlock(pend.spec.name, t, q, values.reshape(n, *pend.spec.shape), r)
 
     def _control(self, line: bytes, lineno: int) -> Iterator[FrameBlock]:
         """Every other line: footer, end, clock records, other layouts, damage."""
@@ -424,7 +473,7 @@ class XmlReader(RecordingReader):
         """Pass over a line too long to be ours without holding it in memory."""
         line = head
         while len(line) == _MAX_LINE and not line.endswith(b"\n"):
-            line = self._file.readline(_MAX_LINE)
+            line = self._lines.readline()
         if line.endswith(b"\n"):
             self._bad(lineno, f"line longer than {_MAX_LINE} bytes", head[:_SNIPPET] + b"\n")
         else:

@@ -1,0 +1,106 @@
+"""The body of an XML recording, read in large blocks: one line at a time, or a run of lines at once.
+
+:class:`LineBuffer` reads the file into one reused buffer (no new memory per block, so
+no page faults after the first) and hands out either the next line, exactly as
+``file.readline(max_line)`` would, or a 2-D view of the lines that follow when they
+all have the same length: the reader decodes such a run of sample lines with numpy
+as one array and checksums its bytes in one call.
+"""
+
+from __future__ import annotations
+
+from typing import BinaryIO
+
+import numpy as np
+
+_NEWLINE = 10
+_FIRST_STEP = 64  # lines checked at first for a run
+
+
+class LineBuffer:
+    """Lines of ``file`` from its current position; a line is at most ``max_line`` bytes."""
+
+    def __init__(self, file: BinaryIO, max_line: int, block: int = 16 << 20) -> None:
+        self._file = file
+        self._max = max_line
+        self._buf = bytearray(block + max_line)
+        self._arr = np.frombuffer(self._buf, dtype=np.uint8)
+        self._pos = 0
+        self._end = 0
+        self._eof = False
+
+    def _fill(self) -> None:
+        """Move what is left to the front and read until the buffer is full or the file ends."""
+        left = self._end - self._pos
+        if self._pos:
+            self._buf[:left] = self._buf[self._pos : self._end]
+        self._pos, self._end = 0, left
+        view = memoryview(self._buf)
+        while self._end < len(self._buf):
+            n = self._file.readinto(view[self._end :])
+            if not n:
+                self._eof = True
+                break
+            self._end += n
+
+    def _ensure(self, n: int) -> None:
+        if self._end - self._pos < n and not self._eof:
+            self._fill()
+
+    def _newline(self) -> int:
+        """Index of the next newline within ``max_line`` bytes, reading on if needed (-1: none)."""
+        i = self._buf.find(b"\n", self._pos, min(self._end, self._pos + self._max))
+        if i < 0 and self._end - self._pos < self._max and not self._eof:
+            self._fill()
+            i = self._buf.find(b"\n", self._pos, min(self._end, self._pos + self._max))
+        return i
+
+    def readline(self) -> bytes:
+        """The next line with its newline (b"" at the end; at most ``max_line`` bytes, like ``readline``)."""
+        i = self._newline()
+        stop = i + 1 if i >= 0 else min(self._end, self._pos + self._max)
+        line = bytes(self._buf[self._pos : stop])
+        self._pos = stop
+        return line
+
+    def startswith(self, prefix: bytes) -> bool:
+        """Do the next bytes start with ``prefix``?"""
+        self._ensure(len(prefix))
+        return self._buf.startswith(prefix, self._pos, self._end)
+
+    def peek(self, start: int, stop: int) -> bytes:
+        """Bytes ``start:stop`` ahead of the position (what the buffer holds of them)."""
+        return bytes(self._buf[self._pos + start : min(self._end, self._pos + stop)])
+
+    def line_length(self) -> int | None:
+        """Length of the next line with its newline, None if it has none within ``max_line`` bytes."""
+        i = self._newline()
+        return None if i < 0 else i + 1 - self._pos
+
+    def run(self, length: int, first: bytes, limit: int) -> np.ndarray:
+        """The next lines of ``length`` bytes that start with ``first``, as an (n, length) view
+        (at most ``limit``, only of what is in the buffer; valid until the next read).
+
+        Checked in growing steps, so a short run costs little. A run is not read on for: one
+        cut by the end of the buffer goes on with the next call."""
+        avail = min(limit, (self._end - self._pos) // length)
+        rows = self._arr[self._pos : self._pos + avail * length].reshape(avail, length)
+        n, step = 0, _FIRST_STEP
+        while n < avail:
+            part = rows[n : n + step]
+            like = part[:, length - 1] == _NEWLINE
+            for k, byte in enumerate(first):
+                like &= part[:, k] == byte
+            if not like.all():
+                return rows[: n + int(np.argmin(like))]
+            n += len(part)
+            step *= 4
+        return rows
+
+    def view(self, nbytes: int) -> memoryview:
+        """The next ``nbytes`` bytes (valid until the next read)."""
+        return memoryview(self._buf)[self._pos : self._pos + nbytes]
+
+    def skip(self, nbytes: int) -> None:
+        """Move past ``nbytes`` bytes that are in the buffer."""
+        self._pos += nbytes

@@ -1,0 +1,158 @@
+"""The XML reader's run path (equal sample lines decoded as one array, checksummed in one call)
+gives exactly what its line loop gives: samples, problems, damaged blocks, clock records, events,
+footer, and in strict mode the same error at the same line, on whole files and damaged ones."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from acq_common.errors import CorruptRecordingError
+from formats import catalog
+from formats.frames import FrameBlock
+from formats.meta import ClockRecord, Event, Header
+from formats.xml import block as xml_block
+from formats.xml.io import XmlReader, XmlWriter
+
+T0 = 1_765_664_808_000_000_000
+
+
+class LineLoopReader(XmlReader):
+    """The reference: every line through the line loop."""
+
+    _runs = False
+
+
+def write_mixed(path, device: str, chunks: list[int], seed: int = 0) -> None:
+    """Blocks of every stream of ``device`` in turns of ``chunks`` samples, clock records and events between."""
+    rng = np.random.default_rng(seed)
+    specs = list(catalog.device_streams(device))
+    header = Header(device, [s.name for s in specs], client_id="c1")
+    done = {s.name: 0 for s in specs}
+    with XmlWriter(path, header) as w:
+        for i, n in enumerate(chunks):
+            for spec in specs:
+                k = done[spec.name]
+                t = T0 + (np.arange(k, k + n) * 1e9 / spec.rate_hz).astype(np.int64)
+                info = np.iinfo(spec.dtype) if spec.dtype.kind == "u" else None
+                values = (rng.integers(0, int(info.max) + 1, (n, *spec.shape)).astype(spec.dtype) if info else
+                          rng.normal(size=(n, *spec.shape)).astype(spec.dtype))
+                w.write_block(FrameBlock(spec.name, t, np.arange(k, k + n) * 3 + 10**6 * (k > 40), values, t + 5))
+                done[spec.name] += n
+            if i % 3 == 1:
+                w.add_clock(ClockRecord("offset", T0 + i, offset_ns=-5, delay_ns=100, error_ns=50, fields={"i": i}))
+            if i % 4 == 2:
+                w.add_event(Event(T0 + i, "note", text=f"note {i}"))
+            w.flush()  # a checksum line between the blocks
+
+
+def outcome(cls, path, strict: bool):
+    """Everything a read gives, or the error it raises."""
+    r = cls(path, strict=strict)
+    try:
+        rec = r.load()
+    except CorruptRecordingError as exc:
+        return ("error", type(exc).__name__, str(exc), exc.position)
+    streams = {k: (s.t_ns.tolist(), s.seq.tolist(), s.t_read_ns.tolist(), s.values.tobytes(), s.values.shape)
+               for k, s in rec.streams.items()}
+    return (streams, rec.problems, r.damaged_blocks, r.sealed_lines, rec.clock, rec.events, rec.footer)
+
+
+def assert_same_reads(path) -> None:
+    for strict in (False, True):
+        want = outcome(LineLoopReader, path, strict)
+        got = outcome(XmlReader, path, strict)
+        assert got == want, strict
+
+
+def sample_line_spans(data: bytes) -> list[tuple[int, int]]:
+    """(start, end without newline) of every sample line."""
+    out, pos = [], 0
+    for line in data.split(b"\n"):
+        if line.startswith(b"<s "):
+            out.append((pos, pos + len(line)))
+        pos += len(line) + 1
+    return out
+
+
+@pytest.fixture(scope="module")
+def tekscan(tmp_path_factory):
+    path = tmp_path_factory.mktemp("runs") / "tekscan.xml"
+    write_mixed(path, "tekscan", [300, 1, 2, 700, 5, 64, 400])
+    return path, path.read_bytes()
+
+
+@pytest.fixture(scope="module")
+def cube(tmp_path_factory):
+    path = tmp_path_factory.mktemp("runs") / "rubik.xml"
+    write_mixed(path, "rubik", [1, 3, 40, 2, 90, 7])
+    return path, path.read_bytes()
+
+
+def test_whole_files_read_the_same_and_mostly_as_runs(tmp_path, tekscan, cube, monkeypatch):
+    for path, _ in (tekscan, cube):
+        assert_same_reads(path)
+    decoded = []
+    original = xml_block.decode_run
+    monkeypatch.setattr(xml_block, "decode_run", lambda rows, spec: decoded.append(len(rows)) or original(rows, spec))
+    rec = XmlReader(tekscan[0]).load()
+    assert sum(decoded) >= 0.95 * len(rec.streams["tekscan/pressure"])  # the run path did the work
+
+
+def _damage(data: bytes, kind: str, rng: np.random.Generator) -> bytes:
+    spans = sample_line_spans(data)
+    start, end = spans[int(rng.integers(len(spans) // 4, len(spans) - 2))]
+    line = data[start:end]
+    values = line.index(b">") + 1
+    if kind == "digit":  # still parses: only the checksum finds it
+        at = start + values + 3
+        return data[:at] + (b"1" if data[at:at + 1] != b"1" else b"2") + data[at + 1:]
+    if kind == "over range":
+        return data[:start + values] + b" 999" + data[start + values + 4:]
+    if kind == "newline inside":  # same length, but two lines
+        return data[:start + values + 1] + b"\n" + data[start + values + 2:]
+    if kind == "garbage line":
+        return data[:start] + b"\x00\xffjunk\n" + data[start:]
+    if kind == "unpadded values":  # another valid spelling, same stream, inside a run
+        text = b" ".join(line[values:-4].split())
+        return data[:start] + line[:values] + text + b"</s>" + data[end:]
+    if kind == "indented":
+        return data[:start] + b"  " + data[start:]
+    if kind == "no read time":
+        head_end = line.index(b' r="')
+        return data[:start] + line[:head_end] + line[line.index(b'">') + 1:] + data[end:]
+    if kind == "line removed":
+        return data[:start] + data[end + 1:]
+    if kind == "cut":
+        return data[:start + values + 10]
+    if kind == "unknown id":
+        return data[:start + 6] + b"7" + data[start + 7:]
+    raise AssertionError(kind)
+
+
+KINDS = ["digit", "over range", "newline inside", "garbage line", "unpadded values", "indented",
+         "no read time", "line removed", "cut", "unknown id"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("which", ["tekscan", "cube"])
+def test_damaged_files_read_the_same(tmp_path, tekscan, cube, kind, which):
+    _, data = tekscan if which == "tekscan" else cube
+    path = tmp_path / "damaged.xml"
+    for seed in range(3):
+        path.write_bytes(_damage(data, kind, np.random.default_rng(seed)))
+        assert_same_reads(path)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kinds=st.lists(st.sampled_from(KINDS[:-2]), min_size=1, max_size=4), seed=st.integers(0, 2**16))
+def test_several_damages_read_the_same_leniently(tmp_path, tekscan, kinds, seed):
+    _, data = tekscan
+    rng = np.random.default_rng(seed)
+    for kind in kinds:
+        data = _damage(data, kind, rng)
+    path = tmp_path / "several.xml"
+    path.write_bytes(data)
+    assert outcome(XmlReader, path, False) == outcome(LineLoopReader, path, False)
