@@ -234,18 +234,19 @@ class McapReader(RecordingReader):
                              rec["publish_time"].astype(np.int64))
 
     def load(self) -> Recording:
-        """Read the whole file; with summary statistics the arrays are filled in place (no concatenation)."""
+        """Read the whole file; with summary statistics the arrays are filled in place (no concatenation).
+
+        With message indexes too, every chunk's place in the arrays is known before it is read:
+        the worker threads then decompress, check and copy whole chunks in parallel, and this
+        thread only rebuilds the 64-bit sequence numbers. Anything unusual (damage, a count that
+        does not match its index, sequence rebases) reads chunk by chunk instead."""
         stats = self._scan.statistics
         if stats is None or self._scan.damage:
             return super().load()
-        out = {}
-        for cid, st in self._streams.items():
-            n = stats.channel_message_counts.get(cid, 0)
-            spec = st.layout.stream
-            out[st.name] = StreamData(
-                st.name, _empty((n,), np.int64), _empty((n,), np.int64), _empty((n, *spec.shape), spec.dtype),
-                _empty((n,), np.int64),
-            )
+        out = self._allocate(stats)
+        places = self._places(stats)
+        if places is not None and self._fill_parallel(out, places):
+            return self._recording(out)
         filled = dict.fromkeys(out, 0)
         for st, rec in self._records():
             data, i, n = out[st.name], filled[st.name], len(rec)
@@ -260,11 +261,89 @@ class McapReader(RecordingReader):
             data = out[name]
             if n != len(data):  # chunks were skipped (non-strict)
                 out[name] = StreamData(name, data.t_ns[:n], data.seq[:n], data.values[:n], data.t_read_ns[:n])
+        return self._recording(out)
+
+    def _allocate(self, stats: R.Statistics) -> dict[str, StreamData]:
+        out = {}
+        for cid, st in self._streams.items():
+            n = stats.channel_message_counts.get(cid, 0)
+            spec = st.layout.stream
+            out[st.name] = StreamData(
+                st.name, _empty((n,), np.int64), _empty((n,), np.int64), _empty((n, *spec.shape), spec.dtype),
+                _empty((n,), np.int64),
+            )
+        return out
+
+    def _recording(self, out: dict[str, StreamData]) -> Recording:
         for name in self.header.streams:
             if name not in out:
                 out[name] = StreamData.concat(name, [])
         return Recording(self.path, self.format, self.header, self.clock, self.footer, out, list(self.problems),
                          events=self.events)
+
+    # -- parallel fill ------------------------------------------------------
+    def _places(self, stats: R.Statistics) -> list[dict[int, tuple[int, int]]] | None:
+        """Per chunk, channel -> (first row, rows) in the output, from the message indexes;
+        None when they do not add up to the statistics or a chunk rebases a sequence."""
+        places, filled = [], dict.fromkeys(self._streams, 0)
+        for entry in self._scan.chunks:
+            if entry.seq_base is not None or not entry.index:
+                return None
+            here = {}
+            for cid, entries in entry.index.items():
+                if cid in filled and len(entries):
+                    here[cid] = (filled[cid], len(entries))
+                    filled[cid] += len(entries)
+            places.append(here)
+        if any(n != stats.channel_message_counts.get(cid, 0) for cid, n in filled.items()):
+            return None
+        return places
+
+    def _fill_parallel(self, out: dict[str, StreamData], places: list[dict[int, tuple[int, int]]]) -> bool:
+        """Fill ``out`` chunk by chunk in the worker threads; False (nothing reported) if a chunk
+        does not decode or holds other counts than its index says: the caller reads it again."""
+        self._map()
+        low = {cid: np.empty(len(out[st.name]), np.uint32) for cid, st in self._streams.items()}
+        with ThreadPoolExecutor(max_workers=_WORKERS + 1, thread_name_prefix="mcap-fill") as pool:
+            crcs = pool.submit(crc_problems, self._mm, self._scan)
+            jobs = [pool.submit(self._fill_chunk, entry, here, out, low)
+                    for entry, here in zip(self._scan.chunks, places)]
+            if not all(job.result() for job in jobs):
+                crcs.result()
+                return False
+            problems = crcs.result()
+        for problem in problems:
+            self._problem(0, problem + ": the file changed after it was written")
+        if self._scan.loose_messages:
+            self._problem(8, f"{self._scan.loose_messages} message record(s) outside chunks were not read")
+        for cid, st in self._streams.items():
+            st.seq = SeqState()
+            out[st.name].seq[:] = st.seq.unwrap(low[cid])
+        self.close()
+        return True
+
+    def _fill_chunk(self, entry: ChunkEntry, here: dict[int, tuple[int, int]], out: dict[str, StreamData],
+                    low: dict[int, np.ndarray]) -> bool:
+        """Decompress, check and copy one chunk into its rows (a worker thread; numpy copies release the GIL)."""
+        try:
+            parts = self._split(self._decompress(entry.head))
+        except ChunkError:
+            return False
+        seen = 0
+        for cid, rec in parts:
+            st = self._streams.get(cid)
+            if st is None or len(rec) == 0:
+                continue
+            i, n = here.get(cid, (0, -1))
+            if len(rec) != n:
+                return False
+            data = out[st.name]
+            data.t_ns[i : i + n] = rec["log_time"]
+            data.t_read_ns[i : i + n] = rec["publish_time"]
+            low[cid][i : i + n] = rec["sequence"]
+            st.layout.extract(rec, out=data.values[i : i + n])
+            seen += 1
+        return seen == len(here)
 
     def _records(self) -> Iterator[tuple[_Stream, np.ndarray]]:
         """(stream, message records) of every intact chunk, in file order."""
