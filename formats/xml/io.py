@@ -245,6 +245,7 @@ class XmlReader(RecordingReader):
         self._skipped: tuple[int, int, str] | None = None
         self._skips: list[tuple[int, str]] = []
         self._read = False
+        self._lines: LineBuffer | None = None
         self._cut = False
         self._state = _BODY
         self._footer_lines: list[bytes] = []
@@ -256,6 +257,8 @@ class XmlReader(RecordingReader):
         return self._header
 
     def close(self) -> None:
+        if self._lines is not None:
+            self._lines.close()
         self._file.close()
 
     # -- header -----------------------------------------------------------------
@@ -325,16 +328,18 @@ class XmlReader(RecordingReader):
         if self._read:
             raise FormatError(f"{self.path}: blocks() can be iterated only once per reader")
         self._read = True
+        self._lines = LineBuffer(self._file, _MAX_LINE)
         try:
             yield from self._body()
         finally:
+            self._lines.close()
             self._file.close()
 
     def _body(self) -> Iterator[FrameBlock]:
         """The line loop: runs of sample lines in the writer's layout are decoded as one array,
         other sample lines of that layout take a short path, everything else the long one."""
         by_prefix = {k + b'"': p for k, p in self._streams.items() if len(k) == 1}
-        self._lines = src = LineBuffer(self._file, _MAX_LINE)
+        src = self._lines
         lineno = self._lineno
         in_body = True  # mirrors self._state is _BODY, which only _control changes
         crc32 = zlib.crc32

@@ -9,6 +9,7 @@ as one array and checksums its bytes in one call.
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import BinaryIO
 
 import numpy as np
@@ -18,30 +19,55 @@ _FIRST_STEP = 64  # lines checked at first for a run
 
 
 class LineBuffer:
-    """Lines of ``file`` from its current position; a line is at most ``max_line`` bytes."""
+    """Lines of ``file`` from its current position; a line is at most ``max_line`` bytes.
+
+    Two buffers take turns: while the lines of one are handed out, a background thread
+    reads the next block of the file into the other (reading releases the GIL). Call
+    :meth:`close` before closing the file.
+    """
 
     def __init__(self, file: BinaryIO, max_line: int, block: int = 16 << 20) -> None:
         self._file = file
         self._max = max_line
-        self._buf = bytearray(block + max_line)
+        # each buffer: room for the rest of the previous one (less than a line), then a block
+        self._spare = bytearray(max_line + block)
+        self._buf = bytearray(max_line + block)
+        self._spare_arr = np.frombuffer(self._spare, dtype=np.uint8)
         self._arr = np.frombuffer(self._buf, dtype=np.uint8)
-        self._pos = 0
-        self._end = 0
+        self._pos = self._end = 0
         self._eof = False
+        self._reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xml-read")
+        self._next: Future | None = None
+
+    def close(self) -> None:
+        """Wait for a read under way and stop the background thread."""
+        self._reader.shutdown(wait=True, cancel_futures=True)
+
+    def _read_block(self, buf: bytearray) -> int:
+        """Read into ``buf`` after its first ``max_line`` bytes until it is full or the file ends."""
+        view = memoryview(buf)
+        end = self._max
+        while end < len(buf):
+            n = self._file.readinto(view[end:])
+            if not n:
+                break
+            end += n
+        return end - self._max
 
     def _fill(self) -> None:
-        """Move what is left to the front and read until the buffer is full or the file ends."""
+        """Go on in the other buffer: what is left of this one, then the block read meanwhile."""
+        n = self._next.result() if self._next is not None else self._read_block(self._spare)
+        self._next = None
         left = self._end - self._pos
-        if self._pos:
-            self._buf[:left] = self._buf[self._pos : self._end]
-        self._pos, self._end = 0, left
-        view = memoryview(self._buf)
-        while self._end < len(self._buf):
-            n = self._file.readinto(view[self._end :])
-            if not n:
-                self._eof = True
-                break
-            self._end += n
+        start = self._max - left
+        self._spare[start : self._max] = self._buf[self._pos : self._end]
+        self._buf, self._spare = self._spare, self._buf
+        self._arr, self._spare_arr = self._spare_arr, self._arr
+        self._pos, self._end = start, self._max + n
+        if n < len(self._buf) - self._max:
+            self._eof = True
+        else:
+            self._next = self._reader.submit(self._read_block, self._spare)
 
     def _ensure(self, n: int) -> None:
         if self._end - self._pos < n and not self._eof:
