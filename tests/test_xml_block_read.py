@@ -156,3 +156,36 @@ def test_several_damages_read_the_same_leniently(tmp_path, tekscan, kinds, seed)
     path = tmp_path / "several.xml"
     path.write_bytes(data)
     assert outcome(XmlReader, path, False) == outcome(LineLoopReader, path, False)
+
+
+def test_uint8_fields_decode_exactly_the_writers_text():
+    """Every field ' ' + any 3 bytes (and a few other first bytes): exactly the 256 texts the
+    writer writes decode, each to its value; everything else is flagged."""
+    from formats.xml import codec
+
+    for first in (0x20, 0x30, 0x00, 0x21):
+        x = (np.arange(1 << 24, dtype=np.uint32) << 8) | first
+        values, bad = codec.decode_u8_rows(x.view(np.uint8).reshape(-1, 4), 1)
+        ok = np.flatnonzero(~bad)
+        if first != 0x20:
+            assert len(ok) == 0
+            continue
+        texts = [bytes(x[i : i + 1].view(np.uint8)) for i in ok.tolist()]
+        assert sorted(texts) == sorted(b" %3d" % v for v in range(256))
+        assert [int(t) for t in texts] == values[ok, 0].tolist()
+
+
+def _decode_big(_=None) -> int:
+    from formats.xml import codec
+
+    text = np.frombuffer(b"  12" * 361, dtype=np.uint8)
+    values, bad = codec.decode_u8_rows(np.tile(text, (1000, 1)), 361)  # large: two threads
+    return int(values.sum()) if not bad.any() else -1
+
+
+def test_decoding_in_two_threads_works_in_a_forked_child():
+    import multiprocessing
+
+    assert _decode_big() == 12 * 361 * 1000  # the helper thread exists now
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        assert pool.apply_async(_decode_big).get(timeout=60) == 12 * 361 * 1000

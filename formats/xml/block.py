@@ -120,7 +120,7 @@ def _group(arr: np.ndarray, size: int, spec: StreamSpec) -> tuple[np.ndarray, tu
     good &= nums_ok
     tv, qv = nums[:, 0], nums[:, 1]
     rv = nums[:, 2] if r1 > r0 else tv
-    vals, bad = xml_codec.decode_fixed(np.ascontiguousarray(arr[:, start : start + size]), spec.width, spec.dtype)
+    vals, bad = xml_codec.decode_fixed(arr[:, start : start + size], spec.width, spec.dtype)
     good &= ~bad
     return good, (tv, qv, vals, rv)
 

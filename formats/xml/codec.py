@@ -13,6 +13,8 @@ only selects the fast path.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
 import numpy as np
@@ -83,26 +85,21 @@ def _digit_table() -> np.ndarray:
 
 
 def decode_fixed(text: np.ndarray, width: int, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
-    """Decode fixed-width payloads: ``text`` is a C-contiguous (n_lines, bytes) uint8 array.
+    """Decode fixed-width payloads: ``text`` is a (n_lines, bytes) uint8 array (rows may be
+    strided for uint8; C-contiguous otherwise).
 
     Returns ``(values (n_lines, width), bad)`` where ``bad`` flags the lines
     whose text is not valid fixed-width decimal or out of the dtype's range.
     """
     dtype = np.dtype(dtype)
     w = INT_FIELD[dtype]
-    n_lines = len(text)
-    flat = text.reshape(-1)
     if w == 3:
-        acc, bad = _decode_u8(flat)
-    else:
-        acc, bad = _decode_pairs(flat, w) if (w + 1) % 2 == 0 else _decode_digits(flat, w)
-        bad |= acc > np.iinfo(dtype).max
-        if not bad.any():
-            bad = None
-    if bad is None:
-        bad_lines = np.zeros(n_lines, dtype=bool)
-    else:
-        bad_lines = bad.reshape(n_lines, width).any(axis=1)
+        return decode_u8_rows(text, width)
+    n_lines = len(text)
+    flat = np.ascontiguousarray(text).reshape(-1)
+    acc, bad = _decode_pairs(flat, w) if (w + 1) % 2 == 0 else _decode_digits(flat, w)
+    bad |= acc > np.iinfo(dtype).max
+    bad_lines = bad.reshape(n_lines, width).any(axis=1) if bad.any() else np.zeros(n_lines, dtype=bool)
     return acc.astype(dtype, copy=False).reshape(n_lines, width), bad_lines
 
 
@@ -168,39 +165,73 @@ _NIBBLES = np.uint32(0x0F0F0F00)
 # (d1 << 8 | d2 << 16 | d3 << 24) * _WEIGHTS has 100*d1 + 10*d2 + d3 (mod 256) in its top byte;
 # the other partial products stay below bit 24 or overflow out of 32 bits
 _WEIGHTS = np.uint32(100 << 16 | 10 << 8 | 1)
-_U8_STEP = 1 << 17  # fields per pass: the temporaries stay in the CPU cache
+_U8_STEP = 1 << 15  # fields per pass: the temporaries stay in the CPU cache
+_halves: ThreadPoolExecutor | None = None
 
 
-def _decode_u8(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """Values of ' ' + 3-digit fields, and which are invalid (None: all valid).
+def _helper() -> ThreadPoolExecutor:
+    """The thread that decodes second halves (made anew in a forked child, which has no threads)."""
+    global _halves
+    if _halves is None:
+        _halves = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xml-decode")
+    return _halves
 
-    Each 4-byte field is one little-endian uint32. Its value is digit arithmetic on
-    the low nibbles (a space's is 0, like a leading zero's), and the field is valid
-    exactly when it equals the writer's text of that value, which rules out
-    anything but a space and three right-aligned digits of a value up to 255.
+
+def _forget_helper() -> None:
+    global _halves
+    _halves = None
+
+
+os.register_at_fork(after_in_child=_forget_helper)
+_PARALLEL_FIELDS = 1 << 17  # from this size the second half of the rows is decoded by another thread
+
+
+def decode_u8_rows(text: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decode rows of ``width`` ' ' + 3-digit fields: ``text`` is (n_lines, 4 * width) uint8,
+    rows may be strided. Returns ``(values (n_lines, width) uint8, bad)``, ``bad`` flagging
+    the lines with a field that is not the writer's text of a value up to 255.
+
+    Each 4-byte field is one little-endian uint32. Its value is digit arithmetic on the low
+    nibbles (a space's is 0, like a leading zero's), and the field is valid exactly when it
+    equals the writer's text of that value. Large blocks are decoded in two halves at once
+    (numpy releases the GIL).
     """
-    x = flat.view("<u4")
-    n = len(x)
-    val = np.empty(n, dtype=np.uint8)
-    bad = None
+    n = len(text)
+    values = np.empty((n, width), dtype=np.uint8)
+    bad = np.zeros(n, dtype=bool)
+    if n * width >= _PARALLEL_FIELDS:
+        half = n // 2
+        other = _helper().submit(_u8_rows, text[half:], values[half:], bad[half:])
+        _u8_rows(text[:half], values[:half], bad[:half])
+        other.result()
+    else:
+        _u8_rows(text, values, bad)
+    return values, bad
+
+
+def _u8_rows(text: np.ndarray, values: np.ndarray, bad: np.ndarray) -> None:
+    n, width = values.shape
+    rows = max(1, _U8_STEP // width)
     fields = _u8_fields()
-    tmp = np.empty(min(n, _U8_STEP), dtype=np.uint32)
+    scratch = np.empty((min(n, rows), 4 * width), dtype=np.uint8)  # aligned, for the uint32 view
+    tmp = np.empty((len(scratch), width), dtype=np.uint32)
     enc = np.empty_like(tmp)
-    index = np.empty(len(tmp), dtype=np.intp)  # np.take is fastest with native indices (and mode="clip")
-    for i in range(0, n, _U8_STEP):
-        xs = x[i : i + _U8_STEP]
-        t, e, k = tmp[: len(xs)], enc[: len(xs)], index[: len(xs)]
-        np.bitwise_and(xs, _NIBBLES, out=t)
+    index = np.empty(tmp.shape, dtype=np.intp)  # np.take is fastest with native indices (and mode="clip")
+    for i in range(0, n, rows):
+        part = text[i : i + rows]
+        r = len(part)
+        x = scratch[:r]
+        np.copyto(x, part)
+        x = x.view("<u4")
+        t, e, k = tmp[:r], enc[:r], index[:r]
+        np.bitwise_and(x, _NIBBLES, out=t)
         np.multiply(t, _WEIGHTS, out=t)
         np.right_shift(t, 24, out=t)
-        np.copyto(val[i : i + len(xs)], t, casting="unsafe")
+        np.copyto(values[i : i + r], t, casting="unsafe")
         np.copyto(k, t, casting="unsafe")
         np.take(fields, k, out=e, mode="clip")  # every index is below 256
-        if not np.array_equal(e, xs):
-            if bad is None:
-                bad = np.zeros(n, dtype=bool)
-            np.not_equal(e, xs, out=bad[i : i + len(xs)])
-    return val, bad
+        if not np.array_equal(e, x):
+            bad[i : i + r] = (e != x).any(axis=1)
 
 
 def _decode_digits(flat: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
