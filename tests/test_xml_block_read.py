@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from acq_common.errors import CorruptRecordingError
 from formats import catalog
+from formats.base import RecordingReader
 from formats.frames import FrameBlock
 from formats.meta import ClockRecord, Event, Header
 from formats.xml import block as xml_block
@@ -20,7 +21,7 @@ T0 = 1_765_664_808_000_000_000
 
 
 class LineLoopReader(XmlReader):
-    """The reference: every line through the line loop."""
+    """The reference: every line through the line loop (and its blocks concatenated)."""
 
     _runs = False
 
@@ -52,7 +53,7 @@ def outcome(cls, path, strict: bool):
     """Everything a read gives, or the error it raises."""
     r = cls(path, strict=strict)
     try:
-        rec = r.load()
+        rec = RecordingReader.load(r) if cls is LineLoopReader else r.load()  # the reference concatenates blocks
     except CorruptRecordingError as exc:
         return ("error", type(exc).__name__, str(exc), exc.position)
     streams = {k: (s.t_ns.tolist(), s.seq.tolist(), s.t_read_ns.tolist(), s.values.tobytes(), s.values.shape)
@@ -96,7 +97,7 @@ def test_whole_files_read_the_same_and_mostly_as_runs(tmp_path, tekscan, cube, m
         assert_same_reads(path)
     decoded = []
     original = xml_block.decode_run
-    monkeypatch.setattr(xml_block, "decode_run", lambda rows, spec: decoded.append(len(rows)) or original(rows, spec))
+    monkeypatch.setattr(xml_block, "decode_run", lambda rows, *a: decoded.append(len(rows)) or original(rows, *a))
     rec = XmlReader(tekscan[0]).load()
     assert sum(decoded) >= 0.95 * len(rec.streams["tekscan/pressure"])  # the run path did the work
 
@@ -189,3 +190,21 @@ def test_decoding_in_two_threads_works_in_a_forked_child():
     assert _decode_big() == 12 * 361 * 1000  # the helper thread exists now
     with multiprocessing.get_context("fork").Pool(1) as pool:
         assert pool.apply_async(_decode_big).get(timeout=60) == 12 * 361 * 1000
+
+
+def test_more_samples_than_the_size_estimate_still_load(tmp_path, tekscan):
+    """Lines in a shorter spelling than the writer's: more samples fit in the file than the
+    arrays made for it hold; the rest is gathered as blocks."""
+    _, data = tekscan
+    lines = data.split(b"\n")
+    out = []
+    for i, line in enumerate(lines):
+        if line.startswith(b"<sum "):
+            continue
+        if line.startswith(b"<s ") and i % 5:  # most samples as short as they can be
+            head, _, rest = line.partition(b">")
+            line = head.replace(b' r="', b' x="') + b">" + b" ".join(rest[:-4].split()[:361]) + b"</s>"
+        out.append(line)
+    path = tmp_path / "short.xml"
+    path.write_bytes(b"\n".join(out))
+    assert_same_reads(path)

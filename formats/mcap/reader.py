@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from formats.crc import crc32
+from formats.memory import empty_array
 
 from . import records as R
 from formats.base import RecordingReader
@@ -38,28 +39,6 @@ from .ros2_layouts import CdrLayout, layout
 _WORKERS = 2
 _local = threading.local()
 _AHEAD = 4  # chunks decompressed ahead of the one being decoded
-
-
-def _empty(shape: tuple[int, ...], dtype) -> np.ndarray:
-    """``np.empty`` without transparent huge pages.
-
-    numpy asks the kernel for huge pages for big arrays; where the kernel has to
-    compact memory to find them (THP ``defrag=madvise``), the first such array
-    of a process costs more than all the page faults it saves (measured: 0.2 s
-    for 100 MB, against 0.04 s with normal pages).
-    """
-    try:
-        from numpy._core.multiarray import _set_madvise_hugepage
-    except ImportError:  # numpy < 2
-        try:
-            from numpy.core.multiarray import _set_madvise_hugepage
-        except ImportError:
-            return np.empty(shape, dtype)
-    previous = _set_madvise_hugepage(False)
-    try:
-        return np.empty(shape, dtype)
-    finally:
-        _set_madvise_hugepage(previous)
 
 
 @dataclass
@@ -268,10 +247,8 @@ class McapReader(RecordingReader):
         for cid, st in self._streams.items():
             n = stats.channel_message_counts.get(cid, 0)
             spec = st.layout.stream
-            out[st.name] = StreamData(
-                st.name, _empty((n,), np.int64), _empty((n,), np.int64), _empty((n, *spec.shape), spec.dtype),
-                _empty((n,), np.int64),
-            )
+            out[st.name] = StreamData(st.name, empty_array((n,), np.int64), empty_array((n,), np.int64),
+                                      empty_array((n, *spec.shape), spec.dtype), empty_array((n,), np.int64))
         return out
 
     def _recording(self, out: dict[str, StreamData]) -> Recording:

@@ -70,15 +70,17 @@ def decode_lines(spec: StreamSpec, raw: list[bytes]) -> tuple[np.ndarray, np.nda
     return t, q, values, ok, r
 
 
-def decode_run(rows: np.ndarray, spec: StreamSpec) -> tuple[int, tuple[np.ndarray, ...]]:
+def decode_run(rows: np.ndarray, spec: StreamSpec,
+               out: np.ndarray | None = None) -> tuple[int, tuple[np.ndarray, ...]]:
     """Decode the leading lines of ``rows`` that are in the writer's layout.
 
     ``rows`` is (n, length) uint8, one whole line (newline included) per row; rows may be
     strided views into a larger buffer. Returns how many leading lines decoded and their
     ``(t_ns, seq, values (n, width), t_read_ns)``; the line after them (if any) did not.
+    The values go into ``out`` ((n, width)) when it is given (uint8 streams).
     """
     w = xml_codec.field_width(spec.dtype)
-    got = _group(rows, spec.width * (w + 1), spec) if w is not None and len(rows) else None
+    got = _group(rows, spec.width * (w + 1), spec, out) if w is not None and len(rows) else None
     if got is None:
         return 0, ()
     good, arrays = got
@@ -102,7 +104,8 @@ def _decode_group(arr: np.ndarray, size: int, spec: StreamSpec, idx: np.ndarray,
     return good
 
 
-def _group(arr: np.ndarray, size: int, spec: StreamSpec) -> tuple[np.ndarray, tuple[np.ndarray, ...]] | None:
+def _group(arr: np.ndarray, size: int, spec: StreamSpec,
+           out: np.ndarray | None = None) -> tuple[np.ndarray, tuple[np.ndarray, ...]] | None:
     """Which of the equal-length lines ``arr`` are in the first one's layout, and all of their
     ``(t, q, values, r)`` (garbage in the rows that are not); None if the first line is not."""
     n, length = arr.shape
@@ -120,7 +123,7 @@ def _group(arr: np.ndarray, size: int, spec: StreamSpec) -> tuple[np.ndarray, tu
     good &= nums_ok
     tv, qv = nums[:, 0], nums[:, 1]
     rv = nums[:, 2] if r1 > r0 else tv
-    vals, bad = xml_codec.decode_fixed(arr[:, start : start + size], spec.width, spec.dtype)
+    vals, bad = xml_codec.decode_fixed(arr[:, start : start + size], spec.width, spec.dtype, out)
     good &= ~bad
     return good, (tv, qv, vals, rv)
 

@@ -84,9 +84,10 @@ def _digit_table() -> np.ndarray:
     return t
 
 
-def decode_fixed(text: np.ndarray, width: int, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+def decode_fixed(text: np.ndarray, width: int, dtype: np.dtype,
+                 out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Decode fixed-width payloads: ``text`` is a (n_lines, bytes) uint8 array (rows may be
-    strided for uint8; C-contiguous otherwise).
+    strided). uint8 values are decoded into ``out`` when it is given.
 
     Returns ``(values (n_lines, width), bad)`` where ``bad`` flags the lines
     whose text is not valid fixed-width decimal or out of the dtype's range.
@@ -94,7 +95,7 @@ def decode_fixed(text: np.ndarray, width: int, dtype: np.dtype) -> tuple[np.ndar
     dtype = np.dtype(dtype)
     w = INT_FIELD[dtype]
     if w == 3:
-        return decode_u8_rows(text, width)
+        return decode_u8_rows(text, width, out)
     n_lines = len(text)
     flat = np.ascontiguousarray(text).reshape(-1)
     acc, bad = _decode_pairs(flat, w) if (w + 1) % 2 == 0 else _decode_digits(flat, w)
@@ -186,10 +187,11 @@ os.register_at_fork(after_in_child=_forget_helper)
 _PARALLEL_FIELDS = 1 << 17  # from this size the second half of the rows is decoded by another thread
 
 
-def decode_u8_rows(text: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+def decode_u8_rows(text: np.ndarray, width: int, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Decode rows of ``width`` ' ' + 3-digit fields: ``text`` is (n_lines, 4 * width) uint8,
     rows may be strided. Returns ``(values (n_lines, width) uint8, bad)``, ``bad`` flagging
-    the lines with a field that is not the writer's text of a value up to 255.
+    the lines with a field that is not the writer's text of a value up to 255 (``values`` is
+    ``out`` when given; the values of flagged lines are garbage).
 
     Each 4-byte field is one little-endian uint32. Its value is digit arithmetic on the low
     nibbles (a space's is 0, like a leading zero's), and the field is valid exactly when it
@@ -197,7 +199,7 @@ def decode_u8_rows(text: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray
     (numpy releases the GIL).
     """
     n = len(text)
-    values = np.empty((n, width), dtype=np.uint8)
+    values = np.empty((n, width), dtype=np.uint8) if out is None else out
     bad = np.zeros(n, dtype=bool)
     if n * width >= _PARALLEL_FIELDS:
         half = n // 2

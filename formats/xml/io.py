@@ -29,6 +29,7 @@ import numpy as np
 from lxml import etree
 
 from . import block as xml_block, codec as xml_codec, meta as xml_meta
+from .collect import Collector
 from .lines import LineBuffer
 from formats.crc import crc32 as fast_crc32
 from formats.base import RecordingReader, RecordingWriter
@@ -36,6 +37,7 @@ from formats.catalog import StreamSpec, stream
 from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
 from formats.frames import FrameBlock
 from formats.meta import FORMAT_VERSION, ClockRecord, Event, Footer, Header
+from formats.recording import Recording
 
 BLOCK_SAMPLES = 4096
 _BUFFER_BYTES = 1 << 20
@@ -246,6 +248,7 @@ class XmlReader(RecordingReader):
         self._skips: list[tuple[int, str]] = []
         self._read = False
         self._lines: LineBuffer | None = None
+        self._collect: Collector | None = None  # load(): where the samples go
         self._cut = False
         self._state = _BODY
         self._footer_lines: list[bytes] = []
@@ -324,6 +327,14 @@ class XmlReader(RecordingReader):
         return table
 
     # -- body -------------------------------------------------------------------
+    def load(self) -> Recording:
+        """Read the whole file: runs of sample lines are decoded straight into the result's arrays."""
+        self._collect = collect = Collector([p.spec for p in self._streams.values()], os.fstat(self._file.fileno()).st_size)
+        for block in self.blocks():
+            collect.add(block)
+        return Recording(path=self.path, format=self.format, header=self.header, clock=self.clock, events=self.events,
+                         footer=self.footer, streams=collect.streams(self.header.streams), problems=list(self.problems))
+
     def blocks(self) -> Iterator[FrameBlock]:
         if self._read:
             raise FormatError(f"{self.path}: blocks() can be iterated only once per reader")
@@ -408,7 +419,9 @@ class XmlReader(RecordingReader):
         if length is None or length >= _MAX_LINE or src.peek(length, length + 8) != first:
             return None
         rows = src.run(length, first, BLOCK_SAMPLES)
-        n, arrays = xml_block.decode_run(rows, pend.spec)
+        # in place only when no pending lines of the stream will go first
+        out = self._collect.claim(pend.spec.name, len(rows)) if self._collect is not None and not pend.raw else None
+        n, arrays = xml_block.decode_run(rows, pend.spec, out)
         if n < 2:
             self._run_fails = min(2 * self._run_fails + 1, BLOCK_SAMPLES)
             self._run_pause = self._run_fails
