@@ -111,12 +111,16 @@ class LineBuffer:
         cut by the end of the buffer goes on with the next call."""
         avail = min(limit, (self._end - self._pos) // length)
         rows = self._arr[self._pos : self._pos + avail * length].reshape(avail, length)
+        head = np.frombuffer(first, dtype="<u8")[0] if len(first) == 8 else None
         n, step = 0, _FIRST_STEP
         while n < avail:
             part = rows[n : n + step]
             like = part[:, length - 1] == _NEWLINE
-            for k, byte in enumerate(first):
-                like &= part[:, k] == byte
+            if head is not None and length >= 8:  # the first 8 bytes as one number
+                like &= part[:, :8].view("<u8")[:, 0] == head
+            else:
+                for k, byte in enumerate(first):
+                    like &= part[:, k] == byte
             if not like.all():
                 return rows[: n + int(np.argmin(like))]
             n += len(part)
