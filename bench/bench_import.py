@@ -14,7 +14,8 @@ Targets (issue 18): MCAP >= 5x pyxdf, XML >= 1x pyxdf, frames per second.
 Where the time goes: each import is profiled once (cProfile, by function, this thread
 only: the MCAP reader decompresses and checks CRCs in worker threads, seen here as
 waiting), and the time is put in buckets: checksums, decompression, copies, file
-reading, parsing. A separate line times the CRC-32 and zstd passes the MCAP file needs.
+reading, parsing. A separate line times the CRC-32 pass the MCAP file needs, another
+the steps of an MCAP load done in one thread (what the worker threads share).
 Memory bandwidth: a large ``np.copyto`` on this machine, against the bytes of frames
 each importer delivers per second. Prints numbers; asserts nothing.
 """
@@ -31,10 +32,14 @@ import time
 from xml.sax.saxutils import escape
 
 import numpy as np
+import zstandard
 
 import importers
 from bench.bench_formats import tekscan_pattern, write_tekscan
 from formats.catalog import TEKSCAN_ELEMENTS
+from formats.crc import crc32
+from formats.mcap.reader import McapReader
+from formats.memory import empty_array
 
 STREAM = "tekscan/pressure"
 TARGET_X = {"mcap": 5.0, "xml": 1.0}
@@ -178,6 +183,42 @@ def crc_passes(path: str, repeats: int) -> dict[str, float]:
     return out
 
 
+def mcap_phases(path: str) -> dict[str, float]:
+    """CPU seconds of each step of an MCAP load done in one thread, chunk by chunk: what the
+    reader's worker threads share (reading the compressed bytes, zstd, the chunk CRC-32,
+    the record checks, copying times and values into fresh output arrays)."""
+    reader = McapReader(path)
+    try:
+        stats = reader.scan.statistics
+        out = {cid: empty_array((stats.channel_message_counts.get(cid, 0), TEKSCAN_ELEMENTS), np.uint8)
+               for cid in reader._streams}
+        times = {cid: empty_array((len(v),), np.int64) for cid, v in out.items()}
+        filled = dict.fromkeys(out, 0)
+        spent = dict.fromkeys(("read", "zstd", "crc", "record checks", "copies"), 0.0)
+        for entry in reader.scan.chunks:
+            start, end = entry.head.records
+            t0 = time.process_time()
+            raw = os.pread(reader._file.fileno(), end - start, start)
+            t1 = time.process_time()
+            data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=entry.head.uncompressed_size)
+            t2 = time.process_time()
+            crc32(data)
+            t3 = time.process_time()
+            parts = reader._split(data)
+            t4 = time.process_time()
+            for cid, rec in parts:
+                i, n = filled[cid], len(rec)
+                times[cid][i : i + n] = rec["log_time"]
+                reader._streams[cid].layout.extract(rec, out=out[cid][i : i + n])
+                filled[cid] += n
+            t5 = time.process_time()
+            for key, dt in zip(spent, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+                spent[key] += dt
+        return spent
+    finally:
+        reader.close()
+
+
 def memory_bandwidth(nbytes: int) -> float:
     """Bytes/s of one large copy (read + write of ``nbytes``) on this machine."""
     src = np.ones(nbytes, dtype=np.uint8)
@@ -223,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         split = {name: where_time_goes(fn) for name, (_, fn) in runs.items()}
         sizes = {name: os.path.getsize(paths[fmt]) for name, (fmt, _) in runs.items()}
         passes = crc_passes(paths["mcap"], args.repeats)
+        phases = min((mcap_phases(paths["mcap"]) for _ in range(3)), key=lambda d: sum(d.values()))
     out_bytes = frames * (TEKSCAN_ELEMENTS + 16)  # values + t_ns and seq (int64 each)
     bw = memory_bandwidth(min(out_bytes, 512 << 20))
     ref_default = secs["xdf (pyxdf, defaults)"]
@@ -239,7 +281,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{ref_default / dt:12.2f} {rate / 1e9:9.2f} {100 * rate / bw:11.1f}%  {target}")
     print("one CRC-32 pass over the MCAP file (a strict MCAP read makes two: chunk contents and data section): "
           + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in passes.items()))
-    print("where the time goes (cProfile self time, one import each; profiling adds overhead):")
+    print("MCAP load work, one thread, CPU ms (the reader shares it among its worker threads): "
+          + ", ".join(f"{k} {v * 1e3:.0f}" for k, v in phases.items()) + f"; total {sum(phases.values()) * 1e3:.0f}")
+    print("where the time goes (cProfile self time of the importing thread, one import each; profiling adds "
+          "overhead; the readers' worker threads show as waiting):")
     for name, (parts, top) in split.items():
         total = sum(parts.values()) or 1.0
         print(f"  {name}: " + ", ".join(f"{k} {v:.3f} s ({100 * v / total:.0f} %)" for k, v in parts.items() if v))

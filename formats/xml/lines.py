@@ -9,6 +9,7 @@ as one array and checksums its bytes in one call.
 
 from __future__ import annotations
 
+import mmap
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import BinaryIO
 
@@ -29,9 +30,10 @@ class LineBuffer:
     def __init__(self, file: BinaryIO, max_line: int, block: int = 16 << 20) -> None:
         self._file = file
         self._max = max_line
-        # each buffer: room for the rest of the previous one (less than a line), then a block
-        self._spare = bytearray(max_line + block)
-        self._buf = bytearray(max_line + block)
+        # each buffer: room for the rest of the previous one (less than a line), then a block;
+        # anonymous maps, so only the pages a small file fills are ever touched
+        self._spare = mmap.mmap(-1, max_line + block)
+        self._buf = mmap.mmap(-1, max_line + block)
         self._spare_arr = np.frombuffer(self._spare, dtype=np.uint8)
         self._arr = np.frombuffer(self._buf, dtype=np.uint8)
         self._pos = self._end = 0
@@ -40,10 +42,10 @@ class LineBuffer:
         self._next: Future | None = None
 
     def close(self) -> None:
-        """Wait for a read under way and stop the background thread."""
+        """Wait for a read under way and stop the background thread (the buffers go with the object)."""
         self._reader.shutdown(wait=True, cancel_futures=True)
 
-    def _read_block(self, buf: bytearray) -> int:
+    def _read_block(self, buf: mmap.mmap) -> int:
         """Read into ``buf`` after its first ``max_line`` bytes until it is full or the file ends."""
         view = memoryview(buf)
         end = self._max
@@ -92,7 +94,7 @@ class LineBuffer:
     def startswith(self, prefix: bytes) -> bool:
         """Do the next bytes start with ``prefix``?"""
         self._ensure(len(prefix))
-        return self._buf.startswith(prefix, self._pos, self._end)
+        return self._buf[self._pos : min(self._end, self._pos + len(prefix))] == prefix
 
     def peek(self, start: int, stop: int) -> bytes:
         """Bytes ``start:stop`` ahead of the position (what the buffer holds of them)."""
