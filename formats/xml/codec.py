@@ -14,6 +14,7 @@ only selects the fast path.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
@@ -195,31 +196,33 @@ def decode_u8_rows(text: np.ndarray, width: int, out: np.ndarray | None = None) 
 
     Each 4-byte field is one little-endian uint32. Its value is digit arithmetic on the low
     nibbles (a space's is 0, like a leading zero's), and the field is valid exactly when it
-    equals the writer's text of that value. Large blocks are decoded in two halves at once
-    (numpy releases the GIL).
+    equals the writer's text of that value. Large blocks are shared with a helper thread
+    (numpy releases the GIL): both take the next rows from one counter, so a thread that
+    gets less of the CPU does less of the work.
     """
     n = len(text)
     values = np.empty((n, width), dtype=np.uint8) if out is None else out
     bad = np.zeros(n, dtype=bool)
+    starts = iter(range(0, n, max(1, _U8_STEP // width)))  # next() is atomic under the GIL
     if n * width >= _PARALLEL_FIELDS:
-        half = n // 2
-        other = _helper().submit(_u8_rows, text[half:], values[half:], bad[half:])
-        _u8_rows(text[:half], values[:half], bad[:half])
+        other = _helper().submit(_u8_rows, text, values, bad, starts)
+        _u8_rows(text, values, bad, starts)
         other.result()
     else:
-        _u8_rows(text, values, bad)
+        _u8_rows(text, values, bad, starts)
     return values, bad
 
 
-def _u8_rows(text: np.ndarray, values: np.ndarray, bad: np.ndarray) -> None:
-    n, width = values.shape
+def _u8_rows(text: np.ndarray, values: np.ndarray, bad: np.ndarray, starts: Iterator[int]) -> None:
+    """Decode the row blocks that start at the rows ``starts`` gives (shared with another thread)."""
+    width = values.shape[1]
     rows = max(1, _U8_STEP // width)
     fields = _u8_fields()
-    scratch = np.empty((min(n, rows), 4 * width), dtype=np.uint8)  # aligned, for the uint32 view
+    scratch = np.empty((min(len(text), rows), 4 * width), dtype=np.uint8)  # aligned, for the uint32 view
     tmp = np.empty((len(scratch), width), dtype=np.uint32)
     enc = np.empty_like(tmp)
     index = np.empty(tmp.shape, dtype=np.intp)  # np.take is fastest with native indices (and mode="clip")
-    for i in range(0, n, rows):
+    for i in starts:
         part = text[i : i + rows]
         r = len(part)
         x = scratch[:r]
