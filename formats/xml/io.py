@@ -15,7 +15,6 @@ A reader recomputes both, so a changed digit that still parses is found too
 
 from __future__ import annotations
 
-import functools
 import os
 import re
 import threading
@@ -249,6 +248,7 @@ class XmlReader(RecordingReader):
         self._read = False
         self._lines: LineBuffer | None = None
         self._collect: Collector | None = None  # load(): where the samples go
+        self._run_pause = self._run_fails = 0  # run attempts to skip; runs that failed in a row
         self._cut = False
         self._state = _BODY
         self._footer_lines: list[bytes] = []
@@ -355,7 +355,6 @@ class XmlReader(RecordingReader):
         in_body = True  # mirrors self._state is _BODY, which only _control changes
         crc32 = zlib.crc32
         crc, since = self._seal_crc, self._seal_lines  # the running checksum (locals: the hot loop)
-        self._run_pause = self._run_fails = 0
         while True:
             if in_body and self._runs and src.startswith(b'<s k="'):
                 run = self._run(src, by_prefix)
