@@ -179,7 +179,10 @@ class McapReader(RecordingReader):
             if entry.name == META_CLOCK:
                 obj = self._meta_json(entry)
                 if obj is not None:
-                    self.clock.append(ClockRecord.from_dict(obj))
+                    try:
+                        self.clock.append(ClockRecord.from_dict(obj))
+                    except (TypeError, ValueError) as exc:
+                        self._problem(entry.offset, f"{META_CLOCK} is not a valid clock record: {exc}")
             elif entry.name == META_EVENT:
                 obj = self._meta_json(entry)
                 if obj is not None:
