@@ -221,20 +221,18 @@ def _u8_rows(text: np.ndarray, values: np.ndarray, bad: np.ndarray, starts: Iter
     scratch = np.empty((min(len(text), rows), 4 * width), dtype=np.uint8)  # aligned, for the uint32 view
     tmp = np.empty((len(scratch), width), dtype=np.uint32)
     enc = np.empty_like(tmp)
-    index = np.empty(tmp.shape, dtype=np.intp)  # np.take is fastest with native indices (and mode="clip")
     for i in starts:
         part = text[i : i + rows]
         r = len(part)
         x = scratch[:r]
         np.copyto(x, part)
         x = x.view("<u4")
-        t, e, k = tmp[:r], enc[:r], index[:r]
+        t, e = tmp[:r], enc[:r]
         np.bitwise_and(x, _NIBBLES, out=t)
         np.multiply(t, _WEIGHTS, out=t)
         np.right_shift(t, 24, out=t)
         np.copyto(values[i : i + r], t, casting="unsafe")
-        np.copyto(k, t, casting="unsafe")
-        np.take(fields, k, out=e, mode="clip")  # every index is below 256
+        np.take(fields, t, out=e, mode="clip")  # every index is below 256; "clip" skips the bounds check
         if not np.array_equal(e, x):
             bad[i : i + r] = (e != x).any(axis=1)
 
