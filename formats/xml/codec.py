@@ -13,6 +13,9 @@ only selects the fast path.
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
 import numpy as np
@@ -82,27 +85,23 @@ def _digit_table() -> np.ndarray:
     return t
 
 
-def decode_fixed(text: np.ndarray, width: int, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
-    """Decode fixed-width payloads: ``text`` is a C-contiguous (n_lines, bytes) uint8 array.
+def decode_fixed(text: np.ndarray, width: int, dtype: np.dtype,
+                 out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Decode fixed-width payloads: ``text`` is a (n_lines, bytes) uint8 array (rows may be
+    strided). uint8 values are decoded into ``out`` when it is given.
 
     Returns ``(values (n_lines, width), bad)`` where ``bad`` flags the lines
     whose text is not valid fixed-width decimal or out of the dtype's range.
     """
     dtype = np.dtype(dtype)
     w = INT_FIELD[dtype]
-    n_lines = len(text)
-    flat = text.reshape(-1)
     if w == 3:
-        acc, bad = _decode_u8(flat)
-    else:
-        acc, bad = _decode_pairs(flat, w) if (w + 1) % 2 == 0 else _decode_digits(flat, w)
-        bad |= acc > np.iinfo(dtype).max
-        if not bad.any():
-            bad = None
-    if bad is None:
-        bad_lines = np.zeros(n_lines, dtype=bool)
-    else:
-        bad_lines = bad.reshape(n_lines, width).any(axis=1)
+        return decode_u8_rows(text, width, out)
+    n_lines = len(text)
+    flat = np.ascontiguousarray(text).reshape(-1)
+    acc, bad = _decode_pairs(flat, w) if (w + 1) % 2 == 0 else _decode_digits(flat, w)
+    bad |= acc > np.iinfo(dtype).max
+    bad_lines = bad.reshape(n_lines, width).any(axis=1) if bad.any() else np.zeros(n_lines, dtype=bool)
     return acc.astype(dtype, copy=False).reshape(n_lines, width), bad_lines
 
 
@@ -159,40 +158,83 @@ def _decode_pairs(flat: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @lru_cache(maxsize=None)
-def _u8_table() -> np.ndarray:
-    """value + 1 of every valid 3-digit uint8 field, indexed by its 3 bytes (0: invalid).
+def _u8_fields() -> np.ndarray:
+    """The writer's field of every uint8 value, ' ' + 3 right-aligned characters, as one little-endian uint32."""
+    return np.frombuffer(_int_table(3, 256).tobytes(), dtype="<u4")
 
-    The table spans 2**24 entries (32 MiB of address space), but it is
-    allocated zeroed and only the ~1,100 valid entries are written, so it
-    costs a few MiB of memory.
+
+_NIBBLES = np.uint32(0x0F0F0F00)
+# (d1 << 8 | d2 << 16 | d3 << 24) * _WEIGHTS has 100*d1 + 10*d2 + d3 (mod 256) in its top byte;
+# the other partial products stay below bit 24 or overflow out of 32 bits
+_WEIGHTS = np.uint32(100 << 16 | 10 << 8 | 1)
+_U8_STEP = 1 << 15  # fields per pass: the temporaries stay in the CPU cache
+_halves: ThreadPoolExecutor | None = None
+
+
+def _helper() -> ThreadPoolExecutor:
+    """The thread that decodes second halves (made anew in a forked child, which has no threads)."""
+    global _halves
+    if _halves is None:
+        _halves = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xml-decode")
+    return _halves
+
+
+def _forget_helper() -> None:
+    global _halves
+    _halves = None
+
+
+os.register_at_fork(after_in_child=_forget_helper)
+_PARALLEL_FIELDS = 1 << 17  # from this size the second half of the rows is decoded by another thread
+
+
+def decode_u8_rows(text: np.ndarray, width: int, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Decode rows of ``width`` ' ' + 3-digit fields: ``text`` is (n_lines, 4 * width) uint8,
+    rows may be strided. Returns ``(values (n_lines, width) uint8, bad)``, ``bad`` flagging
+    the lines with a field that is not the writer's text of a value up to 255 (``values`` is
+    ``out`` when given; the values of flagged lines are garbage).
+
+    Each 4-byte field is one little-endian uint32. Its value is digit arithmetic on the low
+    nibbles (a space's is 0, like a leading zero's), and the field is valid exactly when it
+    equals the writer's text of that value. Large blocks are shared with a helper thread
+    (numpy releases the GIL): both take the next rows from one counter, so a thread that
+    gets less of the CPU does less of the work.
     """
-    table = np.zeros(1 << 24, dtype=np.uint16)
-    chars = [_SPACE] + list(range(_ZERO, _ZERO + 10))
-    for a in chars:
-        for b in chars:
-            if a != _SPACE and b == _SPACE:
-                continue  # a space right of a digit
-            for c in range(_ZERO, _ZERO + 10):
-                value = int(bytes([a, b, c]))
-                if value <= 255:
-                    table[a | b << 8 | c << 16] = value + 1
-    return table
-
-
-def _decode_u8(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """Values of ' ' + 3-digit fields, and which are invalid (None: all valid).
-
-    Each 4-byte field is one little-endian uint32: the separator in the low
-    byte, the three digits above it, which index a lookup table.
-    """
-    x = flat.view("<u4")
-    val = np.take(_u8_table(), x >> np.uint32(8))
-    if (val == 0).any() or ((x & np.uint32(0xFF)) != _SPACE).any():
-        bad = (val == 0) | ((x & np.uint32(0xFF)) != _SPACE)
+    n = len(text)
+    values = np.empty((n, width), dtype=np.uint8) if out is None else out
+    bad = np.zeros(n, dtype=bool)
+    starts = iter(range(0, n, max(1, _U8_STEP // width)))  # next() is atomic under the GIL
+    if n * width >= _PARALLEL_FIELDS:
+        other = _helper().submit(_u8_rows, text, values, bad, starts)
+        _u8_rows(text, values, bad, starts)
+        other.result()
     else:
-        bad = None
-    val -= np.uint16(1)
-    return val, bad
+        _u8_rows(text, values, bad, starts)
+    return values, bad
+
+
+def _u8_rows(text: np.ndarray, values: np.ndarray, bad: np.ndarray, starts: Iterator[int]) -> None:
+    """Decode the row blocks that start at the rows ``starts`` gives (shared with another thread)."""
+    width = values.shape[1]
+    rows = max(1, _U8_STEP // width)
+    fields = _u8_fields()
+    scratch = np.empty((min(len(text), rows), 4 * width), dtype=np.uint8)  # aligned, for the uint32 view
+    tmp = np.empty((len(scratch), width), dtype=np.uint32)
+    enc = np.empty_like(tmp)
+    for i in starts:
+        part = text[i : i + rows]
+        r = len(part)
+        x = scratch[:r]
+        np.copyto(x, part)
+        x = x.view("<u4")
+        t, e = tmp[:r], enc[:r]
+        np.bitwise_and(x, _NIBBLES, out=t)
+        np.multiply(t, _WEIGHTS, out=t)
+        np.right_shift(t, 24, out=t)
+        np.copyto(values[i : i + r], t, casting="unsafe")
+        np.take(fields, t, out=e, mode="clip")  # every index is below 256; "clip" skips the bounds check
+        if not np.array_equal(e, x):
+            bad[i : i + r] = (e != x).any(axis=1)
 
 
 def _decode_digits(flat: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:

@@ -15,7 +15,6 @@ A reader recomputes both, so a changed digit that still parses is found too
 
 from __future__ import annotations
 
-import functools
 import os
 import re
 import threading
@@ -29,11 +28,15 @@ import numpy as np
 from lxml import etree
 
 from . import block as xml_block, codec as xml_codec, meta as xml_meta
+from .collect import Collector
+from .lines import LineBuffer
+from formats.crc import crc32 as fast_crc32
 from formats.base import RecordingReader, RecordingWriter
 from formats.catalog import StreamSpec, stream
 from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
 from formats.frames import FrameBlock
 from formats.meta import FORMAT_VERSION, ClockRecord, Event, Footer, Header
+from formats.recording import Recording
 
 BLOCK_SAMPLES = 4096
 _BUFFER_BYTES = 1 << 20
@@ -201,10 +204,11 @@ _BODY, _FOOTER, _AFTER_FOOTER, _ENDED = "body", "footer", "after footer", "ended
 class _Pending:
     """Sample lines of one stream waiting to be decoded as a block."""
 
-    __slots__ = ("spec", "raw", "lines")
+    __slots__ = ("spec", "raw", "lines", "runs")
 
     def __init__(self, spec: StreamSpec) -> None:
         self.spec = spec
+        self.runs = xml_codec.field_width(spec.dtype) is not None  # fixed-width values: runs decode as arrays
         self.raw: list[bytes] = []
         self.lines: list[int] = []
 
@@ -225,6 +229,7 @@ class XmlReader(RecordingReader):
     """
 
     format = "xml"
+    _runs = True  # decode runs of equal sample lines as arrays (False: only the line loop, the reference)
 
     def __init__(self, path: str | os.PathLike, *, strict: bool = True) -> None:
         super().__init__(path, strict=strict)
@@ -241,6 +246,9 @@ class XmlReader(RecordingReader):
         self._skipped: tuple[int, int, str] | None = None
         self._skips: list[tuple[int, str]] = []
         self._read = False
+        self._lines: LineBuffer | None = None
+        self._collect: Collector | None = None  # load(): where the samples go
+        self._run_pause = self._run_fails = 0  # run attempts to skip; runs that failed in a row
         self._cut = False
         self._state = _BODY
         self._footer_lines: list[bytes] = []
@@ -252,6 +260,8 @@ class XmlReader(RecordingReader):
         return self._header
 
     def close(self) -> None:
+        if self._lines is not None:
+            self._lines.close()
         self._file.close()
 
     # -- header -----------------------------------------------------------------
@@ -317,23 +327,50 @@ class XmlReader(RecordingReader):
         return table
 
     # -- body -------------------------------------------------------------------
+    def load(self) -> Recording:
+        """Read the whole file: runs of sample lines are decoded straight into the result's arrays."""
+        self._collect = collect = Collector([p.spec for p in self._streams.values()], os.fstat(self._file.fileno()).st_size)
+        for block in self.blocks():
+            collect.add(block)
+        return Recording(path=self.path, format=self.format, header=self.header, clock=self.clock, events=self.events,
+                         footer=self.footer, streams=collect.streams(self.header.streams), problems=list(self.problems))
+
     def blocks(self) -> Iterator[FrameBlock]:
         if self._read:
             raise FormatError(f"{self.path}: blocks() can be iterated only once per reader")
         self._read = True
+        self._lines = LineBuffer(self._file, _MAX_LINE)
         try:
             yield from self._body()
         finally:
+            self._lines.close()
             self._file.close()
 
     def _body(self) -> Iterator[FrameBlock]:
-        """The line loop: sample lines of the writer's layout take the short path."""
+        """The line loop: runs of sample lines in the writer's layout are decoded as one array,
+        other sample lines of that layout take a short path, everything else the long one."""
         by_prefix = {k + b'"': p for k, p in self._streams.items() if len(k) == 1}
+        src = self._lines
         lineno = self._lineno
         in_body = True  # mirrors self._state is _BODY, which only _control changes
         crc32 = zlib.crc32
         crc, since = self._seal_crc, self._seal_lines  # the running checksum (locals: the hot loop)
-        for line in iter(functools.partial(self._file.readline, _MAX_LINE), b""):
+        while True:
+            if in_body and self._runs and src.startswith(b'<s k="'):
+                run = self._run(src, by_prefix)
+                if run is not None:
+                    pend, nbytes, block = run
+                    if pend.raw:  # keep the stream's samples in file order
+                        yield from self._decode(pend)
+                    crc = fast_crc32(src.view(nbytes), crc)  # whole writer lines: their bytes as checksummed
+                    src.skip(nbytes)
+                    since += len(block)
+                    lineno += len(block)
+                    yield block
+                    continue
+            line = src.readline()
+            if not line:
+                break
             lineno += 1
             if in_body and line.startswith(b'<s k="'):
                 pend = by_prefix.get(line[6:8])  # single-digit stream id and its closing quote
@@ -363,6 +400,35 @@ class XmlReader(RecordingReader):
         self.problems.extend(text for _, text in sorted(self._skips))  # blocks are decoded out of line order
         if self._state is not _ENDED or self.footer is None:
             self._truncated(lineno)
+
+    def _run(self, src: LineBuffer, by_prefix: dict[bytes, _Pending]) -> tuple[_Pending, int, FrameBlock] | None:
+        """Decode the sample lines ahead that are all of one stream, of one length and in the
+        writer's layout (None when fewer than two are: they take the line loop).
+
+        A run stops before the first line that does not decode; that line goes through the
+        line loop, which reports it if it is damaged. After runs that found no line, the
+        next attempts wait for more and more lines (a file in another layout costs little).
+        """
+        if self._run_pause:
+            self._run_pause -= 1
+            return None
+        first = src.peek(0, 8)
+        pend = by_prefix.get(first[6:])
+        length = src.line_length() if pend is not None and pend.runs else None
+        if length is None or length >= _MAX_LINE or src.peek(length, length + 8) != first:
+            return None
+        rows = src.run(length, first, BLOCK_SAMPLES)
+        # in place only when no pending lines of the stream will go first
+        out = self._collect.claim(pend.spec.name, len(rows)) if self._collect is not None and not pend.raw else None
+        n, arrays = xml_block.decode_run(rows, pend.spec, out)
+        if n < 2:
+            self._run_fails = min(2 * self._run_fails + 1, BLOCK_SAMPLES)
+            self._run_pause = self._run_fails
+            return None
+        self._run_fails = 0
+        self._run_pause = int(n < len(rows))  # the line after the run did not decode: not again
+        t, q, values, r = arrays
+        return pend, n * length, FrameBlock(pend.spec.name, t, q, values.reshape(n, *pend.spec.shape), r)
 
     def _control(self, line: bytes, lineno: int) -> Iterator[FrameBlock]:
         """Every other line: footer, end, clock records, other layouts, damage."""
@@ -424,7 +490,7 @@ class XmlReader(RecordingReader):
         """Pass over a line too long to be ours without holding it in memory."""
         line = head
         while len(line) == _MAX_LINE and not line.endswith(b"\n"):
-            line = self._file.readline(_MAX_LINE)
+            line = self._lines.readline()
         if line.endswith(b"\n"):
             self._bad(lineno, f"line longer than {_MAX_LINE} bytes", head[:_SNIPPET] + b"\n")
         else:
