@@ -9,11 +9,12 @@ T0 = 1_800_000_000_000_000_000
 PERIOD = 1_000_000_000 // 240
 
 
-def stream(n: int, drift_ppm: float, delays: np.ndarray):
-    """True instants, device times and read batches of a device whose clock runs ``drift_ppm`` fast;
-    a read returns everything that has arrived (a record waits for the ones before it)."""
+def stream(n: int, drift_ppm: float, delays: np.ndarray, speed: float = 1.0):
+    """True instants, device times and read batches of a device whose clock runs ``drift_ppm`` fast
+    (and ``speed`` times as fast as ``PERIOD`` says: a replay); a read returns everything that has
+    arrived (a record waits for the ones before it)."""
     d = np.arange(n, dtype=np.int64) * PERIOD
-    true = T0 + np.rint(d / (1 + drift_ppm * 1e-6)).astype(np.int64)
+    true = T0 + np.rint(d / (1 + drift_ppm * 1e-6) / speed).astype(np.int64)
     arrived = np.maximum.accumulate(true + delays)
     batches, i = [], 0
     while i < n:
@@ -118,3 +119,38 @@ def test_a_device_faster_than_its_configured_period_is_followed_within_a_fifth_o
     later = err[int(0.3 * 240 * 10):]  # after 0.3 s of host time
     assert clock.fit.drift_ppm == pytest.approx(-900_000, rel=0.01)
     assert np.percentile(np.abs(later - np.median(later)), 99) < 200_000
+
+
+def test_a_stall_before_the_faster_rate_is_fitted_does_not_restart_the_model():
+    # ten times as fast as its period says, and the reader stalled for 0.15 s at 0.08 s, before
+    # the rate could be fitted: the read after it finds the counter 1.35 s ahead of the model,
+    # on the envelope's own line (a counter that jumped would leave it)
+    rng = np.random.default_rng(13)
+    n = 240 * 10
+    true, d, batches = stream(n, 0.0, late_reads(n, rng))
+    fast = [(i, j, T0 + (r - T0) // 10) for i, j, r in batches]
+    stalled = []
+    for i, j, r in fast:
+        if 80_000_000 <= r - T0 < 230_000_000:
+            continue  # nothing read during the stall ...
+        if stalled and stalled[-1][1] < i:  # ... the read after it takes the backlog
+            stalled.append((stalled[-1][1], j, r))
+        else:
+            stalled.append((i, j, r))
+    clock = DeviceClock()
+    mapped(clock, d, stalled)
+    assert clock.restarts == 0, clock.fit.reason
+    assert clock.fit.drift_ppm == pytest.approx(-900_000, rel=0.01)
+
+
+def test_a_faster_device_held_for_the_warm_up_is_stamped_with_the_fit_of_all_its_reads():
+    # the driver holds a restarted model's samples until the envelope spans a second (or the
+    # stream ends: a replay at speed 10 of a 10-s recording lasts one), then maps them all with
+    # the fit as it is: a rate taken from the first 0.2 s must have been refined since
+    rng = np.random.default_rng(17)
+    n = 240 * 10
+    true, d, batches = stream(n, 0.0, late_reads(n, rng), speed=10)  # the host's delays as they are
+    clock = DeviceClock()
+    mapped(clock, d, batches)
+    err = clock.remap(d) - true
+    assert np.percentile(np.abs(err - np.median(err)), 99) < 200_000  # (the rate of the first 0.2 s: 410 µs)

@@ -39,7 +39,8 @@ MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (
 QUICK_SPAN_NS = 200_000_000  # ... unless over this span it is clearly no crystal's drift but another
 QUICK_SLOPE = 0.25  # period: a device running at another rate than configured (a replay at speed 10)
 STEP_SLOPE = 0.02  # the thirds' and the hull's slopes differing this much: the delay stepped
-AHEAD_RESTART_NS = 1_000_000_000  # a sample this much before the envelope: the counter jumped (reset, new device)
+AHEAD_RESTART_NS = 1_000_000_000  # a sample this much before the envelope: the counter jumped (reset, new device) ...
+TREND_SPAN_NS = 50_000_000  # ... unless the envelope, over this much host time, already leads there (another rate)
 LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
 LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good
 
@@ -81,6 +82,8 @@ class DeviceClock:
         self._last_t: int | None = None
         self._late_since: int | None = None
         self._bound = 0
+        self._first = (0, 0)  # the model's first point (d, y)
+        self._quick = False  # the drift in force was taken from under MIN_SPAN_NS: no crystal's, follow the fit
         self.restarts += 1
         self._reason = reason
         self.fit = None
@@ -134,7 +137,7 @@ class DeviceClock:
         if self._last_d is not None and d_first <= self._last_d:
             return self.restart("device time went back (counter reset)")
         excess = y_low - self._offset(d_low)
-        if excess < -AHEAD_RESTART_NS:
+        if excess < -AHEAD_RESTART_NS and not self._on_trend(d_low, y_low):
             return self.restart("device time jumped ahead (counter reset or another device)")
         if excess <= LATE_RESTART_NS:
             self._late_since = None
@@ -143,11 +146,22 @@ class DeviceClock:
         elif read_ns - self._late_since > LATE_PERSIST_NS:
             self.restart("read delay stepped up for good (new link)")
 
+    def _on_trend(self, d: int, y: int) -> bool:
+        """Whether a point far ahead of the model lies where the envelope itself has been heading: a
+        device counting at another rate than its period says (a replay at ``--speed 10``) leads its
+        model ever more until the drift is fitted, and a read after a stall finds it far ahead; a
+        counter that jumped leaves the envelope's line instead."""
+        (d0, y0), (d1, y1) = self._first, next(reversed(self._bins.values()))
+        if (d1 + y1) - (d0 + y0) < TREND_SPAN_NS or d1 <= d0:
+            return False
+        return y - (y0 + (y1 - y0) / (d1 - d0) * (d - d0)) >= -AHEAD_RESTART_NS
+
     def _add(self, d: int, y: int, read_ns: int) -> None:
         """One envelope point per read: its newest sample (those before it waited behind it)."""
         if not self._bins:
             self._ref = d
             self._a = float(y)
+            self._first = (d, y)
         b = read_ns // BIN_NS
         old = self._bins.get(b)
         if old is None:
@@ -167,7 +181,8 @@ class DeviceClock:
         span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
         if span >= QUICK_SPAN_NS and len(x) >= 3:
             slope = envelope_slope(x, y, self.drift)
-            if span >= MIN_SPAN_NS or abs(slope - self.drift) > QUICK_SLOPE:
+            if span >= MIN_SPAN_NS or self._quick or abs(slope - self.drift) > QUICK_SLOPE:
+                self._quick = span < MIN_SPAN_NS
                 self.drift = slope
         self._a = float(np.min(y - self.drift * x))
         height = y - (self.drift * x + self._a)
