@@ -321,12 +321,10 @@ class SerialSimulator(SimulatorThread):
         if t_s is None:
             self.streaming = False
             return None
-        host_s = t_s / (1.0 + self.drift_ppm * 1e-6)  # the device's clock runs at its own pace
-        due = self._stream_t0 + host_s
-        if time.monotonic() - due > 1.0:  # fell far behind (process paused): skip ahead, don't burst
-            self._stream_t0 += time.monotonic() - due
-            due = self._stream_t0 + host_s
-        return due
+        # The device's clock runs at its own pace, whatever the host does: a simulator that was
+        # held up (a busy host, a paused process) sends what fell due meanwhile at once, each
+        # record as it was taken, as a device's port hands over its backlog.
+        return self._stream_t0 + t_s / (1.0 + self.drift_ppm * 1e-6)
 
     def _emit(self, due: float, frame_end: float) -> None:
         """Send the record due at ``due`` (monotonic) and every other one taken by the end of its

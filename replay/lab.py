@@ -15,6 +15,7 @@ share a process of their own (:mod:`replay.cube_host`).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import socket
@@ -71,7 +72,9 @@ class LocalLab:
     """Bring up with ``with LocalLab(folder) as lab:``; everything is torn down on exit.
 
     ``sources`` maps a client id to a signal source for its simulator (default:
-    the built-in synthetic signals); ``schedules`` to a send schedule (replay).
+    the built-in synthetic signals); ``schedules`` to a send schedule (replay);
+    ``client_options`` to driver options its client is given besides the simulator's
+    (``--option KEY=VALUE``).
     ``anchor_delay_s`` delays every simulator's first record by the same
     amount from one common instant, so replayed devices keep their recorded
     relative timing.
@@ -83,6 +86,7 @@ class LocalLab:
     sources: dict[str, Any] = field(default_factory=dict)
     rates: dict[str, float] = field(default_factory=dict)
     schedules: dict[str, Any] = field(default_factory=dict)
+    client_options: dict[str, dict[str, Any]] = field(default_factory=dict)  # client id -> extra driver options
     rubik: str = "auto"  # auto | vcan | virtual
     connect_timeout_s: float = 60.0
     anchor_delay_s: float | None = None
@@ -193,6 +197,8 @@ class LocalLab:
         for key, value in entry.simulator.driver_config.items():
             flag = {"port": "--port", "interface": "--can-interface", "channel": "--can-channel"}.get(key)
             argv += [flag, str(value)] if flag else ["--option", f"{key}={value}"]
+        for key, value in self.client_options.get(entry.id, {}).items():
+            argv += ["--option", f"{key}={json.dumps(value)}"]
         return argv
 
     def _client_process(self, entry: LabClient) -> None:

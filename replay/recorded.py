@@ -7,6 +7,18 @@ driven by both sends exactly the recorded values at the recorded relative
 times. Streams a device sends together (e.g. ``rubik/taxels`` and
 ``rubik/accel``) are read in step by a cursor per stream, so samples that
 share a timestamp are never confused.
+
+A stream stamped from the device's own clock (the recording holds device-clock
+fits, and its ``seq`` is the counter that clock counts) is replayed on the
+recorded device times: sample ``k`` is due at its counter times the recording's
+mean period (its host-time span over its counter span), so the replayed device
+counts as steadily as the recorded one did, and the recorded counter it carries
+agrees with when it is sent. The recorded ``t_ns`` are the host's estimate of
+those instants, and carry that estimate's errors; sent at them, the replayed
+counter would wobble against its own clock. A stream whose counter did not run
+steadily (it went back, or its times leave the counter's line by more than
+``STEADY_NS``: a reset, an outage the counter did not count) is replayed at its
+recorded ``t_ns``.
 """
 
 from __future__ import annotations
@@ -15,7 +27,9 @@ import numpy as np
 
 from formats.catalog import DEFAULT_STREAMS
 from acq_common.errors import ReplayError
-from formats.recording import Recording
+from formats.recording import Recording, StreamData
+
+STEADY_NS = 50_000_000  # recorded times this far off the counter's line: the counter did not run steadily
 
 
 class RecordedSource:
@@ -30,10 +44,21 @@ class RecordedSource:
         self.primary = self._primary_stream()
         firsts = [int(s.t_ns[0]) for s in recording.streams.values() if len(s)]
         self.t0_ns = min(firsts)
+        device_clock = any(c.kind == "device" for c in recording.clock)
         self._rel = {
-            name: (s.t_ns - self.t0_ns).astype(np.float64) / 1e9 / self.speed for name, s in recording.streams.items()
+            name: self._times(s, device_clock) / 1e9 / self.speed for name, s in recording.streams.items()
         }
         self._cursor = dict.fromkeys(recording.streams, 0)
+
+    def _times(self, s: StreamData, device_clock: bool) -> np.ndarray:
+        """Send times (ns since the recording's first sample) of stream ``s``: on its device's
+        counter where it was stamped from one and ran steadily, else as recorded."""
+        recorded = (s.t_ns - self.t0_ns).astype(np.float64)
+        if not device_clock or len(s) < 2 or not np.all(np.diff(s.seq) > 0):
+            return recorded
+        counts = (s.seq - s.seq[0]).astype(np.float64)
+        steady = recorded[0] + counts * (recorded[-1] - recorded[0]) / counts[-1]
+        return steady if np.abs(steady - recorded).max() <= STEADY_NS else recorded
 
     def _primary_stream(self) -> str:
         streams = self.recording.streams

@@ -133,9 +133,11 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
         sources = {cid: RecordedSource(rec, speed=speed) for cid, rec in originals.items()}
         duration = max(s.duration_s for s in sources.values())
         out.write(f"replaying run {number} ({', '.join(sources)}; {duration:.1f} s at speed {speed:g})\n")
+        # at --speed S every device counts S times as fast as its recorded period: its client is told
+        scales = {cid: {"clock_scale": speed} for cid in sources} if speed != 1.0 else {}
         lab = LocalLab(out_dir, ids={cid: rec.device for cid, rec in originals.items()},
                        sources=sources, schedules={c: s.schedule for c, s in sources.items()},
-                       session=session_name)
+                       client_options=scales, session=session_name)
         with lab:
             # A provisional anchor far enough out that nothing is sent before the run's start is
             # known (a busy host can take a second to prepare); the real one follows the start.

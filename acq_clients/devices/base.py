@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from acq_common.errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceRefused
+from acq_common.errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceOptionError, DeviceRefused
 from formats.catalog import DEFAULT_STREAMS, check_device, stream
 from formats.frames import Frame
 from formats.meta import ClockRecord
@@ -62,7 +62,10 @@ class Device(ABC):
     ``loop://``, ``socket://host:port`` ...); CAN and SDK drivers take their
     own options. ``latency_ns`` is subtracted from the read-time clock to
     correct for the device's known transport latency. ``clock`` returns Unix
-    nanoseconds (the NTP-disciplined system clock by default).
+    nanoseconds (the NTP-disciplined system clock by default). ``clock_scale``
+    says how many times as fast as its period the device counts: 1 for any real
+    device; a session replayed at ``--speed S`` plays its devices S times as
+    fast, and its clients are told so (docs/time.md).
     """
 
     device: ClassVar[str]
@@ -82,9 +85,13 @@ class Device(ABC):
         latency_ns: int = 0,
         clock: Callable[[], int] = time.time_ns,
         accept_other_device: bool = False,
+        clock_scale: float = 1.0,
         **options: Any,
     ) -> None:
         check_device(self.device)
+        if not float(clock_scale) > 0:
+            raise DeviceOptionError(f"{self.device}: clock_scale must be positive, not {clock_scale}")
+        self.clock_scale = float(clock_scale)
         self.accept_other_device = bool(accept_other_device)
         self.rate_hz = rate_hz
         self.latency_ns = int(latency_ns)
@@ -252,7 +259,8 @@ class Device(ABC):
     def describe(self) -> dict[str, Any]:
         """Driver configuration for the recording header."""
         return {"rate_hz": self.rate_hz, "latency_ns": self.latency_ns,
-                "accept_other_device": self.accept_other_device, "seq_source": self.seq_source, **self.options}
+                "accept_other_device": self.accept_other_device, "seq_source": self.seq_source,
+                **({"clock_scale": self.clock_scale} if self.clock_scale != 1.0 else {}), **self.options}
 
     def nominal_rates(self) -> dict[str, float]:
         """Each stream's nominal rate: the configured one, else the catalog's."""
@@ -281,7 +289,7 @@ class Device(ABC):
 
         ``read_ns`` is the client clock at the read (``self.clock()``, no latency
         correction), ``period_ns`` the device's sample period: device time is
-        counter times period, mapped to the host clock by the device clock's
+        counter times period (divided by ``clock_scale``), mapped to the host clock by the device clock's
         envelope fit (docs/time.md), then corrected for the device's latency.
         Without a period (a device polled, not streaming) the samples are
         stamped at the read, spread back as :meth:`spread_stamps` does.
@@ -289,7 +297,10 @@ class Device(ABC):
         n = len(counters)
         if period_ns <= 0 or n == 0:
             return self.spread_stamps(n, read_ns - self.latency_ns, period_ns)
-        d = np.asarray(counters, dtype=np.int64) * np.int64(period_ns)
+        if self.clock_scale == 1.0:
+            d = np.asarray(counters, dtype=np.int64) * np.int64(period_ns)
+        else:
+            d = np.rint(np.asarray(counters, dtype=np.float64) * (period_ns / self.clock_scale)).astype(np.int64)
         warming = self.devclock.span_ns < WARMUP_NS and self._held_since != -1
         t = self.devclock.map(d, read_ns)
         if warming:

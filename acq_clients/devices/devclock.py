@@ -39,6 +39,10 @@ MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (
 QUICK_SPAN_NS = 200_000_000  # ... unless over this span it is clearly no crystal's drift but another
 QUICK_SLOPE = 0.25  # period: a device running at another rate than configured (a replay at speed 10)
 STEP_SLOPE = 0.02  # the thirds' and the hull's slopes differing this much: the delay stepped
+# No crystal (nor a disciplined host clock) runs this much slower than its driver was told: a fit
+# that says so is reads that came late throughout the window's last part (a link that cannot keep
+# up with its device), which is what late reads look like; the drift in force is kept.
+SLOWER_MAX = 1e-3
 AHEAD_RESTART_NS = 1_000_000_000  # a sample this much before the envelope: the counter jumped (reset, new device) ...
 TREND_SPAN_NS = 50_000_000  # ... unless the envelope, over this much host time, already leads there (another rate)
 LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
@@ -181,7 +185,9 @@ class DeviceClock:
         span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
         if span >= QUICK_SPAN_NS and len(x) >= 3:
             slope = envelope_slope(x, y, self.drift)
-            if span >= MIN_SPAN_NS or self._quick or abs(slope - self.drift) > QUICK_SLOPE:
+            if slope > SLOWER_MAX:
+                pass
+            elif span >= MIN_SPAN_NS or self._quick or abs(slope - self.drift) > QUICK_SLOPE:
                 self._quick = span < MIN_SPAN_NS
                 self.drift = slope
         self._a = float(np.min(y - self.drift * x))
