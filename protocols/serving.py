@@ -13,6 +13,7 @@ import select
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable
 
 from acq_common.priority import raise_priority
@@ -20,7 +21,10 @@ from protocols.framing import MAX_LINE, FrameFormat, split_command
 
 from .pty import PtyLink
 
-WRITE_PATIENCE_S = 0.5  # how long a write waits for a slow reader before giving up
+# What a pty's simulator keeps for a reader that is behind (the kernel's buffer is full): a
+# device samples on time whatever the host does, and its port hands the backlog over when the
+# host takes it. Beyond this much (nobody reading at all), the oldest bytes are dropped.
+MAX_BACKLOG = 8 << 20
 # At rates from 1 kHz up (replays at --speed > 1), records taken within one USB full-speed
 # frame are written together at the frame's end, as a USB serial adapter hands the host what
 # arrived during a frame: never before a record was taken. It saves a write and a read
@@ -44,6 +48,9 @@ class SerialLink:
             raise ValueError("give exactly one of pty or url")
         self.pty = pty
         self._port = None
+        self._backlog = bytearray()  # bytes written but not yet taken by the pty (its buffer was full)
+        self.written = 0  # bytes the pty has taken so far
+        self.dropped = 0  # bytes dropped from a backlog over MAX_BACKLOG
         if pty is not None:
             os.set_blocking(pty.master_fd, False)  # nobody reading must not stall the device
         if url is not None:
@@ -62,8 +69,12 @@ class SerialLink:
         return self.pty.slave_path if self.pty else self._port.portstr
 
     def wait_readable(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` for bytes from the driver; meanwhile hand over any backlog."""
         if self.pty:
-            r, _, _ = select.select([self.pty.master_fd], [], [], max(timeout, 0))
+            fd = self.pty.master_fd
+            r, w, _ = select.select([fd], [fd] if self._backlog else [], [], max(timeout, 0))
+            if w:
+                self._flush()
             return bool(r)
         deadline = time.monotonic() + max(timeout, 0)
         while not self._port.in_waiting:
@@ -80,23 +91,39 @@ class SerialLink:
                 return b""
         return self._port.read(self._port.in_waiting or 1)
 
-    def write(self, data: bytes, patience_s: float = WRITE_PATIENCE_S) -> None:
-        """Write all of ``data``, waiting while the pty is full (a slow reader), as a real port would.
-
-        Gives up with BlockingIOError after ``patience_s`` without progress
-        (nobody reading), part of ``data`` maybe written, so the simulator
-        keeps answering commands.
-        """
+    def write(self, data: bytes) -> None:
+        """Write ``data``, never waiting: what the pty cannot take now (its reader is behind) is
+        kept, in order, and handed over as it takes it (:meth:`wait_readable`), as a device's port
+        does; a backlog over ``MAX_BACKLOG`` (nobody reading) loses its oldest bytes."""
         if not self.pty:
             self._port.write(data)
+            self.written += len(data)
             return
-        fd, view = self.pty.master_fd, memoryview(data)
-        while view:
+        self._backlog += data
+        self._flush()
+        if len(self._backlog) > MAX_BACKLOG:
+            cut = len(self._backlog) - MAX_BACKLOG
+            del self._backlog[:cut]
+            self.dropped += cut
+
+    @property
+    def pending(self) -> int:
+        """Bytes written that the pty has not taken yet."""
+        return len(self._backlog)
+
+    def _flush(self) -> None:
+        fd = self.pty.master_fd
+        while self._backlog:
             try:
-                view = view[os.write(fd, view):]
+                n = os.write(fd, self._backlog)
             except BlockingIOError:
-                if not select.select([], [fd], [], patience_s)[1]:
-                    raise
+                return
+            except OSError:  # the pty is gone: nobody will take these
+                self.dropped += len(self._backlog)
+                self._backlog.clear()
+                return
+            del self._backlog[:n]
+            self.written += n
 
     def close(self) -> None:
         if self.pty:
@@ -182,8 +209,10 @@ class SerialSimulator(SimulatorThread):
         self.rate_hz = float(rate_hz)
         self.schedule = schedule or self._fixed_rate
         self.streaming = False
-        self.records_sent = 0
         self.records_missed = 0  # slots that fell due while a resumed schedule was stopped
+        self._records_built = 0  # records of streaming batches handed to the link
+        self._records_taken = 0  # ... of which the link has taken every byte
+        self._marks: deque[tuple[int, int]] = deque()  # (link bytes up to a batch's end, records up to it)
         self.keep_send_times = keep_send_times
         self.sent_ns: list[int] = []
         self._init_thread()
@@ -227,6 +256,17 @@ class SerialSimulator(SimulatorThread):
 
     def send(self, data: bytes) -> None:
         self.link.write(data)
+
+    @property
+    def records_sent(self) -> int:
+        """Streamed records the link has taken (a pty whose reader is behind holds the rest back)."""
+        taken = getattr(self.link, "written", None)
+        if taken is None:
+            return self._records_built
+        taken += self.link.dropped
+        while self._marks and self._marks[0][0] <= taken:
+            self._records_taken = self._marks.popleft()[1]
+        return self._records_taken
 
     @property
     def anchor(self) -> float | None:
@@ -339,7 +379,13 @@ class SerialSimulator(SimulatorThread):
             self.send(records[0] if len(records) == 1 else b"".join(records))
         except OSError:
             return
-        self.records_sent += len(records)
+        self.note_sent(len(records))
+
+    def note_sent(self, n: int) -> None:
+        """Count ``n`` records just given to :meth:`send` (streamed, or answers to polls)."""
+        self._records_built += n
+        if hasattr(self.link, "written"):
+            self._marks.append((self.link.written + self.link.dropped + self.link.pending, self._records_built))
 
 
 class CommandReader:

@@ -138,7 +138,7 @@ class CyberGloveSimulator(SerialSimulator):
             t = time.monotonic() - self._poll_t0
             self._reply(self.record(b"G", t))
             if self.glove_connected:
-                self.records_sent += 1
+                self.note_sent(1)
                 if self.keep_send_times:
                     self.sent_ns.append(time.time_ns())
             return 1

@@ -193,7 +193,7 @@ class LibertySimulator(SerialSimulator):
             self.send(self.frame_bytes(time.monotonic() - self._single_t0, ord("P")))
         except OSError:
             return
-        self.records_sent += 1
+        self.note_sent(1)
         if self.keep_send_times:
             self.sent_ns.append(time.time_ns())
 
