@@ -154,3 +154,20 @@ def test_a_faster_device_held_for_the_warm_up_is_stamped_with_the_fit_of_all_its
     mapped(clock, d, batches)
     err = clock.remap(d) - true
     assert np.percentile(np.abs(err - np.median(err)), 99) < 200_000  # (the rate of the first 0.2 s: 410 µs)
+
+
+def test_a_link_that_falls_behind_is_no_slower_device():
+    # on time for 1.5 s, then the link carries only 60 % of what the device sends (a busy host's
+    # pty): every read after that comes later than the one before, for two seconds. A device
+    # slower than its driver was told would look the same; the driver's rate is trusted, so the
+    # instants stay where the device's counter puts them
+    n = 240 * 4
+    d = np.arange(n, dtype=np.int64) * PERIOD
+    true = T0 + d
+    lag = np.maximum(0, true - T0 - 1_500_000_000) * 0.4 / 0.6  # the backlog the link builds up
+    arrived = true + 100_000 + lag.astype(np.int64)
+    clock = DeviceClock()
+    t = np.concatenate([clock.map(d[k:k + 1], int(arrived[k])) for k in range(n)])
+    assert abs(clock.fit.drift_ppm) < 100
+    assert np.abs(clock.remap(d) - true - 100_000).max() < 200_000
+    assert np.abs(t - true)[: 240 * 2].max() < 200_000

@@ -39,10 +39,12 @@ MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (
 QUICK_SPAN_NS = 200_000_000  # ... unless over this span it is clearly no crystal's drift but another
 QUICK_SLOPE = 0.25  # period: a device running at another rate than configured (a replay at speed 10)
 STEP_SLOPE = 0.02  # the thirds' and the hull's slopes differing this much: the delay stepped
-# No crystal (nor a disciplined host clock) runs this much slower than its driver was told: a fit
-# that says so is reads that came late throughout the window's last part (a link that cannot keep
-# up with its device), which is what late reads look like; the drift in force is kept.
-SLOWER_MAX = 1e-3
+# No crystal (nor a disciplined host clock) is this far off: a fit that says so has been tilted by
+# reads that came late throughout a part of its window (a link that cannot keep up with its device,
+# a host that starved its reader for a second, the first reads after a start), and the drift in
+# force is kept. Only a device counting clearly faster than told (a rate no delay can fake) is
+# followed at once (QUICK_SLOPE), and then drifts from that rate.
+MAX_DRIFT = 1e-3
 AHEAD_RESTART_NS = 1_000_000_000  # a sample this much before the envelope: the counter jumped (reset, new device) ...
 TREND_SPAN_NS = 50_000_000  # ... unless the envelope, over this much host time, already leads there (another rate)
 LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
@@ -72,6 +74,7 @@ class DeviceClock:
 
     def __init__(self) -> None:
         self.drift = 0.0  # host seconds per device second, minus one
+        self._rate = 0.0  # the device's rate against its period, as drift (0, or a faster rate followed)
         self.restarts = -1
         self.fit: ClockFit | None = None
         self._y0 = 0  # integer base of the offsets (floats near 1e18 would lose nanoseconds)
@@ -185,10 +188,10 @@ class DeviceClock:
         span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
         if span >= QUICK_SPAN_NS and len(x) >= 3:
             slope = envelope_slope(x, y, self.drift)
-            if slope > SLOWER_MAX:
-                pass
-            elif span >= MIN_SPAN_NS or self._quick or abs(slope - self.drift) > QUICK_SLOPE:
+            if self._quick or (span < MIN_SPAN_NS and slope - self.drift < -QUICK_SLOPE):
                 self._quick = span < MIN_SPAN_NS
+                self.drift = self._rate = slope
+            elif span >= MIN_SPAN_NS and abs(slope - self._rate) <= MAX_DRIFT:
                 self.drift = slope
         self._a = float(np.min(y - self.drift * x))
         height = y - (self.drift * x + self._a)
