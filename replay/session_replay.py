@@ -21,6 +21,7 @@ and the devices keep their recorded timing relative to each other.
 from __future__ import annotations
 
 import argparse
+import inspect
 import logging
 import os
 import sys
@@ -30,6 +31,7 @@ from typing import TextIO
 
 import numpy as np
 
+from acq_clients.devices import driver_class
 from acq_common.errors import FormatError
 from formats.recording import Recording, StreamData
 from acq_common.layout import find_runs, run_dir, run_number
@@ -133,11 +135,10 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
         sources = {cid: RecordedSource(rec, speed=speed) for cid, rec in originals.items()}
         duration = max(s.duration_s for s in sources.values())
         out.write(f"replaying run {number} ({', '.join(sources)}; {duration:.1f} s at speed {speed:g})\n")
-        # at --speed S every device counts S times as fast as its recorded period: its client is told
-        scales = {cid: {"clock_scale": speed} for cid in sources} if speed != 1.0 else {}
         lab = LocalLab(out_dir, ids={cid: rec.device for cid, rec in originals.items()},
                        sources=sources, schedules={c: s.schedule for c, s in sources.items()},
-                       client_options=scales, session=session_name)
+                       client_options={cid: replay_driver_options(rec.device, speed) for cid, rec in originals.items()},
+                       session=session_name)
         with lab:
             # A provisional anchor far enough out that nothing is sent before the run's start is
             # known (a busy host can take a second to prepare); the real one follows the start.
@@ -162,6 +163,17 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
             new_dir = os.path.join(result.session_dir, run_dir(new_number))
             result.checks += compare_run(originals, new_dir, number, speed=speed)
     return result
+
+
+def replay_driver_options(device: str, speed: float) -> dict[str, float]:
+    """Driver options of a replaying client: at ``speed`` S its device counts S times as fast as
+    its recorded period (``clock_scale``), and it is silent from the prepare until the run's start
+    is known and its schedule begins (up to the provisional anchor: a busy host can take seconds
+    to prepare every client), which a driver that takes silence for a lost device must wait out."""
+    options: dict[str, float] = {"clock_scale": speed} if speed != 1.0 else {}
+    if "silence_timeout" in inspect.signature(driver_class(device).__init__).parameters:
+        options["silence_timeout"] = PROVISIONAL_LEAD_S + LEAD_S
+    return options
 
 
 def _all_sent(lab, sources: dict[str, RecordedSource], schedule_end: float) -> bool:

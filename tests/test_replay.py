@@ -133,11 +133,7 @@ def loaded_session(tmp_path_factory):
         return _demo_session(tmp_path_factory, 10.0)
 
 
-@pytest.mark.parametrize("speed", [1, pytest.param(10, marks=pytest.mark.xfail(
-    reason="at speed 10 on a busy 2-core machine the serial simulators fall behind their schedule for "
-           "seconds (read delays of 100s of ms), and a device whose rate setting cannot follow the speed "
-           "(glove, can, Tekscan) is stamped from a fit with under a second of data: errors of ms to 1 s",
-    strict=False))])
+@pytest.mark.parametrize("speed", [1, 10])
 def test_replay_check_passes_on_a_busy_machine(loaded_session, tmp_path, capsys, busy, speed):
     # two processes spinning on a 2-core machine: read times scatter by milliseconds, the
     # devices' clocks do not, and the check judges those
