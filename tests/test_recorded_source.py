@@ -75,3 +75,29 @@ def test_errors_name_the_file():
     empty = Recording("e.xml", "xml", rec.header, streams={n: StreamData.concat(n, []) for n in rec.streams})
     with pytest.raises(ReplayError, match="e.xml: no samples to replay"):
         RecordedSource(empty)
+
+
+def _can(t_ns: np.ndarray, seq: np.ndarray, device_clock: bool) -> Recording:
+    from formats.meta import ClockRecord
+
+    src = SignalSource("sensing_can", seed=1)
+    t_s = (t_ns - t_ns[0]) / 1e9
+    streams = {name: StreamData(name, t_ns, seq, src.block(name, t_s)) for name in ("sensing_can/taxels", "sensing_can/accel")}
+    clock = [ClockRecord(kind="device", t_ns=int(t_ns[0]), offset_ns=0, error_ns=50_000)] if device_clock else []
+    return Recording("can.mcap", "mcap", Header(device="sensing_can", streams=list(streams)), streams=streams, clock=clock)
+
+
+def test_a_device_clocked_stream_is_replayed_on_its_counter():
+    # the recorded instants are the host's estimate of the counter's (a 0.3 ms wobble, a lost
+    # sample at 40): the replay sends at the counter's own pace, the mean period of the recording
+    rng = np.random.default_rng(2)
+    seq = np.r_[np.arange(40), np.arange(41, 100)]
+    t_ns = 1_700_000_000_000_000_000 + seq * 10_000_000 + rng.integers(-300_000, 300_000, len(seq))
+    steady = (seq - seq[0]) * (t_ns[-1] - t_ns[0]) / (seq[-1] - seq[0]) / 1e9
+    on_counter = RecordedSource(_can(t_ns, seq, device_clock=True), speed=10)
+    assert np.allclose([on_counter.schedule(k) for k in range(len(seq))], steady / 10, atol=1e-12)
+    as_recorded = RecordedSource(_can(t_ns, seq, device_clock=False))  # stamped at its reads: no counter
+    assert np.allclose([as_recorded.schedule(k) for k in range(len(seq))], (t_ns - t_ns[0]) / 1e9, atol=1e-12)
+    t_ns[60:] += 200_000_000  # the counter did not count a 0.2 s outage: the recorded times hold
+    jumped = RecordedSource(_can(t_ns, seq, device_clock=True))
+    assert np.allclose([jumped.schedule(k) for k in range(len(seq))], (t_ns - t_ns[0]) / 1e9, atol=1e-12)
