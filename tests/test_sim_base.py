@@ -93,3 +93,24 @@ def test_closing_the_pty_makes_the_port_vanish():
         link.close()
         with pytest.raises(serial.SerialException, match="disconnected"):
             port.read(1)
+
+
+class Wide(Counter):
+    """Numbered lines padded to 200 bytes: a pty whose reader is away fills in a second or so."""
+
+    def next_record(self, t_s: float) -> bytes:
+        return super().next_record(t_s).rstrip(b"\n").ljust(199) + b"\n"
+
+
+def test_a_reader_that_is_behind_loses_nothing():
+    # nobody reads until the pty is full and the simulator keeps records back: a device's port
+    # hands its backlog over when the host takes it, every record in order
+    from replay.processes import wait_until
+
+    with Wide(SerialLink(pty=PtyLink()), rate_hz=5000) as sim, _port(sim) as port:
+        port.write(b"go")
+        wait_until(lambda: sim.link.pending > 50_000, 20, "a backlog in the simulator")
+        assert sim.records_sent < sim.n  # what the pty has not taken is not sent yet
+        lines = [port.readline() for _ in range(sim.n + 200)]
+    assert [int(line.split()[0]) for line in lines] == list(range(len(lines)))
+    assert sim.link.dropped == 0
