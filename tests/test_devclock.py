@@ -171,3 +171,16 @@ def test_a_link_that_falls_behind_is_no_slower_device():
     assert abs(clock.fit.drift_ppm) < 100
     assert np.abs(clock.remap(d) - true - 100_000).max() < 200_000
     assert np.abs(t - true)[: 240 * 2].max() < 200_000
+
+
+def test_a_link_ever_further_behind_does_not_restart_the_model():
+    # a pty that carries 60 % of what its device sends for 4 s: reads over a second late for
+    # more than two seconds, but later and later (a backlog), not a new link's steady delay
+    n = 240 * 6
+    d = np.arange(n, dtype=np.int64) * PERIOD
+    true = T0 + d
+    lag = (np.maximum(0, true - T0 - 1_500_000_000) * 0.4 / 0.6).astype(np.int64)
+    clock = DeviceClock()
+    t = np.concatenate([clock.map(d[k:k + 1], int(true[k] + 100_000 + lag[k])) for k in range(n)])
+    assert lag[-1] > 2_500_000_000 and clock.restarts == 0
+    assert np.abs(t - true).max() < 200_000

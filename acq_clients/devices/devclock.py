@@ -48,7 +48,8 @@ MAX_DRIFT = 1e-3
 AHEAD_RESTART_NS = 1_000_000_000  # a sample this much before the envelope: the counter jumped (reset, new device) ...
 TREND_SPAN_NS = 50_000_000  # ... unless the envelope, over this much host time, already leads there (another rate)
 LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
-LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good
+LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good ...
+LATE_GROWTH_NS = 500_000_000  # ... unless it grew by this much meanwhile: a link falling behind its device
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,7 @@ class DeviceClock:
         self._last_d: int | None = None
         self._last_t: int | None = None
         self._late_since: int | None = None
+        self._late_excess = 0.0
         self._bound = 0
         self._first = (0, 0)  # the model's first point (d, y)
         self._quick = False  # the drift in force was taken from under MIN_SPAN_NS: no crystal's, follow the fit
@@ -149,7 +151,9 @@ class DeviceClock:
         if excess <= LATE_RESTART_NS:
             self._late_since = None
         elif self._late_since is None:
-            self._late_since = read_ns
+            self._late_since, self._late_excess = read_ns, excess
+        elif excess - self._late_excess > LATE_GROWTH_NS:
+            self._late_since, self._late_excess = read_ns, excess  # ever later: a backlog, not a new delay
         elif read_ns - self._late_since > LATE_PERSIST_NS:
             self.restart("read delay stepped up for good (new link)")
 
