@@ -20,7 +20,11 @@ above a read that happened. The model restarts at a counter reset
 or replacement (device time going backwards, or jumping a second or more ahead
 of the host's) and after a step of the delay that lasts
 ``LATE_RESTART_NS`` (a new link or a device that restarted its counter); the
-drift is kept across restarts (it belongs to the crystal). The error bound
+drift is kept across restarts (it belongs to the crystal). No fit is taken
+whose drift is no crystal's (``MAX_DRIFT``): late reads only make a device look
+slower, so a link falling behind looks like one, and the driver's rate is
+trusted over it; a device clearly *faster* than its period says is followed at
+once (``QUICK_SLOPE``). The error bound
 is the median height of the bin minima above the line: how far a typical
 bin's promptest read lies above the envelope, so how much a sample's instant
 would move if the envelope's lowest point were that late.
