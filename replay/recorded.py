@@ -27,9 +27,26 @@ import numpy as np
 
 from formats.catalog import DEFAULT_STREAMS
 from acq_common.errors import ReplayError
-from formats.recording import Recording, StreamData
+from formats.recording import Recording
 
 STEADY_NS = 50_000_000  # recorded times this far off the counter's line: the counter did not run steadily
+
+
+def device_instants(recording: Recording, name: str) -> np.ndarray:
+    """The instants (ns, host clock) of stream ``name``'s samples by its device's own clock: where it
+    was stamped from its device's counter and that counter ran steadily, the counter at the
+    recording's mean period from its first sample (the recorded ``t_ns`` are the host's estimate
+    of these, with its errors); otherwise its recorded ``t_ns``."""
+    s = recording.streams[name]
+    device_clock = any(c.kind == "device" for c in recording.clock)
+    if not device_clock or len(s) < 2 or not np.all(np.diff(s.seq) > 0):
+        return s.t_ns
+    recorded = (s.t_ns - s.t_ns[0]).astype(np.float64)  # (floats near 1e18 would lose nanoseconds)
+    counts = (s.seq - s.seq[0]).astype(np.float64)
+    steady = counts * (recorded[-1] / counts[-1])
+    if np.abs(steady - recorded).max() > STEADY_NS:
+        return s.t_ns
+    return s.t_ns[0] + np.rint(steady).astype(np.int64)
 
 
 class RecordedSource:
@@ -44,21 +61,11 @@ class RecordedSource:
         self.primary = self._primary_stream()
         firsts = [int(s.t_ns[0]) for s in recording.streams.values() if len(s)]
         self.t0_ns = min(firsts)
-        device_clock = any(c.kind == "device" for c in recording.clock)
         self._rel = {
-            name: self._times(s, device_clock) / 1e9 / self.speed for name, s in recording.streams.items()
+            name: (device_instants(recording, name) - self.t0_ns).astype(np.float64) / 1e9 / self.speed
+            for name in recording.streams
         }
         self._cursor = dict.fromkeys(recording.streams, 0)
-
-    def _times(self, s: StreamData, device_clock: bool) -> np.ndarray:
-        """Send times (ns since the recording's first sample) of stream ``s``: on its device's
-        counter where it was stamped from one and ran steadily, else as recorded."""
-        recorded = (s.t_ns - self.t0_ns).astype(np.float64)
-        if not device_clock or len(s) < 2 or not np.all(np.diff(s.seq) > 0):
-            return recorded
-        counts = (s.seq - s.seq[0]).astype(np.float64)
-        steady = recorded[0] + counts * (recorded[-1] - recorded[0]) / counts[-1]
-        return steady if np.abs(steady - recorded).max() <= STEADY_NS else recorded
 
     def _primary_stream(self) -> str:
         streams = self.recording.streams

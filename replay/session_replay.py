@@ -37,7 +37,7 @@ from formats.recording import Recording, StreamData
 from acq_common.layout import find_runs, run_dir, run_number
 from importers.session import pick_files
 
-from .recorded import RecordedSource, ReplayError
+from .recorded import RecordedSource, ReplayError, device_instants
 
 log = logging.getLogger("handle.replay")
 
@@ -62,6 +62,7 @@ class StreamCheck:
     problems: list[str] = field(default_factory=list)
     read_max_ms: float | None = None  # the same comparison of the read times (informative)
     read_p99_ms: float | None = None
+    recorded_p99_ms: float | None = None  # the original's t_ns against its device clock (informative)
 
     @property
     def ok(self) -> bool:
@@ -198,17 +199,22 @@ def compare_run(originals: dict[str, Recording], new_dir: str, run: int, *, spee
             continue
         new = load(chosen[cid], strict=True)
         for name, a in orig.streams.items():
-            checks.append(compare_stream(run, cid, name, a, new.streams.get(name), speed))
+            checks.append(compare_stream(run, cid, name, a, new.streams.get(name), speed,
+                                         reference_ns=device_instants(orig, name)))
     return checks
 
 
-def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData | None, speed: float) -> StreamCheck:
+def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData | None, speed: float, *,
+                   reference_ns: np.ndarray | None = None) -> StreamCheck:
     """Check replayed stream ``b`` against its original ``a``: counts, values, relative timing.
 
     Timing: each sample's time since the stream's first, the original's divided by
     ``speed``, up to one constant shift (the median difference); judged at the 99th
     percentile against ``TIMING_TOLERANCE_MS``. A problem names the instant of the
     worst sample, so that one stall of the host shows as the same instant in every stream.
+    ``reference_ns`` are the original's instants by its device's clock
+    (:func:`replay.recorded.device_instants`, what the replay plays), default its ``t_ns``;
+    how far its ``t_ns`` lie from them is reported beside (``recorded_p99_ms``).
     """
     if b is None:
         return StreamCheck(run, cid, name, len(a), 0, False, None, None, [f"{cid} {name}: stream missing in replay"])
@@ -221,8 +227,11 @@ def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData |
         bad = np.flatnonzero([not np.array_equal(x, y, equal_nan=True) for x, y in zip(a.values[:n], b.values[:n])])
         problems.append(f"{cid} {name}: values differ in {len(bad)} samples (first at sample {bad[0]})")
     tmax = tp99 = rmax = rp99 = None
+    ref = a.t_ns if reference_ns is None else np.asarray(reference_ns)
+    rec_p99 = None
     if n > 1:
-        err = relative_timing_error_ms(a.t_ns[:n], b.t_ns[:n], speed)
+        err = relative_timing_error_ms(ref[:n], b.t_ns[:n], speed)
+        rec_p99 = float(np.percentile(relative_timing_error_ms(ref, a.t_ns, 1.0), 99))
         tmax, tp99 = float(err.max()), float(np.percentile(err, 99))
         read = relative_timing_error_ms(a.t_read_ns[:n], b.t_read_ns[:n], speed)
         rmax, rp99 = float(read.max()), float(np.percentile(read, 99))
@@ -233,7 +242,7 @@ def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData |
                             f"(max {tmax:.2f} ms at {at_s:.2f} s into the replayed stream, "
                             f"{int(np.count_nonzero(err > TIMING_TOLERANCE_MS))} samples over; "
                             f"limit {TIMING_TOLERANCE_MS:g} ms)")
-    return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems, rmax, rp99)
+    return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems, rmax, rp99, rec_p99)
 
 
 def relative_timing_error_ms(orig: np.ndarray, new: np.ndarray, speed: float) -> np.ndarray:
@@ -245,15 +254,16 @@ def relative_timing_error_ms(orig: np.ndarray, new: np.ndarray, speed: float) ->
 
 def format_checks(checks: list[StreamCheck]) -> str:
     head = (f"{'run':>3}  {'client':<12} {'stream':<22} {'orig':>7} {'replay':>7} {'values':>7} {'dt max ms':>9} "
-            f"{'p99 ms':>7} {'read max':>9} {'read p99':>8}")
+            f"{'p99 ms':>7} {'read max':>9} {'read p99':>8} {'rec p99':>8}")
     lines = [head, "-" * len(head)]
     for c in checks:
         tm = f"{c.timing_max_ms:9.3f}" if c.timing_max_ms is not None else f"{'-':>9}"
         tp = f"{c.timing_p99_ms:7.3f}" if c.timing_p99_ms is not None else f"{'-':>7}"
         rm = f"{c.read_max_ms:9.3f}" if c.read_max_ms is not None else f"{'-':>9}"
         rp = f"{c.read_p99_ms:8.3f}" if c.read_p99_ms is not None else f"{'-':>8}"
+        op = f"{c.recorded_p99_ms:8.3f}" if c.recorded_p99_ms is not None else f"{'-':>8}"
         lines.append(f"{c.run:>3}  {c.client:<12} {c.stream:<22} {c.original:>7} {c.replayed:>7} "
-                     f"{'same' if c.values_equal else 'DIFF':>7} {tm} {tp} {rm} {rp}")
+                     f"{'same' if c.values_equal else 'DIFF':>7} {tm} {tp} {rm} {rp} {op}")
     return "\n".join(lines)
 
 
