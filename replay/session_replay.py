@@ -11,7 +11,10 @@ sample, original (divided by the speed) against replayed, up to one constant
 shift (the median difference) — within 2 ms for 99 % of samples. Timing is
 judged on ``t_ns``, the devices' clocks mapped to host time (docs/time.md),
 which a busy host does not disturb; the same comparison of the read times
-(``t_read_ns``, which carry the host's scheduling) is printed beside it.
+(``t_read_ns``, which carry the host's scheduling) is printed beside it. A
+stream stamped from its device's counter is held to the original's device-clock
+instants (:func:`replay.recorded.device_instants`, what its simulator plays);
+how far the original's own ``t_ns`` lay from them is printed too.
 
 All simulators of a run count their schedules from one common instant, set
 after the run's scheduled start, so no replayed sample falls before the cut
