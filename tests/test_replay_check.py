@@ -81,3 +81,18 @@ def test_missing_samples_and_streams_are_reported():
     short = StreamData(NAME, b.t_ns[:-3], b.seq[:-3], b.values[:-3])
     assert check(a, short).problems == [f"glove {NAME}: {N} samples recorded, {N - 3} replayed"]
     assert check(a, None).problems == [f"glove {NAME}: stream missing in replay"]
+
+
+def test_a_replay_is_held_to_the_recorded_device_clock_not_to_its_estimate():
+    # the original's stamps ran 3 ms late for 2 % of the stream (its host's fit saw only late
+    # reads then); its counter did not: a replay exact on the counter passes, and the table
+    # says how far the original's own stamps lay from its clock
+    a = original()
+    counter = a.t_ns[0] + np.arange(N, dtype=np.int64) * PERIOD_NS
+    a = StreamData(NAME, counter.copy(), a.seq, a.values)
+    a.t_ns[300:320] += 3_000_000
+    b = replayed(StreamData(NAME, counter, a.seq, a.values))
+    assert check(a, b).problems  # against the estimate: 3 ms for 2 %
+    c = compare_stream(1, "glove", NAME, a, b, 1.0, reference_ns=counter)
+    assert c.problems == [] and c.timing_p99_ms < 0.001
+    assert c.recorded_p99_ms == pytest.approx(3.0, abs=0.01)
