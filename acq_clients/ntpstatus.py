@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import sys
 import time
 from typing import Any
@@ -51,11 +52,18 @@ class _Timex(ctypes.Structure):
     ]
 
 
+@functools.cache
+def _libc() -> ctypes.CDLL:
+    # Loaded once: find_library runs ``ldconfig -p`` in a subprocess (about 5 ms, and a fork
+    # of the whole client process), which every prepare and stop of every client paid.
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
 def kernel_clock_state() -> dict[str, Any]:
     """The kernel's clock discipline state, read with ``adjtimex(modes=0)``."""
     if not sys.platform.startswith("linux"):
         return {"available": False, "reason": f"adjtimex not available on {sys.platform}"}
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    libc = _libc()
     tx = _Timex()
     tx.modes = 0  # read only: never adjusts the clock
     state = libc.adjtimex(ctypes.byref(tx))
