@@ -48,6 +48,12 @@ from acq_common.layout import run_dir, run_number
 
 log = logging.getLogger("handle.client")
 
+# Between runs the device sends nothing and nothing is written: the threads wait this long
+# (woken at once by a prepare or a shutdown) rather than polling; a lab machine may run
+# hundreds of clients (benchmarks do), and every wake-up of every thread costs CPU.
+IDLE_WAIT_S = 0.5
+READ_WAIT_S = 0.2  # a streaming read waits this long for bytes (it returns as soon as some came)
+
 
 @dataclass
 class ClientOptions:
@@ -96,6 +102,7 @@ class AcqClient:
         self._consumed = 0  # frames taken (writer thread only)
         self._backlog_dropped = 0
         self._want_streaming = threading.Event()
+        self._acq_wake = threading.Event()  # the acquisition thread has something to do: start, stop, quit
         self._dev_ready = threading.Event()
         self._stop = threading.Event()
         self._status_now = threading.Event()
@@ -174,7 +181,7 @@ class AcqClient:
         try:
             stop.wait()
         finally:
-            self._stop.set()
+            self._halt()
             self._probe_now.set()
             for t in workers:
                 t.join(timeout=5)
@@ -184,8 +191,15 @@ class AcqClient:
                 except Exception:
                     pass
 
-    def _shutdown(self, threads: list[threading.Thread]) -> None:
+    def _halt(self) -> None:
+        """Stop every thread, waking those that wait long."""
         self._stop.set()
+        self._acq_wake.set()
+        self._status_now.set()
+        self._queue.put([])
+
+    def _shutdown(self, threads: list[threading.Thread]) -> None:
+        self._halt()
         for t in threads:
             t.join(timeout=5)
         with self._lock:
@@ -241,9 +255,13 @@ class AcqClient:
                 next_check = time.monotonic() + dev.idle_check_s
                 dev.check()  # an unplug while idle is seen now, not at the next run
             if dev.state not in (DeviceState.STREAMING, DeviceState.LOST):
-                self._want_streaming.wait(0.05) if not want else self._stop.wait(0.05)
+                if want:
+                    self._stop.wait(0.05)
+                else:  # idle: until the next link check, or a prepare
+                    self._acq_wake.wait(min(IDLE_WAIT_S, max(0.0, next_check - time.monotonic())))
+                    self._acq_wake.clear()
                 continue
-            frames = dev.read(0.05)
+            frames = dev.read(READ_WAIT_S)
             if frames:
                 if self._produced - self._consumed > self.opt.max_backlog:
                     self._backlog_dropped += len(frames)
@@ -280,10 +298,13 @@ class AcqClient:
         grace = int(self.opt.stop_grace_s * 1e9)
         last_flush = time.monotonic()
         while not self._stop.is_set():
-            # A write costs about the same whatever the block's length, so frames gather
-            # for a while first; without this a fast device makes one write per read.
-            self._stop.wait(self.opt.write_interval_s)
-            batch = self._drain(0.05)
+            # Wait for frames (between runs none come, so that wait is long), then let more
+            # gather for a while: a write costs about the same whatever the block's length,
+            # and without this a fast device makes one write per read.
+            batch = self._drain(0.05 if self.recorder is not None else IDLE_WAIT_S)
+            if batch and not self._stop.is_set():
+                self._stop.wait(self.opt.write_interval_s)
+                batch += self._drain(0)
             blocks = _group(batch)
             for b in blocks:
                 self.received[b.stream] = self.received.get(b.stream, 0) + len(b)
@@ -350,6 +371,7 @@ class AcqClient:
         self.error = ""
         self.clock_jumps, self.clock_warning = 0, ""
         self._want_streaming.set()
+        self._acq_wake.set()
         self._request_probe("prepare")
         log.info("%s: prepared %s run %d", self.id, session, run)
         return {"files": self.recorder.summary.files}
@@ -419,6 +441,7 @@ class AcqClient:
         self.last_run = summary
         self.recorder = None
         self._want_streaming.clear()
+        self._acq_wake.set()
         if summary.closed != "clean" and summary.closed != "aborted":
             self._set_error(summary.reason or summary.closed)
         log.info("%s: run %d closed (%s) %s", self.id, summary.run, summary.closed, summary.reason)
@@ -559,7 +582,8 @@ class AcqClient:
                 next_status = now + self.opt.status_period_s
             if self.opt.live_hz > 0:
                 self._publish_live()
-            self._status_now.wait(period)
+            # live samples only come while the device streams; until then, the next status
+            self._status_now.wait(period if self._want_streaming.is_set() else max(0.0, next_status - time.monotonic()))
 
     def _publish_status(self) -> None:
         try:

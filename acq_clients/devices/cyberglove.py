@@ -202,15 +202,7 @@ class CyberGlove(SerialDevice):
             raise DeviceDisconnected("cyberglove: port is closed")
         if self.mode == "poll":
             return self._poll(timeout)
-        deadline = time.monotonic() + timeout
-        frames: list[Frame] = []
-        while not frames:
-            data = self._read_some()
-            if data:
-                frames = self._decode(data, self.clock())
-            if time.monotonic() >= deadline:
-                break
-        return frames
+        return self._read_stream(time.monotonic() + timeout)
 
     def _poll(self, timeout: float) -> list[Frame]:
         if not self._poll_due(timeout, b"G", 100.0):

@@ -198,14 +198,7 @@ class Liberty(SerialDevice):
             if not self._poll_due(timeout, b"P", 60.0):
                 return []
             deadline = time.monotonic() + max(timeout, self.reply_timeout)
-        frames: list[Frame] = []
-        while not frames:
-            data = self._read_some()
-            if data:
-                frames = self._decode(data, self.clock())
-            if time.monotonic() >= deadline:
-                break
-        return frames
+        return self._read_stream(deadline)
 
     # -- frames -------------------------------------------------------------------
     def _decode(self, data: bytes, read_ns: int) -> list[Frame]:

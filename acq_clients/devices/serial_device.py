@@ -44,13 +44,13 @@ class SerialDevice(Device):
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"{self.device}: write failed: {exc}") from exc
 
-    def _read_some(self) -> bytes:
+    def _read_some(self, wait: float | None = None) -> bytes:
         """The port's whole backlog (so records that waited together are stamped together),
-        waiting up to the port's timeout for the first byte."""
+        waiting up to ``wait`` seconds (default: the port's timeout) for the first byte."""
         try:
             fd = plain_fd(self._ser)
             if fd is not None:
-                ready = select.select([fd], [], [], self._ser.timeout or 0.0)[0]
+                ready = select.select([fd], [], [], (self._ser.timeout or 0.0) if wait is None else wait)[0]
                 data = read_waiting(fd, READ_MAX) if ready else b""
             else:
                 data = self._ser.read(self._ser.in_waiting or 1)
@@ -106,4 +106,21 @@ class SerialDevice(Device):
         return frames
 
     def _read_frames(self, timeout: float) -> list[Frame]:
+        raise NotImplementedError
+
+    def _read_stream(self, deadline: float) -> list[Frame]:
+        """Streamed frames: the first bytes to arrive before ``deadline`` (monotonic), decoded.
+
+        One wait for the whole time rather than steps of the port's timeout, so a slow
+        device (or one that says nothing) does not wake the reading thread for nothing."""
+        frames: list[Frame] = []
+        while not frames:
+            data = self._read_some(max(0.0, deadline - time.monotonic()))
+            if data:
+                frames = self._decode(data, self.clock())
+            if time.monotonic() >= deadline:
+                break
+        return frames
+
+    def _decode(self, data: bytes, read_ns: int) -> list[Frame]:
         raise NotImplementedError
