@@ -159,6 +159,10 @@ class SimulatorThread(ABC):
         self._thread.start()
         return self
 
+    def request_stop(self) -> None:
+        """Ask the thread to end, without waiting (stopping many: ask all, then :meth:`stop` each)."""
+        self._stop.set()
+
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
@@ -192,6 +196,10 @@ class SerialSimulator(SimulatorThread):
     record's true instant, ``(seq, t_ns)``: the device counter it carries and
     the wall-clock time it was due (taken), before any delay of writing it.
     """
+
+    # How long a quiet loop waits before it looks at its stop flag again (a command or a
+    # due record wakes it sooner); many simulators in one process may wait longer.
+    poll_s: float = 0.05
 
     def __init__(
         self,
@@ -346,8 +354,8 @@ class SerialSimulator(SimulatorThread):
         while not self._stop.is_set():
             due = self._due() if self.streaming else None
             send_at = None if due is None else usb_frame_end(due) if self.rate_hz >= USB_BATCH_HZ else due
-            wait = 0.05 if send_at is None else send_at - time.monotonic()
-            if self.link.wait_readable(max(0.0, min(wait, 0.05))):
+            wait = self.poll_s if send_at is None else send_at - time.monotonic()
+            if self.link.wait_readable(max(0.0, min(wait, self.poll_s))):
                 data = self.link.read()
                 if data:
                     self.on_bytes(data)

@@ -22,13 +22,17 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
     """Run one glove simulator and client per id, connected to ``endpoint``, until stdin closes.
 
     ``ready_file`` is created once every client runs; each client records under ``data/<id>``.
+    The simulators look at their stop flag only every half second (hundreds of them in a
+    few processes would otherwise wake 20 times a second each for nothing).
     """
     stop = threading.Event()
     threads, sims = [], []
     extra = {} if live_hz is None else {"live_hz": live_hz}
     try:
         for cid in ids:
-            sim = open_simulator("cyberglove", rate_hz=rate_hz).start()
+            sim = open_simulator("cyberglove", rate_hz=rate_hz)
+            sim.poll_s = 0.5
+            sim.start()
             sims.append(sim)
             dev = driver_class("cyberglove")(**sim.driver_config, rate_hz=rate_hz)
             client = AcqClient(dev, ClientOptions(cid, os.path.join(data, cid), ZenohSettings(connect=[endpoint]), **extra))
@@ -41,5 +45,7 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
         stop.set()
         for t in threads:
             t.join(15)
+        for s in sims:
+            s.request_stop()
         for s in sims:
             s.stop()
