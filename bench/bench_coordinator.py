@@ -7,9 +7,16 @@
    first sample of each file minus the scheduled start (coordinator clock), and
    how much the clients' start instants differ once mapped to the coordinator clock.
 3. A coordinator process with M clients (in a few worker processes; 32, 128, 256 by
-   default): its CPU and memory while idle and during a run, the run start/stop command
-   times, when the start commands' replies arrived against the scheduled instant, and
-   the first sample of every file against it (client stamp + its measured offset).
+   default): its CPU and memory, and the worker processes' CPU, idle, during run start,
+   during the run and during run stop; the run start/stop command times, when the start
+   commands' replies arrived against the scheduled instant, and the first sample of
+   every file against it (on this machine's one clock, and as the lab would judge it:
+   client stamp + its measured offset), and whether the scheduled start held.
+   These clients' gloves stream at ``--load-rate`` (10 Hz by default, not the glove's
+   100): this part measures the command fan-out of hundreds of clients on one 2-core
+   machine, where in a lab each client has a computer of its own. The recording cost of
+   a client at its device's full rate is measured by ``bench_loaded_lab`` and the
+   client benchmarks, not here.
 4. The fan-out alone: ``start`` to N device-less responders (each its own Zenoh
    session, a few per process), all sent at once with one deadline (what the
    coordinator does) against one blocking call per thread on 32 threads (what it did).
@@ -122,11 +129,11 @@ def bench_spread(tmp: str, n: int, runs: int) -> None:
                 s.stop()
 
 
-def worker(ep: str, data: str, ids: list[str], ready_file: str) -> None:
+def worker(ep: str, data: str, ids: list[str], ready_file: str, rate_hz: float) -> None:
     """Run several clients (each with its glove simulator) in this process until stdin closes."""
     from replay.workers import serve_glove_clients
 
-    serve_glove_clients(ep, data, ids, ready_file, rate_hz=50, live_hz=2)
+    serve_glove_clients(ep, data, ids, ready_file, rate_hz=rate_hz, live_hz=2)
 
 
 def stub_worker(ep: str, ready_file: str, ids: list[str]) -> None:
@@ -200,7 +207,7 @@ def bench_fanout(tmp: str, n: int, per_worker: int = 64, rounds: int = 5) -> Non
                     w.wait()
 
 
-def bench_load(tmp: str, n: int, per_worker: int = 16) -> None:
+def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0) -> None:
     """A coordinator process with ``n`` clients in worker processes: CPU, memory, run start/stop."""
     import psutil
 
@@ -217,7 +224,7 @@ def bench_load(tmp: str, n: int, per_worker: int = 16) -> None:
         for k in range(0, n, per_worker):
             ready = os.path.join(tmp, f"ready-{n}-{k}")
             w = subprocess.Popen([sys.executable, "-m", "bench.bench_coordinator", "--worker", ep,
-                                  data, ready, *ids[k:k + per_worker]],
+                                  data, ready, str(rate_hz), *ids[k:k + per_worker]],
                                  cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             workers.append((w, ready))
         import zenoh
@@ -226,35 +233,23 @@ def bench_load(tmp: str, n: int, per_worker: int = 16) -> None:
             key = P.Keys().coord_cmd
             if not _wait_idle(z, key, n):
                 return
-            ps = psutil.Process(server.pid)
-
-            wps = [psutil.Process(w.pid) for w, _ in workers]
-            clients_cpu: list[float] = []
-
-            def sample(seconds: float) -> tuple[float, float]:
-                ps.cpu_percent(None)
-                before = sum(sum(p.cpu_times()[:2]) for p in wps)
-                time.sleep(seconds)
-                clients_cpu.append((sum(sum(p.cpu_times()[:2]) for p in wps) - before) / seconds * 100)
-                return ps.cpu_percent(None), ps.memory_info().rss / 2**20
-
-            cpu_idle, rss_idle = sample(3.0)
+            meter = _CpuMeter(server.pid, [w.pid for w, _ in workers])
+            meter.during("idle", lambda: time.sleep(3.0))
             t = time.perf_counter()
-            start = P.call(z, key, "run_start", timeout=120, at_s=0.5)
+            start = meter.during("run start", lambda: P.call(z, key, "run_start", timeout=120, at_s=0.5))
             t_start = time.perf_counter() - t
             ok = sum(1 for r in start["clients"].values() if r.get("ok"))
-            cpu_run, rss_run = sample(3.0)
+            meter.during("the run", lambda: time.sleep(3.0))
             t = time.perf_counter()
-            stop = P.call(z, key, "run_stop", timeout=120, at_s=0.5)
+            stop = meter.during("run stop", lambda: P.call(z, key, "run_stop", timeout=120, at_s=0.5))
             t_stop = time.perf_counter() - t
             clean = sum(1 for r in stop["clients"].values() if r.get("closed") == "clean")
-            print(f"coordinator with {n} clients: idle CPU {cpu_idle:.1f} %, RSS {rss_idle:.0f} MiB; "
-                  f"during a run CPU {cpu_run:.1f} %, RSS {rss_run:.0f} MiB")
-            print(f"  the {len(wps)} client worker processes: {clients_cpu[0]:.0f} % of one core idle, "
-                  f"{clients_cpu[1]:.0f} % during the run ({os.cpu_count()} cores on this machine, shared)")
+            print(f"coordinator with {n} clients ({len(workers)} worker processes, gloves at {rate_hz:g} Hz), "
+                  f"CPU in % of one core ({os.cpu_count()} cores on this machine, shared), RSS of the coordinator:")
+            meter.report()
             print(f"  run start (prepare + start {ok}/{n} clients, --at +0.5s) {t_start * 1e3:.0f} ms; "
                   f"run stop (0.5 s ahead, until {clean}/{n} closed clean) {t_stop * 1e3:.0f} ms")
-            _report_start(data, start, stop, ids)
+            _report_start(data, start, stop, ids, rate_hz)
     finally:
         for w, _ in workers:
             try:
@@ -264,6 +259,34 @@ def bench_load(tmp: str, n: int, per_worker: int = 16) -> None:
                 w.kill()
                 w.wait()
         server.close()
+
+
+class _CpuMeter:
+    """CPU of the coordinator and of the client workers over named phases."""
+
+    def __init__(self, server_pid: int, worker_pids: list[int]) -> None:
+        import psutil
+
+        self.server = psutil.Process(server_pid)
+        self.workers = [psutil.Process(p) for p in worker_pids]
+        self.rows: list[tuple[str, float, float, float, float]] = []
+
+    @staticmethod
+    def _cpu(procs) -> float:
+        return sum(sum(p.cpu_times()[:2]) for p in procs)
+
+    def during(self, name: str, work):
+        s0, w0, t0 = self._cpu([self.server]), self._cpu(self.workers), time.perf_counter()
+        out = work()
+        dt = time.perf_counter() - t0
+        self.rows.append((name, dt, (self._cpu([self.server]) - s0) / dt * 100,
+                          (self._cpu(self.workers) - w0) / dt * 100, self.server.memory_info().rss / 2**20))
+        return out
+
+    def report(self) -> None:
+        for name, dt, server, workers, rss in self.rows:
+            print(f"  {name:>9} ({dt:5.2f} s): coordinator {server:5.1f} %, RSS {rss:4.0f} MiB; "
+                  f"client workers {workers:5.0f} %")
 
 
 def _wait_idle(z, key: str, n: int, timeout: float = 300.0) -> bool:
@@ -280,17 +303,27 @@ def _wait_idle(z, key: str, n: int, timeout: float = 300.0) -> bool:
     return False
 
 
-def _report_start(data: str, start: dict, stop: dict, ids: list[str]) -> None:
-    """When the start commands arrived, and the first sample of every file, against the scheduled start."""
+def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: float) -> None:
+    """When the start commands arrived, and the first sample of every file, against the scheduled start.
+
+    All processes here share one clock, so ``stamp - start`` is the truth; the lab judges
+    ``stamp + offset`` with each client's measured offset to the coordinator, which differs
+    from the truth by that estimate's error. The start held when every client started, every
+    start reply came before the instant, and every file's first sample is at or after it
+    (both on the one clock and as the lab judges it) and less than one device period (plus
+    that client's offset error bound) later.
+    """
     from acq_common.errors import HandleError
     from importers import load
 
     at = start["at_ns"]
+    period_ms = 1e3 / rate_hz
     replies = np.array([(r["reply_ns"] - at) / 1e6 for r in start["clients"].values() if r.get("reply_ns")])
+    started = sum(1 for r in start["clients"].values() if r.get("ok"))
     late = int((replies > 0).sum())
     print(f"  start replies (coordinator clock) - scheduled start: min {replies.min():+.0f} ms, "
           f"max {replies.max():+.0f} ms; {late} of {len(replies)} arrived after the start instant")
-    lag, missing = [], []
+    truth, judged, errors, missing = [], [], [], []
     for cid in ids:
         path = os.path.join(data, cid, "load", f"run-{start['run']:03d}", f"{cid}.mcap")
         try:  # non-strict: a client still closing (or aborted) has no footer yet
@@ -299,16 +332,32 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str]) -> None:
             missing.append(f"{cid} ({type(exc).__name__})")
             continue
         clock = stop["clients"][cid].get("clock") or {}
-        lag.append((t0 + (clock.get("offset_ns") or 0) - at) / 1e6)
+        truth.append((t0 - at) / 1e6)
+        judged.append((t0 + (clock.get("offset_ns") or 0) - at) / 1e6)
+        errors.append((clock.get("error_ns") or 0) / 1e6)
     if missing:
         print(f"  {len(missing)} client(s) wrote no sample (not started, or aborted): {', '.join(missing[:6])}"
               + (" ..." if len(missing) > 6 else ""))
-    lag = np.array(lag)
-    if not len(lag):
+    if not truth:
+        print("  the scheduled start did not hold: no file has a sample")
         return
-    print(f"  first sample (client stamp + offset) - scheduled start over {len(lag)} files: min {lag.min():+.2f} ms, "
-          f"median {np.median(lag):+.2f} ms, p99 {np.percentile(lag, 99):+.2f} ms, max {lag.max():+.2f} ms; "
-          f"spread {lag.max() - lag.min():.2f} ms (one period at 50 Hz = 20 ms)")
+    truth, judged, errors = np.array(truth), np.array(judged), np.array(errors)
+    late_dev = truth >= period_ms + errors  # a device that began streaming after the start
+    print(f"  first sample - scheduled start over {len(truth)} files (one clock): min {truth.min():+.2f} ms, "
+          f"median {np.median(truth):+.2f} ms, p99 {np.percentile(truth, 99):+.2f} ms, max {truth.max():+.2f} ms; "
+          f"spread {truth.max() - truth.min():.2f} ms (one period at {rate_hz:g} Hz = {period_ms:.0f} ms)")
+    print(f"    as the lab judges it (stamp + the client's offset estimate): min {judged.min():+.2f} ms, "
+          f"max {judged.max():+.2f} ms (offset error bounds up to {errors.max():.2f} ms)")
+    why = [w for w, bad in ((f"{len(ids) - started} not started", started < len(ids)),
+                            (f"{late} start replies after the instant", late > 0),
+                            (f"{len(missing)} files without a sample", bool(missing)),
+                            (f"{int((truth < 0).sum())} first samples before the start", truth.min() < 0),
+                            (f"{int((judged < 0).sum())} first samples before the start as the lab judges it",
+                             judged.min() < 0),
+                            (f"{int(late_dev.sum())} first samples over a period (+ the offset error) after it",
+                             late_dev.any())) if bad]
+    print(f"  scheduled start {'did not hold' if why else 'held'} for {len(ids)} clients"
+          + (f": {'; '.join(why)}" if why else ""))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -319,6 +368,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--load-clients", type=int, nargs="*", default=[32, 128, 256],
                     help="client counts of the load benchmark (default 32 128 256)")
     ap.add_argument("--per-worker", type=int, default=16, help="clients per worker process (default 16)")
+    ap.add_argument("--load-rate", type=float, default=10.0,
+                    help="glove rate of the load benchmark's clients, Hz (default 10; it measures the fan-out)")
     ap.add_argument("--fanout", type=int, nargs="*", default=[32, 128, 256],
                     help="responder counts of the fan-out benchmark (default 32 128 256)")
     ap.add_argument("--secure", action="store_true",
@@ -327,8 +378,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--stub-worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        ep, data, ready, *ids = args.worker
-        worker(ep, data, ids, ready)
+        ep, data, ready, rate, *ids = args.worker
+        worker(ep, data, ids, ready, float(rate))
         return
     if args.stub_worker:
         ep, ready, *ids = args.stub_worker
@@ -342,7 +393,7 @@ def main(argv: list[str] | None = None) -> None:
         for n in args.fanout:
             bench_fanout(tmp, n)
         for n in args.load_clients:
-            bench_load(tmp, n, args.per_worker)
+            bench_load(tmp, n, args.per_worker, args.load_rate)
 
 
 if __name__ == "__main__":

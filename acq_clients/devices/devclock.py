@@ -209,6 +209,10 @@ class DeviceClock:
 def hull_slope(x: np.ndarray, y: np.ndarray) -> float:
     """Slope of the edge of the points' lower convex hull above their mean ``x``: the line below
     every point closest to them on the whole (Moon, Skelly and Towsley's clock-skew estimator)."""
+    xm = float(np.mean(x))
+    # The same doubles as Python floats: indexing numpy arrays one element at a time made this
+    # loop cost about 0.5 ms a refit (10 a second per client, whatever its device's rate).
+    x, y = np.asarray(x, dtype=np.float64).tolist(), np.asarray(y, dtype=np.float64).tolist()
     hull: list[int] = []
     for i in range(len(x)):
         while len(hull) >= 2:
@@ -220,7 +224,6 @@ def hull_slope(x: np.ndarray, y: np.ndarray) -> float:
         hull.append(i)
     if len(hull) < 2:
         return 0.0
-    xm = float(np.mean(x))
     for a, b in zip(hull, hull[1:]):
         if x[b] >= xm:
             return float((y[b] - y[a]) / (x[b] - x[a]))
