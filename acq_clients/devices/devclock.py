@@ -54,6 +54,10 @@ TREND_SPAN_NS = 50_000_000  # ... unless the envelope, over this much host time,
 LATE_RESTART_NS = 1_000_000_000  # every read this much above the envelope ...
 LATE_PERSIST_NS = 2_000_000_000  # ... for this long (host time): the link's delay changed for good ...
 LATE_GROWTH_NS = 500_000_000  # ... unless it grew by this much meanwhile: a link falling behind its device
+# Once the window spans MIN_SPAN_NS the drift is fitted again every this many bins (a second),
+# not at every bin: a crystal's drift does not move within a second, and the fit is most of
+# what a sample costs a slow device's client (the offset and the bound follow every bin).
+DRIFT_EVERY_BINS = 10
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,7 @@ class DeviceClock:
         self._bound = 0
         self._first = (0, 0)  # the model's first point (d, y)
         self._quick = False  # the drift in force was taken from under MIN_SPAN_NS: no crystal's, follow the fit
+        self._drift_bin: int | None = None  # the bin of the last fit over a window of MIN_SPAN_NS or more
         self.restarts += 1
         self._reason = reason
         self.fit = None
@@ -194,7 +199,11 @@ class DeviceClock:
         pts = np.array(list(self._bins.values()), dtype=np.float64)
         x, y = pts[:, 0] - self._ref, pts[:, 1]
         span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
-        if span >= QUICK_SPAN_NS and len(x) >= 3:
+        due = span < MIN_SPAN_NS or self._quick or self._drift_bin is None \
+            or newest - self._drift_bin >= DRIFT_EVERY_BINS
+        if span >= QUICK_SPAN_NS and len(x) >= 3 and due:
+            if span >= MIN_SPAN_NS:
+                self._drift_bin = newest
             slope = envelope_slope(x, y, self.drift)
             if self._quick or (span < MIN_SPAN_NS and slope - self.drift < -QUICK_SLOPE):
                 self._quick = span < MIN_SPAN_NS
