@@ -53,6 +53,7 @@ log = logging.getLogger("handle.client")
 # hundreds of clients (benchmarks do), and every wake-up of every thread costs CPU.
 IDLE_WAIT_S = 0.5
 READ_WAIT_S = 0.2  # a streaming read waits this long for bytes (it returns as soon as some came)
+PREPARE_STREAM_WAIT_S = 2.0  # a prepare answers once the device streams, or after this long
 
 
 @dataclass
@@ -103,6 +104,7 @@ class AcqClient:
         self._backlog_dropped = 0
         self._want_streaming = threading.Event()
         self._acq_wake = threading.Event()  # the acquisition thread has something to do: start, stop, quit
+        self._streaming = threading.Event()  # the device took its start command
         self._dev_ready = threading.Event()
         self._stop = threading.Event()
         self._status_now = threading.Event()
@@ -243,12 +245,15 @@ class AcqClient:
             try:
                 if want and dev.state == DeviceState.OPEN:
                     dev.start()
+                    self._streaming.set()
                 elif not want and dev.state in (DeviceState.STREAMING, DeviceState.LOST):
+                    self._streaming.clear()
                     dev.stop()
             except DeviceError as exc:
                 # A command the device did not take (no reply, write error): the link is closed
                 # and reopened, as after an unplug, rather than kept and retried as it is.
                 self._set_error(f"device: {exc}")
+                self._streaming.clear()
                 dev.fail(str(exc))
                 continue
             if dev.state == DeviceState.OPEN and time.monotonic() >= next_check:
@@ -373,8 +378,24 @@ class AcqClient:
         self._want_streaming.set()
         self._acq_wake.set()
         self._request_probe("prepare")
+        rec = self.recorder
+        self._await_streaming(PREPARE_STREAM_WAIT_S)
         log.info("%s: prepared %s run %d", self.id, session, run)
-        return {"files": self.recorder.summary.files}
+        return {"files": rec.summary.files}
+
+    def _await_streaming(self, timeout: float) -> None:
+        """Until the device streams (``timeout`` at most), the lock released meanwhile.
+
+        So a prepare answers once its device's start is done: the coordinator schedules the
+        run's start after every client's, not while hundreds of devices are still starting
+        (their samples are kept from the first one either way)."""
+        if self.dev.state == DeviceState.STREAMING:
+            return
+        self._lock.release()
+        try:
+            self._streaming.wait(timeout)
+        finally:
+            self._lock.acquire()
 
     def _device_back(self, timeout: float) -> bool:
         """The device is open (a device just plugged back in gets ``timeout`` to be reopened)."""
