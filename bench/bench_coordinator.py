@@ -133,7 +133,7 @@ def worker(ep: str, data: str, ids: list[str], ready_file: str, rate_hz: float) 
     """Run several clients (each with its glove simulator) in this process until stdin closes."""
     from replay.workers import serve_glove_clients
 
-    serve_glove_clients(ep, data, ids, ready_file, rate_hz=rate_hz, live_hz=2)
+    serve_glove_clients(ep, data, ids, ready_file, rate_hz=rate_hz, live_hz=2, still=True)
 
 
 def stub_worker(ep: str, ready_file: str, ids: list[str]) -> None:

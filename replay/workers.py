@@ -10,27 +10,51 @@ import os
 import sys
 import threading
 
+import numpy as np
+
 from acq_clients.client import AcqClient, ClientOptions
 from acq_clients.devices import driver_class
 from acq_common.zenoh_config import ZenohSettings
+from formats.catalog import stream
 
 from .simulators import open_simulator
 
 
+class StillHand:
+    """A glove source whose hand does not move: the same values at every instant.
+
+    A simulated device computes its values in the client's own process; a real one costs
+    the client's computer nothing. Benchmarks of hundreds of clients on one machine use
+    this source so that what they measure is the clients, not the simulated hands.
+    """
+
+    def __init__(self, value: int = 100) -> None:
+        self.value = value
+        self._rows: dict[str, np.ndarray] = {}
+
+    def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
+        row = self._rows.get(name)
+        if row is None:
+            spec = stream(name)
+            row = self._rows[name] = np.full((1, *spec.shape), self.value, dtype=spec.dtype)
+        return np.repeat(row, len(t_s), axis=0)
+
+
 def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: str, *, rate_hz: float,
-                        live_hz: float | None = None) -> None:
+                        live_hz: float | None = None, still: bool = False) -> None:
     """Run one glove simulator and client per id, connected to ``endpoint``, until stdin closes.
 
     ``ready_file`` is created once every client runs; each client records under ``data/<id>``.
-    The simulators look at their stop flag only every half second (hundreds of them in a
-    few processes would otherwise wake 20 times a second each for nothing).
+    ``still`` gives every glove a :class:`StillHand`. The simulators look at their stop flag
+    only every half second (hundreds of them in a few processes would otherwise wake 20
+    times a second each for nothing).
     """
     stop = threading.Event()
     threads, sims = [], []
     extra = {} if live_hz is None else {"live_hz": live_hz}
     try:
         for cid in ids:
-            sim = open_simulator("cyberglove", rate_hz=rate_hz)
+            sim = open_simulator("cyberglove", rate_hz=rate_hz, **({"source": StillHand()} if still else {}))
             sim.poll_s = 0.5
             sim.start()
             sims.append(sim)
