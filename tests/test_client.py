@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from acq_clients.client import AcqClient, ClientOptions
 from acq_clients.clocksync import skewed_clock
 from acq_clients.devices import driver_class
+from acq_clients.devices.base import DeviceState
 from acq_common import protocol as P
 from acq_server.coordinator import Coordinator
 from acq_common.zenoh_config import ZenohSettings
@@ -191,6 +192,23 @@ def test_busy_idempotent_and_never_overwrites(coord, start_client):
     assert coord.call("glove", "stop", session="s1", run=1, at_ns=now)["already"] is True
     with pytest.raises(P.RemoteError, match="already exist.*never overwritten"):
         coord.call("glove", "prepare", session="s1", run=1)
+
+
+def test_prepare_answers_once_the_device_streams_and_the_close_stops_it(coord, start_client):
+    """A prepare's reply means the device streams (the coordinator schedules the start after it);
+    between runs the device is stopped, and the threads that wait long are woken for both."""
+    client = start_client("glove")
+    assert coord.wait_for_clients(["glove"], 10)
+    wait_until(lambda: client.dev.state == DeviceState.OPEN, 10, "the glove opened")
+    coord.call("glove", "prepare", session="s1", run=1)
+    assert client.dev.state == DeviceState.STREAMING
+    now = coord.clock()
+    coord.call("glove", "start", session="s1", run=1, at_ns=now)
+    coord.call("glove", "stop", session="s1", run=1, at_ns=now + int(0.2e9))
+    _wait_run_closed(coord, "glove", 1)
+    wait_until(lambda: client.dev.state == DeviceState.OPEN, 2, "the glove stopped after the run")
+    coord.call("glove", "prepare", session="s1", run=2)
+    assert client.dev.state == DeviceState.STREAMING
 
 
 def test_file_service_lists_reads_and_refuses_traversal(coord, start_client, tmp_path):
