@@ -54,6 +54,7 @@ log = logging.getLogger("handle.client")
 IDLE_WAIT_S = 0.5
 READ_WAIT_S = 0.2  # a streaming read waits this long for bytes (it returns as soon as some came)
 PREPARE_STREAM_WAIT_S = 2.0  # a prepare answers once the device streams, or after this long
+RUN_WAIT_S = 0.25  # during a run the writer wakes for frames, a stop, or at least this often
 
 
 @dataclass
@@ -306,7 +307,7 @@ class AcqClient:
             # Wait for frames (between runs none come, so that wait is long), then let more
             # gather for a while: a write costs about the same whatever the block's length,
             # and without this a fast device makes one write per read.
-            batch = self._drain(0.05 if self.recorder is not None else IDLE_WAIT_S)
+            batch = self._drain(self._writer_wait(grace))
             if batch and not self._stop.is_set():
                 self._stop.wait(self.opt.write_interval_s)
                 batch += self._drain(0)
@@ -335,6 +336,16 @@ class AcqClient:
                 elif time.monotonic() - last_flush > 1.0:
                     rec.flush()
                     last_flush = time.monotonic()
+
+    def _writer_wait(self, grace_ns: int) -> float:
+        """How long the writer may wait for frames: until the run's stop is due, within bounds."""
+        rec = self.recorder
+        if rec is None:
+            return IDLE_WAIT_S
+        if rec.stop_client_ns is None:
+            return RUN_WAIT_S
+        due_in = (rec.stop_client_ns + grace_ns - self.clock()) / 1e9
+        return max(0.05, min(RUN_WAIT_S, due_in))
 
     def _in_flight(self) -> bool:
         """Frames read but not yet written: held by the device's clock warm-up, or queued.
@@ -425,6 +436,7 @@ class AcqClient:
                 rec.schedule_start(client_ns, at_ns)  # stop before start: an empty run
             rec.schedule_stop(client_ns, at_ns)
             self._request_probe("stop")
+            self._queue.put([])  # the writer reckons its wait with the stop time
         log.info("%s: %s at %s coordinator time, %s on this clock", self.id, which, clock_time(at_ns),
                  clock_time(client_ns))
         return {"client_ns": client_ns, "offset_ns": self.estimate.offset_ns if self.estimate else None}
