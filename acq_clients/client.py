@@ -55,6 +55,10 @@ IDLE_WAIT_S = 0.5
 READ_WAIT_S = 0.2  # a streaming read waits this long for bytes (it returns as soon as some came)
 PREPARE_STREAM_WAIT_S = 2.0  # a prepare answers once the device streams, or after this long
 RUN_WAIT_S = 0.25  # during a run the writer wakes for frames, a stop, or at least this often
+# An offset estimate loses this much accuracy a second as it ages (a generous bound of two
+# clocks' relative drift), and is kept at most this long against looser new ones.
+ESTIMATE_AGING_PPM = 100.0
+ESTIMATE_KEEP_NS = 60_000_000_000
 
 
 @dataclass
@@ -514,7 +518,7 @@ class AcqClient:
             with self._lock:
                 rec = self.recorder
                 jump = self._jump(est) if rec is not None else None
-                if est is not None and jump is None:
+                if est is not None and jump is None and self._tighter(est):
                     self.estimate = est
                     self._reschedule()
                 if rec is None:
@@ -525,6 +529,21 @@ class AcqClient:
                 if ntp is not None:
                     rec.add_clock(ClockRecord(kind="ntp", t_ns=self.clock(), phase=phase, fields=ntp,
                                               offset_ns=_ntp_offset(ntp)))
+
+    def _tighter(self, est: OffsetEstimate) -> bool:
+        """Whether ``est`` should replace the estimate in use: unless its error bound is wider
+        than the one in use, aged by a generous drift bound, for up to a minute.
+
+        A burst taken while the machine is busy (hundreds of devices starting at a prepare:
+        bounds of 50 ms against 1 ms) would otherwise place the run's cut by the worst
+        estimate. Every estimate is still written to the files."""
+        prev = self.estimate
+        if prev is None:
+            return True
+        age = est.t_ns - prev.t_ns
+        if age > ESTIMATE_KEEP_NS or age < 0:
+            return True
+        return est.error_ns <= prev.error_ns + age * ESTIMATE_AGING_PPM * 1e-6
 
     def _jump(self, est: OffsetEstimate | None) -> int | None:
         """During a run: how far ``est`` jumps from the offset in use, when that is beyond the bound."""
