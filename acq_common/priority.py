@@ -13,6 +13,7 @@ normal priority and the log says so.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import threading
@@ -35,3 +36,22 @@ def raise_priority(what: str, nice: int = READ_NICE, *, quiet: bool = False) -> 
         return False
     log.info("%s: reading thread at nice %d", what, nice)
     return True
+
+
+PR_SET_TIMERSLACK = 29  # linux/prctl.h
+HARDWARE_SLACK_NS = 1  # a simulated device's timer: as exact as the kernel's timers go
+
+
+def precise_timers(slack_ns: int = HARDWARE_SLACK_NS) -> bool:
+    """Set the calling thread's timer slack (Linux ``PR_SET_TIMERSLACK``); False where not available.
+
+    A normal thread's sleeps and timeouts end up to 50 µs late, by an amount that
+    wanders as the kernel coalesces them with other timers. A simulator's thread
+    stands for a device's crystal-driven timer, which sends each record when it is
+    taken: it asks for the kernel's exact timers instead.
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_TIMERSLACK, int(slack_ns), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False

@@ -16,7 +16,7 @@ from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
 
-from acq_common.priority import raise_priority
+from acq_common.priority import precise_timers, raise_priority
 from protocols.framing import MAX_LINE, FrameFormat, split_command
 
 from .pty import PtyLink
@@ -33,6 +33,7 @@ MAX_BACKLOG = 8 << 20
 # against a slower device's period, would only blur the measure of the timestamps).
 USB_FRAME_S = 0.001
 USB_BATCH_HZ = 1000.0  # below this rate each record is written when it is taken
+BUILD_LEAD_S = 0.0005  # a record is built this long (at most half its interval) before it is sent
 
 
 def usb_frame_end(t: float) -> float:
@@ -351,17 +352,25 @@ class SerialSimulator(SimulatorThread):
     def run(self) -> None:
         """Serve commands and stream records until stopped."""
         raise_priority(f"{type(self).__name__}", quiet=True)  # it plays hardware: keep its timing
+        precise_timers()
         while not self._stop.is_set():
             due = self._due() if self.streaming else None
             send_at = None if due is None else usb_frame_end(due) if self.rate_hz >= USB_BATCH_HZ else due
-            wait = self.poll_s if send_at is None else send_at - time.monotonic()
+            build_at = None if send_at is None else send_at - self._build_lead()
+            wait = self.poll_s if build_at is None else build_at - time.monotonic()
             if self.link.wait_readable(max(0.0, min(wait, self.poll_s))):
                 data = self.link.read()
                 if data:
                     self.on_bytes(data)
                 continue
-            if send_at is not None and time.monotonic() >= send_at:
+            if build_at is not None and time.monotonic() >= build_at:
                 self._emit(due, send_at)
+
+    def _build_lead(self) -> float:
+        """How long before its send time a record is built: a device's firmware has its record
+        ready when its timer fires, so the time Python takes to build one is not a delay of it."""
+        interval = USB_FRAME_S if self.rate_hz >= USB_BATCH_HZ else 1.0 / self.rate_hz
+        return min(BUILD_LEAD_S, interval / 2)
 
     def _due(self) -> float | None:
         """Monotonic time at which the next record is due (None: schedule finished)."""
@@ -376,11 +385,15 @@ class SerialSimulator(SimulatorThread):
 
     def _emit(self, due: float, frame_end: float) -> None:
         """Send the record due at ``due`` (monotonic) and every other one taken by the end of its
-        USB frame (``frame_end``) or since (a late simulator catches up in one write)."""
+        USB frame (``frame_end``) or since (a late simulator catches up in one write), at
+        ``frame_end`` (the records are built just before)."""
         records = [self._build(due)]
         horizon = max(frame_end, time.monotonic())
         while self.streaming and (due := self._due()) is not None and due <= horizon:
             records.append(self._build(due))
+        delay = frame_end - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
         if self.keep_send_times:
             self.sent_ns += [time.time_ns()] * len(records)
         try:
