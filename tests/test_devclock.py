@@ -184,3 +184,25 @@ def test_a_link_ever_further_behind_does_not_restart_the_model():
     t = np.concatenate([clock.map(d[k:k + 1], int(true[k] + 100_000 + lag[k])) for k in range(n)])
     assert lag[-1] > 2_500_000_000 and clock.restarts == 0
     assert np.abs(t - true).max() < 200_000
+
+
+def test_a_reader_starved_early_in_a_run_does_not_tilt_the_drift():
+    # 1.5 s of prompt reads, then the host starves the reader for 1.2 s (every read 1-3 ms late,
+    # over a third of the window so far): those reads lift the whole of the envelope's last
+    # third, and the line through the thirds' lowest points followed them up to +749 ppm, inside
+    # the 0.1 % no crystal is off by (a measured can run: +965 ppm, samples 1.3 ms late); the
+    # hull's slope, which they do not tilt, differs from it by over 500 ppm and is taken
+    rng = np.random.default_rng(5)
+    n = 240 * 4
+    delays = 80_000 + rng.exponential(30_000, n).astype(np.int64)
+    delays[360:648] += rng.integers(1_000_000, 3_000_000, 288)
+    true, d, batches = stream(n, 80.0, delays)
+    clock = DeviceClock()
+    drifts, errs = [], []
+    for i, j, r in batches:
+        errs.append(clock.map(d[i:j], r) - true[i:j])
+        if j > 240 * 1.2:
+            drifts.append(clock.fit.drift_ppm)
+    err = np.concatenate(errs)[288:]  # after the first fit
+    assert max(abs(x + 80.0) for x in drifts) < 50  # within what 1 s of prompt reads can tell
+    assert np.abs(err - np.median(err)).max() < 100_000

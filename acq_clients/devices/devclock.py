@@ -42,7 +42,8 @@ WINDOW_NS = 10_000_000_000  # the fit's window of host time
 MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (the last one is kept) ...
 QUICK_SPAN_NS = 200_000_000  # ... unless over this span it is clearly no crystal's drift but another
 QUICK_SLOPE = 0.25  # period: a device running at another rate than configured (a replay at speed 10)
-STEP_SLOPE = 0.02  # the thirds' and the hull's slopes differing this much: the delay stepped
+STEP_SLOPE = 0.02  # the thirds' and the hull's slopes differing by this fraction of the slope ...
+STEP_SLOPE_MIN = 500e-6  # ... or at least this much (500 ppm, beyond any crystal): the delay stepped
 # No crystal (nor a disciplined host clock) is this far off: a fit that says so has been tilted by
 # reads that came late throughout a part of its window (a link that cannot keep up with its device,
 # a host that starved its reader for a second, the first reads after a start), and the drift in
@@ -242,10 +243,12 @@ def hull_slope(x: np.ndarray, y: np.ndarray) -> float:
 def envelope_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
     """The drift: the thirds' slope (:func:`support_slope`, precise), unless it disagrees with
     the hull's (:func:`hull_slope`, which a step of the delay in the window's last third
-    cannot tilt) by more than ``STEP_SLOPE``: then the hull's."""
+    cannot tilt) by more than ``STEP_SLOPE`` of it or ``STEP_SLOPE_MIN``: then the hull's.
+    (A late third whose every read came late, say the host starved the reader for a second
+    early in a run, lifts the thirds' line by its delay over a third of the window.)"""
     hull = hull_slope(x, y)
     thirds = support_slope(x, y, hull)
-    return thirds if abs(thirds - hull) <= STEP_SLOPE else hull
+    return thirds if abs(thirds - hull) <= max(STEP_SLOPE * abs(hull), STEP_SLOPE_MIN) else hull
 
 
 def support_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
