@@ -13,14 +13,17 @@ machine) it prints, per device, the error of ``t_ns`` (the device clock mapped
 to host time) and of ``t_read_ns`` (the read time) against the true instants:
 p50, p99 and max of the error minus its median (the constant part is the
 link's minimum latency, which ``latency_ns`` in the driver configuration
-corrects), plus the median itself. The first second of each run (the fit's
-warm-up) is included.
+corrects), plus the median itself, and the machine's load average after each
+run. The first second of each run (the fit's warm-up) is included. Under the
+table it says what each device's ``t_ns`` is made of: the cube's is no
+measurement here (its bus timestamps are set by its simulator).
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import sys
 import threading
 import time
@@ -34,6 +37,21 @@ from replay.simulators import SIMULATORS, open_simulator
 
 IN_PROCESS = ("rubik",)
 SPIN = "while True: pass"
+# What each device's t_ns is made of here, printed under the table: a number is only worth
+# what the clock behind it is.
+CLOCKS = {
+    "cyberglove": "t_ns from its sample sequence at the period of ?T, the records numbered by its "
+                  "millisecond timestamps (D1, on here: a record lost on the link leaves a gap; "
+                  "without them it would shift every later instant until the model restarts)",
+    "polhemus": "t_ns from the Liberty's frame count at its update period",
+    "rubik": "NOT MEASURED HERE: the cube numbers nothing on the wire, so its t_ns is the bus's "
+             "receive timestamp, which on python-can's virtual bus the simulator itself sets to the "
+             "wire time (error 0 by construction; samples matched to the nearest true instant); on "
+             "SocketCAN it is the kernel's receive time",
+    "sensing_can": "t_ns from the can's sample counter at the configured rate",
+    "tekscan": "t_ns from the bridge's frame counter at the configured frame period",
+}
+OPTIONS = {"cyberglove": {"timestamp": True}}  # driver options beyond the simulator's port
 
 
 def _child(device: str, rate: float, drift: float, conn) -> None:
@@ -68,7 +86,7 @@ def run_device(device: str, seconds: float, drift: float, priority: bool = True)
         child = ctx.Process(target=_child, args=(device, rate, drift, theirs), daemon=True)
         child.start()
         config = conn.recv()
-    dev = driver_class(device)(rate_hz=rate, **config)
+    dev = driver_class(device)(rate_hz=rate, **config, **OPTIONS.get(device, {}))
     frames: list = []
     stop = threading.Event()
 
@@ -120,6 +138,11 @@ def _match(device: str, truth: list, frames: list) -> tuple[np.ndarray, np.ndarr
     return tt[idx], t[keep], r[keep]
 
 
+def _name(device: str) -> str:
+    """The device's name in the table; starred where its t_ns is no measurement (see CLOCKS)."""
+    return device + ("*" if CLOCKS[device].startswith("NOT MEASURED") else "")
+
+
 def _stats(err_ns: np.ndarray) -> str:
     med = float(np.median(err_ns))
     dev = np.abs(err_ns - med) / 1e3
@@ -140,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"timestamp error vs true instants, us (|error - median|: p50 p99 max; median), "
           f"{args.seconds:g} s per run, drift {args.drift_ppm:+g} ppm")
     print(f"{'device':<12} {'rate':>6} {'load':>4} | {'t_ns p50':>8} {'p99':>8} {'max':>9} {'median':>8} | "
-          f"{'read p50':>8} {'p99':>8} {'max':>9} {'median':>8} | {'n':>6}")
+          f"{'read p50':>8} {'p99':>8} {'max':>9} {'median':>8} | {'n':>6} {'loadavg':>7}")
     for load in loads:
         procs = _busy(load)
         try:
@@ -149,12 +172,15 @@ def main(argv: list[str] | None = None) -> int:
                 if not len(t):
                     print(f"{device:<12} no samples matched")
                     continue
-                print(f"{device:<12} {max_rate(device):6g} {load:4d} | {_stats(t - true)} | {_stats(r - true)} | "
-                      f"{len(t):6d}", flush=True)
+                print(f"{_name(device):<12} {max_rate(device):6g} {load:4d} | {_stats(t - true)} | {_stats(r - true)} | "
+                      f"{len(t):6d} {os.getloadavg()[0]:7.1f}", flush=True)
         finally:
             for p in procs:
                 p.kill()
                 p.wait()
+    print("loadavg: the machine's 1-minute load average after the run (the busy processes and any other work)")
+    for device in devices:
+        print(f"{_name(device)}: {CLOCKS[device]}")
     return 0
 
 

@@ -415,3 +415,37 @@ def test_every_error_code_has_a_clear_message(code, text):
     assert reply_error(b"N\x05e" + code + b"\x00", b"N\x05") == code  # after the echo
     assert text in error_message(code) and f"(e{code.decode()})" in error_message(code)
     assert reply_error(b"N\x05\x00", b"N\x05") is None
+
+
+class StallingGlove(CyberGloveSimulator):
+    """A glove simulator whose thread cannot run for 1.5 s at record 300 (2 s in): what falls due
+    meanwhile is lost, as records lost on the radio link, while the glove's clock goes on."""
+
+    stalled = False
+
+    def next_record(self, t_s: float) -> bytes:
+        if self._k == 300 and not self.stalled:
+            self.stalled = True
+            time.sleep(1.5)
+        return super().next_record(t_s)
+
+
+@pytest.fixture
+def stalling_sims():
+    yield from simulators(StallingGlove, keep_truth=True)
+
+
+def test_glove_timestamps_number_the_records_so_a_lost_one_leaves_a_gap(stalling_sims, devices):
+    sim = stalling_sims()
+    dev = devices(port=sim.driver_config["port"], rate_hz=150, timestamp=True)
+    dev.open()
+    dev.start()
+    frames = read_until(dev, lambda fs: any(f.seq > 300 + 225 + 150 for f in fs), 15)
+    dev.stop()
+    seqs = np.array([f.seq for f in frames])
+    assert (np.diff(seqs) >= 1).all()
+    assert sim.records_lost >= 150  # the stall (and any other the host imposed on the simulator)
+    assert int(np.sum(np.diff(seqs) - 1)) == sim.records_lost == dev.stats.dropped  # each one a gap
+    truth = dict(sim.truth)
+    err = np.array([f.t_ns - truth[f.seq] for f in frames])
+    assert np.abs(err - np.median(err)).max() < 5_000_000  # without timestamps: a second off

@@ -51,7 +51,9 @@ class CyberGlove(SerialDevice):
     holds the latest); ``reply_timeout`` bounds every command;
     ``silence_timeout``: no bytes for that long while streaming means the
     glove is gone (switched off, out of radio range). ``seq`` is
-    the driver's record counter (the glove numbers nothing).
+    the driver's record counter (the glove numbers nothing); with
+    ``timestamp`` it is the record's number from the glove's timestamps (a
+    record lost on the link leaves a gap, counted as a drop).
     """
 
     device = "cyberglove"
@@ -85,6 +87,7 @@ class CyberGlove(SerialDevice):
         self.parser = GloveParser(22)
         self._count = 0
         self._period_ns = 0  # the glove's sampling period, from ?T
+        self._stamp0: tuple[int, int] | None = None
 
     # -- commands -----------------------------------------------------------
     def command(self, cmd: bytes, value_len: int) -> bytes:
@@ -185,6 +188,7 @@ class CyberGlove(SerialDevice):
         self.parser.reset()
         if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
             self._count = 0
+        self._stamp0 = None  # (first timestamp, its record number) since S
         self._last_rx = time.monotonic()
         if self.mode == "stream":
             self._write(b"S")
@@ -215,6 +219,19 @@ class CyberGlove(SerialDevice):
                 frames = self._decode(data, self.clock())
         return frames
 
+    def _numbers(self, stamps) -> list[int]:
+        """Record numbers from the glove's millisecond timestamps: the periods since the first
+        record's (a record lost leaves a gap; never fewer than one more than the last)."""
+        out = []
+        for ms in stamps.tolist():
+            if self._stamp0 is None:
+                self._stamp0 = (int(ms), self._count)
+            ms0, k0 = self._stamp0
+            k = k0 + round((int(ms) - ms0) * 1_000_000 / self._period_ns)
+            k = max(k, (out[-1] if out else self._count - 1) + 1)
+            out.append(k)
+        return out
+
     def _decode(self, data: bytes, read_ns: int) -> list[Frame]:
         before = self.parser.errors
         rec = self.parser.feed(data)
@@ -226,12 +243,14 @@ class CyberGlove(SerialDevice):
             self.last_glove_time = int(rec.timestamps[-1])
         frames: list[Frame] = []
         joints, status = self.streams[0], self.want_status
-        # The glove's clock is its sample sequence at its period (its optional timestamps count
-        # whole milliseconds: too coarse to time a sample).
-        counters = range(self._count, self._count + len(rec))
+        # The glove's clock is its sample sequence at its period. Its optional timestamps count
+        # whole milliseconds: too coarse to time a sample, but they number the records, so
+        # one lost on the radio link leaves a gap instead of shifting every later instant.
+        counters = self._numbers(rec.timestamps) if self.want_timestamp and self._period_ns else \
+            list(range(self._count, self._count + len(rec)))
         for i, t in enumerate(self.device_stamps(counters, read_ns, self._period_ns)):
-            seq = self._count
-            self._count += 1
+            seq = counters[i]
+            self._count = seq + 1
             frames.append(self.frame(joints, t, seq, rec.sensors[i].copy(), read_ns))
             if status:
                 frames.append(Frame("cyberglove/status", t, seq, rec.status[i : i + 1].copy(), read_ns))
