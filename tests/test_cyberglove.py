@@ -446,6 +446,7 @@ def test_glove_timestamps_number_the_records_so_a_lost_one_leaves_a_gap(stalling
     assert (np.diff(seqs) >= 1).all()
     assert sim.records_lost >= 150  # the stall (and any other the host imposed on the simulator)
     assert int(np.sum(np.diff(seqs) - 1)) == sim.records_lost == dev.stats.dropped  # each one a gap
+    assert dev.describe()["seq_source"] == "device"  # so the files count the gaps as lost samples
     truth = dict(sim.truth)
     err = np.array([f.t_ns - truth[f.seq] for f in frames])
     assert np.abs(err - np.median(err)).max() < 5_000_000  # without timestamps: a second off

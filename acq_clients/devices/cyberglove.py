@@ -78,6 +78,7 @@ class CyberGlove(SerialDevice):
         super().__init__(port=port, mode=mode, sensors=sensors, status=status, timestamp=timestamp,
                          silence_timeout=silence_timeout, **kwargs)
         self.mode = mode
+        self.seq_source = "device" if timestamp and mode == "stream" else "driver"  # see _numbers
         self.want_sensors = sensors
         self.want_status = status
         self.want_timestamp = timestamp
