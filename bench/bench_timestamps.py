@@ -6,7 +6,8 @@ Each device's simulator streams at the device's maximum rate (the catalog's
 ``max_rate_hz``) with its clock drifting ``--drift-ppm`` against the host's,
 and notes every sample's true instant (when it was due, before any delay of
 writing it); the real driver reads it in a thread that asks for reading
-priority (as the client's does; ``--no-priority``: not). Serial simulators run in a child process;
+priority (as the client's does; ``--no-priority``: not); the glove with its timestamps on (they
+number its records, ``OPTIONS``). Serial simulators run in a child process;
 the cube's on python-can's in-process ``virtual`` bus. For every load in
 ``--load`` (busy processes spinning alongside: 2 loads both cores of a 2-core
 machine) it prints, per device, the error of ``t_ns`` (the device clock mapped
