@@ -73,8 +73,11 @@ def _busy(n: int) -> list:
     return [subprocess.Popen([sys.executable, "-c", SPIN]) for _ in range(n)]
 
 
-def run_device(device: str, seconds: float, drift: float, priority: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(true t, t_ns, t_read_ns) of every sample matched by its counter."""
+def run_device(device: str, seconds: float, drift: float,
+               priority: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(true t, t_ns, t_read_ns) of every sample matched by its counter, and how often the driver
+    lost the device (only what came before the first loss is matched: a device restarted by its
+    driver counts from 0 again, so its counters no longer name one true instant each)."""
     rate = max_rate(device)
     child = conn = sim = None
     if device in IN_PROCESS:
@@ -119,7 +122,12 @@ def run_device(device: str, seconds: float, drift: float, priority: bool = True)
             child.join(5)
         elif sim is not None:
             sim.stop()
-    return _match(device, truth, frames)
+    losses = [e for e in dev.pop_events() if e["kind"] == "device_lost"]
+    if losses:
+        frames = [f for f in frames if f.t_ns <= losses[0]["t_ns"]]
+        back = next((i for i in range(1, len(truth)) if truth[i][0] <= truth[i - 1][0]), len(truth))
+        truth = truth[:back]
+    return (*_match(device, truth, frames), len(losses))
 
 
 def _match(device: str, truth: list, frames: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -169,12 +177,13 @@ def main(argv: list[str] | None = None) -> int:
         procs = _busy(load)
         try:
             for device in devices:
-                true, t, r = run_device(device, args.seconds, args.drift_ppm, not args.no_priority)
+                true, t, r, losses = run_device(device, args.seconds, args.drift_ppm, not args.no_priority)
                 if not len(t):
                     print(f"{device:<12} no samples matched")
                     continue
                 print(f"{_name(device):<12} {max_rate(device):6g} {load:4d} | {_stats(t - true)} | {_stats(r - true)} | "
-                      f"{len(t):6d} {os.getloadavg()[0]:7.1f}", flush=True)
+                      f"{len(t):6d} {os.getloadavg()[0]:7.1f}" + (f"  device lost {losses}x: matched up to "
+                                                                  f"the first loss" if losses else ""), flush=True)
         finally:
             for p in procs:
                 p.kill()
