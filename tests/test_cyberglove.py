@@ -417,26 +417,24 @@ def test_every_error_code_has_a_clear_message(code, text):
     assert reply_error(b"N\x05\x00", b"N\x05") is None
 
 
-class StallingGlove(CyberGloveSimulator):
-    """A glove simulator whose thread cannot run for 1.5 s at record 300 (2 s in): what falls due
-    meanwhile is lost, as records lost on the radio link, while the glove's clock goes on."""
+class LossyGlove(CyberGloveSimulator):
+    """A glove whose records 300-524 (1.5 s, 2 s in) are lost on the radio link: built, their
+    timestamps counted, never sent, while the glove's clock goes on."""
 
-    stalled = False
+    lost = range(300, 525)
 
     def next_record(self, t_s: float) -> bytes:
-        if self._k == 300 and not self.stalled:
-            self.stalled = True
-            time.sleep(1.5)
-        return super().next_record(t_s)
+        record = super().next_record(t_s)
+        return b"" if self._k in self.lost else record
 
 
 @pytest.fixture
-def stalling_sims():
-    yield from simulators(StallingGlove, keep_truth=True)
+def lossy_sims():
+    yield from simulators(LossyGlove, keep_truth=True)
 
 
-def test_glove_timestamps_number_the_records_so_a_lost_one_leaves_a_gap(stalling_sims, devices):
-    sim = stalling_sims()
+def test_glove_timestamps_number_the_records_so_a_lost_one_leaves_a_gap(lossy_sims, devices):
+    sim = lossy_sims()
     dev = devices(port=sim.driver_config["port"], rate_hz=150, timestamp=True)
     dev.open()
     dev.start()
@@ -444,9 +442,10 @@ def test_glove_timestamps_number_the_records_so_a_lost_one_leaves_a_gap(stalling
     dev.stop()
     seqs = np.array([f.seq for f in frames])
     assert (np.diff(seqs) >= 1).all()
-    assert sim.records_lost >= 150  # the stall (and any other the host imposed on the simulator)
-    assert int(np.sum(np.diff(seqs) - 1)) == sim.records_lost == dev.stats.dropped  # each one a gap
-    assert dev.describe()["seq_source"] == "device"  # so the files count the gaps as lost samples
+    gaps = np.flatnonzero(np.diff(seqs) > 1)
+    assert [(seqs[g], seqs[g + 1]) for g in gaps] == [(299, 525)]  # the gap the glove's clock went on through
+    assert dev.stats.dropped == 225
+    assert dev.describe()["seq_source"] == "device"  # so the files count the gap as lost samples
     truth = dict(sim.truth)
     err = np.array([f.t_ns - truth[f.seq] for f in frames])
-    assert np.abs(err - np.median(err)).max() < 5_000_000  # without timestamps: a second off
+    assert np.abs(err - np.median(err)).max() < 5_000_000  # without timestamps: 1.5 s off
