@@ -50,6 +50,9 @@ class SerialLink:
         self.pty = pty
         self._port = None
         self._backlog = bytearray()  # bytes written but not yet taken by the pty (its buffer was full)
+        # Replies, records and injected faults come from more than one thread; a bytearray being
+        # written out (os.write holds its buffer) cannot grow meanwhile.
+        self._backlog_lock = threading.Lock()
         self.written = 0  # bytes the pty has taken so far
         self.dropped = 0  # bytes dropped from a backlog over MAX_BACKLOG
         if pty is not None:
@@ -75,7 +78,8 @@ class SerialLink:
             fd = self.pty.master_fd
             r, w, _ = select.select([fd], [fd] if self._backlog else [], [], max(timeout, 0))
             if w:
-                self._flush()
+                with self._backlog_lock:
+                    self._flush()
             return bool(r)
         deadline = time.monotonic() + max(timeout, 0)
         while not self._port.in_waiting:
@@ -100,12 +104,13 @@ class SerialLink:
             self._port.write(data)
             self.written += len(data)
             return
-        self._backlog += data
-        self._flush()
-        if len(self._backlog) > MAX_BACKLOG:
-            cut = len(self._backlog) - MAX_BACKLOG
-            del self._backlog[:cut]
-            self.dropped += cut
+        with self._backlog_lock:
+            self._backlog += data
+            self._flush()
+            if len(self._backlog) > MAX_BACKLOG:
+                cut = len(self._backlog) - MAX_BACKLOG
+                del self._backlog[:cut]
+                self.dropped += cut
 
     @property
     def pending(self) -> int:

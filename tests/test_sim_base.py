@@ -114,3 +114,39 @@ def test_a_reader_that_is_behind_loses_nothing():
         lines = [port.readline() for _ in range(sim.n + 200)]
     assert [int(line.split()[0]) for line in lines] == list(range(len(lines)))
     assert sim.link.dropped == 0
+
+
+def test_a_link_written_from_several_threads_keeps_every_byte_in_order():
+    # Replies, records and injected faults reach one link from different threads while its
+    # backlog is being handed to the pty: every byte arrives, each writer's bytes in order.
+    import threading
+
+    link = SerialLink(pty=PtyLink())
+    writers, per_writer, size = 4, 1500, 200
+    errors: list[BaseException] = []
+
+    def write(w: int) -> None:
+        try:
+            for i in range(per_writer):
+                link.write(bytes([65 + w]) * (size - 1) + b"\n")
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=write, args=(w,)) for w in range(writers)]
+    with serial.serial_for_url(link.where, timeout=2) as port:
+        for t in threads:
+            t.start()
+        got = bytearray()
+        deadline = time.monotonic() + 30
+        while len(got) < writers * per_writer * size and time.monotonic() < deadline:
+            link.wait_readable(0.001)  # the simulator's loop hands the backlog over
+            got += port.read(port.in_waiting or 1) if port.in_waiting else b""
+        for t in threads:
+            t.join()
+    link.close()
+    assert not errors, errors[0]
+    assert link.dropped == 0
+    joined = bytes(got)
+    assert len(joined) == writers * per_writer * size
+    for w in range(writers):
+        assert joined.count(bytes([65 + w]) * (size - 1) + b"\n") == per_writer
