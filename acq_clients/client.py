@@ -394,21 +394,23 @@ class AcqClient:
         self._acq_wake.set()
         self._request_probe("prepare")
         rec = self.recorder
-        self._await_streaming(PREPARE_STREAM_WAIT_S)
+        if not self._await_streaming(PREPARE_STREAM_WAIT_S):
+            log.warning("%s: device not streaming %.0f s after the prepare; its first samples may come "
+                        "after the run's start", self.id, PREPARE_STREAM_WAIT_S)
         log.info("%s: prepared %s run %d", self.id, session, run)
         return {"files": rec.summary.files}
 
-    def _await_streaming(self, timeout: float) -> None:
+    def _await_streaming(self, timeout: float) -> bool:
         """Until the device streams (``timeout`` at most), the lock released meanwhile.
 
         So a prepare answers once its device's start is done: the coordinator schedules the
         run's start after every client's, not while hundreds of devices are still starting
         (their samples are kept from the first one either way)."""
         if self.dev.state == DeviceState.STREAMING:
-            return
+            return True
         self._lock.release()
         try:
-            self._streaming.wait(timeout)
+            return self._streaming.wait(timeout)
         finally:
             self._lock.acquire()
 
