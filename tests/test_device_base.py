@@ -76,3 +76,10 @@ def test_command_line_options_are_json_when_they_can_be(capsys):
     assert "--option needs KEY=VALUE, got '=1'" in capsys.readouterr().err
     assert handle(["client", "cyberglove", "--port", "loop://", "--option", "rate"]) == 1
     assert "--option needs KEY=VALUE, got 'rate'" in capsys.readouterr().err
+
+
+def test_a_device_counting_ten_times_as_fast_has_ten_times_the_nominal_rates():
+    # a replay at speed 10: the coordinator judges the run's sample count at this rate
+    plain, fast = Bare(), Bare(clock_scale=10.0)
+    assert plain.device_rates() == fast.device_rates() == plain.nominal_rates()
+    assert fast.nominal_rates() == {s: 10 * r for s, r in plain.nominal_rates().items()}

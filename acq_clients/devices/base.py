@@ -263,7 +263,12 @@ class Device(ABC):
                 **({"clock_scale": self.clock_scale} if self.clock_scale != 1.0 else {}), **self.options}
 
     def nominal_rates(self) -> dict[str, float]:
-        """Each stream's nominal rate: the configured one, else the catalog's."""
+        """Each stream's nominal rate on the host's clock: the device's own rate times ``clock_scale``
+        (a replay at speed S delivers S samples per recorded period)."""
+        return {s: rate * self.clock_scale for s, rate in self.device_rates().items()}
+
+    def device_rates(self) -> dict[str, float]:
+        """Each stream's rate by the device's clock: the configured one, else the catalog's."""
         return {s: float(self.rate_hz or stream(s).rate_hz) for s in self.streams}
 
     @property

@@ -178,11 +178,11 @@ class CyberGlove(SerialDevice):
         if self.rate_hz:
             self.info["rate_hz"] = f"{self.rate_hz:g}"
 
-    def nominal_rates(self) -> dict[str, float]:
+    def device_rates(self) -> dict[str, float]:
         """Streaming at the glove's own rate (no ``rate_hz`` given), the rate it reports is the nominal one."""
         own = float(self.info.get("glove_rate_hz", 0) or 0)
         if self.rate_hz or not own or self.mode != "stream":
-            return super().nominal_rates()
+            return super().device_rates()
         return {s: own for s in self.streams}
 
     def _start(self) -> None:
