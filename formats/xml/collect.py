@@ -5,7 +5,8 @@ could hold samples of that stream (its size over the shortest line a writer's sa
 have: only the pages written to cost memory). The reader decodes runs of sample lines
 straight into them (:meth:`Collector.claim`); other blocks are copied in. A stream whose
 samples outgrow the estimate (lines in a shorter spelling) is gathered as blocks and
-concatenated instead.
+concatenated instead. The values' pages are mapped in a little ahead of the writes by a
+background thread (:mod:`.prefault`); :meth:`Collector.close` stops it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from formats.memory import empty_array
 from formats.recording import StreamData
 
 from . import codec as xml_codec
+from .prefault import Prefault
 
 _SHORTEST_HEAD = len(b'<s k="0" t="0" q="0">') + len(b"</s>\n")
 
@@ -39,6 +41,11 @@ class Collector:
         self._size = size
         self._arrays: dict[str, _Arrays | None] = {}
         self._blocks: dict[str, list[FrameBlock]] = {s.name: [] for s in specs}
+        self._prefault = Prefault()
+
+    def close(self) -> None:
+        """Stop mapping in memory ahead (the arrays stay)."""
+        self._prefault.close()
 
     def _of(self, name: str) -> _Arrays | None:
         if name not in self._arrays:
@@ -52,6 +59,7 @@ class Collector:
         a = self._of(name)
         if a is None or self._blocks[name] or a.n + rows > len(a.t):
             return None
+        self._prefault.claim(a.values, (a.n + rows) * a.values[0].nbytes)
         return a.values[a.n : a.n + rows]
 
     def add(self, block: FrameBlock) -> None:
@@ -69,6 +77,7 @@ class Collector:
         a.t[i : i + n], a.q[i : i + n], a.r[i : i + n] = block.t_ns, block.seq, block.t_read_ns
         flat = block.values.reshape(n, -1)
         if n and _address(flat) != _address(a.values[i:]):  # not decoded in place
+            self._prefault.claim(a.values, (i + n) * a.values[0].nbytes)
             a.values[i : i + n] = flat
         a.n += n
 

@@ -330,8 +330,11 @@ class XmlReader(RecordingReader):
     def load(self) -> Recording:
         """Read the whole file: runs of sample lines are decoded straight into the result's arrays."""
         self._collect = collect = Collector([p.spec for p in self._streams.values()], os.fstat(self._file.fileno()).st_size)
-        for block in self.blocks():
-            collect.add(block)
+        try:
+            for block in self.blocks():
+                collect.add(block)
+        finally:
+            collect.close()
         return Recording(path=self.path, format=self.format, header=self.header, clock=self.clock, events=self.events,
                          footer=self.footer, streams=collect.streams(self.header.streams), problems=list(self.problems))
 
