@@ -115,7 +115,7 @@ def _group(arr: np.ndarray, size: int, spec: StreamSpec,
         return None
     (t0, t1), (q0, q1) = m.span(1), m.span(2)
     r0, r1 = m.span(3) if m.group(3) is not None else (q1, q1)
-    cols = np.r_[0:t0, t1:q0, q1:r0, r1:start, length - len(_TAIL) : length]
+    cols = _fixed_columns(length, start, (t0, t1, q0, q1, r0, r1))
     good = (arr[:, cols] == arr[0, cols]).all(axis=1)
     good &= (arr[0, length - len(_TAIL):] == _TAIL).all()
     spans = [(t0, t1), (q0, q1)] + ([(r0, r1)] if r1 > r0 else [])
@@ -126,6 +126,15 @@ def _group(arr: np.ndarray, size: int, spec: StreamSpec,
     vals, bad = xml_codec.decode_fixed(arr[:, start : start + size], spec.width, spec.dtype, out)
     good &= ~bad
     return good, (tv, qv, vals, rv)
+
+
+@functools.lru_cache(maxsize=256)
+def _fixed_columns(length: int, start: int, spans: tuple[int, ...]) -> np.ndarray:
+    """The columns of a line's layout that are the same in every line of it (all but the numbers and values)."""
+    t0, t1, q0, q1, r0, r1 = spans
+    cols = np.r_[0:t0, t1:q0, q1:r0, r1:start, length - len(_TAIL) : length]
+    cols.flags.writeable = False  # shared by every call with this layout
+    return cols
 
 
 @functools.lru_cache(maxsize=256)
