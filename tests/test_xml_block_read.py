@@ -208,3 +208,28 @@ def test_more_samples_than_the_size_estimate_still_load(tmp_path, tekscan):
     path = tmp_path / "short.xml"
     path.write_bytes(b"\n".join(out))
     assert_same_reads(path)
+
+
+def test_the_helper_thread_decodes_the_same_also_in_a_forked_child(monkeypatch):
+    """Where it is used (three or more CPUs), the helper thread that shares large blocks gives
+    the same values and flags as one thread, also after a fork."""
+    import multiprocessing
+
+    from formats.xml import codec
+
+    rng = np.random.default_rng(3)
+    vals = rng.integers(0, 256, (2000, 361)).astype(np.uint8)
+    text = codec._int_table(3, 256).take(vals).view(np.uint8).reshape(2000, 4 * 361).copy()
+    text[1234, 17] = ord("x")
+    alone = codec.decode_u8_rows(text, 361)
+    monkeypatch.setattr(codec, "_HELPER_CPUS", 1)
+    calls = []
+    helper = codec._helper
+    monkeypatch.setattr(codec, "_helper", lambda: calls.append(1) or helper())
+    shared = codec.decode_u8_rows(text, 361)
+    assert calls  # the helper did take part
+    assert np.array_equal(alone[1], shared[1]) and np.flatnonzero(shared[1]).tolist() == [1234]
+    ok = ~shared[1]
+    assert np.array_equal(shared[0][ok], vals[ok]) and np.array_equal(alone[0][ok], vals[ok])
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        assert pool.apply_async(_decode_big).get(timeout=60) == 12 * 361 * 1000

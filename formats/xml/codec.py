@@ -185,7 +185,15 @@ def _forget_helper() -> None:
 
 
 os.register_at_fork(after_in_child=_forget_helper)
-_PARALLEL_FIELDS = 1 << 17  # from this size the second half of the rows is decoded by another thread
+_PARALLEL_FIELDS = 1 << 17  # from this size the rows are shared with the helper thread (when it is used)
+# The file is read, and load()'s output mapped in, by two other threads: with only two CPUs they
+# take the second one, and a helper decoding too made an import slower and cost more CPU (measured,
+# docs/format-xml.md#speed). So the helper only decodes where at least three CPUs are usable.
+_HELPER_CPUS = 3
+
+
+def _use_helper() -> bool:
+    return len(os.sched_getaffinity(0)) >= _HELPER_CPUS
 
 
 def decode_u8_rows(text: np.ndarray, width: int, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -197,14 +205,14 @@ def decode_u8_rows(text: np.ndarray, width: int, out: np.ndarray | None = None) 
     Each 4-byte field is one little-endian uint32. Its value is digit arithmetic on the low
     nibbles (a space's is 0, like a leading zero's), and the field is valid exactly when it
     equals the writer's text of that value. Large blocks are shared with a helper thread
-    (numpy releases the GIL): both take the next rows from one counter, so a thread that
-    gets less of the CPU does less of the work.
+    (numpy releases the GIL) where at least three CPUs are usable: both take the next rows
+    from one counter, so a thread that gets less of the CPU does less of the work.
     """
     n = len(text)
     values = np.empty((n, width), dtype=np.uint8) if out is None else out
     bad = np.zeros(n, dtype=bool)
     starts = iter(range(0, n, max(1, _U8_STEP // width)))  # next() is atomic under the GIL
-    if n * width >= _PARALLEL_FIELDS:
+    if n * width >= _PARALLEL_FIELDS and _use_helper():
         other = _helper().submit(_u8_rows, text, values, bad, starts)
         _u8_rows(text, values, bad, starts)
         other.result()
