@@ -74,6 +74,8 @@ class Collector:
             self._blocks.setdefault(name, []).append(block)
             return
         i = a.n
+        for column in (a.t, a.q, a.r):
+            self._prefault.claim(column, (i + n) * column.itemsize)
         a.t[i : i + n], a.q[i : i + n], a.r[i : i + n] = block.t_ns, block.seq, block.t_read_ns
         flat = block.values.reshape(n, -1)
         if n and _address(flat) != _address(a.values[i:]):  # not decoded in place
