@@ -20,11 +20,11 @@ def test_claimed_writes_survive_the_touching():
         i = j = 0
         while i < len(a) or j < len(b):
             n = int(rng.integers(1, 1 << 18))
-            pre.claim(a, min(len(a), i + n))
+            pre.claim((a, min(len(a), i + n)))
             a[i : i + n] = want_a[i : i + n]
             i = min(len(a), i + n)
             m = int(rng.integers(1, 1 << 15))
-            pre.claim(b, min(len(b), j + m) * 3)
+            pre.claim((b, min(len(b), j + m) * 3))
             b[j : j + m] = want_b[j : j + m]
             j = min(len(b), j + m)
     finally:
@@ -40,7 +40,7 @@ def test_the_thread_maps_pages_ahead_and_stops():
     a = empty_array((64 << 20,), np.uint8)
     pre = Prefault()
     try:
-        pre.claim(a, 1)
+        pre.claim((a, 1))
         with pre._cond:  # the thread's progress, under its lock
             assert pre._cond.wait_for(lambda: pre._areas[id(a)].front >= 4 << 20, timeout=60)
             assert pre._areas[id(a)].front <= 9 << 20  # only a window ahead, not the whole array

@@ -59,7 +59,7 @@ class Collector:
         a = self._of(name)
         if a is None or self._blocks[name] or a.n + rows > len(a.t):
             return None
-        self._prefault.claim(a.values, (a.n + rows) * a.values[0].nbytes)
+        self._prefault.claim((a.values, (a.n + rows) * a.values[0].nbytes))
         return a.values[a.n : a.n + rows]
 
     def add(self, block: FrameBlock) -> None:
@@ -74,12 +74,11 @@ class Collector:
             self._blocks.setdefault(name, []).append(block)
             return
         i = a.n
-        for column in (a.t, a.q, a.r):
-            self._prefault.claim(column, (i + n) * column.itemsize)
+        self._prefault.claim(*((column, (i + n) * column.itemsize) for column in (a.t, a.q, a.r)))
         a.t[i : i + n], a.q[i : i + n], a.r[i : i + n] = block.t_ns, block.seq, block.t_read_ns
         flat = block.values.reshape(n, -1)
         if n and _address(flat) != _address(a.values[i:]):  # not decoded in place
-            self._prefault.claim(a.values, (i + n) * a.values[0].nbytes)
+            self._prefault.claim((a.values, (i + n) * a.values[0].nbytes))
             a.values[i : i + n] = flat
         a.n += n
 

@@ -42,23 +42,31 @@ class Prefault:
         self._areas: dict[int, _Area] = {}
         self._busy: tuple[_Area, int] | None = None  # the area and the start of the chunk being touched
         self._stop = False
+        self._idle = False  # the thread waits for claims
         self._thread: threading.Thread | None = None
 
-    def claim(self, array: np.ndarray, end: int) -> None:
-        """The importing thread is about to write ``array``'s first ``end`` bytes (``array`` is
-        C-contiguous and filled from its start): wait if the chunk being touched reaches into
-        them, then let the thread go on ahead of ``end``."""
+    def claim(self, *claims: tuple[np.ndarray, int]) -> None:
+        """The importing thread is about to write the first ``end`` bytes of each ``(array, end)``
+        (C-contiguous arrays, each filled from its start): wait if the chunk being touched
+        reaches into them, then let the thread go on ahead of them."""
+        areas = self._areas
+        if all((a := areas.get(id(array))) is not None and end + _AHEAD // 2 <= a.front for array, end in claims):
+            return  # well inside what is mapped in already (the thread only ever touches past its front)
         with self._cond:
-            area = self._areas.get(id(array))
-            if area is None:
-                area = self._areas[id(array)] = _Area(array)
-            while self._busy is not None and self._busy[0] is area and self._busy[1] < end:
-                self._cond.wait()
-            area.claimed = max(area.claimed, end)
+            wake = False
+            for array, end in claims:
+                area = self._areas.get(id(array))
+                if area is None:
+                    area = self._areas[id(array)] = _Area(array)
+                while self._busy is not None and self._busy[0] is area and self._busy[1] < end:
+                    self._cond.wait()
+                area.claimed = max(area.claimed, end)
+                wake |= area.front < min(len(area.flat), end + _AHEAD // 2)  # half the window left
             if self._thread is None:
                 self._thread = threading.Thread(target=self._run, name="xml-prefault", daemon=True)
                 self._thread.start()
-            self._cond.notify_all()
+            if wake and self._idle:
+                self._cond.notify_all()
 
     def close(self) -> None:
         """Stop the thread (a chunk under way is finished first)."""
@@ -82,7 +90,9 @@ class Prefault:
             with self._cond:
                 job = self._next()
                 while job is None and not self._stop:
+                    self._idle = True
                     self._cond.wait()
+                    self._idle = False
                     job = self._next()
                 if self._stop:
                     return
