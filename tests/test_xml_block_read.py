@@ -233,3 +233,81 @@ def test_the_helper_thread_decodes_the_same_also_in_a_forked_child(monkeypatch):
     assert np.array_equal(shared[0][ok], vals[ok]) and np.array_equal(alone[0][ok], vals[ok])
     with multiprocessing.get_context("fork").Pool(1) as pool:
         assert pool.apply_async(_decode_big).get(timeout=60) == 12 * 361 * 1000
+
+
+def _reseal(data: bytes) -> bytes:
+    """``data`` with every checksum line recomputed over the lines as they now are (what
+    another writer that seals its own bytes would write)."""
+    from formats.xml import meta as xml_meta
+
+    out, batch = [], []
+    for line in data.splitlines(keepends=True):
+        if line.startswith(b"<sum "):
+            out.append(b"".join(batch) + xml_meta.seal(b"".join(batch)))
+            batch = []
+        else:
+            batch.append(line)
+    return b"".join(out) + b"".join(batch)
+
+
+def _respell(line: bytes, how: str) -> bytes:
+    """A sample line's uint8 values in another spelling of the same length."""
+    head = line.index(b">") + 1
+    tail = line.rindex(b"</s>")
+    tokens = line[head:tail].split()
+    if how == "left aligned":
+        text = b"".join(b" %-3d" % int(t) for t in tokens)
+    elif how == "zero padded":
+        text = b"".join(b" %03d" % int(t) for t in tokens)
+    else:  # single spaces, the rest of the width at the end
+        text = b" " + b" ".join(tokens)
+        text += b" " * (tail - head - len(text))
+    assert len(text) == tail - head
+    return line[:head] + text + line[tail:]
+
+
+@pytest.mark.parametrize("how", ["left aligned", "zero padded", "single spaces"])
+def test_other_spellings_sealed_by_their_writer_read_exactly(tmp_path, tekscan, how):
+    """Lines of the writer's length in another spelling, with checksum lines that verify: a
+    verified checksum says the bytes are unchanged, not that they are in this writer's layout,
+    so the run path still checks every field; the samples are the writer's values, no problem."""
+    path, data = tekscan
+    want = XmlReader(path).load().streams["tekscan/pressure"]
+    lines = [_respell(x, how) if x.startswith(b'<s k="0"') else x for x in data.splitlines(keepends=True)]
+    other = tmp_path / "other.xml"
+    other.write_bytes(_reseal(b"".join(lines)))
+    assert_same_reads(other)
+    reader = XmlReader(other)
+    got = reader.load()
+    assert got.problems == [] and reader.damaged_blocks == []
+    written = XmlReader(path)
+    written.load()
+    assert reader.sealed_lines == written.sealed_lines  # every batch verified
+    s = got.streams["tekscan/pressure"]
+    assert np.array_equal(s.values, want.values) and np.array_equal(s.t_ns, want.t_ns)
+
+
+def test_a_removed_checksum_line_and_a_changed_digit_in_a_sealed_run(tmp_path, tekscan):
+    """Damage inside batches whose other lines are whole: a checksum line removed (the next
+    one counts more lines than it sealed) and a digit changed in a run (still a valid sample:
+    only the CRC finds it) read as in the line loop, and are reported."""
+    _, data = tekscan
+    sums = [i for i, line in enumerate(data.splitlines(keepends=True)) if line.startswith(b"<sum ")]
+    lines = data.splitlines(keepends=True)
+    del lines[sums[len(sums) // 2]]
+    removed = tmp_path / "removed.xml"
+    removed.write_bytes(b"".join(lines))
+    assert_same_reads(removed)
+    r = XmlReader(removed, strict=False)
+    assert any("fail their checksum" in p and "lines where" in p for p in r.load().problems)
+
+    start, _ = sample_line_spans(data)[800]  # inside the run of 700 samples
+    at = data.index(b">", start) + 4  # the last digit of the first value
+    digit = b"7" if data[at:at + 1] != b"7" else b"3"
+    changed = tmp_path / "changed.xml"
+    changed.write_bytes(data[:at] + digit + data[at + 1:])
+    assert_same_reads(changed)
+    r = XmlReader(changed, strict=False)
+    assert any("CRC mismatch" in p for p in r.load().problems) and len(r.damaged_blocks) == 1
+    with pytest.raises(CorruptRecordingError, match="fail their checksum"):
+        XmlReader(changed).load()
