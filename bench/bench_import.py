@@ -121,16 +121,19 @@ def check(fmt: str, got, t_ns: np.ndarray, values: np.ndarray) -> None:
         raise RuntimeError(f"{fmt}: the import does not give back the frames written")
 
 
-def best_interleaved(fns: dict, repeats: int) -> dict[str, float]:
-    """Best time of each import, the imports taking turns (a shared machine's load hits all alike)."""
+def best_interleaved(fns: dict, repeats: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Best wall time and best CPU time (all threads of the process) of each import, the imports
+    taking turns (a shared machine's load hits all alike; CPU time is less disturbed by it)."""
     best = dict.fromkeys(fns, float("inf"))
+    cpu = dict.fromkeys(fns, float("inf"))
     for _ in range(repeats):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             out = fn()
             best[name] = min(best[name], time.perf_counter() - t0)
+            cpu[name] = min(cpu[name], time.process_time() - c0)
             del out
-    return best
+    return best, cpu
 
 
 BUCKETS = (
@@ -260,7 +263,9 @@ def main(argv: list[str] | None = None) -> int:
         }
         for name, (fmt, fn) in runs.items():
             check(fmt, fn(), t_ns, values)  # also warms the page cache
-        secs = best_interleaved({name: fn for name, (_, fn) in runs.items()}, args.repeats)
+        load_before = os.getloadavg()[0]
+        secs, cpu = best_interleaved({name: fn for name, (_, fn) in runs.items()}, args.repeats)
+        load_after = os.getloadavg()[0]
         split = {name: where_time_goes(fn) for name, (_, fn) in runs.items()}
         sizes = {name: os.path.getsize(paths[fmt]) for name, (fmt, _) in runs.items()}
         passes = crc_passes(paths["mcap"], args.repeats)
@@ -270,15 +275,18 @@ def main(argv: list[str] | None = None) -> int:
     ref_default = secs["xdf (pyxdf, defaults)"]
     ref = min(ref_default, secs["xdf (pyxdf, no clock sync/dejitter)"])  # the faster pyxdf call is the bar
     print(f"{frames:,} Tekscan frames ({TEKSCAN_ELEMENTS} bytes each), one run; best of {args.repeats}; "
-          f"memory bandwidth (one large copy) {bw / 1e9:.1f} GB/s")
-    print(f"{'import':38} {'file MB':>8} {'s':>7} {'frames/s':>12} {'x pyxdf':>8} {'x pyxdf dflt':>12} "
+          f"memory bandwidth (one large copy) {bw / 1e9:.1f} GB/s; {os.cpu_count()} CPUs, "
+          f"load average {load_before:.1f} -> {load_after:.1f} during the timed imports")
+    print(f"{'import':38} {'file MB':>8} {'s':>7} {'CPU s':>6} {'frames/s':>12} {'x pyxdf':>8} {'x pyxdf dflt':>12} "
           f"{'out GB/s':>9} {'% of copy bw':>12}  target")
     for name, dt in secs.items():
         fmt = runs[name][0]
         rate = out_bytes / dt
         target = f">= {TARGET_X[fmt]:g}x: {'ok' if ref / dt >= TARGET_X[fmt] else 'BELOW'}" if fmt in TARGET_X else ""
-        print(f"{name:38} {sizes[name] / 1e6:8.1f} {dt:7.3f} {frames / dt:12,.0f} {ref / dt:8.2f} "
+        print(f"{name:38} {sizes[name] / 1e6:8.1f} {dt:7.3f} {cpu[name]:6.3f} {frames / dt:12,.0f} {ref / dt:8.2f} "
               f"{ref_default / dt:12.2f} {rate / 1e9:9.2f} {100 * rate / bw:11.1f}%  {target}")
+    print("CPU s: the best CPU time of the process (every thread) for one import; the readers use "
+          "several threads, pyxdf one")
     print("one CRC-32 pass over the MCAP file (a strict MCAP read makes two: chunk contents and data section): "
           + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in passes.items()))
     print("MCAP load work, one thread, CPU ms (the reader shares it among its worker threads): "
