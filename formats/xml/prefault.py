@@ -20,7 +20,9 @@ import threading
 import numpy as np
 
 _PAGE = mmap.PAGESIZE
-_CHUNK = 512 * _PAGE  # pages per touch: numpy releases the GIL only for larger assignments
+# pages per touch: next to a thread running Python, touching 100 MB took 1.1 s in chunks of
+# 256 pages and 0.18 s in chunks of 512 (numpy releases the GIL only for larger assignments)
+_CHUNK = 512 * _PAGE
 _AHEAD = 8 << 20  # bytes mapped in ahead of the last claim, per array
 
 
@@ -79,7 +81,9 @@ class Prefault:
     def _next(self) -> tuple[_Area, int, int] | None:
         """The next chunk to touch (under the lock), or None when every area is far enough ahead."""
         for area in self._areas.values():
-            start = max(area.front, -(-(area.skew + area.claimed) // _PAGE) * _PAGE - area.skew)  # whole pages after the claims
+            # the first whole page after the claims
+            first_free = -(-(area.skew + area.claimed) // _PAGE) * _PAGE - area.skew
+            start = max(area.front, first_free)
             stop = min(len(area.flat), area.claimed + _AHEAD, start + _CHUNK)
             if stop - start >= _PAGE:
                 return area, start, stop
