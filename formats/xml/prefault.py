@@ -77,6 +77,7 @@ class Prefault:
             self._cond.notify_all()
         if self._thread is not None:
             self._thread.join()
+        self._areas.clear()  # no references to the arrays from here on
 
     def _next(self) -> tuple[_Area, int, int] | None:
         """The next chunk to touch (under the lock), or None when every area is far enough ahead."""
