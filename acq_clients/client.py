@@ -76,6 +76,11 @@ class ClientOptions:
     probe_period_s: float = 5.0
     probe_count: int = 8
     stop_grace_s: float = 0.3  # samples stamped before the stop may still be in flight
+    # A run closes once its device's samples have reached the stop (device time): a host that
+    # held the reader back at the stop leaves them waiting in the port, not lost. A device that
+    # streams but never gets there (or a reader starved for longer) closes it this long after
+    # the stop; a silent one is lost sooner (its driver's silence timeout).
+    stop_wait_s: float = 3.0
     max_backlog: int = 2_000_000  # frames queued for the writer before acquisition starts dropping
     # The writer gathers frames this long, then writes one block per stream and file. Longer
     # saves little CPU but holds the interpreter lock longer per write, delaying the reads
@@ -105,6 +110,7 @@ class AcqClient:
         self._queue: queue.SimpleQueue[list[Frame]] = queue.SimpleQueue()
         self._events: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()  # device outages, for the writer
         self._produced = 0  # frames queued (acquisition thread only)
+        self._newest_ns = 0  # the latest sample instant read (acquisition thread only)
         self._consumed = 0  # frames taken (writer thread only)
         self._backlog_dropped = 0
         self._want_streaming = threading.Event()
@@ -277,6 +283,7 @@ class AcqClient:
                     self._backlog_dropped += len(frames)
                     continue
                 self._produced += len(frames)
+                self._newest_ns = max(self._newest_ns, frames[-1].t_ns)
                 self._queue.put(frames)
 
     def _take_device_events(self) -> None:
@@ -335,7 +342,7 @@ class AcqClient:
                 rec.write_blocks(blocks)
                 if not rec.open:  # a write error closed it
                     self._finish_run(rec.summary.closed, rec.error)
-                elif rec.due(grace) and not self._in_flight():
+                elif rec.due(grace) and not self._in_flight() and self._read_to_stop(rec):
                     self._finish_run("clean", "")
                 elif time.monotonic() - last_flush > 1.0:
                     rec.flush()
@@ -350,6 +357,18 @@ class AcqClient:
             return RUN_WAIT_S
         due_in = (rec.stop_client_ns + grace_ns - self.clock()) / 1e9
         return max(0.05, min(RUN_WAIT_S, due_in))
+
+    def _read_to_stop(self, rec: RunRecorder) -> bool:
+        """Whether the device's samples up to the stop have been read: one taken at or after
+        the stop came in, or the device is not streaming (lost: nothing more will come), or
+        ``stop_wait_s`` has passed since the stop.
+
+        The stop is an instant of the samples' time, not of when the host reads them: a reader
+        held back by a busy host around the stop finds the last samples waiting, and closing
+        at the stop's host time lost them (seconds of a run's end, on a loaded machine)."""
+        if self._newest_ns >= rec.stop_client_ns or self.dev.state != DeviceState.STREAMING:
+            return True
+        return self.clock() >= rec.stop_client_ns + int(self.opt.stop_wait_s * 1e9)
 
     def _in_flight(self) -> bool:
         """Frames read but not yet written: held by the device's clock warm-up, or queued.

@@ -40,10 +40,10 @@ def start_client(tmp_path, router_endpoint):
     """Start in-process clients (glove simulator on a pty each); all stopped at teardown."""
     running = []
 
-    def start(cid="glove", clock=None, **opts):
+    def start(cid="glove", clock=None, driver=None, **opts):
         sim = open_simulator("cyberglove", rate_hz=RATE).start()
         kw = {"clock": clock} if clock else {}
-        dev = driver_class("cyberglove")(**sim.driver_config, **kw)
+        dev = (driver or driver_class("cyberglove"))(**sim.driver_config, **kw)
         options = ClientOptions(cid, str(tmp_path / cid), ZenohSettings(connect=[router_endpoint]),
                                 probe_period_s=1.0, **({"clock": clock} if clock else {}), **opts)
         client = AcqClient(dev, options)
@@ -209,6 +209,47 @@ def test_prepare_answers_once_the_device_streams_and_the_close_stops_it(coord, s
     wait_until(lambda: client.dev.state == DeviceState.OPEN, 2, "the glove stopped after the run")
     coord.call("glove", "prepare", session="s1", run=2)
     assert client.dev.state == DeviceState.STREAMING
+
+
+class HeldGlove(driver_class("cyberglove")):
+    """The glove's driver, whose reads wait while ``free`` is clear: a reading thread the host
+    does not run (a busy machine), while the glove goes on streaming into the port."""
+
+    def __init__(self, **kw) -> None:
+        super().__init__(**kw)
+        self.free = threading.Event()
+        self.free.set()
+
+    def read(self, timeout: float = 0.1):
+        self.free.wait()
+        return super().read(timeout)
+
+
+def test_a_reader_held_back_at_the_stop_still_records_up_to_the_stop(coord, start_client, tmp_path):
+    # The stop is an instant of the samples' time: a reader held back across it finds the run's
+    # last samples waiting in the port. Closing at the stop's host time (plus the grace) lost them.
+    client = start_client("glove", driver=HeldGlove)
+    assert coord.wait_for_clients(["glove"], 10)
+    coord.call("glove", "prepare", session="s1", run=1)
+    wait_until(lambda: client.received.get(STREAM, 0) > 20, 10, "samples before the start")
+    start = coord.clock() + int(0.4e9)
+    coord.call("glove", "start", session="s1", run=1, at_ns=start)
+    wait_until(lambda: client.state() == P.RECORDING, 5, "recording state")
+    n = client.received.get(STREAM, 0)  # past the device clock's warm-up (it holds the first second)
+    wait_until(lambda: client.received.get(STREAM, 0) >= n + 50 and not client.dev.holding(), 10, "samples written")
+    stop = coord.clock() + int(0.6e9)
+    coord.call("glove", "stop", session="s1", run=1, at_ns=stop)
+    wait_until(lambda: coord.clock() >= stop - int(0.3e9), 5, "0.3 s before the stop")
+    client.dev.free.clear()
+    # held until well past the stop and its grace: the writer has had its chance to close
+    wait_until(lambda: coord.clock() >= stop + int(3 * client.opt.stop_grace_s * 1e9), 5, "past the stop")
+    client.dev.free.set()
+    last = _wait_run_closed(coord, "glove", 1)
+    assert last["closed"] == "clean"
+    rec = load(tmp_path / "glove" / "s1" / "run-001" / "glove.mcap")
+    s = rec.streams[STREAM]
+    assert_cut(s.t_ns, start, stop, PERIOD_NS, seq=s.seq, what="held reader")
+    assert np.all(np.diff(s.seq) == 1) and rec.footer.dropped == 0
 
 
 def test_file_service_lists_reads_and_refuses_traversal(coord, start_client, tmp_path):
