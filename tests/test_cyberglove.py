@@ -407,6 +407,25 @@ def test_silent_glove_is_lost_then_found_again(sims, devices):
     assert dev.stats.reconnects == 1 and sim.streaming
 
 
+def test_a_reader_the_host_did_not_run_is_no_silent_glove(sims, devices):
+    # A busy host runs neither the reading thread nor (here) the device's side for a while: the
+    # first wait after it hears nothing yet. That is not the glove being silent for so long;
+    # the silence is the time the driver listened (a reading thread judged it on the host's clock).
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"], silence_timeout=0.3)
+    dev.open()
+    dev.start()
+    collect(dev, "cyberglove/joints", 5)
+    sim.stop_streaming()  # the device's side is held up too: nothing waits in the port
+    while dev.read(0.05):  # what was on its way
+        pass
+    time.sleep(1.0)  # the reading thread does not run for over three silence timeouts
+    assert dev.read(0.05) == [] and dev.state == DeviceState.STREAMING
+    sim.start_streaming()
+    collect(dev, "cyberglove/joints", 5)
+    assert dev.state == DeviceState.STREAMING and dev.stats.reconnects == 0
+
+
 @pytest.mark.parametrize("code,text", [(b"?", "unknown command"), (b"n", "number out of range"),
                                        (b"y", "sync too fast"), (b"g", "glove not plugged in"),
                                        (b"s", "sampling too fast")])

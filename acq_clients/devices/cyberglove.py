@@ -190,7 +190,7 @@ class CyberGlove(SerialDevice):
         if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
             self._count = 0
         self._stamp0 = None  # (first timestamp, its record number) since S
-        self._last_rx = time.monotonic()
+        self._heard()
         if self.mode == "stream":
             self._write(b"S")
         else:

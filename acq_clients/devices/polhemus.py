@@ -178,7 +178,7 @@ class Liberty(SerialDevice):
         self._pending = None
         if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
             self._count = 0
-        self._last_rx = time.monotonic()
+        self._heard()
         if self.mode == "continuous":
             self._write(b"C\r")
         else:

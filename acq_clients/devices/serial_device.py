@@ -4,7 +4,9 @@ The link is opened by pyserial URL; reads take the port's whole backlog at
 once, so records that waited together are stamped together and then spread
 back one device period apart; a streaming device that says nothing for
 ``silence_timeout`` is taken for gone (a Bluetooth port may stay open while
-the glove is off), so the base class reconnects it.
+the glove is off), so the base class reconnects it. That silence is the time the
+driver spent listening: a reading thread the host did not run heard nothing, but
+that says nothing of the device.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ class SerialDevice(Device):
         self.port_url = port
         self.silence_timeout = silence_timeout
         self._ser = None
-        self._last_rx = 0.0
+        self._quiet_s = 0.0  # time spent listening without a byte since the last one
         self._next_poll = 0.0  # poll mode: when the next request is due (time.monotonic())
 
     # -- link -----------------------------------------------------------------
@@ -47,20 +49,31 @@ class SerialDevice(Device):
     def _read_some(self, wait: float | None = None) -> bytes:
         """The port's whole backlog (so records that waited together are stamped together),
         waiting up to ``wait`` seconds (default: the port's timeout) for the first byte."""
+        asked = (self._ser.timeout or 0.0) if wait is None else wait
+        began = time.monotonic()
         try:
             fd = plain_fd(self._ser)
             if fd is not None:
-                ready = select.select([fd], [], [], (self._ser.timeout or 0.0) if wait is None else wait)[0]
+                ready = select.select([fd], [], [], asked)[0]
                 data = read_waiting(fd, READ_MAX) if ready else b""
             else:
+                asked = self._ser.timeout or 0.0
                 data = self._ser.read(self._ser.in_waiting or 1)
                 while len(data) < READ_MAX and (more := self._ser.in_waiting):
                     data += self._ser.read(more)
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"{self.device}: port {self.port_url} went away: {exc}") from exc
         if data:
-            self._last_rx = time.monotonic()
+            self._heard()
+        else:
+            # What it listened for, at most: a wait that came back late was the host not running
+            # this thread (a busy machine), and what the device sent meanwhile is in the port.
+            self._quiet_s += min(time.monotonic() - began, asked)
         return data
+
+    def _heard(self) -> None:
+        """The device spoke (or was just started): its silence counts from now."""
+        self._quiet_s = 0.0
 
     def _poll_due(self, timeout: float, request: bytes, default_hz: float) -> bool:
         """Poll mode: wait (``timeout`` at most) until the next poll is due, then send ``request``.
@@ -70,15 +83,22 @@ class SerialDevice(Device):
         """
         wait = self._next_poll - time.monotonic()
         if wait > timeout:
-            time.sleep(timeout)
+            self._pause(timeout)
             return False
         if wait > 0:
-            time.sleep(wait)
+            self._pause(wait)
         self._next_poll += 1.0 / (self.rate_hz or default_hz)
         if time.monotonic() - self._next_poll > 1.0:
             self._next_poll = time.monotonic()
         self._write(request)
         return True
+
+    def _pause(self, seconds: float) -> None:
+        """Wait between polls: a polled device is silent then, and that counts as its silence
+        as a wait for it would (not the part of it the host did not run this thread)."""
+        began = time.monotonic()
+        time.sleep(seconds)
+        self._quiet_s += min(time.monotonic() - began, seconds)
 
     def _drain(self, quiet_s: float = 0.05) -> None:
         """Discard input until the line has been quiet for ``quiet_s`` (2 s at most)."""
@@ -100,7 +120,7 @@ class SerialDevice(Device):
     def _read_internal(self, timeout: float) -> list[Frame]:
         frames = self._read_frames(timeout)
         if not frames and self.state == DeviceState.STREAMING:
-            quiet = time.monotonic() - self._last_rx
+            quiet = self._quiet_s
             if quiet > max(self.silence_timeout, 5.0 / (self.rate_hz or 100.0)):
                 raise DeviceDisconnected(f"{self.device}: no data for {quiet:.1f} s (device off or out of range?)")
         return frames
