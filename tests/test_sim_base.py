@@ -49,7 +49,8 @@ def test_commands_and_fixed_rate_stream():
 def test_explicit_schedule_is_followed_then_streaming_ends():
     times = [0.0, 0.01, 0.05, 0.06]
     sched = lambda k: times[k] if k < len(times) else None  # noqa: E731
-    with Counter(SerialLink(pty=PtyLink()), rate_hz=1, schedule=sched, keep_send_times=True) as sim, _port(sim) as port:
+    with Counter(SerialLink(pty=PtyLink()), rate_hz=1, schedule=sched, keep_send_times=True,
+                 keep_truth=True) as sim, _port(sim) as port:
         port.write(b"go")
         got = [float(port.readline().split()[1]) for _ in times]
         deadline = time.monotonic() + 2
@@ -57,8 +58,14 @@ def test_explicit_schedule_is_followed_then_streaming_ends():
             port.read(1)  # wait on the port: nothing more may come
     assert got == times
     assert not sim.streaming and sim.records_sent == len(times)
-    gaps = [(b - a) / 1e9 for a, b in zip(sim.sent_ns, sim.sent_ns[1:])]
-    assert gaps[1] >= 0.039  # the 40 ms pause in the schedule is real
+    # The pause in the schedule is real: each record falls due at its scheduled time (the
+    # device's clock), and none is written before it is due. (The gap between two writes is
+    # no measure of it: a busy host writes the record before the pause late, the one after it
+    # on time, and the gap shrinks.)
+    due = [t for _, t in sim.truth]
+    # (the truth is the monotonic due instant on the wall clock: converted within microseconds)
+    assert [(t - due[0]) / 1e9 for t in due] == pytest.approx(times, abs=1e-5)
+    assert all(sent >= t for sent, t in zip(sim.sent_ns, due))
 
 
 def test_a_recorded_schedule_restarted_part_way_goes_on_and_never_repeats():
