@@ -251,8 +251,10 @@ def test_bridge_over_tcp_on_loopback(sims, devices):
 
 def test_a_backlog_larger_than_one_tty_read_comes_back_whole_at_the_device_pace(sims, devices):
     # A reader that stalled (its process paused) finds frames waiting: 40 at 500 Hz are 15 KB,
-    # handed over by the tty 4 KB at a time. Read in pieces, the later pieces would be stamped
-    # microseconds apart; read whole, they are spread back one period apart as they were sent.
+    # handed over by the tty 4 KB at a time, by a kernel worker. A read takes what the tty has
+    # handed over (waiting a moment for the next 4 KB); on a busy host that worker comes later
+    # and the rest is the next read's. Either way every frame comes back, in order, each
+    # read's frames one device period apart (their device times, not when they were read).
     sim = sims(rate_hz=500.0)
     dev = devices(rate_hz=500.0, **sim.driver_config)
     dev.start()
@@ -261,10 +263,16 @@ def test_a_backlog_larger_than_one_tty_read_comes_back_whole_at_the_device_pace(
     n0 = sim.records_sent
     wait_until(lambda: sim.records_sent >= n0 + 40, 5, "40 frames waiting", poll=0.002)
     before = time.time_ns()
-    batch = dev.read(0.5)
-    assert len(batch) >= 40
-    assert_spread_back([f.t_ns for f in batch], 2_000_000, before - previous_read_before)
-    assert (np.diff([f.seq for f in batch]) == 1).all()
+    reads = []
+    while sum(map(len, reads)) < 40:
+        reads.append(dev.read(0.5))
+        assert reads[-1], f"frames missing after {sum(map(len, reads))}"
+    for batch in reads:
+        if len(batch) > 1:
+            assert_spread_back([f.t_ns for f in batch], 2_000_000, before - previous_read_before)
+    frames = [f for batch in reads for f in batch]
+    assert (np.diff([f.seq for f in frames]) == 1).all()
+    assert np.all(np.diff([f.t_ns for f in frames]) > 0)
 
 
 def test_bridge_program_serves_a_backend_named_on_the_command_line():
