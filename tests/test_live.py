@@ -79,6 +79,14 @@ class Decoder:
         return doc
 
 
+SILENT_BOUND_S = 30.0  # how long past its 8 s the watch waits for a topic that showed nothing yet
+
+
+def _silent(channels: dict[int, dict], decoded: dict[str, list]) -> list[str]:
+    """Advertised topics (the log's aside) that have shown nothing yet."""
+    return [ch["topic"] for ch in channels.values() if ch["topic"] != LOG_TOPIC and not decoded.get(ch["topic"])]
+
+
 async def _watch(port: int, lab: LocalLab, seconds: float) -> tuple[dict, dict]:
     """Subscribe to everything for ``seconds`` of a run (with a note in it); decoded messages by topic."""
     decoded: dict[str, list] = defaultdict(list)
@@ -92,15 +100,21 @@ async def _watch(port: int, lab: LocalLab, seconds: float) -> tuple[dict, dict]:
         started = await asyncio.to_thread(lab.coordinator.run_start, name="live", at_s=0.5)
         assert started["state"] == "running", started
         deadline = time.monotonic() + seconds
+        # ... and on until every advertised topic has shown something (the event the test waits
+        # for; a busy host delays a device's first live samples by seconds), within a bound
+        give_up = deadline + SILENT_BOUND_S
         noted = False
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline or (time.monotonic() < give_up and _silent(channels, decoded)):
             if not noted and time.monotonic() > deadline - seconds / 2:
                 await asyncio.to_thread(lab.coordinator.note, "cube dropped")
                 noted = True
+            until = deadline if time.monotonic() < deadline else give_up
             try:
-                msg = await asyncio.wait_for(ws.recv(), timeout=max(0.01, deadline - time.monotonic()))
+                msg = await asyncio.wait_for(ws.recv(), timeout=max(0.01, until - time.monotonic()))
             except asyncio.TimeoutError:
-                break
+                if time.monotonic() >= give_up:
+                    break
+                continue
             if isinstance(msg, str):
                 doc = json.loads(msg)
                 if doc["op"] == "advertise":
