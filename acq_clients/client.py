@@ -111,6 +111,7 @@ class AcqClient:
         self._events: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()  # device outages, for the writer
         self._produced = 0  # frames queued (acquisition thread only)
         self._newest_ns = 0  # the latest sample instant read (acquisition thread only)
+        self._caught_up_ns = 0  # when the last read that found nothing began (acquisition thread only)
         self._consumed = 0  # frames taken (writer thread only)
         self._backlog_dropped = 0
         self._want_streaming = threading.Event()
@@ -277,7 +278,10 @@ class AcqClient:
                     self._acq_wake.wait(min(IDLE_WAIT_S, max(0.0, next_check - time.monotonic())))
                     self._acq_wake.clear()
                 continue
+            began = self.clock()
             frames = dev.read(READ_WAIT_S)
+            if not frames:
+                self._caught_up_ns = began  # the port had nothing more for it: all read until then
             if frames:
                 if self._produced - self._consumed > self.opt.max_backlog:
                     self._backlog_dropped += len(frames)
@@ -360,15 +364,17 @@ class AcqClient:
 
     def _read_to_stop(self, rec: RunRecorder) -> bool:
         """Whether the device's samples up to the stop have been read: one taken at or after
-        the stop came in, or the device is not streaming (lost: nothing more will come), or
-        ``stop_wait_s`` has passed since the stop.
+        the stop came in, or a read begun after the stop found nothing (the port held no
+        more: a device that stopped sending, a replay at its end), or the device is not
+        streaming (lost: nothing more will come), or ``stop_wait_s`` has passed since the stop.
 
         The stop is an instant of the samples' time, not of when the host reads them: a reader
         held back by a busy host around the stop finds the last samples waiting, and closing
         at the stop's host time lost them (seconds of a run's end, on a loaded machine)."""
-        if self._newest_ns >= rec.stop_client_ns or self.dev.state != DeviceState.STREAMING:
+        stop = rec.stop_client_ns
+        if self._newest_ns >= stop or self._caught_up_ns >= stop or self.dev.state != DeviceState.STREAMING:
             return True
-        return self.clock() >= rec.stop_client_ns + int(self.opt.stop_wait_s * 1e9)
+        return self.clock() >= stop + int(self.opt.stop_wait_s * 1e9)
 
     def _in_flight(self) -> bool:
         """Frames read but not yet written: held by the device's clock warm-up, or queued.
