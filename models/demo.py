@@ -374,11 +374,6 @@ def _fit_runs(world: SoftnessWorld, pairs, report: _Report) -> dict[int, list]:
             report.say(f"softness, run {n}: no press fitted ({exc})")
             fits[n] = []
             continue
-        # A press already in contact when the run starts has no contact onset
-        # (its indentation has no zero), one cut before its peak no full press phase.
-        cut = [p for p in presses if p.t_start_ns <= series.t_ns[0] or p.t_peak_ns >= series.t_ns[-1]]
-        presses = [p for p in presses if p not in cut]
-        skipped += [f"press at t_ns {p.t_start_ns} cut by the run's start or end" for p in cut]
         fits[n] = [replace(p, material=world.obj.name_at(p.x_cm, p.y_cm)) for p in presses]
         if skipped:
             report.say(f"softness, run {n}: left out {len(skipped)} cycle(s): {'; '.join(skipped)}")

@@ -237,7 +237,10 @@ def fit_presses(
     """Every press of a paired series, fitted.
 
     Cycles whose press phase is shorter than ``min_samples`` or whose fit is
-    degenerate are left out; why is appended to ``skipped`` when given.
+    degenerate are left out, and so are presses cut by the series' ends: one
+    already in contact at its first sample (no contact onset: the indentation
+    and the area would count from mid-press) and one whose peak is its last
+    sample; why is appended to ``skipped`` when given.
     """
     if not off_threshold < on_threshold:
         raise ModelError(f"off threshold ({off_threshold}) must be below on threshold ({on_threshold})")
@@ -247,6 +250,14 @@ def fit_presses(
     for s, e in contact_cycles(series.c_P, off_threshold=off_threshold, on_threshold=on_threshold):
         seg = PressSegment(s, s + int(np.argmax(series.c_P[s:e])), e)
         when = f"press at t_ns {int(series.t_ns[s])}"
+        if seg.start == 0:
+            # already in contact when the paired recording begins: its onset, so z0 and the
+            # area's start, are not in it (a soft press cut so fits as a hard one)
+            notes.append(f"{when}: in contact from the recording's first sample (its onset is not in it)")
+            continue
+        if seg.end == len(series) and seg.peak == len(series) - 1:
+            notes.append(f"{when}: cut before its peak by the recording's end")
+            continue
         if seg.n_press < min_samples:
             notes.append(f"{when}: {seg.n_press} press samples (< {min_samples})")
             continue

@@ -167,6 +167,28 @@ def test_fit_presses_no_contact_and_too_short():
         fit_presses(short)
 
 
+def test_presses_cut_by_the_recordings_ends_are_left_out_and_said():
+    # A run that starts mid-press holds no contact onset: z0 and the area would count from there,
+    # and a soft press so cut fits as a hard one (n1 1463, a1 300 against about 1050 and 150: a
+    # wrong cell in a loaded object map). One whose peak is the last sample has no full press phase.
+    d = np.r_[np.zeros(3), np.linspace(0.1, 0.8, 8), np.linspace(0.7, 0.0, 8), np.zeros(3)]
+    c_p = np.where(d > 0, 1000 * d**1.5, 0.0)
+    area = np.where(d > 0, np.ceil(10 * d), 0) * AREA
+    whole = _series(25.0 + d, c_p, area)
+    assert len(fit_presses(whole)) == 1
+    cut = ContactSeries(whole.t_ns[6:], whole.c_P[6:], whole.c_A[6:], whole.xyz[6:])  # from mid-press
+    two = ContactSeries(np.r_[cut.t_ns, cut.t_ns[-1] + 20_000_000 * (1 + np.arange(len(d) + 11))],
+                        np.r_[cut.c_P, c_p, c_p[:11]], np.r_[cut.c_A, area, area[:11]],
+                        np.r_[cut.xyz, whole.xyz, whole.xyz[:11]])
+    skipped = []
+    fits = fit_presses(two, skipped=skipped)  # cut at the start, whole, cut before its peak at the end
+    assert len(fits) == 1 and fits[0].t_start_ns == two.t_ns[len(cut) + 3]
+    assert fits[0].n1 == pytest.approx(fit_presses(whole)[0].n1)
+    assert len(skipped) == 2
+    assert "in contact from the recording's first sample" in skipped[0]
+    assert "cut before its peak by the recording's end" in skipped[1]
+
+
 # --- Gaussians, posterior -----------------------------------------------------------------------
 def test_ml_gaussian_by_hand():
     mu, cov = ml_gaussian(np.array([[0, 0], [2, 0], [0, 2], [2, 2]]), ridge=0.0)
