@@ -43,7 +43,7 @@ from .devices.base import Device, DeviceState
 from acq_common.errors import DeviceError, HandleError
 from acq_common.priority import raise_priority
 from formats import open_reader
-from .recorder import RecorderError, RunRecorder, RunSummary
+from .recorder import RecorderError, RunRecorder, RunSummary, preload_writers
 from acq_common.layout import run_dir, run_number
 
 log = logging.getLogger("handle.client")
@@ -139,6 +139,7 @@ class AcqClient:
         self.session = None
         self.connected = threading.Event()
         self._since = time.monotonic()  # when the session opened
+        preload_writers()
 
     # -- main ------------------------------------------------------------------
     def serve(self, stop: threading.Event | None = None) -> None:

@@ -69,6 +69,15 @@ def open_writer(path: str | os.PathLike, header: Header, *, fmt: str | None = No
     return _load(fmt or format_for_suffix(path), 0)(path, header, **options)
 
 
+def preload(*fmts: str) -> None:
+    """Import the modules of these formats now (all when none are named), not at the first open.
+
+    A client does this when it starts, so that its first prepare does not compile the
+    writers (with hundreds of clients starting a run, that was a fifth of their work)."""
+    for fmt in fmts or tuple(FORMATS):
+        _load(fmt, 0)
+
+
 def open_reader(path: str | os.PathLike, *, strict: bool = True):
     """A reader for ``path``, chosen by the file's content."""
     return _load(detect_format(path), 1)(path, strict=strict)
@@ -84,5 +93,5 @@ __all__ = [
     "HandleError", "FormatError", "UnknownFormatError", "UnknownStreamError",
     "CorruptRecordingError", "TruncatedRecordingError",
     "Frame", "FrameBlock", "ClockRecord", "Footer", "Header", "Recording", "StreamData",
-    "FORMATS", "format_for_suffix", "detect_format", "open_writer", "open_reader", "validate",
+    "FORMATS", "format_for_suffix", "detect_format", "open_writer", "open_reader", "preload", "validate",
 ]
