@@ -291,6 +291,9 @@ def _reply_result(reply, key: str, op: str, raw: bool = False):
     raise _tagged(RemoteError(text), key, op)
 
 
+SENDERS = 4  # threads issuing the queries of one call_many (see there)
+
+
 def call_many(zsession, keys: dict[str, str], op: str, /, *, timeout: float = 5.0,
               on_result=None, **fields: Any) -> dict[str, dict[str, Any] | HandleError]:
     """Send one request to many keys at once and wait for all of them, with one deadline.
@@ -303,7 +306,16 @@ def call_many(zsession, keys: dict[str, str], op: str, /, *, timeout: float = 5.
     client's failure. ``on_result(name, result)``, when given, is called as each
     result arrives, in Zenoh's network thread (so it must be quick and never
     wait), so callers can report them one by one.
+
+    It returns within ``timeout`` (plus a second's grace) whatever the network does. The
+    queries are issued from a few threads of their own (:data:`SENDERS`): a query to a
+    client whose link is congested (a starved client that reads nothing) waits in Zenoh
+    for room (congestion control BLOCK, up to Zenoh's ``wait_before_close``), and such a
+    client must hold up neither the others' queries nor the answer. A query not issued
+    by the deadline is not issued at all and is reported as not sent.
     """
+    import time
+
     import zenoh
 
     payload = request(op, **fields)
@@ -315,7 +327,7 @@ def call_many(zsession, keys: dict[str, str], op: str, /, *, timeout: float = 5.
     def finish(name: str, result) -> None:
         with lock:
             if name not in pending:
-                return  # a second reply, or the end of a query already answered
+                return  # a second reply, the end of a query already answered, or past the deadline
             pending.discard(name)
             out[name] = result
             if not pending:
@@ -341,12 +353,32 @@ def call_many(zsession, keys: dict[str, str], op: str, /, *, timeout: float = 5.
 
     if not keys:
         return out
-    for name, key in keys.items():
-        zsession.get(key, handlers(name, key), payload=payload, timeout=timeout,
-                     congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.BEST_MATCHING)
-    all_done.wait(timeout + 1.0)
-    with lock:  # a query Zenoh never finished (should not happen): silence, like a timeout
+    deadline = time.monotonic() + timeout
+    unsent: list[str] = []
+
+    todo = iter(keys.items())
+
+    def send() -> None:
+        while True:
+            with lock:
+                item = next(todo, None)
+                if item is not None and deadline - time.monotonic() <= 0:
+                    unsent.append(item[0])
+                    continue
+            if item is None:
+                return
+            name, key = item
+            zsession.get(key, handlers(name, key), payload=payload, timeout=max(0.01, deadline - time.monotonic()),
+                         congestion_control=zenoh.CongestionControl.BLOCK, target=zenoh.QueryTarget.BEST_MATCHING)
+    for i in range(min(SENDERS, len(keys))):
+        threading.Thread(target=send, name=f"call-{op}-{i}", daemon=True).start()
+    all_done.wait(max(0.0, deadline - time.monotonic()) + 1.0)
+    with lock:  # past the deadline (or a query Zenoh never finished): silence, or never sent
         late = {name: silence(keys[name]) for name in pending}
+        for name in unsent:
+            if name in late:
+                late[name] = _tagged(NoReplyError(f"{op!r} not sent within {timeout:g} s (the queries before it "
+                                                  "waited for congested network links)"), keys[name], op)
         out.update(late)
         pending.clear()
     if on_result is not None:

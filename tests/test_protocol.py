@@ -283,3 +283,74 @@ def test_call_many_sends_every_request_before_any_reply(zrouter, zclient):
         for q in qs:
             q.undeclare()
         bad.q.undeclare()
+
+
+_HOLDER = r'''
+import sys
+
+import zenoh
+
+from acq_common.zenoh_config import ZenohSettings
+
+held = []
+with zenoh.open(ZenohSettings(connect=[sys.argv[1]]).client_config()) as z:
+    q = z.declare_queryable("handle/fan/stuck", held.append)  # never answers
+    print("ready", flush=True)
+    sys.stdin.read()
+'''
+
+
+def test_call_many_returns_by_its_deadline_past_a_congested_link(router_endpoint, zrouter, zclient):
+    """A client too starved to read its socket (here: a process stopped with SIGSTOP) makes
+    every query to it wait in Zenoh for room (congestion control BLOCK, 5 s before Zenoh
+    closes the link). The fan-out still answers by its deadline: the live services' replies,
+    and the congested one reported by name as silent."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import zenoh
+
+    from replay.processes import REPO
+
+    holder = subprocess.Popen([sys.executable, "-c", _HOLDER, router_endpoint], cwd=REPO,
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    services = [_Service(zclient, f"handle/fan/live{i}") for i in range(8)]
+    try:
+        assert holder.stdout.readline().strip() == b"ready"
+        P.call_many(zrouter, {"stuck": "handle/fan/stuck"}, "ping", timeout=0.5)  # the route is known
+        os.kill(holder.pid, signal.SIGSTOP)
+        since = [time.monotonic()]
+
+        def fill():  # big queries until one waits for room: the link is congested
+            while True:
+                since[0] = time.monotonic()
+                zrouter.get("handle/fan/stuck", lambda r: None, payload=b"x" * (1 << 20), timeout=30,
+                            congestion_control=zenoh.CongestionControl.BLOCK)
+                if time.monotonic() - since[0] > 1.0:
+                    return
+        filler = threading.Thread(target=fill, daemon=True)
+        filler.start()
+        deadline = time.monotonic() + 30
+        while time.monotonic() - since[0] < 0.5:  # until a query of the filler has waited for room a while
+            assert filler.is_alive() and time.monotonic() < deadline, "the link never congested"
+            time.sleep(0.05)
+        keys = {"stuck": "handle/fan/stuck"} | {f"s{i}": f"handle/fan/live{i}" for i in range(8)}
+        t0 = time.monotonic()
+        out = P.call_many(zrouter, keys, "ping", timeout=2.0)
+        took = time.monotonic() - t0
+        assert took < 3.0, f"call_many took {took:.1f} s with a 2 s deadline"
+        assert all(out[f"s{i}"]["ok"] is True for i in range(8)), out
+        assert isinstance(out["stuck"], P.NoReplyError) and out["stuck"].key == "handle/fan/stuck"
+    finally:
+        os.kill(holder.pid, signal.SIGCONT)
+        holder.stdin.close()
+        try:
+            holder.wait(10)
+        except subprocess.TimeoutExpired:
+            holder.kill()
+            holder.wait()
+        for s in services:
+            s.q.undeclare()
