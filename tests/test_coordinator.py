@@ -232,3 +232,32 @@ def test_room_router_refuses_to_start_without_a_router_to_peer_with(capsys, monk
     monkeypatch.delenv("HANDLE_CONNECT", raising=False)
     assert main(["router", "--listen", "tcp/127.0.0.1:0"]) == 1
     assert "a room router needs --connect" in capsys.readouterr().err
+
+
+def test_run_start_reports_a_client_that_never_answers_within_its_deadline(lab):
+    """A client that takes the prepare and never answers (its process stopped with SIGSTOP:
+    a machine starved of CPU) is reported by name, within the command's deadline (5 s for
+    the prepare), and the other client still starts; the run start does not wait for it."""
+    import signal
+    import time
+
+    lab.start_server()
+    lab.start_client("fine")
+    frozen = lab.start_client("frozen")
+    _wait_state(lab, "fine", "idle")
+    _wait_state(lab, "frozen", "idle")
+    os.kill(frozen.pid, signal.SIGSTOP)
+    try:
+        t0 = time.monotonic()
+        code, out, err = handle("run", "start", "--connect", lab.endpoint, "--at", "+0.5s", "--timeout", "60")
+        took = time.monotonic() - t0
+    finally:
+        os.kill(frozen.pid, signal.SIGCONT)
+    assert code == 1, out + err
+    lines = {line.split()[0]: line for line in out.splitlines()[1:] if line.strip()}
+    assert "ok" in lines["fine"].split() and "starts at" in lines["fine"], out
+    assert "FAILED" in lines["frozen"] and "no reply to 'prepare'" in lines["frozen"], out
+    assert "1 client(s) failed" in err
+    assert took < 15.0, f"run start took {took:.1f} s"  # prepare 5 s (+1 s grace), start, and the command's own start-up
+    run = _manifest(lab)["runs"][0]
+    assert run["clients"]["frozen"]["prepared"] is False and run["clients"]["fine"]["started"] is True
