@@ -1,9 +1,11 @@
 """The device-clock fit: lower envelope of read delays, drift, restarts, bound (docs/time.md)."""
 
 import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
 import pytest
 
-from acq_clients.devices.devclock import DeviceClock, support_slope
+from acq_clients.devices.devclock import DeviceClock, _median, support_slope
 
 T0 = 1_800_000_000_000_000_000
 PERIOD = 1_000_000_000 // 240
@@ -206,3 +208,9 @@ def test_a_reader_starved_early_in_a_run_does_not_tilt_the_drift():
     err = np.concatenate(errs)[288:]  # after the first fit
     assert max(abs(x + 80.0) for x in drifts) < 50  # within what 1 s of prompt reads can tell
     assert np.abs(err - np.median(err)).max() < 100_000
+
+
+@given(st.lists(st.floats(min_value=-1e12, max_value=1e12, allow_nan=False), min_size=1, max_size=120))
+def test_the_fits_median_is_numpys_to_the_bit(values):
+    v = np.array(values, dtype=np.float64)
+    assert _median(v) == float(np.median(v))
