@@ -143,14 +143,26 @@ class AcqClient:
         preload_writers()
 
     # -- main ------------------------------------------------------------------
-    def serve(self, stop: threading.Event | None = None) -> None:
-        """Run until ``stop`` is set; a recording in progress is closed as aborted."""
+    def serve(self, stop: threading.Event | None = None, session=None) -> None:
+        """Run until ``stop`` is set; a recording in progress is closed as aborted.
+
+        ``session``: an open Zenoh session to serve on (left open) instead of one of its own
+        from the options. Several clients of one process may share a session: each still
+        declares its own liveliness token, queryables and publishers under its own id. The
+        lab's access control knows a session by its login, though, so clients sharing one
+        act under one identity: only for clients without credentials of their own (the
+        coordinator benchmark hosts hundreds of clients this way, see docs/coordinator.md).
+        """
         stop = stop or threading.Event()
         threads = [threading.Thread(target=f, name=f"{self.id}-{n}", daemon=True)
                    for n, f in (("acq", self._acquire), ("writer", self._write_loop))]
         for t in threads:
             t.start()
         try:
+            if session is not None:
+                self.session = session
+                self._declare_and_run(stop)
+                return
             self.session = self._connect(stop)
             if self.session is None:
                 return

@@ -41,17 +41,21 @@ class StillHand:
 
 
 def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: str, *, rate_hz: float,
-                        live_hz: float | None = None, still: bool = False) -> None:
+                        live_hz: float | None = None, still: bool = False, shared_session: bool = False) -> None:
     """Run one glove simulator and client per id, connected to ``endpoint``, until stdin closes.
 
     ``ready_file`` is created once every client runs; each client records under ``data/<id>``.
     ``still`` gives every glove a :class:`StillHand`. The simulators look at their stop flag
     only every half second (hundreds of them in a few processes would otherwise wake 20
-    times a second each for nothing).
+    times a second each for nothing). ``shared_session``: the process's clients serve on one
+    Zenoh session (:meth:`AcqClient.serve`; no credentials here), not one each.
     """
+    import zenoh
+
     stop = threading.Event()
     threads, sims = [], []
     extra = {} if live_hz is None else {"live_hz": live_hz}
+    shared = zenoh.open(ZenohSettings(connect=[endpoint]).client_config()) if shared_session else None
     try:
         for cid in ids:
             sim = open_simulator("cyberglove", rate_hz=rate_hz, **({"source": StillHand()} if still else {}))
@@ -60,7 +64,7 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
             sims.append(sim)
             dev = driver_class("cyberglove")(**sim.driver_config, rate_hz=rate_hz)
             client = AcqClient(dev, ClientOptions(cid, os.path.join(data, cid), ZenohSettings(connect=[endpoint]), **extra))
-            t = threading.Thread(target=client.serve, args=(stop,), name=f"client {cid}")
+            t = threading.Thread(target=client.serve, args=(stop, shared), name=f"client {cid}")
             t.start()
             threads.append(t)
         open(ready_file, "w").close()
@@ -73,3 +77,5 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
             s.request_stop()
         for s in sims:
             s.stop()
+        if shared is not None:
+            shared.close()

@@ -452,3 +452,40 @@ def test_driver_bug_closes_the_run_with_an_error_and_client_keeps_serving(coord,
             t.join(15)
     rec = load(tmp_path / "bug" / "s1" / "run-001" / "bug.mcap")
     assert rec.footer.closed == "error" and "writer: ValueError" in rec.footer.reason
+
+
+def test_clients_sharing_one_session_each_serve_under_their_own_id(coord, tmp_path, router_endpoint):
+    """Two clients served on one Zenoh session (as a process hosting many clients may):
+    each is seen, answers, starts and records under its own id, and the session they were
+    given is left open when they stop."""
+    import zenoh
+
+    sims = [open_simulator("cyberglove", rate_hz=RATE).start() for _ in range(2)]
+    stop = threading.Event()
+    with zenoh.open(ZenohSettings(connect=[router_endpoint]).client_config()) as shared:
+        threads = []
+        try:
+            for cid, sim in zip(("left", "right"), sims):
+                client = AcqClient(driver_class("cyberglove")(**sim.driver_config),
+                                   ClientOptions(cid, str(tmp_path / cid), probe_period_s=1.0))
+                threads.append(threading.Thread(target=client.serve, args=(stop, shared), name=f"serve-{cid}"))
+                threads[-1].start()
+            assert coord.wait_for_clients(["left", "right"], 10)
+            assert {coord.call(c, "ping")["id"] for c in ("left", "right")} == {"left", "right"}
+            res = coord.run_start(name="shared", at_s=0.5)
+            assert all(res["clients"][c]["ok"] for c in ("left", "right")), res
+            wait_until(lambda: all((coord.registry.get(c).status.get("run") or {}).get("state") == P.RECORDING
+                                   for c in ("left", "right")), 10, "both recording")
+            out = coord.run_stop(at_s=0.3)
+            assert all(out["clients"][c]["closed"] == "clean" for c in ("left", "right")), out
+            for cid in ("left", "right"):
+                rec = load(tmp_path / cid / "s1" / "run-001" / f"{cid}.mcap")
+                assert rec.header.client_id == cid and len(rec.streams[STREAM].t_ns) > 0
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(15)
+            for sim in sims:
+                sim.stop()
+        assert not any(t.is_alive() for t in threads)
+        shared.liveliness().declare_token("handle/still-open").undeclare()  # not closed by the clients
