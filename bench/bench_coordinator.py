@@ -28,10 +28,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 
 import numpy as np
 
@@ -129,11 +131,11 @@ def bench_spread(tmp: str, n: int, runs: int) -> None:
                 s.stop()
 
 
-def worker(ep: str, data: str, ids: list[str], ready_file: str, rate_hz: float) -> None:
+def worker(ep: str, data: str, ids: list[str], ready_file: str, rate_hz: float, shared: bool) -> None:
     """Run several clients (each with its glove simulator) in this process until stdin closes."""
     from replay.workers import serve_glove_clients
 
-    serve_glove_clients(ep, data, ids, ready_file, rate_hz=rate_hz, live_hz=2, still=True)
+    serve_glove_clients(ep, data, ids, ready_file, rate_hz=rate_hz, live_hz=2, still=True, shared_session=shared)
 
 
 def stub_worker(ep: str, ready_file: str, ids: list[str]) -> None:
@@ -207,7 +209,7 @@ def bench_fanout(tmp: str, n: int, per_worker: int = 64, rounds: int = 5) -> Non
                     w.wait()
 
 
-def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0) -> None:
+def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, sessions: str = "client") -> None:
     """A coordinator process with ``n`` clients in worker processes: CPU, memory, run start/stop."""
     import psutil
 
@@ -224,7 +226,7 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0) ->
         for k in range(0, n, per_worker):
             ready = os.path.join(tmp, f"ready-{n}-{k}")
             w = subprocess.Popen([sys.executable, "-m", "bench.bench_coordinator", "--worker", ep,
-                                  data, ready, str(rate_hz), *ids[k:k + per_worker]],
+                                  data, ready, str(rate_hz), sessions, *ids[k:k + per_worker]],
                                  cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             workers.append((w, ready))
         import zenoh
@@ -244,7 +246,8 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0) ->
             stop = meter.during("run stop", lambda: P.call(z, key, "run_stop", timeout=120, at_s=0.5))
             t_stop = time.perf_counter() - t
             clean = sum(1 for r in stop["clients"].values() if r.get("closed") == "clean")
-            print(f"coordinator with {n} clients ({len(workers)} worker processes, gloves at {rate_hz:g} Hz), "
+            print(f"coordinator with {n} clients ({len(workers)} worker processes, gloves at {rate_hz:g} Hz, "
+                  f"{'a Zenoh session per worker' if sessions == 'worker' else 'a Zenoh session per client'}), "
                   f"CPU in % of one core ({os.cpu_count()} cores on this machine, shared), RSS of the coordinator:")
             meter.report()
             print(f"  run start (prepare + start {ok}/{n} clients, --at +0.5s) {t_start * 1e3:.0f} ms; "
@@ -321,6 +324,9 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: f
     replies = np.array([(r["reply_ns"] - at) / 1e6 for r in start["clients"].values() if r.get("reply_ns")])
     started = sum(1 for r in start["clients"].values() if r.get("ok"))
     late = int((replies > 0).sum())
+    reasons = Counter(_reason(r.get("error", "")) for r in start["clients"].values() if not r.get("ok"))
+    if reasons:
+        print("  not started: " + "; ".join(f"{n} {why}" for why, n in reasons.most_common()))
     print(f"  start replies (coordinator clock) - scheduled start: min {replies.min():+.0f} ms, "
           f"max {replies.max():+.0f} ms; {late} of {len(replies)} arrived after the start instant")
     truth, judged, errors, missing = [], [], [], []
@@ -360,6 +366,11 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: f
           + (f": {'; '.join(why)}" if why else ""))
 
 
+def _reason(error: str) -> str:
+    """A client's failure without its names and numbers, so that alike failures count together."""
+    return re.sub(r"\d+(\.\d+)?", "N", error.split(": ", 1)[-1])[:90] or "no error text"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pings", type=int, default=2000)
@@ -370,6 +381,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--per-worker", type=int, default=16, help="clients per worker process (default 16)")
     ap.add_argument("--load-rate", type=float, default=10.0,
                     help="glove rate of the load benchmark's clients, Hz (default 10; it measures the fan-out)")
+    ap.add_argument("--load-sessions", choices=("client", "worker"), default="client",
+                    help="the load benchmark's Zenoh sessions: one per client (default), or one per worker "
+                         "process shared by its clients (each keeps its own token, keys and publishers)")
     ap.add_argument("--fanout", type=int, nargs="*", default=[32, 128, 256],
                     help="responder counts of the fan-out benchmark (default 32 128 256)")
     ap.add_argument("--secure", action="store_true",
@@ -378,8 +392,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--stub-worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        ep, data, ready, rate, *ids = args.worker
-        worker(ep, data, ids, ready, float(rate))
+        ep, data, ready, rate, sessions, *ids = args.worker
+        worker(ep, data, ids, ready, float(rate), sessions == "worker")
         return
     if args.stub_worker:
         ep, ready, *ids = args.stub_worker
@@ -393,7 +407,7 @@ def main(argv: list[str] | None = None) -> None:
         for n in args.fanout:
             bench_fanout(tmp, n)
         for n in args.load_clients:
-            bench_load(tmp, n, args.per_worker, args.load_rate)
+            bench_load(tmp, n, args.per_worker, args.load_rate, args.load_sessions)
 
 
 if __name__ == "__main__":
