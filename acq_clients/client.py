@@ -39,6 +39,7 @@ from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Event, Header
 
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
+from .ntpstatus import ntp_status
 from .devices.base import Device, DeviceState
 from acq_common.errors import DeviceError, HandleError
 from acq_common.priority import raise_priority
@@ -649,8 +650,6 @@ class AcqClient:
 
     def _ntp(self) -> dict[str, Any]:
         try:
-            from .ntpstatus import ntp_status
-
             return _jsonable(ntp_status(self.opt.ntp_server, port=self.opt.ntp_port, timeout=1.0))
         except Exception as exc:  # status is informative; a failed query is recorded, not fatal
             return {"ok": False, "reason": f"{type(exc).__name__}: {exc}"}

@@ -31,6 +31,7 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+import zstandard  # the default codec: imported with the writer, not at the first file (a client opens it during a prepare)
 
 from . import records as R
 from formats.base import RecordingWriter
@@ -544,8 +545,6 @@ def _compressor(name: str, level: int | None):
     """The compress function of a codec. zstd defaults to level -1 (its fast mode): on noisy
     tactile data about 12 % larger than level 1, and about 3x faster to decompress."""
     if name == "zstd":
-        import zstandard
-
         return zstandard.ZstdCompressor(level=ZSTD_LEVEL if level is None else level).compress
     if name == "lz4":
         import lz4.frame
