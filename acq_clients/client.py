@@ -39,7 +39,7 @@ from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Event, Header
 
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
-from .ntpstatus import ntp_status
+from .ntpstatus import ntp_status, preload as preload_ntp
 from .devices.base import Device, DeviceState
 from acq_common.errors import DeviceError, HandleError
 from acq_common.priority import raise_priority
@@ -142,6 +142,7 @@ class AcqClient:
         self.connected = threading.Event()
         self._since = time.monotonic()  # when the session opened
         preload_writers()
+        preload_ntp()
 
     # -- main ------------------------------------------------------------------
     def serve(self, stop: threading.Event | None = None, session=None) -> None:

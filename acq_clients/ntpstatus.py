@@ -59,6 +59,14 @@ def _libc() -> ctypes.CDLL:
     return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 
 
+def preload() -> None:
+    """Load libc now (a client does when it starts), not at the first prepare: with many
+    clients of a process preparing at once, each ran its own ``ldconfig`` (a fork of the
+    whole process) before the cache held the library."""
+    if sys.platform.startswith("linux"):
+        _libc()
+
+
 def kernel_clock_state() -> dict[str, Any]:
     """The kernel's clock discipline state, read with ``adjtimex(modes=0)``."""
     if not sys.platform.startswith("linux"):
