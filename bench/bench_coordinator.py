@@ -16,7 +16,12 @@
    100): this part measures the command fan-out of hundreds of clients on one 2-core
    machine, where in a lab each client has a computer of its own. The recording cost of
    a client at its device's full rate is measured by ``bench_loaded_lab`` and the
-   client benchmarks, not here.
+   client benchmarks, not here. ``--load-sessions worker`` is another such hosting
+   choice: the clients of a worker process share one Zenoh session (each still has its
+   own liveliness token, queryables and publishers; no access control here, so one
+   identity is no loss), as a lab's clients, each alone on its computer, never would.
+   The default is a session per client. The clients that did not start are counted by
+   the reason the coordinator gave.
 4. The fan-out alone: ``start`` to N device-less responders (each its own Zenoh
    session, a few per process), all sent at once with one deadline (what the
    coordinator does) against one blocking call per thread on 32 threads (what it did).
