@@ -751,9 +751,13 @@ class AcqClient:
             return P.ok(status=self.status())
         with self._lock:
             if op == "abort":
-                had = self.recorder is not None
-                self._finish_run("aborted", P.check_text(msg.get("reason", "aborted by the operator"), "reason", 200))
-                return P.ok(aborted=had)
+                reason = P.check_text(msg.get("reason", "aborted by the operator"), "reason", 200)
+                rec = self.recorder
+                if rec is not None and msg.get("run") is not None and (rec.summary.session, rec.summary.run) != (
+                        P.check_name(msg.get("session"), "session"), P.check_int(msg.get("run"), "run", lo=1)):
+                    return P.ok(aborted=False)  # an abort of another run leaves this one alone
+                self._finish_run("aborted", reason)
+                return P.ok(aborted=rec is not None)
             session = P.check_name(msg.get("session"), "session")
             run = P.check_int(msg.get("run"), "run", lo=1, hi=999_999)
             if op == "note":

@@ -388,7 +388,12 @@ class Coordinator:
                 self._save()
             unstarted = [c for c in ready if c not in ok_ids]
             if unstarted:  # prepared but not started: don't leave their files open
-                self._fan_out(unstarted, "abort", reason="run failed to start on this client")
+                self._fan_out(unstarted, "abort", reason="run failed to start on this client",
+                              session=self.session.name, run=number)
+            silent = [c for c in ids if prep[c].get("silent")]
+            if silent:  # a prepare that came too late must not leave its files open either
+                self._note_pool.submit(self._fan_out, silent, "abort", session=self.session.name, run=number,
+                                       reason="the prepare was not answered in time")
             log.info("run %d %s: start at %s on %s", number, name, clock_time(at_ns), ", ".join(ok_ids) or "no client")
             return {"session": self.session.name, "run": number, "name": name, "state": run["state"],
                     "at_ns": at_ns, "clients": {c: started.get(c, prep[c]) for c in ids}}
@@ -559,7 +564,7 @@ class Coordinator:
                     raise res[c]
                 return {**_client_reply(c, op, res[c]), "ok": True}
             except HandleError as exc:
-                return {"ok": False, "error": str(exc)}
+                return {"ok": False, "error": str(exc), **({"silent": True} if isinstance(exc, P.NoReplyError) else {})}
         return {c: checked(c) | {"reply_ns": arrived.get(c)} for c in ids}
 
     def _foreign_runs(self) -> str:

@@ -489,3 +489,15 @@ def test_clients_sharing_one_session_each_serve_under_their_own_id(coord, tmp_pa
                 sim.stop()
         assert not any(t.is_alive() for t in threads)
         shared.liveliness().declare_token("handle/still-open").undeclare()  # not closed by the clients
+
+
+def test_an_abort_of_another_run_leaves_the_prepared_one(coord, start_client):
+    """The coordinator's abort names its run: a client prepared for another run keeps it."""
+    client = start_client("glove")
+    assert coord.wait_for_clients(["glove"], 10)
+    coord.call("glove", "prepare", session="s1", run=1)
+    assert coord.call("glove", "abort", session="s1", run=2, reason="run 2 failed")["aborted"] is False
+    assert client.state() == P.PREPARED
+    assert coord.call("glove", "abort", session="s1", run=1, reason="run 1 failed")["aborted"] is True
+    assert client.state() == P.IDLE and client.last_run.reason == "run 1 failed"
+    assert coord.call("glove", "abort")["aborted"] is False  # nothing to abort, still answered

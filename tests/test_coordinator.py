@@ -261,3 +261,10 @@ def test_run_start_reports_a_client_that_never_answers_within_its_deadline(lab):
     assert took < 15.0, f"run start took {took:.1f} s"  # prepare 5 s (+1 s grace), start, and the command's own start-up
     run = _manifest(lab)["runs"][0]
     assert run["clients"]["frozen"]["prepared"] is False and run["clients"]["fine"]["started"] is True
+    # woken, it takes the late prepare, then the abort the coordinator sent after it: no file is left open
+    wait_until(lambda: ((_status(lab)["clients"]["frozen"].get("status") or {}).get("last_run") or {}).get("run") == 1,
+               20, "the late prepare closed")
+    st = _status(lab)["clients"]["frozen"]["status"]
+    assert st["state"] == "idle" and st["last_run"]["closed"] == "aborted", st
+    assert "not answered in time" in st["last_run"]["reason"]
+    _wait_state(lab, "fine", "recording")  # the abort was for the frozen one only
