@@ -122,7 +122,6 @@ class AcqClient:
         self._stop = threading.Event()
         self._status_now = threading.Event()
         self._probe_now = threading.Event()
-        self._probed = threading.Event()  # the probe a prepare asked for is written
         self._probe_phase = "run"
         self._stop_clock_written = False
         self.recorder: RunRecorder | None = None
@@ -435,26 +434,23 @@ class AcqClient:
         self._acq_wake.set()
         self._request_probe("prepare")
         rec = self.recorder
-        if not self._await_prepared(PREPARE_STREAM_WAIT_S):
+        if not self._await_streaming(PREPARE_STREAM_WAIT_S):
             log.warning("%s: device not streaming %.0f s after the prepare; its first samples may come "
                         "after the run's start", self.id, PREPARE_STREAM_WAIT_S)
         log.info("%s: prepared %s run %d", self.id, session, run)
         return {"files": rec.summary.files}
 
-    def _await_prepared(self, timeout: float) -> bool:
-        """Until the device streams and the prepare's clock probe is written (``timeout`` at
-        most for both), the lock released meanwhile; whether the device streams.
+    def _await_streaming(self, timeout: float) -> bool:
+        """Until the device streams (``timeout`` at most), the lock released meanwhile.
 
-        So a prepare answers once its device's start and its probe burst are done: the
-        coordinator schedules the run's start after every client's, not while hundreds of
-        devices are still starting and probing (their samples are kept from the first one
-        either way)."""
-        deadline = time.monotonic() + timeout
+        So a prepare answers once its device's start is done: the coordinator schedules the
+        run's start after every client's, not while hundreds of devices are still starting
+        (their samples are kept from the first one either way)."""
+        if self.dev.state == DeviceState.STREAMING:
+            return True
         self._lock.release()
         try:
-            streaming = self.dev.state == DeviceState.STREAMING or self._streaming.wait(timeout)
-            self._probed.wait(max(0.0, deadline - time.monotonic()))
-            return streaming
+            return self._streaming.wait(timeout)
         finally:
             self._lock.acquire()
 
@@ -546,7 +542,6 @@ class AcqClient:
 
     # -- clock thread ------------------------------------------------------------
     def _request_probe(self, phase: str) -> None:
-        self._probed.clear()
         self._probe_phase = phase
         self._probe_now.set()
 
@@ -576,8 +571,6 @@ class AcqClient:
                 if ntp is not None:
                     rec.add_clock(ClockRecord(kind="ntp", t_ns=self.clock(), phase=phase, fields=ntp,
                                               offset_ns=_ntp_offset(ntp)))
-                if phase == "prepare":
-                    self._probed.set()
 
     def _tighter(self, est: OffsetEstimate) -> bool:
         """Whether ``est`` should replace the estimate in use: unless its error bound is wider
