@@ -374,7 +374,7 @@ class AcqClient:
             return IDLE_WAIT_S
         if rec.stop_client_ns is None:
             return RUN_WAIT_S
-        due_in = (rec.stop_client_ns + grace_ns - self.clock()) / 1e9
+        due_in = (rec.close_after_ns(grace_ns) - self.clock()) / 1e9
         return max(0.05, min(RUN_WAIT_S, due_in))
 
     def _read_to_stop(self, rec: RunRecorder) -> bool:

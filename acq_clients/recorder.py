@@ -183,6 +183,7 @@ class RunRecorder:
             raise RecorderError(f"cannot create recording files in {folder}: {exc}") from exc
         self.start_client_ns: int | None = None  # the cut window, client clock
         self.stop_client_ns: int | None = None
+        self._stop_known_ns: int | None = None  # when the stop was scheduled, client clock
         self.error = ""
         # Samples that came before the start was scheduled, kept for HOLD_NS: a start
         # command that reaches this client after its instant (a busy lab network or
@@ -197,6 +198,8 @@ class RunRecorder:
     def schedule_stop(self, client_ns: int, coord_ns: int) -> None:
         self.stop_client_ns = int(client_ns)
         self.summary.stop_ns = int(coord_ns)
+        if self._stop_known_ns is None:
+            self._stop_known_ns = self.clock()
 
     @property
     def open(self) -> bool:
@@ -207,9 +210,18 @@ class RunRecorder:
         return self.start_client_ns is not None and now >= self.start_client_ns
 
     def due(self, grace_ns: int, now_ns: int | None = None) -> bool:
-        """True once the stop time plus ``grace_ns`` (late samples in flight) has passed."""
+        """True once the stop time plus ``grace_ns`` (late samples in flight) has passed.
+
+        A stop scheduled at an instant already past (the replay ends its runs at the last
+        scheduled record) gives the samples still in flight their grace from when it came."""
         now = self.clock() if now_ns is None else now_ns
-        return self.stop_client_ns is not None and now >= self.stop_client_ns + grace_ns
+        return self.stop_client_ns is not None and now >= self.close_after_ns(grace_ns)
+
+    def close_after_ns(self, grace_ns: int) -> int:
+        """The client-clock instant from which the run may close (its stop must be scheduled)."""
+        if self.stop_client_ns is None:
+            raise RecorderError("the run's stop is not scheduled")
+        return max(self.stop_client_ns, self._stop_known_ns or 0) + grace_ns
 
     # -- data ----------------------------------------------------------------
     def write_blocks(self, blocks: list[FrameBlock]) -> None:

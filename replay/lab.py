@@ -35,6 +35,7 @@ from acq_common.errors import LabError
 from replay.sim_host import SimProcess
 
 log = logging.getLogger("handle.lab")
+UNTIL_POLL_S = 0.01  # how often a run that ends on a condition looks at it
 
 
 def free_tcp_port() -> int:
@@ -241,11 +242,13 @@ class LocalLab:
 
     # -- running -----------------------------------------------------------------------
     def record(self, seconds: float, *, name: str = "", start_in_s: float = 1.0, on_tick=None,
-               stop: threading.Event | None = None, until=None, on_started=None) -> dict[str, Any]:
+               stop: threading.Event | None = None, until=None, on_started=None, stop_at=None) -> dict[str, Any]:
         """Record one run of ``seconds`` with a scheduled start; ``stop`` ends it early.
 
         With ``until`` (a callable), the run ends as soon as ``until()`` is true,
-        and ``seconds`` is only the longest it may last. ``on_started(at_ns)`` is
+        and ``seconds`` is only the longest it may last: 0.3 s later, or at ``stop_at()``
+        (an instant on the coordinator's clock, which may have passed: the clients keep
+        what is stamped before it and was still in flight). ``on_started(at_ns)`` is
         called once the start instant (coordinator clock) is scheduled.
         """
         coord = self.coordinator
@@ -262,12 +265,14 @@ class LocalLab:
             if left <= 0.3:  # close enough: schedule the stop at the exact end
                 break
             if until is not None and until():
-                end_ns = coord.clock() + int(0.3e9)
+                end_ns = stop_at() if stop_at is not None else coord.clock() + int(0.3e9)
                 break
-            stop.wait(min(0.1 if until is not None else 1.0, left - 0.3))
+            stop.wait(min(UNTIL_POLL_S if until is not None else 1.0, left - 0.3))
             if on_tick is not None:
                 on_tick(started["run"], max(0.0, (coord.clock() - started["at_ns"]) / 1e9), seconds, coord.status())
-        at_s = max(0.0, (end_ns - coord.clock()) / 1e9) if not stop.is_set() else 0.0
+        at_s = (end_ns - coord.clock()) / 1e9 if not stop.is_set() else 0.0
+        if stop_at is None:
+            at_s = max(0.0, at_s)
         stopped = coord.run_stop(at_s=at_s)
         return {"start": started, "stop": stopped}
 

@@ -44,10 +44,13 @@ from .recorded import RecordedSource, ReplayError, device_instants
 
 log = logging.getLogger("handle.replay")
 
-# From the run's prepare to the first replayed record; the run's start is scheduled in between. Shorter
-# than the drivers' silence timeout (2 s), which would otherwise take the quiet device for gone.
-LEAD_S = 1.5
-START_IN_S = 0.8
+# From the run's prepare to its scheduled start; the first replayed record follows EDGE_S after the
+# start and the run stops EDGE_S after the last scheduled one, so the replayed run is judged by the
+# coordinator as its original was (first and last samples within two periods of the edges, the count
+# against rate x duration), also at speed 10, where a period is a tenth.
+START_IN_S = 1.2
+EDGE_S = 0.005
+ANCHOR_AHEAD_S = 0.5  # the simulators (other processes) learn their anchor at least this long before it
 TIMING_TOLERANCE_MS = 2.0
 PROVISIONAL_LEAD_S = 30.0
 
@@ -150,15 +153,20 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
             for c in lab.clients.values():
                 c.set_anchor(anchor[0])
 
+            anchor_ns = [0]  # the same instant on the coordinator's clock
+
             def started(at_ns: int) -> None:
-                anchor[0] = time.monotonic() + (at_ns - time.time_ns()) / 1e9 + (LEAD_S - START_IN_S)
+                now_mono, now_ns = time.monotonic(), lab.coordinator.clock()
+                ahead = max((at_ns - now_ns) / 1e9 + EDGE_S, ANCHOR_AHEAD_S)  # a late start starts late
+                anchor[0], anchor_ns[0] = now_mono + ahead, now_ns + int(ahead * 1e9)
                 for c in lab.clients.values():
                     c.set_anchor(anchor[0])
 
             # Stop once every simulator has sent its whole schedule (a busy host can make them
-            # run late); the longest allowed is twice the recording.
-            lab.record(LEAD_S - START_IN_S + 2 * duration + 2.0, name=f"replay-{number}", start_in_s=START_IN_S,
-                       until=lambda: _all_sent(lab, sources, anchor[0] + duration), on_started=started)
+            # run late), at the instant the schedule ended; the longest allowed is twice the recording.
+            lab.record(2 * duration + 2.0, name=f"replay-{number}", start_in_s=START_IN_S,
+                       until=lambda: _all_sent(lab, sources, anchor[0] + duration), on_started=started,
+                       stop_at=lambda: anchor_ns[0] + int((duration + EDGE_S) * 1e9))
             lab.collect()
             result.session_dir = lab.session_dir
             new_number = lab.coordinator.session.runs[-1]["number"]
@@ -176,7 +184,7 @@ def replay_driver_options(device: str, speed: float) -> dict[str, float]:
     to prepare every client), which a driver that takes silence for a lost device must wait out."""
     options: dict[str, float] = {"clock_scale": speed} if speed != 1.0 else {}
     if "silence_timeout" in inspect.signature(driver_class(device).__init__).parameters:
-        options["silence_timeout"] = PROVISIONAL_LEAD_S + LEAD_S
+        options["silence_timeout"] = PROVISIONAL_LEAD_S + START_IN_S
     return options
 
 

@@ -397,6 +397,33 @@ def test_recorder_holds_only_the_last_seconds_before_the_start(tmp_path):
     assert got[0] == t[-1] - HOLD_NS and got[-1] == t[-1]
 
 
+def test_a_stop_scheduled_in_the_past_keeps_its_grace_from_when_it_came(tmp_path):
+    """A stop whose instant has passed (the replay stops its runs at the last scheduled record)
+    cuts at that instant but closes only a grace after it came: samples still in flight are kept."""
+    from acq_clients.recorder import RunRecorder
+    from formats.frames import FrameBlock
+    from formats.meta import Header
+
+    now = [1_700_000_000_000_000_000]
+    rec = RunRecorder(str(tmp_path), Header("cyberglove", [STREAM], client_id="g", session_id="s", run_id="run-001"),
+                      run=1, clock=lambda: now[0])
+    grace = 300_000_000
+    t = now[0] - 10_000_000 * np.arange(100)[::-1]  # the last second, every 10 ms, up to now
+    rec.schedule_start(int(t[0]), 0)
+    rec.write_blocks([FrameBlock(STREAM, t[:50], np.arange(50), np.ones((50, 22), np.uint8))])
+    stop = int(t[80]) + 1  # 0.19 s ago
+    rec.schedule_stop(stop, 0)
+    assert not rec.due(grace)
+    now[0] += grace - 1
+    assert not rec.due(grace)  # a grace counted from the stop's instant ended 0.19 s ago
+    rec.write_blocks([FrameBlock(STREAM, t[50:], np.arange(50, 100), np.ones((50, 22), np.uint8))])  # in flight
+    now[0] += 1
+    assert rec.due(grace)
+    rec.close()
+    got = load(tmp_path / "s" / "run-001" / "g.mcap").streams[STREAM].t_ns
+    np.testing.assert_array_equal(got, t[:81])
+
+
 def test_ntp_status_from_a_real_chronyd_in_both_files(coord, start_client, tmp_path):
     from tests.support.chrony import ChronyServer, chronyd_missing_reason
 

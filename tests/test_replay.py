@@ -10,7 +10,7 @@ import pytest
 
 from acq_console.main import main as handle
 from formats.catalog import DEFAULT_STREAMS, DEVICES
-from importers import load
+from importers import load, load_session
 from replay.demo import run_demo
 from acq_common.errors import ReplayError
 from replay.session_replay import format_checks, replay_session
@@ -47,6 +47,8 @@ def test_replay_reproduces_every_value_and_the_timing(long_session, tmp_path):
         assert c.values_equal, table
     assert result.ok, "\n".join(p for c in result.checks for p in c.problems) + "\n" + table
     assert os.path.isdir(os.path.join(result.session_dir, "run-001"))
+    replayed = load_session(result.session_dir)[result.runs[-1]]
+    assert replayed.verdict == "complete", replayed.verdict_reasons
 
 
 def test_replay_at_speed_10_gives_every_value_in_a_tenth_of_the_time(session, tmp_path):
@@ -64,6 +66,9 @@ def test_replay_at_speed_10_gives_every_value_in_a_tenth_of_the_time(session, tm
         new = load(os.path.join(run, f"{device}.mcap")).streams[name].t_ns
         want = (orig[-1] - orig[0]) / 10
         assert abs((new[-1] - new[0]) - want) < 0.1 * want + 20e6, (device, new[-1] - new[0], want)
+    # the coordinator judges the replayed run at the rate the replay delivers, ten times the recorded
+    replayed = load_session(result.session_dir)[result.runs[-1]]
+    assert replayed.verdict == "complete", replayed.verdict_reasons
     # Zenoh's shared memory stays off: with it, this process kept every client's 16 MB pool
     # mapped after the client had gone, and grew by ~90 MB a replay
     shm = [m.path for m in psutil.Process().memory_maps() if m.path.endswith(".zenoh")]
