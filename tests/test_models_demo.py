@@ -267,7 +267,10 @@ def record_lab(folder, scenario, seconds, runs=2):
 
 @pytest.mark.slow
 def test_grasp_scenario_through_the_lab(tmp_path, capsys):
-    session = record_lab(tmp_path, "grasp", RECOMMENDED_RUN_S["grasp"])
+    # trained on two runs, inferred on the third: trained on one run, which primitives its windows
+    # held depended on when it started in the ever-running world (accuracy 0.66-0.97 over 13 runs;
+    # with two training runs 0.81-0.91 over 10, half of them with two busy processes)
+    session = record_lab(tmp_path, "grasp", RECOMMENDED_RUN_S["grasp"], runs=3)
     plots = run_on_session(session, "grasp", out=io.StringIO())
     assert_pngs(plots, ["grasp-sequence.png", "grasp-confusion.png", "grasp-glove.png"])
     g = summary(session)["grasp"]
