@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import re
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -245,8 +246,6 @@ def call(zsession, key: str, op: str, /, *, timeout: float = 5.0, raw: bool = Fa
     seconds; both carry ``key`` and ``op``, and their messages speak of the command, not
     of key names, since they reach the operator.
     """
-    import time
-
     import zenoh
 
     t0 = time.monotonic()
@@ -314,8 +313,6 @@ def call_many(zsession, keys: dict[str, str], op: str, /, *, timeout: float = 5.
     client must hold up neither the others' queries nor the answer. A query not issued
     by the deadline is not issued at all and is reported as not sent.
     """
-    import time
-
     import zenoh
 
     payload = request(op, **fields)
