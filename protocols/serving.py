@@ -359,9 +359,7 @@ class SerialSimulator(SimulatorThread):
         raise_priority(f"{type(self).__name__}", quiet=True)  # it plays hardware: keep its timing
         precise_timers()
         while not self._stop.is_set():
-            due = self._due() if self.streaming else None
-            send_at = None if due is None else usb_frame_end(due) if self.rate_hz >= USB_BATCH_HZ else due
-            build_at = None if send_at is None else send_at - self._build_lead()
+            due, send_at, build_at = self._plan()
             wait = self.poll_s if build_at is None else build_at - time.monotonic()
             if self.link.wait_readable(max(0.0, min(wait, self.poll_s))):
                 data = self.link.read()
@@ -370,6 +368,15 @@ class SerialSimulator(SimulatorThread):
                 continue
             if build_at is not None and time.monotonic() >= build_at:
                 self._emit(due, send_at)
+
+    def _plan(self) -> tuple[float | None, float | None, float | None]:
+        """The next record's due instant, when it is sent, and when it is built (monotonic; all
+        None when not streaming or the schedule has ended)."""
+        due = self._due() if self.streaming else None
+        if due is None:
+            return None, None, None
+        send_at = usb_frame_end(due) if self.rate_hz >= USB_BATCH_HZ else due
+        return due, send_at, send_at - self._build_lead()
 
     def _build_lead(self) -> float:
         """How long before its send time a record is built: a device's firmware has its record
@@ -412,6 +419,72 @@ class SerialSimulator(SimulatorThread):
         self._records_built += n
         if hasattr(self.link, "written"):
             self._marks.append((self.link.written + self.link.dropped + self.link.pending, self._records_built))
+
+
+class SimulatorGroup:
+    """Several serial simulators on pseudo-terminals served by one thread, for benchmarks that
+    host hundreds of simulated devices on one machine.
+
+    A thread per simulator wakes for every record of every device; here one thread waits on
+    all their ptys at once. Each stream starts on the group's grid (the next multiple of its
+    period on the monotonic clock, at most one period after the start command, as a device
+    sampling on its own timer would), so the group's simulators at one rate send at the same
+    instants and one wake-up serves them all. The simulators are not started on their own:
+    :meth:`start` runs the group, :meth:`stop` ends it and releases every simulator.
+    """
+
+    def __init__(self, sims: list[SerialSimulator], poll_s: float = 0.5) -> None:
+        if any(s.link.pty is None for s in sims):
+            raise ValueError("a simulator group serves pseudo-terminals only")
+        self.sims = list(sims)
+        self.poll_s = poll_s
+        self._by_fd = {s.link.pty.master_fd: s for s in self.sims}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> "SimulatorGroup":
+        self._thread = threading.Thread(target=self.run, name="sim-group", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        for s in self.sims:
+            s._release()
+
+    def run(self) -> None:
+        raise_priority("SimulatorGroup", quiet=True)  # it plays hardware, as a simulator's own thread does
+        precise_timers()
+        while not self._stop.is_set():
+            plans = [(s, *s._plan()) for s in self.sims]
+            now = time.monotonic()
+            wait = min([self.poll_s] + [b - now for _, _, _, b in plans if b is not None])
+            backlog = [fd for fd, s in self._by_fd.items() if s.link.pending]
+            readable, writable, _ = select.select(list(self._by_fd), backlog, [], max(0.0, wait))
+            for fd in writable:
+                link = self._by_fd[fd].link
+                with link._backlog_lock:
+                    link._flush()
+            if readable:  # commands first; the plans of those simulators are stale now
+                for fd in readable:
+                    self._command(self._by_fd[fd])
+                continue
+            now = time.monotonic()
+            for s, due, send_at, build_at in plans:
+                if build_at is not None and now >= build_at:
+                    s._emit(due, send_at)
+
+    def _command(self, sim: SerialSimulator) -> None:
+        data = sim.link.read()
+        if not data:
+            return
+        was = sim.streaming
+        sim.on_bytes(data)
+        if sim.streaming and not was and sim.anchor is None and sim._k == 0:
+            period = 1.0 / sim.rate_hz
+            sim._stream_t0 = -(-sim._stream_t0 // period) * period  # onto the grid
 
 
 class CommandReader:

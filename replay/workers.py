@@ -16,6 +16,7 @@ from acq_clients.client import AcqClient, ClientOptions
 from acq_clients.devices import driver_class
 from acq_common.zenoh_config import ZenohSettings
 from formats.catalog import stream
+from protocols.serving import SimulatorGroup
 
 from .simulators import open_simulator
 
@@ -45,10 +46,11 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
     """Run one glove simulator and client per id, connected to ``endpoint``, until stdin closes.
 
     ``ready_file`` is created once every client runs; each client records under ``data/<id>``.
-    ``still`` gives every glove a :class:`StillHand`. The simulators look at their stop flag
-    only every half second (hundreds of them in a few processes would otherwise wake 20
-    times a second each for nothing). ``shared_session``: the process's clients serve on one
-    Zenoh session (:meth:`AcqClient.serve`; no credentials here), not one each.
+    ``still`` gives every glove a :class:`StillHand`. The simulators are served by one thread
+    (:class:`~protocols.serving.SimulatorGroup`: a real device costs its client's computer
+    nothing, and a thread per simulated one woke for every record of every device).
+    ``shared_session``: the process's clients serve on one Zenoh session
+    (:meth:`AcqClient.serve`; no credentials here), not one each.
     """
     import zenoh
 
@@ -56,12 +58,12 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
     threads, sims = [], []
     extra = {} if live_hz is None else {"live_hz": live_hz}
     shared = zenoh.open(ZenohSettings(connect=[endpoint]).client_config()) if shared_session else None
+    group = None
     try:
         for cid in ids:
-            sim = open_simulator("cyberglove", rate_hz=rate_hz, **({"source": StillHand()} if still else {}))
-            sim.poll_s = 0.5
-            sim.start()
-            sims.append(sim)
+            sims.append(open_simulator("cyberglove", rate_hz=rate_hz, **({"source": StillHand()} if still else {})))
+        group = SimulatorGroup(sims).start()
+        for cid, sim in zip(ids, sims):
             dev = driver_class("cyberglove")(**sim.driver_config, rate_hz=rate_hz)
             client = AcqClient(dev, ClientOptions(cid, os.path.join(data, cid), ZenohSettings(connect=[endpoint]), **extra))
             t = threading.Thread(target=client.serve, args=(stop, shared), name=f"client {cid}")
@@ -73,9 +75,10 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
         stop.set()
         for t in threads:
             t.join(15)
-        for s in sims:
-            s.request_stop()
-        for s in sims:
-            s.stop()
+        if group is not None:
+            group.stop()
+        else:
+            for s in sims:
+                s.stop()
         if shared is not None:
             shared.close()

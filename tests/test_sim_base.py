@@ -157,3 +157,37 @@ def test_a_link_written_from_several_threads_keeps_every_byte_in_order():
     assert len(joined) == writers * per_writer * size
     for w in range(writers):
         assert joined.count(bytes([65 + w]) * (size - 1) + b"\n") == per_writer
+
+
+def test_a_group_serves_many_simulators_from_one_thread_on_one_grid():
+    """A benchmark's hundreds of simulated devices: one thread waits on all their ptys, and each
+    stream starts on the group's grid, so that those at one rate send at the same instants."""
+    import threading
+
+    from protocols.serving import SimulatorGroup
+
+    period_ns = 10_000_000
+    sims = [Counter(SerialLink(pty=PtyLink()), rate_hz=1e9 / period_ns, keep_truth=True) for _ in range(3)]
+    group = SimulatorGroup(sims).start()
+    ports = [_port(s) for s in sims]
+    try:
+        names = [t.name for t in threading.enumerate()]
+        assert names.count("sim-group") == 1 and not [n for n in names if n.startswith("sim-test")], names
+        for port in ports:
+            port.write(b"ping")
+            assert port.readline() == b"pong\n"
+        for port in ports:  # started one after the other, at instants of their own
+            port.write(b"go")
+            assert port.readline().split()[0] == b"0"
+        for port in ports:
+            numbers = [int(port.readline().split()[0]) for _ in range(20)]
+            assert numbers == list(range(1, 21))  # every record, in order
+        phases = [s.truth[0][1] % period_ns for s in sims]  # each first record's instant, within a period
+        spread = max((p - phases[0] + period_ns // 2) % period_ns - period_ns // 2 for p in phases) - \
+            min((p - phases[0] + period_ns // 2) % period_ns - period_ns // 2 for p in phases)
+        assert spread < 100_000, phases  # one grid: the same phase (to the clock readings' jitter)
+    finally:
+        group.stop()
+        for port in ports:
+            port.close()
+    assert "sim-group" not in [t.name for t in threading.enumerate()]
