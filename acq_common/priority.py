@@ -38,6 +38,29 @@ def raise_priority(what: str, nice: int = READ_NICE, *, quiet: bool = False) -> 
     return True
 
 
+def raise_process_priority(what: str, nice: int = READ_NICE) -> bool:
+    """Give every thread of this process nice value ``nice`` (the threads it starts later inherit it
+    from their creators); log and return False when not allowed.
+
+    The coordinator asks for it: its time service and its run commands are on the critical path
+    of every client's scheduled start, and on a busy machine (its clients on it too, as in the
+    benchmarks, or the operator's own programs) its replies came back late."""
+    tids = [threading.get_native_id()]
+    try:
+        tids = sorted({*tids, *(int(t) for t in os.listdir("/proc/self/task"))})
+    except OSError:
+        pass  # not Linux: the calling thread, and the threads it starts from now on
+    try:
+        for tid in tids:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+    except (PermissionError, OSError) as exc:
+        log.warning("%s: could not raise its priority to nice %d (%s); it runs at normal priority (grant "
+                    "CAP_SYS_NICE or a nice limit, e.g. 'ulimit -e 30', to allow it)", what, nice, exc.strerror or exc)
+        return False
+    log.info("%s: running at nice %d", what, nice)
+    return True
+
+
 PR_SET_TIMERSLACK = 29  # linux/prctl.h
 HARDWARE_SLACK_NS = 1  # a simulated device's timer: as exact as the kernel's timers go
 

@@ -39,6 +39,10 @@ def register(subparsers) -> None:
     p.add_argument("--data", help="folder for session manifests and collected files (default ./data)")
     p.add_argument("--config", help="lab.toml with [server] and [zenoh] tables")
     p.add_argument("--session", help="session name, resumed if DATA/NAME/session.json exists (default: a new YYYYmmdd-HHMMSS)")
+    p.add_argument("--normal-priority", action="store_true",
+                   help="run at normal scheduling priority. By default the coordinator asks for nice -10 (where "
+                        "allowed: CAP_SYS_NICE or 'ulimit -e'): its time service and run commands are on the "
+                        "critical path of every scheduled start")
     add_zenoh_args(p, server=True)
     p.set_defaults(func=run_server)
 
@@ -131,9 +135,12 @@ def run_server(args: argparse.Namespace) -> int:
     from acq_common import protocol as P
     from .coordinator import Coordinator
     from acq_common.cli import setup_logging
+    from acq_common.priority import raise_process_priority
     from acq_common.zenoh_config import load_toml, settings_from
 
     setup_logging(logging.INFO)
+    if not args.normal_priority:
+        raise_process_priority("coordinator")
     conf = load_toml(args.config) if args.config else {}
     base = os.path.dirname(os.path.abspath(args.config)) if args.config else "."
     table = conf.get("server", {})

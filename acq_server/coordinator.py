@@ -97,6 +97,8 @@ class Coordinator:
 
     # -- lifecycle ---------------------------------------------------------------------
     def open(self) -> "Coordinator":
+        import zenoh
+
         if self.warning:
             log.warning("%s", self.warning)
         try:
@@ -111,7 +113,10 @@ class Coordinator:
             self._close_sessions()
             raise
         self._entities = [
-            z.declare_queryable(self.keys.time, self._on_time),
+            # The time service answers in Zenoh's own thread: it only decodes and stamps, never waits,
+            # and a hand-over to a Python thread per probe delayed the replies (and so widened every
+            # client's offset bound) when hundreds of clients probe.
+            z.declare_queryable(self.keys.time, zenoh.handlers.Callback(self._on_time, indirect=False)),
             z.declare_queryable(self.keys.coord_cmd, self._on_command),
             z.declare_queryable(self.keys.coord_status, self._on_status_query),
             z.declare_subscriber(self.keys.status_any, self.registry.on_status),
@@ -191,7 +196,7 @@ class Coordinator:
         try:
             msg = P.decode(query.payload.to_bytes() if query.payload is not None else b"", ops=("time",))
             cid = msg.get("id")
-            extra = {} if cid is None else {"known": P.check_name(cid, "client id") in self.registry.alive()}
+            extra = {} if cid is None else {"known": self.registry.is_alive(P.check_name(cid, "client id"))}
         except P.ProtocolError as exc:
             query.reply_err(P.error(str(exc)))
             return

@@ -137,6 +137,12 @@ class Registry:
         with self._cond:
             return sorted(c for c, e in self.clients.items() if e.alive)
 
+    def is_alive(self, cid: str) -> bool:
+        """Whether ``cid`` is connected (the time service asks at every probe: no sorting of all)."""
+        with self._cond:
+            e = self.clients.get(cid)
+            return e is not None and e.alive
+
     def get(self, cid: str) -> ClientEntry | None:
         with self._cond:
             return self.clients.get(cid)
