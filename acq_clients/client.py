@@ -24,6 +24,7 @@ import json
 import logging
 import os
 import queue
+from collections import deque
 import shutil
 import threading
 import time
@@ -55,11 +56,25 @@ log = logging.getLogger("handle.client")
 IDLE_WAIT_S = 0.5
 READ_WAIT_S = 0.2  # a streaming read waits this long for bytes (it returns as soon as some came)
 PREPARE_STREAM_WAIT_S = 2.0  # a prepare answers once the device streams, or after this long
-RUN_WAIT_S = 0.25  # during a run the writer wakes for frames, a stop, or at least this often
+RUN_WAIT_S = 0.25  # during a run the writer wakes for a batch, a stop, or at least this often
+# The reading thread wakes the writer once this many frames wait (or the fast device's
+# ``write_interval_s`` worth, if more); a slow device's frames wait for the writer's
+# RUN_WAIT_S. Every wake-up costs, whatever it brings: at 10 Hz a write per frame was half
+# a recording client's CPU, and hundreds of clients share one machine in the benchmarks.
+WRITE_MIN_FRAMES = 8
 # An offset estimate loses this much accuracy a second as it ages (a generous bound of two
 # clocks' relative drift), and is kept at most this long against looser new ones.
 ESTIMATE_AGING_PPM = 100.0
 ESTIMATE_KEEP_NS = 60_000_000_000
+# A burst ends early once a probe is among the quickest quarter of the last minute's probes
+# (of at least 16): hundreds of clients probing 8 times every few seconds loaded the
+# coordinator's time service, and a burst's estimate is its quickest probe. The estimate in
+# use is only replaced by one as tight (ESTIMATE_KEEP_NS), so this costs the cut nothing.
+PROBE_ENOUGH_QUANTILE = 0.25
+PROBE_ENOUGH_MIN = 16
+
+
+_RAISED: set[int] = set()  # native ids of the command threads whose priority was raised
 
 
 @dataclass
@@ -83,9 +98,10 @@ class ClientOptions:
     # the stop; a silent one is lost sooner (its driver's silence timeout).
     stop_wait_s: float = 3.0
     max_backlog: int = 2_000_000  # frames queued for the writer before acquisition starts dropping
-    # The writer gathers frames this long, then writes one block per stream and file. Longer
-    # saves little CPU but holds the interpreter lock longer per write, delaying the reads
-    # (20 ms: replay timing p99 1.2-1.6 ms at speed 10; 50 ms: 1.8-2.8 ms).
+    # A fast device's frames are written about this often, one block per stream and file.
+    # Longer saves little CPU but holds the interpreter lock longer per write, delaying the
+    # reads (20 ms: replay timing p99 1.2-1.6 ms at speed 10; 50 ms: 1.8-2.8 ms). A slow
+    # device's are written WRITE_MIN_FRAMES at a time, or every RUN_WAIT_S.
     write_interval_s: float = 0.02
     # During a run, an offset estimate further than this from the previous one is not applied:
     # it is written to the files flagged as a jump and reported (a forged or broken time reference
@@ -110,6 +126,8 @@ class AcqClient:
         self._lock = threading.RLock()  # guards the recorder and run state
         self._queue: queue.SimpleQueue[list[Frame]] = queue.SimpleQueue()
         self._events: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()  # device outages, for the writer
+        self._writer_wake = threading.Event()  # a batch to write, a new run or stop, or quit
+        self._wake_frames = WRITE_MIN_FRAMES  # frames waiting that wake the writer (set at a prepare)
         self._produced = 0  # frames queued (acquisition thread only)
         self._newest_ns = 0  # the latest sample instant read (acquisition thread only)
         self._caught_up_ns = 0  # when the last read that found nothing began (acquisition thread only)
@@ -128,6 +146,7 @@ class AcqClient:
         self.last_run: RunSummary | None = None
         self.error = ""
         self.estimate: OffsetEstimate | None = None
+        self._recent_delays: deque[tuple[int, int]] = deque()  # (t_ns, delay_ns) of the last minute's probes
         self.clock_jumps = 0  # estimates refused during the current or last run
         self.clock_warning = ""
         self._known_warned = False
@@ -225,7 +244,7 @@ class AcqClient:
         self._stop.set()
         self._acq_wake.set()
         self._status_now.set()
-        self._queue.put([])
+        self._writer_wake.set()
 
     def _shutdown(self, threads: list[threading.Thread]) -> None:
         self._halt()
@@ -234,7 +253,7 @@ class AcqClient:
         with self._lock:
             if self.recorder is not None:
                 # what was still queued, and what the device held for its clock's warm-up
-                self.recorder.write_blocks(_group(self._drain(0) + self.dev.release_held()))
+                self.recorder.write_blocks(_group(self._drain() + self.dev.release_held()))
                 self._finish_run("aborted", "client shut down during the run")
         self.dev.close()
 
@@ -304,6 +323,9 @@ class AcqClient:
                 self._produced += len(frames)
                 self._newest_ns = max(self._newest_ns, frames[-1].t_ns)
                 self._queue.put(frames)
+                self._latest.update({f.stream: f for f in frames[-64:]})  # for the live view, at once
+                if self._produced - self._consumed >= self._wake_frames:
+                    self._writer_wake.set()
 
     def _take_device_events(self) -> None:
         for ev in self.dev.pop_events():
@@ -334,22 +356,17 @@ class AcqClient:
         grace = int(self.opt.stop_grace_s * 1e9)
         last_flush = time.monotonic()
         while not self._stop.is_set():
-            # Wait for frames (between runs none come, so that wait is long), then let more
-            # gather for a while: a write costs about the same whatever the block's length,
-            # and without this a fast device makes one write per read.
-            batch = self._drain(self._writer_wait(grace))
-            if batch and not self._stop.is_set():
-                self._stop.wait(self.opt.write_interval_s)
-                batch += self._drain(0)
+            # Wait until a batch has gathered (the reading thread says so), a run begins or
+            # stops, or RUN_WAIT_S: a write costs about the same whatever the block's length,
+            # and a wake-up per frame of a slow device costs as much again.
+            self._writer_wake.wait(self._writer_wait(grace))
+            self._writer_wake.clear()
+            batch = self._drain()
             blocks = _group(batch)
             for b in blocks:
                 self.received[b.stream] = self.received.get(b.stream, 0) + len(b)
-            if batch:
-                self._latest.update({f.stream: f for f in batch[-64:]})
-            events = []
-            while not self._events.empty():
-                events.append(self._events.get_nowait())
-            with self._lock:
+            with self._lock:  # the events taken under it: a prepare drops those from before it
+                events = self._take_events()
                 rec = self.recorder
                 fits = self.dev.take_clock_records()
                 if rec is None:
@@ -366,6 +383,15 @@ class AcqClient:
                 elif time.monotonic() - last_flush > 1.0:
                     rec.flush()
                     last_flush = time.monotonic()
+                else:
+                    rec.tick()
+
+    def _take_events(self) -> list[dict[str, Any]]:
+        """The device events queued for the writer."""
+        out = []
+        while not self._events.empty():
+            out.append(self._events.get_nowait())
+        return out
 
     def _writer_wait(self, grace_ns: int) -> float:
         """How long the writer may wait for frames: until the run's stop is due, within bounds."""
@@ -398,10 +424,10 @@ class AcqClient:
         otherwise close before its samples are released, and hold none of them."""
         return self.dev.holding() or self._produced != self._consumed
 
-    def _drain(self, timeout: float) -> list[Frame]:
+    def _drain(self) -> list[Frame]:
+        """The frames queued (100,000 at most)."""
         out: list[Frame] = []
         try:
-            out.extend(self._queue.get(timeout=timeout))
             while len(out) < 100_000:
                 out.extend(self._queue.get_nowait())
         except queue.Empty:
@@ -428,6 +454,10 @@ class AcqClient:
                                     rates=self.dev.nominal_rates())
         self._stop_clock_written = False
         self._run_base = (self.dev.stats.dropped + self._backlog_dropped, self.dev.stats.parse_errors)
+        self._take_events()  # an unplug and replug while idle is no outage of this run
+        rate = sum(self.dev.nominal_rates().values())
+        self._wake_frames = max(WRITE_MIN_FRAMES, int(rate * self.opt.write_interval_s))
+        self._writer_wake.set()
         self.error = ""
         self.clock_jumps, self.clock_warning = 0, ""
         self._want_streaming.set()
@@ -482,7 +512,7 @@ class AcqClient:
                 rec.schedule_start(client_ns, at_ns)  # stop before start: an empty run
             rec.schedule_stop(client_ns, at_ns)
             self._request_probe("stop")
-            self._queue.put([])  # the writer reckons its wait with the stop time
+            self._writer_wake.set()  # the writer reckons its wait with the stop time
         log.info("%s: %s at %s coordinator time, %s on this clock", self.id, which, clock_time(at_ns),
                  clock_time(client_ns))
         return {"client_ns": client_ns, "offset_ns": self.estimate.offset_ns if self.estimate else None}
@@ -554,8 +584,14 @@ class AcqClient:
             phase = self._probe_phase if self._probe_now.is_set() else "run"
             self._probe_now.clear()
             self._probe_phase = "run"
-            next_probe = time.monotonic() + self.opt.probe_period_s
-            est = self._probe()
+            if phase == "prepare" and self._estimate_fresh():
+                # Taken within the probe period: the prepare's record is that estimate. A burst now,
+                # from every client while hundreds of devices start, would be the loosest of all
+                # and would load the coordinator's time service when the run start needs it most.
+                est = self.estimate
+            else:
+                next_probe = time.monotonic() + self.opt.probe_period_s
+                est = self._probe()
             ntp = self._ntp() if phase in ("prepare", "stop") else None
             with self._lock:
                 rec = self.recorder
@@ -571,6 +607,11 @@ class AcqClient:
                 if ntp is not None:
                     rec.add_clock(ClockRecord(kind="ntp", t_ns=self.clock(), phase=phase, fields=ntp,
                                               offset_ns=_ntp_offset(ntp)))
+
+    def _estimate_fresh(self) -> bool:
+        """Whether the estimate in use was taken within the last probe period."""
+        est = self.estimate
+        return est is not None and 0 <= self.clock() - est.t_ns < self.opt.probe_period_s * 1e9
 
     def _tighter(self, est: OffsetEstimate) -> bool:
         """Whether ``est`` should replace the estimate in use: unless its error bound is wider
@@ -629,13 +670,23 @@ class AcqClient:
                 log.warning("%s: time reply ignored: %s", self.id, exc)
                 return None
         try:
-            est = probe_burst(exchange, self.clock, count=self.opt.probe_count)
+            est = probe_burst(exchange, self.clock, count=self.opt.probe_count, enough_ns=self._enough_delay(),
+                              on_probe=lambda p: self._recent_delays.append((p.t4, p.delay_ns)))
         except ClockSyncError:
             return None
         if known and known[-1] is False and self.connected.is_set() and time.monotonic() - self._since > 5:
             self._warn_once(f"the coordinator does not see client {self.id!r}: its declarations are refused. Is "
                             f"{self.id!r} the name of this client's credential, with role client in roles.toml?")
         return est
+
+    def _enough_delay(self) -> int | None:
+        """The probe delay that ends a burst early (None: too few probes in the last minute)."""
+        recent = self._recent_delays
+        while recent and self.clock() - recent[0][0] > ESTIMATE_KEEP_NS:
+            recent.popleft()
+        if len(recent) < PROBE_ENOUGH_MIN:
+            return None
+        return sorted(d for _, d in recent)[int(len(recent) * PROBE_ENOUGH_QUANTILE)]
 
     def _warn_once(self, text: str) -> None:
         if not self._known_warned:
@@ -734,6 +785,11 @@ class AcqClient:
 
     # -- command queryable -------------------------------------------------------
     def _on_command(self, query) -> None:
+        if self.opt.read_priority and threading.get_native_id() not in _RAISED:
+            # A run's commands are on the critical path of a scheduled start: the thread that
+            # answers them runs at the reading thread's priority too.
+            _RAISED.add(threading.get_native_id())
+            raise_priority(f"{self.id} commands", quiet=True)
         P.serve(query, self._command, P.CLIENT_OPS, log)
 
     def _command(self, msg: dict[str, Any]) -> bytes:
@@ -763,7 +819,8 @@ class AcqClient:
             else:
                 at_ns = P.check_int(msg.get("at_ns"), "at_ns", lo=0)
                 out = self._schedule(op, session, run, at_ns)
-        self._status_now.set()
+        if op != "start":  # a start changes no state until its instant; its status comes with the next
+            self._status_now.set()
         return P.ok(id=self.id, state=self.state(), **out)
 
     # -- file queryable ----------------------------------------------------------

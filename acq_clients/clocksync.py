@@ -57,13 +57,20 @@ class OffsetEstimate:
         return coordinator_t_ns - self.offset_ns
 
 
+MIN_PROBES = 2  # a burst that may end early has at least this many probes
+
+
+def _usable(p: Probe) -> bool:
+    return p.delay_ns >= 0 and p.t4 >= p.t1
+
+
 def estimate(probes: Iterable[Probe]) -> OffsetEstimate:
     """Min-delay estimate over a burst of probes.
 
     Probes with negative delay (impossible unless a clock stepped during the
     probe) are discarded. Raises :class:`ClockSyncError` when none is left.
     """
-    good = [p for p in probes if p.delay_ns >= 0 and p.t4 >= p.t1]
+    good = [p for p in probes if _usable(p)]
     if not good:
         raise ClockSyncError("no usable clock probe (all lost or inconsistent)")
     best = min(good, key=lambda p: p.delay_ns)
@@ -81,20 +88,33 @@ def probe_burst(
     clock: Callable[[], int],
     *,
     count: int = 8,
+    enough_ns: int | None = None,
+    on_probe: Callable[[Probe], None] | None = None,
 ) -> OffsetEstimate:
-    """Run ``count`` probes and estimate.
+    """Run up to ``count`` probes and estimate.
 
     ``exchange()`` performs one request to the coordinator's time service and
     returns its ``(t2, t3)``, or ``None`` when the probe was lost; ``clock`` is
-    the client clock that stamps ``t1`` and ``t4``.
+    the client clock that stamps ``t1`` and ``t4``. With ``enough_ns`` the burst
+    ends early, after at least :data:`MIN_PROBES`, once a probe's delay is that
+    small: the min-delay filter would pick it, or one as good, from the rest.
+    ``on_probe`` is given every usable probe.
     """
-    probes = []
+    probes: list[Probe] = []
+    best = float("inf")
     for _ in range(count):
         t1 = clock()
         reply = exchange()
         t4 = clock()
         if reply is not None:
-            probes.append(Probe(t1, reply[0], reply[1], t4))
+            probe = Probe(t1, reply[0], reply[1], t4)
+            probes.append(probe)
+            if _usable(probe):
+                best = min(best, probe.delay_ns)
+                if on_probe is not None:
+                    on_probe(probe)
+            if enough_ns is not None and len(probes) >= MIN_PROBES and best <= enough_ns:
+                break
     return estimate(probes)
 
 

@@ -177,7 +177,8 @@ class RunRecorder:
         self.writers = []
         try:
             for path in self.paths.values():
-                self.writers.append(open_writer(path, header))
+                # flushed by the client's writer thread (tick), not by a thread of each file's own
+                self.writers.append(open_writer(path, header, background_flush=False))
         except (OSError, FormatError) as exc:
             self._abandon(f"cannot create recording files: {exc}")
             raise RecorderError(f"cannot create recording files in {folder}: {exc}") from exc
@@ -307,11 +308,19 @@ class RunRecorder:
         return True
 
     def flush(self) -> None:
+        self._each("flush")
+
+    def tick(self) -> None:
+        """Hand to the OS what has waited in the files' buffers for about their flush interval
+        (call it at least every quarter second: the files have no flushing threads of their own)."""
+        self._each("flush_if_due")
+
+    def _each(self, method: str) -> None:
         if not self.open:
             return
         for w in self.writers:
             try:
-                w.flush()
+                getattr(w, method)()
             except (OSError, FormatError) as exc:
                 self._fail(exc, w)
                 return

@@ -64,6 +64,41 @@ def test_probe_burst_against_a_skewed_clock():
     assert est.error_ns < 1_000_000
 
 
+def _scripted(delays_ns: list[int]):
+    """An exchange and a clock whose probes take ``delays_ns`` in turn (coordinator clock = client's)."""
+    now = [10**15]
+    left = list(delays_ns)
+
+    def clock() -> int:
+        return now[0]
+
+    def exchange():
+        d = left.pop(0)
+        t2 = now[0] + d // 2
+        now[0] += d
+        return t2, t2
+
+    return exchange, clock, left
+
+
+def test_probe_burst_ends_once_a_probe_is_quick_enough():
+    exchange, clock, left = _scripted([900, 700, 200, 800, 100, 600, 500, 400])
+    seen = []
+    est = probe_burst(exchange, clock, count=8, enough_ns=250, on_probe=lambda p: seen.append(p.delay_ns))
+    assert est.n == 3 and est.delay_ns == 200 and len(left) == 5  # the 200 ns probe ended it
+    assert seen == [900, 700, 200]
+
+
+def test_probe_burst_takes_at_least_two_probes_and_all_without_a_bound():
+    exchange, clock, left = _scripted([100, 900, 50])
+    assert probe_burst(exchange, clock, count=3, enough_ns=10_000).n == 2  # quick at once: still two
+    exchange, clock, left = _scripted([900, 700, 200, 800, 100, 600, 500, 400])
+    est = probe_burst(exchange, clock, count=8)
+    assert est.n == 8 and est.delay_ns == 100 and not left
+    exchange, clock, left = _scripted([900, 700, 800])
+    assert probe_burst(exchange, clock, count=3, enough_ns=10).n == 3  # never quick enough: the whole burst
+
+
 def _records(t, offsets, err=100_000):
     return [ClockRecord("offset", int(a), offset_ns=int(b), error_ns=err) for a, b in zip(t, offsets)]
 

@@ -194,3 +194,33 @@ def test_conversion_carries_the_events_over(tmp_path, source, target):
     convert(str(src), str(dst), target[1:])
     rec = load(dst)
     assert rec.events == events() and rec.footer.events == 3 and rec.footer.outage_ns == 7 * PERIOD
+
+
+@pytest.mark.parametrize("suffix", [".xml", ".mcap"])
+def test_a_writer_without_its_flushing_thread_flushes_when_its_owner_asks(tmp_path, suffix):
+    """``background_flush=False`` (a recording client's files: its writer thread drives them):
+    no thread of the file's own, and :meth:`flush_if_due` hands to the OS what has waited
+    about the flush interval, not what came just now."""
+    import os
+    import threading
+    import time
+
+    from replay.processes import wait_until
+
+    before = set(threading.enumerate())
+    path = tmp_path / f"r{suffix}"
+    w = formats.open_writer(path, Header("cyberglove", [STREAM]), flush_interval_s=0.2, background_flush=False)
+    assert set(threading.enumerate()) == before, "the writer started a thread"
+    size = os.path.getsize(path)
+    w.write_block(block(0, 5))
+    w.flush_if_due()
+    assert os.path.getsize(path) == size, "flushed before it was due"
+    written = time.monotonic()
+
+    def flushed() -> bool:
+        w.flush_if_due()
+        return os.path.getsize(path) > size
+    wait_until(flushed, 5, "the due samples handed to the OS")
+    assert time.monotonic() - written >= 0.2 * 0.5  # not before half the interval (XML), 0.8 (MCAP)
+    w.close()
+    assert len(load(path).streams[STREAM].seq) == 5

@@ -163,6 +163,10 @@ class McapWriter(RecordingWriter):
     uncompressed size at which a chunk is closed; ``flush_interval_s`` the
     longest time a sample waits in memory; ``fsync`` also asks the OS to
     write closed chunks to the disk (power-loss safety, costs disk syncs).
+    ``background_flush=False``: no thread of its own closes the chunks that are
+    due; the owner calls :meth:`flush_if_due` often enough (a recording client's
+    writer thread does, at every wake-up, and hundreds of clients on one machine
+    had two such threads each).
     """
 
     suffix = ".mcap"
@@ -177,6 +181,7 @@ class McapWriter(RecordingWriter):
         flush_interval_s: float = 1.0,
         compression_level: int | None = None,
         fsync: bool = False,
+        background_flush: bool = True,
     ) -> None:
         super().__init__(path, header)
         if compression not in R.COMPRESSIONS:
@@ -210,8 +215,10 @@ class McapWriter(RecordingWriter):
         except BaseException:
             self._f.close()
             raise
-        self._flusher = threading.Thread(target=self._flush_loop, name=f"mcap-flush {self.path}", daemon=True)
-        self._flusher.start()
+        self._flusher = None
+        if background_flush:
+            self._flusher = threading.Thread(target=self._flush_loop, name=f"mcap-flush {self.path}", daemon=True)
+            self._flusher.start()
         _OPEN.add(self)
 
     # -- setup --------------------------------------------------------------
@@ -385,11 +392,18 @@ class McapWriter(RecordingWriter):
                 self._close_chunk(ch)
             self._sync()
 
+    def flush_if_due(self) -> None:
+        """Close the chunks whose first message is about to be ``flush_interval_s`` old."""
+        with self._lock:
+            if not self._f.closed:
+                self._close_old(time.monotonic())
+
     def _finish(self, footer: Footer) -> None:
         _OPEN.discard(self)
         with self._lock:
             self._wake.notify()
-        self._flusher.join()
+        if self._flusher is not None:
+            self._flusher.join()
         with self._lock:
             try:
                 for ch in self._channels.values():

@@ -55,13 +55,14 @@ class XmlWriter(RecordingWriter):
     ``flush_interval_s``: a writer killed even by SIGKILL leaves every older
     sample in the file. :meth:`flush` pushes everything out at once. With
     ``fsync`` every flush also asks the OS to write the data to the disk
-    (power-loss safety, at the cost of disk syncs).
+    (power-loss safety, at the cost of disk syncs). ``background_flush=False``:
+    no thread of its own; the owner calls :meth:`flush_if_due` often enough.
     """
 
     suffix = ".xml"
 
     def __init__(self, path: str | os.PathLike, header: Header, *, flush_interval_s: float = 1.0,
-                 fsync: bool = False) -> None:
+                 fsync: bool = False, background_flush: bool = True) -> None:
         super().__init__(path, header)
         if flush_interval_s <= 0:
             raise ValueError("flush_interval_s must be positive")
@@ -84,9 +85,11 @@ class XmlWriter(RecordingWriter):
             self._file.close()
             raise
         self._stop = threading.Event()
-        self._flusher = threading.Thread(target=_flush_loop, args=(weakref.ref(self), self._stop),
-                                         name="xml-writer-flush", daemon=True)
-        self._flusher.start()
+        self._flusher = None
+        if background_flush:
+            self._flusher = threading.Thread(target=_flush_loop, args=(weakref.ref(self), self._stop),
+                                             name="xml-writer-flush", daemon=True)
+            self._flusher.start()
 
     def _write_block(self, block: FrameBlock) -> None:
         head = self._ids[block.stream]
@@ -106,7 +109,8 @@ class XmlWriter(RecordingWriter):
 
     def _finish(self, footer: Footer) -> None:
         self._stop.set()
-        self._flusher.join()
+        if self._flusher is not None:
+            self._flusher.join()
         try:
             self._put(xml_meta.footer_text(footer).encode("utf-8"), check=False)
             self._drain()

@@ -1,0 +1,162 @@
+"""What a client and the coordinator cost when a lab has hundreds of clients: writes per
+second of a slow device, clock probes at a prepare, and the coordinator's priority.
+
+Real parts throughout: a coordinator (router on loopback), a glove simulator on a
+pseudo-terminal and its driver, a ``handle server`` process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+import acq_clients.client as client_mod
+from acq_clients.client import RUN_WAIT_S, AcqClient, ClientOptions
+from acq_clients.devices import driver_class
+from acq_clients.recorder import RunRecorder
+from acq_common.zenoh_config import ZenohSettings
+from acq_server.coordinator import Coordinator
+from importers import load
+from replay.simulators import open_simulator
+from tests.support.zenoh_router import endpoint, procs, router_endpoint, wait_until  # noqa: F401  (fixtures)
+
+STREAM = "cyberglove/joints"
+
+
+@pytest.fixture
+def coord(tmp_path, router_endpoint):
+    with Coordinator(str(tmp_path / "server"), ZenohSettings(listen=[router_endpoint]), session="s1") as c:
+        yield c
+
+
+@pytest.fixture
+def glove_client(tmp_path, router_endpoint):
+    """One client with its glove simulator at ``rate`` Hz; stopped at teardown."""
+    running = []
+
+    def start(rate: float, **opts) -> AcqClient:
+        sim = open_simulator("cyberglove", rate_hz=rate).start()
+        dev = driver_class("cyberglove")(**sim.driver_config, rate_hz=rate)
+        client = AcqClient(dev, ClientOptions("glove", str(tmp_path / "glove"), ZenohSettings(connect=[router_endpoint]),
+                                              **opts))
+        stop = threading.Event()
+        t = threading.Thread(target=client.serve, args=(stop,), name="serve-glove")
+        t.start()
+        running.append((stop, t, sim))
+        return client
+
+    yield start
+    for stop, t, sim in running:
+        stop.set()
+        t.join(timeout=15)
+        sim.stop()
+        assert not t.is_alive(), "client did not shut down"
+
+
+def _closed(coord, run: int) -> dict:
+    def done(clients):
+        st = clients["glove"].status or {}
+        return (st.get("last_run") or {}).get("run") == run and st.get("run") is None
+    assert coord.registry.wait(done, 15), f"run {run} did not close"
+    return coord.registry.get("glove").status["last_run"]
+
+
+def test_a_slow_device_is_written_in_batches_and_nothing_is_lost(coord, glove_client, tmp_path, monkeypatch):
+    """At 10 Hz the writer used to wake and write once per frame (20 wake-ups a second with
+    its gathering wait); now it writes what has gathered every RUN_WAIT_S."""
+    writes = []
+    real = RunRecorder.write_blocks
+
+    def counting(self, blocks):
+        n = sum(len(b) for b in blocks)
+        if n and self.start_client_ns is not None:
+            writes.append(n)
+        return real(self, blocks)
+    monkeypatch.setattr(RunRecorder, "write_blocks", counting)
+    client = glove_client(10.0)
+    assert coord.wait_for_clients(["glove"], 10)
+    coord.run_start(at_s=0.3)
+    wait_until(lambda: client.received.get(STREAM, 0) >= 40, 20, "4 s of samples at 10 Hz")
+    coord.run_stop(at_s=0.2)
+    last = _closed(coord, 1)
+    assert last["closed"] == "clean"
+    frames = sum(writes)
+    assert frames >= 30, writes
+    # one write per frame before; at most one per RUN_WAIT_S (plus the start's and stop's) now
+    assert len(writes) * 2 <= frames, f"{len(writes)} writes for {frames} frames: {writes}"
+    assert max(writes) <= 10.0 * 2 * RUN_WAIT_S + 8, writes  # nothing kept back for long
+    for ext in ("xml", "mcap"):
+        rec = load(tmp_path / "glove" / coord.session.name / "run-001" / f"glove.{ext}")
+        seq = rec.streams[STREAM].seq
+        assert len(seq) == last["counts"][STREAM]["count"] and np.all(np.diff(seq) == 1), ext  # none lost
+
+
+def test_a_prepare_with_a_fresh_estimate_sends_no_probes(coord, glove_client, tmp_path, monkeypatch):
+    """With an estimate taken within the probe period, the prepare's offset record is that estimate:
+    a burst from every client at once, while hundreds of devices start, would be the loosest."""
+    bursts = []
+    real = client_mod.probe_burst
+
+    def counting(*args, **kw):
+        bursts.append(threading.current_thread().name)
+        return real(*args, **kw)
+    monkeypatch.setattr(client_mod, "probe_burst", counting)
+    client = glove_client(50.0, probe_period_s=60.0)
+    assert coord.wait_for_clients(["glove"], 10)
+    wait_until(lambda: client.estimate is not None, 10, "the first offset estimate")
+    est, before = client.estimate, len(bursts)
+    coord.call("glove", "prepare", session="s1", run=1, name="")
+    wait_until(lambda: client.recorder is not None and client.recorder.summary.files, 5, "prepared")
+    coord.call("glove", "abort", session="s1", run=1)
+    _closed(coord, 1)
+    rec = load(tmp_path / "glove" / "s1" / "run-001" / "glove.mcap", strict=False)
+    prepared = [c for c in rec.clock if c.kind == "offset" and c.phase == "prepare"]
+    assert [(c.offset_ns, c.t_ns) for c in prepared] == [(est.offset_ns, est.t_ns)]
+    assert len(bursts) == before, "the prepare probed although its estimate was fresh"
+
+    # An estimate older than the probe period: the prepare probes.
+    client.estimate = dataclasses.replace(client.estimate, t_ns=client.estimate.t_ns - int(120e9))
+    coord.call("glove", "prepare", session="s1", run=2, name="")
+    wait_until(lambda: len(bursts) > before, 10, "a probe burst at the prepare")
+    coord.call("glove", "abort", session="s1", run=2)
+    _closed(coord, 2)
+
+
+def _nice_of_threads(pid: int) -> set[int]:
+    out = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{tid}/stat") as f:
+            out.add(int(f.read().rsplit(")", 1)[1].split()[16]))  # field 19: nice
+    return out
+
+
+def _may_raise_priority() -> bool:
+    code = "import os; os.setpriority(os.PRIO_PROCESS, 0, -10)"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+def test_the_coordinator_runs_at_raised_priority_unless_told(procs, tmp_path, router_endpoint):
+    server = procs(["server", "--listen", router_endpoint, "--data", str(tmp_path / "a"), "--session", "p"],
+                   str(tmp_path / "a.log"))
+    server.wait_log("coordinator ready", 30)
+    if _may_raise_priority():
+        assert _nice_of_threads(server.pid) == {-10}, server.log()  # every thread, Zenoh's too
+        assert "coordinator: running at nice -10" in server.log()
+    else:
+        assert "could not raise its priority to nice -10" in server.log(), server.log()
+    normal = procs(["server", "--listen", endpoint(), "--data", str(tmp_path / "b"), "--session", "q",
+                    "--normal-priority"], str(tmp_path / "b.log"))
+    normal.wait_log("coordinator ready", 30)
+    assert _nice_of_threads(normal.pid) == {os.getpriority(os.PRIO_PROCESS, 0)}
+
+
+def test_the_registry_answers_is_alive_without_listing_everyone(coord, glove_client):
+    glove_client(50.0)
+    assert coord.wait_for_clients(["glove"], 10)
+    assert coord.registry.is_alive("glove") and not coord.registry.is_alive("nobody")
