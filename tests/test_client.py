@@ -40,12 +40,13 @@ def start_client(tmp_path, router_endpoint):
     """Start in-process clients (glove simulator on a pty each); all stopped at teardown."""
     running = []
 
-    def start(cid="glove", clock=None, driver=None, **opts):
-        sim = open_simulator("cyberglove", rate_hz=RATE).start()
+    def start(cid="glove", clock=None, driver=None, rate=None, **opts):
+        sim = open_simulator("cyberglove", rate_hz=rate or RATE).start()
         kw = {"clock": clock} if clock else {}
-        dev = (driver or driver_class("cyberglove"))(**sim.driver_config, **kw)
+        dev = (driver or driver_class("cyberglove"))(**sim.driver_config, **kw, **({"rate_hz": rate} if rate else {}))
+        opts.setdefault("probe_period_s", 1.0)
         options = ClientOptions(cid, str(tmp_path / cid), ZenohSettings(connect=[router_endpoint]),
-                                probe_period_s=1.0, **({"clock": clock} if clock else {}), **opts)
+                                **({"clock": clock} if clock else {}), **opts)
         client = AcqClient(dev, options)
         stop = threading.Event()
         t = threading.Thread(target=client.serve, args=(stop,), name=f"serve-{cid}")

@@ -14,60 +14,18 @@ import sys
 import threading
 
 import numpy as np
-import pytest
 
 import acq_clients.client as client_mod
-from acq_clients.client import RUN_WAIT_S, AcqClient, ClientOptions
-from acq_clients.devices import driver_class
+from acq_clients.client import RUN_WAIT_S
 from acq_clients.recorder import RunRecorder
-from acq_common.zenoh_config import ZenohSettings
-from acq_server.coordinator import Coordinator
 from importers import load
-from replay.simulators import open_simulator
 from tests.support.zenoh_router import endpoint, procs, router_endpoint, wait_until  # noqa: F401  (fixtures)
+from tests.test_client import _wait_run_closed, coord, start_client  # noqa: F401  (fixtures)
 
 STREAM = "cyberglove/joints"
 
 
-@pytest.fixture
-def coord(tmp_path, router_endpoint):
-    with Coordinator(str(tmp_path / "server"), ZenohSettings(listen=[router_endpoint]), session="s1") as c:
-        yield c
-
-
-@pytest.fixture
-def glove_client(tmp_path, router_endpoint):
-    """One client with its glove simulator at ``rate`` Hz; stopped at teardown."""
-    running = []
-
-    def start(rate: float, **opts) -> AcqClient:
-        sim = open_simulator("cyberglove", rate_hz=rate).start()
-        dev = driver_class("cyberglove")(**sim.driver_config, rate_hz=rate)
-        client = AcqClient(dev, ClientOptions("glove", str(tmp_path / "glove"), ZenohSettings(connect=[router_endpoint]),
-                                              **opts))
-        stop = threading.Event()
-        t = threading.Thread(target=client.serve, args=(stop,), name="serve-glove")
-        t.start()
-        running.append((stop, t, sim))
-        return client
-
-    yield start
-    for stop, t, sim in running:
-        stop.set()
-        t.join(timeout=15)
-        sim.stop()
-        assert not t.is_alive(), "client did not shut down"
-
-
-def _closed(coord, run: int) -> dict:
-    def done(clients):
-        st = clients["glove"].status or {}
-        return (st.get("last_run") or {}).get("run") == run and st.get("run") is None
-    assert coord.registry.wait(done, 15), f"run {run} did not close"
-    return coord.registry.get("glove").status["last_run"]
-
-
-def test_a_slow_device_is_written_in_batches_and_nothing_is_lost(coord, glove_client, tmp_path, monkeypatch):
+def test_a_slow_device_is_written_in_batches_and_nothing_is_lost(coord, start_client, tmp_path, monkeypatch):
     """At 10 Hz the writer used to wake and write once per frame (20 wake-ups a second with
     its gathering wait); now it writes what has gathered every RUN_WAIT_S."""
     writes = []
@@ -79,12 +37,12 @@ def test_a_slow_device_is_written_in_batches_and_nothing_is_lost(coord, glove_cl
             writes.append(n)
         return real(self, blocks)
     monkeypatch.setattr(RunRecorder, "write_blocks", counting)
-    client = glove_client(10.0)
+    client = start_client("glove", rate=10.0)
     assert coord.wait_for_clients(["glove"], 10)
     coord.run_start(at_s=0.3)
     wait_until(lambda: client.received.get(STREAM, 0) >= 40, 20, "4 s of samples at 10 Hz")
     coord.run_stop(at_s=0.2)
-    last = _closed(coord, 1)
+    last = _wait_run_closed(coord, "glove", 1, 15)
     assert last["closed"] == "clean"
     frames = sum(writes)
     assert frames >= 30, writes
@@ -97,7 +55,7 @@ def test_a_slow_device_is_written_in_batches_and_nothing_is_lost(coord, glove_cl
         assert len(seq) == last["counts"][STREAM]["count"] and np.all(np.diff(seq) == 1), ext  # none lost
 
 
-def test_a_prepare_with_a_fresh_estimate_sends_no_probes(coord, glove_client, tmp_path, monkeypatch):
+def test_a_prepare_with_a_fresh_estimate_sends_no_probes(coord, start_client, tmp_path, monkeypatch):
     """With an estimate taken within the probe period, the prepare's offset record is that estimate:
     a burst from every client at once, while hundreds of devices start, would be the loosest."""
     bursts = []
@@ -107,14 +65,14 @@ def test_a_prepare_with_a_fresh_estimate_sends_no_probes(coord, glove_client, tm
         bursts.append(threading.current_thread().name)
         return real(*args, **kw)
     monkeypatch.setattr(client_mod, "probe_burst", counting)
-    client = glove_client(50.0, probe_period_s=60.0)
+    client = start_client("glove", rate=50.0, probe_period_s=60.0)
     assert coord.wait_for_clients(["glove"], 10)
     wait_until(lambda: client.estimate is not None, 10, "the first offset estimate")
     est, before = client.estimate, len(bursts)
     coord.call("glove", "prepare", session="s1", run=1, name="")
     wait_until(lambda: client.recorder is not None and client.recorder.summary.files, 5, "prepared")
     coord.call("glove", "abort", session="s1", run=1)
-    _closed(coord, 1)
+    _wait_run_closed(coord, "glove", 1, 15)
     rec = load(tmp_path / "glove" / "s1" / "run-001" / "glove.mcap", strict=False)
     prepared = [c for c in rec.clock if c.kind == "offset" and c.phase == "prepare"]
     assert [(c.offset_ns, c.t_ns) for c in prepared] == [(est.offset_ns, est.t_ns)]
@@ -125,7 +83,7 @@ def test_a_prepare_with_a_fresh_estimate_sends_no_probes(coord, glove_client, tm
     coord.call("glove", "prepare", session="s1", run=2, name="")
     wait_until(lambda: len(bursts) > before, 10, "a probe burst at the prepare")
     coord.call("glove", "abort", session="s1", run=2)
-    _closed(coord, 2)
+    _wait_run_closed(coord, "glove", 2, 15)
 
 
 def _nice_of_threads(pid: int) -> set[int]:
@@ -156,7 +114,7 @@ def test_the_coordinator_runs_at_raised_priority_unless_told(procs, tmp_path, ro
     assert _nice_of_threads(normal.pid) == {os.getpriority(os.PRIO_PROCESS, 0)}
 
 
-def test_the_registry_answers_is_alive_without_listing_everyone(coord, glove_client):
-    glove_client(50.0)
+def test_the_registry_answers_is_alive_without_listing_everyone(coord, start_client):
+    start_client("glove", rate=50.0)
     assert coord.wait_for_clients(["glove"], 10)
     assert coord.registry.is_alive("glove") and not coord.registry.is_alive("nobody")
