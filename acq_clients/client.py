@@ -576,6 +576,8 @@ class AcqClient:
         self._probe_now.set()
 
     def _clock_loop(self) -> None:
+        if self.opt.read_priority:  # a probe's t1 and t4: a thread the host holds back widens every bound
+            raise_priority(f"{self.id} clock", quiet=True)
         next_probe = 0.0
         while not self._stop.is_set():
             self._probe_now.wait(max(0.0, next_probe - time.monotonic()))

@@ -11,12 +11,15 @@
    during the run and during run stop; the run start/stop command times, when the start
    commands' replies arrived against the scheduled instant, and the first sample of
    every file against it (on this machine's one clock, and as the lab would judge it:
-   client stamp + its measured offset), and whether the scheduled start held.
+   client stamp + its measured offset), and whether the scheduled start held
+   (``--load-runs K``: K runs one after the other, and in how many it held).
    These clients' gloves stream at ``--load-rate`` (10 Hz by default, not the glove's
    100): this part measures the command fan-out of hundreds of clients on one 2-core
    machine, where in a lab each client has a computer of its own. The recording cost of
    a client at its device's full rate is measured by ``bench_loaded_lab`` and the
-   client benchmarks, not here. ``--load-sessions worker`` is another such hosting
+   client benchmarks, not here. A worker's simulated gloves are served by one thread
+   (``protocols.serving.SimulatorGroup``), their streams on one grid: a real device costs
+   its client's computer nothing. ``--load-sessions worker`` is another such hosting
    choice: the clients of a worker process share one Zenoh session (each still has its
    own liveliness token, queryables and publishers; no access control here, so one
    identity is no loss), as a lab's clients, each alone on its computer, never would.
@@ -214,10 +217,9 @@ def bench_fanout(tmp: str, n: int, per_worker: int = 64, rounds: int = 5) -> Non
                     w.wait()
 
 
-def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, sessions: str = "client") -> None:
-    """A coordinator process with ``n`` clients in worker processes: CPU, memory, run start/stop."""
-    import psutil
-
+def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, sessions: str = "client",
+               runs: int = 1) -> None:
+    """A coordinator process with ``n`` clients in worker processes: CPU, memory, run start/stop, ``runs`` times."""
     from acq_common import protocol as P
 
     ep = endpoint()
@@ -240,24 +242,11 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, se
             key = P.Keys().coord_cmd
             if not _wait_idle(z, key, n):
                 return
-            meter = _CpuMeter(server.pid, [w.pid for w, _ in workers])
-            meter.during("idle", lambda: time.sleep(3.0))
-            t = time.perf_counter()
-            start = meter.during("run start", lambda: P.call(z, key, "run_start", timeout=120, at_s=0.5))
-            t_start = time.perf_counter() - t
-            ok = sum(1 for r in start["clients"].values() if r.get("ok"))
-            meter.during("the run", lambda: time.sleep(3.0))
-            t = time.perf_counter()
-            stop = meter.during("run stop", lambda: P.call(z, key, "run_stop", timeout=120, at_s=0.5))
-            t_stop = time.perf_counter() - t
-            clean = sum(1 for r in stop["clients"].values() if r.get("closed") == "clean")
-            print(f"coordinator with {n} clients ({len(workers)} worker processes, gloves at {rate_hz:g} Hz, "
-                  f"{'a Zenoh session per worker' if sessions == 'worker' else 'a Zenoh session per client'}), "
-                  f"CPU in % of one core ({os.cpu_count()} cores on this machine, shared), RSS of the coordinator:")
-            meter.report()
-            print(f"  run start (prepare + start {ok}/{n} clients, --at +0.5s) {t_start * 1e3:.0f} ms; "
-                  f"run stop (0.5 s ahead, until {clean}/{n} closed clean) {t_stop * 1e3:.0f} ms")
-            _report_start(data, start, stop, ids, rate_hz)
+            held = 0
+            for k in range(runs):
+                held += _load_run(z, key, server.pid, [w.pid for w, _ in workers], data, ids, rate_hz, sessions, k + 1)
+            if runs > 1:
+                print(f"scheduled start held for {n} clients in {held} of {runs} runs")
     finally:
         for w, _ in workers:
             try:
@@ -267,6 +256,34 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, se
                 w.kill()
                 w.wait()
         server.close()
+
+
+def _load_run(z, key: str, server_pid: int, worker_pids: list[int], data: str, ids: list[str], rate_hz: float,
+              sessions: str, number: int) -> bool:
+    """One run of the load benchmark (idle, run start, the run, run stop), measured and reported."""
+    from acq_common import protocol as P
+
+    n = len(ids)
+    load_before = os.getloadavg()[0]
+    meter = _CpuMeter(server_pid, worker_pids)
+    meter.during("idle", lambda: time.sleep(3.0))
+    t = time.perf_counter()
+    start = meter.during("run start", lambda: P.call(z, key, "run_start", timeout=120, at_s=0.5))
+    t_start = time.perf_counter() - t
+    ok = sum(1 for r in start["clients"].values() if r.get("ok"))
+    meter.during("the run", lambda: time.sleep(3.0))
+    t = time.perf_counter()
+    stop = meter.during("run stop", lambda: P.call(z, key, "run_stop", timeout=120, at_s=0.5))
+    t_stop = time.perf_counter() - t
+    clean = sum(1 for r in stop["clients"].values() if r.get("closed") == "clean")
+    print(f"run {number}: coordinator with {n} clients ({len(worker_pids)} worker processes, gloves at {rate_hz:g} Hz, "
+          f"{'a Zenoh session per worker' if sessions == 'worker' else 'a Zenoh session per client'}), "
+          f"load average before {load_before:.1f}, after {os.getloadavg()[0]:.1f}; "
+          f"CPU in % of one core ({os.cpu_count()} cores on this machine, shared), RSS of the coordinator:")
+    meter.report()
+    print(f"  run start (prepare + start {ok}/{n} clients, --at +0.5s) {t_start * 1e3:.0f} ms; "
+          f"run stop (0.5 s ahead, until {clean}/{n} closed clean) {t_stop * 1e3:.0f} ms")
+    return _report_start(data, start, stop, ids, rate_hz)
 
 
 class _CpuMeter:
@@ -311,7 +328,7 @@ def _wait_idle(z, key: str, n: int, timeout: float = 300.0) -> bool:
     return False
 
 
-def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: float) -> None:
+def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: float) -> bool:
     """When the start commands arrived, and the first sample of every file, against the scheduled start.
 
     All processes here share one clock, so ``stamp - start`` is the truth; the lab judges
@@ -351,7 +368,7 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: f
               + (" ..." if len(missing) > 6 else ""))
     if not truth:
         print("  the scheduled start did not hold: no file has a sample")
-        return
+        return False
     truth, judged, errors = np.array(truth), np.array(judged), np.array(errors)
     late_dev = truth >= period_ms + errors  # a device that began streaming after the start
     print(f"  first sample - scheduled start over {len(truth)} files (one clock): min {truth.min():+.2f} ms, "
@@ -369,6 +386,7 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: f
                              late_dev.any())) if bad]
     print(f"  scheduled start {'did not hold' if why else 'held'} for {len(ids)} clients"
           + (f": {'; '.join(why)}" if why else ""))
+    return not why
 
 
 def _reason(error: str) -> str:
@@ -389,6 +407,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--load-sessions", choices=("client", "worker"), default="client",
                     help="the load benchmark's Zenoh sessions: one per client (default), or one per worker "
                          "process shared by its clients (each keeps its own token, keys and publishers)")
+    ap.add_argument("--load-runs", type=int, default=1,
+                    help="runs of the load benchmark per client count, one after the other (default 1)")
     ap.add_argument("--fanout", type=int, nargs="*", default=[32, 128, 256],
                     help="responder counts of the fan-out benchmark (default 32 128 256)")
     ap.add_argument("--secure", action="store_true",
@@ -412,7 +432,7 @@ def main(argv: list[str] | None = None) -> None:
         for n in args.fanout:
             bench_fanout(tmp, n)
         for n in args.load_clients:
-            bench_load(tmp, n, args.per_worker, args.load_rate, args.load_sessions)
+            bench_load(tmp, n, args.per_worker, args.load_rate, args.load_sessions, args.load_runs)
 
 
 if __name__ == "__main__":
