@@ -252,6 +252,11 @@ class Coordinator:
 
     # -- registry events ------------------------------------------------------------------
     def _on_status(self, cid: str, status: dict[str, Any]) -> None:
+        if not self._status_news(cid, status):
+            # The common case, without the document's lock: a save holds it while it writes, and
+            # this thread waiting for it held up every message of the Zenoh link behind it
+            # (hundreds of clients' statuses a second, and their replies to the run's commands).
+            return
         with self._doc_lock:
             changed = self.session.see_client(cid, status)
             run = status.get("run")
@@ -259,6 +264,19 @@ class Coordinator:
                 changed |= self._adopt(cid, run)
             if changed:
                 self._save()
+
+    def _status_news(self, cid: str, status: dict[str, Any]) -> bool:
+        """Whether a status may change the session document (rechecked under its lock)."""
+        if self.session.client_changed(cid, status):
+            return True
+        run = status.get("run")
+        if run is None or status.get("state") not in ACTIVE:
+            return False
+        sess, number = run.get("session"), run.get("run")
+        if sess != self.session.name or not self.session.has_run(number):
+            return True
+        r = self.session.run(number)
+        return r["state"] in ("prepared", "running") and cid not in r["clients"]
 
     def _on_presence(self, cid: str, alive: bool) -> None:
         """Connections and losses of a run's clients go into the run's record."""

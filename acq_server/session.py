@@ -77,7 +77,10 @@ class Session:
         tmp = self.path + ".tmp"
         try:
             with open(tmp, "w", encoding="utf-8") as f:
-                json.dump(self.doc, f, indent=1, sort_keys=False)
+                # compact: with hundreds of clients and runs the indented (pure-Python) encoding
+                # took 40 ms a save on an idle machine, and a save holds the document's lock
+                json.dump(self.doc, f, separators=(",", ":"))
+                f.write("\n")
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, self.path)
@@ -125,13 +128,22 @@ class Session:
 
     def see_client(self, cid: str, status: dict[str, Any]) -> bool:
         """Record a client's identity; True if something changed."""
-        entry = {"device": status.get("device"), "device_info": status.get("device_info", {}),
-                 "streams": status.get("streams", [])}
-        old = self.doc["clients"].get(cid)
-        if old is not None and {k: old.get(k) for k in entry} == entry:
+        if not self.client_changed(cid, status):
             return False
-        self.doc["clients"][cid] = {**(old or {"first_seen_ns": time.time_ns()}), **entry}
+        old = self.doc["clients"].get(cid)
+        self.doc["clients"][cid] = {**(old or {"first_seen_ns": time.time_ns()}), **_identity(status)}
         return True
+
+    def client_changed(self, cid: str, status: dict[str, Any]) -> bool:
+        """Whether ``status`` tells of a client not seen, or seen with another identity."""
+        entry = _identity(status)
+        old = self.doc["clients"].get(cid)
+        return old is None or {k: old.get(k) for k in entry} != entry
+
+
+def _identity(status: dict[str, Any]) -> dict[str, Any]:
+    return {"device": status.get("device"), "device_info": status.get("device_info", {}),
+            "streams": status.get("streams", [])}
 
 
 def _listdir(path: str) -> list[str]:

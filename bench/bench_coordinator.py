@@ -273,7 +273,11 @@ def _load_run(z, key: str, server_pid: int, worker_pids: list[int], data: str, i
     ok = sum(1 for r in start["clients"].values() if r.get("ok"))
     meter.during("the run", lambda: time.sleep(3.0))
     t = time.perf_counter()
-    stop = meter.during("run stop", lambda: P.call(z, key, "run_stop", timeout=120, at_s=0.5))
+    try:
+        stop = meter.during("run stop", lambda: P.call(z, key, "run_stop", timeout=120, at_s=0.5))
+    except P.RemoteError as exc:  # the run failed to start, or ended: nothing to stop
+        stop = {"clients": {}}
+        print(f"  run stop: {exc}")
     t_stop = time.perf_counter() - t
     clean = sum(1 for r in stop["clients"].values() if r.get("closed") == "clean")
     print(f"run {number}: coordinator with {n} clients ({len(worker_pids)} worker processes, gloves at {rate_hz:g} Hz, "
@@ -359,7 +363,7 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: f
         except (OSError, IndexError, KeyError, HandleError) as exc:
             missing.append(f"{cid} ({type(exc).__name__})")
             continue
-        clock = stop["clients"][cid].get("clock") or {}
+        clock = stop["clients"].get(cid, {}).get("clock") or {}
         truth.append((t0 - at) / 1e6)
         judged.append((t0 + (clock.get("offset_ns") or 0) - at) / 1e6)
         errors.append((clock.get("error_ns") or 0) / 1e6)

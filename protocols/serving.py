@@ -467,13 +467,16 @@ class SimulatorGroup:
                 link = self._by_fd[fd].link
                 with link._backlog_lock:
                     link._flush()
-            if readable:  # commands first; the plans of those simulators are stale now
-                for fd in readable:
-                    self._command(self._by_fd[fd])
-                continue
+            commanded = set()  # their plans are stale now (a command may have started or stopped a stream)
+            for fd in readable:
+                commanded.add(fd)
+                self._command(self._by_fd[fd])
+            # The others' records go out as due even while commands keep coming: a group that
+            # waited for a quiet moment sent nothing while its clients stopped and restarted their
+            # devices one after another, and the silent gloves were taken for lost.
             now = time.monotonic()
             for s, due, send_at, build_at in plans:
-                if build_at is not None and now >= build_at:
+                if build_at is not None and now >= build_at and s.link.pty.master_fd not in commanded:
                     s._emit(due, send_at)
 
     def _command(self, sim: SerialSimulator) -> None:
