@@ -49,6 +49,7 @@ from .session import Session
 
 log = logging.getLogger("handle.coordinator")
 ACTIVE = (P.PREPARED, P.RECORDING, P.STOPPING)
+STATUS_RING = 4096  # statuses held for the registry's thread: 16 s of 256 clients
 RECENT_RUNS = 20  # runs of the session in a status reply (the console lists them with their verdicts)
 
 
@@ -91,6 +92,7 @@ class Coordinator:
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._entities: list[Any] = []
         self._worker: threading.Thread | None = None
+        self._status_thread: threading.Thread | None = None
         # notes reach the clients from here, so that a note command is answered at once
         self._note_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coord-note")
         self._notes_pending: list[Any] = []
@@ -119,11 +121,18 @@ class Coordinator:
             z.declare_queryable(self.keys.time, zenoh.handlers.Callback(self._on_time, indirect=False)),
             z.declare_queryable(self.keys.coord_cmd, self._on_command),
             z.declare_queryable(self.keys.coord_status, self._on_status_query),
-            z.declare_subscriber(self.keys.status_any, self.registry.on_status),
+            # On a ring: a callback's queue (256, Zenoh's default) that filled while the coordinator was
+            # busy stopped Zenoh reading the links the statuses came on, and with them every reply of
+            # those clients (hundreds of clients, a status each a second). A status is the client's
+            # whole state: when this thread falls behind, the oldest are the ones to drop.
+            status_sub := z.declare_subscriber(self.keys.status_any, zenoh.handlers.RingChannel(STATUS_RING)),
             z.liveliness().declare_subscriber(self.keys.clients_any, self.registry.on_liveliness, history=True),
         ]
         self._worker = threading.Thread(target=self._serve_requests, name="coord-cmd", daemon=True)
         self._worker.start()
+        self._status_thread = threading.Thread(target=self._take_statuses, args=(status_sub,), name="coord-status",
+                                               daemon=True)
+        self._status_thread.start()
         log.info("coordinator up: session %s, listening on %s%s", self.session.name,
                  ", ".join(self.settings.listen or [P.DEFAULT_LISTEN]),
                  ", access control on" if self.settings.roles_file else "")
@@ -181,6 +190,8 @@ class Coordinator:
                 e.undeclare()
             except Exception:
                 pass
+        if self._status_thread is not None:
+            self._status_thread.join(timeout=10)
         self._note_pool.shutdown(wait=True, cancel_futures=True)
         self._close_sessions()
 
@@ -201,6 +212,14 @@ class Coordinator:
             query.reply_err(P.error(str(exc)))
             return
         query.reply(query.key_expr, P.encode({"ok": True, "t2": t2, **extra, "t3": self.clock()}))
+
+    def _take_statuses(self, sub) -> None:
+        """The clients' statuses, from the subscriber's ring, until it is undeclared."""
+        for sample in sub:
+            try:
+                self.registry.on_status(sample)
+            except Exception:  # one bad status must not end the registry's updates
+                log.exception("status on %s not taken", sample.key_expr)
 
     def _on_status_query(self, query) -> None:
         # read-only: the viewer role may ask this, not coord/cmd
