@@ -24,10 +24,10 @@ import json
 import logging
 import os
 import queue
-from collections import deque
 import shutil
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -74,7 +74,7 @@ PROBE_ENOUGH_QUANTILE = 0.25
 PROBE_ENOUGH_MIN = 16
 
 
-_RAISED: set[int] = set()  # native ids of the command threads whose priority was raised
+_command_thread = threading.local()  # ``raised``: this command thread asked for the reading priority
 
 
 @dataclass
@@ -787,10 +787,10 @@ class AcqClient:
 
     # -- command queryable -------------------------------------------------------
     def _on_command(self, query) -> None:
-        if self.opt.read_priority and threading.get_native_id() not in _RAISED:
+        if self.opt.read_priority and not getattr(_command_thread, "raised", False):
             # A run's commands are on the critical path of a scheduled start: the thread that
             # answers them runs at the reading thread's priority too.
-            _RAISED.add(threading.get_native_id())
+            _command_thread.raised = True
             raise_priority(f"{self.id} commands", quiet=True)
         P.serve(query, self._command, P.CLIENT_OPS, log)
 

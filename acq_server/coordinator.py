@@ -114,6 +114,11 @@ class Coordinator:
         except BaseException:
             self._close_sessions()
             raise
+        # On a ring: a callback's queue (256, Zenoh's default) that filled while the coordinator was
+        # busy stopped Zenoh reading the links the statuses came on, and with them every reply of
+        # those clients (hundreds of clients, a status each a second). A status is the client's
+        # whole state: when the registry's thread falls behind, the oldest are the ones to drop.
+        status_sub = z.declare_subscriber(self.keys.status_any, zenoh.handlers.RingChannel(STATUS_RING))
         self._entities = [
             # The time service answers in Zenoh's own thread: it only decodes and stamps, never waits,
             # and a hand-over to a Python thread per probe delayed the replies (and so widened every
@@ -121,11 +126,7 @@ class Coordinator:
             z.declare_queryable(self.keys.time, zenoh.handlers.Callback(self._on_time, indirect=False)),
             z.declare_queryable(self.keys.coord_cmd, self._on_command),
             z.declare_queryable(self.keys.coord_status, self._on_status_query),
-            # On a ring: a callback's queue (256, Zenoh's default) that filled while the coordinator was
-            # busy stopped Zenoh reading the links the statuses came on, and with them every reply of
-            # those clients (hundreds of clients, a status each a second). A status is the client's
-            # whole state: when this thread falls behind, the oldest are the ones to drop.
-            status_sub := z.declare_subscriber(self.keys.status_any, zenoh.handlers.RingChannel(STATUS_RING)),
+            status_sub,
             z.liveliness().declare_subscriber(self.keys.clients_any, self.registry.on_liveliness, history=True),
         ]
         self._worker = threading.Thread(target=self._serve_requests, name="coord-cmd", daemon=True)
@@ -271,11 +272,6 @@ class Coordinator:
 
     # -- registry events ------------------------------------------------------------------
     def _on_status(self, cid: str, status: dict[str, Any]) -> None:
-        if not self._status_news(cid, status):
-            # The common case, without the document's lock: a save holds it while it writes, and
-            # this thread waiting for it held up every message of the Zenoh link behind it
-            # (hundreds of clients' statuses a second, and their replies to the run's commands).
-            return
         with self._doc_lock:
             changed = self.session.see_client(cid, status)
             run = status.get("run")
@@ -283,19 +279,6 @@ class Coordinator:
                 changed |= self._adopt(cid, run)
             if changed:
                 self._save()
-
-    def _status_news(self, cid: str, status: dict[str, Any]) -> bool:
-        """Whether a status may change the session document (rechecked under its lock)."""
-        if self.session.client_changed(cid, status):
-            return True
-        run = status.get("run")
-        if run is None or status.get("state") not in ACTIVE:
-            return False
-        sess, number = run.get("session"), run.get("run")
-        if sess != self.session.name or not self.session.has_run(number):
-            return True
-        r = self.session.run(number)
-        return r["state"] in ("prepared", "running") and cid not in r["clients"]
 
     def _on_presence(self, cid: str, alive: bool) -> None:
         """Connections and losses of a run's clients go into the run's record."""

@@ -128,22 +128,13 @@ class Session:
 
     def see_client(self, cid: str, status: dict[str, Any]) -> bool:
         """Record a client's identity; True if something changed."""
-        if not self.client_changed(cid, status):
+        entry = {"device": status.get("device"), "device_info": status.get("device_info", {}),
+                 "streams": status.get("streams", [])}
+        old = self.doc["clients"].get(cid)
+        if old is not None and {k: old.get(k) for k in entry} == entry:
             return False
-        old = self.doc["clients"].get(cid)
-        self.doc["clients"][cid] = {**(old or {"first_seen_ns": time.time_ns()}), **_identity(status)}
+        self.doc["clients"][cid] = {**(old or {"first_seen_ns": time.time_ns()}), **entry}
         return True
-
-    def client_changed(self, cid: str, status: dict[str, Any]) -> bool:
-        """Whether ``status`` tells of a client not seen, or seen with another identity."""
-        entry = _identity(status)
-        old = self.doc["clients"].get(cid)
-        return old is None or {k: old.get(k) for k in entry} != entry
-
-
-def _identity(status: dict[str, Any]) -> dict[str, Any]:
-    return {"device": status.get("device"), "device_info": status.get("device_info", {}),
-            "streams": status.get("streams", [])}
 
 
 def _listdir(path: str) -> list[str]:
