@@ -78,8 +78,7 @@ class SerialLink:
             fd = self.pty.master_fd
             r, w, _ = select.select([fd], [fd] if self._backlog else [], [], max(timeout, 0))
             if w:
-                with self._backlog_lock:
-                    self._flush()
+                self.hand_over()
             return bool(r)
         deadline = time.monotonic() + max(timeout, 0)
         while not self._port.in_waiting:
@@ -111,6 +110,11 @@ class SerialLink:
                 cut = len(self._backlog) - MAX_BACKLOG
                 del self._backlog[:cut]
                 self.dropped += cut
+
+    def hand_over(self) -> None:
+        """Give the pty what of the backlog it takes now (it was found writable)."""
+        with self._backlog_lock:
+            self._flush()
 
     @property
     def pending(self) -> int:
@@ -464,16 +468,13 @@ class SimulatorGroup:
             backlog = [fd for fd, s in self._by_fd.items() if s.link.pending]
             readable, writable, _ = select.select(list(self._by_fd), backlog, [], max(0.0, wait))
             for fd in writable:
-                link = self._by_fd[fd].link
-                with link._backlog_lock:
-                    link._flush()
-            commanded = set()  # their plans are stale now (a command may have started or stopped a stream)
+                self._by_fd[fd].link.hand_over()
             for fd in readable:
-                commanded.add(fd)
                 self._command(self._by_fd[fd])
-            # The others' records go out as due even while commands keep coming: a group that
-            # waited for a quiet moment sent nothing while its clients stopped and restarted their
-            # devices one after another, and the silent gloves were taken for lost.
+            # Those that took a command have stale plans (it may have started or stopped their
+            # stream); the others' records go out as due, so that commands to some never hold
+            # back the rest.
+            commanded = set(readable)
             now = time.monotonic()
             for s, due, send_at, build_at in plans:
                 if build_at is not None and now >= build_at and s.link.pty.master_fd not in commanded:
