@@ -1,5 +1,6 @@
 """What a client and the coordinator cost when a lab has hundreds of clients: writes per
-second of a slow device, clock probes at a prepare, and the coordinator's priority.
+second of a slow device, clock probes at a prepare, the coordinator's priority, and its
+clients' statuses flooding in while it is busy.
 
 Real parts throughout: a coordinator (router on loopback), a glove simulator on a
 pseudo-terminal and its driver, a ``handle server`` process.
@@ -12,10 +13,13 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 
 import acq_clients.client as client_mod
+from acq_common import protocol as P
+from acq_common.zenoh_config import ZenohSettings
 from acq_clients.client import RUN_WAIT_S
 from acq_clients.recorder import RunRecorder
 from importers import load
@@ -118,3 +122,30 @@ def test_the_registry_answers_is_alive_without_listing_everyone(coord, start_cli
     start_client("glove", rate=50.0)
     assert coord.wait_for_clients(["glove"], 10)
     assert coord.registry.is_alive("glove") and not coord.registry.is_alive("nobody")
+
+
+def test_a_flood_of_statuses_while_the_registry_is_busy_does_not_hold_back_replies(coord, router_endpoint):
+    """Hundreds of clients send a status each a second. When the coordinator's status thread fell
+    behind, a callback queue of 256 filled and Zenoh stopped reading the link the statuses came on,
+    and with it the replies to the coordinator's commands: the statuses now go to a ring."""
+    import zenoh
+
+    keys, cid = coord.keys, "busy"
+    conf = ZenohSettings(connect=[router_endpoint]).client_config()
+    with zenoh.open(conf) as z:
+        token = z.liveliness().declare_token(keys.client(cid))
+        answering = z.declare_queryable(keys.client_cmd(cid), lambda q: P.serve(q, lambda m: P.ok(), P.CLIENT_OPS))
+        status = z.declare_publisher(keys.client_status(cid), congestion_control=zenoh.CongestionControl.DROP)
+        status.put(P.encode({"id": cid, "state": P.IDLE, "n": "first"}))
+        assert coord.wait_for_clients([cid], 10)
+        with coord._doc_lock:  # the status thread waits here, as it does behind a save of session.json
+            for n in range(2000):  # far more than the 256 of a callback's queue
+                status.put(P.encode({"id": cid, "state": P.IDLE, "n": n}))
+            t0 = time.monotonic()
+            assert coord.call(cid, "ping")["ok"]  # its reply comes on the same link, after the statuses
+            replied_s = time.monotonic() - t0
+        status.put(P.encode({"id": cid, "state": P.IDLE, "n": "last"}))
+        wait_until(lambda: (coord.registry.get(cid).status or {}).get("n") == "last", 10, "the newest status taken")
+        assert replied_s < coord.timeout, replied_s
+        for e in (status, answering, token):
+            e.undeclare()
