@@ -248,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     pattern = tekscan_pattern(20.0)
     per = sum(len(b) for b in pattern)
     repeats = max(1, -(-args.frames // per))
+    if args.dir:
+        os.makedirs(args.dir, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=args.dir, prefix="bench-import-") as folder:
         paths = {fmt: os.path.join(folder, f"tekscan.{fmt}") for fmt in ("mcap", "xml")}
         for fmt, path in paths.items():
