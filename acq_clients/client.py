@@ -43,7 +43,7 @@ from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .ntpstatus import ntp_status, preload as preload_ntp
 from .devices.base import Device, DeviceState
 from acq_common.errors import DeviceError, HandleError
-from acq_common.priority import raise_priority
+from acq_common.priority import raise_priority, starting_at_priority
 from formats import open_reader
 from .recorder import RecorderError, RunRecorder, RunSummary, preload_writers
 from acq_common.layout import run_dir, run_number
@@ -200,7 +200,7 @@ class AcqClient:
         warned = 0.0
         while not stop.is_set():
             try:
-                return zenoh.open(conf)
+                return _open_session(conf, self.id, self.opt.read_priority)
             except zenoh.ZError as exc:
                 if time.monotonic() - warned > 10:
                     log.warning("%s: cannot reach the coordinator at %s (retrying): %s", self.id, settings.where(),
@@ -907,6 +907,18 @@ class AcqClient:
             log.error("%s: %s", self.id, text)
         self.error = text
         self._status_now.set()
+
+
+def _open_session(conf, cid: str, at_priority: bool):
+    """``zenoh.open``; with ``at_priority``, Zenoh's network threads (started by the first session of
+    the process) run at the reading priority: they carry the commands' replies and the clock
+    probes, and on a busy machine a reply handled in a millisecond waited there for hundreds."""
+    import zenoh
+
+    if not at_priority:
+        return zenoh.open(conf)
+    with starting_at_priority(f"{cid} network"):
+        return zenoh.open(conf)
 
 
 def _disk_free(folder: str) -> int | None:

@@ -17,6 +17,8 @@ import ctypes
 import logging
 import os
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 log = logging.getLogger("handle.priority")
 
@@ -78,3 +80,21 @@ def precise_timers(slack_ns: int = HARDWARE_SLACK_NS) -> bool:
         return libc.prctl(PR_SET_TIMERSLACK, int(slack_ns), 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False
+
+
+@contextmanager
+def starting_at_priority(what: str, nice: int = READ_NICE) -> Iterator[bool]:
+    """Threads started within run at nice ``nice`` (a new thread inherits its creator's); the
+    calling thread is back at its own afterwards. Yields whether the priority was granted.
+
+    For threads the process does not start itself: a client opens its Zenoh session within,
+    so that Zenoh's network threads, which carry its commands' replies and its clock probes,
+    run at its reading priority."""
+    tid = threading.get_native_id()
+    before = os.getpriority(os.PRIO_PROCESS, tid)
+    raised = raise_priority(what, nice, quiet=True)
+    try:
+        yield raised
+    finally:
+        if raised:
+            os.setpriority(os.PRIO_PROCESS, tid, before)  # lowering one's own priority is always allowed

@@ -14,6 +14,7 @@ import numpy as np
 
 from acq_clients.client import AcqClient, ClientOptions
 from acq_clients.devices import driver_class
+from acq_common.priority import starting_at_priority
 from acq_common.zenoh_config import ZenohSettings
 from formats.catalog import stream
 from protocols.serving import SimulatorGroup
@@ -57,7 +58,10 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
     stop = threading.Event()
     threads, sims = [], []
     extra = {} if live_hz is None else {"live_hz": live_hz}
-    shared = zenoh.open(ZenohSettings(connect=[endpoint]).client_config()) if shared_session else None
+    shared = None
+    if shared_session:
+        with starting_at_priority("worker network"):  # as a client's own session (AcqClient)
+            shared = zenoh.open(ZenohSettings(connect=[endpoint]).client_config())
     group = None
     try:
         for cid in ids:

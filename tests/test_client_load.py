@@ -16,13 +16,16 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 import acq_clients.client as client_mod
 from acq_common import protocol as P
+from acq_common.priority import READ_NICE
 from acq_common.zenoh_config import ZenohSettings
 from acq_clients.client import RUN_WAIT_S
 from acq_clients.recorder import RunRecorder
 from importers import load
+from replay.simulators import open_simulator
 from tests.support.zenoh_router import endpoint, procs, router_endpoint, wait_until  # noqa: F401  (fixtures)
 from tests.test_client import _wait_run_closed, coord, start_client  # noqa: F401  (fixtures)
 
@@ -90,12 +93,18 @@ def test_a_prepare_with_a_fresh_estimate_sends_no_probes(coord, start_client, tm
     _wait_run_closed(coord, "glove", 2, 15)
 
 
-def _nice_of_threads(pid: int) -> set[int]:
-    out = set()
+def _nice_by_thread(pid: int) -> dict[str, set[int]]:
+    """Thread name -> the nice values of the threads of that name."""
+    out: dict[str, set[int]] = {}
     for tid in os.listdir(f"/proc/{pid}/task"):
         with open(f"/proc/{pid}/task/{tid}/stat") as f:
-            out.add(int(f.read().rsplit(")", 1)[1].split()[16]))  # field 19: nice
+            name, rest = f.read().split(" (", 1)[1].rsplit(")", 1)
+        out.setdefault(name, set()).add(int(rest.split()[16]))  # field 19: nice
     return out
+
+
+def _nice_of_threads(pid: int) -> set[int]:
+    return set().union(*_nice_by_thread(pid).values())
 
 
 def _may_raise_priority() -> bool:
@@ -116,6 +125,25 @@ def test_the_coordinator_runs_at_raised_priority_unless_told(procs, tmp_path, ro
                     "--normal-priority"], str(tmp_path / "b.log"))
     normal.wait_log("coordinator ready", 30)
     assert _nice_of_threads(normal.pid) == {os.getpriority(os.PRIO_PROCESS, 0)}
+
+
+def test_a_client_process_runs_its_network_threads_at_the_reading_priority(procs, tmp_path, router_endpoint):
+    """Zenoh's threads carry a client's command replies and clock probes: on a busy machine a start
+    handled in a millisecond waited there for hundreds. They start at the reading priority; the
+    client's other threads (writer, status) stay at normal priority."""
+    if not _may_raise_priority():
+        pytest.skip("this user may not lower nice values (CAP_SYS_NICE)")
+    server = procs(["server", "--listen", router_endpoint, "--data", str(tmp_path / "srv"), "--session", "p",
+                    "--normal-priority"], str(tmp_path / "srv.log"))
+    server.wait_log("coordinator ready", 30)
+    with open_simulator("cyberglove", rate_hz=50).start() as sim:
+        client = procs(["client", "cyberglove", "--id", "c1", "--connect", router_endpoint, "--data",
+                        str(tmp_path / "c1"), "--port", sim.driver_config["port"]], str(tmp_path / "c1.log"))
+        client.wait_log("connected, device", 30)
+        nice = _nice_by_thread(client.pid)
+    network = {n: v for n, v in nice.items() if n.split("-")[0] in ("rx", "tx", "net", "app")}
+    assert network and all(v == {READ_NICE} for v in network.values()), nice
+    assert 0 in nice.get("python", set()) | nice.get("handle", set()), nice  # the process itself is not raised
 
 
 def test_the_registry_answers_is_alive_without_listing_everyone(coord, start_client):
