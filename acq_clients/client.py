@@ -55,7 +55,8 @@ log = logging.getLogger("handle.client")
 # hundreds of clients (benchmarks do), and every wake-up of every thread costs CPU.
 IDLE_WAIT_S = 0.5
 READ_WAIT_S = 0.2  # a streaming read waits this long for bytes (it returns as soon as some came)
-PREPARE_STREAM_WAIT_S = 2.0  # a prepare answers once the device streams, or after this long
+PREPARE_STREAM_WAIT_S = 3.5  # a prepare answers once the device streams, or after this long (the
+# coordinator's prepare deadline is 5 s: its reply still comes in time)
 RUN_WAIT_S = 0.25  # during a run the writer wakes for a batch, a stop, or at least this often
 # The reading thread wakes the writer once this many frames wait (or the fast device's
 # ``write_interval_s`` worth, if more); a slow device's frames wait for the writer's
@@ -464,11 +465,12 @@ class AcqClient:
         self._acq_wake.set()
         self._request_probe("prepare")
         rec = self.recorder
-        if not self._await_streaming(PREPARE_STREAM_WAIT_S):
-            log.warning("%s: device not streaming %.0f s after the prepare; its first samples may come "
+        streaming = self._await_streaming(PREPARE_STREAM_WAIT_S)
+        if not streaming:
+            log.warning("%s: device not streaming %.1f s after the prepare; its first samples may come "
                         "after the run's start", self.id, PREPARE_STREAM_WAIT_S)
         log.info("%s: prepared %s run %d", self.id, session, run)
-        return {"files": rec.summary.files}
+        return {"files": rec.summary.files, "streaming": streaming}
 
     def _await_streaming(self, timeout: float) -> bool:
         """Until the device streams (``timeout`` at most), the lock released meanwhile.
@@ -513,9 +515,13 @@ class AcqClient:
             rec.schedule_stop(client_ns, at_ns)
             self._request_probe("stop")
             self._writer_wake.set()  # the writer reckons its wait with the stop time
-        log.info("%s: %s at %s coordinator time, %s on this clock", self.id, which, clock_time(at_ns),
-                 clock_time(client_ns))
-        return {"client_ns": client_ns, "offset_ns": self.estimate.offset_ns if self.estimate else None}
+        # A start taken after its instant still cuts there (the recorder holds the last HOLD_NS of
+        # samples); the reply says how late it came, so that the operator sees it.
+        late_ns = max(0, self.clock() - client_ns) if which == "start" else 0
+        log.info("%s: %s at %s coordinator time, %s on this clock%s", self.id, which, clock_time(at_ns),
+                 clock_time(client_ns), f" (taken {late_ns / 1e9:.3f} s after it)" if late_ns else "")
+        return {"client_ns": client_ns, "offset_ns": self.estimate.offset_ns if self.estimate else None,
+                **({"late_ns": late_ns} if late_ns else {})}
 
     def _note(self, session: str, run: int, msg: dict[str, Any]) -> dict[str, Any]:
         """A note or marker of the coordinator, at its instant ``t_ns`` on the coordinator clock, into both files.

@@ -24,7 +24,7 @@ import numpy as np
 from acq_clients.reserve import DiskReserve
 from acq_common.errors import ProtocolError
 from acq_common.layout import run_dir
-from acq_common.protocol import check_name
+from acq_common.protocol import START_HOLD_NS, check_name
 from formats import format_for_suffix, open_reader, open_writer, preload
 from acq_common.errors import FormatError, RecorderError
 from formats.catalog import stream
@@ -48,7 +48,7 @@ def preload_writers() -> None:
     """Import the writers of a run's files now, so that a prepare does not (see :func:`formats.preload`)."""
     preload(*(format_for_suffix("run" + sfx) for sfx in SUFFIXES))
 _DISK_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
-HOLD_NS = 10_000_000_000  # samples kept from before the start is scheduled (a late start command still cuts on time)
+HOLD_NS = START_HOLD_NS  # samples kept from before the start is scheduled (a late start command still cuts on time)
 
 
 @dataclass

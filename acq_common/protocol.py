@@ -64,6 +64,9 @@ COORD_OPS = ("status", "run_start", "run_stop", "note", "collect", "experiment")
 
 
 REFUSED_WITHIN_S = 0.5  # a query that ends with no reply this fast was not waiting for anyone
+# A prepared client keeps its samples of the last this long until the start comes: a start
+# that reaches it after its instant (a busy lab network or machine) still cuts at the instant.
+START_HOLD_NS = 10_000_000_000
 
 
 # -- keys ----------------------------------------------------------------------

@@ -359,7 +359,21 @@ def cmd_run_start(args: argparse.Namespace) -> int:
     res = _call(args, "run_start", name=args.name, at_s=parse_at(args.at), clients=args.clients)
     _expect(res, "run start", run=int, name=str, session=str, at_ns=int, state=str, clients=dict)
     _out(f"run {res['run']} {res['name']!r} of session {res['session']}: start at {_fmt_ns(res['at_ns'])} -> {res['state']}")
-    return _per_client(res["clients"], lambda r: f"starts at {_fmt_ns(r.get('client_ns'))} on its own clock")
+    return _per_client(res["clients"], _start_line)
+
+
+def _start_line(r: dict) -> str:
+    """One client's start: its instant on its own clock, and whether the start or its device came late."""
+    from acq_common.protocol import START_HOLD_NS
+
+    line = f"starts at {_fmt_ns(r.get('client_ns'))} on its own clock"
+    late = r.get("late_ns")
+    if isinstance(late, int) and late > 0:
+        line += (f"; the start reached it {late / 1e9:.3f} s after that instant (its files begin at the instant "
+                 f"all the same: a client keeps its last {START_HOLD_NS / 1e9:g} s of samples until a start comes)")
+    if r.get("streaming") is False:
+        line += "; WARNING its device was not streaming yet when it was prepared: its first samples may come after the start"
+    return line
 
 
 EXIT_INCOMPLETE = 3  # `run stop`: the run ended, but some client's recording is incomplete

@@ -402,11 +402,13 @@ class Coordinator:
             ready = [c for c in ids if prep[c]["ok"]]
             at_ns = self.clock() + int(at_s * 1e9)
             started = self._fan_out(ready, "start", session=self.session.name, run=number, at_ns=at_ns) if ready else {}
+            results = {c: _start_result(prep[c], started.get(c)) for c in ids}
             with self._doc_lock:
                 for c in ids:
-                    res = started.get(c, prep[c])
+                    res = results[c]
                     run["clients"][c] = {"prepared": prep[c]["ok"], "started": c in started and started[c]["ok"],
-                                         "error": res.get("error", "")}
+                                         "error": res.get("error", ""),
+                                         **{k: res[k] for k in ("late_ns", "streaming") if k in res}}
                 ok_ids = [c for c in ready if started[c]["ok"]]
                 run["state"] = "running" if ok_ids else "failed"
                 run["scheduled_start_ns"] = at_ns if ok_ids else None
@@ -421,7 +423,7 @@ class Coordinator:
                                        reason="the prepare was not answered in time")
             log.info("run %d %s: start at %s on %s", number, name, clock_time(at_ns), ", ".join(ok_ids) or "no client")
             return {"session": self.session.name, "run": number, "name": name, "state": run["state"],
-                    "at_ns": at_ns, "clients": {c: started.get(c, prep[c]) for c in ids}}
+                    "at_ns": at_ns, "clients": results}
 
     def run_stop(self, at_s: float = 0.5, timeout: float | None = None) -> dict[str, Any]:
         """Stop the current run at now + ``at_s`` on every client; wait for their files to close."""
@@ -656,6 +658,15 @@ def _closed_run(entry, sess: str, number: int) -> dict | None:
             st.get("run") and st["run"].get("run") == number and st["run"].get("session") == sess):
         return last
     return None
+
+
+def _start_result(prepared: dict[str, Any], started: dict[str, Any] | None) -> dict[str, Any]:
+    """A client's run-start result: its start's reply (its prepare's, when it was sent none), and
+    ``streaming: False`` when its prepare said that its device did not stream yet."""
+    res = dict(started if started is not None else prepared)
+    if prepared.get("ok") and prepared.get("streaming") is False:
+        res["streaming"] = False
+    return res
 
 
 def _lost_text(entry) -> str:

@@ -22,6 +22,8 @@ import acq_clients.client as client_mod
 from acq_common import protocol as P
 from acq_common.priority import READ_NICE
 from acq_common.zenoh_config import ZenohSettings
+from acq_clients.devices import driver_class
+from acq_server.commands import _start_line
 from acq_clients.client import RUN_WAIT_S
 from acq_clients.recorder import RunRecorder
 from importers import load
@@ -177,3 +179,49 @@ def test_a_flood_of_statuses_while_the_registry_is_busy_does_not_hold_back_repli
         assert replied_s < coord.timeout, replied_s
         for e in (status, answering, token):
             e.undeclare()
+
+
+def test_a_start_taken_after_its_instant_still_cuts_there_and_says_how_late(coord, start_client, tmp_path):
+    """Under load a start can reach a client after its instant: the client cuts at the instant
+    from the samples it held, and its reply (printed by ``handle run start``) says how late."""
+    client = start_client("glove", rate=50.0)
+    assert coord.wait_for_clients(["glove"], 10)
+    prepared = coord.call("glove", "prepare", session="s1", run=1, name="")
+    assert prepared["streaming"] is True
+    wait_until(lambda: client.received.get(STREAM, 0) >= 25, 10, "half a second held")
+    at_ns = coord.clock() - 300_000_000  # the instant passed 0.3 s ago
+    reply = coord.call("glove", "start", session="s1", run=1, at_ns=at_ns)
+    assert reply["late_ns"] >= 300_000_000, reply
+    assert "the start reached it 0.3" in _start_line(reply) and "files begin at the instant" in _start_line(reply)
+    coord.call("glove", "stop", session="s1", run=1, at_ns=coord.clock() + 200_000_000)
+    last = _wait_run_closed(coord, "glove", 1, 15)
+    assert last["closed"] == "clean"
+    rec = load(tmp_path / "glove" / "s1" / "run-001" / "glove.mcap").streams[STREAM]
+    first = int(rec.t_ns[0]) - reply["client_ns"]
+    assert 0 <= first < 20_000_000 + 5_000_000, first / 1e6  # the first sample of its period, not the reply's
+    assert np.all(np.diff(rec.seq) == 1)
+
+
+def test_a_device_not_streaming_at_its_prepare_is_reported_at_the_start(coord, start_client, monkeypatch):
+    """A prepare answers once the device streams, 3.5 s at most: a device slower than that is
+    named in the run start's result, since its first samples may come after the start."""
+    gate = threading.Event()
+    base = driver_class("cyberglove")
+
+    class SlowToStart(base):  # a glove that takes its time to begin streaming
+        def start(self):
+            gate.wait(10)
+            return super().start()
+
+    monkeypatch.setattr(client_mod, "PREPARE_STREAM_WAIT_S", 0.3)
+    start_client("glove", rate=50.0, driver=SlowToStart)
+    assert coord.wait_for_clients(["glove"], 10)
+    try:
+        res = coord.run_start(at_s=0.3)
+    finally:
+        gate.set()
+    entry = res["clients"]["glove"]
+    assert entry["ok"] and entry["streaming"] is False, entry
+    assert "WARNING its device was not streaming yet" in _start_line(entry)
+    assert coord.session.current_run()["clients"]["glove"]["streaming"] is False  # in the run's record too
+    coord.run_stop(at_s=0.2)
