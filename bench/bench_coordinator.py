@@ -355,6 +355,13 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: f
         print("  not started: " + "; ".join(f"{n} {why}" for why, n in reasons.most_common()))
     print(f"  start replies (coordinator clock) - scheduled start: min {replies.min():+.0f} ms, "
           f"max {replies.max():+.0f} ms; {late} of {len(replies)} arrived after the start instant")
+    taken_late = [r["late_ns"] / 1e6 for r in start["clients"].values() if r.get("late_ns")]
+    if taken_late:
+        print(f"    {len(taken_late)} client(s) took the start after its instant (their own clocks), by up to "
+              f"{max(taken_late):.0f} ms: their files begin at the instant all the same (held samples)")
+    not_streaming = sum(1 for r in start["clients"].values() if r.get("streaming") is False)
+    if not_streaming:
+        print(f"    {not_streaming} client(s) prepared with a device not streaming yet")
     truth, judged, errors, missing = [], [], [], []
     for cid in ids:
         path = os.path.join(data, cid, "load", f"run-{start['run']:03d}", f"{cid}.mcap")
