@@ -1,7 +1,7 @@
 """Reading at priority: the thread that reads a device asks the scheduler to run it first.
 
-Simulators ask the same for their streaming threads: they stand for hardware, whose timing
-no host load disturbs.
+Simulators ask for more for their streaming threads (:data:`HARDWARE_NICE`): they stand for
+hardware, whose timing no host load disturbs.
 
 A read delayed by the host's other work is a sample stamped late (its read
 time) and a backlog to drain; the device clock's fit (docs/time.md) removes
@@ -23,6 +23,15 @@ from contextlib import contextmanager
 log = logging.getLogger("handle.priority")
 
 READ_NICE = -10  # the reading thread's nice value (normal threads: 0)
+# A simulator's streaming thread plays hardware, whose timing no host load disturbs: one step
+# above the clients that read it, so that a machine their reading threads fill still sends on
+# time (hundreds of simulated gloves and their clients on two cores, bench_coordinator).
+HARDWARE_NICE = -15
+
+
+def raise_hardware_priority(what: str) -> bool:
+    """A simulator's thread at :data:`HARDWARE_NICE`, else at the reading priority; False if neither."""
+    return raise_priority(what, HARDWARE_NICE, quiet=True) or raise_priority(what, quiet=True)
 
 
 def raise_priority(what: str, nice: int = READ_NICE, *, quiet: bool = False) -> bool:

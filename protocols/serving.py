@@ -16,7 +16,7 @@ from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
 
-from acq_common.priority import precise_timers, raise_priority
+from acq_common.priority import precise_timers, raise_hardware_priority
 from protocols.framing import MAX_LINE, FrameFormat, split_command
 
 from .pty import PtyLink
@@ -360,7 +360,7 @@ class SerialSimulator(SimulatorThread):
 
     def run(self) -> None:
         """Serve commands and stream records until stopped."""
-        raise_priority(f"{type(self).__name__}", quiet=True)  # it plays hardware: keep its timing
+        raise_hardware_priority(type(self).__name__)  # it plays hardware: keep its timing
         precise_timers()
         while not self._stop.is_set():
             due, send_at, build_at = self._plan()
@@ -459,7 +459,7 @@ class SimulatorGroup:
             s._release()
 
     def run(self) -> None:
-        raise_priority("SimulatorGroup", quiet=True)  # it plays hardware, as a simulator's own thread does
+        raise_hardware_priority("SimulatorGroup")  # it plays hardware, as a simulator's own thread does
         precise_timers()
         while not self._stop.is_set():
             plans = [(s, *s._plan()) for s in self.sims]

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from acq_common.priority import raise_priority
+from acq_common.priority import raise_hardware_priority
 
 from acq_common.errors import DeviceOpenError
 from protocols.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
@@ -180,7 +180,7 @@ class RubikSimulator(SimulatorThread):
         (given a schedule) waits until it is given its anchor, so that a
         recording is not played out before the run it is replayed into.
         """
-        raise_priority("rubik simulator", quiet=True)  # it plays hardware: keep its timing
+        raise_hardware_priority("rubik simulator")  # it plays hardware: keep its timing
         if self.replaying:
             while not self._anchored.wait(0.1):
                 if self._stop.is_set():
