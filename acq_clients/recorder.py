@@ -48,7 +48,6 @@ def preload_writers() -> None:
     """Import the writers of a run's files now, so that a prepare does not (see :func:`formats.preload`)."""
     preload(*(format_for_suffix("run" + sfx) for sfx in SUFFIXES))
 _DISK_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
-HOLD_NS = START_HOLD_NS  # samples kept from before the start is scheduled (a late start command still cuts on time)
 
 
 @dataclass
@@ -186,7 +185,7 @@ class RunRecorder:
         self.stop_client_ns: int | None = None
         self._stop_known_ns: int | None = None  # when the stop was scheduled, client clock
         self.error = ""
-        # Samples that came before the start was scheduled, kept for HOLD_NS: a start
+        # Samples that came before the start was scheduled, kept for START_HOLD_NS: a start
         # command that reaches this client after its instant (a busy lab network or
         # machine) still cuts at the instant, not at the command's arrival.
         self._held: list[FrameBlock] = []
@@ -228,7 +227,7 @@ class RunRecorder:
     def write_blocks(self, blocks: list[FrameBlock]) -> None:
         """Write the part of each block inside the window; a write error closes the run.
 
-        Before the start is scheduled, the blocks of the last :data:`HOLD_NS` are held
+        Before the start is scheduled, the blocks of the last :data:`START_HOLD_NS` are held
         and written (cut at the start) once it is.
         """
         if not self.open:
@@ -329,7 +328,7 @@ class RunRecorder:
         self._held.extend(b for b in blocks if len(b))
         if self._held:
             newest = max(int(b.t_ns[-1]) for b in self._held)
-            self._held = [b for b in self._held if int(b.t_ns[-1]) >= newest - HOLD_NS]
+            self._held = [b for b in self._held if int(b.t_ns[-1]) >= newest - START_HOLD_NS]
 
     def _cut(self, block: FrameBlock) -> FrameBlock | None:
         t = block.t_ns

@@ -287,12 +287,11 @@ def _load_run(z, key: str, server_pid: int, worker_pids: list[int], data: str, i
     meter.report()
     print(f"  run start (prepare + start {ok}/{n} clients, --at +0.5s) {t_start * 1e3:.0f} ms; "
           f"run stop (0.5 s ahead, until {clean}/{n} closed clean) {t_stop * 1e3:.0f} ms")
-    incomplete = Counter(_kind(reason) for r in stop["clients"].values()
-                         if (r.get("coverage") or {}).get("verdict") == "incomplete"
-                         for st in (r["coverage"].get("streams") or {}).values() for reason in st.get("reasons", []))
-    if incomplete:  # the coordinator's own judgement of each recording (not part of "held")
-        n_bad = sum(1 for r in stop["clients"].values() if (r.get("coverage") or {}).get("verdict") == "incomplete")
-        print(f"  {n_bad} recording(s) judged incomplete: " + "; ".join(f"{k} {why}" for why, k in incomplete.most_common()))
+    bad = [r["coverage"] for r in stop["clients"].values() if (r.get("coverage") or {}).get("verdict") == "incomplete"]
+    if bad:  # the coordinator's own judgement of each recording (not part of "held")
+        why = Counter(_kind(reason) for cov in bad for st in (cov.get("streams") or {}).values()
+                      for reason in st.get("reasons", []))
+        print(f"  {len(bad)} recording(s) judged incomplete: " + "; ".join(f"{k} {w}" for w, k in why.most_common()))
     return _report_start(data, start, stop, ids, rate_hz)
 
 

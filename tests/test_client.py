@@ -380,7 +380,8 @@ def test_recorder_writes_exactly_the_window(tmp_path_factory, gaps, split, start
 
 
 def test_recorder_holds_only_the_last_seconds_before_the_start(tmp_path):
-    from acq_clients.recorder import HOLD_NS, RunRecorder
+    from acq_clients.recorder import RunRecorder
+    from acq_common.protocol import START_HOLD_NS as HOLD_NS
     from formats.frames import FrameBlock
     from formats.meta import Header
 
