@@ -214,3 +214,22 @@ def test_a_reader_starved_early_in_a_run_does_not_tilt_the_drift():
 def test_the_fits_median_is_numpys_to_the_bit(values):
     v = np.array(values, dtype=np.float64)
     assert _median(v) == float(np.median(v))
+
+
+@given(st.integers(0, 2**32 - 1))
+def test_a_read_of_one_sample_is_mapped_as_a_block_of_one_would_be(seed):
+    """``map_one`` (plain Python, a slow device's every read) against the numpy path, to the
+    nanosecond: stalls, a host clock stepping back, counter resets and jumps, bursts."""
+    rng = np.random.default_rng(seed)
+    one, block = DeviceClock(), DeviceClock()
+    k, period = 0, int(rng.choice([1_000_000, 8_333_333, 100_000_000]))
+    for _ in range(400):
+        if rng.random() < 0.01:
+            k = max(0, k - int(rng.integers(1, 1000)))  # the counter reset
+        elif rng.random() < 0.01:
+            k += int(rng.integers(1, 1000))  # it jumped
+        d = k * period
+        k += 1
+        read = T0 + d + int(rng.exponential(300_000)) + int(rng.random() < 0.05) * int(rng.integers(0, 300_000_000))
+        assert one.map_one(d, read) == int(block._map_block(np.array([d], dtype=np.int64), read)[0])
+        assert one.fit == block.fit

@@ -32,7 +32,7 @@ would move if the envelope's lowest point were that late.
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,6 +93,8 @@ class DeviceClock:
     def restart(self, reason: str) -> None:
         """Forget the envelope (an outage, a counter reset); the drift is kept."""
         self._bins: OrderedDict[int, tuple[int, int]] = OrderedDict()  # bin -> (d, y) of its lowest y
+        self._xs: deque[float] = deque()  # the bins' points as the fit takes them: d - d_ref ...
+        self._ys: deque[float] = deque()  # ... and y, as floats, in the bins' order
         self._ref = 0
         self._a = 0.0  # offset at d_ref, relative to _y0
         self._last_d: int | None = None
@@ -126,8 +128,11 @@ class DeviceClock:
     def map(self, d_ns: np.ndarray, read_ns: int) -> np.ndarray:
         """Host times of samples with device times ``d_ns`` (int64, increasing), read together at ``read_ns``."""
         d = np.asarray(d_ns, dtype=np.int64)
-        if not len(d):
-            return d
+        if len(d) == 1:
+            return np.array([self.map_one(int(d[0]), read_ns)], dtype=np.int64)
+        return self._map_block(d, read_ns) if len(d) else d
+
+    def _map_block(self, d: np.ndarray, read_ns: int) -> np.ndarray:
         y = read_ns - d
         if not self._bins:
             self._y0 = int(y.min())
@@ -140,6 +145,20 @@ class DeviceClock:
         if self._last_t is not None and t[0] <= self._last_t:  # times only increase
             t = np.maximum(t, self._last_t + 1 + np.arange(len(t)))
         self._last_t, self._last_d = int(t[-1]), int(d[-1])
+        return t
+
+    def map_one(self, d: int, read_ns: int) -> int:
+        """:meth:`map` of a read that brought one sample (a slow device's every read), in plain
+        Python: the same numbers, without the cost of numpy calls on one element."""
+        if not self._bins:
+            self._y0 = read_ns - d
+        y = read_ns - d - self._y0
+        self._check_restart(d, d, y, read_ns)
+        self._add(d, y, read_ns)
+        t = min(d + self._y0 + round(self._a + self.drift * float(d - self._ref)), read_ns)
+        if self._last_t is not None and t <= self._last_t:
+            t = self._last_t + 1
+        self._last_t, self._last_d = t, d
         return t
 
     # -- the model ------------------------------------------------------------------
@@ -187,40 +206,54 @@ class DeviceClock:
         old = self._bins.get(b)
         if old is None:
             self._bins[b] = (d, y)
+            self._xs.append(float(d) - float(self._ref))
+            self._ys.append(float(y))
             self._refit(b)
         elif y < old[1]:
             self._bins[b] = (d, y)
+            self._set_point(b, d, y)
         self._a = min(self._a, y - self.drift * (d - self._ref))  # never above a read
         self.fit = ClockFit(self._ref, self._y0 + int(round(self._a)), self.drift * 1e6, self._bound, len(self._bins),
                             self.restarts, self._reason)
 
+    def _set_point(self, b: int, d: int, y: int) -> None:
+        if next(reversed(self._bins)) == b:  # the newest bin (a bin read again after a clock step: rebuilt)
+            self._xs[-1], self._ys[-1] = float(d) - float(self._ref), float(y)
+        else:
+            self._xs = deque(float(d) - float(self._ref) for d, _ in self._bins.values())
+            self._ys = deque(float(y) for _, y in self._bins.values())
+
     def _refit(self, newest: int) -> None:
+        # In plain Python over the window's hundred-odd points, kept as floats from bin to bin:
+        # its numpy form (an array of them built anew at every bin, a dozen calls on it) took
+        # 84 us of a 10 Hz client's every sample, in 16 clients' process; the drift's fit, due
+        # once a second, takes arrays.
         while self._bins and next(iter(self._bins)) <= newest - WINDOW_NS // BIN_NS:
             self._bins.popitem(last=False)
-        pts = np.array(list(self._bins.values()), dtype=np.float64)
-        x, y = pts[:, 0] - self._ref, pts[:, 1]
+            self._xs.popleft()
+            self._ys.popleft()
+        x, y = self._xs, self._ys
         span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
         due = span < MIN_SPAN_NS or self._quick or self._drift_bin is None \
             or newest - self._drift_bin >= DRIFT_EVERY_BINS
         if span >= QUICK_SPAN_NS and len(x) >= 3 and due:
             if span >= MIN_SPAN_NS:
                 self._drift_bin = newest
-            slope = envelope_slope(x, y, self.drift)
+            slope = envelope_slope(np.array(x), np.array(y), self.drift)
             if self._quick or (span < MIN_SPAN_NS and slope - self.drift < -QUICK_SLOPE):
                 self._quick = span < MIN_SPAN_NS
                 self.drift = self._rate = slope
             elif span >= MIN_SPAN_NS and abs(slope - self._rate) <= MAX_DRIFT:
                 self.drift = slope
-        self._a = float(np.min(y - self.drift * x))
-        height = y - (self.drift * x + self._a)
-        self._bound = int(_median(height))
+        b = self.drift
+        a = self._a = min([yi - b * xi for xi, yi in zip(x, y)])
+        self._bound = int(_median([yi - (b * xi + a) for xi, yi in zip(x, y)]))
 
 
-def _median(v: np.ndarray) -> float:
-    """``np.median`` of a 1-D array without NaNs, to the bit: a sort and the middle. It runs at every
-    new bin of every device; ``np.median``'s own overhead was 65 us of it on a busy machine, the
-    sort 5 us."""
-    s = np.sort(v)
+def _median(v) -> float:
+    """``np.median`` of numbers without NaNs, to the bit: a sort and the middle. It runs at every
+    new bin of every device; ``np.median``'s own overhead was 65 us of it on a busy machine."""
+    s = sorted(v)
     m = len(s) // 2
     return float(s[m]) if len(s) % 2 else (float(s[m - 1]) + float(s[m])) / 2
 
