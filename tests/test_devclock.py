@@ -233,3 +233,25 @@ def test_a_read_of_one_sample_is_mapped_as_a_block_of_one_would_be(seed):
         read = T0 + d + int(rng.exponential(300_000)) + int(rng.random() < 0.05) * int(rng.integers(0, 300_000_000))
         assert one.map_one(d, read) == int(block._map_block(np.array([d], dtype=np.int64), read)[0])
         assert one.fit == block.fit
+
+
+def test_a_reader_held_back_at_the_start_and_catching_up_is_no_faster_device():
+    """A busy host reads a new 10 Hz stream 350 ms late at first, then ever less late, prompt after
+    0.8 s: the delays fall as a faster device's would, but only until the reader has caught up.
+    Taken for a device 34 % fast, the stamps ran ever earlier (3 s off after 10 s)."""
+    period = 100_000_000
+    n = 100
+    true = T0 + np.arange(n, dtype=np.int64) * period
+    arrived = np.maximum.accumulate(true + np.maximum(1_000_000, 350_000_000 - np.arange(n) * 45_000_000))
+    clock, t, i = DeviceClock(), [], 0
+    d = np.arange(n, dtype=np.int64) * period
+    while i < n:
+        j = int(np.searchsorted(arrived, arrived[i], "right"))  # what has arrived, read at once
+        t.extend(clock.map(d[i:j], int(arrived[j - 1])).tolist())
+        i = j
+        if i == 12:  # 1.2 s in: what the warm-up hold re-stamps its first samples with
+            early = clock.remap(d[:9]) - true[:9]
+    err = np.array(t) - true
+    assert np.abs(err[10:]).max() <= 1_000_000  # the reads' least delay: the envelope
+    assert np.abs(early).max() <= 1_000_000
+    assert abs(clock.fit.drift_ppm) < 100

@@ -47,8 +47,9 @@ STEP_SLOPE_MIN = 500e-6  # ... or at least this much (500 ppm, beyond any crysta
 # No crystal (nor a disciplined host clock) is this far off: a fit that says so has been tilted by
 # reads that came late throughout a part of its window (a link that cannot keep up with its device,
 # a host that starved its reader for a second, the first reads after a start), and the drift in
-# force is kept. Only a device counting clearly faster than told (a rate no delay can fake) is
-# followed at once (QUICK_SLOPE), and then drifts from that rate.
+# force is kept. Only a device counting clearly faster than told is followed at once (QUICK_SLOPE),
+# and then drifts from that rate, while the newer half of the window heads there too (a reader
+# catching up with a backlog fakes a faster rate, but only until it has caught up).
 MAX_DRIFT = 1e-3
 AHEAD_RESTART_NS = 1_000_000_000  # a sample this much before the envelope: the counter jumped (reset, new device) ...
 TREND_SPAN_NS = 50_000_000  # ... unless the envelope, over this much host time, already leads there (another rate)
@@ -85,6 +86,7 @@ class DeviceClock:
     def __init__(self) -> None:
         self.drift = 0.0  # host seconds per device second, minus one
         self._rate = 0.0  # the device's rate against its period, as drift (0, or a faster rate followed)
+        self._crystal = 0.0  # the drift in force before a faster rate was followed (restored if it is not confirmed)
         self.restarts = -1
         self.fit: ClockFit | None = None
         self._y0 = 0  # integer base of the offsets (floats near 1e18 would lose nanoseconds)
@@ -234,13 +236,23 @@ class DeviceClock:
             self._ys.popleft()
         x, y = self._xs, self._ys
         span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
-        due = span < MIN_SPAN_NS or self._quick or self._drift_bin is None \
+        due = span < MIN_SPAN_NS or self._quick or self._rate != 0.0 or self._drift_bin is None \
             or newest - self._drift_bin >= DRIFT_EVERY_BINS
         if span >= QUICK_SPAN_NS and len(x) >= 3 and due:
             if span >= MIN_SPAN_NS:
                 self._drift_bin = newest
-            slope = envelope_slope(np.array(x), np.array(y), self.drift)
-            if self._quick or (span < MIN_SPAN_NS and slope - self.drift < -QUICK_SLOPE):
+            xa, ya = np.array(x), np.array(y)
+            slope = envelope_slope(xa, ya, self.drift)
+            half = len(xa) // 2
+            recent = support_slope(xa[half:], ya[half:], slope)  # where the envelope heads now
+            if self._rate != 0.0 and recent - self._rate > QUICK_SLOPE / 2:
+                # Not a faster device: a reader held back at the stream's start, catching up, lowers
+                # the delays as one would, until it has caught up. The rate in force before it.
+                self.drift, self._rate, self._quick = self._crystal, 0.0, False
+            elif self._quick or (span < MIN_SPAN_NS and slope - self.drift < -QUICK_SLOPE
+                                 and recent - self.drift < -QUICK_SLOPE):
+                if self._rate == 0.0:
+                    self._crystal = self.drift
                 self._quick = span < MIN_SPAN_NS
                 self.drift = self._rate = slope
             elif span >= MIN_SPAN_NS and abs(slope - self._rate) <= MAX_DRIFT:
