@@ -10,9 +10,11 @@
    default): its CPU and memory, and the worker processes' CPU, idle, during run start,
    during the run and during run stop; the run start/stop command times, when the start
    commands' replies arrived against the scheduled instant, and the first sample of
-   every file against it (on this machine's one clock, and as the lab would judge it:
-   client stamp + its measured offset), and whether the scheduled start held
-   (``--load-runs K``: K runs one after the other, and in how many it held).
+   every file against it: in truth (the simulated gloves note the true instant of each
+   record; a file must begin with its glove's first sample at or after the instant), and
+   as stamped (on this machine's one clock, and as the lab would judge it: client stamp +
+   its measured offset), with the first stamps' errors against the truth; and whether the
+   scheduled start held (``--load-runs K``: K runs one after the other, and in how many).
    These clients' gloves stream at ``--load-rate`` (10 Hz by default, not the glove's
    100): this part measures the command fan-out of hundreds of clients on one 2-core
    machine, where in a lab each client has a computer of its own. The recording cost of
@@ -143,7 +145,8 @@ def worker(ep: str, data: str, ids: list[str], ready_file: str, rate_hz: float, 
     """Run several clients (each with its glove simulator) in this process until stdin closes."""
     from replay.workers import serve_glove_clients
 
-    serve_glove_clients(ep, data, ids, ready_file, rate_hz=rate_hz, live_hz=2, still=True, shared_session=shared)
+    serve_glove_clients(ep, data, ids, ready_file, rate_hz=rate_hz, live_hz=2, still=True, shared_session=shared,
+                        keep_truth=True)
 
 
 def stub_worker(ep: str, ready_file: str, ids: list[str]) -> None:
@@ -244,7 +247,7 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, se
                 return
             held = 0
             for k in range(runs):
-                held += _load_run(z, key, server.pid, [w.pid for w, _ in workers], data, ids, rate_hz, sessions, k + 1)
+                held += _load_run(z, key, server.pid, workers, data, ids, rate_hz, sessions, k + 1)
             if runs > 1:
                 print(f"scheduled start held for {n} clients in {held} of {runs} runs")
     finally:
@@ -258,12 +261,13 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, se
         server.close()
 
 
-def _load_run(z, key: str, server_pid: int, worker_pids: list[int], data: str, ids: list[str], rate_hz: float,
+def _load_run(z, key: str, server_pid: int, workers: list, data: str, ids: list[str], rate_hz: float,
               sessions: str, number: int) -> bool:
     """One run of the load benchmark (idle, run start, the run, run stop), measured and reported."""
     from acq_common import protocol as P
 
     n = len(ids)
+    worker_pids = [w.pid for w, _ in workers]
     load_before = os.getloadavg()[0]
     meter = _CpuMeter(server_pid, worker_pids)
     meter.during("idle", lambda: time.sleep(3.0))
@@ -292,7 +296,26 @@ def _load_run(z, key: str, server_pid: int, worker_pids: list[int], data: str, i
         why = Counter(_kind(reason) for cov in bad for st in (cov.get("streams") or {}).values()
                       for reason in st.get("reasons", []))
         print(f"  {len(bad)} recording(s) judged incomplete: " + "; ".join(f"{k} {w}" for w, k in why.most_common()))
-    return _report_start(data, start, stop, ids, rate_hz)
+    return _report_start(data, start, stop, ids, rate_hz, _truth(workers, data, number))
+
+
+def _truth(workers: list, data: str, number: int, timeout: float = 60.0) -> dict[str, np.ndarray]:
+    """Each simulated glove's true record instants so far (``(n, 2)``: seq, wall ns), from its worker."""
+    import json
+
+    paths = [os.path.join(data, f"truth-{number}-{i}.json") for i in range(len(workers))]
+    for (w, _), path in zip(workers, paths):
+        w.stdin.write(f"truth {path}\n".encode())
+        w.stdin.flush()
+    deadline = time.monotonic() + timeout
+    out: dict[str, np.ndarray] = {}
+    for path in paths:
+        while not os.path.exists(path) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if os.path.exists(path):
+            with open(path) as f:
+                out.update({cid: np.array(rows, dtype=np.int64).reshape(-1, 2) for cid, rows in json.load(f).items()})
+    return out
 
 
 def _kind(reason: str) -> str:
@@ -342,15 +365,17 @@ def _wait_idle(z, key: str, n: int, timeout: float = 300.0) -> bool:
     return False
 
 
-def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: float) -> bool:
+def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: float,
+                  truth: dict[str, np.ndarray]) -> bool:
     """When the start commands arrived, and the first sample of every file, against the scheduled start.
 
-    All processes here share one clock, so ``stamp - start`` is the truth; the lab judges
-    ``stamp + offset`` with each client's measured offset to the coordinator, which differs
-    from the truth by that estimate's error. The start held when every client started, every
-    start reply came before the instant, and every file's first sample is at or after it
-    (both on the one clock and as the lab judges it) and less than one device period (plus
-    that client's offset error bound) later.
+    The simulated gloves note the true instant of every record (``truth``), so each file's
+    first sample is judged in truth: the start held when every client started, every start
+    reply came before the instant, and every file begins with the first sample its glove took
+    at or after the instant (none before it, none after it left out). The stamps are judged
+    apart: the first sample's stamp against its true instant, and against the scheduled start
+    on this machine's one clock and as the lab judges it (stamp + the client's measured offset
+    to the coordinator), which a lab without the truth would go by.
     """
     from acq_common.errors import HandleError
     from importers import load
@@ -372,42 +397,84 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: f
     not_streaming = sum(1 for r in start["clients"].values() if r.get("streaming") is False)
     if not_streaming:
         print(f"    {not_streaming} client(s) prepared with a device not streaming yet")
-    truth, judged, errors, missing = [], [], [], []
+    stamped, judged, errors, missing, verdicts, stamp_err = [], [], [], [], Counter(), []
     for cid in ids:
         path = os.path.join(data, cid, "load", f"run-{start['run']:03d}", f"{cid}.mcap")
         try:  # non-strict: a client still closing (or aborted) has no footer yet
-            t0 = int(load(path, strict=False).streams["cyberglove/joints"].t_ns[0])
+            block = load(path, strict=False).streams["cyberglove/joints"]
+            t0 = int(block.t_ns[0])
         except (OSError, IndexError, KeyError, HandleError) as exc:
             missing.append(f"{cid} ({type(exc).__name__})")
             continue
         clock = stop["clients"].get(cid, {}).get("clock") or {}
-        truth.append((t0 - at) / 1e6)
+        stamped.append((t0 - at) / 1e6)
         judged.append((t0 + (clock.get("offset_ns") or 0) - at) / 1e6)
         errors.append((clock.get("error_ns") or 0) / 1e6)
+        verdict, err = _first_in_truth(block.t_ns, block.seq, block.t_read_ns, truth.get(cid), at)
+        verdicts[verdict] += 1
+        if err is not None:
+            stamp_err.append(err / 1e6)
     if missing:
         print(f"  {len(missing)} client(s) wrote no sample (not started, or aborted): {', '.join(missing[:6])}"
               + (" ..." if len(missing) > 6 else ""))
-    if not truth:
+    if not stamped:
         print("  the scheduled start did not hold: no file has a sample")
         return False
-    truth, judged, errors = np.array(truth), np.array(judged), np.array(errors)
-    late_dev = truth >= period_ms + errors  # a device that began streaming after the start
-    print(f"  first sample - scheduled start over {len(truth)} files (one clock): min {truth.min():+.2f} ms, "
-          f"median {np.median(truth):+.2f} ms, p99 {np.percentile(truth, 99):+.2f} ms, max {truth.max():+.2f} ms; "
-          f"spread {truth.max() - truth.min():.2f} ms (one period at {rate_hz:g} Hz = {period_ms:.0f} ms)")
-    print(f"    as the lab judges it (stamp + the client's offset estimate): min {judged.min():+.2f} ms, "
-          f"max {judged.max():+.2f} ms (offset error bounds up to {errors.max():.2f} ms)")
+    stamped, judged, errors = np.array(stamped), np.array(judged), np.array(errors)
+    print(f"  first sample, stamped, - scheduled start over {len(stamped)} files (one clock): min {stamped.min():+.2f} ms, "
+          f"median {np.median(stamped):+.2f} ms, max {stamped.max():+.2f} ms (one period at {rate_hz:g} Hz = "
+          f"{period_ms:.0f} ms); as the lab judges it (stamp + the client's offset estimate): min {judged.min():+.2f} ms, "
+          f"max {judged.max():+.2f} ms (offset error bounds up to {errors.max():.2f} ms); "
+          f"{int((stamped >= period_ms + errors).sum())} over a period (+ that bound) after it")
+    if stamp_err:
+        e = np.array(stamp_err)
+        print(f"  first sample in truth: " + "; ".join(f"{n} {v}" for v, n in verdicts.most_common())
+              + f"; its stamp - its true instant: min {e.min():+.2f} ms, median {np.median(e):+.2f} ms, "
+              f"max {e.max():+.2f} ms")
+    bad_first = sum(n for v, n in verdicts.items() if v != "the glove's first sample at or after the instant")
     why = [w for w, bad in ((f"{len(ids) - started} not started", started < len(ids)),
                             (f"{late} start replies after the instant", late > 0),
                             (f"{len(missing)} files without a sample", bool(missing)),
-                            (f"{int((truth < 0).sum())} first samples before the start", truth.min() < 0),
-                            (f"{int((judged < 0).sum())} first samples before the start as the lab judges it",
-                             judged.min() < 0),
-                            (f"{int(late_dev.sum())} first samples over a period (+ the offset error) after it",
-                             late_dev.any())) if bad]
+                            (f"{bad_first} files beginning elsewhere in truth", bad_first > 0)) if bad]
     print(f"  scheduled start {'did not hold' if why else 'held'} for {len(ids)} clients"
           + (f": {'; '.join(why)}" if why else ""))
     return not why
+
+
+def _first_in_truth(t_ns: np.ndarray, seq: np.ndarray, read_ns: np.ndarray, truth: np.ndarray | None,
+                    at: int) -> tuple[str, int | None]:
+    """Whether a file's first sample is, in truth, its glove's first at or after ``at``, and its
+    stamp's error: ``truth`` (seq, true instant) of every record the glove sent. A file's
+    samples are matched to the glove's records of the same stream (those within a second of
+    the file's stamps) by their counter: the shift between the two counters is the one most
+    of the file's samples agree on, each matched to the nearest true instant (the first ones,
+    stamped by a young fit, may be far off; the fit settles within the run), made smaller
+    while it would have a sample taken after it was read (stamps late by over half a period
+    throughout are matched to the record after theirs)."""
+    if truth is None or not len(truth):
+        return "no truth", None
+    near = truth[(truth[:, 1] > t_ns[0] - 1_000_000_000) & (truth[:, 1] < t_ns[-1] + 1_000_000_000)]
+    if not len(near):
+        return "no true record near the file's samples", None
+    j = np.clip(np.searchsorted(near[:, 1], t_ns), 1, len(near) - 1)
+    j -= (t_ns - near[j - 1, 1]) < (near[j, 1] - t_ns)  # the nearest true instant
+    shifts, counts = np.unique(near[j, 0] - seq, return_counts=True)
+    instants = dict(zip(near[:, 0].tolist(), near[:, 1].tolist()))
+    shift = int(shifts[np.argmax(counts)])
+    while any(instants.get(q + shift, -1) > r for q, r in zip(seq.tolist(), read_ns.tolist())):
+        shift -= 1
+    first = int(seq[0]) + shift
+    if first not in instants:
+        return "not matched to a record", None
+    true_first, before = instants[first], instants.get(first - 1)
+    err = int(t_ns[0]) - true_first
+    if true_first < at:
+        return "a sample from before the instant", err
+    if before is not None and before >= at:
+        return "a sample after the instant left out", err
+    if before is None:
+        return "the glove's stream began after the instant", err
+    return "the glove's first sample at or after the instant", err
 
 
 def _reason(error: str) -> str:

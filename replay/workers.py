@@ -6,6 +6,7 @@ running a share of the clients, instead of one process per client.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import threading
@@ -43,7 +44,8 @@ class StillHand:
 
 
 def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: str, *, rate_hz: float,
-                        live_hz: float | None = None, still: bool = False, shared_session: bool = False) -> None:
+                        live_hz: float | None = None, still: bool = False, shared_session: bool = False,
+                        keep_truth: bool = False) -> None:
     """Run one glove simulator and client per id, connected to ``endpoint``, until stdin closes.
 
     ``ready_file`` is created once every client runs; each client records under ``data/<id>``.
@@ -51,7 +53,9 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
     (:class:`~protocols.serving.SimulatorGroup`: a real device costs its client's computer
     nothing, and a thread per simulated one woke for every record of every device).
     ``shared_session``: the process's clients serve on one Zenoh session
-    (:meth:`AcqClient.serve`; no credentials here), not one each.
+    (:meth:`AcqClient.serve`; no credentials here), not one each. ``keep_truth``: the
+    simulators note the true instant of every record they send, and a line ``truth PATH`` on
+    stdin writes them (:func:`write_truth`).
     """
     import zenoh
 
@@ -65,7 +69,8 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
     group = None
     try:
         for cid in ids:
-            sims.append(open_simulator("cyberglove", rate_hz=rate_hz, **({"source": StillHand()} if still else {})))
+            sims.append(open_simulator("cyberglove", rate_hz=rate_hz, keep_truth=keep_truth,
+                                       **({"source": StillHand()} if still else {})))
         group = SimulatorGroup(sims).start()
         for cid, sim in zip(ids, sims):
             dev = driver_class("cyberglove")(**sim.driver_config, rate_hz=rate_hz)
@@ -74,7 +79,10 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
             t.start()
             threads.append(t)
         open(ready_file, "w").close()
-        sys.stdin.read()
+        for line in sys.stdin:
+            cmd, _, path = line.strip().partition(" ")
+            if cmd == "truth":
+                write_truth(path, dict(zip(ids, sims)))
     finally:
         stop.set()
         for t in threads:
@@ -86,3 +94,12 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
                 s.stop()
         if shared is not None:
             shared.close()
+
+
+def write_truth(path: str, sims: dict) -> None:
+    """The true instants of the records each simulator sent so far, as JSON ``{id: [[seq,
+    wall_ns], ...]}``, written whole under ``path`` (then renamed, so a reader never sees half)."""
+    out = {cid: list(sim.truth or []) for cid, sim in sims.items()}
+    with open(path + ".part", "w") as f:
+        json.dump(out, f)
+    os.replace(path + ".part", path)

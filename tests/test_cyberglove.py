@@ -135,6 +135,22 @@ def test_stop_then_start_again(sims, devices):
     assert frames[0].seq == 0 and dev.stats.parse_errors == 0
 
 
+
+def test_records_left_in_the_port_after_a_stop_are_not_the_next_streams_first(sims, devices):
+    """Records a glove sent after the stop's drain had ended (a simulator held up on a busy host
+    did, 11 of them) wait in the port: the next start must not number them as its first samples,
+    whose read times would anchor the new stream's clock a second early."""
+    sim = sims()
+    dev = devices(port=sim.driver_config["port"])
+    dev.open()
+    dev.start()
+    collect(dev, "cyberglove/joints", 5)
+    dev.stop()
+    sim.send(record(bytes([7]) * 22) * 11)
+    dev.start()
+    frames = collect(dev, "cyberglove/joints", 5)
+    assert frames[0].seq == 0 and not any((f.values == 7).all() for f in frames)
+
 # -- error replies ---------------------------------------------------------------
 def test_glove_not_plugged_in_at_open(sims, devices):
     sim = sims()

@@ -189,6 +189,9 @@ class CyberGlove(SerialDevice):
         self.parser.reset()
         if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
             self._count = 0
+            # Records the glove sent after the last stop's drain had ended are no part of this
+            # stream: numbered as its first, their early read times would anchor its clock.
+            self._discard_input()
         self._stamp0 = None  # (first timestamp, its record number) since S
         self._heard()
         if self.mode == "stream":

@@ -71,6 +71,13 @@ class SerialDevice(Device):
             self._quiet_s += min(time.monotonic() - began, asked)
         return data
 
+    def _discard_input(self) -> None:
+        """Drop whatever waits in the port's input (bytes from before a command that starts anew)."""
+        try:
+            self._ser.reset_input_buffer()
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceDisconnected(f"{self.device}: port {self.port_url} went away: {exc}") from exc
+
     def _heard(self) -> None:
         """The device spoke (or was just started): its silence counts from now."""
         self._quiet_s = 0.0
