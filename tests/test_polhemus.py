@@ -187,6 +187,22 @@ def test_frame_drops_are_counted_from_the_frame_count(sims, devices):
     assert dev.stats.dropped == 7
 
 
+
+def test_frames_left_in_the_port_after_a_stop_are_not_the_next_streams_first(sims, devices):
+    """Frames the tracker sent after the stop's drain had ended wait in the port: the next start
+    reads from its own first frame on (the stale ones' counts and read times are another stream's)."""
+    sim = sims(stations=(1,))
+    dev = devices(port=sim.driver_config["port"])
+    dev.open()
+    dev.start()
+    collect(dev, 5)
+    dev.stop()
+    sim.send(b"".join(sim.frame_bytes(0.0, ord("C")) for _ in range(11)))
+    fresh = sim.frame_count  # the next frame's count
+    dev.start()
+    _, counters = collect(dev, 5)
+    assert counters[0].values[0, 1] >= fresh
+
 @pytest.mark.parametrize("stations,waiting", [((1, 2), 10), (tuple(range(1, 9)), 40)], ids=["few", "backlog"])
 def test_frames_read_together_are_back_dated_one_period_apart(sims, devices, stations, waiting):
     # "backlog": 40 frames of 8 stations are 15 KB, more than a tty hands over in one read

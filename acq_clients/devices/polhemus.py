@@ -178,6 +178,7 @@ class Liberty(SerialDevice):
         self._pending = None
         if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
             self._count = 0
+            self._discard_input()  # frames sent after the last stop's drain are no part of this stream
         self._heard()
         if self.mode == "continuous":
             self._write(b"C\r")
