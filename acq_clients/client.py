@@ -125,6 +125,11 @@ class AcqClient:
         self.keys = P.Keys(options.zenoh.prefix)
         self.clock = options.clock
         self._lock = threading.RLock()  # guards the recorder and run state
+        # The scheduled instants alone (no I/O under it): a start takes only this, never waiting behind
+        # a writer, status or clock thread that holds the lock above. Those run at an ordinary priority,
+        # below the command thread's: in the first run of 256 clients on two cores, 22 starts waited
+        # over 10 ms for the lock, up to 0.7 s (8, up to 0.34 s, without it: the machine itself).
+        self._schedule_lock = threading.Lock()
         self._queue: queue.SimpleQueue[list[Frame]] = queue.SimpleQueue()
         self._events: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()  # device outages, for the writer
         self._writer_wake = threading.Event()  # a batch to write, a new run or stop, or quit
@@ -564,6 +569,10 @@ class AcqClient:
 
     def _reschedule(self) -> None:
         """A fresher offset estimate moves instants that have not passed yet."""
+        with self._schedule_lock:
+            self._reschedule_now()
+
+    def _reschedule_now(self) -> None:
         rec = self.recorder
         if rec is None:
             return
@@ -806,6 +815,12 @@ class AcqClient:
             return P.ok(id=self.id, t_ns=self.clock())
         if op == "state":
             return P.ok(status=self.status())
+        if op == "start":  # the scheduled start's critical path
+            session = P.check_name(msg.get("session"), "session")
+            run = P.check_int(msg.get("run"), "run", lo=1, hi=999_999)
+            with self._schedule_lock:
+                out = self._schedule(op, session, run, P.check_int(msg.get("at_ns"), "at_ns", lo=0))
+            return P.ok(id=self.id, state=self.state(), **out)
         with self._lock:
             if op == "abort":
                 reason = P.check_text(msg.get("reason", "aborted by the operator"), "reason", 200)
@@ -826,9 +841,9 @@ class AcqClient:
                 out = self._prepare(session, run, name, check_run_meta(msg.get("meta")))
             else:
                 at_ns = P.check_int(msg.get("at_ns"), "at_ns", lo=0)
-                out = self._schedule(op, session, run, at_ns)
-        if op != "start":  # a start changes no state until its instant; its status comes with the next
-            self._status_now.set()
+                with self._schedule_lock:
+                    out = self._schedule(op, session, run, at_ns)
+        self._status_now.set()
         return P.ok(id=self.id, state=self.state(), **out)
 
     # -- file queryable ----------------------------------------------------------

@@ -225,3 +225,35 @@ def test_a_device_not_streaming_at_its_prepare_is_reported_at_the_start(coord, s
     assert "WARNING its device was not streaming yet" in _start_line(entry)
     assert coord.session.current_run()["clients"]["glove"]["streaming"] is False  # in the run's record too
     coord.run_stop(at_s=0.2)
+
+
+def test_a_start_does_not_wait_for_a_thread_that_holds_the_clients_lock(coord, start_client, tmp_path):
+    """The writer, status and clock threads take the client's lock at an ordinary priority; on a
+    saturated machine one of them can hold it, unscheduled, for a large part of a second. A
+    start (on the scheduled start's critical path, at the reading priority) takes only the lock
+    of the scheduled instants, so it is answered while another thread holds the big one."""
+    client = start_client("glove", rate=50.0)
+    assert coord.wait_for_clients(["glove"], 10)
+    coord.call("glove", "prepare", session="s1", run=1, name="")
+    held, answered = threading.Event(), threading.Event()
+
+    def hold():
+        with client._lock:  # as a writer preempted inside its write would
+            held.set()
+            answered.wait(10)
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    try:
+        assert held.wait(5)
+        at_ns = coord.clock() + 500_000_000
+        reply = coord.call("glove", "start", session="s1", run=1, at_ns=at_ns)
+    finally:
+        answered.set()
+        holder.join(10)
+    assert reply["client_ns"] and "late_ns" not in reply
+    coord.call("glove", "stop", session="s1", run=1, at_ns=coord.clock() + 800_000_000)
+    last = _wait_run_closed(coord, "glove", 1, 15)
+    assert last["closed"] == "clean"
+    rec = load(tmp_path / "glove" / "s1" / "run-001" / "glove.mcap").streams[STREAM]
+    assert 0 <= int(rec.t_ns[0]) - reply["client_ns"] < 20_000_000 + 5_000_000  # cut at the instant
