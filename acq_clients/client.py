@@ -741,6 +741,9 @@ class AcqClient:
                 self._publish_status()
                 next_status = now + self.opt.status_period_s
             if self.opt.live_hz > 0:
+                if self._dev_ready.is_set():
+                    for name in self.dev.streams:  # declared once the device is open, not at a run's start
+                        self._live_pub(name)
                 self._publish_live()
             # live samples only come while the device streams; until then, the next status
             self._status_now.wait(period if self._want_streaming.is_set() else max(0.0, next_status - time.monotonic()))
@@ -752,21 +755,29 @@ class AcqClient:
             log.debug("status not published: %s", exc)
 
     def _publish_live(self) -> None:
-        import zenoh
-
         latest, self._latest = self._latest, {}
         for name, f in latest.items():
-            pub = self._live_pubs.get(name)
-            if pub is None:
-                pub = self.session.declare_publisher(
-                    self.keys.live(self.id, name), congestion_control=zenoh.CongestionControl.DROP,
-                    priority=zenoh.Priority.DATA_LOW)
-                self._live_pubs[name] = pub
             msg = {"t_ns": f.t_ns, "seq": f.seq, "values": f.values.tolist()}
             try:
-                pub.put(json.dumps(msg, separators=(",", ":")))
+                self._live_pub(name).put(json.dumps(msg, separators=(",", ":")))
             except Exception as exc:
                 log.debug("live sample not published: %s", exc)
+
+    def _live_pub(self, name: str):
+        """The live view's publisher of stream ``name`` (status thread only).
+
+        Declared when the device is open, well before a run. Declared at a stream's first
+        sample, hundreds of clients declared theirs as their first run started: in four sets
+        of runs of 256 clients, the first run's start replies came late every time (13-231 of
+        them, by up to 0.3-0.9 s), a later run's in one of eight (docs/coordinator.md)."""
+        import zenoh
+
+        pub = self._live_pubs.get(name)
+        if pub is None:
+            pub = self._live_pubs[name] = self.session.declare_publisher(
+                self.keys.live(self.id, name), congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.DATA_LOW)
+        return pub
 
     def state(self) -> str:
         rec = self.recorder

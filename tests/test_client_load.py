@@ -257,3 +257,12 @@ def test_a_start_does_not_wait_for_a_thread_that_holds_the_clients_lock(coord, s
     assert last["closed"] == "clean"
     rec = load(tmp_path / "glove" / "s1" / "run-001" / "glove.mcap").streams[STREAM]
     assert 0 <= int(rec.t_ns[0]) - reply["client_ns"] < 20_000_000 + 5_000_000  # cut at the instant
+
+
+def test_a_client_declares_its_live_publishers_once_its_device_is_open(coord, start_client):
+    """Before any run: declared at a stream's first sample, hundreds of clients declared theirs
+    with the first run's start, on the network and in the router that carries the start."""
+    client = start_client("glove", rate=50.0, live_hz=10.0)
+    assert coord.wait_for_clients(["glove"], 10)
+    wait_until(lambda: set(client._live_pubs) == set(client.dev.streams), 10, "live publishers declared")
+    assert client.recorder is None and not client._want_streaming.is_set()  # no run, no stream yet
