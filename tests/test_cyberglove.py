@@ -122,30 +122,30 @@ def test_poll_mode(sims, devices):
     assert measured_rate(frames) == pytest.approx(50.0, rel=0.2)
 
 
-def test_stop_then_start_again(sims, devices):
+def streamed_then_stopped(sims, devices, n: int):
+    """A simulator and its driver that streamed ``n`` records and was stopped."""
     sim = sims()
     dev = devices(port=sim.driver_config["port"])
     dev.open()
     dev.start()
-    collect(dev, "cyberglove/joints", 10)
+    collect(dev, "cyberglove/joints", n)
     dev.stop()
+    return sim, dev
+
+
+def test_stop_then_start_again(sims, devices):
+    sim, dev = streamed_then_stopped(sims, devices, 10)
     assert not sim.streaming
     dev.start()
     frames = collect(dev, "cyberglove/joints", 10)
     assert frames[0].seq == 0 and dev.stats.parse_errors == 0
 
 
-
 def test_records_left_in_the_port_after_a_stop_are_not_the_next_streams_first(sims, devices):
     """Records a glove sent after the stop's drain had ended (a simulator held up on a busy host
     did, 11 of them) wait in the port: the next start must not number them as its first samples,
     whose read times would anchor the new stream's clock a second early."""
-    sim = sims()
-    dev = devices(port=sim.driver_config["port"])
-    dev.open()
-    dev.start()
-    collect(dev, "cyberglove/joints", 5)
-    dev.stop()
+    sim, dev = streamed_then_stopped(sims, devices, 5)
     sim.send(record(bytes([7]) * 22) * 11)
     dev.start()
     frames = collect(dev, "cyberglove/joints", 5)
