@@ -742,8 +742,7 @@ class AcqClient:
                 next_status = now + self.opt.status_period_s
             if self.opt.live_hz > 0:
                 if self._dev_ready.is_set():
-                    for name in self.dev.streams:  # declared once the device is open, not at a run's start
-                        self._live_pub(name)
+                    self._declare_live(self.dev.streams)  # once the device is open, not at a run's start
                 self._publish_live()
             # live samples only come while the device streams; until then, the next status
             self._status_now.wait(period if self._want_streaming.is_set() else max(0.0, next_status - time.monotonic()))
@@ -762,6 +761,13 @@ class AcqClient:
                 self._live_pub(name).put(json.dumps(msg, separators=(",", ":")))
             except Exception as exc:
                 log.debug("live sample not published: %s", exc)
+
+    def _declare_live(self, streams: list[str]) -> None:
+        try:
+            for name in streams:
+                self._live_pub(name)
+        except Exception as exc:  # the session may be closing
+            log.debug("live publisher not declared: %s", exc)
 
     def _live_pub(self, name: str):
         """The live view's publisher of stream ``name`` (status thread only).
