@@ -300,21 +300,24 @@ def _load_run(z, key: str, server_pid: int, workers: list, data: str, ids: list[
 
 
 def _truth(workers: list, data: str, number: int, timeout: float = 60.0) -> dict[str, np.ndarray]:
-    """Each simulated glove's true record instants so far (``(n, 2)``: seq, wall ns), from its worker."""
-    import json
-
-    paths = [os.path.join(data, f"truth-{number}-{i}.json") for i in range(len(workers))]
-    for (w, _), path in zip(workers, paths):
-        w.stdin.write(f"truth {path}\n".encode())
+    """Each simulated glove's true record instants so far (``(n, 2)``: seq, wall ns), from its worker
+    (``handle simulate --truth``'s CSV, one file per glove)."""
+    folders = [os.path.join(data, f"truth-{number}-{i}") for i in range(len(workers))]
+    for (w, _), folder in zip(workers, folders):
+        w.stdin.write(f"truth {folder}\n".encode())
         w.stdin.flush()
     deadline = time.monotonic() + timeout
     out: dict[str, np.ndarray] = {}
-    for path in paths:
-        while not os.path.exists(path) and time.monotonic() < deadline:
+    for folder in folders:
+        while not os.path.exists(os.path.join(folder, "done")) and time.monotonic() < deadline:
             time.sleep(0.05)
-        if os.path.exists(path):
-            with open(path) as f:
-                out.update({cid: np.array(rows, dtype=np.int64).reshape(-1, 2) for cid, rows in json.load(f).items()})
+        if not os.path.exists(os.path.join(folder, "done")):
+            print(f"  no truth from a worker within {timeout:g} s ({folder})")
+            continue
+        for name in os.listdir(folder):
+            if name.endswith(".csv"):
+                rows = np.loadtxt(os.path.join(folder, name), delimiter=",", skiprows=1, dtype=np.int64, ndmin=2)
+                out[name[:-4]] = rows.reshape(-1, 2)
     return out
 
 
@@ -426,12 +429,11 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: f
           f"{period_ms:.0f} ms); as the lab judges it (stamp + the client's offset estimate): min {judged.min():+.2f} ms, "
           f"max {judged.max():+.2f} ms (offset error bounds up to {errors.max():.2f} ms); "
           f"{int((stamped >= period_ms + errors).sum())} over a period (+ that bound) after it")
-    if stamp_err:
-        e = np.array(stamp_err)
-        print(f"  first sample in truth: " + "; ".join(f"{n} {v}" for v, n in verdicts.most_common())
-              + f"; its stamp - its true instant: min {e.min():+.2f} ms, median {np.median(e):+.2f} ms, "
-              f"max {e.max():+.2f} ms")
-    bad_first = sum(n for v, n in verdicts.items() if v != "the glove's first sample at or after the instant")
+    e = np.array(stamp_err)
+    print("  first sample in truth: " + "; ".join(f"{n} {v}" for v, n in verdicts.most_common())
+          + (f"; its stamp - its true instant: min {e.min():+.2f} ms, median {np.median(e):+.2f} ms, "
+             f"max {e.max():+.2f} ms" if len(e) else ""))
+    bad_first = sum(n for v, n in verdicts.items() if v != FIRST_HELD)
     why = [w for w, bad in ((f"{len(ids) - started} not started", started < len(ids)),
                             (f"{late} start replies after the instant", late > 0),
                             (f"{len(missing)} files without a sample", bool(missing)),
@@ -439,6 +441,9 @@ def _report_start(data: str, start: dict, stop: dict, ids: list[str], rate_hz: f
     print(f"  scheduled start {'did not hold' if why else 'held'} for {len(ids)} clients"
           + (f": {'; '.join(why)}" if why else ""))
     return not why
+
+
+FIRST_HELD = "the glove's first sample at or after the instant"  # the verdict of a file that holds
 
 
 def _first_in_truth(t_ns: np.ndarray, seq: np.ndarray, read_ns: np.ndarray, truth: np.ndarray | None,
@@ -474,7 +479,7 @@ def _first_in_truth(t_ns: np.ndarray, seq: np.ndarray, read_ns: np.ndarray, trut
         return "a sample after the instant left out", err
     if before is None:
         return "the glove's stream began after the instant", err
-    return "the glove's first sample at or after the instant", err
+    return FIRST_HELD, err
 
 
 def _reason(error: str) -> str:

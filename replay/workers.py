@@ -6,7 +6,6 @@ running a share of the clients, instead of one process per client.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import threading
@@ -55,7 +54,8 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
     ``shared_session``: the process's clients serve on one Zenoh session
     (:meth:`AcqClient.serve`; no credentials here), not one each. ``keep_truth``: the
     simulators note the true instant of every record they send, and a line ``truth PATH`` on
-    stdin writes them (:func:`write_truth`).
+    stdin writes them, one ``PATH/<id>.csv`` per client in ``handle simulate --truth``'s
+    format, then ``PATH/done``.
     """
     import zenoh
 
@@ -82,7 +82,7 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
         for line in sys.stdin:
             cmd, _, path = line.strip().partition(" ")
             if cmd == "truth":
-                write_truth(path, dict(zip(ids, sims)))
+                write_truths(path, dict(zip(ids, sims)))
     finally:
         stop.set()
         for t in threads:
@@ -96,10 +96,13 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
             shared.close()
 
 
-def write_truth(path: str, sims: dict) -> None:
-    """The true instants of the records each simulator sent so far, as JSON ``{id: [[seq,
-    wall_ns], ...]}``, written whole under ``path`` (then renamed, so a reader never sees half)."""
-    out = {cid: list(sim.truth or []) for cid, sim in sims.items()}
-    with open(path + ".part", "w") as f:
-        json.dump(out, f)
-    os.replace(path + ".part", path)
+
+def write_truths(folder: str, sims: dict) -> None:
+    """Each simulator's true record instants so far as ``folder/<id>.csv`` (``seq,t_ns``, as
+    ``handle simulate --truth`` writes them), then ``folder/done``, so a reader never sees half."""
+    from .cli import write_truth
+
+    os.makedirs(folder, exist_ok=True)
+    for cid, sim in sims.items():
+        write_truth(os.path.join(folder, f"{cid}.csv"), list(sim.truth or []))
+    open(os.path.join(folder, "done"), "w").close()
