@@ -5,7 +5,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 import pytest
 
-from acq_clients.devices.devclock import DeviceClock, _median, support_slope
+from acq_clients.devices.devclock import DeviceClock, _middle, support_slope
 
 T0 = 1_800_000_000_000_000_000
 PERIOD = 1_000_000_000 // 240
@@ -213,7 +213,33 @@ def test_a_reader_starved_early_in_a_run_does_not_tilt_the_drift():
 @given(st.lists(st.floats(min_value=-1e12, max_value=1e12, allow_nan=False), min_size=1, max_size=120))
 def test_the_fits_median_is_numpys_to_the_bit(values):
     v = np.array(values, dtype=np.float64)
-    assert _median(v) == float(np.median(v))
+    assert _middle(sorted(values)) == float(np.median(v))
+
+
+@given(st.integers(0, 2**32 - 1))
+def test_the_heights_kept_from_bin_to_bin_are_those_of_the_window(seed):
+    """The bins' heights under the drift, kept sorted across new bins, bins read again, the
+    window moving on, drift refits and restarts, are the window's; the offset is their least and
+    the bound their median above it, as computed from scratch (to a nanosecond: the two roundings)."""
+    rng = np.random.default_rng(seed)
+    clock = DeviceClock()
+    k, period, read = 0, 50_000_000, T0
+    for _ in range(600):
+        k += 1 if rng.random() < 0.97 else int(rng.integers(2, 400))  # a gap moves the window on
+        d = k * period
+        read = max(read, T0 + d) + int(rng.exponential(2_000_000))
+        if rng.random() < 0.02:
+            read -= int(rng.integers(0, 300_000_000))  # the host clock stepped back: a bin read again
+        bins = len(clock._bins), next(reversed(clock._bins), None)
+        clock.map_one(d, read)
+        if clock._zb is None:  # rebuilt at the next bin
+            continue
+        b, x, y = clock._zb, clock._xs, clock._ys
+        z = [yi - b * xi for xi, yi in zip(x, y)]
+        assert list(clock._zs) == z and clock._sorted == sorted(z)
+        if (len(clock._bins), next(reversed(clock._bins))) != bins and clock.drift == b:  # a new bin: refitted
+            assert clock._a <= min(z)
+            assert abs(clock._bound - int(float(np.median(np.array(z) - min(z))))) <= 1
 
 
 @given(st.integers(0, 2**32 - 1))

@@ -302,18 +302,31 @@ class Device(ABC):
         n = len(counters)
         if period_ns <= 0 or n == 0:
             return self.spread_stamps(n, read_ns - self.latency_ns, period_ns)
+        if n == 1 and self.clock_scale == 1.0:  # a slow device's every read: numpy on one element costs more
+            d1 = int(counters[0]) * period_ns
+            warming = self._warming()
+            t1 = self.devclock.map_one(d1, read_ns)
+            self._stamped(warming, read_ns, ((t1, d1),))
+            return [t1 - self.latency_ns]
         if self.clock_scale == 1.0:
             d = np.asarray(counters, dtype=np.int64) * np.int64(period_ns)
         else:
             d = np.rint(np.asarray(counters, dtype=np.float64) * (period_ns / self.clock_scale)).astype(np.int64)
-        warming = self.devclock.span_ns < WARMUP_NS and self._held_since != -1
+        warming = self._warming()
         t = self.devclock.map(d, read_ns)
+        self._stamped(warming, read_ns, zip(t.tolist(), d.tolist()))
+        return (t - self.latency_ns).tolist()
+
+    def _warming(self) -> bool:
+        return self.devclock.span_ns < WARMUP_NS and self._held_since != -1
+
+    def _stamped(self, warming: bool, read_ns: int, stamps) -> None:
+        """Note a read's ``(t, d)`` stamps: kept to be re-stamped when made by a fit still warming up."""
         if warming:
             if self._held_since is None:
                 self._held_since = read_ns
-            self._held_d.update(zip(t.tolist(), d.tolist()))
+            self._held_d.update(stamps)
         self._note_fit(read_ns)
-        return (t - self.latency_ns).tolist()
 
     def _note_fit(self, now: int) -> None:
         fit = self.devclock.fit

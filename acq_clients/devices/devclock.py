@@ -32,6 +32,7 @@ would move if the envelope's lowest point were that late.
 
 from __future__ import annotations
 
+from bisect import bisect_left, insort
 from collections import OrderedDict, deque
 from dataclasses import dataclass
 
@@ -97,6 +98,11 @@ class DeviceClock:
         self._bins: OrderedDict[int, tuple[int, int]] = OrderedDict()  # bin -> (d, y) of its lowest y
         self._xs: deque[float] = deque()  # the bins' points as the fit takes them: d - d_ref ...
         self._ys: deque[float] = deque()  # ... and y, as floats, in the bins' order
+        # Each bin's height y - drift * x under the drift _zb, in the bins' order and sorted: the
+        # offset is their least, the bound their median (None: to be computed anew)
+        self._zs: deque[float] = deque()
+        self._sorted: list[float] = []
+        self._zb: float | None = None
         self._ref = 0
         self._a = 0.0  # offset at d_ref, relative to _y0
         self._last_d: int | None = None
@@ -220,20 +226,47 @@ class DeviceClock:
 
     def _set_point(self, b: int, d: int, y: int) -> None:
         if next(reversed(self._bins)) == b:  # the newest bin (a bin read again after a clock step: rebuilt)
-            self._xs[-1], self._ys[-1] = float(d) - float(self._ref), float(y)
+            x = self._xs[-1] = float(d) - float(self._ref)
+            yf = self._ys[-1] = float(y)
+            if self._zb is not None and len(self._zs) == len(self._xs):
+                self._drop_z(self._zs.pop())
+                self._put_z(yf - self._zb * x)
         else:
             self._xs = deque(float(d) - float(self._ref) for d, _ in self._bins.values())
             self._ys = deque(float(y) for _, y in self._bins.values())
+            self._zb = None
+
+    def _put_z(self, z: float) -> None:
+        self._zs.append(z)
+        insort(self._sorted, z)
+
+    def _drop_z(self, z: float) -> None:
+        del self._sorted[bisect_left(self._sorted, z)]
+
+    def _heights(self) -> list[float]:
+        """The window's bin heights under the drift in force, sorted: kept from bin to bin (an
+        insertion and a removal), computed anew only when the drift moved."""
+        b, x, y = self.drift, self._xs, self._ys
+        if b != self._zb:
+            self._zs = deque(yi - b * xi for xi, yi in zip(x, y))
+            self._sorted = sorted(self._zs)
+            self._zb = b
+        elif len(self._zs) < len(x):  # the newest bin's
+            self._put_z(y[-1] - b * x[-1])
+        return self._sorted
 
     def _refit(self, newest: int) -> None:
         # In plain Python over the window's hundred-odd points, kept as floats from bin to bin:
         # its numpy form (an array of them built anew at every bin, a dozen calls on it) took
         # 84 us of a 10 Hz client's every sample, in 16 clients' process; the drift's fit, due
-        # once a second, takes arrays.
+        # once a second, takes arrays. The offset and the bound come from the bins' heights kept
+        # sorted (:meth:`_heights`): a minimum and a median over them at every bin took 47 us.
         while self._bins and next(iter(self._bins)) <= newest - WINDOW_NS // BIN_NS:
             self._bins.popitem(last=False)
             self._xs.popleft()
             self._ys.popleft()
+            if self._zb is not None and len(self._zs) >= len(self._xs):  # its oldest bin too
+                self._drop_z(self._zs.popleft())
         x, y = self._xs, self._ys
         span = (x[-1] + y[-1]) - (x[0] + y[0])  # host time (bins are read-time intervals)
         due = span < MIN_SPAN_NS or self._quick or self._rate != 0.0 or self._drift_bin is None \
@@ -257,15 +290,13 @@ class DeviceClock:
                 self.drift = self._rate = slope
             elif span >= MIN_SPAN_NS and abs(slope - self._rate) <= MAX_DRIFT:
                 self.drift = slope
-        b = self.drift
-        a = self._a = min([yi - b * xi for xi, yi in zip(x, y)])
-        self._bound = int(_median([yi - (b * xi + a) for xi, yi in zip(x, y)]))
+        z = self._heights()
+        a = self._a = z[0]
+        self._bound = int(_middle(z) - a)
 
 
-def _median(v) -> float:
-    """``np.median`` of numbers without NaNs, to the bit: a sort and the middle. It runs at every
-    new bin of every device; ``np.median``'s own overhead was 65 us of it on a busy machine."""
-    s = sorted(v)
+def _middle(s: list[float]) -> float:
+    """The median of sorted numbers (``np.median``'s, to the bit)."""
     m = len(s) // 2
     return float(s[m]) if len(s) % 2 else (float(s[m - 1]) + float(s[m])) / 2
 
