@@ -521,8 +521,9 @@ class AcqClient:
             self._request_probe("stop")
             self._writer_wake.set()  # the writer reckons its wait with the stop time
         # A start taken after its instant still cuts there (the recorder holds the last START_HOLD_NS
-        # of samples); the reply says how late it came, so that the operator sees it.
-        late_ns = max(0, self.clock() - client_ns) if which == "start" else 0
+        # of samples); a stop taken after its instant leaves in the files what was written
+        # meanwhile. Either way the reply says how late it came, so that the operator sees it.
+        late_ns = max(0, self.clock() - client_ns)
         log.info("%s: %s at %s coordinator time, %s on this clock%s", self.id, which, clock_time(at_ns),
                  clock_time(client_ns), f" (taken {late_ns / 1e9:.3f} s after it)" if late_ns else "")
         return {"client_ns": client_ns, "offset_ns": self.estimate.offset_ns if self.estimate else None,

@@ -82,6 +82,9 @@ class RunSummary:
     dropped: int = 0
     parse_errors: int = 0
     outages: list[dict[str, Any]] = field(default_factory=list)  # device lost/refused during the run
+    # How long after its instant the stop came, when samples from after it had been written by
+    # then (a file cannot take back what it has written); 0: the cut at the stop is exact.
+    stop_late_ns: int = 0
     # After a write error the files may hold different samples: what each one holds, counted
     # back from the file (``counts`` then gives what both hold).
     file_counts: dict[str, dict[str, int]] | None = None
@@ -93,6 +96,7 @@ class RunSummary:
             "start_ns": self.start_ns, "stop_ns": self.stop_ns, "closed": self.closed, "reason": self.reason,
             "dropped": self.dropped, "parse_errors": self.parse_errors,
             "outages": [dict(o) for o in self.outages[-50:]], "n_outages": len(self.outages),
+            **({"stop_late_ns": self.stop_late_ns} if self.stop_late_ns else {}),
             **({"file_counts": self.file_counts} if self.file_counts is not None else {}),
         }
 
@@ -200,6 +204,8 @@ class RunRecorder:
         self.summary.stop_ns = int(coord_ns)
         if self._stop_known_ns is None:
             self._stop_known_ns = self.clock()
+            if any(c.last_t_ns is not None and c.last_t_ns >= self.stop_client_ns for c in self.summary.counts.values()):
+                self.summary.stop_late_ns = max(1, self._stop_known_ns - self.stop_client_ns)
 
     @property
     def open(self) -> bool:
@@ -332,6 +338,8 @@ class RunRecorder:
 
     def _cut(self, block: FrameBlock) -> FrameBlock | None:
         t = block.t_ns
+        if not len(t):  # nothing to write, nor to count
+            return None
         mask = t >= self.start_client_ns
         if self.stop_client_ns is not None:
             mask &= t < self.stop_client_ns

@@ -353,7 +353,8 @@ class Coordinator:
         off = (entry.get("clock") or {}).get("offset_ns") or 0
         return judge_client(start_ns=start, stop_ns=stop, offset_ns=off, streams=last.get("counts") or {},
                             dropped=last.get("dropped", 0), closed=last.get("closed", ""), reason=last.get("reason", ""),
-                            outages=last.get("outages"), error=entry.get("error", ""))
+                            outages=last.get("outages"), error=entry.get("error", ""),
+                            stop_late_ns=last.get("stop_late_ns", 0))
 
     def _live_coverage(self, run: dict[str, Any], e: dict[str, Any]) -> dict[str, Any]:
         """The verdict so far of a client recording the current run: up to its latest status."""
@@ -632,6 +633,8 @@ class Coordinator:
                     "outages": last.get("outages", []), "clock": st.get("clock")})
         if last.get("file_counts") is not None:
             out["file_counts"] = last["file_counts"]
+        if last.get("stop_late_ns"):
+            out["stop_late_ns"] = last["stop_late_ns"]
         return out
 
     @staticmethod

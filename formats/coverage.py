@@ -193,13 +193,15 @@ def judge_client(
     reason: str = "",
     outages: list[dict[str, Any]] | None = None,
     error: str = "",
+    stop_late_ns: int = 0,
 ) -> dict[str, Any]:
     """A client's coverage of a run: one verdict per stream, and the client's own reasons.
 
     ``streams`` maps a stream to ``{count, first_t_ns, last_t_ns, rate_hz, gaps}`` on
     the client clock; ``offset_ns`` (coordinator minus client) maps them onto the
     coordinator clock of ``start_ns``/``stop_ns``. ``outages`` are the device's
-    lost/refused events (``t_ns``, ``end_ns``, ``text``).
+    lost/refused events (``t_ns``, ``end_ns``, ``text``). ``stop_late_ns``: how long after
+    its instant the client took the stop, when it had written samples from after it by then.
     """
     per = {}
     for name, s in streams.items():
@@ -227,6 +229,9 @@ def judge_client(
         reasons.append(f"a different device answered and was refused ({refused[-1].get('text', '')})")
     if not streams and not error:
         reasons.append("no streams recorded")
+    if stop_late_ns:
+        reasons.append(f"the stop reached the client {stop_late_ns / 1e9:.3f} s after its instant: samples "
+                       "from after it were written by then and are in its files")
     incomplete = reasons or any(v["verdict"] != COMPLETE for v in per.values())
     return {"verdict": INCOMPLETE if incomplete else COMPLETE, "reasons": reasons, "streams": per}
 

@@ -426,6 +426,47 @@ def test_a_stop_scheduled_in_the_past_keeps_its_grace_from_when_it_came(tmp_path
     np.testing.assert_array_equal(got, t[:81])
 
 
+def test_a_stop_that_came_after_samples_past_it_were_written_says_so(tmp_path):
+    """A file cannot take back what it has written: a stop that reaches the client after it wrote
+    samples from past the stop's instant (a saturated machine took it 0.6 s late) leaves them in
+    the files, and the run's verdict says why, not only that there are too many samples. A stop
+    as late that came before any such sample was written still cuts exactly, and says nothing."""
+    from acq_clients.recorder import RunRecorder
+    from formats.coverage import judge_client
+    from formats.frames import FrameBlock
+    from formats.meta import Header
+
+    period, n = 10_000_000, 100
+    for written_past_stop in (True, False):
+        now = [1_700_000_000_000_000_000]
+        data = tmp_path / str(written_past_stop)
+        rec = RunRecorder(str(data), Header("cyberglove", [STREAM], client_id="g", session_id="s", run_id="run-001"),
+                          run=1, clock=lambda: now[0])
+        t = now[0] + period * np.arange(n)
+        stop = int(t[40])  # 0.4 s after the start
+        rec.schedule_start(int(t[0]), int(t[0]))
+        upto = 100 if written_past_stop else 40  # what the writer had written when the stop came, 0.6 s late
+        rec.write_blocks([FrameBlock(STREAM, t[:upto], np.arange(upto), np.ones((upto, 22), np.uint8))])
+        now[0] = int(t[-1])
+        rec.schedule_stop(stop, stop)
+        rec.write_blocks([FrameBlock(STREAM, t[upto:], np.arange(upto, n), np.ones((n - upto, 22), np.uint8))])
+        summary = rec.close()
+        got = load(data / "s" / "run-001" / "g.mcap").streams[STREAM].t_ns
+        cov = judge_client(start_ns=int(t[0]), stop_ns=stop, offset_ns=0, closed="clean",
+                           streams={k: v.to_dict() for k, v in summary.counts.items()},
+                           stop_late_ns=summary.to_dict().get("stop_late_ns", 0))
+        if written_past_stop:
+            np.testing.assert_array_equal(got, t)  # the 60 samples after the stop stay
+            assert summary.stop_late_ns == now[0] - stop
+            assert cov["verdict"] == "incomplete"
+            assert "the stop reached the client 0.590 s after its instant: samples from after it were written " \
+                   "by then and are in its files" in cov["reasons"]
+        else:
+            np.testing.assert_array_equal(got, t[:40])
+            assert summary.stop_late_ns == 0 and "stop_late_ns" not in summary.to_dict()
+            assert cov["verdict"] == "complete", cov
+
+
 def test_ntp_status_from_a_real_chronyd_in_both_files(coord, start_client, tmp_path):
     from tests.support.chrony import ChronyServer, chronyd_missing_reason
 
