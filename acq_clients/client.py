@@ -833,11 +833,13 @@ class AcqClient:
             return P.ok(id=self.id, t_ns=self.clock())
         if op == "state":
             return P.ok(status=self.status())
-        if op == "start":  # the scheduled start's critical path
+        if op in ("start", "stop"):  # the critical path of a scheduled instant: not behind the client's lock
             session = P.check_name(msg.get("session"), "session")
             run = P.check_int(msg.get("run"), "run", lo=1, hi=999_999)
             with self._schedule_lock:
                 out = self._schedule(op, session, run, P.check_int(msg.get("at_ns"), "at_ns", lo=0))
+            if op == "stop":  # not at a start: hundreds of statuses at once delayed the other clients' replies
+                self._status_now.set()
             return P.ok(id=self.id, state=self.state(), **out)
         with self._lock:
             if op == "abort":
@@ -852,15 +854,10 @@ class AcqClient:
             run = P.check_int(msg.get("run"), "run", lo=1, hi=999_999)
             if op == "note":
                 return P.ok(id=self.id, **self._note(session, run, msg))
-            if op == "prepare":
-                name = msg.get("name") or ""
-                if name:
-                    P.check_name(name, "run name")
-                out = self._prepare(session, run, name, check_run_meta(msg.get("meta")))
-            else:
-                at_ns = P.check_int(msg.get("at_ns"), "at_ns", lo=0)
-                with self._schedule_lock:
-                    out = self._schedule(op, session, run, at_ns)
+            name = msg.get("name") or ""
+            if name:
+                P.check_name(name, "run name")
+            out = self._prepare(session, run, name, check_run_meta(msg.get("meta")))
         self._status_now.set()
         return P.ok(id=self.id, state=self.state(), **out)
 

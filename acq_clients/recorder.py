@@ -204,7 +204,8 @@ class RunRecorder:
         self.summary.stop_ns = int(coord_ns)
         if self._stop_known_ns is None:
             self._stop_known_ns = self.clock()
-            if any(c.last_t_ns is not None and c.last_t_ns >= self.stop_client_ns for c in self.summary.counts.values()):
+            written = list(self.summary.counts.values())  # one step: the writer may add a stream meanwhile
+            if any(c.last_t_ns is not None and c.last_t_ns >= self.stop_client_ns for c in written):
                 self.summary.stop_late_ns = max(1, self._stop_known_ns - self.stop_client_ns)
 
     @property

@@ -227,6 +227,26 @@ def test_a_device_not_streaming_at_its_prepare_is_reported_at_the_start(coord, s
     coord.run_stop(at_s=0.2)
 
 
+def _while_the_clients_lock_is_held(client, call):
+    """``call()`` while another thread holds the client's lock, as a writer preempted inside its
+    write would (released once ``call`` returns, or after 10 s)."""
+    held, answered = threading.Event(), threading.Event()
+
+    def hold():
+        with client._lock:
+            held.set()
+            answered.wait(10)
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    try:
+        assert held.wait(5)
+        return call()
+    finally:
+        answered.set()
+        holder.join(10)
+
+
 def test_a_start_does_not_wait_for_a_thread_that_holds_the_clients_lock(coord, start_client, tmp_path):
     """The writer, status and clock threads take the client's lock at an ordinary priority; on a
     saturated machine one of them can hold it, unscheduled, for a large part of a second. A
@@ -235,28 +255,30 @@ def test_a_start_does_not_wait_for_a_thread_that_holds_the_clients_lock(coord, s
     client = start_client("glove", rate=50.0)
     assert coord.wait_for_clients(["glove"], 10)
     coord.call("glove", "prepare", session="s1", run=1, name="")
-    held, answered = threading.Event(), threading.Event()
-
-    def hold():
-        with client._lock:  # as a writer preempted inside its write would
-            held.set()
-            answered.wait(10)
-
-    holder = threading.Thread(target=hold)
-    holder.start()
-    try:
-        assert held.wait(5)
-        at_ns = coord.clock() + 500_000_000
-        reply = coord.call("glove", "start", session="s1", run=1, at_ns=at_ns)
-    finally:
-        answered.set()
-        holder.join(10)
+    reply = _while_the_clients_lock_is_held(
+        client, lambda: coord.call("glove", "start", session="s1", run=1, at_ns=coord.clock() + 500_000_000))
     assert reply["client_ns"] and "late_ns" not in reply
     coord.call("glove", "stop", session="s1", run=1, at_ns=coord.clock() + 800_000_000)
     last = _wait_run_closed(coord, "glove", 1, 15)
     assert last["closed"] == "clean"
     rec = load(tmp_path / "glove" / "s1" / "run-001" / "glove.mcap").streams[STREAM]
     assert 0 <= int(rec.t_ns[0]) - reply["client_ns"] < 20_000_000 + 5_000_000  # cut at the instant
+
+
+def test_a_stop_does_not_wait_for_a_thread_that_holds_the_clients_lock(coord, start_client, tmp_path):
+    """The same for a stop: behind the client's lock, stops reached hundreds of clients up to 2.7 s
+    after their instant on a saturated machine, by when the samples after it were in the files."""
+    client = start_client("glove", rate=50.0)
+    assert coord.wait_for_clients(["glove"], 10)
+    coord.call("glove", "prepare", session="s1", run=1, name="")
+    coord.call("glove", "start", session="s1", run=1, at_ns=coord.clock() + 200_000_000)
+    reply = _while_the_clients_lock_is_held(
+        client, lambda: coord.call("glove", "stop", session="s1", run=1, at_ns=coord.clock() + 500_000_000))
+    assert reply["client_ns"] and "late_ns" not in reply
+    last = _wait_run_closed(coord, "glove", 1, 15)
+    assert last["closed"] == "clean" and "stop_late_ns" not in last
+    rec = load(tmp_path / "glove" / "s1" / "run-001" / "glove.mcap").streams[STREAM]
+    assert 0 < reply["client_ns"] - int(rec.t_ns[-1]) <= 20_000_000 + 5_000_000  # cut at the instant
 
 
 def test_a_client_declares_its_live_publishers_once_its_device_is_open(coord, start_client):
