@@ -34,6 +34,26 @@ def raise_hardware_priority(what: str) -> bool:
     return raise_priority(what, HARDWARE_NICE, quiet=True) or raise_priority(what, quiet=True)
 
 
+# The real-time class's lowest priority: for a process that only plays hardware (a benchmark's
+# simulated gloves, apart from their clients). Any normal thread, however nice, waits for
+# other work on a machine that hundreds of clients fill: at nice -15 a glove's records
+# went out 5 ms late at the median and 20 ms at the 90th percentile (256 clients on two
+# cores), at this priority 2 and 4 ms. The thread sleeps until each record is due, and the
+# kernel keeps a share of every second for normal threads (sched_rt_runtime_us).
+HARDWARE_RT_PRIORITY = 1
+
+
+def raise_realtime_priority(what: str) -> bool:
+    """Put the calling thread in the real-time class (``SCHED_FIFO``, :data:`HARDWARE_RT_PRIORITY`);
+    False where that is not allowed (CAP_SYS_NICE or an ``RLIMIT_RTPRIO`` allowance) or not Linux."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HARDWARE_RT_PRIORITY))
+    except (AttributeError, PermissionError, OSError):
+        return False
+    log.info("%s: at real-time priority %d", what, HARDWARE_RT_PRIORITY)
+    return True
+
+
 def raise_priority(what: str, nice: int = READ_NICE, *, quiet: bool = False) -> bool:
     """Give the calling thread nice value ``nice``; log (unless ``quiet``) and return False when not allowed."""
     try:

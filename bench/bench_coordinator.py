@@ -19,9 +19,14 @@
    100): this part measures the command fan-out of hundreds of clients on one 2-core
    machine, where in a lab each client has a computer of its own. The recording cost of
    a client at its device's full rate is measured by ``bench_loaded_lab`` and the
-   client benchmarks, not here. A worker's simulated gloves are served by one thread
-   (``protocols.serving.SimulatorGroup``), their streams on one grid: a real device costs
-   its client's computer nothing. ``--load-sessions worker`` is another such hosting
+   client benchmarks, not here. A worker's simulated gloves run in a process of their own
+   (``--load-gloves own``, the default; ``worker`` puts them in the client worker), served
+   by one thread (``protocols.serving.SimulatorGroup``), their streams on one grid, that
+   thread in the real-time class where allowed: a real device's timing depends neither on
+   its client nor on the host's load. (In the client workers, the gloves' records went out
+   5-50 ms late at the median, up to 1.5 s during a run stop, waiting for the workers'
+   interpreter lock; in their own processes at nice -15, 4-14 ms and 88 ms; at real-time
+   priority 2 ms and 39 ms: 256 clients on two cores.) ``--load-sessions worker`` is another such hosting
    choice: the clients of a worker process share one Zenoh session (each still has its
    own liveliness token, queryables and publishers; no access control here, so one
    identity is no loss), as a lab's clients, each alone on its computer, never would.
@@ -141,12 +146,27 @@ def bench_spread(tmp: str, n: int, runs: int) -> None:
                 s.stop()
 
 
-def worker(ep: str, data: str, ids: list[str], ready_file: str, rate_hz: float, shared: bool) -> None:
-    """Run several clients (each with its glove simulator) in this process until stdin closes."""
+def worker(ep: str, data: str, ids: list[str], ready_file: str, rate_hz: float, shared: bool,
+           ports_file: str) -> None:
+    """Run several clients in this process until stdin closes: with their glove simulators, or
+    on the gloves a glove worker simulates (``ports_file``, its ports: not ``-``)."""
+    import json
+
     from replay.workers import serve_glove_clients
 
+    ports = None
+    if ports_file != "-":
+        with open(ports_file) as f:
+            ports = json.load(f)
     serve_glove_clients(ep, data, ids, ready_file, rate_hz=rate_hz, live_hz=2, still=True, shared_session=shared,
-                        keep_truth=True)
+                        keep_truth=True, ports=ports)
+
+
+def glove_worker(ports_file: str, rate_hz: float, ids: list[str]) -> None:
+    """Simulate the gloves of a client worker in a process of their own until stdin closes."""
+    from replay.workers import serve_gloves
+
+    serve_gloves(ids, ports_file, rate_hz=rate_hz, still=True, keep_truth=True)
 
 
 def stub_worker(ep: str, ready_file: str, ids: list[str]) -> None:
@@ -221,24 +241,32 @@ def bench_fanout(tmp: str, n: int, per_worker: int = 64, rounds: int = 5) -> Non
 
 
 def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, sessions: str = "client",
-               runs: int = 1) -> None:
-    """A coordinator process with ``n`` clients in worker processes: CPU, memory, run start/stop, ``runs`` times."""
+               runs: int = 1, gloves: str = "own") -> None:
+    """A coordinator process with ``n`` clients in worker processes: CPU, memory, run start/stop, ``runs`` times.
+    ``gloves``: the simulated gloves in processes of their own (one per client worker), or in the workers."""
     from acq_common import protocol as P
 
     ep = endpoint()
     server = Proc(["server", "--listen", ep, "--data", os.path.join(tmp, f"load-server-{n}"), "--session", "load"],
                   os.path.join(tmp, f"load-server-{n}.log"))
-    workers = []
+    workers: list = []
+    glove_procs: list = []
     data = os.path.join(tmp, f"load-clients-{n}")
     try:
         server.wait_log("coordinator ready", 30)
         ids = [f"c{i:03d}" for i in range(n)]
         for k in range(0, n, per_worker):
+            ports = "-"
+            if gloves == "own":
+                ports = os.path.join(tmp, f"ports-{n}-{k}.json")
+                glove_procs.append((_start_worker(["--glove-worker", ports, str(rate_hz), *ids[k:k + per_worker]]),
+                                    ports))
+                if not _wait_files([ports], 60):
+                    print(f"the glove worker of clients {ids[k]}.. gave no ports within 60 s")
+                    return
             ready = os.path.join(tmp, f"ready-{n}-{k}")
-            w = subprocess.Popen([sys.executable, "-m", "bench.bench_coordinator", "--worker", ep,
-                                  data, ready, str(rate_hz), sessions, *ids[k:k + per_worker]],
-                                 cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            workers.append((w, ready))
+            workers.append((_start_worker(["--worker", ep, data, ready, str(rate_hz), sessions, ports,
+                                           *ids[k:k + per_worker]]), ready))
         import zenoh
 
         with zenoh.open(_settings(connect=[ep]).client_config(wait=False)) as z:
@@ -247,11 +275,12 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, se
                 return
             held = 0
             for k in range(runs):
-                held += _load_run(z, key, server.pid, workers, data, ids, rate_hz, sessions, k + 1)
+                held += _load_run(z, key, server.pid, workers, glove_procs or workers, data, ids, rate_hz,
+                                  sessions, k + 1)
             if runs > 1:
                 print(f"scheduled start held for {n} clients in {held} of {runs} runs")
     finally:
-        for w, _ in workers:
+        for w, _ in workers + glove_procs:  # the clients first, while their ports are there
             try:
                 w.stdin.close()
                 w.wait(60)
@@ -261,15 +290,31 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, se
         server.close()
 
 
-def _load_run(z, key: str, server_pid: int, workers: list, data: str, ids: list[str], rate_hz: float,
-              sessions: str, number: int) -> bool:
-    """One run of the load benchmark (idle, run start, the run, run stop), measured and reported."""
+def _start_worker(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "bench.bench_coordinator", *args], cwd=REPO,
+                            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _wait_files(paths: list[str], timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while not all(os.path.exists(p) for p in paths):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def _load_run(z, key: str, server_pid: int, workers: list, glove_procs: list, data: str, ids: list[str],
+              rate_hz: float, sessions: str, number: int) -> bool:
+    """One run of the load benchmark (idle, run start, the run, run stop), measured and reported;
+    ``glove_procs``: the processes that simulate the gloves (the workers themselves, or their own)."""
     from acq_common import protocol as P
 
     n = len(ids)
     worker_pids = [w.pid for w, _ in workers]
+    own = [w.pid for w, _ in glove_procs if w.pid not in worker_pids]
     load_before = os.getloadavg()[0]
-    meter = _CpuMeter(server_pid, worker_pids)
+    meter = _CpuMeter(server_pid, worker_pids, own)
     meter.during("idle", lambda: time.sleep(3.0))
     t = time.perf_counter()
     start = meter.during("run start", lambda: P.call(z, key, "run_start", timeout=120, at_s=0.5))
@@ -284,7 +329,8 @@ def _load_run(z, key: str, server_pid: int, workers: list, data: str, ids: list[
         print(f"  run stop: {exc}")
     t_stop = time.perf_counter() - t
     clean = sum(1 for r in stop["clients"].values() if r.get("closed") == "clean")
-    print(f"run {number}: coordinator with {n} clients ({len(worker_pids)} worker processes, gloves at {rate_hz:g} Hz, "
+    print(f"run {number}: coordinator with {n} clients ({len(worker_pids)} worker processes, gloves at {rate_hz:g} Hz "
+          f"{f'in {len(own)} processes of their own' if own else 'in the workers'}, "
           f"{'a Zenoh session per worker' if sessions == 'worker' else 'a Zenoh session per client'}), "
           f"load average before {load_before:.1f}, after {os.getloadavg()[0]:.1f}; "
           f"CPU in % of one core ({os.cpu_count()} cores on this machine, shared), RSS of the coordinator:")
@@ -293,15 +339,18 @@ def _load_run(z, key: str, server_pid: int, workers: list, data: str, ids: list[
           f"run stop (0.5 s ahead, until {clean}/{n} closed clean) {t_stop * 1e3:.0f} ms")
     bad = [r["coverage"] for r in stop["clients"].values() if (r.get("coverage") or {}).get("verdict") == "incomplete"]
     if bad:  # the coordinator's own judgement of each recording (not part of "held")
-        why = Counter(_kind(reason) for cov in bad for st in (cov.get("streams") or {}).values()
-                      for reason in st.get("reasons", []))
-        print(f"  {len(bad)} recording(s) judged incomplete: " + "; ".join(f"{k} {w}" for w, k in why.most_common()))
-    return _report_start(data, start, stop, ids, rate_hz, _truth(workers, data, number))
+        reasons = [reason for cov in bad for reason in cov.get("reasons", [])]  # the client's, then its streams'
+        reasons += [reason for cov in bad for st in (cov.get("streams") or {}).values() for reason in st.get("reasons", [])]
+        why = Counter(_kind(reason) for reason in reasons)
+        example = {_kind(reason): reason for reason in reversed(reasons)}  # the first of each kind
+        print(f"  {len(bad)} recording(s) judged incomplete: " + "; ".join(f"{k} {w} (e.g. {example[w]})"
+                                                                          for w, k in why.most_common()))
+    return _report_start(data, start, stop, ids, rate_hz, _truth(glove_procs, data, number))
 
 
 def _truth(workers: list, data: str, number: int, timeout: float = 60.0) -> dict[str, np.ndarray]:
-    """Each simulated glove's true record instants so far (``(n, 2)``: seq, wall ns), from its worker
-    (``handle simulate --truth``'s CSV, one file per glove)."""
+    """Each simulated glove's true record instants so far (``(n, 2)``: seq, wall ns), from the worker
+    that simulates it (``handle simulate --truth``'s CSV, one file per glove)."""
     folders = [os.path.join(data, f"truth-{number}-{i}") for i in range(len(workers))]
     for (w, _), folder in zip(workers, folders):
         w.stdin.write(f"truth {folder}\n".encode())
@@ -327,31 +376,33 @@ def _kind(reason: str) -> str:
 
 
 class _CpuMeter:
-    """CPU of the coordinator and of the client workers over named phases."""
+    """CPU of the coordinator, of the client workers and of the glove workers (if any) over named phases."""
 
-    def __init__(self, server_pid: int, worker_pids: list[int]) -> None:
+    def __init__(self, server_pid: int, worker_pids: list[int], glove_pids: list[int]) -> None:
         import psutil
 
         self.server = psutil.Process(server_pid)
         self.workers = [psutil.Process(p) for p in worker_pids]
-        self.rows: list[tuple[str, float, float, float, float]] = []
+        self.gloves = [psutil.Process(p) for p in glove_pids]
+        self.rows: list[tuple[str, float, float, float, float, float]] = []
 
     @staticmethod
     def _cpu(procs) -> float:
         return sum(sum(p.cpu_times()[:2]) for p in procs)
 
     def during(self, name: str, work):
-        s0, w0, t0 = self._cpu([self.server]), self._cpu(self.workers), time.perf_counter()
+        s0, w0, g0, t0 = self._cpu([self.server]), self._cpu(self.workers), self._cpu(self.gloves), time.perf_counter()
         out = work()
         dt = time.perf_counter() - t0
         self.rows.append((name, dt, (self._cpu([self.server]) - s0) / dt * 100,
-                          (self._cpu(self.workers) - w0) / dt * 100, self.server.memory_info().rss / 2**20))
+                          (self._cpu(self.workers) - w0) / dt * 100, (self._cpu(self.gloves) - g0) / dt * 100,
+                          self.server.memory_info().rss / 2**20))
         return out
 
     def report(self) -> None:
-        for name, dt, server, workers, rss in self.rows:
+        for name, dt, server, workers, gloves, rss in self.rows:
             print(f"  {name:>9} ({dt:5.2f} s): coordinator {server:5.1f} %, RSS {rss:4.0f} MiB; "
-                  f"client workers {workers:5.0f} %")
+                  f"client workers {workers:5.0f} %" + (f"; glove workers {gloves:4.0f} %" if self.gloves else ""))
 
 
 def _wait_idle(z, key: str, n: int, timeout: float = 300.0) -> bool:
@@ -500,6 +551,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--load-sessions", choices=("client", "worker"), default="client",
                     help="the load benchmark's Zenoh sessions: one per client (default), or one per worker "
                          "process shared by its clients (each keeps its own token, keys and publishers)")
+    ap.add_argument("--load-gloves", choices=("own", "worker"), default="own",
+                    help="where the load benchmark's simulated gloves run: in processes of their own, one per "
+                         "client worker (default; a device's timing does not depend on its client), or in the "
+                         "client workers (their threads then wait for the workers' interpreter lock)")
     ap.add_argument("--load-runs", type=int, default=1,
                     help="runs of the load benchmark per client count, one after the other (default 1)")
     ap.add_argument("--fanout", type=int, nargs="*", default=[32, 128, 256],
@@ -508,10 +563,15 @@ def main(argv: list[str] | None = None) -> None:
                     help="round trip with password logins and roles (the coordinator as its own session)")
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     ap.add_argument("--stub-worker", nargs="+", help=argparse.SUPPRESS)
+    ap.add_argument("--glove-worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        ep, data, ready, rate, sessions, *ids = args.worker
-        worker(ep, data, ids, ready, float(rate), sessions == "worker")
+        ep, data, ready, rate, sessions, ports, *ids = args.worker
+        worker(ep, data, ids, ready, float(rate), sessions == "worker", ports)
+        return
+    if args.glove_worker:
+        ports, rate, *ids = args.glove_worker
+        glove_worker(ports, float(rate), ids)
         return
     if args.stub_worker:
         ep, ready, *ids = args.stub_worker
@@ -525,7 +585,7 @@ def main(argv: list[str] | None = None) -> None:
         for n in args.fanout:
             bench_fanout(tmp, n)
         for n in args.load_clients:
-            bench_load(tmp, n, args.per_worker, args.load_rate, args.load_sessions, args.load_runs)
+            bench_load(tmp, n, args.per_worker, args.load_rate, args.load_sessions, args.load_runs, args.load_gloves)
 
 
 if __name__ == "__main__":

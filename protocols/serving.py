@@ -16,7 +16,7 @@ from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
 
-from acq_common.priority import precise_timers, raise_hardware_priority
+from acq_common.priority import precise_timers, raise_hardware_priority, raise_realtime_priority
 from protocols.framing import MAX_LINE, FrameFormat, split_command
 
 from .pty import PtyLink
@@ -437,11 +437,12 @@ class SimulatorGroup:
     :meth:`start` runs the group, :meth:`stop` ends it and releases every simulator.
     """
 
-    def __init__(self, sims: list[SerialSimulator], poll_s: float = 0.5) -> None:
+    def __init__(self, sims: list[SerialSimulator], poll_s: float = 0.5, *, realtime: bool = False) -> None:
         if any(s.link.pty is None for s in sims):
             raise ValueError("a simulator group serves pseudo-terminals only")
         self.sims = list(sims)
         self.poll_s = poll_s
+        self.realtime = realtime  # its thread in the real-time class where allowed (a process of simulators only)
         self._by_fd = {s.link.pty.master_fd: s for s in self.sims}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -459,7 +460,9 @@ class SimulatorGroup:
             s._release()
 
     def run(self) -> None:
-        raise_hardware_priority("SimulatorGroup")  # it plays hardware, as a simulator's own thread does
+        # it plays hardware, as a simulator's own thread does
+        if not (self.realtime and raise_realtime_priority("SimulatorGroup")):
+            raise_hardware_priority("SimulatorGroup")
         precise_timers()
         while not self._stop.is_set():
             plans = [(s, *s._plan()) for s in self.sims]
