@@ -37,8 +37,8 @@ def raise_hardware_priority(what: str) -> bool:
 # The real-time class's lowest priority: for a process that only plays hardware (a benchmark's
 # simulated gloves, apart from their clients). Any normal thread, however nice, waits for
 # other work on a machine that hundreds of clients fill: at nice -15 a glove's records
-# went out 5 ms late at the median and 20 ms at the 90th percentile (256 clients on two
-# cores), at this priority 2 and 4 ms. The thread sleeps until each record is due, and the
+# went out 4-14 ms late at the median and up to 41 ms at the 90th percentile (256 clients
+# on two cores), at this priority 2.1 and 3.8 ms. The thread sleeps until each record is due, and the
 # kernel keeps a share of every second for normal threads (sched_rt_runtime_us).
 HARDWARE_RT_PRIORITY = 1
 
