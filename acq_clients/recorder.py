@@ -204,9 +204,20 @@ class RunRecorder:
         self.summary.stop_ns = int(coord_ns)
         if self._stop_known_ns is None:
             self._stop_known_ns = self.clock()
-            written = list(self.summary.counts.values())  # one step: the writer may add a stream meanwhile
-            if any(c.last_t_ns is not None and c.last_t_ns >= self.stop_client_ns for c in written):
-                self.summary.stop_late_ns = max(1, self._stop_known_ns - self.stop_client_ns)
+            for c in list(self.summary.counts.values()):  # one step: the writer may add a stream meanwhile
+                if c.last_t_ns is not None:
+                    self._note_past_stop(c.last_t_ns)
+
+    def _note_past_stop(self, last_written_ns: int) -> None:
+        """A sample stamped ``last_written_ns`` is in the files: past the stop, the stop came late.
+
+        Called by the writer after each block and by :meth:`schedule_stop` (a stop takes no lock
+        that a write holds: between them, one of the two sees the other's write)."""
+        stop = self.stop_client_ns
+        if stop is None or last_written_ns < stop or self.summary.stop_late_ns:
+            return
+        known = self._stop_known_ns if self._stop_known_ns is not None else self.clock()
+        self.summary.stop_late_ns = max(1, known - stop)
 
     @property
     def open(self) -> bool:
@@ -263,6 +274,7 @@ class RunRecorder:
                 c.first_t_ns = int(cut.t_ns[0])
             c.last_t_ns = int(cut.t_ns[-1])
             c.count += len(cut)
+            self._note_past_stop(c.last_t_ns)
 
     def add_outage(self, event: dict[str, Any]) -> None:
         """A device event of this run: ``device_lost`` opens an outage, ``device_reconnected`` ends it,

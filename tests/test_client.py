@@ -429,26 +429,36 @@ def test_a_stop_scheduled_in_the_past_keeps_its_grace_from_when_it_came(tmp_path
 def test_a_stop_that_came_after_samples_past_it_were_written_says_so(tmp_path):
     """A file cannot take back what it has written: a stop that reaches the client after it wrote
     samples from past the stop's instant (a saturated machine took it 0.6 s late) leaves them in
-    the files, and the run's verdict says why, not only that there are too many samples. A stop
-    as late that came before any such sample was written still cuts exactly, and says nothing."""
+    the files, and the run's verdict says why, not only that there are too many samples: also
+    when it comes while the writer writes a block it cut before the stop was known. A stop as
+    late that came before any such sample was written still cuts exactly, and says nothing."""
     from acq_clients.recorder import RunRecorder
     from formats.coverage import judge_client
     from formats.frames import FrameBlock
     from formats.meta import Header
 
     period, n = 10_000_000, 100
-    for written_past_stop in (True, False):
+    for case in ("written before", "came during the write", "nothing past it written"):
+        written_past_stop = case != "nothing past it written"
         now = [1_700_000_000_000_000_000]
-        data = tmp_path / str(written_past_stop)
+        data = tmp_path / case.replace(" ", "-")
         rec = RunRecorder(str(data), Header("cyberglove", [STREAM], client_id="g", session_id="s", run_id="run-001"),
                           run=1, clock=lambda: now[0])
         t = now[0] + period * np.arange(n)
         stop = int(t[40])  # 0.4 s after the start
         rec.schedule_start(int(t[0]), int(t[0]))
-        upto = 100 if written_past_stop else 40  # what the writer had written when the stop came, 0.6 s late
+
+        def take_the_stop():
+            now[0] = int(t[-1])  # 0.6 s late
+            rec.schedule_stop(stop, stop)
+
+        if case == "came during the write":  # the stop takes no lock a write holds: it can come mid-block
+            first, write = rec.writers[0], rec.writers[0].write_block
+            first.write_block = lambda block: (take_the_stop(), write(block))[1]
+        upto = 100 if written_past_stop else 40  # what the writer had cut or written when the stop came
         rec.write_blocks([FrameBlock(STREAM, t[:upto], np.arange(upto), np.ones((upto, 22), np.uint8))])
-        now[0] = int(t[-1])
-        rec.schedule_stop(stop, stop)
+        if rec.stop_client_ns is None:
+            take_the_stop()
         rec.write_blocks([FrameBlock(STREAM, t[upto:], np.arange(upto, n), np.ones((n - upto, 22), np.uint8))])
         summary = rec.close()
         got = load(data / "s" / "run-001" / "g.mcap").streams[STREAM].t_ns
