@@ -152,6 +152,49 @@ def test_a_really_full_disk_closes_files_and_every_count_is_what_they_hold(tiny_
     assert not [p for p in os.listdir(tiny_disk) if p.endswith(".reserve")]  # the reserve was given up
 
 
+def test_a_disk_that_fills_during_an_mcap_write_leaves_a_whole_file(tiny_disk):
+    """A disk that fills part way through a chunk's write takes only part of it, with no error
+    (a short write; the file is unbuffered): the rest is written or fails, the part-written chunk
+    is cut off, and once there is room again the file closes whole, every sample of the chunks
+    before it there (before, the next records followed the cut chunk: 'unknown opcode')."""
+    from acq_common.errors import FormatError
+    from formats.frames import FrameBlock
+    from formats.mcap.writer import McapWriter
+    from formats.meta import Header
+
+    stream = "cyberglove/joints"
+    rng = np.random.default_rng(0)
+    t0 = 1_700_000_000_000_000_000
+    path = tiny_disk / "g.mcap"
+    w = McapWriter(path, Header("cyberglove", [stream], client_id="g", session_id="s", run_id="run-001"),
+                   background_flush=False)
+
+    def block(k: int, n: int) -> FrameBlock:
+        t = t0 + 10_000_000 * np.arange(k, k + n)
+        return FrameBlock(stream, t, np.arange(k, k + n), rng.integers(1, 255, (n, 22)).astype(np.uint8))
+
+    w.write_block(block(0, 100))
+    w.flush()
+    whole = os.path.getsize(path)
+    filler = tiny_disk / "filler"
+    with open(filler, "wb", buffering=0) as f:  # the disk full, then one page of it free again
+        try:
+            while f.write(b"\0" * 4096):
+                pass
+        except OSError:
+            pass
+    os.truncate(filler, max(0, os.path.getsize(filler) - 4096))
+    w.write_block(block(100, 2000))  # random values: a chunk of ~50 KB, compressed
+    with pytest.raises(FormatError, match="No space left on device"):
+        w.flush()
+    assert os.path.getsize(path) == whole  # the part-written chunk is cut off
+    os.remove(filler)
+    w.drop_buffered()  # the client gives up the samples it could not write
+    w.close(closed="disk_full", reason="disk full")
+    got = load(path).streams[stream]  # strict: a whole file
+    np.testing.assert_array_equal(got.seq, np.arange(100))
+
+
 def _check_write_error_bookkeeping(lab, why: str, *, whole: bool = False) -> None:
     """After a write error: footers, manifest, run stop output and the files' contents agree.
 
