@@ -8,6 +8,7 @@ large file never has to fit in memory; ``load()`` gathers them.
 
 from __future__ import annotations
 
+import errno
 import os
 import time
 from abc import ABC, abstractmethod
@@ -19,6 +20,17 @@ from acq_common.errors import FormatError
 from .frames import Frame, FrameBlock
 from .meta import CLOSE_STATES, OUTAGE_KINDS, ClockRecord, Event, Footer, Header, StreamStats
 from .recording import Recording, StreamData
+
+
+def write_all(f, data: bytes) -> None:
+    """Write every byte of ``data`` to the unbuffered file ``f``: a disk that fills during a
+    write takes only part of it (a short count, no error); the rest is written or raises OSError."""
+    view = memoryview(data)
+    while view:
+        n = f.write(view)
+        if not n:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        view = view[n:]
 
 
 class RecordingWriter(ABC):

@@ -21,7 +21,6 @@ a killed process leaves every older sample in complete chunks.
 from __future__ import annotations
 
 import atexit
-import errno
 import json
 import os
 import struct
@@ -35,7 +34,7 @@ import numpy as np
 import zstandard  # the default codec: imported with the writer, not at the first file (a client opens it during a prepare)
 
 from . import records as R
-from formats.base import RecordingWriter
+from formats.base import RecordingWriter, write_all
 from acq_common.errors import FormatError
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Event, Footer, Header, StreamStats
@@ -270,23 +269,13 @@ class McapWriter(RecordingWriter):
         """Append bytes to the file; returns their offset."""
         off = self._pos
         try:
-            self._write_all(data)
+            write_all(self._f, data)
         except OSError as exc:
             self._roll_back(off)
             raise FormatError(f"{self.path}: cannot write at byte {off}: {exc.strerror}") from exc
         self._crc = zlib.crc32(data, self._crc)
         self._pos += len(data)
         return off
-
-    def _write_all(self, data: bytes) -> None:
-        """Write every byte: the file is unbuffered, and a disk that fills during a write takes
-        only part of it (a short count, no error); the rest is written or fails."""
-        view = memoryview(data)
-        while view:
-            n = self._f.write(view)
-            if not n:
-                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-            view = view[n:]
 
     def _roll_back(self, offset: int) -> None:
         """Cut a part-written record off (a full disk stops a write part way): the file then

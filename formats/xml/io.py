@@ -31,7 +31,7 @@ from . import block as xml_block, codec as xml_codec, meta as xml_meta
 from .collect import Collector
 from .lines import LineBuffer
 from formats.crc import crc32 as fast_crc32
-from formats.base import RecordingReader, RecordingWriter
+from formats.base import RecordingReader, RecordingWriter, write_all
 from formats.catalog import StreamSpec, stream
 from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
 from formats.frames import FrameBlock
@@ -158,14 +158,11 @@ class XmlWriter(RecordingWriter):
             if not self._chunks:
                 return
             data = b"".join(self._chunks)
-            view = memoryview(data + xml_meta.seal(data))
             self._chunks.clear()
             self._size = 0
             start = self._file.tell()
             try:
-                while view:
-                    n = self._file.write(view)
-                    view = view[n:]
+                write_all(self._file, data + xml_meta.seal(data))
                 if self._fsync:
                     os.fsync(self._file.fileno())
             except OSError:
