@@ -24,7 +24,7 @@
    by one thread (``protocols.serving.SimulatorGroup``), their streams on one grid, that
    thread in the real-time class where allowed: a real device's timing depends neither on
    its client nor on the host's load. (In the client workers, the gloves' records went out
-   5-50 ms late at the median, up to 1.5 s during a run stop, waiting for the workers'
+   5-78 ms late at the median, up to 1.5 s during a run stop, waiting for the workers'
    interpreter lock; in their own processes at nice -15, 4-14 ms and 88 ms; at real-time
    priority 2 ms and 39 ms: 256 clients on two cores.) ``--load-sessions worker`` is another such hosting
    choice: the clients of a worker process share one Zenoh session (each still has its
@@ -355,18 +355,17 @@ def _truth(workers: list, data: str, number: int, timeout: float = 60.0) -> dict
     for (w, _), folder in zip(workers, folders):
         w.stdin.write(f"truth {folder}\n".encode())
         w.stdin.flush()
+    from replay.cli import read_truth
+
     deadline = time.monotonic() + timeout
     out: dict[str, np.ndarray] = {}
     for folder in folders:
-        while not os.path.exists(os.path.join(folder, "done")) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        if not os.path.exists(os.path.join(folder, "done")):
+        if not _wait_files([os.path.join(folder, "done")], max(0.0, deadline - time.monotonic())):
             print(f"  no truth from a worker within {timeout:g} s ({folder})")
             continue
         for name in os.listdir(folder):
             if name.endswith(".csv"):
-                rows = np.loadtxt(os.path.join(folder, name), delimiter=",", skiprows=1, dtype=np.int64, ndmin=2)
-                out[name[:-4]] = rows.reshape(-1, 2)
+                out[name[:-4]] = read_truth(os.path.join(folder, name))
     return out
 
 

@@ -12,7 +12,10 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+import warnings
 from typing import Any
+
+import numpy as np
 
 from acq_common.errors import SimulateError
 
@@ -121,6 +124,16 @@ def write_truth(path: str, truth: list[tuple[int, int]]) -> None:
             f.writelines(f"{q},{t}\n" for q, t in truth)
     except OSError as exc:
         raise SimulateError(f"cannot write the truth file {path}: {exc.strerror}") from exc
+
+
+def read_truth(path: str) -> np.ndarray:
+    """A truth file of :func:`write_truth`: ``(n, 2)`` int64, ``seq`` and ``t_ns``."""
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "loadtxt: input contained no data", UserWarning)  # no sample yet
+            return np.loadtxt(path, delimiter=",", skiprows=1, dtype=np.int64, ndmin=2).reshape(-1, 2)
+    except (OSError, ValueError) as exc:
+        raise SimulateError(f"cannot read the truth file {path}: {exc}") from exc
 
 
 def _announce(device: str, sim: Any, seconds: float | None) -> None:

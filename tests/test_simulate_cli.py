@@ -12,6 +12,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from acq_clients.devices.cyberglove import CyberGlove
 from acq_clients.devices.polhemus import Liberty
@@ -144,3 +146,26 @@ def test_client_command_line():
     assert client_command("rubik", {"interface": "socketcan", "channel": "vcan0", "dbc": "my cube.dbc"}) == (
         "handle client rubik --can-interface socketcan --can-channel vcan0 --option 'dbc=my cube.dbc'"
     )
+
+
+@settings(suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.tuples(st.integers(0, 2**62), st.integers(0, 2**62)), max_size=50))
+def test_a_truth_file_reads_back_what_was_written(tmp_path_factory, truth):
+    """``--truth``'s CSV (``seq,t_ns``) as the benchmarks read it back: the same numbers, empty included."""
+    from replay.cli import read_truth, write_truth
+
+    path = str(tmp_path_factory.mktemp("truth") / "t.csv")
+    write_truth(path, truth)
+    got = read_truth(path)
+    assert got.shape == (len(truth), 2) and got.dtype == np.int64
+    assert got.tolist() == [list(row) for row in truth]
+
+
+def test_a_truth_file_that_is_not_one_says_so(tmp_path):
+    from acq_common.errors import SimulateError
+    from replay.cli import read_truth
+
+    path = tmp_path / "t.csv"
+    path.write_text("seq,t_ns\n1,two\n")
+    with pytest.raises(SimulateError, match="cannot read the truth file"):
+        read_truth(str(path))
