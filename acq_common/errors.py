@@ -222,3 +222,14 @@ class ExperimentError(ConfigError):
 
 class LabelError(HandleError, ValueError):
     """A labels file that cannot be read, or a label change that is refused."""
+
+
+class MissingExtraError(HandleError, ImportError):
+    """A command needs an optional dependency that this installation lacks.
+
+    ``extra`` names the ``pip install 'handle-acq[EXTRA]'`` group that brings it.
+    """
+
+    def __init__(self, message: str, *, extra: str) -> None:
+        self.extra = extra
+        super().__init__(message)

@@ -15,6 +15,7 @@ from acq_common.errors import ConfigError
 from formats.catalog import DEVICES, POLHEMUS_MAX_STATIONS
 
 from .live import LOG_TOPIC, image_topic, json_topic, pose_topic, source_frame
+from acq_common.extras import import_extra
 
 GLOVE_PLOTTED = ("thumb_mcp", "index_mcp", "middle_mcp", "ring_mcp", "little_mcp", "wrist_flexion")
 
@@ -32,7 +33,7 @@ def parse_ids(text: str) -> dict[str, str]:
 
 def lab_layout(ids: dict[str, str] | None = None) -> str:
     """The layout as Foxglove's JSON (deterministic: the same ids give the same text)."""
-    import foxglove.layouts as fl
+    fl = import_extra("foxglove.layouts", "the Foxglove layout")
 
     ids = ids or {d: d for d in DEVICES}
     tracker, glove, grip, cube, can = (ids[d] for d in ("polhemus", "cyberglove", "tekscan", "rubik", "sensing_can"))

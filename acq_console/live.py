@@ -29,6 +29,7 @@ from typing import Any
 from .feed import LabFeed, LiveSample
 from .views import CM_PER_M, IMAGE_STREAMS, POSE_STREAM, active_stations, image_of, json_schema, named
 from .watch import LabWatch
+from acq_common.extras import import_extra
 
 log = logging.getLogger("handle.live")
 
@@ -75,7 +76,7 @@ class FoxgloveBridge:
     """
 
     def __init__(self, make_feed, host: str = "127.0.0.1", port: int = 8765, *, name: str = "handle-acq") -> None:
-        import foxglove
+        foxglove = import_extra("foxglove", "the Foxglove live view")
 
         self.watch = LabWatch()
         self.ctx = foxglove.Context()

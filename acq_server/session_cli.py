@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 from typing import Any
+from acq_common.extras import import_extra
 
 
 def register(subparsers) -> None:
@@ -118,7 +119,7 @@ def cmd_table(args: argparse.Namespace) -> int:
         table.to_csv(args.csv, index=False)
         print(f"wrote {len(table)} run(s) to {args.csv}")
         return 0
-    import pandas as pd
+    pd = import_extra("pandas", "the run table")
 
     with pd.option_context("display.max_rows", None, "display.width", 200, "display.max_colwidth", 40):
         shown = table.drop(columns=["path", "start_ns", "stop_ns"])

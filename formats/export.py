@@ -27,6 +27,7 @@ from .catalog import StreamSpec, stream
 from .frames import FrameBlock
 from .meta import ClockRecord, Event, Footer, Header
 from .recording import Recording, StreamData
+from acq_common.extras import import_extra
 
 TABLE_FORMATS = ("csv", "parquet")
 META_KEY = "handle.meta"
@@ -133,7 +134,7 @@ class CsvExporter(TableExporter):
         self._file.write(",".join((*KEY_COLUMNS, *self.columns)) + "\n")
 
     def _write(self, block: FrameBlock) -> None:
-        import pandas as pd
+        pd = import_extra("pandas", "the CSV export")
 
         n = len(block)
         own = self._channel_values(block)
@@ -160,7 +161,7 @@ class ParquetExporter(TableExporter):
     format = "parquet"
 
     def __init__(self, path: str | os.PathLike, header: Header) -> None:
-        import pyarrow as pa
+        pa = import_extra("pyarrow", "the Parquet export")
         import pyarrow.parquet as pq
 
         super().__init__(path, header)
@@ -226,7 +227,7 @@ def read_table(path: str | os.PathLike) -> Recording:
 
 
 def _read_parquet(path: str):
-    import pyarrow.parquet as pq
+    pq = import_extra("pyarrow.parquet", "reading Parquet exports")
 
     try:
         raw = (pq.read_metadata(path).metadata or {}).get(META_KEY.encode())
@@ -239,7 +240,7 @@ def _read_parquet(path: str):
 
 
 def _read_csv(path: str):
-    import pandas as pd
+    pd = import_extra("pandas", "reading CSV exports")
 
     meta_path = csv_meta_path(path)
     try:

@@ -10,6 +10,7 @@ import numpy as np
 from .catalog import StreamSpec, stream
 from .frames import FrameBlock
 from .meta import OUTAGE_KINDS, ClockRecord, Event, Footer, Header
+from acq_common.extras import import_extra
 
 
 @dataclass
@@ -56,7 +57,7 @@ class StreamData:
         )
 
     def to_pandas(self):
-        import pandas as pd
+        pd = import_extra("pandas", "DataFrames")
 
         flat = self.values.reshape(len(self), -1)
         df = pd.DataFrame(flat, columns=list(self.channels))

@@ -34,6 +34,7 @@ from formats.recording import Recording
 from .convert import convert
 from .loading import load
 from .session import Run, Session, pick_files
+from acq_common.extras import import_extra
 
 
 @dataclass(frozen=True)
@@ -186,6 +187,7 @@ def _dispatch(fn, args, workers, scheduler) -> Iterator[tuple[int, Any]]:
 
 
 def _on_dask(fn, args, scheduler: str) -> Iterator[tuple[int, Any]]:
+    import_extra("distributed", "batch processing on dask")
     from distributed import Client, as_completed as dask_completed
 
     try:

@@ -23,6 +23,7 @@ from formats.coverage import run_record_verdict
 
 from .align import AlignmentError, fit_clock
 from .labels import Label, read_labels
+from acq_common.extras import import_extra
 
 
 @dataclass(frozen=True)
@@ -165,7 +166,7 @@ TABLE_COLUMNS = ["run", "name", "task", "condition", "participant", "repetition"
 
 def table(infos, folder: str):
     """A DataFrame with one row per run (:data:`TABLE_COLUMNS`)."""
-    import pandas as pd
+    pd = import_extra("pandas", "the run table")
 
     rows = []
     for r in infos:

@@ -32,6 +32,7 @@ from acq_common.errors import FormatError
 from .align import align_recording
 from .experiment import read_manifest
 from .session import load_session
+from acq_common.extras import import_extra
 
 
 def _seconds(t_ns, t0_ns: int):
@@ -40,6 +41,7 @@ def _seconds(t_ns, t0_ns: int):
 
 def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict: bool = True) -> str:
     """Write ``session_dir`` as one NWB file ``out``; returns its path."""
+    import_extra("pynwb", "the NWB export")
     from hdmf.backends.hdf5.h5_utils import H5DataIO
     from pynwb import NWBHDF5IO, NWBFile, TimeSeries
     from pynwb.epoch import TimeIntervals

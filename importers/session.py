@@ -25,6 +25,7 @@ from .experiment import Note, RunInfo, file_notes, run_infos, select, table
 from .labels import Label
 from .loading import load
 from acq_common.layout import find_runs, run_dir as _run_dir
+from acq_common.extras import import_extra
 
 _SUFFIXES = {sfx: name for name, (_, _, _, sfx) in FORMATS.items()}
 
@@ -179,7 +180,7 @@ class Session:
 
     def summary(self):
         """A DataFrame with one row per (run, client, stream): samples, time span, effective rate."""
-        import pandas as pd
+        pd = import_extra("pandas", "the session summary")
 
         rows = []
         for number, client, rec in self.recordings():

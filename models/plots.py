@@ -6,9 +6,11 @@ import os
 from collections.abc import Sequence
 
 import numpy as np
+from acq_common.extras import import_extra
 
 
 def new_figure(w: float, h: float):
+    import_extra("matplotlib", "plots")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

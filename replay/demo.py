@@ -234,11 +234,9 @@ def _scenario_sources(scenario: str, seed: int, devices: tuple[str, ...], out: T
 
 
 def _run_models(session_dir: str, out: TextIO, scenario: str | None = None, seed: int = 0) -> list[str]:
-    """Run the models on the demo data when the models package offers a demo hook."""
-    try:
-        from models.demo import run_on_session
-    except ImportError:
-        return []
+    """Run the models on the demo data."""
+    from models.demo import run_on_session
+
     plots = run_on_session(session_dir, scenario, out=out, seed=seed)
     for p in plots:
         out.write(f"  plot: {os.path.relpath(p, session_dir)}\n")

@@ -1,0 +1,1 @@
+"""Acquisition clients: the per-device runtime that records runs, and the device drivers."""

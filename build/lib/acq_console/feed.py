@@ -1,0 +1,254 @@
+"""What the operator's live programs see of the lab, over one Zenoh session.
+
+The clients publish decimated live samples (``<prefix>/clients/<id>/live/<stream>``,
+DROP, low priority) and their status; the coordinator answers operator commands on
+``<prefix>/coord/cmd``. :class:`LabFeed` gathers all of it for the Foxglove bridge
+and the browser console:
+
+- live samples go into a mailbox that keeps only the newest sample of each stream
+  (Zenoh's callback threads only ever overwrite a slot, so a slow viewer never
+  holds up the session, let alone a recording); a pump thread hands them on at
+  most ``rate_hz`` per stream (a token bucket holding two, so a stream arriving
+  at that rate with jitter passes unthinned) and counts what it overwrote;
+- client statuses and presence (liveliness) are handed on as they arrive;
+- the coordinator's ``status`` is asked every ``coord_period_s`` on the same
+  read-only queryable (``coord/status``) as ``handle status``; :meth:`command`
+  sends ``run_start``, ``run_stop`` and ``note`` the way ``handle run`` does.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from acq_common import protocol as P
+from formats.catalog import STREAMS, StreamSpec
+from acq_common.errors import HandleError
+
+log = logging.getLogger("handle.live")
+
+DEFAULT_RATE_HZ = 30.0
+BURST = 2.0  # samples a stream may send back to back after a pause (token bucket size)
+
+
+@dataclass(slots=True)
+class LiveSample:
+    """One decimated live sample of one client's stream."""
+
+    cid: str
+    stream: str
+    t_ns: int
+    seq: int
+    values: np.ndarray  # the catalog shape and dtype (float for poses, NaN rows kept)
+    arrived_ns: int  # when it reached this process (time.time_ns)
+
+    @property
+    def spec(self) -> StreamSpec:
+        return STREAMS[self.stream]
+
+
+@dataclass
+class FeedStats:
+    """Counters of the feed: what came, what went on, what was overwritten or refused."""
+
+    received: int = 0
+    delivered: int = 0
+    thinned: int = 0  # overwritten in the mailbox before it was handed on
+    refused: int = 0  # unknown stream or malformed sample
+    per_stream: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class _Slot:
+    payload: bytes | None = None
+    arrived_ns: int = 0
+    tokens: float = BURST
+    t_tokens: float = 0.0
+
+
+class LabFeed:
+    """Live samples, statuses and the coordinator's state of one lab; ``start()``, then ``close()``.
+
+    ``z`` is an open client-mode Zenoh session (the caller owns and closes it).
+    Callbacks run in the feed's own threads: ``on_samples(list[LiveSample])``,
+    ``on_status(cid, status)``, ``on_presence(cid, alive)``,
+    ``on_coord(status | None, error_text)``.
+    """
+
+    def __init__(self, z, keys: P.Keys, *, rate_hz: float = DEFAULT_RATE_HZ, coord_period_s: float = 1.0,
+                 timeout: float = 30.0,
+                 on_samples: Callable[[list[LiveSample]], None] | None = None,
+                 on_status: Callable[[str, dict[str, Any]], None] | None = None,
+                 on_presence: Callable[[str, bool], None] | None = None,
+                 on_coord: Callable[[dict[str, Any] | None, str], None] | None = None) -> None:
+        if not rate_hz > 0:
+            raise P.ProtocolError(f"live rate must be above 0 Hz, not {rate_hz!r}")
+        self.z = z
+        self.keys = keys
+        self.rate_hz = float(rate_hz)
+        self.coord_period_s = coord_period_s
+        self.timeout = timeout
+        self.on_samples = on_samples or (lambda samples: None)
+        self.on_status = on_status or (lambda cid, st: None)
+        self.on_presence = on_presence or (lambda cid, alive: None)
+        self.on_coord = on_coord or (lambda st, err: None)
+        self.stats = FeedStats()
+        self._slots: dict[str, _Slot] = {}
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._coord_now = threading.Event()
+        self._entities: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._live_head = f"{keys.prefix}/clients/"
+
+    # -- life ------------------------------------------------------------------------------
+    def start(self) -> "LabFeed":
+        z = self.z
+        self._entities = [
+            z.declare_subscriber(self.keys.live_any(), self._on_live),
+            z.declare_subscriber(self.keys.status_any, self._on_status_sample),
+            z.liveliness().declare_subscriber(self.keys.clients_any, self._on_token, history=True),
+        ]
+        self._threads = [threading.Thread(target=f, name=f"feed-{n}", daemon=True)
+                         for n, f in (("pump", self._pump), ("coord", self._coord_loop))]
+        for t in self._threads:
+            t.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._coord_now.set()
+        for ent in self._entities:
+            try:
+                ent.undeclare()
+            except Exception:  # the session may be closing already
+                pass
+        for t in self._threads:
+            t.join(timeout=10)
+
+    def __enter__(self) -> "LabFeed":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- operator commands (the path and ops of `handle run` / `handle status`) -----------
+    def command(self, op: str, **fields: Any) -> dict[str, Any]:
+        """Call the coordinator's command queryable; raises RemoteError / NoReplyError."""
+        if op not in P.COORD_OPS:
+            raise P.ProtocolError(f"unknown operator command {op!r} (expected one of {', '.join(P.COORD_OPS)})")
+        try:
+            return P.call(self.z, self.keys.coord_cmd, op, timeout=self.timeout, **fields)
+        finally:
+            self._coord_now.set()  # show the effect at once
+
+    # -- Zenoh callbacks: constant work, never blocking -------------------------------
+    def _on_live(self, sample) -> None:
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        now = time.time_ns()
+        with self._lock:
+            slot = self._slots.get(key)
+            if slot is None:
+                slot = self._slots[key] = _Slot(t_tokens=time.monotonic())
+            if slot.payload is not None:
+                self.stats.thinned += 1
+            slot.payload, slot.arrived_ns = payload, now
+            self.stats.received += 1
+        self._wake.set()
+
+    def _on_status_sample(self, sample) -> None:
+        try:
+            cid = self.keys.client_id_of(str(sample.key_expr))
+            st = P.decode(sample.payload.to_bytes())
+        except P.ProtocolError as exc:
+            log.debug("status ignored: %s", exc)
+            return
+        self._safe(self.on_status, cid, st)
+
+    def _on_token(self, sample) -> None:
+        import zenoh
+
+        try:
+            cid = self.keys.client_id_of(str(sample.key_expr))
+        except P.ProtocolError:
+            return
+        self._safe(self.on_presence, cid, sample.kind == zenoh.SampleKind.PUT)
+
+    # -- pump: hand on the newest sample of each stream, at most rate_hz --------------------
+    def _pump(self) -> None:
+        while not self._stop.is_set():
+            due, wait = self._take_due(time.monotonic())
+            if due:
+                samples = [s for s in (self._decode(k, p, t) for k, p, t in due) if s is not None]
+                if samples:
+                    self.stats.delivered += len(samples)
+                    self._safe(self.on_samples, samples)
+            if wait is None:
+                self._wake.wait(1.0)
+                self._wake.clear()
+            elif wait > 0:
+                self._stop.wait(wait)
+
+    def _take_due(self, now: float) -> tuple[list[tuple[str, bytes, int]], float | None]:
+        due, wait = [], None
+        with self._lock:
+            self._wake.clear()
+            for key, slot in self._slots.items():
+                if slot.payload is None:
+                    continue
+                slot.tokens = min(BURST, slot.tokens + (now - slot.t_tokens) * self.rate_hz)
+                slot.t_tokens = now
+                if slot.tokens >= 1.0:
+                    slot.tokens -= 1.0
+                    due.append((key, slot.payload, slot.arrived_ns))
+                    slot.payload = None
+                else:
+                    left = (1.0 - slot.tokens) / self.rate_hz
+                    wait = left if wait is None else min(wait, left)
+        return due, wait
+
+    def _decode(self, key: str, payload: bytes, arrived_ns: int) -> LiveSample | None:
+        try:
+            cid = self.keys.client_id_of(key)
+            stream = key.split("/live/", 1)[1]
+            spec = STREAMS[stream]
+            msg = json.loads(payload)
+            dtype = np.float64 if spec.dtype.kind == "f" else spec.dtype
+            values = np.asarray(msg["values"], dtype=dtype).reshape(spec.shape)
+            sample = LiveSample(cid, stream, int(msg["t_ns"]), int(msg["seq"]), values, arrived_ns)
+        except (P.ProtocolError, IndexError, KeyError, TypeError, ValueError) as exc:
+            self.stats.refused += 1
+            if self.stats.refused in (1, 100, 10_000):
+                log.warning("live sample on %s refused (%d so far): %s", key, self.stats.refused, exc)
+            return None
+        self.stats.per_stream[f"{cid}/{stream}"] = self.stats.per_stream.get(f"{cid}/{stream}", 0) + 1
+        return sample
+
+    # -- coordinator status ------------------------------------------------------------------
+    def _coord_loop(self) -> None:
+        while not self._stop.is_set():
+            self._coord_now.clear()
+            try:
+                # coord/status: answered for viewers too (coord/cmd is the operators')
+                st = P.call(self.z, self.keys.coord_status, "status", timeout=min(self.timeout, 5.0))
+                self._safe(self.on_coord, st, "")
+            except HandleError as exc:
+                self._safe(self.on_coord, None, str(exc))
+            self._coord_now.wait(self.coord_period_s)
+
+    @staticmethod
+    def _safe(fn, *args) -> None:
+        try:
+            fn(*args)
+        except Exception:  # a viewer's bug must not end the feed
+            log.exception("live view callback failed")

@@ -1,0 +1,1 @@
+"""The coordinator: client registry, sessions and runs, scheduled triggers, time reference, collection."""

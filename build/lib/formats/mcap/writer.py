@@ -1,0 +1,567 @@
+"""MCAP writer: one chunked, compressed, indexed file per client per run.
+
+Layout written (see docs/format-mcap.md):
+
+- magic, Header (profile ``ros2``), every Schema and Channel (outside chunks,
+  before any message), Metadata ``handle.header``;
+- Chunks, each holding messages of one channel only, so all of a chunk's
+  message records have the same length and decode as one numpy array;
+  each chunk is followed by its Message Index record. Metadata
+  ``handle.clock`` records go between chunks when they happen;
+- at close: Metadata ``handle.footer``, Data End (data CRC), the summary
+  (schemas, channels, statistics, metadata and chunk indexes, summary
+  offsets) and the Footer.
+
+A chunk is closed when it reaches ``chunk_size`` bytes or when its first
+message has waited ``flush_interval_s`` (a background thread makes sure of
+that even if no more samples arrive); closed chunks go straight to the OS, so
+a killed process leaves every older sample in complete chunks.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import os
+import struct
+import threading
+import time
+import weakref
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+import zstandard  # the default codec: imported with the writer, not at the first file (a client opens it during a prepare)
+
+from . import records as R
+from formats.base import RecordingWriter, write_all
+from acq_common.errors import FormatError
+from formats.frames import Frame, FrameBlock
+from formats.meta import ClockRecord, Event, Footer, Header, StreamStats
+from .seq import META_SEQ_BASE, SeqState
+from .ros2_layouts import CdrLayout, layout
+
+PROFILE = "ros2"
+LIBRARY = "handle-acq"
+SCHEMA_ENCODING = "ros2msg"
+MESSAGE_ENCODING = "cdr"
+META_HEADER = "handle.header"
+META_CLOCK = "handle.clock"
+META_FOOTER = "handle.footer"
+META_EVENT = "handle.event"
+# Events are also messages of one JSON channel with Foxglove's Log schema, so a
+# viewer shows outages and notes on the timeline; the metadata records are what
+# the reader takes (they are written at once and survive a cut file alike).
+EVENTS_TOPIC = "/events"
+EVENTS_SCHEMA = "foxglove.Log"
+_EVENTS_JSON_SCHEMA = json.dumps({
+    "title": "foxglove.Log", "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+        "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal"},
+        "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
+        "line": {"type": "integer"}, "kind": {"type": "string"}, "end_ns": {"type": ["integer", "null"]},
+        "stream": {"type": "string"}, "detail": {"type": "object"},
+    },
+}).encode()
+_WARNING_KINDS = frozenset({"device_lost", "device_refused", "disk_error", "seq_reset", "time_jump"})
+# Flush a chunk a little before its deadline so that scheduling delays on a
+# loaded machine do not push the oldest sample past ``flush_interval_s``.
+_FLUSH_MARGIN = 0.8
+ZSTD_LEVEL = -1
+_PACK_MSG = struct.Struct("<IQQ").pack_into
+_PACK_STAMP = struct.Struct("<II").pack_into
+
+
+def record_dtype(lay: CdrLayout) -> np.dtype:
+    """Structured dtype of one complete MCAP Message record of ``lay``'s stream."""
+    base = R.RECORD_PREFIX + R.MESSAGE_FIXED
+    fields = {
+        "opcode": (np.dtype("u1"), 0),
+        "length": (np.dtype("<u8"), 1),
+        "channel_id": (np.dtype("<u2"), 9),
+        "sequence": (np.dtype("<u4"), 11),
+        "log_time": (np.dtype("<u8"), 15),
+        "publish_time": (np.dtype("<u8"), 23),
+        **lay.field_offsets(base),
+    }
+    return np.dtype(
+        {
+            "names": list(fields),
+            "formats": [f[0] for f in fields.values()],
+            "offsets": [f[1] for f in fields.values()],
+            "itemsize": base + lay.size,
+        }
+    )
+
+
+def metadata_json(obj: dict) -> dict[str, str]:
+    """The string map of a handle.* metadata record: the object as JSON under ``json``."""
+    return {"json": json.dumps(obj, separators=(",", ":"), sort_keys=True)}
+
+
+@dataclass
+class _Channel:
+    """Encoding state and the open chunk of one stream."""
+
+    id: int
+    stream: str
+    layout: CdrLayout
+    dtype: np.dtype
+    template: np.ndarray  # one record's bytes (u1)
+    parts: list[bytes] = field(default_factory=list)
+    times: list[np.ndarray] = field(default_factory=list)
+    nbytes: int = 0
+    opened: float = 0.0
+    count: int = 0  # messages written in closed chunks
+    raw_template: bytes = b""
+    stamp_at: int = 0
+    copy_at: int | None = None  # where the values go when they are the record's tail in catalog order
+    pieces: list = field(default_factory=list)  # (record offset, DataField) for the other layouts
+    width: int = 0
+    single_times: bool = True  # the open chunk's times are all ints (per-frame writes)
+    seq: SeqState = field(default_factory=SeqState)
+    base: int | None = None  # exact seq of the open chunk's first message, when the rule cannot give it
+
+    def encode(self, block: FrameBlock) -> np.ndarray:
+        n = len(block)
+        rec = np.empty(n, dtype=self.dtype)
+        rec.view(np.uint8).reshape(n, self.dtype.itemsize)[...] = self.template
+        t = block.t_ns
+        rec["sequence"] = block.seq & 0xFFFFFFFF
+        rec["log_time"] = t
+        rec["publish_time"] = block.t_read_ns  # the read time (docs/time.md); log_time is the sample's instant
+        sec, nsec = np.divmod(t, 1_000_000_000)
+        rec["sec"] = sec  # int32 as in builtin_interfaces/Time: wraps after 2038, log_time does not
+        rec["nanosec"] = nsec
+        self.layout.fill(rec, block.values)
+        return rec
+
+    def encode_one(self, t: int, seq: int, values: np.ndarray, t_read: int) -> bytearray:
+        """One message record as bytes, without numpy block machinery for the common layouts."""
+        buf = bytearray(self.raw_template)
+        sec, nsec = divmod(t, 1_000_000_000)
+        _PACK_MSG(buf, 11, seq & 0xFFFFFFFF, t, t_read)
+        _PACK_STAMP(buf, self.stamp_at, sec & 0xFFFFFFFF, nsec)
+        if self.copy_at is not None:
+            buf[self.copy_at : self.copy_at + len(self.template) - self.copy_at] = values.astype(
+                self.layout.stream.dtype.newbyteorder("<"), copy=False
+            ).tobytes()
+        else:
+            flat = values.reshape(-1)
+            for off, f in self.pieces:
+                v = flat[f.src] if f.scale is None else flat[f.src] * f.scale
+                buf[off : off + v.size * f.dtype.itemsize] = v.astype(f.dtype.newbyteorder("<")).tobytes()
+        return buf
+
+
+class McapWriter(RecordingWriter):
+    """Write a recording as MCAP (ros2msg schemas, CDR messages).
+
+    ``compression`` is ``"zstd"``, ``"lz4"`` or ``""`` (``compression_level``
+    None: the codec's default here, zstd -1); ``chunk_size`` is the
+    uncompressed size at which a chunk is closed; ``flush_interval_s`` the
+    longest time a sample waits in memory; ``fsync`` also asks the OS to
+    write closed chunks to the disk (power-loss safety, costs disk syncs).
+    ``background_flush=False``: no thread of its own closes the chunks that are
+    due; the owner calls :meth:`flush_if_due` often enough (a recording client's
+    writer thread does, at every wake-up, and hundreds of clients on one machine
+    had two such threads each).
+    """
+
+    suffix = ".mcap"
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        header: Header,
+        *,
+        compression: str = "zstd",
+        chunk_size: int = 1 << 20,
+        flush_interval_s: float = 1.0,
+        compression_level: int | None = None,
+        fsync: bool = False,
+        background_flush: bool = True,
+    ) -> None:
+        super().__init__(path, header)
+        if compression not in R.COMPRESSIONS:
+            raise FormatError(f"{self.path}: unknown MCAP compression {compression!r}; use one of {R.COMPRESSIONS}")
+        if chunk_size <= 0 or flush_interval_s <= 0:
+            raise ValueError("chunk_size and flush_interval_s must be positive")
+        self.compression = compression
+        self.chunk_size = int(chunk_size)
+        self.flush_interval_s = float(flush_interval_s)
+        self._fsync = fsync
+        self._compress = _compressor(compression, compression_level)
+        self._lock = threading.RLock()
+        self._wake = threading.Condition(self._lock)
+        self._pos = 0
+        self._crc = 0
+        self._schemas: list[bytes] = []
+        self._channel_recs: list[bytes] = []
+        self._chunk_indexes: list[R.ChunkIndex] = []
+        self._metadata_index: list[tuple[int, int, str]] = []
+        self._t_min: int | None = None
+        self._t_max: int | None = None
+        self._events_channel = 0
+        self._event_count = 0
+        try:
+            self._f = open(self.path, "wb", buffering=0)
+        except OSError as exc:
+            raise FormatError(f"{self.path}: cannot create: {exc.strerror}") from exc
+        try:
+            self._channels = self._register(header)
+            self._start()
+        except BaseException:
+            self._f.close()
+            raise
+        self._flusher = None
+        if background_flush:
+            self._flusher = threading.Thread(target=self._flush_loop, name=f"mcap-flush {self.path}", daemon=True)
+            self._flusher.start()
+        _OPEN.add(self)
+
+    # -- setup --------------------------------------------------------------
+    def _register(self, header: Header) -> dict[str, _Channel]:
+        channels: dict[str, _Channel] = {}
+        schema_ids: dict[tuple[str, str], int] = {}
+        for name in header.streams:
+            lay = layout(name)
+            key = (lay.schema_name, lay.schema_text)
+            if key not in schema_ids:
+                schema_ids[key] = len(schema_ids) + 1
+                self._schemas.append(
+                    R.schema_record(schema_ids[key], lay.schema_name, SCHEMA_ENCODING, lay.schema_text.encode())
+                )
+            cid = len(channels) + 1
+            self._channel_recs.append(
+                R.channel_record(cid, schema_ids[key], "/" + name, MESSAGE_ENCODING, _channel_metadata(lay))
+            )
+            dt = record_dtype(lay)
+            template = np.zeros(1, dtype=dt)
+            raw = template.view(np.uint8)
+            raw[R.RECORD_PREFIX + R.MESSAGE_FIXED :] = np.frombuffer(lay.template, np.uint8)
+            template["opcode"] = R.OP_MESSAGE
+            template["length"] = dt.itemsize - R.RECORD_PREFIX
+            template["channel_id"] = cid
+            ch = channels[name] = _Channel(cid, name, lay, dt, raw.copy())
+            ch.raw_template = raw.tobytes()
+            base = R.RECORD_PREFIX + R.MESSAGE_FIXED
+            ch.stamp_at = base + lay.stamp_offset
+            only = lay.fields[0] if len(lay.fields) == 1 else None
+            if only is not None and only.identity and base + only.offset + lay.stream.sample_nbytes == dt.itemsize:
+                ch.copy_at = base + only.offset
+            ch.pieces = [(base + f.offset, f) for f in lay.fields]
+            ch.width = lay.stream.width
+        schema_id = len(schema_ids) + 1
+        self._schemas.append(R.schema_record(schema_id, EVENTS_SCHEMA, "jsonschema", _EVENTS_JSON_SCHEMA))
+        self._events_channel = len(channels) + 1
+        self._channel_recs.append(R.channel_record(self._events_channel, schema_id, EVENTS_TOPIC, "json", {}))
+        return channels
+
+    def _start(self) -> None:
+        self._emit(R.MAGIC + R.header_record(PROFILE, LIBRARY))
+        self._emit(b"".join(self._schemas) + b"".join(self._channel_recs))
+        self._emit_metadata(META_HEADER, self.header.to_dict())
+
+    # -- low level ----------------------------------------------------------
+    def _emit(self, data: bytes) -> int:
+        """Append bytes to the file; returns their offset."""
+        off = self._pos
+        try:
+            write_all(self._f, data)
+        except OSError as exc:
+            self._roll_back(off)
+            raise FormatError(f"{self.path}: cannot write at byte {off}: {exc.strerror}") from exc
+        self._crc = zlib.crc32(data, self._crc)
+        self._pos += len(data)
+        return off
+
+    def _roll_back(self, offset: int) -> None:
+        """Cut a part-written record off (a full disk stops a write part way): the file then
+        always ends on a whole record, and a reader finds every record before it."""
+        try:
+            os.ftruncate(self._f.fileno(), offset)
+            self._f.seek(offset)
+        except OSError:
+            pass  # not a regular file (e.g. /dev/full): the write error is what counts
+
+    def _emit_metadata(self, name: str, obj: dict) -> None:
+        rec = R.metadata_record(name, metadata_json(obj))
+        off = self._emit(rec)
+        self._metadata_index.append((off, len(rec), name))
+
+    # -- RecordingWriter ----------------------------------------------------
+    def _write_block(self, block: FrameBlock) -> None:
+        if block.t_ns.min() < 0 or block.t_read_ns.min() < 0:
+            raise FormatError(f"{self.path}: {block.stream}: negative t_ns cannot be an MCAP log time")
+        ch = self._channels[block.stream]
+        rec = ch.encode(block)
+        per_chunk = max(1, self.chunk_size // ch.dtype.itemsize)
+        with self._lock:
+            i, n = 0, len(rec)
+            while i < n:
+                k = ch.seq.accept(block.seq[i:])
+                if k == 0:  # the 32-bit sequence cannot carry this value: new chunk with a seq base
+                    self._close_chunk(ch)
+                    ch.base = int(block.seq[i])
+                    ch.seq.rebase(ch.base)
+                    k = ch.seq.accept(block.seq[i:])
+                for j in range(i, i + k, per_chunk):
+                    stop = min(j + per_chunk, i + k)
+                    self._append(ch, rec[j:stop], block.t_ns[j:stop])
+                i += k
+            self._close_old(time.monotonic())
+
+    def write(self, frame: Frame) -> None:
+        """Write one frame (a fast path for live acquisition: no block is built)."""
+        self._check_open()
+        ch = self._channels.get(frame.stream)
+        values = np.asarray(frame.values)
+        t, seq, t_read = int(frame.t_ns), int(frame.seq), int(frame.read_ns)
+        if ch is None or t < 0 or t_read < 0 or values.size != ch.width:
+            return super().write(frame)  # raises the same errors as write_block
+        raw = ch.encode_one(t, seq, values, t_read)
+        with self._lock:
+            if not ch.seq.accept_one(seq):
+                return super().write(frame)  # needs a seq base: the block path handles it
+            self._append(ch, raw, t)
+            self._close_old(time.monotonic())
+        stats = self.footer.streams.get(frame.stream)
+        if stats is None:
+            stats = self.footer.streams[frame.stream] = StreamStats()
+        stats.add(t, t, 1)
+
+    def _append(self, ch: _Channel, raw: np.ndarray | bytearray, t: np.ndarray | int) -> None:
+        """Add encoded records (an array, or one record's bytes and int time) to the open chunk."""
+        one = isinstance(raw, bytearray)
+        size = len(raw) if one else raw.nbytes
+        if ch.nbytes and ch.nbytes + size > self.chunk_size:
+            self._close_chunk(ch)
+        if not ch.parts:
+            ch.opened = time.monotonic()
+            self._wake.notify()
+        ch.parts.append(raw if one else raw.tobytes())
+        ch.times.append(t)
+        ch.single_times = ch.single_times and one
+        ch.nbytes += size
+        if ch.nbytes >= self.chunk_size:
+            self._close_chunk(ch)
+
+    def _write_clock(self, record: ClockRecord) -> None:
+        with self._lock:
+            self._emit_metadata(META_CLOCK, record.to_dict())
+
+    def _write_event(self, event: Event) -> None:
+        """The event as a metadata record and as a Log message in a chunk of its own, on disk at once."""
+        with self._lock:
+            self._emit_metadata(META_EVENT, event.to_dict())
+            if event.t_ns >= 0:
+                self._emit_event_message(event)
+            self._sync()
+
+    def _emit_event_message(self, event: Event) -> None:
+        t = int(event.t_ns)
+        log = {
+            "timestamp": {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000},
+            "level": 3 if event.kind in _WARNING_KINDS else 2,
+            "message": f"{event.kind}: {event.text}" if event.text else event.kind,
+            "name": self.header.client_id, "file": "", "line": 0,
+            "kind": event.kind, "end_ns": event.end_ns, "stream": event.stream, "detail": event.detail,
+        }
+        data = R.message_record(self._events_channel, self._event_count, t, t, json.dumps(log).encode())
+        chunk = R.chunk_record(t, t, len(data), zlib.crc32(data), "", data)
+        idx = np.zeros(1, dtype=R.MESSAGE_INDEX_ENTRY)
+        idx["log_time"] = t
+        mindex = R.message_index_record(self._events_channel, idx)
+        off = self._emit(chunk + mindex)
+        self._chunk_indexes.append(
+            R.ChunkIndex(t, t, off, len(chunk), {self._events_channel: off + len(chunk)}, len(mindex), "",
+                         len(data), len(data))
+        )
+        self._t_min = t if self._t_min is None else min(self._t_min, t)
+        self._t_max = t if self._t_max is None else max(self._t_max, t)
+        self._event_count += 1
+
+    def flush(self) -> None:
+        """Close every open chunk and hand it to the OS."""
+        with self._lock:
+            if self._f.closed:
+                return
+            for ch in self._channels.values():
+                self._close_chunk(ch)
+            self._sync()
+
+    def flush_if_due(self) -> None:
+        """Close the chunks whose first message is about to be ``flush_interval_s`` old."""
+        with self._lock:
+            if not self._f.closed:
+                self._close_old(time.monotonic())
+
+    def _finish(self, footer: Footer) -> None:
+        _OPEN.discard(self)
+        with self._lock:
+            self._wake.notify()
+        if self._flusher is not None:
+            self._flusher.join()
+        with self._lock:
+            try:
+                for ch in self._channels.values():
+                    self._close_chunk(ch)
+                ending = self._pos
+                try:
+                    self._emit_metadata(META_FOOTER, footer.to_dict())
+                    self._emit(R.data_end_record(self._crc))
+                    self._write_summary()
+                except FormatError:
+                    self._roll_back(ending)  # a footer without its summary would claim a whole file
+                    raise
+                self._sync()
+            finally:
+                self._f.close()
+
+    def drop_buffered(self) -> None:
+        with self._lock:
+            for ch in self._channels.values():
+                ch.parts.clear()
+                ch.times.clear()
+                ch.single_times = True
+                ch.nbytes = 0
+
+    # -- chunks -------------------------------------------------------------
+    def _close_chunk(self, ch: _Channel) -> None:
+        if not ch.parts:
+            return
+        data = b"".join(ch.parts)
+        if ch.single_times:  # only single frames: a list of ints
+            times = np.array(ch.times, dtype=np.int64)
+        else:
+            times = np.concatenate([np.atleast_1d(np.asarray(t, dtype=np.int64)) for t in ch.times])
+        n = len(times)
+        t0, t1 = int(times.min()), int(times.max())
+        packed = self._compress(data)
+        chunk = R.chunk_record(t0, t1, len(data), zlib.crc32(data), self.compression, packed)
+        idx = np.empty(n, dtype=R.MESSAGE_INDEX_ENTRY)
+        idx["log_time"] = times
+        idx["offset"] = np.arange(n, dtype=np.uint64) * np.uint64(ch.dtype.itemsize)
+        mindex = R.message_index_record(ch.id, idx)
+        if ch.base is not None:
+            self._emit_metadata(META_SEQ_BASE, {"stream": ch.stream, "channel": ch.id, "seq": ch.base})
+            ch.base = None
+        off = self._emit(chunk + mindex)
+        self._chunk_indexes.append(
+            R.ChunkIndex(
+                t0, t1, off, len(chunk), {ch.id: off + len(chunk)}, len(mindex), self.compression,
+                len(packed), len(data),
+            )
+        )
+        self._t_min = t0 if self._t_min is None else min(self._t_min, t0)
+        self._t_max = t1 if self._t_max is None else max(self._t_max, t1)
+        ch.count += n
+        ch.parts.clear()
+        ch.times.clear()
+        ch.single_times = True
+        ch.nbytes = 0
+
+    def _close_old(self, now: float) -> None:
+        deadline = now - self.flush_interval_s * _FLUSH_MARGIN
+        closed = False
+        for ch in self._channels.values():
+            if ch.parts and ch.opened <= deadline:
+                self._close_chunk(ch)
+                closed = True
+        if closed and self._fsync:
+            self._sync()
+
+    def _sync(self) -> None:
+        if self._fsync:
+            os.fsync(self._f.fileno())
+
+    def _flush_loop(self) -> None:
+        """Close chunks whose first message is about to be ``flush_interval_s`` old."""
+        wait_max = self.flush_interval_s * _FLUSH_MARGIN
+        with self._lock:
+            while not self._closed:
+                opened = [ch.opened for ch in self._channels.values() if ch.parts]
+                timeout = wait_max if not opened else max(0.0, min(opened) + wait_max - time.monotonic())
+                self._wake.wait(timeout)
+                if self._closed or self._f.closed:
+                    return
+                try:
+                    self._close_old(time.monotonic())
+                except FormatError:
+                    return  # the next write_block reports the same error to the caller
+
+    # -- summary ------------------------------------------------------------
+    def _write_summary(self) -> None:
+        summary_start = self._pos
+        groups: list[tuple[int, bytes]] = [
+            (R.OP_SCHEMA, b"".join(self._schemas)),
+            (R.OP_CHANNEL, b"".join(self._channel_recs)),
+            (R.OP_STATISTICS, R.statistics_record(self._statistics())),
+            (R.OP_METADATA_INDEX, b"".join(R.metadata_index_record(*m) for m in self._metadata_index)),
+            (R.OP_CHUNK_INDEX, b"".join(R.chunk_index_record(ci) for ci in self._chunk_indexes)),
+        ]
+        offsets = []
+        summary = bytearray()
+        for opcode, data in groups:
+            if data:
+                offsets.append(R.summary_offset_record(opcode, summary_start + len(summary), len(data)))
+                summary += data
+        summary_offset_start = summary_start + len(summary)
+        summary += b"".join(offsets)
+        head = R.footer_body_head(summary_start, summary_offset_start)
+        crc = zlib.crc32(head, zlib.crc32(summary))
+        self._emit(bytes(summary) + head + crc.to_bytes(4, "little") + R.MAGIC)
+
+    def _statistics(self) -> R.Statistics:
+        counts = {ch.id: ch.count for ch in self._channels.values() if ch.count}
+        if self._event_count:
+            counts[self._events_channel] = self._event_count
+        return R.Statistics(
+            message_count=sum(counts.values()),
+            schema_count=len(self._schemas),
+            channel_count=len(self._channel_recs),
+            metadata_count=len(self._metadata_index),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._t_min or 0,
+            message_end_time=self._t_max or 0,
+            channel_message_counts=counts,
+        )
+
+
+_OPEN: "weakref.WeakSet[McapWriter]" = weakref.WeakSet()
+
+
+@atexit.register
+def _flush_open_writers() -> None:
+    """A writer left open at interpreter exit: its buffered chunks still reach the file."""
+    for w in list(_OPEN):
+        try:
+            w.flush()
+        except FormatError:
+            pass
+
+
+def _channel_metadata(lay: CdrLayout) -> dict[str, str]:
+    spec = lay.stream
+    return {
+        "stream": spec.name,
+        "dtype": spec.dtype.str,
+        "shape": ",".join(map(str, spec.shape)),
+        "units": lay.message_units,  # of the values in the messages (metres, w last for poses)
+        "catalog_units": spec.units,  # of the values importers return (the catalog's)
+        "rate_hz": repr(spec.rate_hz),
+    }
+
+
+def _compressor(name: str, level: int | None):
+    """The compress function of a codec. zstd defaults to level -1 (its fast mode): on noisy
+    tactile data about 12 % larger than level 1, and about 3x faster to decompress."""
+    if name == "zstd":
+        return zstandard.ZstdCompressor(level=ZSTD_LEVEL if level is None else level).compress
+    if name == "lz4":
+        import lz4.frame
+
+        return lambda data: lz4.frame.compress(data, compression_level=level or 0)
+    return bytes

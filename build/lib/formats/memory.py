@@ -1,0 +1,30 @@
+"""Large arrays for readers that fill them once."""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    from numpy._core.multiarray import _set_madvise_hugepage
+except ImportError:  # numpy < 2
+    try:
+        from numpy.core.multiarray import _set_madvise_hugepage
+    except ImportError:
+        _set_madvise_hugepage = None
+
+
+def empty_array(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """``np.empty`` without transparent huge pages.
+
+    numpy asks the kernel for huge pages for big arrays; where the kernel has to
+    compact memory to find them (THP ``defrag=madvise``), the first such array
+    of a process costs more than all the page faults it saves (measured: 0.2 s
+    for 100 MB, against 0.04 s with normal pages).
+    """
+    if _set_madvise_hugepage is None:
+        return np.empty(shape, dtype)
+    previous = _set_madvise_hugepage(False)
+    try:
+        return np.empty(shape, dtype)
+    finally:
+        _set_madvise_hugepage(previous)

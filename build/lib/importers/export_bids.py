@@ -1,0 +1,162 @@
+"""Export a collected session's motion data to BIDS (the Motion datatype, BIDS 1.9), with its experiment.
+
+BIDS motion covers the tracker (``polhemus/pose``: ``POS`` x y z in cm and
+``ORNT`` quaternion per active station) and the glove (``cyberglove/joints``:
+``JNTANG``, the raw bend-sensor bytes). Tactile pressure has no BIDS datatype
+and is left out (the NWB export carries it). Layout::
+
+    dataset_description.json  participants.tsv  participants.json  README
+    sub-<participant>/ses-<session>/motion/
+        sub-P_ses-S_task-T_tracksys-<polhemus|cyberglove>_acq-<condition>_run-<N>_motion.tsv   (no header)
+        ..._motion.json      TaskName, TaskDescription (the instructions), SamplingFrequency, ...
+        ..._channels.tsv     name, component, type, tracked_point, units
+        sub-P_ses-S_task-T_acq-<condition>_run-<N>_events.tsv   onset, duration, trial_type, value
+
+``run-<N>`` is the run number of the session; labels are the run's metadata
+with everything but letters and digits removed (BIDS labels are alphanumeric).
+The first column of every ``_motion.tsv`` is a ``LATENCY`` channel: seconds
+from the run's scheduled start on the coordinator timebase. ``events.tsv``
+holds the run itself (``trial_type`` = its condition), its notes and markers
+(``note`` / ``marker``, ``value`` = the text) and its labels (``label``).
+Only runs the operator kept are exported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+
+import numpy as np
+
+from acq_common.errors import FormatError
+
+from .align import align_recording
+from .experiment import read_manifest
+from .session import Run, load_session
+
+BIDS_VERSION = "1.9.0"
+TRACKSYS = {"polhemus/pose": "polhemus", "cyberglove/joints": "cyberglove"}
+MANUFACTURER = {"polhemus": "Polhemus (Liberty)", "cyberglove": "CyberGlove Systems (CyberGlove II)"}
+
+
+def label(text: str | None, default: str) -> str:
+    """A BIDS label: letters and digits only."""
+    out = re.sub(r"[^A-Za-z0-9]", "", str(text or ""))
+    return out or default
+
+
+def export_bids(session_dir: str | os.PathLike, root: str | os.PathLike, *, strict: bool = True) -> list[str]:
+    """Write the session's motion data under ``root`` (a BIDS dataset); returns the files written."""
+    session_dir, root = os.fspath(session_dir), os.fspath(root)
+    if os.path.exists(root) and os.listdir(root):
+        raise FormatError(f"{root}: exists and is not empty; an export never overwrites files")
+    session = load_session(session_dir, strict=strict)
+    doc = read_manifest(session_dir) or {}
+    protocol = doc.get("protocol") or {}
+    written: list[str] = []
+    participants: set[str] = set()
+    ses = label(session.name, "1")
+    for run in session.select(kept_only=True):
+        sub = label(run.participant, "unknown")
+        streams = [(cid, rec, name) for cid, rec in sorted(run.clients.items()) for name in rec.streams
+                   if name in TRACKSYS and len(rec.streams[name])]
+        if not streams:
+            continue
+        participants.add(sub)
+        folder = os.path.join(root, f"sub-{sub}", f"ses-{ses}", "motion")
+        os.makedirs(folder, exist_ok=True)
+        base = f"sub-{sub}_ses-{ses}_task-{label(run.task, 'run')}"
+        tail = f"_acq-{label(run.condition, 'none')}_run-{run.number}"
+        t0 = run.info.start_ns or min(int(rec.streams[n].t_ns[0]) for _, rec, n in streams)
+        for cid, rec, name in streams:
+            aligned = align_recording(rec, missing="keep")
+            stem = os.path.join(folder, f"{base}_tracksys-{TRACKSYS[name]}{tail}")
+            written += _motion_files(stem, aligned.streams[name], t0, run, TRACKSYS[name], cid, protocol)
+        written.append(_events(os.path.join(folder, f"{base}{tail}_events.tsv"), run, t0))
+    if not written:
+        raise FormatError(f"{session_dir}: no kept run has tracker or glove data; BIDS motion has nothing to hold")
+    written += _dataset_files(root, session.name, protocol, participants)
+    return written
+
+
+def _motion_files(stem: str, s, t0: int, run: Run, tracksys: str, cid: str, protocol: dict) -> list[str]:
+    columns, channels = _columns(s, tracksys)
+    t = (s.t_ns.astype(np.int64) - t0) / 1e9
+    data = np.column_stack([t] + columns)
+    with open(stem + "_motion.tsv", "w", encoding="utf-8") as f:
+        for row in data:  # latency to the microsecond, then the values
+            f.write(f"{row[0]:.6f}\t" + "\t".join("n/a" if not np.isfinite(v) else f"{v:.9g}" for v in row[1:]) + "\n")
+    span = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+    counts = {k: sum(1 for c in channels if c[2] == k) for k in ("POS", "ORNT", "JNTANG")}
+    meta = {
+        "TaskName": label(run.task, "run"), "TaskDescription": run.meta.get("instructions", ""),
+        "SamplingFrequency": float(s.spec.rate_hz),
+        "SamplingFrequencyEffective": (len(t) - 1) / span if span > 0 else float(s.spec.rate_hz),
+        "TrackingSystemName": tracksys, "Manufacturer": MANUFACTURER[tracksys],
+        "RecordingDuration": span, "RecordingType": "continuous", "MotionChannelCount": len(channels) + 1,
+        "LATENCYChannelCount": 1, **{f"{k}ChannelCount": v for k, v in counts.items() if v},
+        "SubjectArtefactDescription": "n/a",
+        "HandleAcq": {"session": os.path.basename(os.path.dirname(run.path)), "run": run.number, "run_name": run.name,
+                      "client": cid, "stream": s.name, "condition": run.condition, "repetition": run.repetition,
+                      "protocol": protocol.get("name"), "timebase": "coordinator clock, seconds from the run's start"},
+    }
+    with open(stem + "_motion.json", "w", encoding="utf-8") as f:
+        json.dump(meta, f, indent=1)
+    with open(stem + "_channels.tsv", "w", encoding="utf-8") as f:
+        f.write("name\tcomponent\ttype\ttracked_point\tunits\n")
+        f.write("latency\tn/a\tLATENCY\tn/a\ts\n")
+        for name, comp, kind, point, units in channels:
+            f.write(f"{name}\t{comp}\t{kind}\t{point}\t{units}\n")
+    return [stem + "_motion.tsv", stem + "_motion.json", stem + "_channels.tsv"]
+
+
+def _columns(s, tracksys: str):
+    """The data columns and their channel rows (name, component, type, tracked point, units)."""
+    if tracksys == "cyberglove":
+        names = s.spec.channels
+        return [s.values[:, i].astype(np.float64) for i in range(len(names))], \
+            [(n, "n/a", "JNTANG", n, "raw") for n in names]
+    cols, chans = [], []
+    for st in range(s.values.shape[1]):
+        if not np.isfinite(s.values[:, st, :]).any():
+            continue  # an inactive station
+        for j, (comp, kind, units) in enumerate((("x", "POS", "cm"), ("y", "POS", "cm"), ("z", "POS", "cm"),
+                                                  ("quat_w", "ORNT", "n/a"), ("quat_x", "ORNT", "n/a"),
+                                                  ("quat_y", "ORNT", "n/a"), ("quat_z", "ORNT", "n/a"))):
+            cols.append(s.values[:, st, j].astype(np.float64))
+            chans.append((f"station{st + 1}_{comp}", comp, kind, f"station{st + 1}", units))
+    return cols, chans
+
+
+def _events(path: str, run: Run, t0: int) -> str:
+    rows = []
+    if run.info.start_ns and run.info.stop_ns:
+        rows.append((0.0, (run.info.stop_ns - run.info.start_ns) / 1e9, "run", run.condition or "n/a"))
+    rows += [((n.t_ns - t0) / 1e9, 0.0, n.kind, n.text) for n in run.notes + run.markers]
+    rows += [((lab.start_ns - t0) / 1e9, lab.duration_s, "label", lab.label) for lab in run.labels]
+    with open(path, "w", encoding="utf-8") as f:
+        f.write("onset\tduration\ttrial_type\tvalue\n")
+        for onset, dur, kind, value in sorted(rows, key=lambda r: r[0]):
+            clean = str(value).replace("\t", " ").replace("\n", " ")
+            f.write(f"{onset:.6f}\t{dur:.6f}\t{kind}\t{clean}\n")
+    return path
+
+
+def _dataset_files(root: str, session: str, protocol: dict, participants: set[str]) -> list[str]:
+    desc = {"Name": protocol.get("title") or f"handle-acq session {session}", "BIDSVersion": BIDS_VERSION,
+            "DatasetType": "raw", "GeneratedBy": [{"Name": "handle-acq", "Description": "handle session export --bids"}]}
+    files = {
+        "dataset_description.json": json.dumps(desc, indent=1),
+        "participants.tsv": "participant_id\n" + "".join(f"sub-{p}\n" for p in sorted(participants)),
+        "participants.json": json.dumps({"participant_id": {"Description": "pseudonymous participant id"}}, indent=1),
+        "README": f"Motion data of the handle-acq session {session}"
+                  + (f", protocol {protocol['name']}" if protocol.get("name") else "") + ".\n",
+    }
+    out = []
+    for name, text in files.items():
+        path = os.path.join(root, name)
+        with open(path, "w", encoding="utf-8") as f:
+            f.write(text)
+        out.append(path)
+    return out

@@ -1,0 +1,1 @@
+"""Device simulators that speak the real wire protocols, synthetic signals, and session replay."""

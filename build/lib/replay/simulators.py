@@ -1,0 +1,70 @@
+"""The table of device simulators, imported lazily, and one way to start any of them.
+
+Every simulator class provides
+
+- ``open(*, rate_hz=None, source=None, **link) -> simulator`` (classmethod):
+  create its link (a new pseudo-terminal by default; ``url=`` for a pyserial
+  URL; for CAN ``interface=``/``channel=``), not yet running;
+- ``driver_config`` (dict): keyword arguments that make the device's driver
+  connect to it, e.g. ``{"port": "/dev/pts/7"}`` or
+  ``{"interface": "virtual", "channel": "cube"}``;
+- ``start()``, ``stop()``, context manager; ``records_sent``; ``sent_ns``
+  (wall-clock send time per record when ``keep_send_times`` is set).
+
+``source`` is anything with ``block(stream_name, t_s) -> values`` (default:
+:class:`synthetic.signals.SignalSource`), so a recorded file can drive it too.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+import numpy as np
+
+from acq_common.errors import UnknownDeviceError
+from formats.catalog import DEFAULT_STREAMS
+
+# catalog device name -> (module, class)
+SIMULATORS: dict[str, tuple[str, str]] = {
+    "tekscan": ("replay.sim_tekscan", "TekscanBridgeSimulator"),
+    "cyberglove": ("replay.sim_cyberglove", "CyberGloveSimulator"),
+    "polhemus": ("replay.sim_polhemus", "LibertySimulator"),
+    "rubik": ("replay.sim_rubik", "RubikSimulator"),
+    "sensing_can": ("replay.sim_sensing_can", "SensingCanSimulator"),
+}
+
+
+def simulator_class(device: str) -> type:
+    try:
+        module, cls = SIMULATORS[device]
+    except KeyError:
+        raise UnknownDeviceError(f"no simulator for device {device!r}; known: {', '.join(SIMULATORS)}") from None
+    return getattr(importlib.import_module(module), cls)
+
+
+def open_simulator(device: str, **options: Any):
+    """Create (not start) the simulator of ``device``; see the module doc for options."""
+    sim = simulator_class(device).open(**options)
+    warm_up(sim, device)
+    return sim
+
+
+def warm_up(sim: Any, device: str) -> None:
+    """Compute the source's first values now, not when the first record is due.
+
+    A simulated world's first call pays its imports and its first cycle (measured
+    120 ms with the machine at load 17, against 0.5 ms for later calls); paid inside
+    the streaming loop, it held back the first records of the first run, and a stall
+    of the loop of over a second is skipped, not sent in a burst, so the run began
+    late. Only sources that are pure functions of time are called: a recording's
+    replay keeps its own order, and a simulated world (synthetic.worlds) anchors its
+    clock at its first call, so calling it here, long before streaming, would shift
+    the world against every recorded sample (the grasp demo's labels were then
+    wrong for most windows).
+    """
+    from synthetic.signals import SignalSource
+
+    source = getattr(sim, "source", None) or getattr(getattr(sim, "backend", None), "source", None)
+    if isinstance(source, SignalSource):
+        source.block(DEFAULT_STREAMS[device][0], np.zeros(1))

@@ -1,0 +1,66 @@
+"""The core install: what ``pip install handle-acq`` gives a device computer, and no more.
+
+One fresh virtualenv (outside the checkout, so nothing of the source tree is on its path)
+gets the project's wheel without extras; a client records a run there, a command that
+needs an extra names it, and the project's packages import beside a user's own modules.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import venv
+
+import pytest
+
+from importers import load
+from replay.processes import REPO
+
+HEAVY = ("pandas", "pyarrow", "matplotlib", "pynwb", "dask", "distributed", "foxglove")
+
+
+def _run(cmd: list[str], cwd: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          env={k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")})
+
+
+@pytest.fixture(scope="module")
+def core_venv(tmp_path_factory) -> str:
+    """A virtualenv with only the core install of this checkout's wheel; its bin folder."""
+    root = tmp_path_factory.mktemp("core")
+    wheels = root / "wheels"
+    built = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), REPO], str(root))
+    assert built.returncode == 0, built.stderr
+    (wheel,) = wheels.glob("handle_acq-*.whl")
+    venv.create(root / "venv", with_pip=True)
+    bin_dir = str(root / "venv" / "bin")
+    installed = _run([f"{bin_dir}/python", "-m", "pip", "install", "-q", str(wheel)], str(root))
+    assert installed.returncode == 0, installed.stderr
+    return bin_dir
+
+
+def test_the_core_install_brings_none_of_the_heavy_packages(core_venv):
+    probe = "import importlib.util as u; print(' '.join(m for m in %r if u.find_spec(m)))" % (HEAVY,)
+    found = _run([f"{core_venv}/python", "-c", probe], os.path.dirname(core_venv))
+    assert found.returncode == 0, found.stderr
+    assert found.stdout.split() == []
+
+
+def test_a_client_records_a_run_with_only_the_core_install(core_venv, tmp_path):
+    out = tmp_path / "demo"
+    demo = _run([f"{core_venv}/handle", "demo", "--devices", "cyberglove", "--scenario", "none", "--no-models",
+                 "--runs", "1", "--seconds", "2", "--out", str(out)], str(tmp_path), timeout=300)
+    assert demo.returncode == 0, demo.stdout + demo.stderr
+    files = sorted(p for p in out.rglob("run-001/*") if p.suffix in (".xml", ".mcap"))
+    assert {p.suffix for p in files} == {".xml", ".mcap"}, demo.stdout
+    for path in files:
+        samples = sum(len(data) for data in load(path).streams.values())
+        assert samples > 100, f"{path}: {samples} samples"
+
+
+def test_a_command_that_needs_an_extra_names_it(core_venv, tmp_path):
+    layout = _run([f"{core_venv}/handle", "live", "--write-layout", str(tmp_path / "layout.json")], str(tmp_path))
+    assert layout.returncode == 1, layout.stdout + layout.stderr
+    assert "pip install 'handle-acq[live]'" in layout.stderr
+    assert "Traceback" not in layout.stderr
