@@ -14,6 +14,7 @@ error instead of taking the client down.
 from __future__ import annotations
 
 import errno
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -22,11 +23,10 @@ from typing import Any, Callable
 import numpy as np
 
 from acq_clients.reserve import DiskReserve
-from acq_common.errors import ProtocolError
+from acq_common.errors import FormatError, ProtocolError, RecorderError
 from acq_common.layout import run_dir
 from acq_common.protocol import START_HOLD_NS, check_name
 from formats import format_for_suffix, open_reader, open_writer, preload
-from acq_common.errors import FormatError, RecorderError
 from formats.catalog import stream
 from formats.coverage import GapTracker, tracker_for
 from formats.frames import FrameBlock
@@ -47,6 +47,13 @@ SUFFIXES = (".xml", ".mcap")
 def preload_writers() -> None:
     """Import the writers of a run's files now, so that a prepare does not (see :func:`formats.preload`)."""
     preload(*(format_for_suffix("run" + sfx) for sfx in SUFFIXES))
+
+
+def jsonable(d: Any) -> Any:
+    """``d`` as the files' metadata hold it: JSON types only (anything else as its ``str``)."""
+    return json.loads(json.dumps(d, default=str))
+
+
 _DISK_ERRNOS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 

@@ -19,12 +19,13 @@ import numpy as np
 import pytest
 
 import acq_clients.client as client_mod
+import acq_clients.clock_keeping as clock_keeping
 from acq_common import protocol as P
 from acq_common.priority import READ_NICE
 from acq_common.zenoh_config import ZenohSettings
 from acq_clients.devices import driver_class
 from acq_server.commands import _start_line
-from acq_clients.client import RUN_WAIT_S
+from acq_clients.writing import RUN_WAIT_S
 from acq_clients.recorder import RunRecorder
 from importers import load
 from replay.simulators import open_simulator
@@ -68,12 +69,12 @@ def test_a_prepare_with_a_fresh_estimate_sends_no_probes(coord, start_client, tm
     """With an estimate taken within the probe period, the prepare's offset record is that estimate:
     a burst from every client at once, while hundreds of devices start, would be the loosest."""
     bursts = []
-    real = client_mod.probe_burst
+    real = clock_keeping.probe_burst
 
     def counting(*args, **kw):
         bursts.append(threading.current_thread().name)
         return real(*args, **kw)
-    monkeypatch.setattr(client_mod, "probe_burst", counting)
+    monkeypatch.setattr(clock_keeping, "probe_burst", counting)
     client = start_client("glove", rate=50.0, probe_period_s=60.0)
     assert coord.wait_for_clients(["glove"], 10)
     wait_until(lambda: client.estimate is not None, 10, "the first offset estimate")

@@ -1,0 +1,127 @@
+"""The client's status thread: its status (about 1 Hz and on every change) and live samples.
+
+The status is everything the coordinator needs to know about the client; the live
+samples (decimated, the latest per stream) feed the operator's viewers. A mixin of
+:class:`acq_clients.client.AcqClient`, whose ``__init__`` sets the state used here.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from typing import Any
+
+from acq_common import protocol as P
+
+log = logging.getLogger("handle.client")
+
+
+class StatusPublishing:
+    """The status thread and status of :class:`~acq_clients.client.AcqClient`."""
+
+    def _status_loop(self) -> None:
+        period = 1.0 / self.opt.live_hz if self.opt.live_hz > 0 else self.opt.status_period_s
+        next_status = 0.0
+        last_counts: dict[str, int] = {}
+        last_t = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self._status_now.is_set() or now >= next_status:
+                self._status_now.clear()
+                if now - last_t >= 0.5:
+                    counts = dict(self.received)
+                    self._rates = {k: (v - last_counts.get(k, 0)) / (now - last_t) for k, v in counts.items()}
+                    last_counts, last_t = counts, now
+                self._publish_status()
+                next_status = now + self.opt.status_period_s
+            if self.opt.live_hz > 0:
+                if self._dev_ready.is_set():
+                    self._declare_live(self.dev.streams)  # once the device is open, not at a run's start
+                self._publish_live()
+            # live samples only come while the device streams; until then, the next status
+            self._status_now.wait(period if self._want_streaming.is_set() else max(0.0, next_status - time.monotonic()))
+
+    def _publish_status(self) -> None:
+        try:
+            self._status_pub.put(P.encode(self.status()))
+        except Exception as exc:  # the session may be closing
+            log.debug("status not published: %s", exc)
+
+    def _publish_live(self) -> None:
+        latest, self._latest = self._latest, {}
+        for name, f in latest.items():
+            msg = {"t_ns": f.t_ns, "seq": f.seq, "values": f.values.tolist()}
+            try:
+                self._live_pub(name).put(json.dumps(msg, separators=(",", ":")))
+            except Exception as exc:
+                log.debug("live sample not published: %s", exc)
+
+    def _declare_live(self, streams: list[str]) -> None:
+        try:
+            for name in streams:
+                self._live_pub(name)
+        except Exception as exc:  # the session may be closing
+            log.debug("live publisher not declared: %s", exc)
+
+    def _live_pub(self, name: str):
+        """The live view's publisher of stream ``name`` (status thread only).
+
+        Declared when the device is open, well before a run. Declared at a stream's first
+        sample, hundreds of clients declared theirs as their first run started: in four sets
+        of runs of 256 clients, the first run's start replies came late every time (13-231 of
+        them, by up to 0.3-0.9 s), a later run's in one of eight (docs/coordinator.md)."""
+        import zenoh
+
+        pub = self._live_pubs.get(name)
+        if pub is None:
+            pub = self._live_pubs[name] = self.session.declare_publisher(
+                self.keys.live(self.id, name), congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.DATA_LOW)
+        return pub
+
+    def state(self) -> str:
+        rec = self.recorder
+        if rec is None:
+            return P.ERROR if self.error else P.IDLE
+        if rec.stop_client_ns is not None:
+            return P.STOPPING
+        return P.RECORDING if rec.started() else P.PREPARED
+
+    def status(self) -> dict[str, Any]:
+        """Everything the coordinator needs to know about this client, JSON-able."""
+        with self._lock:
+            rec = self.recorder
+            st = self.dev.stats
+            est = self.estimate
+            return {
+                "id": self.id, "device": self.dev.device, "state": self.state(), "t_ns": self.clock(),
+                "device_state": self.dev.state.value, "device_info": dict(self.dev.info),
+                "device_outage": self.dev.outage, "device_error": st.last_error,
+                "streams": list(self.dev.streams), "received": dict(self.received),
+                "rates": {k: round(v, 2) for k, v in self._rates.items()},
+                "dropped": st.dropped + self._backlog_dropped, "parse_errors": st.parse_errors,
+                "backlog": self._produced - self._consumed, "error": self.error,
+                "disk_free": _disk_free(self.opt.data_dir),
+                "clock": None if est is None else {
+                    "offset_ns": est.offset_ns, "delay_ns": est.delay_ns, "error_ns": est.error_ns,
+                    "t_ns": est.t_ns, "jumps": self.clock_jumps, "warning": self.clock_warning},
+                "run": None if rec is None else {
+                    **rec.summary.to_dict(), "state": self.state(),
+                    "dropped": st.dropped + self._backlog_dropped - self._run_base[0]},
+                "last_run": None if self.last_run is None else self.last_run.to_dict(),
+            }
+
+
+
+def _disk_free(folder: str) -> int | None:
+    """Bytes free on the disk holding ``folder`` (or its nearest existing parent)."""
+    path = os.path.abspath(folder)
+    while not os.path.isdir(path) and os.path.dirname(path) != path:
+        path = os.path.dirname(path)
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return None
