@@ -1,0 +1,59 @@
+"""The coordinator's router with access control: its configuration, and the coordinator's own login to it.
+
+With a roles file the router and the coordinator are two Zenoh sessions in one process:
+the router listens and enforces the access control built from the roles file; the
+coordinator is a client session of it that logs in with its own credential (a generated
+password login, or the server's certificate with mutual TLS) on a loopback endpoint of
+its own. Zenoh's access control applies to remote sessions only, so this is what lets
+the router make sure that the coordinator, and nobody else, answers ``coord/time`` and
+``coord/cmd`` and calls the clients.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+
+from acq_common import protocol as P
+from acq_common.errors import ConfigError
+from acq_common.zenoh_config import ZenohSettings, loopback_port
+
+from .access import INTERNAL_USER, Roles, acl_config
+from .credentials import common_name, read_users
+
+
+def secure_configs(settings: ZenohSettings, private: str):
+    """The router's config (with access control), the coordinator session's, and its endpoint.
+
+    ``private`` is a folder only this process reads (mode 0700): a password login for the
+    coordinator is generated into its users file there."""
+    s = settings
+    own_ep = f"{'tls' if s.tls_mtls else 'tcp'}/127.0.0.1:{loopback_port()}"
+    own = ZenohSettings(connect=[own_ep], prefix=s.prefix, lease_ms=s.lease_ms)
+    router = s.router_config()
+    router.insert_json5("listen/endpoints", json.dumps([*(s.listen or [P.DEFAULT_LISTEN]), own_ep]))
+    users, cns = [], []
+    if s.tls_mtls:
+        if not (s.tls_certificate and s.tls_private_key and s.tls_root_ca):
+            raise ConfigError("mutual TLS needs the coordinator's certificate and key and the lab CA (--tls-ca)")
+        own.tls_certificate, own.tls_private_key, own.tls_root_ca = s.tls_certificate, s.tls_private_key, s.tls_root_ca
+        own.tls_mtls = True
+        # its own loopback endpoint need not be a name in the certificate; the CA is still checked
+        own.extra["transport/link/tls/verify_name_on_connect"] = False
+        cns.append(common_name(s.tls_certificate))
+    if s.dictionary_file:
+        lines = read_users(s.dictionary_file)
+        if INTERNAL_USER in lines:
+            raise ConfigError(f"{s.dictionary_file}: the user {INTERNAL_USER} is reserved for the coordinator")
+        own.user, own.password = INTERNAL_USER, secrets.token_urlsafe(24)
+        path = os.path.join(private, "users.txt")
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write("".join(f"{u}:{p}\n" for u, p in {**lines, INTERNAL_USER: own.password}.items()))
+        router.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(path))
+        users.append(INTERNAL_USER)
+    if s.roles_file:
+        acl = acl_config(Roles.load(s.roles_file), s.prefix, coordinator_users=users, coordinator_cns=cns)
+        router.insert_json5("access_control", json.dumps(acl))
+    return router, own.client_config(wait=False), own_ep
