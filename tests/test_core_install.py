@@ -8,6 +8,7 @@ needs an extra names it, and the project's packages import beside a user's own m
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import venv
@@ -29,8 +30,12 @@ def _run(cmd: list[str], cwd: str, timeout: float = 600) -> subprocess.Completed
 def core_venv(tmp_path_factory) -> str:
     """A virtualenv with only the core install of this checkout's wheel; its bin folder."""
     root = tmp_path_factory.mktemp("core")
+    # setuptools builds inside the source folder (build/, *.egg-info): build from a copy
+    source = root / "source"
+    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(
+        ".git", ".venv", ".cache", "build", "*.egg-info", "__pycache__", ".pytest_cache", ".hypothesis"))
     wheels = root / "wheels"
-    built = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), REPO], str(root))
+    built = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(source)], str(root))
     assert built.returncode == 0, built.stderr
     (wheel,) = wheels.glob("handle_acq-*.whl")
     venv.create(root / "venv", with_pip=True)

@@ -1,1 +1,0 @@
-"""Acquisition clients: the per-device runtime that records runs, and the device drivers."""

@@ -1,1 +1,0 @@
-"""The operator's programs: the handle entry point, the live bridge and the browser console."""

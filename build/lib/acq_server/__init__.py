@@ -1,1 +1,0 @@
-"""The coordinator: client registry, sessions and runs, scheduled triggers, time reference, collection."""

@@ -1,1 +1,0 @@
-"""Device simulators that speak the real wire protocols, synthetic signals, and session replay."""
