@@ -21,7 +21,7 @@ import formats
 from acq_common.errors import CorruptRecordingError
 from formats.frames import FrameBlock
 from formats.meta import DEVICE_LOST, MARKER, NOTE, Event, Header
-from formats.xml.io import XmlReader
+from formats.xml.reader import XmlReader
 from importers import load
 
 STREAM = "cyberglove/joints"

@@ -15,7 +15,8 @@ from formats.base import RecordingReader
 from formats.frames import FrameBlock
 from formats.meta import ClockRecord, Event, Header
 from formats.xml import block as xml_block
-from formats.xml.io import XmlReader, XmlWriter
+from formats.xml.reader import XmlReader
+from formats.xml.writer import XmlWriter
 
 T0 = 1_765_664_808_000_000_000
 

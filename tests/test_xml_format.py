@@ -23,7 +23,9 @@ from formats import catalog, detect_format, open_reader
 from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Header
-from formats.xml.io import BLOCK_SAMPLES, XmlReader, XmlWriter, schema_path, validate
+from formats.xml.reader import BLOCK_SAMPLES, XmlReader
+from formats.xml.validate import schema_path, validate
+from formats.xml.writer import XmlWriter
 from synthetic.signals import SignalSource, sample_times
 
 T0 = 1_765_664_808_000_000_000
@@ -202,7 +204,7 @@ def test_header_metadata_round_trip(tmp_path, info, text, ids):
 
 def test_blocks_group_interleaved_streams(tmp_path, monkeypatch):
     assert BLOCK_SAMPLES == 4096
-    monkeypatch.setattr("formats.xml.io.BLOCK_SAMPLES", 100)  # the same logic on a smaller file
+    monkeypatch.setattr("formats.xml.reader.BLOCK_SAMPLES", 100)  # the same logic on a smaller file
     blocks = synth_blocks("polhemus", 250, chunk=1)  # pose and counters alternate line by line
     path = tmp_path / "p.xml"
     write_file(path, "polhemus", blocks)
@@ -249,7 +251,7 @@ def test_full_disk_is_a_clear_error():
 
 MEASURE_RSS = textwrap.dedent("""
     import resource, sys
-    from formats.xml.io import XmlReader
+    from formats.xml.reader import XmlReader
     reader = XmlReader(sys.argv[1])
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     frames = sum(len(b) for b in reader.blocks())
@@ -639,7 +641,7 @@ WRITER = textwrap.dedent("""
     import numpy as np
     from formats.frames import FrameBlock
     from formats.meta import Header
-    from formats.xml.io import XmlWriter
+    from formats.xml.writer import XmlWriter
 
     from formats.catalog import stream
 
@@ -705,7 +707,8 @@ def test_a_full_disk_leaves_whole_lines_and_room_for_the_footer(tmp_path):
 
     from formats import Header
     from acq_common.errors import FormatError
-    from formats.xml.io import XmlReader, XmlWriter
+    from formats.xml.reader import XmlReader
+    from formats.xml.writer import XmlWriter
 
     path = tmp_path / "full.xml"
     header = Header(device="tekscan", streams=["tekscan/pressure"])
@@ -713,7 +716,7 @@ def test_a_full_disk_leaves_whole_lines_and_room_for_the_footer(tmp_path):
 import resource, signal, numpy as np
 from formats import Header, FrameBlock
 from acq_common.errors import FormatError
-from formats.xml.io import XmlWriter
+from formats.xml.writer import XmlWriter
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 w = XmlWriter({str(path)!r}, Header(device="tekscan", streams=["tekscan/pressure"]))
 w.flush()
