@@ -21,7 +21,7 @@
    a client at its device's full rate is measured by ``bench_loaded_lab`` and the
    client benchmarks, not here. A worker's simulated gloves run in a process of their own
    (``--load-gloves own``, the default; ``worker`` puts them in the client worker), served
-   by one thread (``protocols.serving.SimulatorGroup``), their streams on one grid, that
+   by one thread (``protocols.streaming.SimulatorGroup``), their streams on one grid, that
    thread in the real-time class where allowed: a real device's timing depends neither on
    its client nor on the host's load. (In the client workers, the gloves' records went out
    5-78 ms late at the median, up to 1.5 s during a run stop, waiting for the workers'

@@ -42,7 +42,9 @@ from protocols.tekscan import (
 )
 
 from .framing import format_fields, split_command
-from .serving import CommandReader, CommandServer, SerialLink, SerialSimulator
+from .command_serving import CommandReader, CommandServer
+from .link import SerialLink
+from .streaming import SerialSimulator
 
 
 @dataclass(frozen=True)
@@ -113,7 +115,7 @@ class TekscanBackend(ABC):
 class TcpServerLink:
     """A bridge's end of a TCP link: listens on ``host:port`` and serves one driver at a time.
 
-    Has the :class:`~protocols.serving.SerialLink` interface. While no driver is
+    Has the :class:`~protocols.link.SerialLink` interface. While no driver is
     connected, frames go nowhere (like an unplugged cable); a driver that goes
     away is dropped and the next one accepted.
     """

@@ -8,7 +8,7 @@ its file writing from delaying the other simulators.
     python -m replay.cube_host --connect EP --id ID --data DIR [--replay FILE --speed X]
 
 Runs until SIGTERM/SIGINT. A line ``anchor <monotonic seconds>`` on standard
-input sets the simulator's schedule anchor (see :mod:`protocols.serving`).
+input sets the simulator's schedule anchor (see :mod:`protocols.streaming`).
 """
 
 from __future__ import annotations

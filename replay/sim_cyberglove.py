@@ -25,7 +25,8 @@ from protocols.cyberglove import (
     counters_rate,
     encode_timestamp,
 )
-from protocols.serving import SerialLink, SerialSimulator
+from protocols.link import SerialLink
+from protocols.streaming import SerialSimulator
 from synthetic.signals import SignalSource
 
 # command byte -> number of value bytes that follow it

@@ -30,7 +30,8 @@ from protocols.polhemus import (
     quat_to_euler,
     record_dtype,
 )
-from protocols.serving import SerialLink, SerialSimulator
+from protocols.link import SerialLink
+from protocols.streaming import SerialSimulator
 from synthetic.signals import SignalSource
 
 DEFAULT_LIST = (2, 4, 1)

@@ -35,7 +35,7 @@ from acq_common.priority import raise_hardware_priority
 
 from acq_common.errors import DeviceOpenError
 from protocols.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
-from protocols.serving import SimulatorThread
+from protocols.streaming import SimulatorThread
 
 BLOCK_S = 0.1  # source values are computed for this much time at once
 # A sample more than this many periods late is skipped: sending it would put two

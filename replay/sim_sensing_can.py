@@ -20,7 +20,9 @@ from formats.catalog import (
 )
 from protocols.framing import format_fields
 from protocols.sensing_can import MAX_RATE_HZ, MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
-from protocols.serving import CommandReader, CommandServer, SerialLink, SerialSimulator
+from protocols.command_serving import CommandReader, CommandServer
+from protocols.link import SerialLink
+from protocols.streaming import SerialSimulator
 from synthetic.signals import SignalSource
 
 from .sim_tekscan import BlockReader

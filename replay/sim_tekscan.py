@@ -15,7 +15,7 @@ import numpy as np
 
 from acq_common.errors import BridgeError
 from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
-from protocols.serving import SerialLink
+from protocols.link import SerialLink
 from protocols.tekscan import DEFAULT_PERIOD_US, MIN_PERIOD_US
 from protocols.tekscan_bridge import (
     BridgeServer,

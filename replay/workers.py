@@ -22,7 +22,7 @@ from acq_clients.devices import driver_class
 from acq_common.priority import starting_at_priority
 from acq_common.zenoh_config import ZenohSettings
 from formats.catalog import stream
-from protocols.serving import SimulatorGroup
+from protocols.streaming import SimulatorGroup
 
 from .simulators import open_simulator
 
@@ -56,7 +56,7 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
     Each client's glove is simulated in this process, unless ``ports`` gives every id the
     driver configuration of a glove simulated elsewhere (:func:`serve_gloves`). ``still``
     gives every glove simulated here a :class:`StillHand`. They are served by one thread
-    (:class:`~protocols.serving.SimulatorGroup`: a real device costs its client's computer
+    (:class:`~protocols.streaming.SimulatorGroup`: a real device costs its client's computer
     nothing, and a thread per simulated one woke for every record of every device).
     ``shared_session``: the process's clients serve on one Zenoh session
     (:meth:`AcqClient.serve`; no credentials here), not one each. ``keep_truth``: the

@@ -7,7 +7,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from protocols.framing import KIND_DATA, KIND_ERROR, KIND_REPLY, FrameDecoder, Packet, SeqUnwrapper, crc16, format_fields, parse_fields
-from protocols.serving import CommandReader
+from protocols.command_serving import CommandReader
 from protocols.sensing_can import SENSING_CAN_FORMAT
 from protocols.tekscan import TEKSCAN_FORMAT
 

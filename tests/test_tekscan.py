@@ -14,7 +14,7 @@ from acq_clients.devices.tekscan import TekscanGrip
 from protocols.tekscan import TEKSCAN_FORMAT
 from acq_common.errors import BridgeError
 from protocols.tekscan_bridge import BridgeServer
-from protocols.serving import SerialLink
+from protocols.link import SerialLink
 from protocols.pty import PtyLink
 from synthetic.signals import SignalSource, sample_times
 from replay.sim_tekscan import BLOCK, SyntheticBackend, TekscanBridgeSimulator

@@ -1,14 +1,13 @@
-"""What every serial-device simulator shares: a link (pseudo-terminal or a pyserial
-URL), a command reader, and a streaming clock that sends records at the
-configured rate on an absolute schedule (no drift from per-tick overhead).
+"""What every serial-device simulator shares: a thread, and a streaming clock that sends records
+at the configured rate on an absolute schedule (no drift from per-tick overhead).
 
-A simulator subclass implements ``on_bytes`` (answer commands) and
-``next_record`` (one streamed record); the base runs both in one thread.
+A simulator subclass implements ``on_bytes`` (answer commands) and ``next_record`` (one
+streamed record); the base runs both in one thread, on a :class:`~protocols.link.SerialLink`.
+:class:`SimulatorGroup` serves many simulators from one thread.
 """
 
 from __future__ import annotations
 
-import os
 import select
 import threading
 import time
@@ -17,14 +16,9 @@ from collections import deque
 from collections.abc import Callable
 
 from acq_common.priority import precise_timers, raise_hardware_priority, raise_realtime_priority
-from protocols.framing import MAX_LINE, FrameFormat, split_command
 
-from .pty import PtyLink
+from .link import SerialLink
 
-# What a pty's simulator keeps for a reader that is behind (the kernel's buffer is full): a
-# device samples on time whatever the host does, and its port hands the backlog over when the
-# host takes it. Beyond this much (nobody reading at all), the oldest bytes are dropped.
-MAX_BACKLOG = 8 << 20
 # At rates from 1 kHz up (replays at --speed > 1), records taken within one USB full-speed
 # frame are written together at the frame's end, as a USB serial adapter hands the host what
 # arrived during a frame: never before a record was taken. It saves a write and a read
@@ -40,106 +34,6 @@ def usb_frame_end(t: float) -> float:
     """The end of the USB frame (1 ms slots of the monotonic clock) in which instant ``t`` falls."""
     return (int(t / USB_FRAME_S) + 1) * USB_FRAME_S
 
-
-class SerialLink:
-    """A simulator's end of a link: a pty master, or a pyserial port by URL."""
-
-    def __init__(self, *, pty: PtyLink | None = None, url: str | None = None, baudrate: int = 115200) -> None:
-        if (pty is None) == (url is None):
-            raise ValueError("give exactly one of pty or url")
-        self.pty = pty
-        self._port = None
-        self._backlog = bytearray()  # bytes written but not yet taken by the pty (its buffer was full)
-        # Replies, records and injected faults come from more than one thread; a bytearray being
-        # written out (os.write holds its buffer) cannot grow meanwhile.
-        self._backlog_lock = threading.Lock()
-        self.written = 0  # bytes the pty has taken so far
-        self.dropped = 0  # bytes dropped from a backlog over MAX_BACKLOG
-        if pty is not None:
-            os.set_blocking(pty.master_fd, False)  # nobody reading must not stall the device
-        if url is not None:
-            import serial
-
-            self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=0)
-
-    @classmethod
-    def open(cls, url: str | None = None, *, baudrate: int = 115200) -> "SerialLink":
-        """A link on a new pseudo-terminal, or on the pyserial ``url``."""
-        return cls(pty=PtyLink()) if url is None else cls(url=url, baudrate=baudrate)
-
-    @property
-    def where(self) -> str:
-        """What a driver connects to."""
-        return self.pty.slave_path if self.pty else self._port.portstr
-
-    def wait_readable(self, timeout: float) -> bool:
-        """Wait up to ``timeout`` for bytes from the driver; meanwhile hand over any backlog."""
-        if self.pty:
-            fd = self.pty.master_fd
-            r, w, _ = select.select([fd], [fd] if self._backlog else [], [], max(timeout, 0))
-            if w:
-                self.hand_over()
-            return bool(r)
-        deadline = time.monotonic() + max(timeout, 0)
-        while not self._port.in_waiting:
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.001)
-        return True
-
-    def read(self) -> bytes:
-        if self.pty:
-            try:
-                return os.read(self.pty.master_fd, 4096)
-            except OSError:
-                return b""
-        return self._port.read(self._port.in_waiting or 1)
-
-    def write(self, data: bytes) -> None:
-        """Write ``data``, never waiting: what the pty cannot take now (its reader is behind) is
-        kept, in order, and handed over as it takes it (:meth:`wait_readable`), as a device's port
-        does; a backlog over ``MAX_BACKLOG`` (nobody reading) loses its oldest bytes."""
-        if not self.pty:
-            self._port.write(data)
-            self.written += len(data)
-            return
-        with self._backlog_lock:
-            self._backlog += data
-            self._flush()
-            if len(self._backlog) > MAX_BACKLOG:
-                cut = len(self._backlog) - MAX_BACKLOG
-                del self._backlog[:cut]
-                self.dropped += cut
-
-    def hand_over(self) -> None:
-        """Give the pty what of the backlog it takes now (it was found writable)."""
-        with self._backlog_lock:
-            self._flush()
-
-    @property
-    def pending(self) -> int:
-        """Bytes written that the pty has not taken yet."""
-        return len(self._backlog)
-
-    def _flush(self) -> None:
-        fd = self.pty.master_fd
-        while self._backlog:
-            try:
-                n = os.write(fd, self._backlog)
-            except BlockingIOError:
-                return
-            except OSError:  # the pty is gone: nobody will take these
-                self.dropped += len(self._backlog)
-                self._backlog.clear()
-                return
-            del self._backlog[:n]
-            self.written += n
-
-    def close(self) -> None:
-        if self.pty:
-            self.pty.close()
-        if self._port is not None:
-            self._port.close()
 
 
 class SimulatorThread(ABC):
@@ -492,62 +386,3 @@ class SimulatorGroup:
         if sim.streaming and not was and sim.anchor is None and sim._k == 0:
             period = 1.0 / sim.rate_hz
             sim._stream_t0 = -(-sim._stream_t0 // period) * period  # onto the grid
-
-
-class CommandReader:
-    """Device side: split incoming bytes into command lines (LF or CR ends a line).
-
-    An over-long line comes out as ``None`` so the device can answer an error.
-    """
-
-    def __init__(self, max_line: int = MAX_LINE) -> None:
-        self.max_line = max_line
-        self._buf = bytearray()
-        self._overflow = False
-
-    def feed(self, data: bytes) -> list[str | None]:
-        out: list[str | None] = []
-        buf = self._buf
-        buf += data.replace(b"\r", b"\n")
-        while (i := buf.find(b"\n")) >= 0:
-            line, self._buf = bytes(buf[:i]), buf[i + 1 :]
-            buf = self._buf
-            if self._overflow or len(line) > self.max_line:
-                self._overflow = False
-                out.append(None)
-            elif line.strip():
-                out.append(line.decode("ascii", "replace").strip())
-        if len(buf) > self.max_line:
-            buf.clear()
-            self._overflow = True
-        return out
-
-
-class CommandServer:
-    """Device side of the commands: every line gets one ``R`` or ``E`` frame.
-
-    For a simulator or bridge with ``fmt``, ``send``, ``commands`` (the lines
-    received) and ``_reader`` (a :class:`CommandReader`). Verb ``X`` is
-    answered by a method ``_cmd_x(args) -> reply text``; a ``ValueError`` or
-    ``IndexError`` it raises is answered ``bad value: ...``.
-    """
-
-    fmt: FrameFormat
-
-    def on_bytes(self, data: bytes) -> None:
-        for line in self._reader.feed(data):
-            self.send(self.answer(line))
-
-    def answer(self, line: str | None) -> bytes:
-        """The reply frame to one command line (``None``: a line that was too long)."""
-        if line is None:
-            return self.fmt.encode_error("?", "line too long")
-        self.commands.append(line)
-        verb, args = split_command(line)
-        handler = getattr(self, "_cmd_" + verb.lower(), None) if verb.isalpha() else None
-        if handler is None:
-            return self.fmt.encode_error(verb, "unknown command")
-        try:
-            return self.fmt.encode_reply(verb, handler(args) or "")
-        except (ValueError, IndexError) as exc:
-            return self.fmt.encode_error(verb, f"bad value: {exc}")
