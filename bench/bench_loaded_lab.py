@@ -23,7 +23,7 @@ Measured (2 cores, 2 busy processes, 2 sessions of 2 x 8 s, softness scenario):
   client of an earlier test, still reopening its vanished pty every second, opened the
   number the system had given to the new simulator, took part of its bytes and sent it
   its own commands (a glove of the next test ran at that client's 50 Hz). Ports are now
-  opened exclusively (acq_clients.devices.base.open_serial), and the lab's simulated
+  opened exclusively (acq_clients.devices.ports.open_serial), and the lab's simulated
   units have serial numbers of their own, so such a client is refused.
 """
 

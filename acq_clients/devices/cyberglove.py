@@ -35,7 +35,8 @@ from protocols.cyberglove import (
     reply_error,
 )
 
-from .base import DeviceState, open_serial
+from .base import DeviceState
+from .ports import open_serial
 from .serial_device import SerialDevice
 
 

@@ -10,7 +10,8 @@ import select
 import time
 from typing import Any, ClassVar
 
-from acq_clients.devices.base import Device, fd_alive, open_serial, plain_fd, read_waiting
+from acq_clients.devices.base import Device
+from acq_clients.devices.ports import fd_alive, open_serial, plain_fd, read_waiting
 from acq_common.errors import (
     DeviceDisconnected,
     DeviceError,

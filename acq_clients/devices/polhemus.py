@@ -42,7 +42,8 @@ from protocols.polhemus import (
     take_records,
 )
 
-from .base import DeviceState, open_serial
+from .base import DeviceState
+from .ports import open_serial
 from .serial_device import SerialDevice
 
 

@@ -20,7 +20,8 @@ import serial
 from acq_common.errors import DeviceDisconnected
 from formats.frames import Frame
 
-from .base import Device, DeviceState, fd_alive, plain_fd, read_waiting
+from .base import Device, DeviceState
+from .ports import fd_alive, plain_fd, read_waiting
 
 READ_MAX = 1 << 20  # bytes taken from the port per read at most
 
