@@ -38,6 +38,7 @@ import importers
 from bench.bench_formats import tekscan_pattern, write_tekscan
 from formats.catalog import TEKSCAN_ELEMENTS
 from formats.crc import crc32
+from formats.mcap.chunks import split_records
 from formats.mcap.reader import McapReader
 from formats.memory import empty_array
 
@@ -207,7 +208,7 @@ def mcap_phases(path: str) -> dict[str, float]:
             t2 = time.process_time()
             crc32(data)
             t3 = time.process_time()
-            parts = reader._split(data)
+            parts = split_records(data, reader._streams)
             t4 = time.process_time()
             for cid, rec in parts:
                 i, n = filled[cid], len(rec)

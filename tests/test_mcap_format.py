@@ -21,7 +21,8 @@ from formats import open_reader
 from formats.catalog import DEVICES, STREAMS, device_streams, stream
 from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
 from formats.frames import FrameBlock
-from formats.mcap.writer import META_CLOCK, META_FOOTER, META_HEADER, McapWriter
+from formats.mcap.messages import META_CLOCK, META_FOOTER, META_HEADER
+from formats.mcap.writer import McapWriter
 from formats.mcap.reader import McapReader
 from formats.mcap.validate import validate
 from formats.meta import ClockRecord, Header

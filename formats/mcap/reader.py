@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import mmap
 import os
-import struct
-import threading
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -21,23 +19,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from formats.crc import crc32
-from formats.memory import empty_array
-
-from . import records as R
+from acq_common.errors import ChunkError, CorruptRecordingError, FormatError, TruncatedRecordingError
 from formats.base import RecordingReader
 from formats.catalog import STREAMS
-from acq_common.errors import ChunkError, CorruptRecordingError, FormatError, TruncatedRecordingError
 from formats.frames import FrameBlock
-from .scan import ChunkEntry, Damage, Scan, crc_problems, scan
-from .writer import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER, record_dtype
-from .seq import SeqState
+from formats.memory import empty_array
 from formats.meta import ClockRecord, Event, Footer, Header
 from formats.recording import Recording, StreamData
+
+from . import records as R
+from .chunks import decompress, split_records
+from .messages import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER, record_dtype
 from .ros2_layouts import CdrLayout, layout
+from .scan import ChunkEntry, Damage, Scan, crc_problems, scan
+from .seq import SeqState
 
 _WORKERS = 2
-_local = threading.local()
 _AHEAD = 4  # chunks decompressed ahead of the one being decoded
 
 
@@ -306,7 +303,7 @@ class McapReader(RecordingReader):
                     low: dict[int, np.ndarray]) -> bool:
         """Decompress, check and copy one chunk into its rows (a worker thread; numpy copies release the GIL)."""
         try:
-            parts = self._split(self._decompress(entry.head))
+            parts = split_records(decompress(self._mm, entry.head), self._streams)
         except ChunkError:
             return False
         seen = 0
@@ -355,7 +352,7 @@ class McapReader(RecordingReader):
             try:
                 if isinstance(result, ChunkError):
                     raise result
-                parts = self._split(result)
+                parts = split_records(result, self._streams)
             except ChunkError as exc:
                 skipped += 1
                 self._problem(entry.offset, f"chunk damaged: {exc}", lost=self._chunk_loss(entry))
@@ -404,7 +401,7 @@ class McapReader(RecordingReader):
 
     def _checked(self, entry: ChunkEntry) -> bytes | ChunkError:
         try:
-            return self._decompress(entry.head)
+            return decompress(self._mm, entry.head)
         except ChunkError as exc:
             return exc
 
@@ -428,78 +425,6 @@ class McapReader(RecordingReader):
                 self._problem(
                     0, f"channel {cid}: {counts.get(cid, 0)} messages read, the summary statistics say {expected}"
                 )
-
-    def _decompress(self, head: R.ChunkHead) -> bytes:
-        start, end = head.records
-        try:
-            # Straight from the file's mapping: a pread copied every compressed byte once more
-            # (median import 73 -> 69 ms, 90 MB of frames). Released before the map may close.
-            with memoryview(self._mm)[start:end] as raw:
-                if head.compression == "zstd":
-                    dec = getattr(_local, "zstd", None)
-                    if dec is None:  # a ZstdDecompressor must not be shared between threads
-                        import zstandard
-
-                        dec = _local.zstd = zstandard.ZstdDecompressor()
-                    data = dec.decompress(raw, max_output_size=head.uncompressed_size)
-                elif head.compression == "lz4":
-                    import lz4.frame
-
-                    data = lz4.frame.decompress(raw)
-                else:
-                    data = bytes(raw)
-        except Exception as exc:  # zstd/lz4 raise their own error types for bad frames
-            raise ChunkError(f"cannot decompress ({head.compression}): {exc}") from exc
-        if len(data) != head.uncompressed_size:
-            raise ChunkError(f"decompressed to {len(data)} bytes, the chunk says {head.uncompressed_size}")
-        if head.uncompressed_crc and crc32(data) != head.uncompressed_crc:
-            raise ChunkError("CRC mismatch of the uncompressed records")
-        return data
-
-    def _split(self, data: bytes) -> list[tuple[int, np.ndarray]]:
-        """Per-channel record arrays of a decompressed chunk (one view when it holds one channel only)."""
-        if len(data) >= R.RECORD_PREFIX + 2 and data[0] == R.OP_MESSAGE:
-            cid = struct.unpack_from("<H", data, 9)[0]
-            st = self._streams.get(cid)
-            if st is not None and len(data) % st.dtype.itemsize == 0:
-                rec = np.frombuffer(data, dtype=st.dtype)
-                if (
-                    (rec["opcode"] == R.OP_MESSAGE).all()
-                    and (rec["length"] == st.dtype.itemsize - R.RECORD_PREFIX).all()
-                    and (rec["channel_id"] == cid).all()
-                ):
-                    return [(cid, rec)]
-        return self._decode_mixed(data)
-
-    def _decode_mixed(self, data: bytes) -> list[tuple[int, np.ndarray]]:
-        """Split a chunk with several channels or other records into per-channel record arrays."""
-        starts: dict[int, list[int]] = {}
-        pos, size = 0, len(data)
-        while pos < size:
-            if size - pos < R.RECORD_PREFIX:
-                raise ChunkError(f"record prefix cut at chunk offset {pos}")
-            op, n = R.read_prefix(data, pos)
-            end = pos + R.RECORD_PREFIX + n
-            if end > size or op not in R.KNOWN_OPCODES:
-                raise ChunkError(f"bad record at chunk offset {pos} (opcode 0x{op:02x}, length {n})")
-            if op == R.OP_MESSAGE:
-                if n < R.MESSAGE_FIXED:
-                    raise ChunkError(f"message record of {n} bytes at chunk offset {pos}")
-                cid = struct.unpack_from("<H", data, pos + 9)[0]
-                st = self._streams.get(cid)
-                if st is not None and R.RECORD_PREFIX + n != st.dtype.itemsize:
-                    raise ChunkError(f"{st.name} message of {n} bytes at chunk offset {pos}, expected the fixed layout")
-                starts.setdefault(cid, []).append(pos)
-            pos = end
-        u8 = np.frombuffer(data, np.uint8)
-        out = []
-        for cid, offs in starts.items():
-            st = self._streams.get(cid)
-            if st is None:
-                continue
-            rows = u8[np.asarray(offs)[:, None] + np.arange(st.dtype.itemsize)[None, :]]
-            out.append((cid, rows.reshape(-1).view(st.dtype)))
-        return out
 
     def close(self) -> None:
         mm, self._mm = self._mm, None

@@ -12,7 +12,7 @@ from formats.crc import crc32
 from . import records as R
 from formats.catalog import STREAMS
 from .scan import MetadataEntry, Scan, crc_problems, scan
-from .writer import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
+from .messages import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
 from formats.meta import ClockRecord, Event, Footer, Header
 from .ros2_layouts import layout
 

@@ -23,136 +23,45 @@ from __future__ import annotations
 import atexit
 import json
 import os
-import struct
 import threading
 import time
 import weakref
 import zlib
-from dataclasses import dataclass, field
 
 import numpy as np
 import zstandard  # the default codec: imported with the writer, not at the first file (a client opens it during a prepare)
 
-from . import records as R
-from formats.base import RecordingWriter, write_all
 from acq_common.errors import FormatError
+from formats.base import RecordingWriter, write_all
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Event, Footer, Header, StreamStats
-from .seq import META_SEQ_BASE, SeqState
-from .ros2_layouts import CdrLayout, layout
 
-PROFILE = "ros2"
-LIBRARY = "handle-acq"
-SCHEMA_ENCODING = "ros2msg"
-MESSAGE_ENCODING = "cdr"
-META_HEADER = "handle.header"
-META_CLOCK = "handle.clock"
-META_FOOTER = "handle.footer"
-META_EVENT = "handle.event"
-# Events are also messages of one JSON channel with Foxglove's Log schema, so a
-# viewer shows outages and notes on the timeline; the metadata records are what
-# the reader takes (they are written at once and survive a cut file alike).
-EVENTS_TOPIC = "/events"
-EVENTS_SCHEMA = "foxglove.Log"
-_EVENTS_JSON_SCHEMA = json.dumps({
-    "title": "foxglove.Log", "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
-        "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal"},
-        "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
-        "line": {"type": "integer"}, "kind": {"type": "string"}, "end_ns": {"type": ["integer", "null"]},
-        "stream": {"type": "string"}, "detail": {"type": "object"},
-    },
-}).encode()
+from . import records as R
+from .messages import (
+    EVENTS_JSON_SCHEMA,
+    EVENTS_SCHEMA,
+    EVENTS_TOPIC,
+    LIBRARY,
+    MESSAGE_ENCODING,
+    META_CLOCK,
+    META_EVENT,
+    META_FOOTER,
+    META_HEADER,
+    PROFILE,
+    SCHEMA_ENCODING,
+    Channel,
+    channel_metadata,
+    metadata_json,
+    record_dtype,
+)
+from .ros2_layouts import layout
+from .seq import META_SEQ_BASE
+
 _WARNING_KINDS = frozenset({"device_lost", "device_refused", "disk_error", "seq_reset", "time_jump"})
 # Flush a chunk a little before its deadline so that scheduling delays on a
 # loaded machine do not push the oldest sample past ``flush_interval_s``.
 _FLUSH_MARGIN = 0.8
 ZSTD_LEVEL = -1
-_PACK_MSG = struct.Struct("<IQQ").pack_into
-_PACK_STAMP = struct.Struct("<II").pack_into
-
-
-def record_dtype(lay: CdrLayout) -> np.dtype:
-    """Structured dtype of one complete MCAP Message record of ``lay``'s stream."""
-    base = R.RECORD_PREFIX + R.MESSAGE_FIXED
-    fields = {
-        "opcode": (np.dtype("u1"), 0),
-        "length": (np.dtype("<u8"), 1),
-        "channel_id": (np.dtype("<u2"), 9),
-        "sequence": (np.dtype("<u4"), 11),
-        "log_time": (np.dtype("<u8"), 15),
-        "publish_time": (np.dtype("<u8"), 23),
-        **lay.field_offsets(base),
-    }
-    return np.dtype(
-        {
-            "names": list(fields),
-            "formats": [f[0] for f in fields.values()],
-            "offsets": [f[1] for f in fields.values()],
-            "itemsize": base + lay.size,
-        }
-    )
-
-
-def metadata_json(obj: dict) -> dict[str, str]:
-    """The string map of a handle.* metadata record: the object as JSON under ``json``."""
-    return {"json": json.dumps(obj, separators=(",", ":"), sort_keys=True)}
-
-
-@dataclass
-class _Channel:
-    """Encoding state and the open chunk of one stream."""
-
-    id: int
-    stream: str
-    layout: CdrLayout
-    dtype: np.dtype
-    template: np.ndarray  # one record's bytes (u1)
-    parts: list[bytes] = field(default_factory=list)
-    times: list[np.ndarray] = field(default_factory=list)
-    nbytes: int = 0
-    opened: float = 0.0
-    count: int = 0  # messages written in closed chunks
-    raw_template: bytes = b""
-    stamp_at: int = 0
-    copy_at: int | None = None  # where the values go when they are the record's tail in catalog order
-    pieces: list = field(default_factory=list)  # (record offset, DataField) for the other layouts
-    width: int = 0
-    single_times: bool = True  # the open chunk's times are all ints (per-frame writes)
-    seq: SeqState = field(default_factory=SeqState)
-    base: int | None = None  # exact seq of the open chunk's first message, when the rule cannot give it
-
-    def encode(self, block: FrameBlock) -> np.ndarray:
-        n = len(block)
-        rec = np.empty(n, dtype=self.dtype)
-        rec.view(np.uint8).reshape(n, self.dtype.itemsize)[...] = self.template
-        t = block.t_ns
-        rec["sequence"] = block.seq & 0xFFFFFFFF
-        rec["log_time"] = t
-        rec["publish_time"] = block.t_read_ns  # the read time (docs/time.md); log_time is the sample's instant
-        sec, nsec = np.divmod(t, 1_000_000_000)
-        rec["sec"] = sec  # int32 as in builtin_interfaces/Time: wraps after 2038, log_time does not
-        rec["nanosec"] = nsec
-        self.layout.fill(rec, block.values)
-        return rec
-
-    def encode_one(self, t: int, seq: int, values: np.ndarray, t_read: int) -> bytearray:
-        """One message record as bytes, without numpy block machinery for the common layouts."""
-        buf = bytearray(self.raw_template)
-        sec, nsec = divmod(t, 1_000_000_000)
-        _PACK_MSG(buf, 11, seq & 0xFFFFFFFF, t, t_read)
-        _PACK_STAMP(buf, self.stamp_at, sec & 0xFFFFFFFF, nsec)
-        if self.copy_at is not None:
-            buf[self.copy_at : self.copy_at + len(self.template) - self.copy_at] = values.astype(
-                self.layout.stream.dtype.newbyteorder("<"), copy=False
-            ).tobytes()
-        else:
-            flat = values.reshape(-1)
-            for off, f in self.pieces:
-                v = flat[f.src] if f.scale is None else flat[f.src] * f.scale
-                buf[off : off + v.size * f.dtype.itemsize] = v.astype(f.dtype.newbyteorder("<")).tobytes()
-        return buf
 
 
 class McapWriter(RecordingWriter):
@@ -222,8 +131,8 @@ class McapWriter(RecordingWriter):
         _OPEN.add(self)
 
     # -- setup --------------------------------------------------------------
-    def _register(self, header: Header) -> dict[str, _Channel]:
-        channels: dict[str, _Channel] = {}
+    def _register(self, header: Header) -> dict[str, Channel]:
+        channels: dict[str, Channel] = {}
         schema_ids: dict[tuple[str, str], int] = {}
         for name in header.streams:
             lay = layout(name)
@@ -235,7 +144,7 @@ class McapWriter(RecordingWriter):
                 )
             cid = len(channels) + 1
             self._channel_recs.append(
-                R.channel_record(cid, schema_ids[key], "/" + name, MESSAGE_ENCODING, _channel_metadata(lay))
+                R.channel_record(cid, schema_ids[key], "/" + name, MESSAGE_ENCODING, channel_metadata(lay))
             )
             dt = record_dtype(lay)
             template = np.zeros(1, dtype=dt)
@@ -244,7 +153,7 @@ class McapWriter(RecordingWriter):
             template["opcode"] = R.OP_MESSAGE
             template["length"] = dt.itemsize - R.RECORD_PREFIX
             template["channel_id"] = cid
-            ch = channels[name] = _Channel(cid, name, lay, dt, raw.copy())
+            ch = channels[name] = Channel(cid, name, lay, dt, raw.copy())
             ch.raw_template = raw.tobytes()
             base = R.RECORD_PREFIX + R.MESSAGE_FIXED
             ch.stamp_at = base + lay.stamp_offset
@@ -254,7 +163,7 @@ class McapWriter(RecordingWriter):
             ch.pieces = [(base + f.offset, f) for f in lay.fields]
             ch.width = lay.stream.width
         schema_id = len(schema_ids) + 1
-        self._schemas.append(R.schema_record(schema_id, EVENTS_SCHEMA, "jsonschema", _EVENTS_JSON_SCHEMA))
+        self._schemas.append(R.schema_record(schema_id, EVENTS_SCHEMA, "jsonschema", EVENTS_JSON_SCHEMA))
         self._events_channel = len(channels) + 1
         self._channel_recs.append(R.channel_record(self._events_channel, schema_id, EVENTS_TOPIC, "json", {}))
         return channels
@@ -332,7 +241,7 @@ class McapWriter(RecordingWriter):
             stats = self.footer.streams[frame.stream] = StreamStats()
         stats.add(t, t, 1)
 
-    def _append(self, ch: _Channel, raw: np.ndarray | bytearray, t: np.ndarray | int) -> None:
+    def _append(self, ch: Channel, raw: np.ndarray | bytearray, t: np.ndarray | int) -> None:
         """Add encoded records (an array, or one record's bytes and int time) to the open chunk."""
         one = isinstance(raw, bytearray)
         size = len(raw) if one else raw.nbytes
@@ -429,7 +338,7 @@ class McapWriter(RecordingWriter):
                 ch.nbytes = 0
 
     # -- chunks -------------------------------------------------------------
-    def _close_chunk(self, ch: _Channel) -> None:
+    def _close_chunk(self, ch: Channel) -> None:
         if not ch.parts:
             return
         data = b"".join(ch.parts)
@@ -542,17 +451,6 @@ def _flush_open_writers() -> None:
         except FormatError:
             pass
 
-
-def _channel_metadata(lay: CdrLayout) -> dict[str, str]:
-    spec = lay.stream
-    return {
-        "stream": spec.name,
-        "dtype": spec.dtype.str,
-        "shape": ",".join(map(str, spec.shape)),
-        "units": lay.message_units,  # of the values in the messages (metres, w last for poses)
-        "catalog_units": spec.units,  # of the values importers return (the catalog's)
-        "rate_hz": repr(spec.rate_hz),
-    }
 
 
 def _compressor(name: str, level: int | None):
