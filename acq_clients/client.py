@@ -80,8 +80,8 @@ class ClientOptions:
     max_backlog: int = 2_000_000  # frames queued for the writer before acquisition starts dropping
     # A fast device's frames are written about this often, one block per stream and file.
     # Longer saves little CPU but holds the interpreter lock longer per write, delaying the
-    # reads (20 ms: replay timing p99 1.2-1.6 ms at speed 10; 50 ms: 1.8-2.8 ms). A slow
-    # device's are written WRITE_MIN_FRAMES at a time, or every RUN_WAIT_S.
+    # reads (docs/results/observations.md). A slow device's are written WRITE_MIN_FRAMES at
+    # a time, or every RUN_WAIT_S.
     write_interval_s: float = 0.02
     # During a run, an offset estimate further than this from the previous one is not applied:
     # it is written to the files flagged as a jump and reported (a forged or broken time reference
@@ -108,10 +108,10 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self.keys = P.Keys(options.zenoh.prefix)
         self.clock = options.clock
         self._lock = threading.RLock()  # guards the recorder and run state
-        # The scheduled instants alone (no I/O under it): a start takes only this, never waiting behind
-        # a writer, status or clock thread that holds the lock above. Those run at an ordinary priority,
-        # below the command thread's: in the first run of 256 clients on two cores, 22 starts waited
-        # over 10 ms for the lock, up to 0.7 s (8, up to 0.34 s, without it: the machine itself).
+        # The scheduled instants alone (no I/O under it): a start or stop takes only this, never waiting
+        # behind a writer, status or clock thread that holds the lock above. Those run at an ordinary
+        # priority, below the command thread's, and a loaded machine may leave a holder unrun for long
+        # (docs/results/bench_coordinator.md).
         self._schedule_lock = threading.Lock()
         self._queue: queue.SimpleQueue[list[Frame]] = queue.SimpleQueue()
         self._events: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()  # device outages, for the writer
@@ -411,7 +411,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             run = P.check_int(msg.get("run"), "run", lo=1, hi=999_999)
             with self._schedule_lock:
                 out = self._schedule(op, session, run, P.check_int(msg.get("at_ns"), "at_ns", lo=0))
-            if op == "stop":  # not at a start: hundreds of statuses at once delayed the other clients' replies
+            if op == "stop":  # not at a start: hundreds of statuses at once would delay the other clients' replies
                 self._status_now.set()
             return P.ok(id=self.id, state=self.state(), **out)
         with self._lock:
@@ -444,7 +444,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
 def _open_session(conf, cid: str, at_priority: bool):
     """``zenoh.open``; with ``at_priority``, Zenoh's network threads (started by the first session of
     the process) run at the reading priority: they carry the commands' replies and the clock
-    probes, and on a busy machine a reply handled in a millisecond waited there for hundreds."""
+    probes, which a busy machine must not hold back (docs/results/bench_coordinator.md)."""
     import zenoh
 
     if not at_priority:

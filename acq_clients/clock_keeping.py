@@ -27,9 +27,9 @@ log = logging.getLogger("handle.client")
 ESTIMATE_AGING_PPM = 100.0
 ESTIMATE_KEEP_NS = 60_000_000_000
 # A burst ends early once a probe is among the quickest quarter of the last minute's probes
-# (of at least 16): hundreds of clients probing 8 times every few seconds loaded the
-# coordinator's time service, and a burst's estimate is its quickest probe. The estimate in
-# use is only replaced by one as tight (ESTIMATE_KEEP_NS), so this costs the cut nothing.
+# (of at least 16): a burst's estimate is its quickest probe, and hundreds of clients probing
+# 8 times every few seconds load the coordinator's time service. The estimate in use is only
+# replaced by one as tight (ESTIMATE_KEEP_NS), so this costs the cut nothing.
 PROBE_ENOUGH_QUANTILE = 0.25
 PROBE_ENOUGH_MIN = 16
 
@@ -85,9 +85,9 @@ class ClockKeeping:
         """Whether ``est`` should replace the estimate in use: unless its error bound is wider
         than the one in use, aged by a generous drift bound, for up to a minute.
 
-        A burst taken while the machine is busy (hundreds of devices starting at a prepare:
-        bounds of 50 ms against 1 ms) would otherwise place the run's cut by the worst
-        estimate. Every estimate is still written to the files."""
+        A burst taken while the machine is busy (hundreds of devices starting at a prepare)
+        has far wider bounds, and would otherwise place the run's cut by the worst estimate.
+        Every estimate is still written to the files."""
         prev = self.estimate
         if prev is None:
             return True

@@ -54,8 +54,8 @@ class _Timex(ctypes.Structure):
 
 @functools.cache
 def _libc() -> ctypes.CDLL:
-    # Loaded once: find_library runs ``ldconfig -p`` in a subprocess (about 5 ms, and a fork
-    # of the whole client process), which every prepare and stop of every client paid.
+    # Loaded once: find_library runs ``ldconfig -p`` in a subprocess (a fork of the whole
+    # client process), which every prepare and stop of every client would pay.
     return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 
 

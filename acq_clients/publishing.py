@@ -69,10 +69,9 @@ class StatusPublishing:
     def _live_pub(self, name: str):
         """The live view's publisher of stream ``name`` (status thread only).
 
-        Declared when the device is open, well before a run. Declared at a stream's first
-        sample, hundreds of clients declared theirs as their first run started: in four sets
-        of runs of 256 clients, the first run's start replies came late every time (13-231 of
-        them, by up to 0.3-0.9 s), a later run's in one of eight (docs/coordinator.md)."""
+        Declared when the device is open, well before a run, never at a run's start: hundreds
+        of clients declaring theirs at once delay the start's replies
+        (docs/results/bench_coordinator.md)."""
         import zenoh
 
         pub = self._live_pubs.get(name)

@@ -23,8 +23,8 @@ log = logging.getLogger("handle.client")
 RUN_WAIT_S = 0.25  # during a run the writer wakes for a batch, a stop, or at least this often
 # The reading thread wakes the writer once this many frames wait (or the fast device's
 # ``write_interval_s`` worth, if more); a slow device's frames wait for the writer's
-# RUN_WAIT_S. Every wake-up costs, whatever it brings: at 10 Hz a write per frame was half
-# a recording client's CPU, and hundreds of clients share one machine in the benchmarks.
+# RUN_WAIT_S. Every wake-up costs, whatever it brings, so a slow device's frames are written
+# in batches, not one by one (docs/results/bench_coordinator.md).
 WRITE_MIN_FRAMES = 8
 
 

@@ -25,7 +25,7 @@ log = logging.getLogger("handle.priority")
 READ_NICE = -10  # the reading thread's nice value (normal threads: 0)
 # A simulator's streaming thread plays hardware, whose timing no host load disturbs: one step
 # above the clients that read it, so that a machine their reading threads fill still sends on
-# time (hundreds of simulated gloves and their clients on two cores, bench_coordinator).
+# time.
 HARDWARE_NICE = -15
 
 
@@ -36,10 +36,9 @@ def raise_hardware_priority(what: str) -> bool:
 
 # The real-time class's lowest priority: for a process that only plays hardware (a benchmark's
 # simulated gloves, apart from their clients). Any normal thread, however nice, waits for
-# other work on a machine that hundreds of clients fill: at nice -15 a glove's records
-# went out 4-14 ms late at the median and up to 41 ms at the 90th percentile (256 clients
-# on two cores), at this priority 2.1 and 3.8 ms. The thread sleeps until each record is due, and the
-# kernel keeps a share of every second for normal threads (sched_rt_runtime_us).
+# other work on a machine that hundreds of clients fill (docs/results/bench_coordinator.md).
+# The thread sleeps until each record is due, and the kernel keeps a share of every second
+# for normal threads (sched_rt_runtime_us).
 HARDWARE_RT_PRIORITY = 1
 
 
@@ -74,8 +73,8 @@ def raise_process_priority(what: str, nice: int = READ_NICE) -> bool:
     from their creators); log and return False when not allowed.
 
     The coordinator asks for it: its time service and its run commands are on the critical path
-    of every client's scheduled start, and on a busy machine (its clients on it too, as in the
-    benchmarks, or the operator's own programs) its replies came back late."""
+    of every client's scheduled start, and a busy machine (its clients on it too, as in the
+    benchmarks, or the operator's own programs) must not hold its replies back."""
     tids = [threading.get_native_id()]
     try:
         tids = sorted({*tids, *(int(t) for t in os.listdir("/proc/self/task"))})

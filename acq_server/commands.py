@@ -160,9 +160,9 @@ def run_server(args: argparse.Namespace) -> int:
         print(f"coordinator ready: session {coord.session.name}, data {data}, "
               f"listening on {', '.join(settings.listen or [P.DEFAULT_LISTEN])} ({access})", flush=True)
         stop.wait()
-        # Closing was once seen to take over 15 s (one test run in hundreds; cause unknown).
-        # A stop must end the server, and the session document is saved at every change, so
-        # nothing is lost: past the grace time every thread's stack goes to stderr, then it exits.
+        # A stop must end the server even if closing hangs (docs/results/observations.md), and
+        # the session document is saved at every change, so nothing is lost: past
+        # SHUTDOWN_GRACE_S every thread's stack goes to stderr, then it exits.
         faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
     faulthandler.cancel_dump_traceback_later()
     return 0

@@ -119,14 +119,14 @@ class Coordinator(RunAdoption, RunNotes):
         except BaseException:
             self._close_sessions()
             raise
-        # On a ring: a callback's queue (256, Zenoh's default) that filled while the coordinator was
-        # busy stopped Zenoh reading the links the statuses came on, and with them every reply of
+        # On a ring: a callback's queue (256, Zenoh's default) that fills while the coordinator is
+        # busy stops Zenoh reading the links the statuses come on, and with them every reply of
         # those clients (hundreds of clients, a status each a second). A status is the client's
         # whole state: when the registry's thread falls behind, the oldest are the ones to drop.
         status_sub = z.declare_subscriber(self.keys.status_any, zenoh.handlers.RingChannel(STATUS_RING))
         self._entities = [
             # The time service answers in Zenoh's own thread: it only decodes and stamps, never waits,
-            # and a hand-over to a Python thread per probe delayed the replies (and so widened every
+            # and a hand-over to a Python thread per probe would delay the replies (and so widen every
             # client's offset bound) when hundreds of clients probe.
             z.declare_queryable(self.keys.time, zenoh.handlers.Callback(self._on_time, indirect=False)),
             z.declare_queryable(self.keys.coord_cmd, self._on_command),

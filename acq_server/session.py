@@ -77,8 +77,8 @@ class Session:
         tmp = self.path + ".tmp"
         try:
             with open(tmp, "w", encoding="utf-8") as f:
-                # compact: with hundreds of clients and runs the indented (pure-Python) encoding
-                # took 40 ms a save on an idle machine, and a save holds the document's lock
+                # compact: the indented encoding is pure Python, slow with hundreds of clients and
+                # runs, and a save holds the document's lock (docs/results/bench_coordinator.md)
                 json.dump(self.doc, f, separators=(",", ":"))
                 f.write("\n")
                 f.flush()

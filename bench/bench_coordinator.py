@@ -23,10 +23,8 @@
    (``--load-gloves own``, the default; ``worker`` puts them in the client worker), served
    by one thread (``protocols.streaming.SimulatorGroup``), their streams on one grid, that
    thread in the real-time class where allowed: a real device's timing depends neither on
-   its client nor on the host's load. (In the client workers, the gloves' records went out
-   5-78 ms late at the median, up to 1.5 s during a run stop, waiting for the workers'
-   interpreter lock; in their own processes at nice -15, 4-14 ms and 88 ms; at real-time
-   priority 2 ms and 39 ms: 256 clients on two cores.) ``--load-sessions worker`` is another such hosting
+   its client nor on the host's load (docs/results/bench_coordinator.md has what each
+   hosting gave). ``--load-sessions worker`` is another such hosting
    choice: the clients of a worker process share one Zenoh session (each still has its
    own liveliness token, queryables and publishers; no access control here, so one
    identity is no loss), as a lab's clients, each alone on its computer, never would.
@@ -36,7 +34,7 @@
    session, a few per process), all sent at once with one deadline (what the
    coordinator does) against one blocking call per thread on 32 threads (what it did).
 
-Prints numbers; asserts nothing.
+Prints numbers; asserts nothing. Dated results: docs/results/bench_coordinator.md.
 """
 
 from __future__ import annotations

@@ -8,23 +8,7 @@ Tekscan pad and the tracker) and prints, for every run and client, the samples a
 rate x duration, how late the first and how early the last sample came, the gaps, drops
 and the coordinator's verdict. Prints numbers; asserts nothing.
 
-Measured (2 cores, 2 busy processes, 2 sessions of 2 x 8 s, softness scenario):
-
-- with the machine otherwise quiet (load average 4-8): 20/20 recordings complete, no
-  drops; Tekscan 3999-4001 of 4000 samples, first sample 0.0-1.4 ms after the start, last
-  1.0-1.7 ms before the stop; Liberty 1913-1946 of 1920; glove, cube, can 799-801 of 800;
-  every first sample within 8.3 ms of the start, every last within 10.3 ms of the stop.
-- with other labs' test runs on the machine as well (load average 17-30, once 107-191):
-  11/20 and 11/20 complete; every incomplete one named, mostly time gaps of 0.25-1.2 s
-  and counts 2-16 % short on the driver-numbered streams (simulators and clients starved
-  alike), twice drops (Tekscan 67 and 125, Liberty 26); once a Tekscan client whose port
-  never answered a session long (`no reply to 'STOP' within 1 s`, the message of the
-  demo's original loss). That last one and the demo's loss came from sharing ptys: a
-  client of an earlier test, still reopening its vanished pty every second, opened the
-  number the system had given to the new simulator, took part of its bytes and sent it
-  its own commands (a glove of the next test ran at that client's 50 Hz). Ports are now
-  opened exclusively (acq_clients.devices.ports.open_serial), and the lab's simulated
-  units have serial numbers of their own, so such a client is refused.
+Dated results: docs/results/bench_loaded_lab.md.
 """
 
 from __future__ import annotations

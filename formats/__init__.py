@@ -72,8 +72,8 @@ def open_writer(path: str | os.PathLike, header: Header, *, fmt: str | None = No
 def preload(*fmts: str) -> None:
     """Import the modules of these formats now (all when none are named), not at the first open.
 
-    A client does this when it starts, so that its first prepare does not compile the
-    writers (with hundreds of clients starting a run, that was a fifth of their work)."""
+    A client does this when it starts, so that nothing is imported during a run: its first
+    prepare would otherwise compile the writers, while hundreds of clients start at once."""
     for fmt in fmts or tuple(FORMATS):
         _load(fmt, 0)
 

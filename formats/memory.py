@@ -18,8 +18,8 @@ def empty_array(shape: tuple[int, ...], dtype) -> np.ndarray:
 
     numpy asks the kernel for huge pages for big arrays; where the kernel has to
     compact memory to find them (THP ``defrag=madvise``), the first such array
-    of a process costs more than all the page faults it saves (measured: 0.2 s
-    for 100 MB, against 0.04 s with normal pages).
+    of a process costs more than all the page faults it saves
+    (docs/results/bench_import.md).
     """
     if _set_madvise_hugepage is None:
         return np.empty(shape, dtype)

@@ -53,15 +53,14 @@ def open_simulator(device: str, **options: Any):
 def warm_up(sim: Any, device: str) -> None:
     """Compute the source's first values now, not when the first record is due.
 
-    A simulated world's first call pays its imports and its first cycle (measured
-    120 ms with the machine at load 17, against 0.5 ms for later calls); paid inside
-    the streaming loop, it held back the first records of the first run, and a stall
-    of the loop of over a second is skipped, not sent in a burst, so the run began
-    late. Only sources that are pure functions of time are called: a recording's
-    replay keeps its own order, and a simulated world (synthetic.worlds) anchors its
-    clock at its first call, so calling it here, long before streaming, would shift
-    the world against every recorded sample (the grasp demo's labels were then
-    wrong for most windows).
+    A simulated world's first call pays its imports and its first cycle, far more than
+    a later call (docs/results/observations.md); paid inside the streaming loop, it
+    would hold back the first records of the first run, and a stall of the loop of over
+    a second is skipped, not sent in a burst, so the run would begin late. Only
+    sources that are pure functions of time are called: a recording's replay keeps its
+    own order, and a simulated world (synthetic.worlds) anchors its clock at its first
+    call, so calling it here, long before streaming, would shift the world against
+    every recorded sample (the grasp demo's labels would be wrong for most windows).
     """
     from synthetic.signals import SignalSource
 

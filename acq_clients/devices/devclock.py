@@ -257,10 +257,10 @@ class DeviceClock:
 
     def _refit(self, newest: int) -> None:
         # In plain Python over the window's hundred-odd points, kept as floats from bin to bin:
-        # its numpy form (an array of them built anew at every bin, a dozen calls on it) took
-        # 84 us of a 10 Hz client's every sample, in 16 clients' process; the drift's fit, due
-        # once a second, takes arrays. The offset and the bound come from the bins' heights kept
-        # sorted (:meth:`_heights`): a minimum and a median over them at every bin took 47 us.
+        # numpy's per-call cost on so few points (an array built anew at every bin) outweighs its
+        # speed; the drift's fit, due once a second, takes arrays. The offset and the bound come
+        # from the bins' heights kept sorted (:meth:`_heights`), not a minimum and a median over
+        # them at every bin (docs/results/bench_coordinator.md).
         while self._bins and next(iter(self._bins)) <= newest - WINDOW_NS // BIN_NS:
             self._bins.popitem(last=False)
             self._xs.popleft()
@@ -305,8 +305,8 @@ def hull_slope(x: np.ndarray, y: np.ndarray) -> float:
     """Slope of the edge of the points' lower convex hull above their mean ``x``: the line below
     every point closest to them on the whole (Moon, Skelly and Towsley's clock-skew estimator)."""
     xm = float(np.mean(x))
-    # The same doubles as Python floats: indexing numpy arrays one element at a time made this
-    # loop cost about 0.5 ms a refit (10 a second per client, whatever its device's rate).
+    # The same doubles as Python floats: indexing numpy arrays one element at a time is slow,
+    # and every client refits 10 times a second whatever its device's rate.
     x, y = np.asarray(x, dtype=np.float64).tolist(), np.asarray(y, dtype=np.float64).tolist()
     hull: list[int] = []
     for i in range(len(x)):

@@ -83,8 +83,8 @@ def open_serial(url: str, *, baudrate: int = 115200, timeout: float = 0.05, devi
     every driver takes), so two drivers never share one: a driver still trying to
     reopen a port that went away (a pty whose number the system has given to
     another device since, say) fails to open it while another driver has it,
-    instead of taking half its bytes and sending it commands. Measured before: a
-    Tekscan driver next to such a one got 826 of 1500 frames in 3 s, 167 dropped.
+    instead of taking half its bytes and sending it commands
+    (docs/results/bench_loaded_lab.md).
     """
     import serial
 

@@ -25,8 +25,8 @@ def decompress(mm, head: R.ChunkHead) -> bytes:
     """The records of the chunk ``head`` from the file's mapping ``mm``, decompressed and checked (ChunkError if not)."""
     start, end = head.records
     try:
-        # Straight from the file's mapping: a pread copied every compressed byte once more
-        # (median import 73 -> 69 ms, 90 MB of frames). Released before the map may close.
+        # Straight from the file's mapping, not a pread's copy of every compressed byte
+        # (docs/results/bench_import.md). Released before the map may close.
         with memoryview(mm)[start:end] as raw:
             if head.compression == "zstd":
                 dec = getattr(_local, "zstd", None)

@@ -158,7 +158,7 @@ def _numbers(arr: np.ndarray, spans: list[tuple[int, int]]) -> tuple[np.ndarray,
     cols, weights = _number_weights(tuple(spans))
     dig = arr[:, cols] - np.uint8(48)  # non-digits wrap around to values above 9
     good = (dig <= 9).all(axis=1)
-    parts = (dig.astype(np.float64) @ weights).astype(np.uint64)  # cast first: BLAS then (u8 @ f64 took 25 % longer)
+    parts = (dig.astype(np.float64) @ weights).astype(np.uint64)  # cast first: a float64 product runs in BLAS
     acc = parts[:, 0::2] * np.uint64(10**9) + parts[:, 1::2]
     for k, (a, b) in enumerate(spans):
         if b - a == 19:

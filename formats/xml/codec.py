@@ -187,8 +187,8 @@ def _forget_helper() -> None:
 os.register_at_fork(after_in_child=_forget_helper)
 _PARALLEL_FIELDS = 1 << 17  # from this size the rows are shared with the helper thread (when it is used)
 # The file is read, and load()'s output mapped in, by two other threads: with only two CPUs they
-# take the second one, and a helper decoding too made an import slower and cost more CPU (measured,
-# docs/format-xml.md#speed). So the helper only decodes where at least three CPUs are usable.
+# take the second one, and a helper decoding too makes an import slower and costs more CPU
+# (docs/results/bench_import.md). So the helper only decodes where at least three CPUs are usable.
 _HELPER_CPUS = 3
 
 

@@ -20,8 +20,8 @@ import threading
 import numpy as np
 
 _PAGE = mmap.PAGESIZE
-# pages per touch: next to a thread running Python, touching 100 MB took 1.1 s in chunks of
-# 256 pages and 0.18 s in chunks of 512 (numpy releases the GIL only for larger assignments)
+# pages per touch: numpy releases the GIL only for larger assignments, so next to a thread
+# running Python smaller chunks touch far slower (docs/results/bench_import.md)
 _CHUNK = 512 * _PAGE
 _AHEAD = 8 << 20  # bytes mapped in ahead of the last claim, per array
 
