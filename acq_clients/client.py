@@ -1,18 +1,21 @@
 """The acquisition client runtime: one device, one Zenoh session, local recordings.
 
-Threads, and why:
+Threads, and why (each thread's code is a mixin in a module of its own):
 
 - *acquisition* owns the device: it reads frames and hands them to a queue
-  that never blocks (a stalled disk must not stall the device);
+  that never blocks (a stalled disk must not stall the device;
+  :mod:`acq_clients.acquisition`);
 - *writer* owns the run's files: it drains the queue, cuts the scheduled
-  window and writes both files, and closes them when the stop time passed;
+  window and writes both files, and closes them when the stop time passed
+  (:mod:`acq_clients.writing`);
 - *clock* probes the coordinator's time service (4-timestamp bursts) and
-  writes offset and NTP records into the files;
+  writes offset and NTP records into the files (:mod:`acq_clients.clock_keeping`);
 - *status* publishes the status (~1 Hz and on every change) and decimated
-  live samples.
+  live samples (:mod:`acq_clients.publishing`).
 
 Commands arrive on the client's command queryable (see
-:mod:`acq_common.protocol`); every one is answered. The client is the source
+:mod:`acq_common.protocol`); every one is answered. The coordinator collects the
+files through the file queryable (:mod:`acq_clients.file_service`). The client is the source
 of truth for its files: losing the coordinator never stops a recording, and
 the status it publishes lets a restarted coordinator learn where it stands.
 """
