@@ -33,7 +33,7 @@ from formats.recording import Recording
 
 from .convert import convert
 from .loading import load
-from .session import Run, Session, pick_files
+from .session import Run, Session, pick_files, unlisted_info
 from acq_common.extras import import_extra
 
 
@@ -253,7 +253,8 @@ def load_sessions(folders: Iterable[str | os.PathLike], *, strict: bool = True, 
         session = Session(name=os.path.basename(folder), path=folder)
         for number, run_dir in find_runs(folder).items():
             chosen, alternates = pick_files(run_dir, prefer)
-            run = session.runs[number] = Run(number=number, path=run_dir, alternates=alternates)
+            run = session.runs[number] = Run(number=number, path=run_dir, alternates=alternates,
+                                             info=unlisted_info(number))
             for client, path in chosen.items():
                 paths.append(path)
                 slots.append((run, client))

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import formats
 from acq_common.errors import FormatError
-from formats.export import TABLE_FORMATS, csv_meta_path, open_exporter
+from formats.export import TABLE_FORMATS, TableExporter, csv_meta_path, open_exporter
 from formats.frames import FrameBlock
 from formats.meta import Footer
 
@@ -157,7 +157,7 @@ def _pump(reader, part: str, fmt: str, progress: bool | None) -> ConvertResult:
                 result.counts[block.stream] = result.counts.get(block.stream, 0) + len(block)
         _copy_records(reader, sink, copied)
     except BaseException as exc:
-        if not table:
+        if not isinstance(sink, TableExporter):
             sink.close(closed="error", reason=f"conversion failed: {exc}")
         raise
     result.problems = list(reader.problems)

@@ -64,15 +64,19 @@ def _run_start(session: str, run: int) -> int:
     return info.start_ns
 
 
+def _at(start_ns: int, seconds: float) -> int:
+    return start_ns + int(round(seconds * 1e9))
+
+
 def _ns(start_ns: int, seconds: float | None) -> int | None:
-    return None if seconds is None else start_ns + int(round(seconds * 1e9))
+    return None if seconds is None else _at(start_ns, seconds)
 
 
 def cmd_add(args: argparse.Namespace) -> int:
     from .labels import add_label, labels_path
 
     t0 = _run_start(args.session, args.run)
-    lab = add_label(args.session, args.run, args.label, _ns(t0, args.start), _ns(t0, args.end), note=args.note,
+    lab = add_label(args.session, args.run, args.label, _at(t0, args.start), _at(t0, args.end), note=args.note,
                     by=args.by)
     print(f"label {lab.id} {lab.label!r} {args.start:g}..{args.end:g} s added to run {args.run} "
           f"({labels_path(args.session, args.run)})")

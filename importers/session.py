@@ -44,11 +44,7 @@ class Run:
     path: str
     clients: dict[str, Recording] = field(default_factory=dict)
     alternates: dict[str, str] = field(default_factory=dict)  # client -> path of the file not loaded
-    info: RunInfo | None = None
-
-    def __post_init__(self) -> None:
-        if self.info is None:
-            self.info = RunInfo(number=self.number, dir=_run_dir(self.number), name=_run_dir(self.number))
+    info: RunInfo = field(kw_only=True)
 
     @property
     def name(self) -> str:
@@ -231,13 +227,18 @@ def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str 
     infos = run_infos(folder)
     for number, run_dir in runs.items():
         chosen, alternates = pick_files(run_dir, prefer)
-        run = Run(number=number, path=run_dir, alternates=alternates, info=infos.get(number))
+        run = Run(number=number, path=run_dir, alternates=alternates, info=infos.get(number) or unlisted_info(number))
         for client, path in chosen.items():
             run.clients[client] = load(path, strict=strict)
         _meta_from_headers(run)
         _notes_from_files(run)
         session.runs[number] = run
     return session
+
+
+def unlisted_info(number: int) -> RunInfo:
+    """The experiment's side of a run no manifest lists: named after its folder, ``run-NNN``."""
+    return RunInfo(number=number, dir=_run_dir(number), name=_run_dir(number))
 
 
 def _notes_from_files(run: Run) -> None:

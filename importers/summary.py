@@ -58,7 +58,8 @@ class StreamSummary:
         self.last_t_ns, self.last_seq = int(t_ns[-1]), int(seq[-1])
 
     def to_dict(self) -> dict[str, Any]:
-        span = (self.last_t_ns - self.first_t_ns) / 1e9 if self.samples > 1 else 0.0
+        first, last = self.first_t_ns, self.last_t_ns
+        span = (last - first) / 1e9 if self.samples > 1 and first is not None and last is not None else 0.0
         spec = stream(self.name)
         return {
             "samples": self.samples,
