@@ -315,7 +315,8 @@ def _softness_map(args) -> int:
     }
     for name, arr in arrays.items():
         np.save(os.path.join(args.out, f"{name}.npy"), arr)
-    for p, post in zip(presses, np.exp(model.log_posterior([q.N for q in presses], [q.A for q in presses]))):
+    N, A = np.array([q.N for q in presses]), np.array([q.A for q in presses])
+    for p, post in zip(presses, np.exp(model.log_posterior(N, A))):
         p.material = model.materials[int(np.argmax(post))]
     write_presses(os.path.join(args.out, "presses.csv"), presses)
     summary = {

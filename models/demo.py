@@ -170,7 +170,8 @@ def demonstration_model(*, seconds: float = 2.0, repeats: int = 3, rate_hz: floa
                         window_ms: float = DEFAULT_GRASP_MODEL_WINDOW_MS, seed: int = 0) -> GraspModel:
     """A grasp model trained on simulated demonstrations of every primitive, in memory."""
     regions = RegionTable.load()
-    levels, labels = [], []
+    levels: list[np.ndarray] = []
+    labels: list[str] = []
     t = np.arange(int(seconds * rate_hz)) / rate_hz
     t_ns = (t * 1e9).astype(np.int64)
     for i, prim in enumerate(PRIMITIVES):
@@ -179,7 +180,7 @@ def demonstration_model(*, seconds: float = 2.0, repeats: int = 3, rate_hz: floa
             table = windows_from_stream(t_ns, sc.block(TACTILE_STREAM, t), regions=regions, window_ms=window_ms,
                                         label=prim)
             levels.append(table.levels())
-            labels += table.labels
+            labels += _labels_of(table)
     return GraspModel.train(np.concatenate(levels), labels, window_ms=window_ms, classes=PRIMITIVES,
                             region_names=regions.names)
 
@@ -226,6 +227,11 @@ def _write_posterior_csv(path: str, table: WindowTable, post: np.ndarray, pred: 
         f.write("\n".join(lines) + "\n")
 
 
+def _labels_of(table: WindowTable) -> list[str]:
+    assert table.labels is not None  # a table of labelled windows (windows_from_stream(label=...), _labelled_windows)
+    return table.labels
+
+
 def _labelled_windows(world: GraspWorld, data, window_ms: float) -> tuple[WindowTable, np.ndarray]:
     """Windows of a tactile stream labelled by the world (at the window centre); mask of one-primitive windows."""
     table = windows_from_stream(data.t_ns, data.values, window_ms=window_ms)
@@ -251,12 +257,12 @@ def _grasp_scenario(session, report: _Report, *, seed: int = 0, window_ms: float
     else:
         test_n, whole, pure = tables[0]
         half = len(whole) // 2
-        train = [(test_n, WindowTable(whole.t_ns[:half], whole.means[:half], whole.labels[:half]), pure[:half])]
-        test = WindowTable(whole.t_ns[half:], whole.means[half:], whole.labels[half:])
+        train = [(test_n, WindowTable(whole.t_ns[:half], whole.means[:half], _labels_of(whole)[:half]), pure[:half])]
+        test = WindowTable(whole.t_ns[half:], whole.means[half:], _labels_of(whole)[half:])
         test_pure = pure[half:]
         how = f"one run: trained on the first half of run {test_n}, inferred on the second"
     levels = np.concatenate([t.levels()[p] for _, t, p in train])
-    labels = [lab for _, t, p in train for lab, ok in zip(t.labels, p) if ok]
+    labels = [lab for _, t, p in train for lab, ok in zip(_labels_of(t), p) if ok]
     if not labels:
         raise ValueError("no training window holds a single primitive; record longer runs")
     seen = sorted(set(labels), key=PRIMITIVES.index)
@@ -266,7 +272,7 @@ def _grasp_scenario(session, report: _Report, *, seed: int = 0, window_ms: float
         t.to_csv(report.path(f"grasp-windows-run-{n:03d}.csv"))
     post, pred = model.infer(test)
     _write_posterior_csv(report.path(f"grasp-infer-run-{test_n:03d}.csv"), test, post, pred, model.classes, test.labels)
-    conf = confusion(test.labels, pred, PRIMITIVES)
+    conf = confusion(_labels_of(test), pred, PRIMITIVES)
     truth, predicted = np.array(test.labels), np.array(pred)
     accuracy = float(np.mean(truth == predicted))
     pure_acc = float(np.mean(truth[test_pure] == predicted[test_pure])) if test_pure.any() else None
@@ -363,7 +369,7 @@ def _fit_runs(world: SoftnessWorld, pairs, report: _Report) -> dict[int, list]:
 
     from .softness import NoContactError, NotEnoughDataError, fit_presses, pair_streams
 
-    fits = {}
+    fits: dict[int, list] = {}
     for n, tac, trk in pairs:
         skipped: list[str] = []
         try:

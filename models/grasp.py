@@ -19,7 +19,7 @@ import json
 import os
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -159,8 +159,8 @@ class WindowTable:
         widths = {t.means.shape[1] for t in tables}
         if len(widths) != 1:
             raise ModelError(f"window tables have different region counts: {sorted(widths)}")
-        labelled = [t.labels is not None for t in tables]
-        labels = [lab for t in tables for lab in t.labels] if all(labelled) else None
+        labelled = [t.labels for t in tables if t.labels is not None]
+        labels = [lab for ls in labelled for lab in ls] if len(labelled) == len(tables) else None
         return cls(
             np.concatenate([t.t_ns for t in tables]), np.concatenate([t.means for t in tables]), labels, "+".join(t.source for t in tables)
         )
@@ -204,7 +204,10 @@ def discretise(means: np.ndarray, thresholds: Sequence[float] = THRESHOLDS) -> n
 
 
 # --- the model ------------------------------------------------------------------
-def _prior_vector(classes: Sequence[str], prior: Mapping[str, float] | Sequence[float] | None) -> np.ndarray:
+PriorWeights = Mapping[str, float] | Sequence[float] | np.ndarray  # by class name, or one weight per class
+
+
+def _prior_vector(classes: Sequence[str], prior: PriorWeights | None) -> np.ndarray:
     if prior is None:
         return np.full(len(classes), 1.0 / len(classes))
     if isinstance(prior, Mapping):
@@ -229,7 +232,7 @@ class GraspModel:
     classes: tuple[str, ...]
     counts: np.ndarray  # (G, R, 3) training windows per level
     alpha: float = 1.0
-    prior: np.ndarray = field(default=None)  # (G,)
+    prior: PriorWeights | None = None  # normalised (G,) np.ndarray after __post_init__
     thresholds: tuple[float, float] = THRESHOLDS
     window_ms: float = DEFAULT_WINDOW_MS
     region_names: tuple[str, ...] = ()
@@ -296,6 +299,7 @@ class GraspModel:
 
     def log_posterior(self, levels: np.ndarray) -> np.ndarray:
         """log P(G | s_k): (n, G), normalised per window."""
+        assert isinstance(self.prior, np.ndarray)  # __post_init__ made it one
         return log_normalise(self.log_likelihood(levels) + np.log(self.prior)[None, :], axis=1)
 
     def posterior(self, levels: np.ndarray) -> np.ndarray:
@@ -312,6 +316,7 @@ class GraspModel:
 
     # -- files -------------------------------------------------------------------
     def to_dict(self) -> dict:
+        assert isinstance(self.prior, np.ndarray)  # __post_init__ made it one
         return {
             "kind": MODEL_KIND,
             "version": 1,

@@ -78,7 +78,7 @@ class HapticGrid:
         ny, nx = self.shape
         return self.x0 + (np.arange(nx) + 0.5) * self.cell_cm, self.y0 + (np.arange(ny) + 0.5) * self.cell_cm
 
-    def update(self, x: np.ndarray, y: np.ndarray, log_lik: np.ndarray) -> None:
+    def update(self, x: np.ndarray | float, y: np.ndarray | float, log_lik: np.ndarray) -> None:
         """Apply presses at (x, y) with log P(z | M) rows ``log_lik`` (n, M)."""
         ll = np.atleast_2d(np.asarray(log_lik, dtype=np.float64))
         if ll.shape[1] != len(self.materials):

@@ -23,7 +23,8 @@ import csv
 import json
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -302,7 +303,7 @@ def read_presses(path: str | os.PathLike) -> list[PressFit]:
     types = {f.name: f.type for f in fields(PressFit)}
     for line, row in enumerate(rows, start=2):
         try:
-            vals = {}
+            vals: dict[str, Any] = {}
             for k in PRESS_COLUMNS:
                 raw = row.get(k)
                 if raw in (None, ""):
@@ -366,7 +367,7 @@ class SoftnessModel:
     sigma_N: np.ndarray
     mu_A: np.ndarray
     sigma_A: np.ndarray
-    prior: np.ndarray = field(default=None)
+    prior: np.ndarray | Sequence[float] | None = None  # normalised (M,) np.ndarray after __post_init__
     presses: tuple[int, ...] = ()
     ridge: float = DEFAULT_RIDGE
 
@@ -389,7 +390,7 @@ class SoftnessModel:
         materials = tuple(sorted({p.material for p in presses}))
         if len(materials) < 2:
             raise NotEnoughDataError(f"training needs at least 2 materials, got {list(materials)}")
-        parts = {k: [] for k in ("mu_N", "sigma_N", "mu_A", "sigma_A")}
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("mu_N", "sigma_N", "mu_A", "sigma_A")}
         counts = []
         for m in materials:
             rows = [p for p in presses if p.material == m]
@@ -414,6 +415,7 @@ class SoftnessModel:
         return self.log_likelihood(np.array([p.N for p in presses]), np.array([p.A for p in presses]))
 
     def log_posterior(self, N: np.ndarray, A: np.ndarray) -> np.ndarray:
+        assert isinstance(self.prior, np.ndarray)  # __post_init__ made it one
         return log_normalise(self.log_likelihood(N, A) + np.log(self.prior)[None, :], axis=1)
 
     def classify(self, presses: Sequence[PressFit]) -> tuple[list[str], np.ndarray]:
@@ -422,6 +424,7 @@ class SoftnessModel:
         return [self.materials[i] for i in np.argmax(post, axis=1)], post
 
     def to_dict(self) -> dict:
+        assert isinstance(self.prior, np.ndarray)  # __post_init__ made it one
         mats = [
             {
                 "name": m, "presses": (self.presses[k] if self.presses else None), "prior": float(self.prior[k]),
@@ -438,10 +441,13 @@ class SoftnessModel:
             raise ModelFileError(f"{where}: not a softness model (kind must be {MODEL_KIND!r})")
         try:
             mats = d["materials"]
+
+            def column(key: str) -> np.ndarray:
+                return np.asarray([m[key] for m in mats], dtype=np.float64)
+
             model = cls(
                 tuple(m["name"] for m in mats),
-                [m["mu_N"] for m in mats], [m["sigma_N"] for m in mats],
-                [m["mu_A"] for m in mats], [m["sigma_A"] for m in mats],
+                column("mu_N"), column("sigma_N"), column("mu_A"), column("sigma_A"),
                 prior=[m.get("prior", 1.0) for m in mats],
                 presses=tuple(int(m["presses"] or 0) for m in mats),
                 ridge=float(d.get("ridge", DEFAULT_RIDGE)),

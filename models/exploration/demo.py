@@ -66,7 +66,7 @@ def touch_model(layout: Layout, *, rate_hz: float = LIVE_RATE_HZ, presses: int =
 def complete_presses(series: ContactSeries, *, margin_s: float = END_MARGIN_S) -> list[PressFit]:
     """The presses of a recorded series that lie wholly inside it: begun after its first sample, released at
     least ``margin_s`` before its last (a run cuts presses at its start and stop). Degenerate fits are left out."""
-    out = []
+    out: list[PressFit] = []
     if not len(series):
         return out
     last_ns = int(series.t_ns[-1]) - int(margin_s * 1e9)
@@ -158,13 +158,15 @@ def _recording_check(layout: Layout, targets: Sequence[dict], recorded: Sequence
         cell = [int(np.floor(p.y_cm / c)), int(np.floor(p.x_cm / c))]
         mine = np.flatnonzero((ends >= p.t_peak_ns) & (ends < starts[k + 1]))
         before = np.flatnonzero(ends < p.t_start_ns)
-        row = {"cell": cell, "x_cm": round(p.x_cm, 2), "y_cm": round(p.y_cm, 2), "target": bool(len(mine))}
+        row: dict[str, Any] = {"cell": cell, "x_cm": round(p.x_cm, 2), "y_cm": round(p.y_cm, 2),
+                               "target": bool(len(mine))}
         answered += bool(len(mine))
         if len(before):
             b = int(before[-1])
             slot = int(np.floor(p.t_start_ns / 1e9 / plan.period_s))
             decided_ns = ((slot - 1) * plan.period_s + plan.decide_s) * 1e9
-            if arrived[b] is not None and arrived[b] > decided_ns:
+            arrival = arrived[b]
+            if arrival is not None and arrival > decided_ns:
                 row["late"] = True
                 late += 1
             else:

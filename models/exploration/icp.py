@@ -101,11 +101,11 @@ def icp_many(path: np.ndarray, templates: Sequence[np.ndarray], *, angles_deg=ST
     _, d2 = _nearest(p, q @ r.transpose(0, 2, 1) + t[:, None])
     final = np.sqrt(d2.mean(axis=1))
     hist.append(final)
-    hist = np.array(hist)
+    history = np.array(hist)
     out = []
     for k in range(len(qs)):
         best = k * a + int(np.argmin(final[k * a : (k + 1) * a]))
-        out.append(IcpResult(r[best], t[best], float(final[best]), hist[:, best]))
+        out.append(IcpResult(r[best], t[best], float(final[best]), history[:, best]))
     return out
 
 

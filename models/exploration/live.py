@@ -203,7 +203,7 @@ def _sample(payload: bytes) -> tuple[int, list]:
 
 
 def main(conf, keys: Keys, explorer: LiveExplorer, *, client: str = "*", max_presses: int = 0, stop: threading.Event | None = None,
-         ready: threading.Event | None = None, report=None) -> int:
+         ready: threading.Event | _Announce | None = None, report=None) -> int:
     """Subscribe to the live streams, explore, publish; returns the number of presses handled."""
     import zenoh
 
@@ -242,8 +242,10 @@ def main(conf, keys: Keys, explorer: LiveExplorer, *, client: str = "*", max_pre
                     if report:
                         report(result)
         finally:
-            for ent in (*subs, *pubs.values()):
-                ent.undeclare()
+            for sub in subs:
+                sub.undeclare()
+            for pub in pubs.values():
+                pub.undeclare()
     explorer.skipped.extend([f"{bad[0]} live sample(s) could not be used (malformed or wrong shape)"] if bad[0] else [])
     return explorer.presses
 

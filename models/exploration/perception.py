@@ -46,7 +46,7 @@ class FeatureModel:
         lc = -0.5 * ((c - mu_c) / sd_c) ** 2 - np.log(sd_c) - 0.5 * _LOG_2PI
         return le + lc
 
-    def classify(self, e: np.ndarray, c: np.ndarray) -> np.ndarray:
+    def classify(self, e: np.ndarray, c: np.ndarray) -> int:
         """MAP material index of the fused measurements of one cell (eq 7.19): sum of log-likelihoods, argmax."""
         return int(np.argmax(self.log_likelihood(e, c).sum(axis=0)))
 

@@ -10,6 +10,7 @@ is the MAP, ties to the first cell in row-major order, or at random.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -70,7 +71,8 @@ class TargetConfig:
     def without(cls, terms=(), **options) -> "TargetConfig":
         """The full model with ``terms`` (letters R, S, I, U or names) switched off."""
         off = parse_terms(terms)
-        return cls(**{f"use_{t}": t not in off for t in TERMS}, **options)
+        switches: dict[str, Any] = {f"use_{t}": t not in off for t in TERMS}
+        return cls(**switches, **options)
 
     @property
     def off(self) -> tuple[str, ...]:
