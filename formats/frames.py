@@ -63,6 +63,11 @@ class FrameBlock:
     def __len__(self) -> int:
         return len(self.t_ns)
 
+    @property
+    def read_ns(self) -> np.ndarray:
+        """The read times (``t_ns`` when none were given)."""
+        return self.t_ns if self.t_read_ns is None else self.t_read_ns
+
     def frames(self):
         """Iterate the block as single frames."""
         for t, s, v, r in zip(self.t_ns.tolist(), self.seq.tolist(), self.values, self.t_read_ns.tolist()):
@@ -72,4 +77,6 @@ class FrameBlock:
     def from_frames(cls, stream_name: str, frames: list[Frame]) -> "FrameBlock":
         spec = stream(stream_name)
         values = np.stack([f.values for f in frames]) if frames else spec.empty(0)
-        return cls(stream_name, [f.t_ns for f in frames], [f.seq for f in frames], values, [f.read_ns for f in frames])
+        return cls(stream_name, np.array([f.t_ns for f in frames], dtype=np.int64),
+                   np.array([f.seq for f in frames], dtype=np.int64), values,
+                   np.array([f.read_ns for f in frames], dtype=np.int64))

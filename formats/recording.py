@@ -43,6 +43,11 @@ class StreamData:
     def __len__(self) -> int:
         return len(self.t_ns)
 
+    @property
+    def read_ns(self) -> np.ndarray:
+        """The read times (``t_ns`` when none were given)."""
+        return self.t_ns if self.t_read_ns is None else self.t_read_ns
+
     @classmethod
     def concat(cls, name: str, blocks: list[FrameBlock]) -> "StreamData":
         spec = stream(name)

@@ -115,8 +115,7 @@ def align_recording(recording: Recording, *, missing: str = "raise") -> Recordin
         return out
     out = copy.copy(recording)
     out.streams = {
-        name: StreamData(s.name, fit.to_coordinator(s.t_ns), s.seq, s.values,
-                         fit.to_coordinator(s.t_ns if s.t_read_ns is None else s.t_read_ns))
+        name: StreamData(s.name, fit.to_coordinator(s.t_ns), s.seq, s.values, fit.to_coordinator(s.read_ns))
         for name, s in recording.streams.items()
     }
     out.clock_fit = fit
