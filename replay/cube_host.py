@@ -19,6 +19,7 @@ import os
 import signal
 import sys
 import threading
+from typing import Any
 
 
 def _read_anchor_lines(sim, stop: threading.Event) -> None:
@@ -60,7 +61,7 @@ def main(connect: str, client_id: str, data_dir: str, *, replay: str | None = No
     threading.Thread(target=_read_anchor_lines, args=(sim, stop), daemon=True).start()
     sim.start()
     try:
-        scale = {"clock_scale": speed} if speed != 1.0 else {}  # its rates are judged at the replay's speed
+        scale: dict[str, Any] = {"clock_scale": speed} if speed != 1.0 else {}  # its rates are judged at the replay's speed
         dev = driver_class("rubik")(**sim.driver_config, **scale)
         opts = ClientOptions(client_id=client_id, data_dir=data_dir, zenoh=ZenohSettings(connect=[connect]))
         AcqClient(dev, opts).serve(stop)

@@ -65,7 +65,7 @@ def summarize(session_dir: str) -> tuple[list[ClientSummary], list[str]]:
         main = DEFAULT_STREAMS[rec.device][0]
         data = aligned.streams.get(main)
         n = len(data) if data is not None else 0
-        span = (data.t_ns[-1] - data.t_ns[0]) / 1e9 if n > 1 else 0.0
+        span = (data.t_ns[-1] - data.t_ns[0]) / 1e9 if data is not None and n > 1 else 0.0
         offsets = [c for c in rec.clock if c.kind == "offset" and c.offset_ns is not None]
         last = offsets[-1] if offsets else None
         foot = rec.footer
@@ -73,7 +73,7 @@ def summarize(session_dir: str) -> tuple[list[ClientSummary], list[str]]:
             run=number, client=cid, device=rec.device, samples=n,
             rate_hz=(n - 1) / span if span > 0 else 0.0, nominal_hz=stream(main).rate_hz,
             dropped=foot.dropped if foot else 0, parse_errors=foot.parse_errors if foot else 0,
-            offset_ms=last.offset_ns / 1e6 if last else None,
+            offset_ms=last.offset_ns / 1e6 if last and last.offset_ns is not None else None,
             error_ms=last.error_ns / 1e6 if last and last.error_ns is not None else None,
             closed=foot.closed if foot else "cut (no footer)",
             verdict=verdicts.get((number, cid), "no verdict (not in the manifest)"),

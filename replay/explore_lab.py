@@ -62,7 +62,7 @@ class ZenohTargets:
         return {"endpoint": self.endpoint, "prefix": self.prefix}
 
     def __setstate__(self, state: dict[str, str]) -> None:
-        self.__init__(state["endpoint"], state["prefix"])
+        ZenohTargets.__init__(self, state["endpoint"], state["prefix"])
 
     def open(self) -> None:
         import zenoh
@@ -168,6 +168,7 @@ class ExplorerProcess:
         self._reader.start()
 
     def _read(self) -> None:
+        assert self.process.stdout is not None  # started with stdout a pipe
         for line in self.process.stdout:
             self._log.write(line)
             self._log.flush()
@@ -272,7 +273,7 @@ def _one_run(lab: LocalLab, watch: TargetWatch, k: int, seconds: float, argv: li
         except KeyboardInterrupt:
             interrupted = True
             out.write("\n  interrupted: stopping the run and keeping what was recorded\n")
-            lab.coordinator.run_stop(at_s=0.0)
+            lab.coord.run_stop(at_s=0.0)
         if out.isatty():
             out.write("\n")
     finally:

@@ -63,7 +63,8 @@ class LabClient:
         """Make the simulator count its schedule from ``anchor`` (a ``time.monotonic()`` value)."""
         if self.simulator is not None:
             self.simulator.set_anchor(anchor)
-        else:
+        else:  # the simulator runs in the client's process, started with its stdin a pipe
+            assert self.process is not None and self.process.stdin is not None
             self.process.stdin.write(f"anchor {anchor!r}\n")
             self.process.stdin.flush()
 
@@ -153,6 +154,13 @@ class LocalLab:
         self.clients.clear()
 
     @property
+    def coord(self) -> Coordinator:
+        """The coordinator of the lab while it is up (inside its ``with``)."""
+        if self.coordinator is None:
+            raise LabError("the lab is not up: use it as `with LocalLab(...) as lab:`")
+        return self.coordinator
+
+    @property
     def logs_dir(self) -> str:
         return os.path.join(self.folder, "logs")
 
@@ -195,6 +203,7 @@ class LocalLab:
     def _client_argv(self, entry: LabClient) -> list[str]:
         argv = [sys.executable, "-m", "acq_console.main", "client", entry.device, "--id", entry.id,
                 "--connect", self.endpoint, "--data", self.client_data(entry.id), "--exit-with-stdin"]
+        assert entry.simulator is not None  # a client with a process of its own has a simulator process
         for key, value in entry.simulator.driver_config.items():
             flag = {"port": "--port", "interface": "--can-interface", "channel": "--can-channel"}.get(key)
             argv += [flag, str(value)] if flag else ["--option", f"{key}={value}"]
@@ -251,7 +260,7 @@ class LocalLab:
         what is stamped before it and was still in flight). ``on_started(at_ns)`` is
         called once the start instant (coordinator clock) is scheduled.
         """
-        coord = self.coordinator
+        coord = self.coord
         started = coord.run_start(name=name, at_s=start_in_s)
         if on_started is not None:
             on_started(started["at_ns"])
@@ -277,7 +286,7 @@ class LocalLab:
         return {"start": started, "stop": stopped}
 
     def collect(self) -> dict[str, Any]:
-        return self.coordinator.collect()
+        return self.coord.collect()
 
     def control(self, msg: dict[str, Any], clients: list[str] | None = None) -> None:
         """Send ``msg`` to the signal source of every (or the given) client's simulator (``source.control``)."""
@@ -289,7 +298,7 @@ class LocalLab:
 
     @property
     def session_dir(self) -> str:
-        return os.path.join(self.coordinator.data_dir, self.coordinator.session.name)
+        return os.path.join(self.coord.data_dir, self.coord.session.name)
 
 
 def repo_pythonpath() -> str:

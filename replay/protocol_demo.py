@@ -57,13 +57,13 @@ def run_protocol_demo(out_dir: str, protocol_file: str, *, seconds: float | None
                         clients=list(sources))
 
         try:
-            res = step_through(protocol, lab.coordinator, ask=_no_questions, out=out, auto=True, before_run=before_run,
+            res = step_through(protocol, lab.coord, ask=_no_questions, out=out, auto=True, before_run=before_run,
                                stop=stop)
         except KeyboardInterrupt:
             stop.set()
             out.write("\n  interrupted: stopping and keeping what was recorded\n")
             try:
-                lab.coordinator.run_stop(at_s=0.0)
+                lab.coord.run_stop(at_s=0.0)
             except Exception as exc:  # no run in progress: nothing more to keep
                 out.write(f"  (stop: {exc})\n")
             res = None

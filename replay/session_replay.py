@@ -156,7 +156,7 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
             anchor_ns = [0]  # the same instant on the coordinator's clock
 
             def started(at_ns: int) -> None:
-                now_mono, now_ns = time.monotonic(), lab.coordinator.clock()
+                now_mono, now_ns = time.monotonic(), lab.coord.clock()
                 ahead = max((at_ns - now_ns) / 1e9 + EDGE_S, ANCHOR_AHEAD_S)  # a late start starts late
                 anchor[0], anchor_ns[0] = now_mono + ahead, now_ns + int(ahead * 1e9)
                 for c in lab.clients.values():
@@ -169,7 +169,7 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
                        stop_at=lambda: anchor_ns[0] + int((duration + EDGE_S) * 1e9))
             lab.collect()
             result.session_dir = lab.session_dir
-            new_number = lab.coordinator.session.runs[-1]["number"]
+            new_number = lab.coord.session.runs[-1]["number"]
         result.runs.append(new_number)
         if check:
             new_dir = os.path.join(result.session_dir, run_dir(new_number))
@@ -244,7 +244,7 @@ def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData |
         err = relative_timing_error_ms(ref[:n], b.t_ns[:n], speed)
         rec_p99 = float(np.percentile(relative_timing_error_ms(ref, a.t_ns, 1.0), 99))
         tmax, tp99 = float(err.max()), float(np.percentile(err, 99))
-        read = relative_timing_error_ms(a.t_read_ns[:n], b.t_read_ns[:n], speed)
+        read = relative_timing_error_ms(a.read_ns[:n], b.read_ns[:n], speed)
         rmax, rp99 = float(read.max()), float(np.percentile(read, 99))
         if tp99 > TIMING_TOLERANCE_MS:
             worst = int(np.argmax(err))

@@ -53,14 +53,16 @@ class SimProcess:
         with open(log_path, "ab") as logf:
             self.process = subprocess.Popen([sys.executable, "-m", "replay.sim_host", device], stdin=subprocess.PIPE,
                                             stdout=subprocess.PIPE, stderr=logf, env=env)
+        assert self.process.stdin is not None and self.process.stdout is not None  # both are pipes
+        self._stdin, self._stdout = self.process.stdin, self.process.stdout
         try:
             try:
                 blob = pickle.dumps({"device": device, "options": options}, protocol=pickle.HIGHEST_PROTOCOL)
             except (pickle.PicklingError, TypeError, AttributeError) as exc:
                 raise SimHostError(f"{device} simulator: its options (source, schedule) cannot be sent to "
                                    f"its process: {exc}") from exc
-            self.process.stdin.write(len(blob).to_bytes(8, "little") + blob)
-            self.process.stdin.flush()
+            self._stdin.write(len(blob).to_bytes(8, "little") + blob)
+            self._stdin.flush()
             self.driver_config: dict[str, Any] = self._reply("driver_config", START_TIMEOUT_S)
         except BaseException:
             self.stop()
@@ -88,8 +90,8 @@ class SimProcess:
 
     def _send(self, line: str) -> None:
         try:
-            self.process.stdin.write((line + "\n").encode("ascii"))
-            self.process.stdin.flush()
+            self._stdin.write((line + "\n").encode("ascii"))
+            self._stdin.flush()
         except (BrokenPipeError, ValueError) as exc:
             raise SimHostError(f"{self.device} simulator process is gone{self._log_tail()}") from exc
 
@@ -104,7 +106,7 @@ class SimProcess:
                 return msg[key]
 
     def _line(self, deadline: float, key: str) -> bytes:
-        fd = self.process.stdout.fileno()
+        fd = self._stdout.fileno()
         while b"\n" not in self._pending:
             left = deadline - time.monotonic()
             if left <= 0 or not select.select([fd], [], [], left)[0]:
@@ -130,7 +132,7 @@ class SimProcess:
         """End the process (closing its input asks it to stop; it is killed if it does not)."""
         proc = self.process
         try:
-            proc.stdin.close()
+            self._stdin.close()
         except OSError:
             pass
         try:
@@ -138,7 +140,7 @@ class SimProcess:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-        proc.stdout.close()
+        self._stdout.close()
 
 
 # -- the child ------------------------------------------------------------------------

@@ -190,7 +190,9 @@ class RubikSimulator(SimulatorThread):
         pace = 1.0 / (1.0 + self.drift_ppm * 1e-6)  # host seconds per second of the cube's clock
         wall0 = time.time_ns() - time.monotonic_ns()
         k, last_end, last_t = 0, -math.inf, -math.inf
-        block_start, times, block = 0, [], []
+        block_start = 0
+        times: list[float] = []
+        block: list[list[Any]] = []
         while not self._stop.is_set():
             if k >= block_start + len(block):
                 # blocks are contiguous: every sample is taken from the source, sent or not

@@ -143,6 +143,7 @@ class TekscanBridgeSimulator(BridgeServer):
     ) -> "TekscanBridgeSimulator":
         """A simulator on a new pseudo-terminal (or on ``url``, or listening on TCP
         ``listen="127.0.0.1:0"`` as a bridge on another machine would), not yet running."""
+        link: TcpServerLink | SerialLink
         if listen is not None:
             link = TcpServerLink(*parse_listen(listen))
         else:

@@ -35,7 +35,7 @@ SIMULATORS: dict[str, tuple[str, str]] = {
 }
 
 
-def simulator_class(device: str) -> type:
+def simulator_class(device: str) -> type[Any]:
     try:
         module, cls = SIMULATORS[device]
     except KeyError:

@@ -14,6 +14,7 @@ import json
 import os
 import sys
 import threading
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from formats.catalog import stream
 from protocols.serving import SimulatorGroup
 
 from .simulators import open_simulator
+
+if TYPE_CHECKING:
+    from .sim_cyberglove import CyberGloveSimulator
 
 
 class StillHand:
@@ -68,7 +72,7 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
 
     stop = threading.Event()
     threads: list[threading.Thread] = []
-    extra = {} if live_hz is None else {"live_hz": live_hz}
+    extra: dict[str, Any] = {} if live_hz is None else {"live_hz": live_hz}
     shared = None
     if shared_session:
         with starting_at_priority("worker network"):  # as a client's own session (AcqClient)
@@ -123,7 +127,7 @@ class _Gloves:
 
     def __init__(self, ids: list[str], *, rate_hz: float, still: bool, keep_truth: bool,
                  realtime: bool = False) -> None:
-        self.sims: dict[str, object] = {}
+        self.sims: dict[str, CyberGloveSimulator] = {}
         self._group: SimulatorGroup | None = None
         try:
             for cid in ids:
