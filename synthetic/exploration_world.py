@@ -171,10 +171,11 @@ class Layout:
         return np.random.default_rng(seed).integers(0, self.n_cells, runs)
 
 
-def _need(doc: dict, key: str, kind: type, where: str):
+def _need(doc: dict, key: str, kind: type | tuple[type, ...], where: str):
     value = doc.get(key)
     if not isinstance(value, kind):
-        raise WorldError(f"{where}: '{key}' missing or not a {kind.__name__}")
+        what = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise WorldError(f"{where}: '{key}' missing or not a {what}")
     return value
 
 

@@ -62,6 +62,7 @@ def test_small_layout_by_hand():
     ({"materials": ["wood", "unobtainium"]}, "no texture/compliance features for material(s) unobtainium"),
     ({"background": "brick"}, "background 'brick'"),
     ({"size_cm": [4.5, 3]}, "whole number"),
+    ({"cell_cm": "1"}, "'cell_cm' missing or not a int or float"),
     ({"regions": [{"material": "silicone", "polygon_cm": [[10, 10], [11, 10], [11, 11]]}]}, "contains no cell centre"),
     ({"tasks": {"A": "brick"}}, "task A follows 'brick'"),
 ])
