@@ -22,6 +22,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import TypedDict, Unpack
 
 import numpy as np
 
@@ -36,8 +37,15 @@ from .signals import SignalSource
 CLOCK_PERIOD_S = 5.0  # one coordinator offset probe every this many seconds of data
 
 
+class HeaderIds(TypedDict, total=False):
+    """The ids of a recording's header besides its client's."""
+
+    session_id: str
+    run_id: str
+
+
 def synth_header(device: str, *, rate_hz: float | None = None, seed: int = 0, client_id: str = "",
-                 streams: list[str] | None = None, **ids: str) -> Header:
+                 streams: list[str] | None = None, **ids: Unpack[HeaderIds]) -> Header:
     """A header for a synthetic recording of ``device`` (default streams)."""
     check_device(device)
     names = list(streams or DEFAULT_STREAMS[device])
@@ -82,6 +90,7 @@ class SyntheticDevice:
         self.source = SignalSource(header.device, seed=seed)
         self.start_ns = time.time_ns() if start_ns is None else int(start_ns)
         self.rates = stream_rates(header, rate_hz)
+        self.clock_skew_ns = 0  # the client clock ahead of the coordinator by this: offset probes measure minus it
         self._rng = np.random.default_rng(seed)
 
     def block(self, name: str, first: int, count: int) -> FrameBlock:
@@ -103,7 +112,8 @@ class SyntheticDevice:
                                    delay_ns=int(self._rng.uniform(2e5, 8e5)),
                                    fields={"server": "synthetic", "stratum": 2, "leap": 0, "synchronised": True}))
         delay = int(self._rng.uniform(3e5, 1.2e6))
-        out.append(ClockRecord(kind="offset", t_ns=t_ns, phase=phase, offset_ns=int(self._rng.normal(0, 5e5)),
+        out.append(ClockRecord(kind="offset", t_ns=t_ns, phase=phase,
+                               offset_ns=int(self._rng.normal(0, 5e5)) - self.clock_skew_ns,
                                delay_ns=delay, error_ns=delay // 2, fields={"burst": 8}))
         return out
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Unpack
 
 import numpy as np
 
@@ -40,7 +41,7 @@ from formats.regions import (
     RegionTable,
 )
 
-from .recordings import SyntheticDevice, synth_header, write_synthetic
+from .recordings import HeaderIds, SyntheticDevice, synth_header, write_synthetic
 from .signals import SignalSource
 
 TRACKER_STREAM = "polhemus/pose"
@@ -52,7 +53,7 @@ class _Fallback:
 
     def __init__(self, seed: int) -> None:
         self._seed = seed
-        self._sources: dict[str, object] = {}
+        self._sources: dict[str, SignalSource] = {}
 
     def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
         dev = stream(name).device
@@ -297,8 +298,8 @@ class GraspScenario:
         step = np.where(rng.random(levels.shape) < flip, rng.choice([-1, 1], size=levels.shape), 0)
         step[levels.sum(axis=1) == 0] = 0  # no contact stays no contact
         self.levels = np.clip(levels + step, 0, 2)
-        lo = np.vectorize(lambda v: _LEVEL_MEAN[v][0])(self.levels)
-        hi = np.vectorize(lambda v: _LEVEL_MEAN[v][1])(self.levels)
+        lo: np.ndarray = np.vectorize(lambda v: _LEVEL_MEAN[v][0])(self.levels)
+        hi: np.ndarray = np.vectorize(lambda v: _LEVEL_MEAN[v][1])(self.levels)
         self.intensity = rng.uniform(lo, hi)  # (n_seg, 15)
         width = stream(TACTILE_STREAM).width
         self._gain = np.clip(rng.normal(1.0, 0.06, size=width), 0.85, 1.15)
@@ -323,7 +324,9 @@ class GraspScenario:
         i = np.clip(np.searchsorted(self._ends, t, side="right"), 0, len(self.segments) - 1)
         cur = self.intensity[i]
         prev = self.intensity[np.maximum(i - 1, 0)]
-        w = np.clip((t - self._starts[i]) / self.ramp_s, 0.0, 1.0)[:, None] if self.ramp_s > 0 else 1.0
+        w: np.ndarray | float = 1.0
+        if self.ramp_s > 0:
+            w = np.clip((t - self._starts[i]) / self.ramp_s, 0.0, 1.0)[:, None]
         return prev + (cur - prev) * w
 
     def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
@@ -402,7 +405,7 @@ def write_recording(
     client_id: str = "",
     seed: int = 0,
     clock_skew_ns: int = 0,
-    **ids: str,
+    **ids: Unpack[HeaderIds],
 ) -> int:
     """Record ``seconds`` of ``source`` for ``device`` into ``path`` (format by suffix).
 
@@ -420,17 +423,7 @@ def write_recording(
     dev = SyntheticDevice(header, seed=seed, start_ns=start_ns + clock_skew_ns)
     dev.source = source
     dev.rates = {name: float(rate) for name, rate in streams.items()}
-    if clock_skew_ns:
-        probes = dev.clock_records
-
-        def skewed(t_ns: int, phase: str):
-            recs = probes(t_ns, phase)
-            for r in recs:
-                if r.kind == "offset":
-                    r.offset_ns = int(r.offset_ns) - clock_skew_ns
-            return recs
-
-        dev.clock_records = skewed
+    dev.clock_skew_ns = clock_skew_ns
     with formats.open_writer(path, header) as writer:
         written = write_synthetic(writer, dev, seconds, block_s=1.0)
     return written

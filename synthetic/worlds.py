@@ -231,7 +231,7 @@ class DeviceView:
     (a station without a sensor plugged in would not be reported at all).
     """
 
-    def __init__(self, world: CyclicWorld, clock: WorldClock | None = None) -> None:
+    def __init__(self, world: CyclicWorld | TouchWorld, clock: WorldClock | None = None) -> None:
         self.world = world
         self.clock = clock or WorldClock()
 
