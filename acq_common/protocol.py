@@ -30,7 +30,7 @@ import re
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from acq_common.errors import HandleError, NoReplyError, ProtocolError, RefusedError, RemoteError
 from acq_common.layout import run_number
@@ -268,7 +268,10 @@ def call(zsession, key: str, op: str, /, *, timeout: float = 5.0, raw: bool = Fa
     raise _tagged(NoReplyError(f"no reply to {op!r} within {timeout:g} s"), key, op)
 
 
-def _tagged(exc: HandleError, key: str, op: str) -> HandleError:
+_Tagged = TypeVar("_Tagged", RemoteError, NoReplyError)
+
+
+def _tagged(exc: _Tagged, key: str, op: str) -> _Tagged:
     exc.key, exc.op = key, op
     return exc
 
