@@ -16,6 +16,8 @@ from collections import defaultdict
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
+
 from acq_common.errors import FormatError
 from .frames import Frame, FrameBlock
 from .meta import CLOSE_STATES, OUTAGE_KINDS, ClockRecord, Event, Footer, Header, StreamStats
@@ -53,7 +55,8 @@ class RecordingWriter(ABC):
     # -- public API ---------------------------------------------------------
     def write(self, frame: Frame) -> None:
         """Write one frame."""
-        self.write_block(FrameBlock(frame.stream, [frame.t_ns], [frame.seq], frame.values[None, ...], [frame.read_ns]))
+        self.write_block(FrameBlock(frame.stream, np.array([frame.t_ns], dtype=np.int64), np.array([frame.seq], dtype=np.int64),
+                                    frame.values[None, ...], np.array([frame.read_ns], dtype=np.int64)))
 
     def write_block(self, block: FrameBlock) -> None:
         """Write many frames of one stream at once."""

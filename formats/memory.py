@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 try:
-    from numpy._core.multiarray import _set_madvise_hugepage
+    from numpy._core.multiarray import _set_madvise_hugepage  # type: ignore[attr-defined]  # private: not in the stubs
 except ImportError:  # numpy < 2
     try:
-        from numpy.core.multiarray import _set_madvise_hugepage
+        from numpy.core.multiarray import _set_madvise_hugepage  # type: ignore[no-redef]  # the same function
     except ImportError:
         _set_madvise_hugepage = None
 

@@ -307,8 +307,9 @@ def parse_chunk_index(body) -> ChunkIndex:
 
 def parse_statistics(body) -> Statistics:
     c = Cursor(body)
-    vals = c.unpack(struct.Struct("<QHIIIIQQ"))
-    return Statistics(*vals, channel_message_counts=c.int_map())
+    stats = Statistics(*c.unpack(struct.Struct("<QHIIIIQQ")))
+    stats.channel_message_counts = c.int_map()
+    return stats
 
 
 def parse_metadata_index(body) -> tuple[int, int, str]:

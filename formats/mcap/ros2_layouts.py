@@ -105,7 +105,7 @@ class CdrLayout:
 
     def field_offsets(self, base: int) -> dict[str, tuple[np.dtype, int]]:
         """Field name -> (dtype, offset) with the payload starting at ``base``."""
-        out = {
+        out: dict[str, tuple[np.dtype, int]] = {
             "sec": (np.dtype("<i4"), base + self.stamp_offset),
             "nanosec": (np.dtype("<u4"), base + self.stamp_offset + 4),
         }
@@ -247,7 +247,7 @@ def pose_array_layout(spec: StreamSpec) -> CdrLayout:
     scale = np.tile(_POSE_SCALE, stations)
     b = _Builder()
     b.header(frame_id(spec).split("_")[0] + "_source")
-    b.data("poses", np.float64, (stations, 7), src, scale, sequence=True)
+    b.data("poses", np.dtype(np.float64), (stations, 7), src, scale, sequence=True)
     deps = {
         "geometry_msgs/Pose": POSE_DEFS["geometry_msgs/Pose"],
         "geometry_msgs/Point": POSE_DEFS["geometry_msgs/Point"],
@@ -290,7 +290,7 @@ def _build_layouts() -> dict[str, CdrLayout]:
         spec = s[name]
         out[name] = array_layout(spec, type_name, [("raw", np.arange(spec.width))], joints + " ".join(spec.channels))
     out["cyberglove/status"] = array_layout(
-        s["cyberglove/status"], "CyberGloveStatus", [("status", [0])], "CyberGlove status byte (bit 1 button, bit 2 light)"
+        s["cyberglove/status"], "CyberGloveStatus", [("status", np.array([0]))], "CyberGlove status byte (bit 1 button, bit 2 light)"
     )
     out["polhemus/counters"] = array_layout(
         s["polhemus/counters"],

@@ -165,8 +165,8 @@ def _take(sc: Scan, buf, pos: int, op: int, end: int, last_chunk: ChunkEntry | N
         s = R.parse_schema(body)
         sc.schemas.setdefault(s.id, s)
     elif op == R.OP_CHANNEL:
-        c = R.parse_channel(body)
-        sc.channels.setdefault(c.id, c)
+        chan = R.parse_channel(body)
+        sc.channels.setdefault(chan.id, chan)
     elif op == R.OP_METADATA:
         name, data = R.parse_metadata(body)
         sc.metadata.append(MetadataEntry(pos, name, data, end))

@@ -163,7 +163,7 @@ def _numbers(arr: np.ndarray, spans: list[tuple[int, int]]) -> tuple[np.ndarray,
     for k, (a, b) in enumerate(spans):
         if b - a == 19:
             good &= acc[:, k] <= _INT64_MAX
-    return acc.astype(np.int64), good
+    return acc.astype(np.int64), good  # type: ignore[return-value]  # numpy stubs: all(axis=1) of 2-d is an array
 
 
 def _int64(text: bytes) -> int | None:
@@ -199,7 +199,9 @@ def _decode_each(spec: StreamSpec, raw: list[bytes], idx: list[int],
         values[rows] = block
         return
     for i in rows:  # some value is invalid: find which lines
-        one = xml_codec.decode_tokens(parse_sample_line(raw[i])[3], spec.width, spec.dtype)
+        parsed = parse_sample_line(raw[i])
+        assert parsed is not None  # only lines that parsed above are in rows
+        one = xml_codec.decode_tokens(parsed[3], spec.width, spec.dtype)
         if one is None:
             ok[i] = False
         else:

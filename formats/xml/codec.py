@@ -102,7 +102,8 @@ def decode_fixed(text: np.ndarray, width: int, dtype: np.dtype,
     acc, bad = _decode_pairs(flat, w) if (w + 1) % 2 == 0 else _decode_digits(flat, w)
     bad |= acc > np.iinfo(dtype).max
     bad_lines = bad.reshape(n_lines, width).any(axis=1) if bad.any() else np.zeros(n_lines, dtype=bool)
-    return acc.astype(dtype, copy=False).reshape(n_lines, width), bad_lines
+    values = acc.astype(dtype, copy=False).reshape(n_lines, width)
+    return values, bad_lines  # type: ignore[return-value]  # numpy stubs: any(axis=1) of 2-d is an array
 
 
 _INVALID = np.uint32(1 << 30)

@@ -51,7 +51,7 @@ class Collector:
         if name not in self._arrays:
             spec = self._specs.get(name)
             w = xml_codec.field_width(spec.dtype) if spec is not None else None
-            self._arrays[name] = None if w is None else _Arrays(spec, self._size // (_SHORTEST_HEAD + spec.width * (w + 1)) + 1)
+            self._arrays[name] = None if spec is None or w is None else _Arrays(spec, self._size // (_SHORTEST_HEAD + spec.width * (w + 1)) + 1)
         return self._arrays[name]
 
     def claim(self, name: str, rows: int) -> np.ndarray | None:

@@ -9,9 +9,9 @@ as one array and checksums its bytes in one call.
 
 from __future__ import annotations
 
+import io
 import mmap
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import BinaryIO
 
 import numpy as np
 
@@ -27,7 +27,7 @@ class LineBuffer:
     :meth:`close` before closing the file.
     """
 
-    def __init__(self, file: BinaryIO, max_line: int, block: int = 16 << 20) -> None:
+    def __init__(self, file: io.BufferedIOBase, max_line: int, block: int = 16 << 20) -> None:
         self._file = file
         self._max = max_line
         # each buffer: room for the rest of the previous one (less than a line), then a block;

@@ -150,14 +150,14 @@ def _opt_int(el: etree._Element, name: str) -> int | None:
     return None if v is None else int(v)
 
 
-def parse_header(root: etree._Element) -> tuple[Header, list[tuple[str, str, tuple[int, ...]]]]:
+def parse_header(root: etree._Element) -> tuple[Header, list[tuple[str, str, str, tuple[int, ...]]]]:
     """Header and declared ``(id, name, dtype, shape)`` per stream from the root element."""
     h = next((c for c in root if local(c.tag) == "header"), None)
     if h is None:
         raise ValueError("no <header> element")
     info = {}
     config: dict[str, Any] = {}
-    declared = []
+    declared: list[tuple[str, str, str, tuple[int, ...]]] = []
     for child in h:
         name = local(child.tag)
         if name == "device_info":

@@ -101,6 +101,7 @@ class Prefault:
                     job = self._next()
                 if self._stop:
                     return
+                assert job is not None  # the wait ends with a job or at the stop
                 area, start, stop = job
                 self._busy = (area, start)
             area.flat[start:stop:_PAGE] = 0  # the kernel maps and zeroes each page (GIL released)
