@@ -361,7 +361,7 @@ class RunRecorder:
         if not mask.any():
             return None
         idx = np.flatnonzero(mask)
-        return FrameBlock(block.stream, t[idx], block.seq[idx], block.values[idx], block.t_read_ns[idx])
+        return FrameBlock(block.stream, t[idx], block.seq[idx], block.values[idx], block.read_ns[idx])
 
     # -- closing -------------------------------------------------------------
     def close(self, *, closed: str = "clean", reason: str = "", dropped: int = 0, parse_errors: int = 0) -> RunSummary:
@@ -410,7 +410,8 @@ class RunRecorder:
         """
         err = getattr(exc, "errno", None) or getattr(exc.__cause__, "errno", None)
         state = "disk_full" if err in _DISK_ERRNOS else "error"
-        what = {errno.ENOSPC: "disk full", errno.EFBIG: "file size limit reached", errno.EDQUOT: "disk quota exceeded"}
+        what: dict[int | None, str] = {errno.ENOSPC: "disk full", errno.EFBIG: "file size limit reached",
+                                       errno.EDQUOT: "disk quota exceeded"}
         self.error = f"write failed ({what.get(err, 'I/O error')}): {exc}"
         self.reserve.release()  # the room for both files' closing records
         if failed is not None:

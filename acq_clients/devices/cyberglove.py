@@ -226,7 +226,7 @@ class CyberGlove(SerialDevice):
     def _numbers(self, stamps) -> list[int]:
         """Record numbers from the glove's millisecond timestamps: the periods since the first
         record's (a record lost leaves a gap; never fewer than one more than the last)."""
-        out = []
+        out: list[int] = []
         for ms in stamps.tolist():
             if self._stamp0 is None:
                 self._stamp0 = (int(ms), self._count)

@@ -158,6 +158,7 @@ class FramedSerialDevice(Device):
 
     fmt: ClassVar[FrameFormat]
     default_baudrate: ClassVar[int] = 115200
+    rate_hz: float  # the stream's nominal rate when none is given
 
     def __init__(
         self, *, port: str = "", baudrate: int | None = None, reply_timeout: float = 1.0, **options: Any

@@ -31,7 +31,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,6 +46,9 @@ from protocols.rubik import (
 )
 
 from .base import Device, DeviceState
+
+if TYPE_CHECKING:
+    import can
 
 _MAX_FRAMES_PER_READ = 4096
 
@@ -92,7 +95,7 @@ class RubikCube(Device):
             on_error=self._on_parse_error,
             on_incomplete=self._on_incomplete,
         )
-        self._bus = None
+        self._bus: can.BusABC | None = None
 
     @property
     def where(self) -> str:

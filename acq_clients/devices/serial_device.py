@@ -32,7 +32,7 @@ class SerialDevice(Device):
         super().__init__(port=port, **kwargs)
         self.port_url = port
         self.silence_timeout = silence_timeout
-        self._ser = None
+        self._ser: serial.SerialBase | None = None
         self._quiet_s = 0.0  # time spent listening without a byte since the last one
         self._next_poll = 0.0  # poll mode: when the next request is due (time.monotonic())
 
@@ -40,27 +40,35 @@ class SerialDevice(Device):
     def _link_alive(self) -> bool:
         return self._ser is not None and fd_alive(plain_fd(self._ser))
 
+    @property
+    def _port(self) -> serial.SerialBase:
+        """The open port (DeviceDisconnected when it is closed)."""
+        if self._ser is None:
+            raise DeviceDisconnected(f"{self.device}: port is closed")
+        return self._ser
+
     def _write(self, data: bytes) -> None:
         try:
-            self._ser.write(data)
+            self._port.write(data)
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"{self.device}: write failed: {exc}") from exc
 
     def _read_some(self, wait: float | None = None) -> bytes:
         """The port's whole backlog (so records that waited together are stamped together),
         waiting up to ``wait`` seconds (default: the port's timeout) for the first byte."""
-        asked = (self._ser.timeout or 0.0) if wait is None else wait
+        ser = self._port
+        asked = (ser.timeout or 0.0) if wait is None else wait
         began = time.monotonic()
         try:
-            fd = plain_fd(self._ser)
+            fd = plain_fd(ser)
             if fd is not None:
                 ready = select.select([fd], [], [], asked)[0]
                 data = read_waiting(fd, READ_MAX) if ready else b""
             else:
-                asked = self._ser.timeout or 0.0
-                data = self._ser.read(self._ser.in_waiting or 1)
-                while len(data) < READ_MAX and (more := self._ser.in_waiting):
-                    data += self._ser.read(more)
+                asked = ser.timeout or 0.0
+                data = ser.read(ser.in_waiting or 1)
+                while len(data) < READ_MAX and (more := ser.in_waiting):
+                    data += ser.read(more)
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"{self.device}: port {self.port_url} went away: {exc}") from exc
         if data:
@@ -74,7 +82,7 @@ class SerialDevice(Device):
     def _discard_input(self) -> None:
         """Drop whatever waits in the port's input (bytes from before a command that starts anew)."""
         try:
-            self._ser.reset_input_buffer()
+            self._port.reset_input_buffer()
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnected(f"{self.device}: port {self.port_url} went away: {exc}") from exc
 
