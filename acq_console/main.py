@@ -62,8 +62,9 @@ def _describe(parser: argparse.ArgumentParser) -> None:
         if isinstance(action, argparse._SubParsersAction):
             helps = {a.dest: a.help for a in action._choices_actions}
             for name, child in action.choices.items():
-                if not child.description and helps.get(name):
-                    child.description = helps[name][0].upper() + helps[name][1:] + "."
+                line = helps.get(name)
+                if not child.description and line:
+                    child.description = line[0].upper() + line[1:] + "."
                 _describe(child)
 
 

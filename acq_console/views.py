@@ -87,6 +87,7 @@ def json_schema(stream: str) -> dict[str, Any]:
     """The JSON schema of :func:`named` for one stream (plus ``t_ns`` and ``seq``)."""
     spec = STREAMS[stream]
     num = {"type": ["number", "null"]}
+    values: dict[str, Any]
     if len(spec.shape) == 1:
         values = {name: num for name in spec.channels}
     else:

@@ -194,10 +194,10 @@ class LabWatch:
                     self._notes_seen.add(key)
                     if not self._first_coord:
                         self._event("info", f"note on run {r['number']}: {n.get('text')}")
-        key = (run["number"], run["state"]) if run else None
-        if key != self._run_key:
+        run_key = (run["number"], run["state"]) if run else None
+        if run_key != self._run_key:
             self._run_changed(run, st)
-            self._run_key = key
+            self._run_key = run_key
         if run is not None and run.get("state") == "running":
             for reason in self._current_verdict(run)["reasons"]:
                 if reason not in self._warned:

@@ -97,7 +97,8 @@ class Console:
     @property
     def url(self) -> str:
         host = self.httpd.server_address[0]
-        return f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.port}/"
+        shown = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        return f"http://{shown}:{self.port}/"  # type: ignore[str-bytes-safe]  # a bound AF_INET address is a str
 
     def start(self) -> "Console":
         self._thread = threading.Thread(target=self.httpd.serve_forever, name="console-http", daemon=True)
