@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -153,8 +154,8 @@ def role_rules(role: str, prefix: str, name: str = "") -> list[dict[str, Any]]:
     raise AccessError(f"unknown role {role!r}")
 
 
-def acl_config(roles: Roles, prefix: str, *, coordinator_users: list[str] = (),
-               coordinator_cns: list[str] = ()) -> dict[str, Any]:
+def acl_config(roles: Roles, prefix: str, *, coordinator_users: Sequence[str] = (),
+               coordinator_cns: Sequence[str] = ()) -> dict[str, Any]:
     """Zenoh's ``access_control`` section for these roles (default deny, both directions).
 
     ``coordinator_users`` / ``coordinator_cns`` are the logins and certificate

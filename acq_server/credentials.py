@@ -20,6 +20,7 @@ import datetime
 import ipaddress
 import os
 import secrets
+from collections.abc import Sequence
 
 from acq_common import protocol as P
 from acq_common.errors import CredentialError
@@ -99,7 +100,7 @@ def _roles(folder: str) -> tuple[Roles, str]:
     return (Roles.load(path) if os.path.exists(path) else Roles()), path
 
 
-def issue(folder: str, name: str, role: str, *, hosts: list[str] = (), days: int = DEFAULT_DAYS) -> dict[str, str]:
+def issue(folder: str, name: str, role: str, *, hosts: Sequence[str] = (), days: int = DEFAULT_DAYS) -> dict[str, str]:
     """A certificate with common name ``name`` signed by the lab CA; ``name`` gets ``role``.
 
     The coordinator's certificate also names the ``hosts`` clients connect to
