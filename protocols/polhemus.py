@@ -139,7 +139,7 @@ def _records(items: Sequence[int], station, error, cols: dict[int, np.ndarray], 
     if 7 in cols:
         quat = cols[7].astype(np.float64)
     elif 4 in cols or 5 in cols:
-        quat = euler_to_quat(cols.get(4, cols.get(5)))
+        quat = euler_to_quat(cols[4] if 4 in cols else cols[5])
     else:
         quat = np.full((n, 4), np.nan)
     return StationRecords(
@@ -357,8 +357,10 @@ def take_records(rec: StationRecords, rows: list[int]) -> StationRecords:
 
 
 def concat_records(a: StationRecords, b: StationRecords) -> StationRecords:
-    return StationRecords(*(np.concatenate([getattr(a, f), getattr(b, f)])
-                            for f in ("station", "error", "position", "quaternion", "timestamp", "frame")))
+    def cat(f: str) -> np.ndarray:
+        return np.concatenate([getattr(a, f), getattr(b, f)])
+
+    return StationRecords(cat("station"), cat("error"), cat("position"), cat("quaternion"), cat("timestamp"), cat("frame"))
 
 
 def identity_text(serial: str = "SIM-0001", firmware: str = "1.0") -> str:

@@ -174,7 +174,7 @@ def _build_messages(db: Any, specs: tuple[StreamSpec, ...], path: Path) -> list[
             hi=tuple(spec_hi if s.maximum is None else s.maximum for s in msg.signals),
             codec=_fast_codec(msg), message=msg,
         ))
-    missing = sorted(set(channels) - set(seen), key=channels.get)
+    missing = sorted(set(channels) - set(seen), key=channels.__getitem__)
     if missing:
         raise CubeLayoutError(f"rubik: DBC {path}: no signal for {len(missing)} channel(s): {', '.join(missing[:6])}")
     return messages

@@ -229,9 +229,10 @@ class BridgeServer(CommandServer, SerialSimulator):
         found = backend.sensors()
         if not found:
             raise BridgeError("tekscan bridge: the SDK found no sensor")
-        self.sensor = next((s for s in found if s.sensor_id == sensor_id), None) if sensor_id else found[0]
-        if self.sensor is None:
+        sensor = next((s for s in found if s.sensor_id == sensor_id), None) if sensor_id else found[0]
+        if sensor is None:
             raise BridgeError(f"tekscan bridge: no sensor {sensor_id!r}; found {[s.sensor_id for s in found]}")
+        self.sensor = sensor
         self.elements = backend.claim(self.sensor.sensor_id, map_file)
         backend.set_period_us(period_us)
         backend.set_sensitivity(sensitivity)
@@ -260,9 +261,9 @@ class BridgeServer(CommandServer, SerialSimulator):
         try:
             return super().answer(line)
         except BridgeError as exc:
-            return self.fmt.encode_error(split_command(line)[0], str(exc))
+            return self.fmt.encode_error(split_command(line or "")[0], str(exc))
         except Exception as exc:  # an SDK failure must not take the bridge down: report it
-            return self.fmt.encode_error(split_command(line)[0], f"backend failed: {type(exc).__name__}: {exc}")
+            return self.fmt.encode_error(split_command(line or "")[0], f"backend failed: {type(exc).__name__}: {exc}")
 
     def _cmd_id(self, args: list[str]) -> str:
         return format_fields(self.identity)
