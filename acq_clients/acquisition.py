@@ -14,6 +14,7 @@ from acq_common.errors import DeviceError
 from acq_common.priority import raise_priority
 
 from .devices.base import DeviceState
+from .client_state import ClientState
 
 log = logging.getLogger("handle.client")
 
@@ -24,7 +25,7 @@ IDLE_WAIT_S = 0.5
 READ_WAIT_S = 0.2  # a streaming read waits this long for bytes (it returns as soon as some came)
 
 
-class AcquisitionThread:
+class AcquisitionThread(ClientState):
     """The acquisition thread of :class:`~acq_clients.client.AcqClient`."""
 
     def _acquire(self) -> None:

@@ -73,7 +73,8 @@ def run_client(args: argparse.Namespace) -> int:
     from acq_common.errors import ConfigError
     from acq_common.zenoh_config import load_config, settings_from
 
-    from .client import AcqClient, ClientOptions
+    from .client import AcqClient
+    from .client_options import ClientOptions
     from .clocksync import skewed_clock
     from .devices import driver_class
 

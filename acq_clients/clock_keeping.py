@@ -19,6 +19,7 @@ from formats.meta import ClockRecord
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .ntpstatus import ntp_status
 from .recorder import jsonable
+from .client_state import ClientState
 
 log = logging.getLogger("handle.client")
 
@@ -34,7 +35,7 @@ PROBE_ENOUGH_QUANTILE = 0.25
 PROBE_ENOUGH_MIN = 16
 
 
-class ClockKeeping:
+class ClockKeeping(ClientState):
     """The clock thread of :class:`~acq_clients.client.AcqClient`."""
 
     def _request_probe(self, phase: str) -> None:

@@ -16,10 +16,12 @@ from acq_common.errors import HandleError, RecorderError
 from acq_common.layout import run_number
 from formats import open_reader
 
+from .client_state import ClientState
+
 log = logging.getLogger("handle.client")
 
 
-class FileService:
+class FileService(ClientState):
     """The file queryable of :class:`~acq_clients.client.AcqClient`."""
 
     def _on_files(self, query) -> None:

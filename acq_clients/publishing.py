@@ -16,10 +16,12 @@ from typing import Any
 
 from acq_common import protocol as P
 
+from .client_state import ClientState
+
 log = logging.getLogger("handle.client")
 
 
-class StatusPublishing:
+class StatusPublishing(ClientState):
     """The status thread and status of :class:`~acq_clients.client.AcqClient`."""
 
     def _status_loop(self) -> None:

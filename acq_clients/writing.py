@@ -17,6 +17,7 @@ from formats.frames import Frame, FrameBlock
 from .acquisition import IDLE_WAIT_S
 from .devices.base import DeviceState
 from .recorder import RunRecorder
+from .client_state import ClientState
 
 log = logging.getLogger("handle.client")
 
@@ -28,7 +29,7 @@ RUN_WAIT_S = 0.25  # during a run the writer wakes for a batch, a stop, or at le
 WRITE_MIN_FRAMES = 8
 
 
-class WriterThread:
+class WriterThread(ClientState):
     """The writer thread of :class:`~acq_clients.client.AcqClient`."""
 
     def _write_loop(self) -> None:

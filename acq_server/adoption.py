@@ -12,13 +12,14 @@ from typing import Any
 
 from acq_common import protocol as P
 
+from .coordinator_state import CoordinatorState
 from .session import Session
 
 log = logging.getLogger("handle.coordinator")
 ACTIVE = (P.PREPARED, P.RECORDING, P.STOPPING)
 
 
-class RunAdoption:
+class RunAdoption(CoordinatorState):
     """The registry's callbacks of :class:`~acq_server.coordinator.Coordinator`."""
 
     def _on_status(self, cid: str, status: dict[str, Any]) -> None:

@@ -15,10 +15,12 @@ from acq_common import protocol as P
 from acq_common.errors import CoordinatorError
 from acq_common.experiment import check_note_kind
 
+from .coordinator_state import CoordinatorState
+
 log = logging.getLogger("handle.coordinator")
 
 
-class RunNotes:
+class RunNotes(CoordinatorState):
     """Notes and markers of :class:`~acq_server.coordinator.Coordinator`."""
 
     def note(self, text: str, kind: str = "note", *, wait: bool = True) -> dict[str, Any]:

@@ -111,7 +111,8 @@ def record(tmp: str, skew: TrueSkew, seconds: float, probe_period: float, n_raw:
     """
     import zenoh
 
-    from acq_clients.client import AcqClient, ClientOptions
+    from acq_clients.client import AcqClient
+    from acq_clients.client_options import ClientOptions
     from acq_clients.devices import driver_class
     from acq_common.zenoh_config import ZenohSettings
     from replay.simulators import open_simulator

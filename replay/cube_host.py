@@ -44,7 +44,8 @@ def _read_anchor_lines(sim, stop: threading.Event) -> None:
 
 def main(connect: str, client_id: str, data_dir: str, *, replay: str | None = None, speed: float = 1.0,
          rate_hz: float | None = None) -> int:
-    from acq_clients.client import AcqClient, ClientOptions
+    from acq_clients.client import AcqClient
+    from acq_clients.client_options import ClientOptions
     from acq_clients.devices import driver_class
     from acq_common.zenoh_config import ZenohSettings
     from importers import load

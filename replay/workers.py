@@ -18,7 +18,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from acq_clients.client import AcqClient, ClientOptions
+from acq_clients.client import AcqClient
+from acq_clients.client_options import ClientOptions
 from acq_clients.devices import driver_class
 from acq_common.priority import starting_at_priority
 from acq_common.zenoh_config import ZenohSettings

@@ -13,7 +13,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from acq_clients.client import AcqClient, ClientOptions
+from acq_clients.client import AcqClient
+from acq_clients.client_options import ClientOptions
 from acq_clients.clocksync import skewed_clock
 from acq_clients.devices import driver_class
 from acq_clients.devices.base import DeviceState

@@ -19,7 +19,8 @@ import time
 
 import pytest
 
-from acq_clients.client import AcqClient, ClientOptions
+from acq_clients.client import AcqClient
+from acq_clients.client_options import ClientOptions
 from acq_clients.devices import driver_class
 from acq_common import protocol as P
 from acq_common.errors import ConfigError

@@ -83,8 +83,8 @@ class Channel:
     layout: CdrLayout
     dtype: np.dtype
     template: np.ndarray  # one record's bytes (u1)
-    parts: list[bytes] = field(default_factory=list)
-    times: list[np.ndarray] = field(default_factory=list)
+    parts: list[bytes | bytearray] = field(default_factory=list)
+    times: list[np.ndarray | int] = field(default_factory=list)
     nbytes: int = 0
     opened: float = 0.0
     count: int = 0  # messages written in closed chunks

@@ -31,7 +31,7 @@ from . import records as R
 from .chunks import decompress, split_records
 from .messages import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER, record_dtype
 from .ros2_layouts import CdrLayout, layout
-from .scan import ChunkEntry, Damage, Scan, crc_problems, scan
+from .scan import ChunkEntry, Damage, MetadataEntry, Scan, crc_problems, scan
 from .seq import SeqState
 
 _WORKERS = 2
@@ -229,6 +229,7 @@ class McapReader(RecordingReader):
         filled = dict.fromkeys(out, 0)
         for st, rec in self._records():
             data, i, n = out[st.name], filled[st.name], len(rec)
+            assert data.t_read_ns is not None, "_allocate gives every stream its read times"
             if i + n > len(data):
                 raise CorruptRecordingError(f"{st.name}: more messages than the summary statistics say", path=self.path)
             data.t_ns[i : i + n] = rec["log_time"]
@@ -239,7 +240,7 @@ class McapReader(RecordingReader):
         for name, n in filled.items():
             data = out[name]
             if n != len(data):  # chunks were skipped (non-strict)
-                out[name] = StreamData(name, data.t_ns[:n], data.seq[:n], data.values[:n], data.t_read_ns[:n])
+                out[name] = StreamData(name, data.t_ns[:n], data.seq[:n], data.values[:n], data.read_ns[:n])
         return self._recording(out)
 
     def _allocate(self, stats: R.Statistics) -> dict[str, StreamData]:
@@ -315,6 +316,7 @@ class McapReader(RecordingReader):
             if len(rec) != n:
                 return False
             data = out[st.name]
+            assert data.t_read_ns is not None, "_allocate gives every stream its read times"
             data.t_ns[i : i + n] = rec["log_time"]
             data.t_read_ns[i : i + n] = rec["publish_time"]
             low[cid][i : i + n] = rec["sequence"]
@@ -362,16 +364,16 @@ class McapReader(RecordingReader):
                 if st is None or len(rec) == 0:
                     continue
                 if entry.seq_base is not None:
-                    self._rebase(cid, st, entry)
+                    self._rebase(cid, st, entry.seq_base)
                 counts[cid] = counts.get(cid, 0) + len(rec)
                 yield st, rec
         self._skipped_chunks = skipped
 
-    def _rebase(self, cid: int, st: _Stream, entry: ChunkEntry) -> None:
+    def _rebase(self, cid: int, st: _Stream, seq_base: MetadataEntry) -> None:
         """Apply the handle.seq_base record written right before this chunk."""
-        obj = self._meta_json(entry.seq_base)
+        obj = self._meta_json(seq_base)
         if obj is None or not isinstance(obj.get("seq"), int):
-            self._problem(entry.seq_base.offset, "handle.seq_base record without an integer seq")
+            self._problem(seq_base.offset, "handle.seq_base record without an integer seq")
             return
         if obj.get("channel", cid) == cid:
             st.seq.rebase(obj["seq"])

@@ -202,7 +202,7 @@ class McapWriter(RecordingWriter):
 
     # -- RecordingWriter ----------------------------------------------------
     def _write_block(self, block: FrameBlock) -> None:
-        if block.t_ns.min() < 0 or block.t_read_ns.min() < 0:
+        if block.t_ns.min() < 0 or block.read_ns.min() < 0:
             raise FormatError(f"{self.path}: {block.stream}: negative t_ns cannot be an MCAP log time")
         ch = self._channels[block.stream]
         rec = ch.encode(block)
@@ -243,14 +243,17 @@ class McapWriter(RecordingWriter):
 
     def _append(self, ch: Channel, raw: np.ndarray | bytearray, t: np.ndarray | int) -> None:
         """Add encoded records (an array, or one record's bytes and int time) to the open chunk."""
-        one = isinstance(raw, bytearray)
-        size = len(raw) if one else raw.nbytes
+        part: bytes | bytearray
+        if isinstance(raw, bytearray):
+            one, size, part = True, len(raw), raw
+        else:
+            one, size, part = False, raw.nbytes, raw.tobytes()
         if ch.nbytes and ch.nbytes + size > self.chunk_size:
             self._close_chunk(ch)
         if not ch.parts:
             ch.opened = time.monotonic()
             self._wake.notify()
-        ch.parts.append(raw if one else raw.tobytes())
+        ch.parts.append(part)
         ch.times.append(t)
         ch.single_times = ch.single_times and one
         ch.nbytes += size

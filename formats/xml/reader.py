@@ -190,6 +190,7 @@ class XmlReader(RecordingReader):
         other sample lines of that layout take a short path, everything else the long one."""
         by_prefix = {k + b'"': p for k, p in self._streams.items() if len(k) == 1}
         src = self._lines
+        assert src is not None, "the body is read only after the file is open"
         lineno = self._lineno
         in_body = True  # mirrors self._state is _BODY, which only _control changes
         crc32 = zlib.crc32
@@ -198,9 +199,9 @@ class XmlReader(RecordingReader):
             if in_body and self._runs and src.startswith(b'<s k="'):
                 run = self._run(src, by_prefix)
                 if run is not None:
-                    pend, nbytes, block = run
-                    if pend.raw:  # keep the stream's samples in file order
-                        yield from self._decode(pend)
+                    run_pend, nbytes, block = run
+                    if run_pend.raw:  # keep the stream's samples in file order
+                        yield from self._decode(run_pend)
                     crc = fast_crc32(src.view(nbytes), crc)  # whole writer lines: their bytes as checksummed
                     src.skip(nbytes)
                     since += len(block)
@@ -254,7 +255,7 @@ class XmlReader(RecordingReader):
         first = src.peek(0, 8)
         pend = by_prefix.get(first[6:])
         length = src.line_length() if pend is not None and pend.runs else None
-        if length is None or length >= _MAX_LINE or src.peek(length, length + 8) != first:
+        if pend is None or length is None or length >= _MAX_LINE or src.peek(length, length + 8) != first:
             return None
         rows = src.run(length, first, BLOCK_SAMPLES)
         # in place only when no pending lines of the stream will go first
@@ -328,6 +329,7 @@ class XmlReader(RecordingReader):
     def _skip_long_line(self, lineno: int, head: bytes) -> None:
         """Pass over a line too long to be ours without holding it in memory."""
         line = head
+        assert self._lines is not None, "lines are read only after the file is open"
         while len(line) == _MAX_LINE and not line.endswith(b"\n"):
             line = self._lines.readline()
         if line.endswith(b"\n"):

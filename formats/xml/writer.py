@@ -74,7 +74,7 @@ class XmlWriter(RecordingWriter):
         payloads = xml_codec.encode_payloads(block.values)
         lines = [
             b"%s%d\" q=\"%d\" r=\"%d\">%s</s>\n" % (head, t, q, r, p)
-            for t, q, r, p in zip(block.t_ns.tolist(), block.seq.tolist(), block.t_read_ns.tolist(), payloads)
+            for t, q, r, p in zip(block.t_ns.tolist(), block.seq.tolist(), block.read_ns.tolist(), payloads)
         ]
         self._put(b"".join(lines))
 

@@ -1,0 +1,82 @@
+"""The state an :class:`~acq_clients.client.AcqClient` shares between its threads, declared once.
+
+Each thread's code is a mixin of its own module; they all derive from :class:`ClientState`,
+which only declares (annotations, no values) what ``AcqClient.__init__`` sets and the
+methods one mixin calls on another, so a type checker sees one client everywhere.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections import deque
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from acq_common.protocol import Keys
+    from formats.frames import Frame
+
+    from .client_options import ClientOptions
+    from .clocksync import OffsetEstimate
+    from .devices.base import Device
+    from .recorder import RunRecorder, RunSummary
+
+
+class ClientState:
+    """Declarations only: ``AcqClient.__init__`` gives every one of them its value."""
+
+    dev: Device
+    opt: ClientOptions
+    id: str
+    keys: Keys
+    clock: Callable[[], int]
+    session: zenoh.Session | None
+    connected: threading.Event
+    # the run
+    _lock: threading.RLock
+    _schedule_lock: threading.Lock
+    recorder: RunRecorder | None
+    last_run: RunSummary | None
+    error: str
+    _run_base: tuple[int, int]
+    _rates: dict[str, float]
+    # acquisition -> writer
+    _queue: queue.SimpleQueue[list[Frame]]
+    _events: queue.SimpleQueue[dict[str, Any]]
+    _writer_wake: threading.Event
+    _wake_frames: int
+    _produced: int
+    _newest_ns: int
+    _caught_up_ns: int
+    _consumed: int
+    _backlog_dropped: int
+    _want_streaming: threading.Event
+    _acq_wake: threading.Event
+    _streaming: threading.Event
+    _dev_ready: threading.Event
+    _stop: threading.Event
+    received: dict[str, int]
+    _latest: dict[str, Frame]
+    # clock keeping
+    _probe_now: threading.Event
+    _probe_phase: str
+    _stop_clock_written: bool
+    estimate: OffsetEstimate | None
+    _recent_delays: deque[tuple[int, int]]
+    clock_jumps: int
+    clock_warning: str
+    _known_warned: bool
+    # status, live data and files
+    _status_now: threading.Event
+    _status_pub: Any
+    _live_pubs: dict[str, Any]
+    _since: float
+    _sha_cache: dict[str, tuple[int, int, str]]
+    _closed_cache: dict[str, tuple[int, int, str]]
+    # what one thread's code calls of the client's run lifecycle
+    _finish_run: Callable[[str, str], None]
+    _reschedule: Callable[[], None]
+    _set_error: Callable[[str], None]

@@ -1,0 +1,31 @@
+"""What the :class:`~acq_server.coordinator.Coordinator`'s mixins share, declared once.
+
+:mod:`.notes` and :mod:`.adoption` are parts of the coordinator in modules of their own;
+they derive from :class:`CoordinatorState`, which only declares (annotations, no values)
+what ``Coordinator.__init__`` sets and the methods they call on the coordinator.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .registry import Registry
+    from .session import Session
+
+
+class CoordinatorState:
+    """Declarations only: ``Coordinator.__init__`` gives every one of them its value."""
+
+    data_dir: str
+    clock: Callable[[], int]
+    session: Session
+    registry: Registry
+    _doc_lock: threading.RLock
+    _note_pool: ThreadPoolExecutor
+    _notes_pending: list[Future[Any]]
+    _save: Callable[[], None]
+    _fan_out: Callable[..., dict[str, dict[str, Any]]]
