@@ -35,6 +35,7 @@ from formats.meta import (
     DEVICE_RECONNECTED,
     DISK_ERROR,
     OUTAGE_KINDS,
+    SOURCE_MARKER,
     ClockRecord,
     Event,
     Header,
@@ -282,6 +283,12 @@ class RunRecorder:
         if not self.open:
             return
         kind = event.get("kind")
+        if kind == SOURCE_MARKER:  # a source's marker (an LSL markers stream): an event of the run's window
+            t = int(event["t_ns"])
+            if self.start_client_ns is not None and t >= self.start_client_ns and (
+                    self.stop_client_ns is None or t < self.stop_client_ns):
+                self.add_event(_event(event))
+            return
         if kind == DEVICE_RECONNECTED:
             for o in reversed(self.summary.outages):
                 if o["kind"] == DEVICE_LOST and o.get("end_ns") is None:

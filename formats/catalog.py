@@ -19,6 +19,9 @@ import numpy as np
 from acq_common.errors import UnknownStreamError
 
 DEVICES: tuple[str, ...] = ("tekscan", "cyberglove", "polhemus", "rubik", "sensing_can")
+# Devices whose streams take their layout from the source at run time (an LSL stream's
+# channel count and format come from its info): see formats/source_streams.py.
+SOURCE_DEVICES: tuple[str, ...] = ("lsl",)
 
 
 @dataclass(frozen=True)
@@ -262,11 +265,32 @@ DEFAULT_STREAMS: dict[str, tuple[str, ...]] = {
 
 
 def stream(name: str) -> StreamSpec:
-    """Look up a stream by its full name, with a clear error for unknown names."""
+    """Look up a stream by its full name, with a clear error for unknown names.
+
+    A stream of a source device (``SOURCE_DEVICES``) is found once its layout has been
+    declared (``formats.source_streams.declare``: by the driver that opened it, or by the
+    header of the file that holds it).
+    """
     try:
         return STREAMS[name]
     except KeyError:
+        pass
+    try:
+        return SOURCE_STREAMS[name]
+    except KeyError:
+        if name.split("/", 1)[0] in SOURCE_DEVICES:
+            raise UnknownStreamError(f"stream {name!r} of a source device has no declared layout "
+                                     "(its file's header declares it)") from None
         raise UnknownStreamError(f"unknown stream {name!r}; known: {', '.join(STREAMS)}") from None
+
+
+def known_stream(name: str) -> bool:
+    """Whether ``name`` is a catalog stream or a declared source stream."""
+    return name in STREAMS or name in SOURCE_STREAMS
+
+
+# Source streams declared in this process (name -> spec); filled only by formats.source_streams.
+SOURCE_STREAMS: dict[str, StreamSpec] = {}
 
 
 def device_streams(device: str) -> tuple[StreamSpec, ...]:
@@ -278,6 +302,6 @@ def device_streams(device: str) -> tuple[StreamSpec, ...]:
 
 
 def check_device(device: str) -> str:
-    if device not in DEVICES:
-        raise UnknownStreamError(f"unknown device {device!r}; known: {', '.join(DEVICES)}")
+    if device not in DEVICES and device not in SOURCE_DEVICES:
+        raise UnknownStreamError(f"unknown device {device!r}; known: {', '.join(DEVICES + SOURCE_DEVICES)}")
     return device

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from .catalog import check_device, stream
+from .source_streams import declare_from_config
 
 FORMAT_VERSION = "1.2"  # 1.1: event records, XML block checksums; 1.2: per-sample read times, device clock records
 CLOSE_STATES = ("clean", "error", "disk_full", "aborted")
@@ -34,6 +35,7 @@ class Header:
 
     def __post_init__(self) -> None:
         check_device(self.device)
+        declare_from_config(self.config)  # a source device's streams: their layout is in the header
         for name in self.streams:
             if stream(name).device != self.device:
                 raise ValueError(f"stream {name} does not belong to device {self.device}")
@@ -77,6 +79,7 @@ class ClockRecord:
 # Event kinds the system writes (others may appear in files from newer versions).
 DEVICE_LOST = "device_lost"  # t_ns: last good sample; end_ns: first sample after it (None: never back)
 DEVICE_RECONNECTED = "device_reconnected"
+SOURCE_MARKER = "marker"  # a marker the source sent (an LSL markers stream): text = its value
 DEVICE_REFUSED = "device_refused"  # another device answered on reconnect; detail: expected, found
 DISK_ERROR = "disk_error"
 SEQ_RESET = "seq_reset"

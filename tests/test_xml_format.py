@@ -395,9 +395,12 @@ def test_validate_reports_not_well_formed(tmp_path):
 def test_schema_lists_catalog_devices_and_dtypes():
     xsd = open(schema_path()).read()
     block = xsd.split('name="Device"')[1].split("</xs:simpleType>")[0]
-    assert re.findall(r'value="([^"]+)"', block) == list(catalog.DEVICES)
+    assert re.findall(r'value="([^"]+)"', block) == list(catalog.DEVICES + catalog.SOURCE_DEVICES)
     dtypes = xsd.split('name="Dtype"')[1].split("</xs:simpleType>")[0]
     assert {s.dtype.name for s in catalog.STREAMS.values()} <= set(re.findall(r'value="([^"]+)"', dtypes))
+    from formats.source_streams import DTYPES
+
+    assert set(DTYPES) <= set(re.findall(r'value="([^"]+)"', dtypes))
 
 
 # -- truncation -------------------------------------------------------------------------------

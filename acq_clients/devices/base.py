@@ -99,7 +99,7 @@ class Device(ABC):
         self.options = options
         self.state = DeviceState.CLOSED
         self.stats = DeviceStats()
-        self.streams: list[str] = list(DEFAULT_STREAMS[self.device])
+        self.streams: list[str] = list(DEFAULT_STREAMS.get(self.device, ()))  # a source device finds its own
         self.info: dict[str, str] = {}
         self._last_seq: dict[str, int] = {}
         self._next_retry = 0.0

@@ -26,8 +26,9 @@ from formats.memory import empty_array
 
 from . import records as R
 from formats.base import RecordingReader
-from formats.catalog import STREAMS
-from acq_common.errors import ChunkError, CorruptRecordingError, FormatError, TruncatedRecordingError
+from formats.catalog import known_stream
+from formats.source_streams import declare_from_config
+from acq_common.errors import ChunkError, CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
 from formats.frames import FrameBlock
 from .scan import ChunkEntry, Damage, Scan, crc_problems, scan
 from .writer import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER, record_dtype
@@ -87,6 +88,7 @@ class McapReader(RecordingReader):
             raise error(f"{d.message}; nothing to import", path=self.path, position=d.offset)
         for d in sc.damage:
             self._damage(d)
+        self._declare_source_streams()
         self._streams = self._channel_streams()
         self._header = self._read_header()
         self._read_clock_and_footer()
@@ -132,7 +134,7 @@ class McapReader(RecordingReader):
             schema = self._scan.schemas.get(ch.schema_id)
             if ch.topic == EVENTS_TOPIC and schema is not None and schema.name == EVENTS_SCHEMA:
                 continue  # the viewers' copy of the events; the handle.event records are read instead
-            if name not in STREAMS:
+            if not known_stream(name):
                 self._problem(0, f"channel {ch.id} ({ch.topic}) is not a catalog stream; its messages are skipped")
                 continue
             lay = layout(name)
@@ -142,6 +144,17 @@ class McapReader(RecordingReader):
                 continue
             out[ch.id] = _Stream(name, lay, record_dtype(lay))
         return out
+
+    def _declare_source_streams(self) -> None:
+        """A source device's stream layouts, from the header, before its channels are matched."""
+        for entry in self._scan.metadata:
+            if entry.name == META_HEADER:
+                obj = self._meta_json(entry)
+                try:
+                    declare_from_config((obj or {}).get("config") if isinstance((obj or {}).get("config"), dict) else None)
+                except UnknownStreamError as exc:
+                    self._problem(entry.offset, f"{META_HEADER}: {exc}")
+                return
 
     def _meta_json(self, entry) -> dict | None:
         try:
@@ -172,7 +185,7 @@ class McapReader(RecordingReader):
         if self.strict or not names:
             raise CorruptRecordingError(f"no usable {META_HEADER} metadata record", path=self.path, position=8)
         self.problems.append(f"{self.path}: no usable {META_HEADER} metadata record; header rebuilt from the channels")
-        return Header(device=STREAMS[names[0]].device, streams=names)
+        return Header(device=names[0].split("/", 1)[0], streams=names)
 
     def _read_clock_and_footer(self) -> None:
         for entry in self._scan.metadata:

@@ -316,5 +316,11 @@ LAYOUTS: dict[str, CdrLayout] = _build_layouts()
 
 
 def layout(stream_name: str) -> CdrLayout:
-    """The CDR layout of a catalog stream."""
-    return LAYOUTS[stream(stream_name).name]
+    """The CDR layout of a catalog stream (a source stream's is built from its declared spec)."""
+    spec = stream(stream_name)
+    found = LAYOUTS.get(spec.name)
+    if found is None:  # a source stream (formats/source_streams.py): one array of its samples
+        kind = f"{spec.device.capitalize()}{spec.dtype.name.capitalize()}x{spec.width}"
+        found = LAYOUTS[spec.name] = array_layout(spec, kind, [("data", np.arange(spec.width))],
+                                                  f"{spec.name}: " + " ".join(spec.channels))
+    return found

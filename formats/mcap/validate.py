@@ -10,7 +10,8 @@ import numpy as np
 from formats.crc import crc32
 
 from . import records as R
-from formats.catalog import STREAMS
+from formats.catalog import known_stream
+from formats.source_streams import declare_from_config
 from .scan import MetadataEntry, Scan, crc_problems, scan
 from .writer import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
 from formats.meta import ClockRecord, Event, Footer, Header
@@ -44,12 +45,24 @@ class _Validator:
             self.out.append(f"{'truncated' if d.truncated else 'damage'} at byte {d.offset}: {d.message}")
         if sc.damage and sc.damage[0].offset == 0 and not sc.chunks:
             return self.out
+        self._declare_source_streams()
         self._structure()
         self._crcs()
         counts = self._chunks()
         self._summary(counts)
         self._metadata()
         return self.out
+
+    def _declare_source_streams(self) -> None:
+        """A source device's stream layouts come from the header: declared before channels are checked."""
+        for entry in self.sc.metadata:
+            if entry.name == META_HEADER:
+                try:
+                    obj = entry.json()
+                    declare_from_config(obj.get("config") if isinstance(obj, dict) else None)
+                except (KeyError, ValueError, AttributeError) as exc:
+                    self.out.append(f"{META_HEADER}: source streams not declared: {exc}")
+                return
 
     def _structure(self) -> None:
         sc = self.sc
@@ -68,7 +81,7 @@ class _Validator:
                 continue
             if schema.encoding != "ros2msg" or ch.message_encoding != "cdr":
                 self.out.append(f"channel {ch.topic}: encodings {schema.encoding}/{ch.message_encoding}, expected ros2msg/cdr")
-            if name not in STREAMS:
+            if not known_stream(name):
                 self.out.append(f"channel {ch.topic} is not a catalog stream")
             elif schema.name != layout(name).schema_name:
                 self.out.append(f"channel {ch.topic}: schema {schema.name}, expected {layout(name).schema_name}")

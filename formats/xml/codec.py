@@ -5,7 +5,7 @@ space. Unsigned integers are right-aligned in a fixed-width field (3 digits
 for uint8, 5 for uint16, 10 for uint32), so a block of samples encodes with a
 table lookup and decodes with byte arithmetic on a 2-D array, without Python
 work per value. float32 values are written with 9 significant digits (enough
-to give back the same float32), ``NaN``, ``INF`` and ``-INF``.
+to give back the same float32; float64 with 17), ``NaN``, ``INF`` and ``-INF``.
 
 Readers accept any whitespace-separated decimal text; the fixed-width layout
 only selects the fast path.
@@ -63,7 +63,7 @@ def encode_payloads(values: np.ndarray) -> list[bytes]:
         step = len(big) // n if n else 0
         return [big[i : i + step] for i in range(0, len(big), step)] if n else []
     if values.dtype.kind == "f":
-        fmt = " %.9g" * flat.shape[1]
+        fmt = (" %.9g" if values.dtype.itemsize <= 4 else " %.17g") * flat.shape[1]  # digits that give the value back
         rows = flat.astype(np.float64).tolist()
         out = []
         for row in rows:

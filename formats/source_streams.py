@@ -1,0 +1,115 @@
+"""Streams whose layout comes from their source at run time (the catalog kind of LSL streams).
+
+The devices of the catalog have fixed layouts, declared once in ``formats/catalog.py``.
+A *source device* (``catalog.SOURCE_DEVICES``: ``lsl``) learns its streams' channel
+count, format, names and units from the source when it opens it. Such a stream is
+declared here, in this process's ``catalog.SOURCE_STREAMS``, by the driver that found it,
+and travels in every file's header (``config["source_streams"]``, one dict per stream),
+so that any reader declares it again before it reads a sample. Everything downstream
+then looks it up with ``catalog.stream(name)`` like any catalog stream.
+
+A name has one layout per process: a second declaration with another layout is refused
+(:class:`SourceStreamConflict`), since readers and arrays built for the first would be wrong.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+
+from acq_common.errors import UnknownStreamError
+
+from .catalog import SOURCE_DEVICES, SOURCE_STREAMS, STREAMS, StreamSpec
+
+CONFIG_KEY = "source_streams"  # where a header's config holds the declarations
+_SAFE = re.compile(r"[^a-z0-9_]+")
+# The sample formats a source stream is stored in (both file formats write them exactly);
+# a source's integer formats are stored as float64 (exact up to 2**53).
+DTYPES = ("float32", "float64")
+
+
+class SourceStreamConflict(UnknownStreamError):
+    """A source stream declared again with another layout in the same process."""
+
+
+def safe_signal(text: str) -> str:
+    """A stream signal name from a source's own name (``EEG amp 1`` -> ``eeg_amp_1``):
+    lower case letters, digits and ``_``, starting with a letter (the XML schema's rule)."""
+    out = _SAFE.sub("_", text.strip().lower()).strip("_")
+    return out if out[:1].isalpha() else f"s_{out}".rstrip("_")
+
+
+def make_spec(device: str, signal: str, *, dtype: str, channels: Iterable[str], units: str = "",
+              rate_hz: float, description: str = "") -> StreamSpec:
+    """The spec of a source stream: one sample is a vector of ``len(channels)`` values.
+
+    Channel names that are empty or repeated are replaced by ``ch<index>`` (a column
+    name must be unique).
+    """
+    if device not in SOURCE_DEVICES:
+        raise UnknownStreamError(f"{device!r} is not a source device ({', '.join(SOURCE_DEVICES)})")
+    if dtype not in DTYPES:
+        raise UnknownStreamError(f"{device}/{signal}: format {dtype!r} is not recorded as samples "
+                                 f"(numeric formats: {', '.join(DTYPES)})")
+    names = [str(c).strip() for c in channels]
+    width = len(str(max(len(names) - 1, 0)))
+    seen: set[str] = set()
+    out = []
+    for i, n in enumerate(names):
+        if not n or n in seen:
+            n = f"ch{i:0{width}d}"
+        seen.add(n)
+        out.append(n)
+    if not out:
+        raise UnknownStreamError(f"{device}/{signal}: a stream needs at least one channel")
+    rate = float(rate_hz)
+    info = np.iinfo(dtype) if dtype.startswith("int") else np.finfo(dtype)
+    return StreamSpec(name=f"{device}/{safe_signal(signal)}", dtype=np.dtype(dtype), shape=(len(out),),
+                      channels=tuple(out), units=units, rate_hz=rate, max_rate_hz=rate * 1.5,
+                      value_range=(float(info.min), float(info.max)), description=description)
+
+
+def to_dict(spec: StreamSpec) -> dict[str, Any]:
+    """A declaration as a header carries it (JSON-able)."""
+    return {"name": spec.name, "dtype": spec.dtype.name, "channels": list(spec.channels), "units": spec.units,
+            "rate_hz": spec.rate_hz, "description": spec.description}
+
+
+def from_dict(d: Mapping[str, Any]) -> StreamSpec:
+    """The spec a header's declaration describes."""
+    try:
+        device, _, signal = str(d["name"]).partition("/")
+        spec = make_spec(device, signal, dtype=str(d["dtype"]), channels=list(d["channels"]),
+                         units=str(d.get("units", "")), rate_hz=float(d["rate_hz"]),
+                         description=str(d.get("description", "")))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UnknownStreamError(f"bad source stream declaration {dict(d)!r}: {exc}") from exc
+    if spec.name != d["name"]:
+        raise UnknownStreamError(f"bad source stream name {d['name']!r}")
+    return spec
+
+
+def declare(spec: StreamSpec) -> StreamSpec:
+    """Make ``spec`` known to ``catalog.stream`` in this process (idempotent for the same layout)."""
+    if spec.name in STREAMS or spec.device not in SOURCE_DEVICES:
+        raise UnknownStreamError(f"{spec.name}: only streams of a source device ({', '.join(SOURCE_DEVICES)}) "
+                                 "are declared at run time")
+    old = SOURCE_STREAMS.get(spec.name)
+    if old is not None and (old.dtype, old.channels, old.rate_hz) != (spec.dtype, spec.channels, spec.rate_hz):
+        raise SourceStreamConflict(
+            f"{spec.name}: declared as {old.dtype.name} x {old.width} at {old.rate_hz:g} Hz, now as "
+            f"{spec.dtype.name} x {spec.width} at {spec.rate_hz:g} Hz; one process holds one layout per name "
+            "(read such files in separate processes, or give the streams distinct names)")
+    SOURCE_STREAMS.setdefault(spec.name, spec)
+    return SOURCE_STREAMS[spec.name]
+
+
+def declare_from_config(config: Mapping[str, Any] | None) -> list[StreamSpec]:
+    """Declare the source streams a header's config lists (none for a catalog device)."""
+    items = (config or {}).get(CONFIG_KEY) or ()
+    if not isinstance(items, (list, tuple)):
+        raise UnknownStreamError(f"header config {CONFIG_KEY} is not a list")
+    return [declare(from_dict(d)) for d in items]
