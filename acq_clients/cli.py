@@ -37,13 +37,16 @@ def register(subparsers) -> None:
                     "--connect, else $HANDLE_CONNECT, else the [zenoh] connect of the config, else "
                     "tcp/127.0.0.1:7447; the client retries until it answers.",
     )
-    p.add_argument("device", nargs="?", help="device name (tekscan, cyberglove, polhemus, rubik, sensing_can)")
+    p.add_argument("device", nargs="?", help="device name (tekscan, cyberglove, polhemus, rubik, sensing_can, lsl)")
     p.add_argument("--id", dest="client_id", help="client id (default: the device name)")
     p.add_argument("--data", help="folder for the recordings (default ./data)")
     p.add_argument("--config", help="client.toml with [client], [device] and [zenoh] tables (default: $HANDLE_CONFIG)")
     p.add_argument("--port", help="serial port as a pyserial URL (/dev/ttyUSB0, socket://host:port, ...)")
     p.add_argument("--can-interface", help="python-can interface (socketcan, virtual, ...)")
     p.add_argument("--can-channel", help="python-can channel (vcan0, can0, ...)")
+    p.add_argument("--stream", metavar="PREDICATE",
+                   help="lsl: the LSL streams to record, an LSL predicate such as \"name='EEG' and type='EEG'\" "
+                        "(docs/lsl.md)")
     p.add_argument("--rate", type=float, help="sampling rate in Hz (device default if omitted)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra driver option (VALUE parsed as JSON when it can be)")
@@ -135,6 +138,8 @@ def _device_args(args: argparse.Namespace) -> dict:
         out["channel"] = args.can_channel
     if args.rate:
         out["rate_hz"] = args.rate
+    if args.stream:
+        out["stream"] = args.stream
     if args.accept_other_device:
         out["accept_other_device"] = True
     from .devices.options import parse_options
