@@ -38,6 +38,7 @@ from .base import Device
 
 DEVICE = "lsl"
 RESOLVE_TIMEOUT_S = 2.0  # how long a (re)open waits for the predicate's streams
+GATHER_S = 1.0  # at the first open, streams that answer this long after the first are recorded too
 CORRECTION_EVERY_S = 5.0  # time_correction() is asked again this often (LSL refreshes it every 5 s)
 CORRECTION_TIMEOUT_S = 2.0
 MAX_CHUNK = 4096  # samples pulled from one inlet per read
@@ -52,6 +53,7 @@ def import_pylsl():
     """pylsl, or a clear error naming the extra that installs it."""
     try:
         import pylsl
+        import pylsl.util
     except ImportError as exc:
         raise DeviceOpenError("lsl: pylsl is not installed (pip install 'handle-acq[lsl]')") from exc
     return pylsl
@@ -87,24 +89,20 @@ class LslStreams(Device):
         self._inlets: list[_Inlet] = []
         self._specs: dict[str, StreamSpec] = {}
         self._opened_once = False
+        self._inlets_seen: list[str] = []
 
     # -- Device ------------------------------------------------------------
     def _open(self) -> None:
         pylsl = import_pylsl()
         wait = self.resolve_timeout_s if not self._opened_once else min(self.resolve_timeout_s, self.retry_interval_s)
-        try:
-            found = pylsl.resolve_bypred(self.predicate, 1, wait)
-        except (RuntimeError, ValueError) as exc:
-            raise DeviceOpenError(f"lsl: bad stream predicate {self.predicate!r}: {exc}") from exc
-        if not found:
-            raise DeviceOpenError(f"lsl: no LSL stream matches {self.predicate!r} (waited {wait:g} s)")
+        found = self._resolve(pylsl, wait)
         inlets, info, layout = [], {}, []
         for i, si in enumerate(sorted(found, key=lambda s: (s.name(), s.source_id(), s.uid()))):
             inlet = pylsl.StreamInlet(si, max_buflen=MAX_BUFFER_S, recover=False)
             try:
                 full = inlet.info(self.resolve_timeout_s)
                 inlet.open_stream(self.resolve_timeout_s)
-            except (pylsl.TimeoutError, pylsl.LostError) as exc:
+            except (pylsl.util.TimeoutError, pylsl.util.LostError) as exc:
                 raise DeviceOpenError(f"lsl: stream {si.name()!r} did not answer: {exc}") from exc
             entry = self._entry(inlet, full, i, inlets)
             inlets.append(entry)
@@ -113,12 +111,35 @@ class LslStreams(Device):
             info[f"{key}.source_id"] = full.source_id()
             info[f"{key}.hostname"] = full.hostname()
             layout.append(source_streams.to_dict(entry.spec) if entry.spec else {"markers": entry.name})
+        if self._opened_once:  # what the outlet did not send while away is the outage's, not a drop
+            self._last_seq.clear()
+        for old in self._inlets:  # reopened: LSL's sample clock goes on numbering where it was
+            for e in inlets:
+                if e.spec is not None and old.spec is not None and e.spec.name == old.spec.name:
+                    e.seq, e.last_d = old.seq, old.last_d
         self._inlets = inlets
+        if not self._opened_once:
+            self._inlets_seen = [e.name for e in inlets]
         self.info = {"predicate": self.predicate, "layout": json.dumps(layout, sort_keys=True), **info}
         if not self._opened_once:
             self.streams = [e.spec.name for e in inlets if e.spec is not None]
             self._specs = {e.spec.name: e.spec for e in inlets if e.spec is not None}
             self._opened_once = True
+
+    def _resolve(self, pylsl, wait: float) -> list:
+        """Every stream the predicate matches: at the first open, all that answer within
+        ``GATHER_S`` of the first; at a reopen, as many as were recorded."""
+        want = len(self._inlets_seen) if self._opened_once else 1
+        try:
+            found = pylsl.resolve_bypred(self.predicate, want, wait)
+            if found and not self._opened_once:
+                found = pylsl.resolve_bypred(self.predicate, 1 << 20, GATHER_S) or found
+        except (RuntimeError, ValueError) as exc:
+            raise DeviceOpenError(f"lsl: bad stream predicate {self.predicate!r}: {exc}") from exc
+        unique = {s.uid(): s for s in found}
+        if len(unique) < want or not unique:
+            raise DeviceOpenError(f"lsl: {len(unique)} LSL stream(s) match {self.predicate!r} (waited {wait:g} s)")
+        return list(unique.values())
 
     def _entry(self, inlet, full, index: int, before: list[_Inlet]) -> _Inlet:
         fmt, rate = full.channel_format(), float(full.nominal_srate())
@@ -146,7 +167,6 @@ class LslStreams(Device):
     def _start(self) -> None:
         for e in self._inlets:
             e.inlet.flush()
-            e.last_d = None
 
     def _stop(self) -> None:
         pass
@@ -157,7 +177,6 @@ class LslStreams(Device):
                 e.inlet.close_stream()
             except Exception:  # noqa: BLE001 - a lost inlet may fail to close; it is dropped anyway
                 pass
-        self._inlets = []
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), source_streams.CONFIG_KEY: [source_streams.to_dict(s) for s in self._specs.values()]}
@@ -174,7 +193,7 @@ class LslStreams(Device):
                     self._markers(pylsl, e, t)
                 else:
                     frames += self._samples(pylsl, e, t)
-        except pylsl.LostError as exc:
+        except pylsl.util.LostError as exc:
             raise DeviceDisconnected(f"lsl: the outlet of {e.name!r} went away: {exc}") from exc
         return frames
 

@@ -1,0 +1,102 @@
+"""``handle client lsl`` in a run beside a CyberGlove client, all in one loopback-only
+network namespace (tests/support/lsl_ns.py): a pylsl outlet of a known signal on a clock
+3 s ahead and 200 ppm fast, and a markers stream, recorded with the run's schedule; the
+outlet stopped and restarted mid-run is an outage. Every sample is checked against the
+outlet's truth (sample k's value and its true instant)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from formats import validate
+from formats.meta import DEVICE_LOST, DEVICE_RECONNECTED, SOURCE_MARKER
+from importers import load
+from synthetic.source_signal import source_block
+from tests.support.lsl_ns import SESSION, LslLab, epoch_now, require_lsl_netns, run_counts
+from tests.support.zenoh_router import assert_cut, wait_until
+
+pytestmark = [pytest.mark.netns, pytest.mark.slow]
+
+RATE = 250.0
+CHANNELS = 8
+MARK_EVERY_S = 0.5
+# The stated bound (docs/lsl.md): a sample's t_ns is within the device-clock fit's error
+# bound (its records' error_ns) of its true instant, plus LSL's own transport on one
+# machine (outlet push to inlet read, which no envelope can see): 1 ms.
+LSL_TRANSPORT_NS = 1_000_000
+MARKER_NS = 2_000_000  # a marker is mapped through the LSL clock read beside the client clock at its pull
+GLOVE_PERIOD_NS = 10_000_000
+START_SLACK_NS = 5_000_000
+
+
+@pytest.fixture
+def lsl_lab(tmp_path):
+    require_lsl_netns()
+    with LslLab(tmp_path) as lab:
+        yield lab
+
+
+def _outlet_args(epoch: int) -> list[str]:
+    return ["--epoch-ns", str(epoch), "--rate", f"{RATE:g}", "--channels", str(CHANNELS), "--offset-s", "3",
+            "--drift-ppm", "200", "--markers", "Stim", "--marker-every", str(MARK_EVERY_S)]
+
+
+def test_lsl_outlet_recorded_in_a_run_with_a_glove_with_markers_and_an_outage(lsl_lab):
+    lab = lsl_lab
+    epoch = epoch_now()
+    outlet = lab.start_outlet(*_outlet_args(epoch))
+    lab.start_server()
+    lab.start_glove("glove")
+    lab.start_lsl_client("eeg", "name='EEG' or name='Stim'")
+    out = lab.operator("run", "start", "--name", "lsl", "--at", "+1s")
+    assert out.returncode == 0, out.stdout + out.stderr
+    lab.wait_client("eeg", lambda c: run_counts(c).get("lsl/eeg", 0) >= 2 * RATE, 30, "two seconds recorded")
+    lab.stop_outlet(outlet)  # the outlet goes away mid-run ...
+    lab.wait_client("eeg", lambda c: (c.get("status") or {}).get("device_state") == "lost", 20, "the outlet seen lost")
+    before = run_counts(lab.client("eeg"))["lsl/eeg"]
+    lab.start_outlet(*_outlet_args(epoch), log_name="outlet2.log")  # ... and comes back
+    lab.wait_client("eeg", lambda c: run_counts(c).get("lsl/eeg", 0) >= before + 2 * RATE, 30, "recording again")
+    out = lab.operator("run", "stop", "--at", "+0.5s")
+    # the verdict: the glove complete, the LSL client incomplete by its one outage, both files clean
+    assert out.returncode == 3 and out.stdout.count("closed clean") == 2, out.stdout + out.stderr
+    lines = {line.split()[0]: line for line in out.stdout.splitlines() if line.split()[:1] in (["eeg"], ["glove"])}
+    assert "incomplete: 1 device outage(s)" in lines["eeg"] and "complete" in lines["glove"].split(), out.stdout
+
+    run_dir = lab.client_dir("eeg") / SESSION / "run-001"
+    glove = load(next((lab.client_dir("glove") / SESSION / "run-001").glob("*.mcap")))
+    for path in sorted(run_dir.iterdir()):
+        assert validate(path) == [], path
+        _check_lsl_file(load(path), epoch, glove)
+
+
+def _check_lsl_file(rec, epoch: int, glove) -> None:
+    s = rec.streams["lsl/eeg"]
+    assert s.spec.channels == ("index",) + tuple(f"C{c}" for c in range(1, CHANNELS))
+    assert "microvolts" in s.spec.units and "<name>EEG</name>" in rec.header.device_info["eeg.xml"]
+    k = s.values[:, 0].astype(np.int64)
+    assert (s.values == source_block(0, int(k[-1]) + 1, CHANNELS, RATE)[k]).all()  # every value is the outlet's
+    # time: the outlet's clock (3 s ahead, 200 ppm fast) mapped onto the client clock
+    bound = max(r.error_ns for r in rec.clock if r.kind == "device")
+    err = s.t_ns - (epoch + np.rint(k * 1e9 / RATE).astype(np.int64))
+    assert np.abs(err).max() <= bound + LSL_TRANSPORT_NS, (err.min(), err.max(), bound)
+    # the outage: lost, back, and the samples the outlet never sent in between are a gap in seq
+    kinds = [e.kind for e in rec.events]
+    assert DEVICE_LOST in kinds and DEVICE_RECONNECTED in kinds, kinds
+    lost = next(e for e in rec.events if e.kind == DEVICE_LOST)
+    assert lost.end_ns is not None and lost.end_ns > lost.t_ns
+    gap = np.flatnonzero(np.diff(k) > 1)
+    assert len(gap) == 1 and s.t_ns[gap[0]] <= lost.t_ns + 1 and s.t_ns[gap[0] + 1] >= lost.end_ns - 1
+    assert (np.diff(k) >= 1).all()
+    # markers: events at their true instants, every one sent inside the run (none during the outage)
+    marks = [e for e in rec.events if e.kind == SOURCE_MARKER]
+    j = np.array([int(e.text[1:]) for e in marks])
+    t = np.array([e.t_ns for e in marks])
+    assert len(marks) >= 6 and (np.diff(j) >= 1).all()
+    assert np.abs(t - (epoch + np.rint(j * MARK_EVERY_S * 1e9).astype(np.int64))).max() <= MARKER_NS
+    # aligned with the glove: both start at the run's scheduled instant
+    start, stop = rec.footer.streams["lsl/eeg"].first_t_ns, None
+    g = glove.streams["cyberglove/joints"]
+    for t_first, period in ((int(s.t_ns[0]), int(1e9 / RATE)), (int(g.t_ns[0]), GLOVE_PERIOD_NS)):
+        assert abs(t_first - int(g.t_ns[0])) < max(period, GLOVE_PERIOD_NS) + START_SLACK_NS
+    del start, stop
