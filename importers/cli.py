@@ -12,7 +12,7 @@ import sys
 
 from acq_common.cli import ExamplesFormatter, progress_flag, strict_flag
 
-TARGETS = ("xml", "mcap", "csv", "parquet")
+TARGETS = ("xml", "mcap", "csv", "parquet", "xdf")
 STRICT_HINT = "(--no-strict imports what is intact and reports what was lost)"
 
 
@@ -26,15 +26,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 # -- convert --------------------------------------------------------------------
 def _add_convert(sub) -> None:
     p = sub.add_parser(
-        "convert", help="convert a recording: XML <-> MCAP, or to CSV / Parquet tables",
+        "convert", help="convert a recording: XML <-> MCAP, to CSV / Parquet tables, or to and from XDF",
         description="Convert a recording between XML and MCAP, or export it to tables. The input format is "
                     "recognised by content; the output format by --to or the output suffix (.xml, .mcap, "
                     ".csv, .parquet). A CSV or Parquet output is one table that pandas reads directly "
                     "(columns stream, t_ns, seq and the channels); the header, clock records and footer "
                     "are the Parquet file's own metadata, or FILE.csv.meta.json beside a CSV, and "
                     "importers.load reads either back. The file is streamed block by block, so its size "
-                    "does not matter.",
+                    "does not matter. An .xdf output (the Lab Streaming Layer's format) takes one recording or a "
+                    "whole run folder, every client's streams and events in one file; an .xdf input becomes a "
+                    "recording of the lsl device (.mcap and .xml) in the folder OUT (docs/lsl.md).",
         epilog="examples:\n  handle convert run-001/glove.xml glove.mcap\n"
+               "  handle convert s1/run-001 run1.xdf                  (every client of the run, for LSL tools)\n"
+               "  handle convert labrecorder.xdf imported/             (an XDF file as a handle recording)\n"
                "  handle convert glove.mcap glove.parquet\n"
                "  handle convert glove.mcap glove.csv\n"
                "  handle convert cut.xml fixed.mcap --no-strict\n"
@@ -68,7 +72,10 @@ def target_format(output: str, to: str | None) -> str:
 def _cmd_convert(args) -> int:
     from formats.export import csv_meta_path
     from importers.convert import convert
+    from importers.xdf_cli import convert_xdf, wants_xdf
 
+    if wants_xdf(args):
+        return convert_xdf(args)
     if len(args.input) > 1 or os.path.isdir(args.input[0]):
         return _cmd_convert_dataset(args)
     args.input = args.input[0]
