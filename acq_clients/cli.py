@@ -54,6 +54,9 @@ def register(subparsers) -> None:
                    help="after a reconnect, record whatever unit answers on the port even if it says it is another "
                         "one (another serial number, firmware or station map); by default it is refused and the "
                         "time it is away is recorded as an outage")
+    p.add_argument("--lsl-outlet", action="store_true",
+                   help="also publish every stream of the device as a Lab Streaming Layer outlet, so LabRecorder and "
+                        "other LSL tools see it (needs pylsl; docs/lsl.md)")
     p.add_argument("--ntp-server", help="NTP server whose view of this clock is recorded (HOST or HOST:PORT)")
     p.add_argument("--status-period", type=float, help="seconds between status publications (default 1)")
     p.add_argument("--live-hz", type=float, help="decimated live data rate per stream (default 30, 0 = off)")
@@ -110,6 +113,10 @@ def run_client(args: argparse.Namespace) -> int:
         dev = driver_class(device)(**dev_conf)
     except TypeError as exc:
         raise ConfigError(f"{device}: bad driver option: {exc}") from exc
+    if args.lsl_outlet:
+        from .lsl_outlet import attach
+
+        attach(dev, cid, dev.clock)
     # A file-size limit must fail the write (EFBIG, reported as disk full), not kill the recorder.
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     stop = threading.Event()

@@ -14,7 +14,7 @@ from formats.meta import DEVICE_LOST, DEVICE_RECONNECTED, SOURCE_MARKER
 from importers import load
 from synthetic.source_signal import source_block
 from tests.support.lsl_ns import SESSION, LslLab, epoch_now, require_lsl_netns, run_counts
-from tests.support.zenoh_router import assert_cut, wait_until
+from tests.support.zenoh_router import handle
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
@@ -42,7 +42,7 @@ def _outlet_args(epoch: int) -> list[str]:
             "--drift-ppm", "200", "--markers", "Stim", "--marker-every", str(MARK_EVERY_S)]
 
 
-def test_lsl_outlet_recorded_in_a_run_with_a_glove_with_markers_and_an_outage(lsl_lab):
+def test_lsl_outlet_recorded_in_a_run_with_a_glove_with_markers_and_an_outage(lsl_lab, busy):
     lab = lsl_lab
     epoch = epoch_now()
     outlet = lab.start_outlet(*_outlet_args(epoch))
@@ -68,6 +68,17 @@ def test_lsl_outlet_recorded_in_a_run_with_a_glove_with_markers_and_an_outage(ls
     for path in sorted(run_dir.iterdir()):
         assert validate(path) == [], path
         _check_lsl_file(load(path), epoch, glove)
+    # the run (LSL client and glove) as one XDF file, read by pyxdf sample for sample
+    code, out, err = handle("convert", str(run_dir.parent / "run-001"), str(lab.tmp / "run.xdf"))
+    assert code == 0, err
+    import pyxdf
+
+    streams, _ = pyxdf.load_xdf(str(lab.tmp / "run.xdf"), dejitter_timestamps=False)
+    xs = {x["info"]["name"][0]: x for x in streams}
+    s = load(run_dir / "eeg.mcap").streams["lsl/eeg"]
+    assert np.array_equal(np.asarray(xs["eeg/lsl/eeg"]["time_series"]), s.values)
+    assert np.abs(np.asarray(xs["eeg/lsl/eeg"]["time_stamps"]) * 1e9 - s.t_ns).max() < 1000
+    assert sum(v[0].startswith("m") for v in xs["eeg/events"]["time_series"]) >= 6
 
 
 def _check_lsl_file(rec, epoch: int, glove) -> None:
@@ -94,9 +105,7 @@ def _check_lsl_file(rec, epoch: int, glove) -> None:
     t = np.array([e.t_ns for e in marks])
     assert len(marks) >= 6 and (np.diff(j) >= 1).all()
     assert np.abs(t - (epoch + np.rint(j * MARK_EVERY_S * 1e9).astype(np.int64))).max() <= MARKER_NS
-    # aligned with the glove: both start at the run's scheduled instant
-    start, stop = rec.footer.streams["lsl/eeg"].first_t_ns, None
+    # aligned with the glove: both begin at the run's scheduled start, within a sample period
     g = glove.streams["cyberglove/joints"]
-    for t_first, period in ((int(s.t_ns[0]), int(1e9 / RATE)), (int(g.t_ns[0]), GLOVE_PERIOD_NS)):
-        assert abs(t_first - int(g.t_ns[0])) < max(period, GLOVE_PERIOD_NS) + START_SLACK_NS
-    del start, stop
+    assert abs(int(s.t_ns[0]) - int(g.t_ns[0])) < GLOVE_PERIOD_NS + START_SLACK_NS
+    assert abs(int(s.t_ns[-1]) - int(g.t_ns[-1])) < GLOVE_PERIOD_NS + START_SLACK_NS

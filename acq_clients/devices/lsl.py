@@ -105,6 +105,7 @@ class LslStreams(Device):
             except (pylsl.util.TimeoutError, pylsl.util.LostError) as exc:
                 raise DeviceOpenError(f"lsl: stream {si.name()!r} did not answer: {exc}") from exc
             entry = self._entry(inlet, full, i, inlets)
+            self._correction(entry)  # the first estimate takes round trips: before any read waits on it
             inlets.append(entry)
             key = entry.spec.signal if entry.spec else f"{MARKER}:{entry.name}"
             info[f"{key}.xml"] = full.as_xml()
@@ -201,7 +202,11 @@ class LslStreams(Device):
     def _correction(self, e: _Inlet) -> float:
         now = time.monotonic()
         if now - e.corrected_at >= CORRECTION_EVERY_S:
-            e.correction_s = float(e.inlet.time_correction(CORRECTION_TIMEOUT_S))
+            try:
+                e.correction_s = float(e.inlet.time_correction(CORRECTION_TIMEOUT_S))
+            except Exception as exc:  # noqa: BLE001 - pylsl's TimeoutError: keep the last estimate
+                if type(exc).__name__ == "LostError":
+                    raise
             e.corrected_at = now
         return e.correction_s
 

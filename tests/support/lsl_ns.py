@@ -67,14 +67,14 @@ class LslLab:
     def client_dir(self, cid: str) -> Path:
         return self.tmp / f"client-{cid}"
 
-    def start_glove(self, cid: str = "glove", rate_hz: float = 100.0) -> Proc:
+    def start_glove(self, cid: str = "glove", rate_hz: float = 100.0, *extra: str) -> Proc:
         from replay.simulators import open_simulator
 
         sim = open_simulator("cyberglove", rate_hz=rate_hz).start()
         self.sims.append(sim)
         p = self.handle(["client", "cyberglove", "--id", cid, "--connect", self.endpoint, "--data",
                          str(self.client_dir(cid)), "--port", sim.driver_config["port"], "--rate", f"{rate_hz:g}",
-                         "--probe-period", "1"], f"{cid}.log")
+                         "--probe-period", "1", *extra], f"{cid}.log")
         p.wait_log("connected, device", timeout=30)
         return p
 
