@@ -4,9 +4,8 @@ our importers and by pyxdf, with where the time goes and how far from memory ban
     python -m bench.bench_import                 # ~100 MB of frames (about 250,000 frames)
     python -m bench.bench_import --frames 50000  # a quick look
 
-XDF is written here by a small writer of the format pyxdf reads (magic ``XDF:``, chunks
-of [length-bytes, length, tag]: FileHeader, StreamHeader, Samples with an 8-byte
-timestamp per sample, StreamFooter). XDF has no unsigned 8-bit channel format, so the
+XDF is written by the project's XDF writer (formats/xdf: FileHeader, StreamHeader,
+Samples with an 8-byte timestamp per sample, StreamFooter). XDF has no unsigned 8-bit channel format, so the
 bytes are stored as ``int8`` (the same bytes; pyxdf's array is viewed as uint8 to
 compare). Every import is checked against the frames written before it is timed.
 
@@ -26,10 +25,8 @@ import argparse
 import cProfile
 import os
 import pstats
-import struct
 import tempfile
 import time
-from xml.sax.saxutils import escape
 
 import numpy as np
 import zstandard
@@ -45,51 +42,17 @@ STREAM = "tekscan/pressure"
 TARGET_X = {"mcap": 5.0, "xml": 1.0}
 
 
-# -- a minimal XDF writer (the container format pyxdf reads) ---------------------------
-def _chunk(tag: int, content: bytes) -> bytes:
-    n = len(content) + 2
-    if n < 256:
-        head = struct.pack("<BB", 1, n)
-    elif n < 2**32:
-        head = struct.pack("<BI", 4, n)
-    else:
-        head = struct.pack("<BQ", 8, n)
-    return head + struct.pack("<H", tag) + content
+# -- XDF (the container format pyxdf reads) --------------------------------------------
+def write_xdf(path: str, t_ns: np.ndarray, values: np.ndarray, rate_hz: float) -> None:
+    """One int8 stream of ``values`` (n, channels) with per-sample timestamps (seconds), by the
+    project's XDF writer (formats/xdf)."""
+    from formats.xdf import XdfStream, XdfWriter
 
-
-def _varlen(n: int) -> bytes:
-    if n < 256:
-        return struct.pack("<BB", 1, n)
-    if n < 2**32:
-        return struct.pack("<BI", 4, n)
-    return struct.pack("<BQ", 8, n)
-
-
-def write_xdf(path: str, t_ns: np.ndarray, values: np.ndarray, rate_hz: float, chunk: int = 500) -> None:
-    """One int8 stream of ``values`` (n, channels) with per-sample timestamps (seconds)."""
-    n, width = values.shape
-    sid = struct.pack("<I", 1)
-    info = ("<?xml version=\"1.0\"?><info><name>tekscan</name><type>Pressure</type>"
-            f"<channel_count>{width}</channel_count><nominal_srate>{rate_hz:g}</nominal_srate>"
-            "<channel_format>int8</channel_format><source_id>grip</source_id></info>")
-    ts = t_ns.astype(np.float64) / 1e9
-    # a sample: [1 byte: 8][float64 timestamp][width int8 values]
-    rec = np.dtype([("nb", "u1"), ("ts", "<f8"), ("v", "i1", (width,))])
-    with open(path, "wb") as f:
-        f.write(b"XDF:")
-        f.write(_chunk(1, b"<?xml version=\"1.0\"?><info><version>1.0</version></info>"))
-        f.write(_chunk(2, sid + info.encode()))
-        for i in range(0, n, chunk):
-            j = min(n, i + chunk)
-            arr = np.empty(j - i, dtype=rec)
-            arr["nb"] = 8
-            arr["ts"] = ts[i:j]
-            arr["v"] = values[i:j].view(np.int8)
-            f.write(_chunk(3, sid + _varlen(j - i) + arr.tobytes()))
-        footer = (f"<?xml version=\"1.0\"?><info><first_timestamp>{ts[0]!r}</first_timestamp>"
-                  f"<last_timestamp>{ts[-1]!r}</last_timestamp><sample_count>{n}</sample_count>"
-                  f"<clock_offsets>{escape('')}</clock_offsets></info>")
-        f.write(_chunk(6, sid + footer.encode()))
+    width = values.shape[1]
+    with XdfWriter(path) as w:
+        sid = w.add_stream(XdfStream("tekscan", "Pressure", "int8", [{"label": f"e{i}"} for i in range(width)],
+                                     rate_hz, source_id="grip"))
+        w.write_numeric(sid, t_ns.astype(np.float64) / 1e9, values.view(np.int8))
 
 
 # -- the imports ------------------------------------------------------------------------
