@@ -37,7 +37,7 @@ from acq_common.cli import clock_time
 from acq_common.experiment import check_note_kind, check_run_meta
 from acq_common.zenoh_config import ZenohSettings, explain_refusal
 from formats.frames import Frame, FrameBlock
-from formats.meta import ClockRecord, Event, Header
+from formats.meta import SOURCE_MARKER, ClockRecord, Event, Header
 
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .ntpstatus import ntp_status, preload as preload_ntp
@@ -343,6 +343,8 @@ class AcqClient:
                 lost = (ev["t_ns"] - ev["lost_at_ns"]) / 1e9
                 log.warning("%s: device %s back at %s: %.3f s lost", self.id, self.dev.device, when, lost)
                 self.error = "" if self.error.startswith("device") else self.error
+            elif kind == SOURCE_MARKER:  # a source's marker (LSL): data for the files, not a warning
+                log.debug("%s: marker %s", self.id, ev["text"])
             else:
                 log.warning("%s: %s", self.id, ev["text"])
             self._events.put(ev)

@@ -26,14 +26,19 @@ class StreamData:
     seq: np.ndarray
     values: np.ndarray
     t_read_ns: np.ndarray | None = None
+    # the layout when it was read: a source stream's name may be declared again with another
+    # layout by the next file read (formats/source_streams.py)
+    layout: StreamSpec | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.t_read_ns is None:
             self.t_read_ns = self.t_ns
+        if self.layout is None:
+            self.layout = stream(self.name)
 
     @property
     def spec(self) -> StreamSpec:
-        return stream(self.name)
+        return self.layout
 
     @property
     def channels(self) -> tuple[str, ...]:

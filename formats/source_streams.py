@@ -8,8 +8,9 @@ and travels in every file's header (``config["source_streams"]``, one dict per s
 so that any reader declares it again before it reads a sample. Everything downstream
 then looks it up with ``catalog.stream(name)`` like any catalog stream.
 
-A name has one layout per process: a second declaration with another layout is refused
-(:class:`SourceStreamConflict`), since readers and arrays built for the first would be wrong.
+A name holds the layout declared last: readers declare their file's layouts when they open
+it, and the streams already read keep theirs. Two files with one name and different layouts
+are read one after the other, not at the same time in one process.
 """
 
 from __future__ import annotations
@@ -29,10 +30,6 @@ _SAFE = re.compile(r"[^a-z0-9_]+")
 # The sample formats a source stream is stored in (both file formats write them exactly);
 # a source's integer formats are stored as float64 (exact up to 2**53).
 DTYPES = ("float32", "float64")
-
-
-class SourceStreamConflict(UnknownStreamError):
-    """A source stream declared again with another layout in the same process."""
 
 
 def safe_signal(text: str) -> str:
@@ -93,18 +90,21 @@ def from_dict(d: Mapping[str, Any]) -> StreamSpec:
 
 
 def declare(spec: StreamSpec) -> StreamSpec:
-    """Make ``spec`` known to ``catalog.stream`` in this process (idempotent for the same layout)."""
+    """Make ``spec`` known to ``catalog.stream`` in this process.
+
+    The same layout again gives the spec already declared. Another layout under the same
+    name (two labs' ``EEG`` streams, read one after the other) replaces it: the file being
+    read is read with its own layout, and what was read before keeps its layout
+    (``StreamData.spec``).
+    """
     if spec.name in STREAMS or spec.device not in SOURCE_DEVICES:
         raise UnknownStreamError(f"{spec.name}: only streams of a source device ({', '.join(SOURCE_DEVICES)}) "
                                  "are declared at run time")
     old = SOURCE_STREAMS.get(spec.name)
-    if old is not None and (old.dtype, old.channels, old.rate_hz) != (spec.dtype, spec.channels, spec.rate_hz):
-        raise SourceStreamConflict(
-            f"{spec.name}: declared as {old.dtype.name} x {old.width} at {old.rate_hz:g} Hz, now as "
-            f"{spec.dtype.name} x {spec.width} at {spec.rate_hz:g} Hz; one process holds one layout per name "
-            "(read such files in separate processes, or give the streams distinct names)")
-    SOURCE_STREAMS.setdefault(spec.name, spec)
-    return SOURCE_STREAMS[spec.name]
+    if old is not None and to_dict(old) == to_dict(spec):
+        return old
+    SOURCE_STREAMS[spec.name] = spec
+    return spec
 
 
 def declare_from_config(config: Mapping[str, Any] | None) -> list[StreamSpec]:

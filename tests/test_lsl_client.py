@@ -37,8 +37,8 @@ def lsl_lab(tmp_path):
         yield lab
 
 
-def _outlet_args(epoch: int) -> list[str]:
-    return ["--epoch-ns", str(epoch), "--rate", f"{RATE:g}", "--channels", str(CHANNELS), "--offset-s", "3",
+def _outlet_args(epoch: int, channels: int = CHANNELS) -> list[str]:
+    return ["--epoch-ns", str(epoch), "--rate", f"{RATE:g}", "--channels", str(channels), "--offset-s", "3",
             "--drift-ppm", "200", "--markers", "Stim", "--marker-every", str(MARK_EVERY_S)]
 
 
@@ -109,3 +109,28 @@ def _check_lsl_file(rec, epoch: int, glove) -> None:
     g = glove.streams["cyberglove/joints"]
     assert abs(int(s.t_ns[0]) - int(g.t_ns[0])) < GLOVE_PERIOD_NS + START_SLACK_NS
     assert abs(int(s.t_ns[-1]) - int(g.t_ns[-1])) < GLOVE_PERIOD_NS + START_SLACK_NS
+
+
+def test_an_outlet_back_with_another_layout_is_refused_and_the_outage_stays_open(lsl_lab):
+    from formats.meta import DEVICE_REFUSED
+
+    lab = lsl_lab
+    epoch = epoch_now()
+    outlet = lab.start_outlet(*_outlet_args(epoch))
+    lab.start_server()
+    client = lab.start_lsl_client("eeg", "name='EEG' or name='Stim'")
+    out = lab.operator("run", "start", "--name", "refused", "--at", "+1s")
+    assert out.returncode == 0, out.stdout + out.stderr
+    lab.wait_client("eeg", lambda c: run_counts(c).get("lsl/eeg", 0) >= RATE, 30, "a second recorded")
+    lab.stop_outlet(outlet)
+    lab.start_outlet(*_outlet_args(epoch, channels=4), log_name="outlet2.log")
+    client.wait_log("was refused", timeout=30)
+    out = lab.operator("run", "stop", "--at", "+0.5s")
+    assert out.returncode == 3 and "device outage" in out.stdout and "closed clean" in out.stdout, out.stdout
+    assert client.p.poll() is None, client.log()[-2000:]
+    for path in sorted((lab.client_dir("eeg") / SESSION / "run-001").iterdir()):
+        assert validate(path) == [], path
+        rec = load(path)
+        kinds = [e.kind for e in rec.events]
+        assert DEVICE_LOST in kinds and DEVICE_REFUSED in kinds and DEVICE_RECONNECTED not in kinds, kinds
+        assert rec.streams["lsl/eeg"].spec.width == CHANNELS  # the header's layout, not the newcomer's

@@ -16,6 +16,7 @@ from formats import source_streams as ss
 from formats.catalog import stream
 from formats.frames import FrameBlock
 from formats.meta import SOURCE_MARKER, Event, Header
+from formats.recording import StreamData
 from tests.support.zenoh_router import REPO
 
 READ_BACK = """
@@ -42,9 +43,11 @@ def test_a_declared_layout_is_one_per_name():
     assert spec.channels == ("Fz", "Cz", "ch2", "ch3")  # empty and repeated labels get their index
     assert stream("lsl/eeg_amp") is spec
     assert ss.declare(_spec()) is spec  # the same layout again: the same spec
-    other = ss.make_spec("lsl", "EEG amp", dtype="float32", channels=["a"], rate_hz=250.0)
-    with pytest.raises(ss.SourceStreamConflict, match="one process holds one layout per name"):
-        ss.declare(other)
+    old_data = StreamData(spec.name, np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros((1, 4), np.float32))
+    other = ss.declare(ss.make_spec("lsl", "EEG amp", dtype="float32", channels=["a"], rate_hz=250.0))
+    assert stream("lsl/eeg_amp") is other  # another file's layout under the same name: the newest ...
+    assert old_data.spec is spec and old_data.channels == spec.channels  # ... and what was read keeps its own
+    assert ss.declare(spec) is spec
     with pytest.raises(UnknownStreamError, match="no declared layout"):
         stream("lsl/never_declared")
     with pytest.raises(UnknownStreamError, match="not recorded as samples"):

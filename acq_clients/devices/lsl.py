@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from acq_common.errors import DeviceDisconnected, DeviceOpenError, DeviceOptionError
+from acq_common.errors import DeviceDisconnected, DeviceOpenError, DeviceOptionError, UnknownStreamError
 from formats import source_streams
 from formats.catalog import StreamSpec
 from formats.frames import Frame
@@ -83,6 +83,9 @@ class LslStreams(Device):
         if not str(stream).strip():
             raise DeviceOptionError("lsl: give the streams to record: --stream PREDICATE "
                                     "(an LSL predicate such as \"name='EEG' and type='EEG'\")")
+        if kw.get("accept_other_device"):
+            raise DeviceOptionError("lsl: --accept-other-device cannot apply: a stream's layout is fixed in the "
+                                    "recording's header (restart the client to record another layout)")
         super().__init__(stream=str(stream), **kw)
         self.predicate = str(stream)
         self.resolve_timeout_s = float(resolve_timeout_s)
@@ -158,12 +161,18 @@ class LslStreams(Device):
         signal = source_streams.safe_signal(full.name())
         if any(e.spec is not None and e.spec.signal == signal for e in before):
             signal = f"{signal}_{index}"
-        spec = source_streams.make_spec(
-            DEVICE, signal, dtype=FORMATS[fmt], channels=names, units="; ".join(dict.fromkeys(units)),
-            rate_hz=rate, description=f"LSL stream {full.name()!r} of type {full.type()!r} from {full.hostname()}")
-        if self._specs and spec.name in self._specs:
-            spec = self._specs[spec.name]  # reopened: the header's layout (identity checks it is the same)
-        return _Inlet(inlet, full.name(), source_streams.declare(spec), int(round(1e9 / rate)))
+        try:
+            spec = source_streams.make_spec(
+                DEVICE, signal, dtype=FORMATS[fmt], channels=names, units="; ".join(dict.fromkeys(units)),
+                rate_hz=rate, description=f"LSL stream {full.name()!r} of type {full.type()!r} from {full.hostname()}")
+        except UnknownStreamError as exc:
+            raise DeviceOpenError(f"lsl: stream {full.name()!r}: {exc}") from exc
+        period = int(round(1e9 / rate))
+        if self._opened_once:  # reopened: the header's layout, or (another layout) undeclared and refused
+            known = self._specs.get(spec.name)
+            same = known is not None and source_streams.to_dict(known) == source_streams.to_dict(spec)
+            return _Inlet(inlet, full.name(), known if same else spec, period)
+        return _Inlet(inlet, full.name(), source_streams.declare(spec), period)
 
     def _start(self) -> None:
         for e in self._inlets:

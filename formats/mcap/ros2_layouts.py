@@ -319,7 +319,7 @@ def layout(stream_name: str) -> CdrLayout:
     """The CDR layout of a catalog stream (a source stream's is built from its declared spec)."""
     spec = stream(stream_name)
     found = LAYOUTS.get(spec.name)
-    if found is None:  # a source stream (formats/source_streams.py): one array of its samples
+    if found is None or found.stream is not spec:  # a source stream (formats/source_streams.py), as now declared
         kind = f"{spec.device.capitalize()}{spec.dtype.name.capitalize()}x{spec.width}"
         found = LAYOUTS[spec.name] = array_layout(spec, kind, [("data", np.arange(spec.width))],
                                                   f"{spec.name}: " + " ".join(spec.channels))
