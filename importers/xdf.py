@@ -210,9 +210,8 @@ def _import_stream(st: dict, offset_ns: int, blocks, events, specs, info, result
     if rate <= 0 or fmt not in {v for v in XDF_FORMATS.values()} - {"string"}:
         result.skipped.append(f"{name}: {fmt} at {rate:g} Hz (only regular numeric and string streams are imported)")
         return
-    chans = (((i.get("desc") or [None])[0] or {}).get("channels") or [{}])[0] if isinstance((i.get("desc") or [None])[0], dict) else {}
-    labels = [_first(c, "label") for c in (chans or {}).get("channel", [])] if chans else []
-    units = [_first(c, "unit") for c in (chans or {}).get("channel", [])] if chans else []
+    chans = _channels(i)
+    labels, units = [_first(c, "label") for c in chans], [_first(c, "unit") for c in chans]
     values = np.asarray(st["time_series"])
     n_ch = int(_first(i, "channel_count", "1"))
     labels = (labels + [""] * n_ch)[:n_ch]
@@ -228,6 +227,15 @@ def _import_stream(st: dict, offset_ns: int, blocks, events, specs, info, result
     seq = _sample_clock_seq(stamps, rate)
     blocks.append(FrameBlock(spec.name, t_ns, seq, values.reshape(len(t_ns), n_ch).astype(dtype)))
     result.counts[name] = len(t_ns)
+
+
+def _channels(info: dict) -> list[dict]:
+    """The ``desc/channels/channel`` entries of a pyxdf stream info (none when absent)."""
+    desc = (info.get("desc") or [None])[0]
+    if not isinstance(desc, dict):
+        return []
+    channels = (desc.get("channels") or [None])[0]
+    return [c for c in (channels or {}).get("channel", []) if isinstance(c, dict)] if isinstance(channels, dict) else []
 
 
 def _sample_clock_seq(stamps: np.ndarray, rate: float) -> np.ndarray:
