@@ -11,7 +11,7 @@ import pytest
 
 from formats import validate
 from formats.meta import DEVICE_LOST, DEVICE_RECONNECTED, SOURCE_MARKER
-from importers import load
+from importers import load, load_session
 from synthetic.source_signal import source_block
 from tests.support.lsl_ns import SESSION, LslLab, epoch_now, require_lsl_netns, run_counts
 from tests.support.zenoh_router import handle
@@ -65,6 +65,13 @@ def test_lsl_outlet_recorded_in_a_run_with_a_glove_with_markers_and_an_outage(ls
 
     run_dir = lab.client_dir("eeg") / SESSION / "run-001"
     glove = load(next((lab.client_dir("glove") / SESSION / "run-001").glob("*.mcap")))
+    # collected into the session folder like every client's files, and loaded as a session
+    out = lab.operator("collect")
+    assert out.returncode == 0 and "4 copied" in out.stdout, out.stdout + out.stderr
+    session = load_session(lab.tmp / "server" / SESSION)
+    assert session.clients == ["eeg", "glove"] and not session.problems
+    assert (lab.tmp / "server" / SESSION / "run-001" / "eeg.mcap").read_bytes() == (run_dir / "eeg.mcap").read_bytes()
+    assert len(session[1]["eeg"].streams["lsl/eeg"]) == len(load(run_dir / "eeg.mcap").streams["lsl/eeg"])
     for path in sorted(run_dir.iterdir()):
         assert validate(path) == [], path
         _check_lsl_file(load(path), epoch, glove)
