@@ -29,7 +29,8 @@ from typing import Any
 import numpy as np
 
 from acq_common import protocol as P
-from formats.catalog import STREAMS, StreamSpec
+from formats.catalog import StreamSpec, stream
+from formats.source_streams import declare_from_info
 from acq_common.errors import HandleError
 
 log = logging.getLogger("handle.live")
@@ -51,7 +52,7 @@ class LiveSample:
 
     @property
     def spec(self) -> StreamSpec:
-        return STREAMS[self.stream]
+        return stream(self.stream)
 
 
 @dataclass
@@ -173,6 +174,8 @@ class LabFeed:
         except P.ProtocolError as exc:
             log.debug("status ignored: %s", exc)
             return
+        if isinstance(st, dict) and isinstance(st.get("device_info"), dict):
+            self._safe(declare_from_info, st["device_info"])  # a source device's layouts (LSL), for its samples
         self._safe(self.on_status, cid, st)
 
     def _on_token(self, sample) -> None:
@@ -220,18 +223,18 @@ class LabFeed:
     def _decode(self, key: str, payload: bytes, arrived_ns: int) -> LiveSample | None:
         try:
             cid = self.keys.client_id_of(key)
-            stream = key.split("/live/", 1)[1]
-            spec = STREAMS[stream]
+            name = key.split("/live/", 1)[1]
+            spec = stream(name)
             msg = json.loads(payload)
             dtype = np.float64 if spec.dtype.kind == "f" else spec.dtype
             values = np.asarray(msg["values"], dtype=dtype).reshape(spec.shape)
-            sample = LiveSample(cid, stream, int(msg["t_ns"]), int(msg["seq"]), values, arrived_ns)
+            sample = LiveSample(cid, name, int(msg["t_ns"]), int(msg["seq"]), values, arrived_ns)
         except (P.ProtocolError, IndexError, KeyError, TypeError, ValueError) as exc:
             self.stats.refused += 1
             if self.stats.refused in (1, 100, 10_000):
                 log.warning("live sample on %s refused (%d so far): %s", key, self.stats.refused, exc)
             return None
-        self.stats.per_stream[f"{cid}/{stream}"] = self.stats.per_stream.get(f"{cid}/{stream}", 0) + 1
+        self.stats.per_stream[f"{cid}/{name}"] = self.stats.per_stream.get(f"{cid}/{name}", 0) + 1
         return sample
 
     # -- coordinator status ------------------------------------------------------------------

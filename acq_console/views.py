@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from formats.catalog import RUBIK_TAXELS_PER_FACE, STREAMS, StreamSpec
+from formats.catalog import RUBIK_TAXELS_PER_FACE, STREAMS, StreamSpec, stream as catalog_stream
 
 IMAGE_STREAMS = ("tekscan/pressure", "rubik/taxels", "sensing_can/taxels")
 POSE_STREAM = "polhemus/pose"
@@ -71,7 +71,7 @@ def named(stream: str, values: np.ndarray) -> dict[str, Any]:
     ``cyberglove/joints`` -> ``{"thumb_mcp": 12, ...}``; ``sensing_can/accel`` ->
     ``{"p0": {"x": .., "y": .., "z": ..}, ...}``. NaN (an inactive station) becomes None.
     """
-    spec = STREAMS[stream]
+    spec = catalog_stream(stream)
     v = np.asarray(values).reshape(spec.shape)
     if len(spec.shape) == 1:
         return {name: _num(x) for name, x in zip(spec.channels, v.tolist())}
@@ -85,7 +85,7 @@ def _num(x: float | int) -> float | int | None:
 
 def json_schema(stream: str) -> dict[str, Any]:
     """The JSON schema of :func:`named` for one stream (plus ``t_ns`` and ``seq``)."""
-    spec = STREAMS[stream]
+    spec = catalog_stream(stream)
     num = {"type": ["number", "null"]}
     if len(spec.shape) == 1:
         values = {name: num for name in spec.channels}

@@ -15,6 +15,7 @@ are read one after the other, not at the same time in one process.
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -26,6 +27,7 @@ from acq_common.errors import UnknownStreamError
 from .catalog import SOURCE_DEVICES, SOURCE_STREAMS, STREAMS, StreamSpec
 
 CONFIG_KEY = "source_streams"  # where a header's config holds the declarations
+INFO_KEY = "source_streams"  # where a source device's info (header, status) holds them, as JSON text
 _SAFE = re.compile(r"[^a-z0-9_]+")
 # The sample formats a source stream is stored in (both file formats write them exactly);
 # a source's integer formats are stored as float64 (exact up to 2**53).
@@ -113,3 +115,16 @@ def declare_from_config(config: Mapping[str, Any] | None) -> list[StreamSpec]:
     if not isinstance(items, (list, tuple)):
         raise UnknownStreamError(f"header config {CONFIG_KEY} is not a list")
     return [declare(from_dict(d)) for d in items]
+
+
+def declare_from_info(info: Mapping[str, Any] | None) -> list[StreamSpec]:
+    """Declare the source streams a device's info lists (``info[INFO_KEY]``, JSON text; what a
+    client's status carries, so a live viewer knows the layouts of the samples it is sent)."""
+    text = (info or {}).get(INFO_KEY)
+    if not text:
+        return []
+    try:
+        items = json.loads(text)
+    except (TypeError, ValueError) as exc:
+        raise UnknownStreamError(f"device info {INFO_KEY} is not JSON: {exc}") from exc
+    return [declare(from_dict(d)) for d in items if isinstance(d, dict) and "name" in d]

@@ -6,6 +6,10 @@ outlet's truth (sample k's value and its true instant)."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -14,7 +18,7 @@ from formats.meta import DEVICE_LOST, DEVICE_RECONNECTED, SOURCE_MARKER
 from importers import load, load_session
 from synthetic.source_signal import source_block
 from tests.support.lsl_ns import SESSION, LslLab, epoch_now, require_lsl_netns, run_counts
-from tests.support.zenoh_router import handle
+from tests.support.zenoh_router import REPO, handle
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
@@ -28,6 +32,33 @@ LSL_TRANSPORT_NS = 1_000_000
 MARKER_NS = 2_000_000  # a marker is mapped through the LSL clock read beside the client clock at its pull
 GLOVE_PERIOD_NS = 10_000_000
 START_SLACK_NS = 5_000_000
+
+
+# The live view's feed (what handle live and handle console run), in the namespace: the first
+# live sample of lsl/eeg, by the names its layout gives (from the client's status).
+LIVE = """
+import json, sys, threading
+import zenoh
+from acq_common import protocol as P
+from acq_common.zenoh_config import ZenohSettings
+from acq_console.feed import LabFeed
+from acq_console.views import named
+
+settings = ZenohSettings(connect=[sys.argv[1]])
+got, done = {}, threading.Event()
+
+def on_samples(samples):
+    for s in samples:
+        if s.stream == "lsl/eeg" and not done.is_set():
+            got.update(channels=list(s.spec.channels), named=named(s.stream, s.values))
+            done.set()
+
+with zenoh.open(settings.client_config(wait=False)) as z:
+    feed = LabFeed(z, P.Keys(settings.prefix), on_samples=on_samples).start()
+    done.wait(60)
+    feed.close()
+print(json.dumps(got))
+"""
 
 
 @pytest.fixture
@@ -49,8 +80,15 @@ def test_lsl_outlet_recorded_in_a_run_with_a_glove_with_markers_and_an_outage(ls
     lab.start_server()
     lab.start_glove("glove")
     lab.start_lsl_client("eeg", "name='EEG' or name='Stim'")
+    live = lab.ns.popen([sys.executable, "-c", LIVE, lab.endpoint], cwd=REPO, stdout=subprocess.PIPE,
+                        stderr=subprocess.DEVNULL, text=True)
+    lab.outlets.append(live)  # ended by pid at teardown if it hangs
     out = lab.operator("run", "start", "--name", "lsl", "--at", "+1s")
     assert out.returncode == 0, out.stdout + out.stderr
+    seen = json.loads(live.communicate(timeout=90)[0])  # the live view shows the LSL stream by its labels
+    assert seen["channels"] == ["index"] + [f"C{c}" for c in range(1, CHANNELS)], seen
+    k = int(seen["named"]["index"])
+    assert seen["named"]["C3"] == pytest.approx(float(source_block(k, 1, CHANNELS, RATE)[0, 3]), abs=1e-4)
     lab.wait_client("eeg", lambda c: run_counts(c).get("lsl/eeg", 0) >= 2 * RATE, 30, "two seconds recorded")
     lab.stop_outlet(outlet)  # the outlet goes away mid-run ...
     lab.wait_client("eeg", lambda c: (c.get("status") or {}).get("device_state") == "lost", 20, "the outlet seen lost")

@@ -76,7 +76,7 @@ class LslStreams(Device):
 
     device = DEVICE
     seq_source = "device"  # LSL's sample clock numbers the samples (a missing one is a jump)
-    identity_keys: ClassVar[tuple[str, ...]] = ("layout",)
+    identity_keys: ClassVar[tuple[str, ...]] = (source_streams.INFO_KEY,)  # the layouts: another one is refused
     retry_interval_s = 0.5
 
     def __init__(self, *, stream: str = "", resolve_timeout_s: float = RESOLVE_TIMEOUT_S, **kw: Any) -> None:
@@ -124,7 +124,7 @@ class LslStreams(Device):
         self._inlets = inlets
         if not self._opened_once:
             self._inlets_seen = [e.name for e in inlets]
-        self.info = {"predicate": self.predicate, "layout": json.dumps(layout, sort_keys=True), **info}
+        self.info = {"predicate": self.predicate, source_streams.INFO_KEY: json.dumps(layout, sort_keys=True), **info}
         if not self._opened_once:
             self.streams = [e.spec.name for e in inlets if e.spec is not None]
             self._specs = {e.spec.name: e.spec for e in inlets if e.spec is not None}
