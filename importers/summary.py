@@ -123,7 +123,7 @@ def format_report(r: dict[str, Any]) -> str:
     h = r["header"]
     lines = [
         f"{r['file']}: {r['format']} recording, {r['size_bytes']:,} bytes",
-        f"  device     {r['device']}  ({', '.join(f'{k}={v}' for k, v in h.get('device_info', {}).items()) or 'no device info'})",
+        f"  device     {r['device']}  ({', '.join(f'{k}={_short(v)}' for k, v in h.get('device_info', {}).items()) or 'no device info'})",
         f"  ids        client={h.get('client_id')} session={h.get('session_id') or '-'} run={h.get('run_id') or '-'}"
         f" host={h.get('host')}",
         "  streams",
@@ -163,3 +163,13 @@ def format_report(r: dict[str, Any]) -> str:
     else:
         lines.append("  problems   none")
     return "\n".join(lines)
+
+
+INFO_TEXT_MAX = 60  # a device-info value longer than this (an LSL stream's XML description) is shown by its size
+
+
+def _short(value) -> str:
+    text = str(value)
+    if len(text) <= INFO_TEXT_MAX and "\n" not in text:
+        return text
+    return f"<{len(text)} characters>"

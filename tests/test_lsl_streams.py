@@ -84,3 +84,18 @@ def test_a_source_stream_is_read_back_by_a_process_that_never_declared_it(tmp_pa
     assert got["t0"] == int(t[0])
     assert [SOURCE_MARKER, "stimulus on"] in got["events"]
     assert "<name>EEG amp</name>" in got["xml"]
+
+
+def test_inspect_shows_a_long_stream_description_by_its_size(tmp_path):
+    from tests.support.zenoh_router import handle
+
+    spec = _spec()
+    xml = "<info>\n" + "<channel><label>x</label></channel>\n" * 20 + "</info>"
+    header = Header(device="lsl", streams=[spec.name], client_id="eeg", device_info={"eeg_amp.xml": xml},
+                    config={ss.CONFIG_KEY: [ss.to_dict(spec)]})
+    with open_writer(tmp_path / "r.mcap", header) as w:
+        w.write_block(FrameBlock(spec.name, np.arange(3) * 4_000_000, np.arange(3), np.zeros((3, 4), np.float32)))
+    code, out, err = handle("inspect", str(tmp_path / "r.mcap"))
+    assert code == 0, err
+    assert f"eeg_amp.xml=<{len(xml)} characters>" in out and "<label>" not in out
+    assert "lsl/eeg_amp" in out and "3 samples" in out
