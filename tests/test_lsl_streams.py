@@ -99,3 +99,10 @@ def test_inspect_shows_a_long_stream_description_by_its_size(tmp_path):
     assert code == 0, err
     assert f"eeg_amp.xml=<{len(xml)} characters>" in out and "<label>" not in out
     assert "lsl/eeg_amp" in out and "3 samples" in out
+
+
+def test_the_lsl_client_without_a_predicate_is_a_clear_error():
+    # the option is checked when the driver is made, before pylsl is imported: no LSL starts here
+    out = subprocess.run([sys.executable, "-m", "acq_console.main", "client", "lsl", "--connect", "tcp/127.0.0.1:9"],
+                         capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert out.returncode == 1 and "give the streams to record: --stream PREDICATE" in out.stderr, out.stderr
