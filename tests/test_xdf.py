@@ -60,14 +60,20 @@ def test_a_run_to_xdf_is_read_by_pyxdf_sample_for_sample(tmp_path):
     assert handle_desc["clock"] == ["unix"] and json.loads(handle_desc["header"][0])["client_id"] == "eeg"
 
 
+OFFSET_S = 0.25
+
+
 def _labrecorder_file(path, t0_lsl=5123.25, rate=100.0, n=300):
-    """An XDF file as LabRecorder writes it: LSL-clock stamps, and the file's datetime."""
+    """An XDF file as LabRecorder writes it: LSL-clock stamps, clock offsets of a stream from
+    another computer, and the file's datetime."""
     values = np.arange(n * 2, dtype=np.float64).reshape(n, 2) / 7
     stamps = t0_lsl + np.arange(n) / rate
     with XdfWriter(path, {"datetime": "2026-12-24T10:00:00+00:00"}) as w:
         sid = w.add_stream(XdfStream("Tracker 1", "Mocap", "double64", [{"label": "x", "unit": "mm"},
                                                                          {"label": "y", "unit": "mm"}], rate))
         w.write_numeric(sid, stamps, values)
+        for t in (t0_lsl, t0_lsl + n / rate):  # the tracker's computer is 0.25 s behind the recorder's
+            w.write_clock_offset(sid, t, OFFSET_S)
         mid = w.add_stream(XdfStream("Stim", "Markers", "string", [{"label": "m"}], 0.0))
         w.write_strings(mid, [t0_lsl + 0.5, t0_lsl + 1.25], ["stim on", "stim off"])
         jid = w.add_stream(XdfStream("Clicks", "Misc", "int32", [{"label": "c"}], 0.0))
@@ -88,12 +94,12 @@ def test_an_xdf_file_becomes_a_handle_recording(tmp_path):
         s = rec.streams["lsl/tracker_1"]
         assert s.spec.channels == ("x", "y") and s.spec.units == "mm" and s.spec.rate_hz == 100.0
         assert np.array_equal(s.values, values)
-        assert s.t_ns[0] == start  # the earliest stamp is the file's datetime ...
-        assert np.abs((s.t_ns - s.t_ns[0]) - (stamps - stamps[0]) * 1e9).max() < 1000  # ... and the rest exact
+        # the earliest stamp in the file (the click at 0.1 s) is its datetime; the tracker's are moved by its offset
+        assert np.abs(s.t_ns - start - (stamps + OFFSET_S - (stamps[0] + 0.1)) * 1e9).max() < 1000
         assert (np.diff(s.seq) == 1).all()
-        marks = [(e.text, e.t_ns - start) for e in rec.events if e.kind == SOURCE_MARKER]
+        marks = [(e.text, e.t_ns - start) for e in rec.events if e.kind == SOURCE_MARKER]  # their own clock: no offset
         assert [m[0] for m in marks] == ["stim on", "stim off"]
-        assert abs(marks[0][1] - 500_000_000) < 1000 and abs(marks[1][1] - 1_250_000_000) < 1000
+        assert abs(marks[0][1] - 400_000_000) < 1000 and abs(marks[1][1] - 1_150_000_000) < 1000
         assert rec.header.config["xdf"]["skipped"] and "Clicks" in rec.header.config["xdf"]["skipped"][0]
 
 
@@ -103,3 +109,18 @@ def test_xdf_errors_are_clear(tmp_path):
     assert code == 1 and "not a readable XDF file" in err
     code, out, err = handle("convert", str(tmp_path / "nothing"), str(tmp_path / "o.xdf"))
     assert code == 1 and "no such file or folder" in err
+
+
+def test_handle_xdf_back_into_handle_keeps_samples_and_unix_times(tmp_path):
+    _lsl_recording(tmp_path / "eeg.mcap")
+    code, out, err = handle("convert", str(tmp_path / "eeg.mcap"), str(tmp_path / "eeg.xdf"))
+    assert code == 0, err
+    code, out, err = handle("convert", str(tmp_path / "eeg.xdf"), str(tmp_path / "back"))
+    assert code == 0, err
+    a = load(tmp_path / "eeg.mcap").streams["lsl/eeg"]
+    back = load(tmp_path / "back" / "eeg.mcap")
+    b = back.streams["lsl/eeg_lsl_eeg"]
+    assert np.array_equal(a.values, b.values) and b.spec.channels == a.spec.channels
+    assert np.abs(a.t_ns - b.t_ns).max() < 1000  # handle's XDF holds Unix seconds: no datetime placement
+    assert back.header.config["xdf"]["unix_minus_lsl_ns"] == 0
+    assert [e.text for e in back.events] == ["go", "[note] subject blinked"]

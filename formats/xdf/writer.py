@@ -5,9 +5,11 @@ many bytes hold it: 1, 4 or 8, then the size, little-endian), a 2-byte tag and t
 content. Tags used here: 1 FileHeader (XML), 2 StreamHeader (stream id + XML),
 3 Samples (stream id, a variable-length sample count, then per sample a time-stamp
 byte count (8), the time stamp as float64 seconds, and the values little-endian), and
-6 StreamFooter (stream id + XML). String values are each a variable-length byte count
-and UTF-8 bytes. No clock-offset chunks are written: the time stamps are already on one
-clock (their ``clock`` is named in each stream header, see importers/xdf.py).
+4 ClockOffset (stream id, collection time and offset, float64 seconds: what LabRecorder
+writes for a stream from another computer) and 6 StreamFooter (stream id + XML). String
+values are each a variable-length byte count and UTF-8 bytes. handle's own exports write
+no clock offsets: their time stamps are already on one clock (named in each stream
+header, see importers/xdf.py).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 from acq_common.errors import FormatError
 
 MAGIC = b"XDF:"
-TAG_FILE_HEADER, TAG_STREAM_HEADER, TAG_SAMPLES, TAG_STREAM_FOOTER = 1, 2, 3, 6
+TAG_FILE_HEADER, TAG_STREAM_HEADER, TAG_SAMPLES, TAG_CLOCK_OFFSET, TAG_STREAM_FOOTER = 1, 2, 3, 4, 6
 # numpy dtype -> XDF channel_format
 XDF_FORMATS = {"float32": "float32", "float64": "double64", "int8": "int8", "int16": "int16",
                "int32": "int32", "int64": "int64"}
@@ -121,6 +123,10 @@ class XdfWriter:
                                             (v.encode("utf-8") for v in values[i:i + SAMPLES_PER_CHUNK])))
             self._samples(sid, len(t_s[i:i + SAMPLES_PER_CHUNK]), body)
         self._note(st, t_s)
+
+    def write_clock_offset(self, sid: int, collection_time_s: float, offset_s: float) -> None:
+        """A measured offset of a stream's clock (add it to the stream's stamps at that time)."""
+        self._f.write(chunk(TAG_CLOCK_OFFSET, struct.pack("<Idd", sid, collection_time_s, offset_s)))
 
     def _samples(self, sid: int, n: int, body: bytes) -> None:
         self._f.write(chunk(TAG_SAMPLES, struct.pack("<I", sid) + varlen(n) + body))
