@@ -108,7 +108,10 @@ class LslStreams(Device):
             except (pylsl.util.TimeoutError, pylsl.util.LostError) as exc:
                 raise DeviceOpenError(f"lsl: stream {si.name()!r} did not answer: {exc}") from exc
             entry = self._entry(inlet, full, i, inlets)
-            self._correction(entry)  # the first estimate takes round trips: before any read waits on it
+            try:
+                self._correction(entry)  # the first estimate takes round trips: before any read waits on it
+            except pylsl.util.LostError as exc:
+                raise DeviceOpenError(f"lsl: stream {si.name()!r} went away while opening: {exc}") from exc
             inlets.append(entry)
             key = entry.spec.signal if entry.spec else f"{MARKER}:{entry.name}"
             info[f"{key}.xml"] = full.as_xml()
@@ -213,9 +216,8 @@ class LslStreams(Device):
         if now - e.corrected_at >= CORRECTION_EVERY_S:
             try:
                 e.correction_s = float(e.inlet.time_correction(CORRECTION_TIMEOUT_S))
-            except Exception as exc:  # noqa: BLE001 - pylsl's TimeoutError: keep the last estimate
-                if type(exc).__name__ == "LostError":
-                    raise
+            except import_pylsl().util.TimeoutError:
+                pass  # no answer in time (a busy outlet): the last estimate stays
             e.corrected_at = now
         return e.correction_s
 
