@@ -1,6 +1,7 @@
-"""``handle client cyberglove --lsl-outlet`` in a loopback-only namespace: a pylsl inlet
-(what LabRecorder uses) finds the glove's stream with its channel labels and receives
-exactly the samples the client recorded, stamped on LSL's clock at their own instants."""
+"""``handle client DEVICE --lsl-outlet`` in a loopback-only namespace: a pylsl inlet (what
+LabRecorder uses) finds the device's stream with its channel labels and receives exactly
+the samples the client recorded, stamped on LSL's clock at their own instants (a glove's
+bytes, a tracker's poses with NaN rows)."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from tests.support.zenoh_router import REPO
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
-N = 300  # samples the inlet takes (3 s of the glove)
+N = 300  # samples the inlet takes (3 s of the glove, 2.5 s of the tracker)
 STAMP_NS = 500_000  # an LSL stamp moved back onto the client clock: the two clocks read together, twice
 
 INLET = """
@@ -48,11 +49,15 @@ def lsl_lab(tmp_path):
         yield lab
 
 
-def test_lsl_outlet_streams_the_glove_to_a_pylsl_inlet(lsl_lab):
+@pytest.mark.parametrize("device, cid, name, rate", [
+    ("cyberglove", "glove", "cyberglove/joints", 100.0),  # uint8 samples, sent as int16
+    ("polhemus", "tracker", "polhemus/pose", 120.0),  # 8 stations x 7 float32, NaN rows for inactive ones
+])
+def test_lsl_outlet_streams_a_device_to_a_pylsl_inlet(lsl_lab, device, cid, name, rate):
     lab = lsl_lab
     lab.start_server()
-    lab.start_glove("glove", 100.0, "--lsl-outlet")
-    inlet = lab.ns.popen([sys.executable, "-c", INLET, "name='glove cyberglove/joints'", str(N)], cwd=REPO,
+    lab.start_device(device, cid, rate, "--lsl-outlet")
+    inlet = lab.ns.popen([sys.executable, "-c", INLET, f"name='{cid} {name}'", str(N)], cwd=REPO,
                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     lab.outlets.append(inlet)  # ended by pid at teardown if it hangs
     out = lab.operator("run", "start", "--name", "outlet", "--at", "+1s")
@@ -61,18 +66,18 @@ def test_lsl_outlet_streams_the_glove_to_a_pylsl_inlet(lsl_lab):
     out = lab.operator("run", "stop", "--at", "+0.5s")
     assert out.returncode == 0, out.stdout + out.stderr
 
-    spec = stream("cyberglove/joints")
-    assert got["type"] == "cyberglove" and got["labels"] == list(spec.channels)
+    spec = stream(name)
+    assert got["type"] == device and got["labels"] == list(spec.channels)
     assert set(got["units"]) == {spec.units}
-    rec = load(next((lab.client_dir("glove") / SESSION / "run-001").glob("*.mcap")))
-    s = rec.streams["cyberglove/joints"]
+    rec = load(next((lab.client_dir(cid) / SESSION / "run-001").glob("*.mcap")))
+    s = rec.streams[name]
     # the inlet's samples, on the client clock: LSL stamp + correction + (Unix - LSL) read together
     t = np.rint((np.asarray(got["stamps"]) + got["corr"] + got["unix_minus_lsl"]) * 1e9).astype(np.int64)
-    values = np.asarray(got["values"])
+    values = np.asarray(got["values"], dtype=np.float64)
     # the samples inside the run are the file's, in order, none missing
     inside = (t >= s.t_ns[0] - STAMP_NS) & (t <= s.t_ns[-1] + STAMP_NS)
     assert inside.sum() >= N // 2
     i = np.searchsorted(s.t_ns, t[inside] - STAMP_NS)
     assert (np.diff(i) == 1).all(), "samples missing or repeated"
     assert np.abs(s.t_ns[i] - t[inside]).max() <= STAMP_NS
-    assert np.array_equal(values[inside], s.values[i].astype(np.int64))
+    assert np.array_equal(values[inside], s.values[i].reshape(len(i), -1).astype(np.float64), equal_nan=True)

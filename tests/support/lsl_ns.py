@@ -68,11 +68,15 @@ class LslLab:
         return self.tmp / f"client-{cid}"
 
     def start_glove(self, cid: str = "glove", rate_hz: float = 100.0, *extra: str) -> Proc:
+        return self.start_device("cyberglove", cid, rate_hz, *extra)
+
+    def start_device(self, device: str, cid: str, rate_hz: float, *extra: str) -> Proc:
+        """A client of ``device`` whose simulator holds a pty in this process."""
         from replay.simulators import open_simulator
 
-        sim = open_simulator("cyberglove", rate_hz=rate_hz).start()
+        sim = open_simulator(device, rate_hz=rate_hz).start()
         self.sims.append(sim)
-        p = self.handle(["client", "cyberglove", "--id", cid, "--connect", self.endpoint, "--data",
+        p = self.handle(["client", device, "--id", cid, "--connect", self.endpoint, "--data",
                          str(self.client_dir(cid)), "--port", sim.driver_config["port"], "--rate", f"{rate_hz:g}",
                          "--probe-period", "1", *extra], f"{cid}.log")
         p.wait_log("connected, device", timeout=30)
