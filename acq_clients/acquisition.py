@@ -11,6 +11,7 @@ import logging
 import time
 
 from acq_common.errors import DeviceError
+from formats.meta import SOURCE_MARKER
 from acq_common.priority import raise_priority
 
 from .devices.base import DeviceState
@@ -107,6 +108,8 @@ class AcquisitionThread(ClientState):
                 lost = (ev["t_ns"] - ev["lost_at_ns"]) / 1e9
                 log.warning("%s: device %s back at %s: %.3f s lost", self.id, self.dev.device, when, lost)
                 self.error = "" if self.error.startswith("device") else self.error
+            elif kind == SOURCE_MARKER:  # a source's marker (LSL): data for the files, not a warning
+                log.debug("%s: marker %s", self.id, ev["text"])
             else:
                 log.warning("%s: %s", self.id, ev["text"])
             self._events.put(ev)

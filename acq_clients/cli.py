@@ -37,13 +37,16 @@ def register(subparsers) -> None:
                     "--connect, else $HANDLE_CONNECT, else the [zenoh] connect of the config, else "
                     "tcp/127.0.0.1:7447; the client retries until it answers.",
     )
-    p.add_argument("device", nargs="?", help="device name (tekscan, cyberglove, polhemus, rubik, sensing_can)")
+    p.add_argument("device", nargs="?", help="device name (tekscan, cyberglove, polhemus, rubik, sensing_can, lsl)")
     p.add_argument("--id", dest="client_id", help="client id (default: the device name)")
     p.add_argument("--data", help="folder for the recordings (default ./data)")
     p.add_argument("--config", help="client.toml with [client], [device] and [zenoh] tables (default: $HANDLE_CONFIG)")
     p.add_argument("--port", help="serial port as a pyserial URL (/dev/ttyUSB0, socket://host:port, ...)")
     p.add_argument("--can-interface", help="python-can interface (socketcan, virtual, ...)")
     p.add_argument("--can-channel", help="python-can channel (vcan0, can0, ...)")
+    p.add_argument("--stream", metavar="PREDICATE",
+                   help="lsl: the LSL streams to record, an LSL predicate such as \"name='EEG' and type='EEG'\" "
+                        "(docs/lsl.md)")
     p.add_argument("--rate", type=float, help="sampling rate in Hz (device default if omitted)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra driver option (VALUE parsed as JSON when it can be)")
@@ -51,6 +54,9 @@ def register(subparsers) -> None:
                    help="after a reconnect, record whatever unit answers on the port even if it says it is another "
                         "one (another serial number, firmware or station map); by default it is refused and the "
                         "time it is away is recorded as an outage")
+    p.add_argument("--lsl-outlet", action="store_true",
+                   help="also publish every stream of the device as a Lab Streaming Layer outlet, so LabRecorder and "
+                        "other LSL tools see it (needs pylsl; docs/lsl.md)")
     p.add_argument("--ntp-server", help="NTP server whose view of this clock is recorded (HOST or HOST:PORT)")
     p.add_argument("--status-period", type=float, help="seconds between status publications (default 1)")
     p.add_argument("--live-hz", type=float, help="decimated live data rate per stream (default 30, 0 = off)")
@@ -108,6 +114,10 @@ def run_client(args: argparse.Namespace) -> int:
         dev = driver_class(device)(**dev_conf)
     except TypeError as exc:
         raise ConfigError(f"{device}: bad driver option: {exc}") from exc
+    if args.lsl_outlet:
+        from .lsl_outlet import attach
+
+        attach(dev, cid, dev.clock)
     # A file-size limit must fail the write (EFBIG, reported as disk full), not kill the recorder.
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     stop = threading.Event()
@@ -136,6 +146,8 @@ def _device_args(args: argparse.Namespace) -> dict:
         out["channel"] = args.can_channel
     if args.rate:
         out["rate_hz"] = args.rate
+    if args.stream:
+        out["stream"] = args.stream
     if args.accept_other_device:
         out["accept_other_device"] = True
     from .devices.options import parse_options
