@@ -39,6 +39,7 @@ class StreamData:
 
     @property
     def spec(self) -> StreamSpec:
+        assert self.layout is not None, "set in __post_init__"
         return self.layout
 
     @property

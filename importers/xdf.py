@@ -26,6 +26,7 @@ import os
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -153,7 +154,10 @@ def import_xdf(source: str | os.PathLike, outdir: str | os.PathLike, *, force: b
         raise FormatError(f"{', '.join(existing)}: already exist(s) (use --force to replace)")
     result = XdfResult(str(out))
     offset_ns = _unix_offset_ns(streams, file_header)
-    blocks, events, specs, info = [], [], [], {}
+    blocks: list[FrameBlock] = []
+    events: list[Event] = []
+    specs: list[StreamSpec] = []
+    info: dict[str, Any] = {}
     for st in streams:
         _import_stream(st, offset_ns, blocks, events, specs, info, result)
     if not specs and not events:

@@ -99,7 +99,9 @@ class LslStreams(Device):
         pylsl = import_pylsl()
         wait = self.resolve_timeout_s if not self._opened_once else min(self.resolve_timeout_s, self.retry_interval_s)
         found = self._resolve(pylsl, wait)
-        inlets, info, layout = [], {}, []
+        inlets: list[_Inlet] = []
+        info: dict[str, Any] = {}
+        layout: list[Any] = []
         for i, si in enumerate(sorted(found, key=lambda s: (s.name(), s.source_id(), s.uid()))):
             inlet = pylsl.StreamInlet(si, max_buflen=MAX_BUFFER_S, recover=False)
             try:
@@ -222,6 +224,8 @@ class LslStreams(Device):
         return e.correction_s
 
     def _samples(self, pylsl, e: _Inlet, timeout: float) -> list[Frame]:
+        spec = e.spec
+        assert spec is not None, "a markers stream is read by _markers"
         values, stamps = e.inlet.pull_chunk(timeout=timeout, max_samples=MAX_CHUNK, min_samples=1, as_numpy=True)
         if len(stamps) == 0:
             return []
@@ -229,8 +233,8 @@ class LslStreams(Device):
         d = np.rint((np.asarray(stamps, dtype=np.float64) + self._correction(e)) * 1e9).astype(np.int64)
         seq = self._seq(e, d)
         t = self.device_stamps(d.tolist(), read_ns, 1)
-        block = np.asarray(values).astype(e.spec.dtype, copy=False).reshape(len(d), e.spec.width)
-        return [self.frame(e.spec.name, ti, si, block[i], read_ns) for i, (ti, si) in enumerate(zip(t, seq))]
+        block = np.asarray(values).astype(spec.dtype, copy=False).reshape(len(d), spec.width)
+        return [self.frame(spec.name, ti, si, block[i], read_ns) for i, (ti, si) in enumerate(zip(t, seq))]
 
     def _seq(self, e: _Inlet, d: np.ndarray) -> list[int]:
         """Sample numbers along LSL's sample clock: k nominal periods between stamps advance it by k (at least 1)."""
