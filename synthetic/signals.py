@@ -10,6 +10,9 @@ repeatable for a seed, and within the catalog's value ranges:
 - rubik, sensing_can: touches wandering over faces/panels, accelerometers
   showing gravity plus the motion of the object.
 
+Each stream's signal is a method of :class:`SignalSource` listed in
+:data:`SIGNALS`, the table keyed by stream name that a new stream's entry joins.
+
 Scenario modules (see ``models``) may drive the same streams with physically
 consistent values; this module is the default for simulators and ``handle synth``.
 """
@@ -18,6 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from collections.abc import Callable
+
+from acq_common.errors import UnknownStreamError
 from formats.catalog import StreamSpec, device_streams, stream
 
 GRASP_PERIOD_S = 2.0
@@ -42,8 +48,12 @@ class SignalSource:
     def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
         spec = self.specs[name] if name in self.specs else stream(name)
         t = np.asarray(t_s, dtype=np.float64)
-        fn = getattr(self, "_" + spec.name.replace("/", "_"))
-        raw = fn(spec, t)
+        try:
+            fn = SIGNALS[spec.name]
+        except KeyError:
+            raise UnknownStreamError(f"no synthetic signal for stream {spec.name!r}: add its entry to "
+                                     "synthetic.signals.SIGNALS") from None
+        raw = fn(self, spec, t)
         lo, hi = spec.value_range
         if spec.dtype.kind in "iu":
             raw = np.clip(np.rint(raw), lo, hi)
@@ -70,9 +80,6 @@ class SignalSource:
         rest = np.linspace(60, 90, spec.width)[None, :]
         span = np.linspace(120, 90, spec.width)[None, :]
         return rest + span * grasp + self._noise(t, spec.width, 0.7)
-
-    _cyberglove_joints = _glove
-    _cyberglove_joints18 = _glove
 
     def _cyberglove_status(self, spec: StreamSpec, t: np.ndarray) -> np.ndarray:
         return np.zeros((len(t), 1))
@@ -127,6 +134,21 @@ class SignalSource:
 
     def _sensing_can_accel(self, spec: StreamSpec, t: np.ndarray) -> np.ndarray:
         return self._accel(spec, t, one_g=256.0, zero=512.0)
+
+
+# stream -> the SignalSource method that makes its values (self, spec, t_s) -> (n, width) floats
+SIGNALS: dict[str, Callable[[SignalSource, StreamSpec, np.ndarray], np.ndarray]] = {
+    "tekscan/pressure": SignalSource._tekscan_pressure,
+    "cyberglove/joints": SignalSource._glove,
+    "cyberglove/joints18": SignalSource._glove,
+    "cyberglove/status": SignalSource._cyberglove_status,
+    "polhemus/pose": SignalSource._polhemus_pose,
+    "polhemus/counters": SignalSource._polhemus_counters,
+    "rubik/taxels": SignalSource._rubik_taxels,
+    "rubik/accel": SignalSource._rubik_accel,
+    "sensing_can/taxels": SignalSource._sensing_can_taxels,
+    "sensing_can/accel": SignalSource._sensing_can_accel,
+}
 
 
 def sample_times(rate_hz: float, start: int, count: int) -> np.ndarray:
