@@ -3,20 +3,20 @@
 ``docs/foxglove-layout.json`` is :func:`lab_layout` for the default client ids
 (each device's name, as ``handle demo`` and the local lab use);
 ``handle live --write-layout FILE --ids polhemus=tracker,...`` writes one for
-other ids. Panels: the Liberty stations in 3D, the taxel maps as images, the
-glove joints, cube and can accelerations and Liberty positions as plots, and
-the run log.
+other ids. Panels come from the live views table (:data:`.views.VIEWS`): the
+pose streams' stations in 3D (the Liberty's), the image streams as images (the
+taxel maps), the plots each stream's view names (glove joints, Liberty
+positions, cube and can accelerations), and the run log.
 """
 
 from __future__ import annotations
 
 from acq_common import protocol as P
 from acq_common.errors import ConfigError
-from formats.catalog import DEVICES, POLHEMUS_MAX_STATIONS
+from formats.catalog import DEVICES, STREAMS
 
 from .live import LOG_TOPIC, image_topic, json_topic, pose_topic, source_frame
-
-GLOVE_PLOTTED = ("thumb_mcp", "index_mcp", "middle_mcp", "ring_mcp", "little_mcp", "wrist_flexion")
+from .views import VIEWS
 
 
 def parse_ids(text: str) -> dict[str, str]:
@@ -35,42 +35,30 @@ def lab_layout(ids: dict[str, str] | None = None) -> str:
     import foxglove.layouts as fl
 
     ids = ids or {d: d for d in DEVICES}
-    tracker, glove, grip, cube, can = (ids[d] for d in ("polhemus", "cyberglove", "tekscan", "rubik", "sensing_can"))
-
-    def plot(title: str, series: list[tuple[str, str]]):
-        return fl.PlotPanel(title=title, config=fl.PlotConfig(
-            paths=[fl.PlotSeries(value=v, label=label) for v, label in series],
-            show_legend=True, following_view_width=10.0))
-
-    def image(title: str, topic: str):
-        return fl.ImagePanel(title=title, config=fl.ImageConfig(image_mode=fl.ImageModeConfig(image_topic=topic)))
-
-    poses = {pose_topic(tracker, s): {"visible": True} for s in range(1, POLHEMUS_MAX_STATIONS + 1)}
-    three_d = fl.ThreeDeePanel(title="Liberty stations", config=fl.ThreeDeeConfig(
-        follow_tf=source_frame(tracker), topics=poses))
+    three_ds, images, plots = [], [], []
+    for stream, view in VIEWS.items():
+        spec = STREAMS[stream]
+        cid = ids[spec.device]
+        if view.poses:
+            topics = {pose_topic(cid, s): {"visible": True} for s in range(1, spec.shape[0] + 1)}
+            three_ds.append(fl.ThreeDeePanel(title=view.title, config=fl.ThreeDeeConfig(
+                follow_tf=source_frame(cid), topics=topics)))
+        if view.image is not None:
+            images.append(fl.ImagePanel(title=view.title, config=fl.ImageConfig(
+                image_mode=fl.ImageModeConfig(image_topic=image_topic(cid, stream)))))
+        for p in view.plots:
+            series = [fl.PlotSeries(value=f"{json_topic(cid, stream)}.{path}", label=path.rsplit(".", 1)[-1])
+                      for path in p.paths]
+            plots.append(fl.PlotPanel(title=p.title, config=fl.PlotConfig(
+                paths=series, show_legend=True, following_view_width=10.0)))
     log_panel = fl.LogPanel(title="Runs, warnings, notes", config=fl.LogConfig(topic_to_render=LOG_TOPIC))
-    glove_topic = json_topic(glove, "cyberglove/joints")
-    plots = [
-        plot("Glove joints (raw)", [(f"{glove_topic}.{j}", j) for j in GLOVE_PLOTTED]),
-        plot("Liberty station 1 position (cm)",
-             [(f"{json_topic(tracker, 'polhemus/pose')}.s1.{a}", a) for a in "xyz"]),
-        plot("Cube acceleration, green face (raw)",
-             [(f"{json_topic(cube, 'rubik/accel')}.green.{a}", a) for a in "xyz"]),
-        plot("Can acceleration, panel 0 (raw)",
-             [(f"{json_topic(can, 'sensing_can/accel')}.p0.{a}", a) for a in "xyz"]),
-        plot("Can taxels, panel 0 (raw)",
-             [(f"{json_topic(can, 'sensing_can/taxels')}.p0.e{i}", f"e{i}") for i in range(4)]),
-    ]
-    images = [image("Tekscan Grip", image_topic(grip, "tekscan/pressure")),
-              image("Cube taxels", image_topic(cube, "rubik/taxels")),
-              image("Can taxels", image_topic(can, "sensing_can/taxels"))]
 
     def column(items, proportions=None):
         return fl.SplitContainer(direction="column", items=[
             fl.SplitItem(proportion=(proportions or [1] * len(items))[i], content=c) for i, c in enumerate(items)])
 
     layout = fl.Layout(content=fl.SplitContainer(direction="row", items=[
-        fl.SplitItem(proportion=2, content=column([three_d, log_panel], [2, 1])),
+        fl.SplitItem(proportion=2, content=column([*three_ds, log_panel], [2] * len(three_ds) + [1])),
         fl.SplitItem(proportion=1, content=column(images)),
         fl.SplitItem(proportion=2, content=column(plots)),
     ]))

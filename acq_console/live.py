@@ -50,7 +50,7 @@ def pose_topic(cid: str, station: int) -> str:
 
 
 def tf_topic(cid: str) -> str:
-    return f"/{cid}/polhemus/tf"
+    return f"/{cid}/{POSE_STREAM.split('/', 1)[0]}/tf"
 
 
 def source_frame(cid: str) -> str:

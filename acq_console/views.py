@@ -1,7 +1,10 @@
 """How each stream is shown live: taxel maps as images, named values for plots.
 
 One place for both viewers (the Foxglove bridge and the browser console), so
-that a taxel map looks the same in each. Layouts come from the stream catalog.
+that a taxel map looks the same in each. Layouts come from the stream catalog;
+:data:`VIEWS`, one entry per catalog stream, says how each is drawn beyond its
+values by name (an image, the Foxglove layout's plots, poses in 3-D), and the
+bridge, the browser console and the Foxglove layout (:mod:`.layout`) read it.
 
 Image layouts (one pixel a taxel, 8-bit grey, 0 = no pressure, 255 = the top of
 the stream's raw range):
@@ -17,16 +20,16 @@ the stream's raw range):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from formats.catalog import RUBIK_TAXELS_PER_FACE, STREAMS, StreamSpec
+from formats.catalog import STREAMS, StreamSpec
 
-IMAGE_STREAMS = ("tekscan/pressure", "rubik/taxels", "sensing_can/taxels")
-POSE_STREAM = "polhemus/pose"
 CM_PER_M = 100.0
+FACES_PER_ROW = 3  # a cube's faces in the image: three to a row
 
 
 @dataclass(frozen=True)
@@ -38,25 +41,82 @@ class Image:
     data: bytes
 
 
+def square(spec: StreamSpec, grey: np.ndarray) -> np.ndarray:
+    """The values in stream order, row after row of a square just large enough (the rest 0)."""
+    side = math.ceil(math.sqrt(spec.width))
+    flat = np.zeros(side * side, np.uint8)
+    flat[: spec.width] = grey.reshape(-1)
+    return flat.reshape(side, side)
+
+
+def faces(spec: StreamSpec, grey: np.ndarray) -> np.ndarray:
+    """Faces (first axis) of k x k taxels (second axis) each, :data:`FACES_PER_ROW` faces to a row."""
+    k = math.isqrt(spec.shape[1])
+    tiles = grey.reshape(spec.shape[0], k, k)
+    return np.vstack([np.hstack(list(tiles[i:i + FACES_PER_ROW])) for i in range(0, len(tiles), FACES_PER_ROW)])
+
+
+def unrolled(spec: StreamSpec, grey: np.ndarray) -> np.ndarray:
+    """One column per group (first axis, left to right), one row per element (second axis, top down)."""
+    return grey.reshape(spec.shape).T
+
+
+@dataclass(frozen=True)
+class Plot:
+    """A plot of the Foxglove layout: value paths under a stream's JSON topic (labelled by their last part)."""
+
+    title: str
+    paths: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class View:
+    """How one stream is shown live besides its values by name (which every stream has).
+
+    ``image`` lays out a sample's grey values as pixel rows; ``title`` names its
+    image panel (or, with ``poses``, its 3-D panel of stations); ``plots`` are
+    its plots in the Foxglove layout.
+    """
+
+    image: Callable[[StreamSpec, np.ndarray], np.ndarray] | None = None
+    title: str = ""
+    plots: tuple[Plot, ...] = ()
+    poses: bool = False
+
+
+def _xyz(prefix: str) -> tuple[str, ...]:
+    return tuple(f"{prefix}.{a}" for a in "xyz")
+
+
+# stream -> its view, in the order of the layout's panels; every catalog stream has an entry
+VIEWS: dict[str, View] = {
+    "tekscan/pressure": View(square, "Tekscan Grip"),
+    "cyberglove/joints": View(plots=(Plot("Glove joints (raw)", (
+        "thumb_mcp", "index_mcp", "middle_mcp", "ring_mcp", "little_mcp", "wrist_flexion")),)),
+    "cyberglove/joints18": View(),
+    "cyberglove/status": View(),
+    "polhemus/pose": View(title="Liberty stations", poses=True,
+                          plots=(Plot("Liberty station 1 position (cm)", _xyz("s1")),)),
+    "polhemus/counters": View(),
+    "rubik/taxels": View(faces, "Cube taxels"),
+    "rubik/accel": View(plots=(Plot("Cube acceleration, green face (raw)", _xyz("green")),)),
+    "sensing_can/accel": View(plots=(Plot("Can acceleration, panel 0 (raw)", _xyz("p0")),)),
+    "sensing_can/taxels": View(unrolled, "Can taxels",
+                               plots=(Plot("Can taxels, panel 0 (raw)", tuple(f"p0.e{i}" for i in range(4))),)),
+}
+IMAGE_STREAMS: tuple[str, ...] = tuple(s for s, v in VIEWS.items() if v.image is not None)
+# the stream whose rows are stations' poses (x, y, z, qw, qx, qy, qz), shown in 3-D
+POSE_STREAM: str = next(s for s, v in VIEWS.items() if v.poses)
+
+
 def image_of(stream: str, values: np.ndarray) -> Image:
     """The taxel map of one sample of an image stream."""
     spec = STREAMS[stream]
-    grey = _grey(spec, values)
-    if stream == "tekscan/pressure":
-        side = math.ceil(math.sqrt(spec.width))
-        flat = np.zeros(side * side, np.uint8)
-        flat[: spec.width] = grey.reshape(-1)
-        return Image(side, side, flat.tobytes())
-    if stream == "rubik/taxels":
-        k = int(math.isqrt(RUBIK_TAXELS_PER_FACE))
-        faces = grey.reshape(spec.shape[0], k, k)
-        rows = [np.hstack(list(faces[i:i + 3])) for i in range(0, len(faces), 3)]
-        img = np.vstack(rows)
-        return Image(img.shape[1], img.shape[0], np.ascontiguousarray(img).tobytes())
-    if stream == "sensing_can/taxels":
-        img = np.ascontiguousarray(grey.reshape(spec.shape).T)  # rows = elements, columns = panels
-        return Image(img.shape[1], img.shape[0], img.tobytes())
-    raise KeyError(f"{stream} has no image layout")
+    view = VIEWS.get(stream)
+    if view is None or view.image is None:
+        raise KeyError(f"{stream} has no image layout")
+    img = np.ascontiguousarray(view.image(spec, _grey(spec, values)))
+    return Image(img.shape[1], img.shape[0], img.tobytes())
 
 
 def _grey(spec: StreamSpec, values: np.ndarray) -> np.ndarray:
