@@ -16,11 +16,16 @@ Well-known types are used where Foxglove can display them:
   metres and ``(x, y, z, w)`` quaternions as ROS wants them (the catalog keeps
   centimetres and ``w`` first; the conversion is exact for float32 values).
 
-The others use ``handle_msgs/msg/*`` types with fixed-size arrays.
+The others use ``handle_msgs/msg/*`` types with fixed-size arrays. A stream's
+layout is its entry in :data:`NAMED_LAYOUTS` (the well-known types above, and
+the names and comments of the ``handle_msgs`` types already in files), else
+derived from the catalog by :func:`derived_layout`: so a new stream needs no
+entry here unless it wants a well-known type.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -277,42 +282,46 @@ def _axis_groups(spec: StreamSpec, names: tuple[str, ...]) -> list[tuple[str, np
     return [(n, grid[:, k]) for k, n in enumerate(names)]
 
 
-def _build_layouts() -> dict[str, CdrLayout]:
-    s = STREAMS
-    joints = "Raw CyberGlove II bend-sensor bytes (1..254), in catalog sensor order:\n"
-    out = {
-        "tekscan/pressure": image_layout(s["tekscan/pressure"], 19, 19),
-        "rubik/taxels": image_layout(s["rubik/taxels"], *s["rubik/taxels"].shape),
-        "sensing_can/taxels": image_layout(s["sensing_can/taxels"], *s["sensing_can/taxels"].shape),
-        "polhemus/pose": pose_array_layout(s["polhemus/pose"]),
-    }
-    for name, type_name in (("cyberglove/joints", "CyberGloveJoints"), ("cyberglove/joints18", "CyberGloveJoints18")):
-        spec = s[name]
-        out[name] = array_layout(spec, type_name, [("raw", np.arange(spec.width))], joints + " ".join(spec.channels))
-    out["cyberglove/status"] = array_layout(
-        s["cyberglove/status"], "CyberGloveStatus", [("status", [0])], "CyberGlove status byte (bit 1 button, bit 2 light)"
-    )
-    out["polhemus/counters"] = array_layout(
-        s["polhemus/counters"],
-        "PolhemusCounters",
-        _axis_groups(s["polhemus/counters"], ("timestamp_ms", "frame")),
-        "Polhemus Liberty device timestamp (ms) and frame count per station s1..s8",
-    )
-    out["rubik/accel"] = array_layout(
-        s["rubik/accel"], "RubikAccel", _axis_groups(s["rubik/accel"], ("x", "y", "z")),
-        "Raw 12-bit accelerometer per face: " + " ".join(s["rubik/accel"].axis_names[0]),
-    )
-    out["sensing_can/accel"] = array_layout(
-        s["sensing_can/accel"], "SensingCanAccel", _axis_groups(s["sensing_can/accel"], ("x", "y", "z")),
-        "Raw 10-bit accelerometer per panel p0..p9",
-    )
-    missing = set(STREAMS) - set(out)
-    if missing:
-        raise RuntimeError(f"no ROS 2 layout for streams {sorted(missing)}")
-    return out
+def derived_layout(spec: StreamSpec) -> CdrLayout:
+    """A ``handle_msgs`` type named after the stream: one array per last-axis name of a grid, else one raw array."""
+    type_name = "".join(word.capitalize() for word in spec.name.replace("/", "_").split("_"))
+    if len(spec.shape) == 2 and spec.axis_names:
+        groups = _axis_groups(spec, spec.axis_names[1])
+    else:
+        groups = [("raw", np.arange(spec.width))]
+    return array_layout(spec, type_name, groups, spec.description)
 
 
-LAYOUTS: dict[str, CdrLayout] = _build_layouts()
+_JOINTS = "Raw CyberGlove II bend-sensor bytes (1..254), in catalog sensor order:\n"
+
+# stream -> its layout, where it is a well-known type or a handle_msgs type of its own name and comment
+NAMED_LAYOUTS: dict[str, Callable[[StreamSpec], CdrLayout]] = {
+    "tekscan/pressure": lambda s: image_layout(s, 19, 19),
+    "rubik/taxels": lambda s: image_layout(s, *s.shape),
+    "sensing_can/taxels": lambda s: image_layout(s, *s.shape),
+    "polhemus/pose": pose_array_layout,
+    "cyberglove/joints": lambda s: array_layout(s, "CyberGloveJoints", [("raw", np.arange(s.width))],
+                                                _JOINTS + " ".join(s.channels)),
+    "cyberglove/joints18": lambda s: array_layout(s, "CyberGloveJoints18", [("raw", np.arange(s.width))],
+                                                  _JOINTS + " ".join(s.channels)),
+    "cyberglove/status": lambda s: array_layout(s, "CyberGloveStatus", [("status", [0])],
+                                                "CyberGlove status byte (bit 1 button, bit 2 light)"),
+    "polhemus/counters": lambda s: array_layout(
+        s, "PolhemusCounters", _axis_groups(s, ("timestamp_ms", "frame")),
+        "Polhemus Liberty device timestamp (ms) and frame count per station s1..s8"),
+    "rubik/accel": lambda s: array_layout(s, "RubikAccel", _axis_groups(s, ("x", "y", "z")),
+                                          "Raw 12-bit accelerometer per face: " + " ".join(s.axis_names[0])),
+    "sensing_can/accel": lambda s: array_layout(s, "SensingCanAccel", _axis_groups(s, ("x", "y", "z")),
+                                                "Raw 10-bit accelerometer per panel p0..p9"),
+}
+
+
+def build_layout(spec: StreamSpec) -> CdrLayout:
+    """The layout of one stream: its :data:`NAMED_LAYOUTS` entry, else :func:`derived_layout`."""
+    return NAMED_LAYOUTS.get(spec.name, derived_layout)(spec)
+
+
+LAYOUTS: dict[str, CdrLayout] = {name: build_layout(spec) for name, spec in STREAMS.items()}
 
 
 def layout(stream_name: str) -> CdrLayout:
