@@ -30,6 +30,8 @@ import os
 def register(subparsers) -> None:
     from acq_common.zenoh_config import add_zenoh_args
 
+    from .devices import DRIVERS
+
     p = subparsers.add_parser(
         "client", help="run an acquisition client for one device",
         description="Connect to the coordinator, record the device to XML and MCAP on every run, "
@@ -37,7 +39,7 @@ def register(subparsers) -> None:
                     "--connect, else $HANDLE_CONNECT, else the [zenoh] connect of the config, else "
                     "tcp/127.0.0.1:7447; the client retries until it answers.",
     )
-    p.add_argument("device", nargs="?", help="device name (tekscan, cyberglove, polhemus, rubik, sensing_can)")
+    p.add_argument("device", nargs="?", help=f"device name ({', '.join(DRIVERS)})")
     p.add_argument("--id", dest="client_id", help="client id (default: the device name)")
     p.add_argument("--data", help="folder for the recordings (default ./data)")
     p.add_argument("--config", help="client.toml with [client], [device] and [zenoh] tables (default: $HANDLE_CONFIG)")
@@ -75,7 +77,9 @@ def run_client(args: argparse.Namespace) -> int:
 
     from .client import AcqClient, ClientOptions
     from .clocksync import skewed_clock
-    from .devices import driver_class
+    from acq_common.transports import missing_link
+
+    from .devices import driver_class, driver_transport
 
     setup_logging(logging.INFO)
     conf, base = load_config(args)
@@ -91,9 +95,9 @@ def run_client(args: argparse.Namespace) -> int:
     dev_conf = {**conf.get("device", {}), **_device_args(args)}
     if clock is not None:
         dev_conf["clock"] = clock
-    if _reads_a_port(driver_class(device)) and not dev_conf.get("port"):
-        args.parser.error(f"the {device} client reads a serial port: give --port (e.g. /dev/ttyUSB0, "
-                          "/dev/rfcomm0 or socket://host:port) or port in the [device] table of the config")
+    lacking = missing_link(driver_transport(device), device, dev_conf)
+    if lacking:
+        args.parser.error(lacking)
     ntp_host, ntp_port = _host_port(args.ntp_server or table.get("ntp_server"))
     opts = ClientOptions(client_id=cid, data_dir=data, zenoh=settings_from(args, conf, base),
                          ntp_server=ntp_host, ntp_port=ntp_port)
@@ -119,20 +123,15 @@ def run_client(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reads_a_port(cls) -> bool:
-    import inspect
-
-    return any("port" in inspect.signature(c.__init__).parameters for c in cls.__mro__ if "__init__" in vars(c))
-
-
 def _device_args(args: argparse.Namespace) -> dict:
+    from acq_common.transports import TRANSPORTS
+
     out: dict = {}
-    if args.port:
-        out["port"] = args.port
-    if args.can_interface:
-        out["interface"] = args.can_interface
-    if args.can_channel:
-        out["channel"] = args.can_channel
+    for transport in TRANSPORTS.values():
+        for option, flag in transport.flags:
+            value = getattr(args, flag.lstrip("-").replace("-", "_"))
+            if value:
+                out[option] = value
     if args.rate:
         out["rate_hz"] = args.rate
     if args.accept_other_device:

@@ -71,8 +71,8 @@ def _label(p: psutil.Process) -> str:
         return "client " + cmd[cmd.index("client") + 1]
     if "replay.sim_host" in cmd:
         return "simulator " + cmd[cmd.index("replay.sim_host") + 1]
-    if "replay.cube_host" in cmd:
-        return "cube simulator + client (virtual bus)"
+    if "replay.can_host" in cmd:
+        return cmd[cmd.index("replay.can_host") + 1] + " simulator + client (virtual bus)"
     return "lab process (coordinator)"
 
 
@@ -96,8 +96,8 @@ def bench_recording(out_dir: str, seconds: float) -> str:
             lab.record(seconds, name="bench")
         lab.collect()
         session = lab.session_dir
-        bus = lab.rubik_bus
-    print_usage(f"local lab recording {seconds:g} s (Rubik on {bus})", sampler)
+        bus = lab.can_bus_used
+    print_usage(f"local lab recording {seconds:g} s (CAN devices on {bus})", sampler)
     return session
 
 

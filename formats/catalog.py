@@ -19,6 +19,14 @@ import numpy as np
 from acq_common.errors import UnknownStreamError
 
 DEVICES: tuple[str, ...] = ("tekscan", "cyberglove", "polhemus", "rubik", "sensing_can")
+# What each device is called in messages and panels.
+DEVICE_TITLES: dict[str, str] = {
+    "tekscan": "Tekscan Grip",
+    "cyberglove": "CyberGlove II",
+    "polhemus": "Polhemus Liberty",
+    "rubik": "Rubik cube",
+    "sensing_can": "sensing can",
+}
 
 
 @dataclass(frozen=True)

@@ -18,10 +18,16 @@ from typing import Any
 import numpy as np
 
 from acq_common.errors import SimulateError
+from acq_common.transports import CAN, SERIAL, Transport, link_argv
 
 from .simulators import SIMULATORS
 
-CAN_DEVICES = ("rubik",)
+# The flags of this command that choose each transport's link: (argument name, flag), and how
+# an error message lists them. A new transport adds its row.
+LINK_FLAGS: dict[Transport, tuple[tuple[tuple[str, str], ...], str]] = {
+    SERIAL: ((("pty", "--pty"), ("port", "--port")), "--pty or --port"),
+    CAN: ((("can_interface", "--can-interface"), ("can_channel", "--can-channel")), "--can-interface/--can-channel"),
+}
 
 
 def register(subparsers) -> None:
@@ -54,11 +60,7 @@ def register(subparsers) -> None:
 def simulator_options(args: argparse.Namespace) -> dict[str, Any]:
     """The ``open()`` keyword arguments for the chosen device and link options."""
     opts: dict[str, Any] = {"rate_hz": args.rate, "drift_ppm": args.drift_ppm, "keep_truth": bool(args.truth)}
-    is_can = args.device in CAN_DEVICES
-    if is_can and (args.pty or args.port):
-        raise SimulateError(f"{args.device} is a CAN device: use --can-interface/--can-channel, not --pty/--port")
-    if not is_can and (args.can_interface or args.can_channel):
-        raise SimulateError(f"{args.device} is a serial device: use --pty or --port, not --can-interface/--can-channel")
+    _check_link_flags(args)
     if args.port:
         opts["url"] = args.port
     if args.can_interface:
@@ -73,19 +75,22 @@ def simulator_options(args: argparse.Namespace) -> dict[str, Any]:
     return opts
 
 
+def _check_link_flags(args: argparse.Namespace) -> None:
+    """Refuse the link flags of another transport than the simulated device's."""
+    from .simulators import simulator_transport
+
+    transport = simulator_transport(args.device)
+    for other, (flags, _) in LINK_FLAGS.items():
+        if other is not transport and any(getattr(args, name) for name, _ in flags):
+            raise SimulateError(f"{args.device} is a {transport.title} device: use {LINK_FLAGS[transport][1]}, "
+                                f"not {'/'.join(flag for _, flag in flags)}")
+
+
 def client_command(device: str, driver_config: dict[str, Any]) -> str:
     """The ``handle client`` command line that connects to a simulator."""
-    words = ["handle", "client", device]
-    for key, value in driver_config.items():
-        if key == "port":
-            words += ["--port", str(value)]
-        elif key == "interface":
-            words += ["--can-interface", str(value)]
-        elif key == "channel":
-            words += ["--can-channel", str(value)]
-        else:
-            words += ["--option", f"{key}={value}"]
-    return shlex.join(words)
+    from .simulators import simulator_transport
+
+    return shlex.join(["handle", "client", device, *link_argv(driver_config, simulator_transport(device))])
 
 
 def run_simulate(args: argparse.Namespace) -> int:

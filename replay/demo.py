@@ -17,7 +17,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
-from formats.catalog import DEVICES
+from acq_common.transports import CAN
+from formats.catalog import DEVICE_TITLES, DEVICES
 
 DEFAULT_OUT = "demo-out"
 
@@ -43,7 +44,7 @@ class ClientSummary:
 @dataclass
 class DemoResult:
     session_dir: str
-    rubik_bus: str
+    can_bus: str  # vcan | virtual: the CAN devices' bus ('' without one)
     rows: list[ClientSummary] = field(default_factory=list)
     interrupted: bool = False
     problems: list[str] = field(default_factory=list)
@@ -155,7 +156,7 @@ def run_line(result: dict[str, Any]) -> str:
 
 
 def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2, devices: tuple[str, ...] = DEVICES,
-             rubik: str = "auto", models: bool = True, out: TextIO = sys.stdout,
+             can_bus: str = "auto", models: bool = True, out: TextIO = sys.stdout,
              stop: threading.Event | None = None, scenario: str | None = None, seed: int = 0) -> DemoResult:
     """Record ``runs`` runs from simulated devices, collect, import and summarise them.
 
@@ -165,6 +166,7 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
     A scenario of :data:`SCENARIO_DEMOS` ("explore") runs a lab of its own.
     """
     from .lab import LocalLab
+    from .simulators import devices_on
 
     if scenario in SCENARIO_DEMOS:
         return SCENARIO_DEMOS[scenario](out_dir, seconds=seconds, runs=runs, devices=devices, out=out,
@@ -173,11 +175,11 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
     interrupted = False
     out.write(f"handle demo: {len(devices)} simulated devices, {runs} run(s) of {seconds:g} s, output in {out_dir}\n")
     sources = _scenario_sources(scenario, seed, devices, out) if scenario else {}
-    with LocalLab(out_dir, devices=tuple(devices), rubik=rubik, sources=sources) as lab:
-        if "rubik" in devices:
-            where = ("a real SocketCAN vcan0 (client in its own process)" if lab.rubik_bus == "vcan" else
+    with LocalLab(out_dir, devices=tuple(devices), can_bus=can_bus, sources=sources) as lab:
+        for device in (d for d in devices if d in devices_on(CAN)):
+            where = ("a real SocketCAN vcan0 (client in its own process)" if lab.can_bus_used == "vcan" else
                      "python-can's virtual bus (no vcan0 here; simulator and client share a process of their own)")
-            out.write(f"  Rubik cube on {where}\n")
+            out.write(f"  {DEVICE_TITLES[device]} on {where}\n")
         out.write(f"  coordinator on {lab.endpoint}; clients connected: {', '.join(lab.clients)}\n")
         for k in range(runs):
             try:
@@ -194,7 +196,7 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
         out.write("  collecting files ...\n")
         lab.collect()
         session_dir = lab.session_dir
-        bus = lab.rubik_bus
+        bus = lab.can_bus_used
     rows, problems = summarize(session_dir)
     result = DemoResult(session_dir, bus, rows, interrupted, problems)
     bad = [r for r in rows if not r.verdict.startswith("complete")]
@@ -329,7 +331,7 @@ def _cmd_protocol_demo(args: argparse.Namespace, devices: tuple[str, ...]) -> in
     t0 = time.monotonic()
     explicit = args.devices != ",".join(DEVICES)
     _, interrupted = run_protocol_demo(args.out, args.protocol, seconds=args.seconds,
-                                       devices=devices if explicit else None, rubik=args.rubik,
+                                       devices=devices if explicit else None, can_bus=args.rubik,
                                        out=sys.stdout, seed=args.seed)
     print(f"done in {time.monotonic() - t0:.1f} s" + (" (interrupted)" if interrupted else ""))
     return 130 if interrupted else 0
@@ -353,7 +355,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.seconds <= 0 or args.runs < 1:
         raise SystemExit("handle demo: --seconds must be > 0 and --runs >= 1")
     t0 = time.monotonic()
-    result = run_demo(args.out, seconds=args.seconds, runs=args.runs, devices=devices, rubik=args.rubik,
+    result = run_demo(args.out, seconds=args.seconds, runs=args.runs, devices=devices, can_bus=args.rubik,
                       models=not args.no_models, scenario=args.scenario, seed=args.seed)
     print(f"done in {time.monotonic() - t0:.1f} s" + (" (interrupted)" if result.interrupted else ""))
     if result.interrupted:

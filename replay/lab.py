@@ -1,14 +1,16 @@
 """A whole lab on one machine: a coordinator with its embedded router on loopback,
 device simulators, and one acquisition client per device.
 
-Serial devices are simulated on pseudo-terminals, each simulator in a process
-of its own (:mod:`replay.sim_host`: devices do not wait for each other), and
-their clients run as separate processes (``handle client ...``), exactly as on
-separate lab computers. The Rubik cube runs on a real SocketCAN ``vcan0`` when this kernel
-has one (client in its own process); otherwise on python-can's ``virtual``
-bus, which exists only inside one process, so its simulator and client then
-share a process of their own (:mod:`replay.cube_host`).
-:attr:`LocalLab.rubik_bus` says which.
+Each device is started by its transport (the ``transport`` its simulator
+declares, :mod:`acq_common.transports`), never by its name. Serial devices are
+simulated on pseudo-terminals, each simulator in a process of its own
+(:mod:`replay.sim_host`: devices do not wait for each other), and their clients
+run as separate processes (``handle client ...``), exactly as on separate lab
+computers. CAN devices run on a real SocketCAN ``vcan0`` when this kernel has one
+(each client in its own process); otherwise on python-can's ``virtual`` bus,
+which exists only inside one process, so each CAN device's simulator and client
+then share a process of their own (:mod:`replay.can_host`).
+:attr:`LocalLab.can_bus_used` says which.
 
 ``handle demo`` and ``handle replay`` are built on this.
 """
@@ -32,7 +34,9 @@ from acq_server.coordinator import Coordinator
 from acq_common.zenoh_config import ZenohSettings
 from formats.catalog import DEVICES
 from acq_common.errors import LabError
+from acq_common.transports import CAN, link_argv
 from replay.sim_host import SimProcess
+from replay.simulators import simulator_class, simulator_transport
 
 log = logging.getLogger("handle.lab")
 UNTIL_POLL_S = 0.01  # how often a run that ends on a condition looks at it
@@ -88,13 +92,13 @@ class LocalLab:
     rates: dict[str, float] = field(default_factory=dict)
     schedules: dict[str, Any] = field(default_factory=dict)
     client_options: dict[str, dict[str, Any]] = field(default_factory=dict)  # client id -> extra driver options
-    rubik: str = "auto"  # auto | vcan | virtual
+    can_bus: str = "auto"  # the CAN devices' bus: auto | vcan | virtual
     connect_timeout_s: float = 60.0
     anchor_delay_s: float | None = None
     session: str | None = None  # coordinator session name (default: a new one named by the time)
     coordinator: Coordinator | None = None
     clients: dict[str, LabClient] = field(default_factory=dict)
-    rubik_bus: str = ""
+    can_bus_used: str = ""  # vcan | virtual, once a CAN device is up
     endpoint: str = ""  # the coordinator's (default: a free loopback port); give one when a source must know it
 
     def __post_init__(self) -> None:
@@ -168,14 +172,14 @@ class LocalLab:
             options["rate_hz"] = self.rates[cid]
         if cid in self.schedules:
             options["schedule"] = self.schedules[cid]
-        if device != "rubik":
+        if simulator_class(device).has_serial_number:
             # every simulated unit has a serial number of its own, as real ones do: a driver of
             # another lab on this machine that reopens a recycled pty refuses this unit
             options.setdefault("serial", f"SIM-{self._lab_token}-{cid}")
-        if device == "rubik":
-            self.rubik_bus = self._rubik_bus()
-            if self.rubik_bus == "virtual":
-                return self._cube_process(cid, options, anchor)
+        if simulator_transport(device) is CAN:
+            self.can_bus_used = self._can_bus()
+            if self.can_bus_used == "virtual":
+                return self._can_host_process(cid, device, options, anchor)
             options.update(interface="socketcan", channel="vcan0")
         sim = SimProcess(device, options, log_path=os.path.join(self.logs_dir, f"{cid}-simulator.log"),
                          env={**os.environ, "PYTHONPATH": repo_pythonpath()})
@@ -185,19 +189,17 @@ class LocalLab:
         self._client_process(entry)
         return entry
 
-    def _rubik_bus(self) -> str:
-        if self.rubik == "auto":
+    def _can_bus(self) -> str:
+        if self.can_bus == "auto":
             return "vcan" if has_vcan() else "virtual"
-        if self.rubik == "vcan" and not has_vcan():
-            raise LabError("--rubik vcan asked, but this kernel has no vcan0 interface")
-        return self.rubik
+        if self.can_bus == "vcan" and not has_vcan():
+            raise LabError("a vcan0 CAN bus was asked (--rubik vcan), but this kernel has no vcan0 interface")
+        return self.can_bus
 
     def _client_argv(self, entry: LabClient) -> list[str]:
         argv = [sys.executable, "-m", "acq_console.main", "client", entry.device, "--id", entry.id,
                 "--connect", self.endpoint, "--data", self.client_data(entry.id), "--exit-with-stdin"]
-        for key, value in entry.simulator.driver_config.items():
-            flag = {"port": "--port", "interface": "--can-interface", "channel": "--can-channel"}.get(key)
-            argv += [flag, str(value)] if flag else ["--option", f"{key}={value}"]
+        argv += link_argv(entry.simulator.driver_config, simulator_transport(entry.device))
         for key, value in self.client_options.get(entry.id, {}).items():
             argv += ["--option", f"{key}={json.dumps(value)}"]
         return argv
@@ -210,20 +212,26 @@ class LocalLab:
             entry.process = subprocess.Popen(self._client_argv(entry), stdout=logf, stderr=subprocess.STDOUT,
                                              stdin=subprocess.PIPE, env=env)
 
-    def _cube_process(self, cid: str, options: dict[str, Any], anchor: float | None) -> LabClient:
-        """The cube's simulator and client together in one process (the virtual bus is per process)."""
+    def can_host_argv(self, cid: str, device: str, options: dict[str, Any]) -> list[str]:
+        """The command of a CAN device's simulator and client in one process (:mod:`replay.can_host`)."""
         from .recorded import RecordedSource
 
-        argv = [sys.executable, "-m", "replay.cube_host", "--connect", self.endpoint, "--id", cid,
+        argv = [sys.executable, "-m", "replay.can_host", device, "--connect", self.endpoint, "--id", cid,
                 "--data", self.client_data(cid)]
         source = options.get("source")
         if isinstance(source, RecordedSource):
             argv += ["--replay", source.recording.path, "--speed", repr(source.speed)]
         elif source is not None:
-            raise LabError("on the virtual bus the cube can be driven only by the built-in signals or a recording")
+            raise LabError(f"on the virtual bus the {device} simulator can be driven only by the built-in "
+                           "signals or a recording")
         if "rate_hz" in options:
             argv += ["--rate", repr(options["rate_hz"])]
-        entry = LabClient(cid, "rubik", None, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
+        return argv
+
+    def _can_host_process(self, cid: str, device: str, options: dict[str, Any], anchor: float | None) -> LabClient:
+        """A CAN device's simulator and client together in one process (the virtual bus is per process)."""
+        argv = self.can_host_argv(cid, device, options)
+        entry = LabClient(cid, device, None, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
         env = {**os.environ, "PYTHONPATH": repo_pythonpath()}
         with open(entry.log_path, "wb") as logf:
             entry.process = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.PIPE,

@@ -30,7 +30,7 @@ def protocol_sources(protocol, devices: tuple[str, ...], seed: int) -> dict:
 
 
 def run_protocol_demo(out_dir: str, protocol_file: str, *, seconds: float | None = None,
-                      devices: tuple[str, ...] | None = None, rubik: str = "auto", out: TextIO,
+                      devices: tuple[str, ...] | None = None, can_bus: str = "auto", out: TextIO,
                       stop: threading.Event | None = None, seed: int = 0) -> tuple[str, bool]:
     """Record the protocol's runs from simulated devices and collect them; (session folder, interrupted)."""
     from acq_server.experiment import load_protocol, with_duration
@@ -48,7 +48,7 @@ def run_protocol_demo(out_dir: str, protocol_file: str, *, seconds: float | None
               f"{', '.join(devices)}; output in {out_dir}\n")
     stop = stop or threading.Event()
 
-    with LocalLab(out_dir, devices=devices, rubik=rubik, sources=sources) as lab:
+    with LocalLab(out_dir, devices=devices, can_bus=can_bus, sources=sources) as lab:
         out.write(f"  coordinator on {lab.endpoint}; clients connected: {', '.join(lab.clients)}\n")
 
         def before_run(item) -> None:

@@ -25,6 +25,7 @@ from protocols.cyberglove import (
     counters_rate,
     encode_timestamp,
 )
+from acq_common.transports import SERIAL
 from protocols.serving import SerialLink, SerialSimulator
 from synthetic.signals import SignalSource
 
@@ -41,6 +42,8 @@ class CyberGloveSimulator(SerialSimulator):
     """
 
     device = "cyberglove"
+    transport = SERIAL
+    has_serial_number = True  # open(serial=...) names the simulated unit
     default_rate_hz = 100.0
 
     def __init__(

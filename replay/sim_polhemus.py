@@ -16,6 +16,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from acq_common.transports import SERIAL
 from formats.catalog import POLHEMUS_MAX_STATIONS
 from protocols.polhemus import (
     identity_text,
@@ -46,6 +47,8 @@ class LibertySimulator(SerialSimulator):
     """
 
     device = "polhemus"
+    transport = SERIAL
+    has_serial_number = True  # open(serial=...) names the simulated unit
     default_rate_hz = 240.0
 
     def __init__(

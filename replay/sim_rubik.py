@@ -34,6 +34,7 @@ import numpy as np
 from acq_common.priority import raise_hardware_priority
 
 from acq_common.errors import DeviceOpenError
+from acq_common.transports import CAN
 from protocols.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
 from protocols.serving import SimulatorThread
 
@@ -62,6 +63,8 @@ class RubikSimulator(SimulatorThread):
     """
 
     device = "rubik"
+    transport = CAN
+    has_serial_number = False
 
     def __init__(
         self,

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from acq_common.transports import SERIAL
 from formats.catalog import (
     CAN_ELEMENTS_PER_PANEL,
     CAN_PANELS,
@@ -35,6 +36,8 @@ class SensingCanSimulator(CommandServer, SerialSimulator):
     """
 
     device = "sensing_can"
+    transport = SERIAL
+    has_serial_number = True  # open(serial=...) names the simulated unit
     default_rate_hz = SENSING_CAN_TAXELS.rate_hz
 
     def __init__(

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from acq_common.errors import BridgeError
+from acq_common.transports import SERIAL
 from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
 from protocols.serving import SerialLink
 from protocols.tekscan import DEFAULT_PERIOD_US, MIN_PERIOD_US
@@ -124,6 +125,9 @@ class TekscanBridgeSimulator(BridgeServer):
     if those frames were lost. :meth:`inject` queues raw bytes (garbage) to go
     out before the next frame.
     """
+
+    transport = SERIAL
+    has_serial_number = True  # open(serial=...) names the simulated unit
 
     @classmethod
     def open(

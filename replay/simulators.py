@@ -8,6 +8,9 @@ Every simulator class provides
 - ``driver_config`` (dict): keyword arguments that make the device's driver
   connect to it, e.g. ``{"port": "/dev/pts/7"}`` or
   ``{"interface": "virtual", "channel": "cube"}``;
+- ``transport`` (class attribute, :mod:`acq_common.transports`): its link, the
+  same as its device's driver's; ``has_serial_number`` (class attribute): whether
+  ``open(serial=...)`` names the simulated unit;
 - ``start()``, ``stop()``, context manager; ``records_sent``; ``sent_ns``
   (wall-clock send time per record when ``keep_send_times`` is set).
 
@@ -23,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from acq_common.errors import UnknownDeviceError
+from acq_common.transports import Transport, transport_of
 from formats.catalog import DEFAULT_STREAMS
 
 # catalog device name -> (module, class)
@@ -41,6 +45,16 @@ def simulator_class(device: str) -> type:
     except KeyError:
         raise UnknownDeviceError(f"no simulator for device {device!r}; known: {', '.join(SIMULATORS)}") from None
     return getattr(importlib.import_module(module), cls)
+
+
+def simulator_transport(device: str) -> Transport:
+    """The link the simulator of ``device`` serves (serial, CAN, ...)."""
+    return transport_of(simulator_class(device))
+
+
+def devices_on(transport: Transport) -> tuple[str, ...]:
+    """The simulated devices on ``transport``, in table order."""
+    return tuple(d for d in SIMULATORS if simulator_transport(d) is transport)
 
 
 def open_simulator(device: str, **options: Any):

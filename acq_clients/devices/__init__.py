@@ -1,5 +1,8 @@
 """Device drivers, one module per device, listed in one table and imported lazily
-(like python-can's interface table), so that a client only imports what it drives."""
+(like python-can's interface table), so that a client only imports what it drives.
+
+Each driver class declares its link in ``transport`` (:mod:`acq_common.transports`);
+:func:`driver_transport` reads it."""
 
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ from acq_common.errors import (
     DeviceTimeout,
     UnknownDeviceError,
 )
+from acq_common.transports import Transport, transport_of
 
 from .base import Device, DeviceState, DeviceStats
 
@@ -35,6 +39,11 @@ def driver_class(device: str) -> type[Device]:
     return getattr(importlib.import_module(module), cls)
 
 
+def driver_transport(device: str) -> Transport:
+    """The link the driver of ``device`` reads (serial, CAN, ...)."""
+    return transport_of(driver_class(device))
+
+
 def open_device(device: str, **config) -> Device:
     """Create and open the driver for ``device`` with its configuration."""
     dev = driver_class(device)(**config)
@@ -43,7 +52,7 @@ def open_device(device: str, **config) -> Device:
 
 
 __all__ = [
-    "DRIVERS", "driver_class", "open_device", "Device", "DeviceState", "DeviceStats",
+    "DRIVERS", "driver_class", "driver_transport", "open_device", "Device", "DeviceState", "DeviceStats",
     "DeviceError", "UnknownDeviceError", "DeviceOpenError", "DeviceDisconnected",
     "DeviceTimeout", "DeviceReplyError",
 ]

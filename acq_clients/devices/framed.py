@@ -18,6 +18,7 @@ from acq_common.errors import (
     DeviceReplyError,
     DeviceTimeout,
 )
+from acq_common.transports import SERIAL, Transport
 from formats.catalog import DEFAULT_STREAMS, stream
 from formats.frames import Frame
 from protocols.framing import (
@@ -156,6 +157,7 @@ class FramedSerialDevice(Device):
     subclasses turn data packets into frames in :meth:`_decode`.
     """
 
+    transport: ClassVar[Transport] = SERIAL
     fmt: ClassVar[FrameFormat]
     default_baudrate: ClassVar[int] = 115200
 

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from acq_common.errors import DeviceDisconnected, DeviceOpenError
+from acq_common.transports import CAN
 from formats.frames import Frame
 from protocols.rubik import (
     DEFAULT_BITRATE,
@@ -64,6 +65,7 @@ class RubikCube(Device):
     """
 
     device = DEVICE
+    transport = CAN
 
     def __init__(
         self,

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import select
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 import serial
 
 from acq_common.errors import DeviceDisconnected
+from acq_common.transports import SERIAL, Transport
 from formats.frames import Frame
 
 from .base import Device, DeviceState, fd_alive, plain_fd, read_waiting
@@ -27,6 +28,8 @@ READ_MAX = 1 << 20  # bytes taken from the port per read at most
 
 class SerialDevice(Device):
     """A :class:`Device` on a serial link; subclasses implement ``_read_frames`` instead of ``_read_internal``."""
+
+    transport: ClassVar[Transport] = SERIAL
 
     def __init__(self, *, port: str = "", silence_timeout: float = 2.0, **kwargs: Any) -> None:
         super().__init__(port=port, **kwargs)

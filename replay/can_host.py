@@ -1,11 +1,12 @@
-"""The Rubik cube's simulator and its acquisition client in one process of their own.
+"""A CAN device's simulator and its acquisition client in one process of their own.
 
 python-can's ``virtual`` bus exists only inside one process, so on a machine
-without ``vcan0`` the cube simulator and the client reading it must share a
+without ``vcan0`` a CAN device's simulator and the client reading it must share a
 process. Giving that pair its own process (rather than the local lab's) keeps
-its file writing from delaying the other simulators.
+its file writing from delaying the other simulators. Any device whose simulator's
+transport is CAN runs here (the local lab starts one such process per CAN device).
 
-    python -m replay.cube_host --connect EP --id ID --data DIR [--replay FILE --speed X]
+    python -m replay.can_host DEVICE --connect EP --id ID --data DIR [--replay FILE --speed X]
 
 Runs until SIGTERM/SIGINT. A line ``anchor <monotonic seconds>`` on standard
 input sets the simulator's schedule anchor (see :mod:`protocols.serving`).
@@ -41,8 +42,8 @@ def _read_anchor_lines(sim, stop: threading.Event) -> None:
     stop.set()  # the lab closed our standard input: it is gone, so are we
 
 
-def main(connect: str, client_id: str, data_dir: str, *, replay: str | None = None, speed: float = 1.0,
-         rate_hz: float | None = None) -> int:
+def main(device: str, connect: str, client_id: str, data_dir: str, *, replay: str | None = None,
+         speed: float = 1.0, rate_hz: float | None = None) -> int:
     from acq_clients.client import AcqClient, ClientOptions
     from acq_clients.devices import driver_class
     from acq_common.zenoh_config import ZenohSettings
@@ -52,7 +53,7 @@ def main(connect: str, client_id: str, data_dir: str, *, replay: str | None = No
     from .simulators import open_simulator
 
     source = RecordedSource(load(replay), speed=speed) if replay else None
-    sim = open_simulator("rubik", rate_hz=rate_hz, source=source,
+    sim = open_simulator(device, rate_hz=rate_hz, source=source,
                          schedule=source.schedule if source is not None else None)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -61,7 +62,7 @@ def main(connect: str, client_id: str, data_dir: str, *, replay: str | None = No
     sim.start()
     try:
         scale = {"clock_scale": speed} if speed != 1.0 else {}  # its rates are judged at the replay's speed
-        dev = driver_class("rubik")(**sim.driver_config, **scale)
+        dev = driver_class(device)(**sim.driver_config, **scale)
         opts = ClientOptions(client_id=client_id, data_dir=data_dir, zenoh=ZenohSettings(connect=[connect]))
         AcqClient(dev, opts).serve(stop)
     finally:
@@ -71,12 +72,13 @@ def main(connect: str, client_id: str, data_dir: str, *, replay: str | None = No
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("device", help="the CAN device to simulate and record")
     ap.add_argument("--connect", required=True, help="coordinator endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--id", required=True, dest="client_id", help="client id")
     ap.add_argument("--data", required=True, help="folder for the recordings")
-    ap.add_argument("--replay", help="a recorded cube file to play back instead of the built-in signals")
+    ap.add_argument("--replay", help="a recorded file of the device to play back instead of the built-in signals")
     ap.add_argument("--speed", type=float, default=1.0, help="replay speed (default 1)")
     ap.add_argument("--rate", type=float, help="simulator rate in Hz (default: the catalog's)")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    sys.exit(main(a.connect, a.client_id, a.data, replay=a.replay, speed=a.speed, rate_hz=a.rate))
+    sys.exit(main(a.device, a.connect, a.client_id, a.data, replay=a.replay, speed=a.speed, rate_hz=a.rate))
