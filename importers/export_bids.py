@@ -81,7 +81,7 @@ def export_bids(session_dir: str | os.PathLike, root: str | os.PathLike, *, stri
 
 
 def _motion_files(stem: str, s, t0: int, run: Run, tracksys: str, cid: str, protocol: dict) -> list[str]:
-    columns, channels = _columns(s, tracksys)
+    columns, channels = COLUMNS[s.spec.name](s)
     t = (s.t_ns.astype(np.int64) - t0) / 1e9
     data = np.column_stack([t] + columns)
     with open(stem + "_motion.tsv", "w", encoding="utf-8") as f:
@@ -111,12 +111,15 @@ def _motion_files(stem: str, s, t0: int, run: Run, tracksys: str, cid: str, prot
     return [stem + "_motion.tsv", stem + "_motion.json", stem + "_channels.tsv"]
 
 
-def _columns(s, tracksys: str):
-    """The data columns and their channel rows (name, component, type, tracked point, units)."""
-    if tracksys == "cyberglove":
-        names = s.spec.channels
-        return [s.values[:, i].astype(np.float64) for i in range(len(names))], \
-            [(n, "n/a", "JNTANG", n, "raw") for n in names]
+def _joint_columns(s):
+    """A column per joint sensor, with its channel rows (name, component, type, tracked point, units)."""
+    names = s.spec.channels
+    return [s.values[:, i].astype(np.float64) for i in range(len(names))], \
+        [(n, "n/a", "JNTANG", n, "raw") for n in names]
+
+
+def _station_columns(s):
+    """Position and orientation columns of each active station, with their channel rows (as above)."""
     cols, chans = [], []
     for st in range(s.values.shape[1]):
         if not np.isfinite(s.values[:, st, :]).any():
@@ -127,6 +130,10 @@ def _columns(s, tracksys: str):
             cols.append(s.values[:, st, j].astype(np.float64))
             chans.append((f"station{st + 1}_{comp}", comp, kind, f"station{st + 1}", units))
     return cols, chans
+
+
+# stream -> its data columns and channel rows; the streams of TRACKSYS
+COLUMNS = {"cyberglove/joints": _joint_columns, "polhemus/pose": _station_columns}
 
 
 def _events(path: str, run: Run, t0: int) -> str:
