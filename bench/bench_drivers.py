@@ -33,10 +33,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from acq_clients.devices import driver_class
+from acq_common.transports import CAN
 from formats.catalog import device_streams
-from replay.simulators import SIMULATORS, open_simulator
+from replay.simulators import SIMULATORS, devices_on, open_simulator
 
-IN_PROCESS = ("rubik",)  # python-can 'virtual' buses are reachable only in-process
+IN_PROCESS = devices_on(CAN)  # python-can 'virtual' buses are reachable only in-process
 
 
 def max_rate(device: str) -> float:

@@ -33,10 +33,11 @@ import numpy as np
 
 from acq_clients.devices import driver_class
 from acq_common.priority import raise_priority
+from acq_common.transports import CAN
 from bench.bench_drivers import max_rate
-from replay.simulators import SIMULATORS, open_simulator
+from replay.simulators import SIMULATORS, devices_on, open_simulator
 
-IN_PROCESS = ("rubik",)
+IN_PROCESS = devices_on(CAN)  # python-can 'virtual' buses are reachable only in-process
 SPIN = "while True: pass"
 # What each device's t_ns is made of here, printed under the table: a number is only worth
 # what the clock behind it is.
