@@ -30,6 +30,8 @@ import os
 def register(subparsers) -> None:
     from acq_common.zenoh_config import add_zenoh_args
 
+    from acq_common.transports import TRANSPORTS
+
     from .devices import DRIVERS
 
     p = subparsers.add_parser(
@@ -43,9 +45,9 @@ def register(subparsers) -> None:
     p.add_argument("--id", dest="client_id", help="client id (default: the device name)")
     p.add_argument("--data", help="folder for the recordings (default ./data)")
     p.add_argument("--config", help="client.toml with [client], [device] and [zenoh] tables (default: $HANDLE_CONFIG)")
-    p.add_argument("--port", help="serial port as a pyserial URL (/dev/ttyUSB0, socket://host:port, ...)")
-    p.add_argument("--can-interface", help="python-can interface (socketcan, virtual, ...)")
-    p.add_argument("--can-channel", help="python-can channel (vcan0, can0, ...)")
+    for transport in TRANSPORTS.values():
+        for option, flag, text in transport.flags:
+            p.add_argument(flag, help=text)
     p.add_argument("--rate", type=float, help="sampling rate in Hz (device default if omitted)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra driver option (VALUE parsed as JSON when it can be)")
@@ -128,8 +130,8 @@ def _device_args(args: argparse.Namespace) -> dict:
 
     out: dict = {}
     for transport in TRANSPORTS.values():
-        for option, flag in transport.flags:
-            value = getattr(args, flag.lstrip("-").replace("-", "_"))
+        for option, flag, _ in transport.flags:
+            value = getattr(args, flag.lstrip("-").replace("-", "_"))  # argparse's name for the flag
             if value:
                 out[option] = value
     if args.rate:

@@ -8,8 +8,9 @@ its name. A transport says which driver options reach the link and which
 
 A new kind of link (the cameras over V4L2 and the LSL inlets of later work) is
 one more :class:`Transport` here, added to :data:`TRANSPORTS`, with the flags its
-driver options come from; the lab's way of hosting its simulator goes in
-``replay/lab.py`` next to the serial and CAN ones.
+driver options come from (``handle client`` adds and reads them from this table); its
+``handle simulate`` flags go in ``replay/cli.py`` and the lab's way of hosting its
+simulator in ``replay/lab.py``, next to the serial and CAN ones.
 """
 
 from __future__ import annotations
@@ -24,33 +25,36 @@ class Transport:
     """One kind of link between a device and its client's computer.
 
     ``title`` names it in messages ("a CAN device");
-    ``flags`` maps a driver option to the ``handle client`` flag that sets it
-    (in the order a command line lists them); ``required`` are the options a
+    ``flags`` are ``(driver option, handle client flag, the flag's help)``, in
+    the order the command lists them; ``required`` are the options a
     driver cannot open without; ``where`` says in words what a client reads,
     ``example`` gives values of the required options.
     """
 
     name: str
     title: str
-    flags: tuple[tuple[str, str], ...]
+    flags: tuple[tuple[str, str, str], ...]
     required: tuple[str, ...] = ()
     where: str = ""
     example: str = ""
 
     def flag(self, option: str) -> str | None:
         """The ``handle client`` flag of a driver option of this link (None: not a link option)."""
-        return dict(self.flags).get(option)
+        return next((flag for opt, flag, _ in self.flags if opt == option), None)
 
     @property
     def options(self) -> tuple[str, ...]:
         """The driver options that choose the link."""
-        return tuple(option for option, _ in self.flags)
+        return tuple(option for option, _, _ in self.flags)
 
 
-SERIAL = Transport("serial", "serial", (("port", "--port"),), required=("port",), where="a serial port",
-                   example="e.g. /dev/ttyUSB0, /dev/rfcomm0 or socket://host:port")
-CAN = Transport("can", "CAN", (("interface", "--can-interface"), ("channel", "--can-channel")),
-                where="a python-can bus", example="e.g. socketcan and can0")
+SERIAL = Transport(
+    "serial", "serial", (("port", "--port", "serial port as a pyserial URL (/dev/ttyUSB0, socket://host:port, ...)"),),
+    required=("port",), where="a serial port", example="e.g. /dev/ttyUSB0, /dev/rfcomm0 or socket://host:port")
+CAN = Transport(
+    "can", "CAN", (("interface", "--can-interface", "python-can interface (socketcan, virtual, ...)"),
+                   ("channel", "--can-channel", "python-can channel (vcan0, can0, ...)")),
+    where="a python-can bus", example="e.g. socketcan and can0")
 
 # name -> transport; the camera (V4L2) and LSL transports join this table.
 TRANSPORTS: dict[str, Transport] = {t.name: t for t in (SERIAL, CAN)}
