@@ -34,7 +34,7 @@ from acq_server.coordinator import Coordinator
 from acq_common.zenoh_config import ZenohSettings
 from formats.catalog import DEVICES
 from acq_common.errors import LabError
-from acq_common.transports import CAN, link_argv
+from acq_common.transports import CAN, SERIAL, link_argv
 from replay.sim_host import SimProcess
 from replay.simulators import simulator_class, simulator_transport
 
@@ -176,11 +176,17 @@ class LocalLab:
             # every simulated unit has a serial number of its own, as real ones do: a driver of
             # another lab on this machine that reopens a recycled pty refuses this unit
             options.setdefault("serial", f"SIM-{self._lab_token}-{cid}")
-        if simulator_transport(device) is CAN:
+        # Hosted by transport: a serial simulator in a process of its own on a new pty; a CAN one
+        # on vcan0, or on the per-process virtual bus together with its client. Another kind of
+        # link (cameras, LSL) adds its case here.
+        transport = simulator_transport(device)
+        if transport is CAN:
             self.can_bus_used = self._can_bus()
             if self.can_bus_used == "virtual":
                 return self._can_host_process(cid, device, options, anchor)
             options.update(interface="socketcan", channel="vcan0")
+        elif transport is not SERIAL:
+            raise LabError(f"{cid}: the local lab has no way yet to host a simulator on a {transport.title} link")
         sim = SimProcess(device, options, log_path=os.path.join(self.logs_dir, f"{cid}-simulator.log"),
                          env={**os.environ, "PYTHONPATH": repo_pythonpath()})
         if anchor is not None:

@@ -11,7 +11,7 @@ import pytest
 
 from acq_clients.devices import DRIVERS, driver_transport
 from acq_common.errors import ConfigError, UnknownStreamError
-from acq_common.transports import CAN, SERIAL, TRANSPORTS, link_argv, missing_link, transport_of
+from acq_common.transports import CAN, SERIAL, TRANSPORTS, Transport, link_argv, missing_link, transport_of
 from acq_console.layout import lab_layout
 from acq_console.views import IMAGE_STREAMS, POSE_STREAM, VIEWS, image_of
 from formats.catalog import DEFAULT_STREAMS, DEVICE_TITLES, DEVICES, STREAMS, StreamSpec
@@ -214,6 +214,24 @@ def test_the_lab_hosts_any_can_device_by_its_transport(second_can_device, tmp_pa
     assert argv[1:4] == ["-m", "replay.can_host", second_can_device]
     assert argv[argv.index("--rate") + 1] == "50.0"
     assert driver_transport(second_can_device) is CAN and not simulator_class(second_can_device).has_serial_number
+
+
+class CameraSimulator:
+    """A simulator on a kind of link the local lab does not host yet."""
+
+    transport = Transport("v4l2", "V4L2 camera", ())
+    has_serial_number = False
+
+
+def test_the_lab_refuses_a_transport_it_cannot_host(monkeypatch, tmp_path):
+    from acq_common.errors import LabError
+    from replay.lab import LocalLab
+
+    monkeypatch.setitem(SIMULATORS, "camera", (__name__, "CameraSimulator"))
+    lab = LocalLab(str(tmp_path), devices=("camera",))
+    with pytest.raises(LabError, match="camera: the local lab has no way yet to host a simulator on a V4L2 camera link"):
+        lab._start_client("camera", "camera", None)
+    assert not list(tmp_path.iterdir())  # nothing started, nothing written
 
 
 # A second CAN device entered in the tables of every process of a local lab: Python imports
