@@ -4,7 +4,6 @@ code that runs devices reads the tables (a device's transport), not device names
 from __future__ import annotations
 
 import json
-import types
 
 import numpy as np
 import pytest
