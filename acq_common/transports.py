@@ -42,11 +42,6 @@ class Transport:
         """The ``handle client`` flag of a driver option of this link (None: not a link option)."""
         return next((flag for opt, flag, _ in self.flags if opt == option), None)
 
-    @property
-    def options(self) -> tuple[str, ...]:
-        """The driver options that choose the link."""
-        return tuple(option for option, _, _ in self.flags)
-
 
 SERIAL = Transport(
     "serial", "serial", (("port", "--port", "serial port as a pyserial URL (/dev/ttyUSB0, socket://host:port, ...)"),),

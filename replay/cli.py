@@ -20,7 +20,7 @@ import numpy as np
 from acq_common.errors import SimulateError
 from acq_common.transports import CAN, SERIAL, Transport, link_argv
 
-from .simulators import SIMULATORS
+from .simulators import SIMULATORS, simulator_transport
 
 # The flags of this command that choose each transport's link: (argument name, flag), and how
 # an error message lists them. A new transport adds its row.
@@ -77,8 +77,6 @@ def simulator_options(args: argparse.Namespace) -> dict[str, Any]:
 
 def _check_link_flags(args: argparse.Namespace) -> None:
     """Refuse the link flags of another transport than the simulated device's."""
-    from .simulators import simulator_transport
-
     transport = simulator_transport(args.device)
     for other, (flags, _) in LINK_FLAGS.items():
         if other is not transport and any(getattr(args, name) for name, _ in flags):
@@ -88,8 +86,6 @@ def _check_link_flags(args: argparse.Namespace) -> None:
 
 def client_command(device: str, driver_config: dict[str, Any]) -> str:
     """The ``handle client`` command line that connects to a simulator."""
-    from .simulators import simulator_transport
-
     return shlex.join(["handle", "client", device, *link_argv(driver_config, simulator_transport(device))])
 
 
