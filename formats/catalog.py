@@ -22,6 +22,14 @@ DEVICES: tuple[str, ...] = ("tekscan", "cyberglove", "polhemus", "rubik", "sensi
 # Devices whose streams take their layout from the source at run time (an LSL stream's
 # channel count and format come from its info): see formats/source_streams.py.
 SOURCE_DEVICES: tuple[str, ...] = ("lsl",)
+# What each device is called in messages and panels.
+DEVICE_TITLES: dict[str, str] = {
+    "tekscan": "Tekscan Grip",
+    "cyberglove": "CyberGlove II",
+    "polhemus": "Polhemus Liberty",
+    "rubik": "Rubik cube",
+    "sensing_can": "sensing can",
+}
 
 
 @dataclass(frozen=True)

@@ -102,7 +102,8 @@ def test_inspect_shows_a_long_stream_description_by_its_size(tmp_path):
 
 
 def test_the_lsl_client_without_a_predicate_is_a_clear_error():
-    # the option is checked when the driver is made, before pylsl is imported: no LSL starts here
+    # the link's required option is checked before the driver is made: no LSL starts here
     out = subprocess.run([sys.executable, "-m", "acq_console.main", "client", "lsl", "--connect", "tcp/127.0.0.1:9"],
                          capture_output=True, text=True, cwd=REPO, timeout=60)
-    assert out.returncode == 1 and "give the streams to record: --stream PREDICATE" in out.stderr, out.stderr
+    assert out.returncode == 2, out.stderr
+    assert "the lsl client reads Lab Streaming Layer streams: give --stream" in out.stderr, out.stderr

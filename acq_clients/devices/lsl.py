@@ -29,6 +29,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from acq_common.errors import DeviceDisconnected, DeviceOpenError, DeviceOptionError, UnknownStreamError
+from acq_common.transports import LSL
 from formats import source_streams
 from formats.catalog import StreamSpec
 from formats.frames import Frame
@@ -75,6 +76,7 @@ class LslStreams(Device):
     """The LSL streams matching ``stream`` (an LSL XPath predicate, e.g. ``type='EEG'``)."""
 
     device = DEVICE
+    transport = LSL
     seq_source = "device"  # LSL's sample clock numbers the samples (a missing one is a jump)
     identity_keys: ClassVar[tuple[str, ...]] = (source_streams.INFO_KEY,)  # the layouts: another one is refused
     retry_interval_s = 0.5
