@@ -20,6 +20,7 @@ from acq_common.errors import HandleError
 COMMAND_MODULES: tuple[str, ...] = (
     "importers.cli",
     "importers.labels_cli",
+    "importers.annotate_cli",
     "synthetic.cli",
     "replay.cli",
     "replay.demo",

@@ -38,7 +38,10 @@ TOOL = "handle label"
 
 @dataclass(frozen=True)
 class Label:
-    """One labelled interval ``[start_ns, end_ns)`` on the coordinator timebase, with its provenance."""
+    """One labelled interval ``[start_ns, end_ns)`` on the coordinator timebase, with its provenance.
+
+    ``end_ns == start_ns`` is an instant. ``by`` is the annotator: several
+    annotators label one run independently, each label keeping its own."""
 
     id: int
     label: str
@@ -53,6 +56,10 @@ class Label:
     @property
     def duration_s(self) -> float:
         return (self.end_ns - self.start_ns) / 1e9
+
+    @property
+    def instant(self) -> bool:
+        return self.end_ns == self.start_ns
 
 
 def labels_path(session_dir: str, run: int) -> str:
@@ -97,8 +104,9 @@ def _write(path: str, doc: dict[str, Any]) -> None:
 
 
 def _check_interval(start_ns: int, end_ns: int) -> None:
-    if not isinstance(start_ns, int) or not isinstance(end_ns, int) or end_ns <= start_ns:
-        raise LabelError(f"a label's end must come after its start (start {start_ns}, end {end_ns})")
+    if not isinstance(start_ns, int) or not isinstance(end_ns, int) or end_ns < start_ns:
+        raise LabelError(f"a label's end must come after its start, or equal it for an instant "
+                         f"(start {start_ns}, end {end_ns})")
 
 
 def default_author() -> str:
@@ -109,7 +117,7 @@ def default_author() -> str:
 
 
 def add_label(session_dir: str, run: int, label: str, start_ns: int, end_ns: int, *, note: str = "",
-              by: str | None = None) -> Label:
+              by: str | None = None, tool: str = TOOL) -> Label:
     """Add a labelled interval to a run; returns it with its new id."""
     path = labels_path(session_dir, run)
     doc = _read(path, session_dir, run)
@@ -117,7 +125,7 @@ def add_label(session_dir: str, run: int, label: str, start_ns: int, end_ns: int
     now = time.time_ns()
     new = Label(id=max([d["id"] for d in doc["labels"]] + [0]) + 1, label=_name(label),
                 start_ns=int(start_ns), end_ns=int(end_ns), note=_note(note), by=by or default_author(),
-                created_ns=now)
+                created_ns=now, tool=tool)
     doc["labels"].append(asdict(new))
     doc["history"].append({"t_ns": now, "action": "add", "id": new.id, "by": new.by, "before": None})
     _write(path, doc)
