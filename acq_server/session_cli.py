@@ -47,6 +47,9 @@ def register(subparsers) -> None:
     p.add_argument("folder", help="session folder")
     p.add_argument("--nwb", help="the NWB file to write (never overwritten)")
     p.add_argument("--bids", help="a BIDS dataset folder to write the tracker and glove data to (new or empty)")
+    p.add_argument("--subject-sex", choices=("M", "F", "O", "U"), help="the participant's sex for NWB (default U, unknown)")
+    p.add_argument("--subject-age", metavar="DURATION",
+                   help="the participant's age for NWB, ISO 8601 (P27Y, or a range P20Y/P30Y; default unknown)")
     p.add_argument("--no-strict", dest="strict", action="store_false", help="export the intact samples of damaged or cut files (default: refuse them)")
     p.set_defaults(func=cmd_export)
 
@@ -136,7 +139,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         from importers.export_nwb import export_nwb
 
         print(f"exporting {args.folder} to NWB ...", flush=True)
-        print(f"wrote {export_nwb(args.folder, args.nwb, strict=args.strict)}")
+        print(f"wrote {export_nwb(args.folder, args.nwb, strict=args.strict, sex=args.subject_sex, age=args.subject_age)}")
     if args.bids:
         from importers.export_bids import export_bids
 

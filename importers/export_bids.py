@@ -10,14 +10,18 @@ and is left out (the NWB export carries it). Layout::
         sub-P_ses-S_task-T_tracksys-<polhemus|cyberglove>_acq-<condition>_run-<N>_motion.tsv   (no header)
         ..._motion.json      TaskName, TaskDescription (the instructions), SamplingFrequency, ...
         ..._channels.tsv     name, component, type, tracked_point, units
-        sub-P_ses-S_task-T_acq-<condition>_run-<N>_events.tsv   onset, duration, trial_type, value
+        sub-P_ses-S_task-T_acq-<condition>_run-<N>_events.tsv   onset, duration, trial_type, value, annotator
+        ..._events.json      the columns' descriptions
+    handle-acq.json          per motion file: session, run, client, stream, condition, protocol, timebase
+                             (listed in .bidsignore: BIDS sidecars take no keys of their own)
 
 ``run-<N>`` is the run number of the session; labels are the run's metadata
 with everything but letters and digits removed (BIDS labels are alphanumeric).
 The first column of every ``_motion.tsv`` is a ``LATENCY`` channel: seconds
 from the run's scheduled start on the coordinator timebase. ``events.tsv``
 holds the run itself (``trial_type`` = its condition), its notes and markers
-(``note`` / ``marker``, ``value`` = the text) and its labels (``label``).
+(``note`` / ``marker``, ``value`` = the text) and its labels (``label``, with
+``annotator``).
 Only runs the operator kept are exported.
 """
 
@@ -56,6 +60,7 @@ def export_bids(session_dir: str | os.PathLike, root: str | os.PathLike, *, stri
     protocol = doc.get("protocol") or {}
     written: list[str] = []
     participants: set[str] = set()
+    sources: dict[str, dict] = {}
     ses = label(session.name, "1")
     for run in session.select(kept_only=True):
         sub = label(run.participant, "unknown")
@@ -72,15 +77,23 @@ def export_bids(session_dir: str | os.PathLike, root: str | os.PathLike, *, stri
         for cid, rec, name in streams:
             aligned = align_recording(rec, missing="keep")
             stem = os.path.join(folder, f"{base}_tracksys-{TRACKSYS[name]}{tail}")
-            written += _motion_files(stem, aligned.streams[name], t0, run, TRACKSYS[name], cid, protocol)
-        written.append(_events(os.path.join(folder, f"{base}{tail}_events.tsv"), run, t0))
+            written += _motion_files(stem, aligned.streams[name], t0, run, TRACKSYS[name])
+            sources[os.path.relpath(stem + "_motion.tsv", root)] = provenance(run, cid, name, protocol)
+        written += _events(os.path.join(folder, f"{base}{tail}_events.tsv"), run, t0)
     if not written:
         raise FormatError(f"{session_dir}: no kept run has tracker or glove data; BIDS motion has nothing to hold")
-    written += _dataset_files(root, session.name, protocol, participants)
+    written += _dataset_files(root, session.name, protocol, participants, sources)
     return written
 
 
-def _motion_files(stem: str, s, t0: int, run: Run, tracksys: str, cid: str, protocol: dict) -> list[str]:
+def provenance(run: Run, cid: str, stream: str, protocol: dict) -> dict:
+    """Where a motion file comes from (kept in ``handle-acq.json``: BIDS sidecars take no extra keys)."""
+    return {"session": os.path.basename(os.path.dirname(run.path)), "run": run.number, "run_name": run.name,
+            "client": cid, "stream": stream, "condition": run.condition, "repetition": run.repetition,
+            "protocol": protocol.get("name"), "timebase": "coordinator clock, seconds from the run's start"}
+
+
+def _motion_files(stem: str, s, t0: int, run: Run, tracksys: str) -> list[str]:
     columns, channels = _columns(s, tracksys)
     t = (s.t_ns.astype(np.int64) - t0) / 1e9
     data = np.column_stack([t] + columns)
@@ -97,9 +110,6 @@ def _motion_files(stem: str, s, t0: int, run: Run, tracksys: str, cid: str, prot
         "RecordingDuration": span, "RecordingType": "continuous", "MotionChannelCount": len(channels) + 1,
         "LATENCYChannelCount": 1, **{f"{k}ChannelCount": v for k, v in counts.items() if v},
         "SubjectArtefactDescription": "n/a",
-        "HandleAcq": {"session": os.path.basename(os.path.dirname(run.path)), "run": run.number, "run_name": run.name,
-                      "client": cid, "stream": s.name, "condition": run.condition, "repetition": run.repetition,
-                      "protocol": protocol.get("name"), "timebase": "coordinator clock, seconds from the run's start"},
     }
     with open(stem + "_motion.json", "w", encoding="utf-8") as f:
         json.dump(meta, f, indent=1)
@@ -129,29 +139,55 @@ def _columns(s, tracksys: str):
     return cols, chans
 
 
-def _events(path: str, run: Run, t0: int) -> str:
+EVENT_COLUMNS = {
+    "trial_type": {"Description": "what the row is",
+                   "Levels": {"run": "the run (value: its condition)", "note": "an operator's note (value: its text)",
+                              "marker": "an operator's marker (value: its text)",
+                              "label": "a labelled interval or instant (value: the label)"}},
+    "value": {"Description": "the condition, the note or marker text, or the label"},
+    "annotator": {"Description": "who made the label (n/a for rows that are not labels)"},
+}
+
+
+def _events(path: str, run: Run, t0: int) -> list[str]:
     rows = []
     if run.info.start_ns and run.info.stop_ns:
-        rows.append((0.0, (run.info.stop_ns - run.info.start_ns) / 1e9, "run", run.condition or "n/a"))
-    rows += [((n.t_ns - t0) / 1e9, 0.0, n.kind, n.text) for n in run.notes + run.markers]
-    rows += [((lab.start_ns - t0) / 1e9, lab.duration_s, "label", lab.label) for lab in run.labels]
+        rows.append((0.0, (run.info.stop_ns - run.info.start_ns) / 1e9, "run", run.condition or "n/a", "n/a"))
+    rows += [((n.t_ns - t0) / 1e9, 0.0, n.kind, n.text, "n/a") for n in run.notes + run.markers]
+    rows += [((lab.start_ns - t0) / 1e9, lab.duration_s, "label", lab.label, lab.by or "n/a") for lab in run.labels]
     with open(path, "w", encoding="utf-8") as f:
-        f.write("onset\tduration\ttrial_type\tvalue\n")
-        for onset, dur, kind, value in sorted(rows, key=lambda r: r[0]):
-            clean = str(value).replace("\t", " ").replace("\n", " ")
-            f.write(f"{onset:.6f}\t{dur:.6f}\t{kind}\t{clean}\n")
-    return path
+        f.write("onset\tduration\ttrial_type\tvalue\tannotator\n")
+        for onset, dur, kind, value, who in sorted(rows, key=lambda r: r[0]):
+            clean = [str(v).replace("\t", " ").replace("\n", " ") for v in (value, who)]
+            f.write(f"{onset:.6f}\t{dur:.6f}\t{kind}\t{clean[0]}\t{clean[1]}\n")
+    sidecar = path[: -len(".tsv")] + ".json"
+    with open(sidecar, "w", encoding="utf-8") as f:
+        json.dump(EVENT_COLUMNS, f, indent=1)
+    return [path, sidecar]
 
 
-def _dataset_files(root: str, session: str, protocol: dict, participants: set[str]) -> list[str]:
+def _readme(session: str, protocol: dict) -> str:
+    return (f"Motion data of the handle-acq session {session}"
+            + (f", protocol {protocol['name']}" if protocol.get("name") else "") + ".\n\n"
+            "Tracker poses (tracksys-polhemus: POS in cm, ORNT as quaternions per station) and glove joints "
+            "(tracksys-cyberglove: JNTANG, the raw bend-sensor values) per run; each motion.tsv starts with a "
+            "LATENCY channel, seconds from the run's scheduled start on the coordinator clock, and its "
+            "channels.tsv names every column. events.tsv holds the run, the operator's notes and markers, and "
+            "the annotators' labels. handle-acq.json says which recording, client and stream each motion file "
+            "comes from. Tactile pressure has no BIDS datatype and is in the session's NWB export.\n")
+
+
+def _dataset_files(root: str, session: str, protocol: dict, participants: set[str],
+                   sources: dict[str, dict]) -> list[str]:
     desc = {"Name": protocol.get("title") or f"handle-acq session {session}", "BIDSVersion": BIDS_VERSION,
             "DatasetType": "raw", "GeneratedBy": [{"Name": "handle-acq", "Description": "handle session export --bids"}]}
     files = {
         "dataset_description.json": json.dumps(desc, indent=1),
         "participants.tsv": "participant_id\n" + "".join(f"sub-{p}\n" for p in sorted(participants)),
         "participants.json": json.dumps({"participant_id": {"Description": "pseudonymous participant id"}}, indent=1),
-        "README": f"Motion data of the handle-acq session {session}"
-                  + (f", protocol {protocol['name']}" if protocol.get("name") else "") + ".\n",
+        "handle-acq.json": json.dumps({"format": "handle-acq-bids-provenance", "files": sources}, indent=1),
+        ".bidsignore": "handle-acq.json\n",
+        "README": _readme(session, protocol),
     }
     out = []
     for name, text in files.items():

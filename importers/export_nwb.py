@@ -5,7 +5,11 @@ One NWB file per session (``pynwb``):
 - ``session_start_time``: the first run's scheduled start (coordinator clock);
   every time in the file is seconds from it, on the coordinator timebase (each
   recording is mapped onto it with its clock records, ``importers.align``);
-- ``subject``: the participant, when the session has one (pseudonymous id);
+- ``subject``: the participant of the runs' experiment metadata (pseudonymous id,
+  species *Homo sapiens*, ``sex`` and ``age`` as given, else unknown: ``U`` and
+  the open range ``P0D/``); a session without a participant gets the subject
+  ``unknown``, one with several ``multiple`` (listed in its description); each
+  unknown is a warning on stderr (an NWB file has one subject);
   ``experiment_description``: the protocol's name and title;
 - ``trials``: one row per run, with ``run``, ``run_name``, ``task``, ``condition``,
   ``participant``, ``repetition``, ``outcome`` (the operator's), ``verdict``
@@ -14,7 +18,9 @@ One NWB file per session (``pynwb``):
   (``run001_tekscan_pressure``), samples as recorded, units and channel names
   from the stream catalog;
 - ``notes`` and ``markers``: ``AnnotationSeries`` (time, text, run);
-- ``labels``: a ``TimeIntervals`` table of the post-hoc labels (label, run, by, note).
+- ``labels``: a ``TimeIntervals`` table of the post-hoc and annotators' labels
+  (label, run, by = the annotator, note; an instant label has
+  ``stop_time == start_time``).
 
 :func:`export_nwb` writes it; ``pynwb.validate`` and ``NWBHDF5IO`` read it back.
 """
@@ -23,6 +29,7 @@ from __future__ import annotations
 
 import datetime as dt
 import os
+import sys
 import uuid
 
 import numpy as np
@@ -39,8 +46,10 @@ def _seconds(t_ns, t0_ns: int):
     return (np.asarray(t_ns, dtype=np.int64) - t0_ns) / 1e9
 
 
-def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict: bool = True) -> str:
-    """Write ``session_dir`` as one NWB file ``out``; returns its path."""
+def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict: bool = True,
+               sex: str | None = None, age: str | None = None) -> str:
+    """Write ``session_dir`` as one NWB file ``out``; returns its path. ``sex`` (M, F, O, U) and ``age``
+    (ISO 8601 duration, e.g. P27Y, or a range P20Y/P30Y) describe the subject; unknown when not given."""
     import_extra("pynwb", "the NWB export")
     from hdmf.backends.hdf5.h5_utils import H5DataIO
     from pynwb import NWBHDF5IO, NWBFile, TimeSeries
@@ -67,9 +76,9 @@ def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict
         session_start_time=dt.datetime.fromtimestamp(t0 / 1e9, tz=dt.timezone.utc),
         experiment_description=(f"protocol {protocol['name']}: {protocol.get('title', '')}" if protocol
                                 else "no experiment protocol"),
+        keywords=["hand manipulation", "grasp", "handle-acq"],
         source_script="handle export-nwb (handle-acq)", source_script_file_name="importers/export_nwb.py",
-        subject=Subject(subject_id=participants[0], description="pseudonymous participant id")
-        if len(participants) == 1 else None,
+        subject=_subject(Subject, participants, session_dir, sex, age),
     )
     for col, desc in (("run", "run number"), ("run_name", "run name"), ("task", "task"), ("condition", "condition"),
                       ("participant", "participant id"), ("repetition", "repetition"),
@@ -105,8 +114,8 @@ def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict
                 description=f"the operator's {kind}, on the coordinator clock"))
     labels = [(lab, r.number) for r in runs for lab in r.labels]
     if labels:
-        table = TimeIntervals(name="labels", description="post-hoc labelled intervals (handle label)")
-        for col, desc in (("label", "label"), ("run", "run number"), ("by", "who labelled"), ("note", "note")):
+        table = TimeIntervals(name="labels", description="labelled intervals and instants (handle label, handle annotate)")
+        for col, desc in (("label", "label"), ("run", "run number"), ("by", "the annotator"), ("note", "note")):
             table.add_column(name=col, description=desc)
         for lab, number in sorted(labels, key=lambda x: x[0].start_ns):
             table.add_interval(start_time=(lab.start_ns - t0) / 1e9, stop_time=(lab.end_ns - t0) / 1e9,
@@ -115,6 +124,35 @@ def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict
     with NWBHDF5IO(out, "w") as io:
         io.write(nwb)
     return out
+
+
+SPECIES = "Homo sapiens"
+UNKNOWN_SEX = "U"  # NWB's value for an unknown sex
+UNKNOWN_AGE = "P0D/"  # an open ISO 8601 duration range: an age of at least nothing, i.e. not known
+
+
+def _subject(subject_class, participants: list[str], session_dir: str, sex: str | None, age: str | None):
+    """The NWB subject: the one participant, or ``unknown`` / ``multiple``; unknown fields with a warning."""
+    if len(participants) == 1:
+        sid, desc = participants[0], "pseudonymous participant id"
+    elif participants:
+        sid, desc = "multiple", f"pseudonymous participant ids: {', '.join(participants)}"
+        _warn(f"{session_dir}: the runs have {len(participants)} participants ({', '.join(participants)}); the NWB "
+              "subject is 'multiple' (export one participant's runs per file to keep each)")
+    else:
+        sid, desc = "unknown", "no participant in the experiment metadata"
+        _warn(f"{session_dir}: no run names a participant; the NWB subject is 'unknown'")
+    missing = [what for what, value in (("sex", sex), ("age", age)) if not value]
+    if missing:
+        _warn(f"{session_dir}: the subject's {' and '.join(missing)} not given (--subject-sex, --subject-age); "
+              f"written as unknown ({'sex ' + UNKNOWN_SEX if not sex else ''}"
+              f"{', ' if len(missing) == 2 else ''}{'age ' + UNKNOWN_AGE if not age else ''})")
+    return subject_class(subject_id=sid, species=SPECIES, description=desc, sex=sex or UNKNOWN_SEX,
+                         age=age or UNKNOWN_AGE)
+
+
+def _warn(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr)
 
 
 def _first_sample(run) -> int | None:

@@ -248,7 +248,8 @@ def test_a_bids_motion_export_passes_the_bids_validator_and_pybids_reads_it(sess
     out = _handle("session", "export", session_dir, "--bids", str(root))
     assert out.returncode == 0 and "files under" in out.stdout, out.stderr
     validator = BIDSValidator()
-    files = [os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs]
+    ignored = {".bidsignore", *(root / ".bidsignore").read_text().split()}  # provenance the validator skips
+    files = [os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs if os.path.relpath(os.path.join(d, f), root) not in ignored]
     assert files and all(validator.is_bids("/" + os.path.relpath(f, root)) for f in files), files
     layout = BIDSLayout(str(root))
     motion = layout.get(suffix="motion", extension=".tsv")
