@@ -71,6 +71,8 @@ def _add_allow_incomplete(p: argparse.ArgumentParser) -> None:
 def _grasp_windows(args) -> int:
     from .inputs import windows_of
 
+    if args.labels_from is not None:
+        return _grasp_annotated_windows(args)
     table = windows_of(args.recording, **_window_options(args))
     if args.label is not None:
         from .grasp import normalise_label
@@ -78,6 +80,24 @@ def _grasp_windows(args) -> int:
         table.labels = [normalise_label(args.label)] * len(table)
     table.to_csv(args.out)
     print(f"wrote {args.out}: {len(table)} windows of {args.window_ms:g} ms")
+    return 0
+
+
+def _grasp_annotated_windows(args) -> int:
+    from acq_common.errors import ModelError
+    from .grasp_labels import annotated_windows
+    from .inputs import load_recording
+
+    if args.label is not None:
+        raise ModelError("give --label (every window) or --labels-from ANNOTATOR (the run's labels), not both")
+    options = _window_options(args)
+    rec = load_recording(args.recording, strict=options.pop("strict"), allow_incomplete=options.pop("allow_incomplete"))
+    found = annotated_windows(rec, args.labels_from, **options)
+    found.table.to_csv(args.out)
+    print(f"wrote {args.out}: {len(found.table)} windows of {args.window_ms:g} ms labelled by {found.annotator} "
+          f"({found.unlabelled} windows outside a grasp-primitive label left out"
+          + (f"; {found.other_labels} labels that are not grasp primitives not used" if found.other_labels else "")
+          + "; windows on the coordinator clock)")
     return 0
 
 
@@ -343,6 +363,9 @@ def _register_grasp(sub) -> None:
                                   "pressure level of each hand region (a CSV table the other steps read).")
     p.add_argument("recording", metavar="RECORDING", help="Tekscan recording (.xml or .mcap) or a run folder")
     p.add_argument("--label", help="primitive label of every window (training runs)")
+    p.add_argument("--labels-from", metavar="ANNOTATOR",
+                   help="label each window with this annotator's grasp-primitive label of the run (handle annotate, "
+                        "handle label); windows no label wholly covers are left out")
     p.add_argument("--out", required=True, metavar="TABLE.csv", help="window table to write")
     _add_window_args(p)
     p.set_defaults(func=_grasp_windows)
