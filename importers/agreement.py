@@ -66,9 +66,9 @@ def categories(labels: Sequence[Label], centres: np.ndarray) -> np.ndarray:
     return out
 
 
-def cohen_kappa(x: Sequence[str], y: Sequence[str]) -> tuple[float, float | None]:
+def cohen_kappa(first: Sequence[str] | np.ndarray, second: Sequence[str] | np.ndarray) -> tuple[float, float | None]:
     """(observed agreement, Cohen's kappa) of two equally long category sequences; kappa None when undefined."""
-    x, y = np.asarray(x, dtype=object), np.asarray(y, dtype=object)
+    x, y = np.asarray(first, dtype=object), np.asarray(second, dtype=object)
     if len(x) != len(y) or not len(x):
         raise LabelError(f"kappa needs two equally long, non-empty sequences ({len(x)} and {len(y)})")
     observed = float(np.mean(x == y))

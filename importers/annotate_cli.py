@@ -136,7 +136,7 @@ def cmd_add(args: argparse.Namespace) -> int:
 
     from .label_dictionary import load_dictionary
     from .labels import add_label, labels_path
-    from .labels_cli import _ns, _run_start
+    from .labels_cli import _run_start
 
     dictionary = load_dictionary(args.dictionary)
     entry = dictionary.by_key(args.key) if args.key is not None else dictionary.get(args.label)
@@ -147,8 +147,8 @@ def cmd_add(args: argparse.Namespace) -> int:
     if entry.kind == "instant" and start != end:
         raise LabelError(f"{entry.name} is an instant label: give --at")
     t0 = _run_start(args.session, args.run)
-    lab = add_label(args.session, args.run, entry.name, _ns(t0, start), _ns(t0, end), note=args.note,
-                    by=args.annotator, tool=TOOL)
+    lab = add_label(args.session, args.run, entry.name, t0 + round(start * 1e9), t0 + round(end * 1e9),
+                    note=args.note, by=args.annotator, tool=TOOL)
     span = f"at {start:g} s" if lab.instant else f"{start:g}..{end:g} s"
     print(f"label {lab.id} {lab.label!r} {span} by {lab.by} added to run {args.run} "
           f"({labels_path(args.session, args.run)})")
