@@ -7,7 +7,9 @@ Per run and per pair of annotators (a label's ``by``):
   of ``grid_s`` seconds (default :data:`DEFAULT_GRID_S`, a 30 frame/s video's
   frame period); at each cell's centre each annotator's category is the
   interval label covering it (the latest-starting one when several do) or
-  ``none``. ``kappa = (p_o - p_e) / (1 - p_e)``; it is undefined (``None``)
+  ``none`` (``frames_of=CLIENT``: the grid step is, per run, the median
+  sample period of that client's recording, e.g. a camera's frame period).
+  ``kappa = (p_o - p_e) / (1 - p_e)``; it is undefined (``None``)
   when both annotators give one same category everywhere (``p_e = 1``).
 - **Per-label interval overlap**: for each label, the time both annotators
   gave it over the time either did (intersection over union of their
@@ -20,6 +22,7 @@ Per run and per pair of annotators (a label's ``by``):
 from __future__ import annotations
 
 import itertools
+import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -41,6 +44,7 @@ class PairAgreement:
     run: int
     a: str
     b: str
+    grid_s: float
     cells: int
     observed: float
     kappa: float | None
@@ -121,13 +125,33 @@ def pair_agreement(info: RunInfo, a: str, b: str, grid_s: float = DEFAULT_GRID_S
     observed, kappa = cohen_kappa(categories(la, centres), categories(lb, centres))
     names = sorted({x.label for x in la + lb if not x.instant})
     matched, total = _instants(la, lb, step)
-    return PairAgreement(info.number, a, b, len(centres), observed, kappa,
+    return PairAgreement(info.number, a, b, grid_s, len(centres), observed, kappa,
                          {n: interval_overlap(la, lb, n) for n in names}, matched, total)
 
 
+def frame_period_s(session_dir: str, run: int, client: str) -> float:
+    """The median sample period of ``client``'s recording of a run (its first stream with samples)."""
+    from acq_common.layout import run_dir
+
+    from .loading import load
+    from .session import pick_files
+
+    folder = os.path.join(session_dir, run_dir(run))
+    files, _ = pick_files(folder) if os.path.isdir(folder) else ({}, {})
+    if client not in files:
+        raise LabelError(f"{folder}: no recording of client {client!r} to take the frame grid from "
+                         f"(clients: {', '.join(sorted(files)) or 'none'})")
+    for stream in load(files[client]).streams.values():
+        steps = np.diff(np.asarray(stream.t_ns, dtype=np.int64))
+        if len(steps) and np.median(steps) > 0:
+            return float(np.median(steps)) / 1e9
+    raise LabelError(f"{files[client]}: no stream with two samples or more to take the frame grid from")
+
+
 def session_agreement(session_dir: str, *, grid_s: float = DEFAULT_GRID_S, run: int | None = None,
-                      annotators: Sequence[str] | None = None) -> list[PairAgreement]:
-    """Every pair of annotators on every run that two or more of them labelled."""
+                      annotators: Sequence[str] | None = None, frames_of: str | None = None) -> list[PairAgreement]:
+    """Every pair of annotators on every run that two or more of them labelled; ``frames_of`` takes each
+    run's grid step from that client's recording instead of ``grid_s``."""
     if not grid_s > 0:
         raise LabelError(f"the grid step must be positive, not {grid_s}")
     infos = run_infos(session_dir)
@@ -138,20 +162,22 @@ def session_agreement(session_dir: str, *, grid_s: float = DEFAULT_GRID_S, run: 
         if run is not None and number != run:
             continue
         who = sorted({x.by for x in info.labels if annotators is None or x.by in annotators})
+        step = frame_period_s(session_dir, number, frames_of) if frames_of and len(who) > 1 else grid_s
         for a, b in itertools.combinations(who, 2):
-            rows.append(pair_agreement(info, a, b, grid_s))
+            rows.append(pair_agreement(info, a, b, step))
     return rows
 
 
-def format_table(rows: Sequence[PairAgreement], grid_s: float) -> str:
+def format_table(rows: Sequence[PairAgreement]) -> str:
     """The agreement table as text: one line per run and pair, then each label's overlap."""
     if not rows:
         return "no run has labels by two or more annotators\n"
-    out = [f"Cohen's kappa on a {grid_s * 1000:g} ms grid; overlap = intersection over union of the labelled time",
-           f"{'run':>4}  {'annotators':<24} {'cells':>7} {'agree':>6} {'kappa':>6}  instants  overlap per label"]
+    out = ["Cohen's kappa on a frame grid (grid: its step); overlap = intersection over union of the labelled time",
+           f"{'run':>4}  {'annotators':<24} {'grid ms':>8} {'cells':>7} {'agree':>6} {'kappa':>6}  instants  "
+           "overlap per label"]
     for r in rows:
         kappa = "n/a" if r.kappa is None else f"{r.kappa:.3f}"
         per = ", ".join(f"{k} {v:.2f}" for k, v in r.overlap.items()) or "-"
         inst = f"{r.instants_matched}/{r.instants}" if r.instants else "-"
-        out.append(f"{r.run:>4}  {r.a + ' / ' + r.b:<24} {r.cells:>7} {r.observed:>6.3f} {kappa:>6}  {inst:>8}  {per}")
+        out.append(f"{r.run:>4}  {r.a + ' / ' + r.b:<24} {r.grid_s * 1000:>8.3f} {r.cells:>7} {r.observed:>6.3f} {kappa:>6}  {inst:>8}  {per}")
     return "\n".join(out) + "\n"

@@ -112,6 +112,9 @@ def _add_agreement(sub) -> None:
     p.add_argument("session", help="session folder")
     p.add_argument("--grid", type=float, default=DEFAULT_GRID_S, metavar="SECONDS",
                    help=f"grid step in seconds (default {DEFAULT_GRID_S:.6g}, a 30 frame/s video's frame period)")
+    p.add_argument("--frames-of", metavar="CLIENT",
+                   help="take each run's grid step from this client's recording (its median sample period, e.g. "
+                        "a camera's frame period) instead of --grid")
     p.add_argument("--annotator", action="append", help="compare only these annotators (repeatable)")
     p.add_argument("--run", type=int, help="only this run")
     p.add_argument("--json", action="store_true", help="print the table as JSON")
@@ -190,9 +193,10 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_agreement(args: argparse.Namespace) -> int:
     from .agreement import format_table, session_agreement
 
-    rows = session_agreement(args.session, grid_s=args.grid, run=args.run, annotators=args.annotator)
+    rows = session_agreement(args.session, grid_s=args.grid, run=args.run, annotators=args.annotator,
+                             frames_of=args.frames_of)
     if args.json:
-        print(json.dumps({"grid_s": args.grid, "pairs": [r.to_json() for r in rows]}, indent=1))
+        print(json.dumps({"pairs": [r.to_json() for r in rows]}, indent=1))
     else:
-        sys.stdout.write(format_table(rows, args.grid))
+        sys.stdout.write(format_table(rows))
     return 0

@@ -177,9 +177,15 @@ def test_the_agreement_table_compares_annotators_per_run_on_a_frame_grid(session
     out = _handle("annotate", "agreement", session_dir, "--grid", "0.1", "--json")
     assert out.returncode == 0, out.stderr
     doc = json.loads(out.stdout)
-    assert doc["grid_s"] == 0.1 and doc["pairs"][0]["kappa"] == pytest.approx(row.kappa)
+    assert doc["pairs"][0]["grid_s"] == 0.1 and doc["pairs"][0]["kappa"] == pytest.approx(row.kappa)
     out = _handle("annotate", "agreement", session_dir, "--grid", "0.1")
     assert "alice / bob" in out.stdout and f"{row.kappa:.3f}" in out.stdout and "Primitive_3 0.50" in out.stdout
+    # the grid of the glove's samples (100 Hz): 500 cells over the 5 s run, the same proportions
+    [framed] = session_agreement(session_dir, frames_of="glove")
+    assert framed.grid_s == pytest.approx(0.01, rel=1e-3) and framed.cells == 500
+    assert framed.kappa == pytest.approx(row.kappa, abs=0.01)
+    out = _handle("annotate", "agreement", session_dir, "--frames-of", "camera")
+    assert out.returncode == 1 and "no recording of client 'camera'" in out.stderr and "clients: glove" in out.stderr
     out = _handle("annotate", "agreement", session_dir, "--grid", "0")
     assert out.returncode == 1 and "grid step must be positive" in out.stderr
 
