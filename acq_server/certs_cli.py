@@ -48,6 +48,10 @@ def register(subparsers) -> None:
     q.add_argument("dir", help="the lab's credentials folder (with the CA)")
     q.add_argument("name", help="the name (a device client's id)")
     q.add_argument("--role", required=True, choices=[r for r in ROLES if r != "coordinator"], help=roles_help)
+    q.add_argument("--host", action="append", default=[],
+                   help="router: a host name or address its room's clients connect to (repeatable)")
+    q.add_argument("--member", action="append", default=[], metavar="NAME",
+                   help="router: a name whose sessions connect through it ([rooms] in roles.toml; repeatable)")
     q.add_argument("--days", type=int, default=825, help="validity in days (default 825)")
     q.set_defaults(func=cmd_issue)
     q = sub.add_parser("user", help="add a password login with a role (users.txt, NAME.pw)",
@@ -82,9 +86,13 @@ def cmd_server(args: argparse.Namespace) -> int:
 
 
 def cmd_issue(args: argparse.Namespace) -> int:
+    from acq_common.errors import CredentialError
+
     from .credentials import issue
 
-    out = issue(args.dir, args.name, args.role, days=args.days)
+    if (args.host or args.member) and args.role != "router":
+        raise CredentialError("--host and --member are for --role router")
+    out = issue(args.dir, args.name, args.role, hosts=args.host, days=args.days, members=args.member)
     print(f"{args.role} certificate for {args.name}: {out['cert']}, key {out['key']} (copy both and ca.pem to "
           f"that computer; the key only there); role recorded in {out['roles']}")
     return 0

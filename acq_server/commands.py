@@ -53,7 +53,10 @@ def register(subparsers) -> None:
                     "(--connect of handle client), it connects to the coordinator's router and to other rooms' "
                     "routers, and everything the lab sends is routed through it. See docs/topology.md.",
         epilog="examples:\n  handle router --listen tcp/0.0.0.0:7447 --connect tcp/lab-server:7447 --insecure-open-network\n"
-               "  handle router --config room-a.toml")
+               "  handle router --config room-a.toml\n"
+               "  handle router --listen tls/0.0.0.0:7447 --connect tls/lab-server:7447 --mtls --tls-cert room-a.pem "
+               "--tls-key room-a.key --tls-ca ca.pem --roles roles.toml\n"
+               "  kill -HUP PID    # read roles.toml and users.txt again (revocation; every session reconnects)")
     p.add_argument("--config", help="a TOML file with a [zenoh] table (listen, connect, tls, auth)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="router to peer with: the coordinator's, or another room's (repeatable; at least one)")
@@ -186,21 +189,20 @@ def run_router(args: argparse.Namespace) -> int:
         raise ConfigError("a room router needs --connect (or [zenoh] connect, or $HANDLE_CONNECT): "
                           "the coordinator's router, or another room's")
     settings = settings_from(args, conf, base)
-    if settings.roles_file:
-        raise ConfigError("--roles: a room router does not enforce the lab's access control (its clients would "
-                          "all act with the router's own login); see docs/security.md")
     # the same rule as the coordinator's: beyond loopback only with credentials, or said loudly
     warning = exposure(settings, insecure_open_network=args.insecure_open_network, need_roles=False)
     if warning:
         print(f"WARNING: {warning}. Anyone on the network is trusted.", file=sys.stderr, flush=True)
-    stop = threading.Event()
+    stop, reload = threading.Event(), threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    signal.signal(signal.SIGHUP, lambda *_: reload.set())  # read roles.toml / users.txt again
 
     def ready(_session) -> None:
+        access = f"access control from {settings.roles_file}" if settings.roles_file else "no access control"
         print(f"router ready: listening on {', '.join(settings.listen or ['tcp/0.0.0.0:7447'])}, "
-              f"peering with {', '.join(settings.connect)}", flush=True)
-    serve_router(settings, stop, on_ready=ready)
+              f"peering with {', '.join(settings.connect)} ({access})", flush=True)
+    serve_router(settings, stop, on_ready=ready, reload=reload)
     return 0
 
 

@@ -99,17 +99,22 @@ def _roles(folder: str) -> tuple[Roles, str]:
     return (Roles.load(path) if os.path.exists(path) else Roles()), path
 
 
-def issue(folder: str, name: str, role: str, *, hosts: list[str] = (), days: int = DEFAULT_DAYS) -> dict[str, str]:
+def issue(folder: str, name: str, role: str, *, hosts: list[str] = (), days: int = DEFAULT_DAYS,
+          members: list[str] = ()) -> dict[str, str]:
     """A certificate with common name ``name`` signed by the lab CA; ``name`` gets ``role``.
 
-    The coordinator's certificate also names the ``hosts`` clients connect to
-    (and always localhost), and serves for both TLS sides: it is the server's
-    certificate and the login of the server's own session.
+    The coordinator's certificate and a room router's also name the ``hosts``
+    their clients connect to (and always localhost), and serve for both TLS
+    sides: a server's certificate and its login to other routers. A router's
+    ``members`` are the names of its room (``[rooms]`` in roles.toml).
     """
     x509, hashes, serialization, ec, EKU, NameOID = _x509()
     P.check_name(name, "certificate name")
     roles, roles_path = _roles(folder)
     roles.add(name, role)
+    if role == "router":
+        roles.set_room(name, [*roles.rooms.get(name, []), *members])
+    serves = role in ("coordinator", "router")
     ca, ca_key = _load_ca(folder)
     cert_path, key_path = os.path.join(folder, f"{name}.pem"), os.path.join(folder, f"{name}.key")
     _refuse_existing(cert_path, key_path)
@@ -119,9 +124,9 @@ def issue(folder: str, name: str, role: str, *, hosts: list[str] = (), days: int
          .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
          .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=days))
          .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-         .add_extension(x509.ExtendedKeyUsage([EKU.SERVER_AUTH, EKU.CLIENT_AUTH] if role == "coordinator"
+         .add_extension(x509.ExtendedKeyUsage([EKU.SERVER_AUTH, EKU.CLIENT_AUTH] if serves
                                               else [EKU.CLIENT_AUTH]), critical=False))
-    if role == "coordinator":
+    if serves:
         b = b.add_extension(x509.SubjectAlternativeName(_san(x509, [*hosts, "localhost", "127.0.0.1", "::1"])),
                             critical=False)
     cert = b.sign(ca_key, hashes.SHA256())

@@ -547,4 +547,4 @@ def test_room_router_refuses_an_open_address_and_roles(tmp_path):
     (tmp_path / "roles.toml").write_text('[roles]\noperator = ["alice"]\n')
     out = subprocess.run([*base, "--dictionary", str(users), "--roles", str(tmp_path / "roles.toml")],
                          capture_output=True, text=True, cwd=REPO, timeout=60)
-    assert out.returncode == 1 and "a room router does not enforce the lab's access control" in out.stderr
+    assert out.returncode == 1 and "a room router with --roles needs mutual TLS" in out.stderr, out.stderr
