@@ -28,6 +28,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "acq_server.commands",
     "acq_server.session_cli",
     "acq_server.certs_cli",
+    "acq_server.audit_cli",
     "models.cli",
     "models.exploration.cli",
     "acq_console.cli",

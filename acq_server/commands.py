@@ -220,7 +220,9 @@ def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
     key = keys.coord_status if op == "status" else keys.coord_cmd  # viewers may ask the status only
     with open_session(settings.client_config(wait=False), f"cannot reach the coordinator at {where}", endpoints) as z:
         try:
-            res = P.call(z, key, op, timeout=args.timeout, **fields)
+            # who asks, for the coordinator's audit log (the router checked the credential)
+            by = {"name": _identity(settings), "session": str(z.zid())}
+            res = P.call(z, key, op, timeout=args.timeout, by=by, **fields)
         except P.RefusedError as exc:
             if not (settings.user or settings.tls_mtls):  # no credentials, so no roles: not a coordinator
                 raise _not_a_coordinator(where, args.timeout) from exc
@@ -243,6 +245,22 @@ def _not_a_coordinator(where: str, timeout: float):
         f"no coordinator answered at {where} within {timeout:g} s: something accepted the "
         "connection, but it is not a 'handle server' of this lab (check the address and port, and "
         "--prefix if the lab sets one), or it is busy (a longer --timeout waits more)")
+
+
+def _identity(settings) -> str | None:
+    """The login or certificate name this command shows the router (None without credentials)."""
+    if settings.user:
+        return settings.user
+    if settings.tls_mtls and settings.tls_certificate:
+        from acq_common.errors import CredentialError
+
+        from .credentials import common_name
+
+        try:
+            return common_name(settings.tls_certificate)
+        except CredentialError:
+            return None
+    return None
 
 
 def _who(settings) -> str:

@@ -42,6 +42,7 @@ from formats.coverage import COMPLETE, INCOMPLETE, client_reasons, judge_client
 
 from . import experiment_record
 from .access import INTERNAL_USER, Roles, acl_config
+from .audit import AUDIT_FILE, AuditLog, session_identity, watch_links
 from .collect import collect_client
 from .credentials import common_name, read_users
 from .registry import Registry
@@ -85,6 +86,9 @@ class Coordinator:
         self.clock = clock
         self.timeout = command_timeout
         self.session = Session.open(data_dir, session)
+        os.makedirs(self.session.folder, exist_ok=True)
+        self.audit = AuditLog(os.path.join(self.session.folder, AUDIT_FILE), clock)  # docs/security.md
+        self.session.doc["audit"] = AUDIT_FILE
         self.registry = Registry(self.keys, on_status=self._on_status, on_presence=self._on_presence, clock=clock)
         self.z = None
         self._op_lock = threading.RLock()  # one operator action at a time
@@ -128,7 +132,9 @@ class Coordinator:
             z.declare_queryable(self.keys.coord_status, self._on_status_query),
             status_sub,
             z.liveliness().declare_subscriber(self.keys.clients_any, self.registry.on_liveliness, history=True),
+            watch_links(self.router, self.audit),
         ]
+        self._operator = self.audit.audited(self._operator, lambda m: session_identity(self.router, m.get("by")))
         self._worker = threading.Thread(target=self._serve_requests, name="coord-cmd", daemon=True)
         self._worker.start()
         self._status_thread = threading.Thread(target=self._take_statuses, args=(status_sub,), name="coord-status",
@@ -195,6 +201,7 @@ class Coordinator:
             self._status_thread.join(timeout=10)
         self._note_pool.shutdown(wait=True, cancel_futures=True)
         self._close_sessions()
+        self.audit.close()
 
     def __enter__(self) -> "Coordinator":
         return self.open()
@@ -209,6 +216,8 @@ class Coordinator:
             msg = P.decode(query.payload.to_bytes() if query.payload is not None else b"", ops=("time",))
             cid = msg.get("id")
             extra = {} if cid is None else {"known": self.registry.is_alive(P.check_name(cid, "client id"))}
+            if extra:
+                self.audit.time_probe(cid, extra["known"])
         except P.ProtocolError as exc:
             query.reply_err(P.error(str(exc)))
             return
@@ -272,6 +281,7 @@ class Coordinator:
 
     # -- registry events ------------------------------------------------------------------
     def _on_status(self, cid: str, status: dict[str, Any]) -> None:
+        self.audit.client_status(cid, status)
         with self._doc_lock:
             changed = self.session.see_client(cid, status)
             run = status.get("run")
