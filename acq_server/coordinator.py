@@ -88,7 +88,9 @@ class Coordinator:
         self.session = Session.open(data_dir, session)
         os.makedirs(self.session.folder, exist_ok=True)
         self.audit = AuditLog(os.path.join(self.session.folder, AUDIT_FILE), clock)  # docs/security.md
-        self.session.doc["audit"] = AUDIT_FILE
+        if self.session.doc.get("audit") != AUDIT_FILE:
+            self.session.doc["audit"] = AUDIT_FILE
+            self.session.save()
         self.registry = Registry(self.keys, on_status=self._on_status, on_presence=self._on_presence, clock=clock)
         self.z = None
         self._op_lock = threading.RLock()  # one operator action at a time
