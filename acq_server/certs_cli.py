@@ -59,7 +59,9 @@ def register(subparsers) -> None:
                                    "write NAME.pw for that user, and give NAME its role in roles.toml.")
     q.add_argument("dir", help="the lab's credentials folder")
     q.add_argument("name", help="the user name (a device client's id)")
-    q.add_argument("--role", required=True, choices=[r for r in ROLES if r != "coordinator"], help=roles_help)
+    # routers tell each other apart by certificate only (a password login is one-sided)
+    q.add_argument("--role", required=True, choices=[r for r in ROLES if r not in ("coordinator", "router")],
+                   help=roles_help)
     q.set_defaults(func=cmd_user)
     q = sub.add_parser("list", help="show who has which role",
                        description="Print every role of roles.toml with the names that have it.")

@@ -162,13 +162,29 @@ def run_server(args: argparse.Namespace) -> int:
         access = "access control from " + settings.roles_file if settings.roles_file else "no access control"
         print(f"coordinator ready: session {coord.session.name}, data {data}, "
               f"listening on {', '.join(settings.listen or [P.DEFAULT_LISTEN])} ({access})", flush=True)
-        stop.wait()
+        reload = threading.Event()
+        signal.signal(signal.SIGHUP, lambda *_: reload.set())  # read roles.toml / users.txt again
+        while not stop.wait(0.2):
+            if reload.is_set():
+                reload.clear()
+                _reload(coord)
         # Closing was once seen to take over 15 s (one test run in hundreds; cause unknown).
         # A stop must end the server, and the session document is saved at every change, so
         # nothing is lost: past the grace time every thread's stack goes to stderr, then it exits.
         faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
     faulthandler.cancel_dump_traceback_later()
     return 0
+
+
+def _reload(coord) -> None:
+    from acq_common.errors import HandleError
+
+    try:
+        took = coord.reload_access()
+    except HandleError as exc:
+        print(f"reload refused, the router goes on with the files it had: {exc}", file=sys.stderr, flush=True)
+        return
+    print(f"access control reloaded: router re-opened in {took * 1e3:.0f} ms", flush=True)
 
 
 def run_router(args: argparse.Namespace) -> int:

@@ -81,6 +81,7 @@ class Coordinator:
         self.warning = exposure(settings or ZenohSettings(), insecure_open_network=insecure_open_network)
         self.router = None
         self._private: str | None = None
+        self._own_ep, self._own_password = "", ""  # the coordinator session's endpoint and login (with roles)
         self.settings = settings or ZenohSettings()
         self.keys = P.Keys(self.settings.prefix)
         self.clock = clock
@@ -134,8 +135,8 @@ class Coordinator:
             z.declare_queryable(self.keys.coord_status, self._on_status_query),
             status_sub,
             z.liveliness().declare_subscriber(self.keys.clients_any, self.registry.on_liveliness, history=True),
-            watch_links(self.router, self.audit),
         ]
+        self._links = watch_links(self.router, self.audit)
         self._operator = self.audit.audited(self._operator, lambda m: session_identity(self.router, m.get("by")))
         self._worker = threading.Thread(target=self._serve_requests, name="coord-cmd", daemon=True)
         self._worker.start()
@@ -150,7 +151,8 @@ class Coordinator:
     def _configs(self):
         """The router's config (with access control), the coordinator session's, and its endpoint."""
         s = self.settings
-        own_ep = f"{'tls' if s.tls_mtls else 'tcp'}/127.0.0.1:{loopback_port()}"
+        # kept across reloads: the coordinator's session reconnects to the same endpoint and login
+        own_ep = self._own_ep = self._own_ep or f"{'tls' if s.tls_mtls else 'tcp'}/127.0.0.1:{loopback_port()}"
         own = ZenohSettings(connect=[own_ep], prefix=s.prefix, lease_ms=s.lease_ms)
         router = s.router_config()
         router.insert_json5("listen/endpoints", json.dumps([*(s.listen or [P.DEFAULT_LISTEN]), own_ep]))
@@ -167,9 +169,10 @@ class Coordinator:
             lines = read_users(s.dictionary_file)
             if INTERNAL_USER in lines:
                 raise ConfigError(f"{s.dictionary_file}: the user {INTERNAL_USER} is reserved for the coordinator")
-            own.user, own.password = INTERNAL_USER, secrets.token_urlsafe(24)
-            path = os.path.join(self._private, "users.txt")
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            own.user, own.password = INTERNAL_USER, self._own_password or secrets.token_urlsafe(24)
+            self._own_password = own.password
+            path = os.path.join(self._private, "users.txt")  # in a 0700 folder of its own
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
             with os.fdopen(fd, "w", encoding="utf-8") as f:
                 f.write("".join(f"{u}:{p}\n" for u, p in {**lines, INTERNAL_USER: own.password}.items()))
             router.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(path))
@@ -178,6 +181,22 @@ class Coordinator:
             acl = acl_config(Roles.load(s.roles_file), s.prefix, coordinator_users=users, coordinator_cns=cns)
             router.insert_json5("access_control", json.dumps(acl))
         return router, own.client_config(wait=False), own_ep
+
+    def reload_access(self) -> float:
+        """Read the roles and password files again and re-open the router with them (Zenoh cannot
+        change a running router's access control): every session reconnects, and a name taken out
+        is refused from then on. Runs go on (the clients record through it). Returns the seconds
+        the router was down; a file that does not load raises and the running router is kept."""
+        if self.router is None or self.router is self.z:
+            raise ConfigError("no access control to reload: the server runs without --roles")
+        router_conf, _, _ = self._configs()
+        t0 = time.monotonic()
+        self.router.close()
+        self.router = open_session(router_conf, "coordinator: cannot re-open the router")
+        took = time.monotonic() - t0
+        self._links = watch_links(self.router, self.audit)
+        self.audit.write("access_reloaded", roles=self.settings.roles_file, router_down_ms=round(took * 1e3, 1))
+        return took
 
     def _close_sessions(self) -> None:
         for s in {id(x): x for x in (self.z, self.router) if x is not None}.values():

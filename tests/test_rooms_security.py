@@ -130,7 +130,7 @@ class SecureRooms(NetLab):
         init_lab(self.creds)
         issue(self.creds, "coordinator", "coordinator", hosts=[self.net.addr["coord"]])
         for name, role in (("glove", "client"), ("can", "client"), ("cube", "client"), ("alice", "operator"),
-                           ("bob", "operator"), ("screen", "viewer"), ("stranger", "viewer")):
+                           ("bob", "operator"), ("carol", "operator"), ("screen", "viewer"), ("stranger", "viewer")):
             issue(self.creds, name, role)
         for room, members in ROOMS.items():
             issue(self.creds, room, "router", hosts=[self.net.addr[room]], members=members)
@@ -234,7 +234,7 @@ def _untouched(lab: SecureRooms) -> None:
     clients = lab.status()["clients"]
     for cid in CLIENTS:
         st = clients[cid]
-        assert st["state"] == "recording" and (st.get("status") or {}).get("error") != "pwned", st
+        assert st["alive"] and st["state"] == "recording" and (st.get("status") or {}).get("error") != "pwned", st
         assert ((st.get("status") or {}).get("clock") or {}).get("jumps", 0) == 0, st
     assert "ghost" not in clients
 
@@ -309,6 +309,25 @@ def test_revoked_operator_is_refused_after_a_reload_while_the_run_goes_on(rooms)
     _untouched(rooms)
 
 
+def test_revoked_operator_is_refused_by_the_coordinators_router_after_a_reload(rooms):
+    """carol connects to the coordinator directly: roles.toml edited, SIGHUP to the server."""
+    out = rooms.as_("carol", "coord", "coord", "run", "note", "carol was here")
+    assert out.returncode == 0, out.stderr
+    rooms.drop_name("carol")
+    counts = {cid: _count(rooms, cid) for cid in CLIENTS}
+    t0 = time.monotonic()
+    os.kill(rooms.server.pid, signal.SIGHUP)
+    rooms.server.wait_log("access control reloaded", timeout=30)
+    out = rooms.as_("carol", "coord", "coord", "run", "note", "revoked")
+    assert out.returncode == 1 and "the certificate 'carol' is not allowed" in out.stderr, out.stderr
+    for cid in CLIENTS:  # both rooms' links came back to the re-opened router, with their clients' declarations
+        wait_until(lambda: _count(rooms, cid) > counts[cid] and rooms.status()["clients"][cid]["alive"], 30,
+                   f"fresh status and presence of {cid}", poll=0.1)
+    line = next(x for x in rooms.server.log().splitlines() if "access control reloaded" in x)
+    print(f"{line}; both rooms' statuses through it again after {time.monotonic() - t0:.1f} s")
+    _untouched(rooms)
+
+
 def _count(rooms: SecureRooms, cid: str) -> int:
     st = rooms.status()["clients"][cid].get("status") or {}
     counts = (st.get("run") or {}).get("counts") or {}
@@ -332,6 +351,9 @@ def test_the_run_across_both_rooms_completes_whole_and_the_audit_holds_it(rooms)
         assert offsets and not any(r.fields.get("flag") for r in offsets)
         # the namespaces share one clock: the true offset is 0, and every bound (through the hop) holds it
         assert all(abs(r.offset_ns) <= r.error_ns for r in offsets), [(r.offset_ns, r.error_ns) for r in offsets]
+        err = np.array([r.error_ns for r in offsets]) / 1e6
+        print(f"{cid} through {CLIENTS[cid][1]}: {len(offsets)} offsets, bound median {np.median(err):.2f} ms, "
+              f"max {err.max():.2f} ms, largest |offset| {max(abs(r.offset_ns) for r in offsets) / 1e6:.2f} ms")
         for name, s in rec.streams.items():
             assert np.all(np.diff(s.seq) == 1), f"{cid} {name}: gap"
             assert start - 10_000_000 <= int(s.t_ns[0]) < start + PERIOD_NS + SLACK_NS, f"{cid} {name} first"
@@ -344,6 +366,8 @@ def test_the_run_across_both_rooms_completes_whole_and_the_audit_holds_it(rooms)
     assert ("run_start", "alice", True) in cmds and ("run_stop", "alice", True) in cmds
     assert ("collect", "alice", True) in cmds
     assert ("note", "bob", True) in cmds  # before the revocation; after it, bob never reached the coordinator
+    assert [c for c in cmds if c[1] == "carol"] == [("note", "carol", True)]  # once: then refused at the router
+    assert [e for e in events if e["event"] == "access_reloaded"]
     assert all(by != "cube" for _, by, _ in cmds)  # the rogue's commands never reached the coordinator
     direct = [e for e in events if e["event"] == "command" and e["op"] == "run_stop"]
     assert direct[0]["by"]["certificate"] == "alice"  # a direct session: the certificate the router checked
