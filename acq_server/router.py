@@ -61,13 +61,43 @@ def serve_router(settings: ZenohSettings, stop: threading.Event, *, on_ready=Non
         with open_session(conf, "room router") as session:
             log.info("router %s up: listening on %s, peering with %s", session.info.zid(),
                      ", ".join(settings.listen), ", ".join(settings.connect))
+            relinks = _watch_relinks(session, reload) if settings.roles_file else None
             if on_ready is not None:
                 on_ready(session)
             conf = _wait_for_reload(settings, stop, reload, conf)
+            if relinks is not None:
+                relinks.undeclare()
             if conf is None:
                 return
             t0 = time.monotonic()
         log.info("router closed for a reload in %.0f ms; opening it again", (time.monotonic() - t0) * 1e3)
+
+
+def _watch_relinks(session, reload: threading.Event):
+    """Re-open the router when a lost link to another router comes back.
+
+    With access control, the declarations a room router passes on when its link to the
+    coordinator's router comes back (its clients' presence and queryables) were seen lost:
+    after a re-opened coordinator's router, one room's client stayed unseen and its
+    commands unanswered while its statuses still flowed (docs/topology.md gives how often).
+    Re-opened, the room router links first and its clients then reconnect and declare
+    themselves again, as at a start.
+    """
+    import zenoh
+
+    lost: set[str] = set()
+
+    def on_transport(ev) -> None:
+        if ev.transport.whatami != zenoh.WhatAmI.ROUTER:
+            return
+        if ev.kind == zenoh.SampleKind.DELETE:
+            lost.add("router")
+        elif lost:
+            lost.clear()
+            log.warning("a link to router %s came back: re-opening so that every session of this room "
+                        "declares itself again", ev.transport.zid)
+            reload.set()
+    return session.info.declare_transport_events_listener(on_transport, history=False)
 
 
 def _wait_for_reload(settings: ZenohSettings, stop: threading.Event, reload: threading.Event, conf):
