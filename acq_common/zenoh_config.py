@@ -377,7 +377,8 @@ def exposure(settings: ZenohSettings, *, insecure_open_network: bool = False, ne
     Beyond loopback a router needs authentication (password logins or mutual
     TLS) and a roles file; otherwise anyone who reaches the port could start,
     stop and read every run and forge the time reference. A room router
-    (``need_roles=False``) cannot enforce roles; it needs authentication only.
+    (``need_roles=False``) needs authentication; its roles file is optional (with one it
+    enforces the lab's roles on its room, docs/topology.md).
     """
     if settings.roles_file and not settings.authenticated:
         raise ConfigError("a roles file needs authentication to tell the roles apart: give --dictionary "

@@ -51,7 +51,9 @@ def register(subparsers) -> None:
         help="run a room's Zenoh router: its clients connect here, it peers with the coordinator's",
         description="A plain Zenoh router for one room or subnet of the lab. Clients of the room connect to it "
                     "(--connect of handle client), it connects to the coordinator's router and to other rooms' "
-                    "routers, and everything the lab sends is routed through it. See docs/topology.md.",
+                    "routers, and everything the lab sends is routed through it. With --roles (and mutual TLS) "
+                    "it enforces the lab's roles.toml on its room, as the coordinator's router does; SIGHUP makes "
+                    "it read its files again. See docs/topology.md.",
         epilog="examples:\n  handle router --listen tcp/0.0.0.0:7447 --connect tcp/lab-server:7447 --insecure-open-network\n"
                "  handle router --config room-a.toml\n"
                "  handle router --listen tls/0.0.0.0:7447 --connect tls/lab-server:7447 --mtls --tls-cert room-a.pem "
