@@ -126,6 +126,14 @@ class SecureRooms(NetLab):
 
     def __enter__(self) -> "SecureRooms":
         super().__enter__()
+        try:
+            self._credentials()
+        except BaseException:
+            self.close()  # the namespaces and the host's blackhole route too
+            raise
+        return self
+
+    def _credentials(self) -> None:
         self.endpoint = self.addr("coord")
         init_lab(self.creds)
         issue(self.creds, "coordinator", "coordinator", hosts=[self.net.addr["coord"]])
@@ -135,7 +143,6 @@ class SecureRooms(NetLab):
         for room, members in ROOMS.items():
             issue(self.creds, room, "router", hosts=[self.net.addr[room]], members=members)
         self.drop_name("stranger")  # a valid certificate of the lab CA that roles.toml does not name
-        return self
 
     def drop_name(self, name: str) -> None:
         """Take ``name`` out of roles.toml (and of its room), as a lab revokes it."""
