@@ -32,6 +32,7 @@ AUDIT_FILE = "audit.jsonl"
 SECRET_FIELD = re.compile(r"pass|secret|key|token|credential", re.I)  # never written, whatever the value
 UNSEEN_AFTER_NS = 5_000_000_000  # a client asking the time this long without a presence the coordinator sees
 MAX_TEXT = 500  # characters of one text field kept in the log
+MAX_UNSEEN = 4096  # client ids followed at once for unseen_client
 
 
 def _clean(value: Any, depth: int = 0) -> Any:
@@ -105,6 +106,8 @@ class AuditLog:
         if known:
             self._unseen.pop(cid, None)
             return
+        if cid not in self._unseen and len(self._unseen) >= MAX_UNSEEN:
+            return  # ids from the network: a flood of made-up ones must not grow this without bound
         first = self._unseen.setdefault(cid, self.clock())
         if first >= 0 and self.clock() - first >= UNSEEN_AFTER_NS:
             self._unseen[cid] = -1
