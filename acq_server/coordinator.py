@@ -209,6 +209,7 @@ class Coordinator:
     def close(self) -> None:
         if self.z is None:
             self._close_sessions()
+            self.audit.close()
             return
         self._requests.put(None)
         if self._worker is not None:
