@@ -23,6 +23,7 @@ class RunAdoption(CoordinatorState):
     """The registry's callbacks of :class:`~acq_server.coordinator.Coordinator`."""
 
     def _on_status(self, cid: str, status: dict[str, Any]) -> None:
+        self.audit.client_status(cid, status)
         with self._doc_lock:
             changed = self.session.see_client(cid, status)
             run = status.get("run")

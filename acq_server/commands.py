@@ -51,9 +51,14 @@ def register(subparsers) -> None:
         help="run a room's Zenoh router: its clients connect here, it peers with the coordinator's",
         description="A plain Zenoh router for one room or subnet of the lab. Clients of the room connect to it "
                     "(--connect of handle client), it connects to the coordinator's router and to other rooms' "
-                    "routers, and everything the lab sends is routed through it. See docs/topology.md.",
+                    "routers, and everything the lab sends is routed through it. With --roles (and mutual TLS) "
+                    "it enforces the lab's roles.toml on its room, as the coordinator's router does; SIGHUP makes "
+                    "it read its files again. See docs/topology.md.",
         epilog="examples:\n  handle router --listen tcp/0.0.0.0:7447 --connect tcp/lab-server:7447 --insecure-open-network\n"
-               "  handle router --config room-a.toml")
+               "  handle router --config room-a.toml\n"
+               "  handle router --listen tls/0.0.0.0:7447 --connect tls/lab-server:7447 --mtls --tls-cert room-a.pem "
+               "--tls-key room-a.key --tls-ca ca.pem --roles roles.toml\n"
+               "  kill -HUP PID    # read roles.toml and users.txt again (revocation; every session reconnects)")
     p.add_argument("--config", help="a TOML file with a [zenoh] table (listen, connect, tls, auth)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="router to peer with: the coordinator's, or another room's (repeatable; at least one)")
@@ -159,13 +164,29 @@ def run_server(args: argparse.Namespace) -> int:
         access = "access control from " + settings.roles_file if settings.roles_file else "no access control"
         print(f"coordinator ready: session {coord.session.name}, data {data}, "
               f"listening on {', '.join(settings.listen or [P.DEFAULT_LISTEN])} ({access})", flush=True)
-        stop.wait()
+        reload = threading.Event()
+        signal.signal(signal.SIGHUP, lambda *_: reload.set())  # read roles.toml / users.txt again
+        while not stop.wait(0.2):
+            if reload.is_set():
+                reload.clear()
+                _reload(coord)
         # A stop must end the server even if closing hangs (docs/results/observations.md), and
         # the session document is saved at every change, so nothing is lost: past
         # SHUTDOWN_GRACE_S every thread's stack goes to stderr, then it exits.
         faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
     faulthandler.cancel_dump_traceback_later()
     return 0
+
+
+def _reload(coord) -> None:
+    from acq_common.errors import HandleError
+
+    try:
+        took = coord.reload_access()
+    except HandleError as exc:
+        print(f"reload refused, the router goes on with the files it had: {exc}", file=sys.stderr, flush=True)
+        return
+    print(f"access control reloaded: router re-opened in {took * 1e3:.0f} ms", flush=True)
 
 
 def run_router(args: argparse.Namespace) -> int:
@@ -186,21 +207,20 @@ def run_router(args: argparse.Namespace) -> int:
         raise ConfigError("a room router needs --connect (or [zenoh] connect, or $HANDLE_CONNECT): "
                           "the coordinator's router, or another room's")
     settings = settings_from(args, conf, base)
-    if settings.roles_file:
-        raise ConfigError("--roles: a room router does not enforce the lab's access control (its clients would "
-                          "all act with the router's own login); see docs/security.md")
     # the same rule as the coordinator's: beyond loopback only with credentials, or said loudly
     warning = exposure(settings, insecure_open_network=args.insecure_open_network, need_roles=False)
     if warning:
         print(f"WARNING: {warning}. Anyone on the network is trusted.", file=sys.stderr, flush=True)
-    stop = threading.Event()
+    stop, reload = threading.Event(), threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    signal.signal(signal.SIGHUP, lambda *_: reload.set())  # read roles.toml / users.txt again
 
     def ready(_session) -> None:
+        access = f"access control from {settings.roles_file}" if settings.roles_file else "no access control"
         print(f"router ready: listening on {', '.join(settings.listen or ['tcp/0.0.0.0:7447'])}, "
-              f"peering with {', '.join(settings.connect)}", flush=True)
-    serve_router(settings, stop, on_ready=ready)
+              f"peering with {', '.join(settings.connect)} ({access})", flush=True)
+    serve_router(settings, stop, on_ready=ready, reload=reload)
     return 0
 
 
@@ -218,7 +238,9 @@ def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
     key = keys.coord_status if op == "status" else keys.coord_cmd  # viewers may ask the status only
     with open_session(settings.client_config(wait=False), f"cannot reach the coordinator at {where}", endpoints) as z:
         try:
-            res = P.call(z, key, op, timeout=args.timeout, **fields)
+            # who asks, for the coordinator's audit log (the router checked the credential)
+            by = {"name": _identity(settings), "session": str(z.zid())}
+            res = P.call(z, key, op, timeout=args.timeout, by=by, **fields)
         except P.RefusedError as exc:
             if not (settings.user or settings.tls_mtls):  # no credentials, so no roles: not a coordinator
                 raise _not_a_coordinator(where, args.timeout) from exc
@@ -241,6 +263,22 @@ def _not_a_coordinator(where: str, timeout: float):
         f"no coordinator answered at {where} within {timeout:g} s: something accepted the "
         "connection, but it is not a 'handle server' of this lab (check the address and port, and "
         "--prefix if the lab sets one), or it is busy (a longer --timeout waits more)")
+
+
+def _identity(settings) -> str | None:
+    """The login or certificate name this command shows the router (None without credentials)."""
+    if settings.user:
+        return settings.user
+    if settings.tls_mtls and settings.tls_certificate:
+        from acq_common.errors import CredentialError
+
+        from .credentials import common_name
+
+        try:
+            return common_name(settings.tls_certificate)
+        except CredentialError:
+            return None
+    return None
 
 
 def _who(settings) -> str:

@@ -33,13 +33,14 @@ from typing import Any
 
 from acq_common import protocol as P
 from acq_common.cli import clock_time
-from acq_common.errors import CoordinatorError, HandleError
+from acq_common.errors import ConfigError, CoordinatorError, HandleError
 from acq_common.experiment import check_note_kind, check_run_meta
 from acq_common.zenoh_config import ZenohSettings, exposure, open_session
 from formats.coverage import COMPLETE, INCOMPLETE, client_reasons
 
 from . import experiment_record
 from .adoption import RunAdoption
+from .audit import AUDIT_FILE, AuditLog, session_identity, watch_links
 from .collect import collect_client
 from .notes import RunNotes
 from .registry import Registry
@@ -85,11 +86,17 @@ class Coordinator(RunAdoption, RunNotes):
         self.warning = exposure(settings or ZenohSettings(), insecure_open_network=insecure_open_network)
         self.router = None
         self._private: str | None = None
+        self._own_ep, self._own_password = "", ""  # the coordinator session's endpoint and login (with roles)
         self.settings = settings or ZenohSettings()
         self.keys = P.Keys(self.settings.prefix)
         self.clock = clock
         self.timeout = command_timeout
         self.session = Session.open(data_dir, session)
+        os.makedirs(self.session.folder, exist_ok=True)
+        self.audit = AuditLog(os.path.join(self.session.folder, AUDIT_FILE), clock)  # docs/security.md
+        if self.session.doc.get("audit") != AUDIT_FILE:
+            self.session.doc["audit"] = AUDIT_FILE
+            self.session.save()
         self.registry = Registry(self.keys, on_status=self._on_status, on_presence=self._on_presence, clock=clock)
         self.z = None
         self._op_lock = threading.RLock()  # one operator action at a time
@@ -111,7 +118,8 @@ class Coordinator(RunAdoption, RunNotes):
         try:
             if self.settings.roles_file:
                 self._private = tempfile.mkdtemp(prefix="handle-coordinator-")  # mode 0700: the generated login
-                router_conf, own_conf, own_ep = secure_configs(self.settings, self._private)
+                router_conf, own_conf, own_ep, self._own_password = secure_configs(self.settings, self._private)
+                self._own_ep = own_ep
                 self.router = open_session(router_conf, "coordinator: cannot start the router")
                 z = self.z = open_session(own_conf, "coordinator: cannot log in to its own router", [own_ep])
             else:  # no access control: the router's own session serves, one hop less (bench_coordinator --secure)
@@ -134,6 +142,8 @@ class Coordinator(RunAdoption, RunNotes):
             status_sub,
             z.liveliness().declare_subscriber(self.keys.clients_any, self.registry.on_liveliness, history=True),
         ]
+        self._links = watch_links(self.router, self.audit)
+        self._operator = self.audit.audited(self._operator, lambda m: session_identity(self.router, m.get("by")))
         self._worker = threading.Thread(target=self._serve_requests, name="coord-cmd", daemon=True)
         self._worker.start()
         self._status_thread = threading.Thread(target=self._take_statuses, args=(status_sub,), name="coord-status",
@@ -143,6 +153,22 @@ class Coordinator(RunAdoption, RunNotes):
                  ", ".join(self.settings.listen or [P.DEFAULT_LISTEN]),
                  ", access control on" if self.settings.roles_file else "")
         return self
+
+    def reload_access(self) -> float:
+        """Read the roles and password files again and re-open the router with them (Zenoh cannot
+        change a running router's access control): every session reconnects, and a name taken out
+        is refused from then on. Runs go on (the clients record through it). Returns the seconds
+        the router was down; a file that does not load raises and the running router is kept."""
+        if self.router is None or self.router is self.z or self._private is None:
+            raise ConfigError("no access control to reload: the server runs without --roles")
+        router_conf, _, _, _ = secure_configs(self.settings, self._private, self._own_ep, self._own_password)
+        t0 = time.monotonic()
+        self.router.close()
+        self.router = open_session(router_conf, "coordinator: cannot re-open the router")
+        took = time.monotonic() - t0
+        self._links = watch_links(self.router, self.audit)
+        self.audit.write("access_reloaded", roles=self.settings.roles_file, router_down_ms=round(took * 1e3, 1))
+        return took
 
     def _close_sessions(self) -> None:
         for s in {id(x): x for x in (self.z, self.router) if x is not None}.values():
@@ -155,6 +181,7 @@ class Coordinator(RunAdoption, RunNotes):
     def close(self) -> None:
         if self.z is None:
             self._close_sessions()
+            self.audit.close()
             return
         self._requests.put(None)
         if self._worker is not None:
@@ -168,6 +195,7 @@ class Coordinator(RunAdoption, RunNotes):
             self._status_thread.join(timeout=10)
         self._note_pool.shutdown(wait=True, cancel_futures=True)
         self._close_sessions()
+        self.audit.close()
 
     def __enter__(self) -> "Coordinator":
         return self.open()
@@ -182,6 +210,8 @@ class Coordinator(RunAdoption, RunNotes):
             msg = P.decode(query.payload.to_bytes() if query.payload is not None else b"", ops=("time",))
             cid = msg.get("id")
             extra = {} if cid is None else {"known": self.registry.is_alive(P.check_name(cid, "client id"))}
+            if extra:
+                self.audit.time_probe(cid, extra["known"])
         except P.ProtocolError as exc:
             query.reply_err(P.error(str(exc)))
             return

@@ -13,6 +13,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from .audit import AuditLog
     from .registry import Registry
     from .session import Session
 
@@ -24,6 +25,7 @@ class CoordinatorState:
     clock: Callable[[], int]
     session: Session
     registry: Registry
+    audit: AuditLog
     _doc_lock: threading.RLock
     _note_pool: ThreadPoolExecutor
     _notes_pending: list[Future[Any]]

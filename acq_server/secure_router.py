@@ -23,13 +23,15 @@ from .access import INTERNAL_USER, Roles, acl_config
 from .credentials import common_name, read_users
 
 
-def secure_configs(settings: ZenohSettings, private: str):
-    """The router's config (with access control), the coordinator session's, and its endpoint.
+def secure_configs(settings: ZenohSettings, private: str, own_ep: str = "", own_password: str = ""):
+    """The router's config (with access control), the coordinator session's, its endpoint and
+    its password ("" without password logins).
 
     ``private`` is a folder only this process reads (mode 0700): a password login for the
-    coordinator is generated into its users file there."""
+    coordinator is generated into its users file there. A reload passes the endpoint and
+    password of the first call, so that the coordinator's session reconnects as it was."""
     s = settings
-    own_ep = f"{'tls' if s.tls_mtls else 'tcp'}/127.0.0.1:{loopback_port()}"
+    own_ep = own_ep or f"{'tls' if s.tls_mtls else 'tcp'}/127.0.0.1:{loopback_port()}"
     own = ZenohSettings(connect=[own_ep], prefix=s.prefix, lease_ms=s.lease_ms)
     router = s.router_config()
     router.insert_json5("listen/endpoints", json.dumps([*(s.listen or [P.DEFAULT_LISTEN]), own_ep]))
@@ -46,9 +48,9 @@ def secure_configs(settings: ZenohSettings, private: str):
         lines = read_users(s.dictionary_file)
         if INTERNAL_USER in lines:
             raise ConfigError(f"{s.dictionary_file}: the user {INTERNAL_USER} is reserved for the coordinator")
-        own.user, own.password = INTERNAL_USER, secrets.token_urlsafe(24)
+        own.user, own.password = INTERNAL_USER, own_password or secrets.token_urlsafe(24)
         path = os.path.join(private, "users.txt")
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write("".join(f"{u}:{p}\n" for u, p in {**lines, INTERNAL_USER: own.password}.items()))
         router.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(path))
@@ -56,4 +58,4 @@ def secure_configs(settings: ZenohSettings, private: str):
     if s.roles_file:
         acl = acl_config(Roles.load(s.roles_file), s.prefix, coordinator_users=users, coordinator_cns=cns)
         router.insert_json5("access_control", json.dumps(acl))
-    return router, own.client_config(wait=False), own_ep
+    return router, own.client_config(wait=False), own_ep, own.password or ""
