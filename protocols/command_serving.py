@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from protocols.framing import MAX_LINE, FrameFormat, split_command
 
 
@@ -43,7 +45,11 @@ class CommandServer:
     ``IndexError`` it raises is answered ``bad value: ...``.
     """
 
+    # What the host class gives the mixin (annotations only: the host sets or defines them).
     fmt: FrameFormat
+    send: Callable[[bytes], None]
+    commands: list[str]
+    _reader: CommandReader
 
     def on_bytes(self, data: bytes) -> None:
         for line in self._reader.feed(data):
