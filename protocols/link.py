@@ -10,13 +10,35 @@ import os
 import select
 import threading
 import time
+from typing import TYPE_CHECKING, Protocol
 
 from .pty import PtyLink
+
+if TYPE_CHECKING:
+    import serial
 
 # What a pty's simulator keeps for a reader that is behind (the kernel's buffer is full): a
 # device samples on time whatever the host does, and its port hands the backlog over when the
 # host takes it. Beyond this much (nobody reading at all), the oldest bytes are dropped.
 MAX_BACKLOG = 8 << 20
+
+
+class SimulatorLink(Protocol):
+    """What a simulator needs of its end of a link: a :class:`SerialLink`, or a bridge's
+    :class:`~protocols.tekscan_bridge.TcpServerLink`."""
+
+    @property
+    def where(self) -> str:
+        """What a driver connects to."""
+        ...
+
+    def wait_readable(self, timeout: float) -> bool: ...
+
+    def read(self) -> bytes: ...
+
+    def write(self, data: bytes) -> None: ...
+
+    def close(self) -> None: ...
 
 
 class SerialLink:
@@ -26,7 +48,7 @@ class SerialLink:
         if (pty is None) == (url is None):
             raise ValueError("give exactly one of pty or url")
         self.pty = pty
-        self._port = None
+        self._port: serial.SerialBase | None = None
         self._backlog = bytearray()  # bytes written but not yet taken by the pty (its buffer was full)
         # Replies, records and injected faults come from more than one thread; a bytearray being
         # written out (os.write holds its buffer) cannot grow meanwhile.
@@ -48,7 +70,7 @@ class SerialLink:
     @property
     def where(self) -> str:
         """What a driver connects to."""
-        return self.pty.slave_path if self.pty else self._port.portstr
+        return self.pty.slave_path if self.pty else self._serial.portstr
 
     def wait_readable(self, timeout: float) -> bool:
         """Wait up to ``timeout`` for bytes from the driver; meanwhile hand over any backlog."""
@@ -59,7 +81,7 @@ class SerialLink:
                 self.hand_over()
             return bool(r)
         deadline = time.monotonic() + max(timeout, 0)
-        while not self._port.in_waiting:
+        while not self._serial.in_waiting:
             if time.monotonic() >= deadline:
                 return False
             time.sleep(0.001)
@@ -71,14 +93,15 @@ class SerialLink:
                 return os.read(self.pty.master_fd, 4096)
             except OSError:
                 return b""
-        return self._port.read(self._port.in_waiting or 1)
+        port = self._serial
+        return port.read(port.in_waiting or 1)
 
     def write(self, data: bytes) -> None:
         """Write ``data``, never waiting: what the pty cannot take now (its reader is behind) is
         kept, in order, and handed over as it takes it (:meth:`wait_readable`), as a device's port
         does; a backlog over ``MAX_BACKLOG`` (nobody reading) loses its oldest bytes."""
         if not self.pty:
-            self._port.write(data)
+            self._serial.write(data)
             self.written += len(data)
             return
         with self._backlog_lock:
@@ -99,7 +122,14 @@ class SerialLink:
         """Bytes written that the pty has not taken yet."""
         return len(self._backlog)
 
+    @property
+    def _serial(self) -> serial.SerialBase:
+        """The pyserial port of a link not on a pty."""
+        assert self._port is not None, "a link is on a pty or on a pyserial port"
+        return self._port
+
     def _flush(self) -> None:
+        assert self.pty is not None, "only a pty's link keeps a backlog"
         fd = self.pty.master_fd
         while self._backlog:
             try:
