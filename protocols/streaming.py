@@ -14,10 +14,11 @@ import time
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
+from typing import Any, NamedTuple
 
 from acq_common.priority import precise_timers, raise_hardware_priority, raise_realtime_priority
 
-from .link import SerialLink
+from .link import SerialLink, SimulatorLink
 
 # At rates from 1 kHz up (replays at --speed > 1), records taken within one USB full-speed
 # frame are written together at the frame's end, as a USB serial adapter hands the host what
@@ -34,6 +35,13 @@ def usb_frame_end(t: float) -> float:
     """The end of the USB frame (1 ms slots of the monotonic clock) in which instant ``t`` falls."""
     return (int(t / USB_FRAME_S) + 1) * USB_FRAME_S
 
+
+class RecordPlan(NamedTuple):
+    """The next record's due instant, when it is sent, and when it is built (monotonic)."""
+
+    due: float
+    send_at: float
+    build_at: float
 
 
 class SimulatorThread(ABC):
@@ -107,7 +115,7 @@ class SerialSimulator(SimulatorThread):
 
     def __init__(
         self,
-        link: SerialLink,
+        link: SimulatorLink,
         *,
         rate_hz: float,
         keep_send_times: bool = False,
@@ -137,14 +145,14 @@ class SerialSimulator(SimulatorThread):
     baudrate: int = 115200
 
     @classmethod
-    def open(cls, *, rate_hz: float | None = None, source=None, url: str | None = None,
+    def open(cls, *, rate_hz: float | None = None, url: str | None = None,
              keep_send_times: bool = False, drift_ppm: float = 0.0, keep_truth: bool = False,
-             **options) -> "SerialSimulator":
-        """A simulator on a new pseudo-terminal (or on ``url``), not yet running."""
+             **options: Any) -> "SerialSimulator":
+        """A simulator on a new pseudo-terminal (or on ``url``), not yet running; ``options``
+        (its signal ``source``, ...) go to the subclass's constructor."""
         link = SerialLink.open(url, baudrate=cls.baudrate)
         try:
-            sim = cls(link, rate_hz=rate_hz or cls.default_rate_hz, source=source, keep_send_times=keep_send_times,
-                      **options)
+            sim = cls(link, rate_hz=rate_hz or cls.default_rate_hz, keep_send_times=keep_send_times, **options)
             sim.drift_ppm = float(drift_ppm)
             sim.truth = [] if keep_truth else None
             return sim
@@ -172,10 +180,9 @@ class SerialSimulator(SimulatorThread):
     @property
     def records_sent(self) -> int:
         """Streamed records the link has taken (a pty whose reader is behind holds the rest back)."""
-        taken = getattr(self.link, "written", None)
-        if taken is None:
+        if not isinstance(self.link, SerialLink):  # a link that does not count what it handed over
             return self._records_built
-        taken += self.link.dropped
+        taken = self.link.written + self.link.dropped
         while self._marks and self._marks[0][0] <= taken:
             self._records_taken = self._marks.popleft()[1]
         return self._records_taken
@@ -197,11 +204,12 @@ class SerialSimulator(SimulatorThread):
         return k
 
     def start_streaming(self) -> None:
-        if self.anchor is not None and self._k > 0:
-            self._resume()
+        anchor = self.anchor
+        if anchor is not None and self._k > 0:
+            self._resume(anchor)
         else:
             # A schedule never counts from an instant already past: a restart replays from now, no burst.
-            self._stream_t0 = max(self.anchor, time.monotonic()) if self.anchor is not None else time.monotonic()
+            self._stream_t0 = max(anchor, time.monotonic()) if anchor is not None else time.monotonic()
             self._k = 0
         self.streaming = True
 
@@ -210,14 +218,14 @@ class SerialSimulator(SimulatorThread):
         """Slots of the schedule behind it: records sent, and those that fell due while stopped."""
         return self.records_sent + self.records_missed
 
-    def _resume(self) -> None:
+    def _resume(self, anchor: float) -> None:
         """An anchored (recorded) schedule restarted part way goes on at the slot due now.
 
         A driver that lost the device for a while and starts it again must not get the recording
         from its beginning a second time: what fell due while the stream was stopped is missed,
         as from a device that was off (``records_missed``), and nothing is sent twice.
         """
-        self._stream_t0 = self.anchor
+        self._stream_t0 = anchor
         now_s = (time.monotonic() - self._stream_t0) * (1.0 + self.drift_ppm * 1e-6)
         k, step = self._k, 1
         while (t := self.schedule(k + step - 1)) is not None and t < now_s:  # gallop past the due slots
@@ -241,7 +249,9 @@ class SerialSimulator(SimulatorThread):
 
     def _build(self, due: float) -> bytes:
         """The record of the current slot (due at monotonic ``due``), its truth noted."""
-        record = self.next_record(self.schedule(self._k))
+        t_s = self.schedule(self._k)
+        assert t_s is not None, "a record is built only for a slot of the schedule"
+        record = self.next_record(t_s)
         if self.truth is not None:
             wall = time.time_ns() - time.monotonic_ns() + int(due * 1e9)
             self.truth.append((self.record_seq(self._k), wall))
@@ -257,24 +267,24 @@ class SerialSimulator(SimulatorThread):
         raise_hardware_priority(type(self).__name__)  # it plays hardware: keep its timing
         precise_timers()
         while not self._stop.is_set():
-            due, send_at, build_at = self._plan()
-            wait = self.poll_s if build_at is None else build_at - time.monotonic()
+            plan = self._plan()
+            wait = self.poll_s if plan is None else plan.build_at - time.monotonic()
             if self.link.wait_readable(max(0.0, min(wait, self.poll_s))):
                 data = self.link.read()
                 if data:
                     self.on_bytes(data)
                 continue
-            if build_at is not None and time.monotonic() >= build_at:
-                self._emit(due, send_at)
+            if plan is not None and time.monotonic() >= plan.build_at:
+                self._emit(plan.due, plan.send_at)
 
-    def _plan(self) -> tuple[float | None, float | None, float | None]:
-        """The next record's due instant, when it is sent, and when it is built (monotonic; all
-        None when not streaming or the schedule has ended)."""
+    def _plan(self) -> RecordPlan | None:
+        """When the next record is due, sent and built (None when not streaming or the schedule
+        has ended)."""
         due = self._due() if self.streaming else None
         if due is None:
-            return None, None, None
+            return None
         send_at = usb_frame_end(due) if self.rate_hz >= USB_BATCH_HZ else due
-        return due, send_at, send_at - self._build_lead()
+        return RecordPlan(due, send_at, send_at - self._build_lead())
 
     def _build_lead(self) -> float:
         """How long before its send time a record is built: a device's firmware has its record
@@ -299,8 +309,8 @@ class SerialSimulator(SimulatorThread):
         ``frame_end`` (the records are built just before)."""
         records = [self._build(due)]
         horizon = max(frame_end, time.monotonic())
-        while self.streaming and (due := self._due()) is not None and due <= horizon:
-            records.append(self._build(due))
+        while self.streaming and (next_due := self._due()) is not None and next_due <= horizon:
+            records.append(self._build(next_due))
         delay = frame_end - time.monotonic()
         if delay > 0:
             time.sleep(delay)
@@ -315,7 +325,7 @@ class SerialSimulator(SimulatorThread):
     def note_sent(self, n: int) -> None:
         """Count ``n`` records just given to :meth:`send` (streamed, or answers to polls)."""
         self._records_built += n
-        if hasattr(self.link, "written"):
+        if isinstance(self.link, SerialLink):
             self._marks.append((self.link.written + self.link.dropped + self.link.pending, self._records_built))
 
 
@@ -332,12 +342,16 @@ class SimulatorGroup:
     """
 
     def __init__(self, sims: list[SerialSimulator], poll_s: float = 0.5, *, realtime: bool = False) -> None:
-        if any(s.link.pty is None for s in sims):
-            raise ValueError("a simulator group serves pseudo-terminals only")
+        self._by_fd: dict[int, SerialSimulator] = {}
+        self._links: dict[int, SerialLink] = {}  # the same simulators' links, by their pty's fd
+        for s in sims:
+            if not isinstance(s.link, SerialLink) or s.link.pty is None:
+                raise ValueError("a simulator group serves pseudo-terminals only")
+            self._by_fd[s.link.pty.master_fd] = s
+            self._links[s.link.pty.master_fd] = s.link
         self.sims = list(sims)
         self.poll_s = poll_s
         self.realtime = realtime  # its thread in the real-time class where allowed (a process of simulators only)
-        self._by_fd = {s.link.pty.master_fd: s for s in self.sims}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -359,13 +373,13 @@ class SimulatorGroup:
             raise_hardware_priority("SimulatorGroup")
         precise_timers()
         while not self._stop.is_set():
-            plans = [(s, *s._plan()) for s in self.sims]
+            plans = [(fd, s, s._plan()) for fd, s in self._by_fd.items()]
             now = time.monotonic()
-            wait = min([self.poll_s] + [b - now for _, _, _, b in plans if b is not None])
-            backlog = [fd for fd, s in self._by_fd.items() if s.link.pending]
+            wait = min([self.poll_s] + [p.build_at - now for _, _, p in plans if p is not None])
+            backlog = [fd for fd, link in self._links.items() if link.pending]
             readable, writable, _ = select.select(list(self._by_fd), backlog, [], max(0.0, wait))
             for fd in writable:
-                self._by_fd[fd].link.hand_over()
+                self._links[fd].hand_over()
             for fd in readable:
                 self._command(self._by_fd[fd])
             # Those that took a command have stale plans (it may have started or stopped their
@@ -373,9 +387,9 @@ class SimulatorGroup:
             # back the rest.
             commanded = set(readable)
             now = time.monotonic()
-            for s, due, send_at, build_at in plans:
-                if build_at is not None and now >= build_at and s.link.pty.master_fd not in commanded:
-                    s._emit(due, send_at)
+            for fd, s, p in plans:
+                if p is not None and now >= p.build_at and fd not in commanded:
+                    s._emit(p.due, p.send_at)
 
     def _command(self, sim: SerialSimulator) -> None:
         data = sim.link.read()
