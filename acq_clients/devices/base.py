@@ -74,7 +74,7 @@ class Device(ABC):
     idle_check_s: ClassVar[float] = 0.5  # how often an open, idle link is checked for an unplug
     # "device": samples are numbered by the device's own counter (a missing one is a jump);
     # "driver": by the driver as they arrive (a missing one leaves no trace in seq)
-    seq_source: ClassVar[str] = "driver"
+    seq_source: str = "driver"  # a class's default; a driver whose configuration decides sets its own
 
     def __init__(
         self,
@@ -373,9 +373,10 @@ class Device(ABC):
             self._mean_arrival_ns = per if mean is None else mean + weight * (per - mean)
             self._arrivals += n
         self._last_read_ns = now
-        if self._arrivals < ARRIVAL_WINDOW // 4 or self._mean_arrival_ns > FASTER * period_ns:
+        mean = self._mean_arrival_ns  # None until records have arrived
+        if mean is None or self._arrivals < ARRIVAL_WINDOW // 4 or mean > FASTER * period_ns:
             return period_ns  # the usual case: the device keeps its configured pace
-        return int(self._mean_arrival_ns)
+        return int(mean)
 
     def count_seq(self, stream: str, seq: int) -> None:
         """Count missing sequence numbers as drops (``seq`` must be unwrapped)."""
