@@ -53,7 +53,7 @@ class FileService(ClientState):
         with self._lock:
             rec = self.recorder
             busy = set(rec.summary.files) if rec is not None and rec.summary.session == session else set()
-        out = []
+        out: list[dict[str, Any]] = []
         try:
             runs = sorted(d for d in os.listdir(folder) if run_number(d) is not None)
         except FileNotFoundError:

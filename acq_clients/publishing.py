@@ -78,7 +78,9 @@ class StatusPublishing(ClientState):
 
         pub = self._live_pubs.get(name)
         if pub is None:
-            pub = self._live_pubs[name] = self.session.declare_publisher(
+            session = self.session
+            assert session is not None, "the status thread runs only while the client has its session"
+            pub = self._live_pubs[name] = session.declare_publisher(
                 self.keys.live(self.id, name), congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.DATA_LOW)
         return pub

@@ -102,6 +102,7 @@ class WriterThread(ClientState):
         held back by a busy host around the stop finds the last samples waiting, and closing
         at the stop's host time lost them (seconds of a run's end, on a loaded machine)."""
         stop = rec.stop_client_ns
+        assert stop is not None, "asked only once the run's stop is due, so scheduled"
         if self._newest_ns >= stop or self._caught_up_ns >= stop or self.dev.state != DeviceState.STREAMING:
             return True
         return self.clock() >= stop + int(self.opt.stop_wait_s * 1e9)
