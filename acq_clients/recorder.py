@@ -17,6 +17,7 @@ import errno
 import json
 import os
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -160,7 +161,7 @@ class RunRecorder:
         run: int,
         name: str = "",
         clock: Callable[[], int] = time.time_ns,
-        rates: dict[str, float | None] | None = None,
+        rates: Mapping[str, float | None] | None = None,
     ) -> None:
         seq_source = str(header.config.get("seq_source", "driver"))
         self.clock = clock
