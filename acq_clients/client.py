@@ -54,6 +54,12 @@ PREPARE_STREAM_WAIT_S = 3.5  # a prepare answers once the device streams, or aft
 # coordinator's prepare deadline is 5 s: its reply still comes in time)
 
 
+# A shutdown ends within 2 s of the signal whatever the network does: the threads get THREAD_JOIN_S
+# (a thread blocked on a silent link is left behind, daemon), the files are closed, and the
+# Zenoh session then gets SESSION_CLOSE_WAIT_S (its close waits for its links: 10 s on a silent one).
+THREAD_JOIN_S = 0.5
+SESSION_CLOSE_WAIT_S = 0.8
+
 _command_thread = threading.local()  # ``raised``: this command thread asked for the reading priority
 
 
@@ -167,18 +173,16 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
                    for n, f in (("acq", self._acquire), ("writer", self._write_loop))]
         for t in threads:
             t.start()
+        own = session is None
+        entities: list[Any] = []
         try:
-            if session is not None:
-                self.session = session
-                self._declare_and_run(stop)
-                return
-            self.session = self._connect(stop)
-            if self.session is None:
-                return
-            with self.session:
-                self._declare_and_run(stop)
+            self.session = session if not own else self._connect(stop)
+            if self.session is not None:
+                self._declare_and_run(stop, threads, entities)
         finally:
+            # The files first: a session's close waits for its links, and a silent one held it for 10 s.
             self._shutdown(threads)
+            release_session(self.session if own else None, entities, SESSION_CLOSE_WAIT_S)
 
     def _connect(self, stop: threading.Event):
         import zenoh
@@ -198,15 +202,17 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
                 stop.wait(0.5)
         return None
 
-    def _declare_and_run(self, stop: threading.Event) -> None:
+    def _declare_and_run(self, stop: threading.Event, threads: list[threading.Thread],
+                         entities: list[Any]) -> None:
         import zenoh
 
         s = self.session
-        token = s.liveliness().declare_token(self.keys.client(self.id))
-        cmd_q = s.declare_queryable(self.keys.client_cmd(self.id), self._on_command)
-        files_q = s.declare_queryable(self.keys.client_files(self.id), self._on_files)
+        entities.append(s.liveliness().declare_token(self.keys.client(self.id)))
+        entities.append(s.declare_queryable(self.keys.client_cmd(self.id), self._on_command))
+        entities.append(s.declare_queryable(self.keys.client_files(self.id), self._on_files))
         self._status_pub = s.declare_publisher(
             self.keys.client_status(self.id), congestion_control=zenoh.CongestionControl.BLOCK)
+        entities.append(self._status_pub)
         self._live_pubs: dict[str, Any] = {}
         self._since = time.monotonic()
         self.connected.set()
@@ -220,13 +226,8 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         finally:
             self._halt()
             self._probe_now.set()
-            for t in workers:
-                t.join(timeout=5)
-            for ent in (cmd_q, files_q, token, self._status_pub, *self._live_pubs.values()):
-                try:
-                    ent.undeclare()
-                except Exception:
-                    pass
+            threads.extend(workers)  # joined by the shutdown, within its bound
+            entities.extend(self._live_pubs.values())
 
     def _halt(self) -> None:
         """Stop every thread, waking those that wait long."""
@@ -236,9 +237,11 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._writer_wake.set()
 
     def _shutdown(self, threads: list[threading.Thread]) -> None:
+        """Stop the threads (waiting THREAD_JOIN_S at most in all) and close the run's files as aborted."""
         self._halt()
+        deadline = time.monotonic() + THREAD_JOIN_S
         for t in threads:
-            t.join(timeout=5)
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
         with self._lock:
             if self.recorder is not None:
                 # what was still queued, and what the device held for its clock's warm-up
@@ -439,6 +442,28 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             log.error("%s: %s", self.id, text)
         self.error = text
         self._status_now.set()
+
+
+def release_session(session, entities: list[Any], wait_s: float) -> bool:
+    """Undeclare ``entities`` and close ``session`` (None: one not ours, left open), waiting
+    ``wait_s`` at most; True if done in time. The rest goes on in a daemon thread."""
+    def release() -> None:
+        for ent in entities:
+            try:
+                ent.undeclare()
+            except Exception:
+                pass
+        if session is not None:
+            try:
+                session.close()
+            except Exception as exc:  # zenoh.ZError: close operation timed out (a silent link)
+                log.warning("Zenoh session not closed cleanly: %s", exc)
+    t = threading.Thread(target=release, name="zenoh-close", daemon=True)
+    t.start()
+    t.join(wait_s)
+    if t.is_alive():
+        log.warning("the Zenoh session's close did not finish within %.1f s (a silent link); leaving it", wait_s)
+    return not t.is_alive()
 
 
 def _open_session(conf, cid: str, at_priority: bool):
