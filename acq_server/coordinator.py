@@ -42,6 +42,7 @@ from . import experiment_record
 from .adoption import RunAdoption
 from .collect import collect_client
 from .notes import RunNotes
+from .owed import OWED_CLOSE_WAIT_S, OwedStops
 from .registry import Registry
 from .run_results import (
     actual_times,
@@ -61,7 +62,7 @@ STATUS_RING = 4096  # statuses held for the registry's thread: 16 s of 256 clien
 RECENT_RUNS = 20  # runs of the session in a status reply (the console lists them with their verdicts)
 
 
-class Coordinator(RunAdoption, RunNotes):
+class Coordinator(RunAdoption, RunNotes, OwedStops):
     """The lab's coordinator, and the router that clients and operator tools connect to.
 
     With a roles file the router and the coordinator are two Zenoh sessions in
@@ -101,6 +102,8 @@ class Coordinator(RunAdoption, RunNotes):
         # notes reach the clients from here, so that a note command is answered at once
         self._note_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coord-note")
         self._notes_pending: list[Any] = []
+        self._init_owed()
+        self._init_inherited()
 
     # -- lifecycle ---------------------------------------------------------------------
     def open(self) -> "Coordinator":
@@ -167,6 +170,7 @@ class Coordinator(RunAdoption, RunNotes):
         if self._status_thread is not None:
             self._status_thread.join(timeout=10)
         self._note_pool.shutdown(wait=True, cancel_futures=True)
+        self._close_owed()
         self._close_sessions()
 
     def __enter__(self) -> "Coordinator":
@@ -258,8 +262,12 @@ class Coordinator(RunAdoption, RunNotes):
 
     def status(self) -> dict[str, Any]:
         """Session, current run and every client's state (with the run's coverage so far)."""
+        self._settle_inherited()
         with self._doc_lock:
             run = self.session.current_run()
+            if run is not None and run["number"] in self._inherited and not self._recording(self.session.name,
+                                                                                             run["number"]):
+                run = None  # left open by the coordinator before, and no client has said it records it yet
             clients = self.registry.snapshot()
             if run is not None and run.get("scheduled_start_ns"):
                 for cid, e in clients.items():
@@ -283,6 +291,8 @@ class Coordinator(RunAdoption, RunNotes):
             P.check_name(name, "run name")
         meta = check_run_meta(meta)
         with self._op_lock:
+            self._await_deliveries(self.timeout + OWED_CLOSE_WAIT_S)
+            self._settle_inherited(wait=True)
             with self._doc_lock:
                 cur = self.session.current_run()
                 if cur is not None:
@@ -325,10 +335,15 @@ class Coordinator(RunAdoption, RunNotes):
         """Stop the current run at now + ``at_s`` on every client; wait for their files to close."""
         with self._op_lock:
             self._flush_notes()
+            self._settle_inherited(wait=True)
             with self._doc_lock:
                 run = self.session.current_run()
-                if run is None:
+                ended = self._ended_recorders() if run is None else {}
+                if run is None and not ended:
                     raise CoordinatorError(f"no run is in progress in session {self.session.name}{self._foreign_runs()}")
+            if run is None:  # ended here, still recorded there: their owed stops, now
+                return self._stop_ended(max(ended))
+            with self._doc_lock:
                 number, sess = run["number"], self.session.name
                 ids = sorted(set(run["clients"]) | set(self._recording(sess, number)))
             at_ns = self.clock() + int(at_s * 1e9)
@@ -342,6 +357,8 @@ class Coordinator(RunAdoption, RunNotes):
                 for c in ids:
                     entry = run["clients"].setdefault(c, {})
                     entry.update(client_result(self.registry.get(c), res[c], closed.get(c)))
+                    if not res[c]["ok"] and closed.get(c) is None:
+                        self._owe(entry, "stop", at_ns, self.clock())
                     entry["coverage"] = coverage(run, entry, closed.get(c))
                 actual_times(run)
                 run["state"] = "stopped"
@@ -440,7 +457,7 @@ class Coordinator(RunAdoption, RunNotes):
         seen = {}
         for c, e in self.registry.snapshot().items():
             run = (e["status"] or {}).get("run")
-            if e["alive"] and run:
+            if e["alive"] and run and run.get("session") != self.session.name:
                 seen.setdefault((run["session"], run["run"]), []).append(c)
         return "".join(f"; {', '.join(ids)} record session {s} run {n}: restart the coordinator with --session {s} to stop it"
                        for (s, n), ids in seen.items())

@@ -42,6 +42,7 @@ class Session:
         self.data_dir = data_dir
         self.name = P.check_name(name, "session")
         self.doc = doc
+        self.created = False  # made by this process (not resumed from its manifest)
 
     @property
     def folder(self) -> str:
@@ -69,6 +70,7 @@ class Session:
         doc = {"format": "handle-session", "version": MANIFEST_VERSION, "session": name,
                "created_ns": time.time_ns(), "clients": {}, "runs": [], "notes": []}
         s = cls(data_dir, name, doc)
+        s.created = True
         s.save()
         return s
 
