@@ -10,7 +10,7 @@ import time
 from typing import Any
 
 from acq_common import protocol as P
-from formats.coverage import COMPLETE, INCOMPLETE, judge_client
+from formats.coverage import COMPLETE, INCOMPLETE, judge_client, judge_stream
 
 LIVE_LAG_NS = 1_000_000_000  # a live verdict leaves out the latest second: those samples may still be on their way
 
@@ -40,8 +40,25 @@ def live_coverage(run: dict[str, Any], e: dict[str, Any]) -> dict[str, Any]:
     upto = st.get("t_ns", 0) + off - LIVE_LAG_NS  # samples younger than this may still be on their way
     if upto <= start:
         return {"verdict": COMPLETE, "reasons": [], "streams": {}}
-    cov = judge_client(start_ns=start, stop_ns=upto, offset_ns=off, streams=rec.get("counts") or {},
+    streams = rec.get("counts") or {}
+    cov = judge_client(start_ns=start, stop_ns=upto, offset_ns=off, streams={},
                        dropped=rec.get("dropped", 0), closed="clean", outages=rec.get("outages"), error="")
+    cov["reasons"] = [r for r in cov["reasons"] if r != "no streams recorded"] if streams else cov["reasons"]
+    for name, s in streams.items():
+        # A stream's window ends at the later of ``upto`` and just after its latest sample written:
+        # its count holds every sample up to there (a window ending before them counted them as
+        # excess: +27 % four seconds into every run), and a stream that stalled still falls short.
+        rate, last = s.get("rate_hz"), s.get("last_t_ns")
+        end = upto if not rate or last is None else max(upto, last + off + int(1e9 / rate))
+        first = s.get("first_t_ns")
+        cov["streams"][name] = judge_stream(
+            start_ns=start, stop_ns=end, rate_hz=rate, count=s.get("count", 0),
+            first_ns=None if first is None else first + off, last_ns=None if last is None else last + off,
+            gaps=s.get("gaps"))
+    if cov["reasons"] or any(v["verdict"] != COMPLETE for v in cov["streams"].values()):
+        cov["verdict"] = INCOMPLETE
+    else:
+        cov["verdict"] = COMPLETE
     if st.get("device_state") == "lost":
         cov["verdict"] = INCOMPLETE
         cov["reasons"].append("device lost (reconnecting)")
