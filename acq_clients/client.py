@@ -20,6 +20,7 @@ the status it publishes lets a restarted coordinator learn where it stands.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -43,9 +44,12 @@ from .clock_keeping import ClockKeeping
 from .clocksync import OffsetEstimate
 from .devices.base import Device, DeviceState
 from .file_service import FileService
+from .ntpstatus import kernel_clock_state
 from .ntpstatus import preload as preload_ntp
 from .publishing import StatusPublishing
 from .recorder import RunRecorder, RunSummary, jsonable, preload_writers
+from .reserve import room_for_a_run, size_text
+from .shutdown import SESSION_CLOSE_WAIT_S, THREAD_JOIN_S, release_session
 from .writing import WRITE_MIN_FRAMES, WriterThread, _group
 
 log = logging.getLogger("handle.client")
@@ -54,12 +58,7 @@ PREPARE_STREAM_WAIT_S = 3.5  # a prepare answers once the device streams, or aft
 # coordinator's prepare deadline is 5 s: its reply still comes in time)
 
 
-# A shutdown ends within 2 s of the signal whatever the network does: the threads get THREAD_JOIN_S
-# (a thread blocked on a silent link is left behind, daemon), the files are closed, and the
-# Zenoh session then gets SESSION_CLOSE_WAIT_S (its close waits for its links: 10 s on a silent one).
-THREAD_JOIN_S = 0.5
-SESSION_CLOSE_WAIT_S = 0.8
-
+SIGNAL_POLL_S = 0.2
 _command_thread = threading.local()  # ``raised``: this command thread asked for the reading priority
 
 
@@ -95,6 +94,9 @@ class ClientOptions:
     max_offset_jump_ns: int = 50_000_000
     read_priority: bool = True  # the reading thread asks for a higher priority (acq_common/priority.py)
     clock: Callable[[], int] = time.time_ns
+    # The kernel's clock discipline state (read-only adjtimex); the tests give a slewing one, which
+    # this machine's clock must never be made to do.
+    kernel_clock: Callable[[], dict[str, Any]] = kernel_clock_state
 
     def __post_init__(self) -> None:
         P.check_name(self.client_id, "client id")
@@ -144,6 +146,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._recent_delays: deque[tuple[int, int]] = deque()  # (t_ns, delay_ns) of the last minute's probes
         self.clock_jumps = 0  # estimates refused during the current or last run
         self.clock_warning = ""
+        self.clock_slew: dict[str, Any] | None = None  # the kernel slews the clock beyond SLEW_WARN_PPM
         self._known_warned = False
         self.received: dict[str, int] = {}
         self._rates: dict[str, float] = {}
@@ -153,7 +156,9 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._closed_cache: dict[str, tuple[int, int, str]] = {}
         self.session = None
         self.connected = threading.Event()
-        self._since = time.monotonic()  # when the session opened
+        self._since = time.monotonic()  # when the session opened (or the coordinator came back)
+        self._coord_up: bool | None = None  # the session reaches the coordinator's router (status thread)
+        self._coord_lost_at: float | None = None
         preload_writers()
         preload_ntp()
 
@@ -222,7 +227,10 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             t.start()
         log.info("%s: connected, device %s", self.id, self.dev.device)
         try:
-            stop.wait()
+            # Woken at least every SIGNAL_POLL_S: a signal taken by another thread (Zenoh's) only sets a
+            # flag, and a main thread blocked without a timeout would never run its handler.
+            while not stop.wait(SIGNAL_POLL_S):
+                pass
         finally:
             self._halt()
             self._probe_now.set()
@@ -257,6 +265,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             if (s.session, s.run) == (session, run):
                 return {"already": True, "files": s.files}
             raise P.ProtocolError(f"busy with {s.session} run {s.run}; stop it first")
+        self._check_room()
         if not self._dev_ready.wait(3.0) or not self._device_back(2.0 * self.dev.retry_interval_s):
             raise RecorderError(f"device {self.dev.device} is not connected: {self.dev.stats.last_error or self.error}")
         header = Header(
@@ -284,6 +293,18 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
                         "after the run's start", self.id, PREPARE_STREAM_WAIT_S)
         log.info("%s: prepared %s run %d", self.id, session, run)
         return {"files": rec.summary.files, "streaming": streaming}
+
+    def _check_room(self) -> None:
+        """Refuse a run that a full (or nearly full) disk could not record, naming the space free."""
+        try:
+            os.makedirs(self.opt.data_dir, exist_ok=True)
+            free, need = room_for_a_run(self.opt.data_dir, self.id)
+        except OSError as exc:
+            raise RecorderError(f"the data folder cannot be used: {exc.strerror}") from exc
+        if free < need:
+            raise RecorderError(f"disk full: {size_text(free)} free on the client's data disk, a run needs {size_text(need)} "
+                                "at least (its reserve for closing the files, and as much for its first samples); "
+                                "free some space there, or restart the client with --data on another disk")
 
     def _await_streaming(self, timeout: float) -> bool:
         """Until the device streams (``timeout`` at most), the lock released meanwhile.
@@ -442,28 +463,6 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             log.error("%s: %s", self.id, text)
         self.error = text
         self._status_now.set()
-
-
-def release_session(session, entities: list[Any], wait_s: float) -> bool:
-    """Undeclare ``entities`` and close ``session`` (None: one not ours, left open), waiting
-    ``wait_s`` at most; True if done in time. The rest goes on in a daemon thread."""
-    def release() -> None:
-        for ent in entities:
-            try:
-                ent.undeclare()
-            except Exception:
-                pass
-        if session is not None:
-            try:
-                session.close()
-            except Exception as exc:  # zenoh.ZError: close operation timed out (a silent link)
-                log.warning("Zenoh session not closed cleanly: %s", exc)
-    t = threading.Thread(target=release, name="zenoh-close", daemon=True)
-    t.start()
-    t.join(wait_s)
-    if t.is_alive():
-        log.warning("the Zenoh session's close did not finish within %.1f s (a silent link); leaving it", wait_s)
-    return not t.is_alive()
 
 
 def _open_session(conf, cid: str, at_priority: bool):

@@ -36,6 +36,7 @@ class StatusPublishing:
                     self._rates = {k: (v - last_counts.get(k, 0)) / (now - last_t) for k, v in counts.items()}
                     last_counts, last_t = counts, now
                 self._publish_status()
+                self._watch_coordinator()
                 next_status = now + self.opt.status_period_s
             if self.opt.live_hz > 0:
                 if self._dev_ready.is_set():
@@ -43,6 +44,30 @@ class StatusPublishing:
                 self._publish_live()
             # live samples only come while the device streams; until then, the next status
             self._status_now.wait(period if self._want_streaming.is_set() else max(0.0, next_status - time.monotonic()))
+
+    def _coordinator_up(self) -> bool | None:
+        """Whether the session reaches a router (the coordinator's); None: cannot tell (closing)."""
+        try:
+            return bool(self.session.info.routers_zid())
+        except Exception:
+            return None
+
+    def _watch_coordinator(self) -> None:
+        """Say when the coordinator is lost and when it is back (the recording goes on either way)."""
+        up = self._coordinator_up()
+        if up is None or up == self._coord_up:
+            return
+        now = time.monotonic()
+        if not up:
+            self._coord_lost_at = now
+            log.warning("%s: lost the coordinator at %s (no link to it: it stopped, or the network is cut); "
+                        "recording goes on to this disk, and the coordinator learns where this client stands "
+                        "when it is back", self.id, time.strftime("%H:%M:%S"))
+        elif self._coord_lost_at is not None:
+            log.warning("%s: the coordinator is back after %.1f s", self.id, now - self._coord_lost_at)
+            self._since = now  # a registry that has not seen this client yet is no refusal for a while
+            self._coord_lost_at = None
+        self._coord_up = up
 
     def _publish_status(self) -> None:
         try:
@@ -104,7 +129,7 @@ class StatusPublishing:
                 "rates": {k: round(v, 2) for k, v in self._rates.items()},
                 "dropped": st.dropped + self._backlog_dropped, "parse_errors": st.parse_errors,
                 "backlog": self._produced - self._consumed, "error": self.error,
-                "disk_free": _disk_free(self.opt.data_dir),
+                "disk_free": _disk_free(self.opt.data_dir), "clock_slew": self.clock_slew,
                 "clock": None if est is None else {
                     "offset_ns": est.offset_ns, "delay_ns": est.delay_ns, "error_ns": est.error_ns,
                     "t_ns": est.t_ns, "jumps": self.clock_jumps, "warning": self.clock_warning},

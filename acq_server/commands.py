@@ -159,7 +159,8 @@ def run_server(args: argparse.Namespace) -> int:
         access = "access control from " + settings.roles_file if settings.roles_file else "no access control"
         print(f"coordinator ready: session {coord.session.name}, data {data}, "
               f"listening on {', '.join(settings.listen or [P.DEFAULT_LISTEN])} ({access})", flush=True)
-        stop.wait()
+        while not stop.wait(0.2):  # a timeout: a signal taken by a Zenoh thread only sets a flag for this one
+            pass
         # Closing was once seen to take over 15 s (one test run in hundreds; cause unknown).
         # A stop must end the server, and the session document is saved at every change, so
         # nothing is lost: past the grace time every thread's stack goes to stderr, then it exits.
@@ -327,6 +328,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         err = f"  ERROR {s['error']}" if s.get("error") else ""
         if clock.get("warning"):
             err += f"  CLOCK {clock['warning']}"
+        if (s.get("clock_slew") or {}).get("warning"):
+            err += f"  CLOCK {s['clock_slew']['warning']}"
         if s.get("run"):
             err = f"  run {s['run']['run']}: {_stream_counts(s['run'].get('counts'))} written" + err
         if c.get("coverage"):
