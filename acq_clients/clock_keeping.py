@@ -17,7 +17,7 @@ from acq_common.priority import raise_priority
 from formats.meta import ClockRecord
 
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
-from .ntpstatus import ntp_status
+from .ntpstatus import SLEW_WARN_PPM, ntp_status
 from .recorder import jsonable
 
 log = logging.getLogger("handle.client")
@@ -61,6 +61,7 @@ class ClockKeeping:
                 next_probe = time.monotonic() + self.opt.probe_period_s
                 est = self._probe()
             ntp = self._ntp() if phase in ("prepare", "stop") else None
+            self._check_slew()
             with self._lock:
                 rec = self.recorder
                 jump = self._jump(est) if rec is not None else None
@@ -73,8 +74,36 @@ class ClockKeeping:
                     rec.add_clock(self._offset_record(est, phase, jump))
                     self._stop_clock_written |= phase == "stop" and jump is None
                 if ntp is not None:
+                    if self.clock_slew is not None:  # slewing when the run began or ends
+                        ntp = {**ntp, "flag": "slew", "slew_ppm": self.clock_slew["ppm"], "bound_ppm": SLEW_WARN_PPM}
                     rec.add_clock(ClockRecord(kind="ntp", t_ns=self.clock(), phase=phase, fields=ntp,
                                               offset_ns=_ntp_offset(ntp)))
+
+    def _check_slew(self) -> None:
+        """Report a clock the kernel slews beyond SLEW_WARN_PPM (status, log, and an NTP record
+        flagged ``slew`` in the run's files when it begins and ``slew_end`` when it ends)."""
+        k = self.opt.kernel_clock()
+        ppm = k.get("slew_ppm") if k.get("available") else None
+        slewing = isinstance(ppm, (int, float)) and abs(ppm) > SLEW_WARN_PPM
+        was = self.clock_slew is not None
+        if slewing:
+            since = self.clock_slew["since_ns"] if was else self.clock()
+            self.clock_slew = {"ppm": ppm, "since_ns": since, "bound_ppm": SLEW_WARN_PPM,
+                               "warning": f"the system clock is slewed by {ppm:+.0f} ppm (beyond {SLEW_WARN_PPM:g}): "
+                                          "sample times stretch by as much while it lasts"}
+        else:
+            self.clock_slew = None
+        if slewing == was:
+            return
+        if slewing:
+            log.error("%s: %s", self.id, self.clock_slew["warning"])
+        else:
+            log.warning("%s: the system clock's slew is back within %g ppm (%s ppm)", self.id, SLEW_WARN_PPM, ppm)
+        with self._lock:
+            if self.recorder is not None:
+                self.recorder.add_clock(ClockRecord(kind="ntp", t_ns=self.clock(), phase="run", fields=jsonable(
+                    {"kernel": k, "flag": "slew" if slewing else "slew_end", "bound_ppm": SLEW_WARN_PPM})))
+        self._status_now.set()
 
     def _estimate_fresh(self) -> bool:
         """Whether the estimate in use was taken within the last probe period."""
@@ -128,6 +157,8 @@ class ClockKeeping:
                 return t2, t3
             except P.RefusedError as exc:
                 unreachable = True
+                if not self._coordinator_up():  # no link to the coordinator: nobody to refuse (status says so)
+                    return None
                 self._warn_once(f"the coordinator's time service refused this client ({exc}); is {self.id!r} a "
                                 "client in the lab's roles.toml, with this client's credential?")
                 return None
@@ -142,7 +173,8 @@ class ClockKeeping:
                               on_probe=lambda p: self._recent_delays.append((p.t4, p.delay_ns)))
         except ClockSyncError:
             return None
-        if known and known[-1] is False and self.connected.is_set() and time.monotonic() - self._since > 5:
+        if known and known[-1] is False and self.connected.is_set() and time.monotonic() - self._since > 5 \
+                and self._coord_up:
             self._warn_once(f"the coordinator does not see client {self.id!r}: its declarations are refused. Is "
                             f"{self.id!r} the name of this client's credential, with role client in roles.toml?")
         return est

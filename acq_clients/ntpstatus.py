@@ -13,12 +13,19 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
+import os
 import sys
 import time
 from typing import Any
 
 _TIME_STATES = {0: "ok", 1: "insert_leap", 2: "delete_leap", 3: "leap_in_progress", 4: "leap_done", 5: "error"}
 STA_UNSYNC = 0x0040
+STA_NANO = 0x2000
+# A clock slewed faster than this is reported (status and files): beyond any crystal's drift and
+# beyond the kernel PLL's own 500 ppm frequency limit, so it is a tick adjustment (chronyd
+# corrects a large offset so, up to 83 333 ppm) and the run's sample times stretch or shrink
+# by as much. Seen: 5000 ppm for 11 minutes.
+SLEW_WARN_PPM = 500.0
 
 
 class _Timeval(ctypes.Structure):
@@ -77,8 +84,12 @@ def kernel_clock_state() -> dict[str, Any]:
     state = libc.adjtimex(ctypes.byref(tx))
     if state < 0:
         return {"available": False, "reason": f"adjtimex failed: errno {ctypes.get_errno()}"}
+    hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     return {
         "available": True,
+        "slew_ppm": round(slew_ppm(tx.freq, tx.tick, hz), 3),
+        "tick_us": tx.tick,
+        "offset_ns": tx.offset if tx.status & STA_NANO else tx.offset * 1000,
         "state": _TIME_STATES.get(state, str(state)),
         "synchronised": not (tx.status & STA_UNSYNC),
         "status_bits": tx.status,
@@ -87,6 +98,13 @@ def kernel_clock_state() -> dict[str, Any]:
         "freq_ppm": tx.freq / 65536.0,
         "tai_offset_s": tx.tai,
     }
+
+
+def slew_ppm(freq: int, tick_us: int, hz: int = 100) -> float:
+    """How fast the kernel runs the clock off true rate, in ppm: the PLL frequency (``freq``, in
+    2^-16 ppm) plus a tick adjusted away from its nominal ``1e6 / hz`` µs."""
+    nominal = 1_000_000 / hz
+    return freq / 65536.0 + (tick_us - nominal) / nominal * 1e6
 
 
 def query_server(server: str, *, port: int = 123, timeout: float = 1.0) -> dict[str, Any]:

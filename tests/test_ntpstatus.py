@@ -45,3 +45,13 @@ def test_combined_status_without_server():
     status = ntp_status(None)
     assert status["server"] == {"ok": False, "reason": "no NTP server configured"}
     assert "kernel" in status
+
+
+def test_slew_is_frequency_plus_tick_adjustment():
+    from acq_clients.ntpstatus import slew_ppm
+
+    assert slew_ppm(0, 10000, 100) == 0.0
+    assert slew_ppm(65536 * 12, 10000, 100) == 12.0  # the PLL's frequency, in 2^-16 ppm
+    assert slew_ppm(0, 10050, 100) == 5000.0  # a tick of 10 050 µs: 5000 ppm fast (chronyd's slew of an offset)
+    state = kernel_clock_state()
+    assert isinstance(state["slew_ppm"], float) and isinstance(state["tick_us"], int)
