@@ -159,6 +159,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._since = time.monotonic()  # when the session opened (or the coordinator came back)
         self._coord_up: bool | None = None  # the session reaches the coordinator's router (status thread)
         self._coord_lost_at: float | None = None
+        self._status_seq = 0  # statuses published (status thread)
         preload_writers()
         preload_ntp()
 

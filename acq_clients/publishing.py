@@ -70,8 +70,9 @@ class StatusPublishing:
         self._coord_up = up
 
     def _publish_status(self) -> None:
+        self._status_seq += 1  # the coordinator counts the statuses it never took by the gaps
         try:
-            self._status_pub.put(P.encode(self.status()))
+            self._status_pub.put(P.encode({**self.status(), "seq": self._status_seq}))
         except Exception as exc:  # the session may be closing
             log.debug("status not published: %s", exc)
 

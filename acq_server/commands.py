@@ -320,6 +320,9 @@ def cmd_status(args: argparse.Namespace) -> int:
     run = st.get("run")
     _out(f"session {st['session']}  runs {st['runs']}  "
           + (f"current run {run['number']} {run['name']!r} {run['state']}" if run else "no run in progress"))
+    if st.get("statuses_missed"):
+        _out(f"  WARNING {st['statuses_missed']} client status(es) dropped: the coordinator fell behind "
+             "(its status ring was full); the states shown are the latest taken")
     for cid, c in st["clients"].items():
         s = c.get("status") or {}
         clock = s.get("clock") or {}

@@ -274,7 +274,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops):
                     if cid in run["clients"]:
                         e["coverage"] = live_coverage(run, e)
             # no server paths: the status goes to every operator and viewer
-            return {"session": self.session.name, "t_ns": self.clock(),
+            return {"session": self.session.name, "t_ns": self.clock(), "statuses_missed": self.registry.statuses_missed,
                     "run": run, "runs": len(self.session.runs),
                     "recent_runs": [r for r in self.session.runs[-RECENT_RUNS:] if r is not run],
                     "clients": clients}

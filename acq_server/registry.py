@@ -32,6 +32,10 @@ class ClientEntry:
     lost_ns: int | None = None
     status_ns: int = 0  # coordinator clock when the last status arrived
     joins: int = 0
+    # Statuses this client published that never reached the registry while it stayed connected
+    # (its ``seq`` skipped them): the coordinator's status ring was full and dropped the oldest.
+    statuses_missed: int = 0
+    _seq: tuple[int, int] | None = None  # (joins, seq) of the last status taken
 
     def to_dict(self) -> dict[str, Any]:
         st = self.status or {}
@@ -39,7 +43,7 @@ class ClientEntry:
             "id": self.id, "alive": self.alive, "state": st.get("state", "unknown") if self.alive else "lost",
             "device": st.get("device"), "joined_ns": self.joined_ns, "lost_ns": self.lost_ns,
             "status_age_s": round((time.time_ns() - self.status_ns) / 1e9, 2) if self.status_ns else None,
-            "joins": self.joins, "status": st,
+            "joins": self.joins, "statuses_missed": self.statuses_missed, "status": st,
         }
 
 
@@ -53,6 +57,7 @@ class Registry:
         self.clock = clock
         self.clients: dict[str, ClientEntry] = {}
         self.rejected = 0
+        self.statuses_missed = 0  # all clients' (ClientEntry.statuses_missed)
         self._cond = threading.Condition()
         self._on_status = on_status
         self._on_presence = on_presence
@@ -100,9 +105,22 @@ class Registry:
                 e.joins += 1
                 e.joined_ns = self.clock()
             e.status, e.status_ns = msg, self.clock()
+            self._count_missed(e, msg.get("seq"))
             self._cond.notify_all()
         if self._on_status is not None:
             self._on_status(cid, msg)
+
+    def _count_missed(self, e: ClientEntry, seq: Any) -> None:
+        """Statuses skipped in a client's ``seq`` while it stayed connected (lock held)."""
+        if not isinstance(seq, int) or isinstance(seq, bool):
+            return
+        if e._seq is not None and e._seq[0] == e.joins and seq > e._seq[1] + 1:
+            n = seq - e._seq[1] - 1
+            e.statuses_missed += n
+            self.statuses_missed += n
+            log.warning("%d status(es) of %s dropped before the registry took them (%d in all): the "
+                        "coordinator fell behind and its status ring was full", n, e.id, self.statuses_missed)
+        e._seq = (e.joins, seq)
 
     @staticmethod
     def _check_status(cid: str, msg: dict[str, Any]) -> None:
