@@ -23,6 +23,7 @@ from .run_results import actual_times, client_result, coverage
 
 log = logging.getLogger("handle.coordinator")
 ACTIVE = (P.PREPARED, P.RECORDING, P.STOPPING)
+RECENT_OWED = 20  # the runs whose owed stops a client's status may settle (the newest)
 OWED_CLOSE_WAIT_S = 10.0  # a delivered stop's files: the client's stop wait (3 s) and its status, with room
 OWED_NOTE = ("; the stop is owed: it is delivered, at the run's stop instant, as soon as the client is "
              "reachable again (the run's record then says how late)")
@@ -51,25 +52,30 @@ class OwedStops:
         results are owed gets them."""
         rec = status.get("run")
         sess = self.session.name
+        recording = None
         if rec is not None and status.get("state") in ACTIVE and rec.get("session") == sess:
-            number = rec.get("run")
-            if not isinstance(number, int) or not self.session.has_run(number):
-                return
-            run = self.session.run(number)
-            if run["state"] == "stopped" and rec.get("stop_ns") is None:
-                self._deliver_later(cid, number, "stop", run.get("scheduled_stop_ns") or self.clock())
-            elif run["state"] == "failed":
-                self._deliver_later(cid, number, "abort", self.clock())
-            return
+            recording = rec.get("run")
+            if isinstance(recording, int) and self.session.has_run(recording):
+                run = self.session.run(recording)
+                if run["state"] == "stopped" and rec.get("stop_ns") is None:
+                    self._deliver_later(cid, recording, "stop", run.get("scheduled_stop_ns") or self.clock())
+                elif run["state"] == "failed":
+                    self._deliver_later(cid, recording, "abort", self.clock())
         last = status.get("last_run")
-        if last and last.get("session") == sess and isinstance(last.get("run"), int) \
-                and self.session.has_run(last["run"]):
-            run = self.session.run(last["run"])
+        busy = cid in self._delivering and not self._delivering[cid].done()
+        for run in self.session.runs[-RECENT_OWED:]:
             entry = run["clients"].get(cid) or {}
-            if "owed" in entry and run["state"] == "stopped" and cid not in self._delivering:
-                # the stop arrived but its reply did not, or the files closed otherwise (aborted)
-                self._settle(cid, run, {"ok": True}, last, None)
-                self._save()
+            if "owed" not in entry or run["state"] != "stopped" or run["number"] == recording or busy:
+                continue
+            # the stop arrived but its reply did not, or the files closed otherwise (aborted, or cut
+            # by a crash: the client is back without the run open); nothing is left to deliver
+            mine = last if last and last.get("session") == sess and last.get("run") == run["number"] else None
+            self._settle(cid, run, {"ok": True}, mine, None)
+            if mine is None:
+                entry["error"] = ("the client came back without the run open: its files were closed otherwise "
+                                  "(a crash or restart; handle collect says how they ended)")
+                entry["coverage"] = coverage(run, entry, None)
+            self._save()
 
     def _deliver_later(self, cid: str, number: int, op: str, at_ns: int) -> None:
         if cid in self._delivering and not self._delivering[cid].done():

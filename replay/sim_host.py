@@ -75,6 +75,11 @@ class SimProcess:
         self._send("control " + json.dumps(msg))
         self._reply("control", REPLY_TIMEOUT_S)
 
+    def inject(self, data: bytes) -> None:
+        """Send ``data`` raw on the simulated link before the next record (the simulator's ``inject``)."""
+        self._send("inject " + data.hex())
+        self._reply("inject", REPLY_TIMEOUT_S)
+
     @property
     def records_sent(self) -> int:
         self._send("sent")
@@ -196,12 +201,24 @@ def main() -> int:
                 _answer(stdout, {"done": sim.slots_done})
             elif word == "control":
                 _answer(stdout, _control(spec["options"].get("source"), value))
+            elif word == "inject":
+                _answer(stdout, _inject(sim, value))
     except BrokenPipeError:
         pass  # the lab is gone
     finally:
         sim.stop()
         _close(source)
     return 0
+
+
+def _inject(sim: Any, hexdata: str) -> dict[str, Any]:
+    if not hasattr(sim, "inject"):
+        return {"error": "this simulator takes no injected bytes"}
+    try:
+        sim.inject(bytes.fromhex(hexdata))
+    except ValueError as exc:
+        return {"error": f"inject: {exc}"}
+    return {"inject": True}
 
 
 def _close(source: Any) -> None:
