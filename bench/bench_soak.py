@@ -277,6 +277,7 @@ def account(lab: SoakLab) -> dict[str, Any]:
         dur = ((run.get("scheduled_stop_ns") or 0) - (run.get("scheduled_start_ns") or 0)) / 1e9
         out["ended"] &= run["state"] in ("stopped", "failed")
         for cid, e in run["clients"].items():
+            out["ended"] &= "owed" not in e
             cov = e.get("coverage") or {}
             row = {"run": run["number"], "client": cid, "verdict": cov.get("verdict", "?"),
                    "reasons": "; ".join(cov.get("reasons", []) + [f"{s}: {', '.join(v['reasons'])}" for s, v in
