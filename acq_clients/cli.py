@@ -115,7 +115,12 @@ def run_client(args: argparse.Namespace) -> int:
     if args.exit_with_stdin:
         threading.Thread(target=stop_at_end_of_input, args=(stop,), name="stdin-watch", daemon=True).start()
     logging.getLogger("handle.client").info("client %s (%s) starting, data in %s", cid, device, data)
-    AcqClient(dev, opts).serve(stop)
+    client = AcqClient(dev, opts)
+    client.serve(stop)
+    if not client.released:  # its session's close still waits for a silent link: no longer
+        from .shutdown import exit_now
+
+        exit_now(0)
     return 0
 
 

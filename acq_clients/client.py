@@ -156,9 +156,11 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._closed_cache: dict[str, tuple[int, int, str]] = {}
         self.session = None
         self.connected = threading.Event()
+        self.released = True  # the Zenoh session was closed in time at the end of serve()
         self._since = time.monotonic()  # when the session opened (or the coordinator came back)
         self._coord_up: bool | None = None  # the session reaches the coordinator's router (status thread)
         self._coord_lost_at: float | None = None
+        self._coord_up_since: float | None = None  # since when the session reaches the coordinator
         self._status_seq = 0  # statuses published (status thread)
         preload_writers()
         preload_ntp()
@@ -188,7 +190,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         finally:
             # The files first: a session's close waits for its links, and a silent one held it for 10 s.
             self._shutdown(threads)
-            release_session(self.session if own else None, entities, SESSION_CLOSE_WAIT_S)
+            self.released = release_session(self.session if own else None, entities, SESSION_CLOSE_WAIT_S)
 
     def _connect(self, stop: threading.Event):
         import zenoh
@@ -235,7 +237,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         finally:
             self._halt()
             self._probe_now.set()
-            threads.extend(workers)  # joined by the shutdown, within its bound
+            # the clock and status threads are not waited for: one may be blocked on a silent link
             entities.extend(self._live_pubs.values())
 
     def _halt(self) -> None:
@@ -265,7 +267,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             s = rec.summary
             if (s.session, s.run) == (session, run):
                 return {"already": True, "files": s.files}
-            raise P.ProtocolError(f"busy with {s.session} run {s.run}; stop it first")
+            raise P.ProtocolError(f"busy with {s.session} run {s.run}; stop it first (handle run stop)")
         self._check_room()
         if not self._dev_ready.wait(3.0) or not self._device_back(2.0 * self.dev.retry_interval_s):
             raise RecorderError(f"device {self.dev.device} is not connected: {self.dev.stats.last_error or self.error}")

@@ -157,7 +157,7 @@ class ClockKeeping:
                 return t2, t3
             except P.RefusedError as exc:
                 unreachable = True
-                if not self._coordinator_up():  # no link to the coordinator: nobody to refuse (status says so)
+                if not self._coordinator_settled():  # no link to the coordinator, or one just made: no refusal
                     return None
                 self._warn_once(f"the coordinator's time service refused this client ({exc}); is {self.id!r} a "
                                 "client in the lab's roles.toml, with this client's credential?")
@@ -174,7 +174,7 @@ class ClockKeeping:
         except ClockSyncError:
             return None
         if known and known[-1] is False and self.connected.is_set() and time.monotonic() - self._since > 5 \
-                and self._coord_up:
+                and self._coordinator_settled():
             self._warn_once(f"the coordinator does not see client {self.id!r}: its declarations are refused. Is "
                             f"{self.id!r} the name of this client's credential, with role client in roles.toml?")
         return est

@@ -17,6 +17,9 @@ from typing import Any
 from acq_common import protocol as P
 
 log = logging.getLogger("handle.client")
+# A coordinator that was just reached (started, restarted, a link mended) may not serve its
+# time service yet: a refusal within this long of reaching it blames nobody.
+REFUSAL_GRACE_S = 3.0
 
 
 class StatusPublishing:
@@ -48,9 +51,18 @@ class StatusPublishing:
     def _coordinator_up(self) -> bool | None:
         """Whether the session reaches a router (the coordinator's); None: cannot tell (closing)."""
         try:
-            return bool(self.session.info.routers_zid())
+            up = bool(self.session.info.routers_zid())
         except Exception:
             return None
+        if not up:
+            self._coord_up_since = None
+        elif self._coord_up_since is None:
+            self._coord_up_since = time.monotonic()
+        return up
+
+    def _coordinator_settled(self) -> bool:
+        """The coordinator has been reachable for REFUSAL_GRACE_S: a refusal now is one."""
+        return bool(self._coordinator_up()) and time.monotonic() - self._coord_up_since >= REFUSAL_GRACE_S
 
     def _watch_coordinator(self) -> None:
         """Say when the coordinator is lost and when it is back (the recording goes on either way)."""

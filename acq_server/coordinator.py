@@ -296,7 +296,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops):
             with self._doc_lock:
                 cur = self.session.current_run()
                 if cur is not None:
-                    raise CoordinatorError(f"run {cur['number']} is still {cur['state']}; stop it first")
+                    raise CoordinatorError(f"run {cur['number']} is still {cur['state']}; stop it first (handle run stop)")
                 ids = self._targets(clients)
                 number = self.session.next_number()
                 run = self.session.new_run(number, name)
