@@ -183,6 +183,7 @@ class RunRecorder:
         for name in header.streams:  # every stream is reported, also one that never gave a sample
             rate = (rates or {}).get(name) or stream(name).rate_hz
             self.summary.counts[name] = StreamCount(rate_hz=rate, gaps=tracker_for(rate, seq_source))
+        self.stop_late_noted = False  # the files have their stop_late event
         self.reserve = DiskReserve(data_dir, header.client_id)
         self.writers = []
         try:

@@ -13,6 +13,7 @@ import time
 from typing import Any
 
 from formats.frames import Frame, FrameBlock
+from formats.meta import STOP_LATE, Event
 
 from .acquisition import IDLE_WAIT_S
 from .devices.base import DeviceState
@@ -64,6 +65,8 @@ class WriterThread:
                 for r in fits:
                     rec.add_clock(r)
                 rec.write_blocks(blocks)
+                if rec.summary.stop_late_ns and not rec.stop_late_noted:
+                    rec.stop_late_noted = rec.add_event(_stop_late(rec))
                 if not rec.open:  # a write error closed it
                     self._finish_run(rec.summary.closed, rec.error)
                 elif rec.due(grace) and not self._in_flight() and self._read_to_stop(rec):
@@ -133,3 +136,12 @@ def _group(frames: list[Frame]) -> list[FrameBlock]:
     for f in frames:
         by.setdefault(f.stream, []).append(f)
     return [FrameBlock.from_frames(name, fs) for name, fs in by.items()]
+
+
+def _stop_late(rec: RunRecorder) -> Event:
+    """The event that names the samples a late stop left in the files (those from its instant on)."""
+    late = rec.summary.stop_late_ns
+    return Event(t_ns=rec.stop_client_ns, end_ns=rec.stop_client_ns + late, kind=STOP_LATE,
+                 text=f"the stop reached this client {late / 1e9:.3f} s after its instant: the samples stamped "
+                      "from the instant on were written before it came and are not the run's",
+                 detail={"stop_ns": rec.summary.stop_ns, "late_ns": late})

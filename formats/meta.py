@@ -81,9 +81,11 @@ DEVICE_REFUSED = "device_refused"  # another device answered on reconnect; detai
 DISK_ERROR = "disk_error"
 SEQ_RESET = "seq_reset"
 TIME_JUMP = "time_jump"
+STOP_LATE = "stop_late"  # t_ns: the run's stop instant; end_ns: when the stop reached the client
 NOTE = "note"
 MARKER = "marker"
-EVENT_KINDS = (DEVICE_LOST, DEVICE_RECONNECTED, DEVICE_REFUSED, DISK_ERROR, SEQ_RESET, TIME_JUMP, NOTE, MARKER)
+EVENT_KINDS = (DEVICE_LOST, DEVICE_RECONNECTED, DEVICE_REFUSED, DISK_ERROR, SEQ_RESET, TIME_JUMP, STOP_LATE, NOTE,
+               MARKER)
 OUTAGE_KINDS = (DEVICE_LOST, DEVICE_REFUSED, DISK_ERROR)
 
 

@@ -86,6 +86,10 @@ def test_a_stop_during_a_cut_is_delivered_after_the_mend(netlab):
         assert np.all(np.diff(rec.streams[STREAM].seq) == 1)
         # the files end where the stop reached the client, not later (before: recorded on without end)
         assert t[-1] <= late["t_ns"] + 1_000_000_000, (t[-1] - late["t_ns"]) / 1e9
+        # and they name the samples from the instant on: an event from the stop to when it came
+        ev = [e for e in rec.events if e.kind == "stop_late"]
+        assert len(ev) == 1 and ev[0].detail["stop_ns"] == stop_ns and ev[0].detail["late_ns"] == entry["stop_late_ns"]
+        assert int(np.sum(t >= ev[0].t_ns)) > 0 and t[-1] <= ev[0].end_ns + 1_000_000_000
     out = lab.operator("run", "start", "--at", "+0.5s")  # the client is free for the next run
     assert out.returncode == 0, out.stdout + out.stderr
 

@@ -64,7 +64,7 @@ _EVENTS_JSON_SCHEMA = json.dumps({
         "stream": {"type": "string"}, "detail": {"type": "object"},
     },
 }).encode()
-_WARNING_KINDS = frozenset({"device_lost", "device_refused", "disk_error", "seq_reset", "time_jump"})
+_WARNING_KINDS = frozenset({"device_lost", "device_refused", "disk_error", "seq_reset", "time_jump", "stop_late"})
 # Flush a chunk a little before its deadline so that scheduling delays on a
 # loaded machine do not push the oldest sample past ``flush_interval_s``.
 _FLUSH_MARGIN = 0.8
