@@ -58,7 +58,7 @@ PREPARE_STREAM_WAIT_S = 3.5  # a prepare answers once the device streams, or aft
 # coordinator's prepare deadline is 5 s: its reply still comes in time)
 
 
-SIGNAL_POLL_S = 0.2
+SIGNAL_POLL_S = 0.2  # the main thread looks at its stop this often (see _declare_and_run)
 _command_thread = threading.local()  # ``raised``: this command thread asked for the reading priority
 
 
@@ -186,7 +186,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         try:
             self.session = session if not own else self._connect(stop)
             if self.session is not None:
-                self._declare_and_run(stop, threads, entities)
+                self._declare_and_run(stop, entities)
         finally:
             # The files first: a session's close waits for its links, and a silent one held it for 10 s.
             self._shutdown(threads)
@@ -210,8 +210,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
                 stop.wait(0.5)
         return None
 
-    def _declare_and_run(self, stop: threading.Event, threads: list[threading.Thread],
-                         entities: list[Any]) -> None:
+    def _declare_and_run(self, stop: threading.Event, entities: list[Any]) -> None:
         import zenoh
 
         s = self.session

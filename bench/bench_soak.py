@@ -269,7 +269,7 @@ def account(lab: SoakLab) -> dict[str, Any]:
     shortfall under a verdict that says complete."""
     from importers import load
 
-    out = {"runs": 0, "ended": True, "unaccounted": 0, "stored": 0, "expected": 0, "rows": []}
+    out: dict[str, Any] = {"runs": 0, "ended": True, "unaccounted": 0, "stored": 0, "expected": 0, "rows": []}
     session = os.path.join(lab.coordinator.data_dir, SESSION)
     manifest = json.load(open(os.path.join(session, "session.json")))
     for run in manifest["runs"]:
@@ -323,9 +323,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     folder = args.keep or tempfile.mkdtemp(prefix="handle-soak-")
     try:
-        with SoakLab(folder, session=SESSION) as lab:
+        lab = SoakLab(folder, session=SESSION)
+        with lab:
             soak = Soak(lab, args.minutes, min(args.run_seconds, args.minutes * 60 / 2), args.seed)
-            pids = {c: e.process.pid for c, e in lab.clients.items()}
+            pids = {c: e.process.pid for c, e in lab.clients.items() if e.process is not None}
             events = soak.schedule()
             soak.say(f"{len(lab.clients)} clients ({', '.join(lab.clients)}), {args.minutes:g} min, runs of "
                      f"{soak.run_s:g} s; faults at " + ", ".join(f"{what} {at:.0f} s" for at, what in events))
@@ -340,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
             settle(lab, 60.0)
             rss1 = {c: rss_kib(p) for c, p in pids.items()}
             result = account(lab)
-            alive = {c: e.process.poll() is None for c, e in lab.clients.items()}
+            alive = {c: e.process is not None and e.process.poll() is None for c, e in lab.clients.items()}
         _report(result, rss0, rss1, alive, soak)
         return 0 if result["unaccounted"] == 0 and result["ended"] and all(alive.values()) else 1
     finally:

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import threading
 
+from acq_common.zenoh_config import ZenohSettings
 from acq_server import coordinator as coordinator_module
 from acq_server.coordinator import Coordinator
-from acq_common.zenoh_config import ZenohSettings
 from tests.support.zenoh_router import router_endpoint, wait_until  # noqa: F401  (fixture)
 from tests.test_client import start_client  # noqa: F401  (fixture)
 
