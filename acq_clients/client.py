@@ -23,6 +23,7 @@ the status it publishes lets a restarted coordinator learn where it stands.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -48,6 +49,8 @@ from .file_service import FileService
 from .ntpstatus import preload as preload_ntp
 from .publishing import StatusPublishing
 from .recorder import RunRecorder, RunSummary, jsonable, preload_writers
+from .reserve import room_for_a_run, size_text
+from .shutdown import SESSION_CLOSE_WAIT_S, THREAD_JOIN_S, release_session
 from .writing import WRITE_MIN_FRAMES, WriterThread, _group
 
 log = logging.getLogger("handle.client")
@@ -56,6 +59,7 @@ PREPARE_STREAM_WAIT_S = 3.5  # a prepare answers once the device streams, or aft
 # coordinator's prepare deadline is 5 s: its reply still comes in time)
 
 
+SIGNAL_POLL_S = 0.2  # the main thread looks at its stop this often (see _declare_and_run)
 _command_thread = threading.local()  # ``raised``: this command thread asked for the reading priority
 
 
@@ -103,6 +107,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._recent_delays: deque[tuple[int, int]] = deque()  # (t_ns, delay_ns) of the last minute's probes
         self.clock_jumps = 0  # estimates refused during the current or last run
         self.clock_warning = ""
+        self.clock_slew: dict[str, Any] | None = None  # the kernel slews the clock beyond SLEW_WARN_PPM
         self._known_warned = False
         self.received: dict[str, int] = {}
         self._rates: dict[str, float] = {}
@@ -112,7 +117,12 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._closed_cache: dict[str, tuple[int, int, str]] = {}
         self.session = None
         self.connected = threading.Event()
-        self._since = time.monotonic()  # when the session opened
+        self.released = True  # the Zenoh session was closed in time at the end of serve()
+        self._since = time.monotonic()  # when the session opened (or the coordinator came back)
+        self._coord_up: bool | None = None  # the session reaches the coordinator's router (status thread)
+        self._coord_lost_at: float | None = None
+        self._coord_up_since: float | None = None  # since when the session reaches the coordinator
+        self._status_seq = 0  # statuses published (status thread)
         preload_writers()
         preload_ntp()
 
@@ -132,18 +142,16 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
                    for n, f in (("acq", self._acquire), ("writer", self._write_loop))]
         for t in threads:
             t.start()
+        own = session is None
+        entities: list[Any] = []
         try:
-            if session is not None:
-                self.session = session
-                self._declare_and_run(stop)
-                return
-            self.session = self._connect(stop)
-            if self.session is None:
-                return
-            with self.session:
-                self._declare_and_run(stop)
+            self.session = session if not own else self._connect(stop)
+            if self.session is not None:
+                self._declare_and_run(stop, entities)
         finally:
+            # The files first: a session's close waits for its links, and a silent one held it for 10 s.
             self._shutdown(threads)
+            self.released = release_session(self.session if own else None, entities, SESSION_CLOSE_WAIT_S)
 
     def _connect(self, stop: threading.Event):
         import zenoh
@@ -163,15 +171,16 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
                 stop.wait(0.5)
         return None
 
-    def _declare_and_run(self, stop: threading.Event) -> None:
+    def _declare_and_run(self, stop: threading.Event, entities: list[Any]) -> None:
         import zenoh
 
         s = self.session
-        token = s.liveliness().declare_token(self.keys.client(self.id))
-        cmd_q = s.declare_queryable(self.keys.client_cmd(self.id), self._on_command)
-        files_q = s.declare_queryable(self.keys.client_files(self.id), self._on_files)
+        entities.append(s.liveliness().declare_token(self.keys.client(self.id)))
+        entities.append(s.declare_queryable(self.keys.client_cmd(self.id), self._on_command))
+        entities.append(s.declare_queryable(self.keys.client_files(self.id), self._on_files))
         self._status_pub = s.declare_publisher(
             self.keys.client_status(self.id), congestion_control=zenoh.CongestionControl.BLOCK)
+        entities.append(self._status_pub)
         self._live_pubs: dict[str, Any] = {}
         self._since = time.monotonic()
         self.connected.set()
@@ -181,17 +190,15 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             t.start()
         log.info("%s: connected, device %s", self.id, self.dev.device)
         try:
-            stop.wait()
+            # Woken at least every SIGNAL_POLL_S: a signal taken by another thread (Zenoh's) only sets a
+            # flag, and a main thread blocked without a timeout would never run its handler.
+            while not stop.wait(SIGNAL_POLL_S):
+                pass
         finally:
             self._halt()
             self._probe_now.set()
-            for t in workers:
-                t.join(timeout=5)
-            for ent in (cmd_q, files_q, token, self._status_pub, *self._live_pubs.values()):
-                try:
-                    ent.undeclare()
-                except Exception:
-                    pass
+            # the clock and status threads are not waited for: one may be blocked on a silent link
+            entities.extend(self._live_pubs.values())
 
     def _halt(self) -> None:
         """Stop every thread, waking those that wait long."""
@@ -201,9 +208,11 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._writer_wake.set()
 
     def _shutdown(self, threads: list[threading.Thread]) -> None:
+        """Stop the threads (waiting THREAD_JOIN_S at most in all) and close the run's files as aborted."""
         self._halt()
+        deadline = time.monotonic() + THREAD_JOIN_S
         for t in threads:
-            t.join(timeout=5)
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
         with self._lock:
             if self.recorder is not None:
                 # what was still queued, and what the device held for its clock's warm-up
@@ -218,7 +227,8 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             s = rec.summary
             if (s.session, s.run) == (session, run):
                 return {"already": True, "files": s.files}
-            raise P.ProtocolError(f"busy with {s.session} run {s.run}; stop it first")
+            raise P.ProtocolError(f"busy with {s.session} run {s.run}; stop it first (handle run stop)")
+        self._check_room()
         if not self._dev_ready.wait(3.0) or not self._device_back(2.0 * self.dev.retry_interval_s):
             raise RecorderError(f"device {self.dev.device} is not connected: {self.dev.stats.last_error or self.error}")
         header = Header(
@@ -246,6 +256,18 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
                         "after the run's start", self.id, PREPARE_STREAM_WAIT_S)
         log.info("%s: prepared %s run %d", self.id, session, run)
         return {"files": rec.summary.files, "streaming": streaming}
+
+    def _check_room(self) -> None:
+        """Refuse a run that a full (or nearly full) disk could not record, naming the space free."""
+        try:
+            os.makedirs(self.opt.data_dir, exist_ok=True)
+            free, need = room_for_a_run(self.opt.data_dir, self.id)
+        except OSError as exc:
+            raise RecorderError(f"the data folder cannot be used: {exc.strerror}") from exc
+        if free < need:
+            raise RecorderError(f"disk full: {size_text(free)} free on the client's data disk, a run needs {size_text(need)} "
+                                "at least (its reserve for closing the files, and as much for its first samples); "
+                                "free some space there, or restart the client with --data on another disk")
 
     def _await_streaming(self, timeout: float) -> bool:
         """Until the device streams (``timeout`` at most), the lock released meanwhile.
@@ -418,4 +440,4 @@ def _open_session(conf, cid: str, at_priority: bool):
         return zenoh.open(conf)
 
 
-__all__ = ["AcqClient", "ClientOptions"]
+__all__ = ["AcqClient"]

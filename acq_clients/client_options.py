@@ -5,9 +5,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from acq_common import protocol as P
 from acq_common.zenoh_config import ZenohSettings
+
+from .ntpstatus import kernel_clock_state
 
 
 @dataclass
@@ -42,6 +45,9 @@ class ClientOptions:
     max_offset_jump_ns: int = 50_000_000
     read_priority: bool = True  # the reading thread asks for a higher priority (acq_common/priority.py)
     clock: Callable[[], int] = time.time_ns
+    # The kernel's clock discipline state (read-only adjtimex); the tests give a slewing one, which
+    # this machine's clock must never be made to do.
+    kernel_clock: Callable[[], dict[str, Any]] = kernel_clock_state
 
     def __post_init__(self) -> None:
         P.check_name(self.client_id, "client id")

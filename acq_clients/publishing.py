@@ -19,6 +19,9 @@ from acq_common import protocol as P
 from .client_state import ClientState
 
 log = logging.getLogger("handle.client")
+# A coordinator that was just reached (started, restarted, a link mended) may not serve its
+# time service yet: a refusal within this long of reaching it blames nobody.
+REFUSAL_GRACE_S = 3.0
 
 
 class StatusPublishing(ClientState):
@@ -38,6 +41,7 @@ class StatusPublishing(ClientState):
                     self._rates = {k: (v - last_counts.get(k, 0)) / (now - last_t) for k, v in counts.items()}
                     last_counts, last_t = counts, now
                 self._publish_status()
+                self._watch_coordinator()
                 next_status = now + self.opt.status_period_s
             if self.opt.live_hz > 0:
                 if self._dev_ready.is_set():
@@ -46,9 +50,43 @@ class StatusPublishing(ClientState):
             # live samples only come while the device streams; until then, the next status
             self._status_now.wait(period if self._want_streaming.is_set() else max(0.0, next_status - time.monotonic()))
 
-    def _publish_status(self) -> None:
+    def _coordinator_up(self) -> bool | None:
+        """Whether the session reaches a router (the coordinator's); None: cannot tell (closing)."""
         try:
-            self._status_pub.put(P.encode(self.status()))
+            up = bool(self.session.info.routers_zid())
+        except Exception:
+            return None
+        if not up:
+            self._coord_up_since = None
+        elif self._coord_up_since is None:
+            self._coord_up_since = time.monotonic()
+        return up
+
+    def _coordinator_settled(self) -> bool:
+        """The coordinator has been reachable for REFUSAL_GRACE_S: a refusal now is one."""
+        return bool(self._coordinator_up()) and time.monotonic() - self._coord_up_since >= REFUSAL_GRACE_S
+
+    def _watch_coordinator(self) -> None:
+        """Say when the coordinator is lost and when it is back (the recording goes on either way)."""
+        up = self._coordinator_up()
+        if up is None or up == self._coord_up:
+            return
+        now = time.monotonic()
+        if not up:
+            self._coord_lost_at = now
+            log.warning("%s: lost the coordinator at %s (no link to it: it stopped, or the network is cut); "
+                        "recording goes on to this disk, and the coordinator learns where this client stands "
+                        "when it is back", self.id, time.strftime("%H:%M:%S"))
+        elif self._coord_lost_at is not None:
+            log.warning("%s: the coordinator is back after %.1f s", self.id, now - self._coord_lost_at)
+            self._since = now  # a registry that has not seen this client yet is no refusal for a while
+            self._coord_lost_at = None
+        self._coord_up = up
+
+    def _publish_status(self) -> None:
+        self._status_seq += 1  # the coordinator counts the statuses it never took by the gaps
+        try:
+            self._status_pub.put(P.encode({**self.status(), "seq": self._status_seq}))
         except Exception as exc:  # the session may be closing
             log.debug("status not published: %s", exc)
 
@@ -107,7 +145,7 @@ class StatusPublishing(ClientState):
                 "rates": {k: round(v, 2) for k, v in self._rates.items()},
                 "dropped": st.dropped + self._backlog_dropped, "parse_errors": st.parse_errors,
                 "backlog": self._produced - self._consumed, "error": self.error,
-                "disk_free": _disk_free(self.opt.data_dir),
+                "disk_free": _disk_free(self.opt.data_dir), "clock_slew": self.clock_slew,
                 "clock": None if est is None else {
                     "offset_ns": est.offset_ns, "delay_ns": est.delay_ns, "error_ns": est.error_ns,
                     "t_ns": est.t_ns, "jumps": self.clock_jumps, "warning": self.clock_warning},

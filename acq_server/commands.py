@@ -166,7 +166,7 @@ def run_server(args: argparse.Namespace) -> int:
               f"listening on {', '.join(settings.listen or [P.DEFAULT_LISTEN])} ({access})", flush=True)
         reload = threading.Event()
         signal.signal(signal.SIGHUP, lambda *_: reload.set())  # read roles.toml / users.txt again
-        while not stop.wait(0.2):
+        while not stop.wait(0.2):  # a timeout: a signal taken by a Zenoh thread only sets a flag for this one
             if reload.is_set():
                 reload.clear()
                 _reload(coord)
@@ -357,6 +357,9 @@ def cmd_status(args: argparse.Namespace) -> int:
     run = st.get("run")
     _out(f"session {st['session']}  runs {st['runs']}  "
           + (f"current run {run['number']} {run['name']!r} {run['state']}" if run else "no run in progress"))
+    if st.get("statuses_missed"):
+        _out(f"  WARNING {st['statuses_missed']} client status(es) dropped: the coordinator fell behind "
+             "(its status ring was full); the states shown are the latest taken")
     for cid, c in st["clients"].items():
         s = c.get("status") or {}
         clock = s.get("clock") or {}
@@ -365,6 +368,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         err = f"  ERROR {s['error']}" if s.get("error") else ""
         if clock.get("warning"):
             err += f"  CLOCK {clock['warning']}"
+        if (s.get("clock_slew") or {}).get("warning"):
+            err += f"  CLOCK {s['clock_slew']['warning']}"
         if s.get("run"):
             err = f"  run {s['run']['run']}: {_stream_counts(s['run'].get('counts'))} written" + err
         if c.get("coverage"):

@@ -57,7 +57,7 @@ from .messages import (
 from .ros2_layouts import layout
 from .seq import META_SEQ_BASE
 
-_WARNING_KINDS = frozenset({"device_lost", "device_refused", "disk_error", "seq_reset", "time_jump"})
+_WARNING_KINDS = frozenset({"device_lost", "device_refused", "disk_error", "seq_reset", "time_jump", "stop_late"})
 # Flush a chunk a little before its deadline so that scheduling delays on a
 # loaded machine do not push the oldest sample past ``flush_interval_s``.
 _FLUSH_MARGIN = 0.8
