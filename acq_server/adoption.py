@@ -16,6 +16,7 @@ from typing import Any
 from acq_common import protocol as P
 from formats.coverage import COMPLETE, INCOMPLETE
 
+from .audit import AUDIT_FILE
 from .coordinator_state import CoordinatorState
 from .run_results import closed_run, coverage
 from .session import Session
@@ -60,6 +61,9 @@ class RunAdoption(CoordinatorState):
                 return False
             log.warning("adopting session %s from client %s", sess, cid)
             abandoned, self.session = self.session, Session.open(self.data_dir, sess)
+            os.makedirs(self.session.folder, exist_ok=True)
+            self.audit.move_to(os.path.join(self.session.folder, AUDIT_FILE))
+            self.session.doc["audit"] = AUDIT_FILE
             _remove_if_empty(abandoned)
             self._init_inherited()
         if not self.session.has_run(number):

@@ -27,6 +27,7 @@ import time
 from typing import Any, Callable, Iterator
 
 from acq_common.errors import SessionError
+from formats.base import write_all
 
 AUDIT_FILE = "audit.jsonl"
 SECRET_FIELD = re.compile(r"pass|secret|key|token|credential", re.I)  # never written, whatever the value
@@ -68,6 +69,21 @@ class AuditLog:
         with self._lock:
             if self._fd >= 0:
                 os.write(self._fd, line.encode())
+
+    def move_to(self, path: str) -> None:
+        """Go on in ``path`` (the session the coordinator adopted), its lines so far carried over
+        first and the old file removed: one session's audit, in one file, nothing lost."""
+        with self._lock:
+            try:
+                fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+                with open(self.path, "rb") as old, open(fd, "ab", buffering=0, closefd=False) as new:
+                    write_all(new, old.read())
+            except OSError as exc:
+                raise SessionError(f"cannot move the audit log to {path}: {exc.strerror}") from exc
+            if self._fd >= 0:
+                os.close(self._fd)
+            os.remove(self.path)
+            self.path, self._fd = path, fd
 
     def close(self) -> None:
         with self._lock:
