@@ -159,7 +159,7 @@ class AcqClient:
         self.received: dict[str, int] = {}
         self._rates: dict[str, float] = {}
         self._latest: dict[str, Frame] = {}
-        self._run_base = (0, 0)  # device dropped/parse_errors at prepare
+        self._run_base: tuple[int, int, dict[str, int]] = (0, 0, {})  # device dropped/parse_errors/rejected at prepare
         self._sha_cache: dict[str, tuple[int, int, str]] = {}
         self._closed_cache: dict[str, tuple[int, int, str]] = {}
         self.session = None
@@ -459,7 +459,8 @@ class AcqClient:
         self.recorder = RunRecorder(self.opt.data_dir, header, run=run, name=name, clock=self.clock,
                                     rates=self.dev.nominal_rates())
         self._stop_clock_written = False
-        self._run_base = (self.dev.stats.dropped + self._backlog_dropped, self.dev.stats.parse_errors)
+        self._run_base = (self.dev.stats.dropped + self._backlog_dropped, self.dev.stats.parse_errors,
+                          dict(self.dev.stats.rejected))
         self._take_events()  # an unplug and replug while idle is no outage of this run
         rate = sum(self.dev.nominal_rates().values())
         self._wake_frames = max(WRITE_MIN_FRAMES, int(rate * self.opt.write_interval_s))
@@ -550,6 +551,12 @@ class AcqClient:
             raise RecorderError(f"{session} run {run}: the files are closed ({rec.summary.reason or rec.summary.closed})")
         return {"t_ns": event.t_ns}
 
+    def _run_faults(self) -> tuple[int, dict[str, int]]:
+        """The device's parse errors and rejected frames (by reason) since the run's prepare."""
+        st, base = self.dev.stats, self._run_base
+        rejected = {k: n - base[2].get(k, 0) for k, n in st.rejected.items() if n > base[2].get(k, 0)}
+        return st.parse_errors - base[1], rejected
+
     def _finish_run(self, closed: str, reason: str) -> None:
         rec = self.recorder
         if rec is None:
@@ -557,8 +564,8 @@ class AcqClient:
         if rec.open and self.estimate is not None and not self._stop_clock_written:
             rec.add_clock(self._offset_record(self.estimate, "stop"))
         dropped = self.dev.stats.dropped + self._backlog_dropped - self._run_base[0]
-        errors = self.dev.stats.parse_errors - self._run_base[1]
-        summary = rec.close(closed=closed, reason=reason, dropped=dropped, parse_errors=errors)
+        errors, rejected = self._run_faults()
+        summary = rec.close(closed=closed, reason=reason, dropped=dropped, parse_errors=errors, rejected=rejected)
         self.last_run = summary
         self.recorder = None
         self._want_streaming.clear()
@@ -807,6 +814,7 @@ class AcqClient:
                 "streams": list(self.dev.streams), "received": dict(self.received),
                 "rates": {k: round(v, 2) for k, v in self._rates.items()},
                 "dropped": st.dropped + self._backlog_dropped, "parse_errors": st.parse_errors,
+                "rejected": dict(st.rejected),
                 "backlog": self._produced - self._consumed, "error": self.error,
                 "disk_free": _disk_free(self.opt.data_dir),
                 "clock": None if est is None else {
@@ -814,7 +822,8 @@ class AcqClient:
                     "t_ns": est.t_ns, "jumps": self.clock_jumps, "warning": self.clock_warning},
                 "run": None if rec is None else {
                     **rec.summary.to_dict(), "state": self.state(),
-                    "dropped": st.dropped + self._backlog_dropped - self._run_base[0]},
+                    "dropped": st.dropped + self._backlog_dropped - self._run_base[0],
+                    **dict(zip(("parse_errors", "rejected"), self._run_faults()))},
                 "last_run": None if self.last_run is None else self.last_run.to_dict(),
             }
 

@@ -81,6 +81,7 @@ class RunSummary:
     reason: str = ""
     dropped: int = 0
     parse_errors: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)  # frames the driver refused, by reason
     outages: list[dict[str, Any]] = field(default_factory=list)  # device lost/refused during the run
     # How long after its instant the stop came, when samples from after it had been written by
     # then (a file cannot take back what it has written); 0: the cut at the stop is exact.
@@ -94,7 +95,7 @@ class RunSummary:
             "session": self.session, "run": self.run, "name": self.name, "files": list(self.files),
             "counts": {k: v.to_dict() for k, v in self.counts.items()},
             "start_ns": self.start_ns, "stop_ns": self.stop_ns, "closed": self.closed, "reason": self.reason,
-            "dropped": self.dropped, "parse_errors": self.parse_errors,
+            "dropped": self.dropped, "parse_errors": self.parse_errors, "rejected": dict(self.rejected),
             "outages": [dict(o) for o in self.outages[-50:]], "n_outages": len(self.outages),
             **({"stop_late_ns": self.stop_late_ns} if self.stop_late_ns else {}),
             **({"file_counts": self.file_counts} if self.file_counts is not None else {}),
@@ -364,18 +365,21 @@ class RunRecorder:
         return FrameBlock(block.stream, t[idx], block.seq[idx], block.values[idx], block.t_read_ns[idx])
 
     # -- closing -------------------------------------------------------------
-    def close(self, *, closed: str = "clean", reason: str = "", dropped: int = 0, parse_errors: int = 0) -> RunSummary:
+    def close(self, *, closed: str = "clean", reason: str = "", dropped: int = 0, parse_errors: int = 0,
+              rejected: dict[str, int] | None = None) -> RunSummary:
         """Write both footers and close. Idempotent; a failing footer is reported, not raised."""
         if not self.open:
             return self.summary
         self.summary.dropped, self.summary.parse_errors = dropped, parse_errors
+        self.summary.rejected = {k: v for k, v in (rejected or {}).items() if v}
         self._settle_outages()
         if not self.open:  # writing the outages failed the disk: closed as that
             return self.summary
         problems = []
         for w in self.writers:
             try:
-                w.close(dropped=dropped, parse_errors=parse_errors, closed=closed, reason=reason)
+                w.close(dropped=dropped, parse_errors=parse_errors, closed=closed, reason=reason,
+                        rejected=self.summary.rejected)
             except (OSError, FormatError) as exc:
                 problems.append(f"{os.path.basename(w.path)}: {exc}")
         self.reserve.release()

@@ -342,7 +342,8 @@ def cmd_status(args: argparse.Namespace) -> int:
             state = f"{state}, device lost{since} (reconnecting: {s.get('device_error') or out.get('text', '?')})"
             rates = "-"
         _out(f"  {cid:<16} {state:<10} {c.get('device') or '?':<12} {rates or '-'}  drops {s.get('dropped', 0)}"
-              f"  parse errors {s.get('parse_errors', 0)}  {off}{err}")
+              f"  parse errors {s.get('parse_errors', 0)}  rejected {sum((s.get('rejected') or {}).values())}"
+              f"  {off}{err}")
     if not st["clients"]:
         print("  no clients have connected")
     return 0

@@ -354,7 +354,8 @@ class Coordinator:
         return judge_client(start_ns=start, stop_ns=stop, offset_ns=off, streams=last.get("counts") or {},
                             dropped=last.get("dropped", 0), closed=last.get("closed", ""), reason=last.get("reason", ""),
                             outages=last.get("outages"), error=entry.get("error", ""),
-                            stop_late_ns=last.get("stop_late_ns", 0))
+                            stop_late_ns=last.get("stop_late_ns", 0), parse_errors=last.get("parse_errors", 0),
+                            rejected=last.get("rejected"))
 
     def _live_coverage(self, run: dict[str, Any], e: dict[str, Any]) -> dict[str, Any]:
         """The verdict so far of a client recording the current run: up to its latest status."""
@@ -370,7 +371,8 @@ class Coordinator:
         if upto <= start:
             return {"verdict": COMPLETE, "reasons": [], "streams": {}}
         cov = judge_client(start_ns=start, stop_ns=upto, offset_ns=off, streams=rec.get("counts") or {},
-                           dropped=rec.get("dropped", 0), closed="clean", outages=rec.get("outages"), error="")
+                           dropped=rec.get("dropped", 0), closed="clean", outages=rec.get("outages"), error="",
+                           parse_errors=rec.get("parse_errors", 0), rejected=rec.get("rejected"))
         if st.get("device_state") == "lost":
             cov["verdict"] = INCOMPLETE
             cov["reasons"].append("device lost (reconnecting)")

@@ -72,7 +72,7 @@ class RecordingWriter(ABC):
         self._write_clock(record)
 
     def close(self, *, dropped: int = 0, parse_errors: int = 0, closed: str = "clean", reason: str = "",
-              closed_ns: int | None = None) -> Footer:
+              closed_ns: int | None = None, rejected: dict[str, int] | None = None) -> Footer:
         """Write the footer and close the file. Idempotent.
 
         ``closed_ns`` is the close time to record (default: now); a converter
@@ -84,6 +84,7 @@ class RecordingWriter(ABC):
             raise ValueError(f"closed must be one of {CLOSE_STATES}, not {closed!r}")
         self.footer.dropped = dropped
         self.footer.parse_errors = parse_errors
+        self.footer.rejected = {k: int(v) for k, v in (rejected or {}).items() if v}
         self.footer.closed = closed
         self.footer.reason = reason
         self.footer.closed_ns = time.time_ns() if closed_ns is None else int(closed_ns)

@@ -22,7 +22,8 @@ The tolerances (module constants, documented in docs/coordinator.md):
 - the sample count may differ from rate x duration by :data:`COUNT_TOLERANCE`
   (2 %) plus two samples;
 - any gap, seq reset, drop, device outage or write error makes the stream
-  incomplete.
+  incomplete, and so does any parse error or frame the driver rejected
+  (:func:`fault_reasons`: bytes on the link that were no samples of the device).
 """
 
 from __future__ import annotations
@@ -194,6 +195,8 @@ def judge_client(
     outages: list[dict[str, Any]] | None = None,
     error: str = "",
     stop_late_ns: int = 0,
+    parse_errors: int = 0,
+    rejected: dict[str, int] | None = None,
 ) -> dict[str, Any]:
     """A client's coverage of a run: one verdict per stream, and the client's own reasons.
 
@@ -202,6 +205,7 @@ def judge_client(
     coordinator clock of ``start_ns``/``stop_ns``. ``outages`` are the device's
     lost/refused events (``t_ns``, ``end_ns``, ``text``). ``stop_late_ns``: how long after
     its instant the client took the stop, when it had written samples from after it by then.
+    ``parse_errors`` and ``rejected`` (frames refused, by reason): what the driver threw away.
     """
     per = {}
     for name, s in streams.items():
@@ -219,6 +223,7 @@ def judge_client(
         reasons.append("files not reported closed")
     if dropped:
         reasons.append(f"{dropped} sample(s) dropped")
+    reasons.extend(fault_reasons(parse_errors, rejected))
     lost = [o for o in outages or [] if o.get("kind") == "device_lost"]
     if lost:
         total = sum(o.get("lost_ns") or 0 for o in lost)
@@ -234,6 +239,18 @@ def judge_client(
                        "from after it were written by then and are in its files")
     incomplete = reasons or any(v["verdict"] != COMPLETE for v in per.values())
     return {"verdict": INCOMPLETE if incomplete else COMPLETE, "reasons": reasons, "streams": per}
+
+
+def fault_reasons(parse_errors: int, rejected: dict[str, int] | None) -> list[str]:
+    """The words for what a driver threw away: broken input, and frames refused by reason."""
+    out = []
+    if parse_errors:
+        out.append(f"{parse_errors} parse error(s): bytes on the link that were no record of the device")
+    rej = {k: int(v) for k, v in (rejected or {}).items() if v}
+    if rej:
+        whys = ", ".join(f"{k} {n}" for k, n in sorted(rej.items(), key=lambda kv: (-kv[1], kv[0])))
+        out.append(f"{sum(rej.values())} frame(s) rejected as none the device sends ({whys})")
+    return out
 
 
 def summary_line(cov: dict[str, Any]) -> str:

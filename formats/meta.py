@@ -146,6 +146,7 @@ class Footer:
     streams: dict[str, StreamStats] = field(default_factory=dict)
     dropped: int = 0
     parse_errors: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)  # frames the driver refused, by reason
     closed: str = "clean"
     reason: str = ""
     closed_ns: int = field(default_factory=time.time_ns)

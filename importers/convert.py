@@ -183,7 +183,8 @@ def _close_writer(writer, footer: Footer | None, problems: list[str]) -> None:
         writer.close(closed="aborted", reason=_with_problems(CUT_REASON, problems))
         return
     reason = _with_problems(footer.reason, problems) if problems else footer.reason
-    writer.close(dropped=footer.dropped, parse_errors=footer.parse_errors, closed=footer.closed, reason=reason,
+    writer.close(dropped=footer.dropped, parse_errors=footer.parse_errors, rejected=footer.rejected, closed=footer.closed,
+                 reason=reason,
                  closed_ns=footer.closed_ns)
 
 

@@ -2,15 +2,16 @@
 
 ``gaps(rec)`` lists every stream's holes (missing samples on the seq grid,
 seq resets, time gaps; :class:`formats.coverage.Gap`), ``issues(rec)`` the
-file's problems in words (gaps, drops the driver counted, a close that was
-not clean, damage a lenient read skipped, device outages recorded as events).
+file's problems in words (gaps, drops the driver counted, parse errors and
+frames it rejected, a close that was not clean, damage a lenient read
+skipped, device outages recorded as events).
 ``handle inspect`` reports the same from a streaming read.
 """
 
 from __future__ import annotations
 
 from formats.catalog import stream
-from formats.coverage import Gap, GapTracker, tracker_for
+from formats.coverage import Gap, GapTracker, fault_reasons, tracker_for
 from formats.meta import OUTAGE_KINDS as _OUTAGES, SEQ_RESET, TIME_JUMP
 from formats.recording import Recording
 
@@ -78,4 +79,5 @@ def footer_issues(footer) -> list[str]:
         out.append(f"closed {footer.closed}" + (f": {footer.reason}" if footer.reason else ""))
     if footer.dropped:
         out.append(f"the driver dropped {footer.dropped} sample(s)")
+    out.extend(fault_reasons(footer.parse_errors, footer.rejected))
     return out

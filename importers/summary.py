@@ -118,6 +118,10 @@ def _ns(t: int | None) -> str:
     return stamp.strftime("%Y-%m-%d %H:%M:%S.%f")[:-3] + " UTC"
 
 
+def _rejected(rejected: dict[str, int]) -> str:
+    return f"{sum(rejected.values())} (" + ", ".join(f"{k} {n}" for k, n in sorted(rejected.items())) + ")"
+
+
 def format_report(r: dict[str, Any]) -> str:
     """The human-readable text of a summary from :func:`inspect_file`."""
     h = r["header"]
@@ -155,7 +159,8 @@ def format_report(r: dict[str, Any]) -> str:
         lines.append("  closed     NO FOOTER: the file was cut short (crash or still being written)")
     else:
         lines.append(f"  closed     {f['closed']}" + (f" ({f['reason']})" if f.get("reason") else "")
-                     + f" at {_ns(f.get('closed_ns'))}; driver dropped {f['dropped']}, parse errors {f['parse_errors']}")
+                     + f" at {_ns(f.get('closed_ns'))}; driver dropped {f['dropped']}, parse errors {f['parse_errors']}"
+                     + (f", rejected {_rejected(f['rejected'])}" if f.get("rejected") else ""))
     lines.append(f"  coverage   {'no problem found' if not r['issues'] else 'INCOMPLETE: ' + '; '.join(r['issues'])}")
     if r["problems"]:
         lines.append(f"  problems   {len(r['problems'])} damaged part(s) skipped:")

@@ -18,6 +18,8 @@ CLOCK_HZ = 115200  # the T command's counters count this clock
 MAX_RATE_HZ = 150.0
 TIMESTAMP_BYTES = 5
 HEADERS = b"GS"
+SENSOR_MAX = 254  # sensor bytes are 1..254 (0 ends a record; 255 is no value the glove sends)
+STATUS_BITS = 0x07  # the status byte's bits: 0 always set (never NUL), 1 button, 2 light
 ERRORS: dict[bytes, str] = {
     b"?": "unknown command (e?)",
     b"n": "number out of range (en)",
@@ -67,7 +69,10 @@ class GloveParser:
     Records are split on NUL (sensor bytes are never 0). A piece of the right
     length that starts with a header is a record; a longer piece whose tail is
     a whole record (a truncated record or garbage before it) yields that
-    record and counts one error; anything else is one broken record.
+    record and counts one error; anything else is one broken record. A record
+    whose bytes the glove cannot send (:meth:`check`: a sensor byte of 255, a
+    timestamp byte without its high bit, a status bit the glove has not) is
+    no record: it is counted in ``rejected`` by reason, not returned.
     """
 
     def __init__(self, n_sensors: int, *, status: bool = False, timestamp: bool = False) -> None:
@@ -76,6 +81,7 @@ class GloveParser:
         self.timestamp = timestamp
         self.record_len = 1 + n_sensors + (TIMESTAMP_BYTES if timestamp else 0) + (1 if status else 0)
         self.errors = 0
+        self.rejected: dict[str, int] = {}
         self._pieces = Delimited(b"\x00", 4 * self.record_len)  # no NUL for far longer: garbage
 
     def reset(self) -> None:
@@ -89,17 +95,37 @@ class GloveParser:
         n = self.record_len
         for piece in pieces:
             if len(piece) == n and piece[0] in HEADERS:
-                good.append(piece)
+                self._take(piece, good)
             elif len(piece) == 3 and self._is_error(piece):
                 glove_errors.append(piece[-1:])
             elif len(piece) > n and piece[-n] in HEADERS:  # a cut record ran into this one
-                good.append(piece[-n:])
+                self._take(piece[-n:], good)
                 self.errors += 1
             elif self._is_error(piece):
                 glove_errors.append(piece[-1:])
             else:
                 self.errors += 1
         return self._records(good, glove_errors)
+
+    def _take(self, record: bytes, good: list[bytes]) -> None:
+        why = self.check(record)
+        if why is None:
+            good.append(record)
+        else:
+            self.rejected[why] = self.rejected.get(why, 0) + 1
+
+    def check(self, record: bytes) -> str | None:
+        """Why a record of the right length and header is none the glove sends (None: it may be)."""
+        pos = 1 + self.n_sensors
+        if max(record[1:pos]) > SENSOR_MAX:
+            return "value_range"
+        if self.timestamp:
+            if min(record[pos : pos + TIMESTAMP_BYTES]) < 0x80:
+                return "timestamp"
+            pos += TIMESTAMP_BYTES
+        if self.status and record[pos] & ~STATUS_BITS & 0xFF:
+            return "status"
+        return None
 
     def _is_error(self, piece: bytes) -> bool:
         if len(piece) not in (3, self.record_len + 2) or piece[0] not in HEADERS:

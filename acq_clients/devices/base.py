@@ -24,7 +24,7 @@ from formats.catalog import DEFAULT_STREAMS, check_device, stream
 from formats.frames import Frame
 from formats.meta import ClockRecord
 
-from .devclock import ClockFit, DeviceClock
+from .devclock import ArrivalGate, ClockFit, DeviceClock
 
 # After a (re)start the fit has seen only the first reads, which a host waking a quiet reader
 # delays most: samples are held until the envelope spans this much host time (or for at most
@@ -50,6 +50,7 @@ class DeviceStats:
 
     frames: dict[str, int] = field(default_factory=dict)
     parse_errors: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)  # frames refused, by reason (Device.reject)
     dropped: int = 0
     reconnects: int = 0
     last_error: str = ""
@@ -114,6 +115,7 @@ class Device(ABC):
         self._refused: dict[str, str] | None = None  # the last other device refused
         self._last_frame_ns = 0
         self.devclock = DeviceClock()
+        self.gate = ArrivalGate()  # the bound on arrivals since the start (drivers start it)
         self._held: list[Frame] = []  # frames held while the fit warms up
         self._held_d: dict[int, int] = {}  # their provisional t_ns -> device time
         self._held_since: int | None = None
@@ -378,6 +380,13 @@ class Device(ABC):
         if self._arrivals < ARRIVAL_WINDOW // 4 or self._mean_arrival_ns > FASTER * period_ns:
             return period_ns  # the usual case: the device keeps its configured pace
         return int(self._mean_arrival_ns)
+
+    def reject(self, reason: str, n: int = 1, detail: str = "") -> None:
+        """Count ``n`` frames refused for ``reason`` (a short key, docs/devices.md): input the
+        device's protocol cannot produce, so no sample of it (never stored, always reported)."""
+        if n > 0:
+            self.stats.rejected[reason] = self.stats.rejected.get(reason, 0) + n
+            self.stats.last_error = f"{self.device}: frame rejected ({reason})" + (f": {detail}" if detail else "")
 
     def count_seq(self, stream: str, seq: int) -> None:
         """Count missing sequence numbers as drops (``seq`` must be unwrapped)."""

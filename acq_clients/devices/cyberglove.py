@@ -193,8 +193,11 @@ class CyberGlove(SerialDevice):
             # stream: numbered as its first, their early read times would anchor its clock.
             self._discard_input()
         self._stamp0 = None  # (first timestamp, its record number) since S
+        self._last_ms: int | None = None
+        self._asked = 0  # polls not answered yet
         self._heard()
         if self.mode == "stream":
+            self.gate.start(self._period_ns, self.clock_scale)
             self._write(b"S")
         else:
             self._next_poll = time.monotonic()
@@ -215,6 +218,7 @@ class CyberGlove(SerialDevice):
     def _poll(self, timeout: float) -> list[Frame]:
         if not self._poll_due(timeout, b"G", 100.0):
             return []
+        self._asked += 1
         deadline = time.monotonic() + max(timeout, self.reply_timeout)
         frames: list[Frame] = []
         while not frames and time.monotonic() < deadline:
@@ -223,41 +227,72 @@ class CyberGlove(SerialDevice):
                 frames = self._decode(data, self.clock())
         return frames
 
-    def _numbers(self, stamps) -> list[int]:
+    def _numbers(self, stamps) -> list[int | None]:
         """Record numbers from the glove's millisecond timestamps: the periods since the first
-        record's (a record lost leaves a gap; never fewer than one more than the last)."""
-        out = []
+        record's (a record lost leaves a gap; never fewer than one more than the last). None for a
+        record the glove cannot have sent: its stamp not after the last one's, or its number
+        beyond what the glove's clock can have counted since the start (``too_early``)."""
+        out: list[int | None] = []
+        last = self._count - 1
         for ms in stamps.tolist():
+            if self._last_ms is not None and int(ms) <= self._last_ms:
+                self.reject("timestamp", detail=f"stamp {int(ms)} ms not after {self._last_ms} ms")
+                out.append(None)
+                continue
             if self._stamp0 is None:
                 self._stamp0 = (int(ms), self._count)
             ms0, k0 = self._stamp0
-            k = k0 + round((int(ms) - ms0) * 1_000_000 / self._period_ns)
-            k = max(k, (out[-1] if out else self._count - 1) + 1)
+            k = max(k0 + round((int(ms) - ms0) * 1_000_000 / self._period_ns), last + 1)
+            if k - k0 >= self.gate.bound(time.monotonic_ns()):
+                self.reject("too_early", detail=f"stamp {int(ms)} ms is ahead of the glove's clock")
+                out.append(None)
+                continue
+            self._last_ms, last = int(ms), k
             out.append(k)
         return out
 
+    def _admitted(self, n: int) -> int:
+        """How many of ``n`` records just read the glove can have sent (the newest are kept):
+        one per poll, or as many as its clock allows since the start (docs/devices.md)."""
+        if self.mode == "poll":
+            m = min(n, self._asked)
+            self._asked -= m
+            why = "unasked"
+        else:
+            m = self.gate.admit(n)
+            why = "too_early"
+        if m < n:
+            self.reject(why, n - m, f"{n} records in one read where the glove can have sent {m}")
+        return m
+
     def _decode(self, data: bytes, read_ns: int) -> list[Frame]:
-        before = self.parser.errors
+        before, refused = self.parser.errors, dict(self.parser.rejected)
         rec = self.parser.feed(data)
         self.stats.parse_errors += self.parser.errors - before
+        for why, n in self.parser.rejected.items():
+            self.reject(why, n - refused.get(why, 0))
         if rec.errors:
             self.glove_errors += len(rec.errors)
             self.stats.last_error = "cyberglove: " + error_message(rec.errors[-1])
-        if self.want_timestamp and len(rec):
-            self.last_glove_time = int(rec.timestamps[-1])
+        keep = len(rec) - self._admitted(len(rec))
+        sensors, status_bytes, stamps = rec.sensors[keep:], rec.status[keep:], rec.timestamps[keep:]
         frames: list[Frame] = []
         joints, status = self.streams[0], self.want_status
         # The glove's clock is its sample sequence at its period. Its optional timestamps count
         # whole milliseconds: too coarse to time a sample, but they number the records, so
         # one lost on the radio link leaves a gap instead of shifting every later instant.
-        counters = self._numbers(rec.timestamps) if self.want_timestamp and self._period_ns else \
-            list(range(self._count, self._count + len(rec)))
-        for i, t in enumerate(self.device_stamps(counters, read_ns, self._period_ns)):
-            seq = counters[i]
+        if self.want_timestamp and self._period_ns:
+            numbered = self._numbers(stamps)
+            rows = [i for i, k in enumerate(numbered) if k is not None]
+            counters = [numbered[i] for i in rows]
+        else:
+            rows = list(range(len(sensors)))
+            counters = list(range(self._count, self._count + len(rows)))
+        if self.want_timestamp and rows:
+            self.last_glove_time = int(stamps[rows[-1]])
+        for i, seq, t in zip(rows, counters, self.device_stamps(counters, read_ns, self._period_ns)):
             self._count = seq + 1
-            frames.append(self.frame(joints, t, seq, rec.sensors[i].copy(), read_ns))
+            frames.append(self.frame(joints, t, seq, sensors[i].copy(), read_ns))
             if status:
-                frames.append(Frame("cyberglove/status", t, seq, rec.status[i : i + 1].copy(), read_ns))
+                frames.append(Frame("cyberglove/status", t, seq, status_bytes[i : i + 1].copy(), read_ns))
         return frames
-
-

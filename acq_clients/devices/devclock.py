@@ -32,6 +32,7 @@ would move if the envelope's lowest point were that late.
 
 from __future__ import annotations
 
+import time
 from bisect import bisect_left, insort
 from collections import OrderedDict, deque
 from dataclasses import dataclass
@@ -354,3 +355,47 @@ def support_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
         j = n - third + int(np.argmin(r[n - third:]))
         b = float((y[j] - y[i]) / (x[j] - x[i]))
     return b
+
+
+# A device counts at most this much faster than its period says (MAX_DRIFT: beyond any crystal),
+# and has one sample ready at the instant it is told to start (a timer that fires at once).
+GATE_DRIFT = MAX_DRIFT
+GATE_START_RECORDS = 1
+
+
+class ArrivalGate:
+    """How many records a streaming device can have sent by now: its clock's bound on arrivals.
+
+    A device that samples every ``period_ns`` (``scale`` times as fast when replayed at a speed)
+    and was told to start at :meth:`start` has sent at most ``elapsed / period + 1`` records
+    (``GATE_DRIFT`` allowed on its crystal) by the time they are read; records beyond that bound
+    arrived far earlier than the device's clock allows, so they are no samples of it (garbage on
+    the line that happened to look like records). Host time here is the monotonic clock, so a
+    step of the wall clock moves nothing. A period of 0 (a polled device) admits everything.
+    """
+
+    def __init__(self) -> None:
+        self.period_ns = 0
+        self.scale = 1.0
+        self._t0: int | None = None
+        self._n = 0
+
+    def start(self, period_ns: int, scale: float = 1.0, now_ns: int | None = None) -> None:
+        """The device was told to start now (call before the start command is sent)."""
+        self.period_ns, self.scale = int(period_ns), float(scale)
+        self._t0 = time.monotonic_ns() if now_ns is None else now_ns
+        self._n = 0
+
+    def bound(self, now_ns: int) -> int:
+        """Records the device can have sent by ``now_ns`` (monotonic) since the start."""
+        if self._t0 is None or self.period_ns <= 0:
+            return 1 << 62
+        elapsed = max(0, now_ns - self._t0) * self.scale * (1.0 + GATE_DRIFT)
+        return int(elapsed // self.period_ns) + GATE_START_RECORDS
+
+    def admit(self, k: int, now_ns: int | None = None) -> int:
+        """How many of ``k`` records read now are within the bound (the newest of them are kept)."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        m = max(0, min(k, self.bound(now) - self._n))
+        self._n += m
+        return m

@@ -93,7 +93,9 @@ def clock_text(r: ClockRecord) -> str:
 def footer_text(f: Footer) -> str:
     attrs = _attrs([
         ("closed", f.closed), ("reason", f.reason), ("dropped", int(f.dropped)),
-        ("parse_errors", int(f.parse_errors)), ("closed_ns", int(f.closed_ns)),
+        ("parse_errors", int(f.parse_errors)),
+        ("rejected", " ".join(f"{k}:{int(v)}" for k, v in sorted(f.rejected.items())) or None),
+        ("closed_ns", int(f.closed_ns)),
         ("events", int(f.events)), ("outage_ns", int(f.outage_ns)),
     ])
     rows = "".join(
@@ -196,6 +198,16 @@ def parse_clock(el: etree._Element) -> ClockRecord:
     )
 
 
+def parse_rejected(text: str) -> dict[str, int]:
+    """The footer's ``rejected`` attribute, ``reason:count`` words, as a dict."""
+    out: dict[str, int] = {}
+    for word in text.split():
+        key, _, n = word.rpartition(":")
+        if key and n.isdigit():
+            out[key] = int(n)
+    return out
+
+
 def parse_footer(el: etree._Element) -> Footer:
     streams = {
         s.get("name", ""): StreamStats(int(s.get("count", "0")), _opt_int(s, "first_t_ns"), _opt_int(s, "last_t_ns"))
@@ -206,6 +218,7 @@ def parse_footer(el: etree._Element) -> Footer:
         streams=streams,
         dropped=int(el.get("dropped", "0")),
         parse_errors=int(el.get("parse_errors", "0")),
+        rejected=parse_rejected(el.get("rejected", "")),
         closed=el.get("closed", ""),
         reason=el.get("reason", ""),
         closed_ns=int(el.get("closed_ns", "0")),
