@@ -248,6 +248,19 @@ class SeqUnwrapper:
         self._base = self._value + 1
         self._last = None
 
+    @property
+    def started(self) -> bool:
+        """Whether a value has been taken since the last :meth:`restart`."""
+        return self._last is not None
+
+    def peek(self, raw: int) -> tuple[int, int]:
+        """What :meth:`__call__` would make of ``raw`` without taking it: the sequence number
+        counted from the last :meth:`restart`, and the step from the last value (0 at the first)."""
+        if self._last is None:
+            return raw, 0
+        step = (raw - self._last) % self.mod
+        return self._value + step - self._base, step
+
     def __call__(self, raw: int) -> int:
         if self._last is None:
             self._value = self._base + raw

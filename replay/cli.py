@@ -48,6 +48,12 @@ def register(subparsers) -> None:
     p.add_argument("--truth", metavar="FILE",
                    help="write each sample's true instant to FILE as CSV lines 'seq,t_ns' (the device counter "
                         "it carries, Unix ns when it was taken), to measure timestamp errors against")
+    p.add_argument("--garbage", type=float, metavar="RATE",
+                   help="line noise for tests and cabling checks (serial devices): RATE bursts per second on "
+                        "average (Poisson arrivals), each sent raw just before the next record; the bursts take "
+                        "turns: 1-64 random bytes, 1-64 bytes half of them the protocol's record delimiters and "
+                        "headers, one record look-alike with random contents (docs/testing.md). None may be "
+                        "recorded as a sample: the client counts them as parse errors or rejected frames")
     p.set_defaults(func=run_simulate)
 
 
@@ -67,6 +73,8 @@ def simulator_options(args: argparse.Namespace) -> dict[str, Any]:
         opts["channel"] = args.can_channel
     if args.rate is not None and not args.rate > 0:
         raise SimulateError(f"--rate must be positive, not {args.rate}")
+    if getattr(args, "garbage", None) is not None and (is_can or not args.garbage > 0):
+        raise SimulateError(f"--garbage is a positive rate for serial devices, not {args.garbage} for {args.device}")
     from acq_clients.devices.options import parse_options
 
     opts.update(parse_options(args.option))
@@ -101,15 +109,25 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise SimulateError(f"cannot start the {args.device} simulator: {exc}") from exc
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    noise = None
     try:
         sim.start()
+        if args.garbage:
+            from .garbage import GarbageInjector
+
+            noise = GarbageInjector(args.device, sim, args.garbage).start()
         _announce(args.device, sim, args.seconds)
         stop.wait(args.seconds)
     finally:
+        if noise is not None:
+            noise.stop()
         sim.stop()
         for s, handler in previous.items():
             signal.signal(s, handler)
     print(f"{args.device} simulator stopped after {sim.records_sent} records", flush=True)
+    if noise is not None:
+        print(f"garbage sent: {sum(noise.bursts.values())} bursts ({', '.join(f'{k} {n}' for k, n in noise.bursts.items())}),"
+              f" {noise.bytes_sent} bytes", flush=True)
     if args.truth:
         write_truth(args.truth, sim.truth or [])
         print(f"wrote {len(sim.truth or [])} true sample instants to {args.truth}", flush=True)

@@ -137,7 +137,7 @@ def test_garbage_and_bad_samples_are_counted_and_others_survive(sims, devices):
     reserved[-1] = 0x80  # reserved accelerometer bits set: framed correctly, but not a valid sample
     sim.inject(SENSING_CAN_FORMAT.encode_data(9999, bytes(reserved)))
     frames = read_until(dev, lambda f: len(f) >= 10)
-    assert dev.stats.parse_errors == 2
+    assert dev.stats.parse_errors == 1 and dev.stats.rejected == {"value_range": 1}
     assert "reserved accelerometer bits" in dev.stats.last_error
     assert dev.stats.dropped == 0
     seqs = [f.seq for f in of(frames, TAXELS)]

@@ -123,8 +123,15 @@ def test_sequence_numbers_unwrap_past_16_bits(sims, devices):
     dev = devices(rate_hz=850, **sim.driver_config)
     dev.start()
     first = read_until(dev, lambda f: len(f) >= 5)
-    sim.seq += 65536 - 20 - first[-1].seq  # the bridge's counter is about to wrap
-    frames = read_until(dev, lambda f: f and f[-1].seq >= 65536 + 10)
+    # The bridge's counter is about to wrap, as after 77 s at 850 Hz: the driver's bound on what
+    # the bridge can have counted since its start is that of a stream started 80 s ago.
+    # Its counter goes there in steps under half its range (a longer step is one back).
+    dev.gate.start(dev.period_ns, now_ns=time.clock_gettime_ns(time.CLOCK_MONOTONIC_RAW) - 80_000_000_000)
+    frames = []
+    for target in (25000, 50000, 65536 - 20):
+        sim.seq += target - (frames or first)[-1].seq
+        frames += read_until(dev, lambda f: f and f[-1].seq >= target)
+    frames += read_until(dev, lambda f: f and f[-1].seq >= 65536 + 10)
     seqs = [f.seq for f in first + frames]
     assert seqs == sorted(seqs) and seqs[-1] >= 65536 + 10
     assert 65535 in seqs and 65536 in seqs
@@ -144,7 +151,8 @@ def test_garbage_on_the_link_is_counted_and_frames_around_it_survive(sims, devic
     assert "lost sync" in dev.stats.last_error
     sim.inject(TEKSCAN_FORMAT.encode_data(7, bytes(16)))  # a 4 x 4 pad's frame: well framed, wrong size
     frames += read_until(dev, lambda f: len(f) >= 10)
-    assert dev.stats.parse_errors == 4 and "without 361 elements" in dev.stats.last_error
+    assert dev.stats.parse_errors == 3 and dev.stats.rejected == {"length": 1}
+    assert "without 361 elements" in dev.stats.last_error
     assert dev.stats.dropped == 0
     assert [f.seq for f in frames] == list(range(frames[0].seq, frames[0].seq + len(frames)))
 

@@ -243,7 +243,7 @@ class CyberGlove(SerialDevice):
                 self._stamp0 = (int(ms), self._count)
             ms0, k0 = self._stamp0
             k = max(k0 + round((int(ms) - ms0) * 1_000_000 / self._period_ns), last + 1)
-            if k - k0 >= self.gate.bound(time.monotonic_ns()):
+            if k - k0 >= self.gate.bound():
                 self.reject("too_early", detail=f"stamp {int(ms)} ms is ahead of the glove's clock")
                 out.append(None)
                 continue

@@ -361,6 +361,14 @@ def support_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
 # and has one sample ready at the instant it is told to start (a timer that fires at once).
 GATE_DRIFT = MAX_DRIFT
 GATE_START_RECORDS = 1
+# A frame counter (framed devices: checksummed, so no line noise) may lead the host's count of
+# the device's periods by this much: a recording replayed at its own jittery timing does.
+COUNTER_SLACK_NS = 50_000_000
+
+
+def _raw_ns() -> int:
+    """The host's unslewed clock: an NTP slew of the system clocks (seen: 5000 ppm) is no device's drift."""
+    return time.clock_gettime_ns(time.CLOCK_MONOTONIC_RAW)
 
 
 class ArrivalGate:
@@ -370,8 +378,9 @@ class ArrivalGate:
     and was told to start at :meth:`start` has sent at most ``elapsed / period + 1`` records
     (``GATE_DRIFT`` allowed on its crystal) by the time they are read; records beyond that bound
     arrived far earlier than the device's clock allows, so they are no samples of it (garbage on
-    the line that happened to look like records). Host time here is the monotonic clock, so a
-    step of the wall clock moves nothing. A period of 0 (a polled device) admits everything.
+    the line that happened to look like records). Host time here is the raw monotonic clock, so
+    neither a step nor a slew of the system clock moves anything. A period of 0 (a polled device)
+    admits everything.
     """
 
     def __init__(self) -> None:
@@ -383,19 +392,20 @@ class ArrivalGate:
     def start(self, period_ns: int, scale: float = 1.0, now_ns: int | None = None) -> None:
         """The device was told to start now (call before the start command is sent)."""
         self.period_ns, self.scale = int(period_ns), float(scale)
-        self._t0 = time.monotonic_ns() if now_ns is None else now_ns
+        self._t0 = _raw_ns() if now_ns is None else now_ns
         self._n = 0
 
-    def bound(self, now_ns: int) -> int:
-        """Records the device can have sent by ``now_ns`` (monotonic) since the start."""
+    def bound(self, now_ns: int | None = None, slack_ns: int = 0) -> int:
+        """Records the device can have sent by ``now_ns`` (raw monotonic; default: now) since the
+        start, ``slack_ns`` more allowed."""
         if self._t0 is None or self.period_ns <= 0:
             return 1 << 62
-        elapsed = max(0, now_ns - self._t0) * self.scale * (1.0 + GATE_DRIFT)
+        now = _raw_ns() if now_ns is None else now_ns
+        elapsed = (max(0, now - self._t0) + slack_ns) * self.scale * (1.0 + GATE_DRIFT)
         return int(elapsed // self.period_ns) + GATE_START_RECORDS
 
     def admit(self, k: int, now_ns: int | None = None) -> int:
         """How many of ``k`` records read now are within the bound (the newest of them are kept)."""
-        now = time.monotonic_ns() if now_ns is None else now_ns
-        m = max(0, min(k, self.bound(now) - self._n))
+        m = max(0, min(k, self.bound(now_ns) - self._n))
         self._n += m
         return m

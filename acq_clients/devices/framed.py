@@ -11,6 +11,7 @@ import time
 from typing import Any, ClassVar
 
 from acq_clients.devices.base import Device, fd_alive, open_serial, plain_fd, read_waiting
+from acq_clients.devices.devclock import COUNTER_SLACK_NS
 from acq_common.errors import (
     DeviceDisconnected,
     DeviceError,
@@ -169,7 +170,7 @@ class FramedSerialDevice(Device):
         self.baudrate = baudrate or self.default_baudrate
         self.reply_timeout = reply_timeout
         self.decoder = FrameDecoder(self.fmt)
-        self.bad_frames = 0  # well framed, but not a usable sample
+        self.bad_frames = 0  # well framed, but not a usable sample (counted in stats.rejected)
         self.period_ns = int(1e9 / self.rate_hz)
         self._link: FramedPort | None = None
         self._seq = SeqUnwrapper()
@@ -207,6 +208,11 @@ class FramedSerialDevice(Device):
         return self._link is not None and fd_alive(plain_fd(self._link.port))
 
     def _start(self) -> None:
+        if self._link is not None:
+            # Frames the device sent after the last stop's drain (or a stream someone else left
+            # running) are no part of this stream: numbered as its first, they would anchor its clock.
+            self._link.discard()
+        self.gate.start(self.period_ns, self.clock_scale)
         self.command("START")
         self._seq.restart()
 
@@ -228,21 +234,39 @@ class FramedSerialDevice(Device):
         frames = self._decode(packets, self.clock()) if packets else []
         if self.decoder.errors != seen:
             self.stats.last_error = self.decoder.last_error
-        self.stats.parse_errors = self.decoder.errors + self.bad_frames
+        self.stats.parse_errors = self.decoder.errors
         return frames
 
-    def bad_samples(self, n: int, why: str) -> None:
-        """Count ``n`` well-framed packets that are not usable samples."""
+    def bad_samples(self, n: int, why: str, reason: str = "value_range") -> None:
+        """Count ``n`` well-framed packets that are not usable samples (rejected for ``reason``)."""
         if n:
             self.bad_frames += n
-            self.stats.last_error = f"{self.device}: {why}"
+            self.reject(reason, n, why)
+
+    def in_sequence(self, packets: list[Packet]) -> tuple[list[int], list[int]]:
+        """Which packets carry frame counters the device can have sent, and their unwrapped
+        numbers: each after the last one kept (a step of 0 repeats it, one of over half the
+        counter's range comes from before it), and none further on since the start than the
+        device's clock can have counted (:class:`~acq_clients.devices.devclock.ArrivalGate`).
+        The others are rejected (``counter``)."""
+        keep: list[int] = []
+        seqs: list[int] = []
+        bound = self.gate.bound(slack_ns=COUNTER_SLACK_NS)
+        for i, p in enumerate(packets):
+            since_start, step = self._seq.peek(p.seq)
+            if (step == 0 and self._seq.started) or step > self._seq.mod // 2 or since_start >= bound:
+                self.reject("counter", 1, f"frame counter {p.seq} out of sequence")
+                continue
+            keep.append(i)
+            seqs.append(self._seq(p.seq))
+        return keep, seqs
 
     def _decode(self, packets: list[Packet], now: int) -> list[Frame]:
         """Frames of ``packets`` read at client time ``now`` (stamp them with :meth:`packet_stamps`)."""
         raise NotImplementedError
 
-    def packet_stamps(self, packets: list[Packet], now: int) -> tuple[list[int], list[int]]:
-        """Unwrapped sequence numbers of ``packets`` and their instants: the frame counter is the
-        device's clock, one count per period."""
-        seqs = [self._seq(p.seq) for p in packets]
-        return seqs, self.device_stamps(seqs, now, self.period_ns)
+    def packet_stamps(self, packets: list[Packet], now: int) -> tuple[list[int], list[int], list[int]]:
+        """The packets in sequence (their indices, :meth:`in_sequence`), their unwrapped sequence
+        numbers and their instants: the frame counter is the device's clock, one count per period."""
+        keep, seqs = self.in_sequence(packets)
+        return keep, seqs, self.device_stamps(seqs, now, self.period_ns)

@@ -61,8 +61,8 @@ class SensingCan(FramedSerialDevice):
         self.bad_samples(int(np.count_nonzero(~ok)), "sample with reserved accelerometer bits set")
         frames: list[Frame] = []
         good = np.flatnonzero(ok).tolist()
-        seqs, stamps = self.packet_stamps([packets[i] for i in good], now)
-        for i, seq, t in zip(good, seqs, stamps):
+        keep, seqs, stamps = self.packet_stamps([packets[i] for i in good], now)
+        for i, seq, t in zip([good[k] for k in keep], seqs, stamps):
             frames.append(self.frame(SENSING_CAN_TAXELS.name, t, seq, taxels[i], now))
             frames.append(Frame(SENSING_CAN_ACCEL.name, t, seq, accel[i], now))  # a lost sample is one drop, not two
         return frames

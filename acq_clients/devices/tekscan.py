@@ -75,9 +75,9 @@ class TekscanGrip(FramedSerialDevice):
 
     def _decode(self, packets: list[Packet], now: int) -> list[Frame]:
         good = [p for p in packets if p.count == WIDTH]
-        self.bad_samples(len(packets) - len(good), f"data frame without {WIDTH} elements")
+        self.bad_samples(len(packets) - len(good), f"data frame without {WIDTH} elements", "length")
         if not good:
             return []
         values = np.frombuffer(b"".join([p.payload for p in good]), dtype=np.uint8).reshape(len(good), WIDTH)
-        seqs, stamps = self.packet_stamps(good, now)
-        return [self.frame(STREAM, t, q, v, now) for q, t, v in zip(seqs, stamps, values)]
+        keep, seqs, stamps = self.packet_stamps(good, now)
+        return [self.frame(STREAM, t, q, values[i], now) for i, q, t in zip(keep, seqs, stamps)]

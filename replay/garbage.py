@@ -1,0 +1,109 @@
+"""Line noise for the serial simulators: ``handle simulate DEVICE --garbage RATE``.
+
+``RATE`` is bursts per second, on average: burst arrivals are a Poisson process (random
+gaps with mean ``1 / RATE``), and each burst goes out raw just before the device's next
+record (its simulator's ``inject``), so it reaches the driver in the same write as a real
+record. The bursts take turns among three kinds:
+
+- ``random``: 1 to :data:`MAX_BURST` bytes, uniform over 0..255;
+- ``delimiters``: as many bytes, each either one of the protocol's record delimiters and
+  headers (:data:`ALPHABETS`: the glove's NUL, ``S`` and ``G``; the Liberty's ``LY``, CR
+  and LF; the framed devices' sync word and frame kinds) or a random byte: pieces of
+  garbage that a parser splits as it splits records;
+- ``lookalike``: one record of the protocol's shape with random contents (:func:`lookalike`:
+  header, length and delimiter right, a framed device's checksum right too), the garbage
+  only the driver's checks of values, counters and the device's clock can tell apart.
+
+A lab checking its cabling runs a simulator with ``--garbage`` against its client: every
+burst must show as parse errors or rejected frames in ``handle status``, the run's verdict
+and ``handle inspect``, and none as a sample.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+
+from protocols.cyberglove import HEADERS as GLOVE_HEADERS
+from protocols.framing import KIND_DATA, KIND_ERROR, KIND_REPLY
+from protocols.polhemus import HEADER as LIBERTY_HEADER, NO_ERROR, SYNC as LIBERTY_SYNC
+from protocols.sensing_can import SENSING_CAN_FORMAT
+from protocols.tekscan import TEKSCAN_FORMAT
+
+MAX_BURST = 64
+KINDS = ("random", "delimiters", "lookalike")
+_FRAMED = bytes([KIND_DATA, KIND_REPLY, KIND_ERROR])
+ALPHABETS: dict[str, bytes] = {
+    "cyberglove": b"\x00" + GLOVE_HEADERS,
+    "polhemus": LIBERTY_SYNC + b"\r\n",
+    "tekscan": TEKSCAN_FORMAT.sync + _FRAMED,
+    "sensing_can": SENSING_CAN_FORMAT.sync + _FRAMED,
+}
+
+
+def lookalike(device: str, sim: Any, rng: np.random.Generator) -> bytes:
+    """One record of ``device``'s shape, with random contents (see the module docstring)."""
+    if device == "cyberglove":
+        n = sim.n_sensors + (5 if sim.flags[b"D"] else 0) + (1 if sim.flags[b"U"] else 0)
+        return b"S" + rng.integers(1, 256, n, dtype=np.uint8).tobytes() + b"\x00"
+    if device == "polhemus":
+        lay = sim._layout(ord("C"))
+        size = lay.template.dtype.itemsize - LIBERTY_HEADER.size
+        station = int(rng.choice(lay.stations)) if lay.stations else 1
+        return LIBERTY_HEADER.pack(LIBERTY_SYNC, station, ord("C"), NO_ERROR, 0, size) + rng.bytes(size)
+    if device in ("tekscan", "sensing_can"):
+        size = sim.fmt.data_length if sim.fmt.data_length is not None else getattr(sim, "elements", 16)
+        return sim.fmt.encode_data(int(rng.integers(0, 1 << 16)), rng.bytes(size))
+    raise ValueError(f"no garbage for device {device!r}")
+
+
+class GarbageInjector:
+    """Sends bursts of garbage into a running serial simulator at ``rate`` bursts per second.
+
+    ``bursts`` counts them by kind and ``bytes_sent`` their bytes. :meth:`start` runs it on a
+    thread of its own until :meth:`stop`; :meth:`burst` makes one (for tests that place it).
+    """
+
+    def __init__(self, device: str, sim: Any, rate: float, *, seed: int | None = None) -> None:
+        if device not in ALPHABETS:
+            raise ValueError(f"--garbage is for the serial devices ({', '.join(sorted(ALPHABETS))}), not {device}")
+        if not rate > 0:
+            raise ValueError(f"the garbage rate must be positive, not {rate}")
+        self.device, self.sim, self.rate = device, sim, float(rate)
+        self.rng = np.random.default_rng(seed)
+        self.bursts = dict.fromkeys(KINDS, 0)
+        self.bytes_sent = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def burst(self) -> bytes:
+        """The next burst (the kinds take turns)."""
+        kind = KINDS[sum(self.bursts.values()) % len(KINDS)]
+        self.bursts[kind] += 1
+        if kind == "lookalike":
+            return lookalike(self.device, self.sim, self.rng)
+        n = int(self.rng.integers(1, MAX_BURST + 1))
+        data = self.rng.integers(0, 256, n, dtype=np.uint8)
+        if kind == "delimiters":
+            alphabet = np.frombuffer(ALPHABETS[self.device], dtype=np.uint8)
+            pick = self.rng.random(n) < 0.5
+            data[pick] = self.rng.choice(alphabet, int(pick.sum()))
+        return data.tobytes()
+
+    def start(self) -> "GarbageInjector":
+        self._thread = threading.Thread(target=self._run, name=f"garbage-{self.device}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+    def _run(self) -> None:
+        while not self._stop.wait(float(self.rng.exponential(1.0 / self.rate))):
+            data = self.burst()
+            self.bytes_sent += len(data)
+            self.sim.inject(data)
