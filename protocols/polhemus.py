@@ -350,6 +350,24 @@ class AsciiParser:
         return _records(self.items, station, error, cols, replies)
 
 
+MAX_RANGE_CM = 500.0  # the tracker reads 0.5-2 m from its source: a position 5 m off is none it sends
+QUAT_NORM_TOL = 0.01  # its quaternions are unit ones (float32 rounding is far below this)
+
+
+def implausible(rec: StationRecords, active: Sequence[int]) -> list[str]:
+    """Per station record (positions in cm), why the tracker cannot have sent it ("": it may
+    have): a station not active (``station``), a position not finite or beyond
+    :data:`MAX_RANGE_CM`, or a quaternion not of unit length (``value_range``)."""
+    pos_ok = np.isfinite(rec.position).all(axis=1) & (np.abs(rec.position) <= MAX_RANGE_CM).all(axis=1)
+    q = rec.quaternion
+    no_q = np.isnan(q).all(axis=1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        q_ok = no_q | (np.abs(np.sqrt((q * q).sum(axis=1)) - 1.0) <= QUAT_NORM_TOL)
+    on = np.isin(rec.station, list(active))
+    return ["" if ok else ("station" if not a else "value_range")
+            for ok, a in zip((pos_ok & q_ok & on).tolist(), on.tolist())]
+
+
 def take_records(rec: StationRecords, rows: list[int]) -> StationRecords:
     idx = np.asarray(rows, dtype=np.intp)
     return StationRecords(rec.station[idx], rec.error[idx], rec.position[idx], rec.quaternion[idx],

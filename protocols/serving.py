@@ -164,7 +164,10 @@ class SimulatorThread(ABC):
         """Close what the simulator talks on (after its thread ended)."""
 
     def start(self):
-        """Run in a background thread until :meth:`stop`."""
+        """Run in a background thread until :meth:`stop` (already running: nothing more; two
+        threads would each send the next record, one of them a period early)."""
+        if self._thread is not None and self._thread.is_alive():
+            return self
         self._thread = threading.Thread(target=self.run, name=f"sim-{self.device}", daemon=True)
         self._thread.start()
         return self

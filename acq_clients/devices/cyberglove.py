@@ -253,7 +253,10 @@ class CyberGlove(SerialDevice):
 
     def _admitted(self, n: int) -> int:
         """How many of ``n`` records just read the glove can have sent (the newest are kept):
-        one per poll, or as many as its clock allows since the start (docs/devices.md)."""
+        one per poll, or as many as its clock allows since the start (docs/devices.md). Records
+        with the glove's timestamps are judged each by its own (:meth:`_numbers`)."""
+        if self.mode == "stream" and self.want_timestamp and self._period_ns:
+            return n
         if self.mode == "poll":
             m = min(n, self._asked)
             self._asked -= m

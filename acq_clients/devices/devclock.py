@@ -35,6 +35,7 @@ from __future__ import annotations
 import time
 from bisect import bisect_left, insort
 from collections import OrderedDict, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -357,9 +358,10 @@ def support_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
     return b
 
 
-# A device counts at most this much faster than its period says (MAX_DRIFT: beyond any crystal),
-# and has one sample ready at the instant it is told to start (a timer that fires at once).
-GATE_DRIFT = MAX_DRIFT
+# A device counts at most this much faster than its period says (500 ppm: ten times a common
+# crystal's tolerance), and has one sample ready at the instant it is told to start (a timer
+# that fires at once).
+GATE_DRIFT = 500e-6
 GATE_START_RECORDS = 1
 # A frame counter (framed devices: checksummed, so no line noise) may lead the host's count of
 # the device's periods by this much: a recording replayed at its own jittery timing does.
@@ -376,14 +378,15 @@ class ArrivalGate:
 
     A device that samples every ``period_ns`` (``scale`` times as fast when replayed at a speed)
     and was told to start at :meth:`start` has sent at most ``elapsed / period + 1`` records
-    (``GATE_DRIFT`` allowed on its crystal) by the time they are read; records beyond that bound
+    (``GATE_DRIFT`` allowed on its crystal) by the time they are read. Records beyond that bound
     arrived far earlier than the device's clock allows, so they are no samples of it (garbage on
     the line that happened to look like records). Host time here is the raw monotonic clock, so
-    neither a step nor a slew of the system clock moves anything. A period of 0 (a polled device)
-    admits everything.
+    neither a step nor a slew of the system clock moves anything (``clock``: that clock, in ns).
+    A period of 0 (a polled device) admits everything.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], int] = _raw_ns) -> None:
+        self.clock = clock
         self.period_ns = 0
         self.scale = 1.0
         self._t0: int | None = None
@@ -392,15 +395,15 @@ class ArrivalGate:
     def start(self, period_ns: int, scale: float = 1.0, now_ns: int | None = None) -> None:
         """The device was told to start now (call before the start command is sent)."""
         self.period_ns, self.scale = int(period_ns), float(scale)
-        self._t0 = _raw_ns() if now_ns is None else now_ns
+        self._t0 = self.clock() if now_ns is None else now_ns
         self._n = 0
 
     def bound(self, now_ns: int | None = None, slack_ns: int = 0) -> int:
-        """Records the device can have sent by ``now_ns`` (raw monotonic; default: now) since the
+        """Records the device can have sent by ``now_ns`` (``clock``; default: now) since the
         start, ``slack_ns`` more allowed."""
         if self._t0 is None or self.period_ns <= 0:
             return 1 << 62
-        now = _raw_ns() if now_ns is None else now_ns
+        now = self.clock() if now_ns is None else now_ns
         elapsed = (max(0, now - self._t0) + slack_ns) * self.scale * (1.0 + GATE_DRIFT)
         return int(elapsed // self.period_ns) + GATE_START_RECORDS
 

@@ -38,11 +38,13 @@ from protocols.polhemus import (
     Reply,
     StationRecords,
     concat_records,
+    implausible,
     normalise_output,
     take_records,
 )
 
 from .base import DeviceState, open_serial
+from .devclock import COUNTER_SLACK_NS
 from .serial_device import SerialDevice
 
 
@@ -106,6 +108,8 @@ class Liberty(SerialDevice):
         self.parser: BinaryParser | AsciiParser = self._make_parser()
         self._pending: StationRecords | None = None  # records of a frame not yet complete
         self._count = 0
+        self._fc0: int | None = None
+        self._last_fc: int | None = None
 
     def _make_parser(self) -> BinaryParser | AsciiParser:
         return BinaryParser(self.items) if self.binary else AsciiParser(self.items)
@@ -179,8 +183,10 @@ class Liberty(SerialDevice):
         if self.state != DeviceState.LOST:  # after a reconnect the counter goes on
             self._count = 0
             self._discard_input()  # frames sent after the last stop's drain are no part of this stream
+        self._fc0 = self._last_fc = None  # the first frame count since the start, and the last kept
         self._heard()
         if self.mode == "continuous":
+            self.gate.start(self._period_ns(), self.clock_scale)
             self._write(b"C\r")
         else:
             self._next_poll = time.monotonic()
@@ -213,14 +219,50 @@ class Liberty(SerialDevice):
         self.device_errors += int(np.count_nonzero(new.error != NO_ERROR))
         if self.units == "in":
             new.position = new.position * INCH_CM
+        new = self._plausible(new)
         rec = concat_records(self._pending, new) if self._pending is not None else new
         groups, rest = self._group(rec.station.tolist(), rec.frame.tolist())
         self._pending = take_records(rec, rest) if rest else None
+        groups = self._in_sequence(rec, groups)
         frames = self._frames(rec, groups, read_ns) if groups else []
         counters = [f.seq for f in frames[::2]]  # the frame count: the tracker's own clock
         for k, t in enumerate(self.device_stamps(counters, read_ns, self._period_ns())):
             frames[2 * k].t_ns = frames[2 * k + 1].t_ns = t
         return frames
+
+    def _plausible(self, new: StationRecords) -> StationRecords:
+        """The station records the tracker can have sent (:func:`protocols.polhemus.implausible`);
+        the others are rejected by reason."""
+        whys = implausible(new, self.active)
+        if not any(whys):
+            return new
+        for why in sorted(set(whys) - {""}):
+            self.reject(why, whys.count(why), "a station record the tracker cannot send")
+        return take_records(new, [k for k, w in enumerate(whys) if not w])
+
+    def _in_sequence(self, rec: StationRecords, groups: list[list[int]]) -> list[list[int]]:
+        """The device frames the tracker can have sent while streaming: with a frame count, each
+        after the last one kept (a repeat, or one from before, is rejected: ``counter``) and none
+        further on since the stream's first than its clock can have counted; without one, as many
+        as its clock allows since the start (the newest kept; ``too_early``)."""
+        if self.mode != "continuous" or not groups:
+            return groups
+        counts = rec.frame[[g[-1] for g in groups]].tolist()
+        if counts[0] < 0:
+            keep = self.gate.admit(len(groups))
+            if keep < len(groups):
+                self.reject("too_early", len(groups) - keep, "more frames than the tracker's clock allows")
+            return groups[len(groups) - keep :]
+        bound, out = self.gate.bound(slack_ns=COUNTER_SLACK_NS), []
+        for g, fc in zip(groups, counts):
+            step = 1 if self._last_fc is None else (fc - self._last_fc) % (1 << 32)
+            if step == 0 or step >= 1 << 31 or (self._fc0 is not None and (fc - self._fc0) % (1 << 32) >= bound):
+                self.reject("counter", 1, f"frame count {fc} out of sequence")
+                continue
+            self._fc0 = fc if self._fc0 is None else self._fc0
+            self._last_fc = fc
+            out.append(g)
+        return out
 
     def _group(self, station: list[int], frame: list[int]) -> tuple[list[list[int]], list[int]]:
         """Station records (indexes) of each complete device frame, and those of an incomplete last one.
