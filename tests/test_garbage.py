@@ -16,7 +16,7 @@ from acq_clients.devices.devclock import ArrivalGate
 from acq_clients.devices.polhemus import Liberty
 from acq_clients.devices.sensing_can import SensingCan
 from acq_clients.devices.tekscan import TekscanGrip
-from protocols.cyberglove import GloveParser
+from protocols.cyberglove import GloveParser, decode_timestamps
 from protocols.framing import FrameDecoder
 from protocols.polhemus import BinaryParser, normalise_output
 from protocols.sensing_can import PAYLOAD_BYTES, SENSING_CAN_FORMAT, pack_sample, unpack_samples
@@ -24,6 +24,7 @@ from protocols.tekscan import TEKSCAN_FORMAT
 from replay.garbage import GarbageInjector
 from replay.simulators import open_simulator
 from tests.support.devices import read_until
+from tests.support.zenoh_router import lab, procs  # noqa: F401  (fixtures)
 
 RATES = (10.0, 100.0, 400.0)  # bursts per second against 100-500 records per second
 GLOVE_N = 22
@@ -61,8 +62,13 @@ def _glove(sim):
     return Truth(sim, lambda: 1 + GLOVE_N + 1, lambda tail, i: i), CyberGlove(port=sim.driver_config["port"])
 
 
+def _stamp_number(tail: bytes, _: int) -> int:
+    """A stamped glove record's number in its stream: its millisecond stamp over the 10 ms period."""
+    return round(decode_timestamps(np.frombuffer(tail[1 + GLOVE_N : 6 + GLOVE_N], np.uint8).reshape(1, 5))[0] / 10)
+
+
 def _glove_stamped(sim):
-    truth = Truth(sim, lambda: 1 + GLOVE_N + 5 + 1, lambda tail, i: i)
+    truth = Truth(sim, lambda: 1 + GLOVE_N + 5 + 1, _stamp_number)
     return truth, CyberGlove(port=sim.driver_config["port"], timestamp=True)
 
 
@@ -141,17 +147,17 @@ def test_garbage_at_several_rates_is_never_stored_as_a_sample_and_always_counted
         sim.stop()
     samples = [f for f in frames if f.stream == stream]
     foreign = [f.seq for f in samples if not is_sample(truth, f, f.seq)]
-    rejected = sum(dev.stats.rejected.values())
     seqs = [f.seq for f in samples]
     assert seqs == sorted(set(seqs)), "a sample twice, or out of order"
-    if case == "cyberglove-plain":
-        shifted = sum(1 for a, b in zip(foreign, foreign[1:]) if b != a + 1) + bool(foreign)
-        assert shifted <= dev.stats.rejected.get("too_early", 0), (foreign, dev.stats)
+    rejected = getattr(dev.stats, "rejected", {})
+    if case == "cyberglove-plain":  # each stored one shifts the numbers until a real one is rejected
+        stored = sum(1 for a, b in zip(foreign, foreign[1:]) if b != a + 1) + bool(foreign)
+        assert stored <= rejected.get("too_early", 0), (foreign, dev.stats)
     else:
         assert not foreign, f"{len(foreign)} of {len(samples)} samples were never sent (seq {foreign[:5]})"
         # every real sample up to the last one read, from the stream's first on: none lost to the garbage
         assert seqs == list(range(truth.order[0], seqs[-1] + 1)), "a real sample lost"
-    assert dev.stats.parse_errors > 0 and rejected >= noise.bursts["lookalike"] - 1, (dev.stats, noise.bursts)
+    assert dev.stats.parse_errors > 0 and sum(rejected.values()) >= noise.bursts["lookalike"] - 1, (dev.stats, noise.bursts)
 
 
 # -- a start drops what waits in the port ---------------------------------------------------------
@@ -264,3 +270,50 @@ def test_sensing_can_decoder_and_counter_never_yield_a_frame_not_sent(chunks):
                          enumerate(zip(chunks, payloads))], lambda data, now: dev._decode(decoder.feed(data), now))
     taxels = [f for f in frames if f.stream == "sensing_can/taxels"]
     assert all(f.values.tobytes() == chunks[f.seq][1] for f in taxels) and len(taxels) >= len(chunks) - 1
+
+
+# -- a whole client, a real router: the verdict and inspect name what was thrown away -------------
+def test_garbage_in_a_run_is_in_its_verdict_and_inspect_and_never_in_its_files(lab):
+    import json
+    import os
+
+    from importers import load
+    from tests.support.zenoh_router import handle, wait_until
+
+    sim = lab.sims["g"] = open_simulator("cyberglove", rate_hz=100).start()
+    truth = Truth(sim, lambda: 1 + GLOVE_N + 5 + 1, _stamp_number)
+    lab.start_server()
+    lab.start_client("g", "--option", "timestamp=true")
+
+    def state() -> str:
+        code, out, _ = handle("status", "--connect", lab.endpoint, "--json", "--timeout", "5")
+        return (json.loads(out)["clients"].get("g") or {}).get("state", "") if code == 0 else ""
+
+    wait_until(lambda: state() == "idle", 15, "g idle")
+    session = os.path.join(lab.server_dir, "s1", "session.json")
+    for run, rate in enumerate(RATES, start=1):
+        first = len(truth.order)
+        assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.2s")[0] == 0
+        wait_until(lambda: len(truth.order) > first + 20, 10, "recording")
+        noise = GarbageInjector("cyberglove", sim, rate, seed=run).start()
+        time.sleep(2.0)  # the run's length: garbage arrives all along it
+        noise.stop()
+        code, out, err = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.3s")
+        assert code == 3 and "rejected" in out and "parse error" in out, out + err  # the operator is told
+        verdict = json.load(open(session))["runs"][run - 1]
+        assert verdict["coverage"] == "incomplete"
+        reasons = verdict["clients"]["g"]["coverage"]["reasons"]
+        assert any("frame(s) rejected" in r for r in reasons) and any("parse error" in r for r in reasons)
+        for sfx in ("xml", "mcap"):
+            path = os.path.join(lab.client_dir("g"), "s1", f"run-{run:03d}", f"g.{sfx}")
+            rec = load(path)
+            assert rec.footer.parse_errors > 0 and sum(rec.footer.rejected.values()) >= noise.bursts["lookalike"] - 1
+            joints = rec.streams["cyberglove/joints"]
+            for seq, values in zip(joints.seq.tolist(), joints.values):
+                assert truth.records[seq][1 : 1 + GLOVE_N] == values.tobytes(), f"{sfx}: sample {seq} never sent"
+            code, out, _ = handle("inspect", path, "--json")
+            report = json.loads(out)
+            assert code == 0 and any("rejected" in i for i in report["issues"]), report["issues"]
+            assert any("parse error" in i for i in report["issues"])
+            code, text, _ = handle("inspect", path)
+            assert "INCOMPLETE" in text and "rejected" in text
