@@ -117,6 +117,19 @@ def test_models_refuse_an_incomplete_recording_unless_allowed(tmp_path, capsys):
     assert "incomplete" in capsys.readouterr().err  # used, and said so
 
 
+def test_parse_errors_and_rejected_frames_make_a_run_incomplete_and_say_how_many_and_why():
+    start, stop = T0, T0 + 10_000_000_000
+    good = {"count": 1000, "first_t_ns": start, "last_t_ns": stop - P, "rate_hz": 100}
+    out = judge_client(start_ns=start, stop_ns=stop, offset_ns=0, streams={"x/y": good}, closed="clean",
+                       parse_errors=278, rejected={"too_early": 3, "value_range": 1})
+    assert out["verdict"] == INCOMPLETE
+    assert "278 parse error(s)" in out["reasons"][0]
+    assert "4 frame(s) rejected as none the device sends (too_early 3, value_range 1)" == out["reasons"][1]
+    only = judge_client(start_ns=start, stop_ns=stop, offset_ns=0, streams={"x/y": good}, closed="clean",
+                        rejected={"counter": 1})
+    assert only["verdict"] == INCOMPLETE and "(counter 1)" in only["reasons"][0]
+
+
 def test_a_device_counter_that_runs_on_means_nothing_is_missing_whatever_the_stamps():
     # Read-time stamps of a loaded host may bunch up and leave a hole; when seq is the device's own
     # counter an unbroken one says every sample is there. A driver's count of what arrived does not.

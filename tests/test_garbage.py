@@ -317,3 +317,37 @@ def test_garbage_in_a_run_is_in_its_verdict_and_inspect_and_never_in_its_files(l
             assert any("parse error" in i for i in report["issues"])
             code, text, _ = handle("inspect", path)
             assert "INCOMPLETE" in text and "rejected" in text
+
+
+LIBERTY_ITEMS = normalise_output((2, 7, 8, 9, 1))
+
+
+def _liberty_frame(k: int, stations=(1, 2)) -> tuple[bytes, np.ndarray]:
+    """Frame ``k`` of a binary Liberty stream (a record per station) and its positions (cm)."""
+    from protocols.polhemus import HEADER, NO_ERROR, SYNC, record_dtype
+
+    dtype = record_dtype(LIBERTY_ITEMS)
+    rec = np.zeros(len(stations), dtype=dtype)
+    pos = np.array([[10.0 + k, -5.0, 20.0 + s] for s in stations], dtype=np.float32)
+    rec["i2"], rec["i7"], rec["i8"], rec["i9"] = pos, [1.0, 0.0, 0.0, 0.0], 10 * k, k
+    rec["i1"] = b"\r\n"
+    out = b"".join(HEADER.pack(SYNC, s, ord("C"), NO_ERROR, 0, dtype.itemsize) + rec[i].tobytes()
+                   for i, s in enumerate(stations))
+    return out, pos
+
+
+LIBERTY_LOOKALIKE = st.binary(min_size=38, max_size=38).map(lambda b: b"LY\x01C \x00&\x00" + b)
+
+
+@FUZZ
+@given(st.lists(st.tuples(st.one_of(NOISE, LIBERTY_LOOKALIKE), DELAY), min_size=2, max_size=30))
+def test_liberty_parser_and_checks_never_yield_a_frame_not_sent(chunks):
+    dev = _driver(Liberty)
+    dev.gate.start(PERIOD_NS)
+    dev.active = (1, 2)
+    dev.parser = BinaryParser(LIBERTY_ITEMS)
+    frames = _feed(dev, [(n, _liberty_frame(k)[0], d) for k, (n, d) in enumerate(chunks)], dev._decode)
+    frames += dev._decode(_liberty_frame(len(chunks))[0], 0)  # (a record is taken when the next one begins)
+    poses = [f for f in frames if f.stream == "polhemus/pose"]
+    assert all(np.array_equal(f.values[:2, :3], _liberty_frame(f.seq)[1]) for f in poses)
+    assert len(poses) >= len(chunks) - 1
