@@ -134,6 +134,13 @@ class StationRecords:
 
 
 def _records(items: Sequence[int], station, error, cols: dict[int, np.ndarray], replies) -> StationRecords:
+    # Line noise decodes to any float bits, signalling NaNs among them: :func:`implausible` judges
+    # them, and numpy's warning on casting them would only fill a client's log.
+    with np.errstate(invalid="ignore", over="ignore"):
+        return _columns(items, station, error, cols, replies)
+
+
+def _columns(items: Sequence[int], station, error, cols: dict[int, np.ndarray], replies) -> StationRecords:
     n = len(station)
     pos = cols.get(2, cols.get(3))
     if 7 in cols:
