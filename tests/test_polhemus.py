@@ -180,7 +180,16 @@ def test_frame_drops_are_counted_from_the_frame_count(sims, devices):
     dev.open()
     dev.start()
     collect(dev, 5)
-    sim.frame_count += 7  # the tracker produced 7 frames the driver never saw
+    built, lost = sim.next_record, [7]
+
+    def next_record(t_s: float) -> bytes:  # the tracker produced 7 frames the link lost, in their time
+        out = built(t_s)
+        if lost[0]:
+            lost[0] -= 1
+            return b""
+        return out
+
+    sim.next_record = next_record
     deadline = time.monotonic() + 5
     while dev.stats.dropped == 0 and time.monotonic() < deadline:
         dev.read(0.1)

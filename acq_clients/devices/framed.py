@@ -247,13 +247,16 @@ class FramedSerialDevice(Device):
         """Which packets carry frame counters the device can have sent, and their unwrapped
         numbers: each after the last one kept (a step of 0 repeats it, one of over half the
         counter's range comes from before it), and none further on since the start than the
-        device's clock can have counted (:class:`~acq_clients.devices.devclock.ArrivalGate`).
-        The others are rejected (``counter``)."""
+        device's clock can have counted (:class:`~acq_clients.devices.devclock.ArrivalGate`;
+        ``COUNTER_SLACK_NS`` more for the next one). The others are rejected (``counter``)."""
         keep: list[int] = []
         seqs: list[int] = []
-        bound = self.gate.bound(slack_ns=COUNTER_SLACK_NS)
+        # The slack is for the next frame only: frames said lost (a step over one) must fit the
+        # clock itself, or a stray frame's counter could take any place in the slack's window.
+        near, far = self.gate.bound(slack_ns=COUNTER_SLACK_NS), self.gate.bound()
         for i, p in enumerate(packets):
             since_start, step = self._seq.peek(p.seq)
+            bound = near if step <= 1 else far
             if (step == 0 and self._seq.started) or step > self._seq.mod // 2 or since_start >= bound:
                 self.reject("counter", 1, f"frame counter {p.seq} out of sequence")
                 continue

@@ -253,9 +253,10 @@ class Liberty(SerialDevice):
             if keep < len(groups):
                 self.reject("too_early", len(groups) - keep, "more frames than the tracker's clock allows")
             return groups[len(groups) - keep :]
-        bound, out = self.gate.bound(slack_ns=COUNTER_SLACK_NS), []
+        near, far, out = self.gate.bound(slack_ns=COUNTER_SLACK_NS), self.gate.bound(), []
         for g, fc in zip(groups, counts):
             step = 1 if self._last_fc is None else (fc - self._last_fc) % (1 << 32)
+            bound = near if step <= 1 else far  # frames said lost must fit the clock itself
             if step == 0 or step >= 1 << 31 or (self._fc0 is not None and (fc - self._fc0) % (1 << 32) >= bound):
                 self.reject("counter", 1, f"frame count {fc} out of sequence")
                 continue
