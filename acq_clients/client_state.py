@@ -41,7 +41,7 @@ class ClientState:
     recorder: RunRecorder | None
     last_run: RunSummary | None
     error: str
-    _run_base: tuple[int, int]
+    _run_base: tuple[int, int, dict[str, int]]
     _rates: dict[str, float]
     # acquisition -> writer
     _queue: queue.SimpleQueue[list[Frame]]
@@ -80,3 +80,4 @@ class ClientState:
     _finish_run: Callable[[str, str], None]
     _reschedule: Callable[[], None]
     _set_error: Callable[[str], None]
+    _run_faults: Callable[[], tuple[int, dict[str, int]]]

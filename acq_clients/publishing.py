@@ -144,6 +144,7 @@ class StatusPublishing(ClientState):
                 "streams": list(self.dev.streams), "received": dict(self.received),
                 "rates": {k: round(v, 2) for k, v in self._rates.items()},
                 "dropped": st.dropped + self._backlog_dropped, "parse_errors": st.parse_errors,
+                "rejected": dict(st.rejected),
                 "backlog": self._produced - self._consumed, "error": self.error,
                 "disk_free": _disk_free(self.opt.data_dir), "clock_slew": self.clock_slew,
                 "clock": None if est is None else {
@@ -151,7 +152,8 @@ class StatusPublishing(ClientState):
                     "t_ns": est.t_ns, "jumps": self.clock_jumps, "warning": self.clock_warning},
                 "run": None if rec is None else {
                     **rec.summary.to_dict(), "state": self.state(),
-                    "dropped": st.dropped + self._backlog_dropped - self._run_base[0]},
+                    "dropped": st.dropped + self._backlog_dropped - self._run_base[0],
+                    **dict(zip(("parse_errors", "rejected"), self._run_faults()))},
                 "last_run": None if self.last_run is None else self.last_run.to_dict(),
             }
 

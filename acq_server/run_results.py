@@ -24,7 +24,8 @@ def coverage(run: dict[str, Any], entry: dict[str, Any], last: dict | None) -> d
     return judge_client(start_ns=start, stop_ns=stop, offset_ns=off, streams=last.get("counts") or {},
                         dropped=last.get("dropped", 0), closed=last.get("closed", ""), reason=last.get("reason", ""),
                         outages=last.get("outages"), error=entry.get("error", ""),
-                        stop_late_ns=last.get("stop_late_ns", 0))
+                        stop_late_ns=last.get("stop_late_ns", 0), parse_errors=last.get("parse_errors", 0),
+                        rejected=last.get("rejected"))
 
 
 def live_coverage(run: dict[str, Any], e: dict[str, Any]) -> dict[str, Any]:
@@ -42,7 +43,8 @@ def live_coverage(run: dict[str, Any], e: dict[str, Any]) -> dict[str, Any]:
         return {"verdict": COMPLETE, "reasons": [], "streams": {}}
     streams = rec.get("counts") or {}
     cov = judge_client(start_ns=start, stop_ns=upto, offset_ns=off, streams={},
-                       dropped=rec.get("dropped", 0), closed="clean", outages=rec.get("outages"), error="")
+                       dropped=rec.get("dropped", 0), closed="clean", outages=rec.get("outages"), error="",
+                       parse_errors=rec.get("parse_errors", 0), rejected=rec.get("rejected"))
     cov["reasons"] = [r for r in cov["reasons"] if r != "no streams recorded"] if streams else cov["reasons"]
     for name, s in streams.items():
         # A stream's window ends at the later of ``upto`` and just after its latest sample written:
