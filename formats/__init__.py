@@ -27,6 +27,9 @@ from .recording import Recording, StreamData
 FORMATS: dict[str, tuple[str, str, str, str]] = {
     "xml": ("formats.xml.io", "XmlWriter", "XmlReader", ".xml"),
     "mcap": ("formats.mcap.io", "McapWriter", "McapReader", ".mcap"),
+    # camera runs (encoded frames): told from the others by content (formats.camera.files.sniff)
+    "frames-xml": ("formats.camera.formats", "FramesXmlWriter", "FramesXmlReader", ".xml"),
+    "frames-mcap": ("formats.camera.formats", "FramesMcapWriter", "FramesMcapReader", ".mcap"),
 }
 _MAGIC = {b"\x89MCAP": "mcap", b"<?xml": "xml", b"<recording": "xml"}
 
@@ -48,7 +51,9 @@ def detect_format(path: str | os.PathLike) -> str:
         raise FormatError(f"{os.fspath(path)}: cannot open: {exc.strerror}") from exc
     for magic, name in _MAGIC.items():
         if head.startswith(magic):
-            return name
+            from .camera.files import sniff
+
+            return sniff(path) or name
     if not head:
         raise UnknownFormatError(f"{os.fspath(path)}: file is empty")
     table = table_format(path)
