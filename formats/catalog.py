@@ -337,3 +337,16 @@ def check_device(device: str) -> str:
     if device not in DEVICES:
         raise UnknownStreamError(f"unknown device {device!r}; known: {', '.join(DEVICES)}")
     return device
+
+
+def check_any_device(device: str) -> str:
+    """``device`` if the catalog knows it, as a device of samples or of encoded frames."""
+    if device not in DEVICES and device not in FRAME_DEVICES:
+        raise UnknownStreamError(f"unknown device {device!r}; known: {', '.join(DEVICES + FRAME_DEVICES)}")
+    return device
+
+
+def default_streams(device: str) -> tuple[str, ...]:
+    """The streams ``device`` records by default, of either kind."""
+    check_any_device(device)
+    return DEFAULT_STREAMS.get(device) or DEFAULT_FRAME_STREAMS[device]

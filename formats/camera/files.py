@@ -54,7 +54,7 @@ class CameraFiles:
         for w in self.writers:
             w.close(**footer)
 
-    def __enter__(self) -> "CameraFiles":
+    def __enter__(self) -> CameraFiles:
         return self
 
     def __exit__(self, *exc) -> None:

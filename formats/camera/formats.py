@@ -5,4 +5,4 @@ from .mcap_frames import FramesMcapWriter
 from .mcap_read import FramesMcapReader
 from .xml_index import FramesXmlReader, FramesXmlWriter
 
-__all__ = ["FramesMcapWriter", "FramesMcapReader", "FramesXmlWriter", "FramesXmlReader", "validate"]
+__all__ = ["FramesMcapReader", "FramesMcapWriter", "FramesXmlReader", "FramesXmlWriter", "validate"]

@@ -5,12 +5,12 @@ from __future__ import annotations
 import socket
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from acq_common.errors import UnknownStreamError
-from formats.catalog import FRAME_DEVICES, encoded_stream
+from formats.catalog import ENCODED_STREAMS, FRAME_DEVICES, encoded_stream
 from formats.crc import crc32
 from formats.meta import FORMAT_VERSION, Footer
 
@@ -47,6 +47,55 @@ class EncodedFrame:
     def read_ns(self) -> int:
         return self.t_ns if self.t_read_ns is None else self.t_read_ns
 
+    @property
+    def values(self) -> np.ndarray:
+        """What a consumer of samples sees of a frame (the live view): its size in bytes."""
+        return np.array([len(self.data)], dtype=np.int64)
+
+
+@dataclass
+class EncodedBlock:
+    """Frames of one stream as a block: the arrays a recorder cuts and counts by, and the frames
+    (``None`` in a block read from an index, which has no bytes)."""
+
+    stream: str
+    t_ns: np.ndarray
+    seq: np.ndarray
+    t_read_ns: np.ndarray
+    frames: list[EncodedFrame] | None = None
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    @classmethod
+    def from_frames(cls, stream: str, frames: list[EncodedFrame]) -> EncodedBlock:
+        return cls(stream, np.array([f.t_ns for f in frames], np.int64), np.array([f.seq for f in frames], np.int64),
+                   np.array([f.read_ns for f in frames], np.int64), list(frames))
+
+    def take(self, idx: np.ndarray) -> EncodedBlock:
+        """The frames at positions ``idx``."""
+        frames = None if self.frames is None else [self.frames[i] for i in np.asarray(idx).tolist()]
+        return EncodedBlock(self.stream, self.t_ns[idx], self.seq[idx], self.t_read_ns[idx], frames)
+
+
+def block_of(stream: str, frames: list) -> Any:
+    """Frames of one stream as the block its kind has: a FrameBlock, or an EncodedBlock."""
+    if stream in ENCODED_STREAMS:
+        return EncodedBlock.from_frames(stream, frames)
+    from formats.frames import FrameBlock
+
+    return FrameBlock.from_frames(stream, frames)
+
+
+def header_for(device: str, **fields: Any):
+    """The recording header of ``device``: a CameraHeader for a device of frames, else a Header
+    (the camera's picture formats come from ``config["sensors"]``, as its driver describes them)."""
+    if device in FRAME_DEVICES:
+        return CameraHeader(device=device, sensors=dict(fields.get("config", {}).get("sensors", {})), **fields)
+    from formats.meta import Header
+
+    return Header(device=device, **fields)
+
 
 @dataclass
 class FrameIndex:
@@ -78,6 +127,7 @@ class CameraHeader:
     host: str = field(default_factory=socket.gethostname)
     created_ns: int = field(default_factory=time.time_ns)
     format_version: str = FORMAT_VERSION
+    kind: ClassVar[str] = "frames"  # formats.open_writer opens the camera writers for it
 
     def __post_init__(self) -> None:
         if self.device not in FRAME_DEVICES:
@@ -95,7 +145,7 @@ class CameraHeader:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "CameraHeader":
+    def from_dict(cls, d: dict[str, Any]) -> CameraHeader:
         return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
 
 

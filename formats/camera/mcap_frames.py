@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
 import weakref
 
 import numpy as np
@@ -59,6 +60,7 @@ class FramesMcapWriter:
         self._meta_index: list[tuple[int, int, str]] = []
         self._counts: dict[int, int] = {}
         self._closed = False
+        self._opened = time.monotonic()  # when the open chunk got its first frame
         self._channels = {name: i + 1 for i, name in enumerate(header.streams)}
         self._schema = R.schema_record(1, cdr.SCHEMA_NAME, SCHEMA_ENCODING, cdr.SCHEMA_TEXT.encode())
         self._channel_recs = b"".join(
@@ -82,6 +84,8 @@ class FramesMcapWriter:
         rec = R.message_record(cid, frame.seq, frame.t_ns, frame.read_ns, msg)
         with self._lock:
             self._check_open()
+            if not self._chunk:
+                self._opened = time.monotonic()
             self._entries.setdefault(cid, []).append((frame.t_ns, len(self._chunk)))
             self._chunk += rec
             self._t0 = frame.t_ns if self._t0 is None else min(self._t0, frame.t_ns)
@@ -90,6 +94,11 @@ class FramesMcapWriter:
             self.footer.streams[frame.stream].add(frame.t_ns, frame.t_ns, 1)
             if len(self._chunk) >= CHUNK_BYTES:
                 self._close_chunk()
+
+    def write_block(self, block) -> None:
+        """Append the frames of an :class:`~formats.camera.frames.EncodedBlock` (a recorder's cut)."""
+        for f in block.frames:
+            self.write(f)
 
     def add_clock(self, record: ClockRecord) -> None:
         with self._lock:
@@ -110,6 +119,19 @@ class FramesMcapWriter:
             if not self._closed:
                 self._close_chunk()
 
+    def flush_if_due(self) -> None:
+        """Close the open chunk once it is ``flush_interval_s`` old (for a writer without its thread)."""
+        with self._lock:
+            if not self._closed and self._chunk and time.monotonic() - self._opened >= self._interval:
+                self._close_chunk()
+
+    def drop_buffered(self) -> None:
+        """Forget the open chunk (a failed write lost it)."""
+        with self._lock:
+            self._chunk.clear()
+            self._entries.clear()
+            self._t0 = self._t1 = None
+
     def close(self, *, dropped: int = 0, parse_errors: int = 0, closed: str = "clean", reason: str = "") -> None:
         """Write the footer, the summary (chunk indexes, statistics) and close. Idempotent."""
         with self._lock:
@@ -127,7 +149,7 @@ class FramesMcapWriter:
                 self._closed = True
                 self._f.close()
 
-    def __enter__(self) -> "FramesMcapWriter":
+    def __enter__(self) -> FramesMcapWriter:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -190,7 +212,7 @@ class FramesMcapWriter:
         self._emit(bytes(summary) + head + crc.to_bytes(4, "little") + R.MAGIC)
 
 
-def _flush_loop(ref: "weakref.ref[FramesMcapWriter]", stop: threading.Event, interval: float) -> None:
+def _flush_loop(ref: weakref.ref[FramesMcapWriter], stop: threading.Event, interval: float) -> None:
     while not stop.wait(interval / 2):
         w = ref()
         if w is None:

@@ -18,7 +18,7 @@ from formats.mcap import records as R
 from formats.meta import ClockRecord, Event, Footer
 
 from . import cdr
-from .frames import CameraHeader, EncodedFrame
+from .frames import CameraHeader, EncodedBlock, EncodedFrame
 from .mcap_frames import LIBRARY, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
 
 
@@ -51,7 +51,7 @@ class FramesMcapReader:
         self._buf.close()
         self._f.close()
 
-    def __enter__(self) -> "FramesMcapReader":
+    def __enter__(self) -> FramesMcapReader:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -109,6 +109,14 @@ class FramesMcapReader:
             elif op == R.OP_DATA_END:
                 return
 
+    def blocks(self) -> Iterator[EncodedBlock]:
+        """The frames as one block per stream (what a recorder counts a file by)."""
+        per: dict[str, list[EncodedFrame]] = {}
+        for f in self.frames():
+            per.setdefault(f.stream, []).append(f)
+        for name, fs in per.items():
+            yield EncodedBlock.from_frames(name, fs)
+
     def _meta(self, name: str, meta: dict[str, str]) -> None:
         obj = json.loads(meta["json"])
         if name == META_EVENT:
@@ -137,7 +145,7 @@ class FramesMcapReader:
     def _message(self, body: memoryview) -> EncodedFrame:
         c = R.Cursor(body)
         cid, seq, log_time, publish_time = c.u16(), c.u32(), c.u64(), c.u64()
-        t_ns, _, data, fmt = cdr.decode(body[R.MESSAGE_FIXED :])
+        _, _, data, fmt = cdr.decode(body[R.MESSAGE_FIXED :])
         return EncodedFrame(self._channels.get(cid, f"channel{cid}"), log_time, seq, bytes(data), fmt, publish_time)
 
     def _damaged(self, why: str) -> None:

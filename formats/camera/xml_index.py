@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
 import weakref
 from collections.abc import Iterator
 from xml.sax.saxutils import escape, quoteattr
@@ -24,7 +25,14 @@ from acq_common.errors import CorruptRecordingError, FormatError
 from formats.base import write_all
 from formats.meta import ClockRecord, Event, Footer, StreamStats
 
-from .frames import INDEX_DTYPE, CameraHeader, EncodedFrame, FrameIndex, frame_crc
+from .frames import (
+    INDEX_DTYPE,
+    CameraHeader,
+    EncodedBlock,
+    EncodedFrame,
+    FrameIndex,
+    frame_crc,
+)
 
 NS = "urn:handle-acq:frames:1"
 ROOT = "frames"
@@ -56,6 +64,8 @@ class FramesXmlWriter:
         self._ids = {n: i for i, n in enumerate(header.streams)}
         self._lock = threading.Lock()
         self._lines: list[str] = []
+        self._since = time.monotonic()  # when the oldest line waiting was added
+        self._interval = float(flush_interval_s)
         self._closed = False
         self._f = open(self.path, "xb", buffering=0)
         bytes_file = bytes_file or os.path.splitext(os.path.basename(self.path))[0] + ".mcap"
@@ -75,8 +85,25 @@ class FramesXmlWriter:
                 f'key="{int(frame.key)}" c="{frame_crc(frame.data):08x}"/>\n')
         with self._lock:
             self._check_open()
+            if not self._lines:
+                self._since = time.monotonic()
             self._lines.append(line)
             self.footer.streams[frame.stream].add(frame.t_ns, frame.t_ns, 1)
+
+    def write_block(self, block) -> None:
+        """Index the frames of an :class:`~formats.camera.frames.EncodedBlock` (a recorder's cut)."""
+        for f in block.frames:
+            self.write(f)
+
+    def flush_if_due(self) -> None:
+        """Hand the lines to the OS once the oldest is ``flush_interval_s`` old (for a writer without its thread)."""
+        with self._lock:
+            if not self._closed and self._lines and time.monotonic() - self._since >= self._interval:
+                self._drain()
+
+    def drop_buffered(self) -> None:
+        with self._lock:
+            self._lines = []
 
     def add_clock(self, record: ClockRecord) -> None:
         with self._lock:
@@ -119,7 +146,7 @@ class FramesXmlWriter:
             raise FormatError(f"{self.path}: writer is closed")
 
 
-def _flush_loop(ref: "weakref.ref[FramesXmlWriter]", stop: threading.Event, interval: float) -> None:
+def _flush_loop(ref: weakref.ref[FramesXmlWriter], stop: threading.Event, interval: float) -> None:
     while not stop.wait(interval / 2):
         w = ref()
         if w is None:
@@ -150,7 +177,7 @@ class FramesXmlReader:
     def close(self) -> None:
         pass
 
-    def __enter__(self) -> "FramesXmlReader":
+    def __enter__(self) -> FramesXmlReader:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -216,6 +243,14 @@ class FramesXmlReader:
         if self.strict:
             raise CorruptRecordingError(f"{self.path}: {msg}")
         self.problems.append(msg)
+
+    def blocks(self) -> Iterator[EncodedBlock]:
+        """Each stream's index as a block without bytes (what a recorder counts a file by)."""
+        for name, idx in self.index().items():
+            if len(idx):
+                r = idx.rows
+                yield EncodedBlock(name, r["t_ns"].astype(np.int64), r["seq"].astype(np.int64),
+                                   r["t_read_ns"].astype(np.int64))
 
     def index(self) -> dict[str, FrameIndex]:
         """Each stream's index rows (``INDEX_DTYPE``), in file order."""

@@ -1,0 +1,178 @@
+"""The simulated camera and the camera driver: frames stamped from the camera's own clock
+against the simulator's truth (read back from the timecode burned into each picture), drops
+from sequence numbers, reconnect and refusal of another camera, and a run recorded by
+``handle client camera`` through the coordinator."""
+
+from __future__ import annotations
+
+import io
+import itertools
+import os
+import re
+import time
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from acq_clients.devices import open_device
+from acq_clients.devices.base import DeviceState
+from acq_common.errors import DeviceOptionError
+from formats.camera.files import validate
+from formats.camera.mcap_read import FramesMcapReader
+from formats.camera.xml_index import FramesXmlReader
+from replay.cli import read_truth
+from replay.sim_camera import CameraSimulator
+from replay.simulators import open_simulator
+from synthetic import timecode
+from tests.support.zenoh_router import handle, lab, procs  # noqa: F401 (fixtures)
+from tests.test_coordinator import _wait_state
+from tests.test_simulate_cli import simulate  # noqa: F401 (fixture)
+
+SIZE = "320x240"
+
+
+def decoded(frame) -> tuple[int, int]:
+    """(true t_ns, seq) burned into a recorded frame."""
+    img = np.asarray(Image.open(io.BytesIO(frame.data)))
+    return timecode.read(img, high=4000 if img.dtype == np.uint16 else 255)
+
+
+def read_for(dev, seconds: float) -> list:
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        out += dev.read(0.1)
+    return out + dev.release_held()
+
+
+@pytest.fixture
+def sim():
+    s = open_simulator("camera", keep_truth=True, rate_hz=30, size=SIZE).start()
+    yield s
+    s.stop()
+
+
+# mjpeg long enough for the device clock's fit to span several of its bins' windows (a run's
+# first seconds); the other formats check their encoding and the stamps' source
+@pytest.mark.parametrize(("fmt", "seconds"), [("mjpeg", 8.0), ("yuyv", 2.5), ("z16", 2.5)])
+def test_frames_are_stamped_from_the_camera_clock_against_truth(sim, fmt, seconds, busy):
+    dev = open_device("camera", address=sim.address, format=fmt, size=SIZE, fps=30)
+    try:
+        dev.start()
+        frames = read_for(dev, seconds)
+    finally:
+        dev.close()
+    # every frame the camera skipped (a slot it could not render in time, on a loaded machine)
+    # is a dropped frame, counted from the sequence numbers
+    assert len(frames) >= 60 and dev.stats.dropped == sim.skipped
+    truth = dict(map(tuple, read_truth_list(sim)))
+    err, read_err = [], []
+    for f in frames:
+        t_true, seq = decoded(f)
+        assert seq == f.seq and truth[seq] == t_true
+        err.append(f.t_ns - t_true)
+        read_err.append(f.t_read_ns - t_true)
+    err = np.abs(np.array(err))
+    # The stamp comes from the camera's timestamp through the device clock, not from when the
+    # frame was read: with two busy processes the reads lag, the stamps do not.
+    if fmt == "mjpeg":
+        assert np.percentile(err, 99) < 1_000_000, np.percentile(err, [50, 99, 100])
+    assert np.median(err) < np.median(np.abs(read_err))
+    assert frames[0].stream == ("camera/depth" if fmt == "z16" else "camera/color")
+
+
+def read_truth_list(sim: CameraSimulator) -> list[tuple[int, int]]:
+    return list(sim.truth)
+
+
+def test_a_skipped_sequence_number_is_a_drop(sim):
+    dev = open_device("camera", address=sim.address, format="mjpeg", size=SIZE, fps=30)
+    try:
+        dev.start()
+        frames = read_for(dev, 0.5)
+        sim.drop_frames(5)
+        frames += read_for(dev, 0.5)
+    finally:
+        dev.close()
+    assert dev.stats.dropped == 5
+    assert [b.seq - a.seq for a, b in itertools.pairwise(frames) if b.seq - a.seq != 1] == [6]
+
+
+def test_reconnect_after_the_camera_went_away_and_another_camera_is_refused(sim):
+    dev = open_device("camera", address=sim.address, format="mjpeg", size=SIZE, fps=30)
+    port = int(sim.address.rsplit(":", 1)[1])
+    try:
+        dev.start()
+        assert read_for(dev, 0.5)
+        sim.drop_client()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and dev.state != DeviceState.LOST:
+            dev.read(0.1)
+        assert dev.state == DeviceState.LOST
+        frames = []
+        while time.monotonic() < deadline and not frames:
+            frames = dev.read(0.1)
+        assert frames and dev.stats.reconnects == 1
+        kinds = [e["kind"] for e in dev.pop_events()]
+        assert kinds == ["device_lost", "device_reconnected"]
+        sim.stop()  # unplugged, and another camera answers at the same address
+        other = CameraSimulator.open(url=f"tcp://127.0.0.1:{port}", rate_hz=30, size=SIZE, serial="OTHER-2").start()
+        try:
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not any(e["kind"] == "device_refused" for e in dev.events):
+                assert not dev.read(0.1) or dev.state != DeviceState.LOST
+            refused = [e for e in dev.pop_events() if e["kind"] == "device_refused"]
+            assert refused and refused[0]["detail"]["found"]["serial"] == "OTHER-2"
+            assert dev.state == DeviceState.LOST
+        finally:
+            other.stop()
+    finally:
+        dev.close()
+
+
+def test_bad_options_are_refused_clearly(sim):
+    with pytest.raises(DeviceOptionError, match="format"):
+        open_device("camera", address=sim.address, format="h265")
+    with pytest.raises(DeviceOptionError, match="640x480"):
+        open_device("camera", address=sim.address, size="big")
+    with pytest.raises(DeviceOptionError, match="width 100"):
+        open_device("camera", address=sim.address, size="100x100")
+
+
+def test_client_records_a_run_of_the_simulated_camera(lab, simulate, tmp_path):
+    truth_file = tmp_path / "truth.csv"
+    sp = simulate("camera", "--rate", "30", "--option", f"size={SIZE}", "--option", "scene=softness",
+                  "--truth", str(truth_file))
+    address = sp.wait_for(r"camera simulator on (tcp://\S+)").group(1)
+    command = sp.wait_for(r"connect with: (.*)").group(1)
+    assert command.startswith(f"handle client camera --device {address} --size {SIZE} --fps 30")
+    lab.start_server()
+    cid = "cam"
+    client = lab.start(["client", "camera", "--id", cid, "--connect", lab.endpoint, "--data", lab.client_dir(cid),
+                        "--device", address, "--format", "mjpeg", "--size", SIZE, "--fps", "30"],
+                       str(tmp_path / "cam.log"))
+    client.wait_log("connected, device")
+    _wait_state(lab, cid, "idle")
+    assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.5s")[0] == 0
+    _wait_state(lab, cid, "recording")
+    code, out, err = handle("run", "stop", "--connect", lab.endpoint, "--at", "+2.5s")
+    assert code == 0, out + err
+    assert "closed clean" in out and " complete " in out, out
+    assert sp.interrupt() == 0
+    folder = os.path.join(lab.client_dir(cid), "s1", "run-001")
+    xml, mcap = os.path.join(folder, f"{cid}.xml"), os.path.join(folder, f"{cid}.mcap")
+    assert validate(xml) == [] and validate(mcap) == []
+    with FramesMcapReader(mcap) as r:
+        frames = list(r.frames())
+        assert r.header.device_info["serial"] == "SIMCAM-0001" and r.footer.closed == "clean"
+    index = FramesXmlReader(xml).index()["camera/color"].rows
+    assert len(frames) == len(index) >= 50
+    truth = dict(map(tuple, read_truth(str(truth_file)).tolist()))
+    err = []
+    for f in frames:
+        t_true, seq = decoded(f)
+        assert seq == f.seq and truth[seq] == t_true
+        err.append(abs(f.t_ns - t_true))
+    assert np.median(err) < 1_000_000
+    code, out, _ = handle("inspect", xml)
+    assert code == 0 and re.search(r"camera/color\s+\d+ frames", out) and "dropped 0" in out
