@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from acq_clients.devices import driver_class
-from formats.catalog import device_streams
+from formats.catalog import DEVICES, device_streams
 from replay.simulators import SIMULATORS, open_simulator
 
 IN_PROCESS = ("rubik",)  # python-can 'virtual' buses are reachable only in-process
@@ -227,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", choices=sorted(SIMULATORS), action="append",
                         help="only this device (repeatable; default: all in the simulator table)")
     args = parser.parse_args(argv)
-    devices = args.device or list(SIMULATORS)
+    devices = args.device or [d for d in SIMULATORS if d in DEVICES]  # the camera: bench/bench_camera.py
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(f"driver benchmark, {args.seconds:g} s per device, simulator at the catalog's max rate; "
           f"{os.cpu_count()} CPUs, load average {load}")

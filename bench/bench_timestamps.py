@@ -34,6 +34,7 @@ import numpy as np
 from acq_clients.devices import driver_class
 from acq_common.priority import raise_priority
 from bench.bench_drivers import max_rate
+from formats.catalog import DEVICES
 from replay.simulators import SIMULATORS, open_simulator
 
 IN_PROCESS = ("rubik",)
@@ -168,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="read at normal priority (default: the reading thread asks for nice -10, as clients do)")
     args = ap.parse_args(argv)
     loads = [int(x) for x in args.load.split(",")]
-    devices = args.device or sorted(SIMULATORS)
+    devices = args.device or sorted(d for d in SIMULATORS if d in DEVICES)  # the camera: bench/bench_camera.py
     print(f"timestamp error vs true instants, us (|error - median|: p50 p99 max; median), "
           f"{args.seconds:g} s per run, drift {args.drift_ppm:+g} ppm")
     print(f"{'device':<12} {'rate':>6} {'load':>4} | {'t_ns p50':>8} {'p99':>8} {'max':>9} {'median':>8} | "

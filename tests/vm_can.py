@@ -1,9 +1,10 @@
 """Run the SocketCAN tests in one virtual machine that has a vcan0 bus.
 
-    python -m tests.vm_can --pytest-args "-m vcan tests"
+    python -m tests.vm_can --pytest-args "-m 'vcan or vivid' tests"
 
 boots the host's stock kernel with virtme-ng (``vng``, qemu without KVM), loads
-``vcan``, creates and raises ``vcan0``, runs pytest in the guest with this
+``vcan``, creates and raises ``vcan0``, loads ``vivid`` (two V4L2 capture devices for
+the camera tests), runs pytest in the guest with this
 virtualenv's python on the repository (which the guest sees read-only), and
 exits with the guest's pytest exit code ("no tests collected" is a failure).
 Imports are very slow in the guest, so pytest first collects on the host and
@@ -34,6 +35,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 GUEST_UP = "vm_can: guest up"
+# the kernel's V4L2 test driver, beside vcan in the same boot: two instances with one capture node each
+VIVID = "modprobe vivid n_devs=2 node_types=0x1,0x1"
+DEFAULT_MARKS = "vcan or vivid"
 NO_TESTS = 5  # pytest's exit code when nothing was collected
 FILES_ENV = "HANDLE_VM_CAN_FILES"
 
@@ -109,6 +113,7 @@ def guest_script(out: Path, pytest_args: list[str], files: list[str] | None = No
 echo "{GUEST_UP}: kernel $(uname -r)"
 modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0 || {{ echo "vm_can: cannot create vcan0"; echo 3 > {o}/rc; exit 3; }}
 ip -brief link show vcan0
+{VIVID} && ls /dev/video* || echo "vm_can: cannot load vivid (the camera tests will skip)"
 mkdir -p {o}/tmp
 export PATH={shlex.quote(str(VENV_BIN))}:$PATH TMPDIR={o}/tmp HOME={o} PYTHONDONTWRITEBYTECODE=1 \\
     HYPOTHESIS_STORAGE_DIRECTORY={o}/hypothesis PYTHONUNBUFFERED=1
@@ -170,7 +175,8 @@ def _follow(proc: subprocess.Popen, t0: float, timeout_s: float) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tests.vm_can", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--pytest-args", default="-m vcan tests", help='arguments for pytest in the guest (default: "-m vcan tests")')
+    ap.add_argument("--pytest-args", default=f"-m '{DEFAULT_MARKS}' tests",
+                    help=f'arguments for pytest in the guest (default: "-m \'{DEFAULT_MARKS}\' tests")')
     ap.add_argument("--kernel", help="kernel image to boot (default: the newest /boot/vmlinuz-*)")
     ap.add_argument("--out", help="results directory, writable by the guest (default: a new temporary directory)")
     ap.add_argument("--timeout", type=float, default=2400.0, help="seconds before the VM is killed (default 2400)")

@@ -183,11 +183,22 @@ class V4L2Capture:
         return out
 
     def stop(self) -> None:
-        if self._cap is not None and self._cap.buffer is not None:
-            try:
-                self._cap.close()
-            except (OSError, ValueError):
-                pass
+        """STREAMOFF and release the buffers; their memory maps are unmapped even when the node
+        is gone (an ioctl then fails): a map left open keeps the device, and its driver, in use."""
+        cap = self._cap
+        source = None if cap is None else cap.buffer
+        if source is None:
+            return
+        try:
+            cap.close()
+        except (OSError, ValueError):
+            for mapped in source.buffers or []:
+                try:
+                    mapped.close()
+                except (OSError, ValueError, BufferError):
+                    pass
+            source.buffers = None
+            cap.buffer = None
 
     def close(self) -> None:
         self.stop()
