@@ -171,3 +171,15 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     assert must <= in_mcap and must <= in_xml
     assert any("no footer" in p for p in validate(str(stem) + ".xml"))
     assert any("no footer" in p for p in validate(str(stem) + ".mcap"))
+
+
+def test_tools_of_samples_refuse_a_camera_recording_clearly(tmp_path, capsys):
+    import importers
+
+    paths, _ = record(tmp_path, n=3)
+    for p in paths.values():
+        with pytest.raises(formats.FormatError, match="a camera recording"):
+            importers.load(p)
+        assert main(["convert", p, str(tmp_path / "out.xml")]) == 1
+        assert "a camera recording (encoded frames): handle convert does not take frames" in capsys.readouterr().err
+    assert not (tmp_path / "out.xml").exists()

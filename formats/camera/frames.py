@@ -9,7 +9,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from acq_common.errors import UnknownStreamError
+from acq_common.errors import FormatError, UnknownStreamError
 from formats.catalog import ENCODED_STREAMS, FRAME_DEVICES, encoded_stream
 from formats.crc import crc32
 from formats.meta import FORMAT_VERSION, Footer
@@ -76,6 +76,12 @@ class EncodedBlock:
         """The frames at positions ``idx``."""
         frames = None if self.frames is None else [self.frames[i] for i in np.asarray(idx).tolist()]
         return EncodedBlock(self.stream, self.t_ns[idx], self.seq[idx], self.t_read_ns[idx], frames)
+
+
+def not_samples(path: str, what: str) -> FormatError:
+    """The error for a tool of sample recordings given a camera recording."""
+    return FormatError(f"{path}: a camera recording (encoded frames): {what} does not take frames yet; "
+                       "read them with formats.camera.mcap_read.FramesMcapReader, check them with handle inspect")
 
 
 def block_of(stream: str, frames: list) -> Any:

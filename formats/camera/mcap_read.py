@@ -18,7 +18,7 @@ from formats.mcap import records as R
 from formats.meta import ClockRecord, Event, Footer
 
 from . import cdr
-from .frames import CameraHeader, EncodedBlock, EncodedFrame
+from .frames import CameraHeader, EncodedBlock, EncodedFrame, not_samples
 from .mcap_frames import LIBRARY, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
 
 
@@ -108,6 +108,10 @@ class FramesMcapReader:
                 self._meta(*R.parse_metadata(body))
             elif op == R.OP_DATA_END:
                 return
+
+    def load(self):
+        """Refused with a clear error: a camera recording has frames, not the samples a Recording holds."""
+        raise not_samples(self.path, "importers.load")
 
     def blocks(self) -> Iterator[EncodedBlock]:
         """The frames as one block per stream (what a recorder counts a file by)."""

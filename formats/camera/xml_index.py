@@ -32,6 +32,7 @@ from .frames import (
     EncodedFrame,
     FrameIndex,
     frame_crc,
+    not_samples,
 )
 
 NS = "urn:handle-acq:frames:1"
@@ -243,6 +244,10 @@ class FramesXmlReader:
         if self.strict:
             raise CorruptRecordingError(f"{self.path}: {msg}")
         self.problems.append(msg)
+
+    def load(self):
+        """Refused with a clear error: a camera recording has frames, not the samples a Recording holds."""
+        raise not_samples(self.path, "importers.load")
 
     def blocks(self) -> Iterator[EncodedBlock]:
         """Each stream's index as a block without bytes (what a recorder counts a file by)."""
