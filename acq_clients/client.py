@@ -515,6 +515,7 @@ class AcqClient:
         client_ns = self._to_client(at_ns)
         if which == "start":
             rec.schedule_start(client_ns, at_ns)
+            self.dev.run_starts(client_ns)  # a camera encoding H.264 starts the run with a key frame
         else:
             if rec.start_client_ns is None:
                 rec.schedule_start(client_ns, at_ns)  # stop before start: an empty run

@@ -1,10 +1,11 @@
 """One camera client recording the simulated camera: its CPU, and its frames' stamp error.
 
-    python -m bench.bench_camera [--seconds 20] [--size 640x480] [--fps 30] [--load 0,2]
+    python -m bench.bench_camera [--seconds 20] [--size 640x480] [--fps 30] [--encode copy|h264] [--load 0,2]
 
 For every load in ``--load`` (busy processes spinning alongside; 2 loads both cores
 of a 2-core machine) it starts a coordinator, ``handle simulate camera --truth`` and
-``handle client camera --format mjpeg`` (JPEG passed through) as processes, records
+``handle client camera --format mjpeg`` (JPEG passed through, or with ``--encode h264``
+encoded to H.264 by the client) as processes, records
 one run of ``--seconds`` and prints:
 
 - the client process's CPU over the run (user + system time / wall time, in % of one core);
@@ -13,7 +14,8 @@ one run of ``--seconds`` and prints:
   truth file): p50, p99 and max of its absolute value, and of the read time's;
 - frames recorded, and frames dropped (sequence gaps, and the driver's count).
 
-Goals (issue 28): under 5 % of a core; p99 under 1 ms with two busy processes, none dropped.
+Goals (issue 28): pass-through under 5 % of a core, H.264 under half a core; p99 under 1 ms
+with two busy processes, none dropped.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ def _handle(*args: str) -> str:
     return out.getvalue()
 
 
-def one_run(tmp: str, seconds: float, size: str, fps: float) -> dict:
+def one_run(tmp: str, seconds: float, size: str, fps: float, encode: str = "copy") -> dict:
     ep = endpoint()
     truth_path = os.path.join(tmp, "truth.csv")
     data = os.path.join(tmp, "client")
@@ -63,7 +65,8 @@ def one_run(tmp: str, seconds: float, size: str, fps: float) -> dict:
         address = re.search(r"camera simulator on (tcp://\S+)", sim.log()).group(1)
         server.wait_log("coordinator ready")
         client = Proc(["client", "camera", "--id", "cam", "--connect", ep, "--data", data, "--device", address,
-                       "--format", "mjpeg", "--size", size, "--fps", f"{fps:g}"], os.path.join(tmp, "client.log"))
+                       "--format", "mjpeg", "--size", size, "--fps", f"{fps:g}", "--option", f"encode={encode}"],
+                      os.path.join(tmp, "client.log"))
         procs.append(client)
         client.wait_log("connected, device", timeout=60)
         _handle("run", "start", "--connect", ep, "--at", "+1s")
@@ -86,16 +89,15 @@ def one_run(tmp: str, seconds: float, size: str, fps: float) -> dict:
 
 
 def stamp_errors(mcap: str, truth_path: str) -> dict:
-    from PIL import Image
-
     from formats.camera.mcap_read import FramesMcapReader
     from synthetic import timecode
 
     truth = dict(map(tuple, read_truth(truth_path).tolist()))
     err, read_err, seqs = [], [], []
+    decode = _decoder()
     with FramesMcapReader(mcap) as r:
         for f in r.frames():
-            t_true, seq = timecode.read(np.asarray(Image.open(io.BytesIO(f.data))))
+            t_true, seq = timecode.read(decode(f))
             if seq != f.seq or truth.get(seq) != t_true:
                 raise SystemExit(f"frame {f.seq}: its timecode says seq {seq}, t {t_true}; truth {truth.get(seq)}")
             err.append(f.t_ns - t_true)
@@ -107,21 +109,44 @@ def stamp_errors(mcap: str, truth_path: str) -> dict:
             "err": np.abs(np.array(err)) / 1e6, "read": np.abs(np.array(read_err)) / 1e6}
 
 
+def _decoder():
+    """A function from a recorded frame to its picture (JPEG by Pillow, H.264 by PyAV, in order)."""
+    h264 = h264_packet = None
+
+    def decode(f) -> np.ndarray:
+        nonlocal h264, h264_packet
+        if f.encoding != "h264":
+            from PIL import Image
+
+            return np.asarray(Image.open(io.BytesIO(f.data)))
+        if h264 is None:
+            import av
+
+            h264, h264_packet = av.CodecContext.create("h264", "r"), av.Packet
+        (picture,) = h264.decode(h264_packet(f.data))
+        return picture.to_ndarray(format="rgb24")
+
+    return decode
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.bench_camera", description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="seconds of the run measured (default 20)")
     ap.add_argument("--size", default="640x480")
     ap.add_argument("--fps", type=float, default=30.0)
+    ap.add_argument("--encode", choices=("copy", "h264"), default="copy",
+                    help="copy: MJPEG passed through (default); h264: the client encodes H.264")
     ap.add_argument("--load", default="0,2", help="busy processes per measurement, comma separated (default 0,2)")
     args = ap.parse_args(argv)
-    print(f"camera client, {args.size} at {args.fps:g} fps, MJPEG passed through, {args.seconds:g} s per run")
+    how = "MJPEG passed through" if args.encode == "copy" else "MJPEG encoded to H.264"
+    print(f"camera client, {args.size} at {args.fps:g} fps, {how}, {args.seconds:g} s per run")
     print(f"{'load':>4} {'CPU %':>6} {'frames':>7} {'dropped':>7}   t_ns error ms p50/p99/max   "
           f"read-time error ms p50/p99/max   load avg")
     for load in (int(x) for x in args.load.split(",")):
         tmp = tempfile.mkdtemp(prefix="bench-camera-")
         try:
             with BusyProcesses(load):
-                r = one_run(tmp, args.seconds, args.size, args.fps)
+                r = one_run(tmp, args.seconds, args.size, args.fps, args.encode)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         e, rd = (np.percentile(r[k], [50, 99, 100]) for k in ("err", "read"))

@@ -272,8 +272,8 @@ FRAME_DEVICES: tuple[str, ...] = ("camera",)
 class EncodedStreamSpec:
     """An encoded-frame stream: one picture per sample, stored as its encoded bytes.
 
-    ``encodings`` are the ``foxglove.CompressedImage`` formats a file may hold
-    for it (the first is the default); ``pixel`` says what a decoded picture
+    ``encodings`` are the formats a file may hold for it (the first is the default):
+    ``jpeg``/``png`` as ``foxglove.CompressedImage``, ``h264`` as ``foxglove.CompressedVideo``; ``pixel`` says what a decoded picture
     is (``rgb8``: 8-bit colour; ``mono16``: 16-bit depth in ``units``).
     """
 
@@ -296,9 +296,10 @@ class EncodedStreamSpec:
 
 
 CAMERA_COLOR = EncodedStreamSpec(
-    name="camera/color", encodings=("jpeg", "png"), pixel="rgb8", units="8-bit sRGB",
+    name="camera/color", encodings=("jpeg", "png", "h264"), pixel="rgb8", units="8-bit sRGB",
     rate_hz=30.0, max_rate_hz=120.0,
-    description="Colour pictures as the camera encodes them (MJPEG passed through) or as the client encodes them.",
+    description="Colour pictures as the camera encodes them (MJPEG passed through) or as the client encodes "
+                "them (JPEG, or H.264 for long runs: one access unit per frame, key frames with SPS/PPS).",
 )
 CAMERA_DEPTH = EncodedStreamSpec(
     name="camera/depth", encodings=("png",), pixel="mono16", units="mm",

@@ -176,3 +176,51 @@ def test_client_records_a_run_of_the_simulated_camera(lab, simulate, tmp_path):
     assert np.median(err) < 1_000_000
     code, out, _ = handle("inspect", xml)
     assert code == 0 and re.search(r"camera/color\s+\d+ frames", out) and "dropped 0" in out
+
+
+def test_h264_frames_decode_one_per_camera_frame_with_key_frames(sim, tmp_path):
+    import av
+    from mcap.reader import make_reader
+
+    from formats.camera import CameraHeader
+    from formats.camera.files import CameraFiles
+
+    dev = open_device("camera", address=sim.address, format="mjpeg", size=SIZE, fps=30, encode="h264", gop=10)
+    try:
+        dev.start()
+        frames = read_for(dev, 2.0)
+    finally:
+        dev.close()
+    assert len(frames) >= 40 and {f.encoding for f in frames} == {"h264"}
+    assert frames[0].key and [f.seq for f in frames if f.key] == [s for s in range(frames[0].seq, frames[-1].seq + 1, 10)]
+    header = CameraHeader(device="camera", streams=dev.streams, sensors=dev.sensors, device_info=dev.info)
+    with CameraFiles(tmp_path / "cam", header) as files:
+        for f in frames:
+            files.write(f)
+    assert validate(files.paths[".xml"]) == [] and validate(files.paths[".mcap"]) == []
+    with FramesMcapReader(files.paths[".mcap"]) as r:  # key frames known from the bytes alone
+        assert [f.key for f in r.frames()] == [f.key for f in frames]
+    decoder = av.CodecContext.create("h264", "r")
+    truth = dict(sim.truth)
+    with open(files.paths[".mcap"], "rb") as fh:
+        reader = make_reader(fh)
+        assert {s.name for s in reader.get_summary().schemas.values()} == {"foxglove_msgs/msg/CompressedVideo"}
+        n = 0
+        for _, _, message in reader.iter_messages():
+            f = frames[n]
+            pictures = decoder.decode(av.Packet(bytes(FramesMcapReader._message_data(message.data))))
+            assert len(pictures) == 1  # one access unit per message, none held back
+            t_true, seq = timecode.read(pictures[0].to_ndarray(format="rgb24"))
+            assert seq == f.seq == message.sequence and truth[seq] == t_true
+            n += 1
+    assert n == len(frames)
+    dev = open_device("camera", address=sim.address, format="mjpeg", size=SIZE, fps=30, encode="h264", gop=1000)
+    try:
+        dev.start()
+        first = read_for(dev, 0.5)
+        dev.run_starts(first[-1].t_ns + 100_000_000)  # a run starts in 0.1 s: its first frame is a key frame
+        later = read_for(dev, 0.5)
+    finally:
+        dev.close()
+    keys = [f.t_ns for f in first + later if f.key]
+    assert len(keys) == 2 and keys[1] == min(f.t_ns for f in later if f.t_ns >= first[-1].t_ns + 100_000_000)

@@ -213,6 +213,10 @@ class Device(ABC):
         """A command on the link failed (no reply, write error): close it and reopen it later."""
         self._lose(reason)
 
+    def run_starts(self, t_ns: int) -> None:
+        """A run's first instant is ``t_ns`` (client clock). A driver whose frames depend on earlier
+        ones (a camera encoding H.264) makes the first one from then on decode alone; others ignore it."""
+
     def pop_events(self) -> list[dict[str, Any]]:
         """Outage events since the last call (``device_lost``, ``device_reconnected``, ``device_refused``)."""
         out, self.events = self.events, []

@@ -4,7 +4,9 @@
 ``--device tcp://HOST:PORT`` reads ``handle simulate camera`` through the same
 capture interface (capture.py). Pixel formats: ``mjpeg`` (frames passed through
 as JPEG, never decoded), ``yuyv`` (encoded to JPEG here), ``z16`` (depth, encoded
-to 16-bit PNG, stream ``camera/depth``).
+to 16-bit PNG, stream ``camera/depth``). Option ``encode=h264`` (``--option encode=h264``,
+``gop`` frames between key frames, default a second's) encodes colour frames to H.264
+for long runs (h264.py; extra ``video``), stored as ``foxglove.CompressedVideo``.
 
 Time: each V4L2 buffer carries the kernel's timestamp of the frame (its
 CLOCK_MONOTONIC; start of exposure when the driver flags V4L2_BUF_FLAG_TSTAMP_SRC_SOE,
@@ -28,7 +30,9 @@ from formats.camera.frames import EncodedFrame
 
 from .base import Device
 from .capture import FOURCC, CaptureFormat, open_capture
+from .h264 import H264Encoder
 
+ENCODINGS = ("copy", "h264")  # option encode: frames as the format gives them, or H.264 (long runs)
 JPEG_QUALITY = 90  # of the JPEG a YUYV frame is encoded to
 PNG_LEVEL = 1  # zlib level of depth PNGs: fast; depth compresses well even so
 
@@ -48,7 +52,7 @@ class Camera(Device):
     identity_keys: ClassVar[tuple[str, ...]] = ("driver", "card", "bus", "serial")
 
     def __init__(self, *, address: str = "", format: str = "mjpeg", size: str = "640x480", fps: float = 30.0,
-                 **kw: Any) -> None:
+                 encode: str = "copy", gop: int | None = None, **kw: Any) -> None:
         fmt = str(format).lower()
         if fmt not in FOURCC:
             raise DeviceOptionError(f"camera: format {format!r}: use one of {', '.join(FOURCC)}")
@@ -57,15 +61,27 @@ class Camera(Device):
         if not float(fps) > 0:
             raise DeviceOptionError(f"camera: fps must be positive, not {fps}")
         w, h = parse_size(size)
+        if encode not in ENCODINGS or (encode == "h264" and fmt == "z16"):
+            raise DeviceOptionError(f"camera: encode {encode!r}: use copy, or h264 for mjpeg/yuyv colour frames")
+        gop = int(gop or round(float(fps)))  # a key frame a second: where a player can start
         kw.pop("rate_hz", None)
-        super().__init__(rate_hz=float(fps), address=address, format=fmt, size=f"{w}x{h}", fps=float(fps), **kw)
+        super().__init__(rate_hz=float(fps), address=address, format=fmt, size=f"{w}x{h}", fps=float(fps),
+                         encode=encode, **({"gop": gop} if encode == "h264" else {}), **kw)
         self.fmt = CaptureFormat(fmt, w, h, float(fps))
         self.streams = ["camera/depth" if fmt == "z16" else "camera/color"]
-        self.encoding = "png" if fmt == "z16" else "jpeg"
+        self.encoding = "h264" if encode == "h264" else "png" if fmt == "z16" else "jpeg"
+        self._gop = gop
+        self._key_at: int | None = None  # the next frame from this instant on is a key frame (a run starts)
+        self._h264: H264Encoder | None = None
+        if encode == "h264":
+            H264Encoder(fmt, w, h, float(fps), gop=gop)  # a missing extra or codec fails the open, not the run
         self.sensors = {self.streams[0]: {"encoding": self.encoding, "width": w, "height": h,
                                           "pixel_format": FOURCC[fmt].strip(), "fps": float(fps)}}
         self._cap = None
         self._soe: bool | None = None
+
+    def run_starts(self, t_ns: int) -> None:
+        self._key_at = int(t_ns)
 
     def device_rates(self) -> dict[str, float]:
         return {s: float(self.rate_hz) for s in self.streams}
@@ -82,6 +98,8 @@ class Camera(Device):
         self.info = dict(cap.info)
 
     def _start(self) -> None:
+        if self.encoding == "h264":  # a new stream begins with a key frame
+            self._h264 = H264Encoder(self.fmt.format, self.fmt.width, self.fmt.height, self.fmt.fps, gop=self._gop)
         self._cap.start()
 
     def _stop(self) -> None:
@@ -108,7 +126,16 @@ class Camera(Device):
             t = self.devclock.map_one(b.timestamp_ns, read_ns)
             self._stamped(warming, read_ns, ((t, b.timestamp_ns),))
             self.count_seq(name, b.sequence)
-            out.append(EncodedFrame(name, t - self.latency_ns, b.sequence, self._encode(b.data), self.encoding, read_ns))
+            if self._h264 is not None:
+                key_at = self._key_at
+                force = key_at is not None and t - self.latency_ns >= key_at
+                if force:
+                    self._key_at = None
+                out += [EncodedFrame(name, t - self.latency_ns, b.sequence, unit, "h264", read_ns, key)
+                        for unit, key in self._h264.encode(b.data, key=force)]
+            else:
+                out.append(EncodedFrame(name, t - self.latency_ns, b.sequence, self._encode(b.data), self.encoding,
+                                        read_ns))
         return out
 
     def _encode(self, data: bytes) -> bytes:

@@ -1,7 +1,9 @@
-"""``foxglove_msgs/msg/CompressedImage`` as a ROS 2 message (ros2msg schema, CDR payload).
+"""``foxglove_msgs/msg/CompressedImage`` and ``CompressedVideo`` as ROS 2 messages (ros2msg, CDR).
 
-The same well-known schema Foxglove plays as ``foxglove.CompressedImage``, in the
-encoding every other channel of the project's MCAP files uses.
+The well-known schemas Foxglove plays as ``foxglove.CompressedImage`` (JPEG, PNG) and
+``foxglove.CompressedVideo`` (H.264 Annex B, one access unit per message), in the
+encoding every other channel of the project's MCAP files uses. Both have the same
+fields (timestamp, frame_id, data, format), so one codec serves both.
 """
 
 from __future__ import annotations
@@ -20,6 +22,16 @@ MSG: builtin_interfaces/Time
 int32 sec
 uint32 nanosec
 """
+VIDEO_SCHEMA_NAME = "foxglove_msgs/msg/CompressedVideo"
+VIDEO_SCHEMA_TEXT = SCHEMA_TEXT  # the same fields, in the same order
+VIDEO_ENCODINGS = ("h264",)
+
+
+def schema_of(encoding: str) -> tuple[str, str]:
+    """(schema name, ros2msg text) of the messages that carry frames in ``encoding``."""
+    return (VIDEO_SCHEMA_NAME, VIDEO_SCHEMA_TEXT) if encoding in VIDEO_ENCODINGS else (SCHEMA_NAME, SCHEMA_TEXT)
+
+
 _CDR_LE = b"\x00\x01\x00\x00"
 _TIME = struct.Struct("<iI")
 _U32 = struct.Struct("<I")

@@ -78,6 +78,17 @@ class EncodedBlock:
         return EncodedBlock(self.stream, self.t_ns[idx], self.seq[idx], self.t_read_ns[idx], frames)
 
 
+def h264_key(data: bytes) -> bool:
+    """Whether an H.264 access unit (Annex B) holds an IDR picture: a key frame a decoder can start at."""
+    view = memoryview(data)
+    at = data.find(b"\x00\x00\x01")
+    while at >= 0 and at + 3 < len(data):
+        if view[at + 3] & 0x1F == 5:
+            return True
+        at = data.find(b"\x00\x00\x01", at + 3)
+    return False
+
+
 def not_samples(path: str, what: str) -> FormatError:
     """The error for a tool of sample recordings given a camera recording."""
     return FormatError(f"{path}: a camera recording (encoded frames): {what} does not take frames yet; "

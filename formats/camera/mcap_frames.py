@@ -1,4 +1,5 @@
-"""The MCAP file of a camera run: every frame's bytes as ``foxglove.CompressedImage``.
+"""The MCAP file of a camera run: every frame's bytes as ``foxglove.CompressedImage``
+(``foxglove.CompressedVideo`` for H.264).
 
 Frames are collected into chunks, and a chunk is handed to the OS at least every
 ``flush_interval_s`` (1 s): a SIGKILL loses at most the last second. Pictures are
@@ -62,9 +63,13 @@ class FramesMcapWriter:
         self._closed = False
         self._opened = time.monotonic()  # when the open chunk got its first frame
         self._channels = {name: i + 1 for i, name in enumerate(header.streams)}
-        self._schema = R.schema_record(1, cdr.SCHEMA_NAME, SCHEMA_ENCODING, cdr.SCHEMA_TEXT.encode())
+        texts = dict(cdr.schema_of(header.encoding(n)) for n in header.streams)  # CompressedImage, CompressedVideo
+        schema_ids = {name: i + 1 for i, name in enumerate(texts)}
+        self._schema = b"".join(R.schema_record(schema_ids[name], name, SCHEMA_ENCODING, text.encode())
+                                for name, text in texts.items())
+        self._schema_count = len(schema_ids)
         self._channel_recs = b"".join(
-            R.channel_record(cid, 1, topic(name), MESSAGE_ENCODING,
+            R.channel_record(cid, schema_ids[cdr.schema_of(header.encoding(name))[0]], topic(name), MESSAGE_ENCODING,
                              {"stream": name, "encoding": header.encoding(name)})
             for name, cid in self._channels.items())
         self._emit(R.MAGIC + R.header_record(PROFILE, LIBRARY) + self._schema + self._channel_recs)
@@ -191,7 +196,7 @@ class FramesMcapWriter:
     def _summary(self) -> None:
         summary_start = self._pos
         stats = R.Statistics(
-            message_count=sum(self._counts.values()), schema_count=1, channel_count=len(self._channels),
+            message_count=sum(self._counts.values()), schema_count=self._schema_count, channel_count=len(self._channels),
             metadata_count=len(self._meta_index), chunk_count=len(self._chunk_indexes),
             message_start_time=min((c.message_start_time for c in self._chunk_indexes), default=0),
             message_end_time=max((c.message_end_time for c in self._chunk_indexes), default=0),

@@ -18,7 +18,7 @@ from formats.mcap import records as R
 from formats.meta import ClockRecord, Event, Footer
 
 from . import cdr
-from .frames import CameraHeader, EncodedBlock, EncodedFrame, not_samples
+from .frames import CameraHeader, EncodedBlock, EncodedFrame, h264_key, not_samples
 from .mcap_frames import LIBRARY, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
 
 
@@ -150,7 +150,14 @@ class FramesMcapReader:
         c = R.Cursor(body)
         cid, seq, log_time, publish_time = c.u16(), c.u32(), c.u64(), c.u64()
         _, _, data, fmt = cdr.decode(body[R.MESSAGE_FIXED :])
-        return EncodedFrame(self._channels.get(cid, f"channel{cid}"), log_time, seq, bytes(data), fmt, publish_time)
+        data = bytes(data)
+        key = h264_key(data) if fmt == "h264" else True
+        return EncodedFrame(self._channels.get(cid, f"channel{cid}"), log_time, seq, data, fmt, publish_time, key)
+
+    @staticmethod
+    def _message_data(message: bytes | memoryview) -> memoryview:
+        """The encoded picture in one message's CDR payload (as any MCAP reader gives it)."""
+        return cdr.decode(message)[2]
 
     def _damaged(self, why: str) -> None:
         if self.strict:
@@ -177,7 +184,7 @@ def validate(path: str | os.PathLike) -> list[str]:
             n = 0
             for f in r.frames():
                 n += 1
-                if f.encoding not in ("jpeg", "png"):
+                if f.encoding not in ("jpeg", "png", "h264"):
                     out.append(f"frame {f.seq} of {f.stream}: format {f.encoding!r}")
             out += r.problems
             if r.footer is None:

@@ -360,8 +360,7 @@ class RunRecorder:
             return block
         if not mask.any():
             return None
-        idx = np.flatnonzero(mask)
-        return FrameBlock(block.stream, t[idx], block.seq[idx], block.values[idx], block.t_read_ns[idx])
+        return block.take(np.flatnonzero(mask))  # a FrameBlock, or a camera's EncodedBlock
 
     # -- closing -------------------------------------------------------------
     def close(self, *, closed: str = "clean", reason: str = "", dropped: int = 0, parse_errors: int = 0) -> RunSummary:

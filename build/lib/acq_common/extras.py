@@ -23,6 +23,7 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "foxglove": "live",
     "dask": "dask",
     "distributed": "dask",
+    "av": "video",
 }
 
 
