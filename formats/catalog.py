@@ -306,7 +306,17 @@ CAMERA_DEPTH = EncodedStreamSpec(
     rate_hz=30.0, max_rate_hz=90.0,
     description="Depth pictures (V4L2 Z16) as 16-bit greyscale PNG, one count per millimetre.",
 )
-ENCODED_STREAMS: dict[str, EncodedStreamSpec] = {s.name: s for s in (CAMERA_COLOR, CAMERA_DEPTH)}
+# A stereo pair's two cameras, recorded by one client as two streams paired by time.
+CAMERA_LEFT = EncodedStreamSpec(
+    name="camera/left", encodings=CAMERA_COLOR.encodings, pixel="rgb8", units="8-bit sRGB",
+    rate_hz=30.0, max_rate_hz=120.0, description="The left camera of a stereo pair, as camera/color.",
+)
+CAMERA_RIGHT = EncodedStreamSpec(
+    name="camera/right", encodings=CAMERA_COLOR.encodings, pixel="rgb8", units="8-bit sRGB",
+    rate_hz=30.0, max_rate_hz=120.0, description="The right camera of a stereo pair, as camera/color.",
+)
+ENCODED_STREAMS: dict[str, EncodedStreamSpec] = {
+    s.name: s for s in (CAMERA_COLOR, CAMERA_DEPTH, CAMERA_LEFT, CAMERA_RIGHT)}
 DEFAULT_FRAME_STREAMS: dict[str, tuple[str, ...]] = {"camera": ("camera/color",)}
 
 

@@ -224,3 +224,43 @@ def test_h264_frames_decode_one_per_camera_frame_with_key_frames(sim, tmp_path):
         dev.close()
     keys = [f.t_ns for f in first + later if f.key]
     assert len(keys) == 2 and keys[1] == min(f.t_ns for f in later if f.t_ns >= first[-1].t_ns + 100_000_000)
+
+
+@pytest.mark.parametrize("second", ["z16", "mjpeg"])
+def test_two_cameras_of_one_client_are_paired_by_time(second, tmp_path, capsys):
+    """An RGB-D camera's colour and depth nodes, or a stereo pair: one recording, frames paired
+    by their stamps, and the pairing error they report is the true one (from the truths)."""
+    from acq_console.main import main
+    from formats.camera import CameraHeader
+    from formats.camera.files import CameraFiles
+    from formats.camera.pairing import pair
+
+    a = open_simulator("camera", keep_truth=True, rate_hz=30, size=SIZE).start()
+    b = open_simulator("camera", keep_truth=True, rate_hz=30, size=SIZE, serial="SIMCAM-0002").start()
+    try:
+        dev = open_device("camera", address=f"{a.address},{b.address}", format=f"mjpeg,{second}", size=SIZE, fps=30)
+        try:
+            dev.start()
+            frames = read_for(dev, 4.0)
+        finally:
+            dev.close()
+    finally:
+        a.stop()
+        b.stop()
+    names = ["camera/color", "camera/depth"] if second == "z16" else ["camera/left", "camera/right"]
+    assert dev.streams == names and dev.info["serial"] == "SIMCAM-0001 + SIMCAM-0002"
+    by = {n: [f for f in frames if f.stream == n] for n in names}
+    truth = [dict(a.truth), dict(b.truth)]
+    t = [np.array([f.t_ns for f in by[n]]) for n in names]
+    ia, ib, diff = pair(t[0], t[1], int(1e9 / 30))
+    assert len(ia) >= 90
+    true_diff = np.array([truth[1][by[names[1]][j].seq] - truth[0][by[names[0]][i].seq] for i, j in zip(ia, ib)])
+    assert np.abs(diff - true_diff).max() < 1_000_000  # the pairing error is measured, not guessed
+    header = CameraHeader(device="camera", streams=dev.streams, sensors=dev.sensors, device_info=dev.info)
+    with CameraFiles(tmp_path / "cam", header) as files:
+        for f in frames:
+            files.write(f)
+    assert main(["inspect", files.paths[".xml"]]) == 0
+    out = capsys.readouterr().out
+    p50 = np.percentile(np.abs(diff) / 1e6, 50)
+    assert re.search(rf"pairing    {names[0]} ~ {names[1]}: {len(ia)} pairs, \d+ unpaired, error {p50:.3f} /", out), out

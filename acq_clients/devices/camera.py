@@ -21,6 +21,8 @@ reconnect another camera is refused, as for every device.
 from __future__ import annotations
 
 import io
+import select
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -28,7 +30,8 @@ import numpy as np
 from acq_common.errors import DeviceOptionError
 from formats.camera.frames import EncodedFrame
 
-from .base import Device
+from .base import WARMUP_NS, Device
+from .devclock import DeviceClock
 from .capture import FOURCC, CaptureFormat, open_capture
 from .h264 import H264Encoder
 
@@ -44,8 +47,57 @@ def parse_size(size: str) -> tuple[int, int]:
     return int(w), int(h)
 
 
+@dataclass
+class _Node:
+    """One capture node of the camera, its stream and how its frames are encoded."""
+
+    address: str
+    fmt: CaptureFormat
+    stream: str
+    encoding: str
+    cap: Any = None
+    h264: H264Encoder | None = None
+    key_at: int | None = None  # its next frame from this instant on is a key frame (a run starts)
+    clock: DeviceClock | None = None  # its own fit: nodes deliver their frames out of each other's order
+
+
+def _split(value: Any, n: int, what: str) -> list[str]:
+    """A comma-separated option, one value per node (one value: the same for all)."""
+    parts = [p.strip() for p in str(value).split(",") if p.strip()]
+    if len(parts) == 1:
+        return parts * n
+    if len(parts) != n:
+        raise DeviceOptionError(f"camera: {len(parts)} values of {what} for {n} devices")
+    return parts
+
+
+def _stream_names(formats: list[str]) -> list[str]:
+    """Streams of the nodes: one colour node records camera/color, two a stereo pair
+    camera/left and camera/right; a depth node records camera/depth."""
+    colour = [i for i, f in enumerate(formats) if f != "z16"]
+    depth = [i for i, f in enumerate(formats) if f == "z16"]
+    if len(colour) > 2 or len(depth) > 1:
+        raise DeviceOptionError(f"camera: at most two colour devices (a stereo pair) and one depth device, "
+                                f"not {', '.join(formats)}")
+    names = [""] * len(formats)
+    for k, i in enumerate(colour):
+        names[i] = "camera/color" if len(colour) == 1 else ("camera/left", "camera/right")[k]
+    for i in depth:
+        names[i] = "camera/depth"
+    return names
+
+
 class Camera(Device):
-    """One V4L2 capture node (or the simulated camera) as a stream of encoded frames."""
+    """V4L2 capture nodes (or simulated cameras) as streams of encoded frames.
+
+    ``address`` names one node, or several separated by commas that record together as
+    the streams of one recording: a stereo pair's two cameras (``camera/left``,
+    ``camera/right``) or a depth camera's colour and depth nodes (``camera/color``,
+    ``camera/depth``); ``format`` and ``size`` then take one value, or one per node.
+    Each node's frames are stamped by a device-clock fit of their own (the nodes deliver
+    out of each other's order, and each has its own delay) and paired by time afterwards
+    (formats/camera/pairing.py, ``handle inspect``).
+    """
 
     device: ClassVar[str] = "camera"
     seq_source: ClassVar[str] = "device"
@@ -53,35 +105,61 @@ class Camera(Device):
 
     def __init__(self, *, address: str = "", format: str = "mjpeg", size: str = "640x480", fps: float = 30.0,
                  encode: str = "copy", gop: int | None = None, **kw: Any) -> None:
-        fmt = str(format).lower()
-        if fmt not in FOURCC:
-            raise DeviceOptionError(f"camera: format {format!r}: use one of {', '.join(FOURCC)}")
-        if not address:
+        addresses = [a.strip() for a in str(address).split(",") if a.strip()]
+        if not addresses:
             raise DeviceOptionError("camera: give --device /dev/videoN or the tcp:// address of a simulated camera")
+        formats = [f.lower() for f in _split(format, len(addresses), "format")]
+        for f in formats:
+            if f not in FOURCC:
+                raise DeviceOptionError(f"camera: format {f!r}: use one of {', '.join(FOURCC)}")
         if not float(fps) > 0:
             raise DeviceOptionError(f"camera: fps must be positive, not {fps}")
-        w, h = parse_size(size)
-        if encode not in ENCODINGS or (encode == "h264" and fmt == "z16"):
+        sizes = [parse_size(z) for z in _split(size, len(addresses), "size")]
+        if encode not in ENCODINGS or (encode == "h264" and all(f == "z16" for f in formats)):
             raise DeviceOptionError(f"camera: encode {encode!r}: use copy, or h264 for mjpeg/yuyv colour frames")
         gop = int(gop or round(float(fps)))  # a key frame a second: where a player can start
         kw.pop("rate_hz", None)
-        super().__init__(rate_hz=float(fps), address=address, format=fmt, size=f"{w}x{h}", fps=float(fps),
+        super().__init__(rate_hz=float(fps), address=address, format=",".join(formats),
+                         size=",".join(f"{w}x{h}" for w, h in sizes), fps=float(fps),
                          encode=encode, **({"gop": gop} if encode == "h264" else {}), **kw)
-        self.fmt = CaptureFormat(fmt, w, h, float(fps))
-        self.streams = ["camera/depth" if fmt == "z16" else "camera/color"]
-        self.encoding = "h264" if encode == "h264" else "png" if fmt == "z16" else "jpeg"
         self._gop = gop
-        self._key_at: int | None = None  # the next frame from this instant on is a key frame (a run starts)
-        self._h264: H264Encoder | None = None
+        self.nodes = [
+            _Node(a, CaptureFormat(f, w, h, float(fps)), name,
+                  "png" if f == "z16" else "h264" if encode == "h264" else "jpeg")
+            for a, f, (w, h), name in zip(addresses, formats, sizes, _stream_names(formats))]
+        self.nodes[0].clock = self.devclock  # the first node's fit is the device's (its clock records)
+        for node in self.nodes[1:]:
+            node.clock = DeviceClock()
+        self._node_of = {n.stream: n for n in self.nodes}
+        self.streams = [n.stream for n in self.nodes]
+        self.encoding = self.nodes[0].encoding
+        self.fmt = self.nodes[0].fmt
         if encode == "h264":
-            H264Encoder(fmt, w, h, float(fps), gop=gop)  # a missing extra or codec fails the open, not the run
-        self.sensors = {self.streams[0]: {"encoding": self.encoding, "width": w, "height": h,
-                                          "pixel_format": FOURCC[fmt].strip(), "fps": float(fps)}}
-        self._cap = None
+            H264Encoder(formats[0], *sizes[0], float(fps), gop=gop)  # a missing extra fails the open, not the run
+        self.sensors = {n.stream: {"encoding": n.encoding, "width": n.fmt.width, "height": n.fmt.height,
+                                   "pixel_format": FOURCC[n.fmt.format].strip(), "fps": float(fps),
+                                   "device": n.address} for n in self.nodes}
         self._soe: bool | None = None
 
+    def _restart_clock(self, reason: str) -> None:
+        super()._restart_clock(reason)
+        for node in self.nodes[1:]:
+            node.clock.restart(reason)
+
+    def release_held(self) -> list[EncodedFrame]:
+        """The base's warm-up release, each frame re-stamped by its own node's fit."""
+        out, self._held = self._held, []
+        for f in out:
+            d = self._held_d.get(f.t_ns + self.latency_ns)
+            if d is not None:
+                f.t_ns = int(self._node_of[f.stream].clock.remap(np.array([d], np.int64))[0]) - self.latency_ns
+        self._held_d.clear()
+        self._held_since = None if self.devclock.span_ns >= WARMUP_NS else -1  # -1: timed out, hold no more
+        return out
+
     def run_starts(self, t_ns: int) -> None:
-        self._key_at = int(t_ns)
+        for node in self.nodes:
+            node.key_at = int(t_ns)
 
     def device_rates(self) -> dict[str, float]:
         return {s: float(self.rate_hz) for s in self.streams}
@@ -92,65 +170,86 @@ class Camera(Device):
 
     # -- the Device interface ------------------------------------------------
     def _open(self) -> None:
-        cap = open_capture(self.options["address"], self.fmt)
-        cap.open()
-        self._cap = cap
-        self.info = dict(cap.info)
+        infos = []
+        try:
+            for node in self.nodes:
+                node.cap = open_capture(node.address, node.fmt)
+                node.cap.open()
+                infos.append(node.cap.info)
+        except BaseException:
+            self._close()
+            raise
+        # several nodes: each identity field names every node's, in order
+        keys = dict.fromkeys(k for i in infos for k in i)
+        self.info = {k: " + ".join(i.get(k, "") for i in infos) for k in keys}
 
     def _start(self) -> None:
-        if self.encoding == "h264":  # a new stream begins with a key frame
-            self._h264 = H264Encoder(self.fmt.format, self.fmt.width, self.fmt.height, self.fmt.fps, gop=self._gop)
-        self._cap.start()
+        for node in self.nodes:
+            if node.encoding == "h264":  # a new stream begins with a key frame
+                node.h264 = H264Encoder(node.fmt.format, node.fmt.width, node.fmt.height, node.fmt.fps, gop=self._gop)
+            node.cap.start()
 
     def _stop(self) -> None:
-        self._cap.stop()
+        for node in self.nodes:
+            node.cap.stop()
 
     def _close(self) -> None:
-        if self._cap is not None:
-            self._cap.close()
-            self._cap = None
+        for node in self.nodes:
+            if node.cap is not None:
+                try:
+                    node.cap.close()
+                finally:
+                    node.cap = None
 
     def _link_alive(self) -> bool:
-        return self._cap is not None and self._cap.alive()
+        return all(n.cap is not None and n.cap.alive() for n in self.nodes)
 
     def _read_internal(self, timeout: float) -> list[EncodedFrame]:
-        bufs = self._cap.read(timeout)
-        if not bufs:
+        if len(self.nodes) == 1:
+            got = [(self.nodes[0], self.nodes[0].cap.read(timeout))]
+        else:
+            got = [(n, n.cap.read(0)) for n in self.nodes]
+            if not any(b for _, b in got):
+                select.select([n.cap.fileno() for n in self.nodes], [], [], timeout)
+                got = [(n, n.cap.read(0)) for n in self.nodes]
+        if not any(b for _, b in got):
             return []
         read_ns = self.clock()
-        name = self.streams[0]
         out = []
-        for b in bufs:
-            self._soe = b.soe
-            warming = self._warming()
-            t = self.devclock.map_one(b.timestamp_ns, read_ns)
-            self._stamped(warming, read_ns, ((t, b.timestamp_ns),))
-            self.count_seq(name, b.sequence)
-            if self._h264 is not None:
-                key_at = self._key_at
-                force = key_at is not None and t - self.latency_ns >= key_at
-                if force:
-                    self._key_at = None
-                out += [EncodedFrame(name, t - self.latency_ns, b.sequence, unit, "h264", read_ns, key)
-                        for unit, key in self._h264.encode(b.data, key=force)]
-            else:
-                out.append(EncodedFrame(name, t - self.latency_ns, b.sequence, self._encode(b.data), self.encoding,
-                                        read_ns))
+        for node, bufs in got:
+            for b in bufs:
+                out += self._frames(node, b, read_ns)
         return out
 
-    def _encode(self, data: bytes) -> bytes:
-        fmt = self.fmt.format
+    def _frames(self, node: _Node, b, read_ns: int) -> list[EncodedFrame]:
+        self._soe = b.soe
+        warming = self._warming()
+        t = node.clock.map_one(b.timestamp_ns, read_ns)
+        self._stamped(warming, read_ns, ((t, b.timestamp_ns),))
+        self.count_seq(node.stream, b.sequence)
+        t -= self.latency_ns
+        if node.h264 is None:
+            return [EncodedFrame(node.stream, t, b.sequence, self._encode(node.fmt, b.data), node.encoding, read_ns)]
+        force = node.key_at is not None and t >= node.key_at
+        if force:
+            node.key_at = None
+        return [EncodedFrame(node.stream, t, b.sequence, unit, "h264", read_ns, key)
+                for unit, key in node.h264.encode(b.data, key=force)]
+
+    @staticmethod
+    def _encode(cf: CaptureFormat, data: bytes) -> bytes:
+        fmt = cf.format
         if fmt == "mjpeg":
             return data
         from PIL import Image
 
         buf = io.BytesIO()
         if fmt == "z16":
-            depth = np.frombuffer(data, "<u2", count=self.fmt.width * self.fmt.height)
-            Image.fromarray(depth.reshape(self.fmt.height, self.fmt.width)).save(buf, format="PNG",
+            depth = np.frombuffer(data, "<u2", count=cf.width * cf.height)
+            Image.fromarray(depth.reshape(cf.height, cf.width)).save(buf, format="PNG",
                                                                                   compress_level=PNG_LEVEL)
         else:
-            Image.fromarray(yuyv_to_rgb(data, self.fmt.width, self.fmt.height)).save(buf, format="JPEG",
+            Image.fromarray(yuyv_to_rgb(data, cf.width, cf.height)).save(buf, format="JPEG",
                                                                                      quality=JPEG_QUALITY)
         return buf.getvalue()
 

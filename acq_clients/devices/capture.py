@@ -106,6 +106,9 @@ class SocketCapture:
                 break
         return [RawBuffer(ts, seq, bool(flags & FLAG_TSTAMP_SOE), data) for ts, seq, flags, data in out]
 
+    def fileno(self) -> int:
+        return self._sock.fileno() if self._sock is not None else -1
+
     def stop(self) -> None:
         if self._sock is not None:
             self._sock.close()
@@ -211,6 +214,9 @@ class V4L2Capture:
 
     def alive(self) -> bool:
         return os.path.exists(self.path)
+
+    def fileno(self) -> int:
+        return self._dev.fileno()
 
 
 def _sysfs_serial(path: str) -> str:

@@ -10,6 +10,7 @@ import numpy as np
 from formats.catalog import encoded_stream
 
 from .files import open_camera_reader, sniff
+from .pairing import pairing_report
 from .mcap_read import FramesMcapReader
 from .xml_index import rows
 
@@ -30,12 +31,19 @@ def inspect_frames(path: str | os.PathLike, *, strict: bool = True) -> dict[str,
     streams = {n: _stream(n, index[n], header.sensors.get(n, {})) for n in header.streams}
     issues = [f"{n}: {s['missing_frames']} frames dropped ({s['seq_gaps']} gaps in seq)"
               for n, s in streams.items() if s["missing_frames"]]
+    names = list(header.streams)
+    period = int(1e9 / encoded_stream(names[0]).rate_hz) if names else 0
+    fps = header.sensors.get(names[0], {}).get("fps") if names else None
+    if fps:
+        period = int(1e9 / float(fps))
+    pairing = [pairing_report(names[0], index[names[0]]["t_ns"], b, index[b]["t_ns"], period) for b in names[1:]]
     return {
         "file": path, "format": kind, "kind": "frames", "size_bytes": os.path.getsize(path),
         "device": header.device, "header": header.to_dict(), "streams": streams,
         "clock": [], "events": [e.to_dict() for e in events],
         "footer": footer.to_dict() if footer else None,
         "closed": footer.closed if footer else "cut (no footer)", "problems": problems, "issues": issues,
+        "pairing": pairing,
     }
 
 
@@ -66,6 +74,11 @@ def format_frames_report(r: dict[str, Any]) -> str:
         lines.append(f"    {name:<14} {s['frames']:>8,} frames  {s['duration_s']:9.3f} s  {rate:>10} "
                      f"(nominal {s['nominal_rate_hz']:g})  {size}  {s['mean_frame_bytes']:,.0f} B/frame  "
                      f"dropped {s['missing_frames']} ({s['seq_gaps']} gaps)")
+    for p in r.get("pairing", []):
+        a, b = p["streams"]
+        lines.append(f"  pairing    {a} ~ {b}: {p['pairs']} pairs, {p['unpaired']} unpaired"
+                     + (f", error {p['error_ms_p50']:.3f} / {p['error_ms_p99']:.3f} / {p['error_ms_max']:.3f} ms "
+                        f"(p50/p99/max)" if p["pairs"] else ""))
     f = r["footer"]
     lines.append(f"  closed     {r['closed']}" + (f" ({f['reason']})" if f and f.get("reason") else "")
                  + (f"  driver dropped {f['dropped']}" if f else ""))
