@@ -214,6 +214,11 @@ def test_h264_frames_decode_one_per_camera_frame_with_key_frames(sim, tmp_path):
             assert seq == f.seq == message.sequence and truth[seq] == t_true
             n += 1
     assert n == len(frames)
+    from importers.frames import load_frames
+
+    series = load_frames(files.paths[".xml"])["camera/color"]
+    for i in (15, 3, 27, 28):  # decoded from the key frame before each, in any order
+        assert timecode.read(series.frame_at(frames[i].t_ns)) == (truth[frames[i].seq], frames[i].seq)
     dev = open_device("camera", address=sim.address, format="mjpeg", size=SIZE, fps=30, encode="h264", gop=1000)
     try:
         dev.start()

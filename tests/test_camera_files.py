@@ -183,3 +183,18 @@ def test_tools_of_samples_refuse_a_camera_recording_clearly(tmp_path, capsys):
         assert main(["convert", p, str(tmp_path / "out.xml")]) == 1
         assert "a camera recording (encoded frames): handle convert does not take frames" in capsys.readouterr().err
     assert not (tmp_path / "out.xml").exists()
+
+
+def test_frames_by_time_read_lazily(tmp_path):
+    from importers.frames import load_frames
+
+    paths, fs = record(tmp_path, n=12)
+    for p in paths.values():
+        series = load_frames(p)
+        colour, depth_s = series["camera/color"], series["camera/depth"]
+        assert len(colour) == len(depth_s) == 12
+        np.testing.assert_array_equal(depth_s.frame_at(T0 + 5 * PERIOD + PERIOD // 2), depth(5))  # lossless
+        assert np.abs(colour.frame_at(T0 + 7 * PERIOD).astype(int) - picture(7)).mean() < 8
+        assert [t for t, _ in colour] == [f.t_ns for f in fs if f.stream == "camera/color"]
+        with pytest.raises(KeyError, match="no frame at or before"):
+            colour.frame_at(T0 - 1)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import mmap
 import os
+import struct
 from collections.abc import Iterator
 
 from acq_common.errors import CorruptRecordingError, FormatError, RecordError
@@ -20,6 +21,9 @@ from formats.meta import ClockRecord, Event, Footer
 from . import cdr
 from .frames import CameraHeader, EncodedBlock, EncodedFrame, h264_key, not_samples
 from .mcap_frames import LIBRARY, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
+
+
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
 class FramesMcapReader:
@@ -108,6 +112,37 @@ class FramesMcapReader:
                 self._meta(*R.parse_metadata(body))
             elif op == R.OP_DATA_END:
                 return
+
+    def places(self) -> Iterator[tuple[str, int, int, int, int]]:
+        """``(stream, t_ns, seq, offset, length)`` of every frame's message body in the file, in
+        file order, without copying a picture (what a lazy reader seeks to: chunks are stored
+        uncompressed, so a message lies whole at its place)."""
+        base = memoryview(self._buf)
+        for op, body, nxt in self._records(self._body_start, len(self._buf)):
+            start = nxt - len(body)
+            if op == R.OP_MESSAGE:
+                yield self._place(body, start)
+            elif op == R.OP_DATA_END:
+                return
+            elif op == R.OP_CHUNK:
+                head = R.parse_chunk_head(body, 0, len(body))
+                data = body[head.records[0] : head.records[1]]
+                if head.compression or (head.uncompressed_crc and crc32(data) & 0xFFFFFFFF != head.uncompressed_crc):
+                    self._damaged(f"chunk of {head.message_start_time}..{head.message_end_time} unreadable: skipped")
+                    continue
+                at = start + head.records[0]
+                for rop, rec, rnxt in _inner(data):
+                    if rop == R.OP_MESSAGE:
+                        yield self._place(rec, at + rnxt - len(rec))
+        del base
+
+    def _place(self, body: memoryview, offset: int) -> tuple[str, int, int, int, int]:
+        cid, seq, log_time = R.Cursor(body).unpack(_MESSAGE_HEAD)[:3]
+        return self._channels.get(cid, f"channel{cid}"), log_time, seq, offset, len(body)
+
+    def frame_at_place(self, offset: int, length: int) -> EncodedFrame:
+        """The frame whose message body is at ``offset`` (from :meth:`places`)."""
+        return self._message(memoryview(self._buf)[offset : offset + length])
 
     def load(self):
         """Refused with a clear error: a camera recording has frames, not the samples a Recording holds."""
