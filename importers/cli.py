@@ -12,7 +12,7 @@ import sys
 
 from acq_common.cli import ExamplesFormatter, progress_flag, strict_flag
 
-TARGETS = ("xml", "mcap", "csv", "parquet")
+TARGETS = ("xml", "mcap", "csv", "parquet", "mp4")  # mp4: a camera recording's video (importers/video.py)
 STRICT_HINT = "(--no-strict imports what is intact and reports what was lost)"
 
 
@@ -75,7 +75,9 @@ def _cmd_convert(args) -> int:
     fmt = target_format(args.output, args.to)
     if not fmt:
         args.parser.error(f"cannot tell the output format from {args.output!r}: use --to {{{','.join(TARGETS)}}} "
-                          "or a .xml/.mcap/.csv/.parquet suffix")
+                          "or a .xml/.mcap/.csv/.parquet/.mp4 suffix")
+    if fmt == "mp4":
+        return _cmd_convert_video(args)
     result = _run_strict(args, lambda: convert(args.input, args.output, fmt, strict=args.strict,
                                                force=args.force, progress=args.progress))
     if result is None:
@@ -84,6 +86,15 @@ def _cmd_convert(args) -> int:
     extra = f" (metadata in {csv_meta_path(args.output)})" if fmt == "csv" else ""
     print(f"wrote {args.output} ({fmt}): {result.samples} samples in {len(result.counts)} stream(s) "
           f"from {args.input}{extra}")
+    return 0
+
+
+def _cmd_convert_video(args) -> int:
+    from importers.video import export_mp4
+
+    r = export_mp4(args.input, args.output, force=args.force)
+    print(f"wrote {r.output} (mp4): {r.frames} frames of {r.stream} from {args.input}; "
+          f"each frame's t_ns in {r.sidecar}")
     return 0
 
 

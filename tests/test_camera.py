@@ -269,3 +269,43 @@ def test_two_cameras_of_one_client_are_paired_by_time(second, tmp_path, capsys):
     out = capsys.readouterr().out
     p50 = np.percentile(np.abs(diff) / 1e6, 50)
     assert re.search(rf"pairing    {names[0]} ~ {names[1]}: {len(ia)} pairs, \d+ unpaired, error {p50:.3f} /", out), out
+
+
+def test_convert_to_mp4_keeps_every_frame_and_its_instant(sim, tmp_path, capsys):
+    import av
+
+    from acq_console.main import main
+    from formats.camera import CameraHeader
+    from formats.camera.files import CameraFiles
+
+    dev = open_device("camera", address=sim.address, format="mjpeg", size=SIZE, fps=30)
+    try:
+        dev.start()
+        frames = read_for(dev, 1.5)
+    finally:
+        dev.close()
+    frames = frames[:10] + frames[13:]  # a gap in the recording: the video keeps it
+    header = CameraHeader(device="camera", streams=dev.streams, sensors=dev.sensors, device_info=dev.info)
+    with CameraFiles(tmp_path / "cam", header) as files:
+        for f in frames:
+            files.write(f)
+    out = tmp_path / "cam.mp4"
+    assert main(["convert", files.paths[".mcap"], str(out)]) == 0
+    assert f"{len(frames)} frames of camera/color" in capsys.readouterr().out
+    rows = read_sidecar(str(out) + ".t_ns.csv")
+    assert [(q, t) for q, t in rows] == [(f.seq, f.t_ns) for f in frames]
+    with av.open(str(out)) as container:
+        decoded = list(container.decode(video=0))
+    assert len(decoded) == len(frames)
+    t0 = frames[0].t_ns
+    for picture, f in zip(decoded, frames):
+        assert timecode.read(picture.to_ndarray(format="rgb24"))[1] == f.seq
+        assert abs(t0 + picture.pts * 1e9 / 90_000 - f.t_ns) < 20_000  # its instant, to the MPEG clock's tick
+    assert main(["convert", files.paths[".mcap"], str(out)]) == 1  # never overwritten without --force
+    assert "exists" in capsys.readouterr().err
+
+
+def read_sidecar(path: str) -> list[tuple[int, int]]:
+    with open(path, encoding="ascii") as f:
+        assert f.readline() == "frame,seq,t_ns\n"
+        return [tuple(int(x) for x in line.split(",")[1:]) for line in f]
