@@ -37,7 +37,7 @@ def register(subparsers) -> None:
                     "--connect, else $HANDLE_CONNECT, else the [zenoh] connect of the config, else "
                     "tcp/127.0.0.1:7447; the client retries until it answers.",
     )
-    p.add_argument("device", nargs="?", help="device name (tekscan, cyberglove, polhemus, rubik, sensing_can, camera)")
+    p.add_argument("device", nargs="?", help="device name (tekscan, cyberglove, polhemus, rubik, sensing_can)")
     p.add_argument("--id", dest="client_id", help="client id (default: the device name)")
     p.add_argument("--data", help="folder for the recordings (default ./data)")
     p.add_argument("--config", help="client.toml with [client], [device] and [zenoh] tables (default: $HANDLE_CONFIG)")
@@ -45,14 +45,6 @@ def register(subparsers) -> None:
     p.add_argument("--can-interface", help="python-can interface (socketcan, virtual, ...)")
     p.add_argument("--can-channel", help="python-can channel (vcan0, can0, ...)")
     p.add_argument("--rate", type=float, help="sampling rate in Hz (device default if omitted)")
-    p.add_argument("--device", dest="video_device", metavar="DEVICE",
-                   help="camera: the V4L2 capture device (/dev/videoN) or the tcp://HOST:PORT address "
-                        "'handle simulate camera' prints")
-    p.add_argument("--format", dest="pixel_format", choices=("mjpeg", "yuyv", "z16"),
-                   help="camera: pixel format (mjpeg passed through as JPEG; yuyv encoded to JPEG; "
-                        "z16 depth as 16-bit PNG; default mjpeg)")
-    p.add_argument("--size", metavar="WxH", help="camera: picture size (default 640x480)")
-    p.add_argument("--fps", type=float, help="camera: frame rate (default 30)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra driver option (VALUE parsed as JSON when it can be)")
     p.add_argument("--accept-other-device", action="store_true",
@@ -143,9 +135,6 @@ def _device_args(args: argparse.Namespace) -> dict:
         out["channel"] = args.can_channel
     if args.rate:
         out["rate_hz"] = args.rate
-    for opt, key in (("video_device", "address"), ("pixel_format", "format"), ("size", "size"), ("fps", "fps")):
-        if getattr(args, opt, None):
-            out[key] = getattr(args, opt)
     if args.accept_other_device:
         out["accept_other_device"] = True
     from .devices.options import parse_options

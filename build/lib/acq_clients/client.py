@@ -36,9 +36,8 @@ from acq_common import protocol as P
 from acq_common.cli import clock_time
 from acq_common.experiment import check_note_kind, check_run_meta
 from acq_common.zenoh_config import ZenohSettings, explain_refusal
-from formats.camera.frames import block_of, header_for
 from formats.frames import Frame, FrameBlock
-from formats.meta import ClockRecord, Event
+from formats.meta import ClockRecord, Event, Header
 
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .ntpstatus import ntp_status, preload as preload_ntp
@@ -452,7 +451,7 @@ class AcqClient:
             raise P.ProtocolError(f"busy with {s.session} run {s.run}; stop it first")
         if not self._dev_ready.wait(3.0) or not self._device_back(2.0 * self.dev.retry_interval_s):
             raise RecorderError(f"device {self.dev.device} is not connected: {self.dev.stats.last_error or self.error}")
-        header = header_for(
+        header = Header(
             device=self.dev.device, streams=list(self.dev.streams), client_id=self.id,
             session_id=session, run_id=run_dir(run), device_info=dict(self.dev.info),
             config=_jsonable({**self.dev.describe(), "run_name": name, **({"experiment": meta} if meta else {})}),
@@ -515,7 +514,6 @@ class AcqClient:
         client_ns = self._to_client(at_ns)
         if which == "start":
             rec.schedule_start(client_ns, at_ns)
-            self.dev.run_starts(client_ns)  # a camera encoding H.264 starts the run with a key frame
         else:
             if rec.start_client_ns is None:
                 rec.schedule_start(client_ns, at_ns)  # stop before start: an empty run
@@ -977,7 +975,7 @@ def _group(frames: list[Frame]) -> list[FrameBlock]:
     by: dict[str, list[Frame]] = {}
     for f in frames:
         by.setdefault(f.stream, []).append(f)
-    return [block_of(name, fs) for name, fs in by.items()]  # a FrameBlock, or a camera's EncodedBlock
+    return [FrameBlock.from_frames(name, fs) for name, fs in by.items()]
 
 
 def _jsonable(d: Any) -> Any:

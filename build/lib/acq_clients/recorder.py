@@ -360,7 +360,8 @@ class RunRecorder:
             return block
         if not mask.any():
             return None
-        return block.take(np.flatnonzero(mask))  # a FrameBlock, or a camera's EncodedBlock
+        idx = np.flatnonzero(mask)
+        return FrameBlock(block.stream, t[idx], block.seq[idx], block.values[idx], block.t_read_ns[idx])
 
     # -- closing -------------------------------------------------------------
     def close(self, *, closed: str = "clean", reason: str = "", dropped: int = 0, parse_errors: int = 0) -> RunSummary:

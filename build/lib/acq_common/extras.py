@@ -23,7 +23,6 @@ EXTRA_OF_MODULE: dict[str, str] = {
     "foxglove": "live",
     "dask": "dask",
     "distributed": "dask",
-    "av": "video",
 }
 
 

@@ -28,12 +28,6 @@ FORMATS: dict[str, tuple[str, str, str, str]] = {
     "xml": ("formats.xml.io", "XmlWriter", "XmlReader", ".xml"),
     "mcap": ("formats.mcap.io", "McapWriter", "McapReader", ".mcap"),
 }
-# A camera run's files (encoded frames), in the same two formats: told from the others by
-# content (formats.camera.files.sniff), written for a header of kind "frames".
-FRAME_FORMATS: dict[str, tuple[str, str, str, str]] = {
-    "frames-xml": ("formats.camera.formats", "FramesXmlWriter", "FramesXmlReader", ".xml"),
-    "frames-mcap": ("formats.camera.formats", "FramesMcapWriter", "FramesMcapReader", ".mcap"),
-}
 _MAGIC = {b"\x89MCAP": "mcap", b"<?xml": "xml", b"<recording": "xml"}
 
 
@@ -54,9 +48,7 @@ def detect_format(path: str | os.PathLike) -> str:
         raise FormatError(f"{os.fspath(path)}: cannot open: {exc.strerror}") from exc
     for magic, name in _MAGIC.items():
         if head.startswith(magic):
-            from .camera.files import sniff
-
-            return sniff(path) or name
+            return name
     if not head:
         raise UnknownFormatError(f"{os.fspath(path)}: file is empty")
     table = table_format(path)
@@ -67,18 +59,14 @@ def detect_format(path: str | os.PathLike) -> str:
 
 
 def _load(fmt: str, which: int):
-    module, writer, reader, _ = FORMATS.get(fmt) or FRAME_FORMATS[fmt]
+    module, writer, reader, _ = FORMATS[fmt]
     mod = importlib.import_module(module)
     return getattr(mod, writer if which == 0 else reader)
 
 
 def open_writer(path: str | os.PathLike, header: Header, *, fmt: str | None = None, **options):
-    """A writer for ``path``, chosen by ``fmt`` or the file suffix (and the header's kind: a
-    camera's CameraHeader gets the writers of encoded frames)."""
-    fmt = fmt or format_for_suffix(path)
-    if getattr(header, "kind", "") == "frames" and not fmt.startswith("frames-"):
-        fmt = "frames-" + fmt
-    return _load(fmt, 0)(path, header, **options)
+    """A writer for ``path``, chosen by ``fmt`` or the file suffix."""
+    return _load(fmt or format_for_suffix(path), 0)(path, header, **options)
 
 
 def preload(*fmts: str) -> None:
@@ -97,8 +85,7 @@ def open_reader(path: str | os.PathLike, *, strict: bool = True):
 
 def validate(path: str | os.PathLike) -> list[str]:
     """Every problem found in a recording file (XSD for XML; CRCs, indexes, summary for MCAP); [] when valid."""
-    fmt = detect_format(path)
-    return importlib.import_module((FORMATS.get(fmt) or FRAME_FORMATS[fmt])[0]).validate(os.fspath(path))
+    return importlib.import_module(FORMATS[detect_format(path)][0]).validate(os.fspath(path))
 
 
 __all__ = [

@@ -261,63 +261,6 @@ DEFAULT_STREAMS: dict[str, tuple[str, ...]] = {
 }
 
 
-# --- Encoded frames (cameras) -----------------------------------------------
-# A second kind of stream beside the fixed-width one above: each sample is one
-# encoded picture of variable size (JPEG, PNG), kept as its bytes and indexed
-# per frame (formats/camera/). Fixed-width readers and writers never see them.
-FRAME_DEVICES: tuple[str, ...] = ("camera",)
-
-
-@dataclass(frozen=True)
-class EncodedStreamSpec:
-    """An encoded-frame stream: one picture per sample, stored as its encoded bytes.
-
-    ``encodings`` are the formats a file may hold for it (the first is the default):
-    ``jpeg``/``png`` as ``foxglove.CompressedImage``, ``h264`` as ``foxglove.CompressedVideo``; ``pixel`` says what a decoded picture
-    is (``rgb8``: 8-bit colour; ``mono16``: 16-bit depth in ``units``).
-    """
-
-    name: str
-    encodings: tuple[str, ...]
-    pixel: str
-    units: str
-    rate_hz: float
-    max_rate_hz: float
-    description: str = ""
-    kind: str = "frames"
-
-    @property
-    def device(self) -> str:
-        return self.name.split("/", 1)[0]
-
-    @property
-    def signal(self) -> str:
-        return self.name.split("/", 1)[1]
-
-
-CAMERA_COLOR = EncodedStreamSpec(
-    name="camera/color", encodings=("jpeg", "png", "h264"), pixel="rgb8", units="8-bit sRGB",
-    rate_hz=30.0, max_rate_hz=120.0,
-    description="Colour pictures as the camera encodes them (MJPEG passed through) or as the client encodes "
-                "them (JPEG, or H.264 for long runs: one access unit per frame, key frames with SPS/PPS).",
-)
-CAMERA_DEPTH = EncodedStreamSpec(
-    name="camera/depth", encodings=("png",), pixel="mono16", units="mm",
-    rate_hz=30.0, max_rate_hz=90.0,
-    description="Depth pictures (V4L2 Z16) as 16-bit greyscale PNG, one count per millimetre.",
-)
-ENCODED_STREAMS: dict[str, EncodedStreamSpec] = {s.name: s for s in (CAMERA_COLOR, CAMERA_DEPTH)}
-DEFAULT_FRAME_STREAMS: dict[str, tuple[str, ...]] = {"camera": ("camera/color",)}
-
-
-def encoded_stream(name: str) -> EncodedStreamSpec:
-    """Look up an encoded-frame stream by its full name, with a clear error for unknown names."""
-    try:
-        return ENCODED_STREAMS[name]
-    except KeyError:
-        raise UnknownStreamError(f"unknown frame stream {name!r}; known: {', '.join(ENCODED_STREAMS)}") from None
-
-
 def stream(name: str) -> StreamSpec:
     """Look up a stream by its full name, with a clear error for unknown names."""
     try:
@@ -338,16 +281,3 @@ def check_device(device: str) -> str:
     if device not in DEVICES:
         raise UnknownStreamError(f"unknown device {device!r}; known: {', '.join(DEVICES)}")
     return device
-
-
-def check_any_device(device: str) -> str:
-    """``device`` if the catalog knows it, as a device of samples or of encoded frames."""
-    if device not in DEVICES and device not in FRAME_DEVICES:
-        raise UnknownStreamError(f"unknown device {device!r}; known: {', '.join(DEVICES + FRAME_DEVICES)}")
-    return device
-
-
-def default_streams(device: str) -> tuple[str, ...]:
-    """The streams ``device`` records by default, of either kind."""
-    check_any_device(device)
-    return DEFAULT_STREAMS.get(device) or DEFAULT_FRAME_STREAMS[device]

@@ -63,10 +63,6 @@ class FrameBlock:
     def __len__(self) -> int:
         return len(self.t_ns)
 
-    def take(self, idx: np.ndarray) -> "FrameBlock":
-        """The samples at positions ``idx``."""
-        return FrameBlock(self.stream, self.t_ns[idx], self.seq[idx], self.values[idx], self.t_read_ns[idx])
-
     def frames(self):
         """Iterate the block as single frames."""
         for t, s, v, r in zip(self.t_ns.tolist(), self.seq.tolist(), self.values, self.t_read_ns.tolist()):

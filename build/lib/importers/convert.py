@@ -15,7 +15,6 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import formats
-from formats.camera.frames import not_samples
 from acq_common.errors import FormatError
 from formats.export import TABLE_FORMATS, csv_meta_path, open_exporter
 from formats.frames import FrameBlock
@@ -127,8 +126,6 @@ def convert(src: str | os.PathLike, output: str | os.PathLike, fmt: str, *, stri
     if os.path.abspath(src) == os.path.abspath(output):
         raise FormatError(f"{output}: input and output are the same file")
     with formats.open_reader(src, strict=strict) as reader:
-        if getattr(reader.header, "kind", "") == "frames":
-            raise not_samples(os.fspath(src), "handle convert")
         part = _prepare_output(output, fmt, force)
         try:
             result = _pump(reader, part, fmt, progress)

@@ -83,10 +83,6 @@ def inspect_file(path: str | os.PathLike, *, strict: bool = True, progress: bool
     """Read ``path`` once, streaming, and return a JSON-able summary."""
     path = os.fspath(path)
     fmt = formats.detect_format(path)
-    if fmt.startswith("frames-"):
-        from formats.camera.inspect import inspect_frames
-
-        return inspect_frames(path, strict=strict)
     with formats.open_reader(path, strict=strict) as reader:
         header = reader.header
         stats = {n: StreamSummary(n, header=header) for n in header.streams}
@@ -124,10 +120,6 @@ def _ns(t: int | None) -> str:
 
 def format_report(r: dict[str, Any]) -> str:
     """The human-readable text of a summary from :func:`inspect_file`."""
-    if r.get("kind") == "frames":
-        from formats.camera.inspect import format_frames_report
-
-        return format_frames_report(r)
     h = r["header"]
     lines = [
         f"{r['file']}: {r['format']} recording, {r['size_bytes']:,} bytes",

@@ -83,10 +83,6 @@ def client_command(device: str, driver_config: dict[str, Any]) -> str:
             words += ["--can-interface", str(value)]
         elif key == "channel":
             words += ["--can-channel", str(value)]
-        elif key == "address":  # a camera's capture device or link
-            words += ["--device", str(value)]
-        elif key in ("size", "fps"):
-            words += [f"--{key}", f"{value:g}" if isinstance(value, float) else str(value)]
         else:
             words += ["--option", f"{key}={value}"]
     return shlex.join(words)
@@ -142,7 +138,7 @@ def read_truth(path: str) -> np.ndarray:
 
 def _announce(device: str, sim: Any, seconds: float | None) -> None:
     config = sim.driver_config
-    where = config.get("port") or config.get("address") or f"{config.get('interface')} channel {config.get('channel')}"
+    where = config.get("port") or f"{config.get('interface')} channel {config.get('channel')}"
     print(f"{device} simulator on {where} at {sim.rate_hz:g} Hz", flush=True)
     print(f"connect with: {client_command(device, config)}", flush=True)
     if config.get("interface") == "virtual":

@@ -32,7 +32,6 @@ SIMULATORS: dict[str, tuple[str, str]] = {
     "polhemus": ("replay.sim_polhemus", "LibertySimulator"),
     "rubik": ("replay.sim_rubik", "RubikSimulator"),
     "sensing_can": ("replay.sim_sensing_can", "SensingCanSimulator"),
-    "camera": ("replay.sim_camera", "CameraSimulator"),  # frames on a capture link (protocols/camera_link.py)
 }
 
 

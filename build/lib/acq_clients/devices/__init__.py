@@ -23,7 +23,6 @@ DRIVERS: dict[str, tuple[str, str]] = {
     "polhemus": ("acq_clients.devices.polhemus", "Liberty"),
     "rubik": ("acq_clients.devices.rubik", "RubikCube"),
     "sensing_can": ("acq_clients.devices.sensing_can", "SensingCan"),
-    "camera": ("acq_clients.devices.camera", "Camera"),  # encoded frames (formats.catalog ENCODED_STREAMS)
 }
 
 

@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from acq_common.errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceOptionError, DeviceRefused
-from formats.catalog import check_any_device, default_streams, stream
+from formats.catalog import DEFAULT_STREAMS, check_device, stream
 from formats.frames import Frame
 from formats.meta import ClockRecord
 
@@ -88,7 +88,7 @@ class Device(ABC):
         clock_scale: float = 1.0,
         **options: Any,
     ) -> None:
-        check_any_device(self.device)
+        check_device(self.device)
         if not float(clock_scale) > 0:
             raise DeviceOptionError(f"{self.device}: clock_scale must be positive, not {clock_scale}")
         self.clock_scale = float(clock_scale)
@@ -99,7 +99,7 @@ class Device(ABC):
         self.options = options
         self.state = DeviceState.CLOSED
         self.stats = DeviceStats()
-        self.streams: list[str] = list(default_streams(self.device))
+        self.streams: list[str] = list(DEFAULT_STREAMS[self.device])
         self.info: dict[str, str] = {}
         self._last_seq: dict[str, int] = {}
         self._next_retry = 0.0
@@ -212,10 +212,6 @@ class Device(ABC):
     def fail(self, reason: str) -> None:
         """A command on the link failed (no reply, write error): close it and reopen it later."""
         self._lose(reason)
-
-    def run_starts(self, t_ns: int) -> None:
-        """A run's first instant is ``t_ns`` (client clock). A driver whose frames depend on earlier
-        ones (a camera encoding H.264) makes the first one from then on decode alone; others ignore it."""
 
     def pop_events(self) -> list[dict[str, Any]]:
         """Outage events since the last call (``device_lost``, ``device_reconnected``, ``device_refused``)."""
