@@ -31,8 +31,8 @@ from acq_common.errors import DeviceOptionError
 from formats.camera.frames import EncodedFrame
 
 from .base import WARMUP_NS, Device
-from .devclock import DeviceClock
 from .capture import FOURCC, CaptureFormat, open_capture
+from .devclock import DeviceClock
 from .h264 import H264Encoder
 
 ENCODINGS = ("copy", "h264")  # option encode: frames as the format gives them, or H.264 (long runs)

@@ -10,8 +10,8 @@ import numpy as np
 from formats.catalog import encoded_stream
 
 from .files import open_camera_reader, sniff
-from .pairing import pairing_report
 from .mcap_read import FramesMcapReader
+from .pairing import pairing_report
 from .xml_index import rows
 
 

@@ -22,7 +22,6 @@ from . import cdr
 from .frames import CameraHeader, EncodedBlock, EncodedFrame, h264_key, not_samples
 from .mcap_frames import LIBRARY, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
 
-
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 

@@ -30,6 +30,6 @@ def pairing_report(name_a: str, t_a: np.ndarray, name_b: str, t_b: np.ndarray, p
     ia, _, diff = pair(t_a, t_b, period_ns)
     err = np.abs(diff) / 1e6
     stats = np.percentile(err, [50, 99, 100]).tolist() if len(err) else [None] * 3
-    return {"streams": [name_a, name_b], "pairs": int(len(ia)), "unpaired": int(len(t_a) - len(ia)),
+    return {"streams": [name_a, name_b], "pairs": len(ia), "unpaired": int(len(t_a) - len(ia)),
             "error_ms_p50": stats[0], "error_ms_p99": stats[1], "error_ms_max": stats[2],
             "mean_offset_ms": float(diff.mean() / 1e6) if len(diff) else None}
