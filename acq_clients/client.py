@@ -38,7 +38,8 @@ from acq_common.layout import run_dir
 from acq_common.priority import raise_priority, starting_at_priority
 from acq_common.zenoh_config import explain_refusal
 from formats.frames import Frame
-from formats.meta import Event, Header
+from formats.camera.frames import header_for
+from formats.meta import Event
 
 from .acquisition import AcquisitionThread
 from .client_options import ClientOptions
@@ -231,7 +232,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._check_room()
         if not self._dev_ready.wait(3.0) or not self._device_back(2.0 * self.dev.retry_interval_s):
             raise RecorderError(f"device {self.dev.device} is not connected: {self.dev.stats.last_error or self.error}")
-        header = Header(
+        header = header_for(
             device=self.dev.device, streams=list(self.dev.streams), client_id=self.id,
             session_id=session, run_id=run_dir(run), device_info=dict(self.dev.info),
             config=jsonable({**self.dev.describe(), "run_name": name, **({"experiment": meta} if meta else {})}),
@@ -307,6 +308,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         client_ns = self._to_client(at_ns)
         if which == "start":
             rec.schedule_start(client_ns, at_ns)
+            self.dev.run_starts(client_ns)  # a camera encoding H.264 starts the run with a key frame
         else:
             if rec.start_client_ns is None:
                 rec.schedule_start(client_ns, at_ns)  # stop before start: an empty run

@@ -12,6 +12,7 @@ import queue
 import time
 from typing import Any
 
+from formats.camera.frames import block_of
 from formats.frames import Frame, FrameBlock
 from formats.meta import STOP_LATE, Event
 
@@ -137,7 +138,7 @@ def _group(frames: list[Frame]) -> list[FrameBlock]:
     by: dict[str, list[Frame]] = {}
     for f in frames:
         by.setdefault(f.stream, []).append(f)
-    return [FrameBlock.from_frames(name, fs) for name, fs in by.items()]
+    return [block_of(name, fs) for name, fs in by.items()]  # a FrameBlock, or a camera's EncodedBlock
 
 
 def _stop_late(rec: RunRecorder) -> Event:

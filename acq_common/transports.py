@@ -56,8 +56,18 @@ LSL = Transport(
                                           "\"name='EEG' and type='EEG'\" (docs/lsl.md)"),),
     required=("stream",), where="Lab Streaming Layer streams", example="e.g. \"name='EEG'\"")
 
-# name -> transport; the camera (V4L2) transport joins this table.
-TRANSPORTS: dict[str, Transport] = {t.name: t for t in (SERIAL, CAN, LSL)}
+CAMERA = Transport(
+    "camera", "camera",
+    (("address", "--device", "camera: the V4L2 capture device (/dev/videoN) or the tcp://HOST:PORT address "
+                             "'handle simulate camera' prints (several, comma-separated: a stereo pair or RGB-D)"),
+     ("format", "--format", "camera: pixel format, mjpeg (passed through as JPEG), yuyv (encoded to JPEG) or z16 "
+                            "(depth, as 16-bit PNG); default mjpeg"),
+     ("size", "--size", "camera: picture size WxH (default 640x480)"),
+     ("fps", "--fps", "camera: frame rate (default 30)")),
+    required=("address",), where="a V4L2 capture device", example="e.g. /dev/video0")
+
+# name -> transport
+TRANSPORTS: dict[str, Transport] = {t.name: t for t in (SERIAL, CAN, LSL, CAMERA)}
 
 
 def missing_link(transport: Transport, device: str, config: dict) -> str | None:

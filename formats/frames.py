@@ -68,6 +68,10 @@ class FrameBlock:
         """The read times (``t_ns`` when none were given)."""
         return self.t_ns if self.t_read_ns is None else self.t_read_ns
 
+    def take(self, idx: np.ndarray) -> "FrameBlock":
+        """The samples at positions ``idx``."""
+        return FrameBlock(self.stream, self.t_ns[idx], self.seq[idx], self.values[idx], self.read_ns[idx])
+
     def frames(self):
         """Iterate the block as single frames."""
         for t, s, v, r in zip(self.t_ns.tolist(), self.seq.tolist(), self.values, self.t_read_ns.tolist()):

@@ -75,7 +75,8 @@ def simulator_options(args: argparse.Namespace) -> dict[str, Any]:
         opts["channel"] = args.can_channel
     if args.rate is not None and not args.rate > 0:
         raise SimulateError(f"--rate must be positive, not {args.rate}")
-    if getattr(args, "garbage", None) is not None and (is_can or not args.garbage > 0):
+    serial = simulator_transport(args.device) is SERIAL
+    if getattr(args, "garbage", None) is not None and (not serial or not args.garbage > 0):
         raise SimulateError(f"--garbage is a positive rate for serial devices, not {args.garbage} for {args.device}")
     from acq_clients.devices.options import parse_options
 
@@ -157,7 +158,7 @@ def read_truth(path: str) -> np.ndarray:
 
 def _announce(device: str, sim: Any, seconds: float | None) -> None:
     config = sim.driver_config
-    where = config.get("port") or f"{config.get('interface')} channel {config.get('channel')}"
+    where = config.get("port") or config.get("address") or f"{config.get('interface')} channel {config.get('channel')}"
     print(f"{device} simulator on {where} at {sim.rate_hz:g} Hz", flush=True)
     print(f"connect with: {client_command(device, config)}", flush=True)
     if config.get("interface") == "virtual":

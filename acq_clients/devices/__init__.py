@@ -28,6 +28,7 @@ DRIVERS: dict[str, tuple[str, str]] = {
     "rubik": ("acq_clients.devices.rubik", "RubikCube"),
     "sensing_can": ("acq_clients.devices.sensing_can", "SensingCan"),
     "lsl": ("acq_clients.devices.lsl", "LslStreams"),
+    "camera": ("acq_clients.devices.camera", "Camera"),  # encoded frames (formats.catalog ENCODED_STREAMS)
 }
 
 
