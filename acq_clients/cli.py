@@ -46,8 +46,8 @@ def register(subparsers) -> None:
     p.add_argument("--data", help="folder for the recordings (default ./data)")
     p.add_argument("--config", help="client.toml with [client], [device] and [zenoh] tables (default: $HANDLE_CONFIG)")
     for transport in TRANSPORTS.values():
-        for option, flag, text in transport.flags:  # dest: a flag may share a name with the positional
-            p.add_argument(flag, dest=f"link_{option}", metavar=option.upper(), help=text)
+        for option, flag, text in transport.flags:
+            p.add_argument(flag, dest=_flag_dest(flag), metavar=option.upper(), help=text)
     p.add_argument("--rate", type=float, help="sampling rate in Hz (device default if omitted)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="extra driver option (VALUE parsed as JSON when it can be)")
@@ -144,7 +144,7 @@ def _device_args(args: argparse.Namespace) -> dict:
     out: dict = {}
     for transport in TRANSPORTS.values():
         for option, flag, _ in transport.flags:
-            value = getattr(args, f"link_{option}")
+            value = getattr(args, _flag_dest(flag))
             if value:
                 out[option] = value
     if args.rate:
@@ -155,6 +155,12 @@ def _device_args(args: argparse.Namespace) -> dict:
 
     out.update(parse_options(args.option))
     return out
+
+
+def _flag_dest(flag: str) -> str:
+    """argparse's name for a link flag; the camera's ``--device`` would be the positional's."""
+    dest = flag.lstrip("-").replace("-", "_")
+    return "link_device" if dest == "device" else dest
 
 
 def _host_port(value: str | None) -> tuple[str | None, int]:
