@@ -13,7 +13,7 @@ from acq_common.errors import ConfigError, UnknownStreamError
 from acq_common.transports import CAN, SERIAL, TRANSPORTS, Transport, link_argv, missing_link, transport_of
 from acq_console.layout import lab_layout
 from acq_console.views import IMAGE_STREAMS, POSE_STREAM, VIEWS, image_of
-from formats.catalog import DEFAULT_STREAMS, DEVICE_TITLES, DEVICES, SOURCE_DEVICES, STREAMS, StreamSpec
+from formats.catalog import DEFAULT_STREAMS, DEVICE_TITLES, DEVICES, FRAME_DEVICES, SOURCE_DEVICES, STREAMS, StreamSpec
 from formats.mcap.ros2_layouts import LAYOUTS, NAMED_LAYOUTS, build_layout
 from replay.simulators import SIMULATORS, devices_on, simulator_class, simulator_transport
 from synthetic.signals import SIGNALS, SignalSource
@@ -49,7 +49,11 @@ DEVICE_TABLES = {
 # A source device (LSL) has a driver and a name in the files' schema, but no fixed streams:
 # no signals, MCAP layouts or live views of its own (its layouts come from the source), and its
 # simulator, a pylsl outlet, runs only inside a loopback-only namespace, not in the local lab.
-WITH_SOURCE_DEVICES = {"acq_clients.devices.DRIVERS", "formats/xml/recording.xsd Device"}
+# A device of encoded frames (the camera) has a driver and a simulator; its frames have a
+# catalog of their own (ENCODED_STREAMS) and an XML schema of their own (formats/camera/).
+ALSO_LISTED = {"acq_clients.devices.DRIVERS": set(SOURCE_DEVICES) | set(FRAME_DEVICES),
+               "replay.simulators.SIMULATORS": set(FRAME_DEVICES),
+               "formats/xml/recording.xsd Device": set(SOURCE_DEVICES)}
 STREAM_TABLES = {
     "synthetic.signals.SIGNALS": lambda: set(SIGNALS),
     "formats.mcap.ros2_layouts.LAYOUTS": lambda: set(LAYOUTS),
@@ -60,7 +64,7 @@ STREAM_TABLES = {
 @pytest.mark.parametrize("table", DEVICE_TABLES)
 def test_every_device_table_lists_the_catalog_devices(table):
     listed = DEVICE_TABLES[table]()
-    expected = set(DEVICES) | (set(SOURCE_DEVICES) if table in WITH_SOURCE_DEVICES else set())
+    expected = set(DEVICES) | ALSO_LISTED.get(table, set())
     assert listed == expected, (f"{table}: lacks {sorted(expected - listed)}, "
                                 f"has devices the catalog does not: {sorted(listed - expected)}")
 
@@ -78,7 +82,7 @@ def test_keyed_tables_name_only_catalog_streams():
         assert {STREAMS[n].device for n in names} == {device}
 
 
-@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("device", DEVICES + FRAME_DEVICES)
 def test_a_devices_driver_and_simulator_declare_the_same_transport(device):
     transport = driver_transport(device)
     assert transport in TRANSPORTS.values()

@@ -137,7 +137,8 @@ class FramesMcapWriter:
             self._entries.clear()
             self._t0 = self._t1 = None
 
-    def close(self, *, dropped: int = 0, parse_errors: int = 0, closed: str = "clean", reason: str = "") -> None:
+    def close(self, *, dropped: int = 0, parse_errors: int = 0, closed: str = "clean", reason: str = "",
+              rejected: dict[str, int] | None = None) -> None:
         """Write the footer, the summary (chunk indexes, statistics) and close. Idempotent."""
         with self._lock:
             if self._closed:
@@ -146,6 +147,7 @@ class FramesMcapWriter:
             try:
                 self._close_chunk()
                 self.footer.dropped, self.footer.parse_errors = dropped, parse_errors
+                self.footer.rejected = {k: int(v) for k, v in (rejected or {}).items() if v}
                 self.footer.closed, self.footer.reason = closed, reason
                 self._metadata(META_FOOTER, self.footer.to_dict())
                 self._emit(R.data_end_record(0))

@@ -122,13 +122,15 @@ class FramesXmlWriter:
             if not self._closed:
                 self._drain()
 
-    def close(self, *, dropped: int = 0, parse_errors: int = 0, closed: str = "clean", reason: str = "") -> None:
+    def close(self, *, dropped: int = 0, parse_errors: int = 0, closed: str = "clean", reason: str = "",
+              rejected: dict[str, int] | None = None) -> None:
         with self._lock:
             if self._closed:
                 return
             self._stop.set()
             try:
                 self.footer.dropped, self.footer.parse_errors = dropped, parse_errors
+                self.footer.rejected = {k: int(v) for k, v in (rejected or {}).items() if v}
                 self.footer.closed, self.footer.reason = closed, reason
                 self._lines.append(f"<footer>{escape(json.dumps(self.footer.to_dict(), default=str))}</footer>\n"
                                    f"</{ROOT}>\n")
