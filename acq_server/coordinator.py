@@ -33,7 +33,7 @@ from typing import Any
 
 from acq_common import protocol as P
 from acq_common.cli import clock_time
-from acq_common.errors import ConfigError, CoordinatorError, HandleError
+from acq_common.errors import CoordinatorError, HandleError
 from acq_common.experiment import check_note_kind, check_run_meta
 from acq_common.zenoh_config import ZenohSettings, exposure, open_session
 from formats.coverage import COMPLETE, INCOMPLETE, client_reasons
@@ -55,7 +55,7 @@ from .run_results import (
     lost_text,
     start_result,
 )
-from .secure_router import secure_configs
+from .secure_router import AccessReload, secure_configs
 from .session import Session
 
 log = logging.getLogger("handle.coordinator")
@@ -63,7 +63,7 @@ STATUS_RING = 4096  # statuses held for the registry's thread: 16 s of 256 clien
 RECENT_RUNS = 20  # runs of the session in a status reply (the console lists them with their verdicts)
 
 
-class Coordinator(RunAdoption, RunNotes, OwedStops):
+class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
     """The lab's coordinator, and the router that clients and operator tools connect to.
 
     With a roles file the router and the coordinator are two Zenoh sessions in
@@ -156,22 +156,6 @@ class Coordinator(RunAdoption, RunNotes, OwedStops):
                  ", ".join(self.settings.listen or [P.DEFAULT_LISTEN]),
                  ", access control on" if self.settings.roles_file else "")
         return self
-
-    def reload_access(self) -> float:
-        """Read the roles and password files again and re-open the router with them (Zenoh cannot
-        change a running router's access control): every session reconnects, and a name taken out
-        is refused from then on. Runs go on (the clients record through it). Returns the seconds
-        the router was down; a file that does not load raises and the running router is kept."""
-        if self.router is None or self.router is self.z or self._private is None:
-            raise ConfigError("no access control to reload: the server runs without --roles")
-        router_conf, _, _, _ = secure_configs(self.settings, self._private, self._own_ep, self._own_password)
-        t0 = time.monotonic()
-        self.router.close()
-        self.router = open_session(router_conf, "coordinator: cannot re-open the router")
-        took = time.monotonic() - t0
-        self._links = watch_links(self.router, self.audit)
-        self.audit.write("access_reloaded", roles=self.settings.roles_file, router_down_ms=round(took * 1e3, 1))
-        return took
 
     def _close_sessions(self) -> None:
         for s in {id(x): x for x in (self.z, self.router) if x is not None}.values():

@@ -13,6 +13,10 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    import zenoh
+
+    from acq_common.zenoh_config import ZenohSettings
+
     from .audit import AuditLog
     from .registry import Registry
     from .session import Session
@@ -29,5 +33,12 @@ class CoordinatorState:
     _doc_lock: threading.RLock
     _note_pool: ThreadPoolExecutor
     _notes_pending: list[Future[Any]]
+    settings: ZenohSettings
+    router: zenoh.Session | None
+    z: zenoh.Session | None
+    _private: str | None
+    _own_ep: str
+    _own_password: str
+    _links: Any
     _save: Callable[[], None]
     _fan_out: Callable[..., dict[str, dict[str, Any]]]

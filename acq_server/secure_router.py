@@ -6,7 +6,8 @@ coordinator is a client session of it that logs in with its own credential (a ge
 password login, or the server's certificate with mutual TLS) on a loopback endpoint of
 its own. Zenoh's access control applies to remote sessions only, so this is what lets
 the router make sure that the coordinator, and nobody else, answers ``coord/time`` and
-``coord/cmd`` and calls the clients.
+``coord/cmd`` and calls the clients. :class:`AccessReload` re-opens the router with the files
+as they are now (SIGHUP).
 """
 
 from __future__ import annotations
@@ -14,12 +15,15 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import time
 
 from acq_common import protocol as P
 from acq_common.errors import ConfigError
-from acq_common.zenoh_config import ZenohSettings, loopback_port
+from acq_common.zenoh_config import ZenohSettings, loopback_port, open_session
 
 from .access import INTERNAL_USER, Roles, acl_config
+from .audit import watch_links
+from .coordinator_state import CoordinatorState
 from .credentials import common_name, read_users
 
 
@@ -59,3 +63,23 @@ def secure_configs(settings: ZenohSettings, private: str, own_ep: str = "", own_
         acl = acl_config(Roles.load(s.roles_file), s.prefix, coordinator_users=users, coordinator_cns=cns)
         router.insert_json5("access_control", json.dumps(acl))
     return router, own.client_config(wait=False), own_ep, own.password or ""
+
+
+class AccessReload(CoordinatorState):
+    """The coordinator's reload of its access-control files (SIGHUP to ``handle server``)."""
+
+    def reload_access(self) -> float:
+        """Read the roles and password files again and re-open the router with them (Zenoh cannot
+        change a running router's access control): every session reconnects, and a name taken out
+        is refused from then on. Runs go on (the clients record through it). Returns the seconds
+        the router was down; a file that does not load raises and the running router is kept."""
+        if self.router is None or self.router is self.z or self._private is None:
+            raise ConfigError("no access control to reload: the server runs without --roles")
+        router_conf, _, _, _ = secure_configs(self.settings, self._private, self._own_ep, self._own_password)
+        t0 = time.monotonic()
+        self.router.close()
+        self.router = open_session(router_conf, "coordinator: cannot re-open the router")
+        took = time.monotonic() - t0
+        self._links = watch_links(self.router, self.audit)
+        self.audit.write("access_reloaded", roles=self.settings.roles_file, router_down_ms=round(took * 1e3, 1))
+        return took

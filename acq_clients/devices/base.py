@@ -22,12 +22,11 @@ from formats.catalog import check_any_device, default_streams, stream
 from formats.frames import Frame
 from formats.meta import ClockRecord
 
-from .devclock import ArrivalGate, ClockFit, DeviceClock
+from .devclock import ArrivalGate, DeviceClock, device_clock_record
 
-# After a (re)start the fit has seen only the first reads, which a host waking a quiet reader
-# delays most: samples are held until the envelope spans this much host time (or for at most
-# WARMUP_HOLD_NS, or until a read finds nothing new), then stamped with the fit of what
-# followed them.
+# After a (re)start the fit has seen only the first reads, which a host waking a quiet reader delays
+# most: samples are held until the envelope spans this much host time (or for at most WARMUP_HOLD_NS,
+# or until a read finds nothing new), then stamped with the fit of what followed them.
 WARMUP_NS = 1_000_000_000  # the span at which the drift is first fitted (devclock.MIN_SPAN_NS)
 WARMUP_HOLD_NS = 2_000_000_000
 FIT_RECORD_NS = 1_000_000_000  # a device-clock record goes to the files this often (host time) while streaming
@@ -461,21 +460,20 @@ class Device(ABC):
             return
         if found == self._identity:
             return
+        event = {"t_ns": self.clock(), "end_ns": None, "detail": {"expected": self._identity, "found": found}}
         if self.accept_other_device:
-            self.events.append({"kind": "device_replaced", "t_ns": self.clock(), "end_ns": None,
-                                "text": f"{self.device}: another unit answered and was accepted",
-                                "detail": {"expected": self._identity, "found": found}})
+            self.events.append({**event, "kind": "device_replaced",
+                                "text": f"{self.device}: another unit answered and was accepted"})
             self._identity = found
             return
         if found != self._refused:
             self._refused = found
-            self.events.append({"kind": "device_refused", "t_ns": self.clock(), "end_ns": None,
-                                "text": f"{self.device}: a different unit answered on {self.options.get('port', '')}"
-                                        f" and was refused",
-                                "detail": {"expected": self._identity, "found": found}})
-        raise DeviceRefused(f"{self.device}: a different unit answered ({_ident_text(found)}; expected "
-                            f"{_ident_text(self._identity)}); refused (start the client with "
-                            f"--accept-other-device to record it)")
+            where = self.options.get("port", "")
+            self.events.append({**event, "kind": "device_refused",
+                                "text": f"{self.device}: a different unit answered on {where} and was refused"})
+        text = [", ".join(f"{k}={v}" for k, v in (i or {}).items()) or "no identity" for i in (found, self._identity)]
+        raise DeviceRefused(f"{self.device}: a different unit answered ({text[0]}; expected {text[1]}); refused "
+                            f"(start the client with --accept-other-device to record it)")
 
     # -- what a driver implements ------------------------------------------
     @abstractmethod
@@ -498,14 +496,3 @@ class Device(ABC):
     def _link_alive(self) -> bool:
         """False (or an OSError) when the open link has gone (default: cannot tell, True)."""
         return True
-
-
-def _ident_text(ident: dict[str, str] | None) -> str:
-    return ", ".join(f"{k}={v}" for k, v in (ident or {}).items()) or "no identity"
-
-
-def device_clock_record(device: str, fit: ClockFit, t_ns: int) -> ClockRecord:
-    """A file's record of the device-clock fit in force at client time ``t_ns``."""
-    return ClockRecord(kind="device", t_ns=int(t_ns), offset_ns=fit.offset_ns, error_ns=fit.bound_ns,
-                       fields={"device": device, "d_ref_ns": fit.d_ref_ns, "drift_ppm": round(fit.drift_ppm, 4),
-                               "points": fit.points, "restarts": fit.restarts, "reason": fit.reason})

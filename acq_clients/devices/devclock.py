@@ -40,6 +40,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from formats.meta import ClockRecord
+
 BIN_NS = 100_000_000  # one envelope point per 0.1 s of host time (the promptest read in it)
 WINDOW_NS = 10_000_000_000  # the fit's window of host time
 MIN_SPAN_NS = 1_000_000_000  # below this span of bins the drift is not fitted (the last one is kept) ...
@@ -412,3 +414,10 @@ class ArrivalGate:
         m = max(0, min(k, self.bound(now_ns) - self._n))
         self._n += m
         return m
+
+
+def device_clock_record(device: str, fit: ClockFit, t_ns: int) -> ClockRecord:
+    """A file's record of the device-clock fit in force at client time ``t_ns``."""
+    return ClockRecord(kind="device", t_ns=int(t_ns), offset_ns=fit.offset_ns, error_ns=fit.bound_ns,
+                       fields={"device": device, "d_ref_ns": fit.d_ref_ns, "drift_ppm": round(fit.drift_ppm, 4),
+                               "points": fit.points, "restarts": fit.restarts, "reason": fit.reason})
