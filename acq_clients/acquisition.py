@@ -11,11 +11,11 @@ import logging
 import time
 
 from acq_common.errors import DeviceError
-from formats.meta import SOURCE_MARKER
 from acq_common.priority import raise_priority
+from formats.meta import SOURCE_MARKER
 
-from .devices.base import DeviceState
 from .client_state import ClientState
+from .devices.base import DeviceState
 
 log = logging.getLogger("handle.client")
 

@@ -28,9 +28,8 @@ import os
 
 
 def register(subparsers) -> None:
-    from acq_common.zenoh_config import add_zenoh_args
-
     from acq_common.transports import TRANSPORTS
+    from acq_common.zenoh_config import add_zenoh_args
 
     from .devices import DRIVERS
 
@@ -78,13 +77,12 @@ def run_client(args: argparse.Namespace) -> int:
 
     from acq_common.cli import setup_logging, stop_at_end_of_input
     from acq_common.errors import ConfigError
+    from acq_common.transports import missing_link
     from acq_common.zenoh_config import load_config, settings_from
 
     from .client import AcqClient
     from .client_options import ClientOptions
     from .clocksync import skewed_clock
-    from acq_common.transports import missing_link
-
     from .devices import driver_class, driver_transport
 
     setup_logging(logging.INFO)

@@ -14,7 +14,7 @@ Threads, and why (each thread's code is a mixin in a module of its own):
   live samples (:mod:`acq_clients.publishing`).
 
 Commands arrive on the client's command queryable (see
-:mod:`acq_common.protocol`); every one is answered. The coordinator collects the
+:mod:`acq_common.messages`); every one is answered. The coordinator collects the
 files through the file queryable (:mod:`acq_clients.file_service`). The client is the source
 of truth for its files: losing the coordinator never stops a recording, and
 the status it publishes lets a restarted coordinator learn where it stands.
@@ -30,15 +30,15 @@ import time
 from collections import deque
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.cli import clock_time
 from acq_common.errors import RecorderError
 from acq_common.experiment import check_note_kind, check_run_meta
-from acq_common.layout import run_dir
+from acq_common.folders import run_dir
 from acq_common.priority import raise_priority, starting_at_priority
 from acq_common.zenoh_config import explain_refusal
-from formats.frames import Frame
 from formats.camera.frames import header_for
+from formats.frames import Frame
 from formats.meta import Event
 
 from .acquisition import AcquisitionThread
@@ -75,7 +75,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self.dev = device
         self.opt = options
         self.id = options.client_id
-        self.keys = P.Keys(options.zenoh.prefix)
+        self.keys = messages.Keys(options.zenoh.prefix)
         self.clock = options.clock
         self._lock = threading.RLock()  # guards the recorder and run state
         # The scheduled instants alone (no I/O under it): a start or stop takes only this, never waiting
@@ -167,7 +167,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             except zenoh.ZError as exc:
                 if time.monotonic() - warned > 10:
                     log.warning("%s: cannot reach the coordinator at %s (retrying): %s", self.id, settings.where(),
-                                explain_refusal(settings.connect or [P.DEFAULT_CONNECT], exc))
+                                explain_refusal(settings.connect or [messages.DEFAULT_CONNECT], exc))
                     warned = time.monotonic()
                 stop.wait(0.5)
         return None
@@ -228,7 +228,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             s = rec.summary
             if (s.session, s.run) == (session, run):
                 return {"already": True, "files": s.files}
-            raise P.ProtocolError(f"busy with {s.session} run {s.run}; stop it first (handle run stop)")
+            raise messages.ProtocolError(f"busy with {s.session} run {s.run}; stop it first (handle run stop)")
         self._check_room()
         if not self._dev_ready.wait(3.0) or not self._device_back(2.0 * self.dev.retry_interval_s):
             raise RecorderError(f"device {self.dev.device} is not connected: {self.dev.stats.last_error or self.error}")
@@ -304,7 +304,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         if rec is None or (rec.summary.session, rec.summary.run) != (session, run):
             if which == "stop" and last and (last.session, last.run) == (session, run):
                 return {"already": True, "run": last.to_dict()}
-            raise P.ProtocolError(f"{session} run {run} is not prepared on {self.id}")
+            raise messages.ProtocolError(f"{session} run {run} is not prepared on {self.id}")
         client_ns = self._to_client(at_ns)
         if which == "start":
             rec.schedule_start(client_ns, at_ns)
@@ -331,12 +331,12 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         estimate, as the start and stop are; the event's detail keeps the
         coordinator's instant and the estimate used.
         """
-        t_coord = P.check_int(msg.get("t_ns"), "t_ns", lo=0)
+        t_coord = messages.check_int(msg.get("t_ns"), "t_ns", lo=0)
         kind = check_note_kind(msg.get("kind"))
-        text = P.check_text(msg.get("text"), "note")
+        text = messages.check_text(msg.get("text"), "note")
         rec = self.recorder
         if rec is None or (rec.summary.session, rec.summary.run) != (session, run):
-            raise P.ProtocolError(f"{session} run {run} is not being recorded on {self.id}")
+            raise messages.ProtocolError(f"{session} run {run} is not being recorded on {self.id}")
         est = self.estimate
         detail = {"coordinator_ns": t_coord, "offset_ns": est.offset_ns if est else None,
                   "error_ns": est.error_ns if est else None}
@@ -394,41 +394,41 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
             # answers them runs at the reading thread's priority too.
             _command_thread.raised = True
             raise_priority(f"{self.id} commands", quiet=True)
-        P.serve(query, self._command, P.CLIENT_OPS, log)
+        messages.serve(query, self._command, messages.CLIENT_OPS, log)
 
     def _command(self, msg: dict[str, Any]) -> bytes:
         op = msg["op"]
         if op == "ping":
-            return P.ok(id=self.id, t_ns=self.clock())
+            return messages.ok(id=self.id, t_ns=self.clock())
         if op == "state":
-            return P.ok(status=self.status())
+            return messages.ok(status=self.status())
         if op in ("start", "stop"):  # the critical path of a scheduled instant: not behind the client's lock
-            session = P.check_name(msg.get("session"), "session")
-            run = P.check_int(msg.get("run"), "run", lo=1, hi=999_999)
+            session = messages.check_name(msg.get("session"), "session")
+            run = messages.check_int(msg.get("run"), "run", lo=1, hi=999_999)
             with self._schedule_lock:
-                out = self._schedule(op, session, run, P.check_int(msg.get("at_ns"), "at_ns", lo=0))
+                out = self._schedule(op, session, run, messages.check_int(msg.get("at_ns"), "at_ns", lo=0))
             if op == "stop":  # not at a start: hundreds of statuses at once would delay the other clients' replies
                 self._status_now.set()
-            return P.ok(id=self.id, state=self.state(), **out)
+            return messages.ok(id=self.id, state=self.state(), **out)
         with self._lock:
             if op == "abort":
-                reason = P.check_text(msg.get("reason", "aborted by the operator"), "reason", 200)
+                reason = messages.check_text(msg.get("reason", "aborted by the operator"), "reason", 200)
                 rec = self.recorder
                 if rec is not None and msg.get("run") is not None and (rec.summary.session, rec.summary.run) != (
-                        P.check_name(msg.get("session"), "session"), P.check_int(msg.get("run"), "run", lo=1)):
-                    return P.ok(aborted=False)  # an abort of another run leaves this one alone
+                        messages.check_name(msg.get("session"), "session"), messages.check_int(msg.get("run"), "run", lo=1)):
+                    return messages.ok(aborted=False)  # an abort of another run leaves this one alone
                 self._finish_run("aborted", reason)
-                return P.ok(aborted=rec is not None)
-            session = P.check_name(msg.get("session"), "session")
-            run = P.check_int(msg.get("run"), "run", lo=1, hi=999_999)
+                return messages.ok(aborted=rec is not None)
+            session = messages.check_name(msg.get("session"), "session")
+            run = messages.check_int(msg.get("run"), "run", lo=1, hi=999_999)
             if op == "note":
-                return P.ok(id=self.id, **self._note(session, run, msg))
+                return messages.ok(id=self.id, **self._note(session, run, msg))
             name = msg.get("name") or ""
             if name:
-                P.check_name(name, "run name")
+                messages.check_name(name, "run name")
             out = self._prepare(session, run, name, check_run_meta(msg.get("meta")))
         self._status_now.set()
-        return P.ok(id=self.id, state=self.state(), **out)
+        return messages.ok(id=self.id, state=self.state(), **out)
 
     def _set_error(self, text: str) -> None:
         if text != self.error:

@@ -7,7 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.zenoh_config import ZenohSettings
 
 from .ntpstatus import kernel_clock_state
@@ -50,4 +50,4 @@ class ClientOptions:
     kernel_clock: Callable[[], dict[str, Any]] = kernel_clock_state
 
     def __post_init__(self) -> None:
-        P.check_name(self.client_id, "client id")
+        messages.check_name(self.client_id, "client id")

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import zenoh
 
-    from acq_common.protocol import Keys
+    from acq_common.messages import Keys
     from formats.frames import Frame
 
     from .client_options import ClientOptions

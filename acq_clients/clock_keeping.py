@@ -12,14 +12,14 @@ import logging
 import time
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.priority import raise_priority
 from formats.meta import ClockRecord
 
+from .client_state import ClientState
 from .clocksync import ClockSyncError, OffsetEstimate, probe_burst
 from .ntpstatus import SLEW_WARN_PPM, ntp_status
 from .recorder import jsonable
-from .client_state import ClientState
 
 log = logging.getLogger("handle.client")
 
@@ -150,23 +150,23 @@ class ClockKeeping(ClientState):
             if unreachable:  # one timeout in a burst: the coordinator is away, don't wait for each probe
                 return None
             try:
-                r = P.call(self.session, self.keys.time, "time", timeout=1.0, id=self.id)
-                t2, t3 = P.check_int(r.get("t2"), "t2", lo=0), P.check_int(r.get("t3"), "t3", lo=0)
+                r = messages.call(self.session, self.keys.time, "time", timeout=1.0, id=self.id)
+                t2, t3 = messages.check_int(r.get("t2"), "t2", lo=0), messages.check_int(r.get("t3"), "t3", lo=0)
                 if not 0 <= t3 - t2 <= 1_000_000_000:
-                    raise P.ProtocolError(f"time reply with t3 - t2 = {t3 - t2} ns")
+                    raise messages.ProtocolError(f"time reply with t3 - t2 = {t3 - t2} ns")
                 known.append(r.get("known"))
                 return t2, t3
-            except P.RefusedError as exc:
+            except messages.RefusedError as exc:
                 unreachable = True
                 if not self._coordinator_settled():  # no link to the coordinator, or one just made: no refusal
                     return None
                 self._warn_once(f"the coordinator's time service refused this client ({exc}); is {self.id!r} a "
                                 "client in the lab's roles.toml, with this client's credential?")
                 return None
-            except P.NoReplyError:
+            except messages.NoReplyError:
                 unreachable = True
                 return None
-            except (P.RemoteError, P.ProtocolError) as exc:
+            except (messages.RemoteError, messages.ProtocolError) as exc:
                 log.warning("%s: time reply ignored: %s", self.id, exc)
                 return None
         try:

@@ -11,9 +11,9 @@ import logging
 import os
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import HandleError, RecorderError
-from acq_common.layout import run_number
+from acq_common.folders import run_number
 from formats import open_reader
 
 from .client_state import ClientState
@@ -25,18 +25,18 @@ class FileService(ClientState):
     """The file queryable of :class:`~acq_clients.client.AcqClient`."""
 
     def _on_files(self, query) -> None:
-        P.serve(query, self._files, P.FILE_OPS, log)
+        messages.serve(query, self._files, messages.FILE_OPS, log)
 
     def _files(self, msg: dict[str, Any]):
-        session = P.check_name(msg.get("session"), "session")
+        session = messages.check_name(msg.get("session"), "session")
         folder = os.path.join(os.path.realpath(self.opt.data_dir), session)
         if msg["op"] == "list":
-            return P.ok(files=self._list_files(session, folder))
-        rel = P.check_relpath(msg.get("path"))
+            return messages.ok(files=self._list_files(session, folder))
+        rel = messages.check_relpath(msg.get("path"))
         if not os.path.basename(rel).startswith(self.id + "."):
-            raise P.ProtocolError(f"{rel} is not a file of client {self.id}")
-        offset = P.check_int(msg.get("offset", 0), "offset", lo=0)
-        size = P.check_int(msg.get("size", P.CHUNK_BYTES), "size", lo=1, hi=P.MAX_CHUNK_BYTES)
+            raise messages.ProtocolError(f"{rel} is not a file of client {self.id}")
+        offset = messages.check_int(msg.get("offset", 0), "offset", lo=0)
+        size = messages.check_int(msg.get("size", messages.CHUNK_BYTES), "size", lo=1, hi=messages.MAX_CHUNK_BYTES)
         path = os.path.join(folder, rel)
         try:
             with open(path, "rb") as f:
@@ -44,10 +44,10 @@ class FileService(ClientState):
                 f.seek(offset)
                 data = f.read(size)
         except FileNotFoundError:
-            raise P.ProtocolError(f"{session}/{rel}: no such file on {self.id}") from None
+            raise messages.ProtocolError(f"{session}/{rel}: no such file on {self.id}") from None
         except OSError as exc:
             raise RecorderError(f"{session}/{rel}: cannot read: {exc.strerror}") from exc
-        return data, P.encode({"offset": offset, "n": len(data), "size": total})
+        return data, messages.encode({"offset": offset, "n": len(data), "size": total})
 
     def _list_files(self, session: str, folder: str) -> list[dict[str, Any]]:
         with self._lock:

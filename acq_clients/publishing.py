@@ -14,7 +14,7 @@ import shutil
 import time
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 
 from .client_state import ClientState
 
@@ -86,7 +86,7 @@ class StatusPublishing(ClientState):
     def _publish_status(self) -> None:
         self._status_seq += 1  # the coordinator counts the statuses it never took by the gaps
         try:
-            self._status_pub.put(P.encode({**self.status(), "seq": self._status_seq}))
+            self._status_pub.put(messages.encode({**self.status(), "seq": self._status_seq}))
         except Exception as exc:  # the session may be closing
             log.debug("status not published: %s", exc)
 
@@ -126,10 +126,10 @@ class StatusPublishing(ClientState):
     def state(self) -> str:
         rec = self.recorder
         if rec is None:
-            return P.ERROR if self.error else P.IDLE
+            return messages.ERROR if self.error else messages.IDLE
         if rec.stop_client_ns is not None:
-            return P.STOPPING
-        return P.RECORDING if rec.started() else P.PREPARED
+            return messages.STOPPING
+        return messages.RECORDING if rec.started() else messages.PREPARED
 
     def status(self) -> dict[str, Any]:
         """Everything the coordinator needs to know about this client, JSON-able."""

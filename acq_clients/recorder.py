@@ -25,8 +25,8 @@ import numpy as np
 
 from acq_clients.reserve import DiskReserve
 from acq_common.errors import FormatError, ProtocolError, RecorderError
-from acq_common.layout import run_dir
-from acq_common.protocol import START_HOLD_NS, check_name
+from acq_common.folders import run_dir
+from acq_common.messages import START_HOLD_NS, check_name
 from formats import format_for_suffix, open_reader, open_writer, preload
 from formats.catalog import stream
 from formats.coverage import GapTracker, tracker_for

@@ -17,9 +17,9 @@ from formats.frames import Frame, FrameBlock
 from formats.meta import STOP_LATE, Event
 
 from .acquisition import IDLE_WAIT_S
+from .client_state import ClientState
 from .devices.base import DeviceState
 from .recorder import RunRecorder
-from .client_state import ClientState
 
 log = logging.getLogger("handle.client")
 

@@ -129,14 +129,14 @@ class ProtocolError(HandleError):
 class RemoteError(HandleError):
     """The other side answered with an error (its message is the text)."""
 
-    key: str  # the key and the op of the request (set by acq_common.protocol)
+    key: str  # the key and the op of the request (set by acq_common.messages)
     op: str
 
 
 class NoReplyError(HandleError, TimeoutError):
     """Nobody answered within the timeout (the peer is gone or not started)."""
 
-    key: str  # the key and the op of the request (set by acq_common.protocol)
+    key: str  # the key and the op of the request (set by acq_common.messages)
     op: str
 
 

@@ -14,7 +14,7 @@ from typing import Any
 
 from acq_common.errors import ProtocolError
 
-from .protocol import check_int, check_name, check_text
+from .messages import check_int, check_name, check_text
 
 # key -> kind: a name (key-expression/file-name safe), a text, or a count
 RUN_META_KEYS: dict[str, str] = {

@@ -44,7 +44,7 @@ from typing import Any
 
 from acq_common.errors import ConfigError
 
-from .protocol import DEFAULT_CONNECT, DEFAULT_LISTEN, DEFAULT_PREFIX
+from .messages import DEFAULT_CONNECT, DEFAULT_LISTEN, DEFAULT_PREFIX
 
 CONNECT_ENV = "HANDLE_CONNECT"
 CONFIG_ENV = "HANDLE_CONFIG"

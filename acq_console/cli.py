@@ -56,14 +56,14 @@ def host_port(text: str, what: str) -> tuple[str, int]:
 
 
 def _session(args: argparse.Namespace):
-    from acq_common import protocol as P
+    from acq_common import messages
     from acq_common.zenoh_config import load_config, open_session, settings_from
 
     conf, base = load_config(args)
     settings = settings_from(args, conf, base)
     where = settings.where()
     z = open_session(settings.client_config(wait=False), f"cannot reach the coordinator at {where}")
-    return z, P.Keys(settings.prefix), where
+    return z, messages.Keys(settings.prefix), where
 
 
 def _feed_factory(z, keys, args):

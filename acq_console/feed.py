@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from acq_common import protocol as P
+from acq_common import messages
+from acq_common.errors import HandleError
 from formats.catalog import StreamSpec, stream
 from formats.source_streams import declare_from_info
-from acq_common.errors import HandleError
 
 log = logging.getLogger("handle.live")
 
@@ -83,14 +83,14 @@ class LabFeed:
     ``on_coord(status | None, error_text)``.
     """
 
-    def __init__(self, z, keys: P.Keys, *, rate_hz: float = DEFAULT_RATE_HZ, coord_period_s: float = 1.0,
+    def __init__(self, z, keys: messages.Keys, *, rate_hz: float = DEFAULT_RATE_HZ, coord_period_s: float = 1.0,
                  timeout: float = 30.0,
                  on_samples: Callable[[list[LiveSample]], None] | None = None,
                  on_status: Callable[[str, dict[str, Any]], None] | None = None,
                  on_presence: Callable[[str, bool], None] | None = None,
                  on_coord: Callable[[dict[str, Any] | None, str], None] | None = None) -> None:
         if not rate_hz > 0:
-            raise P.ProtocolError(f"live rate must be above 0 Hz, not {rate_hz!r}")
+            raise messages.ProtocolError(f"live rate must be above 0 Hz, not {rate_hz!r}")
         self.z = z
         self.keys = keys
         self.rate_hz = float(rate_hz)
@@ -145,10 +145,10 @@ class LabFeed:
     # -- operator commands (the path and ops of `handle run` / `handle status`) -----------
     def command(self, op: str, **fields: Any) -> dict[str, Any]:
         """Call the coordinator's command queryable; raises RemoteError / NoReplyError."""
-        if op not in P.COORD_OPS:
-            raise P.ProtocolError(f"unknown operator command {op!r} (expected one of {', '.join(P.COORD_OPS)})")
+        if op not in messages.COORD_OPS:
+            raise messages.ProtocolError(f"unknown operator command {op!r} (expected one of {', '.join(messages.COORD_OPS)})")
         try:
-            return P.call(self.z, self.keys.coord_cmd, op, timeout=self.timeout, **fields)
+            return messages.call(self.z, self.keys.coord_cmd, op, timeout=self.timeout, **fields)
         finally:
             self._coord_now.set()  # show the effect at once
 
@@ -170,8 +170,8 @@ class LabFeed:
     def _on_status_sample(self, sample) -> None:
         try:
             cid = self.keys.client_id_of(str(sample.key_expr))
-            st = P.decode(sample.payload.to_bytes())
-        except P.ProtocolError as exc:
+            st = messages.decode(sample.payload.to_bytes())
+        except messages.ProtocolError as exc:
             log.debug("status ignored: %s", exc)
             return
         if isinstance(st, dict) and isinstance(st.get("device_info"), dict):
@@ -183,7 +183,7 @@ class LabFeed:
 
         try:
             cid = self.keys.client_id_of(str(sample.key_expr))
-        except P.ProtocolError:
+        except messages.ProtocolError:
             return
         self._safe(self.on_presence, cid, sample.kind == zenoh.SampleKind.PUT)
 
@@ -229,7 +229,7 @@ class LabFeed:
             dtype = np.float64 if spec.dtype.kind == "f" else spec.dtype
             values = np.asarray(msg["values"], dtype=dtype).reshape(spec.shape)
             sample = LiveSample(cid, name, int(msg["t_ns"]), int(msg["seq"]), values, arrived_ns)
-        except (P.ProtocolError, IndexError, KeyError, TypeError, ValueError) as exc:
+        except (messages.ProtocolError, IndexError, KeyError, TypeError, ValueError) as exc:
             self.stats.refused += 1
             if self.stats.refused in (1, 100, 10_000):
                 log.warning("live sample on %s refused (%d so far): %s", key, self.stats.refused, exc)
@@ -243,7 +243,7 @@ class LabFeed:
             self._coord_now.clear()
             try:
                 # coord/status: answered for viewers too (coord/cmd is the operators')
-                st = P.call(self.z, self.keys.coord_status, "status", timeout=min(self.timeout, 5.0))
+                st = messages.call(self.z, self.keys.coord_status, "status", timeout=min(self.timeout, 5.0))
                 self._safe(self.on_coord, st, "")
             except HandleError as exc:
                 self._safe(self.on_coord, None, str(exc))

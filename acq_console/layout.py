@@ -11,13 +11,12 @@ positions, cube and can accelerations), and the run log.
 
 from __future__ import annotations
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import ConfigError
+from acq_common.extras import import_extra
 from formats.catalog import DEVICES, STREAMS
 
 from .live import LOG_TOPIC, image_topic, json_topic, pose_topic, source_frame
-from acq_common.extras import import_extra
-
 from .views import VIEWS
 
 
@@ -28,7 +27,7 @@ def parse_ids(text: str) -> dict[str, str]:
         device, sep, cid = part.partition("=")
         if not sep or device not in ids:
             raise ConfigError(f"--ids {part!r}: give DEVICE=ID with DEVICE one of {', '.join(DEVICES)}")
-        ids[device] = P.check_name(cid, "client id")
+        ids[device] = messages.check_name(cid, "client id")
     return ids
 
 

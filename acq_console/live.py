@@ -26,10 +26,11 @@ import logging
 import threading
 from typing import Any
 
+from acq_common.extras import import_extra
+
 from .feed import LabFeed, LiveSample
 from .views import CM_PER_M, IMAGE_STREAMS, POSE_STREAM, active_stations, image_of, json_schema, named
 from .watch import LabWatch
-from acq_common.extras import import_extra
 
 log = logging.getLogger("handle.live")
 

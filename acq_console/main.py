@@ -21,7 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "importers.cli",
     "importers.labels_cli",
     "importers.annotate_cli",
-    "synthetic.cli",
+    "acq_synthetic.cli",
     "replay.cli",
     "replay.demo",
     "replay.session_replay",
@@ -30,8 +30,8 @@ COMMAND_MODULES: tuple[str, ...] = (
     "acq_server.session_cli",
     "acq_server.certs_cli",
     "acq_server.audit_cli",
-    "models.cli",
-    "models.exploration.cli",
+    "acq_models.cli",
+    "acq_models.exploration.cli",
     "acq_console.cli",
 )
 

@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from formats.catalog import STREAMS, StreamSpec, stream as catalog_stream
+from formats.catalog import STREAMS, StreamSpec
+from formats.catalog import stream as catalog_stream
 
 CM_PER_M = 100.0
 FACES_PER_ROW = 3  # a cube's faces in the image: three to a row

@@ -29,7 +29,7 @@ MAX_EVENTS = 200
 
 
 @dataclass(frozen=True)
-class Event:
+class WatchLine:
     """A line for the operator: ``level`` is ``info``, ``warning`` or ``error``."""
 
     t_ns: int
@@ -109,8 +109,8 @@ class LabWatch:
         self.alive: set[str] = set()
         self.coord: dict[str, Any] | None = None
         self.coord_error = ""
-        self.events: deque[Event] = deque(maxlen=MAX_EVENTS)
-        self._new: list[Event] = []
+        self.events: deque[WatchLine] = deque(maxlen=MAX_EVENTS)
+        self._new: list[WatchLine] = []
         self._run_key: tuple | None = None
         self._bases: dict[str, dict[str, int]] = {}  # counters of each client when the run was first seen
         self._notes_seen: set[tuple] = set()
@@ -145,7 +145,7 @@ class LabWatch:
             self._first_coord = False
 
     # -- what the viewers read ------------------------------------------------------------
-    def take_events(self) -> list[Event]:
+    def take_events(self) -> list[WatchLine]:
         """Events since the last call (for a viewer that forwards them, e.g. Foxglove's log)."""
         with self._lock:
             out, self._new = self._new, []
@@ -181,7 +181,7 @@ class LabWatch:
         return run_verdict(run, self.statuses, self.alive)
 
     def _event(self, level: str, text: str) -> None:
-        e = Event(self.clock(), level, text)
+        e = WatchLine(self.clock(), level, text)
         self.events.append(e)
         self._new.append(e)
 

@@ -32,9 +32,9 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from typing import Any
 
-from acq_common import protocol as P
-from acq_server.commands import parse_at
+from acq_common import messages
 from acq_common.errors import HandleError
+from acq_server.commands import parse_at
 
 from .feed import LabFeed, LiveSample
 from .views import IMAGE_STREAMS, image_of
@@ -152,7 +152,7 @@ class Console:
         if path == "/api/run/start":
             name = str(body.get("name") or "").strip()
             if name:
-                P.check_name(name, "run name")
+                messages.check_name(name, "run name")
             return self.feed.command("run_start", name=name, at_s=parse_at(str(body.get("at") or "+0.5s")),
                                      clients=None)
         if path == "/api/run/stop":
@@ -160,8 +160,8 @@ class Console:
         if path == "/api/note":
             text = str(body.get("text") or "").strip()
             if not text:
-                raise P.ProtocolError("the note is empty")
-            return self.feed.command("note", text=P.check_text(text, "note"))
+                raise messages.ProtocolError("the note is empty")
+            return self.feed.command("note", text=messages.check_text(text, "note"))
         raise LookupError(path)
 
     # -- event streams ---------------------------------------------------------------------
@@ -227,9 +227,9 @@ class Console:
                     return self._json(HTTPStatus.NOT_FOUND, {"ok": False, "error": f"no such command: {path}"})
                 except _Refused as exc:
                     return self._json(exc.status, {"ok": False, "error": str(exc)})
-                except P.NoReplyError as exc:
+                except messages.NoReplyError as exc:
                     return self._json(HTTPStatus.GATEWAY_TIMEOUT, {"ok": False, "error": str(exc)})
-                except P.RemoteError as exc:
+                except messages.RemoteError as exc:
                     return self._json(HTTPStatus.CONFLICT, {"ok": False, "error": str(exc)})
                 except HandleError as exc:
                     return self._json(HTTPStatus.BAD_REQUEST, {"ok": False, "error": str(exc)})

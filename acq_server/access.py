@@ -34,7 +34,7 @@ holder of a credential runs:
   sessions it admits, so a name has the same rights wherever it connects.
 
 A refused message is dropped silently by Zenoh (no error reaches the
-sender); :mod:`acq_common.protocol` turns the resulting "no reply at once"
+sender); :mod:`acq_common.messages` turns the resulting "no reply at once"
 into an error that names access control.
 """
 
@@ -46,7 +46,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import AccessError
 
 ROLES = ("coordinator", "operator", "viewer", "client", "router")
@@ -114,8 +114,8 @@ class Roles:
         if role not in ROLES:
             raise AccessError(f"unknown role {role!r} (one of {', '.join(ROLES)})")
         try:
-            P.check_name(name, f"{role} name")
-        except P.ProtocolError as exc:
+            messages.check_name(name, f"{role} name")
+        except messages.ProtocolError as exc:
             raise AccessError(str(exc)) from exc
         if name == INTERNAL_USER and role != "coordinator":
             raise AccessError(f"{INTERNAL_USER} is reserved for the coordinator")
@@ -153,7 +153,7 @@ def _rule(rid: str, messages: list[str] | tuple[str, ...], keys: list[str], flow
 
 def role_rules(role: str, prefix: str, name: str = "") -> list[dict[str, Any]]:
     """The allow rules of one role (``name`` is the client id for ``client``)."""
-    k = P.Keys(prefix)
+    k = messages.Keys(prefix)
     explore = f"{prefix}/explore/**"  # outputs of `handle explore live`
     watch = [k.status_any, k.live_any(), explore]
     if role == "coordinator":

@@ -13,16 +13,16 @@ import shutil
 import time
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from formats.coverage import COMPLETE, INCOMPLETE
 
 from .audit import AUDIT_FILE
 from .coordinator_state import CoordinatorState
 from .run_results import closed_run, coverage
-from .session import Session
+from .session import SessionManifest
 
 log = logging.getLogger("handle.coordinator")
-ACTIVE = (P.PREPARED, P.RECORDING, P.STOPPING)
+ACTIVE = (messages.PREPARED, messages.RECORDING, messages.STOPPING)
 # A restarted coordinator waits this long for the statuses of an unfinished run's clients before
 # it ends that run as closed while it was down (a client publishes its status every second).
 INHERITED_WAIT_S = 3.0
@@ -60,7 +60,7 @@ class RunAdoption(CoordinatorState):
             if self.session.runs or self._busy():
                 return False
             log.warning("adopting session %s from client %s", sess, cid)
-            abandoned, self.session = self.session, Session.open(self.data_dir, sess)
+            abandoned, self.session = self.session, SessionManifest.open(self.data_dir, sess)
             os.makedirs(self.session.folder, exist_ok=True)
             self.audit.move_to(os.path.join(self.session.folder, AUDIT_FILE))
             self.session.doc["audit"] = AUDIT_FILE
@@ -143,7 +143,7 @@ class RunAdoption(CoordinatorState):
         self._save()
 
 
-def _remove_if_empty(session: Session) -> None:
+def _remove_if_empty(session: SessionManifest) -> None:
     """A session folder this coordinator made and never used (no runs, no notes): removed."""
     if not session.created or session.runs or session.doc.get("notes"):
         return

@@ -21,7 +21,7 @@ import os
 import shutil
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import TransferRefused
 
 log = logging.getLogger("handle.collect")
@@ -38,15 +38,15 @@ def sha256_file(path: str) -> str:
     return h.hexdigest()
 
 
-def collect_client(zsession, keys: P.Keys, cid: str, session: str, data_dir: str, *,
-                   timeout: float = 10.0, chunk: int = P.CHUNK_BYTES,
+def collect_client(zsession, keys: messages.Keys, cid: str, session: str, data_dir: str, *,
+                   timeout: float = 10.0, chunk: int = messages.CHUNK_BYTES,
                    max_file_bytes: int = MAX_FILE_BYTES) -> dict[str, Any]:
     """Fetch every finished file of ``session`` from client ``cid``; a result per file."""
     key = keys.client_files(cid)
-    listing = P.call(zsession, key, "list", timeout=timeout, session=session)
+    listing = messages.call(zsession, key, "list", timeout=timeout, session=session)
     files = listing.get("files")
     if not isinstance(files, list) or len(files) > 100_000:
-        raise P.ProtocolError(f"{cid}: file list reply has no 'files' list")
+        raise messages.ProtocolError(f"{cid}: file list reply has no 'files' list")
     results = []
     for entry in files:
         results.append(_collect_one(zsession, key, cid, session, data_dir, entry, timeout, chunk, max_file_bytes))
@@ -56,11 +56,11 @@ def collect_client(zsession, keys: P.Keys, cid: str, session: str, data_dir: str
 
 def _collect_one(zsession, key, cid, session, data_dir, entry, timeout, chunk, max_file_bytes) -> dict[str, Any]:
     try:
-        rel = P.check_relpath(entry.get("path"))
+        rel = messages.check_relpath(entry.get("path"))
         if not os.path.basename(rel).startswith(cid + "."):
-            raise P.ProtocolError(f"{cid} offered {rel}, which is not its file")
-        size = P.check_int(entry.get("size"), "size", lo=0)
-    except (P.ProtocolError, AttributeError) as exc:
+            raise messages.ProtocolError(f"{cid} offered {rel}, which is not its file")
+        size = messages.check_int(entry.get("size"), "size", lo=0)
+    except (messages.ProtocolError, AttributeError) as exc:
         return {"path": str(entry)[:100], "status": "error", "error": f"rejected: {exc}"}
     closed = entry.get("closed")  # how the client says the file closed; anything else is "unknown"
     out = {"path": rel, "size": size, "closed": closed if closed in CLOSED_STATES else "unknown"}
@@ -87,7 +87,7 @@ def _collect_one(zsession, key, cid, session, data_dir, entry, timeout, chunk, m
     except OSError as exc:  # its own message would name the temporary <file>.part (and the server's path)
         return {**out, "status": "error",
                 "error": f"cannot write DATA/{session}/{rel}: {exc.strerror} (run collect again to resume)"}
-    except (P.RemoteError, P.NoReplyError, P.ProtocolError) as exc:
+    except (messages.RemoteError, messages.NoReplyError, messages.ProtocolError) as exc:
         return {**out, "status": "error", "error": f"transfer interrupted (run collect again to resume): {exc}"}
     if got != digest:
         _remove(part)
@@ -115,7 +115,7 @@ def _fetch(zsession, key, session, rel, part, size, timeout, chunk) -> tuple[int
         f.seek(have)
         while have < size:
             want = min(chunk, size - have)
-            data, info = P.call(zsession, key, "read", timeout=timeout, raw=True,
+            data, info = messages.call(zsession, key, "read", timeout=timeout, raw=True,
                                 session=session, path=rel, offset=have, size=want)
             if info.get("size") != size:
                 raise TransferRefused(f"{rel}: the client serves a file of {info.get('size')!r} bytes, "

@@ -131,33 +131,33 @@ def operator_args(p: argparse.ArgumentParser, timeout: float = 30.0) -> None:
 
 
 def _call(args: argparse.Namespace, op: str, **fields: Any) -> dict[str, Any]:
-    from acq_common import protocol as P
+    from acq_common import messages
     from acq_common.errors import ConfigError, CoordinatorError
     from acq_common.zenoh_config import load_config, open_session, settings_from
 
     conf, base = load_config(args)
     settings = settings_from(args, conf, base)
     where = settings.where()
-    endpoints = settings.connect or [P.DEFAULT_CONNECT]
-    keys = P.Keys(settings.prefix)
+    endpoints = settings.connect or [messages.DEFAULT_CONNECT]
+    keys = messages.Keys(settings.prefix)
     key = keys.coord_status if op == "status" else keys.coord_cmd  # viewers may ask the status only
     with open_session(settings.client_config(wait=False), f"cannot reach the coordinator at {where}", endpoints) as z:
         try:
             # who asks, for the coordinator's audit log (the router checked the credential)
             by = {"name": _identity(settings), "session": str(z.zid())}
-            res = P.call(z, key, op, timeout=args.timeout, by=by, **fields)
-        except P.RefusedError as exc:
+            res = messages.call(z, key, op, timeout=args.timeout, by=by, **fields)
+        except messages.RefusedError as exc:
             if not (settings.user or settings.tls_mtls):  # no credentials, so no roles: not a coordinator
                 raise _not_a_coordinator(where, args.timeout) from exc
             raise ConfigError(f"the coordinator at {where} refused '{op}': {_who(settings)} is not allowed to do that "
                               "(the lab's access control: the role given to this name in roles.toml, see "
                               "docs/security.md), or no coordinator of this lab (--prefix) serves there") from exc
-        except P.NoReplyError as exc:
+        except messages.NoReplyError as exc:
             raise _not_a_coordinator(where, args.timeout) from exc
-        except P.RemoteError as exc:
+        except messages.RemoteError as exc:
             raise CoordinatorError(f"the coordinator refused: {exc}") from exc
     if not isinstance(res, dict) or res.get("ok") is not True:
-        raise P.ProtocolError(f"the reply of the coordinator at {where} to '{op}' is not a success reply")
+        raise messages.ProtocolError(f"the reply of the coordinator at {where} to '{op}' is not a success reply")
     return res
 
 
@@ -208,8 +208,7 @@ def _reply_checked(what: str):
     def wrap(fn):
         @functools.wraps(fn)
         def run(args):
-            from acq_common import protocol as P
-
+            from acq_common import messages
             from acq_common.errors import HandleError
 
             try:
@@ -217,7 +216,7 @@ def _reply_checked(what: str):
             except HandleError:
                 raise
             except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
-                raise P.ProtocolError(f"the coordinator's reply to '{what}' is malformed ({type(exc).__name__}: "
+                raise messages.ProtocolError(f"the coordinator's reply to '{what}' is malformed ({type(exc).__name__}: "
                                       f"{exc}); nothing was changed here. Is a genuine coordinator answering? "
                                       "(docs/security.md)") from exc
         return run
@@ -226,11 +225,11 @@ def _reply_checked(what: str):
 
 def _expect(res: dict[str, Any], what: str, **types: Any) -> None:
     """Check the top-level fields of a reply."""
-    from acq_common import protocol as P
+    from acq_common import messages
 
     for name, kind in types.items():
         if not isinstance(res.get(name), kind) or (kind is int and isinstance(res.get(name), bool)):
-            raise P.ProtocolError(f"the coordinator's reply to '{what}' has a bad {name!r}: {str(res.get(name))[:80]!r}")
+            raise messages.ProtocolError(f"the coordinator's reply to '{what}' has a bad {name!r}: {str(res.get(name))[:80]!r}")
 
 
 def parse_at(text: str) -> float:
@@ -313,7 +312,7 @@ def cmd_run_start(args: argparse.Namespace) -> int:
 
 def _start_line(r: dict) -> str:
     """One client's start: its instant on its own clock, and whether the start or its device came late."""
-    from acq_common.protocol import START_HOLD_NS
+    from acq_common.messages import START_HOLD_NS
 
     line = f"starts at {_fmt_ns(r.get('client_ns'))} on its own clock"
     late = r.get("late_ns")

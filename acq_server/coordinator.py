@@ -31,7 +31,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.cli import clock_time
 from acq_common.errors import CoordinatorError, HandleError
 from acq_common.experiment import check_note_kind, check_run_meta
@@ -56,7 +56,7 @@ from .run_results import (
     start_result,
 )
 from .secure_router import AccessReload, secure_configs
-from .session import Session
+from .session import SessionManifest
 
 log = logging.getLogger("handle.coordinator")
 STATUS_RING = 4096  # statuses held for the registry's thread: 16 s of 256 clients
@@ -89,10 +89,10 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
         self._private: str | None = None
         self._own_ep, self._own_password = "", ""  # the coordinator session's endpoint and login (with roles)
         self.settings = settings or ZenohSettings()
-        self.keys = P.Keys(self.settings.prefix)
+        self.keys = messages.Keys(self.settings.prefix)
         self.clock = clock
         self.timeout = command_timeout
-        self.session = Session.open(data_dir, session)
+        self.session = SessionManifest.open(data_dir, session)
         os.makedirs(self.session.folder, exist_ok=True)
         self.audit = AuditLog(os.path.join(self.session.folder, AUDIT_FILE), clock)  # docs/security.md
         if self.session.doc.get("audit") != AUDIT_FILE:
@@ -153,7 +153,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
                                                daemon=True)
         self._status_thread.start()
         log.info("coordinator up: session %s, listening on %s%s", self.session.name,
-                 ", ".join(self.settings.listen or [P.DEFAULT_LISTEN]),
+                 ", ".join(self.settings.listen or [messages.DEFAULT_LISTEN]),
                  ", access control on" if self.settings.roles_file else "")
         return self
 
@@ -195,15 +195,15 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
     def _on_time(self, query) -> None:
         t2 = self.clock()
         try:
-            msg = P.decode(query.payload.to_bytes() if query.payload is not None else b"", ops=("time",))
+            msg = messages.decode(query.payload.to_bytes() if query.payload is not None else b"", ops=("time",))
             cid = msg.get("id")
-            extra = {} if cid is None else {"known": self.registry.is_alive(P.check_name(cid, "client id"))}
+            extra = {} if cid is None else {"known": self.registry.is_alive(messages.check_name(cid, "client id"))}
             if extra:
                 self.audit.time_probe(cid, extra["known"])
-        except P.ProtocolError as exc:
-            query.reply_err(P.error(str(exc)))
+        except messages.ProtocolError as exc:
+            query.reply_err(messages.error(str(exc)))
             return
-        query.reply(query.key_expr, P.encode({"ok": True, "t2": t2, **extra, "t3": self.clock()}))
+        query.reply(query.key_expr, messages.encode({"ok": True, "t2": t2, **extra, "t3": self.clock()}))
 
     def _take_statuses(self, sub) -> None:
         """The clients' statuses, from the subscriber's ring, until it is undeclared."""
@@ -215,16 +215,16 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
 
     def _on_status_query(self, query) -> None:
         # read-only: the viewer role may ask this, not coord/cmd
-        P.serve(query, lambda msg: P.ok(**self.status()), ("status",), log)
+        messages.serve(query, lambda msg: messages.ok(**self.status()), ("status",), log)
 
     def _on_command(self, query) -> None:
         # status and notes answer at once (even during a long collect); the rest waits its turn
         try:
-            op = P.decode(query.payload.to_bytes() if query.payload is not None else b"").get("op")
-        except P.ProtocolError:
+            op = messages.decode(query.payload.to_bytes() if query.payload is not None else b"").get("op")
+        except messages.ProtocolError:
             op = None
         if op in ("status", "note"):
-            P.serve(query, self._operator, P.COORD_OPS, log)
+            messages.serve(query, self._operator, messages.COORD_OPS, log)
         else:
             self._requests.put(query)
 
@@ -235,31 +235,31 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
             if q is None:
                 return
             with q:
-                P.serve(q, self._operator, P.COORD_OPS, log)
+                messages.serve(q, self._operator, messages.COORD_OPS, log)
 
     def _operator(self, msg: dict[str, Any]) -> bytes:
         op = msg["op"]
         if op == "status":
-            return P.ok(**self.status())
+            return messages.ok(**self.status())
         if op == "run_start":
             name = msg.get("name") or ""
             at_s = _seconds(msg.get("at_s", 0.5))
             clients = msg.get("clients")
             if clients is not None:
                 if not isinstance(clients, list) or len(clients) > 1000:
-                    raise P.ProtocolError("clients must be a list of client ids")
-                clients = [P.check_name(c, "client id") for c in clients]
-            return P.ok(**self.run_start(name=name, at_s=at_s, clients=clients, meta=check_run_meta(msg.get("meta"))))
+                    raise messages.ProtocolError("clients must be a list of client ids")
+                clients = [messages.check_name(c, "client id") for c in clients]
+            return messages.ok(**self.run_start(name=name, at_s=at_s, clients=clients, meta=check_run_meta(msg.get("meta"))))
         if op == "run_stop":
-            return P.ok(**self.run_stop(at_s=_seconds(msg.get("at_s", 0.5))))
+            return messages.ok(**self.run_stop(at_s=_seconds(msg.get("at_s", 0.5))))
         if op == "note":
-            return P.ok(**self.note(P.check_text(msg.get("text"), "note"), kind=check_note_kind(msg.get("kind")),
+            return messages.ok(**self.note(messages.check_text(msg.get("text"), "note"), kind=check_note_kind(msg.get("kind")),
                                     wait=False))
         if op == "experiment":
-            return P.ok(**self.experiment(msg))
+            return messages.ok(**self.experiment(msg))
         res = self.collect()
         res.pop("folder", None)  # the server's absolute paths stay off the network (docs/security.md)
-        return P.ok(**res)
+        return messages.ok(**res)
 
     def _save(self) -> None:
         try:
@@ -275,7 +275,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
         return self.registry.wait(ready, timeout)
 
     def status(self) -> dict[str, Any]:
-        """Session, current run and every client's state (with the run's coverage so far)."""
+        """The session, the current run and every client's state (with the run's coverage so far)."""
         self._settle_inherited()
         with self._doc_lock:
             run = self.session.current_run()
@@ -302,7 +302,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
         into the run's record and into every client's files.
         """
         if name:
-            P.check_name(name, "run name")
+            messages.check_name(name, "run name")
         meta = check_run_meta(meta)
         with self._op_lock:
             self._await_deliveries(self.timeout + OWED_CLOSE_WAIT_S)
@@ -425,12 +425,12 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
         import zenoh
 
         if cid != "*":
-            P.check_name(cid, "client id")
+            messages.check_name(cid, "client id")
         return self.z.declare_subscriber(self.keys.live_any(cid), zenoh.handlers.RingChannel(size))
 
     def call(self, cid: str, op: str, **fields: Any) -> dict[str, Any]:
         """Send one command to a client and return its reply (raises on error)."""
-        return P.call(self.z, self.keys.client_cmd(cid), op, timeout=self.timeout, **fields)
+        return messages.call(self.z, self.keys.client_cmd(cid), op, timeout=self.timeout, **fields)
 
     # -- helpers ----------------------------------------------------------------------------
     def _targets(self, clients: list[str] | None) -> list[str]:
@@ -454,7 +454,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
             arrived[cid] = self.clock()
             if isinstance(result, HandleError):
                 log.warning("%s %s: %s", cid, op, result)
-        res = P.call_many(self.z, {c: self.keys.client_cmd(c) for c in ids}, op, timeout=self.timeout,
+        res = messages.call_many(self.z, {c: self.keys.client_cmd(c) for c in ids}, op, timeout=self.timeout,
                           on_result=each, **fields)
 
         def checked(c: str) -> dict[str, Any]:
@@ -463,7 +463,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
                     raise res[c]
                 return {**client_reply(c, op, res[c]), "ok": True}
             except HandleError as exc:
-                return {"ok": False, "error": str(exc), **({"silent": True} if isinstance(exc, P.NoReplyError) else {})}
+                return {"ok": False, "error": str(exc), **({"silent": True} if isinstance(exc, messages.NoReplyError) else {})}
         return {c: checked(c) | {"reply_ns": arrived.get(c)} for c in ids}
 
     def _foreign_runs(self) -> str:
@@ -493,5 +493,5 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
 
 def _seconds(value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 3600:
-        raise P.ProtocolError(f"at_s must be a number of seconds in [0, 3600], not {value!r}")
+        raise messages.ProtocolError(f"at_s must be a number of seconds in [0, 3600], not {value!r}")
     return float(value)

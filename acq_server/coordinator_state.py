@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
     from .audit import AuditLog
     from .registry import Registry
-    from .session import Session
+    from .session import SessionManifest
 
 
 class CoordinatorState:
@@ -27,7 +27,7 @@ class CoordinatorState:
 
     data_dir: str
     clock: Callable[[], int]
-    session: Session
+    session: SessionManifest
     registry: Registry
     audit: AuditLog
     _doc_lock: threading.RLock

@@ -22,7 +22,7 @@ import os
 import secrets
 from collections.abc import Sequence
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import CredentialError
 
 from .access import INTERNAL_USER, Roles
@@ -110,7 +110,7 @@ def issue(folder: str, name: str, role: str, *, hosts: Sequence[str] = (), days:
     ``members`` are the names of its room (``[rooms]`` in roles.toml).
     """
     x509, hashes, serialization, ec, EKU, NameOID = _x509()
-    P.check_name(name, "certificate name")
+    messages.check_name(name, "certificate name")
     roles, roles_path = _roles(folder)
     roles.add(name, role)
     if role == "router":
@@ -154,7 +154,7 @@ def _san(x509, hosts: list[str]) -> list:
 
 def add_user(folder: str, name: str, role: str, *, password: str | None = None) -> dict[str, str]:
     """A password login ``name`` with ``role``: a line in users.txt and ``<name>.pw`` for its holder."""
-    P.check_name(name, "user name")
+    messages.check_name(name, "user name")
     if name == INTERNAL_USER:
         raise CredentialError(f"{INTERNAL_USER} is reserved for the coordinator's own session")
     roles, roles_path = _roles(folder)

@@ -38,7 +38,7 @@ from typing import Any
 
 from acq_common.errors import ExperimentError, ProtocolError
 from acq_common.experiment import check_run_meta
-from acq_common.protocol import check_name
+from acq_common.messages import check_name
 
 SHIPPED_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "experiments")
 ORDERS = ("blocked", "interleaved")

@@ -18,16 +18,16 @@ from typing import Any
 
 from acq_common.errors import ProtocolError
 from acq_common.experiment import check_run_meta
-from acq_common.protocol import check_int, check_name, check_text
+from acq_common.messages import check_int, check_name, check_text
 
-from .session import Session
+from .session import SessionManifest
 
 ACTIONS = ("protocol", "skip", "outcome")
 OUTCOMES = ("kept", "redo", "discarded", "interrupted")
 MAX_REASON = 1000
 
 
-def apply(session: Session, msg: dict[str, Any], now_ns: int) -> dict[str, Any]:
+def apply(session: SessionManifest, msg: dict[str, Any], now_ns: int) -> dict[str, Any]:
     """Record one ``experiment`` command (``action`` = protocol | skip | outcome); returns the entry."""
     action = msg.get("action")
     if action == "protocol":
@@ -52,7 +52,7 @@ def apply(session: Session, msg: dict[str, Any], now_ns: int) -> dict[str, Any]:
 _PROTOCOL_FIELDS = ("name", "title", "file", "devices", "participants", "markers", "tasks")
 
 
-def _protocol(session: Session, desc: Any, now_ns: int) -> dict[str, Any]:
+def _protocol(session: SessionManifest, desc: Any, now_ns: int) -> dict[str, Any]:
     if not isinstance(desc, dict):
         raise ProtocolError("protocol must be an object (the protocol's description)")
     unknown = sorted(set(desc) - set(_PROTOCOL_FIELDS))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import CoordinatorError
 from acq_common.experiment import check_note_kind
 
@@ -34,7 +34,7 @@ class RunNotes(CoordinatorState):
         ``delivered: "ok"`` or why not. ``wait=False`` returns before the clients
         have it (the operator command does; a run stop waits for it).
         """
-        P.check_text(text, "note")
+        messages.check_text(text, "note")
         kind = check_note_kind(kind)
         t_ns = self.clock()
         with self._doc_lock:
@@ -76,4 +76,4 @@ class RunNotes(CoordinatorState):
 
     def marker(self, label: str) -> dict[str, Any]:
         """A marker (a short label) on the current run, stamped now."""
-        return self.note(P.check_name(label, "marker"), kind="marker")
+        return self.note(messages.check_name(label, "marker"), kind="marker")

@@ -15,14 +15,14 @@ import logging
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.cli import clock_time
 from formats.coverage import COMPLETE, INCOMPLETE
 
 from .run_results import actual_times, client_result, coverage
 
 log = logging.getLogger("handle.coordinator")
-ACTIVE = (P.PREPARED, P.RECORDING, P.STOPPING)
+ACTIVE = (messages.PREPARED, messages.RECORDING, messages.STOPPING)
 RECENT_OWED = 20  # the runs whose owed stops a client's status may settle (the newest)
 OWED_CLOSE_WAIT_S = 10.0  # a delivered stop's files: the client's stop wait (3 s) and its status, with room
 OWED_NOTE = ("; the stop is owed: it is delivered, at the run's stop instant, as soon as the client is "

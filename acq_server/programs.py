@@ -8,7 +8,6 @@ import argparse
 import os
 import sys
 
-
 # -- server ---------------------------------------------------------------------------
 SHUTDOWN_GRACE_S = 20.0  # a stopped coordinator waits up to 10 s for a running command, then closes
 
@@ -19,11 +18,12 @@ def run_server(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from acq_common import protocol as P
-    from .coordinator import Coordinator
+    from acq_common import messages
     from acq_common.cli import setup_logging
     from acq_common.priority import raise_process_priority
     from acq_common.zenoh_config import load_toml, settings_from
+
+    from .coordinator import Coordinator
 
     setup_logging(logging.INFO)
     if not args.normal_priority:
@@ -45,7 +45,7 @@ def run_server(args: argparse.Namespace) -> int:
             print(f"WARNING: {coord.warning}. Anyone on the network is trusted.", file=sys.stderr, flush=True)
         access = "access control from " + settings.roles_file if settings.roles_file else "no access control"
         print(f"coordinator ready: session {coord.session.name}, data {data}, "
-              f"listening on {', '.join(settings.listen or [P.DEFAULT_LISTEN])} ({access})", flush=True)
+              f"listening on {', '.join(settings.listen or [messages.DEFAULT_LISTEN])} ({access})", flush=True)
         reload = threading.Event()
         signal.signal(signal.SIGHUP, lambda *_: reload.set())  # read roles.toml / users.txt again
         while not stop.wait(0.2):  # a timeout: a signal taken by a Zenoh thread only sets a flag for this one

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 
 log = logging.getLogger("handle.registry")
 
@@ -50,7 +50,7 @@ class ClientEntry:
 class Registry:
     """Thread-safe table of clients; ``wait(pred)`` blocks until a condition on it holds."""
 
-    def __init__(self, keys: P.Keys, *, on_status: Callable[[str, dict], None] | None = None,
+    def __init__(self, keys: messages.Keys, *, on_status: Callable[[str, dict], None] | None = None,
                  on_presence: Callable[[str, bool], None] | None = None,
                  clock: Callable[[], int] = time.time_ns) -> None:
         self.keys = keys
@@ -69,7 +69,7 @@ class Registry:
         key = str(sample.key_expr)
         try:
             cid = self.keys.client_id_of(key)
-        except P.ProtocolError as exc:
+        except messages.ProtocolError as exc:
             self._reject(key, exc)
             return
         if key != self.keys.client(cid):
@@ -93,9 +93,9 @@ class Registry:
         key = str(sample.key_expr)
         try:
             cid = self.keys.client_id_of(key)
-            msg = P.decode(sample.payload.to_bytes())
+            msg = messages.decode(sample.payload.to_bytes())
             self._check_status(cid, msg)
-        except P.ProtocolError as exc:
+        except messages.ProtocolError as exc:
             self._reject(key, exc)
             return
         with self._cond:
@@ -125,26 +125,26 @@ class Registry:
     @staticmethod
     def _check_status(cid: str, msg: dict[str, Any]) -> None:
         if msg.get("id") != cid:
-            raise P.ProtocolError(f"status of {cid} names itself {msg.get('id')!r}")
-        if msg.get("state") not in P.CLIENT_STATES:
-            raise P.ProtocolError(f"status of {cid} has unknown state {msg.get('state')!r}")
+            raise messages.ProtocolError(f"status of {cid} names itself {msg.get('id')!r}")
+        if msg.get("state") not in messages.CLIENT_STATES:
+            raise messages.ProtocolError(f"status of {cid} has unknown state {msg.get('state')!r}")
         for k in ("run", "last_run"):
             run = msg.get(k)
             if run is not None:
                 if not isinstance(run, dict):
-                    raise P.ProtocolError(f"status of {cid}: {k} must be an object")
-                P.check_name(run.get("session"), "session")
-                P.check_int(run.get("run"), "run", lo=1, hi=999_999)
+                    raise messages.ProtocolError(f"status of {cid}: {k} must be an object")
+                messages.check_name(run.get("session"), "session")
+                messages.check_int(run.get("run"), "run", lo=1, hi=999_999)
                 _check_counts(cid, k, run.get("counts", {}))
                 for f in ("closed", "reason"):
                     if run.get(f) is not None and not isinstance(run.get(f), str):
-                        raise P.ProtocolError(f"status of {cid}: {k}.{f} must be text")
+                        raise messages.ProtocolError(f"status of {cid}: {k}.{f} must be text")
         clock = msg.get("clock")
         if clock is not None:
             if not isinstance(clock, dict):
-                raise P.ProtocolError(f"status of {cid}: clock must be an object")
+                raise messages.ProtocolError(f"status of {cid}: clock must be an object")
             for f in ("offset_ns", "error_ns", "delay_ns"):
-                P.check_int(clock.get(f), f"status of {cid}: clock.{f}")
+                messages.check_int(clock.get(f), f"status of {cid}: clock.{f}")
 
     def _reject(self, key: str, exc: Exception) -> None:
         self.rejected += 1
@@ -184,11 +184,11 @@ class Registry:
 def _check_counts(cid: str, where: str, counts: Any) -> None:
     """Per-stream counts of a status: the coordinator adds and compares these numbers."""
     if not isinstance(counts, dict):
-        raise P.ProtocolError(f"status of {cid}: {where}.counts must be an object")
+        raise messages.ProtocolError(f"status of {cid}: {where}.counts must be an object")
     for stream, c in counts.items():
         if not isinstance(c, dict):
-            raise P.ProtocolError(f"status of {cid}: {where}.counts[{stream!r}] must be an object")
-        P.check_int(c.get("count"), f"status of {cid}: {where} count", lo=0)
+            raise messages.ProtocolError(f"status of {cid}: {where}.counts[{stream!r}] must be an object")
+        messages.check_int(c.get("count"), f"status of {cid}: {where} count", lo=0)
         for f in ("first_t_ns", "last_t_ns"):
             if c.get(f) is not None:
-                P.check_int(c.get(f), f"status of {cid}: {where} {f}")
+                messages.check_int(c.get(f), f"status of {cid}: {where} {f}")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from formats.coverage import COMPLETE, INCOMPLETE, judge_client, judge_stream
 
 LIVE_LAG_NS = 1_000_000_000  # a live verdict leaves out the latest second: those samples may still be on their way
@@ -125,16 +125,16 @@ def lost_text(entry) -> str:
 def client_reply(cid: str, op: str, reply: dict[str, Any]) -> dict[str, Any]:
     """Check a client's answer before it goes into the manifest and to the operator."""
     if op in ("prepare", "start", "stop") and reply.get("id") != cid:
-        raise P.ProtocolError(f"{cid} {op}: the reply names client {str(reply.get('id'))[:64]!r}")
+        raise messages.ProtocolError(f"{cid} {op}: the reply names client {str(reply.get('id'))[:64]!r}")
     if op == "start":
-        P.check_int(reply.get("client_ns"), f"{cid} start: client_ns", lo=0)
+        messages.check_int(reply.get("client_ns"), f"{cid} start: client_ns", lo=0)
         if reply.get("offset_ns") is not None:
-            P.check_int(reply.get("offset_ns"), f"{cid} start: offset_ns")
+            messages.check_int(reply.get("offset_ns"), f"{cid} start: offset_ns")
     if op == "prepare" and not reply.get("already"):
         files = reply.get("files")
         if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
-            raise P.ProtocolError(f"{cid} prepare: the reply has no list of files")
+            raise messages.ProtocolError(f"{cid} prepare: the reply has no list of files")
         for f in files:
-            P.check_relpath(f)
+            messages.check_relpath(f)
     return reply
 

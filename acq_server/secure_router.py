@@ -17,7 +17,7 @@ import os
 import secrets
 import time
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import ConfigError
 from acq_common.zenoh_config import ZenohSettings, loopback_port, open_session
 
@@ -38,7 +38,7 @@ def secure_configs(settings: ZenohSettings, private: str, own_ep: str = "", own_
     own_ep = own_ep or f"{'tls' if s.tls_mtls else 'tcp'}/127.0.0.1:{loopback_port()}"
     own = ZenohSettings(connect=[own_ep], prefix=s.prefix, lease_ms=s.lease_ms)
     router = s.router_config()
-    router.insert_json5("listen/endpoints", json.dumps([*(s.listen or [P.DEFAULT_LISTEN]), own_ep]))
+    router.insert_json5("listen/endpoints", json.dumps([*(s.listen or [messages.DEFAULT_LISTEN]), own_ep]))
     users, cns = [], []
     if s.tls_mtls:
         if not (s.tls_certificate and s.tls_private_key and s.tls_root_ca):

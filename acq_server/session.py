@@ -23,9 +23,9 @@ import os
 import time
 from typing import Any
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import SessionError
-from acq_common.layout import MANIFEST, find_runs, run_dir
+from acq_common.folders import MANIFEST, find_runs, run_dir
 
 MANIFEST_VERSION = 1
 RUN_STATES = ("prepared", "running", "stopped", "failed")
@@ -35,12 +35,12 @@ def default_session_name(t_ns: int | None = None) -> str:
     return time.strftime("%Y%m%d-%H%M%S", time.localtime((t_ns or time.time_ns()) / 1e9))
 
 
-class Session:
+class SessionManifest:
     """A session folder and its manifest."""
 
     def __init__(self, data_dir: str, name: str, doc: dict[str, Any]) -> None:
         self.data_dir = data_dir
-        self.name = P.check_name(name, "session")
+        self.name = messages.check_name(name, "session")
         self.doc = doc
         self.created = False  # made by this process (not resumed from its manifest)
 
@@ -54,9 +54,9 @@ class Session:
 
     # -- open/save -------------------------------------------------------------------
     @classmethod
-    def open(cls, data_dir: str, name: str | None = None) -> "Session":
+    def open(cls, data_dir: str, name: str | None = None) -> "SessionManifest":
         """Load ``<data>/<name>/session.json``, or start a new session of that name."""
-        name = P.check_name(name or default_session_name(), "session")
+        name = messages.check_name(name or default_session_name(), "session")
         path = os.path.join(data_dir, name, MANIFEST)
         if os.path.exists(path):
             try:

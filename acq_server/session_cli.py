@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 from typing import Any
+
 from acq_common.extras import import_extra
 
 

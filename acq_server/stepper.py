@@ -20,7 +20,8 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol as Interface, TextIO
+from typing import Any, TextIO
+from typing import Protocol as Interface
 
 from .experiment import ExperimentError, PlanItem, Protocol
 

@@ -16,8 +16,8 @@ import os
 import tempfile
 import time
 
+from acq_synthetic.recordings import synthesize
 from importers.batch import convert_many, find_recordings
-from synthetic.recordings import synthesize
 
 DEVICES = (("grip", "tekscan"), ("glove", "cyberglove"), ("track", "polhemus"))
 

@@ -89,8 +89,8 @@ def one_run(tmp: str, seconds: float, size: str, fps: float, encode: str = "copy
 
 
 def stamp_errors(mcap: str, truth_path: str) -> dict:
+    from acq_synthetic import timecode
     from formats.camera.mcap_read import FramesMcapReader
-    from synthetic import timecode
 
     truth = dict(map(tuple, read_truth(truth_path).tolist()))
     err, read_err, seqs = [], [], []

@@ -21,7 +21,7 @@
    a client at its device's full rate is measured by ``bench_loaded_lab`` and the
    client benchmarks, not here. A worker's simulated gloves run in a process of their own
    (``--load-gloves own``, the default; ``worker`` puts them in the client worker), served
-   by one thread (``protocols.streaming.SimulatorGroup``), their streams on one grid, that
+   by one thread (``acq_wire.streaming.SimulatorGroup``), their streams on one grid, that
    thread in the real-time class where allowed: a real device's timing depends neither on
    its client nor on the host's load (docs/results/bench_coordinator.md has what each
    hosting gave). ``--load-sessions worker`` is another such hosting
@@ -171,15 +171,15 @@ def stub_worker(ep: str, ready_file: str, ids: list[str]) -> None:
     """Answer ``start`` for each id at once, each on its own Zenoh session (a client without a device)."""
     import zenoh
 
-    from acq_common import protocol as P
+    from acq_common import messages
 
-    keys = P.Keys()
+    keys = messages.Keys()
     sessions, qs = [], []
     for cid in ids:
         z = zenoh.open(_settings(connect=[ep]).client_config())
         sessions.append(z)
-        qs.append(z.declare_queryable(keys.client_cmd(cid), lambda q, cid=cid: P.serve(
-            q, lambda msg: P.ok(id=cid, client_ns=time.time_ns()), ("start",))))
+        qs.append(z.declare_queryable(keys.client_cmd(cid), lambda q, cid=cid: messages.serve(
+            q, lambda msg: messages.ok(id=cid, client_ns=time.time_ns()), ("start",))))
     open(ready_file, "w").close()
     sys.stdin.read()
     for q in qs:
@@ -194,11 +194,11 @@ def bench_fanout(tmp: str, n: int, per_worker: int = 64, rounds: int = 5) -> Non
 
     import zenoh
 
-    from acq_common import protocol as P
+    from acq_common import messages
 
     ep = endpoint()
     ids = [f"f{i:03d}" for i in range(n)]
-    keys = P.Keys()
+    keys = messages.Keys()
     workers = []
     with zenoh.open(_settings(listen=[ep]).router_config()) as z:
         try:
@@ -211,18 +211,18 @@ def bench_fanout(tmp: str, n: int, per_worker: int = 64, rounds: int = 5) -> Non
             while not all(os.path.exists(r) for _, r in workers) and time.monotonic() < deadline:
                 time.sleep(0.2)
             cmd = {c: keys.client_cmd(c) for c in ids}
-            P.call_many(z, cmd, "start", timeout=10)  # routes and sessions warm
+            messages.call_many(z, cmd, "start", timeout=10)  # routes and sessions warm
             at_once, threaded, arrive = [], [], []
             for _ in range(rounds):
                 t0 = time.time_ns()
                 got = {}
-                res = P.call_many(z, cmd, "start", timeout=10, on_result=lambda c, r: got.setdefault(c, time.time_ns()))
+                res = messages.call_many(z, cmd, "start", timeout=10, on_result=lambda c, r: got.setdefault(c, time.time_ns()))
                 at_once.append((time.time_ns() - t0) / 1e6)
                 arrive.append((max(got.values()) - min(got.values())) / 1e6)
                 assert all(not isinstance(r, Exception) for r in res.values()), "a responder failed"
                 with ThreadPoolExecutor(32) as pool:
                     t0 = time.time_ns()
-                    list(pool.map(lambda c: P.call(z, cmd[c], "start", timeout=10), ids))
+                    list(pool.map(lambda c: messages.call(z, cmd[c], "start", timeout=10), ids))
                     threaded.append((time.time_ns() - t0) / 1e6)
             print(f"fan-out of 'start' to {n} device-less responders ({len(workers)} processes), {rounds} rounds: "
                   f"all at once (call_many) median {np.median(at_once):.0f} ms, max {max(at_once):.0f} ms "
@@ -242,7 +242,7 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, se
                runs: int = 1, gloves: str = "own") -> None:
     """A coordinator process with ``n`` clients in worker processes: CPU, memory, run start/stop, ``runs`` times.
     ``gloves``: the simulated gloves in processes of their own (one per client worker), or in the workers."""
-    from acq_common import protocol as P
+    from acq_common import messages
 
     ep = endpoint()
     server = Proc(["server", "--listen", ep, "--data", os.path.join(tmp, f"load-server-{n}"), "--session", "load"],
@@ -268,7 +268,7 @@ def bench_load(tmp: str, n: int, per_worker: int = 16, rate_hz: float = 10.0, se
         import zenoh
 
         with zenoh.open(_settings(connect=[ep]).client_config(wait=False)) as z:
-            key = P.Keys().coord_cmd
+            key = messages.Keys().coord_cmd
             if not _wait_idle(z, key, n):
                 return
             held = 0
@@ -306,7 +306,7 @@ def _load_run(z, key: str, server_pid: int, workers: list, glove_procs: list, da
               rate_hz: float, sessions: str, number: int) -> bool:
     """One run of the load benchmark (idle, run start, the run, run stop), measured and reported;
     ``glove_procs``: the processes that simulate the gloves (the workers themselves, or their own)."""
-    from acq_common import protocol as P
+    from acq_common import messages
 
     n = len(ids)
     worker_pids = [w.pid for w, _ in workers]
@@ -315,14 +315,14 @@ def _load_run(z, key: str, server_pid: int, workers: list, glove_procs: list, da
     meter = _CpuMeter(server_pid, worker_pids, own)
     meter.during("idle", lambda: time.sleep(3.0))
     t = time.perf_counter()
-    start = meter.during("run start", lambda: P.call(z, key, "run_start", timeout=120, at_s=0.5))
+    start = meter.during("run start", lambda: messages.call(z, key, "run_start", timeout=120, at_s=0.5))
     t_start = time.perf_counter() - t
     ok = sum(1 for r in start["clients"].values() if r.get("ok"))
     meter.during("the run", lambda: time.sleep(3.0))
     t = time.perf_counter()
     try:
-        stop = meter.during("run stop", lambda: P.call(z, key, "run_stop", timeout=120, at_s=0.5))
-    except P.RemoteError as exc:  # the run failed to start, or ended: nothing to stop
+        stop = meter.during("run stop", lambda: messages.call(z, key, "run_stop", timeout=120, at_s=0.5))
+    except messages.RemoteError as exc:  # the run failed to start, or ended: nothing to stop
         stop = {"clients": {}}
         print(f"  run stop: {exc}")
     t_stop = time.perf_counter() - t
@@ -403,12 +403,12 @@ class _CpuMeter:
 
 
 def _wait_idle(z, key: str, n: int, timeout: float = 300.0) -> bool:
-    from acq_common import protocol as P
+    from acq_common import messages
 
     deadline = time.monotonic() + timeout
     st: dict = {"clients": {}}
     while time.monotonic() < deadline:
-        st = P.call(z, key, "status", timeout=30)
+        st = messages.call(z, key, "status", timeout=30)
         if sum(1 for c in st["clients"].values() if c["state"] == "idle" and (c.get("status") or {}).get("clock")) == n:
             return True
         time.sleep(0.5)

@@ -20,8 +20,8 @@ def _label(off) -> str:
 
 
 def bench_task(layout, task: str, runs: int, iterations: int, seed: int) -> None:
-    from models.exploration.experiments import sem, simulate
-    from models.exploration.target import TERMS, TargetConfig
+    from acq_models.exploration.experiments import sem, simulate
+    from acq_models.exploration.target import TERMS, TargetConfig
 
     print(f"\n{task}: borders of {layout.tasks[task]} ({int(layout.border_cells(layout.task_material(task)).sum())} cells), "
           f"{runs} paired runs x {iterations} iterations, seed {seed}")
@@ -44,8 +44,8 @@ def bench_task(layout, task: str, runs: int, iterations: int, seed: int) -> None
 
 
 def bench_perception(seed: int) -> None:
-    from models.exploration.experiments import perception_test
-    from synthetic.exploration_world import MATERIALS
+    from acq_models.exploration.experiments import perception_test
+    from acq_synthetic.exploration_world import MATERIALS
 
     print("\nperception test, 400 trials per material (Fig 7.15: accuracy against noise)")
     print("noise_frac   1 sample   5 samples   trials/s")
@@ -60,7 +60,7 @@ def bench_perception(seed: int) -> None:
 
 
 def main() -> None:
-    from synthetic.exploration_world import load_layout
+    from acq_synthetic.exploration_world import load_layout
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=20, help="paired runs per configuration (default 20; the thesis: 100)")

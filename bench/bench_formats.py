@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import formats
 import importers
+from acq_synthetic.recordings import SyntheticDevice, synth_blocks, synth_header
 from formats.catalog import DEVICES
 from formats.frames import FrameBlock
-from synthetic.recordings import SyntheticDevice, synth_blocks, synth_header
 
 IMPORT_TARGET = {"xml": 75_000, "mcap": 800_000}
 WRITE_TARGET_X = 20.0

@@ -18,10 +18,10 @@ import sys
 import tempfile
 import time
 
+from acq_synthetic import timecode
+from acq_synthetic.camera_world import CameraScene
 from formats.camera import CameraHeader, EncodedFrame
 from formats.camera.files import CameraFiles
-from synthetic import timecode
-from synthetic.camera_world import CameraScene
 
 
 def write_run(stem: str, seconds: float, size: tuple[int, int], fps: float) -> int:

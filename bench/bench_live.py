@@ -191,8 +191,8 @@ def worker(ep: str, data: str, ready_file: str, ids: list[str]) -> None:
 
 
 def bench_many(tmp: str, n: int, seconds: float, per_worker: int = 8) -> None:
-    from acq_server.coordinator import Coordinator
     from acq_common.zenoh_config import ZenohSettings
+    from acq_server.coordinator import Coordinator
 
     ep = f"tcp/127.0.0.1:{_free_port()}"
     workers = []

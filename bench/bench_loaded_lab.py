@@ -19,7 +19,7 @@ import json
 import os
 import tempfile
 
-from acq_common.layout import MANIFEST
+from acq_common.folders import MANIFEST
 from formats.coverage import summary_line
 from replay.demo import run_demo
 from replay.processes import BusyProcesses

@@ -24,10 +24,9 @@ def _rate(fn, count: int, seconds: float) -> float:
 
 
 def bench_grasp(seconds: float) -> None:
-    from formats.regions import PRIMITIVES
-    from models.grasp import GraspModel, windows_from_stream
-    from formats.regions import RegionTable
-    from synthetic.scenarios import GraspScenario
+    from acq_models.grasp import GraspModel, windows_from_stream
+    from acq_synthetic.scenarios import GraspScenario
+    from formats.regions import PRIMITIVES, RegionTable
 
     regions = RegionTable.load()
     rng = np.random.default_rng(0)
@@ -48,10 +47,10 @@ def bench_grasp_file(seconds: float) -> None:
     import os
     import tempfile
 
+    from acq_models.grasp import GraspModel
+    from acq_models.inputs import windows_of
+    from acq_synthetic.scenarios import GraspScenario, record_grasp
     from formats.regions import PRIMITIVES
-    from models.grasp import GraspModel
-    from models.inputs import windows_of
-    from synthetic.scenarios import GraspScenario, record_grasp
 
     rng = np.random.default_rng(1)
     model = GraspModel.train(rng.integers(0, 3, size=(700, 15)), [PRIMITIVES[i % 7] for i in range(700)])
@@ -66,8 +65,8 @@ def bench_grasp_file(seconds: float) -> None:
 
 
 def bench_softness(seconds: float) -> None:
-    from models.haptic_grid import HapticGrid
-    from models.softness import PressFit, SoftnessModel
+    from acq_models.haptic_grid import HapticGrid
+    from acq_models.softness import PressFit, SoftnessModel
 
     rng = np.random.default_rng(0)
     presses = []

@@ -5,7 +5,7 @@ Run: ``python -m bench.bench_softness_alignment SESSION [--model softness.json]`
 recorded by ``handle demo --protocol softness-object`` (or ``softness-reference``). Prints
 numbers; asserts nothing.
 
-The simulated world is deterministic (``synthetic.protocol_worlds``: the run's condition and
+The simulated world is deterministic (``acq_synthetic.protocol_worlds``: the run's condition and
 item number, on the host's wall clock), so what each stream shows can be matched against it:
 per 0.25-s window that shows something (the pad in contact, the tracker moving), the shift
 ``delta`` for which the world at ``t + delta`` best matches the recorded values (least squares,
@@ -93,7 +93,7 @@ def _runs(session: str):
 
 def _world(session: str, run: dict):
     from acq_server.experiment import load_protocol
-    from synthetic.protocol_worlds import make_condition_world
+    from acq_synthetic.protocol_worlds import make_condition_world
 
     exp = run["experiment"]
     shipped = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "acq_server", "experiments")
@@ -121,8 +121,8 @@ def alignment(session: str) -> None:
 
 
 def tolerance(session: str, model_path: str) -> None:
-    from models.softness import SoftnessModel, fit_presses, pair_streams
-    from synthetic.worlds import SoftnessWorld
+    from acq_models.softness import SoftnessModel, fit_presses, pair_streams
+    from acq_synthetic.worlds import SoftnessWorld
 
     model = SoftnessModel.load(model_path)
     print("presses the model gets wrong with the tracker's times moved by (ms):")

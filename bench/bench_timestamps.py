@@ -34,8 +34,8 @@ import numpy as np
 from acq_clients.devices import driver_class
 from acq_common.priority import raise_priority
 from acq_common.transports import CAN
-from formats.catalog import DEVICES
 from bench.bench_drivers import max_rate
+from formats.catalog import DEVICES
 from replay.simulators import SIMULATORS, devices_on, open_simulator
 
 IN_PROCESS = devices_on(CAN)  # python-can 'virtual' buses are reachable only in-process

@@ -76,9 +76,9 @@ class TrueSkew:
 
 
 def _call(z, settings, op: str, **fields):
-    from acq_common import protocol as P
+    from acq_common import messages
 
-    return P.call(z, P.Keys(settings.prefix).coord_cmd, op, timeout=30, **fields)
+    return messages.call(z, messages.Keys(settings.prefix).coord_cmd, op, timeout=30, **fields)
 
 
 def _wait(pred, timeout: float, what: str) -> None:
@@ -92,13 +92,13 @@ def _wait(pred, timeout: float, what: str) -> None:
 def raw_probes(z, settings, clock, n: int) -> list:
     """``n`` single 4-timestamp probes of the coordinator's time service, stamped with ``clock``."""
     from acq_clients.clocksync import Probe
-    from acq_common import protocol as P
+    from acq_common import messages
 
-    key = P.Keys(settings.prefix).time
+    key = messages.Keys(settings.prefix).time
     out = []
     for _ in range(n):
         t1 = clock()
-        r = P.call(z, key, "time", timeout=1.0)
+        r = messages.call(z, key, "time", timeout=1.0)
         t4 = clock()
         out.append(Probe(t1, int(r["t2"]), int(r["t3"]), t4))
     return out

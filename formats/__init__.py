@@ -9,7 +9,6 @@ from __future__ import annotations
 import importlib
 import os
 
-from .catalog import DEVICES, STREAMS, StreamSpec, device_streams, stream
 from acq_common.errors import (
     CorruptRecordingError,
     FormatError,
@@ -18,6 +17,8 @@ from acq_common.errors import (
     UnknownFormatError,
     UnknownStreamError,
 )
+
+from .catalog import DEVICES, STREAMS, StreamSpec, device_streams, stream
 from .export import table_format
 from .frames import Frame, FrameBlock
 from .meta import ClockRecord, Footer, Header

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from acq_common.errors import FormatError
+
 from .frames import Frame, FrameBlock
 from .meta import CLOSE_STATES, OUTAGE_KINDS, ClockRecord, Event, Footer, Header, StreamStats
 from .recording import Recording, StreamData

@@ -22,12 +22,12 @@ from typing import Any
 import numpy as np
 
 from acq_common.errors import FormatError
+from acq_common.extras import import_extra
 
 from .catalog import StreamSpec, stream
 from .frames import FrameBlock
 from .meta import ClockRecord, Event, Footer, Header
 from .recording import Recording, StreamData
-from acq_common.extras import import_extra
 
 TABLE_FORMATS = ("csv", "parquet")
 META_KEY = "handle.meta"

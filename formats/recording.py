@@ -7,10 +7,11 @@ from typing import Any
 
 import numpy as np
 
+from acq_common.extras import import_extra
+
 from .catalog import StreamSpec, stream
 from .frames import FrameBlock
 from .meta import OUTAGE_KINDS, ClockRecord, Event, Footer, Header
-from acq_common.extras import import_extra
 
 
 @dataclass
@@ -96,7 +97,7 @@ class Recording:
     streams: dict[str, StreamData] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
     events: list[Event] = field(default_factory=list)
-    clock_fit: Any = None  # importers.align.ClockFit once aligned to the coordinator timebase
+    clock_fit: Any = None  # importers.align.OffsetFit once aligned to the coordinator timebase
 
     @property
     def device(self) -> str:

@@ -14,9 +14,8 @@ from importlib import resources
 
 import numpy as np
 
-from formats.catalog import stream
-
 from acq_common.errors import ModelFileError
+from formats.catalog import stream
 
 TACTILE_STREAM = "tekscan/pressure"
 DEFAULT_REGIONS = "grasp_regions.json"
@@ -154,14 +153,14 @@ class FingertipPad:
 PRIMITIVES: tuple[str, ...] = tuple(f"Primitive_{i}" for i in range(1, 8))
 NO_CONTACT = "Primitive_7"
 # What each primitive is, in the words a lab uses (the simulated patterns of
-# synthetic.scenarios follow these): for messages and plots, never for files.
+# acq_synthetic.scenarios follow these): for messages and plots, never for files.
 PRIMITIVE_NAMES: dict[str, str] = {
     "Primitive_1": "pinch", "Primitive_2": "tripod", "Primitive_3": "power", "Primitive_4": "lateral",
     "Primitive_5": "cylindrical", "Primitive_6": "hook", NO_CONTACT: "no contact",
 }
 
 
-def primitive_name(label: str) -> str:
+def display_name(label: str) -> str:
     """``Primitive_1`` -> ``pinch``; a label of another vocabulary is returned as it is."""
     return PRIMITIVE_NAMES.get(label, label)
 
@@ -174,4 +173,4 @@ def time_shares(labels, order=PRIMITIVES) -> str:
         return "nothing"
     counts = {lab: labels.count(lab) for lab in dict.fromkeys(labels)}
     ranked = [lab for lab in order if lab in counts] + sorted(set(counts) - set(order), key=lambda k: -counts[k])
-    return ", ".join(f"{primitive_name(lab)} {100 * counts[lab] / len(labels):.0f} %" for lab in ranked)
+    return ", ".join(f"{display_name(lab)} {100 * counts[lab] / len(labels):.0f} %" for lab in ranked)

@@ -13,13 +13,13 @@
 
 from __future__ import annotations
 
-from .coverage import gaps, issues
-from .align import AlignmentError, ClockFit, align_all, align_recording, fit_clock
+from .align import AlignmentError, OffsetFit, align_all, align_recording, fit_clock
 from .batch import load_sessions
+from .coverage import gaps, issues
 from .loading import load
 from .session import Run, Session, load_session
 
 __all__ = [
     "load", "load_session", "load_sessions", "gaps", "issues", "Session", "Run",
-    "align_recording", "align_all", "fit_clock", "ClockFit", "AlignmentError",
+    "align_recording", "align_all", "fit_clock", "OffsetFit", "AlignmentError",
 ]

@@ -131,7 +131,7 @@ def pair_agreement(info: RunInfo, a: str, b: str, grid_s: float = DEFAULT_GRID_S
 
 def frame_period_s(session_dir: str, run: int, client: str) -> float:
     """The median sample period of ``client``'s recording of a run (its first stream with samples)."""
-    from acq_common.layout import run_dir
+    from acq_common.folders import run_dir
 
     from .loading import load
     from .session import pick_files

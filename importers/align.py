@@ -31,7 +31,7 @@ MIN_ERROR_NS = 50_000  # floor on a probe's error bound: loopback bounds can be 
 
 
 @dataclass(frozen=True)
-class ClockFit:
+class OffsetFit:
     """``offset(t) = offset_ns + drift * (t - t_ref_ns)``, in nanoseconds."""
 
     offset_ns: float
@@ -61,7 +61,7 @@ def offset_records(records: Sequence[ClockRecord]) -> list[ClockRecord]:
             and (r.fields or {}).get("applied", True) is not False]
 
 
-def fit_clock(records: Sequence[ClockRecord], *, iterations: int = 10) -> ClockFit:
+def fit_clock(records: Sequence[ClockRecord], *, iterations: int = 10) -> OffsetFit:
     """Robust offset + drift fit over the offset estimates in ``records``."""
     recs = offset_records(records)
     if not recs:
@@ -72,7 +72,7 @@ def fit_clock(records: Sequence[ClockRecord], *, iterations: int = 10) -> ClockF
     t_ref = int(t[len(t) // 2])
     x = (t - t_ref).astype(np.float64)
     if len(recs) == 1 or np.ptp(x) == 0:
-        return ClockFit(float(np.average(y, weights=1 / err**2)), 0.0, t_ref, len(recs), 0, 0.0)
+        return OffsetFit(float(np.average(y, weights=1 / err**2)), 0.0, t_ref, len(recs), 0, 0.0)
     w = 1.0 / err**2
     coef = _weighted_line(x, y, w)
     for _ in range(iterations):
@@ -87,7 +87,7 @@ def fit_clock(records: Sequence[ClockRecord], *, iterations: int = 10) -> ClockF
         coef = new
     resid = y - (coef[0] + coef[1] * x)
     rejected = int(np.sum(np.abs(resid) > 3 * HUBER_K * np.maximum(err, 1.4826 * np.median(np.abs(resid)))))
-    return ClockFit(float(coef[0]), float(coef[1]), t_ref, len(recs) - rejected, rejected, float(np.sqrt(np.mean(resid**2))))
+    return OffsetFit(float(coef[0]), float(coef[1]), t_ref, len(recs) - rejected, rejected, float(np.sqrt(np.mean(resid**2))))
 
 
 def _weighted_line(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:

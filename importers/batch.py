@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from acq_common.errors import CorruptRecordingError, FormatError, HandleError
-from acq_common.layout import find_runs
+from acq_common.extras import import_extra
+from acq_common.folders import find_runs
 from formats import FORMATS
 from formats.export import TABLE_FORMATS
 from formats.recording import Recording
@@ -34,7 +35,6 @@ from formats.recording import Recording
 from .convert import convert
 from .loading import load
 from .session import Run, Session, pick_files, unlisted_info
-from acq_common.extras import import_extra
 
 
 @dataclass(frozen=True)
@@ -188,7 +188,8 @@ def _dispatch(fn, args, workers, scheduler) -> Iterator[tuple[int, Any]]:
 
 def _on_dask(fn, args, scheduler: str) -> Iterator[tuple[int, Any]]:
     import_extra("distributed", "batch processing on dask")
-    from distributed import Client, as_completed as dask_completed
+    from distributed import Client
+    from distributed import as_completed as dask_completed
 
     try:
         client = Client(scheduler, timeout="10s")

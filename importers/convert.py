@@ -15,8 +15,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import formats
-from formats.camera.frames import not_samples
 from acq_common.errors import FormatError
+from formats.camera.frames import not_samples
 from formats.export import TABLE_FORMATS, TableExporter, csv_meta_path, open_exporter
 from formats.frames import FrameBlock
 from formats.meta import Footer

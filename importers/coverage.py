@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from formats.catalog import stream
 from formats.coverage import Gap, GapTracker, fault_reasons, tracker_for
-from formats.meta import OUTAGE_KINDS as _OUTAGES, SEQ_RESET, TIME_JUMP
+from formats.meta import OUTAGE_KINDS as _OUTAGES
+from formats.meta import SEQ_RESET, TIME_JUMP
 from formats.recording import Recording
 
 OUTAGE_KINDS = (*_OUTAGES, SEQ_RESET, TIME_JUMP)  # the events that mean a file does not hold its whole run

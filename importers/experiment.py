@@ -18,12 +18,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from acq_common.errors import FormatError
-from acq_common.layout import MANIFEST, find_runs, run_dir
+from acq_common.extras import import_extra
+from acq_common.folders import MANIFEST, find_runs, run_dir
 from formats.coverage import run_record_verdict
 
 from .align import AlignmentError, fit_clock
 from .labels import Label, read_labels
-from acq_common.extras import import_extra
 
 
 @dataclass(frozen=True)

@@ -35,11 +35,11 @@ import uuid
 import numpy as np
 
 from acq_common.errors import FormatError
+from acq_common.extras import import_extra
 
 from .align import align_recording
 from .experiment import read_manifest
 from .session import load_session
-from acq_common.extras import import_extra
 
 
 def _seconds(t_ns, t0_ns: int):

@@ -22,7 +22,7 @@ from importlib import resources
 from typing import Any
 
 from acq_common.errors import LabelError, ProtocolError
-from acq_common.protocol import check_name
+from acq_common.messages import check_name
 
 DEFAULT_FILE = "label_dictionary.toml"
 KINDS = ("interval", "instant")

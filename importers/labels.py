@@ -27,8 +27,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from acq_common.errors import LabelError, ProtocolError
-from acq_common.layout import run_dir
-from acq_common.protocol import check_name, check_text
+from acq_common.folders import run_dir
+from acq_common.messages import check_name, check_text
 
 LABELS_FILE = "labels.json"
 FORMAT = "handle-labels"

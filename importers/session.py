@@ -17,15 +17,16 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from formats import FORMATS
 from acq_common.errors import FormatError
+from acq_common.extras import import_extra
+from acq_common.folders import find_runs
+from acq_common.folders import run_dir as _run_dir
+from formats import FORMATS
 from formats.recording import Recording
 
 from .experiment import Note, RunInfo, file_notes, run_infos, select, table
 from .labels import Label
 from .loading import load
-from acq_common.layout import find_runs, run_dir as _run_dir
-from acq_common.extras import import_extra
 
 _SUFFIXES = {sfx: name for name, (_, _, _, sfx) in FORMATS.items()}
 

@@ -9,7 +9,7 @@ transport is CAN runs here (the local lab starts one such process per CAN device
     python -m replay.can_host DEVICE --connect EP --id ID --data DIR [--replay FILE --speed X]
 
 Runs until SIGTERM/SIGINT. A line ``anchor <monotonic seconds>`` on standard
-input sets the simulator's schedule anchor (see :mod:`protocols.streaming`).
+input sets the simulator's schedule anchor (see :mod:`acq_wire.streaming`).
 """
 
 from __future__ import annotations

@@ -86,7 +86,7 @@ def _verdicts(session_dir: str) -> dict[tuple[int, str], str]:
     """(run, client) -> the coordinator's coverage verdict from ``session.json``."""
     import json
 
-    from acq_common.layout import MANIFEST
+    from acq_common.folders import MANIFEST
     from formats.coverage import summary_line
 
     try:
@@ -161,7 +161,7 @@ def run_demo(out_dir: str = DEFAULT_OUT, *, seconds: float = 5.0, runs: int = 2,
     """Record ``runs`` runs from simulated devices, collect, import and summarise them.
 
     ``scenario`` ("grasp" or "softness") drives its devices with a simulated
-    physical scenario (``models.demo.scenario_sources``) instead of the
+    physical scenario (``acq_models.demo.scenario_sources``) instead of the
     built-in signals, and the models are scored against its ground truth.
     A scenario of :data:`SCENARIO_DEMOS` ("explore") runs a lab of its own.
     """
@@ -223,7 +223,7 @@ def _stop_quietly(lab) -> None:
 
 def _scenario_sources(scenario: str, seed: int, devices: tuple[str, ...], out: TextIO) -> dict:
     """The scenario's sources for the devices recorded (client id = device name)."""
-    from synthetic.worlds import SCENARIO_DEVICES, describe_scenario, scenario_sources
+    from acq_synthetic.worlds import SCENARIO_DEVICES, describe_scenario, scenario_sources
 
     from .lab import LabError
 
@@ -237,7 +237,7 @@ def _scenario_sources(scenario: str, seed: int, devices: tuple[str, ...], out: T
 
 def _run_models(session_dir: str, out: TextIO, scenario: str | None = None, seed: int = 0) -> list[str]:
     """Run the models on the demo data."""
-    from models.demo import run_on_session
+    from acq_models.demo import run_on_session
 
     plots = run_on_session(session_dir, scenario, out=out, seed=seed)
     for p in plots:
@@ -249,7 +249,7 @@ def _run_models(session_dir: str, out: TextIO, scenario: str | None = None, seed
 def _explore_demo(out_dir: str, *, seconds: float, runs: int, devices: tuple[str, ...], out: TextIO,
                   stop: threading.Event, seed: int) -> DemoResult:
     """The live exploration loop end to end (:mod:`replay.explore_lab`), then the usual summary."""
-    from models.exploration.demo import format_report
+    from acq_models.exploration.demo import format_report
 
     from .explore_lab import explore_in_lab
 
@@ -313,7 +313,7 @@ def _scenario_of(choice: str | None, devices: tuple[str, ...]) -> str | None:
     if choice == "none":
         return None
     if choice is None:
-        from synthetic.worlds import SCENARIO_DEVICES
+        from acq_synthetic.worlds import SCENARIO_DEVICES
 
         return DEFAULT_SCENARIO if set(SCENARIO_DEVICES[DEFAULT_SCENARIO]) & set(devices) else None
     return choice
@@ -347,7 +347,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return _cmd_protocol_demo(args, devices)
     args.scenario = _scenario_of(args.scenario, devices)
     if args.seconds is None:
-        from synthetic.worlds import RECOMMENDED_RUN_S
+        from acq_synthetic.worlds import RECOMMENDED_RUN_S
 
         args.seconds = RECOMMENDED_RUN_S[args.scenario] if args.scenario else 5.0
     if args.seconds <= 0 or args.runs < 1:

@@ -2,13 +2,13 @@
 
 The local lab (:mod:`replay.lab`) runs the Tekscan and Liberty simulators and
 their clients; the simulators are driven by a touch world
-(:mod:`synthetic.touch_world`) that presses wherever the live exploration's
+(:mod:`acq_synthetic.touch_world`) that presses wherever the live exploration's
 latest target says (:class:`ZenohTargets`, subscribed inside each
 simulator's process). For each run a real ``handle explore live`` process
 finds the presses on the clients' live samples, updates its grid and
 publishes the next target; the world's next press goes there. The lab
 records the runs as usual; afterwards the presses are found again in the
-recorded files and held against the targets (:func:`models.exploration.demo.exploration_report`).
+recorded files and held against the targets (:func:`acq_models.exploration.demo.exploration_report`).
 """
 
 from __future__ import annotations
@@ -24,14 +24,14 @@ from dataclasses import dataclass, field
 from typing import Any, TextIO
 
 from acq_common.errors import LabError
-from acq_common.protocol import DEFAULT_PREFIX, Keys
+from acq_common.messages import DEFAULT_PREFIX, Keys
 from acq_common.zenoh_config import ZenohSettings
+from acq_models.exploration.demo import complete_presses, exploration_report, touch_model
+from acq_models.softness import pair_recordings
+from acq_synthetic.exploration_world import Layout
+from acq_synthetic.touch_world import touch_layout
+from acq_synthetic.worlds import describe_scenario, scenario_sources
 from importers import load_session
-from models.exploration.demo import complete_presses, exploration_report, touch_model
-from models.softness import pair_recordings
-from synthetic.exploration_world import Layout
-from synthetic.touch_world import touch_layout
-from synthetic.worlds import describe_scenario, scenario_sources
 
 from .lab import LocalLab, free_tcp_port, repo_pythonpath
 

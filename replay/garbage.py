@@ -26,11 +26,13 @@ from typing import Any
 
 import numpy as np
 
-from protocols.cyberglove import HEADERS as GLOVE_HEADERS
-from protocols.framing import KIND_DATA, KIND_ERROR, KIND_REPLY
-from protocols.polhemus import HEADER as LIBERTY_HEADER, NO_ERROR, SYNC as LIBERTY_SYNC
-from protocols.sensing_can import SENSING_CAN_FORMAT
-from protocols.tekscan import TEKSCAN_FORMAT
+from acq_wire.cyberglove import HEADERS as GLOVE_HEADERS
+from acq_wire.framing import KIND_DATA, KIND_ERROR, KIND_REPLY
+from acq_wire.polhemus import HEADER as LIBERTY_HEADER
+from acq_wire.polhemus import NO_ERROR
+from acq_wire.polhemus import SYNC as LIBERTY_SYNC
+from acq_wire.sensing_can import SENSING_CAN_FORMAT
+from acq_wire.tekscan import TEKSCAN_FORMAT
 
 MAX_BURST = 64
 KINDS = ("random", "delimiters", "lookalike")

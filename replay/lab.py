@@ -30,11 +30,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from acq_server.coordinator import Coordinator
-from acq_common.zenoh_config import ZenohSettings
-from formats.catalog import DEVICES
 from acq_common.errors import LabError
 from acq_common.transports import CAN, SERIAL, link_argv
+from acq_common.zenoh_config import ZenohSettings
+from acq_server.coordinator import Coordinator
+from formats.catalog import DEVICES
 from replay.sim_host import SimProcess
 from replay.simulators import simulator_class, simulator_transport
 

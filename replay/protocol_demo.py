@@ -4,7 +4,7 @@ The local lab (:mod:`replay.lab`) records every planned run of the protocol,
 each started with its experiment metadata (task, condition, participant,
 repetition) as ``handle session run --yes`` would; before each run the
 simulators' world switches to the run's condition
-(:mod:`synthetic.protocol_worlds`), so the recorded data is what the
+(:mod:`acq_synthetic.protocol_worlds`), so the recorded data is what the
 protocol's label says: primitive P3 held in a run of condition P3, the soft
 reference pressed in a run of condition soft. The session folder is then a
 labelled dataset: ``handle session table DIR --condition P3 --paths`` lists
@@ -21,7 +21,7 @@ from acq_common.errors import LabError
 
 def protocol_sources(protocol, devices: tuple[str, ...], seed: int) -> dict:
     """A :class:`ProtocolView` for every recorded device one of the protocol's worlds drives."""
-    from synthetic.protocol_worlds import WORLD_DEVICES, ProtocolView
+    from acq_synthetic.protocol_worlds import WORLD_DEVICES, ProtocolView
 
     driven = {d for t in protocol.tasks for d in WORLD_DEVICES.get(t.simulation.get("world"), ())}
     if not any(t.simulation.get("world") for t in protocol.tasks):

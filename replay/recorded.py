@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from formats.catalog import DEFAULT_STREAMS
 from acq_common.errors import ReplayError
+from formats.catalog import DEFAULT_STREAMS
 from formats.recording import Recording
 
 STEADY_NS = 50_000_000  # recorded times this far off the counter's line: the counter did not run steadily

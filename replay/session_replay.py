@@ -36,8 +36,8 @@ import numpy as np
 
 from acq_clients.devices import driver_class
 from acq_common.errors import FormatError
+from acq_common.folders import find_runs, run_dir, run_number
 from formats.recording import Recording, StreamData
-from acq_common.layout import find_runs, run_dir, run_number
 from importers.session import pick_files
 
 from .recorded import RecordedSource, ReplayError, device_instants
@@ -104,9 +104,8 @@ def source_runs(path: str) -> dict[int, str]:
 def load_run(run_dir: str, *, skip_bad: bool, skipped: list[str]) -> dict[str, Recording]:
     """Every client recording of a run, validated and strictly read: any damage (also in parts
     a read does not need, such as indexes) stops the replay, or with ``skip_bad`` skips the file."""
-    from importers import load
-
     from formats import validate
+    from importers import load
 
     chosen, _ = pick_files(run_dir)
     out = {}

@@ -1,10 +1,10 @@
 """A simulated camera: the shared simulated world, drawn, with a burned-in timecode.
 
 ``handle simulate camera`` renders the world the other simulators share
-(synthetic/camera_world.py: the hand's grasp, or the press on the softness pad)
+(acq_synthetic/camera_world.py: the hand's grasp, or the press on the softness pad)
 at each frame's true instant and burns that instant and the frame number into
-the picture (synthetic/timecode.py). It serves the frames on the capture link
-of protocols/camera_link.py, which the camera driver opens as
+the picture (acq_synthetic/timecode.py). It serves the frames on the capture link
+of acq_wire/camera_link.py, which the camera driver opens as
 ``--device tcp://HOST:PORT`` behind the same capture interface as a V4L2 device.
 
 Like a camera's sensor, each frame is taken at its slot's instant (``period``
@@ -27,15 +27,15 @@ import numpy as np
 
 from acq_common.errors import SimulateError
 from acq_common.transports import CAMERA
-from protocols.camera_link import (
+from acq_synthetic import timecode
+from acq_synthetic.camera_world import CameraScene
+from acq_wire.camera_link import (
     FORMATS,
     MAX_LINE,
     json_line,
     pack_buffer,
     parse_address,
 )
-from synthetic import timecode
-from synthetic.camera_world import CameraScene
 
 DEFAULT_SIZE = (640, 480)
 DEFAULT_FPS = 30.0

@@ -17,18 +17,18 @@ from typing import Any
 
 import numpy as np
 
-from protocols.cyberglove import (
-    identity_text,
+from acq_common.transports import SERIAL
+from acq_synthetic.signals import SignalSource
+from acq_wire.cyberglove import (
     CLOCK_HZ,
     CTRL_C,
     MAX_RATE_HZ,
     counters_rate,
     encode_timestamp,
+    identity_text,
 )
-from acq_common.transports import SERIAL
-from protocols.link import SerialLink
-from protocols.streaming import SerialSimulator
-from synthetic.signals import SignalSource
+from acq_wire.link import SerialLink
+from acq_wire.streaming import SerialSimulator
 
 # command byte -> number of value bytes that follow it
 _ARG_LEN = {b"N": 1, b"U": 1, b"D": 1, b"F": 1, b"L": 1, b"W": 1, b"M": 3, b"T": 4}

@@ -12,7 +12,7 @@ schedule included), opens and starts the simulator, and answers on standard
 output with one JSON line ``{"driver_config": {...}}`` (or ``{"error": ...}``).
 Then it takes text lines:
 
-- ``anchor <monotonic seconds>``: the schedule anchor (see :mod:`protocols.streaming`);
+- ``anchor <monotonic seconds>``: the schedule anchor (see :mod:`acq_wire.streaming`);
 - ``sent``: answered with ``{"sent": <records sent>}``;
 - ``control <JSON>``: passed to the signal source's ``control(msg)`` (a world that
   follows an experiment protocol switches to the next run's condition), answered

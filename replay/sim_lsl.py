@@ -1,7 +1,7 @@
 """A simulated LSL device: a pylsl outlet of a known signal on a clock of its own, and markers.
 
 ``python -m replay.sim_lsl --epoch-ns T0 ...`` publishes sample ``k`` (values from
-``synthetic.source_signal``) at the true instant ``T0 + k / rate``, stamped on a device
+``acq_synthetic.source_signal``) at the true instant ``T0 + k / rate``, stamped on a device
 clock that is ``--offset-s`` ahead of LSL's clock and runs ``--drift-ppm`` fast — as a
 device with a crystal of its own stamps. With ``--markers NAME`` a markers outlet sends
 ``m<j>`` at ``T0 + j * marker-every`` stamped on LSL's clock (as stimulus software does).
@@ -19,7 +19,7 @@ import signal
 import sys
 import time
 
-from synthetic.source_signal import source_block
+from acq_synthetic.source_signal import source_block
 
 CHUNK_S = 0.01  # samples are pushed this often (a device's USB transfer)
 

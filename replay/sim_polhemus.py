@@ -17,9 +17,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from acq_common.transports import SERIAL
-from formats.catalog import POLHEMUS_MAX_STATIONS
-from protocols.polhemus import (
-    identity_text,
+from acq_synthetic.signals import SignalSource
+from acq_wire.link import SerialLink
+from acq_wire.polhemus import (
     CTRL_U,
     CTRL_V,
     CTRL_Y,
@@ -28,12 +28,12 @@ from protocols.polhemus import (
     ITEMS,
     NO_ERROR,
     SYNC,
+    identity_text,
     quat_to_euler,
     record_dtype,
 )
-from protocols.link import SerialLink
-from protocols.streaming import SerialSimulator
-from synthetic.signals import SignalSource
+from acq_wire.streaming import SerialSimulator
+from formats.catalog import POLHEMUS_MAX_STATIONS
 
 DEFAULT_LIST = (2, 4, 1)
 ERROR_CHAR = ord("E")

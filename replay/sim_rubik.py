@@ -31,12 +31,11 @@ from typing import Any
 
 import numpy as np
 
-from acq_common.priority import raise_hardware_priority
-
 from acq_common.errors import DeviceOpenError
+from acq_common.priority import raise_hardware_priority
 from acq_common.transports import CAN
-from protocols.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
-from protocols.streaming import SimulatorThread
+from acq_wire.rubik import DEFAULT_BITRATE, CubeLayout, load_layout, resolve_bus_config
+from acq_wire.streaming import SimulatorThread
 
 BLOCK_S = 0.1  # source values are computed for this much time at once
 # A sample more than this many periods late is skipped: sending it would put two
@@ -122,7 +121,7 @@ class RubikSimulator(SimulatorThread):
         """Open the bus (a new ``virtual`` channel by default); not yet sending."""
         import can
 
-        from synthetic.signals import SignalSource
+        from acq_synthetic.signals import SignalSource
 
         if channel is None:
             channel = f"rubik-sim-{uuid.uuid4().hex[:8]}" if interface == "virtual" else "vcan0"

@@ -13,18 +13,18 @@ from collections.abc import Callable
 from typing import Any
 
 from acq_common.transports import SERIAL
+from acq_synthetic.signals import SignalSource
+from acq_wire.command_serving import CommandReader, CommandServer
+from acq_wire.framing import format_fields
+from acq_wire.link import SerialLink
+from acq_wire.sensing_can import MAX_RATE_HZ, MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
+from acq_wire.streaming import SerialSimulator
 from formats.catalog import (
     CAN_ELEMENTS_PER_PANEL,
     CAN_PANELS,
     SENSING_CAN_ACCEL,
     SENSING_CAN_TAXELS,
 )
-from protocols.framing import format_fields
-from protocols.sensing_can import MAX_RATE_HZ, MIN_RATE_HZ, SENSING_CAN_FORMAT, pack_sample
-from protocols.command_serving import CommandReader, CommandServer
-from protocols.link import SerialLink
-from protocols.streaming import SerialSimulator
-from synthetic.signals import SignalSource
 
 from .sim_tekscan import BlockReader
 

@@ -15,17 +15,17 @@ import numpy as np
 
 from acq_common.errors import BridgeError
 from acq_common.transports import SERIAL
-from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
-from protocols.link import SerialLink
-from protocols.tekscan import DEFAULT_PERIOD_US, MIN_PERIOD_US
-from protocols.tekscan_bridge import (
+from acq_synthetic.signals import SignalSource, sample_times
+from acq_wire.link import SerialLink
+from acq_wire.tekscan import DEFAULT_PERIOD_US, MIN_PERIOD_US
+from acq_wire.tekscan_bridge import (
     BridgeServer,
     SensorInfo,
     TcpServerLink,
     TekscanBackend,
     parse_listen,
 )
-from synthetic.signals import SignalSource, sample_times
+from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
 
 BLOCK = 32  # samples computed per source call on a fixed-rate schedule
 

@@ -15,7 +15,7 @@ Every simulator class provides
   (wall-clock send time per record when ``keep_send_times`` is set).
 
 ``source`` is anything with ``block(stream_name, t_s) -> values`` (default:
-:class:`synthetic.signals.SignalSource`), so a recorded file can drive it too.
+:class:`acq_synthetic.signals.SignalSource`), so a recorded file can drive it too.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ SIMULATORS: dict[str, tuple[str, str]] = {
     "polhemus": ("replay.sim_polhemus", "LibertySimulator"),
     "rubik": ("replay.sim_rubik", "RubikSimulator"),
     "sensing_can": ("replay.sim_sensing_can", "SensingCanSimulator"),
-    "camera": ("replay.sim_camera", "CameraSimulator"),  # frames on a capture link (protocols/camera_link.py)
+    "camera": ("replay.sim_camera", "CameraSimulator"),  # frames on a capture link (acq_wire/camera_link.py)
 }
 
 
@@ -73,11 +73,11 @@ def warm_up(sim: Any, device: str) -> None:
     would hold back the first records of the first run, and a stall of the loop of over
     a second is skipped, not sent in a burst, so the run would begin late. Only
     sources that are pure functions of time are called: a recording's replay keeps its
-    own order, and a simulated world (synthetic.worlds) anchors its clock at its first
+    own order, and a simulated world (acq_synthetic.worlds) anchors its clock at its first
     call, so calling it here, long before streaming, would shift the world against
     every recorded sample (the grasp demo's labels would be wrong for most windows).
     """
-    from synthetic.signals import SignalSource
+    from acq_synthetic.signals import SignalSource
 
     source = getattr(sim, "source", None) or getattr(getattr(sim, "backend", None), "source", None)
     if isinstance(source, SignalSource):

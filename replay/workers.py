@@ -23,8 +23,8 @@ from acq_clients.client_options import ClientOptions
 from acq_clients.devices import driver_class
 from acq_common.priority import starting_at_priority
 from acq_common.zenoh_config import ZenohSettings
+from acq_wire.streaming import SimulatorGroup
 from formats.catalog import stream
-from protocols.streaming import SimulatorGroup
 
 from .simulators import open_simulator
 
@@ -61,7 +61,7 @@ def serve_glove_clients(endpoint: str, data: str, ids: list[str], ready_file: st
     Each client's glove is simulated in this process, unless ``ports`` gives every id the
     driver configuration of a glove simulated elsewhere (:func:`serve_gloves`). ``still``
     gives every glove simulated here a :class:`StillHand`. They are served by one thread
-    (:class:`~protocols.streaming.SimulatorGroup`: a real device costs its client's computer
+    (:class:`~acq_wire.streaming.SimulatorGroup`: a real device costs its client's computer
     nothing, and a thread per simulated one woke for every record of every device).
     ``shared_session``: the process's clients serve on one Zenoh session
     (:meth:`AcqClient.serve`; no credentials here), not one each. ``keep_truth``: the

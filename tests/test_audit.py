@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.zenoh_config import ZenohSettings, open_session
 from acq_server.coordinator import Coordinator
 from acq_server.credentials import add_user, init_lab
@@ -52,8 +52,8 @@ def test_commands_are_written_with_who_and_the_reply_and_no_password(secure):
     assert code == 1 and "not allowed" in err
     with open_session(ZenohSettings(connect=[ep], user="alice", password=open(os.path.join(creds, "alice.pw")).read()
                                     .strip()).client_config(wait=False), "alice") as z:
-        with pytest.raises(P.RemoteError):  # a program that puts secrets into a command's fields
-            P.call(z, coord.keys.coord_cmd, "note", text="x", password="hunter2-secret",
+        with pytest.raises(messages.RemoteError):  # a program that puts secrets into a command's fields
+            messages.call(z, coord.keys.coord_cmd, "note", text="x", password="hunter2-secret",
                    by={"name": "alice", "session": str(z.zid()), "api_key": "k-123-secret"})
     events = _events(coord)
     cmds = [e for e in events if e["event"] == "command"]
@@ -92,12 +92,12 @@ def test_a_refused_offset_jump_is_written(tmp_path):
             assert coord.wait_for_clients(["glove"], 15)
             wait_until(lambda: glove.client.estimate is not None, 10, "a first offset estimate")
             coord.run_start(at_s=0.2)
-            wait_until(lambda: glove.client.state() == P.RECORDING, 10, "recording")
+            wait_until(lambda: glove.client.state() == messages.RECORDING, 10, "recording")
             coord._entities[0].undeclare()  # the genuine time service goes away, something answers 5 s ahead
 
             def forged(query):
                 t = time.time_ns() + 5 * 10**9
-                query.reply(query.key_expr, P.encode({"ok": True, "t2": t, "t3": t}))
+                query.reply(query.key_expr, messages.encode({"ok": True, "t2": t, "t3": t}))
             fake = coord.z.declare_queryable(coord.keys.time, forged)
             wait_until(lambda: any(e["event"] == "offset_jump_refused" for e in _events(coord)), 20,
                        "the refused jump in the audit log")

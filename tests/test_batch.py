@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acq_console.main import main
 from acq_common.errors import FormatError
+from acq_console.main import main
 from importers import load_session, load_sessions
 from importers.batch import convert_many, find_recordings
 from tests.test_importers import garble_middle, synth_file

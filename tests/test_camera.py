@@ -18,13 +18,13 @@ from PIL import Image
 from acq_clients.devices import open_device
 from acq_clients.devices.base import DeviceState
 from acq_common.errors import DeviceOptionError
+from acq_synthetic import timecode
 from formats.camera.files import validate
 from formats.camera.mcap_read import FramesMcapReader
 from formats.camera.xml_index import FramesXmlReader
 from replay.cli import read_truth
 from replay.sim_camera import CameraSimulator
 from replay.simulators import open_simulator
-from synthetic import timecode
 from tests.support.zenoh_router import handle, lab, procs  # noqa: F401 (fixtures)
 from tests.test_coordinator import _wait_state
 from tests.test_simulate_cli import simulate  # noqa: F401 (fixture)

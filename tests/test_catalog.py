@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from formats import catalog
 from acq_common.errors import HandleError, UnknownStreamError
+from formats import catalog
 
 
 def test_every_device_has_default_streams_in_catalog():

@@ -158,8 +158,8 @@ def test_table_export_round_trip_through_importers_load(tmp_path, capsys, device
 
 @pytest.mark.parametrize("fmt", ["csv", "parquet"])
 def test_table_export_keeps_the_events(tmp_path, capsys, fmt):
+    from acq_synthetic.recordings import SyntheticDevice, synth_header, write_synthetic
     from formats.meta import DEVICE_LOST, Event
-    from synthetic.recordings import SyntheticDevice, synth_header, write_synthetic
     from tests.test_importers import START_NS
 
     header = synth_header("cyberglove")
@@ -251,8 +251,8 @@ def test_inspect_text_and_json(tmp_path, capsys, fmt):
 
 def test_inspect_counts_sequence_gaps(tmp_path, capsys):
     import formats
+    from acq_synthetic.recordings import synth_header
     from formats.frames import FrameBlock
-    from synthetic.recordings import synth_header
 
     header = synth_header("cyberglove")
     path = tmp_path / "gaps.mcap"

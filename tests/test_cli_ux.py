@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from acq_console.main import build_parser, main
-from tests.support.zenoh_router import free_port, handle, lab, procs, wait_until, zrouter, router_endpoint  # noqa: F401
+from tests.support.zenoh_router import free_port, handle, lab, procs, router_endpoint, wait_until, zrouter  # noqa: F401
 
 REPO = Path(__file__).resolve().parent.parent
 RUST_OR_KEYS = re.compile(r"\.rs:\d+|/\.cargo/|handle/coord/cmd|handle/clients/|\.part\b")

@@ -18,9 +18,9 @@ from acq_clients.client_options import ClientOptions
 from acq_clients.clocksync import skewed_clock
 from acq_clients.devices import driver_class
 from acq_clients.devices.base import DeviceState
-from acq_common import protocol as P
-from acq_server.coordinator import Coordinator
+from acq_common import messages
 from acq_common.zenoh_config import ZenohSettings
+from acq_server.coordinator import Coordinator
 from importers import load
 from replay.simulators import open_simulator
 from tests.support.zenoh_router import assert_cut, router_endpoint, wait_until  # noqa: F401  (fixture)
@@ -76,7 +76,7 @@ def test_client_registers_and_answers_commands(coord, start_client):
     assert coord.wait_for_clients(["glove"], 10)
     assert coord.registry.wait(lambda c: c["glove"].status.get("device_state") == "open", 10)
     st = coord.registry.get("glove").status
-    assert st["device"] == "cyberglove" and st["state"] == P.IDLE and STREAM in st["streams"]
+    assert st["device"] == "cyberglove" and st["state"] == messages.IDLE and STREAM in st["streams"]
     reply = coord.call("glove", "ping")
     assert reply["id"] == "glove" and abs(reply["t_ns"] - coord.clock()) < 1e9
     assert coord.call("glove", "state")["status"]["id"] == "glove"
@@ -90,7 +90,7 @@ def test_scheduled_cut_both_files_and_clock_records(coord, start_client, tmp_pat
     wait_until(lambda: client.received.get(STREAM, 0) > 20, 10, "samples before the start")
     start = coord.clock() + int(0.4e9)
     coord.call("glove", "start", session="s1", run=1, at_ns=start)
-    wait_until(lambda: client.state() == P.RECORDING, 5, "recording state")
+    wait_until(lambda: client.state() == messages.RECORDING, 5, "recording state")
     stop = coord.clock() + int(0.8e9)
     coord.call("glove", "stop", session="s1", run=1, at_ns=stop)
     last = _wait_run_closed(coord, "glove", 1)
@@ -143,7 +143,7 @@ def test_live_data_and_status_publications(coord, start_client):
         assert str(sample.key_expr) == f"handle/clients/glove/live/{STREAM}"
         msg = json.loads(sample.payload.to_bytes())
         assert len(msg["values"]) == 22 and msg["t_ns"] > 0
-        assert coord.registry.wait(lambda c: c["glove"].status["state"] == P.PREPARED, 5)
+        assert coord.registry.wait(lambda c: c["glove"].status["state"] == messages.PREPARED, 5)
         assert coord.registry.wait(lambda c: c["glove"].status["rates"].get(STREAM, 0) > RATE / 2, 5)
         # live data is decimated: about 30 samples a second out of 100
         seqs = [json.loads(sub.recv().payload.to_bytes())["seq"] for _ in range(10)]
@@ -152,7 +152,7 @@ def test_live_data_and_status_publications(coord, start_client):
         assert coord.registry.wait(lambda c: (c["glove"].status.get("last_run") or {}).get("closed") == "aborted", 5)
     finally:
         sub.undeclare()
-    assert client.state() == P.IDLE
+    assert client.state() == messages.IDLE
 
 
 @pytest.mark.parametrize(
@@ -171,11 +171,11 @@ def test_unsafe_prepare_rejected_and_nothing_created(coord, start_client, tmp_pa
     start_client("glove")
     assert coord.wait_for_clients(["glove"], 10)
     before = sorted(p for p in (tmp_path).rglob("*") if "server" not in p.parts)
-    with pytest.raises(P.RemoteError, match=match):
+    with pytest.raises(messages.RemoteError, match=match):
         coord.call("glove", "prepare", **fields)
     after = sorted(p for p in (tmp_path).rglob("*") if "server" not in p.parts)
     assert before == after
-    assert coord.call("glove", "state")["status"]["state"] == P.IDLE
+    assert coord.call("glove", "state")["status"]["state"] == messages.IDLE
 
 
 def test_busy_idempotent_and_never_overwrites(coord, start_client):
@@ -183,16 +183,16 @@ def test_busy_idempotent_and_never_overwrites(coord, start_client):
     assert coord.wait_for_clients(["glove"], 10)
     coord.call("glove", "prepare", session="s1", run=1)
     assert coord.call("glove", "prepare", session="s1", run=1)["already"] is True
-    with pytest.raises(P.RemoteError, match="busy with s1 run 1"):
+    with pytest.raises(messages.RemoteError, match="busy with s1 run 1"):
         coord.call("glove", "prepare", session="s1", run=2)
-    with pytest.raises(P.RemoteError, match="run 7 is not prepared"):
+    with pytest.raises(messages.RemoteError, match="run 7 is not prepared"):
         coord.call("glove", "start", session="s1", run=7, at_ns=1)
     now = coord.clock()
     coord.call("glove", "start", session="s1", run=1, at_ns=now)
     coord.call("glove", "stop", session="s1", run=1, at_ns=now + int(0.2e9))
     _wait_run_closed(coord, "glove", 1)
     assert coord.call("glove", "stop", session="s1", run=1, at_ns=now)["already"] is True
-    with pytest.raises(P.RemoteError, match="already exist.*never overwritten"):
+    with pytest.raises(messages.RemoteError, match="already exist.*never overwritten"):
         coord.call("glove", "prepare", session="s1", run=1)
 
 
@@ -236,7 +236,7 @@ def test_a_reader_held_back_at_the_stop_still_records_up_to_the_stop(coord, star
     wait_until(lambda: client.received.get(STREAM, 0) > 20, 10, "samples before the start")
     start = coord.clock() + int(0.4e9)
     coord.call("glove", "start", session="s1", run=1, at_ns=start)
-    wait_until(lambda: client.state() == P.RECORDING, 5, "recording state")
+    wait_until(lambda: client.state() == messages.RECORDING, 5, "recording state")
     n = client.received.get(STREAM, 0)  # past the device clock's warm-up (it holds the first second)
     wait_until(lambda: client.received.get(STREAM, 0) >= n + 50 and not client.dev.holding(), 10, "samples written")
     stop = coord.clock() + int(0.6e9)
@@ -260,26 +260,26 @@ def test_file_service_lists_reads_and_refuses_traversal(coord, start_client, tmp
     now = coord.clock()
     coord.call("glove", "prepare", session="s1", run=1)
     key = coord.keys.client_files("glove")
-    listing = P.call(coord.z, key, "list", session="s1")["files"]
+    listing = messages.call(coord.z, key, "list", session="s1")["files"]
     assert [f["complete"] for f in listing] == [False, False]  # still recording: not offered as finished
     coord.call("glove", "start", session="s1", run=1, at_ns=now)
     coord.call("glove", "stop", session="s1", run=1, at_ns=now + int(0.3e9))
     _wait_run_closed(coord, "glove", 1)
-    listing = {f["path"]: f for f in P.call(coord.z, key, "list", session="s1")["files"]}
+    listing = {f["path"]: f for f in messages.call(coord.z, key, "list", session="s1")["files"]}
     path = tmp_path / "glove" / "s1" / "run-001" / "glove.mcap"
     data = path.read_bytes()
     assert listing["run-001/glove.mcap"]["sha256"] == hashlib.sha256(data).hexdigest()
-    chunk, info = P.call(coord.z, key, "read", raw=True, session="s1", path="run-001/glove.mcap", offset=10, size=100)
+    chunk, info = messages.call(coord.z, key, "read", raw=True, session="s1", path="run-001/glove.mcap", offset=10, size=100)
     assert chunk == data[10:110] and info["size"] == len(data)
     (tmp_path / "glove" / "s1" / "run-001" / "other.xml").write_text("not yours")
     for bad, match in [("../../../etc/passwd", "not of the form"), ("/etc/passwd", "absolute"),
                        ("run-001/../../x.xml", "not of the form"), ("run-001/other.xml", "not a file of client glove")]:
-        with pytest.raises(P.RemoteError, match=match):
-            P.call(coord.z, key, "read", raw=True, session="s1", path=bad)
-    with pytest.raises(P.RemoteError, match="path separator"):
-        P.call(coord.z, key, "list", session="../glove")
-    with pytest.raises(P.RemoteError, match="out of range"):
-        P.call(coord.z, key, "read", raw=True, session="s1", path="run-001/glove.xml", size=P.MAX_CHUNK_BYTES + 1)
+        with pytest.raises(messages.RemoteError, match=match):
+            messages.call(coord.z, key, "read", raw=True, session="s1", path=bad)
+    with pytest.raises(messages.RemoteError, match="path separator"):
+        messages.call(coord.z, key, "list", session="../glove")
+    with pytest.raises(messages.RemoteError, match="out of range"):
+        messages.call(coord.z, key, "read", raw=True, session="s1", path="run-001/glove.xml", size=messages.MAX_CHUNK_BYTES + 1)
 
 
 def test_bad_status_publications_ignored_and_counted(coord, router_endpoint):
@@ -294,7 +294,7 @@ def test_bad_status_publications_ignored_and_counted(coord, router_endpoint):
         ("handle/clients/evil/status", json.dumps({**good, "run": {"session": "../../etc", "run": 1}}).encode()),
         ("handle/clients/evil/status", json.dumps({**good, "run": {"session": "s1", "run": "1"}}).encode()),
         ("handle/clients/evil/status", json.dumps({**good, "v": 2}).encode()),
-        ("handle/clients/evil/status", b" " * (P.MAX_MESSAGE_BYTES + 10)),
+        ("handle/clients/evil/status", b" " * (messages.MAX_MESSAGE_BYTES + 10)),
         ("handle/clients/a b/status", json.dumps({**good, "id": "a b"}).encode()),
     ]
     manifest = (coord.session.path, open(coord.session.path).read())
@@ -382,7 +382,7 @@ def test_recorder_writes_exactly_the_window(tmp_path_factory, gaps, split, start
 
 def test_recorder_holds_only_the_last_seconds_before_the_start(tmp_path):
     from acq_clients.recorder import RunRecorder
-    from acq_common.protocol import START_HOLD_NS as HOLD_NS
+    from acq_common.messages import START_HOLD_NS as HOLD_NS
     from formats.frames import FrameBlock
     from formats.meta import Header
 
@@ -524,7 +524,7 @@ def test_driver_bug_closes_the_run_with_an_error_and_client_keeps_serving(coord,
         try:
             assert coord.wait_for_clients(["bug"], 10)
             coord.run_start(at_s=0.1)
-            assert coord.registry.wait(lambda c: c["bug"].status["state"] == P.ERROR, 10)
+            assert coord.registry.wait(lambda c: c["bug"].status["state"] == messages.ERROR, 10)
             st = coord.registry.get("bug").status
             assert st["last_run"]["closed"] == "error" and "writer: ValueError" in st["error"]
             assert coord.call("bug", "ping")["id"] == "bug"
@@ -555,7 +555,7 @@ def test_clients_sharing_one_session_each_serve_under_their_own_id(coord, tmp_pa
             assert {coord.call(c, "ping")["id"] for c in ("left", "right")} == {"left", "right"}
             res = coord.run_start(name="shared", at_s=0.5)
             assert all(res["clients"][c]["ok"] for c in ("left", "right")), res
-            wait_until(lambda: all((coord.registry.get(c).status.get("run") or {}).get("state") == P.RECORDING
+            wait_until(lambda: all((coord.registry.get(c).status.get("run") or {}).get("state") == messages.RECORDING
                                    for c in ("left", "right")), 10, "both recording")
             out = coord.run_stop(at_s=0.3)
             assert all(out["clients"][c]["closed"] == "clean" for c in ("left", "right")), out
@@ -578,7 +578,7 @@ def test_an_abort_of_another_run_leaves_the_prepared_one(coord, start_client):
     assert coord.wait_for_clients(["glove"], 10)
     coord.call("glove", "prepare", session="s1", run=1)
     assert coord.call("glove", "abort", session="s1", run=2, reason="run 2 failed")["aborted"] is False
-    assert client.state() == P.PREPARED
+    assert client.state() == messages.PREPARED
     assert coord.call("glove", "abort", session="s1", run=1, reason="run 1 failed")["aborted"] is True
-    assert client.state() == P.IDLE and client.last_run.reason == "run 1 failed"
+    assert client.state() == messages.IDLE and client.last_run.reason == "run 1 failed"
     assert coord.call("glove", "abort")["aborted"] is False  # nothing to abort, still answered

@@ -20,13 +20,13 @@ import pytest
 
 import acq_clients.client as client_mod
 import acq_clients.clock_keeping as clock_keeping
-from acq_common import protocol as P
+from acq_clients.devices import driver_class
+from acq_clients.recorder import RunRecorder
+from acq_clients.writing import RUN_WAIT_S
+from acq_common import messages
 from acq_common.priority import READ_NICE
 from acq_common.zenoh_config import ZenohSettings
-from acq_clients.devices import driver_class
 from acq_server.commands import _start_line
-from acq_clients.writing import RUN_WAIT_S
-from acq_clients.recorder import RunRecorder
 from importers import load
 from replay.simulators import open_simulator
 from tests.support.zenoh_router import endpoint, procs, router_endpoint, wait_until  # noqa: F401  (fixtures)
@@ -165,17 +165,17 @@ def test_a_flood_of_statuses_while_the_registry_is_busy_does_not_hold_back_repli
     conf = ZenohSettings(connect=[router_endpoint]).client_config()
     with zenoh.open(conf) as z:
         token = z.liveliness().declare_token(keys.client(cid))
-        answering = z.declare_queryable(keys.client_cmd(cid), lambda q: P.serve(q, lambda m: P.ok(), P.CLIENT_OPS))
+        answering = z.declare_queryable(keys.client_cmd(cid), lambda q: messages.serve(q, lambda m: messages.ok(), messages.CLIENT_OPS))
         status = z.declare_publisher(keys.client_status(cid), congestion_control=zenoh.CongestionControl.DROP)
-        status.put(P.encode({"id": cid, "state": P.IDLE, "n": "first"}))
+        status.put(messages.encode({"id": cid, "state": messages.IDLE, "n": "first"}))
         assert coord.wait_for_clients([cid], 10)
         with coord._doc_lock:  # the status thread waits here, as it does behind a save of session.json
             for n in range(2000):  # far more than the 256 of a callback's queue
-                status.put(P.encode({"id": cid, "state": P.IDLE, "n": n}))
+                status.put(messages.encode({"id": cid, "state": messages.IDLE, "n": n}))
             t0 = time.monotonic()
             assert coord.call(cid, "ping")["ok"]  # its reply comes on the same link, after the statuses
             replied_s = time.monotonic() - t0
-        status.put(P.encode({"id": cid, "state": P.IDLE, "n": "last"}))
+        status.put(messages.encode({"id": cid, "state": messages.IDLE, "n": "last"}))
         wait_until(lambda: (coord.registry.get(cid).status or {}).get("n") == "last", 10, "the newest status taken")
         assert replied_s < coord.timeout, replied_s
         for e in (status, answering, token):

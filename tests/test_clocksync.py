@@ -2,15 +2,13 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
-from acq_common.errors import ClockSyncError
 from acq_clients.clocksync import Probe, estimate, probe_burst, skewed_clock
-from formats.meta import ClockRecord
+from acq_common.errors import AlignmentError, ClockSyncError
+from formats.meta import ClockRecord, Header
 from formats.recording import Recording, StreamData
-from formats.meta import Header
-from acq_common.errors import AlignmentError
 from importers.align import align_recording, fit_clock
 
 

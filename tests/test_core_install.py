@@ -69,3 +69,15 @@ def test_a_command_that_needs_an_extra_names_it(core_venv, tmp_path):
     assert layout.returncode == 1, layout.stdout + layout.stderr
     assert "pip install 'handle-acq[live]'" in layout.stderr
     assert "Traceback" not in layout.stderr
+def test_the_packages_import_beside_a_users_own_models_protocols_and_synthetic(core_venv, tmp_path):
+    """Generic top-level names (models, protocols, synthetic) would collide with a user's
+    modules: the project's own are acq_models, acq_wire and acq_synthetic."""
+    for name in ("models", "protocols", "synthetic"):
+        (tmp_path / f"{name}.py").write_text("WHO = 'the user'\n")
+    probe = ("import models, protocols, synthetic\n"
+             "import acq_models.grasp, acq_wire.cyberglove, acq_synthetic.signals, replay.lab\n"
+             "assert models.WHO == protocols.WHO == synthetic.WHO == 'the user'\n"
+             "print(acq_models.grasp.__name__, acq_wire.cyberglove.__name__, acq_synthetic.signals.__name__)\n")
+    both = _run([f"{core_venv}/python", "-c", probe], str(tmp_path))
+    assert both.returncode == 0, both.stderr
+    assert both.stdout.split() == ["acq_models.grasp", "acq_wire.cyberglove", "acq_synthetic.signals"]

@@ -7,10 +7,10 @@ import numpy as np
 
 import importers
 from acq_console.main import main
+from acq_synthetic.scenarios import GraspScenario, record_grasp
 from formats import open_writer
-from formats.frames import FrameBlock
 from formats.coverage import COMPLETE, INCOMPLETE, GapTracker, judge_client, judge_stream
-from synthetic.scenarios import GraspScenario, record_grasp
+from formats.frames import FrameBlock
 
 P = 10_000_000  # 100 Hz
 T0 = 1_700_000_000_000_000_000

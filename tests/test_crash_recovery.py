@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 import importers
-from formats.catalog import stream
 from acq_common.errors import CorruptRecordingError
+from formats.catalog import stream
 
 FLUSH_GUARANTEE_S = 1.0
 SCHED_LAG_S = 0.05

@@ -15,8 +15,16 @@ from hypothesis import strategies as st
 from acq_clients.devices import DeviceReplyError, DeviceState, DeviceTimeout
 from acq_clients.devices.cyberglove import CyberGlove
 from acq_common.errors import GloveConfigError
-from protocols.cyberglove import GloveParser, counters_rate, error_message, reply_error, decode_timestamps, encode_timestamp, rate_counters
-from protocols.pty import PtyLink
+from acq_wire.cyberglove import (
+    GloveParser,
+    counters_rate,
+    decode_timestamps,
+    encode_timestamp,
+    error_message,
+    rate_counters,
+    reply_error,
+)
+from acq_wire.pty import PtyLink
 from replay.sim_cyberglove import CyberGloveSimulator
 from tests.support.devices import assert_spread_back, drivers, read_until, simulators
 from tests.support.zenoh_router import wait_until

@@ -1,9 +1,9 @@
 """The device-clock fit: lower envelope of read delays, drift, restarts, bound (docs/time.md)."""
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-import pytest
 
 from acq_clients.devices.devclock import DeviceClock, _middle, support_slope
 

@@ -63,8 +63,8 @@ def test_a_device_ten_times_faster_than_configured_is_stamped_at_its_pace():
 def test_command_line_options_are_json_when_they_can_be(capsys):
     import pytest
 
-    from acq_common.errors import DeviceOptionError
     from acq_clients.devices.options import parse_options
+    from acq_common.errors import DeviceOptionError
     from acq_console.main import main as handle
 
     assert parse_options(["rate_hz=240", "binary=false", "output=[2,7]", "mode=poll", "note=a=b"]) == {

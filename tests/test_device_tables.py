@@ -13,10 +13,10 @@ from acq_common.errors import ConfigError, UnknownStreamError
 from acq_common.transports import CAN, SERIAL, TRANSPORTS, Transport, link_argv, missing_link, transport_of
 from acq_console.layout import lab_layout
 from acq_console.views import IMAGE_STREAMS, POSE_STREAM, VIEWS, image_of
+from acq_synthetic.signals import SIGNALS, SignalSource
 from formats.catalog import DEFAULT_STREAMS, DEVICE_TITLES, DEVICES, FRAME_DEVICES, SOURCE_DEVICES, STREAMS, StreamSpec
-from formats.mcap.ros2_layouts import LAYOUTS, NAMED_LAYOUTS, build_layout
+from formats.mcap.ros2_messages import LAYOUTS, NAMED_LAYOUTS, build_layout
 from replay.simulators import SIMULATORS, devices_on, simulator_class, simulator_transport
-from synthetic.signals import SIGNALS, SignalSource
 
 
 def _devices_of(streams) -> set[str]:
@@ -41,8 +41,8 @@ DEVICE_TABLES = {
     "formats.catalog.STREAMS": lambda: _devices_of(STREAMS),
     "acq_clients.devices.DRIVERS": lambda: set(DRIVERS),
     "replay.simulators.SIMULATORS": lambda: set(SIMULATORS),
-    "synthetic.signals.SIGNALS": lambda: _devices_of(SIGNALS),
-    "formats.mcap.ros2_layouts.LAYOUTS": lambda: _devices_of(LAYOUTS),
+    "acq_synthetic.signals.SIGNALS": lambda: _devices_of(SIGNALS),
+    "formats.mcap.ros2_messages.LAYOUTS": lambda: _devices_of(LAYOUTS),
     "acq_console.views.VIEWS": lambda: _devices_of(VIEWS),
     "formats/xml/recording.xsd Device": _xsd_devices,
 }
@@ -55,8 +55,8 @@ ALSO_LISTED = {"acq_clients.devices.DRIVERS": set(SOURCE_DEVICES) | set(FRAME_DE
                "replay.simulators.SIMULATORS": set(FRAME_DEVICES),
                "formats/xml/recording.xsd Device": set(SOURCE_DEVICES)}
 STREAM_TABLES = {
-    "synthetic.signals.SIGNALS": lambda: set(SIGNALS),
-    "formats.mcap.ros2_layouts.LAYOUTS": lambda: set(LAYOUTS),
+    "acq_synthetic.signals.SIGNALS": lambda: set(SIGNALS),
+    "formats.mcap.ros2_messages.LAYOUTS": lambda: set(LAYOUTS),
     "acq_console.views.VIEWS": lambda: set(VIEWS),
 }
 

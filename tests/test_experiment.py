@@ -16,10 +16,10 @@ import pytest
 from acq_common.errors import ExperimentError, HandleError, LabelError, ProtocolError
 from acq_common.experiment import check_note_kind, check_run_meta
 from acq_server.experiment import format_plan, load_protocol, shipped, with_duration
+from acq_synthetic.recordings import synthesize
 from importers import load_session
 from importers.experiment import session_table
 from importers.labels import add_label, edit_label, read_labels, remove_label
-from synthetic.recordings import synthesize
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -274,9 +274,9 @@ def test_a_bids_motion_export_passes_the_bids_validator_and_pybids_reads_it(sess
 
 def test_the_experiment_command_checks_what_it_records(tmp_path):
     from acq_server.experiment_record import apply
-    from acq_server.session import Session
+    from acq_server.session import SessionManifest
 
-    s = Session.open(str(tmp_path), "s1")
+    s = SessionManifest.open(str(tmp_path), "s1")
     s.new_run(1, "p01-a-x-1")
     assert apply(s, {"action": "protocol", "protocol": load_protocol("softness-reference").describe()}, 5)["name"] \
         == "softness-reference"
@@ -294,10 +294,10 @@ def test_the_experiment_command_checks_what_it_records(tmp_path):
 
 
 def test_the_protocol_worlds_follow_the_runs_condition():
+    from acq_synthetic.protocol_worlds import ProtocolView, make_condition_world, primitive_of_condition
     from formats.regions import RegionTable
-    from synthetic.protocol_worlds import ProtocolView, make_condition_world, primitive_name
 
-    assert primitive_name("P3") == primitive_name("3") == primitive_name("Primitive_3") == "Primitive_3"
+    assert primitive_of_condition("P3") == primitive_of_condition("3") == primitive_of_condition("Primitive_3") == "Primitive_3"
     view = ProtocolView(seed=1)
     t = np.arange(0, 0.2, 0.002)
     rest = view.block("tekscan/pressure", t)

@@ -9,17 +9,17 @@ import numpy as np
 import pytest
 
 from acq_common.errors import ModelError
-from models.exploration.beta import beta_logpdf
-from models.exploration.experiments import perception_test, simulate
-from models.exploration.icp import icp, match_templates, rotation, shape_posterior
-from models.exploration.inhibition import inhibition
-from models.exploration.loop import GammaTracker, grid_for
-from models.exploration.perception import FeatureModel
-from models.exploration.saliency import saliency
-from models.exploration.shape_prior import shape_factor
-from models.exploration.target import TERMS, TargetConfig, decide, parse_terms
-from models.exploration.uncertainty import uncertainty
-from synthetic.exploration_world import (
+from acq_models.exploration.beta import beta_logpdf
+from acq_models.exploration.experiments import perception_test, simulate
+from acq_models.exploration.icp import icp, match_templates, rotation, shape_posterior
+from acq_models.exploration.inhibition import inhibition
+from acq_models.exploration.loop import GammaTracker, grid_for
+from acq_models.exploration.perception import FeatureModel
+from acq_models.exploration.saliency import saliency
+from acq_models.exploration.shape_prior import shape_factor
+from acq_models.exploration.target import TERMS, TargetConfig, decide, parse_terms
+from acq_models.exploration.uncertainty import uncertainty
+from acq_synthetic.exploration_world import (
     MATERIALS,
     WorldError,
     layout_from_dict,

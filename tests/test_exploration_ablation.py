@@ -16,9 +16,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.exploration.experiments import simulate
-from models.exploration.target import TargetConfig
-from synthetic.exploration_world import load_layout
+from acq_models.exploration.experiments import simulate
+from acq_models.exploration.target import TargetConfig
+from acq_synthetic.exploration_world import load_layout
 
 RUNS = 8
 TASKS = ("T1", "T2", "T3")

@@ -10,18 +10,17 @@ import time
 import numpy as np
 import pytest
 
-from acq_common.protocol import Keys
+from acq_common.messages import Keys
 from acq_common.zenoh_config import ZenohSettings
-from formats.regions import FingertipPad
-from models.exploration.live import POSE, TACTILE, LiveExplorer, PressDetector, main
-from models.haptic_grid import HapticGrid
-from models.softness import (
+from acq_models.exploration.live import POSE, TACTILE, LiveExplorer, PressDetector, main
+from acq_models.haptic_grid import HapticGrid
+from acq_models.softness import (
     ContactSeries,
-    PressSegment,
     SoftnessModel,
     detect_presses,
     fit_press,
 )
+from formats.regions import FingertipPad
 from tests.support.zenoh_router import router_endpoint, wait_until, zclient, zrouter  # noqa: F401
 
 PAD = FingertipPad.load()

@@ -13,11 +13,11 @@ import sys
 import numpy as np
 import pytest
 
+from acq_models.exploration.demo import exploration_report, touch_model
+from acq_models.softness import ContactSeries, PressFit, contact_features, fit_presses, station_positions
+from acq_synthetic.scenarios import TRACKER_STREAM
+from acq_synthetic.touch_world import PressPlan, TouchWorld, touch_layout
 from formats.regions import TACTILE_STREAM, FingertipPad
-from models.exploration.demo import exploration_report, touch_model
-from models.softness import ContactSeries, PressFit, contact_features, fit_presses, station_positions
-from synthetic.scenarios import TRACKER_STREAM
-from synthetic.touch_world import PressPlan, TouchWorld, touch_layout
 
 LAYOUT = touch_layout()
 PAD = FingertipPad.load()

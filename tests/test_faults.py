@@ -234,11 +234,12 @@ def _check_write_error_bookkeeping(lab, why: str, *, whole: bool = False) -> Non
 
 # -- security ------------------------------------------------------------------------------
 def _certs(tmp_path):
+    import ipaddress
+
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import NameOID
-    import ipaddress
 
     now = datetime.datetime.now(datetime.timezone.utc)
 
@@ -363,9 +364,9 @@ def test_restarted_with_another_session_says_how_to_stop_the_run(lab):
     _wait_state(lab, "left", "idle")
     assert handle("run", "start", "--connect", lab.endpoint, "--at", "+0.1s")[0] == 0
     lab.server.kill()
-    from acq_server.session import Session
+    from acq_server.session import SessionManifest
 
-    other = Session.open(lab.server_dir, "s2")  # a session that already has runs: not taken over
+    other = SessionManifest.open(lab.server_dir, "s2")  # a session that already has runs: not taken over
     other.new_run(1, "earlier")["state"] = "stopped"
     other.save()
     lab.start_server(session="s2")
@@ -404,7 +405,7 @@ def test_client_stopped_mid_run_closes_files_as_aborted(lab):
 
 
 def test_tls_and_password_from_config_files(lab, tmp_path):
-    certs = _certs(tmp_path)
+    _certs(tmp_path)  # cert.pem, key.pem and ca.pem in tmp_path, named by the config files
     (tmp_path / "users.txt").write_text("operator:battery-staple\n")
     ep = endpoint(proto="tls")
     (tmp_path / "lab.toml").write_text(

@@ -6,10 +6,20 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from protocols.framing import KIND_DATA, KIND_ERROR, KIND_REPLY, FrameDecoder, Packet, SeqUnwrapper, crc16, format_fields, parse_fields
-from protocols.command_serving import CommandReader
-from protocols.sensing_can import SENSING_CAN_FORMAT
-from protocols.tekscan import TEKSCAN_FORMAT
+from acq_wire.command_serving import CommandReader
+from acq_wire.framing import (
+    KIND_DATA,
+    KIND_ERROR,
+    KIND_REPLY,
+    FrameDecoder,
+    Packet,
+    SeqUnwrapper,
+    crc16,
+    format_fields,
+    parse_fields,
+)
+from acq_wire.sensing_can import SENSING_CAN_FORMAT
+from acq_wire.tekscan import TEKSCAN_FORMAT
 
 FORMATS = {"tekscan": TEKSCAN_FORMAT, "sensing_can": SENSING_CAN_FORMAT}
 

@@ -16,11 +16,11 @@ from acq_clients.devices.devclock import ArrivalGate
 from acq_clients.devices.polhemus import Liberty
 from acq_clients.devices.sensing_can import SensingCan
 from acq_clients.devices.tekscan import TekscanGrip
-from protocols.cyberglove import GloveParser, decode_timestamps
-from protocols.framing import FrameDecoder
-from protocols.polhemus import BinaryParser, normalise_output
-from protocols.sensing_can import PAYLOAD_BYTES, SENSING_CAN_FORMAT, pack_sample, unpack_samples
-from protocols.tekscan import TEKSCAN_FORMAT
+from acq_wire.cyberglove import GloveParser, decode_timestamps
+from acq_wire.framing import FrameDecoder
+from acq_wire.polhemus import BinaryParser, normalise_output
+from acq_wire.sensing_can import PAYLOAD_BYTES, SENSING_CAN_FORMAT, pack_sample, unpack_samples
+from acq_wire.tekscan import TEKSCAN_FORMAT
 from replay.garbage import GarbageInjector
 from replay.simulators import open_simulator
 from tests.support.devices import read_until
@@ -324,7 +324,7 @@ LIBERTY_ITEMS = normalise_output((2, 7, 8, 9, 1))
 
 def _liberty_frame(k: int, stations=(1, 2)) -> tuple[bytes, np.ndarray]:
     """Frame ``k`` of a binary Liberty stream (a record per station) and its positions (cm)."""
-    from protocols.polhemus import HEADER, NO_ERROR, SYNC, record_dtype
+    from acq_wire.polhemus import HEADER, NO_ERROR, SYNC, record_dtype
 
     dtype = record_dtype(LIBERTY_ITEMS)
     rec = np.zeros(len(stations), dtype=dtype)

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from acq_common.errors import ModelError, ModelFileError, NotEnoughDataError
-from models.grasp import (
+from acq_models.grasp import (
     GraspModel,
     WindowTable,
     discretise,
@@ -17,8 +17,8 @@ from models.grasp import (
     windows_from_recording,
     windows_from_stream,
 )
+from acq_models.tasks import TaskModel, collapse_repeats
 from formats.regions import FingertipPad, RegionTable
-from models.tasks import TaskModel, collapse_repeats
 
 MS = 1_000_000
 
@@ -290,9 +290,9 @@ def test_task_model_errors(tmp_path):
 
 # --- the simulated scenario -------------------------------------------------------------------
 def test_grasp_scenario_regions_and_glove_follow_the_primitives():
+    from acq_models.grasp import discretise
+    from acq_synthetic.scenarios import PRIMITIVE_PATTERNS, GraspScenario
     from formats.regions import PRIMITIVES
-    from models.grasp import discretise
-    from synthetic.scenarios import PRIMITIVE_PATTERNS, GraspScenario
 
     scenario = GraspScenario([(p, 1.0) for p in PRIMITIVES], seed=3, flip=0.0, ramp_s=0.0)
     t = np.arange(0, scenario.duration_s, 0.002)

@@ -6,8 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from acq_common.errors import ModelError
-from models.haptic_grid import H_FLOOR, HapticGrid, extrapolate, map_index
-from models.stats import entropy_bits
+from acq_models.haptic_grid import H_FLOOR, HapticGrid, extrapolate, map_index
+from acq_models.stats import entropy_bits
 
 
 def test_grid_geometry_and_cells():

@@ -15,10 +15,16 @@ from hypothesis import strategies as st
 
 import formats
 import importers
+from acq_common.errors import (
+    CorruptRecordingError,
+    FormatError,
+    HandleError,
+    TruncatedRecordingError,
+    UnknownFormatError,
+)
+from acq_synthetic.recordings import SyntheticDevice, synth_blocks, synth_header, write_synthetic
 from formats.catalog import DEVICES, stream
-from acq_common.errors import CorruptRecordingError, FormatError, HandleError, TruncatedRecordingError, UnknownFormatError
 from formats.frames import FrameBlock
-from synthetic.recordings import SyntheticDevice, synth_blocks, synth_header, write_synthetic
 from importers.summary import StreamSummary
 
 START_NS = 1_700_000_000_000_000_000

@@ -20,9 +20,9 @@ REPO = Path(__file__).resolve().parent.parent
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("acq_common",),
     ("formats",),
-    ("protocols",),
-    ("importers", "synthetic"),
-    ("acq_clients", "acq_server", "models"),
+    ("acq_wire",),
+    ("importers", "acq_synthetic"),
+    ("acq_clients", "acq_server", "acq_models"),
     ("replay",),
     ("acq_console",),
     ("bench",),

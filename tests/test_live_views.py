@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from acq_common.errors import ConfigError
 from acq_console.cli import host_port
 from acq_console.layout import lab_layout, parse_ids
 from acq_console.views import active_stations, image_of, json_schema, named
 from acq_console.watch import COMPLETE, INCOMPLETE, RECORDING, LabWatch, run_verdict
-from acq_common.errors import ConfigError
 
 
 def test_cube_faces_are_laid_three_to_a_row_and_scaled_to_8_bits():

@@ -13,10 +13,10 @@ import sys
 import numpy as np
 import pytest
 
+from acq_synthetic.source_signal import source_block
 from formats import validate
 from formats.meta import DEVICE_LOST, DEVICE_RECONNECTED, SOURCE_MARKER
 from importers import load, load_session
-from synthetic.source_signal import source_block
 from tests.support.lsl_ns import SESSION, LslLab, epoch_now, require_lsl_netns, run_counts
 from tests.support.zenoh_router import REPO, handle
 
@@ -39,7 +39,7 @@ START_SLACK_NS = 5_000_000
 LIVE = """
 import json, sys, threading
 import zenoh
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.zenoh_config import ZenohSettings
 from acq_console.feed import LabFeed
 from acq_console.views import named
@@ -54,7 +54,7 @@ def on_samples(samples):
             done.set()
 
 with zenoh.open(settings.client_config(wait=False)) as z:
-    feed = LabFeed(z, P.Keys(settings.prefix), on_samples=on_samples).start()
+    feed = LabFeed(z, messages.Keys(settings.prefix), on_samples=on_samples).start()
     done.wait(60)
     feed.close()
 print(json.dumps(got))

@@ -17,17 +17,17 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
+from acq_synthetic.signals import SignalSource, sample_times
 from formats import open_reader
 from formats.catalog import DEVICES, STREAMS, device_streams, stream
-from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
 from formats.frames import FrameBlock
 from formats.mcap.messages import META_CLOCK, META_FOOTER, META_HEADER
-from formats.mcap.writer import McapWriter
 from formats.mcap.reader import McapReader
+from formats.mcap.ros2_messages import LAYOUTS
 from formats.mcap.validate import validate
+from formats.mcap.writer import McapWriter
 from formats.meta import ClockRecord, Header
-from formats.mcap.ros2_layouts import LAYOUTS
-from synthetic.signals import SignalSource, sample_times
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_765_000_000_000_000_000  # a Unix time in ns (Dec 2025)
@@ -635,7 +635,7 @@ WRITER_CHILD = textwrap.dedent(
     from formats.frames import FrameBlock
     from formats.mcap.io import McapWriter
     from formats.meta import Header
-    from synthetic.signals import SignalSource
+    from acq_synthetic.signals import SignalSource
 
     path, run_s = sys.argv[1], float(sys.argv[2])
     name, rate, per = "tekscan/pressure", 500.0, 5

@@ -12,13 +12,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from acq_models.demo import counter_times, run_on_session
+from acq_models.grasp import discretise
+from acq_synthetic.scenarios import PRIMITIVE_PATTERNS, Shifted, write_recording
+from acq_synthetic.worlds import RECOMMENDED_RUN_S, GraspWorld, SoftnessWorld, WorldClock, make_world, scenario_sources
 from formats.catalog import stream
-from synthetic.worlds import RECOMMENDED_RUN_S, GraspWorld, SoftnessWorld, WorldClock, make_world, scenario_sources
-from models.demo import counter_times, run_on_session
-from formats.regions import PRIMITIVES
-from models.grasp import discretise
-from formats.regions import RegionTable
-from synthetic.scenarios import PRIMITIVE_PATTERNS, Shifted, write_recording
+from formats.regions import PRIMITIVES, RegionTable
 
 PNG = b"\x89PNG\r\n\x1a\n"
 WORLD_T0 = 1_800_000_000.0  # a wall-clock instant (s) for sessions written from files
@@ -191,7 +190,7 @@ def test_softness_scenario_on_written_runs(tmp_path):
     assert m["decided_correct_after_extrapolation"] >= 0.75 * m["decided_after_extrapolation"]
     truth = np.array(m["truth"])
     assert truth.shape == (4, 8) and set(np.unique(truth)) == {0, 1}
-    from models.softness import SoftnessModel, read_presses
+    from acq_models.softness import SoftnessModel, read_presses
 
     presses = read_presses(os.path.join(session, "models", "softness-presses.csv"))
     assert len(presses) == s["presses"]
@@ -212,7 +211,7 @@ def test_softness_on_too_little_data_says_what_is_missing(tmp_path):
 
 
 def test_the_default_path_on_written_runs(tmp_path):
-    from synthetic.signals import SignalSource
+    from acq_synthetic.signals import SignalSource
 
     for k in (1, 2):
         os.makedirs(tmp_path / f"run-{k:03d}")

@@ -7,10 +7,17 @@ import numpy as np
 import pytest
 
 from acq_console.main import main
+from acq_models.grasp import GraspModel
+from acq_models.softness import SoftnessModel, read_presses
+from acq_synthetic.scenarios import (
+    REFERENCE_MATERIALS,
+    GraspScenario,
+    SoftnessScenario,
+    record_grasp,
+    record_softness_run,
+    task_segments,
+)
 from formats.regions import PRIMITIVES
-from models.grasp import GraspModel
-from synthetic.scenarios import REFERENCE_MATERIALS, GraspScenario, SoftnessScenario, record_grasp, record_softness_run, task_segments
-from models.softness import SoftnessModel, read_presses
 
 START_NS = 1_767_225_600_000_000_000
 
@@ -182,7 +189,7 @@ def test_held_out_sequence_recognition(grasp_model, capsys):
     pred = [w["map"] for w in windows]
     for w in windows:
         assert sum(w["posterior"].values()) == pytest.approx(1.0, abs=1e-5)
-    from models.stats import confusion, format_confusion
+    from acq_models.stats import confusion, format_confusion
 
     conf = confusion(truth, pred, PRIMITIVES)
     accuracy = np.trace(conf) / conf.sum()
@@ -196,7 +203,7 @@ def test_held_out_sequence_recognition(grasp_model, capsys):
     assert main(["grasp", "windows", str(path), "--out", str(table)]) == 0
     rc, text, err = run(capsys, "grasp", "eval", "--model", model, "--table", table)
     assert rc == 1 and "labelled" in err
-    from models.grasp import WindowTable
+    from acq_models.grasp import WindowTable
 
     labelled = WindowTable.from_csv(table)
     labelled.labels = _window_truth(scenario, labelled.t_ns, START_NS)
@@ -274,7 +281,7 @@ def test_grasp_scenario_through_the_tekscan_simulator_and_driver(grasp_model, tm
         writer.write_block(FrameBlock.from_frames("tekscan/pressure", frames))
     rec = importers.load(path)
     assert [f.seq for f in frames] == rec.streams["tekscan/pressure"].seq.tolist()
-    from models.grasp import windows_from_recording
+    from acq_models.grasp import windows_from_recording
 
     table = windows_from_recording(rec)
     _, pred = GraspModel.load(model).infer(table)
@@ -298,7 +305,7 @@ def test_a_recording_cut_by_a_crash(grasp_model, tmp_path, capsys):
     rc, _, err = run(capsys, "grasp", "windows", cut, "--no-strict", "--out", tmp_path / "w.csv")
     assert rc == 0, err
     assert "cut.mcap" in err  # the problem is reported
-    from models.grasp import WindowTable
+    from acq_models.grasp import WindowTable
 
     table = WindowTable.from_csv(tmp_path / "w.csv")
     assert 0 < len(table) < 30

@@ -51,7 +51,7 @@ CLIENTS = {
 STATUS_READER = """
 import json, sys
 import zenoh
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.zenoh_config import ZenohSettings
 
 settings = ZenohSettings(connect=[sys.argv[1]])
@@ -59,7 +59,7 @@ with zenoh.open(settings.client_config(wait=False)) as z:
     print("ready", flush=True)
     for _ in sys.stdin:
         try:
-            reply = P.call(z, P.Keys(settings.prefix).coord_cmd, "status", timeout=5)
+            reply = messages.call(z, messages.Keys(settings.prefix).coord_cmd, "status", timeout=5)
         except Exception as exc:
             reply = {"error": f"{type(exc).__name__}: {exc}"}
         print(json.dumps(reply), flush=True)

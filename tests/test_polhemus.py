@@ -13,11 +13,20 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from acq_clients.devices import DeviceOpenError, DeviceReplyError, DeviceState, DeviceTimeout
-from protocols.polhemus import HEADER, NO_ERROR, SYNC, AsciiParser, BinaryParser, euler_to_quat, normalise_output, quat_to_euler, record_dtype
 from acq_clients.devices.polhemus import Liberty
-from acq_common.errors import LibertyConfigError
-from acq_common.errors import HandleError
-from protocols.pty import PtyLink
+from acq_common.errors import HandleError, LibertyConfigError
+from acq_wire.polhemus import (
+    HEADER,
+    NO_ERROR,
+    SYNC,
+    AsciiParser,
+    BinaryParser,
+    euler_to_quat,
+    normalise_output,
+    quat_to_euler,
+    record_dtype,
+)
+from acq_wire.pty import PtyLink
 from replay.sim_polhemus import LibertySimulator
 from tests.support.devices import assert_spread_back, drivers, read_until, simulators
 from tests.support.zenoh_router import wait_until

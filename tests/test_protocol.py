@@ -9,14 +9,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from acq_common import protocol as P
+from acq_common import messages
 from tests.support.zenoh_router import router_endpoint, zclient, zrouter  # noqa: F401  (fixtures)
 
 
 # -- names and paths -------------------------------------------------------------------
 @pytest.mark.parametrize("name", ["glove", "run-1", "a.b_c-9", "X" * 64, "0"])
 def test_safe_names_pass(name):
-    assert P.check_name(name) == name
+    assert messages.check_name(name) == name
 
 
 @pytest.mark.parametrize(
@@ -41,25 +41,25 @@ def test_safe_names_pass(name):
     ],
 )
 def test_unsafe_names_rejected_with_reason(name, why):
-    with pytest.raises(P.ProtocolError, match="client id") as exc:
-        P.check_name(name, "client id")
+    with pytest.raises(messages.ProtocolError, match="client id") as exc:
+        messages.check_name(name, "client id")
     assert why in str(exc.value)
 
 
 @given(st.text(max_size=80))
 def test_any_accepted_name_is_a_plain_file_name(text):
     try:
-        P.check_name(text)
-    except P.ProtocolError:
+        messages.check_name(text)
+    except messages.ProtocolError:
         return
     assert "/" not in text and "\\" not in text and ".." not in text
-    assert text not in (".", "") and len(text) <= P.MAX_NAME_LEN
+    assert text not in (".", "") and len(text) <= messages.MAX_NAME_LEN
     assert text[0].isascii() and text[0].isalnum()
 
 
 @pytest.mark.parametrize("path", ["run-001/glove.xml", "run-123456/g.mcap"])
 def test_relpaths_pass(path):
-    assert P.check_relpath(path) == path
+    assert messages.check_relpath(path) == path
 
 
 @pytest.mark.parametrize(
@@ -68,29 +68,29 @@ def test_relpaths_pass(path):
      "run-001/a.txt", "run-001/.xml", "C:/x.xml", "run-001\\a.xml", "run-001/a..xml", 7],
 )
 def test_bad_relpaths_rejected(path):
-    with pytest.raises(P.ProtocolError):
-        P.check_relpath(path)
+    with pytest.raises(messages.ProtocolError):
+        messages.check_relpath(path)
 
 
 def test_keys_and_client_id_extraction():
-    k = P.Keys("lab1")
+    k = messages.Keys("lab1")
     assert k.client_cmd("glove") == "lab1/clients/glove/cmd"
     assert k.live("glove", "cyberglove/joints") == "lab1/clients/glove/live/cyberglove/joints"
     assert k.client_id_of("lab1/clients/glove/status") == "glove"
-    with pytest.raises(P.ProtocolError):
+    with pytest.raises(messages.ProtocolError):
         k.client_id_of("lab1/clients/../status")
-    with pytest.raises(P.ProtocolError):
+    with pytest.raises(messages.ProtocolError):
         k.client_id_of("other/clients/glove")
-    with pytest.raises(P.ProtocolError):
-        P.Keys("bad prefix")
-    with pytest.raises(P.ProtocolError):
+    with pytest.raises(messages.ProtocolError):
+        messages.Keys("bad prefix")
+    with pytest.raises(messages.ProtocolError):
         k.client("a/b")
 
 
 # -- messages ---------------------------------------------------------------------------
 def test_encode_decode_roundtrip():
-    msg = P.decode(P.request("prepare", session="s1", run=3), ops=P.CLIENT_OPS)
-    assert msg == {"v": P.PROTOCOL_VERSION, "op": "prepare", "session": "s1", "run": 3}
+    msg = messages.decode(messages.request("prepare", session="s1", run=3), ops=messages.CLIENT_OPS)
+    assert msg == {"v": messages.PROTOCOL_VERSION, "op": "prepare", "session": "s1", "run": 3}
 
 
 @pytest.mark.parametrize(
@@ -104,29 +104,29 @@ def test_encode_decode_roundtrip():
         (b'{"v": 99, "op": "ping"}', "protocol version 99"),
         (b'{"v": 1, "op": "format_disk"}', "unknown op 'format_disk'"),
         (b'{"v": 1}', "unknown op None"),
-        (b" " * (P.MAX_MESSAGE_BYTES + 1), "exceeds"),
+        (b" " * (messages.MAX_MESSAGE_BYTES + 1), "exceeds"),
     ],
 )
 def test_bad_messages_rejected(payload, match):
-    with pytest.raises(P.ProtocolError, match=match):
-        P.decode(payload, ops=P.CLIENT_OPS)
+    with pytest.raises(messages.ProtocolError, match=match):
+        messages.decode(payload, ops=messages.CLIENT_OPS)
 
 
 def test_oversized_message_not_encoded():
-    with pytest.raises(P.ProtocolError, match="exceeds"):
-        P.encode({"text": "x" * P.MAX_MESSAGE_BYTES})
+    with pytest.raises(messages.ProtocolError, match="exceeds"):
+        messages.encode({"text": "x" * messages.MAX_MESSAGE_BYTES})
 
 
 def test_check_text_and_int():
-    assert P.check_text("a\tnote\n", "note") == "a\tnote\n"
-    with pytest.raises(P.ProtocolError, match="control characters"):
-        P.check_text("bell\x07", "note")
-    with pytest.raises(P.ProtocolError, match="at most"):
-        P.check_text("x" * (P.MAX_NOTE_LEN + 1), "note")
-    with pytest.raises(P.ProtocolError, match="integer"):
-        P.check_int(True, "run")
-    with pytest.raises(P.ProtocolError, match="out of range"):
-        P.check_int(0, "run", lo=1)
+    assert messages.check_text("a\tnote\n", "note") == "a\tnote\n"
+    with pytest.raises(messages.ProtocolError, match="control characters"):
+        messages.check_text("bell\x07", "note")
+    with pytest.raises(messages.ProtocolError, match="at most"):
+        messages.check_text("x" * (messages.MAX_NOTE_LEN + 1), "note")
+    with pytest.raises(messages.ProtocolError, match="integer"):
+        messages.check_int(True, "run")
+    with pytest.raises(messages.ProtocolError, match="out of range"):
+        messages.check_int(0, "run", lo=1)
 
 
 # -- request/reply over a real router ---------------------------------------------------
@@ -139,29 +139,29 @@ class _Service:
         self.q = session.declare_queryable(key, self.on_query)
 
     def on_query(self, query):
-        P.serve(query, self.handle, ("ping", "set", "boom"))
+        messages.serve(query, self.handle, ("ping", "set", "boom"))
 
     def handle(self, msg):
         if msg["op"] == "boom":
             raise RuntimeError("kaboom")
         if msg["op"] == "set":
-            name = P.check_name(msg.get("name"), "name")
+            name = messages.check_name(msg.get("name"), "name")
             with self.lock:
                 self.applied.append({"name": name})
-        return P.ok(echo=msg["op"])
+        return messages.ok(echo=msg["op"])
 
 
 def test_call_reply_and_errors(zrouter, zclient):
     svc = _Service(zrouter, "handle/test/cmd")
     try:
-        assert P.call(zclient, "handle/test/cmd", "ping")["echo"] == "ping"
-        assert P.call(zclient, "handle/test/cmd", "set", name="ok")["ok"] is True
-        with pytest.raises(P.RemoteError, match="contains a path separator"):
-            P.call(zclient, "handle/test/cmd", "set", name="../../etc")
-        with pytest.raises(P.RemoteError, match="unknown op 'rm'"):
-            P.call(zclient, "handle/test/cmd", "rm")
-        with pytest.raises(P.RemoteError, match="internal error: RuntimeError: kaboom"):
-            P.call(zclient, "handle/test/cmd", "boom")
+        assert messages.call(zclient, "handle/test/cmd", "ping")["echo"] == "ping"
+        assert messages.call(zclient, "handle/test/cmd", "set", name="ok")["ok"] is True
+        with pytest.raises(messages.RemoteError, match="contains a path separator"):
+            messages.call(zclient, "handle/test/cmd", "set", name="../../etc")
+        with pytest.raises(messages.RemoteError, match="unknown op 'rm'"):
+            messages.call(zclient, "handle/test/cmd", "rm")
+        with pytest.raises(messages.RemoteError, match="internal error: RuntimeError: kaboom"):
+            messages.call(zclient, "handle/test/cmd", "boom")
         assert svc.applied == [{"name": "ok"}]  # the bad requests changed nothing
     finally:
         svc.q.undeclare()
@@ -181,8 +181,8 @@ def test_malformed_payload_gets_error_reply(zrouter, zclient):
 
 def test_no_reply_is_a_clear_error(zclient):
     # nobody serves it: the query ends at once, not after the timeout
-    with pytest.raises(P.NoReplyError, match="no reply to 'ping'") as info:
-        P.call(zclient, "handle/clients/nobody/cmd", "ping", timeout=0.3)
+    with pytest.raises(messages.NoReplyError, match="no reply to 'ping'") as info:
+        messages.call(zclient, "handle/clients/nobody/cmd", "ping", timeout=0.3)
     assert "handle/" not in str(info.value)  # key names stay out of what users read...
     assert (info.value.key, info.value.op) == ("handle/clients/nobody/cmd", "ping")  # ...but travel with it
 
@@ -237,8 +237,8 @@ def test_bad_toml_file(tmp_path):
 
 
 def test_at_delays():
-    from acq_server.commands import parse_at
     from acq_common.errors import ConfigError
+    from acq_server.commands import parse_at
 
     assert parse_at("+0.5s") == 0.5 and parse_at("2") == 2.0 and parse_at("+500ms") == 0.5
     for bad in ("soon", "-1s", "+1h", ""):
@@ -265,18 +265,18 @@ def test_call_many_sends_every_request_before_any_reply(zrouter, zclient):
     def answer(query):
         if all_in.wait(10):
             with query:
-                P.serve(query, lambda msg: P.ok(echo=msg["op"]), ("boom",))
+                messages.serve(query, lambda msg: messages.ok(echo=msg["op"]), ("boom",))
 
     qs = [zrouter.declare_queryable(f"handle/fan/{i}", hold) for i in range(n)]
     bad = _Service(zrouter, "handle/fan/bad")
     keys = {f"s{i}": f"handle/fan/{i}" for i in range(n)} | {"silent": "handle/fan/nobody", "bad": "handle/fan/bad"}
     seen = []
     try:
-        out = P.call_many(zclient, keys, "boom", timeout=5.0, on_result=lambda name, r: seen.append(name))
+        out = messages.call_many(zclient, keys, "boom", timeout=5.0, on_result=lambda name, r: seen.append(name))
         assert all(out[f"s{i}"] == {"v": 1, "ok": True, "echo": "boom"} for i in range(n)), out
-        assert isinstance(out["silent"], P.NoReplyError) and "no reply to 'boom'" in str(out["silent"])
+        assert isinstance(out["silent"], messages.NoReplyError) and "no reply to 'boom'" in str(out["silent"])
         assert (out["silent"].key, out["silent"].op) == ("handle/fan/nobody", "boom")
-        assert isinstance(out["bad"], P.RemoteError) and "kaboom" in str(out["bad"])
+        assert isinstance(out["bad"], messages.RemoteError) and "kaboom" in str(out["bad"])
         assert out["bad"].key == "handle/fan/bad"
         assert sorted(seen) == sorted(keys)  # each result reported once
     finally:
@@ -320,7 +320,7 @@ def test_call_many_returns_by_its_deadline_past_a_congested_link(router_endpoint
     services = [_Service(zclient, f"handle/fan/live{i}") for i in range(8)]
     try:
         assert holder.stdout.readline().strip() == b"ready"
-        P.call_many(zrouter, {"stuck": "handle/fan/stuck"}, "ping", timeout=0.5)  # the route is known
+        messages.call_many(zrouter, {"stuck": "handle/fan/stuck"}, "ping", timeout=0.5)  # the route is known
         os.kill(holder.pid, signal.SIGSTOP)
         since = [time.monotonic()]
 
@@ -339,11 +339,11 @@ def test_call_many_returns_by_its_deadline_past_a_congested_link(router_endpoint
             time.sleep(0.05)
         keys = {"stuck": "handle/fan/stuck"} | {f"s{i}": f"handle/fan/live{i}" for i in range(8)}
         t0 = time.monotonic()
-        out = P.call_many(zrouter, keys, "ping", timeout=2.0)
+        out = messages.call_many(zrouter, keys, "ping", timeout=2.0)
         took = time.monotonic() - t0
         assert took < 3.0, f"call_many took {took:.1f} s with a 2 s deadline"
         assert all(out[f"s{i}"]["ok"] is True for i in range(8)), out
-        assert isinstance(out["stuck"], P.NoReplyError) and out["stuck"].key == "handle/fan/stuck"
+        assert isinstance(out["stuck"], messages.NoReplyError) and out["stuck"].key == "handle/fan/stuck"
     finally:
         os.kill(holder.pid, signal.SIGCONT)
         holder.stdin.close()

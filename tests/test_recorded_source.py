@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
+from acq_common.errors import ReplayError
+from acq_synthetic.signals import SignalSource
 from formats.meta import Header
 from formats.recording import Recording, StreamData
 from replay.recorded import RecordedSource
-from acq_common.errors import ReplayError
-from synthetic.signals import SignalSource
 
 
 def _cube(n=50, seed=3):

@@ -8,11 +8,11 @@ import numpy as np
 import psutil
 import pytest
 
+from acq_common.errors import ReplayError
 from acq_console.main import main as handle
 from formats.catalog import DEFAULT_STREAMS, DEVICES
 from importers import load, load_session
 from replay.demo import run_demo
-from acq_common.errors import ReplayError
 from replay.session_replay import format_checks, replay_session
 
 pytestmark = pytest.mark.slow

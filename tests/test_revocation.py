@@ -9,7 +9,7 @@ import os
 
 import pytest
 
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import ConfigError
 from acq_common.zenoh_config import ZenohSettings, open_session
 from acq_server.access import Roles
@@ -36,11 +36,11 @@ def test_revoked_logins_are_refused_after_a_reload_while_the_run_goes_on(tmp_pat
         try:
             assert coord.wait_for_clients(["glove"], 15)
             coord.run_start(at_s=0.2)
-            wait_until(lambda: glove.client.state() == P.RECORDING, 10, "recording")
+            wait_until(lambda: glove.client.state() == messages.RECORDING, 10, "recording")
             with open_session(login("bob").client_config(wait=False), "bob") as z:
-                assert P.call(z, coord.keys.coord_cmd, "note", text="bob")["ok"]
+                assert messages.call(z, coord.keys.coord_cmd, "note", text="bob")["ok"]
             with open_session(login("carol").client_config(wait=False), "carol") as z:
-                assert P.call(z, coord.keys.coord_status, "status")["ok"]
+                assert messages.call(z, coord.keys.coord_status, "status")["ok"]
             lines = read_users(users)
             del lines["bob"]  # bob: his line out of users.txt
             with open(users, "w") as f:
@@ -53,12 +53,12 @@ def test_revoked_logins_are_refused_after_a_reload_while_the_run_goes_on(tmp_pat
             with pytest.raises(ConfigError, match="credentials were not accepted"):
                 open_session(login("bob").client_config(wait=False), "bob", [ep])
             with open_session(login("carol").client_config(wait=False), "carol") as z:
-                with pytest.raises(P.RefusedError):
-                    P.call(z, coord.keys.coord_status, "status")
+                with pytest.raises(messages.RefusedError):
+                    messages.call(z, coord.keys.coord_status, "status")
             with open_session(login("alice").client_config(wait=False), "alice") as z:  # reconnected coordinator
                 wait_until(lambda: _answers(z, coord), 15, "the coordinator's session back through the new router")
             wait_until(lambda: "glove" in coord.registry.alive(), 15, "glove back")
-            assert glove.client.state() == P.RECORDING
+            assert glove.client.state() == messages.RECORDING
             stop = coord.run_stop(at_s=0.2)
             assert stop["clients"]["glove"]["closed"] == "clean"
             with open(roles_path, "a") as f:  # a file that does not load: refused, the running router kept
@@ -72,6 +72,6 @@ def test_revoked_logins_are_refused_after_a_reload_while_the_run_goes_on(tmp_pat
 
 def _answers(z, coord) -> bool:
     try:
-        return P.call(z, coord.keys.coord_status, "status", timeout=2)["ok"]
-    except (P.RefusedError, P.NoReplyError):  # refused while the coordinator's session is not back yet
+        return messages.call(z, coord.keys.coord_status, "status", timeout=2)["ok"]
+    except (messages.RefusedError, messages.NoReplyError):  # refused while the coordinator's session is not back yet
         return False

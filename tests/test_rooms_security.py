@@ -28,7 +28,7 @@ from acq_server.access import Roles
 from acq_server.credentials import init_lab, issue
 from importers import load, load_session
 from tests.support.zenoh_router import REPO, wait_until
-from tests.test_multihost import NetLab, SESSION, ZENOH_PORT, require_netns
+from tests.test_multihost import SESSION, ZENOH_PORT, NetLab, require_netns
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
@@ -50,27 +50,27 @@ ALLOWED = {
 PROBE = r"""
 import json, sys, time
 import zenoh
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.zenoh_config import ZenohSettings
 
 ep, ca, cert, key, rogue_for = sys.argv[1:6]
 s = ZenohSettings(connect=[ep], tls_root_ca=ca, tls_certificate=cert, tls_private_key=key, tls_mtls=True)
-k = P.Keys()
+k = messages.Keys()
 out, calls = {}, []
 
 def can(key_, op, **f):
     try:
-        P.call(z, key_, op, timeout=3, **f)
+        messages.call(z, key_, op, timeout=3, **f)
         return True
-    except P.RefusedError:
+    except messages.RefusedError:
         return False
-    except P.RemoteError:
+    except messages.RemoteError:
         return True  # answered: the command reached its target
 
 def rogue(q):
     calls.append(str(q.key_expr))
     t = time.time_ns() + 5 * 10**9
-    q.reply(q.key_expr, P.encode({"ok": True, "t2": t, "t3": t, "id": "glove"}))
+    q.reply(q.key_expr, messages.encode({"ok": True, "t2": t, "t3": t, "id": "glove"}))
 
 with zenoh.open(s.client_config(wait=False)) as z:
     out["status"] = can(k.coord_status, "status")
@@ -86,7 +86,7 @@ with zenoh.open(s.client_config(wait=False)) as z:
     t_end = time.monotonic() + 3.0  # the clients publish live data at 10 Hz and probe the time every second
     live = False
     while time.monotonic() < t_end:
-        forged.put(P.encode({"id": rogue_for, "state": "error", "error": "pwned"}))
+        forged.put(messages.encode({"id": rogue_for, "state": "error", "error": "pwned"}))
         live = live or sub.try_recv() is not None
         time.sleep(0.1)
     out["live"] = live
@@ -100,7 +100,7 @@ print(json.dumps(out), flush=True)
 STATUS_READER = r"""
 import json, sys
 import zenoh
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.zenoh_config import ZenohSettings
 
 ep, ca, cert, key = sys.argv[1:5]
@@ -109,7 +109,7 @@ with zenoh.open(s.client_config(wait=False)) as z:
     print("ready", flush=True)
     for _ in sys.stdin:
         try:
-            reply = P.call(z, P.Keys().coord_status, "status", timeout=5)
+            reply = messages.call(z, messages.Keys().coord_status, "status", timeout=5)
         except Exception as exc:
             reply = {"error": f"{type(exc).__name__}: {exc}"}
         print(json.dumps(reply), flush=True)

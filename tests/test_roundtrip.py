@@ -22,10 +22,10 @@ from hypothesis.extra import numpy as hnp
 
 import formats
 import importers
+from acq_synthetic.recordings import SyntheticDevice, synth_header, write_synthetic
 from formats.catalog import DEVICES, STREAMS, stream
 from formats.frames import FrameBlock
 from formats.meta import ClockRecord, Header
-from synthetic.recordings import SyntheticDevice, synth_header, write_synthetic
 from importers.convert import convert
 
 XSD = Path(__file__).resolve().parent.parent / "formats" / "xml" / "recording.xsd"

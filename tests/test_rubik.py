@@ -16,12 +16,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from acq_clients.devices import DeviceState, driver_class
-from acq_common.errors import DeviceOpenError
-from protocols.rubik import DBC_PATH, CubeAssembler, CubeLayout, load_layout
-from acq_common.errors import CubeLayoutError, UnsafeInterfaceError
 from acq_clients.devices.rubik import RubikCube
+from acq_common.errors import CubeLayoutError, DeviceOpenError, UnsafeInterfaceError
+from acq_synthetic.signals import SignalSource
+from acq_wire.rubik import DBC_PATH, CubeAssembler, CubeLayout, load_layout
 from formats.catalog import RUBIK_FACES
-from synthetic.signals import SignalSource
 from replay.sim_rubik import RubikSimulator
 from replay.simulators import open_simulator
 
@@ -129,10 +128,12 @@ def test_dbc_follows_the_protocol():
         faces, idx = set(), []
         for p in msg.positions.tolist():
             if p < len(RUBIK_FACES) * N_TAXELS:
-                faces.add(RUBIK_FACES[p // N_TAXELS]); idx.append(p % N_TAXELS)
+                faces.add(RUBIK_FACES[p // N_TAXELS])
+                idx.append(p % N_TAXELS)
             else:
                 q = p - len(RUBIK_FACES) * N_TAXELS
-                faces.add(RUBIK_FACES[q // 3]); idx.append(N_TAXELS + q % 3)
+                faces.add(RUBIK_FACES[q // 3])
+                idx.append(N_TAXELS + q % 3)
         (face,) = faces
         k = msg.frame_id - FACE_BASES[face]
         assert k in (0, 4, 8) and idx == [k, k + 1, k + 2, k + 3], msg.name

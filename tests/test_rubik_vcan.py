@@ -18,7 +18,7 @@ import pytest
 
 from acq_clients.devices import DeviceState
 from acq_clients.devices.rubik import RubikCube
-from protocols.rubik import load_layout
+from acq_wire.rubik import load_layout
 from replay.sim_rubik import RubikSimulator
 from tests.test_rubik import SpySource, check_end_to_end, read_until, sample_values
 

@@ -22,11 +22,11 @@ import pytest
 from acq_clients.client import AcqClient
 from acq_clients.client_options import ClientOptions
 from acq_clients.devices import driver_class
-from acq_common import protocol as P
+from acq_common import messages
 from acq_common.errors import ConfigError
+from acq_common.zenoh_config import ZenohSettings, open_session
 from acq_server.coordinator import Coordinator
 from acq_server.credentials import add_user, init_lab, issue
-from acq_common.zenoh_config import ZenohSettings, open_session
 from importers import load
 from importers.align import fit_clock
 from replay.simulators import open_simulator
@@ -110,14 +110,14 @@ def lab(tmp_path_factory):
         assert lab.coord.wait_for_clients(["glove"], 15), "the glove client did not register with its login"
         res = lab.coord.run_start(name="guarded", at_s=0.2)
         assert res["clients"]["glove"]["ok"], res
-        wait_until(lambda: lab.glove.client.state() == P.RECORDING, 10, "glove recording")
+        wait_until(lambda: lab.glove.client.state() == messages.RECORDING, 10, "glove recording")
         yield lab
     finally:
         lab.close()
 
 
 def _recording(lab) -> None:
-    assert lab.glove.client.state() == P.RECORDING and lab.glove.client.recorder is not None
+    assert lab.glove.client.state() == messages.RECORDING and lab.glove.client.recorder is not None
     assert abs(lab.glove.client.estimate.offset_ns) < 50_000_000 and lab.glove.client.clock_jumps == 0
 
 
@@ -139,42 +139,42 @@ def test_role_allows_and_refuses(lab, user):
 
     def rogue(query):
         rogue_calls.append(str(query.key_expr))
-        query.reply(query.key_expr, P.encode({"ok": True, "t2": time.time_ns() + 5 * 10**9,
+        query.reply(query.key_expr, messages.encode({"ok": True, "t2": time.time_ns() + 5 * 10**9,
                                               "t3": time.time_ns() + 5 * 10**9, "id": "glove"}))
     try:
         keys = lab.coord.keys
         # status (coord/status) and run commands (coord/cmd)
         if "status" in allowed:
-            assert P.call(z, keys.coord_status, "status")["session"] == "sec"
+            assert messages.call(z, keys.coord_status, "status")["session"] == "sec"
         else:
-            with pytest.raises(P.RefusedError, match="access control"):
-                P.call(z, keys.coord_status, "status")
+            with pytest.raises(messages.RefusedError, match="access control"):
+                messages.call(z, keys.coord_status, "status")
         runs_before = len(lab.coord.session.runs)
         if "cmd" in allowed:
-            assert P.call(z, keys.coord_cmd, "note", text=f"from {user}")["session"] == "sec"
+            assert messages.call(z, keys.coord_cmd, "note", text=f"from {user}")["session"] == "sec"
         else:
-            with pytest.raises(P.RefusedError, match="access control"):
-                P.call(z, keys.coord_cmd, "run_stop", at_s=0.1)
-            with pytest.raises(P.RefusedError, match="access control"):
-                P.call(z, keys.coord_cmd, "run_start", name="forged", at_s=0.1)
+            with pytest.raises(messages.RefusedError, match="access control"):
+                messages.call(z, keys.coord_cmd, "run_stop", at_s=0.1)
+            with pytest.raises(messages.RefusedError, match="access control"):
+                messages.call(z, keys.coord_cmd, "run_start", name="forged", at_s=0.1)
             assert len(lab.coord.session.runs) == runs_before
         # nobody but the coordinator reaches a client: abort, and reading its files
-        with pytest.raises(P.RefusedError, match="access control"):
-            P.call(z, keys.client_cmd("glove"), "abort", reason="pwned")
-        with pytest.raises(P.RefusedError, match="access control"):
-            P.call(z, keys.client_files("glove"), "list", session="sec")
-        with pytest.raises(P.RefusedError, match="access control"):
-            P.call(z, keys.client_files("glove"), "read", session="sec", path="run-001/glove.mcap", offset=0, size=100)
+        with pytest.raises(messages.RefusedError, match="access control"):
+            messages.call(z, keys.client_cmd("glove"), "abort", reason="pwned")
+        with pytest.raises(messages.RefusedError, match="access control"):
+            messages.call(z, keys.client_files("glove"), "list", session="sec")
+        with pytest.raises(messages.RefusedError, match="access control"):
+            messages.call(z, keys.client_files("glove"), "read", session="sec", path="run-001/glove.mcap", offset=0, size=100)
         # declaring coord/time and another client's keys: dropped by the router
         ents = [z.declare_queryable(keys.time, rogue), z.declare_queryable(keys.coord_cmd, rogue),
                 z.declare_queryable(keys.client_cmd("glove"), rogue), z.liveliness().declare_token(keys.client("ghost")),
                 z.declare_queryable(keys.client_files("glove"), rogue)]
         forged = z.declare_publisher(keys.client_status("glove"))
-        forged.put(P.encode({"id": "glove", "state": "error", "error": "pwned"}))
+        forged.put(messages.encode({"id": "glove", "state": "error", "error": "pwned"}))
         probes_before = lab.glove.client.estimate.t_ns
         wait_until(lambda: lab.glove.client.estimate.t_ns > probes_before, 5, "a fresh glove time probe")
-        assert P.call(lab.coord.z, keys.client_cmd("glove"), "ping")["id"] == "glove"
-        assert lab.coord.call("glove", "state")["status"]["state"] == P.RECORDING
+        assert messages.call(lab.coord.z, keys.client_cmd("glove"), "ping")["id"] == "glove"
+        assert lab.coord.call("glove", "state")["status"]["state"] == messages.RECORDING
         time.sleep(SILENCE_S)
         assert rogue_calls == [], f"{user}'s queryables were asked: {rogue_calls}"
         assert "ghost" not in lab.coord.registry.alive()
@@ -316,12 +316,12 @@ def test_forged_time_reference_mid_run_is_flagged_not_applied(tmp_path):
             assert coord.wait_for_clients(["glove"], 15)
             wait_until(lambda: glove.client.estimate is not None, 10, "a first offset estimate")
             res = coord.run_start(at_s=0.2)
-            wait_until(lambda: glove.client.state() == P.RECORDING, 10, "recording")
+            wait_until(lambda: glove.client.state() == messages.RECORDING, 10, "recording")
             coord._entities[0].undeclare()  # the genuine time service goes away ...
 
             def forged(query):  # ... and something answers 5 s ahead
                 t = time.time_ns() + 5 * 10**9
-                query.reply(query.key_expr, P.encode({"ok": True, "t2": t, "t3": t}))
+                query.reply(query.key_expr, messages.encode({"ok": True, "t2": t, "t3": t}))
             fake = coord.z.declare_queryable(coord.keys.time, forged)
             wait_until(lambda: glove.client.clock_jumps >= 2, 10, "the jump to be noticed")
             status = coord.call("glove", "state")["status"]
@@ -362,8 +362,8 @@ def test_hostile_coordinator_reply_is_a_clear_error(tmp_path):
     replies = iter(HOSTILE * 2)
     with zenoh.open(ZenohSettings(listen=[ep]).router_config()) as fake:
         def answer(query):
-            query.reply(query.key_expr, P.encode(next(replies), limit=P.MAX_REPLY_BYTES))
-        qs = [fake.declare_queryable(k, answer) for k in (P.Keys().coord_status, P.Keys().coord_cmd)]
+            query.reply(query.key_expr, messages.encode(next(replies), limit=messages.MAX_REPLY_BYTES))
+        qs = [fake.declare_queryable(k, answer) for k in (messages.Keys().coord_status, messages.Keys().coord_cmd)]
         for _ in HOSTILE:
             code, out, err = handle("status", "--connect", ep, "--timeout", "3")
             assert code == 1 and "error:" in err and "Traceback" not in err + out, err
@@ -403,12 +403,12 @@ def lab_for_collect(tmp_path):
             def files(query):
                 msg = json.loads(query.payload.to_bytes())
                 if msg["op"] == "list":
-                    query.reply(query.key_expr, P.ok(files=[
+                    query.reply(query.key_expr, messages.ok(files=[
                         {"path": "run-001/cube.mcap", "size": 1000, "complete": True, "sha256": "0" * 64},
                         {"path": "run-001/cube.xml", "size": 100 * 1024**3, "complete": True, "sha256": "0" * 64}]))
                     return
                 calls["read"] += 1  # claims a 20 MB file and sends what was asked
-                query.reply(query.key_expr, b"x" * msg["size"], attachment=P.encode(
+                query.reply(query.key_expr, b"x" * msg["size"], attachment=messages.encode(
                     {"offset": msg["offset"], "n": msg["size"], "size": 20_000_000}))
             tok = z.liveliness().declare_token(coord.keys.client("cube"))
             q = z.declare_queryable(coord.keys.client_files("cube"), files)
@@ -416,7 +416,7 @@ def lab_for_collect(tmp_path):
                 assert coord.wait_for_clients(["glove", "cube"], 15, with_status=False)
                 coord.wait_for_clients(["glove"], 15)
                 coord.run_start(at_s=0.1, clients=["glove"])
-                wait_until(lambda: glove.client.state() == P.RECORDING, 10, "recording")
+                wait_until(lambda: glove.client.state() == messages.RECORDING, 10, "recording")
                 coord.run_stop(at_s=0.1)
                 yield coord, tmp_path, calls
             finally:
@@ -437,7 +437,7 @@ def test_server_without_credentials_is_not_reachable_from_the_network(tmp_path, 
     if reason:
         pytest.skip(reason)
     with LabNetwork(["coord", "op"], subnet="10.231.113") as net:
-        remote = f"tcp/{net.addr['coord']}:{P.DEFAULT_PORT}"
+        remote = f"tcp/{net.addr['coord']}:{messages.DEFAULT_PORT}"
 
         def status_from_op():
             return net.run("op", [sys.executable, "-m", "acq_console.main", "status", "--connect", remote,
@@ -449,20 +449,20 @@ def test_server_without_credentials_is_not_reachable_from_the_network(tmp_path, 
         server = procs(["server", "--data", str(tmp_path / "d1"), "--session", "n1"], str(tmp_path / "s1.log"),
                        wrap=net.cmd("coord", []))
         server.wait_log("coordinator ready")
-        assert f"listening on {P.DEFAULT_LISTEN}" in server.log()
+        assert f"listening on {messages.DEFAULT_LISTEN}" in server.log()
         assert local_status().returncode == 0  # the operator on the server's own computer reaches it
         out = status_from_op()
         assert out.returncode == 1 and "nothing accepted the connection" in out.stderr, out.stderr
         server.terminate()
 
         refused = net.run("coord", [sys.executable, "-m", "acq_console.main", "server", "--listen",
-                                    f"tcp/0.0.0.0:{P.DEFAULT_PORT}", "--data", str(tmp_path / "d2")],
+                                    f"tcp/0.0.0.0:{messages.DEFAULT_PORT}", "--data", str(tmp_path / "d2")],
                           capture_output=True, text=True, cwd=REPO, timeout=60)
         assert refused.returncode == 1 and "refusing to listen on tcp/0.0.0.0:7447 without authentication" in refused.stderr
         assert "--insecure-open-network" in refused.stderr
         assert not (tmp_path / "d2").exists()  # refused before anything was created
 
-        server = procs(["server", "--listen", f"tcp/0.0.0.0:{P.DEFAULT_PORT}", "--insecure-open-network",
+        server = procs(["server", "--listen", f"tcp/0.0.0.0:{messages.DEFAULT_PORT}", "--insecure-open-network",
                         "--data", str(tmp_path / "d3"), "--session", "n3"], str(tmp_path / "s3.log"),
                        wrap=net.cmd("coord", []))
         server.wait_log("coordinator ready")

@@ -12,10 +12,10 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from acq_clients.devices import DeviceError, DeviceOpenError, DeviceReplyError, DeviceState, driver_class
-from protocols.framing import FrameDecoder
-from protocols.sensing_can import SENSING_CAN_FORMAT, pack_sample, unpack_samples
 from acq_clients.devices.sensing_can import SensingCan
-from synthetic.signals import SignalSource, sample_times
+from acq_synthetic.signals import SignalSource, sample_times
+from acq_wire.framing import FrameDecoder
+from acq_wire.sensing_can import SENSING_CAN_FORMAT, pack_sample, unpack_samples
 from replay.sim_sensing_can import SensingCanSimulator
 from replay.sim_tekscan import BLOCK
 from replay.simulators import open_simulator

@@ -5,9 +5,9 @@ import time
 import pytest
 import serial
 
-from protocols.pty import PtyLink
-from protocols.link import SerialLink
-from protocols.streaming import SerialSimulator
+from acq_wire.link import SerialLink
+from acq_wire.pty import PtyLink
+from acq_wire.streaming import SerialSimulator
 
 
 class Counter(SerialSimulator):
@@ -165,7 +165,7 @@ def test_a_group_serves_many_simulators_from_one_thread_on_one_grid():
     stream starts on the group's grid, so that those at one rate send at the same instants."""
     import threading
 
-    from protocols.streaming import SimulatorGroup
+    from acq_wire.streaming import SimulatorGroup
 
     period_ns = 10_000_000
     sims = [Counter(SerialLink(pty=PtyLink()), rate_hz=1e9 / period_ns, keep_truth=True) for _ in range(3)]

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from acq_clients.devices.cyberglove import CyberGlove
+from acq_common.errors import SimHostError
+from acq_synthetic.signals import SignalSource
 from formats.meta import Header
 from formats.recording import Recording, StreamData
 from replay.recorded import RecordedSource
-from acq_common.errors import SimHostError
 from replay.sim_host import SimProcess
-from synthetic.signals import SignalSource
 from tests.support.devices import read_until
 
 

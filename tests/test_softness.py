@@ -5,7 +5,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.align_streams import overlap, resample
 from acq_common.errors import (
     AlignmentError,
     FitError,
@@ -15,8 +14,8 @@ from acq_common.errors import (
     NotEnoughDataError,
     SingularCovarianceError,
 )
-from formats.regions import FingertipPad
-from models.softness import (
+from acq_models.align_streams import overlap, resample
+from acq_models.softness import (
     ContactSeries,
     PressFit,
     PressSegment,
@@ -32,7 +31,8 @@ from models.softness import (
     read_presses,
     write_presses,
 )
-from models.stats import gaussian_logpdf
+from acq_models.stats import gaussian_logpdf
+from formats.regions import FingertipPad
 
 AREA = 1 / 6.2
 
@@ -288,7 +288,7 @@ def test_presses_table_round_trip_and_garbage(tmp_path):
 
 # --- the simulated scenario is physically consistent ------------------------------------------
 def test_scenario_pad_and_tracker_agree():
-    from synthetic.scenarios import REFERENCE_MATERIALS, SoftnessScenario
+    from acq_synthetic.scenarios import REFERENCE_MATERIALS, SoftnessScenario
 
     scenario = SoftnessScenario.calibration(REFERENCE_MATERIALS[1], 3, seed=2, tracker_noise_cm=0.0, element_noise=0.0)
     t = np.arange(0, scenario.duration_s, 0.01)

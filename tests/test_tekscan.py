@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from acq_clients.devices import DeviceOpenError, DeviceReplyError, DeviceState, driver_class
-from protocols.framing import FrameDecoder
 from acq_clients.devices.tekscan import TekscanGrip
-from protocols.tekscan import TEKSCAN_FORMAT
 from acq_common.errors import BridgeError
-from protocols.tekscan_bridge import BridgeServer
-from protocols.link import SerialLink
-from protocols.pty import PtyLink
-from synthetic.signals import SignalSource, sample_times
+from acq_synthetic.signals import SignalSource, sample_times
+from acq_wire.framing import FrameDecoder
+from acq_wire.link import SerialLink
+from acq_wire.pty import PtyLink
+from acq_wire.tekscan import TEKSCAN_FORMAT
+from acq_wire.tekscan_bridge import BridgeServer
 from replay.sim_tekscan import BLOCK, SyntheticBackend, TekscanBridgeSimulator
 from replay.simulators import open_simulator
 from tests.support.devices import assert_spread_back, drivers, read_until, simulators
@@ -288,7 +288,7 @@ def test_bridge_program_serves_a_backend_named_on_the_command_line():
     import subprocess
     import sys
 
-    cmd = [sys.executable, "-m", "protocols.tekscan_bridge", "--listen", "127.0.0.1:0",
+    cmd = [sys.executable, "-m", "acq_wire.tekscan_bridge", "--listen", "127.0.0.1:0",
            "--backend", "replay.sim_tekscan:SyntheticBackend", "--map", "grip.mp", "--sensitivity", "9"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     dev = None
@@ -314,7 +314,7 @@ def test_bridge_program_serves_a_backend_named_on_the_command_line():
 
 
 def test_backend_specs_and_listen_addresses():
-    from protocols.tekscan_bridge import load_backend, parse_listen
+    from acq_wire.tekscan_bridge import load_backend, parse_listen
 
     assert isinstance(load_backend("replay.sim_tekscan:SyntheticBackend", sensors=2), SyntheticBackend)
     with pytest.raises(BridgeError, match="expected 'package.module:Class'"):

@@ -15,7 +15,7 @@ import pytest
 
 from importers import load, load_session
 from tests.support.zenoh_router import first_instant, wait_until
-from tests.test_multihost import NetLab, SESSION, ZENOH_PORT, require_netns
+from tests.test_multihost import SESSION, ZENOH_PORT, NetLab, require_netns
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
 

@@ -10,13 +10,13 @@ from datetime import datetime, timezone
 import numpy as np
 import pytest
 
+from acq_synthetic.recordings import synthesize
 from formats import open_writer, validate
 from formats import source_streams as ss
 from formats.frames import FrameBlock
 from formats.meta import SOURCE_MARKER, Event, Header
 from formats.xdf import XdfStream, XdfWriter
 from importers import load
-from synthetic.recordings import synthesize
 from tests.support.zenoh_router import handle
 
 pyxdf = pytest.importorskip("pyxdf")

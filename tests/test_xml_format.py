@@ -19,14 +19,14 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from formats import catalog, detect_format, open_reader
 from acq_common.errors import CorruptRecordingError, FormatError, TruncatedRecordingError
+from acq_synthetic.signals import SignalSource, sample_times
+from formats import catalog, detect_format, open_reader
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Header
 from formats.xml.reader import BLOCK_SAMPLES, XmlReader
 from formats.xml.validate import schema_path, validate
 from formats.xml.writer import XmlWriter
-from synthetic.signals import SignalSource, sample_times
 
 T0 = 1_765_664_808_000_000_000
 XMLLINT = shutil.which("xmllint")
@@ -706,15 +706,10 @@ def test_sigkill_leaves_every_sample_older_than_the_flush_interval(tmp_path, nam
 
 def test_a_full_disk_leaves_whole_lines_and_room_for_the_footer(tmp_path):
     """A write that fails part way is rolled back to the last whole line; the footer then fits."""
-    import resource
 
-    from formats import Header
-    from acq_common.errors import FormatError
     from formats.xml.reader import XmlReader
-    from formats.xml.writer import XmlWriter
 
     path = tmp_path / "full.xml"
-    header = Header(device="tekscan", streams=["tekscan/pressure"])
     script = f"""
 import resource, signal, numpy as np
 from formats import Header, FrameBlock

@@ -1,5 +1,5 @@
 """Capture backends of the camera driver: a V4L2 device (linuxpy), or the simulated
-camera's capture link (protocols/camera_link.py). Both give the same buffers: the
+camera's capture link (acq_wire/camera_link.py). Both give the same buffers: the
 camera's timestamp (ns of its clock), its sequence number, its flags, the bytes."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from acq_common.errors import DeviceDisconnected, DeviceOpenError, DeviceOptionError
-from protocols.camera_link import (
+from acq_wire.camera_link import (
     FLAG_TSTAMP_SOE,
     MAX_LINE,
     BufferParser,

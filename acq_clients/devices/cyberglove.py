@@ -24,8 +24,7 @@ from acq_common.errors import (
     DeviceTimeout,
     GloveConfigError,
 )
-from formats.frames import Frame
-from protocols.cyberglove import (
+from acq_wire.cyberglove import (
     BAUDRATE,
     CTRL_C,
     GloveParser,
@@ -34,6 +33,7 @@ from protocols.cyberglove import (
     rate_counters,
     reply_error,
 )
+from formats.frames import Frame
 
 from .base import DeviceState
 from .ports import open_serial

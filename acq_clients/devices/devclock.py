@@ -68,7 +68,7 @@ DRIFT_EVERY_BINS = 10
 
 
 @dataclass(frozen=True)
-class ClockFit:
+class DeviceClockFit:
     """The mapping in force: ``t = d + offset_ns + drift * (d - d_ref_ns)``, within ``bound_ns``."""
 
     d_ref_ns: int
@@ -93,7 +93,7 @@ class DeviceClock:
         self._rate = 0.0  # the device's rate against its period, as drift (0, or a faster rate followed)
         self._crystal = 0.0  # the drift in force before a faster rate was followed (restored if it is not confirmed)
         self.restarts = -1
-        self.fit: ClockFit | None = None
+        self.fit: DeviceClockFit | None = None
         self._y0 = 0  # integer base of the offsets (floats near 1e18 would lose nanoseconds)
         self.restart("start")
 
@@ -225,7 +225,7 @@ class DeviceClock:
             self._bins[b] = (d, y)
             self._set_point(b, d, y)
         self._a = min(self._a, y - self.drift * (d - self._ref))  # never above a read
-        self.fit = ClockFit(self._ref, self._y0 + int(round(self._a)), self.drift * 1e6, self._bound, len(self._bins),
+        self.fit = DeviceClockFit(self._ref, self._y0 + int(round(self._a)), self.drift * 1e6, self._bound, len(self._bins),
                             self.restarts, self._reason)
 
     def _set_point(self, b: int, d: int, y: int) -> None:
@@ -416,7 +416,7 @@ class ArrivalGate:
         return m
 
 
-def device_clock_record(device: str, fit: ClockFit, t_ns: int) -> ClockRecord:
+def device_clock_record(device: str, fit: DeviceClockFit, t_ns: int) -> ClockRecord:
     """A file's record of the device-clock fit in force at client time ``t_ns``."""
     return ClockRecord(kind="device", t_ns=int(t_ns), offset_ns=fit.offset_ns, error_ns=fit.bound_ns,
                        fields={"device": device, "d_ref_ns": fit.d_ref_ns, "drift_ppm": round(fit.drift_ppm, 4),

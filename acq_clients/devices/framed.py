@@ -1,7 +1,7 @@
 """Driver side of the project's framing (Tekscan bridge, sensing can): a framed port and the driver base class.
 
-The codec itself (:class:`protocols.framing.FrameDecoder`, :class:`~protocols.framing.FrameFormat`)
-is shared with the device side in :mod:`protocols.framing`.
+The codec itself (:class:`acq_wire.framing.FrameDecoder`, :class:`~acq_wire.framing.FrameFormat`)
+is shared with the device side in :mod:`acq_wire.framing`.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import time
 from typing import Any, ClassVar
 
 from acq_clients.devices.base import Device
-from acq_clients.devices.ports import fd_alive, open_serial, plain_fd, read_waiting
 from acq_clients.devices.devclock import COUNTER_SLACK_NS
+from acq_clients.devices.ports import fd_alive, open_serial, plain_fd, read_waiting
 from acq_common.errors import (
     DeviceDisconnected,
     DeviceError,
@@ -21,9 +21,7 @@ from acq_common.errors import (
     DeviceTimeout,
 )
 from acq_common.transports import SERIAL, Transport
-from formats.catalog import DEFAULT_STREAMS, stream
-from formats.frames import Frame
-from protocols.framing import (
+from acq_wire.framing import (
     KIND_DATA,
     KIND_ERROR,
     QUIET_S,
@@ -35,6 +33,8 @@ from protocols.framing import (
     parse_fields,
     split_command,
 )
+from formats.catalog import DEFAULT_STREAMS, stream
+from formats.frames import Frame
 
 
 class FramedPort:

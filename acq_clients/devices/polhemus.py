@@ -23,9 +23,7 @@ from acq_common.errors import (
     DeviceTimeout,
     LibertyConfigError,
 )
-from formats.catalog import POLHEMUS_MAX_STATIONS
-from formats.frames import Frame
-from protocols.polhemus import (
+from acq_wire.polhemus import (
     BAUDRATE,
     CTRL_U,
     CTRL_V,
@@ -42,10 +40,12 @@ from protocols.polhemus import (
     normalise_output,
     take_records,
 )
+from formats.catalog import POLHEMUS_MAX_STATIONS
+from formats.frames import Frame
 
 from .base import DeviceState
-from .ports import open_serial
 from .devclock import COUNTER_SLACK_NS
+from .ports import open_serial
 from .serial_device import SerialDevice
 
 
@@ -232,7 +232,7 @@ class Liberty(SerialDevice):
         return frames
 
     def _plausible(self, new: StationRecords) -> StationRecords:
-        """The station records the tracker can have sent (:func:`protocols.polhemus.implausible`);
+        """The station records the tracker can have sent (:func:`acq_wire.polhemus.implausible`);
         the others are rejected by reason."""
         whys = implausible(new, self.active)
         if not any(whys):

@@ -37,14 +37,14 @@ import numpy as np
 
 from acq_common.errors import DeviceDisconnected, DeviceOpenError
 from acq_common.transports import CAN
-from formats.frames import Frame
-from protocols.rubik import (
+from acq_wire.rubik import (
     DEFAULT_BITRATE,
     DEVICE,
     CubeAssembler,
     load_layout,
     resolve_bus_config,
 )
+from formats.frames import Frame
 
 from .base import Device, DeviceState
 

@@ -19,15 +19,15 @@ from typing import Any
 import numpy as np
 
 from acq_common.errors import DeviceOpenError
-from formats.catalog import SENSING_CAN_ACCEL, SENSING_CAN_TAXELS
-from formats.frames import Frame
-from protocols.framing import Packet
-from protocols.sensing_can import (
+from acq_wire.framing import Packet
+from acq_wire.sensing_can import (
     MAX_RATE_HZ,
     MIN_RATE_HZ,
     SENSING_CAN_FORMAT,
     unpack_samples,
 )
+from formats.catalog import SENSING_CAN_ACCEL, SENSING_CAN_TAXELS
+from formats.frames import Frame
 
 from .framed import FramedSerialDevice
 

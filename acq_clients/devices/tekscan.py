@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 
 from acq_common.errors import DeviceOpenError
+from acq_wire.framing import Packet, parse_fields
+from acq_wire.tekscan import MIN_PERIOD_US, TEKSCAN_FORMAT
 from formats.catalog import TEKSCAN_PRESSURE
 from formats.frames import Frame
-from protocols.framing import Packet, parse_fields
-from protocols.tekscan import MIN_PERIOD_US, TEKSCAN_FORMAT
 
 from .framed import FramedSerialDevice
 

@@ -23,7 +23,7 @@ import numpy as np
 from acq_common.errors import FormatError
 from formats.base import write_all
 from formats.crc import crc32
-from formats.mcap import records as R
+from formats.mcap import records
 from formats.meta import ClockRecord, Event, Footer, StreamStats
 
 from . import cdr
@@ -57,7 +57,7 @@ class FramesMcapWriter:
         self._chunk = bytearray()
         self._entries: dict[int, list[tuple[int, int]]] = {}
         self._t0 = self._t1 = None
-        self._chunk_indexes: list[R.ChunkIndex] = []
+        self._chunk_indexes: list[records.ChunkIndex] = []
         self._meta_index: list[tuple[int, int, str]] = []
         self._counts: dict[int, int] = {}
         self._closed = False
@@ -65,14 +65,14 @@ class FramesMcapWriter:
         self._channels = {name: i + 1 for i, name in enumerate(header.streams)}
         texts = dict(cdr.schema_of(header.encoding(n)) for n in header.streams)  # CompressedImage, CompressedVideo
         schema_ids = {name: i + 1 for i, name in enumerate(texts)}
-        self._schema = b"".join(R.schema_record(schema_ids[name], name, SCHEMA_ENCODING, text.encode())
+        self._schema = b"".join(records.schema_record(schema_ids[name], name, SCHEMA_ENCODING, text.encode())
                                 for name, text in texts.items())
         self._schema_count = len(schema_ids)
         self._channel_recs = b"".join(
-            R.channel_record(cid, schema_ids[cdr.schema_of(header.encoding(name))[0]], topic(name), MESSAGE_ENCODING,
+            records.channel_record(cid, schema_ids[cdr.schema_of(header.encoding(name))[0]], topic(name), MESSAGE_ENCODING,
                              {"stream": name, "encoding": header.encoding(name)})
             for name, cid in self._channels.items())
-        self._emit(R.MAGIC + R.header_record(PROFILE, LIBRARY) + self._schema + self._channel_recs)
+        self._emit(records.MAGIC + records.header_record(PROFILE, LIBRARY) + self._schema + self._channel_recs)
         self._metadata(META_HEADER, header.to_dict())
         self._stop = threading.Event()
         if background_flush:
@@ -86,7 +86,7 @@ class FramesMcapWriter:
         if cid is None:
             raise FormatError(f"{self.path}: stream {frame.stream} is not in the header")
         msg = cdr.encode(frame.t_ns, frame.stream, frame.data, frame.encoding)
-        rec = R.message_record(cid, frame.seq, frame.t_ns, frame.read_ns, msg)
+        rec = records.message_record(cid, frame.seq, frame.t_ns, frame.read_ns, msg)
         with self._lock:
             self._check_open()
             if not self._chunk:
@@ -150,7 +150,7 @@ class FramesMcapWriter:
                 self.footer.rejected = {k: int(v) for k, v in (rejected or {}).items() if v}
                 self.footer.closed, self.footer.reason = closed, reason
                 self._metadata(META_FOOTER, self.footer.to_dict())
-                self._emit(R.data_end_record(0))
+                self._emit(records.data_end_record(0))
                 self._summary()
             finally:
                 self._closed = True
@@ -172,7 +172,7 @@ class FramesMcapWriter:
         self._pos += len(data)
 
     def _metadata(self, name: str, obj: dict) -> None:
-        rec = R.metadata_record(name, {"json": json.dumps(obj, default=str)})
+        rec = records.metadata_record(name, {"json": json.dumps(obj, default=str)})
         self._meta_index.append((self._pos, len(rec), name))
         self._emit(rec)
 
@@ -180,16 +180,16 @@ class FramesMcapWriter:
         if not self._chunk:
             return
         data = bytes(self._chunk)
-        chunk = R.chunk_record(self._t0, self._t1, len(data), crc32(data), "", data)
+        chunk = records.chunk_record(self._t0, self._t1, len(data), crc32(data), "", data)
         start = self._pos
         indexes, offsets, at = [], {}, start + len(chunk)
         for cid, entries in sorted(self._entries.items()):
-            rec = R.message_index_record(cid, np.array(entries, dtype=R.MESSAGE_INDEX_ENTRY))
+            rec = records.message_index_record(cid, np.array(entries, dtype=records.MESSAGE_INDEX_ENTRY))
             offsets[cid] = at
             at += len(rec)
             indexes.append(rec)
         self._emit(chunk + b"".join(indexes))
-        self._chunk_indexes.append(R.ChunkIndex(self._t0, self._t1, start, len(chunk), offsets,
+        self._chunk_indexes.append(records.ChunkIndex(self._t0, self._t1, start, len(chunk), offsets,
                                                 at - start - len(chunk), "", len(data), len(data)))
         self._chunk.clear()
         self._entries.clear()
@@ -197,26 +197,26 @@ class FramesMcapWriter:
 
     def _summary(self) -> None:
         summary_start = self._pos
-        stats = R.Statistics(
+        stats = records.Statistics(
             message_count=sum(self._counts.values()), schema_count=self._schema_count, channel_count=len(self._channels),
             metadata_count=len(self._meta_index), chunk_count=len(self._chunk_indexes),
             message_start_time=min((c.message_start_time for c in self._chunk_indexes), default=0),
             message_end_time=max((c.message_end_time for c in self._chunk_indexes), default=0),
             channel_message_counts=dict(self._counts))
-        groups = [(R.OP_SCHEMA, self._schema), (R.OP_CHANNEL, self._channel_recs),
-                  (R.OP_STATISTICS, R.statistics_record(stats)),
-                  (R.OP_METADATA_INDEX, b"".join(R.metadata_index_record(*m) for m in self._meta_index)),
-                  (R.OP_CHUNK_INDEX, b"".join(R.chunk_index_record(c) for c in self._chunk_indexes))]
+        groups = [(records.OP_SCHEMA, self._schema), (records.OP_CHANNEL, self._channel_recs),
+                  (records.OP_STATISTICS, records.statistics_record(stats)),
+                  (records.OP_METADATA_INDEX, b"".join(records.metadata_index_record(*m) for m in self._meta_index)),
+                  (records.OP_CHUNK_INDEX, b"".join(records.chunk_index_record(c) for c in self._chunk_indexes))]
         summary, offsets = bytearray(), []
         for opcode, data in groups:
             if data:
-                offsets.append(R.summary_offset_record(opcode, summary_start + len(summary), len(data)))
+                offsets.append(records.summary_offset_record(opcode, summary_start + len(summary), len(data)))
                 summary += data
         offset_start = summary_start + len(summary)
         summary += b"".join(offsets)
-        head = R.footer_body_head(summary_start, offset_start)
+        head = records.footer_body_head(summary_start, offset_start)
         crc = crc32(head, crc32(bytes(summary))) & 0xFFFFFFFF
-        self._emit(bytes(summary) + head + crc.to_bytes(4, "little") + R.MAGIC)
+        self._emit(bytes(summary) + head + crc.to_bytes(4, "little") + records.MAGIC)
 
 
 def _flush_loop(ref: weakref.ref[FramesMcapWriter], stop: threading.Event, interval: float) -> None:

@@ -15,7 +15,7 @@ from collections.abc import Iterator
 
 from acq_common.errors import CorruptRecordingError, FormatError, RecordError
 from formats.crc import crc32
-from formats.mcap import records as R
+from formats.mcap import records
 from formats.meta import ClockRecord, Event, Footer
 
 from . import cdr
@@ -39,7 +39,7 @@ class FramesMcapReader:
         self.cut = False
         self._f = open(self.path, "rb")
         size = os.fstat(self._f.fileno()).st_size
-        if size < len(R.MAGIC):
+        if size < len(records.MAGIC):
             raise FormatError(f"{self.path}: too short for MCAP ({size} bytes)")
         self._buf = mmap.mmap(self._f.fileno(), 0, access=mmap.ACCESS_READ)
         self._channels: dict[int, str] = {}
@@ -62,20 +62,20 @@ class FramesMcapReader:
 
     def _read_start(self) -> int:
         buf = self._buf
-        if buf[: len(R.MAGIC)] != R.MAGIC:
+        if buf[: len(records.MAGIC)] != records.MAGIC:
             raise FormatError(f"{self.path}: not an MCAP file")
-        pos = len(R.MAGIC)
+        pos = len(records.MAGIC)
         for op, body, nxt in self._records(pos, len(buf)):
-            if op == R.OP_HEADER:
-                c = R.Cursor(body)
+            if op == records.OP_HEADER:
+                c = records.Cursor(body)
                 c.string()
                 if c.string() != LIBRARY:
                     raise FormatError(f"{self.path}: an MCAP file, but not a camera recording")
-            elif op == R.OP_CHANNEL:
-                ch = R.parse_channel(body)
+            elif op == records.OP_CHANNEL:
+                ch = records.parse_channel(body)
                 self._channels[ch.id] = ch.metadata.get("stream", ch.topic.lstrip("/"))
-            elif op == R.OP_METADATA:
-                name, meta = R.parse_metadata(body)
+            elif op == records.OP_METADATA:
+                name, meta = records.parse_metadata(body)
                 if name == META_HEADER:
                     self._header = CameraHeader.from_dict(json.loads(meta["json"]))
                     return nxt
@@ -85,11 +85,11 @@ class FramesMcapReader:
         """(opcode, body, next position) of each whole record in ``buf[pos:end]``."""
         buf = self._buf
         while pos < end:
-            if pos + R.RECORD_PREFIX > end:
+            if pos + records.RECORD_PREFIX > end:
                 self._cut(pos)
                 return
-            op, n = R.read_prefix(buf, pos)
-            start = pos + R.RECORD_PREFIX
+            op, n = records.read_prefix(buf, pos)
+            start = pos + records.RECORD_PREFIX
             if start + n > end:
                 self._cut(pos)
                 return
@@ -103,13 +103,13 @@ class FramesMcapReader:
     def frames(self) -> Iterator[EncodedFrame]:
         """Every frame in the file, in file order, with its bytes."""
         for op, body, _ in self._records(self._body_start, len(self._buf)):
-            if op == R.OP_CHUNK:
+            if op == records.OP_CHUNK:
                 yield from self._chunk(body)
-            elif op == R.OP_MESSAGE:
+            elif op == records.OP_MESSAGE:
                 yield self._message(body)
-            elif op == R.OP_METADATA:
-                self._meta(*R.parse_metadata(body))
-            elif op == R.OP_DATA_END:
+            elif op == records.OP_METADATA:
+                self._meta(*records.parse_metadata(body))
+            elif op == records.OP_DATA_END:
                 return
 
     def places(self) -> Iterator[tuple[str, int, int, int, int]]:
@@ -119,24 +119,24 @@ class FramesMcapReader:
         base = memoryview(self._buf)
         for op, body, nxt in self._records(self._body_start, len(self._buf)):
             start = nxt - len(body)
-            if op == R.OP_MESSAGE:
+            if op == records.OP_MESSAGE:
                 yield self._place(body, start)
-            elif op == R.OP_DATA_END:
+            elif op == records.OP_DATA_END:
                 return
-            elif op == R.OP_CHUNK:
-                head = R.parse_chunk_head(body, 0, len(body))
+            elif op == records.OP_CHUNK:
+                head = records.parse_chunk_head(body, 0, len(body))
                 data = body[head.records[0] : head.records[1]]
                 if head.compression or (head.uncompressed_crc and crc32(data) & 0xFFFFFFFF != head.uncompressed_crc):
                     self._damaged(f"chunk of {head.message_start_time}..{head.message_end_time} unreadable: skipped")
                     continue
                 at = start + head.records[0]
                 for rop, rec, rnxt in _inner(data):
-                    if rop == R.OP_MESSAGE:
+                    if rop == records.OP_MESSAGE:
                         yield self._place(rec, at + rnxt - len(rec))
         del base
 
     def _place(self, body: memoryview, offset: int) -> tuple[str, int, int, int, int]:
-        cid, seq, log_time = R.Cursor(body).unpack(_MESSAGE_HEAD)[:3]
+        cid, seq, log_time = records.Cursor(body).unpack(_MESSAGE_HEAD)[:3]
         return self._channels.get(cid, f"channel{cid}"), log_time, seq, offset, len(body)
 
     def frame_at_place(self, offset: int, length: int) -> EncodedFrame:
@@ -165,7 +165,7 @@ class FramesMcapReader:
             self.footer = Footer.from_dict(obj)
 
     def _chunk(self, body: memoryview) -> Iterator[EncodedFrame]:
-        head = R.parse_chunk_head(body, 0, len(body))
+        head = records.parse_chunk_head(body, 0, len(body))
         data = body[head.records[0] : head.records[1]]
         if head.compression:
             self._damaged(f"chunk compressed with {head.compression!r}; camera files store chunks uncompressed")
@@ -174,16 +174,16 @@ class FramesMcapReader:
             self._damaged(f"chunk of {head.message_start_time}..{head.message_end_time} fails its CRC: skipped")
             return
         for op, rec, _ in _inner(data):
-            if op == R.OP_MESSAGE:
+            if op == records.OP_MESSAGE:
                 yield self._message(rec)
-            elif op == R.OP_CHANNEL:
-                ch = R.parse_channel(rec)
+            elif op == records.OP_CHANNEL:
+                ch = records.parse_channel(rec)
                 self._channels[ch.id] = ch.metadata.get("stream", ch.topic.lstrip("/"))
 
     def _message(self, body: memoryview) -> EncodedFrame:
-        c = R.Cursor(body)
+        c = records.Cursor(body)
         cid, seq, log_time, publish_time = c.u16(), c.u32(), c.u64(), c.u64()
-        _, _, data, fmt = cdr.decode(body[R.MESSAGE_FIXED :])
+        _, _, data, fmt = cdr.decode(body[records.MESSAGE_FIXED :])
         data = bytes(data)
         key = h264_key(data) if fmt == "h264" else True
         return EncodedFrame(self._channels.get(cid, f"channel{cid}"), log_time, seq, data, fmt, publish_time, key)
@@ -202,10 +202,10 @@ class FramesMcapReader:
 def _inner(data: memoryview) -> Iterator[tuple[int, memoryview, int]]:
     pos = 0
     while pos < len(data):
-        if pos + R.RECORD_PREFIX > len(data):
+        if pos + records.RECORD_PREFIX > len(data):
             raise RecordError("chunk records cut")
-        op, n = R.read_prefix(data, pos)
-        start = pos + R.RECORD_PREFIX
+        op, n = records.read_prefix(data, pos)
+        start = pos + records.RECORD_PREFIX
         yield op, data[start : start + n], start + n
         pos = start + n
 

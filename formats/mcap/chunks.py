@@ -16,12 +16,12 @@ import numpy as np
 from acq_common.errors import ChunkError
 from formats.crc import crc32
 
-from . import records as R
+from . import records
 
 _local = threading.local()
 
 
-def decompress(mm, head: R.ChunkHead) -> bytes:
+def decompress(mm, head: records.ChunkHead) -> bytes:
     """The records of the chunk ``head`` from the file's mapping ``mm``, decompressed and checked (ChunkError if not)."""
     start, end = head.records
     try:
@@ -52,14 +52,14 @@ def decompress(mm, head: R.ChunkHead) -> bytes:
 
 def split_records(data: bytes, streams: dict) -> list[tuple[int, np.ndarray]]:
     """Per-channel record arrays of a decompressed chunk (one view when it holds one channel only)."""
-    if len(data) >= R.RECORD_PREFIX + 2 and data[0] == R.OP_MESSAGE:
+    if len(data) >= records.RECORD_PREFIX + 2 and data[0] == records.OP_MESSAGE:
         cid = struct.unpack_from("<H", data, 9)[0]
         st = streams.get(cid)
         if st is not None and len(data) % st.dtype.itemsize == 0:
             rec = np.frombuffer(data, dtype=st.dtype)
             if (
-                (rec["opcode"] == R.OP_MESSAGE).all()
-                and (rec["length"] == st.dtype.itemsize - R.RECORD_PREFIX).all()
+                (rec["opcode"] == records.OP_MESSAGE).all()
+                and (rec["length"] == st.dtype.itemsize - records.RECORD_PREFIX).all()
                 and (rec["channel_id"] == cid).all()
             ):
                 return [(cid, rec)]
@@ -71,18 +71,18 @@ def _decode_mixed(data: bytes, streams: dict) -> list[tuple[int, np.ndarray]]:
     starts: dict[int, list[int]] = {}
     pos, size = 0, len(data)
     while pos < size:
-        if size - pos < R.RECORD_PREFIX:
+        if size - pos < records.RECORD_PREFIX:
             raise ChunkError(f"record prefix cut at chunk offset {pos}")
-        op, n = R.read_prefix(data, pos)
-        end = pos + R.RECORD_PREFIX + n
-        if end > size or op not in R.KNOWN_OPCODES:
+        op, n = records.read_prefix(data, pos)
+        end = pos + records.RECORD_PREFIX + n
+        if end > size or op not in records.KNOWN_OPCODES:
             raise ChunkError(f"bad record at chunk offset {pos} (opcode 0x{op:02x}, length {n})")
-        if op == R.OP_MESSAGE:
-            if n < R.MESSAGE_FIXED:
+        if op == records.OP_MESSAGE:
+            if n < records.MESSAGE_FIXED:
                 raise ChunkError(f"message record of {n} bytes at chunk offset {pos}")
             cid = struct.unpack_from("<H", data, pos + 9)[0]
             st = streams.get(cid)
-            if st is not None and R.RECORD_PREFIX + n != st.dtype.itemsize:
+            if st is not None and records.RECORD_PREFIX + n != st.dtype.itemsize:
                 raise ChunkError(f"{st.name} message of {n} bytes at chunk offset {pos}, expected the fixed layout")
             starts.setdefault(cid, []).append(pos)
         pos = end

@@ -1,6 +1,6 @@
 """MCAP recordings: writer, reader and validator (see docs/format-mcap.md).
 
-The implementation lives in small modules: :mod:`formats.mcap.ros2_layouts`
+The implementation lives in small modules: :mod:`formats.mcap.ros2_messages`
 (message types and their fixed CDR layouts), :mod:`formats.mcap.records`
 (record encoding), :mod:`formats.mcap.messages` (record names and
 message layouts), :mod:`formats.mcap.seq` (64-bit seq over the 32-bit MCAP

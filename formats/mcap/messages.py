@@ -16,8 +16,8 @@ import numpy as np
 
 from formats.frames import FrameBlock
 
-from . import records as R
-from .ros2_layouts import CdrLayout
+from . import records
+from .ros2_messages import CdrLayout
 from .seq import SeqState
 
 PROFILE = "ros2"
@@ -49,7 +49,7 @@ _PACK_STAMP = struct.Struct("<II").pack_into
 
 def record_dtype(lay: CdrLayout) -> np.dtype:
     """Structured dtype of one complete MCAP Message record of ``lay``'s stream."""
-    base = R.RECORD_PREFIX + R.MESSAGE_FIXED
+    base = records.RECORD_PREFIX + records.MESSAGE_FIXED
     fields = {
         "opcode": (np.dtype("u1"), 0),
         "length": (np.dtype("<u8"), 1),

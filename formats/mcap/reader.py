@@ -3,7 +3,7 @@
 The file is memory-mapped and scanned record by record (see
 :mod:`formats.mcap.scan`); ``blocks()`` then decompresses one chunk at a time
 and views its message records as a structured array (every message of a
-stream has the same layout, :mod:`formats.mcap.ros2_layouts`), so no Python code
+stream has the same layout, :mod:`formats.mcap.ros2_messages`), so no Python code
 runs per message. Chunks that mix channels (other writers) are split by
 channel first.
 """
@@ -19,19 +19,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from acq_common.errors import ChunkError, CorruptRecordingError, FormatError, TruncatedRecordingError, UnknownStreamError
+from acq_common.errors import (
+    ChunkError,
+    CorruptRecordingError,
+    FormatError,
+    TruncatedRecordingError,
+    UnknownStreamError,
+)
 from formats.base import RecordingReader
 from formats.catalog import known_stream
-from formats.source_streams import declare_from_config
 from formats.frames import FrameBlock
 from formats.memory import empty_array
 from formats.meta import ClockRecord, Event, Footer, Header
 from formats.recording import Recording, StreamData
+from formats.source_streams import declare_from_config
 
-from . import records as R
+from . import records
 from .chunks import decompress, split_records
 from .messages import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER, record_dtype
-from .ros2_layouts import CdrLayout, layout
+from .ros2_messages import CdrLayout, layout
 from .scan import ChunkEntry, Damage, MetadataEntry, Scan, crc_problems, scan
 from .seq import SeqState
 
@@ -256,7 +262,7 @@ class McapReader(RecordingReader):
                 out[name] = StreamData(name, data.t_ns[:n], data.seq[:n], data.values[:n], data.read_ns[:n])
         return self._recording(out)
 
-    def _allocate(self, stats: R.Statistics) -> dict[str, StreamData]:
+    def _allocate(self, stats: records.Statistics) -> dict[str, StreamData]:
         out = {}
         for cid, st in self._streams.items():
             n = stats.channel_message_counts.get(cid, 0)
@@ -273,7 +279,7 @@ class McapReader(RecordingReader):
                          events=self.events)
 
     # -- parallel fill ------------------------------------------------------
-    def _places(self, stats: R.Statistics) -> list[dict[int, tuple[int, int]]] | None:
+    def _places(self, stats: records.Statistics) -> list[dict[int, tuple[int, int]]] | None:
         """Per chunk, channel -> (first row, rows) in the output, from the message indexes;
         None when they do not add up to the statistics or a chunk rebases a sequence."""
         places, filled = [], dict.fromkeys(self._streams, 0)

@@ -10,6 +10,7 @@ import struct
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from acq_common.errors import RecordError
 
 MAGIC = b"\x89MCAP0\r\n"

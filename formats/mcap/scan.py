@@ -17,11 +17,11 @@ import numpy as np
 
 from formats.crc import crc32
 
-from . import records as R
+from . import records
 from .seq import META_SEQ_BASE
 
 _RESYNC_OPS = np.array(
-    [R.OP_SCHEMA, R.OP_CHANNEL, R.OP_CHUNK, R.OP_MESSAGE_INDEX, R.OP_METADATA, R.OP_DATA_END], dtype=np.uint8
+    [records.OP_SCHEMA, records.OP_CHANNEL, records.OP_CHUNK, records.OP_MESSAGE_INDEX, records.OP_METADATA, records.OP_DATA_END], dtype=np.uint8
 )
 _RESYNC_WINDOW = 1 << 20
 
@@ -38,7 +38,7 @@ class Damage:
 class ChunkEntry:
     offset: int
     length: int  # whole record, prefix included
-    head: R.ChunkHead
+    head: records.ChunkHead
     index: dict[int, np.ndarray] = field(default_factory=dict)  # channel -> message index entries
     seq_base: "MetadataEntry | None" = None  # a handle.seq_base record right before the chunk
 
@@ -62,15 +62,15 @@ class Scan:
     size: int
     profile: str = ""
     library: str = ""
-    schemas: dict[int, R.Schema] = field(default_factory=dict)
-    channels: dict[int, R.Channel] = field(default_factory=dict)
+    schemas: dict[int, records.Schema] = field(default_factory=dict)
+    channels: dict[int, records.Channel] = field(default_factory=dict)
     chunks: list[ChunkEntry] = field(default_factory=list)
     metadata: list[MetadataEntry] = field(default_factory=list)
     loose_messages: int = 0
     data_end: int | None = None  # offset of the Data End record
     data_crc: int | None = None
-    statistics: R.Statistics | None = None
-    chunk_indexes: list[R.ChunkIndex] = field(default_factory=list)
+    statistics: records.Statistics | None = None
+    chunk_indexes: list[records.ChunkIndex] = field(default_factory=list)
     metadata_indexes: list[tuple[int, int, str]] = field(default_factory=list)
     summary_offsets: list[tuple[int, int, int]] = field(default_factory=list)
     footer: tuple[int, int, int] | None = None
@@ -84,22 +84,22 @@ class Scan:
 
 def complete_tail(buf, size: int) -> bool:
     """True when the file ends with a Footer record and the closing magic."""
-    if size < 2 * len(R.MAGIC) + R.FOOTER_RECORD_LEN:
+    if size < 2 * len(records.MAGIC) + records.FOOTER_RECORD_LEN:
         return False
-    if bytes(buf[size - 8 : size]) != R.MAGIC:
+    if bytes(buf[size - 8 : size]) != records.MAGIC:
         return False
-    op, n = R.read_prefix(buf, size - 8 - R.FOOTER_RECORD_LEN)
-    return op == R.OP_FOOTER and n == 20
+    op, n = records.read_prefix(buf, size - 8 - records.FOOTER_RECORD_LEN)
+    return op == records.OP_FOOTER and n == 20
 
 
 def scan(buf, size: int) -> Scan:
     """Scan ``buf`` (bytes-like of ``size`` bytes, e.g. an mmap) from the leading magic on."""
     sc = Scan(size)
     head = bytes(buf[: min(size, 8)])
-    if size < len(R.MAGIC) and R.MAGIC.startswith(head):
+    if size < len(records.MAGIC) and records.MAGIC.startswith(head):
         sc.damage.append(Damage(size, f"file ends {size} bytes into the MCAP magic", truncated=True))
         return sc
-    if head != R.MAGIC:
+    if head != records.MAGIC:
         sc.damage.append(Damage(0, f"does not start with the MCAP magic (starts with {head!r})"))
         return sc
     complete = complete_tail(buf, size)
@@ -107,25 +107,25 @@ def scan(buf, size: int) -> Scan:
     pos = 8
     last_chunk: ChunkEntry | None = None
     while pos < limit:
-        if limit - pos < R.RECORD_PREFIX:
+        if limit - pos < records.RECORD_PREFIX:
             sc.damage.append(Damage(pos, f"file ends {limit - pos} bytes into a record prefix", truncated=True))
             break
-        op, n = R.read_prefix(buf, pos)
-        end = pos + R.RECORD_PREFIX + n
+        op, n = records.read_prefix(buf, pos)
+        end = pos + records.RECORD_PREFIX + n
         if end > limit and not complete and _plausible_partial(buf, pos, op, n, limit):
             what = _describe_partial(buf, pos, op, limit)
             sc.damage.append(Damage(pos, f"file ends inside {what}", truncated=True))
             break
         try:
-            if op not in R.KNOWN_OPCODES:
-                raise R.RecordError(f"unknown opcode 0x{op:02x}")
+            if op not in records.KNOWN_OPCODES:
+                raise records.RecordError(f"unknown opcode 0x{op:02x}")
             if end > limit:
-                raise R.RecordError(f"record length {n} runs past the end of the data")
+                raise records.RecordError(f"record length {n} runs past the end of the data")
             if not _next_prefix_ok(buf, end, limit, complete) and not _exact(buf, pos, op, n, end):
                 # a garbage length; a record that checks out exactly is kept and the damage starts after it
-                raise R.RecordError(f"record length {n} does not lead to another record")
+                raise records.RecordError(f"record length {n} does not lead to another record")
             last_chunk = _take(sc, buf, pos, op, end, last_chunk)
-        except R.RecordError as exc:
+        except records.RecordError as exc:
             nxt = _resync(sc, buf, pos + 1, limit)
             sc.damage.append(Damage(pos, f"bad record: {exc}", end=nxt))
             if nxt is None:
@@ -133,7 +133,7 @@ def scan(buf, size: int) -> Scan:
             pos = nxt
             continue
         pos = end
-        if op == R.OP_FOOTER:
+        if op == records.OP_FOOTER:
             if not complete:
                 sc.damage.append(Damage(pos, "file ends without the closing MCAP magic", truncated=True))
             break
@@ -142,48 +142,48 @@ def scan(buf, size: int) -> Scan:
 
 def _take(sc: Scan, buf, pos: int, op: int, end: int, last_chunk: ChunkEntry | None) -> ChunkEntry | None:
     """Parse one record into ``sc``; returns the chunk that message indexes belong to."""
-    start = pos + R.RECORD_PREFIX
-    body = memoryview(buf)[start:end] if op != R.OP_CHUNK else None
-    if op == R.OP_CHUNK:
-        head = R.parse_chunk_head(buf, start, end)
-        if head.compression not in R.COMPRESSIONS:
-            raise R.RecordError(f"unknown chunk compression {head.compression!r}")
+    start = pos + records.RECORD_PREFIX
+    body = memoryview(buf)[start:end] if op != records.OP_CHUNK else None
+    if op == records.OP_CHUNK:
+        head = records.parse_chunk_head(buf, start, end)
+        if head.compression not in records.COMPRESSIONS:
+            raise records.RecordError(f"unknown chunk compression {head.compression!r}")
         entry = ChunkEntry(pos, end - pos, head)
         if sc.metadata and sc.metadata[-1].end == pos and sc.metadata[-1].name == META_SEQ_BASE:
             entry.seq_base = sc.metadata[-1]
         sc.chunks.append(entry)
         return entry
-    if op == R.OP_MESSAGE_INDEX:
-        ch, entries = R.parse_message_index(body)
+    if op == records.OP_MESSAGE_INDEX:
+        ch, entries = records.parse_message_index(body)
         if last_chunk is not None:
             last_chunk.index[ch] = entries
         return last_chunk
-    if op == R.OP_HEADER:
-        c = R.Cursor(body)
+    if op == records.OP_HEADER:
+        c = records.Cursor(body)
         sc.profile, sc.library = c.string(), c.string()
-    elif op == R.OP_SCHEMA:
-        s = R.parse_schema(body)
+    elif op == records.OP_SCHEMA:
+        s = records.parse_schema(body)
         sc.schemas.setdefault(s.id, s)
-    elif op == R.OP_CHANNEL:
-        chan = R.parse_channel(body)
+    elif op == records.OP_CHANNEL:
+        chan = records.parse_channel(body)
         sc.channels.setdefault(chan.id, chan)
-    elif op == R.OP_METADATA:
-        name, data = R.parse_metadata(body)
+    elif op == records.OP_METADATA:
+        name, data = records.parse_metadata(body)
         sc.metadata.append(MetadataEntry(pos, name, data, end))
-    elif op == R.OP_MESSAGE:
+    elif op == records.OP_MESSAGE:
         sc.loose_messages += 1
-    elif op == R.OP_DATA_END:
-        sc.data_end, sc.data_crc = pos, R.Cursor(body).u32()
-    elif op == R.OP_STATISTICS:
-        sc.statistics = R.parse_statistics(body)
-    elif op == R.OP_CHUNK_INDEX:
-        sc.chunk_indexes.append(R.parse_chunk_index(body))
-    elif op == R.OP_METADATA_INDEX:
-        sc.metadata_indexes.append(R.parse_metadata_index(body))
-    elif op == R.OP_SUMMARY_OFFSET:
-        sc.summary_offsets.append(R.parse_summary_offset(body))
-    elif op == R.OP_FOOTER:
-        sc.footer, sc.footer_offset = R.parse_footer(body), pos
+    elif op == records.OP_DATA_END:
+        sc.data_end, sc.data_crc = pos, records.Cursor(body).u32()
+    elif op == records.OP_STATISTICS:
+        sc.statistics = records.parse_statistics(body)
+    elif op == records.OP_CHUNK_INDEX:
+        sc.chunk_indexes.append(records.parse_chunk_index(body))
+    elif op == records.OP_METADATA_INDEX:
+        sc.metadata_indexes.append(records.parse_metadata_index(body))
+    elif op == records.OP_SUMMARY_OFFSET:
+        sc.summary_offsets.append(records.parse_summary_offset(body))
+    elif op == records.OP_FOOTER:
+        sc.footer, sc.footer_offset = records.parse_footer(body), pos
     return None
 
 
@@ -194,32 +194,32 @@ def _next_prefix_ok(buf, end: int, limit: int, complete: bool) -> bool:
     """Does a record (or the end of the data) follow at ``end``? Catches garbage lengths."""
     if end == limit:
         return True
-    if limit - end < R.RECORD_PREFIX:
+    if limit - end < records.RECORD_PREFIX:
         return not complete
-    op, n = R.read_prefix(buf, end)
-    if op not in R.KNOWN_OPCODES:
+    op, n = records.read_prefix(buf, end)
+    if op not in records.KNOWN_OPCODES:
         return False
-    return end + R.RECORD_PREFIX + n <= limit or (not complete and _plausible_partial(buf, end, op, n, limit))
+    return end + records.RECORD_PREFIX + n <= limit or (not complete and _plausible_partial(buf, end, op, n, limit))
 
 
 def _plausible_partial(buf, pos: int, op: int, n: int, limit: int) -> bool:
     """Could a record cut by the end of the file start at ``pos`` (rather than garbage)?"""
-    if op not in R.KNOWN_OPCODES:
+    if op not in records.KNOWN_OPCODES:
         return False
-    if op != R.OP_CHUNK:
+    if op != records.OP_CHUNK:
         return n <= _MAX_SMALL_RECORD
-    head_end = pos + R.RECORD_PREFIX + 28
+    head_end = pos + records.RECORD_PREFIX + 28
     if limit < head_end + 4:
         return True  # too little left to tell
     clen = int.from_bytes(bytes(buf[head_end : head_end + 4]), "little")
     if limit < head_end + 4 + clen:
         return clen <= 16
-    return bytes(buf[head_end + 4 : head_end + 4 + clen]).decode(errors="replace") in R.COMPRESSIONS
+    return bytes(buf[head_end + 4 : head_end + 4 + clen]).decode(errors="replace") in records.COMPRESSIONS
 
 
 def _describe_partial(buf, pos: int, op: int, limit: int) -> str:
     have = limit - pos
-    if op == R.OP_CHUNK and have >= R.RECORD_PREFIX + 24:
+    if op == records.OP_CHUNK and have >= records.RECORD_PREFIX + 24:
         t0, t1 = np.frombuffer(bytes(buf[pos + 9 : pos + 25]), "<u8").tolist()
         return f"a chunk record at byte {pos} ({have} bytes present; it held messages of t_ns {t0}..{t1})"
     return f"a record (opcode 0x{op:02x}) at byte {pos} ({have} bytes present)"
@@ -227,20 +227,20 @@ def _describe_partial(buf, pos: int, op: int, limit: int) -> str:
 
 def _plausible(buf, pos: int, limit: int) -> bool:
     """Does a record that verifies start at ``pos``, followed by another record prefix or the end?"""
-    if limit - pos < R.RECORD_PREFIX:
+    if limit - pos < records.RECORD_PREFIX:
         return False
-    op, n = R.read_prefix(buf, pos)
-    end = pos + R.RECORD_PREFIX + n
-    if op not in R.KNOWN_OPCODES or end > limit:
+    op, n = records.read_prefix(buf, pos)
+    end = pos + records.RECORD_PREFIX + n
+    if op not in records.KNOWN_OPCODES or end > limit:
         return False
     if not _exact(buf, pos, op, n, end):
         return False
     if end == limit:
         return True
-    if limit - end < R.RECORD_PREFIX:
+    if limit - end < records.RECORD_PREFIX:
         return False
-    op2, n2 = R.read_prefix(buf, end)
-    return op2 in R.KNOWN_OPCODES and end + R.RECORD_PREFIX + n2 <= limit
+    op2, n2 = records.read_prefix(buf, end)
+    return op2 in records.KNOWN_OPCODES and end + records.RECORD_PREFIX + n2 <= limit
 
 
 def _exact(buf, pos: int, op: int, n: int, end: int) -> bool:
@@ -249,29 +249,29 @@ def _exact(buf, pos: int, op: int, n: int, end: int) -> bool:
     (Normal parsing tolerates trailing bytes, which the MCAP spec reserves for new fields;
     a candidate found in garbage must fit exactly to be believed.)
     """
-    start = pos + R.RECORD_PREFIX
+    start = pos + records.RECORD_PREFIX
     try:
-        if op == R.OP_CHUNK:
-            head = R.parse_chunk_head(buf, start, end)
-            return head.compression in R.COMPRESSIONS and head.message_start_time <= head.message_end_time
-        if op == R.OP_DATA_END:
+        if op == records.OP_CHUNK:
+            head = records.parse_chunk_head(buf, start, end)
+            return head.compression in records.COMPRESSIONS and head.message_start_time <= head.message_end_time
+        if op == records.OP_DATA_END:
             return n == 4
         body = memoryview(buf)[start:end]
-        c = R.Cursor(body)
-        if op == R.OP_MESSAGE_INDEX:
+        c = records.Cursor(body)
+        if op == records.OP_MESSAGE_INDEX:
             c.u16()
             c.bytes32()
-        elif op == R.OP_METADATA:
+        elif op == records.OP_METADATA:
             c.string()
             c.str_map()
-        elif op == R.OP_SCHEMA:
+        elif op == records.OP_SCHEMA:
             c.u16(), c.string(), c.string(), c.bytes32()
-        elif op == R.OP_CHANNEL:
+        elif op == records.OP_CHANNEL:
             c.u16(), c.u16(), c.string(), c.string(), c.str_map()
         else:
             return False
         return c.pos == n
-    except R.RecordError:
+    except records.RecordError:
         return False
 
 
@@ -300,7 +300,7 @@ def crc_problems(buf, sc: "Scan") -> list[str]:
         if summary_start and crc:
             if summary_start > sc.footer_offset:
                 return out + [f"footer summary_start {summary_start} is past the footer"]
-            got = crc32(memoryview(buf)[summary_start : sc.footer_offset + R.RECORD_PREFIX + 16])
+            got = crc32(memoryview(buf)[summary_start : sc.footer_offset + records.RECORD_PREFIX + 16])
             if got != crc:
                 out.append(f"summary CRC mismatch (stored {crc:08x}, computed {got:08x})")
     return out

@@ -7,15 +7,15 @@ import os
 
 import numpy as np
 
-from formats.crc import crc32
-
-from . import records as R
 from formats.catalog import known_stream
-from formats.source_streams import declare_from_config
-from .scan import MetadataEntry, Scan, crc_problems, scan
-from .messages import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
+from formats.crc import crc32
 from formats.meta import ClockRecord, Event, Footer, Header
-from .ros2_layouts import layout
+from formats.source_streams import declare_from_config
+
+from . import records
+from .messages import EVENTS_SCHEMA, EVENTS_TOPIC, META_CLOCK, META_EVENT, META_FOOTER, META_HEADER
+from .ros2_messages import layout
+from .scan import MetadataEntry, Scan, crc_problems, scan
 
 
 def validate(path: str | os.PathLike) -> list[str]:
@@ -105,7 +105,7 @@ class _Validator:
         for entry in self.sc.chunks:
             try:
                 found = _check_chunk(self.buf, entry)
-            except R.RecordError as exc:
+            except records.RecordError as exc:
                 self.out.append(f"chunk at byte {entry.offset}: {exc}")
                 continue
             for cid, times in found.items():
@@ -189,28 +189,28 @@ def _check_chunk(buf, entry) -> dict[int, np.ndarray]:
         else:
             data = raw
     except Exception as exc:  # the codecs' own error types
-        raise R.RecordError(f"cannot decompress: {exc}") from exc
+        raise records.RecordError(f"cannot decompress: {exc}") from exc
     if len(data) != head.uncompressed_size:
-        raise R.RecordError(f"uncompressed size {len(data)}, chunk says {head.uncompressed_size}")
+        raise records.RecordError(f"uncompressed size {len(data)}, chunk says {head.uncompressed_size}")
     if head.uncompressed_crc and crc32(data) != head.uncompressed_crc:
-        raise R.RecordError("CRC mismatch of the uncompressed records")
+        raise records.RecordError("CRC mismatch of the uncompressed records")
     fast = _uniform_messages(data)
     if fast is not None:
         cids, t = fast
         if len(t) and (t.min() < head.message_start_time or t.max() > head.message_end_time):
-            raise R.RecordError("message log times outside the chunk's range")
+            raise records.RecordError("message log times outside the chunk's range")
         return {int(c): t[cids == c] for c in np.unique(cids)}
     times: dict[int, list[int]] = {}
     pos = 0
     while pos < len(data):
-        op, n = R.read_prefix(data, pos)
-        end = pos + R.RECORD_PREFIX + n
-        if end > len(data) or op not in R.KNOWN_OPCODES:
-            raise R.RecordError(f"bad record at chunk offset {pos}")
-        if op == R.OP_MESSAGE:
+        op, n = records.read_prefix(data, pos)
+        end = pos + records.RECORD_PREFIX + n
+        if end > len(data) or op not in records.KNOWN_OPCODES:
+            raise records.RecordError(f"bad record at chunk offset {pos}")
+        if op == records.OP_MESSAGE:
             cid, _seq, t = np.frombuffer(data, np.dtype("<u2,<u4,<u8"), count=1, offset=pos + 9)[0].tolist()
             if not head.message_start_time <= t <= head.message_end_time:
-                raise R.RecordError(f"message log time {t} outside the chunk's range")
+                raise records.RecordError(f"message log time {t} outside the chunk's range")
             times.setdefault(cid, []).append(t)
         pos = end
     return {k: np.asarray(v, dtype=np.uint64) for k, v in times.items()}
@@ -218,14 +218,14 @@ def _check_chunk(buf, entry) -> dict[int, np.ndarray]:
 
 def _uniform_messages(data: bytes) -> tuple[np.ndarray, np.ndarray] | None:
     """(channel ids, log times) when the chunk is a run of equal-length message records, else None."""
-    if len(data) < R.RECORD_PREFIX + R.MESSAGE_FIXED or data[0] != R.OP_MESSAGE:
+    if len(data) < records.RECORD_PREFIX + records.MESSAGE_FIXED or data[0] != records.OP_MESSAGE:
         return None
-    size = R.RECORD_PREFIX + R.read_prefix(data, 0)[1]
+    size = records.RECORD_PREFIX + records.read_prefix(data, 0)[1]
     if len(data) % size:
         return None
     dt = np.dtype({"names": ["op", "len", "cid", "t"], "formats": ["u1", "<u8", "<u2", "<u8"],
                    "offsets": [0, 1, 9, 15], "itemsize": size})
     rec = np.frombuffer(data, dtype=dt)
-    if not ((rec["op"] == R.OP_MESSAGE).all() and (rec["len"] == size - R.RECORD_PREFIX).all()):
+    if not ((rec["op"] == records.OP_MESSAGE).all() and (rec["len"] == size - records.RECORD_PREFIX).all()):
         return None
     return rec["cid"].copy(), rec["t"].copy()

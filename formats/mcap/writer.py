@@ -36,7 +36,7 @@ from formats.base import RecordingWriter, write_all
 from formats.frames import Frame, FrameBlock
 from formats.meta import ClockRecord, Event, Footer, Header, StreamStats
 
-from . import records as R
+from . import records
 from .messages import (
     EVENTS_JSON_SCHEMA,
     EVENTS_SCHEMA,
@@ -54,7 +54,7 @@ from .messages import (
     metadata_json,
     record_dtype,
 )
-from .ros2_layouts import layout
+from .ros2_messages import layout
 from .seq import META_SEQ_BASE
 
 _WARNING_KINDS = frozenset({"device_lost", "device_refused", "disk_error", "seq_reset", "time_jump", "stop_late"})
@@ -93,8 +93,8 @@ class McapWriter(RecordingWriter):
         background_flush: bool = True,
     ) -> None:
         super().__init__(path, header)
-        if compression not in R.COMPRESSIONS:
-            raise FormatError(f"{self.path}: unknown MCAP compression {compression!r}; use one of {R.COMPRESSIONS}")
+        if compression not in records.COMPRESSIONS:
+            raise FormatError(f"{self.path}: unknown MCAP compression {compression!r}; use one of {records.COMPRESSIONS}")
         if chunk_size <= 0 or flush_interval_s <= 0:
             raise ValueError("chunk_size and flush_interval_s must be positive")
         self.compression = compression
@@ -108,7 +108,7 @@ class McapWriter(RecordingWriter):
         self._crc = 0
         self._schemas: list[bytes] = []
         self._channel_recs: list[bytes] = []
-        self._chunk_indexes: list[R.ChunkIndex] = []
+        self._chunk_indexes: list[records.ChunkIndex] = []
         self._metadata_index: list[tuple[int, int, str]] = []
         self._t_min: int | None = None
         self._t_max: int | None = None
@@ -140,22 +140,22 @@ class McapWriter(RecordingWriter):
             if key not in schema_ids:
                 schema_ids[key] = len(schema_ids) + 1
                 self._schemas.append(
-                    R.schema_record(schema_ids[key], lay.schema_name, SCHEMA_ENCODING, lay.schema_text.encode())
+                    records.schema_record(schema_ids[key], lay.schema_name, SCHEMA_ENCODING, lay.schema_text.encode())
                 )
             cid = len(channels) + 1
             self._channel_recs.append(
-                R.channel_record(cid, schema_ids[key], "/" + name, MESSAGE_ENCODING, channel_metadata(lay))
+                records.channel_record(cid, schema_ids[key], "/" + name, MESSAGE_ENCODING, channel_metadata(lay))
             )
             dt = record_dtype(lay)
             template = np.zeros(1, dtype=dt)
             raw = template.view(np.uint8)
-            raw[R.RECORD_PREFIX + R.MESSAGE_FIXED :] = np.frombuffer(lay.template, np.uint8)
-            template["opcode"] = R.OP_MESSAGE
-            template["length"] = dt.itemsize - R.RECORD_PREFIX
+            raw[records.RECORD_PREFIX + records.MESSAGE_FIXED :] = np.frombuffer(lay.template, np.uint8)
+            template["opcode"] = records.OP_MESSAGE
+            template["length"] = dt.itemsize - records.RECORD_PREFIX
             template["channel_id"] = cid
             ch = channels[name] = Channel(cid, name, lay, dt, raw.copy())
             ch.raw_template = raw.tobytes()
-            base = R.RECORD_PREFIX + R.MESSAGE_FIXED
+            base = records.RECORD_PREFIX + records.MESSAGE_FIXED
             ch.stamp_at = base + lay.stamp_offset
             only = lay.fields[0] if len(lay.fields) == 1 else None
             if only is not None and only.identity and base + only.offset + lay.stream.sample_nbytes == dt.itemsize:
@@ -163,13 +163,13 @@ class McapWriter(RecordingWriter):
             ch.pieces = [(base + f.offset, f) for f in lay.fields]
             ch.width = lay.stream.width
         schema_id = len(schema_ids) + 1
-        self._schemas.append(R.schema_record(schema_id, EVENTS_SCHEMA, "jsonschema", EVENTS_JSON_SCHEMA))
+        self._schemas.append(records.schema_record(schema_id, EVENTS_SCHEMA, "jsonschema", EVENTS_JSON_SCHEMA))
         self._events_channel = len(channels) + 1
-        self._channel_recs.append(R.channel_record(self._events_channel, schema_id, EVENTS_TOPIC, "json", {}))
+        self._channel_recs.append(records.channel_record(self._events_channel, schema_id, EVENTS_TOPIC, "json", {}))
         return channels
 
     def _start(self) -> None:
-        self._emit(R.MAGIC + R.header_record(PROFILE, LIBRARY))
+        self._emit(records.MAGIC + records.header_record(PROFILE, LIBRARY))
         self._emit(b"".join(self._schemas) + b"".join(self._channel_recs))
         self._emit_metadata(META_HEADER, self.header.to_dict())
 
@@ -196,7 +196,7 @@ class McapWriter(RecordingWriter):
             pass  # not a regular file (e.g. /dev/full): the write error is what counts
 
     def _emit_metadata(self, name: str, obj: dict) -> None:
-        rec = R.metadata_record(name, metadata_json(obj))
+        rec = records.metadata_record(name, metadata_json(obj))
         off = self._emit(rec)
         self._metadata_index.append((off, len(rec), name))
 
@@ -281,14 +281,14 @@ class McapWriter(RecordingWriter):
             "name": self.header.client_id, "file": "", "line": 0,
             "kind": event.kind, "end_ns": event.end_ns, "stream": event.stream, "detail": event.detail,
         }
-        data = R.message_record(self._events_channel, self._event_count, t, t, json.dumps(log).encode())
-        chunk = R.chunk_record(t, t, len(data), zlib.crc32(data), "", data)
-        idx = np.zeros(1, dtype=R.MESSAGE_INDEX_ENTRY)
+        data = records.message_record(self._events_channel, self._event_count, t, t, json.dumps(log).encode())
+        chunk = records.chunk_record(t, t, len(data), zlib.crc32(data), "", data)
+        idx = np.zeros(1, dtype=records.MESSAGE_INDEX_ENTRY)
         idx["log_time"] = t
-        mindex = R.message_index_record(self._events_channel, idx)
+        mindex = records.message_index_record(self._events_channel, idx)
         off = self._emit(chunk + mindex)
         self._chunk_indexes.append(
-            R.ChunkIndex(t, t, off, len(chunk), {self._events_channel: off + len(chunk)}, len(mindex), "",
+            records.ChunkIndex(t, t, off, len(chunk), {self._events_channel: off + len(chunk)}, len(mindex), "",
                          len(data), len(data))
         )
         self._t_min = t if self._t_min is None else min(self._t_min, t)
@@ -323,7 +323,7 @@ class McapWriter(RecordingWriter):
                 ending = self._pos
                 try:
                     self._emit_metadata(META_FOOTER, footer.to_dict())
-                    self._emit(R.data_end_record(self._crc))
+                    self._emit(records.data_end_record(self._crc))
                     self._write_summary()
                 except FormatError:
                     self._roll_back(ending)  # a footer without its summary would claim a whole file
@@ -352,17 +352,17 @@ class McapWriter(RecordingWriter):
         n = len(times)
         t0, t1 = int(times.min()), int(times.max())
         packed = self._compress(data)
-        chunk = R.chunk_record(t0, t1, len(data), zlib.crc32(data), self.compression, packed)
-        idx = np.empty(n, dtype=R.MESSAGE_INDEX_ENTRY)
+        chunk = records.chunk_record(t0, t1, len(data), zlib.crc32(data), self.compression, packed)
+        idx = np.empty(n, dtype=records.MESSAGE_INDEX_ENTRY)
         idx["log_time"] = times
         idx["offset"] = np.arange(n, dtype=np.uint64) * np.uint64(ch.dtype.itemsize)
-        mindex = R.message_index_record(ch.id, idx)
+        mindex = records.message_index_record(ch.id, idx)
         if ch.base is not None:
             self._emit_metadata(META_SEQ_BASE, {"stream": ch.stream, "channel": ch.id, "seq": ch.base})
             ch.base = None
         off = self._emit(chunk + mindex)
         self._chunk_indexes.append(
-            R.ChunkIndex(
+            records.ChunkIndex(
                 t0, t1, off, len(chunk), {ch.id: off + len(chunk)}, len(mindex), self.compression,
                 len(packed), len(data),
             )
@@ -408,29 +408,29 @@ class McapWriter(RecordingWriter):
     def _write_summary(self) -> None:
         summary_start = self._pos
         groups: list[tuple[int, bytes]] = [
-            (R.OP_SCHEMA, b"".join(self._schemas)),
-            (R.OP_CHANNEL, b"".join(self._channel_recs)),
-            (R.OP_STATISTICS, R.statistics_record(self._statistics())),
-            (R.OP_METADATA_INDEX, b"".join(R.metadata_index_record(*m) for m in self._metadata_index)),
-            (R.OP_CHUNK_INDEX, b"".join(R.chunk_index_record(ci) for ci in self._chunk_indexes)),
+            (records.OP_SCHEMA, b"".join(self._schemas)),
+            (records.OP_CHANNEL, b"".join(self._channel_recs)),
+            (records.OP_STATISTICS, records.statistics_record(self._statistics())),
+            (records.OP_METADATA_INDEX, b"".join(records.metadata_index_record(*m) for m in self._metadata_index)),
+            (records.OP_CHUNK_INDEX, b"".join(records.chunk_index_record(ci) for ci in self._chunk_indexes)),
         ]
         offsets = []
         summary = bytearray()
         for opcode, data in groups:
             if data:
-                offsets.append(R.summary_offset_record(opcode, summary_start + len(summary), len(data)))
+                offsets.append(records.summary_offset_record(opcode, summary_start + len(summary), len(data)))
                 summary += data
         summary_offset_start = summary_start + len(summary)
         summary += b"".join(offsets)
-        head = R.footer_body_head(summary_start, summary_offset_start)
+        head = records.footer_body_head(summary_start, summary_offset_start)
         crc = zlib.crc32(head, zlib.crc32(summary))
-        self._emit(bytes(summary) + head + crc.to_bytes(4, "little") + R.MAGIC)
+        self._emit(bytes(summary) + head + crc.to_bytes(4, "little") + records.MAGIC)
 
-    def _statistics(self) -> R.Statistics:
+    def _statistics(self) -> records.Statistics:
         counts = {ch.id: ch.count for ch in self._channels.values() if ch.count}
         if self._event_count:
             counts[self._events_channel] = self._event_count
-        return R.Statistics(
+        return records.Statistics(
             message_count=sum(counts.values()),
             schema_count=len(self._schemas),
             channel_count=len(self._channel_recs),

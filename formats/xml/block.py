@@ -16,8 +16,9 @@ import re
 
 import numpy as np
 
-from . import codec as xml_codec
 from formats.catalog import StreamSpec
+
+from . import codec as xml_codec
 
 _HEAD = re.compile(rb'<s k="\d+" t="(\d{1,19})" q="(\d{1,19})"(?: r="(\d{1,19})")?>')
 _TAIL = np.frombuffer(b"</s>\n", dtype=np.uint8)

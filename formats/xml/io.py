@@ -16,7 +16,7 @@ This module is the format's public surface (the row of ``formats.FORMATS``); the
 implementation lives in :mod:`formats.xml.writer`, :mod:`formats.xml.reader` and
 :mod:`formats.xml.validate`, with their parts in :mod:`formats.xml.block` (block
 decoding), :mod:`formats.xml.codec` (values), :mod:`formats.xml.meta` (metadata
-elements), :mod:`formats.xml.lines` and :mod:`formats.xml.collect` (the reader's buffers).
+elements), :mod:`formats.xml.lines` and :mod:`formats.xml.gather` (the reader's buffers).
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ from formats.recording import Recording
 from . import block as xml_block
 from . import codec as xml_codec
 from . import meta as xml_meta
-from .collect import Collector
+from .gather import Collector
 from .lines import LineBuffer
 
 BLOCK_SAMPLES = 4096
