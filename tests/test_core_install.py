@@ -81,3 +81,15 @@ def test_the_packages_import_beside_a_users_own_models_protocols_and_synthetic(c
     both = _run([f"{core_venv}/python", "-c", probe], str(tmp_path))
     assert both.returncode == 0, both.stderr
     assert both.stdout.split() == ["acq_models.grasp", "acq_wire.cyberglove", "acq_synthetic.signals"]
+
+
+def test_the_wheel_lists_every_package_of_the_tree():
+    """A package missing from pyproject.toml's list would be missing from every install."""
+    import tomllib
+
+    from setuptools import find_namespace_packages
+
+    listed = set(tomllib.loads(open(os.path.join(REPO, "pyproject.toml")).read())["tool"]["setuptools"]["packages"])
+    found = {p for p in find_namespace_packages(REPO, exclude=["tests*", "bench*", "build*", "scripts*", "docs*"])
+             if os.path.exists(os.path.join(REPO, *p.split("."), "__init__.py"))}
+    assert found - listed == set(), f"packages not in pyproject.toml: {sorted(found - listed)}"
