@@ -110,7 +110,7 @@ class AuditLog:
 
     def client_status(self, cid: str, status: dict[str, Any]) -> None:
         """A client's refused offset jumps, each time its count grows."""
-        clock = status.get("clock") if isinstance(status.get("clock"), dict) else {}
+        clock = c if isinstance(c := status.get("clock"), dict) else {}
         jumps = clock.get("jumps")
         if isinstance(jumps, int) and jumps > self._jumps.get(cid, 0):
             self._jumps[cid] = jumps

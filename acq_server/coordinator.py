@@ -109,6 +109,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
         # notes reach the clients from here, so that a note command is answered at once
         self._note_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="coord-note")
         self._notes_pending: list[Any] = []
+        self._operator: Callable[[dict[str, Any]], Any] = self._operate  # audited once open
         self._init_owed()
         self._init_inherited()
 
@@ -198,7 +199,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
             msg = messages.decode(query.payload.to_bytes() if query.payload is not None else b"", ops=("time",))
             cid = msg.get("id")
             extra = {} if cid is None else {"known": self.registry.is_alive(messages.check_name(cid, "client id"))}
-            if extra:
+            if cid is not None:
                 self.audit.time_probe(cid, extra["known"])
         except messages.ProtocolError as exc:
             query.reply_err(messages.error(str(exc)))
@@ -237,7 +238,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
             with q:
                 messages.serve(q, self._operator, messages.COORD_OPS, log)
 
-    def _operator(self, msg: dict[str, Any]) -> bytes:
+    def _operate(self, msg: dict[str, Any]) -> bytes:
         op = msg["op"]
         if op == "status":
             return messages.ok(**self.status())
@@ -328,7 +329,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
                     res = results[c]
                     run["clients"][c] = {"prepared": prep[c]["ok"], "started": c in started and started[c]["ok"],
                                          "error": res.get("error", ""),
-                                         **{k: res[k] for k in ("late_ns", "streaming") if k in res}}
+                                         **{k: res[k] for k in ["late_ns", "streaming"] if k in res}}
                 ok_ids = [c for c in ready if started[c]["ok"]]
                 run["state"] = "running" if ok_ids else "failed"
                 run["scheduled_start_ns"] = at_ns if ok_ids else None
@@ -426,6 +427,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
 
         if cid != "*":
             messages.check_name(cid, "client id")
+        assert self.z is not None, "subscribe_live needs the coordinator open"
         return self.z.declare_subscriber(self.keys.live_any(cid), zenoh.handlers.RingChannel(size))
 
     def call(self, cid: str, op: str, **fields: Any) -> dict[str, Any]:
@@ -459,16 +461,16 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
 
         def checked(c: str) -> dict[str, Any]:
             try:
-                if isinstance(res[c], HandleError):
-                    raise res[c]
-                return {**client_reply(c, op, res[c]), "ok": True}
+                if isinstance(reply := res[c], HandleError):
+                    raise reply
+                return {**client_reply(c, op, reply), "ok": True}
             except HandleError as exc:
                 return {"ok": False, "error": str(exc), **({"silent": True} if isinstance(exc, messages.NoReplyError) else {})}
         return {c: checked(c) | {"reply_ns": arrived.get(c)} for c in ids}
 
     def _foreign_runs(self) -> str:
         """Clients recording a run of another session (this coordinator was started with another --session)."""
-        seen = {}
+        seen: dict[tuple[str, int], list[str]] = {}
         for c, e in self.registry.snapshot().items():
             run = (e["status"] or {}).get("run")
             if e["alive"] and run and run.get("session") != self.session.name:
@@ -484,7 +486,7 @@ class Coordinator(RunAdoption, RunNotes, OwedStops, AccessReload):
                 out.append(c)
         return out
 
-    def _wait_closed(self, ids: list[str], sess: str, number: int, timeout: float) -> dict[str, dict]:
+    def _wait_closed(self, ids: list[str], sess: str, number: int, timeout: float) -> dict[str, dict[str, Any] | None]:
         def done(clients):
             return all(closed_run(clients.get(c), sess, number) is not None or not clients[c].alive for c in ids)
         self.registry.wait(done, timeout)

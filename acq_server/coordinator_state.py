@@ -1,6 +1,6 @@
 """What the :class:`~acq_server.coordinator.Coordinator`'s mixins share, declared once.
 
-:mod:`.notes` and :mod:`.adoption` are parts of the coordinator in modules of their own;
+:mod:`.notes`, :mod:`.adoption` and :mod:`.owed` are parts of the coordinator in modules of their own;
 they derive from :class:`CoordinatorState`, which only declares (annotations, no values)
 what ``Coordinator.__init__`` sets and the methods they call on the coordinator.
 """
@@ -27,6 +27,7 @@ class CoordinatorState:
 
     data_dir: str
     clock: Callable[[], int]
+    timeout: float
     session: SessionManifest
     registry: Registry
     audit: AuditLog
@@ -42,3 +43,6 @@ class CoordinatorState:
     _links: Any
     _save: Callable[[], None]
     _fan_out: Callable[..., dict[str, dict[str, Any]]]
+    _recording: Callable[[str, int], list[str]]
+    _wait_closed: Callable[[list[str], str, int, float], dict[str, dict[str, Any] | None]]
+    _check_owed: Callable[[str, dict[str, Any]], None]

@@ -19,6 +19,7 @@ from acq_common import messages
 from acq_common.cli import clock_time
 from formats.coverage import COMPLETE, INCOMPLETE
 
+from .coordinator_state import CoordinatorState
 from .run_results import actual_times, client_result, coverage
 
 log = logging.getLogger("handle.coordinator")
@@ -29,7 +30,7 @@ OWED_NOTE = ("; the stop is owed: it is delivered, at the run's stop instant, as
              "reachable again (the run's record then says how late)")
 
 
-class OwedStops:
+class OwedStops(CoordinatorState):
     """Owed stops of :class:`~acq_server.coordinator.Coordinator`."""
 
     def _init_owed(self) -> None:
