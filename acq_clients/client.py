@@ -176,6 +176,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         import zenoh
 
         s = self.session
+        assert s is not None, "serve declares only on an open session"
         entities.append(s.liveliness().declare_token(self.keys.client(self.id)))
         entities.append(s.declare_queryable(self.keys.client_cmd(self.id), self._on_command))
         entities.append(s.declare_queryable(self.keys.client_files(self.id), self._on_files))

@@ -68,6 +68,7 @@ class ClientState:
     _recent_delays: deque[tuple[int, int]]
     clock_jumps: int
     clock_warning: str
+    clock_slew: dict[str, Any] | None
     _known_warned: bool
     # status, live data and files
     _status_now: threading.Event
@@ -76,8 +77,13 @@ class ClientState:
     _since: float
     _sha_cache: dict[str, tuple[int, int, str]]
     _closed_cache: dict[str, tuple[int, int, str]]
+    _coord_up: bool | None
+    _coord_lost_at: float | None
+    _coord_up_since: float | None
+    _status_seq: int
     # what one thread's code calls of the client's run lifecycle
     _finish_run: Callable[[str, str], None]
     _reschedule: Callable[[], None]
     _set_error: Callable[[str], None]
     _run_faults: Callable[[], tuple[int, dict[str, int]]]
+    _coordinator_settled: Callable[[], bool]

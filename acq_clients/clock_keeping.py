@@ -87,17 +87,17 @@ class ClockKeeping(ClientState):
         ppm = k.get("slew_ppm") if k.get("available") else None
         slewing = isinstance(ppm, (int, float)) and abs(ppm) > SLEW_WARN_PPM
         was = self.clock_slew is not None
+        slew: dict[str, Any] | None = None
         if slewing:
-            since = self.clock_slew["since_ns"] if was else self.clock()
-            self.clock_slew = {"ppm": ppm, "since_ns": since, "bound_ppm": SLEW_WARN_PPM,
-                               "warning": f"the system clock is slewed by {ppm:+.0f} ppm (beyond {SLEW_WARN_PPM:g}): "
-                                          "sample times stretch by as much while it lasts"}
-        else:
-            self.clock_slew = None
+            since = self.clock_slew["since_ns"] if self.clock_slew is not None else self.clock()
+            slew = {"ppm": ppm, "since_ns": since, "bound_ppm": SLEW_WARN_PPM,
+                    "warning": f"the system clock is slewed by {ppm:+.0f} ppm (beyond {SLEW_WARN_PPM:g}): "
+                               "sample times stretch by as much while it lasts"}
+        self.clock_slew = slew
         if slewing == was:
             return
-        if slewing:
-            log.error("%s: %s", self.id, self.clock_slew["warning"])
+        if slew is not None:
+            log.error("%s: %s", self.id, slew["warning"])
         else:
             log.warning("%s: the system clock's slew is back within %g ppm (%s ppm)", self.id, SLEW_WARN_PPM, ppm)
         with self._lock:

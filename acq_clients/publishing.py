@@ -52,8 +52,11 @@ class StatusPublishing(ClientState):
 
     def _coordinator_up(self) -> bool | None:
         """Whether the session reaches a router (the coordinator's); None: cannot tell (closing)."""
+        session = self.session
+        if session is None:
+            return None
         try:
-            up = bool(self.session.info.routers_zid())
+            up = bool(session.info.routers_zid())
         except Exception:
             return None
         if not up:
@@ -64,7 +67,9 @@ class StatusPublishing(ClientState):
 
     def _coordinator_settled(self) -> bool:
         """The coordinator has been reachable for REFUSAL_GRACE_S: a refusal now is one."""
-        return bool(self._coordinator_up()) and time.monotonic() - self._coord_up_since >= REFUSAL_GRACE_S
+        up = self._coordinator_up()
+        since = self._coord_up_since  # set when up (None again once the status thread sees it lost)
+        return bool(up) and since is not None and time.monotonic() - since >= REFUSAL_GRACE_S
 
     def _watch_coordinator(self) -> None:
         """Say when the coordinator is lost and when it is back (the recording goes on either way)."""

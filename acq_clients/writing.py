@@ -143,8 +143,9 @@ def _group(frames: list[Frame]) -> list[FrameBlock]:
 
 def _stop_late(rec: RunRecorder) -> Event:
     """The event that names the samples a late stop left in the files (those from its instant on)."""
-    late = rec.summary.stop_late_ns
-    return Event(t_ns=rec.stop_client_ns, end_ns=rec.stop_client_ns + late, kind=STOP_LATE,
+    late, stop = rec.summary.stop_late_ns, rec.stop_client_ns
+    assert stop is not None, "a stop is late only once it is scheduled"
+    return Event(t_ns=stop, end_ns=stop + late, kind=STOP_LATE,
                  text=f"the stop reached this client {late / 1e9:.3f} s after its instant: the samples stamped "
                       "from the instant on were written before it came and are not the run's",
                  detail={"stop_ns": rec.summary.stop_ns, "late_ns": late})
