@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import io
 import select
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -59,7 +59,7 @@ class _Node:
     cap: Any = None
     h264: H264Encoder | None = None
     key_at: int | None = None  # its next frame from this instant on is a key frame (a run starts)
-    clock: DeviceClock | None = None  # its own fit: nodes deliver their frames out of each other's order
+    clock: DeviceClock = field(default_factory=DeviceClock)  # its own fit: nodes deliver out of each other's order
 
 
 def _split(value: Any, n: int, what: str) -> list[str]:
@@ -103,7 +103,7 @@ class Camera(Device):
     transport = CAMERA
 
     device: ClassVar[str] = "camera"
-    seq_source: ClassVar[str] = "device"
+    seq_source = "device"
     identity_keys: ClassVar[tuple[str, ...]] = ("driver", "card", "bus", "serial")
 
     def __init__(self, *, address: str = "", format: str = "mjpeg", size: str = "640x480", fps: float = 30.0,
@@ -122,17 +122,15 @@ class Camera(Device):
             raise DeviceOptionError(f"camera: encode {encode!r}: use copy, or h264 for mjpeg/yuyv colour frames")
         gop = int(gop or round(float(fps)))  # a key frame a second: where a player can start
         kw.pop("rate_hz", None)
+        h264: dict[str, Any] = {"gop": gop} if encode == "h264" else {}
         super().__init__(rate_hz=float(fps), address=address, format=",".join(formats),
-                         size=",".join(f"{w}x{h}" for w, h in sizes), fps=float(fps),
-                         encode=encode, **({"gop": gop} if encode == "h264" else {}), **kw)
+                         size=",".join(f"{w}x{h}" for w, h in sizes), fps=float(fps), encode=encode, **h264, **kw)
         self._gop = gop
         self.nodes = [
             _Node(a, CaptureFormat(f, w, h, float(fps)), name,
                   "png" if f == "z16" else "h264" if encode == "h264" else "jpeg")
             for a, f, (w, h), name in zip(addresses, formats, sizes, _stream_names(formats))]
         self.nodes[0].clock = self.devclock  # the first node's fit is the device's (its clock records)
-        for node in self.nodes[1:]:
-            node.clock = DeviceClock()
         self._node_of = {n.stream: n for n in self.nodes}
         self.streams = [n.stream for n in self.nodes]
         self.encoding = self.nodes[0].encoding
@@ -165,7 +163,9 @@ class Camera(Device):
             node.key_at = int(t_ns)
 
     def device_rates(self) -> dict[str, float]:
-        return {s: float(self.rate_hz) for s in self.streams}
+        rate = self.rate_hz
+        assert rate is not None, "a camera's rate is its fps"
+        return {s: float(rate) for s in self.streams}
 
     def describe(self) -> dict[str, Any]:
         src = {None: "unknown", True: "start of exposure", False: "end of readout"}[self._soe]

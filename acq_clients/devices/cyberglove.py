@@ -288,7 +288,7 @@ class CyberGlove(SerialDevice):
         if self.want_timestamp and self._period_ns:
             numbered = self._numbers(stamps)
             rows = [i for i, k in enumerate(numbered) if k is not None]
-            counters = [numbered[i] for i in rows]
+            counters = [k for k in numbered if k is not None]  # those of ``rows``
         else:
             rows = list(range(len(sensors)))
             counters = list(range(self._count, self._count + len(rows)))
