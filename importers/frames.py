@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import os
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from acq_common.errors import FormatError
 from formats.camera.files import sniff
 from formats.camera.mcap_read import FramesMcapReader
 from formats.camera.xml_index import FramesXmlReader
+
+if TYPE_CHECKING:
+    import av
 
 
 class FrameSeries:
@@ -31,7 +35,7 @@ class FrameSeries:
         self.t_ns = np.array([p[0] for p in places], np.int64)
         self.seq = np.array([p[1] for p in places], np.int64)
         self._at = [(p[2], p[3]) for p in places]
-        self._h264 = None  # (decoder, index of the last frame it decoded)
+        self._h264: tuple[av.VideoCodecContext, int] | None = None  # (decoder, index of the last frame it decoded)
 
     def __len__(self) -> int:
         return len(self.t_ns)

@@ -56,7 +56,8 @@ class FramesMcapWriter:
         self._pos = 0
         self._chunk = bytearray()
         self._entries: dict[int, list[tuple[int, int]]] = {}
-        self._t0 = self._t1 = None
+        self._t0: int | None = None  # the open chunk's time range
+        self._t1: int | None = None
         self._chunk_indexes: list[records.ChunkIndex] = []
         self._meta_index: list[tuple[int, int, str]] = []
         self._counts: dict[int, int] = {}
@@ -180,7 +181,9 @@ class FramesMcapWriter:
         if not self._chunk:
             return
         data = bytes(self._chunk)
-        chunk = records.chunk_record(self._t0, self._t1, len(data), crc32(data), "", data)
+        t0, t1 = self._t0, self._t1
+        assert t0 is not None and t1 is not None, "a chunk's frames set its time range"
+        chunk = records.chunk_record(t0, t1, len(data), crc32(data), "", data)
         start = self._pos
         indexes, offsets, at = [], {}, start + len(chunk)
         for cid, entries in sorted(self._entries.items()):
@@ -189,7 +192,7 @@ class FramesMcapWriter:
             at += len(rec)
             indexes.append(rec)
         self._emit(chunk + b"".join(indexes))
-        self._chunk_indexes.append(records.ChunkIndex(self._t0, self._t1, start, len(chunk), offsets,
+        self._chunk_indexes.append(records.ChunkIndex(t0, t1, start, len(chunk), offsets,
                                                 at - start - len(chunk), "", len(data), len(data)))
         self._chunk.clear()
         self._entries.clear()

@@ -48,6 +48,7 @@ class FramesMcapReader:
 
     @property
     def header(self) -> CameraHeader:
+        assert self._header is not None, "load() reads the header or fails"
         return self._header
 
     def close(self) -> None:
@@ -183,8 +184,8 @@ class FramesMcapReader:
     def _message(self, body: memoryview) -> EncodedFrame:
         c = records.Cursor(body)
         cid, seq, log_time, publish_time = c.u16(), c.u32(), c.u64(), c.u64()
-        _, _, data, fmt = cdr.decode(body[records.MESSAGE_FIXED :])
-        data = bytes(data)
+        _, _, view, fmt = cdr.decode(body[records.MESSAGE_FIXED :])
+        data = bytes(view)
         key = h264_key(data) if fmt == "h264" else True
         return EncodedFrame(self._channels.get(cid, f"channel{cid}"), log_time, seq, data, fmt, publish_time, key)
 

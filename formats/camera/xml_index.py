@@ -15,7 +15,7 @@ import os
 import threading
 import time
 import weakref
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from xml.sax.saxutils import escape, quoteattr
 
 import numpy as np
@@ -220,6 +220,8 @@ class FramesXmlReader:
     def _line(self, no: int, line: bytes) -> None:
         if line.startswith(b"<f "):
             el = _element(line)
+            if el is None:
+                return self._bad(no, "not a frame index line", line)
             try:
                 a = [int(el.get(k), 16) if k == "c" else int(el.get(k)) for k in _F_ATTRS]
                 name = self.stream_names[a[0]]
@@ -228,14 +230,14 @@ class FramesXmlReader:
             self._rows.setdefault(name, []).append(tuple(a[1:]))
             return
         el = _element(line)
-        tag = etree.QName(el).localname if el is not None else ""
+        tag, text = (etree.QName(el).localname, el.text) if el is not None else ("", "")
         try:
             if tag == "event":
-                self.events.append(Event.from_dict(json.loads(el.text)))
+                self.events.append(Event.from_dict(json.loads(text)))
             elif tag == "clock":
-                self.clock.append(ClockRecord.from_dict(json.loads(el.text)))
+                self.clock.append(ClockRecord.from_dict(json.loads(text)))
             elif tag == "footer":
-                self.footer = Footer.from_dict(json.loads(el.text))
+                self.footer = Footer.from_dict(json.loads(text))
             elif line.strip() != f"</{ROOT}>".encode():
                 self._bad(no, "unknown line", line)
         except (TypeError, ValueError) as exc:
@@ -283,7 +285,7 @@ def _num(v: str):
         return v
 
 
-def rows(frames: Iterator[EncodedFrame]) -> np.ndarray:
+def rows(frames: Iterable[EncodedFrame]) -> np.ndarray:
     """Index rows of frames (what the XML says of them), to compare with a file's index."""
     return np.array([(f.t_ns, f.read_ns, f.seq, len(f.data), int(f.key), frame_crc(f.data)) for f in frames],
                     dtype=INDEX_DTYPE)

@@ -25,10 +25,11 @@ entry here unless it wants a well-known type.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 from formats.catalog import STREAMS, StreamSpec, stream
 
@@ -262,7 +263,8 @@ def pose_array_layout(spec: StreamSpec) -> CdrLayout:
     return b.layout(spec, "geometry_msgs/msg/PoseArray", _schema(POSE_ARRAY_MAIN, deps), units=POSE_MESSAGE_UNITS)
 
 
-def array_layout(spec: StreamSpec, type_name: str, groups: list[tuple[str, np.ndarray]], comment: str) -> CdrLayout:
+def array_layout(spec: StreamSpec, type_name: str, groups: Sequence[tuple[str, npt.ArrayLike]],
+                 comment: str) -> CdrLayout:
     """A ``handle_msgs/msg/<type_name>``: header plus fixed-size arrays (one per group of catalog indices)."""
     ros_type = _ROS_TYPES[spec.dtype]
     b = _Builder()
