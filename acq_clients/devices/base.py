@@ -13,11 +13,12 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Generic, TypeVar
 
 import numpy as np
 
 from acq_common.errors import DeviceDisconnected, DeviceError, DeviceOpenError, DeviceOptionError, DeviceRefused
+from formats.camera.frames import EncodedFrame
 from formats.catalog import check_any_device, default_streams, stream
 from formats.frames import Frame
 from formats.meta import ClockRecord
@@ -32,6 +33,7 @@ WARMUP_HOLD_NS = 2_000_000_000
 FIT_RECORD_NS = 1_000_000_000  # a device-clock record goes to the files this often (host time) while streaming
 ARRIVAL_WINDOW = 200  # records over which the mean arrival interval is averaged
 FASTER = 0.8  # records arriving this much faster than configured are spread at their own pace
+FrameT = TypeVar("FrameT", bound=Frame | EncodedFrame)  # what a driver reads: samples, or a camera's pictures
 
 
 class DeviceState(str, enum.Enum):
@@ -53,7 +55,7 @@ class DeviceStats:
     last_error: str = ""
 
 
-class Device(ABC):
+class Device(ABC, Generic[FrameT]):
     """Base of every driver.
 
     ``port`` is a pyserial URL for serial devices (a real port, a pty path,
@@ -113,7 +115,7 @@ class Device(ABC):
         self._last_frame_ns = 0
         self.devclock = DeviceClock()
         self.gate = ArrivalGate()  # the bound on arrivals since the start (drivers start it)
-        self._held: list[Frame] = []  # frames held while the fit warms up
+        self._held: list[FrameT] = []  # frames held while the fit warms up
         self._held_d: dict[int, int] = {}  # their provisional t_ns -> device time
         self._held_since: int | None = None
         self._clock_records: list[ClockRecord] = []
@@ -165,7 +167,7 @@ class Device(ABC):
             self._close()
             self.state = DeviceState.CLOSED
 
-    def read(self, timeout: float = 0.1) -> list[Frame]:
+    def read(self, timeout: float = 0.1) -> list[FrameT]:
         """Frames that arrived within ``timeout`` seconds (maybe none).
 
         Never raises for bad bytes (they are counted as parse errors). When the
@@ -234,7 +236,7 @@ class Device(ABC):
         self._held_since = None
         self._held_d.clear()
 
-    def _warm_up(self, frames: list[Frame]) -> list[Frame]:
+    def _warm_up(self, frames: list[FrameT]) -> list[FrameT]:
         """Hold frames stamped by a fit still warming up; release them re-stamped once it has."""
         if not self._held_d and not self._held:
             return frames
@@ -245,7 +247,7 @@ class Device(ABC):
             return []
         return self.release_held()
 
-    def release_held(self) -> list[Frame]:
+    def release_held(self) -> list[FrameT]:
         """The frames held for the warm-up, stamped with the fit as it is now (also when
         the client shuts down before the warm-up ended: nothing read is dropped)."""
         out, self._held = self._held, []
@@ -490,7 +492,7 @@ class Device(ABC):
     def _close(self) -> None: ...
 
     @abstractmethod
-    def _read_internal(self, timeout: float) -> list[Frame]:
+    def _read_internal(self, timeout: float) -> list[FrameT]:
         """Decode what arrives within ``timeout``; raise DeviceDisconnected if the link is gone."""
 
     def _link_alive(self) -> bool:

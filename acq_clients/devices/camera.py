@@ -88,7 +88,7 @@ def _stream_names(formats: list[str]) -> list[str]:
     return names
 
 
-class Camera(Device):
+class Camera(Device[EncodedFrame]):
     """V4L2 capture nodes (or simulated cameras) as streams of encoded frames.
 
     ``address`` names one node, or several separated by commas that record together as

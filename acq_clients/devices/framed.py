@@ -151,7 +151,7 @@ class FramedPort:
             pass
 
 
-class FramedSerialDevice(Device):
+class FramedSerialDevice(Device[Frame]):
     """Base of the drivers on a framed serial link (Tekscan bridge, sensing can).
 
     ``port`` is a pyserial URL. On open the driver stops any stream, asks

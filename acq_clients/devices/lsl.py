@@ -72,7 +72,7 @@ class _Inlet:
     seq: int = -1
 
 
-class LslStreams(Device):
+class LslStreams(Device[Frame]):
     """The LSL streams matching ``stream`` (an LSL XPath predicate, e.g. ``type='EEG'``)."""
 
     device = DEVICE

@@ -54,7 +54,7 @@ if TYPE_CHECKING:
 _MAX_FRAMES_PER_READ = 4096
 
 
-class RubikCube(Device):
+class RubikCube(Device[Frame]):
     """The instrumented Rubik cube on a python-can bus.
 
     ``interface``/``channel`` select any python-can interface (``socketcan``

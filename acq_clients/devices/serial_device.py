@@ -27,7 +27,7 @@ from .ports import fd_alive, plain_fd, read_waiting
 READ_MAX = 1 << 20  # bytes taken from the port per read at most
 
 
-class SerialDevice(Device):
+class SerialDevice(Device[Frame]):
     """A :class:`Device` on a serial link; subclasses implement ``_read_frames`` instead of ``_read_internal``."""
 
     transport: ClassVar[Transport] = SERIAL
