@@ -116,7 +116,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._run_base: tuple[int, int, dict[str, int]] = (0, 0, {})  # device dropped/parse_errors/rejected at prepare
         self._sha_cache: dict[str, tuple[int, int, str]] = {}
         self._closed_cache: dict[str, tuple[int, int, str]] = {}
-        self.session = None
+        self.zsession = None
         self.connected = threading.Event()
         self.released = True  # the Zenoh session was closed in time at the end of serve()
         self._since = time.monotonic()  # when the session opened (or the coordinator came back)
@@ -146,13 +146,13 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         own = session is None
         entities: list[Any] = []
         try:
-            self.session = session if not own else self._connect(stop)
-            if self.session is not None:
+            self.zsession = session if not own else self._connect(stop)
+            if self.zsession is not None:
                 self._declare_and_run(stop, entities)
         finally:
             # The files first: a session's close waits for its links, and a silent one held it for 10 s.
             self._shutdown(threads)
-            self.released = release_session(self.session if own else None, entities, SESSION_CLOSE_WAIT_S)
+            self.released = release_session(self.zsession if own else None, entities, SESSION_CLOSE_WAIT_S)
 
     def _connect(self, stop: threading.Event):
         import zenoh
@@ -175,7 +175,7 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
     def _declare_and_run(self, stop: threading.Event, entities: list[Any]) -> None:
         import zenoh
 
-        s = self.session
+        s = self.zsession
         assert s is not None, "serve declares only on an open session"
         entities.append(s.liveliness().declare_token(self.keys.client(self.id)))
         entities.append(s.declare_queryable(self.keys.client_cmd(self.id), self._on_command))

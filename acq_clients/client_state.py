@@ -33,7 +33,7 @@ class ClientState:
     id: str
     keys: Keys
     clock: Callable[[], int]
-    session: zenoh.Session | None
+    zsession: zenoh.Session | None  # the Zenoh session (a lab session is a folder of runs)
     connected: threading.Event
     # the run
     _lock: threading.RLock

@@ -150,7 +150,7 @@ class ClockKeeping(ClientState):
             if unreachable:  # one timeout in a burst: the coordinator is away, don't wait for each probe
                 return None
             try:
-                r = messages.call(self.session, self.keys.time, "time", timeout=1.0, id=self.id)
+                r = messages.call(self.zsession, self.keys.time, "time", timeout=1.0, id=self.id)
                 t2, t3 = messages.check_int(r.get("t2"), "t2", lo=0), messages.check_int(r.get("t3"), "t3", lo=0)
                 if not 0 <= t3 - t2 <= 1_000_000_000:
                     raise messages.ProtocolError(f"time reply with t3 - t2 = {t3 - t2} ns")

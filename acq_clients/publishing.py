@@ -52,7 +52,7 @@ class StatusPublishing(ClientState):
 
     def _coordinator_up(self) -> bool | None:
         """Whether the session reaches a router (the coordinator's); None: cannot tell (closing)."""
-        session = self.session
+        session = self.zsession
         if session is None:
             return None
         try:
@@ -121,7 +121,7 @@ class StatusPublishing(ClientState):
 
         pub = self._live_pubs.get(name)
         if pub is None:
-            session = self.session
+            session = self.zsession
             assert session is not None, "the status thread runs only while the client has its session"
             pub = self._live_pubs[name] = session.declare_publisher(
                 self.keys.live(self.id, name), congestion_control=zenoh.CongestionControl.DROP,
