@@ -7,12 +7,15 @@ record. The bursts take turns among three kinds:
 
 - ``random``: 1 to :data:`MAX_BURST` bytes, uniform over 0..255;
 - ``delimiters``: as many bytes, each either one of the protocol's record delimiters and
-  headers (:data:`ALPHABETS`: the glove's NUL, ``S`` and ``G``; the Liberty's ``LY``, CR
-  and LF; the framed devices' sync word and frame kinds) or a random byte: pieces of
-  garbage that a parser splits as it splits records;
-- ``lookalike``: one record of the protocol's shape with random contents (:func:`lookalike`:
-  header, length and delimiter right, a framed device's checksum right too), the garbage
-  only the driver's checks of values, counters and the device's clock can tell apart.
+  headers (the simulator's ``garbage_alphabet``: the glove's NUL, ``S`` and ``G``; the
+  Liberty's ``LY``, CR and LF; the framed devices' sync word and frame kinds) or a random
+  byte: pieces of garbage that a parser splits as it splits records;
+- ``lookalike``: one record of the protocol's shape with random contents (the simulator's
+  ``lookalike_record(rng)``: header, length and delimiter right, a framed device's checksum
+  right too), the garbage only the driver's checks of values, counters and the device's
+  clock can tell apart.
+
+A simulator offers garbage by declaring those two; no device is named here.
 
 A lab checking its cabling runs a simulator with ``--garbage`` against its client: every
 burst must show as parse errors or rejected frames in ``handle status``, the run's verdict
@@ -26,39 +29,16 @@ from typing import Any
 
 import numpy as np
 
-from acq_wire.cyberglove import HEADERS as GLOVE_HEADERS
-from acq_wire.framing import KIND_DATA, KIND_ERROR, KIND_REPLY
-from acq_wire.polhemus import HEADER as LIBERTY_HEADER
-from acq_wire.polhemus import NO_ERROR
-from acq_wire.polhemus import SYNC as LIBERTY_SYNC
-from acq_wire.sensing_can import SENSING_CAN_FORMAT
-from acq_wire.tekscan import TEKSCAN_FORMAT
+from acq_wire.framing import KIND_DATA, KIND_ERROR, KIND_REPLY, FrameFormat
 
 MAX_BURST = 64
 KINDS = ("random", "delimiters", "lookalike")
-_FRAMED = bytes([KIND_DATA, KIND_REPLY, KIND_ERROR])
-ALPHABETS: dict[str, bytes] = {
-    "cyberglove": b"\x00" + GLOVE_HEADERS,
-    "polhemus": LIBERTY_SYNC + b"\r\n",
-    "tekscan": TEKSCAN_FORMAT.sync + _FRAMED,
-    "sensing_can": SENSING_CAN_FORMAT.sync + _FRAMED,
-}
+FRAMED_KINDS = bytes([KIND_DATA, KIND_REPLY, KIND_ERROR])  # the frame kinds of the project's framing
 
 
-def lookalike(device: str, sim: Any, rng: np.random.Generator) -> bytes:
-    """One record of ``device``'s shape, with random contents (see the module docstring)."""
-    if device == "cyberglove":
-        n = sim.n_sensors + (5 if sim.flags[b"D"] else 0) + (1 if sim.flags[b"U"] else 0)
-        return b"S" + rng.integers(1, 256, n, dtype=np.uint8).tobytes() + b"\x00"
-    if device == "polhemus":
-        lay = sim._layout(ord("C"))
-        size = lay.template.dtype.itemsize - LIBERTY_HEADER.size
-        station = int(rng.choice(lay.stations)) if lay.stations else 1
-        return LIBERTY_HEADER.pack(LIBERTY_SYNC, station, ord("C"), NO_ERROR, 0, size) + rng.bytes(size)
-    if device in ("tekscan", "sensing_can"):
-        size = sim.fmt.data_length if sim.fmt.data_length is not None else getattr(sim, "elements", 16)
-        return sim.fmt.encode_data(int(rng.integers(0, 1 << 16)), rng.bytes(size))
-    raise ValueError(f"no garbage for device {device!r}")
+def framed_lookalike(fmt: FrameFormat, size: int, rng: np.random.Generator) -> bytes:
+    """A data frame of the project's framing with random counter and contents (its checksum right)."""
+    return fmt.encode_data(int(rng.integers(0, 1 << 16)), rng.bytes(size))
 
 
 class GarbageInjector:
@@ -69,8 +49,8 @@ class GarbageInjector:
     """
 
     def __init__(self, device: str, sim: Any, rate: float, *, seed: int | None = None) -> None:
-        if device not in ALPHABETS:
-            raise ValueError(f"--garbage is for the serial devices ({', '.join(sorted(ALPHABETS))}), not {device}")
+        if not hasattr(sim, "garbage_alphabet") or not hasattr(sim, "lookalike_record"):
+            raise ValueError(f"--garbage is for the serial devices, whose simulators make line noise; not {device}")
         if not rate > 0:
             raise ValueError(f"the garbage rate must be positive, not {rate}")
         self.device, self.sim, self.rate = device, sim, float(rate)
@@ -85,11 +65,11 @@ class GarbageInjector:
         kind = KINDS[sum(self.bursts.values()) % len(KINDS)]
         self.bursts[kind] += 1
         if kind == "lookalike":
-            return lookalike(self.device, self.sim, self.rng)
+            return self.sim.lookalike_record(self.rng)
         n = int(self.rng.integers(1, MAX_BURST + 1))
         data = self.rng.integers(0, 256, n, dtype=np.uint8)
         if kind == "delimiters":
-            alphabet = np.frombuffer(ALPHABETS[self.device], dtype=np.uint8)
+            alphabet = np.frombuffer(self.sim.garbage_alphabet, dtype=np.uint8)
             pick = self.rng.random(n) < 0.5
             data[pick] = self.rng.choice(alphabet, int(pick.sum()))
         return data.tobytes()

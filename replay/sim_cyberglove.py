@@ -22,6 +22,7 @@ from acq_synthetic.signals import SignalSource
 from acq_wire.cyberglove import (
     CLOCK_HZ,
     CTRL_C,
+    HEADERS,
     MAX_RATE_HZ,
     counters_rate,
     encode_timestamp,
@@ -46,6 +47,12 @@ class CyberGloveSimulator(SerialSimulator):
     transport = SERIAL
     has_serial_number = True  # open(serial=...) names the simulated unit
     default_rate_hz = 100.0
+    garbage_alphabet = b"\x00" + HEADERS  # delimiters and headers for --garbage (replay/garbage.py)
+
+    def lookalike_record(self, rng: np.random.Generator) -> bytes:
+        """A record of the glove's shape (its model and flags) with random contents, for ``--garbage``."""
+        n = self.n_sensors + (5 if self.flags[b"D"] else 0) + (1 if self.flags[b"U"] else 0)
+        return b"S" + rng.integers(1, 256, n, dtype=np.uint8).tobytes() + b"\x00"
 
     def __init__(
         self,

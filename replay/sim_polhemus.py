@@ -51,6 +51,14 @@ class LibertySimulator(SerialSimulator):
     transport = SERIAL
     has_serial_number = True  # open(serial=...) names the simulated unit
     default_rate_hz = 240.0
+    garbage_alphabet = SYNC + b"\r\n"  # delimiters and headers for --garbage (replay/garbage.py)
+
+    def lookalike_record(self, rng: np.random.Generator) -> bytes:
+        """A binary record of the current layout with random contents, for ``--garbage``."""
+        lay = self._layout(ord("C"))
+        size = lay.template.dtype.itemsize - HEADER.size
+        station = int(rng.choice(lay.stations)) if lay.stations else 1
+        return HEADER.pack(SYNC, station, ord("C"), NO_ERROR, 0, size) + rng.bytes(size)
 
     def __init__(
         self,

@@ -26,6 +26,7 @@ from formats.catalog import (
     SENSING_CAN_TAXELS,
 )
 
+from .garbage import FRAMED_KINDS, framed_lookalike
 from .sim_tekscan import BlockReader
 
 
@@ -41,6 +42,16 @@ class SensingCanSimulator(CommandServer, SerialSimulator):
     transport = SERIAL
     has_serial_number = True  # open(serial=...) names the simulated unit
     default_rate_hz = SENSING_CAN_TAXELS.rate_hz
+
+    @property
+    def garbage_alphabet(self) -> bytes:
+        """Delimiters and headers for ``--garbage`` (replay/garbage.py): the sync word and frame kinds."""
+        return self.fmt.sync + FRAMED_KINDS
+
+    def lookalike_record(self, rng) -> bytes:
+        """A data frame with random contents for ``--garbage`` (replay/garbage.py)."""
+        assert self.fmt.data_length is not None  # the can's data frames have one length
+        return framed_lookalike(self.fmt, self.fmt.data_length, rng)
 
     def __init__(
         self,

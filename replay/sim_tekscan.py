@@ -27,6 +27,8 @@ from acq_wire.tekscan_bridge import (
 )
 from formats.catalog import TEKSCAN_ELEMENTS, TEKSCAN_PRESSURE
 
+from .garbage import FRAMED_KINDS, framed_lookalike
+
 BLOCK = 32  # samples computed per source call on a fixed-rate schedule
 
 
@@ -128,6 +130,15 @@ class TekscanBridgeSimulator(BridgeServer):
 
     transport = SERIAL
     has_serial_number = True  # open(serial=...) names the simulated unit
+
+    @property
+    def garbage_alphabet(self) -> bytes:
+        """Delimiters and headers for ``--garbage`` (replay/garbage.py): the sync word and frame kinds."""
+        return self.fmt.sync + FRAMED_KINDS
+
+    def lookalike_record(self, rng: np.random.Generator) -> bytes:
+        """A data frame with random contents for ``--garbage`` (replay/garbage.py)."""
+        return framed_lookalike(self.fmt, self.elements, rng)  # a frame holds the sensor's elements
 
     @classmethod
     def open(
