@@ -2,6 +2,7 @@
 
 import os
 import signal
+import subprocess
 
 import pytest
 from hypothesis import settings
@@ -46,3 +47,18 @@ def pytest_configure(config):
 # `pytest --hypothesis-profile=stress tests/test_polhemus.py`: twenty times the examples, to
 # look for rare inputs a parser mishandles before CI's random draw does
 settings.register_profile("stress", max_examples=2000, deadline=None)
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 192 KiB tmpfs as the client's data folder (a real ENOSPC); unmounted at the end."""
+    where = tmp_path / "client-left"
+    where.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=192k", "tmpfs", str(where)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)

@@ -130,21 +130,6 @@ def test_disk_full_closes_files_with_a_clear_error(lab):
     _check_write_error_bookkeeping(lab, "file size limit reached")
 
 
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A 192 KiB tmpfs as the client's data folder (a real ENOSPC); unmounted at the end."""
-    where = tmp_path / "client-left"
-    where.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=192k", "tmpfs", str(where)],
-                          capture_output=True, text=True)
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
-    try:
-        yield where
-    finally:
-        subprocess.run(["umount", "-l", str(where)], check=False)
-
-
 def test_a_really_full_disk_closes_files_and_every_count_is_what_they_hold(tiny_disk, lab):
     lab.start_server()
     lab.start_client("left")

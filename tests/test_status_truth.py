@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import time
 
 import pytest
@@ -106,21 +105,6 @@ def test_a_coordinator_restarted_without_session_leaves_no_empty_session_folder(
     assert os.listdir(lab.server_dir) == ["s1"]
     code, out, err = handle("run", "stop", "--connect", lab.endpoint, "--at", "+0.2s")
     assert code == 0, out + err
-
-
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A 192 KiB tmpfs as the client's data folder (a real ENOSPC); unmounted at the end."""
-    where = tmp_path / "client-left"
-    where.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=192k", "tmpfs", str(where)],
-                          capture_output=True, text=True)
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
-    try:
-        yield where
-    finally:
-        subprocess.run(["umount", "-l", str(where)], check=False)
 
 
 def _fill(folder, leave: int) -> None:
