@@ -76,7 +76,8 @@ def _run_until_stopped() -> None:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    stop.wait()
+    while not stop.wait(0.2):  # a timeout: a signal taken by a Zenoh thread only sets a flag for this one
+        pass
 
 
 def cmd_live(args: argparse.Namespace) -> int:
