@@ -383,13 +383,16 @@ def check_device(device: str) -> str:
 
 
 def check_any_device(device: str) -> str:
-    """``device`` if the catalog knows it, as a device of samples or of encoded frames."""
-    if device not in DEVICES and device not in FRAME_DEVICES:
-        raise UnknownStreamError(f"unknown device {device!r}; known: {', '.join(DEVICES + FRAME_DEVICES)}")
+    """``device`` if the catalog knows it: a device of samples, of a source's streams (LSL) or of
+    encoded frames."""
+    known = DEVICES + SOURCE_DEVICES + FRAME_DEVICES
+    if device not in known:
+        raise UnknownStreamError(f"unknown device {device!r}; known: {', '.join(known)}")
     return device
 
 
 def default_streams(device: str) -> tuple[str, ...]:
-    """The streams ``device`` records by default, of either kind."""
+    """The streams ``device`` records by default, of any kind (none for a source device: its
+    driver declares the streams it finds)."""
     check_any_device(device)
-    return DEFAULT_STREAMS.get(device) or DEFAULT_FRAME_STREAMS[device]
+    return DEFAULT_STREAMS.get(device) or DEFAULT_FRAME_STREAMS.get(device, ())
