@@ -365,6 +365,7 @@ def support_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
 # that fires at once).
 GATE_DRIFT = 500e-6
 GATE_START_RECORDS = 1
+GATE_EARLY = 0.5
 # A frame counter (framed devices: checksummed, so no line noise) may lead the host's count of
 # the device's periods by this much: a recording replayed at its own jittery timing does.
 COUNTER_SLACK_NS = 50_000_000
@@ -410,8 +411,12 @@ class ArrivalGate:
         return int(elapsed // self.period_ns) + GATE_START_RECORDS
 
     def admit(self, k: int, now_ns: int | None = None) -> int:
-        """How many of ``k`` records read now are within the bound (the newest of them are kept)."""
-        m = max(0, min(k, self.bound(now_ns) - self._n))
+        """How many of ``k`` records read now are within the bound (the newest of them are kept).
+
+        A record may come up to ``GATE_EARLY`` of a period before its slot: a device whose
+        samples are not evenly spaced (a replayed recording's jitter) sends no more records for
+        it, and the bound still admits at most one more than the clock allows."""
+        m = max(0, min(k, self.bound(now_ns, int(self.period_ns * GATE_EARLY / self.scale)) - self._n))
         self._n += m
         return m
 
