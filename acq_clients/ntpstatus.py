@@ -24,7 +24,7 @@ STA_NANO = 0x2000
 # A clock slewed faster than this is reported (status and files): beyond any crystal's drift and
 # beyond the kernel PLL's own 500 ppm frequency limit, so it is a tick adjustment (chronyd
 # corrects a large offset so, up to 83 333 ppm) and the run's sample times stretch or shrink
-# by as much. Seen: 5000 ppm for 11 minutes.
+# by as much (docs/time.md).
 SLEW_WARN_PPM = 500.0
 
 
