@@ -326,12 +326,20 @@ def build_layout(spec: StreamSpec) -> CdrLayout:
 LAYOUTS: dict[str, CdrLayout] = {name: build_layout(spec) for name, spec in STREAMS.items()}
 
 
+# A source stream's layout (formats/source_streams.py), built from its spec as now declared; kept
+# apart from LAYOUTS, which holds the catalog's streams only.
+_SOURCE_LAYOUTS: dict[str, CdrLayout] = {}
+
+
 def layout(stream_name: str) -> CdrLayout:
     """The CDR layout of a catalog stream (a source stream's is built from its declared spec)."""
     spec = stream(stream_name)
     found = LAYOUTS.get(spec.name)
-    if found is None or found.stream is not spec:  # a source stream (formats/source_streams.py), as now declared
+    if found is not None and found.stream is spec:
+        return found
+    found = _SOURCE_LAYOUTS.get(spec.name)
+    if found is None or found.stream is not spec:
         kind = f"{spec.device.capitalize()}{spec.dtype.name.capitalize()}x{spec.width}"
-        found = LAYOUTS[spec.name] = array_layout(spec, kind, [("data", np.arange(spec.width))],
-                                                  f"{spec.name}: " + " ".join(spec.channels))
+        found = _SOURCE_LAYOUTS[spec.name] = array_layout(spec, kind, [("data", np.arange(spec.width))],
+                                                          f"{spec.name}: " + " ".join(spec.channels))
     return found
