@@ -21,7 +21,8 @@ from acq_common.errors import UnknownStreamError
 DEVICES: tuple[str, ...] = ("tekscan", "cyberglove", "polhemus", "rubik", "sensing_can")
 # Devices whose streams take their layout from the source at run time (an LSL stream's
 # channel count and format come from its info): see formats/source_streams.py.
-SOURCE_DEVICES: tuple[str, ...] = ("lsl",)
+LSL_DEVICE = "lsl"  # the streams of a Lab Streaming Layer client (their layouts come from the outlets)
+SOURCE_DEVICES: tuple[str, ...] = (LSL_DEVICE,)
 # What each device is called in messages and panels.
 DEVICE_TITLES: dict[str, str] = {
     "tekscan": "Tekscan Grip",

@@ -9,7 +9,7 @@ from __future__ import annotations
 import socket
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Self
 
 from .catalog import check_device, stream
 from .source_streams import declare_from_config
@@ -44,7 +44,7 @@ class Header:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Header":
+    def from_dict(cls, d: dict[str, Any]) -> Self:
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
         return cls(**known)
 

@@ -33,7 +33,7 @@ import numpy as np
 from acq_common.errors import FormatError
 from formats import open_writer
 from formats import source_streams as ss
-from formats.catalog import StreamSpec
+from formats.catalog import LSL_DEVICE, StreamSpec
 from formats.frames import FrameBlock
 from formats.meta import SOURCE_MARKER, Event, Header
 from formats.recording import Recording
@@ -162,7 +162,7 @@ def import_xdf(source: str | os.PathLike, outdir: str | os.PathLike, *, force: b
         _import_stream(st, offset_ns, blocks, events, specs, info, result)
     if not specs and not events:
         raise FormatError(f"{src}: no stream with samples to import ({'; '.join(result.skipped) or 'empty'})")
-    header = Header(device="lsl", streams=[s.name for s in specs], client_id=src.stem, device_info=info,
+    header = Header(device=LSL_DEVICE, streams=[s.name for s in specs], client_id=src.stem, device_info=info,
                     config={ss.CONFIG_KEY: [ss.to_dict(s) for s in specs],
                             "xdf": {"source": src.name, "unix_minus_lsl_ns": offset_ns, "skipped": result.skipped}})
     for p in paths:
@@ -223,7 +223,7 @@ def _import_stream(st: dict, offset_ns: int, blocks, events, specs, info, result
     signal = ss.safe_signal(name)
     while any(s.signal == signal for s in specs):
         signal += "_2"
-    spec = ss.declare(ss.make_spec("lsl", signal, dtype=dtype, channels=labels,
+    spec = ss.declare(ss.make_spec(LSL_DEVICE, signal, dtype=dtype, channels=labels,
                                    units="; ".join(dict.fromkeys(u for u in units if u)), rate_hz=rate,
                                    description=f"XDF stream {name!r} of type {_first(i, 'type')!r}"))
     specs.append(spec)

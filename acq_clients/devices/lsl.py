@@ -31,13 +31,13 @@ import numpy as np
 from acq_common.errors import DeviceDisconnected, DeviceOpenError, DeviceOptionError, UnknownStreamError
 from acq_common.transports import LSL
 from formats import source_streams
-from formats.catalog import StreamSpec
+from formats.catalog import LSL_DEVICE, StreamSpec
 from formats.frames import Frame
 from formats.meta import SOURCE_MARKER as MARKER
 
 from .base import Device
 
-DEVICE = "lsl"
+DEVICE = LSL_DEVICE
 RESOLVE_TIMEOUT_S = 2.0  # how long a (re)open waits for the predicate's streams
 GATHER_S = 1.0  # at the first open, streams that answer this long after the first are recorded too
 CORRECTION_EVERY_S = 5.0  # time_correction() is asked again this often (LSL refreshes it every 5 s)

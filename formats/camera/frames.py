@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import socket
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -12,7 +10,7 @@ import numpy as np
 from acq_common.errors import FormatError, UnknownStreamError
 from formats.catalog import ENCODED_STREAMS, FRAME_DEVICES, encoded_stream
 from formats.crc import crc32
-from formats.meta import FORMAT_VERSION, Footer
+from formats.meta import Footer, Header
 
 # One row of the per-frame index: what ties a frame's instant to its bytes.
 INDEX_DTYPE = np.dtype([("t_ns", "<i8"), ("t_read_ns", "<i8"), ("seq", "<i8"), ("size", "<u4"),
@@ -126,27 +124,17 @@ class FrameIndex:
 
 
 @dataclass
-class CameraHeader:
-    """Who recorded what: the camera's identity, the driver configuration, the frame streams.
+class CameraHeader(Header):
+    """A recording's header (:class:`formats.meta.Header`) for frame streams, and each one's picture.
 
     ``sensors`` gives each stream's picture: ``{"camera/color": {"encoding": "jpeg",
     "width": 640, "height": 480, "pixel_format": "MJPG"}}``.
     """
 
-    device: str
-    streams: list[str]
     sensors: dict[str, dict[str, Any]] = field(default_factory=dict)
-    client_id: str = "local"
-    session_id: str = ""
-    run_id: str = ""
-    device_info: dict[str, str] = field(default_factory=dict)
-    config: dict[str, Any] = field(default_factory=dict)
-    host: str = field(default_factory=socket.gethostname)
-    created_ns: int = field(default_factory=time.time_ns)
-    format_version: str = FORMAT_VERSION
     kind: ClassVar[str] = "frames"  # formats.open_writer opens the camera writers for it
 
-    def __post_init__(self) -> None:
+    def __post_init__(self) -> None:  # frame streams: the encoded catalog, not the sample one
         if self.device not in FRAME_DEVICES:
             raise UnknownStreamError(f"{self.device!r} records no frame streams; known: {', '.join(FRAME_DEVICES)}")
         for name in self.streams:
@@ -157,13 +145,6 @@ class CameraHeader:
 
     def encoding(self, name: str) -> str:
         return self.sensors.get(name, {}).get("encoding", encoded_stream(name).encodings[0])
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> CameraHeader:
-        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
 
 
 CameraFooter = Footer  # counts, span, drops, how it closed: the same record as every recording's
