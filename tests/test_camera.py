@@ -231,36 +231,45 @@ def test_h264_frames_decode_one_per_camera_frame_with_key_frames(sim, tmp_path):
     assert len(keys) == 2 and keys[1] == min(f.t_ns for f in later if f.t_ns >= first[-1].t_ns + 100_000_000)
 
 
+def _camera_process(simulate, truth_file, serial: str):
+    """A simulated camera in a process of its own, writing its frames' true instants, and its address."""
+    sp = simulate("camera", "--rate", "30", "--option", f"size={SIZE}", "--option", f"serial={serial}",
+                  "--truth", str(truth_file))
+    return sp, sp.wait_for(r"camera simulator on (tcp://\S+)").group(1)
+
+
 @pytest.mark.parametrize("second", ["z16", "mjpeg"])
-def test_two_cameras_of_one_client_are_paired_by_time(second, tmp_path, capsys):
+def test_two_cameras_of_one_client_are_paired_by_time(second, simulate, tmp_path, capsys, busy):
     """An RGB-D camera's colour and depth nodes, or a stereo pair: one recording, frames paired
-    by their stamps, and the pairing error they report is the true one (from the truths)."""
+    by their stamps, and the pairing error they report is the true one (from the truths).
+
+    Each camera is a process of its own, as real cameras are: in the test's process its frames
+    would wait for the interpreter behind the reader and the other camera (milliseconds under
+    load), a delay no device has."""
     from acq_console.main import main
     from formats.camera import CameraHeader
     from formats.camera.files import CameraFiles
     from formats.camera.pairing import pair
 
-    a = open_simulator("camera", keep_truth=True, rate_hz=30, size=SIZE).start()
-    b = open_simulator("camera", keep_truth=True, rate_hz=30, size=SIZE, serial="SIMCAM-0002").start()
+    truth_files = [tmp_path / "a.csv", tmp_path / "b.csv"]
+    cams = [_camera_process(simulate, f, s) for f, s in zip(truth_files, ["SIMCAM-0001", "SIMCAM-0002"])]
+    dev = open_device("camera", address=",".join(a for _, a in cams), format=f"mjpeg,{second}", size=SIZE, fps=30)
     try:
-        dev = open_device("camera", address=f"{a.address},{b.address}", format=f"mjpeg,{second}", size=SIZE, fps=30)
-        try:
-            dev.start()
-            frames = read_for(dev, 4.0)
-        finally:
-            dev.close()
+        dev.start()
+        frames = read_for(dev, 4.0)
     finally:
-        a.stop()
-        b.stop()
+        dev.close()
+    assert all(sp.interrupt() == 0 for sp, _ in cams)  # their truth files complete
+    truth = [dict(map(tuple, read_truth(str(f)).tolist())) for f in truth_files]
     names = ["camera/color", "camera/depth"] if second == "z16" else ["camera/left", "camera/right"]
     assert dev.streams == names and dev.info["serial"] == "SIMCAM-0001 + SIMCAM-0002"
     by = {n: [f for f in frames if f.stream == n] for n in names}
-    truth = [dict(a.truth), dict(b.truth)]
     t = [np.array([f.t_ns for f in by[n]]) for n in names]
     ia, ib, diff = pair(t[0], t[1], int(1e9 / 30))
     assert len(ia) >= 90
     true_diff = np.array([truth[1][by[names[1]][j].seq] - truth[0][by[names[0]][i].seq] for i, j in zip(ia, ib)])
-    assert np.abs(diff - true_diff).max() < 1_000_000  # the pairing error is measured, not guessed
+    err = np.abs(diff - true_diff)
+    assert err.max() < 1_000_000, np.percentile(err, [50, 99, 100])  # the pairing error is measured, not guessed
     header = CameraHeader(device="camera", streams=dev.streams, sensors=dev.sensors, device_info=dev.info)
     with CameraFiles(tmp_path / "cam", header) as files:
         for f in frames:

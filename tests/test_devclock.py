@@ -281,3 +281,23 @@ def test_a_reader_held_back_at_the_start_and_catching_up_is_no_faster_device():
     assert np.abs(err[10:]).max() <= 1_000_000  # the reads' least delay: the envelope
     assert np.abs(early).max() <= 1_000_000
     assert abs(clock.fit.drift_ppm) < 100
+
+
+@pytest.mark.parametrize("seed", range(100))
+def test_a_slow_device_on_a_loaded_host_takes_no_drift_its_reads_cannot_show(seed):
+    # A 30 Hz camera read frame by frame on a loaded host: each frame 0.15 ms after its instant
+    # at best, most a millisecond or more later, so a third of a 1-2 s window holds only a few
+    # prompt reads, and the line through two thirds' lowest took their noise for a drift
+    # (hundreds of ppm: stamps a millisecond off within seconds, measured on a loaded machine)
+    rng = np.random.default_rng(seed)
+    period, n = 1_000_000_000 // 30, 30 * 6
+    d = np.arange(n, dtype=np.int64) * period
+    true = T0 + d
+    delays = 150_000 + rng.exponential(3_000_000, n).astype(np.int64)
+    clock = DeviceClock()
+    t, drifts = [], []
+    for k in range(n):
+        t.append(clock.map_one(int(d[k]), int(true[k] + delays[k])))
+        drifts.append(clock.drift * 1e6)
+    err = np.array(t[30:]) - true[30:]  # after the first second (the warm-up re-stamps those)
+    assert max(map(abs, drifts)) < 300 and np.abs(err).max() < 1_000_000, (max(map(abs, drifts)), np.abs(err).max())

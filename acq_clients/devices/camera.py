@@ -141,9 +141,13 @@ class Camera(Device[EncodedFrame]):
                                    "pixel_format": FOURCC[n.fmt.format].strip(), "fps": float(fps),
                                    "device": n.address} for n in self.nodes}
         self._soe: bool | None = None
+        # Device times of the frames held for the warm-up by (stream, provisional t_ns): the nodes'
+        # first frames, read together, have one provisional stamp each (the read's time)
+        self._held_of: dict[tuple[str, int], int] = {}
 
     def _restart_clock(self, reason: str) -> None:
         super()._restart_clock(reason)
+        self._held_of.clear()
         for node in self.nodes[1:]:
             node.clock.restart(reason)
 
@@ -151,10 +155,11 @@ class Camera(Device[EncodedFrame]):
         """The base's warm-up release, each frame re-stamped by its own node's fit."""
         out, self._held = self._held, []
         for f in out:
-            d = self._held_d.get(f.t_ns + self.latency_ns)
+            d = self._held_of.get((f.stream, f.t_ns + self.latency_ns))
             if d is not None:
                 f.t_ns = int(self._node_of[f.stream].clock.remap(np.array([d], np.int64))[0]) - self.latency_ns
         self._held_d.clear()
+        self._held_of.clear()
         self._held_since = None if self.devclock.span_ns >= WARMUP_NS else -1  # -1: timed out, hold no more
         return out
 
@@ -229,6 +234,8 @@ class Camera(Device[EncodedFrame]):
         warming = self._warming()
         t = node.clock.map_one(b.timestamp_ns, read_ns)
         self._stamped(warming, read_ns, ((t, b.timestamp_ns),))
+        if warming:
+            self._held_of[(node.stream, t)] = b.timestamp_ns
         self.count_seq(node.stream, b.sequence)
         t -= self.latency_ns
         if node.h264 is None:

@@ -65,6 +65,7 @@ LATE_GROWTH_NS = 500_000_000  # ... unless it grew by this much meanwhile: a lin
 # not at every bin: a crystal's drift does not move within a second, and the fit is most of
 # what a sample costs a slow device's client (the offset and the bound follow every bin).
 DRIFT_EVERY_BINS = 10
+SHOWN_BY = 3.0  # a new drift is taken when the envelope shows it by three times the fit's bound
 
 
 @dataclass(frozen=True)
@@ -292,7 +293,8 @@ class DeviceClock:
                     self._crystal = self.drift
                 self._quick = span < MIN_SPAN_NS
                 self.drift = self._rate = slope
-            elif span >= MIN_SPAN_NS and abs(slope - self._rate) <= MAX_DRIFT:
+            elif span >= MIN_SPAN_NS and abs(slope - self._rate) <= MAX_DRIFT \
+                    and drift_is_shown(xa, ya, slope, self.drift):
                 self.drift = slope
         z = self._heights()
         a = self._a = z[0]
@@ -327,6 +329,26 @@ def hull_slope(x: np.ndarray, y: np.ndarray) -> float:
         if x[b] >= xm:
             return float((y[b] - y[a]) / (x[b] - x[a]))
     return float((y[hull[-1]] - y[hull[-2]]) / (x[hull[-1]] - x[hull[-2]]))
+
+
+def drift_is_shown(x: np.ndarray, y: np.ndarray, slope: float, drift: float) -> bool:
+    """Whether the window's envelope tells ``slope`` from the ``drift`` in force: the offsets
+    the two drifts give two thirds of the window apart must differ by ``SHOWN_BY`` times what
+    the floor is unsure of at its two ends. How unsure: the rise from each third's lowest bin
+    to its third lowest (the lowest of a few delays lies above the true floor by about the
+    gaps between the lowest ones). Microseconds when many reads come promptly, however late
+    the rest; a millisecond when a loaded host let only a few reads a third through
+    promptly, and a drift fitted through the lowest of such reads is their noise (a 30 Hz
+    camera on a loaded host took 708 ppm from its first second of reads).
+    """
+    n = len(x)
+    third = n // 3
+    if third < 3:
+        return True
+    r = y - slope * x
+    first, last = np.partition(r[:third], 2)[:3], np.partition(r[n - third:], 2)[:3]
+    unsure = (first.max() - first.min()) + (last.max() - last.min())
+    return abs(slope - drift) * (x[-1] - x[0]) * 2 / 3 > SHOWN_BY * unsure
 
 
 def envelope_slope(x: np.ndarray, y: np.ndarray, guess: float = 0.0) -> float:
