@@ -133,16 +133,20 @@ def frame_period_s(session_dir: str, run: int, client: str) -> float:
     """The median sample period of ``client``'s recording of a run (its first stream with samples)."""
     from acq_common.folders import run_dir
 
+    from .frames import load_frames
     from .loading import load
-    from .session import pick_files
+    from .session import pick_files, split_cameras
 
     folder = os.path.join(session_dir, run_dir(run))
     files, _ = pick_files(folder) if os.path.isdir(folder) else ({}, {})
     if client not in files:
         raise LabelError(f"{folder}: no recording of client {client!r} to take the frame grid from "
                          f"(clients: {', '.join(sorted(files)) or 'none'})")
-    for stream in load(files[client]).streams.values():
-        steps = np.diff(np.asarray(stream.t_ns, dtype=np.int64))
+    _, cameras = split_cameras(files)
+    times = ([s.t_ns for s in load_frames(files[client]).values()] if cameras
+             else [s.t_ns for s in load(files[client]).streams.values()])
+    for t_ns in times:
+        steps = np.diff(np.asarray(t_ns, dtype=np.int64))
         if len(steps) and np.median(steps) > 0:
             return float(np.median(steps)) / 1e9
     raise LabelError(f"{files[client]}: no stream with two samples or more to take the frame grid from")

@@ -34,7 +34,7 @@ from formats.recording import Recording
 
 from .convert import convert
 from .loading import load
-from .session import Run, Session, pick_files, unlisted_info
+from .session import Run, Session, pick_files, split_cameras, unlisted_info
 
 
 @dataclass(frozen=True)
@@ -254,7 +254,8 @@ def load_sessions(folders: Iterable[str | os.PathLike], *, strict: bool = True, 
         session = Session(name=os.path.basename(folder), path=folder)
         for number, run_dir in find_runs(folder).items():
             chosen, alternates = pick_files(run_dir, prefer)
-            run = session.runs[number] = Run(number=number, path=run_dir, alternates=alternates,
+            chosen, cameras = split_cameras(chosen)
+            run = session.runs[number] = Run(number=number, path=run_dir, alternates=alternates, cameras=cameras,
                                              info=unlisted_info(number))
             for client, path in chosen.items():
                 paths.append(path)

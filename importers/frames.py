@@ -40,6 +40,11 @@ class FrameSeries:
     def __len__(self) -> int:
         return len(self.t_ns)
 
+    @property
+    def clock(self) -> list:
+        """The recording's clock records (``ClockRecord``: NTP status, offsets to the coordinator)."""
+        return self._reader.clock
+
     def index_at(self, t_ns: int) -> int:
         """The frame showing instant ``t_ns``: the last one taken at or before it."""
         i = int(np.searchsorted(self.t_ns, int(t_ns), side="right")) - 1

@@ -8,7 +8,10 @@ Layout (what the coordinator's collection produces)::
 Clients record both formats of the same frames. When both files of a client
 exist, the MCAP one is loaded (``prefer="mcap"``): it is indexed and its chunks
 carry CRCs, so it imports faster and damage is detected exactly; the other
-file is listed in ``Run.alternates``. Other files and folders are ignored.
+file is listed in ``Run.alternates``. A camera client's recording (encoded
+frames) is not loaded with the samples: ``Run.cameras`` names its file and
+``Run.frames(client)`` reads its frames lazily (:mod:`importers.frames`).
+Other files and folders are ignored.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ class Run:
     path: str
     clients: dict[str, Recording] = field(default_factory=dict)
     alternates: dict[str, str] = field(default_factory=dict)  # client -> path of the file not loaded
+    cameras: dict[str, str] = field(default_factory=dict)  # client -> its camera recording (frames, read lazily)
     info: RunInfo = field(kw_only=True)
 
     @property
@@ -109,8 +113,17 @@ class Run:
     def kept(self) -> bool:
         return self.info.kept
 
+    def frames(self, client: str):
+        """A camera client's frame streams (:func:`importers.frames.load_frames`: stream -> FrameSeries)."""
+        from .frames import load_frames
+
+        if client not in self.cameras:
+            raise KeyError(f"{self.name} has no camera client {client!r}; cameras: {', '.join(self.cameras) or 'none'}")
+        return load_frames(self.cameras[client])
+
     def __repr__(self) -> str:
-        return f"Run({self.number}, {self.name!r}, clients={sorted(self.clients)})"
+        cams = f", cameras={sorted(self.cameras)}" if self.cameras else ""
+        return f"Run({self.number}, {self.name!r}, clients={sorted(self.clients)}{cams})"
 
     def __getitem__(self, client: str) -> Recording:
         try:
@@ -208,6 +221,14 @@ def pick_files(run_dir: str, prefer: str = "mcap") -> tuple[dict[str, str], dict
     return chosen, alternates
 
 
+def split_cameras(chosen: dict[str, str]) -> tuple[dict[str, str], dict[str, str]]:
+    """Client id -> file split into sample recordings and camera recordings (encoded frames, by content)."""
+    from formats.camera.files import sniff
+
+    cameras = {c: p for c, p in chosen.items() if sniff(p) is not None}
+    return {c: p for c, p in chosen.items() if c not in cameras}, cameras
+
+
 def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str = "mcap") -> Session:
     """Load every recording of a session folder into a :class:`Session`.
 
@@ -228,7 +249,9 @@ def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str 
     infos = run_infos(folder)
     for number, run_dir in runs.items():
         chosen, alternates = pick_files(run_dir, prefer)
-        run = Run(number=number, path=run_dir, alternates=alternates, info=infos.get(number) or unlisted_info(number))
+        chosen, cameras = split_cameras(chosen)
+        run = Run(number=number, path=run_dir, alternates=alternates, cameras=cameras,
+                  info=infos.get(number) or unlisted_info(number))
         for client, path in chosen.items():
             run.clients[client] = load(path, strict=strict)
         _meta_from_headers(run)
