@@ -134,24 +134,41 @@ def _interval(args: argparse.Namespace, kind: str) -> tuple[float, float]:
     return args.start, args.end
 
 
-def cmd_add(args: argparse.Namespace) -> int:
+def add_annotation(session: str, run: int, dictionary, *, label: str | None = None, key: str | None = None,
+                   start_ns: int, end_ns: int, annotator: str, note: str = ""):
+    """Store one annotator's label from ``dictionary`` (by ``label`` name or shortcut ``key``) in a run.
+
+    ``start_ns`` and ``end_ns`` count from the run's scheduled start (equal: an
+    instant). What ``handle annotate add`` and the annotation page both store with;
+    returns the stored :class:`importers.labels.Label`.
+    """
     from acq_common.errors import LabelError
 
-    from .label_dictionary import load_dictionary
-    from .labels import add_label, labels_path
+    from .labels import add_label
     from .labels_cli import _run_start
+
+    entry = dictionary.by_key(key) if key is not None else dictionary.get(label)
+    if entry is None:
+        which = f"the key {key!r}" if key is not None else repr(label)
+        raise LabelError(f"{which} is not in the dictionary {dictionary.source} "
+                         f"(labels: {', '.join(dictionary.names())})")
+    if entry.kind == "instant" and start_ns != end_ns:
+        raise LabelError(f"{entry.name} is an instant label: give --at")
+    t0 = _run_start(session, run)
+    return add_label(session, run, entry.name, t0 + int(start_ns), t0 + int(end_ns),
+                     note=note, by=annotator, tool=TOOL)
+
+
+def cmd_add(args: argparse.Namespace) -> int:
+    from .label_dictionary import load_dictionary
+    from .labels import labels_path
 
     dictionary = load_dictionary(args.dictionary)
     entry = dictionary.by_key(args.key) if args.key is not None else dictionary.get(args.label)
-    if entry is None:
-        raise LabelError(f"{args.label!r} is not in the dictionary {dictionary.source} "
-                         f"(labels: {', '.join(dictionary.names())})")
-    start, end = _interval(args, entry.kind)
-    if entry.kind == "instant" and start != end:
-        raise LabelError(f"{entry.name} is an instant label: give --at")
-    t0 = _run_start(args.session, args.run)
-    lab = add_label(args.session, args.run, entry.name, t0 + round(start * 1e9), t0 + round(end * 1e9),
-                    note=args.note, by=args.annotator, tool=TOOL)
+    start, end = _interval(args, entry.kind if entry is not None else "interval")
+    lab = add_annotation(args.session, args.run, dictionary, label=args.label, key=args.key,
+                         start_ns=round(start * 1e9), end_ns=round(end * 1e9), annotator=args.annotator,
+                         note=args.note)
     span = f"at {start:g} s" if lab.instant else f"{start:g}..{end:g} s"
     print(f"label {lab.id} {lab.label!r} {span} by {lab.by} added to run {args.run} "
           f"({labels_path(args.session, args.run)})")
