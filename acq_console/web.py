@@ -28,8 +28,7 @@ import threading
 import time
 from collections import deque
 from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from importlib import resources
+from http.server import ThreadingHTTPServer
 from typing import Any
 
 from acq_common import messages
@@ -37,6 +36,7 @@ from acq_common.errors import HandleError
 from acq_server.commands import parse_at
 
 from .feed import LabFeed, LiveSample
+from .http_page import PageHandler, Refused
 from .views import IMAGE_STREAMS, image_of
 from .watch import LabWatch
 
@@ -44,7 +44,6 @@ log = logging.getLogger("handle.console")
 
 STATIC = {"index.html": "text/html; charset=utf-8", "console.js": "text/javascript; charset=utf-8",
           "console.css": "text/css; charset=utf-8"}
-MAX_BODY = 64 * 1024
 VIEWER_BACKLOG = 2000  # samples queued for one browser before the oldest are dropped
 STATE_PERIOD_S = 1.0
 MIN_WRITE_GAP_S = 1 / 60  # samples arriving closer than this go out in one event
@@ -199,74 +198,39 @@ class Console:
     def _handler_class(self):
         console = self
 
-        class Handler(BaseHTTPRequestHandler):
+        class Handler(PageHandler):
             server_version = "handle-console"
-            protocol_version = "HTTP/1.1"
-
-            def log_message(self, fmt, *args):  # requests are not news; errors are logged below
-                log.debug("%s " + fmt, self.address_string(), *args)
+            STATIC = STATIC
+            PAGE = "this console's page"
 
             def do_GET(self):
-                path = self.path.split("?", 1)[0]
+                path = self.path_only()
                 if path in ("/", "/index.html"):
-                    return self._static("index.html")
-                if path.startswith("/static/") and path[len("/static/"):] in STATIC:
-                    return self._static(path[len("/static/"):])
+                    return self.static("index.html")
+                if self.static_path(path):
+                    return self.static(self.static_path(path))
                 if path == "/api/state":
-                    return self._json(HTTPStatus.OK, console.watch.snapshot())
+                    return self.json(HTTPStatus.OK, console.watch.snapshot())
                 if path == "/api/events":
                     return self._events()
-                self._json(HTTPStatus.NOT_FOUND, {"ok": False, "error": f"no such page: {path}"})
+                self.json(HTTPStatus.NOT_FOUND, {"ok": False, "error": f"no such page: {path}"})
 
             def do_POST(self):
-                path = self.path.split("?", 1)[0]
+                path = self.path_only()
                 try:
-                    body = self._body()
+                    body = self.json_body()
                     res = console.command(path, body)
                 except LookupError:
-                    return self._json(HTTPStatus.NOT_FOUND, {"ok": False, "error": f"no such command: {path}"})
-                except _Refused as exc:
-                    return self._json(exc.status, {"ok": False, "error": str(exc)})
+                    return self.json(HTTPStatus.NOT_FOUND, {"ok": False, "error": f"no such command: {path}"})
+                except Refused as exc:
+                    return self.json(exc.status, {"ok": False, "error": str(exc)})
                 except messages.NoReplyError as exc:
-                    return self._json(HTTPStatus.GATEWAY_TIMEOUT, {"ok": False, "error": str(exc)})
+                    return self.json(HTTPStatus.GATEWAY_TIMEOUT, {"ok": False, "error": str(exc)})
                 except messages.RemoteError as exc:
-                    return self._json(HTTPStatus.CONFLICT, {"ok": False, "error": str(exc)})
+                    return self.json(HTTPStatus.CONFLICT, {"ok": False, "error": str(exc)})
                 except HandleError as exc:
-                    return self._json(HTTPStatus.BAD_REQUEST, {"ok": False, "error": str(exc)})
-                self._json(HTTPStatus.OK, res)
-
-            def _body(self) -> dict[str, Any]:
-                origin = self.headers.get("Origin")
-                if origin is not None and origin != f"http://{self.headers.get('Host', '')}":
-                    raise _Refused(HTTPStatus.FORBIDDEN, f"commands are taken only from this console's page, not {origin}")
-                if (self.headers.get("Content-Type") or "").split(";")[0].strip() != "application/json":
-                    raise _Refused(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "a command must be sent as application/json")
-                n = int(self.headers.get("Content-Length") or 0)
-                if n > MAX_BODY:
-                    raise _Refused(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, f"a command of {n} bytes is over {MAX_BODY}")
-                try:
-                    body = json.loads(self.rfile.read(n) or b"{}")
-                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                    raise _Refused(HTTPStatus.BAD_REQUEST, f"malformed JSON: {exc}") from exc
-                if not isinstance(body, dict):
-                    raise _Refused(HTTPStatus.BAD_REQUEST, "a command must be a JSON object")
-                return body
-
-            def _static(self, name: str):
-                data = resources.files("acq_console").joinpath("static", name).read_bytes()
-                self._send(HTTPStatus.OK, data, STATIC[name])
-
-            def _json(self, status, doc):
-                self._send(status, json.dumps(doc, separators=(",", ":"), allow_nan=False).encode(),
-                           "application/json")
-
-            def _send(self, status, data: bytes, ctype: str):
-                self.send_response(status)
-                self.send_header("Content-Type", ctype)
-                self.send_header("Content-Length", str(len(data)))
-                self.send_header("Cache-Control", "no-store")
-                self.end_headers()
-                self.wfile.write(data)
+                    return self.json(HTTPStatus.BAD_REQUEST, {"ok": False, "error": str(exc)})
+                self.json(HTTPStatus.OK, res)
 
             def _events(self):
                 self.send_response(HTTPStatus.OK)
@@ -285,12 +249,6 @@ class Console:
                     pass  # the page was closed
 
         return Handler
-
-
-class _Refused(HandleError):
-    def __init__(self, status: HTTPStatus, text: str) -> None:
-        super().__init__(text)
-        self.status = status
 
 
 def _event(name: str, doc: Any) -> bytes:
