@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "importers.cli",
     "importers.labels_cli",
     "importers.annotate_cli",
+    "acq_console.annotate_cli",
     "acq_synthetic.cli",
     "replay.cli",
     "replay.demo",
