@@ -36,6 +36,9 @@ class PageHandler(BaseHTTPRequestHandler):
     STATIC: dict[str, str] = {}
     PAGE = "this page"  # what the refusal of another origin names
     protocol_version = "HTTP/1.1"
+    # Headers and body go out in two writes; with Nagle's algorithm the body would wait for the
+    # browser's delayed ACK of the headers (40 ms on Linux) on a kept-alive connection.
+    disable_nagle_algorithm = True
 
     def log_message(self, fmt, *args):  # requests are not news; errors are answered to the page
         log.debug("%s " + fmt, self.address_string(), *args)
