@@ -134,6 +134,8 @@ def _views(cameras: dict[str, str], problems: list[str]) -> list[View]:
             fit, clock = _clock_of(series.clock, f"{client} {name}")
             t = fit.to_coordinator(series.t_ns) if fit is not None else series.t_ns
             view = View(client, name, series, np.asarray(t, np.int64), clock)
+            if fit is None:
+                problems.append(clock)
             if view.encoding() == "h264":
                 view.refused = _h264_refusal()
             if view.refused:

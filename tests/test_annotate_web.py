@@ -243,3 +243,41 @@ def test_an_unknown_session_is_refused_clearly(tmp_path):
     code, out, err = handle("annotate", "serve", str(tmp_path / "empty"))
     assert code == 1 and "not a session folder" in err
     shutil.rmtree(tmp_path / "empty")
+
+
+def test_h264_views_are_decoded_from_their_key_frame_and_sent_as_png(tmp_path):
+    from PIL import Image
+
+    from acq_clients.devices.h264 import H264Encoder
+    from acq_console.annotate_data import AnnotationSession
+    from acq_console.annotate_web import AnnotationServer
+    from acq_synthetic.camera_world import CameraScene
+    from formats.camera import CameraHeader, EncodedFrame
+    from formats.camera.files import CameraFiles
+
+    pytest.importorskip("av", reason="H.264 needs PyAV (the 'video' extra)")
+    run = tmp_path / "s" / "run-001"
+    run.mkdir(parents=True)
+    t0, period, n = 1_800_000_000 * 10**9, 10**9 // 30, 30
+    enc, scene = H264Encoder("mjpeg", 320, 240, 30, gop=10), CameraScene("grasp")
+    header = CameraHeader(device="camera", streams=["camera/color"],
+                          sensors={"camera/color": {"encoding": "h264", "width": 320, "height": 240, "fps": 30}})
+    with CameraFiles(run / "cam", header) as files:
+        for k in range(n):
+            t = t0 + k * period
+            buf = io.BytesIO()
+            Image.fromarray(timecode.burn(scene.colour(t / 1e9, 320, 240), t, k)).save(buf, format="JPEG")
+            [(data, key)] = enc.encode(buf.getvalue(), key=k == 0)
+            files.write(EncodedFrame("camera/color", t, k, data, "h264", t, key))
+    (tmp_path / "s" / "session.json").write_text(json.dumps({"format": "handle-session", "version": 1, "session": "s", "runs": [
+        {"number": 1, "dir": "run-001", "state": "stopped", "scheduled_start_ns": t0, "scheduled_stop_ns": t0 + n * period}]}))
+    with AnnotationServer(AnnotationSession(str(tmp_path / "s")), "127.0.0.1", 0) as server:
+        url = f"http://127.0.0.1:{server.port}/api/run/1/frame?view=0"
+        for k in (17, 3, 25, 26):  # out of order: each decoded from the key frame before it
+            with urllib.request.urlopen(f"{url}&t={k * period + period // 2}", timeout=10) as r:
+                assert r.headers["Content-Type"] == "image/png" and int(r.headers["X-Frame-Index"]) == k
+                assert timecode.read(np.asarray(Image.open(io.BytesIO(r.read())).convert("RGB"))) == (t0 + k * period, k)
+        doc = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{server.port}/api/run/1", timeout=10).read())
+        assert doc["views"][0]["encoding"] == "h264" and doc["views"][0]["refused"] == ""
+        # no offset records in this file: its view keeps the client clock, and the page says so
+        assert doc["problems"] == ["cam camera/color: client clock (no clock offset records to align with)"]
