@@ -199,6 +199,12 @@ def test_a_run_without_cameras_still_shows_its_signals_and_notes(session_dir, pa
     page, errors = _open(browser, page_url, run=2)
     expect(page.locator("#no-views")).to_be_visible()
     assert page.locator("#views img").count() == 0
+    page, errors = _open(browser, page_url)  # picked on the page, after a run with cameras
+    assert page.locator("#views img").count() == 2
+    page.get_by_label("Run", exact=True).select_option("2")
+    page.wait_for_function("document.body.dataset.run === '2'")
+    expect(page.locator("#no-views")).to_be_visible()
+    assert page.locator("#views img").count() == 0
     doc = json.loads(urllib.request.urlopen(page_url + "api/run/2", timeout=10).read())
     assert doc["views"] == [] and [s["stream"] for s in doc["signals"]] == ["cyberglove/joints"]
     doc = json.loads(urllib.request.urlopen(page_url + "api/run/1", timeout=10).read())

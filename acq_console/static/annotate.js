@@ -69,6 +69,7 @@ async function openRun(number) {
   const run = await getJSON(`/api/run/${number}`);
   S.run = run;
   S.labels = run.labels;
+  $("views").replaceChildren();
   S.views = run.views.map((v, k) => makeView(v, k));
   S.ticks = [...new Set(run.views.flatMap((v) => v.t))].sort((a, b) => a - b);
   $("no-views").hidden = run.views.length > 0;
@@ -95,7 +96,6 @@ function makeView(v, k) {
     fig.appendChild(img);
   }
   fig.appendChild(caption);
-  if (k === 0) $("views").replaceChildren();
   $("views").appendChild(fig);
   const view = {...v, index: k, img, caption, want: -2, shown: -2};
   return view;
