@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import sys
 
 import numpy as np
 
@@ -56,6 +57,8 @@ def export_bids(session_dir: str | os.PathLike, root: str | os.PathLike, *, stri
     if os.path.exists(root) and os.listdir(root):
         raise FormatError(f"{root}: exists and is not empty; an export never overwrites files")
     session = load_session(session_dir, strict=strict)
+    if session.cameras_left_out("BIDS motion"):
+        print(f"warning: {session.cameras_left_out('BIDS motion')}", file=sys.stderr)
     doc = read_manifest(session_dir) or {}
     protocol = doc.get("protocol") or {}
     written: list[str] = []

@@ -61,6 +61,8 @@ def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict
     if os.path.exists(out):
         raise FormatError(f"{out}: already exists; an export never overwrites a file")
     session = load_session(session_dir, strict=strict)
+    if session.cameras_left_out("NWB"):
+        _warn(session.cameras_left_out("NWB"))
     doc = read_manifest(session_dir) or {}
     runs = list(session)
     starts = [r.info.start_ns for r in runs if r.info.start_ns] or [

@@ -166,6 +166,14 @@ class Session:
         """Every client id seen in any run, sorted."""
         return sorted({c for run in self.runs.values() for c in run.clients})
 
+    def cameras_left_out(self, export: str) -> str:
+        """What an export of the samples says of the session's camera recordings ('' when there are none)."""
+        names = [f"{run.dir}/{client}" for run in self for client in sorted(run.cameras)]
+        if not names:
+            return ""
+        return (f"{self.path}: camera recordings are not part of the {export} export (their frames stay in the "
+                f"session folder): {', '.join(names)}")
+
     def recordings(self) -> Iterator[tuple[int, str, Recording]]:
         """``(run number, client id, recording)`` for every recording, in run order."""
         for run in self:

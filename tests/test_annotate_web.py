@@ -164,6 +164,8 @@ def test_labels_made_with_the_keyboard_are_stored_exported_and_compared(session_
     assert got == [("alice", "Primitive_3", "1.000000", "2.000000"), ("alice", "slip", "2.500000", "2.500000")]
     code, out, err = handle("session", "export", session_dir, "--nwb", str(tmp_path / "s.nwb"))
     assert code == 0, out + err
+    assert ("camera recordings are not part of the NWB export (their frames stay in the session folder): "
+            "run-001/cam_left, run-001/cam_right") in err
     with NWBHDF5IO(str(tmp_path / "s.nwb"), "r") as nwb:
         table = nwb.read().intervals["labels"].to_dataframe()
         assert list(zip(table["by"], table["label"])) == [("alice", "Primitive_3"), ("alice", "slip")]
