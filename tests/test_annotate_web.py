@@ -12,6 +12,8 @@ import io
 import json
 import os
 import shutil
+import sys
+import urllib.error
 import urllib.request
 import xml.etree.ElementTree as ET
 
@@ -253,7 +255,7 @@ def test_an_unknown_session_is_refused_clearly(tmp_path):
     shutil.rmtree(tmp_path / "empty")
 
 
-def test_h264_views_are_decoded_from_their_key_frame_and_sent_as_png(tmp_path):
+def test_h264_views_are_decoded_from_their_key_frame_and_sent_as_png(tmp_path, monkeypatch):
     from PIL import Image
 
     from acq_clients.devices.h264 import H264Encoder
@@ -289,3 +291,11 @@ def test_h264_views_are_decoded_from_their_key_frame_and_sent_as_png(tmp_path):
         assert doc["views"][0]["encoding"] == "h264" and doc["views"][0]["refused"] == ""
         # no offset records in this file: its view keeps the client clock, and the page says so
         assert doc["problems"] == ["cam camera/color: client clock (no clock offset records to align with)"]
+    # without PyAV the view is refused with what to install, and its frames are not served
+    monkeypatch.setitem(sys.modules, "av", None)
+    with AnnotationServer(AnnotationSession(str(tmp_path / "s")), "127.0.0.1", 0) as server:
+        doc = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{server.port}/api/run/1", timeout=10).read())
+        assert "pip install 'handle-acq[video]'" in doc["views"][0]["refused"]
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            urllib.request.urlopen(f"http://127.0.0.1:{server.port}/api/run/1/frame?view=0&i=3", timeout=10)
+        assert refused.value.code == 400 and "PyAV" in json.loads(refused.value.read())["error"]
