@@ -22,7 +22,6 @@ browser).
 from __future__ import annotations
 
 import json
-import logging
 import math
 import threading
 import time
@@ -39,8 +38,6 @@ from .feed import LabFeed, LiveSample
 from .http_page import PageHandler, Refused
 from .views import IMAGE_STREAMS, image_of
 from .watch import LabWatch
-
-log = logging.getLogger("handle.console")
 
 STATIC = {"index.html": "text/html; charset=utf-8", "console.js": "text/javascript; charset=utf-8",
           "console.css": "text/css; charset=utf-8"}
