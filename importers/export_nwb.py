@@ -60,6 +60,9 @@ def export_nwb(session_dir: str | os.PathLike, out: str | os.PathLike, *, strict
     session_dir, out = os.fspath(session_dir), os.fspath(out)
     if os.path.exists(out):
         raise FormatError(f"{out}: already exists; an export never overwrites a file")
+    folder = os.path.dirname(os.path.abspath(out))
+    if not os.path.isdir(folder):
+        raise FormatError(f"{out}: the folder {folder} does not exist; make it first, or export elsewhere")
     session = load_session(session_dir, strict=strict)
     if session.cameras_left_out("NWB"):
         _warn(session.cameras_left_out("NWB"))

@@ -237,6 +237,9 @@ def test_an_exported_nwb_session_is_valid_and_carries_the_experiment(session_dir
         assert glove.data.shape == rec.values.shape and (glove.data[:] == rec.values).all()
     again = _handle("session", "export", session_dir, "--nwb", str(tmp_path / "s1.nwb"))
     assert again.returncode == 1 and "already exists" in again.stderr
+    nowhere = _handle("session", "export", session_dir, "--nwb", str(tmp_path / "no" / "s1.nwb"))
+    assert nowhere.returncode == 1 and "does not exist; make it first" in nowhere.stderr, nowhere.stderr
+    assert "Traceback" not in nowhere.stderr and not (tmp_path / "no").exists()
 
 
 def test_a_bids_motion_export_passes_the_bids_validator_and_pybids_reads_it(session_dir, tmp_path):
