@@ -10,7 +10,9 @@ computers. CAN devices run on a real SocketCAN ``vcan0`` when this kernel has on
 (each client in its own process); otherwise on python-can's ``virtual`` bus,
 which exists only inside one process, so each CAN device's simulator and client
 then share a process of their own (:mod:`replay.can_host`).
-:attr:`LocalLab.can_bus_used` says which.
+:attr:`LocalLab.can_bus_used` says which. A simulated camera, like a serial
+device, runs in a process of its own and serves its frames on a loopback
+address (:mod:`replay.sim_camera`) its client opens with ``--device``.
 
 ``handle demo`` and ``handle replay`` are built on this.
 """
@@ -31,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from acq_common.errors import LabError
-from acq_common.transports import CAN, SERIAL, link_argv
+from acq_common.transports import CAMERA, CAN, SERIAL, link_argv
 from acq_common.zenoh_config import ZenohSettings
 from acq_server.coordinator import Coordinator
 from formats.catalog import DEVICES
@@ -40,6 +42,9 @@ from replay.simulators import simulator_class, simulator_transport
 
 log = logging.getLogger("handle.lab")
 UNTIL_POLL_S = 0.01  # how often a run that ends on a condition looks at it
+# The links whose simulator the lab runs in a process of its own (replay.sim_host), its client
+# reaching it at the link its driver_config names (a new pty; a loopback camera address).
+OWN_PROCESS_TRANSPORTS = (SERIAL, CAMERA)
 
 
 def free_tcp_port() -> int:
@@ -80,7 +85,8 @@ class LocalLab:
     ``sources`` maps a client id to a signal source for its simulator (default:
     the built-in synthetic signals); ``schedules`` to a send schedule (replay);
     ``client_options`` to driver options its client is given besides the simulator's
-    (``--option KEY=VALUE``).
+    (``--option KEY=VALUE``); ``sim_options`` to options its simulator is opened with
+    (``open(**options)``, e.g. a camera's ``scene``, ``seed`` and ``size``).
     ``anchor_delay_s`` delays every simulator's first record by the same
     amount from one common instant, so replayed devices keep their recorded
     relative timing.
@@ -93,6 +99,7 @@ class LocalLab:
     rates: dict[str, float] = field(default_factory=dict)
     schedules: dict[str, Any] = field(default_factory=dict)
     client_options: dict[str, dict[str, Any]] = field(default_factory=dict)  # client id -> extra driver options
+    sim_options: dict[str, dict[str, Any]] = field(default_factory=dict)  # client id -> extra simulator options
     can_bus: str = "auto"  # the CAN devices' bus: auto | vcan | virtual
     connect_timeout_s: float = 60.0
     anchor_delay_s: float | None = None
@@ -173,7 +180,7 @@ class LocalLab:
 
     # -- clients -----------------------------------------------------------------------
     def _start_client(self, cid: str, device: str, anchor: float | None) -> LabClient:
-        options: dict[str, Any] = {}
+        options: dict[str, Any] = dict(self.sim_options.get(cid, {}))
         if cid in self.sources:
             options["source"] = self.sources[cid]
         if cid in self.rates:
@@ -184,16 +191,16 @@ class LocalLab:
             # every simulated unit has a serial number of its own, as real ones do: a driver of
             # another lab on this machine that reopens a recycled pty refuses this unit
             options.setdefault("serial", f"SIM-{self._lab_token}-{cid}")
-        # Hosted by transport: a serial simulator in a process of its own on a new pty; a CAN one
-        # on vcan0, or on the per-process virtual bus together with its client. Another kind of
-        # link (cameras, LSL) adds its case here.
+        # Hosted by transport: a serial or camera simulator in a process of its own (a new pty; a
+        # loopback address); a CAN one on vcan0, or on the per-process virtual bus together with
+        # its client. Another kind of link (LSL) adds its case here.
         transport = simulator_transport(device)
         if transport is CAN:
             self.can_bus_used = self._can_bus()
             if self.can_bus_used == "virtual":
                 return self._can_host_process(cid, device, options, anchor)
             options.update(interface="socketcan", channel="vcan0")
-        elif transport is not SERIAL:
+        elif transport not in OWN_PROCESS_TRANSPORTS:
             raise LabError(f"{cid}: the local lab has no way yet to host a simulator on a {transport.title} link")
         sim = SimProcess(device, options, log_path=os.path.join(self.logs_dir, f"{cid}-simulator.log"),
                          env={**os.environ, "PYTHONPATH": repo_pythonpath()})

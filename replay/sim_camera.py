@@ -12,6 +12,13 @@ apart on the simulator's clock, which runs ``drift_ppm`` fast): the buffer's
 timestamp is that instant on the camera's clock, whenever the frame is sent
 after it. A slot the simulator could not make in time is skipped, and its
 sequence number with it (a dropped frame, as a real camera drops one).
+
+The local lab (replay/lab.py) runs it in a process of its own, as it does a serial
+simulator. It needs no schedule anchor to agree with the other devices: like a real
+camera it runs freely, and each frame shows the world at its true wall-clock instant,
+which is the world time the other simulators' scenario sources map their samples to
+(acq_synthetic.worlds.WorldClock). The lab gives it the scenario and seed of theirs
+(``scene=``, ``seed=``), so the hand it draws is the hand the glove measures.
 """
 
 from __future__ import annotations

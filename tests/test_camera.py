@@ -309,3 +309,31 @@ def read_sidecar(path: str) -> list[tuple[int, int]]:
     with open(path, encoding="ascii") as f:
         assert f.readline() == "frame,seq,t_ns\n"
         return [tuple(int(x) for x in line.split(",")[1:]) for line in f]
+
+
+def timecode_errors_ns(mcap_path: str) -> np.ndarray:
+    """Each recorded frame's ``t_ns`` minus the true instant burned into it (its seq checked too)."""
+    err = []
+    with FramesMcapReader(mcap_path) as r:
+        for f in r.frames():
+            t_true, seq = decoded(f)
+            assert seq == f.seq, (mcap_path, f.seq, seq)
+            err.append(f.t_ns - t_true)
+    return np.array(err, np.int64)
+
+
+def test_the_local_lab_hosts_a_simulated_camera_in_a_process_of_its_own(tmp_path):
+    from replay.lab import LocalLab
+
+    with LocalLab(str(tmp_path), ids={"cam": "camera"}, sim_options={"cam": {"size": SIZE}}) as lab:
+        assert lab.clients["cam"].simulator is not None  # hosted by its transport, as a serial simulator is
+        stopped = lab.record(2.0, name="lab-camera")["stop"]["clients"]["cam"]
+        lab.collect()
+        session = lab.session_dir
+    assert stopped["closed"] == "clean" and stopped["coverage"]["verdict"] == "complete", stopped
+    assert stopped["counts"]["camera/color"]["count"] >= 55
+    mcap = os.path.join(session, "run-001", "cam.mcap")
+    assert validate(mcap) == [] and validate(mcap[:-5] + ".xml") == []
+    err = np.abs(timecode_errors_ns(mcap))
+    assert len(err) == stopped["counts"]["camera/color"]["count"]
+    assert np.percentile(err, 99) < 1_000_000, np.percentile(err, [50, 99, 100])
