@@ -93,8 +93,27 @@ class FrameSeries:
         raise FormatError(f"{self.stream}: no key frame at or before frame {i}: it cannot be decoded")
 
 
-def load_frames(path: str | os.PathLike, *, strict: bool = True) -> dict[str, FrameSeries]:
-    """Each frame stream of a camera recording (its MCAP file, or the XML index beside it)."""
+class CameraRecording:
+    """A camera recording read lazily: ``streams`` (stream name -> :class:`FrameSeries`), and the
+    file's ``path``, ``device``, ``header``, ``clock`` records, ``events``, ``footer`` (None: the file
+    was cut) and ``problems`` (what a lenient read skipped)."""
+
+    def __init__(self, path: str, reader: FramesMcapReader, streams: dict[str, FrameSeries]) -> None:
+        self.path = path
+        self.streams = streams
+        self.header = reader.header
+        self.device = reader.header.device
+        self.clock = reader.clock
+        self.events = reader.events
+        self.footer = reader.footer
+        self.problems = reader.problems
+
+    def __repr__(self) -> str:
+        return f"CameraRecording({self.path!r}, {', '.join(f'{n}: {len(s)} frames' for n, s in self.streams.items())})"
+
+
+def load_camera(path: str | os.PathLike, *, strict: bool = True) -> CameraRecording:
+    """A camera recording (its MCAP file, or the XML index beside it), its frames read lazily."""
     path = os.fspath(path)
     kind = sniff(path)
     if kind == "frames-xml":
@@ -108,4 +127,9 @@ def load_frames(path: str | os.PathLike, *, strict: bool = True) -> dict[str, Fr
     per: dict[str, list[tuple[int, int, int, int]]] = {n: [] for n in reader.header.streams}
     for stream, t_ns, seq, offset, length in reader.places():
         per.setdefault(stream, []).append((t_ns, seq, offset, length))
-    return {name: FrameSeries(reader, name, places) for name, places in per.items()}
+    return CameraRecording(path, reader, {name: FrameSeries(reader, name, places) for name, places in per.items()})
+
+
+def load_frames(path: str | os.PathLike, *, strict: bool = True) -> dict[str, FrameSeries]:
+    """Each frame stream of a camera recording (its MCAP file, or the XML index beside it)."""
+    return load_camera(path, strict=strict).streams

@@ -8,7 +8,9 @@ Layout (what the coordinator's collection produces)::
 Clients record both formats of the same frames. When both files of a client
 exist, the MCAP one is loaded (``prefer="mcap"``): it is indexed and its chunks
 carry CRCs, so it imports faster and damage is detected exactly; the other
-file is listed in ``Run.alternates``. Other files and folders are ignored.
+file is listed in ``Run.alternates``. A camera's recording (encoded frames, told by
+content) is not a recording of samples: it goes to ``Run.cameras``, its frames read
+lazily (:func:`importers.frames.load_camera`). Other files and folders are ignored.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from formats import FORMATS
 from formats.recording import Recording
 
 from .experiment import Note, RunInfo, file_notes, run_infos, select, table
+from .frames import CameraRecording, load_camera
 from .labels import Label
 from .loading import load
 
@@ -46,6 +49,7 @@ class Run:
     clients: dict[str, Recording] = field(default_factory=dict)
     alternates: dict[str, str] = field(default_factory=dict)  # client -> path of the file not loaded
     info: RunInfo = field(kw_only=True)
+    cameras: dict[str, CameraRecording] = field(default_factory=dict)  # client id -> its frames, read lazily
 
     @property
     def name(self) -> str:
@@ -172,8 +176,11 @@ class Session:
     @property
     def problems(self) -> list[str]:
         """What non-strict loading skipped, each line prefixed ``run-NNN/client:``."""
-        return [f"{os.path.basename(os.path.dirname(rec.path))}/{client}: {p}"
-                for _, client, rec in self.recordings() for p in rec.problems]
+        files: list[tuple[str, Recording | CameraRecording]] = []
+        for run in self:
+            files += [*run.clients.items(), *run.cameras.items()]
+        return [f"{os.path.basename(os.path.dirname(rec.path))}/{client}: {p}" for client, rec in files
+                for p in rec.problems]
 
     def summary(self):
         """A DataFrame with one row per (run, client, stream): samples, time span, effective rate."""
@@ -192,8 +199,19 @@ class Session:
 
 
 
-def pick_files(run_dir: str, prefer: str = "mcap") -> tuple[dict[str, str], dict[str, str]]:
-    """Client id -> file to load, and client id -> the other-format file left out."""
+FILE_KINDS = ("samples", "frames", "all")
+
+
+def pick_files(run_dir: str, prefer: str = "mcap", *, kind: str = "samples") -> tuple[dict[str, str], dict[str, str]]:
+    """Client id -> file to load, and client id -> the other-format file left out.
+
+    ``kind`` chooses the clients: ``samples`` (recordings of samples, what :func:`importers.load`
+    reads), ``frames`` (cameras' recordings, :func:`importers.frames.load_camera`) or ``all``.
+    """
+    from formats.camera.files import sniff
+
+    if kind not in FILE_KINDS:
+        raise ValueError(f"kind must be one of {', '.join(FILE_KINDS)}, not {kind!r}")
     by_client: dict[str, dict[str, str]] = {}
     for entry in sorted(os.listdir(run_dir)):
         stem, suffix = os.path.splitext(entry)
@@ -203,6 +221,8 @@ def pick_files(run_dir: str, prefer: str = "mcap") -> tuple[dict[str, str], dict
     chosen, alternates = {}, {}
     for client, files in by_client.items():
         fmt = prefer if prefer in files else next(iter(files))
+        if kind != "all" and (sniff(files[fmt]) is not None) != (kind == "frames"):
+            continue
         chosen[client] = files[fmt]
         alternates.update({client: p for f, p in files.items() if f != fmt})
     return chosen, alternates
@@ -214,7 +234,8 @@ def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str 
     ``prefer`` picks the format when a client has both files (``"mcap"`` or
     ``"xml"``). ``strict`` is passed to :func:`importers.load` for every file:
     strict loading stops at the first damaged file with its error; non-strict
-    loading keeps what is intact and lists the rest in ``Session.problems``.
+    loading keeps what is intact and lists the rest in ``Session.problems``. Cameras'
+    recordings are in each run's ``cameras`` (client id -> frames by time).
     """
     folder = os.fspath(folder)
     if prefer not in FORMATS:
@@ -231,6 +252,10 @@ def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str 
         run = Run(number=number, path=run_dir, alternates=alternates, info=infos.get(number) or unlisted_info(number))
         for client, path in chosen.items():
             run.clients[client] = load(path, strict=strict)
+        cameras, camera_alternates = pick_files(run_dir, prefer, kind="frames")
+        for client, path in cameras.items():
+            run.cameras[client] = load_camera(path, strict=strict)
+        run.alternates.update(camera_alternates)
         _meta_from_headers(run)
         _notes_from_files(run)
         session.runs[number] = run

@@ -10,8 +10,10 @@ of acq_wire/camera_link.py, which the camera driver opens as
 Like a camera's sensor, each frame is taken at its slot's instant (``period``
 apart on the simulator's clock, which runs ``drift_ppm`` fast): the buffer's
 timestamp is that instant on the camera's clock, whenever the frame is sent
-after it. A slot the simulator could not make in time is skipped, and its
-sequence number with it (a dropped frame, as a real camera drops one).
+after it. A frame sent late waits as in one of a V4L2 driver's queued buffers:
+only when the simulator falls more than ``QUEUE_FRAMES`` periods behind (a
+queue that would have overflowed) are slots skipped, and their sequence
+numbers with them (dropped frames, as a real camera drops them).
 
 The local lab (replay/lab.py) runs it in a process of its own, as it does a serial
 simulator. It needs no schedule anchor to agree with the other devices: like a real
@@ -48,6 +50,7 @@ DEFAULT_SIZE = (640, 480)
 DEFAULT_FPS = 30.0
 DEPTH_CODE_MM = 4000  # the depth view's timecode blocks: 0 and this many millimetres
 JPEG_QUALITY = 80
+QUEUE_FRAMES = 4  # the simulated driver's queued capture buffers: a frame may be sent this many periods late
 IDENTITY = {"driver": "handle-sim", "card": "simulated camera", "serial": "SIMCAM-0001"}
 
 
@@ -207,7 +210,7 @@ class CameraSimulator:
             seq, t_true = self._seq, due + wall_minus_mono
             data = self._picture(fmt, size, t_true, seq)
             now = time.monotonic_ns()
-            if now > due + period:  # could not make this slot in time: the camera drops it
+            if now > due + QUEUE_FRAMES * period:  # the queue would have overflowed: the camera drops frames
                 late = (now - due) // period
                 k += late
                 self._seq += late

@@ -318,10 +318,12 @@ def test_the_default_demo_is_the_grasp_world_in_words_with_progress_in_a_log(tmp
         ticks = [(float(m.group(1)), _counts(m.group(2))) for m in
                  re.finditer(rf"^  run {run}:\s+(\d+\.\d) s of 8 s  samples so far: (.*)$", text, re.M)]
         assert len(ticks) >= 2, text  # every 2 s of an 8-s run, whatever the load
-        assert all(set(c) == {"tekscan", "cyberglove", "rubik"} for _, c in ticks), text
+        # the default demo's two cameras beside the devices chosen
+        assert all(set(c) == {"tekscan", "cyberglove", "rubik", "cam-left", "cam-right"} for _, c in ticks), text
         assert ticks[-1][0] > ticks[0][0] and ticks[-1][1]["tekscan"] > ticks[0][1]["tekscan"] > 0
         recorded = re.search(rf"^  run {run} recorded: (.*) samples$", text, re.M)
-        assert recorded and set(_counts(recorded.group(1))) == {"tekscan", "cyberglove", "rubik"}, text
+        assert recorded and set(_counts(recorded.group(1))) == {"tekscan", "cyberglove", "rubik", "cam-left",
+                                                                "cam-right"}, text
         assert _counts(recorded.group(1))["tekscan"] >= ticks[-1][1]["tekscan"]
     assert re.search(r"models: grasp, run 2: the hand held pinch \d+ %, .* of the time", text)
     assert re.search(r"models: grasp, run 2: the model recognised [a-z]+ \d+ %", text)

@@ -55,7 +55,7 @@ def test_the_core_install_brings_none_of_the_heavy_packages(core_venv):
 def test_a_client_records_a_run_with_only_the_core_install(core_venv, tmp_path):
     out = tmp_path / "demo"
     demo = _run([f"{core_venv}/handle", "demo", "--devices", "cyberglove", "--scenario", "none", "--no-models",
-                 "--runs", "1", "--seconds", "2", "--out", str(out)], str(tmp_path), timeout=300)
+                 "--cameras", "0", "--runs", "1", "--seconds", "2", "--out", str(out)], str(tmp_path), timeout=300)
     assert demo.returncode == 0, demo.stdout + demo.stderr
     files = sorted(p for p in out.rglob("run-001/*") if p.suffix in (".xml", ".mcap"))
     assert {p.suffix for p in files} == {".xml", ".mcap"}, demo.stdout

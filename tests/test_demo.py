@@ -1,4 +1,4 @@
-"""The one-command demo: five simulated devices, real clients and coordinator, files checked."""
+"""The one-command demo: five simulated devices and two cameras, real clients and coordinator, files checked."""
 
 import io
 import os
@@ -6,12 +6,15 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
 import psutil
 import pytest
 
+from acq_synthetic import timecode
 from formats.catalog import DEFAULT_STREAMS, DEVICES, stream
-from importers import load
-from replay.demo import run_demo
+from importers import load, load_session
+from importers.frames import load_frames
+from replay.demo import CAMERA_IDS, run_demo
 from tests.support.processes import end_all, still_running
 
 pytestmark = pytest.mark.slow
@@ -23,7 +26,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = io.StringIO()
-    result = run_demo(str(tmp_path_factory.mktemp("demo")), seconds=SECONDS, runs=2, models=False, out=out)
+    result = run_demo(str(tmp_path_factory.mktemp("demo")), seconds=SECONDS, runs=2, models=False, out=out,
+                      cameras=len(CAMERA_IDS))
     return result, out.getvalue()
 
 
@@ -31,7 +35,8 @@ def test_every_device_recorded_both_runs_in_both_formats(demo):
     result, _ = demo
     for run in (1, 2):
         folder = os.path.join(result.session_dir, f"run-{run:03d}")
-        assert sorted(os.listdir(folder)) == sorted(f"{d}.{ext}" for d in DEVICES for ext in ("xml", "mcap"))
+        clients = (*DEVICES, *CAMERA_IDS)
+        assert sorted(os.listdir(folder)) == sorted(f"{c}.{ext}" for c in clients for ext in ("xml", "mcap"))
         for device in DEVICES:
             xml = load(os.path.join(folder, f"{device}.xml"))
             mcap = load(os.path.join(folder, f"{device}.mcap"))
@@ -43,22 +48,24 @@ def test_every_device_recorded_both_runs_in_both_formats(demo):
 
 def test_counts_and_rates_match_the_devices(demo):
     result, _ = demo
-    assert {(r.run, r.client) for r in result.rows} == {(k, d) for k in (1, 2) for d in DEVICES}
+    assert {(r.run, r.client) for r in result.rows} == {(k, c) for k in (1, 2) for c in (*DEVICES, *CAMERA_IDS)}
     for row in result.rows:
-        nominal = stream(DEFAULT_STREAMS[row.device][0]).rate_hz
+        nominal = stream(DEFAULT_STREAMS[row.device][0]).rate_hz if row.device != "camera" else 30.0
         assert row.samples >= 0.97 * nominal * SECONDS, row
         assert row.samples <= nominal * SECONDS + 2, row
         assert abs(row.rate_hz - nominal) / nominal < 0.02, row
         assert row.parse_errors == 0, row
         assert row.offset_ms is not None and abs(row.offset_ms) < 50, row  # one machine, one clock
         assert row.closed == "clean"
+        assert row.verdict == "complete", row
 
 
 def test_summary_printed_with_bus_choice(demo):
     result, text = demo
     assert "Rubik cube on" in text and ("vcan0" in text)
-    for device in DEVICES:
-        assert f"  {device}" in text
+    for client in (*DEVICES, *CAMERA_IDS):
+        assert f"  {client}" in text
+    assert f"cameras {', '.join(CAMERA_IDS)}: 320x240 at 30 fps, JPEG passed through, drawing the grasp world" in text
     assert "session folder:" in text
     assert not result.problems
 
@@ -88,8 +95,11 @@ def test_a_stopped_demo_keeps_its_recording_and_leaves_no_process(tmp_path, sig)
     runs = [os.path.join(r, d) for r, ds, _ in os.walk(out / "coordinator") for d in ds if d == "run-001"]
     assert runs, text
     files = {f for f in os.listdir(runs[0]) if f.endswith(".mcap")}
-    assert files == {f"{d}.mcap" for d in DEVICES}, text
+    assert files == {f"{c}.mcap" for c in (*DEVICES, *CAMERA_IDS)}, text
     for f in files:
+        if f[:-5] in CAMERA_IDS:
+            assert len(load_frames(os.path.join(runs[0], f))["camera/color"]) > 0, f
+            continue
         rec = load(os.path.join(runs[0], f), strict=True)
         assert len(rec.streams[DEFAULT_STREAMS[rec.device][0]]) > 0, f
 
@@ -104,3 +114,23 @@ def test_the_five_device_lab_under_two_busy_processes_records_every_run_complete
     assert {(r.run, r.client) for r in result.rows} == {(k, d) for k in (1, 2) for d in DEVICES}
     bad = [(r.run, r.client, r.dropped, r.verdict) for r in result.rows if r.verdict != "complete" or r.dropped]
     assert not bad, f"load average {os.getloadavg()}: {bad}"
+
+
+def test_the_demo_records_two_cameras_whose_frames_show_their_instants(demo):
+    """Both cameras of each run: every frame decodes, its burned-in timecode (the simulator's true
+    instant and frame number) agrees with its recorded t_ns and seq, and load_session gives them."""
+    from tests.test_camera import timecode_errors_ns
+
+    result, _ = demo
+    session = load_session(result.session_dir)
+    for run in session:
+        assert sorted(run.cameras) == sorted(CAMERA_IDS) and not set(CAMERA_IDS) & set(run.clients)
+        for cid in CAMERA_IDS:
+            frames = run.cameras[cid].streams["camera/color"]
+            assert len(frames) >= 0.97 * 30 * SECONDS and run.cameras[cid].footer.closed == "clean"
+            err = np.abs(timecode_errors_ns(os.path.join(run.path, f"{cid}.mcap")))
+            assert len(err) == len(frames)
+            assert np.percentile(err, 99) < 1_000_000, (run.number, cid, np.percentile(err, [50, 99, 100]))
+            picture = frames.frame_at(int(frames.t_ns[len(frames) // 2]))
+            assert picture.shape == (240, 320, 3)
+            assert timecode.read(picture)[1] == frames.seq[len(frames) // 2]

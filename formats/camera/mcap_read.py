@@ -116,12 +116,15 @@ class FramesMcapReader:
     def places(self) -> Iterator[tuple[str, int, int, int, int]]:
         """``(stream, t_ns, seq, offset, length)`` of every frame's message body in the file, in
         file order, without copying a picture (what a lazy reader seeks to: chunks are stored
-        uncompressed, so a message lies whole at its place)."""
+        uncompressed, so a message lies whole at its place); ``events``, ``clock`` and ``footer``
+        are read on the way."""
         base = memoryview(self._buf)
         for op, body, nxt in self._records(self._body_start, len(self._buf)):
             start = nxt - len(body)
             if op == records.OP_MESSAGE:
                 yield self._place(body, start)
+            elif op == records.OP_METADATA:  # events, clock records, the footer: read as frames() reads them
+                self._meta(*records.parse_metadata(body))
             elif op == records.OP_DATA_END:
                 return
             elif op == records.OP_CHUNK:
