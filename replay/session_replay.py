@@ -16,6 +16,11 @@ stream stamped from its device's counter is held to the original's device-clock
 instants (:func:`replay.recorded.device_instants`, what its simulator plays);
 how far the original's own ``t_ns`` lay from them is printed too.
 
+A camera's recording is played back through the simulated camera
+(:mod:`replay.recorded_frames`): its recorded JPEG frames, bytes and sequence
+numbers unchanged, at their recorded spacing; the check compares every frame's
+bytes and number, and the frames' relative timing by the same rule.
+
 All simulators of a run count their schedules from one common instant, set
 after the run's scheduled start, so no replayed sample falls before the cut
 and the devices keep their recorded timing relative to each other.
@@ -37,10 +42,13 @@ import numpy as np
 from acq_clients.devices import driver_class
 from acq_common.errors import FormatError
 from acq_common.folders import find_runs, run_dir, run_number
+from formats.camera.files import sniff
 from formats.recording import Recording, StreamData
+from importers.frames import CameraRecording, load_camera
 from importers.session import pick_files
 
 from .recorded import RecordedSource, ReplayError, device_instants
+from .recorded_frames import RecordedFrames, compare_frames, load_replayable
 
 log = logging.getLogger("handle.replay")
 
@@ -101,19 +109,23 @@ def source_runs(path: str) -> dict[int, str]:
     return runs
 
 
-def load_run(run_dir: str, *, skip_bad: bool, skipped: list[str]) -> dict[str, Recording]:
-    """Every client recording of a run, validated and strictly read: any damage (also in parts
-    a read does not need, such as indexes) stops the replay, or with ``skip_bad`` skips the file."""
+def load_run(run_dir: str, *, skip_bad: bool, skipped: list[str]) -> dict[str, Recording | CameraRecording]:
+    """Every client recording of a run (a camera's too), validated and strictly read: any damage
+    (also in parts a read does not need, such as indexes) stops the replay, or with ``skip_bad``
+    skips the file."""
     from formats import validate
     from importers import load
 
-    chosen, _ = pick_files(run_dir)
-    out = {}
+    chosen, _ = pick_files(run_dir, kind="all")
+    out: dict[str, Recording | CameraRecording] = {}
     for cid, path in sorted(chosen.items()):
         try:
             problems = validate(path)
             if problems:
                 raise ReplayError(f"{len(problems)} problem(s), first: {problems[0]}")
+            if sniff(path) is not None:
+                out[cid] = load_replayable(path)
+                continue
             rec = load(path, strict=True)
             RecordedSource(rec)  # fails early for a file with nothing to replay
         except (FormatError, ReplayError) as exc:
@@ -138,7 +150,7 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
     result = ReplayResult(session_dir="")
     for number, source_dir in sorted(runs.items()):
         originals = load_run(source_dir, skip_bad=skip_bad, skipped=result.skipped)
-        sources = {cid: RecordedSource(rec, speed=speed) for cid, rec in originals.items()}
+        sources = {cid: source_of(rec, speed) for cid, rec in originals.items()}
         duration = max(s.duration_s for s in sources.values())
         out.write(f"replaying run {number} ({', '.join(sources)}; {duration:.1f} s at speed {speed:g})\n")
         lab = LocalLab(out_dir, ids={cid: rec.device for cid, rec in originals.items()},
@@ -176,6 +188,13 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
     return result
 
 
+def source_of(recording: Recording | CameraRecording, speed: float) -> RecordedSource | RecordedFrames:
+    """What plays a recording back through its simulator: its samples, or a camera's frames."""
+    if isinstance(recording, CameraRecording):
+        return RecordedFrames(recording, speed=speed)
+    return RecordedSource(recording, speed=speed)
+
+
 def replay_driver_options(device: str, speed: float) -> dict[str, float]:
     """Driver options of a replaying client: at ``speed`` S its device counts S times as fast as
     its recorded period (``clock_scale``), and it is silent from the prepare until the run's start
@@ -187,7 +206,7 @@ def replay_driver_options(device: str, speed: float) -> dict[str, float]:
     return options
 
 
-def _all_sent(lab, sources: dict[str, RecordedSource], schedule_end: float) -> bool:
+def _all_sent(lab, sources: dict[str, RecordedSource | RecordedFrames], schedule_end: float) -> bool:
     """The schedules' end (a ``time.monotonic()`` value) has passed and every simulator has gone
     through its whole schedule (sent every record, or missed some while its driver had stopped it;
     the cube's, on the virtual bus inside its client's process, is judged by the time)."""
@@ -197,15 +216,19 @@ def _all_sent(lab, sources: dict[str, RecordedSource], schedule_end: float) -> b
     return all(sim.slots_done >= n for sim, n in sims)
 
 
-def compare_run(originals: dict[str, Recording], new_dir: str, run: int, *, speed: float) -> list[StreamCheck]:
-    """Compare a replayed run with its originals, stream by stream."""
+def compare_run(originals: dict[str, Recording | CameraRecording], new_dir: str, run: int, *,
+                speed: float) -> list[StreamCheck]:
+    """Compare a replayed run with its originals, stream by stream (a camera's: frame by frame)."""
     from importers import load
 
-    chosen, _ = pick_files(new_dir)
+    chosen, _ = pick_files(new_dir, kind="all")
     checks = []
     for cid, orig in originals.items():
         if cid not in chosen:
             checks.append(StreamCheck(run, cid, "*", 0, 0, False, None, None, [f"{cid}: no replayed recording"]))
+            continue
+        if isinstance(orig, CameraRecording):
+            checks.append(compare_frames(run, cid, orig, load_camera(chosen[cid], strict=True), speed))
             continue
         new = load(chosen[cid], strict=True)
         for name, a in orig.streams.items():
@@ -236,23 +259,33 @@ def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData |
     if n and not equal:
         bad = np.flatnonzero([not np.array_equal(x, y, equal_nan=True) for x, y in zip(a.values[:n], b.values[:n])])
         problems.append(f"{cid} {name}: values differ in {len(bad)} samples (first at sample {bad[0]})")
-    tmax = tp99 = rmax = rp99 = None
+    rmax = rp99 = rec_p99 = None
     ref = a.t_ns if reference_ns is None else np.asarray(reference_ns)
-    rec_p99 = None
+    tmax, tp99, late = timing_check(cid, name, ref[:n], b.t_ns[:n], speed)
     if n > 1:
-        err = relative_timing_error_ms(ref[:n], b.t_ns[:n], speed)
         rec_p99 = float(np.percentile(relative_timing_error_ms(ref, a.t_ns, 1.0), 99))
-        tmax, tp99 = float(err.max()), float(np.percentile(err, 99))
         read = relative_timing_error_ms(a.read_ns[:n], b.read_ns[:n], speed)
         rmax, rp99 = float(read.max()), float(np.percentile(read, 99))
-        if tp99 > TIMING_TOLERANCE_MS:
-            worst = int(np.argmax(err))
-            at_s = (b.t_ns[worst] - b.t_ns[0]) / 1e9
-            problems.append(f"{cid} {name}: relative timing off by {tp99:.2f} ms for 1 % of samples "
-                            f"(max {tmax:.2f} ms at {at_s:.2f} s into the replayed stream, "
-                            f"{int(np.count_nonzero(err > TIMING_TOLERANCE_MS))} samples over; "
-                            f"limit {TIMING_TOLERANCE_MS:g} ms)")
-    return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems, rmax, rp99, rec_p99)
+    return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems + late, rmax, rp99, rec_p99)
+
+
+def timing_check(cid: str, name: str, ref: np.ndarray, new: np.ndarray,
+                 speed: float) -> tuple[float | None, float | None, list[str]]:
+    """The relative timing of replayed times ``new`` against the original's ``ref`` (as many):
+    its maximum and 99th percentile in ms (None: under two samples), and the problem when the
+    99th percentile is over ``TIMING_TOLERANCE_MS``."""
+    if len(new) < 2:
+        return None, None, []
+    err = relative_timing_error_ms(ref, new, speed)
+    tmax, tp99 = float(err.max()), float(np.percentile(err, 99))
+    if tp99 <= TIMING_TOLERANCE_MS:
+        return tmax, tp99, []
+    worst = int(np.argmax(err))
+    at_s = (new[worst] - new[0]) / 1e9
+    return tmax, tp99, [f"{cid} {name}: relative timing off by {tp99:.2f} ms for 1 % of samples "
+                        f"(max {tmax:.2f} ms at {at_s:.2f} s into the replayed stream, "
+                        f"{int(np.count_nonzero(err > TIMING_TOLERANCE_MS))} samples over; "
+                        f"limit {TIMING_TOLERANCE_MS:g} ms)"]
 
 
 def relative_timing_error_ms(orig: np.ndarray, new: np.ndarray, speed: float) -> np.ndarray:

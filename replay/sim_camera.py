@@ -21,6 +21,13 @@ camera it runs freely, and each frame shows the world at its true wall-clock ins
 which is the world time the other simulators' scenario sources map their samples to
 (acq_synthetic.worlds.WorldClock). The lab gives it the scenario and seed of theirs
 (``scene=``, ``seed=``), so the hand it draws is the hand the glove measures.
+
+Given a recording as its source (``source=``:class:`replay.recorded_frames.RecordedFrames`,
+``handle replay``), it serves the recorded frames instead: each frame's recorded JPEG bytes
+and sequence number, frame ``k`` taken at ``anchor + schedule(k)`` (the lab's common anchor,
+a ``time.monotonic()`` value; nothing is sent before the anchor is set), so the recorded
+spacing is kept. None is dropped: a frame due while the simulator is late is sent late,
+stamped at its instant.
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ from acq_wire.camera_link import (
     pack_buffer,
     parse_address,
 )
+from replay.recorded_frames import RecordedFrames
 
 DEFAULT_SIZE = (640, 480)
 DEFAULT_FPS = 30.0
@@ -85,10 +93,11 @@ class CameraSimulator:
 
     def __init__(self, *, scene: CameraScene, rate_hz: float = DEFAULT_FPS, size=DEFAULT_SIZE,
                  host: str = "127.0.0.1", port: int = 0, drift_ppm: float = 0.0, keep_truth: bool = False,
-                 serial: str = IDENTITY["serial"]) -> None:
+                 serial: str = IDENTITY["serial"], recorded: RecordedFrames | None = None) -> None:
         self.scene = scene
-        self.rate_hz = float(rate_hz)
-        self.size = parse_size(size)
+        self.recorded = recorded
+        self.rate_hz = float(rate_hz) if recorded is None else recorded.fps  # (a replay's speed is its client's clock_scale)
+        self.size = parse_size(size if recorded is None or recorded.size is None else recorded.size)
         self.drift = float(drift_ppm) * 1e-6
         self.identity = {**IDENTITY, "serial": serial}
         self.truth: list[tuple[int, int]] | None = [] if keep_truth else None
@@ -100,6 +109,9 @@ class CameraSimulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._conn: socket.socket | None = None
+        self._anchor: float | None = None
+        self._anchor_moved = threading.Event()
+        self._next = 0  # the next recorded frame to replay
         try:
             self._sock = socket.create_server((host, int(port)))
         except OSError as exc:
@@ -109,12 +121,29 @@ class CameraSimulator:
     @classmethod
     def open(cls, *, rate_hz: float | None = None, source=None, url: str | None = None, drift_ppm: float = 0.0,
              keep_truth: bool = False, keep_send_times: bool = False, scene: str = "grasp", seed: int = 0,
-             size: str = "640x480", serial: str = IDENTITY["serial"]) -> CameraSimulator:
-        """The simulators' common constructor (replay/simulators.py): ``url`` is the address to serve on."""
+             size: str = "640x480", serial: str = IDENTITY["serial"], schedule=None) -> CameraSimulator:
+        """The simulators' common constructor (replay/simulators.py): ``url`` is the address to serve on;
+        a recording as ``source`` is replayed (its own ``schedule``)."""
         host, port = parse_address(url) if url else ("127.0.0.1", 0)
-        world = CameraScene(scene, seed=int(seed), world=source)
+        recorded = source if isinstance(source, RecordedFrames) else None
+        world = CameraScene(scene, seed=int(seed), world=None if recorded else source)
         return cls(scene=world, rate_hz=rate_hz or DEFAULT_FPS, size=size, host=host, port=port,
-                   drift_ppm=drift_ppm, keep_truth=keep_truth, serial=serial)
+                   drift_ppm=drift_ppm, keep_truth=keep_truth, serial=serial, recorded=recorded)
+
+    @property
+    def anchor(self) -> float | None:
+        """The instant (``time.monotonic()``) a recording's schedule counts from."""
+        return self._anchor
+
+    @anchor.setter
+    def anchor(self, value: float | None) -> None:
+        self._anchor = value
+        self._anchor_moved.set()
+
+    @property
+    def slots_done(self) -> int:
+        """Frames of its recording (or slots of its live stream) behind it."""
+        return self._next if self.recorded is not None else self.records_sent + self.skipped
 
     @property
     def driver_config(self) -> dict[str, Any]:
@@ -187,6 +216,9 @@ class CameraSimulator:
                 raise ValueError(f"format {fmt!r} (known: {', '.join(FORMATS)}) at {fps} fps")
             if size[0] < timecode.MIN_WIDTH:
                 raise ValueError(f"width {size[0]} below {timecode.MIN_WIDTH}")
+            if self.recorded is not None and (fmt != "mjpeg" or size != self.size):
+                raise ValueError(f"{fmt} {size[0]}x{size[1]}: the recording replayed holds "
+                                 f"{self.size[0]}x{self.size[1]} JPEG frames (mjpeg)")
         except (ValueError, TypeError, AttributeError, SimulateError) as exc:
             conn.sendall(json_line({"error": f"format refused: {exc}"}))
             return "", (0, 0), 0.0
@@ -198,6 +230,8 @@ class CameraSimulator:
         return fmt, size, fps
 
     def _stream(self, conn: socket.socket, fmt: str, size: tuple[int, int], fps: float) -> None:
+        if self.recorded is not None:
+            return self._replay(conn, self.recorded)
         period = round(1e9 / fps)
         wall_minus_mono = time.time_ns() - time.monotonic_ns()
         t0 = time.monotonic_ns() + period
@@ -224,6 +258,32 @@ class CameraSimulator:
             self.records_sent += 1
             self._seq += 1
             k += 1
+
+    def _replay(self, conn: socket.socket, recorded: RecordedFrames) -> None:
+        """The recorded frames from the next one on, each at ``anchor + schedule(k)``."""
+        while not self._stop.is_set() and (at := recorded.schedule(self._next)) is not None:
+            self._anchor_moved.clear()
+            anchor = self._anchor
+            left = (anchor + at - time.monotonic()) if anchor is not None else 0.2
+            if anchor is None or left > 0:  # not due yet (or no anchor): wait, woken by a new anchor
+                self._anchor_moved.wait(min(left, 0.2) if anchor is not None else 0.2)
+                continue
+            seq, data = recorded.frame(self._next)
+            conn.sendall(pack_buffer(round((anchor + at) * 1e9), seq, data))
+            self.records_sent += 1
+            self._next += 1
+        self._hold(conn)
+
+    def _hold(self, conn: socket.socket) -> None:
+        """Keep the link open and silent once the recording has been played (the camera is still
+        there) until the client closes it or the simulator stops."""
+        conn.settimeout(0.2)
+        while not self._stop.is_set():
+            try:
+                if not conn.recv(4096):
+                    return
+            except TimeoutError:
+                continue
 
     def _picture(self, fmt: str, size: tuple[int, int], t_ns: int, seq: int) -> bytes:
         w, h = size

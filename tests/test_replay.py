@@ -12,7 +12,7 @@ from acq_common.errors import ReplayError
 from acq_console.main import main as handle
 from formats.catalog import DEFAULT_STREAMS, DEVICES
 from importers import load, load_session
-from replay.demo import run_demo
+from replay.demo import CAMERA_IDS, run_demo
 from replay.session_replay import format_checks, replay_session
 
 pytestmark = pytest.mark.slow
@@ -147,3 +147,33 @@ def test_replay_check_passes_on_a_busy_machine(loaded_session, tmp_path, capsys,
     assert rc == 0 and "check: passed" in out, out
     rows = [line.split() for line in out.splitlines() if line.split()[:1] == ["1"]]
     assert {r[1] for r in rows} == set(DEVICES), out
+
+
+@pytest.fixture(scope="module")
+def camera_session(tmp_path_factory):
+    """A demo session of the glove and the demo's two cameras."""
+    out = str(tmp_path_factory.mktemp("cams"))
+    return run_demo(out, seconds=4.0, runs=1, devices=("cyberglove",), models=False, out=io.StringIO(),
+                    cameras=len(CAMERA_IDS)).session_dir
+
+
+@pytest.mark.parametrize("speed", [1, 10])
+def test_recorded_camera_frames_replay_through_the_simulated_camera(camera_session, tmp_path, speed):
+    """Each camera's recorded JPEG frames are played back through the simulated camera: the camera
+    client recording the replay gets the same bytes with the same frame numbers, at the recorded
+    spacing (divided by the speed)."""
+    result = replay_session(camera_session, str(tmp_path / "out"), speed=speed, check=True, out=io.StringIO())
+    table = format_checks(result.checks)
+    assert {c.client for c in result.checks} == {"cyberglove", *CAMERA_IDS}, table
+    assert result.ok, "\n".join(p for c in result.checks for p in c.problems) + "\n" + table
+    original = load_session(camera_session)[1]
+    replayed = load_session(result.session_dir)[result.runs[-1]]
+    assert replayed.verdict == "complete", replayed.verdict_reasons
+    for cid in CAMERA_IDS:
+        a = original.cameras[cid].streams["camera/color"]
+        b = replayed.cameras[cid].streams["camera/color"]
+        assert len(a) >= 100 and len(b) == len(a), (cid, len(a), len(b))
+        assert np.array_equal(a.seq, b.seq), cid
+        assert all(a.encoded(i).data == b.encoded(i).data for i in range(len(a))), cid
+        spacing = np.diff(b.t_ns) - np.diff(a.t_ns) / speed
+        assert np.percentile(np.abs(spacing), 99) < 2_000_000, (cid, np.percentile(np.abs(spacing), [50, 99, 100]))
