@@ -8,9 +8,7 @@ replay keeps the same pictures, numbered as they were (a frame the original drop
 missing again). It is sent to the simulator's process (pickled) without its open file,
 which it reopens there.
 
-:func:`compare_frames` is the check of a replayed camera recording against its original:
-the same frames (bytes and sequence numbers) and their relative timing, as
-:func:`replay.session_replay.compare_stream` judges samples.
+:func:`replay.session_replay.compare_frames` checks a replayed camera recording against it.
 """
 
 from __future__ import annotations
@@ -80,23 +78,3 @@ def load_replayable(path: str | os.PathLike) -> CameraRecording:
     recording = load_camera(path, strict=True)
     RecordedFrames(recording)
     return recording
-
-
-def compare_frames(run: int, cid: str, a: CameraRecording, b: CameraRecording | None, speed: float):
-    """Check a replayed camera recording ``b`` against its original ``a``: every frame's bytes and
-    sequence number, and the frames' relative timing (:func:`replay.session_replay.compare_stream`'s rule)."""
-    from .session_replay import StreamCheck, timing_check
-
-    (name, orig), = a.streams.items()
-    new = b.streams.get(name) if b is not None else None
-    if new is None:
-        return StreamCheck(run, cid, name, len(orig), 0, False, None, None, [f"{cid} {name}: stream missing in replay"])
-    problems = []
-    n = min(len(orig), len(new))
-    if len(orig) != len(new):
-        problems.append(f"{cid} {name}: {len(orig)} frames recorded, {len(new)} replayed")
-    differ = [i for i in range(n) if orig.seq[i] != new.seq[i] or orig.encoded(i).data != new.encoded(i).data]
-    if differ:
-        problems.append(f"{cid} {name}: frames differ (bytes or seq) in {len(differ)} frames (first at frame {differ[0]})")
-    tmax, tp99, late = timing_check(cid, name, orig.t_ns[:n], new.t_ns[:n], speed)
-    return StreamCheck(run, cid, name, len(orig), len(new), n > 0 and not differ, tmax, tp99, problems + late)

@@ -48,7 +48,7 @@ from importers.frames import CameraRecording, load_camera
 from importers.session import pick_files
 
 from .recorded import RecordedSource, ReplayError, device_instants
-from .recorded_frames import RecordedFrames, compare_frames, load_replayable
+from .recorded_frames import RecordedFrames, load_replayable
 
 log = logging.getLogger("handle.replay")
 
@@ -286,6 +286,24 @@ def timing_check(cid: str, name: str, ref: np.ndarray, new: np.ndarray,
                         f"(max {tmax:.2f} ms at {at_s:.2f} s into the replayed stream, "
                         f"{int(np.count_nonzero(err > TIMING_TOLERANCE_MS))} samples over; "
                         f"limit {TIMING_TOLERANCE_MS:g} ms)"]
+
+
+def compare_frames(run: int, cid: str, a: CameraRecording, b: CameraRecording | None, speed: float) -> StreamCheck:
+    """Check a replayed camera recording ``b`` against its original ``a``: every frame's bytes and
+    sequence number, and the frames' relative timing (:func:`compare_stream`'s rule)."""
+    (name, orig), = a.streams.items()
+    new = b.streams.get(name) if b is not None else None
+    if new is None:
+        return StreamCheck(run, cid, name, len(orig), 0, False, None, None, [f"{cid} {name}: stream missing in replay"])
+    problems = []
+    n = min(len(orig), len(new))
+    if len(orig) != len(new):
+        problems.append(f"{cid} {name}: {len(orig)} frames recorded, {len(new)} replayed")
+    differ = [i for i in range(n) if orig.seq[i] != new.seq[i] or orig.encoded(i).data != new.encoded(i).data]
+    if differ:
+        problems.append(f"{cid} {name}: frames differ (bytes or seq) in {len(differ)} frames (first at frame {differ[0]})")
+    tmax, tp99, late = timing_check(cid, name, orig.t_ns[:n], new.t_ns[:n], speed)
+    return StreamCheck(run, cid, name, len(orig), len(new), n > 0 and not differ, tmax, tp99, problems + late)
 
 
 def relative_timing_error_ms(orig: np.ndarray, new: np.ndarray, speed: float) -> np.ndarray:
