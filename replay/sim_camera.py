@@ -10,10 +10,11 @@ of acq_wire/camera_link.py, which the camera driver opens as
 Like a camera's sensor, each frame is taken at its slot's instant (``period``
 apart on the simulator's clock, which runs ``drift_ppm`` fast): the buffer's
 timestamp is that instant on the camera's clock, whenever the frame is sent
-after it. A frame sent late waits as in one of a V4L2 driver's queued buffers:
-only when the simulator falls more than ``QUEUE_FRAMES`` periods behind (a
-queue that would have overflowed) are slots skipped, and their sequence
-numbers with them (dropped frames, as a real camera drops them).
+after it. A camera's sensor does not wait for the computer: a simulator held up
+by a busy host still takes every frame that fell due meanwhile at its instant and
+sends it as soon as it can, as a driver hands over its queued buffers. Only slots
+more than ``CATCH_UP_S`` behind are skipped, and their sequence numbers with them
+(dropped frames, as a camera whose queue overflowed drops them).
 
 The local lab (replay/lab.py) runs it in a process of its own, as it does a serial
 simulator. It needs no schedule anchor to agree with the other devices: like a real
@@ -58,7 +59,7 @@ DEFAULT_SIZE = (640, 480)
 DEFAULT_FPS = 30.0
 DEPTH_CODE_MM = 4000  # the depth view's timecode blocks: 0 and this many millimetres
 JPEG_QUALITY = 80
-QUEUE_FRAMES = 4  # the simulated driver's queued capture buffers: a frame may be sent this many periods late
+CATCH_UP_S = 1.0  # how far behind its slots the simulator still sends every frame; beyond, it skips them
 IDENTITY = {"driver": "handle-sim", "card": "simulated camera", "serial": "SIMCAM-0001"}
 
 
@@ -164,6 +165,13 @@ class CameraSimulator:
         if self._thread is not None:
             self._thread.join(timeout=5)
 
+    def warm_up(self) -> None:
+        """Draw one picture now (the encoder's import, the world's current cycle), not when the first
+        frame is due: paid inside the stream, it would make the first frames late. The scene takes
+        world times (wall clock), so a picture drawn early shifts nothing."""
+        if self.recorded is None:
+            self._picture("mjpeg", self.size, time.time_ns(), 0)
+
     def drop_frames(self, n: int) -> None:
         """Drop the next ``n`` frames (their slots pass without a frame, their numbers skipped)."""
         self._drop += int(n)
@@ -244,7 +252,7 @@ class CameraSimulator:
             seq, t_true = self._seq, due + wall_minus_mono
             data = self._picture(fmt, size, t_true, seq)
             now = time.monotonic_ns()
-            if now > due + QUEUE_FRAMES * period:  # the queue would have overflowed: the camera drops frames
+            if now > due + CATCH_UP_S * 1e9:  # too far behind: the camera drops the frames of the slots passed
                 late = (now - due) // period
                 k += late
                 self._seq += late

@@ -79,6 +79,9 @@ def warm_up(sim: Any, device: str) -> None:
     """
     from acq_synthetic.signals import SignalSource
 
+    if hasattr(sim, "warm_up"):  # a simulator with first work of its own (a camera's first picture)
+        sim.warm_up()
+        return
     source = getattr(sim, "source", None) or getattr(getattr(sim, "backend", None), "source", None)
     if isinstance(source, SignalSource):
         source.block(DEFAULT_STREAMS[device][0], np.zeros(1))
