@@ -25,7 +25,7 @@ from importers.experiment import RunInfo, run_infos
 from importers.label_dictionary import LabelDictionary, load_dictionary
 from importers.labels import Label, read_labels
 from importers.loading import load
-from importers.session import pick_files, split_cameras
+from importers.session import pick_files
 
 MAX_POINTS = 2000  # points per signal sent to the page (bins of the mean beyond that)
 CONTENT_TYPES = {"jpeg": "image/jpeg", "png": "image/png"}
@@ -191,8 +191,7 @@ class AnnotationSession:
         out = []
         for number, info in self.infos().items():
             run_dir = os.path.join(self.folder, info.dir)
-            files, _ = pick_files(run_dir) if os.path.isdir(run_dir) else ({}, {})
-            samples, cameras = split_cameras(files)
+            samples, cameras = _clients(run_dir) if os.path.isdir(run_dir) else ({}, {})
             duration = (info.stop_ns - info.start_ns) / 1e9 if info.start_ns and info.stop_ns else None
             out.append({"number": number, "name": info.name, "duration_s": duration, "cameras": sorted(cameras),
                         "clients": sorted(samples), "labels": len(info.labels)})
@@ -213,7 +212,7 @@ class AnnotationSession:
         run_dir = os.path.join(self.folder, info.dir) if info else ""
         if info is None or not os.path.isdir(run_dir):
             raise LookupError(f"session {self.name} has no run {number}")
-        samples, cameras = split_cameras(pick_files(run_dir)[0])
+        samples, cameras = _clients(run_dir)
         problems: list[str] = []
         views = _views(cameras, problems)
         signals = _signals(samples, problems)
@@ -249,3 +248,8 @@ class AnnotationSession:
 def label_json(x: Label, t0_ns: int) -> dict[str, Any]:
     return {"id": x.id, "label": x.label, "by": x.by, "start": x.start_ns - t0_ns, "end": x.end_ns - t0_ns,
             "instant": x.instant, "note": x.note, "tool": x.tool}
+
+
+def _clients(run_dir: str) -> tuple[dict[str, str], dict[str, str]]:
+    """A run's sample recordings and camera recordings: client id -> the file to read."""
+    return pick_files(run_dir)[0], pick_files(run_dir, kind="frames")[0]

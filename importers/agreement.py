@@ -135,15 +135,15 @@ def frame_period_s(session_dir: str, run: int, client: str) -> float:
 
     from .frames import load_frames
     from .loading import load
-    from .session import pick_files, split_cameras
+    from .session import pick_files
 
     folder = os.path.join(session_dir, run_dir(run))
-    files, _ = pick_files(folder) if os.path.isdir(folder) else ({}, {})
+    files, _ = pick_files(folder, kind="all") if os.path.isdir(folder) else ({}, {})
     if client not in files:
         raise LabelError(f"{folder}: no recording of client {client!r} to take the frame grid from "
                          f"(clients: {', '.join(sorted(files)) or 'none'})")
-    _, cameras = split_cameras(files)
-    times = ([s.t_ns for s in load_frames(files[client]).values()] if cameras
+    cameras = pick_files(folder, kind="frames")[0]
+    times = ([s.t_ns for s in load_frames(files[client]).values()] if client in cameras
              else [s.t_ns for s in load(files[client]).streams.values()])
     for t_ns in times:
         steps = np.diff(np.asarray(t_ns, dtype=np.int64))

@@ -33,8 +33,9 @@ from formats.export import TABLE_FORMATS
 from formats.recording import Recording
 
 from .convert import convert
+from .frames import load_camera
 from .loading import load
-from .session import Run, Session, pick_files, split_cameras, unlisted_info
+from .session import Run, Session, pick_files, unlisted_info
 
 
 @dataclass(frozen=True)
@@ -254,9 +255,11 @@ def load_sessions(folders: Iterable[str | os.PathLike], *, strict: bool = True, 
         session = Session(name=os.path.basename(folder), path=folder)
         for number, run_dir in find_runs(folder).items():
             chosen, alternates = pick_files(run_dir, prefer)
-            chosen, cameras = split_cameras(chosen)
-            run = session.runs[number] = Run(number=number, path=run_dir, alternates=alternates, cameras=cameras,
+            run = session.runs[number] = Run(number=number, path=run_dir, alternates=alternates,
                                              info=unlisted_info(number))
+            cameras, camera_alternates = pick_files(run_dir, prefer, kind="frames")
+            run.cameras.update({c: load_camera(p, strict=strict) for c, p in cameras.items()})
+            run.alternates.update(camera_alternates)
             for client, path in chosen.items():
                 paths.append(path)
                 slots.append((run, client))

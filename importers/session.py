@@ -8,10 +8,10 @@ Layout (what the coordinator's collection produces)::
 Clients record both formats of the same frames. When both files of a client
 exist, the MCAP one is loaded (``prefer="mcap"``): it is indexed and its chunks
 carry CRCs, so it imports faster and damage is detected exactly; the other
-file is listed in ``Run.alternates``. A camera client's recording (encoded
-frames) is not loaded with the samples: ``Run.cameras`` names its file and
-``Run.frames(client)`` reads its frames lazily (:mod:`importers.frames`).
-Other files and folders are ignored.
+file is listed in ``Run.alternates``. A camera's recording (encoded frames, told by
+content) is not a recording of samples: it goes to ``Run.cameras``, its frames read
+lazily (:func:`importers.frames.load_camera`; ``Run.frames(client)``: its streams). Other files
+and folders are ignored.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from formats import FORMATS
 from formats.recording import Recording
 
 from .experiment import Note, RunInfo, file_notes, run_infos, select, table
+from .frames import CameraRecording, load_camera
 from .labels import Label
 from .loading import load
 
@@ -48,8 +49,8 @@ class Run:
     path: str
     clients: dict[str, Recording] = field(default_factory=dict)
     alternates: dict[str, str] = field(default_factory=dict)  # client -> path of the file not loaded
-    cameras: dict[str, str] = field(default_factory=dict)  # client -> its camera recording (frames, read lazily)
     info: RunInfo = field(kw_only=True)
+    cameras: dict[str, CameraRecording] = field(default_factory=dict)  # client id -> its frames, read lazily
 
     @property
     def name(self) -> str:
@@ -114,12 +115,10 @@ class Run:
         return self.info.kept
 
     def frames(self, client: str):
-        """A camera client's frame streams (:func:`importers.frames.load_frames`: stream -> FrameSeries)."""
-        from .frames import load_frames
-
+        """A camera client's frame streams (stream -> :class:`importers.frames.FrameSeries`)."""
         if client not in self.cameras:
             raise KeyError(f"{self.name} has no camera client {client!r}; cameras: {', '.join(self.cameras) or 'none'}")
-        return load_frames(self.cameras[client])
+        return self.cameras[client].streams
 
     def __repr__(self) -> str:
         cams = f", cameras={sorted(self.cameras)}" if self.cameras else ""
@@ -193,8 +192,11 @@ class Session:
     @property
     def problems(self) -> list[str]:
         """What non-strict loading skipped, each line prefixed ``run-NNN/client:``."""
-        return [f"{os.path.basename(os.path.dirname(rec.path))}/{client}: {p}"
-                for _, client, rec in self.recordings() for p in rec.problems]
+        files: list[tuple[str, Recording | CameraRecording]] = []
+        for run in self:
+            files += [*run.clients.items(), *run.cameras.items()]
+        return [f"{os.path.basename(os.path.dirname(rec.path))}/{client}: {p}" for client, rec in files
+                for p in rec.problems]
 
     def summary(self):
         """A DataFrame with one row per (run, client, stream): samples, time span, effective rate."""
@@ -213,8 +215,19 @@ class Session:
 
 
 
-def pick_files(run_dir: str, prefer: str = "mcap") -> tuple[dict[str, str], dict[str, str]]:
-    """Client id -> file to load, and client id -> the other-format file left out."""
+FILE_KINDS = ("samples", "frames", "all")
+
+
+def pick_files(run_dir: str, prefer: str = "mcap", *, kind: str = "samples") -> tuple[dict[str, str], dict[str, str]]:
+    """Client id -> file to load, and client id -> the other-format file left out.
+
+    ``kind`` chooses the clients: ``samples`` (recordings of samples, what :func:`importers.load`
+    reads), ``frames`` (cameras' recordings, :func:`importers.frames.load_camera`) or ``all``.
+    """
+    from formats.camera.files import sniff
+
+    if kind not in FILE_KINDS:
+        raise ValueError(f"kind must be one of {', '.join(FILE_KINDS)}, not {kind!r}")
     by_client: dict[str, dict[str, str]] = {}
     for entry in sorted(os.listdir(run_dir)):
         stem, suffix = os.path.splitext(entry)
@@ -224,17 +237,11 @@ def pick_files(run_dir: str, prefer: str = "mcap") -> tuple[dict[str, str], dict
     chosen, alternates = {}, {}
     for client, files in by_client.items():
         fmt = prefer if prefer in files else next(iter(files))
+        if kind != "all" and (sniff(files[fmt]) is not None) != (kind == "frames"):
+            continue
         chosen[client] = files[fmt]
         alternates.update({client: p for f, p in files.items() if f != fmt})
     return chosen, alternates
-
-
-def split_cameras(chosen: dict[str, str]) -> tuple[dict[str, str], dict[str, str]]:
-    """Client id -> file split into sample recordings and camera recordings (encoded frames, by content)."""
-    from formats.camera.files import sniff
-
-    cameras = {c: p for c, p in chosen.items() if sniff(p) is not None}
-    return {c: p for c, p in chosen.items() if c not in cameras}, cameras
 
 
 def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str = "mcap") -> Session:
@@ -243,7 +250,8 @@ def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str 
     ``prefer`` picks the format when a client has both files (``"mcap"`` or
     ``"xml"``). ``strict`` is passed to :func:`importers.load` for every file:
     strict loading stops at the first damaged file with its error; non-strict
-    loading keeps what is intact and lists the rest in ``Session.problems``.
+    loading keeps what is intact and lists the rest in ``Session.problems``. Cameras'
+    recordings are in each run's ``cameras`` (client id -> frames by time).
     """
     folder = os.fspath(folder)
     if prefer not in FORMATS:
@@ -257,11 +265,13 @@ def load_session(folder: str | os.PathLike, *, strict: bool = True, prefer: str 
     infos = run_infos(folder)
     for number, run_dir in runs.items():
         chosen, alternates = pick_files(run_dir, prefer)
-        chosen, cameras = split_cameras(chosen)
-        run = Run(number=number, path=run_dir, alternates=alternates, cameras=cameras,
-                  info=infos.get(number) or unlisted_info(number))
+        run = Run(number=number, path=run_dir, alternates=alternates, info=infos.get(number) or unlisted_info(number))
         for client, path in chosen.items():
             run.clients[client] = load(path, strict=strict)
+        cameras, camera_alternates = pick_files(run_dir, prefer, kind="frames")
+        for client, path in cameras.items():
+            run.cameras[client] = load_camera(path, strict=strict)
+        run.alternates.update(camera_alternates)
         _meta_from_headers(run)
         _notes_from_files(run)
         session.runs[number] = run

@@ -24,7 +24,6 @@ from acq_synthetic import timecode
 from importers import load_session
 from importers.agreement import session_agreement
 from importers.align import fit_clock
-from importers.frames import load_frames
 from tests.support.camera_session import CAMERAS, record_camera_session
 from tests.support.zenoh_router import Proc, free_port, handle
 from tests.test_console import browser  # noqa: F401  (the browser fixture)
@@ -56,7 +55,7 @@ def _truth(session_dir: str, run: int = 1):
     t0 = run_.info.start_ns
     out = {}
     for cid in CAMERAS:
-        series = load_frames(run_.cameras[cid])["camera/color"]
+        series = run_.frames(cid)["camera/color"]
         out[cid] = (fit_clock(series.clock).to_coordinator(series.t_ns) - t0, series.seq)
     return t0, out
 
