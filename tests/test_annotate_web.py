@@ -1,9 +1,12 @@
 """The annotation page (``handle annotate SESSION --http``) in a real browser (Playwright driving Debian's
-chromium) on a collected session with two camera views recorded through the coordinator.
+chromium) on a demo session with two camera views (``handle demo``'s cameras, and a run without
+cameras added to the session: tests/support/camera_session.py).
 
 The frame a view shows is read from the pixels the browser drew (a screenshot of the image
 element), from the timecode the simulated camera burned into it, never from what the page
-says. ``HANDLE_ANNOTATE_SCREENSHOT=docs/annotate.png`` keeps the page's screenshot.
+says; the frame it must show is found from the recorded frames' instants and the frame
+numbers burned into the recorded pictures. ``HANDLE_ANNOTATE_SCREENSHOT=docs/annotate.png``
+keeps the page's screenshot.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from acq_synthetic import timecode
 from importers import load_session
 from importers.agreement import session_agreement
 from importers.align import fit_clock
-from tests.support.camera_session import CAMERAS, record_camera_session
+from tests.support.camera_session import CAMERAS, GLOVE, NOTE, record_camera_session
 from tests.support.zenoh_router import Proc, free_port, handle
 from tests.test_console import browser  # noqa: F401  (the browser fixture)
 
@@ -49,14 +52,15 @@ def page_url(session_dir, tmp_path_factory):
 
 
 def _truth(session_dir: str, run: int = 1):
-    """Run start, and per camera its frames' instants (ns from the run's start, coordinator clock) and seqs,
-    as the importers read them from the files."""
+    """Run start, and per camera its frames' instants (ns from the run's start, coordinator clock, as the
+    importers read them from the files) and the frame number the camera burned into each recorded picture."""
     run_ = load_session(session_dir).runs[run]
     t0 = run_.info.start_ns
     out = {}
     for cid in CAMERAS:
         series = run_.frames(cid)["camera/color"]
-        out[cid] = (fit_clock(series.clock).to_coordinator(series.t_ns) - t0, series.seq)
+        burned = np.array([timecode.read(series.picture(i))[1] for i in range(len(series))])
+        out[cid] = (fit_clock(series.clock).to_coordinator(series.t_ns) - t0, burned)
     return t0, out
 
 
@@ -166,7 +170,7 @@ def test_labels_made_with_the_keyboard_are_stored_exported_and_compared(session_
     code, out, err = handle("session", "export", session_dir, "--nwb", str(tmp_path / "s.nwb"))
     assert code == 0, out + err
     assert ("camera recordings are not part of the NWB export (their frames stay in the session folder): "
-            "run-001/cam_left, run-001/cam_right") in err
+            + ", ".join(f"run-001/{c}" for c in CAMERAS)) in err
     with NWBHDF5IO(str(tmp_path / "s.nwb"), "r") as nwb:
         table = nwb.read().intervals["labels"].to_dataframe()
         assert list(zip(table["by"], table["label"])) == [("alice", "Primitive_3"), ("alice", "slip")]
@@ -197,6 +201,8 @@ def test_labels_made_with_the_keyboard_are_stored_exported_and_compared(session_
 
 
 def test_a_run_without_cameras_still_shows_its_signals_and_notes(session_dir, page_url, browser):  # noqa: F811
+    """Run 2 was recorded without cameras (the glove alone, with a note, on the demo's session), so the page
+    is asked for a run whose manifest and folder have no camera, not one whose camera files went missing."""
     from playwright.sync_api import expect
 
     page, errors = _open(browser, page_url, run=2)
@@ -208,10 +214,10 @@ def test_a_run_without_cameras_still_shows_its_signals_and_notes(session_dir, pa
     page.wait_for_function("document.body.dataset.run === '2'")
     expect(page.locator("#no-views")).to_be_visible()
     assert page.locator("#views img").count() == 0
+    assert page.evaluate("window.annotate.state.run.notes.map(n => n.text)") == [NOTE]
     doc = json.loads(urllib.request.urlopen(page_url + "api/run/2", timeout=10).read())
-    assert doc["views"] == [] and [s["stream"] for s in doc["signals"]] == ["cyberglove/joints"]
-    doc = json.loads(urllib.request.urlopen(page_url + "api/run/1", timeout=10).read())
-    assert [n["text"] for n in doc["notes"]] == ["cube slipped"]
+    assert doc["views"] == [] and [s["stream"] for s in doc["signals"]] == [f"{GLOVE}/joints"]
+    assert [n["text"] for n in doc["notes"]] == [NOTE] and 0 < doc["notes"][0]["t"]
     page.get_by_role("button", name="|▶").click()  # a step without frames moves the time
     page.wait_for_function("window.annotate.state.t > 0")
     assert not errors, errors

@@ -1,75 +1,54 @@
-"""A collected session with two camera views, for the annotation page's tests.
+"""A demo session with two camera views, for the annotation page's tests.
 
-:func:`record_camera_session` is the one place that makes it: a real coordinator
-(``handle server``), two simulated cameras (``handle simulate camera``, each burning its
-true instant and frame number into every picture) recorded by two ``handle client
-camera`` processes, and a simulated CyberGlove client; run 1 has all three (and a note),
-run 2 the glove alone (a run without cameras); then ``handle collect``. Once ``handle
-demo`` records cameras, this function can return a demo session instead.
+:func:`record_camera_session` is the one place that makes it. Run 1 is ``handle demo``'s
+own recording (:func:`replay.demo.run_demo` with the CyberGlove, as ``handle demo --devices
+cyberglove`` makes it: a coordinator, the simulated glove and its client, and the demo's two
+simulated cameras ``cam-left`` and ``cam-right``, each burning its true instant and frame
+number into every picture, recorded by a camera client each). Run 2 is a run without
+cameras, recorded the way a lab adds a run to a session it has collected: the local lab
+comes up again on the same session (a new coordinator adopts ``session.json``) with the
+glove alone, records a run with a note and collects it. So the run without cameras is a
+real recording whose manifest lists no camera, not a run whose camera files were taken
+away (that would be a loss, which the session must report).
 """
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
-from tests.support.zenoh_router import Lab, Proc, handle
-from tests.test_coordinator import _wait_state
-from tests.test_simulate_cli import SimProcess
+from replay.demo import camera_ids, run_demo
+from replay.lab import LocalLab
+from replay.processes import wait_until
 
-CAMERAS = ("cam_left", "cam_right")
-GLOVE = "glove"
-SIZE = "320x240"
-FPS = 30
-
-
-def record_camera_session(tmp: Path, seconds: float = 4.0) -> str:
-    """Record and collect the session in ``tmp``; return its folder."""
-    started: list[Proc] = []
-    sims: list[SimProcess] = []
-
-    def start(args, log, env=None, preexec_fn=None, wrap=None) -> Proc:
-        p = Proc(args, log, env, preexec_fn, wrap)
-        started.append(p)
-        return p
-
-    lab = Lab(tmp, start)
-    try:
-        lab.start_server()
-        lab.start_client(GLOVE)
-        for n, cid in enumerate(CAMERAS, 1):
-            sim = SimProcess("camera", "--rate", str(FPS), "--option", f"size={SIZE}", "--option",
-                             f"serial=SIMCAM-{n:04d}")
-            sims.append(sim)
-            address = sim.wait_for(r"camera simulator on (tcp://\S+)").group(1)
-            start(["client", "camera", "--id", cid, "--connect", lab.endpoint, "--data", lab.client_dir(cid),
-                   "--device", address, "--format", "mjpeg", "--size", SIZE, "--fps", str(FPS)],
-                  str(tmp / f"{cid}.log")).wait_log("connected, device")
-        for cid in (GLOVE, *CAMERAS):
-            _wait_state(lab, cid, "idle")
-        _run(lab, seconds, note="cube slipped")
-        _run(lab, 2.0, "--client", GLOVE)
-        code, out, err = handle("collect", "--connect", lab.endpoint)
-        assert code == 0, out + err
-    finally:
-        for p in reversed(started):
-            try:
-                p.close()
-            except AssertionError:
-                pass
-        for sim in sims:
-            sim.close()
-        lab.close()
-    return os.path.join(lab.server_dir, "s1")
+CAMERAS = camera_ids(2)
+GLOVE = "cyberglove"
+NOTE = "cube slipped"
+DEMO_SECONDS = 3.0
+PLAIN_RUN_SECONDS = 1.0
+START_IN_S = 0.5
+STATE_TIMEOUT_S = 15.0
 
 
-def _run(lab: Lab, seconds: float, *extra: str, note: str = "") -> None:
-    code, out, err = handle("run", "start", "--connect", lab.endpoint, "--at", "+0.5s", *extra)
-    assert code == 0, out + err
-    _wait_state(lab, GLOVE, "recording")
-    if note:
-        code, out, err = handle("run", "note", "--connect", lab.endpoint, note)
-        assert code == 0, out + err
-    code, out, err = handle("run", "stop", "--connect", lab.endpoint, "--at", f"+{seconds}s")
-    assert code == 0 and " complete " in out, out + err
-    _wait_state(lab, GLOVE, "idle")
+def record_camera_session(tmp: Path, seconds: float = DEMO_SECONDS) -> str:
+    """Record the session in ``tmp`` (demo run 1 with cameras, run 2 the glove alone); return its folder."""
+    out = io.StringIO()
+    demo = run_demo(str(tmp), seconds=seconds, runs=1, devices=(GLOVE,), models=False, out=out, cameras=len(CAMERAS))
+    bad = [(r.run, r.client, r.verdict) for r in demo.rows if r.verdict != "complete"]
+    assert not bad and not demo.problems, (bad, demo.problems, out.getvalue())
+    name = os.path.basename(demo.session_dir)
+    with LocalLab(str(tmp), ids={GLOVE: GLOVE}, session=name) as lab:
+        assert lab.session_dir == demo.session_dir
+        coord = lab.coord
+        started = coord.run_start(name="glove-alone", at_s=START_IN_S)
+        assert started["run"] == 2 and all(r.get("ok") for r in started["clients"].values()), started
+        # a note is refused before the run is under way
+        wait_until(lambda: (coord.status()["clients"][GLOVE].get("status") or {}).get("state") == "recording",
+                   STATE_TIMEOUT_S, f"{GLOVE} recording")
+        coord.note(NOTE)
+        stopped = coord.run_stop(at_s=PLAIN_RUN_SECONDS)
+        assert stopped["clients"][GLOVE]["coverage"]["verdict"] == "complete", stopped
+        lab.collect()
+    return demo.session_dir
+
