@@ -132,41 +132,52 @@ def test_each_view_shows_the_last_frame_at_or_before_the_sought_time(session_dir
 
 
 def test_labels_made_with_the_keyboard_are_stored_exported_and_compared(session_dir, page_url, browser, tmp_path):  # noqa: F811
+    """Each label starts and ends at an instant the first camera took a frame: the annotator sees that
+    frame (not the one before) when pressing the key, and the label holds that very instant."""
     from playwright.sync_api import expect
     from pynwb import NWBHDF5IO
 
-    t0, _ = _truth(session_dir)
+    t0, truth = _truth(session_dir)
+    left_t = truth[CAMERAS[0]][0]
     page, errors = _open(browser, page_url)
 
-    def label(annotator: str, key: str, start_s: float, end_s: float | None = None) -> None:
-        rows = page.locator("#labels tbody tr").count()
-        page.get_by_label("Annotator", exact=True).fill(annotator)
-        _go(page, int(start_s * 1e9))
+    def frame_near(seconds: float) -> int:  # the first frame instant of the first camera at or after
+        return int(left_t[np.searchsorted(left_t, seconds * 1e9)])
+
+    def press_at(t_ns: int, key: str) -> None:
+        _go(page, t_ns)
+        assert [_drawn_seq(page, v) for v in (0, 1)] == _expected(truth, t_ns), t_ns
         page.locator("#timeline").focus()
         page.keyboard.press(key)
-        if end_s is not None:
-            _go(page, int(end_s * 1e9))
-            page.locator("#timeline").focus()
-            page.keyboard.press(key)
+
+    def label(annotator: str, key: str, start: int, end: int | None = None) -> None:
+        rows = page.locator("#labels tbody tr").count()
+        page.get_by_label("Annotator", exact=True).fill(annotator)
+        press_at(start, key)
+        if end is not None:
+            press_at(end, key)
         expect(page.locator("#labels tbody tr")).to_have_count(rows + 1, timeout=10_000)
         expect(page.locator("#message")).to_contain_text(f"by {annotator}")
 
-    label("alice", "3", 1.0, 2.0)
-    label("alice", "s", 2.5)
+    def secs(t_ns: int) -> str:  # seconds as the exports write them
+        return f"{t_ns / 1e9:.6f}"
+
+    a, b, slip = frame_near(1.0), frame_near(2.0), frame_near(2.5)
+    label("alice", "3", a, b)
+    label("alice", "s", slip)
     expect(page.locator("#labels tbody tr")).to_have_count(2)
     labels = load_session(session_dir).runs[1].labels
     assert [(x.by, x.label, x.start_ns - t0, x.end_ns - t0, x.tool) for x in labels] == [
-        ("alice", "Primitive_3", 10**9, 2 * 10**9, "handle annotate"),
-        ("alice", "slip", 25 * 10**8, 25 * 10**8, "handle annotate")]
+        ("alice", "Primitive_3", a, b, "handle annotate"), ("alice", "slip", slip, slip, "handle annotate")]
     code, text, err = handle("annotate", "export", session_dir)
     assert code == 0, err
     rows = [ln.split("\t") for ln in text.splitlines()[2:]]
-    assert [r[:6] for r in rows] == [["1", "alice", "Primitive_3", "interval", "1.000000", "2.000000"],
-                                     ["1", "alice", "slip", "instant", "2.500000", "2.500000"]]
+    assert [r[:6] for r in rows] == [["1", "alice", "Primitive_3", "interval", secs(a), secs(b)],
+                                     ["1", "alice", "slip", "instant", secs(slip), secs(slip)]]
     code, xml, err = handle("annotate", "export", session_dir, "--format", "xml")
     assert code == 0, err
     got = [(e.get("annotator"), e.get("name"), e.get("start_s"), e.get("end_s")) for e in ET.fromstring(xml).iter("label")]
-    assert got == [("alice", "Primitive_3", "1.000000", "2.000000"), ("alice", "slip", "2.500000", "2.500000")]
+    assert got == [("alice", "Primitive_3", secs(a), secs(b)), ("alice", "slip", secs(slip), secs(slip))]
     code, out, err = handle("session", "export", session_dir, "--nwb", str(tmp_path / "s.nwb"))
     assert code == 0, out + err
     assert ("camera recordings are not part of the NWB export (their frames stay in the session folder): "
@@ -174,11 +185,11 @@ def test_labels_made_with_the_keyboard_are_stored_exported_and_compared(session_
     with NWBHDF5IO(str(tmp_path / "s.nwb"), "r") as nwb:
         table = nwb.read().intervals["labels"].to_dataframe()
         assert list(zip(table["by"], table["label"])) == [("alice", "Primitive_3"), ("alice", "slip")]
-        assert list(table["stop_time"] - table["start_time"]) == pytest.approx([1.0, 0.0])
+        assert list(table["stop_time"] - table["start_time"]) == pytest.approx([(b - a) / 1e9, 0.0])
 
     # a second annotator, on their own; the agreement table compares them on the first camera's frames
-    label("bob", "3", 1.5, 2.0)
-    label("bob", "1", 2.0, 2.5)
+    label("bob", "3", frame_near(1.5), b)
+    label("bob", "1", b, slip)
     expect(page.locator("#labels tbody tr")).to_have_count(4)
     [row] = session_agreement(session_dir, run=1, frames_of=CAMERAS[0])
     assert (row.a, row.b) == ("alice", "bob") and row.overlap["Primitive_3"] == pytest.approx(0.5, abs=0.02)
@@ -202,10 +213,11 @@ def test_labels_made_with_the_keyboard_are_stored_exported_and_compared(session_
 
 def test_a_run_without_cameras_still_shows_its_signals_and_notes(session_dir, page_url, browser):  # noqa: F811
     """Run 2 was recorded without cameras (the glove alone, with a note, on the demo's session), so the page
-    is asked for a run whose manifest and folder have no camera, not one whose camera files went missing."""
+    is asked for a run whose manifest and folder have no camera, not one whose camera files went missing.
+    Picked on the page after run 1 its views go; picked back, run 1's views show the right frames again."""
     from playwright.sync_api import expect
 
-    page, errors = _open(browser, page_url, run=2)
+    page, first_errors = _open(browser, page_url, run=2)
     expect(page.locator("#no-views")).to_be_visible()
     assert page.locator("#views img").count() == 0
     page, errors = _open(browser, page_url)  # picked on the page, after a run with cameras
@@ -220,7 +232,15 @@ def test_a_run_without_cameras_still_shows_its_signals_and_notes(session_dir, pa
     assert [n["text"] for n in doc["notes"]] == [NOTE] and 0 < doc["notes"][0]["t"]
     page.get_by_role("button", name="|▶").click()  # a step without frames moves the time
     page.wait_for_function("window.annotate.state.t > 0")
-    assert not errors, errors
+    # back to run 1: its views again, showing the frames of a sought frame instant
+    page.get_by_label("Run", exact=True).select_option("1")
+    page.wait_for_function("document.body.dataset.run === '1'")
+    expect(page.locator("#no-views")).to_be_hidden()
+    _, truth = _truth(session_dir)
+    at = int(truth[CAMERAS[1]][0][50])
+    _go(page, at)
+    assert [_drawn_seq(page, v) for v in (0, 1)] == _expected(truth, at)
+    assert not first_errors and not errors, (first_errors, errors)
 
 
 def test_frames_by_instant_over_http_and_clear_refusals(session_dir, page_url):
