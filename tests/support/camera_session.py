@@ -49,6 +49,7 @@ def record_camera_session(tmp: Path, seconds: float = DEMO_SECONDS) -> str:
         coord.note(NOTE)
         stopped = coord.run_stop(at_s=PLAIN_RUN_SECONDS)
         assert stopped["clients"][GLOVE]["coverage"]["verdict"] == "complete", stopped
-        lab.collect()
+        collected = lab.collect()["clients"][GLOVE]
+        assert collected["ok"] and not collected["unclean"], collected
     return demo.session_dir
 
