@@ -94,7 +94,10 @@ class AcquisitionThread(ClientState):
                 self._produced += len(frames)
                 self._newest_ns = max(self._newest_ns, frames[-1].t_ns)
                 self._queue.put(frames)
-                self._latest.update({f.stream: f for f in frames[-64:]})  # for the live view, at once
+                newest = {f.stream: f for f in frames[-64:]}
+                self._latest.update(newest)  # for the live view, at once
+                if self._live_due(newest):
+                    self._live_wake.set()
                 if self._produced - self._consumed >= self._wake_frames:
                     self._writer_wake.set()
 

@@ -113,6 +113,10 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self.received: dict[str, int] = {}
         self._rates: dict[str, float] = {}
         self._latest: dict[str, Frame] = {}
+        # live samples: one per slot of device time and stream (acq_clients/publishing.py)
+        self._live_slots: dict[str, int] = {}
+        self._live_period_ns = round(1e9 / options.live_hz) if options.live_hz > 0 else 0
+        self._live_wake = threading.Event()  # a stream's newest sample begins a slot not sent yet
         self._run_base: tuple[int, int, dict[str, int]] = (0, 0, {})  # device dropped/parse_errors/rejected at prepare
         self._sha_cache: dict[str, tuple[int, int, str]] = {}
         self._closed_cache: dict[str, tuple[int, int, str]] = {}

@@ -60,6 +60,9 @@ class ClientState:
     _stop: threading.Event
     received: dict[str, int]
     _latest: dict[str, Frame]
+    _live_slots: dict[str, int]  # each stream's last live slot sent (publishing.py)
+    _live_period_ns: int
+    _live_wake: threading.Event
     # clock keeping
     _probe_now: threading.Event
     _probe_phase: str
@@ -87,3 +90,4 @@ class ClientState:
     _set_error: Callable[[str], None]
     _run_faults: Callable[[], tuple[int, dict[str, int]]]
     _coordinator_settled: Callable[[], bool]
+    _live_due: Callable[[dict[str, Any]], bool]

@@ -15,6 +15,10 @@ import time
 from typing import Any
 
 from acq_common import messages
+from acq_common.errors import FormatError
+from formats.camera.frames import EncodedFrame
+from formats.camera.thumbnail import LIVE_PERIOD_NS, pack_live, thumbnail
+from formats.frames import Frame
 
 from .client_state import ClientState
 
@@ -46,9 +50,15 @@ class StatusPublishing(ClientState):
             if self.opt.live_hz > 0:
                 if self._dev_ready.is_set():
                     self._declare_live(self.dev.streams)  # once the device is open, not at a run's start
+                self._live_wake.clear()
                 self._publish_live()
-            # live samples only come while the device streams; until then, the next status
-            self._status_now.wait(period if self._want_streaming.is_set() else max(0.0, next_status - time.monotonic()))
+            if self.opt.live_hz > 0 and self._want_streaming.is_set():
+                # woken as a sample begins a live slot (the acquisition thread), so a sample goes out
+                # as it arrives and every slot of device time sends one; a status wanted meanwhile
+                # waits at most a period
+                self._live_wake.wait(period)
+            else:  # live samples only come while the device streams; until then, the next status
+                self._status_now.wait(max(0.0, next_status - time.monotonic()))
 
     def _coordinator_up(self) -> bool | None:
         """Whether the session reaches a router (the coordinator's); None: cannot tell (closing)."""
@@ -95,14 +105,48 @@ class StatusPublishing(ClientState):
         except Exception as exc:  # the session may be closing
             log.debug("status not published: %s", exc)
 
+    def _live_slot(self, f: Frame | EncodedFrame) -> int:
+        """The live slot of a sample's instant (device time): a frame stream's thumbnails have
+        slots of their own (formats/camera/thumbnail.py), every other stream one per 1/live_hz."""
+        return f.t_ns // (LIVE_PERIOD_NS if isinstance(f, EncodedFrame) else self._live_period_ns)
+
+    def _new_slot(self, name: str, slot: int) -> bool:
+        """Whether no sample of ``name`` went out in ``slot`` yet (a clock set back starts afresh)."""
+        last = self._live_slots.get(name)
+        return last is None or slot > last or slot < last - 1
+
+    def _live_due(self, newest: dict[str, Any]) -> bool:
+        """Whether a stream's newest sample (acquisition thread) begins a live slot not sent yet."""
+        return self._live_period_ns > 0 and any(self._new_slot(n, self._live_slot(f)) for n, f in newest.items())
+
     def _publish_live(self) -> None:
+        """Each stream's newest sample, if it begins a live slot not sent yet (the others are not
+        queued: the viewers want the newest, and one a slot)."""
         latest, self._latest = self._latest, {}
         for name, f in latest.items():
-            msg = {"t_ns": f.t_ns, "seq": f.seq, "values": f.values.tolist()}
+            slot = self._live_slot(f)
+            if not self._new_slot(name, slot):
+                continue
+            self._live_slots[name] = slot
+            if isinstance(f, EncodedFrame):
+                payload: bytes | str | None = self._live_picture(f)
+            else:
+                payload = json.dumps({"t_ns": f.t_ns, "seq": f.seq, "values": f.values.tolist()}, separators=(",", ":"))
+            if payload is None:
+                continue
             try:
-                self._live_pub(name).put(json.dumps(msg, separators=(",", ":")))
+                self._live_pub(name).put(payload)
             except Exception as exc:
                 log.debug("live sample not published: %s", exc)
+
+    def _live_picture(self, f: EncodedFrame) -> bytes | None:
+        """A frame's live thumbnail message; None for a frame that has none (H.264) or is damaged."""
+        try:
+            th = thumbnail(f)
+        except FormatError as exc:  # the recording keeps the frame as it came; the live view shows the next
+            log.debug("%s: no live picture: %s", self.id, exc)
+            return None
+        return None if th is None else pack_live(th)
 
     def _declare_live(self, streams: list[str]) -> None:
         try:

@@ -29,14 +29,16 @@ from typing import Any
 import numpy as np
 
 from acq_common import messages
-from acq_common.errors import HandleError
-from formats.catalog import StreamSpec, stream
+from acq_common.errors import FormatError, HandleError
+from formats.camera.thumbnail import Thumbnail, unpack_live
+from formats.catalog import ENCODED_STREAMS, StreamSpec, stream
 from formats.source_streams import declare_from_info
 
 log = logging.getLogger("handle.live")
 
 DEFAULT_RATE_HZ = 30.0
 BURST = 2.0  # samples a stream may send back to back after a pause (token bucket size)
+_NO_VALUES = np.zeros(0)
 
 
 @dataclass(slots=True)
@@ -47,8 +49,9 @@ class LiveSample:
     stream: str
     t_ns: int
     seq: int
-    values: np.ndarray  # the catalog shape and dtype (float for poses, NaN rows kept)
+    values: np.ndarray  # the catalog shape and dtype (float for poses, NaN rows kept); empty for a picture
     arrived_ns: int  # when it reached this process (time.time_ns)
+    picture: Thumbnail | None = None  # a frame stream's (camera's) live thumbnail
 
     @property
     def spec(self) -> StreamSpec:
@@ -224,12 +227,16 @@ class LabFeed:
         try:
             cid = self.keys.client_id_of(key)
             name = key.split("/live/", 1)[1]
-            spec = stream(name)
-            msg = json.loads(payload)
-            dtype = np.float64 if spec.dtype.kind == "f" else spec.dtype
-            values = np.asarray(msg["values"], dtype=dtype).reshape(spec.shape)
-            sample = LiveSample(cid, name, int(msg["t_ns"]), int(msg["seq"]), values, arrived_ns)
-        except (messages.ProtocolError, IndexError, KeyError, TypeError, ValueError) as exc:
+            if name in ENCODED_STREAMS:
+                th = unpack_live(payload)
+                sample = LiveSample(cid, name, th.t_ns, th.seq, _NO_VALUES, arrived_ns, th)
+            else:
+                spec = stream(name)
+                msg = json.loads(payload)
+                dtype = np.float64 if spec.dtype.kind == "f" else spec.dtype
+                values = np.asarray(msg["values"], dtype=dtype).reshape(spec.shape)
+                sample = LiveSample(cid, name, int(msg["t_ns"]), int(msg["seq"]), values, arrived_ns)
+        except (messages.ProtocolError, FormatError, IndexError, KeyError, TypeError, ValueError) as exc:
             self.stats.refused += 1
             if self.stats.refused in (1, 100, 10_000):
                 log.warning("live sample on %s refused (%d so far): %s", key, self.stats.refused, exc)

@@ -5,7 +5,7 @@
 ``handle live --write-layout FILE --ids polhemus=tracker,...`` writes one for
 other ids. Panels come from the live views table (:data:`.views.VIEWS`): the
 pose streams' stations in 3D (the Liberty's), the image streams as images (the
-taxel maps), the plots each stream's view names (glove joints, Liberty
+taxel maps, and the camera's live pictures), the plots each stream's view names (glove joints, Liberty
 positions, cube and can accelerations), and the run log.
 """
 
@@ -14,19 +14,21 @@ from __future__ import annotations
 from acq_common import messages
 from acq_common.errors import ConfigError
 from acq_common.extras import import_extra
-from formats.catalog import DEVICES, STREAMS
+from formats.catalog import DEVICES, FRAME_DEVICES, STREAMS
 
 from .live import LOG_TOPIC, image_topic, json_topic, pose_topic, source_frame
 from .views import VIEWS
 
+LAYOUT_DEVICES = DEVICES + FRAME_DEVICES  # the devices the layout shows (a camera's pictures too)
+
 
 def parse_ids(text: str) -> dict[str, str]:
     """``"polhemus=tracker,rubik=cube"`` -> device -> client id (the others keep the device's name)."""
-    ids = {d: d for d in DEVICES}
+    ids = {d: d for d in LAYOUT_DEVICES}
     for part in filter(None, (p.strip() for p in text.split(","))):
         device, sep, cid = part.partition("=")
         if not sep or device not in ids:
-            raise ConfigError(f"--ids {part!r}: give DEVICE=ID with DEVICE one of {', '.join(DEVICES)}")
+            raise ConfigError(f"--ids {part!r}: give DEVICE=ID with DEVICE one of {', '.join(LAYOUT_DEVICES)}")
         ids[device] = messages.check_name(cid, "client id")
     return ids
 
@@ -35,11 +37,18 @@ def lab_layout(ids: dict[str, str] | None = None) -> str:
     """The layout as Foxglove's JSON (deterministic: the same ids give the same text)."""
     fl = import_extra("foxglove.layouts", "the Foxglove layout")
 
-    ids = ids or {d: d for d in DEVICES}
+    ids = ids or {d: d for d in LAYOUT_DEVICES}
     three_ds, images, plots = [], [], []
     for stream, view in VIEWS.items():
+        cid = ids.get(stream.split("/", 1)[0])
+        if cid is None:
+            continue
+        if view.pictures:  # a frame stream: its panel, if the view names one, and no values
+            if view.title:
+                images.append(fl.ImagePanel(title=view.title, config=fl.ImageConfig(
+                    image_mode=fl.ImageModeConfig(image_topic=image_topic(cid, stream)))))
+            continue
         spec = STREAMS[stream]
-        cid = ids[spec.device]
         if view.poses:
             topics = {pose_topic(cid, s): {"visible": True} for s in range(1, spec.shape[0] + 1)}
             three_ds.append(fl.ThreeDeePanel(title=view.title, config=fl.ThreeDeeConfig(

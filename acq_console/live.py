@@ -9,6 +9,7 @@ JSON with a JSON schema for plain values):
 |---|---|---|
 | ``/<client>/<device>/<signal>`` | JSON, values by name (plots) | every stream |
 | ``/<client>/<device>/<signal>/image`` | ``foxglove.RawImage`` mono8 | Tekscan, cube and can taxels |
+| ``/<client>/camera/<signal>/image`` | ``foxglove.CompressedImage`` JPEG | a camera's live thumbnails (no JSON topic) |
 | ``/<client>/polhemus/pose/s<N>`` | ``foxglove.PoseInFrame`` (m) | each Liberty station with a pose |
 | ``/<client>/polhemus/tf`` | ``foxglove.FrameTransforms`` | the stations as frames of ``<client>/source`` |
 | ``/handle/log`` | ``foxglove.Log`` | run state, coverage warnings, notes, clients joining/lost |
@@ -119,6 +120,9 @@ class FoxgloveBridge:
                 log.exception("live sample of %s %s not published", s.cid, s.stream)
 
     def _publish_one(self, s: LiveSample) -> None:
+        if s.picture is not None:
+            self._picture(s)
+            return
         self._json(s.cid, s.stream).log({"t_ns": s.t_ns, "seq": s.seq, **named(s.stream, s.values)},
                                         log_time=s.t_ns)
         if s.stream in IMAGE_STREAMS:
@@ -150,6 +154,15 @@ class FoxgloveBridge:
         ch = self._channel(image_topic(s.cid, s.stream), lambda t: RawImageChannel(t, context=self.ctx))
         ch.log(RawImage(timestamp=_stamp(s.t_ns), frame_id=f"{s.cid}/{s.stream}", width=img.width,
                         height=img.height, encoding="mono8", step=img.width, data=img.data), log_time=s.t_ns)
+
+    def _picture(self, s: LiveSample) -> None:
+        from foxglove.channels import CompressedImageChannel
+        from foxglove.messages import CompressedImage
+
+        assert s.picture is not None
+        ch = self._channel(image_topic(s.cid, s.stream), lambda t: CompressedImageChannel(t, context=self.ctx))
+        ch.log(CompressedImage(timestamp=_stamp(s.t_ns), frame_id=f"{s.cid}/{s.stream}", data=s.picture.jpeg,
+                               format="jpeg"), log_time=s.t_ns)
 
     def _poses(self, s: LiveSample) -> None:
         from foxglove.channels import FrameTransformsChannel, PoseInFrameChannel

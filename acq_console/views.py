@@ -76,13 +76,15 @@ class View:
 
     ``image`` lays out a sample's grey values as pixel rows; ``title`` names its
     image panel (or, with ``poses``, its 3-D panel of stations); ``plots`` are
-    its plots in the Foxglove layout.
+    its plots in the Foxglove layout. ``pictures``: a frame stream (a camera's),
+    shown as its live thumbnails (formats/camera/thumbnail.py), with no values.
     """
 
     image: Callable[[StreamSpec, np.ndarray], np.ndarray] | None = None
     title: str = ""
     plots: tuple[Plot, ...] = ()
     poses: bool = False
+    pictures: bool = False
 
 
 def _xyz(prefix: str) -> tuple[str, ...]:
@@ -104,8 +106,14 @@ VIEWS: dict[str, View] = {
     "sensing_can/accel": View(plots=(Plot("Can acceleration, panel 0 (raw)", _xyz("p0")),)),
     "sensing_can/taxels": View(unrolled, "Can taxels",
                                plots=(Plot("Can taxels, panel 0 (raw)", tuple(f"p0.e{i}" for i in range(4))),)),
+    # frame streams: one Foxglove image panel for a camera's default stream
+    "camera/color": View(title="Camera", pictures=True),
+    "camera/depth": View(pictures=True),
+    "camera/left": View(pictures=True),
+    "camera/right": View(pictures=True),
 }
 IMAGE_STREAMS: tuple[str, ...] = tuple(s for s, v in VIEWS.items() if v.image is not None)
+PICTURE_STREAMS: tuple[str, ...] = tuple(s for s, v in VIEWS.items() if v.pictures)
 # the stream whose rows are stations' poses (x, y, z, qw, qx, qy, qz), shown in 3-D
 POSE_STREAM: str = next(s for s, v in VIEWS.items() if v.poses)
 

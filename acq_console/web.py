@@ -21,6 +21,7 @@ browser).
 
 from __future__ import annotations
 
+import base64
 import json
 import logging
 import math
@@ -37,7 +38,7 @@ from acq_common.errors import HandleError
 from acq_server.commands import parse_at
 
 from .feed import LabFeed, LiveSample
-from .views import IMAGE_STREAMS, image_of
+from .views import IMAGE_STREAMS, PICTURE_STREAMS, image_of
 from .watch import LabWatch
 
 log = logging.getLogger("handle.console")
@@ -51,9 +52,12 @@ MIN_WRITE_GAP_S = 1 / 60  # samples arriving closer than this go out in one even
 
 
 def sample_json(s: LiveSample) -> dict[str, Any]:
-    """One live sample as the page draws it: grey taxel maps as images, other streams as values."""
+    """One live sample as the page draws it: a camera's thumbnail as its JPEG (base64), grey taxel
+    maps as images, other streams as values."""
     out: dict[str, Any] = {"c": s.cid, "s": s.stream, "t": s.t_ns, "q": s.seq}
-    if s.stream in IMAGE_STREAMS:
+    if s.picture is not None:
+        out["jpg"] = base64.b64encode(s.picture.jpeg).decode("ascii")
+    elif s.stream in IMAGE_STREAMS:
         img = image_of(s.stream, s.values)
         out["img"] = {"w": img.width, "h": img.height, "d": list(img.data)}
     else:
@@ -182,6 +186,7 @@ class Console:
                     next_state = now + STATE_PERIOD_S
                     snap = self.watch.snapshot()
                     snap["viewer_dropped"] = v.dropped
+                    snap["picture_streams"] = PICTURE_STREAMS  # shown as thumbnails, not plots
                     out.append(_event("state", snap))
                 with self._lock:
                     batch = list(v.samples)

@@ -14,7 +14,16 @@ from acq_common.transports import CAN, SERIAL, TRANSPORTS, Transport, link_argv,
 from acq_console.layout import lab_layout
 from acq_console.views import IMAGE_STREAMS, POSE_STREAM, VIEWS, image_of
 from acq_synthetic.signals import SIGNALS, SignalSource
-from formats.catalog import DEFAULT_STREAMS, DEVICE_TITLES, DEVICES, FRAME_DEVICES, SOURCE_DEVICES, STREAMS, StreamSpec
+from formats.catalog import (
+    DEFAULT_STREAMS,
+    DEVICE_TITLES,
+    DEVICES,
+    ENCODED_STREAMS,
+    FRAME_DEVICES,
+    SOURCE_DEVICES,
+    STREAMS,
+    StreamSpec,
+)
 from formats.mcap.ros2_messages import LAYOUTS, NAMED_LAYOUTS, build_layout
 from replay.simulators import SIMULATORS, devices_on, simulator_class, simulator_transport
 
@@ -50,9 +59,11 @@ DEVICE_TABLES = {
 # no signals, MCAP layouts or live views of its own (its layouts come from the source), and its
 # simulator, a pylsl outlet, runs only inside a loopback-only namespace, not in the local lab.
 # A device of encoded frames (the camera) has a driver and a simulator; its frames have a
-# catalog of their own (ENCODED_STREAMS) and an XML schema of their own (formats/camera/).
+# catalog of their own (ENCODED_STREAMS) and an XML schema of their own (formats/camera/); the
+# live views show them as pictures.
 ALSO_LISTED = {"acq_clients.devices.DRIVERS": set(SOURCE_DEVICES) | set(FRAME_DEVICES),
                "replay.simulators.SIMULATORS": set(FRAME_DEVICES),
+               "acq_console.views.VIEWS": set(FRAME_DEVICES),
                "formats/xml/recording.xsd Device": set(SOURCE_DEVICES)}
 STREAM_TABLES = {
     "acq_synthetic.signals.SIGNALS": lambda: set(SIGNALS),
@@ -69,11 +80,21 @@ def test_every_device_table_lists_the_catalog_devices(table):
                                 f"has devices the catalog does not: {sorted(listed - expected)}")
 
 
+ALSO_STREAMS = {"acq_console.views.VIEWS": set(ENCODED_STREAMS)}  # a camera's frames are shown live too
+
+
 @pytest.mark.parametrize("table", STREAM_TABLES)
 def test_every_stream_table_lists_the_catalog_streams(table):
     listed = STREAM_TABLES[table]()
-    assert listed == set(STREAMS), (f"{table}: lacks {sorted(set(STREAMS) - listed)}, "
-                                    f"has streams the catalog does not: {sorted(listed - set(STREAMS))}")
+    expected = set(STREAMS) | ALSO_STREAMS.get(table, set())
+    assert listed == expected, (f"{table}: lacks {sorted(expected - listed)}, "
+                                f"has streams the catalog does not: {sorted(listed - expected)}")
+
+
+def test_frame_streams_are_shown_as_pictures_and_sample_streams_never():
+    from acq_console.views import PICTURE_STREAMS
+
+    assert set(PICTURE_STREAMS) == set(ENCODED_STREAMS)
 
 
 def test_keyed_tables_name_only_catalog_streams():
@@ -163,12 +184,14 @@ def test_every_image_stream_has_an_image_with_each_value_once(name):
 
 
 def test_the_foxglove_layout_shows_each_view_of_the_table():
-    layout = lab_layout({d: f"c-{d}" for d in DEVICES})
+    layout = lab_layout({d: f"c-{d}" for d in DEVICES + FRAME_DEVICES})
     doc = json.dumps(json.loads(layout))
     for name in IMAGE_STREAMS:
         assert f'"/c-{STREAMS[name].device}/{name}/image"' in doc
         assert json.dumps(VIEWS[name].title) in doc
     for name, view in VIEWS.items():
+        if view.pictures and view.title:  # a camera's default stream has an image panel of its own
+            assert f'"/c-{name.split("/")[0]}/{name}/image"' in doc and json.dumps(view.title) in doc
         for plot in view.plots:
             assert json.dumps(plot.title) in doc
             for path in plot.paths:

@@ -91,5 +91,6 @@ def test_host_port_and_ids_are_checked():
             host_port(bad, "--foxglove")
     assert parse_ids("rubik=cube")["rubik"] == "cube"
     with pytest.raises(ConfigError, match="DEVICE=ID"):
-        parse_ids("camera=x")
+        parse_ids("lsl=x")
     assert '"/cube/rubik/taxels/image"' in lab_layout(parse_ids("rubik=cube"))
+    assert '"/front/camera/color/image"' in lab_layout(parse_ids("camera=front"))  # the camera's pictures

@@ -9,6 +9,7 @@ const rows = new Map();       // client id -> {tr, cells, canvases: Map(stream -
 const history = new Map();    // "client/stream" -> [[values...], ...]
 const dirty = new Set();
 let lastState = null;
+let pictureStreams = new Set();  // a camera's streams: live thumbnails (JPEG), not plots
 
 function fmtTime(ns) {
   if (!ns) return "-";
@@ -32,6 +33,7 @@ function el(tag, cls, text) {
 // -- state ----------------------------------------------------------------------------------
 function renderState(st) {
   lastState = st;
+  pictureStreams = new Set(st.picture_streams || []);
   $("session").textContent = st.session || "-";
   $("coordinator").textContent = st.coordinator_error ? "not answering" : "ok";
   $("coordinator").className = st.coordinator_error ? "bad" : "";
@@ -129,8 +131,10 @@ function renderEvents(events) {
 function liveCanvas(row, stream) {
   let c = row.canvases.get(stream);
   if (c) return c;
-  c = el("canvas");
-  c.width = 120; c.height = 40;
+  const picture = pictureStreams.has(stream);
+  c = el(picture ? "img" : "canvas", picture ? "thumb" : "");
+  if (picture) c.alt = stream;
+  else { c.width = 120; c.height = 40; }
   c.title = stream;
   c.dataset.stream = stream;
   row.canvases.set(stream, c);
@@ -141,7 +145,7 @@ function liveCanvas(row, stream) {
 function onLive(batch) {
   for (const s of batch) {
     const key = s.c + "/" + s.s;
-    if (s.img) { history.set(key, s); }
+    if (s.img || s.jpg) { history.set(key, s); }
     else {
       let h = history.get(key);
       if (!h) { h = []; history.set(key, h); }
@@ -202,7 +206,8 @@ function frame() {
     if (!row) continue;
     const canvas = liveCanvas(row, key.slice(cut + 1));
     const h = history.get(key);
-    if (h.img) drawImage(canvas, h.img); else drawPlot(canvas, h);
+    if (h.jpg) { canvas.src = "data:image/jpeg;base64," + h.jpg; canvas.dataset.t = String(h.t); canvas.dataset.seq = String(h.q); }
+    else if (h.img) drawImage(canvas, h.img); else drawPlot(canvas, h);
     canvas.dataset.samples = String((Number(canvas.dataset.samples) || 0) + 1);
   }
   dirty.clear();
