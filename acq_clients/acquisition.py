@@ -94,10 +94,7 @@ class AcquisitionThread(ClientState):
                 self._produced += len(frames)
                 self._newest_ns = max(self._newest_ns, frames[-1].t_ns)
                 self._queue.put(frames)
-                newest = {f.stream: f for f in frames[-64:]}
-                self._latest.update(newest)  # for the live view, at once
-                if self._live_due(newest):
-                    self._live_wake.set()
+                self._note_live(frames)  # for the live view, at once
                 if self._produced - self._consumed >= self._wake_frames:
                     self._writer_wake.set()
 

@@ -112,9 +112,9 @@ class AcqClient(AcquisitionThread, WriterThread, ClockKeeping, StatusPublishing,
         self._known_warned = False
         self.received: dict[str, int] = {}
         self._rates: dict[str, float] = {}
-        self._latest: dict[str, Frame] = {}
         # live samples: one per slot of device time and stream (acq_clients/publishing.py)
-        self._live_slots: dict[str, int] = {}
+        self._live_pending: dict[str, deque[Frame]] = {}
+        self._live_noted: dict[str, int] = {}
         self._live_period_ns = round(1e9 / options.live_hz) if options.live_hz > 0 else 0
         self._live_wake = threading.Event()  # a stream's newest sample begins a slot not sent yet
         self._run_base: tuple[int, int, dict[str, int]] = (0, 0, {})  # device dropped/parse_errors/rejected at prepare

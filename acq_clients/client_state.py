@@ -59,8 +59,8 @@ class ClientState:
     _dev_ready: threading.Event
     _stop: threading.Event
     received: dict[str, int]
-    _latest: dict[str, Frame]
-    _live_slots: dict[str, int]  # each stream's last live slot sent (publishing.py)
+    _live_pending: dict[str, deque[Frame]]  # each slot's first sample, for the status thread (publishing.py)
+    _live_noted: dict[str, int]  # each stream's last slot noted (acquisition thread only)
     _live_period_ns: int
     _live_wake: threading.Event
     # clock keeping
@@ -90,4 +90,4 @@ class ClientState:
     _set_error: Callable[[str], None]
     _run_faults: Callable[[], tuple[int, dict[str, int]]]
     _coordinator_settled: Callable[[], bool]
-    _live_due: Callable[[dict[str, Any]], bool]
+    _note_live: Callable[[list[Any]], None]

@@ -12,6 +12,7 @@ import logging
 import os
 import shutil
 import time
+from collections import deque
 from typing import Any
 
 from acq_common import messages
@@ -26,6 +27,11 @@ log = logging.getLogger("handle.client")
 # A coordinator that was just reached (started, restarted, a link mended) may not serve its
 # time service yet: a refusal within this long of reaching it blames nobody.
 REFUSAL_GRACE_S = 3.0
+# A status thread held off the processor for a while sends the slots it missed, up to this
+# many a stream (8 live periods); the acquisition thread looks at most at this many samples
+# of a read for the start of a slot.
+LIVE_BACKLOG = 8
+NOTED_OF_A_READ = 64
 
 
 class StatusPublishing(ClientState):
@@ -110,34 +116,47 @@ class StatusPublishing(ClientState):
         slots of their own (formats/camera/thumbnail.py), every other stream one per 1/live_hz."""
         return f.t_ns // (LIVE_PERIOD_NS if isinstance(f, EncodedFrame) else self._live_period_ns)
 
-    def _new_slot(self, name: str, slot: int) -> bool:
-        """Whether no sample of ``name`` went out in ``slot`` yet (a clock set back starts afresh)."""
-        last = self._live_slots.get(name)
-        return last is None or slot > last or slot < last - 1
-
-    def _live_due(self, newest: dict[str, Any]) -> bool:
-        """Whether a stream's newest sample (acquisition thread) begins a live slot not sent yet."""
-        return self._live_period_ns > 0 and any(self._new_slot(n, self._live_slot(f)) for n, f in newest.items())
+    def _note_live(self, frames: list[Any]) -> None:
+        """Note the first sample of each stream in each live slot (acquisition thread: the last
+        :data:`NOTED_OF_A_READ` samples of a read), and wake the status thread to send them."""
+        if not self._live_period_ns:
+            return
+        noted = False
+        for f in frames[-NOTED_OF_A_READ:]:
+            slot = self._live_slot(f)
+            last = self._live_noted.get(f.stream)
+            if last is None or slot > last or slot < last - 1:  # a clock set back starts afresh
+                self._live_noted[f.stream] = slot
+                pending = self._live_pending.get(f.stream)
+                if pending is None:
+                    pending = self._live_pending[f.stream] = deque(maxlen=LIVE_BACKLOG)
+                pending.append(f)
+                noted = True
+        if noted:
+            self._live_wake.set()
 
     def _publish_live(self) -> None:
-        """Each stream's newest sample, if it begins a live slot not sent yet (the others are not
-        queued: the viewers want the newest, and one a slot)."""
-        latest, self._latest = self._latest, {}
-        for name, f in latest.items():
-            slot = self._live_slot(f)
-            if not self._new_slot(name, slot):
-                continue
-            self._live_slots[name] = slot
-            if isinstance(f, EncodedFrame):
-                payload: bytes | str | None = self._live_picture(f)
-            else:
-                payload = json.dumps({"t_ns": f.t_ns, "seq": f.seq, "values": f.values.tolist()}, separators=(",", ":"))
-            if payload is None:
-                continue
-            try:
-                self._live_pub(name).put(payload)
-            except Exception as exc:
-                log.debug("live sample not published: %s", exc)
+        """Send each stream's noted samples, one a slot; of a frame stream only the newest (a
+        thumbnail takes milliseconds to make, and the viewers show the newest)."""
+        for name, pending in list(self._live_pending.items()):
+            frames = []
+            while pending:
+                frames.append(pending.popleft())
+            if frames and isinstance(frames[-1], EncodedFrame):
+                frames = frames[-1:]
+            for f in frames:
+                payload = self._live_payload(f)
+                if payload is None:
+                    continue
+                try:
+                    self._live_pub(name).put(payload)
+                except Exception as exc:
+                    log.debug("live sample not published: %s", exc)
+
+    def _live_payload(self, f: Frame | EncodedFrame) -> bytes | str | None:
+        if isinstance(f, EncodedFrame):
+            return self._live_picture(f)
+        return json.dumps({"t_ns": f.t_ns, "seq": f.seq, "values": f.values.tolist()}, separators=(",", ":"))
 
     def _live_picture(self, f: EncodedFrame) -> bytes | None:
         """A frame's live thumbnail message; None for a frame that has none (H.264) or is damaged."""

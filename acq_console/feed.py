@@ -5,11 +5,13 @@ DROP, low priority) and their status; the coordinator answers operator commands 
 ``<prefix>/coord/cmd``. :class:`LabFeed` gathers all of it for the Foxglove bridge
 and the browser console:
 
-- live samples go into a mailbox that keeps only the newest sample of each stream
-  (Zenoh's callback threads only ever overwrite a slot, so a slow viewer never
-  holds up the session, let alone a recording); a pump thread hands them on at
-  most ``rate_hz`` per stream (a token bucket holding two, so a stream arriving
-  at that rate with jitter passes unthinned) and counts what it overwrote;
+- live samples go into a mailbox that keeps the newest :data:`MAILBOX` samples of
+  each stream (Zenoh's callback threads only append, the oldest falling out, so a
+  slow viewer never holds up the session, let alone a recording); a pump thread
+  hands them on as they come, at most one per stream in each ``1 / rate_hz`` of the
+  samples' own time (device time: the clients send one per slot of their live
+  rate, so a stream at that rate passes whole however its samples bunch on the
+  way), and counts what it thinned;
 - client statuses and presence (liveliness) are handed on as they arrive;
 - the coordinator's ``status`` is asked every ``coord_period_s`` on the same
   read-only queryable (``coord/status``) as ``handle status``; :meth:`command`
@@ -22,6 +24,7 @@ import json
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,7 +40,9 @@ from formats.source_streams import declare_from_info
 log = logging.getLogger("handle.live")
 
 DEFAULT_RATE_HZ = 30.0
-BURST = 2.0  # samples a stream may send back to back after a pause (token bucket size)
+# samples of one stream kept until the pump takes them: Zenoh hands on a batch's samples
+# back to back, and a client held off the processor sends its slots' samples together
+MAILBOX = 8
 _NO_VALUES = np.zeros(0)
 
 
@@ -64,17 +69,17 @@ class FeedStats:
 
     received: int = 0
     delivered: int = 0
-    thinned: int = 0  # overwritten in the mailbox before it was handed on
+    thinned: int = 0  # fell out of the mailbox, or a second sample of a slot of device time
     refused: int = 0  # unknown stream or malformed sample
     per_stream: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
-class _Slot:
-    payload: bytes | None = None
-    arrived_ns: int = 0
-    tokens: float = BURST
-    t_tokens: float = 0.0
+class _Mailbox:
+    """One stream's samples not handed on yet, and the last slot of device time it handed on."""
+
+    payloads: deque[tuple[bytes, int]] = field(default_factory=lambda: deque(maxlen=MAILBOX))
+    slot: int | None = None
 
 
 class LabFeed:
@@ -104,14 +109,15 @@ class LabFeed:
         self.on_presence = on_presence or (lambda cid, alive: None)
         self.on_coord = on_coord or (lambda st, err: None)
         self.stats = FeedStats()
-        self._slots: dict[str, _Slot] = {}
+        self._boxes: dict[str, _Mailbox] = {}
+        self._ready: set[str] = set()  # the keys whose mailbox holds samples
+        self._period_ns = round(1e9 / self.rate_hz)
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._coord_now = threading.Event()
         self._entities: list[Any] = []
         self._threads: list[threading.Thread] = []
-        self._live_head = f"{keys.prefix}/clients/"
 
     # -- life ------------------------------------------------------------------------------
     def start(self) -> "LabFeed":
@@ -161,12 +167,13 @@ class LabFeed:
         payload = sample.payload.to_bytes()
         now = time.time_ns()
         with self._lock:
-            slot = self._slots.get(key)
-            if slot is None:
-                slot = self._slots[key] = _Slot(t_tokens=time.monotonic())
-            if slot.payload is not None:
-                self.stats.thinned += 1
-            slot.payload, slot.arrived_ns = payload, now
+            box = self._boxes.get(key)
+            if box is None:
+                box = self._boxes[key] = _Mailbox()
+            if len(box.payloads) == MAILBOX:
+                self.stats.thinned += 1  # the oldest falls out
+            box.payloads.append((payload, now))
+            self._ready.add(key)
             self.stats.received += 1
         self._wake.set()
 
@@ -190,38 +197,38 @@ class LabFeed:
             return
         self._safe(self.on_presence, cid, sample.kind == zenoh.SampleKind.PUT)
 
-    # -- pump: hand on the newest sample of each stream, at most rate_hz --------------------
+    # -- pump: hand on each stream's samples as they come, one per slot of device time ----------
     def _pump(self) -> None:
         while not self._stop.is_set():
-            due, wait = self._take_due(time.monotonic())
-            if due:
-                samples = [s for s in (self._decode(k, p, t) for k, p, t in due) if s is not None]
-                if samples:
-                    self.stats.delivered += len(samples)
-                    self._safe(self.on_samples, samples)
-            if wait is None:
-                self._wake.wait(1.0)
-                self._wake.clear()
-            elif wait > 0:
-                self._stop.wait(wait)
+            self._wake.wait(1.0)
+            self._wake.clear()  # before taking: a sample arriving meanwhile wakes the next round
+            samples = []
+            for key, payload, arrived_ns in self._take():
+                s = self._decode(key, payload, arrived_ns)
+                if s is not None and self._new_slot(key, s.t_ns):
+                    samples.append(s)
+            if samples:
+                self.stats.delivered += len(samples)
+                self._safe(self.on_samples, samples)
 
-    def _take_due(self, now: float) -> tuple[list[tuple[str, bytes, int]], float | None]:
-        due, wait = [], None
+    def _take(self) -> list[tuple[str, bytes, int]]:
         with self._lock:
-            self._wake.clear()
-            for key, slot in self._slots.items():
-                if slot.payload is None:
-                    continue
-                slot.tokens = min(BURST, slot.tokens + (now - slot.t_tokens) * self.rate_hz)
-                slot.t_tokens = now
-                if slot.tokens >= 1.0:
-                    slot.tokens -= 1.0
-                    due.append((key, slot.payload, slot.arrived_ns))
-                    slot.payload = None
-                else:
-                    left = (1.0 - slot.tokens) / self.rate_hz
-                    wait = left if wait is None else min(wait, left)
-        return due, wait
+            ready, self._ready = self._ready, set()
+            due = [(key, p, t) for key in ready for p, t in self._boxes[key].payloads]
+            for key in ready:
+                self._boxes[key].payloads.clear()
+        return due
+
+    def _new_slot(self, key: str, t_ns: int) -> bool:
+        """Whether a sample at ``t_ns`` is its stream's first in its slot of device time (pump
+        thread; a clock set back starts afresh); else it is counted thinned."""
+        box = self._boxes[key]
+        slot = t_ns // self._period_ns
+        if box.slot is not None and box.slot - 1 <= slot <= box.slot:
+            self.stats.thinned += 1
+            return False
+        box.slot = slot
+        return True
 
     def _decode(self, key: str, payload: bytes, arrived_ns: int) -> LiveSample | None:
         try:
