@@ -94,3 +94,59 @@ def test_host_port_and_ids_are_checked():
         parse_ids("lsl=x")
     assert '"/cube/rubik/taxels/image"' in lab_layout(parse_ids("rubik=cube"))
     assert '"/front/camera/color/image"' in lab_layout(parse_ids("camera=front"))  # the camera's pictures
+
+
+# -- a camera's live thumbnails (formats/camera/thumbnail.py) ------------------------------
+def _jpeg(w: int, h: int) -> bytes:
+    import io
+
+    from PIL import Image
+
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[:, : w // 2] = 200  # left half light
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+def test_a_large_frame_is_shrunk_to_a_jpeg_thumbnail_and_a_small_one_passes_as_it_is():
+    import io
+
+    from PIL import Image
+
+    from formats.camera.frames import EncodedFrame
+    from formats.camera.thumbnail import THUMB_SIZE, pack_live, thumbnail, unpack_live
+
+    big = thumbnail(EncodedFrame("camera/color", 123, 7, _jpeg(640, 480), "jpeg"))
+    assert (big.width, big.height, big.t_ns, big.seq) == (*THUMB_SIZE, 123, 7)
+    img = np.asarray(Image.open(io.BytesIO(big.jpeg)))
+    assert img.shape == (240, 320, 3) and img[:, :100].mean() > 150 and img[:, -100:].mean() < 50
+    small_data = _jpeg(160, 120)
+    small = thumbnail(EncodedFrame("camera/color", 5, 1, small_data, "jpeg"))
+    assert small.jpeg == small_data and (small.width, small.height) == (160, 120)
+    assert unpack_live(pack_live(big)) == big
+
+
+def test_a_depth_frame_becomes_grey_and_h264_has_no_thumbnail_and_garbage_is_refused():
+    import io
+
+    from PIL import Image
+
+    from acq_common.errors import FormatError
+    from formats.camera.frames import EncodedFrame
+    from formats.camera.thumbnail import DEPTH_FULL_MM, thumbnail, unpack_live
+
+    depth = np.zeros((480, 640), np.uint16)
+    depth[:, 320:] = DEPTH_FULL_MM * 2  # beyond full scale: white
+    buf = io.BytesIO()
+    Image.fromarray(depth).save(buf, format="PNG")
+    th = thumbnail(EncodedFrame("camera/depth", 1, 1, buf.getvalue(), "png"))
+    grey = np.asarray(Image.open(io.BytesIO(th.jpeg)))
+    assert grey.ndim == 2 and grey.shape == (240, 320) and grey[:, :100].max() < 20 and grey[:, -100:].min() > 235
+    assert thumbnail(EncodedFrame("camera/color", 1, 1, b"\x00\x00\x00\x01\x65", "h264")) is None
+    with pytest.raises(FormatError, match="not a jpeg picture"):
+        thumbnail(EncodedFrame("camera/color", 1, 9, b"\xff\xd8 not really", "jpeg"))
+    with pytest.raises(FormatError, match="not a JPEG"):
+        unpack_live(b"\x00" * 40)
+    with pytest.raises(FormatError, match="shorter than its head"):
+        unpack_live(b"\x00" * 4)

@@ -1,9 +1,9 @@
 """A camera's live pictures: small JPEG thumbnails, a few a second, and their live message.
 
 The live path (``<prefix>/clients/<id>/live/<stream>``, decimated, DROP) carries
-no full-rate video: a camera client sends each frame stream's newest frame as a
-thumbnail at most :data:`LIVE_FRAME_HZ` times a second of device time (one per
-``1 / LIVE_FRAME_HZ`` slot of the frames' ``t_ns``), no larger than
+no full-rate video: a camera client sends one frame of each frame stream as a
+thumbnail in every ``1 / LIVE_FRAME_HZ`` slot of device time (the frames' ``t_ns``;
+:data:`LIVE_FRAME_HZ` a second), no larger than
 :data:`THUMB_SIZE`; every frame still goes whole to the run's files. The client
 (acq_clients/publishing.py) makes them and the live views (acq_console/feed.py)
 read them, both with this module.
