@@ -269,12 +269,25 @@ def start_cameras(ep: str, tmp: str, n: int) -> tuple[list[str], list[subprocess
         log = os.path.join(tmp, f"sim-{cid}.log")
         sim = _handle(["simulate", "camera", "--rate", str(CAMERA_FPS), "--option", f"size={CAMERA_SIZE}"], log)
         procs.append(sim)
+        _play_hardware(sim.pid)
         address = _wait_address(log, sim)
         procs.append(_handle(["client", "camera", "--id", cid, "--connect", ep, "--data", os.path.join(tmp, cid),
                               "--device", address, "--format", "mjpeg", "--size", CAMERA_SIZE,
                               "--fps", str(CAMERA_FPS)], os.path.join(tmp, f"{cid}.log")))
         ids.append(cid)
     return ids, procs
+
+
+def _play_hardware(pid: int) -> None:
+    """A simulated camera's process (all its threads, started later) at the simulators' hardware
+    priority: a camera's frames come on time whatever the host does, and the other simulators
+    raise theirs too (acq_common/priority.py)."""
+    from acq_common.priority import HARDWARE_NICE
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, HARDWARE_NICE)
+    except OSError as exc:
+        print(f"  (the simulated camera runs at normal priority: {exc})")
 
 
 def _wait_address(log: str, proc: subprocess.Popen) -> str:

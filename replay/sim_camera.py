@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from acq_common.errors import SimulateError
-from acq_common.priority import raise_hardware_priority
 from acq_common.transports import CAMERA
 from acq_synthetic import timecode
 from acq_synthetic.camera_world import CameraScene
@@ -147,7 +146,6 @@ class CameraSimulator:
 
     # -- serving ----------------------------------------------------------------
     def _serve(self) -> None:
-        raise_hardware_priority("camera simulator")  # it plays hardware: keep its timing
         self._sock.settimeout(0.2)
         while not self._stop.is_set():
             try:
