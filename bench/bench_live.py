@@ -1,6 +1,6 @@
 """Live view benchmarks on loopback: latency to Foxglove and to the console, their CPU, drops.
 
-    python -m bench.bench_live [--seconds 20] [--many 32] [--cameras 2] [--skip-lab]
+    python -m bench.bench_live [--seconds 20] [--many 32] [--cameras 2] [--skip-lab] [--busy 0]
 
 1. The local lab (five simulated devices, clients in their own processes) records a
    run with ``handle live`` and ``handle console`` attached, each with one viewer: a
@@ -17,7 +17,8 @@ stream's rate at each viewer counted over its device time (``t_ns``) against its
 live rate (the clients' ``--live-hz``, a camera's thumbnails
 ``formats.camera.thumbnail.LIVE_FRAME_HZ``), CPU (% of one core) of the bridge and the
 console processes over the run, and the run's drops and close states as the clients
-report them. Prints numbers; asserts nothing.
+report them. ``--busy N`` keeps N more processes busy alongside (the tests' loaded
+machine: two). Prints numbers; asserts nothing.
 """
 
 from __future__ import annotations
@@ -337,12 +338,17 @@ def main() -> None:
     ap.add_argument("--many", type=int, default=32, help="clients of the second measurement (0 = skip)")
     ap.add_argument("--cameras", type=int, default=2, help="camera clients beside the --many gloves")
     ap.add_argument("--skip-lab", action="store_true", help="measure only the --many clients")
+    ap.add_argument("--busy", type=int, default=0, help="busy processes alongside (2: the tests' loaded machine)")
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         ep, data, ready, *ids = args.worker
         return worker(ep, data, ready, ids)
-    with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
+    from replay.processes import BusyProcesses
+
+    if args.busy:
+        print(f"{args.busy} busy process(es) alongside, {os.cpu_count()} cores")
+    with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp, BusyProcesses(args.busy):
         if not args.skip_lab:
             bench_lab(tmp, args.seconds)
         if args.many:
