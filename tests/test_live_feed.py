@@ -42,21 +42,17 @@ def test_samples_of_distinct_slots_pass_whole_when_they_bunch_and_a_second_in_a_
         bunch = [(T0 + k * PERIOD_NS + 1_000_000, k) for k in range(MAILBOX)]
         # then two samples in one slot: the second is thinned
         later = T0 + (MAILBOX + 2) * PERIOD_NS
-        wait_until(lambda: _put_until_seen(pub, feed), 10, "the feed's subscriber matched")
+        wait_until(lambda: pub.matching_status.matching, 10, "the feed's subscriber known to the publisher")
         for t, seq in bunch:
             pub.put(_sample(t, seq))
+        wait_until(lambda: any(seq == MAILBOX - 1 for seq, _ in list(got)), 10, "the bunch handed on")
         pub.put(_sample(later, 100))
         pub.put(_sample(later + PERIOD_NS // 3, 101))
         pub.put(_sample(later + PERIOD_NS, 102))  # the next slot: passes
         wait_until(lambda: any(seq == 102 for seq, _ in list(got)), 10, "the last sample handed on")
     finally:
         feed.close()
-    seqs = [seq for seq, _ in got if seq != -1]
+    seqs = [seq for seq, _ in got]
     assert seqs == [k for _, k in bunch] + [100, 102], seqs
     assert feed.stats.thinned >= 1
 
-
-def _put_until_seen(pub, feed: LabFeed) -> bool:
-    """Put a probe sample (seq -1, long before the test's slots) until the feed has received one."""
-    pub.put(_sample(T0 - 100 * PERIOD_NS, -1))
-    return feed.stats.received > 0
