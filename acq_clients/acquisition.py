@@ -94,7 +94,7 @@ class AcquisitionThread(ClientState):
                 self._produced += len(frames)
                 self._newest_ns = max(self._newest_ns, frames[-1].t_ns)
                 self._queue.put(frames)
-                self._latest.update({f.stream: f for f in frames[-64:]})  # for the live view, at once
+                self._note_live(frames)  # for the live view, at once
                 if self._produced - self._consumed >= self._wake_frames:
                     self._writer_wake.set()
 

@@ -12,9 +12,14 @@ import logging
 import os
 import shutil
 import time
+from collections import deque
 from typing import Any
 
 from acq_common import messages
+from acq_common.errors import FormatError
+from formats.camera.frames import EncodedFrame
+from formats.camera.thumbnail import LIVE_PERIOD_NS, pack_live, thumbnail
+from formats.frames import Frame
 
 from .client_state import ClientState
 
@@ -22,6 +27,11 @@ log = logging.getLogger("handle.client")
 # A coordinator that was just reached (started, restarted, a link mended) may not serve its
 # time service yet: a refusal within this long of reaching it blames nobody.
 REFUSAL_GRACE_S = 3.0
+# A status thread held off the processor for a while sends the slots it missed, up to this
+# many a stream (8 live periods); the acquisition thread looks at most at this many samples
+# of a read for the start of a slot.
+LIVE_BACKLOG = 8
+NOTED_OF_A_READ = 64
 
 
 class StatusPublishing(ClientState):
@@ -46,9 +56,15 @@ class StatusPublishing(ClientState):
             if self.opt.live_hz > 0:
                 if self._dev_ready.is_set():
                     self._declare_live(self.dev.streams)  # once the device is open, not at a run's start
+                self._live_wake.clear()
                 self._publish_live()
-            # live samples only come while the device streams; until then, the next status
-            self._status_now.wait(period if self._want_streaming.is_set() else max(0.0, next_status - time.monotonic()))
+            if self.opt.live_hz > 0 and self._want_streaming.is_set():
+                # woken as a sample begins a live slot (the acquisition thread), so a sample goes out
+                # as it arrives and every slot of device time sends one; a status wanted meanwhile
+                # waits at most a period
+                self._live_wake.wait(period)
+            else:  # live samples only come while the device streams; until then, the next status
+                self._status_now.wait(max(0.0, next_status - time.monotonic()))
 
     def _coordinator_up(self) -> bool | None:
         """Whether the session reaches a router (the coordinator's); None: cannot tell (closing)."""
@@ -95,14 +111,61 @@ class StatusPublishing(ClientState):
         except Exception as exc:  # the session may be closing
             log.debug("status not published: %s", exc)
 
+    def _live_slot(self, f: Frame | EncodedFrame) -> int:
+        """The live slot of a sample's instant (device time): a frame stream's thumbnails have
+        slots of their own (formats/camera/thumbnail.py), every other stream one per 1/live_hz."""
+        return f.t_ns // (LIVE_PERIOD_NS if isinstance(f, EncodedFrame) else self._live_period_ns)
+
+    def _note_live(self, frames: list[Any]) -> None:
+        """Note the first sample of each stream in each live slot (acquisition thread: the last
+        :data:`NOTED_OF_A_READ` samples of a read), and wake the status thread to send them."""
+        if not self._live_period_ns:
+            return
+        noted = False
+        for f in frames[-NOTED_OF_A_READ:]:
+            slot = self._live_slot(f)
+            last = self._live_noted.get(f.stream)
+            if last is None or slot > last or slot < last - 1:  # a clock set back starts afresh
+                self._live_noted[f.stream] = slot
+                pending = self._live_pending.get(f.stream)
+                if pending is None:
+                    pending = self._live_pending[f.stream] = deque(maxlen=LIVE_BACKLOG)
+                pending.append(f)
+                noted = True
+        if noted:
+            self._live_wake.set()
+
     def _publish_live(self) -> None:
-        latest, self._latest = self._latest, {}
-        for name, f in latest.items():
-            msg = {"t_ns": f.t_ns, "seq": f.seq, "values": f.values.tolist()}
-            try:
-                self._live_pub(name).put(json.dumps(msg, separators=(",", ":")))
-            except Exception as exc:
-                log.debug("live sample not published: %s", exc)
+        """Send each stream's noted samples, one a slot; of a frame stream only the newest (a
+        thumbnail takes milliseconds to make, and the viewers show the newest)."""
+        for name, pending in list(self._live_pending.items()):
+            frames = []
+            while pending:
+                frames.append(pending.popleft())
+            if frames and isinstance(frames[-1], EncodedFrame):
+                frames = frames[-1:]
+            for f in frames:
+                payload = self._live_payload(f)
+                if payload is None:
+                    continue
+                try:
+                    self._live_pub(name).put(payload)
+                except Exception as exc:
+                    log.debug("live sample not published: %s", exc)
+
+    def _live_payload(self, f: Frame | EncodedFrame) -> bytes | str | None:
+        if isinstance(f, EncodedFrame):
+            return self._live_picture(f)
+        return json.dumps({"t_ns": f.t_ns, "seq": f.seq, "values": f.values.tolist()}, separators=(",", ":"))
+
+    def _live_picture(self, f: EncodedFrame) -> bytes | None:
+        """A frame's live thumbnail message; None for a frame that has none (H.264) or is damaged."""
+        try:
+            th = thumbnail(f)
+        except FormatError as exc:  # the recording keeps the frame as it came; the live view shows the next
+            log.debug("%s: no live picture: %s", self.id, exc)
+            return None
+        return None if th is None else pack_live(th)
 
     def _declare_live(self, streams: list[str]) -> None:
         try:
