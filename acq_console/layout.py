@@ -22,9 +22,16 @@ from .views import VIEWS
 LAYOUT_DEVICES = DEVICES + FRAME_DEVICES  # the devices the layout shows (a camera's pictures too)
 
 
+def default_ids() -> dict[str, str]:
+    """The client ids of ``handle demo``: each device's name, and its first camera's for the camera."""
+    from replay.demo import CAMERA_IDS
+
+    return {**{d: d for d in DEVICES}, **{d: CAMERA_IDS[0] for d in FRAME_DEVICES}}
+
+
 def parse_ids(text: str) -> dict[str, str]:
     """``"polhemus=tracker,rubik=cube"`` -> device -> client id (the others keep the device's name)."""
-    ids = {d: d for d in LAYOUT_DEVICES}
+    ids = default_ids()
     for part in filter(None, (p.strip() for p in text.split(","))):
         device, sep, cid = part.partition("=")
         if not sep or device not in ids:
@@ -37,7 +44,7 @@ def lab_layout(ids: dict[str, str] | None = None) -> str:
     """The layout as Foxglove's JSON (deterministic: the same ids give the same text)."""
     fl = import_extra("foxglove.layouts", "the Foxglove layout")
 
-    ids = ids or {d: d for d in LAYOUT_DEVICES}
+    ids = ids or default_ids()
     three_ds, images, plots = [], [], []
     for stream, view in VIEWS.items():
         cid = ids.get(stream.split("/", 1)[0])
