@@ -38,6 +38,12 @@ from formats.frames import Frame
 from .base import DeviceState
 from .ports import open_serial
 from .serial_device import SerialDevice
+from .slots import Held, SlotGrid
+
+# Records held this many glove periods without a read that settles them (every read since came
+# a period late, or garbage kept them from it) are settled by the line: stored if it went quiet,
+# else rejected as unconfirmed.
+STALE_PERIODS = 10
 
 
 class CyberGlove(SerialDevice):
@@ -90,6 +96,9 @@ class CyberGlove(SerialDevice):
         self._count = 0
         self._period_ns = 0  # the glove's sampling period, from ?T
         self._stamp0: tuple[int, int] | None = None
+        self.slots = SlotGrid(self.gate)  # streaming without timestamps: which records fit the glove's slots
+        self._base = 0  # the record number of the stream's slot 0
+        self._ready: list[Frame] = []  # frames stored outside a read (a restart after an outage)
 
     # -- commands -----------------------------------------------------------
     def command(self, cmd: bytes, value_len: int) -> bytes:
@@ -198,7 +207,12 @@ class CyberGlove(SerialDevice):
         self._asked = 0  # polls not answered yet
         self._heard()
         if self.mode == "stream":
+            # Records read before an outage are this stream's; those held at the last stop came
+            # after its run had ended (the stop comes once the run is closed).
+            self._ready = self._stored(self.slots.release()) if self.state == DeviceState.LOST else []
             self.gate.start(self._period_ns, self.clock_scale)
+            self.slots.start()
+            self._base = self._count
             self._write(b"S")
         else:
             self._next_poll = time.monotonic()
@@ -214,7 +228,28 @@ class CyberGlove(SerialDevice):
             raise DeviceDisconnected("cyberglove: port is closed")
         if self.mode == "poll":
             return self._poll(timeout)
-        return self._read_stream(time.monotonic() + timeout)
+        frames, self._ready = self._ready + self._read_stream(time.monotonic() + timeout), []
+        # Records held are this read's to settle: waited for until a read stores them or they are
+        # stale (a read that returns none has read all there was: docs/devices.md)
+        while not frames and self.slots.pending:
+            if self.slots.age_ns(self.gate.clock()) >= STALE_PERIODS * self.slots.period:
+                return self._unsettled()
+            frames = self._read_stream(time.monotonic() + self.slots.period * 1e-9)
+        return frames
+
+    def _unsettled(self) -> list[Frame]:
+        """Records held ``STALE_PERIODS``: stored if the glove has since gone quiet for a period
+        (its stream ended or paused: nothing can contradict them), else rejected
+        (``unconfirmed``: no read has put them to the test; docs/devices.md)."""
+        if self._quiet_s * 1e9 >= self.slots.period:  # a period without a byte
+            return self._stored(self.slots.release())
+        n = sum(h.n for h in self.slots.release())
+        self.reject("unconfirmed", n, f"{n} records held {STALE_PERIODS} periods without a read to confirm them")
+        return []
+
+    def release_held(self) -> list[Frame]:
+        """The frames held for the clock's warm-up, then the records held for their slots' test."""
+        return super().release_held() + self._stored(self.slots.release())
 
     def _poll(self, timeout: float) -> list[Frame]:
         if not self._poll_due(timeout, b"G", 100.0):
@@ -278,10 +313,12 @@ class CyberGlove(SerialDevice):
         if rec.errors:
             self.glove_errors += len(rec.errors)
             self.stats.last_error = "cyberglove: " + error_message(rec.errors[-1])
+        if self.mode == "stream" and self._period_ns and not self.want_timestamp:
+            held, overrun = self.slots.feed(len(rec), self.gate.clock(), read_ns, (rec.sensors, rec.status))
+            self.reject("overrun", overrun, f"{overrun} records since the last stored one, for fewer slots")
+            return self._stored(held)
         keep = len(rec) - self._admitted(len(rec))
         sensors, status_bytes, stamps = rec.sensors[keep:], rec.status[keep:], rec.timestamps[keep:]
-        frames: list[Frame] = []
-        joints, status = self.streams[0], self.want_status
         # The glove's clock is its sample sequence at its period. Its optional timestamps count
         # whole milliseconds: too coarse to time a sample, but they number the records, so
         # one lost on the radio link leaves a gap instead of shifting every later instant.
@@ -294,7 +331,21 @@ class CyberGlove(SerialDevice):
             counters = list(range(self._count, self._count + len(rows)))
         if self.want_timestamp and rows:
             self.last_glove_time = int(stamps[rows[-1]])
-        for i, seq, t in zip(rows, counters, self.device_stamps(counters, read_ns, self._period_ns)):
+        return self._frames(sensors[rows], status_bytes[rows], counters, read_ns)
+
+    def _stored(self, held: list[Held]) -> list[Frame]:
+        """Frames of the reads the slot grid stored, numbered by their slots."""
+        frames: list[Frame] = []
+        for h in held:
+            sensors, status = h.payload
+            first = self._base + h.first - self.slots.late_start
+            frames += self._frames(sensors, status, list(range(first, first + h.n)), h.read_ns)
+        return frames
+
+    def _frames(self, sensors, status_bytes, counters: list[int], read_ns: int) -> list[Frame]:
+        frames: list[Frame] = []
+        joints, status = self.streams[0], self.want_status
+        for i, (seq, t) in enumerate(zip(counters, self.device_stamps(counters, read_ns, self._period_ns))):
             self._count = seq + 1
             frames.append(self.frame(joints, t, seq, sensors[i].copy(), read_ns))
             if status:
