@@ -411,3 +411,25 @@ def test_plain_glove_on_a_loaded_healthy_link_stores_every_record(busy):
     assert [f.seq for f in samples] == list(range(len(samples)))
     assert all(_glove_sample(truth, f, f.seq) for f in samples)
     assert len(samples) >= sent - 1, (len(samples), sent)  # (one may have come after the last read)
+
+
+def test_plain_glove_record_lost_on_the_link_leaves_a_gap(busy):
+    """The glove's slot 150 goes by without a record (lost on the radio link): the records after
+    it are numbered by their slots (one drop counted), not one slot early each."""
+    lost = 150
+    sim = open_simulator("cyberglove", schedule=lambda k: (k + (k >= lost)) * 0.01)
+    truth = Truth(sim, lambda: 1 + GLOVE_N + 1, lambda tail, i: i + (i >= lost))
+    dev = CyberGlove(port=sim.driver_config["port"])
+    sim.start()
+    try:
+        dev.open()
+        dev.start()
+        frames = read_until(dev, lambda fs: len(fs) >= 2 * lost, timeout=10.0)
+        dev.stop()
+    finally:
+        dev.close()
+        sim.stop()
+    seqs = [f.seq for f in frames]
+    assert seqs == list(range(lost)) + list(range(lost + 1, len(frames) + 1))
+    assert all(_glove_sample(truth, f, f.seq) for f in frames)
+    assert dev.stats.dropped == 1 and not dev.stats.rejected, dev.stats
