@@ -40,10 +40,14 @@ from .ports import open_serial
 from .serial_device import SerialDevice
 from .slots import Held, SlotGrid
 
-# Records held this many glove periods without a read that settles them (every read since came
-# a period late, or garbage kept them from it) are settled by the line: stored if it went quiet,
-# else rejected as unconfirmed.
+# Records held this many glove periods (and STALE_MIN_NS) without a read that settles them (every
+# read since came a period late, or garbage kept them from it) are settled by the line: stored if
+# it went quiet or has been clean (no parse error, no rejection) for CLEAN_NS, else rejected as
+# unconfirmed. A stream faster than the host's reads can follow (a replay at speed 10: 1 ms
+# periods) settles that way; garbage on the line is never clean.
 STALE_PERIODS = 10
+STALE_MIN_NS = 200_000_000  # (after REBASE_MIN_NS: a lost record is numbered past first)
+CLEAN_NS = 1_000_000_000
 
 
 class CyberGlove(SerialDevice):
@@ -99,6 +103,7 @@ class CyberGlove(SerialDevice):
         self.slots = SlotGrid(self.gate)  # streaming without timestamps: which records fit the glove's slots
         self._base = 0  # the record number of the stream's slot 0
         self._ready: list[Frame] = []  # frames stored outside a read (a restart after an outage)
+        self._fault_ns = -(1 << 62)  # the gate's clock at the last parse error or rejection
 
     # -- commands -----------------------------------------------------------
     def command(self, cmd: bytes, value_len: int) -> bytes:
@@ -232,19 +237,20 @@ class CyberGlove(SerialDevice):
         # Records held are this read's to settle: waited for until a read stores them or they are
         # stale (a read that returns none has read all there was: docs/devices.md)
         while not frames and self.slots.pending:
-            if self.slots.age_ns(self.gate.clock()) >= STALE_PERIODS * self.slots.period:
+            if self.slots.age_ns(self.gate.clock()) >= max(STALE_PERIODS * self.slots.period, STALE_MIN_NS):
                 return self._unsettled()
             frames = self._read_stream(time.monotonic() + self.slots.period * 1e-9)
         return frames
 
     def _unsettled(self) -> list[Frame]:
-        """Records held ``STALE_PERIODS``: stored if the glove has since gone quiet for a period
-        (its stream ended or paused: nothing can contradict them), else rejected
-        (``unconfirmed``: no read has put them to the test; docs/devices.md)."""
-        if self._quiet_s * 1e9 >= self.slots.period:  # a period without a byte
+        """Records held too long (``STALE_PERIODS``): stored if the glove has since gone quiet for
+        a period (its stream ended or paused) or the line has been clean for ``CLEAN_NS``
+        (nothing says they are garbage), else rejected (``unconfirmed``; docs/devices.md)."""
+        quiet = self._quiet_s * 1e9 >= self.slots.period  # a period without a byte
+        if quiet or self.gate.clock() - self._fault_ns >= CLEAN_NS:
             return self._stored(self.slots.release())
         n = sum(h.n for h in self.slots.release())
-        self.reject("unconfirmed", n, f"{n} records held {STALE_PERIODS} periods without a read to confirm them")
+        self.reject("unconfirmed", n, f"{n} records held without a read to confirm them, on a line with garbage")
         return []
 
     def release_held(self) -> list[Frame]:
@@ -304,10 +310,17 @@ class CyberGlove(SerialDevice):
             self.reject(why, n - m, f"{n} records in one read where the glove can have sent {m}")
         return m
 
+    def reject(self, reason: str, n: int = 1, detail: str = "") -> None:
+        super().reject(reason, n, detail)
+        if n > 0:
+            self._fault_ns = self.gate.clock()
+
     def _decode(self, data: bytes, read_ns: int) -> list[Frame]:
         before, refused = self.parser.errors, dict(self.parser.rejected)
         rec = self.parser.feed(data)
         self.stats.parse_errors += self.parser.errors - before
+        if self.parser.errors > before:
+            self._fault_ns = self.gate.clock()
         for why, n in self.parser.rejected.items():
             self.reject(why, n - refused.get(why, 0))
         if rec.errors:

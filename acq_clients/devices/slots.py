@@ -29,7 +29,8 @@ to the test:
   device's next record not yet there. The records of the reads before the ``CONFIRM_READS``-th
   last filled read are stored.
 - Reads that all leave room under their latest slot, ``REBASE_READS`` of them over
-  ``REBASE_PERIODS`` periods, are no late reads: records were lost on the link, or the device
+  ``REBASE_PERIODS`` periods and ``REBASE_MIN_NS`` (under the envelope, or under the start's bound while its
+  allowance for the crystal is below ``early``), are no late reads: records were lost on the link, or the device
   paused and went on at another phase. They are numbered on by the least room among them
   (the slots skipped are the records lost: a gap in ``seq``, counted as drops; before the
   first record stored, the stream's start, which took that long).
@@ -53,7 +54,8 @@ ENVELOPE_SPAN_NS = 1_000_000_000  # stored reads spanning this much host time ..
 ENVELOPE_READS = 50  # ... and this many of them in the window make the envelope the phase
 CONFIRM_READS = 2  # filled reads after a record's read before it is stored
 REBASE_READS = 3  # reads in a row leaving room under their latest slot, ...
-REBASE_PERIODS = 4  # ... over this many periods: the count lags the device's slots
+REBASE_PERIODS = 4  # ... over this many periods and REBASE_MIN_NS: the count lags the device's slots
+REBASE_MIN_NS = 50_000_000  # (reads late by a period each are common at a period of a millisecond)
 
 
 @dataclass
@@ -101,10 +103,13 @@ class SlotGrid:
         """The latest slot a record read at ``now_ns`` (the gate's clock) can have."""
         early = GRID_EARLY * self.period
         last = self.gate.bound(now_ns, int(early)) - 1
-        at = self._stored_at
-        if len(at) >= ENVELOPE_READS and at[-1] - at[0] >= ENVELOPE_SPAN_NS:
+        if self._enveloped():
             last = min(last, int((now_ns - self._low[0][1] + early) // self.period))
         return last
+
+    def _enveloped(self) -> bool:
+        at = self._stored_at
+        return len(at) >= ENVELOPE_READS and at[-1] - at[0] >= ENVELOPE_SPAN_NS
 
     def feed(self, n: int, now_ns: int, read_ns: int, payload: Any) -> tuple[list[Held], int]:
         """A read of ``n`` records: the reads now stored, and how many records were rejected."""
@@ -131,7 +136,11 @@ class SlotGrid:
             if h.filled:
                 break
             tail.append(h)
-        if len(tail) < REBASE_READS or tail[0].now_ns - tail[-1].now_ns < REBASE_PERIODS * self.period:
+        if len(tail) < REBASE_READS or tail[0].now_ns - tail[-1].now_ns < max(REBASE_PERIODS * self.period, REBASE_MIN_NS):
+            return
+        # Room under the start's bound alone may be its allowance for a fast crystal: only while
+        # that is within the grid's own tolerance is it a lag of the count.
+        if not self._enveloped() and self.gate.allowance_ns(tail[0].now_ns) > GRID_EARLY * self.period:
             return
         skip = min(h.room for h in tail)
         if self._taken < 0 and tail[-1] is self.pending[0]:  # nothing before them: the stream began late
