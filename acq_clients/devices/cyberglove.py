@@ -61,10 +61,12 @@ class CyberGlove(SerialDevice):
     enables the glove's 5-byte timestamps (``D1``; ``last_glove_time``
     holds the latest); ``reply_timeout`` bounds every command;
     ``silence_timeout``: no bytes for that long while streaming means the
-    glove is gone (switched off, out of radio range). ``seq`` is
-    the driver's record counter (the glove numbers nothing); with
-    ``timestamp`` it is the record's number from the glove's timestamps (a
-    record lost on the link leaves a gap, counted as a drop).
+    glove is gone (switched off, out of radio range). The glove numbers
+    nothing: ``seq`` is the record's slot on the glove's period grid
+    (:class:`~acq_clients.devices.slots.SlotGrid`, which also tells its records
+    from garbage shaped like them); with ``timestamp`` it is the record's
+    number from the glove's timestamps. Either way a record lost on the link
+    leaves a gap, counted as a drop.
     """
 
     device = "cyberglove"
@@ -234,20 +236,24 @@ class CyberGlove(SerialDevice):
         if self.mode == "poll":
             return self._poll(timeout)
         frames, self._ready = self._ready + self._read_stream(time.monotonic() + timeout), []
-        # Records held are this read's to settle: waited for until a read stores them or they are
-        # stale (a read that returns none has read all there was: docs/devices.md)
+        # Records held are this read's to settle: waited for until a read stores them, the line goes
+        # quiet or they are stale (a read that returns none has read all there was: docs/devices.md)
         while not frames and self.slots.pending:
-            if self.slots.age_ns(self.gate.clock()) >= max(STALE_PERIODS * self.slots.period, STALE_MIN_NS):
+            if self._line_quiet() or self.slots.age_ns(self.gate.clock()) >= \
+                    max(STALE_PERIODS * self.slots.period, STALE_MIN_NS):
                 return self._unsettled()
             frames = self._read_stream(time.monotonic() + self.slots.period * 1e-9)
         return frames
 
+    def _line_quiet(self) -> bool:
+        """Two glove periods listened to without a byte: its stream ended or paused."""
+        return self._quiet_s * 1e9 >= 2 * self.slots.period
+
     def _unsettled(self) -> list[Frame]:
-        """Records held too long (``STALE_PERIODS``): stored if the glove has since gone quiet for
-        a period (its stream ended or paused) or the line has been clean for ``CLEAN_NS``
-        (nothing says they are garbage), else rejected (``unconfirmed``; docs/devices.md)."""
-        quiet = self._quiet_s * 1e9 >= self.slots.period  # a period without a byte
-        if quiet or self.gate.clock() - self._fault_ns >= CLEAN_NS:
+        """Records held too long (``STALE_PERIODS``), or when the line went quiet: stored if it
+        did (nothing can contradict them) or has been clean for ``CLEAN_NS`` (nothing says they
+        are garbage), else rejected (``unconfirmed``; docs/devices.md)."""
+        if self._line_quiet() or self.gate.clock() - self._fault_ns >= CLEAN_NS:
             return self._stored(self.slots.release())
         n = sum(h.n for h in self.slots.release())
         self.reject("unconfirmed", n, f"{n} records held without a read to confirm them, on a line with garbage")
@@ -311,6 +317,7 @@ class CyberGlove(SerialDevice):
         return m
 
     def reject(self, reason: str, n: int = 1, detail: str = "") -> None:
+        """As :meth:`Device.reject`; the line carries garbage now (for :meth:`_unsettled`)."""
         super().reject(reason, n, detail)
         if n > 0:
             self._fault_ns = self.gate.clock()
