@@ -41,9 +41,9 @@ from .serial_device import SerialDevice
 from .slots import Held, SlotGrid
 
 # Records held this many glove periods (and STALE_MIN_NS) without a read that settles them (every
-# read since came a period late, or garbage kept them from it) are settled by the line: stored if
-# it went quiet or has been clean (no parse error, no rejection) for CLEAN_NS, else rejected as
-# unconfirmed. A stream faster than the host's reads can follow (a replay at speed 10: 1 ms
+# read since came a period late, or garbage kept them from it), or when the line goes quiet, are
+# settled by the line: stored if it has been clean (no parse error, no rejection) for CLEAN_NS,
+# else rejected as unconfirmed. A stream faster than the host's reads can follow (a replay at speed 10: 1 ms
 # periods) settles that way; garbage on the line is never clean.
 STALE_PERIODS = 10
 STALE_MIN_NS = 200_000_000  # (after REBASE_MIN_NS: a lost record is numbered past first)
@@ -250,10 +250,10 @@ class CyberGlove(SerialDevice):
         return self._quiet_s * 1e9 >= 2 * self.slots.period
 
     def _unsettled(self) -> list[Frame]:
-        """Records held too long (``STALE_PERIODS``), or when the line went quiet: stored if it
-        did (nothing can contradict them) or has been clean for ``CLEAN_NS`` (nothing says they
+        """Records held too long (``STALE_PERIODS``), or when the line went quiet (no read can
+        settle them soon): stored if the line has been clean for ``CLEAN_NS`` (nothing says they
         are garbage), else rejected (``unconfirmed``; docs/devices.md)."""
-        if self._line_quiet() or self.gate.clock() - self._fault_ns >= CLEAN_NS:
+        if self.gate.clock() - self._fault_ns >= CLEAN_NS:
             return self._stored(self.slots.release())
         n = sum(h.n for h in self.slots.release())
         self.reject("unconfirmed", n, f"{n} records held without a read to confirm them, on a line with garbage")
