@@ -29,16 +29,17 @@ to the test:
   device's next record not yet there. The records of the reads before the ``CONFIRM_READS``-th
   last filled read are stored.
 - Reads that all leave room under their latest slot, ``REBASE_READS`` of them over
-  ``REBASE_PERIODS`` periods and ``REBASE_MIN_NS`` (under the envelope, or under the start's bound while its
-  allowance for the crystal is below ``early``), are no late reads: records were lost on the link, or the device
-  paused and went on at another phase. They are numbered on by the least room among them
-  (the slots skipped are the records lost: a gap in ``seq``, counted as drops; before the
-  first record stored, the stream's start, which took that long).
+  ``REBASE_PERIODS`` periods and ``REBASE_MIN_NS`` (under the envelope, or under the start's
+  bound while its allowance for the crystal is below ``early``), are no late reads: records
+  were lost on the link, or the device paused and went on at another phase. They are numbered
+  on by the least room among them (the slots skipped are the records lost: a gap in ``seq``,
+  counted as drops; before the first record stored, the stream's start, which took that long).
 - What the driver does with records held too long (``age_ns``) without a read to settle
   them is its own (``release`` stores them as the count allows).
 
 On a healthy link no record overruns (a record is never read before its slot), so every
-record is stored, ``CONFIRM_READS`` filled reads after it was read.
+record is stored, ``CONFIRM_READS`` filled reads after it was read (or, when no read settles
+it, by the driver's rule for records held too long).
 """
 
 from __future__ import annotations
