@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import time
 import uuid
 
 
@@ -87,7 +88,23 @@ class LabNetwork:
         _ip("-n", self.switch, "link", "set", self.port_of(host), "down")
 
     def mend(self, host: str) -> None:
+        """Plug the cable back in; returns once both ends carry traffic again (the kernel takes
+        a carrier change into effect up to a second later, and drops what is sent until then)."""
         _ip("-n", self.switch, "link", "set", self.port_of(host), "up")
+        self._wait_up(self.switch, self.port_of(host), "bridge_slave state forwarding")
+        self._wait_up(self.ns[host], "eth0")
+
+    @staticmethod
+    def _wait_up(ns: str, dev: str, also: str = "", timeout: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout
+        while True:
+            out = subprocess.run(["ip", "-n", ns, "-o", "-d", "link", "show", "dev", dev], capture_output=True,
+                                 text=True).stdout
+            if " state UP " in out and also in out:
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{ns} {dev} did not come up within {timeout:g} s: {out.strip()}")
+            time.sleep(0.01)  # a kernel state to poll: no event to wait on from here
 
     def cmd(self, host: str, argv: list[str]) -> list[str]:
         """``argv`` run inside the host's namespace."""
