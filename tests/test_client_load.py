@@ -21,7 +21,6 @@ import pytest
 import acq_clients.client as client_mod
 import acq_clients.clock_keeping as clock_keeping
 from acq_clients.devices import driver_class
-from acq_clients.devices.slots import CONFIRM_READS
 from acq_clients.recorder import RunRecorder
 from acq_clients.writing import RUN_WAIT_S
 from acq_common import messages
@@ -59,9 +58,7 @@ def test_a_slow_device_is_written_in_batches_and_nothing_is_lost(coord, start_cl
     assert frames >= 30, writes
     # one write per frame before; at most one per RUN_WAIT_S (plus the start's and stop's) now
     assert len(writes) * 2 <= frames, f"{len(writes)} writes for {frames} frames: {writes}"
-    # nothing kept back for long: the gathering waits, the clock's warm-up, and the slot grid's
-    # test of the glove's records (held until CONFIRM_READS filled reads followed, docs/devices.md)
-    assert max(writes) <= 10.0 * 2 * RUN_WAIT_S + 8 + CONFIRM_READS + 1, writes
+    assert max(writes) <= 10.0 * 2 * RUN_WAIT_S + 8, writes  # nothing kept back for long
     for ext in ("xml", "mcap"):
         rec = load(tmp_path / "glove" / coord.session.name / "run-001" / f"glove.{ext}")
         seq = rec.streams[STREAM].seq

@@ -38,16 +38,6 @@ from formats.frames import Frame
 from .base import DeviceState
 from .ports import open_serial
 from .serial_device import SerialDevice
-from .slots import Held, SlotGrid
-
-# Records held this many glove periods (and STALE_MIN_NS) without a read that settles them (every
-# read since came a period late, or garbage kept them from it), or when the line goes quiet, are
-# settled by the line: stored if it has been clean (no parse error, no rejection) for CLEAN_NS,
-# else rejected as unconfirmed. A stream faster than the host's reads can follow (a replay at speed 10: 1 ms
-# periods) settles that way; garbage on the line is never clean.
-STALE_PERIODS = 10
-STALE_MIN_NS = 200_000_000  # (after REBASE_MIN_NS: a lost record is numbered past first)
-CLEAN_NS = 1_000_000_000
 
 
 class CyberGlove(SerialDevice):
@@ -61,12 +51,10 @@ class CyberGlove(SerialDevice):
     enables the glove's 5-byte timestamps (``D1``; ``last_glove_time``
     holds the latest); ``reply_timeout`` bounds every command;
     ``silence_timeout``: no bytes for that long while streaming means the
-    glove is gone (switched off, out of radio range). The glove numbers
-    nothing: ``seq`` is the record's slot on the glove's period grid
-    (:class:`~acq_clients.devices.slots.SlotGrid`, which also tells its records
-    from garbage shaped like them); with ``timestamp`` it is the record's
-    number from the glove's timestamps. Either way a record lost on the link
-    leaves a gap, counted as a drop.
+    glove is gone (switched off, out of radio range). ``seq`` is
+    the driver's record counter (the glove numbers nothing); with
+    ``timestamp`` it is the record's number from the glove's timestamps (a
+    record lost on the link leaves a gap, counted as a drop).
     """
 
     device = "cyberglove"
@@ -102,10 +90,6 @@ class CyberGlove(SerialDevice):
         self._count = 0
         self._period_ns = 0  # the glove's sampling period, from ?T
         self._stamp0: tuple[int, int] | None = None
-        self.slots = SlotGrid(self.gate)  # streaming without timestamps: which records fit the glove's slots
-        self._base = 0  # the record number of the stream's slot 0
-        self._ready: list[Frame] = []  # frames stored outside a read (a restart after an outage)
-        self._fault_ns = -(1 << 62)  # the gate's clock at the last parse error or rejection
 
     # -- commands -----------------------------------------------------------
     def command(self, cmd: bytes, value_len: int) -> bytes:
@@ -214,12 +198,7 @@ class CyberGlove(SerialDevice):
         self._asked = 0  # polls not answered yet
         self._heard()
         if self.mode == "stream":
-            # Records read before an outage are this stream's; those held at the last stop came
-            # after its run had ended (the stop comes once the run is closed).
-            self._ready = self._stored(self.slots.release()) if self.state == DeviceState.LOST else []
             self.gate.start(self._period_ns, self.clock_scale)
-            self.slots.start()
-            self._base = self._count
             self._write(b"S")
         else:
             self._next_poll = time.monotonic()
@@ -235,33 +214,7 @@ class CyberGlove(SerialDevice):
             raise DeviceDisconnected("cyberglove: port is closed")
         if self.mode == "poll":
             return self._poll(timeout)
-        frames, self._ready = self._ready + self._read_stream(time.monotonic() + timeout), []
-        # Records held are this read's to settle: waited for until a read stores them, the line goes
-        # quiet or they are stale (a read that returns none has read all there was: docs/devices.md)
-        while not frames and self.slots.pending:
-            if self._line_quiet() or self.slots.age_ns(self.gate.clock()) >= \
-                    max(STALE_PERIODS * self.slots.period, STALE_MIN_NS):
-                return self._unsettled()
-            frames = self._read_stream(time.monotonic() + self.slots.period * 1e-9)
-        return frames
-
-    def _line_quiet(self) -> bool:
-        """Two glove periods listened to without a byte: its stream ended or paused."""
-        return self._quiet_s * 1e9 >= 2 * self.slots.period
-
-    def _unsettled(self) -> list[Frame]:
-        """Records held too long (``STALE_PERIODS``), or when the line went quiet (no read can
-        settle them soon): stored if the line has been clean for ``CLEAN_NS`` (nothing says they
-        are garbage), else rejected (``unconfirmed``; docs/devices.md)."""
-        if self.gate.clock() - self._fault_ns >= CLEAN_NS:
-            return self._stored(self.slots.release())
-        n = sum(h.n for h in self.slots.release())
-        self.reject("unconfirmed", n, f"{n} records held without a read to confirm them, on a line with garbage")
-        return []
-
-    def release_held(self) -> list[Frame]:
-        """The frames held for the clock's warm-up, then the records held for their slots' test."""
-        return super().release_held() + self._stored(self.slots.release())
+        return self._read_stream(time.monotonic() + timeout)
 
     def _poll(self, timeout: float) -> list[Frame]:
         if not self._poll_due(timeout, b"G", 100.0):
@@ -316,29 +269,19 @@ class CyberGlove(SerialDevice):
             self.reject(why, n - m, f"{n} records in one read where the glove can have sent {m}")
         return m
 
-    def reject(self, reason: str, n: int = 1, detail: str = "") -> None:
-        """As :meth:`Device.reject`; the line carries garbage now (for :meth:`_unsettled`)."""
-        super().reject(reason, n, detail)
-        if n > 0:
-            self._fault_ns = self.gate.clock()
-
     def _decode(self, data: bytes, read_ns: int) -> list[Frame]:
         before, refused = self.parser.errors, dict(self.parser.rejected)
         rec = self.parser.feed(data)
         self.stats.parse_errors += self.parser.errors - before
-        if self.parser.errors > before:
-            self._fault_ns = self.gate.clock()
         for why, n in self.parser.rejected.items():
             self.reject(why, n - refused.get(why, 0))
         if rec.errors:
             self.glove_errors += len(rec.errors)
             self.stats.last_error = "cyberglove: " + error_message(rec.errors[-1])
-        if self.mode == "stream" and self._period_ns and not self.want_timestamp:
-            held, overrun = self.slots.feed(len(rec), self.gate.clock(), read_ns, (rec.sensors, rec.status))
-            self.reject("overrun", overrun, f"{overrun} records since the last stored one, for fewer slots")
-            return self._stored(held)
         keep = len(rec) - self._admitted(len(rec))
         sensors, status_bytes, stamps = rec.sensors[keep:], rec.status[keep:], rec.timestamps[keep:]
+        frames: list[Frame] = []
+        joints, status = self.streams[0], self.want_status
         # The glove's clock is its sample sequence at its period. Its optional timestamps count
         # whole milliseconds: too coarse to time a sample, but they number the records, so
         # one lost on the radio link leaves a gap instead of shifting every later instant.
@@ -351,21 +294,7 @@ class CyberGlove(SerialDevice):
             counters = list(range(self._count, self._count + len(rows)))
         if self.want_timestamp and rows:
             self.last_glove_time = int(stamps[rows[-1]])
-        return self._frames(sensors[rows], status_bytes[rows], counters, read_ns)
-
-    def _stored(self, held: list[Held]) -> list[Frame]:
-        """Frames of the reads the slot grid stored, numbered by their slots."""
-        frames: list[Frame] = []
-        for h in held:
-            sensors, status = h.payload
-            first = self._base + h.first - self.slots.late_start
-            frames += self._frames(sensors, status, list(range(first, first + h.n)), h.read_ns)
-        return frames
-
-    def _frames(self, sensors, status_bytes, counters: list[int], read_ns: int) -> list[Frame]:
-        frames: list[Frame] = []
-        joints, status = self.streams[0], self.want_status
-        for i, (seq, t) in enumerate(zip(counters, self.device_stamps(counters, read_ns, self._period_ns))):
+        for i, seq, t in zip(rows, counters, self.device_stamps(counters, read_ns, self._period_ns)):
             self._count = seq + 1
             frames.append(self.frame(joints, t, seq, sensors[i].copy(), read_ns))
             if status:

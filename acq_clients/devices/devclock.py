@@ -432,10 +432,6 @@ class ArrivalGate:
         elapsed = (max(0, now - self._t0) + slack_ns) * self.scale * (1.0 + GATE_DRIFT)
         return int(elapsed // self.period_ns) + GATE_START_RECORDS
 
-    def allowance_ns(self, now_ns: int) -> float:
-        """How far ahead of the nominal grid the crystal's allowance (``GATE_DRIFT``) reaches by ``now_ns``."""
-        return 0.0 if self._t0 is None else max(0, now_ns - self._t0) * GATE_DRIFT
-
     def admit(self, k: int, now_ns: int | None = None) -> int:
         """How many of ``k`` records read now are within the bound (the newest of them are kept).
 
