@@ -337,9 +337,9 @@ def drift_is_shown(x: np.ndarray, y: np.ndarray, slope: float, drift: float) -> 
     the floor is unsure of at its two ends. How unsure: the rise from each third's lowest bin
     to its third lowest (the lowest of a few delays lies above the true floor by about the
     gaps between the lowest ones). Microseconds when many reads come promptly, however late
-    the rest; a millisecond when a loaded host let only a few reads a third through
-    promptly, and a drift fitted through the lowest of such reads is their noise (a 30 Hz
-    camera on a loaded host took 708 ppm from its first second of reads).
+    the rest; a millisecond when a loaded host lets only a few reads a third through
+    promptly, and a drift fitted through the lowest of such reads is their noise
+    (docs/time.md).
     """
     n = len(x)
     third = n // 3
