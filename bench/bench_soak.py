@@ -6,8 +6,10 @@ in (its simulator's port closed and reopened), and garbage bytes on serial links
 Printed: every run's every client (samples stored, expected by rate x duration, verdict and
 reasons), whether each sample is accounted for (stored, or named in the verdict), every run
 ended on every client (no client recording, no stop still owed, every file closed with its
-footer), the manifest's counts against the files', and each client process's RSS at the start
-and the end. Exit code 1 if something is unaccounted for or a run did not end.
+footer), the manifest's counts against the files', and each client process's RSS, sampled every
+``RSS_EVERY_S`` from a warmed-up start: its growth over the first and the second half of the
+soak (warm-up settles, a leak goes on at its rate). Exit code 1 if something is unaccounted for
+or a run did not end.
 
     python -m bench.bench_soak [--minutes 30] [--run-seconds 60] [--seed 1] [--keep DIR]
 """
@@ -155,6 +157,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+RSS_EVERY_S = 60.0
+
+
 def rss_kib(pid: int) -> int | None:
     try:
         with open(f"/proc/{pid}/status") as f:
@@ -164,6 +169,21 @@ def rss_kib(pid: int) -> int | None:
     except OSError:
         return None
     return None
+
+
+def sample_rss(pids: dict[str, int], first_s: float, done: threading.Event) -> list[dict[str, int | None]]:
+    """Each client's RSS (KiB) at ``first_s`` and every ``RSS_EVERY_S`` after until ``done``
+    (the list fills while the soak runs)."""
+    samples: list[dict[str, int | None]] = []
+
+    def loop() -> None:
+        wait = first_s
+        while not done.wait(wait):
+            samples.append({c: rss_kib(p) for c, p in pids.items()})
+            wait = RSS_EVERY_S
+
+    threading.Thread(target=loop, daemon=True).start()
+    return samples
 
 
 class Soak:
@@ -332,24 +352,22 @@ def main(argv: list[str] | None = None) -> int:
                      f"{soak.run_s:g} s; faults at " + ", ".join(f"{what} {at:.0f} s" for at, what in events))
             faults = threading.Thread(target=soak.faults, args=(events,), daemon=True)
             faults.start()
-            rss0: dict[str, int | None] = {}
-            threading.Timer(min(20.0, soak.run_s / 2),  # recording, warmed up
-                            lambda: rss0.update({c: rss_kib(p) for c, p in pids.items()})).start()
+            rss = sample_rss(pids, min(20.0, soak.run_s / 2), soak.done)  # from a warmed-up recording on
             soak.runs()
             soak.done.set()
             faults.join(timeout=DOWN_S + AWAY_S + 30)
             settle(lab, 60.0)
-            rss1 = {c: rss_kib(p) for c, p in pids.items()}
+            rss.append({c: rss_kib(p) for c, p in pids.items()})
             result = account(lab)
             alive = {c: e.process is not None and e.process.poll() is None for c, e in lab.clients.items()}
-        _report(result, rss0, rss1, alive, soak)
+        _report(result, rss, alive)
         return 0 if result["unaccounted"] == 0 and result["ended"] and all(alive.values()) else 1
     finally:
         if not args.keep:
             shutil.rmtree(folder, ignore_errors=True)
 
 
-def _report(result: dict[str, Any], rss0: dict, rss1: dict, alive: dict, soak: Soak) -> None:
+def _report(result: dict[str, Any], rss: list[dict[str, int | None]], alive: dict) -> None:
     print("\nrun client        stored  expected verdict     late stop  reasons")
     for r in result["rows"]:
         late = f"{r['late'] / 1e9:7.1f} s" if r["late"] else "        -"
@@ -359,9 +377,12 @@ def _report(result: dict[str, Any], rss0: dict, rss1: dict, alive: dict, soak: S
     print(f"\n{result['runs']} runs; samples stored {result['stored']}, expected by rate x duration "
           f"{result['expected']}; unaccounted for: {result['unaccounted']}")
     print(f"every run ended on every client (no recording, no stop owed, every footer written): {result['ended']}")
-    for c in rss0:
-        print(f"  {c:<12} RSS start {rss0[c] or 0:>7} KiB  end {rss1[c] or 0:>7} KiB  "
-              f"({(rss1[c] or 0) - (rss0[c] or 0):+d} KiB){'' if alive[c] else '  EXITED'}")
+    print(f"client RSS, {len(rss)} samples: start, middle and end, and the growth over each half")
+    for c in rss[0] if rss else {}:
+        kib = [r.get(c) or 0 for r in rss]
+        start, mid, end = kib[0], kib[len(kib) // 2], kib[-1]
+        print(f"  {c:<12} {start:>7} -> {mid:>7} -> {end:>7} KiB  first half {mid - start:+d} KiB, "
+              f"second half {end - mid:+d} KiB{'' if alive[c] else '  EXITED'}")
 
 
 if __name__ == "__main__":
