@@ -107,6 +107,7 @@ class CameraSimulator:
         self.skipped = 0
         self._seq = 0
         self._drop = 0
+        self._damage = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._conn: socket.socket | None = None
@@ -175,6 +176,10 @@ class CameraSimulator:
     def drop_frames(self, n: int) -> None:
         """Drop the next ``n`` frames (their slots pass without a frame, their numbers skipped)."""
         self._drop += int(n)
+
+    def damage_frames(self, n: int) -> None:
+        """Send the next ``n`` frames cut to half their bytes (a buffer a camera filled only in part)."""
+        self._damage += int(n)
 
     def drop_client(self) -> None:
         """Cut the connected client off (the camera unplugged); the next one may connect."""
@@ -262,6 +267,9 @@ class CameraSimulator:
             stamp = t0 + round((due - t0) * (1.0 + self.drift))
             if self.truth is not None:  # noted first: a reader may have the frame before sendall returns
                 self.truth.append((seq, t_true))
+            if self._damage:  # damaged on purpose (tests): the buffer's second half never filled
+                self._damage -= 1
+                data = data[: len(data) // 2]
             conn.sendall(pack_buffer(stamp, seq, data))
             self.records_sent += 1
             self._seq += 1

@@ -98,6 +98,28 @@ def test_a_skipped_sequence_number_is_a_drop(sim):
     assert [b.seq - a.seq for a, b in itertools.pairwise(frames) if b.seq - a.seq != 1] == [6]
 
 
+@pytest.mark.parametrize("fmt", ["mjpeg", "yuyv"])
+def test_a_buffer_filled_in_part_is_rejected_and_counted_and_no_whole_frame_is_lost(sim, fmt):
+    """A camera hands over a buffer cut short as it does a whole one: its frame is rejected with
+    the reason, not stored as a picture, and every whole frame around it is kept."""
+    dev = open_device("camera", address=sim.address, format=fmt, size=SIZE, fps=30)
+    try:
+        dev.start()
+        frames = read_for(dev, 0.4)
+        sim.damage_frames(3)
+        frames += read_for(dev, 0.6)
+    finally:
+        dev.close()
+    reason = "jpeg" if fmt == "mjpeg" else "length"
+    assert dev.stats.rejected == {reason: 3}, dev.stats
+    assert "frame rejected" in dev.stats.last_error and "bytes" in dev.stats.last_error
+    seqs = [f.seq for f in frames]
+    gap = [b - a for a, b in itertools.pairwise(seqs) if b - a != 1]
+    assert gap == [4], seqs  # the three damaged ones, and no other
+    assert dev.stats.dropped == 0  # received, refused: not lost on the link
+    assert all(decoded(f)[1] == f.seq for f in frames)  # every stored frame is a whole picture
+
+
 def test_reconnect_after_the_camera_went_away_and_another_camera_is_refused(sim):
     dev = open_device("camera", address=sim.address, format="mjpeg", size=SIZE, fps=30)
     port = int(sim.address.rsplit(":", 1)[1])

@@ -29,7 +29,7 @@ import numpy as np
 
 from acq_common.errors import DeviceOptionError
 from acq_common.transports import CAMERA
-from formats.camera.frames import EncodedFrame
+from formats.camera.frames import JPEG_EOI, JPEG_SOI, EncodedFrame
 
 from .base import WARMUP_NS, Device
 from .capture import FOURCC, CaptureFormat, open_capture
@@ -237,6 +237,10 @@ class Camera(Device[EncodedFrame]):
         if warming:
             self._held_of[(node.stream, t)] = b.timestamp_ns
         self.count_seq(node.stream, b.sequence)
+        damage = damaged(node.fmt, b.data)
+        if damage:
+            self.reject(damage[0], detail=f"{node.stream} frame {b.sequence}: {damage[1]}")
+            return []
         t -= self.latency_ns
         if node.h264 is None:
             return [EncodedFrame(node.stream, t, b.sequence, self._encode(node.fmt, b.data), node.encoding, read_ns)]
@@ -262,6 +266,27 @@ class Camera(Device[EncodedFrame]):
             Image.fromarray(yuyv_to_rgb(data, cf.width, cf.height)).save(buf, format="JPEG",
                                                                                      quality=JPEG_QUALITY)
         return buf.getvalue()
+
+
+JPEG_TAIL = 4096
+
+
+def damaged(cf: CaptureFormat, data: bytes) -> tuple[str, str] | None:
+    """``(reason, detail)`` for a buffer its format cannot be (None: whole).
+
+    An MJPEG buffer is one JPEG: its start marker, and its end marker in the last
+    ``JPEG_TAIL`` bytes (some cameras pad a buffer after it; coded data never holds the marker,
+    its 0xFF bytes are stuffed); a YUYV or Z16 buffer holds two bytes per pixel. A camera hands
+    over a buffer it filled only in part (a USB transfer lost) as it does a whole one: stored, it
+    would claim a picture it does not hold."""
+    if cf.format == "mjpeg":
+        if not data.startswith(JPEG_SOI) or data.rfind(JPEG_EOI, max(2, len(data) - JPEG_TAIL)) < 0:
+            return "jpeg", f"{len(data)} bytes without a JPEG's start and end markers (a buffer filled in part)"
+        return None
+    want = cf.width * cf.height * 2
+    if len(data) < want:
+        return "length", f"{len(data)} bytes where {cf.width}x{cf.height} {cf.format} takes {want}"
+    return None
 
 
 def yuyv_to_rgb(data: bytes, width: int, height: int) -> np.ndarray:

@@ -13,6 +13,7 @@ from formats.crc import crc32
 from formats.meta import Footer, Header
 
 # One row of the per-frame index: what ties a frame's instant to its bytes.
+JPEG_SOI, JPEG_EOI = b"\xff\xd8", b"\xff\xd9"  # a JPEG's start and end markers
 INDEX_DTYPE = np.dtype([("t_ns", "<i8"), ("t_read_ns", "<i8"), ("seq", "<i8"), ("size", "<u4"),
                         ("key", "u1"), ("crc", "<u4")])
 

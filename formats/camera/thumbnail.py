@@ -30,7 +30,7 @@ import numpy as np
 
 from acq_common.errors import FormatError
 
-from .frames import EncodedFrame
+from .frames import JPEG_SOI, EncodedFrame
 
 # 5 pictures a second show a hand's motion in a viewer at under 1 % of the live path's
 # samples of a 30-client lab; 320 x 240 stays readable beside the taxel maps and keeps a
@@ -95,6 +95,6 @@ def unpack_live(payload: bytes) -> Thumbnail:
         raise FormatError(f"a live picture of {len(payload)} bytes: shorter than its head")
     t_ns, seq, w, h = LIVE_HEAD.unpack_from(payload)
     jpeg = bytes(payload[LIVE_HEAD.size:])
-    if not jpeg.startswith(b"\xff\xd8") or not w or not h:
+    if not jpeg.startswith(JPEG_SOI) or not w or not h:
         raise FormatError("a live picture that is not a JPEG")
     return Thumbnail(t_ns, seq, w, h, jpeg)
