@@ -12,7 +12,10 @@ which exists only inside one process, so each CAN device's simulator and client
 then share a process of their own (:mod:`replay.can_host`).
 :attr:`LocalLab.can_bus_used` says which. A simulated camera, like a serial
 device, runs in a process of its own and serves its frames on a loopback
-address (:mod:`replay.sim_camera`) its client opens with ``--device``.
+address (:mod:`replay.sim_camera`) its client opens with ``--device``. A client whose device
+has several nodes (a camera recording of a stereo pair, or of colour and depth) is given a
+list of sources: one simulator each, every one in a process of its own, opened by the one
+client together (the simulator class's ``joint_config`` of their driver configurations).
 
 ``handle demo`` and ``handle replay`` are built on this.
 """
@@ -67,11 +70,18 @@ class LabClient:
     simulator: SimProcess | None
     process: subprocess.Popen | None = None
     log_path: str = ""
+    more_simulators: list[SimProcess] = field(default_factory=list)  # its device's further nodes, in order
+
+    @property
+    def simulators(self) -> list[SimProcess]:
+        """Every simulator process of the client, in its nodes' order (none: it shares the client's)."""
+        return ([self.simulator] if self.simulator is not None else []) + self.more_simulators
 
     def set_anchor(self, anchor: float) -> None:
         """Make the simulator count its schedule from ``anchor`` (a ``time.monotonic()`` value)."""
         if self.simulator is not None:
-            self.simulator.set_anchor(anchor)
+            for sim in self.simulators:
+                sim.set_anchor(anchor)
         else:  # the simulator runs in the client's process, started with its stdin a pipe
             assert self.process is not None and self.process.stdin is not None
             self.process.stdin.write(f"anchor {anchor!r}\n")
@@ -83,7 +93,8 @@ class LocalLab:
     """Bring up with ``with LocalLab(folder) as lab:``; everything is torn down on exit.
 
     ``sources`` maps a client id to a signal source for its simulator (default:
-    the built-in synthetic signals); ``schedules`` to a send schedule (replay);
+    the built-in synthetic signals), or to a list of them, one simulator each, for a
+    device of several nodes its client opens together; ``schedules`` to a send schedule (replay);
     ``client_options`` to driver options its client is given besides the simulator's
     (``--option KEY=VALUE``); ``sim_options`` to options its simulator is opened with
     (``open(**options)``, e.g. a camera's ``scene``, ``seed`` and ``size``).
@@ -157,9 +168,9 @@ class LocalLab:
                     c.process.wait()
                 if c.process.stdin is not None:
                     c.process.stdin.close()
-            if c.simulator is not None:
+            for sim in c.simulators:
                 try:
-                    c.simulator.stop()
+                    sim.stop()
                 except Exception as exc:  # a simulator that failed must not keep the rest up
                     log.warning("%s simulator: %s", c.id, exc)
         self.clients.clear()
@@ -202,12 +213,22 @@ class LocalLab:
             options.update(interface="socketcan", channel="vcan0")
         elif transport not in OWN_PROCESS_TRANSPORTS:
             raise LabError(f"{cid}: the local lab has no way yet to host a simulator on a {transport.title} link")
-        sim = SimProcess(device, options, log_path=os.path.join(self.logs_dir, f"{cid}-simulator.log"),
-                         env={**os.environ, "PYTHONPATH": repo_pythonpath()})
-        if anchor is not None:
-            sim.set_anchor(anchor)
-        entry = LabClient(cid, device, sim, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
-        self._client_process(entry)
+        entry = LabClient(cid, device, None, log_path=os.path.join(self.logs_dir, f"{cid}.log"))
+        try:
+            for k, node_options in enumerate(_node_options(options)):
+                sim = SimProcess(device, node_options, env={**os.environ, "PYTHONPATH": repo_pythonpath()},
+                                 log_path=os.path.join(self.logs_dir, f"{cid}-simulator{f'-{k + 1}' if k else ''}.log"))
+                if entry.simulator is None:
+                    entry.simulator = sim
+                else:
+                    entry.more_simulators.append(sim)
+                if anchor is not None:
+                    sim.set_anchor(anchor)
+            self._client_process(entry)
+        except BaseException:
+            for sim in entry.simulators:
+                sim.stop()
+            raise
         return entry
 
     def _can_bus(self) -> str:
@@ -221,7 +242,14 @@ class LocalLab:
         argv = [sys.executable, "-m", "acq_console.main", "client", entry.device, "--id", entry.id,
                 "--connect", self.endpoint, "--data", self.client_data(entry.id), "--exit-with-stdin"]
         assert entry.simulator is not None  # a client with a process of its own has a simulator process
-        argv += link_argv(entry.simulator.driver_config, simulator_transport(entry.device))
+        config = entry.simulator.driver_config
+        if entry.more_simulators:  # one client opens every node's simulator
+            joint = getattr(simulator_class(entry.device), "joint_config", None)
+            if joint is None:
+                raise LabError(f"{entry.id}: a {entry.device} client opens one simulator, not "
+                               f"{len(entry.simulators)}")
+            config = joint([s.driver_config for s in entry.simulators])
+        argv += link_argv(config, simulator_transport(entry.device))
         for key, value in self.client_options.get(entry.id, {}).items():
             argv += ["--option", f"{key}={json.dumps(value)}"]
         return argv
@@ -312,14 +340,32 @@ class LocalLab:
     def control(self, msg: dict[str, Any], clients: list[str] | None = None) -> None:
         """Send ``msg`` to the signal source of every (or the given) client's simulator (``source.control``)."""
         for cid in clients or list(self.clients):
-            sim = self.clients[cid].simulator
-            if sim is None:
+            sims = self.clients[cid].simulators
+            if not sims:
                 raise LabError(f"{cid}: its simulator shares the client's process and takes no control messages")
-            sim.control(msg)
+            for sim in sims:
+                sim.control(msg)
 
     @property
     def session_dir(self) -> str:
         return os.path.join(self.coord.data_dir, self.coord.session.name)
+
+
+def _node_options(options: dict[str, Any]) -> list[dict[str, Any]]:
+    """The options of each simulator of a client: one, or one per source of a list (its nodes), each
+    node with a serial number of its own (the first keeps the client's)."""
+    sources = options.get("source")
+    if not isinstance(sources, (list, tuple)):
+        return [options]
+    if not sources:
+        raise LabError("a client given a list of sources needs at least one")
+    out = []
+    for k, source in enumerate(sources):
+        node = {**options, "source": source}
+        if k and "serial" in node:
+            node["serial"] = f"{node['serial']}-{k + 1}"
+        out.append(node)
+    return out
 
 
 def repo_pythonpath() -> str:

@@ -16,10 +16,13 @@ stream stamped from its device's counter is held to the original's device-clock
 instants (:func:`replay.recorded.device_instants`, what its simulator plays);
 how far the original's own ``t_ns`` lay from them is printed too.
 
-A camera's recording is played back through the simulated camera
-(:mod:`replay.recorded_frames`): its recorded JPEG frames, bytes and sequence
-numbers unchanged, at their recorded spacing; the check compares every frame's
-bytes and number, and the frames' relative timing by the same rule.
+A camera's recording is played back through simulated cameras, one per recorded
+stream (:mod:`replay.recorded_frames`: a stereo pair's two, a depth camera's colour
+and depth), opened by one client as the original was: its recorded JPEG frames, bytes
+and sequence numbers unchanged (depth served as the Z16 it was captured as), at their
+recorded spacing; the check (:mod:`replay.frames_check`) compares every stream's
+frames, their numbers and pictures, their relative timing by the same rule, and how
+the streams' frames pair.
 
 All simulators of a run count their schedules from one common instant, set
 after the run's scheduled start, so no replayed sample falls before the cut
@@ -47,8 +50,10 @@ from formats.recording import Recording, StreamData
 from importers.frames import CameraRecording, load_camera
 from importers.session import pick_files
 
+from .checks import TIMING_TOLERANCE_MS, StreamCheck, format_checks, relative_timing_error_ms, timing_check
+from .frames_check import compare_frames
 from .recorded import RecordedSource, ReplayError, device_instants
-from .recorded_frames import RecordedFrames, load_replayable
+from .recorded_frames import RecordedCamera, load_replayable
 
 log = logging.getLogger("handle.replay")
 
@@ -59,28 +64,7 @@ log = logging.getLogger("handle.replay")
 START_IN_S = 1.2
 EDGE_S = 0.005
 ANCHOR_AHEAD_S = 0.5  # the simulators (other processes) learn their anchor at least this long before it
-TIMING_TOLERANCE_MS = 2.0
 PROVISIONAL_LEAD_S = 30.0
-
-
-@dataclass
-class StreamCheck:
-    run: int
-    client: str
-    stream: str
-    original: int
-    replayed: int
-    values_equal: bool
-    timing_max_ms: float | None
-    timing_p99_ms: float | None
-    problems: list[str] = field(default_factory=list)
-    read_max_ms: float | None = None  # the same comparison of the read times (informative)
-    read_p99_ms: float | None = None
-    recorded_p99_ms: float | None = None  # the original's t_ns against its device clock (informative)
-
-    @property
-    def ok(self) -> bool:
-        return not self.problems
 
 
 @dataclass
@@ -154,7 +138,8 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
         duration = max(s.duration_s for s in sources.values())
         out.write(f"replaying run {number} ({', '.join(sources)}; {duration:.1f} s at speed {speed:g})\n")
         lab = LocalLab(out_dir, ids={cid: rec.device for cid, rec in originals.items()},
-                       sources=sources, schedules={c: s.schedule for c, s in sources.items()},
+                       sources={c: s.nodes if isinstance(s, RecordedCamera) else s for c, s in sources.items()},
+                       schedules={c: s.schedule for c, s in sources.items() if isinstance(s, RecordedSource)},
                        client_options={cid: replay_driver_options(rec.device, speed) for cid, rec in originals.items()},
                        session=session_name)
         with lab:
@@ -188,10 +173,11 @@ def replay_session(path: str, out_dir: str, *, speed: float = 1.0, check: bool =
     return result
 
 
-def source_of(recording: Recording | CameraRecording, speed: float) -> RecordedSource | RecordedFrames:
-    """What plays a recording back through its simulator: its samples, or a camera's frames."""
+def source_of(recording: Recording | CameraRecording, speed: float) -> RecordedSource | RecordedCamera:
+    """What plays a recording back through its simulator: its samples, or a camera's frames (a
+    simulated camera per stream)."""
     if isinstance(recording, CameraRecording):
-        return RecordedFrames(recording, speed=speed)
+        return RecordedCamera(recording, speed=speed)
     return RecordedSource(recording, speed=speed)
 
 
@@ -206,14 +192,18 @@ def replay_driver_options(device: str, speed: float) -> dict[str, float]:
     return options
 
 
-def _all_sent(lab, sources: dict[str, RecordedSource | RecordedFrames], schedule_end: float) -> bool:
+def _all_sent(lab, sources: dict[str, RecordedSource | RecordedCamera], schedule_end: float) -> bool:
     """The schedules' end (a ``time.monotonic()`` value) has passed and every simulator has gone
     through its whole schedule (sent every record, or missed some while its driver had stopped it;
     the cube's, on the virtual bus inside its client's process, is judged by the time)."""
     if time.monotonic() < schedule_end:
         return False
-    sims = [(c.simulator, len(sources[c.id])) for c in lab.clients.values() if c.simulator is not None]
-    return all(sim.slots_done >= n for sim, n in sims)
+    return all(sim.slots_done >= n for c in lab.clients.values() for sim, n in zip(c.simulators, _lengths(sources[c.id])))
+
+
+def _lengths(source: RecordedSource | RecordedCamera) -> list[int]:
+    """The records each simulator of a source plays (a camera's: each stream's frames)."""
+    return [len(n) for n in source.nodes] if isinstance(source, RecordedCamera) else [len(source)]
 
 
 def compare_run(originals: dict[str, Recording | CameraRecording], new_dir: str, run: int, *,
@@ -228,7 +218,7 @@ def compare_run(originals: dict[str, Recording | CameraRecording], new_dir: str,
             checks.append(StreamCheck(run, cid, "*", 0, 0, False, None, None, [f"{cid}: no replayed recording"]))
             continue
         if isinstance(orig, CameraRecording):
-            checks.append(compare_frames(run, cid, orig, load_camera(chosen[cid], strict=True), speed))
+            checks += compare_frames(run, cid, orig, load_camera(chosen[cid], strict=True), speed)
             continue
         new = load(chosen[cid], strict=True)
         for name, a in orig.streams.items():
@@ -267,65 +257,6 @@ def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData |
         read = relative_timing_error_ms(a.read_ns[:n], b.read_ns[:n], speed)
         rmax, rp99 = float(read.max()), float(np.percentile(read, 99))
     return StreamCheck(run, cid, name, len(a), len(b), bool(equal), tmax, tp99, problems + late, rmax, rp99, rec_p99)
-
-
-def timing_check(cid: str, name: str, ref: np.ndarray, new: np.ndarray,
-                 speed: float) -> tuple[float | None, float | None, list[str]]:
-    """The relative timing of replayed times ``new`` against the original's ``ref`` (as many):
-    its maximum and 99th percentile in ms (None: under two samples), and the problem when the
-    99th percentile is over ``TIMING_TOLERANCE_MS``."""
-    if len(new) < 2:
-        return None, None, []
-    err = relative_timing_error_ms(ref, new, speed)
-    tmax, tp99 = float(err.max()), float(np.percentile(err, 99))
-    if tp99 <= TIMING_TOLERANCE_MS:
-        return tmax, tp99, []
-    worst = int(np.argmax(err))
-    at_s = (new[worst] - new[0]) / 1e9
-    return tmax, tp99, [f"{cid} {name}: relative timing off by {tp99:.2f} ms for 1 % of samples "
-                        f"(max {tmax:.2f} ms at {at_s:.2f} s into the replayed stream, "
-                        f"{int(np.count_nonzero(err > TIMING_TOLERANCE_MS))} samples over; "
-                        f"limit {TIMING_TOLERANCE_MS:g} ms)"]
-
-
-def compare_frames(run: int, cid: str, a: CameraRecording, b: CameraRecording | None, speed: float) -> StreamCheck:
-    """Check a replayed camera recording ``b`` against its original ``a``: every frame's bytes and
-    sequence number, and the frames' relative timing (:func:`compare_stream`'s rule)."""
-    (name, orig), = a.streams.items()
-    new = b.streams.get(name) if b is not None else None
-    if new is None:
-        return StreamCheck(run, cid, name, len(orig), 0, False, None, None, [f"{cid} {name}: stream missing in replay"])
-    problems = []
-    n = min(len(orig), len(new))
-    if len(orig) != len(new):
-        problems.append(f"{cid} {name}: {len(orig)} frames recorded, {len(new)} replayed")
-    differ = [i for i in range(n) if orig.seq[i] != new.seq[i] or orig.encoded(i).data != new.encoded(i).data]
-    if differ:
-        problems.append(f"{cid} {name}: frames differ (bytes or seq) in {len(differ)} frames (first at frame {differ[0]})")
-    tmax, tp99, late = timing_check(cid, name, orig.t_ns[:n], new.t_ns[:n], speed)
-    return StreamCheck(run, cid, name, len(orig), len(new), n > 0 and not differ, tmax, tp99, problems + late)
-
-
-def relative_timing_error_ms(orig: np.ndarray, new: np.ndarray, speed: float) -> np.ndarray:
-    """|replayed - original / speed| of each sample's time since the first, in ms, up to one
-    constant shift (the median difference: one late first sample must not offset the rest)."""
-    diff = (new - new[0]).astype(np.float64) - (orig - orig[0]) / speed
-    return np.abs(diff - np.median(diff)) / 1e6
-
-
-def format_checks(checks: list[StreamCheck]) -> str:
-    head = (f"{'run':>3}  {'client':<12} {'stream':<22} {'orig':>7} {'replay':>7} {'values':>7} {'dt max ms':>9} "
-            f"{'p99 ms':>7} {'read max':>9} {'read p99':>8} {'rec p99':>8}")
-    lines = [head, "-" * len(head)]
-    for c in checks:
-        tm = f"{c.timing_max_ms:9.3f}" if c.timing_max_ms is not None else f"{'-':>9}"
-        tp = f"{c.timing_p99_ms:7.3f}" if c.timing_p99_ms is not None else f"{'-':>7}"
-        rm = f"{c.read_max_ms:9.3f}" if c.read_max_ms is not None else f"{'-':>9}"
-        rp = f"{c.read_p99_ms:8.3f}" if c.read_p99_ms is not None else f"{'-':>8}"
-        op = f"{c.recorded_p99_ms:8.3f}" if c.recorded_p99_ms is not None else f"{'-':>8}"
-        lines.append(f"{c.run:>3}  {c.client:<12} {c.stream:<22} {c.original:>7} {c.replayed:>7} "
-                     f"{'same' if c.values_equal else 'DIFF':>7} {tm} {tp} {rm} {rp} {op}")
-    return "\n".join(lines)
 
 
 # -- command line ----------------------------------------------------------------------

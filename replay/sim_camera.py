@@ -23,18 +23,21 @@ which is the world time the other simulators' scenario sources map their samples
 (acq_synthetic.worlds.WorldClock). The lab gives it the scenario and seed of theirs
 (``scene=``, ``seed=``), so the hand it draws is the hand the glove measures.
 
-Given a recording as its source (``source=``:class:`replay.recorded_frames.RecordedFrames`,
-``handle replay``), it serves the recorded frames instead: each frame's recorded JPEG bytes
+Given one stream of a recording as its source (``source=``:class:`replay.recorded_frames.RecordedFrames`,
+``handle replay``), it serves the recorded frames instead, in the one format and size recorded
+(``driver_config`` names them): each frame's recorded JPEG bytes (or a depth frame as Z16)
 and sequence number, frame ``k`` taken at ``anchor + schedule(k)`` (the lab's common anchor,
 a ``time.monotonic()`` value; nothing is sent before the anchor is set), so the recorded
 spacing is kept. None is dropped: a frame due while the simulator is late is sent late,
-stamped at its instant.
+stamped at its instant. A recording of several streams is served by one simulator each,
+which one client opens together (:meth:`CameraSimulator.joint_config`).
 """
 
 from __future__ import annotations
 
 import io
 import json
+import logging
 import socket
 import threading
 import time
@@ -42,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from acq_common.errors import SimulateError
+from acq_common.errors import ReplayError, SimulateError
 from acq_common.transports import CAMERA
 from acq_synthetic import timecode
 from acq_synthetic.camera_world import CameraScene
@@ -55,6 +58,7 @@ from acq_wire.camera_link import (
 )
 from replay.recorded_frames import RecordedFrames
 
+log = logging.getLogger("handle.sim_camera")
 DEFAULT_SIZE = (640, 480)
 DEFAULT_FPS = 30.0
 DEPTH_CODE_MM = 4000  # the depth view's timecode blocks: 0 and this many millimetres
@@ -148,7 +152,20 @@ class CameraSimulator:
 
     @property
     def driver_config(self) -> dict[str, Any]:
-        return {"address": self.address, "size": f"{self.size[0]}x{self.size[1]}", "fps": self.rate_hz}
+        served = {"format": self.recorded.format} if self.recorded is not None else {}
+        return {"address": self.address, **served, "size": f"{self.size[0]}x{self.size[1]}", "fps": self.rate_hz}
+
+    @staticmethod
+    def joint_config(configs: list[dict[str, Any]]) -> dict[str, Any]:
+        """The driver configuration of one client opening several simulated cameras as the nodes of
+        one camera (a stereo pair, colour and depth): each node's address, format and size, in order
+        and comma-separated; their one frame rate."""
+        rates = {float(c["fps"]) for c in configs}
+        if len(rates) != 1:
+            raise SimulateError(f"cameras at {', '.join(map(str, sorted(rates)))} fps: one client's nodes share one rate")
+        out: dict[str, Any] = {k: ",".join(str(c.get(k, "mjpeg")) for c in configs)
+                               for k in ("address", "format", "size")}
+        return {**out, "fps": rates.pop()}
 
     def start(self) -> CameraSimulator:
         self._thread = threading.Thread(target=self._serve, name="sim-camera", daemon=True)
@@ -224,9 +241,9 @@ class CameraSimulator:
                 raise ValueError(f"format {fmt!r} (known: {', '.join(FORMATS)}) at {fps} fps")
             if size[0] < timecode.MIN_WIDTH:
                 raise ValueError(f"width {size[0]} below {timecode.MIN_WIDTH}")
-            if self.recorded is not None and (fmt != "mjpeg" or size != self.size):
+            if self.recorded is not None and (fmt != self.recorded.format or size != self.size):
                 raise ValueError(f"{fmt} {size[0]}x{size[1]}: the recording replayed holds "
-                                 f"{self.size[0]}x{self.size[1]} JPEG frames (mjpeg)")
+                                 f"{self.size[0]}x{self.size[1]} frames served as {self.recorded.format}")
         except (ValueError, TypeError, AttributeError, SimulateError) as exc:
             conn.sendall(json_line({"error": f"format refused: {exc}"}))
             return "", (0, 0), 0.0
@@ -268,16 +285,24 @@ class CameraSimulator:
             k += 1
 
     def _replay(self, conn: socket.socket, recorded: RecordedFrames) -> None:
-        """The recorded frames from the next one on, each at ``anchor + schedule(k)``."""
+        """The recorded frames from the next one on, each at ``anchor + schedule(k)``; each is read
+        (a depth frame decoded) before it is due, so its sending does not wait for that."""
+        ready: tuple[int, int, bytes] | None = None  # (k, seq, bytes served)
         while not self._stop.is_set() and (at := recorded.schedule(self._next)) is not None:
+            if ready is None or ready[0] != self._next:
+                try:
+                    ready = (self._next, *recorded.frame(self._next))
+                except ReplayError as exc:  # damaged frame: missing in the replay, as its check reports
+                    log.error("%s", exc)
+                    self._next += 1
+                    continue
             self._anchor_moved.clear()
             anchor = self._anchor
             left = (anchor + at - time.monotonic()) if anchor is not None else 0.2
             if anchor is None or left > 0:  # not due yet (or no anchor): wait, woken by a new anchor
                 self._anchor_moved.wait(min(left, 0.2) if anchor is not None else 0.2)
                 continue
-            seq, data = recorded.frame(self._next)
-            conn.sendall(pack_buffer(round((anchor + at) * 1e9), seq, data))
+            conn.sendall(pack_buffer(round((anchor + at) * 1e9), ready[1], ready[2]))
             self.records_sent += 1
             self._next += 1
         self._hold(conn)

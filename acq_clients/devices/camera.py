@@ -72,7 +72,7 @@ def _split(value: Any, n: int, what: str) -> list[str]:
     return parts
 
 
-def _stream_names(formats: list[str]) -> list[str]:
+def stream_names(formats: list[str]) -> list[str]:
     """Streams of the nodes: one colour node records camera/color, two a stereo pair
     camera/left and camera/right; a depth node records camera/depth."""
     colour = [i for i, f in enumerate(formats) if f != "z16"]
@@ -129,7 +129,7 @@ class Camera(Device[EncodedFrame]):
         self.nodes = [
             _Node(a, CaptureFormat(f, w, h, float(fps)), name,
                   "png" if f == "z16" else "h264" if encode == "h264" else "jpeg")
-            for a, f, (w, h), name in zip(addresses, formats, sizes, _stream_names(formats))]
+            for a, f, (w, h), name in zip(addresses, formats, sizes, stream_names(formats))]
         self.nodes[0].clock = self.devclock  # the first node's fit is the device's (its clock records)
         self._node_of = {n.stream: n for n in self.nodes}
         self.streams = [n.stream for n in self.nodes]
