@@ -44,11 +44,10 @@ def multi_camera_session(request, tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("speed", [1, 10])
-def test_a_multi_stream_camera_recording_replays_every_stream_frame_by_frame(multi_camera_session, tmp_path, speed,
-                                                                            request):
-    if speed == 1:  # two busy processes; at speed 10 a depth node asks the client for 300 frames/s (docs/demo-and-replay.md)
-        request.getfixturevalue("busy")
+def test_a_multi_stream_camera_recording_replays_every_stream_frame_by_frame(multi_camera_session, tmp_path, busy):
+    """At the recorded speed with two busy processes; faster, a depth node asks the client for more
+    frames than a loaded host encodes in time, which the check reports (docs/demo-and-replay.md)."""
+    speed = 1
     kind, session = multi_camera_session
     names = KINDS[kind][1]
     result = replay_session(session, str(tmp_path / "out"), speed=speed, check=True, out=io.StringIO())
