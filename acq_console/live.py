@@ -18,18 +18,22 @@ A channel is advertised when its stream's first sample arrives. Message log
 times are the samples' own ``t_ns``. Samples come from a :class:`LabFeed`
 (newest per stream, at most ``rate_hz``); the Foxglove server keeps a bounded
 queue per viewer and drops the oldest for a slow one, so nothing here ever
-waits for a viewer, and the recording never waits for this bridge.
+waits for a viewer, and the recording never waits for this bridge. A channel whose
+subscription the Foxglove server refused (it advertises a channel before it has
+registered it for the viewer: ``refusals.py``) is advertised again, with a new id.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from acq_common.extras import import_extra
 
 from .feed import LabFeed, LiveSample
+from .refusals import RefusedSubscriptions
 from .views import CM_PER_M, IMAGE_STREAMS, POSE_STREAM, active_stations, image_of, json_schema, named
 from .watch import LabWatch
 
@@ -82,18 +86,24 @@ class FoxgloveBridge:
 
         self.watch = LabWatch()
         self.ctx = foxglove.Context()
-        self._channels: dict[str, Any] = {}
+        self._channels: dict[str, tuple[Any, Callable[[str], Any]]] = {}  # topic -> channel, its maker
         self._lock = threading.Lock()
-        self.server = foxglove.start_server(name=name, host=host, port=port, context=self.ctx)
-        try:
-            from foxglove.channels import LogChannel
+        from foxglove.channels import LogChannel
 
-            self._log = LogChannel(LOG_TOPIC, context=self.ctx)
-            self.feed: LabFeed = make_feed(on_samples=self.publish, on_status=self.watch.on_status,
-                                           on_presence=self._presence, on_coord=self._coord)
-            self.feed.start()
+        # made before the server starts: no viewer's subscription can meet its advertise (refusals.py)
+        self._log = LogChannel(LOG_TOPIC, context=self.ctx)
+        self._refused = RefusedSubscriptions().attach()
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self.ctx)
+            try:
+                self.feed: LabFeed = make_feed(on_samples=self.publish, on_status=self.watch.on_status,
+                                               on_presence=self._presence, on_coord=self._coord)
+                self.feed.start()
+            except BaseException:
+                self.server.stop()
+                raise
         except BaseException:
-            self.server.stop()
+            self._refused.detach()
             raise
 
     @property
@@ -103,6 +113,7 @@ class FoxgloveBridge:
     def close(self) -> None:
         self.feed.close()
         self.server.stop()
+        self._refused.detach()
 
     def __enter__(self) -> "FoxgloveBridge":
         return self
@@ -113,6 +124,8 @@ class FoxgloveBridge:
     # -- samples -----------------------------------------------------------------------------
     def publish(self, samples: list[LiveSample]) -> None:
         """Send samples to every subscribed viewer (channels are made on first use)."""
+        if self._refused:
+            self._advertise_again()
         for s in samples:
             try:
                 self._publish_one(s)
@@ -130,14 +143,33 @@ class FoxgloveBridge:
         elif s.stream == POSE_STREAM:
             self._poses(s)
 
-    def _channel(self, topic: str, make):
-        ch = self._channels.get(topic)
-        if ch is None:
+    def _channel(self, topic: str, make: Callable[[str], Any]):
+        made = self._channels.get(topic)
+        if made is None:
             with self._lock:
-                ch = self._channels.get(topic)
-                if ch is None:
-                    ch = self._channels[topic] = make(topic)
-        return ch
+                made = self._channels.get(topic)
+                if made is None:
+                    made = self._channels[topic] = (make(topic), make)
+        return made[0]
+
+    def _advertise_again(self) -> None:
+        """Advertise anew each channel a viewer's subscription to was refused (refusals.py).
+
+        The channel is closed (every viewer sees it unadvertised) and made again: a new id,
+        advertised to every viewer, which subscribe again as they did to the first. Runs in
+        the thread that publishes, so nothing logs to the closed channel."""
+        for ch_id, viewer in self._refused.take().items():
+            with self._lock:
+                topic = next((t for t, (ch, _) in self._channels.items() if ch.id() == ch_id), None)
+                if topic is None:  # not a channel of ours (a viewer's unknown id, or closed already)
+                    continue
+                old, make = self._channels[topic]
+                old.close()  # first: the SDK hands back an open channel of the same topic and schema
+                new = make(topic)
+                self._channels[topic] = (new, make)
+            log.warning("viewer %s: the Foxglove server refused its subscription to %s (channel %d, advertised "
+                        "before the server had registered it); advertised again as channel %d",
+                        viewer, topic, ch_id, new.id())
 
     def _json(self, cid: str, stream: str):
         import foxglove
