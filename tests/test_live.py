@@ -80,11 +80,6 @@ class Decoder:
 
 
 SILENT_BOUND_S = 30.0  # how long past its 8 s the watch waits for a topic that showed nothing yet
-# A subscription the SDK's server took at the instant the bridge made the channel has once in a
-# few dozen runs never delivered (one topic silent for the whole run while the others of the same
-# samples arrived; docs/live.md, "Limits"): a topic silent this long after its subscription is
-# subscribed to again, as a viewer would by reopening its panel, and the watch says so.
-RESUBSCRIBE_S = 3.0
 
 
 def _silent(channels: dict[int, dict], decoded: dict[str, list]) -> list[str]:
@@ -92,27 +87,11 @@ def _silent(channels: dict[int, dict], decoded: dict[str, list]) -> list[str]:
     return [ch["topic"] for ch in channels.values() if ch["topic"] != LOG_TOPIC and not decoded.get(ch["topic"])]
 
 
-async def _subscribe_again(ws, channels: dict[int, dict], decoders: dict[int, Decoder], decoded: dict[str, list],
-                           subscribed: dict[int, tuple[int, float]]) -> None:
-    """Subscribe again to each topic silent for RESUBSCRIBE_S since its last subscription."""
-    now = time.monotonic()
-    for cid, (old, since) in list(subscribed.items()):
-        ch = channels[cid]
-        if ch["topic"] == LOG_TOPIC or decoded.get(ch["topic"]) or now - since < RESUBSCRIBE_S:
-            continue
-        sub = (1 << 30) + len(channels)  # a new subscription id, apart from the server's channel ids
-        channels[sub], decoders[sub], subscribed[cid] = ch, decoders[cid], (sub, now)
-        print(f"{ch['topic']}: nothing {RESUBSCRIBE_S:g} s after subscribing; subscribing again")
-        await ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [old]}))
-        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": sub, "channelId": ch["id"]}]}))
-
-
 async def _watch(port: int, lab: LocalLab, seconds: float) -> tuple[dict, dict]:
     """Subscribe to everything for ``seconds`` of a run (with a note in it); decoded messages by topic."""
     decoded: dict[str, list] = defaultdict(list)
-    channels: dict[int, dict] = {}  # by subscription id
+    channels: dict[int, dict] = {}  # by channel id (= subscription id)
     decoders: dict[int, Decoder] = {}
-    subscribed: dict[int, tuple[int, float]] = {}  # channel id -> its subscription id, since when
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
                                   max_size=None) as ws:
         assert ws.subprotocol == "foxglove.sdk.v1"
@@ -130,7 +109,6 @@ async def _watch(port: int, lab: LocalLab, seconds: float) -> tuple[dict, dict]:
                 await asyncio.to_thread(lab.coordinator.note, "cube dropped")
                 noted = True
             until = deadline if time.monotonic() < deadline else give_up
-            await _subscribe_again(ws, channels, decoders, decoded, subscribed)
             try:
                 msg = await asyncio.wait_for(ws.recv(), timeout=max(0.01, until - time.monotonic()))
             except asyncio.TimeoutError:
@@ -145,7 +123,6 @@ async def _watch(port: int, lab: LocalLab, seconds: float) -> tuple[dict, dict]:
                         channels[ch["id"]] = ch
                         decoders[ch["id"]] = Decoder(ch)
                         subs.append({"id": ch["id"], "channelId": ch["id"]})  # subscription id = channel id
-                        subscribed[ch["id"]] = (ch["id"], time.monotonic())
                     await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
                 continue
             assert msg[0] == MESSAGE_DATA
@@ -178,6 +155,9 @@ def test_foxglove_client_decodes_every_device_during_a_run(lab, tmp_path):
         advertised, decoded, stopped = asyncio.run(_watch(port, lab, seconds=8.0))
     finally:
         live.close()
+    for line in live.log().splitlines():  # a refused subscription the bridge healed (docs/live.md)
+        if "advertised again" in line:
+            print(line)
 
     for topic, schema in EXPECTED.items():
         assert topic in advertised, f"{topic} never advertised (have {sorted(advertised)})"
