@@ -84,6 +84,7 @@ class Viewers:
         self.con_cam: list[int] = []
         self.fox_t: dict[str, list[int]] = defaultdict(list)  # topic -> t_ns of its messages
         self.con_t: dict[str, list[int]] = defaultdict(list)  # client/stream -> t_ns
+        self.fox_status: list[str] = []  # the Foxglove server's status messages (a refused subscription)
         self.measuring = False
         self.stop = threading.Event()
         self.threads = [threading.Thread(target=lambda: asyncio.run(self._fox()), daemon=True),
@@ -119,6 +120,8 @@ class Viewers:
                         topics.update({c["id"]: c["topic"] for c in doc["channels"]})
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                             {"id": c["id"], "channelId": c["id"]} for c in doc["channels"]]}))
+                    elif doc["op"] == "status":
+                        self.fox_status.append(doc["message"])
                     continue
                 sub, t = struct.unpack_from("<IQ", msg, 1)
                 if self.measuring and sub not in log_ids:
@@ -226,6 +229,10 @@ def measure(coord, endpoint: str, tmp: str, seconds: float, label: str) -> None:
             if cam:
                 _print_latency(f"{name}, camera pictures", cam, seconds)
         _print_rates("Foxglove", v.fox_t, _picture_topic)
+        with open(os.path.join(tmp, "live.log"), encoding="utf-8", errors="replace") as f:
+            again = f.read().count("advertised again")
+        print(f"  Foxglove server: {len(v.fox_status)} status messages to the viewer {v.fox_status[:3]}; "
+              f"the bridge advertised {again} channel(s) again")
         _print_rates("console", v.con_t, lambda key: key.split("/", 1)[1] in _picture_streams())
         print(f"  CPU: bridge {cpu['bridge']:.1f} %, console {cpu['console']:.1f} % of one core")
         clients = stopped["clients"]
