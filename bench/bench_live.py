@@ -95,6 +95,7 @@ class Viewers:
         self.con_cam: list[int] = []
         self.fox_t: dict[str, list[int]] = {}  # topic -> t_ns of its messages
         self.con_t: dict[str, list[int]] = {}  # client/stream -> t_ns
+        self.fox_status: list[str] = []  # the Foxglove server's status messages (a refused subscription)
 
     @property
     def measuring(self) -> bool:
@@ -114,18 +115,18 @@ class Viewers:
 
     def __exit__(self, *exc):
         self._stop.set()
-        (self.fox, self.fox_cam, self.fox_t), (self.con, self.con_cam, self.con_t) = (
+        (self.fox, self.fox_cam, self.fox_t, self.fox_status), (self.con, self.con_cam, self.con_t, _) = (
             _result(recv, p) for (recv, _), p in zip(self._pipes, self._procs))
         for p in self._procs:
             p.join(10)
 
 
-def _result(recv, proc) -> tuple[list[int], list[int], dict[str, list[int]]]:
-    """A viewer's (latencies, picture latencies, stamps by stream); empty if it died."""
+def _result(recv, proc) -> tuple[list[int], list[int], dict[str, list[int]], list[str]]:
+    """A viewer's (latencies, picture latencies, stamps by stream, server status messages); empty if it died."""
     if recv.poll(30):
         return recv.recv()
     print(f"  (a viewer, process {proc.pid}, sent no results: exit code {proc.exitcode})")
-    return [], [], {}
+    return [], [], {}, []
 
 
 def _fox_viewer(ws_port: int, measuring, stop, ready, send) -> None:
@@ -135,6 +136,7 @@ def _fox_viewer(ws_port: int, measuring, stop, ready, send) -> None:
     lat: list[int] = []
     cam: list[int] = []
     stamps: dict[str, list[int]] = defaultdict(list)
+    status: list[str] = []  # the server's status messages (a refused subscription)
 
     async def view() -> None:
         async with websockets.connect(f"ws://127.0.0.1:{ws_port}", subprotocols=["foxglove.sdk.v1"],
@@ -155,6 +157,8 @@ def _fox_viewer(ws_port: int, measuring, stop, ready, send) -> None:
                         topics.update({c["id"]: c["topic"] for c in doc["channels"]})
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                             {"id": c["id"], "channelId": c["id"]} for c in doc["channels"]]}))
+                    elif doc["op"] == "status":
+                        status.append(doc["message"])
                     continue
                 sub, t = struct.unpack_from("<IQ", msg, 1)
                 if sub not in log_ids and measuring.is_set():
@@ -164,7 +168,7 @@ def _fox_viewer(ws_port: int, measuring, stop, ready, send) -> None:
                         cam.append(now - t)
 
     asyncio.run(view())
-    send.send((lat, cam, dict(stamps)))
+    send.send((lat, cam, dict(stamps), status))
 
 
 def _console_viewer(http_port: int, measuring, stop, ready, send) -> None:
@@ -192,7 +196,7 @@ def _console_viewer(http_port: int, measuring, stop, ready, send) -> None:
                 if "jpg" in s:
                     cam.append(now - s["t"])
     conn.close()
-    send.send((lat, cam, dict(stamps)))
+    send.send((lat, cam, dict(stamps), []))
 
 
 def _picture_topic(topic: str) -> bool:
@@ -272,6 +276,10 @@ def measure(coord, endpoint: str, tmp: str, seconds: float, label: str) -> None:
             if cam:
                 _print_latency(f"{name}, camera pictures", cam, seconds)
         _print_rates("Foxglove", v.fox_t, _picture_topic)
+        with open(os.path.join(tmp, "live.log"), encoding="utf-8", errors="replace") as f:
+            again = f.read().count("advertised again")
+        print(f"  Foxglove server: {len(v.fox_status)} status messages to the viewer {v.fox_status[:3]}; "
+              f"the bridge advertised {again} channel(s) again")
         _print_rates("console", v.con_t, lambda key: key.split("/", 1)[1] in _picture_streams())
         print(f"  CPU: bridge {cpu['bridge']:.1f} %, console {cpu['console']:.1f} % of one core")
         clients = stopped["clients"]
