@@ -124,6 +124,21 @@ def test_a_reader_that_is_behind_loses_nothing():
     assert sim.link.dropped == 0
 
 
+def test_a_simulator_nobody_asks_how_much_it_sent_keeps_its_bookkeeping_small():
+    """What the link has taken is counted as it goes, asked or not: a simulator serving for hours
+    (a soak, a lab's demo) holds marks only for the records still waiting in its link."""
+    from replay.processes import wait_until
+
+    with Counter(SerialLink(pty=PtyLink()), rate_hz=2000) as sim, _port(sim) as port:
+        port.write(b"go")
+        got = 0
+        while got < 2000:
+            got += port.read(max(1, port.in_waiting)).count(b"\n")
+        wait_until(lambda: sim.link.pending == 0, 5, "the link emptied")
+        assert len(sim._marks) <= 2, len(sim._marks)
+        assert sim.records_sent >= 2000
+
+
 def test_a_link_written_from_several_threads_keeps_every_byte_in_order():
     # Replies, records and injected faults reach one link from different threads while its
     # backlog is being handed to the pty: every byte arrives, each writer's bytes in order.
