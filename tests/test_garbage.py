@@ -121,11 +121,11 @@ DEVICES = {  # case -> (simulator options, truth and driver, the sample stream, 
 
 @pytest.mark.parametrize("rate", RATES, ids=[f"{r:g}-per-s" for r in RATES])
 @pytest.mark.parametrize("case", sorted(DEVICES))
-def test_garbage_at_several_rates_is_never_stored_as_a_sample_and_always_counted(case, rate):
-    """The glove without its timestamps ("plain") numbers nothing: a record-shaped piece of
-    garbage whose bytes it could send, arriving with a record the glove sent late, fits its clock
-    (docs/devices.md). Then a real record is later rejected in its place: the run is never
-    ``complete``, but the garbage is in the files. With timestamps, and on the other devices, none is."""
+def test_garbage_at_several_rates_is_never_stored_as_a_sample_and_always_counted(busy, case, rate):
+    """On a machine whose two cores are busy, no piece of garbage is stored and no real sample is
+    lost to it. The glove without its timestamps ("plain") numbers nothing: a record-shaped piece
+    of garbage whose bytes it could send is told by its step from the hand's records
+    (``implausible``, docs/devices.md), not by its arrival."""
     options, make, stream, is_sample = DEVICES[case]
     device = case.partition("-")[0]
     sim = open_simulator(device, **options)
@@ -150,13 +150,9 @@ def test_garbage_at_several_rates_is_never_stored_as_a_sample_and_always_counted
     seqs = [f.seq for f in samples]
     assert seqs == sorted(set(seqs)), "a sample twice, or out of order"
     rejected = getattr(dev.stats, "rejected", {})
-    if case == "cyberglove-plain":  # each stored one shifts the numbers until a real one is rejected
-        stored = sum(1 for a, b in zip(foreign, foreign[1:]) if b != a + 1) + bool(foreign)
-        assert stored <= rejected.get("too_early", 0), (foreign, dev.stats)
-    else:
-        assert not foreign, f"{len(foreign)} of {len(samples)} samples were never sent (seq {foreign[:5]})"
-        # every real sample up to the last one read, from the stream's first on: none lost to the garbage
-        assert seqs == list(range(truth.order[0], seqs[-1] + 1)), "a real sample lost"
+    assert not foreign, f"{len(foreign)} of {len(samples)} samples were never sent (seq {foreign[:5]}; {dev.stats})"
+    # every real sample up to the last one read, from the stream's first on: none lost to the garbage
+    assert seqs == list(range(truth.order[0], seqs[-1] + 1)), f"a real sample lost ({dev.stats})"
     assert dev.stats.parse_errors > 0 and sum(rejected.values()) >= noise.bursts["lookalike"] - 1, (dev.stats, noise.bursts)
 
 
@@ -226,19 +222,36 @@ def _glove_record(values: bytes) -> bytes:
     return b"S" + values + b"\x00"
 
 
-GLOVE_VALUES = st.binary(min_size=GLOVE_N, max_size=GLOVE_N).map(lambda b: bytes(1 + x % 254 for x in b))
-GLOVE_LOOKALIKE = st.binary(min_size=GLOVE_N, max_size=GLOVE_N).map(lambda b: b"S" + bytes(1 + x % 255 for x in b) + b"\x00")
+GLOVE_STEP = st.binary(min_size=GLOVE_N, max_size=GLOVE_N)  # a hand's step: each byte -3..3 counts
 DELAY = st.integers(0, PERIOD_NS // 2)
 
 
+def hand_walk(start: bytes, steps: list[bytes]) -> list[bytes]:
+    """A hand's records: from ``start`` (sensor bytes), each sensor stepping -3..3 counts a period."""
+    v = np.frombuffer(start, np.uint8).astype(int) % 254 + 1
+    out = []
+    for step in steps:
+        v = np.clip(v + np.frombuffer(step, np.uint8).astype(int) % 7 - 3, 1, 254)
+        out.append(v.astype(np.uint8).tobytes())
+    return out
+
+
 @FUZZ
-@given(st.lists(st.tuples(st.one_of(NOISE, GLOVE_LOOKALIKE), GLOVE_VALUES, DELAY), min_size=1, max_size=40))
-def test_glove_parser_and_clock_never_yield_a_record_not_sent(chunks):
+@given(GLOVE_STEP, st.lists(st.tuples(st.one_of(NOISE, st.none()), GLOVE_STEP, DELAY), min_size=1, max_size=40),
+       st.integers(0, 2**32 - 1))
+def test_glove_parser_and_clock_never_yield_a_record_not_sent(start, chunks, seed):
+    """Noise, or (None) a look-alike of the simulator's kind: 22 random bytes, each drawn anew
+    (look-alikes close to the hand's records, or to each other, are the rule's limit: docs/devices.md)."""
     dev = _driver(CyberGlove)
     dev.parser = GloveParser(GLOVE_N)
     dev._period_ns = PERIOD_NS
-    frames = _feed(dev, [(n, _glove_record(v), d) for n, v, d in chunks], dev._decode)
-    sent = [v for _, v, _ in chunks]
+    rng = np.random.default_rng(seed)
+    sent = hand_walk(start, [s for _, s, _ in chunks])
+    noise = [n if n is not None else b"S" + rng.integers(1, 256, GLOVE_N, dtype=np.uint8).tobytes() + b"\x00"
+             for n, _, _ in chunks]
+    frames = _feed(dev, [(n, _glove_record(v), d) for n, (_, _, d), v in zip(noise, chunks, sent)], dev._decode)
+    dev._stop()  # (no port) what is still held is released, as at a stop
+    frames += dev.release_held()
     assert [f.values.tobytes() for f in frames] == sent[: len(frames)] and len(frames) >= len(sent) - 1
 
 

@@ -17,6 +17,8 @@ import struct
 import time
 from typing import Any
 
+import numpy as np
+
 from acq_common.errors import (
     DeviceDisconnected,
     DeviceOpenError,
@@ -36,6 +38,7 @@ from acq_wire.cyberglove import (
 from formats.frames import Frame
 
 from .base import DeviceState
+from .glove_steps import HOLD_PERIODS, HOLD_QUIET_NS, Accepted, StepJudge, step_limit
 from .ports import open_serial
 from .serial_device import SerialDevice
 
@@ -90,6 +93,7 @@ class CyberGlove(SerialDevice):
         self._count = 0
         self._period_ns = 0  # the glove's sampling period, from ?T
         self._stamp0: tuple[int, int] | None = None
+        self._steps: StepJudge | None = None  # the plain stream's judge of steps (made at the first read)
 
     # -- commands -----------------------------------------------------------
     def command(self, cmd: bytes, value_len: int) -> bytes:
@@ -193,6 +197,7 @@ class CyberGlove(SerialDevice):
             # Records the glove sent after the last stop's drain had ended are no part of this
             # stream: numbered as its first, their early read times would anchor its clock.
             self._discard_input()
+            self._steps = None  # a new stream: no record to compare with
         self._stamp0 = None  # (first timestamp, its record number) since S
         self._last_ms: int | None = None
         self._asked = 0  # polls not answered yet
@@ -204,6 +209,9 @@ class CyberGlove(SerialDevice):
             self._next_poll = time.monotonic()
 
     def _stop(self) -> None:
+        # records still held for their steps are taken (no evidence against them), released as
+        # the clock's warm-up holds are (release_held): the stop is no evidence either
+        self._held += self._accepted(self._steps.release() if self._steps else [])
         if self.mode == "stream" and self._ser is not None:
             self._write(CTRL_C)
             self._drain()
@@ -214,7 +222,10 @@ class CyberGlove(SerialDevice):
             raise DeviceDisconnected("cyberglove: port is closed")
         if self.mode == "poll":
             return self._poll(timeout)
-        return self._read_stream(time.monotonic() + timeout)
+        frames = self._read_stream(time.monotonic() + timeout)
+        if not frames and self._steps is not None:  # a quiet line: what waits for a next record
+            frames = self._accepted(self._steps.expire(self.gate.clock()))
+        return frames
 
     def _poll(self, timeout: float) -> list[Frame]:
         if not self._poll_due(timeout, b"G", 100.0):
@@ -253,21 +264,45 @@ class CyberGlove(SerialDevice):
         return out
 
     def _admitted(self, n: int) -> int:
-        """How many of ``n`` records just read the glove can have sent (the newest are kept):
-        one per poll, or as many as its clock allows since the start (docs/devices.md). Records
-        with the glove's timestamps are judged each by its own (:meth:`_numbers`)."""
-        if self.mode == "stream" and self.want_timestamp and self._period_ns:
+        """How many of ``n`` records just read the glove can have sent (the newest are kept): one
+        per poll. Records with the glove's timestamps are judged each by its own
+        (:meth:`_numbers`); plain streamed ones by their steps, then the clock (:meth:`_plain`)."""
+        if self.mode != "poll":
             return n
-        if self.mode == "poll":
-            m = min(n, self._asked)
-            self._asked -= m
-            why = "unasked"
-        else:
-            m = self.gate.admit(n)
-            why = "too_early"
+        m = min(n, self._asked)
+        self._asked -= m
         if m < n:
-            self.reject(why, n - m, f"{n} records in one read where the glove can have sent {m}")
+            self.reject("unasked", n - m, f"{n} records in one read where the glove can have sent {m}")
         return m
+
+    def _plain(self, sensors: np.ndarray, status: np.ndarray, read_ns: int) -> list[Frame]:
+        """A plain streamed read (no timestamps): records judged by their steps (a look-alike
+        far from the hand's last record and from the next is ``implausible``), the survivors by
+        the glove's clock (``too_early``), numbered on as they are accepted."""
+        if self._steps is None:
+            hold_ns = max(int(HOLD_PERIODS * self._period_ns / self.clock_scale), HOLD_QUIET_NS)
+            self._steps = StepJudge(step_limit(self._period_ns), sensors.shape[1], hold_ns)
+        rows = np.concatenate([sensors, status[:, None]], axis=1) if self.want_status else sensors
+        accepted, implausible = self._steps.judge(rows, read_ns, self.gate.clock())
+        self.reject("implausible", implausible, "a record no hand's step leads to or from")
+        return self._accepted(accepted)
+
+    def _accepted(self, groups: list[Accepted]) -> list[Frame]:
+        """Frames of accepted records (a group per read), those the glove's clock allows."""
+        frames: list[Frame] = []
+        joints, n = self.streams[0], self.parser.n_sensors
+        for g in groups:
+            m = self.gate.admit(len(g.rows), g.gate_ns)
+            if m < len(g.rows):
+                self.reject("too_early", len(g.rows) - m, f"{len(g.rows)} records where the glove can have sent {m}")
+            rows = g.rows[len(g.rows) - m :]
+            counters = list(range(self._count, self._count + m))
+            for row, seq, t in zip(rows, counters, self.device_stamps(counters, g.read_ns, self._period_ns)):
+                frames.append(self.frame(joints, t, seq, row[:n].copy(), g.read_ns))
+                if self.want_status:
+                    frames.append(Frame("cyberglove/status", t, seq, row[n:].copy(), g.read_ns))
+            self._count += m
+        return frames
 
     def _decode(self, data: bytes, read_ns: int) -> list[Frame]:
         before, refused = self.parser.errors, dict(self.parser.rejected)
@@ -278,6 +313,8 @@ class CyberGlove(SerialDevice):
         if rec.errors:
             self.glove_errors += len(rec.errors)
             self.stats.last_error = "cyberglove: " + error_message(rec.errors[-1])
+        if self.mode == "stream" and not self.want_timestamp:
+            return self._plain(rec.sensors, rec.status, read_ns)
         keep = len(rec) - self._admitted(len(rec))
         sensors, status_bytes, stamps = rec.sensors[keep:], rec.status[keep:], rec.timestamps[keep:]
         frames: list[Frame] = []
