@@ -286,7 +286,8 @@ def test_sensing_can_decoder_and_counter_never_yield_a_frame_not_sent(chunks):
 
 
 # -- a whole client, a real router: the verdict and inspect name what was thrown away -------------
-def test_garbage_in_a_run_is_in_its_verdict_and_inspect_and_never_in_its_files(lab):
+@pytest.mark.parametrize("stamped", [True, False], ids=["timestamp", "plain"])
+def test_garbage_in_a_run_is_in_its_verdict_and_inspect_and_never_in_its_files(lab, stamped):
     import json
     import os
 
@@ -294,9 +295,15 @@ def test_garbage_in_a_run_is_in_its_verdict_and_inspect_and_never_in_its_files(l
     from tests.support.zenoh_router import handle, wait_until
 
     sim = lab.sims["g"] = open_simulator("cyberglove", rate_hz=100).start()
-    truth = Truth(sim, lambda: 1 + GLOVE_N + 5 + 1, _stamp_number)
+    if stamped:
+        truth = Truth(sim, lambda: 1 + GLOVE_N + 5 + 1, _stamp_number)
+    else:  # each run's stream starts anew: its record s is the one the glove sent s-th since
+        truth = Truth(sim, lambda: 1 + GLOVE_N + 1, lambda tail, i: i)
+    starts: list[int] = []  # the records sent before each stream began
+    start_streaming = sim.start_streaming
+    sim.start_streaming = lambda: (starts.append(len(truth.order)), start_streaming())
     lab.start_server()
-    lab.start_client("g", "--option", "timestamp=true")
+    lab.start_client("g", *(("--option", "timestamp=true") if stamped else ()))
 
     def state() -> str:
         code, out, _ = handle("status", "--connect", lab.endpoint, "--json", "--timeout", "5")
@@ -323,7 +330,8 @@ def test_garbage_in_a_run_is_in_its_verdict_and_inspect_and_never_in_its_files(l
             assert rec.footer.parse_errors > 0 and sum(rec.footer.rejected.values()) >= noise.bursts["lookalike"] - 1
             joints = rec.streams["cyberglove/joints"]
             for seq, values in zip(joints.seq.tolist(), joints.values):
-                assert truth.records[seq][1 : 1 + GLOVE_N] == values.tobytes(), f"{sfx}: sample {seq} never sent"
+                sent = truth.records.get(seq if stamped else starts[-1] + seq, b"")
+                assert sent[1 : 1 + GLOVE_N] == values.tobytes(), f"{sfx}: sample {seq} never sent"
             code, out, _ = handle("inspect", path, "--json")
             report = json.loads(out)
             assert code == 0 and any("rejected" in i for i in report["issues"]), report["issues"]

@@ -217,6 +217,10 @@ class CyberGlove(SerialDevice):
             self._drain()
         self.parser.reset()
 
+    def holding(self) -> bool:
+        """Also while records wait for their steps to be judged (a run's end waits for them)."""
+        return super().holding() or bool(self._steps and self._steps.held)
+
     def _read_frames(self, timeout: float) -> list[Frame]:
         if self._ser is None:
             raise DeviceDisconnected("cyberglove: port is closed")
