@@ -36,8 +36,12 @@ HOLD_QUIET_NS = 500_000_000  # this long: a loaded host or a radio link holds re
 
 
 def distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Upper quartile over the last axis of ``|a - b|`` (records of sensor bytes; broadcasts)."""
-    return np.percentile(np.abs(a.astype(np.int16) - b.astype(np.int16)), 75, axis=-1)
+    """Upper quartile over the last axis of ``|a - b|`` (records of sensor bytes; broadcasts):
+    the ``3n // 4``-th smallest of n (the 17th of 22), so a distance past a limit says that more
+    than a quarter of the sensors (6 of 22) moved past it."""
+    d = np.abs(a.astype(np.int16) - b.astype(np.int16))
+    k = 3 * d.shape[-1] // 4
+    return np.partition(d, k, axis=-1)[..., k]
 
 
 def step_limit(period_ns: int) -> float | None:
