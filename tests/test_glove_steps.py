@@ -134,7 +134,7 @@ def test_a_slow_glove_takes_every_step_at_once():
 
 def test_the_simulators_hand_never_nears_the_limit():
     """The simulators' hand (acq_synthetic.signals; recorded demo sessions replay it) steps a
-    fifth of the limit at most, at the glove's fastest rate (where the limit is smallest) too."""
+    quarter of the limit at most, at the glove's fastest rate (where the limit is smallest) too."""
     for rate in (150.0, 100.0, 70.0):
         hand = _hand(20.0, rate)
         limit = step_limit(int(1e9 / rate))
