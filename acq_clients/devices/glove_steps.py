@@ -5,12 +5,12 @@ The glove without its timestamps numbers nothing, so its clock can only bound ho
 arrive (``devclock.ArrivalGate``), never say which are its own: a record-shaped piece of garbage
 whose bytes it could send fits that bound whenever a record came late, or once the bound's
 crystal allowance has grown past a period. A hand tells them apart instead. The distance of two
-records is the upper quartile over the sensors of their difference (:func:`distance`; the
-median let 9 % of the records made of the glove's delimiter bytes, ``S`` = 83 and ``G`` = 71,
-pass as a resting hand, whose sensors sit near those values; the quartile 0.1 %, and it still
-ignores a few sensors that jump alone): a record close to
-the last one accepted is accepted at once (healthy data waits for nothing); one far from it is
-held until the records after it show what it was (:class:`StepJudge`, docs/devices.md).
+records is the upper quartile over the sensors of their difference (:func:`distance`: unlike
+the median, it keeps records made of the glove's delimiter bytes, ``S`` = 83 and ``G`` = 71,
+from passing as a resting hand, whose sensors sit near those values, and it still ignores a few
+sensors that jump alone). A record close to the last one accepted is accepted at once (healthy
+data waits for nothing); one far from it is held until the records after it show what it was
+(:class:`StepJudge`, docs/devices.md).
 """
 
 from __future__ import annotations
