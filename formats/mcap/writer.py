@@ -108,8 +108,11 @@ class McapWriter(RecordingWriter):
         self._crc = 0
         self._schemas: list[bytes] = []
         self._channel_recs: list[bytes] = []
-        self._chunk_indexes: list[records.ChunkIndex] = []
-        self._metadata_index: list[tuple[int, int, str]] = []
+        # the summary's indexes, kept as their records: a run of hours closes a chunk a second
+        self._chunk_index = bytearray()
+        self._chunk_count = 0
+        self._metadata_index = bytearray()
+        self._metadata_count = 0
         self._t_min: int | None = None
         self._t_max: int | None = None
         self._events_channel = 0
@@ -198,7 +201,8 @@ class McapWriter(RecordingWriter):
     def _emit_metadata(self, name: str, obj: dict) -> None:
         rec = records.metadata_record(name, metadata_json(obj))
         off = self._emit(rec)
-        self._metadata_index.append((off, len(rec), name))
+        self._metadata_index += records.metadata_index_record(off, len(rec), name)
+        self._metadata_count += 1
 
     # -- RecordingWriter ----------------------------------------------------
     def _write_block(self, block: FrameBlock) -> None:
@@ -287,10 +291,8 @@ class McapWriter(RecordingWriter):
         idx["log_time"] = t
         mindex = records.message_index_record(self._events_channel, idx)
         off = self._emit(chunk + mindex)
-        self._chunk_indexes.append(
-            records.ChunkIndex(t, t, off, len(chunk), {self._events_channel: off + len(chunk)}, len(mindex), "",
-                         len(data), len(data))
-        )
+        self._index_chunk(records.ChunkIndex(t, t, off, len(chunk), {self._events_channel: off + len(chunk)},
+                                             len(mindex), "", len(data), len(data)))
         self._t_min = t if self._t_min is None else min(self._t_min, t)
         self._t_max = t if self._t_max is None else max(self._t_max, t)
         self._event_count += 1
@@ -361,12 +363,8 @@ class McapWriter(RecordingWriter):
             self._emit_metadata(META_SEQ_BASE, {"stream": ch.stream, "channel": ch.id, "seq": ch.base})
             ch.base = None
         off = self._emit(chunk + mindex)
-        self._chunk_indexes.append(
-            records.ChunkIndex(
-                t0, t1, off, len(chunk), {ch.id: off + len(chunk)}, len(mindex), self.compression,
-                len(packed), len(data),
-            )
-        )
+        self._index_chunk(records.ChunkIndex(t0, t1, off, len(chunk), {ch.id: off + len(chunk)}, len(mindex),
+                                             self.compression, len(packed), len(data)))
         self._t_min = t0 if self._t_min is None else min(self._t_min, t0)
         self._t_max = t1 if self._t_max is None else max(self._t_max, t1)
         ch.count += n
@@ -374,6 +372,10 @@ class McapWriter(RecordingWriter):
         ch.times.clear()
         ch.single_times = True
         ch.nbytes = 0
+
+    def _index_chunk(self, ci: records.ChunkIndex) -> None:
+        self._chunk_index += records.chunk_index_record(ci)
+        self._chunk_count += 1
 
     def _close_old(self, now: float) -> None:
         deadline = now - self.flush_interval_s * _FLUSH_MARGIN
@@ -411,8 +413,8 @@ class McapWriter(RecordingWriter):
             (records.OP_SCHEMA, b"".join(self._schemas)),
             (records.OP_CHANNEL, b"".join(self._channel_recs)),
             (records.OP_STATISTICS, records.statistics_record(self._statistics())),
-            (records.OP_METADATA_INDEX, b"".join(records.metadata_index_record(*m) for m in self._metadata_index)),
-            (records.OP_CHUNK_INDEX, b"".join(records.chunk_index_record(ci) for ci in self._chunk_indexes)),
+            (records.OP_METADATA_INDEX, bytes(self._metadata_index)),
+            (records.OP_CHUNK_INDEX, bytes(self._chunk_index)),
         ]
         offsets = []
         summary = bytearray()
@@ -434,8 +436,8 @@ class McapWriter(RecordingWriter):
             message_count=sum(counts.values()),
             schema_count=len(self._schemas),
             channel_count=len(self._channel_recs),
-            metadata_count=len(self._metadata_index),
-            chunk_count=len(self._chunk_indexes),
+            metadata_count=self._metadata_count,
+            chunk_count=self._chunk_count,
             message_start_time=self._t_min or 0,
             message_end_time=self._t_max or 0,
             channel_message_counts=counts,
