@@ -109,6 +109,7 @@ def _main(argv: list[str] | None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    _zenoh_log()
     # SIGTERM (a kill, a closing terminal session, a service manager) stops a command as
     # Ctrl-C does: it cleans up, its child processes included, and keeps what was recorded.
     # Commands that run until stopped (handle client, simulate) install their own handler.
@@ -124,6 +125,15 @@ def _main(argv: list[str] | None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _zenoh_log() -> None:
+    # Zenoh logs nothing unless asked: RUST_LOG (e.g. ``RUST_LOG=zenoh=debug``, which the
+    # error messages suggest) turns its log on, to stderr; without it zenoh is not imported here.
+    if os.environ.get("RUST_LOG"):
+        import zenoh
+
+        zenoh.try_init_log_from_env()
 
 
 def _interrupt(signum: int, frame: object) -> None:
