@@ -11,6 +11,8 @@ serial port); every Zenoh and NTP packet stays inside the namespaces.
 from __future__ import annotations
 
 import json
+import os
+import re
 import select
 import subprocess
 import sys
@@ -36,6 +38,7 @@ LOAD_SLACK_NS = 25_000_000  # read latency in a stamp: four hosts' processes on 
 FIT_NS = 1_000_000  # error of the aligned timebase (the benchmark measures ~0.01 ms), on top of each
 # client's own offset error bound, which limits where it can cut
 SESSION = "s1"
+ZENOH_LOG_LINE = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d+Z ")  # tracing's format, not ours
 
 # client id -> (host, device, simulated clock offset in ms)
 CLIENTS = {
@@ -161,6 +164,23 @@ class NetLab:
     def _exits(self) -> str:
         return "".join(f"\n{p.args[:2]} exited {p.p.returncode}:\n{p.log()[-1500:]}"
                        for p in self._procs if p.p.poll() is not None)
+
+    def log_tails(self, lines: int = 12) -> str:
+        """The last ``lines`` lines of each process's own log (Zenoh's, if RUST_LOG turned it on, left
+        out), for a failure message: which side lost what, and when."""
+        out = []
+        for p in self._procs:
+            own = [x for x in p.log().splitlines() if x.strip() and not ZENOH_LOG_LINE.match(x)]
+            state = "running" if p.p.poll() is None else f"exited {p.p.returncode}"
+            out.append(f"\n--- {os.path.basename(p.log_path)} ({state}):\n" + "\n".join(own[-lines:]))
+        return "".join(out)
+
+    def wait(self, pred, timeout: float, what: str, poll: float = 0.1) -> None:
+        """``wait_until``, failing with the tails of every process's log."""
+        try:
+            wait_until(pred, timeout, what, poll=poll)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}{self.log_tails()}") from None
 
     def manifest(self) -> dict:
         return json.loads((self.server_dir / SESSION / "session.json").read_text())

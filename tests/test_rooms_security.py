@@ -301,16 +301,16 @@ def test_revoked_operator_is_refused_after_a_reload_while_the_run_goes_on(rooms)
     ready_before = router.log().count("router ready")
     t0 = time.monotonic()
     os.kill(router.pid, signal.SIGHUP)
-    wait_until(lambda: router.log().count("router ready") > ready_before, 30, "room B's router to reopen")
+    rooms.wait(lambda: router.log().count("router ready") > ready_before, 30, "room B's router to reopen")
     reopened = time.monotonic() - t0
 
     def refused() -> bool:  # not "cannot reach": the router is back and refuses bob
         out = rooms.as_("bob", "hb", "room-b", "run", "note", "revoked")
         return out.returncode == 1 and "the certificate 'bob' is not allowed" in out.stderr
-    wait_until(refused, 30, "bob refused by room B's reopened router", poll=0.2)
+    rooms.wait(refused, 30, "bob refused by room B's reopened router", poll=0.2)
     refused_after = time.monotonic() - t0
     count = _count(rooms, "can")
-    wait_until(lambda: _count(rooms, "can") > count, 30, "fresh status of can through the reopened router", poll=0.1)
+    rooms.wait(lambda: _count(rooms, "can") > count, 30, "fresh status of can through the reopened router")
     print(f"room router reopened {reopened * 1e3:.0f} ms after SIGHUP, bob refused after {refused_after:.1f} s, "
           f"can's status through it again after {time.monotonic() - t0:.1f} s")
     _untouched(rooms)
@@ -328,8 +328,8 @@ def test_revoked_operator_is_refused_by_the_coordinators_router_after_a_reload(r
     out = rooms.as_("carol", "coord", "coord", "run", "note", "revoked")
     assert out.returncode == 1 and "the certificate 'carol' is not allowed" in out.stderr, out.stderr
     for cid in CLIENTS:  # both rooms' links came back to the re-opened router, with their clients' declarations
-        wait_until(lambda: _count(rooms, cid) > counts[cid] and rooms.status()["clients"][cid]["alive"], 30,
-                   f"fresh status and presence of {cid}", poll=0.1)
+        rooms.wait(lambda: _count(rooms, cid) > counts[cid] and rooms.status()["clients"][cid]["alive"], 30,
+                   f"fresh status and presence of {cid}")
     line = next(x for x in rooms.server.log().splitlines() if "access control reloaded" in x)
     print(f"{line}; both rooms' statuses through it again after {time.monotonic() - t0:.1f} s")
     _untouched(rooms)
