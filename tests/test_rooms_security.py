@@ -27,7 +27,7 @@ import pytest
 from acq_server.access import Roles
 from acq_server.credentials import init_lab, issue
 from importers import load, load_session
-from tests.support.zenoh_router import REPO, wait_until
+from tests.support.zenoh_router import REPO
 from tests.test_multihost import SESSION, ZENOH_PORT, NetLab, require_netns
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
@@ -225,8 +225,8 @@ def rooms(tmp_path_factory):
         for cid in CLIENTS:
             lab.start_room_client(cid)
         lab.wait_states(CLIENTS, "idle", timeout=60)
-        wait_until(lambda: all(((lab.status()["clients"][c].get("status") or {}).get("clock")) for c in CLIENTS),
-                   30, "clock estimates of every client through its router", poll=0.3)
+        lab.wait(lambda: all(((lab.status()["clients"][c].get("status") or {}).get("clock")) for c in CLIENTS),
+                 30, "clock estimates of every client through its router", poll=0.3)
         out = lab.operator("run", "start", "--name", "guarded", "--at", "+1s")
         assert out.returncode == 0, out.stdout + out.stderr
         lab.wait_states(CLIENTS, "recording", timeout=20)
