@@ -185,12 +185,12 @@ class SerialSimulator(SimulatorThread):
         """Streamed records the link has taken (a pty whose reader is behind holds the rest back)."""
         if not isinstance(self.link, SerialLink):  # a link that does not count what it handed over
             return self._records_built
-        self._count_taken()
+        self._count_taken(self.link)
         return self._records_taken
 
-    def _count_taken(self) -> None:
+    def _count_taken(self, link: SerialLink) -> None:
         """Move the marks the link has taken every byte of into ``_records_taken``."""
-        taken = self.link.written + self.link.dropped
+        taken = link.written + link.dropped
         while self._marks and self._marks[0][0] <= taken:
             self._records_taken = self._marks.popleft()[1]
 
@@ -334,7 +334,7 @@ class SerialSimulator(SimulatorThread):
         self._records_built += n
         if isinstance(self.link, SerialLink):
             self._marks.append((self.link.written + self.link.dropped + self.link.pending, self._records_built))
-            self._count_taken()  # read or not, the marks stay few: a simulator runs for hours
+            self._count_taken(self.link)  # read or not, the marks stay few: a simulator runs for hours
 
 
 class SimulatorGroup:
