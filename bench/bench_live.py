@@ -3,9 +3,9 @@
     python -m bench.bench_live [--seconds 20] [--many 32] [--cameras 2] [--skip-lab] [--busy 0]
 
 1. The local lab (five simulated devices, clients in their own processes) records a
-   run with ``handle live`` and ``handle console`` attached, each with one viewer (a
-   process of its own, as Foxglove and a browser are): a Foxglove-protocol WebSocket
-   client subscribed to every channel, and an event-stream reader of the console. Latency = arrival at the viewer minus the sample's ``t_ns``
+   run with ``handle live`` and ``handle console`` attached, each with one viewer: a
+   Foxglove-protocol WebSocket client subscribed to every channel, and an event-stream
+   reader of the console. Latency = arrival at the viewer minus the sample's ``t_ns``
    (the instant the client stamped it, on the same machine's clock; ``t_ns`` lies the
    device latency before the read, so this is an upper bound of read -> viewer).
 2. The same with ``--many`` simulated gloves (100 Hz, clients in a few worker
@@ -33,6 +33,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import defaultdict
 
@@ -72,79 +73,41 @@ RATE_SHARE = 0.9  # a stream reaches a viewer "at its live rate" with this share
 
 
 class Viewers:
-    """One Foxglove viewer and one console viewer, each a process of its own (as Foxglove and a
-    browser are), recording latencies and each stream's device-time stamps while ``measuring``.
-
-    In the benchmark's process they would wait for the interpreter lock behind the coordinator
-    and each other, a delay no viewer of a lab has. Their results come back at the exit.
-    """
+    """One Foxglove viewer and one console viewer, recording latencies and each stream's
+    device-time stamps while ``measuring``."""
 
     def __init__(self, ws_port: int, http_port: int) -> None:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")  # the benchmark's process runs Zenoh's threads: no fork
-        self._measuring, self._stop = ctx.Event(), ctx.Event()
-        self._ready = [ctx.Event(), ctx.Event()]
-        self._pipes = [ctx.Pipe(duplex=False) for _ in range(2)]
-        self._procs = [ctx.Process(target=target, args=(port, self._measuring, self._stop, ready, pipe[1]), daemon=True)
-                       for target, port, ready, pipe in ((_fox_viewer, ws_port, self._ready[0], self._pipes[0]),
-                                                         (_console_viewer, http_port, self._ready[1], self._pipes[1]))]
+        self.ws_port, self.http_port = ws_port, http_port
         self.fox: list[int] = []
         self.con: list[int] = []
         self.fox_cam: list[int] = []
         self.con_cam: list[int] = []
-        self.fox_t: dict[str, list[int]] = {}  # topic -> t_ns of its messages
-        self.con_t: dict[str, list[int]] = {}  # client/stream -> t_ns
+        self.fox_t: dict[str, list[int]] = defaultdict(list)  # topic -> t_ns of its messages
+        self.con_t: dict[str, list[int]] = defaultdict(list)  # client/stream -> t_ns
         self.fox_status: list[str] = []  # the Foxglove server's status messages (a refused subscription)
-
-    @property
-    def measuring(self) -> bool:
-        return self._measuring.is_set()
-
-    @measuring.setter
-    def measuring(self, on: bool) -> None:
-        (self._measuring.set if on else self._measuring.clear)()
+        self.measuring = False
+        self.stop = threading.Event()
+        self.threads = [threading.Thread(target=lambda: asyncio.run(self._fox()), daemon=True),
+                        threading.Thread(target=self._console, daemon=True)]
 
     def __enter__(self):
-        for p in self._procs:
-            p.start()
-        for ready, p in zip(self._ready, self._procs):
-            if not ready.wait(60):
-                raise RuntimeError(f"a viewer (process {p.pid}) did not connect within 60 s")
+        for t in self.threads:
+            t.start()
         return self
 
     def __exit__(self, *exc):
-        self._stop.set()
-        (self.fox, self.fox_cam, self.fox_t, self.fox_status), (self.con, self.con_cam, self.con_t, _) = (
-            _result(recv, p) for (recv, _), p in zip(self._pipes, self._procs))
-        for p in self._procs:
-            p.join(10)
+        self.stop.set()
+        for t in self.threads:
+            t.join(10)
 
+    async def _fox(self) -> None:
+        import websockets
 
-def _result(recv, proc) -> tuple[list[int], list[int], dict[str, list[int]], list[str]]:
-    """A viewer's (latencies, picture latencies, stamps by stream, server status messages); empty if it died."""
-    if recv.poll(30):
-        return recv.recv()
-    print(f"  (a viewer, process {proc.pid}, sent no results: exit code {proc.exitcode})")
-    return [], [], {}, []
-
-
-def _fox_viewer(ws_port: int, measuring, stop, ready, send) -> None:
-    """A Foxglove-protocol viewer subscribed to every channel (a process of its own)."""
-    import websockets
-
-    lat: list[int] = []
-    cam: list[int] = []
-    stamps: dict[str, list[int]] = defaultdict(list)
-    status: list[str] = []  # the server's status messages (a refused subscription)
-
-    async def view() -> None:
-        async with websockets.connect(f"ws://127.0.0.1:{ws_port}", subprotocols=["foxglove.sdk.v1"],
+        async with websockets.connect(f"ws://127.0.0.1:{self.ws_port}", subprotocols=["foxglove.sdk.v1"],
                                       max_size=None) as ws:
-            ready.set()
             log_ids: set[int] = set()
             topics: dict[int, str] = {}
-            while not stop.is_set():
+            while not self.stop.is_set():
                 try:
                     msg = await asyncio.wait_for(ws.recv(), 0.5)
                 except asyncio.TimeoutError:
@@ -158,45 +121,35 @@ def _fox_viewer(ws_port: int, measuring, stop, ready, send) -> None:
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                             {"id": c["id"], "channelId": c["id"]} for c in doc["channels"]]}))
                     elif doc["op"] == "status":
-                        status.append(doc["message"])
+                        self.fox_status.append(doc["message"])
                     continue
                 sub, t = struct.unpack_from("<IQ", msg, 1)
-                if sub not in log_ids and measuring.is_set():
-                    lat.append(now - t)
-                    stamps[topics[sub]].append(t)
+                if self.measuring and sub not in log_ids:
+                    self.fox.append(now - t)
+                    self.fox_t[topics[sub]].append(t)
                     if _picture_topic(topics[sub]):
-                        cam.append(now - t)
+                        self.fox_cam.append(now - t)
 
-    asyncio.run(view())
-    send.send((lat, cam, dict(stamps), status))
-
-
-def _console_viewer(http_port: int, measuring, stop, ready, send) -> None:
-    """An event-stream reader of the console's live samples (a process of its own)."""
-    lat: list[int] = []
-    cam: list[int] = []
-    stamps: dict[str, list[int]] = defaultdict(list)
-    conn = http.client.HTTPConnection("127.0.0.1", http_port, timeout=5)
-    conn.request("GET", "/api/events")
-    resp = conn.getresponse()
-    ready.set()
-    event = ""
-    while not stop.is_set():
-        line = resp.readline()
-        if not line:
-            break
-        now = time.time_ns()
-        line = line.decode().rstrip("\n")
-        if line.startswith("event: "):
-            event = line[7:]
-        elif line.startswith("data: ") and event == "live" and measuring.is_set():
-            for s in json.loads(line[6:]):
-                lat.append(now - s["t"])
-                stamps[f"{s['c']}/{s['s']}"].append(s["t"])
-                if "jpg" in s:
-                    cam.append(now - s["t"])
-    conn.close()
-    send.send((lat, cam, dict(stamps), []))
+    def _console(self) -> None:
+        conn = http.client.HTTPConnection("127.0.0.1", self.http_port, timeout=5)
+        conn.request("GET", "/api/events")
+        resp = conn.getresponse()
+        event = ""
+        while not self.stop.is_set():
+            line = resp.readline()
+            if not line:
+                break
+            now = time.time_ns()
+            line = line.decode().rstrip("\n")
+            if line.startswith("event: "):
+                event = line[7:]
+            elif line.startswith("data: ") and event == "live" and self.measuring:
+                for s in json.loads(line[6:]):
+                    self.con.append(now - s["t"])
+                    self.con_t[f"{s['c']}/{s['s']}"].append(s["t"])
+                    if "jpg" in s:
+                        self.con_cam.append(now - s["t"])
+        conn.close()
 
 
 def _picture_topic(topic: str) -> bool:
