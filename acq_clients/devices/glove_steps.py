@@ -45,7 +45,7 @@ def distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def step_limit(period_ns: int) -> float | None:
-    """The largest plausible median step in one glove period, or None (the rule is off: no
+    """The largest plausible step (:func:`distance`) in one glove period, or None (the rule is off: no
     period known, or one so long that a hand's honest step can be as large as garbage's)."""
     if period_ns <= 0:
         return None
@@ -72,10 +72,11 @@ class _Held:
 class StepJudge:
     """Accepts, holds or rejects a plain glove's records by their step from the last accepted.
 
-    ``limit``: the plausible median step (None: everything is accepted at once); ``width``: the
+    ``limit``: the plausible step, by :func:`distance` (None: everything is accepted at once); ``width``: the
     columns of a row that are sensors (a status byte may follow); ``hold_ns``: host time a held
-    record waits for evidence (the gate's raw clock: no slew of the system clock moves it). :meth:`judge` takes one read's rows and returns what it accepted
-    (each group with its read's times) and how many it rejected as implausible.
+    record waits for evidence (the gate's raw clock: no slew of the system clock moves it).
+    :meth:`judge` takes one read's rows and returns what it accepted (each group with its read's
+    times) and how many it rejected as implausible.
     """
 
     def __init__(self, limit: float | None, width: int, hold_ns: int) -> None:
