@@ -37,6 +37,16 @@ class StreamCheck:
         return not self.problems
 
 
+def missing_stream(run: int, cid: str, name: str, recorded: int) -> StreamCheck:
+    """The check of a recorded stream the replay does not hold."""
+    return StreamCheck(run, cid, name, recorded, 0, False, None, None, [f"{cid} {name}: stream missing in replay"])
+
+
+def count_problems(cid: str, name: str, recorded: int, replayed: int, what: str) -> list[str]:
+    """A problem if the replay holds another number of ``what`` (samples, frames) than the original."""
+    return [] if recorded == replayed else [f"{cid} {name}: {recorded} {what} recorded, {replayed} replayed"]
+
+
 def timing_check(cid: str, name: str, ref: np.ndarray, new: np.ndarray,
                  speed: float) -> tuple[float | None, float | None, list[str]]:
     """The relative timing of replayed times ``new`` against the original's ``ref`` (as many):

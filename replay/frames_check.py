@@ -20,7 +20,7 @@ import numpy as np
 from formats.camera.pairing import pair, pairing_report
 from importers.frames import CameraRecording, FrameSeries
 
-from .checks import TIMING_TOLERANCE_MS, StreamCheck, timing_check
+from .checks import TIMING_TOLERANCE_MS, StreamCheck, count_problems, missing_stream, timing_check
 
 
 def compare_frames(run: int, cid: str, a: CameraRecording, b: CameraRecording | None, speed: float) -> list[StreamCheck]:
@@ -42,11 +42,9 @@ def compare_frame_stream(run: int, cid: str, name: str, orig: FrameSeries, new: 
     """One stream's frames: count, sequence numbers, pictures (``depth``: by decoded pixels, else the
     bytes), relative timing."""
     if new is None:
-        return StreamCheck(run, cid, name, len(orig), 0, False, None, None, [f"{cid} {name}: stream missing in replay"])
-    problems = []
+        return missing_stream(run, cid, name, len(orig))
+    problems = count_problems(cid, name, len(orig), len(new), "frames")
     n = min(len(orig), len(new))
-    if len(orig) != len(new):
-        problems.append(f"{cid} {name}: {len(orig)} frames recorded, {len(new)} replayed")
     same = (lambda i: np.array_equal(orig.picture(i), new.picture(i))) if depth else (
         lambda i: orig.encoded(i).data == new.encoded(i).data)
     differ = [i for i in range(n) if orig.seq[i] != new.seq[i] or not same(i)]

@@ -50,7 +50,15 @@ from formats.recording import Recording, StreamData
 from importers.frames import CameraRecording, load_camera
 from importers.session import pick_files
 
-from .checks import TIMING_TOLERANCE_MS, StreamCheck, format_checks, relative_timing_error_ms, timing_check
+from .checks import (
+    TIMING_TOLERANCE_MS,
+    StreamCheck,
+    count_problems,
+    format_checks,
+    missing_stream,
+    relative_timing_error_ms,
+    timing_check,
+)
 from .frames_check import compare_frames
 from .recorded import RecordedSource, ReplayError, device_instants
 from .recorded_frames import RecordedCamera, load_replayable
@@ -240,11 +248,9 @@ def compare_stream(run: int, cid: str, name: str, a: StreamData, b: StreamData |
     how far its ``t_ns`` lie from them is reported beside (``recorded_p99_ms``).
     """
     if b is None:
-        return StreamCheck(run, cid, name, len(a), 0, False, None, None, [f"{cid} {name}: stream missing in replay"])
-    problems = []
+        return missing_stream(run, cid, name, len(a))
+    problems = count_problems(cid, name, len(a), len(b), "samples")
     n = min(len(a), len(b))
-    if len(a) != len(b):
-        problems.append(f"{cid} {name}: {len(a)} samples recorded, {len(b)} replayed")
     equal = n > 0 and np.array_equal(a.values[:n], b.values[:n], equal_nan=a.values.dtype.kind == "f")
     if n and not equal:
         bad = np.flatnonzero([not np.array_equal(x, y, equal_nan=True) for x, y in zip(a.values[:n], b.values[:n])])
