@@ -85,15 +85,21 @@ def read_truth_list(sim: CameraSimulator) -> list[tuple[int, int]]:
     return list(sim.truth)
 
 
-def test_a_skipped_sequence_number_is_a_drop(sim):
-    dev = open_device("camera", address=sim.address, format="mjpeg", size=SIZE, fps=30)
+def frames_around(sim, fmt: str, fault, before_s: float = 0.5, after_s: float = 0.5):
+    """(the device, its frames) read from ``sim`` for ``before_s``, then ``fault()``, then ``after_s``."""
+    dev = open_device("camera", address=sim.address, format=fmt, size=SIZE, fps=30)
     try:
         dev.start()
-        frames = read_for(dev, 0.5)
-        sim.drop_frames(5)
-        frames += read_for(dev, 0.5)
+        frames = read_for(dev, before_s)
+        fault()
+        frames += read_for(dev, after_s)
     finally:
         dev.close()
+    return dev, frames
+
+
+def test_a_skipped_sequence_number_is_a_drop(sim):
+    dev, frames = frames_around(sim, "mjpeg", lambda: sim.drop_frames(5))
     assert dev.stats.dropped == 5
     assert [b.seq - a.seq for a, b in itertools.pairwise(frames) if b.seq - a.seq != 1] == [6]
 
@@ -102,14 +108,7 @@ def test_a_skipped_sequence_number_is_a_drop(sim):
 def test_a_buffer_filled_in_part_is_rejected_and_counted_and_no_whole_frame_is_lost(sim, fmt):
     """A camera hands over a buffer cut short as it does a whole one: its frame is rejected with
     the reason, not stored as a picture, and every whole frame around it is kept."""
-    dev = open_device("camera", address=sim.address, format=fmt, size=SIZE, fps=30)
-    try:
-        dev.start()
-        frames = read_for(dev, 0.4)
-        sim.damage_frames(3)
-        frames += read_for(dev, 0.6)
-    finally:
-        dev.close()
+    dev, frames = frames_around(sim, fmt, lambda: sim.damage_frames(3), 0.4, 0.6)
     reason = "jpeg" if fmt == "mjpeg" else "length"
     assert dev.stats.rejected == {reason: 3}, dev.stats
     assert "frame rejected" in dev.stats.last_error and "bytes" in dev.stats.last_error
