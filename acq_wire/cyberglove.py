@@ -58,6 +58,7 @@ class GloveRecords:
     status: np.ndarray  # (n,) uint8 (zeros when the status byte is off)
     timestamps: np.ndarray  # (n,) int64 glove timestamps (zeros when off)
     errors: list[bytes] = field(default_factory=list)  # glove error codes seen in data records
+    refused: dict[str, int] = field(default_factory=dict)  # records of this call counted in ``rejected``, by reason
 
     def __len__(self) -> int:
         return len(self.sensors)
@@ -92,27 +93,29 @@ class GloveParser:
         self.errors += overflow
         good: list[bytes] = []
         glove_errors: list[bytes] = []
+        refused: dict[str, int] = {}
         n = self.record_len
         for piece in pieces:
             if len(piece) == n and piece[0] in HEADERS:
-                self._take(piece, good)
+                self._take(piece, good, refused)
             elif len(piece) == 3 and self._is_error(piece):
                 glove_errors.append(piece[-1:])
             elif len(piece) > n and piece[-n] in HEADERS:  # a cut record ran into this one
-                self._take(piece[-n:], good)
+                self._take(piece[-n:], good, refused)
                 self.errors += 1
             elif self._is_error(piece):
                 glove_errors.append(piece[-1:])
             else:
                 self.errors += 1
-        return self._records(good, glove_errors)
+        return self._records(good, glove_errors, refused)
 
-    def _take(self, record: bytes, good: list[bytes]) -> None:
+    def _take(self, record: bytes, good: list[bytes], refused: dict[str, int]) -> None:
         why = self.check(record)
         if why is None:
             good.append(record)
         else:
             self.rejected[why] = self.rejected.get(why, 0) + 1
+            refused[why] = refused.get(why, 0) + 1
 
     def check(self, record: bytes) -> str | None:
         """Why a record of the right length and header is none the glove sends (None: it may be)."""
@@ -132,7 +135,7 @@ class GloveParser:
             return False
         return piece[-2:-1] == b"e"
 
-    def _records(self, good: list[bytes], glove_errors: list[bytes]) -> GloveRecords:
+    def _records(self, good: list[bytes], glove_errors: list[bytes], refused: dict[str, int]) -> GloveRecords:
         k = len(good)
         raw = np.frombuffer(b"".join(good), dtype=np.uint8).reshape(k, self.record_len)
         sensors = raw[:, 1 : 1 + self.n_sensors]
@@ -142,7 +145,7 @@ class GloveParser:
             stamps = decode_timestamps(raw[:, pos : pos + TIMESTAMP_BYTES])
             pos += TIMESTAMP_BYTES
         status = raw[:, pos].copy() if self.status else np.zeros(k, dtype=np.uint8)
-        return GloveRecords(sensors, status, stamps, glove_errors)
+        return GloveRecords(sensors, status, stamps, glove_errors, refused)
 
 
 def encode_timestamp(ticks: int) -> bytes:

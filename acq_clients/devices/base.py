@@ -334,9 +334,11 @@ class Device(ABC, Generic[FrameT]):
         self._note_fit(read_ns)
 
     def _note_fit(self, now: int) -> None:
-        fit = self.devclock.fit
         restarts, last = self._fit_written
-        if fit is None or (fit.restarts == restarts and now - last < FIT_RECORD_NS):
+        if self.devclock.restarts == restarts and now - last < FIT_RECORD_NS:
+            return
+        fit = self.devclock.fit
+        if fit is None:
             return
         self._fit_written = (fit.restarts, now)
         self._clock_records.append(device_clock_record(self.device, fit, now))

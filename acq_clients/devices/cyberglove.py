@@ -294,26 +294,28 @@ class CyberGlove(SerialDevice):
     def _accepted(self, groups: list[Accepted]) -> list[Frame]:
         """Frames of accepted records (a group per read), those the glove's clock allows."""
         frames: list[Frame] = []
-        joints, n = self.streams[0], self.parser.n_sensors
+        joints, n, status = self.streams[0], self.parser.n_sensors, self.want_status
         for g in groups:
-            m = self.gate.admit(len(g.rows), g.gate_ns)
-            if m < len(g.rows):
-                self.reject("too_early", len(g.rows) - m, f"{len(g.rows)} records where the glove can have sent {m}")
-            rows = g.rows[len(g.rows) - m :]
-            counters = list(range(self._count, self._count + m))
-            for row, seq, t in zip(rows, counters, self.device_stamps(counters, g.read_ns, self._period_ns)):
+            k = len(g.rows)
+            m = self.gate.admit(k, g.gate_ns)
+            if m < k:
+                self.reject("too_early", k - m, f"{k} records where the glove can have sent {m}")
+            counters = range(self._count, self._count + m)
+            stamps = self.device_stamps(counters, g.read_ns, self._period_ns)
+            for row, seq, t in zip(g.rows[k - m :], counters, stamps):
                 frames.append(self.frame(joints, t, seq, row[:n].copy(), g.read_ns))
-                if self.want_status:
+                if status:
                     frames.append(Frame("cyberglove/status", t, seq, row[n:].copy(), g.read_ns))
             self._count += m
         return frames
 
     def _decode(self, data: bytes, read_ns: int) -> list[Frame]:
-        before, refused = self.parser.errors, dict(self.parser.rejected)
+        before = self.parser.errors
         rec = self.parser.feed(data)
         self.stats.parse_errors += self.parser.errors - before
-        for why, n in self.parser.rejected.items():
-            self.reject(why, n - refused.get(why, 0))
+        if rec.refused:
+            for why in self.parser.rejected:  # in the order the parser first saw each reason
+                self.reject(why, rec.refused.get(why, 0))
         if rec.errors:
             self.glove_errors += len(rec.errors)
             self.stats.last_error = "cyberglove: " + error_message(rec.errors[-1])

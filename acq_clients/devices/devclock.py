@@ -94,7 +94,7 @@ class DeviceClock:
         self._rate = 0.0  # the device's rate against its period, as drift (0, or a faster rate followed)
         self._crystal = 0.0  # the drift in force before a faster rate was followed (restored if it is not confirmed)
         self.restarts = -1
-        self.fit: DeviceClockFit | None = None
+        self._fit: DeviceClockFit | None = None  # made when asked for (:attr:`fit`), not at every point
         self._y0 = 0  # integer base of the offsets (floats near 1e18 would lose nanoseconds)
         self.restart("start")
 
@@ -120,7 +120,15 @@ class DeviceClock:
         self._drift_bin: int | None = None  # the bin of the last fit over a window of MIN_SPAN_NS or more
         self.restarts += 1
         self._reason = reason
-        self.fit = None
+        self._fit = None
+
+    @property
+    def fit(self) -> DeviceClockFit | None:
+        """The mapping in force (None before the model's first point)."""
+        if self._fit is None and self._bins:
+            self._fit = DeviceClockFit(self._ref, self._y0 + int(round(self._a)), self.drift * 1e6, self._bound,
+                                       len(self._bins), self.restarts, self._reason)
+        return self._fit
 
     @property
     def span_ns(self) -> int:
@@ -226,8 +234,7 @@ class DeviceClock:
             self._bins[b] = (d, y)
             self._set_point(b, d, y)
         self._a = min(self._a, y - self.drift * (d - self._ref))  # never above a read
-        self.fit = DeviceClockFit(self._ref, self._y0 + int(round(self._a)), self.drift * 1e6, self._bound, len(self._bins),
-                            self.restarts, self._reason)
+        self._fit = None
 
     def _set_point(self, b: int, d: int, y: int) -> None:
         if next(reversed(self._bins)) == b:  # the newest bin (a bin read again after a clock step: rebuilt)

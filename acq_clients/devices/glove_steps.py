@@ -16,6 +16,7 @@ data waits for nothing); one far from it is held until the records after it show
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from operator import sub
 
 import numpy as np
 
@@ -42,6 +43,12 @@ def distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     d = np.abs(a.astype(np.int16) - b.astype(np.int16))
     k = 3 * d.shape[-1] // 4
     return np.partition(d, k, axis=-1)[..., k]
+
+
+def _far(a: list[int], b: list[int], limit: float) -> bool:
+    """Whether :func:`distance` of two records (lists of sensor bytes) is past ``limit``: the same
+    number in plain Python, which costs less than numpy's calls on one record of 22 bytes."""
+    return sorted(map(abs, map(sub, a, b)))[3 * len(a) // 4] > limit
 
 
 def step_limit(period_ns: int) -> float | None:
@@ -123,11 +130,19 @@ class StepJudge:
     def _run_of_steady(self, rows: np.ndarray, i: int, read_ns: int, gate_ns: int, out: list[Accepted]) -> int:
         """Accept rows ``i..`` while each is close to the one before (one numpy pass); returns
         the index of the first that is not (or the end)."""
-        if self.held or self.last is None:
+        limit = self.limit
+        if self.held or self.last is None or limit is None:  # (no limit: :meth:`judge` takes all)
             return i
+        if i == len(rows) - 1:  # one record left (a read of one: the usual case)
+            row = rows[i]
+            if _far(row[: self.width].tolist(), self.last.tolist(), limit):
+                return i
+            self._group(read_ns, gate_ns, out).rows.append(row)
+            self.last = row[: self.width]
+            return i + 1
         sensors = rows[i:, : self.width]
         prev = np.concatenate([self.last[None, :], sensors[:-1]])
-        far = np.flatnonzero(distance(sensors, prev) > self.limit)
+        far = np.flatnonzero(distance(sensors, prev) > limit)
         j = i + (int(far[0]) if len(far) else len(sensors))
         if j > i:
             self._group(read_ns, gate_ns, out).rows.extend(rows[i:j])
