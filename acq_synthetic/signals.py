@@ -44,20 +44,39 @@ class SignalSource:
         self._noise_seed = int(rng.integers(2**31))
         self._phases = rng.uniform(0, 1, size=64)
         self._tek_weights = rng.uniform(0.3, 1.0, size=stream("tekscan/pressure").width)
+        # What does not depend on the time, kept: a simulator asks for one record at a time
+        self._plans: dict[str, tuple[StreamSpec, Callable, bool]] = {}  # stream -> (spec, signal, integer)
+        self._ramps: dict[tuple[float, float, int], np.ndarray] = {}
 
     def block(self, name: str, t_s: np.ndarray) -> np.ndarray:
-        spec = self.specs[name] if name in self.specs else stream(name)
+        plan = self._plans.get(name)
+        if plan is None:
+            plan = self._plans[name] = self._plan(name)
+        spec, fn, integer = plan
         t = np.asarray(t_s, dtype=np.float64)
+        raw = fn(self, spec, t)
+        if integer:
+            lo, hi = spec.value_range
+            raw = np.clip(np.rint(raw), lo, hi)
+        return raw.astype(spec.dtype).reshape((len(t), *spec.shape))
+
+    def _plan(self, name: str) -> tuple[StreamSpec, Callable, bool]:
+        spec = self.specs[name] if name in self.specs else stream(name)
         try:
             fn = SIGNALS[spec.name]
         except KeyError:
             raise UnknownStreamError(f"no synthetic signal for stream {spec.name!r}: add its entry to "
                                      "acq_synthetic.signals.SIGNALS") from None
-        raw = fn(self, spec, t)
-        lo, hi = spec.value_range
-        if spec.dtype.kind in "iu":
-            raw = np.clip(np.rint(raw), lo, hi)
-        return raw.astype(spec.dtype).reshape((len(t), *spec.shape))
+        return spec, fn, spec.dtype.kind in "iu"
+
+    def _ramp(self, first: float, last: float, width: int) -> np.ndarray:
+        """``np.linspace(first, last, width)``, computed once (read only: shared by every call)."""
+        key = (first, last, width)
+        ramp = self._ramps.get(key)
+        if ramp is None:
+            ramp = self._ramps[key] = np.linspace(first, last, width)
+            ramp.flags.writeable = False
+        return ramp
 
     def _noise(self, t: np.ndarray, width: int, scale: float) -> np.ndarray:
         rng = np.random.default_rng([self._noise_seed, int(t[0] * 1e6) if len(t) else 0])
@@ -77,8 +96,8 @@ class SignalSource:
     # -- CyberGlove ------------------------------------------------------------
     def _glove(self, spec: StreamSpec, t: np.ndarray) -> np.ndarray:
         grasp = _cycle(t, GRASP_PERIOD_S)[:, None]
-        rest = np.linspace(60, 90, spec.width)[None, :]
-        span = np.linspace(120, 90, spec.width)[None, :]
+        rest = self._ramp(60, 90, spec.width)
+        span = self._ramp(120, 90, spec.width)
         return rest + span * grasp + self._noise(t, spec.width, 0.7)
 
     def _cyberglove_status(self, spec: StreamSpec, t: np.ndarray) -> np.ndarray:
@@ -111,7 +130,7 @@ class SignalSource:
         groups, per = spec.shape
         hot = (np.floor(t / GRASP_PERIOD_S).astype(int)[:, None] + np.arange(groups)[None, :]) % groups
         act = _cycle(t, GRASP_PERIOD_S)[:, None] * (hot < 2)
-        vals = np.repeat(act, per, axis=1) * peak * np.tile(np.linspace(0.6, 1.0, per), groups)
+        vals = np.repeat(act, per, axis=1) * peak * np.tile(self._ramp(0.6, 1.0, per), groups)
         return vals + np.abs(self._noise(t, spec.width, peak * 0.004))
 
     def _accel(self, spec: StreamSpec, t: np.ndarray, one_g: float, zero: float) -> np.ndarray:
