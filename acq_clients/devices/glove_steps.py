@@ -89,11 +89,12 @@ class StepJudge:
     def __init__(self, limit: float | None, width: int, hold_ns: int) -> None:
         self.limit, self.width, self.hold_ns = limit, width, hold_ns
         self.last: np.ndarray | None = None  # the last accepted record's sensors
+        self._last_values: list[int] | None = None  # ``last`` as a list, when the plain path made it
         self.held: list[_Held] = []
 
     def reset(self) -> None:
         """A new stream: no record to compare with (what is held must have been taken first)."""
-        self.last, self.held = None, []
+        self.last, self._last_values, self.held = None, None, []
 
     def judge(self, rows: np.ndarray, read_ns: int, gate_ns: int) -> tuple[list[Accepted], int]:
         """Rows read together at ``read_ns`` (``gate_ns`` on the gate's clock), in order."""
@@ -135,10 +136,12 @@ class StepJudge:
             return i
         if i == len(rows) - 1:  # one record left (a read of one: the usual case)
             row = rows[i]
-            if _far(row[: self.width].tolist(), self.last.tolist(), limit):
+            sensors = row[: self.width]
+            values = sensors.tolist()
+            if _far(values, self.last.tolist() if self._last_values is None else self._last_values, limit):
                 return i
             self._group(read_ns, gate_ns, out).rows.append(row)
-            self.last = row[: self.width]
+            self.last, self._last_values = sensors, values
             return i + 1
         sensors = rows[i:, : self.width]
         prev = np.concatenate([self.last[None, :], sensors[:-1]])
@@ -146,7 +149,7 @@ class StepJudge:
         j = i + (int(far[0]) if len(far) else len(sensors))
         if j > i:
             self._group(read_ns, gate_ns, out).rows.extend(rows[i:j])
-            self.last = rows[j - 1, : self.width]
+            self.last, self._last_values = rows[j - 1, : self.width], None
         return j
 
     def _suspect(self, x: _Held, out: list[Accepted]) -> int:
@@ -172,7 +175,7 @@ class StepJudge:
 
     def _accept(self, h: _Held, out: list[Accepted]) -> None:
         self._group(h.read_ns, h.gate_ns, out).rows.append(h.row)
-        self.last = h.row[: self.width]
+        self.last, self._last_values = h.row[: self.width], None
 
     @staticmethod
     def _group(read_ns: int, gate_ns: int, out: list[Accepted]) -> Accepted:

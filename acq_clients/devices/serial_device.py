@@ -39,6 +39,7 @@ class SerialDevice(Device[Frame]):
         self._ser: serial.SerialBase | None = None
         self._quiet_s = 0.0  # time spent listening without a byte since the last one
         self._next_poll = 0.0  # poll mode: when the next request is due (time.monotonic())
+        self._fd_of: tuple[serial.SerialBase | None, int | None] = (None, None)  # (port, plain_fd of it)
 
     # -- link -----------------------------------------------------------------
     def _link_alive(self) -> bool:
@@ -64,7 +65,10 @@ class SerialDevice(Device[Frame]):
         asked = (ser.timeout or 0.0) if wait is None else wait
         began = time.monotonic()
         try:
-            fd = plain_fd(ser)
+            port, fd = self._fd_of
+            if port is not ser:  # (a port is closed only by _close, which drops it)
+                fd = plain_fd(ser)
+                self._fd_of = (ser, fd)
             if fd is not None:
                 ready = select.select([fd], [], [], asked)[0]
                 data = read_waiting(fd, READ_MAX) if ready else b""
@@ -129,6 +133,7 @@ class SerialDevice(Device[Frame]):
 
     def _close(self) -> None:
         ser, self._ser = self._ser, None
+        self._fd_of = (None, None)
         if ser is not None:
             try:
                 ser.close()
