@@ -335,10 +335,8 @@ class Device(ABC, Generic[FrameT]):
 
     def _note_fit(self, now: int) -> None:
         restarts, last = self._fit_written
-        if self.devclock.restarts == restarts and now - last < FIT_RECORD_NS:
-            return
-        fit = self.devclock.fit
-        if fit is None:
+        due = self.devclock.restarts != restarts or now - last >= FIT_RECORD_NS  # (the fit is made only then)
+        if not due or (fit := self.devclock.fit) is None:
             return
         self._fit_written = (fit.restarts, now)
         self._clock_records.append(device_clock_record(self.device, fit, now))
