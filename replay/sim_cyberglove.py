@@ -24,6 +24,7 @@ from acq_wire.cyberglove import (
     CTRL_C,
     HEADERS,
     MAX_RATE_HZ,
+    SENSOR_MAX,
     counters_rate,
     encode_timestamp,
     identity_text,
@@ -34,8 +35,8 @@ from acq_wire.streaming import SerialSimulator
 # command byte -> number of value bytes that follow it
 _ARG_LEN = {b"N": 1, b"U": 1, b"D": 1, b"F": 1, b"L": 1, b"W": 1, b"M": 3, b"T": 4}
 _FLAGS = (b"U", b"D", b"F", b"L", b"W")
-# Sensor bytes clipped to 1..254 by a byte table (``bytes.translate``): what np.clip gives, in one call
-_CLIP = bytes(min(max(v, 1), 254) for v in range(256))
+# Sensor bytes clipped to 1..SENSOR_MAX by a byte table (``bytes.translate``): np.clip's bytes, in one call
+_CLIP = bytes(min(max(v, 1), SENSOR_MAX) for v in range(256))
 
 
 class CyberGloveSimulator(SerialSimulator):
@@ -108,7 +109,7 @@ class CyberGloveSimulator(SerialSimulator):
         if values.dtype == np.uint8:
             out = header + values.tobytes().translate(_CLIP)
         else:
-            out = header + np.clip(values, 1, 254).astype(np.uint8).tobytes()
+            out = header + np.clip(values, 1, SENSOR_MAX).astype(np.uint8).tobytes()
         if self.flags[b"D"]:
             out += encode_timestamp(int(t_s * 1000.0))
         if self.flags[b"U"]:
