@@ -13,7 +13,8 @@ the process (in their own thread). Printed per device:
 - drops: records the simulator sent that never arrived, and the driver's own
   sequence-gap count (both must be zero);
 - driver CPU: CPU time of the reading thread (and of the whole process for
-  child-process simulators) per second of wall time;
+  child-process simulators) per second of wall time, and the reading thread's per
+  frame of the primary stream (µs);
 - jitter: ``t_ns`` minus the simulator's send time per record, p50 / p99 /
   max (drivers that back-date packets read together, or use bus arrival
   stamps, can show small negative values).
@@ -137,6 +138,7 @@ class Result:
     parse_errors: int
     cpu_thread: float
     cpu_process: float | None
+    cpu_per_frame_us: float  # reading thread CPU per frame of the primary stream
     jitter_ms: tuple[float, float, float]
     matched: str
 
@@ -145,11 +147,13 @@ class Result:
         proc = f"{100 * self.cpu_process:5.1f}%" if self.cpu_process is not None else "   n/a"
         return (f"{self.device:12s} {self.target_hz:7.0f} {self.rate_hz:9.2f} {self.frames:8d} {self.sent:8d} "
                 f"{self.missing:5d} {self.seq_drops:5d} {self.parse_errors:5d} {100 * self.cpu_thread:6.1f}% {proc} "
+                f"{self.cpu_per_frame_us:7.1f} "
                 f"{p50:8.3f} {p99:8.3f} {mx:8.3f} {self.matched}")
 
 
 HEADER = (f"{'device':12s} {'max Hz':>7s} {'got Hz':>9s} {'frames':>8s} {'sent':>8s} {'miss':>5s} {'gaps':>5s} "
-          f"{'perr':>5s} {'cpu thr':>7s} {'cpu prc':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} match")
+          f"{'perr':>5s} {'cpu thr':>7s} {'cpu prc':>6s} {'us/frm':>7s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} "
+          "match")
 
 
 def align(t_ns: np.ndarray, sent: np.ndarray, by_index: bool) -> np.ndarray:
@@ -207,7 +211,8 @@ def bench_device(device: str, seconds: float) -> Result:
     return Result(
         device=device, target_hz=rate, rate_hz=n_window / wall, frames=len(t), sent=len(sent),
         missing=missing, seq_drops=dev.stats.dropped, parse_errors=dev.stats.parse_errors,
-        cpu_thread=cpu / wall, cpu_process=proc_cpu, jitter_ms=tuple(q), matched="index" if by_index else "nearest",
+        cpu_thread=cpu / wall, cpu_process=proc_cpu, cpu_per_frame_us=1e6 * cpu / max(1, n_window),
+        jitter_ms=tuple(q), matched="index" if by_index else "nearest",
     )
 
 
@@ -248,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         failed |= bool(r.missing or r.seq_drops)
     print("columns: miss = sent but never received; gaps = driver's sequence-gap drops; perr = parse errors; "
           "cpu thr = reading thread, cpu prc = whole driver process (n/a: simulator in-process); "
+          "us/frm = reading thread CPU per frame of the primary stream; "
           "jitter = t_ns - send time of the frame's record; match = how frames were paired with sent records "
           "(index: k-th after start; nearest: record sent nearest in time)")
     return 1 if failed else 0
