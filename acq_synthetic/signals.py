@@ -34,6 +34,12 @@ def _cycle(t: np.ndarray, period: float, phase: float = 0.0) -> np.ndarray:
     return 0.5 - 0.5 * np.cos(2 * np.pi * (t / period + phase))
 
 
+def _cycle_at(t: float, period: float, phase: float = 0.0) -> float:
+    """:func:`_cycle` at one time: the same number (the same operations, numpy's cosine), without
+    numpy's cost per call of each on an array of one."""
+    return float(0.5 - 0.5 * np.cos(2 * np.pi * (t / period + phase)))
+
+
 class SignalSource:
     """Deterministic synthetic values for one device."""
 
@@ -95,7 +101,7 @@ class SignalSource:
 
     # -- CyberGlove ------------------------------------------------------------
     def _glove(self, spec: StreamSpec, t: np.ndarray) -> np.ndarray:
-        grasp = _cycle(t, GRASP_PERIOD_S)[:, None]
+        grasp = _cycle_at(float(t[0]), GRASP_PERIOD_S) if len(t) == 1 else _cycle(t, GRASP_PERIOD_S)[:, None]
         rest = self._ramp(60, 90, spec.width)
         span = self._ramp(120, 90, spec.width)
         return rest + span * grasp + self._noise(t, spec.width, 0.7)
