@@ -8,7 +8,9 @@ reasons), whether each sample is accounted for (stored, or named in the verdict)
 ended on every client (no client recording, no stop still owed, every file closed with its
 footer), the manifest's counts against the files', and each client process's RSS, sampled every
 ``RSS_EVERY_S`` from a warmed-up start: its growth over the first and the second half of the
-soak (warm-up settles, a leak goes on at its rate). Exit code 1 if something is unaccounted for
+soak (warm-up settles, a leak goes on at its rate), for the whole RSS and for its two parts,
+anonymous memory and mapped files (a library's pages, mapped once when a code path first runs,
+are no leak). Exit code 1 if something is unaccounted for
 or a run did not end.
 
     python -m bench.bench_soak [--minutes 30] [--run-seconds 60] [--seed 1] [--keep DIR]
@@ -160,26 +162,34 @@ def _free_port() -> int:
 RSS_EVERY_S = 60.0
 
 
-def rss_kib(pid: int) -> int | None:
+MEMORY_FIELDS = ("VmRSS", "RssAnon", "RssFile")  # /proc/PID/status: all of it, its own memory, mapped files
+
+
+def memory_kib(pid: int) -> dict[str, int]:
+    """The process's RSS and its two parts (KiB): anonymous memory (what it allocated) and mapped
+    files (the pages of its libraries that code paths have touched: a path first run, such as
+    a reconnect after the coordinator's restart, maps its pages once). Empty once it has gone."""
+    out: dict[str, int] = {}
     try:
         with open(f"/proc/{pid}/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1])
+                key, _, value = line.partition(":")
+                if key in MEMORY_FIELDS:
+                    out[key] = int(value.split()[0])
     except OSError:
-        return None
-    return None
+        return {}
+    return out
 
 
-def sample_rss(pids: dict[str, int], first_s: float, done: threading.Event) -> list[dict[str, int | None]]:
+def sample_rss(pids: dict[str, int], first_s: float, done: threading.Event) -> list[dict[str, dict[str, int]]]:
     """Each client's RSS (KiB) at ``first_s`` and every ``RSS_EVERY_S`` after until ``done``
     (the list fills while the soak runs)."""
-    samples: list[dict[str, int | None]] = []
+    samples: list[dict[str, dict[str, int]]] = []
 
     def loop() -> None:
         wait = first_s
         while not done.wait(wait):
-            samples.append({c: rss_kib(p) for c, p in pids.items()})
+            samples.append({c: memory_kib(p) for c, p in pids.items()})
             wait = RSS_EVERY_S
 
     threading.Thread(target=loop, daemon=True).start()
@@ -357,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
             soak.done.set()
             faults.join(timeout=DOWN_S + AWAY_S + 30)
             settle(lab, 60.0)
-            rss.append({c: rss_kib(p) for c, p in pids.items()})
+            rss.append({c: memory_kib(p) for c, p in pids.items()})
             result = account(lab)
             alive = {c: e.process is not None and e.process.poll() is None for c, e in lab.clients.items()}
         _report(result, rss, alive)
@@ -367,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(folder, ignore_errors=True)
 
 
-def _report(result: dict[str, Any], rss: list[dict[str, int | None]], alive: dict) -> None:
+def _report(result: dict[str, Any], rss: list[dict[str, dict[str, int]]], alive: dict) -> None:
     print("\nrun client        stored  expected verdict     late stop  reasons")
     for r in result["rows"]:
         late = f"{r['late'] / 1e9:7.1f} s" if r["late"] else "        -"
@@ -377,12 +387,20 @@ def _report(result: dict[str, Any], rss: list[dict[str, int | None]], alive: dic
     print(f"\n{result['runs']} runs; samples stored {result['stored']}, expected by rate x duration "
           f"{result['expected']}; unaccounted for: {result['unaccounted']}")
     print(f"every run ended on every client (no recording, no stop owed, every footer written): {result['ended']}")
-    print(f"client RSS, {len(rss)} samples: start, middle and end, and the growth over each half")
+    print(f"client memory, {len(rss)} samples: RSS at the start, middle and end, and the growth over each half "
+          "of the RSS, of its anonymous part and of its mapped files")
     for c in rss[0] if rss else {}:
-        kib = [r.get(c) or 0 for r in rss]
-        start, mid, end = kib[0], kib[len(kib) // 2], kib[-1]
-        print(f"  {c:<12} {start:>7} -> {mid:>7} -> {end:>7} KiB  first half {mid - start:+d} KiB, "
-              f"second half {end - mid:+d} KiB{'' if alive[c] else '  EXITED'}")
+        print(f"  {c:<12} {_halves(rss, c, 'VmRSS', ' -> ')}{'' if alive[c] else '  EXITED'}")
+        print(f"  {'':<12} anonymous {_halves(rss, c, 'RssAnon', '')}   files {_halves(rss, c, 'RssFile', '')}")
+
+
+def _halves(rss: list[dict[str, dict[str, int]]], client: str, field: str, arrow: str) -> str:
+    """One memory field of a client over the soak: start -> middle -> end (with ``arrow``), and
+    the growth over each half."""
+    kib = [r.get(client, {}).get(field, 0) for r in rss]
+    start, mid, end = kib[0], kib[len(kib) // 2], kib[-1]
+    levels = f"{start:>7} -> {mid:>7} -> {end:>7} KiB  " if arrow else ""
+    return f"{levels}first half {mid - start:+d} KiB, second half {end - mid:+d} KiB"
 
 
 if __name__ == "__main__":
