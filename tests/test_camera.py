@@ -9,6 +9,8 @@ import io
 import itertools
 import os
 import re
+import socket
+import threading
 import time
 
 import numpy as np
@@ -367,3 +369,70 @@ def test_the_local_lab_hosts_a_simulated_camera_in_a_process_of_its_own(tmp_path
     err = np.abs(timecode_errors_ns(mcap))
     assert len(err) == stopped["counts"]["camera/color"]["count"]
     assert np.percentile(err, 99) < 1_000_000, np.percentile(err, [50, 99, 100])
+
+
+class HalvingRelay:
+    """A TCP relay in front of a simulated camera that hands the client each chunk the camera
+    sent in two halves, a few milliseconds apart: a read wakes on the first half and comes back
+    early with no whole frame, as a real link's reads of large frames do."""
+
+    def __init__(self, target: str) -> None:
+        host, port = target.removeprefix("tcp://").rsplit(":", 1)
+        self.target = (host, int(port))
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.address = f"tcp://127.0.0.1:{self.server.getsockname()[1]}"
+        self.socks: list[socket.socket] = [self.server]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self.server.accept()
+                peer = socket.create_connection(self.target)
+            except OSError:
+                return
+            self.socks += [conn, peer]
+            threading.Thread(target=self._pump, args=(conn, peer, False), daemon=True).start()
+            threading.Thread(target=self._pump, args=(peer, conn, True), daemon=True).start()
+
+    @staticmethod
+    def _pump(src: socket.socket, dst: socket.socket, halve: bool) -> None:
+        try:
+            while data := src.recv(1 << 20):
+                if halve and len(data) > 1:
+                    dst.sendall(data[: len(data) // 2])
+                    time.sleep(0.003)
+                    data = data[len(data) // 2 :]
+                dst.sendall(data)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        for s in self.socks:
+            s.close()
+
+
+def test_a_read_back_early_without_a_whole_frame_keeps_the_warm_up(sim):
+    """Frames are held until the camera clock's fit spans a second; a read of two cameras that
+    came back early because only part of a frame had arrived is no pause of the cameras, and
+    must not end the warm-up (it did: the first frames kept the stamps of a fit a few reads old,
+    a millisecond off under load)."""
+    other = open_simulator("camera", rate_hz=30, size=SIZE).start()
+    relays = [HalvingRelay(sim.address), HalvingRelay(other.address)]
+    dev = open_device("camera", address=",".join(r.address for r in relays), format="mjpeg,z16", size=SIZE, fps=30)
+    early_empty = 0
+    try:
+        dev.start()
+        end = time.monotonic() + 0.6
+        while time.monotonic() < end:
+            began = time.monotonic()
+            got = dev.read(0.1)
+            early_empty += not got and time.monotonic() - began < 0.1
+            assert got == [], f"{len(got)} frames released before the clock's fit spans a second"
+        assert dev.holding()  # what came is still held
+    finally:
+        dev.close()
+        for r in relays:
+            r.close()
+        other.stop()
+    assert early_empty > 0  # the relay made reads come back early with no whole frame

@@ -84,9 +84,7 @@ class Device(ABC, Generic[FrameT]):
         rate_hz: float | None = None,
         latency_ns: int = 0,
         clock: Callable[[], int] = time.time_ns,
-        accept_other_device: bool = False,
-        clock_scale: float = 1.0,
-        **options: Any,
+        accept_other_device: bool = False, clock_scale: float = 1.0, **options: Any,
     ) -> None:
         check_any_device(self.device)
         if not float(clock_scale) > 0:
@@ -179,12 +177,13 @@ class Device(ABC, Generic[FrameT]):
             if self.state == DeviceState.LOST:
                 time.sleep(min(timeout, 0.05))
                 return []
+        began = time.monotonic()
         try:
             frames = self._read_internal(timeout)
         except DeviceDisconnected as exc:
             self._lose(str(exc))
             return []
-        frames = self._warm_up(frames)
+        frames = self._warm_up(frames, quiet=not frames and time.monotonic() - began >= timeout)
         if frames:
             if self._outage is not None:
                 self._back(frames[0].t_ns)
@@ -236,13 +235,13 @@ class Device(ABC, Generic[FrameT]):
         self._held_since = None
         self._held_d.clear()
 
-    def _warm_up(self, frames: list[FrameT]) -> list[FrameT]:
-        """Hold frames stamped by a fit still warming up; release them re-stamped once it has."""
+    def _warm_up(self, frames: list[FrameT], quiet: bool) -> list[FrameT]:
+        """Hold frames stamped by a fit still warming up; release them re-stamped once it has, or when
+        ``quiet`` (a read waited its whole time for nothing; one back early with none is no pause)."""
         if not self._held_d and not self._held:
             return frames
         self._held += frames
         now = self.clock()
-        quiet = not frames  # the device paused (or its stream ended): stamp what is held now
         if not quiet and self.devclock.span_ns < WARMUP_NS and now - (self._held_since or now) < WARMUP_HOLD_NS:
             return []
         return self.release_held()
