@@ -18,7 +18,8 @@ live rate (the clients' ``--live-hz``, a camera's thumbnails
 ``formats.camera.thumbnail.LIVE_FRAME_HZ``), CPU (% of one core) of the bridge and the
 console processes over the run, and the run's drops and close states as the clients
 report them. ``--busy N`` keeps N more processes busy alongside (the tests' loaded
-machine: two). Prints numbers; asserts nothing.
+machine: two). The host's speed (an empty Python loop's time, before and after) is printed
+with them: a slowed host is told apart from a slower program. Prints numbers; asserts nothing.
 """
 
 from __future__ import annotations
@@ -351,8 +352,9 @@ def main() -> None:
     if args.worker:
         ep, data, ready, *ids = args.worker
         return worker(ep, data, ready, ids)
-    from replay.processes import BusyProcesses
+    from replay.processes import HOST_LOOP_STEPS, BusyProcesses, host_loop_s
 
+    print(f"host speed: a {HOST_LOOP_STEPS:.0e}-step Python loop in {host_loop_s():.2f} s (before the busy processes)")
     if args.busy:
         print(f"{args.busy} busy process(es) alongside, {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp, BusyProcesses(args.busy):
@@ -360,6 +362,7 @@ def main() -> None:
             bench_lab(tmp, args.seconds)
         if args.many:
             bench_many(tmp, args.many, args.seconds, args.cameras)
+    print(f"host speed after: the loop in {host_loop_s():.2f} s")
 
 
 if __name__ == "__main__":

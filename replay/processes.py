@@ -87,6 +87,20 @@ class Proc:
             self._log.close()
 
 
+HOST_LOOP_STEPS = 10**7
+
+
+def host_loop_s() -> float:
+    """Seconds a fresh interpreter takes for an empty loop of :data:`HOST_LOOP_STEPS` steps, best
+    of three: the host's own speed, printed beside timing results. A virtual machine whose host
+    has other work slows down by a factor of two or three without any process of its own
+    using more processor (docs/results/bench_live.md); this tells such a run apart."""
+    code = f"import time; t = time.perf_counter()\nfor _ in range({HOST_LOOP_STEPS}): pass\nprint(time.perf_counter() - t)"
+    runs = [float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+            for _ in range(3)]
+    return min(runs)
+
+
 class BusyProcesses:
     """``n`` processes that each keep one core busy (``python3 -c 'while True: pass'``), for
     timing claims that must hold on a loaded machine. ``with BusyProcesses(2):``; each is
