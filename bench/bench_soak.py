@@ -392,6 +392,14 @@ def _report(result: dict[str, Any], rss: list[dict[str, dict[str, int]]], alive:
     for c in rss[0] if rss else {}:
         print(f"  {c:<12} {_halves(rss, c, 'VmRSS', ' -> ')}{'' if alive[c] else '  EXITED'}")
         print(f"  {'':<12} anonymous {_halves(rss, c, 'RssAnon', '')}   files {_halves(rss, c, 'RssFile', '')}")
+        print(f"  {'':<12} anonymous above the start at each sample (KiB): {_series(rss, c, 'RssAnon')}")
+
+
+def _series(rss: list[dict[str, dict[str, int]]], client: str, field: str) -> str:
+    """One memory field of a client at each sample, as its growth since the first: a leak climbs
+    at its rate to the end, warm-up levels off."""
+    kib = [r.get(client, {}).get(field, 0) for r in rss]
+    return " ".join(f"{k - kib[0]:+d}" for k in kib)
 
 
 def _halves(rss: list[dict[str, dict[str, int]]], client: str, field: str, arrow: str) -> str:
