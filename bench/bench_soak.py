@@ -7,13 +7,14 @@ Printed: every run's every client (samples stored, expected by rate x duration, 
 reasons), whether each sample is accounted for (stored, or named in the verdict), every run
 ended on every client (no client recording, no stop still owed, every file closed with its
 footer), the manifest's counts against the files', and each client process's RSS, sampled every
-``RSS_EVERY_S`` from a warmed-up start: its growth over the first and the second half of the
+``RSS_EVERY_S`` from a warmed-up start (after a first run that has each fault once, so that a
+code path's first use is not read as growth): its growth over the first and the second half of the
 soak (warm-up settles, a leak goes on at its rate), for the whole RSS and for its two parts,
 anonymous memory and mapped files (a library's pages, mapped once when a code path first runs,
 are no leak). Exit code 1 if something is unaccounted for
 or a run did not end.
 
-    python -m bench.bench_soak [--minutes 30] [--run-seconds 60] [--seed 1] [--keep DIR]
+    python -m bench.bench_soak [--minutes 30] [--run-seconds 60] [--seed 1] [--keep DIR] [--no-warm-up]
 """
 
 from __future__ import annotations
@@ -250,11 +251,34 @@ class Soak:
         self.lab.unplug(UNPLUG_CLIENT, AWAY_S)
         self.say(f"{UNPLUG_CLIENT} plugged back in")
 
-    def _garbage(self) -> None:
-        cid = self.rng.choice(GARBAGE_CLIENTS)
+    def _garbage(self, cid: str | None = None) -> None:
+        cid = cid or self.rng.choice(GARBAGE_CLIENTS)
         data = bytes(self.rng.getrandbits(8) for _ in range(200)) + b"\r\n" * 4 + b"\n" * 4
         self.lab.clients[cid].simulator.inject(data)
         self.say(f"{len(data)} garbage bytes injected on {cid}'s link")
+
+    def warm_up(self) -> None:
+        """One run with every fault once, before the measured soak (whose clock starts after it):
+        a code path run for the first time (a reconnect, a device's return, a parse error)
+        maps its library pages and fills its caches once, which the soak's first and second
+        halves would otherwise read as growth. The run is in the session and accounted for
+        like the others."""
+        self.say("warm-up: one run with each fault once")
+        with self.lock:
+            self._retry(lambda: self.lab.coordinator.run_start(name="warm-up", at_s=0.5))
+        for cid in GARBAGE_CLIENTS:
+            self._garbage(cid)
+        self._cut()
+        time.sleep(CUT_S + 5.0)  # mended, and the client back
+        self._unplug()
+        self._restart()
+        time.sleep(5.0)
+        with self.lock:
+            stopped = self._retry(lambda: self.lab.coordinator.run_stop(at_s=0.5))
+        self.say(f"warm-up run {stopped['run']} stopped: {stopped['coverage']}")
+        settle(self.lab, 60.0)
+        self.t0 = time.monotonic()
+        self.say("the measured soak starts")
 
     def runs(self) -> None:
         k = 0
@@ -350,6 +374,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run-seconds", type=float, default=60.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--keep", help="keep the lab's folder here (default: a temporary one, removed)")
+    ap.add_argument("--no-warm-up", dest="warm_up", action="store_false",
+                    help="start the measured soak at once, without a run that has each fault once first")
     args = ap.parse_args(argv)
     folder = args.keep or tempfile.mkdtemp(prefix="handle-soak-")
     try:
@@ -357,6 +383,8 @@ def main(argv: list[str] | None = None) -> int:
         with lab:
             soak = Soak(lab, args.minutes, min(args.run_seconds, args.minutes * 60 / 2), args.seed)
             pids = {c: e.process.pid for c, e in lab.clients.items() if e.process is not None}
+            if args.warm_up:
+                soak.warm_up()
             events = soak.schedule()
             soak.say(f"{len(lab.clients)} clients ({', '.join(lab.clients)}), {args.minutes:g} min, runs of "
                      f"{soak.run_s:g} s; faults at " + ", ".join(f"{what} {at:.0f} s" for at, what in events))
