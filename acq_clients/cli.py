@@ -84,7 +84,9 @@ def run_client(args: argparse.Namespace) -> int:
     from .client_options import ClientOptions
     from .clocksync import skewed_clock
     from .devices import driver_class, driver_transport
+    from .malloc_arenas import limit_malloc_arenas
 
+    limit_malloc_arenas()  # before any of the client's threads
     setup_logging(logging.INFO)
     conf, base = load_config(args)
     table = conf.get("client", {})

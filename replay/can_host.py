@@ -48,8 +48,11 @@ def main(device: str, connect: str, client_id: str, data_dir: str, *, replay: st
     from acq_clients.client import AcqClient
     from acq_clients.client_options import ClientOptions
     from acq_clients.devices import driver_class
+    from acq_clients.malloc_arenas import limit_malloc_arenas
     from acq_common.zenoh_config import ZenohSettings
     from importers import load
+
+    limit_malloc_arenas()  # as any client process (handle client)
 
     from .recorded import RecordedSource
     from .simulators import open_simulator
