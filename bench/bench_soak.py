@@ -268,17 +268,24 @@ class Soak:
             self._retry(lambda: self.lab.coordinator.run_start(name="warm-up", at_s=0.5))
         for cid in GARBAGE_CLIENTS:
             self._garbage(cid)
-        self._cut()
-        time.sleep(CUT_S + 5.0)  # mended, and the client back
+        self.say(f"link of {CUT_CLIENT} cut for {CUT_S:g} s")
+        self.lab.relay.cut()
+        time.sleep(CUT_S)  # the fault's own length
+        self._mend()
+        self._wait_back([CUT_CLIENT])
         self._unplug()
         self._restart()
-        time.sleep(5.0)
+        self._wait_back(list(self.lab.clients))
         with self.lock:
             stopped = self._retry(lambda: self.lab.coordinator.run_stop(at_s=0.5))
         self.say(f"warm-up run {stopped['run']} stopped: {stopped['coverage']}")
         settle(self.lab, 60.0)
         self.t0 = time.monotonic()
         self.say("the measured soak starts")
+
+    def _wait_back(self, ids: list[str], timeout: float = 60.0) -> None:
+        if not self.lab.coordinator.wait_for_clients(ids, timeout=timeout):
+            self.say(f"warm-up: not every one of {', '.join(ids)} back within {timeout:g} s")
 
     def runs(self) -> None:
         k = 0

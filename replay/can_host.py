@@ -52,10 +52,10 @@ def main(device: str, connect: str, client_id: str, data_dir: str, *, replay: st
     from acq_common.zenoh_config import ZenohSettings
     from importers import load
 
-    limit_malloc_arenas()  # as any client process (handle client)
-
     from .recorded import RecordedSource
     from .simulators import open_simulator
+
+    limit_malloc_arenas()  # as any client process (handle client), before its threads start
 
     source = RecordedSource(load(replay), speed=speed) if replay else None
     sim = open_simulator(device, rate_hz=rate_hz, source=source,
